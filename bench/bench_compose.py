@@ -26,7 +26,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from gleam_node import compose  # noqa: E402
+from gleam_node.mapping import compose  # noqa: E402
 
 # Thesis Table 6.2, cubemap composition (ms, mean ± sd over 100 runs, Shield K1) per Table 6.1 policy.
 THESIS_MS = {

@@ -39,7 +39,7 @@ for _name in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from gleam_node import compose  # noqa: E402
+from gleam_node.mapping import compose  # noqa: E402
 from gleam_node.config import NodeConfig  # noqa: E402
 from gleam_node.policy import PRESETS, get_policy  # noqa: E402
 from gleam_node.runtime import NodeRuntime, UpdateRecord  # noqa: E402

@@ -39,10 +39,10 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 from dataclasses import replace  # noqa: E402
 
-from gleam_node import meshcast, sampling  # noqa: E402
+from gleam_node.sampling import mesh as meshcast, frame as sampling  # noqa: E402
 from gleam_node.synthetic import SyntheticCamera, SyntheticConfig  # noqa: E402
-from gleam_node.target import MeshObject, synthetic_target  # noqa: E402
-from gleam_node.tracking import PoseTracker  # noqa: E402
+from gleam_node.pose.target import MeshObject, synthetic_target  # noqa: E402
+from gleam_node.pose.tracking import PoseTracker  # noqa: E402
 
 cv2.setNumThreads(1)
 

@@ -79,11 +79,11 @@ def figure_4_1(quick: bool) -> str:
     """Transfer, sampling and composition time against samples per list (thesis Figure 4.1 a-c)."""
     import numpy as np
 
-    from gleam_node import compose
-    from gleam_node.sampling import sample_frame
+    from gleam_node.mapping import compose
+    from gleam_node.sampling.frame import sample_frame
     from gleam_node.synthetic import SyntheticCamera, SyntheticConfig
-    from gleam_node.target import synthetic_target
-    from gleam_node.tracking import estimate_pose
+    from gleam_node.pose.target import synthetic_target
+    from gleam_node.pose.tracking import estimate_pose
     from protocol import list_wire_bytes
 
     compose.warm_up()
@@ -151,7 +151,7 @@ def bytes_per_sample() -> str:
 
 def nodes_sweep(seconds: float, max_nodes: int, policy: str) -> str:
     """Coverage and error against the number of collaborating nodes, each a real gleam-demo run."""
-    from gleam_node.demo import DemoConfig, DemoError, run_demo
+    from gleam_demo.demo import DemoConfig, DemoError, run_demo
 
     lines = [
         f"Each row is a `gleam-demo` run (a host and N `gleam-node` processes on loopback, synthetic cameras "

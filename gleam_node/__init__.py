@@ -8,7 +8,7 @@ __all__ = ["compose_cubemap", "ComposeResult"]
 def __getattr__(name: str):
     # Lazy so that `import gleam_node` stays cheap (no numba compile) for the CLI and the host.
     if name in __all__:
-        from gleam_node import compose
+        from gleam_node.mapping import compose
 
         return getattr(compose, name)
     raise AttributeError(f"module 'gleam_node' has no attribute {name!r}")

@@ -166,7 +166,7 @@ def _cmd_marker(argv: list[str]) -> int:
     p.add_argument("--log-level", default="INFO")
     args = p.parse_args(argv)
     _setup_logging(args.log_level)
-    from gleam_node import markers
+    from gleam_node.pose import markers
 
     path = markers.write_marker_png(args.out, args.dictionary, args.marker_id, size_px=args.size_px,
                                     border_bits=args.border_bits)
@@ -188,9 +188,9 @@ def _cmd_calibrate(argv: list[str]) -> int:
     p.add_argument("--log-level", default="INFO")
     args = p.parse_args(argv)
     _setup_logging(args.log_level)
-    from gleam_node import calibration
-    from gleam_node.intrinsics import save_intrinsics
-    from gleam_node.target import BoardSpec, aruco_dictionary
+    from gleam_node.pose import calibration
+    from gleam_node.capture.intrinsics import save_intrinsics
+    from gleam_node.pose.target import BoardSpec, aruco_dictionary
 
     aruco_dictionary(args.dictionary)  # TargetError naming the dictionary if unknown
     if args.marker_m >= args.square_m:
@@ -227,9 +227,9 @@ def _setup_logging(level: str) -> None:
 def _input_errors() -> tuple[type[BaseException], ...]:
     """Exception types that mean bad user input (turned into one line and exit 2)."""
     kinds: list[type[BaseException]] = [ValueError, FileNotFoundError, IsADirectoryError, _UsageError]
-    for mod, name in (("gleam_node.target", "TargetError"), ("gleam_node.intrinsics", "IntrinsicsError"),
-                      ("gleam_node.camera", "CameraError"), ("gleam_node.envmaps", "EnvironmentFileError"),
-                      ("gleam_node.calibration", "CalibrationError"), ("gleam_node.markers", "MarkerError"),
+    for mod, name in (("gleam_node.pose.target", "TargetError"), ("gleam_node.capture.intrinsics", "IntrinsicsError"),
+                      ("gleam_node.capture.camera", "CameraError"), ("gleam_node.mapping.envmaps", "EnvironmentFileError"),
+                      ("gleam_node.pose.calibration", "CalibrationError"), ("gleam_node.pose.markers", "MarkerError"),
                       ("gleam_node.transport", "CurveKeyError")):
         try:
             module = __import__(mod, fromlist=[name])

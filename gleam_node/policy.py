@@ -45,7 +45,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from gleam_node import cubemap
+from gleam_node.mapping import cubemap
 
 log = logging.getLogger(__name__)
 

@@ -3,7 +3,7 @@
 One update per policy interval, on a deadline schedule. The event loop only schedules; capture,
 pose, sampling and composition run in worker threads (numba kernels release the GIL) and outputs,
 quality and stats.json are written by a background task, so the HostLink's heartbeats and socket
-I/O never stall behind them. Each update reads one frame, and gleam_node.camera's live sources keep
+I/O never stall behind them. Each update reads one frame, and gleam_node.capture.camera's live sources keep
 only the newest one, so frames that arrive while the node is busy are dropped, never queued; an
 update that overruns its slot makes the loop skip the missed slots (counted) instead of catching up
 with a burst. Between slots the map is also recomposed when peers' lists arrive (at most once per
@@ -113,7 +113,7 @@ class UpdateRecord:
 class FrameFeed:
     """Newest-frame access to a CameraSource, with retry on failure (one read per update).
 
-    gleam_node.camera's live sources (webcams, streams, the synthetic camera) already keep only the
+    gleam_node.capture.camera's live sources (webcams, streams, the synthetic camera) already keep only the
     newest frame, so reading one frame per update never queues old frames. A camera error (a frame
     that cannot be decoded, a live camera reconnecting) is reported and the next update reads again;
     at the end of a finite source the feed closes it and reopens it after ``retry_s`` (a video plays
@@ -166,7 +166,7 @@ class FrameFeed:
     def next_frame(self) -> Any:
         """The next (for live sources: newest) frame, or None when there is none now. Blocking;
         call from a worker thread."""
-        from gleam_node.camera import CameraError
+        from gleam_node.capture.camera import CameraError
 
         if self._still_frame is not None:
             self.frames_read += 1
@@ -221,7 +221,7 @@ class NodeRuntime:
 
     def __init__(self, config: NodeConfig, *, on_update: Callable[[UpdateRecord], None] | None = None,
                  camera_opener: Callable[[], Any] | None = None) -> None:
-        from gleam_node import camera as camera_mod
+        from gleam_node.capture import camera as camera_mod
 
         self.config = config
         self.policy: Policy = config.policy
@@ -277,9 +277,9 @@ class NodeRuntime:
 
     def _setup_blocking(self) -> None:
         """Load target/intrinsics, open the camera, warm the kernels (raises on bad input)."""
-        from gleam_node import compose, store
-        from gleam_node.intrinsics import load_intrinsics
-        from gleam_node.target import load_target, synthetic_target
+        from gleam_node.mapping import compose, store
+        from gleam_node.capture.intrinsics import load_intrinsics
+        from gleam_node.pose.target import load_target, synthetic_target
 
         cfg = self.config
         self.feed = FrameFeed(self._opener, retry_s=cfg.camera_retry_s, still_image=_is_still_image(cfg.camera))
@@ -306,7 +306,7 @@ class NodeRuntime:
             compose.warm_up()
 
     def _intrinsics_for(self, frame: Any) -> Any:
-        from gleam_node.intrinsics import intrinsics_from_fov
+        from gleam_node.capture.intrinsics import intrinsics_from_fov
 
         h, w = frame.image.shape[:2]
         if self.intrinsics is None:
@@ -488,8 +488,8 @@ class NodeRuntime:
 
     def _capture_pose_sample(self, frame: Any) -> tuple[Any, Any, dict[str, float]]:
         """Pose and samples of one frame (worker thread). Returns (pose, samples | None, times)."""
-        from gleam_node.sampling import sample_frame
-        from gleam_node.tracking import PoseTracker
+        from gleam_node.sampling.frame import sample_frame
+        from gleam_node.pose.tracking import PoseTracker
 
         times: dict[str, float] = {}
         intr = self._intrinsics_for(frame)
@@ -563,7 +563,7 @@ class NodeRuntime:
         return len(lists), newest_s
 
     def _compose(self, map_time_s: float) -> tuple[Any, Any]:
-        from gleam_node.compose import compose_cubemap
+        from gleam_node.mapping.compose import compose_cubemap
 
         self.store.purge(map_time_s, self.policy.max_age_ms)
         budget = self.policy.max_compose_samples or self.store.max_total_samples
@@ -705,7 +705,7 @@ class NodeRuntime:
             log.info("%s", self.status_line())
 
     async def _io(self, snap: _Snapshot, *, write: bool, quality: bool, stats: bool) -> None:
-        from gleam_node.outputs import write_json_atomic
+        from gleam_node.outputs.files import write_json_atomic
 
         if write:
             t0 = time.perf_counter()
@@ -717,7 +717,7 @@ class NodeRuntime:
             await asyncio.to_thread(write_json_atomic, pathlib.Path(self.config.out_dir) / STATS_FILE, self.stats())
 
     def _write_outputs(self, snap: _Snapshot) -> None:
-        from gleam_node.outputs import write_outputs
+        from gleam_node.outputs.files import write_outputs
 
         sel = snap.selection
         nodes = sorted(set(sel.node_ids)) if sel is not None else [self.config.node_id]
@@ -728,7 +728,7 @@ class NodeRuntime:
         self._outputs_written += 1
 
     def _compute_quality(self, snap: _Snapshot) -> dict[str, Any] | None:
-        from gleam_node import metrics
+        from gleam_node.outputs import metrics
 
         if snap.scene_time_s is None or snap.selection is None:
             return None

@@ -5,7 +5,7 @@ ArUco marker (DICT_4X4_50 id 0, the rig of ``target.synthetic_target()``) at the
 chrome sphere held above the marker. Everything else is the environment, a function of direction
 only (lights at infinity): procedural by default (sky gradient, a sun with a clear dominant
 direction, four coloured walls, a warm lamp that can switch off at ``lamp_off_s``) or a cubemap
-(``env=PATH`` through ``gleam_node.envmaps.load_environment``).
+(``env=PATH`` through ``gleam_node.mapping.envmaps.load_environment``).
 
 The ball's reflections look up the environment along the reflected direction and ignore the table,
 so ``ground_truth_radiance(d, t)`` is exactly what a perfect sampler sees along d (times the ball's
@@ -28,11 +28,11 @@ from dataclasses import dataclass, fields, replace
 import cv2
 import numpy as np
 
-from gleam_node import cubemap
-from gleam_node.camera import CameraError, CameraSource, Frame, frame_from_rgb8
-from gleam_node.colour import linear_to_srgb
-from gleam_node.intrinsics import Intrinsics, intrinsics_from_fov
-from gleam_node.target import (
+from gleam_node.mapping import cubemap
+from gleam_node.capture.frame import CameraError, CameraSource, Frame, frame_from_rgb8
+from gleam_node.capture.colour import linear_to_srgb
+from gleam_node.capture.intrinsics import Intrinsics, intrinsics_from_fov
+from gleam_node.pose.target import (
     SYNTHETIC_MARKER_SIDE_M,
     SYNTHETIC_REFLECTANCE,
     SYNTHETIC_SPHERE_CENTRE_M,
@@ -130,8 +130,8 @@ class CubemapEnvironment:
 
 
 def load_environment_file(path: str | pathlib.Path) -> CubemapEnvironment:
-    """An environment file as a CubemapEnvironment, via gleam_node.envmaps (helper D's loader)."""
-    from gleam_node.envmaps import load_environment
+    """An environment file as a CubemapEnvironment, via gleam_node.mapping.envmaps (helper D's loader)."""
+    from gleam_node.mapping.envmaps import load_environment
 
     return CubemapEnvironment(np.asarray(load_environment(path), dtype=np.float32), source=str(path))
 
@@ -512,3 +512,18 @@ class SyntheticCamera(CameraSource):
 
     def close(self) -> None:
         self._closed.set()
+
+
+def open_synthetic(spec: str, *, size=None, fps=None) -> CameraSource:
+    """The synthetic source for a ``synthetic[:k=v,...]`` camera spec; CameraError for bad options."""
+    options = spec.split(":", 1)[1] if ":" in spec else ""
+    try:
+        cfg = SyntheticConfig.from_options(options)
+    except ValueError as exc:
+        raise CameraError(f"--camera {spec}: {exc}") from None
+    try:
+        return SyntheticCamera(cfg, size=size, fps=fps)
+    except Exception as exc:  # an env= file that the loader rejects
+        if isinstance(exc, CameraError):
+            raise
+        raise CameraError(f"--camera {spec}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None

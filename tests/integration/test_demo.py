@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 import pytest
 
-from gleam_node.cubemap import FACE_FILE_NAMES
+from gleam_node.mapping.cubemap import FACE_FILE_NAMES
 
 ROOT = Path(__file__).resolve().parents[2]
 NODE_FILES = ("cubemap.npz", "stats.json", "cross.png", "equirect.hdr", "sh9.json", "light.json",
@@ -27,7 +27,7 @@ def demo_argv(*args: str) -> list[str]:
     script = Path(sys.executable).parent / "gleam-demo"
     if script.is_file():
         return [str(script), *args]
-    return [sys.executable, "-c", "import sys; from gleam_node.demo import main; sys.exit(main(sys.argv[1:]))", *args]
+    return [sys.executable, "-c", "import sys; from gleam_demo.demo import main; sys.exit(main(sys.argv[1:]))", *args]
 
 
 def start_demo(tmp_path: Path, *args: str) -> subprocess.Popen:

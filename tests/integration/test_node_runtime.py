@@ -12,7 +12,9 @@ import cv2
 import numpy as np
 import pytest
 
-from gleam_node import cli, compose, cubemap, metrics
+from gleam_node import cli
+from gleam_node.mapping import compose, cubemap
+from gleam_node.outputs import metrics
 from gleam_node.config import NodeConfig
 from gleam_node.policy import Policy, get_policy
 from gleam_node.runtime import NodeRuntime, UpdateRecord

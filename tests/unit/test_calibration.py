@@ -6,11 +6,11 @@ import cv2
 import numpy as np
 import pytest
 
-from gleam_node.calibration import CalibrationError, calibrate_from_source
-from gleam_node.camera import CameraError
-from gleam_node.intrinsics import Intrinsics, load_intrinsics, save_intrinsics
-from gleam_node.markers import MarkerError, board_image, marker_image, write_board_png, write_marker_png
-from gleam_node.target import BoardSpec, aruco_dictionary
+from gleam_node.pose.calibration import CalibrationError, calibrate_from_source
+from gleam_node.capture.camera import CameraError
+from gleam_node.capture.intrinsics import Intrinsics, load_intrinsics, save_intrinsics
+from gleam_node.pose.markers import MarkerError, board_image, marker_image, write_board_png, write_marker_png
+from gleam_node.pose.target import BoardSpec, aruco_dictionary
 
 BOARD = BoardSpec("DICT_4X4_50", 5, 7, 0.04, 0.02)
 TRUE = Intrinsics(np.array([[700.0, 0, 483.0], [0, 702.0, 355.0], [0, 0, 1]]), np.array([-0.18, 0.05, 0.0, 0.0, 0.0]), 960, 720)

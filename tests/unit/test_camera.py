@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from gleam_node.camera import CameraDisconnected, CameraError, LiveSource, open_camera
+from gleam_node.capture.camera import CameraDisconnected, CameraError, LiveSource, open_camera
 
 
 def _srgb_to_linear(v):
@@ -58,7 +58,7 @@ def test_hdr_stays_linear(tmp_path):
 
 
 def test_exr_stays_linear_hdr(tmp_path):
-    from gleam_node.exr import write_exr
+    from gleam_node.capture.exr import write_exr
 
     rgb = np.zeros((6, 8, 3), np.float32)
     rgb[0, 0] = [0.25, 0.0, 37.5]

@@ -102,8 +102,8 @@ def _board_views(folder: pathlib.Path, n: int = 8) -> None:
     import cv2
     import numpy as np
 
-    from gleam_node.markers import board_image
-    from gleam_node.target import BoardSpec
+    from gleam_node.pose.markers import board_image
+    from gleam_node.pose.target import BoardSpec
 
     board = board_image(BoardSpec(), 500)
     h, w = board.shape
@@ -124,7 +124,7 @@ def _board_views(folder: pathlib.Path, n: int = 8) -> None:
 
 
 def test_calibrate_subcommand_writes_intrinsics(tmp_path, capsys):
-    from gleam_node.intrinsics import load_intrinsics
+    from gleam_node.capture.intrinsics import load_intrinsics
 
     views = tmp_path / "views"
     views.mkdir()

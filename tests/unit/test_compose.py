@@ -10,8 +10,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import gleam_node
-from gleam_node import compose, cubemap, envmaps, metrics
-from gleam_node.compose import ComposeInputError, compose_cubemap, compose_cubemap_reference
+from gleam_node.mapping import compose, cubemap, envmaps
+from gleam_node.outputs import metrics
+from gleam_node.mapping.compose import ComposeInputError, compose_cubemap, compose_cubemap_reference
 
 
 def _random_dirs(rng, n):

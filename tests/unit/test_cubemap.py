@@ -4,7 +4,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from gleam_node import cubemap
+from gleam_node.mapping import cubemap
 
 unit_vectors = arrays(np.float64, (16, 3), elements=st.floats(-1, 1)).filter(
     lambda a: np.all(np.linalg.norm(a, axis=1) > 1e-3)

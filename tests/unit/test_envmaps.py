@@ -6,8 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from gleam_node import cubemap, envmaps, lighting
-from gleam_node.envmaps import EnvironmentFileError, load_environment
+from gleam_node.mapping import cubemap, envmaps, lighting
+from gleam_node.mapping.envmaps import EnvironmentFileError, load_environment
 
 def _seam_steps(faces):
     """Per face side (24): mean |log1p| step across the seam, and the larger of the steps to the
@@ -116,7 +116,7 @@ def test_probes_are_turned_upright_in_the_target_frame(shared_data):
 
 
 def test_exr_environment_loads_as_linear_hdr(tmp_path):
-    from gleam_node.exr import write_exr
+    from gleam_node.capture.exr import write_exr
 
     d = cubemap.equirect_directions(32, up="y")
     sky = (1.0 + 50.0 * np.clip(d[..., 1:2], 0, None) ** 8) * np.array([0.5, 0.7, 1.0])  # bright zenith

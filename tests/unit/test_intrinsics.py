@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from gleam_node.intrinsics import Intrinsics, IntrinsicsError, intrinsics_from_fov, load_intrinsics, save_intrinsics
+from gleam_node.capture.intrinsics import Intrinsics, IntrinsicsError, intrinsics_from_fov, load_intrinsics, save_intrinsics
 
 EXAMPLE = pathlib.Path(__file__).resolve().parents[2] / "gleam_node" / "examples" / "intrinsics-webcam-640x480.yaml"
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gleam_node import cubemap, envmaps, lighting
-from gleam_node.lighting import LightingInputError, dominant_light, sh9_coefficients, sh9_irradiance
+from gleam_node.mapping import cubemap, envmaps, lighting
+from gleam_node.mapping.lighting import LightingInputError, dominant_light, sh9_coefficients, sh9_irradiance
 
 # Ramamoorthi & Hanrahan, "An efficient representation for irradiance environment maps", SIGGRAPH
 # 2001, Figure 2: lighting coefficients L_lm (RGB) in the order L00, L1-1, L10, L11, L2-2, L2-1,

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gleam_node import cubemap, metrics
+from gleam_node.mapping import cubemap
+from gleam_node.outputs import metrics
 
 
 def _env(face_size=32):

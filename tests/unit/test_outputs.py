@@ -8,9 +8,10 @@ import cv2
 import numpy as np
 import pytest
 
-from gleam_node import cubemap, envmaps, lighting, outputs
-from gleam_node.compose import ComposeResult, compose_cubemap
-from gleam_node.outputs import OutputError, write_bytes_atomic, write_json_atomic, write_outputs
+from gleam_node.mapping import cubemap, envmaps, lighting
+from gleam_node.outputs import files as outputs
+from gleam_node.mapping.compose import ComposeResult, compose_cubemap
+from gleam_node.outputs.files import OutputError, write_bytes_atomic, write_json_atomic, write_outputs
 
 R = 32
 

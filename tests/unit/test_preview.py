@@ -1,4 +1,4 @@
-"""Mirror and diffuse spheres, tone mapping and the comparison sheet (gleam_node.preview)."""
+"""Mirror and diffuse spheres, tone mapping and the comparison sheet (gleam_node.outputs.preview)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gleam_node import cubemap, preview
+from gleam_node.mapping import cubemap
+from gleam_node.outputs import preview
 
 # A distinct colour per face: +X red, -X cyan, +Y green, -Y magenta, +Z blue, -Z yellow.
 FACE_COLOURS = np.array(

@@ -13,12 +13,12 @@ import trimesh
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gleam_node import meshcast
-from gleam_node.camera import Frame
-from gleam_node.sampling import Samples, reflect, sample_frame
+from gleam_node.sampling import mesh as meshcast
+from gleam_node.capture.camera import Frame
+from gleam_node.sampling.frame import Samples, reflect, sample_frame
 from gleam_node.synthetic import SyntheticCamera, SyntheticConfig
-from gleam_node.target import MeshObject, synthetic_target
-from gleam_node.tracking import Pose, estimate_pose
+from gleam_node.pose.target import MeshObject, synthetic_target
+from gleam_node.pose.tracking import Pose, estimate_pose
 
 unit3 = st.tuples(*(st.floats(-1, 1, allow_nan=False) for _ in range(3))).filter(lambda v: 0.1 < np.linalg.norm(v))
 
@@ -272,7 +272,7 @@ def test_frame_of_other_size_uses_scaled_intrinsics(scene_frame):
 
 def test_lens_distortion_is_honoured():
     """A ball near the corner of a distorted lens: samples match only when the distortion is modelled."""
-    from gleam_node.intrinsics import Intrinsics, intrinsics_from_fov
+    from gleam_node.capture.intrinsics import Intrinsics, intrinsics_from_fov
     from gleam_node.synthetic import SyntheticScene, look_at_pose, orbit_position
 
     scene = SyntheticScene()

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gleam_node.store import SampleStore, SampleStoreError
+from gleam_node.mapping.store import SampleStore, SampleStoreError
 
 
 def _samples(n, value):

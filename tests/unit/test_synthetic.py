@@ -8,14 +8,14 @@ import cv2
 import numpy as np
 import pytest
 
-from gleam_node import cubemap
-from gleam_node.camera import frame_from_rgb8
-from gleam_node.envmaps import load_environment
-from gleam_node.intrinsics import Intrinsics
-from gleam_node.sampling import sample_frame
+from gleam_node.mapping import cubemap
+from gleam_node.capture.camera import frame_from_rgb8
+from gleam_node.mapping.envmaps import load_environment
+from gleam_node.capture.intrinsics import Intrinsics
+from gleam_node.sampling.frame import sample_frame
 from gleam_node.synthetic import ProceduralEnvironment, SyntheticCamera, SyntheticConfig, SyntheticScene
-from gleam_node.target import SphereObject, Target, synthetic_target
-from gleam_node.tracking import Pose, estimate_pose
+from gleam_node.pose.target import SphereObject, Target, synthetic_target
+from gleam_node.pose.tracking import Pose, estimate_pose
 
 
 def test_ground_truth_cubemap_and_dominant_sun():
@@ -78,7 +78,7 @@ def _probe_target(radius_m):
 @pytest.mark.realdata
 def test_render_stpeters_cross_and_sample_it_back(shared_data):
     """A mirror ball inside the real St. Peter's probe (HDR), sampled back with the true and the estimated pose."""
-    pytest.importorskip("gleam_node.envmaps")
+    pytest.importorskip("gleam_node.mapping.envmaps")
     path = shared_data / "probes" / "stpeters_cross.hdr"
     target = synthetic_target()
     cam = SyntheticCamera(SyntheticConfig(env=str(path), ldr=False, width=1280, height=720, azimuth_deg=60))

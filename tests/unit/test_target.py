@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from gleam_node.target import MeshObject, SphereObject, TargetError, load_target, synthetic_target
+from gleam_node.pose.target import MeshObject, SphereObject, TargetError, load_target, synthetic_target
 
 EXAMPLES = pathlib.Path(__file__).resolve().parents[2] / "gleam_node" / "examples"
 

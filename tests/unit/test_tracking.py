@@ -8,10 +8,10 @@ import cv2
 import numpy as np
 import pytest
 
-from gleam_node.intrinsics import intrinsics_from_fov
+from gleam_node.capture.intrinsics import intrinsics_from_fov
 from gleam_node.synthetic import SyntheticCamera, SyntheticConfig, look_at_pose
-from gleam_node.target import BoardSpec, MarkerSpec, synthetic_target
-from gleam_node.tracking import Pose, PoseTracker, estimate_pose, rotation_angle_deg
+from gleam_node.pose.target import BoardSpec, MarkerSpec, synthetic_target
+from gleam_node.pose.tracking import Pose, PoseTracker, estimate_pose, rotation_angle_deg
 
 
 @pytest.mark.parametrize("width, height", [(640, 480), (1920, 1080)])

@@ -1,7 +1,7 @@
 """Pictures of a cubemap estimate: a virtual mirror sphere, a diffuse sphere, and a comparison sheet.
 
 Pure functions on arrays. Faces are ``(6, R, R, 3)`` float32 linear RGB in the order and orientation
-of :mod:`gleam_node.cubemap`, cube axes = the frame the caller chose (gleam's target frame: z out of
+of :mod:`gleam_node.mapping.cubemap`, cube axes = the frame the caller chose (gleam's target frame: z out of
 the marker, i.e. "up" in the room). Images come back as linear ``(S, S, 3)`` float32 until
 :func:`tonemap_srgb8` turns them into ``uint8`` sRGB, RGB order.
 
@@ -10,7 +10,7 @@ ground truth), so that missing or wrong regions stand out. The spheres are seen 
 the sphere to the viewer) with ``up`` as the image's up. A mirror sphere shows, at each pixel, the
 radiance arriving from the reflected view ray; a diffuse sphere shows ``albedo * E(n) / pi`` with the
 irradiance ``E`` from the cubemap's nine spherical-harmonic coefficients
-(:func:`gleam_node.lighting.sh9_coefficients` / :func:`~gleam_node.lighting.sh9_irradiance`).
+(:func:`gleam_node.mapping.lighting.sh9_coefficients` / :func:`~gleam_node.mapping.lighting.sh9_irradiance`).
 """
 
 from __future__ import annotations
@@ -24,8 +24,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from gleam_node import cubemap, lighting
-from gleam_node.colour import linear_to_srgb
+from gleam_node.mapping import cubemap, lighting
+from gleam_node.capture.colour import linear_to_srgb
 
 log = logging.getLogger(__name__)
 
@@ -288,7 +288,7 @@ def encode_png(image_rgb: np.ndarray) -> bytes:
 
 def write_comparison_png(path: str | Path, rows: Sequence[PreviewRow], **sheet_options) -> Path:
     """Render :func:`comparison_sheet` and write it to ``path`` atomically; returns the path."""
-    from gleam_node.outputs import write_bytes_atomic
+    from gleam_node.outputs.files import write_bytes_atomic
 
     path = Path(path)
     write_bytes_atomic(path, encode_png(comparison_sheet(rows, **sheet_options)))

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from gleam_node import cubemap
+from gleam_node.mapping import cubemap
 
 log = logging.getLogger(__name__)
 

@@ -23,8 +23,9 @@ import cv2
 import numba
 import numpy as np
 
-from gleam_node.intrinsics import Intrinsics
-from gleam_node.target import MeshObject
+from gleam_node.capture.intrinsics import Intrinsics
+from gleam_node.pose.target import MeshObject
+from gleam_node.sampling.samples import footprint_grid, order_centre_outward, sphere_bbox
 
 log = logging.getLogger(__name__)
 
@@ -169,7 +170,6 @@ def raster_triangle_ids_reference(tri_px, tri_invz, box, step):
 
 
 def mesh_bbox(obj: MeshObject, rot: np.ndarray, tvec: np.ndarray, intr: Intrinsics):
-    from gleam_node.sampling import sphere_bbox
 
     centre_cam = rot @ obj.bounding_centre_m + tvec
     return sphere_bbox(centre_cam, obj.bounding_radius_m * 1.001, intr)
@@ -206,7 +206,6 @@ def cast_mesh(obj: MeshObject, rot: np.ndarray, tvec: np.ndarray, intr: Intrinsi
         xs, ys, ids = xs[keep], ys[keep], ids[keep]
         rays = intr.pixel_rays(xs, ys, np.float64)
     else:
-        from gleam_node.sampling import footprint_grid
 
         xs, ys = footprint_grid(box, step)
         rays = intr.pixel_rays(xs, ys, np.float64)
@@ -229,7 +228,6 @@ def cast_mesh(obj: MeshObject, rot: np.ndarray, tvec: np.ndarray, intr: Intrinsi
         keep = ~saturated[ys, xs]
         rejected["saturated"] = int(keep.size - np.count_nonzero(keep))
         xs, ys, ids, directions, hit = xs[keep], ys[keep], ids[keep], directions[keep], hit[keep]
-    from gleam_node.sampling import order_centre_outward
 
     if prep.convex:
         order = order_centre_outward(directions, to_camera, xs, ys, max_samples)

@@ -1,7 +1,7 @@
 """Load environment maps from files into gleam cubemaps (target frame, OpenGL face table).
 
 ``load_environment(path, face_size=None, frame="target")`` returns faces ``(6, R, R, 3)`` float32,
-linear RGB, order +X, -X, +Y, -Y, +Z, -Z (see ``gleam_node.cubemap``). Every format below is y-up;
+linear RGB, order +X, -X, +Y, -Y, +Z, -Z (see ``gleam_node.mapping.cubemap``). Every format below is y-up;
 in the target frame (z up) the file's +y becomes +z: a target direction ``d`` reads the file at
 ``TARGET_TO_Y_UP @ d``. ``frame="file"`` keeps the file's own axes instead (SH9 of a Debevec probe
 loaded that way is in the frame Ramamoorthi & Hanrahan 2001 used). Accepted inputs:
@@ -33,9 +33,9 @@ import pathlib
 import cv2
 import numpy as np
 
-from gleam_node import cubemap
-from gleam_node.colour import srgb_to_linear
-from gleam_node.exr import ExrError, imread_unchanged
+from gleam_node.mapping import cubemap
+from gleam_node.capture.colour import srgb_to_linear
+from gleam_node.capture.exr import ExrError, imread_unchanged
 
 log = logging.getLogger(__name__)
 

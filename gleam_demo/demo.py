@@ -429,7 +429,7 @@ def run_demo(
     exit_codes = {c.name: c.exit_code for c in (host, *nodes)}
     failed = {name: code for name, code in exit_codes.items() if code != 0}
     report = build_report(config, policy, bandwidth_bytes_per_s, nodes, host, run_time_s, dirs)
-    from gleam_node.outputs import write_json_atomic
+    from gleam_node.outputs.files import write_json_atomic
 
     write_json_atomic(out / "report.json", report)
     if failed:
@@ -493,7 +493,7 @@ def build_report(config: DemoConfig, policy, bandwidth_bytes_per_s: float, nodes
                  "pid": None if host.process is None else host.process.pid, "stats": host_stats},
     }
     rows = _comparison_rows(truth, per_node, estimates)
-    from gleam_node.preview import write_comparison_png
+    from gleam_node.outputs.preview import write_comparison_png
 
     title = (f"gleam-demo: {config.nodes} nodes, {policy.name}, {config.bandwidth} per node, "
              f"{run_time_s:.0f} s" + (f", {Path(config.environment).name}" if config.environment else ""))
@@ -555,7 +555,7 @@ def ground_truth_faces(config: DemoConfig, face_size: int, time_s: float = 0.0) 
 
 
 def _comparison_rows(truth: np.ndarray, per_node: dict[str, dict], estimates: dict[str, np.ndarray | None]):
-    from gleam_node.preview import PreviewRow
+    from gleam_node.outputs.preview import PreviewRow
 
     def metrics_line(entry: dict) -> str:
         parts = []

@@ -38,7 +38,7 @@ from dataclasses import dataclass
 import numba as nb
 import numpy as np
 
-from gleam_node import cubemap
+from gleam_node.mapping import cubemap
 
 log = logging.getLogger(__name__)
 

@@ -9,7 +9,7 @@ raises CameraDisconnected (a CameraError) while the grabber reopens it, and a la
 ``synthetic[:k=v,...]`` renders gleam_node.synthetic's chrome-ball scene; options (units in the
 names): azimuth_deg, elevation_deg (<= ~55 keeps the marker visible), distance_m, width, height,
 fov_deg, fps (0 = unpaced), jitter_deg (hand-held shake), exposure, noise, ldr (1 = 8-bit sRGB like
-a webcam, 0 = linear HDR, the default), env=PATH (an environment file via gleam_node.envmaps,
+a webcam, 0 = linear HDR, the default), env=PATH (an environment file via gleam_node.mapping.envmaps,
 its +y turned to the scene's up), lamp_off_s, seed, orbit_deg_per_s, epoch_s (unix time of scene
 time 0, shared by the nodes of one demo). Its source has ``.scene`` (ground truth) and its frames
 carry ``truth``.
@@ -21,7 +21,7 @@ stay linear HDR.
 
 from __future__ import annotations
 
-import functools
+import importlib
 import glob as globlib
 import logging
 import os
@@ -33,103 +33,20 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from gleam_node.colour import srgb_to_linear
-from gleam_node.exr import ExrError, imread_unchanged
-from gleam_node.intrinsics import Intrinsics
+from gleam_node.capture.exr import ExrError, imread_unchanged
+from gleam_node.capture.frame import (SATURATED_LEVEL_8BIT, CameraDisconnected, CameraError, CameraSource, Frame,
+                                      frame_from_bgr8, frame_from_decoded, frame_from_rgb8, srgb8_to_linear)
 
 log = logging.getLogger(__name__)
 
 IMAGE_SUFFIXES = frozenset({".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".hdr", ".pic", ".exr", ".pfm", ".ppm", ".pgm"})
 HDR_SUFFIXES = frozenset({".hdr", ".pic", ".exr", ".pfm"})
-SATURATED_LEVEL_8BIT = 250  # JPEG ringing keeps clipped highlights a few levels below 255
 LIVE_FRAME_TIMEOUT_S = 5.0
 RECONNECT_INTERVAL_S = 1.0
 
-
-class CameraError(Exception):
-    """A source that cannot be opened or a frame that cannot be decoded (one-line message)."""
-
-
-class CameraDisconnected(CameraError):
-    """A live camera stopped delivering frames; it is being reopened, call read() again."""
-
-
-@dataclass(frozen=True, eq=False)
-class Frame:
-    """One camera frame.
-
-    image: (H, W, 3) float32 linear RGB. saturated: (H, W) bool for integer input (else None).
-    gray: (H, W) uint8 display-referred grey for marker detection (8-bit input only, else None).
-    truth: synthetic frames only: {"rvec", "tvec", "time_s", "exposure", "camera_position_m"}.
-    """
-
-    image: np.ndarray
-    capture_time_s: float
-    index: int
-    is_hdr: bool
-    saturated: np.ndarray | None = None
-    truth: dict | None = None
-    gray: np.ndarray | None = None
-
-
-def _srgb_to_linear(levels: int) -> np.ndarray:
-    x = np.arange(levels, dtype=np.float64) / (levels - 1)
-    return srgb_to_linear(x).astype(np.float32)
-
-
-_SRGB8_TO_LINEAR = _srgb_to_linear(256)
-
-
-@functools.cache
-def _srgb16_lut() -> np.ndarray:
-    return _srgb_to_linear(65536)
-
-
-def srgb8_to_linear(image_u8: np.ndarray) -> np.ndarray:
-    """Linear float32 (same shape) of 8-bit sRGB values."""
-    return cv2.LUT(np.ascontiguousarray(image_u8), _SRGB8_TO_LINEAR)
-
-
-def _saturation_mask(image_u8: np.ndarray) -> np.ndarray:
-    chan_max = cv2.max(cv2.max(image_u8[..., 0], image_u8[..., 1]), image_u8[..., 2])
-    return chan_max >= SATURATED_LEVEL_8BIT
-
-
-def frame_from_bgr8(bgr: np.ndarray, *, capture_time_s: float, index: int, truth: dict | None = None) -> Frame:
-    """A Frame from an 8-bit BGR image (as OpenCV decodes it)."""
-    linear = srgb8_to_linear(bgr)
-    return Frame(image=cv2.cvtColor(linear, cv2.COLOR_BGR2RGB), capture_time_s=capture_time_s, index=index,
-                 is_hdr=False, saturated=_saturation_mask(bgr), truth=truth, gray=cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY))
-
-
-def frame_from_rgb8(rgb: np.ndarray, *, capture_time_s: float, index: int, truth: dict | None = None) -> Frame:
-    """A Frame from an 8-bit RGB image."""
-    return Frame(image=srgb8_to_linear(rgb), capture_time_s=capture_time_s, index=index, is_hdr=False,
-                 saturated=_saturation_mask(rgb), truth=truth, gray=cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY))
-
-
-def frame_from_decoded(img: np.ndarray, *, capture_time_s: float, index: int, name: str) -> Frame:
-    """A Frame from whatever cv2.imread(IMREAD_UNCHANGED) returned (BGR order, any depth)."""
-    if img.ndim == 2:
-        img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
-    elif img.shape[2] == 4:
-        img = img[..., :3]
-    elif img.shape[2] != 3:
-        raise CameraError(f"{name}: unsupported channel count {img.shape[2]}")
-    img = np.ascontiguousarray(img)
-    if img.dtype == np.uint8:
-        return frame_from_bgr8(img, capture_time_s=capture_time_s, index=index)
-    if img.dtype == np.uint16:
-        lut = _srgb16_lut()
-        rgb = lut[img[..., ::-1]]
-        sat = img.max(axis=2) >= int(65535 * SATURATED_LEVEL_8BIT / 255)
-        return Frame(image=rgb, capture_time_s=capture_time_s, index=index, is_hdr=False, saturated=sat)
-    if img.dtype in (np.float32, np.float64, np.float16):
-        rgb = cv2.cvtColor(img.astype(np.float32), cv2.COLOR_BGR2RGB)
-        if not np.all(np.isfinite(rgb)):
-            rgb = np.nan_to_num(rgb, nan=0.0, posinf=0.0, neginf=0.0)
-        return Frame(image=np.maximum(rgb, 0.0), capture_time_s=capture_time_s, index=index, is_hdr=True)
-    raise CameraError(f"{name}: unsupported pixel type {img.dtype}")
+# Sources named by a scheme ("synthetic:k=v,...") and the function that opens each, imported only
+# when used: a registry rather than an import of every special source into this general module.
+SOURCE_OPENERS = {"synthetic": "gleam_node.synthetic:open_synthetic"}
 
 
 def read_image(path: str | os.PathLike) -> np.ndarray:
@@ -144,28 +61,6 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     if img is None:
         raise CameraError(f"{path}: cannot decode image")
     return img
-
-
-class CameraSource:
-    """Base class; see the module docstring."""
-
-    is_live: bool = False
-    name: str = ""
-
-    def read(self) -> Frame | None:
-        raise NotImplementedError
-
-    def close(self) -> None:
-        pass
-
-    def default_intrinsics(self) -> Intrinsics | None:
-        return None
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 def _quiet_ffmpeg() -> None:
@@ -317,22 +212,6 @@ class LiveSource(CameraSource):
         self._thread.join(timeout=5.0)
 
 
-def _synthetic(spec: str, size, fps) -> CameraSource:
-    from gleam_node import synthetic
-
-    options = spec.split(":", 1)[1] if ":" in spec else ""
-    try:
-        cfg = synthetic.SyntheticConfig.from_options(options)
-    except ValueError as exc:
-        raise CameraError(f"--camera {spec}: {exc}") from None
-    try:
-        return synthetic.SyntheticCamera(cfg, size=size, fps=fps)
-    except Exception as exc:  # an env= file that the loader rejects
-        if isinstance(exc, CameraError):
-            raise
-        raise CameraError(f"--camera {spec}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
-
-
 def _image_paths(folder: pathlib.Path) -> list[pathlib.Path]:
     return sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
 
@@ -347,8 +226,10 @@ def open_camera(spec: str, *, size: tuple[int, int] | None = None, fps: float | 
     spec = str(spec).strip()
     if not spec:
         raise CameraError("--camera: empty source")
-    if spec == "synthetic" or spec.startswith("synthetic:"):
-        return _synthetic(spec, size, fps)
+    scheme = spec.split(":", 1)[0]
+    if scheme in SOURCE_OPENERS:
+        module_name, func_name = SOURCE_OPENERS[scheme].split(":")
+        return getattr(importlib.import_module(module_name), func_name)(spec, size=size, fps=fps)
     if spec.isdigit():
         return LiveSource(int(spec), size, fps)
     if "://" in spec:

@@ -19,9 +19,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from gleam_node.colour import srgb_to_linear
-from gleam_node.intrinsics import Intrinsics
-from gleam_node.target import BoardSpec, MarkerSpec, Target, aruco_dictionary
+from gleam_node.capture.colour import srgb_to_linear
+from gleam_node.capture.intrinsics import Intrinsics
+from gleam_node.pose.target import BoardSpec, MarkerSpec, Target, aruco_dictionary
 
 log = logging.getLogger(__name__)
 

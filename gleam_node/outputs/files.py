@@ -10,7 +10,7 @@
   orientation (rows down, columns right), exposure-scaled.
 - ``cross.png``: horizontal cross (4R x 3R): row 0 +Y at column 1; row 1 -X, +Z, +X, -Z; row 2 -Y
   at column 1; unused cells black. With the OpenGL face orientation this layout is seamless.
-- ``equirect.hdr``: Radiance RGBE (2R x 4R), linear, the equirect layout of ``gleam_node.cubemap``
+- ``equirect.hdr``: Radiance RGBE (2R x 4R), linear, the equirect layout of ``gleam_node.mapping.cubemap``
   (``up="z"`` in the target frame, ``up="y"`` -- three.js equirectUv -- in the y-up frame).
 - ``sh9.json``: SH9 radiance coefficients (Ramamoorthi & Hanrahan 2001 order and normalisation).
 - ``light.json``: ARCore-Environmental-HDR-like summary: main light direction (pointing to the
@@ -41,9 +41,9 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from gleam_node import cubemap, lighting
-from gleam_node.colour import linear_to_srgb
-from gleam_node.compose import ComposeResult
+from gleam_node.mapping import cubemap, lighting
+from gleam_node.capture.colour import linear_to_srgb
+from gleam_node.mapping.compose import ComposeResult
 
 log = logging.getLogger(__name__)
 

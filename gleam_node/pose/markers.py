@@ -9,7 +9,7 @@ import pathlib
 import cv2
 import numpy as np
 
-from gleam_node.target import BoardSpec, aruco_dictionary, dictionary_size
+from gleam_node.pose.target import BoardSpec, aruco_dictionary, dictionary_size
 
 log = logging.getLogger(__name__)
 

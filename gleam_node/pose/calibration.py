@@ -15,10 +15,10 @@ import time
 import cv2
 import numpy as np
 
-from gleam_node.camera import CameraDisconnected, open_camera
-from gleam_node.colour import linear_to_srgb
-from gleam_node.intrinsics import Intrinsics
-from gleam_node.target import BoardSpec
+from gleam_node.capture.camera import CameraDisconnected, open_camera
+from gleam_node.capture.colour import linear_to_srgb
+from gleam_node.capture.intrinsics import Intrinsics
+from gleam_node.pose.target import BoardSpec
 
 log = logging.getLogger(__name__)
 

@@ -27,7 +27,7 @@ import logging
 import cv2
 import numpy as np
 
-from gleam_node import cubemap, lighting
+from gleam_node.mapping import cubemap, lighting
 
 log = logging.getLogger(__name__)
 

@@ -1,0 +1,3 @@
+from gleam_demo.demo import main
+
+raise SystemExit(main())

@@ -1,0 +1,126 @@
+"""Frames and camera sources: what every source (files, webcams, the synthetic scene) hands to the pipeline.
+
+Frames are linear RGB float32: 8-bit (and 16-bit) images are sRGB and are linearised through a lookup
+table, with a mask of saturated pixels; Radiance .hdr and OpenEXR stay linear HDR.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from gleam_node.capture.colour import srgb_to_linear
+from gleam_node.capture.intrinsics import Intrinsics
+
+SATURATED_LEVEL_8BIT = 250  # JPEG ringing keeps clipped highlights a few levels below 255
+
+
+class CameraError(Exception):
+    """A source that cannot be opened or a frame that cannot be decoded (one-line message)."""
+
+
+class CameraDisconnected(CameraError):
+    """A live camera stopped delivering frames; it is being reopened, call read() again."""
+
+
+@dataclass(frozen=True, eq=False)
+class Frame:
+    """One camera frame.
+
+    image: (H, W, 3) float32 linear RGB. saturated: (H, W) bool for integer input (else None).
+    gray: (H, W) uint8 display-referred grey for marker detection (8-bit input only, else None).
+    truth: synthetic frames only: {"rvec", "tvec", "time_s", "exposure", "camera_position_m"}.
+    """
+
+    image: np.ndarray
+    capture_time_s: float
+    index: int
+    is_hdr: bool
+    saturated: np.ndarray | None = None
+    truth: dict | None = None
+    gray: np.ndarray | None = None
+
+
+def _srgb_to_linear(levels: int) -> np.ndarray:
+    x = np.arange(levels, dtype=np.float64) / (levels - 1)
+    return srgb_to_linear(x).astype(np.float32)
+
+
+_SRGB8_TO_LINEAR = _srgb_to_linear(256)
+
+
+@functools.cache
+def _srgb16_lut() -> np.ndarray:
+    return _srgb_to_linear(65536)
+
+
+def srgb8_to_linear(image_u8: np.ndarray) -> np.ndarray:
+    """Linear float32 (same shape) of 8-bit sRGB values."""
+    return cv2.LUT(np.ascontiguousarray(image_u8), _SRGB8_TO_LINEAR)
+
+
+def _saturation_mask(image_u8: np.ndarray) -> np.ndarray:
+    chan_max = cv2.max(cv2.max(image_u8[..., 0], image_u8[..., 1]), image_u8[..., 2])
+    return chan_max >= SATURATED_LEVEL_8BIT
+
+
+def frame_from_bgr8(bgr: np.ndarray, *, capture_time_s: float, index: int, truth: dict | None = None) -> Frame:
+    """A Frame from an 8-bit BGR image (as OpenCV decodes it)."""
+    linear = srgb8_to_linear(bgr)
+    return Frame(image=cv2.cvtColor(linear, cv2.COLOR_BGR2RGB), capture_time_s=capture_time_s, index=index,
+                 is_hdr=False, saturated=_saturation_mask(bgr), truth=truth, gray=cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY))
+
+
+def frame_from_rgb8(rgb: np.ndarray, *, capture_time_s: float, index: int, truth: dict | None = None) -> Frame:
+    """A Frame from an 8-bit RGB image."""
+    return Frame(image=srgb8_to_linear(rgb), capture_time_s=capture_time_s, index=index, is_hdr=False,
+                 saturated=_saturation_mask(rgb), truth=truth, gray=cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY))
+
+
+def frame_from_decoded(img: np.ndarray, *, capture_time_s: float, index: int, name: str) -> Frame:
+    """A Frame from whatever cv2.imread(IMREAD_UNCHANGED) returned (BGR order, any depth)."""
+    if img.ndim == 2:
+        img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+    elif img.shape[2] == 4:
+        img = img[..., :3]
+    elif img.shape[2] != 3:
+        raise CameraError(f"{name}: unsupported channel count {img.shape[2]}")
+    img = np.ascontiguousarray(img)
+    if img.dtype == np.uint8:
+        return frame_from_bgr8(img, capture_time_s=capture_time_s, index=index)
+    if img.dtype == np.uint16:
+        lut = _srgb16_lut()
+        rgb = lut[img[..., ::-1]]
+        sat = img.max(axis=2) >= int(65535 * SATURATED_LEVEL_8BIT / 255)
+        return Frame(image=rgb, capture_time_s=capture_time_s, index=index, is_hdr=False, saturated=sat)
+    if img.dtype in (np.float32, np.float64, np.float16):
+        rgb = cv2.cvtColor(img.astype(np.float32), cv2.COLOR_BGR2RGB)
+        if not np.all(np.isfinite(rgb)):
+            rgb = np.nan_to_num(rgb, nan=0.0, posinf=0.0, neginf=0.0)
+        return Frame(image=np.maximum(rgb, 0.0), capture_time_s=capture_time_s, index=index, is_hdr=True)
+    raise CameraError(f"{name}: unsupported pixel type {img.dtype}")
+
+
+class CameraSource:
+    """Base class; see the module docstring."""
+
+    is_live: bool = False
+    name: str = ""
+
+    def read(self) -> Frame | None:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        pass
+
+    def default_intrinsics(self) -> Intrinsics | None:
+        return None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

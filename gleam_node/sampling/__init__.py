@@ -1,0 +1,1 @@
+"""Sampling: a posed frame -> radiance samples (direction in the target frame -> linear RGB), spheres and meshes."""

@@ -1,0 +1,116 @@
+"""What a frame's sampling yields (``Samples``) and the image geometry the sphere and mesh paths share.
+
+Reject reasons, mirror reflection, the object's pixel footprint grid and bounding box, and the
+thesis's centre-outward order (4.2.2).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from gleam_node.capture.intrinsics import Intrinsics
+
+REJECT_REASONS = ("grazing", "saturated", "reflection_hits_object", "camera_ray_blocked", "no_pose", "object_off_screen")
+
+
+@dataclass(frozen=True, eq=False)
+class Samples:
+    """Radiance samples of one frame, ordered centre-outward.
+
+    directions: (N, 3) float32 unit vectors in the target frame, from the object towards the light.
+    radiance: (N, 3) float32 linear RGB. pixels: (N, 2) int32 (x, y) image pixel of each sample.
+    viewpoint: (3,) float64 camera centre in the target frame (m); view_direction: (3,) unit optical axis.
+    """
+
+    directions: np.ndarray
+    radiance: np.ndarray
+    capture_time_s: float
+    viewpoint: np.ndarray
+    view_direction: np.ndarray
+    rejected: dict[str, int] = field(default_factory=dict)
+    pixels: np.ndarray | None = None
+
+    @property
+    def count(self) -> int:
+        return int(self.directions.shape[0])
+
+    def __len__(self) -> int:
+        return self.count
+
+
+def reflect(directions: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """Mirror reflection r = d - 2 (d.n) n of directions (N, 3) over unit normals (N, 3)."""
+    d = np.asarray(directions)
+    n = np.asarray(normals)
+    return d - 2.0 * np.sum(d * n, axis=-1, keepdims=True) * n
+
+
+def empty_samples(capture_time_s: float, viewpoint, view_direction, rejected: dict) -> Samples:
+    return Samples(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32), capture_time_s,
+                   np.asarray(viewpoint, dtype=np.float64), np.asarray(view_direction, dtype=np.float64), rejected,
+                   np.zeros((0, 2), np.int32))
+
+
+def footprint_grid(box: tuple[int, int, int, int], step: int) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel coordinates (xs, ys) (N,) int32 of the grid of pitch ``step`` (anchored at 0) in a box."""
+    x0, y0, x1, y1 = box
+    gx = np.arange(-(-x0 // step) * step, x1, step, dtype=np.int32)
+    gy = np.arange(-(-y0 // step) * step, y1, step, dtype=np.int32)
+    ys, xs = np.meshgrid(gy, gx, indexing="ij")
+    return xs.ravel(), ys.ravel()
+
+
+def sphere_bbox(centre_cam: np.ndarray, radius_m: float, intr: Intrinsics) -> tuple[int, int, int, int] | None:
+    """Conservative pixel bbox (x0, y0, x1, y1), end-exclusive, of a camera-frame sphere; None if unseen."""
+    c = np.asarray(centre_cam, dtype=np.float64)
+    dist = float(np.linalg.norm(c))
+    if dist <= radius_m * 1.0001 or c[2] <= -radius_m:
+        return None
+    # Silhouette cone: half angle asin(r/|c|). Sample its rim in 3-D and project (handles distortion).
+    half = math.asin(min(radius_m / dist, 1.0))
+    axis = c / dist
+    if half > math.radians(80) or math.acos(max(min(axis[2], 1.0), -1.0)) + half > math.radians(89):
+        return (0, 0, intr.width, intr.height)  # fills the view or near its edge: take the whole frame
+    ref = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = np.cross(axis, ref)
+    u /= np.linalg.norm(u)
+    v = np.cross(axis, u)
+    ang = np.linspace(0, 2 * np.pi, 32, endpoint=False)
+    # Rim directions at the cone's half angle, pushed out by 3 % for the polygon's chords.
+    rim = (np.cos(half) * axis[None, :] + np.sin(half) * 1.03 * (np.cos(ang)[:, None] * u + np.sin(ang)[:, None] * v))
+    if intr.has_distortion:
+        pts, _ = cv2.projectPoints(rim.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), intr.camera_matrix, intr.dist_coeffs)
+        pts = pts.reshape(-1, 2)
+    else:
+        p = rim @ intr.camera_matrix.T
+        pts = p[:, :2] / p[:, 2:]
+    x0 = max(int(math.floor(pts[:, 0].min())) - 1, 0)
+    y0 = max(int(math.floor(pts[:, 1].min())) - 1, 0)
+    x1 = min(int(math.ceil(pts[:, 0].max())) + 2, intr.width)
+    y1 = min(int(math.ceil(pts[:, 1].max())) + 2, intr.height)
+    if x1 <= x0 or y1 <= y0:
+        return None
+    return x0, y0, x1, y1
+
+
+def order_centre_outward(directions: np.ndarray, to_camera: np.ndarray, xs: np.ndarray, ys: np.ndarray,
+                         max_samples: int | None) -> np.ndarray:
+    """Indices sorting samples by angle between direction and ``to_camera``, truncated to max_samples.
+
+    Ties (mirror-symmetric pixels have bit-identical keys) break by pixel row, then column, so the
+    order does not depend on how the candidates were gathered.
+    """
+    key = -(directions @ to_camera.astype(directions.dtype))
+    n = key.shape[0]
+    if max_samples is not None and max_samples < n:
+        if max_samples == 0:
+            return np.zeros(0, np.intp)
+        kth = np.partition(key, max_samples - 1)[max_samples - 1]
+        cand = np.flatnonzero(key <= kth)
+        order = cand[np.lexsort((xs[cand], ys[cand], key[cand]))]
+        return order[:max_samples]
+    return np.lexsort((xs, ys, key))
