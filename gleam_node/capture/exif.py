@@ -1,0 +1,180 @@
+"""EXIF of still photos: exposure (for HDR merging) and focal length (for intrinsics without a file).
+
+``read_exif(path)`` returns an ``ExifInfo`` whose fields are None when the file does not say; it
+never raises for a missing or unreadable EXIF block (many PNGs and screenshots have none), only for
+a file that cannot be opened at all.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import pathlib
+from dataclasses import dataclass
+
+log = logging.getLogger(__name__)
+
+# EXIF tag numbers (CIPA DC-008). The Exif sub-IFD holds the exposure and lens tags.
+_EXIF_IFD = 0x8769
+_MAKE, _MODEL, _ORIENTATION = 0x010F, 0x0110, 0x0112
+_EXPOSURE_TIME, _F_NUMBER, _ISO = 0x829A, 0x829D, 0x8827
+_FOCAL_LENGTH, _FOCAL_35MM = 0x920A, 0xA405
+_FOCAL_PLANE_X_RES, _FOCAL_PLANE_Y_RES, _FOCAL_PLANE_UNIT = 0xA20E, 0xA20F, 0xA210
+_PIXEL_X, _PIXEL_Y = 0xA002, 0xA003
+_MM_PER_UNIT = {2: 25.4, 3: 10.0, 4: 1.0, 5: 0.001}  # inch, cm, mm, um (1 = none: taken as inch)
+FULL_FRAME_DIAGONAL_MM = math.hypot(36.0, 24.0)
+
+
+class ExifError(Exception):
+    """A photo whose file cannot be opened to read its EXIF."""
+
+
+@dataclass(frozen=True)
+class ExifInfo:
+    """What a photo's EXIF says; every field None where it says nothing (or nonsense)."""
+
+    exposure_time_s: float | None = None
+    f_number: float | None = None
+    iso: float | None = None
+    focal_length_mm: float | None = None
+    focal_length_35mm_mm: float | None = None
+    # Sensor pixels per millimetre on the focal plane (x, y), when the camera writes them.
+    focal_plane_px_per_mm: tuple[float, float] | None = None
+    # The image size the focal-plane resolution refers to (the sensor readout), when written.
+    exif_image_size: tuple[int, int] | None = None
+    make: str | None = None
+    model: str | None = None
+    orientation: int | None = None
+
+    @property
+    def relative_exposure(self) -> float | None:
+        """Exposure time x ISO/100 / N^2 (relative sensor exposure), or None if no exposure time.
+
+        Missing ISO or f-number count as equal between shots of one bracket (they usually are).
+        """
+        if self.exposure_time_s is None:
+            return None
+        gain = (self.iso / 100.0) if self.iso else 1.0
+        aperture = (1.0 / (self.f_number * self.f_number)) if self.f_number else 1.0
+        return self.exposure_time_s * gain * aperture
+
+    def focal_length_px(self, width: int, height: int) -> tuple[float, str] | None:
+        """(focal length in pixels of a width x height image, how it was found) or None.
+
+        From FocalLengthIn35mmFilm (defined on the 36x24 mm diagonal) when present, else FocalLength
+        with the focal-plane resolution (the sensor's pixel pitch).
+        """
+        diag_px = math.hypot(width, height)
+        if self.focal_length_35mm_mm:
+            return self.focal_length_35mm_mm * diag_px / FULL_FRAME_DIAGONAL_MM, (
+                f"EXIF FocalLengthIn35mmFilm {self.focal_length_35mm_mm:g} mm")
+        if self.focal_length_mm and self.focal_plane_px_per_mm:
+            px_per_mm = self.focal_plane_px_per_mm[0]
+            scale = 1.0
+            if self.exif_image_size and self.exif_image_size[0] > 0:
+                scale = width / self.exif_image_size[0]  # the file may be a resized copy
+            return self.focal_length_mm * px_per_mm * scale, (
+                f"EXIF FocalLength {self.focal_length_mm:g} mm at {px_per_mm:g} px/mm on the focal plane")
+        return None
+
+
+def _number(value) -> float | None:
+    try:
+        v = float(value)
+    except (TypeError, ValueError, ZeroDivisionError):
+        return None
+    return v if math.isfinite(v) and v > 0 else None
+
+
+def _text(value) -> str | None:
+    if value is None:
+        return None
+    s = str(value).strip("\x00 ").strip()
+    return s or None
+
+
+def read_exif(path: str | os.PathLike) -> ExifInfo:
+    """The EXIF of an image file (JPEG, TIFF, PNG, WebP, HEIF where Pillow reads it)."""
+    from PIL import Image, UnidentifiedImageError
+
+    path = pathlib.Path(path)
+    try:
+        with Image.open(path) as img:
+            exif = img.getexif()
+    except FileNotFoundError:
+        raise ExifError(f"{path}: no such file") from None
+    except (UnidentifiedImageError, OSError) as exc:
+        # Formats Pillow cannot open (.hdr, .exr) carry no EXIF we could read.
+        log.debug("%s: no EXIF read (%s)", path, exc)
+        return ExifInfo()
+    if not exif:
+        return ExifInfo()
+    sub = exif.get_ifd(_EXIF_IFD) or {}
+
+    def tag(number):
+        return sub.get(number, exif.get(number))
+
+    iso = tag(_ISO)
+    if isinstance(iso, (tuple, list)):
+        iso = iso[0] if iso else None
+    plane = None
+    xres, yres = _number(tag(_FOCAL_PLANE_X_RES)), _number(tag(_FOCAL_PLANE_Y_RES))
+    if xres:
+        unit_mm = _MM_PER_UNIT.get(int(tag(_FOCAL_PLANE_UNIT) or 2), 25.4)
+        plane = (xres / unit_mm, (yres or xres) / unit_mm)
+    size = None
+    px, py = tag(_PIXEL_X), tag(_PIXEL_Y)
+    if px and py:
+        try:
+            size = (int(px), int(py))
+        except (TypeError, ValueError):
+            size = None
+    orientation = exif.get(_ORIENTATION)
+    return ExifInfo(
+        exposure_time_s=_number(tag(_EXPOSURE_TIME)),
+        f_number=_number(tag(_F_NUMBER)),
+        iso=_number(iso),
+        focal_length_mm=_number(tag(_FOCAL_LENGTH)),
+        focal_length_35mm_mm=_number(tag(_FOCAL_35MM)),
+        focal_plane_px_per_mm=plane,
+        exif_image_size=size,
+        make=_text(exif.get(_MAKE)),
+        model=_text(exif.get(_MODEL)),
+        orientation=int(orientation) if isinstance(orientation, int) else None,
+    )
+
+
+def exif_bytes(*, exposure_time_s: float | None = None, iso: float | None = None, f_number: float | None = None,
+               focal_length_mm: float | None = None, focal_length_35mm_mm: float | None = None,
+               make: str | None = None, model: str | None = None) -> bytes:
+    """An EXIF block with the given tags, for writing test photos (``PIL.Image.save(..., exif=...)``)."""
+    from fractions import Fraction
+
+    from PIL import Image
+    from PIL.TiffImagePlugin import IFDRational
+
+    def rational(value: float) -> IFDRational:
+        f = Fraction(value).limit_denominator(1_000_000)
+        return IFDRational(f.numerator, f.denominator)
+
+    exif = Image.Exif()
+    if make:
+        exif[_MAKE] = make
+    if model:
+        exif[_MODEL] = model
+    sub = {}
+    if exposure_time_s is not None:
+        sub[_EXPOSURE_TIME] = rational(exposure_time_s)
+    if f_number is not None:
+        sub[_F_NUMBER] = rational(f_number)
+    if iso is not None:
+        sub[_ISO] = int(iso)
+    if focal_length_mm is not None:
+        sub[_FOCAL_LENGTH] = rational(focal_length_mm)
+    if focal_length_35mm_mm is not None:
+        sub[_FOCAL_35MM] = int(round(focal_length_35mm_mm))
+    if sub:
+        ifd = exif.get_ifd(_EXIF_IFD)
+        ifd.update(sub)
+    return exif.tobytes()
