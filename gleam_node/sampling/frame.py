@@ -15,9 +15,12 @@ Rejected, and counted in ``Samples.rejected`` by reason:
   "no_pose"                 the frame had no confident pose (the whole frame)
   "object_off_screen"       the object's image misses the frame (or it is behind the camera)
 
-Samples are ordered from the view centre outward (thesis 4.2.2): by the angle between the sample's
-direction and the direction from the object to the camera, so that a prefix of the list is the
-centre of the reflection and, for a fixed ``max_samples``, a larger skip widens coverage.
+Orders (``order=``): "centre" (thesis 4.2.2) sorts by the angle between the sample's direction and
+the direction from the object to the camera, so a prefix of the list is the centre of the
+reflection and, for a fixed ``max_samples``, a larger skip widens coverage; "spread" takes a
+coverage-first subset (``gleam_node.sampling.order``): any prefix covers the directions the object
+shows evenly; "image" keeps row-major pixel order (the whole object, no sort). Sphere samples carry
+the solid angle each pixel's reflection covers (``gleam_node.sampling.dense``).
 """
 
 from __future__ import annotations
@@ -33,19 +36,36 @@ from gleam_node.capture.intrinsics import Intrinsics
 from gleam_node.pose.target import MeshObject, SphereObject, Target
 from gleam_node.pose.tracking import Pose
 from gleam_node.sampling import mesh as meshcast
-from gleam_node.sampling.samples import REJECT_REASONS, Samples, empty_samples, reflect, sphere_bbox
+from gleam_node.sampling.order import spread_order
+from gleam_node.sampling.samples import (REJECT_REASONS, Samples, empty_samples, order_centre_outward, reflect,
+                                       sphere_bbox)
 from gleam_node.sampling.sphere import sphere_centre_first, sphere_samples
 
-__all__ = ["REJECT_REASONS", "Samples", "reflect", "sample_frame"]
+__all__ = ["ORDERS", "REJECT_REASONS", "Samples", "reflect", "sample_frame", "select_list"]
 
 log = logging.getLogger(__name__)
 
 
-def sample_frame(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsics, *, skip_pixels: int = 0,
-                 max_samples: int | None = None, grazing_limit_deg: float = 80.0) -> Samples:
-    """Radiance samples (ordered centre-outward) of ``frame`` given the target's ``pose``.
+ORDERS = ("auto", "centre", "spread", "image")
 
-    skip_pixels: k >= 0 uses every (k+1)-th pixel in x and y. max_samples: keep the centre-most N.
+
+def _seed(frame: Frame) -> int:
+    """A per-frame seed, so successive lists of a node choose different directions."""
+    return (int(frame.index) * 0x9E3779B1 + int(round(float(frame.capture_time_s) * 1000.0))) & 0xFFFFFFFF
+
+
+def sample_frame(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsics, *, skip_pixels: int = 0,
+                 max_samples: int | None = None, grazing_limit_deg: float = 80.0, order: str = "auto",
+                 seed: int | None = None, max_dense_samples: int | None = None) -> Samples:
+    """Radiance samples of ``frame`` given the target's ``pose``.
+
+    skip_pixels: k >= 0 uses every (k+1)-th pixel in x and y. max_samples: keep the first N in
+    ``order``: "centre" (thesis 4.2.2, centre-outward), "spread" (coverage-first over the directions
+    the object shows, ``gleam_node.sampling.order``; ``seed`` picks which, by default from the
+    frame), "image" (row-major pixels, no sort: the whole object at memory speed), "auto" = centre
+    when max_samples is given, else image. max_dense_samples: most pixels to visit; when the
+    object's image holds more, the pixel grid is thinned evenly (a larger skip) and the log says so,
+    never cut to the centre.
     """
     if skip_pixels < 0:
         raise ValueError(f"skip_pixels must be >= 0, not {skip_pixels}")
@@ -53,6 +73,12 @@ def sample_frame(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsic
         raise ValueError(f"max_samples must be >= 0, not {max_samples}")
     if not 0.0 < grazing_limit_deg <= 90.0:
         raise ValueError(f"grazing_limit_deg must be in (0, 90], not {grazing_limit_deg}")
+    if order not in ORDERS:
+        raise ValueError(f"order must be one of {ORDERS}, not {order!r}")
+    if max_dense_samples is not None and max_dense_samples < 1:
+        raise ValueError(f"max_dense_samples must be >= 1, not {max_dense_samples}")
+    if order == "auto":
+        order = "centre" if max_samples is not None else "image"
     capture = float(frame.capture_time_s)
     if not pose.ok:
         return empty_samples(capture, np.zeros(3), np.array([0.0, 0.0, 1.0]), {"no_pose": 1})
@@ -68,35 +94,80 @@ def sample_frame(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsic
     rejected: dict[str, int] = {}
     step = int(skip_pixels) + 1
     cos_limit = math.cos(math.radians(grazing_limit_deg))
+    solid = None
 
     if isinstance(obj, SphereObject):
         centre_cam = rot @ obj.centre_m + tvec
         box = sphere_bbox(centre_cam, obj.radius_m, intr)
         if box is None:
             return empty_samples(capture, viewpoint, view_direction, {"object_off_screen": 1})
+        step = _dense_step(box, step, max_dense_samples)
         result = None
-        if max_samples is not None:
+        if max_samples is not None and order == "centre":
             result = sphere_centre_first(frame, rot, centre_cam, obj.radius_m, intr, box, step, cos_limit,
-                                          to_camera, max_samples)
+                                          to_camera, max_samples, target.reflectance)
         if result is None:
-            result = sphere_samples(frame, rot, centre_cam, obj.radius_m, intr, box, step, cos_limit, to_camera, max_samples)
-        xs, ys, directions, rejected, _ = result
+            result = sphere_samples(frame, rot, centre_cam, obj.radius_m, intr, box, step, cos_limit, to_camera,
+                                    max_samples, target.reflectance, "centre" if order == "centre" else "image")
+        xs, ys, directions, rejected, _, radiance, solid = result
     elif isinstance(obj, MeshObject):
         result = meshcast.cast_mesh(obj, rot, tvec, intr, step=step, cos_limit=cos_limit,
-                                    saturated=frame.saturated, to_camera=to_camera, max_samples=max_samples)
+                                    saturated=frame.saturated, to_camera=to_camera,
+                                    max_samples=max_samples if order == "centre" else None)
         if result.off_screen:
             return empty_samples(capture, viewpoint, view_direction, {"object_off_screen": 1})
         for key, value in result.rejected.items():
             if value:
                 rejected[key] = value
         xs, ys, directions = result.xs, result.ys, result.directions
+        radiance = frame.image[ys, xs]
+        inv_refl = (1.0 / np.asarray(target.reflectance, dtype=np.float32)).astype(np.float32)
+        radiance = (radiance * inv_refl).astype(np.float32, copy=False)
+        # Renormalise in float32 so decoders and composition can rely on unit length.
+        directions = directions / np.linalg.norm(directions, axis=1, keepdims=True)
     else:  # pragma: no cover - Target validates the object type
         raise TypeError(f"unknown object type {type(obj).__name__}")
 
-    radiance = frame.image[ys, xs]
-    inv_refl = (1.0 / np.asarray(target.reflectance, dtype=np.float32)).astype(np.float32)
-    radiance = (radiance * inv_refl).astype(np.float32, copy=False)
-    # Renormalise in float32 so decoders and composition can rely on unit length.
-    directions = directions / np.linalg.norm(directions, axis=1, keepdims=True)
     pixels = np.stack([xs, ys], axis=1).astype(np.int32)
-    return Samples(directions.astype(np.float32, copy=False), radiance, capture, viewpoint, view_direction, rejected, pixels)
+    out = Samples(directions.astype(np.float32, copy=False), radiance, capture, viewpoint, view_direction, rejected,
+                  pixels, solid)
+    if order == "spread":
+        out = out.subset(spread_order(out.directions, max_samples, _seed(frame) if seed is None else int(seed)))
+    elif order == "image" and max_samples is not None and max_samples < out.count:
+        out = out.subset(np.arange(max_samples))
+    return out
+
+
+def _dense_step(box: tuple[int, int, int, int], step: int, max_dense: int | None) -> int:
+    """The pixel pitch that keeps the object's pixels (~pi/4 of its box) within ``max_dense``."""
+    if max_dense is None:
+        return step
+    area = (box[2] - box[0]) * (box[3] - box[1]) * math.pi / 4.0
+    new = step
+    while area / (new * new) > max_dense:
+        new += 1
+    if new != step:
+        log.info("object shows ~%d pixels, more than max_dense_samples=%d: sampling every %d-th pixel "
+                 "(evenly) instead of every %d-th", int(area / (step * step)), max_dense, new, step)
+    return new
+
+
+def select_list(dense: Samples, *, max_samples: int, order: str, skip_pixels: int, object_centre_m=(0.0, 0.0, 0.0),
+                seed: int = 0) -> Samples:
+    """The list to send, chosen from a frame's dense samples (pitch 1): the thesis's grid of pitch
+    ``skip_pixels + 1`` in centre-out order, or the coverage-first spread over all of them."""
+    if order == "spread":
+        return dense.subset(spread_order(dense.directions, max_samples, seed))
+    if order != "centre":
+        raise ValueError(f"select_list: order must be 'centre' or 'spread', not {order!r}")
+    step = int(skip_pixels) + 1
+    idx = np.arange(dense.count)
+    if step > 1:
+        px = dense.pixels
+        idx = np.flatnonzero((px[:, 0] % step == 0) & (px[:, 1] % step == 0))
+    to_camera = dense.viewpoint - np.asarray(object_centre_m, np.float64)
+    to_camera = to_camera / max(float(np.linalg.norm(to_camera)), 1e-12)
+    sub = dense.subset(idx)
+    keep = order_centre_outward(sub.directions, np.asarray(to_camera, np.float64), sub.pixels[:, 0],
+                                sub.pixels[:, 1], max_samples)
+    return sub.subset(keep)

@@ -19,11 +19,14 @@ REJECT_REASONS = ("grazing", "saturated", "reflection_hits_object", "camera_ray_
 
 @dataclass(frozen=True, eq=False)
 class Samples:
-    """Radiance samples of one frame, ordered centre-outward.
+    """Radiance samples of one frame (in the order the sampler was asked for; see sample_frame).
 
     directions: (N, 3) float32 unit vectors in the target frame, from the object towards the light.
     radiance: (N, 3) float32 linear RGB. pixels: (N, 2) int32 (x, y) image pixel of each sample.
     viewpoint: (3,) float64 camera centre in the target frame (m); view_direction: (3,) unit optical axis.
+    solid_angle_sr: (N,) float32 solid angle each sample's pixel covers on the direction sphere, or
+    None where the sampler does not know it (composition then weighs samples in a texel equally).
+    rejected: object pixels rejected, by reason (``REJECT_REASONS``).
     """
 
     directions: np.ndarray
@@ -33,6 +36,13 @@ class Samples:
     view_direction: np.ndarray
     rejected: dict[str, int] = field(default_factory=dict)
     pixels: np.ndarray | None = None
+    solid_angle_sr: np.ndarray | None = None
+
+    def subset(self, idx: np.ndarray) -> "Samples":
+        """These samples at indices ``idx`` (in that order); the rejection counts stay the frame's."""
+        pick = (lambda a: None if a is None else a[idx])
+        return Samples(self.directions[idx], self.radiance[idx], self.capture_time_s, self.viewpoint,
+                       self.view_direction, self.rejected, pick(self.pixels), pick(self.solid_angle_sr))
 
     @property
     def count(self) -> int:

@@ -1,4 +1,5 @@
-"""Sphere targets: analytic camera-ray hits, reflection and the centre-first search over the ball's image."""
+"""Sphere targets: every pixel of the ball's image (sampling.dense), the thesis's centre-out order and
+its centre-first search over a smaller box."""
 
 from __future__ import annotations
 
@@ -6,48 +7,25 @@ import math
 
 import numpy as np
 
-from gleam_node.sampling.samples import footprint_grid, order_centre_outward, sphere_bbox
+from gleam_node.sampling.dense import sphere_dense
+from gleam_node.sampling.samples import order_centre_outward, sphere_bbox
 
-def _sphere_hits(rays: np.ndarray, centre_cam: np.ndarray, radius: float):
-    """Normals (N, 3) float64 at the nearest hits of unit rays from the origin; mask of rays that hit."""
-    rays = rays.astype(np.float64, copy=False)
-    b = rays @ centre_cam
-    disc = b * b - (centre_cam @ centre_cam - radius * radius)
-    hit = disc > 0.0
-    t = b - np.sqrt(np.where(hit, disc, 0.0))
-    hit &= t > 0.0
-    normal = (rays * t[:, None] - centre_cam) * (1.0 / radius)
-    return normal, hit
-
-
-def sphere_samples(frame, rot, centre_cam, radius, intr, box, step, cos_limit, to_camera, max_samples):
-    """(xs, ys, directions, rejected, deviation of the last kept sample in radians) over a box."""
-    rejected: dict[str, int] = {}
-    xs, ys = footprint_grid(box, step)
-    # float64 rays: near the silhouette the hit point is sensitive to the ray's length
-    rays = intr.pixel_rays(xs, ys, np.float64)
-    normal, hit = _sphere_hits(rays, centre_cam, radius)
-    cos_inc = -np.sum(rays * normal, axis=1)
-    good = hit & (cos_inc >= cos_limit)
-    n_grazing = int(np.count_nonzero(hit & ~good))
-    if n_grazing:
-        rejected["grazing"] = n_grazing
-    xs, ys, rays, normal, cos_inc = xs[good], ys[good], rays[good], normal[good], cos_inc[good]
-    refl_cam = rays + (2.0 * cos_inc)[:, None] * normal
-    directions = (refl_cam @ rot).astype(np.float32)  # row vectors: R^T r
-    if frame.saturated is not None:
-        keep = ~frame.saturated[ys, xs]
-        n_sat = int(keep.size - np.count_nonzero(keep))
-        if n_sat:
-            rejected["saturated"] = n_sat
-            xs, ys, directions = xs[keep], ys[keep], directions[keep]
-    order = order_centre_outward(directions, to_camera, xs, ys, max_samples)
-    xs, ys, directions = xs[order], ys[order], directions[order]
-    last = math.acos(float(np.clip(directions[-1] @ to_camera, -1.0, 1.0))) if len(order) else math.pi
-    return xs, ys, directions, rejected, last
+def sphere_samples(frame, rot, centre_cam, radius, intr, box, step, cos_limit, to_camera, max_samples,
+                   reflectance=(1.0, 1.0, 1.0), order="centre"):
+    """(xs, ys, directions, rejected, deviation of the last kept sample in radians, radiance,
+    solid angles) over a box, in ``order`` "centre" (thesis 4.2.2, cut to max_samples) or "image"."""
+    pixels, directions, radiance, solid, rejected = sphere_dense(
+        frame.image, frame.saturated, rot, centre_cam, radius, intr, box, step, cos_limit, reflectance)
+    xs, ys = pixels[:, 0], pixels[:, 1]
+    if order == "centre":
+        idx = order_centre_outward(directions, to_camera, xs, ys, max_samples)
+        xs, ys, directions, radiance, solid = xs[idx], ys[idx], directions[idx], radiance[idx], solid[idx]
+    last = math.acos(float(np.clip(directions[-1] @ to_camera, -1.0, 1.0))) if len(xs) else math.pi
+    return xs, ys, directions, rejected, last, radiance, solid
 
 
-def sphere_centre_first(frame, rot, centre_cam, radius, intr, box, step, cos_limit, to_camera, max_samples):
+def sphere_centre_first(frame, rot, centre_cam, radius, intr, box, step, cos_limit, to_camera, max_samples,
+                        reflectance=(1.0, 1.0, 1.0)):
     """The same result as sphere_samples for a max_samples prefix, computed over a smaller box.
 
     With gamma the angle between a camera ray and the ray to the ball's centre, the incidence angle
@@ -70,8 +48,9 @@ def sphere_centre_first(frame, rot, centre_cam, radius, intr, box, step, cos_lim
     if small is None:
         return None
     small = (max(small[0], x0), max(small[1], y0), min(small[2], x1), min(small[3], y1))
-    result = sphere_samples(frame, rot, centre_cam, radius, intr, small, step, cos_limit, to_camera, max_samples)
-    xs, _, _, rejected, last = result
+    result = sphere_samples(frame, rot, centre_cam, radius, intr, small, step, cos_limit, to_camera, max_samples,
+                            reflectance)
+    xs, last = result[0], result[4]
     bound = 2.0 * math.asin(min(q, 1.0)) - gamma_r
     if len(xs) < max_samples or last > bound:
         return None

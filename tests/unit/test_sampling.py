@@ -130,7 +130,7 @@ def test_centre_first_prefix_equals_full_computation(scene_frame):
     cam, frame, pose = scene_frame
     target = synthetic_target()
     for skip in (0, 1, 2):
-        full = sample_frame(frame, pose, target, cam.intrinsics, skip_pixels=skip)
+        full = sample_frame(frame, pose, target, cam.intrinsics, skip_pixels=skip, order="centre")
         for m in (100, 1000):
             fast = sample_frame(frame, pose, target, cam.intrinsics, skip_pixels=skip, max_samples=m)
             assert fast.count == min(m, full.count)
@@ -141,7 +141,7 @@ def test_centre_first_prefix_equals_full_computation(scene_frame):
 def test_order_is_centre_outward_and_skip_widens_coverage(scene_frame):
     cam, frame, pose = scene_frame
     target = synthetic_target()
-    s = sample_frame(frame, pose, target, cam.intrinsics)
+    s = sample_frame(frame, pose, target, cam.intrinsics, order="centre")
     to_cam = s.viewpoint - target.obj.centre_m
     to_cam /= np.linalg.norm(to_cam)
     dev = np.degrees(np.arccos(np.clip(s.directions @ to_cam, -1, 1)))

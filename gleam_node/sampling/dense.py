@@ -1,0 +1,188 @@
+"""Every usable pixel of a sphere's image in one numba pass: ray, hit, reflection, radiance, solid angle.
+
+The kernel walks the pixel grid of pitch ``step`` over the ball's bounding box once (no per-sample
+Python, no sort) and writes, for each pixel that hits the ball within the grazing limit and is not
+saturated: its pixel, the reflected direction in the target frame, the radiance divided by the
+reflectance and the solid angle the pixel's reflection covers on the direction sphere.
+
+Solid angle of a reflected pixel (first-order optics of a convex mirror, Coddington's equations):
+a pixel's ray beam of solid angle ``w_pix`` (``cos^3(a) / (fx fy)`` for a pinhole, times ``step^2``)
+meets the sphere (radius r) at distance t with incidence angle i; the reflected beam diverges with
+vergences ``1/t + 2/(r cos i)`` (tangential) and ``1/t + 2 cos i / r`` (sagittal), so
+
+    w_refl = w_pix (1 + 2 t / (r cos i)) (1 + 2 t cos i / r)
+
+(far camera: ``4 t^2 w_pix / r^2``, the mirror ball's uniform 4 / r^2 per unit image area).
+``sphere_dense_reference`` is the plain-numpy version the tests compare the kernel with.
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+from gleam_node.capture.intrinsics import Intrinsics
+from gleam_node.sampling.samples import footprint_grid
+
+_SIG = nb.types.UniTuple(nb.int64, 3)(
+    nb.float32[:, :, ::1], nb.boolean[:, ::1], nb.float64[:, ::1], nb.float64[:, ::1], nb.float64,
+    nb.float64[:, ::1], nb.float64[::1], nb.float64, nb.int64, nb.int64, nb.int64, nb.int64, nb.int64,
+    nb.float64, nb.float32[::1], nb.int32[:, ::1], nb.float32[:, ::1], nb.float32[:, ::1], nb.float32[::1],
+)
+
+
+@nb.njit(_SIG, cache=True, nogil=True)
+def _sphere_dense_kernel(image, saturated, u_tab, v_tab, pix_sr1, rot, centre, radius, x0, y0, nx, ny, step,
+                         cos_limit, inv_refl, pixels, directions, radiance, solid_angle):
+    # u_tab/v_tab: normalised image coordinates, either separable ((1, nx) and (ny, 1), no
+    # distortion) or full (ny, nx). pix_sr1 = 1 / (fx fy): a pixel's solid angle on the axis.
+    sep = u_tab.shape[0] == 1
+    has_sat = saturated.shape[0] > 0
+    cc = centre[0] * centre[0] + centre[1] * centre[1] + centre[2] * centre[2] - radius * radius
+    pix_sr = pix_sr1 * step * step
+    n = 0
+    grazing = 0
+    sat = 0
+    for iy in range(ny):
+        y = y0 + iy * step
+        for ix in range(nx):
+            x = x0 + ix * step
+            if sep:
+                u = u_tab[0, ix]
+                v = v_tab[iy, 0]
+            else:
+                u = u_tab[iy, ix]
+                v = v_tab[iy, ix]
+            inv = 1.0 / np.sqrt(u * u + v * v + 1.0)
+            rx, ry, rz = u * inv, v * inv, inv
+            b = rx * centre[0] + ry * centre[1] + rz * centre[2]
+            disc = b * b - cc
+            if disc <= 0.0:
+                continue
+            t = b - np.sqrt(disc)
+            if t <= 0.0:
+                continue
+            nxv = (rx * t - centre[0]) / radius
+            nyv = (ry * t - centre[1]) / radius
+            nzv = (rz * t - centre[2]) / radius
+            cos_inc = -(rx * nxv + ry * nyv + rz * nzv)
+            if cos_inc < cos_limit:
+                grazing += 1
+                continue
+            if has_sat and saturated[y, x]:
+                sat += 1
+                continue
+            ex = rx + 2.0 * cos_inc * nxv
+            ey = ry + 2.0 * cos_inc * nyv
+            ez = rz + 2.0 * cos_inc * nzv
+            dx = rot[0, 0] * ex + rot[1, 0] * ey + rot[2, 0] * ez  # R^T e
+            dy = rot[0, 1] * ex + rot[1, 1] * ey + rot[2, 1] * ez
+            dz = rot[0, 2] * ex + rot[1, 2] * ey + rot[2, 2] * ez
+            norm = 1.0 / np.sqrt(dx * dx + dy * dy + dz * dz)
+            pixels[n, 0] = x
+            pixels[n, 1] = y
+            directions[n, 0] = dx * norm
+            directions[n, 1] = dy * norm
+            directions[n, 2] = dz * norm
+            radiance[n, 0] = image[y, x, 0] * inv_refl[0]
+            radiance[n, 1] = image[y, x, 1] * inv_refl[1]
+            radiance[n, 2] = image[y, x, 2] * inv_refl[2]
+            w_pix = pix_sr * inv * inv * inv
+            solid_angle[n] = w_pix * (1.0 + 2.0 * t / (radius * cos_inc)) * (1.0 + 2.0 * t * cos_inc / radius)
+            n += 1
+    return n, grazing, sat
+
+
+def _grid_axes(box, step):
+    x0, y0, x1, y1 = box
+    gx0 = -(-x0 // step) * step
+    gy0 = -(-y0 // step) * step
+    nx = max(0, -(-(x1 - gx0) // step))
+    ny = max(0, -(-(y1 - gy0) // step))
+    return gx0, gy0, nx, ny
+
+
+def sphere_dense(image, saturated, rot, centre_cam, radius, intr: Intrinsics, box, step, cos_limit, reflectance):
+    """(pixels (N, 2) int32, directions (N, 3) float32, radiance (N, 3) float32, solid_angle (N,)
+    float32 sr, rejected dict) of every grid pixel of pitch ``step`` in ``box`` that sees the ball.
+
+    Row-major pixel order; the grid is anchored at pixel (0, 0) as in ``footprint_grid``.
+    """
+    gx0, gy0, nx, ny = _grid_axes(box, step)
+    k = intr.camera_matrix
+    if intr.has_distortion:
+        xs, ys = footprint_grid(box, step)
+        u, v = intr.normalized_coordinates(xs, ys)
+        u_tab = np.asarray(u, np.float64).reshape(ny, nx)
+        v_tab = np.asarray(v, np.float64).reshape(ny, nx)
+    else:
+        xs_ax = gx0 + step * np.arange(nx, dtype=np.float64)
+        ys_ax = gy0 + step * np.arange(ny, dtype=np.float64)
+        v_ax = (ys_ax - k[1, 2]) / k[1, 1]
+        u_ax = (xs_ax - k[0, 2]) / k[0, 0]
+        if k[0, 1] != 0.0:  # skew: u depends on v, so the table is not separable
+            u_tab = u_ax[None, :] - v_ax[:, None] * (k[0, 1] / k[0, 0])
+            v_tab = np.broadcast_to(v_ax[:, None], (ny, nx)).copy()
+        else:
+            u_tab, v_tab = u_ax.reshape(1, nx), v_ax.reshape(ny, 1)
+    m = nx * ny
+    pixels = np.empty((m, 2), np.int32)
+    directions = np.empty((m, 3), np.float32)
+    radiance = np.empty((m, 3), np.float32)
+    solid = np.empty(m, np.float32)
+    sat_mask = saturated if saturated is not None else np.zeros((0, 0), bool)
+    inv_refl = (1.0 / np.asarray(reflectance, dtype=np.float32)).astype(np.float32)
+    img = image if image.dtype == np.float32 and image.flags.c_contiguous else np.ascontiguousarray(image, np.float32)
+    n, grazing, sat = _sphere_dense_kernel(
+        img, np.ascontiguousarray(sat_mask), np.ascontiguousarray(u_tab, np.float64),
+        np.ascontiguousarray(v_tab, np.float64), 1.0 / (k[0, 0] * k[1, 1]), np.ascontiguousarray(rot, np.float64),
+        np.ascontiguousarray(centre_cam, np.float64), float(radius), int(gx0), int(gy0), int(nx), int(ny),
+        int(step), float(cos_limit), inv_refl, pixels, directions, radiance, solid)
+    rejected = {}
+    if grazing:
+        rejected["grazing"] = int(grazing)
+    if sat:
+        rejected["saturated"] = int(sat)
+    return pixels[:n], directions[:n], radiance[:n], solid[:n], rejected
+
+
+def sphere_dense_reference(image, saturated, rot, centre_cam, radius, intr: Intrinsics, box, step, cos_limit,
+                           reflectance):
+    """The numpy version of ``sphere_dense`` (same definitions and order; float-rounding equal)."""
+    xs, ys = footprint_grid(box, step)
+    u, v = intr.normalized_coordinates(xs, ys)
+    if not intr.has_distortion:  # the kernel computes these in float64
+        k = intr.camera_matrix
+        u = (xs - k[0, 2]) / k[0, 0] - ((ys - k[1, 2]) / k[1, 1]) * (k[0, 1] / k[0, 0])
+        v = (ys - k[1, 2]) / k[1, 1]
+    u, v = np.asarray(u, np.float64), np.asarray(v, np.float64)
+    inv = 1.0 / np.sqrt(u * u + v * v + 1.0)
+    rays = np.stack([u * inv, v * inv, inv], axis=1)
+    c = np.asarray(centre_cam, np.float64)
+    b = rays @ c
+    disc = b * b - (c @ c - radius * radius)
+    hit = disc > 0
+    t = b - np.sqrt(np.where(hit, disc, 0.0))
+    hit &= t > 0
+    normal = (rays * t[:, None] - c) / radius
+    cos_inc = -np.sum(rays * normal, axis=1)
+    good = hit & (cos_inc >= cos_limit)
+    rejected = {}
+    if np.count_nonzero(hit & ~good):
+        rejected["grazing"] = int(np.count_nonzero(hit & ~good))
+    if saturated is not None:
+        sat = good & saturated[ys, xs]
+        if np.count_nonzero(sat):
+            rejected["saturated"] = int(np.count_nonzero(sat))
+        good &= ~sat
+    rays, normal, cos_inc, t, inv = rays[good], normal[good], cos_inc[good], t[good], inv[good]
+    e = rays + 2.0 * cos_inc[:, None] * normal
+    d = e @ np.asarray(rot, np.float64)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    k = intr.camera_matrix
+    w_pix = step * step / (k[0, 0] * k[1, 1]) * inv**3
+    solid = w_pix * (1.0 + 2.0 * t / (radius * cos_inc)) * (1.0 + 2.0 * t * cos_inc / radius)
+    inv_refl = (1.0 / np.asarray(reflectance, dtype=np.float32)).astype(np.float32)
+    rad = (image[ys[good], xs[good]] * inv_refl).astype(np.float32)
+    pixels = np.stack([xs[good], ys[good]], axis=1).astype(np.int32)
+    return pixels, d.astype(np.float32), rad, solid.astype(np.float32), rejected
