@@ -47,6 +47,7 @@ MAX_FACE_SIZE = cubemap.MAX_FACE_SIZE
 MAX_RADIUS_TEXELS = 64
 EXACT_HIT_TEXELS = 1e-6
 BACKENDS = ("numba", "numpy")
+MODES = ("mean", "thesis")
 
 
 class ComposeInputError(ValueError):
@@ -257,6 +258,71 @@ def _fill_kernel(wsum, vsum, adjacency, out):
         out[texel, 2] = vsum[src, 2] * inv
 
 
+# Inputs typed read-only (writable arrays convert), float32 or float64 directions.
+_MEAN_SIG = [
+    nb.int64(nb.types.Array(dt, 2, "C", readonly=True), nb.types.Array(nb.float32, 2, "C", readonly=True),
+             nb.types.Array(nb.float32, 1, "C", readonly=True), nb.boolean, nb.int64,
+             nb.types.Array(nb.float64, 1, "C", readonly=True), nb.float64[::1], nb.float64[:, ::1])
+    for dt in (nb.float32, nb.float64)
+]
+
+
+@nb.njit(_MEAN_SIG, cache=True, nogil=True)
+def _texel_mean_kernel(d, radiance, solid, has_solid, face_size, texel_sr, wsum, acc):
+    # One pass: validate, face coordinates (the operations of _face_coords_kernel), then add the
+    # sample's weight w (its solid angle, or its texel's when unknown) to its own texel:
+    # wsum += w, acc[:, 0:3] += w L, acc[:, 3] += w row, acc[:, 4] += w col.
+    # Returns the index of the first non-finite or zero sample, or -1.
+    half = 0.5 * face_size
+    last = face_size - 1
+    for p in range(d.shape[0]):
+        x, y, z = np.float64(d[p, 0]), np.float64(d[p, 1]), np.float64(d[p, 2])
+        r0, r1, r2 = radiance[p, 0], radiance[p, 1], radiance[p, 2]
+        total = x + y + z + r0 + r1 + r2
+        if total - total != 0.0:  # a NaN or inf somewhere (or an overflowing sum: check each)
+            if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)
+                    and np.isfinite(r0) and np.isfinite(r1) and np.isfinite(r2)):
+                return p
+        ax, ay, az = abs(x), abs(y), abs(z)
+        major = max(max(ax, ay), az)
+        if major == 0.0:
+            return p
+        inv = 1.0 / major
+        x, y, z = x * inv, y * inv, z * inv
+        if ax >= ay and ax >= az:
+            f = 0 if x >= 0 else 1
+            s = -z if f == 0 else z
+            t = -y
+        elif ay >= az:
+            f = 2 if y >= 0 else 3
+            s = x
+            t = z if f == 2 else -z
+        else:
+            f = 4 if z >= 0 else 5
+            s = x if f == 4 else -x
+            t = -y
+        s = min(max(s, -1.0), 1.0)
+        t = min(max(t, -1.0), 1.0)
+        col = (s + 1.0) * half - 0.5
+        row = (t + 1.0) * half - 0.5
+        # row + 0.5 >= 0, so truncation is the floor
+        ri = min(int(row + 0.5), last)
+        ci = min(int(col + 0.5), last)
+        texel = (f * face_size + ri) * face_size + ci
+        w = texel_sr[texel]
+        if has_solid:
+            sp = np.float64(solid[p])
+            if sp > 0.0 and np.isfinite(sp):
+                w = sp
+        wsum[texel] += w
+        acc[texel, 0] += w * r0
+        acc[texel, 1] += w * r1
+        acc[texel, 2] += w * r2
+        acc[texel, 3] += w * row
+        acc[texel, 4] += w * col
+    return -1
+
+
 # ---------------------------------------------------------------------------------------------
 # numpy reference (same definitions, vectorised)
 
@@ -314,12 +380,164 @@ def _nn_fill_numpy(reached, adjacency):
 
 
 # ---------------------------------------------------------------------------------------------
+# "mean" mode: texel means, IDW only into empty texels, push-pull fill (shared by both backends)
+
+
+@functools.lru_cache(maxsize=8)
+def _texel_sr_flat(face_size: int) -> np.ndarray:
+    out = cubemap.texel_solid_angles(face_size).reshape(-1).astype(np.float64)
+    out.setflags(write=False)
+    return out
+
+
+@functools.lru_cache(maxsize=8)
+def _pyramid(face_size: int) -> tuple[tuple[int, np.ndarray, np.ndarray, np.ndarray], ...]:
+    """Per coarser level (size, down (n_fine,), up_idx (n_fine, 4), up_w (n_fine, 4)): the coarse
+    texel each fine texel falls in, and the four coarse texels (across seams) and bilinear weights
+    at each fine texel's centre. Sizes halve (rounding up) down to 1 texel a face."""
+    levels = []
+    rf = face_size
+    while rf > 1:
+        rc = (rf + 1) // 2
+        f, i, j = (a.ravel() for a in np.meshgrid(np.arange(6), np.arange(rf), np.arange(rf), indexing="ij"))
+        scale = rc / rf
+        down = (f * rc + np.floor((i + 0.5) * scale).astype(np.int64)) * rc + np.floor((j + 0.5) * scale).astype(np.int64)
+        u = (i + 0.5) * scale - 0.5
+        v = (j + 0.5) * scale - 0.5
+        i0, j0 = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
+        fu, fv = u - i0, v - j0
+        ext = _extended_grid(rc, 1)
+        idx = np.stack([ext[f, i0 + 1 + di, j0 + 1 + dj] for di, dj in ((0, 0), (0, 1), (1, 0), (1, 1))], 1)
+        w = np.stack([(1 - fu) * (1 - fv), (1 - fu) * fv, fu * (1 - fv), fu * fv], 1)
+        for a in (down, idx, w):
+            a.setflags(write=False)
+        levels.append((rc, down, idx.astype(np.int64), w))
+        rf = rc
+    return tuple(levels)
+
+
+def _push_pull(values: np.ndarray, known: np.ndarray, face_size: int) -> np.ndarray:
+    """Fill texels not ``known`` (6 R R,) smoothly: push known means down a seam-aware pyramid,
+    then pull back up with bilinear interpolation across faces; known texels keep their values."""
+    levels = _pyramid(face_size)
+    vals, oks = [values], [known]
+    for rc, down, _, _ in levels:
+        nc = 6 * rc * rc
+        w = oks[-1].astype(np.float64)
+        wsum = np.bincount(down, w, nc)
+        vs = np.stack([np.bincount(down, w * vals[-1][:, c], nc) for c in range(3)], 1)
+        ok = wsum > 0
+        vc = np.zeros((nc, 3))
+        vc[ok] = vs[ok] / wsum[ok, None]
+        vals.append(vc)
+        oks.append(ok)
+    final, ok = vals[-1].copy(), oks[-1].copy()
+    adjacency = _adjacency(1) if levels else _adjacency(face_size)
+    while not ok.all():  # 1 texel a face: empty faces take the mean of their known neighbours
+        new = ok.copy()
+        for f in np.flatnonzero(~ok):
+            nbr = [b for b in adjacency[f] if ok[b]]
+            if nbr:
+                final[f] = final[nbr].mean(axis=0)
+                new[f] = True
+        ok = new
+    for level in range(len(levels) - 1, -1, -1):
+        _, _, up_idx, up_w = levels[level]
+        up = np.einsum("nk,nkc->nc", up_w, final[up_idx])
+        final = np.where(oks[level][:, None], vals[level], up)
+    return final
+
+
+def _face_st_reciprocal(d):
+    """cubemap.directions_to_face_st, dividing by the major component as x * (1 / major) like the
+    texel-mean kernel (one division per sample), so both backends bin every sample alike."""
+    x, y, z = d[:, 0], d[:, 1], d[:, 2]
+    ax, ay, az = np.abs(x), np.abs(y), np.abs(z)
+    major_x = (ax >= ay) & (ax >= az)
+    major_y = ~major_x & (ay >= az)
+    face = np.where(major_x, np.where(x >= 0, 0, 1), np.where(major_y, np.where(y >= 0, 2, 3), np.where(z >= 0, 4, 5)))
+    inv = 1.0 / np.maximum(np.maximum(ax, ay), az)
+    x, y, z = x * inv, y * inv, z * inv
+    s = np.select([face == 0, face == 1, face == 4, face == 5], [-z, z, x, -x], default=x)
+    t = np.select([face == 2, face == 3], [z, -z], default=-y)
+    return face, np.clip(s, -1.0, 1.0), np.clip(t, -1.0, 1.0)
+
+
+def _texel_means_numpy(d, rad, solid, face_size):
+    face, s, t = _face_st_reciprocal(d)
+    row, col = cubemap.st_to_texel_coords(s, t, face_size)
+    last = face_size - 1
+    ri = np.clip(np.floor(row + 0.5), 0, last).astype(np.int64)
+    ci = np.clip(np.floor(col + 0.5), 0, last).astype(np.int64)
+    texel = (face.astype(np.int64) * face_size + ri) * face_size + ci
+    w = _texel_sr_flat(face_size)[texel]
+    if solid is not None:
+        sp = solid.astype(np.float64)
+        w = np.where((sp > 0) & np.isfinite(sp), sp, w)
+    n = 6 * face_size * face_size
+    r64 = rad.astype(np.float64)
+    cols = [r64[:, 0], r64[:, 1], r64[:, 2], row, col]
+    return np.bincount(texel, w, n), np.stack([np.bincount(texel, w * c, n) for c in cols], 1)
+
+
+def _compose_mean(d, rad, solid, r, radius, backend) -> ComposeResult:
+    n_texels = 6 * r * r
+    if backend == "numba":
+        wsum = np.zeros(n_texels)
+        acc = np.zeros((n_texels, 5))
+        has = solid is not None
+        sol = solid if has else np.zeros(0, np.float32)
+        bad = _texel_mean_kernel(d, rad, sol, has, r, _texel_sr_flat(r), wsum, acc)
+        if bad >= 0:
+            raise ComposeInputError(f"compose_cubemap: sample {bad} has a non-finite value or a zero direction")
+    else:
+        wsum, acc = _texel_means_numpy(d, rad, solid, r)
+    reached = wsum > 0
+    values = np.zeros((n_texels, 3))
+    values[reached] = acc[reached, :3] / wsum[reached, None]
+    mask = reached.copy()
+    src = np.flatnonzero(reached)
+    if radius > 0 and src.size:
+        # IDW from each reached texel's weighted sample centroid, only into texels no sample reached.
+        face_t = (src // (r * r)).astype(np.int64)
+        row_c = acc[src, 3] / wsum[src]
+        col_c = acc[src, 4] / wsum[src]
+        val = np.ascontiguousarray(values[src], dtype=np.float32)
+        offsets = _diamond_offsets(radius)
+        margin = max(radius, 1)
+        ext = _extended_grid(r, margin)
+        if backend == "numba":
+            w2 = np.zeros(n_texels)
+            v2 = np.zeros((n_texels, 3))
+            stamp = np.full(n_texels, -1, dtype=np.int32)
+            _idw_kernel(face_t, row_c, col_c, val, offsets, ext, r, margin, w2, v2, stamp)
+            got = w2 != 0.0
+            spread_val = np.zeros((n_texels, 3))
+            spread_val[got] = v2[got] / np.abs(w2[got])[:, None]
+        else:
+            w2, v2, ecount, esum = _idw_numpy(face_t, row_c, col_c, val, offsets, ext, r, margin, n_texels)
+            exact = ecount > 0
+            got = exact | (w2 > 0)
+            spread_val = np.zeros((n_texels, 3))
+            weighted = got & ~exact
+            spread_val[weighted] = v2[weighted] / w2[weighted, None]
+            spread_val[exact] = esum[exact] / ecount[exact, None]
+        spread = got & ~reached
+        values[spread] = spread_val[spread]
+        mask |= spread
+    faces = _push_pull(values, mask, r).astype(np.float32).reshape(6, r, r, 3)
+    return ComposeResult(faces, mask.reshape(6, r, r), int(d.shape[0]))
+
+
+# ---------------------------------------------------------------------------------------------
 # public API
 
 
-def _prepare(directions, radiance, face_size, radius_texels, backend):
+def _check_params(face_size, radius_texels, backend, mode):
     if backend not in BACKENDS:
         raise ComposeInputError(f"compose_cubemap: backend must be one of {BACKENDS}, not {backend!r}")
+    if mode not in MODES:
+        raise ComposeInputError(f"compose_cubemap: mode must be one of {MODES}, not {mode!r}")
     if isinstance(face_size, bool) or not isinstance(face_size, (int, np.integer)):
         raise ComposeInputError(f"compose_cubemap: face_size must be an int, got {face_size!r}")
     if not MIN_FACE_SIZE <= face_size <= MAX_FACE_SIZE:
@@ -330,12 +548,22 @@ def _prepare(directions, radiance, face_size, radius_texels, backend):
         raise ComposeInputError(
             f"compose_cubemap: radius_texels {radius_texels} outside 0..{min(MAX_RADIUS_TEXELS, face_size)}"
         )
-    d = np.asarray(directions, dtype=np.float64)
-    rad = np.asarray(radiance, dtype=np.float32)
+
+
+def _check_shapes(d, rad, solid):
     if d.ndim != 2 or d.shape[1] != 3:
         raise ComposeInputError(f"compose_cubemap: directions must be (N, 3), got shape {d.shape}")
     if rad.shape != d.shape:
         raise ComposeInputError(f"compose_cubemap: radiance shape {rad.shape} does not match directions {d.shape}")
+    if solid is not None and solid.shape != (d.shape[0],):
+        raise ComposeInputError(f"compose_cubemap: solid_angle_sr must be ({d.shape[0]},), got {solid.shape}")
+
+
+def _prepare(directions, radiance, face_size, radius_texels, backend, mode="thesis", solid=None):
+    _check_params(face_size, radius_texels, backend, mode)
+    d = np.asarray(directions, dtype=np.float64)
+    rad = np.asarray(radiance, dtype=np.float32)
+    _check_shapes(d, rad, solid)
     if not np.all(np.isfinite(d)) or not np.all(np.isfinite(rad)):
         raise ComposeInputError("compose_cubemap: directions and radiance must be finite")
     if d.shape[0] and np.any(np.max(np.abs(d), axis=1) == 0.0):
@@ -350,13 +578,43 @@ def compose_cubemap(
     face_size: int = 64,
     radius_texels: int = 0,
     backend: str = "numba",
+    mode: str = "mean",
+    solid_angle_sr: np.ndarray | None = None,
 ) -> ComposeResult:
     """Compose a cube map from samples (see the module docstring for the exact definitions).
 
     directions (N, 3) float, non-zero (need not be unit), target frame, pointing to the light;
     radiance (N, 3) float linear RGB. face_size 16..512; radius_texels 0..min(64, face_size).
+    mode "mean" (default): each texel is the solid-angle weighted mean of its samples
+    (``solid_angle_sr`` (N,), a value <= 0 or NaN = unknown = the texel's solid angle), IDW within
+    the radius only into texels no sample reached, push-pull fill of the rest; "thesis": GLEAM's
+    IDW + nearest-neighbour fill (solid angles ignored).
     Returns ComposeResult(faces (6, R, R, 3) float32, idw_mask (6, R, R) bool, sample_count).
     """
+    if mode == "thesis":
+        return _compose_thesis(directions, radiance, face_size, radius_texels, backend)
+    _check_params(face_size, radius_texels, backend, mode)
+    solid = None if solid_angle_sr is None else np.asarray(solid_angle_sr, dtype=np.float32).reshape(-1)
+    r = int(face_size)
+    if backend == "numba":
+        # No float64 copy and no separate finiteness scan: the kernel reads float32 or float64 and
+        # checks every value as it goes (dense frames reach a million samples).
+        d = np.asarray(directions)
+        if d.dtype not in (np.float32, np.float64):
+            d = d.astype(np.float64)
+        d = np.ascontiguousarray(d)
+        rad = np.ascontiguousarray(radiance, dtype=np.float32)
+        _check_shapes(d, rad, solid)
+        if solid is not None:
+            solid = np.ascontiguousarray(solid)
+    else:
+        d, rad = _prepare(directions, radiance, face_size, radius_texels, backend, mode, solid)
+    if d.shape[0] == 0:
+        return ComposeResult(np.zeros((6, r, r, 3), np.float32), np.zeros((6, r, r), bool), 0)
+    return _compose_mean(d, rad, solid, r, int(radius_texels), backend)
+
+
+def _compose_thesis(directions, radiance, face_size, radius_texels, backend) -> ComposeResult:
     d, rad = _prepare(directions, radiance, face_size, radius_texels, backend)
     r = int(face_size)
     radius = int(radius_texels)
@@ -402,13 +660,17 @@ def compose_cubemap_reference(
     *,
     face_size: int = 64,
     radius_texels: int = 0,
+    mode: str = "mean",
+    solid_angle_sr: np.ndarray | None = None,
 ) -> ComposeResult:
     """The plain-numpy reference of compose_cubemap (same definitions, same result)."""
-    return compose_cubemap(directions, radiance, face_size=face_size, radius_texels=radius_texels, backend="numpy")
+    return compose_cubemap(directions, radiance, face_size=face_size, radius_texels=radius_texels, backend="numpy",
+                           mode=mode, solid_angle_sr=solid_angle_sr)
 
 
 def warm_up() -> None:
     """Load (or compile, first time) the numba kernels so the first real update is not slow."""
     rng = np.random.default_rng(0)
     d = rng.normal(size=(8, 3))
-    compose_cubemap(d, np.ones((8, 3), np.float32), face_size=MIN_FACE_SIZE, radius_texels=1)
+    for mode in MODES:
+        compose_cubemap(d, np.ones((8, 3), np.float32), face_size=MIN_FACE_SIZE, radius_texels=1, mode=mode)

@@ -31,15 +31,20 @@ _SIG = nb.types.UniTuple(nb.int64, 3)(
 )
 
 
-@nb.njit(_SIG, cache=True, nogil=True)
+@nb.njit(_SIG, cache=True, nogil=True, fastmath={"nsz", "arcp", "contract", "afn", "reassoc"})
 def _sphere_dense_kernel(image, saturated, u_tab, v_tab, pix_sr1, rot, centre, radius, x0, y0, nx, ny, step,
                          cos_limit, inv_refl, pixels, directions, radiance, solid_angle):
     # u_tab/v_tab: normalised image coordinates, either separable ((1, nx) and (ny, 1), no
     # distortion) or full (ny, nx). pix_sr1 = 1 / (fx fy): a pixel's solid angle on the axis.
     sep = u_tab.shape[0] == 1
     has_sat = saturated.shape[0] > 0
-    cc = centre[0] * centre[0] + centre[1] * centre[1] + centre[2] * centre[2] - radius * radius
+    cx, cy, cz = centre[0], centre[1], centre[2]
+    cc = cx * cx + cy * cy + cz * cz - radius * radius
+    inv_r = 1.0 / radius
     pix_sr = pix_sr1 * step * step
+    r00, r01, r02 = rot[0, 0], rot[0, 1], rot[0, 2]
+    r10, r11, r12 = rot[1, 0], rot[1, 1], rot[1, 2]
+    r20, r21, r22 = rot[2, 0], rot[2, 1], rot[2, 2]
     n = 0
     grazing = 0
     sat = 0
@@ -55,16 +60,16 @@ def _sphere_dense_kernel(image, saturated, u_tab, v_tab, pix_sr1, rot, centre, r
                 v = v_tab[iy, ix]
             inv = 1.0 / np.sqrt(u * u + v * v + 1.0)
             rx, ry, rz = u * inv, v * inv, inv
-            b = rx * centre[0] + ry * centre[1] + rz * centre[2]
+            b = rx * cx + ry * cy + rz * cz
             disc = b * b - cc
             if disc <= 0.0:
                 continue
             t = b - np.sqrt(disc)
             if t <= 0.0:
                 continue
-            nxv = (rx * t - centre[0]) / radius
-            nyv = (ry * t - centre[1]) / radius
-            nzv = (rz * t - centre[2]) / radius
+            nxv = (rx * t - cx) * inv_r
+            nyv = (ry * t - cy) * inv_r
+            nzv = (rz * t - cz) * inv_r
             cos_inc = -(rx * nxv + ry * nyv + rz * nzv)
             if cos_inc < cos_limit:
                 grazing += 1
@@ -72,23 +77,21 @@ def _sphere_dense_kernel(image, saturated, u_tab, v_tab, pix_sr1, rot, centre, r
             if has_sat and saturated[y, x]:
                 sat += 1
                 continue
-            ex = rx + 2.0 * cos_inc * nxv
-            ey = ry + 2.0 * cos_inc * nyv
-            ez = rz + 2.0 * cos_inc * nzv
-            dx = rot[0, 0] * ex + rot[1, 0] * ey + rot[2, 0] * ez  # R^T e
-            dy = rot[0, 1] * ex + rot[1, 1] * ey + rot[2, 1] * ez
-            dz = rot[0, 2] * ex + rot[1, 2] * ey + rot[2, 2] * ez
-            norm = 1.0 / np.sqrt(dx * dx + dy * dy + dz * dz)
+            # Unit ray mirrored over a unit normal stays unit (and so does its rotation): no renormalising.
+            c2 = 2.0 * cos_inc
+            ex = rx + c2 * nxv
+            ey = ry + c2 * nyv
+            ez = rz + c2 * nzv
             pixels[n, 0] = x
             pixels[n, 1] = y
-            directions[n, 0] = dx * norm
-            directions[n, 1] = dy * norm
-            directions[n, 2] = dz * norm
+            directions[n, 0] = r00 * ex + r10 * ey + r20 * ez  # R^T e
+            directions[n, 1] = r01 * ex + r11 * ey + r21 * ez
+            directions[n, 2] = r02 * ex + r12 * ey + r22 * ez
             radiance[n, 0] = image[y, x, 0] * inv_refl[0]
             radiance[n, 1] = image[y, x, 1] * inv_refl[1]
             radiance[n, 2] = image[y, x, 2] * inv_refl[2]
-            w_pix = pix_sr * inv * inv * inv
-            solid_angle[n] = w_pix * (1.0 + 2.0 * t / (radius * cos_inc)) * (1.0 + 2.0 * t * cos_inc / radius)
+            q = 2.0 * t * inv_r
+            solid_angle[n] = pix_sr * inv * inv * inv * (1.0 + q / cos_inc) * (1.0 + q * cos_inc)
             n += 1
     return n, grazing, sat
 
