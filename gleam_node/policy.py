@@ -32,6 +32,20 @@ freshness-6     400    16    1.9 (spacing 1.4)            1
 =============  ====  ====  ===========================  =====
 
 Freshness keeps the radius at 1: it composes few samples and its point is a cheap, fast update.
+
+Three fields choose between the thesis's behaviour and gleam's (defaults: gleam's):
+
+* ``sample_order``: which samples of a frame go into the list sent to peers. "spread" picks them
+  evenly over the directions the object shows, a different choice every frame
+  (``gleam_node.sampling.order``); "centre" is the thesis's centre-out order over the skip grid.
+  "auto" (default): spread for coverage, centre for resolution (the dense centre) and freshness.
+* ``own_map``: "frame" (default) composes the node's own map from every usable pixel of its newest
+  frame (plus the peers' lists), the list only governs what travels; "list" composes from the
+  node's own sent lists, as the thesis did.
+* ``composition``: "mean" (default) texel means weighted by solid angle + IDW into empty texels +
+  push-pull fill; "thesis" IDW + nearest-neighbour fill (``gleam_node.mapping.compose``).
+
+``policy.thesis()`` is the same preset with all three set the thesis's way (Table 6.2, Figure 4.1).
 """
 
 from __future__ import annotations
@@ -55,6 +69,12 @@ PRIORITIES: tuple[str, ...] = ("resolution", "coverage", "freshness")
 # Upper bounds that keep a user's policy file from asking for something the node cannot do.
 MAX_RADIUS_TEXELS = 16
 MAX_SAMPLES_PER_LIST_POLICY = 200_000
+SAMPLE_ORDERS = ("auto", "spread", "centre")
+OWN_MAPS = ("frame", "list")
+COMPOSITIONS = ("mean", "thesis")
+# The own map from the whole frame visits at most this many pixels per texel of the map (more add
+# nothing to a texel mean); beyond it the frame is sampled on an even stride.
+OWN_FRAME_SAMPLES_PER_TEXEL = 64
 
 
 class PolicyError(ValueError):
@@ -80,6 +100,9 @@ class Policy:
     face_size: int
     radius_texels: int
     description: str = ""
+    sample_order: str = "auto"
+    own_map: str = "frame"
+    composition: str = "mean"
 
     def __post_init__(self) -> None:
         where = f"policy {self.name!r}"
@@ -93,6 +116,29 @@ class Policy:
         _check_int(where, "update_interval_ms", self.update_interval_ms, 10, 600_000)
         _check_int(where, "face_size", self.face_size, cubemap.MIN_FACE_SIZE, cubemap.MAX_FACE_SIZE)
         _check_int(where, "radius_texels", self.radius_texels, 0, min(MAX_RADIUS_TEXELS, self.face_size))
+        for field, value, allowed in (("sample_order", self.sample_order, SAMPLE_ORDERS),
+                                      ("own_map", self.own_map, OWN_MAPS),
+                                      ("composition", self.composition, COMPOSITIONS)):
+            if value not in allowed:
+                raise PolicyError(f"{where}: {field} {value!r} is not one of {', '.join(allowed)}")
+
+    @property
+    def list_order(self) -> str:
+        """The order a list's samples are chosen in: "spread" or "centre" ("auto" resolved)."""
+        if self.sample_order != "auto":
+            return self.sample_order
+        return "spread" if self.priority == "coverage" else "centre"
+
+    @property
+    def max_own_frame_samples(self) -> int:
+        """Most pixels of one frame the own map uses (``OWN_FRAME_SAMPLES_PER_TEXEL`` per texel)."""
+        return OWN_FRAME_SAMPLES_PER_TEXEL * 6 * self.face_size * self.face_size
+
+    def thesis(self) -> Policy:
+        """This policy with the thesis's sampling and composition (centre order, own map from the
+        sent lists, IDW + nearest-neighbour fill): what Table 6.2 and Figure 4.1 measured."""
+        return dataclasses.replace(self, name=f"{self.name}-thesis", sample_order="centre", own_map="list",
+                                   composition="thesis")
 
     @property
     def update_interval_s(self) -> float:
@@ -113,17 +159,18 @@ class Policy:
 
     def thin_indices(self, count: int, budget: int) -> np.ndarray:
         """Indices (K,) int64, K = min(count, budget), of the samples to send from a list of
-        ``count`` samples ordered centre-outward.
+        ``count`` samples in the policy's ``list_order``.
 
-        Coverage priority keeps the angular spread: an even stride over the whole list. The other
-        priorities keep the dense centre: the first ``budget`` samples.
+        A spread list is coverage-first, so its head is the widest subset: the first ``budget``.
+        A centre-out list under coverage priority keeps its angular spread by an even stride over
+        the whole list (the thesis); the other priorities keep the dense centre, the head.
         """
         if count < 0 or budget < 0:
             raise ValueError(f"thin_indices: count={count} and budget={budget} must be >= 0")
         k = min(count, budget)
         if k == count:
             return np.arange(count, dtype=np.int64)
-        if self.priority == "coverage" and k > 0:
+        if self.priority == "coverage" and self.list_order == "centre" and k > 0:
             # floor(i * count / k) is strictly increasing and spans [0, count) evenly.
             return (np.arange(k, dtype=np.int64) * count) // k
         return np.arange(k, dtype=np.int64)
@@ -185,6 +232,7 @@ PRESETS: dict[str, Policy] = {
 DEFAULT_POLICY = "coverage-4"
 
 _FIELDS = {f.name for f in dataclasses.fields(Policy)}
+_OPTIONAL_FIELDS = {"description", "sample_order", "own_map", "composition"}
 
 
 def policy_from_mapping(data: dict[str, Any], *, where: str) -> Policy:
@@ -208,7 +256,7 @@ def policy_from_mapping(data: dict[str, Any], *, where: str) -> Policy:
         if "name" not in data:
             fields["name"] = f"{base_name}-custom"
     else:
-        missing = sorted(_FIELDS - {"description"} - set(data))
+        missing = sorted(_FIELDS - _OPTIONAL_FIELDS - set(data))
         if missing:
             raise PolicyError(f"{where}: missing policy key(s) {', '.join(missing)} (or give base = PRESET)")
         fields = data
@@ -252,11 +300,14 @@ def nominal_rate_bytes_per_s(policy: Policy, bytes_per_sample: float) -> float:
 
 
 __all__ = [
+    "COMPOSITIONS",
     "DEFAULT_POLICY",
+    "OWN_MAPS",
     "PRESETS",
     "PRIORITIES",
     "Policy",
     "PolicyError",
+    "SAMPLE_ORDERS",
     "get_policy",
     "load_policy_file",
     "nominal_rate_bytes_per_s",

@@ -241,6 +241,10 @@ class NodeRuntime:
         self._selection: Any = None
         self._tracker: Any = None
         self._pending_lists: list[Any] = []
+        self._own_frame: Any = None  # Samples of the newest frame's whole object (policy own_map "frame")
+        self._own_frame_key: tuple[str, int] | None = None  # the store key of that frame's list
+        self._rejected_last: dict[str, int] = {}  # object pixels rejected, by reason: last frame
+        self._rejected_total: dict[str, int] = {}  # ... and since the start
         self._last_compose_loop_s = -math.inf
         self._peer_composes = 0
         self._sequence = 0
@@ -488,7 +492,7 @@ class NodeRuntime:
 
     def _capture_pose_sample(self, frame: Any) -> tuple[Any, Any, dict[str, float]]:
         """Pose and samples of one frame (worker thread). Returns (pose, samples | None, times)."""
-        from gleam_node.sampling.frame import sample_frame
+        from gleam_node.sampling.frame import frame_seed, sample_frame, select_list
         from gleam_node.pose.tracking import PoseTracker
 
         times: dict[str, float] = {}
@@ -501,10 +505,27 @@ class NodeRuntime:
         times["pose"] = (t1 - t0) * 1e3
         if not pose.ok:
             return pose, None, times
-        samples = sample_frame(frame, pose, self.target, intr, skip_pixels=self.policy.skip_pixels,
-                               max_samples=self.policy.samples_per_list)
+        pol = self.policy
+        if pol.own_map == "frame":
+            # The own map gets every usable pixel; the list (what travels) is chosen from them.
+            self._own_frame = sample_frame(frame, pose, self.target, intr, order="image",
+                                           max_dense_samples=pol.max_own_frame_samples)
+            samples = select_list(self._own_frame, max_samples=pol.samples_per_list, order=pol.list_order,
+                                  skip_pixels=pol.skip_pixels, object_centre_m=self.target.obj.bounding_centre_m,
+                                  seed=frame_seed(frame))
+        else:
+            samples = sample_frame(frame, pose, self.target, intr, skip_pixels=pol.skip_pixels,
+                                   max_samples=pol.samples_per_list, order=pol.list_order)
         times["sampling"] = (time.perf_counter() - t1) * 1e3
         return pose, samples, times
+
+    def _count_rejected(self, samples: Any) -> None:
+        """Object pixels rejected in this frame (the whole frame's when the own map uses it)."""
+        own = self._own_frame if self.policy.own_map == "frame" else None
+        src = own if own is not None and samples is not None else samples
+        self._rejected_last = dict(src.rejected) if src is not None else {}
+        for reason, n in self._rejected_last.items():
+            self._rejected_total[reason] = self._rejected_total.get(reason, 0) + int(n)
 
     def _observation(self) -> LinkObservation:
         if self.link is None:
@@ -564,14 +585,23 @@ class NodeRuntime:
 
     def _compose(self, map_time_s: float) -> tuple[Any, Any]:
         from gleam_node.mapping.compose import compose_cubemap
+        from gleam_node.mapping.store import with_own_frame
 
         self.store.purge(map_time_s, self.policy.max_age_ms)
         budget = self.policy.max_compose_samples or self.store.max_total_samples
-        sel = self.store.select(map_time_s, budget, self.policy.max_age_ms)
+        own = self._own_frame
+        age_s = None if own is None else map_time_s - own.capture_time_s
+        if own is not None and own.count and age_s <= self.policy.max_age_s:
+            # The frame's own list is a subset of the frame: leave it out; older own lists stay (max age).
+            sel = self.store.select(map_time_s, budget, self.policy.max_age_ms, exclude_lists={self._own_frame_key})
+            sel = with_own_frame(sel, self.config.node_id, own.directions, own.radiance, age_s, own.solid_angle_sr)
+        else:
+            sel = self.store.select(map_time_s, budget, self.policy.max_age_ms)
         if sel.directions.shape[0] == 0:
             return sel, None
         res = compose_cubemap(sel.directions, sel.radiance, face_size=self.policy.face_size,
-                              radius_texels=self.policy.radius_texels, backend=self.config.compose_backend)
+                              radius_texels=self.policy.radius_texels, backend=self.config.compose_backend,
+                              mode=self.policy.composition, solid_angle_sr=sel.solid_angle_sr)
         return sel, res
 
     async def _update(self) -> None:
@@ -589,6 +619,7 @@ class NodeRuntime:
             pose_ok = bool(pose.ok)
             if not pose.ok:
                 self._pose_failures[pose.reason] = self._pose_failures.get(pose.reason, 0) + 1
+            self._count_rejected(samples)
         sampled = 0
         map_time_s = time.time()
         scene_time_s = None
@@ -599,6 +630,7 @@ class NodeRuntime:
             self._sequence += 1
             self.store.add(self.config.node_id, self._sequence, map_time_s,
                            np.asarray(samples.viewpoint, dtype=np.float64), samples.directions, samples.radiance)
+            self._own_frame_key = (self.config.node_id, self._sequence)
         elif frame is not None:
             map_time_s = float(frame.capture_time_s)
         if frame is not None and getattr(frame, "truth", None):
@@ -797,6 +829,8 @@ class NodeRuntime:
                 "sent": self._samples_sent, "received": self._samples_received,
                 "lists_published": self._lists_published, "lists_received": self._lists_received,
                 "bad_peer_lists": dict(self._bad_peer_lists),
+                "own_frame_samples": 0 if self._own_frame is None else int(self._own_frame.count),
+                "rejected_pixels": {"last_update": dict(self._rejected_last), "total": dict(self._rejected_total)},
             },
             "cubemap": {
                 "face_size": self.policy.face_size,

@@ -8,7 +8,8 @@ centre-outward), so a list cut short keeps its best samples.
 Selection policy (``select``): only lists no older than ``max_age_ms``; the sample budget is shared
 fairly between nodes (viewpoints) by water-filling: every node gets an equal share, and shares a
 node cannot use (it has fewer fresh samples) go to the others. Within a node, lists are taken
-newest first; the last one taken may be cut short.
+newest first; the last one taken may be cut short. ``exclude_lists`` leaves lists out (the node's
+newest own list when its own map uses that whole frame instead, ``with_own_frame``).
 """
 
 from __future__ import annotations
@@ -55,6 +56,7 @@ class Selection:
     newest_age_s: float | None
     list_count: int
     per_node_samples: dict[str, int]
+    solid_angle_sr: np.ndarray | None = None  # (N,) float32, NaN where unknown; None: all unknown
 
     @property
     def sample_count(self) -> int:
@@ -165,14 +167,16 @@ class SampleStore:
             self._total -= self._lists.pop(k).count
         return len(keys)
 
-    def select(self, now_s: float, max_samples: int, max_age_ms: float) -> Selection:
+    def select(self, now_s: float, max_samples: int, max_age_ms: float,
+               exclude_lists: frozenset[tuple[str, int]] | set[tuple[str, int]] = frozenset()) -> Selection:
         """Samples for the next composition: fresh lists only, newest first, fair between nodes."""
         if max_samples < 0:
             raise SampleStoreError(f"SampleStore.select: max_samples must be >= 0, got {max_samples}")
         limit_s = max_age_ms / 1000.0
         by_node: dict[str, list[StoredList]] = {}
         for entry in self.lists():  # newest first
-            if now_s - entry.capture_time_s <= limit_s and entry.count > 0:
+            if now_s - entry.capture_time_s <= limit_s and entry.count > 0 \
+                    and (entry.node_id, entry.sequence) not in exclude_lists:
                 by_node.setdefault(entry.node_id, []).append(entry)
         available = {node: sum(e.count for e in entries) for node, entries in by_node.items()}
         shares = _fair_shares(available, int(max_samples))
@@ -201,3 +205,32 @@ class SampleStore:
             len(ages),
             per_node,
         )
+
+
+def with_own_frame(selection: Selection, node_id: str, directions: np.ndarray, radiance: np.ndarray,
+                   age_s: float, solid_angle_sr: np.ndarray | None = None) -> Selection:
+    """``selection`` plus one node's whole-frame samples, kept in the sorted-node layout of select()
+    (each node's samples one contiguous block, nodes in sorted order; the frame goes first in its
+    node's block, before that node's older lists)."""
+    d = np.asarray(directions, dtype=np.float32)
+    rad = np.asarray(radiance, dtype=np.float32)
+    if d.ndim != 2 or d.shape[1] != 3 or rad.shape != d.shape:
+        raise SampleStoreError(f"with_own_frame({node_id!r}): directions {d.shape} and radiance {rad.shape} must be (N, 3)")
+    n = d.shape[0]
+    before = sum(c for node, c in selection.per_node_samples.items() if node < node_id)
+    solid_own = np.full(n, np.nan, np.float32) if solid_angle_sr is None else np.asarray(solid_angle_sr, np.float32)
+    solid_sel = (np.full(selection.sample_count, np.nan, np.float32) if selection.solid_angle_sr is None
+                 else selection.solid_angle_sr)
+    per_node = dict(selection.per_node_samples)
+    per_node[node_id] = per_node.get(node_id, 0) + n
+    ages = [a for a in (selection.oldest_age_s, selection.newest_age_s) if a is not None] + [max(float(age_s), 0.0)]
+    return Selection(
+        np.concatenate([selection.directions[:before], d, selection.directions[before:]]),
+        np.concatenate([selection.radiance[:before], rad, selection.radiance[before:]]),
+        tuple(sorted(per_node)),
+        float(max(ages)),
+        float(min(ages)),
+        selection.list_count + 1,
+        {k: per_node[k] for k in sorted(per_node)},
+        np.concatenate([solid_sel[:before], solid_own, solid_sel[before:]]),
+    )

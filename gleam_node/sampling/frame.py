@@ -41,7 +41,7 @@ from gleam_node.sampling.samples import (REJECT_REASONS, Samples, empty_samples,
                                        sphere_bbox)
 from gleam_node.sampling.sphere import sphere_centre_first, sphere_samples
 
-__all__ = ["ORDERS", "REJECT_REASONS", "Samples", "reflect", "sample_frame", "select_list"]
+__all__ = ["ORDERS", "REJECT_REASONS", "Samples", "frame_seed", "reflect", "sample_frame", "select_list"]
 
 log = logging.getLogger(__name__)
 
@@ -49,7 +49,7 @@ log = logging.getLogger(__name__)
 ORDERS = ("auto", "centre", "spread", "image")
 
 
-def _seed(frame: Frame) -> int:
+def frame_seed(frame: Frame) -> int:
     """A per-frame seed, so successive lists of a node choose different directions."""
     return (int(frame.index) * 0x9E3779B1 + int(round(float(frame.capture_time_s) * 1000.0))) & 0xFFFFFFFF
 
@@ -132,7 +132,7 @@ def sample_frame(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsic
     out = Samples(directions.astype(np.float32, copy=False), radiance, capture, viewpoint, view_direction, rejected,
                   pixels, solid)
     if order == "spread":
-        out = out.subset(spread_order(out.directions, max_samples, _seed(frame) if seed is None else int(seed)))
+        out = out.subset(spread_order(out.directions, max_samples, frame_seed(frame) if seed is None else int(seed)))
     elif order == "image" and max_samples is not None and max_samples < out.count:
         out = out.subset(np.arange(max_samples))
     return out

@@ -226,7 +226,10 @@ def test_once_on_an_hdr_image_with_a_static_pose_writes_all_outputs(tmp_path, ca
                  "equirect.hdr", "sh9.json", "light.json", "stats.json"):
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
     stats = json.loads((out / "stats.json").read_text())
-    assert stats["frames_sampled"] == 1 and stats["cubemap"]["sample_count"] == 2000
+    # The own map uses the whole frame (every usable ball pixel), more than the 2000-sample list.
+    assert stats["frames_sampled"] == 1 and stats["cubemap"]["sample_count"] == stats["samples"]["own_frame_samples"] > 2000
+    rejected = stats["samples"]["rejected_pixels"]
+    assert rejected["total"] == rejected["last_update"] and rejected["total"].get("grazing", 0) > 0
     assert stats["running"] is False and stats["stop_reason"] == "--once done"
     faces = np.load(out / "cubemap.npz")["faces"]
     truth = cam.scene.ground_truth_cubemap(faces.shape[1], 0.0)

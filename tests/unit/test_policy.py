@@ -49,7 +49,7 @@ def test_unknown_policy_names_the_known_ones():
 
 
 def test_coverage_thins_by_stride_others_by_truncation():
-    cov, res, fresh = get_policy("coverage-4"), get_policy("resolution-2"), get_policy("freshness-5")
+    cov, res, fresh = get_policy("coverage-4").thesis(), get_policy("resolution-2"), get_policy("freshness-5")
     idx = cov.thin_indices(800, 200)
     assert len(idx) == 200 and idx[0] == 0 and idx[-1] >= 796  # reaches the outer (wide) samples
     assert np.all(np.diff(idx) == 4)
@@ -132,3 +132,25 @@ def test_example_policy_files_load_and_match_presets():
         p = load_policy_file(path)
         if p.name in PRESETS:
             assert p == PRESETS[p.name]
+
+
+def test_spread_lists_thin_to_their_head_and_thesis_variant_restores_the_thesis():
+    cov = get_policy("coverage-4")
+    assert cov.list_order == "spread" and cov.own_map == "frame" and cov.composition == "mean"
+    np.testing.assert_array_equal(cov.thin_indices(800, 200), np.arange(200))  # coverage-first head
+    assert get_policy("resolution-1").list_order == "centre" and get_policy("freshness-6").list_order == "centre"
+    t = cov.thesis()
+    assert (t.list_order, t.own_map, t.composition) == ("centre", "list", "thesis")
+    assert (t.samples_per_list, t.skip_pixels, t.update_interval_ms) == (800, 2, 200)
+    assert cov.max_own_frame_samples == 64 * 6 * 32 * 32
+
+
+def test_policy_choice_fields_are_checked(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('base = "coverage-4"\nsample_order = "random"\n')
+    with pytest.raises(PolicyError, match="sample_order 'random' is not one of auto, spread, centre"):
+        load_policy_file(bad)
+    ok = tmp_path / "ok.toml"
+    ok.write_text('base = "coverage-4"\nown_map = "list"\ncomposition = "thesis"\n')
+    p = load_policy_file(ok)
+    assert p.own_map == "list" and p.composition == "thesis"

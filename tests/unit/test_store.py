@@ -122,3 +122,25 @@ def test_selection_invariants(lists, budget, now, max_age_ms):
         for b, nb in sel.per_node_samples.items():
             if na < nb - 1:
                 assert na == fresh[a]
+
+
+def test_own_frame_joins_the_selection_in_sorted_node_layout_and_replaces_its_own_list():
+    from gleam_node.mapping.store import with_own_frame
+
+    st = SampleStore()
+    rng = np.random.default_rng(3)
+    for node in ("a", "b", "c"):
+        d = rng.normal(size=(5, 3)).astype(np.float32)
+        st.add(node, 1, 10.0, [0, 0, 1], d, np.full((5, 3), ord(node), np.float32))
+    st.add("b", 2, 10.05, [0, 0, 1], rng.normal(size=(3, 3)), np.full((3, 3), -1, np.float32))
+    sel = st.select(10.1, 1000, 500, exclude_lists={("b", 2)})
+    assert sel.node_ids == ("a", "b", "c") and sel.sample_count == 15
+    own = rng.normal(size=(7, 3)).astype(np.float32)
+    merged = with_own_frame(sel, "b", own, np.full((7, 3), ord("b"), np.float32), 0.05,
+                            np.full(7, 0.01, np.float32))
+    assert merged.node_ids == ("a", "b", "c") and merged.per_node_samples == {"a": 5, "b": 12, "c": 5}
+    np.testing.assert_array_equal(merged.radiance[:, 0], [ord("a")] * 5 + [ord("b")] * 12 + [ord("c")] * 5)
+    np.testing.assert_array_equal(merged.directions[5:12], own)
+    assert np.isnan(merged.solid_angle_sr[:5]).all() and np.all(merged.solid_angle_sr[5:12] == np.float32(0.01))
+    assert np.isnan(merged.solid_angle_sr[12:]).all()
+    assert merged.list_count == 4 and merged.newest_age_s == pytest.approx(0.05)
