@@ -262,7 +262,7 @@ def _fill_kernel(wsum, vsum, adjacency, out):
 _MEAN_SIG = [
     nb.int64(nb.types.Array(dt, 2, "C", readonly=True), nb.types.Array(nb.float32, 2, "C", readonly=True),
              nb.types.Array(nb.float32, 1, "C", readonly=True), nb.boolean, nb.int64,
-             nb.types.Array(nb.float64, 1, "C", readonly=True), nb.float64[::1], nb.float64[:, ::1])
+             nb.types.Array(nb.float64, 1, "C", readonly=True), nb.float64[:, ::1], nb.float64[:, :, ::1])
     for dt in (nb.float32, nb.float64)
 ]
 
@@ -270,8 +270,9 @@ _MEAN_SIG = [
 @nb.njit(_MEAN_SIG, cache=True, nogil=True)
 def _texel_mean_kernel(d, radiance, solid, has_solid, face_size, texel_sr, wsum, acc):
     # One pass: validate, face coordinates (the operations of _face_coords_kernel), then add the
-    # sample's weight w (its solid angle, or its texel's when unknown) to its own texel:
-    # wsum += w, acc[:, 0:3] += w L, acc[:, 3] += w row, acc[:, 4] += w col.
+    # sample's weight w to its own texel in set k: k = 0 with w its solid angle, k = 1 (solid angle
+    # unknown: a point sample) with w its texel's solid angle:
+    # wsum[k] += w, acc[k, :, 0:3] += w L, acc[k, :, 3] += w row, acc[k, :, 4] += w col.
     # Returns the index of the first non-finite or zero sample, or -1.
     half = 0.5 * face_size
     last = face_size - 1
@@ -310,16 +311,18 @@ def _texel_mean_kernel(d, radiance, solid, has_solid, face_size, texel_sr, wsum,
         ci = min(int(col + 0.5), last)
         texel = (f * face_size + ri) * face_size + ci
         w = texel_sr[texel]
+        k = 1
         if has_solid:
             sp = np.float64(solid[p])
             if sp > 0.0 and np.isfinite(sp):
                 w = sp
-        wsum[texel] += w
-        acc[texel, 0] += w * r0
-        acc[texel, 1] += w * r1
-        acc[texel, 2] += w * r2
-        acc[texel, 3] += w * row
-        acc[texel, 4] += w * col
+                k = 0
+        wsum[k, texel] += w
+        acc[k, texel, 0] += w * r0
+        acc[k, texel, 1] += w * r1
+        acc[k, texel, 2] += w * r2
+        acc[k, texel, 3] += w * row
+        acc[k, texel, 4] += w * col
     return -1
 
 
@@ -471,37 +474,62 @@ def _texel_means_numpy(d, rad, solid, face_size):
     ci = np.clip(np.floor(col + 0.5), 0, last).astype(np.int64)
     texel = (face.astype(np.int64) * face_size + ri) * face_size + ci
     w = _texel_sr_flat(face_size)[texel]
+    known = np.zeros(texel.shape, bool)
     if solid is not None:
         sp = solid.astype(np.float64)
-        w = np.where((sp > 0) & np.isfinite(sp), sp, w)
+        known = (sp > 0) & np.isfinite(sp)
+        w = np.where(known, sp, w)
     n = 6 * face_size * face_size
     r64 = rad.astype(np.float64)
     cols = [r64[:, 0], r64[:, 1], r64[:, 2], row, col]
-    return np.bincount(texel, w, n), np.stack([np.bincount(texel, w * c, n) for c in cols], 1)
+    wsum = np.zeros((2, n))
+    acc = np.zeros((2, n, 5))
+    for k, sel in enumerate((known, ~known)):
+        wsum[k] = np.bincount(texel[sel], w[sel], n)
+        acc[k] = np.stack([np.bincount(texel[sel], (w * c)[sel], n) for c in cols], 1)
+    return wsum, acc
+
+
+def _blend_sets(wsum, acc, texel_sr):
+    """Per texel (weight (n,), weighted sums (n, 5)) of the two sample sets: samples of known solid
+    angle cover a fraction c = min(1, sum / texel solid angle) of the texel; point samples (unknown
+    solid angle) stand for the rest. A texel holding one set only takes that set's mean."""
+    has_k, has_p = wsum[0] > 0, wsum[1] > 0
+    c = np.where(has_p, np.minimum(wsum[0] / texel_sr, 1.0), 1.0)
+    c = np.where(has_k, c, 0.0)
+    total = np.zeros(wsum.shape[1])
+    means = np.zeros(acc.shape[1:])
+    for k, frac, has in ((0, c, has_k), (1, 1.0 - c, has_p)):
+        m = np.where(has, frac, 0.0)
+        means[has] += m[has, None] * acc[k, has] / wsum[k, has, None]
+        total += m
+    return total, means
 
 
 def _compose_mean(d, rad, solid, r, radius, backend) -> ComposeResult:
     n_texels = 6 * r * r
     if backend == "numba":
-        wsum = np.zeros(n_texels)
-        acc = np.zeros((n_texels, 5))
+        wsum = np.zeros((2, n_texels))
+        acc = np.zeros((2, n_texels, 5))
         has = solid is not None
         sol = solid if has else np.zeros(0, np.float32)
         bad = _texel_mean_kernel(d, rad, sol, has, r, _texel_sr_flat(r), wsum, acc)
         if bad >= 0:
-            raise ComposeInputError(f"compose_cubemap: sample {bad} has a non-finite value or a zero direction")
+            raise ComposeInputError(f"compose_cubemap: sample {bad} is not finite or its direction is the zero vector")
     else:
         wsum, acc = _texel_means_numpy(d, rad, solid, r)
+    # From here on acc holds per-texel means (values, centroid row, col) and wsum marks reached.
+    wsum, acc = _blend_sets(wsum, acc, _texel_sr_flat(r))
     reached = wsum > 0
     values = np.zeros((n_texels, 3))
-    values[reached] = acc[reached, :3] / wsum[reached, None]
+    values[reached] = acc[reached, :3]
     mask = reached.copy()
     src = np.flatnonzero(reached)
     if radius > 0 and src.size:
         # IDW from each reached texel's weighted sample centroid, only into texels no sample reached.
         face_t = (src // (r * r)).astype(np.int64)
-        row_c = acc[src, 3] / wsum[src]
-        col_c = acc[src, 4] / wsum[src]
+        row_c = acc[src, 3]
+        col_c = acc[src, 4]
         val = np.ascontiguousarray(values[src], dtype=np.float32)
         offsets = _diamond_offsets(radius)
         margin = max(radius, 1)

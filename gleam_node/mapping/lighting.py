@@ -10,7 +10,10 @@ L22 with the real basis
 ``Y00 = 0.282095``, ``Y1-1 = 0.488603 y``, ``Y10 = 0.488603 z``, ``Y11 = 0.488603 x``,
 ``Y2-2 = 1.092548 xy``, ``Y2-1 = 1.092548 yz``, ``Y20 = 0.315392 (3z^2 - 1)``,
 ``Y21 = 1.092548 xz``, ``Y22 = 0.546274 (x^2 - y^2)``, and ``L_lm = sum L(d) Y_lm(d) dOmega`` over
-texels with their exact solid angles.
+texels with their exact solid angles (``sh9_coefficients``), or over samples with the solid angle
+each covers (``sh9_from_samples``). The dominant light integrates texels by their exact solid
+angles too; composition (mode "mean") makes a texel the solid-angle weighted mean of its samples,
+so a small bright source keeps its energy and size instead of spreading.
 """
 
 from __future__ import annotations
@@ -80,6 +83,23 @@ def sh9_coefficients(faces: np.ndarray) -> np.ndarray:
     """SH9 radiance coefficients (9, 3) float64 (RGB) of faces (6, R, R, 3), in the faces' frame."""
     f = _check_faces(faces, "sh9_coefficients")
     return _weighted_basis(f.shape[1]).T @ f.reshape(-1, 3).astype(np.float64)
+
+
+def sh9_from_samples(directions: np.ndarray, radiance: np.ndarray, solid_angle_sr: np.ndarray) -> np.ndarray:
+    """SH9 radiance coefficients (9, 3) float64 straight from samples, each weighted by the solid
+    angle it covers (``Samples.solid_angle_sr``): ``L_lm = sum L_i Y_lm(d_i) dOmega_i``.
+
+    The samples' own solid angles, not a texel grid, so a small bright source counts exactly as
+    much as it lights; directions the samples do not cover count as black.
+    """
+    d = np.asarray(directions, dtype=np.float64)
+    rad = np.asarray(radiance, dtype=np.float64)
+    w = np.asarray(solid_angle_sr, dtype=np.float64).reshape(-1)
+    if d.ndim != 2 or d.shape[1] != 3 or rad.shape != d.shape or w.shape != (d.shape[0],):
+        raise LightingInputError(f"sh9_from_samples: directions {d.shape}, radiance {rad.shape} and "
+                                 f"solid angles {w.shape} must be (N, 3), (N, 3), (N,)")
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    return (sh9_basis(d) * w[:, None]).T @ rad
 
 
 def sh9_irradiance(coeffs: np.ndarray, normals: np.ndarray) -> np.ndarray:

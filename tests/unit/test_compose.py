@@ -34,15 +34,19 @@ def _assert_same(a, b):
     np.testing.assert_allclose(a.faces, b.faces, rtol=1e-6, atol=0)
 
 
+@pytest.mark.parametrize("mode", compose.MODES)
 @pytest.mark.parametrize("radius", [0, 1, 3, 16])
 @pytest.mark.parametrize("face_size", [16, 32])
 @pytest.mark.parametrize("n", [1, 7, 600])
-def test_numba_matches_numpy_reference(radius, face_size, n):
+def test_numba_matches_numpy_reference(radius, face_size, n, mode):
     rng = np.random.default_rng(1000 * radius + 10 * face_size + n)
     for dirs in (_random_dirs(rng, n), _corner_heavy_dirs(rng, n)):
         rad = rng.random((n, 3)).astype(np.float32) * 10
-        a = compose_cubemap(dirs, rad, face_size=face_size, radius_texels=radius)
-        b = compose_cubemap_reference(dirs, rad, face_size=face_size, radius_texels=radius)
+        # Mean mode: some samples with a known solid angle, some without (point samples).
+        solid = np.where(rng.random(n) < 0.5, rng.random(n) * 1e-3, np.nan).astype(np.float32)
+        kw = dict(face_size=face_size, radius_texels=radius, mode=mode, solid_angle_sr=solid)
+        a = compose_cubemap(dirs, rad, **kw)
+        b = compose_cubemap_reference(dirs, rad, **kw)
         _assert_same(a, b)
         assert a.idw_mask.any()
         assert np.all(np.isfinite(a.faces))
@@ -63,10 +67,11 @@ def test_numba_matches_numpy_property(n, radius, seed, at_centres):
         texels = cubemap.face_texel_directions(16).reshape(-1, 3)
         dirs[: n // 2] = texels[rng.integers(0, len(texels), n // 2)]
     rad = rng.random((n, 3)).astype(np.float32)
-    _assert_same(
-        compose_cubemap(dirs, rad, face_size=16, radius_texels=radius),
-        compose_cubemap_reference(dirs, rad, face_size=16, radius_texels=radius),
-    )
+    for mode in compose.MODES:
+        _assert_same(
+            compose_cubemap(dirs, rad, face_size=16, radius_texels=radius, mode=mode),
+            compose_cubemap_reference(dirs, rad, face_size=16, radius_texels=radius, mode=mode),
+        )
 
 
 @pytest.mark.parametrize("backend", compose.BACKENDS)
@@ -97,7 +102,7 @@ def test_radius_zero_weights_by_inverse_manhattan_distance():
     t = t0 + offsets[:, 1] * step
     dirs = cubemap.face_st_to_directions(np.full(2, face), s, t)
     rad = np.array([[1.0, 0, 0], [0, 1.0, 0]], np.float32)
-    res = compose_cubemap(dirs, rad, face_size=r)
+    res = compose_cubemap(dirs, rad, face_size=r, mode="thesis")
     d = np.abs(offsets).sum(axis=1)
     w = 1.0 / d
     np.testing.assert_allclose(res.faces[face, i, j], (w[:, None] * rad).sum(0) / w.sum(), rtol=1e-5)
@@ -112,7 +117,7 @@ def test_exact_hit_takes_the_sample_value():
     dirs = np.stack([near, centre])
     rad = np.array([[5.0, 5.0, 5.0], [1.0, 2.0, 3.0]], np.float32)
     for backend in compose.BACKENDS:
-        res = compose_cubemap(dirs, rad, face_size=r, radius_texels=1, backend=backend)
+        res = compose_cubemap(dirs, rad, face_size=r, radius_texels=1, backend=backend, mode="thesis")
         np.testing.assert_array_equal(res.faces[2, 3, 4], rad[1])
 
 
@@ -122,7 +127,7 @@ def test_nearest_neighbour_fill_uses_grid_steps_and_lowest_index_ties():
     # Two samples on +Z at columns 2 and 12 of row 8: columns < 7 are nearer to the first.
     dirs = np.stack([tex[4, 8, 2], tex[4, 8, 12]])
     rad = np.array([[1.0, 0, 0], [0, 1.0, 0]], np.float32)
-    res = compose_cubemap(dirs, rad, face_size=r)
+    res = compose_cubemap(dirs, rad, face_size=r, mode="thesis")
     assert np.all(res.faces[4, 8, :7] == rad[0]) and np.all(res.faces[4, 8, 8:] == rad[1])
     # Column 7 is 5 steps from both: the tie goes to the lower flat index (the first sample's texel).
     assert np.all(res.faces[4, 8, 7] == rad[0])

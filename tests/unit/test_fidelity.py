@@ -1,0 +1,213 @@
+"""Light fidelity: dense sampling and its solid angles, coverage-first lists, energy-preserving
+composition, all checked against real probes rendered as a mirror ball (sampling.mirror_ball)."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from gleam_node.capture.frame import Frame
+from gleam_node.capture.intrinsics import Intrinsics
+from gleam_node.mapping import compose, cubemap, envmaps, lighting
+from gleam_node.mapping.store import SampleStore
+from gleam_node.outputs import metrics
+from gleam_node.policy import get_policy
+from gleam_node.sampling import dense, order
+from gleam_node.sampling.frame import frame_seed, sample_frame, select_list
+from gleam_node.sampling.mirror_ball import log_luminance_correlation, render_mirror_ball
+from gleam_node.sampling.samples import sphere_bbox
+from protocol import decode_samples, encode_samples
+
+
+@pytest.fixture(scope="module")
+def stpeters(shared_data):
+    return envmaps.load_environment(shared_data / "probes" / "stpeters_cross.hdr")
+
+
+@pytest.fixture(scope="module")
+def stpeters_shot(stpeters):
+    return render_mirror_ball(stpeters)  # 1024 x 1024 pinhole, ball radius 175 px, HDR
+
+
+def _dense_args(shot, step=1, sat=None):
+    rot = cv2.Rodrigues(shot.pose.rvec)[0]
+    centre = rot @ shot.target.obj.centre_m + shot.pose.tvec
+    box = sphere_bbox(centre, shot.target.obj.radius_m, shot.intrinsics)
+    return (shot.frame.image, sat, rot, centre, shot.target.obj.radius_m, shot.intrinsics, box, step,
+            math.cos(math.radians(80)), shot.target.reflectance)
+
+
+def _sun_env(sun_dir, radius_deg, sun=2000.0, sky=0.2):
+    cos_r = math.cos(math.radians(radius_deg))
+
+    def radiance(d):
+        out = np.full((d.shape[0], 3), sky, np.float32)
+        out[d @ sun_dir >= cos_r] = sun
+        return out
+
+    return radiance, 2 * math.pi * (1 - cos_r)
+
+
+def test_dense_kernel_matches_numpy_reference_with_saturation_and_distortion():
+    env, _ = _sun_env(np.array([0.0, 0.0, 1.0]), 20.0, sun=5.0)
+    shot = render_mirror_ball(env, size_px=200, ball_radius_px=60)
+    rng = np.random.default_rng(0)
+    sat = rng.random(shot.frame.image.shape[:2]) < 0.1
+    for step in (1, 3):
+        a = dense.sphere_dense(*_dense_args(shot, step, sat))
+        b = dense.sphere_dense_reference(*_dense_args(shot, step, sat))
+        assert a[4] == b[4] and a[4]["saturated"] > 0 and a[4]["grazing"] > 0
+        np.testing.assert_array_equal(a[0], b[0])
+        for x, y in zip(a[1:4], b[1:4]):
+            np.testing.assert_allclose(x, y, rtol=2e-5, atol=2e-6)
+    k = shot.intrinsics
+    warped = Intrinsics(k.camera_matrix, np.array([0.05, -0.01, 0.0, 0.0, 0.0]), k.width, k.height)
+    args = list(_dense_args(shot))
+    args[5] = warped
+    a, b = dense.sphere_dense(*args), dense.sphere_dense_reference(*args)
+    np.testing.assert_array_equal(a[0], b[0])
+    np.testing.assert_allclose(a[1], b[1], atol=2e-6)
+
+
+def test_pixel_solid_angles_match_finite_differences_and_sum_to_the_sphere_seen():
+    env, _ = _sun_env(np.array([0.0, 0.0, 1.0]), 20.0, sun=5.0)
+    shot = render_mirror_ball(env, size_px=400, ball_radius_px=150)
+    px, d, _, solid, _ = dense.sphere_dense(*_dense_args(shot))
+    grid = {(int(x), int(y)): i for i, (x, y) in enumerate(px)}
+    ratios = []
+    for i in range(0, len(px), 97):
+        x, y = px[i]
+        jx, jy = grid.get((x + 1, y)), grid.get((x, y + 1))
+        if jx is None or jy is None:
+            continue
+        fd = np.linalg.norm(np.cross(d[jx].astype(np.float64) - d[i], d[jy].astype(np.float64) - d[i]))
+        ratios.append(solid[i] / fd)
+    assert len(ratios) > 500
+    assert np.median(ratios) == pytest.approx(1.0, abs=0.02)
+    assert np.percentile(ratios, 10) > 0.9
+    # Within the 80 deg grazing limit the ball shows all directions but a cone of ~20 deg behind it.
+    seen = 2 * math.pi * (1 - math.cos(math.radians(160)))
+    assert solid.astype(np.float64).sum() == pytest.approx(seen, rel=0.03)
+
+
+def test_spread_order_matches_reference_and_prefixes_cover_evenly(stpeters_shot):
+    s = stpeters_shot
+    full = sample_frame(s.frame, s.pose, s.target, s.intrinsics)
+    for m in (1, 50, 800):
+        np.testing.assert_array_equal(order.spread_order(full.directions, m, 7),
+                                      order.spread_order_reference(full.directions, m, 7))
+    spread = sample_frame(s.frame, s.pose, s.target, s.intrinsics, max_samples=800, order="spread", seed=1)
+    centre = sample_frame(s.frame, s.pose, s.target, s.intrinsics, max_samples=800, skip_pixels=2)
+    cov_spread, cov_centre = metrics.coverage(spread.directions), metrics.coverage(centre.directions)
+    assert cov_spread > 0.85 > 0.3 > cov_centre
+    # A prefix (a list cut short) stays spread: 200 caps of 5 deg can cover at most 0.38.
+    assert metrics.coverage(spread.directions[:200]) > 0.3
+    other = sample_frame(s.frame, s.pose, s.target, s.intrinsics, max_samples=800, order="spread", seed=2)
+    same = len(set(map(tuple, spread.pixels)) & set(map(tuple, other.pixels)))
+    assert same < 80  # successive lists choose different directions
+
+
+def test_one_frame_default_policy_own_map_is_faithful(stpeters_shot):
+    """Issue 9: coverage >= 0.85, log-lum correlation >= 0.97, SH9 irradiance error <= 5 %."""
+    s = stpeters_shot
+    pol = get_policy("coverage-4")
+    own = sample_frame(s.frame, s.pose, s.target, s.intrinsics, order="image",
+                       max_dense_samples=pol.max_own_frame_samples)
+    res = compose.compose_cubemap(own.directions, own.radiance, face_size=pol.face_size,
+                                  radius_texels=pol.radius_texels, mode=pol.composition,
+                                  solid_angle_sr=own.solid_angle_sr)
+    truth = s.truth_faces(pol.face_size)
+    assert res.idw_mask.mean() >= 0.85
+    assert log_luminance_correlation(res.faces, truth) >= 0.97
+    assert metrics.sh9_irradiance_relative_error(res.faces, truth) <= 0.05
+    # SH9 straight from the samples' solid angles agrees with the truth where the ball sees.
+    sh_samples = lighting.sh9_from_samples(own.directions, own.radiance, own.solid_angle_sr)
+    sh_truth = lighting.sh9_coefficients(truth)
+    assert sh_samples[0] == pytest.approx(sh_truth[0], rel=0.05)
+    # The thesis's way (its 800-sample centre-out list, IDW + NN fill) covers a tenth of that.
+    t = pol.thesis()
+    lst = sample_frame(s.frame, s.pose, s.target, s.intrinsics, skip_pixels=t.skip_pixels,
+                       max_samples=t.samples_per_list, order=t.list_order)
+    old = compose.compose_cubemap(lst.directions, lst.radiance, face_size=t.face_size,
+                                  radius_texels=t.radius_texels, mode=t.composition)
+    assert old.idw_mask.mean() < 0.2
+
+
+def test_peer_map_from_one_nodes_lists_covers_what_its_ball_shows(stpeters_shot):
+    """Node B sees no object; its map is built only from node A's 800-sample lists (through the
+    wire encoding and B's store, at the policy's age and cadence) and must cover >= 70 % of A's."""
+    s = stpeters_shot
+    pol = get_policy("coverage-4")
+    store_b = SampleStore()
+    a_map = None
+    for k in range(3):  # three updates, 200 ms apart: all within B's 500 ms age
+        t = 0.2 * k
+        frame = Frame(s.frame.image, t, k, True)
+        own = sample_frame(frame, s.pose, s.target, s.intrinsics, order="image")
+        lst = select_list(own, max_samples=pol.samples_per_list, order=pol.list_order, skip_pixels=pol.skip_pixels,
+                          seed=frame_seed(frame))
+        idx = pol.thin_indices(lst.count, pol.samples_per_list)
+        d, rad = decode_samples(encode_samples(lst.directions[idx], lst.radiance[idx]), len(idx))
+        store_b.add("node-a", k + 1, t, own.viewpoint, d, rad)
+        a_map = compose.compose_cubemap(own.directions, own.radiance, face_size=pol.face_size,
+                                        radius_texels=pol.radius_texels, solid_angle_sr=own.solid_angle_sr)
+        sel = store_b.select(t, store_b.max_total_samples, pol.max_age_ms)
+        b_map = compose.compose_cubemap(sel.directions, sel.radiance, face_size=pol.face_size,
+                                        radius_texels=pol.radius_texels)
+        shown = a_map.idw_mask
+        share = (b_map.idw_mask & shown).sum() / shown.sum()
+        assert share >= 0.70, (k, share)
+    # With the thesis's centre-out lists the peer gets a sliver.
+    t = pol.thesis()
+    lst = sample_frame(s.frame, s.pose, s.target, s.intrinsics, skip_pixels=t.skip_pixels,
+                       max_samples=t.samples_per_list)
+    thesis_map = compose.compose_cubemap(lst.directions, lst.radiance, face_size=t.face_size,
+                                         radius_texels=t.radius_texels, mode="thesis")
+    assert (thesis_map.idw_mask & a_map.idw_mask).sum() / a_map.idw_mask.sum() < 0.2
+
+
+def test_small_sun_keeps_its_energy_and_size_at_32_texels():
+    """A 3 deg sun (0.0086 sr, about two 32² texels) seen in the ball: integral within 5 %,
+    apparent solid angle within 1.5x of the truth."""
+    view = np.array([1.0, 0.3, 0.4]) / np.linalg.norm([1.0, 0.3, 0.4])
+    sun_dir = np.array([0.2, -0.5, 0.8]) / np.linalg.norm([0.2, -0.5, 0.8])
+    assert math.degrees(math.acos(sun_dir @ view)) < 120  # well inside what the ball shows
+    sky, sun = 0.2, 2000.0
+    env, omega = _sun_env(sun_dir, 3.0, sun, sky)
+    shot = render_mirror_ball(env)
+    own = sample_frame(shot.frame, shot.pose, shot.target, shot.intrinsics)
+    res = compose.compose_cubemap(own.directions, own.radiance, face_size=32, radius_texels=2,
+                                  solid_angle_sr=own.solid_angle_sr)
+    dirs, w = cubemap.texel_geometry(32)
+    near = dirs @ sun_dir >= math.cos(math.radians(12))
+    lum = lighting.luminance(res.faces.reshape(-1, 3))
+    integral = float(((lum - sky) * w)[near].sum())
+    assert integral == pytest.approx((sun - sky) * omega, rel=0.05)
+    light = lighting.dominant_light(res.faces)
+    assert omega / 1.5 <= light.solid_angle_sr <= 1.5 * omega
+    assert math.degrees(math.acos(np.clip(light.direction @ sun_dir, -1, 1))) < 1.0
+
+
+def test_mean_mode_preserves_energy_and_fills_holes_smoothly_across_seams():
+    rng = np.random.default_rng(5)
+    d = rng.normal(size=(200_000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    rad = (1.0 + d[:, :1] + 0.5 * d[:, 2:]).repeat(3, axis=1).astype(np.float32)
+    solid = np.full(len(d), 4 * np.pi / len(d), np.float32)
+    res = compose.compose_cubemap(d, rad, face_size=32, solid_angle_sr=solid)
+    w = cubemap.texel_solid_angles(32)
+    assert float((res.faces[..., 0] * w).sum()) == pytest.approx(4 * np.pi, rel=0.005)
+    # A hole: keep one hemisphere (z > 0) only. The fill is smooth (between the known values,
+    # no plateaus of one copied texel) and continuous across the seams it crosses.
+    keep = d[:, 2] > 0.1
+    res = compose.compose_cubemap(d[keep], rad[keep], face_size=32, radius_texels=0, solid_angle_sr=solid[keep])
+    filled = res.faces[~res.idw_mask][:, 0]
+    known = res.faces[res.idw_mask][:, 0]
+    assert filled.min() >= known.min() - 1e-4 and filled.max() <= known.max() + 1e-4
+    back = res.faces[5, :, :, 0]  # -Z face: all hole
+    assert not res.idw_mask[5].any()
+    assert np.abs(np.diff(back, axis=0)).max() < 0.2 and np.abs(np.diff(back, axis=1)).max() < 0.2
+    assert len(np.unique(np.round(back, 5))) > 100
