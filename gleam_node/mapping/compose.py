@@ -326,6 +326,102 @@ def _texel_mean_kernel(d, radiance, solid, has_solid, face_size, texel_sr, wsum,
     return -1
 
 
+@nb.njit(
+    nb.types.void(nb.float64[:, ::1], nb.float64[:, :, ::1], nb.types.Array(nb.float64, 1, "C", readonly=True),
+                  nb.float64[::1], nb.float64[:, ::1]),
+    cache=True,
+    nogil=True,
+)
+def _blend_kernel(wsum2, acc2, texel_sr, total, means):
+    # The operations of _blend_sets, texel by texel (same order, same result).
+    for t in range(wsum2.shape[1]):
+        has_k = wsum2[0, t] > 0
+        has_p = wsum2[1, t] > 0
+        c = min(wsum2[0, t] / texel_sr[t], 1.0) if has_p else 1.0
+        if not has_k:
+            c = 0.0
+        tot = 0.0
+        if has_k:
+            for j in range(5):
+                means[t, j] += c * acc2[0, t, j] / wsum2[0, t]
+            tot += c
+        if has_p:
+            for j in range(5):
+                means[t, j] += (1.0 - c) * acc2[1, t, j] / wsum2[1, t]
+            tot += 1.0 - c
+        total[t] = tot
+
+
+_RO_I64_1D = nb.types.Array(nb.int64, 1, "C", readonly=True)
+_RO_F64_2D = nb.types.Array(nb.float64, 2, "C", readonly=True)
+
+
+@nb.njit(
+    nb.types.void(nb.float64[:, ::1], nb.boolean[::1], _RO_I64_1D, _RO_I64_1D, _RO_I64_2D, _RO_F64_2D, _RO_I32_2D,
+                  nb.float32[:, ::1]),
+    cache=True,
+    nogil=True,
+)
+def _push_pull_kernel(values, known, off, down, up_idx, up_w, adj1, out):
+    # The operations of _push_pull over the flattened pyramid (_pyramid_flat): level l occupies
+    # [off[l], off[l + 1]) of one buffer; down/up_idx/up_w rows use the fine level's offsets.
+    levels = off.shape[0] - 2
+    total = off[levels + 1]
+    vals = np.zeros((total, 3))
+    ok = np.zeros(total, dtype=np.bool_)
+    for i in range(off[1]):
+        for c in range(3):
+            vals[i, c] = values[i, c]
+        ok[i] = known[i]
+    for lev in range(levels):
+        c0 = off[lev + 1]
+        cnt = np.zeros(off[lev + 2] - c0)
+        for i in range(off[lev], off[lev + 1]):
+            if ok[i]:
+                j = c0 + down[i]
+                cnt[j - c0] += 1.0
+                for c in range(3):
+                    vals[j, c] += vals[i, c]
+        for j in range(cnt.shape[0]):
+            if cnt[j] > 0:
+                for c in range(3):
+                    vals[c0 + j, c] = vals[c0 + j, c] / cnt[j]
+                ok[c0 + j] = True
+    t0 = off[levels]
+    done = False
+    while not done:  # 1 texel a face: empty faces take the mean of their known neighbours
+        done = True
+        new = ok[t0:t0 + 6].copy()
+        for f in range(6):
+            if not ok[t0 + f]:
+                done = False
+                n_ok = 0
+                acc = np.zeros(3)
+                for b in range(4):
+                    nbr = adj1[f, b]
+                    if ok[t0 + nbr]:
+                        n_ok += 1
+                        for c in range(3):
+                            acc[c] += vals[t0 + nbr, c]
+                if n_ok:
+                    for c in range(3):
+                        vals[t0 + f, c] = acc[c] / n_ok
+                    new[f] = True
+        ok[t0:t0 + 6] = new
+    for lev in range(levels - 1, -1, -1):
+        c0 = off[lev + 1]
+        for i in range(off[lev], off[lev + 1]):
+            if not ok[i]:
+                for c in range(3):
+                    v = 0.0
+                    for k in range(4):
+                        v += up_w[i, k] * vals[c0 + up_idx[i, k], c]
+                    vals[i, c] = v
+    for i in range(off[1]):
+        for c in range(3):
+            out[i, c] = vals[i, c]
+
+
 # ---------------------------------------------------------------------------------------------
 # numpy reference (same definitions, vectorised)
 
@@ -417,6 +513,20 @@ def _pyramid(face_size: int) -> tuple[tuple[int, np.ndarray, np.ndarray, np.ndar
         levels.append((rc, down, idx.astype(np.int64), w))
         rf = rc
     return tuple(levels)
+
+
+@functools.lru_cache(maxsize=8)
+def _pyramid_flat(face_size: int):
+    """_pyramid as flat read-only arrays for _push_pull_kernel: (off, down, up_idx, up_w)."""
+    levels = _pyramid(face_size)
+    sizes = [6 * face_size * face_size] + [6 * rc * rc for rc, *_ in levels]
+    off = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    down = np.concatenate([lv[1] for lv in levels]).astype(np.int64)
+    up_idx = np.ascontiguousarray(np.concatenate([lv[2] for lv in levels]), dtype=np.int64)
+    up_w = np.ascontiguousarray(np.concatenate([lv[3] for lv in levels]), dtype=np.float64)
+    for a in (off, down, up_idx, up_w):
+        a.setflags(write=False)
+    return off, down, up_idx, up_w
 
 
 def _push_pull(values: np.ndarray, known: np.ndarray, face_size: int) -> np.ndarray:
@@ -519,7 +629,13 @@ def _compose_mean(d, rad, solid, r, radius, backend) -> ComposeResult:
     else:
         wsum, acc = _texel_means_numpy(d, rad, solid, r)
     # From here on acc holds per-texel means (values, centroid row, col) and wsum marks reached.
-    wsum, acc = _blend_sets(wsum, acc, _texel_sr_flat(r))
+    if backend == "numba":
+        total = np.empty(n_texels)
+        means = np.zeros((n_texels, 5))
+        _blend_kernel(wsum, acc, _texel_sr_flat(r), total, means)
+        wsum, acc = total, means
+    else:
+        wsum, acc = _blend_sets(wsum, acc, _texel_sr_flat(r))
     reached = wsum > 0
     values = np.zeros((n_texels, 3))
     values[reached] = acc[reached, :3]
@@ -553,7 +669,12 @@ def _compose_mean(d, rad, solid, r, radius, backend) -> ComposeResult:
         spread = got & ~reached
         values[spread] = spread_val[spread]
         mask |= spread
-    faces = _push_pull(values, mask, r).astype(np.float32).reshape(6, r, r, 3)
+    if backend == "numba":
+        out = np.empty((n_texels, 3), np.float32)
+        _push_pull_kernel(values, mask, *_pyramid_flat(r), _adjacency(1), out)
+        faces = out.reshape(6, r, r, 3)
+    else:
+        faces = _push_pull(values, mask, r).astype(np.float32).reshape(6, r, r, 3)
     return ComposeResult(faces, mask.reshape(6, r, r), int(d.shape[0]))
 
 
