@@ -352,6 +352,18 @@ def _blend_kernel(wsum2, acc2, texel_sr, total, means):
         total[t] = tot
 
 
+@nb.njit(nb.types.void(nb.float64[::1], nb.float64[:, ::1], nb.float64[:, ::1], nb.boolean[::1]),
+         cache=True, nogil=True)
+def _spread_into_empty_kernel(wsum, vsum, values, mask):
+    # IDW results (the _idw_kernel convention: wsum < 0 counts exact hits) only where no sample was.
+    for t in range(wsum.shape[0]):
+        if wsum[t] != 0.0 and not mask[t]:
+            inv = 1.0 / abs(wsum[t])
+            for c in range(3):
+                values[t, c] = vsum[t, c] * inv
+            mask[t] = True
+
+
 _RO_I64_1D = nb.types.Array(nb.int64, 1, "C", readonly=True)
 _RO_F64_2D = nb.types.Array(nb.float64, 2, "C", readonly=True)
 
@@ -412,11 +424,10 @@ def _push_pull_kernel(values, known, off, down, up_idx, up_w, adj1, out):
         c0 = off[lev + 1]
         for i in range(off[lev], off[lev + 1]):
             if not ok[i]:
+                j0, j1, j2, j3 = c0 + up_idx[i, 0], c0 + up_idx[i, 1], c0 + up_idx[i, 2], c0 + up_idx[i, 3]
+                w0, w1, w2, w3 = up_w[i, 0], up_w[i, 1], up_w[i, 2], up_w[i, 3]
                 for c in range(3):
-                    v = 0.0
-                    for k in range(4):
-                        v += up_w[i, k] * vals[c0 + up_idx[i, k], c]
-                    vals[i, c] = v
+                    vals[i, c] = (((0.0 + w0 * vals[j0, c]) + w1 * vals[j1, c]) + w2 * vals[j2, c]) + w3 * vals[j3, c]
     for i in range(off[1]):
         for c in range(3):
             out[i, c] = vals[i, c]
@@ -655,20 +666,18 @@ def _compose_mean(d, rad, solid, r, radius, backend) -> ComposeResult:
             v2 = np.zeros((n_texels, 3))
             stamp = np.full(n_texels, -1, dtype=np.int32)
             _idw_kernel(face_t, row_c, col_c, val, offsets, ext, r, margin, w2, v2, stamp)
-            got = w2 != 0.0
-            spread_val = np.zeros((n_texels, 3))
-            spread_val[got] = v2[got] / np.abs(w2[got])[:, None]
+            _spread_into_empty_kernel(w2, v2, values, mask)
         else:
             w2, v2, ecount, esum = _idw_numpy(face_t, row_c, col_c, val, offsets, ext, r, margin, n_texels)
             exact = ecount > 0
             got = exact | (w2 > 0)
             spread_val = np.zeros((n_texels, 3))
             weighted = got & ~exact
-            spread_val[weighted] = v2[weighted] / w2[weighted, None]
-            spread_val[exact] = esum[exact] / ecount[exact, None]
-        spread = got & ~reached
-        values[spread] = spread_val[spread]
-        mask |= spread
+            spread_val[weighted] = v2[weighted] * (1.0 / w2[weighted, None])
+            spread_val[exact] = esum[exact] * (1.0 / ecount[exact, None])
+            spread = got & ~reached
+            values[spread] = spread_val[spread]
+            mask |= spread
     if backend == "numba":
         out = np.empty((n_texels, 3), np.float32)
         _push_pull_kernel(values, mask, *_pyramid_flat(r), _adjacency(1), out)
