@@ -80,6 +80,7 @@ def figure_4_1(quick: bool) -> str:
     import numpy as np
 
     from gleam_node.mapping import compose
+    from gleam_node.outputs import metrics
     from gleam_node.sampling.frame import sample_frame
     from gleam_node.synthetic import SyntheticCamera, SyntheticConfig
     from gleam_node.pose.target import synthetic_target
@@ -94,7 +95,7 @@ def figure_4_1(quick: bool) -> str:
     pose = estimate_pose(frame, target, intrinsics)
     if not pose.ok:
         return f"_pose estimation failed on the synthetic frame ({pose.reason}); no curves._\n"
-    full = sample_frame(frame, pose, target, intrinsics)
+    full = sample_frame(frame, pose, target, intrinsics, order="centre")
     counts = [100, 400, 800, 2000, 4000, 8000, 16000]
     counts = [n for n in counts if n <= full.directions.shape[0]]
     repeats = 5 if quick else 20
@@ -104,8 +105,9 @@ def figure_4_1(quick: bool) -> str:
         f"(what the bandwidth cap allows; the thesis measured 0.25 ms per sample, i.e. 16 B at 64 kB/s). "
         f"Composition at 64² per face, IDW radius 2.",
         "",
-        "| samples per list | transfer @64 kB/s ms (gleam) | transfer @64 kB/s ms (GLEAM 16 B) | sampling ms | composition ms |",
-        "|---:|---:|---:|---:|---:|",
+        "| samples per list | transfer @64 kB/s ms (gleam) | transfer @64 kB/s ms (GLEAM 16 B) | sampling ms | composition ms "
+        "| coverage per list, centre-out (thesis) | coverage per list, spread |",
+        "|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for n in counts:
         wire = list_wire_bytes(n, node_id="node-0", target_id="synthetic-ball")
@@ -113,10 +115,14 @@ def figure_4_1(quick: bool) -> str:
         directions = np.ascontiguousarray(full.directions[:n])
         radiance = np.ascontiguousarray(full.radiance[:n])
         compose_ms, _ = _median_ms(
-            lambda: compose.compose_cubemap(directions, radiance, face_size=64, radius_texels=2), repeats)
+            lambda: compose.compose_cubemap(directions, radiance, face_size=64, radius_texels=2, mode="thesis"), repeats)
+        # Coverage (sphere within 5° of a sample) of one list in either order (coverage-4's skip 2).
+        centre = sample_frame(frame, pose, target, intrinsics, skip_pixels=2, max_samples=n, order="centre")
+        spread = sample_frame(frame, pose, target, intrinsics, max_samples=n, order="spread", seed=1)
         lines.append(f"| {n} | {wire / THESIS_BANDWIDTH_BYTES_PER_S * 1e3:.1f} | "
                      f"{n * GLEAM_BYTES_PER_SAMPLE / THESIS_BANDWIDTH_BYTES_PER_S * 1e3:.1f} | "
-                     f"{sampling_ms:.2f} | {compose_ms:.2f} |")
+                     f"{sampling_ms:.2f} | {compose_ms:.2f} | {metrics.coverage(centre.directions):.3f} | "
+                     f"{metrics.coverage(spread.directions):.3f} |")
     camera.close()
     return "\n".join(lines) + "\n"
 
