@@ -40,6 +40,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 from dataclasses import replace  # noqa: E402
 
 from gleam_node.sampling import mesh as meshcast, frame as sampling  # noqa: E402
+from gleam_node.sampling.samples import footprint_grid  # noqa: E402
 from gleam_node.synthetic import SyntheticCamera, SyntheticConfig  # noqa: E402
 from gleam_node.pose.target import MeshObject, synthetic_target  # noqa: E402
 from gleam_node.pose.tracking import PoseTracker  # noqa: E402
@@ -81,7 +82,7 @@ def _per_pixel_python_ms(frame, pose, target, intr, n_pixels):
     r = target.obj.radius_m
     k = intr.camera_matrix
     box = sampling.sphere_bbox(c, r, intr)
-    xs, ys = sampling.footprint_grid(box, 1)
+    xs, ys = footprint_grid(box, 1)
     idx = np.linspace(0, xs.size - 1, 2000).astype(int)
     t0 = time.perf_counter()
     out = []
@@ -134,7 +135,8 @@ def run(frames_per_case: int) -> list[str]:
                         frame = frames[i % len(frames)]
                         t0 = time.perf_counter()
                         p = PoseTracker(ball, intr, detect_max_width_px=100000).estimate(frame)
-                        s = sampling.sample_frame(frame, p, target, intr, skip_pixels=skip, max_samples=None)
+                        s = sampling.sample_frame(frame, p, target, intr, skip_pixels=skip, max_samples=None,
+                                                  order="centre")
                         _ = s.directions[:max_samples]
                         bt.append(time.perf_counter() - t0)
                     base = f"{_stats(bt)} (numpy, no shortcuts)"
@@ -154,6 +156,23 @@ def run(frames_per_case: int) -> list[str]:
                     base = f"{_stats(bt)} (embree primary rays)"
                 rows.append(f"| {width}x{height} | {obj_name} | {pname} ({max_samples}, skip {skip}) | {_stats(det_t)} | "
                             f"{_stats(samp_t)} | **{_stats(total)}** | {int(statistics.mean(counts))} | {base} | {thesis} |")
+        # gleam's own-map path: every ball pixel in one numba pass, then the 800-sample spread list
+        tracker = PoseTracker(ball, intr)
+        for label, kw in (("whole object, image order (own map)", dict(order="image")),
+                          ("800 spread (coverage-4's list)", dict(order="spread", max_samples=800))):
+            det_t, samp_t, counts = [], [], []
+            for i in range(frames_per_case):
+                frame = frames[i % len(frames)]
+                t0 = time.perf_counter()
+                pose = tracker.estimate(frame)
+                t1 = time.perf_counter()
+                s = sampling.sample_frame(frame, pose, ball, intr, **kw)
+                samp_t.append(time.perf_counter() - t1)
+                det_t.append(t1 - t0)
+                counts.append(s.count)
+            total = [a + b for a, b in zip(det_t, samp_t)]
+            rows.append(f"| {width}x{height} | sphere | {label} | {_stats(det_t)} | {_stats(samp_t)} | "
+                        f"**{_stats(total)}** | {int(statistics.mean(counts))} | — | — |")
         # the naive per-pixel loop, once per resolution (policy 1: every footprint pixel)
         frame = frames[0]
         pose = PoseTracker(ball, intr).estimate(frame)
