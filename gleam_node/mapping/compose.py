@@ -267,7 +267,7 @@ _MEAN_SIG = [
 ]
 
 
-@nb.njit(_MEAN_SIG, cache=True, nogil=True)
+@nb.njit(_MEAN_SIG, cache=True, nogil=True, error_model="numpy", boundscheck=False, fastmath={"nsz", "contract"})
 def _texel_mean_kernel(d, radiance, solid, has_solid, face_size, texel_sr, wsum, acc):
     # One pass: validate, face coordinates (the operations of _face_coords_kernel), then add the
     # sample's weight w to its own texel in set k: k = 0 with w its solid angle, k = 1 (solid angle
@@ -276,6 +276,9 @@ def _texel_mean_kernel(d, radiance, solid, has_solid, face_size, texel_sr, wsum,
     # Returns the index of the first non-finite or zero sample, or -1.
     half = 0.5 * face_size
     last = face_size - 1
+    cur = -1
+    cur_k = 0
+    s_w = s0 = s1 = s2 = s3 = s4 = 0.0
     for p in range(d.shape[0]):
         x, y, z = np.float64(d[p, 0]), np.float64(d[p, 1]), np.float64(d[p, 2])
         r0, r1, r2 = radiance[p, 0], radiance[p, 1], radiance[p, 2]
@@ -317,12 +320,32 @@ def _texel_mean_kernel(d, radiance, solid, has_solid, face_size, texel_sr, wsum,
             if sp > 0.0 and np.isfinite(sp):
                 w = sp
                 k = 0
-        wsum[k, texel] += w
-        acc[k, texel, 0] += w * r0
-        acc[k, texel, 1] += w * r1
-        acc[k, texel, 2] += w * r2
-        acc[k, texel, 3] += w * row
-        acc[k, texel, 4] += w * col
+        if texel != cur or k != cur_k:
+            # Dense samples come in image order, so runs share a texel: sum a run in registers
+            # and add it once (no store-to-load chain through memory for every sample).
+            if cur >= 0:
+                wsum[cur_k, cur] += s_w
+                acc[cur_k, cur, 0] += s0
+                acc[cur_k, cur, 1] += s1
+                acc[cur_k, cur, 2] += s2
+                acc[cur_k, cur, 3] += s3
+                acc[cur_k, cur, 4] += s4
+            cur = texel
+            cur_k = k
+            s_w = s0 = s1 = s2 = s3 = s4 = 0.0
+        s_w += w
+        s0 += w * r0
+        s1 += w * r1
+        s2 += w * r2
+        s3 += w * row
+        s4 += w * col
+    if cur >= 0:
+        wsum[cur_k, cur] += s_w
+        acc[cur_k, cur, 0] += s0
+        acc[cur_k, cur, 1] += s1
+        acc[cur_k, cur, 2] += s2
+        acc[cur_k, cur, 3] += s3
+        acc[cur_k, cur, 4] += s4
     return -1
 
 

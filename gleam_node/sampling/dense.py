@@ -31,67 +31,86 @@ _SIG = nb.types.UniTuple(nb.int64, 3)(
 )
 
 
-@nb.njit(_SIG, cache=True, nogil=True, fastmath={"nsz", "arcp", "contract", "afn", "reassoc"})
+@nb.njit(cache=True, nogil=True, error_model="numpy", fastmath={"nsz", "arcp", "contract", "afn", "reassoc"})
+def _row_geometry(u_row, v_row, sep, cx, cy, cz, cc, inv_r, cos_limit, rot, pix_sr, dx, dy, dz, sa, state):
+    # Branch-free over one row, so LLVM can vectorise it: state 0 = misses the ball, 1 = grazing,
+    # 2 = usable; directions and solid angles are written for every pixel (used only where 2).
+    r00, r01, r02 = rot[0, 0], rot[0, 1], rot[0, 2]
+    r10, r11, r12 = rot[1, 0], rot[1, 1], rot[1, 2]
+    r20, r21, r22 = rot[2, 0], rot[2, 1], rot[2, 2]
+    for ix in range(dx.shape[0]):
+        u = u_row[ix]
+        v = v_row[0] if sep else v_row[ix]
+        inv = 1.0 / np.sqrt(u * u + v * v + 1.0)
+        rx, ry, rz = u * inv, v * inv, inv
+        b = rx * cx + ry * cy + rz * cz
+        disc = b * b - cc
+        t = b - np.sqrt(max(disc, 0.0))
+        hit = (disc > 0.0) & (t > 0.0)
+        nxv = (rx * t - cx) * inv_r
+        nyv = (ry * t - cy) * inv_r
+        nzv = (rz * t - cz) * inv_r
+        cos_inc = -(rx * nxv + ry * nyv + rz * nzv)
+        good = cos_inc >= cos_limit
+        # Unit ray mirrored over a unit normal stays unit (and so does its rotation): no renormalising.
+        c2 = 2.0 * cos_inc
+        ex = rx + c2 * nxv
+        ey = ry + c2 * nyv
+        ez = rz + c2 * nzv
+        dx[ix] = r00 * ex + r10 * ey + r20 * ez  # R^T e
+        dy[ix] = r01 * ex + r11 * ey + r21 * ez
+        dz[ix] = r02 * ex + r12 * ey + r22 * ez
+        q = 2.0 * t * inv_r
+        ci = max(cos_inc, 1e-12)
+        sa[ix] = pix_sr * inv * inv * inv * (1.0 + q / ci) * (1.0 + q * ci)
+        state[ix] = np.int8(hit) * (np.int8(1) + np.int8(good))
+
+
+@nb.njit(_SIG, cache=True, nogil=True)
 def _sphere_dense_kernel(image, saturated, u_tab, v_tab, pix_sr1, rot, centre, radius, x0, y0, nx, ny, step,
                          cos_limit, inv_refl, pixels, directions, radiance, solid_angle):
     # u_tab/v_tab: normalised image coordinates, either separable ((1, nx) and (ny, 1), no
     # distortion) or full (ny, nx). pix_sr1 = 1 / (fx fy): a pixel's solid angle on the axis.
+    # Per row: the geometry (vectorised, _row_geometry), then compaction of the usable pixels.
     sep = u_tab.shape[0] == 1
     has_sat = saturated.shape[0] > 0
     cx, cy, cz = centre[0], centre[1], centre[2]
     cc = cx * cx + cy * cy + cz * cz - radius * radius
     inv_r = 1.0 / radius
     pix_sr = pix_sr1 * step * step
-    r00, r01, r02 = rot[0, 0], rot[0, 1], rot[0, 2]
-    r10, r11, r12 = rot[1, 0], rot[1, 1], rot[1, 2]
-    r20, r21, r22 = rot[2, 0], rot[2, 1], rot[2, 2]
+    dx = np.empty(nx)
+    dy = np.empty(nx)
+    dz = np.empty(nx)
+    sa = np.empty(nx)
+    state = np.empty(nx, np.int8)
     n = 0
     grazing = 0
     sat = 0
     for iy in range(ny):
         y = y0 + iy * step
+        u_row = u_tab[0] if sep else u_tab[iy]
+        v_row = v_tab[iy]
+        _row_geometry(u_row, v_row, sep, cx, cy, cz, cc, inv_r, cos_limit, rot, pix_sr, dx, dy, dz, sa, state)
         for ix in range(nx):
-            x = x0 + ix * step
-            if sep:
-                u = u_tab[0, ix]
-                v = v_tab[iy, 0]
-            else:
-                u = u_tab[iy, ix]
-                v = v_tab[iy, ix]
-            inv = 1.0 / np.sqrt(u * u + v * v + 1.0)
-            rx, ry, rz = u * inv, v * inv, inv
-            b = rx * cx + ry * cy + rz * cz
-            disc = b * b - cc
-            if disc <= 0.0:
+            st = state[ix]
+            if st == 0:
                 continue
-            t = b - np.sqrt(disc)
-            if t <= 0.0:
-                continue
-            nxv = (rx * t - cx) * inv_r
-            nyv = (ry * t - cy) * inv_r
-            nzv = (rz * t - cz) * inv_r
-            cos_inc = -(rx * nxv + ry * nyv + rz * nzv)
-            if cos_inc < cos_limit:
+            if st == 1:
                 grazing += 1
                 continue
+            x = x0 + ix * step
             if has_sat and saturated[y, x]:
                 sat += 1
                 continue
-            # Unit ray mirrored over a unit normal stays unit (and so does its rotation): no renormalising.
-            c2 = 2.0 * cos_inc
-            ex = rx + c2 * nxv
-            ey = ry + c2 * nyv
-            ez = rz + c2 * nzv
             pixels[n, 0] = x
             pixels[n, 1] = y
-            directions[n, 0] = r00 * ex + r10 * ey + r20 * ez  # R^T e
-            directions[n, 1] = r01 * ex + r11 * ey + r21 * ez
-            directions[n, 2] = r02 * ex + r12 * ey + r22 * ez
+            directions[n, 0] = dx[ix]
+            directions[n, 1] = dy[ix]
+            directions[n, 2] = dz[ix]
             radiance[n, 0] = image[y, x, 0] * inv_refl[0]
             radiance[n, 1] = image[y, x, 1] * inv_refl[1]
             radiance[n, 2] = image[y, x, 2] * inv_refl[2]
-            q = 2.0 * t * inv_r
-            solid_angle[n] = pix_sr * inv * inv * inv * (1.0 + q / cos_inc) * (1.0 + q * cos_inc)
+            solid_angle[n] = sa[ix]
             n += 1
     return n, grazing, sat
 
