@@ -101,6 +101,21 @@ def _per_pixel_python_ms(frame, pose, target, intr, n_pixels):
     return dt / idx.size * n_pixels * 1e3
 
 
+def _time_frames(frames, count, tracker, target, intr, **kw):
+    """Detection and sampling times (s) of ``count`` frames, sample counts, and the totals."""
+    det_t, samp_t, counts = [], [], []
+    for i in range(count):
+        frame = frames[i % len(frames)]
+        t0 = time.perf_counter()
+        pose = tracker.estimate(frame)
+        t1 = time.perf_counter()
+        s = sampling.sample_frame(frame, pose, target, intr, **kw)
+        samp_t.append(time.perf_counter() - t1)
+        det_t.append(t1 - t0)
+        counts.append(s.count)
+    return det_t, samp_t, counts, [a + b for a, b in zip(det_t, samp_t)]
+
+
 def run(frames_per_case: int) -> list[str]:
     rows = []
     mesh_target = snowman_target()
@@ -115,18 +130,8 @@ def run(frames_per_case: int) -> list[str]:
                 # warm-up: builds the mesh's arrays, convexity and Embree scene once (cached per target)
                 sampling.sample_frame(frames[0], tracker.estimate(frames[0]), target, intr, skip_pixels=skip,
                                       max_samples=max_samples)
-                det_t, samp_t, counts = [], [], []
-                for i in range(frames_per_case):
-                    frame = frames[i % len(frames)]
-                    t0 = time.perf_counter()
-                    pose = tracker.estimate(frame)
-                    t1 = time.perf_counter()
-                    s = sampling.sample_frame(frame, pose, target, intr, skip_pixels=skip, max_samples=max_samples)
-                    t2 = time.perf_counter()
-                    det_t.append(t1 - t0)
-                    samp_t.append(t2 - t1)
-                    counts.append(s.count)
-                total = [a + b for a, b in zip(det_t, samp_t)]
+                det_t, samp_t, counts, total = _time_frames(frames, frames_per_case, tracker, target, intr,
+                                                            skip_pixels=skip, max_samples=max_samples)
                 base = "—"
                 if obj_name == "sphere":
                     # no shortcuts: full-resolution detection, whole footprint computed and sorted
@@ -160,17 +165,7 @@ def run(frames_per_case: int) -> list[str]:
         tracker = PoseTracker(ball, intr)
         for label, kw in (("whole object, image order (own map)", dict(order="image")),
                           ("800 spread (coverage-4's list)", dict(order="spread", max_samples=800))):
-            det_t, samp_t, counts = [], [], []
-            for i in range(frames_per_case):
-                frame = frames[i % len(frames)]
-                t0 = time.perf_counter()
-                pose = tracker.estimate(frame)
-                t1 = time.perf_counter()
-                s = sampling.sample_frame(frame, pose, ball, intr, **kw)
-                samp_t.append(time.perf_counter() - t1)
-                det_t.append(t1 - t0)
-                counts.append(s.count)
-            total = [a + b for a, b in zip(det_t, samp_t)]
+            det_t, samp_t, counts, total = _time_frames(frames, frames_per_case, tracker, ball, intr, **kw)
             rows.append(f"| {width}x{height} | sphere | {label} | {_stats(det_t)} | {_stats(samp_t)} | "
                         f"**{_stats(total)}** | {int(statistics.mean(counts))} | — | — |")
         # the naive per-pixel loop, once per resolution (policy 1: every footprint pixel)

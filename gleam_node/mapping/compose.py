@@ -133,6 +133,25 @@ _RO_I32_2D = nb.types.Array(nb.int32, 2, "C", readonly=True)
 _RO_I32_3D = nb.types.Array(nb.int32, 3, "C", readonly=True)
 
 
+@nb.njit(cache=True, nogil=True, inline="always")
+def _face_select(x, y, z, ax, ay, az):
+    # Face and clamped (s, t) of a direction already divided by its major component, |x|, |y|, |z|
+    # of the original: the rules of cubemap.directions_to_face_st.
+    if ax >= ay and ax >= az:
+        f = 0 if x >= 0 else 1
+        s = -z if f == 0 else z
+        t = -y
+    elif ay >= az:
+        f = 2 if y >= 0 else 3
+        s = x
+        t = z if f == 2 else -z
+    else:
+        f = 4 if z >= 0 else 5
+        s = x if f == 4 else -x
+        t = -y
+    return f, min(max(s, -1.0), 1.0), min(max(t, -1.0), 1.0)
+
+
 @nb.njit(
     nb.types.void(nb.float64[:, ::1], nb.int64, nb.int64[::1], nb.float64[::1], nb.float64[::1]),
     cache=True,
@@ -147,20 +166,7 @@ def _face_coords_kernel(d, face_size, face, row, col):
         ax, ay, az = abs(x), abs(y), abs(z)
         major = max(max(ax, ay), az)
         x, y, z = x / major, y / major, z / major
-        if ax >= ay and ax >= az:
-            f = 0 if x >= 0 else 1
-            s = -z if f == 0 else z
-            t = -y
-        elif ay >= az:
-            f = 2 if y >= 0 else 3
-            s = x
-            t = z if f == 2 else -z
-        else:
-            f = 4 if z >= 0 else 5
-            s = x if f == 4 else -x
-            t = -y
-        s = min(max(s, -1.0), 1.0)
-        t = min(max(t, -1.0), 1.0)
+        f, s, t = _face_select(x, y, z, ax, ay, az)
         face[p] = f
         col[p] = (s + 1.0) * half - 0.5
         row[p] = (t + 1.0) * half - 0.5
@@ -258,6 +264,16 @@ def _fill_kernel(wsum, vsum, adjacency, out):
         out[texel, 2] = vsum[src, 2] * inv
 
 
+@nb.njit(cache=True, nogil=True, inline="always")
+def _add_run(wsum, acc, k, texel, s_w, s0, s1, s2, s3, s4):
+    wsum[k, texel] += s_w
+    acc[k, texel, 0] += s0
+    acc[k, texel, 1] += s1
+    acc[k, texel, 2] += s2
+    acc[k, texel, 3] += s3
+    acc[k, texel, 4] += s4
+
+
 # Inputs typed read-only (writable arrays convert), float32 or float64 directions.
 _MEAN_SIG = [
     nb.int64(nb.types.Array(dt, 2, "C", readonly=True), nb.types.Array(nb.float32, 2, "C", readonly=True),
@@ -293,20 +309,7 @@ def _texel_mean_kernel(d, radiance, solid, has_solid, face_size, texel_sr, wsum,
             return p
         inv = 1.0 / major
         x, y, z = x * inv, y * inv, z * inv
-        if ax >= ay and ax >= az:
-            f = 0 if x >= 0 else 1
-            s = -z if f == 0 else z
-            t = -y
-        elif ay >= az:
-            f = 2 if y >= 0 else 3
-            s = x
-            t = z if f == 2 else -z
-        else:
-            f = 4 if z >= 0 else 5
-            s = x if f == 4 else -x
-            t = -y
-        s = min(max(s, -1.0), 1.0)
-        t = min(max(t, -1.0), 1.0)
+        f, s, t = _face_select(x, y, z, ax, ay, az)
         col = (s + 1.0) * half - 0.5
         row = (t + 1.0) * half - 0.5
         # row + 0.5 >= 0, so truncation is the floor
@@ -324,12 +327,7 @@ def _texel_mean_kernel(d, radiance, solid, has_solid, face_size, texel_sr, wsum,
             # Dense samples come in image order, so runs share a texel: sum a run in registers
             # and add it once (no store-to-load chain through memory for every sample).
             if cur >= 0:
-                wsum[cur_k, cur] += s_w
-                acc[cur_k, cur, 0] += s0
-                acc[cur_k, cur, 1] += s1
-                acc[cur_k, cur, 2] += s2
-                acc[cur_k, cur, 3] += s3
-                acc[cur_k, cur, 4] += s4
+                _add_run(wsum, acc, cur_k, cur, s_w, s0, s1, s2, s3, s4)
             cur = texel
             cur_k = k
             s_w = s0 = s1 = s2 = s3 = s4 = 0.0
@@ -340,12 +338,7 @@ def _texel_mean_kernel(d, radiance, solid, has_solid, face_size, texel_sr, wsum,
         s3 += w * row
         s4 += w * col
     if cur >= 0:
-        wsum[cur_k, cur] += s_w
-        acc[cur_k, cur, 0] += s0
-        acc[cur_k, cur, 1] += s1
-        acc[cur_k, cur, 2] += s2
-        acc[cur_k, cur, 3] += s3
-        acc[cur_k, cur, 4] += s4
+        _add_run(wsum, acc, cur_k, cur, s_w, s0, s1, s2, s3, s4)
     return -1
 
 
