@@ -4,13 +4,14 @@ the reflected direction, and whether the reflected ray hits the object again.
 Two backends find the triangle under each pixel (measured in bench/bench_sampling.py):
   "raster"  a numba z-buffer rasteriser of the projected triangles over the footprint grid (default:
             faster here, since one pass over ~5k small triangles beats one BVH walk per pixel);
-  "embree"  trimesh's Embree intersector (embreex), one ray per pixel.
+  "embree"  one ray per pixel through the ray caster (Embree, or the BVH without embreex).
 Either way the hit point is then recomputed exactly from the pixel's (undistorted) ray and the
 triangle's plane, so the rasteriser's screen-space approximation (straight edges under lens
 distortion) can only change which of two neighbouring triangles a boundary pixel takes.
 
-Secondary rays (reflection hits the object again) always go through Embree, and only for the
-centre-outward prefix that is being kept; convex meshes skip them (they cannot self-reflect).
+Secondary rays (reflection hits the object again) go through gleam_node.sampling.raycast (Embree when
+embreex is installed, else a numba BVH), and only for the centre-outward prefix that is being kept;
+convex meshes skip them (they cannot self-reflect).
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ class MeshCastResult:
 
 
 class _Prepared:
-    """Per-mesh arrays built once: combined reflective+occluder triangles, normals, the Embree scene."""
+    """Per-mesh arrays built once: combined reflective+occluder triangles, normals, the ray caster."""
 
     def __init__(self, obj: MeshObject) -> None:
         import trimesh
@@ -59,17 +60,16 @@ class _Prepared:
         self.vertex_normals = vn
         self.convex = bool(obj.occluder is None and mesh.is_convex)
         self.combined = combined
-        self._embree = None
+        self._rays = None
 
     @property
-    def embree(self):
-        if self._embree is None:
-            try:
-                from trimesh.ray.ray_pyembree import RayMeshIntersector
-            except ImportError as exc:  # embreex missing
-                raise RuntimeError("mesh targets need embreex (pip install embreex) for ray casting") from exc
-            self._embree = RayMeshIntersector(self.combined)
-        return self._embree
+    def rays(self):
+        """Ray caster over the combined triangles (Embree if installed, else gleam's numba BVH)."""
+        if self._rays is None:
+            from gleam_node.sampling.raycast import ray_caster
+
+            self._rays = ray_caster(self.combined)
+        return self._rays
 
 
 def prepared(obj: MeshObject) -> _Prepared:
@@ -210,7 +210,7 @@ def cast_mesh(obj: MeshObject, rot: np.ndarray, tvec: np.ndarray, intr: Intrinsi
         xs, ys = footprint_grid(box, step)
         rays = intr.pixel_rays(xs, ys, np.float64)
         rays_t = rays @ rot  # target frame
-        ids = prep.embree.intersects_first(np.broadcast_to(viewpoint, rays_t.shape), rays_t)
+        ids = prep.rays.intersects_first(np.broadcast_to(viewpoint, rays_t.shape), rays_t)
         keep = ids >= 0
         xs, ys, ids, rays = xs[keep], ys[keep], ids[keep].astype(np.int32), rays[keep]
     blocked = ids >= prep.n_reflective
@@ -245,7 +245,7 @@ def cast_mesh(obj: MeshObject, rot: np.ndarray, tvec: np.ndarray, intr: Intrinsi
         d = directions[idx].astype(np.float64)
         hit_t = (hit[idx] - tvec) @ rot  # R^T (x - t)
         origins = hit_t + 1e-5 * scale * (d + prep.face_normals[ids[idx]])
-        again = prep.embree.intersects_any(origins, d)
+        again = prep.rays.intersects_any(origins, d)
         rejected["reflection_hits_object"] += int(np.count_nonzero(again))
         good_idx = idx[~again]
         if max_samples is not None:

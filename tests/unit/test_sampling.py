@@ -14,6 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from gleam_node.sampling import mesh as meshcast
+from gleam_node.sampling import raycast
 from gleam_node.capture.camera import Frame
 from gleam_node.sampling.frame import Samples, reflect, sample_frame
 from gleam_node.synthetic import SyntheticCamera, SyntheticConfig
@@ -209,22 +210,26 @@ def _two_ball_frame(occluder: bool):
     return cam, frame, Pose(frame.truth["rvec"], frame.truth["tvec"], True), target, b
 
 
+@pytest.mark.parametrize("rays", ["auto", "bvh"])
 @pytest.mark.parametrize("occluder", [False, True])
-def test_mesh_rejects_self_reflections_and_blocked_rays(occluder):
+def test_mesh_rejects_self_reflections_and_blocked_rays(occluder, rays, monkeypatch):
+    monkeypatch.setenv(raycast.ENV_VAR, rays)  # "bvh": the path of platforms without embreex
     cam, frame, pose, target, small = _two_ball_frame(occluder)
     s = sample_frame(frame, pose, target, cam.intrinsics)
     assert s.rejected.get("reflection_hits_object", 0) > 20
     if occluder:
         assert s.rejected.get("camera_ray_blocked", 0) > 100
-    # No kept sample looks into the other ball: its reflected ray from the hit point misses it.
+    # No kept sample looks into the other ball: its reflected ray from the hit point misses it
+    # (checked by brute force, every ray against every triangle, on a random 300 of them).
+    pick = np.random.default_rng(0).choice(s.count, size=min(300, s.count), replace=False)
     rot = cv2.Rodrigues(pose.rvec)[0]
-    rays_t = cam.intrinsics.pixel_rays(s.pixels[:, 0], s.pixels[:, 1]).astype(np.float64) @ rot
-    locs, index_ray, _ = target.obj.mesh.ray.intersects_location(np.broadcast_to(s.viewpoint, rays_t.shape), rays_t,
-                                                                  multiple_hits=False)
-    hits = np.zeros_like(rays_t)
-    hits[index_ray] = locs
-    origin = hits + 1e-6 * s.directions
-    assert not np.any(small.ray.intersects_any(origin, s.directions.astype(np.float64)))
+    rays_t = cam.intrinsics.pixel_rays(s.pixels[pick, 0], s.pixels[pick, 1]).astype(np.float64) @ rot
+    mesh = target.obj.mesh
+    first, t = raycast.ray_triangle_reference(s.viewpoint, rays_t, mesh.vertices, mesh.faces)
+    assert np.all(first >= 0)
+    origin = s.viewpoint + rays_t * t[:, None] + 1e-6 * s.directions[pick]
+    again, _ = raycast.ray_triangle_reference(origin, s.directions[pick], small.vertices, small.faces)
+    assert not np.any(again >= 0)
 
 
 def test_end_to_end_estimated_pose_8bit_matches_ground_truth():
