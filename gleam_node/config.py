@@ -50,6 +50,7 @@ class NodeConfig:
     compose_backend: str = "numba"
     quality: bool = True  # synthetic cameras: compare with ground truth in stats.json
     quality_interval_s: float = 2.0
+    no_samples_warn_s: float = 5.0  # warn (once per dry spell) after this long without a sampled frame
 
     @property
     def effective_downlink_bytes_per_s(self) -> float:
@@ -68,7 +69,8 @@ class NodeConfig:
             raise ValueError(f"--fov-deg must be in [1, 179], got {self.fov_deg}")
         if (self.curve_secret_key is None) != (self.curve_server_key is None):
             raise ValueError("--curve-secret-key and --curve-server-key must be given together")
-        for name in ("status_interval_s", "stats_interval_s", "camera_retry_s", "quality_interval_s"):
+        for name in ("status_interval_s", "stats_interval_s", "camera_retry_s", "quality_interval_s",
+                     "no_samples_warn_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"NodeConfig.{name} must be > 0")
         if self.write_interval_s < 0:

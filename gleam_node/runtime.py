@@ -115,9 +115,10 @@ class FrameFeed:
 
     gleam_node.capture.camera's live sources (webcams, streams, the synthetic camera) already keep only the
     newest frame, so reading one frame per update never queues old frames. A camera error (a frame
-    that cannot be decoded, a live camera reconnecting) is reported and the next update reads again;
-    at the end of a finite source the feed closes it and reopens it after ``retry_s`` (a video plays
-    again). A single still image is a camera that never moves: its frame is sampled every update.
+    that cannot be decoded, a live camera reconnecting) is reported and the next update reads again.
+    At the end of a finite source (a video, a glob of photos) the feed reopens it at once and reads
+    its first frame in the same call: wrapping is normal, counted in ``wraps``, not a fault; only a
+    source that ends again right after reopening is retried after ``retry_s``. A single still image is a camera that never moves: its frame is sampled every update.
     The node keeps composing (peers, ageing samples) meanwhile.
     """
 
@@ -131,6 +132,7 @@ class FrameFeed:
         self.frames_read = 0
         self.errors = 0
         self.reopens = 0
+        self.wraps = 0
         self.state = "closed"
         self.last_error = ""
 
@@ -191,12 +193,29 @@ class FrameFeed:
             self._fail(f"{type(exc).__name__}: {exc}", reopen=True)
             return None
         if frame is None:
-            self._fail("end of the camera source", reopen=True)
-            return None
+            frame = self._wrap()
+            if frame is None:
+                return None
         self.state = "open"
         self.frames_read += 1
         if self._still and self.frames_read == 1:
             self._still_frame = frame
+        return frame
+
+    def _wrap(self) -> Any:
+        """Start a finite source again from its first frame (None, and a retry later, if it cannot)."""
+        self._close_source()
+        try:
+            self.open()
+            frame = self._source.read()
+        except Exception as exc:  # noqa: BLE001 - e.g. a file removed meanwhile
+            self._fail(f"reopening at the end of the camera source failed: {exc}", reopen=True)
+            return None
+        if frame is None:
+            self._fail("the camera source ended right after reopening", reopen=True)
+            return None
+        self.wraps += 1
+        log.debug("camera: end of the source, starting again from its first frame (wrap %d)", self.wraps)
         return frame
 
     def close(self) -> None:
@@ -205,7 +224,7 @@ class FrameFeed:
 
     def to_dict(self) -> dict[str, Any]:
         return {"state": self.state, "frames_read": self.frames_read, "errors": self.errors,
-                "reopens": self.reopens, "last_error": self.last_error}
+                "reopens": self.reopens, "wraps": self.wraps, "last_error": self.last_error}
 
 
 _STILL_SUFFIXES = (".png", ".jpg", ".jpeg", ".hdr", ".exr", ".tif", ".tiff", ".bmp", ".pfm")
@@ -227,7 +246,7 @@ class NodeRuntime:
         self.policy: Policy = config.policy
         self._on_update = on_update
         self._opener = camera_opener or (lambda: camera_mod.open_camera(
-            config.camera, size=config.camera_size, fps=config.camera_fps))
+            config.camera, size=config.camera_size, fps=config.camera_fps, target_path=config.target_path))
         self._stop: asyncio.Event | None = None  # created in run(), on the running loop
         self._stop_reason = ""
         self.target: Any = None
@@ -248,6 +267,7 @@ class NodeRuntime:
         self._frames_sampled = 0
         self._skipped_slots = 0
         self._pose_failures: dict[str, int] = {}
+        self._sample_watch: Any = None  # gleam_node.sample_watch.SampleWatch, made with the target
         self._bad_peer_lists: dict[str, int] = {}
         self._samples_sent = 0
         self._samples_received = 0
@@ -288,7 +308,7 @@ class NodeRuntime:
         if cfg.target_path is not None:
             self.target = load_target(cfg.target_path)
         elif self.scene is not None or cfg.camera.startswith("synthetic"):
-            self.target = synthetic_target()
+            self.target = getattr(source, "target", None) or synthetic_target()  # synthetic:target=FILE
         else:
             raise ValueError(f"--target is required for camera {cfg.camera!r} (only synthetic cameras "
                              "have a built-in target)")
@@ -302,6 +322,9 @@ class NodeRuntime:
             if self.intrinsics is None:
                 raise ValueError(f"camera {cfg.camera!r}: give --intrinsics FILE or --fov-deg F")
         self.store = store.SampleStore(max_total_samples=cfg.max_store_samples)
+        from gleam_node.sample_watch import SampleWatch
+
+        self._sample_watch = SampleWatch(self.target, warn_after_s=cfg.no_samples_warn_s, now_s=time.monotonic())
         if cfg.compose_backend == "numba":
             compose.warm_up()
 
@@ -601,6 +624,7 @@ class NodeRuntime:
                            np.asarray(samples.viewpoint, dtype=np.float64), samples.directions, samples.radiance)
         elif frame is not None:
             map_time_s = float(frame.capture_time_s)
+        self._sample_watch.observe(time.monotonic(), sampled > 0, self._pose_failures)
         if frame is not None and getattr(frame, "truth", None):
             scene_time_s = frame.truth.get("time_s")
         decision = None
@@ -872,6 +896,8 @@ class NodeRuntime:
                 await asyncio.wait_for(link_task, timeout=2.0)
         if self.feed is not None:
             await asyncio.to_thread(self.feed.close)
+        if self._sample_watch is not None and not self.config.once:  # --once fails loudly by itself
+            self._sample_watch.at_exit(self._frames_sampled, self._pose_failures)
         log.info("node %s stopped (%s): %d updates, %d frames sampled", self.config.node_id,
                  self._stop_reason or "done", self._updates, self._frames_sampled)
 

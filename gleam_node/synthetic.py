@@ -7,6 +7,10 @@ only (lights at infinity): procedural by default (sky gradient, a sun with a cle
 direction, four coloured walls, a warm lamp that can switch off at ``lamp_off_s``) or a cubemap
 (``env=PATH`` through ``gleam_node.mapping.envmaps.load_environment``).
 
+With a target file (``synthetic:target=FILE``, or ``gleam-node run --camera synthetic --target FILE``)
+the scene draws that target instead: its marker (dictionary, id, side) and its object, a sphere or a
+mesh (drawn by gleam_node.synthetic_mesh); the orbit then centres between the marker and the object.
+
 The ball's reflections look up the environment along the reflected direction and ignore the table,
 so ``ground_truth_radiance(d, t)`` is exactly what a perfect sampler sees along d (times the ball's
 reflectance and the sensor's exposure, which the sampler divides out / the frame's truth reports).
@@ -33,6 +37,9 @@ from gleam_node.capture.frame import CameraError, CameraSource, Frame, frame_fro
 from gleam_node.capture.colour import linear_to_srgb
 from gleam_node.capture.intrinsics import Intrinsics, intrinsics_from_fov
 from gleam_node.pose.target import (
+    MeshObject,
+    Target,
+    load_target,
     SYNTHETIC_MARKER_SIDE_M,
     SYNTHETIC_REFLECTANCE,
     SYNTHETIC_SPHERE_CENTRE_M,
@@ -161,8 +168,22 @@ class SyntheticScene:
     def __init__(self, environment: ProceduralEnvironment | CubemapEnvironment | None = None, *,
                  marker_side_m: float = SYNTHETIC_MARKER_SIDE_M,
                  sphere_centre_m=SYNTHETIC_SPHERE_CENTRE_M, sphere_radius_m: float = SYNTHETIC_SPHERE_RADIUS_M,
-                 reflectance=SYNTHETIC_REFLECTANCE, dictionary: str = "DICT_4X4_50", marker_id: int = 0) -> None:
+                 reflectance=SYNTHETIC_REFLECTANCE, dictionary: str = "DICT_4X4_50", marker_id: int = 0,
+                 target: Target | None = None) -> None:
         self.environment = environment if environment is not None else ProceduralEnvironment()
+        self.mesh_object: MeshObject | None = None
+        self.look_at_m = LOOK_AT_M
+        if target is not None:  # the target file's marker and object replace the built-in rig
+            if target.marker is None:
+                raise ValueError(f"target {target.target_id!r}: the synthetic scene draws marker targets only "
+                                 "(not [board] or [static_pose])")
+            dictionary, marker_id, marker_side_m = target.marker.dictionary, target.marker.marker_id, target.marker.side_m
+            reflectance = target.reflectance
+            if isinstance(target.obj, MeshObject):
+                self.mesh_object = target.obj
+            else:
+                sphere_centre_m, sphere_radius_m = target.obj.centre_m, target.obj.radius_m
+            self.look_at_m = 0.5 * np.asarray(target.obj.bounding_centre_m, dtype=np.float64)
         self.marker_side_m = float(marker_side_m)
         self.sphere_centre_m = np.asarray(sphere_centre_m, dtype=np.float64)
         self.sphere_radius_m = float(sphere_radius_m)
@@ -231,7 +252,12 @@ class SyntheticScene:
         cam_pos = -rot.T @ tvec
         self._draw_sky(image, rot, cam_pos, intrinsics, time_s)
         self._draw_paper(image, rot, tvec, kmat)
-        self._draw_sphere(image, rot, tvec, intrinsics, time_s)
+        if self.mesh_object is not None:
+            from gleam_node.synthetic_mesh import draw_mesh
+
+            draw_mesh(image, self.mesh_object, self.reflectance, self.environment, rot, tvec, intrinsics, time_s)
+        else:
+            self._draw_sphere(image, rot, tvec, intrinsics, time_s)
         return image
 
     def _draw_sky(self, image, rot, cam_pos, intrinsics, time_s) -> None:
@@ -374,6 +400,7 @@ class SyntheticConfig:
     noise: float = 0.0  # standard deviation of additive sensor noise, linear units
     ldr: bool = False  # True: 8-bit sRGB output like a webcam (the sun clips); False: linear float HDR
     env: str | None = None
+    target: str | None = None  # a target TOML: draw its marker and object instead of the built-in rig
     lamp_off_s: float | None = None
     seed: int = 0
     orbit_deg_per_s: float = 0.0
@@ -395,7 +422,7 @@ class SyntheticConfig:
                 raise ValueError(f"unknown synthetic option {key!r} (known: {', '.join(types)})")
             kind = types[key]
             try:
-                if key == "env":
+                if key in ("env", "target"):
                     kwargs[key] = value
                 elif key == "ldr":
                     if value.lower() not in ("1", "0", "true", "false", "on", "off", "yes", "no"):
@@ -443,7 +470,8 @@ class SyntheticCamera(CameraSource):
             env = load_environment_file(config.env)
         else:
             env = ProceduralEnvironment(lamp_off_s=config.lamp_off_s)
-        self.scene = SyntheticScene(env)
+        self.target = load_target(config.target) if config.target else None  # None: the built-in rig
+        self.scene = SyntheticScene(env, target=self.target)
         self.intrinsics = intrinsics_from_fov(config.fov_deg, config.width, config.height)
         self.epoch_s = time.time() if config.epoch_s is None else float(config.epoch_s)
         self._index = 0
@@ -465,8 +493,9 @@ class SyntheticCamera(CameraSource):
     def pose_at(self, time_s: float) -> tuple[np.ndarray, np.ndarray]:
         """Camera pose (rvec, tvec) at scene time: orbit plus smooth hand-held rotation jitter."""
         cfg = self.config
-        pos = orbit_position(cfg.azimuth_deg + cfg.orbit_deg_per_s * time_s, cfg.elevation_deg, cfg.distance_m)
-        rvec, tvec = look_at_pose(pos)
+        look_at = self.scene.look_at_m
+        pos = orbit_position(cfg.azimuth_deg + cfg.orbit_deg_per_s * time_s, cfg.elevation_deg, cfg.distance_m, look_at)
+        rvec, tvec = look_at_pose(pos, look_at)
         if cfg.jitter_deg > 0:
             # Sum of three incommensurate sines per axis: smooth, bounded by jitter_deg.
             freqs = np.array([0.7, 1.9, 4.3])
@@ -514,13 +543,18 @@ class SyntheticCamera(CameraSource):
         self._closed.set()
 
 
-def open_synthetic(spec: str, *, size=None, fps=None) -> CameraSource:
-    """The synthetic source for a ``synthetic[:k=v,...]`` camera spec; CameraError for bad options."""
+def open_synthetic(spec: str, *, size=None, fps=None, target_path=None) -> CameraSource:
+    """The synthetic source for a ``synthetic[:k=v,...]`` camera spec; CameraError for bad options.
+
+    target_path (the node's --target) is drawn unless the spec names its own ``target=``.
+    """
     options = spec.split(":", 1)[1] if ":" in spec else ""
     try:
         cfg = SyntheticConfig.from_options(options)
     except ValueError as exc:
         raise CameraError(f"--camera {spec}: {exc}") from None
+    if cfg.target is None and target_path is not None:
+        cfg = replace(cfg, target=str(target_path))
     try:
         return SyntheticCamera(cfg, size=size, fps=fps)
     except Exception as exc:  # an env= file that the loader rejects

@@ -11,7 +11,8 @@ names): azimuth_deg, elevation_deg (<= ~55 keeps the marker visible), distance_m
 fov_deg, fps (0 = unpaced), jitter_deg (hand-held shake), exposure, noise, ldr (1 = 8-bit sRGB like
 a webcam, 0 = linear HDR, the default), env=PATH (an environment file via gleam_node.mapping.envmaps,
 its +y turned to the scene's up), lamp_off_s, seed, orbit_deg_per_s, epoch_s (unix time of scene
-time 0, shared by the nodes of one demo). Its source has ``.scene`` (ground truth) and its frames
+time 0, shared by the nodes of one demo), target=FILE (draw that target file's marker and sphere or
+mesh; ``gleam-node run --target FILE`` passes its own). Its source has ``.scene`` (ground truth) and its frames
 carry ``truth``.
 
 Frames are linear RGB float32: 8-bit (and 16-bit) images are sRGB and are linearised through a lookup
@@ -216,12 +217,14 @@ def _image_paths(folder: pathlib.Path) -> list[pathlib.Path]:
     return sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
 
 
-def open_camera(spec: str, *, size: tuple[int, int] | None = None, fps: float | None = None) -> CameraSource:
+def open_camera(spec: str, *, size: tuple[int, int] | None = None, fps: float | None = None,
+                target_path: str | os.PathLike | None = None) -> CameraSource:
     """Open a camera source from its spec (see module docstring); CameraError if it cannot be opened.
 
     spec: "0" (webcam index), "rtsp://..."/"http://..." (stream), a video file, an image file
     (.png/.jpg/.hdr/...), a folder of images, a glob ("shots/*.jpg"), or "synthetic[:k=v,...]".
     size: (width, height) to request (webcams) or resize to (files). fps: request (webcams/synthetic).
+    target_path: the node's target file, for sources that draw their target (synthetic); others ignore it.
     """
     spec = str(spec).strip()
     if not spec:
@@ -229,7 +232,8 @@ def open_camera(spec: str, *, size: tuple[int, int] | None = None, fps: float | 
     scheme = spec.split(":", 1)[0]
     if scheme in SOURCE_OPENERS:
         module_name, func_name = SOURCE_OPENERS[scheme].split(":")
-        return getattr(importlib.import_module(module_name), func_name)(spec, size=size, fps=fps)
+        opener = getattr(importlib.import_module(module_name), func_name)
+        return opener(spec, size=size, fps=fps, target_path=target_path)
     if spec.isdigit():
         return LiveSource(int(spec), size, fps)
     if "://" in spec:

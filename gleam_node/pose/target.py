@@ -55,8 +55,9 @@ _ID_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 
 # The synthetic scene's rig (also used by gleam_node.synthetic): a 10 cm marker on the table and a
 # 4 cm-radius chrome ball held 16 cm above its centre, high enough that the marker stays visible from
-# elevations up to about 55 degrees.
-SYNTHETIC_TARGET_ID = "synthetic-ball"
+# elevations up to about 55 degrees. The same rig as examples/target-chrome-ball.toml, and so the same
+# target id: a synthetic node and a node with that file share samples.
+SYNTHETIC_TARGET_ID = "chrome-ball"
 SYNTHETIC_MARKER_SIDE_M = 0.10
 SYNTHETIC_SPHERE_RADIUS_M = 0.04
 SYNTHETIC_SPHERE_CENTRE_M = (0.0, 0.0, 0.16)

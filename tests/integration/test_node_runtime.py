@@ -123,7 +123,7 @@ class _ScriptedCamera:
         self._cam.close()
 
 
-def test_marker_loss_ages_samples_out_and_camera_end_is_retried(tmp_path):
+def test_marker_loss_ages_samples_out_and_camera_end_wraps(tmp_path):
     policy = Policy("fault-test", "coverage", 300, 1, 300, 100, 16, 1)
     opened: list[_ScriptedCamera] = []
 
@@ -143,10 +143,10 @@ def test_marker_loss_ages_samples_out_and_camera_end_is_retried(tmp_path):
     assert late and all(r.composed_samples == 0 for r in late), [(r.scene_time_s, r.composed_samples) for r in hidden]
     # ... and the last cubemap is kept (not replaced by an empty one).
     assert runtime.result is not None and runtime.result.sample_count > 0
-    # End of the source: reported, reopened after camera_retry_s, sampling resumes.
+    # End of the source: started again at once (a wrap, not a fault), sampling resumes.
     assert len(opened) == 2 and records[-1].sampled > 0
     stats = json.loads((tmp_path / "stats.json").read_text())
-    assert stats["camera_feed"]["reopens"] == 1 and stats["camera_feed"]["errors"] >= 1
+    assert stats["camera_feed"]["wraps"] == 1 and stats["camera_feed"]["errors"] == 0
     assert stats["pose_failures"].get("no_marker", 0) >= len(hidden)
     assert (tmp_path / "cubemap.npz").is_file()
 

@@ -28,7 +28,7 @@ def test_examples_load():
 
 def test_synthetic_target():
     t = synthetic_target()
-    assert t.target_id == "synthetic-ball"
+    assert t.target_id == "chrome-ball"
     assert (t.marker.dictionary, t.marker.marker_id) == ("DICT_4X4_50", 0)
     assert t.obj.centre_m[2] - t.obj.radius_m > 0.05  # the ball floats above the marker
 
