@@ -508,7 +508,7 @@ def node_report(stats: dict) -> dict:
     return {
         "coverage": _num(quality.get("coverage")),
         "coverage_own": _num(quality.get("coverage_own")),
-        "psnr_db": _num(quality.get("psnr_db")),
+        "psnr_linear_db": _num(quality.get("psnr_linear_db")),
         "psnr_log_db": _num(quality.get("psnr_log_db")),
         "dominant_light_error_deg": _num(quality.get("dominant_light_error_deg")),
         "sh9_error": _num(quality.get("sh9_irradiance_relative_error")),

@@ -225,7 +225,9 @@ def write_outputs(
             "colour": _floats(light.colour),
             "intensity": float(light.intensity),
             "intensity_meaning": "integrated luminance of the light region (illuminance it gives a surface facing it)",
-            "radiance_rgb": _floats(light.colour * light.intensity),
+            "irradiance_rgb": _floats(light.colour * light.intensity),
+            "irradiance_rgb_meaning": "colour x intensity: the light's radiance integrated over its region "
+                                      "(per channel), the irradiance it gives a surface facing it; not a radiance",
             "angular_size_deg": float(light.angular_size_deg),
             "solid_angle_sr": float(light.solid_angle_sr),
         },

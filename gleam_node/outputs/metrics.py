@@ -172,12 +172,14 @@ def sh9_irradiance_relative_error(estimate: np.ndarray, truth: np.ndarray, *, fa
 def compare(estimate_faces: np.ndarray, truth_faces: np.ndarray, sample_directions: np.ndarray | None = None, *, within_deg: float = DEFAULT_WITHIN_DEG) -> dict:
     """All metrics in one dict; coverage only when sample directions are given.
 
-    JSON-ready: a non-finite value (PSNR of a perfect estimate) is reported as None.
+    JSON-ready: a non-finite value (PSNR of a perfect estimate) is reported as None. Of the two
+    PSNRs read ``psnr_log_db``: ``psnr_linear_db`` of an HDR map is ruled by its few sun texels and is
+    often negative for a good map.
     """
     out = {
         "rmse": rmse(estimate_faces, truth_faces),
         "rmse_log": rmse(estimate_faces, truth_faces, log=True),
-        "psnr_db": psnr(estimate_faces, truth_faces),
+        "psnr_linear_db": psnr(estimate_faces, truth_faces),
         "psnr_log_db": psnr(estimate_faces, truth_faces, log=True),
         "dominant_light_error_deg": dominant_light_error_deg(estimate_faces, truth_faces),
         "sh9_irradiance_relative_error": sh9_irradiance_relative_error(estimate_faces, truth_faces),

@@ -78,7 +78,7 @@ def test_demo_runs_three_nodes_and_shows_collaboration_beats_a_lone_node(tmp_pat
     assert single["exit_code"] == 0 and report["host"]["exit_code"] == 0
     for name, entry in report["nodes"].items():
         assert entry["exit_code"] == 0 and not entry["killed"], (name, entry)
-        for key in ("coverage", "psnr_db", "dominant_light_error_deg", "sh9_error"):
+        for key in ("coverage", "psnr_linear_db", "dominant_light_error_deg", "sh9_error"):
             assert entry[key] is not None, (name, key)
         for module in ("sampling", "composition"):
             assert entry["module_times_ms"][module]["n"] > 0, (name, module)

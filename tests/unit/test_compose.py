@@ -212,7 +212,7 @@ def test_samples_drawn_from_pisa_recompose_it(shared_data):
     res = compose_cubemap(dirs, rad, face_size=64, radius_texels=0)
     q = metrics.compare(res.faces, truth, dirs)
     # Measured: PSNR 36.9 dB (linear), 35.3 dB (log), SH9 irradiance error 0.04 %, light 1.6 deg.
-    assert q["psnr_db"] > 34.0
+    assert q["psnr_linear_db"] > 34.0
     assert q["psnr_log_db"] > 33.0
     assert q["sh9_irradiance_relative_error"] < 0.003
     assert q["dominant_light_error_deg"] < 5.0

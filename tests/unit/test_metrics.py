@@ -22,7 +22,7 @@ def test_identical_maps():
     assert metrics.rmse(truth, truth) == 0.0 and metrics.rmse(truth, truth, log=True) == 0.0
     assert metrics.psnr(truth, truth) == float("inf")
     q = metrics.compare(truth, truth)
-    assert q["psnr_db"] is None and q["rmse"] == 0.0  # inf -> None, JSON-ready
+    assert q["psnr_linear_db"] is None and q["rmse"] == 0.0  # inf -> None, JSON-ready
     assert q["dominant_light_error_deg"] == 0.0 and q["sh9_irradiance_relative_error"] == 0.0
     assert "coverage" not in q
 
@@ -80,10 +80,10 @@ def test_compare_reports_everything_with_samples():
     truth = _env()
     q = metrics.compare(truth * 1.05, truth, np.array([[0.0, 0.0, 1.0]]))
     assert set(q) == {
-        "rmse", "rmse_log", "psnr_db", "psnr_log_db", "dominant_light_error_deg",
+        "rmse", "rmse_log", "psnr_linear_db", "psnr_log_db", "dominant_light_error_deg",
         "sh9_irradiance_relative_error", "coverage", "coverage_within_deg",
     }
-    assert 0 < q["coverage"] < 0.01 and q["psnr_db"] > 0
+    assert 0 < q["coverage"] < 0.01 and q["psnr_linear_db"] > 0
 
 
 def test_bad_shapes_raise():

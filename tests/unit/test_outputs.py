@@ -76,6 +76,10 @@ def test_target_frame_outputs_load_back(tmp_path):
     assert light["main_light"]["colour"] == pytest.approx([1.0, 0.5, 0.25], rel=0.02)
     assert light["main_light"]["angular_size_deg"] == pytest.approx(16.0, rel=0.15)
     assert len(light["ambient"]["spherical_harmonics"]) == 9
+    # colour x intensity is an integral over the light (irradiance), and is named so.
+    main = light["main_light"]
+    assert "radiance_rgb" not in main
+    np.testing.assert_allclose(main["irradiance_rgb"], np.array(main["colour"]) * main["intensity"], rtol=1e-6)
 
 
 def test_y_up_frame_rotates_everything(tmp_path):
