@@ -191,8 +191,9 @@ def main(argv: list[str] | None = None) -> int:
         host_log = (workdir / "host.err").open("w")
         host = subprocess.Popen(
             [sys.executable, "-m", "gleam_host", "--bind", "tcp://127.0.0.1:*", "--ready-file", str(ready),
-             "--downlink-bandwidth", args.bandwidth, "--stats-interval-s", "0", "--log-level", "WARNING"],
-            stdout=subprocess.PIPE, stderr=host_log, cwd=ROOT, text=True)
+             "--downlink-bandwidth", args.bandwidth, "--stats-interval-s", "0", "--log-level", "WARNING",
+             "--stats-file", str(workdir / "host-stats.json")],
+            stdout=subprocess.DEVNULL, stderr=host_log, cwd=ROOT, text=True)
         host_log.close()
         try:
             endpoint = _wait_file(ready, 20, host)
@@ -202,10 +203,12 @@ def main(argv: list[str] | None = None) -> int:
                                        updates=updates, workdir=workdir))
         finally:
             _stop(host)
-            host_stats = host.stdout.read()
-            host.stdout.close()
+            try:
+                host_stats = (workdir / "host-stats.json").read_text()
+            except OSError:
+                host_stats = ""
     try:
-        relay = json.loads(host_stats.strip().splitlines()[-1])
+        relay = json.loads(host_stats)
         host_drops = sum(n.get("dropped_lists_for_node", 0) for n in relay.get("nodes", {}).values())
     except (ValueError, IndexError):
         host_drops = None

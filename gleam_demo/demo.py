@@ -21,7 +21,7 @@ Results folder layout (``--out``, default ``./gleam-results``)::
     ground_truth.npz     the synthetic scene's cubemap (faces (6, R, R, 3) float32, target frame)
     nodes/node-K/        each collaborating node's outputs (cubemap.npz, PNG faces, stats.json, ...)
     single/              the standalone node's outputs
-    logs/                every process's stderr (and the host's stdout)
+    logs/                every process's stderr, and the host's final stats (host-stats.json)
 
 ``run_demo(DemoConfig(...))`` is the same machinery as a function (``bench/run_all.py`` uses it).
 """
@@ -356,7 +356,8 @@ def run_demo(
     dirs = _prepare_out_dir(out)
     ready_file = dirs["logs"] / "host.endpoint"
     host = _Child("host", _entry_command("gleam_host.cli") + [
-        "--bind", "tcp://127.0.0.1:*", "--ready-file", str(ready_file), "--log-level", config.log_level],
+        "--bind", "tcp://127.0.0.1:*", "--ready-file", str(ready_file), "--log-level", config.log_level,
+        "--stats-file", str(dirs["logs"] / "host-stats.json")],
         dirs["logs"] / "host.log", None)
     node_ids = [f"node-{k}" for k in range(config.nodes)]
     azimuths = [360.0 * k / config.nodes for k in range(config.nodes)]
@@ -476,7 +477,7 @@ def build_report(config: DemoConfig, policy, bandwidth_bytes_per_s: float, nodes
     }
     if summary["mean_coverage_collaborating"] is not None and summary["coverage_single"] is not None:
         summary["collaboration_gain_coverage"] = summary["mean_coverage_collaborating"] - summary["coverage_single"]
-    host_stats = _last_json_line(dirs["logs"] / "host.stdout")
+    host_stats = _read_json(dirs["logs"] / "host-stats.json")
     report = {
         "config": {
             "nodes": config.nodes,
@@ -585,21 +586,6 @@ def _comparison_rows(truth: np.ndarray, per_node: dict[str, dict], estimates: di
         provenance = f"{entry.get('map_samples') or 0} samples from {len(sources)} node(s)"
         rows.append(PreviewRow((heading, metrics_line(entry), light_line(entry), provenance), estimates.get(name)))
     return rows
-
-
-def _last_json_line(path: Path) -> dict | None:
-    try:
-        lines = path.read_text(encoding="utf-8", errors="replace").strip().splitlines()
-    except OSError:
-        return None
-    for line in reversed(lines):
-        try:
-            value = json.loads(line)
-        except ValueError:
-            continue
-        if isinstance(value, dict):
-            return value
-    return None
 
 
 def format_final_table(report: dict) -> str:

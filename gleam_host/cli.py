@@ -2,6 +2,10 @@
 
 Exit codes: 0 clean shutdown (SIGINT/SIGTERM), 2 bad usage or configuration (one line on stderr),
 1 the host failed while running (e.g. the endpoint is in use).
+
+``--stats-file PATH`` writes the relay's final statistics there (JSON, atomically) at a clean exit:
+``nodes`` (per node: target, lists and bytes in/out, lists dropped for it, ...), ``rejects`` (remote
+garbage by reason) and the totals; the same numbers are logged every ``--stats-interval-s``.
 """
 
 from __future__ import annotations
@@ -47,7 +51,9 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--stats-interval-s", type=float, default=5.0, help="log stats this often, 0 = never (default %(default)s)")
     p.add_argument("--curve-dir", type=Path, help="turn on CurveZMQ: directory of authorised node public keys (*.key)")
     p.add_argument("--curve-secret-key", type=Path, help="the host's own secret key file (*.key_secret)")
-    p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    p.add_argument("--stats-file", type=Path, help="write the final relay statistics here (JSON) at exit")
+    p.add_argument("--log-level", default="INFO", type=str.upper, choices=["DEBUG", "INFO", "WARNING", "ERROR"],
+                   help="DEBUG, INFO, WARNING or ERROR, any case (default %(default)s)")
     return p
 
 
@@ -120,8 +126,19 @@ def main(argv: list[str] | None = None) -> int:
     except zmq.ZMQError as exc:
         print(f"gleam-host: cannot serve on {args.bind}: {exc}", file=sys.stderr)
         return 1
-    print(json.dumps(stats, sort_keys=True), flush=True)
+    if args.stats_file is not None:
+        try:
+            _write_json_atomic(args.stats_file, stats)
+        except OSError as exc:
+            print(f"gleam-host: --stats-file {args.stats_file}: cannot write ({exc.strerror})", file=sys.stderr)
+            return 1
     return 0
+
+
+def _write_json_atomic(path: Path, obj: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, sort_keys=True, indent=1) + "\n", encoding="utf-8")
+    tmp.replace(path)
 
 
 if __name__ == "__main__":

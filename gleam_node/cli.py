@@ -5,7 +5,7 @@
         [--policy NAME | --policy-file FILE] [--bandwidth RATE] [--out DIR]
         [--seconds S | --frames N | --once] [--frame target|y-up]
         [--curve-secret-key FILE --curve-server-key FILE] [--log-level INFO]
-    gleam-node marker --dictionary DICT_4X4_50 --id 0 --out marker.png [--size-px 800]
+    gleam-node marker --dictionary DICT_4X4_50 --id 0 --out marker.png [--size-px 800] [--side-m 0.10]
     gleam-node calibrate --camera SOURCE --out intrinsics.yaml [--squares-x 5 --squares-y 7 ...]
     gleam-node policies        # list the named policies
 
@@ -161,16 +161,17 @@ def _cmd_marker(argv: list[str]) -> int:
     p.add_argument("--dictionary", default="DICT_4X4_50")
     p.add_argument("--id", type=int, default=0, dest="marker_id")
     p.add_argument("--out", type=pathlib.Path, required=True)
-    p.add_argument("--size-px", type=int, default=800)
+    p.add_argument("--size-px", type=int, default=800, help="the black square's width in pixels (plus a white margin)")
+    p.add_argument("--side-m", type=float, help="the target's side_m: write the DPI that prints the black square so wide")
     p.add_argument("--border-bits", type=int, default=1)
     p.add_argument("--log-level", default="INFO")
     args = p.parse_args(argv)
     _setup_logging(args.log_level)
     from gleam_node.pose import markers
 
-    path = markers.write_marker_png(args.out, args.dictionary, args.marker_id, size_px=args.size_px,
-                                    border_bits=args.border_bits)
-    print(path)
+    written = markers.write_marker_png(args.out, args.dictionary, args.marker_id, size_px=args.size_px,
+                                       border_bits=args.border_bits, side_m=args.side_m)
+    print(written.instructions(args.side_m))
     return 0
 
 
@@ -182,7 +183,7 @@ def _cmd_calibrate(argv: list[str]) -> int:
     p.add_argument("--squares-y", type=int, default=7)
     p.add_argument("--square-m", type=float, default=0.04)
     p.add_argument("--marker-m", type=float, default=0.02)
-    p.add_argument("--dictionary", default="DICT_4X4_50")
+    p.add_argument("--dictionary", default=None, help="the board's markers (default DICT_5X5_100: not the targets')")
     p.add_argument("--max-views", type=int, default=40, help="board views used (spread over the source)")
     p.add_argument("--timeout-s", type=float, default=120.0, help="live cameras: stop collecting after this")
     p.add_argument("--log-level", default="INFO")
@@ -190,9 +191,14 @@ def _cmd_calibrate(argv: list[str]) -> int:
     _setup_logging(args.log_level)
     from gleam_node.pose import calibration
     from gleam_node.capture.intrinsics import save_intrinsics
-    from gleam_node.pose.target import BoardSpec, aruco_dictionary
+    from gleam_node.pose.target import BOARD_DICTIONARY, MARKER_DICTIONARY, BoardSpec, aruco_dictionary
 
+    args.dictionary = args.dictionary or BOARD_DICTIONARY
     aruco_dictionary(args.dictionary)  # TargetError naming the dictionary if unknown
+    if args.dictionary.upper().removeprefix("DICT_") == MARKER_DICTIONARY.removeprefix("DICT_"):
+        log.warning("the board's markers (%s ids 0-%d) are also target markers (the examples use %s ids 0 and 1): "
+                    "keep the board out of running nodes' view, or use the default %s", args.dictionary,
+                    (args.squares_x * args.squares_y) // 2 - 1, MARKER_DICTIONARY, BOARD_DICTIONARY)
     if args.marker_m >= args.square_m:
         raise ValueError(f"--marker-m {args.marker_m} must be smaller than --square-m {args.square_m}")
     board = BoardSpec(dictionary=args.dictionary, squares_x=args.squares_x, squares_y=args.squares_y,

@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import os
 import pathlib
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -46,25 +47,61 @@ def marker_image(dictionary_name: str, marker_id: int, size_px: int, border_bits
     return cv2.copyMakeBorder(marker, q, q, q, q, cv2.BORDER_CONSTANT, value=255)
 
 
-def _write_png(path: pathlib.Path, image: np.ndarray) -> None:
-    ok, data = cv2.imencode(".png", image)
-    if not ok:
-        raise MarkerError(f"{path}: PNG encoding failed")
+def _write_png(path: pathlib.Path, image: np.ndarray, dpi: float | None = None) -> None:
+    if dpi is None:
+        ok, buf = cv2.imencode(".png", image)
+        if not ok:
+            raise MarkerError(f"{path}: PNG encoding failed")
+        data = buf.tobytes()
+    else:  # OpenCV writes no pHYs chunk; Pillow does (as pixels per metre)
+        import io
+
+        from PIL import Image
+
+        out = io.BytesIO()
+        Image.fromarray(image).save(out, format="PNG", dpi=(dpi, dpi))
+        data = out.getvalue()
     tmp = path.with_name(path.name + ".tmp")
     try:
-        tmp.write_bytes(data.tobytes())
+        tmp.write_bytes(data)
         os.replace(tmp, path)
     except OSError as exc:
         raise MarkerError(f"{path}: cannot write ({exc.strerror})") from None
 
 
+@dataclass(frozen=True)
+class MarkerPrint:
+    """What was written and how to print it: the black square is side_px of the file's width_px."""
+
+    path: pathlib.Path
+    width_px: int
+    side_px: int
+    dpi: float | None  # in the PNG (pHYs) when a side_m was asked for
+
+    def instructions(self, side_m: float | None = None) -> str:
+        ratio = self.width_px / self.side_px
+        if side_m is None:
+            return (f"{self.path}: the black square is {self.side_px} of {self.width_px} px; print it so the "
+                    f"square is your target's side_m, i.e. the whole image {ratio:.3f} x side_m wide")
+        return (f"{self.path}: {self.dpi:.1f} dpi; print at 100 % (no fit to page): the black square is "
+                f"{side_m * 100:g} cm, the whole image {side_m * ratio * 100:.2f} cm wide")
+
+
 def write_marker_png(path: str | os.PathLike, dictionary_name: str, marker_id: int, size_px: int = 800,
-                     border_bits: int = 1, quiet_zone_px: int | None = None) -> pathlib.Path:
-    """Write a printable marker PNG; returns the path. Print it so the black square has the
-    target's side_m (the white margin is not part of side_m)."""
+                     border_bits: int = 1, quiet_zone_px: int | None = None,
+                     side_m: float | None = None) -> MarkerPrint:
+    """Write a printable marker PNG. With side_m (the target's black-square edge, metres) the PNG
+    carries the DPI at which the black square prints exactly that wide; the white margin is not part
+    of side_m either way."""
     path = pathlib.Path(path)
-    _write_png(path, marker_image(dictionary_name, marker_id, size_px, border_bits, quiet_zone_px))
-    return path
+    if side_m is not None and not 0.001 <= side_m <= 10.0:
+        raise MarkerError(f"side_m {side_m} out of range (0.001..10 m)")
+    image = marker_image(dictionary_name, marker_id, size_px, border_bits, quiet_zone_px)
+    cells = int(aruco_dictionary(dictionary_name).markerSize) + 2 * int(border_bits)
+    side_px = (int(size_px) // cells) * cells
+    dpi = None if side_m is None else side_px / (side_m / 0.0254)
+    _write_png(path, image, dpi)
+    return MarkerPrint(path, int(image.shape[1]), side_px, dpi)
 
 
 def board_image(board: BoardSpec, width_px: int, margin_px: int | None = None) -> np.ndarray:

@@ -58,6 +58,10 @@ _ID_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 # elevations up to about 55 degrees. The same rig as examples/target-chrome-ball.toml, and so the same
 # target id: a synthetic node and a node with that file share samples.
 SYNTHETIC_TARGET_ID = "chrome-ball"
+# Markers of targets default to MARKER_DICTIONARY; ChArUco boards (calibration, [board] targets) to
+# another dictionary, so a board in view is never taken for a target's marker.
+MARKER_DICTIONARY = "DICT_4X4_50"
+BOARD_DICTIONARY = "DICT_5X5_100"
 SYNTHETIC_MARKER_SIDE_M = 0.10
 SYNTHETIC_SPHERE_RADIUS_M = 0.04
 SYNTHETIC_SPHERE_CENTRE_M = (0.0, 0.0, 0.16)
@@ -99,7 +103,7 @@ class MarkerSpec:
 class BoardSpec:
     """A ChArUco board (OpenCV's layout). Its target frame is centred, x right, y up, z out."""
 
-    dictionary: str = "DICT_4X4_50"
+    dictionary: str = BOARD_DICTIONARY
     squares_x: int = 5
     squares_y: int = 7
     square_m: float = 0.04
@@ -243,8 +247,8 @@ def _table(f: _Fields, name: str) -> dict | None:
     return value
 
 
-def _dictionary(f: _Fields) -> str:
-    name = f.string("dictionary", "DICT_4X4_50")
+def _dictionary(f: _Fields, default: str) -> str:
+    name = f.string("dictionary", default)
     try:
         aruco_dictionary(name)
     except ValueError as exc:
@@ -351,7 +355,7 @@ def load_target(path: str | os.PathLike) -> Target:
         )
     if (t := _table(top, "marker")) is not None:
         f = _Fields(path, t, "marker.")
-        name = _dictionary(f)
+        name = _dictionary(f, MARKER_DICTIONARY)
         marker_id = f.integer("id", minimum=0)
         if marker_id >= dictionary_size(name):
             raise f.fail("id", f"{marker_id} is not in {name} (ids 0..{dictionary_size(name) - 1})")
@@ -360,7 +364,7 @@ def load_target(path: str | os.PathLike) -> Target:
     if (t := _table(top, "board")) is not None:
         f = _Fields(path, t, "board.")
         board = BoardSpec(
-            dictionary=_dictionary(f),
+            dictionary=_dictionary(f, BOARD_DICTIONARY),
             squares_x=f.integer("squares_x", minimum=2),
             squares_y=f.integer("squares_y", minimum=2),
             square_m=f.number("square_m", positive=True),

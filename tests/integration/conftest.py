@@ -86,6 +86,11 @@ class Proc:
         return self.stderr_path.read_text(encoding="utf-8", errors="replace")[-n_chars:]
 
     def last_json_line(self) -> dict:
+        """The final stats: a host's --stats-file, else the last JSON line on stdout (peers)."""
+        stats_path = getattr(self, "stats_path", None)
+        if stats_path is not None:
+            assert stats_path.is_file(), f"{self.name} wrote no --stats-file\n{self.stderr_tail()}"
+            return json.loads(stats_path.read_text(encoding="utf-8"))
         lines = [ln for ln in self.stdout().splitlines() if ln.startswith("{")]
         assert lines, f"{self.name} printed no JSON stats line\n{self.stderr_tail()}"
         return json.loads(lines[-1])
@@ -125,11 +130,14 @@ class Procs:
     def host(self, *extra: str, bind: str = "tcp://127.0.0.1:*", prefix: tuple[str, ...] = (), timeout_s: float = 15.0):
         """Start `gleam-host` (as python -m gleam_host); returns (proc, endpoint) once it serves."""
         ready = self.dir / f"host-{self._n + 1}.ready"
+        stats_path = self.dir / f"host-{self._n + 1}.stats.json"
         proc = self.spawn(
             "host",
-            ["-m", "gleam_host", "--bind", bind, "--ready-file", str(ready), "--stats-interval-s", "1", *extra],
+            ["-m", "gleam_host", "--bind", bind, "--ready-file", str(ready), "--stats-interval-s", "1",
+             "--stats-file", str(stats_path), *extra],
             prefix,
         )
+        proc.stats_path = stats_path
 
         def endpoint():
             if not proc.alive():

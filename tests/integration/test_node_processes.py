@@ -71,8 +71,9 @@ def _spawn(argv: list[str], tmp_path: pathlib.Path, name: str, **kwargs) -> subp
 def test_host_and_three_nodes_share_within_the_cap(tmp_path, procs):
     ready = tmp_path / "host.ready"
     host = _spawn(["-m", "gleam_host", "--bind", "tcp://127.0.0.1:*", "--ready-file", str(ready),
-                   "--downlink-bandwidth", "64kB/s", "--stats-interval-s", "0", "--log-level", "WARNING"],
-                  tmp_path, "host", stdout=subprocess.PIPE, text=True)
+                   "--downlink-bandwidth", "64kB/s", "--stats-interval-s", "0", "--log-level", "WARNING",
+                   "--stats-file", str(tmp_path / "host-stats.json")],
+                  tmp_path, "host", stdout=subprocess.DEVNULL)
     procs.append(host)
     common = ["--bandwidth", "64kB/s", "--policy", "coverage-4", "--seconds", "40", "--stats-interval-s", "0.5",
               "--quality-interval-s", "1", "--write-interval-s", "10", "--log-level", "WARNING"]
@@ -116,7 +117,7 @@ def test_host_and_three_nodes_share_within_the_cap(tmp_path, procs):
     codes = {name: _stop(p, signal_it=False) for name, p in everyone}
     assert codes == {name: 0 for name in codes}, codes
     assert _stop(host) == 0
-    host_stats = json.loads(host.stdout.read().strip().splitlines()[-1])
+    host_stats = json.loads((tmp_path / "host-stats.json").read_text())
 
     alone_cov = snapshot["alone"]["quality"]["coverage"]
     for name in nodes:

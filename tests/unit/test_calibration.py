@@ -78,7 +78,7 @@ def test_too_few_views_and_bad_sources(tmp_path):
 
 
 def test_marker_png_detects_with_the_right_id(tmp_path):
-    path = write_marker_png(tmp_path / "m.png", "DICT_4X4_50", 7, 240)
+    path = write_marker_png(tmp_path / "m.png", "DICT_4X4_50", 7, 240).path
     img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
     assert img.shape == (240 + 2 * 40, 240 + 2 * 40)  # 6 cells of 40 px, one cell of white margin
     det = cv2.aruco.ArucoDetector(aruco_dictionary("DICT_4X4_50"))
