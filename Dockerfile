@@ -19,8 +19,8 @@ COPY gleam_host ./gleam_host
 COPY gleam_node ./gleam_node
 # Embree (mesh targets' fast ray casts) has wheels for x86-64 only; other architectures (arm64) use
 # gleam's numba BVH instead.
-RUN case "$(uname -m)" in x86_64) spec=".[embree]" ;; *) spec="." ;; esac \
-    && python -m pip install --no-cache-dir "$spec" && rm -rf /src
+RUN case "$(uname -m)" in x86_64) extra="[embree]" ;; *) extra="" ;; esac \
+    && python -m pip install --no-cache-dir ".$extra" && rm -rf /src
 
 COPY docker/shaped-link.sh /usr/local/bin/gleam-shaped-link
 RUN chmod 0755 /usr/local/bin/gleam-shaped-link

@@ -8,14 +8,16 @@
 # Settings (environment variables of the shell running `docker compose`, or a .env file beside this one):
 #   GLEAM_POLICY        policy preset for every node (resolution-1 ... freshness-6), default coverage-4
 #   GLEAM_BANDWIDTH     each node's uplink cap (gleam's own token bucket), default 64kB/s
-#   GLEAM_LINK_RATE     optional tc rate on each node's interface (tc units: 512kbit, 64kbps); default off
-#   GLEAM_LINK_DELAY    optional extra one-way delay on each node's interface (e.g. 20ms); default off
-#   GLEAM_LOG_LEVEL     DEBUG, INFO, WARNING; default INFO
+#   GLEAM_LINK_RATE     optional tc rate of each node's link, both directions (tc units: 512kbit, 64kbps); default off
+#   GLEAM_LINK_DELAY    optional extra delay each way on each node's link (e.g. 20ms); default off
+#   GLEAM_LOG_LEVEL     DEBUG, INFO, WARNING (any case); default INFO
 #   GLEAM_HOST_PORT     host port published on this machine, default 5555 (for nodes on other devices)
 
+# One image, built once by the host service (pull_policy: build: never fetched from a registry) and
+# reused by every node (pull_policy: never).
 x-node: &node
-  build: .
-  image: gleam:latest
+  image: gleam-local:latest
+  pull_policy: never
   depends_on:
     - host
   # NET_ADMIN lets the entry point run tc inside the container's own network namespace only.
@@ -33,7 +35,8 @@ x-node: &node
 services:
   host:
     build: .
-    image: gleam:latest
+    image: gleam-local:latest
+    pull_policy: build
     command:
       - gleam-host
       - --bind

@@ -166,7 +166,7 @@ def _dockerignore_patterns() -> list[str]:
 def test_dockerfile_builds_from_python_slim_and_copies_only_what_exists():
     text = DOCKERFILE.read_text(encoding="utf-8")
     assert re.search(r"^FROM python:3\.11-slim", text, re.M)
-    assert re.search(r"pip install[^\n]* \.", text), "the image must pip install the project"
+    assert re.search(r"pip install[^\n]* \"?\.", text), "the image must pip install the project"
     patterns = _dockerignore_patterns()
     copies = re.findall(r"^COPY\s+(.+)$", text, re.M)
     assert copies
@@ -188,3 +188,14 @@ def test_dockerfile_builds_from_python_slim_and_copies_only_what_exists():
     # Every package the wheel needs is copied in.
     for package in ("protocol", "gleam_host", "gleam_node", "pyproject.toml"):
         assert any(package in c.split()[:-1] for c in copies), f"Dockerfile does not copy {package}"
+
+
+def test_the_image_is_built_once_and_reused():
+    services = load_compose()["services"]
+    builders = [name for name, s in services.items() if "build" in s]
+    assert builders == ["host"], builders
+    images = {s.get("image") for s in services.values()}
+    assert len(images) == 1 and None not in images, images
+    # Never pulled: a registry image of the same name would silently replace ours.
+    assert services["host"].get("pull_policy") == "build"
+    assert all(s.get("pull_policy") == "never" for name, s in services.items() if name != "host")
