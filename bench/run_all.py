@@ -1,6 +1,9 @@
 """Run every gleam benchmark and write one markdown report (bench/RESULTS.md by default).
 
-    python3 bench/run_all.py [--quick] [--out bench/RESULTS.md] [--nodes-seconds 6] [--only NAME,...]
+    python3 bench/run_all.py [--quick] [--out FILE] [--nodes-seconds 6] [--only NAME,...]
+
+``--quick`` is a smoke run of about a minute (fewer repeats, two presets, a 1-2 node sweep of 3 s)
+and writes bench/out/RESULTS-quick.md, never the committed bench/RESULTS.md unless ``--out`` says so.
 
 Sections (NAME for --only in brackets):
 
@@ -44,6 +47,19 @@ SECTIONS = ("presets", "figure41", "bytes", "relay", "nodes", "sampling", "compo
 GLEAM_BYTES_PER_SAMPLE = 16  # Unity CubemapFace (4) + two float32 face coordinates (8) + Color32 (4)
 THESIS_BANDWIDTH_BYTES_PER_S = 64_000.0
 SCRIPT_TIMEOUT_S = 900.0
+FULL_OUT = BENCH / "RESULTS.md"
+QUICK_OUT = BENCH / "out" / "RESULTS-quick.md"  # bench/out/ is git-ignored
+
+
+def resolve_defaults(args: argparse.Namespace) -> argparse.Namespace:
+    """Fill the flags left unset: a --quick run is short and never overwrites the committed report."""
+    if args.out is None:
+        args.out = QUICK_OUT if args.quick else FULL_OUT
+    if args.nodes_seconds is None:
+        args.nodes_seconds = 3.0 if args.quick else 6.0
+    if args.max_nodes is None:
+        args.max_nodes = 2 if args.quick else 6
+    return args
 
 
 def run_script(name: str, args: list[str]) -> tuple[bool, str]:
@@ -190,13 +206,15 @@ def nodes_sweep(seconds: float, max_nodes: int, policy: str) -> str:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=BENCH / "RESULTS.md")
-    parser.add_argument("--quick", action="store_true", help="fewer repeats and cases (a smoke run)")
-    parser.add_argument("--nodes-seconds", type=float, default=6.0, help="run time per node count (default 6)")
-    parser.add_argument("--max-nodes", type=int, default=6)
+    parser.add_argument("--out", type=Path, default=None,
+                        help=f"report file (default {FULL_OUT.relative_to(ROOT)}; with --quick {QUICK_OUT.relative_to(ROOT)})")
+    parser.add_argument("--quick", action="store_true", help="a smoke run of about a minute (fewer repeats and cases)")
+    parser.add_argument("--nodes-seconds", type=float, default=None, help="run time per node count (default 6; quick 3)")
+    parser.add_argument("--max-nodes", type=int, default=None, help="largest node count of the sweep (default 6; quick 2)")
     parser.add_argument("--policy", default="coverage-4", help="policy of the node-count sweep")
     parser.add_argument("--only", default=",".join(SECTIONS), help=f"comma-separated subset of {','.join(SECTIONS)}")
     args = parser.parse_args(argv)
+    resolve_defaults(args)
     wanted = [s.strip() for s in args.only.split(",") if s.strip()]
     unknown = sorted(set(wanted) - set(SECTIONS))
     if unknown:
@@ -204,7 +222,7 @@ def main(argv=None) -> int:
         return 2
     # Each script's own way of running shorter (they differ in flags).
     quick_args = {
-        "bench_presets.py": ["--quick"],
+        "bench_presets.py": ["--quick", "--presets", "coverage-4,freshness-6"],
         "bench_relay.py": ["--duration-s", "1", "--latency-duration-s", "1", "--nodes", "2", "8"],
         "bench_sampling.py": ["--frames", "5"],
         "bench_compose.py": ["--quick"],
@@ -267,6 +285,7 @@ def main(argv=None) -> int:
     if failures:
         footer.insert(0, f"**Failed sections: {', '.join(failures)}.**")
     text = "\n".join(header + body + footer) + "\n"
+    args.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.out.with_name(args.out.name + ".tmp")
     tmp.write_text(text, encoding="utf-8")
     os.replace(tmp, args.out)
