@@ -40,6 +40,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 from dataclasses import replace  # noqa: E402
 
 from gleam_node.sampling import mesh as meshcast, frame as sampling  # noqa: E402
+from gleam_node.sampling.samples import footprint_grid, sphere_bbox  # noqa: E402
 from gleam_node.synthetic import SyntheticCamera, SyntheticConfig  # noqa: E402
 from gleam_node.pose.target import MeshObject, synthetic_target  # noqa: E402
 from gleam_node.pose.tracking import PoseTracker  # noqa: E402
@@ -80,8 +81,8 @@ def _per_pixel_python_ms(frame, pose, target, intr, n_pixels):
     c = rot @ target.obj.centre_m + pose.tvec
     r = target.obj.radius_m
     k = intr.camera_matrix
-    box = sampling.sphere_bbox(c, r, intr)
-    xs, ys = sampling.footprint_grid(box, 1)
+    box = sphere_bbox(c, r, intr)
+    xs, ys = footprint_grid(box, 1)
     idx = np.linspace(0, xs.size - 1, 2000).astype(int)
     t0 = time.perf_counter()
     out = []
