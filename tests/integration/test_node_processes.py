@@ -23,6 +23,7 @@ import pytest
 
 CAP_BYTES_PER_S = 64_000
 COVERAGE_MARGIN = 0.25
+COVERAGE_SHARED = 0.99
 AZIMUTHS_DEG = (0, 120, 240)
 
 
@@ -135,8 +136,10 @@ def test_host_and_three_nodes_share_within_the_cap(tmp_path, procs):
         assert sched["limited_by"] == "downlink" and sched["samples_per_list"] < 800
         assert 2 * sched["list_bytes"] / 0.2 <= 0.9 * CAP_BYTES_PER_S
         q = snap["quality"]
-        assert q["coverage"] >= q["coverage_own"] + COVERAGE_MARGIN, (name, q)
-        assert q["coverage"] >= alone_cov + COVERAGE_MARGIN, (name, q, alone_cov)
+        # A node's own map uses its whole frame (~96 % of the sphere); peers close the cone behind
+        # its ball, so the shared map gains up to the margin and nearly covers the sphere.
+        assert q["coverage"] >= min(q["coverage_own"] + COVERAGE_MARGIN, COVERAGE_SHARED), (name, q)
+        assert q["coverage"] >= min(alone_cov + COVERAGE_MARGIN, COVERAGE_SHARED), (name, q, alone_cov)
         assert host_stats["nodes"][name]["dropped_lists_for_node"] == 0, host_stats["nodes"][name]
     # The standalone node at azimuth 0 covers what n0's own samples cover in its shared map.
     assert abs(alone_cov - snapshot["n0"]["quality"]["coverage_own"]) < 0.05
