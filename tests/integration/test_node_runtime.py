@@ -4,6 +4,7 @@ marker loss, a host that goes away and comes back, and ``--once`` on an HDR imag
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import json
 import math
 import time
@@ -55,8 +56,11 @@ def _lamp_value(faces: np.ndarray, direction: np.ndarray) -> float:
 @pytest.mark.parametrize("policy_name", ["freshness-5", "resolution-2"])
 def test_lamp_off_leaves_fresh_maps_and_lingers_in_resolution_maps(policy_name, tmp_path):
     """Thesis §4.1.4/§4.2.3: freshness purges stale light within max age + one update interval;
-    resolution keeps the lamp's old samples (up to its 1 s age) and the lamp lingers."""
-    policy = get_policy(policy_name)
+    resolution keeps the lamp's old samples (up to its 1 s age) and the lamp lingers.
+
+    The own map is built from the sent lists here (own_map "list", the thesis's way): with the
+    default whole-frame own map the newest frame replaces older ones wherever it sees."""
+    policy = dataclasses.replace(get_policy(policy_name), own_map="list")
     cams: list[SyntheticCamera] = []
 
     def opener():
