@@ -12,7 +12,7 @@ import numpy as np
 from gleam_node import cli
 from gleam_node.mapping import envmaps
 from gleam_node.outputs import metrics
-from gleam_node.sampling.mirror_ball import log_luminance_correlation, render_mirror_ball
+from gleam_node.mirror_ball import log_luminance_correlation, render_mirror_ball
 
 
 def test_once_on_a_mirror_ball_photo_of_a_real_probe_gives_a_faithful_map(shared_data, tmp_path, capsys):
