@@ -83,7 +83,8 @@ def main(argv=None) -> int:
         thesis = THESIS_MS[n] if (face_size, radius, mode) == (64, 2, "thesis") else ""
         print(f"| {mode} | {n} | {face_size}² | {radius} | {fast:.2f} | {ref:.1f} | {ref / fast:.0f}× | "
               f"{1e3 * fast / n:.3f} | {thesis} |")
-    print(f"\nSmallest numba speed-up over the numpy reference: {min(ratios):.1f}×")
+    print(f"\nnumba speed-up over the numpy reference: median {statistics.median(ratios):.1f}×, "
+          f"smallest {min(ratios):.1f}× (single runs on a shared machine swing by 2×)")
     # The fixed part: hole filling of (nearly) the whole cube, what one sample costs.
     for mode in compose.MODES:
         for face_size in (64, 128):

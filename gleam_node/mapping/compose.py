@@ -344,28 +344,43 @@ def _texel_mean_kernel(d, radiance, solid, has_solid, face_size, texel_sr, wsum,
 
 @nb.njit(
     nb.types.void(nb.float64[:, ::1], nb.float64[:, :, ::1], nb.types.Array(nb.float64, 1, "C", readonly=True),
-                  nb.float64[::1], nb.float64[:, ::1]),
+                  nb.float64[:, ::1], nb.boolean[::1]),
     cache=True,
     nogil=True,
 )
-def _blend_kernel(wsum2, acc2, texel_sr, total, means):
-    # The operations of _blend_sets, texel by texel (same order, same result).
+def _blend_kernel(wsum2, acc2, texel_sr, values, reached):
+    # The operations of _blend_sets, texel by texel (same order, same result), in place: the
+    # blended means (values, centroid row, col) go to acc2[0], their weight to wsum2[0]; values
+    # (n, 3) and reached (n,) are written for every texel.
+    m = np.empty(5)
     for t in range(wsum2.shape[1]):
         has_k = wsum2[0, t] > 0
         has_p = wsum2[1, t] > 0
+        if not (has_k or has_p):
+            wsum2[0, t] = 0.0
+            reached[t] = False
+            values[t, 0] = values[t, 1] = values[t, 2] = 0.0
+            continue
         c = min(wsum2[0, t] / texel_sr[t], 1.0) if has_p else 1.0
         if not has_k:
             c = 0.0
         tot = 0.0
+        for j in range(5):
+            m[j] = 0.0
         if has_k:
             for j in range(5):
-                means[t, j] += c * acc2[0, t, j] / wsum2[0, t]
+                m[j] += c * acc2[0, t, j] / wsum2[0, t]
             tot += c
         if has_p:
             for j in range(5):
-                means[t, j] += (1.0 - c) * acc2[1, t, j] / wsum2[1, t]
+                m[j] += (1.0 - c) * acc2[1, t, j] / wsum2[1, t]
             tot += 1.0 - c
-        total[t] = tot
+        for j in range(5):
+            acc2[0, t, j] = m[j]
+        wsum2[0, t] = tot
+        reached[t] = tot > 0
+        for j in range(3):
+            values[t, j] = m[j]
 
 
 @nb.njit(nb.types.void(nb.float64[::1], nb.float64[:, ::1], nb.float64[:, ::1], nb.boolean[::1]),
@@ -657,17 +672,18 @@ def _compose_mean(d, rad, solid, r, radius, backend) -> ComposeResult:
         wsum, acc = _texel_means_numpy(d, rad, solid, r)
     # From here on acc holds per-texel means (values, centroid row, col) and wsum marks reached.
     if backend == "numba":
-        total = np.empty(n_texels)
-        means = np.zeros((n_texels, 5))
-        _blend_kernel(wsum, acc, _texel_sr_flat(r), total, means)
-        wsum, acc = total, means
+        values = np.empty((n_texels, 3))
+        mask = np.empty(n_texels, bool)
+        _blend_kernel(wsum, acc, _texel_sr_flat(r), values, mask)
+        acc = acc[0]
+        reached = mask  # src below is taken before the spread marks more texels
     else:
         wsum, acc = _blend_sets(wsum, acc, _texel_sr_flat(r))
-    reached = wsum > 0
-    values = np.zeros((n_texels, 3))
-    values[reached] = acc[reached, :3]
-    mask = reached.copy()
-    src = np.flatnonzero(reached)
+        reached = wsum > 0
+        values = np.zeros((n_texels, 3))
+        values[reached] = acc[reached, :3]
+        mask = reached.copy()
+    src = np.flatnonzero(reached) if radius > 0 else np.zeros(0, np.intp)
     if radius > 0 and src.size:
         # IDW from each reached texel's weighted sample centroid, only into texels no sample reached.
         face_t = (src // (r * r)).astype(np.int64)
