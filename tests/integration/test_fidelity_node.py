@@ -127,5 +127,4 @@ def test_a_node_that_sees_no_object_gets_most_of_its_peers_view(shared_data, tmp
     assert blind._selection.node_ids == ("sees",)
     shown = sees.result.idw_mask
     share = (blind.result.idw_mask & shown).sum() / shown.sum()
-    print(f"blind covers {share:.3f} of what sees shows ({shown.mean():.3f} of the sphere)")
     assert shown.mean() >= 0.85 and share >= 0.70, (shown.mean(), share)
