@@ -8,6 +8,12 @@
     gleam-node marker --dictionary DICT_4X4_50 --id 0 --out marker.png [--size-px 800]
     gleam-node calibrate --camera SOURCE --out intrinsics.yaml [--squares-x 5 --squares-y 7 ...]
     gleam-node policies        # list the named policies
+    gleam-node response --camera "bracket/*.jpg" --out response.json [--method debevec|robertson]
+
+Exposure: ``--exposure E`` (webcams: manual exposure in the driver's units), ``--bracket N`` (merge
+every N frames into one HDR frame; photos take their exposures from EXIF), ``--bracket-stops S``
+(webcams and synthetic: cycle N exposures S stops apart), ``--response FILE`` (camera response
+instead of sRGB). stats.json ``camera_feed.exposure`` counts frames of unknown exposure.
 
 Exit codes: 0 success (also after SIGINT/SIGTERM: final outputs and stats are written), 1 the run
 failed (e.g. ``--once`` on a frame where the target was not found), 2 bad flags or input files (one
@@ -36,7 +42,7 @@ import sys
 
 log = logging.getLogger(__name__)
 
-SUBCOMMANDS = ("run", "marker", "calibrate", "policies")
+SUBCOMMANDS = ("run", "marker", "calibrate", "policies", "response")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -62,6 +68,13 @@ def _run_parser() -> argparse.ArgumentParser:
     g.add_argument("--fov-deg", type=float, help="horizontal field of view if no intrinsics file")
     p.add_argument("--camera-size", help="WxH to request from / resize the camera to")
     p.add_argument("--camera-fps", type=float)
+    p.add_argument("--exposure", type=float, help="manual exposure in the camera driver's units (auto-exposure off); "
+                   "photos take theirs from EXIF")
+    p.add_argument("--bracket", type=int, default=1, metavar="N", help="merge every N frames into one HDR frame")
+    p.add_argument("--bracket-stops", type=float, metavar="S",
+                   help="webcams/synthetic: cycle the exposure over N settings S stops apart around --exposure")
+    p.add_argument("--response", type=pathlib.Path, metavar="FILE",
+                   help="camera response JSON from gleam-node response (default: sRGB)")
     h = p.add_mutually_exclusive_group()
     h.add_argument("--host", help="gleam-host endpoint, e.g. tcp://127.0.0.1:5555 (omit: standalone)")
     h.add_argument("--host-ready-file", type=pathlib.Path, help="read the endpoint from gleam-host --ready-file")
@@ -115,7 +128,18 @@ def build_config(args: argparse.Namespace):
     # ZeroMQ would only refuse a malformed endpoint inside the running link.
     if args.host is not None and not re.fullmatch(r"tcp://(\[[0-9A-Fa-f:.]+\]|[^:/\s]+):\d{1,5}|ipc://\S+", args.host):
         raise ValueError(f"--host {args.host!r}: expected tcp://HOST:PORT (or ipc://PATH)")
-    for flag in ("intrinsics", "target", "policy_file", "curve_secret_key", "curve_server_key"):
+    if not 1 <= args.bracket <= 16:
+        raise ValueError(f"--bracket {args.bracket}: use 1..16 frames")
+    if args.bracket_stops is not None and not 0 < args.bracket_stops <= 8:
+        raise ValueError(f"--bracket-stops {args.bracket_stops}: use a number of stops in (0, 8]")
+    if args.bracket_stops is not None and args.bracket < 2:
+        raise ValueError("--bracket-stops needs --bracket N (N >= 2)")
+    if args.exposure is not None and not (args.exposure == args.exposure and abs(args.exposure) < 1e9):
+        raise ValueError(f"--exposure {args.exposure}: not a number")
+    if (args.bracket_stops is not None and args.exposure is None
+            and not str(args.camera).startswith("synthetic")):
+        raise ValueError("--bracket-stops needs --exposure (the middle exposure, in the camera driver's units)")
+    for flag in ("intrinsics", "target", "policy_file", "curve_secret_key", "curve_server_key", "response"):
         path = getattr(args, flag)
         if path is not None and not path.is_file():
             raise ValueError(f"--{flag.replace('_', '-')} {path}: no such file")
@@ -129,7 +153,8 @@ def build_config(args: argparse.Namespace):
         curve_secret_key=args.curve_secret_key, curve_server_key=args.curve_server_key,
         status_interval_s=args.status_interval_s, stats_interval_s=args.stats_interval_s,
         write_interval_s=args.write_interval_s, quality=not args.no_quality,
-        quality_interval_s=args.quality_interval_s)
+        quality_interval_s=args.quality_interval_s, exposure=args.exposure, bracket=args.bracket,
+        bracket_stops=args.bracket_stops, response_path=args.response)
 
 
 async def _serve(runtime) -> int:
@@ -204,6 +229,36 @@ def _cmd_calibrate(argv: list[str]) -> int:
     return 0
 
 
+def _cmd_response(argv: list[str]) -> int:
+    p = _Parser(prog="gleam-node response",
+                description="Recover a camera's response curve from a bracket of one static view.")
+    p.add_argument("--camera", required=True, help='the bracket: a glob or folder of photos with EXIF exposure')
+    p.add_argument("--out", type=pathlib.Path, required=True, help="response JSON to write")
+    p.add_argument("--method", choices=("debevec", "robertson"), default="debevec")
+    p.add_argument("--max-frames", type=int, default=16)
+    p.add_argument("--log-level", default="INFO")
+    args = p.parse_args(argv)
+    _setup_logging(args.log_level)
+    from gleam_node.capture.camera import open_camera
+    from gleam_node.capture.response import recover_from_frames, save_response, srgb_response
+
+    frames = []
+    with open_camera(args.camera) as source:
+        while len(frames) < args.max_frames:
+            frame = source.read()
+            if frame is None:
+                break
+            frames.append(frame)
+    response = recover_from_frames(frames, method=args.method)
+    save_response(args.out, response)
+    srgb = srgb_response().linear
+    mid = response.linear[128] / srgb[128]
+    print(f"{args.out}: {args.method} response from {len(frames)} frames; linear value of level 64 / 128 / 192 "
+          f"vs sRGB: " + " / ".join(f"{float((response.linear[i] / srgb[i]).mean()):.3f}" for i in (64, 128, 192))
+          + f" (per channel at 128: {', '.join(f'{v:.3f}' for v in mid)})")
+    return 0
+
+
 def _cmd_policies(argv: list[str]) -> int:
     from gleam_node.policy import DEFAULT_POLICY, get_policy, policy_names
 
@@ -250,7 +305,7 @@ def main(argv: list[str] | None = None) -> int:
         print(__doc__.strip())
         return 0
     handler = {"run": _cmd_run, "marker": _cmd_marker, "calibrate": _cmd_calibrate,
-               "policies": _cmd_policies}[cmd]
+               "policies": _cmd_policies, "response": _cmd_response}[cmd]
     try:
         return handler(argv)
     except KeyboardInterrupt:

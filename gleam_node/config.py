@@ -50,6 +50,10 @@ class NodeConfig:
     compose_backend: str = "numba"
     quality: bool = True  # synthetic cameras: compare with ground truth in stats.json
     quality_interval_s: float = 2.0
+    exposure: float | None = None  # manual camera exposure (driver units); None: auto / the file's EXIF
+    bracket: int = 1  # frames merged into one HDR frame per update (gleam_node.capture.bracket)
+    bracket_stops: float | None = None  # drive the camera's exposure over the bracket, stops apart
+    response_path: pathlib.Path | None = None  # camera response JSON (default: sRGB)
 
     @property
     def effective_downlink_bytes_per_s(self) -> float:

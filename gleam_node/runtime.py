@@ -121,8 +121,13 @@ class FrameFeed:
     The node keeps composing (peers, ageing samples) meanwhile.
     """
 
-    def __init__(self, opener: Callable[[], Any], *, retry_s: float, still_image: bool) -> None:
+    def __init__(self, opener: Callable[[], Any], *, retry_s: float, still_image: bool,
+                 exposure: Any = None) -> None:
+        from gleam_node.capture.exposure import ExposureStage
+
         self._opener = opener
+        # Response, brackets and the unknown-exposure account (gleam_node.capture.exposure).
+        self.exposure = exposure if exposure is not None else ExposureStage()
         self._retry_s = retry_s
         self._still = still_image
         self._source: Any = None
@@ -164,8 +169,17 @@ class FrameFeed:
         self._source = None
 
     def next_frame(self) -> Any:
-        """The next (for live sources: newest) frame, or None when there is none now. Blocking;
-        call from a worker thread."""
+        """The next (for live sources: newest) frame — with ``--bracket N`` the merge of the next N —
+        or None when there is none now. Blocking; call from a worker thread."""
+        from gleam_node.capture.camera import CameraError
+
+        try:
+            return self.exposure.next_frame(self._read_one, lambda: self._source)
+        except CameraError as exc:  # a bracket that cannot be merged
+            self._fail(str(exc), reopen=False)
+            return None
+
+    def _read_one(self) -> Any:
         from gleam_node.capture.camera import CameraError
 
         if self._still_frame is not None:
@@ -205,7 +219,7 @@ class FrameFeed:
 
     def to_dict(self) -> dict[str, Any]:
         return {"state": self.state, "frames_read": self.frames_read, "errors": self.errors,
-                "reopens": self.reopens, "last_error": self.last_error}
+                "reopens": self.reopens, "last_error": self.last_error, "exposure": self.exposure.to_dict()}
 
 
 _STILL_SUFFIXES = (".png", ".jpg", ".jpeg", ".hdr", ".exr", ".tif", ".tiff", ".bmp", ".pfm")
@@ -227,7 +241,7 @@ class NodeRuntime:
         self.policy: Policy = config.policy
         self._on_update = on_update
         self._opener = camera_opener or (lambda: camera_mod.open_camera(
-            config.camera, size=config.camera_size, fps=config.camera_fps))
+            config.camera, size=config.camera_size, fps=config.camera_fps, exposure=config.exposure))
         self._stop: asyncio.Event | None = None  # created in run(), on the running loop
         self._stop_reason = ""
         self.target: Any = None
@@ -282,7 +296,10 @@ class NodeRuntime:
         from gleam_node.pose.target import load_target, synthetic_target
 
         cfg = self.config
-        self.feed = FrameFeed(self._opener, retry_s=cfg.camera_retry_s, still_image=_is_still_image(cfg.camera))
+        from gleam_node.capture.exposure import exposure_stage
+
+        self.feed = FrameFeed(self._opener, retry_s=cfg.camera_retry_s, still_image=_is_still_image(cfg.camera),
+                              exposure=exposure_stage(cfg.bracket, cfg.bracket_stops, cfg.exposure, cfg.response_path))
         source = self.feed.open()
         self.scene = getattr(source, "scene", None)
         if cfg.target_path is not None:

@@ -51,6 +51,25 @@ _INK_RGB = np.array([0.025, 0.025, 0.025], dtype=np.float32)
 LOOK_AT_M = np.array([0.0, 0.0, 0.08])  # orbit centre: between the marker and the ball
 
 
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def _positive(text: str, key: str) -> float:
+    """A finite number > 0 of a synthetic option, else ValueError naming the option."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"synthetic option {key}: {text!r} is not a number > 0")
+    return value
+
+
 def _smoothstep(edge0: float, edge1: float, x: np.ndarray) -> np.ndarray:
     t = np.clip((x - edge0) / (edge1 - edge0), 0.0, 1.0)
     return t * t * (3.0 - 2.0 * t)
@@ -371,6 +390,12 @@ class SyntheticConfig:
     fps: float = 15.0  # 0 = as fast as frames are read
     jitter_deg: float = 0.0  # hand-held shake, rotation amplitude
     exposure: float = 1.0
+    # Cycled frame by frame (``exposures=1,0.0625,0.0039`` or ``1:0.0625:0.0039``): a bracketing
+    # camera; each frame reports its exposure. Overrides ``exposure``.
+    exposures: tuple[float, ...] | None = None
+    # Per-channel sensor gain / white balance the node does not know (``gain=1:0.5:2`` or one
+    # number): devices that disagree, as real ones do.
+    gain: tuple[float, float, float] = (1.0, 1.0, 1.0)
     noise: float = 0.0  # standard deviation of additive sensor noise, linear units
     ldr: bool = False  # True: 8-bit sRGB output like a webcam (the sun clips); False: linear float HDR
     env: str | None = None
@@ -387,6 +412,9 @@ class SyntheticConfig:
         aliases = {"azimuth": "azimuth_deg", "elevation": "elevation_deg", "distance": "distance_m",
                    "fov": "fov_deg", "jitter": "jitter_deg", "orbit": "orbit_deg_per_s"}
         for part in filter(None, (p.strip() for p in text.split(","))):
+            if "=" not in part and "exposures" in kwargs and _is_number(part):
+                kwargs["exposures"] += (_positive(part, "exposures"),)  # "exposures=a,b,c" continues
+                continue
             if "=" not in part:
                 raise ValueError(f"synthetic option {part!r} is not key=value")
             key, value = (s.strip() for s in part.split("=", 1))
@@ -395,7 +423,14 @@ class SyntheticConfig:
                 raise ValueError(f"unknown synthetic option {key!r} (known: {', '.join(types)})")
             kind = types[key]
             try:
-                if key == "env":
+                if key in ("exposures", "gain"):
+                    values = tuple(_positive(v, key) for v in value.split(":"))
+                    if key == "gain":
+                        if len(values) not in (1, 3):
+                            raise ValueError
+                        values = values * 3 if len(values) == 1 else values
+                    kwargs[key] = values
+                elif key == "env":
                     kwargs[key] = value
                 elif key == "ldr":
                     if value.lower() not in ("1", "0", "true", "false", "on", "off", "yes", "no"):
@@ -447,6 +482,7 @@ class SyntheticCamera(CameraSource):
         self.intrinsics = intrinsics_from_fov(config.fov_deg, config.width, config.height)
         self.epoch_s = time.time() if config.epoch_s is None else float(config.epoch_s)
         self._index = 0
+        self._manual_exposure: float | None = None
         self._next_due = time.monotonic()
         self._closed = threading.Event()
         rng = np.random.default_rng(config.seed)
@@ -484,18 +520,35 @@ class SyntheticCamera(CameraSource):
         cfg = self.config
         rvec, tvec = self.pose_at(time_s)
         radiance = self.scene.render((rvec, tvec), self.intrinsics, time_s)
-        image = radiance * np.float32(cfg.exposure) if cfg.exposure != 1.0 else radiance
+        exposure = self.exposure_for(index)
+        scale = np.asarray(cfg.gain, dtype=np.float32) * np.float32(exposure)
+        image = radiance * scale if np.any(scale != 1.0) else radiance
         if self._noise_bank is not None:
             n = image.size
             start = int(self._noise_rng.integers(0, self._noise_bank.size - n))
             image = image + self._noise_bank[start : start + n].reshape(image.shape)
-        truth = {"rvec": rvec, "tvec": tvec, "time_s": float(time_s), "exposure": float(cfg.exposure),
+        truth = {"rvec": rvec, "tvec": tvec, "time_s": float(time_s), "exposure": float(exposure),
                  "camera_position_m": -cv2.Rodrigues(rvec)[0].T @ tvec}
         capture = self.epoch_s + time_s if capture_time_s is None else capture_time_s
         if cfg.ldr:
-            return frame_from_rgb8(linear_to_srgb8(image), capture_time_s=capture, index=index, truth=truth)
+            return frame_from_rgb8(linear_to_srgb8(image), capture_time_s=capture, index=index, truth=truth,
+                                   exposure=exposure)
         return Frame(image=np.maximum(image, 0.0).astype(np.float32, copy=False), capture_time_s=capture, index=index,
-                     is_hdr=True, saturated=None, truth=truth)
+                     is_hdr=True, saturated=None, truth=truth, exposure=exposure)
+
+    def exposure_for(self, index: int) -> float:
+        """The exposure of frame ``index``: set_exposure's value, else the exposures cycle, else exposure."""
+        if self._manual_exposure is not None:
+            return self._manual_exposure
+        cycle = self.config.exposures
+        return float(cycle[index % len(cycle)]) if cycle else float(self.config.exposure)
+
+    def set_exposure(self, exposure: float) -> float:
+        """Manual exposure for the next frames (as a webcam's driver setting); returns what was set."""
+        if not (math.isfinite(exposure) and exposure > 0):
+            raise CameraError(f"synthetic camera: exposure {exposure!r} must be a number > 0")
+        self._manual_exposure = float(exposure)
+        return self._manual_exposure
 
     def read(self) -> Frame:
         if self._closed.is_set():

@@ -8,7 +8,8 @@ raises CameraDisconnected (a CameraError) while the grabber reopens it, and a la
 
 ``synthetic[:k=v,...]`` renders gleam_node.synthetic's chrome-ball scene; options (units in the
 names): azimuth_deg, elevation_deg (<= ~55 keeps the marker visible), distance_m, width, height,
-fov_deg, fps (0 = unpaced), jitter_deg (hand-held shake), exposure, noise, ldr (1 = 8-bit sRGB like
+fov_deg, fps (0 = unpaced), jitter_deg (hand-held shake), exposure, exposures (a cycle, "1:0.25:0.0625"
+or "exposures=1,0.25,0.0625"), gain (per-channel colour gain "r:g:b"), noise, ldr (1 = 8-bit sRGB like
 a webcam, 0 = linear HDR, the default), env=PATH (an environment file via gleam_node.mapping.envmaps,
 its +y turned to the scene's up), lamp_off_s, seed, orbit_deg_per_s, epoch_s (unix time of scene
 time 0, shared by the nodes of one demo). Its source has ``.scene`` (ground truth) and its frames
@@ -17,6 +18,11 @@ carry ``truth``.
 Frames are linear RGB float32: 8-bit (and 16-bit) images are sRGB and are linearised through a lookup
 table, with a mask of saturated pixels; Radiance .hdr and OpenEXR
 stay linear HDR.
+
+Exposure (``Frame.exposure``): image files from their EXIF (ExposureTime x ISO/100 / FNumber^2);
+webcams only under manual exposure (``exposure=`` to open_camera, or ``set_exposure`` on the
+source: auto-exposure is switched off and the driver's value is the frame's exposure); video files
+and webcams on auto-exposure: unknown (None).
 """
 
 from __future__ import annotations
@@ -76,6 +82,25 @@ def _resize(img: np.ndarray, size: tuple[int, int] | None) -> np.ndarray:
     return cv2.resize(img, tuple(int(v) for v in size), interpolation=cv2.INTER_AREA)
 
 
+def _exif_exposure(path: pathlib.Path) -> float | None:
+    from gleam_node.capture.exif import ExifError, read_exif
+
+    try:
+        return read_exif(path).relative_exposure
+    except ExifError:
+        return None
+
+
+def driver_exposure_to_relative(value: float) -> float:
+    """A webcam driver's CAP_PROP_EXPOSURE value as a relative exposure time.
+
+    V4L2 (Linux) reports exposure_time_absolute in 100 us units (> 0, linear); DirectShow and
+    MSMF (Windows) report log2 of seconds (<= 0). Either way the result is proportional to time.
+    """
+    value = float(value)
+    return 2.0 ** value if value <= 0 else value
+
+
 class ImageFilesSource(CameraSource):
     """A list of image files, one frame each, then None."""
 
@@ -90,7 +115,8 @@ class ImageFilesSource(CameraSource):
         index = self._next
         self._next += 1
         img = _resize(read_image(path), self.size)
-        return frame_from_decoded(img, capture_time_s=time.time(), index=index, name=str(path))
+        return frame_from_decoded(img, capture_time_s=time.time(), index=index, name=str(path),
+                                  exposure=_exif_exposure(path))
 
 
 class VideoFileSource(CameraSource):
@@ -130,12 +156,16 @@ class LiveSource(CameraSource):
     is_live = True
 
     def __init__(self, target: int | str, size: tuple[int, int] | None = None, fps: float | None = None,
-                 *, frame_timeout_s: float = LIVE_FRAME_TIMEOUT_S) -> None:
+                 *, frame_timeout_s: float = LIVE_FRAME_TIMEOUT_S, exposure: float | None = None) -> None:
         self.target, self.size, self.fps = target, size, fps
+        self._exposure_setting = exposure  # driver units; None = auto-exposure (unknown)
+        self._pending_exposure: float | None = None
+        self._exposure: float | None = None  # relative exposure of frames grabbed from now on
+        self._settle_frames = 0
         self.name = f"camera {target}" if isinstance(target, int) else str(target)
         self.frame_timeout_s = frame_timeout_s
         self._cond = threading.Condition()
-        self._latest: tuple[np.ndarray, float, int] | None = None
+        self._latest: tuple[np.ndarray, float, int, float | None] | None = None
         self._grabbed = 0
         self._returned = -1
         self._connected = False
@@ -160,7 +190,27 @@ class LiveSource(CameraSource):
         if self.fps:
             cap.set(cv2.CAP_PROP_FPS, float(self.fps))
         cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)  # newest frame wins, also inside the driver if it can
+        if self._exposure_setting is not None:
+            self._apply_exposure(cap, self._exposure_setting)
         return cap
+
+    def _apply_exposure(self, cap, value: float) -> None:
+        # Manual exposure: V4L2 takes 1 for "manual" in CAP_PROP_AUTO_EXPOSURE, DirectShow 0.25.
+        if not cap.set(cv2.CAP_PROP_AUTO_EXPOSURE, 1) and not cap.set(cv2.CAP_PROP_AUTO_EXPOSURE, 0.25):
+            log.warning("%s: the driver refused manual exposure; frames keep an unknown exposure", self.name)
+            return
+        cap.set(cv2.CAP_PROP_EXPOSURE, float(value))
+        got = cap.get(cv2.CAP_PROP_EXPOSURE)
+        with self._cond:
+            self._exposure = driver_exposure_to_relative(got if got else value)
+            self._settle_frames = 2  # frames already in flight were exposed with the old value
+
+    def set_exposure(self, value: float) -> float:
+        """Manual exposure in the driver's units for the next frames; returns the relative exposure."""
+        # Applied by the grabber thread before its next read (a capture is not safe across threads).
+        with self._cond:
+            self._exposure_setting = self._pending_exposure = float(value)
+        return driver_exposure_to_relative(value)
 
     def _grab_loop(self, cap) -> None:
         while not self._stop.is_set():
@@ -172,6 +222,10 @@ class LiveSource(CameraSource):
                     self.reconnects += 1
                     log.info("%s: reopened", self.name)
                 continue
+            if self._pending_exposure is not None:
+                with self._cond:
+                    value, self._pending_exposure = self._pending_exposure, None
+                self._apply_exposure(cap, value)
             ok, img = cap.read()
             if not ok or img is None:
                 log.warning("%s: no frame (disconnected?); reopening", self.name)
@@ -182,10 +236,13 @@ class LiveSource(CameraSource):
                     self._cond.notify_all()
                 continue
             with self._cond:
+                if self._settle_frames > 0:
+                    self._settle_frames -= 1
+                    continue
                 if self._latest is not None and self._latest[2] > self._returned:
                     self.dropped_frames += 1
                 self._grabbed += 1
-                self._latest = (img, time.time(), self._grabbed)
+                self._latest = (img, time.time(), self._grabbed, self._exposure)
                 self._connected = True
                 self._cond.notify_all()
         if cap is not None:
@@ -201,9 +258,10 @@ class LiveSource(CameraSource):
                 self._cond.wait(remaining)
             if self._stop.is_set():
                 raise CameraError(f"{self.name}: closed")
-            img, stamp, seq = self._latest
+            img, stamp, seq, exposure = self._latest
             self._returned = seq
-        return frame_from_decoded(_resize(img, self.size), capture_time_s=stamp, index=seq - 1, name=self.name)
+        return frame_from_decoded(_resize(img, self.size), capture_time_s=stamp, index=seq - 1, name=self.name,
+                                  exposure=exposure)
 
     def close(self) -> None:
         self._stop.set()
@@ -216,12 +274,15 @@ def _image_paths(folder: pathlib.Path) -> list[pathlib.Path]:
     return sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
 
 
-def open_camera(spec: str, *, size: tuple[int, int] | None = None, fps: float | None = None) -> CameraSource:
+def open_camera(spec: str, *, size: tuple[int, int] | None = None, fps: float | None = None,
+                exposure: float | None = None) -> CameraSource:
     """Open a camera source from its spec (see module docstring); CameraError if it cannot be opened.
 
     spec: "0" (webcam index), "rtsp://..."/"http://..." (stream), a video file, an image file
     (.png/.jpg/.hdr/...), a folder of images, a glob ("shots/*.jpg"), or "synthetic[:k=v,...]".
     size: (width, height) to request (webcams) or resize to (files). fps: request (webcams/synthetic).
+    exposure: webcams: manual exposure in the driver's units (auto-exposure off); synthetic: its
+    exposure; ignored for files (their EXIF says).
     """
     spec = str(spec).strip()
     if not spec:
@@ -229,11 +290,14 @@ def open_camera(spec: str, *, size: tuple[int, int] | None = None, fps: float | 
     scheme = spec.split(":", 1)[0]
     if scheme in SOURCE_OPENERS:
         module_name, func_name = SOURCE_OPENERS[scheme].split(":")
-        return getattr(importlib.import_module(module_name), func_name)(spec, size=size, fps=fps)
+        source = getattr(importlib.import_module(module_name), func_name)(spec, size=size, fps=fps)
+        if exposure is not None and hasattr(source, "set_exposure"):
+            source.set_exposure(exposure)
+        return source
     if spec.isdigit():
-        return LiveSource(int(spec), size, fps)
+        return LiveSource(int(spec), size, fps, exposure=exposure)
     if "://" in spec:
-        return LiveSource(spec, size, fps)
+        return LiveSource(spec, size, fps, exposure=exposure)
     path = pathlib.Path(spec).expanduser()
     if path.is_dir():
         paths = _image_paths(path)

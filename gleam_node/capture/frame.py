@@ -33,6 +33,10 @@ class Frame:
     image: (H, W, 3) float32 linear RGB. saturated: (H, W) bool for integer input (else None).
     gray: (H, W) uint8 display-referred grey for marker detection (8-bit input only, else None).
     truth: synthetic frames only: {"rvec", "tvec", "time_s", "exposure", "camera_position_m"}.
+    exposure: relative exposure (time x gain, any fixed unit) the image was taken with, so that
+    ``image / exposure`` is radiance on one scale for every frame of a source; None = unknown (the
+    sampler then takes it as 1 and the runtime says so). levels: (H, W, 3) uint8 RGB code values of
+    8-bit input (brackets weight pixels by them, a camera response re-linearises them), else None.
     """
 
     image: np.ndarray
@@ -42,6 +46,8 @@ class Frame:
     saturated: np.ndarray | None = None
     truth: dict | None = None
     gray: np.ndarray | None = None
+    exposure: float | None = None
+    levels: np.ndarray | None = None
 
 
 def _srgb_to_linear(levels: int) -> np.ndarray:
@@ -67,21 +73,29 @@ def _saturation_mask(image_u8: np.ndarray) -> np.ndarray:
     return chan_max >= SATURATED_LEVEL_8BIT
 
 
-def frame_from_bgr8(bgr: np.ndarray, *, capture_time_s: float, index: int, truth: dict | None = None) -> Frame:
+def frame_from_bgr8(bgr: np.ndarray, *, capture_time_s: float, index: int, truth: dict | None = None,
+                    exposure: float | None = None) -> Frame:
     """A Frame from an 8-bit BGR image (as OpenCV decodes it)."""
-    linear = srgb8_to_linear(bgr)
-    return Frame(image=cv2.cvtColor(linear, cv2.COLOR_BGR2RGB), capture_time_s=capture_time_s, index=index,
-                 is_hdr=False, saturated=_saturation_mask(bgr), truth=truth, gray=cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY))
+    return frame_from_rgb8(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), capture_time_s=capture_time_s, index=index,
+                           truth=truth, exposure=exposure)
 
 
-def frame_from_rgb8(rgb: np.ndarray, *, capture_time_s: float, index: int, truth: dict | None = None) -> Frame:
+def frame_from_rgb8(rgb: np.ndarray, *, capture_time_s: float, index: int, truth: dict | None = None,
+                    exposure: float | None = None) -> Frame:
     """A Frame from an 8-bit RGB image."""
+    rgb = np.ascontiguousarray(rgb)
     return Frame(image=srgb8_to_linear(rgb), capture_time_s=capture_time_s, index=index, is_hdr=False,
-                 saturated=_saturation_mask(rgb), truth=truth, gray=cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY))
+                 saturated=_saturation_mask(rgb), truth=truth, gray=cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY),
+                 exposure=exposure, levels=rgb)
 
 
-def frame_from_decoded(img: np.ndarray, *, capture_time_s: float, index: int, name: str) -> Frame:
-    """A Frame from whatever cv2.imread(IMREAD_UNCHANGED) returned (BGR order, any depth)."""
+def frame_from_decoded(img: np.ndarray, *, capture_time_s: float, index: int, name: str,
+                       exposure: float | None = None) -> Frame:
+    """A Frame from whatever cv2.imread(IMREAD_UNCHANGED) returned (BGR order, any depth).
+
+    exposure: the frame's relative exposure if known; float (HDR) images without one are radiance
+    already (exposure 1).
+    """
     if img.ndim == 2:
         img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
     elif img.shape[2] == 4:
@@ -90,17 +104,19 @@ def frame_from_decoded(img: np.ndarray, *, capture_time_s: float, index: int, na
         raise CameraError(f"{name}: unsupported channel count {img.shape[2]}")
     img = np.ascontiguousarray(img)
     if img.dtype == np.uint8:
-        return frame_from_bgr8(img, capture_time_s=capture_time_s, index=index)
+        return frame_from_bgr8(img, capture_time_s=capture_time_s, index=index, exposure=exposure)
     if img.dtype == np.uint16:
         lut = _srgb16_lut()
         rgb = lut[img[..., ::-1]]
         sat = img.max(axis=2) >= int(65535 * SATURATED_LEVEL_8BIT / 255)
-        return Frame(image=rgb, capture_time_s=capture_time_s, index=index, is_hdr=False, saturated=sat)
+        return Frame(image=rgb, capture_time_s=capture_time_s, index=index, is_hdr=False, saturated=sat,
+                     exposure=exposure)
     if img.dtype in (np.float32, np.float64, np.float16):
         rgb = cv2.cvtColor(img.astype(np.float32), cv2.COLOR_BGR2RGB)
         if not np.all(np.isfinite(rgb)):
             rgb = np.nan_to_num(rgb, nan=0.0, posinf=0.0, neginf=0.0)
-        return Frame(image=np.maximum(rgb, 0.0), capture_time_s=capture_time_s, index=index, is_hdr=True)
+        return Frame(image=np.maximum(rgb, 0.0), capture_time_s=capture_time_s, index=index, is_hdr=True,
+                     exposure=1.0 if exposure is None else exposure)
     raise CameraError(f"{name}: unsupported pixel type {img.dtype}")
 
 

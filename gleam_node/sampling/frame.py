@@ -4,7 +4,8 @@ For every (skip+1)-th pixel in each image axis over the object's image footprint
 anchored at pixel (0, 0) so it does not crawl as the object moves), the camera ray is intersected
 with the object (spheres analytically, meshes through gleam_node.sampling.mesh), reflected over the
 surface normal (r = d - 2 (d.n) n) and turned into the target frame. The sample's radiance is the
-pixel's linear radiance divided by the object's specular reflectance.
+pixel's linear value divided by the frame's exposure (``Frame.exposure``; unknown counts as 1) and
+by the object's specular reflectance, so frames taken at different exposures agree.
 
 Rejected, and counted in ``Samples.rejected`` by reason:
   "grazing"                 incidence angle above ``grazing_limit_deg`` (near the silhouette the
@@ -94,7 +95,8 @@ def sample_frame(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsic
         raise TypeError(f"unknown object type {type(obj).__name__}")
 
     radiance = frame.image[ys, xs]
-    inv_refl = (1.0 / np.asarray(target.reflectance, dtype=np.float32)).astype(np.float32)
+    exposure = float(frame.exposure) if frame.exposure else 1.0
+    inv_refl = (1.0 / (np.asarray(target.reflectance, dtype=np.float64) * exposure)).astype(np.float32)
     radiance = (radiance * inv_refl).astype(np.float32, copy=False)
     # Renormalise in float32 so decoders and composition can rely on unit length.
     directions = directions / np.linalg.norm(directions, axis=1, keepdims=True)

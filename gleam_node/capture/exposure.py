@@ -1,0 +1,112 @@
+"""The exposure stage between a camera source and the pipeline: response, brackets, and accounting.
+
+``ExposureStage.next_frame(read, source)`` reads one frame — or, with a ``Bracketer``, N frames
+(setting each one's exposure first on sources that take a manual exposure) and merges them —
+re-linearised with a camera ``Response`` when one is given. It counts frames whose exposure is
+unknown and says so once in the log (and always in ``to_dict()``, which goes into stats.json under
+``camera_feed.exposure``): such frames are taken at exposure 1, so frames or nodes at other
+exposures will not agree with them; a bracket of them refuses to merge (BracketError).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable
+from typing import Any
+
+from gleam_node.capture.bracket import Bracketer
+from gleam_node.capture.frame import Frame
+from gleam_node.capture.response import Response
+
+log = logging.getLogger(__name__)
+
+# Reads per bracket step while a webcam still delivers frames of the previous exposure setting.
+MAX_SETTLE_READS = 6
+
+
+class ExposureStage:
+    """See the module docstring. ``bracket``: None = one frame per update."""
+
+    def __init__(self, bracket: Bracketer | None = None, response: Response | None = None) -> None:
+        self.bracket = bracket if bracket is not None and bracket.n > 1 else None
+        self.response = response
+        self.known_frames = 0
+        self.unknown_frames = 0
+        self.min_exposure: float | None = None
+        self.max_exposure: float | None = None
+        self.last_exposure: float | None = None
+        self.dropped_partial_brackets = 0
+        self._warned_unknown = False
+
+    def _prepare(self, frame: Frame) -> Frame:
+        if self.response is not None:
+            frame = self.response.apply(frame)
+        e = frame.exposure
+        if e is None:
+            self.unknown_frames += 1
+            if not self._warned_unknown:
+                self._warned_unknown = True
+                log.warning("camera: frame %d has no known exposure (photos: EXIF ExposureTime; webcams: "
+                            "--exposure for manual exposure); taking exposure 1, so frames at other exposures "
+                            "will not agree with it (counted in stats.json camera_feed.exposure)", frame.index)
+        else:
+            self.known_frames += 1
+            self.last_exposure = float(e)
+            self.min_exposure = e if self.min_exposure is None else min(self.min_exposure, e)
+            self.max_exposure = e if self.max_exposure is None else max(self.max_exposure, e)
+        return frame
+
+    def next_frame(self, read: Callable[[], Frame | None], source: Callable[[], Any]) -> Frame | None:
+        """The next frame for the pipeline, or None (no frame now; a partial bracket is dropped)."""
+        if self.bracket is None:
+            frame = read()
+            return None if frame is None else self._prepare(frame)
+        b = self.bracket
+        while True:
+            setting = b.setting_for(b.step)
+            src = source()
+            expected = None
+            if setting is not None and src is not None and hasattr(src, "set_exposure"):
+                expected = src.set_exposure(setting)
+            frame = None
+            for _ in range(MAX_SETTLE_READS if expected is not None else 1):
+                frame = read()
+                if frame is None or expected is None or _close(frame.exposure, expected):
+                    break
+            if frame is None:
+                if b.step:
+                    self.dropped_partial_brackets += 1
+                    b.reset()
+                return None
+            merged = b.add(self._prepare(frame))
+            if merged is not None:
+                return merged
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "known_frames": self.known_frames, "unknown_frames": self.unknown_frames,
+            "unknown": bool(self.unknown_frames),
+            "min": self.min_exposure, "max": self.max_exposure, "last": self.last_exposure,
+            "bracket": 1 if self.bracket is None else self.bracket.n,
+            "bracket_stops": None if self.bracket is None else self.bracket.stops,
+            "brackets_merged": 0 if self.bracket is None else self.bracket.merged,
+            "dropped_partial_brackets": self.dropped_partial_brackets,
+            "response": "srgb" if self.response is None else self.response.method,
+        }
+
+
+def _close(exposure: float | None, expected: float) -> bool:
+    return exposure is not None and math.isclose(exposure, expected, rel_tol=0.05)
+
+
+def exposure_stage(bracket: int = 1, bracket_stops: float | None = None, exposure: float | None = None,
+                   response_path=None) -> ExposureStage:
+    """The stage for a node's flags (--bracket, --bracket-stops, --exposure, --response)."""
+    from gleam_node.capture.response import load_response
+
+    bracketer = None
+    if bracket > 1 or bracket_stops is not None:
+        bracketer = Bracketer(bracket, bracket_stops, 1.0 if exposure is None else float(exposure))
+    response = None if response_path is None else load_response(response_path)
+    return ExposureStage(bracketer, response)
