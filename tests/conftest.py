@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import os
 import pathlib
 
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-SHARED_DATA = ROOT.parent / "shared" / "data"
+# GLEAM_SHARED_DATA: for checkouts not beside shared/ (e.g. git worktrees).
+SHARED_DATA = pathlib.Path(os.environ.get("GLEAM_SHARED_DATA") or ROOT.parent / "shared" / "data")
 
 
 def pytest_collection_modifyitems(config, items):

@@ -18,6 +18,9 @@ whatever the face resolution) and taken over the three channels.
 - ``dominant_light_error_deg``: angle between ``lighting.dominant_light`` directions.
 - ``sh9_irradiance_relative_error``: RMS over all normals of the SH9 irradiance error, divided by
   the RMS of the truth's SH9 irradiance.
+- ``bright_energy_share(faces, 0.02)``: the share of a map's energy (luminance x solid angle) in its
+  brightest 2 % of solid angle — how much of the light a map puts into its sources (a clipped sun
+  spreads into the sky and this falls).
 """
 
 from __future__ import annotations
@@ -167,6 +170,19 @@ def sh9_irradiance_relative_error(estimate: np.ndarray, truth: np.ndarray, *, fa
     if den == 0.0:
         return 0.0 if num == 0.0 else float("inf")
     return float(np.sqrt(num / den))
+
+
+def bright_energy_share(faces: np.ndarray, solid_angle_fraction: float = 0.02) -> float:
+    """Share in [0, 1] of the map's energy in its brightest ``solid_angle_fraction`` of the sphere."""
+    if not 0.0 < solid_angle_fraction <= 1.0:
+        raise MetricsInputError(f"bright_energy_share: fraction must be in (0, 1], got {solid_angle_fraction}")
+    f = _faces(faces, "bright_energy_share")
+    lum = np.maximum(lighting.luminance(f), 0.0).reshape(-1)
+    w = cubemap.texel_solid_angles(f.shape[1]).reshape(-1)
+    order = np.argsort(-lum, kind="stable")
+    n = int(np.searchsorted(np.cumsum(w[order]), solid_angle_fraction * 4.0 * np.pi)) + 1
+    total = float((lum * w).sum())
+    return float((lum[order[:n]] * w[order[:n]]).sum() / total) if total > 0 else 0.0
 
 
 def compare(estimate_faces: np.ndarray, truth_faces: np.ndarray, sample_directions: np.ndarray | None = None, *, within_deg: float = DEFAULT_WITHIN_DEG) -> dict:
