@@ -112,10 +112,23 @@ def recover_response(images_rgb8: Sequence[np.ndarray], exposures: Sequence[floa
         calib = cv2.createCalibrateDebevec(samples=int(samples), lambda_=float(smoothness), random=False)
     else:
         calib = cv2.createCalibrateRobertson()
-    curve = calib.process(imgs, times).reshape(256, 3)
-    if not np.all(np.isfinite(curve)):
-        raise ResponseError("response: the recovery did not converge (too few well-exposed pixels?)")
+    curve = _fill_unseen(calib.process(imgs, times).reshape(256, 3).astype(np.float64))
     return Response(_normalise(curve).astype(np.float32), method=method)
+
+
+def _fill_unseen(curve: np.ndarray) -> np.ndarray:
+    """Levels no pixel of the bracket had come back non-finite (Robertson): interpolate them (in log)
+    from their neighbours; too few seen mid levels means the bracket cannot define a curve."""
+    out = curve.copy()
+    levels = np.arange(256)
+    lo, hi = MID_LEVELS
+    for c in range(3):
+        seen = np.isfinite(curve[:, c]) & (curve[:, c] > 0)
+        if np.count_nonzero(seen[lo:hi]) < (hi - lo) // 2:
+            raise ResponseError("response: the bracket leaves most mid-tone levels unseen (use more varied "
+                                "scenes or more exposures)")
+        out[:, c] = np.exp(np.interp(levels, levels[seen], np.log(curve[seen, c])))
+    return out
 
 
 def recover_from_frames(frames: Sequence[Frame], **kwargs) -> Response:

@@ -1,0 +1,92 @@
+"""Brackets: exposure on frames, the merge, the exposure stage's accounting, and the synthetic options."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+
+from gleam_node.capture.bracket import Bracketer, BracketError, bracket_setting, merge_bracket
+from gleam_node.capture.exposure import ExposureStage
+from gleam_node.capture.frame import frame_from_rgb8
+from gleam_node.pose.target import synthetic_target
+from gleam_node.pose.tracking import Pose
+from gleam_node.sampling.frame import sample_frame
+from gleam_node.synthetic import SyntheticCamera, SyntheticConfig
+
+STOPS4 = (1.0, 1 / 16, 1 / 256)
+
+
+def test_synthetic_exposure_options_parse_both_ways():
+    a = SyntheticConfig.from_options("exposures=1,0.0625,0.00390625,ldr=1")
+    b = SyntheticConfig.from_options("ldr=1,exposures=1:0.0625:0.00390625")
+    assert a.exposures == b.exposures == (1.0, 0.0625, 0.00390625) and a.ldr
+    assert SyntheticConfig.from_options("gain=1:0.5:2").gain == (1.0, 0.5, 2.0)
+    assert SyntheticConfig.from_options("gain=0.5").gain == (0.5, 0.5, 0.5)
+    with pytest.raises(ValueError, match="gain"):
+        SyntheticConfig.from_options("gain=1:2")
+    with pytest.raises(ValueError, match="exposures"):
+        SyntheticConfig.from_options("exposures=1:-2")
+
+
+def test_merged_ldr_bracket_matches_the_hdr_frame_sun_included():
+    hdr = SyntheticCamera(SyntheticConfig(fps=0)).frame_at(0.0)
+    cam = SyntheticCamera(SyntheticConfig(fps=0, ldr=True, exposures=STOPS4))
+    frames = [cam.frame_at(0.0, index=k) for k in range(3)]
+    assert [f.exposure for f in frames] == list(STOPS4)
+    assert frames[0].saturated.any()  # the sun clips at exposure 1
+    merged = merge_bracket(frames)
+    assert merged.exposure == 1.0 and merged.is_hdr and merged.gray is not None
+    truth = hdr.image
+    bright = truth.max(axis=2) > 20.0  # the sun disk, 8 stops above white
+    assert bright.any() and (merged.saturated is None or not merged.saturated[bright].any())
+    rel = np.abs(merged.image / np.maximum(truth, 1e-3) - 1.0)
+    mid = (truth.min(axis=2) > 0.02)
+    assert np.median(rel[mid]) < 0.02 and np.median(rel[bright]) < 0.05
+    # One shot alone: the sun is clipped (rejected as samples) and reads 100x too dark.
+    assert np.median(frames[0].image[bright]) < 0.02 * np.median(truth[bright])
+
+
+def test_samples_are_divided_by_exposure():
+    target = synthetic_target()
+    radiances = []
+    for exposure in (1.0, 0.25):
+        cam = SyntheticCamera(SyntheticConfig(fps=0, exposure=exposure))
+        f = cam.frame_at(0.0)
+        rvec, tvec = cam.pose_at(0.0)
+        s = sample_frame(f, Pose(rvec, tvec, True), target, cam.intrinsics, skip_pixels=3)
+        radiances.append(s.radiance)
+    np.testing.assert_allclose(radiances[0], radiances[1], rtol=1e-5)
+
+
+def test_unknown_exposure_is_refused_in_a_bracket_and_said_once(caplog):
+    img = np.full((8, 8, 3), 128, np.uint8)
+    frames = [frame_from_rgb8(img, capture_time_s=0.0, index=k) for k in range(3)]
+    with pytest.raises(BracketError, match="no known exposure"):
+        merge_bracket(frames)
+    stage = ExposureStage()
+    it = iter(frames)
+    with caplog.at_level(logging.WARNING):
+        for _ in range(3):
+            stage.next_frame(lambda: next(it), lambda: None)
+    assert sum("no known exposure" in r.message for r in caplog.records) == 1
+    assert stage.to_dict()["unknown_frames"] == 3 and stage.to_dict()["unknown"]
+
+
+def test_stage_drives_a_manual_exposure_over_the_bracket():
+    cam = SyntheticCamera(SyntheticConfig(fps=0, ldr=True))
+    stage = ExposureStage(Bracketer(3, stops=4.0, base_setting=1 / 16))
+    merged = stage.next_frame(cam.read, lambda: cam)
+    assert merged is not None and merged.exposure == 1.0
+    d = stage.to_dict()
+    assert d["brackets_merged"] == 1 and d["min"] == pytest.approx(1 / 256) and d["max"] == pytest.approx(1.0)
+    assert bracket_setting(-5.0, 2.0) == -3.0  # DirectShow's log2-seconds settings add stops
+
+
+def test_partial_bracket_at_the_end_of_a_source_is_dropped():
+    cam = SyntheticCamera(SyntheticConfig(fps=0, ldr=True, exposures=STOPS4))
+    frames = iter([cam.frame_at(0.0, index=0), None])
+    stage = ExposureStage(Bracketer(3))
+    assert stage.next_frame(lambda: next(frames), lambda: None) is None
+    assert stage.to_dict()["dropped_partial_brackets"] == 1
