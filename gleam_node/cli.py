@@ -73,6 +73,8 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--bracket", type=int, default=1, metavar="N", help="merge every N frames into one HDR frame")
     p.add_argument("--bracket-stops", type=float, metavar="S",
                    help="webcams/synthetic: cycle the exposure over N settings S stops apart around --exposure")
+    p.add_argument("--no-peer-gains", action="store_true",
+                   help="compose peers' samples as they come (no relative gain estimate per peer)")
     p.add_argument("--response", type=pathlib.Path, metavar="FILE",
                    help="camera response JSON from gleam-node response (default: sRGB)")
     h = p.add_mutually_exclusive_group()
@@ -154,7 +156,7 @@ def build_config(args: argparse.Namespace):
         status_interval_s=args.status_interval_s, stats_interval_s=args.stats_interval_s,
         write_interval_s=args.write_interval_s, quality=not args.no_quality,
         quality_interval_s=args.quality_interval_s, exposure=args.exposure, bracket=args.bracket,
-        bracket_stops=args.bracket_stops, response_path=args.response)
+        bracket_stops=args.bracket_stops, response_path=args.response, peer_gains=not args.no_peer_gains)
 
 
 async def _serve(runtime) -> int:

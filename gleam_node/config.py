@@ -54,6 +54,7 @@ class NodeConfig:
     bracket: int = 1  # frames merged into one HDR frame per update (gleam_node.capture.bracket)
     bracket_stops: float | None = None  # drive the camera's exposure over the bracket, stops apart
     response_path: pathlib.Path | None = None  # camera response JSON (default: sRGB)
+    peer_gains: bool = True  # scale peers' samples by their estimated relative gain (mapping.gains)
 
     @property
     def effective_downlink_bytes_per_s(self) -> float:

@@ -251,6 +251,7 @@ class NodeRuntime:
         self.store: Any = None
         self.scheduler: Scheduler | None = None
         self.feed: FrameFeed | None = None
+        self.gains: Any = None  # mapping.gains.PeerGains: peers' relative gains, set up with the store
         self.result: Any = None  # newest ComposeResult
         self._selection: Any = None
         self._tracker: Any = None
@@ -319,6 +320,10 @@ class NodeRuntime:
             if self.intrinsics is None:
                 raise ValueError(f"camera {cfg.camera!r}: give --intrinsics FILE or --fov-deg F")
         self.store = store.SampleStore(max_total_samples=cfg.max_store_samples)
+        if cfg.peer_gains:
+            from gleam_node.mapping.gains import PeerGains
+
+            self.gains = PeerGains(cfg.node_id)
         if cfg.compose_backend == "numba":
             compose.warm_up()
 
@@ -587,7 +592,8 @@ class NodeRuntime:
         sel = self.store.select(map_time_s, budget, self.policy.max_age_ms)
         if sel.directions.shape[0] == 0:
             return sel, None
-        res = compose_cubemap(sel.directions, sel.radiance, face_size=self.policy.face_size,
+        radiance = sel.radiance if self.gains is None else self.gains.correct(sel)  # peers to our scale
+        res = compose_cubemap(sel.directions, radiance, face_size=self.policy.face_size,
                               radius_texels=self.policy.radius_texels, backend=self.config.compose_backend)
         return sel, res
 
@@ -837,6 +843,7 @@ class NodeRuntime:
             "link": link,
             "camera_feed": None if self.feed is None else self.feed.to_dict(),
             "quality": self._quality,
+            "peer_gains": None if self.gains is None else self.gains.to_dict(),
         }
         if self._failure:
             doc["failure"] = self._failure
