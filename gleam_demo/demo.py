@@ -78,10 +78,18 @@ class DemoConfig:
     status_interval_s: float = 1.0
     log_level: str = "INFO"
     comparison_tile_px: int = 160
+    # Cameras as people have them (gleam_demo.cameras): 8-bit, bracketed, own exposure and gain.
+    bracket: int = 3
+    bracket_stops: float = 4.0
+    vary_exposure: bool = True
+    vary_gain: bool = True
 
     def __post_init__(self) -> None:
         if not 1 <= self.nodes <= MAX_NODES:
             raise DemoError(f"--nodes must be between 1 and {MAX_NODES}, got {self.nodes}")
+        if not 1 <= self.bracket <= 16 or not (math.isfinite(self.bracket_stops) and 0 < self.bracket_stops <= 8):
+            raise DemoError(f"--bracket must be 1..16 and --bracket-stops in (0, 8], got {self.bracket}, "
+                            f"{self.bracket_stops}")
         if not (math.isfinite(self.run_time_s) and self.run_time_s > 0):
             raise DemoError(f"--seconds must be a positive number, got {self.run_time_s}")
         if self.environment is not None:
@@ -302,9 +310,16 @@ def format_status_table(rows: Sequence[NodeStatus], elapsed_s: float, total_s: f
 # ----------------------------------------------------------------------------- the run
 
 
-def _camera_spec(azimuth_deg: float, config: DemoConfig, epoch_s: float) -> str:
+def _node_camera(index: int, config: DemoConfig):
+    from gleam_demo.cameras import node_camera
+
+    return node_camera(index, config.camera_options, bracket=config.bracket, bracket_stops=config.bracket_stops,
+                       vary_exposure=config.vary_exposure, vary_gain=config.vary_gain)
+
+
+def _camera_spec(azimuth_deg: float, config: DemoConfig, epoch_s: float, index: int = 0) -> str:
     # One scene clock for every camera (epoch_s), so that a time-varying scene agrees between nodes.
-    parts = [f"azimuth={azimuth_deg:g}", f"epoch_s={epoch_s:.3f}"]
+    parts = [f"azimuth={azimuth_deg:g}", f"epoch_s={epoch_s:.3f}", *_node_camera(index, config).options]
     if config.camera_options:
         parts.append(config.camera_options)
     if config.environment is not None:
@@ -312,10 +327,12 @@ def _camera_spec(azimuth_deg: float, config: DemoConfig, epoch_s: float) -> str:
     return "synthetic:" + ",".join(parts)
 
 
-def _node_argv(node_id: str, camera: str, out_dir: Path, config: DemoConfig, host: str | None) -> list[str]:
+def _node_argv(node_id: str, camera: str, out_dir: Path, config: DemoConfig, host: str | None,
+               index: int = 0) -> list[str]:
     argv = _entry_command("gleam_node.cli") + ["run", "--camera", camera, "--node-id", node_id,
                                                "--policy", config.policy, "--bandwidth", config.bandwidth,
-                                               "--out", str(out_dir), "--log-level", config.log_level]
+                                               "--out", str(out_dir), "--log-level", config.log_level,
+                                               *_node_camera(index, config).argv]
     if host is not None:
         argv += ["--host", host]
     return argv
@@ -370,9 +387,10 @@ def run_demo(
             raise _Interrupted
         endpoint = ready_file.read_text(encoding="utf-8").strip()
         log.info("host is serving on %s", endpoint)
-        for node_id, azimuth in zip(node_ids, azimuths):
+        for k, (node_id, azimuth) in enumerate(zip(node_ids, azimuths)):
             node_out = dirs["nodes"] / node_id
-            nodes.append(_Child(node_id, _node_argv(node_id, _camera_spec(azimuth, config, epoch_s), node_out, config, endpoint),
+            nodes.append(_Child(node_id, _node_argv(node_id, _camera_spec(azimuth, config, epoch_s, k), node_out, config,
+                                                    endpoint, k),
                                 dirs["logs"] / f"{node_id}.log", node_out))
         if config.include_single:
             nodes.append(_Child(SINGLE_NODE_ID, _node_argv(SINGLE_NODE_ID, _camera_spec(azimuths[0], config, epoch_s),
@@ -461,7 +479,11 @@ def build_report(config: DemoConfig, policy, bandwidth_bytes_per_s: float, nodes
             entry["peers_seen"] = sorted(node.peers_seen)
         entry["out_dir"] = str(node.out_dir)
         per_node[node.name] = entry
-        estimates[node.name] = _load_faces(node.out_dir / "cubemap.npz")
+        faces = _load_faces(node.out_dir / "cubemap.npz")
+        # Each map is on its own camera's colour scale; the picture compares colours with the truth's.
+        index = 0 if node.name == SINGLE_NODE_ID else int(node.name.rsplit("-", 1)[-1])
+        gain = np.asarray(_node_camera(index, config).gain, dtype=np.float32)
+        estimates[node.name] = None if faces is None else faces / gain
     scene_times = [_num(_get(v, "quality", "scene_time_s")) for v in per_node.values()]
     scene_time_s = max((t for t in scene_times if t is not None), default=0.0)
     # The picture's truth at the estimates' own face size: a sharper truth would only show blur.
@@ -638,6 +660,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--camera-options", default="", metavar="K=V,...",
                         help='extra synthetic camera options for every node, e.g. "ldr=0" (HDR cameras), '
                              '"jitter=1,noise=0.01", "orbit=10" (degrees per second)')
+    parser.add_argument("--bracket", type=int, default=3, metavar="N",
+                        help="frames per exposure bracket of the 8-bit cameras (default 3; 1 = no bracketing)")
+    parser.add_argument("--bracket-stops", type=float, default=4.0, metavar="S", help="stops between them (default 4)")
+    parser.add_argument("--same-exposure", action="store_true", help="every node at the same exposure")
+    parser.add_argument("--same-gain", action="store_true", help="every node's camera with the same colour gain")
     parser.add_argument("--log-level", default="WARNING", help="log level of the demo and its children (default WARNING)")
     parser.add_argument("--quiet", action="store_true", help="no live status table")
     return parser
@@ -654,7 +681,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         config = DemoConfig(out_dir=args.out, nodes=args.nodes, policy=args.policy, bandwidth=args.bandwidth,
                             environment=args.environment, run_time_s=args.seconds,
                             camera_options=args.camera_options,
-                            log_level=logging.getLevelName(level))
+                            log_level=logging.getLevelName(level), bracket=args.bracket,
+                            bracket_stops=args.bracket_stops, vary_exposure=not args.same_exposure,
+                            vary_gain=not args.same_gain)
     except DemoError as exc:
         print(f"gleam-demo: {exc}", file=sys.stderr)
         return 2

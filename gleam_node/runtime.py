@@ -252,6 +252,7 @@ class NodeRuntime:
         self.scheduler: Scheduler | None = None
         self.feed: FrameFeed | None = None
         self.gains: Any = None  # mapping.gains.PeerGains: peers' relative gains, set up with the store
+        self._truth_gain: Any = None
         self.result: Any = None  # newest ComposeResult
         self._selection: Any = None
         self._tracker: Any = None
@@ -303,6 +304,7 @@ class NodeRuntime:
                               exposure=exposure_stage(cfg.bracket, cfg.bracket_stops, cfg.exposure, cfg.response_path))
         source = self.feed.open()
         self.scene = getattr(source, "scene", None)
+        self._truth_gain = getattr(source, "colour_gain", None)  # synthetic: the scale of our own map
         if cfg.target_path is not None:
             self.target = load_target(cfg.target_path)
         elif self.scene is not None or cfg.camera.startswith("synthetic"):
@@ -759,6 +761,8 @@ class NodeRuntime:
         # Compared at a fixed 32 texels a face: cheap at every preset, and comparable across them.
         size = min(QUALITY_FACE_SIZE, self.policy.face_size)
         truth = self.scene.ground_truth_cubemap(size, snap.scene_time_s)
+        if self._truth_gain is not None:
+            truth = truth * self._truth_gain
         q = metrics.compare(metrics.resample_faces(snap.result.faces, size), truth, sel.directions)
         out = {k: _jsonable(v) for k, v in dict(q).items()}
         # Coverage of this node's own samples in the same map: what it would cover alone.

@@ -498,6 +498,11 @@ class SyntheticCamera(CameraSource):
     def default_intrinsics(self) -> Intrinsics:
         return self.intrinsics
 
+    @property
+    def colour_gain(self) -> np.ndarray:
+        """The camera's per-channel gain (3,) that its node does not know: its maps are on truth x gain."""
+        return np.asarray(self.config.gain, dtype=np.float32)
+
     def pose_at(self, time_s: float) -> tuple[np.ndarray, np.ndarray]:
         """Camera pose (rvec, tvec) at scene time: orbit plus smooth hand-held rotation jitter."""
         cfg = self.config

@@ -90,3 +90,20 @@ def test_partial_bracket_at_the_end_of_a_source_is_dropped():
     stage = ExposureStage(Bracketer(3))
     assert stage.next_frame(lambda: next(frames), lambda: None) is None
     assert stage.to_dict()["dropped_partial_brackets"] == 1
+
+
+def test_demo_cameras_are_8bit_bracketed_with_their_own_exposure_and_gain():
+    from gleam_demo.cameras import node_camera
+    from gleam_node.cli import _run_parser, build_config
+
+    cams = [node_camera(k, "") for k in range(3)]
+    assert all("ldr=1" in c.options for c in cams)
+    assert len({c.gain for c in cams}) == 3 and len({c.argv for c in cams}) == 3
+    for c in cams:  # every node's flags are valid gleam-node run flags
+        cfg = build_config(_run_parser().parse_args(["--camera", "synthetic:" + ",".join(c.options), *c.argv]))
+        assert cfg.bracket == 3 and cfg.bracket_stops == 4.0 and cfg.exposure > 0
+    hdr = node_camera(1, "ldr=0")
+    assert "--bracket" not in hdr.argv  # HDR cameras need no bracket
+    same = node_camera(2, "", vary_exposure=False, vary_gain=False)
+    assert same.gain == (1.0, 1.0, 1.0) and same.argv == node_camera(0, "", vary_gain=False).argv
+    assert node_camera(1, "gain=2:2:2").gain == (2.0, 2.0, 2.0)
