@@ -65,6 +65,9 @@ def node_camera(index: int, camera_options: str, *, bracket: int = DEFAULT_BRACK
         if bracket > 1 and not _is_hdr(camera_options):
             exposure = BASE_EXPOSURE * 2.0 ** offset
             argv += ["--bracket", str(bracket), "--bracket-stops", f"{bracket_stops:g}"]
+            if "fps" not in user:
+                # A bracket takes one 15 fps frame time, as a 45 fps webcam's would: the node keeps its rate.
+                options.append(f"fps={15 * bracket:g}")
         else:
             # One exposure per frame: 1, the sky and walls well exposed (the sun clips).
             exposure = 2.0 ** offset
