@@ -55,8 +55,9 @@ def test_exposure_and_noise():
     f0, f1, f2 = base.frame_at(0.0), dim.frame_at(0.0), noisy.frame_at(0.0)
     pose = Pose(f0.truth["rvec"], f0.truth["tvec"], True)
     s0, s1 = sample_frame(f0, pose, target, base.intrinsics), sample_frame(f1, pose, target, dim.intrinsics)
-    np.testing.assert_allclose(s1.radiance, 0.25 * s0.radiance, rtol=1e-5)
-    assert f1.truth["exposure"] == 0.25
+    np.testing.assert_allclose(f1.image, 0.25 * f0.image, rtol=1e-5)  # the sensor sees less light
+    np.testing.assert_allclose(s1.radiance, s0.radiance, rtol=1e-5)  # samples divide the exposure out
+    assert f1.truth["exposure"] == f1.exposure == 0.25
     diff = f2.image - f0.image
     assert 0.008 < diff[f0.image > 0.05].std() < 0.012
 
