@@ -5,7 +5,8 @@ white balance. By default every demo node gets an 8-bit synthetic camera (``ldr=
 exposure (``EXPOSURE_OFFSETS_STOPS`` around ``BASE_EXPOSURE``; the node knows it, as a webcam under
 manual exposure does) and its own colour gain (``COLOUR_GAINS``; the node does not know it — its
 peers estimate it, gleam_node.mapping.gains), and brackets: ``--bracket 3 --bracket-stops 4``
-around its exposure, so the sun (about 8 stops above white) is measured rather than clipped.
+around its exposure (rolling: each new frame completes a cycle with the previous two), so the sun
+(about 8 stops above white) is measured rather than clipped.
 
 Node k's settings are the k-th entry of each table (cycled); the lone node has node 0's.
 ``--camera-options ldr=0`` (HDR cameras) turns bracketing off; ``DemoConfig.bracket = 1``,
@@ -65,9 +66,6 @@ def node_camera(index: int, camera_options: str, *, bracket: int = DEFAULT_BRACK
         if bracket > 1 and not _is_hdr(camera_options):
             exposure = BASE_EXPOSURE * 2.0 ** offset
             argv += ["--bracket", str(bracket), "--bracket-stops", f"{bracket_stops:g}"]
-            if "fps" not in user:
-                # A bracket takes one 15 fps frame time, as a 45 fps webcam's would: the node keeps its rate.
-                options.append(f"fps={15 * bracket:g}")
         else:
             # One exposure per frame: 1, the sky and walls well exposed (the sun clips).
             exposure = 2.0 ** offset

@@ -21,7 +21,10 @@ the most well-exposed pixels (for marker detection) and the oldest frame's captu
 
 ``Bracketer`` groups a stream of frames into brackets of N and, for sources that take a manual
 exposure (webcams, the synthetic camera), says which exposure to set before each frame:
-``N`` settings ``stops`` apart around a base setting.
+``N`` settings ``stops`` apart around a base setting. Photos are grouped N by N (each group one
+capture); live sources bracket *rolling*: once N frames are in, every new frame replaces the oldest
+and the last N (always one full exposure cycle) are merged, so a node merges a bracket per frame
+instead of per N frames and keeps its update rate.
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ import logging
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
-import cv2
+import numba as nb
 import numpy as np
 
 from gleam_node.capture.colour import linear_to_srgb
@@ -90,33 +93,23 @@ def merge_bracket(frames: Sequence[Frame]) -> Frame:
     order = sorted(range(len(frames)), key=lambda k: frames[k].exposure)
     num = np.zeros(shape, np.float32)
     den = np.zeros(shape, np.float32)
-    clipped_everywhere = np.ones(shape[:2], bool)
+    clipped_everywhere = np.ones(shape[:2], np.bool_)
+    no_levels = np.zeros((1, 1, 3), np.uint8)
+    no_mask = np.zeros((1, 1), np.bool_)
     for k in order:
         f = frames[k]
-        t = np.float32(f.exposure)
         levels = _levels(f)
-        if levels is None:
-            w = np.full(shape, t, np.float32)
-        else:
-            w = cv2.LUT(levels, HAT_WEIGHTS) * t
-        if f.saturated is not None:
-            w[f.saturated] = 0.0
-            clipped_everywhere &= f.saturated
-        else:
-            clipped_everywhere[:] = False
-        num += w * (f.image / t)
-        den += w
+        _accumulate(num, den, clipped_everywhere, np.ascontiguousarray(f.image, dtype=np.float32),
+                    no_levels if levels is None else np.ascontiguousarray(levels), levels is not None,
+                    no_mask if f.saturated is None else np.ascontiguousarray(f.saturated), f.saturated is not None,
+                    np.float32(f.exposure), HAT_WEIGHTS)
+    # No frame exposed some pixels well: where every frame clipped, the shortest exposure is the best
+    # lower bound; otherwise (near black everywhere) the longest exposure.
+    shortest, longest = frames[order[0]], frames[order[-1]]
     merged = np.empty(shape, np.float32)
-    good = den > 0
-    np.divide(num, den, out=merged, where=good)
-    if not good.all():
-        # No frame exposed these well: where every frame clipped, the shortest exposure is the best
-        # lower bound; otherwise (near black everywhere) the longest exposure.
-        shortest, longest = frames[order[0]], frames[order[-1]]
-        bright = np.broadcast_to(clipped_everywhere[..., None], shape)
-        fallback = np.where(bright, shortest.image / np.float32(shortest.exposure),
-                            longest.image / np.float32(longest.exposure))
-        merged = np.where(good, merged, fallback).astype(np.float32, copy=False)
+    _finish(num, den, clipped_everywhere, np.ascontiguousarray(shortest.image, dtype=np.float32),
+            np.float32(shortest.exposure), np.ascontiguousarray(longest.image, dtype=np.float32),
+            np.float32(longest.exposure), merged)
     best = max(frames, key=_well_exposed_count)
     oldest = min(frames, key=lambda f: f.capture_time_s)
     truth = dict(best.truth) if best.truth else None
@@ -125,6 +118,46 @@ def merge_bracket(frames: Sequence[Frame]) -> Frame:
     return Frame(image=merged, capture_time_s=oldest.capture_time_s, index=frames[-1].index, is_hdr=True,
                  saturated=clipped_everywhere if clipped_everywhere.any() else None, truth=truth,
                  gray=best.gray, exposure=1.0, levels=None)
+
+
+# One pass per frame over its pixels (numpy would need ~10 full-image temporaries per frame, which
+# cost more than rendering the frame); numba releases the GIL.
+@nb.njit(cache=True, nogil=True)
+def _accumulate(num, den, clipped, image, levels, use_levels, saturated, use_saturated, t, hat):  # pragma: no cover
+    h, w = image.shape[0], image.shape[1]
+    for y in range(h):
+        for x in range(w):
+            if use_saturated and saturated[y, x]:
+                continue
+            clipped[y, x] = False
+            for c in range(3):
+                weight = hat[levels[y, x, c]] if use_levels else np.float32(1.0)
+                if weight > 0:
+                    # w = hat * t and the value is image / t: w * value = hat * image.
+                    num[y, x, c] += weight * image[y, x, c]
+                    den[y, x, c] += weight * t
+
+
+@nb.njit(cache=True, nogil=True)
+def _finish(num, den, clipped, short_image, short_t, long_image, long_t, out):  # pragma: no cover
+    h, w = out.shape[0], out.shape[1]
+    for y in range(h):
+        for x in range(w):
+            for c in range(3):
+                if den[y, x, c] > 0:
+                    out[y, x, c] = num[y, x, c] / den[y, x, c]
+                elif clipped[y, x]:
+                    out[y, x, c] = short_image[y, x, c] / short_t
+                else:
+                    out[y, x, c] = long_image[y, x, c] / long_t
+
+
+def warm_up() -> None:
+    """Compile the merge kernels now (a node calls this at start, not in its first update)."""
+    img = np.zeros((2, 2, 3), np.float32)
+    f = Frame(image=img, capture_time_s=0.0, index=0, is_hdr=False, saturated=np.zeros((2, 2), bool),
+              exposure=1.0, levels=np.zeros((2, 2, 3), np.uint8))
+    merge_bracket([f, f])
 
 
 def bracket_setting(base: float, offset_stops: float) -> float:
@@ -144,8 +177,10 @@ class Bracketer:
     n: int
     stops: float | None = None
     base_setting: float = 1.0
+    rolling: bool = False
     merged: int = 0
     _frames: list[Frame] = field(default_factory=list)
+    _count: int = 0
 
     def __post_init__(self) -> None:
         if not 1 <= self.n <= MAX_BRACKET:
@@ -162,17 +197,29 @@ class Bracketer:
 
     @property
     def step(self) -> int:
-        return len(self._frames)
+        """Position of the next frame in the exposure cycle."""
+        return self._count % self.n
+
+    @property
+    def pending(self) -> int:
+        """Frames collected towards the next (first, when rolling) merge."""
+        return len(self._frames) if not self.rolling or len(self._frames) < self.n else 0
 
     def reset(self) -> None:
         self._frames.clear()
+        self._count = 0
 
     def add(self, frame: Frame) -> Frame | None:
         """Add one frame; the merged frame when this completes a bracket, else None."""
         self._frames.append(frame)
+        self._count += 1
         if len(self._frames) < self.n:
             return None
-        frames, self._frames = self._frames, []
+        if self.rolling:
+            self._frames = self._frames[-self.n:]
+            frames = list(self._frames)
+        else:
+            frames, self._frames = self._frames, []
         merged = merge_bracket(frames)
         self.merged += 1
         return merged

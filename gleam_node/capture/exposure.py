@@ -1,7 +1,8 @@
 """The exposure stage between a camera source and the pipeline: response, brackets, and accounting.
 
-``ExposureStage.next_frame(read, source)`` reads one frame — or, with a ``Bracketer``, N frames
-(setting each one's exposure first on sources that take a manual exposure) and merges them —
+``ExposureStage.next_frame(read, source)`` reads one frame — or, with a ``Bracketer``, the frames
+that complete a bracket (N for photos; for live sources N at first, then one per call: a rolling
+bracket), setting each one's exposure first on sources that take a manual exposure, and merges —
 re-linearised with a camera ``Response`` when one is given. It counts frames whose exposure is
 unknown and says so once in the log (and always in ``to_dict()``, which goes into stats.json under
 ``camera_feed.exposure``): such frames are taken at exposure 1, so frames or nodes at other
@@ -66,6 +67,8 @@ class ExposureStage:
         while True:
             setting = b.setting_for(b.step)
             src = source()
+            if src is not None and not b.merged and not b.pending:
+                b.rolling = bool(getattr(src, "is_live", False))  # see gleam_node.capture.bracket
             expected = None
             if setting is not None and src is not None and hasattr(src, "set_exposure"):
                 expected = src.set_exposure(setting)
@@ -75,9 +78,9 @@ class ExposureStage:
                 if frame is None or expected is None or _close(frame.exposure, expected):
                     break
             if frame is None:
-                if b.step:
+                if b.pending:
                     self.dropped_partial_brackets += 1
-                    b.reset()
+                b.reset()
                 return None
             merged = b.add(self._prepare(frame))
             if merged is not None:
@@ -90,6 +93,7 @@ class ExposureStage:
             "min": self.min_exposure, "max": self.max_exposure, "last": self.last_exposure,
             "bracket": 1 if self.bracket is None else self.bracket.n,
             "bracket_stops": None if self.bracket is None else self.bracket.stops,
+            "bracket_rolling": None if self.bracket is None else self.bracket.rolling,
             "brackets_merged": 0 if self.bracket is None else self.bracket.merged,
             "dropped_partial_brackets": self.dropped_partial_brackets,
             "response": "srgb" if self.response is None else self.response.method,
@@ -107,6 +111,9 @@ def exposure_stage(bracket: int = 1, bracket_stops: float | None = None, exposur
 
     bracketer = None
     if bracket > 1 or bracket_stops is not None:
+        from gleam_node.capture.bracket import warm_up
+
         bracketer = Bracketer(bracket, bracket_stops, 1.0 if exposure is None else float(exposure))
+        warm_up()
     response = None if response_path is None else load_response(response_path)
     return ExposureStage(bracketer, response)

@@ -81,6 +81,11 @@ def test_stage_drives_a_manual_exposure_over_the_bracket():
     assert merged is not None and merged.exposure == 1.0
     d = stage.to_dict()
     assert d["brackets_merged"] == 1 and d["min"] == pytest.approx(1 / 256) and d["max"] == pytest.approx(1.0)
+    # A live camera brackets rolling: from now on one new frame per merge, always a full cycle.
+    assert d["bracket_rolling"] and cam._index == 3
+    again = stage.next_frame(cam.read, lambda: cam)
+    assert cam._index == 4 and again is not None and stage.to_dict()["brackets_merged"] == 2
+    np.testing.assert_allclose(again.image, merged.image, rtol=0.05, atol=1e-3)
     assert bracket_setting(-5.0, 2.0) == -3.0  # DirectShow's log2-seconds settings add stops
 
 
