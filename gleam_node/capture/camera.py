@@ -12,7 +12,8 @@ fov_deg, fps (0 = unpaced), jitter_deg (hand-held shake), exposure, exposures (a
 or "exposures=1,0.25,0.0625"), gain (per-channel colour gain "r:g:b"), noise, ldr (1 = 8-bit sRGB like
 a webcam, 0 = linear HDR, the default), env=PATH (an environment file via gleam_node.mapping.envmaps,
 its +y turned to the scene's up), lamp_off_s, seed, orbit_deg_per_s, epoch_s (unix time of scene
-time 0, shared by the nodes of one demo). Its source has ``.scene`` (ground truth) and its frames
+time 0, shared by the nodes of one demo), target=FILE (draw that target file's marker and sphere or
+mesh; ``gleam-node run --target FILE`` passes its own). Its source has ``.scene`` (ground truth) and its frames
 carry ``truth``.
 
 Frames are linear RGB float32: 8-bit (and 16-bit) images are sRGB and are linearised through a lookup
@@ -275,12 +276,13 @@ def _image_paths(folder: pathlib.Path) -> list[pathlib.Path]:
 
 
 def open_camera(spec: str, *, size: tuple[int, int] | None = None, fps: float | None = None,
-                exposure: float | None = None) -> CameraSource:
+                target_path: str | os.PathLike | None = None, exposure: float | None = None) -> CameraSource:
     """Open a camera source from its spec (see module docstring); CameraError if it cannot be opened.
 
     spec: "0" (webcam index), "rtsp://..."/"http://..." (stream), a video file, an image file
     (.png/.jpg/.hdr/...), a folder of images, a glob ("shots/*.jpg"), or "synthetic[:k=v,...]".
     size: (width, height) to request (webcams) or resize to (files). fps: request (webcams/synthetic).
+    target_path: the node's target file, for sources that draw their target (synthetic); others ignore it.
     exposure: webcams: manual exposure in the driver's units (auto-exposure off); synthetic: its
     exposure; ignored for files (their EXIF says).
     """
@@ -290,7 +292,8 @@ def open_camera(spec: str, *, size: tuple[int, int] | None = None, fps: float | 
     scheme = spec.split(":", 1)[0]
     if scheme in SOURCE_OPENERS:
         module_name, func_name = SOURCE_OPENERS[scheme].split(":")
-        source = getattr(importlib.import_module(module_name), func_name)(spec, size=size, fps=fps)
+        opener = getattr(importlib.import_module(module_name), func_name)
+        source = opener(spec, size=size, fps=fps, target_path=target_path)
         if exposure is not None and hasattr(source, "set_exposure"):
             source.set_exposure(exposure)
         return source

@@ -86,6 +86,17 @@ class ExposureStage:
             if merged is not None:
                 return merged
 
+    def source_restarted(self) -> None:
+        """A finite source starts again from its first frame: drop a partial bracket."""
+        b = self.bracket
+        if b is not None and b.pending:
+            self.dropped_partial_brackets += 1
+            if self.dropped_partial_brackets == 1:
+                log.warning("camera: the source ended inside a bracket of %d frames (is its frame count a "
+                            "multiple of --bracket?); dropping the partial bracket", b.n)
+        if b is not None:
+            b.reset()
+
     def to_dict(self) -> dict[str, Any]:
         return {
             "known_frames": self.known_frames, "unknown_frames": self.unknown_frames,
