@@ -112,3 +112,25 @@ def test_demo_cameras_are_8bit_bracketed_with_their_own_exposure_and_gain():
     same = node_camera(2, "", vary_exposure=False, vary_gain=False)
     assert same.gain == (1.0, 1.0, 1.0) and same.argv == node_camera(0, "", vary_gain=False).argv
     assert node_camera(1, "gain=2:2:2").gain == (2.0, 2.0, 2.0)
+
+
+def test_photo_brackets_restart_with_the_source(tmp_path):
+    from PIL import Image
+
+    from gleam_node.capture.camera import open_camera
+    from gleam_node.capture.exif import exif_bytes
+    from gleam_node.runtime import FrameFeed
+    from gleam_node.synthetic import linear_to_srgb8
+
+    linear = SyntheticCamera(SyntheticConfig(fps=0, width=64, height=48)).frame_at(0.0).image
+    for k, t in enumerate((1.0, 0.25, 0.0625, 1.0)):  # 4 photos, brackets of 3: the 4th is left over
+        Image.fromarray(linear_to_srgb8(linear * t)).save(tmp_path / f"s{k}.png", exif=exif_bytes(exposure_time_s=t))
+    feed = FrameFeed(lambda: open_camera(str(tmp_path / "s*.png")), retry_s=0.1, still_image=False,
+                     exposure=ExposureStage(Bracketer(3)))
+    feed.open()
+    first, second = feed.next_frame(), feed.next_frame()
+    d = feed.to_dict()
+    assert first is not None and second is not None and d["wraps"] == 1
+    assert d["exposure"]["dropped_partial_brackets"] == 1 and not d["exposure"]["bracket_rolling"]
+    np.testing.assert_allclose(first.image, second.image)  # both brackets are files 0-2
+    feed.close()
