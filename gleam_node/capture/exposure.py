@@ -48,7 +48,9 @@ class ExposureStage:
             self.unknown_frames += 1
             if not self._warned_unknown:
                 self._warned_unknown = True
-                log.warning("camera: frame %d has no known exposure (photos: EXIF ExposureTime; webcams: "
+                # INFO, not a warning: one stream at one unknown exposure is consistent, peers' gains
+                # absorb a different one; only a bracket of such frames is wrong (and refused).
+                log.info("camera: frame %d has no known exposure (photos: EXIF ExposureTime; webcams: "
                             "--exposure for manual exposure); taking exposure 1, so frames at other exposures "
                             "will not agree with it (counted in stats.json camera_feed.exposure)", frame.index)
         else:

@@ -67,7 +67,7 @@ def test_unknown_exposure_is_refused_in_a_bracket_and_said_once(caplog):
         merge_bracket(frames)
     stage = ExposureStage()
     it = iter(frames)
-    with caplog.at_level(logging.WARNING):
+    with caplog.at_level(logging.INFO):
         for _ in range(3):
             stage.next_frame(lambda: next(it), lambda: None)
     assert sum("no known exposure" in r.message for r in caplog.records) == 1
