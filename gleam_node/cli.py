@@ -25,7 +25,9 @@ max in ms — the thesis's Table 6.2 columns are sampling, network and compositi
 ``update_interval_ms`` (target and achieved), ``samples`` (sent/received), ``link`` (bytes and lists
 sent/received, uplink_bytes_per_s, peers, drops, rejoins), ``cubemap`` (sample count, nodes, newest/
 oldest sample age in ms), ``scheduler`` (samples per list, what limits it, AIMD scale), ``camera_feed``
-(frames read, ``wraps`` of a finite source, errors), ``pose_failures`` by reason and, for synthetic
+(frames read, ``wraps`` of a finite source, errors, ``exposure``: frames of known/unknown exposure,
+bracket, response), ``peer_gains`` (per peer: ``gain`` per channel, ``sigma_log``, ``texels``,
+``state``), ``pose_failures`` by reason and, for synthetic
 cameras, ``quality`` against the scene's ground truth (``psnr_log_db`` is the PSNR to read;
 ``psnr_linear_db`` is ruled by the sun's few texels).
 

@@ -134,3 +134,36 @@ def test_photo_brackets_restart_with_the_source(tmp_path):
     assert d["exposure"]["dropped_partial_brackets"] == 1 and not d["exposure"]["bracket_rolling"]
     np.testing.assert_allclose(first.image, second.image)  # both brackets are files 0-2
     feed.close()
+
+
+def test_sources_fill_the_exposure(tmp_path, caplog):
+    import time
+
+    import cv2
+    from PIL import Image
+
+    from gleam_node.capture.camera import LiveSource, driver_exposure_to_relative, open_camera
+    from gleam_node.capture.exif import exif_bytes
+
+    Image.fromarray(np.full((8, 8, 3), 100, np.uint8)).save(tmp_path / "p.jpg",
+                                                            exif=exif_bytes(exposure_time_s=1 / 40, iso=200))
+    Image.fromarray(np.full((8, 8, 3), 100, np.uint8)).save(tmp_path / "q.png")
+    assert open_camera(str(tmp_path / "p.jpg")).read().exposure == pytest.approx(2 / 40)
+    assert open_camera(str(tmp_path / "q.png")).read().exposure is None  # no EXIF: unknown
+    assert driver_exposure_to_relative(-6) == pytest.approx(1 / 64)  # DirectShow: log2 seconds
+    assert driver_exposure_to_relative(166) == 166  # V4L2: 100 us units
+    # A stream whose backend refuses manual exposure says so, and its frames stay unknown.
+    writer = cv2.VideoWriter(str(tmp_path / "v.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (32, 24))
+    for _ in range(3):
+        writer.write(np.full((24, 32, 3), 90, np.uint8))
+    writer.release()
+    with caplog.at_level(logging.WARNING):
+        src = LiveSource(str(tmp_path / "v.avi"), exposure=100.0)
+        try:
+            deadline = time.monotonic() + 5.0
+            while src._grabbed < 1 and time.monotonic() < deadline:
+                time.sleep(0.005)
+            assert src.read().exposure is None
+        finally:
+            src.close()
+    assert any("refused manual exposure" in r.message for r in caplog.records)
