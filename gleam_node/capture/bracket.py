@@ -17,7 +17,9 @@ black. Float (HDR) frames carry no code values and count with weight ``exposure_
 Every frame of a bracket must know its exposure (``BracketError`` otherwise): averaging
 unnormalised exposures would make a map darker than any single shot. The merged frame has
 exposure 1 (its image is radiance on the frames' common scale), the grey image of the frame with
-the most well-exposed pixels (for marker detection) and the oldest frame's capture time.
+the most well-exposed pixels (for marker detection) and the newest frame's capture time: a rolling
+bracket (below) is always partly N-1 frames old, and taking its oldest shot's time would make every
+list it publishes look that much older to its peers (with a 500 ms age limit, about to expire).
 
 ``Bracketer`` groups a stream of frames into brackets of N and, for sources that take a manual
 exposure (webcams, the synthetic camera), says which exposure to set before each frame:
@@ -111,11 +113,11 @@ def merge_bracket(frames: Sequence[Frame]) -> Frame:
             np.float32(shortest.exposure), np.ascontiguousarray(longest.image, dtype=np.float32),
             np.float32(longest.exposure), merged)
     best = max(frames, key=_well_exposed_count)
-    oldest = min(frames, key=lambda f: f.capture_time_s)
+    newest = max(frames, key=lambda f: f.capture_time_s)
     truth = dict(best.truth) if best.truth else None
     if truth is not None:
         truth["exposure"] = 1.0
-    return Frame(image=merged, capture_time_s=oldest.capture_time_s, index=frames[-1].index, is_hdr=True,
+    return Frame(image=merged, capture_time_s=newest.capture_time_s, index=frames[-1].index, is_hdr=True,
                  saturated=clipped_everywhere if clipped_everywhere.any() else None, truth=truth,
                  gray=best.gray, exposure=1.0, levels=None)
 
