@@ -124,7 +124,12 @@ def merge_bracket(frames: Sequence[Frame]) -> Frame:
 
 # One pass per frame over its pixels (numpy would need ~10 full-image temporaries per frame, which
 # cost more than rendering the frame); numba releases the GIL.
-@nb.njit(cache=True, nogil=True)
+_F3 = nb.float32[:, :, ::1]
+_B2 = nb.boolean[:, ::1]
+
+
+@nb.njit(nb.void(_F3, _F3, _B2, _F3, nb.uint8[:, :, ::1], nb.boolean, _B2, nb.boolean, nb.float32, nb.float32[::1]),
+         cache=True, nogil=True)
 def _accumulate(num, den, clipped, image, levels, use_levels, saturated, use_saturated, t, hat):  # pragma: no cover
     h, w = image.shape[0], image.shape[1]
     for y in range(h):
@@ -140,7 +145,7 @@ def _accumulate(num, den, clipped, image, levels, use_levels, saturated, use_sat
                     den[y, x, c] += weight * t
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(nb.void(_F3, _F3, _B2, _F3, nb.float32, _F3, nb.float32, _F3), cache=True, nogil=True)
 def _finish(num, den, clipped, short_image, short_t, long_image, long_t, out):  # pragma: no cover
     h, w = out.shape[0], out.shape[1]
     for y in range(h):
@@ -152,6 +157,29 @@ def _finish(num, den, clipped, short_image, short_t, long_image, long_t, out):  
                     out[y, x, c] = short_image[y, x, c] / short_t
                 else:
                     out[y, x, c] = long_image[y, x, c] / long_t
+
+
+def _merge_numpy(frames: Sequence[Frame]) -> tuple[np.ndarray, np.ndarray]:
+    """The merged image and clipped-everywhere mask of merge_bracket, in numpy (the kernels' reference)."""
+    order = sorted(range(len(frames)), key=lambda k: frames[k].exposure)
+    shape = frames[0].image.shape
+    num, den = np.zeros(shape, np.float64), np.zeros(shape, np.float64)
+    clipped = np.ones(shape[:2], bool)
+    for k in order:
+        f = frames[k]
+        levels = _levels(f)
+        hat = np.ones(shape) if levels is None else HAT_WEIGHTS[levels].astype(np.float64)
+        if f.saturated is not None:
+            hat[f.saturated] = 0.0
+            clipped &= f.saturated
+        else:
+            clipped[:] = False
+        num += hat * f.image
+        den += hat * f.exposure
+    short, long_ = frames[order[0]], frames[order[-1]]
+    fallback = np.where(clipped[..., None], short.image / short.exposure, long_.image / long_.exposure)
+    merged = np.where(den > 0, num / np.where(den > 0, den, 1.0), fallback)
+    return merged.astype(np.float32), clipped
 
 
 def warm_up() -> None:

@@ -167,3 +167,21 @@ def test_sources_fill_the_exposure(tmp_path, caplog):
         finally:
             src.close()
     assert any("refused manual exposure" in r.message for r in caplog.records)
+
+
+def test_merge_kernels_equal_the_numpy_reference():
+    from gleam_node.capture.bracket import _merge_numpy
+
+    rng = np.random.default_rng(5)
+    scene = np.exp(rng.uniform(np.log(1e-4), np.log(50.0), size=(30, 40, 3))).astype(np.float32)
+    scene[0], scene[1] = 1e-4, 500.0  # a row black in every shot, a row clipped in every shot
+    from gleam_node.synthetic import linear_to_srgb8
+
+    frames = [frame_from_rgb8(linear_to_srgb8(scene * t), capture_time_s=float(k), index=k, exposure=t)
+              for k, t in enumerate((1.0, 1 / 8, 1 / 64))]
+    merged = merge_bracket(frames)
+    reference, clipped = _merge_numpy(frames)
+    assert clipped.any() and (np.asarray([f.levels for f in frames]).max(axis=(0, 3)) < 8).any()  # both fallbacks
+    np.testing.assert_allclose(merged.image, reference, rtol=1e-5, atol=1e-7)
+    np.testing.assert_array_equal(merged.saturated, clipped)
+    assert merged.capture_time_s == 2.0  # the newest frame's time

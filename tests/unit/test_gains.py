@@ -66,7 +66,8 @@ def test_three_nodes_with_different_colour_gains_agree_after_scaling():
     # Without the correction the same samples leave seams: maps disagree and lose log-PSNR.
     raw, _ = _maps(samples, GAINS, correct=False)
     assert max(metrics.sh9_irradiance_relative_error(raw[k], raw[0]) for k in (1, 2)) > 0.2
-    assert min(metrics.psnr(raw[k], truth, log=True) for k in range(3)) < metrics.psnr(equal_maps[0], truth, log=True) - 2
+    equal_psnr = metrics.psnr(equal_maps[0], truth, log=True)
+    assert min(metrics.psnr(raw[k], truth, log=True) for k in range(3)) < equal_psnr - 2
 
 
 def test_gain_estimate_is_robust_to_outlying_directions():
