@@ -7,11 +7,25 @@ per-recipient bounded queues (a slow receiver loses its *oldest* lists), a per-d
 bucket, and the counters behind the host's stats. It never touches a socket or a clock: the asyncio
 shell in `gleam_host.server` feeds it what the ROUTER socket received and sends what it hands back.
 
+**Identity.** A node id belongs to the connection (ZMQ routing id) that joined with it, and, with
+CurveZMQ, only to a key authorised for it (the shell passes the ids the connection's key may use).
+A Hello claiming an id that another connection holds is refused unless that holder is gone: silent
+for two of its heartbeat intervals, or unreachable (a probe sent to it fails). Refusals are answered
+with a ``peer_left`` naming the claimed id itself and the reason (``id_in_use``, ``wrong_key``,
+``host_full``), counted under that reason and logged at WARNING (rate-limited). Every other message
+must carry the id its connection joined with, so nothing relayed carries an id its sender does not own.
+
+**Fairness.** Each sender has an ingress budget (`RelayConfig.node_bytes_per_s`): a list beyond it
+is dropped on arrival (``over_budget``, not even decoded). Each recipient's queue is split by sender
+and served round-robin; when it is full the oldest list of the sender with the most queued is
+dropped, so a flood only ever pushes out the flooder's own lists. Drops are counted by reason
+globally and, per sender, in its `NodeStats.lists_dropped`.
+
 Remote garbage is counted by reason and dropped, never forwarded and never raised (h11's "whose
 fault" rule). Reasons beyond `ProtocolError.reason`: ``not_joined`` (a message other than Hello
-from a routing id that has not joined), ``spoofed_id`` (a node id in the body that differs from the
-ZMQ routing id), ``wrong_target`` (target id differs from the one joined), ``host_only_type`` (a
-node sent a message only the host may send), ``host_full``.
+from a routing id that has not joined), ``spoofed_id`` (a node id in the body other than the one its
+connection joined with), ``wrong_target`` (target id differs from the one joined),
+``host_only_type`` (a node sent a message only the host may send), and the refusals above.
 
 All `now_s` arguments are one clock, unix epoch seconds (float): HostHeartbeat carries it as
 `sent_time_ms`, and the age of a list is measured on it from the list's receipt (a queued list
@@ -41,13 +55,21 @@ from protocol import (
 )
 from protocol.bandwidth import TokenBucket
 
-__all__ = ["RelayConfig", "Relay", "Outgoing", "NodeStats", "percentile"]
+__all__ = ["RelayConfig", "Relay", "Outgoing", "NodeStats", "percentile", "REFUSAL_REASONS"]
 
 log = logging.getLogger(__name__)
 
 # Bounds on what a remote party can make the host remember.
 _MAX_HINTED_IDS = 1024
 _MIN_HEARTBEAT_INTERVAL_MS = 50
+# Messages at most this big are control messages: never held against the ingress budget, so a node
+# that spends its budget on lists still heartbeats.
+_CONTROL_BYTES = 2048
+_WARN_EVERY_S = 5.0  # one WARNING per (reason, node id) per this many seconds; the rest are counted
+_CLAIM_TIMEOUT_S = 1.0  # a probe whose fate the shell never reported counts as "holder alive"
+
+# Why a Hello was refused (sent back as peer_left.reason naming the node itself).
+REFUSAL_REASONS = ("id_in_use", "wrong_key", "host_full")
 
 
 @dataclass(frozen=True)
@@ -62,6 +84,8 @@ class RelayConfig:
     control_queue_max: per-recipient queue of control messages (joins, leaves, heartbeats).
     max_nodes: joined nodes beyond this are rejected (``host_full``).
     latency_window: how many recent relay latencies the percentiles are computed over.
+    node_bytes_per_s: ingress budget of each sender (0 = unlimited); lists beyond it are dropped.
+    node_burst_s: bucket size of that budget, as seconds of its rate.
     """
 
     heartbeat_timeout_ms: int = 3000
@@ -71,12 +95,18 @@ class RelayConfig:
     control_queue_max: int = 256
     max_nodes: int = 1024
     latency_window: int = 4096
+    node_bytes_per_s: float = 0.0
+    node_burst_s: float = 1.0
 
     def __post_init__(self) -> None:
         if self.heartbeat_timeout_ms < 2 * _MIN_HEARTBEAT_INTERVAL_MS:
             raise ValueError(f"heartbeat_timeout_ms must be >= {2 * _MIN_HEARTBEAT_INTERVAL_MS}, got {self.heartbeat_timeout_ms}")
         if not (math.isfinite(self.downlink_bytes_per_s) and self.downlink_bytes_per_s >= 0):
             raise ValueError(f"downlink_bytes_per_s must be finite and >= 0, got {self.downlink_bytes_per_s}")
+        if not (math.isfinite(self.node_bytes_per_s) and self.node_bytes_per_s >= 0):
+            raise ValueError(f"node_bytes_per_s must be finite and >= 0, got {self.node_bytes_per_s}")
+        if not (math.isfinite(self.node_burst_s) and self.node_burst_s > 0):
+            raise ValueError(f"node_burst_s must be finite and > 0, got {self.node_burst_s}")
         if self.queue_max_lists < 1 or self.control_queue_max < 1 or self.max_nodes < 1:
             raise ValueError("queue_max_lists, control_queue_max and max_nodes must be >= 1")
 
@@ -95,9 +125,12 @@ class NodeStats:
     unsendable_lists_for_node: int = 0  # the socket refused (peer gone)
     joins: int = 0
     left_reason: str | None = None
+    lists_dropped: dict = field(default_factory=dict)  # this node's own lists dropped, by reason
 
     def as_dict(self) -> dict:
-        return dict(self.__dict__)
+        out = dict(self.__dict__)
+        out["lists_dropped"] = dict(sorted(self.lists_dropped.items()))
+        return out
 
 
 @dataclass(slots=True)
@@ -120,6 +153,8 @@ class Outgoing:
     arrived_s: float = 0.0
     charged: bool = False
     expires_s: float = math.inf
+    sender: str = ""
+    probe: bool = False  # sent only to learn whether the recipient's connection is still there
 
 
 @dataclass(slots=True)
@@ -140,12 +175,25 @@ class _Node:
     last_seen_s: float
     next_heartbeat_s: float
     bucket: TokenBucket
+    budget: TokenBucket
     stats: NodeStats
-    data: deque = field(default_factory=deque)
+    # Lists for this node, one queue per sender, served round-robin (order = turn).
+    data: OrderedDict = field(default_factory=OrderedDict)
+    queued: int = 0
     control: deque = field(default_factory=deque)
     latest: _Latest | None = None
     blocked_until_s: float = 0.0
     dropped_since_join: int = 0
+
+
+@dataclass(slots=True)
+class _Claim:
+    """A Hello for an id held by another connection, waiting for the probe of that holder."""
+
+    routing_id: bytes
+    hello: Hello
+    key_ids: frozenset | None
+    since_s: float
 
 
 def percentile(values: Sequence[float], q: float) -> float:
@@ -171,6 +219,9 @@ class Relay:
         self.host_epoch = host_epoch
         self.started_s = now_s
         self._nodes: dict[bytes, _Node] = {}
+        self._by_id: dict[str, bytes] = {}  # node id -> routing id of the connection that owns it
+        self._claims: dict[bytes, _Claim] = {}  # holder's routing id -> contested claim
+        self._warned_s: dict[tuple[str, str], list] = {}  # (reason, id) -> [last warning s, suppressed]
         self._targets: dict[str, dict[bytes, _Node]] = {}
         self._pending: set[bytes] = set()  # nodes with something queued
         self._hints: deque[Outgoing] = deque(maxlen=256)
@@ -197,8 +248,12 @@ class Relay:
         return len(self._nodes)
 
     def queued_lists(self, node_id: str) -> int:
-        node = self._nodes.get(node_id.encode())
-        return len(node.data) if node else 0
+        node = self._node_by_id(node_id)
+        return node.queued if node else 0
+
+    def _node_by_id(self, node_id: str) -> _Node | None:
+        rid = self._by_id.get(node_id)
+        return None if rid is None else self._nodes.get(rid)
 
     def next_deadline_s(self) -> float:
         """When the shell should call `handle_timer` / `pop_outgoing` again at the latest."""
@@ -206,33 +261,42 @@ class Relay:
 
     # --- input --------------------------------------------------------------------------------
 
-    def receive(self, routing_id: bytes, frames: Sequence, now_s: float) -> None:
+    def receive(self, routing_id: bytes, frames: Sequence, now_s: float, key_ids: frozenset | None = None) -> None:
         """Handle one multipart message (`frames` without the routing id) from `routing_id`.
 
         Frames may be bytes or zmq.Frame objects (anything with the buffer protocol and len());
         accepted sample lists are forwarded as the very objects received (zero-copy fan-out).
+        `key_ids`: with CurveZMQ, the node ids the sending connection's key is authorised for
+        (None without CurveZMQ: any id may join).
         """
         nbytes = 0
         for frame in frames:
             nbytes += len(frame)
         self.messages_in += 1
         self.bytes_in += nbytes
+        node = self._nodes.get(routing_id)
+        if node is not None and nbytes > _CONTROL_BYTES and not node.budget.consume(nbytes, now_s):
+            # Over the sender's budget: dropped before the (costly) decode. It is still a sign of
+            # life from that connection.
+            node.last_seen_s = now_s
+            self._drop_from(node.stats, "over_budget")
+            return
         try:
             msg = decode_message(frames)
         except ProtocolError as exc:
             self._reject(exc.reason)
             return
-        node = self._nodes.get(routing_id)
         if isinstance(msg, Hello):
-            self._on_hello(routing_id, msg, now_s)
+            self._on_hello(routing_id, msg, now_s, key_ids)
             return
         if isinstance(msg, (Welcome, HostHeartbeat, PeerJoined, PeerLeft)):
             self._reject("host_only_type")
             return
         if node is None:
             self._reject("not_joined")
-            if msg.node_id.encode() == routing_id:
-                self._hint(routing_id, msg.target_id, now_s)
+            holder = self._by_id.get(msg.node_id)
+            if holder is None or holder == routing_id:  # an id another connection holds gets no hint
+                self._hint(routing_id, msg.target_id, msg.node_id, now_s)
             return
         if msg.node_id != node.node_id:
             self._reject("spoofed_id")
@@ -256,6 +320,25 @@ class Relay:
     def _drop(self, reason: str, n: int = 1) -> None:
         self.drops[reason] = self.drops.get(reason, 0) + n
 
+    def _drop_from(self, sender: NodeStats | None, reason: str, n: int = 1) -> None:
+        """Count `n` dropped lists globally and against the sender whose lists they were."""
+        self._drop(reason, n)
+        if sender is not None:
+            sender.lists_dropped[reason] = sender.lists_dropped.get(reason, 0) + n
+
+    def _warn(self, reason: str, node_id: str, text: str, now_s: float) -> None:
+        """WARNING at most once per `_WARN_EVERY_S` per (reason, id); says how many were held back."""
+        key = (reason, node_id)
+        entry = self._warned_s.get(key)
+        if entry is not None and now_s - entry[0] < _WARN_EVERY_S:
+            entry[1] += 1
+            return
+        more = f" ({entry[1]} more like it in the last {_WARN_EVERY_S:.0f} s)" if entry and entry[1] else ""
+        if len(self._warned_s) > _MAX_HINTED_IDS:
+            self._warned_s.clear()
+        self._warned_s[key] = [now_s, 0]
+        log.warning("%s%s", text, more)
+
     def _stats_for(self, node_id: str) -> NodeStats:
         stats = self._node_stats.get(node_id)
         if stats is None:
@@ -263,42 +346,69 @@ class Relay:
             # Bounded memory: forget the oldest departed nodes first.
             while len(self._node_stats) > 2 * self.config.max_nodes:
                 for key, old in self._node_stats.items():
-                    if key.encode() not in self._nodes:
+                    if key not in self._by_id:
                         del self._node_stats[key]
                         break
                 else:
                     break
         return stats
 
-    def _hint(self, routing_id: bytes, target_id: str, now_s: float) -> None:
-        """Tell a node that talks to us without having joined that it is not joined.
+    def _hint(self, routing_id: bytes, target_id: str, node_id: str, now_s: float, reason: str = "not_joined") -> bool:
+        """Tell a connection that talks to us without having joined why it is not joined.
 
-        A ``peer_left`` naming the node itself (reason ``not_joined``) makes it re-join at once,
-        both after a host restart (new epoch) and after this host timed it out (same epoch, which
-        a heartbeat could not tell it). Rate-limited per routing id; the ids remembered are bounded.
+        A ``peer_left`` naming the node itself: reason ``not_joined`` makes it re-join at once, both
+        after a host restart (new epoch) and after this host timed it out (same epoch, which a
+        heartbeat could not tell it); a refusal reason (`REFUSAL_REASONS`) tells it to give up.
+        Rate-limited per routing id; the ids remembered are bounded. Returns whether it was sent.
         """
         last_s = self._hinted_s.get(routing_id)
         if last_s is not None and now_s - last_s < 0.25:
-            return
+            return False
         self._hinted_s[routing_id] = now_s
         self._hinted_s.move_to_end(routing_id)
         while len(self._hinted_s) > _MAX_HINTED_IDS:
             self._hinted_s.popitem(last=False)
-        frames = encode_message(
-            PeerLeft(target_id=target_id, node_id=routing_id.decode(), host_epoch=self.host_epoch, reason="not_joined")
-        )
+        frames = encode_message(PeerLeft(target_id=target_id, node_id=node_id, host_epoch=self.host_epoch, reason=reason))
         self._hints.append(Outgoing(routing_id, frames, _size(frames), False))
+        return True
 
-    def _on_hello(self, routing_id: bytes, msg: Hello, now_s: float) -> None:
-        if msg.node_id.encode() != routing_id:
-            self._reject("spoofed_id")
+    def _refuse(self, routing_id: bytes, msg: Hello, reason: str, detail: str, now_s: float) -> None:
+        self._reject(reason)
+        self._hint(routing_id, msg.target_id, msg.node_id, now_s, reason)
+        self._warn(reason, msg.node_id, f"refused a hello as {msg.node_id!r} ({reason}): {detail}", now_s)
+
+    def _stale_after_s(self, node: _Node) -> float:
+        """Silence after which a held id may be taken over by a new connection (two missed beats)."""
+        return min(self.config.heartbeat_timeout_ms / 1000.0, 2.0 * node.heartbeat_interval_s + 0.1)
+
+    def _on_hello(self, routing_id: bytes, msg: Hello, now_s: float, key_ids: frozenset | None = None) -> None:
+        if key_ids is not None and msg.node_id not in key_ids:
+            allowed = ", ".join(sorted(key_ids)) or "no id"
+            self._refuse(routing_id, msg, "wrong_key", f"its CurveZMQ key is authorised as {allowed}", now_s)
             return
+        node = self._nodes.get(routing_id)
+        if node is not None and node.node_id != msg.node_id:
+            self._reject("spoofed_id")  # one connection, one id
+            return
+        holder_rid = self._by_id.get(msg.node_id)
+        if holder_rid is not None and holder_rid != routing_id:
+            holder = self._nodes[holder_rid]
+            if now_s - holder.last_seen_s <= self._stale_after_s(holder):
+                # Live by its messages; ask the socket whether its connection still exists (a
+                # restarted node's old connection is gone at once). The answer comes to
+                # sent() / blocked() (alive: refuse) or failed() (gone: the claim joins).
+                if holder_rid not in self._claims:
+                    frames = encode_message(self._host_heartbeat(holder, now_s))
+                    self._hints.append(Outgoing(holder_rid, frames, _size(frames), False, now_s, probe=True))
+                self._claims[holder_rid] = _Claim(routing_id, msg, key_ids, now_s)
+                return
+            self._remove(holder, "replaced", now_s)
         node = self._nodes.get(routing_id)
         if node is not None and node.target_id != msg.target_id:
             self._remove(node, "moved", now_s)
             node = None
         if node is None and len(self._nodes) >= self.config.max_nodes:
-            self._reject("host_full")
+            self._refuse(routing_id, msg, "host_full", f"{len(self._nodes)} nodes joined, the most this host takes", now_s)
             return
         interval_ms = max(_MIN_HEARTBEAT_INTERVAL_MS, min(msg.heartbeat_interval_ms, self.config.heartbeat_timeout_ms // 2))
         rate = _min_cap(self.config.downlink_bytes_per_s, float(msg.downlink_bytes_per_s))
@@ -309,6 +419,7 @@ class Relay:
         stats.left_reason = None
         is_new = node is None
         if is_new:
+            budget_rate = self.config.node_bytes_per_s
             node = _Node(
                 routing_id=routing_id,
                 node_id=msg.node_id,
@@ -318,9 +429,11 @@ class Relay:
                 last_seen_s=now_s,
                 next_heartbeat_s=now_s + interval_ms / 1000.0,
                 bucket=TokenBucket(rate, burst, now_s),
+                budget=TokenBucket(budget_rate, max(1500.0, budget_rate * self.config.node_burst_s), now_s),
                 stats=stats,
             )
             self._nodes[routing_id] = node
+            self._by_id[msg.node_id] = routing_id
             self._targets.setdefault(msg.target_id, {})[routing_id] = node
             log.info("node %s joined target %s", msg.node_id, msg.target_id)
         else:
@@ -330,6 +443,7 @@ class Relay:
             node.last_seen_s = now_s
             node.bucket.set_rate(rate, now_s, burst)
             node.data.clear()
+            node.queued = 0
             node.control.clear()
         node.dropped_since_join = 0
         others = self._others(node)
@@ -374,13 +488,29 @@ class Relay:
         """The other joined nodes of ``node``'s target (everyone it relays to and hears from)."""
         return [n for rid, n in self._targets.get(node.target_id, {}).items() if rid != node.routing_id]
 
-    def _enqueue(self, node: _Node, item: _Queued) -> None:
-        if len(node.data) >= self.config.queue_max_lists:
-            node.data.popleft()
+    def _enqueue(self, node: _Node, item: _Queued, front: bool = False) -> None:
+        queue = node.data.get(item.sender)
+        if queue is None:
+            queue = node.data[item.sender] = deque()
+            if front:
+                node.data.move_to_end(item.sender, last=False)
+        if front:
+            queue.appendleft(item)
+            node.data.move_to_end(item.sender, last=False)  # its turn again first
+        else:
+            queue.append(item)
+        node.queued += 1
+        if node.queued > self.config.queue_max_lists:
+            # Fair drop: the oldest list of the sender with the most queued (a flood evicts itself).
+            victim = max(node.data, key=lambda s: len(node.data[s]))
+            vq = node.data[victim]
+            vq.popleft()
+            if not vq:
+                del node.data[victim]
+            node.queued -= 1
             node.stats.dropped_lists_for_node += 1
             node.dropped_since_join += 1
-            self._drop("queue_full")
-        node.data.append(item)
+            self._drop_from(self._node_stats.get(victim), "queue_full")
         self._pending.add(node.routing_id)
 
     def _control(self, node: _Node, msg, now_s: float) -> None:
@@ -395,13 +525,15 @@ class Relay:
 
     def _remove(self, node: _Node, reason: str, now_s: float) -> None:
         self._nodes.pop(node.routing_id, None)
+        if self._by_id.get(node.node_id) == node.routing_id:
+            del self._by_id[node.node_id]
         self._pending.discard(node.routing_id)
         members = self._targets.get(node.target_id, {})
         members.pop(node.routing_id, None)
         if not members:
             self._targets.pop(node.target_id, None)
-        if node.data:
-            self._drop(f"recipient_{reason}", len(node.data))
+        if node.queued:
+            self._drop(f"recipient_{reason}", node.queued)
         node.stats.left_reason = reason
         self.peers_left[reason] = self.peers_left.get(reason, 0) + 1
         log.info("node %s left target %s (%s)", node.node_id, node.target_id, reason)
@@ -411,39 +543,57 @@ class Relay:
         for other in members.values():
             self._control_frames(other, announce)
 
+    def _host_heartbeat(self, node: _Node, now_s: float) -> HostHeartbeat:
+        return HostHeartbeat(
+            target_id=node.target_id,
+            node_id=node.node_id,
+            host_epoch=self.host_epoch,
+            sent_time_ms=_ms(now_s),
+            peers=tuple(n.node_id for n in self._others(node)),
+            dropped_lists_for_you=node.dropped_since_join,
+            queued_lists_for_you=node.queued,
+        )
+
+    def _settle_claim(self, holder_rid: bytes, holder_alive: bool, now_s: float) -> None:
+        claim = self._claims.pop(holder_rid, None)
+        if claim is None:
+            return
+        holder = self._nodes.get(holder_rid)
+        if holder_alive and holder is not None:
+            self._refuse(claim.routing_id, claim.hello, "id_in_use",
+                         "a live connection has joined with that id", now_s)
+            return
+        if holder is not None:
+            self._remove(holder, "disconnected", now_s)
+        self._on_hello(claim.routing_id, claim.hello, now_s, claim.key_ids)
+
     # --- timers -------------------------------------------------------------------------------
 
     def handle_timer(self, now_s: float) -> None:
         """Expire silent nodes and queue due host heartbeats."""
         timeout_s = self.config.heartbeat_timeout_ms / 1000.0
         next_s = now_s + timeout_s
+        for holder_rid, claim in list(self._claims.items()):
+            if now_s - claim.since_s > _CLAIM_TIMEOUT_S:
+                self._settle_claim(holder_rid, True, now_s)
         for node in list(self._nodes.values()):
             if now_s - node.last_seen_s > timeout_s:
                 self._remove(node, "timeout", now_s)
                 continue
             next_s = min(next_s, node.last_seen_s + timeout_s)
             if now_s >= node.next_heartbeat_s:
-                self._control(
-                    node,
-                    HostHeartbeat(
-                        target_id=node.target_id,
-                        node_id=node.node_id,
-                        host_epoch=self.host_epoch,
-                        sent_time_ms=_ms(now_s),
-                        peers=tuple(n.node_id for n in self._others(node)),
-                        dropped_lists_for_you=node.dropped_since_join,
-                        queued_lists_for_you=len(node.data),
-                    ),
-                    now_s,
-                )
+                self._control(node, self._host_heartbeat(node, now_s), now_s)
                 node.next_heartbeat_s = now_s + node.heartbeat_interval_s
             next_s = min(next_s, node.next_heartbeat_s)
+        if self._claims:
+            next_s = min(next_s, now_s + _CLAIM_TIMEOUT_S)
         self._next_timer_s = next_s
 
     # --- output -------------------------------------------------------------------------------
 
     def pop_outgoing(self, now_s: float) -> list[Outgoing]:
-        """Everything that may be sent now: control first, then lists the downlink cap allows.
+        """Everything that may be sent now: control first, then lists the downlink cap allows,
+        taking the senders queued for each recipient in turn.
 
         The shell must report each item back with `sent`, `blocked` (socket full: it is put back)
         or `failed` (peer unreachable).
@@ -468,18 +618,28 @@ class Relay:
                 out.append(Outgoing(rid, frames, nbytes, False, now_s, True))
             data = node.data
             while data:
-                item = data[0]
+                sender = next(iter(data))
+                queue = data[sender]
+                item = queue[0]
                 if item.expires_s <= now_s:
-                    data.popleft()
+                    queue.popleft()
+                    node.queued -= 1
+                    if not queue:
+                        del data[sender]
                     node.stats.stale_lists_for_node += 1
                     node.dropped_since_join += 1
-                    self._drop("stale")
+                    self._drop_from(self._node_stats.get(sender), "stale")
                     continue
                 if not node.bucket.consume(item.nbytes, now_s):
                     next_send_s = min(next_send_s, now_s + node.bucket.wait_time_s(item.nbytes, now_s))
                     break
-                data.popleft()
-                out.append(Outgoing(rid, item.frames, item.nbytes, True, item.arrived_s, True, item.expires_s))
+                queue.popleft()
+                node.queued -= 1
+                if queue:
+                    data.move_to_end(sender)  # next sender's turn
+                else:
+                    del data[sender]
+                out.append(Outgoing(rid, item.frames, item.nbytes, True, item.arrived_s, True, item.expires_s, sender))
             if not data and not node.control:
                 self._pending.discard(rid)
         self._next_send_s = next_send_s
@@ -487,6 +647,9 @@ class Relay:
 
     def sent(self, item: Outgoing, now_s: float) -> None:
         """The shell handed `item` to the socket."""
+        if item.probe:
+            self._settle_claim(item.routing_id, True, now_s)
+            return
         if not item.is_list:
             return
         node = self._nodes.get(item.routing_id)
@@ -499,27 +662,30 @@ class Relay:
         """The socket's pipe to these recipients is full: requeue them in order, retry later."""
         self.send_blocked += len(items)
         for item in reversed(items):
+            if item.probe:  # a full pipe is a live connection
+                self._settle_claim(item.routing_id, True, now_s)
+                continue
             node = self._nodes.get(item.routing_id)
             if node is None:
                 continue
             if item.charged:
                 node.bucket.force(-item.nbytes, now_s)
             if item.is_list:
-                node.data.appendleft(_Queued(item.frames, item.nbytes, item.arrived_s, item.expires_s, ""))
-                if len(node.data) > self.config.queue_max_lists:
-                    node.data.pop()
-                    self._drop("queue_full")
+                self._enqueue(node, _Queued(item.frames, item.nbytes, item.arrived_s, item.expires_s, item.sender), front=True)
             else:
                 node.control.appendleft(item.frames)
             node.blocked_until_s = now_s + retry_after_s
             self._pending.add(item.routing_id)
         self._next_send_s = min(self._next_send_s, now_s + retry_after_s)
 
-    def failed(self, item: Outgoing, reason: str) -> None:
+    def failed(self, item: Outgoing, reason: str, now_s: float | None = None) -> None:
         """The socket could not route `item` (e.g. EHOSTUNREACH: the node's connection is gone)."""
+        if item.probe:
+            self._settle_claim(item.routing_id, False, item.arrived_s if now_s is None else now_s)
+            return
         node = self._nodes.get(item.routing_id)
         if item.is_list:
-            self._drop(reason)
+            self._drop_from(self._node_stats.get(item.sender), reason)
             if node is not None:
                 node.stats.unsendable_lists_for_node += 1
 

@@ -150,9 +150,12 @@ def test_unjoined_node_gets_a_rate_limited_not_joined_hint():
     hints = out["n"]
     assert len(hints) == 1 and isinstance(hints[0], PeerLeft)
     assert (hints[0].node_id, hints[0].reason, hints[0].host_epoch) == ("n", "not_joined", "epoch1")
-    # A spoofed id gets no hint (it is not the sender's own id).
+    # Routing ids are per connection, not node ids: any connection learns it is not joined...
     relay.receive(b"m", heartbeat("n", T0), T0 + 1)
-    assert "m" not in flush(relay, T0 + 1)
+    assert of_type(flush(relay, T0 + 1)["m"], PeerLeft)[0].node_id == "n"
+    # ...except one claiming an id that another live connection holds: it gets nothing.
+    relay.receive(b"m", heartbeat("a", T0), T0 + 2)
+    assert "m" not in flush(relay, T0 + 2)
 
 
 def test_silent_node_times_out_and_peers_are_told():
