@@ -24,6 +24,7 @@ import zmq.asyncio
 
 from protocol import MAX_MESSAGE_BYTES
 
+from .keys import key_ids
 from .relay import Relay, RelayConfig
 
 __all__ = ["HostConfig", "serve", "is_loopback_endpoint", "write_text_atomic"]
@@ -45,6 +46,8 @@ class HostConfig:
     curve_secret_key: the host's own secret certificate (``*.key_secret``), needed with curve_dir.
     send_hwm_messages: ZMQ pipe depth per node; kept small so that overload is handled by the
         relay's drop-oldest queues rather than by ZMQ.
+    receive_hwm_messages: ZMQ receive pipe depth per connection; with the 1 MiB message cap it
+        bounds what one flooding connection can make the host buffer (64 MiB).
     """
 
     bind: str = "tcp://127.0.0.1:5555"
@@ -54,7 +57,7 @@ class HostConfig:
     curve_dir: Path | None = None
     curve_secret_key: Path | None = None
     send_hwm_messages: int = 64
-    receive_hwm_messages: int = 1000
+    receive_hwm_messages: int = 64
     max_message_bytes: int = MAX_MESSAGE_BYTES
 
 
@@ -121,14 +124,23 @@ class _Readable:
 
 
 class _Shell:
-    def __init__(self, config: HostConfig, sock: zmq.asyncio.Socket, relay: Relay) -> None:
+    def __init__(self, config: HostConfig, sock: zmq.asyncio.Socket, relay: Relay, authenticator=None) -> None:
         self.config = config
         self.sock = sock
         self.raw = zmq.Socket.shadow(sock.underlying)  # sync view of the same socket for NOBLOCK calls
         self.relay = relay
+        self.authenticator = authenticator
+
+    def stats(self) -> dict:
+        """The relay's stats plus what only the shell sees (CurveZMQ handshakes refused)."""
+        stats = self.relay.stats(time.time())
+        if self.authenticator is not None:
+            stats["curve_refused"] = self.authenticator.refused
+        return stats
 
     def receive_batch(self) -> int:
         raw, relay = self.raw, self.relay
+        curve = self.authenticator is not None
         n = 0
         while n < _RECV_BATCH:
             try:
@@ -137,7 +149,9 @@ class _Shell:
                 break
             n += 1
             try:
-                relay.receive(parts[0].bytes, parts[1:], time.time())
+                # With CurveZMQ the ZAP handler named the ids this connection's key may use.
+                ids = key_ids(_user_id(parts[-1])) if curve else None
+                relay.receive(parts[0].bytes, parts[1:], time.time(), ids)
             except Exception:  # noqa: BLE001 - a remote message must never take the host down
                 log.exception("relay failed on a message from %r; dropped", parts[0].bytes[:64])
                 relay.rejects["internal_error"] = relay.rejects.get("internal_error", 0) + 1
@@ -175,7 +189,7 @@ class _Shell:
             except zmq.ZMQError as exc:
                 if exc.errno != zmq.EHOSTUNREACH:
                     raise
-                relay.failed(item, "unreachable")
+                relay.failed(item, "unreachable", time.time())
             else:
                 relay.sent(item, time.time())
         if blocked:
@@ -201,8 +215,9 @@ async def serve(
     sock = ctx.socket(zmq.ROUTER)
     try:
         sock.setsockopt(zmq.LINGER, 0)
-        # A restarted node with the same id takes over its old routing id instead of being ignored.
-        sock.setsockopt(zmq.ROUTER_HANDOVER, 1)
+        # No ROUTER_HANDOVER: a connection can never take over another's routing id (nodes let
+        # the ROUTER pick a fresh one per connection; the relay binds node ids to it).
+        sock.setsockopt(zmq.ROUTER_HANDOVER, 0)
         # Unroutable sends raise EHOSTUNREACH (counted) instead of vanishing silently.
         sock.setsockopt(zmq.ROUTER_MANDATORY, 1)
         sock.setsockopt(zmq.MAXMSGSIZE, config.max_message_bytes)
@@ -219,7 +234,7 @@ async def serve(
         sock.bind(config.bind)
         endpoint = sock.getsockopt_string(zmq.LAST_ENDPOINT)
         relay = Relay(config.relay, host_epoch=secrets.token_hex(8), now_s=time.time())
-        shell = _Shell(config, sock, relay)
+        shell = _Shell(config, sock, relay, authenticator)
         log.info("host serving on %s (epoch %s)", endpoint, relay.host_epoch)
         if config.ready_file is not None:
             write_text_atomic(Path(config.ready_file), endpoint + "\n")
@@ -237,11 +252,11 @@ async def serve(
                 busy = shell.receive_batch() == _RECV_BATCH
                 shell.flush()
                 if time.time() >= next_stats_s:
-                    _log_stats(relay.stats(time.time()))
+                    _log_stats(shell.stats())
                     next_stats_s += config.stats_interval_s
         finally:
             readable.close()
-        stats = relay.stats(time.time())
+        stats = shell.stats()
         stats["endpoint"] = endpoint
         return stats
     finally:
@@ -263,6 +278,13 @@ async def _start_curve(ctx: zmq.asyncio.Context, sock: zmq.asyncio.Socket, confi
     sock.curve_publickey = public
     sock.curve_server = True
     return authenticator
+
+
+def _user_id(frame: zmq.Frame) -> str | None:
+    try:
+        return frame.get("User-Id")
+    except zmq.ZMQError:  # no ZAP User-Id on this connection: it may use no id
+        return None
 
 
 def _log_stats(stats: dict) -> None:
