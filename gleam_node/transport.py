@@ -6,13 +6,23 @@ membership announcements. It notices a lost host (silence for `heartbeat_timeout
 restarted one (a host heartbeat with a new epoch) and re-joins by itself; meanwhile `publish()`
 keeps accepting lists (the bounded send queue drops the oldest) so the node works alone.
 
+Identity: the node id is claimed in the Hello; the host binds it to this connection (the ROUTER
+picks the routing id; we set none, so a new socket is a new connection). If the host refuses the
+id (another live node holds it, our CurveZMQ key is authorised for another id, the host is full),
+or the CurveZMQ handshake is refused, `run()` raises `HostRefusedError` with a one-line reason
+(a held id is retried for one heartbeat timeout first: a previous run of ours may still hold it).
+While no Welcome comes, a WARNING every `_NO_WELCOME_WARN_S` says what the socket saw (no
+connection, a failing handshake, or a connection that the host does not answer).
+
 Nothing here blocks the event loop: every socket call is ``NOBLOCK`` and waiting is an awaited
-poll. `publish`, `drain_received` and friends must be called from the loop's thread.
+poll. `publish`, `drain_received` and friends must be called from the loop's thread. The receive
+side is bounded in messages (ZMQ pipe) and in lists and bytes (our queue, oldest dropped).
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import math
 import time
@@ -38,8 +48,9 @@ from protocol import (
     encode_message,
 )
 from protocol.bandwidth import TokenBucket
+from zmq.utils.monitor import parse_monitor_message
 
-__all__ = ["HostLink", "LinkStats", "CurveClientKeys", "CurveKeyError"]
+__all__ = ["HostLink", "LinkStats", "CurveClientKeys", "CurveKeyError", "HostRefusedError"]
 
 log = logging.getLogger(__name__)
 
@@ -53,7 +64,20 @@ _MAX_WAIT_S = 0.1  # longest single poll, so close() and rate changes take effec
 _HELLO_MIN_GAP_S = 0.2
 _HELLO_RETRY_S = 0.02  # while the connection is not up yet
 _SEND_HWM_MESSAGES = 8  # the real queue is ours (drop-oldest); ZMQ's pipe stays short
+_RECV_HWM_MESSAGES = 64  # × the 1 MiB message cap bounds what ZMQ buffers for us
 _RECV_BATCH = 256
+_NO_WELCOME_WARN_S = 10.0
+_REFUSALS = {  # peer_left reasons by which the host refuses our hello (gleam_host.relay.REFUSAL_REASONS)
+    "id_in_use": "node id {node} is in use on {endpoint}: another live node joined with it; give this one "
+                 "another --node-id",
+    "wrong_key": "the host at {endpoint} refused node id {node}: our CurveZMQ key is authorised for another "
+                 "id (the host names keys by node id: its --curve-dir must hold {node}.key with our public key)",
+    "host_full": "the host at {endpoint} is full (it takes no more nodes)",
+}
+
+
+class HostRefusedError(RuntimeError):
+    """The host will not have us: the message is one line saying why and what to change."""
 
 
 def __getattr__(name: str):
@@ -147,6 +171,7 @@ class HostLink:
         curve: CurveZMQ keys, or None for a plain connection.
         send_queue_max_lists: lists waiting for the uplink; the oldest is dropped when full.
         receive_queue_max_lists: peers' lists not yet drained; the oldest is dropped when full.
+        receive_queue_max_bytes: the same queue's bound in sample-block bytes.
         downlink_bytes_per_s: cap the host should apply to what it sends us, 0 = uncapped.
         context: a zmq.asyncio.Context to share; by default the global instance.
     """
@@ -166,6 +191,7 @@ class HostLink:
         receive_queue_max_lists: int = 64,
         context: zmq.asyncio.Context | None = None,
         downlink_bytes_per_s: float = 0.0,
+        receive_queue_max_bytes: int = 16 * 1024 * 1024,
     ) -> None:
         # Validate ids and intervals by building the Hello now: local misuse raises here.
         self._hello = Hello(
@@ -196,6 +222,13 @@ class HostLink:
         self._send_queue_max = send_queue_max_lists
         self._received: deque[SampleList] = deque()
         self._received_max = receive_queue_max_lists
+        self._received_max_bytes = receive_queue_max_bytes
+        self._received_bytes = 0
+        self._monitor: zmq.Socket | None = None
+        self._seen: dict[str, float] = {}  # socket event name -> last time, for the no-welcome hint
+        self._refused: tuple[str, float] | None = None  # (reason, first refusal time) while refused
+        self._failure: HostRefusedError | None = None
+        self._not_joined_since_s = self._last_no_welcome_warn_s = time.time()
         self._events: deque = deque(maxlen=256)
         self._received_event = asyncio.Event()
         now_s = time.time()
@@ -261,6 +294,7 @@ class HostLink:
         """Peers' lists received since the last call, oldest first."""
         out = list(self._received)
         self._received.clear()
+        self._received_bytes = 0
         self._received_event.clear()
         return out
 
@@ -312,6 +346,9 @@ class HostLink:
                 if self._closing:
                     break
                 self._receive_batch()
+                self._on_socket_events(time.time())
+                if self._failure is not None:
+                    raise self._failure
                 self._on_timers(time.time())
         finally:
             self._close_socket()
@@ -342,12 +379,13 @@ class HostLink:
     def _open_socket(self) -> None:
         sock = self._ctx.socket(zmq.DEALER)
         sock.setsockopt(zmq.LINGER, 0)
-        sock.setsockopt(zmq.ROUTING_ID, self.node_id.encode())
+        # No ROUTING_ID: the host's ROUTER gives each connection its own, so nobody can pose as
+        # our connection, and a fresh socket after a stall is never mistaken for the stale one.
         # Queue only on a live connection: while the host is away sends fail fast (EAGAIN) and our
         # own bounded queue decides what is kept, instead of stale Hellos piling up in ZMQ.
         sock.setsockopt(zmq.IMMEDIATE, 1)
         sock.setsockopt(zmq.SNDHWM, _SEND_HWM_MESSAGES)
-        sock.setsockopt(zmq.RCVHWM, 1000)
+        sock.setsockopt(zmq.RCVHWM, _RECV_HWM_MESSAGES)
         sock.setsockopt(zmq.MAXMSGSIZE, MAX_MESSAGE_BYTES)
         sock.setsockopt(zmq.RECONNECT_IVL, 100)
         sock.setsockopt(zmq.RECONNECT_IVL_MAX, 1000)
@@ -355,12 +393,26 @@ class HostLink:
             sock.curve_secretkey = self.curve.secret_key
             sock.curve_publickey = self.curve.public_key
             sock.curve_serverkey = self.curve.server_public_key
+        raw = zmq.Socket.shadow(sock.underlying)
+        # The socket's own events tell why no Welcome comes (no TCP connection, a refused or
+        # failing handshake); read without blocking on every wake-up.
+        self._monitor_sock = sock.get_monitor_socket(
+            zmq.EVENT_CONNECTED | zmq.EVENT_CONNECT_RETRIED | zmq.EVENT_DISCONNECTED
+            | zmq.EVENT_HANDSHAKE_SUCCEEDED | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL
+            | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL | zmq.EVENT_HANDSHAKE_FAILED_AUTH
+        )
+        self._monitor = zmq.Socket.shadow(self._monitor_sock.underlying)
         sock.connect(self.endpoint)
         self._sock = sock
-        self._raw = zmq.Socket.shadow(sock.underlying)
+        self._raw = raw
         self._last_host_s = time.time()
 
     def _close_socket(self) -> None:
+        if self._monitor is not None:
+            with contextlib.suppress(zmq.ZMQError):
+                self._sock.disable_monitor()
+            self._monitor_sock.close(linger=0)
+            self._monitor = self._monitor_sock = None
         if self._sock is not None:
             self._sock.close(linger=0)
         self._sock = None
@@ -446,6 +498,16 @@ class HostLink:
                 self._next_heartbeat_s = now_s + self._heartbeat_interval_s
             self._pump(now_s)
         else:
+            if self._refused is not None:
+                reason, since_s = self._refused
+                if reason != "id_in_use" or now_s - since_s > self._heartbeat_timeout_s:
+                    self._fail(_REFUSALS.get(reason, "the host at {endpoint} refused us ({reason})").format(
+                        node=self.node_id, endpoint=self.endpoint, reason=reason))
+                    return
+            if now_s - self._last_no_welcome_warn_s >= _NO_WELCOME_WARN_S:
+                self._last_no_welcome_warn_s = now_s
+                log.warning("%s: no welcome from %s for %.0f s: %s", self.node_id, self.endpoint,
+                            now_s - self._not_joined_since_s, self._why_no_welcome(now_s))
             if now_s - self._last_host_s > self._heartbeat_timeout_s:
                 # Still no Welcome: start over on a fresh socket (cheap; drops ZMQ's stale state).
                 self._reconnect(now_s)
@@ -455,6 +517,40 @@ class HostLink:
     def _lost_host(self) -> None:
         self.joined = False
         self.peers = frozenset()
+        self._not_joined_since_s = self._last_no_welcome_warn_s = time.time()
+
+    def _fail(self, text: str) -> None:
+        log.error("%s: %s", self.node_id, text)
+        self._failure = HostRefusedError(text)
+
+    def _on_socket_events(self, now_s: float) -> None:
+        if self._monitor is None:
+            return
+        while True:
+            try:
+                event = parse_monitor_message(self._monitor.recv_multipart(zmq.NOBLOCK))
+            except zmq.Again:
+                return
+            kind, value = event["event"], event["value"]
+            self._seen[zmq.Event(kind).name] = now_s
+            if kind == zmq.EVENT_HANDSHAKE_FAILED_AUTH:
+                self._fail(f"the host at {self.endpoint} refused our CurveZMQ key (--curve-secret-key): its "
+                           f"public key is not in the host's --curve-dir")
+            elif kind == zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL and value == zmq.PROTOCOL_ERROR_ZMTP_MECHANISM_MISMATCH:
+                mine = "uses CurveZMQ" if self.curve is not None else "does not use CurveZMQ"
+                self._fail(f"the host at {self.endpoint} and this node disagree on CurveZMQ (this node {mine}): "
+                           f"give both keys (--curve-secret-key, --curve-server-key) or neither, as the host does")
+
+    def _why_no_welcome(self, now_s: float) -> str:
+        """A guess from the socket's recent events (last heartbeat timeout) at why we are not joined."""
+        recent = {k for k, t in self._seen.items() if now_s - t <= max(self._heartbeat_timeout_s, 2.0)}
+        if "HANDSHAKE_FAILED_NO_DETAIL" in recent or "HANDSHAKE_FAILED_PROTOCOL" in recent:
+            return ("the connection is up but the CurveZMQ handshake fails: is --curve-server-key the host's "
+                    "public key (and is it a gleam-host)?")
+        if "HANDSHAKE_SUCCEEDED" in recent or "CONNECTED" in recent:
+            return ("connected, but the host does not answer our hello: is it a gleam-host of protocol v1? "
+                    "(its log says why it drops our messages)")
+        return "cannot connect: is gleam-host running there, and are the address and port right (firewall)?"
 
     def _reject(self, reason: str) -> None:
         self.stats.rejected[reason] = self.stats.rejected.get(reason, 0) + 1
@@ -487,6 +583,7 @@ class HostLink:
                 log.info("%s joined %s (epoch %s, peers %s)", self.node_id, self.target_id, msg.host_epoch, list(msg.peers))
             self._ever_joined = True
             self.joined = True
+            self._refused = None
             # Beat at least as often as the host asks, and three times per its timeout, so a host
             # configured with a short timeout never drops a node that only heartbeats.
             self._heartbeat_interval_s = max(_MIN_HEARTBEAT_INTERVAL_S, min(
@@ -511,6 +608,15 @@ class HostLink:
             self.peers = frozenset(msg.peers)
             self.stats.host_dropped_lists_for_us = msg.dropped_lists_for_you
             self.stats.host_queued_lists_for_us = msg.queued_lists_for_you
+        elif isinstance(msg, PeerLeft) and msg.node_id == self.node_id and msg.reason in _REFUSALS:
+            # The host refuses our hello; the timers give up (at once, or after a heartbeat timeout
+            # for a held id) unless a Welcome comes first. Hellos go on at the usual interval.
+            if self.joined:
+                self._lost_host()
+            if self._refused is None:
+                log.warning("%s: host %s refused our hello (%s)", self.node_id, self.endpoint, msg.reason)
+                self._refused = (msg.reason, now_s)
+            self._last_host_s = now_s
         elif isinstance(msg, PeerLeft) and msg.node_id == self.node_id:
             # The host does not have us joined (it restarted, or timed us out): join it now.
             if self.joined:
@@ -540,10 +646,13 @@ class HostLink:
                 self._reject("own_list")
                 return
             self._last_host_s = now_s
-            if len(self._received) >= self._received_max:
-                self._received.popleft()
-                self.stats.dropped_received_overflow += 1
             self._received.append(msg)
+            self._received_bytes += len(msg.block)
+            while len(self._received) > self._received_max or (
+                self._received_bytes > self._received_max_bytes and len(self._received) > 1
+            ):
+                self._received_bytes -= len(self._received.popleft().block)
+                self.stats.dropped_received_overflow += 1
             self.stats.lists_received += 1
             self.stats.bytes_received += len(frames[0]) + len(frames[1])
             self._received_event.set()

@@ -7,7 +7,8 @@ it arrived intact), and records everything it receives and every membership even
 
     python tests/integration/relay_peer.py --endpoint tcp://127.0.0.1:PORT --node-id a --out a.json
 
-Stops on SIGTERM/SIGINT or after --duration-s: sends Leave, writes the JSON, exits 0.
+Stops on SIGTERM/SIGINT or after --duration-s: sends Leave, writes the JSON, exits 0. If the host
+refuses it (id in use, CurveZMQ key refused), it writes the JSON, prints the reason and exits 2.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ ROOT = Path(__file__).resolve().parents[2]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from gleam_node.transport import CurveClientKeys, HostLink  # noqa: E402
+from gleam_node.transport import CurveClientKeys, HostLink, HostRefusedError  # noqa: E402
 from protocol import PeerJoined, PeerLeft, SampleList, Welcome, encode_samples  # noqa: E402
 from protocol.bandwidth import parse_rate  # noqa: E402
 
@@ -179,6 +180,7 @@ async def amain(args) -> int:
     )
     rec = Recorder(args, link)
     run_task = asyncio.create_task(link.run())
+    run_task.add_done_callback(lambda _t: stop.set())  # the link only ends by itself when refused
     tasks = [
         asyncio.create_task(_publish(args, link, rec, stop)),
         asyncio.create_task(_receive(link, rec, stop)),
@@ -195,7 +197,12 @@ async def amain(args) -> int:
     for ev in link.drain_events():
         rec.on_event(ev, now_s)
     await link.close()
-    await run_task
+    try:
+        await run_task
+    except HostRefusedError as exc:
+        _write_json_atomic(Path(args.out), dict(rec.snapshot(final=True), refused=str(exc)))
+        print(f"relay_peer: {exc}", file=sys.stderr)
+        return 2
     _write_json_atomic(Path(args.out), rec.snapshot(final=True))
     return 0
 

@@ -360,9 +360,15 @@ def test_curve_admits_only_nodes_whose_public_keys_are_in_the_curve_dir(procs, t
     for out in (m_out, e_out):
         rec = procs.wait_peer(out, lambda r: r is not None, 5.0, "the intruders' records")
         assert not rec["joined"] and rec["received_total"] == 0 and rec["link"]["joins"] == 0
-    for proc in (a, b, mallory, eve):
+    # Both intruders are told, and give up with exit 2 and one line saying why.
+    for proc, fragment in ((mallory, "refused our CurveZMQ key"), (eve, "disagree on CurveZMQ")):
+        procs.wait_for(lambda p=proc: not p.alive(), 10.0, f"{proc.name} to give up")
+        assert proc.popen.returncode == 2 and fragment in proc.stderr_tail(), proc.stderr_tail()
+    for proc in (a, b):
         proc.stop()
     host.stop(sig=signal.SIGINT)  # Ctrl-C is a clean shutdown too
     stats = host.last_json_line()
     assert set(stats["nodes"]) == {"a", "b"}
     assert stats["rejects_total"] == 0  # the intruders never got a single message through
+    assert stats["curve_refused"] >= 1  # mallory's handshake, counted (and logged at WARNING)
+    assert "CurveZMQ refused a node" in host.stderr_tail(20000)
