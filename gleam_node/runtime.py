@@ -343,7 +343,14 @@ class NodeRuntime:
         # The link only ends on close(); ending by itself is a failure the node must not hide.
         if task.cancelled() or task.exception() is None:
             return
-        log.error("node %s: host link failed: %s", self.config.node_id, task.exception())
+        from gleam_node.transport import HostRefusedError
+
+        exc = task.exception()
+        if isinstance(exc, HostRefusedError):  # our id or keys are wrong: a configuration error
+            self._exit_code, self._failure = 2, str(exc)
+            self.request_stop("refused by the host")
+            return
+        log.error("node %s: host link failed: %s", self.config.node_id, exc)
         self._exit_code = 1
         self.request_stop("host link failed")
 
