@@ -20,9 +20,11 @@ from protocol.bandwidth import format_rate, parse_rate
 
 from .keys import KeyFileError, generate_keypair
 from .relay import RelayConfig
-from .server import HostConfig, serve
+from .server import HostConfig, check_bind_endpoint, serve
 
 log = logging.getLogger(__name__)
+
+DEFAULT_NODE_BANDWIDTH = "128kB/s"  # per sender (see --node-bandwidth)
 
 
 def _rate(text: str) -> float:
@@ -43,6 +45,10 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--heartbeat-timeout-ms", type=int, default=3000, help="drop a node silent this long (default %(default)s)")
     p.add_argument("--downlink-bandwidth", type=_rate, default=0.0, metavar="RATE",
                    help="cap on what the host sends each node, e.g. 64kB/s, 512kbit/s (default unlimited)")
+    p.add_argument("--node-bandwidth", type=_rate, default=DEFAULT_NODE_BANDWIDTH, metavar="RATE",
+                   help="what each node may send the host; lists beyond it are dropped, so one node cannot "
+                        "crowd out the others (default %(default)s: twice the 64 kB/s device budget the "
+                        "policies are made for; 0 = unlimited)")
     p.add_argument("--queue-max-lists", type=int, default=16, help="per-node queue of lists; oldest dropped when full (default %(default)s)")
     p.add_argument("--stats-interval-s", type=float, default=5.0, help="log stats this often, 0 = never (default %(default)s)")
     p.add_argument("--curve-dir", type=Path, help="turn on CurveZMQ: directory of authorised node public keys (*.key)")
@@ -94,11 +100,21 @@ def main(argv: list[str] | None = None) -> int:
     if args.curve_dir is not None and args.curve_secret_key is None:
         print("gleam-host: --curve-dir needs --curve-secret-key (the host's *.key_secret file)", file=sys.stderr)
         return 2
+    if args.curve_secret_key is not None and args.curve_dir is None:
+        print("gleam-host: --curve-secret-key needs --curve-dir (the authorised nodes' *.key files); "
+              "without it the host would run unencrypted", file=sys.stderr)
+        return 2
+    try:
+        check_bind_endpoint(args.bind)
+    except ValueError as exc:
+        print(f"gleam-host: --bind {exc}", file=sys.stderr)
+        return 2
     try:
         relay_config = RelayConfig(
             heartbeat_timeout_ms=args.heartbeat_timeout_ms,
             downlink_bytes_per_s=args.downlink_bandwidth,
             queue_max_lists=args.queue_max_lists,
+            node_bytes_per_s=args.node_bandwidth,
         )
     except ValueError as exc:
         print(f"gleam-host: {exc}", file=sys.stderr)
@@ -111,7 +127,8 @@ def main(argv: list[str] | None = None) -> int:
         curve_dir=args.curve_dir,
         curve_secret_key=args.curve_secret_key,
     )
-    log.info("downlink cap per node: %s", format_rate(args.downlink_bandwidth))
+    log.info("downlink cap per node: %s, uplink budget per node: %s", format_rate(args.downlink_bandwidth),
+             format_rate(args.node_bandwidth))
     try:
         stats = asyncio.run(_serve_until_signal(config))
     except (KeyFileError, ValueError) as exc:

@@ -27,7 +27,7 @@ from protocol import MAX_MESSAGE_BYTES
 from .keys import key_ids
 from .relay import Relay, RelayConfig
 
-__all__ = ["HostConfig", "serve", "is_loopback_endpoint", "write_text_atomic"]
+__all__ = ["HostConfig", "serve", "is_loopback_endpoint", "check_bind_endpoint", "write_text_atomic"]
 
 log = logging.getLogger(__name__)
 
@@ -76,6 +76,28 @@ def is_loopback_endpoint(endpoint: str) -> bool:
         return ipaddress.ip_address(host).is_loopback
     except ValueError:
         return False
+
+
+def check_bind_endpoint(endpoint: str) -> str:
+    """`endpoint` if ZeroMQ can bind it as meant, else ValueError saying what is wrong.
+
+    ZeroMQ itself takes ``tcp://127.0.0.1:99999`` and binds some other port, so the port is checked
+    here: 1-65535, or ``*`` for any free port.
+    """
+    parts = urlsplit(endpoint)
+    if parts.scheme in ("ipc", "inproc"):
+        if not endpoint.split("://", 1)[1]:
+            raise ValueError(f"{endpoint!r}: {parts.scheme}:// needs a path or name")
+        return endpoint
+    if parts.scheme != "tcp" or "://" not in endpoint:
+        raise ValueError(f"{endpoint!r}: expected tcp://HOST:PORT (or ipc://PATH)")
+    rest = endpoint.split("://", 1)[1]
+    host, sep, port = rest.rpartition(":")
+    if not sep or not host:
+        raise ValueError(f"{endpoint!r}: expected tcp://HOST:PORT (PORT 1-65535, or * for any free port)")
+    if port != "*" and not (port.isdigit() and 1 <= int(port) <= 65535):
+        raise ValueError(f"{endpoint!r}: port {port!r} is not 1-65535 (or * for any free port)")
+    return endpoint
 
 
 def write_text_atomic(path: Path, text: str) -> None:

@@ -115,10 +115,16 @@ def build_config(args: argparse.Namespace):
     # ZeroMQ would only refuse a malformed endpoint inside the running link.
     if args.host is not None and not re.fullmatch(r"tcp://(\[[0-9A-Fa-f:.]+\]|[^:/\s]+):\d{1,5}|ipc://\S+", args.host):
         raise ValueError(f"--host {args.host!r}: expected tcp://HOST:PORT (or ipc://PATH)")
+    if args.host is not None and args.host.startswith("tcp://") and not 1 <= int(args.host.rsplit(":", 1)[1]) <= 65535:
+        raise ValueError(f"--host {args.host!r}: port {args.host.rsplit(':', 1)[1]} is not 1-65535")
     for flag in ("intrinsics", "target", "policy_file", "curve_secret_key", "curve_server_key"):
         path = getattr(args, flag)
         if path is not None and not path.is_file():
             raise ValueError(f"--{flag.replace('_', '-')} {path}: no such file")
+    if args.out is not None:
+        from gleam_node.outputs.files import check_output_dir
+
+        check_output_dir(args.out)  # now, not after the camera is up and the first map is composed
     return NodeConfig(
         camera=args.camera, node_id=node_id, policy=policy, target_path=args.target,
         intrinsics_path=args.intrinsics, fov_deg=args.fov_deg, camera_size=_size(args.camera_size),

@@ -13,6 +13,7 @@ import logging
 import math
 import os
 import pathlib
+import re
 import threading
 from dataclasses import dataclass, field
 
@@ -161,6 +162,13 @@ def _read_matrix(fs: cv2.FileStorage, name: str, path: pathlib.Path) -> np.ndarr
     return np.asarray(mat, dtype=np.float64)
 
 
+def _cv_reason(exc: BaseException) -> str:
+    """OpenCV's one-line reason from a cv2.error ("Assertion failed: isMap()" and the like)."""
+    text = " ".join(str(exc).split())
+    m = re.search(r"error: \(-?\d+:([^)]*)\) (.*?)(?: in function.*)?$", text)
+    return f"OpenCV: {m.group(1)}: {m.group(2)}" if m else text[:160]
+
+
 def load_intrinsics(path: str | os.PathLike) -> Intrinsics:
     """Intrinsics from an OpenCV FileStorage file (.yaml/.yml/.json/.xml).
 
@@ -196,6 +204,8 @@ def load_intrinsics(path: str | os.PathLike) -> Intrinsics:
             log.warning("%s: no image_width/image_height; assuming %dx%d from the principal point", path, w, h)
         else:
             w, h = int(width.real()), int(height.real())
+    except cv2.error as exc:  # a truncated or hand-broken file trips OpenCV's own asserts
+        raise IntrinsicsError(f"{path}: truncated or malformed ({_cv_reason(exc)})") from None
     finally:
         fs.release()
     try:

@@ -86,6 +86,28 @@ def _write_atomic(path: str | os.PathLike, write: Callable[[io.BufferedWriter], 
     return path
 
 
+def check_output_dir(path: str | os.PathLike, flag: str = "--out") -> pathlib.Path:
+    """Create `path` if needed and prove a file can be written in it (start-up check of ``--out``).
+
+    Raises OutputError, one line naming the flag and the path: a file where a folder should be, a
+    folder that cannot be created, or one that cannot be written to.
+    """
+    path = pathlib.Path(path)
+    if path.exists() and not path.is_dir():
+        raise OutputError(f"{flag} {path}: is a file, not a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(f"{flag} {path}: cannot create the folder ({exc.strerror or exc})") from None
+    try:
+        fd, probe = tempfile.mkstemp(dir=path, prefix=".gleam-write-check.", suffix=".tmp")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise OutputError(f"{flag} {path}: cannot write there ({exc.strerror or exc})") from None
+    return path
+
+
 def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> pathlib.Path:
     """Write data to path atomically (temporary file in the same folder + os.replace)."""
     return _write_atomic(path, lambda f: f.write(data))

@@ -41,6 +41,7 @@ right, y up along the marker image, z out of the marker.
 
 from __future__ import annotations
 
+import difflib
 import math
 import os
 import pathlib
@@ -193,7 +194,8 @@ class _Fields:
         self.used.add(name)
         if name not in self.table:
             if default is ...:
-                raise self.fail(name, "missing")
+                typo = difflib.get_close_matches(name, [k for k in self.table if k not in self.used], n=1, cutoff=0.6)
+                raise self.fail(name, f"missing (is {self.prefix}{typo[0]} a typo of it?)" if typo else "missing")
             return default
         return self.table[name]
 
@@ -232,7 +234,8 @@ class _Fields:
     def check_unknown(self) -> None:
         unknown = sorted(set(self.table) - self.used)
         if unknown:
-            raise self.fail(unknown[0], "unknown field")
+            close = difflib.get_close_matches(unknown[0], sorted(self.used), n=1, cutoff=0.6)
+            raise self.fail(unknown[0], f"unknown field (did you mean {self.prefix}{close[0]}?)" if close else "unknown field")
 
 
 def _table(f: _Fields, name: str) -> dict | None:
