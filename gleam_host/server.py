@@ -9,11 +9,13 @@ queue instead of blocking the loop).
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import ipaddress
 import json
 import logging
 import os
 import secrets
+import socket
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,6 +23,7 @@ from urllib.parse import urlsplit
 
 import zmq
 import zmq.asyncio
+from zmq.utils.monitor import parse_monitor_message
 
 from protocol import MAX_MESSAGE_BYTES
 
@@ -145,6 +148,92 @@ class _Readable:
         self._loop.remove_reader(self._fd)
 
 
+class _ConnectionWatch:
+    """Counts (and logs at WARNING) connections the host's socket drops for breaking the protocol.
+
+    ZeroMQ closes a connection that sends a frame over ``ZMQ_MAXMSGSIZE`` (or a broken handshake)
+    without telling the application. The socket monitor reports every accepted and every closed
+    connection by file descriptor; on "accepted" we keep a duplicate of the descriptor, so on
+    "disconnected" the kernel socket is still there to ask: if the peer had closed it (end of
+    stream), it was an ordinary goodbye; if its bytes are still unread, ZeroMQ gave up on them,
+    i.e. the frame was oversized or the framing broken. Then our duplicate is closed too.
+    """
+
+    _EVENTS = (zmq.EVENT_ACCEPTED | zmq.EVENT_DISCONNECTED | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
+               | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL)
+
+    def __init__(self, sock: zmq.asyncio.Socket) -> None:
+        self._async = sock.get_monitor_socket(self._EVENTS)
+        self._monitor = zmq.Socket.shadow(self._async.underlying)
+        self._sock = sock
+        self._open: dict[int, tuple[socket.socket, str]] = {}
+        self.counts: dict[str, int] = {}
+        self._warned_s = -1e9
+        self._suppressed = 0
+
+    def poll(self) -> None:
+        while True:
+            try:
+                event = parse_monitor_message(self._monitor.recv_multipart(zmq.NOBLOCK))
+            except zmq.Again:
+                return
+            kind, value = event["event"], event["value"]
+            if kind == zmq.EVENT_ACCEPTED:
+                self._accepted(value)
+            elif kind == zmq.EVENT_DISCONNECTED:
+                self._disconnected(value)
+            else:
+                self._count("handshake_failed", "a connection failed the ZMTP/CurveZMQ handshake (a node "
+                            "without keys on a CurveZMQ host, or the reverse, or not a gleam node)")
+
+    def _accepted(self, fd: int) -> None:
+        old = self._open.pop(fd, None)
+        if old is not None:  # the closing of the previous holder of this fd was missed
+            old[0].close()
+        try:
+            dup = socket.socket(fileno=os.dup(fd))
+            peer = "%s:%s" % dup.getpeername()[:2]
+        except OSError:
+            return  # already gone (or not a TCP socket: ipc)
+        self._open[fd] = (dup, peer)
+
+    def _disconnected(self, fd: int) -> None:
+        entry = self._open.pop(fd, None)
+        if entry is None:
+            return
+        dup, peer = entry
+        try:
+            dup.setblocking(False)
+            broken = dup.recv(1, socket.MSG_PEEK) != b""  # unread bytes: ZeroMQ refused them
+        except BlockingIOError:
+            broken = True  # the peer still holds it open: we closed it
+        except OSError:
+            broken = False  # reset by the peer
+        finally:
+            dup.close()
+        if broken:
+            self._count("oversize_frame", f"dropped the connection from {peer}: it sent a frame over the "
+                        f"{MAX_MESSAGE_BYTES // 1024} KiB limit (or broke the ZMTP framing)")
+
+    def _count(self, reason: str, text: str) -> None:
+        self.counts[reason] = self.counts.get(reason, 0) + 1
+        now_s = time.monotonic()
+        if now_s - self._warned_s < 5.0:
+            self._suppressed += 1
+            return
+        more = f" ({self._suppressed} more in the last 5 s)" if self._suppressed else ""
+        self._warned_s, self._suppressed = now_s, 0
+        log.warning("%s%s", text, more)
+
+    def close(self) -> None:
+        with contextlib.suppress(zmq.ZMQError):
+            self._sock.disable_monitor()
+        self._async.close(linger=0)
+        for dup, _ in self._open.values():
+            dup.close()
+        self._open.clear()
+
+
 class _Shell:
     def __init__(self, config: HostConfig, sock: zmq.asyncio.Socket, relay: Relay, authenticator=None) -> None:
         self.config = config
@@ -152,10 +241,15 @@ class _Shell:
         self.raw = zmq.Socket.shadow(sock.underlying)  # sync view of the same socket for NOBLOCK calls
         self.relay = relay
         self.authenticator = authenticator
+        self.watch: _ConnectionWatch | None = None
 
     def stats(self) -> dict:
         """The relay's stats plus what only the shell sees (CurveZMQ handshakes refused)."""
+        if self.watch is not None:
+            self.watch.poll()
         stats = self.relay.stats(time.time())
+        if self.watch is not None:
+            stats["connections_dropped"] = dict(sorted(self.watch.counts.items()))
         if self.authenticator is not None:
             stats["curve_refused"] = self.authenticator.refused
         return stats
@@ -262,6 +356,7 @@ async def serve(
             write_text_atomic(Path(config.ready_file), endpoint + "\n")
         next_stats_s = time.time() + config.stats_interval_s if config.stats_interval_s > 0 else float("inf")
         readable = _Readable(asyncio.get_running_loop(), shell.raw)
+        shell.watch = _ConnectionWatch(sock)
         try:
             busy = False
             while not stop.is_set():
@@ -273,12 +368,14 @@ async def serve(
                     await readable.wait(wait_s)
                 busy = shell.receive_batch() == _RECV_BATCH
                 shell.flush()
+                shell.watch.poll()
                 if time.time() >= next_stats_s:
                     _log_stats(shell.stats())
                     next_stats_s += config.stats_interval_s
+            stats = shell.stats()
         finally:
             readable.close()
-        stats = shell.stats()
+            shell.watch.close()
         stats["endpoint"] = endpoint
         return stats
     finally:

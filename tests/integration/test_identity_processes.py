@@ -148,3 +148,30 @@ def test_curve_a_key_for_b_cannot_join_as_a_and_a_stolen_key_cannot_take_a_live_
     stats = host.last_json_line()
     assert stats["rejects"]["wrong_key"] >= 1 and stats["rejects"]["id_in_use"] >= 1
     assert stats["nodes"]["a"]["joins"] == 1 and set(stats["nodes"]) == {"a", "b"}
+
+
+def test_oversize_frames_are_counted_and_logged_and_goodbyes_are_not(procs):
+    host, endpoint = procs.host()
+    a, a_out = procs.peer("a", endpoint)
+    procs.wait_peer(a_out, lambda r: r["joined"], 15.0, "a to join", a)
+    ctx = zmq.Context()
+    try:
+        for _ in range(3):  # ordinary connections that come and go: not counted
+            s = ctx.socket(zmq.DEALER)
+            s.connect(endpoint)
+            s.send_multipart(_impostor_messages("polite", 0)[0])
+            assert s.poll(5000)
+            s.close(linger=0)
+        big = ctx.socket(zmq.DEALER)
+        big.connect(endpoint)
+        big.send_multipart([TARGET.encode(), b"\0" * (100 * 1024 * 1024)])  # 100 MB, 100x the cap
+        procs.wait_for(lambda: "sent a frame over the 1024 KiB limit" in host.stderr_tail(100_000), 15.0,
+                       "the host's warning about the oversize frame")
+        big.close(linger=0)
+    finally:
+        ctx.term()
+    assert procs.read_json(a_out)["joined"]
+    a.stop()
+    host.stop()
+    stats = host.last_json_line()
+    assert stats["connections_dropped"] == {"oversize_frame": 1}, stats["connections_dropped"]
