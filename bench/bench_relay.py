@@ -97,7 +97,8 @@ class RelayProcess:
         env = dict(os.environ, PYTHONPATH=str(ROOT))
         if kind == "gleam":
             argv = [sys.executable, "-m", "gleam_host", "--bind", "tcp://127.0.0.1:*", "--ready-file", str(ready),
-                    "--stats-interval-s", "0", "--queue-max-lists", "64", "--log-level", "WARNING"]  # fmt: skip
+                    "--stats-interval-s", "0", "--queue-max-lists", "64", "--log-level", "WARNING",
+                    "--node-bandwidth", "0"]  # raw relay throughput: no per-sender budget  # fmt: skip
         else:
             argv = [sys.executable, str(Path(__file__).resolve()), "--serve-proxy", str(ready)]
         self.proc = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.PIPE, text=True)

@@ -356,7 +356,9 @@ def run_demo(
     dirs = _prepare_out_dir(out)
     ready_file = dirs["logs"] / "host.endpoint"
     host = _Child("host", _entry_command("gleam_host.cli") + [
-        "--bind", "tcp://127.0.0.1:*", "--ready-file", str(ready_file), "--log-level", config.log_level],
+        "--bind", "tcp://127.0.0.1:*", "--ready-file", str(ready_file), "--log-level", config.log_level,
+        # Each node's budget at the host: room above its own cap (uncapped nodes: no budget).
+        "--node-bandwidth", "0" if bandwidth_bytes_per_s <= 0 else f"{max(128_000, 2 * bandwidth_bytes_per_s):.0f}"],
         dirs["logs"] / "host.log", None)
     node_ids = [f"node-{k}" for k in range(config.nodes)]
     azimuths = [360.0 * k / config.nodes for k in range(config.nodes)]
