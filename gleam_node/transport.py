@@ -66,7 +66,7 @@ _HELLO_RETRY_S = 0.02  # while the connection is not up yet
 _SEND_HWM_MESSAGES = 8  # the real queue is ours (drop-oldest); ZMQ's pipe stays short
 _RECV_HWM_MESSAGES = 64  # × the 1 MiB message cap bounds what ZMQ buffers for us
 _RECV_BATCH = 256
-_NO_WELCOME_WARN_S = 10.0
+_NO_WELCOME_WARN_S = 5.0  # first "no welcome" warning after this, then as often
 _REFUSALS = {  # peer_left reasons by which the host refuses our hello (gleam_host.relay.REFUSAL_REASONS)
     "id_in_use": "node id {node} is in use on {endpoint}: another live node joined with it; give this one "
                  "another --node-id",
