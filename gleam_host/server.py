@@ -179,7 +179,10 @@ class _ConnectionWatch:
                 return
             kind, value = event["event"], event["value"]
             if kind == zmq.EVENT_ACCEPTED:
-                self._accepted(value)
+                try:
+                    self._accepted(value)
+                except Exception:  # noqa: BLE001 - bookkeeping must never take the host down
+                    log.exception("connection watch: could not follow descriptor %s", value)
             elif kind == zmq.EVENT_DISCONNECTED:
                 self._disconnected(value)
             else:
@@ -192,9 +195,13 @@ class _ConnectionWatch:
             old[0].close()
         try:
             dup = socket.socket(fileno=os.dup(fd))
-            peer = "%s:%s" % dup.getpeername()[:2]
         except OSError:
-            return  # already gone (or not a TCP socket: ipc)
+            return  # already gone
+        try:
+            name = dup.getpeername()
+        except OSError:
+            name = "?"
+        peer = f"{name[0]}:{name[1]}" if isinstance(name, tuple) else (name or "a local (ipc) peer")
         self._open[fd] = (dup, peer)
 
     def _disconnected(self, fd: int) -> None:
