@@ -10,7 +10,8 @@ Identity: the node id is claimed in the Hello; the host binds it to this connect
 picks the routing id; we set none, so a new socket is a new connection). If the host refuses the
 id (another live node holds it, our CurveZMQ key is authorised for another id, the host is full),
 or the CurveZMQ handshake is refused, `run()` raises `HostRefusedError` with a one-line reason
-(a held id is retried for one heartbeat timeout first: a previous run of ours may still hold it).
+(a held id is retried for a heartbeat timeout and two intervals first: a previous run of ours may
+still hold it).
 While no Welcome comes, a WARNING every `_NO_WELCOME_WARN_S` says what the socket saw (no
 connection, a failing handshake, or a connection that the host does not answer).
 
@@ -500,7 +501,10 @@ class HostLink:
         else:
             if self._refused is not None:
                 reason, since_s = self._refused
-                if reason != "id_in_use" or now_s - since_s > self._heartbeat_timeout_s:
+                # A held id may be our own previous run's, which the host frees within two missed
+                # heartbeats; retry that long, and more, before giving up.
+                patience_s = self._heartbeat_timeout_s + 2.0 * self._heartbeat_interval_s
+                if reason != "id_in_use" or now_s - since_s > patience_s:
                     self._fail(_REFUSALS.get(reason, "the host at {endpoint} refused us ({reason})").format(
                         node=self.node_id, endpoint=self.endpoint, reason=reason))
                     return
@@ -609,7 +613,7 @@ class HostLink:
             self.stats.host_dropped_lists_for_us = msg.dropped_lists_for_you
             self.stats.host_queued_lists_for_us = msg.queued_lists_for_you
         elif isinstance(msg, PeerLeft) and msg.node_id == self.node_id and msg.reason in _REFUSALS:
-            # The host refuses our hello; the timers give up (at once, or after a heartbeat timeout
+            # The host refuses our hello; the timers give up (at once, or after a heartbeat timeout and two intervals
             # for a held id) unless a Welcome comes first. Hellos go on at the usual interval.
             if self.joined:
                 self._lost_host()

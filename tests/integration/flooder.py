@@ -40,6 +40,7 @@ def main(argv=None) -> int:
     s = ctx.socket(zmq.DEALER)
     s.setsockopt(zmq.LINGER, 0)
     s.setsockopt(zmq.SNDHWM, 16)
+    s.setsockopt(zmq.ROUTING_ID, args.node_id.encode())  # what hosts before issue 12 required
     s.connect(args.endpoint)
     s.send_multipart(encode_message(Hello(node_id=args.node_id, target_id=args.target, max_age_ms=2000)))
     if not s.poll(10_000):
