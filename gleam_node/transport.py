@@ -613,8 +613,8 @@ class HostLink:
             self.stats.host_dropped_lists_for_us = msg.dropped_lists_for_you
             self.stats.host_queued_lists_for_us = msg.queued_lists_for_you
         elif isinstance(msg, PeerLeft) and msg.node_id == self.node_id and msg.reason in _REFUSALS:
-            # The host refuses our hello; the timers give up (at once, or after a heartbeat timeout and two intervals
-            # for a held id) unless a Welcome comes first. Hellos go on at the usual interval.
+            # The host refuses our hello; the timers give up (at once, or for a held id after a
+            # heartbeat timeout and two intervals) unless a Welcome comes first. Hellos go on.
             if self.joined:
                 self._lost_host()
             if self._refused is None:
