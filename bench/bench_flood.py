@@ -25,7 +25,6 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parents[1]
-TARGET = "synthetic-ball"
 
 
 def rss_mb(pid: int) -> float:
@@ -60,6 +59,9 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     root = args.root.resolve()
     env = dict(os.environ, PYTHONPATH=str(root))
+    # The synthetic camera's built-in target (which the peers must share) as that checkout names it.
+    target = subprocess.run([sys.executable, "-c", "from gleam_node.pose.target import SYNTHETIC_TARGET_ID as t; print(t)"],
+                            env=env, cwd=root, capture_output=True, text=True, check=True).stdout.strip()
     procs: list[subprocess.Popen] = []
     with tempfile.TemporaryDirectory(prefix="gleam-bench-flood-") as tmp:
         tmp = Path(tmp)
@@ -81,7 +83,7 @@ def main(argv=None) -> int:
             for name in ("a", "b"):
                 outs[name] = tmp / f"{name}.json"
                 spawn(name, [str(peer_script), "--endpoint", endpoint, "--node-id", name, "--out", str(outs[name]),
-                             "--target", TARGET, "--rate-lists-per-s", "5", "--samples", "800", "--max-age-ms", "2000"])
+                             "--target", target, "--rate-lists-per-s", "5", "--samples", "800", "--max-age-ms", "2000"])
             node = spawn("n1", ["-m", "gleam_node.cli", "run", "--camera", "synthetic:width=320,height=240",
                                 "--node-id", "n1", "--host", endpoint, "--no-quality", "--log-level", "WARNING",
                                 "--out", str(tmp / "n1")])
@@ -98,7 +100,7 @@ def main(argv=None) -> int:
             rss = {"before": {k: rss_mb(v) for k, v in pids.items()}}
             t1 = time.time()
             flood = spawn("flood", [str(HERE / "tests" / "integration" / "flooder.py"), "--endpoint", endpoint,
-                                    "--target", TARGET, "--duration-s", str(args.flood_s)], cwd=HERE,
+                                    "--target", target, "--duration-s", str(args.flood_s)], cwd=HERE,
                           extra_env=dict(os.environ, PYTHONPATH=str(HERE)))
             peak = {k: 0.0 for k in pids}
             while flood.poll() is None:
@@ -111,6 +113,10 @@ def main(argv=None) -> int:
             t3 = time.time()
             rss["after"] = {k: rss_mb(v) for k, v in pids.items()}
             recs = {k: _read(outs[k]) for k in outs}
+        except SystemExit:
+            for err in sorted(tmp.glob("*.err")):
+                print(f"--- {err.name}:", *err.read_text(errors="replace").splitlines()[-5:], sep="\n", file=sys.stderr)
+            raise
         finally:
             for proc in reversed(procs):
                 if proc.poll() is None:
