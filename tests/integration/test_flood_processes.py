@@ -28,7 +28,7 @@ def test_a_flood_of_maximal_lists_leaves_honest_nodes_their_rate_and_their_memor
     import time
 
     host, endpoint = procs.host()
-    target = "synthetic-ball"  # the synthetic camera's built-in target, so all share lists
+    from gleam_node.pose.target import SYNTHETIC_TARGET_ID as target  # the synthetic camera's: all share lists
     peer_args = ("--rate-lists-per-s", "5", "--samples", "800", "--max-age-ms", "2000", "--target", target)
     a, a_out = procs.peer("a", endpoint, *peer_args)
     b, b_out = procs.peer("b", endpoint, *peer_args)
