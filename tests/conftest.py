@@ -8,7 +8,7 @@ import pathlib
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-# GLEAM_SHARED_DATA overrides the location (a git worktree elsewhere than beside ../shared).
+# GLEAM_SHARED_DATA: for checkouts not beside shared/ (e.g. git worktrees).
 SHARED_DATA = pathlib.Path(os.environ.get("GLEAM_SHARED_DATA") or ROOT.parent / "shared" / "data")
 
 

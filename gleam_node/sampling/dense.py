@@ -153,7 +153,7 @@ def sphere_dense(image, saturated, rot, centre_cam, radius, intr: Intrinsics, bo
     radiance = np.empty((m, 3), np.float32)
     solid = np.empty(m, np.float32)
     sat_mask = saturated if saturated is not None else np.zeros((0, 0), bool)
-    inv_refl = (1.0 / np.asarray(reflectance, dtype=np.float32)).astype(np.float32)
+    inv_refl = (1.0 / np.asarray(reflectance, dtype=np.float64)).astype(np.float32)
     img = image if image.dtype == np.float32 and image.flags.c_contiguous else np.ascontiguousarray(image, np.float32)
     n, grazing, sat = _sphere_dense_kernel(
         img, np.ascontiguousarray(sat_mask), np.ascontiguousarray(u_tab, np.float64),
@@ -204,7 +204,7 @@ def sphere_dense_reference(image, saturated, rot, centre_cam, radius, intr: Intr
     k = intr.camera_matrix
     w_pix = step * step / (k[0, 0] * k[1, 1]) * inv**3
     solid = w_pix * (1.0 + 2.0 * t / (radius * cos_inc)) * (1.0 + 2.0 * t * cos_inc / radius)
-    inv_refl = (1.0 / np.asarray(reflectance, dtype=np.float32)).astype(np.float32)
+    inv_refl = (1.0 / np.asarray(reflectance, dtype=np.float64)).astype(np.float32)
     rad = (image[ys[good], xs[good]] * inv_refl).astype(np.float32)
     pixels = np.stack([xs[good], ys[good]], axis=1).astype(np.int32)
     return pixels, d.astype(np.float32), rad, solid.astype(np.float32), rejected

@@ -4,7 +4,8 @@ For every (skip+1)-th pixel in each image axis over the object's image footprint
 anchored at pixel (0, 0) so it does not crawl as the object moves), the camera ray is intersected
 with the object (spheres analytically, meshes through gleam_node.sampling.mesh), reflected over the
 surface normal (r = d - 2 (d.n) n) and turned into the target frame. The sample's radiance is the
-pixel's linear radiance divided by the object's specular reflectance.
+pixel's linear value divided by the frame's exposure (``Frame.exposure``; unknown counts as 1) and
+by the object's specular reflectance, so frames taken at different exposures agree.
 
 Rejected, and counted in ``Samples.rejected`` by reason:
   "grazing"                 incidence angle above ``grazing_limit_deg`` (near the silhouette the
@@ -95,6 +96,9 @@ def sample_frame(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsic
     step = int(skip_pixels) + 1
     cos_limit = math.cos(math.radians(grazing_limit_deg))
     solid = None
+    # Radiance = pixel / (exposure x reflectance); an unknown exposure counts as 1.
+    exposure = float(frame.exposure) if frame.exposure else 1.0
+    scale = np.asarray(target.reflectance, dtype=np.float64) * exposure
 
     if isinstance(obj, SphereObject):
         centre_cam = rot @ obj.centre_m + tvec
@@ -105,10 +109,10 @@ def sample_frame(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsic
         result = None
         if max_samples is not None and order == "centre":
             result = sphere_centre_first(frame, rot, centre_cam, obj.radius_m, intr, box, step, cos_limit,
-                                          to_camera, max_samples, target.reflectance)
+                                          to_camera, max_samples, scale)
         if result is None:
             result = sphere_samples(frame, rot, centre_cam, obj.radius_m, intr, box, step, cos_limit, to_camera,
-                                    max_samples, target.reflectance, "centre" if order == "centre" else "image")
+                                    max_samples, scale, "centre" if order == "centre" else "image")
         xs, ys, directions, rejected, _, radiance, solid = result
     elif isinstance(obj, MeshObject):
         result = meshcast.cast_mesh(obj, rot, tvec, intr, step=step, cos_limit=cos_limit,
@@ -121,8 +125,7 @@ def sample_frame(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsic
                 rejected[key] = value
         xs, ys, directions = result.xs, result.ys, result.directions
         radiance = frame.image[ys, xs]
-        inv_refl = (1.0 / np.asarray(target.reflectance, dtype=np.float32)).astype(np.float32)
-        radiance = (radiance * inv_refl).astype(np.float32, copy=False)
+        radiance = (radiance * (1.0 / scale).astype(np.float32)).astype(np.float32, copy=False)
         # Renormalise in float32 so decoders and composition can rely on unit length.
         directions = directions / np.linalg.norm(directions, axis=1, keepdims=True)
     else:  # pragma: no cover - Target validates the object type
