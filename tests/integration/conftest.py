@@ -170,3 +170,4 @@ def procs(tmp_path):
         yield p
     finally:
         p.cleanup()
+

@@ -18,6 +18,7 @@ from gleam_node.config import NodeConfig
 from gleam_node.mapping import envmaps
 from gleam_node.policy import get_policy
 from gleam_node.runtime import NodeRuntime, UpdateRecord
+from inproc_host import start_host  # tests/integration is on sys.path
 from gleam_node.outputs import metrics
 from gleam_node.mirror_ball import log_luminance_correlation, render_mirror_ball
 
@@ -79,8 +80,6 @@ def test_a_node_that_sees_no_object_gets_most_of_its_peers_view(shared_data, tmp
     """Two nodes through a real host: "sees" has the ball in view, "blind" has it 2 m to the side of
     its view (object_off_screen every frame). blind's map, built only from sees' 800-sample lists, covers
     >= 70 % of what sees' own map (its whole frame) covers."""
-    from gleam_host.server import HostConfig, serve
-
     env = envmaps.load_environment(shared_data / "probes" / "stpeters_cross.hdr")
     shot = render_mirror_ball(env)
     policy = get_policy("coverage-4")
@@ -89,15 +88,7 @@ def test_a_node_that_sees_no_object_gets_most_of_its_peers_view(shared_data, tmp
     blind_target = _rig_toml(tmp_path / "blind.toml", rvec, np.asarray(tvec) + [2.0, 0.0, 0.0])  # out of view
 
     async def scenario():
-        stop_host = asyncio.Event()
-        ready = tmp_path / "ready"
-        host = asyncio.create_task(serve(HostConfig(bind="tcp://127.0.0.1:*", ready_file=ready, stats_interval_s=0),
-                                         shutdown_trigger=stop_host))
-        deadline = time.monotonic() + 10
-        while not ready.exists():
-            assert time.monotonic() < deadline, "host never became ready"
-            await asyncio.sleep(0.02)
-        endpoint = ready.read_text().strip()
+        host, stop_host, endpoint = await start_host(tmp_path)
         nodes: dict[str, NodeRuntime] = {}
         done = asyncio.Event()
 

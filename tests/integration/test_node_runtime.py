@@ -19,6 +19,7 @@ from gleam_node.outputs import metrics
 from gleam_node.config import NodeConfig
 from gleam_node.policy import Policy, get_policy
 from gleam_node.runtime import NodeRuntime, UpdateRecord
+from inproc_host import start_host  # tests/integration is on sys.path
 from gleam_node.synthetic import SyntheticCamera, SyntheticConfig
 
 LAMP_OFF_S = 1.5  # scene time at which the lamp switches off
@@ -252,7 +253,6 @@ def test_once_with_a_curve_host_composes_with_the_replayed_peer_list(tmp_path):
     """Over CurveZMQ, a --once node joins first and gets the host's replay of a live peer's newest
     list, so its single map has two viewpoints."""
     from gleam_host.keys import generate_keypair
-    from gleam_host.server import HostConfig, serve
 
     keys, authorised = tmp_path / "keys", tmp_path / "authorised"
     keys.mkdir()
@@ -267,16 +267,7 @@ def test_once_with_a_curve_host_composes_with_the_replayed_peer_list(tmp_path):
     policy = Policy("once-test", "coverage", 300, 1, 2000, 100, 16, 1)
 
     async def scenario():
-        stop_host = asyncio.Event()
-        ready = tmp_path / "ready"
-        host = asyncio.create_task(serve(HostConfig(bind="tcp://127.0.0.1:*", ready_file=ready, stats_interval_s=0,
-                                                    curve_dir=authorised, curve_secret_key=host_secret),
-                                         shutdown_trigger=stop_host))
-        deadline = time.monotonic() + 10
-        while not ready.exists():
-            assert time.monotonic() < deadline, "host never became ready"
-            await asyncio.sleep(0.02)
-        endpoint = ready.read_text().strip()
+        host, stop_host, endpoint = await start_host(tmp_path, curve_dir=authorised, curve_secret_key=host_secret)
         peer_sent = asyncio.Event()
         peer: NodeRuntime | None = None
 
