@@ -4,7 +4,7 @@
         [--host tcp://127.0.0.1:PORT | --host-ready-file PATH] [--node-id ID]
         [--policy NAME | --policy-file FILE] [--bandwidth RATE] [--out DIR]
         [--seconds S | --frames N | --once] [--frame target|y-up]
-        [--curve-secret-key FILE --curve-server-key FILE] [--log-level INFO]
+        [--curve-secret-key FILE --curve-server-key FILE] [--serve [HOST:]PORT] [--log-level INFO]
     gleam-node marker --dictionary DICT_4X4_50 --id 0 --out marker.png [--size-px 800]
     gleam-node calibrate --camera SOURCE --out intrinsics.yaml [--squares-x 5 --squares-y 7 ...]
     gleam-node policies        # list the named policies
@@ -84,6 +84,8 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--write-interval-s", type=float, default=1.0, help="how often outputs are rewritten")
     p.add_argument("--no-quality", action="store_true", help="skip the ground-truth comparison (synthetic)")
     p.add_argument("--quality-interval-s", type=float, default=2.0, help="ground-truth comparison period")
+    p.add_argument("--serve", metavar="[HOST:]PORT", default=None,
+                   help="serve the viewer page, /ws map stream and /api/state (loopback unless HOST is given)")
     p.add_argument("--log-level", default="INFO")
     return p
 
@@ -132,14 +134,26 @@ def build_config(args: argparse.Namespace):
         quality_interval_s=args.quality_interval_s)
 
 
-async def _serve(runtime) -> int:
+async def _serve(runtime, serve_address: tuple[str, int] | None = None) -> int:
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         try:
             loop.add_signal_handler(sig, runtime.request_stop, signal.Signals(sig).name)
         except (NotImplementedError, RuntimeError):  # not the main thread / not POSIX
             pass
-    return await runtime.run()
+    if serve_address is None:
+        return await runtime.run()
+    from gleam_node.viewer.server import ViewerServer
+
+    viewer = ViewerServer(runtime, *serve_address)
+    try:
+        await viewer.start()
+    except OSError as exc:
+        raise ValueError(f"--serve {serve_address[0]}:{serve_address[1]}: {exc.strerror or exc}") from None
+    try:
+        return await runtime.run()
+    finally:
+        await viewer.stop()
 
 
 def _cmd_run(argv: list[str]) -> int:
@@ -147,9 +161,11 @@ def _cmd_run(argv: list[str]) -> int:
     _setup_logging(args.log_level)
     config = build_config(args)
     from gleam_node.runtime import NodeRuntime
+    from gleam_node.viewer.stream import parse_serve_address
 
+    serve_address = None if args.serve is None else parse_serve_address(args.serve)
     runtime = NodeRuntime(config)
-    code = asyncio.run(_serve(runtime))
+    code = asyncio.run(_serve(runtime, serve_address))
     failure = runtime.stats().get("failure") if code else None
     if failure:
         print(f"gleam-node: {failure}", file=sys.stderr)

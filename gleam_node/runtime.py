@@ -226,6 +226,9 @@ class NodeRuntime:
         self.config = config
         self.policy: Policy = config.policy
         self._on_update = on_update
+        # More observers of every composed map (the viewer's stream); each is called on the event
+        # loop right after on_update and must not block (the viewer only stores a reference).
+        self.map_listeners: list[Callable[[UpdateRecord], None]] = []
         self._opener = camera_opener or (lambda: camera_mod.open_camera(
             config.camera, size=config.camera_size, fps=config.camera_fps))
         self._stop: asyncio.Event | None = None  # created in run(), on the running loop
@@ -621,12 +624,30 @@ class NodeRuntime:
         times["update_total"] = (time.perf_counter() - t_start) * 1e3
         for k, v in times.items():
             self._times[k].add(v)
-        if self._on_update is not None:
-            self._on_update(UpdateRecord(
+        if self._on_update is not None or self.map_listeners:
+            self._notify(UpdateRecord(
                 index=self._updates, started_s=t_start, map_time_s=map_time_s, scene_time_s=scene_time_s, sampled=sampled,
                 sent=sent, received_lists=received, composed_samples=int(sel.directions.shape[0]),
                 faces=None if res is None else res.faces, times_ms=times, pose_ok=pose_ok, decision=decision))
         await self._periodic_io()
+
+    def _notify(self, record: UpdateRecord) -> None:
+        if self._on_update is not None:
+            self._on_update(record)
+        for listener in self.map_listeners:
+            try:
+                listener(record)
+            except Exception:  # noqa: BLE001 - an observer's bug must not stop the node
+                log.exception("map listener failed")
+
+    @property
+    def selection(self) -> Any:
+        """The samples of the current map (gleam_node.mapping.store.Selection), None before the first."""
+        return self._selection
+
+    @property
+    def map_time_s(self) -> float | None:
+        return self._map_time_s
 
     async def _compose_map(self, map_time_s: float, times: dict[str, float]):
         """Compose the map as of map_time_s off the loop; the new map becomes current."""
@@ -654,8 +675,8 @@ class NodeRuntime:
         self._peer_composes += 1
         for k, v in times.items():
             self._times[k].add(v)
-        if self._on_update is not None:
-            self._on_update(UpdateRecord(
+        if self._on_update is not None or self.map_listeners:
+            self._notify(UpdateRecord(
                 index=self._updates, started_s=t_start, map_time_s=map_time_s, scene_time_s=None, sampled=0,
                 sent=0, received_lists=received, composed_samples=int(sel.directions.shape[0]),
                 faces=None if res is None else res.faces, times_ms=times, pose_ok=False, decision=None,
