@@ -16,6 +16,7 @@ from pathlib import Path
 
 import zmq
 
+from gleam_node.viewer.http import parse_serve_address
 from protocol.bandwidth import format_rate, parse_rate
 
 from .keys import KeyFileError, generate_keypair
@@ -47,6 +48,8 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--stats-interval-s", type=float, default=5.0, help="log stats this often, 0 = never (default %(default)s)")
     p.add_argument("--curve-dir", type=Path, help="turn on CurveZMQ: directory of authorised node public keys (*.key)")
     p.add_argument("--curve-secret-key", type=Path, help="the host's own secret key file (*.key_secret)")
+    p.add_argument("--serve", metavar="[HOST:]PORT", default=None,
+                   help="serve the room's dashboard page and /api/state (loopback unless HOST is given)")
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return p
 
@@ -69,14 +72,26 @@ def _keygen(argv: list[str]) -> int:
     return 0
 
 
-async def _serve_until_signal(config: HostConfig) -> dict:
+async def _serve_until_signal(config: HostConfig, dashboard_address: tuple[str, int] | None = None) -> dict:
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
+    dashboard = None
     try:
-        return await serve(config, shutdown_trigger=stop)
+        if dashboard_address is not None:
+            from .dashboard import HostDashboard
+
+            dashboard = HostDashboard(*dashboard_address)
+            try:
+                await dashboard.start()
+            except OSError as exc:
+                raise ValueError(f"--serve {dashboard_address[0]}:{dashboard_address[1]}: {exc.strerror or exc}") from None
+        return await serve(config, shutdown_trigger=stop,
+                           on_stats_source=None if dashboard is None else dashboard.set_source)
     finally:
+        if dashboard is not None:
+            await dashboard.stop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.remove_signal_handler(sig)
 
@@ -113,7 +128,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     log.info("downlink cap per node: %s", format_rate(args.downlink_bandwidth))
     try:
-        stats = asyncio.run(_serve_until_signal(config))
+        dashboard_address = None if args.serve is None else parse_serve_address(args.serve)
+        stats = asyncio.run(_serve_until_signal(config, dashboard_address))
     except (KeyFileError, ValueError) as exc:
         print(f"gleam-host: {exc}", file=sys.stderr)
         return 2

@@ -15,6 +15,7 @@ import logging
 import os
 import secrets
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from urllib.parse import urlsplit
@@ -187,8 +188,12 @@ async def serve(
     *,
     shutdown_trigger: asyncio.Event | None = None,
     context: zmq.asyncio.Context | None = None,
+    on_stats_source: Callable[[Callable[[], dict]], None] | None = None,
 ) -> dict:
     """Run the host until `shutdown_trigger` is set; return the final stats (JSON-able dict).
+
+    on_stats_source, if given, is called once serving starts with a function that returns a stats
+    snapshot now (the dashboard polls it on this loop).
 
     Raises:
         zmq.ZMQError: the endpoint cannot be bound (e.g. address in use).
@@ -221,6 +226,8 @@ async def serve(
         relay = Relay(config.relay, host_epoch=secrets.token_hex(8), now_s=time.time())
         shell = _Shell(config, sock, relay)
         log.info("host serving on %s (epoch %s)", endpoint, relay.host_epoch)
+        if on_stats_source is not None:
+            on_stats_source(lambda: {**relay.stats(time.time()), "endpoint": endpoint})
         if config.ready_file is not None:
             write_text_atomic(Path(config.ready_file), endpoint + "\n")
         next_stats_s = time.time() + config.stats_interval_s if config.stats_interval_s > 0 else float("inf")

@@ -161,7 +161,7 @@ def _cmd_run(argv: list[str]) -> int:
     _setup_logging(args.log_level)
     config = build_config(args)
     from gleam_node.runtime import NodeRuntime
-    from gleam_node.viewer.stream import parse_serve_address
+    from gleam_node.viewer.http import parse_serve_address
 
     serve_address = None if args.serve is None else parse_serve_address(args.serve)
     runtime = NodeRuntime(config)

@@ -19,14 +19,14 @@ import json
 import logging
 import math
 import pathlib
-import socket
 import time
 from dataclasses import dataclass
 from typing import Any
 
 from aiohttp import WSMsgType, web
 
-from gleam_node.viewer.stream import PROTOCOL_VERSION, MapFrame, is_loopback_host, map_frame
+from gleam_node.viewer.http import start_app, url_of
+from gleam_node.viewer.stream import PROTOCOL_VERSION, MapFrame, map_frame
 
 log = logging.getLogger(__name__)
 
@@ -91,8 +91,7 @@ class ViewerServer:
 
     @property
     def url(self) -> str:
-        host = f"[{self.host}]" if ":" in self.host else self.host
-        return f"http://{host}:{self.port}/"
+        return url_of(self.host, self.port)
 
     def _app(self) -> web.Application:
         app = web.Application()
@@ -105,14 +104,7 @@ class ViewerServer:
     async def start(self) -> str:
         """Bind and serve; returns the page's URL (port 0 picks a free port). OSError if the address
         is in use."""
-        if not is_loopback_host(self.host):
-            log.warning("viewer on %s, which is not loopback: anyone who can reach it sees this node's map "
-                        "and stats (there is no authentication)", self.host)
-        sock = bind_socket(self.host, self.port)
-        self.port = int(sock.getsockname()[1])
-        self._runner = web.AppRunner(self._app(), access_log=None, handle_signals=False)
-        await self._runner.setup()
-        await web.SockSite(self._runner, sock).start()
+        self._runner, self.port = await start_app(self._app(), self.host, self.port, "viewer")
         self.runtime.map_listeners.append(self.on_map)
         log.info("viewer on %s (map stream %sws)", self.url, self.url.replace("http", "ws", 1))
         return self.url
@@ -242,21 +234,6 @@ class ViewerServer:
         doc = {"node_id": self.runtime.config.node_id, "map": None if self._latest is None else self._latest.header,
                "clients": len(self._clients), "maps_encoded": self.maps_encoded, "stats": self.runtime.stats()}
         return web.json_response(doc, dumps=lambda o: json.dumps(o, default=str))
-
-
-def bind_socket(host: str, port: int) -> socket.socket:
-    """A listening TCP socket on (host, port); port 0 picks a free one (OSError if in use)."""
-    family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    sock = socket.socket(family, socket.SOCK_STREAM)
-    try:
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # a restarted node gets its port back
-        sock.bind((host, port))
-        sock.listen(128)
-        sock.setblocking(False)
-    except BaseException:
-        sock.close()
-        raise
-    return sock
 
 
 @contextlib.asynccontextmanager

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import base64
 import math
-import re
 from dataclasses import dataclass
 from typing import Any
 
@@ -111,24 +110,3 @@ def map_frame(faces: np.ndarray, idw_mask: np.ndarray, *, time_s: float, frame: 
     if extra:
         header.update(extra)
     return MapFrame(header=header, payload=faces_float16_bytes(f))
-
-
-def parse_serve_address(text: str) -> tuple[str, int]:
-    """``[HOST:]PORT`` → (host, port); host defaults to 127.0.0.1, ``[v6]:PORT`` for IPv6, port 0 =
-    any free port. ValueError naming the value otherwise."""
-    m = re.fullmatch(r"\s*(?:(\[[0-9A-Fa-f:.]+\]|[^:\s\[\]]+):)?(\d{1,5})\s*", str(text))
-    if not m or int(m.group(2)) > 65535:
-        raise ValueError(f"--serve {text!r}: expected [HOST:]PORT, e.g. 8080 or 0.0.0.0:8080")
-    host = (m.group(1) or "127.0.0.1").strip("[]")
-    return host, int(m.group(2))
-
-
-def is_loopback_host(host: str) -> bool:
-    import ipaddress
-
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False

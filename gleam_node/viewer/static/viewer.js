@@ -237,7 +237,7 @@ class Chart {
     });
   }
 }
-function fmt(v) { return Math.abs(v) >= 1e6 ? (v / 1e6).toFixed(1) + "M" : Math.abs(v) >= 1e4 ? (v / 1e3).toFixed(0) + "k" : Math.abs(v) >= 100 ? v.toFixed(0) : v.toFixed(1); }
+function fmt(v) { if (Number.isInteger(v) && Math.abs(v) < 1e4) return String(v); return Math.abs(v) >= 1e6 ? (v / 1e6).toFixed(1) + "M" : Math.abs(v) >= 1e4 ? (v / 1e3).toFixed(0) + "k" : Math.abs(v) >= 100 ? v.toFixed(0) : v.toFixed(1); }
 const charts = {
   interval: new Chart("c-interval", "update interval", "ms", [["achieved", "#ffd479"]]),
   samples: new Chart("c-samples", "samples per map", "", [["sampled", "#7fc8ff"], ["sent", "#9ef0b4"], ["in map", "#ff9f7f"]]),
@@ -258,7 +258,7 @@ function updateCharts(h) {
   const st = h.stats || {}, t = st.wall_time_s || Date.now() / 1000;
   charts.interval.reference = st.update_interval_target_ms || null;
   if (h.trigger === "own") charts.interval.push(t, [st.update_interval_ms]);
-  charts.samples.push(t, [h.trigger === "own" ? st.sampled : null, h.trigger === "own" ? st.sent : null, st.samples_in_map]);
+  if (h.trigger === "own") charts.samples.push(t, [st.sampled, st.sent, st.samples_in_map]);
   charts.bytes.push(t, linkRates(st));
   charts.peers.push(t, [(st.peers || []).length]);
   charts.ages.push(t, [st.newest_sample_age_ms, st.oldest_sample_age_ms]);
