@@ -78,6 +78,7 @@ class DemoConfig:
     status_interval_s: float = 1.0
     log_level: str = "INFO"
     comparison_tile_px: int = 160
+    serve: bool = True  # every node's viewer page and the host's dashboard on loopback ports
 
     def __post_init__(self) -> None:
         if not 1 <= self.nodes <= MAX_NODES:
@@ -312,13 +313,32 @@ def _camera_spec(azimuth_deg: float, config: DemoConfig, epoch_s: float) -> str:
     return "synthetic:" + ",".join(parts)
 
 
-def _node_argv(node_id: str, camera: str, out_dir: Path, config: DemoConfig, host: str | None) -> list[str]:
+def _node_argv(node_id: str, camera: str, out_dir: Path, config: DemoConfig, host: str | None,
+               serve_port: int | None = None) -> list[str]:
     argv = _entry_command("gleam_node.cli") + ["run", "--camera", camera, "--node-id", node_id,
                                                "--policy", config.policy, "--bandwidth", config.bandwidth,
                                                "--out", str(out_dir), "--log-level", config.log_level]
     if host is not None:
         argv += ["--host", host]
+    if serve_port is not None:
+        argv += ["--serve", f"127.0.0.1:{serve_port}"]
     return argv
+
+
+def _free_ports(n: int) -> list[int]:
+    """n distinct free loopback TCP ports (held open together while picking, so they differ)."""
+    import socket
+
+    socks = []
+    try:
+        for _ in range(n):
+            s = socket.socket()
+            s.bind(("127.0.0.1", 0))
+            socks.append(s)
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
 
 
 def _prepare_out_dir(out: Path) -> dict[str, Path]:
@@ -339,11 +359,13 @@ def run_demo(
     *,
     stop_event: threading.Event | None = None,
     on_status: Callable[[str], None] | None = None,
+    on_urls: Callable[[dict[str, str]], None] | None = None,
 ) -> dict:
     """Run the demo and write its results; returns the report (also in ``out_dir/report.json``).
 
     ``stop_event`` ends the run early (Ctrl-C); ``on_status`` receives the status table text every
-    ``status_interval_s``. Raises DemoError if a participant fails to start or dies.
+    ``status_interval_s``; ``on_urls`` gets {name: page URL} once everyone is up (``config.serve``).
+    Raises DemoError if a participant fails to start or dies.
     """
     from gleam_node import policy as policy_mod
     from protocol.bandwidth import parse_rate
@@ -355,10 +377,15 @@ def run_demo(
     out = Path(config.out_dir)
     dirs = _prepare_out_dir(out)
     ready_file = dirs["logs"] / "host.endpoint"
-    host = _Child("host", _entry_command("gleam_host.cli") + [
-        "--bind", "tcp://127.0.0.1:*", "--ready-file", str(ready_file), "--log-level", config.log_level],
-        dirs["logs"] / "host.log", None)
     node_ids = [f"node-{k}" for k in range(config.nodes)]
+    ports = dict(zip(["host", *node_ids, SINGLE_NODE_ID], _free_ports(config.nodes + 2))) if config.serve else {}
+    urls = {name: f"http://127.0.0.1:{port}/" for name, port in ports.items()}
+    if not config.include_single:
+        urls.pop(SINGLE_NODE_ID, None)
+    host = _Child("host", _entry_command("gleam_host.cli") + [
+        "--bind", "tcp://127.0.0.1:*", "--ready-file", str(ready_file), "--log-level", config.log_level]
+        + (["--serve", f"127.0.0.1:{ports['host']}"] if config.serve else []),
+        dirs["logs"] / "host.log", None)
     azimuths = [360.0 * k / config.nodes for k in range(config.nodes)]
     nodes: list[_Child] = []
     started_at = time.monotonic()
@@ -372,11 +399,12 @@ def run_demo(
         log.info("host is serving on %s", endpoint)
         for node_id, azimuth in zip(node_ids, azimuths):
             node_out = dirs["nodes"] / node_id
-            nodes.append(_Child(node_id, _node_argv(node_id, _camera_spec(azimuth, config, epoch_s), node_out, config, endpoint),
+            nodes.append(_Child(node_id, _node_argv(node_id, _camera_spec(azimuth, config, epoch_s), node_out, config, endpoint,
+                                                    ports.get(node_id)),
                                 dirs["logs"] / f"{node_id}.log", node_out))
         if config.include_single:
             nodes.append(_Child(SINGLE_NODE_ID, _node_argv(SINGLE_NODE_ID, _camera_spec(azimuths[0], config, epoch_s),
-                                                           dirs["single"], config, None),
+                                                           dirs["single"], config, None, ports.get(SINGLE_NODE_ID)),
                                 dirs["logs"] / f"{SINGLE_NODE_ID}.log", dirs["single"]))
         for node in nodes:
             node.start(stdout_path=dirs["logs"] / f"{node.name}.stdout")
@@ -387,6 +415,8 @@ def run_demo(
                          children=[host, *nodes], what="every node's first stats.json"):
             raise _Interrupted
         run_started = time.monotonic()
+        if urls and on_urls is not None:
+            on_urls(urls)
         log.info("all %d nodes are up after %.1f s; running for %.0f s", len(nodes), run_started - started_at,
                  config.run_time_s)
         previous: dict[str, tuple[float, dict | None]] = {}
@@ -429,6 +459,8 @@ def run_demo(
     exit_codes = {c.name: c.exit_code for c in (host, *nodes)}
     failed = {name: code for name, code in exit_codes.items() if code != 0}
     report = build_report(config, policy, bandwidth_bytes_per_s, nodes, host, run_time_s, dirs)
+    if urls:
+        report["pages"] = urls
     from gleam_node.outputs.files import write_json_atomic
 
     write_json_atomic(out / "report.json", report)
@@ -640,6 +672,9 @@ def build_parser() -> argparse.ArgumentParser:
                              '"jitter=1,noise=0.01", "orbit=10" (degrees per second)')
     parser.add_argument("--log-level", default="WARNING", help="log level of the demo and its children (default WARNING)")
     parser.add_argument("--quiet", action="store_true", help="no live status table")
+    parser.add_argument("--serve", action=argparse.BooleanOptionalAction, default=True,
+                        help="serve every node's viewer page and the host's dashboard on loopback and print "
+                             "their URLs (default on; --no-serve: none)")
     return parser
 
 
@@ -654,7 +689,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         config = DemoConfig(out_dir=args.out, nodes=args.nodes, policy=args.policy, bandwidth=args.bandwidth,
                             environment=args.environment, run_time_s=args.seconds,
                             camera_options=args.camera_options,
-                            log_level=logging.getLevelName(level))
+                            log_level=logging.getLevelName(level), serve=args.serve)
     except DemoError as exc:
         print(f"gleam-demo: {exc}", file=sys.stderr)
         return 2
@@ -676,8 +711,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         sys.stdout.flush()
         shown_lines = table.count("\n") + 1
 
+    def print_urls(urls: dict[str, str]) -> None:
+        nonlocal shown_lines
+        print("live pages (while the demo runs): " + "  ".join(f"{name} {url}" for name, url in urls.items()), flush=True)
+        shown_lines = 0  # the status table starts below
+
     try:
-        report = run_demo(config, stop_event=stop_event, on_status=None if args.quiet else show)
+        report = run_demo(config, stop_event=stop_event, on_status=None if args.quiet else show, on_urls=print_urls)
     except DemoError as exc:
         print(f"gleam-demo: {exc}", file=sys.stderr)
         return 1

@@ -135,6 +135,7 @@ class Browser:
              f"--window-size={width},{height}", "--hide-scrollbars", "--remote-debugging-port=0", "about:blank"],
             stdout=subprocess.DEVNULL, stderr=self.stderr)
         self._id = 0
+        self.width, self.height = width, height
         self.http = self.ws = None
 
     async def start(self, timeout_s: float = 20.0) -> None:
@@ -155,6 +156,9 @@ class Browser:
         async with self.http.get(f"http://127.0.0.1:{port}/json/list") as resp:
             pages = [t for t in await resp.json() if t["type"] == "page"]
         self.ws = await self.http.ws_connect(pages[0]["webSocketDebuggerUrl"], max_msg_size=0)
+        # The viewport exactly (--window-size counts the window's frame too), one device pixel per CSS px.
+        await self.send("Emulation.setDeviceMetricsOverride", width=self.width, height=self.height,
+                        deviceScaleFactor=1, mobile=False)
 
     async def send(self, method: str, **params):
         self._id += 1
