@@ -67,7 +67,7 @@ class HostDashboard:
 
     async def start(self) -> str:
         app = web.Application()
-        app.router.add_get("/", lambda r: web.FileResponse(PAGE, headers={"Cache-Control": "no-cache"}))
+        app.router.add_get("/", self._page)
         app.router.add_get("/api/state", self._api_state)
         self._runner, self.port = await start_app(app, self.host, self.port, "host dashboard")
         self._sampler = asyncio.get_running_loop().create_task(self._sample_loop(), name="gleam-host-dashboard")
@@ -102,6 +102,9 @@ class HostDashboard:
         self._state = {"serving": True, "time_s": round(now, 3), "stats": cur, "rates": rates,
                        "nodes": node_rows(prev, cur, dt_s), "history": list(self._history)}
         self._prev = (now, cur)
+
+    async def _page(self, request: web.Request) -> web.StreamResponse:
+        return web.FileResponse(PAGE, headers={"Cache-Control": "no-cache"})
 
     async def _api_state(self, request: web.Request) -> web.StreamResponse:
         return web.json_response(self._state, dumps=lambda o: json.dumps(o, default=str))

@@ -337,3 +337,84 @@ def _maps_until_file_matches(node, timeout_s: float = 30.0):
                 break
             time.sleep(0.05)
     raise AssertionError(f"no /ws map had the time of cubemap.npz within {timeout_s} s\n{node['proc'].tail()}")
+
+
+# ------------------------------------------------------------------ the README's three.js example
+
+PROBE_PAGE = """<!doctype html><html><body><canvas id="c" width="64" height="64"></canvas>
+<script type="module">
+import * as THREE from "./three.module.min.js";
+%(function)s
+const buf = await (await fetch("faces.bin")).arrayBuffer();
+const renderer = new THREE.WebGLRenderer({canvas: document.getElementById("c"), preserveDrawingBuffer: true});
+renderer.outputColorSpace = THREE.LinearSRGBColorSpace;
+const scene = new THREE.Scene();
+scene.background = toCubeTexture({face_size: %(r)d}, buf);
+const cam = new THREE.PerspectiveCamera(10, 1, 0.1, 10);
+const gl = renderer.getContext(), out = [];
+for (const d of %(directions)s) {
+  cam.up.set(0, Math.abs(d[1]) > 0.9 ? 0 : 1, Math.abs(d[1]) > 0.9 ? 1 : 0);
+  cam.lookAt(d[0], d[1], d[2]);
+  renderer.render(scene, cam);
+  const px = new Uint8Array(4); gl.readPixels(32, 32, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, px);
+  out.push(Array.from(px.slice(0, 3)));
+}
+window.result = out;
+</script></body></html>"""
+
+
+@pytest.mark.timeout(60)
+def test_readme_threejs_example_puts_every_direction_where_it_belongs():
+    """The README's toCubeTexture, run in Chromium on a map whose colour is its direction
+    (r, g, b) = max(d, 0) in the y-up frame: three.js's background, looked at along d, shows it."""
+    exe = _chromium()
+    if exe is None:
+        pytest.skip("no Chromium on this machine (apt-get install chromium; .ci/run does it)")
+    from aiohttp import web
+
+    from gleam_node.mapping import cubemap
+    from gleam_node.viewer.server import STATIC_DIR
+    from gleam_node.viewer.stream import faces_float16_bytes
+
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    m = re.search(r"^function toCubeTexture\(.*?^}\n", readme, re.S | re.M)
+    assert m, "README.md has no toCubeTexture example"
+    r = 16
+    d = cubemap.face_texel_directions(r)
+    faces = np.maximum(d / np.linalg.norm(d, axis=-1, keepdims=True), 0.0).astype(np.float32)
+    directions = [[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1], [1, 0.5, -1], [-0.3, 1, 0.6]]
+    page = PROBE_PAGE % {"function": m.group(0), "r": r, "directions": json.dumps(directions)}
+
+    async def run():
+        async def index(_):
+            return web.Response(text=page, content_type="text/html")
+
+        async def faces_bin(_):
+            return web.Response(body=faces_float16_bytes(faces))
+
+        async def three(_):
+            return web.FileResponse(STATIC_DIR / "three.module.min.js")
+
+        app = web.Application()
+        app.router.add_get("/", index)
+        app.router.add_get("/faces.bin", faces_bin)
+        app.router.add_get("/three.module.min.js", three)
+        runner = web.AppRunner(app, access_log=None)
+        await runner.setup()
+        site = web.TCPSite(runner, "127.0.0.1", 0)
+        await site.start()
+        port = runner.addresses[0][1]
+        b = Browser(exe, 200, 200)
+        try:
+            await b.start()
+            await b.send("Page.navigate", url=f"http://127.0.0.1:{port}/")
+            return await b.wait_js("window.result", 30, "the probe page's pixels")
+        finally:
+            await b.close()
+            await runner.cleanup()
+
+    pixels = np.array(asyncio.run(run()), dtype=np.float64) / 255.0
+    for direction, got in zip(directions, pixels):
+        v = np.array(direction, dtype=np.float64)
+        want = np.maximum(v / np.linalg.norm(v), 0.0)  # linear; the page writes linear values
+        np.testing.assert_allclose(got, want, atol=0.05, err_msg=f"looking along {direction}")
