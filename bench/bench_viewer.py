@@ -3,11 +3,13 @@
     python3 bench/bench_viewer.py [--updates 150] [--trials 2] [--preset coverage-4]
 
 A standalone node runs in this process (synthetic camera 640x480 rendered on demand, writing its
-outputs every second like a deployed node) for ``--updates`` updates, alternately without and with
-the viewer server and one /ws client (a separate process reading every map, like a renderer or the
-page), ``--trials`` times each so that load from other processes hits both alike. Per run:
+outputs every second like a deployed node) for ``--updates`` updates, in turn without the viewer
+server, with the server and no client, and with the server and one /ws client (a separate process
+reading every map, like a renderer or the page), ``--trials`` rounds so that load from other
+processes hits all alike. Per run:
 
 - update ms: the update's own time (capture → compose, UpdateRecord.times_ms["update_total"]),
+  mean ± sd and median,
 - interval ms: start-to-start interval achieved against the policy's target, and late updates
   (> 10 % past the slot),
 - loop lag p99 ms: how late a 10 ms ticker on the node's event loop wakes (what the HostLink's
@@ -15,7 +17,8 @@ page), ``--trials`` times each so that load from other processes hits both alike
 - CPU ms per update: the process's CPU time (all threads, the map encoding included) per update,
 - maps streamed: maps the client received.
 
-Baseline in the same run: the node without serving. Prints one markdown table and the costs.
+Baseline in the same run: the node without serving. Prints one markdown table and the costs
+(medians over the trials, robust to a trial disturbed by other load on the machine).
 """
 
 from __future__ import annotations
@@ -76,16 +79,20 @@ async def _ticker(lags_ms: list[float], stop: asyncio.Event) -> None:
         lags_ms.append((loop.time() - t0 - TICK_S) * 1e3)
 
 
-async def _run(preset: str, updates: int, serve: bool, out_dir: pathlib.Path) -> dict:
+MODES = ("baseline (no server)", "server, no client", "server + 1 client")
+
+
+async def _run(preset: str, updates: int, mode: int, out_dir: pathlib.Path) -> dict:
     policy = get_policy(preset)
     records = []
     config = NodeConfig(camera=CAMERA, node_id="bench", policy=policy, out_dir=out_dir,
                         frames=updates + WARMUP_UPDATES, quality=False, status_interval_s=3600)
     runtime = NodeRuntime(config, on_update=records.append)
     server = client = None
-    if serve:
+    if mode >= 1:
         server = ViewerServer(runtime, "127.0.0.1", 0)
         await server.start()
+    if mode == 2:
         client = subprocess.Popen([sys.executable, "-c", CLIENT, server.url.replace("http", "ws", 1) + "ws"],
                                   stdout=subprocess.PIPE, text=True)
         line = await asyncio.to_thread(client.stdout.readline)
@@ -121,8 +128,9 @@ async def _run(preset: str, updates: int, serve: bool, out_dir: pathlib.Path) ->
     intervals = [(b - a) * 1e3 for a, b in zip(starts, starts[1:])]
     target = policy.update_interval_ms
     return {
-        "serve": serve,
+        "mode": mode,
         "update_ms": statistics.fmean(totals), "update_sd": statistics.stdev(totals),
+        "update_median_ms": statistics.median(totals),
         "interval_ms": statistics.fmean(intervals), "interval_sd": statistics.stdev(intervals),
         "late": sum(1 for i in intervals if i > target * (1 + LATE_FRACTION)),
         "lag_p99_ms": _p(lags, 99), "cpu_ms_per_update": (cpu1 - cpu0) * 1e3 / max(1, len(measured)),
@@ -143,30 +151,35 @@ def main(argv: list[str] | None = None) -> int:
     runs = []
     with tempfile.TemporaryDirectory() as tmp:
         for trial in range(args.trials):
-            for serve in (False, True):
-                r = asyncio.run(_run(args.preset, args.updates, serve, pathlib.Path(tmp) / f"{trial}-{serve}"))
+            for mode in range(len(MODES)):
+                r = asyncio.run(_run(args.preset, args.updates, mode, pathlib.Path(tmp) / f"{trial}-{mode}"))
+                r["trial"] = trial + 1
                 runs.append(r)
-                print(f"# trial {trial + 1} {'serving' if serve else 'baseline'}: update {r['update_ms']:.2f} ms, "
+                print(f"# trial {trial + 1} {MODES[mode]}: update {r['update_ms']:.2f} ms, "
                       f"cpu {r['cpu_ms_per_update']:.2f} ms/update", file=sys.stderr, flush=True)
 
-    def agg(serve: bool, key: str) -> float:
-        return statistics.fmean(r[key] for r in runs if r["serve"] == serve)
+    def agg(mode: int, key: str) -> float:
+        return statistics.median(r[key] for r in runs if r["mode"] == mode)
 
     print(f"\n{args.preset}, {args.updates} updates x {args.trials} trials each, standalone node, synthetic 640x480\n")
-    print("| run | update ms (mean ± sd) | interval ms (target "
+    print("| run | update ms (mean ± sd) | update ms median | interval ms (target "
           f"{get_policy(args.preset).update_interval_ms}) | late | loop lag p99 ms | CPU ms / update | maps streamed | encode ms / map |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|")
-    for i, r in enumerate(runs):
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for r in runs:
         enc = "-" if r["encode_ms"] is None else f"{r['encode_ms']:.2f}"
-        name = f"{'serving + 1 client' if r['serve'] else 'baseline (no server)'} #{i // 2 + 1}"
-        print(f"| {name} | {r['update_ms']:.2f} ± {r['update_sd']:.2f} | {r['interval_ms']:.1f} ± {r['interval_sd']:.1f} "
+        name = f"{MODES[r['mode']]} #{r['trial']}"
+        print(f"| {name} | {r['update_ms']:.2f} ± {r['update_sd']:.2f} | {r['update_median_ms']:.2f} "
+              f"| {r['interval_ms']:.1f} ± {r['interval_sd']:.1f} "
               f"| {r['late']} | {r['lag_p99_ms']:.2f} | {r['cpu_ms_per_update']:.2f} | "
               f"{'-' if r['maps'] is None else r['maps']} | {enc} |")
-    base, served = agg(False, "update_ms"), agg(True, "update_ms")
-    cpu_base, cpu_served = agg(False, "cpu_ms_per_update"), agg(True, "cpu_ms_per_update")
-    print(f"\nupdate loop cost of serving: {100 * (served - base) / base:+.1f} % update time "
-          f"({base:.2f} -> {served:.2f} ms); {100 * (cpu_served - cpu_base) / cpu_base:+.1f} % CPU per update "
-          f"({cpu_base:.2f} -> {cpu_served:.2f} ms); interval {agg(False, 'interval_ms'):.1f} -> {agg(True, 'interval_ms'):.1f} ms")
+    base, cpu_base = agg(0, "update_median_ms"), agg(0, "cpu_ms_per_update")
+    print("\ncost against the baseline (medians over trials):")
+    for mode in (1, 2):
+        upd, cpu = agg(mode, "update_median_ms"), agg(mode, "cpu_ms_per_update")
+        print(f"- {MODES[mode]}: update time {100 * (upd - base) / base:+.1f} % ({base:.2f} -> {upd:.2f} ms), "
+              f"CPU per update {100 * (cpu - cpu_base) / cpu_base:+.1f} % ({cpu_base:.2f} -> {cpu:.2f} ms), "
+              f"interval {agg(0, 'interval_ms'):.1f} -> {agg(mode, 'interval_ms'):.1f} ms, "
+              f"loop lag p99 {agg(0, 'lag_p99_ms'):.2f} -> {agg(mode, 'lag_p99_ms'):.2f} ms")
     return 0
 
 

@@ -107,7 +107,7 @@ def _normalise_frame(frame: str) -> str:
 def auto_exposure(faces: np.ndarray) -> float:
     """Exposure that maps the solid-angle weighted 99th-percentile luminance of faces to 1.0."""
     lum = lighting.luminance(np.asarray(faces, dtype=np.float64)).reshape(-1)
-    w = cubemap.texel_solid_angles(faces.shape[1]).reshape(-1)
+    w = cubemap.texel_geometry(faces.shape[1])[1]  # cached: the viewer calls this for every map
     order = np.argsort(lum)
     cw = np.cumsum(w[order])
     level = lum[order][min(np.searchsorted(cw, EXPOSURE_PERCENTILE / 100.0 * cw[-1]), lum.size - 1)]

@@ -5,10 +5,11 @@ Routes: ``GET /`` the viewer page (static/, three.js shipped in the package: no 
 faces), ``GET /api/state`` the latest map header and the node's stats.json document.
 
 Cost on the node's update loop: the runtime calls :meth:`ViewerServer.on_map` after every composed
-map; it only keeps a reference to the (immutable) map and some counters. A single encoder task turns
-the newest map into a header and float16 bytes in a worker thread (SH9, main light, exposure) and
-hands it to every client's sender task; a map that arrives while the encoder is busy replaces the
-waiting one, and a slow client skips maps instead of queueing them.
+map; it only keeps a reference to the (immutable) map and some counters. While a client is
+connected, a single encoder task turns the newest map into a header and float16 bytes in a worker
+thread (SH9, main light, exposure) and hands it to every client's sender task; a map that arrives
+while the encoder is busy replaces the waiting one, and a slow client skips maps instead of
+queueing them. Without clients nothing is encoded (``/api/state`` encodes the newest map on request).
 """
 
 from __future__ import annotations
@@ -136,7 +137,11 @@ class ViewerServer:
             return
         self.maps_seen += 1
         self._pending = _Pending(result, record.map_time_s, self._key_stats(record))
-        if self._encoder is None or self._encoder.done():
+        if self._clients:  # without clients a map is encoded only if /api/state asks for it
+            self._start_encoder()
+
+    def _start_encoder(self) -> None:
+        if self._pending is not None and (self._encoder is None or self._encoder.done()):
             self._encoder = asyncio.get_running_loop().create_task(self._encode_loop(), name="gleam-viewer-encode")
 
     def _key_stats(self, record: Any) -> dict[str, Any]:
@@ -218,6 +223,7 @@ class ViewerServer:
         if self._latest is not None:
             client.offer(self._latest_text, self._latest.payload)
         self._clients.add(client)
+        self._start_encoder()  # a map that came while nobody watched
         sender = asyncio.get_running_loop().create_task(client.send_loop(), name="gleam-viewer-send")
         try:
             async for msg in ws:  # clients have nothing to say; read to see pings and the close
@@ -231,6 +237,9 @@ class ViewerServer:
         return ws
 
     async def _state(self, request: web.Request) -> web.StreamResponse:
+        self._start_encoder()
+        if self._encoder is not None and not self._encoder.done():
+            await asyncio.shield(self._encoder)
         doc = {"node_id": self.runtime.config.node_id, "map": None if self._latest is None else self._latest.header,
                "clients": len(self._clients), "maps_encoded": self.maps_encoded, "stats": self.runtime.stats()}
         return web.json_response(doc, dumps=lambda o: json.dumps(o, default=str))

@@ -78,7 +78,7 @@ def map_frame(faces: np.ndarray, idw_mask: np.ndarray, *, time_s: float, frame: 
     r = int(f.shape[1])
     sh = lighting.sh9_coefficients(f)
     light = lighting.dominant_light(f)
-    w = cubemap.texel_solid_angles(r)
+    w = cubemap.texel_geometry(r)[1].reshape(mask.shape)  # cached
     header: dict[str, Any] = {
         "type": "map",
         "version": PROTOCOL_VERSION,

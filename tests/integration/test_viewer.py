@@ -31,7 +31,7 @@ import pytest
 aiohttp = pytest.importorskip("aiohttp")
 
 ROOT = Path(__file__).resolve().parents[2]
-LAMP_OFF_S = 12.0  # scene seconds after the node's camera opens
+LAMP_OFF_S = 14.0  # scene seconds after the node's camera opens
 # The camera sits at the lamp's azimuth (215°, 12° up) so the lamp is in the measured part of the map.
 CAMERA = f"synthetic:azimuth=215,elevation=20,lamp_off_s={LAMP_OFF_S:g},fps=10"
 CHROMIUM_NAMES = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
