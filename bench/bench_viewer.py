@@ -5,8 +5,9 @@
 A standalone node runs in this process (synthetic camera 640x480 rendered on demand, writing its
 outputs every second like a deployed node) for ``--updates`` updates, in turn without the viewer
 server, with the server and no client, and with the server and one /ws client (a separate process
-reading every map, like a renderer or the page), ``--trials`` rounds so that load from other
-processes hits all alike. Per run:
+reading every map, like a renderer or the page), ``--trials`` rounds (each run in a fresh process,
+the order of the three rotated every round) so that load from other processes and the order hit
+all alike. Per run:
 
 - update ms: the update's own time (capture → compose, UpdateRecord.times_ms["update_total"]),
   mean ± sd and median,
@@ -84,10 +85,11 @@ MODES = ("baseline (no server)", "server, no client", "server + 1 client")
 
 async def _run(preset: str, updates: int, mode: int, out_dir: pathlib.Path) -> dict:
     policy = get_policy(preset)
-    records = []
+    records = []  # (trigger, started_s, update_total ms): the records themselves hold the faces
     config = NodeConfig(camera=CAMERA, node_id="bench", policy=policy, out_dir=out_dir,
                         frames=updates + WARMUP_UPDATES, quality=False, status_interval_s=3600)
-    runtime = NodeRuntime(config, on_update=records.append)
+    runtime = NodeRuntime(config, on_update=lambda r: records.append(
+        (r.trigger, r.started_s, r.times_ms.get("update_total"))))
     server = client = None
     if mode >= 1:
         server = ViewerServer(runtime, "127.0.0.1", 0)
@@ -122,9 +124,9 @@ async def _run(preset: str, updates: int, mode: int, out_dir: pathlib.Path) -> d
     if client is not None:
         out, _ = await asyncio.to_thread(client.communicate, timeout=30)
         maps = json.loads(out.strip().splitlines()[-1])["maps"]
-    measured = [r for r in records[WARMUP_UPDATES:] if r.trigger == "own"]
-    totals = [r.times_ms["update_total"] for r in measured]
-    starts = [r.started_s for r in measured]
+    measured = [r for r in records[WARMUP_UPDATES:] if r[0] == "own"]
+    totals = [r[2] for r in measured]
+    starts = [r[1] for r in measured]
     intervals = [(b - a) * 1e3 for a, b in zip(starts, starts[1:])]
     target = policy.update_interval_ms
     return {
@@ -144,15 +146,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--updates", type=int, default=150)
     ap.add_argument("--trials", type=int, default=2)
     ap.add_argument("--preset", default="coverage-4")
+    ap.add_argument("--one", type=int, choices=range(len(MODES)), help=argparse.SUPPRESS)  # one run, JSON out
+    ap.add_argument("--out", type=pathlib.Path, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
-    from gleam_node.mapping import compose
+    if args.one is not None:
+        from gleam_node.mapping import compose
 
-    compose.warm_up()
+        compose.warm_up()
+        print(json.dumps(asyncio.run(_run(args.preset, args.updates, args.one, args.out))), flush=True)
+        return 0
     runs = []
     with tempfile.TemporaryDirectory() as tmp:
         for trial in range(args.trials):
-            for mode in range(len(MODES)):
-                r = asyncio.run(_run(args.preset, args.updates, mode, pathlib.Path(tmp) / f"{trial}-{mode}"))
+            for k in range(len(MODES)):
+                mode = (k + trial) % len(MODES)
+                out = subprocess.run(
+                    [sys.executable, __file__, "--one", str(mode), "--updates", str(args.updates), "--preset",
+                     args.preset, "--out", str(pathlib.Path(tmp) / f"{trial}-{mode}")],
+                    check=True, capture_output=True, text=True).stdout
+                r = json.loads(out.strip().splitlines()[-1])
                 r["trial"] = trial + 1
                 runs.append(r)
                 print(f"# trial {trial + 1} {MODES[mode]}: update {r['update_ms']:.2f} ms, "
@@ -165,7 +177,7 @@ def main(argv: list[str] | None = None) -> int:
     print("| run | update ms (mean ± sd) | update ms median | interval ms (target "
           f"{get_policy(args.preset).update_interval_ms}) | late | loop lag p99 ms | CPU ms / update | maps streamed | encode ms / map |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
-    for r in runs:
+    for r in sorted(runs, key=lambda r: (r["mode"], r["trial"])):
         enc = "-" if r["encode_ms"] is None else f"{r['encode_ms']:.2f}"
         name = f"{MODES[r['mode']]} #{r['trial']}"
         print(f"| {name} | {r['update_ms']:.2f} ± {r['update_sd']:.2f} | {r['update_median_ms']:.2f} "
