@@ -16,7 +16,9 @@ all alike. Per run:
 - loop lag p99 ms: how late a 10 ms ticker on the node's event loop wakes (what the HostLink's
   heartbeats and socket I/O would wait),
 - CPU ms per update: the process's CPU time (all threads, the map encoding included) per update,
-- maps streamed: maps the client received.
+- maps streamed: maps the client received; encode ms / map: the worker thread's wall time per map;
+  on the loop µs / map: the server's own time on the event loop per map (the runtime's listener
+  call and the two WebSocket sends, including any wait for the socket to drain).
 
 Baseline in the same run: the node without serving. Prints one markdown table and the costs
 (medians over the trials, robust to a trial disturbed by other load on the machine).
@@ -138,6 +140,7 @@ async def _run(preset: str, updates: int, mode: int, out_dir: pathlib.Path) -> d
         "lag_p99_ms": _p(lags, 99), "cpu_ms_per_update": (cpu1 - cpu0) * 1e3 / max(1, len(measured)),
         "maps": maps, "updates": len(measured), "encode_ms": None if server is None or not server.maps_encoded
         else server.encode_ms_total / server.maps_encoded,
+        "loop_us_per_map": None if server is None or not server.maps_seen else 1e3 * server.loop_ms_total / server.maps_seen,
     }
 
 
@@ -175,15 +178,16 @@ def main(argv: list[str] | None = None) -> int:
 
     print(f"\n{args.preset}, {args.updates} updates x {args.trials} trials each, standalone node, synthetic 640x480\n")
     print("| run | update ms (mean ± sd) | update ms median | interval ms (target "
-          f"{get_policy(args.preset).update_interval_ms}) | late | loop lag p99 ms | CPU ms / update | maps streamed | encode ms / map |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+          f"{get_policy(args.preset).update_interval_ms}) | late | loop lag p99 ms | CPU ms / update | maps streamed | encode ms / map | on the loop µs / map |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in sorted(runs, key=lambda r: (r["mode"], r["trial"])):
         enc = "-" if r["encode_ms"] is None else f"{r['encode_ms']:.2f}"
+        on_loop = "-" if r.get("loop_us_per_map") is None else f"{r['loop_us_per_map']:.0f}"
         name = f"{MODES[r['mode']]} #{r['trial']}"
         print(f"| {name} | {r['update_ms']:.2f} ± {r['update_sd']:.2f} | {r['update_median_ms']:.2f} "
               f"| {r['interval_ms']:.1f} ± {r['interval_sd']:.1f} "
               f"| {r['late']} | {r['lag_p99_ms']:.2f} | {r['cpu_ms_per_update']:.2f} | "
-              f"{'-' if r['maps'] is None else r['maps']} | {enc} |")
+              f"{'-' if r['maps'] is None else r['maps']} | {enc} | {on_loop} |")
     base, cpu_base = agg(0, "update_median_ms"), agg(0, "cpu_ms_per_update")
     print("\ncost against the baseline (medians over trials):")
     for mode in (1, 2):

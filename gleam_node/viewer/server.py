@@ -45,8 +45,9 @@ class _Pending:
 class _Client:
     """One WebSocket client: the newest map waiting for it and the task that sends it."""
 
-    def __init__(self, ws: web.WebSocketResponse) -> None:
+    def __init__(self, ws: web.WebSocketResponse, server: ViewerServer) -> None:
         self.ws = ws
+        self._server = server
         self.waiting: tuple[str, bytes] | None = None
         self.ready = asyncio.Event()
         self.sent = 0
@@ -65,8 +66,11 @@ class _Client:
             item, self.waiting = self.waiting, None
             if item is None:
                 continue
+            t0 = time.perf_counter()
             await self.ws.send_str(item[0])
             await self.ws.send_bytes(item[1])
+            # An upper bound of the loop's share: includes any wait for the socket to drain.
+            self._server.loop_ms_total += (time.perf_counter() - t0) * 1e3
             self.sent += 1
 
 
@@ -89,6 +93,7 @@ class ViewerServer:
         self.maps_seen = 0
         self.maps_encoded = 0
         self.encode_ms_total = 0.0
+        self.loop_ms_total = 0.0  # time on the event loop: on_map and the clients' sends
 
     @property
     def url(self) -> str:
@@ -128,6 +133,13 @@ class ViewerServer:
 
     def on_map(self, record: Any) -> None:
         """Runtime listener (on the event loop): note the new map, never block."""
+        t0 = time.perf_counter()
+        try:
+            self._on_map(record)
+        finally:
+            self.loop_ms_total += (time.perf_counter() - t0) * 1e3
+
+    def _on_map(self, record: Any) -> None:
         if record.trigger == "own":
             if self._last_own_start_s is not None:
                 self._last_interval_ms = (record.started_s - self._last_own_start_s) * 1e3
@@ -218,7 +230,7 @@ class ViewerServer:
     async def _ws(self, request: web.Request) -> web.StreamResponse:
         ws = web.WebSocketResponse(heartbeat=WS_HEARTBEAT_S, max_msg_size=64 * 1024)
         await ws.prepare(request)
-        client = _Client(ws)
+        client = _Client(ws, self)
         await ws.send_str(json.dumps(self._hello()))
         if self._latest is not None:
             client.offer(self._latest_text, self._latest.payload)
