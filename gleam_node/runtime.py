@@ -122,8 +122,13 @@ class FrameFeed:
     The node keeps composing (peers, ageing samples) meanwhile.
     """
 
-    def __init__(self, opener: Callable[[], Any], *, retry_s: float, still_image: bool) -> None:
+    def __init__(self, opener: Callable[[], Any], *, retry_s: float, still_image: bool,
+                 exposure: Any = None) -> None:
+        from gleam_node.capture.exposure import ExposureStage
+
         self._opener = opener
+        # Response, brackets and the unknown-exposure account (gleam_node.capture.exposure).
+        self.exposure = exposure if exposure is not None else ExposureStage()
         self._retry_s = retry_s
         self._still = still_image
         self._source: Any = None
@@ -166,8 +171,17 @@ class FrameFeed:
         self._source = None
 
     def next_frame(self) -> Any:
-        """The next (for live sources: newest) frame, or None when there is none now. Blocking;
-        call from a worker thread."""
+        """The next (for live sources: newest) frame — with ``--bracket N`` the merge of the next N —
+        or None when there is none now. Blocking; call from a worker thread."""
+        from gleam_node.capture.camera import CameraError
+
+        try:
+            return self.exposure.next_frame(self._read_one, lambda: self._source)
+        except CameraError as exc:  # a bracket that cannot be merged
+            self._fail(str(exc), reopen=False)
+            return None
+
+    def _read_one(self) -> Any:
         from gleam_node.capture.camera import CameraError
 
         if self._still_frame is not None:
@@ -215,6 +229,7 @@ class FrameFeed:
             self._fail("the camera source ended right after reopening", reopen=True)
             return None
         self.wraps += 1
+        self.exposure.source_restarted()  # a bracket never spans the end and the start of a source
         log.debug("camera: end of the source, starting again from its first frame (wrap %d)", self.wraps)
         return frame
 
@@ -224,7 +239,8 @@ class FrameFeed:
 
     def to_dict(self) -> dict[str, Any]:
         return {"state": self.state, "frames_read": self.frames_read, "errors": self.errors,
-                "reopens": self.reopens, "wraps": self.wraps, "last_error": self.last_error}
+                "reopens": self.reopens, "wraps": self.wraps, "last_error": self.last_error,
+                "exposure": self.exposure.to_dict()}
 
 
 _STILL_SUFFIXES = (".png", ".jpg", ".jpeg", ".hdr", ".exr", ".tif", ".tiff", ".bmp", ".pfm")
@@ -249,7 +265,8 @@ class NodeRuntime:
         # loop right after on_update and must not block (the viewer only stores a reference).
         self.map_listeners: list[Callable[[UpdateRecord], None]] = []
         self._opener = camera_opener or (lambda: camera_mod.open_camera(
-            config.camera, size=config.camera_size, fps=config.camera_fps, target_path=config.target_path))
+            config.camera, size=config.camera_size, fps=config.camera_fps, target_path=config.target_path,
+            exposure=config.exposure))
         self._stop: asyncio.Event | None = None  # created in run(), on the running loop
         self._stop_reason = ""
         self.target: Any = None
@@ -259,6 +276,8 @@ class NodeRuntime:
         self.store: Any = None
         self.scheduler: Scheduler | None = None
         self.feed: FrameFeed | None = None
+        self.gains: Any = None  # mapping.gains.PeerGains: peers' relative gains, set up with the store
+        self._truth_gain: Any = None
         self.result: Any = None  # newest ComposeResult
         self._selection: Any = None
         self._tracker: Any = None
@@ -305,9 +324,13 @@ class NodeRuntime:
         from gleam_node.pose.target import load_target, synthetic_target
 
         cfg = self.config
-        self.feed = FrameFeed(self._opener, retry_s=cfg.camera_retry_s, still_image=_is_still_image(cfg.camera))
+        from gleam_node.capture.exposure import exposure_stage
+
+        self.feed = FrameFeed(self._opener, retry_s=cfg.camera_retry_s, still_image=_is_still_image(cfg.camera),
+                              exposure=exposure_stage(cfg.bracket, cfg.bracket_stops, cfg.exposure, cfg.response_path))
         source = self.feed.open()
         self.scene = getattr(source, "scene", None)
+        self._truth_gain = getattr(source, "colour_gain", None)  # synthetic: the scale of our own map
         if cfg.target_path is not None:
             self.target = load_target(cfg.target_path)
         elif self.scene is not None or cfg.camera.startswith("synthetic"):
@@ -325,6 +348,10 @@ class NodeRuntime:
             if self.intrinsics is None:
                 raise ValueError(f"camera {cfg.camera!r}: give --intrinsics FILE or --fov-deg F")
         self.store = store.SampleStore(max_total_samples=cfg.max_store_samples)
+        if cfg.peer_gains:
+            from gleam_node.mapping.gains import PeerGains
+
+            self.gains = PeerGains(cfg.node_id)
         from gleam_node.sample_watch import SampleWatch
 
         self._sample_watch = SampleWatch(self.target, warn_after_s=cfg.no_samples_warn_s, now_s=time.monotonic())
@@ -369,7 +396,14 @@ class NodeRuntime:
         # The link only ends on close(); ending by itself is a failure the node must not hide.
         if task.cancelled() or task.exception() is None:
             return
-        log.error("node %s: host link failed: %s", self.config.node_id, task.exception())
+        from gleam_node.transport import HostRefusedError
+
+        exc = task.exception()
+        if isinstance(exc, HostRefusedError):  # our id or keys are wrong: a configuration error
+            self._exit_code, self._failure = 2, str(exc)
+            self.request_stop("refused by the host")
+            return
+        log.error("node %s: host link failed: %s", self.config.node_id, exc)
         self._exit_code = 1
         self.request_stop("host link failed")
 
@@ -596,7 +630,8 @@ class NodeRuntime:
         sel = self.store.select(map_time_s, budget, self.policy.max_age_ms)
         if sel.directions.shape[0] == 0:
             return sel, None
-        res = compose_cubemap(sel.directions, sel.radiance, face_size=self.policy.face_size,
+        radiance = sel.radiance if self.gains is None else self.gains.correct(sel)  # peers to our scale
+        res = compose_cubemap(sel.directions, radiance, face_size=self.policy.face_size,
                               radius_texels=self.policy.radius_texels, backend=self.config.compose_backend)
         return sel, res
 
@@ -781,6 +816,8 @@ class NodeRuntime:
         # Compared at a fixed 32 texels a face: cheap at every preset, and comparable across them.
         size = min(QUALITY_FACE_SIZE, self.policy.face_size)
         truth = self.scene.ground_truth_cubemap(size, snap.scene_time_s)
+        if self._truth_gain is not None:
+            truth = truth * self._truth_gain
         q = metrics.compare(metrics.resample_faces(snap.result.faces, size), truth, sel.directions)
         out = {k: _jsonable(v) for k, v in dict(q).items()}
         # Coverage of this node's own samples in the same map: what it would cover alone.
@@ -865,6 +902,7 @@ class NodeRuntime:
             "link": link,
             "camera_feed": None if self.feed is None else self.feed.to_dict(),
             "quality": self._quality,
+            "peer_gains": None if self.gains is None else self.gains.to_dict(),
         }
         if self._failure:
             doc["failure"] = self._failure
