@@ -142,6 +142,8 @@ class _Child:
     exit_code: int | None = None
     killed: bool = False
     peers_seen: set = dataclasses.field(default_factory=set)
+    # Nodes whose samples were in this node's map at some status poll during the run.
+    map_nodes_seen: set = dataclasses.field(default_factory=set)
     _files: list = dataclasses.field(default_factory=list)
 
     def start(self, stdout_path: Path | None = None) -> None:
@@ -453,6 +455,10 @@ def run_demo(
                     if isinstance(peers, list):
                         # Final stats may list fewer: the peers leave at the same time on shutdown.
                         node.peers_seen.update(str(p) for p in peers)
+                    map_nodes = _get(stats, "cubemap", "nodes")
+                    if isinstance(map_nodes, list):
+                        # Likewise the final map: a peer that stopped first has aged out of it.
+                        node.map_nodes_seen.update(str(n) for n in map_nodes)
             if on_status is not None:
                 on_status(format_status_table(rows, elapsed, config.run_time_s))
             for child in (host, *nodes):
@@ -510,6 +516,7 @@ def build_report(config: DemoConfig, policy, bandwidth_bytes_per_s: float, nodes
         entry["pid"] = None if node.process is None else node.process.pid
         if node.name != SINGLE_NODE_ID:
             entry["peers_seen"] = sorted(node.peers_seen)
+            entry["map_nodes_seen"] = sorted(node.map_nodes_seen)
         entry["out_dir"] = str(node.out_dir)
         per_node[node.name] = entry
         faces = _load_faces(node.out_dir / "cubemap.npz")

@@ -83,7 +83,10 @@ def test_demo_runs_three_nodes_and_shows_collaboration_beats_a_lone_node(tmp_pat
         for module in ("sampling", "composition"):
             assert entry["module_times_ms"][module]["n"] > 0, (name, module)
         assert entry["peers_seen"] == sorted({"node-0", "node-1", "node-2"} - {name}), (name, entry)
-        assert sorted(entry["map_nodes"]) == ["node-0", "node-1", "node-2"], (name, entry)
+        # During the run every map held every node's samples (the final map, written while the
+        # peers shut down too, may have aged a peer out that stopped first).
+        assert entry["map_nodes_seen"] == ["node-0", "node-1", "node-2"], (name, entry)
+        assert name in entry["map_nodes"], (name, entry)
         assert entry["samples"]["received"] > 0, name
     assert single["coverage"] is not None and single["peers"] is None
     # The point of gleam: peers' samples cover what one viewpoint cannot see.
