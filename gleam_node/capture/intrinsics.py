@@ -221,3 +221,20 @@ def save_intrinsics(path: str | os.PathLike, intr: Intrinsics, *, rms_px: float 
     finally:
         fs.release()
     os.replace(tmp, path)
+
+
+def intrinsics_from_exif(path: str | os.PathLike, width: int, height: int) -> tuple[Intrinsics, str] | None:
+    """(ideal pinhole intrinsics of a width x height photo from its EXIF focal length, how) or None.
+
+    FocalLengthIn35mmFilm (on the 36x24 mm diagonal), else FocalLength with the focal-plane
+    resolution (gleam_node.capture.exif); square pixels, principal point at the centre, no
+    distortion. None when the photo says neither.
+    """
+    from gleam_node.capture.exif import read_exif
+
+    found = read_exif(path).focal_length_px(width, height)
+    if found is None:
+        return None
+    f, how = found
+    k = np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
+    return Intrinsics(k, np.zeros(5), width, height), f"{how}: f = {f:.1f} px for {width}x{height}"
