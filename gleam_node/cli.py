@@ -1,6 +1,6 @@
 """``gleam-node``: run a node, print an ArUco marker, or calibrate a camera.
 
-    gleam-node [run] --camera SOURCE [--target FILE.toml] [--intrinsics FILE | --fov-deg F]
+    gleam-node [run] --camera SOURCE [--target FILE.toml | --ball auto|X,Y,R] [--intrinsics FILE | --fov-deg F]
         [--host tcp://127.0.0.1:PORT | --host-ready-file PATH] [--node-id ID]
         [--policy NAME | --policy-file FILE] [--bandwidth RATE] [--out DIR]
         [--seconds S | --frames N | --once] [--frame target|y-up]
@@ -56,7 +56,10 @@ def _default_node_id() -> str:
 def _run_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="gleam-node run", description="Run a gleam node (capture, share, compose).")
     p.add_argument("--camera", required=True, help='"0", a video/image/folder/glob, a URL, or "synthetic[:k=v,...]"')
-    p.add_argument("--target", type=pathlib.Path, help="target TOML (marker/board/static pose + object)")
+    t = p.add_mutually_exclusive_group()
+    t.add_argument("--target", type=pathlib.Path, help="target TOML (marker/board/static pose + object)")
+    t.add_argument("--ball", help='a chrome ball without a marker: "auto" (find it) or X,Y,R in pixels; '
+                                  "the map is in the camera frame")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--intrinsics", type=pathlib.Path, help="OpenCV YAML/JSON camera intrinsics")
     g.add_argument("--fov-deg", type=float, help="horizontal field of view if no intrinsics file")
@@ -109,6 +112,10 @@ def build_config(args: argparse.Namespace):
         downlink = None if args.downlink_bandwidth is None else parse_rate(args.downlink_bandwidth)
     except ValueError as exc:
         raise ValueError(f"--bandwidth: {exc}") from None
+    if args.ball is not None:
+        from gleam_node.pose.ballfinder import parse_ball_spec
+
+        parse_ball_spec(args.ball)  # ValueError naming --ball
     node_id = args.node_id or _default_node_id()
     if not re.fullmatch(r"[A-Za-z0-9_.-]{1,64}", node_id):
         raise ValueError(f"--node-id {node_id!r}: use 1-64 characters of A-Z a-z 0-9 _ . -")
@@ -120,7 +127,7 @@ def build_config(args: argparse.Namespace):
         if path is not None and not path.is_file():
             raise ValueError(f"--{flag.replace('_', '-')} {path}: no such file")
     return NodeConfig(
-        camera=args.camera, node_id=node_id, policy=policy, target_path=args.target,
+        camera=args.camera, node_id=node_id, policy=policy, target_path=args.target, ball=args.ball,
         intrinsics_path=args.intrinsics, fov_deg=args.fov_deg, camera_size=_size(args.camera_size),
         camera_fps=args.camera_fps, host=args.host, host_ready_file=args.host_ready_file,
         bandwidth_bytes_per_s=bandwidth, downlink_bytes_per_s=downlink, out_dir=args.out,

@@ -24,6 +24,7 @@ class NodeConfig:
     node_id: str
     policy: Policy = field(default_factory=lambda: get_policy(DEFAULT_POLICY))
     target_path: pathlib.Path | None = None
+    ball: str | None = None  # --ball auto|X,Y,R: a chrome ball without a marker (camera frame)
     intrinsics_path: pathlib.Path | None = None
     fov_deg: float | None = None
     camera_size: tuple[int, int] | None = None
@@ -71,5 +72,9 @@ class NodeConfig:
         for name in ("status_interval_s", "stats_interval_s", "camera_retry_s", "quality_interval_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"NodeConfig.{name} must be > 0")
+        if self.ball is not None and self.target_path is not None:
+            raise ValueError("--ball and --target are exclusive (a target file knows its object's pose)")
+        if self.ball is not None and self.output_frame != "target":
+            raise ValueError("--frame y-up needs a marker target; with --ball the map is in the camera frame")
         if self.write_interval_s < 0:
             raise ValueError("NodeConfig.write_interval_s must be >= 0")

@@ -216,6 +216,21 @@ def _is_still_image(spec: str) -> bool:
     return p.suffix.lower() in _STILL_SUFFIXES and p.is_file()
 
 
+def _exif_focal_photo(source: Any) -> pathlib.Path | None:
+    """The (first) photo of an image-file source if its EXIF gives a focal length, else None."""
+    from gleam_node.capture.exif import read_exif
+
+    paths = getattr(source, "paths", None)
+    if not paths:
+        return None
+    path = pathlib.Path(paths[0])
+    try:
+        found = read_exif(path).focal_length_px(1000, 1000)
+    except Exception:  # noqa: BLE001 - no readable EXIF: as if none
+        return None
+    return path if found is not None else None
+
+
 class NodeRuntime:
     """One gleam node. ``await run()`` until a bound is reached or :meth:`request_stop`."""
 
@@ -240,6 +255,10 @@ class NodeRuntime:
         self.result: Any = None  # newest ComposeResult
         self._selection: Any = None
         self._tracker: Any = None
+        self._ball: Any = None  # gleam_node.ballmode.BallMode with --ball
+        self._exif_photo: pathlib.Path | None = None  # intrinsics from this photo's EXIF
+        self._no_samples_why = ""
+        self._outline_checked = False
         self._pending_lists: list[Any] = []
         self._last_compose_loop_s = -math.inf
         self._peer_composes = 0
@@ -285,7 +304,12 @@ class NodeRuntime:
         self.feed = FrameFeed(self._opener, retry_s=cfg.camera_retry_s, still_image=_is_still_image(cfg.camera))
         source = self.feed.open()
         self.scene = getattr(source, "scene", None)
-        if cfg.target_path is not None:
+        if cfg.ball is not None:
+            from gleam_node.ballmode import STILL_MAX_STORE_SAMPLES, BallMode
+
+            self._ball = BallMode(cfg.ball, node_id=cfg.node_id, still=_is_still_image(cfg.camera))
+            self.target = self._ball.target
+        elif cfg.target_path is not None:
             self.target = load_target(cfg.target_path)
         elif self.scene is not None or cfg.camera.startswith("synthetic"):
             self.target = synthetic_target()
@@ -300,8 +324,13 @@ class NodeRuntime:
             default = getattr(source, "default_intrinsics", None)
             self.intrinsics = default() if callable(default) else None
             if self.intrinsics is None:
-                raise ValueError(f"camera {cfg.camera!r}: give --intrinsics FILE or --fov-deg F")
-        self.store = store.SampleStore(max_total_samples=cfg.max_store_samples)
+                self._exif_photo = _exif_focal_photo(source)
+            if self.intrinsics is None and self._exif_photo is None and self._ball is None:
+                raise ValueError(f"camera {cfg.camera!r}: give --intrinsics FILE or --fov-deg F "
+                                 "(no EXIF focal length in the photo either)")
+        still_ball = self._ball is not None and self._ball.still
+        self.store = store.SampleStore(max_total_samples=max(cfg.max_store_samples, STILL_MAX_STORE_SAMPLES)
+                                       if still_ball else cfg.max_store_samples)
         if cfg.compose_backend == "numba":
             compose.warm_up()
 
@@ -309,7 +338,17 @@ class NodeRuntime:
         from gleam_node.capture.intrinsics import intrinsics_from_fov
 
         h, w = frame.image.shape[:2]
+        if self.intrinsics is None and self._exif_photo is not None:
+            from gleam_node.capture.intrinsics import intrinsics_from_exif
+
+            found = intrinsics_from_exif(self._exif_photo, w, h)
+            if found is not None:
+                self.intrinsics, how = found
+                log.info("intrinsics from %s: %s", self._exif_photo.name, how)
+            self._exif_photo = None
         if self.intrinsics is None:
+            if self.config.fov_deg is None:
+                return None  # --ball on a crop: gleam_node.ballmode decides
             self.intrinsics = intrinsics_from_fov(self.config.fov_deg, w, h)
         elif (self.intrinsics.width, self.intrinsics.height) != (w, h):
             self.intrinsics = self.intrinsics.for_size(w, h)
@@ -407,7 +446,8 @@ class NodeRuntime:
             if cfg.once:
                 if self._frames_sampled == 0:
                     self._exit_code = 1
-                    self._failure = self._failure or "no samples from the frame"
+                    why = f": {self._no_samples_why}" if self._no_samples_why else ""
+                    self._failure = self._failure or f"no samples from the frame{why}"
                 self.request_stop("--once done")
                 break
             if cfg.frames is not None and self._frames_sampled >= cfg.frames:
@@ -493,6 +533,11 @@ class NodeRuntime:
 
         times: dict[str, float] = {}
         intr = self._intrinsics_for(frame)
+        if self._ball is not None:
+            pose, samples, times = self._ball.sample(frame, intr, self.policy)
+            if self._ball.still_policy is not None:
+                self.policy = self._ball.still_policy
+            return pose, samples, times
         if self._tracker is None or self._tracker.intrinsics is not intr:
             self._tracker = PoseTracker(self.target, intr)  # remembers the marker's last position
         t0 = time.perf_counter()
@@ -504,6 +549,15 @@ class NodeRuntime:
         samples = sample_frame(frame, pose, self.target, intr, skip_pixels=self.policy.skip_pixels,
                                max_samples=self.policy.samples_per_list)
         times["sampling"] = (time.perf_counter() - t1) * 1e3
+        if not self._outline_checked:
+            self._outline_checked = True
+            from gleam_node.ballmode import OUTLINE_MIN_SCORE, check_target_outline
+
+            score = check_target_outline(frame, pose, self.target, intr)
+            if score is not None and score < OUTLINE_MIN_SCORE:
+                log.warning("target %s: the object's projected outline has a silhouette edge on only %.0f %% of it "
+                            "in the image; the [object] placement (or the intrinsics) may be wrong",
+                            self.target.target_id, 100 * score)
         return pose, samples, times
 
     def _observation(self) -> LinkObservation:
@@ -583,12 +637,18 @@ class NodeRuntime:
         frame = await asyncio.to_thread(self.feed.next_frame)
         times["capture"] = (time.perf_counter() - t_start) * 1e3
         pose_ok, samples = False, None
+        pose = None
         if frame is not None:
             pose, samples, t = await asyncio.to_thread(self._capture_pose_sample, frame)
             times.update(t)
             pose_ok = bool(pose.ok)
             if not pose.ok:
                 self._pose_failures[pose.reason] = self._pose_failures.get(pose.reason, 0) + 1
+        if samples is None or samples.directions.shape[0] == 0:
+            from gleam_node.sampling.explain import no_samples_reason
+
+            self._no_samples_why = no_samples_reason(pose, samples, self.target,
+                                                     self._ball.failure if self._ball is not None else "")
         sampled = 0
         map_time_s = time.time()
         scene_time_s = None
@@ -721,10 +781,15 @@ class NodeRuntime:
 
         sel = snap.selection
         nodes = sorted(set(sel.node_ids)) if sel is not None else [self.config.node_id]
+        ball = self._ball
+        extra = {"node_id": self.config.node_id, "policy": self.policy.name, "target_id": self.target.target_id}
+        if ball is not None:
+            extra["ball"] = ball.to_dict()
         write_outputs(pathlib.Path(self.config.out_dir), snap.result, time_s=snap.map_time_s,
-                      sample_count=int(snap.result.sample_count), nodes=nodes, frame=self.config.output_frame,
-                      extra_metadata={"node_id": self.config.node_id, "policy": self.policy.name,
-                                      "target_id": self.target.target_id})
+                      sample_count=int(snap.result.sample_count), nodes=nodes,
+                      frame="camera" if ball is not None else self.config.output_frame, extra_metadata=extra)
+        if ball is not None:
+            ball.write_previews(pathlib.Path(self.config.out_dir), snap.result.faces)
         self._outputs_written += 1
 
     def _compute_quality(self, snap: _Snapshot) -> dict[str, Any] | None:
@@ -821,6 +886,8 @@ class NodeRuntime:
             "camera_feed": None if self.feed is None else self.feed.to_dict(),
             "quality": self._quality,
         }
+        if self._ball is not None:
+            doc["ball"] = _jsonable(self._ball.to_dict())
         if self._failure:
             doc["failure"] = self._failure
         return doc

@@ -48,10 +48,11 @@ from gleam_node.mapping.compose import ComposeResult
 log = logging.getLogger(__name__)
 
 EXPOSURE_PERCENTILE = 99.0
-FRAMES = ("target", "y_up")
+FRAMES = ("target", "y_up", "camera")
 FRAME_DESCRIPTIONS = {
     "target": "gleam target frame (marker): x right, y up the marker, z out of the marker",
     "y_up": "renderer y-up frame: x' = x, y' = z, z' = -y of the gleam target frame (cubemap.TARGET_TO_Y_UP)",
+    "camera": "camera frame (OpenCV): x right, y down, z forward (a ball without a marker, gleam-node --ball)",
 }
 CROSS_CELLS = {0: (2, 1), 1: (0, 1), 2: (1, 0), 3: (1, 2), 4: (1, 1), 5: (3, 1)}  # face -> (col, row)
 
@@ -100,7 +101,7 @@ def write_json_atomic(path: str | os.PathLike, obj) -> pathlib.Path:
 def _normalise_frame(frame: str) -> str:
     f = frame.replace("-", "_")
     if f not in FRAMES:
-        raise OutputError(f"write_outputs: frame must be 'target' or 'y_up', not {frame!r}")
+        raise OutputError(f"write_outputs: frame must be 'target', 'y_up' or 'camera', not {frame!r}")
     return f
 
 

@@ -294,3 +294,64 @@ def write_comparison_png(path: str | Path, rows: Sequence[PreviewRow], **sheet_o
     write_bytes_atomic(path, encode_png(comparison_sheet(rows, **sheet_options)))
     log.info("wrote %s", path)
     return path
+
+
+# --- still photos of a ball (camera-frame maps) ---------------------------------------------------
+
+# Camera frame (x right, y down, z forward) -> a viewing frame with z up (the camera's up, -y) and
+# +x towards the camera (-z), so that an equirect of it is centred on what the ball shows the most.
+CAMERA_TO_VIEW = np.array([[0.0, 0.0, -1.0], [1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+
+
+def camera_equirect_srgb8(faces_camera: np.ndarray, height: int, exposure: float | None = None) -> np.ndarray:
+    """Tone-mapped (Reinhard) equirect (height, 2 height, 3) uint8 of a camera-frame map, the camera's
+    up at the top and the direction towards the camera at the centre column (behind the ball at the
+    left and right edges). ``exposure`` defaults to :func:`auto_exposure` of the map."""
+    faces = _check_faces(faces_camera, "camera equirect")
+    view = cubemap.rotate_cubemap(faces, CAMERA_TO_VIEW)
+    equirect = cubemap.cubemap_to_equirect(view, int(height), up="z")
+    return tonemap_srgb8(equirect, auto_exposure(faces) if exposure is None else exposure)
+
+
+def ball_beside_photo(photo_linear: np.ndarray, circle_xyr: Sequence[float], faces_camera: np.ndarray, *,
+                      reflectance: float = 1.0, tile_px: int = 256, equirect_height_px: int | None = None) -> np.ndarray:
+    """Preview sheet (H, W, 3) uint8: the photo's ball, the ball re-rendered from the map, and the
+    unwrapped map, all with one Reinhard exposure (set on the photo's ball, so equal brightness means
+    the map reproduces the photo).
+
+    photo_linear: (H, W, 3) linear RGB; circle_xyr: the ball's image circle (x, y, r) in pixels;
+    faces_camera: the camera-frame map (6, R, R, 3). The re-rendered ball is an orthographic mirror
+    sphere seen from the camera (its centre reflects -z), times ``reflectance``.
+    """
+    faces = _check_faces(faces_camera, "ball preview")
+    x, y, r = (float(v) for v in circle_xyr)
+    if not r > 0:
+        raise PreviewError(f"ball preview: radius must be > 0, got {r}")
+    half = 1.2 * r  # the crop shows a margin of 20 % of r around the ball
+    src = np.float32([[x - half, y - half], [x + half, y - half], [x - half, y + half]])
+    dst = np.float32([[-0.5, -0.5], [tile_px - 0.5, -0.5], [-0.5, tile_px - 0.5]])
+    crop = cv2.warpAffine(np.asarray(photo_linear, dtype=np.float32), cv2.getAffineTransform(src, dst),
+                          (tile_px, tile_px), flags=cv2.INTER_AREA if 2 * half > tile_px else cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=tuple(float(v) for v in BACKGROUND_LINEAR))
+    ball_px = max(2, int(round(tile_px * r / half)))
+    ball = render_mirror_sphere(faces, ball_px, view_from=(0.0, 0.0, -1.0), up=(0.0, -1.0, 0.0)) * np.float32(reflectance)
+    rendered = np.empty_like(crop)
+    rendered[:] = BACKGROUND_LINEAR
+    o = (tile_px - ball_px) // 2
+    rendered[o : o + ball_px, o : o + ball_px] = ball
+    yy, xx = np.mgrid[0:tile_px, 0:tile_px]
+    inside = np.hypot(xx - (tile_px - 1) / 2, yy - (tile_px - 1) / 2) < tile_px * r / half / 2
+    exposure = auto_exposure(crop[inside]) if np.any(inside) else auto_exposure(crop)
+    eq_h = int(equirect_height_px or tile_px)
+    equirect = camera_equirect_srgb8(faces, eq_h, exposure / max(reflectance, 1e-6))
+    pad, head = 8, 28
+    width = 2 * tile_px + 2 * eq_h + 4 * pad
+    canvas = np.full((head + max(tile_px, eq_h) + pad, width, 3), 32, dtype=np.uint8)
+    tiles = (tonemap_srgb8(crop, exposure), tonemap_srgb8(rendered, exposure), equirect)
+    labels = ("photo", "re-rendered from the map", "unwrapped (camera up, centre = towards the camera)")
+    xc = pad
+    for tile, label in zip(tiles, labels):
+        canvas[head : head + tile.shape[0], xc : xc + tile.shape[1]] = tile
+        cv2.putText(canvas, label, (xc, head - 9), _FONT, 0.45, _DIM, 1, cv2.LINE_AA)
+        xc += tile.shape[1] + pad
+    return canvas
