@@ -175,6 +175,22 @@ def add_clutter(image: np.ndarray, avoid: tuple[float, float, float], *, seed: i
     return out.astype(np.float32)
 
 
+def ball_photo(faces_cam: np.ndarray, intr: Intrinsics, circle_xy_r: tuple[float, float, float], *,
+               reflectance: float = 0.8, clutter_seed: int | None = 0) -> tuple[np.ndarray, np.ndarray, tuple[float, float, float]]:
+    """(linear image (H, W, 3), the unit sphere's camera-frame centre (3,), its true image circle) of a
+    mirror ball whose circle is about ``circle_xy_r`` = (x, y, r) pixels, in front of the environment,
+    with clutter around it unless ``clutter_seed`` is None."""
+    x, y, r = circle_xy_r
+    k = intr.camera_matrix
+    ray = np.array([(x - k[0, 2]) / k[0, 0], (y - k[1, 2]) / k[1, 1], 1.0])
+    centre = ray / np.linalg.norm(ray) / math.sin(math.atan(r / k[0, 0]))
+    truth = sphere_circle(centre, 1.0, intr)
+    image = background(faces_cam, intr)
+    if clutter_seed is not None:
+        image = add_clutter(image, truth, seed=clutter_seed)
+    return draw_ball(image, faces_cam, intr, centre, 1.0, reflectance=reflectance), centre, truth
+
+
 def to_srgb8(linear: np.ndarray, exposure: float = 1.0) -> np.ndarray:
     """8-bit sRGB RGB (H, W, 3) uint8 of linear RGB scaled by ``exposure``, clipped like a camera."""
     x = np.clip(np.asarray(linear, dtype=np.float64) * exposure, 0.0, 1.0)
@@ -191,18 +207,20 @@ def log_luminance_correlation(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def map_agreement(faces: np.ndarray, idw_mask: np.ndarray, faces_truth: np.ndarray, towards_camera: np.ndarray, *,
-                  face_size: int = 16, within_deg: float = 120.0) -> tuple[float, int]:
+                  face_size: int = 16, within_deg: float = 120.0, white: float | None = None) -> tuple[float, int]:
     """(log-luminance correlation, texels compared) of a composed camera-frame map and the true one.
 
     Both are area-averaged to ``face_size`` (a ball a few dozen pixels wide resolves a few degrees,
     so the comparison is at the ball's resolution, not the reference's), and compared where the
     map was reached by samples (IDW, not filled) within ``within_deg`` of the direction towards the
-    camera.
+    camera. ``white``: the radiance at which the photo clipped (8-bit photos), applied to the truth
+    first, so that a window brighter than the camera's white is compared with what the camera saw.
     """
     from gleam_node.outputs.metrics import resample_faces
 
     est = resample_faces(faces, face_size)
-    tru = resample_faces(faces_truth, face_size)
+    truth = np.asarray(faces_truth, dtype=np.float32)
+    tru = resample_faces(truth if white is None else np.minimum(truth, np.float32(white)), face_size)
     reached = resample_faces(np.asarray(idw_mask, np.float32)[..., None], face_size)[..., 0] >= 0.5
     d = cubemap.face_texel_directions(face_size)
     t = np.asarray(towards_camera, dtype=np.float64)

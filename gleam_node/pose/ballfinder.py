@@ -45,9 +45,12 @@ TRACK_MIN_SCORE = 0.35  # a tracked circle is kept while it scores at least this
 MAX_CANDIDATES = 32
 MIN_INSIDE_FRACTION = 0.6  # of the rim inside the frame
 OUTERMOST_FRACTION = 0.15
-COARSE_OUTERMOST_FRACTION = 0.35
+COARSE_OUTERMOST_FRACTION = 1.0
 PASSES_PER_BAND = 5
 POLISH_STEP = 0.02
+COARSE_BANDS = (0.2, 0.08)
+FULL_FITS = 6
+DETAIL_MEDIAN = 0.03  # median fine detail / mean (display values) of a disc that counts as fully detailed
 HALF_LEVEL_MIN_STEP = 0.08
 HALF_LEVEL_OUTSIDE_PX = (1.25, 2.75)  # the background reference, beyond the expected outline  # log luminance change that counts as leaving the background
 
@@ -481,8 +484,11 @@ def score_circle(lum: np.ndarray, shape: _Shape, edges: _Edges, residuals: np.nd
         dist = np.maximum(np.hypot(dx, dy), 1e-9)
         rho = dist / shape.radius_at(np.arctan2(dy, dx))
         # Blur inside the disc only (normalised convolution), so the silhouette is no "detail".
-        inner = (rho < 0.88).astype(np.float32)
         sigma = max(1.0, r / 16.0)
+        inner = (rho < 0.92).astype(np.float32)
+        # Normalised convolution is biased within ~2.5 sigma of its mask's edge (by the local
+        # gradient: a shaded matte ball would look detailed there), so judge only further in.
+        judged = 0.92 - 2.5 * sigma / max(r, 1e-9)
         norm = np.maximum(cv2.GaussianBlur(inner, (0, 0), sigma), 1e-6)
         fine = patch - cv2.GaussianBlur(patch * inner, (0, 0), sigma) / norm
         # Detail is judged on display-like values (a gamma of 1/2.2), where the dark side of a matte
@@ -491,9 +497,9 @@ def score_circle(lum: np.ndarray, shape: _Shape, edges: _Edges, residuals: np.nd
         gamma_fine = gamma - cv2.GaussianBlur(gamma * inner, (0, 0), sigma) / norm
         gx = cv2.Sobel(fine, cv2.CV_32F, 1, 0, ksize=3)
         gy = cv2.Sobel(fine, cv2.CV_32F, 0, 1, ksize=3)
-        # Away from the rim (rho < 0.85): a ring or a rim highlight is not the reflected world.
-        ring = (rho > 0.55) & (rho < 0.85)
-        disc = rho < 0.85
+        # Away from the rim: a ring or a rim highlight is not the reflected world.
+        ring = (rho > 0.5) & (rho < judged)
+        disc = rho < judged
         if np.count_nonzero(ring) > 20:
             ux, uy = dx[ring] / dist[ring], dy[ring] / dist[ring]
             grad_r = gx[ring] * ux + gy[ring] * uy
@@ -503,8 +509,9 @@ def score_circle(lum: np.ndarray, shape: _Shape, edges: _Edges, residuals: np.nd
             # Isotropic texture gives 0.5; a mirror ball ~0.75-0.9 there.
             compression = float(np.clip((ratio - 0.5) / 0.2, 0.0, 1.0))
             texture = float(np.clip(float(np.std(patch[disc])) / 0.25, 0.0, 1.0))
-            detail = float(np.clip(float(np.std(gamma_fine[disc])) / max(float(np.mean(gamma[disc])), 1e-9) / 0.08,
-                                   0.0, 1.0))
+            # The median, not the spread: a matte ball's one sharp terminator is no reflected world.
+            detail = float(np.clip(float(np.median(np.abs(gamma_fine[disc]))) / max(float(np.mean(gamma[disc])), 1e-9)
+                                   / DETAIL_MEDIAN, 0.0, 1.0))
     score = coverage * (0.3 + 0.7 * compression) * (0.2 + 0.8 * texture) * (0.25 + 0.75 * detail)
     details = {"coverage": coverage, "compression": compression, "texture": texture, "detail": detail,
                "rim_inside_frame": inside_fraction,
@@ -542,7 +549,14 @@ def find_ball(image: np.ndarray, *, intrinsics=None, min_radius_px: float = MIN_
     best: BallCircle | None = None
     intr = None if intrinsics is None else intrinsics.for_size(lum.shape[1], lum.shape[0])
     best_shape = None
+    # A coarse fit and score of every candidate; the full fit for the most promising few.
+    coarse = []
     for cx, cy, cr in cands:
+        shape, edges, res = _refine(lum, logl, _Shape(cx, cy, cr, cr), COARSE_BANDS, None)
+        if shape.r >= min_radius_px:
+            coarse.append((score_circle(lum, shape, edges, res, logl=logl)[0], (shape.x, shape.y, shape.r)))
+    coarse.sort(key=lambda t: -t[0])
+    for _, (cx, cy, cr) in coarse[:FULL_FITS]:
         shape, edges, res = refine_circle(lum, cx, cy, cr, logl=logl, intrinsics=intr)
         if shape.r < min_radius_px:
             continue

@@ -1,0 +1,158 @@
+"""Chrome balls without markers: finding the circle among distractors, the camera-frame geometry, and
+the map it gives against the environment that was rendered into the photo."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from gleam_node import ballphoto
+from gleam_node.ballmode import BallMode, check_target_outline
+from gleam_node.capture.frame import Frame
+from gleam_node.capture.intrinsics import intrinsics_from_fov
+from gleam_node.mapping.compose import compose_cubemap
+from gleam_node.mapping.envmaps import load_environment
+from gleam_node.policy import get_policy
+from gleam_node.pose import ballfinder, ballpose
+from gleam_node.pose.target import MarkerSpec, SphereObject, Target
+from gleam_node.pose.tracking import Pose
+from gleam_node.sampling.explain import no_samples_reason
+from gleam_node.sampling.samples import empty_samples
+
+W, H = 1024, 640
+PROBES = {
+    "grace": "probes/grace_cross.hdr",
+    "stpeters": "probes/stpeters_cross.hdr",
+    "pisa": "cubes/pisaHDR",
+    "esplanade": "equirect/royal_esplanade_1k.hdr",
+}
+
+
+@pytest.fixture(scope="module")
+def environments(shared_data):
+    return {name: ballphoto.camera_faces(load_environment(shared_data / rel, 128)) for name, rel in PROBES.items()}
+
+
+def _circle_errors(found, truth):
+    return math.hypot(found.x - truth[0], found.y - truth[1]), abs(found.r - truth[2]) / truth[2]
+
+
+@pytest.mark.parametrize("probe, circle, seed", [
+    ("grace", (330, 240, 40), 1),
+    ("stpeters", (720, 400, 80), 2),
+    ("pisa", (512, 320, 130), 3),
+    ("esplanade", (170, 520, 60), 5),
+])
+def test_auto_finds_the_ball_among_distractors_and_the_map_matches(environments, probe, circle, seed):
+    faces = environments[probe]
+    intr = intrinsics_from_fov(60.0, W, H)
+    image, centre, truth = ballphoto.ball_photo(faces, intr, circle, clutter_seed=seed)
+    found = ballfinder.find_ball(image, intrinsics=intr)
+    centre_err, radius_err = _circle_errors(found, truth)
+    assert centre_err <= 1.0 and radius_err <= 0.01, (found.describe(), truth)
+    mode = BallMode("auto", node_id="t", still=True)
+    pose, samples, _ = mode.sample(Frame(image, 0.0, 0, True), intr, get_policy("coverage-4"))
+    assert pose.ok and mode.still_policy.skip_pixels == 0
+    # Every ball pixel inside the grazing limit is a sample.
+    assert samples.count > 0.9 * math.pi * truth[2] ** 2 * math.sin(math.radians(80)) ** 2
+    policy = mode.still_policy
+    res = compose_cubemap(samples.directions, samples.radiance, face_size=policy.face_size,
+                          radius_texels=policy.radius_texels)
+    corr, n = ballphoto.map_agreement(res.faces, res.idw_mask, faces, -centre)
+    assert corr >= 0.95 and n > 500, corr
+
+
+def test_cluttered_scene_without_a_ball_is_a_clear_error(environments):
+    intr = intrinsics_from_fov(60.0, W, H)
+    image = ballphoto.add_clutter(ballphoto.background(environments["grace"], intr), (500, 300, 50), seed=4)
+    with pytest.raises(ballfinder.BallNotFound, match=r"no convincing chrome ball.*--ball X,Y,R"):
+        ballfinder.find_ball(image, intrinsics=intr)
+
+
+def test_tracker_follows_a_moving_ball(environments):
+    intr = intrinsics_from_fov(60.0, W, H)
+    tracker = ballfinder.BallTracker()
+    for k, x in enumerate((400.0, 406.0, 413.0)):
+        image, _, truth = ballphoto.ball_photo(environments["stpeters"], intr, (x, 300.0, 50.0), clutter_seed=None)
+        found = tracker.locate(image, intr)
+        assert found.how == ("auto" if k == 0 else "tracked")
+        centre_err, radius_err = _circle_errors(found, truth)
+        assert centre_err <= 1.0 and radius_err <= 0.01
+    assert tracker.searches == 1
+
+
+def test_crop_without_intrinsics_is_near_orthographic(environments):
+    # A long lens seen ball filling a 300x300 crop: no intrinsics known, taken as orthographic.
+    faces = environments["pisa"]
+    intr = intrinsics_from_fov(4.0, 300, 300)
+    image, centre, truth = ballphoto.ball_photo(faces, intr, (149.5, 149.5, 135.0), clutter_seed=None)
+    mode = BallMode("auto", node_id="t", still=True)
+    pose, samples, _ = mode.sample(Frame(image, 0.0, 0, True), None, get_policy("coverage-4"))
+    assert pose.ok and mode.orthographic
+    res = compose_cubemap(samples.directions, samples.radiance, face_size=mode.still_policy.face_size, radius_texels=1)
+    assert ballphoto.map_agreement(res.faces, res.idw_mask, faces, -centre)[0] >= 0.95
+
+
+def test_ball_that_does_not_fill_the_frame_needs_intrinsics(environments):
+    intr = intrinsics_from_fov(60.0, 640, 400)
+    image, _, _ = ballphoto.ball_photo(environments["grace"], intr, (300.0, 200.0, 50.0), clutter_seed=None)
+    mode = BallMode("auto", node_id="t", still=True)
+    pose, samples, _ = mode.sample(Frame(image, 0.0, 0, True), None, get_policy("coverage-4"))
+    assert not pose.ok and samples is None and "--fov-deg" in mode.failure
+
+
+def test_cone_fit_recovers_spheres_anywhere_in_view():
+    intr = intrinsics_from_fov(70.0, 1280, 720)
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        centre = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.3, 0.3), 1.0]) * rng.uniform(2, 20)
+        radius = rng.uniform(0.2, 1.0)
+        axis = centre / np.linalg.norm(centre)
+        half = math.asin(radius / np.linalg.norm(centre))
+        pts = ballfinder.cone_outline(axis, half, intr, n=60)
+        got_axis, got_half = ballpose.fit_cone(pts, intr)
+        assert np.degrees(np.arccos(min(1.0, got_axis @ axis))) < 1e-5
+        assert got_half == pytest.approx(half, rel=1e-9)
+        # The unit sphere on that cone has the same reflection directions as the real one.
+        unit = ballpose.ball_centre_camera(ballfinder.BallCircle(0, 0, 1, 1, "auto", pts), intr)
+        assert np.allclose(unit * radius, centre, rtol=1e-7)
+
+
+def test_ball_spec_parsing():
+    assert ballfinder.parse_ball_spec("auto") is None
+    assert ballfinder.parse_ball_spec(" 640, 360.5,80 ") == (640.0, 360.5, 80.0)
+    for bad in ("", "1,2", "1,2,0", "a,b,c", "1,2,-3", "nan,1,2"):
+        with pytest.raises(ValueError, match="--ball"):
+            ballfinder.parse_ball_spec(bad)
+
+
+def test_still_face_size_follows_the_ball():
+    assert [ballpose.still_face_size(r) for r in (5, 73, 300, 5000)] == [16, 56, 232, 512]
+
+
+def test_target_outline_check_scores_placed_and_misplaced_spheres(environments):
+    intr = intrinsics_from_fov(60.0, 640, 400)
+    image, centre, _ = ballphoto.ball_photo(environments["stpeters"], intr, (320.0, 200.0, 60.0), clutter_seed=None)
+    frame = Frame(image, 0.0, 0, True)
+
+    def target(c):
+        return Target("t", None, None, (np.zeros(3), np.zeros(3)), SphereObject(1.0, np.asarray(c)),
+                      np.ones(3, np.float32))
+
+    pose = Pose(np.zeros(3), np.zeros(3), True)
+    assert check_target_outline(frame, pose, target(centre), intr) > 0.8
+    assert check_target_outline(frame, pose, target(centre + np.array([2.5, 0.0, 0.0])), intr) < 0.3
+
+
+def test_no_samples_reasons_name_the_cause():
+    marker_target = Target("t", MarkerSpec("DICT_4X4_50", 3, 0.1), None, None, SphereObject(0.04, np.zeros(3)),
+                           np.ones(3, np.float32))
+    assert no_samples_reason(Pose.failed("no_marker"), None, marker_target) == \
+        "no marker DICT_4X4_50 id 3 found in the frame"
+    ok = Pose(np.zeros(3), np.zeros(3), True)
+    assert "off the frame" in no_samples_reason(ok, empty_samples(0.0, np.zeros(3), np.zeros(3), {"object_off_screen": 1}))
+    why = no_samples_reason(ok, empty_samples(0.0, np.zeros(3), np.zeros(3), {"saturated": 950, "grazing": 50}))
+    assert "saturated" in why and "lower the exposure" in why and "1000" in why
+    assert "no convincing" in no_samples_reason(Pose.failed("no_ball"), None, None, "no convincing chrome ball")
