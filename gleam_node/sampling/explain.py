@@ -21,6 +21,8 @@ def no_samples_reason(pose, samples, target=None, detail: str = "") -> str:
     if pose is None:
         return "no frame from the camera"
     if not pose.ok:
+        if pose.reason not in _POSE_REASONS and detail:
+            return detail
         what = _POSE_REASONS.get(pose.reason, pose.reason or "no pose")
         marker = getattr(target, "marker", None)
         if pose.reason == "no_marker" and marker is not None:

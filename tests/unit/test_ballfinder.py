@@ -21,7 +21,7 @@ from gleam_node.pose.tracking import Pose
 from gleam_node.sampling.explain import no_samples_reason
 from gleam_node.sampling.samples import empty_samples
 
-W, H = 1024, 640
+W, H = 800, 500
 PROBES = {
     "grace": "probes/grace_cross.hdr",
     "stpeters": "probes/stpeters_cross.hdr",
@@ -40,10 +40,10 @@ def _circle_errors(found, truth):
 
 
 @pytest.mark.parametrize("probe, circle, seed", [
-    ("grace", (330, 240, 40), 1),
-    ("stpeters", (720, 400, 80), 2),
-    ("pisa", (512, 320, 130), 3),
-    ("esplanade", (170, 520, 60), 5),
+    ("grace", (260, 190, 40), 1),
+    ("stpeters", (560, 310, 64), 2),
+    ("pisa", (400, 250, 105), 3),
+    ("esplanade", (140, 380, 58), 5),
 ])
 def test_auto_finds_the_ball_among_distractors_and_the_map_matches(environments, probe, circle, seed):
     faces = environments[probe]
@@ -66,7 +66,7 @@ def test_auto_finds_the_ball_among_distractors_and_the_map_matches(environments,
 
 def test_cluttered_scene_without_a_ball_is_a_clear_error(environments):
     intr = intrinsics_from_fov(60.0, W, H)
-    image = ballphoto.add_clutter(ballphoto.background(environments["grace"], intr), (500, 300, 50), seed=4)
+    image = ballphoto.add_clutter(ballphoto.background(environments["grace"], intr), (400, 250, 45), seed=4)
     with pytest.raises(ballfinder.BallNotFound, match=r"no convincing chrome ball.*--ball X,Y,R"):
         ballfinder.find_ball(image, intrinsics=intr)
 
@@ -74,7 +74,7 @@ def test_cluttered_scene_without_a_ball_is_a_clear_error(environments):
 def test_tracker_follows_a_moving_ball(environments):
     intr = intrinsics_from_fov(60.0, W, H)
     tracker = ballfinder.BallTracker()
-    for k, x in enumerate((400.0, 406.0, 413.0)):
+    for k, x in enumerate((250.0, 256.0, 263.0)):
         image, _, truth = ballphoto.ball_photo(environments["stpeters"], intr, (x, 300.0, 50.0), clutter_seed=None)
         found = tracker.locate(image, intr)
         assert found.how == ("auto" if k == 0 else "tracked")

@@ -1,0 +1,100 @@
+"""`gleam-node run --camera photo.jpg --ball auto --once --out DIR` on a real JPEG with EXIF, and the
+errors of photos that cannot work, through the real command line."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import pathlib
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from gleam_node import ballphoto
+from gleam_node.capture.exif import FULL_FRAME_DIAGONAL_MM, exif_bytes
+from gleam_node.capture.intrinsics import Intrinsics, intrinsics_from_fov
+from gleam_node.cli import main
+from gleam_node.mapping.envmaps import load_environment
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+REFLECTANCE = 0.8
+
+
+@pytest.fixture(scope="module")
+def photo(shared_data, tmp_path_factory):
+    """A 1200x800 JPEG (28 mm equivalent in its EXIF) of a chrome ball in a cluttered St. Peter's."""
+    w, h, f35 = 1200, 800, 28.0
+    f = f35 * math.hypot(w, h) / FULL_FRAME_DIAGONAL_MM
+    intr = Intrinsics(np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]]), np.zeros(5), w, h)
+    faces = ballphoto.camera_faces(load_environment(shared_data / "probes" / "stpeters_cross.hdr", 128))
+    image, centre, truth = ballphoto.ball_photo(faces, intr, (840.0, 300.0, 62.0), reflectance=REFLECTANCE,
+                                                clutter_seed=7)
+    exposure = 0.18 / float(np.median(image))
+    path = tmp_path_factory.mktemp("photo") / "photo.jpg"
+    Image.fromarray(ballphoto.to_srgb8(image, exposure)).save(
+        path, quality=92, exif=exif_bytes(focal_length_35mm_mm=f35, make="gleam", model="ballphoto"))
+    return {"path": path, "faces": faces, "centre": centre, "truth": truth, "white": 1.0 / (exposure * REFLECTANCE),
+            "image": image}
+
+
+def test_a_jpeg_with_exif_and_no_other_file(photo, tmp_path):
+    out = tmp_path / "out"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.run([sys.executable, "-m", "gleam_node.cli", "run", "--camera", str(photo["path"]), "--ball", "auto",
+                           "--once", "--out", str(out)], capture_output=True, text=True, timeout=120, env=env, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert "intrinsics from photo.jpg: EXIF FocalLengthIn35mmFilm 28 mm" in proc.stderr
+    stats = json.loads((out / "stats.json").read_text())
+    circle = stats["ball"]["circle"]
+    x, y, r = photo["truth"]
+    assert math.hypot(circle["x"] - x, circle["y"] - y) <= 1.0 and abs(circle["r"] - r) <= 0.01 * r, (circle, photo["truth"])
+    assert circle["score"] >= 0.45 and stats["ball"]["frame"] == "camera"
+    data = np.load(out / "cubemap.npz")
+    meta = json.loads(str(data["metadata"]))
+    assert meta["frame"] == "camera" and meta["face_size"] == 48 and meta["ball"]["still_photo"]
+    corr, n = ballphoto.map_agreement(data["faces"], data["idw_mask"], photo["faces"], -photo["centre"],
+                                      white=photo["white"])
+    assert corr >= 0.95 and n > 500, corr
+    for name in ("preview.png", "equirect.png", "equirect.hdr", "light.json"):
+        assert (out / name).stat().st_size > 1000
+    with Image.open(out / "equirect.png") as img:
+        assert img.size == (512, 256)
+
+
+def test_given_circle_and_the_errors_that_say_why(photo, tmp_path, capsys, shared_data):
+    x, y, r = photo["truth"]
+    out = tmp_path / "given"
+    assert main(["run", "--camera", str(photo["path"]), "--ball", f"{x:.1f},{y:.1f},{r:.1f}", "--once",
+                 "--out", str(out), "--log-level", "WARNING"]) == 0
+    assert json.loads((out / "stats.json").read_text())["ball"]["circle"]["how"] == "given"
+    # A marker target on a photo without a marker: exit 1 naming the marker.
+    target = ROOT / "gleam_node" / "examples" / "target-chrome-ball.toml"
+    assert main(["run", "--camera", str(photo["path"]), "--target", str(target), "--once", "--log-level", "ERROR"]) == 1
+    assert "no samples from the frame: no marker DICT_4X4_50 id 0 found in the frame" in capsys.readouterr().err
+    # Both ways of knowing the object: a usage error.
+    assert main(["run", "--camera", str(photo["path"]), "--target", str(target), "--ball", "auto"]) == 2
+    assert "not allowed with argument" in capsys.readouterr().err
+    # No EXIF, no intrinsics, a ball that does not fill the frame: exit 1 saying what to give.
+    png = tmp_path / "plain.png"
+    with Image.open(photo["path"]) as img:
+        img.save(png)
+    assert main(["run", "--camera", str(png), "--ball", f"{x:.1f},{y:.1f},{r:.1f}", "--once", "--log-level", "ERROR"]) == 1
+    assert "--fov-deg" in capsys.readouterr().err
+
+
+def test_a_crop_of_a_ball_without_exif_is_taken_as_orthographic(shared_data, tmp_path):
+    faces = ballphoto.camera_faces(load_environment(shared_data / "cubes" / "pisaHDR", 128))
+    intr = intrinsics_from_fov(4.0, 280, 280)
+    image, centre, _ = ballphoto.ball_photo(faces, intr, (139.5, 139.5, 126.0), clutter_seed=None)
+    png = tmp_path / "crop.png"
+    Image.fromarray(ballphoto.to_srgb8(image, 0.18 / float(np.median(image)))).save(png)
+    out = tmp_path / "out"
+    assert main(["run", "--camera", str(png), "--ball", "auto", "--once", "--out", str(out), "--log-level", "WARNING"]) == 0
+    stats = json.loads((out / "stats.json").read_text())
+    assert stats["ball"]["orthographic"] is True
+    data = np.load(out / "cubemap.npz")
+    assert ballphoto.map_agreement(data["faces"], data["idw_mask"], faces, -centre, white=1.0)[0] >= 0.9
