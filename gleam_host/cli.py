@@ -2,6 +2,10 @@
 
 Exit codes: 0 clean shutdown (SIGINT/SIGTERM), 2 bad usage or configuration (one line on stderr),
 1 the host failed while running (e.g. the endpoint is in use).
+
+``--stats-file PATH`` writes the relay's final statistics there (JSON, atomically) at a clean exit:
+``nodes`` (per node: target, lists and bytes in/out, lists dropped for it, ...), ``rejects`` (remote
+garbage by reason) and the totals; the same numbers are logged every ``--stats-interval-s``.
 """
 
 from __future__ import annotations
@@ -20,9 +24,11 @@ from protocol.bandwidth import format_rate, parse_rate
 
 from .keys import KeyFileError, generate_keypair
 from .relay import RelayConfig
-from .server import HostConfig, serve
+from .server import HostConfig, check_bind_endpoint, serve
 
 log = logging.getLogger(__name__)
+
+DEFAULT_NODE_BANDWIDTH = "128kB/s"  # per sender (see --node-bandwidth)
 
 
 def _rate(text: str) -> float:
@@ -43,11 +49,17 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--heartbeat-timeout-ms", type=int, default=3000, help="drop a node silent this long (default %(default)s)")
     p.add_argument("--downlink-bandwidth", type=_rate, default=0.0, metavar="RATE",
                    help="cap on what the host sends each node, e.g. 64kB/s, 512kbit/s (default unlimited)")
+    p.add_argument("--node-bandwidth", type=_rate, default=DEFAULT_NODE_BANDWIDTH, metavar="RATE",
+                   help="what each node may send the host; lists beyond it are dropped, so one node cannot "
+                        "crowd out the others (default %(default)s: twice the 64 kB/s device budget the "
+                        "policies are made for; 0 = unlimited)")
     p.add_argument("--queue-max-lists", type=int, default=16, help="per-node queue of lists; oldest dropped when full (default %(default)s)")
     p.add_argument("--stats-interval-s", type=float, default=5.0, help="log stats this often, 0 = never (default %(default)s)")
     p.add_argument("--curve-dir", type=Path, help="turn on CurveZMQ: directory of authorised node public keys (*.key)")
     p.add_argument("--curve-secret-key", type=Path, help="the host's own secret key file (*.key_secret)")
-    p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    p.add_argument("--stats-file", type=Path, help="write the final relay statistics here (JSON) at exit")
+    p.add_argument("--log-level", default="INFO", type=str.upper, choices=["DEBUG", "INFO", "WARNING", "ERROR"],
+                   help="DEBUG, INFO, WARNING or ERROR, any case (default %(default)s)")
     return p
 
 
@@ -94,11 +106,21 @@ def main(argv: list[str] | None = None) -> int:
     if args.curve_dir is not None and args.curve_secret_key is None:
         print("gleam-host: --curve-dir needs --curve-secret-key (the host's *.key_secret file)", file=sys.stderr)
         return 2
+    if args.curve_secret_key is not None and args.curve_dir is None:
+        print("gleam-host: --curve-secret-key needs --curve-dir (the authorised nodes' *.key files); "
+              "without it the host would run unencrypted", file=sys.stderr)
+        return 2
+    try:
+        check_bind_endpoint(args.bind)
+    except ValueError as exc:
+        print(f"gleam-host: --bind {exc}", file=sys.stderr)
+        return 2
     try:
         relay_config = RelayConfig(
             heartbeat_timeout_ms=args.heartbeat_timeout_ms,
             downlink_bytes_per_s=args.downlink_bandwidth,
             queue_max_lists=args.queue_max_lists,
+            node_bytes_per_s=args.node_bandwidth,
         )
     except ValueError as exc:
         print(f"gleam-host: {exc}", file=sys.stderr)
@@ -111,7 +133,8 @@ def main(argv: list[str] | None = None) -> int:
         curve_dir=args.curve_dir,
         curve_secret_key=args.curve_secret_key,
     )
-    log.info("downlink cap per node: %s", format_rate(args.downlink_bandwidth))
+    log.info("downlink cap per node: %s, uplink budget per node: %s", format_rate(args.downlink_bandwidth),
+             format_rate(args.node_bandwidth))
     try:
         stats = asyncio.run(_serve_until_signal(config))
     except (KeyFileError, ValueError) as exc:
@@ -120,8 +143,19 @@ def main(argv: list[str] | None = None) -> int:
     except zmq.ZMQError as exc:
         print(f"gleam-host: cannot serve on {args.bind}: {exc}", file=sys.stderr)
         return 1
-    print(json.dumps(stats, sort_keys=True), flush=True)
+    if args.stats_file is not None:
+        try:
+            _write_json_atomic(args.stats_file, stats)
+        except OSError as exc:
+            print(f"gleam-host: --stats-file {args.stats_file}: cannot write ({exc.strerror})", file=sys.stderr)
+            return 1
     return 0
+
+
+def _write_json_atomic(path: Path, obj: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, sort_keys=True, indent=1) + "\n", encoding="utf-8")
+    tmp.replace(path)
 
 
 if __name__ == "__main__":

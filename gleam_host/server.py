@@ -9,11 +9,13 @@ queue instead of blocking the loop).
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import ipaddress
 import json
 import logging
 import os
 import secrets
+import socket
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,12 +23,14 @@ from urllib.parse import urlsplit
 
 import zmq
 import zmq.asyncio
+from zmq.utils.monitor import parse_monitor_message
 
 from protocol import MAX_MESSAGE_BYTES
 
+from .keys import key_ids
 from .relay import Relay, RelayConfig
 
-__all__ = ["HostConfig", "serve", "is_loopback_endpoint", "write_text_atomic"]
+__all__ = ["HostConfig", "serve", "is_loopback_endpoint", "check_bind_endpoint", "write_text_atomic"]
 
 log = logging.getLogger(__name__)
 
@@ -45,6 +49,8 @@ class HostConfig:
     curve_secret_key: the host's own secret certificate (``*.key_secret``), needed with curve_dir.
     send_hwm_messages: ZMQ pipe depth per node; kept small so that overload is handled by the
         relay's drop-oldest queues rather than by ZMQ.
+    receive_hwm_messages: ZMQ receive pipe depth per connection; with the 1 MiB message cap it
+        bounds what one flooding connection can make the host buffer (64 MiB).
     """
 
     bind: str = "tcp://127.0.0.1:5555"
@@ -54,7 +60,7 @@ class HostConfig:
     curve_dir: Path | None = None
     curve_secret_key: Path | None = None
     send_hwm_messages: int = 64
-    receive_hwm_messages: int = 1000
+    receive_hwm_messages: int = 64
     max_message_bytes: int = MAX_MESSAGE_BYTES
 
 
@@ -73,6 +79,28 @@ def is_loopback_endpoint(endpoint: str) -> bool:
         return ipaddress.ip_address(host).is_loopback
     except ValueError:
         return False
+
+
+def check_bind_endpoint(endpoint: str) -> str:
+    """`endpoint` if ZeroMQ can bind it as meant, else ValueError saying what is wrong.
+
+    ZeroMQ itself takes ``tcp://127.0.0.1:99999`` and binds some other port, so the port is checked
+    here: 1-65535, or ``*`` for any free port.
+    """
+    parts = urlsplit(endpoint)
+    if parts.scheme in ("ipc", "inproc"):
+        if not endpoint.split("://", 1)[1]:
+            raise ValueError(f"{endpoint!r}: {parts.scheme}:// needs a path or name")
+        return endpoint
+    if parts.scheme != "tcp" or "://" not in endpoint:
+        raise ValueError(f"{endpoint!r}: expected tcp://HOST:PORT (or ipc://PATH)")
+    rest = endpoint.split("://", 1)[1]
+    host, sep, port = rest.rpartition(":")
+    if not sep or not host:
+        raise ValueError(f"{endpoint!r}: expected tcp://HOST:PORT (PORT 1-65535, or * for any free port)")
+    if port != "*" and not (port.isdigit() and 1 <= int(port) <= 65535):
+        raise ValueError(f"{endpoint!r}: port {port!r} is not 1-65535 (or * for any free port)")
+    return endpoint
 
 
 def write_text_atomic(path: Path, text: str) -> None:
@@ -120,15 +148,122 @@ class _Readable:
         self._loop.remove_reader(self._fd)
 
 
+class _ConnectionWatch:
+    """Counts (and logs at WARNING) connections the host's socket drops for breaking the protocol.
+
+    ZeroMQ closes a connection that sends a frame over ``ZMQ_MAXMSGSIZE`` (or a broken handshake)
+    without telling the application. The socket monitor reports every accepted and every closed
+    connection by file descriptor; on "accepted" we keep a duplicate of the descriptor, so on
+    "disconnected" the kernel socket is still there to ask: if the peer had closed it (end of
+    stream), it was an ordinary goodbye; if its bytes are still unread, ZeroMQ gave up on them,
+    i.e. the frame was oversized or the framing broken. Then our duplicate is closed too.
+    """
+
+    _EVENTS = (zmq.EVENT_ACCEPTED | zmq.EVENT_DISCONNECTED | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
+               | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL)
+
+    def __init__(self, sock: zmq.asyncio.Socket) -> None:
+        self._async = sock.get_monitor_socket(self._EVENTS)
+        self._monitor = zmq.Socket.shadow(self._async.underlying)
+        self._sock = sock
+        self._open: dict[int, tuple[socket.socket, str]] = {}
+        self.counts: dict[str, int] = {}
+        self._warned_s = -1e9
+        self._suppressed = 0
+
+    def poll(self) -> None:
+        while True:
+            try:
+                event = parse_monitor_message(self._monitor.recv_multipart(zmq.NOBLOCK))
+            except zmq.Again:
+                return
+            kind, value = event["event"], event["value"]
+            if kind == zmq.EVENT_ACCEPTED:
+                try:
+                    self._accepted(value)
+                except Exception:  # noqa: BLE001 - bookkeeping must never take the host down
+                    log.exception("connection watch: could not follow descriptor %s", value)
+            elif kind == zmq.EVENT_DISCONNECTED:
+                self._disconnected(value)
+            else:
+                self._count("handshake_failed", "a connection failed the ZMTP/CurveZMQ handshake (a node "
+                            "without keys on a CurveZMQ host, or the reverse, or not a gleam node)")
+
+    def _accepted(self, fd: int) -> None:
+        old = self._open.pop(fd, None)
+        if old is not None:  # the closing of the previous holder of this fd was missed
+            old[0].close()
+        try:
+            dup = socket.socket(fileno=os.dup(fd))
+        except OSError:
+            return  # already gone
+        try:
+            name = dup.getpeername()
+        except OSError:
+            name = "?"
+        peer = f"{name[0]}:{name[1]}" if isinstance(name, tuple) else (name or "a local (ipc) peer")
+        self._open[fd] = (dup, peer)
+
+    def _disconnected(self, fd: int) -> None:
+        entry = self._open.pop(fd, None)
+        if entry is None:
+            return
+        dup, peer = entry
+        try:
+            dup.setblocking(False)
+            broken = dup.recv(1, socket.MSG_PEEK) != b""  # unread bytes: ZeroMQ refused them
+        except BlockingIOError:
+            broken = True  # the peer still holds it open: we closed it
+        except OSError:
+            broken = False  # reset by the peer
+        finally:
+            dup.close()
+        if broken:
+            self._count("oversize_frame", f"dropped the connection from {peer}: it sent a frame over the "
+                        f"{MAX_MESSAGE_BYTES // 1024} KiB limit (or broke the ZMTP framing)")
+
+    def _count(self, reason: str, text: str) -> None:
+        self.counts[reason] = self.counts.get(reason, 0) + 1
+        now_s = time.monotonic()
+        if now_s - self._warned_s < 5.0:
+            self._suppressed += 1
+            return
+        more = f" ({self._suppressed} more in the last 5 s)" if self._suppressed else ""
+        self._warned_s, self._suppressed = now_s, 0
+        log.warning("%s%s", text, more)
+
+    def close(self) -> None:
+        with contextlib.suppress(zmq.ZMQError):
+            self._sock.disable_monitor()
+        self._async.close(linger=0)
+        for dup, _ in self._open.values():
+            dup.close()
+        self._open.clear()
+
+
 class _Shell:
-    def __init__(self, config: HostConfig, sock: zmq.asyncio.Socket, relay: Relay) -> None:
+    def __init__(self, config: HostConfig, sock: zmq.asyncio.Socket, relay: Relay, authenticator=None) -> None:
         self.config = config
         self.sock = sock
         self.raw = zmq.Socket.shadow(sock.underlying)  # sync view of the same socket for NOBLOCK calls
         self.relay = relay
+        self.authenticator = authenticator
+        self.watch: _ConnectionWatch | None = None
+
+    def stats(self) -> dict:
+        """The relay's stats plus what only the shell sees (CurveZMQ handshakes refused)."""
+        if self.watch is not None:
+            self.watch.poll()
+        stats = self.relay.stats(time.time())
+        if self.watch is not None:
+            stats["connections_dropped"] = dict(sorted(self.watch.counts.items()))
+        if self.authenticator is not None:
+            stats["curve_refused"] = self.authenticator.refused
+        return stats
 
     def receive_batch(self) -> int:
         raw, relay = self.raw, self.relay
+        curve = self.authenticator is not None
         n = 0
         while n < _RECV_BATCH:
             try:
@@ -137,7 +272,9 @@ class _Shell:
                 break
             n += 1
             try:
-                relay.receive(parts[0].bytes, parts[1:], time.time())
+                # With CurveZMQ the ZAP handler named the ids this connection's key may use.
+                ids = key_ids(_user_id(parts[-1])) if curve else None
+                relay.receive(parts[0].bytes, parts[1:], time.time(), ids)
             except Exception:  # noqa: BLE001 - a remote message must never take the host down
                 log.exception("relay failed on a message from %r; dropped", parts[0].bytes[:64])
                 relay.rejects["internal_error"] = relay.rejects.get("internal_error", 0) + 1
@@ -175,7 +312,7 @@ class _Shell:
             except zmq.ZMQError as exc:
                 if exc.errno != zmq.EHOSTUNREACH:
                     raise
-                relay.failed(item, "unreachable")
+                relay.failed(item, "unreachable", time.time())
             else:
                 relay.sent(item, time.time())
         if blocked:
@@ -201,8 +338,9 @@ async def serve(
     sock = ctx.socket(zmq.ROUTER)
     try:
         sock.setsockopt(zmq.LINGER, 0)
-        # A restarted node with the same id takes over its old routing id instead of being ignored.
-        sock.setsockopt(zmq.ROUTER_HANDOVER, 1)
+        # No ROUTER_HANDOVER: a connection can never take over another's routing id (nodes let
+        # the ROUTER pick a fresh one per connection; the relay binds node ids to it).
+        sock.setsockopt(zmq.ROUTER_HANDOVER, 0)
         # Unroutable sends raise EHOSTUNREACH (counted) instead of vanishing silently.
         sock.setsockopt(zmq.ROUTER_MANDATORY, 1)
         sock.setsockopt(zmq.MAXMSGSIZE, config.max_message_bytes)
@@ -219,12 +357,13 @@ async def serve(
         sock.bind(config.bind)
         endpoint = sock.getsockopt_string(zmq.LAST_ENDPOINT)
         relay = Relay(config.relay, host_epoch=secrets.token_hex(8), now_s=time.time())
-        shell = _Shell(config, sock, relay)
+        shell = _Shell(config, sock, relay, authenticator)
         log.info("host serving on %s (epoch %s)", endpoint, relay.host_epoch)
         if config.ready_file is not None:
             write_text_atomic(Path(config.ready_file), endpoint + "\n")
         next_stats_s = time.time() + config.stats_interval_s if config.stats_interval_s > 0 else float("inf")
         readable = _Readable(asyncio.get_running_loop(), shell.raw)
+        shell.watch = _ConnectionWatch(sock)
         try:
             busy = False
             while not stop.is_set():
@@ -236,12 +375,14 @@ async def serve(
                     await readable.wait(wait_s)
                 busy = shell.receive_batch() == _RECV_BATCH
                 shell.flush()
+                shell.watch.poll()
                 if time.time() >= next_stats_s:
-                    _log_stats(relay.stats(time.time()))
+                    _log_stats(shell.stats())
                     next_stats_s += config.stats_interval_s
+            stats = shell.stats()
         finally:
             readable.close()
-        stats = relay.stats(time.time())
+            shell.watch.close()
         stats["endpoint"] = endpoint
         return stats
     finally:
@@ -263,6 +404,13 @@ async def _start_curve(ctx: zmq.asyncio.Context, sock: zmq.asyncio.Socket, confi
     sock.curve_publickey = public
     sock.curve_server = True
     return authenticator
+
+
+def _user_id(frame: zmq.Frame) -> str | None:
+    try:
+        return frame.get("User-Id")
+    except zmq.ZMQError:  # no ZAP User-Id on this connection: it may use no id
+        return None
 
 
 def _log_stats(stats: dict) -> None:

@@ -87,6 +87,28 @@ def _write_atomic(path: str | os.PathLike, write: Callable[[io.BufferedWriter], 
     return path
 
 
+def check_output_dir(path: str | os.PathLike, flag: str = "--out") -> pathlib.Path:
+    """Create `path` if needed and prove a file can be written in it (start-up check of ``--out``).
+
+    Raises OutputError, one line naming the flag and the path: a file where a folder should be, a
+    folder that cannot be created, or one that cannot be written to.
+    """
+    path = pathlib.Path(path)
+    if path.exists() and not path.is_dir():
+        raise OutputError(f"{flag} {path}: is a file, not a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(f"{flag} {path}: cannot create the folder ({exc.strerror or exc})") from None
+    try:
+        fd, probe = tempfile.mkstemp(dir=path, prefix=".gleam-write-check.", suffix=".tmp")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise OutputError(f"{flag} {path}: cannot write there ({exc.strerror or exc})") from None
+    return path
+
+
 def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> pathlib.Path:
     """Write data to path atomically (temporary file in the same folder + os.replace)."""
     return _write_atomic(path, lambda f: f.write(data))
@@ -226,7 +248,9 @@ def write_outputs(
             "colour": _floats(light.colour),
             "intensity": float(light.intensity),
             "intensity_meaning": "integrated luminance of the light region (illuminance it gives a surface facing it)",
-            "radiance_rgb": _floats(light.colour * light.intensity),
+            "irradiance_rgb": _floats(light.colour * light.intensity),
+            "irradiance_rgb_meaning": "colour x intensity: the light's radiance integrated over its region "
+                                      "(per channel), the irradiance it gives a surface facing it; not a radiance",
             "angular_size_deg": float(light.angular_size_deg),
             "solid_angle_sr": float(light.solid_angle_sr),
         },
