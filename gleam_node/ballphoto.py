@@ -17,6 +17,7 @@ import numpy as np
 from gleam_node.capture.colour import linear_to_srgb
 from gleam_node.capture.intrinsics import Intrinsics
 from gleam_node.mapping import cubemap
+from gleam_node.pose.ballfinder import cone_outline, kasa_circle_fit
 
 # Camera frame -> target frame (z up) for a camera looking along the target's +y, level: the
 # columns are the camera's x, y, z axes in the target frame.
@@ -35,20 +36,7 @@ def sphere_circle(centre_cam: np.ndarray, radius: float, intr: Intrinsics, n: in
     is an ellipse off the optical axis)."""
     c = np.asarray(centre_cam, dtype=np.float64)
     dist = float(np.linalg.norm(c))
-    axis = c / dist
-    half = math.asin(radius / dist)
-    ref = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    u = np.cross(axis, ref)
-    u /= np.linalg.norm(u)
-    v = np.cross(axis, u)
-    a = np.arange(n) * (2 * math.pi / n)
-    rim = math.cos(half) * axis + math.sin(half) * (np.cos(a)[:, None] * u + np.sin(a)[:, None] * v)
-    p = rim @ intr.camera_matrix.T
-    pts = p[:, :2] / p[:, 2:]
-    x, y = pts[:, 0], pts[:, 1]
-    sol, *_ = np.linalg.lstsq(np.stack([x, y, np.ones_like(x)], 1), x * x + y * y, rcond=None)
-    cx, cy = sol[0] / 2, sol[1] / 2
-    return float(cx), float(cy), float(math.sqrt(sol[2] + cx * cx + cy * cy))
+    return kasa_circle_fit(cone_outline(c / dist, math.asin(radius / dist), intr, n=n))
 
 
 def _rays(intr: Intrinsics, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:

@@ -156,7 +156,7 @@ def _candidates(lum: np.ndarray, min_radius_px: float) -> list[tuple[float, floa
         if len(c) < 24:
             continue
         pts = c.reshape(-1, 2).astype(np.float64)
-        x, y, r = _kasa_fit(pts)
+        x, y, r = kasa_circle_fit(pts)
         if not (min_r <= r <= max_r) or not math.isfinite(x):
             continue
         resid = np.abs(np.hypot(pts[:, 0] - x, pts[:, 1] - y) - r)
@@ -178,8 +178,8 @@ def _candidates(lum: np.ndarray, min_radius_px: float) -> list[tuple[float, floa
     return out[: MAX_CANDIDATES + 1]
 
 
-def _kasa_fit(pts: np.ndarray) -> tuple[float, float, float]:
-    """Algebraic circle fit (x, y, r) of points (N, 2)."""
+def kasa_circle_fit(pts: np.ndarray) -> tuple[float, float, float]:
+    """Algebraic (Kasa) circle fit (x, y, r) of points (N, 2); NaNs when degenerate."""
     x, y = pts[:, 0], pts[:, 1]
     a = np.stack([x, y, np.ones_like(x)], axis=1)
     b = x * x + y * y
@@ -382,8 +382,6 @@ def _robust_cone_fit(pts: np.ndarray, intr, weights: np.ndarray) -> tuple[np.nda
 
 def cone_outline(axis: np.ndarray, half_angle: float, intr, n: int = 180) -> np.ndarray:
     """(n, 2) image points of the silhouette of the cone (unit axis, half angle) through ``intr``."""
-    import cv2 as _cv2
-
     ref = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     u = np.cross(axis, ref)
     u /= np.linalg.norm(u)
@@ -391,7 +389,7 @@ def cone_outline(axis: np.ndarray, half_angle: float, intr, n: int = 180) -> np.
     ang = np.arange(n) * (2 * math.pi / n)
     rim = math.cos(half_angle) * axis + math.sin(half_angle) * (np.cos(ang)[:, None] * u + np.sin(ang)[:, None] * v)
     if intr.has_distortion:
-        pts, _ = _cv2.projectPoints(rim.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), intr.camera_matrix, intr.dist_coeffs)
+        pts, _ = cv2.projectPoints(rim.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), intr.camera_matrix, intr.dist_coeffs)
         return pts.reshape(-1, 2)
     p = rim @ intr.camera_matrix.T
     return p[:, :2] / p[:, 2:]
