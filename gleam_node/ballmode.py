@@ -72,6 +72,8 @@ class BallMode:
         try:
             circle = self.tracker.locate(frame.image, intr)
         except BallNotFound as exc:
+            if not self.failure:  # once per spell without a ball: why, in the log
+                log.warning("ball: %s", exc)
             self.failure = str(exc)
             self.frames_lost += 1
             times["pose"] = (time.perf_counter() - t0) * 1e3

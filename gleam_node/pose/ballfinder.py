@@ -40,7 +40,7 @@ log = logging.getLogger(__name__)
 
 SEARCH_MAX_PX = 800  # candidate search size (refinement always runs at full resolution)
 MIN_RADIUS_PX = 8.0
-MIN_SCORE = 0.45  # below: "no convincing ball"
+MIN_SCORE = 0.4  # below: "no convincing ball"
 TRACK_MIN_SCORE = 0.35  # a tracked circle is kept while it scores at least this
 MAX_CANDIDATES = 32
 MIN_INSIDE_FRACTION = 0.6  # of the rim inside the frame
@@ -49,7 +49,7 @@ COARSE_OUTERMOST_FRACTION = 1.0
 PASSES_PER_BAND = 5
 POLISH_STEP = 0.02
 COARSE_BANDS = (0.2, 0.08)
-FULL_FITS = 6
+FULL_FITS = 10
 DETAIL_MEDIAN = 0.03  # median fine detail / mean (display values) of a disc that counts as fully detailed
 HALF_LEVEL_MIN_STEP = 0.08
 HALF_LEVEL_OUTSIDE_PX = (1.25, 2.75)  # the background reference, beyond the expected outline  # log luminance change that counts as leaving the background
