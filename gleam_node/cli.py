@@ -21,7 +21,8 @@ sent/received, uplink_bytes_per_s, peers, drops, rejoins), ``cubemap`` (sample c
 oldest sample age in ms), ``scheduler`` (samples per list, what limits it, AIMD scale), ``camera_feed``
 (frames read, ``wraps`` of a finite source, errors), ``pose_failures`` by reason and, for synthetic
 cameras, ``quality`` against the scene's ground truth (``psnr_log_db`` is the PSNR to read;
-``psnr_linear_db`` is ruled by the sun's few texels).
+``psnr_linear_db`` is ruled by the sun's few texels); with ``--ball``, ``ball`` (the circle x, y, r
+in pixels, its mirror-ball score and the score's parts, how it was found, orthographic or not).
 
 ``--camera synthetic[:k=v,...]`` renders gleam_node.synthetic's scene (options in the README and in
 gleam_node.capture.camera); with ``--target FILE`` it draws that target's marker and object.
