@@ -4,10 +4,16 @@
         [--host tcp://127.0.0.1:PORT | --host-ready-file PATH] [--node-id ID]
         [--policy NAME | --policy-file FILE] [--bandwidth RATE] [--out DIR]
         [--seconds S | --frames N | --once] [--frame target|y-up]
-        [--curve-secret-key FILE --curve-server-key FILE] [--log-level INFO]
+        [--curve-secret-key FILE --curve-server-key FILE] [--serve [HOST:]PORT] [--log-level INFO]
     gleam-node marker --dictionary DICT_4X4_50 --id 0 --out marker.png [--size-px 800] [--side-m 0.10]
     gleam-node calibrate --camera SOURCE --out intrinsics.yaml [--squares-x 5 --squares-y 7 ...]
     gleam-node policies        # list the named policies
+    gleam-node response --camera "bracket/*.jpg" --out response.json [--method debevec|robertson]
+
+Exposure: ``--exposure E`` (webcams: manual exposure in the driver's units), ``--bracket N`` (merge
+every N frames into one HDR frame; photos take their exposures from EXIF), ``--bracket-stops S``
+(webcams and synthetic: cycle N exposures S stops apart), ``--response FILE`` (camera response
+instead of sRGB). stats.json ``camera_feed.exposure`` counts frames of unknown exposure.
 
 Exit codes: 0 success (also after SIGINT/SIGTERM: final outputs and stats are written), 1 the run
 failed (e.g. ``--once`` on a frame where the target was not found), 2 bad flags or input files (one
@@ -19,7 +25,9 @@ max in ms — the thesis's Table 6.2 columns are sampling, network and compositi
 ``update_interval_ms`` (target and achieved), ``samples`` (sent/received), ``link`` (bytes and lists
 sent/received, uplink_bytes_per_s, peers, drops, rejoins), ``cubemap`` (sample count, nodes, newest/
 oldest sample age in ms), ``scheduler`` (samples per list, what limits it, AIMD scale), ``camera_feed``
-(frames read, ``wraps`` of a finite source, errors), ``pose_failures`` by reason and, for synthetic
+(frames read, ``wraps`` of a finite source, errors, ``exposure``: frames of known/unknown exposure,
+bracket, response), ``peer_gains`` (per peer: ``gain`` per channel, ``sigma_log``, ``texels``,
+``state``), ``pose_failures`` by reason and, for synthetic
 cameras, ``quality`` against the scene's ground truth (``psnr_log_db`` is the PSNR to read;
 ``psnr_linear_db`` is ruled by the sun's few texels); with ``--ball``, ``ball`` (the circle x, y, r
 in pixels, its mirror-ball score and the score's parts, how it was found, orthographic or not).
@@ -42,7 +50,7 @@ import sys
 
 log = logging.getLogger(__name__)
 
-SUBCOMMANDS = ("run", "marker", "calibrate", "policies")
+SUBCOMMANDS = ("run", "marker", "calibrate", "policies", "response")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -71,6 +79,15 @@ def _run_parser() -> argparse.ArgumentParser:
     g.add_argument("--fov-deg", type=float, help="horizontal field of view if no intrinsics file")
     p.add_argument("--camera-size", help="WxH to request from / resize the camera to")
     p.add_argument("--camera-fps", type=float)
+    p.add_argument("--exposure", type=float, help="manual exposure in the camera driver's units (auto-exposure off); "
+                   "photos take theirs from EXIF")
+    p.add_argument("--bracket", type=int, default=1, metavar="N", help="merge every N frames into one HDR frame")
+    p.add_argument("--bracket-stops", type=float, metavar="S",
+                   help="webcams/synthetic: cycle the exposure over N settings S stops apart around --exposure")
+    p.add_argument("--no-peer-gains", action="store_true",
+                   help="compose peers' samples as they come (no relative gain estimate per peer)")
+    p.add_argument("--response", type=pathlib.Path, metavar="FILE",
+                   help="camera response JSON from gleam-node response (default: sRGB)")
     h = p.add_mutually_exclusive_group()
     h.add_argument("--host", help="gleam-host endpoint, e.g. tcp://127.0.0.1:5555 (omit: standalone)")
     h.add_argument("--host-ready-file", type=pathlib.Path, help="read the endpoint from gleam-host --ready-file")
@@ -93,6 +110,8 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--write-interval-s", type=float, default=1.0, help="how often outputs are rewritten")
     p.add_argument("--no-quality", action="store_true", help="skip the ground-truth comparison (synthetic)")
     p.add_argument("--quality-interval-s", type=float, default=2.0, help="ground-truth comparison period")
+    p.add_argument("--serve", metavar="[HOST:]PORT", default=None,
+                   help="serve the viewer page, /ws map stream and /api/state (loopback unless HOST is given)")
     p.add_argument("--log-level", default="INFO")
     return p
 
@@ -130,7 +149,18 @@ def build_config(args: argparse.Namespace):
         raise ValueError(f"--host {args.host!r}: expected tcp://HOST:PORT (or ipc://PATH)")
     if args.host is not None and args.host.startswith("tcp://") and not 1 <= int(args.host.rsplit(":", 1)[1]) <= 65535:
         raise ValueError(f"--host {args.host!r}: port {args.host.rsplit(':', 1)[1]} is not 1-65535")
-    for flag in ("intrinsics", "target", "policy_file", "curve_secret_key", "curve_server_key"):
+    if not 1 <= args.bracket <= 16:
+        raise ValueError(f"--bracket {args.bracket}: use 1..16 frames")
+    if args.bracket_stops is not None and not 0 < args.bracket_stops <= 8:
+        raise ValueError(f"--bracket-stops {args.bracket_stops}: use a number of stops in (0, 8]")
+    if args.bracket_stops is not None and args.bracket < 2:
+        raise ValueError("--bracket-stops needs --bracket N (N >= 2)")
+    if args.exposure is not None and not (args.exposure == args.exposure and abs(args.exposure) < 1e9):
+        raise ValueError(f"--exposure {args.exposure}: not a number")
+    if (args.bracket_stops is not None and args.exposure is None
+            and not str(args.camera).startswith("synthetic")):
+        raise ValueError("--bracket-stops needs --exposure (the middle exposure, in the camera driver's units)")
+    for flag in ("intrinsics", "target", "policy_file", "curve_secret_key", "curve_server_key", "response"):
         path = getattr(args, flag)
         if path is not None and not path.is_file():
             raise ValueError(f"--{flag.replace('_', '-')} {path}: no such file")
@@ -148,17 +178,30 @@ def build_config(args: argparse.Namespace):
         curve_secret_key=args.curve_secret_key, curve_server_key=args.curve_server_key,
         status_interval_s=args.status_interval_s, stats_interval_s=args.stats_interval_s,
         write_interval_s=args.write_interval_s, quality=not args.no_quality,
-        quality_interval_s=args.quality_interval_s)
+        quality_interval_s=args.quality_interval_s, exposure=args.exposure, bracket=args.bracket,
+        bracket_stops=args.bracket_stops, response_path=args.response, peer_gains=not args.no_peer_gains)
 
 
-async def _serve(runtime) -> int:
+async def _serve(runtime, serve_address: tuple[str, int] | None = None) -> int:
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         try:
             loop.add_signal_handler(sig, runtime.request_stop, signal.Signals(sig).name)
         except (NotImplementedError, RuntimeError):  # not the main thread / not POSIX
             pass
-    return await runtime.run()
+    if serve_address is None:
+        return await runtime.run()
+    from gleam_node.viewer.server import ViewerServer
+
+    viewer = ViewerServer(runtime, *serve_address)
+    try:
+        await viewer.start()
+    except OSError as exc:
+        raise ValueError(f"--serve {serve_address[0]}:{serve_address[1]}: {exc.strerror or exc}") from None
+    try:
+        return await runtime.run()
+    finally:
+        await viewer.stop()
 
 
 def _cmd_run(argv: list[str]) -> int:
@@ -166,9 +209,11 @@ def _cmd_run(argv: list[str]) -> int:
     _setup_logging(args.log_level)
     config = build_config(args)
     from gleam_node.runtime import NodeRuntime
+    from gleam_node.viewer.http import parse_serve_address
 
+    serve_address = None if args.serve is None else parse_serve_address(args.serve)
     runtime = NodeRuntime(config)
-    code = asyncio.run(_serve(runtime))
+    code = asyncio.run(_serve(runtime, serve_address))
     failure = runtime.stats().get("failure") if code else None
     if failure:
         print(f"gleam-node: {failure}", file=sys.stderr)
@@ -229,6 +274,36 @@ def _cmd_calibrate(argv: list[str]) -> int:
     return 0
 
 
+def _cmd_response(argv: list[str]) -> int:
+    p = _Parser(prog="gleam-node response",
+                description="Recover a camera's response curve from a bracket of one static view.")
+    p.add_argument("--camera", required=True, help='the bracket: a glob or folder of photos with EXIF exposure')
+    p.add_argument("--out", type=pathlib.Path, required=True, help="response JSON to write")
+    p.add_argument("--method", choices=("debevec", "robertson"), default="debevec")
+    p.add_argument("--max-frames", type=int, default=16)
+    p.add_argument("--log-level", default="INFO")
+    args = p.parse_args(argv)
+    _setup_logging(args.log_level)
+    from gleam_node.capture.camera import open_camera
+    from gleam_node.capture.response import recover_from_frames, save_response, srgb_response
+
+    frames = []
+    with open_camera(args.camera) as source:
+        while len(frames) < args.max_frames:
+            frame = source.read()
+            if frame is None:
+                break
+            frames.append(frame)
+    response = recover_from_frames(frames, method=args.method)
+    save_response(args.out, response)
+    srgb = srgb_response().linear
+    mid = response.linear[128] / srgb[128]
+    print(f"{args.out}: {args.method} response from {len(frames)} frames; linear value of level 64 / 128 / 192 "
+          f"vs sRGB: " + " / ".join(f"{float((response.linear[i] / srgb[i]).mean()):.3f}" for i in (64, 128, 192))
+          + f" (per channel at 128: {', '.join(f'{v:.3f}' for v in mid)})")
+    return 0
+
+
 def _cmd_policies(argv: list[str]) -> int:
     from gleam_node.policy import DEFAULT_POLICY, get_policy, policy_names
 
@@ -275,7 +350,7 @@ def main(argv: list[str] | None = None) -> int:
         print(__doc__.strip())
         return 0
     handler = {"run": _cmd_run, "marker": _cmd_marker, "calibrate": _cmd_calibrate,
-               "policies": _cmd_policies}[cmd]
+               "policies": _cmd_policies, "response": _cmd_response}[cmd]
     try:
         return handler(argv)
     except KeyboardInterrupt:

@@ -122,8 +122,13 @@ class FrameFeed:
     The node keeps composing (peers, ageing samples) meanwhile.
     """
 
-    def __init__(self, opener: Callable[[], Any], *, retry_s: float, still_image: bool) -> None:
+    def __init__(self, opener: Callable[[], Any], *, retry_s: float, still_image: bool,
+                 exposure: Any = None) -> None:
+        from gleam_node.capture.exposure import ExposureStage
+
         self._opener = opener
+        # Response, brackets and the unknown-exposure account (gleam_node.capture.exposure).
+        self.exposure = exposure if exposure is not None else ExposureStage()
         self._retry_s = retry_s
         self._still = still_image
         self._source: Any = None
@@ -166,8 +171,17 @@ class FrameFeed:
         self._source = None
 
     def next_frame(self) -> Any:
-        """The next (for live sources: newest) frame, or None when there is none now. Blocking;
-        call from a worker thread."""
+        """The next (for live sources: newest) frame — with ``--bracket N`` the merge of the next N —
+        or None when there is none now. Blocking; call from a worker thread."""
+        from gleam_node.capture.camera import CameraError
+
+        try:
+            return self.exposure.next_frame(self._read_one, lambda: self._source)
+        except CameraError as exc:  # a bracket that cannot be merged
+            self._fail(str(exc), reopen=False)
+            return None
+
+    def _read_one(self) -> Any:
         from gleam_node.capture.camera import CameraError
 
         if self._still_frame is not None:
@@ -215,6 +229,7 @@ class FrameFeed:
             self._fail("the camera source ended right after reopening", reopen=True)
             return None
         self.wraps += 1
+        self.exposure.source_restarted()  # a bracket never spans the end and the start of a source
         log.debug("camera: end of the source, starting again from its first frame (wrap %d)", self.wraps)
         return frame
 
@@ -224,7 +239,8 @@ class FrameFeed:
 
     def to_dict(self) -> dict[str, Any]:
         return {"state": self.state, "frames_read": self.frames_read, "errors": self.errors,
-                "reopens": self.reopens, "wraps": self.wraps, "last_error": self.last_error}
+                "reopens": self.reopens, "wraps": self.wraps, "last_error": self.last_error,
+                "exposure": self.exposure.to_dict()}
 
 
 _STILL_SUFFIXES = (".png", ".jpg", ".jpeg", ".hdr", ".exr", ".tif", ".tiff", ".bmp", ".pfm")
@@ -260,8 +276,12 @@ class NodeRuntime:
         self.config = config
         self.policy: Policy = config.policy
         self._on_update = on_update
+        # More observers of every composed map (the viewer's stream); each is called on the event
+        # loop right after on_update and must not block (the viewer only stores a reference).
+        self.map_listeners: list[Callable[[UpdateRecord], None]] = []
         self._opener = camera_opener or (lambda: camera_mod.open_camera(
-            config.camera, size=config.camera_size, fps=config.camera_fps, target_path=config.target_path))
+            config.camera, size=config.camera_size, fps=config.camera_fps, target_path=config.target_path,
+            exposure=config.exposure))
         self._stop: asyncio.Event | None = None  # created in run(), on the running loop
         self._stop_reason = ""
         self.target: Any = None
@@ -271,6 +291,8 @@ class NodeRuntime:
         self.store: Any = None
         self.scheduler: Scheduler | None = None
         self.feed: FrameFeed | None = None
+        self.gains: Any = None  # mapping.gains.PeerGains: peers' relative gains, set up with the store
+        self._truth_gain: Any = None
         self.result: Any = None  # newest ComposeResult
         self._selection: Any = None
         self._tracker: Any = None
@@ -279,6 +301,10 @@ class NodeRuntime:
         self._no_samples_why = ""
         self._outline_checked = False
         self._pending_lists: list[Any] = []
+        self._own_frame: Any = None  # Samples of the newest frame's whole object (policy own_map "frame")
+        self._own_frame_key: tuple[str, int] | None = None  # the store key of that frame's list
+        self._rejected_last: dict[str, int] = {}  # object pixels rejected, by reason: last frame
+        self._rejected_total: dict[str, int] = {}  # ... and since the start
         self._last_compose_loop_s = -math.inf
         self._peer_composes = 0
         self._sequence = 0
@@ -321,13 +347,20 @@ class NodeRuntime:
         from gleam_node.pose.target import load_target, synthetic_target
 
         cfg = self.config
-        self.feed = FrameFeed(self._opener, retry_s=cfg.camera_retry_s, still_image=_is_still_image(cfg.camera))
+        from gleam_node.capture.exposure import exposure_stage
+
+        self.feed = FrameFeed(self._opener, retry_s=cfg.camera_retry_s, still_image=_is_still_image(cfg.camera),
+                              exposure=exposure_stage(cfg.bracket, cfg.bracket_stops, cfg.exposure, cfg.response_path))
         source = self.feed.open()
         self.scene = getattr(source, "scene", None)
+        self._truth_gain = getattr(source, "colour_gain", None)  # synthetic: the scale of our own map
         if cfg.ball is not None:
             from gleam_node.ballmode import STILL_MAX_STORE_SAMPLES, BallMode
 
-            self._ball = BallMode(cfg.ball, node_id=cfg.node_id, still=_is_still_image(cfg.camera))
+            # Still-photo mode: one image, or one bracket of photos merged into one frame (--bracket N).
+            paths = getattr(source, "paths", None) or []
+            still = _is_still_image(cfg.camera) or (cfg.bracket > 1 and len(paths) == cfg.bracket)
+            self._ball = BallMode(cfg.ball, node_id=cfg.node_id, still=still)
             self.target = self._ball.target
         elif cfg.target_path is not None:
             self.target = load_target(cfg.target_path)
@@ -351,6 +384,10 @@ class NodeRuntime:
         still_ball = self._ball is not None and self._ball.still
         self.store = store.SampleStore(max_total_samples=max(cfg.max_store_samples, STILL_MAX_STORE_SAMPLES)
                                        if still_ball else cfg.max_store_samples)
+        if cfg.peer_gains:
+            from gleam_node.mapping.gains import PeerGains
+
+            self.gains = PeerGains(cfg.node_id)
         from gleam_node.sample_watch import SampleWatch
 
         self._sample_watch = SampleWatch(self.target, warn_after_s=cfg.no_samples_warn_s, now_s=time.monotonic())
@@ -558,7 +595,7 @@ class NodeRuntime:
 
     def _capture_pose_sample(self, frame: Any) -> tuple[Any, Any, dict[str, float]]:
         """Pose and samples of one frame (worker thread). Returns (pose, samples | None, times)."""
-        from gleam_node.sampling.frame import sample_frame
+        from gleam_node.sampling.frame import frame_seed, sample_frame, select_list
         from gleam_node.pose.tracking import PoseTracker
 
         times: dict[str, float] = {}
@@ -576,8 +613,17 @@ class NodeRuntime:
         times["pose"] = (t1 - t0) * 1e3
         if not pose.ok:
             return pose, None, times
-        samples = sample_frame(frame, pose, self.target, intr, skip_pixels=self.policy.skip_pixels,
-                               max_samples=self.policy.samples_per_list)
+        pol = self.policy
+        if pol.own_map == "frame":
+            # The own map gets every usable pixel; the list (what travels) is chosen from them.
+            self._own_frame = sample_frame(frame, pose, self.target, intr, order="image",
+                                           max_dense_samples=pol.max_own_frame_samples)
+            samples = select_list(self._own_frame, max_samples=pol.samples_per_list, order=pol.list_order,
+                                  skip_pixels=pol.skip_pixels, object_centre_m=self.target.obj.bounding_centre_m,
+                                  seed=frame_seed(frame))
+        else:
+            samples = sample_frame(frame, pose, self.target, intr, skip_pixels=pol.skip_pixels,
+                                   max_samples=pol.samples_per_list, order=pol.list_order)
         times["sampling"] = (time.perf_counter() - t1) * 1e3
         if not self._outline_checked:
             self._outline_checked = True
@@ -589,6 +635,14 @@ class NodeRuntime:
                             "in the image; the [object] placement (or the intrinsics) may be wrong",
                             self.target.target_id, 100 * score)
         return pose, samples, times
+
+    def _count_rejected(self, samples: Any) -> None:
+        """Object pixels rejected in this frame (the whole frame's when the own map uses it)."""
+        own = self._own_frame if self.policy.own_map == "frame" else None
+        src = own if own is not None and samples is not None else samples
+        self._rejected_last = dict(src.rejected) if src is not None else {}
+        for reason, n in self._rejected_last.items():
+            self._rejected_total[reason] = self._rejected_total.get(reason, 0) + int(n)
 
     def _observation(self) -> LinkObservation:
         if self.link is None:
@@ -648,14 +702,24 @@ class NodeRuntime:
 
     def _compose(self, map_time_s: float) -> tuple[Any, Any]:
         from gleam_node.mapping.compose import compose_cubemap
+        from gleam_node.mapping.store import with_own_frame
 
         self.store.purge(map_time_s, self.policy.max_age_ms)
         budget = self.policy.max_compose_samples or self.store.max_total_samples
-        sel = self.store.select(map_time_s, budget, self.policy.max_age_ms)
+        own = self._own_frame
+        age_s = None if own is None else map_time_s - own.capture_time_s
+        if own is not None and own.count and age_s <= self.policy.max_age_s:
+            # The frame's own list is a subset of the frame: leave it out; older own lists stay (max age).
+            sel = self.store.select(map_time_s, budget, self.policy.max_age_ms, exclude_lists={self._own_frame_key})
+            sel = with_own_frame(sel, self.config.node_id, own.directions, own.radiance, age_s, own.solid_angle_sr)
+        else:
+            sel = self.store.select(map_time_s, budget, self.policy.max_age_ms)
         if sel.directions.shape[0] == 0:
             return sel, None
-        res = compose_cubemap(sel.directions, sel.radiance, face_size=self.policy.face_size,
-                              radius_texels=self.policy.radius_texels, backend=self.config.compose_backend)
+        radiance = sel.radiance if self.gains is None else self.gains.correct(sel)  # peers to our scale
+        res = compose_cubemap(sel.directions, radiance, face_size=self.policy.face_size,
+                              radius_texels=self.policy.radius_texels, backend=self.config.compose_backend,
+                              mode=self.policy.composition, solid_angle_sr=sel.solid_angle_sr)
         return sel, res
 
     async def _update(self) -> None:
@@ -674,6 +738,7 @@ class NodeRuntime:
             pose_ok = bool(pose.ok)
             if not pose.ok:
                 self._pose_failures[pose.reason] = self._pose_failures.get(pose.reason, 0) + 1
+            self._count_rejected(samples)
         if samples is None or samples.directions.shape[0] == 0:
             from gleam_node.sampling.explain import no_samples_reason
 
@@ -689,6 +754,7 @@ class NodeRuntime:
             self._sequence += 1
             self.store.add(self.config.node_id, self._sequence, map_time_s,
                            np.asarray(samples.viewpoint, dtype=np.float64), samples.directions, samples.radiance)
+            self._own_frame_key = (self.config.node_id, self._sequence)
         elif frame is not None:
             map_time_s = float(frame.capture_time_s)
         self._sample_watch.observe(time.monotonic(), sampled > 0, self._pose_failures)
@@ -712,12 +778,30 @@ class NodeRuntime:
         times["update_total"] = (time.perf_counter() - t_start) * 1e3
         for k, v in times.items():
             self._times[k].add(v)
-        if self._on_update is not None:
-            self._on_update(UpdateRecord(
+        if self._on_update is not None or self.map_listeners:
+            self._notify(UpdateRecord(
                 index=self._updates, started_s=t_start, map_time_s=map_time_s, scene_time_s=scene_time_s, sampled=sampled,
                 sent=sent, received_lists=received, composed_samples=int(sel.directions.shape[0]),
                 faces=None if res is None else res.faces, times_ms=times, pose_ok=pose_ok, decision=decision))
         await self._periodic_io()
+
+    def _notify(self, record: UpdateRecord) -> None:
+        if self._on_update is not None:
+            self._on_update(record)
+        for listener in self.map_listeners:
+            try:
+                listener(record)
+            except Exception:  # noqa: BLE001 - an observer's bug must not stop the node
+                log.exception("map listener failed")
+
+    @property
+    def selection(self) -> Any:
+        """The samples of the current map (gleam_node.mapping.store.Selection), None before the first."""
+        return self._selection
+
+    @property
+    def map_time_s(self) -> float | None:
+        return self._map_time_s
 
     async def _compose_map(self, map_time_s: float, times: dict[str, float]):
         """Compose the map as of map_time_s off the loop; the new map becomes current."""
@@ -745,8 +829,8 @@ class NodeRuntime:
         self._peer_composes += 1
         for k, v in times.items():
             self._times[k].add(v)
-        if self._on_update is not None:
-            self._on_update(UpdateRecord(
+        if self._on_update is not None or self.map_listeners:
+            self._notify(UpdateRecord(
                 index=self._updates, started_s=t_start, map_time_s=map_time_s, scene_time_s=None, sampled=0,
                 sent=0, received_lists=received, composed_samples=int(sel.directions.shape[0]),
                 faces=None if res is None else res.faces, times_ms=times, pose_ok=False, decision=None,
@@ -832,6 +916,8 @@ class NodeRuntime:
         # Compared at a fixed 32 texels a face: cheap at every preset, and comparable across them.
         size = min(QUALITY_FACE_SIZE, self.policy.face_size)
         truth = self.scene.ground_truth_cubemap(size, snap.scene_time_s)
+        if self._truth_gain is not None:
+            truth = truth * self._truth_gain
         q = metrics.compare(metrics.resample_faces(snap.result.faces, size), truth, sel.directions)
         out = {k: _jsonable(v) for k, v in dict(q).items()}
         # Coverage of this node's own samples in the same map: what it would cover alone.
@@ -893,6 +979,8 @@ class NodeRuntime:
                 "sent": self._samples_sent, "received": self._samples_received,
                 "lists_published": self._lists_published, "lists_received": self._lists_received,
                 "bad_peer_lists": dict(self._bad_peer_lists),
+                "own_frame_samples": 0 if self._own_frame is None else int(self._own_frame.count),
+                "rejected_pixels": {"last_update": dict(self._rejected_last), "total": dict(self._rejected_total)},
             },
             "cubemap": {
                 "face_size": self.policy.face_size,
@@ -916,6 +1004,7 @@ class NodeRuntime:
             "link": link,
             "camera_feed": None if self.feed is None else self.feed.to_dict(),
             "quality": self._quality,
+            "peer_gains": None if self.gains is None else self.gains.to_dict(),
         }
         if self._ball is not None:
             doc["ball"] = _jsonable(self._ball.to_dict())
