@@ -98,3 +98,31 @@ def test_a_crop_of_a_ball_without_exif_is_taken_as_orthographic(shared_data, tmp
     assert stats["ball"]["orthographic"] is True
     data = np.load(out / "cubemap.npz")
     assert ballphoto.map_agreement(data["faces"], data["idw_mask"], faces, -centre, white=1.0)[0] >= 0.9
+
+
+def test_a_bracket_of_photos_is_one_still_photo(shared_data, tmp_path):
+    """--bracket 3 on three JPEGs (-2, 0, +2 stops in their EXIF) merges them into one HDR photo."""
+    w, h, f35 = 960, 640, 28.0
+    f = f35 * math.hypot(w, h) / FULL_FRAME_DIAGONAL_MM
+    intr = Intrinsics(np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]]), np.zeros(5), w, h)
+    faces = ballphoto.camera_faces(load_environment(shared_data / "probes" / "grace_cross.hdr", 128))
+    image, centre, truth = ballphoto.ball_photo(faces, intr, (600.0, 280.0, 70.0), reflectance=REFLECTANCE,
+                                                clutter_seed=11)
+    base = 0.18 / float(np.median(image))
+    for k, stops in enumerate((-2, 0, 2)):
+        e = base * 2.0 ** stops
+        Image.fromarray(ballphoto.to_srgb8(image, e)).save(
+            tmp_path / f"b{k}.jpg", quality=92,
+            exif=exif_bytes(focal_length_35mm_mm=f35, exposure_time_s=float(e / 100), iso=100, f_number=4.0))
+    out = tmp_path / "out"
+    assert main(["run", "--camera", str(tmp_path / "b*.jpg"), "--bracket", "3", "--ball", "auto", "--once",
+                 "--out", str(out), "--log-level", "WARNING"]) == 0
+    stats = json.loads((out / "stats.json").read_text())
+    circle = stats["ball"]["circle"]
+    assert stats["ball"]["still_photo"] and math.hypot(circle["x"] - truth[0], circle["y"] - truth[1]) <= 1.0
+    assert abs(circle["r"] - truth[2]) <= 0.01 * truth[2]
+    data = np.load(out / "cubemap.npz")
+    # The darkest photo clips at four times the middle one's white.
+    corr, _ = ballphoto.map_agreement(data["faces"], data["idw_mask"], faces, -centre, white=4.0 / (base * REFLECTANCE))
+    assert corr >= 0.95, corr
+    assert (out / "preview.png").is_file()
