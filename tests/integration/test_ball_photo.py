@@ -24,15 +24,21 @@ ROOT = pathlib.Path(__file__).resolve().parents[2]
 REFLECTANCE = 0.8
 
 
+def _scene(env_path, w, h, f35, circle, seed):
+    """(camera-frame faces, linear image, ball centre, true circle) of a photo by a lens of f35 mm (35 mm equivalent)."""
+    f = f35 * math.hypot(w, h) / FULL_FRAME_DIAGONAL_MM
+    intr = Intrinsics(np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]]), np.zeros(5), w, h)
+    faces = ballphoto.camera_faces(load_environment(env_path, 128))
+    image, centre, truth = ballphoto.ball_photo(faces, intr, circle, reflectance=REFLECTANCE, clutter_seed=seed)
+    return faces, image, centre, truth
+
+
 @pytest.fixture(scope="module")
 def photo(shared_data, tmp_path_factory):
     """A 1200x800 JPEG (28 mm equivalent in its EXIF) of a chrome ball in a cluttered St. Peter's."""
-    w, h, f35 = 1200, 800, 28.0
-    f = f35 * math.hypot(w, h) / FULL_FRAME_DIAGONAL_MM
-    intr = Intrinsics(np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]]), np.zeros(5), w, h)
-    faces = ballphoto.camera_faces(load_environment(shared_data / "probes" / "stpeters_cross.hdr", 128))
-    image, centre, truth = ballphoto.ball_photo(faces, intr, (840.0, 300.0, 62.0), reflectance=REFLECTANCE,
-                                                clutter_seed=7)
+    f35 = 28.0
+    faces, image, centre, truth = _scene(shared_data / "probes" / "stpeters_cross.hdr", 1200, 800, f35,
+                                         (840.0, 300.0, 62.0), seed=7)
     exposure = 0.18 / float(np.median(image))
     path = tmp_path_factory.mktemp("photo") / "photo.jpg"
     Image.fromarray(ballphoto.to_srgb8(image, exposure)).save(
@@ -102,12 +108,9 @@ def test_a_crop_of_a_ball_without_exif_is_taken_as_orthographic(shared_data, tmp
 
 def test_a_bracket_of_photos_is_one_still_photo(shared_data, tmp_path):
     """--bracket 3 on three JPEGs (-2, 0, +2 stops in their EXIF) merges them into one HDR photo."""
-    w, h, f35 = 960, 640, 28.0
-    f = f35 * math.hypot(w, h) / FULL_FRAME_DIAGONAL_MM
-    intr = Intrinsics(np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]]), np.zeros(5), w, h)
-    faces = ballphoto.camera_faces(load_environment(shared_data / "probes" / "grace_cross.hdr", 128))
-    image, centre, truth = ballphoto.ball_photo(faces, intr, (600.0, 280.0, 70.0), reflectance=REFLECTANCE,
-                                                clutter_seed=11)
+    f35 = 28.0
+    faces, image, centre, truth = _scene(shared_data / "probes" / "grace_cross.hdr", 960, 640, f35,
+                                         (600.0, 280.0, 70.0), seed=11)
     base = 0.18 / float(np.median(image))
     for k, stops in enumerate((-2, 0, 2)):
         e = base * 2.0 ** stops
