@@ -280,8 +280,12 @@ async def _browser_session(exe: str, node: dict) -> None:
         steady = np.abs(ball2 - ball).mean()
         change = np.abs(ball_off - ball).mean()
         hot = (np.abs(ball_off - ball).max(axis=1) > 60).sum()
-        assert change > 3 * steady + 0.5, f"mirror ball: change at lamp-off {change:.2f} vs steady {steady:.2f}"
-        assert hot > 20, f"only {hot} mirror-ball pixels changed by > 60 levels when the lamp went off"
+        steady_hot = (np.abs(ball2 - ball).max(axis=1) > 60).sum()
+        # The lamp is a small source and the map keeps it small (energy-preserving texel means), so
+        # its reflection is a few hundred pixels of the disc: judge the pixels that change a lot.
+        assert change > 3 * steady + 0.1, f"mirror ball: change at lamp-off {change:.2f} vs steady {steady:.2f}"
+        assert hot > 20 and hot > 5 * steady_hot, (
+            f"{hot} mirror-ball pixels changed by > 60 levels when the lamp went off, {steady_hot} when steady")
 
         # The node restarts on the same port: the page reconnects and keeps updating.
         connects = await b.evaluate("gleamViewer.connects")
