@@ -17,6 +17,7 @@ COPY pyproject.toml README.md ./
 COPY protocol ./protocol
 COPY gleam_host ./gleam_host
 COPY gleam_node ./gleam_node
+COPY gleam_demo ./gleam_demo
 # Embree (mesh targets' fast ray casts) has wheels for x86-64 only; other architectures (arm64) use
 # gleam's numba BVH instead.
 RUN case "$(uname -m)" in x86_64) extra="[embree]" ;; *) extra="" ;; esac \

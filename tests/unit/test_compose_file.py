@@ -185,8 +185,11 @@ def test_dockerfile_builds_from_python_slim_and_copies_only_what_exists():
         entry = service.get("entrypoint")
         if entry:
             assert f"/usr/local/bin/{entry[0]}" in text, f"{name}: entrypoint {entry[0]} is not installed by the Dockerfile"
-    # Every package the wheel needs is copied in.
-    for package in ("protocol", "gleam_host", "gleam_node", "pyproject.toml"):
+    # Every top-level package pyproject lists (the wheel fails without it) is copied in.
+    import tomllib
+
+    packages = tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))["tool"]["setuptools"]["packages"]
+    for package in sorted({p.split(".")[0] for p in packages}) + ["pyproject.toml", "README.md"]:
         assert any(package in c.split()[:-1] for c in copies), f"Dockerfile does not copy {package}"
 
 
