@@ -13,10 +13,16 @@ vergences ``1/t + 2/(r cos i)`` (tangential) and ``1/t + 2 cos i / r`` (sagittal
     w_refl = w_pix (1 + 2 t / (r cos i)) (1 + 2 t cos i / r)
 
 (far camera: ``4 t^2 w_pix / r^2``, the mirror ball's uniform 4 / r^2 per unit image area).
+With lens distortion a pixel's ray beam is not ``1 / (fx fy)`` on the z = 1 plane but the area the
+undistortion maps the pixel to, ``|det d(u, v)/d(x, y)|`` (``undistortion_jacobian``: finite
+differences over the intrinsics' undistortion table, cached like it), times ``cos^3(a) step^2``.
 ``sphere_dense_reference`` is the plain-numpy version the tests compare the kernel with.
 """
 
 from __future__ import annotations
+
+import threading
+import weakref
 
 import numba as nb
 import numpy as np
@@ -25,14 +31,15 @@ from gleam_node.capture.intrinsics import Intrinsics
 from gleam_node.sampling.samples import footprint_grid
 
 _SIG = nb.types.UniTuple(nb.int64, 3)(
-    nb.float32[:, :, ::1], nb.boolean[:, ::1], nb.float64[:, ::1], nb.float64[:, ::1], nb.float64,
+    nb.float32[:, :, ::1], nb.boolean[:, ::1], nb.float64[:, ::1], nb.float64[:, ::1], nb.float64[:, ::1], nb.float64,
     nb.float64[:, ::1], nb.float64[::1], nb.float64, nb.int64, nb.int64, nb.int64, nb.int64, nb.int64,
     nb.float64, nb.float32[::1], nb.int32[:, ::1], nb.float32[:, ::1], nb.float32[:, ::1], nb.float32[::1],
 )
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy", fastmath={"nsz", "arcp", "contract", "afn", "reassoc"})
-def _row_geometry(u_row, v_row, sep, cx, cy, cz, cc, inv_r, cos_limit, rot, pix_sr, dx, dy, dz, sa, state):
+def _row_geometry(u_row, v_row, sep, j_row, has_j, cx, cy, cz, cc, inv_r, cos_limit, rot, pix_sr, dx, dy, dz, sa,
+                  state):
     # Branch-free over one row, so LLVM can vectorise it: state 0 = misses the ball, 1 = grazing,
     # 2 = usable; directions and solid angles are written for every pixel (used only where 2).
     r00, r01, r02 = rot[0, 0], rot[0, 1], rot[0, 2]
@@ -62,17 +69,21 @@ def _row_geometry(u_row, v_row, sep, cx, cy, cz, cc, inv_r, cos_limit, rot, pix_
         dz[ix] = r02 * ex + r12 * ey + r22 * ez
         q = 2.0 * t * inv_r
         ci = max(cos_inc, 1e-12)
-        sa[ix] = pix_sr * inv * inv * inv * (1.0 + q / ci) * (1.0 + q * ci)
+        w = pix_sr * j_row[ix] if has_j else pix_sr
+        sa[ix] = w * inv * inv * inv * (1.0 + q / ci) * (1.0 + q * ci)
         state[ix] = np.int8(hit) * (np.int8(1) + np.int8(good))
 
 
 @nb.njit(_SIG, cache=True, nogil=True)
-def _sphere_dense_kernel(image, saturated, u_tab, v_tab, pix_sr1, rot, centre, radius, x0, y0, nx, ny, step,
+def _sphere_dense_kernel(image, saturated, u_tab, v_tab, j_tab, pix_sr1, rot, centre, radius, x0, y0, nx, ny, step,
                          cos_limit, inv_refl, pixels, directions, radiance, solid_angle):
     # u_tab/v_tab: normalised image coordinates, either separable ((1, nx) and (ny, 1), no
-    # distortion) or full (ny, nx). pix_sr1 = 1 / (fx fy): a pixel's solid angle on the axis.
+    # distortion) or full (ny, nx). A pixel's solid angle on the axis: pix_sr1 = 1 / (fx fy), or
+    # with distortion pix_sr1 times j_tab (ny, nx), the undistortion's Jacobian (empty: none).
     # Per row: the geometry (vectorised, _row_geometry), then compaction of the usable pixels.
     sep = u_tab.shape[0] == 1
+    has_j = j_tab.shape[0] > 0
+    no_j = np.ones(1)
     has_sat = saturated.shape[0] > 0
     cx, cy, cz = centre[0], centre[1], centre[2]
     cc = cx * cx + cy * cy + cz * cz - radius * radius
@@ -90,7 +101,8 @@ def _sphere_dense_kernel(image, saturated, u_tab, v_tab, pix_sr1, rot, centre, r
         y = y0 + iy * step
         u_row = u_tab[0] if sep else u_tab[iy]
         v_row = v_tab[iy]
-        _row_geometry(u_row, v_row, sep, cx, cy, cz, cc, inv_r, cos_limit, rot, pix_sr, dx, dy, dz, sa, state)
+        j_row = j_tab[iy] if has_j else no_j
+        _row_geometry(u_row, v_row, sep, j_row, has_j, cx, cy, cz, cc, inv_r, cos_limit, rot, pix_sr, dx, dy, dz, sa, state)
         for ix in range(nx):
             st = state[ix]
             if st == 0:
@@ -115,6 +127,26 @@ def _sphere_dense_kernel(image, saturated, u_tab, v_tab, pix_sr1, rot, centre, r
     return n, grazing, sat
 
 
+_JACOBIANS: "weakref.WeakKeyDictionary[Intrinsics, np.ndarray]" = weakref.WeakKeyDictionary()
+_JACOBIANS_LOCK = threading.Lock()
+
+
+def undistortion_jacobian(intr: Intrinsics) -> np.ndarray:
+    """(H, W) float32 |det d(u, v)/d(x, y)| of the intrinsics' undistortion table: the area (on the
+    z = 1 plane, so the solid angle on the axis) each pixel covers; cached per intrinsics."""
+    with _JACOBIANS_LOCK:
+        jac = _JACOBIANS.get(intr)
+        if jac is None:
+            u, v = (np.asarray(t, np.float64) for t in intr._undistortion_table())
+            # Central differences (one-sided at the border) of the table the rays are made from, so
+            # the solid angles sum to what those rays actually cover.
+            u_y, u_x = np.gradient(u)
+            v_y, v_x = np.gradient(v)
+            jac = np.abs(u_x * v_y - u_y * v_x).astype(np.float32)
+            _JACOBIANS[intr] = jac
+        return jac
+
+
 def _grid_axes(box, step):
     x0, y0, x1, y1 = box
     gx0 = -(-x0 // step) * step
@@ -132,11 +164,16 @@ def sphere_dense(image, saturated, rot, centre_cam, radius, intr: Intrinsics, bo
     """
     gx0, gy0, nx, ny = _grid_axes(box, step)
     k = intr.camera_matrix
+    j_tab = np.zeros((0, 0))
+    pix_sr1 = 1.0 / (k[0, 0] * k[1, 1])
     if intr.has_distortion:
-        xs, ys = footprint_grid(box, step)
-        u, v = intr.normalized_coordinates(xs, ys)
-        u_tab = np.asarray(u, np.float64).reshape(ny, nx)
-        v_tab = np.asarray(v, np.float64).reshape(ny, nx)
+        rows = slice(gy0, gy0 + ny * step, step)
+        cols = slice(gx0, gx0 + nx * step, step)
+        table_u, table_v = intr._undistortion_table()
+        u_tab = table_u[rows, cols].astype(np.float64)
+        v_tab = table_v[rows, cols].astype(np.float64)
+        j_tab = undistortion_jacobian(intr)[rows, cols].astype(np.float64)
+        pix_sr1 = 1.0
     else:
         xs_ax = gx0 + step * np.arange(nx, dtype=np.float64)
         ys_ax = gy0 + step * np.arange(ny, dtype=np.float64)
@@ -157,7 +194,7 @@ def sphere_dense(image, saturated, rot, centre_cam, radius, intr: Intrinsics, bo
     img = image if image.dtype == np.float32 and image.flags.c_contiguous else np.ascontiguousarray(image, np.float32)
     n, grazing, sat = _sphere_dense_kernel(
         img, np.ascontiguousarray(sat_mask), np.ascontiguousarray(u_tab, np.float64),
-        np.ascontiguousarray(v_tab, np.float64), 1.0 / (k[0, 0] * k[1, 1]), np.ascontiguousarray(rot, np.float64),
+        np.ascontiguousarray(v_tab, np.float64), j_tab, pix_sr1, np.ascontiguousarray(rot, np.float64),
         np.ascontiguousarray(centre_cam, np.float64), float(radius), int(gx0), int(gy0), int(nx), int(ny),
         int(step), float(cos_limit), inv_refl, pixels, directions, radiance, solid)
     rejected = {}
@@ -202,7 +239,10 @@ def sphere_dense_reference(image, saturated, rot, centre_cam, radius, intr: Intr
     d = e @ np.asarray(rot, np.float64)
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     k = intr.camera_matrix
-    w_pix = step * step / (k[0, 0] * k[1, 1]) * inv**3
+    if intr.has_distortion:
+        w_pix = step * step * undistortion_jacobian(intr)[ys[good], xs[good]].astype(np.float64) * inv**3
+    else:
+        w_pix = step * step / (k[0, 0] * k[1, 1]) * inv**3
     solid = w_pix * (1.0 + 2.0 * t / (radius * cos_inc)) * (1.0 + 2.0 * t * cos_inc / radius)
     inv_refl = (1.0 / np.asarray(reflectance, dtype=np.float64)).astype(np.float32)
     rad = (image[ys[good], xs[good]] * inv_refl).astype(np.float32)

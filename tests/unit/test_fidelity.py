@@ -70,6 +70,31 @@ def test_dense_kernel_matches_numpy_reference_with_saturation_and_distortion():
     a, b = dense.sphere_dense(*args), dense.sphere_dense_reference(*args)
     np.testing.assert_array_equal(a[0], b[0])
     np.testing.assert_allclose(a[1], b[1], atol=2e-6)
+    np.testing.assert_allclose(a[3], b[3], rtol=2e-5)
+
+
+@pytest.mark.parametrize("coeffs", [(-0.3, 0.08, 0.0, 0.0, 0.0), (0.2, 0.0, 0.0, 0.0, 0.0)], ids=["barrel", "pincushion"])
+def test_solid_angles_under_lens_distortion_sum_to_what_the_ball_shows(coeffs):
+    """A strongly distorted wide lens squeezes (or stretches) the ball's image off-axis; the pixels'
+    solid angles (through the undistortion's Jacobian) still sum to what a pinhole sees of the same
+    ball, so texel weights and the coverage fraction do not depend on where the ball is in view."""
+    from gleam_node.capture.intrinsics import intrinsics_from_fov
+
+    pin = intrinsics_from_fov(100.0, 800, 600)
+    lens = Intrinsics(pin.camera_matrix, np.array(coeffs), 800, 600)
+    image = np.zeros((600, 800, 3), np.float32)
+    radius, cos_limit = 0.05, math.cos(math.radians(60))
+    for off_axis_deg in (0.0, 35.0):
+        centre = np.array([0.5 * math.tan(math.radians(off_axis_deg)), 0.1, 0.5])
+        counts, sums = {}, {}
+        for name, intr in (("pinhole", pin), ("lens", lens)):
+            box = sphere_bbox(centre, radius, intr)
+            px, _, _, solid, _ = dense.sphere_dense(image, None, np.eye(3), centre, radius, intr, box, 1, cos_limit,
+                                                    (1.0, 1.0, 1.0))
+            counts[name], sums[name] = len(px), solid.astype(np.float64).sum()
+        assert sums["lens"] == pytest.approx(sums["pinhole"], rel=0.02), (off_axis_deg, counts, sums)
+    # Off-axis the lens changes the ball's pixel count a lot, so the plain 1 / (fx fy) would be far off.
+    assert abs(counts["lens"] / counts["pinhole"] - 1.0) > 0.3, counts
 
 
 def test_pixel_solid_angles_match_finite_differences_and_sum_to_the_sphere_seen():
