@@ -26,8 +26,10 @@ the solid angle each pixel's reflection covers (``gleam_node.sampling.dense``).
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
+import threading
 
 import cv2
 import numpy as np
@@ -64,9 +66,9 @@ def sample_frame(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsic
     ``order``: "centre" (thesis 4.2.2, centre-outward), "spread" (coverage-first over the directions
     the object shows, ``gleam_node.sampling.order``; ``seed`` picks which, by default from the
     frame), "image" (row-major pixels, no sort: the whole object at memory speed), "auto" = centre
-    when max_samples is given, else image. max_dense_samples: most pixels to visit; when the
-    object's image holds more, the pixel grid is thinned evenly (a larger skip) and the log says so,
-    never cut to the centre.
+    when max_samples is given, else image. max_dense_samples: most pixels to visit (spheres and
+    meshes); when the object's image holds more, the pixel grid is thinned evenly (a larger skip;
+    ``Samples.pitch`` says which, the log says so once per change), never cut to the centre.
     """
     if skip_pixels < 0:
         raise ValueError(f"skip_pixels must be >= 0, not {skip_pixels}")
@@ -93,7 +95,7 @@ def sample_frame(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsic
     to_camera = viewpoint - np.asarray(obj.bounding_centre_m, dtype=np.float64)
     to_camera /= max(np.linalg.norm(to_camera), 1e-12)
     rejected: dict[str, int] = {}
-    step = int(skip_pixels) + 1
+    step = requested_step = int(skip_pixels) + 1
     cos_limit = math.cos(math.radians(grazing_limit_deg))
     solid = None
     # Radiance = pixel / (exposure x reflectance); an unknown exposure counts as 1.
@@ -105,7 +107,7 @@ def sample_frame(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsic
         box = sphere_bbox(centre_cam, obj.radius_m, intr)
         if box is None:
             return empty_samples(capture, viewpoint, view_direction, {"object_off_screen": 1})
-        step = _dense_step(box, step, max_dense_samples)
+        step = _dense_step(box, step, max_dense_samples, math.pi / 4.0)
         result = None
         if max_samples is not None and order == "centre":
             result = sphere_centre_first(frame, rot, centre_cam, obj.radius_m, intr, box, step, cos_limit,
@@ -115,9 +117,14 @@ def sample_frame(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsic
                                     max_samples, scale, "centre" if order == "centre" else "image")
         xs, ys, directions, rejected, _, radiance, solid = result
     elif isinstance(obj, MeshObject):
+        box = meshcast.mesh_pixel_box(obj, rot, tvec, intr)
+        if box is None:
+            return empty_samples(capture, viewpoint, view_direction, {"object_off_screen": 1})
+        # A mesh may fill its box (a plate seen face-on): count all of it, so the cost stays bounded.
+        step = _dense_step(box, step, max_dense_samples, 1.0)
         result = meshcast.cast_mesh(obj, rot, tvec, intr, step=step, cos_limit=cos_limit,
                                     saturated=frame.saturated, to_camera=to_camera,
-                                    max_samples=max_samples if order == "centre" else None)
+                                    max_samples=max_samples if order == "centre" else None, box=box)
         if result.off_screen:
             return empty_samples(capture, viewpoint, view_direction, {"object_off_screen": 1})
         for key, value in result.rejected.items():
@@ -132,8 +139,13 @@ def sample_frame(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsic
         raise TypeError(f"unknown object type {type(obj).__name__}")
 
     pixels = np.stack([xs, ys], axis=1).astype(np.int32)
+    resample = None
+    if step > 1:
+        # Spheres search the centre first, so a list off the full grid stays cheap; meshes keep the cap.
+        resample = functools.partial(_resample, frame, pose, target, intrinsics, grazing_limit_deg,
+                                     None if isinstance(obj, SphereObject) else max_dense_samples)
     out = Samples(directions.astype(np.float32, copy=False), radiance, capture, viewpoint, view_direction, rejected,
-                  pixels, solid)
+                  pixels, solid, step, resample)
     if order == "spread":
         out = out.subset(spread_order(out.directions, max_samples, frame_seed(frame) if seed is None else int(seed)))
     elif order == "image" and max_samples is not None and max_samples < out.count:
@@ -141,29 +153,54 @@ def sample_frame(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsic
     return out
 
 
-def _dense_step(box: tuple[int, int, int, int], step: int, max_dense: int | None) -> int:
-    """The pixel pitch that keeps the object's pixels (~pi/4 of its box) within ``max_dense``."""
+def _resample(frame, pose, target, intrinsics, grazing_limit_deg, max_dense_samples, skip_pixels, max_samples):
+    return sample_frame(frame, pose, target, intrinsics, skip_pixels=skip_pixels, max_samples=max_samples,
+                        order="centre", grazing_limit_deg=grazing_limit_deg, max_dense_samples=max_dense_samples)
+
+
+# Requested pitch -> the pitch last logged for it, so thinning is logged once per change, not per frame.
+_thinning_logged: dict[int, int] = {}
+_thinning_lock = threading.Lock()
+
+
+def _dense_step(box: tuple[int, int, int, int], step: int, max_dense: int | None, fill: float) -> int:
+    """The pixel pitch that keeps the object's pixels (``fill`` of its box) within ``max_dense``."""
     if max_dense is None:
         return step
-    area = (box[2] - box[0]) * (box[3] - box[1]) * math.pi / 4.0
+    area = (box[2] - box[0]) * (box[3] - box[1]) * fill
     new = step
     while area / (new * new) > max_dense:
         new += 1
-    if new != step:
+    with _thinning_lock:
+        changed = _thinning_logged.get(step, step) != new
+        _thinning_logged[step] = new
+    if changed and new != step:
         log.info("object shows ~%d pixels, more than max_dense_samples=%d: sampling every %d-th pixel "
                  "(evenly) instead of every %d-th", int(area / (step * step)), max_dense, new, step)
+    elif changed:
+        log.info("object shows ~%d pixels, within max_dense_samples=%d: sampling every %d-th pixel again",
+                 int(area / (step * step)), max_dense, step)
     return new
 
 
 def select_list(dense: Samples, *, max_samples: int, order: str, skip_pixels: int, object_centre_m=(0.0, 0.0, 0.0),
                 seed: int = 0) -> Samples:
-    """The list to send, chosen from a frame's dense samples (pitch 1): the thesis's grid of pitch
-    ``skip_pixels + 1`` in centre-out order, or the coverage-first spread over all of them."""
+    """The list to send, chosen from a frame's dense samples: the thesis's grid of pitch
+    ``skip_pixels + 1`` in centre-out order, or the coverage-first spread over all of them.
+
+    When the dense samples were thinned to a pitch that does not divide the list's, their grid holds
+    only every lcm-th pixel of the list's, so the list comes from sampling the frame again on its own
+    grid (``Samples.resample``)."""
     if order == "spread":
         return dense.subset(spread_order(dense.directions, max_samples, seed))
     if order != "centre":
         raise ValueError(f"select_list: order must be 'centre' or 'spread', not {order!r}")
     step = int(skip_pixels) + 1
+    if step % dense.pitch:
+        if dense.resample is not None:
+            return dense.resample(int(skip_pixels), max_samples)
+        # No frame to go back to: the nearest grid of the dense one that is not sparser than asked.
+        step = dense.pitch * -(-step // dense.pitch)
     idx = np.arange(dense.count)
     if step > 1:
         px = dense.pixels

@@ -170,9 +170,31 @@ def raster_triangle_ids_reference(tri_px, tri_invz, box, step):
 
 
 def mesh_bbox(obj: MeshObject, rot: np.ndarray, tvec: np.ndarray, intr: Intrinsics):
-
+    """Pixel bbox (x0, y0, x1, y1), end-exclusive, of the mesh's bounding sphere; None if unseen."""
     centre_cam = rot @ obj.bounding_centre_m + tvec
     return sphere_bbox(centre_cam, obj.bounding_radius_m * 1.001, intr)
+
+
+def mesh_pixel_box(obj: MeshObject, rot: np.ndarray, tvec: np.ndarray, intr: Intrinsics):
+    """``mesh_bbox`` tightened to the reflective mesh's projected vertices when all of them lie in
+    front of the camera (a flat or elongated mesh fills far less than its bounding sphere); None if
+    unseen. The rasteriser covers only the projected triangles, so it loses no pixel; the margin
+    covers the few that lens distortion bends outside them for the Embree backend."""
+    box = mesh_bbox(obj, rot, tvec, intr)
+    if box is None:
+        return None
+    v_cam = prepared(obj).vertices[: len(obj.mesh.vertices)] @ rot.T + tvec
+    if not np.all(v_cam[:, 2] > _NEAR_M):
+        return box
+    px = _project(v_cam, intr)
+    pad = 2
+    x0 = max(box[0], int(math.floor(px[:, 0].min())) - pad)
+    y0 = max(box[1], int(math.floor(px[:, 1].min())) - pad)
+    x1 = min(box[2], int(math.ceil(px[:, 0].max())) + 1 + pad)
+    y1 = min(box[3], int(math.ceil(px[:, 1].max())) + 1 + pad)
+    if x1 <= x0 or y1 <= y0:
+        return None
+    return x0, y0, x1, y1
 
 
 def _project(v_cam: np.ndarray, intr: Intrinsics) -> np.ndarray:
@@ -185,14 +207,17 @@ def _project(v_cam: np.ndarray, intr: Intrinsics) -> np.ndarray:
 
 def cast_mesh(obj: MeshObject, rot: np.ndarray, tvec: np.ndarray, intr: Intrinsics, *, step: int, cos_limit: float,
               saturated: np.ndarray | None, to_camera: np.ndarray, max_samples: int | None,
-              backend: str = "raster") -> MeshCastResult:
-    """Samples of a mesh seen at pose (rot, tvec): pixels, reflected target-frame directions, rejections."""
+              backend: str = "raster", box: tuple[int, int, int, int] | None = None) -> MeshCastResult:
+    """Samples of a mesh seen at pose (rot, tvec): pixels, reflected target-frame directions, rejections.
+
+    box: the pixel box to cast over (``mesh_pixel_box``); by default the bounding sphere's."""
     if backend not in BACKENDS:
         raise ValueError(f"mesh backend must be one of {BACKENDS}, not {backend!r}")
     prep = prepared(obj)
     rejected = {"grazing": 0, "saturated": 0, "reflection_hits_object": 0, "camera_ray_blocked": 0}
     empty = MeshCastResult(np.zeros(0, np.int32), np.zeros(0, np.int32), np.zeros((0, 3), np.float32), rejected)
-    box = mesh_bbox(obj, rot, tvec, intr)
+    if box is None:
+        box = mesh_bbox(obj, rot, tvec, intr)
     if box is None:
         return replace(empty, off_screen=True)
     v_cam = prep.vertices @ rot.T + tvec

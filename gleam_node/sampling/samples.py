@@ -7,6 +7,7 @@ thesis's centre-outward order (4.2.2).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import cv2
@@ -27,6 +28,10 @@ class Samples:
     solid_angle_sr: (N,) float32 solid angle each sample's pixel covers on the direction sphere, or
     None where the sampler does not know it (composition then weighs samples in a texel equally).
     rejected: object pixels rejected, by reason (``REJECT_REASONS``).
+    pitch: the pixel grid's pitch (every pitch-th pixel in x and y, anchored at pixel 0), after any
+    thinning. resample: for a frame sampled at pitch > 1, ``resample(skip_pixels, max_samples)``
+    samples the same frame again on another grid in centre order (``select_list`` uses it when its
+    grid is not a subset of this one); None otherwise and in subsets.
     """
 
     directions: np.ndarray
@@ -37,12 +42,14 @@ class Samples:
     rejected: dict[str, int] = field(default_factory=dict)
     pixels: np.ndarray | None = None
     solid_angle_sr: np.ndarray | None = None
+    pitch: int = 1
+    resample: Callable[[int, int | None], "Samples"] | None = field(default=None, repr=False)
 
     def subset(self, idx: np.ndarray) -> "Samples":
         """These samples at indices ``idx`` (in that order); the rejection counts stay the frame's."""
         pick = (lambda a: None if a is None else a[idx])
         return Samples(self.directions[idx], self.radiance[idx], self.capture_time_s, self.viewpoint,
-                       self.view_direction, self.rejected, pick(self.pixels), pick(self.solid_angle_sr))
+                       self.view_direction, self.rejected, pick(self.pixels), pick(self.solid_angle_sr), self.pitch)
 
     @property
     def count(self) -> int:
