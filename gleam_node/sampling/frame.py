@@ -95,7 +95,7 @@ def sample_frame(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsic
     to_camera = viewpoint - np.asarray(obj.bounding_centre_m, dtype=np.float64)
     to_camera /= max(np.linalg.norm(to_camera), 1e-12)
     rejected: dict[str, int] = {}
-    step = requested_step = int(skip_pixels) + 1
+    step = int(skip_pixels) + 1
     cos_limit = math.cos(math.radians(grazing_limit_deg))
     solid = None
     # Radiance = pixel / (exposure x reflectance); an unknown exposure counts as 1.
