@@ -1,6 +1,12 @@
 """The thesis's Table 6.2 for the six presets of Table 6.1, next to the thesis's Shield K1 numbers.
 
     python3 bench/bench_presets.py [--updates 100] [--quick] [--presets NAME,...] [--bandwidth 64kB/s]
+                                   [--mode both|thesis|gleam]
+
+``--mode thesis`` runs each preset with the thesis's pipeline (``Policy.thesis()``: centre-out lists,
+own map from the sent lists, IDW + nearest-neighbour fill), which is what Table 6.2 measured;
+``gleam`` runs gleam's default pipeline (whole-frame own map, spread lists, solid-angle texel
+means), which does more work per update; ``both`` (the default) prints a row of each.
 
 For each preset a real gleam-host and a peer gleam-node (separate processes, the same preset,
 synthetic camera at azimuth 180°) run on loopback at the thesis's 64 kB/s; the measured node runs
@@ -89,11 +95,11 @@ def _ms(values: list[float]) -> str:
 
 
 def measure(preset: str, *, endpoint: str, bandwidth_bytes_per_s: float, bandwidth_text: str, updates: int,
-            workdir: pathlib.Path) -> dict:
-    policy = get_policy(preset)
+            workdir: pathlib.Path, thesis: bool = False) -> dict:
+    policy = get_policy(preset).thesis() if thesis else get_policy(preset)
     peer_log = (workdir / f"peer-{preset}.err").open("w")
     peer = subprocess.Popen(
-        [sys.executable, "-m", "gleam_node.cli", "--camera", CAMERA.format(az=180), "--node-id", f"peer-{preset}",
+        [sys.executable, "-m", "gleam_node.cli", "--camera", CAMERA.format(az=180), "--node-id", f"peer-{policy.name}",
          "--host", endpoint, "--policy", preset, "--bandwidth", bandwidth_text, "--seconds", "900",
          "--no-quality", "--log-level", "WARNING"],
         stderr=peer_log, cwd=ROOT)
@@ -115,7 +121,7 @@ def measure(preset: str, *, endpoint: str, bandwidth_bytes_per_s: float, bandwid
         if len(records) > updates:  # one extra: N intervals need N + 1 starts
             runtime.request_stop("bench done")
 
-    config = NodeConfig(camera=CAMERA.format(az=0), node_id=f"bench-{preset}", policy=policy, host=endpoint,
+    config = NodeConfig(camera=CAMERA.format(az=0), node_id=f"bench-{policy.name}", policy=policy, host=endpoint,
                         bandwidth_bytes_per_s=bandwidth_bytes_per_s, out_dir=workdir / preset,
                         seconds=updates * policy.update_interval_s + 60.0, quality=False,
                         status_interval_s=3600.0)
@@ -177,7 +183,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="20 updates per preset (a smoke run)")
     ap.add_argument("--presets", default=",".join(PRESETS), help="comma-separated preset names")
     ap.add_argument("--bandwidth", default="64kB/s", help="link cap of every node and of the host's downlinks")
+    ap.add_argument("--mode", choices=("both", "thesis", "gleam"), default="both",
+                    help="the thesis's pipeline, gleam's default one, or a row of each (default)")
     args = ap.parse_args(argv)
+    modes = {"both": (True, False), "thesis": (True,), "gleam": (False,)}[args.mode]
     updates = 20 if args.quick else args.updates
     presets = [p.strip() for p in args.presets.split(",") if p.strip()]
     for p in presets:
@@ -198,9 +207,13 @@ def main(argv: list[str] | None = None) -> int:
         try:
             endpoint = _wait_file(ready, 20, host)
             for p in presets:
-                print(f"bench_presets: {p} ({updates} updates)...", file=sys.stderr, flush=True)
-                results.append(measure(p, endpoint=endpoint, bandwidth_bytes_per_s=cap, bandwidth_text=args.bandwidth,
-                                       updates=updates, workdir=workdir))
+                for thesis in modes:
+                    print(f"bench_presets: {p}{' (thesis pipeline)' if thesis else ''} ({updates} updates)...",
+                          file=sys.stderr, flush=True)
+                    result = measure(p, endpoint=endpoint, bandwidth_bytes_per_s=cap, bandwidth_text=args.bandwidth,
+                                     updates=updates, workdir=workdir, thesis=thesis)
+                    result["thesis"] = thesis
+                    results.append(result)
         finally:
             _stop(host)
             try:
@@ -228,7 +241,8 @@ def main(argv: list[str] | None = None) -> int:
         # slots were missed; single late starts (machine stalls, see the loop lag) are counted apart.
         met = mean_iv <= 1.02 * pol.update_interval_ms and r["skipped"] <= 0.01 * len(r["intervals"])
         all_met &= met
-        print(f"| {r['preset']} | {r['sent_per_list']:.0f} / {pol.samples_per_list} | {_ms(r['sampling'])} "
+        label = f"{r['preset']} (thesis pipeline)" if r.get("thesis") else r["preset"]
+        print(f"| {label} | {r['sent_per_list']:.0f} / {pol.samples_per_list} | {_ms(r['sampling'])} "
               f"| {th[0][0]} ± {th[0][1]} | {_ms(r['network'])} | {th[1][0]} ± {th[1][1]} | {r['wire_ms']:.0f} "
               f"| {_ms(r['composition'])} ({statistics.fmean(r['composed']):.0f}) | {th[2][0]} ± {th[2][1]} "
               f"| {_ms(r['pose'])} | {_ms(r['update_total'])} "
