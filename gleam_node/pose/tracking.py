@@ -2,8 +2,11 @@
 
 Detection runs on a grey 8-bit image. Large frames are searched at reduced size (at most
 ``detect_max_width_px`` wide) and the corners are then refined with ``cv2.cornerSubPix`` on the full
-frame, so the pose keeps full-resolution accuracy at a fraction of the detection cost. A
-``PoseTracker`` also remembers where the marker was and searches a region around it first.
+frame, so the pose keeps full-resolution accuracy at a fraction of the detection cost. Marker corners
+are then placed where the square's four fitted edge lines meet (gleam_node.pose.edges), on the
+frame's linear grey: the gradient-based corner refinement alone sits 0.1–0.3 px inside a blurred
+square, which put the synthetic ball 1.4 mm too deep. A ``PoseTracker`` also remembers where the
+marker was and searches a region around it first.
 
 A frame without a confident pose gives ``Pose(ok=False, reason=...)``; reasons are short snake_case
 codes the stats count: "no_marker", "too_small", "reprojection", "behind_camera", "too_few_corners",
@@ -21,6 +24,7 @@ import numpy as np
 
 from gleam_node.capture.colour import srgb_to_linear
 from gleam_node.capture.intrinsics import Intrinsics
+from gleam_node.pose.edges import refine_corners_by_edges
 from gleam_node.pose.target import BoardSpec, MarkerSpec, Target, aruco_dictionary
 
 log = logging.getLogger(__name__)
@@ -103,6 +107,30 @@ def _srgb8_to_linear8() -> np.ndarray:
 
 
 _SRGB8_TO_LINEAR8 = _srgb8_to_linear8()
+_SRGB8_TO_LINEAR_F = srgb_to_linear(np.arange(256) / 255.0).astype(np.float32)
+
+
+def _linear_gray_crop(image, gray: np.ndarray, srgb: bool, roi: tuple[int, int, int, int]) -> np.ndarray:
+    """Linear float32 grey of roi (x0, y0, x1, y1): the frame's own linear image where it has one."""
+    x0, y0, x1, y1 = roi
+    img = np.asarray(getattr(image, "image", image))
+    if img.dtype != np.uint8 and img.shape[:2] == gray.shape[:2]:
+        crop = img[y0:y1, x0:x1].astype(np.float32, copy=False)
+        return crop if crop.ndim == 2 else cv2.cvtColor(crop, cv2.COLOR_RGB2GRAY)
+    crop = gray[y0:y1, x0:x1]
+    return _SRGB8_TO_LINEAR_F[crop] if srgb else crop.astype(np.float32)
+
+
+def _refine_on_edges(image, gray: np.ndarray, srgb: bool, corners: np.ndarray, spec: MarkerSpec) -> np.ndarray:
+    """Corners moved to the intersections of the marker's fitted outer edges (module docstring)."""
+    lo, hi = corners.min(axis=0), corners.max(axis=0)
+    pad = 0.2 * float((hi - lo).max()) + 12  # the edge profiles reach a cell beyond the square
+    h, w = gray.shape[:2]
+    roi = (int(max(lo[0] - pad, 0)), int(max(lo[1] - pad, 0)), int(min(hi[0] + pad + 1, w)), int(min(hi[1] + pad + 1, h)))
+    crop = _linear_gray_crop(image, gray, srgb, roi)
+    offset = np.array(roi[:2], np.float32)
+    cells = int(aruco_dictionary(spec.dictionary).markerSize) + 2  # bits plus the 1-bit black border
+    return refine_corners_by_edges(crop, corners - offset, cells) + offset
 _DETECTORS: dict = {}
 _DETECTORS_LOCK = threading.Lock()
 
@@ -259,6 +287,7 @@ class PoseTracker:
         if corners is None:
             self._last_corners = None
             return Pose.failed("no_marker")
+        corners = _refine_on_edges(image, gray, srgb, corners, t.marker)
         pose = _solve_marker(corners, t.marker, intr, self.max_reprojection_px)
         self._last_corners = corners if pose.ok else None
         return pose
