@@ -17,7 +17,8 @@ reflectance and the sensor's exposure, which the sampler divides out / the frame
 
 Rendering is vectorised: the paper and marker are drawn with one perspective warp supersampled 4x
 and box-filtered (so corners land with sub-pixel accuracy for ArUco), the ball analytically over its
-bounding box, the rest is one colour (or the environment where rays point above the horizon).
+bounding box with pixels that average over their area where the light changes across them
+(gleam_node.synthetic_pixels; ``pixel_area=0`` for centre rays only), the rest is one colour (or the environment where rays point above the horizon).
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ from gleam_node.mapping import cubemap
 from gleam_node.capture.frame import CameraError, CameraSource, Frame, frame_from_rgb8
 from gleam_node.capture.colour import linear_to_srgb
 from gleam_node.capture.intrinsics import Intrinsics, intrinsics_from_fov
+from gleam_node.synthetic_pixels import area_sampled
 from gleam_node.pose.target import (
     MeshObject,
     Target,
@@ -188,10 +190,11 @@ class SyntheticScene:
                  marker_side_m: float = SYNTHETIC_MARKER_SIDE_M,
                  sphere_centre_m=SYNTHETIC_SPHERE_CENTRE_M, sphere_radius_m: float = SYNTHETIC_SPHERE_RADIUS_M,
                  reflectance=SYNTHETIC_REFLECTANCE, dictionary: str = "DICT_4X4_50", marker_id: int = 0,
-                 target: Target | None = None) -> None:
+                 target: Target | None = None, pixel_area: bool = True) -> None:
         self.environment = environment if environment is not None else ProceduralEnvironment()
         self.mesh_object: MeshObject | None = None
         self.look_at_m = LOOK_AT_M
+        self.pixel_area = bool(pixel_area)  # False: one ray per ball pixel (exact values at pixel centres)
         if target is not None:  # the target file's marker and object replace the built-in rig
             if target.marker is None:
                 raise ValueError(f"target {target.target_id!r}: the synthetic scene draws marker targets only "
@@ -335,17 +338,23 @@ class SyntheticScene:
         if box is None:
             return
         x0, y0, x1, y1 = box
-        ys, xs = np.mgrid[y0:y1, x0:x1]
-        xs, ys = xs.ravel(), ys.ravel()
-        rays = intrinsics.pixel_rays(xs, ys, np.float64)
         centre_cam = rot @ self.sphere_centre_m + tvec
-        hit, normal, valid = ray_sphere(rays, centre_cam, self.sphere_radius_m)
-        if not np.any(valid):
-            return
-        d, n = rays[valid], normal[valid]
-        refl = d - 2.0 * np.sum(d * n, axis=1, keepdims=True) * n
-        refl_target = refl @ rot  # R^T r for row vectors
-        image[ys[valid], xs[valid]] = self.environment.radiance(refl_target, time_s) * self.reflectance
+        kinv = np.linalg.inv(intrinsics.camera_matrix)
+
+        def shade(px: np.ndarray, py: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            rays = np.stack([px, py, np.ones_like(px)], axis=-1) @ kinv.T
+            rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+            _, normal, valid = ray_sphere(rays, centre_cam, self.sphere_radius_m)
+            rgb = np.zeros((px.size, 3), np.float32)
+            d, n = rays[valid], normal[valid]
+            refl = d - 2.0 * np.sum(d * n, axis=1, keepdims=True) * n
+            rgb[valid] = self.environment.radiance(refl @ rot, time_s)  # R^T r for row vectors
+            return rgb, valid
+
+        # Each pixel averages the light over its area, as a sensor's does (gleam_node.synthetic_pixels).
+        values, drawn = area_sampled(shade, x0, y0, x1, y1, edge_ratio=None if self.pixel_area else np.inf)
+        region = image[y0:y1, x0:x1]
+        region[drawn] = values[drawn] * self.reflectance
 
 
 def sphere_bbox(centre_m, radius_m, rot, tvec, intrinsics: Intrinsics):
@@ -428,6 +437,7 @@ class SyntheticConfig:
     gain: tuple[float, float, float] = (1.0, 1.0, 1.0)
     noise: float = 0.0  # standard deviation of additive sensor noise, linear units
     ldr: bool = False  # True: 8-bit sRGB output like a webcam (the sun clips); False: linear float HDR
+    pixel_area: bool = True  # ball pixels average over their area (as a sensor's); False: centre rays only
     env: str | None = None
     target: str | None = None  # a target TOML: draw its marker and object instead of the built-in rig
     lamp_off_s: float | None = None
@@ -463,7 +473,7 @@ class SyntheticConfig:
                     kwargs[key] = values
                 elif key in ("env", "target"):
                     kwargs[key] = value
-                elif key == "ldr":
+                elif key in ("ldr", "pixel_area"):
                     if value.lower() not in ("1", "0", "true", "false", "on", "off", "yes", "no"):
                         raise ValueError
                     kwargs[key] = value.lower() in ("1", "true", "on", "yes")
@@ -510,7 +520,7 @@ class SyntheticCamera(CameraSource):
         else:
             env = ProceduralEnvironment(lamp_off_s=config.lamp_off_s)
         self.target = load_target(config.target) if config.target else None  # None: the built-in rig
-        self.scene = SyntheticScene(env, target=self.target)
+        self.scene = SyntheticScene(env, target=self.target, pixel_area=config.pixel_area)
         self.intrinsics = intrinsics_from_fov(config.fov_deg, config.width, config.height)
         self.epoch_s = time.time() if config.epoch_s is None else float(config.epoch_s)
         self._index = 0

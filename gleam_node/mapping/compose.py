@@ -27,6 +27,17 @@ Definitions (shared exactly by the numba kernels and the numpy reference):
 - Empty input gives zero faces and an all-False mask; one sample fills every texel with its value.
 
 ``idw_mask`` marks texels that IDW reached (as opposed to hole-filled).
+
+"mean" mode (the default) takes texel means instead, weighted by each sample's solid angle:
+
+- **Footprints**: a sample of known solid angle ``w`` stands for the square of that area (side
+  ``sqrt(w / texel solid angle)`` texels, clamped to [MIN, MAX]_FOOTPRINT_TEXELS) centred on its
+  ``(row, col)``; each texel its footprint overlaps gets ``w`` times the overlapping fraction
+  (indices clamped to the sample's face, so nothing is lost at seams). With a pixel's footprint about
+  a texel wide, assigning the whole ``w`` to one texel made a small sun's energy depend on where its
+  few samples fell (0.7–1.15x of the truth in one frame of the demo's ball); spread over what it
+  covers, the sun keeps its energy (within a few %). Samples of unknown solid angle are points in
+  their own texel, weighted by its solid angle.
 """
 
 from __future__ import annotations
@@ -46,6 +57,10 @@ MIN_FACE_SIZE = cubemap.MIN_FACE_SIZE
 MAX_FACE_SIZE = cubemap.MAX_FACE_SIZE
 MAX_RADIUS_TEXELS = 64
 EXACT_HIT_TEXELS = 1e-6
+# Footprint side limits, texels: below, a sample is a point in one texel; above, it is capped (the
+# rim of a ball, where one pixel sees many degrees, spreads no further than this).
+MIN_FOOTPRINT_TEXELS = 1e-3
+MAX_FOOTPRINT_TEXELS = 4.0
 BACKENDS = ("numba", "numpy")
 MODES = ("mean", "thesis")
 
@@ -274,6 +289,33 @@ def _add_run(wsum, acc, k, texel, s_w, s0, s1, s2, s3, s4):
     acc[k, texel, 4] += s4
 
 
+@nb.njit(cache=True, nogil=True, inline="always")
+def _overlap(centre, half, i):
+    # Length of [centre - half, centre + half] inside texel i's interval [i - 0.5, i + 0.5].
+    return min(centre + half, i + 0.5) - max(centre - half, i - 0.5)
+
+
+@nb.njit(cache=True, nogil=True)
+def _splat_footprint(wsum, acc, f, row, col, w, area_texels, face_size, r0, r1, r2):
+    side = min(max(np.sqrt(area_texels), MIN_FOOTPRINT_TEXELS), MAX_FOOTPRINT_TEXELS)
+    half = 0.5 * side
+    inv_area = 1.0 / (side * side)
+    last = face_size - 1
+    for i in range(int(np.floor(row - half + 0.5)), int(np.floor(row + half + 0.5)) + 1):
+        oy = _overlap(row, half, i)
+        if oy <= 0.0:
+            continue
+        ii = min(max(i, 0), last)
+        for j in range(int(np.floor(col - half + 0.5)), int(np.floor(col + half + 0.5)) + 1):
+            ox = _overlap(col, half, j)
+            if ox <= 0.0:
+                continue
+            jj = min(max(j, 0), last)
+            ww = w * (ox * oy * inv_area)
+            _add_run(wsum, acc, 0, (f * face_size + ii) * face_size + jj, ww, ww * r0, ww * r1, ww * r2,
+                     ww * row, ww * col)
+
+
 # Inputs typed read-only (writable arrays convert), float32 or float64 directions.
 _MEAN_SIG = [
     nb.int64(nb.types.Array(dt, 2, "C", readonly=True), nb.types.Array(nb.float32, 2, "C", readonly=True),
@@ -286,8 +328,9 @@ _MEAN_SIG = [
 @nb.njit(_MEAN_SIG, cache=True, nogil=True, error_model="numpy", boundscheck=False, fastmath={"nsz", "contract"})
 def _texel_mean_kernel(d, radiance, solid, has_solid, face_size, texel_sr, wsum, acc):
     # One pass: validate, face coordinates (the operations of _face_coords_kernel), then add the
-    # sample's weight w to its own texel in set k: k = 0 with w its solid angle, k = 1 (solid angle
-    # unknown: a point sample) with w its texel's solid angle:
+    # sample's weight w to set k: k = 0 with w its solid angle, spread over its footprint's texels
+    # (_splat_footprint), k = 1 (solid angle unknown: a point sample) with w its texel's solid
+    # angle, to its own texel:
     # wsum[k] += w, acc[k, :, 0:3] += w L, acc[k, :, 3] += w row, acc[k, :, 4] += w col.
     # Returns the index of the first non-finite or zero sample, or -1.
     half = 0.5 * face_size
@@ -321,8 +364,10 @@ def _texel_mean_kernel(d, radiance, solid, has_solid, face_size, texel_sr, wsum,
         if has_solid:
             sp = np.float64(solid[p])
             if sp > 0.0 and np.isfinite(sp):
-                w = sp
-                k = 0
+                # A sample of known solid angle covers a square footprint of that area around it:
+                # spread it over the texels the square overlaps (module docstring, "Footprints").
+                _splat_footprint(wsum, acc, f, row, col, sp, sp / w, face_size, r0, r1, r2)
+                continue
         if texel != cur or k != cur_k:
             # Dense samples come in image order, so runs share a texel: sum a run in registers
             # and add it once (no store-to-load chain through memory for every sample).
@@ -625,20 +670,39 @@ def _texel_means_numpy(d, rad, solid, face_size):
     ri = np.clip(np.floor(row + 0.5), 0, last).astype(np.int64)
     ci = np.clip(np.floor(col + 0.5), 0, last).astype(np.int64)
     texel = (face.astype(np.int64) * face_size + ri) * face_size + ci
-    w = _texel_sr_flat(face_size)[texel]
+    texel_w = _texel_sr_flat(face_size)[texel]
     known = np.zeros(texel.shape, bool)
     if solid is not None:
         sp = solid.astype(np.float64)
         known = (sp > 0) & np.isfinite(sp)
-        w = np.where(known, sp, w)
     n = 6 * face_size * face_size
     r64 = rad.astype(np.float64)
     cols = [r64[:, 0], r64[:, 1], r64[:, 2], row, col]
     wsum = np.zeros((2, n))
     acc = np.zeros((2, n, 5))
-    for k, sel in enumerate((known, ~known)):
-        wsum[k] = np.bincount(texel[sel], w[sel], n)
-        acc[k] = np.stack([np.bincount(texel[sel], (w * c)[sel], n) for c in cols], 1)
+    unknown = ~known
+    wsum[1] = np.bincount(texel[unknown], texel_w[unknown], n)
+    acc[1] = np.stack([np.bincount(texel[unknown], (texel_w * c)[unknown], n) for c in cols], 1)
+    if known.any():  # footprints (module docstring)
+        k = np.flatnonzero(known)
+        w, r, c, f = sp[k], row[k], col[k], face[k].astype(np.int64)
+        side = np.clip(np.sqrt(w / texel_w[k]), MIN_FOOTPRINT_TEXELS, MAX_FOOTPRINT_TEXELS)
+        half = 0.5 * side
+        reach = int(np.ceil(0.5 * MAX_FOOTPRINT_TEXELS)) + 1
+        for di in range(-reach, reach + 1):
+            i = ri[k] + di
+            oy = np.minimum(r + half, i + 0.5) - np.maximum(r - half, i - 0.5)
+            for dj in range(-reach, reach + 1):
+                j = ci[k] + dj
+                ox = np.minimum(c + half, j + 0.5) - np.maximum(c - half, j - 0.5)
+                hit = (oy > 0) & (ox > 0)
+                if not hit.any():
+                    continue
+                tx = (f * face_size + np.clip(i, 0, last)) * face_size + np.clip(j, 0, last)
+                ww = w * (ox * oy / (side * side))
+                wsum[0] += np.bincount(tx[hit], ww[hit], n)
+                for q, vals in enumerate(cols):
+                    acc[0, :, q] += np.bincount(tx[hit], (ww * vals[k])[hit], n)
     return wsum, acc
 
 

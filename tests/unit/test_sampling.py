@@ -44,7 +44,8 @@ def test_reflection_law(d, n):
 
 @pytest.fixture(scope="module")
 def scene_frame():
-    cam = SyntheticCamera(SyntheticConfig(ldr=False))
+    # Centre rays only: each pixel is then exactly the truth along its direction.
+    cam = SyntheticCamera(SyntheticConfig(ldr=False, pixel_area=False))
     frame = cam.frame_at(0.0)
     pose = Pose(frame.truth["rvec"], frame.truth["tvec"], True)
     return cam, frame, pose

@@ -82,7 +82,9 @@ def test_render_stpeters_cross_and_sample_it_back(shared_data):
     pytest.importorskip("gleam_node.mapping.envmaps")
     path = shared_data / "probes" / "stpeters_cross.hdr"
     target = synthetic_target()
-    cam = SyntheticCamera(SyntheticConfig(env=str(path), ldr=False, width=1280, height=720, azimuth_deg=60))
+    # Centre rays only (pixel_area=False): each pixel is then exactly the probe along its direction.
+    cam = SyntheticCamera(SyntheticConfig(env=str(path), ldr=False, width=1280, height=720, azimuth_deg=60,
+                                          pixel_area=False))
     frame = cam.frame_at(0.0)
     truth = Pose(frame.truth["rvec"], frame.truth["tvec"], True)
     s = sample_frame(frame, truth, target, cam.intrinsics)
