@@ -366,8 +366,13 @@ def _texel_mean_kernel(d, radiance, solid, has_solid, face_size, texel_sr, wsum,
             if sp > 0.0 and np.isfinite(sp):
                 # A sample of known solid angle covers a square footprint of that area around it:
                 # spread it over the texels the square overlaps (module docstring, "Footprints").
-                _splat_footprint(wsum, acc, f, row, col, sp, sp / w, face_size, r0, r1, r2)
-                continue
+                half_side = 0.5 * min(max(np.sqrt(sp / w), MIN_FOOTPRINT_TEXELS), MAX_FOOTPRINT_TEXELS)
+                if (int(np.floor(row - half_side + 0.5)) != int(np.floor(row + half_side + 0.5))
+                        or int(np.floor(col - half_side + 0.5)) != int(np.floor(col + half_side + 0.5))):
+                    _splat_footprint(wsum, acc, f, row, col, sp, sp / w, face_size, r0, r1, r2)
+                    continue
+                w = sp  # inside its own texel: the run below
+                k = 0
         if texel != cur or k != cur_k:
             # Dense samples come in image order, so runs share a texel: sum a run in registers
             # and add it once (no store-to-load chain through memory for every sample).
