@@ -9,7 +9,8 @@ the step across the edge (exact for any symmetric blur of a straight step, and f
 pixel), many points along an edge are fitted with one line, and adjacent lines are intersected. The
 same fit averages sensor noise over the whole edge instead of a 5 px window.
 
-Works on a *linear* grey image (a pixel half covered by ink is then half as bright). Samples whose
+Works on a *linear* grey image (a pixel half covered by ink is then half as bright). With lens
+distortion the edge points are undistorted before the fit (edges are straight only then). Samples whose
 profile does not run from dark to light (the ball in front of the marker, glare) are dropped; a
 corner that would move more than ``MAX_SHIFT_PX`` keeps its input position.
 """
@@ -24,7 +25,24 @@ MIN_CELL_PX = 3.0  # below this the black border is too thin for an edge profile
 _STEP_PX = 0.25  # profile sampling step across an edge
 
 
-def _edge_line(img: np.ndarray, a: np.ndarray, b: np.ndarray, outward: np.ndarray, half_px: float):
+class _Lens:
+    """Pixel <-> undistorted pixel for a crop at ``offset`` of a frame with these intrinsics."""
+
+    def __init__(self, camera_matrix: np.ndarray, dist_coeffs: np.ndarray, offset: np.ndarray) -> None:
+        self.k, self.dist, self.offset = camera_matrix, dist_coeffs, offset
+
+    def undistort(self, pts: np.ndarray) -> np.ndarray:
+        p = (pts + self.offset).reshape(-1, 1, 2).astype(np.float64)
+        return cv2.undistortPoints(p, self.k, self.dist, P=self.k).reshape(-1, 2)
+
+    def distort(self, pt: np.ndarray) -> np.ndarray:
+        n = np.array([(pt[0] - self.k[0, 2]) / self.k[0, 0], (pt[1] - self.k[1, 2]) / self.k[1, 1], 1.0])
+        img, _ = cv2.projectPoints(n.reshape(1, 1, 3), np.zeros(3), np.zeros(3), self.k, self.dist)
+        return img.reshape(2) - self.offset
+
+
+def _edge_line(img: np.ndarray, a: np.ndarray, b: np.ndarray, outward: np.ndarray, half_px: float,
+               lens: _Lens | None = None):
     """(point, unit direction) of the line fitted to edge a→b, or None when too few points agree."""
     length = float(np.linalg.norm(b - a))
     u = (b - a) / length
@@ -52,6 +70,8 @@ def _edge_line(img: np.ndarray, a: np.ndarray, b: np.ndarray, outward: np.ndarra
     # For a step at e (q = 0 below, 1 above): ∫(1 - q) ds over [-h, h] = e + h; blur moves no mass.
     offset = np.trapezoid(1.0 - q, dx=_STEP_PX, axis=1) - half_px
     edge_pts = a + t[good, None] * u + offset[:, None] * outward
+    if lens is not None:  # the edge is straight only without the lens's distortion
+        edge_pts = lens.undistort(edge_pts)
     # Line through the points (total least squares), once more without the outliers.
     keep = np.ones(len(edge_pts), bool)
     for _ in range(2):
@@ -75,11 +95,16 @@ def _intersect(l1, l2) -> np.ndarray | None:
     return p1 + ts[0] * d1
 
 
-def refine_corners_by_edges(image: np.ndarray, corners: np.ndarray, cells: int) -> np.ndarray:
-    """Corners (4, 2) float32 refined on a linear grey image (float or uint8, full frame).
+def refine_corners_by_edges(image: np.ndarray, corners: np.ndarray, cells: int, *,
+                            camera_matrix: np.ndarray | None = None, dist_coeffs: np.ndarray | None = None,
+                            offset_px=(0.0, 0.0)) -> np.ndarray:
+    """Corners (4, 2) float32 refined on a linear grey image (float or uint8).
 
     ``corners`` are the marker's outer corners in order around the square (ArUco's TL, TR, BR, BL);
     ``cells`` is the marker's width in bit cells including the black border (6 for 4x4 markers).
+    With lens distortion (``camera_matrix``, ``dist_coeffs``; ``image`` a crop whose pixel (0, 0) is
+    frame pixel ``offset_px``) the edge points are undistorted before the lines are fitted and the
+    intersections distorted back.
     """
     c = np.asarray(corners, dtype=np.float64).reshape(4, 2)
     side = float(np.min(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1)))
@@ -88,6 +113,10 @@ def refine_corners_by_edges(image: np.ndarray, corners: np.ndarray, cells: int) 
         return np.asarray(corners, np.float32).reshape(4, 2)
     half_px = float(min(0.7 * cell, 8.0))
     img = np.asarray(image, dtype=np.float32)
+    lens = None
+    if dist_coeffs is not None and np.size(dist_coeffs) and np.any(np.asarray(dist_coeffs) != 0):
+        lens = _Lens(np.asarray(camera_matrix, np.float64), np.asarray(dist_coeffs, np.float64),
+                     np.asarray(offset_px, np.float64))
     centre = c.mean(axis=0)
     lines = []
     for k in range(4):
@@ -96,7 +125,7 @@ def refine_corners_by_edges(image: np.ndarray, corners: np.ndarray, cells: int) 
         normal = np.array([-u[1], u[0]])
         if normal @ (0.5 * (a + b) - centre) < 0:
             normal = -normal
-        lines.append(_edge_line(img, a, b, normal, half_px))
+        lines.append(_edge_line(img, a, b, normal, half_px, lens))
     out = c.copy()
     for k in range(4):
         # Corner k is where edge k-1 (into it) meets edge k (out of it).
@@ -104,6 +133,8 @@ def refine_corners_by_edges(image: np.ndarray, corners: np.ndarray, cells: int) 
         if l_in is None or l_out is None:
             continue
         p = _intersect(l_in, l_out)
+        if p is not None and lens is not None:
+            p = lens.distort(p)
         if p is not None and np.linalg.norm(p - c[k]) <= MAX_SHIFT_PX:
             out[k] = p
     return out.astype(np.float32)

@@ -121,7 +121,8 @@ def _linear_gray_crop(image, gray: np.ndarray, srgb: bool, roi: tuple[int, int, 
     return _SRGB8_TO_LINEAR_F[crop] if srgb else crop.astype(np.float32)
 
 
-def _refine_on_edges(image, gray: np.ndarray, srgb: bool, corners: np.ndarray, spec: MarkerSpec) -> np.ndarray:
+def _refine_on_edges(image, gray: np.ndarray, srgb: bool, corners: np.ndarray, spec: MarkerSpec,
+                     intr: Intrinsics) -> np.ndarray:
     """Corners moved to the intersections of the marker's fitted outer edges (module docstring)."""
     lo, hi = corners.min(axis=0), corners.max(axis=0)
     pad = 0.2 * float((hi - lo).max()) + 12  # the edge profiles reach a cell beyond the square
@@ -130,7 +131,8 @@ def _refine_on_edges(image, gray: np.ndarray, srgb: bool, corners: np.ndarray, s
     crop = _linear_gray_crop(image, gray, srgb, roi)
     offset = np.array(roi[:2], np.float32)
     cells = int(aruco_dictionary(spec.dictionary).markerSize) + 2  # bits plus the 1-bit black border
-    return refine_corners_by_edges(crop, corners - offset, cells) + offset
+    return refine_corners_by_edges(crop, corners - offset, cells, camera_matrix=intr.camera_matrix,
+                                   dist_coeffs=intr.dist_coeffs, offset_px=offset) + offset
 _DETECTORS: dict = {}
 _DETECTORS_LOCK = threading.Lock()
 
@@ -287,7 +289,7 @@ class PoseTracker:
         if corners is None:
             self._last_corners = None
             return Pose.failed("no_marker")
-        corners = _refine_on_edges(image, gray, srgb, corners, t.marker)
+        corners = _refine_on_edges(image, gray, srgb, corners, t.marker, intr)
         pose = _solve_marker(corners, t.marker, intr, self.max_reprojection_px)
         self._last_corners = corners if pose.ok else None
         return pose

@@ -82,3 +82,32 @@ def test_tracker_puts_the_synthetic_ball_where_it_is(options):
         ball_true = cv2.Rodrigues(rvec)[0] @ target.obj.centre_m + tvec
         ball_est = pose.rotation @ target.obj.centre_m + pose.tvec
         assert np.linalg.norm(ball_est - ball_true) < 3e-4
+
+
+def test_distorted_lens_edges_are_fitted_undistorted():
+    """Barrel distortion bends the marker's edges; the fit straightens them first."""
+    from gleam_node.capture.intrinsics import Intrinsics
+    from gleam_node.pose.edges import refine_corners_by_edges as refine
+
+    cam = SyntheticCamera(SyntheticConfig.from_options("azimuth=120,fps=0,ldr=0,fov=75"))
+    frame = cam.frame_at(0.0)
+    k = cam.intrinsics.camera_matrix
+    dist = np.array([-0.35, 0.12, 0.0, 0.0, 0.0])
+    h, w = frame.image.shape[:2]
+    # The distorted image: each distorted pixel shows the pinhole image at its undistorted position.
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
+    und = cv2.undistortPoints(np.stack([xs.ravel(), ys.ravel()], -1).reshape(-1, 1, 2), k, dist, P=k).reshape(h, w, 2)
+    grey = cv2.cvtColor(frame.image, cv2.COLOR_RGB2GRAY)
+    img = cv2.remap(grey, und[..., 0].astype(np.float32), und[..., 1].astype(np.float32), cv2.INTER_LINEAR)
+    target = synthetic_target()
+    truth = cv2.projectPoints(target.marker.object_points().astype(np.float64), frame.truth["rvec"],
+                              frame.truth["tvec"], k, dist)[0].reshape(4, 2)
+    start = truth + 0.3
+    with_lens = refine(img, start, 6, camera_matrix=k, dist_coeffs=dist)
+    straight = refine(img, start, 6)
+    assert np.linalg.norm(with_lens - truth, axis=1).max() < 0.05
+    assert np.linalg.norm(straight - truth, axis=1).max() > 2 * np.linalg.norm(with_lens - truth, axis=1).max()
+    # ... and through the tracker, with the lens in the intrinsics.
+    intr = Intrinsics(k, dist, w, h)
+    pose = PoseTracker(target, intr).estimate(np.ascontiguousarray(img))
+    assert pose.ok and np.abs(pose.corners_px - truth).max() < 0.05
