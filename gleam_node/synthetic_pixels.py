@@ -1,10 +1,10 @@
 """Pixels that integrate light over their area, as a camera's do, for the synthetic scene's ball.
 
 A ray through each pixel centre point-samples the environment. On a mirror ball a 5-degree sun is
-only 2–3 pixels across, so point samples catch anywhere from 0.7 to 1.1 times its energy depending
-on where the pixel centres fall, and a static camera keeps that phase for ever (the demo's node at
-azimuth 240 saw 0.7x of the sun, and 12–16 % SH9 irradiance error from that alone). A real sensor
-pixel averages the light over its area, so its image holds the sun's energy whatever the phase.
+only 2–3 pixels across, so centre rays catch anywhere from 0.82 to 1.04 times its energy (one frame
+of the demo's rig, six azimuths) depending on where the pixel centres fall, and a static camera
+keeps that phase for ever. A real sensor pixel averages the light over its area, so its image holds
+the sun's energy whatever the phase (within 0.5 % here).
 
 Every pixel first gets its centre ray (which also decides whether the ball covers it, so the
 outline is the centre rays'); where a pixel and its 8 neighbours differ by more than
