@@ -10,6 +10,8 @@ log = logging.getLogger(__name__)
 
 def describe_target(target) -> str:
     """What the camera must see for the target's pose, in a user's words."""
+    if getattr(target, "source", "") == "ball":
+        return "a chrome ball (--ball)"
     if getattr(target, "marker", None) is not None:
         m = target.marker
         return f"its marker ({m.dictionary} id {m.marker_id}, {m.side_m * 100:g} cm)"
