@@ -122,7 +122,12 @@ class Intrinsics:
     def undistort_points(self, points_px: np.ndarray) -> np.ndarray:
         """Normalized coordinates (N, 2) float64 of arbitrary pixel points (N, 2)."""
         pts = np.asarray(points_px, dtype=np.float64).reshape(-1, 1, 2)
-        return cv2.undistortPoints(pts, self.camera_matrix, self.dist_coeffs).reshape(-1, 2)
+        if not self.has_distortion:
+            return cv2.undistortPoints(pts, self.camera_matrix, self.dist_coeffs).reshape(-1, 2)
+        # OpenCV's default stops after 5 iterations, which leaves wide, strongly distorted lenses
+        # hundreds of pixels off in the corners; iterate until the reprojection converges.
+        return cv2.undistortPoints(pts, self.camera_matrix, self.dist_coeffs, None, None, None,
+                                   _UNDISTORT_CRITERIA).reshape(-1, 2)
 
     def _undistortion_table(self) -> tuple[np.ndarray, np.ndarray]:
         with _CACHE_LOCK:
@@ -137,6 +142,7 @@ class Intrinsics:
 
 
 _CACHE_LOCK = threading.Lock()
+_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
 
 
 def intrinsics_from_fov(fov_deg: float, width: int, height: int) -> Intrinsics:

@@ -106,3 +106,16 @@ def test_distorted_pixel_rays_reproject_to_their_pixels():
     pin = Intrinsics(intr.camera_matrix, np.zeros(5), intr.width, intr.height)
     ang = np.degrees(np.arccos(np.clip(np.sum(pin.pixel_rays(xs, ys, np.float64) * rays, 1), -1, 1)))
     assert ang.max() > 0.5
+
+
+def test_strong_wide_angle_distortion_still_reprojects_in_the_corners():
+    # A 100 degree lens with heavy barrel distortion: OpenCV's default 5 iterations leave the corners
+    # hundreds of pixels off; the rays must land back on their pixels everywhere.
+    w, h = 1280, 960
+    f = (w / 2) / np.tan(np.radians(50))
+    intr = Intrinsics(np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1.0]]), np.array([-0.3, 0.08, 0, 0, 0]), w, h)
+    ys, xs = (a.ravel() for a in np.mgrid[0:h:16, 0:w:16])
+    rays = intr.pixel_rays(xs, ys, np.float64)
+    proj, _ = cv2.projectPoints(rays.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), intr.camera_matrix, intr.dist_coeffs)
+    err = np.linalg.norm(proj.reshape(-1, 2) - np.stack([xs, ys], 1), axis=1)
+    assert err.max() < 0.05, f"worst reprojection {err.max():.2f} px"
