@@ -20,7 +20,6 @@ from pathlib import Path
 
 import zmq
 
-from gleam_node.viewer.http import parse_serve_address
 from protocol.bandwidth import format_rate, parse_rate
 
 from .keys import KeyFileError, generate_keypair
@@ -151,7 +150,12 @@ def main(argv: list[str] | None = None) -> int:
     log.info("downlink cap per node: %s, uplink budget per node: %s", format_rate(args.downlink_bandwidth),
              format_rate(args.node_bandwidth))
     try:
-        dashboard_address = None if args.serve is None else parse_serve_address(args.serve)
+        dashboard_address = None
+        if args.serve is not None:
+            # Imported only for --serve: it brings aiohttp and the viewer package.
+            from gleam_node.viewer.http import parse_serve_address
+
+            dashboard_address = parse_serve_address(args.serve)
         stats = asyncio.run(_serve_until_signal(config, dashboard_address))
     except (KeyFileError, ValueError) as exc:
         print(f"gleam-host: {exc}", file=sys.stderr)

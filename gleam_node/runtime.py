@@ -655,7 +655,8 @@ class NodeRuntime:
             dropped_for_bandwidth=int(s.dropped_for_bandwidth),
             host_dropped_for_us=int(s.host_dropped_lists_for_us),
             send_queue_lists=int(self.link.send_queue_length),
-            send_latency_s=float(np.mean(recent)) if recent else None)
+            send_latency_s=float(np.mean(recent)) if recent else None,
+            host_dropped_from_us=int(s.host_dropped_lists_from_us))
 
     def _publish(self, samples: Any, budget: int, sequence: int) -> int:
         from protocol import SAMPLE_ENCODING, SampleList, encode_samples

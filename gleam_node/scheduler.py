@@ -12,9 +12,10 @@ uplink token bucket never has to hold a list back and lists are not dropped.
 
 When the link delivers less than it was declared to (lists dropped for bandwidth, a growing send
 queue, send latency beyond the update interval, or the host reporting lists dropped on their way to
-us) the scheduler multiplies its budget by ``decrease_factor`` (multiplicative decrease, at most
-once per ``holdoff_s``), then adds ``increase_per_s`` of the full budget per
-second while the link is clean (additive increase: probing back up). Every quantity is a function
+us, or ours dropped over our ingress budget there) the scheduler multiplies its budget by
+``decrease_factor`` (multiplicative decrease, at most once per ``holdoff_s``), then adds
+``increase_per_s`` of the full budget per second while the link is clean (additive increase:
+probing back up). With no declared cap the same scale applies to the policy's list size. Every quantity is a function
 of the inputs and ``now_s``: no clocks, no I/O.
 """
 
@@ -84,7 +85,7 @@ class Budget:
     samples_per_list: int
     list_bytes: int  # wire bytes of a list with samples_per_list samples (0 when nothing is sent)
     budget_bytes: float  # bytes allowed per list (inf when uncapped)
-    limited_by: str  # "policy", "uplink", "downlink" or "protocol"
+    limited_by: str  # "policy", "uplink", "downlink", "protocol" or "backoff" (uncapped, scaled)
 
 
 def budget_for(
@@ -102,6 +103,7 @@ def budget_for(
     ``list_bytes(S) / U <= scale·(1−headroom)·B_up`` and
     ``(nodes−1)·list_bytes(S) / U <= scale·(1−headroom)·B_down`` (caps of 0 are not constraints),
     ``S <= policy.samples_per_list`` and ``S <= max_samples``; S is the largest such count.
+    With no cap at all, S is ``scale`` of that upper bound (at least 1).
     """
     if nodes < 1:
         raise ValueError(f"budget_for: nodes={nodes} must be >= 1 (this node counts)")
@@ -121,9 +123,16 @@ def budget_for(
         down = caps.downlink_bytes_per_s * usable * u_s / (nodes - 1)
         if down < budget:
             budget, bound = down, "downlink"
-    s = max_count_within(budget, list_bytes, upper) if math.isfinite(budget) else upper
-    if s < upper:
-        limited_by = bound
+    if math.isfinite(budget):
+        s = max_count_within(budget, list_bytes, upper)
+        if s < upper:
+            limited_by = bound
+    else:
+        # No declared cap to scale: a backed-off node (e.g. its lists over the host's budget) sends
+        # that fraction of its list instead.
+        s = max(1, int(scale * upper)) if upper > 0 else 0
+        if s < upper:
+            limited_by = "backoff"
     return Budget(samples_per_list=s, list_bytes=list_bytes(s) if s > 0 else 0,
                   budget_bytes=budget, limited_by=limited_by)
 
@@ -135,6 +144,7 @@ class LinkObservation:
     ``nodes``: live nodes on the target including this one (len(peers) + 1).
     ``dropped_for_bandwidth``: lists our uplink dropped (send queue full / over the bucket).
     ``host_dropped_for_us``: lists the host dropped on their way to us (HostHeartbeat).
+    ``host_dropped_from_us``: our own lists the host dropped over our ingress budget (HostHeartbeat).
     ``send_queue_lists``: lists waiting to be sent right now.
     ``send_latency_s``: recent publish → socket latency (None when nothing was sent yet).
     """
@@ -144,6 +154,7 @@ class LinkObservation:
     host_dropped_for_us: int = 0
     send_queue_lists: int = 0
     send_latency_s: float | None = None
+    host_dropped_from_us: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -191,6 +202,8 @@ class Scheduler:
             return f"uplink dropped {obs.dropped_for_bandwidth - prev.dropped_for_bandwidth} list(s)"
         if prev is not None and obs.host_dropped_for_us > prev.host_dropped_for_us:
             return f"host dropped {obs.host_dropped_for_us - prev.host_dropped_for_us} list(s) for us"
+        if prev is not None and obs.host_dropped_from_us > prev.host_dropped_from_us:
+            return f"host dropped {obs.host_dropped_from_us - prev.host_dropped_from_us} of our list(s) over our budget"
         # One list in flight is normal; two or more waiting means we produce faster than it drains.
         if obs.send_queue_lists >= 2:
             return f"send queue holds {obs.send_queue_lists} lists"

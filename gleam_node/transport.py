@@ -8,10 +8,11 @@ keeps accepting lists (the bounded send queue drops the oldest) so the node work
 
 Identity: the node id is claimed in the Hello; the host binds it to this connection (the ROUTER
 picks the routing id; we set none, so a new socket is a new connection). If the host refuses the
-id (another live node holds it, our CurveZMQ key is authorised for another id, the host is full),
-or the CurveZMQ handshake is refused, `run()` raises `HostRefusedError` with a one-line reason
-(a held id is retried for a heartbeat timeout and two intervals first: a previous run of ours may
-still hold it).
+id (another live node holds it, our CurveZMQ key is authorised for another id), or the CurveZMQ
+handshake is refused, `run()` raises `HostRefusedError` with a one-line reason (a held id is
+retried for a heartbeat timeout and two intervals first: a previous run of ours may still hold it).
+A full host is retried for as long as it takes (a place frees when a node leaves), with the
+periodic warning below.
 While no Welcome comes, a WARNING every `_NO_WELCOME_WARN_S` says what the socket saw (no
 connection, a failing handshake, or a connection that the host does not answer).
 
@@ -75,6 +76,9 @@ _REFUSALS = {  # peer_left reasons by which the host refuses our hello (gleam_ho
                  "id (the host names keys by node id: its --curve-dir must hold {node}.key with our public key)",
     "host_full": "the host at {endpoint} is full (it takes no more nodes)",
 }
+# Refusals that pass (a node leaves, our previous run's connection is freed): hellos go on, with a
+# periodic warning; "id_in_use" only for a while (a live holder is another node: give up).
+_TRANSIENT_REFUSALS = ("id_in_use", "host_full")
 
 
 class HostRefusedError(RuntimeError):
@@ -116,6 +120,8 @@ class LinkStats:
     dropped_while_away: lists dropped oldest-first while not joined to any host.
     dropped_stale: lists older than their max age before they could be sent.
     host_dropped_lists_for_us: what the host last reported dropping on our downlink since we joined.
+    host_dropped_lists_from_us: our own lists the host dropped over our ingress budget, summed over
+        every join (HostHeartbeat.dropped_lists_from_you counts since the last join).
     send_latency_s: recent publish → socket hand-over times (bounded).
     """
 
@@ -131,6 +137,7 @@ class LinkStats:
     dropped_received_overflow: int = 0
     host_dropped_lists_for_us: int = 0
     host_queued_lists_for_us: int = 0
+    host_dropped_lists_from_us: int = 0
     joins: int = 0
     rejoins: int = 0
     rejected: dict = field(default_factory=dict)
@@ -251,6 +258,7 @@ class HostLink:
         self._next_heartbeat_s = now_s
         self._retry_send_s = 0.0
         self._ever_joined = False
+        self._host_from_us = 0  # the host's last dropped_lists_from_you
 
     # --- public API ---------------------------------------------------------------------------
 
@@ -504,7 +512,7 @@ class HostLink:
                 # A held id may be our own previous run's, which the host frees within two missed
                 # heartbeats; retry that long, and more, before giving up.
                 patience_s = self._heartbeat_timeout_s + 2.0 * self._heartbeat_interval_s
-                if reason != "id_in_use" or now_s - since_s > patience_s:
+                if reason not in _TRANSIENT_REFUSALS or (reason == "id_in_use" and now_s - since_s > patience_s):
                     self._fail(_REFUSALS.get(reason, "the host at {endpoint} refused us ({reason})").format(
                         node=self.node_id, endpoint=self.endpoint, reason=reason))
                     return
@@ -547,6 +555,8 @@ class HostLink:
 
     def _why_no_welcome(self, now_s: float) -> str:
         """A guess from the socket's recent events (last heartbeat timeout) at why we are not joined."""
+        if self._refused is not None:
+            return _REFUSALS[self._refused[0]].format(node=self.node_id, endpoint=self.endpoint) + "; retrying"
         recent = {k for k, t in self._seen.items() if now_s - t <= max(self._heartbeat_timeout_s, 2.0)}
         if "HANDSHAKE_FAILED_NO_DETAIL" in recent or "HANDSHAKE_FAILED_PROTOCOL" in recent:
             return ("the connection is up but the CurveZMQ handshake fails: is --curve-server-key the host's "
@@ -587,6 +597,7 @@ class HostLink:
                 log.info("%s joined %s (epoch %s, peers %s)", self.node_id, self.target_id, msg.host_epoch, list(msg.peers))
             self._ever_joined = True
             self.joined = True
+            self._host_from_us = 0  # the host counts dropped_lists_from_you from this join
             self._refused = None
             # Beat at least as often as the host asks, and three times per its timeout, so a host
             # configured with a short timeout never drops a node that only heartbeats.
@@ -612,6 +623,11 @@ class HostLink:
             self.peers = frozenset(msg.peers)
             self.stats.host_dropped_lists_for_us = msg.dropped_lists_for_you
             self.stats.host_queued_lists_for_us = msg.queued_lists_for_you
+            # Counted by the host since our join: add what is new (a smaller count is a new join).
+            reported = msg.dropped_lists_from_you
+            new = reported - self._host_from_us if reported >= self._host_from_us else reported
+            self.stats.host_dropped_lists_from_us += new
+            self._host_from_us = reported
         elif isinstance(msg, PeerLeft) and msg.node_id == self.node_id and msg.reason in _REFUSALS:
             # The host refuses our hello; the timers give up (at once, or for a held id after a
             # heartbeat timeout and two intervals) unless a Welcome comes first. Hellos go on.

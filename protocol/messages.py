@@ -273,11 +273,13 @@ class HostHeartbeat(Message):
     peers: tuple[str, ...]
     dropped_lists_for_you: int
     queued_lists_for_you: int
+    dropped_lists_from_you: int = 0  # the recipient's own lists over its ingress budget, since join
 
     TYPE: ClassVar[str] = "host_heartbeat"
     KINDS: ClassVar[dict[str, str]] = {
         "target_id": "id", "node_id": "id", "host_epoch": "id", "sent_time_ms": "uint",
         "peers": "ids", "dropped_lists_for_you": "uint", "queued_lists_for_you": "uint",
+        "dropped_lists_from_you": "uint",
     }  # fmt: skip
 
 

@@ -15,6 +15,7 @@ Deterministic: no clock, no randomness.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import pathlib
@@ -135,6 +136,16 @@ def build_vectors() -> list[dict]:
         downlink_bytes_per_s=64000,
     )
     sl = _sample_list()
+    host_hb = HostHeartbeat(
+        target_id="table.1",
+        node_id="node-a",
+        host_epoch="3f9a2c1e7b5d4a60",
+        sent_time_ms=1765530001500,
+        peers=("node-b",),
+        dropped_lists_for_you=3,
+        queued_lists_for_you=1,
+        dropped_lists_from_you=2,
+    )
     valid = [
         ("hello", "Hello with a 64 kB/s downlink cap", hello),
         (
@@ -155,16 +166,9 @@ def build_vectors() -> list[dict]:
         ("heartbeat", "Node heartbeat", Heartbeat(node_id="node-a", target_id="table.1", sent_time_ms=1765530001000)),
         (
             "host_heartbeat",
-            "Host heartbeat to node-a reporting 3 lists dropped for its downlink",
-            HostHeartbeat(
-                target_id="table.1",
-                node_id="node-a",
-                host_epoch="3f9a2c1e7b5d4a60",
-                sent_time_ms=1765530001500,
-                peers=("node-b",),
-                dropped_lists_for_you=3,
-                queued_lists_for_you=1,
-            ),
+            "Host heartbeat to node-a reporting 3 lists dropped for its downlink and 2 of its own "
+            "over its ingress budget",
+            host_hb,
         ),
         ("leave", "Node leaving", Leave(node_id="node-a", target_id="table.1")),
         ("peer_joined", "node-b joined", PeerJoined(target_id="table.1", node_id="node-b", host_epoch="3f9a2c1e7b5d4a60")),
@@ -189,6 +193,14 @@ def build_vectors() -> list[dict]:
         "an unknown extra key (ignored), decodes omitted (defaults to [\"oct16_rgb9e5\"])",
         "valid": True, "canonical": False,
         "frames": _frames_from("table.1", body), "message": hello,
+    })  # fmt: skip
+    # A host from before dropped_lists_from_you: the field is absent and defaults to 0.
+    old_hb = dataclasses.replace(host_hb, dropped_lists_from_you=0)
+    vectors.append({
+        "name": "host_heartbeat_without_from_you",
+        "description": "HostHeartbeat of a host that predates dropped_lists_from_you (absent: defaults to 0)",
+        "valid": True, "canonical": False,
+        "frames": _frames_from("table.1", _body(old_hb, dropped_lists_from_you=_DELETE)), "message": old_hb,
     })  # fmt: skip
 
     invalid = [

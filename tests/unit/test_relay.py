@@ -445,3 +445,32 @@ def test_hostlink_publish_without_host_keeps_a_bounded_queue_of_the_newest():
     assert link.drain_received() == [] and not link.joined and link.peers == frozenset()
     link.set_uplink_rate(8_000.0)
     assert link.uplink_bytes_per_s == 8_000.0
+
+
+def test_hostlink_sums_the_hosts_over_budget_reports_across_rejoins():
+    link = _link()
+    welcome = Welcome(target_id=TARGET, node_id="n1", host_epoch="e1", protocol_version=1, peers=(),
+                      heartbeat_interval_ms=1000, heartbeat_timeout_ms=3000)
+
+    def beat(from_you):
+        link._on_message(HostHeartbeat(target_id=TARGET, node_id="n1", host_epoch="e1", sent_time_ms=1,
+                                       peers=(), dropped_lists_for_you=0, queued_lists_for_you=0,
+                                       dropped_lists_from_you=from_you), None, T0)
+
+    link._on_message(welcome, None, T0)
+    beat(3)
+    beat(5)
+    assert link.stats.host_dropped_lists_from_us == 5
+    link._on_message(welcome, None, T0)  # a rejoin: the host counts from 0 again
+    beat(2)
+    assert link.stats.host_dropped_lists_from_us == 7
+
+
+def test_gleam_host_imports_neither_aiohttp_nor_the_viewer_without_serve():
+    import subprocess
+    import sys
+
+    code = ("import sys, gleam_host.cli; "
+            "print(sorted(m for m in sys.modules if m.split('.')[0] == 'aiohttp' or m.startswith('gleam_node.viewer')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60)
+    assert out.stdout.strip() == "[]"

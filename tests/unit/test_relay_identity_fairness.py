@@ -101,3 +101,42 @@ def test_lists_beyond_a_senders_budget_are_dropped_on_arrival_and_counted_for_it
     assert over == stats["drops"]["over_budget"] and n_sent + over == 100
     assert 20_000 // size - 1 <= n_sent <= 20_000 // size + 1  # the burst (1 s) + 1 s of rate
     assert relay.members(TARGET) == ("a", "b")
+
+
+def test_a_sender_is_told_in_its_host_heartbeat_how_many_of_its_lists_were_over_budget():
+    config = RelayConfig(node_bytes_per_s=10_000.0, node_burst_s=1.0, heartbeat_timeout_ms=1000)
+    relay = joined_relay("a", "b", config=config, heartbeat_interval_ms=100)
+    for i in range(20):  # ~70 kB in 0.2 s against a 10 kB burst
+        relay.receive(b"a", sample_list("a", i, T0, count=400), T0)
+    over = relay.stats(T0)["nodes"]["a"]["lists_dropped"]["over_budget"]
+    assert over >= 15
+    relay.handle_timer(T0 + 0.5)
+    out = flush(relay, T0 + 0.5)
+    (hb_a,) = of_type(out["a"], HostHeartbeat)
+    (hb_b,) = of_type(out["b"], HostHeartbeat)
+    assert hb_a.dropped_lists_from_you == over and hb_a.dropped_lists_for_you == 0
+    assert hb_b.dropped_lists_from_you == 0
+    # Counted since the join, as dropped_lists_for_you is: a rejoin starts from 0.
+    relay.receive(b"a", hello("a", heartbeat_interval_ms=100), T0 + 0.6)
+    relay.handle_timer(T0 + 0.8)
+    (hb_a,) = of_type(flush(relay, T0 + 0.8)["a"], HostHeartbeat)
+    assert hb_a.dropped_lists_from_you == 0
+
+
+def test_an_unjoined_connection_cannot_make_the_host_decode_big_messages():
+    relay = joined_relay("a")
+    # Garbage beyond the control size from an unjoined connection is refused as not joined,
+    # undecoded (decoding would have called it bad_msgpack) and unanswered.
+    relay.receive(b"x", [TARGET.encode(), b"\xc1" * 5000], T0)
+    relay.receive(b"x", sample_list("x", 0, T0, count=400), T0)
+    assert relay.rejects == {"not_joined": 2}
+    assert "x" not in flush(relay, T0)
+    # Small garbage is still decoded and counted by its reason; a heartbeat still gets the hint.
+    relay.receive(b"x", [TARGET.encode(), b"\xc1" * 10], T0)
+    relay.receive(b"x", heartbeat("x", T0), T0)
+    assert relay.rejects == {"not_joined": 3, "bad_msgpack": 1}
+    assert [m.reason for m in of_type(flush(relay, T0)["x"], PeerLeft)] == ["not_joined"]
+    # A joined node's big lists are unaffected.
+    relay.receive(b"x", hello("x"), T0)
+    relay.receive(b"x", sample_list("x", 1, T0, count=400), T0)
+    assert of_type(flush(relay, T0)["a"], SampleList)

@@ -150,3 +150,20 @@ def test_bad_caps_raise():
         LinkCaps(uplink_bytes_per_s=-1.0)
     with pytest.raises(ValueError, match="nodes=0"):
         budget_for(get_policy("coverage-4"), LinkCaps(), nodes=0, list_bytes=LIST_BYTES)
+
+
+def test_an_uncapped_node_backs_off_when_the_host_drops_its_lists_over_budget():
+    """--bandwidth 0: no cap to scale, so the host's report is the only signal; the list shrinks."""
+    policy = get_policy("coverage-4")
+    sch = Scheduler(policy=policy, list_bytes=LIST_BYTES, caps=LinkCaps())
+    assert sch.update(0.0, LinkObservation(nodes=2)).samples_per_list == policy.samples_per_list
+    d = sch.update(0.2, LinkObservation(nodes=2, host_dropped_from_us=4))
+    assert d.congested and "over our budget" in d.reason
+    assert d.samples_per_list == int(0.7 * policy.samples_per_list) and d.budget.limited_by == "backoff"
+    d = sch.update(1.4, LinkObservation(nodes=2, host_dropped_from_us=9))
+    assert d.samples_per_list == int(d.scale * policy.samples_per_list) and d.scale == pytest.approx(0.49)
+    t = 1.4
+    while t < 8.0:  # no more drops: probes back to the whole list
+        t += 0.2
+        d = sch.update(t, LinkObservation(nodes=2, host_dropped_from_us=9))
+    assert d.samples_per_list == policy.samples_per_list and d.budget.limited_by == "policy"
