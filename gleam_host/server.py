@@ -365,7 +365,9 @@ async def serve(
         shell = _Shell(config, sock, relay, authenticator)
         log.info("host serving on %s (epoch %s)", endpoint, relay.host_epoch)
         if on_stats_source is not None:
-            on_stats_source(lambda: {**relay.stats(time.time()), "endpoint": endpoint})
+            # The shell's stats: the relay's plus what only the shell sees (dropped connections,
+            # refused CurveZMQ handshakes).
+            on_stats_source(lambda: {**shell.stats(), "endpoint": endpoint})
         if config.ready_file is not None:
             write_text_atomic(Path(config.ready_file), endpoint + "\n")
         next_stats_s = time.time() + config.stats_interval_s if config.stats_interval_s > 0 else float("inf")

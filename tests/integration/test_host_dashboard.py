@@ -40,6 +40,7 @@ def test_dashboard_shows_nodes_rates_and_link_states(procs):
 
     doc = procs.wait_for(lambda: state_with(both_sending), 20.0, "both peers joined and sending on the dashboard")
     assert doc["stats"]["nodes_joined"] == 2 and doc["stats"]["endpoint"] == endpoint
+    assert doc["stats"]["connections_dropped"] == {}  # the shell's counters, not only the relay's
     assert doc["rates"]["bytes_in_per_s"] > 0 and doc["history"]
     page = _get(base).decode()
     assert "gleam host" in page and "/api/state" in page
