@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import time
 
 import pytest
 import zmq
@@ -21,12 +22,24 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-async def _warnings_of(link: HostLink, caplog, seconds: float) -> str:
+async def _first_warning_of(link: HostLink, caplog, timeout_s: float = 10.0) -> str:
+    """The first "no welcome" WARNING of a running `link` (fails after `timeout_s` without one)."""
     task = asyncio.create_task(link.run())
-    await asyncio.sleep(seconds)
-    await link.close()
-    await task
-    return "\n".join(r.getMessage() for r in caplog.records if r.levelno == logging.WARNING and "no welcome" in r.getMessage())
+
+    def first():
+        return next((r.getMessage() for r in caplog.records
+                     if r.levelno == logging.WARNING and "no welcome" in r.getMessage()), None)
+
+    deadline = time.monotonic() + timeout_s
+    try:
+        while (text := first()) is None:
+            assert not task.done(), task
+            assert time.monotonic() < deadline, f"no 'no welcome' warning within {timeout_s} s"
+            await asyncio.sleep(0.01)
+    finally:
+        await link.close()
+        await task
+    return text
 
 
 @pytest.mark.parametrize("case", ["no_host", "wrong_host_key", "silent_router"])
@@ -53,7 +66,7 @@ def test_no_welcome_warnings_say_why(case, caplog, tmp_path, monkeypatch):
     async def scenario():
         link = HostLink(endpoint=endpoint, node_id="lonely", target_id="t", max_age_ms=1000, curve=curve,
                         heartbeat_interval_ms=200, heartbeat_timeout_ms=600, context=zmq.asyncio.Context.instance())
-        return await _warnings_of(link, caplog, 1.5)
+        return await _first_warning_of(link, caplog)
 
     try:
         text = asyncio.run(scenario())
