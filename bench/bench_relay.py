@@ -93,11 +93,15 @@ def _wait_file(path: Path, proc: subprocess.Popen, timeout_s: float = 15.0) -> s
 class RelayProcess:
     def __init__(self, kind: str, tmp: Path) -> None:
         self.kind = kind
-        ready = tmp / f"{kind}-{time.monotonic_ns()}.ready"
+        stem = f"{kind}-{time.monotonic_ns()}"
+        ready = tmp / f"{stem}.ready"
+        # The host writes its final stats (with its own receive → send latency) here at exit.
+        self.stats_file: Path | None = tmp / f"{stem}.stats.json" if kind == "gleam" else None
         env = dict(os.environ, PYTHONPATH=str(ROOT))
         if kind == "gleam":
             argv = [sys.executable, "-m", "gleam_host", "--bind", "tcp://127.0.0.1:*", "--ready-file", str(ready),
                     "--stats-interval-s", "0", "--queue-max-lists", "64", "--log-level", "WARNING",
+                    "--stats-file", str(self.stats_file),
                     "--node-bandwidth", "0"]  # raw relay throughput: no per-sender budget  # fmt: skip
         else:
             argv = [sys.executable, str(Path(__file__).resolve()), "--serve-proxy", str(ready)]
@@ -115,8 +119,12 @@ class RelayProcess:
             raise RuntimeError(f"{self.kind} relay did not stop within 20 s of SIGTERM") from None
         if self.proc.returncode != 0:
             raise RuntimeError(f"{self.kind} relay exited with {self.proc.returncode}")
-        lines = [ln for ln in out.splitlines() if ln.startswith("{")]
-        return json.loads(lines[-1]) if lines else {}
+        if self.stats_file is None:
+            return {}
+        try:
+            return json.loads(self.stats_file.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise RuntimeError(f"{self.kind} relay exited cleanly without writing {self.stats_file}") from None
 
 
 # --- nodes (all in this process, so send and receive times share one clock) ---------------------
