@@ -16,8 +16,10 @@ with a ``peer_left`` naming the claimed id itself and the reason (``id_in_use``,
 must carry the id its connection joined with, so nothing relayed carries an id its sender does not own.
 
 **Fairness.** Each sender has an ingress budget (`RelayConfig.node_bytes_per_s`): a list beyond it
-is dropped on arrival (``over_budget``, not even decoded). Each recipient's queue is split by sender
-and served round-robin; when it is full the oldest list of the sender with the most queued is
+is dropped on arrival (``over_budget``, not even decoded) and the sender is told in its host
+heartbeat (``dropped_lists_from_you``) so that it can send less. A connection that has not joined
+has no budget: a message bigger than a control message from it is rejected (``not_joined``)
+undecoded. Each recipient's queue is split by sender and served round-robin; when it is full the oldest list of the sender with the most queued is
 dropped, so a flood only ever pushes out the flooder's own lists. Drops are counted by reason
 globally and, per sender, in its `NodeStats.lists_dropped`.
 
@@ -184,6 +186,7 @@ class _Node:
     latest: _Latest | None = None
     blocked_until_s: float = 0.0
     dropped_since_join: int = 0
+    over_budget_since_join: int = 0  # this node's own lists dropped over its ingress budget
 
 
 @dataclass(slots=True)
@@ -275,11 +278,17 @@ class Relay:
         self.messages_in += 1
         self.bytes_in += nbytes
         node = self._nodes.get(routing_id)
+        if node is None and nbytes > _CONTROL_BYTES:
+            # Only a Hello or a Heartbeat (far below the control size) makes sense before joining;
+            # anything bigger is refused undecoded, so an unjoined connection has no budget to spend.
+            self._reject("not_joined")
+            return
         if node is not None and nbytes > _CONTROL_BYTES and not node.budget.consume(nbytes, now_s):
             # Over the sender's budget: dropped before the (costly) decode. It is still a sign of
             # life from that connection.
             node.last_seen_s = now_s
             self._drop_from(node.stats, "over_budget")
+            node.over_budget_since_join += 1
             return
         try:
             msg = decode_message(frames)
@@ -446,6 +455,7 @@ class Relay:
             node.queued = 0
             node.control.clear()
         node.dropped_since_join = 0
+        node.over_budget_since_join = 0
         others = self._others(node)
         peers = tuple(n.node_id for n in others)
         self._control(
@@ -552,6 +562,7 @@ class Relay:
             peers=tuple(n.node_id for n in self._others(node)),
             dropped_lists_for_you=node.dropped_since_join,
             queued_lists_for_you=node.queued,
+            dropped_lists_from_you=node.over_budget_since_join,
         )
 
     def _settle_claim(self, holder_rid: bytes, holder_alive: bool, now_s: float) -> None:

@@ -140,3 +140,13 @@ def test_an_unjoined_connection_cannot_make_the_host_decode_big_messages():
     relay.receive(b"x", hello("x"), T0)
     relay.receive(b"x", sample_list("x", 1, T0, count=400), T0)
     assert of_type(flush(relay, T0)["a"], SampleList)
+
+
+def test_the_largest_possible_hello_is_a_control_message():
+    from gleam_host import relay as relay_module
+    from protocol import Hello, encode_message
+    from protocol.messages import MAX_DECODES
+
+    big = Hello(node_id="n" * 64, target_id="t" * 64, decodes=tuple(f"{i:02d}" + "e" * 62 for i in range(MAX_DECODES)),
+                max_age_ms=2**31 - 1, heartbeat_interval_ms=2**31 - 1, downlink_bytes_per_s=2**63 - 1)
+    assert sum(len(f) for f in encode_message(big)) <= relay_module._CONTROL_BYTES
