@@ -132,7 +132,10 @@ class DominantLight:
     intensity: the light's integrated luminance (sum of luminance x solid angle over its region,
     i.e. its illuminance on a surface facing it); angular_size_deg: apex angle of a cone with the
     region's solid angle; ambient (3,): mean radiance of everything else (solid-angle weighted);
-    solid_angle_sr: the region's solid angle.
+    solid_angle_sr: the region's solid angle; integrated_rgb (3,): the light's radiance integrated
+    over its solid angle, per channel (sum of radiance x solid angle: the irradiance it gives a
+    surface facing it, for a small light). colour x intensity is *not* this: colour is normalised
+    to its largest channel and intensity is the luminance of integrated_rgb.
     """
 
     direction: np.ndarray
@@ -141,6 +144,7 @@ class DominantLight:
     angular_size_deg: float
     ambient: np.ndarray
     solid_angle_sr: float
+    integrated_rgb: np.ndarray
 
 
 def luminance(rgb: np.ndarray) -> np.ndarray:
@@ -167,7 +171,7 @@ def dominant_light(faces: np.ndarray) -> DominantLight:
     coarse = np.stack([cv2.resize(face, (coarse_size, coarse_size), interpolation=cv2.INTER_AREA) for face in f])
     coarse_lum = luminance(coarse.reshape(-1, 3))
     if not np.any(coarse_lum > 0):
-        return DominantLight(np.array([0.0, 0.0, 1.0]), np.ones(3), 0.0, 0.0, np.zeros(3), 0.0)
+        return DominantLight(np.array([0.0, 0.0, 1.0]), np.ones(3), 0.0, 0.0, np.zeros(3), 0.0, np.zeros(3))
     coarse_dirs, _ = cubemap.texel_geometry(coarse_size)
     peak_dir = coarse_dirs[int(np.argmax(coarse_lum))]
     window = d @ peak_dir >= np.cos(np.radians(LIGHT_SEARCH_HALF_ANGLE_DEG))
@@ -195,4 +199,5 @@ def dominant_light(faces: np.ndarray) -> DominantLight:
         angular_size_deg=float(np.degrees(2.0 * half_angle)),
         ambient=ambient,
         solid_angle_sr=omega,
+        integrated_rgb=integrated,
     )

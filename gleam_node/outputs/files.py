@@ -248,9 +248,11 @@ def write_outputs(
             "colour": _floats(light.colour),
             "intensity": float(light.intensity),
             "intensity_meaning": "integrated luminance of the light region (illuminance it gives a surface facing it)",
-            "irradiance_rgb": _floats(light.colour * light.intensity),
-            "irradiance_rgb_meaning": "colour x intensity: the light's radiance integrated over its region "
-                                      "(per channel), the irradiance it gives a surface facing it; not a radiance",
+            "integrated_rgb": _floats(light.integrated_rgb),
+            "integrated_rgb_meaning": "the light's radiance integrated over its solid angle, per channel "
+                                      "(sum of radiance x solid angle; W/m^2-like): the irradiance it gives a "
+                                      "surface facing it; not colour x intensity (colour is max-normalised, "
+                                      "intensity is this one's luminance)",
             "angular_size_deg": float(light.angular_size_deg),
             "solid_angle_sr": float(light.solid_angle_sr),
         },

@@ -76,10 +76,23 @@ def test_target_frame_outputs_load_back(tmp_path):
     assert light["main_light"]["colour"] == pytest.approx([1.0, 0.5, 0.25], rel=0.02)
     assert light["main_light"]["angular_size_deg"] == pytest.approx(16.0, rel=0.15)
     assert len(light["ambient"]["spherical_harmonics"]) == 9
-    # colour x intensity is an integral over the light (irradiance), and is named so.
     main = light["main_light"]
-    assert "radiance_rgb" not in main
-    np.testing.assert_allclose(main["irradiance_rgb"], np.array(main["colour"]) * main["intensity"], rtol=1e-6)
+    assert "radiance_rgb" not in main and "irradiance_rgb" not in main
+
+
+@pytest.mark.parametrize("radiance", [(100.0, 0.0, 0.0), (40.0, 40.0, 40.0)], ids=["red", "white"])
+def test_light_json_integrated_rgb_is_the_per_channel_integral(tmp_path, radiance):
+    # A small source of known radiance on a black sky: its integral is radiance x its solid angle,
+    # per channel (colour x intensity is not: pure red gave 0.2126 of the red integral).
+    d, w = cubemap.texel_geometry(R)
+    inside = d @ np.array([0.0, 0.6, 0.8]) >= np.cos(np.radians(6))
+    faces = np.where(inside[:, None], np.asarray(radiance, np.float32), 0.0).reshape(6, R, R, 3).astype(np.float32)
+    expected = np.asarray(radiance) * w[inside].sum()
+    paths = write_outputs(tmp_path, ComposeResult(faces, np.ones((6, R, R), bool), 1), time_s=0.0,
+                          sample_count=1, nodes=["a"])
+    main = json.loads(paths["light.json"].read_text())["main_light"]
+    np.testing.assert_allclose(main["integrated_rgb"], expected, rtol=1e-4, atol=1e-9)
+    assert main["solid_angle_sr"] == pytest.approx(w[inside].sum(), rel=1e-5)
 
 
 def test_y_up_frame_rotates_everything(tmp_path):
