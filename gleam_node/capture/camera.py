@@ -20,10 +20,13 @@ Frames are linear RGB float32: 8-bit (and 16-bit) images are sRGB and are linear
 table, with a mask of saturated pixels; Radiance .hdr and OpenEXR
 stay linear HDR.
 
-Exposure (``Frame.exposure``): image files from their EXIF (ExposureTime x ISO/100 / FNumber^2);
-webcams only under manual exposure (``exposure=`` to open_camera, or ``set_exposure`` on the
-source: auto-exposure is switched off and the driver's value is the frame's exposure); video files
-and webcams on auto-exposure: unknown (None).
+Exposure (``Frame.exposure``), on one scale for every source (1 = EV100 10, e.g. 1/64 s at f/4,
+ISO 100; gleam_node.capture.exif.relative_exposure): image files from their EXIF (ExposureTime x
+ISO/100 / FNumber^2 x 2^10); webcams only under manual exposure (``exposure=`` to open_camera, or
+``set_exposure`` on the source: auto-exposure is switched off and the driver's value, as seconds at
+f/2 ISO 100, is the frame's exposure); the synthetic camera's ``exposure`` is on this scale by
+definition (pixel = scene radiance x exposure); video files and webcams on auto-exposure: unknown
+(None).
 """
 
 from __future__ import annotations
@@ -92,14 +95,23 @@ def _exif_exposure(path: pathlib.Path) -> float | None:
         return None
 
 
+# Webcams say nothing of aperture or gain: taken as f/2 (typical of webcam lenses) at ISO 100.
+WEBCAM_F_NUMBER = 2.0
+
+
 def driver_exposure_to_relative(value: float) -> float:
-    """A webcam driver's CAP_PROP_EXPOSURE value as a relative exposure time.
+    """A webcam driver's CAP_PROP_EXPOSURE value as an exposure on the photos' scale.
 
     V4L2 (Linux) reports exposure_time_absolute in 100 us units (> 0, linear); DirectShow and
-    MSMF (Windows) report log2 of seconds (<= 0). Either way the result is proportional to time.
+    MSMF (Windows) report log2 of seconds (<= 0). Either is turned into seconds and then onto the
+    scale of gleam_node.capture.exif.relative_exposure (1 = EV100 10) at WEBCAM_F_NUMBER, ISO 100,
+    so webcams, photos and the synthetic camera agree.
     """
+    from gleam_node.capture.exif import relative_exposure
+
     value = float(value)
-    return 2.0 ** value if value <= 0 else value
+    seconds = 2.0 ** value if value <= 0 else value * 1e-4
+    return relative_exposure(seconds, None, WEBCAM_F_NUMBER)
 
 
 class ImageFilesSource(CameraSource):

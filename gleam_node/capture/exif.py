@@ -11,6 +11,7 @@ import logging
 import math
 import os
 import pathlib
+import warnings
 from dataclasses import dataclass
 
 log = logging.getLogger(__name__)
@@ -24,6 +25,25 @@ _FOCAL_PLANE_X_RES, _FOCAL_PLANE_Y_RES, _FOCAL_PLANE_UNIT = 0xA20E, 0xA20F, 0xA2
 _PIXEL_X, _PIXEL_Y = 0xA002, 0xA003
 _MM_PER_UNIT = {2: 25.4, 3: 10.0, 4: 1.0, 5: 0.001}  # inch, cm, mm, um (1 = none: taken as inch)
 FULL_FRAME_DIAGONAL_MM = math.hypot(36.0, 24.0)
+
+# The exposure scale every source shares (frames' ``exposure``): 1 is EV100 = REFERENCE_EV100, e.g.
+# 1/64 s at f/4 and ISO 100 (a bright room, an overcast shade), so typical shots land between
+# ~1/32 (sunlit, EV 15) and ~16 (dim room, EV 6) and a 1/4000 s f/16 bracket shot at ~1e-3: the
+# radiance pixel / exposure of anything an 8-bit bracket can measure stays far inside the wire
+# format's rgb9e5 range (max 65408; seconds x ISO/100 / N^2 unscaled gave ~1e-6 and radiance ~1e6).
+REFERENCE_EV100 = 10.0
+_REFERENCE_SCALE = 2.0**REFERENCE_EV100
+
+
+def relative_exposure(exposure_time_s: float, iso: float | None = None, f_number: float | None = None) -> float:
+    """Exposure on the shared scale: t x ISO/100 / N^2 x 2^REFERENCE_EV100 = 2^(10 - EV100).
+
+    A missing ISO counts as 100 and a missing f-number as 1, equal between shots of one bracket
+    (they usually are); a node's gain against its peers absorbs the rest.
+    """
+    gain = (iso / 100.0) if iso else 1.0
+    aperture = (1.0 / (f_number * f_number)) if f_number else 1.0
+    return exposure_time_s * gain * aperture * _REFERENCE_SCALE
 
 
 class ExifError(Exception):
@@ -49,15 +69,11 @@ class ExifInfo:
 
     @property
     def relative_exposure(self) -> float | None:
-        """Exposure time x ISO/100 / N^2 (relative sensor exposure), or None if no exposure time.
-
-        Missing ISO or f-number count as equal between shots of one bracket (they usually are).
-        """
+        """The shot's exposure on the shared scale (module ``relative_exposure``: 1 = EV100 10), or
+        None if the EXIF has no exposure time."""
         if self.exposure_time_s is None:
             return None
-        gain = (self.iso / 100.0) if self.iso else 1.0
-        aperture = (1.0 / (self.f_number * self.f_number)) if self.f_number else 1.0
-        return self.exposure_time_s * gain * aperture
+        return relative_exposure(self.exposure_time_s, self.iso, self.f_number)
 
     def focal_length_px(self, width: int, height: int) -> tuple[float, str] | None:
         """(focal length in pixels of a width x height image, how it was found) or None.
@@ -87,15 +103,39 @@ def _number(value) -> float | None:
     return v if math.isfinite(v) and v > 0 else None
 
 
+def _int(value) -> int | None:
+    """An integer tag, or None for anything else (tuples, bytes, strings: malformed EXIF is missing)."""
+    if isinstance(value, (tuple, list)) and len(value) == 1:
+        value = value[0]
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return None
+    try:
+        return int(value)
+    except (TypeError, ValueError, OverflowError):  # NaN, inf
+        return None
+
+
 def _text(value) -> str | None:
     if value is None:
         return None
+    if isinstance(value, bytes):
+        value = value.decode("latin-1")
     s = str(value).strip("\x00 ").strip()
     return s or None
 
 
 def read_exif(path: str | os.PathLike) -> ExifInfo:
-    """The EXIF of an image file (JPEG, TIFF, PNG, WebP, HEIF where Pillow reads it)."""
+    """The EXIF of an image file (JPEG, TIFF, PNG, WebP, HEIF where Pillow reads it).
+
+    Malformed tags (a tuple or bytes where a number belongs) count as missing; Pillow's warnings
+    about them are silenced here, the result says what could be read.
+    """
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return _read_exif(path)
+
+
+def _read_exif(path: str | os.PathLike) -> ExifInfo:
     from PIL import Image, UnidentifiedImageError
 
     path = pathlib.Path(path)
@@ -110,7 +150,11 @@ def read_exif(path: str | os.PathLike) -> ExifInfo:
         return ExifInfo()
     if not exif:
         return ExifInfo()
-    sub = exif.get_ifd(_EXIF_IFD) or {}
+    try:
+        sub = exif.get_ifd(_EXIF_IFD) or {}
+    except Exception as exc:  # noqa: BLE001 - Pillow raises many kinds on a corrupt sub-IFD
+        log.debug("%s: unreadable Exif sub-IFD (%s)", path, exc)
+        sub = {}
 
     def tag(number):
         return sub.get(number, exif.get(number))
@@ -121,16 +165,13 @@ def read_exif(path: str | os.PathLike) -> ExifInfo:
     plane = None
     xres, yres = _number(tag(_FOCAL_PLANE_X_RES)), _number(tag(_FOCAL_PLANE_Y_RES))
     if xres:
-        unit_mm = _MM_PER_UNIT.get(int(tag(_FOCAL_PLANE_UNIT) or 2), 25.4)
+        unit_mm = _MM_PER_UNIT.get(_int(tag(_FOCAL_PLANE_UNIT)) or 2, 25.4)
         plane = (xres / unit_mm, (yres or xres) / unit_mm)
     size = None
-    px, py = tag(_PIXEL_X), tag(_PIXEL_Y)
-    if px and py:
-        try:
-            size = (int(px), int(py))
-        except (TypeError, ValueError):
-            size = None
-    orientation = exif.get(_ORIENTATION)
+    px, py = _int(tag(_PIXEL_X)), _int(tag(_PIXEL_Y))
+    if px and py and px > 0 and py > 0:
+        size = (px, py)
+    orientation = _int(exif.get(_ORIENTATION))
     return ExifInfo(
         exposure_time_s=_number(tag(_EXPOSURE_TIME)),
         f_number=_number(tag(_F_NUMBER)),
@@ -141,7 +182,7 @@ def read_exif(path: str | os.PathLike) -> ExifInfo:
         exif_image_size=size,
         make=_text(exif.get(_MAKE)),
         model=_text(exif.get(_MODEL)),
-        orientation=int(orientation) if isinstance(orientation, int) else None,
+        orientation=orientation,
     )
 
 

@@ -148,10 +148,11 @@ def test_sources_fill_the_exposure(tmp_path, caplog):
     Image.fromarray(np.full((8, 8, 3), 100, np.uint8)).save(tmp_path / "p.jpg",
                                                             exif=exif_bytes(exposure_time_s=1 / 40, iso=200))
     Image.fromarray(np.full((8, 8, 3), 100, np.uint8)).save(tmp_path / "q.png")
-    assert open_camera(str(tmp_path / "p.jpg")).read().exposure == pytest.approx(2 / 40)
+    assert open_camera(str(tmp_path / "p.jpg")).read().exposure == pytest.approx(2 / 40 * 1024)
     assert open_camera(str(tmp_path / "q.png")).read().exposure is None  # no EXIF: unknown
-    assert driver_exposure_to_relative(-6) == pytest.approx(1 / 64)  # DirectShow: log2 seconds
-    assert driver_exposure_to_relative(166) == 166  # V4L2: 100 us units
+    # Seconds at f/2 on the photos' scale (x 1024 / 4), whichever units the driver speaks.
+    assert driver_exposure_to_relative(-6) == pytest.approx(256 / 64)  # DirectShow: log2 seconds
+    assert driver_exposure_to_relative(156.25) == pytest.approx(256 / 64)  # V4L2: 100 us units
     # A stream whose backend refuses manual exposure says so, and its frames stay unknown.
     writer = cv2.VideoWriter(str(tmp_path / "v.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (32, 24))
     for _ in range(3):

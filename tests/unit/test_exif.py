@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 
 import cv2
 import numpy as np
@@ -19,7 +20,7 @@ def test_round_trip_of_exposure_and_focal_tags(tmp_path):
     info = read_exif(path)
     assert info.exposure_time_s == pytest.approx(1 / 40)
     assert info.iso == 200 and info.f_number == pytest.approx(2.8) and info.make == "Acme"
-    assert info.relative_exposure == pytest.approx((1 / 40) * 2.0 / 2.8**2)
+    assert info.relative_exposure == pytest.approx((1 / 40) * 2.0 / 2.8**2 * 1024)  # 1 = EV100 10
     f_px, how = info.focal_length_px(150, 100)
     assert f_px == pytest.approx(26 * math.hypot(150, 100) / FULL_FRAME_DIAGONAL_MM)
     assert "35" in how
@@ -37,3 +38,37 @@ def test_files_without_exif_say_nothing(tmp_path):
 def test_missing_file_is_an_error(tmp_path):
     with pytest.raises(ExifError, match="no such file"):
         read_exif(tmp_path / "nope.jpg")
+
+
+def test_short_bracket_shot_of_a_sun_survives_the_wire_format(tmp_path):
+    # 1/4000 s at f/16, ISO 100 (EV100 ~20): a clipped sun's radiance pixel / (exposure x
+    # reflectance) must stay inside rgb9e5 (max 65408) so peers get it, not a clipped value.
+    from gleam_node.capture.camera import open_camera
+    from protocol.samples import RGB9E5_MAX, decode_samples, encode_samples
+
+    img = np.full((32, 32, 3), 40, np.uint8)
+    img[12:20, 12:20] = 255
+    Image.fromarray(img).save(tmp_path / "short.jpg", quality=95,
+                              exif=exif_bytes(exposure_time_s=1 / 4000, f_number=16, iso=100))
+    frame = open_camera(str(tmp_path / "short.jpg")).read()
+    assert frame.exposure == pytest.approx(1024 / 4000 / 256)
+    radiance = (frame.image.reshape(-1, 3) / (frame.exposure * 0.5)).astype(np.float32)  # a 50 % mirror
+    assert radiance.max() < RGB9E5_MAX
+    d = np.tile(np.array([[0.0, 0.0, 1.0]], np.float32), (len(radiance), 1))
+    _, back = decode_samples(encode_samples(d, radiance), len(radiance))
+    np.testing.assert_allclose(back, radiance, rtol=1 / 256, atol=1e-3)
+
+
+def test_malformed_tags_count_as_missing(tmp_path):
+    # Tuples and bytes where numbers belong (seen from odd firmware) must not raise.
+    exif = Image.Exif()
+    exif[0x0112] = (1, 3)  # Orientation: two SHORTs
+    ifd = exif.get_ifd(0x8769)
+    ifd.update({0xA20E: 3000.0, 0xA210: (2, 3), 0xA002: b"4000", 0xA003: (3000, 1), 0x8827: b"\x00d"})
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # Pillow warns writing what it then reads back as tuples
+        block = exif.tobytes()
+    Image.fromarray(np.zeros((8, 8, 3), np.uint8)).save(tmp_path / "odd.jpg", exif=block)
+    info = read_exif(tmp_path / "odd.jpg")
+    assert info.exif_image_size is None and info.iso is None
+    assert info.focal_plane_px_per_mm == pytest.approx((3000 / 25.4, 3000 / 25.4))  # unit unreadable: inch
