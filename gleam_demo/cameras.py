@@ -8,7 +8,9 @@ peers estimate it, gleam_node.mapping.gains), and brackets: ``--bracket 3 --brac
 around its exposure (rolling: each new frame completes a cycle with the previous two), so the sun
 (about 8 stops above white) is measured rather than clipped.
 
-Node k's settings are the k-th entry of each table (cycled); the lone node has node 0's.
+Node k's settings are the k-th entry of each table (cycled); the lone node has node 0's. A user's
+``exposure=`` option becomes every node's bracket middle; ``exposures=`` (a cycle of its own) is
+refused while the demo brackets (``--bracket 1`` uses it), rather than one silently undoing the other.
 ``--camera-options ldr=0`` (HDR cameras) turns bracketing off; ``DemoConfig.bracket = 1``,
 ``vary_exposure = False``, ``vary_gain = False`` turn each part off.
 """
@@ -47,10 +49,18 @@ def _is_hdr(camera_options: str) -> bool:
     return False
 
 
+def check_camera_options(camera_options: str, bracket: int) -> None:
+    """ValueError (one line) for --camera-options that the demo's own exposure flags would undo."""
+    if bracket > 1 and not _is_hdr(camera_options) and "exposures" in _user_keys(camera_options):
+        raise ValueError(f"exposures= (an exposure cycle) and the demo's --bracket {bracket} would both set each "
+                         "frame's exposure; give --bracket 1 to use your cycle")
+
+
 def node_camera(index: int, camera_options: str, *, bracket: int = DEFAULT_BRACKET,
                 bracket_stops: float = DEFAULT_BRACKET_STOPS, vary_exposure: bool = True,
                 vary_gain: bool = True) -> NodeCamera:
-    """Node ``index``'s camera realism (module docstring)."""
+    """Node ``index``'s camera realism (module docstring); ValueError as check_camera_options."""
+    check_camera_options(camera_options, bracket)
     user = _user_keys(camera_options)
     options: list[str] = ["ldr=1"]
     gain = COLOUR_GAINS[index % len(COLOUR_GAINS)] if vary_gain else (1.0, 1.0, 1.0)
@@ -62,12 +72,15 @@ def node_camera(index: int, camera_options: str, *, bracket: int = DEFAULT_BRACK
         options.append("gain=" + ":".join(f"{g:g}" for g in gain))
     offset = EXPOSURE_OFFSETS_STOPS[index % len(EXPOSURE_OFFSETS_STOPS)] if vary_exposure else 0.0
     argv: list[str] = []
-    if not ({"exposure", "exposures"} & user):
-        if bracket > 1 and not _is_hdr(camera_options):
-            exposure = BASE_EXPOSURE * 2.0 ** offset
-            argv += ["--bracket", str(bracket), "--bracket-stops", f"{bracket_stops:g}"]
-        else:
-            # One exposure per frame: 1, the sky and walls well exposed (the sun clips).
-            exposure = 2.0 ** offset
-        argv += ["--exposure", f"{exposure:.6g}"]
+    if bracket > 1 and not _is_hdr(camera_options):
+        exposure = BASE_EXPOSURE * 2.0 ** offset
+        if "exposure" in user:
+            # The user's exposure= is the bracket's middle (every node's), still bracketed.
+            from gleam_node.synthetic import SyntheticConfig
+
+            exposure = SyntheticConfig.from_options(camera_options).exposure
+        argv += ["--bracket", str(bracket), "--bracket-stops", f"{bracket_stops:g}", "--exposure", f"{exposure:.6g}"]
+    elif not ({"exposure", "exposures"} & user):
+        # One exposure per frame: 1, the sky and walls well exposed (the sun clips).
+        argv += ["--exposure", f"{2.0 ** offset:.6g}"]
     return NodeCamera(tuple(options), tuple(argv), gain)

@@ -101,6 +101,7 @@ class DemoConfig:
                 # The path travels inside the camera spec "synthetic:...,env=PATH", split on commas.
                 raise DemoError(f"--environment {env}: the path must not contain a comma")
         if self.camera_options:
+            from gleam_demo.cameras import check_camera_options
             from gleam_node.synthetic import SyntheticConfig
 
             reserved = {"azimuth", "azimuth_deg", "epoch_s", "env"}
@@ -109,6 +110,7 @@ class DemoConfig:
                     raise DemoError(f"--camera-options {self.camera_options!r}: {part.strip()} is set by the demo")
             try:
                 SyntheticConfig.from_options(self.camera_options)
+                check_camera_options(self.camera_options, self.bracket)
             except ValueError as exc:
                 raise DemoError(f"--camera-options: {exc}") from None
         from gleam_node import policy as policy_mod

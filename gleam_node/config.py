@@ -65,6 +65,7 @@ class NodeConfig:
         return self.downlink_bytes_per_s
 
     def __post_init__(self) -> None:
+        _check_exposure_flags(str(self.camera), self.exposure, self.bracket, self.bracket_stops)
         if self.seconds is not None and not self.seconds > 0:
             raise ValueError(f"--seconds must be > 0, got {self.seconds}")
         if self.frames is not None and self.frames < 1:
@@ -85,3 +86,18 @@ class NodeConfig:
             raise ValueError("--frame y-up needs a marker target; with --ball the map is in the camera frame")
         if self.write_interval_s < 0:
             raise ValueError("NodeConfig.write_interval_s must be >= 0")
+
+
+def _check_exposure_flags(camera: str, exposure: float | None, bracket: int, bracket_stops: float | None) -> None:
+    """ValueError (one line) for exposure flags that would silently undo each other at run time."""
+    scheme, _, options = camera.partition(":")
+    if scheme == "synthetic":
+        keys = {part.split("=", 1)[0].strip() for part in options.split(",") if "=" in part}
+        if "exposures" in keys and (exposure is not None or bracket_stops is not None):
+            flag = "--exposure" if exposure is not None else "--bracket-stops"
+            raise ValueError(f"{flag} would override the synthetic camera's exposures= cycle on every frame; "
+                             "give one or the other")
+    live = camera.isdigit() or "://" in camera
+    if live and bracket > 1 and bracket_stops is None:
+        raise ValueError(f"--bracket {bracket} on a webcam or stream needs --bracket-stops S (and --exposure E): "
+                         "without them every frame has the camera's own exposure and no bracket can be merged")

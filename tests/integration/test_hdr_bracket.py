@@ -12,7 +12,9 @@ from gleam_node.capture.exif import exif_bytes
 from gleam_node.outputs import metrics
 from gleam_node.synthetic import SyntheticCamera, SyntheticConfig, linear_to_srgb8
 
-EXPOSURES_S = (1.0, 1 / 16, 1 / 256, 1 / 4096)  # four shots four stops apart
+EXPOSURES = (1.0, 1 / 16, 1 / 256, 1 / 4096)  # four shots four stops apart, on the shared scale
+# Exposure 1 is EV100 10 (gleam_node.capture.exif): 1 s at f/32, ISO 100, so EXIF seconds = exposure.
+F_NUMBER = 32.0
 
 
 @pytest.fixture(scope="module")
@@ -22,9 +24,9 @@ def grace_bracket(shared_data, tmp_path_factory):
     cam = SyntheticCamera(SyntheticConfig(env=str(shared_data / "probes" / "grace_cross.hdr"), width=960, height=720,
                                           distance_m=0.35, elevation_deg=20, fps=0))
     linear = cam.frame_at(0.0).image
-    for k, t in enumerate(EXPOSURES_S):
-        Image.fromarray(linear_to_srgb8(linear * t)).save(out / f"shot{k}.jpg", quality=95,
-                                                            exif=exif_bytes(exposure_time_s=t, iso=100))
+    for k, e in enumerate(EXPOSURES):
+        Image.fromarray(linear_to_srgb8(linear * e)).save(
+            out / f"shot{k}.jpg", quality=95, exif=exif_bytes(exposure_time_s=e, iso=100, f_number=F_NUMBER))
     rvec, tvec = cam.pose_at(0.0)
     (out / "target.toml").write_text(
         'target_id = "grace"\nreflectance = [0.85, 0.85, 0.85]\n'
@@ -46,7 +48,7 @@ def _run(out, camera: str, name: str, *extra: str) -> np.ndarray:
 
 def test_bracket_recovers_irradiance_and_the_bright_sources(grace_bracket):
     out, truth = grace_bracket
-    merged = _run(out, str(out / "shot*.jpg"), "bracket", "--bracket", str(len(EXPOSURES_S)))
+    merged = _run(out, str(out / "shot*.jpg"), "bracket", "--bracket", str(len(EXPOSURES)))
     truth_share = metrics.bright_energy_share(truth)
     assert metrics.sh9_irradiance_relative_error(merged, truth) <= 0.06
     assert abs(metrics.bright_energy_share(merged) / truth_share - 1.0) <= 0.25

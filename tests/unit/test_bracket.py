@@ -186,3 +186,31 @@ def test_merge_kernels_equal_the_numpy_reference():
     np.testing.assert_allclose(merged.image, reference, rtol=1e-5, atol=1e-7)
     np.testing.assert_array_equal(merged.saturated, clipped)
     assert merged.capture_time_s == 2.0  # the newest frame's time
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["--camera", "synthetic:exposures=1,0.25,0.0625", "--exposure", "0.5"], "--exposure would override"),
+    (["--camera", "synthetic:exposures=1:0.25:0.0625", "--bracket", "3", "--bracket-stops", "2"],
+     "--bracket-stops would override"),
+    (["--camera", "0", "--bracket", "3"], "--bracket 3 on a webcam or stream needs --bracket-stops"),
+    (["--camera", "rtsp://cam.local/live", "--bracket", "2", "--exposure", "100"], "needs --bracket-stops"),
+])
+def test_exposure_flags_that_undo_each_other_are_refused_up_front(tmp_path, capsys, argv, says):
+    from gleam_node import cli
+
+    assert cli.main(["run", *argv, "--out", str(tmp_path / "out"), "--once"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert says in err and len(err.splitlines()) == 1
+
+
+def test_demo_refuses_an_exposure_cycle_it_would_override(tmp_path, capsys):
+    from gleam_demo import demo
+    from gleam_demo.cameras import node_camera
+
+    assert demo.main(["--camera-options", "exposures=1,0.25", "--out", str(tmp_path / "d"), "--seconds", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "exposures=" in err and "--bracket 1" in err and len(err.splitlines()) == 1
+    assert "--bracket" not in node_camera(0, "exposures=1,0.25", bracket=1).argv  # the user's cycle, unbracketed
+    # A user's exposure= keeps the demo's bracket, around that exposure.
+    argv = node_camera(1, "exposure=0.125").argv
+    assert argv[argv.index("--bracket") + 1] == "3" and argv[argv.index("--exposure") + 1] == "0.125"
