@@ -301,6 +301,7 @@ class NodeRuntime:
         self._no_samples_why = ""
         self._outline_checked = False
         self._pending_lists: list[Any] = []
+        self._present_peers: frozenset[str] | None = None  # link.peers as of the last compose (gains prune)
         self._own_frame: Any = None  # Samples of the newest frame's whole object (policy own_map "frame")
         self._own_frame_key: tuple[str, int] | None = None  # the store key of that frame's list
         self._rejected_last: dict[str, int] = {}  # object pixels rejected, by reason: last frame
@@ -676,21 +677,26 @@ class NodeRuntime:
         self._samples_sent += len(idx)
         return len(idx)
 
-    def _ingest_received(self) -> tuple[int, float | None]:
-        """Store the peers' lists received so far; (lists taken, newest capture time in unix s)."""
-        from protocol import ProtocolError, decode_samples
-
+    def _take_received(self) -> list[Any]:
+        """The peers' lists received so far, undecoded (on the loop: only swaps the lists out)."""
         if self.link is None:
-            return 0, None
+            return []
         lists = self._pending_lists + self.link.drain_received()
         self._pending_lists = []
+        return lists
+
+    def _store_received(self, lists: list[Any]) -> float | None:
+        """Decode and store peers' lists (in the compose worker: up to 16 MiB a drain must not stall
+        the loop); the newest capture time stored, unix s."""
+        from protocol import ProtocolError, decode_samples
+
         now_s = time.time()
         newest_s: float | None = None
         for sl in lists:
             try:
                 d, rad = decode_samples(sl.block, sl.count)
             except ProtocolError as exc:
-                self._bad_peer_lists[exc.reason] = self._bad_peer_lists.get(exc.reason, 0) + 1
+                self._bad_peer_lists = {**self._bad_peer_lists, exc.reason: self._bad_peer_lists.get(exc.reason, 0) + 1}
                 log.warning("dropping a list from %s: %s", sl.node_id, exc)
                 continue
             capture_s = min(sl.capture_time_ms / 1000.0, now_s)
@@ -698,12 +704,26 @@ class NodeRuntime:
             self._samples_received += sl.count
             newest_s = capture_s if newest_s is None else max(newest_s, capture_s)
         self._lists_received += len(lists)
-        return len(lists), newest_s
+        return newest_s
 
-    def _compose(self, map_time_s: float) -> tuple[Any, Any]:
+    def _compose(self, map_time_s: float | None, lists: list[Any] = (), own: tuple | None = None,
+                 times: dict[str, float] | None = None) -> tuple[Any, Any, float]:
+        """Store ``own`` (store.add's arguments) and the peers' ``lists``, then compose the map as of
+        map_time_s (None: the newest capture among the lists now stored and the last map's, never in
+        the future). Runs in a worker thread; the store's only writer is this method, one call at a
+        time (each is awaited before the next), so the loop never touches the store meanwhile."""
         from gleam_node.mapping.compose import compose_cubemap
         from gleam_node.mapping.store import with_own_frame
 
+        if own is not None:
+            self.store.add(*own)
+        t0 = time.perf_counter()
+        newest_s = self._store_received(lists) if lists else None
+        if times is not None and lists:
+            times["receive"] = (time.perf_counter() - t0) * 1e3
+        if map_time_s is None:
+            map_time_s = min(time.time(), max(self._map_time_s or -math.inf,
+                                              newest_s if newest_s is not None else -math.inf))
         self.store.purge(map_time_s, self.policy.max_age_ms)
         budget = self.policy.max_compose_samples or self.store.max_total_samples
         own = self._own_frame
@@ -715,12 +735,17 @@ class NodeRuntime:
         else:
             sel = self.store.select(map_time_s, budget, self.policy.max_age_ms)
         if sel.directions.shape[0] == 0:
-            return sel, None
-        radiance = sel.radiance if self.gains is None else self.gains.correct(sel)  # peers to our scale
+            return sel, None, map_time_s
+        radiance = sel.radiance
+        if self.gains is not None:  # peers to our scale; a peer is re-estimated only when its newest list changed
+            newest: dict[str, tuple[int, float]] = {}
+            for sl in self.store.lists():  # newest first
+                newest.setdefault(sl.node_id, (sl.sequence, sl.capture_time_s))
+            radiance = self.gains.correct(sel, present=self._present_peers, versions=newest)
         res = compose_cubemap(sel.directions, radiance, face_size=self.policy.face_size,
                               radius_texels=self.policy.radius_texels, backend=self.config.compose_backend,
                               mode=self.policy.composition, solid_angle_sr=sel.solid_angle_sr)
-        return sel, res
+        return sel, res, map_time_s
 
     async def _update(self) -> None:
         t_start = time.perf_counter()
@@ -745,6 +770,7 @@ class NodeRuntime:
             self._no_samples_why = no_samples_reason(pose, samples, self.target,
                                                      self._ball.failure if self._ball is not None else "")
         sampled = 0
+        own_list = None  # store.add's arguments for this frame's list (stored by the compose worker)
         map_time_s = time.time()
         scene_time_s = None
         if samples is not None and samples.directions.shape[0] > 0:
@@ -752,8 +778,8 @@ class NodeRuntime:
             map_time_s = float(samples.capture_time_s)
             self._frames_sampled += 1
             self._sequence += 1
-            self.store.add(self.config.node_id, self._sequence, map_time_s,
-                           np.asarray(samples.viewpoint, dtype=np.float64), samples.directions, samples.radiance)
+            own_list = (self.config.node_id, self._sequence, map_time_s,
+                        np.asarray(samples.viewpoint, dtype=np.float64), samples.directions, samples.radiance)
             self._own_frame_key = (self.config.node_id, self._sequence)
         elif frame is not None:
             map_time_s = float(frame.capture_time_s)
@@ -769,10 +795,9 @@ class NodeRuntime:
                 t0 = time.perf_counter()
                 sent = self._publish(samples, decision.samples_per_list, self._sequence)
                 times["network"] = (time.perf_counter() - t0) * 1e3
-        t0 = time.perf_counter()
-        received, _ = self._ingest_received()
-        times["receive"] = (time.perf_counter() - t0) * 1e3
-        sel, res = await self._compose_map(map_time_s, times)
+        lists = self._take_received()
+        received = len(lists)
+        sel, res = await self._compose_map(map_time_s, times, lists, own_list)
         self._scene_time_s = scene_time_s if scene_time_s is not None else self._scene_time_s
         self._updates += 1
         times["update_total"] = (time.perf_counter() - t_start) * 1e3
@@ -803,11 +828,14 @@ class NodeRuntime:
     def map_time_s(self) -> float | None:
         return self._map_time_s
 
-    async def _compose_map(self, map_time_s: float, times: dict[str, float]):
-        """Compose the map as of map_time_s off the loop; the new map becomes current."""
+    async def _compose_map(self, map_time_s: float | None, times: dict[str, float], lists: list[Any] = (),
+                           own: tuple | None = None):
+        """Store and compose (``_compose``) off the loop; the new map becomes current."""
         t0 = time.perf_counter()
         self._last_compose_loop_s = asyncio.get_running_loop().time()
-        sel, res = await asyncio.to_thread(self._compose, map_time_s)
+        if self.link is not None:
+            self._present_peers = frozenset(self.link.peers)  # read on the loop, used by the worker
+        sel, res, map_time_s = await asyncio.to_thread(self._compose, map_time_s, lists, own, times)
         if res is not None:
             times["composition"] = (time.perf_counter() - t0) * 1e3
             self.result = res
@@ -820,12 +848,12 @@ class NodeRuntime:
         capture among the lists now stored (ours or the peers'), never in the future."""
         t_start = time.perf_counter()
         times: dict[str, float] = {}
-        received, newest_s = self._ingest_received()
-        times["receive"] = (time.perf_counter() - t_start) * 1e3
+        lists = self._take_received()
+        received = len(lists)
         if not received:
             return
-        map_time_s = min(time.time(), max(self._map_time_s or -math.inf, newest_s if newest_s is not None else -math.inf))
-        sel, res = await self._compose_map(map_time_s, times)
+        sel, res = await self._compose_map(None, times, lists)
+        map_time_s = self._map_time_s
         self._peer_composes += 1
         for k, v in times.items():
             self._times[k].add(v)

@@ -19,6 +19,10 @@ Peer samples are multiplied by their gain before composing, so a node whose gain
 no seams in its peers' maps; each node's map stays on its own scale. With fewer than
 ``MIN_TEXELS`` co-covered texels the last estimate is kept (1 until there is one), and the stats
 say "insufficient overlap". The estimates go into stats.json under ``peer_gains``.
+
+Cost: our texel means are computed once per composition for all peers, and a peer is estimated
+again only when its newest stored list changed (else its gain is applied as it is); peers that
+left are forgotten, so one that restarts does not inherit its old gain.
 """
 
 from __future__ import annotations
@@ -56,7 +60,7 @@ class GainEstimate:
                 "sigma_log": [round(float(v), 5) for v in self.sigma_log], "texels": int(self.texels)}
 
 
-def _texel_means(directions: np.ndarray, radiance: np.ndarray, face_size: int) -> tuple[np.ndarray, np.ndarray]:
+def texel_means(directions: np.ndarray, radiance: np.ndarray, face_size: int) -> tuple[np.ndarray, np.ndarray]:
     f, i, j = cubemap.directions_to_texels(directions, face_size)
     idx = (f * face_size + i) * face_size + j
     n = 6 * face_size * face_size
@@ -68,12 +72,17 @@ def _texel_means(directions: np.ndarray, radiance: np.ndarray, face_size: int) -
 
 def estimate_gain(own_directions: np.ndarray, own_radiance: np.ndarray, peer_directions: np.ndarray,
                   peer_radiance: np.ndarray, *, face_size: int = GAIN_FACE_SIZE,
-                  min_texels: int = MIN_TEXELS) -> GainEstimate | None:
-    """The peer's gain relative to ours (module docstring), or None with too little overlap."""
+                  min_texels: int = MIN_TEXELS,
+                  own_means: tuple[np.ndarray, np.ndarray] | None = None) -> GainEstimate | None:
+    """The peer's gain relative to ours (module docstring), or None with too little overlap.
+
+    own_means: our samples' texel means and counts (``texel_means``), when already computed: they
+    are the same for every peer of one composition.
+    """
     if own_directions.shape[0] == 0 or peer_directions.shape[0] == 0:
         return None
-    own, n_own = _texel_means(own_directions, own_radiance, face_size)
-    peer, n_peer = _texel_means(peer_directions, peer_radiance, face_size)
+    own, n_own = own_means if own_means is not None else texel_means(own_directions, own_radiance, face_size)
+    peer, n_peer = texel_means(peer_directions, peer_radiance, face_size)
     both = (n_own >= MIN_SAMPLES_PER_TEXEL) & (n_peer >= MIN_SAMPLES_PER_TEXEL)
     if np.count_nonzero(both) < min_texels:
         return None
@@ -103,17 +112,31 @@ class PeerGains:
         self.smoothing = smoothing
         self._estimates: dict[str, GainEstimate] = {}
         self._state: dict[str, str] = {}
+        self._versions: dict[str, Any] = {}  # each peer's newest list when it was last estimated
         self._logged: set[str] = set()
+        self.estimates_made = 0  # peer estimates computed (the rest of the composes reused one)
+
+    def prune(self, present: Any) -> None:
+        """Forget peers not in ``present`` (ids): one that comes back (a restart) starts from 1."""
+        for table in (self._estimates, self._state, self._versions):
+            for peer in [p for p in table if p not in present and p != self.node_id]:
+                table.pop(peer, None)
+        self._logged &= set(present)
 
     def gain_of(self, peer: str) -> np.ndarray:
         e = self._estimates.get(peer)
         return np.ones(3) if e is None else e.gain
 
-    def correct(self, selection: Any) -> np.ndarray:
+    def correct(self, selection: Any, *, present: Any = None, versions: dict[str, Any] | None = None) -> np.ndarray:
         """The selection's radiance with every peer's samples scaled to our own (new array; the
         selection's own is returned unchanged when there is nothing to scale).
 
-        ``selection``: a mapping.store.Selection (nodes concatenated in sorted order)."""
+        ``selection``: a mapping.store.Selection (nodes concatenated in sorted order). ``present``:
+        the peers still connected (others are forgotten, ``prune``); ``versions``: node -> a key of
+        its newest stored list — a peer whose key is unchanged since its last estimate keeps its
+        gain without a new estimate (None: estimate every peer)."""
+        if present is not None:
+            self.prune(present)
         counts = selection.per_node_samples
         if len(counts) < 2 or self.node_id not in counts:
             for peer in counts:
@@ -126,10 +149,18 @@ class PeerGains:
             start += counts[node]
         d, rad = selection.directions, selection.radiance
         own = slices[self.node_id]
+        own_means = None  # computed once, for the first peer that needs an estimate
         for peer, sl in slices.items():
             if peer == self.node_id:
                 continue
-            est = estimate_gain(d[own], rad[own], d[sl], rad[sl], face_size=self.face_size)
+            version = None if versions is None else versions.get(peer)
+            if version is not None and peer in self._state and self._versions.get(peer) == version:
+                continue  # nothing new from this peer since its estimate: keep it
+            self._versions[peer] = version
+            if own_means is None:
+                own_means = texel_means(d[own], rad[own], self.face_size)
+            self.estimates_made += 1
+            est = estimate_gain(d[own], rad[own], d[sl], rad[sl], face_size=self.face_size, own_means=own_means)
             if est is None:
                 self._state[peer] = "insufficient overlap"
                 continue

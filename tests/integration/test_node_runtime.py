@@ -297,3 +297,51 @@ def test_once_with_a_curve_host_composes_with_the_replayed_peer_list(tmp_path):
     assert code == 0
     assert stats["cubemap"]["nodes"] == ["once", "peer"], stats["cubemap"]
     assert stats["link"]["lists_sent"] == 1 and stats["samples"]["lists_received"] >= 1
+
+
+def test_peer_lists_are_decoded_and_stored_off_the_event_loop(tmp_path):
+    """Up to 16 MiB of peers' lists per drain: decoding and storing them runs in the compose
+    worker, never on the loop (the store's one writer)."""
+    import threading
+
+    policy = Policy("ingest-test", "coverage", 300, 1, 2000, 100, 16, 1)
+    adds: list[tuple[str, bool]] = []  # (node, on the loop thread)
+
+    async def scenario():
+        host, stop_host, endpoint = await start_host(tmp_path)
+        loop_thread = threading.get_ident()
+        done = asyncio.Event()
+        a: NodeRuntime | None = None
+
+        def on_a_update(rec: UpdateRecord) -> None:
+            store = a.store
+            if not getattr(store, "_spied", False):
+                real_add = store.add
+
+                def add(node_id, *args):  # records the calling thread, then stores as usual
+                    adds.append((node_id, threading.get_ident() == loop_thread))
+                    return real_add(node_id, *args)
+
+                store.add, store._spied = add, True
+            if sum(1 for node, _ in adds if node == "b") >= 3:
+                done.set()
+
+        def camera(azimuth):
+            return lambda: SyntheticCamera(SyntheticConfig(azimuth_deg=azimuth, fps=20, width=320, height=240))
+
+        a = NodeRuntime(NodeConfig(camera="synthetic", node_id="a", policy=policy, host=endpoint, seconds=20.0,
+                                   quality=False), on_update=on_a_update, camera_opener=camera(0))
+        b = NodeRuntime(NodeConfig(camera="synthetic", node_id="b", policy=policy, host=endpoint, seconds=20.0,
+                                   quality=False), camera_opener=camera(180))
+        tasks = [asyncio.create_task(n.run()) for n in (a, b)]
+        await asyncio.wait_for(done.wait(), 15)
+        for n in (a, b):
+            n.request_stop("test done")
+        await asyncio.wait_for(asyncio.gather(*tasks), 10)
+        stop_host.set()
+        await asyncio.wait_for(host, 5)
+
+    asyncio.run(scenario())
+    peer_adds = [on_loop for node, on_loop in adds if node == "b"]
+    assert len(peer_adds) >= 3 and not any(peer_adds)
+    assert not any(on_loop for node, on_loop in adds if node == "a")  # one writer: own lists too

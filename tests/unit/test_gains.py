@@ -101,3 +101,32 @@ def test_peer_gains_keep_the_last_estimate_and_report_overlap():
     assert pg.to_dict()["node-1"]["gain"] == first and pg.to_dict()["node-1"]["state"] == "no own samples"
     np.testing.assert_allclose(out, sel.radiance * np.float32(first), rtol=1e-4)  # to_dict rounds
     assert first == pytest.approx(list(1 / np.asarray(GAINS[1])), rel=0.03)
+
+
+def test_a_peer_is_re_estimated_only_when_its_newest_list_changes_and_forgotten_when_it_leaves():
+    samples, _ = _node_samples(GAINS[:2])
+    store = SampleStore()
+    for j, s in enumerate(samples):
+        store.add(f"node-{j}", 1, 0.0, np.zeros(3), s.directions, s.radiance)
+    sel = store.select(0.0, 100_000, 1000)
+    pg = PeerGains("node-0")
+    present = {"node-0", "node-1"}
+    first = pg.correct(sel, present=present, versions={"node-1": (1, 0.0)})
+    assert pg.estimates_made == 1
+    again = pg.correct(sel, present=present, versions={"node-1": (1, 0.0)})
+    assert pg.estimates_made == 1  # nothing new from node-1: its stored gain applied
+    np.testing.assert_array_equal(again, first)
+    pg.correct(sel, present=present, versions={"node-1": (2, 0.1)})
+    assert pg.estimates_made == 2
+    # node-1 leaves; it comes back (a restart) three times brighter: a fresh estimate, not smoothed
+    # with its old gain.
+    pg.correct(sel, present={"node-0"}, versions={"node-1": (2, 0.1)})
+    assert pg.estimates_made == 3  # forgotten on leaving, so estimated afresh
+    old_gain = 1 / np.asarray(GAINS[1])
+    restarted = SampleStore()
+    restarted.add("node-0", 1, 0.0, np.zeros(3), samples[0].directions, samples[0].radiance)
+    restarted.add("node-1", 1, 0.0, np.zeros(3), samples[1].directions, samples[1].radiance * np.float32(3.0))
+    pg.prune({"node-0"})
+    assert "node-1" not in pg.to_dict() and np.all(pg.gain_of("node-1") == 1.0)
+    pg.correct(restarted.select(0.0, 100_000, 1000), present=present, versions={"node-1": (1, 5.0)})
+    np.testing.assert_allclose(pg.gain_of("node-1"), old_gain / 3.0, rtol=0.03)
