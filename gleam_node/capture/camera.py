@@ -306,6 +306,9 @@ def open_camera(spec: str, *, size: tuple[int, int] | None = None, fps: float | 
         module_name, func_name = SOURCE_OPENERS[scheme].split(":")
         opener = getattr(importlib.import_module(module_name), func_name)
         source = opener(spec, size=size, fps=fps, target_path=target_path)
+        if exposure is not None and getattr(getattr(source, "config", None), "exposures", None):
+            source.close()
+            raise CameraError(f"{spec}: exposure {exposure:g} would override its exposures= cycle; give one or the other")
         if exposure is not None and hasattr(source, "set_exposure"):
             source.set_exposure(exposure)
         return source

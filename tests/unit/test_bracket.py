@@ -214,3 +214,11 @@ def test_demo_refuses_an_exposure_cycle_it_would_override(tmp_path, capsys):
     # A user's exposure= keeps the demo's bracket, around that exposure.
     argv = node_camera(1, "exposure=0.125").argv
     assert argv[argv.index("--bracket") + 1] == "3" and argv[argv.index("--exposure") + 1] == "0.125"
+
+
+def test_open_camera_refuses_an_exposure_over_a_synthetic_cycle():
+    from gleam_node.capture.camera import open_camera
+    from gleam_node.capture.frame import CameraError
+
+    with pytest.raises(CameraError, match="exposures= cycle"):
+        open_camera("synthetic:exposures=1,0.25,width=64,height=48", exposure=0.5)
