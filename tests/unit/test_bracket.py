@@ -148,10 +148,11 @@ def test_sources_fill_the_exposure(tmp_path, caplog):
     Image.fromarray(np.full((8, 8, 3), 100, np.uint8)).save(tmp_path / "p.jpg",
                                                             exif=exif_bytes(exposure_time_s=1 / 40, iso=200))
     Image.fromarray(np.full((8, 8, 3), 100, np.uint8)).save(tmp_path / "q.png")
-    assert open_camera(str(tmp_path / "p.jpg")).read().exposure == pytest.approx(2 / 40)
+    assert open_camera(str(tmp_path / "p.jpg")).read().exposure == pytest.approx(2 / 40 * 1024)
     assert open_camera(str(tmp_path / "q.png")).read().exposure is None  # no EXIF: unknown
-    assert driver_exposure_to_relative(-6) == pytest.approx(1 / 64)  # DirectShow: log2 seconds
-    assert driver_exposure_to_relative(166) == 166  # V4L2: 100 us units
+    # Seconds at f/2 on the photos' scale (x 1024 / 4), whichever units the driver speaks.
+    assert driver_exposure_to_relative(-6) == pytest.approx(256 / 64)  # DirectShow: log2 seconds
+    assert driver_exposure_to_relative(156.25) == pytest.approx(256 / 64)  # V4L2: 100 us units
     # A stream whose backend refuses manual exposure says so, and its frames stay unknown.
     writer = cv2.VideoWriter(str(tmp_path / "v.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (32, 24))
     for _ in range(3):
@@ -185,3 +186,39 @@ def test_merge_kernels_equal_the_numpy_reference():
     np.testing.assert_allclose(merged.image, reference, rtol=1e-5, atol=1e-7)
     np.testing.assert_array_equal(merged.saturated, clipped)
     assert merged.capture_time_s == 2.0  # the newest frame's time
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["--camera", "synthetic:exposures=1,0.25,0.0625", "--exposure", "0.5"], "--exposure would override"),
+    (["--camera", "synthetic:exposures=1:0.25:0.0625", "--bracket", "3", "--bracket-stops", "2"],
+     "--bracket-stops would override"),
+    (["--camera", "0", "--bracket", "3"], "--bracket 3 on a webcam or stream needs --bracket-stops"),
+    (["--camera", "rtsp://cam.local/live", "--bracket", "2", "--exposure", "100"], "needs --bracket-stops"),
+])
+def test_exposure_flags_that_undo_each_other_are_refused_up_front(tmp_path, capsys, argv, says):
+    from gleam_node import cli
+
+    assert cli.main(["run", *argv, "--out", str(tmp_path / "out"), "--once"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert says in err and len(err.splitlines()) == 1
+
+
+def test_demo_refuses_an_exposure_cycle_it_would_override(tmp_path, capsys):
+    from gleam_demo import demo
+    from gleam_demo.cameras import node_camera
+
+    assert demo.main(["--camera-options", "exposures=1,0.25", "--out", str(tmp_path / "d"), "--seconds", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "exposures=" in err and "--bracket 1" in err and len(err.splitlines()) == 1
+    assert "--bracket" not in node_camera(0, "exposures=1,0.25", bracket=1).argv  # the user's cycle, unbracketed
+    # A user's exposure= keeps the demo's bracket, around that exposure.
+    argv = node_camera(1, "exposure=0.125").argv
+    assert argv[argv.index("--bracket") + 1] == "3" and argv[argv.index("--exposure") + 1] == "0.125"
+
+
+def test_open_camera_refuses_an_exposure_over_a_synthetic_cycle():
+    from gleam_node.capture.camera import open_camera
+    from gleam_node.capture.frame import CameraError
+
+    with pytest.raises(CameraError, match="exposures= cycle"):
+        open_camera("synthetic:exposures=1,0.25,width=64,height=48", exposure=0.5)
