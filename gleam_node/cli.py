@@ -146,7 +146,10 @@ def _cmd_run(argv: list[str]) -> int:
     args = _run_parser().parse_args(argv)
     _setup_logging(args.log_level)
     config = build_config(args)
+    from gleam_node import fast_start
     from gleam_node.runtime import NodeRuntime
+
+    fast_start.skip_numba_blas_probe()  # ~0.1 s less before the first kernel loads
 
     runtime = NodeRuntime(config)
     code = asyncio.run(_serve(runtime))
@@ -242,6 +245,15 @@ def _input_errors() -> tuple[type[BaseException], ...]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    code = _main(argv)
+    if argv is None:  # the program itself (not a caller in-process): exit without the final GC walk
+        from gleam_node.fast_start import freeze_for_exit
+
+        freeze_for_exit()
+    return code
+
+
+def _main(argv: list[str] | None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     cmd = "run"
     if argv and argv[0] in SUBCOMMANDS:

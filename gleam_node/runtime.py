@@ -270,6 +270,7 @@ class NodeRuntime:
         self._scene_time_s: float | None = None
         self._status_prev: tuple[float, int, int] = (time.monotonic(), 0, 0)
         self._outputs_written = 0
+        self._written_result: Any = None  # the ComposeResult last written to --out
         self._exit_code = 0
         self._failure = ""
 
@@ -684,6 +685,8 @@ class NodeRuntime:
         force = final or cfg.once
         write = cfg.out_dir is not None and self.result is not None and (
             force or now - self._last_write_mono_s >= cfg.write_interval_s)
+        if final and cfg.once and self.result is self._written_result:
+            write = False  # --once wrote this very map already; writing it again doubles the run's I/O
         stats_due = force or now - self._last_stats_mono_s >= cfg.stats_interval_s
         quality = stats_due and cfg.quality and self.scene is not None and self.result is not None and (
             force or now - self._last_quality_mono_s >= cfg.quality_interval_s)
@@ -726,6 +729,7 @@ class NodeRuntime:
                       extra_metadata={"node_id": self.config.node_id, "policy": self.policy.name,
                                       "target_id": self.target.target_id})
         self._outputs_written += 1
+        self._written_result = snap.result
 
     def _compute_quality(self, snap: _Snapshot) -> dict[str, Any] | None:
         from gleam_node.outputs import metrics

@@ -228,6 +228,7 @@ def test_once_on_an_hdr_image_with_a_static_pose_writes_all_outputs(tmp_path, ca
     stats = json.loads((out / "stats.json").read_text())
     assert stats["frames_sampled"] == 1 and stats["cubemap"]["sample_count"] == 2000
     assert stats["running"] is False and stats["stop_reason"] == "--once done"
+    assert stats["times_ms"]["outputs"]["n"] == 1  # the map is written once, not again at shutdown
     faces = np.load(out / "cubemap.npz")["faces"]
     truth = cam.scene.ground_truth_cubemap(faces.shape[1], 0.0)
     # The camera-facing half of the map (where the 2000 centre samples are) matches the scene.

@@ -1,0 +1,226 @@
+"""Benchmark: one mirror-ball photo -> 64² cube faces, gleam vs skylibs, side by side.
+
+The same orthographic mirror-ball crops of a real HDR probe (bench/mirror_ball_crops.py; 256, 512
+and 1024 px) go through
+  - skylibs (``envmap.EnvironmentMap(img, 'sphere').convertTo('cube', 4 R)``: a 3R x 4R cross,
+    faces R² = 64², bilinear point samples),
+  - gleam's library path (``sample_frame`` with every pixel, no cap, then ``compose_cubemap`` at
+    64², radius 0), and
+  - the whole ``gleam-node run --once`` CLI on the crop saved as float32 PFM (wall time of the
+    process, its policy capped at 200,000 samples per frame as every policy is).
+Each result is compared with the probe's own 64² cube map (texel means of its native 256² faces):
+log-luminance correlation (solid-angle weighted, luminance floored at 1e-3 of the truth's mean),
+SH9 irradiance error (RMS over normals / RMS truth) and time (median of --repeats, single thread).
+
+skylibs' 'sphere' world has the ball's centre at -z, x right, y up; the probe frame here (gleam's
+target frame) has the centre at +z, so skylibs direction (x, y, z) is probe direction (x, y, -z).
+Its cross cells' texel centres coincide with gleam's, so its faces are read out exactly.
+
+    python3 bench/bench_skylibs.py [--sizes 256,512,1024] [--repeats 7] [--probe FILE] [--no-cli]
+
+skylibs is a bench-only extra: ``pip install -e ".[bench]"``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+for _var in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")  # one core for every method, set before numpy loads
+
+import numpy as np  # noqa: E402
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+import mirror_ball_crops as crops  # noqa: E402
+from gleam_node.capture.frame import Frame  # noqa: E402
+from gleam_node.capture.intrinsics import load_intrinsics  # noqa: E402
+from gleam_node.mapping import compose, cubemap  # noqa: E402
+from gleam_node.mapping.lighting import luminance  # noqa: E402
+from gleam_node.outputs import metrics  # noqa: E402
+from gleam_node.pose.target import load_target  # noqa: E402
+from gleam_node.pose.tracking import Pose  # noqa: E402
+from gleam_node.sampling.frame import sample_frame  # noqa: E402
+
+FACE_SIZE = 64
+
+
+def log_luminance_correlation(estimate: np.ndarray, truth: np.ndarray) -> float:
+    """Solid-angle-weighted Pearson correlation of ln(luminance) of two (6, R, R, 3) cube maps."""
+    w = cubemap.texel_solid_angles(truth.shape[1]).reshape(-1)
+    lt = luminance(truth).reshape(-1).astype(np.float64)
+    le = luminance(estimate).reshape(-1).astype(np.float64)
+    floor = 1e-3 * float((lt * w).sum() / w.sum())
+    a, b = np.log(np.maximum(le, floor)), np.log(np.maximum(lt, floor))
+    a, b = a - (a * w).sum() / w.sum(), b - (b * w).sum() / w.sum()
+    return float((a * b * w).sum() / np.sqrt((a * a * w).sum() * (b * b * w).sum()))
+
+
+def scores(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
+    return log_luminance_correlation(estimate, truth), metrics.sh9_irradiance_relative_error(estimate, truth)
+
+
+def timed(fn, repeats: int):
+    """(result of the last call, median ms); one untimed call first (caches, page faults)."""
+    out = fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return out, 1e3 * statistics.median(times)
+
+
+# --------------------------------------------------------------------------------- skylibs
+
+
+def skylibs_to_faces(cross: np.ndarray, face_size: int) -> np.ndarray:
+    """gleam faces (6, R, R, 3), probe frame, read exactly from skylibs' cube cross (4R, 3R, 3)."""
+    from envmap.projections import world2cube
+
+    d = cubemap.face_texel_directions(face_size).reshape(-1, 3).astype(np.float64)
+    u, v = world2cube(d[:, 0], d[:, 1], -d[:, 2])
+    col, row = u * cross.shape[1] - 0.5, v * cross.shape[0] - 0.5
+    ci, ri = np.rint(col).astype(np.intp), np.rint(row).astype(np.intp)
+    off = max(float(np.abs(col - ci).max()), float(np.abs(row - ri).max()))
+    if off > 1e-3:  # texel centres must coincide (to float32 rounding), or this would resample
+        raise RuntimeError(f"skylibs cube texels are {off:.3g} px off gleam's texel centres")
+    return cross[ri, ci].reshape(6, face_size, face_size, 3).astype(np.float32)
+
+
+def run_skylibs(image: np.ndarray, face_size: int, repeats: int):
+    from envmap import EnvironmentMap
+
+    def convert():
+        return EnvironmentMap(image, "sphere").convertTo("cube", 4 * face_size).data
+
+    cross, ms = timed(convert, repeats)
+    return skylibs_to_faces(cross, face_size), ms
+
+
+# ----------------------------------------------------------------------------------- gleam
+
+
+def run_gleam_library(image: np.ndarray, paths: dict, face_size: int, repeats: int):
+    target = load_target(paths["target"])
+    intr = load_intrinsics(paths["intrinsics"])
+    rvec, tvec = target.static_pose
+    pose = Pose(np.asarray(rvec, np.float64), np.asarray(tvec, np.float64), True, "static", 0.0)
+    frame = Frame(image=image, capture_time_s=0.0, index=0, is_hdr=True)
+    stages: dict[str, list[float]] = {"sampling": [], "composition": []}
+
+    def convert():
+        t0 = time.perf_counter()
+        samples = sample_frame(frame, pose, target, intr, skip_pixels=0)
+        t1 = time.perf_counter()
+        res = compose.compose_cubemap(samples.directions, samples.radiance, face_size=face_size, radius_texels=0)
+        t2 = time.perf_counter()
+        stages["sampling"].append(1e3 * (t1 - t0))
+        stages["composition"].append(1e3 * (t2 - t1))
+        return res, samples
+
+    (res, samples), ms = timed(convert, repeats)
+    split = {k: statistics.median(v[1:]) for k, v in stages.items()}
+    return res.faces, ms, int(samples.directions.shape[0]), split
+
+
+def run_gleam_cli(paths: dict, repeats: int):
+    """(faces, median wall ms, stats.json of the last run) of `gleam-node run --once`."""
+    out = pathlib.Path(paths["image"]).parent / "out"
+    cmd = crops.once_command(sys.executable, paths, out)
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    times = []
+    for i in range(repeats + 1):
+        t0 = time.perf_counter()
+        proc = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True, timeout=300)
+        if proc.returncode != 0:
+            raise RuntimeError(f"gleam-node exited {proc.returncode}: {proc.stderr.strip()[-400:]}")
+        if i:  # the first run may compile or fill caches
+            times.append(time.perf_counter() - t0)
+    with np.load(out / "cubemap.npz") as data:
+        faces = np.asarray(data["faces"], dtype=np.float32)
+    stats = json.loads((out / "stats.json").read_text())
+    return faces, 1e3 * statistics.median(times), stats
+
+
+# ------------------------------------------------------------------------------------ main
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sizes", default="256,512,1024")
+    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--cli-repeats", type=int, default=3)
+    parser.add_argument("--probe", type=pathlib.Path, default=None, help=f"default: shared data {crops.DEFAULT_PROBE}")
+    parser.add_argument("--no-cli", action="store_true", help="skip the gleam-node --once runs")
+    args = parser.parse_args(argv)
+    sizes = [int(s) for s in args.sizes.split(",")]
+    probe = args.probe
+    if probe is None:
+        data = crops.find_shared_data()
+        if data is None:
+            print("bench_skylibs: no shared data folder (../shared/data); pass --probe FILE", file=sys.stderr)
+            return 2
+        probe = data / crops.DEFAULT_PROBE
+    try:
+        import envmap  # noqa: F401
+    except ImportError:
+        print('bench_skylibs: skylibs is not installed (pip install -e ".[bench]")', file=sys.stderr)
+        return 2
+    native = crops.load_probe(probe)
+    truth = crops.load_probe(probe, FACE_SIZE)
+    compose.warm_up()
+    rows = {"skylibs": {}, "gleam library": {}, "gleam-node --once": {}}
+    notes = []
+    with tempfile.TemporaryDirectory(prefix="gleam-bench-skylibs-") as tmp:
+        for n in sizes:
+            image = crops.render_ball(native, n)
+            paths = crops.write_case(pathlib.Path(tmp) / str(n), image, face_size=FACE_SIZE)
+            faces, ms = run_skylibs(image, FACE_SIZE, args.repeats)
+            rows["skylibs"][n] = (*scores(faces, truth), ms)
+            faces, ms, count, split = run_gleam_library(image, paths, FACE_SIZE, args.repeats)
+            rows["gleam library"][n] = (*scores(faces, truth), ms)
+            notes.append(f"{n} px: gleam used {count} samples (sampling {split['sampling']:.1f} ms, "
+                         f"composition {split['composition']:.1f} ms)")
+            if not args.no_cli:
+                faces, ms, stats = run_gleam_cli(paths, args.cli_repeats)
+                rows["gleam-node --once"][n] = (*scores(faces, truth), ms)
+                work = crops.work_ms(stats)
+                notes.append(f"{n} px: gleam-node --once {ms:.0f} ms wall, {work:.0f} ms of it capture+pose+sampling"
+                             f"+composition+outputs, {stats.get('cubemap', {}).get('sample_count')} samples composed")
+    print(f"## One mirror-ball photo to 64² cube faces: gleam vs skylibs\n\n`python3 bench/bench_skylibs.py` — "
+          f"probe `{probe.name}`, orthographic mirror-ball crops rendered with {crops.SUPERSAMPLE}x{crops.SUPERSAMPLE} "
+          "supersampling, truth = the probe's 64² texel means; one thread; times are medians "
+          f"({args.repeats} runs; CLI {args.cli_repeats} warm process runs).\n")
+    sz = " / ".join(str(n) for n in sizes)
+    print(f"| method, 64² faces | log-lum. corr ({sz}) | SH9 irradiance err ({sz}) | time ms ({sz}) |")
+    print("|---|---|---|---|")
+    for name, by_size in rows.items():
+        if not by_size:
+            continue
+        corr = " / ".join(f"{by_size[n][0]:.3f}" for n in sizes)
+        sh = " / ".join(f"{by_size[n][1]:.3f}" for n in sizes)
+        ms = " / ".join(f"{by_size[n][2]:.1f}" for n in sizes)
+        print(f"| {name} | {corr} | {sh} | {ms} |")
+    print()
+    for line in notes:
+        print(f"- {line}")
+    ok = all(rows["gleam library"][n][2] <= rows["skylibs"][n][2] and rows["gleam library"][n][0] >= rows["skylibs"][n][0]
+             for n in sizes)
+    print(f"\ngleam's library path at least as fast as skylibs with correlation >= skylibs' at every size: "
+          f"{'yes' if ok else 'no'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,53 @@
+"""Process start-up and exit costs of the command-line programs (measured by bench/bench_startup.py).
+
+Two fixed costs of a short ``gleam-node`` run that are not gleam's work:
+
+- numba, when it loads its first kernel (also from its on-disk cache), imports its BLAS support,
+  which probes for SciPy by importing ``scipy.linalg`` (~0.1 s). gleam's kernels call no BLAS
+  routine, so ``skip_numba_blas_probe`` lets that probe fail once and then restores the import:
+  SciPy stays importable as usual (trimesh uses it for mesh targets); numba then uses its own
+  loop for the one helper the probe gates (``np.dot``-like inner products in jitted code).
+- The interpreter's final garbage collections walk every object that numba, llvmlite, OpenCV and
+  numpy created (~0.15 s). ``freeze_for_exit`` moves them to the permanent generation just before
+  the program returns, so exit does not walk them; files and sockets are closed by then.
+
+numba's kernel cache (``cache=True``) lives in ``__pycache__`` beside each module; where that folder
+is not writable (a system-wide install), numba falls back to the per-user cache folder by itself,
+and ``NUMBA_CACHE_DIR`` overrides both. Either way only the first run after an install compiles.
+"""
+
+from __future__ import annotations
+
+import gc
+import importlib
+import logging
+import sys
+
+log = logging.getLogger(__name__)
+
+_BLAS_PROBE = "scipy.linalg.cython_blas"
+
+
+def skip_numba_blas_probe() -> bool:
+    """Import numba's array-math registry without its SciPy BLAS probe; True if the probe was skipped.
+
+    Does nothing when SciPy's linalg is already loaded (the probe is then free) or numba's registry
+    is already imported.
+    """
+    if "numba.np.arraymath" in sys.modules or _BLAS_PROBE in sys.modules or "scipy.linalg" in sys.modules:
+        return False
+    sys.modules[_BLAS_PROBE] = None  # makes `import scipy.linalg.cython_blas` fail at once
+    try:
+        importlib.import_module("numba.np.arraymath")
+    except Exception as exc:  # noqa: BLE001 - an unknown numba layout: it probes again later, slower
+        log.debug("numba start-up shortcut not applied: %s", exc)
+        return False
+    finally:
+        if sys.modules.get(_BLAS_PROBE, 0) is None:
+            del sys.modules[_BLAS_PROBE]
+    return True
+
+
+def freeze_for_exit() -> None:
+    """Keep the interpreter's exit from garbage-collecting every long-lived object (call last)."""
+    gc.freeze()

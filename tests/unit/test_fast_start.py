@@ -1,0 +1,41 @@
+"""Start-up: which heavy modules each program's import loads, and numba's BLAS-probe shortcut.
+
+Each case runs in a fresh interpreter (the test process has long imported everything)."""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import subprocess
+import sys
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+HEAVY = ("cv2", "numba", "trimesh", "scipy")
+
+
+def _python(code: str) -> str:
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    proc = subprocess.run([sys.executable, "-c", code], env=env, cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    return proc.stdout.strip()
+
+
+@pytest.mark.parametrize("module", ["gleam_host.cli", "gleam_host.server", "gleam_demo.demo", "gleam_node.cli"])
+def test_program_imports_load_no_heavy_module(module):
+    loaded = _python(f"import sys, {module}; print(','.join(m for m in {HEAVY!r} if m in sys.modules))")
+    assert loaded == "", f"importing {module} loads {loaded}"
+
+
+def test_blas_probe_skipped_then_scipy_and_kernels_still_work():
+    out = _python(
+        "import sys\n"
+        "from gleam_node import fast_start\n"
+        "skipped = fast_start.skip_numba_blas_probe()\n"
+        "probed = 'scipy.linalg' in sys.modules\n"
+        "from gleam_node.mapping import compose\n"
+        "compose.warm_up()\n"
+        "import scipy.linalg.cython_blas\n"  # the shortcut must not leave SciPy unimportable
+        "print(skipped, probed, fast_start.skip_numba_blas_probe())\n")
+    assert out == "True False False"
