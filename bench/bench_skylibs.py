@@ -70,15 +70,17 @@ def scores(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
     return log_luminance_correlation(estimate, truth), metrics.sh9_irradiance_relative_error(estimate, truth)
 
 
-def timed(fn, repeats: int):
-    """(result of the last call, median ms); one untimed call first (caches, page faults)."""
-    out = fn()
-    times = []
+def race(converters: dict, repeats: int) -> dict:
+    """{name: (result of the last call, median ms)}: the converters run in turn, round after round,
+    so load from the rest of the machine falls on all of them alike; one untimed round first."""
+    out = {name: fn() for name, fn in converters.items()}
+    times: dict[str, list[float]] = {name: [] for name in converters}
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t0)
-    return out, 1e3 * statistics.median(times)
+        for name, fn in converters.items():
+            t0 = time.perf_counter()
+            out[name] = fn()
+            times[name].append(1e3 * (time.perf_counter() - t0))
+    return {name: (out[name], statistics.median(times[name])) for name in converters}
 
 
 # --------------------------------------------------------------------------------- skylibs
@@ -98,40 +100,41 @@ def skylibs_to_faces(cross: np.ndarray, face_size: int) -> np.ndarray:
     return cross[ri, ci].reshape(6, face_size, face_size, 3).astype(np.float32)
 
 
-def run_skylibs(image: np.ndarray, face_size: int, repeats: int):
+def skylibs_converter(image: np.ndarray, face_size: int):
     from envmap import EnvironmentMap
 
-    def convert():
-        return EnvironmentMap(image, "sphere").convertTo("cube", 4 * face_size).data
-
-    cross, ms = timed(convert, repeats)
-    return skylibs_to_faces(cross, face_size), ms
+    return lambda: EnvironmentMap(image, "sphere").convertTo("cube", 4 * face_size).data
 
 
 # ----------------------------------------------------------------------------------- gleam
 
 
-def run_gleam_library(image: np.ndarray, paths: dict, face_size: int, repeats: int):
+def _solid_angles(samples) -> dict:
+    # Texel-mean composition weighs each sample by its pixel's solid angle where sampling gives it.
+    solid = getattr(samples, "solid_angle_sr", None)
+    return {} if solid is None else {"solid_angle_sr": solid}
+
+
+def gleam_converter(image: np.ndarray, paths: dict, face_size: int, grazing_limit_deg: float, stages: dict):
+    """sample_frame (every pixel, no cap) + compose_cubemap (radius 0); stage times go to `stages`."""
     target = load_target(paths["target"])
     intr = load_intrinsics(paths["intrinsics"])
     rvec, tvec = target.static_pose
     pose = Pose(np.asarray(rvec, np.float64), np.asarray(tvec, np.float64), True, "static", 0.0)
     frame = Frame(image=image, capture_time_s=0.0, index=0, is_hdr=True)
-    stages: dict[str, list[float]] = {"sampling": [], "composition": []}
 
     def convert():
         t0 = time.perf_counter()
-        samples = sample_frame(frame, pose, target, intr, skip_pixels=0)
+        samples = sample_frame(frame, pose, target, intr, skip_pixels=0, grazing_limit_deg=grazing_limit_deg)
         t1 = time.perf_counter()
-        res = compose.compose_cubemap(samples.directions, samples.radiance, face_size=face_size, radius_texels=0)
-        t2 = time.perf_counter()
-        stages["sampling"].append(1e3 * (t1 - t0))
-        stages["composition"].append(1e3 * (t2 - t1))
-        return res, samples
+        res = compose.compose_cubemap(samples.directions, samples.radiance, face_size=face_size, radius_texels=0,
+                                      **_solid_angles(samples))
+        stages.setdefault("sampling", []).append(1e3 * (t1 - t0))
+        stages.setdefault("composition", []).append(1e3 * (time.perf_counter() - t1))
+        stages["samples"] = int(samples.directions.shape[0])
+        return res.faces
 
-    (res, samples), ms = timed(convert, repeats)
-    split = {k: statistics.median(v[1:]) for k, v in stages.items()}
-    return res.faces, ms, int(samples.directions.shape[0]), split
+    return convert
 
 
 def run_gleam_cli(paths: dict, repeats: int):
@@ -180,44 +183,48 @@ def main(argv=None) -> int:
     native = crops.load_probe(probe)
     truth = crops.load_probe(probe, FACE_SIZE)
     compose.warm_up()
-    rows = {"skylibs": {}, "gleam library": {}, "gleam-node --once": {}}
+    every, default = "gleam library, every ball pixel (grazing limit 90°)", "gleam library, default grazing limit (80°)"
+    rows: dict[str, dict] = {"skylibs": {}, every: {}, default: {}, "gleam-node --once (80°)": {}}
     notes = []
     with tempfile.TemporaryDirectory(prefix="gleam-bench-skylibs-") as tmp:
         for n in sizes:
             image = crops.render_ball(native, n)
             paths = crops.write_case(pathlib.Path(tmp) / str(n), image, face_size=FACE_SIZE)
-            faces, ms = run_skylibs(image, FACE_SIZE, args.repeats)
-            rows["skylibs"][n] = (*scores(faces, truth), ms)
-            faces, ms, count, split = run_gleam_library(image, paths, FACE_SIZE, args.repeats)
-            rows["gleam library"][n] = (*scores(faces, truth), ms)
-            notes.append(f"{n} px: gleam used {count} samples (sampling {split['sampling']:.1f} ms, "
-                         f"composition {split['composition']:.1f} ms)")
+            stages: dict = {}
+            results = race({"skylibs": skylibs_converter(image, FACE_SIZE),
+                            every: gleam_converter(image, paths, FACE_SIZE, 90.0, stages),
+                            default: gleam_converter(image, paths, FACE_SIZE, 80.0, {})}, args.repeats)
+            for name, (out, ms) in results.items():
+                faces = skylibs_to_faces(out, FACE_SIZE) if name == "skylibs" else out
+                rows[name][n] = (*scores(faces, truth), ms)
+            notes.append(f"{n} px, every pixel: {stages['samples']} samples, sampling "
+                         f"{statistics.median(stages['sampling']):.1f} ms + composition "
+                         f"{statistics.median(stages['composition']):.1f} ms")
             if not args.no_cli:
                 faces, ms, stats = run_gleam_cli(paths, args.cli_repeats)
-                rows["gleam-node --once"][n] = (*scores(faces, truth), ms)
+                rows["gleam-node --once (80°)"][n] = (*scores(faces, truth), ms)
                 work = crops.work_ms(stats)
                 notes.append(f"{n} px: gleam-node --once {ms:.0f} ms wall, {work:.0f} ms of it capture+pose+sampling"
                              f"+composition+outputs, {stats.get('cubemap', {}).get('sample_count')} samples composed")
     print(f"## One mirror-ball photo to 64² cube faces: gleam vs skylibs\n\n`python3 bench/bench_skylibs.py` — "
           f"probe `{probe.name}`, orthographic mirror-ball crops rendered with {crops.SUPERSAMPLE}x{crops.SUPERSAMPLE} "
-          "supersampling, truth = the probe's 64² texel means; one thread; times are medians "
-          f"({args.repeats} runs; CLI {args.cli_repeats} warm process runs).\n")
+          "supersampling, truth = the probe's 64² texel means; one thread; library times are medians of "
+          f"{args.repeats} interleaved rounds, CLI times of {args.cli_repeats} warm process runs.\n")
     sz = " / ".join(str(n) for n in sizes)
     print(f"| method, 64² faces | log-lum. corr ({sz}) | SH9 irradiance err ({sz}) | time ms ({sz}) |")
     print("|---|---|---|---|")
     for name, by_size in rows.items():
         if not by_size:
             continue
-        corr = " / ".join(f"{by_size[n][0]:.3f}" for n in sizes)
+        corr = " / ".join(f"{by_size[n][0]:.4f}" for n in sizes)
         sh = " / ".join(f"{by_size[n][1]:.3f}" for n in sizes)
         ms = " / ".join(f"{by_size[n][2]:.1f}" for n in sizes)
         print(f"| {name} | {corr} | {sh} | {ms} |")
     print()
     for line in notes:
         print(f"- {line}")
-    ok = all(rows["gleam library"][n][2] <= rows["skylibs"][n][2] and rows["gleam library"][n][0] >= rows["skylibs"][n][0]
-             for n in sizes)
-    print(f"\ngleam's library path at least as fast as skylibs with correlation >= skylibs' at every size: "
+    ok = all(rows[every][n][2] <= rows["skylibs"][n][2] and rows[every][n][0] >= rows["skylibs"][n][0] for n in sizes)
+    print(f"\ngleam's library path (every pixel) at least as fast as skylibs with correlation >= skylibs' at every size: "
           f"{'yes' if ok else 'no'}")
     return 0
 
