@@ -147,12 +147,13 @@ def _cmd_run(argv: list[str]) -> int:
     _setup_logging(args.log_level)
     config = build_config(args)
     from gleam_node import fast_start
-    from gleam_node.runtime import NodeRuntime
 
-    fast_start.skip_numba_blas_probe()  # ~0.1 s less before the first kernel loads
+    with fast_start.gc_paused(config.once):  # a single shot ends before cyclic garbage matters
+        from gleam_node.runtime import NodeRuntime
 
-    runtime = NodeRuntime(config)
-    code = asyncio.run(_serve(runtime))
+        fast_start.skip_numba_blas_probe()  # ~0.1 s less before the first kernel loads
+        runtime = NodeRuntime(config)
+        code = asyncio.run(_serve(runtime))
     failure = runtime.stats().get("failure") if code else None
     if failure:
         print(f"gleam-node: {failure}", file=sys.stderr)

@@ -7,6 +7,9 @@ Two fixed costs of a short ``gleam-node`` run that are not gleam's work:
   routine, so ``skip_numba_blas_probe`` lets that probe fail once and then restores the import:
   SciPy stays importable as usual (trimesh uses it for mesh targets); numba then uses its own
   loop for the one helper the probe gates (``np.dot``-like inner products in jitted code).
+- Python's cyclic garbage collector runs over and over while numba and friends import (~0.1 s of
+  CPU). A single shot (``--once``) ends long before cyclic garbage could matter, so
+  ``gc_paused`` switches the collector off for it; plain reference counting still frees frames.
 - The interpreter's final garbage collections walk every object that numba, llvmlite, OpenCV and
   numpy created (~0.15 s). ``freeze_for_exit`` moves them to the permanent generation just before
   the program returns, so exit does not walk them; files and sockets are closed by then.
@@ -18,6 +21,7 @@ and ``NUMBA_CACHE_DIR`` overrides both. Either way only the first run after an i
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import importlib
 import logging
@@ -46,6 +50,19 @@ def skip_numba_blas_probe() -> bool:
         if sys.modules.get(_BLAS_PROBE, 0) is None:
             del sys.modules[_BLAS_PROBE]
     return True
+
+
+@contextlib.contextmanager
+def gc_paused(active: bool = True):
+    """The cyclic garbage collector off inside the block (when ``active``), as it was afterwards."""
+    was_enabled = gc.isenabled()
+    if active:
+        gc.disable()
+    try:
+        yield
+    finally:
+        if active and was_enabled:
+            gc.enable()
 
 
 def freeze_for_exit() -> None:

@@ -39,3 +39,19 @@ def test_blas_probe_skipped_then_scipy_and_kernels_still_work():
         "import scipy.linalg.cython_blas\n"  # the shortcut must not leave SciPy unimportable
         "print(skipped, probed, fast_start.skip_numba_blas_probe())\n")
     assert out == "True False False"
+
+
+def test_gc_paused_switches_the_collector_off_only_inside_and_only_when_asked():
+    import gc
+
+    from gleam_node.fast_start import gc_paused
+
+    assert gc.isenabled()
+    with gc_paused(True):
+        assert not gc.isenabled()
+    assert gc.isenabled()
+    with gc_paused(False):
+        assert gc.isenabled()
+    with pytest.raises(RuntimeError), gc_paused(True):
+        raise RuntimeError("boom")
+    assert gc.isenabled()
