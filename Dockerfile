@@ -18,6 +18,8 @@ COPY protocol ./protocol
 COPY gleam_host ./gleam_host
 COPY gleam_node ./gleam_node
 RUN python -m pip install --no-cache-dir . && rm -rf /src
+# Compile the numba kernels into NUMBA_CACHE_DIR now, so no container pays for it at start.
+RUN python -m gleam_node.fast_start
 
 COPY docker/shaped-link.sh /usr/local/bin/gleam-shaped-link
 RUN chmod 0755 /usr/local/bin/gleam-shaped-link

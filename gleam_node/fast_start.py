@@ -16,7 +16,9 @@ Two fixed costs of a short ``gleam-node`` run that are not gleam's work:
 
 numba's kernel cache (``cache=True``) lives in ``__pycache__`` beside each module; where that folder
 is not writable (a system-wide install), numba falls back to the per-user cache folder by itself,
-and ``NUMBA_CACHE_DIR`` overrides both. Either way only the first run after an install compiles.
+and ``NUMBA_CACHE_DIR`` overrides both. Either way only the first run after an install compiles;
+``python -m gleam_node.fast_start`` compiles the kernels of the sphere path ahead of time (the
+Dockerfile runs it, so containers start warm).
 """
 
 from __future__ import annotations
@@ -68,3 +70,16 @@ def gc_paused(active: bool = True):
 def freeze_for_exit() -> None:
     """Keep the interpreter's exit from garbage-collecting every long-lived object (call last)."""
     gc.freeze()
+
+
+def warm_kernels() -> None:
+    """Compile (or load from the cache) the numba kernels a sphere target's update runs."""
+    from gleam_node.mapping import compose
+    from gleam_node.sampling import frame  # noqa: F401 - its kernels compile when imported
+
+    compose.warm_up()
+
+
+if __name__ == "__main__":  # pragma: no cover - the ahead-of-time warm step
+    skip_numba_blas_probe()
+    warm_kernels()

@@ -55,3 +55,13 @@ def test_gc_paused_switches_the_collector_off_only_inside_and_only_when_asked():
     with pytest.raises(RuntimeError), gc_paused(True):
         raise RuntimeError("boom")
     assert gc.isenabled()
+
+
+def test_ahead_of_time_warm_step_fills_an_empty_numba_cache(tmp_path):
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""),
+               NUMBA_CACHE_DIR=str(tmp_path))
+    proc = subprocess.run([sys.executable, "-m", "gleam_node.fast_start"], env=env, cwd=ROOT, capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    cached = {p.name.split("-")[0] for p in tmp_path.rglob("*.nbi")}
+    assert {"compose._idw_kernel", "compose._fill_kernel"} <= cached, cached
