@@ -206,8 +206,7 @@ def main(argv=None) -> int:
                 work = crops.work_ms(stats)
                 notes.append(f"{n} px: gleam-node --once {ms:.0f} ms wall, {work:.0f} ms of it capture+pose+sampling"
                              f"+composition+outputs, {stats.get('cubemap', {}).get('sample_count')} samples composed")
-    print(f"## One mirror-ball photo to 64² cube faces: gleam vs skylibs\n\n`python3 bench/bench_skylibs.py` — "
-          f"probe `{probe.name}`, orthographic mirror-ball crops rendered with {crops.SUPERSAMPLE}x{crops.SUPERSAMPLE} "
+    print(f"Probe `{probe.name}`, orthographic mirror-ball crops rendered with {crops.SUPERSAMPLE}x{crops.SUPERSAMPLE} "
           "supersampling, truth = the probe's 64² texel means; one thread; library times are medians of "
           f"{args.repeats} interleaved rounds, CLI times of {args.cli_repeats} warm process runs.\n")
     sz = " / ".join(str(n) for n in sizes)

@@ -126,8 +126,7 @@ def main(argv=None) -> int:
             rows += before
         now, overhead = _once_rows(label, cmd, out, ROOT, pathlib.Path(tmp) / "numba-cache", args.repeats)
         rows += now
-    print("## Start-up: cold and warm\n")
-    print(f"`python3 bench/bench_startup.py` — new process per row, wall and CPU (user + sys) time, medians of {args.repeats}; "
+    print(f"New process per row, wall and CPU (user + sys) time, medians of {args.repeats}; "
           "overhead = wall − the work in stats.json (capture, pose, sampling, composition, outputs).\n")
     print("| process | wall ms | CPU ms | notes |")
     print("|---|---:|---:|---|")

@@ -40,7 +40,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 BENCH = ROOT / "bench"
-SECTIONS = ("presets", "figure41", "bytes", "relay", "nodes", "sampling", "compose")
+SECTIONS = ("presets", "figure41", "bytes", "relay", "nodes", "sampling", "compose", "startup", "skylibs")
 GLEAM_BYTES_PER_SAMPLE = 16  # Unity CubemapFace (4) + two float32 face coordinates (8) + Color32 (4)
 THESIS_BANDWIDTH_BYTES_PER_S = 64_000.0
 SCRIPT_TIMEOUT_S = 900.0
@@ -208,6 +208,8 @@ def main(argv=None) -> int:
         "bench_relay.py": ["--duration-s", "1", "--latency-duration-s", "1", "--nodes", "2", "8"],
         "bench_sampling.py": ["--frames", "5"],
         "bench_compose.py": ["--quick"],
+        "bench_startup.py": ["--repeats", "2"],
+        "bench_skylibs.py": ["--sizes", "256", "--repeats", "3", "--cli-repeats", "1"],
     }
 
     def script(name: str):
@@ -237,6 +239,8 @@ def main(argv=None) -> int:
         "nodes": "Coverage and error against the number of nodes (64 kB/s cap)",
         "sampling": "Sampling module (marker detection + sampling per frame)",
         "compose": "Composition module",
+        "startup": "Start-up: cold and warm",
+        "skylibs": "One mirror-ball photo to 64² cube faces: gleam vs skylibs",
     }
     runners = {
         "presets": script("bench_presets.py"),
@@ -246,6 +250,8 @@ def main(argv=None) -> int:
         "nodes": lambda: (True, nodes_sweep(args.nodes_seconds, args.max_nodes, args.policy)),
         "sampling": script("bench_sampling.py"),
         "compose": script("bench_compose.py"),
+        "startup": script("bench_startup.py"),
+        "skylibs": script("bench_skylibs.py"),
     }
     body: list[str] = []
     failures = []
