@@ -17,7 +17,10 @@ COPY pyproject.toml README.md ./
 COPY protocol ./protocol
 COPY gleam_host ./gleam_host
 COPY gleam_node ./gleam_node
-RUN python -m pip install --no-cache-dir . && rm -rf /src
+# Embree (mesh targets' fast ray casts) has wheels for x86-64 only; other architectures (arm64) use
+# gleam's numba BVH instead.
+RUN case "$(uname -m)" in x86_64) extra="[embree]" ;; *) extra="" ;; esac \
+    && python -m pip install --no-cache-dir ".$extra" && rm -rf /src
 # Compile the numba kernels into NUMBA_CACHE_DIR now, so no container pays for it at start.
 RUN python -m gleam_node.fast_start
 
