@@ -16,7 +16,7 @@ skylibs' 'sphere' world has the ball's centre at -z, x right, y up; the probe fr
 target frame) has the centre at +z, so skylibs direction (x, y, z) is probe direction (x, y, -z).
 Its cross cells' texel centres coincide with gleam's, so its faces are read out exactly.
 
-    python3 bench/bench_skylibs.py [--sizes 256,512,1024] [--repeats 7] [--probe FILE] [--no-cli]
+    python3 bench/bench_skylibs.py [--sizes 256,512,1024] [--repeats 7] [--probe FILE ...] [--no-cli]
 
 skylibs is a bench-only extra: ``pip install -e ".[bench]"``.
 """
@@ -53,6 +53,7 @@ from gleam_node.pose.tracking import Pose  # noqa: E402
 from gleam_node.sampling.frame import sample_frame  # noqa: E402
 
 FACE_SIZE = 64
+PROBES = ("probes/grace_cross.hdr", "probes/stpeters_cross.hdr")
 
 
 def log_luminance_correlation(estimate: np.ndarray, truth: np.ndarray) -> float:
@@ -164,25 +165,41 @@ def main(argv=None) -> int:
     parser.add_argument("--sizes", default="256,512,1024")
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--cli-repeats", type=int, default=3)
-    parser.add_argument("--probe", type=pathlib.Path, default=None, help=f"default: shared data {crops.DEFAULT_PROBE}")
+    parser.add_argument("--probe", type=pathlib.Path, action="append",
+                        help=f"an HDR probe (repeatable; default: shared data {', '.join(PROBES)})")
     parser.add_argument("--no-cli", action="store_true", help="skip the gleam-node --once runs")
     args = parser.parse_args(argv)
     sizes = [int(s) for s in args.sizes.split(",")]
-    probe = args.probe
-    if probe is None:
+    probes = args.probe
+    if not probes:
         data = crops.find_shared_data()
         if data is None:
             print("bench_skylibs: no shared data folder (../shared/data); pass --probe FILE", file=sys.stderr)
             return 2
-        probe = data / crops.DEFAULT_PROBE
+        probes = [data / name for name in PROBES]
     try:
         import envmap  # noqa: F401
     except ImportError:
         print('bench_skylibs: skylibs is not installed (pip install -e ".[bench]")', file=sys.stderr)
         return 2
+    compose.warm_up()
+    print(f"Orthographic mirror-ball crops rendered with {crops.SUPERSAMPLE}x{crops.SUPERSAMPLE} supersampling; "
+          "truth = the probe's 64² texel means; one thread; library times are medians of "
+          f"{args.repeats} interleaved rounds, CLI times of {args.cli_repeats} warm process runs. "
+          "Grazing limit 90° = every pixel on the ball, as skylibs reads them; 80° is gleam's default, "
+          "which leaves the 20° cone straight behind the ball to the hole filling.\n")
+    verdicts = []
+    for probe in probes:
+        verdicts.append(_bench_probe(probe, sizes, args))
+    print(f"gleam's library path (every pixel) at least as fast as skylibs with correlation >= skylibs' at every size: "
+          f"{'yes' if all(verdicts) else 'no'}")
+    return 0
+
+
+def _bench_probe(probe: pathlib.Path, sizes: list[int], args) -> bool:
+    """Print one probe's table; True when gleam (every pixel) is as fast and as correlated at every size."""
     native = crops.load_probe(probe)
     truth = crops.load_probe(probe, FACE_SIZE)
-    compose.warm_up()
     every, default = "gleam library, every ball pixel (grazing limit 90°)", "gleam library, default grazing limit (80°)"
     rows: dict[str, dict] = {"skylibs": {}, every: {}, default: {}, "gleam-node --once (80°)": {}}
     notes = []
@@ -203,13 +220,10 @@ def main(argv=None) -> int:
             if not args.no_cli:
                 faces, ms, stats = run_gleam_cli(paths, args.cli_repeats)
                 rows["gleam-node --once (80°)"][n] = (*scores(faces, truth), ms)
-                work = crops.work_ms(stats)
-                notes.append(f"{n} px: gleam-node --once {ms:.0f} ms wall, {work:.0f} ms of it capture+pose+sampling"
-                             f"+composition+outputs, {stats.get('cubemap', {}).get('sample_count')} samples composed")
-    print(f"Probe `{probe.name}`, orthographic mirror-ball crops rendered with {crops.SUPERSAMPLE}x{crops.SUPERSAMPLE} "
-          "supersampling, truth = the probe's 64² texel means; one thread; library times are medians of "
-          f"{args.repeats} interleaved rounds, CLI times of {args.cli_repeats} warm process runs.\n")
+                notes.append(f"{n} px: gleam-node --once {ms:.0f} ms wall, {crops.work_ms(stats):.0f} ms of it capture+"
+                             f"pose+sampling+composition+outputs, {stats.get('cubemap', {}).get('sample_count')} samples composed")
     sz = " / ".join(str(n) for n in sizes)
+    print(f"Probe `{probe.name}`:\n")
     print(f"| method, 64² faces | log-lum. corr ({sz}) | SH9 irradiance err ({sz}) | time ms ({sz}) |")
     print("|---|---|---|---|")
     for name, by_size in rows.items():
@@ -222,10 +236,8 @@ def main(argv=None) -> int:
     print()
     for line in notes:
         print(f"- {line}")
-    ok = all(rows[every][n][2] <= rows["skylibs"][n][2] and rows[every][n][0] >= rows["skylibs"][n][0] for n in sizes)
-    print(f"\ngleam's library path (every pixel) at least as fast as skylibs with correlation >= skylibs' at every size: "
-          f"{'yes' if ok else 'no'}")
-    return 0
+    print()
+    return all(rows[every][n][2] <= rows["skylibs"][n][2] and rows[every][n][0] >= rows["skylibs"][n][0] for n in sizes)
 
 
 if __name__ == "__main__":
