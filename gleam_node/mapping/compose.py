@@ -47,6 +47,7 @@ MAX_FACE_SIZE = cubemap.MAX_FACE_SIZE
 MAX_RADIUS_TEXELS = 64
 EXACT_HIT_TEXELS = 1e-6
 BACKENDS = ("numba", "numpy")
+MODES = ("mean", "thesis")
 
 
 class ComposeInputError(ValueError):
@@ -132,6 +133,25 @@ _RO_I32_2D = nb.types.Array(nb.int32, 2, "C", readonly=True)
 _RO_I32_3D = nb.types.Array(nb.int32, 3, "C", readonly=True)
 
 
+@nb.njit(cache=True, nogil=True, inline="always")
+def _face_select(x, y, z, ax, ay, az):
+    # Face and clamped (s, t) of a direction already divided by its major component, |x|, |y|, |z|
+    # of the original: the rules of cubemap.directions_to_face_st.
+    if ax >= ay and ax >= az:
+        f = 0 if x >= 0 else 1
+        s = -z if f == 0 else z
+        t = -y
+    elif ay >= az:
+        f = 2 if y >= 0 else 3
+        s = x
+        t = z if f == 2 else -z
+    else:
+        f = 4 if z >= 0 else 5
+        s = x if f == 4 else -x
+        t = -y
+    return f, min(max(s, -1.0), 1.0), min(max(t, -1.0), 1.0)
+
+
 @nb.njit(
     nb.types.void(nb.float64[:, ::1], nb.int64, nb.int64[::1], nb.float64[::1], nb.float64[::1]),
     cache=True,
@@ -146,20 +166,7 @@ def _face_coords_kernel(d, face_size, face, row, col):
         ax, ay, az = abs(x), abs(y), abs(z)
         major = max(max(ax, ay), az)
         x, y, z = x / major, y / major, z / major
-        if ax >= ay and ax >= az:
-            f = 0 if x >= 0 else 1
-            s = -z if f == 0 else z
-            t = -y
-        elif ay >= az:
-            f = 2 if y >= 0 else 3
-            s = x
-            t = z if f == 2 else -z
-        else:
-            f = 4 if z >= 0 else 5
-            s = x if f == 4 else -x
-            t = -y
-        s = min(max(s, -1.0), 1.0)
-        t = min(max(t, -1.0), 1.0)
+        f, s, t = _face_select(x, y, z, ax, ay, az)
         face[p] = f
         col[p] = (s + 1.0) * half - 0.5
         row[p] = (t + 1.0) * half - 0.5
@@ -257,6 +264,206 @@ def _fill_kernel(wsum, vsum, adjacency, out):
         out[texel, 2] = vsum[src, 2] * inv
 
 
+@nb.njit(cache=True, nogil=True, inline="always")
+def _add_run(wsum, acc, k, texel, s_w, s0, s1, s2, s3, s4):
+    wsum[k, texel] += s_w
+    acc[k, texel, 0] += s0
+    acc[k, texel, 1] += s1
+    acc[k, texel, 2] += s2
+    acc[k, texel, 3] += s3
+    acc[k, texel, 4] += s4
+
+
+# Inputs typed read-only (writable arrays convert), float32 or float64 directions.
+_MEAN_SIG = [
+    nb.int64(nb.types.Array(dt, 2, "C", readonly=True), nb.types.Array(nb.float32, 2, "C", readonly=True),
+             nb.types.Array(nb.float32, 1, "C", readonly=True), nb.boolean, nb.int64,
+             nb.types.Array(nb.float64, 1, "C", readonly=True), nb.float64[:, ::1], nb.float64[:, :, ::1])
+    for dt in (nb.float32, nb.float64)
+]
+
+
+@nb.njit(_MEAN_SIG, cache=True, nogil=True, error_model="numpy", boundscheck=False, fastmath={"nsz", "contract"})
+def _texel_mean_kernel(d, radiance, solid, has_solid, face_size, texel_sr, wsum, acc):
+    # One pass: validate, face coordinates (the operations of _face_coords_kernel), then add the
+    # sample's weight w to its own texel in set k: k = 0 with w its solid angle, k = 1 (solid angle
+    # unknown: a point sample) with w its texel's solid angle:
+    # wsum[k] += w, acc[k, :, 0:3] += w L, acc[k, :, 3] += w row, acc[k, :, 4] += w col.
+    # Returns the index of the first non-finite or zero sample, or -1.
+    half = 0.5 * face_size
+    last = face_size - 1
+    cur = -1
+    cur_k = 0
+    s_w = s0 = s1 = s2 = s3 = s4 = 0.0
+    for p in range(d.shape[0]):
+        x, y, z = np.float64(d[p, 0]), np.float64(d[p, 1]), np.float64(d[p, 2])
+        r0, r1, r2 = radiance[p, 0], radiance[p, 1], radiance[p, 2]
+        total = x + y + z + r0 + r1 + r2
+        if total - total != 0.0:  # a NaN or inf somewhere (or an overflowing sum: check each)
+            if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)
+                    and np.isfinite(r0) and np.isfinite(r1) and np.isfinite(r2)):
+                return p
+        ax, ay, az = abs(x), abs(y), abs(z)
+        major = max(max(ax, ay), az)
+        if major == 0.0:
+            return p
+        inv = 1.0 / major
+        x, y, z = x * inv, y * inv, z * inv
+        f, s, t = _face_select(x, y, z, ax, ay, az)
+        col = (s + 1.0) * half - 0.5
+        row = (t + 1.0) * half - 0.5
+        # row + 0.5 >= 0, so truncation is the floor
+        ri = min(int(row + 0.5), last)
+        ci = min(int(col + 0.5), last)
+        texel = (f * face_size + ri) * face_size + ci
+        w = texel_sr[texel]
+        k = 1
+        if has_solid:
+            sp = np.float64(solid[p])
+            if sp > 0.0 and np.isfinite(sp):
+                w = sp
+                k = 0
+        if texel != cur or k != cur_k:
+            # Dense samples come in image order, so runs share a texel: sum a run in registers
+            # and add it once (no store-to-load chain through memory for every sample).
+            if cur >= 0:
+                _add_run(wsum, acc, cur_k, cur, s_w, s0, s1, s2, s3, s4)
+            cur = texel
+            cur_k = k
+            s_w = s0 = s1 = s2 = s3 = s4 = 0.0
+        s_w += w
+        s0 += w * r0
+        s1 += w * r1
+        s2 += w * r2
+        s3 += w * row
+        s4 += w * col
+    if cur >= 0:
+        _add_run(wsum, acc, cur_k, cur, s_w, s0, s1, s2, s3, s4)
+    return -1
+
+
+@nb.njit(
+    nb.types.void(nb.float64[:, ::1], nb.float64[:, :, ::1], nb.types.Array(nb.float64, 1, "C", readonly=True),
+                  nb.float64[:, ::1], nb.boolean[::1]),
+    cache=True,
+    nogil=True,
+)
+def _blend_kernel(wsum2, acc2, texel_sr, values, reached):
+    # The operations of _blend_sets, texel by texel (same order, same result), in place: the
+    # blended means (values, centroid row, col) go to acc2[0], their weight to wsum2[0]; values
+    # (n, 3) and reached (n,) are written for every texel.
+    m = np.empty(5)
+    for t in range(wsum2.shape[1]):
+        has_k = wsum2[0, t] > 0
+        has_p = wsum2[1, t] > 0
+        if not (has_k or has_p):
+            wsum2[0, t] = 0.0
+            reached[t] = False
+            values[t, 0] = values[t, 1] = values[t, 2] = 0.0
+            continue
+        c = min(wsum2[0, t] / texel_sr[t], 1.0) if has_p else 1.0
+        if not has_k:
+            c = 0.0
+        tot = 0.0
+        for j in range(5):
+            m[j] = 0.0
+        if has_k:
+            for j in range(5):
+                m[j] += c * acc2[0, t, j] / wsum2[0, t]
+            tot += c
+        if has_p:
+            for j in range(5):
+                m[j] += (1.0 - c) * acc2[1, t, j] / wsum2[1, t]
+            tot += 1.0 - c
+        for j in range(5):
+            acc2[0, t, j] = m[j]
+        wsum2[0, t] = tot
+        reached[t] = tot > 0
+        for j in range(3):
+            values[t, j] = m[j]
+
+
+@nb.njit(nb.types.void(nb.float64[::1], nb.float64[:, ::1], nb.float64[:, ::1], nb.boolean[::1]),
+         cache=True, nogil=True)
+def _spread_into_empty_kernel(wsum, vsum, values, mask):
+    # IDW results (the _idw_kernel convention: wsum < 0 counts exact hits) only where no sample was.
+    for t in range(wsum.shape[0]):
+        if wsum[t] != 0.0 and not mask[t]:
+            inv = 1.0 / abs(wsum[t])
+            for c in range(3):
+                values[t, c] = vsum[t, c] * inv
+            mask[t] = True
+
+
+_RO_I64_1D = nb.types.Array(nb.int64, 1, "C", readonly=True)
+_RO_F64_2D = nb.types.Array(nb.float64, 2, "C", readonly=True)
+
+
+@nb.njit(
+    nb.types.void(nb.float64[:, ::1], nb.boolean[::1], _RO_I64_1D, _RO_I64_1D, _RO_I64_2D, _RO_F64_2D, _RO_I32_2D,
+                  nb.float32[:, ::1]),
+    cache=True,
+    nogil=True,
+)
+def _push_pull_kernel(values, known, off, down, up_idx, up_w, adj1, out):
+    # The operations of _push_pull over the flattened pyramid (_pyramid_flat): level l occupies
+    # [off[l], off[l + 1]) of one buffer; down/up_idx/up_w rows use the fine level's offsets.
+    levels = off.shape[0] - 2
+    total = off[levels + 1]
+    vals = np.zeros((total, 3))
+    ok = np.zeros(total, dtype=np.bool_)
+    for i in range(off[1]):
+        for c in range(3):
+            vals[i, c] = values[i, c]
+        ok[i] = known[i]
+    for lev in range(levels):
+        c0 = off[lev + 1]
+        cnt = np.zeros(off[lev + 2] - c0)
+        for i in range(off[lev], off[lev + 1]):
+            if ok[i]:
+                j = c0 + down[i]
+                cnt[j - c0] += 1.0
+                for c in range(3):
+                    vals[j, c] += vals[i, c]
+        for j in range(cnt.shape[0]):
+            if cnt[j] > 0:
+                for c in range(3):
+                    vals[c0 + j, c] = vals[c0 + j, c] / cnt[j]
+                ok[c0 + j] = True
+    t0 = off[levels]
+    done = False
+    while not done:  # 1 texel a face: empty faces take the mean of their known neighbours
+        done = True
+        new = ok[t0:t0 + 6].copy()
+        for f in range(6):
+            if not ok[t0 + f]:
+                done = False
+                n_ok = 0
+                acc = np.zeros(3)
+                for b in range(4):
+                    nbr = adj1[f, b]
+                    if ok[t0 + nbr]:
+                        n_ok += 1
+                        for c in range(3):
+                            acc[c] += vals[t0 + nbr, c]
+                if n_ok:
+                    for c in range(3):
+                        vals[t0 + f, c] = acc[c] / n_ok
+                    new[f] = True
+        ok[t0:t0 + 6] = new
+    for lev in range(levels - 1, -1, -1):
+        c0 = off[lev + 1]
+        for i in range(off[lev], off[lev + 1]):
+            if not ok[i]:
+                j0, j1, j2, j3 = c0 + up_idx[i, 0], c0 + up_idx[i, 1], c0 + up_idx[i, 2], c0 + up_idx[i, 3]
+                w0, w1, w2, w3 = up_w[i, 0], up_w[i, 1], up_w[i, 2], up_w[i, 3]
+                for c in range(3):
+                    vals[i, c] = (((0.0 + w0 * vals[j0, c]) + w1 * vals[j1, c]) + w2 * vals[j2, c]) + w3 * vals[j3, c]
+    for i in range(off[1]):
+        for c in range(3):
+            out[i, c] = vals[i, c]
+
+
 # ---------------------------------------------------------------------------------------------
 # numpy reference (same definitions, vectorised)
 
@@ -314,12 +521,213 @@ def _nn_fill_numpy(reached, adjacency):
 
 
 # ---------------------------------------------------------------------------------------------
+# "mean" mode: texel means, IDW only into empty texels, push-pull fill (shared by both backends)
+
+
+@functools.lru_cache(maxsize=8)
+def _texel_sr_flat(face_size: int) -> np.ndarray:
+    out = cubemap.texel_solid_angles(face_size).reshape(-1).astype(np.float64)
+    out.setflags(write=False)
+    return out
+
+
+@functools.lru_cache(maxsize=8)
+def _pyramid(face_size: int) -> tuple[tuple[int, np.ndarray, np.ndarray, np.ndarray], ...]:
+    """Per coarser level (size, down (n_fine,), up_idx (n_fine, 4), up_w (n_fine, 4)): the coarse
+    texel each fine texel falls in, and the four coarse texels (across seams) and bilinear weights
+    at each fine texel's centre. Sizes halve (rounding up) down to 1 texel a face."""
+    levels = []
+    rf = face_size
+    while rf > 1:
+        rc = (rf + 1) // 2
+        f, i, j = (a.ravel() for a in np.meshgrid(np.arange(6), np.arange(rf), np.arange(rf), indexing="ij"))
+        scale = rc / rf
+        down = (f * rc + np.floor((i + 0.5) * scale).astype(np.int64)) * rc + np.floor((j + 0.5) * scale).astype(np.int64)
+        u = (i + 0.5) * scale - 0.5
+        v = (j + 0.5) * scale - 0.5
+        i0, j0 = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
+        fu, fv = u - i0, v - j0
+        ext = _extended_grid(rc, 1)
+        idx = np.stack([ext[f, i0 + 1 + di, j0 + 1 + dj] for di, dj in ((0, 0), (0, 1), (1, 0), (1, 1))], 1)
+        w = np.stack([(1 - fu) * (1 - fv), (1 - fu) * fv, fu * (1 - fv), fu * fv], 1)
+        for a in (down, idx, w):
+            a.setflags(write=False)
+        levels.append((rc, down, idx.astype(np.int64), w))
+        rf = rc
+    return tuple(levels)
+
+
+@functools.lru_cache(maxsize=8)
+def _pyramid_flat(face_size: int):
+    """_pyramid as flat read-only arrays for _push_pull_kernel: (off, down, up_idx, up_w)."""
+    levels = _pyramid(face_size)
+    sizes = [6 * face_size * face_size] + [6 * rc * rc for rc, *_ in levels]
+    off = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    down = np.concatenate([lv[1] for lv in levels]).astype(np.int64)
+    up_idx = np.ascontiguousarray(np.concatenate([lv[2] for lv in levels]), dtype=np.int64)
+    up_w = np.ascontiguousarray(np.concatenate([lv[3] for lv in levels]), dtype=np.float64)
+    for a in (off, down, up_idx, up_w):
+        a.setflags(write=False)
+    return off, down, up_idx, up_w
+
+
+def _push_pull(values: np.ndarray, known: np.ndarray, face_size: int) -> np.ndarray:
+    """Fill texels not ``known`` (6 R R,) smoothly: push known means down a seam-aware pyramid,
+    then pull back up with bilinear interpolation across faces; known texels keep their values."""
+    levels = _pyramid(face_size)
+    vals, oks = [values], [known]
+    for rc, down, _, _ in levels:
+        nc = 6 * rc * rc
+        w = oks[-1].astype(np.float64)
+        wsum = np.bincount(down, w, nc)
+        vs = np.stack([np.bincount(down, w * vals[-1][:, c], nc) for c in range(3)], 1)
+        ok = wsum > 0
+        vc = np.zeros((nc, 3))
+        vc[ok] = vs[ok] / wsum[ok, None]
+        vals.append(vc)
+        oks.append(ok)
+    final, ok = vals[-1].copy(), oks[-1].copy()
+    adjacency = _adjacency(1) if levels else _adjacency(face_size)
+    while not ok.all():  # 1 texel a face: empty faces take the mean of their known neighbours
+        new = ok.copy()
+        for f in np.flatnonzero(~ok):
+            nbr = [b for b in adjacency[f] if ok[b]]
+            if nbr:
+                final[f] = final[nbr].mean(axis=0)
+                new[f] = True
+        ok = new
+    for level in range(len(levels) - 1, -1, -1):
+        _, _, up_idx, up_w = levels[level]
+        up = np.einsum("nk,nkc->nc", up_w, final[up_idx])
+        final = np.where(oks[level][:, None], vals[level], up)
+    return final
+
+
+def _face_st_reciprocal(d):
+    """cubemap.directions_to_face_st, dividing by the major component as x * (1 / major) like the
+    texel-mean kernel (one division per sample), so both backends bin every sample alike."""
+    x, y, z = d[:, 0], d[:, 1], d[:, 2]
+    ax, ay, az = np.abs(x), np.abs(y), np.abs(z)
+    major_x = (ax >= ay) & (ax >= az)
+    major_y = ~major_x & (ay >= az)
+    face = np.where(major_x, np.where(x >= 0, 0, 1), np.where(major_y, np.where(y >= 0, 2, 3), np.where(z >= 0, 4, 5)))
+    inv = 1.0 / np.maximum(np.maximum(ax, ay), az)
+    x, y, z = x * inv, y * inv, z * inv
+    s = np.select([face == 0, face == 1, face == 4, face == 5], [-z, z, x, -x], default=x)
+    t = np.select([face == 2, face == 3], [z, -z], default=-y)
+    return face, np.clip(s, -1.0, 1.0), np.clip(t, -1.0, 1.0)
+
+
+def _texel_means_numpy(d, rad, solid, face_size):
+    face, s, t = _face_st_reciprocal(d)
+    row, col = cubemap.st_to_texel_coords(s, t, face_size)
+    last = face_size - 1
+    ri = np.clip(np.floor(row + 0.5), 0, last).astype(np.int64)
+    ci = np.clip(np.floor(col + 0.5), 0, last).astype(np.int64)
+    texel = (face.astype(np.int64) * face_size + ri) * face_size + ci
+    w = _texel_sr_flat(face_size)[texel]
+    known = np.zeros(texel.shape, bool)
+    if solid is not None:
+        sp = solid.astype(np.float64)
+        known = (sp > 0) & np.isfinite(sp)
+        w = np.where(known, sp, w)
+    n = 6 * face_size * face_size
+    r64 = rad.astype(np.float64)
+    cols = [r64[:, 0], r64[:, 1], r64[:, 2], row, col]
+    wsum = np.zeros((2, n))
+    acc = np.zeros((2, n, 5))
+    for k, sel in enumerate((known, ~known)):
+        wsum[k] = np.bincount(texel[sel], w[sel], n)
+        acc[k] = np.stack([np.bincount(texel[sel], (w * c)[sel], n) for c in cols], 1)
+    return wsum, acc
+
+
+def _blend_sets(wsum, acc, texel_sr):
+    """Per texel (weight (n,), weighted sums (n, 5)) of the two sample sets: samples of known solid
+    angle cover a fraction c = min(1, sum / texel solid angle) of the texel; point samples (unknown
+    solid angle) stand for the rest. A texel holding one set only takes that set's mean."""
+    has_k, has_p = wsum[0] > 0, wsum[1] > 0
+    c = np.where(has_p, np.minimum(wsum[0] / texel_sr, 1.0), 1.0)
+    c = np.where(has_k, c, 0.0)
+    total = np.zeros(wsum.shape[1])
+    means = np.zeros(acc.shape[1:])
+    for k, frac, has in ((0, c, has_k), (1, 1.0 - c, has_p)):
+        m = np.where(has, frac, 0.0)
+        means[has] += m[has, None] * acc[k, has] / wsum[k, has, None]
+        total += m
+    return total, means
+
+
+def _compose_mean(d, rad, solid, r, radius, backend) -> ComposeResult:
+    n_texels = 6 * r * r
+    if backend == "numba":
+        wsum = np.zeros((2, n_texels))
+        acc = np.zeros((2, n_texels, 5))
+        has = solid is not None
+        sol = solid if has else np.zeros(0, np.float32)
+        bad = _texel_mean_kernel(d, rad, sol, has, r, _texel_sr_flat(r), wsum, acc)
+        if bad >= 0:
+            raise ComposeInputError(f"compose_cubemap: sample {bad} is not finite or its direction is the zero vector")
+    else:
+        wsum, acc = _texel_means_numpy(d, rad, solid, r)
+    # From here on acc holds per-texel means (values, centroid row, col) and wsum marks reached.
+    if backend == "numba":
+        values = np.empty((n_texels, 3))
+        mask = np.empty(n_texels, bool)
+        _blend_kernel(wsum, acc, _texel_sr_flat(r), values, mask)
+        acc = acc[0]
+        reached = mask  # src below is taken before the spread marks more texels
+    else:
+        wsum, acc = _blend_sets(wsum, acc, _texel_sr_flat(r))
+        reached = wsum > 0
+        values = np.zeros((n_texels, 3))
+        values[reached] = acc[reached, :3]
+        mask = reached.copy()
+    src = np.flatnonzero(reached) if radius > 0 else np.zeros(0, np.intp)
+    if radius > 0 and src.size:
+        # IDW from each reached texel's weighted sample centroid, only into texels no sample reached.
+        face_t = (src // (r * r)).astype(np.int64)
+        row_c = acc[src, 3]
+        col_c = acc[src, 4]
+        val = np.ascontiguousarray(values[src], dtype=np.float32)
+        offsets = _diamond_offsets(radius)
+        margin = max(radius, 1)
+        ext = _extended_grid(r, margin)
+        if backend == "numba":
+            w2 = np.zeros(n_texels)
+            v2 = np.zeros((n_texels, 3))
+            stamp = np.full(n_texels, -1, dtype=np.int32)
+            _idw_kernel(face_t, row_c, col_c, val, offsets, ext, r, margin, w2, v2, stamp)
+            _spread_into_empty_kernel(w2, v2, values, mask)
+        else:
+            w2, v2, ecount, esum = _idw_numpy(face_t, row_c, col_c, val, offsets, ext, r, margin, n_texels)
+            exact = ecount > 0
+            got = exact | (w2 > 0)
+            spread_val = np.zeros((n_texels, 3))
+            weighted = got & ~exact
+            spread_val[weighted] = v2[weighted] * (1.0 / w2[weighted, None])
+            spread_val[exact] = esum[exact] * (1.0 / ecount[exact, None])
+            spread = got & ~reached
+            values[spread] = spread_val[spread]
+            mask |= spread
+    if backend == "numba":
+        out = np.empty((n_texels, 3), np.float32)
+        _push_pull_kernel(values, mask, *_pyramid_flat(r), _adjacency(1), out)
+        faces = out.reshape(6, r, r, 3)
+    else:
+        faces = _push_pull(values, mask, r).astype(np.float32).reshape(6, r, r, 3)
+    return ComposeResult(faces, mask.reshape(6, r, r), int(d.shape[0]))
+
+
+# ---------------------------------------------------------------------------------------------
 # public API
 
 
-def _prepare(directions, radiance, face_size, radius_texels, backend):
+def _check_params(face_size, radius_texels, backend, mode):
     if backend not in BACKENDS:
         raise ComposeInputError(f"compose_cubemap: backend must be one of {BACKENDS}, not {backend!r}")
+    if mode not in MODES:
+        raise ComposeInputError(f"compose_cubemap: mode must be one of {MODES}, not {mode!r}")
     if isinstance(face_size, bool) or not isinstance(face_size, (int, np.integer)):
         raise ComposeInputError(f"compose_cubemap: face_size must be an int, got {face_size!r}")
     if not MIN_FACE_SIZE <= face_size <= MAX_FACE_SIZE:
@@ -330,12 +738,22 @@ def _prepare(directions, radiance, face_size, radius_texels, backend):
         raise ComposeInputError(
             f"compose_cubemap: radius_texels {radius_texels} outside 0..{min(MAX_RADIUS_TEXELS, face_size)}"
         )
-    d = np.asarray(directions, dtype=np.float64)
-    rad = np.asarray(radiance, dtype=np.float32)
+
+
+def _check_shapes(d, rad, solid):
     if d.ndim != 2 or d.shape[1] != 3:
         raise ComposeInputError(f"compose_cubemap: directions must be (N, 3), got shape {d.shape}")
     if rad.shape != d.shape:
         raise ComposeInputError(f"compose_cubemap: radiance shape {rad.shape} does not match directions {d.shape}")
+    if solid is not None and solid.shape != (d.shape[0],):
+        raise ComposeInputError(f"compose_cubemap: solid_angle_sr must be ({d.shape[0]},), got {solid.shape}")
+
+
+def _prepare(directions, radiance, face_size, radius_texels, backend, mode="thesis", solid=None):
+    _check_params(face_size, radius_texels, backend, mode)
+    d = np.asarray(directions, dtype=np.float64)
+    rad = np.asarray(radiance, dtype=np.float32)
+    _check_shapes(d, rad, solid)
     if not np.all(np.isfinite(d)) or not np.all(np.isfinite(rad)):
         raise ComposeInputError("compose_cubemap: directions and radiance must be finite")
     if d.shape[0] and np.any(np.max(np.abs(d), axis=1) == 0.0):
@@ -350,13 +768,43 @@ def compose_cubemap(
     face_size: int = 64,
     radius_texels: int = 0,
     backend: str = "numba",
+    mode: str = "mean",
+    solid_angle_sr: np.ndarray | None = None,
 ) -> ComposeResult:
     """Compose a cube map from samples (see the module docstring for the exact definitions).
 
     directions (N, 3) float, non-zero (need not be unit), target frame, pointing to the light;
     radiance (N, 3) float linear RGB. face_size 16..512; radius_texels 0..min(64, face_size).
+    mode "mean" (default): each texel is the solid-angle weighted mean of its samples
+    (``solid_angle_sr`` (N,), a value <= 0 or NaN = unknown = the texel's solid angle), IDW within
+    the radius only into texels no sample reached, push-pull fill of the rest; "thesis": GLEAM's
+    IDW + nearest-neighbour fill (solid angles ignored).
     Returns ComposeResult(faces (6, R, R, 3) float32, idw_mask (6, R, R) bool, sample_count).
     """
+    if mode == "thesis":
+        return _compose_thesis(directions, radiance, face_size, radius_texels, backend)
+    _check_params(face_size, radius_texels, backend, mode)
+    solid = None if solid_angle_sr is None else np.asarray(solid_angle_sr, dtype=np.float32).reshape(-1)
+    r = int(face_size)
+    if backend == "numba":
+        # No float64 copy and no separate finiteness scan: the kernel reads float32 or float64 and
+        # checks every value as it goes (dense frames reach a million samples).
+        d = np.asarray(directions)
+        if d.dtype not in (np.float32, np.float64):
+            d = d.astype(np.float64)
+        d = np.ascontiguousarray(d)
+        rad = np.ascontiguousarray(radiance, dtype=np.float32)
+        _check_shapes(d, rad, solid)
+        if solid is not None:
+            solid = np.ascontiguousarray(solid)
+    else:
+        d, rad = _prepare(directions, radiance, face_size, radius_texels, backend, mode, solid)
+    if d.shape[0] == 0:
+        return ComposeResult(np.zeros((6, r, r, 3), np.float32), np.zeros((6, r, r), bool), 0)
+    return _compose_mean(d, rad, solid, r, int(radius_texels), backend)
+
+
+def _compose_thesis(directions, radiance, face_size, radius_texels, backend) -> ComposeResult:
     d, rad = _prepare(directions, radiance, face_size, radius_texels, backend)
     r = int(face_size)
     radius = int(radius_texels)
@@ -402,13 +850,17 @@ def compose_cubemap_reference(
     *,
     face_size: int = 64,
     radius_texels: int = 0,
+    mode: str = "mean",
+    solid_angle_sr: np.ndarray | None = None,
 ) -> ComposeResult:
     """The plain-numpy reference of compose_cubemap (same definitions, same result)."""
-    return compose_cubemap(directions, radiance, face_size=face_size, radius_texels=radius_texels, backend="numpy")
+    return compose_cubemap(directions, radiance, face_size=face_size, radius_texels=radius_texels, backend="numpy",
+                           mode=mode, solid_angle_sr=solid_angle_sr)
 
 
 def warm_up() -> None:
     """Load (or compile, first time) the numba kernels so the first real update is not slow."""
     rng = np.random.default_rng(0)
     d = rng.normal(size=(8, 3))
-    compose_cubemap(d, np.ones((8, 3), np.float32), face_size=MIN_FACE_SIZE, radius_texels=1)
+    for mode in MODES:
+        compose_cubemap(d, np.ones((8, 3), np.float32), face_size=MIN_FACE_SIZE, radius_texels=1, mode=mode)

@@ -4,6 +4,7 @@ marker loss, a host that goes away and comes back, and ``--once`` on an HDR imag
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import json
 import math
 import time
@@ -18,6 +19,7 @@ from gleam_node.outputs import metrics
 from gleam_node.config import NodeConfig
 from gleam_node.policy import Policy, get_policy
 from gleam_node.runtime import NodeRuntime, UpdateRecord
+from inproc_host import start_host  # tests/integration is on sys.path
 from gleam_node.synthetic import SyntheticCamera, SyntheticConfig
 
 LAMP_OFF_S = 1.5  # scene time at which the lamp switches off
@@ -55,8 +57,11 @@ def _lamp_value(faces: np.ndarray, direction: np.ndarray) -> float:
 @pytest.mark.parametrize("policy_name", ["freshness-5", "resolution-2"])
 def test_lamp_off_leaves_fresh_maps_and_lingers_in_resolution_maps(policy_name, tmp_path):
     """Thesis §4.1.4/§4.2.3: freshness purges stale light within max age + one update interval;
-    resolution keeps the lamp's old samples (up to its 1 s age) and the lamp lingers."""
-    policy = get_policy(policy_name)
+    resolution keeps the lamp's old samples (up to its 1 s age) and the lamp lingers.
+
+    The own map is built from the sent lists here (own_map "list", the thesis's way): with the
+    default whole-frame own map the newest frame replaces older ones wherever it sees."""
+    policy = dataclasses.replace(get_policy(policy_name), own_map="list")
     cams: list[SyntheticCamera] = []
 
     def opener():
@@ -226,7 +231,10 @@ def test_once_on_an_hdr_image_with_a_static_pose_writes_all_outputs(tmp_path, ca
                  "equirect.hdr", "sh9.json", "light.json", "stats.json"):
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
     stats = json.loads((out / "stats.json").read_text())
-    assert stats["frames_sampled"] == 1 and stats["cubemap"]["sample_count"] == 2000
+    # The own map uses the whole frame (every usable ball pixel), more than the 2000-sample list.
+    assert stats["frames_sampled"] == 1 and stats["cubemap"]["sample_count"] == stats["samples"]["own_frame_samples"] > 2000
+    rejected = stats["samples"]["rejected_pixels"]
+    assert rejected["total"] == rejected["last_update"] and rejected["total"].get("grazing", 0) > 0
     assert stats["running"] is False and stats["stop_reason"] == "--once done"
     assert stats["times_ms"]["outputs"]["n"] == 1  # the map is written once, not again at shutdown
     faces = np.load(out / "cubemap.npz")["faces"]
@@ -246,7 +254,6 @@ def test_once_with_a_curve_host_composes_with_the_replayed_peer_list(tmp_path):
     """Over CurveZMQ, a --once node joins first and gets the host's replay of a live peer's newest
     list, so its single map has two viewpoints."""
     from gleam_host.keys import generate_keypair
-    from gleam_host.server import HostConfig, serve
 
     keys, authorised = tmp_path / "keys", tmp_path / "authorised"
     keys.mkdir()
@@ -261,16 +268,7 @@ def test_once_with_a_curve_host_composes_with_the_replayed_peer_list(tmp_path):
     policy = Policy("once-test", "coverage", 300, 1, 2000, 100, 16, 1)
 
     async def scenario():
-        stop_host = asyncio.Event()
-        ready = tmp_path / "ready"
-        host = asyncio.create_task(serve(HostConfig(bind="tcp://127.0.0.1:*", ready_file=ready, stats_interval_s=0,
-                                                    curve_dir=authorised, curve_secret_key=host_secret),
-                                         shutdown_trigger=stop_host))
-        deadline = time.monotonic() + 10
-        while not ready.exists():
-            assert time.monotonic() < deadline, "host never became ready"
-            await asyncio.sleep(0.02)
-        endpoint = ready.read_text().strip()
+        host, stop_host, endpoint = await start_host(tmp_path, curve_dir=authorised, curve_secret_key=host_secret)
         peer_sent = asyncio.Event()
         peer: NodeRuntime | None = None
 
