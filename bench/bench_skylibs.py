@@ -9,7 +9,7 @@ and 1024 px) go through
   - the whole ``gleam-node run --once`` CLI on the crop saved as float32 PFM (wall time of the
     process, its policy capped at 200,000 samples per frame as every policy is).
 Each result is compared with the probe's own 64² cube map (texel means of its native 256² faces):
-log-luminance correlation (solid-angle weighted, luminance floored at 1e-3 of the truth's mean),
+log-luminance correlation (``sampling.mirror_ball.log_luminance_correlation``: solid-angle weighted),
 SH9 irradiance error (RMS over normals / RMS truth) and time (median of --repeats, single thread).
 
 skylibs' 'sphere' world has the ball's centre at -z, x right, y up; the probe frame here (gleam's
@@ -46,25 +46,14 @@ import mirror_ball_crops as crops  # noqa: E402
 from gleam_node.capture.frame import Frame  # noqa: E402
 from gleam_node.capture.intrinsics import load_intrinsics  # noqa: E402
 from gleam_node.mapping import compose, cubemap  # noqa: E402
-from gleam_node.mapping.lighting import luminance  # noqa: E402
 from gleam_node.outputs import metrics  # noqa: E402
 from gleam_node.pose.target import load_target  # noqa: E402
 from gleam_node.pose.tracking import Pose  # noqa: E402
 from gleam_node.sampling.frame import sample_frame  # noqa: E402
+from gleam_node.sampling.mirror_ball import log_luminance_correlation  # noqa: E402
 
 FACE_SIZE = 64
 PROBES = ("probes/grace_cross.hdr", "probes/stpeters_cross.hdr")
-
-
-def log_luminance_correlation(estimate: np.ndarray, truth: np.ndarray) -> float:
-    """Solid-angle-weighted Pearson correlation of ln(luminance) of two (6, R, R, 3) cube maps."""
-    w = cubemap.texel_solid_angles(truth.shape[1]).reshape(-1)
-    lt = luminance(truth).reshape(-1).astype(np.float64)
-    le = luminance(estimate).reshape(-1).astype(np.float64)
-    floor = 1e-3 * float((lt * w).sum() / w.sum())
-    a, b = np.log(np.maximum(le, floor)), np.log(np.maximum(lt, floor))
-    a, b = a - (a * w).sum() / w.sum(), b - (b * w).sum() / w.sum()
-    return float((a * b * w).sum() / np.sqrt((a * a * w).sum() * (b * b * w).sum()))
 
 
 def scores(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
