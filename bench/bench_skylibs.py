@@ -7,9 +7,9 @@ and 1024 px) go through
   - gleam's library path (``sample_frame`` with every pixel, no cap, then ``compose_cubemap`` at
     64², radius 0), and
   - the whole ``gleam-node run --once`` CLI on the crop saved as float32 PFM (wall time of the
-    process, its policy capped at 200,000 samples per frame as every policy is).
+    process; it samples with the default 80° grazing limit).
 Each result is compared with the probe's own 64² cube map (texel means of its native 256² faces):
-log-luminance correlation (``sampling.mirror_ball.log_luminance_correlation``: solid-angle weighted),
+log-luminance correlation (``gleam_node.mirror_ball.log_luminance_correlation``: solid-angle weighted),
 SH9 irradiance error (RMS over normals / RMS truth) and time (median of --repeats, single thread).
 
 skylibs' 'sphere' world has the ball's centre at -z, x right, y up; the probe frame here (gleam's
@@ -50,7 +50,7 @@ from gleam_node.outputs import metrics  # noqa: E402
 from gleam_node.pose.target import load_target  # noqa: E402
 from gleam_node.pose.tracking import Pose  # noqa: E402
 from gleam_node.sampling.frame import sample_frame  # noqa: E402
-from gleam_node.sampling.mirror_ball import log_luminance_correlation  # noqa: E402
+from gleam_node.mirror_ball import log_luminance_correlation  # noqa: E402
 
 FACE_SIZE = 64
 PROBES = ("probes/grace_cross.hdr", "probes/stpeters_cross.hdr")
