@@ -74,6 +74,7 @@ def freeze_for_exit() -> None:
 
 def warm_kernels() -> None:
     """Compile (or load from the cache) the numba kernels a sphere target's update runs."""
+    from gleam_node.capture import exposure  # noqa: F401 - HDR brackets' kernels compile when imported
     from gleam_node.mapping import compose
     from gleam_node.sampling import frame  # noqa: F401 - its kernels compile when imported
 
