@@ -78,6 +78,7 @@ class DemoConfig:
     status_interval_s: float = 1.0
     log_level: str = "INFO"
     comparison_tile_px: int = 160
+    serve: bool = True  # every node's viewer page and the host's dashboard on loopback ports
     # Cameras as people have them (gleam_demo.cameras): 8-bit, bracketed, own exposure and gain.
     bracket: int = 3
     bracket_stops: float = 4.0
@@ -141,6 +142,8 @@ class _Child:
     exit_code: int | None = None
     killed: bool = False
     peers_seen: set = dataclasses.field(default_factory=set)
+    # Nodes whose samples were in this node's map at some status poll during the run.
+    map_nodes_seen: set = dataclasses.field(default_factory=set)
     _files: list = dataclasses.field(default_factory=list)
 
     def start(self, stdout_path: Path | None = None) -> None:
@@ -328,14 +331,32 @@ def _camera_spec(azimuth_deg: float, config: DemoConfig, epoch_s: float, index: 
 
 
 def _node_argv(node_id: str, camera: str, out_dir: Path, config: DemoConfig, host: str | None,
-               index: int = 0) -> list[str]:
+               index: int = 0, serve_port: int | None = None) -> list[str]:
     argv = _entry_command("gleam_node.cli") + ["run", "--camera", camera, "--node-id", node_id,
                                                "--policy", config.policy, "--bandwidth", config.bandwidth,
                                                "--out", str(out_dir), "--log-level", config.log_level,
                                                *_node_camera(index, config).argv]
     if host is not None:
         argv += ["--host", host]
+    if serve_port is not None:
+        argv += ["--serve", f"127.0.0.1:{serve_port}"]
     return argv
+
+
+def _free_ports(n: int) -> list[int]:
+    """n distinct free loopback TCP ports (held open together while picking, so they differ)."""
+    import socket
+
+    socks = []
+    try:
+        for _ in range(n):
+            s = socket.socket()
+            s.bind(("127.0.0.1", 0))
+            socks.append(s)
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
 
 
 def _prepare_out_dir(out: Path) -> dict[str, Path]:
@@ -356,11 +377,13 @@ def run_demo(
     *,
     stop_event: threading.Event | None = None,
     on_status: Callable[[str], None] | None = None,
+    on_urls: Callable[[dict[str, str]], None] | None = None,
 ) -> dict:
     """Run the demo and write its results; returns the report (also in ``out_dir/report.json``).
 
     ``stop_event`` ends the run early (Ctrl-C); ``on_status`` receives the status table text every
-    ``status_interval_s``. Raises DemoError if a participant fails to start or dies.
+    ``status_interval_s``; ``on_urls`` gets {name: page URL} once everyone is up (``config.serve``).
+    Raises DemoError if a participant fails to start or dies.
     """
     from gleam_node import policy as policy_mod
     from protocol.bandwidth import parse_rate
@@ -372,13 +395,18 @@ def run_demo(
     out = Path(config.out_dir)
     dirs = _prepare_out_dir(out)
     ready_file = dirs["logs"] / "host.endpoint"
+    node_ids = [f"node-{k}" for k in range(config.nodes)]
+    ports = dict(zip(["host", *node_ids, SINGLE_NODE_ID], _free_ports(config.nodes + 2))) if config.serve else {}
+    urls = {name: f"http://127.0.0.1:{port}/" for name, port in ports.items()}
+    if not config.include_single:
+        urls.pop(SINGLE_NODE_ID, None)
     host = _Child("host", _entry_command("gleam_host.cli") + [
         "--bind", "tcp://127.0.0.1:*", "--ready-file", str(ready_file), "--log-level", config.log_level,
         "--stats-file", str(dirs["logs"] / "host-stats.json"),
         # Each node's budget at the host: room above its own cap (uncapped nodes: no budget).
-        "--node-bandwidth", "0" if bandwidth_bytes_per_s <= 0 else f"{max(128_000, 2 * bandwidth_bytes_per_s):.0f}"],
+        "--node-bandwidth", "0" if bandwidth_bytes_per_s <= 0 else f"{max(128_000, 2 * bandwidth_bytes_per_s):.0f}"]
+        + (["--serve", f"127.0.0.1:{ports['host']}"] if config.serve else []),
         dirs["logs"] / "host.log", None)
-    node_ids = [f"node-{k}" for k in range(config.nodes)]
     azimuths = [360.0 * k / config.nodes for k in range(config.nodes)]
     nodes: list[_Child] = []
     started_at = time.monotonic()
@@ -393,11 +421,11 @@ def run_demo(
         for k, (node_id, azimuth) in enumerate(zip(node_ids, azimuths)):
             node_out = dirs["nodes"] / node_id
             nodes.append(_Child(node_id, _node_argv(node_id, _camera_spec(azimuth, config, epoch_s, k), node_out, config,
-                                                    endpoint, k),
+                                                    endpoint, k, serve_port=ports.get(node_id)),
                                 dirs["logs"] / f"{node_id}.log", node_out))
         if config.include_single:
             nodes.append(_Child(SINGLE_NODE_ID, _node_argv(SINGLE_NODE_ID, _camera_spec(azimuths[0], config, epoch_s),
-                                                           dirs["single"], config, None),
+                                                           dirs["single"], config, None, serve_port=ports.get(SINGLE_NODE_ID)),
                                 dirs["logs"] / f"{SINGLE_NODE_ID}.log", dirs["single"]))
         for node in nodes:
             node.start(stdout_path=dirs["logs"] / f"{node.name}.stdout")
@@ -408,6 +436,8 @@ def run_demo(
                          children=[host, *nodes], what="every node's first stats.json"):
             raise _Interrupted
         run_started = time.monotonic()
+        if urls and on_urls is not None:
+            on_urls(urls)
         log.info("all %d nodes are up after %.1f s; running for %.0f s", len(nodes), run_started - started_at,
                  config.run_time_s)
         previous: dict[str, tuple[float, dict | None]] = {}
@@ -425,6 +455,10 @@ def run_demo(
                     if isinstance(peers, list):
                         # Final stats may list fewer: the peers leave at the same time on shutdown.
                         node.peers_seen.update(str(p) for p in peers)
+                    map_nodes = _get(stats, "cubemap", "nodes")
+                    if isinstance(map_nodes, list):
+                        # Likewise the final map: a peer that stopped first has aged out of it.
+                        node.map_nodes_seen.update(str(n) for n in map_nodes)
             if on_status is not None:
                 on_status(format_status_table(rows, elapsed, config.run_time_s))
             for child in (host, *nodes):
@@ -450,6 +484,8 @@ def run_demo(
     exit_codes = {c.name: c.exit_code for c in (host, *nodes)}
     failed = {name: code for name, code in exit_codes.items() if code != 0}
     report = build_report(config, policy, bandwidth_bytes_per_s, nodes, host, run_time_s, dirs)
+    if urls:
+        report["pages"] = urls
     from gleam_node.outputs.files import write_json_atomic
 
     write_json_atomic(out / "report.json", report)
@@ -480,6 +516,7 @@ def build_report(config: DemoConfig, policy, bandwidth_bytes_per_s: float, nodes
         entry["pid"] = None if node.process is None else node.process.pid
         if node.name != SINGLE_NODE_ID:
             entry["peers_seen"] = sorted(node.peers_seen)
+            entry["map_nodes_seen"] = sorted(node.map_nodes_seen)
         entry["out_dir"] = str(node.out_dir)
         per_node[node.name] = entry
         faces = _load_faces(node.out_dir / "cubemap.npz")
@@ -655,6 +692,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--same-gain", action="store_true", help="every node's camera with the same colour gain")
     parser.add_argument("--log-level", default="WARNING", help="log level of the demo and its children (default WARNING)")
     parser.add_argument("--quiet", action="store_true", help="no live status table")
+    parser.add_argument("--serve", action=argparse.BooleanOptionalAction, default=True,
+                        help="serve every node's viewer page and the host's dashboard on loopback and print "
+                             "their URLs (default on; --no-serve: none)")
     return parser
 
 
@@ -671,7 +711,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                             camera_options=args.camera_options,
                             log_level=logging.getLevelName(level), bracket=args.bracket,
                             bracket_stops=args.bracket_stops, vary_exposure=not args.same_exposure,
-                            vary_gain=not args.same_gain)
+                            vary_gain=not args.same_gain, serve=args.serve)
     except DemoError as exc:
         print(f"gleam-demo: {exc}", file=sys.stderr)
         return 2
@@ -693,8 +733,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         sys.stdout.flush()
         shown_lines = table.count("\n") + 1
 
+    def print_urls(urls: dict[str, str]) -> None:
+        nonlocal shown_lines
+        print("live pages (while the demo runs): " + "  ".join(f"{name} {url}" for name, url in urls.items()), flush=True)
+        shown_lines = 0  # the status table starts below
+
     try:
-        report = run_demo(config, stop_event=stop_event, on_status=None if args.quiet else show)
+        report = run_demo(config, stop_event=stop_event, on_status=None if args.quiet else show, on_urls=print_urls)
     except DemoError as exc:
         print(f"gleam-demo: {exc}", file=sys.stderr)
         return 1

@@ -1,10 +1,10 @@
 """``gleam-node``: run a node, print an ArUco marker, or calibrate a camera.
 
-    gleam-node [run] --camera SOURCE [--target FILE.toml] [--intrinsics FILE | --fov-deg F]
+    gleam-node [run] --camera SOURCE [--target FILE.toml | --ball auto|X,Y,R] [--intrinsics FILE | --fov-deg F]
         [--host tcp://127.0.0.1:PORT | --host-ready-file PATH] [--node-id ID]
         [--policy NAME | --policy-file FILE] [--bandwidth RATE] [--out DIR]
         [--seconds S | --frames N | --once] [--frame target|y-up]
-        [--curve-secret-key FILE --curve-server-key FILE] [--log-level INFO]
+        [--curve-secret-key FILE --curve-server-key FILE] [--serve [HOST:]PORT] [--log-level INFO]
     gleam-node marker --dictionary DICT_4X4_50 --id 0 --out marker.png [--size-px 800] [--side-m 0.10]
     gleam-node calibrate --camera SOURCE --out intrinsics.yaml [--squares-x 5 --squares-y 7 ...]
     gleam-node policies        # list the named policies
@@ -29,7 +29,8 @@ oldest sample age in ms), ``scheduler`` (samples per list, what limits it, AIMD 
 bracket, response), ``peer_gains`` (per peer: ``gain`` per channel, ``sigma_log``, ``texels``,
 ``state``), ``pose_failures`` by reason and, for synthetic
 cameras, ``quality`` against the scene's ground truth (``psnr_log_db`` is the PSNR to read;
-``psnr_linear_db`` is ruled by the sun's few texels).
+``psnr_linear_db`` is ruled by the sun's few texels); with ``--ball``, ``ball`` (the circle x, y, r
+in pixels, its mirror-ball score and the score's parts, how it was found, orthographic or not).
 
 ``--camera synthetic[:k=v,...]`` renders gleam_node.synthetic's scene (options in the README and in
 gleam_node.capture.camera); with ``--target FILE`` it draws that target's marker and object.
@@ -69,7 +70,10 @@ def _default_node_id() -> str:
 def _run_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="gleam-node run", description="Run a gleam node (capture, share, compose).")
     p.add_argument("--camera", required=True, help='"0", a video/image/folder/glob, a URL, or "synthetic[:k=v,...]"')
-    p.add_argument("--target", type=pathlib.Path, help="target TOML (marker/board/static pose + object)")
+    t = p.add_mutually_exclusive_group()
+    t.add_argument("--target", type=pathlib.Path, help="target TOML (marker/board/static pose + object)")
+    t.add_argument("--ball", help='a chrome ball without a marker: "auto" (find it) or X,Y,R in pixels; '
+                                  "the map is in the camera frame")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--intrinsics", type=pathlib.Path, help="OpenCV YAML/JSON camera intrinsics")
     g.add_argument("--fov-deg", type=float, help="horizontal field of view if no intrinsics file")
@@ -106,6 +110,8 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--write-interval-s", type=float, default=1.0, help="how often outputs are rewritten")
     p.add_argument("--no-quality", action="store_true", help="skip the ground-truth comparison (synthetic)")
     p.add_argument("--quality-interval-s", type=float, default=2.0, help="ground-truth comparison period")
+    p.add_argument("--serve", metavar="[HOST:]PORT", default=None,
+                   help="serve the viewer page, /ws map stream and /api/state (loopback unless HOST is given)")
     p.add_argument("--log-level", default="INFO")
     return p
 
@@ -131,6 +137,10 @@ def build_config(args: argparse.Namespace):
         downlink = None if args.downlink_bandwidth is None else parse_rate(args.downlink_bandwidth)
     except ValueError as exc:
         raise ValueError(f"--bandwidth: {exc}") from None
+    if args.ball is not None:
+        from gleam_node.pose.ballfinder import parse_ball_spec
+
+        parse_ball_spec(args.ball)  # ValueError naming --ball
     node_id = args.node_id or _default_node_id()
     if not re.fullmatch(r"[A-Za-z0-9_.-]{1,64}", node_id):
         raise ValueError(f"--node-id {node_id!r}: use 1-64 characters of A-Z a-z 0-9 _ . -")
@@ -159,7 +169,7 @@ def build_config(args: argparse.Namespace):
 
         check_output_dir(args.out)  # now, not after the camera is up and the first map is composed
     return NodeConfig(
-        camera=args.camera, node_id=node_id, policy=policy, target_path=args.target,
+        camera=args.camera, node_id=node_id, policy=policy, target_path=args.target, ball=args.ball,
         intrinsics_path=args.intrinsics, fov_deg=args.fov_deg, camera_size=_size(args.camera_size),
         camera_fps=args.camera_fps, host=args.host, host_ready_file=args.host_ready_file,
         bandwidth_bytes_per_s=bandwidth, downlink_bytes_per_s=downlink, out_dir=args.out,
@@ -172,14 +182,26 @@ def build_config(args: argparse.Namespace):
         bracket_stops=args.bracket_stops, response_path=args.response, peer_gains=not args.no_peer_gains)
 
 
-async def _serve(runtime) -> int:
+async def _serve(runtime, serve_address: tuple[str, int] | None = None) -> int:
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         try:
             loop.add_signal_handler(sig, runtime.request_stop, signal.Signals(sig).name)
         except (NotImplementedError, RuntimeError):  # not the main thread / not POSIX
             pass
-    return await runtime.run()
+    if serve_address is None:
+        return await runtime.run()
+    from gleam_node.viewer.server import ViewerServer
+
+    viewer = ViewerServer(runtime, *serve_address)
+    try:
+        await viewer.start()
+    except OSError as exc:
+        raise ValueError(f"--serve {serve_address[0]}:{serve_address[1]}: {exc.strerror or exc}") from None
+    try:
+        return await runtime.run()
+    finally:
+        await viewer.stop()
 
 
 def _cmd_run(argv: list[str]) -> int:
@@ -187,13 +209,15 @@ def _cmd_run(argv: list[str]) -> int:
     _setup_logging(args.log_level)
     config = build_config(args)
     from gleam_node import fast_start
+    from gleam_node.viewer.http import parse_serve_address
 
+    serve_address = None if args.serve is None else parse_serve_address(args.serve)
     with fast_start.gc_paused(config.once):  # a single shot ends before cyclic garbage matters
         from gleam_node.runtime import NodeRuntime
 
         fast_start.skip_numba_blas_probe()  # ~0.1 s less before the first kernel loads
         runtime = NodeRuntime(config)
-        code = asyncio.run(_serve(runtime))
+        code = asyncio.run(_serve(runtime, serve_address))
     failure = runtime.stats().get("failure") if code else None
     if failure:
         print(f"gleam-node: {failure}", file=sys.stderr)

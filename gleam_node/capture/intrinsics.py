@@ -122,7 +122,12 @@ class Intrinsics:
     def undistort_points(self, points_px: np.ndarray) -> np.ndarray:
         """Normalized coordinates (N, 2) float64 of arbitrary pixel points (N, 2)."""
         pts = np.asarray(points_px, dtype=np.float64).reshape(-1, 1, 2)
-        return cv2.undistortPoints(pts, self.camera_matrix, self.dist_coeffs).reshape(-1, 2)
+        if not self.has_distortion:
+            return cv2.undistortPoints(pts, self.camera_matrix, self.dist_coeffs).reshape(-1, 2)
+        # OpenCV's default stops after 5 iterations, which leaves wide, strongly distorted lenses
+        # hundreds of pixels off in the corners; iterate until the reprojection converges.
+        return cv2.undistortPoints(pts, self.camera_matrix, self.dist_coeffs, None, None, None,
+                                   _UNDISTORT_CRITERIA).reshape(-1, 2)
 
     def _undistortion_table(self) -> tuple[np.ndarray, np.ndarray]:
         with _CACHE_LOCK:
@@ -137,6 +142,7 @@ class Intrinsics:
 
 
 _CACHE_LOCK = threading.Lock()
+_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
 
 
 def intrinsics_from_fov(fov_deg: float, width: int, height: int) -> Intrinsics:
@@ -231,3 +237,20 @@ def save_intrinsics(path: str | os.PathLike, intr: Intrinsics, *, rms_px: float 
     finally:
         fs.release()
     os.replace(tmp, path)
+
+
+def intrinsics_from_exif(path: str | os.PathLike, width: int, height: int) -> tuple[Intrinsics, str] | None:
+    """(ideal pinhole intrinsics of a width x height photo from its EXIF focal length, how) or None.
+
+    FocalLengthIn35mmFilm (on the 36x24 mm diagonal), else FocalLength with the focal-plane
+    resolution (gleam_node.capture.exif); square pixels, principal point at the centre, no
+    distortion. None when the photo says neither.
+    """
+    from gleam_node.capture.exif import read_exif
+
+    found = read_exif(path).focal_length_px(width, height)
+    if found is None:
+        return None
+    f, how = found
+    k = np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
+    return Intrinsics(k, np.zeros(5), width, height), f"{how}: f = {f:.1f} px for {width}x{height}"
