@@ -209,9 +209,12 @@ def _cmd_run(argv: list[str]) -> int:
     _setup_logging(args.log_level)
     config = build_config(args)
     from gleam_node import fast_start
-    from gleam_node.viewer.http import parse_serve_address
 
-    serve_address = None if args.serve is None else parse_serve_address(args.serve)
+    serve_address = None
+    if args.serve is not None:  # the viewer's aiohttp takes ~0.15 s to import: only when serving
+        from gleam_node.viewer.http import parse_serve_address
+
+        serve_address = parse_serve_address(args.serve)
     with fast_start.gc_paused(config.once):  # a single shot ends before cyclic garbage matters
         from gleam_node.runtime import NodeRuntime
 
