@@ -22,6 +22,8 @@ COPY gleam_demo ./gleam_demo
 # gleam's numba BVH instead.
 RUN case "$(uname -m)" in x86_64) extra="[embree]" ;; *) extra="" ;; esac \
     && python -m pip install --no-cache-dir ".$extra" && rm -rf /src
+# Compile the numba kernels into NUMBA_CACHE_DIR now, so no container pays for it at start.
+RUN python -m gleam_node.fast_start
 
 COPY docker/shaped-link.sh /usr/local/bin/gleam-shaped-link
 RUN chmod 0755 /usr/local/bin/gleam-shaped-link

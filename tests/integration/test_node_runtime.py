@@ -236,6 +236,7 @@ def test_once_on_an_hdr_image_with_a_static_pose_writes_all_outputs(tmp_path, ca
     rejected = stats["samples"]["rejected_pixels"]
     assert rejected["total"] == rejected["last_update"] and rejected["total"].get("grazing", 0) > 0
     assert stats["running"] is False and stats["stop_reason"] == "--once done"
+    assert stats["times_ms"]["outputs"]["n"] == 1  # the map is written once, not again at shutdown
     faces = np.load(out / "cubemap.npz")["faces"]
     truth = cam.scene.ground_truth_cubemap(faces.shape[1], 0.0)
     # The camera-facing half of the map (where the 2000 centre samples are) matches the scene.

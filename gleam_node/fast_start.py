@@ -1,0 +1,86 @@
+"""Process start-up and exit costs of the command-line programs (measured by bench/bench_startup.py).
+
+Two fixed costs of a short ``gleam-node`` run that are not gleam's work:
+
+- numba, when it loads its first kernel (also from its on-disk cache), imports its BLAS support,
+  which probes for SciPy by importing ``scipy.linalg`` (~0.1 s). gleam's kernels call no BLAS
+  routine, so ``skip_numba_blas_probe`` lets that probe fail once and then restores the import:
+  SciPy stays importable as usual (trimesh uses it for mesh targets); numba then uses its own
+  loop for the one helper the probe gates (``np.dot``-like inner products in jitted code).
+- Python's cyclic garbage collector runs over and over while numba and friends import (~0.1 s of
+  CPU). A single shot (``--once``) ends long before cyclic garbage could matter, so
+  ``gc_paused`` switches the collector off for it; plain reference counting still frees frames.
+- The interpreter's final garbage collections walk every object that numba, llvmlite, OpenCV and
+  numpy created (~0.15 s). ``freeze_for_exit`` moves them to the permanent generation just before
+  the program returns, so exit does not walk them; files and sockets are closed by then.
+
+numba's kernel cache (``cache=True``) lives in ``__pycache__`` beside each module; where that folder
+is not writable (a system-wide install), numba falls back to the per-user cache folder by itself,
+and ``NUMBA_CACHE_DIR`` overrides both. Either way only the first run after an install compiles;
+``python -m gleam_node.fast_start`` compiles the kernels of the sphere path ahead of time (the
+Dockerfile runs it, so containers start warm).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import gc
+import importlib
+import logging
+import sys
+
+log = logging.getLogger(__name__)
+
+_BLAS_PROBE = "scipy.linalg.cython_blas"
+
+
+def skip_numba_blas_probe() -> bool:
+    """Import numba's array-math registry without its SciPy BLAS probe; True if the probe was skipped.
+
+    Does nothing when SciPy's linalg is already loaded (the probe is then free) or numba's registry
+    is already imported.
+    """
+    if "numba.np.arraymath" in sys.modules or _BLAS_PROBE in sys.modules or "scipy.linalg" in sys.modules:
+        return False
+    sys.modules[_BLAS_PROBE] = None  # makes `import scipy.linalg.cython_blas` fail at once
+    try:
+        importlib.import_module("numba.np.arraymath")
+    except Exception as exc:  # noqa: BLE001 - an unknown numba layout: it probes again later, slower
+        log.debug("numba start-up shortcut not applied: %s", exc)
+        return False
+    finally:
+        if sys.modules.get(_BLAS_PROBE, 0) is None:
+            del sys.modules[_BLAS_PROBE]
+    return True
+
+
+@contextlib.contextmanager
+def gc_paused(active: bool = True):
+    """The cyclic garbage collector off inside the block (when ``active``), as it was afterwards."""
+    was_enabled = gc.isenabled()
+    if active:
+        gc.disable()
+    try:
+        yield
+    finally:
+        if active and was_enabled:
+            gc.enable()
+
+
+def freeze_for_exit() -> None:
+    """Keep the interpreter's exit from garbage-collecting every long-lived object (call last)."""
+    gc.freeze()
+
+
+def warm_kernels() -> None:
+    """Compile (or load from the cache) the numba kernels a sphere target's update runs."""
+    from gleam_node.capture import exposure  # noqa: F401 - HDR brackets' kernels compile when imported
+    from gleam_node.mapping import compose
+    from gleam_node.sampling import frame  # noqa: F401 - its kernels compile when imported
+
+    compose.warm_up()
+
+
+if __name__ == "__main__":  # pragma: no cover - the ahead-of-time warm step
+    skip_numba_blas_probe()
+    warm_kernels()
