@@ -316,6 +316,19 @@ def _splat_footprint(wsum, acc, f, row, col, w, area_texels, face_size, r0, r1, 
                      ww * row, ww * col)
 
 
+@nb.njit(cache=True, nogil=True, inline="always")
+def _split_1d(centre, half, i, last):
+    # A footprint at most a texel wide, [centre - half, centre + half] with centre in texel i:
+    # (overlap with i, overlap with its one neighbour or 0, the neighbour clamped to 0..last).
+    lo = centre - half
+    hi = centre + half
+    if lo < i - 0.5:
+        return hi - (i - 0.5), (i - 0.5) - lo, max(i - 1, 0)
+    if hi > i + 0.5:
+        return (i + 0.5) - lo, hi - (i + 0.5), min(i + 1, last)
+    return hi - lo, 0.0, i
+
+
 # Inputs typed read-only (writable arrays convert), float32 or float64 directions.
 _MEAN_SIG = [
     nb.int64(nb.types.Array(dt, 2, "C", readonly=True), nb.types.Array(nb.float32, 2, "C", readonly=True),
@@ -364,14 +377,41 @@ def _texel_mean_kernel(d, radiance, solid, has_solid, face_size, texel_sr, wsum,
         if has_solid:
             sp = np.float64(solid[p])
             if sp > 0.0 and np.isfinite(sp):
-                # A sample of known solid angle covers a square footprint of that area around it:
-                # spread it over the texels the square overlaps (module docstring, "Footprints").
-                half_side = 0.5 * min(max(np.sqrt(sp / w), MIN_FOOTPRINT_TEXELS), MAX_FOOTPRINT_TEXELS)
-                if (int(np.floor(row - half_side + 0.5)) != int(np.floor(row + half_side + 0.5))
-                        or int(np.floor(col - half_side + 0.5)) != int(np.floor(col + half_side + 0.5))):
-                    _splat_footprint(wsum, acc, f, row, col, sp, sp / w, face_size, r0, r1, r2)
-                    continue
-                w = sp  # inside its own texel: the run below
+                # A sample of known solid angle covers a square footprint of that area around it
+                # (module docstring, "Footprints"), of side sqrt(sp / w) texels. It stays inside its
+                # own texel when half its side is at most the distance m to the texel's nearest
+                # edge: (2 m)^2 w >= sp, no square root (the clamp to MIN_FOOTPRINT_TEXELS kept).
+                fr = row + 0.5 - ri
+                fc = col + 0.5 - ci
+                m = min(min(fr, 1.0 - fr), min(fc, 1.0 - fc))
+                if 4.0 * m * m * w < max(sp, (MIN_FOOTPRINT_TEXELS * MIN_FOOTPRINT_TEXELS) * w):
+                    if sp > w:  # wider than a texel (the rim of a ball): the general splat
+                        _splat_footprint(wsum, acc, f, row, col, sp, sp / w, face_size, r0, r1, r2)
+                        continue
+                    # At most a texel wide: it overlaps its own texel and at most one neighbour
+                    # row and column (the overlaps of _splat_footprint, computed directly); the
+                    # own texel's share joins the run below, the others go straight to memory.
+                    side = max(np.sqrt(sp / w), MIN_FOOTPRINT_TEXELS)
+                    half_side = 0.5 * side
+                    scale = sp * (1.0 / (side * side))
+                    oy, oy_n, i_n = _split_1d(row, half_side, ri, last)
+                    ox, ox_n, j_n = _split_1d(col, half_side, ci, last)
+                    base = f * face_size
+                    if ox_n > 0.0:
+                        ww = scale * (ox_n * oy)
+                        _add_run(wsum, acc, 0, (base + ri) * face_size + j_n, ww, ww * r0, ww * r1, ww * r2,
+                                 ww * row, ww * col)
+                    if oy_n > 0.0:
+                        ww = scale * (ox * oy_n)
+                        _add_run(wsum, acc, 0, (base + i_n) * face_size + ci, ww, ww * r0, ww * r1, ww * r2,
+                                 ww * row, ww * col)
+                        if ox_n > 0.0:
+                            ww = scale * (ox_n * oy_n)
+                            _add_run(wsum, acc, 0, (base + i_n) * face_size + j_n, ww, ww * r0, ww * r1,
+                                     ww * r2, ww * row, ww * col)
+                    w = scale * (ox * oy)
+                else:
+                    w = sp  # inside its own texel
                 k = 0
         if texel != cur or k != cur_k:
             # Dense samples come in image order, so runs share a texel: sum a run in registers

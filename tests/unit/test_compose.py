@@ -256,3 +256,21 @@ def test_package_exports_and_warm_up():
     compose.warm_up()
     assert gleam_node.compose_cubemap is compose_cubemap
     assert gleam_node.ComposeResult is compose.ComposeResult
+
+
+@pytest.mark.parametrize("face_size", [16, 64])
+def test_numba_matches_numpy_for_footprints_of_every_width(face_size):
+    # Footprint sides from far below a texel to the cap: the inline split (side <= 1 texel, one
+    # neighbour row and column at most), the general splat (wider) and points of unknown solid
+    # angle, in dense runs (samples in image order share texels) and scattered.
+    rng = np.random.default_rng(face_size)
+    n = 3000
+    dirs = np.concatenate([_corner_heavy_dirs(rng, n // 2), np.cumsum(rng.normal(scale=0.01, size=(n // 2, 3)), 0)
+                           + np.array([0.3, 0.2, 1.0])])
+    texel_sr = (2.0 / face_size) ** 2
+    side = np.exp(rng.uniform(np.log(1e-3), np.log(6.0), n))
+    solid = (side * side * texel_sr).astype(np.float32)
+    solid[rng.random(n) < 0.1] = np.nan
+    rad = rng.random((n, 3)).astype(np.float32) * 10
+    kw = dict(face_size=face_size, radius_texels=0, solid_angle_sr=solid)
+    _assert_same(compose_cubemap(dirs, rad, **kw), compose_cubemap_reference(dirs, rad, **kw))
