@@ -432,6 +432,204 @@ def _texel_mean_kernel(d, radiance, solid, has_solid, face_size, texel_sr, wsum,
     return -1
 
 
+@nb.njit(cache=True, nogil=True, inline="always")
+def _fmin(a, b):
+    return a if a < b else b  # no NaN handling (the builtin's), for the kernels' hot loops
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _fmax(a, b):
+    return a if a > b else b
+
+
+_CHUNK = 256  # samples per block of the radius-0 kernel: its buffers stay in L1
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _flush_block(wsum, acc, k, f, i0, j0, face_size, a, b, g, h):
+    # Add a run's sums for the 2x2 texels from (i0, j0) (indices clamped to the face, as in
+    # _splat_footprint); a, b, g, h: (00, 01, 10, 11) tuples of weight, weight x R, G, B.
+    last = face_size - 1
+    ii = (min(max(i0, 0), last), min(max(i0 + 1, 0), last))
+    jj = (min(max(j0, 0), last), min(max(j0 + 1, 0), last))
+    for u in range(2):
+        for v in range(2):
+            q = 2 * u + v
+            texel = (f * face_size + ii[u]) * face_size + jj[v]
+            wsum[k, texel] += a[q]
+            acc[k, texel, 0] += b[q]
+            acc[k, texel, 1] += g[q]
+            acc[k, texel, 2] += h[q]
+
+
+_MEAN_R0_SIG = [
+    nb.int64(nb.types.Array(dt, 2, "C", readonly=True), nb.types.Array(nb.float32, 2, "C", readonly=True),
+             nb.types.Array(nb.float32, 1, "C", readonly=True), nb.boolean, nb.int64,
+             nb.types.Array(nb.float64, 1, "C", readonly=True), nb.types.Array(nb.float64, 1, "C", readonly=True),
+             nb.float64[:, ::1], nb.float64[:, :, ::1])
+    for dt in (nb.float32, nb.float64)
+]
+
+
+@nb.njit(_MEAN_R0_SIG, cache=True, nogil=True, error_model="numpy", boundscheck=False, fastmath={"nsz", "contract"})
+def _texel_mean_r0_kernel(d, radiance, solid, has_solid, face_size, texel_sr, inv_texel_sr, wsum, acc):
+    # _texel_mean_kernel's sums without the centroids (acc[:, :, 3:5] stay zero: radius 0 never
+    # reads them), laid out for speed. Per block of _CHUNK samples, pass 1 does the validation,
+    # face coordinates and footprint of every sample, with no loop-carried state: a footprint at
+    # most a texel wide lies in the 2x2 texels from its low corner's texel (i0, j0), with the
+    # _overlap lengths oy0, oy1 (rows i0, i0 + 1) and ox0, ox1 (0 where it does not reach the next
+    # texel), so no straddle branch; a point sample is its texel (ri, ci) with weight w. Pass 2
+    # sums runs of samples with the same (set, face, i0, j0) in registers, four texels at once,
+    # and adds a run to memory when that changes; wider footprints take _splat_footprint.
+    half = 0.5 * face_size
+    last = face_size - 1
+    span = face_size + 2
+    c = _CHUNK
+    key = np.empty(c, np.int64)
+    kb = np.empty(c, np.int64)
+    fb = np.empty(c, np.int64)
+    ib = np.empty(c, np.int64)
+    jb = np.empty(c, np.int64)
+    wb = np.empty((c, 4))
+    ef = np.empty((c, 2))
+    wide = np.empty(c, np.bool_)
+    rows = np.empty(c)
+    wt = np.empty(c)
+    cols = np.empty(c)
+    cur = np.int64(-1)
+    cur_k = cur_f = cur_i = cur_j = 0
+    a00 = a01 = a10 = a11 = b00 = b01 = b10 = b11 = 0.0
+    g00 = g01 = g10 = g11 = h00 = h01 = h10 = h11 = 0.0
+    n = d.shape[0]
+    for start in range(0, n, c):
+        m = _fmin(c, n - start)
+        # Pass 1a: validation and face coordinates (short dependency chains, no early exit, so
+        # many samples are in flight at once); a bad value is looked for only when one was seen.
+        nbad = 0
+        for q in range(m):
+            p = start + q
+            x, y, z = np.float64(d[p, 0]), np.float64(d[p, 1]), np.float64(d[p, 2])
+            total = x + y + z + radiance[p, 0] + radiance[p, 1] + radiance[p, 2]
+            ax, ay, az = abs(x), abs(y), abs(z)
+            major = _fmax(_fmax(ax, ay), az)
+            nbad += 0 if (total - total == 0.0) & (major > 0.0) else 1
+            inv = 1.0 / major
+            # _face_select's rules, dividing after the choice (the same values)
+            is_x = (ax >= ay) & (ax >= az)
+            is_y = (not is_x) & (ay >= az)
+            f = (0 if x >= 0 else 1) if is_x else ((2 if y >= 0 else 3) if is_y else (4 if z >= 0 else 5))
+            sn = (-z if x >= 0 else z) if is_x else (x if is_y else (x if z >= 0 else -x))
+            tn = -y if is_x else ((z if y >= 0 else -z) if is_y else -y)
+            col = (_fmin(_fmax(sn * inv, -1.0), 1.0) + 1.0) * half - 0.5
+            row = (_fmin(_fmax(tn * inv, -1.0), 1.0) + 1.0) * half - 0.5
+            # row + 0.5 >= 0: truncation is the floor (the lower clamp only keeps a bad sample's
+            # garbage inside the table until it is reported below)
+            ri = _fmin(_fmax(int(row + 0.5), 0), last)
+            ci = _fmin(_fmax(int(col + 0.5), 0), last)
+            ib[q] = ri
+            jb[q] = ci
+            ef[q, 0] = ri - 0.5  # the texel's lower edges
+            ef[q, 1] = ci - 0.5
+            rows[q] = row
+            cols[q] = col
+            fb[q] = f
+        if nbad:
+            for q in range(m):
+                p = start + q
+                x, y, z = np.float64(d[p, 0]), np.float64(d[p, 1]), np.float64(d[p, 2])
+                if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z) and np.isfinite(radiance[p, 0])
+                        and np.isfinite(radiance[p, 1]) and np.isfinite(radiance[p, 2])):
+                    return p
+                if _fmax(_fmax(abs(x), abs(y)), abs(z)) == 0.0:
+                    return p
+            # else finite values whose sum overflowed: valid samples
+        # Pass 1b: footprints, branch-free. Side sqrt(sp / w) texels, so the weight sp / side^2 is
+        # w itself (unless clamped to MIN_FOOTPRINT_TEXELS); no division per sample.
+        for q in range(m):
+            f = fb[q]
+            ri = ib[q]
+            ci = jb[q]
+            row = rows[q]
+            col = cols[q]
+            texel = (f * face_size + ri) * face_size + ci
+            w = texel_sr[texel]
+            sp = np.float64(solid[start + q]) if has_solid else -1.0
+            known = (sp > 0.0) & (sp - sp == 0.0)
+            wt[q] = w
+            wide[q] = known & (sp > w)
+            area = sp * inv_texel_sr[texel]
+            big = area >= MIN_FOOTPRINT_TEXELS * MIN_FOOTPRINT_TEXELS
+            side = np.sqrt(_fmax(area, MIN_FOOTPRINT_TEXELS * MIN_FOOTPRINT_TEXELS))
+            side = side if big else MIN_FOOTPRINT_TEXELS
+            scale = w if big else sp * (1.0 / (MIN_FOOTPRINT_TEXELS * MIN_FOOTPRINT_TEXELS))
+            hs = 0.5 * side
+            lo_r, hi_r = row - hs, row + hs
+            lo_c, hi_c = col - hs, col + hs
+            # At most a texel wide, the low corner is in the own texel or the one before it (no
+            # floor, no int-float conversion: the texel's lower edge is kept as a float).
+            edge_r = ef[q, 0]
+            edge_c = ef[q, 1]
+            below_r = known & (lo_r < edge_r)
+            below_c = known & (lo_c < edge_c)
+            i0 = ri - 1 if below_r else ri
+            j0 = ci - 1 if below_c else ci
+            e_r = edge_r if below_r else edge_r + 1.0  # i0 + 0.5
+            e_c = edge_c if below_c else edge_c + 1.0
+            oy1 = _fmax(hi_r - e_r, 0.0)
+            ox1 = _fmax(hi_c - e_c, 0.0)
+            oy0 = _fmin(hi_r, e_r) - lo_r
+            ox0 = _fmin(hi_c, e_c) - lo_c
+            wb[q, 0] = scale * (ox0 * oy0) if known else w
+            wb[q, 1] = scale * (ox1 * oy0) if known else 0.0
+            wb[q, 2] = scale * (ox0 * oy1) if known else 0.0
+            wb[q, 3] = scale * (ox1 * oy1) if known else 0.0
+            k = 0 if known else 1
+            kb[q] = k
+            ib[q] = i0
+            jb[q] = j0
+            key[q] = (((k * 6) + f) * span + (i0 + 1)) * span + (j0 + 1)
+        for q in range(m):
+            p = start + q
+            if wide[q]:  # wider than a texel (the rim of a ball): the general splat
+                sp = np.float64(solid[p])
+                _splat_footprint(wsum, acc, fb[q], rows[q], cols[q], sp, sp / wt[q], face_size, radiance[p, 0],
+                                 radiance[p, 1], radiance[p, 2])
+                continue
+            kq = key[q]
+            if kq != cur:
+                if cur >= 0:
+                    _flush_block(wsum, acc, cur_k, cur_f, cur_i, cur_j, face_size, (a00, a01, a10, a11),
+                                 (b00, b01, b10, b11), (g00, g01, g10, g11), (h00, h01, h10, h11))
+                cur = kq
+                cur_k, cur_f, cur_i, cur_j = kb[q], fb[q], ib[q], jb[q]
+                a00 = a01 = a10 = a11 = b00 = b01 = b10 = b11 = 0.0
+                g00 = g01 = g10 = g11 = h00 = h01 = h10 = h11 = 0.0
+            r0 = np.float64(radiance[p, 0])
+            r1 = np.float64(radiance[p, 1])
+            r2 = np.float64(radiance[p, 2])
+            u00, u01, u10, u11 = wb[q, 0], wb[q, 1], wb[q, 2], wb[q, 3]
+            a00 += u00
+            a01 += u01
+            a10 += u10
+            a11 += u11
+            b00 += u00 * r0
+            b01 += u01 * r0
+            b10 += u10 * r0
+            b11 += u11 * r0
+            g00 += u00 * r1
+            g01 += u01 * r1
+            g10 += u10 * r1
+            g11 += u11 * r1
+            h00 += u00 * r2
+            h01 += u01 * r2
+            h10 += u10 * r2
+            h11 += u11 * r2
+    if cur >= 0:
+        _flush_block(wsum, acc, cur_k, cur_f, cur_i, cur_j, face_size, (a00, a01, a10, a11),
+                     (b00, b01, b10, b11), (g00, g01, g10, g11), (h00, h01, h10, h11))
+    return -1
+
+
 @nb.njit(
     nb.types.void(nb.float64[:, ::1], nb.float64[:, :, ::1], nb.types.Array(nb.float64, 1, "C", readonly=True),
                   nb.float64[:, ::1], nb.boolean[::1]),
@@ -622,6 +820,13 @@ def _texel_sr_flat(face_size: int) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=8)
+def _inv_texel_sr_flat(face_size: int) -> np.ndarray:
+    out = 1.0 / _texel_sr_flat(face_size)
+    out.setflags(write=False)
+    return out
+
+
+@functools.lru_cache(maxsize=8)
 def _pyramid(face_size: int) -> tuple[tuple[int, np.ndarray, np.ndarray, np.ndarray], ...]:
     """Per coarser level (size, down (n_fine,), up_idx (n_fine, 4), up_w (n_fine, 4)): the coarse
     texel each fine texel falls in, and the four coarse texels (across seams) and bilinear weights
@@ -774,7 +979,11 @@ def _compose_mean(d, rad, solid, r, radius, backend) -> ComposeResult:
         acc = np.zeros((2, n_texels, 5))
         has = solid is not None
         sol = solid if has else np.zeros(0, np.float32)
-        bad = _texel_mean_kernel(d, rad, sol, has, r, _texel_sr_flat(r), wsum, acc)
+        # Radius 0 never reads the sample centroids: the faster kernel that does not sum them.
+        if radius == 0:
+            bad = _texel_mean_r0_kernel(d, rad, sol, has, r, _texel_sr_flat(r), _inv_texel_sr_flat(r), wsum, acc)
+        else:
+            bad = _texel_mean_kernel(d, rad, sol, has, r, _texel_sr_flat(r), wsum, acc)
         if bad >= 0:
             raise ComposeInputError(f"compose_cubemap: sample {bad} is not finite or its direction is the zero vector")
     else:

@@ -274,3 +274,23 @@ def test_numba_matches_numpy_for_footprints_of_every_width(face_size):
     rad = rng.random((n, 3)).astype(np.float32) * 10
     kw = dict(face_size=face_size, radius_texels=0, solid_angle_sr=solid)
     _assert_same(compose_cubemap(dirs, rad, **kw), compose_cubemap_reference(dirs, rad, **kw))
+
+
+@pytest.mark.parametrize("radius", [0, 1])
+def test_bad_sample_is_named_and_huge_finite_values_are_kept(radius):
+    rng = np.random.default_rng(radius)
+    dirs = _random_dirs(rng, 700).astype(np.float32)
+    rad = rng.random((700, 3)).astype(np.float32)
+    solid = np.full(700, 1e-4, np.float32)
+    bad = dirs.copy()
+    bad[613, 1] = np.inf  # past the first block of samples
+    with pytest.raises(ComposeInputError, match="sample 613 "):
+        compose_cubemap(bad, rad, face_size=16, radius_texels=radius, solid_angle_sr=solid)
+    # Finite values whose sum overflows float64 are valid samples.
+    huge = rad.copy()
+    huge[5] = np.float32(3e38)
+    big_dirs = dirs.astype(np.float64)
+    big_dirs[5] *= 1e308 / np.abs(big_dirs[5]).max()
+    kw = dict(face_size=16, radius_texels=radius, solid_angle_sr=solid)
+    a = compose_cubemap(big_dirs, huge, **kw)
+    assert np.isinf(a.faces).any() or np.nanmax(a.faces) > 1e30
