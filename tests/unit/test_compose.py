@@ -283,7 +283,7 @@ def test_bad_sample_is_named_and_huge_finite_values_are_kept(radius):
     rad = rng.random((700, 3)).astype(np.float32)
     solid = np.full(700, 1e-4, np.float32)
     bad = dirs.copy()
-    bad[613, 1] = np.inf  # past the first block of samples
+    bad[613, 1] = np.inf  # far from the start: the reported index is the sample's own
     with pytest.raises(ComposeInputError, match="sample 613 "):
         compose_cubemap(bad, rad, face_size=16, radius_texels=radius, solid_angle_sr=solid)
     # Finite values whose sum overflows float64 are valid samples.
