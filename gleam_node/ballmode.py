@@ -62,7 +62,7 @@ class BallMode:
 
     # -------------------------------------------------------------------------------- per frame
 
-    def sample(self, frame, intr, policy):
+    def sample(self, frame, intr, policy, backend: str = "numba"):
         """(pose, samples or None, times_ms) for one frame; a failure leaves ``self.failure`` saying why."""
         from gleam_node.sampling.frame import sample_frame
 
@@ -101,11 +101,11 @@ class BallMode:
                 log.info("still photo: every ball pixel, %d texels a face, IDW radius %d", self.still_policy.face_size,
                          self.still_policy.radius_texels)
             skip = max(0, math.ceil(math.sqrt(math.pi * circle.r ** 2 / STILL_MAX_STORE_SAMPLES)) - 1)
-            samples = sample_frame(frame, pose, target, intr, skip_pixels=skip, max_samples=None)
+            samples = sample_frame(frame, pose, target, intr, skip_pixels=skip, max_samples=None, backend=backend)
             self._photo = frame.image
         else:
             samples = sample_frame(frame, pose, target, intr, skip_pixels=policy.skip_pixels,
-                                   max_samples=policy.samples_per_list)
+                                   max_samples=policy.samples_per_list, backend=backend)
         times["sampling"] = (time.perf_counter() - t1) * 1e3
         self.failure = ""
         self.frames_found += 1

@@ -109,6 +109,9 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--stats-interval-s", type=float, default=1.0)
     p.add_argument("--write-interval-s", type=float, default=1.0, help="how often outputs are rewritten")
     p.add_argument("--no-quality", action="store_true", help="skip the ground-truth comparison (synthetic)")
+    p.add_argument("--kernels", choices=("auto", "numba", "numpy"), default="auto",
+                   help="sampling and composition kernels: numba, numpy, or auto (default: numpy for --once, "
+                        "which then never imports numba; numba otherwise)")
     p.add_argument("--quality-interval-s", type=float, default=2.0, help="ground-truth comparison period")
     p.add_argument("--serve", metavar="[HOST:]PORT", default=None,
                    help="serve the viewer page, /ws map stream and /api/state (loopback unless HOST is given)")
@@ -177,7 +180,7 @@ def build_config(args: argparse.Namespace):
         output_frame="y_up" if args.frame == "y-up" else "target",
         curve_secret_key=args.curve_secret_key, curve_server_key=args.curve_server_key,
         status_interval_s=args.status_interval_s, stats_interval_s=args.stats_interval_s,
-        write_interval_s=args.write_interval_s, quality=not args.no_quality,
+        write_interval_s=args.write_interval_s, quality=not args.no_quality, kernels=args.kernels,
         quality_interval_s=args.quality_interval_s, exposure=args.exposure, bracket=args.bracket,
         bracket_stops=args.bracket_stops, response_path=args.response, peer_gains=not args.no_peer_gains)
 
@@ -218,7 +221,8 @@ def _cmd_run(argv: list[str]) -> int:
     with fast_start.gc_paused(config.once):  # a single shot ends before cyclic garbage matters
         from gleam_node.runtime import NodeRuntime
 
-        fast_start.skip_numba_blas_probe()  # ~0.1 s less before the first kernel loads
+        if config.kernel_backend == "numba":
+            fast_start.skip_numba_blas_probe()  # ~0.1 s less before the first kernel loads
         runtime = NodeRuntime(config)
         code = asyncio.run(_serve(runtime, serve_address))
     failure = runtime.stats().get("failure") if code else None

@@ -8,6 +8,8 @@ from typing import Literal
 
 from gleam_node.policy import DEFAULT_POLICY, Policy, get_policy
 
+KERNEL_BACKENDS = ("auto", "numba", "numpy")
+
 OutputFrame = Literal["target", "y_up"]
 
 
@@ -48,7 +50,9 @@ class NodeConfig:
     write_interval_s: float = 1.0
     camera_retry_s: float = 1.0
     max_store_samples: int = 200_000
-    compose_backend: str = "numba"
+    # numba | numpy | auto: numpy for --once (a single shot would spend ~0.3 s importing numba and
+    # loading its kernels, more than the numpy kernels take on a photo), numba otherwise
+    kernels: str = "auto"
     quality: bool = True  # synthetic cameras: compare with ground truth in stats.json
     quality_interval_s: float = 2.0
     exposure: float | None = None  # manual camera exposure (driver units); None: auto / the file's EXIF
@@ -59,6 +63,13 @@ class NodeConfig:
     no_samples_warn_s: float = 5.0  # warn (once per dry spell) after this long without a sampled frame
 
     @property
+    def kernel_backend(self) -> str:
+        """The kernels this run uses: "numba" or "numpy" (``kernels`` with "auto" resolved)."""
+        if self.kernels == "auto":
+            return "numpy" if self.once else "numba"
+        return self.kernels
+
+    @property
     def effective_downlink_bytes_per_s(self) -> float:
         if self.downlink_bytes_per_s is None:
             return self.bandwidth_bytes_per_s
@@ -66,6 +77,8 @@ class NodeConfig:
 
     def __post_init__(self) -> None:
         _check_exposure_flags(str(self.camera), self.exposure, self.bracket, self.bracket_stops)
+        if self.kernels not in KERNEL_BACKENDS:
+            raise ValueError(f"--kernels must be one of {', '.join(KERNEL_BACKENDS)}, got {self.kernels!r}")
         if self.seconds is not None and not self.seconds > 0:
             raise ValueError(f"--seconds must be > 0, got {self.seconds}")
         if self.frames is not None and self.frames < 1:

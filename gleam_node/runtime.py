@@ -393,7 +393,8 @@ class NodeRuntime:
         from gleam_node.sample_watch import SampleWatch
 
         self._sample_watch = SampleWatch(self.target, warn_after_s=cfg.no_samples_warn_s, now_s=time.monotonic())
-        if cfg.compose_backend == "numba":
+        self.kernels = cfg.kernel_backend
+        if self.kernels == "numba":
             compose.warm_up()
 
     def _intrinsics_for(self, frame: Any) -> Any:
@@ -603,7 +604,7 @@ class NodeRuntime:
         times: dict[str, float] = {}
         intr = self._intrinsics_for(frame)
         if self._ball is not None:
-            pose, samples, times = self._ball.sample(frame, intr, self.policy)
+            pose, samples, times = self._ball.sample(frame, intr, self.policy, backend=self.kernels)
             if self._ball.still_policy is not None:
                 self.policy = self._ball.still_policy
             return pose, samples, times
@@ -619,13 +620,13 @@ class NodeRuntime:
         if pol.own_map == "frame":
             # The own map gets every usable pixel; the list (what travels) is chosen from them.
             self._own_frame = sample_frame(frame, pose, self.target, intr, order="image",
-                                           max_dense_samples=pol.max_own_frame_samples)
+                                           max_dense_samples=pol.max_own_frame_samples, backend=self.kernels)
             samples = select_list(self._own_frame, max_samples=pol.samples_per_list, order=pol.list_order,
                                   skip_pixels=pol.skip_pixels, object_centre_m=self.target.obj.bounding_centre_m,
                                   seed=frame_seed(frame))
         else:
             samples = sample_frame(frame, pose, self.target, intr, skip_pixels=pol.skip_pixels,
-                                   max_samples=pol.samples_per_list, order=pol.list_order)
+                                   max_samples=pol.samples_per_list, order=pol.list_order, backend=self.kernels)
         times["sampling"] = (time.perf_counter() - t1) * 1e3
         if not self._outline_checked:
             self._outline_checked = True
@@ -745,7 +746,7 @@ class NodeRuntime:
                 newest.setdefault(sl.node_id, (sl.sequence, sl.capture_time_s))
             radiance = self.gains.correct(sel, present=self._present_peers, versions=newest)
         res = compose_cubemap(sel.directions, radiance, face_size=self.policy.face_size,
-                              radius_texels=self.policy.radius_texels, backend=self.config.compose_backend,
+                              radius_texels=self.policy.radius_texels, backend=self.kernels,
                               mode=self.policy.composition, solid_angle_sr=sel.solid_angle_sr)
         return sel, res, map_time_s
 

@@ -14,11 +14,13 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from gleam_node.capture.bracket import Bracketer
 from gleam_node.capture.frame import Frame
 from gleam_node.capture.response import Response
+
+if TYPE_CHECKING:  # bracket.py loads numba: only runs that merge brackets import it
+    from gleam_node.capture.bracket import Bracketer
 
 log = logging.getLogger(__name__)
 
@@ -124,7 +126,7 @@ def exposure_stage(bracket: int = 1, bracket_stops: float | None = None, exposur
 
     bracketer = None
     if bracket > 1 or bracket_stops is not None:
-        from gleam_node.capture.bracket import warm_up
+        from gleam_node.capture.bracket import Bracketer, warm_up
 
         bracketer = Bracketer(bracket, bracket_stops, 1.0 if exposure is None else float(exposure))
         warm_up()

@@ -38,8 +38,6 @@ from gleam_node.capture.camera import Frame
 from gleam_node.capture.intrinsics import Intrinsics
 from gleam_node.pose.target import MeshObject, SphereObject, Target
 from gleam_node.pose.tracking import Pose
-from gleam_node.sampling import mesh as meshcast
-from gleam_node.sampling.order import spread_order
 from gleam_node.sampling.samples import (REJECT_REASONS, Samples, empty_samples, order_centre_outward, reflect,
                                        sphere_bbox)
 from gleam_node.sampling.sphere import sphere_centre_first, sphere_samples
@@ -59,7 +57,7 @@ def frame_seed(frame: Frame) -> int:
 
 def sample_frame(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsics, *, skip_pixels: int = 0,
                  max_samples: int | None = None, grazing_limit_deg: float = 80.0, order: str = "auto",
-                 seed: int | None = None, max_dense_samples: int | None = None) -> Samples:
+                 seed: int | None = None, max_dense_samples: int | None = None, backend: str = "numba") -> Samples:
     """Radiance samples of ``frame`` given the target's ``pose``.
 
     skip_pixels: k >= 0 uses every (k+1)-th pixel in x and y. max_samples: keep the first N in
@@ -69,6 +67,7 @@ def sample_frame(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsic
     when max_samples is given, else image. max_dense_samples: most pixels to visit (spheres and
     meshes); when the object's image holds more, the pixel grid is thinned evenly (a larger skip;
     ``Samples.pitch`` says which, the log says so once per change), never cut to the centre.
+    backend: "numba" (the kernels) or "numpy" (their references: no numba import, for single shots).
     """
     if skip_pixels < 0:
         raise ValueError(f"skip_pixels must be >= 0, not {skip_pixels}")
@@ -80,6 +79,8 @@ def sample_frame(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsic
         raise ValueError(f"order must be one of {ORDERS}, not {order!r}")
     if max_dense_samples is not None and max_dense_samples < 1:
         raise ValueError(f"max_dense_samples must be >= 1, not {max_dense_samples}")
+    if backend not in ("numba", "numpy"):
+        raise ValueError(f"backend must be numba or numpy, not {backend!r}")
     if order == "auto":
         order = "centre" if max_samples is not None else "image"
     capture = float(frame.capture_time_s)
@@ -111,12 +112,14 @@ def sample_frame(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsic
         result = None
         if max_samples is not None and order == "centre":
             result = sphere_centre_first(frame, rot, centre_cam, obj.radius_m, intr, box, step, cos_limit,
-                                          to_camera, max_samples, scale)
+                                          to_camera, max_samples, scale, backend)
         if result is None:
             result = sphere_samples(frame, rot, centre_cam, obj.radius_m, intr, box, step, cos_limit, to_camera,
-                                    max_samples, scale, "centre" if order == "centre" else "image")
+                                    max_samples, scale, "centre" if order == "centre" else "image", backend)
         xs, ys, directions, rejected, _, radiance, solid = result
     elif isinstance(obj, MeshObject):
+        from gleam_node.sampling import mesh as meshcast  # numba and trimesh: only for mesh targets
+
         box = meshcast.mesh_pixel_box(obj, rot, tvec, intr)
         if box is None:
             return empty_samples(capture, viewpoint, view_direction, {"object_off_screen": 1})
@@ -143,19 +146,23 @@ def sample_frame(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsic
     if step > 1:
         # Spheres search the centre first, so a list off the full grid stays cheap; meshes keep the cap.
         resample = functools.partial(_resample, frame, pose, target, intrinsics, grazing_limit_deg,
-                                     None if isinstance(obj, SphereObject) else max_dense_samples)
+                                     None if isinstance(obj, SphereObject) else max_dense_samples, backend)
     out = Samples(directions.astype(np.float32, copy=False), radiance, capture, viewpoint, view_direction, rejected,
                   pixels, solid, step, resample)
     if order == "spread":
+        from gleam_node.sampling.order import spread_order  # numba: only where lists are chosen
+
         out = out.subset(spread_order(out.directions, max_samples, frame_seed(frame) if seed is None else int(seed)))
     elif order == "image" and max_samples is not None and max_samples < out.count:
         out = out.subset(np.arange(max_samples))
     return out
 
 
-def _resample(frame, pose, target, intrinsics, grazing_limit_deg, max_dense_samples, skip_pixels, max_samples):
+def _resample(frame, pose, target, intrinsics, grazing_limit_deg, max_dense_samples, backend, skip_pixels,
+              max_samples):
     return sample_frame(frame, pose, target, intrinsics, skip_pixels=skip_pixels, max_samples=max_samples,
-                        order="centre", grazing_limit_deg=grazing_limit_deg, max_dense_samples=max_dense_samples)
+                        order="centre", grazing_limit_deg=grazing_limit_deg, max_dense_samples=max_dense_samples,
+                        backend=backend)
 
 
 # Requested pitch -> the pitch last logged for it, so thinning is logged once per change, not per frame.
@@ -192,6 +199,8 @@ def select_list(dense: Samples, *, max_samples: int, order: str, skip_pixels: in
     only every lcm-th pixel of the list's, so the list comes from sampling the frame again on its own
     grid (``Samples.resample``)."""
     if order == "spread":
+        from gleam_node.sampling.order import spread_order
+
         return dense.subset(spread_order(dense.directions, max_samples, seed))
     if order != "centre":
         raise ValueError(f"select_list: order must be 'centre' or 'spread', not {order!r}")

@@ -64,4 +64,4 @@ def test_ahead_of_time_warm_step_fills_an_empty_numba_cache(tmp_path):
                           text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     cached = {p.name.split("-")[0] for p in tmp_path.rglob("*.nbi")}
-    assert {"compose._idw_kernel", "compose._fill_kernel"} <= cached, cached
+    assert {"compose_kernels._idw_kernel", "compose_kernels._fill_kernel"} <= cached, cached

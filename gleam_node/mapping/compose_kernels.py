@@ -1,0 +1,425 @@
+"""numba kernels of the cube-map composition (``gleam_node.mapping.compose``): private, typed, cached.
+
+Kept apart from compose.py so that a process composing with the numpy backend (a one-shot
+``gleam-node run --once``) never imports numba (~0.3 s before its first cached kernel runs).
+Every kernel does the operations of its numpy counterpart in compose.py, in the same order.
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+from gleam_node.mapping.texel_rules import EXACT_HIT_TEXELS, MAX_FOOTPRINT_TEXELS, MIN_FOOTPRINT_TEXELS
+
+
+# The cached geometry tables are read-only so that no caller can corrupt them.
+_RO_I64_2D = nb.types.Array(nb.int64, 2, "C", readonly=True)
+_RO_I32_2D = nb.types.Array(nb.int32, 2, "C", readonly=True)
+_RO_I32_3D = nb.types.Array(nb.int32, 3, "C", readonly=True)
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _face_select(x, y, z, ax, ay, az):
+    # Face and clamped (s, t) of a direction already divided by its major component, |x|, |y|, |z|
+    # of the original: the rules of cubemap.directions_to_face_st.
+    if ax >= ay and ax >= az:
+        f = 0 if x >= 0 else 1
+        s = -z if f == 0 else z
+        t = -y
+    elif ay >= az:
+        f = 2 if y >= 0 else 3
+        s = x
+        t = z if f == 2 else -z
+    else:
+        f = 4 if z >= 0 else 5
+        s = x if f == 4 else -x
+        t = -y
+    return f, min(max(s, -1.0), 1.0), min(max(t, -1.0), 1.0)
+
+
+@nb.njit(
+    nb.types.void(nb.float64[:, ::1], nb.int64, nb.int64[::1], nb.float64[::1], nb.float64[::1]),
+    cache=True,
+    nogil=True,
+)
+def _face_coords_kernel(d, face_size, face, row, col):
+    # Same operations, in the same order, as cubemap.directions_to_face_st + st_to_texel_coords,
+    # so both backends see bit-identical sample positions.
+    half = 0.5 * face_size
+    for p in range(d.shape[0]):
+        x, y, z = d[p, 0], d[p, 1], d[p, 2]
+        ax, ay, az = abs(x), abs(y), abs(z)
+        major = max(max(ax, ay), az)
+        x, y, z = x / major, y / major, z / major
+        f, s, t = _face_select(x, y, z, ax, ay, az)
+        face[p] = f
+        col[p] = (s + 1.0) * half - 0.5
+        row[p] = (t + 1.0) * half - 0.5
+
+
+@nb.njit(
+    nb.types.void(
+        nb.int64[::1], nb.float64[::1], nb.float64[::1], nb.float32[:, ::1], _RO_I64_2D,
+        _RO_I32_3D, nb.int64, nb.int64, nb.float64[::1], nb.float64[:, ::1], nb.int32[::1],
+    ),
+    cache=True,
+    nogil=True,
+)
+def _idw_kernel(face, row, col, radiance, offsets, ext, face_size, margin, wsum, vsum, stamp):
+    # wsum > 0: sum of 1/d weights, vsum the weighted sums. wsum < 0: -(number of exact hits) and
+    # vsum their plain sum; the first exact hit discards weighted sums (the d = 0 rule).
+    n = face.shape[0]
+    k = offsets.shape[0]
+    last = face_size - 1
+    for p in range(n):
+        f = face[p]
+        r = row[p]
+        c = col[p]
+        ri = min(max(int(np.floor(r + 0.5)), 0), last)
+        ci = min(max(int(np.floor(c + 0.5)), 0), last)
+        for q in range(k):
+            vr = ri + offsets[q, 0]
+            vc = ci + offsets[q, 1]
+            if 0 <= vr <= last and 0 <= vc <= last:
+                texel = (f * face_size + vr) * face_size + vc
+            else:
+                # Only projected texels can coincide; the nearer (earlier in ring order) counts.
+                texel = ext[f, vr + margin, vc + margin]
+                if stamp[texel] == p:
+                    continue
+                stamp[texel] = p
+            d = abs(r - vr) + abs(c - vc)
+            if d < EXACT_HIT_TEXELS:
+                if wsum[texel] >= 0.0:
+                    wsum[texel] = 0.0
+                    vsum[texel, 0] = 0.0
+                    vsum[texel, 1] = 0.0
+                    vsum[texel, 2] = 0.0
+                wsum[texel] -= 1.0
+                vsum[texel, 0] += radiance[p, 0]
+                vsum[texel, 1] += radiance[p, 1]
+                vsum[texel, 2] += radiance[p, 2]
+            elif wsum[texel] >= 0.0:
+                w = 1.0 / d
+                wsum[texel] += w
+                vsum[texel, 0] += w * radiance[p, 0]
+                vsum[texel, 1] += w * radiance[p, 1]
+                vsum[texel, 2] += w * radiance[p, 2]
+
+
+@nb.njit(
+    nb.types.void(nb.float64[::1], nb.float64[:, ::1], _RO_I32_2D, nb.float32[:, ::1]),
+    cache=True,
+    nogil=True,
+)
+def _fill_kernel(wsum, vsum, adjacency, out):
+    # BFS with a FIFO queue visits texels level by level. Each texel holds one packed key
+    # (level << 32 | source); a texel first reached at level L keeps the smallest key, i.e. the
+    # lowest source index among all its level L-1 parents, so visiting order does not matter.
+    n = wsum.shape[0]
+    unvisited = np.int64(1) << 62
+    one_level = np.int64(1) << 32
+    key = np.full(n, unvisited, dtype=np.int64)
+    queue = np.empty(n, dtype=np.int32)
+    tail = 0
+    for texel in range(n):
+        if wsum[texel] != 0.0:
+            key[texel] = texel
+            queue[tail] = texel
+            tail += 1
+    head = 0
+    while head < tail:
+        texel = queue[head]
+        head += 1
+        candidate = key[texel] + one_level
+        for b in range(4):
+            nbr = adjacency[texel, b]
+            old = key[nbr]
+            if candidate < old:
+                key[nbr] = candidate
+                if old == unvisited:
+                    queue[tail] = nbr
+                    tail += 1
+    low = one_level - 1
+    for texel in range(n):
+        src = key[texel] & low
+        inv = 1.0 / abs(wsum[src])
+        out[texel, 0] = vsum[src, 0] * inv
+        out[texel, 1] = vsum[src, 1] * inv
+        out[texel, 2] = vsum[src, 2] * inv
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _add_run(wsum, acc, k, texel, s_w, s0, s1, s2, s3, s4):
+    wsum[k, texel] += s_w
+    acc[k, texel, 0] += s0
+    acc[k, texel, 1] += s1
+    acc[k, texel, 2] += s2
+    acc[k, texel, 3] += s3
+    acc[k, texel, 4] += s4
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _overlap(centre, half, i):
+    # Length of [centre - half, centre + half] inside texel i's interval [i - 0.5, i + 0.5].
+    return min(centre + half, i + 0.5) - max(centre - half, i - 0.5)
+
+
+@nb.njit(cache=True, nogil=True)
+def _splat_footprint(wsum, acc, f, row, col, w, area_texels, face_size, r0, r1, r2):
+    side = min(max(np.sqrt(area_texels), MIN_FOOTPRINT_TEXELS), MAX_FOOTPRINT_TEXELS)
+    half = 0.5 * side
+    inv_area = 1.0 / (side * side)
+    last = face_size - 1
+    for i in range(int(np.floor(row - half + 0.5)), int(np.floor(row + half + 0.5)) + 1):
+        oy = _overlap(row, half, i)
+        if oy <= 0.0:
+            continue
+        ii = min(max(i, 0), last)
+        for j in range(int(np.floor(col - half + 0.5)), int(np.floor(col + half + 0.5)) + 1):
+            ox = _overlap(col, half, j)
+            if ox <= 0.0:
+                continue
+            jj = min(max(j, 0), last)
+            ww = w * (ox * oy * inv_area)
+            _add_run(wsum, acc, 0, (f * face_size + ii) * face_size + jj, ww, ww * r0, ww * r1, ww * r2,
+                     ww * row, ww * col)
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _split_1d(centre, half, i, last):
+    # A footprint at most a texel wide, [centre - half, centre + half] with centre in texel i:
+    # (overlap with i, overlap with its one neighbour or 0, the neighbour clamped to 0..last).
+    lo = centre - half
+    hi = centre + half
+    if lo < i - 0.5:
+        return hi - (i - 0.5), (i - 0.5) - lo, max(i - 1, 0)
+    if hi > i + 0.5:
+        return (i + 0.5) - lo, hi - (i + 0.5), min(i + 1, last)
+    return hi - lo, 0.0, i
+
+
+# Inputs typed read-only (writable arrays convert), float32 or float64 directions.
+_MEAN_SIG = [
+    nb.int64(nb.types.Array(dt, 2, "C", readonly=True), nb.types.Array(nb.float32, 2, "C", readonly=True),
+             nb.types.Array(nb.float32, 1, "C", readonly=True), nb.boolean, nb.int64,
+             nb.types.Array(nb.float64, 1, "C", readonly=True), nb.float64[:, ::1], nb.float64[:, :, ::1])
+    for dt in (nb.float32, nb.float64)
+]
+
+
+@nb.njit(_MEAN_SIG, cache=True, nogil=True, error_model="numpy", boundscheck=False, fastmath={"nsz", "contract"})
+def _texel_mean_kernel(d, radiance, solid, has_solid, face_size, texel_sr, wsum, acc):
+    # One pass: validate, face coordinates (the operations of _face_coords_kernel), then add the
+    # sample's weight w to set k: k = 0 with w its solid angle, spread over its footprint's texels
+    # (_splat_footprint), k = 1 (solid angle unknown: a point sample) with w its texel's solid
+    # angle, to its own texel:
+    # wsum[k] += w, acc[k, :, 0:3] += w L, acc[k, :, 3] += w row, acc[k, :, 4] += w col.
+    # Returns the index of the first non-finite or zero sample, or -1.
+    half = 0.5 * face_size
+    last = face_size - 1
+    cur = -1
+    cur_k = 0
+    s_w = s0 = s1 = s2 = s3 = s4 = 0.0
+    for p in range(d.shape[0]):
+        x, y, z = np.float64(d[p, 0]), np.float64(d[p, 1]), np.float64(d[p, 2])
+        r0, r1, r2 = radiance[p, 0], radiance[p, 1], radiance[p, 2]
+        total = x + y + z + r0 + r1 + r2
+        if total - total != 0.0:  # a NaN or inf somewhere (or an overflowing sum: check each)
+            if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)
+                    and np.isfinite(r0) and np.isfinite(r1) and np.isfinite(r2)):
+                return p
+        ax, ay, az = abs(x), abs(y), abs(z)
+        major = max(max(ax, ay), az)
+        if major == 0.0:
+            return p
+        inv = 1.0 / major
+        x, y, z = x * inv, y * inv, z * inv
+        f, s, t = _face_select(x, y, z, ax, ay, az)
+        col = (s + 1.0) * half - 0.5
+        row = (t + 1.0) * half - 0.5
+        # row + 0.5 >= 0, so truncation is the floor
+        ri = min(int(row + 0.5), last)
+        ci = min(int(col + 0.5), last)
+        texel = (f * face_size + ri) * face_size + ci
+        w = texel_sr[texel]
+        k = 1
+        if has_solid:
+            sp = np.float64(solid[p])
+            if sp > 0.0 and np.isfinite(sp):
+                # A sample of known solid angle covers a square footprint of that area around it
+                # (module docstring, "Footprints"), of side sqrt(sp / w) texels. It stays inside its
+                # own texel when half its side is at most the distance m to the texel's nearest
+                # edge: (2 m)^2 w >= sp, no square root (the clamp to MIN_FOOTPRINT_TEXELS kept).
+                fr = row + 0.5 - ri
+                fc = col + 0.5 - ci
+                m = min(min(fr, 1.0 - fr), min(fc, 1.0 - fc))
+                if 4.0 * m * m * w < max(sp, (MIN_FOOTPRINT_TEXELS * MIN_FOOTPRINT_TEXELS) * w):
+                    if sp > w:  # wider than a texel (the rim of a ball): the general splat
+                        _splat_footprint(wsum, acc, f, row, col, sp, sp / w, face_size, r0, r1, r2)
+                        continue
+                    # At most a texel wide: it overlaps its own texel and at most one neighbour
+                    # row and column (the overlaps of _splat_footprint, computed directly); the
+                    # own texel's share joins the run below, the others go straight to memory.
+                    side = max(np.sqrt(sp / w), MIN_FOOTPRINT_TEXELS)
+                    half_side = 0.5 * side
+                    scale = sp * (1.0 / (side * side))
+                    oy, oy_n, i_n = _split_1d(row, half_side, ri, last)
+                    ox, ox_n, j_n = _split_1d(col, half_side, ci, last)
+                    base = f * face_size
+                    if ox_n > 0.0:
+                        ww = scale * (ox_n * oy)
+                        _add_run(wsum, acc, 0, (base + ri) * face_size + j_n, ww, ww * r0, ww * r1, ww * r2,
+                                 ww * row, ww * col)
+                    if oy_n > 0.0:
+                        ww = scale * (ox * oy_n)
+                        _add_run(wsum, acc, 0, (base + i_n) * face_size + ci, ww, ww * r0, ww * r1, ww * r2,
+                                 ww * row, ww * col)
+                        if ox_n > 0.0:
+                            ww = scale * (ox_n * oy_n)
+                            _add_run(wsum, acc, 0, (base + i_n) * face_size + j_n, ww, ww * r0, ww * r1,
+                                     ww * r2, ww * row, ww * col)
+                    w = scale * (ox * oy)
+                else:
+                    w = sp  # inside its own texel
+                k = 0
+        if texel != cur or k != cur_k:
+            # Dense samples come in image order, so runs share a texel: sum a run in registers
+            # and add it once (no store-to-load chain through memory for every sample).
+            if cur >= 0:
+                _add_run(wsum, acc, cur_k, cur, s_w, s0, s1, s2, s3, s4)
+            cur = texel
+            cur_k = k
+            s_w = s0 = s1 = s2 = s3 = s4 = 0.0
+        s_w += w
+        s0 += w * r0
+        s1 += w * r1
+        s2 += w * r2
+        s3 += w * row
+        s4 += w * col
+    if cur >= 0:
+        _add_run(wsum, acc, cur_k, cur, s_w, s0, s1, s2, s3, s4)
+    return -1
+
+
+@nb.njit(
+    nb.types.void(nb.float64[:, ::1], nb.float64[:, :, ::1], nb.types.Array(nb.float64, 1, "C", readonly=True),
+                  nb.float64[:, ::1], nb.boolean[::1]),
+    cache=True,
+    nogil=True,
+)
+def _blend_kernel(wsum2, acc2, texel_sr, values, reached):
+    # The operations of _blend_sets, texel by texel (same order, same result), in place: the
+    # blended means (values, centroid row, col) go to acc2[0], their weight to wsum2[0]; values
+    # (n, 3) and reached (n,) are written for every texel.
+    m = np.empty(5)
+    for t in range(wsum2.shape[1]):
+        has_k = wsum2[0, t] > 0
+        has_p = wsum2[1, t] > 0
+        if not (has_k or has_p):
+            wsum2[0, t] = 0.0
+            reached[t] = False
+            values[t, 0] = values[t, 1] = values[t, 2] = 0.0
+            continue
+        c = min(wsum2[0, t] / texel_sr[t], 1.0) if has_p else 1.0
+        if not has_k:
+            c = 0.0
+        tot = 0.0
+        for j in range(5):
+            m[j] = 0.0
+        if has_k:
+            for j in range(5):
+                m[j] += c * acc2[0, t, j] / wsum2[0, t]
+            tot += c
+        if has_p:
+            for j in range(5):
+                m[j] += (1.0 - c) * acc2[1, t, j] / wsum2[1, t]
+            tot += 1.0 - c
+        for j in range(5):
+            acc2[0, t, j] = m[j]
+        wsum2[0, t] = tot
+        reached[t] = tot > 0
+        for j in range(3):
+            values[t, j] = m[j]
+
+
+@nb.njit(nb.types.void(nb.float64[::1], nb.float64[:, ::1], nb.float64[:, ::1], nb.boolean[::1]),
+         cache=True, nogil=True)
+def _spread_into_empty_kernel(wsum, vsum, values, mask):
+    # IDW results (the _idw_kernel convention: wsum < 0 counts exact hits) only where no sample was.
+    for t in range(wsum.shape[0]):
+        if wsum[t] != 0.0 and not mask[t]:
+            inv = 1.0 / abs(wsum[t])
+            for c in range(3):
+                values[t, c] = vsum[t, c] * inv
+            mask[t] = True
+
+
+_RO_I64_1D = nb.types.Array(nb.int64, 1, "C", readonly=True)
+_RO_F64_2D = nb.types.Array(nb.float64, 2, "C", readonly=True)
+
+
+@nb.njit(
+    nb.types.void(nb.float64[:, ::1], nb.boolean[::1], _RO_I64_1D, _RO_I64_1D, _RO_I64_2D, _RO_F64_2D, _RO_I32_2D,
+                  nb.float32[:, ::1]),
+    cache=True,
+    nogil=True,
+)
+def _push_pull_kernel(values, known, off, down, up_idx, up_w, adj1, out):
+    # The operations of _push_pull over the flattened pyramid (_pyramid_flat): level l occupies
+    # [off[l], off[l + 1]) of one buffer; down/up_idx/up_w rows use the fine level's offsets.
+    levels = off.shape[0] - 2
+    total = off[levels + 1]
+    vals = np.zeros((total, 3))
+    ok = np.zeros(total, dtype=np.bool_)
+    for i in range(off[1]):
+        for c in range(3):
+            vals[i, c] = values[i, c]
+        ok[i] = known[i]
+    for lev in range(levels):
+        c0 = off[lev + 1]
+        cnt = np.zeros(off[lev + 2] - c0)
+        for i in range(off[lev], off[lev + 1]):
+            if ok[i]:
+                j = c0 + down[i]
+                cnt[j - c0] += 1.0
+                for c in range(3):
+                    vals[j, c] += vals[i, c]
+        for j in range(cnt.shape[0]):
+            if cnt[j] > 0:
+                for c in range(3):
+                    vals[c0 + j, c] = vals[c0 + j, c] / cnt[j]
+                ok[c0 + j] = True
+    t0 = off[levels]
+    done = False
+    while not done:  # 1 texel a face: empty faces take the mean of their known neighbours
+        done = True
+        new = ok[t0:t0 + 6].copy()
+        for f in range(6):
+            if not ok[t0 + f]:
+                done = False
+                n_ok = 0
+                acc = np.zeros(3)
+                for b in range(4):
+                    nbr = adj1[f, b]
+                    if ok[t0 + nbr]:
+                        n_ok += 1
+                        for c in range(3):
+                            acc[c] += vals[t0 + nbr, c]
+                if n_ok:
+                    for c in range(3):
+                        vals[t0 + f, c] = acc[c] / n_ok
+                    new[f] = True
+        ok[t0:t0 + 6] = new
+    for lev in range(levels - 1, -1, -1):
+        c0 = off[lev + 1]
+        for i in range(off[lev], off[lev + 1]):
+            if not ok[i]:
+                j0, j1, j2, j3 = c0 + up_idx[i, 0], c0 + up_idx[i, 1], c0 + up_idx[i, 2], c0 + up_idx[i, 3]
+                w0, w1, w2, w3 = up_w[i, 0], up_w[i, 1], up_w[i, 2], up_w[i, 3]
+                for c in range(3):
+                    vals[i, c] = (((0.0 + w0 * vals[j0, c]) + w1 * vals[j1, c]) + w2 * vals[j2, c]) + w3 * vals[j3, c]
+    for i in range(off[1]):
+        for c in range(3):
+            out[i, c] = vals[i, c]
