@@ -367,6 +367,15 @@ def _compose_mean(d, rad, solid, r, radius, backend) -> ComposeResult:
             raise ComposeInputError(f"compose_cubemap: sample {bad} is not finite or its direction is the zero vector")
     else:
         wsum, acc = _texel_means_numpy(d, rad, solid, r)
+    return finish_texel_sums(wsum, acc, r, radius, backend, int(d.shape[0]))
+
+
+def finish_texel_sums(wsum: np.ndarray, acc: np.ndarray, r: int, radius: int, backend: str,
+                      sample_count: int) -> ComposeResult:
+    """The map from the texel sums of "mean" mode (wsum (2, n), acc (2, n, 5), as the texel-mean
+    kernel leaves them; consumed): blend the two sample sets, IDW into empty texels, push-pull."""
+    n_texels = 6 * r * r
+    kernels = _kernels() if backend == "numba" else None
     # From here on acc holds per-texel means (values, centroid row, col) and wsum marks reached.
     if backend == "numba":
         values = np.empty((n_texels, 3))
@@ -413,7 +422,7 @@ def _compose_mean(d, rad, solid, r, radius, backend) -> ComposeResult:
         faces = out.reshape(6, r, r, 3)
     else:
         faces = _push_pull(values, mask, r).astype(np.float32).reshape(6, r, r, 3)
-    return ComposeResult(faces, mask.reshape(6, r, r), int(d.shape[0]))
+    return ComposeResult(faces, mask.reshape(6, r, r), int(sample_count))
 
 
 # ---------------------------------------------------------------------------------------------
