@@ -10,6 +10,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+from gleam_node.mapping.llvm_ops import select, sqrt
 from gleam_node.mapping.texel_rules import EXACT_HIT_TEXELS, MAX_FOOTPRINT_TEXELS, MIN_FOOTPRINT_TEXELS
 
 
@@ -151,13 +152,14 @@ def _fill_kernel(wsum, vsum, adjacency, out):
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _add_run(wsum, acc, k, texel, s_w, s0, s1, s2, s3, s4):
-    wsum[k, texel] += s_w
-    acc[k, texel, 0] += s0
-    acc[k, texel, 1] += s1
-    acc[k, texel, 2] += s2
-    acc[k, texel, 3] += s3
-    acc[k, texel, 4] += s4
+def _add_run(wsum, acc, key, s_w, s0, s1, s2, s3, s4):
+    # wsum (2 n,) and acc (2 n, 5) flat over the two sample sets: key = k n + texel.
+    wsum[key] += s_w
+    acc[key, 0] += s0
+    acc[key, 1] += s1
+    acc[key, 2] += s2
+    acc[key, 3] += s3
+    acc[key, 4] += s4
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
@@ -183,7 +185,7 @@ def _splat_footprint(wsum, acc, f, row, col, w, area_texels, face_size, r0, r1, 
                 continue
             jj = min(max(j, 0), last)
             ww = w * (ox * oy * inv_area)
-            _add_run(wsum, acc, 0, (f * face_size + ii) * face_size + jj, ww, ww * r0, ww * r1, ww * r2,
+            _add_run(wsum, acc, (f * face_size + ii) * face_size + jj, ww, ww * r0, ww * r1, ww * r2,
                      ww * row, ww * col)
 
 
@@ -191,13 +193,170 @@ def _splat_footprint(wsum, acc, f, row, col, w, area_texels, face_size, r0, r1, 
 def _split_1d(centre, half, i, last):
     # A footprint at most a texel wide, [centre - half, centre + half] with centre in texel i:
     # (overlap with i, overlap with its one neighbour or 0, the neighbour clamped to 0..last).
+    # Branch-free (selects), so the block pass vectorises.
     lo = centre - half
     hi = centre + half
-    if lo < i - 0.5:
-        return hi - (i - 0.5), (i - 0.5) - lo, max(i - 1, 0)
-    if hi > i + 0.5:
-        return (i + 0.5) - lo, hi - (i + 0.5), min(i + 1, last)
-    return hi - lo, 0.0, i
+    below = (i - 0.5) - lo
+    above = hi - (i + 0.5)
+    nbr = select(below > 0.0, i - 1, i + 1)
+    return min(hi, i + 0.5) - max(lo, i - 0.5), max(max(below, above), 0.0), min(max(nbr, 0), last)
+
+
+# Texel binning of "mean" mode works in blocks of BIN_BLOCK samples: branch-free passes over the
+# block (validity, face, texel, footprint split: LLVM vectorises them) into scratch rows, then the
+# scalar scatter. _texel_mean_kernel and kernels that make their samples themselves (the fused
+# photo -> map pass) feed the same blocks of the same samples, so they get the same sums, bit for bit.
+# The scratch is one flat float64 array of _S_ROWS rows (integers held exactly as floats): the
+# vectoriser then sees one output array at constant offsets, no aliasing checks between rows.
+BIN_BLOCK = 512
+_S_KEY, _S_OWN, _S_W1, _S_W2, _S_W3, _S_DJ, _S_DI, _S_ROW, _S_COL, _S_WIDE, _S_TSR = range(11)
+_S_ROWS = 11
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def bin_scratch():
+    """Scratch of the block binning: the rows, the spill list, the open run (key; weight, 5 sums)."""
+    return (np.empty(_S_ROWS * BIN_BLOCK), np.empty(3 * BIN_BLOCK, np.int64), np.empty(3 * BIN_BLOCK, np.int64),
+            np.empty(3 * BIN_BLOCK), np.zeros(6), np.full(1, -1, np.int64))
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _first_bad(d, radiance, start, count):
+    for p in range(start, start + count):
+        if not (np.isfinite(d[p, 0]) and np.isfinite(d[p, 1]) and np.isfinite(d[p, 2])
+                and np.isfinite(radiance[p, 0]) and np.isfinite(radiance[p, 1]) and np.isfinite(radiance[p, 2])):
+            return p
+        if max(max(abs(d[p, 0]), abs(d[p, 1])), abs(d[p, 2])) == 0.0:
+            return p
+    return -1
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def bin_block(d, radiance, solid, has_solid, start, count, face_size, texel_sr, wsum, acc, scratch):
+    """Add samples start .. start + count (<= BIN_BLOCK) of (d, radiance, solid) to the texel sums,
+    wsum (2 n,) and acc (2 n, 5) flat (_texel_mean_kernel says what they hold). Returns the index
+    of the first non-finite or zero sample (then the sums are partial), or -1."""
+    sc, sp_q, sp_t, sp_w, run, run_key = scratch
+    # Flat views from the block's start: constant strides and offsets >= 0 let LLVM vectorise the loads.
+    df = d.reshape(d.size)[3 * start:3 * (start + count)]
+    rf = radiance.reshape(radiance.size)[3 * start:3 * (start + count)]
+    n_texels = texel_sr.shape[0]
+    half = 0.5 * face_size
+    last = face_size - 1
+    B = BIN_BLOCK
+    flagged = 0
+    for q in range(count):  # face and texel coordinates (the rules of _face_select, as selects)
+        x, y, z = np.float64(df[3 * q]), np.float64(df[3 * q + 1]), np.float64(df[3 * q + 2])
+        total = x + y + z + rf[3 * q] + rf[3 * q + 1] + rf[3 * q + 2]
+        ax, ay, az = abs(x), abs(y), abs(z)
+        major = max(max(ax, ay), az)
+        # A NaN or inf somewhere (or an overflowing sum of finite values: _first_bad checks each).
+        flagged += (total - total != 0.0) | (major == 0.0)
+        inv = 1.0 / major
+        x, y, z = x * inv, y * inv, z * inv
+        is_x = (ax >= ay) & (ax >= az)
+        is_y = (ay >= az) & (not is_x)
+        f = select(is_x, select(x >= 0, 0, 1), select(is_y, select(y >= 0, 2, 3), select(z >= 0, 4, 5)))
+        s = select(is_x, select(x >= 0, -z, z), select(is_y, x, select(z >= 0, x, -x)))
+        t = select(is_y, select(y >= 0, z, -z), -y)
+        col = (min(max(s, -1.0), 1.0) + 1.0) * half - 0.5
+        row = (min(max(t, -1.0), 1.0) + 1.0) * half - 0.5
+        row = select(row == row, row, 0.0)  # a flagged NaN: any texel (the sample is not added)
+        col = select(col == col, col, 0.0)
+        # row + 0.5 >= 0, so truncation is the floor
+        ri = min(int(row + 0.5), last)
+        ci = min(int(col + 0.5), last)
+        sc[_S_KEY * B + q] = (f * face_size + ri) * face_size + ci
+        sc[_S_ROW * B + q] = row
+        sc[_S_COL * B + q] = col
+    if flagged:
+        bad = _first_bad(d, radiance, start, count)
+        if bad >= 0:
+            return bad
+    for q in range(count):  # apart: the vectoriser would not take the loop with this gather
+        sc[_S_TSR * B + q] = texel_sr[int(sc[_S_KEY * B + q])]
+    for q in range(count):  # footprints
+        row = sc[_S_ROW * B + q]
+        col = sc[_S_COL * B + q]
+        texel = int(sc[_S_KEY * B + q])
+        w = sc[_S_TSR * B + q]
+        ri = int(row + 0.5)
+        ci = int(col + 0.5)
+        sp = np.float64(solid[start + q]) if has_solid else 0.0
+        # A sample of known solid angle covers a square footprint of that area around it (compose's
+        # module docstring, "Footprints"), side sqrt(sp / w) texels; one at most a texel wide
+        # overlaps its own texel and at most one neighbour row and column (the overlaps of
+        # _splat_footprint); a wider one (the rim of a ball) takes the general splat.
+        known = (sp > 0.0) & (sp < np.inf)
+        narrow = known & (sp <= w)
+        side = max(sqrt(sp / w), MIN_FOOTPRINT_TEXELS)
+        half_side = 0.5 * side
+        scale = sp * (1.0 / (side * side))
+        oy, oy_n, i_n = _split_1d(row, half_side, min(ri, last), last)
+        ox, ox_n, j_n = _split_1d(col, half_side, min(ci, last), last)
+        inside = (ox_n == 0.0) & (oy_n == 0.0)
+        # Unknown solid angle: a point sample of its texel's solid angle, in set k = 1.
+        sc[_S_KEY * B + q] = select(known, texel, texel + n_texels)
+        sc[_S_OWN * B + q] = select(known, select(inside, sp, scale * (ox * oy)), w)
+        sc[_S_W1 * B + q] = select(narrow, scale * (ox_n * oy), 0.0)
+        sc[_S_W2 * B + q] = select(narrow, scale * (ox * oy_n), 0.0)
+        sc[_S_W3 * B + q] = select(narrow, scale * (ox_n * oy_n), 0.0)
+        sc[_S_DJ * B + q] = j_n - min(ci, last)
+        sc[_S_DI * B + q] = (i_n - min(ri, last)) * face_size
+        sc[_S_WIDE * B + q] = select(known & (sp > w), sp, 0.0)
+    # The scatter: own-texel weights summed in runs (samples in image order share a texel: one add
+    # per run, no store-to-load chain through memory per sample), neighbour shares spilled to a
+    # list (branch-free) and added after, wide footprints splatted.
+    cur = run_key[0]
+    s_w, s0, s1, s2, s3, s4 = run[0], run[1], run[2], run[3], run[4], run[5]
+    n_sp = 0
+    for q in range(count):
+        r0, r1, r2 = rf[3 * q], rf[3 * q + 1], rf[3 * q + 2]
+        row = sc[_S_ROW * B + q]
+        col = sc[_S_COL * B + q]
+        key = int(sc[_S_KEY * B + q])
+        wide = sc[_S_WIDE * B + q]
+        if wide > 0.0:
+            _splat_footprint(wsum, acc, key // (face_size * face_size), row, col, wide, wide / sc[_S_TSR * B + q],
+                             face_size, r0, r1, r2)
+            continue
+        if key != cur:
+            if cur >= 0:
+                _add_run(wsum, acc, cur, s_w, s0, s1, s2, s3, s4)
+            cur = key
+            s_w = s0 = s1 = s2 = s3 = s4 = 0.0
+        w = sc[_S_OWN * B + q]
+        s_w += w
+        s0 += w * r0
+        s1 += w * r1
+        s2 += w * r2
+        s3 += w * row
+        s4 += w * col
+        dj = int(sc[_S_DJ * B + q])
+        di = int(sc[_S_DI * B + q])
+        for tx, ww in ((key + dj, sc[_S_W1 * B + q]), (key + di, sc[_S_W2 * B + q]),
+                       (key + di + dj, sc[_S_W3 * B + q])):
+            sp_q[n_sp] = q
+            sp_t[n_sp] = tx
+            sp_w[n_sp] = ww
+            n_sp += ww > 0.0
+    run_key[0] = cur
+    run[0], run[1], run[2], run[3], run[4], run[5] = s_w, s0, s1, s2, s3, s4
+    for e in range(n_sp):
+        q = sp_q[e]
+        ww = sp_w[e]
+        _add_run(wsum, acc, sp_t[e], ww, ww * rf[3 * q], ww * rf[3 * q + 1], ww * rf[3 * q + 2],
+                 ww * sc[_S_ROW * B + q], ww * sc[_S_COL * B + q])
+    return -1
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def bin_finish(scratch, wsum, acc):
+    """Add the open run of the block binning to the sums."""
+    run, run_key = scratch[4], scratch[5]
+    if run_key[0] >= 0:
+        _add_run(wsum, acc, run_key[0], run[0], run[1], run[2], run[3], run[4], run[5])
+        run_key[0] = -1
 
 
 # Inputs typed read-only (writable arrays convert), float32 or float64 directions.
@@ -211,95 +370,21 @@ _MEAN_SIG = [
 
 @nb.njit(_MEAN_SIG, cache=True, nogil=True, error_model="numpy", boundscheck=False, fastmath={"nsz", "contract"})
 def _texel_mean_kernel(d, radiance, solid, has_solid, face_size, texel_sr, wsum, acc):
-    # One pass: validate, face coordinates (the operations of _face_coords_kernel), then add the
-    # sample's weight w to set k: k = 0 with w its solid angle, spread over its footprint's texels
-    # (_splat_footprint), k = 1 (solid angle unknown: a point sample) with w its texel's solid
-    # angle, to its own texel:
+    # Face coordinates (the operations of _face_coords_kernel), then add each sample's weight w to
+    # set k: k = 0 with w its solid angle, spread over its footprint's texels (_splat_footprint),
+    # k = 1 (solid angle unknown: a point sample) with w its texel's solid angle, to its own texel:
     # wsum[k] += w, acc[k, :, 0:3] += w L, acc[k, :, 3] += w row, acc[k, :, 4] += w col.
     # Returns the index of the first non-finite or zero sample, or -1.
-    half = 0.5 * face_size
-    last = face_size - 1
-    cur = -1
-    cur_k = 0
-    s_w = s0 = s1 = s2 = s3 = s4 = 0.0
-    for p in range(d.shape[0]):
-        x, y, z = np.float64(d[p, 0]), np.float64(d[p, 1]), np.float64(d[p, 2])
-        r0, r1, r2 = radiance[p, 0], radiance[p, 1], radiance[p, 2]
-        total = x + y + z + r0 + r1 + r2
-        if total - total != 0.0:  # a NaN or inf somewhere (or an overflowing sum: check each)
-            if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)
-                    and np.isfinite(r0) and np.isfinite(r1) and np.isfinite(r2)):
-                return p
-        ax, ay, az = abs(x), abs(y), abs(z)
-        major = max(max(ax, ay), az)
-        if major == 0.0:
-            return p
-        inv = 1.0 / major
-        x, y, z = x * inv, y * inv, z * inv
-        f, s, t = _face_select(x, y, z, ax, ay, az)
-        col = (s + 1.0) * half - 0.5
-        row = (t + 1.0) * half - 0.5
-        # row + 0.5 >= 0, so truncation is the floor
-        ri = min(int(row + 0.5), last)
-        ci = min(int(col + 0.5), last)
-        texel = (f * face_size + ri) * face_size + ci
-        w = texel_sr[texel]
-        k = 1
-        if has_solid:
-            sp = np.float64(solid[p])
-            if sp > 0.0 and np.isfinite(sp):
-                # A sample of known solid angle covers a square footprint of that area around it
-                # (module docstring, "Footprints"), of side sqrt(sp / w) texels. It stays inside its
-                # own texel when half its side is at most the distance m to the texel's nearest
-                # edge: (2 m)^2 w >= sp, no square root (the clamp to MIN_FOOTPRINT_TEXELS kept).
-                fr = row + 0.5 - ri
-                fc = col + 0.5 - ci
-                m = min(min(fr, 1.0 - fr), min(fc, 1.0 - fc))
-                if 4.0 * m * m * w < max(sp, (MIN_FOOTPRINT_TEXELS * MIN_FOOTPRINT_TEXELS) * w):
-                    if sp > w:  # wider than a texel (the rim of a ball): the general splat
-                        _splat_footprint(wsum, acc, f, row, col, sp, sp / w, face_size, r0, r1, r2)
-                        continue
-                    # At most a texel wide: it overlaps its own texel and at most one neighbour
-                    # row and column (the overlaps of _splat_footprint, computed directly); the
-                    # own texel's share joins the run below, the others go straight to memory.
-                    side = max(np.sqrt(sp / w), MIN_FOOTPRINT_TEXELS)
-                    half_side = 0.5 * side
-                    scale = sp * (1.0 / (side * side))
-                    oy, oy_n, i_n = _split_1d(row, half_side, ri, last)
-                    ox, ox_n, j_n = _split_1d(col, half_side, ci, last)
-                    base = f * face_size
-                    if ox_n > 0.0:
-                        ww = scale * (ox_n * oy)
-                        _add_run(wsum, acc, 0, (base + ri) * face_size + j_n, ww, ww * r0, ww * r1, ww * r2,
-                                 ww * row, ww * col)
-                    if oy_n > 0.0:
-                        ww = scale * (ox * oy_n)
-                        _add_run(wsum, acc, 0, (base + i_n) * face_size + ci, ww, ww * r0, ww * r1, ww * r2,
-                                 ww * row, ww * col)
-                        if ox_n > 0.0:
-                            ww = scale * (ox_n * oy_n)
-                            _add_run(wsum, acc, 0, (base + i_n) * face_size + j_n, ww, ww * r0, ww * r1,
-                                     ww * r2, ww * row, ww * col)
-                    w = scale * (ox * oy)
-                else:
-                    w = sp  # inside its own texel
-                k = 0
-        if texel != cur or k != cur_k:
-            # Dense samples come in image order, so runs share a texel: sum a run in registers
-            # and add it once (no store-to-load chain through memory for every sample).
-            if cur >= 0:
-                _add_run(wsum, acc, cur_k, cur, s_w, s0, s1, s2, s3, s4)
-            cur = texel
-            cur_k = k
-            s_w = s0 = s1 = s2 = s3 = s4 = 0.0
-        s_w += w
-        s0 += w * r0
-        s1 += w * r1
-        s2 += w * r2
-        s3 += w * row
-        s4 += w * col
-    if cur >= 0:
-        _add_run(wsum, acc, cur_k, cur, s_w, s0, s1, s2, s3, s4)
+    wf = wsum.reshape(wsum.size)
+    af = acc.reshape((wsum.size, 5))
+    scratch = bin_scratch()
+    n = d.shape[0]
+    for start in range(0, n, BIN_BLOCK):
+        bad = bin_block(d, radiance, solid, has_solid, start, min(BIN_BLOCK, n - start), face_size, texel_sr, wf,
+                        af, scratch)
+        if bad >= 0:
+            return bad
+    bin_finish(scratch, wf, af)
     return -1
 
 
