@@ -203,21 +203,27 @@ def _split_1d(centre, half, i, last):
 
 
 # Texel binning of "mean" mode works in blocks of BIN_BLOCK samples: branch-free passes over the
-# block (validity, face, texel, footprint split: LLVM vectorises them) into scratch rows, then the
-# scalar scatter. _texel_mean_kernel and kernels that make their samples themselves (the fused
-# photo -> map pass) feed the same blocks of the same samples, so they get the same sums, bit for bit.
+# block (validity, face, texel, footprint split, weighted values: LLVM vectorises them) into
+# scratch rows, a branch-free pass that sums runs of samples sharing a texel (samples in image
+# order do: one memory update per run, and no store-to-load chain through memory per sample), then
+# the scatter of the runs, of the neighbour shares and of the wide footprints. _texel_mean_kernel
+# and kernels that make their samples themselves (the fused photo -> map pass) feed the same
+# blocks of the same samples, so they get the same sums, bit for bit.
 # The scratch is one flat float64 array of _S_ROWS rows (integers held exactly as floats): the
 # vectoriser then sees one output array at constant offsets, no aliasing checks between rows.
 BIN_BLOCK = 512
-_S_KEY, _S_OWN, _S_W1, _S_W2, _S_W3, _S_DJ, _S_DI, _S_ROW, _S_COL, _S_WIDE, _S_TSR = range(11)
+# Row stride: not a multiple of 4 KiB, so the rows do not all fall into the same L1 cache sets.
+_S_STRIDE = BIN_BLOCK + 8
+_S_KEY, _S_ROW, _S_COL, _S_TSR, _S_OWN, _S_W1, _S_W2, _S_W3, _S_DJ, _S_DI, _S_WIDE = range(11)
 _S_ROWS = 11
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def bin_scratch():
-    """Scratch of the block binning: the rows, the spill list, the open run (key; weight, 5 sums)."""
-    return (np.empty(_S_ROWS * BIN_BLOCK), np.empty(3 * BIN_BLOCK, np.int64), np.empty(3 * BIN_BLOCK, np.int64),
-            np.empty(3 * BIN_BLOCK), np.zeros(6), np.full(1, -1, np.int64))
+def bin_scratch(texel_sr):
+    """Scratch of the block binning: rows, run sums (6, BIN_BLOCK + 1) and keys, the spill list, the
+    open run (key; weight, 5 sums), 1 / texel solid angle."""
+    return (np.empty(_S_ROWS * _S_STRIDE), np.empty(6 * (BIN_BLOCK + 9)), np.empty(BIN_BLOCK + 1, np.int64),
+            np.empty(3 * BIN_BLOCK, np.int64), np.zeros(6), np.full(1, -1, np.int64), 1.0 / texel_sr)
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
@@ -236,14 +242,14 @@ def bin_block(d, radiance, solid, has_solid, start, count, face_size, texel_sr, 
     """Add samples start .. start + count (<= BIN_BLOCK) of (d, radiance, solid) to the texel sums,
     wsum (2 n,) and acc (2 n, 5) flat (_texel_mean_kernel says what they hold). Returns the index
     of the first non-finite or zero sample (then the sums are partial), or -1."""
-    sc, sp_q, sp_t, sp_w, run, run_key = scratch
+    sc, rs, rk, sp_q, run, run_key, inv_sr = scratch
     # Flat views from the block's start: constant strides and offsets >= 0 let LLVM vectorise the loads.
     df = d.reshape(d.size)[3 * start:3 * (start + count)]
     rf = radiance.reshape(radiance.size)[3 * start:3 * (start + count)]
     n_texels = texel_sr.shape[0]
     half = 0.5 * face_size
     last = face_size - 1
-    B = BIN_BLOCK
+    B = _S_STRIDE
     flagged = 0
     for q in range(count):  # face and texel coordinates (the rules of _face_select, as selects)
         x, y, z = np.float64(df[3 * q]), np.float64(df[3 * q + 1]), np.float64(df[3 * q + 2])
@@ -273,80 +279,98 @@ def bin_block(d, radiance, solid, has_solid, start, count, face_size, texel_sr, 
         bad = _first_bad(d, radiance, start, count)
         if bad >= 0:
             return bad
-    for q in range(count):  # apart: the vectoriser would not take the loop with this gather
-        sc[_S_TSR * B + q] = texel_sr[int(sc[_S_KEY * B + q])]
+    for q in range(count):  # apart: the vectoriser would not take the loop with these gathers
+        texel = int(sc[_S_KEY * B + q])
+        sc[_S_TSR * B + q] = texel_sr[texel]
+        sc[_S_WIDE * B + q] = inv_sr[texel]
     for q in range(count):  # footprints
         row = sc[_S_ROW * B + q]
         col = sc[_S_COL * B + q]
         texel = int(sc[_S_KEY * B + q])
         w = sc[_S_TSR * B + q]
-        ri = int(row + 0.5)
-        ci = int(col + 0.5)
+        ri = min(int(row + 0.5), last)
+        ci = min(int(col + 0.5), last)
         sp = np.float64(solid[start + q]) if has_solid else 0.0
         # A sample of known solid angle covers a square footprint of that area around it (compose's
         # module docstring, "Footprints"), side sqrt(sp / w) texels; one at most a texel wide
         # overlaps its own texel and at most one neighbour row and column (the overlaps of
-        # _splat_footprint); a wider one (the rim of a ball) takes the general splat.
+        # _splat_footprint); a wider one (the rim of a ball) takes the general splat (it adds
+        # nothing here). Unknown solid angle: a point sample of its texel's solid angle, set k = 1.
         known = (sp > 0.0) & (sp < np.inf)
         narrow = known & (sp <= w)
-        side = max(sqrt(sp / w), MIN_FOOTPRINT_TEXELS)
-        half_side = 0.5 * side
-        scale = sp * (1.0 / (side * side))
-        oy, oy_n, i_n = _split_1d(row, half_side, min(ri, last), last)
-        ox, ox_n, j_n = _split_1d(col, half_side, min(ci, last), last)
+        area = sp * sc[_S_WIDE * B + q]
+        side = max(sqrt(area), MIN_FOOTPRINT_TEXELS)
+        # sp / side^2 = w unless the side is clamped
+        scale = select(area >= MIN_FOOTPRINT_TEXELS * MIN_FOOTPRINT_TEXELS, w, sp * (1.0 / MIN_FOOTPRINT_TEXELS ** 2))
+        oy, oy_n, i_n = _split_1d(row, 0.5 * side, ri, last)
+        ox, ox_n, j_n = _split_1d(col, 0.5 * side, ci, last)
         inside = (ox_n == 0.0) & (oy_n == 0.0)
-        # Unknown solid angle: a point sample of its texel's solid angle, in set k = 1.
+        own = select(narrow, select(inside, sp, scale * (ox * oy)), select(known, 0.0, w))
         sc[_S_KEY * B + q] = select(known, texel, texel + n_texels)
-        sc[_S_OWN * B + q] = select(known, select(inside, sp, scale * (ox * oy)), w)
+        sc[_S_OWN * B + q] = own
         sc[_S_W1 * B + q] = select(narrow, scale * (ox_n * oy), 0.0)
         sc[_S_W2 * B + q] = select(narrow, scale * (ox * oy_n), 0.0)
         sc[_S_W3 * B + q] = select(narrow, scale * (ox_n * oy_n), 0.0)
-        sc[_S_DJ * B + q] = j_n - min(ci, last)
-        sc[_S_DI * B + q] = (i_n - min(ri, last)) * face_size
+        sc[_S_DJ * B + q] = j_n - ci
+        sc[_S_DI * B + q] = (i_n - ri) * face_size
         sc[_S_WIDE * B + q] = select(known & (sp > w), sp, 0.0)
-    # The scatter: own-texel weights summed in runs (samples in image order share a texel: one add
-    # per run, no store-to-load chain through memory per sample), neighbour shares spilled to a
-    # list (branch-free) and added after, wide footprints splatted.
+    # Runs, branch-free: run m's sums are rewritten by each of its samples, the last write stays.
+    # Run 0 is the one left open by the previous block (key -1: none).
     cur = run_key[0]
-    s_w, s0, s1, s2, s3, s4 = run[0], run[1], run[2], run[3], run[4], run[5]
+    s0, s1, s2, s3, s4, s5 = run[0], run[1], run[2], run[3], run[4], run[5]
+    m = 0
     n_sp = 0
+    R1 = BIN_BLOCK + 9
+    rk[0] = cur
+    rs[0], rs[R1], rs[2 * R1], rs[3 * R1], rs[4 * R1], rs[5 * R1] = s0, s1, s2, s3, s4, s5
     for q in range(count):
-        r0, r1, r2 = rf[3 * q], rf[3 * q + 1], rf[3 * q + 2]
-        row = sc[_S_ROW * B + q]
-        col = sc[_S_COL * B + q]
         key = int(sc[_S_KEY * B + q])
-        wide = sc[_S_WIDE * B + q]
-        if wide > 0.0:
-            _splat_footprint(wsum, acc, key // (face_size * face_size), row, col, wide, wide / sc[_S_TSR * B + q],
-                             face_size, r0, r1, r2)
-            continue
-        if key != cur:
-            if cur >= 0:
-                _add_run(wsum, acc, cur, s_w, s0, s1, s2, s3, s4)
-            cur = key
-            s_w = s0 = s1 = s2 = s3 = s4 = 0.0
+        new = key != cur
+        cur = key
+        m += new
         w = sc[_S_OWN * B + q]
-        s_w += w
-        s0 += w * r0
-        s1 += w * r1
-        s2 += w * r2
-        s3 += w * row
-        s4 += w * col
-        dj = int(sc[_S_DJ * B + q])
-        di = int(sc[_S_DI * B + q])
-        for tx, ww in ((key + dj, sc[_S_W1 * B + q]), (key + di, sc[_S_W2 * B + q]),
-                       (key + di + dj, sc[_S_W3 * B + q])):
-            sp_q[n_sp] = q
-            sp_t[n_sp] = tx
-            sp_w[n_sp] = ww
-            n_sp += ww > 0.0
+        s0 = select(new, 0.0, s0) + w
+        s1 = select(new, 0.0, s1) + w * rf[3 * q]
+        s2 = select(new, 0.0, s2) + w * rf[3 * q + 1]
+        s3 = select(new, 0.0, s3) + w * rf[3 * q + 2]
+        s4 = select(new, 0.0, s4) + w * sc[_S_ROW * B + q]
+        s5 = select(new, 0.0, s5) + w * sc[_S_COL * B + q]
+        rk[m] = key
+        rs[m] = s0
+        rs[R1 + m] = s1
+        rs[2 * R1 + m] = s2
+        rs[3 * R1 + m] = s3
+        rs[4 * R1 + m] = s4
+        rs[5 * R1 + m] = s5
+        # neighbour shares to the spill list, branch-free: 4 q + 1..3
+        a1 = sc[_S_W1 * B + q] > 0.0
+        a2 = sc[_S_W2 * B + q] > 0.0
+        a3 = sc[_S_W3 * B + q] > 0.0
+        sp_q[n_sp] = 4 * q + 1
+        sp_q[n_sp + a1] = 4 * q + 2
+        sp_q[n_sp + a1 + a2] = 4 * q + 3
+        n_sp += a1 + a2 + a3
     run_key[0] = cur
-    run[0], run[1], run[2], run[3], run[4], run[5] = s_w, s0, s1, s2, s3, s4
-    for e in range(n_sp):
-        q = sp_q[e]
-        ww = sp_w[e]
-        _add_run(wsum, acc, sp_t[e], ww, ww * rf[3 * q], ww * rf[3 * q + 1], ww * rf[3 * q + 2],
-                 ww * sc[_S_ROW * B + q], ww * sc[_S_COL * B + q])
+    run[0], run[1], run[2], run[3], run[4], run[5] = s0, s1, s2, s3, s4, s5
+    for j in range(m):  # the runs this block closed (run m stays open)
+        key = rk[j]
+        if key >= 0:
+            _add_run(wsum, acc, key, rs[j], rs[R1 + j], rs[2 * R1 + j], rs[3 * R1 + j], rs[4 * R1 + j],
+                     rs[5 * R1 + j])
+    for e in range(n_sp):  # neighbour shares
+        q = sp_q[e] >> 2
+        j = sp_q[e] & 3
+        ww = sc[(_S_W1 + j - 1) * B + q]
+        key = int(sc[_S_KEY * B + q])
+        tx = key + select(j != 2, int(sc[_S_DJ * B + q]), 0) + select(j != 1, int(sc[_S_DI * B + q]), 0)
+        _add_run(wsum, acc, tx, ww, ww * rf[3 * q], ww * rf[3 * q + 1], ww * rf[3 * q + 2], ww * sc[_S_ROW * B + q],
+                 ww * sc[_S_COL * B + q])
+    for q in range(count):  # footprints wider than a texel (the rim of a ball)
+        sp = sc[_S_WIDE * B + q]
+        if sp > 0.0:
+            key = int(sc[_S_KEY * B + q])
+            _splat_footprint(wsum, acc, key // (face_size * face_size), sc[_S_ROW * B + q], sc[_S_COL * B + q], sp,
+                             sp / sc[_S_TSR * B + q], face_size, rf[3 * q], rf[3 * q + 1], rf[3 * q + 2])
     return -1
 
 
@@ -377,7 +401,7 @@ def _texel_mean_kernel(d, radiance, solid, has_solid, face_size, texel_sr, wsum,
     # Returns the index of the first non-finite or zero sample, or -1.
     wf = wsum.reshape(wsum.size)
     af = acc.reshape((wsum.size, 5))
-    scratch = bin_scratch()
+    scratch = bin_scratch(texel_sr)
     n = d.shape[0]
     for start in range(0, n, BIN_BLOCK):
         bad = bin_block(d, radiance, solid, has_solid, start, min(BIN_BLOCK, n - start), face_size, texel_sr, wf,
