@@ -58,12 +58,11 @@ def _grid_axes(box, step):
     return gx0, gy0, nx, ny
 
 
-def sphere_dense(image, saturated, rot, centre_cam, radius, intr: Intrinsics, box, step, cos_limit, reflectance):
-    """(pixels (N, 2) int32, directions (N, 3) float32, radiance (N, 3) float32, solid_angle (N,)
-    float32 sr, rejected dict) of every grid pixel of pitch ``step`` in ``box`` that sees the ball.
-
-    Row-major pixel order; the grid is anchored at pixel (0, 0) as in ``footprint_grid``.
-    """
+def sphere_kernel_inputs(image, saturated, rot, centre_cam, radius, intr: Intrinsics, box, step, cos_limit,
+                         reflectance) -> tuple:
+    """The arguments of the whole-frame sphere kernels (``dense_kernels._sphere_dense_kernel`` up to
+    its outputs; the fused photo -> map kernel takes the same): image, saturation mask, ray tables,
+    pixel solid angle, pose, grid and 1 / reflectance, typed and contiguous as the kernels want."""
     gx0, gy0, nx, ny = _grid_axes(box, step)
     k = intr.camera_matrix
     j_tab = np.zeros((0, 0))
@@ -86,27 +85,41 @@ def sphere_dense(image, saturated, rot, centre_cam, radius, intr: Intrinsics, bo
             v_tab = np.broadcast_to(v_ax[:, None], (ny, nx)).copy()
         else:
             u_tab, v_tab = u_ax.reshape(1, nx), v_ax.reshape(ny, 1)
-    m = nx * ny
+    sat_mask = saturated if saturated is not None else np.zeros((0, 0), bool)
+    inv_refl = (1.0 / np.asarray(reflectance, dtype=np.float64)).astype(np.float32)
+    img = image if image.dtype == np.float32 and image.flags.c_contiguous else np.ascontiguousarray(image, np.float32)
+    return (img, np.ascontiguousarray(sat_mask), np.ascontiguousarray(u_tab, np.float64),
+            np.ascontiguousarray(v_tab, np.float64), np.ascontiguousarray(j_tab, np.float64), float(pix_sr1),
+            np.ascontiguousarray(rot, np.float64), np.ascontiguousarray(centre_cam, np.float64), float(radius),
+            int(gx0), int(gy0), int(nx), int(ny), int(step), float(cos_limit), inv_refl)
+
+
+def rejected_counts(grazing: int, saturated: int) -> dict:
+    """The kernels' rejection counts as ``Samples.rejected`` holds them (only reasons that occurred)."""
+    rejected = {}
+    if grazing:
+        rejected["grazing"] = int(grazing)
+    if saturated:
+        rejected["saturated"] = int(saturated)
+    return rejected
+
+
+def sphere_dense(image, saturated, rot, centre_cam, radius, intr: Intrinsics, box, step, cos_limit, reflectance):
+    """(pixels (N, 2) int32, directions (N, 3) float32, radiance (N, 3) float32, solid_angle (N,)
+    float32 sr, rejected dict) of every grid pixel of pitch ``step`` in ``box`` that sees the ball.
+
+    Row-major pixel order; the grid is anchored at pixel (0, 0) as in ``footprint_grid``.
+    """
+    args = sphere_kernel_inputs(image, saturated, rot, centre_cam, radius, intr, box, step, cos_limit, reflectance)
+    m = args[11] * args[12]  # nx * ny
     pixels = np.empty((m, 2), np.int32)
     directions = np.empty((m, 3), np.float32)
     radiance = np.empty((m, 3), np.float32)
     solid = np.empty(m, np.float32)
-    sat_mask = saturated if saturated is not None else np.zeros((0, 0), bool)
-    inv_refl = (1.0 / np.asarray(reflectance, dtype=np.float64)).astype(np.float32)
-    img = image if image.dtype == np.float32 and image.flags.c_contiguous else np.ascontiguousarray(image, np.float32)
     from gleam_node.sampling.dense_kernels import _sphere_dense_kernel
 
-    n, grazing, sat = _sphere_dense_kernel(
-        img, np.ascontiguousarray(sat_mask), np.ascontiguousarray(u_tab, np.float64),
-        np.ascontiguousarray(v_tab, np.float64), j_tab, pix_sr1, np.ascontiguousarray(rot, np.float64),
-        np.ascontiguousarray(centre_cam, np.float64), float(radius), int(gx0), int(gy0), int(nx), int(ny),
-        int(step), float(cos_limit), inv_refl, pixels, directions, radiance, solid)
-    rejected = {}
-    if grazing:
-        rejected["grazing"] = int(grazing)
-    if sat:
-        rejected["saturated"] = int(sat)
-    return pixels[:n], directions[:n], radiance[:n], solid[:n], rejected
+    n, grazing, sat = _sphere_dense_kernel(*args, pixels, directions, radiance, solid)
+    return pixels[:n], directions[:n], radiance[:n], solid[:n], rejected_counts(grazing, sat)
 
 
 def sphere_dense_reference(image, saturated, rot, centre_cam, radius, intr: Intrinsics, box, step, cos_limit,

@@ -30,6 +30,7 @@ import functools
 import logging
 import math
 import threading
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -42,7 +43,8 @@ from gleam_node.sampling.samples import (REJECT_REASONS, Samples, empty_samples,
                                        sphere_bbox)
 from gleam_node.sampling.sphere import sphere_centre_first, sphere_samples
 
-__all__ = ["ORDERS", "REJECT_REASONS", "Samples", "frame_seed", "reflect", "sample_frame", "select_list"]
+__all__ = ["ORDERS", "REJECT_REASONS", "FrameView", "Samples", "check_pitch_and_grazing", "frame_seed", "frame_view",
+           "reflect", "sample_frame", "select_list", "sphere_view"]
 
 log = logging.getLogger(__name__)
 
@@ -53,6 +55,45 @@ ORDERS = ("auto", "centre", "spread", "image")
 def frame_seed(frame: Frame) -> int:
     """A per-frame seed, so successive lists of a node choose different directions."""
     return (int(frame.index) * 0x9E3779B1 + int(round(float(frame.capture_time_s) * 1000.0))) & 0xFFFFFFFF
+
+
+def check_pitch_and_grazing(skip_pixels: int, grazing_limit_deg: float) -> None:
+    """ValueError unless skip_pixels >= 0 and grazing_limit_deg in (0, 90]."""
+    if skip_pixels < 0:
+        raise ValueError(f"skip_pixels must be >= 0, not {skip_pixels}")
+    if not 0.0 < grazing_limit_deg <= 90.0:
+        raise ValueError(f"grazing_limit_deg must be in (0, 90], not {grazing_limit_deg}")
+
+
+@dataclass(frozen=True)
+class FrameView:
+    """What sampling needs of a frame and the target's pose: the intrinsics at the frame's size, the
+    rotation and translation (target -> camera), the camera's position and view direction in the
+    target frame, and ``scale`` = reflectance x exposure (radiance = pixel / scale; an unknown
+    exposure counts as 1)."""
+
+    intr: Intrinsics
+    rot: np.ndarray
+    tvec: np.ndarray
+    viewpoint: np.ndarray
+    view_direction: np.ndarray
+    scale: np.ndarray
+
+
+def frame_view(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsics) -> FrameView:
+    """The FrameView of a frame with a confident pose."""
+    h, w = frame.image.shape[:2]
+    rot = cv2.Rodrigues(np.asarray(pose.rvec, dtype=np.float64))[0]
+    tvec = np.asarray(pose.tvec, dtype=np.float64).reshape(3)
+    exposure = float(frame.exposure) if frame.exposure else 1.0
+    return FrameView(intrinsics.for_size(w, h), rot, tvec, -rot.T @ tvec, rot[2].copy(),  # R^T (0, 0, 1)
+                     np.asarray(target.reflectance, dtype=np.float64) * exposure)
+
+
+def sphere_view(view: FrameView, obj: SphereObject):
+    """(centre in camera coordinates, pixel box (x0, y0, x1, y1) or None when off screen) of a ball."""
+    centre_cam = view.rot @ obj.centre_m + view.tvec
+    return centre_cam, sphere_bbox(centre_cam, obj.radius_m, view.intr)
 
 
 def sample_frame(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsics, *, skip_pixels: int = 0,
@@ -69,12 +110,9 @@ def sample_frame(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsic
     ``Samples.pitch`` says which, the log says so once per change), never cut to the centre.
     backend: "numba" (the kernels) or "numpy" (their references: no numba import, for single shots).
     """
-    if skip_pixels < 0:
-        raise ValueError(f"skip_pixels must be >= 0, not {skip_pixels}")
+    check_pitch_and_grazing(skip_pixels, grazing_limit_deg)
     if max_samples is not None and max_samples < 0:
         raise ValueError(f"max_samples must be >= 0, not {max_samples}")
-    if not 0.0 < grazing_limit_deg <= 90.0:
-        raise ValueError(f"grazing_limit_deg must be in (0, 90], not {grazing_limit_deg}")
     if order not in ORDERS:
         raise ValueError(f"order must be one of {ORDERS}, not {order!r}")
     if max_dense_samples is not None and max_dense_samples < 1:
@@ -86,12 +124,9 @@ def sample_frame(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsic
     capture = float(frame.capture_time_s)
     if not pose.ok:
         return empty_samples(capture, np.zeros(3), np.array([0.0, 0.0, 1.0]), {"no_pose": 1})
-    h, w = frame.image.shape[:2]
-    intr = intrinsics.for_size(w, h)
-    rot = cv2.Rodrigues(np.asarray(pose.rvec, dtype=np.float64))[0]
-    tvec = np.asarray(pose.tvec, dtype=np.float64).reshape(3)
-    viewpoint = -rot.T @ tvec
-    view_direction = rot[2].copy()  # R^T (0, 0, 1)
+    view = frame_view(frame, pose, target, intrinsics)
+    intr, rot, tvec, viewpoint, view_direction, scale = (view.intr, view.rot, view.tvec, view.viewpoint,
+                                                          view.view_direction, view.scale)
     obj = target.obj
     to_camera = viewpoint - np.asarray(obj.bounding_centre_m, dtype=np.float64)
     to_camera /= max(np.linalg.norm(to_camera), 1e-12)
@@ -99,13 +134,9 @@ def sample_frame(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsic
     step = int(skip_pixels) + 1
     cos_limit = math.cos(math.radians(grazing_limit_deg))
     solid = None
-    # Radiance = pixel / (exposure x reflectance); an unknown exposure counts as 1.
-    exposure = float(frame.exposure) if frame.exposure else 1.0
-    scale = np.asarray(target.reflectance, dtype=np.float64) * exposure
 
     if isinstance(obj, SphereObject):
-        centre_cam = rot @ obj.centre_m + tvec
-        box = sphere_bbox(centre_cam, obj.radius_m, intr)
+        centre_cam, box = sphere_view(view, obj)
         if box is None:
             return empty_samples(capture, viewpoint, view_direction, {"object_off_screen": 1})
         step = _dense_step(box, step, max_dense_samples, math.pi / 4.0)

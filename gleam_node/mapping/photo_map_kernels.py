@@ -1,0 +1,112 @@
+"""numba kernel of ``gleam_node.mapping.photo_map``: a sphere's pixels straight into texel sums.
+
+One pass over the ball's pixel box: per row the geometry of ``sampling.dense`` (``_row_geometry``),
+the usable pixels rounded to float32 exactly as ``sample_frame`` stores them and gathered into
+blocks, each block binned by compose's ``bin_block``: the blocks are the ones
+``_texel_mean_kernel`` makes of ``sample_frame``'s samples, so the sums are the same, bit for bit,
+without the ~30 MB of sample arrays in between.
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+from gleam_node.mapping.compose_kernels import BIN_BLOCK, bin_block, bin_finish, bin_scratch
+from gleam_node.sampling.dense_kernels import _row_geometry
+
+
+@nb.njit(cache=True, nogil=True, error_model="numpy", boundscheck=False)
+def _compact_row(state, dx, dy, dz, sa, img, sat_row, has_sat, x0, step, g0, g1, g2, bdf, brf, bs, n):
+    # Append the row's usable pixels (state 2, not saturated) to the buffers from sample n on, as
+    # _sphere_dense_kernel stores them (float32); returns (samples in the buffers, saturated ones).
+    # Its own small function: inside the big kernel its counters lived on the stack.
+    sat = 0
+    for ix in range(state.shape[0]):
+        x = x0 + ix * step
+        good = state[ix] == 2
+        is_sat = sat_row[x] if has_sat else False
+        sat += good & is_sat
+        bdf[3 * n] = dx[ix]
+        bdf[3 * n + 1] = dy[ix]
+        bdf[3 * n + 2] = dz[ix]
+        brf[3 * n] = img[3 * x] * g0
+        brf[3 * n + 1] = img[3 * x + 1] * g1
+        brf[3 * n + 2] = img[3 * x + 2] * g2
+        bs[n] = sa[ix]
+        n += good & (not is_sat)
+    return n, sat
+
+
+@nb.njit(cache=True, nogil=True, error_model="numpy", boundscheck=False, fastmath={"nsz", "contract"})
+def _sphere_texel_sums_kernel(image, saturated, u_tab, v_tab, j_tab, pix_sr1, rot, centre, radius, x0, y0, nx, ny,
+                              step, cos_limit, inv_refl, face_size, texel_sr, wsum, acc):
+    # The arguments of _sphere_dense_kernel up to inv_refl, then those of _texel_mean_kernel.
+    # Returns (samples, grazing, saturated, index of the first non-finite sample or -1).
+    sep = u_tab.shape[0] == 1
+    has_j = j_tab.shape[0] > 0
+    no_j = np.ones(1)
+    has_sat = saturated.shape[0] > 0
+    cx, cy, cz = centre[0], centre[1], centre[2]
+    cc = cx * cx + cy * cy + cz * cz - radius * radius
+    inv_r = 1.0 / radius
+    pix_sr = pix_sr1 * step * step
+    # One row buffer, rows padded off multiples of 4 KiB (no false store/load address aliasing).
+    pad = nx + 24
+    geo = np.empty(4 * pad)
+    dx = geo[:nx]
+    dy = geo[pad:pad + nx]
+    dz = geo[2 * pad:2 * pad + nx]
+    sa = geo[3 * pad:3 * pad + nx]
+    state = np.empty(nx, np.int8)
+    cap = BIN_BLOCK + nx
+    # Flat buffers (constant strides: cheaper stores), viewed (cap, 3) for bin_block.
+    bdf = np.empty(3 * cap, np.float32)
+    brf = np.empty(3 * cap, np.float32)
+    bd = bdf.reshape((cap, 3))
+    br = brf.reshape((cap, 3))
+    bs = np.empty(cap, np.float32)
+    wf = wsum.reshape(wsum.size)
+    af = acc.reshape((wsum.size, 5))
+    scratch = bin_scratch(texel_sr)
+    g0, g1, g2 = inv_refl[0], inv_refl[1], inv_refl[2]
+    no_sat = np.zeros(1, np.bool_)
+    n = 0  # samples in the buffer
+    base = 0  # index of the buffer's first sample
+    grazing = 0
+    sat = 0
+    for iy in range(ny):
+        y = y0 + iy * step
+        u_row = u_tab[0] if sep else u_tab[iy]
+        v_row = v_tab[iy]
+        j_row = j_tab[iy] if has_j else no_j
+        _row_geometry(u_row, v_row, sep, j_row, has_j, cx, cy, cz, cc, inv_r, cos_limit, rot, pix_sr, dx, dy, dz, sa,
+                      state)
+        for ix in range(nx):
+            grazing += state[ix] == 1
+        img = image[y].reshape(image.shape[1] * 3)
+        if has_sat:
+            n, s = _compact_row(state, dx, dy, dz, sa, img, saturated[y], True, x0, step, g0, g1, g2, bdf, brf, bs, n)
+            sat += s
+        else:
+            n, _ = _compact_row(state, dx, dy, dz, sa, img, no_sat, False, x0, step, g0, g1, g2, bdf, brf, bs, n)
+        o = 0
+        while n - o >= BIN_BLOCK:
+            bad = bin_block(bd, br, bs, True, o, BIN_BLOCK, face_size, texel_sr, wf, af, scratch)
+            if bad >= 0:
+                return base + bad, grazing, sat, base + bad
+            o += BIN_BLOCK
+        if o:
+            for k in range(3 * (n - o)):
+                bdf[k] = bdf[3 * o + k]
+                brf[k] = brf[3 * o + k]
+            for k in range(n - o):
+                bs[k] = bs[o + k]
+            n -= o
+            base += o
+    if n:
+        bad = bin_block(bd, br, bs, True, 0, n, face_size, texel_sr, wf, af, scratch)
+        if bad >= 0:
+            return base + bad, grazing, sat, base + bad
+    bin_finish(scratch, wf, af)
+    return base + n, grazing, sat, -1
