@@ -5,7 +5,9 @@ and 1024 px) go through
   - skylibs (``envmap.EnvironmentMap(img, 'sphere').convertTo('cube', 4 R)``: a 3R x 4R cross,
     faces R² = 64², bilinear point samples),
   - gleam's library path (``sample_frame`` with every pixel, no cap, then ``compose_cubemap`` at
-    64², radius 0), and
+    64², radius 0: the general path, any target),
+  - the same map in one pass (``mapping.photo_map.sphere_frame_cubemap``: sphere targets, the
+    samples never stored; bit-identical to the two steps), and
   - the whole ``gleam-node run --once`` CLI on the crop saved as float32 PFM (wall time of the
     process; it samples with the default 80° grazing limit).
 Each result is compared with the probe's own 64² cube map (texel means of its native 256² faces):
@@ -46,6 +48,7 @@ import mirror_ball_crops as crops  # noqa: E402
 from gleam_node.capture.frame import Frame  # noqa: E402
 from gleam_node.capture.intrinsics import load_intrinsics  # noqa: E402
 from gleam_node.mapping import compose, cubemap  # noqa: E402
+from gleam_node.mapping.photo_map import sphere_frame_cubemap  # noqa: E402
 from gleam_node.outputs import metrics  # noqa: E402
 from gleam_node.pose.target import load_target  # noqa: E402
 from gleam_node.pose.tracking import Pose  # noqa: E402
@@ -127,6 +130,23 @@ def gleam_converter(image: np.ndarray, paths: dict, face_size: int, grazing_limi
     return convert
 
 
+def fused_converter(image: np.ndarray, paths: dict, face_size: int, grazing_limit_deg: float, stages: dict):
+    """sphere_frame_cubemap (every pixel, radius 0): the two steps above in one pass."""
+    target = load_target(paths["target"])
+    intr = load_intrinsics(paths["intrinsics"])
+    rvec, tvec = target.static_pose
+    pose = Pose(np.asarray(rvec, np.float64), np.asarray(tvec, np.float64), True, "static", 0.0)
+    frame = Frame(image=image, capture_time_s=0.0, index=0, is_hdr=True)
+
+    def convert():
+        res, _ = sphere_frame_cubemap(frame, pose, target, intr, face_size=face_size, radius_texels=0,
+                                      grazing_limit_deg=grazing_limit_deg)
+        stages["samples"] = res.sample_count
+        return res.faces
+
+    return convert
+
+
 def run_gleam_cli(paths: dict, repeats: int):
     """(faces, median wall ms, stats.json of the last run) of `gleam-node run --once`."""
     out = pathlib.Path(paths["image"]).parent / "out"
@@ -172,6 +192,7 @@ def main(argv=None) -> int:
         print('bench_skylibs: skylibs is not installed (pip install -e ".[bench]")', file=sys.stderr)
         return 2
     compose.warm_up()
+    _warm_fused()
     print(f"Orthographic mirror-ball crops rendered with {crops.SUPERSAMPLE}x{crops.SUPERSAMPLE} supersampling; "
           "truth = the probe's 64² texel means; one thread; library times are medians of "
           f"{args.repeats} interleaved rounds, CLI times of {args.cli_repeats} warm process runs. "
@@ -180,32 +201,46 @@ def main(argv=None) -> int:
     verdicts = []
     for probe in probes:
         verdicts.append(_bench_probe(probe, sizes, args))
-    print(f"gleam's library path (every pixel) at least as fast as skylibs with correlation >= skylibs' at every size: "
+    print(f"gleam's library path (fused, every pixel) at least as fast as skylibs with correlation >= skylibs' at every size: "
           f"{'yes' if all(verdicts) else 'no'}")
     return 0
 
 
+def _warm_fused() -> None:
+    """Load (or compile) the fused kernel on a small ball, so the timed rounds are warm."""
+    with tempfile.TemporaryDirectory(prefix="gleam-bench-warm-") as tmp:
+        image = np.ones((32, 32, 3), np.float32)
+        fused_converter(image, crops.write_case(pathlib.Path(tmp), image, face_size=FACE_SIZE), FACE_SIZE, 90.0, {})()
+
+
 def _bench_probe(probe: pathlib.Path, sizes: list[int], args) -> bool:
-    """Print one probe's table; True when gleam (every pixel) is as fast and as correlated at every size."""
+    """Print one probe's table; True when gleam's fused path (every pixel) is as fast and as correlated as
+    skylibs at every size."""
     native = crops.load_probe(probe)
     truth = crops.load_probe(probe, FACE_SIZE)
     every, default = "gleam library, every ball pixel (grazing limit 90°)", "gleam library, default grazing limit (80°)"
-    rows: dict[str, dict] = {"skylibs": {}, every: {}, default: {}, "gleam-node --once (80°)": {}}
+    fused = "gleam library, fused (sphere_frame_cubemap, 90°)"
+    rows: dict[str, dict] = {"skylibs": {}, every: {}, default: {}, fused: {}, "gleam-node --once (80°)": {}}
     notes = []
     with tempfile.TemporaryDirectory(prefix="gleam-bench-skylibs-") as tmp:
         for n in sizes:
             image = crops.render_ball(native, n)
             paths = crops.write_case(pathlib.Path(tmp) / str(n), image, face_size=FACE_SIZE)
             stages: dict = {}
+            fused_stages: dict = {}
             results = race({"skylibs": skylibs_converter(image, FACE_SIZE),
                             every: gleam_converter(image, paths, FACE_SIZE, 90.0, stages),
-                            default: gleam_converter(image, paths, FACE_SIZE, 80.0, {})}, args.repeats)
+                            default: gleam_converter(image, paths, FACE_SIZE, 80.0, {}),
+                            fused: fused_converter(image, paths, FACE_SIZE, 90.0, fused_stages)}, args.repeats)
+            same = np.array_equal(results[every][0], results[fused][0])
             for name, (out, ms) in results.items():
                 faces = skylibs_to_faces(out, FACE_SIZE) if name == "skylibs" else out
                 rows[name][n] = (*scores(faces, truth), ms)
             notes.append(f"{n} px, every pixel: {stages['samples']} samples, sampling "
                          f"{statistics.median(stages['sampling']):.1f} ms + composition "
-                         f"{statistics.median(stages['composition']):.1f} ms")
+                         f"{statistics.median(stages['composition']):.1f} ms; fused: {fused_stages['samples']} samples "
+                         f"in one pass, {results[fused][1]:.1f} ms, map {'bit-identical to' if same else 'DIFFERENT from'} "
+                         "the two steps'")
             if not args.no_cli:
                 faces, ms, stats = run_gleam_cli(paths, args.cli_repeats)
                 rows["gleam-node --once (80°)"][n] = (*scores(faces, truth), ms)
@@ -226,7 +261,7 @@ def _bench_probe(probe: pathlib.Path, sizes: list[int], args) -> bool:
     for line in notes:
         print(f"- {line}")
     print()
-    return all(rows[every][n][2] <= rows["skylibs"][n][2] and rows[every][n][0] >= rows["skylibs"][n][0] for n in sizes)
+    return all(rows[fused][n][2] <= rows["skylibs"][n][2] and rows[fused][n][0] >= rows["skylibs"][n][0] for n in sizes)
 
 
 if __name__ == "__main__":
