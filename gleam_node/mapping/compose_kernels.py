@@ -253,10 +253,11 @@ def bin_block(d, radiance, solid, has_solid, start, count, face_size, texel_sr, 
     flagged = 0
     for q in range(count):  # face and texel coordinates (the rules of _face_select, as selects)
         x, y, z = np.float64(df[3 * q]), np.float64(df[3 * q + 1]), np.float64(df[3 * q + 2])
-        total = x + y + z + rf[3 * q] + rf[3 * q + 1] + rf[3 * q + 2]
+        total = x + y + z
         ax, ay, az = abs(x), abs(y), abs(z)
         major = max(max(ax, ay), az)
-        # A NaN or inf somewhere (or an overflowing sum of finite values: _first_bad checks each).
+        # A NaN or inf somewhere (or an overflowing sum of finite values: _first_bad checks each);
+        # radiance is checked in the run pass, before anything reaches the sums.
         flagged += (total - total != 0.0) | (major == 0.0)
         inv = 1.0 / major
         x, y, z = x * inv, y * inv, z * inv
@@ -283,6 +284,7 @@ def bin_block(d, radiance, solid, has_solid, start, count, face_size, texel_sr, 
         texel = int(sc[_S_KEY * B + q])
         sc[_S_TSR * B + q] = texel_sr[texel]
         sc[_S_WIDE * B + q] = inv_sr[texel]
+    n_wide = 0
     for q in range(count):  # footprints
         row = sc[_S_ROW * B + q]
         col = sc[_S_COL * B + q]
@@ -313,13 +315,16 @@ def bin_block(d, radiance, solid, has_solid, start, count, face_size, texel_sr, 
         sc[_S_W3 * B + q] = select(narrow, scale * (ox_n * oy_n), 0.0)
         sc[_S_DJ * B + q] = j_n - ci
         sc[_S_DI * B + q] = (i_n - ri) * face_size
-        sc[_S_WIDE * B + q] = select(known & (sp > w), sp, 0.0)
+        wide = known & (sp > w)
+        n_wide += wide
+        sc[_S_WIDE * B + q] = select(wide, sp, 0.0)
     # Runs, branch-free: run m's sums are rewritten by each of its samples, the last write stays.
     # Run 0 is the one left open by the previous block (key -1: none).
     cur = run_key[0]
     s0, s1, s2, s3, s4, s5 = run[0], run[1], run[2], run[3], run[4], run[5]
     m = 0
     n_sp = 0
+    bad_r = 0.0
     R1 = BIN_BLOCK + 9
     rk[0] = cur
     rs[0], rs[R1], rs[2 * R1], rs[3 * R1], rs[4 * R1], rs[5 * R1] = s0, s1, s2, s3, s4, s5
@@ -329,10 +334,12 @@ def bin_block(d, radiance, solid, has_solid, start, count, face_size, texel_sr, 
         cur = key
         m += new
         w = sc[_S_OWN * B + q]
+        r0, r1, r2 = rf[3 * q], rf[3 * q + 1], rf[3 * q + 2]
+        bad_r += (r0 + r1 + r2) * 0.0  # NaN from a NaN or inf (finite float32 sums cannot overflow)
         s0 = select(new, 0.0, s0) + w
-        s1 = select(new, 0.0, s1) + w * rf[3 * q]
-        s2 = select(new, 0.0, s2) + w * rf[3 * q + 1]
-        s3 = select(new, 0.0, s3) + w * rf[3 * q + 2]
+        s1 = select(new, 0.0, s1) + w * r0
+        s2 = select(new, 0.0, s2) + w * r1
+        s3 = select(new, 0.0, s3) + w * r2
         s4 = select(new, 0.0, s4) + w * sc[_S_ROW * B + q]
         s5 = select(new, 0.0, s5) + w * sc[_S_COL * B + q]
         rk[m] = key
@@ -350,6 +357,10 @@ def bin_block(d, radiance, solid, has_solid, start, count, face_size, texel_sr, 
         sp_q[n_sp + a1] = 4 * q + 2
         sp_q[n_sp + a1 + a2] = 4 * q + 3
         n_sp += a1 + a2 + a3
+    if bad_r != 0.0:
+        bad = _first_bad(d, radiance, start, count)
+        if bad >= 0:
+            return bad
     run_key[0] = cur
     run[0], run[1], run[2], run[3], run[4], run[5] = s0, s1, s2, s3, s4, s5
     for j in range(m):  # the runs this block closed (run m stays open)
@@ -365,7 +376,7 @@ def bin_block(d, radiance, solid, has_solid, start, count, face_size, texel_sr, 
         tx = key + select(j != 2, int(sc[_S_DJ * B + q]), 0) + select(j != 1, int(sc[_S_DI * B + q]), 0)
         _add_run(wsum, acc, tx, ww, ww * rf[3 * q], ww * rf[3 * q + 1], ww * rf[3 * q + 2], ww * sc[_S_ROW * B + q],
                  ww * sc[_S_COL * B + q])
-    for q in range(count):  # footprints wider than a texel (the rim of a ball)
+    for q in range(count if n_wide else 0):  # footprints wider than a texel (the rim of a ball)
         sp = sc[_S_WIDE * B + q]
         if sp > 0.0:
             key = int(sc[_S_KEY * B + q])

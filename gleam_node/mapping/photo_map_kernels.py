@@ -38,6 +38,28 @@ def _compact_row(state, dx, dy, dz, sa, img, sat_row, has_sat, x0, step, g0, g1,
     return n, sat
 
 
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _row_span(u_row, v, cx, cy, cz, cc):
+    # Pixels [lo, hi) of a separable row (u_row increasing, v its height) that can see the ball:
+    # rays (u, v, 1) with (u cx + v cy + cz)^2 > cc (u^2 + v^2 + 1) (the hit test of _row_geometry),
+    # solved for u and widened by 2 pixels for rounding; the whole row where that is no interval.
+    nx = u_row.shape[0]
+    if nx < 8:
+        return 0, nx
+    wv = v * cy + cz
+    a = cx * cx - cc
+    du = u_row[1] - u_row[0]
+    if not (a < 0.0 and du > 0.0):
+        return 0, nx
+    b = 2.0 * cx * wv
+    c = wv * wv - cc * (v * v + 1.0)
+    um = -b / (2.0 * a)
+    h = np.sqrt(max(b * b - 4.0 * a * c, 0.0)) / (-2.0 * a)
+    lo = min(max((um - h - u_row[0]) / du - 2.0, 0.0), float(nx))
+    hi = min(max((um + h - u_row[0]) / du + 3.0, 0.0), float(nx))
+    return int(lo), int(np.ceil(hi))
+
+
 @nb.njit(cache=True, nogil=True, error_model="numpy", boundscheck=False, fastmath={"nsz", "contract"})
 def _sphere_texel_sums_kernel(image, saturated, u_tab, v_tab, j_tab, pix_sr1, rot, centre, radius, x0, y0, nx, ny,
                               step, cos_limit, inv_refl, face_size, texel_sr, wsum, acc):
@@ -80,16 +102,26 @@ def _sphere_texel_sums_kernel(image, saturated, u_tab, v_tab, j_tab, pix_sr1, ro
         u_row = u_tab[0] if sep else u_tab[iy]
         v_row = v_tab[iy]
         j_row = j_tab[iy] if has_j else no_j
-        _row_geometry(u_row, v_row, sep, j_row, has_j, cx, cy, cz, cc, inv_r, cos_limit, rot, pix_sr, dx, dy, dz, sa,
-                      state)
-        for ix in range(nx):
-            grazing += state[ix] == 1
+        # Only the pixels that can see the ball (separable rays; else the whole row): the others
+        # are misses either way.
+        lo, hi = _row_span(u_row, v_row[0], cx, cy, cz, cc) if sep and not has_j else (0, nx)
+        m = hi - lo
+        u_span = u_row[lo:hi] if sep else u_row
+        v_span = v_row if sep else v_row[lo:hi]
+        j_span = j_row[lo:hi] if has_j else no_j
+        st_span = state[:m]
+        _row_geometry(u_span, v_span, sep, j_span, has_j, cx, cy, cz, cc, inv_r, cos_limit, rot, pix_sr, dx[:m],
+                      dy[:m], dz[:m], sa[:m], st_span)
+        for ix in range(m):
+            grazing += st_span[ix] == 1
         img = image[y].reshape(image.shape[1] * 3)
+        xs = x0 + lo * step
         if has_sat:
-            n, s = _compact_row(state, dx, dy, dz, sa, img, saturated[y], True, x0, step, g0, g1, g2, bdf, brf, bs, n)
+            n, s = _compact_row(st_span, dx, dy, dz, sa, img, saturated[y], True, xs, step, g0, g1, g2, bdf, brf, bs,
+                                n)
             sat += s
         else:
-            n, _ = _compact_row(state, dx, dy, dz, sa, img, no_sat, False, x0, step, g0, g1, g2, bdf, brf, bs, n)
+            n, _ = _compact_row(st_span, dx, dy, dz, sa, img, no_sat, False, xs, step, g0, g1, g2, bdf, brf, bs, n)
         o = 0
         while n - o >= BIN_BLOCK:
             bad = bin_block(bd, br, bs, True, o, BIN_BLOCK, face_size, texel_sr, wf, af, scratch)
