@@ -17,25 +17,36 @@ from gleam_node.sampling.dense_kernels import _row_geometry
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy", boundscheck=False)
-def _compact_row(state, dx, dy, dz, sa, img, sat_row, has_sat, x0, step, g0, g1, g2, bdf, brf, bs, n):
-    # Append the row's usable pixels (state 2, not saturated) to the buffers from sample n on, as
-    # _sphere_dense_kernel stores them (float32); returns (samples in the buffers, saturated ones).
-    # Its own small function: inside the big kernel its counters lived on the stack.
+def _compact_row(state, geo, pad, img, sat_row, has_sat, x0, step, g0, g1, g2, buf, cap, n):
+    # Append the row's usable pixels (state 2, not saturated) to the sample buffer from sample n on,
+    # as _sphere_dense_kernel stores them (float32): buf = directions (cap, 3), radiance (cap, 3),
+    # solid angles (cap,); geo = the row's directions x, y, z and solid angles, pad apart. Returns
+    # (samples in the buffer, saturated pixels). Few arrays and unsigned indices (no negative-index
+    # wraparound), so its loop keeps everything in registers.
     sat = 0
-    for ix in range(state.shape[0]):
-        x = x0 + ix * step
+    u3 = np.uint64(3)
+    un = np.uint64(n)
+    upad = np.uint64(pad)
+    rad0 = u3 * np.uint64(cap)
+    sol0 = np.uint64(6) * np.uint64(cap)
+    ux = np.uint64(x0)
+    ustep = np.uint64(step)
+    for i in range(state.shape[0]):
+        ix = np.uint64(i)
+        x = ux + ix * ustep
         good = state[ix] == 2
         is_sat = sat_row[x] if has_sat else False
         sat += good & is_sat
-        bdf[3 * n] = dx[ix]
-        bdf[3 * n + 1] = dy[ix]
-        bdf[3 * n + 2] = dz[ix]
-        brf[3 * n] = img[3 * x] * g0
-        brf[3 * n + 1] = img[3 * x + 1] * g1
-        brf[3 * n + 2] = img[3 * x + 2] * g2
-        bs[n] = sa[ix]
-        n += good & (not is_sat)
-    return n, sat
+        k = u3 * un
+        buf[k] = geo[ix]
+        buf[k + np.uint64(1)] = geo[upad + ix]
+        buf[k + np.uint64(2)] = geo[np.uint64(2) * upad + ix]
+        buf[rad0 + k] = img[u3 * x] * g0
+        buf[rad0 + k + np.uint64(1)] = img[u3 * x + np.uint64(1)] * g1
+        buf[rad0 + k + np.uint64(2)] = img[u3 * x + np.uint64(2)] * g2
+        buf[sol0 + un] = geo[u3 * upad + ix]
+        un += np.uint64(good & (not is_sat))
+    return np.int64(un), sat
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy")
@@ -82,12 +93,13 @@ def _sphere_texel_sums_kernel(image, saturated, u_tab, v_tab, j_tab, pix_sr1, ro
     sa = geo[3 * pad:3 * pad + nx]
     state = np.empty(nx, np.int8)
     cap = BIN_BLOCK + nx
-    # Flat buffers (constant strides: cheaper stores), viewed (cap, 3) for bin_block.
-    bdf = np.empty(3 * cap, np.float32)
-    brf = np.empty(3 * cap, np.float32)
+    # One flat sample buffer (see _compact_row), viewed as bin_block's (cap, 3), (cap, 3), (cap,).
+    buf = np.empty(7 * cap, np.float32)
+    bdf = buf[:3 * cap]
+    brf = buf[3 * cap:6 * cap]
     bd = bdf.reshape((cap, 3))
     br = brf.reshape((cap, 3))
-    bs = np.empty(cap, np.float32)
+    bs = buf[6 * cap:]
     wf = wsum.reshape(wsum.size)
     af = acc.reshape((wsum.size, 5))
     scratch = bin_scratch(texel_sr)
@@ -117,11 +129,10 @@ def _sphere_texel_sums_kernel(image, saturated, u_tab, v_tab, j_tab, pix_sr1, ro
         img = image[y].reshape(image.shape[1] * 3)
         xs = x0 + lo * step
         if has_sat:
-            n, s = _compact_row(st_span, dx, dy, dz, sa, img, saturated[y], True, xs, step, g0, g1, g2, bdf, brf, bs,
-                                n)
+            n, s = _compact_row(st_span, geo, pad, img, saturated[y], True, xs, step, g0, g1, g2, buf, cap, n)
             sat += s
         else:
-            n, _ = _compact_row(st_span, dx, dy, dz, sa, img, no_sat, False, xs, step, g0, g1, g2, bdf, brf, bs, n)
+            n, _ = _compact_row(st_span, geo, pad, img, no_sat, False, xs, step, g0, g1, g2, buf, cap, n)
         o = 0
         while n - o >= BIN_BLOCK:
             bad = bin_block(bd, br, bs, True, o, BIN_BLOCK, face_size, texel_sr, wf, af, scratch)
