@@ -237,6 +237,55 @@ def _first_bad(d, radiance, start, count):
     return -1
 
 
+@nb.njit(cache=True, nogil=True, error_model="numpy", boundscheck=False, fastmath={"nsz", "contract"})
+def _run_pass(sc, rf, count, rs, rk, sp_q, run, run_key):
+    # Runs, branch-free: run m's sums are rewritten by each of its samples, the last write stays.
+    # Run 0 is the one left open by the previous block (key -1: none); the open run is left in
+    # (run_key, run). Neighbour shares go to the spill list sp_q as 4 q + 1..3. Returns (closed
+    # runs, spill entries, NaN if a radiance is not finite). Its own function with unsigned
+    # counters, so that its loop stays in registers (inside bin_block it did not).
+    B = _S_STRIDE
+    R1 = np.uint64(BIN_BLOCK + 9)
+    cur = run_key[0]
+    s0, s1, s2, s3, s4, s5 = run[0], run[1], run[2], run[3], run[4], run[5]
+    m = np.uint64(0)
+    n_sp = np.uint64(0)
+    bad_r = 0.0
+    rk[0] = cur
+    rs[0], rs[R1], rs[2 * R1], rs[3 * R1], rs[4 * R1], rs[5 * R1] = s0, s1, s2, s3, s4, s5
+    for q in range(count):
+        key = int(sc[_S_KEY * B + q])
+        new = key != cur
+        cur = key
+        m += np.uint64(new)
+        w = sc[_S_OWN * B + q]
+        r0, r1, r2 = rf[3 * q], rf[3 * q + 1], rf[3 * q + 2]
+        bad_r += (r0 + r1 + r2) * 0.0  # NaN from a NaN or inf (finite float32 sums cannot overflow)
+        s0 = select(new, 0.0, s0) + w
+        s1 = select(new, 0.0, s1) + w * r0
+        s2 = select(new, 0.0, s2) + w * r1
+        s3 = select(new, 0.0, s3) + w * r2
+        s4 = select(new, 0.0, s4) + w * sc[_S_ROW * B + q]
+        s5 = select(new, 0.0, s5) + w * sc[_S_COL * B + q]
+        rk[m] = key
+        rs[m] = s0
+        rs[R1 + m] = s1
+        rs[np.uint64(2) * R1 + m] = s2
+        rs[np.uint64(3) * R1 + m] = s3
+        rs[np.uint64(4) * R1 + m] = s4
+        rs[np.uint64(5) * R1 + m] = s5
+        a1 = np.uint64(sc[_S_W1 * B + q] > 0.0)
+        a2 = np.uint64(sc[_S_W2 * B + q] > 0.0)
+        a3 = np.uint64(sc[_S_W3 * B + q] > 0.0)
+        sp_q[n_sp] = 4 * q + 1
+        sp_q[n_sp + a1] = 4 * q + 2
+        sp_q[n_sp + a1 + a2] = 4 * q + 3
+        n_sp += a1 + a2 + a3
+    run_key[0] = cur
+    run[0], run[1], run[2], run[3], run[4], run[5] = s0, s1, s2, s3, s4, s5
+    return np.int64(m), np.int64(n_sp), bad_r
+
+
 @nb.njit(cache=True, nogil=True, inline="always")
 def bin_block(d, radiance, solid, has_solid, start, count, face_size, texel_sr, wsum, acc, scratch):
     """Add samples start .. start + count (<= BIN_BLOCK) of (d, radiance, solid) to the texel sums,
@@ -318,51 +367,12 @@ def bin_block(d, radiance, solid, has_solid, start, count, face_size, texel_sr, 
         wide = known & (sp > w)
         n_wide += wide
         sc[_S_WIDE * B + q] = select(wide, sp, 0.0)
-    # Runs, branch-free: run m's sums are rewritten by each of its samples, the last write stays.
-    # Run 0 is the one left open by the previous block (key -1: none).
-    cur = run_key[0]
-    s0, s1, s2, s3, s4, s5 = run[0], run[1], run[2], run[3], run[4], run[5]
-    m = 0
-    n_sp = 0
-    bad_r = 0.0
-    R1 = BIN_BLOCK + 9
-    rk[0] = cur
-    rs[0], rs[R1], rs[2 * R1], rs[3 * R1], rs[4 * R1], rs[5 * R1] = s0, s1, s2, s3, s4, s5
-    for q in range(count):
-        key = int(sc[_S_KEY * B + q])
-        new = key != cur
-        cur = key
-        m += new
-        w = sc[_S_OWN * B + q]
-        r0, r1, r2 = rf[3 * q], rf[3 * q + 1], rf[3 * q + 2]
-        bad_r += (r0 + r1 + r2) * 0.0  # NaN from a NaN or inf (finite float32 sums cannot overflow)
-        s0 = select(new, 0.0, s0) + w
-        s1 = select(new, 0.0, s1) + w * r0
-        s2 = select(new, 0.0, s2) + w * r1
-        s3 = select(new, 0.0, s3) + w * r2
-        s4 = select(new, 0.0, s4) + w * sc[_S_ROW * B + q]
-        s5 = select(new, 0.0, s5) + w * sc[_S_COL * B + q]
-        rk[m] = key
-        rs[m] = s0
-        rs[R1 + m] = s1
-        rs[2 * R1 + m] = s2
-        rs[3 * R1 + m] = s3
-        rs[4 * R1 + m] = s4
-        rs[5 * R1 + m] = s5
-        # neighbour shares to the spill list, branch-free: 4 q + 1..3
-        a1 = sc[_S_W1 * B + q] > 0.0
-        a2 = sc[_S_W2 * B + q] > 0.0
-        a3 = sc[_S_W3 * B + q] > 0.0
-        sp_q[n_sp] = 4 * q + 1
-        sp_q[n_sp + a1] = 4 * q + 2
-        sp_q[n_sp + a1 + a2] = 4 * q + 3
-        n_sp += a1 + a2 + a3
+    m, n_sp, bad_r = _run_pass(sc, rf, count, rs, rk, sp_q, run, run_key)
     if bad_r != 0.0:
         bad = _first_bad(d, radiance, start, count)
         if bad >= 0:
             return bad
-    run_key[0] = cur
-    run[0], run[1], run[2], run[3], run[4], run[5] = s0, s1, s2, s3, s4, s5
+    R1 = BIN_BLOCK + 9
     for j in range(m):  # the runs this block closed (run m stays open)
         key = rk[j]
         if key >= 0:
