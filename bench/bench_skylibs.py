@@ -108,13 +108,17 @@ def _solid_angles(samples) -> dict:
     return {} if solid is None else {"solid_angle_sr": solid}
 
 
-def gleam_converter(image: np.ndarray, paths: dict, face_size: int, grazing_limit_deg: float, stages: dict):
-    """sample_frame (every pixel, no cap) + compose_cubemap (radius 0); stage times go to `stages`."""
+def _load_case(image: np.ndarray, paths: dict):
+    """(target, intrinsics, pose, frame) of a crop written by mirror_ball_crops.write_case."""
     target = load_target(paths["target"])
-    intr = load_intrinsics(paths["intrinsics"])
     rvec, tvec = target.static_pose
     pose = Pose(np.asarray(rvec, np.float64), np.asarray(tvec, np.float64), True, "static", 0.0)
-    frame = Frame(image=image, capture_time_s=0.0, index=0, is_hdr=True)
+    return target, load_intrinsics(paths["intrinsics"]), pose, Frame(image=image, capture_time_s=0.0, index=0, is_hdr=True)
+
+
+def gleam_converter(image: np.ndarray, paths: dict, face_size: int, grazing_limit_deg: float, stages: dict):
+    """sample_frame (every pixel, no cap) + compose_cubemap (radius 0); stage times go to `stages`."""
+    target, intr, pose, frame = _load_case(image, paths)
 
     def convert():
         t0 = time.perf_counter()
@@ -132,11 +136,7 @@ def gleam_converter(image: np.ndarray, paths: dict, face_size: int, grazing_limi
 
 def fused_converter(image: np.ndarray, paths: dict, face_size: int, grazing_limit_deg: float, stages: dict):
     """sphere_frame_cubemap (every pixel, radius 0): the two steps above in one pass."""
-    target = load_target(paths["target"])
-    intr = load_intrinsics(paths["intrinsics"])
-    rvec, tvec = target.static_pose
-    pose = Pose(np.asarray(rvec, np.float64), np.asarray(tvec, np.float64), True, "static", 0.0)
-    frame = Frame(image=image, capture_time_s=0.0, index=0, is_hdr=True)
+    target, intr, pose, frame = _load_case(image, paths)
 
     def convert():
         res, _ = sphere_frame_cubemap(frame, pose, target, intr, face_size=face_size, radius_texels=0,

@@ -13,7 +13,7 @@ import numba as nb
 import numpy as np
 
 from gleam_node.mapping.compose_kernels import BIN_BLOCK, bin_block, bin_finish, bin_scratch
-from gleam_node.sampling.dense_kernels import _row_geometry
+from gleam_node.sampling.dense_kernels import _kernel_setup, _row_geometry, _row_tables
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy", boundscheck=False)
@@ -76,14 +76,8 @@ def _sphere_texel_sums_kernel(image, saturated, u_tab, v_tab, j_tab, pix_sr1, ro
                               step, cos_limit, inv_refl, face_size, texel_sr, wsum, acc):
     # The arguments of _sphere_dense_kernel up to inv_refl, then those of _texel_mean_kernel.
     # Returns (samples, grazing, saturated, index of the first non-finite sample or -1).
-    sep = u_tab.shape[0] == 1
-    has_j = j_tab.shape[0] > 0
-    no_j = np.ones(1)
-    has_sat = saturated.shape[0] > 0
-    cx, cy, cz = centre[0], centre[1], centre[2]
-    cc = cx * cx + cy * cy + cz * cz - radius * radius
-    inv_r = 1.0 / radius
-    pix_sr = pix_sr1 * step * step
+    sep, has_j, no_j, has_sat, cx, cy, cz, cc, inv_r, pix_sr = _kernel_setup(u_tab, j_tab, saturated, centre, radius,
+                                                                            pix_sr1, step)
     # One row buffer, rows padded off multiples of 4 KiB (no false store/load address aliasing).
     pad = nx + 24
     geo = np.empty(4 * pad)
@@ -111,9 +105,7 @@ def _sphere_texel_sums_kernel(image, saturated, u_tab, v_tab, j_tab, pix_sr1, ro
     sat = 0
     for iy in range(ny):
         y = y0 + iy * step
-        u_row = u_tab[0] if sep else u_tab[iy]
-        v_row = v_tab[iy]
-        j_row = j_tab[iy] if has_j else no_j
+        u_row, v_row, j_row = _row_tables(u_tab, v_tab, j_tab, iy, sep, has_j, no_j)
         # Only the pixels that can see the ball (separable rays; else the whole row): the others
         # are misses either way.
         lo, hi = _row_span(u_row, v_row[0], cx, cy, cz, cc) if sep and not has_j else (0, nx)

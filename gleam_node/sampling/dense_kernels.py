@@ -53,6 +53,22 @@ def _row_geometry(u_row, v_row, sep, j_row, has_j, cx, cy, cz, cc, inv_r, cos_li
         state[ix] = np.int8(hit) * (np.int8(1) + np.int8(good))
 
 
+@nb.njit(cache=True, nogil=True, inline="always")
+def _kernel_setup(u_tab, j_tab, saturated, centre, radius, pix_sr1, step):
+    # What the whole-frame sphere kernels derive from their arguments (see _sphere_dense_kernel):
+    # separable tables?, a Jacobian?, the Jacobian stand-in, a saturation mask?, the centre, |c|^2 - r^2,
+    # 1 / r and a grid pixel's solid angle on the axis.
+    cx, cy, cz = centre[0], centre[1], centre[2]
+    return (u_tab.shape[0] == 1, j_tab.shape[0] > 0, np.ones(1), saturated.shape[0] > 0, cx, cy, cz,
+            cx * cx + cy * cy + cz * cz - radius * radius, 1.0 / radius, pix_sr1 * step * step)
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _row_tables(u_tab, v_tab, j_tab, iy, sep, has_j, no_j):
+    # Row iy's (u, v, Jacobian) tables: u shared by all rows when separable, no Jacobian: no_j.
+    return u_tab[0] if sep else u_tab[iy], v_tab[iy], j_tab[iy] if has_j else no_j
+
+
 @nb.njit(_SIG, cache=True, nogil=True)
 def _sphere_dense_kernel(image, saturated, u_tab, v_tab, j_tab, pix_sr1, rot, centre, radius, x0, y0, nx, ny, step,
                          cos_limit, inv_refl, pixels, directions, radiance, solid_angle):
@@ -60,14 +76,8 @@ def _sphere_dense_kernel(image, saturated, u_tab, v_tab, j_tab, pix_sr1, rot, ce
     # distortion) or full (ny, nx). A pixel's solid angle on the axis: pix_sr1 = 1 / (fx fy), or
     # with distortion pix_sr1 times j_tab (ny, nx), the undistortion's Jacobian (empty: none).
     # Per row: the geometry (vectorised, _row_geometry), then compaction of the usable pixels.
-    sep = u_tab.shape[0] == 1
-    has_j = j_tab.shape[0] > 0
-    no_j = np.ones(1)
-    has_sat = saturated.shape[0] > 0
-    cx, cy, cz = centre[0], centre[1], centre[2]
-    cc = cx * cx + cy * cy + cz * cz - radius * radius
-    inv_r = 1.0 / radius
-    pix_sr = pix_sr1 * step * step
+    sep, has_j, no_j, has_sat, cx, cy, cz, cc, inv_r, pix_sr = _kernel_setup(u_tab, j_tab, saturated, centre, radius,
+                                                                            pix_sr1, step)
     dx = np.empty(nx)
     dy = np.empty(nx)
     dz = np.empty(nx)
@@ -78,9 +88,7 @@ def _sphere_dense_kernel(image, saturated, u_tab, v_tab, j_tab, pix_sr1, rot, ce
     sat = 0
     for iy in range(ny):
         y = y0 + iy * step
-        u_row = u_tab[0] if sep else u_tab[iy]
-        v_row = v_tab[iy]
-        j_row = j_tab[iy] if has_j else no_j
+        u_row, v_row, j_row = _row_tables(u_tab, v_tab, j_tab, iy, sep, has_j, no_j)
         _row_geometry(u_row, v_row, sep, j_row, has_j, cx, cy, cz, cc, inv_r, cos_limit, rot, pix_sr, dx, dy, dz, sa, state)
         for ix in range(nx):
             st = state[ix]
