@@ -282,60 +282,135 @@ def _push_pull(values: np.ndarray, known: np.ndarray, face_size: int) -> np.ndar
 
 def _face_st_reciprocal(d):
     """cubemap.directions_to_face_st, dividing by the major component as x * (1 / major) like the
-    texel-mean kernel (one division per sample), so both backends bin every sample alike."""
+    texel-mean kernel (one division per sample), so both backends bin every sample alike.
+    Returns (face (N,) int64, s, t, major (N,) float64)."""
     x, y, z = d[:, 0], d[:, 1], d[:, 2]
     ax, ay, az = np.abs(x), np.abs(y), np.abs(z)
     major_x = (ax >= ay) & (ax >= az)
-    major_y = ~major_x & (ay >= az)
-    face = np.where(major_x, np.where(x >= 0, 0, 1), np.where(major_y, np.where(y >= 0, 2, 3), np.where(z >= 0, 4, 5)))
-    inv = 1.0 / np.maximum(np.maximum(ax, ay), az)
-    x, y, z = x * inv, y * inv, z * inv
-    s = np.select([face == 0, face == 1, face == 4, face == 5], [-z, z, x, -x], default=x)
-    t = np.select([face == 2, face == 3], [z, -z], default=-y)
-    return face, np.clip(s, -1.0, 1.0), np.clip(t, -1.0, 1.0)
+    major_z = ~major_x & (ay < az)
+    major_y = ~(major_x | major_z)
+    major = np.maximum(np.maximum(ax, ay), az)
+    with np.errstate(divide="ignore"):  # a zero direction is reported by the caller
+        inv = 1.0 / major
+    # Faces 0/1 (+-x): s = -z/+z, t = -y; 2/3 (+-y): s = x, t = +z/-z; 4/5 (+-z): s = +x/-x, t = -y.
+    # Negation is exact, so picking the operand and its sign first gives the kernel's s and t.
+    neg = np.where(major_x, x >= 0, major_z & (z < 0))
+    s = np.where(major_x, z, x) * inv
+    np.negative(s, out=s, where=neg)
+    t = np.where(major_y, z, y) * inv
+    np.negative(t, out=t, where=~major_y)
+    np.negative(t, out=t, where=major_y & (y < 0))
+    face = np.where(major_x, 0, np.where(major_y, 2, 4)) + np.where(major_x, x < 0, np.where(major_y, y < 0, z < 0))
+    np.clip(s, -1.0, 1.0, out=s)
+    np.clip(t, -1.0, 1.0, out=t)
+    return face, s, t, major
+
+
+def _overlap_1d(centre, half, i):
+    # Length of [centre - half, centre + half] inside texel i's interval [i - 0.5, i + 0.5].
+    return np.minimum(centre + half, i + 0.5) - np.maximum(centre - half, i - 0.5)
+
+
+def _split_1d(centre, half, i, last):
+    """compose_kernels._split_1d over arrays: (own overlap, neighbour overlap or 0, neighbour)."""
+    lo = centre - half
+    hi = centre + half
+    below = lo < i - 0.5
+    above = ~below & (hi > i + 0.5)
+    own = np.where(below, hi - (i - 0.5), np.where(above, (i + 0.5) - lo, hi - lo))
+    nbr_w = np.where(below, (i - 0.5) - lo, np.where(above, hi - (i + 0.5), 0.0))
+    nbr = np.where(below, np.maximum(i - 1, 0), np.where(above, np.minimum(i + 1, last), i))
+    return own, nbr_w, nbr
+
+
+def _wide_footprints(row, col, sp, w, face, face_size):
+    """(texel, weight) pairs of footprints wider than a texel (compose_kernels._splat_footprint),
+    over the at most 5 x 5 texels a footprint of side <= MAX_FOOTPRINT_TEXELS can reach."""
+    last = face_size - 1
+    side = np.clip(np.sqrt(sp / w), MIN_FOOTPRINT_TEXELS, MAX_FOOTPRINT_TEXELS)
+    half = 0.5 * side
+    inv_area = 1.0 / (side * side)
+    span = int(np.floor(MAX_FOOTPRINT_TEXELS)) + 1
+    steps = np.arange(span)
+    i0 = np.floor(row - half + 0.5)
+    j0 = np.floor(col - half + 0.5)
+    i = i0[:, None] + steps  # (M, span)
+    j = j0[:, None] + steps
+    oy = _overlap_1d(row[:, None], half[:, None], i)
+    ox = _overlap_1d(col[:, None], half[:, None], j)
+    oy[(i > np.floor(row + half + 0.5)[:, None]) | (oy <= 0.0)] = 0.0
+    ox[(j > np.floor(col + half + 0.5)[:, None]) | (ox <= 0.0)] = 0.0
+    ww = sp[:, None, None] * (ox[:, None, :] * oy[:, :, None] * inv_area[:, None, None])  # (M, i, j)
+    ii = np.clip(i, 0, last).astype(np.int64)
+    jj = np.clip(j, 0, last).astype(np.int64)
+    texel = (face[:, None, None] * face_size + ii[:, :, None]) * face_size + jj[:, None, :]
+    hit = (oy[:, :, None] > 0.0) & (ox[:, None, :] > 0.0)
+    sample = np.broadcast_to(np.arange(len(row))[:, None, None], hit.shape)
+    return texel[hit], ww[hit], sample[hit]
 
 
 def _texel_means_numpy(d, rad, solid, face_size):
-    face, s, t = _face_st_reciprocal(d)
-    row, col = cubemap.st_to_texel_coords(s, t, face_size)
+    """The texel sums of _texel_mean_kernel (wsum (2, n), acc (2, n, 5)), grouped as its branches:
+    every sample adds to its own texel (a point, a footprint inside its texel, or the own share of
+    one at most a texel wide); the neighbours' shares of those and whole footprints wider than a
+    texel are (texel, weight) pairs; each sum is one bincount over each group."""
+    face, s, t, _ = _face_st_reciprocal(d)
+    half = 0.5 * face_size
+    col = (s + 1.0) * half - 0.5
+    row = (t + 1.0) * half - 0.5
     last = face_size - 1
-    ri = np.clip(np.floor(row + 0.5), 0, last).astype(np.int64)
-    ci = np.clip(np.floor(col + 0.5), 0, last).astype(np.int64)
-    texel = (face.astype(np.int64) * face_size + ri) * face_size + ci
-    texel_w = _texel_sr_flat(face_size)[texel]
-    known = np.zeros(texel.shape, bool)
+    # row + 0.5 >= 0, so truncation is the floor
+    ri = np.minimum((row + 0.5).astype(np.int64), last)
+    ci = np.minimum((col + 0.5).astype(np.int64), last)
+    texel = (face * face_size + ri) * face_size + ci
+    w = _texel_sr_flat(face_size)[texel]
+    n = 6 * face_size * face_size
+    key = texel + n  # own texel in set k: k * n + texel; set 1: point samples ...
+    pairs = []  # (key, weight, sample) of the shares outside the own texel
     if solid is not None:
         sp = solid.astype(np.float64)
-        known = (sp > 0) & np.isfinite(sp)
-    n = 6 * face_size * face_size
-    r64 = rad.astype(np.float64)
-    cols = [r64[:, 0], r64[:, 1], r64[:, 2], row, col]
-    wsum = np.zeros((2, n))
-    acc = np.zeros((2, n, 5))
-    unknown = ~known
-    wsum[1] = np.bincount(texel[unknown], texel_w[unknown], n)
-    acc[1] = np.stack([np.bincount(texel[unknown], (texel_w * c)[unknown], n) for c in cols], 1)
-    if known.any():  # footprints (module docstring)
-        k = np.flatnonzero(known)
-        w, r, c, f = sp[k], row[k], col[k], face[k].astype(np.int64)
-        side = np.clip(np.sqrt(w / texel_w[k]), MIN_FOOTPRINT_TEXELS, MAX_FOOTPRINT_TEXELS)
-        half = 0.5 * side
-        reach = int(np.ceil(0.5 * MAX_FOOTPRINT_TEXELS)) + 1
-        for di in range(-reach, reach + 1):
-            i = ri[k] + di
-            oy = np.minimum(r + half, i + 0.5) - np.maximum(r - half, i - 0.5)
-            for dj in range(-reach, reach + 1):
-                j = ci[k] + dj
-                ox = np.minimum(c + half, j + 0.5) - np.maximum(c - half, j - 0.5)
-                hit = (oy > 0) & (ox > 0)
-                if not hit.any():
-                    continue
-                tx = (f * face_size + np.clip(i, 0, last)) * face_size + np.clip(j, 0, last)
-                ww = w * (ox * oy / (side * side))
-                wsum[0] += np.bincount(tx[hit], ww[hit], n)
-                for q, vals in enumerate(cols):
-                    acc[0, :, q] += np.bincount(tx[hit], (ww * vals[k])[hit], n)
-    return wsum, acc
+        known = np.flatnonzero((sp > 0.0) & np.isfinite(sp))
+        if known.size:
+            key[known] = texel[known]  # ... set 0: known solid angle
+            kw, ks, kr, kc, kri, kci = w[known], sp[known], row[known], col[known], ri[known], ci[known]
+            fr = kr + 0.5 - kri
+            fc = kc + 0.5 - kci
+            m = np.minimum(np.minimum(fr, 1.0 - fr), np.minimum(fc, 1.0 - fc))
+            out = 4.0 * m * m * kw < np.maximum(ks, (MIN_FOOTPRINT_TEXELS * MIN_FOOTPRINT_TEXELS) * kw)
+            own_w = ks.copy()  # inside its own texel: all of its solid angle there
+            wide = out & (ks > kw)
+            if wide.any():
+                own_w[wide] = 0.0  # the general splat covers its own texel too
+                g = known[wide]
+                tx, ww, smp = _wide_footprints(row[g], col[g], sp[g], w[g], face[g], face_size)
+                pairs.append((tx, ww, g[smp]))
+            split = np.flatnonzero(out & ~wide)
+            if split.size:
+                g = known[split]
+                sw, ss = kw[split], ks[split]
+                side = np.maximum(np.sqrt(ss / sw), MIN_FOOTPRINT_TEXELS)
+                half_side = 0.5 * side
+                scale = ss * (1.0 / (side * side))
+                oy, oy_n, i_n = _split_1d(kr[split], half_side, kri[split], last)
+                ox, ox_n, j_n = _split_1d(kc[split], half_side, kci[split], last)
+                base = face[g] * face_size
+                own_w[split] = scale * (ox * oy)
+                for sel, i_t, j_t, a, b in ((ox_n > 0.0, kri[split], j_n, ox_n, oy),
+                                            (oy_n > 0.0, i_n, kci[split], ox, oy_n),
+                                            ((ox_n > 0.0) & (oy_n > 0.0), i_n, j_n, ox_n, oy_n)):
+                    pairs.append(((base[sel] + i_t[sel]) * face_size + j_t[sel], scale[sel] * (a[sel] * b[sel]), g[sel]))
+            w[known] = own_w
+    cols = (rad[:, 0], rad[:, 1], rad[:, 2], row, col)
+    wsum = np.bincount(key, w, 2 * n)
+    acc = np.stack([np.bincount(key, w * c, 2 * n) for c in cols], 1)
+    if pairs:
+        tx = np.concatenate([p[0] for p in pairs])
+        ww = np.concatenate([p[1] for p in pairs])
+        smp = np.concatenate([p[2] for p in pairs])
+        wsum[:n] += np.bincount(tx, ww, n)
+        for q, c in enumerate(cols):
+            acc[:n, q] += np.bincount(tx, ww * c[smp], n)
+    return wsum.reshape(2, n), acc.reshape(2, n, 5)
 
 
 def _blend_sets(wsum, acc, texel_sr):
@@ -462,7 +537,7 @@ def _prepare(directions, radiance, face_size, radius_texels, backend, mode="thes
     _check_shapes(d, rad, solid)
     if not np.all(np.isfinite(d)) or not np.all(np.isfinite(rad)):
         raise ComposeInputError("compose_cubemap: directions and radiance must be finite")
-    if d.shape[0] and np.any(np.max(np.abs(d), axis=1) == 0.0):
+    if d.shape[0] and np.any((d[:, 0] == 0.0) & (d[:, 1] == 0.0) & (d[:, 2] == 0.0)):
         raise ComposeInputError("compose_cubemap: a direction is the zero vector")
     return d, np.ascontiguousarray(rad)
 
