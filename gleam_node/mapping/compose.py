@@ -248,19 +248,29 @@ def _pyramid_flat(face_size: int):
     return off, down, up_idx, up_w
 
 
+@functools.lru_cache(maxsize=8)
+def _pyramid_down3(face_size: int) -> tuple[np.ndarray, ...]:
+    """Per level of _pyramid, the flat (coarse texel, channel) index 3 down + c of each fine texel's
+    channels (n_fine, 3): one bincount pushes all three channels."""
+    out = tuple(lv[1][:, None] * 3 + np.arange(3) for lv in _pyramid(face_size))
+    for a in out:
+        a.setflags(write=False)
+    return out
+
+
 def _push_pull(values: np.ndarray, known: np.ndarray, face_size: int) -> np.ndarray:
     """Fill texels not ``known`` (6 R R,) smoothly: push known means down a seam-aware pyramid,
     then pull back up with bilinear interpolation across faces; known texels keep their values."""
     levels = _pyramid(face_size)
     vals, oks = [values], [known]
-    for rc, down, _, _ in levels:
+    for (rc, down, _, _), down3 in zip(levels, _pyramid_down3(face_size)):
         nc = 6 * rc * rc
-        w = oks[-1].astype(np.float64)
-        wsum = np.bincount(down, w, nc)
-        vs = np.stack([np.bincount(down, w * vals[-1][:, c], nc) for c in range(3)], 1)
-        ok = wsum > 0
+        ok = oks[-1]
+        cnt = np.bincount(down[ok], minlength=nc)
+        vs = np.bincount(down3[ok].ravel(), vals[-1][ok].ravel(), 3 * nc).reshape(nc, 3)
+        ok = cnt > 0
         vc = np.zeros((nc, 3))
-        vc[ok] = vs[ok] / wsum[ok, None]
+        vc[ok] = vs[ok] / cnt[ok, None]
         vals.append(vc)
         oks.append(ok)
     final, ok = vals[-1].copy(), oks[-1].copy()
@@ -275,8 +285,15 @@ def _push_pull(values: np.ndarray, known: np.ndarray, face_size: int) -> np.ndar
         ok = new
     for level in range(len(levels) - 1, -1, -1):
         _, _, up_idx, up_w = levels[level]
-        up = np.einsum("nk,nkc->nc", up_w, final[up_idx])
-        final = np.where(oks[level][:, None], vals[level], up)
+        miss = np.flatnonzero(~oks[level])
+        fine = vals[level].copy() if level == 0 else vals[level]
+        if miss.size:  # bilinear from the coarser level, summed in the kernel's order
+            idx, w = up_idx[miss], up_w[miss]
+            up = w[:, 0, None] * final[idx[:, 0]]
+            for q in (1, 2, 3):
+                up += w[:, q, None] * final[idx[:, q]]
+            fine[miss] = up
+        final = fine
     return final
 
 
@@ -312,14 +329,18 @@ def _overlap_1d(centre, half, i):
 
 
 def _split_1d(centre, half, i, last):
-    """compose_kernels._split_1d over arrays: (own overlap, neighbour overlap or 0, neighbour)."""
+    """compose_kernels._split_1d over arrays: (own overlap, neighbour overlap or 0, neighbour).
+    The footprint is at most a texel wide, so it never crosses both edges of its texel (exactly, as
+    i +- 0.5 are floats): the overlap with texel i is min(hi, i + 0.5) - max(lo, i - 0.5) exactly."""
     lo = centre - half
     hi = centre + half
-    below = lo < i - 0.5
-    above = ~below & (hi > i + 0.5)
-    own = np.where(below, hi - (i - 0.5), np.where(above, (i + 0.5) - lo, hi - lo))
-    nbr_w = np.where(below, (i - 0.5) - lo, np.where(above, hi - (i + 0.5), 0.0))
-    nbr = np.where(below, np.maximum(i - 1, 0), np.where(above, np.minimum(i + 1, last), i))
+    a = i - 0.5
+    b = i + 0.5
+    below = lo < a
+    above = hi > b
+    own = np.minimum(hi, b) - np.maximum(lo, a)
+    nbr_w = np.where(below, a - lo, np.maximum(hi - b, 0.0))
+    nbr = np.clip(i + (above.view(np.int8) - below.view(np.int8)), 0, last)
     return own, nbr_w, nbr
 
 
@@ -349,11 +370,12 @@ def _wide_footprints(row, col, sp, w, face, face_size):
     return texel[hit], ww[hit], sample[hit]
 
 
-def _texel_means_numpy(d, rad, solid, face_size):
+def _texel_means_numpy(d, rad, solid, face_size, centroids=True):
     """The texel sums of _texel_mean_kernel (wsum (2, n), acc (2, n, 5)), grouped as its branches:
     every sample adds to its own texel (a point, a footprint inside its texel, or the own share of
-    one at most a texel wide); the neighbours' shares of those and whole footprints wider than a
-    texel are (texel, weight) pairs; each sum is one bincount over each group."""
+    one at most a texel wide), then the shares of those in the neighbour column, row and diagonal
+    texel, then footprints wider than a texel; each sum is one bincount per group. Without
+    ``centroids`` the weighted row and column sums (read only by the IDW) are left zero."""
     face, s, t, _ = _face_st_reciprocal(d)
     half = 0.5 * face_size
     col = (s + 1.0) * half - 0.5
@@ -365,48 +387,54 @@ def _texel_means_numpy(d, rad, solid, face_size):
     texel = (face * face_size + ri) * face_size + ci
     w = _texel_sr_flat(face_size)[texel]
     n = 6 * face_size * face_size
-    key = texel + n  # own texel in set k: k * n + texel; set 1: point samples ...
-    pairs = []  # (key, weight, sample) of the shares outside the own texel
+    key = texel + n  # own texel in set k at k * n + texel; set 1 = point samples
+    groups = []  # (texel, weight, sample index or slice) of shares outside the own texel (set 0)
     if solid is not None:
         sp = solid.astype(np.float64)
-        known = np.flatnonzero((sp > 0.0) & np.isfinite(sp))
-        if known.size:
-            key[known] = texel[known]  # ... set 0: known solid angle
-            kw, ks, kr, kc, kri, kci = w[known], sp[known], row[known], col[known], ri[known], ci[known]
-            fr = kr + 0.5 - kri
-            fc = kc + 0.5 - kci
-            m = np.minimum(np.minimum(fr, 1.0 - fr), np.minimum(fc, 1.0 - fc))
-            out = 4.0 * m * m * kw < np.maximum(ks, (MIN_FOOTPRINT_TEXELS * MIN_FOOTPRINT_TEXELS) * kw)
-            own_w = ks.copy()  # inside its own texel: all of its solid angle there
-            wide = out & (ks > kw)
-            if wide.any():
-                own_w[wide] = 0.0  # the general splat covers its own texel too
-                g = known[wide]
-                tx, ww, smp = _wide_footprints(row[g], col[g], sp[g], w[g], face[g], face_size)
-                pairs.append((tx, ww, g[smp]))
-            split = np.flatnonzero(out & ~wide)
-            if split.size:
-                g = known[split]
-                sw, ss = kw[split], ks[split]
-                side = np.maximum(np.sqrt(ss / sw), MIN_FOOTPRINT_TEXELS)
-                half_side = 0.5 * side
-                scale = ss * (1.0 / (side * side))
-                oy, oy_n, i_n = _split_1d(kr[split], half_side, kri[split], last)
-                ox, ox_n, j_n = _split_1d(kc[split], half_side, kci[split], last)
-                base = face[g] * face_size
-                own_w[split] = scale * (ox * oy)
-                for sel, i_t, j_t, a, b in ((ox_n > 0.0, kri[split], j_n, ox_n, oy),
-                                            (oy_n > 0.0, i_n, kci[split], ox, oy_n),
-                                            ((ox_n > 0.0) & (oy_n > 0.0), i_n, j_n, ox_n, oy_n)):
-                    pairs.append(((base[sel] + i_t[sel]) * face_size + j_t[sel], scale[sel] * (a[sel] * b[sel]), g[sel]))
-            w[known] = own_w
-    cols = (rad[:, 0], rad[:, 1], rad[:, 2], row, col)
+        known = (sp > 0.0) & np.isfinite(sp)
+        sp = np.where(known, sp, w)  # (unknown ones stay points: the masks below exclude them)
+        np.copyto(key, texel, where=known)
+        fr = row + 0.5 - ri
+        fc = col + 0.5 - ci
+        m = np.minimum(np.minimum(fr, 1.0 - fr), np.minimum(fc, 1.0 - fc))
+        out = (4.0 * m * m * w < np.maximum(sp, (MIN_FOOTPRINT_TEXELS * MIN_FOOTPRINT_TEXELS) * w)) & known
+        wide = out & (sp > w)
+        split = out & ~wide
+        own_w = sp.copy()  # a point (sp = w), or a footprint inside its own texel: all of it there
+        if wide.any():
+            g = np.flatnonzero(wide)
+            own_w[g] = 0.0  # the general splat covers its own texel too
+            tx, ww, smp = _wide_footprints(row[g], col[g], sp[g], w[g], face[g], face_size)
+            groups.append((tx, ww, g[smp]))
+        n_split = np.count_nonzero(split)
+        if n_split:
+            # Over all samples when most are split (no gathers; weight 0 where not split), else
+            # over the split ones.
+            every = 2 * n_split > split.size
+            g = slice(None) if every else np.flatnonzero(split)
+            sw, ss, sr, sc, sri, sci = w[g], sp[g], row[g], col[g], ri[g], ci[g]
+            side = np.maximum(np.sqrt(ss / sw), MIN_FOOTPRINT_TEXELS)
+            half_side = 0.5 * side
+            scale = ss * (1.0 / (side * side))
+            if every:
+                scale[~split] = 0.0
+            oy, oy_n, i_n = _split_1d(sr, half_side, sri, last)
+            ox, ox_n, j_n = _split_1d(sc, half_side, sci, last)
+            own = scale * (ox * oy)
+            if every:
+                np.copyto(own_w, own, where=split)
+            else:
+                own_w[g] = own
+            base = face[g] * face_size
+            for i_t, j_t, a, b in ((sri, j_n, ox_n, oy), (i_n, sci, ox, oy_n), (i_n, j_n, ox_n, oy_n)):
+                groups.append(((base + i_t) * face_size + j_t, scale * (a * b), g))
+        w = own_w
+    cols = (rad[:, 0], rad[:, 1], rad[:, 2], row, col)[:5 if centroids else 3]
     wsum = np.bincount(key, w, 2 * n)
-    acc = np.stack([np.bincount(key, w * c, 2 * n) for c in cols], 1)
-    if pairs:
-        tx = np.concatenate([p[0] for p in pairs])
-        ww = np.concatenate([p[1] for p in pairs])
-        smp = np.concatenate([p[2] for p in pairs])
+    acc = np.zeros((2 * n, 5))
+    for q, c in enumerate(cols):
+        acc[:, q] = np.bincount(key, w * c, 2 * n)
+    for tx, ww, smp in groups:
         wsum[:n] += np.bincount(tx, ww, n)
         for q, c in enumerate(cols):
             acc[:n, q] += np.bincount(tx, ww * c[smp], n)
@@ -423,8 +451,11 @@ def _blend_sets(wsum, acc, texel_sr):
     total = np.zeros(wsum.shape[1])
     means = np.zeros(acc.shape[1:])
     for k, frac, has in ((0, c, has_k), (1, 1.0 - c, has_p)):
+        if not has.any():
+            continue
         m = np.where(has, frac, 0.0)
-        means[has] += m[has, None] * acc[k, has] / wsum[k, has, None]
+        # (m acc) / wsum where the set has samples, 0 elsewhere (the kernel's order of operations)
+        means += np.divide(m[:, None] * acc[k], wsum[k][:, None], out=np.zeros_like(means), where=has[:, None])
         total += m
     return total, means
 
@@ -441,7 +472,7 @@ def _compose_mean(d, rad, solid, r, radius, backend) -> ComposeResult:
         if bad >= 0:
             raise ComposeInputError(f"compose_cubemap: sample {bad} is not finite or its direction is the zero vector")
     else:
-        wsum, acc = _texel_means_numpy(d, rad, solid, r)
+        wsum, acc = _texel_means_numpy(d, rad, solid, r, centroids=radius > 0)
     return finish_texel_sums(wsum, acc, r, radius, backend, int(d.shape[0]))
 
 
