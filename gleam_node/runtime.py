@@ -418,14 +418,14 @@ class NodeRuntime:
         return self.intrinsics
 
     async def _make_link(self) -> None:
-        from gleam_node.transport import HostLink
-
         cfg = self.config
         endpoint = cfg.host
         if endpoint is None and cfg.host_ready_file is not None:
             endpoint = await _read_ready_file(cfg.host_ready_file, cfg.host_ready_timeout_s)
         if endpoint is None:
             return
+        from gleam_node.transport import HostLink  # (zmq: not imported by a standalone node)
+
         curve = None
         if cfg.curve_secret_key is not None:
             from gleam_node.transport import CurveClientKeys

@@ -135,10 +135,27 @@ def read_exif(path: str | os.PathLike) -> ExifInfo:
         return _read_exif(path)
 
 
+def _no_exif_format(head: bytes) -> bool:
+    """Whether a file's first bytes say a format without EXIF: Radiance .hdr, OpenEXR, PFM and
+    PBM/PGM/PPM. Known without Pillow, whose import and format probing cost ~40 ms a one-shot run."""
+    if head.startswith((b"#?", b"v/1\x01")):
+        return True
+    return len(head) >= 3 and head[:1] == b"P" and head[1:2] in b"Ff1234567" and head[2:3].isspace()
+
+
 def _read_exif(path: str | os.PathLike) -> ExifInfo:
+    path = pathlib.Path(path)
+    try:
+        with open(path, "rb") as fh:
+            if _no_exif_format(fh.read(16)):
+                return ExifInfo()
+    except FileNotFoundError:
+        raise ExifError(f"{path}: no such file") from None
+    except OSError:
+        pass  # (a folder, no permission): Pillow says what it can
+
     from PIL import Image, UnidentifiedImageError
 
-    path = pathlib.Path(path)
     try:
         with Image.open(path) as img:
             exif = img.getexif()
