@@ -27,7 +27,6 @@ import weakref
 import numpy as np
 
 from gleam_node.capture.intrinsics import Intrinsics
-from gleam_node.sampling.samples import footprint_grid
 
 _JACOBIANS: "weakref.WeakKeyDictionary[Intrinsics, np.ndarray]" = weakref.WeakKeyDictionary()
 _JACOBIANS_LOCK = threading.Lock()
@@ -109,46 +108,111 @@ def sphere_dense(image, saturated, rot, centre_cam, radius, intr: Intrinsics, bo
     return pixels[:n], directions[:n], radiance[:n], solid[:n], rejected
 
 
+# A pixel's ray can hit the ball only where (u cx + v cy + cz)^2 >= |c|^2 - r^2 times (u^2 + v^2 + 1)
+# (the hit test without the square root and division); the pre-filter keeps a relative margin far
+# above rounding, so the exact test, on far fewer pixels, decides as the kernel does.
+_HIT_PREFILTER_MARGIN = 1e-9
+# Pixels of the box per block of rows: each block's temporaries stay in the CPU cache.
+_BLOCK_PIXELS = 32768
+
+
 def sphere_dense_reference(image, saturated, rot, centre_cam, radius, intr: Intrinsics, box, step, cos_limit,
                            reflectance):
     """The numpy version of ``sphere_dense`` (same definitions and order; float-rounding equal)."""
-    xs, ys = footprint_grid(box, step)
-    u, v = intr.normalized_coordinates(xs, ys)
-    if not intr.has_distortion:  # the kernel computes these in float64
-        k = intr.camera_matrix
-        u = (xs - k[0, 2]) / k[0, 0] - ((ys - k[1, 2]) / k[1, 1]) * (k[0, 1] / k[0, 0])
-        v = (ys - k[1, 2]) / k[1, 1]
-    u, v = np.asarray(u, np.float64), np.asarray(v, np.float64)
+    gx0, gy0, nx, ny = _grid_axes(box, step)
+    k = intr.camera_matrix
+    j_g = None
+    if intr.has_distortion:
+        rows = slice(gy0, gy0 + ny * step, step)
+        cols = slice(gx0, gx0 + nx * step, step)
+        table_u, table_v = intr._undistortion_table()
+        u_g, v_g = table_u[rows, cols], table_v[rows, cols]
+        j_g = undistortion_jacobian(intr)[rows, cols]
+        pix_sr = float(step * step)
+    else:  # separable (ny, 1) and (1, nx) unless skewed; float64 like the kernel
+        v_g = ((gy0 + step * np.arange(ny, dtype=np.float64) - k[1, 2]) / k[1, 1]).reshape(ny, 1)
+        u_g = ((gx0 + step * np.arange(nx, dtype=np.float64) - k[0, 2]) / k[0, 0]).reshape(1, nx)
+        if k[0, 1] != 0.0:
+            u_g = u_g - v_g * (k[0, 1] / k[0, 0])
+        pix_sr = step * step / (k[0, 0] * k[1, 1])
+    img = np.asarray(image)
+    geometry = (np.asarray(centre_cam, np.float64), float(radius), np.asarray(rot, np.float64), float(cos_limit))
+    inv_refl = (1.0 / np.asarray(reflectance, dtype=np.float64)).astype(np.float32)
+    parts, grazing, sat = [], 0, 0
+    block_rows = max(1, _BLOCK_PIXELS // max(nx, 1))
+    for r0 in range(0, ny, block_rows):
+        r1 = min(r0 + block_rows, ny)
+
+        def rows_of(a):
+            return a if a is None or a.shape[0] == 1 else a[r0:r1]
+
+        out = _dense_block(rows_of(u_g), rows_of(v_g), rows_of(j_g), pix_sr, geometry, nx)
+        if out is None:
+            continue
+        ix, iy, d, solid, n_grazing = out
+        xs, ys = gx0 + step * ix, gy0 + step * (iy + r0)
+        grazing += n_grazing
+        if saturated is not None:
+            keep = ~saturated[ys, xs]
+            sat += keep.size - np.count_nonzero(keep)
+            xs, ys, d, solid = xs[keep], ys[keep], d[keep], solid[keep]
+        rad = np.take(img.reshape(-1, img.shape[-1]), ys * img.shape[1] + xs, axis=0) * inv_refl
+        parts.append((np.stack([xs, ys], axis=1).astype(np.int32), d, rad.astype(np.float32), solid))
+    rejected = {}
+    if grazing:
+        rejected["grazing"] = int(grazing)
+    if sat:
+        rejected["saturated"] = int(sat)
+    if not parts:
+        return (np.zeros((0, 2), np.int32), np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32),
+                np.zeros(0, np.float32), rejected)
+    pixels, d, rad, solid = (np.concatenate(p) for p in zip(*parts))
+    return pixels, d, rad, solid, rejected
+
+
+def _dense_block(u_g, v_g, j_g, pix_sr, geometry, nx):
+    """(ix, iy, directions (n, 3) float32, solid angles (n,) float32, grazing count) of the usable
+    pixels of one block of rows (u_g, v_g: (rows | 1, nx | 1) normalised coordinates)."""
+    c, radius, r, cos_limit = geometry
+    cx, cy, cz = (float(a) for a in c)
+    cc = float(c @ c) - radius * radius
+    u_g = u_g.astype(np.float64, copy=False)
+    v_g = v_g.astype(np.float64, copy=False)
+    a = u_g * cx + (v_g * cy + cz)
+    near = a * a >= (u_g * u_g + (v_g * v_g + 1.0)) * (cc * (1.0 - _HIT_PREFILTER_MARGIN))
+    cand = np.flatnonzero(near)
+    if cand.size == 0:
+        return None
+    iy, ix = np.divmod(cand, nx)
+    u = u_g[iy if u_g.shape[0] > 1 else 0, ix if u_g.shape[1] > 1 else 0]
+    v = v_g[iy if v_g.shape[0] > 1 else 0, ix if v_g.shape[1] > 1 else 0]
     inv = 1.0 / np.sqrt(u * u + v * v + 1.0)
-    rays = np.stack([u * inv, v * inv, inv], axis=1)
-    c = np.asarray(centre_cam, np.float64)
-    b = rays @ c
-    disc = b * b - (c @ c - radius * radius)
+    rx, ry, rz = u * inv, v * inv, inv
+    b = rx * cx + ry * cy + rz * cz
+    disc = b * b - cc
     hit = disc > 0
     t = b - np.sqrt(np.where(hit, disc, 0.0))
     hit &= t > 0
-    normal = (rays * t[:, None] - c) / radius
-    cos_inc = -np.sum(rays * normal, axis=1)
+    inv_r = 1.0 / radius
+    nxv, nyv, nzv = (rx * t - cx) * inv_r, (ry * t - cy) * inv_r, (rz * t - cz) * inv_r
+    cos_inc = -(rx * nxv + ry * nyv + rz * nzv)
     good = hit & (cos_inc >= cos_limit)
-    rejected = {}
-    if np.count_nonzero(hit & ~good):
-        rejected["grazing"] = int(np.count_nonzero(hit & ~good))
-    if saturated is not None:
-        sat = good & saturated[ys, xs]
-        if np.count_nonzero(sat):
-            rejected["saturated"] = int(np.count_nonzero(sat))
-        good &= ~sat
-    rays, normal, cos_inc, t, inv = rays[good], normal[good], cos_inc[good], t[good], inv[good]
-    e = rays + 2.0 * cos_inc[:, None] * normal
-    d = e @ np.asarray(rot, np.float64)
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    k = intr.camera_matrix
-    if intr.has_distortion:
-        w_pix = step * step * undistortion_jacobian(intr)[ys[good], xs[good]].astype(np.float64) * inv**3
-    else:
-        w_pix = step * step / (k[0, 0] * k[1, 1]) * inv**3
-    solid = w_pix * (1.0 + 2.0 * t / (radius * cos_inc)) * (1.0 + 2.0 * t * cos_inc / radius)
-    inv_refl = (1.0 / np.asarray(reflectance, dtype=np.float64)).astype(np.float32)
-    rad = (image[ys[good], xs[good]] * inv_refl).astype(np.float32)
-    pixels = np.stack([xs[good], ys[good]], axis=1).astype(np.int32)
-    return pixels, d.astype(np.float32), rad, solid.astype(np.float32), rejected
+    n_good = np.count_nonzero(good)
+    grazing = np.count_nonzero(hit) - n_good
+    if n_good < good.size:
+        g = np.flatnonzero(good)
+        ix, iy, inv, t, cos_inc = ix[g], iy[g], inv[g], t[g], cos_inc[g]
+        rx, ry, rz, nxv, nyv, nzv = rx[g], ry[g], rz[g], nxv[g], nyv[g], nzv[g]
+    c2 = 2.0 * cos_inc
+    # A unit ray mirrored over a unit normal stays unit (and so does its rotation, R^T e).
+    ex, ey, ez = rx + c2 * nxv, ry + c2 * nyv, rz + c2 * nzv
+    d = np.empty((ix.size, 3), np.float32)
+    for j in range(3):
+        d[:, j] = r[0, j] * ex + r[1, j] * ey + r[2, j] * ez
+    w_pix = pix_sr * inv**3
+    if j_g is not None:
+        w_pix *= j_g[iy, ix]
+    q = 2.0 * t * inv_r
+    ci = np.maximum(cos_inc, 1e-12)
+    solid = (w_pix * (1.0 + q / ci) * (1.0 + q * ci)).astype(np.float32)
+    return ix, iy, d, solid, grazing
