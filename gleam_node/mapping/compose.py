@@ -370,12 +370,28 @@ def _wide_footprints(row, col, sp, w, face, face_size):
     return texel[hit], ww[hit], sample[hit]
 
 
+# Samples per block in _texel_means_numpy: a block's temporaries stay in the CPU cache.
+_BLOCK_SAMPLES = 65536
+
+
 def _texel_means_numpy(d, rad, solid, face_size, centroids=True):
     """The texel sums of _texel_mean_kernel (wsum (2, n), acc (2, n, 5)), grouped as its branches:
     every sample adds to its own texel (a point, a footprint inside its texel, or the own share of
     one at most a texel wide), then the shares of those in the neighbour column, row and diagonal
-    texel, then footprints wider than a texel; each sum is one bincount per group. Without
-    ``centroids`` the weighted row and column sums (read only by the IDW) are left zero."""
+    texel, then footprints wider than a texel; each sum is one bincount per group, per block of
+    samples. Without ``centroids`` the weighted row and column sums (read only by the IDW) stay 0."""
+    n = 6 * face_size * face_size
+    wsum = np.zeros(2 * n)
+    acc = np.zeros((2 * n, 5))
+    for p0 in range(0, d.shape[0], _BLOCK_SAMPLES):
+        block = slice(p0, p0 + _BLOCK_SAMPLES)
+        _add_texel_sums(d[block], rad[block], None if solid is None else solid[block], face_size,
+                        5 if centroids else 3, wsum, acc)
+    return wsum.reshape(2, n), acc.reshape(2, n, 5)
+
+
+def _add_texel_sums(d, rad, solid, face_size, n_sums, wsum, acc):
+    """Add one block's sums (the first n_sums of acc's columns) to wsum (2 n,) and acc (2 n, 5)."""
     face, s, t, _ = _face_st_reciprocal(d)
     half = 0.5 * face_size
     col = (s + 1.0) * half - 0.5
@@ -429,16 +445,14 @@ def _texel_means_numpy(d, rad, solid, face_size, centroids=True):
             for i_t, j_t, a, b in ((sri, j_n, ox_n, oy), (i_n, sci, ox, oy_n), (i_n, j_n, ox_n, oy_n)):
                 groups.append(((base + i_t) * face_size + j_t, scale * (a * b), g))
         w = own_w
-    cols = (rad[:, 0], rad[:, 1], rad[:, 2], row, col)[:5 if centroids else 3]
-    wsum = np.bincount(key, w, 2 * n)
-    acc = np.zeros((2 * n, 5))
+    cols = (rad[:, 0], rad[:, 1], rad[:, 2], row, col)[:n_sums]
+    wsum += np.bincount(key, w, 2 * n)
     for q, c in enumerate(cols):
-        acc[:, q] = np.bincount(key, w * c, 2 * n)
+        acc[:, q] += np.bincount(key, w * c, 2 * n)
     for tx, ww, smp in groups:
         wsum[:n] += np.bincount(tx, ww, n)
         for q, c in enumerate(cols):
             acc[:n, q] += np.bincount(tx, ww * c[smp], n)
-    return wsum.reshape(2, n), acc.reshape(2, n, 5)
 
 
 def _blend_sets(wsum, acc, texel_sr):
