@@ -301,7 +301,7 @@ def _face_st_reciprocal(d):
     """cubemap.directions_to_face_st, dividing by the major component as x * (1 / major) like the
     texel-mean kernel (one division per sample), so both backends bin every sample alike.
     Returns (face (N,) int64, s, t, major (N,) float64)."""
-    x, y, z = d[:, 0], d[:, 1], d[:, 2]
+    x, y, z = np.ascontiguousarray(d.T, dtype=np.float64)  # contiguous rows, not strided columns
     ax, ay, az = np.abs(x), np.abs(y), np.abs(z)
     major_x = (ax >= ay) & (ax >= az)
     major_z = ~major_x & (ay < az)
@@ -309,15 +309,14 @@ def _face_st_reciprocal(d):
     major = np.maximum(np.maximum(ax, ay), az)
     with np.errstate(divide="ignore"):  # a zero direction is reported by the caller
         inv = 1.0 / major
+    neg = np.where(major_x, x, np.where(major_y, y, z)) < 0  # the major component's sign
+    face = (2 * (major_y.view(np.int8) + 2 * major_z.view(np.int8)) + neg.view(np.int8)).astype(np.int64)
     # Faces 0/1 (+-x): s = -z/+z, t = -y; 2/3 (+-y): s = x, t = +z/-z; 4/5 (+-z): s = +x/-x, t = -y.
     # Negation is exact, so picking the operand and its sign first gives the kernel's s and t.
-    neg = np.where(major_x, x >= 0, major_z & (z < 0))
     s = np.where(major_x, z, x) * inv
-    np.negative(s, out=s, where=neg)
+    np.negative(s, out=s, where=np.where(major_x, ~neg, major_z & neg))
     t = np.where(major_y, z, y) * inv
-    np.negative(t, out=t, where=~major_y)
-    np.negative(t, out=t, where=major_y & (y < 0))
-    face = np.where(major_x, 0, np.where(major_y, 2, 4)) + np.where(major_x, x < 0, np.where(major_y, y < 0, z < 0))
+    np.negative(t, out=t, where=~major_y | neg)
     np.clip(s, -1.0, 1.0, out=s)
     np.clip(t, -1.0, 1.0, out=t)
     return face, s, t, major

@@ -43,23 +43,20 @@ def check_faces(faces: np.ndarray, where: str, error: type[Exception] = ValueErr
     return f
 
 
+# Per face, the direction's components as (1, s, t)[axis] x sign: +X (1, -t, -s), -X (-1, -t, s),
+# +Y (s, 1, t), -Y (s, -1, -t), +Z (s, -t, 1), -Z (-s, -t, -1) (negation is exact).
+_FACE_AXES = np.array([[0, 2, 1], [0, 2, 1], [1, 0, 2], [1, 0, 2], [1, 2, 0], [1, 2, 0]])
+_FACE_SIGNS = np.array([[1, -1, -1], [-1, -1, 1], [1, 1, 1], [1, -1, -1], [1, -1, 1], [-1, -1, -1]], np.float64)
+
+
 def face_st_to_directions(face: np.ndarray, s: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Unit directions (N, 3) float64 of face ids (N,) and face coordinates s, t (N,) in [-1, 1]."""
-    face = np.asarray(face)
-    s = np.asarray(s, dtype=np.float64)
-    t = np.asarray(t, dtype=np.float64)
-    one = np.ones_like(s)
-    candidates = np.stack(
-        [
-            np.stack([one, -t, -s], axis=-1),
-            np.stack([-one, -t, s], axis=-1),
-            np.stack([s, one, t], axis=-1),
-            np.stack([s, -one, -t], axis=-1),
-            np.stack([s, -t, one], axis=-1),
-            np.stack([-s, -t, -one], axis=-1),
-        ]
-    )
-    d = np.take_along_axis(candidates, face[None, ..., None].astype(np.intp), axis=0)[0]
+    face, s, t = np.broadcast_arrays(np.asarray(face).astype(np.intp), np.asarray(s, dtype=np.float64),
+                                     np.asarray(t, dtype=np.float64))
+    d = np.empty(face.shape + (3,))
+    for k in range(3):
+        axis = _FACE_AXES[face, k]
+        d[..., k] = np.where(axis == 0, 1.0, np.where(axis == 1, s, t)) * _FACE_SIGNS[face, k]
     return d / np.linalg.norm(d, axis=-1, keepdims=True)
 
 

@@ -72,9 +72,8 @@ def sh9_basis(directions: np.ndarray) -> np.ndarray:
 @functools.lru_cache(maxsize=8)
 def _weighted_basis(face_size: int) -> np.ndarray:
     """Y_lm(texel) * solid angle, (6 R R, 9) float64, read-only."""
-    d = cubemap.face_texel_directions(face_size).reshape(-1, 3).astype(np.float64)
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    out = sh9_basis(d) * cubemap.texel_solid_angles(face_size).reshape(-1, 1)
+    d, solid_angles = cubemap.texel_geometry(face_size)  # (cached, shared with the other integrals)
+    out = sh9_basis(d) * solid_angles[:, None]
     out.setflags(write=False)
     return out
 
