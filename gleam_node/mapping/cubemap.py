@@ -67,19 +67,22 @@ def directions_to_face_st(directions: np.ndarray) -> tuple[np.ndarray, np.ndarra
     earlier axis (x before y before z).
     """
     d = np.asarray(directions, dtype=np.float64)
-    x, y, z = d[..., 0], d[..., 1], d[..., 2]
+    x, y, z = np.moveaxis(d, -1, 0).copy()  # contiguous components, not strided columns
     ax, ay, az = np.abs(x), np.abs(y), np.abs(z)
     major_x = (ax >= ay) & (ax >= az)
-    major_y = ~major_x & (ay >= az)
-    face = np.where(
-        major_x, np.where(x >= 0, 0, 1), np.where(major_y, np.where(y >= 0, 2, 3), np.where(z >= 0, 4, 5))
-    ).astype(np.int8)
+    major_z = ~major_x & (ay < az)
+    major_y = ~(major_x | major_z)
+    neg = np.where(major_x, x, np.where(major_y, y, z)) < 0  # the major component's sign
+    face = (2 * (major_y.view(np.int8) + 2 * major_z.view(np.int8)) + neg.view(np.int8)).astype(np.int8)
     # Dividing by the largest component keeps every quotient in [-1, 1] (no overflow).
     major = np.maximum(np.maximum(ax, ay), az)
-    x, y, z = x / major, y / major, z / major
-    s = np.select([face == 0, face == 1, face == 4, face == 5], [-z, z, x, -x], default=x)
-    t = np.select([face == 2, face == 3], [z, -z], default=-y)
-    return face, np.clip(s, -1.0, 1.0), np.clip(t, -1.0, 1.0)
+    # +X: s = -z, t = -y; -X: s = z, t = -y; +Y: s = x, t = z; -Y: s = x, t = -z; +Z: s = x, t = -y;
+    # -Z: s = -x, t = -y. Negation is exact: pick the operand, divide, then set the sign.
+    s = np.where(major_x, z, x) / major
+    np.negative(s, out=s, where=np.where(major_x, ~neg, major_z & neg))
+    t = np.where(major_y, z, y) / major
+    np.negative(t, out=t, where=~major_y | neg)
+    return face, np.clip(s, -1.0, 1.0, out=s), np.clip(t, -1.0, 1.0, out=t)
 
 
 def texel_centres_st(face_size: int) -> np.ndarray:
