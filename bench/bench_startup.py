@@ -3,11 +3,13 @@
 Every row is a new process (wall time, median of --repeats). Baselines in the same run:
 ``python -c pass`` and a bare ``import cv2, numpy`` (and ``import numba``). Then the imports of
 gleam-host, gleam-demo and gleam-node (whether each loads cv2/numba/trimesh/scipy), and
-``gleam-node run --once`` on a 256 px orthographic mirror-ball crop of a real probe
-(bench/mirror_ball_crops.py): *cold* = a fresh numba cache (NUMBA_CACHE_DIR = an empty folder, so
-every kernel compiles, as on the first run after installing), *warm* = the same cache afterwards.
-Overhead = wall time - the work the node reports in stats.json (capture, pose, sampling,
-composition, outputs).
+``gleam-node run --once`` on 256 px and 1024 px orthographic mirror-ball crops of a real probe
+(bench/mirror_ball_crops.py), with the default kernels (``--kernels auto``: numpy for a one-shot,
+numba never imported) and with ``--kernels numba`` (the old path) side by side: *cold* = a fresh
+numba cache (NUMBA_CACHE_DIR = an empty folder, so every kernel compiles, as on the first run after
+installing), *warm* = the same cache afterwards. Overhead = wall time - the work the node reports
+in stats.json (capture, pose, sampling, composition, outputs). Children write .pyc files (as an
+installed program does), whatever PYTHONDONTWRITEBYTECODE says here.
 
     python3 bench/bench_startup.py [--repeats 5]
 """
@@ -29,8 +31,10 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-HEAVY = ("cv2", "numba", "trimesh", "scipy", "zmq")
-CROP_PX = 256
+HEAVY = ("cv2", "numba", "trimesh", "scipy", "zmq", "PIL")
+CROP_PX = (256, 1024)
+KERNELS = (("default kernels (auto = numpy)", []), ("`--kernels numba`", ["--kernels", "numba"]))
+OVERHEAD_LIMIT_MS = 300.0
 
 _PROBE_MODULES = ("import sys; import {mod}; "
                   "print(','.join(m for m in {heavy!r} if m in sys.modules))")
@@ -38,6 +42,8 @@ _PROBE_MODULES = ("import sys; import {mod}; "
 
 def _env(extra: dict | None = None, root: pathlib.Path = ROOT) -> dict:
     env = dict(os.environ, PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    # Warm means compiled .pyc files too: without them every run compiles gleam's sources (~50 ms).
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
     env.update(extra or {})
     return env
 
@@ -115,24 +121,35 @@ def main(argv=None) -> int:
         print("bench_startup: no shared data folder (../shared/data)", file=sys.stderr)
         return 2
     native = crops.load_probe(data / crops.DEFAULT_PROBE)
+    verdicts = []
     with tempfile.TemporaryDirectory(prefix="gleam-bench-startup-") as tmp:
-        paths = crops.write_case(pathlib.Path(tmp) / "case", crops.render_ball(native, CROP_PX))
-        out = pathlib.Path(tmp) / "out"
-        cmd = crops.once_command(py, paths, out)
-        label = f"`gleam-node run --once`, {CROP_PX} px crop"
-        if args.baseline_code is not None:
-            before, _ = _once_rows(f"{label} ({args.baseline_code.name}, before)", cmd, out, args.baseline_code.resolve(),
-                                   pathlib.Path(tmp) / "numba-cache-before", args.repeats)
-            rows += before
-        now, overhead = _once_rows(label, cmd, out, ROOT, pathlib.Path(tmp) / "numba-cache", args.repeats)
-        rows += now
+        for px in CROP_PX:
+            paths = crops.write_case(pathlib.Path(tmp) / f"case-{px}", crops.render_ball(native, px))
+            out = pathlib.Path(tmp) / f"out-{px}"
+            base = crops.once_command(py, paths, out)
+            for k, (kernels, flags) in enumerate(KERNELS):
+                label = f"`gleam-node run --once`, {px} px crop, {kernels}"
+                cmd = base + flags
+                if args.baseline_code is not None and k == 0:
+                    before, _ = _once_rows(f"{label} ({args.baseline_code.name}, before)", cmd, out,
+                                           args.baseline_code.resolve(),
+                                           pathlib.Path(tmp) / f"numba-cache-before-{px}", args.repeats)
+                    rows += before
+                now, overhead = _once_rows(label, cmd, out, ROOT, pathlib.Path(tmp) / f"numba-cache-{px}-{k}",
+                                           args.repeats)
+                rows += now
+                if k == 0:
+                    verdicts.append((px, overhead))
     print(f"New process per row, wall and CPU (user + sys) time, medians of {args.repeats}; "
           "overhead = wall − the work in stats.json (capture, pose, sampling, composition, outputs).\n")
     print("| process | wall ms | CPU ms | notes |")
     print("|---|---:|---:|---|")
     for label, wall, cpu, note in rows:
         print(f"| {label} | {wall:.0f} | {cpu:.0f} | {note} |")
-    print(f"\nWarm one-shot overhead ≤ 300 ms: {'yes' if overhead <= 300 else 'no'} ({overhead:.0f} ms)")
+    print()
+    for px, overhead in verdicts:
+        print(f"Warm one-shot overhead ≤ {OVERHEAD_LIMIT_MS:.0f} ms ({px} px crop, default kernels): "
+              f"{'yes' if overhead <= OVERHEAD_LIMIT_MS else 'no'} ({overhead:.0f} ms)")
     return 0
 
 
