@@ -294,3 +294,32 @@ def test_bad_sample_is_named_and_huge_finite_values_are_kept(radius):
     kw = dict(face_size=16, radius_texels=radius, solid_angle_sr=solid)
     a = compose_cubemap(big_dirs, huge, **kw)
     assert np.isinf(a.faces).any() or np.nanmax(a.faces) > 1e30
+
+
+@pytest.mark.parametrize("side_texels", [0.2, 0.9])
+def test_numpy_texel_sums_equal_the_kernels_in_blocks(monkeypatch, side_texels):
+    # Footprints mostly inside their texel (the split computed on the split samples only) or mostly
+    # split (computed on every sample), a few wider than a texel, and blocks of 700 samples: the raw
+    # texel sums are the kernel's (up to summation order); without centroids only those stay zero.
+    rng = np.random.default_rng(int(side_texels * 10))
+    n, face_size = 5000, 32
+    dirs = np.cumsum(rng.normal(scale=0.004, size=(n, 3)), 0) + np.array([0.3, 0.2, 1.0])
+    dirs[: n // 5] = _corner_heavy_dirs(rng, n // 5)
+    texel_sr = (2.0 / face_size) ** 2
+    side = np.full(n, side_texels)
+    side[rng.random(n) < 0.05] = 2.5
+    solid = (side * side * texel_sr).astype(np.float32)
+    solid[rng.random(n) < 0.1] = np.nan
+    rad = (rng.random((n, 3)) * 10).astype(np.float32)
+    wsum = np.zeros((2, 6 * face_size * face_size))
+    acc = np.zeros((2, 6 * face_size * face_size, 5))
+    assert compose._kernels()._texel_mean_kernel(dirs, rad, solid, True, face_size, compose._texel_sr_flat(face_size),
+                                                 wsum, acc) == -1
+    monkeypatch.setattr(compose, "_BLOCK_SAMPLES", 700)
+    w_np, acc_np = compose._texel_means_numpy(dirs, rad, solid, face_size)
+    np.testing.assert_allclose(w_np, wsum, rtol=1e-12, atol=1e-18)
+    np.testing.assert_allclose(acc_np, acc, rtol=1e-12, atol=1e-15)
+    w3, acc3 = compose._texel_means_numpy(dirs, rad, solid, face_size, centroids=False)
+    np.testing.assert_array_equal(w3, w_np)
+    np.testing.assert_array_equal(acc3[..., :3], acc_np[..., :3])
+    assert not acc3[..., 3:].any()

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from gleam_node.capture.exif import FULL_FRAME_DIAGONAL_MM, ExifError, exif_bytes, read_exif
+from gleam_node.capture import exif
+from gleam_node.capture.exif import FULL_FRAME_DIAGONAL_MM, ExifError, ExifInfo, exif_bytes, read_exif
 
 
 def test_round_trip_of_exposure_and_focal_tags(tmp_path):
@@ -72,3 +73,14 @@ def test_malformed_tags_count_as_missing(tmp_path):
     info = read_exif(tmp_path / "odd.jpg")
     assert info.exif_image_size is None and info.iso is None
     assert info.focal_plane_px_per_mm == pytest.approx((3000 / 25.4, 3000 / 25.4))  # unit unreadable: inch
+
+
+def test_float_and_pnm_images_are_known_to_have_no_exif_without_pillow(tmp_path):
+    image = np.full((4, 6, 3), 0.5, np.float32)
+    for name in ("a.pfm", "a.hdr", "a.ppm"):
+        path = tmp_path / name
+        assert cv2.imwrite(str(path), image if name != "a.ppm" else (image * 255).astype(np.uint8))
+        assert exif._no_exif_format(path.read_bytes()[:16]), name
+        assert read_exif(path) == ExifInfo()
+    assert not exif._no_exif_format(b"\xff\xd8\xff\xe1")  # a JPEG: Pillow reads it
+    assert not exif._no_exif_format(b"\x89PNG\r\n\x1a\n")
