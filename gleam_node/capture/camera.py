@@ -117,9 +117,11 @@ def driver_exposure_to_relative(value: float) -> float:
 class ImageFilesSource(CameraSource):
     """A list of image files, one frame each, then None."""
 
-    def __init__(self, paths: list[pathlib.Path], name: str, size: tuple[int, int] | None = None) -> None:
+    def __init__(self, paths: list[pathlib.Path], name: str, size: tuple[int, int] | None = None,
+                 first_image: np.ndarray | None = None) -> None:
         self.paths, self.name, self.size = paths, name, size
         self._next = 0
+        self._first = first_image  # the first file, already decoded (open_camera checks it): not read twice
 
     def read(self) -> Frame | None:
         if self._next >= len(self.paths):
@@ -127,7 +129,8 @@ class ImageFilesSource(CameraSource):
         path = self.paths[self._next]
         index = self._next
         self._next += 1
-        img = _resize(read_image(path), self.size)
+        decoded, self._first = self._first, None
+        img = _resize(decoded if decoded is not None and index == 0 else read_image(path), self.size)
         return frame_from_decoded(img, capture_time_s=time.time(), index=index, name=str(path),
                                   exposure=_exif_exposure(path))
 
@@ -330,6 +333,6 @@ def open_camera(spec: str, *, size: tuple[int, int] | None = None, fps: float | 
     if not path.exists():
         raise CameraError(f"{path}: no such file, folder or camera")
     if path.suffix.lower() in IMAGE_SUFFIXES:
-        read_image(path)  # fail at open time, not at the first read
-        return ImageFilesSource([path], str(path), size)
+        first = read_image(path)  # fail at open time, not at the first read
+        return ImageFilesSource([path], str(path), size, first_image=first)
     return VideoFileSource(str(path), size)

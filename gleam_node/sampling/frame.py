@@ -210,13 +210,12 @@ def select_list(dense: Samples, *, max_samples: int, order: str, skip_pixels: in
             return dense.resample(int(skip_pixels), max_samples)
         # No frame to go back to: the nearest grid of the dense one that is not sparser than asked.
         step = dense.pitch * -(-step // dense.pitch)
-    idx = np.arange(dense.count)
+    sub = dense  # every pixel of the dense grid: no copy
     if step > 1:
         px = dense.pixels
-        idx = np.flatnonzero((px[:, 0] % step == 0) & (px[:, 1] % step == 0))
+        sub = dense.subset(np.flatnonzero((px[:, 0] % step == 0) & (px[:, 1] % step == 0)))
     to_camera = dense.viewpoint - np.asarray(object_centre_m, np.float64)
     to_camera = to_camera / max(float(np.linalg.norm(to_camera)), 1e-12)
-    sub = dense.subset(idx)
     keep = order_centre_outward(sub.directions, np.asarray(to_camera, np.float64), sub.pixels[:, 0],
                                 sub.pixels[:, 1], max_samples)
     return sub.subset(keep)

@@ -128,6 +128,20 @@ def order_centre_outward(directions: np.ndarray, to_camera: np.ndarray, xs: np.n
             return np.zeros(0, np.intp)
         kth = np.partition(key, max_samples - 1)[max_samples - 1]
         cand = np.flatnonzero(key <= kth)
-        order = cand[np.lexsort((xs[cand], ys[cand], key[cand]))]
+        order = cand[_sort_key_row_col(key[cand], ys[cand], xs[cand])]
         return order[:max_samples]
-    return np.lexsort((xs, ys, key))
+    return _sort_key_row_col(key, ys, xs)
+
+
+def _sort_key_row_col(key: np.ndarray, ys: np.ndarray, xs: np.ndarray) -> np.ndarray:
+    """np.lexsort((xs, ys, key)) of distinct pixels; a float32 key and pixels below 2^16 are sorted
+    as one uint64 (the key's bits made monotonic, then row, then column): ~10x faster."""
+    ys, xs = np.asarray(ys), np.asarray(xs)
+    if (key.dtype != np.float32 or not key.size or min(ys.min(), xs.min()) < 0
+            or max(ys.max(), xs.max()) >= 1 << 16 or not np.isfinite(key).all()):
+        return np.lexsort((xs, ys, key))
+    bits = (key + np.float32(0.0)).view(np.int32)  # + 0.0: -0.0 ties with 0.0, as in lexsort
+    bits = bits ^ ((bits >> 31) & 0x7FFFFFFF)  # float order = signed integer order
+    packed = (bits.astype(np.int64) + (1 << 31)).astype(np.uint64) << np.uint64(32)
+    packed |= (ys.astype(np.uint64) << np.uint64(16)) | xs.astype(np.uint64)
+    return np.argsort(packed)

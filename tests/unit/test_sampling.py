@@ -302,3 +302,25 @@ def test_lens_distortion_is_honoured():
         tol = 0.03 * hi + 0.004
         fractions[name] = np.all((s.radiance >= lo - tol) & (s.radiance <= hi + tol), axis=1).mean()
     assert fractions["lens"] > 0.95 and fractions["pinhole"] < 0.8, fractions
+
+
+def test_centre_outward_order_is_the_lexsort_of_angle_row_column():
+    from gleam_node.sampling.samples import order_centre_outward
+
+    rng = np.random.default_rng(5)
+    n = 4000
+    pix = rng.permutation(300 * 200)[:n]
+    ys, xs = np.divmod(pix, 300)
+    d = rng.normal(size=(n, 3)).astype(np.float32)
+    d[::5] = d[1::5][: len(d[::5])]  # equal keys: ties break by row, then column
+    d[::13, :] = np.float32([1.0, 0.0, 0.0])  # keys of +-0.0 against (0, 0, 1)
+    d[1::13, :] = np.float32([-1.0, 0.0, 0.0])
+    to_camera = np.array([0.0, 0.0, 1.0])
+    for dirs, cam in ((d, to_camera), (d, np.array([0.3, -0.2, 0.9]))):
+        key = -(dirs @ cam.astype(np.float32))
+        full = np.lexsort((xs, ys, key))
+        np.testing.assert_array_equal(order_centre_outward(dirs, cam, xs, ys, None), full)
+        np.testing.assert_array_equal(order_centre_outward(dirs, cam, xs, ys, 777), full[:777])
+    wide = xs + 70000  # pixel coordinates that do not pack into 16 bits: lexsort itself
+    key = -(d @ to_camera.astype(np.float32))
+    np.testing.assert_array_equal(order_centre_outward(d, to_camera, wide, ys, None), np.lexsort((wide, ys, key)))
