@@ -1,6 +1,11 @@
 """Process start-up and exit costs of the command-line programs (measured by bench/bench_startup.py).
 
-Two fixed costs of a short ``gleam-node`` run that are not gleam's work:
+Fixed costs of a short ``gleam-node`` run that are not gleam's work:
+
+- numba itself: importing it and loading even cached kernels takes ~0.3-0.4 s, more than the numpy
+  versions of the kernels need for one photo. So a single shot (``--once``, ``--kernels auto``) runs
+  the numpy kernels and never imports numba (its kernels live in ``*_kernels.py`` modules imported
+  on first use); a stream of frames (or ``--kernels numba``) uses numba and pays this once.
 
 - numba, when it loads its first kernel (also from its on-disk cache), imports its BLAS support,
   which probes for SciPy by importing ``scipy.linalg`` (~0.1 s). gleam's kernels call no BLAS
@@ -74,9 +79,9 @@ def freeze_for_exit() -> None:
 
 def warm_kernels() -> None:
     """Compile (or load from the cache) the numba kernels a sphere target's update runs."""
-    from gleam_node.capture import exposure  # noqa: F401 - HDR brackets' kernels compile when imported
+    from gleam_node.capture import bracket  # noqa: F401 - HDR brackets' kernels compile when imported
     from gleam_node.mapping import compose
-    from gleam_node.sampling import frame  # noqa: F401 - its kernels compile when imported
+    from gleam_node.sampling import dense_kernels, order  # noqa: F401 - their kernels compile when imported
 
     compose.warm_up()
 
