@@ -9,7 +9,6 @@ import json
 import math
 import time
 
-import cv2
 import numpy as np
 import pytest
 
@@ -20,6 +19,7 @@ from gleam_node.config import NodeConfig
 from gleam_node.policy import Policy, get_policy
 from gleam_node.runtime import NodeRuntime, UpdateRecord
 from inproc_host import start_host  # tests/integration is on sys.path
+from static_shot import write_static_shot
 from gleam_node.synthetic import SyntheticCamera, SyntheticConfig
 
 LAMP_OFF_S = 1.5  # scene time at which the lamp switches off
@@ -214,15 +214,7 @@ def test_host_gone_keeps_composing_and_rejoins(tmp_path):
 
 def test_once_on_an_hdr_image_with_a_static_pose_writes_all_outputs(tmp_path, capsys):
     cam = SyntheticCamera(SyntheticConfig(azimuth_deg=30, elevation_deg=35, ldr=False, fps=0))
-    frame = cam.frame_at(0.0)
-    image = tmp_path / "shot.hdr"
-    assert cv2.imwrite(str(image), np.ascontiguousarray(frame.image[..., ::-1]))  # RGB -> BGR
-    rvec, tvec = frame.truth["rvec"], frame.truth["tvec"]
-    target = tmp_path / "static.toml"
-    target.write_text(
-        'target_id = "bench-ball"\nreflectance = [0.85, 0.85, 0.85]\n'
-        f"[static_pose]\nrvec = {list(map(float, rvec))}\ntvec = {list(map(float, tvec))}\n"
-        '[object]\ntype = "sphere"\nradius_m = 0.04\ncentre_m = [0.0, 0.0, 0.16]\n')
+    image, target, frame = write_static_shot(tmp_path, cam)
     out = tmp_path / "out"
     code = cli.main(["--camera", str(image), "--target", str(target), "--fov-deg", str(cam.config.fov_deg),
                      "--policy", "resolution-2", "--once", "--out", str(out), "--log-level", "WARNING"])

@@ -9,11 +9,11 @@ import pathlib
 import subprocess
 import sys
 
-import cv2
 import numpy as np
 import pytest
 
 from gleam_node.synthetic import SyntheticCamera, SyntheticConfig
+from static_shot import write_static_shot  # tests/integration is on sys.path
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 HEAVY = ("numba", "llvmlite", "zmq", "PIL", "scipy", "trimesh")
@@ -30,15 +30,7 @@ def shot(tmp_path_factory):
     """An HDR photo (.hdr, 320x240) of the synthetic scene's chrome ball and its static-pose target."""
     folder = tmp_path_factory.mktemp("once-kernels")
     cam = SyntheticCamera(SyntheticConfig(azimuth_deg=30, elevation_deg=35, ldr=False, fps=0, width=320, height=240))
-    frame = cam.frame_at(0.0)
-    image = folder / "shot.hdr"
-    assert cv2.imwrite(str(image), np.ascontiguousarray(frame.image[..., ::-1]))  # RGB -> BGR
-    rvec, tvec = frame.truth["rvec"], frame.truth["tvec"]
-    target = folder / "static.toml"
-    target.write_text(
-        'target_id = "ball"\nreflectance = [0.85, 0.85, 0.85]\n'
-        f"[static_pose]\nrvec = {list(map(float, rvec))}\ntvec = {list(map(float, tvec))}\n"
-        '[object]\ntype = "sphere"\nradius_m = 0.04\ncentre_m = [0.0, 0.0, 0.16]\n')
+    image, target, _ = write_static_shot(folder, cam, target_id="ball")
     return {"image": image, "target": target, "fov_deg": cam.config.fov_deg}
 
 
