@@ -248,19 +248,29 @@ def _pyramid_flat(face_size: int):
     return off, down, up_idx, up_w
 
 
+@functools.lru_cache(maxsize=8)
+def _pyramid_down3(face_size: int) -> tuple[np.ndarray, ...]:
+    """Per level of _pyramid, the flat (coarse texel, channel) index 3 down + c of each fine texel's
+    channels (n_fine, 3): one bincount pushes all three channels."""
+    out = tuple(lv[1][:, None] * 3 + np.arange(3) for lv in _pyramid(face_size))
+    for a in out:
+        a.setflags(write=False)
+    return out
+
+
 def _push_pull(values: np.ndarray, known: np.ndarray, face_size: int) -> np.ndarray:
     """Fill texels not ``known`` (6 R R,) smoothly: push known means down a seam-aware pyramid,
     then pull back up with bilinear interpolation across faces; known texels keep their values."""
     levels = _pyramid(face_size)
     vals, oks = [values], [known]
-    for rc, down, _, _ in levels:
+    for (rc, down, _, _), down3 in zip(levels, _pyramid_down3(face_size)):
         nc = 6 * rc * rc
-        w = oks[-1].astype(np.float64)
-        wsum = np.bincount(down, w, nc)
-        vs = np.stack([np.bincount(down, w * vals[-1][:, c], nc) for c in range(3)], 1)
-        ok = wsum > 0
+        ok = oks[-1]
+        cnt = np.bincount(down[ok], minlength=nc)
+        vs = np.bincount(down3[ok].ravel(), vals[-1][ok].ravel(), 3 * nc).reshape(nc, 3)
+        ok = cnt > 0
         vc = np.zeros((nc, 3))
-        vc[ok] = vs[ok] / wsum[ok, None]
+        vc[ok] = vs[ok] / cnt[ok, None]
         vals.append(vc)
         oks.append(ok)
     final, ok = vals[-1].copy(), oks[-1].copy()
@@ -275,67 +285,173 @@ def _push_pull(values: np.ndarray, known: np.ndarray, face_size: int) -> np.ndar
         ok = new
     for level in range(len(levels) - 1, -1, -1):
         _, _, up_idx, up_w = levels[level]
-        up = np.einsum("nk,nkc->nc", up_w, final[up_idx])
-        final = np.where(oks[level][:, None], vals[level], up)
+        miss = np.flatnonzero(~oks[level])
+        fine = vals[level].copy() if level == 0 else vals[level]
+        if miss.size:  # bilinear from the coarser level, summed in the kernel's order
+            idx, w = up_idx[miss], up_w[miss]
+            up = w[:, 0, None] * final[idx[:, 0]]
+            for q in (1, 2, 3):
+                up += w[:, q, None] * final[idx[:, q]]
+            fine[miss] = up
+        final = fine
     return final
 
 
 def _face_st_reciprocal(d):
     """cubemap.directions_to_face_st, dividing by the major component as x * (1 / major) like the
-    texel-mean kernel (one division per sample), so both backends bin every sample alike."""
-    x, y, z = d[:, 0], d[:, 1], d[:, 2]
+    texel-mean kernel (one division per sample), so both backends bin every sample alike.
+    Returns (face (N,) int64, s, t, major (N,) float64)."""
+    x, y, z = np.ascontiguousarray(d.T, dtype=np.float64)  # contiguous rows, not strided columns
     ax, ay, az = np.abs(x), np.abs(y), np.abs(z)
     major_x = (ax >= ay) & (ax >= az)
-    major_y = ~major_x & (ay >= az)
-    face = np.where(major_x, np.where(x >= 0, 0, 1), np.where(major_y, np.where(y >= 0, 2, 3), np.where(z >= 0, 4, 5)))
-    inv = 1.0 / np.maximum(np.maximum(ax, ay), az)
-    x, y, z = x * inv, y * inv, z * inv
-    s = np.select([face == 0, face == 1, face == 4, face == 5], [-z, z, x, -x], default=x)
-    t = np.select([face == 2, face == 3], [z, -z], default=-y)
-    return face, np.clip(s, -1.0, 1.0), np.clip(t, -1.0, 1.0)
+    major_z = ~major_x & (ay < az)
+    major_y = ~(major_x | major_z)
+    major = np.maximum(np.maximum(ax, ay), az)
+    with np.errstate(divide="ignore"):  # a zero direction is reported by the caller
+        inv = 1.0 / major
+    neg = np.where(major_x, x, np.where(major_y, y, z)) < 0  # the major component's sign
+    face = (2 * (major_y.view(np.int8) + 2 * major_z.view(np.int8)) + neg.view(np.int8)).astype(np.int64)
+    # Faces 0/1 (+-x): s = -z/+z, t = -y; 2/3 (+-y): s = x, t = +z/-z; 4/5 (+-z): s = +x/-x, t = -y.
+    # Negation is exact, so picking the operand and its sign first gives the kernel's s and t.
+    s = np.where(major_x, z, x) * inv
+    np.negative(s, out=s, where=np.where(major_x, ~neg, major_z & neg))
+    t = np.where(major_y, z, y) * inv
+    np.negative(t, out=t, where=~major_y | neg)
+    np.clip(s, -1.0, 1.0, out=s)
+    np.clip(t, -1.0, 1.0, out=t)
+    return face, s, t, major
 
 
-def _texel_means_numpy(d, rad, solid, face_size):
-    face, s, t = _face_st_reciprocal(d)
-    row, col = cubemap.st_to_texel_coords(s, t, face_size)
+def _overlap_1d(centre, half, i):
+    # Length of [centre - half, centre + half] inside texel i's interval [i - 0.5, i + 0.5].
+    return np.minimum(centre + half, i + 0.5) - np.maximum(centre - half, i - 0.5)
+
+
+def _split_1d(centre, half, i, last):
+    """compose_kernels._split_1d over arrays: (own overlap, neighbour overlap or 0, neighbour).
+    The footprint is at most a texel wide, so it never crosses both edges of its texel (exactly, as
+    i +- 0.5 are floats): the overlap with texel i is min(hi, i + 0.5) - max(lo, i - 0.5) exactly."""
+    lo = centre - half
+    hi = centre + half
+    a = i - 0.5
+    b = i + 0.5
+    below = lo < a
+    above = hi > b
+    own = np.minimum(hi, b) - np.maximum(lo, a)
+    nbr_w = np.where(below, a - lo, np.maximum(hi - b, 0.0))
+    nbr = np.clip(i + (above.view(np.int8) - below.view(np.int8)), 0, last)
+    return own, nbr_w, nbr
+
+
+def _wide_footprints(row, col, sp, w, face, face_size):
+    """(texel, weight) pairs of footprints wider than a texel (compose_kernels._splat_footprint),
+    over the at most 5 x 5 texels a footprint of side <= MAX_FOOTPRINT_TEXELS can reach."""
     last = face_size - 1
-    ri = np.clip(np.floor(row + 0.5), 0, last).astype(np.int64)
-    ci = np.clip(np.floor(col + 0.5), 0, last).astype(np.int64)
-    texel = (face.astype(np.int64) * face_size + ri) * face_size + ci
-    texel_w = _texel_sr_flat(face_size)[texel]
-    known = np.zeros(texel.shape, bool)
+    side = np.clip(np.sqrt(sp / w), MIN_FOOTPRINT_TEXELS, MAX_FOOTPRINT_TEXELS)
+    half = 0.5 * side
+    inv_area = 1.0 / (side * side)
+    span = int(np.floor(MAX_FOOTPRINT_TEXELS)) + 1
+    steps = np.arange(span)
+    i0 = np.floor(row - half + 0.5)
+    j0 = np.floor(col - half + 0.5)
+    i = i0[:, None] + steps  # (M, span)
+    j = j0[:, None] + steps
+    oy = _overlap_1d(row[:, None], half[:, None], i)
+    ox = _overlap_1d(col[:, None], half[:, None], j)
+    oy[(i > np.floor(row + half + 0.5)[:, None]) | (oy <= 0.0)] = 0.0
+    ox[(j > np.floor(col + half + 0.5)[:, None]) | (ox <= 0.0)] = 0.0
+    ww = sp[:, None, None] * (ox[:, None, :] * oy[:, :, None] * inv_area[:, None, None])  # (M, i, j)
+    ii = np.clip(i, 0, last).astype(np.int64)
+    jj = np.clip(j, 0, last).astype(np.int64)
+    texel = (face[:, None, None] * face_size + ii[:, :, None]) * face_size + jj[:, None, :]
+    hit = (oy[:, :, None] > 0.0) & (ox[:, None, :] > 0.0)
+    sample = np.broadcast_to(np.arange(len(row))[:, None, None], hit.shape)
+    return texel[hit], ww[hit], sample[hit]
+
+
+# Samples per block in _texel_means_numpy: a block's temporaries stay in the CPU cache.
+_BLOCK_SAMPLES = 65536
+
+
+def _texel_means_numpy(d, rad, solid, face_size, centroids=True):
+    """The texel sums of _texel_mean_kernel (wsum (2, n), acc (2, n, 5)), grouped as its branches:
+    every sample adds to its own texel (a point, a footprint inside its texel, or the own share of
+    one at most a texel wide), then the shares of those in the neighbour column, row and diagonal
+    texel, then footprints wider than a texel; each sum is one bincount per group, per block of
+    samples. Without ``centroids`` the weighted row and column sums (read only by the IDW) stay 0."""
+    n = 6 * face_size * face_size
+    wsum = np.zeros(2 * n)
+    acc = np.zeros((2 * n, 5))
+    for p0 in range(0, d.shape[0], _BLOCK_SAMPLES):
+        block = slice(p0, p0 + _BLOCK_SAMPLES)
+        _add_texel_sums(d[block], rad[block], None if solid is None else solid[block], face_size,
+                        5 if centroids else 3, wsum, acc)
+    return wsum.reshape(2, n), acc.reshape(2, n, 5)
+
+
+def _add_texel_sums(d, rad, solid, face_size, n_sums, wsum, acc):
+    """Add one block's sums (the first n_sums of acc's columns) to wsum (2 n,) and acc (2 n, 5)."""
+    face, s, t, _ = _face_st_reciprocal(d)
+    half = 0.5 * face_size
+    col = (s + 1.0) * half - 0.5
+    row = (t + 1.0) * half - 0.5
+    last = face_size - 1
+    # row + 0.5 >= 0, so truncation is the floor
+    ri = np.minimum((row + 0.5).astype(np.int64), last)
+    ci = np.minimum((col + 0.5).astype(np.int64), last)
+    texel = (face * face_size + ri) * face_size + ci
+    w = _texel_sr_flat(face_size)[texel]
+    n = 6 * face_size * face_size
+    key = texel + n  # own texel in set k at k * n + texel; set 1 = point samples
+    groups = []  # (texel, weight, sample index or slice) of shares outside the own texel (set 0)
     if solid is not None:
         sp = solid.astype(np.float64)
-        known = (sp > 0) & np.isfinite(sp)
-    n = 6 * face_size * face_size
-    r64 = rad.astype(np.float64)
-    cols = [r64[:, 0], r64[:, 1], r64[:, 2], row, col]
-    wsum = np.zeros((2, n))
-    acc = np.zeros((2, n, 5))
-    unknown = ~known
-    wsum[1] = np.bincount(texel[unknown], texel_w[unknown], n)
-    acc[1] = np.stack([np.bincount(texel[unknown], (texel_w * c)[unknown], n) for c in cols], 1)
-    if known.any():  # footprints (module docstring)
-        k = np.flatnonzero(known)
-        w, r, c, f = sp[k], row[k], col[k], face[k].astype(np.int64)
-        side = np.clip(np.sqrt(w / texel_w[k]), MIN_FOOTPRINT_TEXELS, MAX_FOOTPRINT_TEXELS)
-        half = 0.5 * side
-        reach = int(np.ceil(0.5 * MAX_FOOTPRINT_TEXELS)) + 1
-        for di in range(-reach, reach + 1):
-            i = ri[k] + di
-            oy = np.minimum(r + half, i + 0.5) - np.maximum(r - half, i - 0.5)
-            for dj in range(-reach, reach + 1):
-                j = ci[k] + dj
-                ox = np.minimum(c + half, j + 0.5) - np.maximum(c - half, j - 0.5)
-                hit = (oy > 0) & (ox > 0)
-                if not hit.any():
-                    continue
-                tx = (f * face_size + np.clip(i, 0, last)) * face_size + np.clip(j, 0, last)
-                ww = w * (ox * oy / (side * side))
-                wsum[0] += np.bincount(tx[hit], ww[hit], n)
-                for q, vals in enumerate(cols):
-                    acc[0, :, q] += np.bincount(tx[hit], (ww * vals[k])[hit], n)
-    return wsum, acc
+        known = (sp > 0.0) & np.isfinite(sp)
+        sp = np.where(known, sp, w)  # (unknown ones stay points: the masks below exclude them)
+        np.copyto(key, texel, where=known)
+        fr = row + 0.5 - ri
+        fc = col + 0.5 - ci
+        m = np.minimum(np.minimum(fr, 1.0 - fr), np.minimum(fc, 1.0 - fc))
+        out = (4.0 * m * m * w < np.maximum(sp, (MIN_FOOTPRINT_TEXELS * MIN_FOOTPRINT_TEXELS) * w)) & known
+        wide = out & (sp > w)
+        split = out & ~wide
+        own_w = sp.copy()  # a point (sp = w), or a footprint inside its own texel: all of it there
+        if wide.any():
+            g = np.flatnonzero(wide)
+            own_w[g] = 0.0  # the general splat covers its own texel too
+            tx, ww, smp = _wide_footprints(row[g], col[g], sp[g], w[g], face[g], face_size)
+            groups.append((tx, ww, g[smp]))
+        n_split = np.count_nonzero(split)
+        if n_split:
+            # Over all samples when most are split (no gathers; weight 0 where not split), else
+            # over the split ones.
+            every = 2 * n_split > split.size
+            g = slice(None) if every else np.flatnonzero(split)
+            sw, ss, sr, sc, sri, sci = w[g], sp[g], row[g], col[g], ri[g], ci[g]
+            side = np.maximum(np.sqrt(ss / sw), MIN_FOOTPRINT_TEXELS)
+            half_side = 0.5 * side
+            scale = ss * (1.0 / (side * side))
+            if every:
+                scale[~split] = 0.0
+            oy, oy_n, i_n = _split_1d(sr, half_side, sri, last)
+            ox, ox_n, j_n = _split_1d(sc, half_side, sci, last)
+            own = scale * (ox * oy)
+            if every:
+                np.copyto(own_w, own, where=split)
+            else:
+                own_w[g] = own
+            base = face[g] * face_size
+            for i_t, j_t, a, b in ((sri, j_n, ox_n, oy), (i_n, sci, ox, oy_n), (i_n, j_n, ox_n, oy_n)):
+                groups.append(((base + i_t) * face_size + j_t, scale * (a * b), g))
+        w = own_w
+    cols = (rad[:, 0], rad[:, 1], rad[:, 2], row, col)[:n_sums]
+    wsum += np.bincount(key, w, 2 * n)
+    for q, c in enumerate(cols):
+        acc[:, q] += np.bincount(key, w * c, 2 * n)
+    for tx, ww, smp in groups:
+        wsum[:n] += np.bincount(tx, ww, n)
+        for q, c in enumerate(cols):
+            acc[:n, q] += np.bincount(tx, ww * c[smp], n)
 
 
 def _blend_sets(wsum, acc, texel_sr):
@@ -348,8 +464,11 @@ def _blend_sets(wsum, acc, texel_sr):
     total = np.zeros(wsum.shape[1])
     means = np.zeros(acc.shape[1:])
     for k, frac, has in ((0, c, has_k), (1, 1.0 - c, has_p)):
+        if not has.any():
+            continue
         m = np.where(has, frac, 0.0)
-        means[has] += m[has, None] * acc[k, has] / wsum[k, has, None]
+        # (m acc) / wsum where the set has samples, 0 elsewhere (the kernel's order of operations)
+        means += np.divide(m[:, None] * acc[k], wsum[k][:, None], out=np.zeros_like(means), where=has[:, None])
         total += m
     return total, means
 
@@ -366,7 +485,7 @@ def _compose_mean(d, rad, solid, r, radius, backend) -> ComposeResult:
         if bad >= 0:
             raise ComposeInputError(f"compose_cubemap: sample {bad} is not finite or its direction is the zero vector")
     else:
-        wsum, acc = _texel_means_numpy(d, rad, solid, r)
+        wsum, acc = _texel_means_numpy(d, rad, solid, r, centroids=radius > 0)
     return finish_texel_sums(wsum, acc, r, radius, backend, int(d.shape[0]))
 
 
@@ -462,7 +581,7 @@ def _prepare(directions, radiance, face_size, radius_texels, backend, mode="thes
     _check_shapes(d, rad, solid)
     if not np.all(np.isfinite(d)) or not np.all(np.isfinite(rad)):
         raise ComposeInputError("compose_cubemap: directions and radiance must be finite")
-    if d.shape[0] and np.any(np.max(np.abs(d), axis=1) == 0.0):
+    if d.shape[0] and np.any((d[:, 0] == 0.0) & (d[:, 1] == 0.0) & (d[:, 2] == 0.0)):
         raise ComposeInputError("compose_cubemap: a direction is the zero vector")
     return d, np.ascontiguousarray(rad)
 

@@ -43,23 +43,20 @@ def check_faces(faces: np.ndarray, where: str, error: type[Exception] = ValueErr
     return f
 
 
+# Per face, the direction's components as (1, s, t)[axis] x sign: +X (1, -t, -s), -X (-1, -t, s),
+# +Y (s, 1, t), -Y (s, -1, -t), +Z (s, -t, 1), -Z (-s, -t, -1) (negation is exact).
+_FACE_AXES = np.array([[0, 2, 1], [0, 2, 1], [1, 0, 2], [1, 0, 2], [1, 2, 0], [1, 2, 0]])
+_FACE_SIGNS = np.array([[1, -1, -1], [-1, -1, 1], [1, 1, 1], [1, -1, -1], [1, -1, 1], [-1, -1, -1]], np.float64)
+
+
 def face_st_to_directions(face: np.ndarray, s: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Unit directions (N, 3) float64 of face ids (N,) and face coordinates s, t (N,) in [-1, 1]."""
-    face = np.asarray(face)
-    s = np.asarray(s, dtype=np.float64)
-    t = np.asarray(t, dtype=np.float64)
-    one = np.ones_like(s)
-    candidates = np.stack(
-        [
-            np.stack([one, -t, -s], axis=-1),
-            np.stack([-one, -t, s], axis=-1),
-            np.stack([s, one, t], axis=-1),
-            np.stack([s, -one, -t], axis=-1),
-            np.stack([s, -t, one], axis=-1),
-            np.stack([-s, -t, -one], axis=-1),
-        ]
-    )
-    d = np.take_along_axis(candidates, face[None, ..., None].astype(np.intp), axis=0)[0]
+    face, s, t = np.broadcast_arrays(np.asarray(face).astype(np.intp), np.asarray(s, dtype=np.float64),
+                                     np.asarray(t, dtype=np.float64))
+    d = np.empty(face.shape + (3,))
+    for k in range(3):
+        axis = _FACE_AXES[face, k]
+        d[..., k] = np.where(axis == 0, 1.0, np.where(axis == 1, s, t)) * _FACE_SIGNS[face, k]
     return d / np.linalg.norm(d, axis=-1, keepdims=True)
 
 
@@ -70,19 +67,22 @@ def directions_to_face_st(directions: np.ndarray) -> tuple[np.ndarray, np.ndarra
     earlier axis (x before y before z).
     """
     d = np.asarray(directions, dtype=np.float64)
-    x, y, z = d[..., 0], d[..., 1], d[..., 2]
+    x, y, z = np.moveaxis(d, -1, 0).copy()  # contiguous components, not strided columns
     ax, ay, az = np.abs(x), np.abs(y), np.abs(z)
     major_x = (ax >= ay) & (ax >= az)
-    major_y = ~major_x & (ay >= az)
-    face = np.where(
-        major_x, np.where(x >= 0, 0, 1), np.where(major_y, np.where(y >= 0, 2, 3), np.where(z >= 0, 4, 5))
-    ).astype(np.int8)
+    major_z = ~major_x & (ay < az)
+    major_y = ~(major_x | major_z)
+    neg = np.where(major_x, x, np.where(major_y, y, z)) < 0  # the major component's sign
+    face = (2 * (major_y.view(np.int8) + 2 * major_z.view(np.int8)) + neg.view(np.int8)).astype(np.int8)
     # Dividing by the largest component keeps every quotient in [-1, 1] (no overflow).
     major = np.maximum(np.maximum(ax, ay), az)
-    x, y, z = x / major, y / major, z / major
-    s = np.select([face == 0, face == 1, face == 4, face == 5], [-z, z, x, -x], default=x)
-    t = np.select([face == 2, face == 3], [z, -z], default=-y)
-    return face, np.clip(s, -1.0, 1.0), np.clip(t, -1.0, 1.0)
+    # +X: s = -z, t = -y; -X: s = z, t = -y; +Y: s = x, t = z; -Y: s = x, t = -z; +Z: s = x, t = -y;
+    # -Z: s = -x, t = -y. Negation is exact: pick the operand, divide, then set the sign.
+    s = np.where(major_x, z, x) / major
+    np.negative(s, out=s, where=np.where(major_x, ~neg, major_z & neg))
+    t = np.where(major_y, z, y) / major
+    np.negative(t, out=t, where=~major_y | neg)
+    return face, np.clip(s, -1.0, 1.0, out=s), np.clip(t, -1.0, 1.0, out=t)
 
 
 def texel_centres_st(face_size: int) -> np.ndarray:
