@@ -203,8 +203,8 @@ def _split_1d(centre, half, i, last):
 
 
 # Texel binning of "mean" mode works in blocks of BIN_BLOCK samples: branch-free passes over the
-# block (validity, face, texel, footprint split, weighted values: LLVM vectorises them) into
-# scratch rows, a branch-free pass that sums runs of samples sharing a texel (samples in image
+# block (validity, face, texel, footprint split: LLVM vectorises them) into scratch rows, a
+# branch-free pass (_run_pass) that sums runs of samples sharing a texel (samples in image
 # order do: one memory update per run, and no store-to-load chain through memory per sample), then
 # the scatter of the runs, of the neighbour shares and of the wide footprints. _texel_mean_kernel
 # and kernels that make their samples themselves (the fused photo -> map pass) feed the same
@@ -220,8 +220,8 @@ _S_ROWS = 11
 
 @nb.njit(cache=True, nogil=True, inline="always")
 def bin_scratch(texel_sr):
-    """Scratch of the block binning: rows, run sums (6, BIN_BLOCK + 1) and keys, the spill list, the
-    open run (key; weight, 5 sums), 1 / texel solid angle."""
+    """Scratch of the block binning: rows, run sums (6 rows of BIN_BLOCK + 9) and keys, the spill
+    list, the open run (weight, 5 sums; key), 1 / texel solid angle."""
     return (np.empty(_S_ROWS * _S_STRIDE), np.empty(6 * (BIN_BLOCK + 9)), np.empty(BIN_BLOCK + 1, np.int64),
             np.empty(3 * BIN_BLOCK, np.int64), np.zeros(6), np.full(1, -1, np.int64), 1.0 / texel_sr)
 
@@ -332,7 +332,7 @@ def bin_block(d, radiance, solid, has_solid, start, count, face_size, texel_sr, 
     for q in range(count):  # apart: the vectoriser would not take the loop with these gathers
         texel = int(sc[_S_KEY * B + q])
         sc[_S_TSR * B + q] = texel_sr[texel]
-        sc[_S_WIDE * B + q] = inv_sr[texel]
+        sc[_S_WIDE * B + q] = inv_sr[texel]  # the WIDE row holds 1 / w until the footprint pass
     n_wide = 0
     for q in range(count):  # footprints
         row = sc[_S_ROW * B + q]
