@@ -481,7 +481,7 @@ def _compose_mean(d, rad, solid, r, radius, backend) -> ComposeResult:
         acc = np.zeros((2, n_texels, 5))
         has = solid is not None
         sol = solid if has else np.zeros(0, np.float32)
-        bad = kernels._texel_mean_kernel(d, rad, sol, has, r, _texel_sr_flat(r), wsum, acc)
+        bad = kernels._texel_mean_kernel(d, rad, sol, has, r, _texel_sr_flat(r), wsum, acc, radius > 0)
         if bad >= 0:
             raise ComposeInputError(f"compose_cubemap: sample {bad} is not finite or its direction is the zero vector")
     else:

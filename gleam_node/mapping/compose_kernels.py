@@ -152,14 +152,16 @@ def _fill_kernel(wsum, vsum, adjacency, out):
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _add_run(wsum, acc, key, s_w, s0, s1, s2, s3, s4):
-    # wsum (2 n,) and acc (2 n, 5) flat over the two sample sets: key = k n + texel.
+def _add_run(wsum, acc, key, centroids, s_w, s0, s1, s2, s3, s4):
+    # wsum (2 n,) and acc (2 n, 5) flat over the two sample sets: key = k n + texel. The weighted
+    # row and column (s3, s4) only with centroids (only the IDW spread reads them).
     wsum[key] += s_w
     acc[key, 0] += s0
     acc[key, 1] += s1
     acc[key, 2] += s2
-    acc[key, 3] += s3
-    acc[key, 4] += s4
+    if centroids:
+        acc[key, 3] += s3
+        acc[key, 4] += s4
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
@@ -169,7 +171,7 @@ def _overlap(centre, half, i):
 
 
 @nb.njit(cache=True, nogil=True)
-def _splat_footprint(wsum, acc, f, row, col, w, area_texels, face_size, r0, r1, r2):
+def _splat_footprint(wsum, acc, centroids, f, row, col, w, area_texels, face_size, r0, r1, r2):
     side = min(max(np.sqrt(area_texels), MIN_FOOTPRINT_TEXELS), MAX_FOOTPRINT_TEXELS)
     half = 0.5 * side
     inv_area = 1.0 / (side * side)
@@ -185,7 +187,7 @@ def _splat_footprint(wsum, acc, f, row, col, w, area_texels, face_size, r0, r1, 
                 continue
             jj = min(max(j, 0), last)
             ww = w * (ox * oy * inv_area)
-            _add_run(wsum, acc, (f * face_size + ii) * face_size + jj, ww, ww * r0, ww * r1, ww * r2,
+            _add_run(wsum, acc, (f * face_size + ii) * face_size + jj, centroids, ww, ww * r0, ww * r1, ww * r2,
                      ww * row, ww * col)
 
 
@@ -219,11 +221,11 @@ _S_ROWS = 11
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def bin_scratch(texel_sr):
-    """Scratch of the block binning: rows, run sums (6 rows of BIN_BLOCK + 9) and keys, the spill
-    list, the open run (weight, 5 sums; key), 1 / texel solid angle."""
-    return (np.empty(_S_ROWS * _S_STRIDE), np.empty(6 * (BIN_BLOCK + 9)), np.empty(BIN_BLOCK + 1, np.int64),
-            np.empty(3 * BIN_BLOCK, np.int64), np.zeros(6), np.full(1, -1, np.int64), 1.0 / texel_sr)
+def bin_scratch(texel_sr, centroids):
+    """Scratch of the block binning: rows, runs (key and sums, _run_pass), the spill list, the open run (weight, 5 sums; key), 1 / texel solid angle, and whether to sum the weighted
+    row and column (centroids: only the IDW spread reads them)."""
+    return (np.empty(_S_ROWS * _S_STRIDE), np.empty((BIN_BLOCK + 1, 8)), np.empty(3 * BIN_BLOCK, np.int64),
+            np.zeros(6), np.full(1, -1.0), 1.0 / texel_sr, centroids)
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
@@ -238,23 +240,22 @@ def _first_bad(d, radiance, start, count):
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy", boundscheck=False, fastmath={"nsz", "contract"})
-def _run_pass(sc, rf, count, rs, rk, sp_q, run, run_key):
-    # Runs, branch-free: run m's sums are rewritten by each of its samples, the last write stays.
-    # Run 0 is the one left open by the previous block (key -1: none); the open run is left in
-    # (run_key, run). Neighbour shares go to the spill list sp_q as 4 q + 1..3. Returns (closed
-    # runs, spill entries, NaN if a radiance is not finite). Its own function with unsigned
-    # counters, so that its loop stays in registers (inside bin_block it did not).
+def _run_pass(sc, rf, count, rs, sp_q, run, run_key, centroids):
+    # Runs, branch-free: run m's key and sums (rs[m] = key, weight, 5 sums, as float64) are
+    # rewritten by each of its samples, the last write stays; one run's values share a cache line,
+    # so its stores pair. Run 0 is the one left open by the previous block (key -1: none); the
+    # open run is left in (run_key, run). Neighbour shares go to the spill list sp_q as 4 q + 1..3.
+    # Returns (closed runs, spill entries, NaN if a radiance is not finite). Its own function with
+    # unsigned counters, so that its loop stays in registers (inside bin_block it did not).
     B = _S_STRIDE
-    R1 = np.uint64(BIN_BLOCK + 9)
     cur = run_key[0]
     s0, s1, s2, s3, s4, s5 = run[0], run[1], run[2], run[3], run[4], run[5]
     m = np.uint64(0)
     n_sp = np.uint64(0)
     bad_r = 0.0
-    rk[0] = cur
-    rs[0], rs[R1], rs[2 * R1], rs[3 * R1], rs[4 * R1], rs[5 * R1] = s0, s1, s2, s3, s4, s5
+    rs[0, 0], rs[0, 1], rs[0, 2], rs[0, 3], rs[0, 4], rs[0, 5], rs[0, 6] = cur, s0, s1, s2, s3, s4, s5
     for q in range(count):
-        key = int(sc[_S_KEY * B + q])
+        key = sc[_S_KEY * B + q]
         new = key != cur
         cur = key
         m += np.uint64(new)
@@ -265,15 +266,16 @@ def _run_pass(sc, rf, count, rs, rk, sp_q, run, run_key):
         s1 = select(new, 0.0, s1) + w * r0
         s2 = select(new, 0.0, s2) + w * r1
         s3 = select(new, 0.0, s3) + w * r2
-        s4 = select(new, 0.0, s4) + w * sc[_S_ROW * B + q]
-        s5 = select(new, 0.0, s5) + w * sc[_S_COL * B + q]
-        rk[m] = key
-        rs[m] = s0
-        rs[R1 + m] = s1
-        rs[np.uint64(2) * R1 + m] = s2
-        rs[np.uint64(3) * R1 + m] = s3
-        rs[np.uint64(4) * R1 + m] = s4
-        rs[np.uint64(5) * R1 + m] = s5
+        rs[m, 0] = key
+        rs[m, 1] = s0
+        rs[m, 2] = s1
+        rs[m, 3] = s2
+        rs[m, 4] = s3
+        if centroids:  # the same every sample: predicted, or the loop unswitched
+            s4 = select(new, 0.0, s4) + w * sc[_S_ROW * B + q]
+            s5 = select(new, 0.0, s5) + w * sc[_S_COL * B + q]
+            rs[m, 5] = s4
+            rs[m, 6] = s5
         a1 = np.uint64(sc[_S_W1 * B + q] > 0.0)
         a2 = np.uint64(sc[_S_W2 * B + q] > 0.0)
         a3 = np.uint64(sc[_S_W3 * B + q] > 0.0)
@@ -291,7 +293,7 @@ def bin_block(d, radiance, solid, has_solid, start, count, face_size, texel_sr, 
     """Add samples start .. start + count (<= BIN_BLOCK) of (d, radiance, solid) to the texel sums,
     wsum (2 n,) and acc (2 n, 5) flat (_texel_mean_kernel says what they hold). Returns the index
     of the first non-finite or zero sample (then the sums are partial), or -1."""
-    sc, rs, rk, sp_q, run, run_key, inv_sr = scratch
+    sc, rs, sp_q, run, run_key, inv_sr, centroids = scratch
     # Flat views from the block's start: constant strides and offsets >= 0 let LLVM vectorise the loads.
     df = d.reshape(d.size)[3 * start:3 * (start + count)]
     rf = radiance.reshape(radiance.size)[3 * start:3 * (start + count)]
@@ -367,30 +369,28 @@ def bin_block(d, radiance, solid, has_solid, start, count, face_size, texel_sr, 
         wide = known & (sp > w)
         n_wide += wide
         sc[_S_WIDE * B + q] = select(wide, sp, 0.0)
-    m, n_sp, bad_r = _run_pass(sc, rf, count, rs, rk, sp_q, run, run_key)
+    m, n_sp, bad_r = _run_pass(sc, rf, count, rs, sp_q, run, run_key, centroids)
     if bad_r != 0.0:
         bad = _first_bad(d, radiance, start, count)
         if bad >= 0:
             return bad
-    R1 = BIN_BLOCK + 9
     for j in range(m):  # the runs this block closed (run m stays open)
-        key = rk[j]
+        key = int(rs[j, 0])
         if key >= 0:
-            _add_run(wsum, acc, key, rs[j], rs[R1 + j], rs[2 * R1 + j], rs[3 * R1 + j], rs[4 * R1 + j],
-                     rs[5 * R1 + j])
+            _add_run(wsum, acc, key, centroids, rs[j, 1], rs[j, 2], rs[j, 3], rs[j, 4], rs[j, 5], rs[j, 6])
     for e in range(n_sp):  # neighbour shares
         q = sp_q[e] >> 2
         j = sp_q[e] & 3
         ww = sc[(_S_W1 + j - 1) * B + q]
         key = int(sc[_S_KEY * B + q])
         tx = key + select(j != 2, int(sc[_S_DJ * B + q]), 0) + select(j != 1, int(sc[_S_DI * B + q]), 0)
-        _add_run(wsum, acc, tx, ww, ww * rf[3 * q], ww * rf[3 * q + 1], ww * rf[3 * q + 2], ww * sc[_S_ROW * B + q],
+        _add_run(wsum, acc, tx, centroids, ww, ww * rf[3 * q], ww * rf[3 * q + 1], ww * rf[3 * q + 2], ww * sc[_S_ROW * B + q],
                  ww * sc[_S_COL * B + q])
     for q in range(count if n_wide else 0):  # footprints wider than a texel (the rim of a ball)
         sp = sc[_S_WIDE * B + q]
         if sp > 0.0:
             key = int(sc[_S_KEY * B + q])
-            _splat_footprint(wsum, acc, key // (face_size * face_size), sc[_S_ROW * B + q], sc[_S_COL * B + q], sp,
+            _splat_footprint(wsum, acc, centroids, key // (face_size * face_size), sc[_S_ROW * B + q], sc[_S_COL * B + q], sp,
                              sp / sc[_S_TSR * B + q], face_size, rf[3 * q], rf[3 * q + 1], rf[3 * q + 2])
     return -1
 
@@ -398,31 +398,32 @@ def bin_block(d, radiance, solid, has_solid, start, count, face_size, texel_sr, 
 @nb.njit(cache=True, nogil=True, inline="always")
 def bin_finish(scratch, wsum, acc):
     """Add the open run of the block binning to the sums."""
-    run, run_key = scratch[4], scratch[5]
+    run, run_key = scratch[3], scratch[4]
     if run_key[0] >= 0:
-        _add_run(wsum, acc, run_key[0], run[0], run[1], run[2], run[3], run[4], run[5])
-        run_key[0] = -1
+        _add_run(wsum, acc, int(run_key[0]), scratch[6], run[0], run[1], run[2], run[3], run[4], run[5])
+        run_key[0] = -1.0
 
 
 # Inputs typed read-only (writable arrays convert), float32 or float64 directions.
 _MEAN_SIG = [
     nb.int64(nb.types.Array(dt, 2, "C", readonly=True), nb.types.Array(nb.float32, 2, "C", readonly=True),
              nb.types.Array(nb.float32, 1, "C", readonly=True), nb.boolean, nb.int64,
-             nb.types.Array(nb.float64, 1, "C", readonly=True), nb.float64[:, ::1], nb.float64[:, :, ::1])
+             nb.types.Array(nb.float64, 1, "C", readonly=True), nb.float64[:, ::1], nb.float64[:, :, ::1], nb.boolean)
     for dt in (nb.float32, nb.float64)
 ]
 
 
 @nb.njit(_MEAN_SIG, cache=True, nogil=True, error_model="numpy", boundscheck=False, fastmath={"nsz", "contract"})
-def _texel_mean_kernel(d, radiance, solid, has_solid, face_size, texel_sr, wsum, acc):
+def _texel_mean_kernel(d, radiance, solid, has_solid, face_size, texel_sr, wsum, acc, centroids):
     # Face coordinates (the operations of _face_coords_kernel), then add each sample's weight w to
     # set k: k = 0 with w its solid angle, spread over its footprint's texels (_splat_footprint),
     # k = 1 (solid angle unknown: a point sample) with w its texel's solid angle, to its own texel:
-    # wsum[k] += w, acc[k, :, 0:3] += w L, acc[k, :, 3] += w row, acc[k, :, 4] += w col.
-    # Returns the index of the first non-finite or zero sample, or -1.
+    # wsum[k] += w, acc[k, :, 0:3] += w L, and with centroids acc[k, :, 3] += w row, acc[k, :, 4]
+    # += w col (else those stay as they are). Returns the index of the first non-finite or zero
+    # sample, or -1.
     wf = wsum.reshape(wsum.size)
     af = acc.reshape((wsum.size, 5))
-    scratch = bin_scratch(texel_sr)
+    scratch = bin_scratch(texel_sr, centroids)
     n = d.shape[0]
     for start in range(0, n, BIN_BLOCK):
         bad = bin_block(d, radiance, solid, has_solid, start, min(BIN_BLOCK, n - start), face_size, texel_sr, wf,

@@ -67,7 +67,8 @@ def sphere_frame_cubemap(frame: Frame, pose: Pose, target: Target, intrinsics: I
     r = int(face_size)
     wsum = np.zeros((2, 6 * r * r))
     acc = np.zeros((2, 6 * r * r, 5))
-    n, grazing, sat, bad = _sphere_texel_sums_kernel(*args, r, compose._texel_sr_flat(r), wsum, acc)
+    n, grazing, sat, bad = _sphere_texel_sums_kernel(*args, r, compose._texel_sr_flat(r), wsum, acc,
+                                                     int(radius_texels) > 0)
     if bad >= 0:
         raise compose.ComposeInputError(f"sphere_frame_cubemap: sample {bad} (in image order) is not finite")
     rejected = rejected_counts(grazing, sat)

@@ -73,7 +73,7 @@ def _row_span(u_row, v, cx, cy, cz, cc):
 
 @nb.njit(cache=True, nogil=True, error_model="numpy", boundscheck=False, fastmath={"nsz", "contract"})
 def _sphere_texel_sums_kernel(image, saturated, u_tab, v_tab, j_tab, pix_sr1, rot, centre, radius, x0, y0, nx, ny,
-                              step, cos_limit, inv_refl, face_size, texel_sr, wsum, acc):
+                              step, cos_limit, inv_refl, face_size, texel_sr, wsum, acc, centroids):
     # The arguments of _sphere_dense_kernel up to inv_refl, then those of _texel_mean_kernel.
     # Returns (samples, grazing, saturated, index of the first non-finite sample or -1).
     sep, has_j, no_j, has_sat, cx, cy, cz, cc, inv_r, pix_sr = _kernel_setup(u_tab, j_tab, saturated, centre, radius,
@@ -96,7 +96,7 @@ def _sphere_texel_sums_kernel(image, saturated, u_tab, v_tab, j_tab, pix_sr1, ro
     bs = buf[6 * cap:]
     wf = wsum.reshape(wsum.size)
     af = acc.reshape((wsum.size, 5))
-    scratch = bin_scratch(texel_sr)
+    scratch = bin_scratch(texel_sr, centroids)
     g0, g1, g2 = inv_refl[0], inv_refl[1], inv_refl[2]
     no_sat = np.zeros(1, np.bool_)
     n = 0  # samples in the buffer

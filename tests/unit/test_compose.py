@@ -313,8 +313,11 @@ def test_numpy_texel_sums_equal_the_kernels_in_blocks(monkeypatch, side_texels):
     rad = (rng.random((n, 3)) * 10).astype(np.float32)
     wsum = np.zeros((2, 6 * face_size * face_size))
     acc = np.zeros((2, 6 * face_size * face_size, 5))
-    assert compose._kernels()._texel_mean_kernel(dirs, rad, solid, True, face_size, compose._texel_sr_flat(face_size),
-                                                 wsum, acc) == -1
+    kernel = compose._kernels()._texel_mean_kernel
+    assert kernel(dirs, rad, solid, True, face_size, compose._texel_sr_flat(face_size), wsum, acc, True) == -1
+    w2 = np.zeros_like(wsum)
+    acc2 = np.zeros_like(acc)
+    assert kernel(dirs, rad, solid, True, face_size, compose._texel_sr_flat(face_size), w2, acc2, False) == -1
     monkeypatch.setattr(compose, "_BLOCK_SAMPLES", 700)
     w_np, acc_np = compose._texel_means_numpy(dirs, rad, solid, face_size)
     np.testing.assert_allclose(w_np, wsum, rtol=1e-12, atol=1e-18)
@@ -323,3 +326,7 @@ def test_numpy_texel_sums_equal_the_kernels_in_blocks(monkeypatch, side_texels):
     np.testing.assert_array_equal(w3, w_np)
     np.testing.assert_array_equal(acc3[..., :3], acc_np[..., :3])
     assert not acc3[..., 3:].any()
+    # the kernel without centroids: the same sums, bit for bit, and its centroid sums left at zero
+    np.testing.assert_array_equal(w2, wsum)
+    np.testing.assert_array_equal(acc2[..., :3], acc[..., :3])
+    assert not acc2[..., 3:].any()
