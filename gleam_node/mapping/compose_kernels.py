@@ -153,15 +153,18 @@ def _fill_kernel(wsum, vsum, adjacency, out):
 
 @nb.njit(cache=True, nogil=True, inline="always")
 def _add_run(wsum, acc, key, centroids, s_w, s0, s1, s2, s3, s4):
-    # wsum (2 n,) and acc (2 n, 5) flat over the two sample sets: key = k n + texel. The weighted
-    # row and column (s3, s4) only with centroids (only the IDW spread reads them).
-    wsum[key] += s_w
-    acc[key, 0] += s0
-    acc[key, 1] += s1
-    acc[key, 2] += s2
+    # wsum (2 n,) and acc (2 n 5,) flat over the two sample sets: key = k n + texel. Unsigned
+    # indices (no negative-index wraparound) and a constant row length. The weighted row and
+    # column (s3, s4) only with centroids (only the IDW spread reads them).
+    k = np.uint64(key)
+    a = np.uint64(5) * k
+    wsum[k] += s_w
+    acc[a] += s0
+    acc[a + np.uint64(1)] += s1
+    acc[a + np.uint64(2)] += s2
     if centroids:
-        acc[key, 3] += s3
-        acc[key, 4] += s4
+        acc[a + np.uint64(3)] += s3
+        acc[a + np.uint64(4)] += s4
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
@@ -291,12 +294,13 @@ def _run_pass(sc, rf, count, rs, sp_q, run, run_key, centroids):
 @nb.njit(cache=True, nogil=True, inline="always")
 def bin_block(d, radiance, solid, has_solid, start, count, face_size, texel_sr, wsum, acc, scratch):
     """Add samples start .. start + count (<= BIN_BLOCK) of (d, radiance, solid) to the texel sums,
-    wsum (2 n,) and acc (2 n, 5) flat (_texel_mean_kernel says what they hold). Returns the index
+    wsum (2 n,) and acc (2 n 5,) flat (_texel_mean_kernel says what they hold). Returns the index
     of the first non-finite or zero sample (then the sums are partial), or -1."""
     sc, rs, sp_q, run, run_key, inv_sr, centroids = scratch
     # Flat views from the block's start: constant strides and offsets >= 0 let LLVM vectorise the loads.
     df = d.reshape(d.size)[3 * start:3 * (start + count)]
     rf = radiance.reshape(radiance.size)[3 * start:3 * (start + count)]
+    sf = solid[start:start + count]
     n_texels = texel_sr.shape[0]
     half = 0.5 * face_size
     last = face_size - 1
@@ -343,7 +347,7 @@ def bin_block(d, radiance, solid, has_solid, start, count, face_size, texel_sr, 
         w = sc[_S_TSR * B + q]
         ri = min(int(row + 0.5), last)
         ci = min(int(col + 0.5), last)
-        sp = np.float64(solid[start + q]) if has_solid else 0.0
+        sp = np.float64(sf[q]) if has_solid else 0.0
         # A sample of known solid angle covers a square footprint of that area around it (compose's
         # module docstring, "Footprints"), side sqrt(sp / w) texels; one at most a texel wide
         # overlaps its own texel and at most one neighbour row and column (the overlaps of
@@ -378,14 +382,14 @@ def bin_block(d, radiance, solid, has_solid, start, count, face_size, texel_sr, 
         key = int(rs[j, 0])
         if key >= 0:
             _add_run(wsum, acc, key, centroids, rs[j, 1], rs[j, 2], rs[j, 3], rs[j, 4], rs[j, 5], rs[j, 6])
-    for e in range(n_sp):  # neighbour shares
-        q = sp_q[e] >> 2
-        j = sp_q[e] & 3
-        ww = sc[(_S_W1 + j - 1) * B + q]
-        key = int(sc[_S_KEY * B + q])
-        tx = key + select(j != 2, int(sc[_S_DJ * B + q]), 0) + select(j != 1, int(sc[_S_DI * B + q]), 0)
-        _add_run(wsum, acc, tx, centroids, ww, ww * rf[3 * q], ww * rf[3 * q + 1], ww * rf[3 * q + 2], ww * sc[_S_ROW * B + q],
-                 ww * sc[_S_COL * B + q])
+    u3 = np.uint64(3)
+    for e in range(n_sp):  # neighbour shares (unsigned indices: no negative-index wraparound)
+        q = np.uint64(sp_q[e]) >> np.uint64(2)
+        j = np.uint64(sp_q[e]) & u3
+        ww = sc[(np.uint64(_S_W1 - 1) + j) * np.uint64(B) + q]
+        tx = sc[_S_KEY * B + q] + select(j != 2, sc[_S_DJ * B + q], 0.0) + select(j != 1, sc[_S_DI * B + q], 0.0)
+        _add_run(wsum, acc, tx, centroids, ww, ww * rf[u3 * q], ww * rf[u3 * q + np.uint64(1)],
+                 ww * rf[u3 * q + np.uint64(2)], ww * sc[_S_ROW * B + q], ww * sc[_S_COL * B + q])
     for q in range(count if n_wide else 0):  # footprints wider than a texel (the rim of a ball)
         sp = sc[_S_WIDE * B + q]
         if sp > 0.0:
@@ -422,7 +426,7 @@ def _texel_mean_kernel(d, radiance, solid, has_solid, face_size, texel_sr, wsum,
     # += w col (else those stay as they are). Returns the index of the first non-finite or zero
     # sample, or -1.
     wf = wsum.reshape(wsum.size)
-    af = acc.reshape((wsum.size, 5))
+    af = acc.reshape(acc.size)
     scratch = bin_scratch(texel_sr, centroids)
     n = d.shape[0]
     for start in range(0, n, BIN_BLOCK):

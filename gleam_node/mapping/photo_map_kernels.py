@@ -95,7 +95,7 @@ def _sphere_texel_sums_kernel(image, saturated, u_tab, v_tab, j_tab, pix_sr1, ro
     br = brf.reshape((cap, 3))
     bs = buf[6 * cap:]
     wf = wsum.reshape(wsum.size)
-    af = acc.reshape((wsum.size, 5))
+    af = acc.reshape(acc.size)
     scratch = bin_scratch(texel_sr, centroids)
     g0, g1, g2 = inv_refl[0], inv_refl[1], inv_refl[2]
     no_sat = np.zeros(1, np.bool_)
