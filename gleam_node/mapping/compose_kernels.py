@@ -336,14 +336,14 @@ def bin_block(d, radiance, solid, has_solid, start, count, face_size, texel_sr, 
         if bad >= 0:
             return bad
     for q in range(count):  # apart: the vectoriser would not take the loop with these gathers
-        texel = int(sc[_S_KEY * B + q])
+        texel = np.uint64(sc[_S_KEY * B + q])
         sc[_S_TSR * B + q] = texel_sr[texel]
         sc[_S_WIDE * B + q] = inv_sr[texel]  # the WIDE row holds 1 / w until the footprint pass
     n_wide = 0
     for q in range(count):  # footprints
         row = sc[_S_ROW * B + q]
         col = sc[_S_COL * B + q]
-        texel = int(sc[_S_KEY * B + q])
+        texel = sc[_S_KEY * B + q]
         w = sc[_S_TSR * B + q]
         ri = min(int(row + 0.5), last)
         ci = min(int(col + 0.5), last)
