@@ -216,7 +216,7 @@ def _split_1d(centre, half, i, last):
 # blocks of the same samples, so they get the same sums, bit for bit.
 # The scratch is one flat float64 array of _S_ROWS rows (integers held exactly as floats): the
 # vectoriser then sees one output array at constant offsets, no aliasing checks between rows.
-BIN_BLOCK = 512
+BIN_BLOCK = 256
 # Row stride: not a multiple of 4 KiB, so the rows do not all fall into the same L1 cache sets.
 _S_STRIDE = BIN_BLOCK + 8
 _S_KEY, _S_ROW, _S_COL, _S_TSR, _S_OWN, _S_W1, _S_W2, _S_W3, _S_DJ, _S_DI, _S_WIDE = range(11)
