@@ -216,6 +216,7 @@ def _split_1d(centre, half, i, last):
 # blocks of the same samples, so they get the same sums, bit for bit.
 # The scratch is one flat float64 array of _S_ROWS rows (integers held exactly as floats): the
 # vectoriser then sees one output array at constant offsets, no aliasing checks between rows.
+# 256 samples: the scratch (~45 KB) fits a 48 KB L1 data cache (measured a little faster than 128 or 512).
 BIN_BLOCK = 256
 # Row stride: not a multiple of 4 KiB, so the rows do not all fall into the same L1 cache sets.
 _S_STRIDE = BIN_BLOCK + 8
@@ -225,8 +226,9 @@ _S_ROWS = 11
 
 @nb.njit(cache=True, nogil=True, inline="always")
 def bin_scratch(texel_sr, centroids):
-    """Scratch of the block binning: rows, runs (key and sums, _run_pass), the spill list, the open run (weight, 5 sums; key), 1 / texel solid angle, and whether to sum the weighted
-    row and column (centroids: only the IDW spread reads them)."""
+    """Scratch of the block binning: rows, runs (key and sums, _run_pass), the spill list, the open
+    run (weight, 5 sums; key as a float), 1 / texel solid angle, and whether to sum the weighted row
+    and column (centroids: only the IDW spread reads them)."""
     return (np.empty(_S_ROWS * _S_STRIDE), np.empty((BIN_BLOCK + 1, 8)), np.empty(3 * BIN_BLOCK, np.int64),
             np.zeros(6), np.full(1, -1.0), 1.0 / texel_sr, centroids)
 
@@ -245,8 +247,8 @@ def _first_bad(d, radiance, start, count):
 @nb.njit(cache=True, nogil=True, error_model="numpy", boundscheck=False, fastmath={"nsz", "contract"})
 def _run_pass(sc, rf, count, rs, sp_q, run, run_key, centroids):
     # Runs, branch-free: run m's key and sums (rs[m] = key, weight, 5 sums, as float64) are
-    # rewritten by each of its samples, the last write stays; one run's values share a cache line,
-    # so its stores pair. Run 0 is the one left open by the previous block (key -1: none); the
+    # rewritten by each of its samples, the last write stays (a run's values side by side: one
+    # cache line). Run 0 is the one left open by the previous block (key -1: none); the
     # open run is left in (run_key, run). Neighbour shares go to the spill list sp_q as 4 q + 1..3.
     # Returns (closed runs, spill entries, NaN if a radiance is not finite). Its own function with
     # unsigned counters, so that its loop stays in registers (inside bin_block it did not).
@@ -394,8 +396,9 @@ def bin_block(d, radiance, solid, has_solid, start, count, face_size, texel_sr, 
         sp = sc[_S_WIDE * B + q]
         if sp > 0.0:
             key = int(sc[_S_KEY * B + q])
-            _splat_footprint(wsum, acc, centroids, key // (face_size * face_size), sc[_S_ROW * B + q], sc[_S_COL * B + q], sp,
-                             sp / sc[_S_TSR * B + q], face_size, rf[3 * q], rf[3 * q + 1], rf[3 * q + 2])
+            _splat_footprint(wsum, acc, centroids, key // (face_size * face_size), sc[_S_ROW * B + q],
+                             sc[_S_COL * B + q], sp, sp / sc[_S_TSR * B + q], face_size, rf[3 * q], rf[3 * q + 1],
+                             rf[3 * q + 2])
     return -1
 
 
