@@ -535,7 +535,9 @@ def finish_texel_sums(wsum: np.ndarray, acc: np.ndarray, r: int, radius: int, ba
             spread = got & ~reached
             values[spread] = spread_val[spread]
             mask |= spread
-    if backend == "numba":
+    if not mask.any():  # nothing to fill from (every weight was zero): the push-pull would never end
+        faces = np.zeros((6, r, r, 3), np.float32)
+    elif backend == "numba":
         out = np.empty((n_texels, 3), np.float32)
         kernels._push_pull_kernel(values, mask, *_pyramid_flat(r), _adjacency(1), out)
         faces = out.reshape(6, r, r, 3)

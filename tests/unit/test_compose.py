@@ -83,6 +83,15 @@ def test_empty_input_gives_zero_faces_and_empty_mask(backend):
 
 @pytest.mark.parametrize("backend", compose.BACKENDS)
 @pytest.mark.parametrize("radius", [0, 2])
+def test_texel_sums_with_no_weight_anywhere_finish_as_a_zero_map(backend, radius):
+    # A fused kernel may hand over all-zero sums; the push-pull fill has nothing to start from.
+    n = 6 * 16 * 16
+    res = compose.finish_texel_sums(np.zeros((2, n)), np.zeros((2, n, 5)), 16, radius, backend, 0)
+    assert res.faces.shape == (6, 16, 16, 3) and not res.faces.any() and not res.idw_mask.any()
+
+
+@pytest.mark.parametrize("backend", compose.BACKENDS)
+@pytest.mark.parametrize("radius", [0, 2])
 def test_single_sample_fills_everything(backend, radius):
     colour = np.array([[0.25, 2.0, 7.5]], np.float32)
     res = compose_cubemap(np.array([[0.3, -0.2, 0.9]]), colour, face_size=32, radius_texels=radius, backend=backend)
