@@ -5,6 +5,10 @@ the usable pixels rounded to float32 exactly as ``sample_frame`` stores them and
 blocks, each block binned by compose's ``bin_block``: the blocks are the ones
 ``_texel_mean_kernel`` makes of ``sample_frame``'s samples, so the sums are the same, bit for bit,
 without the ~30 MB of sample arrays in between.
+
+numba's cache checks only this file's time stamp: after editing ``bin_block`` (compose_kernels.py)
+or the geometry (dense_kernels.py) in a source checkout, touch this file (or use a fresh
+``NUMBA_CACHE_DIR``), or the cached kernel keeps the old code. An install rewrites every file.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
-"""Every usable pixel of a sphere's image in one numba pass: ray, hit, reflection, radiance, solid angle.
+"""Every usable pixel of a sphere's image in one pass: ray, hit, reflection, radiance, solid angle.
 
-The kernel walks the pixel grid of pitch ``step`` over the ball's bounding box once (no per-sample
-Python, no sort) and writes, for each pixel that hits the ball within the grazing limit and is not
+The numba kernel (``dense_kernels``) walks the pixel grid of pitch ``step`` over the ball's
+bounding box once (no per-sample Python, no sort) and writes, for each pixel that hits the ball within the grazing limit and is not
 saturated: its pixel, the reflected direction in the target frame, the radiance divided by the
 reflectance and the solid angle the pixel's reflection covers on the direction sphere.
 
@@ -171,11 +171,7 @@ def sphere_dense_reference(image, saturated, rot, centre_cam, radius, intr: Intr
             xs, ys, d, solid = xs[keep], ys[keep], d[keep], solid[keep]
         rad = np.take(img.reshape(-1, img.shape[-1]), ys * img.shape[1] + xs, axis=0) * inv_refl
         parts.append((np.stack([xs, ys], axis=1).astype(np.int32), d, rad.astype(np.float32), solid))
-    rejected = {}
-    if grazing:
-        rejected["grazing"] = int(grazing)
-    if sat:
-        rejected["saturated"] = int(sat)
+    rejected = rejected_counts(grazing, sat)
     if not parts:
         return (np.zeros((0, 2), np.int32), np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32),
                 np.zeros(0, np.float32), rejected)
