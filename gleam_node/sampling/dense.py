@@ -1,9 +1,10 @@
 """Every usable pixel of a sphere's image in one pass: ray, hit, reflection, radiance, solid angle.
 
 The numba kernel (``dense_kernels``) walks the pixel grid of pitch ``step`` over the ball's
-bounding box once (no per-sample Python, no sort) and writes, for each pixel that hits the ball within the grazing limit and is not
-saturated: its pixel, the reflected direction in the target frame, the radiance divided by the
-reflectance and the solid angle the pixel's reflection covers on the direction sphere.
+bounding box once (no per-sample Python, no sort) and writes, for each pixel that hits the ball
+within the grazing limit and is not saturated: its pixel, the reflected direction in the target
+frame, the radiance divided by the reflectance and the solid angle the pixel's reflection covers
+on the direction sphere.
 
 Solid angle of a reflected pixel (first-order optics of a convex mirror, Coddington's equations):
 a pixel's ray beam of solid angle ``w_pix`` (``cos^3(a) / (fx fy)`` for a pinhole, times ``step^2``)
