@@ -173,6 +173,18 @@ def _idw_numpy(face, row, col, radiance, offsets, ext, face_size, margin, n_texe
     return wsum, vsum, ecount, esum
 
 
+def _idw_values_numpy(wsum, vsum, ecount, esum):
+    """(values (n, 3), reached (n,)) from _idw_numpy's sums: a texel with exact hits takes their
+    mean (the d = 0 rule), any other reached texel its 1/d-weighted mean, the rest zero."""
+    exact = ecount > 0
+    reached = exact | (wsum > 0)
+    values = np.zeros((wsum.shape[0], 3))
+    weighted = reached & ~exact
+    values[weighted] = vsum[weighted] * (1.0 / wsum[weighted, None])
+    values[exact] = esum[exact] * (1.0 / ecount[exact, None])
+    return values, reached
+
+
 def _nn_fill_numpy(reached, adjacency):
     n = reached.shape[0]
     source = np.full(n, -1, dtype=np.int64)
@@ -525,13 +537,8 @@ def finish_texel_sums(wsum: np.ndarray, acc: np.ndarray, r: int, radius: int, ba
             kernels._idw_kernel(face_t, row_c, col_c, val, offsets, ext, r, margin, w2, v2, stamp)
             kernels._spread_into_empty_kernel(w2, v2, values, mask)
         else:
-            w2, v2, ecount, esum = _idw_numpy(face_t, row_c, col_c, val, offsets, ext, r, margin, n_texels)
-            exact = ecount > 0
-            got = exact | (w2 > 0)
-            spread_val = np.zeros((n_texels, 3))
-            weighted = got & ~exact
-            spread_val[weighted] = v2[weighted] * (1.0 / w2[weighted, None])
-            spread_val[exact] = esum[exact] * (1.0 / ecount[exact, None])
+            spread_val, got = _idw_values_numpy(*_idw_numpy(face_t, row_c, col_c, val, offsets, ext, r, margin,
+                                                            n_texels))
             spread = got & ~reached
             values[spread] = spread_val[spread]
             mask |= spread
@@ -660,13 +667,8 @@ def _compose_thesis(directions, radiance, face_size, radius_texels, backend) -> 
         return ComposeResult(out.reshape(6, r, r, 3), reached.reshape(6, r, r), int(n))
     face, s, t = cubemap.directions_to_face_st(d)
     row, col = cubemap.st_to_texel_coords(s, t, r)
-    wsum, vsum, ecount, esum = _idw_numpy(face.astype(np.int64), row, col, rad, offsets, ext, r, margin, n_texels)
-    exact = ecount > 0
-    reached = exact | (wsum > 0)
-    values = np.zeros((n_texels, 3))
-    weighted = reached & ~exact
-    values[weighted] = vsum[weighted] * (1.0 / wsum[weighted, None])
-    values[exact] = esum[exact] * (1.0 / ecount[exact, None])
+    values, reached = _idw_values_numpy(*_idw_numpy(face.astype(np.int64), row, col, rad, offsets, ext, r, margin,
+                                                    n_texels))
     source = _nn_fill_numpy(reached, adjacency)
     faces = values[source].astype(np.float32).reshape(6, r, r, 3)
     return ComposeResult(faces, reached.reshape(6, r, r), int(n))
