@@ -13,9 +13,7 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
 import sys
-import timeit
 
 os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -24,13 +22,10 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 from gleam_node.capture import bracket  # noqa: E402
 from gleam_node.synthetic import SyntheticCamera, SyntheticConfig  # noqa: E402
+from timing import median_ms  # noqa: E402 - bench/timing.py
 
 SIZES = ((640, 480), (1280, 720))
 SHOTS = (3, 5)
-
-
-def _median_ms(fn, repeats: int) -> float:
-    return 1e3 * statistics.median(timeit.repeat(fn, number=1, repeat=repeats))
 
 
 def main(argv=None) -> int:
@@ -45,9 +40,9 @@ def main(argv=None) -> int:
             exposures = tuple(2.0 ** (-4 * k) for k in range(n))
             cam = SyntheticCamera(SyntheticConfig(fps=0, ldr=True, width=w, height=h, exposures=exposures))
             frames = [cam.frame_at(0.0, index=k) for k in range(n)]
-            render = _median_ms(lambda: cam.frame_at(0.0), max(3, args.repeats // 3))
-            fast = _median_ms(lambda: bracket.merge_bracket(frames), args.repeats)
-            slow = _median_ms(lambda: bracket._merge_numpy(frames), max(3, args.repeats // 3))
+            render = median_ms(lambda: cam.frame_at(0.0), max(3, args.repeats // 3))
+            fast = median_ms(lambda: bracket.merge_bracket(frames), args.repeats)
+            slow = median_ms(lambda: bracket._merge_numpy(frames), max(3, args.repeats // 3))
             print(f"| {w}x{h} | {n} | {render:.1f} | {fast:.1f} | {slow:.1f} | {slow / fast:.1f}x |")
     return 0
 

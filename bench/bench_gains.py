@@ -14,9 +14,7 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
 import sys
-import timeit
 
 os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -27,6 +25,7 @@ import numpy as np  # noqa: E402
 
 from gleam_node.mapping.gains import PeerGains, estimate_gain  # noqa: E402
 from gleam_node.mapping.store import SampleStore  # noqa: E402
+from timing import median_ms  # noqa: E402 - bench/timing.py
 
 OWN_SAMPLES = 100_000
 PEER_SAMPLES = 8_000
@@ -37,10 +36,6 @@ def _samples(rng, n, gain):
     d = rng.normal(size=(n, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     return d.astype(np.float32), ((0.2 + np.abs(d)) * gain).astype(np.float32)
-
-
-def _median_ms(fn, repeats: int) -> float:
-    return 1e3 * statistics.median(timeit.repeat(fn, number=1, repeat=repeats))
 
 
 def main(argv=None) -> int:
@@ -81,8 +76,8 @@ def main(argv=None) -> int:
         def unchanged():
             pg.correct(sel, present=present, versions=same)
 
-        print(f"| {n_peers} | {_median_ms(old, args.repeats):.1f} | {_median_ms(all_new, args.repeats):.1f} "
-              f"| {_median_ms(unchanged, args.repeats):.1f} |")
+        print(f"| {n_peers} | {median_ms(old, args.repeats):.1f} | {median_ms(all_new, args.repeats):.1f} "
+              f"| {median_ms(unchanged, args.repeats):.1f} |")
     return 0
 
 
