@@ -24,8 +24,8 @@ from urllib.parse import urlsplit
 
 import zmq
 import zmq.asyncio
-from zmq.utils.monitor import parse_monitor_message
 
+from gleam_node.transport import pending_monitor_events
 from protocol import MAX_MESSAGE_BYTES
 
 from .keys import key_ids
@@ -173,12 +173,7 @@ class _ConnectionWatch:
         self._suppressed = 0
 
     def poll(self) -> None:
-        while True:
-            try:
-                event = parse_monitor_message(self._monitor.recv_multipart(zmq.NOBLOCK))
-            except zmq.Again:
-                return
-            kind, value = event["event"], event["value"]
+        for kind, value in pending_monitor_events(self._monitor):
             if kind == zmq.EVENT_ACCEPTED:
                 try:
                     self._accepted(value)

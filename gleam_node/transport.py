@@ -52,9 +52,21 @@ from protocol import (
 from protocol.bandwidth import TokenBucket
 from zmq.utils.monitor import parse_monitor_message
 
-__all__ = ["HostLink", "LinkStats", "CurveClientKeys", "CurveKeyError", "HostRefusedError"]
+__all__ = ["HostLink", "LinkStats", "CurveClientKeys", "CurveKeyError", "HostRefusedError",
+           "pending_monitor_events"]
 
 log = logging.getLogger(__name__)
+
+
+def pending_monitor_events(monitor: zmq.Socket):
+    """(event kind, value) of each event a ZMQ monitor socket holds now, oldest first; never blocks
+    (the node's link and the host's connection watch both drain theirs this way)."""
+    while True:
+        try:
+            event = parse_monitor_message(monitor.recv_multipart(zmq.NOBLOCK))
+        except zmq.Again:
+            return
+        yield event["event"], event["value"]
 
 # Uplink bucket size as seconds of its rate: short bursts on a slow link, yet room for a couple of
 # lists so that a late wake-up of the loop does not cost bandwidth (a full bucket stops filling).
@@ -538,12 +550,7 @@ class HostLink:
     def _on_socket_events(self, now_s: float) -> None:
         if self._monitor is None:
             return
-        while True:
-            try:
-                event = parse_monitor_message(self._monitor.recv_multipart(zmq.NOBLOCK))
-            except zmq.Again:
-                return
-            kind, value = event["event"], event["value"]
+        for kind, value in pending_monitor_events(self._monitor):
             self._seen[zmq.Event(kind).name] = now_s
             if kind == zmq.EVENT_HANDSHAKE_FAILED_AUTH:
                 self._fail(f"the host at {self.endpoint} refused our CurveZMQ key (--curve-secret-key): its "
