@@ -63,7 +63,7 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     """Decode an image file (BGR, any depth) or raise CameraError naming it."""
     path = pathlib.Path(path)
     if not path.is_file():
-        raise CameraError(f"{path}: image file not found")
+        raise CameraError(f"{path}: no such file")
     try:
         img = imread_unchanged(path)
     except ExrError as exc:

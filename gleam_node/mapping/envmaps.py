@@ -34,8 +34,9 @@ import cv2
 import numpy as np
 
 from gleam_node.mapping import cubemap
+from gleam_node.capture.camera import read_image
 from gleam_node.capture.colour import srgb_to_linear
-from gleam_node.capture.exr import ExrError, imread_unchanged
+from gleam_node.capture.frame import CameraError
 
 log = logging.getLogger(__name__)
 
@@ -56,14 +57,10 @@ class EnvironmentFileError(ValueError):
 def read_image_rgb(path: str | os.PathLike) -> np.ndarray:
     """Image (H, W, 3) float32 linear RGB from a file (HDR as stored, 8/16-bit sRGB linearised)."""
     p = pathlib.Path(path)
-    if not p.is_file():
-        raise EnvironmentFileError(f"{p}: no such file")
     try:
-        image = imread_unchanged(p)
-    except ExrError as exc:
+        image = read_image(p)
+    except CameraError as exc:
         raise EnvironmentFileError(str(exc)) from exc
-    if image is None:
-        raise EnvironmentFileError(f"{p}: OpenCV cannot decode this image")
     if image.ndim == 2:
         image = np.repeat(image[:, :, None], 3, axis=2)
     if image.shape[2] == 4:
