@@ -185,8 +185,10 @@ def to_srgb8(linear: np.ndarray, exposure: float = 1.0) -> np.ndarray:
     return np.round(linear_to_srgb(x) * 255.0).astype(np.uint8)
 
 
-def log_luminance_correlation(a: np.ndarray, b: np.ndarray) -> float:
-    """Pearson correlation of log luminance of two linear RGB arrays (..., 3) of one shape."""
+def _log_luminance_pearson(a: np.ndarray, b: np.ndarray) -> float:
+    """Pearson correlation of log luminance of two linear RGB arrays (..., 3) of one shape, unweighted:
+    for a subset of texels (map_agreement's), where ``mirror_ball.log_luminance_correlation``
+    weighs whole faces by solid angle."""
     from gleam_node.mapping.lighting import luminance
 
     la = np.log(np.maximum(luminance(np.asarray(a, dtype=np.float64)), 1e-6)).ravel()
@@ -213,4 +215,4 @@ def map_agreement(faces: np.ndarray, idw_mask: np.ndarray, faces_truth: np.ndarr
     d = cubemap.face_texel_directions(face_size)
     t = np.asarray(towards_camera, dtype=np.float64)
     keep = reached & (d @ (t / np.linalg.norm(t)) >= math.cos(math.radians(within_deg)))
-    return log_luminance_correlation(est[keep], tru[keep]), int(np.count_nonzero(keep))
+    return _log_luminance_pearson(est[keep], tru[keep]), int(np.count_nonzero(keep))
