@@ -7,6 +7,7 @@ a file that cannot be opened at all.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import os
@@ -128,8 +129,24 @@ def read_exif(path: str | os.PathLike) -> ExifInfo:
     """The EXIF of an image file (JPEG, TIFF, PNG, WebP, HEIF where Pillow reads it).
 
     Malformed tags (a tuple or bytes where a number belongs) count as missing; Pillow's warnings
-    about them are silenced here, the result says what could be read.
+    about them are silenced here, the result says what could be read. A file read again unchanged
+    (a photo's exposure, then its focal length at start-up) is answered from a small cache.
     """
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise ExifError(f"{pathlib.Path(path)}: no such file") from None
+    except OSError:  # (no permission): _read_exif says what it can
+        return _read_exif_quietly(path)
+    return _read_exif_cached(os.path.realpath(path), st.st_mtime_ns, st.st_size)
+
+
+@functools.lru_cache(maxsize=16)
+def _read_exif_cached(real_path: str, mtime_ns: int, size: int) -> ExifInfo:
+    return _read_exif_quietly(real_path)  # mtime and size: the key, so a rewritten file is read again
+
+
+def _read_exif_quietly(path) -> ExifInfo:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         return _read_exif(path)

@@ -84,3 +84,18 @@ def test_float_and_pnm_images_are_known_to_have_no_exif_without_pillow(tmp_path)
         assert read_exif(path) == ExifInfo()
     assert not exif._no_exif_format(b"\xff\xd8\xff\xe1")  # a JPEG: Pillow reads it
     assert not exif._no_exif_format(b"\x89PNG\r\n\x1a\n")
+
+
+def test_an_unchanged_file_is_read_once_and_a_rewritten_one_again(tmp_path, monkeypatch):
+    path = tmp_path / "shot.jpg"
+    image = Image.fromarray(np.zeros((8, 8, 3), np.uint8))
+    image.save(path, exif=exif_bytes(exposure_time_s=1 / 40, iso=100, f_number=2.0))
+    reads = []
+    real = exif._read_exif
+    monkeypatch.setattr(exif, "_read_exif", lambda p: reads.append(p) or real(p))
+    exif._read_exif_cached.cache_clear()
+    assert read_exif(path).exposure_time_s == read_exif(path).exposure_time_s == pytest.approx(1 / 40)
+    assert len(reads) == 1
+    image.save(path, exif=exif_bytes(exposure_time_s=1 / 1000, iso=100, f_number=2.0))
+    assert read_exif(path).exposure_time_s == pytest.approx(1 / 1000)
+    assert len(reads) == 2
