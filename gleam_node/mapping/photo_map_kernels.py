@@ -17,7 +17,7 @@ import numba as nb
 import numpy as np
 
 from gleam_node.mapping.compose_kernels import BIN_BLOCK, bin_block, bin_finish, bin_scratch
-from gleam_node.sampling.dense_kernels import _kernel_setup, _row_geometry, _row_tables
+from gleam_node.sampling.dense_kernels import _kernel_setup, _row_geometry, _row_span, _row_tables
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy", boundscheck=False)
@@ -51,28 +51,6 @@ def _compact_row(state, geo, pad, img, sat_row, has_sat, x0, step, g0, g1, g2, b
         buf[sol0 + un] = geo[u3 * upad + ix]
         un += np.uint64(good & (not is_sat))
     return np.int64(un), sat
-
-
-@nb.njit(cache=True, nogil=True, error_model="numpy")
-def _row_span(u_row, v, cx, cy, cz, cc):
-    # Pixels [lo, hi) of a separable row (u_row increasing, v its height) that can see the ball:
-    # rays (u, v, 1) with (u cx + v cy + cz)^2 > cc (u^2 + v^2 + 1) (the hit test of _row_geometry),
-    # solved for u and widened by 2 pixels for rounding; the whole row where that is no interval.
-    nx = u_row.shape[0]
-    if nx < 8:
-        return 0, nx
-    wv = v * cy + cz
-    a = cx * cx - cc
-    du = u_row[1] - u_row[0]
-    if not (a < 0.0 and du > 0.0):
-        return 0, nx
-    b = 2.0 * cx * wv
-    c = wv * wv - cc * (v * v + 1.0)
-    um = -b / (2.0 * a)
-    h = np.sqrt(max(b * b - 4.0 * a * c, 0.0)) / (-2.0 * a)
-    lo = min(max((um - h - u_row[0]) / du - 2.0, 0.0), float(nx))
-    hi = min(max((um + h - u_row[0]) / du + 3.0, 0.0), float(nx))
-    return int(lo), int(np.ceil(hi))
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy", boundscheck=False, fastmath={"nsz", "contract"})

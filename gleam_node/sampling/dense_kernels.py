@@ -53,6 +53,28 @@ def _row_geometry(u_row, v_row, sep, j_row, has_j, cx, cy, cz, cc, inv_r, cos_li
         state[ix] = np.int8(hit) * (np.int8(1) + np.int8(good))
 
 
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _row_span(u_row, v, cx, cy, cz, cc):
+    # Pixels [lo, hi) of a separable row (u_row increasing, v its height) that can see the ball:
+    # rays (u, v, 1) with (u cx + v cy + cz)^2 > cc (u^2 + v^2 + 1) (the hit test of _row_geometry),
+    # solved for u and widened by 2 pixels for rounding; the whole row where that is no interval.
+    nx = u_row.shape[0]
+    if nx < 8:
+        return 0, nx
+    wv = v * cy + cz
+    a = cx * cx - cc
+    du = u_row[1] - u_row[0]
+    if not (a < 0.0 and du > 0.0):
+        return 0, nx
+    b = 2.0 * cx * wv
+    c = wv * wv - cc * (v * v + 1.0)
+    um = -b / (2.0 * a)
+    h = np.sqrt(max(b * b - 4.0 * a * c, 0.0)) / (-2.0 * a)
+    lo = min(max((um - h - u_row[0]) / du - 2.0, 0.0), float(nx))
+    hi = min(max((um + h - u_row[0]) / du + 3.0, 0.0), float(nx))
+    return int(lo), int(np.ceil(hi))
+
+
 @nb.njit(cache=True, nogil=True, inline="always")
 def _kernel_setup(u_tab, j_tab, saturated, centre, radius, pix_sr1, step):
     # What the whole-frame sphere kernels derive from their arguments (see _sphere_dense_kernel):
@@ -89,15 +111,21 @@ def _sphere_dense_kernel(image, saturated, u_tab, v_tab, j_tab, pix_sr1, rot, ce
     for iy in range(ny):
         y = y0 + iy * step
         u_row, v_row, j_row = _row_tables(u_tab, v_tab, j_tab, iy, sep, has_j, no_j)
-        _row_geometry(u_row, v_row, sep, j_row, has_j, cx, cy, cz, cc, inv_r, cos_limit, rot, pix_sr, dx, dy, dz, sa, state)
-        for ix in range(nx):
+        # Only the pixels that can see the ball (separable rays; else the whole row): the others
+        # are misses either way.
+        lo, hi = _row_span(u_row, v_row[0], cx, cy, cz, cc) if sep and not has_j else (0, nx)
+        m = hi - lo
+        _row_geometry(u_row[lo:hi] if sep else u_row, v_row if sep else v_row[lo:hi], sep,
+                      j_row[lo:hi] if has_j else no_j, has_j, cx, cy, cz, cc, inv_r, cos_limit, rot, pix_sr, dx[:m],
+                      dy[:m], dz[:m], sa[:m], state[:m])
+        for ix in range(m):
             st = state[ix]
             if st == 0:
                 continue
             if st == 1:
                 grazing += 1
                 continue
-            x = x0 + ix * step
+            x = x0 + (lo + ix) * step
             if has_sat and saturated[y, x]:
                 sat += 1
                 continue
