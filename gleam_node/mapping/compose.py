@@ -544,6 +544,8 @@ def finish_texel_sums(wsum: np.ndarray, acc: np.ndarray, r: int, radius: int, ba
             mask |= spread
     if not mask.any():  # nothing to fill from (every weight was zero): the push-pull would never end
         faces = np.zeros((6, r, r, 3), np.float32)
+    elif mask.all():  # nothing to fill (the push-pull keeps known texels as they are)
+        faces = values.astype(np.float32).reshape(6, r, r, 3)
     elif backend == "numba":
         out = np.empty((n_texels, 3), np.float32)
         kernels._push_pull_kernel(values, mask, *_pyramid_flat(r), _adjacency(1), out)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from gleam_node.mapping.llvm_ops import select, sqrt
+from gleam_node.sampling.llvm_ops import prefer_wide_vectors, select, sqrt
 from gleam_node.mapping.texel_rules import EXACT_HIT_TEXELS, MAX_FOOTPRINT_TEXELS, MIN_FOOTPRINT_TEXELS
 
 
@@ -152,7 +152,7 @@ def _fill_kernel(wsum, vsum, adjacency, out):
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _add_run(wsum, acc, key, centroids, s_w, s0, s1, s2, s3, s4):
+def _add_to_texel(wsum, acc, key, centroids, s_w, s0, s1, s2, s3, s4):
     # wsum (2 n,) and acc (2 n 5,) flat over the two sample sets: key = k n + texel. Unsigned
     # indices (no negative-index wraparound) and a constant row length. The weighted row and
     # column (s3, s4) only with centroids (only the IDW spread reads them).
@@ -190,7 +190,7 @@ def _splat_footprint(wsum, acc, centroids, f, row, col, w, area_texels, face_siz
                 continue
             jj = min(max(j, 0), last)
             ww = w * (ox * oy * inv_area)
-            _add_run(wsum, acc, (f * face_size + ii) * face_size + jj, centroids, ww, ww * r0, ww * r1, ww * r2,
+            _add_to_texel(wsum, acc, (f * face_size + ii) * face_size + jj, centroids, ww, ww * r0, ww * r1, ww * r2,
                      ww * row, ww * col)
 
 
@@ -203,34 +203,32 @@ def _split_1d(centre, half, i, last):
     hi = centre + half
     below = (i - 0.5) - lo
     above = hi - (i + 0.5)
-    nbr = select(below > 0.0, i - 1, i + 1)
-    return min(hi, i + 0.5) - max(lo, i - 0.5), max(max(below, above), 0.0), min(max(nbr, 0), last)
+    nbr = select(below > 0.0, i - 1.0, i + 1.0)
+    return min(hi, i + 0.5) - max(lo, i - 0.5), max(max(below, above), 0.0), min(max(nbr, 0.0), last)
 
 
-# Texel binning of "mean" mode works in blocks of BIN_BLOCK samples: branch-free passes over the
-# block (validity, face, texel, footprint split: LLVM vectorises them) into scratch rows, a
-# branch-free pass (_run_pass) that sums runs of samples sharing a texel (samples in image
-# order do: one memory update per run, and no store-to-load chain through memory per sample), then
-# the scatter of the runs, of the neighbour shares and of the wide footprints. _texel_mean_kernel
-# and kernels that make their samples themselves (the fused photo -> map pass) feed the same
-# blocks of the same samples, so they get the same sums, bit for bit.
+# Texel binning of "mean" mode works in blocks of BIN_BLOCK samples (bin_block): branch-free passes
+# over the block (validity, face, texel, footprint split: LLVM vectorises them) into scratch rows,
+# a pass that adds each sample's own share straight to its texel (_own_pass; measured faster than
+# summing runs of samples that share a texel first) and lists the samples with neighbour shares,
+# then the scatter of those and of the wide footprints. _texel_mean_kernel and kernels that make
+# their samples themselves (the fused photo -> map pass) feed the same blocks of the same samples,
+# so they get the same sums, bit for bit.
 # The scratch is one flat float64 array of _S_ROWS rows (integers held exactly as floats): the
 # vectoriser then sees one output array at constant offsets, no aliasing checks between rows.
-# 256 samples: the scratch (~45 KB) fits a 48 KB L1 data cache (measured a little faster than 128 or 512).
+# 256 samples (25 KB of scratch, in the L1 data cache): measured faster than 128 or 512.
 BIN_BLOCK = 256
 # Row stride: not a multiple of 4 KiB, so the rows do not all fall into the same L1 cache sets.
 _S_STRIDE = BIN_BLOCK + 8
-_S_KEY, _S_ROW, _S_COL, _S_TSR, _S_OWN, _S_W1, _S_W2, _S_W3, _S_DJ, _S_DI, _S_WIDE = range(11)
-_S_ROWS = 11
+_S_KEY, _S_ROW, _S_COL, _S_TSR, _S_OWN, _S_W1, _S_W2, _S_W3, _S_DJ, _S_DI, _S_WIDE, _S_CROSS = range(12)
+_S_ROWS = 12
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
 def bin_scratch(texel_sr, centroids):
-    """Scratch of the block binning: rows, runs (key and sums, _run_pass), the spill list, the open
-    run (weight, 5 sums; key as a float), 1 / texel solid angle, and whether to sum the weighted row
-    and column (centroids: only the IDW spread reads them)."""
-    return (np.empty(_S_ROWS * _S_STRIDE), np.empty((BIN_BLOCK + 1, 8)), np.empty(3 * BIN_BLOCK, np.int64),
-            np.zeros(6), np.full(1, -1.0), 1.0 / texel_sr, centroids)
+    """Scratch of the block binning: rows, the spill list, 1 / texel solid angle, and whether to sum
+    the weighted row and column (centroids: only the IDW spread reads them)."""
+    return np.empty(_S_ROWS * _S_STRIDE), np.empty(BIN_BLOCK, np.int64), 1.0 / texel_sr, centroids
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
@@ -245,98 +243,84 @@ def _first_bad(d, radiance, start, count):
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy", boundscheck=False, fastmath={"nsz", "contract"})
-def _run_pass(sc, rf, count, rs, sp_q, run, run_key, centroids):
-    # Runs, branch-free: run m's key and sums (rs[m] = key, weight, 5 sums, as float64) are
-    # rewritten by each of its samples, the last write stays (a run's values side by side: one
-    # cache line). Run 0 is the one left open by the previous block (key -1: none); the
-    # open run is left in (run_key, run). Neighbour shares go to the spill list sp_q as 4 q + 1..3.
-    # Returns (closed runs, spill entries, NaN if a radiance is not finite). Its own function with
-    # unsigned counters, so that its loop stays in registers (inside bin_block it did not).
+def _own_pass(sc, rf, count, sp_q, wsum, acc, centroids):
+    # Each sample's own share straight into its texel's sums (_add_to_texel; key = k n + texel);
+    # the samples with neighbour shares (CROSS) listed in sp_q (a branch-free append). Returns
+    # (listed samples, NaN if a radiance is not finite: then the sums are partial). Its own
+    # function with unsigned counters, so that its loop stays in registers (inside bin_block it
+    # did not).
     B = _S_STRIDE
-    cur = run_key[0]
-    s0, s1, s2, s3, s4, s5 = run[0], run[1], run[2], run[3], run[4], run[5]
-    m = np.uint64(0)
     n_sp = np.uint64(0)
     bad_r = 0.0
-    rs[0, 0], rs[0, 1], rs[0, 2], rs[0, 3], rs[0, 4], rs[0, 5], rs[0, 6] = cur, s0, s1, s2, s3, s4, s5
     for q in range(count):
-        key = sc[_S_KEY * B + q]
-        new = key != cur
-        cur = key
-        m += np.uint64(new)
         w = sc[_S_OWN * B + q]
         r0, r1, r2 = rf[3 * q], rf[3 * q + 1], rf[3 * q + 2]
         bad_r += (r0 + r1 + r2) * 0.0  # NaN from a NaN or inf (finite float32 sums cannot overflow)
-        s0 = select(new, 0.0, s0) + w
-        s1 = select(new, 0.0, s1) + w * r0
-        s2 = select(new, 0.0, s2) + w * r1
-        s3 = select(new, 0.0, s3) + w * r2
-        rs[m, 0] = key
-        rs[m, 1] = s0
-        rs[m, 2] = s1
-        rs[m, 3] = s2
-        rs[m, 4] = s3
-        if centroids:  # the same every sample: predicted, or the loop unswitched
-            s4 = select(new, 0.0, s4) + w * sc[_S_ROW * B + q]
-            s5 = select(new, 0.0, s5) + w * sc[_S_COL * B + q]
-            rs[m, 5] = s4
-            rs[m, 6] = s5
-        a1 = np.uint64(sc[_S_W1 * B + q] > 0.0)
-        a2 = np.uint64(sc[_S_W2 * B + q] > 0.0)
-        a3 = np.uint64(sc[_S_W3 * B + q] > 0.0)
-        sp_q[n_sp] = 4 * q + 1
-        sp_q[n_sp + a1] = 4 * q + 2
-        sp_q[n_sp + a1 + a2] = 4 * q + 3
-        n_sp += a1 + a2 + a3
-    run_key[0] = cur
-    run[0], run[1], run[2], run[3], run[4], run[5] = s0, s1, s2, s3, s4, s5
-    return np.int64(m), np.int64(n_sp), bad_r
+        _add_to_texel(wsum, acc, sc[_S_KEY * B + q], centroids, w, w * r0, w * r1, w * r2,
+                      w * sc[_S_ROW * B + q], w * sc[_S_COL * B + q])
+        sp_q[n_sp] = q
+        n_sp += np.uint64(sc[_S_CROSS * B + q] != 0.0)
+    return np.int64(n_sp), bad_r
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def bin_block(d, radiance, solid, has_solid, start, count, face_size, texel_sr, wsum, acc, scratch):
-    """Add samples start .. start + count (<= BIN_BLOCK) of (d, radiance, solid) to the texel sums,
-    wsum (2 n,) and acc (2 n 5,) flat (_texel_mean_kernel says what they hold). Returns the index
-    of the first non-finite or zero sample (then the sums are partial), or -1."""
-    sc, rs, sp_q, run, run_key, inv_sr, centroids = scratch
-    # Flat views from the block's start: constant strides and offsets >= 0 let LLVM vectorise the loads.
-    df = d.reshape(d.size)[3 * start:3 * (start + count)]
-    rf = radiance.reshape(radiance.size)[3 * start:3 * (start + count)]
-    sf = solid[start:start + count]
-    n_texels = texel_sr.shape[0]
-    half = 0.5 * face_size
-    last = face_size - 1
+def _face_texel(x, y, z, size, half, last):
+    """(texel key as a float, row, column, flagged) of a direction (float64 components): the rules of
+    _face_select as selects (branch-free, so the passes over blocks vectorise); texel indices as
+    exact floats (no integer conversions or 64-bit multiplies in the loop). flagged: a NaN or inf
+    somewhere, or a zero direction (or an overflowing sum of finite values: _first_bad checks each);
+    its texel is any (the sample is not added)."""
+    total = x + y + z
+    ax, ay, az = abs(x), abs(y), abs(z)
+    major = max(max(ax, ay), az)
+    flagged = (total - total != 0.0) | (major == 0.0)
+    inv = 1.0 / major
+    x, y, z = x * inv, y * inv, z * inv
+    is_x = (ax >= ay) & (ax >= az)
+    is_y = (ay >= az) & (not is_x)
+    f = select(is_x, select(x >= 0, 0.0, 1.0), select(is_y, select(y >= 0, 2.0, 3.0), select(z >= 0, 4.0, 5.0)))
+    s = select(is_x, select(x >= 0, -z, z), select(is_y, x, select(z >= 0, x, -x)))
+    t = select(is_y, select(y >= 0, z, -z), -y)
+    col = (min(max(s, -1.0), 1.0) + 1.0) * half - 0.5
+    row = (min(max(t, -1.0), 1.0) + 1.0) * half - 0.5
+    row = select(row == row, row, 0.0)
+    col = select(col == col, col, 0.0)
+    # row + 0.5 >= 0, so truncation is the floor
+    ri = min(np.floor(row + 0.5), last)
+    ci = min(np.floor(col + 0.5), last)
+    return (f * size + ri) * size + ci, row, col, flagged
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _face_pass(df, count, face_size, sc):
+    # _face_texel of a block's directions (df flat (count, 3)) into the scratch rows KEY, ROW, COL;
+    # returns how many are flagged.
+    prefer_wide_vectors()
+    size = np.float64(face_size)
+    half = 0.5 * size
+    last = size - 1.0
     B = _S_STRIDE
     flagged = 0
-    for q in range(count):  # face and texel coordinates (the rules of _face_select, as selects)
-        x, y, z = np.float64(df[3 * q]), np.float64(df[3 * q + 1]), np.float64(df[3 * q + 2])
-        total = x + y + z
-        ax, ay, az = abs(x), abs(y), abs(z)
-        major = max(max(ax, ay), az)
-        # A NaN or inf somewhere (or an overflowing sum of finite values: _first_bad checks each);
-        # radiance is checked in the run pass, before anything reaches the sums.
-        flagged += (total - total != 0.0) | (major == 0.0)
-        inv = 1.0 / major
-        x, y, z = x * inv, y * inv, z * inv
-        is_x = (ax >= ay) & (ax >= az)
-        is_y = (ay >= az) & (not is_x)
-        f = select(is_x, select(x >= 0, 0, 1), select(is_y, select(y >= 0, 2, 3), select(z >= 0, 4, 5)))
-        s = select(is_x, select(x >= 0, -z, z), select(is_y, x, select(z >= 0, x, -x)))
-        t = select(is_y, select(y >= 0, z, -z), -y)
-        col = (min(max(s, -1.0), 1.0) + 1.0) * half - 0.5
-        row = (min(max(t, -1.0), 1.0) + 1.0) * half - 0.5
-        row = select(row == row, row, 0.0)  # a flagged NaN: any texel (the sample is not added)
-        col = select(col == col, col, 0.0)
-        # row + 0.5 >= 0, so truncation is the floor
-        ri = min(int(row + 0.5), last)
-        ci = min(int(col + 0.5), last)
-        sc[_S_KEY * B + q] = (f * face_size + ri) * face_size + ci
+    for q in range(count):
+        key, row, col, bad = _face_texel(np.float64(df[3 * q]), np.float64(df[3 * q + 1]),
+                                         np.float64(df[3 * q + 2]), size, half, last)
+        flagged += bad
+        sc[_S_KEY * B + q] = key
         sc[_S_ROW * B + q] = row
         sc[_S_COL * B + q] = col
-    if flagged:
-        bad = _first_bad(d, radiance, start, count)
-        if bad >= 0:
-            return bad
+    return flagged
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _texel_weights(sc, sf, has_solid, count, face_size, texel_sr, inv_sr):
+    """The block's texel solid angles (a gather pass) and footprints (scratch rows KEY, ROW, COL ->
+    KEY with the set, OWN, W1-W3, DJ, DI, WIDE; solid angles sf). Returns the number of footprints
+    wider than a texel."""
+    prefer_wide_vectors()
+    B = _S_STRIDE
+    n_texels = np.float64(texel_sr.shape[0])
+    size = np.float64(face_size)
+    last = size - 1.0
     for q in range(count):  # apart: the vectoriser would not take the loop with these gathers
         texel = np.uint64(sc[_S_KEY * B + q])
         sc[_S_TSR * B + q] = texel_sr[texel]
@@ -347,8 +331,8 @@ def bin_block(d, radiance, solid, has_solid, start, count, face_size, texel_sr, 
         col = sc[_S_COL * B + q]
         texel = sc[_S_KEY * B + q]
         w = sc[_S_TSR * B + q]
-        ri = min(int(row + 0.5), last)
-        ci = min(int(col + 0.5), last)
+        ri = min(np.floor(row + 0.5), last)
+        ci = min(np.floor(col + 0.5), last)
         sp = np.float64(sf[q]) if has_solid else 0.0
         # A sample of known solid angle covers a square footprint of that area around it (compose's
         # module docstring, "Footprints"), side sqrt(sp / w) texels; one at most a texel wide
@@ -371,27 +355,36 @@ def bin_block(d, radiance, solid, has_solid, start, count, face_size, texel_sr, 
         sc[_S_W2 * B + q] = select(narrow, scale * (ox * oy_n), 0.0)
         sc[_S_W3 * B + q] = select(narrow, scale * (ox_n * oy_n), 0.0)
         sc[_S_DJ * B + q] = j_n - ci
-        sc[_S_DI * B + q] = (i_n - ri) * face_size
+        sc[_S_DI * B + q] = (i_n - ri) * size
+        sc[_S_CROSS * B + q] = select(narrow & (not inside), 1.0, 0.0)
         wide = known & (sp > w)
         n_wide += wide
         sc[_S_WIDE * B + q] = select(wide, sp, 0.0)
-    m, n_sp, bad_r = _run_pass(sc, rf, count, rs, sp_q, run, run_key, centroids)
-    if bad_r != 0.0:
-        bad = _first_bad(d, radiance, start, count)
-        if bad >= 0:
-            return bad
-    for j in range(m):  # the runs this block closed (run m stays open)
-        key = int(rs[j, 0])
-        if key >= 0:
-            _add_run(wsum, acc, key, centroids, rs[j, 1], rs[j, 2], rs[j, 3], rs[j, 4], rs[j, 5], rs[j, 6])
+    return n_wide
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _scatter_shares(sc, rf, count, n_sp, sp_q, n_wide, face_size, wsum, acc, centroids):
+    """Add the block's neighbour shares (listed by _own_pass) and its footprints wider than a texel
+    to the sums."""
+    B = _S_STRIDE
     u3 = np.uint64(3)
-    for e in range(n_sp):  # neighbour shares (unsigned indices: no negative-index wraparound)
-        q = np.uint64(sp_q[e]) >> np.uint64(2)
-        j = np.uint64(sp_q[e]) & u3
-        ww = sc[(np.uint64(_S_W1 - 1) + j) * np.uint64(B) + q]
-        tx = sc[_S_KEY * B + q] + select(j != 2, sc[_S_DJ * B + q], 0.0) + select(j != 1, sc[_S_DI * B + q], 0.0)
-        _add_run(wsum, acc, tx, centroids, ww, ww * rf[u3 * q], ww * rf[u3 * q + np.uint64(1)],
-                 ww * rf[u3 * q + np.uint64(2)], ww * sc[_S_ROW * B + q], ww * sc[_S_COL * B + q])
+    # Neighbour shares: the column's and the row's always (a 0 where there is none changes no sum,
+    # and costs less than the branch), the diagonal's where there is one.
+    for e in range(n_sp):
+        q = np.uint64(sp_q[e])
+        key = sc[_S_KEY * B + q]
+        dj = sc[_S_DJ * B + q]
+        di = sc[_S_DI * B + q]
+        r0, r1, r2 = rf[u3 * q], rf[u3 * q + np.uint64(1)], rf[u3 * q + np.uint64(2)]
+        row, col = sc[_S_ROW * B + q], sc[_S_COL * B + q]
+        w1 = sc[_S_W1 * B + q]
+        _add_to_texel(wsum, acc, key + dj, centroids, w1, w1 * r0, w1 * r1, w1 * r2, w1 * row, w1 * col)
+        w2 = sc[_S_W2 * B + q]
+        _add_to_texel(wsum, acc, key + di, centroids, w2, w2 * r0, w2 * r1, w2 * r2, w2 * row, w2 * col)
+        w3 = sc[_S_W3 * B + q]
+        if w3 > 0.0:
+            _add_to_texel(wsum, acc, key + dj + di, centroids, w3, w3 * r0, w3 * r1, w3 * r2, w3 * row, w3 * col)
     for q in range(count if n_wide else 0):  # footprints wider than a texel (the rim of a ball)
         sp = sc[_S_WIDE * B + q]
         if sp > 0.0:
@@ -399,16 +392,31 @@ def bin_block(d, radiance, solid, has_solid, start, count, face_size, texel_sr, 
             _splat_footprint(wsum, acc, centroids, key // (face_size * face_size), sc[_S_ROW * B + q],
                              sc[_S_COL * B + q], sp, sp / sc[_S_TSR * B + q], face_size, rf[3 * q], rf[3 * q + 1],
                              rf[3 * q + 2])
-    return -1
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def bin_finish(scratch, wsum, acc):
-    """Add the open run of the block binning to the sums."""
-    run, run_key = scratch[3], scratch[4]
-    if run_key[0] >= 0:
-        _add_run(wsum, acc, int(run_key[0]), scratch[6], run[0], run[1], run[2], run[3], run[4], run[5])
-        run_key[0] = -1.0
+def bin_block(d, radiance, solid, has_solid, start, count, face_size, texel_sr, wsum, acc, scratch):
+    """Add samples start .. start + count (<= BIN_BLOCK) of (d, radiance, solid) to the texel sums,
+    wsum (2 n,) and acc (2 n 5,) flat (_texel_mean_kernel says what they hold). Returns the index
+    of the first non-finite or zero sample (then the sums are partial), or -1."""
+    sc, sp_q, inv_sr, centroids = scratch
+    # Flat views from the block's start: constant strides and offsets >= 0 let LLVM vectorise the loads.
+    df = d.reshape(d.size)[3 * start:3 * (start + count)]
+    rf = radiance.reshape(radiance.size)[3 * start:3 * (start + count)]
+    sf = solid[start:start + count]
+    flagged = _face_pass(df, count, face_size, sc)
+    if flagged:
+        bad = _first_bad(d, radiance, start, count)
+        if bad >= 0:
+            return bad
+    n_wide = _texel_weights(sc, sf, has_solid, count, face_size, texel_sr, inv_sr)
+    n_sp, bad_r = _own_pass(sc, rf, count, sp_q, wsum, acc, centroids)
+    if bad_r != 0.0:
+        bad = _first_bad(d, radiance, start, count)
+        if bad >= 0:
+            return bad
+    _scatter_shares(sc, rf, count, n_sp, sp_q, n_wide, face_size, wsum, acc, centroids)
+    return -1
 
 
 # Inputs typed read-only (writable arrays convert), float32 or float64 directions.
@@ -437,7 +445,6 @@ def _texel_mean_kernel(d, radiance, solid, has_solid, face_size, texel_sr, wsum,
                         af, scratch)
         if bad >= 0:
             return bad
-    bin_finish(scratch, wf, af)
     return -1
 
 

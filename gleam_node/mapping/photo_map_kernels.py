@@ -1,10 +1,10 @@
 """numba kernel of ``gleam_node.mapping.photo_map``: a sphere's pixels straight into texel sums.
 
-One pass over the ball's pixel box: per row the geometry of ``sampling.dense`` (``_row_geometry``),
-the usable pixels rounded to float32 exactly as ``sample_frame`` stores them and gathered into
-blocks, each block binned by compose's ``bin_block``: the blocks are the ones
-``_texel_mean_kernel`` makes of ``sample_frame``'s samples, so the sums are the same, bit for bit,
-without the ~30 MB of sample arrays in between.
+One pass over the ball's pixel box: per row the float32 geometry of ``sampling.dense``
+(``dense_kernels._row_pass``), the usable pixels gathered into blocks as ``sample_frame`` stores
+them, each block binned by compose's ``bin_block``: the blocks are the ones ``_texel_mean_kernel``
+makes of ``sample_frame``'s samples, so the sums are the same, bit for bit, without the ~30 MB of
+sample arrays in between.
 
 numba's cache checks only this file's time stamp: after editing ``bin_block`` (compose_kernels.py)
 or the geometry (dense_kernels.py) in a source checkout, touch this file (or use a fresh
@@ -16,8 +16,8 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from gleam_node.mapping.compose_kernels import BIN_BLOCK, bin_block, bin_finish, bin_scratch
-from gleam_node.sampling.dense_kernels import _kernel_setup, _row_geometry, _row_span, _row_tables
+from gleam_node.mapping.compose_kernels import BIN_BLOCK, bin_block, bin_scratch
+from gleam_node.sampling.dense_kernels import _kernel_setup, _row_pass
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy", boundscheck=False)
@@ -54,19 +54,16 @@ def _compact_row(state, geo, pad, img, sat_row, has_sat, x0, step, g0, g1, g2, b
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy", boundscheck=False, fastmath={"nsz", "contract"})
-def _sphere_texel_sums_kernel(image, saturated, u_tab, v_tab, j_tab, pix_sr1, rot, centre, radius, x0, y0, nx, ny,
-                              step, cos_limit, inv_refl, face_size, texel_sr, wsum, acc, centroids):
+def _sphere_texel_sums_kernel(image, saturated, u_tab, v_tab, du_tab, dv_tab, j_tab, pix_sr1, rot, centre, radius,
+                              ray0_cross, x0, y0, nx, ny, step, cos_limit, inv_refl, face_size, texel_sr, wsum, acc,
+                              centroids):
     # The arguments of _sphere_dense_kernel up to inv_refl, then those of _texel_mean_kernel.
     # Returns (samples, grazing, saturated, index of the first non-finite sample or -1).
-    sep, has_j, no_j, has_sat, cx, cy, cz, cc, inv_r, pix_sr = _kernel_setup(u_tab, j_tab, saturated, centre, radius,
-                                                                            pix_sr1, step)
+    sep, ones, has_sat, cx, cy, cz, cc, g = _kernel_setup(u_tab, j_tab, saturated, pix_sr1, rot, centre, radius,
+                                                          ray0_cross, step, cos_limit)
     # One row buffer, rows padded off multiples of 4 KiB (no false store/load address aliasing).
     pad = nx + 24
-    geo = np.empty(4 * pad)
-    dx = geo[:nx]
-    dy = geo[pad:pad + nx]
-    dz = geo[2 * pad:2 * pad + nx]
-    sa = geo[3 * pad:3 * pad + nx]
+    geo = np.empty(4 * pad, np.float32)
     state = np.empty(nx, np.int8)
     cap = BIN_BLOCK + nx
     # One flat sample buffer (see _compact_row), viewed as bin_block's (cap, 3), (cap, 3), (cap,).
@@ -87,17 +84,9 @@ def _sphere_texel_sums_kernel(image, saturated, u_tab, v_tab, j_tab, pix_sr1, ro
     sat = 0
     for iy in range(ny):
         y = y0 + iy * step
-        u_row, v_row, j_row = _row_tables(u_tab, v_tab, j_tab, iy, sep, has_j, no_j)
-        # Only the pixels that can see the ball (separable rays; else the whole row): the others
-        # are misses either way.
-        lo, hi = _row_span(u_row, v_row[0], cx, cy, cz, cc) if sep and not has_j else (0, nx)
+        lo, hi = _row_pass(u_tab, v_tab, du_tab, dv_tab, j_tab, iy, sep, ones, cx, cy, cz, cc, g, geo, pad, state)
         m = hi - lo
-        u_span = u_row[lo:hi] if sep else u_row
-        v_span = v_row if sep else v_row[lo:hi]
-        j_span = j_row[lo:hi] if has_j else no_j
         st_span = state[:m]
-        _row_geometry(u_span, v_span, sep, j_span, has_j, cx, cy, cz, cc, inv_r, cos_limit, rot, pix_sr, dx[:m],
-                      dy[:m], dz[:m], sa[:m], st_span)
         for ix in range(m):
             grazing += st_span[ix] == 1
         img = image[y].reshape(image.shape[1] * 3)
@@ -125,5 +114,4 @@ def _sphere_texel_sums_kernel(image, saturated, u_tab, v_tab, j_tab, pix_sr1, ro
         bad = bin_block(bd, br, bs, True, 0, n, face_size, texel_sr, wf, af, scratch)
         if bad >= 0:
             return base + bad, grazing, sat, base + bad
-    bin_finish(scratch, wf, af)
     return base + n, grazing, sat, -1

@@ -17,7 +17,16 @@ vergences ``1/t + 2/(r cos i)`` (tangential) and ``1/t + 2 cos i / r`` (sagittal
 With lens distortion a pixel's ray beam is not ``1 / (fx fy)`` on the z = 1 plane but the area the
 undistortion maps the pixel to, ``|det d(u, v)/d(x, y)|`` (``undistortion_jacobian``: finite
 differences over the intrinsics' undistortion table, cached like it), times ``cos^3(a) step^2``.
-``sphere_dense_reference`` is the plain-numpy version the tests compare the kernel with.
+
+The geometry runs in float32 (the kernel's loops take 8 or 16 pixels at a time), on each ray's
+offset from the ray through the ball's centre rather than on the ray itself
+(``dense_kernels._pixel_geometry``): a ball 20000 radii away spans 1e-4 rad, near float32's
+resolution of a direction, so the ray alone would lose the ball's own angles. Against float64,
+directions agree to ~2e-7 rad, and within ~7e-7 / cos(incidence) rad towards the rim (there
+cos(incidence) is a float32 square root of r^2 - |w|^2: 5e-5 rad in the last ring, 2e-3 of a 64²
+texel).
+``sphere_dense_reference`` is the plain-numpy version (a one-shot's path): the same float32
+operations in the same order, so the same values.
 """
 
 from __future__ import annotations
@@ -58,14 +67,16 @@ def _grid_axes(box, step):
     return gx0, gy0, nx, ny
 
 
-def sphere_kernel_inputs(image, saturated, rot, centre_cam, radius, intr: Intrinsics, box, step, cos_limit,
-                         reflectance) -> tuple:
-    """The arguments of the whole-frame sphere kernels (``dense_kernels._sphere_dense_kernel`` up to
-    its outputs; the fused photo -> map kernel takes the same): image, saturation mask, ray tables,
-    pixel solid angle, pose, grid and 1 / reflectance, typed and contiguous as the kernels want."""
+def _ray_tables(intr: Intrinsics, box, step, centre_cam):
+    """The pixel grid's rays for the sphere kernels: (gx0, gy0, nx, ny, u, v, du, dv, Jacobian or
+    None, pix_sr1, c x p0). u, v: float32 normalised image coordinates, separable ((1, nx) and
+    (ny, 1)) without distortion or skew, else full (ny, nx); du, dv (the same shapes): their
+    offsets from a reference ray p0 = (u0, v0, 1), the ray through the ball's centre when it is in
+    front of the camera, taken in float64 before rounding, so that float32 geometry sees the ball's
+    own small angles exactly (``dense_kernels._row_geometry``)."""
     gx0, gy0, nx, ny = _grid_axes(box, step)
     k = intr.camera_matrix
-    j_tab = np.zeros((0, 0))
+    j_tab = None
     pix_sr1 = 1.0 / (k[0, 0] * k[1, 1])
     if intr.has_distortion:
         rows = slice(gy0, gy0 + ny * step, step)
@@ -73,7 +84,7 @@ def sphere_kernel_inputs(image, saturated, rot, centre_cam, radius, intr: Intrin
         table_u, table_v = intr._undistortion_table()
         u_tab = table_u[rows, cols].astype(np.float64)
         v_tab = table_v[rows, cols].astype(np.float64)
-        j_tab = undistortion_jacobian(intr)[rows, cols].astype(np.float64)
+        j_tab = undistortion_jacobian(intr)[rows, cols].astype(np.float32)
         pix_sr1 = 1.0
     else:
         xs_ax = gx0 + step * np.arange(nx, dtype=np.float64)
@@ -85,13 +96,34 @@ def sphere_kernel_inputs(image, saturated, rot, centre_cam, radius, intr: Intrin
             v_tab = np.broadcast_to(v_ax[:, None], (ny, nx)).copy()
         else:
             u_tab, v_tab = u_ax.reshape(1, nx), v_ax.reshape(ny, 1)
+    c = np.asarray(centre_cam, np.float64)
+    if c[2] > 0.0:
+        u0, v0 = c[0] / c[2], c[1] / c[2]
+    else:  # beside or behind the camera (near the ball): the grid's middle
+        u0, v0 = 0.5 * (u_tab.min() + u_tab.max()), 0.5 * (v_tab.min() + v_tab.max())
+    ray0_cross = np.cross(c, np.array([u0, v0, 1.0]))
+    f32 = np.float32
+    return (gx0, gy0, nx, ny, u_tab.astype(f32), v_tab.astype(f32), (u_tab - u0).astype(f32), (v_tab - v0).astype(f32),
+            j_tab, float(pix_sr1), ray0_cross)
+
+
+def sphere_kernel_inputs(image, saturated, rot, centre_cam, radius, intr: Intrinsics, box, step, cos_limit,
+                         reflectance) -> tuple:
+    """The arguments of the whole-frame sphere kernels (``dense_kernels._sphere_dense_kernel`` up to
+    its outputs; the fused photo -> map kernel takes the same): image, saturation mask, ray tables
+    (``_ray_tables``), pixel solid angle, pose, grid and 1 / reflectance, typed and contiguous as
+    the kernels want."""
+    gx0, gy0, nx, ny, u_tab, v_tab, du_tab, dv_tab, j_tab, pix_sr1, ray0_cross = _ray_tables(intr, box, step,
+                                                                                            centre_cam)
+    if j_tab is None:
+        j_tab = np.zeros((0, 0), np.float32)
     sat_mask = saturated if saturated is not None else np.zeros((0, 0), bool)
     inv_refl = (1.0 / np.asarray(reflectance, dtype=np.float64)).astype(np.float32)
     img = image if image.dtype == np.float32 and image.flags.c_contiguous else np.ascontiguousarray(image, np.float32)
-    return (img, np.ascontiguousarray(sat_mask), np.ascontiguousarray(u_tab, np.float64),
-            np.ascontiguousarray(v_tab, np.float64), np.ascontiguousarray(j_tab, np.float64), float(pix_sr1),
-            np.ascontiguousarray(rot, np.float64), np.ascontiguousarray(centre_cam, np.float64), float(radius),
-            int(gx0), int(gy0), int(nx), int(ny), int(step), float(cos_limit), inv_refl)
+    c = np.ascontiguousarray
+    return (img, c(sat_mask), c(u_tab), c(v_tab), c(du_tab), c(dv_tab), c(j_tab), pix_sr1, c(rot, np.float64),
+            c(centre_cam, np.float64), float(radius), ray0_cross, int(gx0), int(gy0), int(nx), int(ny), int(step),
+            float(cos_limit), inv_refl)
 
 
 def rejected_counts(grazing: int, saturated: int) -> dict:
@@ -111,7 +143,7 @@ def sphere_dense(image, saturated, rot, centre_cam, radius, intr: Intrinsics, bo
     Row-major pixel order; the grid is anchored at pixel (0, 0) as in ``footprint_grid``.
     """
     args = sphere_kernel_inputs(image, saturated, rot, centre_cam, radius, intr, box, step, cos_limit, reflectance)
-    m = args[11] * args[12]  # nx * ny
+    m = args[14] * args[15]  # nx * ny
     pixels = np.empty((m, 2), np.int32)
     directions = np.empty((m, 3), np.float32)
     radiance = np.empty((m, 3), np.float32)
@@ -123,34 +155,26 @@ def sphere_dense(image, saturated, rot, centre_cam, radius, intr: Intrinsics, bo
 
 
 # A pixel's ray can hit the ball only where (u cx + v cy + cz)^2 >= |c|^2 - r^2 times (u^2 + v^2 + 1)
-# (the hit test without the square root and division); the pre-filter keeps a relative margin far
-# above rounding, so the exact test, on far fewer pixels, decides as the kernel does.
-_HIT_PREFILTER_MARGIN = 1e-9
+# (the hit test without the square root and division, in float64); the pre-filter lowers |c|^2 - r^2
+# by a margin (a fraction of r^2) far above float32's rounding of the kernel's test, so the exact
+# test, on far fewer pixels, decides as the kernel does.
+_HIT_PREFILTER_MARGIN = 1e-4
 # Pixels of the box per block of rows: each block's temporaries stay in the CPU cache.
 _BLOCK_PIXELS = 32768
 
 
 def sphere_dense_reference(image, saturated, rot, centre_cam, radius, intr: Intrinsics, box, step, cos_limit,
                            reflectance):
-    """The numpy version of ``sphere_dense`` (same definitions and order; float-rounding equal)."""
-    gx0, gy0, nx, ny = _grid_axes(box, step)
-    k = intr.camera_matrix
-    j_g = None
-    if intr.has_distortion:
-        rows = slice(gy0, gy0 + ny * step, step)
-        cols = slice(gx0, gx0 + nx * step, step)
-        table_u, table_v = intr._undistortion_table()
-        u_g, v_g = table_u[rows, cols], table_v[rows, cols]
-        j_g = undistortion_jacobian(intr)[rows, cols]
-        pix_sr = float(step * step)
-    else:  # separable (ny, 1) and (1, nx) unless skewed; float64 like the kernel
-        v_g = ((gy0 + step * np.arange(ny, dtype=np.float64) - k[1, 2]) / k[1, 1]).reshape(ny, 1)
-        u_g = ((gx0 + step * np.arange(nx, dtype=np.float64) - k[0, 2]) / k[0, 0]).reshape(1, nx)
-        if k[0, 1] != 0.0:
-            u_g = u_g - v_g * (k[0, 1] / k[0, 0])
-        pix_sr = step * step / (k[0, 0] * k[1, 1])
+    """The numpy version of ``sphere_dense``: the same float32 operations in the same order, so the
+    same values (the kernel runs without fastmath)."""
+    gx0, gy0, nx, ny, u_g, v_g, du_g, dv_g, j_g, pix_sr1, ray0_cross = _ray_tables(intr, box, step, centre_cam)
     img = np.asarray(image)
-    geometry = (np.asarray(centre_cam, np.float64), float(radius), np.asarray(rot, np.float64), float(cos_limit))
+    c = np.asarray(centre_cam, np.float64)
+    f32 = np.float32
+    rot32 = np.asarray(rot, np.float64).astype(f32)
+    consts = (ray0_cross.astype(f32), c.astype(f32), f32(radius * radius), f32(1.0 / radius), f32(cos_limit),
+              f32(pix_sr1 * step * step), rot32)
+    cc = float(c @ c) - radius * radius
     inv_refl = (1.0 / np.asarray(reflectance, dtype=np.float64)).astype(np.float32)
     parts, grazing, sat = [], 0, 0
     block_rows = max(1, _BLOCK_PIXELS // max(nx, 1))
@@ -160,7 +184,8 @@ def sphere_dense_reference(image, saturated, rot, centre_cam, radius, intr: Intr
         def rows_of(a):
             return a if a is None or a.shape[0] == 1 else a[r0:r1]
 
-        out = _dense_block(rows_of(u_g), rows_of(v_g), rows_of(j_g), pix_sr, geometry, nx)
+        out = _dense_block(rows_of(u_g), rows_of(v_g), rows_of(du_g), rows_of(dv_g), rows_of(j_g), c, cc,
+                           radius, consts, nx)
         if out is None:
             continue
         ix, iy, d, solid, n_grazing = out
@@ -180,49 +205,53 @@ def sphere_dense_reference(image, saturated, rot, centre_cam, radius, intr: Intr
     return pixels, d, rad, solid, rejected
 
 
-def _dense_block(u_g, v_g, j_g, pix_sr, geometry, nx):
+def _dense_block(u_g, v_g, du_g, dv_g, j_g, c, cc, radius, consts, nx):
     """(ix, iy, directions (n, 3) float32, solid angles (n,) float32, grazing count) of the usable
-    pixels of one block of rows (u_g, v_g: (rows | 1, nx | 1) normalised coordinates)."""
-    c, radius, r, cos_limit = geometry
+    pixels of one block of rows (u_g, v_g, du_g, dv_g: (rows | 1, nx | 1) float32 tables), with
+    ``dense_kernels._row_geometry``'s operations."""
     cx, cy, cz = (float(a) for a in c)
-    cc = float(c @ c) - radius * radius
-    u_g = u_g.astype(np.float64, copy=False)
-    v_g = v_g.astype(np.float64, copy=False)
-    a = u_g * cx + (v_g * cy + cz)
-    near = a * a >= (u_g * u_g + (v_g * v_g + 1.0)) * (cc * (1.0 - _HIT_PREFILTER_MARGIN))
+    u64 = u_g.astype(np.float64)
+    v64 = v_g.astype(np.float64)
+    a = u64 * cx + (v64 * cy + cz)
+    near = a * a >= (u64 * u64 + (v64 * v64 + 1.0)) * (cc - _HIT_PREFILTER_MARGIN * radius * radius)
     cand = np.flatnonzero(near)
     if cand.size == 0:
         return None
     iy, ix = np.divmod(cand, nx)
-    u = u_g[iy if u_g.shape[0] > 1 else 0, ix if u_g.shape[1] > 1 else 0]
-    v = v_g[iy if v_g.shape[0] > 1 else 0, ix if v_g.shape[1] > 1 else 0]
-    inv = 1.0 / np.sqrt(u * u + v * v + 1.0)
+
+    def at(t):
+        return t[iy if t.shape[0] > 1 else 0, ix if t.shape[1] > 1 else 0]
+
+    u, v, du, dv = at(u_g), at(v_g), at(du_g), at(dv_g)
+    (k1, k2, k3), (fx, fy, fz), r2, inv_r, cos_limit, pix_sr, r = consts
+    one, zero, two = np.float32(1.0), np.float32(0.0), np.float32(2.0)
+    inv = one / np.sqrt(u * u + v * v + one)
     rx, ry, rz = u * inv, v * inv, inv
-    b = rx * cx + ry * cy + rz * cz
-    disc = b * b - cc
-    hit = disc > 0
-    t = b - np.sqrt(np.where(hit, disc, 0.0))
-    hit &= t > 0
-    inv_r = 1.0 / radius
-    nxv, nyv, nzv = (rx * t - cx) * inv_r, (ry * t - cy) * inv_r, (rz * t - cz) * inv_r
-    cos_inc = -(rx * nxv + ry * nyv + rz * nzv)
+    wx = (k1 - fz * dv) * inv
+    wy = (k2 + fz * du) * inv
+    wz = (k3 + (fx * dv - fy * du)) * inv
+    disc = r2 - (wx * wx + wy * wy + wz * wz)
+    root = np.sqrt(np.maximum(disc, zero))
+    t = (rx * fx + ry * fy + rz * fz) - root
+    hit = (disc > zero) & (t > zero)
+    cos_inc = root * inv_r
     good = hit & (cos_inc >= cos_limit)
     n_good = np.count_nonzero(good)
     grazing = np.count_nonzero(hit) - n_good
     if n_good < good.size:
         g = np.flatnonzero(good)
-        ix, iy, inv, t, cos_inc = ix[g], iy[g], inv[g], t[g], cos_inc[g]
-        rx, ry, rz, nxv, nyv, nzv = rx[g], ry[g], rz[g], nxv[g], nyv[g], nzv[g]
-    c2 = 2.0 * cos_inc
-    # A unit ray mirrored over a unit normal stays unit (and so does its rotation, R^T e).
-    ex, ey, ez = rx + c2 * nxv, ry + c2 * nyv, rz + c2 * nzv
+        ix, iy, inv, t, cos_inc, root = ix[g], iy[g], inv[g], t[g], cos_inc[g], root[g]
+        rx, ry, rz, wx, wy, wz = rx[g], ry[g], rz[g], wx[g], wy[g], wz[g]
+    c2 = two * cos_inc * inv_r
+    # The ray mirrored over the normal, e = ray + 2 cos(incidence) n, stays unit (so does R^T e).
+    ex = rx - c2 * ((ry * wz - rz * wy) + rx * root)
+    ey = ry - c2 * ((rz * wx - rx * wz) + ry * root)
+    ez = rz - c2 * ((rx * wy - ry * wx) + rz * root)
     d = np.empty((ix.size, 3), np.float32)
     for j in range(3):
         d[:, j] = r[0, j] * ex + r[1, j] * ey + r[2, j] * ez
-    w_pix = pix_sr * inv**3
-    if j_g is not None:
-        w_pix *= j_g[iy, ix]
-    q = 2.0 * t * inv_r
-    ci = np.maximum(cos_inc, 1e-12)
-    solid = (w_pix * (1.0 + q / ci) * (1.0 + q * ci)).astype(np.float32)
+    w = pix_sr * at(j_g) if j_g is not None else pix_sr
+    q = two * t * inv_r
+    ci = np.maximum(cos_inc, np.float32(1e-12))
+    solid = w * inv * inv * inv * (one + q / ci) * (one + q * ci)
     return ix, iy, d, solid, grazing

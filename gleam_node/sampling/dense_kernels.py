@@ -9,116 +9,150 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+from gleam_node.sampling.llvm_ops import prefer_wide_vectors
+
+_F32_2D = nb.float32[:, ::1]
 _SIG = nb.types.UniTuple(nb.int64, 3)(
-    nb.float32[:, :, ::1], nb.boolean[:, ::1], nb.float64[:, ::1], nb.float64[:, ::1], nb.float64[:, ::1], nb.float64,
-    nb.float64[:, ::1], nb.float64[::1], nb.float64, nb.int64, nb.int64, nb.int64, nb.int64, nb.int64,
-    nb.float64, nb.float32[::1], nb.int32[:, ::1], nb.float32[:, ::1], nb.float32[:, ::1], nb.float32[::1],
+    nb.float32[:, :, ::1], nb.boolean[:, ::1], _F32_2D, _F32_2D, _F32_2D, _F32_2D, _F32_2D, nb.float64,
+    nb.float64[:, ::1], nb.float64[::1], nb.float64, nb.float64[::1], nb.int64, nb.int64, nb.int64, nb.int64,
+    nb.int64, nb.float64, nb.float32[::1], nb.int32[:, ::1], nb.float32[:, ::1], nb.float32[:, ::1], nb.float32[::1],
 )
 
 
-@nb.njit(cache=True, nogil=True, error_model="numpy", fastmath={"nsz", "arcp", "contract", "afn", "reassoc"})
-def _row_geometry(u_row, v_row, sep, j_row, has_j, cx, cy, cz, cc, inv_r, cos_limit, rot, pix_sr, dx, dy, dz, sa,
-                  state):
-    # Branch-free over one row, so LLVM can vectorise it: state 0 = misses the ball, 1 = grazing,
-    # 2 = usable; directions and solid angles are written for every pixel (used only where 2).
-    r00, r01, r02 = rot[0, 0], rot[0, 1], rot[0, 2]
-    r10, r11, r12 = rot[1, 0], rot[1, 1], rot[1, 2]
-    r20, r21, r22 = rot[2, 0], rot[2, 1], rot[2, 2]
+@nb.njit(cache=True, nogil=True, inline="always")
+def _pixel_geometry(u, v, du, dv, w_pix, g):
+    # One pixel's (reflected direction x, y, z, solid angle, state: 0 = misses the ball, 1 =
+    # grazing, 2 = usable), branch-free. The ray p = (u, v, 1) meets the ball where it passes within
+    # r of the centre c: w = c x p / |p| (c x p = c x p0 + c x (du, dv, 0), p0 the tables' reference
+    # ray, du, dv the offsets from it) has |w|^2 = |c|^2 - (ray.c)^2, so disc = r^2 - |w|^2, the hit
+    # t = ray.c - sqrt(disc), hit - c = -(ray x w) - ray sqrt(disc) and cos(incidence) = sqrt(disc) / r.
+    # Offsets instead of rays keep float32 exact to ~1e-7 however far the ball (one 20000 radii away
+    # spans 1e-4 rad, near float32's resolution of a ray): no differences of large numbers.
+    (k1, k2, k3, cx, cy, cz, r2, inv_r, cos_limit, pix_sr, r00, r01, r02, r10, r11, r12, r20, r21, r22) = g
+    one = np.float32(1.0)
+    zero = np.float32(0.0)
+    two = np.float32(2.0)
+    inv = one / np.sqrt(u * u + v * v + one)
+    rx, ry, rz = u * inv, v * inv, inv
+    wx = (k1 - cz * dv) * inv
+    wy = (k2 + cz * du) * inv
+    wz = (k3 + (cx * dv - cy * du)) * inv
+    disc = r2 - (wx * wx + wy * wy + wz * wz)
+    root = np.sqrt(max(disc, zero))
+    t = (rx * cx + ry * cy + rz * cz) - root
+    hit = (disc > zero) & (t > zero)
+    cos_inc = root * inv_r
+    good = cos_inc >= cos_limit
+    # the normal n = (hit - c) / r; the ray mirrored, e = ray + 2 cos(incidence) n, stays unit
+    c2 = two * cos_inc * inv_r
+    ex = rx - c2 * ((ry * wz - rz * wy) + rx * root)
+    ey = ry - c2 * ((rz * wx - rx * wz) + ry * root)
+    ez = rz - c2 * ((rx * wy - ry * wx) + rz * root)
+    q = two * t * inv_r
+    ci = max(cos_inc, np.float32(1e-12))
+    return (r00 * ex + r10 * ey + r20 * ez, r01 * ex + r11 * ey + r21 * ez, r02 * ex + r12 * ey + r22 * ez,  # R^T e
+            (pix_sr * w_pix) * inv * inv * inv * (one + q / ci) * (one + q * ci),
+            np.int8(hit) * (np.int8(1) + np.int8(good)))
+
+
+# The row loops, vectorised by LLVM (8 lanes of float32), write every pixel's values (used only
+# where the state is 2). No fastmath: dense.sphere_dense_reference's float32 numpy gives the same.
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _row_geometry_separable(u_row, du_row, v, dv, g, dx, dy, dz, sa, state):
+    prefer_wide_vectors()
+    one = np.float32(1.0)
     for ix in range(dx.shape[0]):
-        u = u_row[ix]
-        v = v_row[0] if sep else v_row[ix]
-        inv = 1.0 / np.sqrt(u * u + v * v + 1.0)
-        rx, ry, rz = u * inv, v * inv, inv
-        b = rx * cx + ry * cy + rz * cz
-        disc = b * b - cc
-        t = b - np.sqrt(max(disc, 0.0))
-        hit = (disc > 0.0) & (t > 0.0)
-        nxv = (rx * t - cx) * inv_r
-        nyv = (ry * t - cy) * inv_r
-        nzv = (rz * t - cz) * inv_r
-        cos_inc = -(rx * nxv + ry * nyv + rz * nzv)
-        good = cos_inc >= cos_limit
-        # Unit ray mirrored over a unit normal stays unit (and so does its rotation): no renormalising.
-        c2 = 2.0 * cos_inc
-        ex = rx + c2 * nxv
-        ey = ry + c2 * nyv
-        ez = rz + c2 * nzv
-        dx[ix] = r00 * ex + r10 * ey + r20 * ez  # R^T e
-        dy[ix] = r01 * ex + r11 * ey + r21 * ez
-        dz[ix] = r02 * ex + r12 * ey + r22 * ez
-        q = 2.0 * t * inv_r
-        ci = max(cos_inc, 1e-12)
-        w = pix_sr * j_row[ix] if has_j else pix_sr
-        sa[ix] = w * inv * inv * inv * (1.0 + q / ci) * (1.0 + q * ci)
-        state[ix] = np.int8(hit) * (np.int8(1) + np.int8(good))
+        dx[ix], dy[ix], dz[ix], sa[ix], state[ix] = _pixel_geometry(u_row[ix], v, du_row[ix], dv, one, g)
+
+
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _row_geometry_full(u_row, v_row, du_row, dv_row, j_row, g, dx, dy, dz, sa, state):
+    prefer_wide_vectors()
+    for ix in range(dx.shape[0]):
+        dx[ix], dy[ix], dz[ix], sa[ix], state[ix] = _pixel_geometry(u_row[ix], v_row[ix], du_row[ix], dv_row[ix],
+                                                                    j_row[ix], g)
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy")
 def _row_span(u_row, v, cx, cy, cz, cc):
-    # Pixels [lo, hi) of a separable row (u_row increasing, v its height) that can see the ball:
-    # rays (u, v, 1) with (u cx + v cy + cz)^2 > cc (u^2 + v^2 + 1) (the hit test of _row_geometry),
-    # solved for u and widened by 2 pixels for rounding; the whole row where that is no interval.
+    # Pixels [lo, hi) of a separable row (u_row increasing, evenly spaced, v its height) that can
+    # see the ball: rays (u, v, 1) with (u cx + v cy + cz)^2 > cc (u^2 + v^2 + 1) (the hit test),
+    # solved for u in float64 and widened by 2 pixels for rounding; the whole row where that is no
+    # interval.
     nx = u_row.shape[0]
     if nx < 8:
         return 0, nx
+    u0 = np.float64(u_row[0])
+    du = (np.float64(u_row[nx - 1]) - u0) / (nx - 1)
+    v = np.float64(v)
     wv = v * cy + cz
     a = cx * cx - cc
-    du = u_row[1] - u_row[0]
     if not (a < 0.0 and du > 0.0):
         return 0, nx
     b = 2.0 * cx * wv
     c = wv * wv - cc * (v * v + 1.0)
     um = -b / (2.0 * a)
     h = np.sqrt(max(b * b - 4.0 * a * c, 0.0)) / (-2.0 * a)
-    lo = min(max((um - h - u_row[0]) / du - 2.0, 0.0), float(nx))
-    hi = min(max((um + h - u_row[0]) / du + 3.0, 0.0), float(nx))
+    lo = min(max((um - h - u0) / du - 2.0, 0.0), float(nx))
+    hi = min(max((um + h - u0) / du + 3.0, 0.0), float(nx))
     return int(lo), int(np.ceil(hi))
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _kernel_setup(u_tab, j_tab, saturated, centre, radius, pix_sr1, step):
+def _kernel_setup(u_tab, j_tab, saturated, pix_sr1, rot, centre, radius, ray0_cross, step, cos_limit):
     # What the whole-frame sphere kernels derive from their arguments (see _sphere_dense_kernel):
-    # separable tables?, a Jacobian?, the Jacobian stand-in, a saturation mask?, the centre, |c|^2 - r^2,
-    # 1 / r and a grid pixel's solid angle on the axis.
+    # separable tables?, the Jacobian's stand-in (ones), a saturation mask?, the centre and
+    # |c|^2 - r^2 (float64, for _row_span), and _row_geometry's float32 constants: c x p0, c, r^2,
+    # 1 / r, the grazing limit, a grid pixel's solid angle on the axis and the rotation.
     cx, cy, cz = centre[0], centre[1], centre[2]
-    return (u_tab.shape[0] == 1, j_tab.shape[0] > 0, np.ones(1), saturated.shape[0] > 0, cx, cy, cz,
-            cx * cx + cy * cy + cz * cz - radius * radius, 1.0 / radius, pix_sr1 * step * step)
+    f = np.float32
+    g = (f(ray0_cross[0]), f(ray0_cross[1]), f(ray0_cross[2]), f(cx), f(cy), f(cz), f(radius * radius),
+         f(1.0 / radius), f(cos_limit), f(pix_sr1 * step * step), f(rot[0, 0]), f(rot[0, 1]), f(rot[0, 2]),
+         f(rot[1, 0]), f(rot[1, 1]), f(rot[1, 2]), f(rot[2, 0]), f(rot[2, 1]), f(rot[2, 2]))
+    return (u_tab.shape[0] == 1, np.ones(u_tab.shape[1], np.float32), saturated.shape[0] > 0, cx, cy, cz,
+            cx * cx + cy * cy + cz * cz - radius * radius, g)
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _row_tables(u_tab, v_tab, j_tab, iy, sep, has_j, no_j):
-    # Row iy's (u, v, Jacobian) tables: u shared by all rows when separable, no Jacobian: no_j.
-    return u_tab[0] if sep else u_tab[iy], v_tab[iy], j_tab[iy] if has_j else no_j
+def _row_pass(u_tab, v_tab, du_tab, dv_tab, j_tab, iy, sep, ones, cx, cy, cz, cc, g, geo, pad, state):
+    # Row iy's geometry over the pixels that can see the ball (separable rays; else the whole row:
+    # the others are misses either way) into geo (directions x, y, z and solid angles, pad apart)
+    # and state. u and du are shared by all rows when separable; ones: the Jacobian's stand-in.
+    # Returns the pixels' range [lo, hi) in the row.
+    if sep:
+        lo, hi = _row_span(u_tab[0], v_tab[iy, 0], cx, cy, cz, cc)
+        m = hi - lo
+        _row_geometry_separable(u_tab[0, lo:hi], du_tab[0, lo:hi], v_tab[iy, 0], dv_tab[iy, 0], g, geo[:m],
+                                geo[pad:pad + m], geo[2 * pad:2 * pad + m], geo[3 * pad:3 * pad + m], state[:m])
+        return lo, hi
+    m = u_tab.shape[1]
+    _row_geometry_full(u_tab[iy], v_tab[iy], du_tab[iy], dv_tab[iy], j_tab[iy] if j_tab.shape[0] else ones, g,
+                       geo[:m], geo[pad:pad + m], geo[2 * pad:2 * pad + m], geo[3 * pad:3 * pad + m], state[:m])
+    return 0, m
 
 
 @nb.njit(_SIG, cache=True, nogil=True)
-def _sphere_dense_kernel(image, saturated, u_tab, v_tab, j_tab, pix_sr1, rot, centre, radius, x0, y0, nx, ny, step,
-                         cos_limit, inv_refl, pixels, directions, radiance, solid_angle):
+def _sphere_dense_kernel(image, saturated, u_tab, v_tab, du_tab, dv_tab, j_tab, pix_sr1, rot, centre, radius,
+                         ray0_cross, x0, y0, nx, ny, step, cos_limit, inv_refl, pixels, directions, radiance,
+                         solid_angle):
     # u_tab/v_tab: normalised image coordinates, either separable ((1, nx) and (ny, 1), no
-    # distortion) or full (ny, nx). A pixel's solid angle on the axis: pix_sr1 = 1 / (fx fy), or
-    # with distortion pix_sr1 times j_tab (ny, nx), the undistortion's Jacobian (empty: none).
-    # Per row: the geometry (vectorised, _row_geometry), then compaction of the usable pixels.
-    sep, has_j, no_j, has_sat, cx, cy, cz, cc, inv_r, pix_sr = _kernel_setup(u_tab, j_tab, saturated, centre, radius,
-                                                                            pix_sr1, step)
-    dx = np.empty(nx)
-    dy = np.empty(nx)
-    dz = np.empty(nx)
-    sa = np.empty(nx)
+    # distortion) or full (ny, nx); du_tab/dv_tab (the same shapes): their offsets from a reference
+    # ray p0 = (u0, v0, 1), ray0_cross = c x p0 (sphere_kernel_inputs). A pixel's solid angle on the
+    # axis: pix_sr1 = 1 / (fx fy), or with distortion pix_sr1 times j_tab (ny, nx), the
+    # undistortion's Jacobian (empty: none). Per row: the geometry (vectorised, _row_geometry), then
+    # compaction of the usable pixels.
+    sep, ones, has_sat, cx, cy, cz, cc, g = _kernel_setup(u_tab, j_tab, saturated, pix_sr1, rot, centre, radius,
+                                                                 ray0_cross, step, cos_limit)
+    pad = nx + 24
+    geo = np.empty(4 * pad, np.float32)
     state = np.empty(nx, np.int8)
     n = 0
     grazing = 0
     sat = 0
     for iy in range(ny):
         y = y0 + iy * step
-        u_row, v_row, j_row = _row_tables(u_tab, v_tab, j_tab, iy, sep, has_j, no_j)
-        # Only the pixels that can see the ball (separable rays; else the whole row): the others
-        # are misses either way.
-        lo, hi = _row_span(u_row, v_row[0], cx, cy, cz, cc) if sep and not has_j else (0, nx)
-        m = hi - lo
-        _row_geometry(u_row[lo:hi] if sep else u_row, v_row if sep else v_row[lo:hi], sep,
-                      j_row[lo:hi] if has_j else no_j, has_j, cx, cy, cz, cc, inv_r, cos_limit, rot, pix_sr, dx[:m],
-                      dy[:m], dz[:m], sa[:m], state[:m])
-        for ix in range(m):
+        lo, hi = _row_pass(u_tab, v_tab, du_tab, dv_tab, j_tab, iy, sep, ones, cx, cy, cz, cc, g, geo, pad, state)
+        for ix in range(hi - lo):
             st = state[ix]
             if st == 0:
                 continue
@@ -131,12 +165,12 @@ def _sphere_dense_kernel(image, saturated, u_tab, v_tab, j_tab, pix_sr1, rot, ce
                 continue
             pixels[n, 0] = x
             pixels[n, 1] = y
-            directions[n, 0] = dx[ix]
-            directions[n, 1] = dy[ix]
-            directions[n, 2] = dz[ix]
+            directions[n, 0] = geo[ix]
+            directions[n, 1] = geo[pad + ix]
+            directions[n, 2] = geo[2 * pad + ix]
             radiance[n, 0] = image[y, x, 0] * inv_refl[0]
             radiance[n, 1] = image[y, x, 1] * inv_refl[1]
             radiance[n, 2] = image[y, x, 2] * inv_refl[2]
-            solid_angle[n] = sa[ix]
+            solid_angle[n] = geo[3 * pad + ix]
             n += 1
     return n, grazing, sat

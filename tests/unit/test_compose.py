@@ -339,3 +339,21 @@ def test_numpy_texel_sums_equal_the_kernels_in_blocks(monkeypatch, side_texels):
     np.testing.assert_array_equal(w2, wsum)
     np.testing.assert_array_equal(acc2[..., :3], acc[..., :3])
     assert not acc2[..., 3:].any()
+
+
+def test_push_pull_keeps_known_texels_so_a_full_map_skips_it():
+    # finish_texel_sums returns a map every texel of which was reached as it is, without the
+    # push-pull: both push-pulls keep known texels, bit for bit.
+    r = 16
+    rng = np.random.default_rng(3)
+    values = rng.random((6 * r * r, 3)) * 100.0
+    known = rng.random(6 * r * r) < 0.7
+    out = np.empty((6 * r * r, 3), np.float32)
+    compose._kernels()._push_pull_kernel(values, known, *compose._pyramid_flat(r), compose._adjacency(1), out)
+    np.testing.assert_array_equal(out[known], values[known].astype(np.float32))
+    filled = compose._push_pull(values, known, r)
+    np.testing.assert_array_equal(filled[known], values[known])
+    full = np.ones(6 * r * r, bool)
+    out_full = np.empty_like(out)
+    compose._kernels()._push_pull_kernel(values, full, *compose._pyramid_flat(r), compose._adjacency(1), out_full)
+    np.testing.assert_array_equal(out_full, values.astype(np.float32))

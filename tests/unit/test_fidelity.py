@@ -60,17 +60,60 @@ def test_dense_kernel_matches_numpy_reference_with_saturation_and_distortion():
         a = dense.sphere_dense(*_dense_args(shot, step, sat))
         b = dense.sphere_dense_reference(*_dense_args(shot, step, sat))
         assert a[4] == b[4] and a[4]["saturated"] > 0 and a[4]["grazing"] > 0
-        np.testing.assert_array_equal(a[0], b[0])
-        for x, y in zip(a[1:4], b[1:4]):
-            np.testing.assert_allclose(x, y, rtol=2e-5, atol=2e-6)
+        for x, y in zip(a[:4], b[:4]):  # the same float32 operations in the same order: the same values
+            np.testing.assert_array_equal(x, y)
     k = shot.intrinsics
     warped = Intrinsics(k.camera_matrix, np.array([0.05, -0.01, 0.0, 0.0, 0.0]), k.width, k.height)
     args = list(_dense_args(shot))
     args[5] = warped
     a, b = dense.sphere_dense(*args), dense.sphere_dense_reference(*args)
-    np.testing.assert_array_equal(a[0], b[0])
-    np.testing.assert_allclose(a[1], b[1], atol=2e-6)
-    np.testing.assert_allclose(a[3], b[3], rtol=2e-5)
+    for x, y in zip(a[:4], b[:4]):
+        np.testing.assert_array_equal(x, y)
+
+
+def _float64_reflections(px, k, rot, centre, radius):
+    """Reference geometry in float64, straight from the rays (the textbook way): each pixel's
+    reflected direction (target frame), cos(incidence) and solid angle (dense's module docstring)."""
+    u = (px[:, 0] - k[0, 2]) / k[0, 0]
+    v = (px[:, 1] - k[1, 2]) / k[1, 1]
+    ray = np.stack([u, v, np.ones_like(u)], 1)
+    inv = 1.0 / np.linalg.norm(ray, axis=1)
+    ray *= inv[:, None]
+    b = ray @ centre
+    t = b - np.sqrt(np.maximum(b * b - (centre @ centre - radius * radius), 0.0))
+    n = (ray * t[:, None] - centre) / radius
+    cos_i = -(ray * n).sum(1)
+    q = 2.0 * t / radius
+    solid = inv**3 / (k[0, 0] * k[1, 1]) * (1.0 + q / cos_i) * (1.0 + q * cos_i)
+    return (ray + 2.0 * cos_i[:, None] * n) @ rot, cos_i, solid
+
+
+@pytest.mark.parametrize("distance_radii", [4.0, 20000.0], ids=["near", "orthographic"])
+def test_float32_geometry_keeps_float64_accuracy_near_and_far(distance_radii):
+    """The kernel's float32 geometry works on each ray's offset from the ray through the centre: a
+    ball 20000 radii away (a telephoto shot, the bench's orthographic crops) spans 1e-4 rad, near
+    float32's resolution of a ray itself, yet its reflections match float64 to ~2e-7 rad."""
+    radius = 0.05
+    centre = np.array([0.3, -0.2, 1.0]) * (distance_radii * radius / math.sqrt(1.13))
+    f = 120.0 * distance_radii  # the ball ~120 px in radius, off the axis
+    k = np.array([[f, 0.0, 300.0], [0.0, f, 300.0], [0.0, 0.0, 1.0]])
+    centre_px = k @ (centre / centre[2])
+    k[:2, 2] += 300.0 - centre_px[:2]  # its image in the middle of a 600 px frame
+    intr = Intrinsics(k, np.zeros(5), 600, 600)
+    rot = cv2.Rodrigues(np.array([0.3, -0.5, 0.2]))[0]
+    box = sphere_bbox(centre, radius, intr)
+    image = np.ones((600, 600, 3), np.float32)
+    px, d, _, solid, _ = dense.sphere_dense(image, None, rot, centre, radius, intr, box, 1, 0.0, np.ones(3))
+    ref, cos_i, ref_solid = _float64_reflections(px.astype(np.float64), k, rot, centre, radius)
+    assert len(px) > 40000
+    err = np.linalg.norm(d.astype(np.float64) - ref, axis=1)
+    assert np.median(err) < 5e-7  # float32 rounding of a unit vector alone: ~3e-8
+    assert np.max(err[cos_i > 0.2]) < 5e-6
+    # Towards the rim cos(incidence), a float32 square root of r^2 - |w|^2, carries more of the
+    # rounding: the error grows as 1 / cos(incidence) (~5e-5 rad in the last ring, 2e-3 of a texel).
+    assert np.max(err * cos_i) < 2e-6
+    inner = cos_i > 0.05
+    np.testing.assert_allclose(solid[inner], ref_solid[inner], rtol=2e-4)
 
 
 @pytest.mark.parametrize("coeffs", [(-0.3, 0.08, 0.0, 0.0, 0.0), (0.2, 0.0, 0.0, 0.0, 0.0)], ids=["barrel", "pincushion"])

@@ -1,7 +1,9 @@
-"""Two LLVM operations numba does not emit by itself, so that per-sample kernel loops stay branch-free
-and vectorise: ``select(cond, a, b)`` (``a if cond else b`` without a branch; numba lowers a conditional
+"""What numba does not emit by itself, for the per-sample kernel loops of sampling (and mapping):
+``select(cond, a, b)`` (``a if cond else b`` without a branch; numba lowers a conditional
 expression to control flow) and ``sqrt(x)`` (the ``llvm.sqrt`` intrinsic; numba calls libm's sqrt,
-which the vectoriser will not touch). Both are exact: IEEE select and correctly rounded square root.
+which the vectoriser will not touch), so loops stay branch-free and vectorise; both are exact
+(IEEE select, correctly rounded square root). And ``prefer_wide_vectors()``, so they vectorise
+with the CPU's widest vectors.
 """
 
 from __future__ import annotations
@@ -38,3 +40,18 @@ def sqrt(typingctx, x):
         return builder.call(fn, [context.cast(builder, args[0], x, types.float64)])
 
     return types.float64(x), codegen
+
+
+@intrinsic
+def prefer_wide_vectors(typingctx):
+    """Let LLVM vectorise the loops of the function that calls it with the widest vectors the CPU
+    has: the function attribute ``"prefer-vector-width"="512"`` (LLVM's default on CPUs with
+    AVX-512 is 256-bit; measured 10-20 % faster for the sphere geometry and texel passes). No
+    effect on CPUs without AVX-512; the results are the same (no reassociation)."""
+
+    def codegen(context, builder, sig, args):
+        # A string attribute: llvmlite's FunctionAttributes.add accepts only the names it knows.
+        set.add(builder.function.attributes, '"prefer-vector-width"="512"')
+        return context.get_dummy_value()
+
+    return types.none(), codegen
