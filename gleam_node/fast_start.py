@@ -22,8 +22,9 @@ Fixed costs of a short ``gleam-node`` run that are not gleam's work:
 numba's kernel cache (``cache=True``) lives in ``__pycache__`` beside each module; where that folder
 is not writable (a system-wide install), numba falls back to the per-user cache folder by itself,
 and ``NUMBA_CACHE_DIR`` overrides both. Either way only the first run after an install compiles;
-``python -m gleam_node.fast_start`` compiles the kernels of the sphere path ahead of time (the
-Dockerfile runs it, so containers start warm).
+``python -m gleam_node.fast_start`` compiles the kernels of the sphere path (and of the library's
+photo -> map pass, ``mapping.photo_map``) ahead of time (the Dockerfile runs it, so containers
+start warm).
 """
 
 from __future__ import annotations
@@ -80,7 +81,7 @@ def freeze_for_exit() -> None:
 def warm_kernels() -> None:
     """Compile (or load from the cache) the numba kernels a sphere target's update runs."""
     from gleam_node.capture import bracket  # noqa: F401 - HDR brackets' kernels compile when imported
-    from gleam_node.mapping import compose
+    from gleam_node.mapping import compose, photo_map_kernels  # noqa: F401 - the photo -> map kernel too
     from gleam_node.sampling import dense_kernels, order  # noqa: F401 - their kernels compile when imported
 
     compose.warm_up()

@@ -17,7 +17,12 @@ import numba as nb
 import numpy as np
 
 from gleam_node.mapping.compose_kernels import BIN_BLOCK, bin_block, bin_scratch
-from gleam_node.sampling.dense_kernels import _kernel_setup, _row_pass
+from gleam_node.sampling.dense_kernels import _SIG, _kernel_setup, _row_pass
+
+# _sphere_dense_kernel's inputs, then _texel_mean_kernel's outputs: compiled (or loaded from the
+# cache) on import, so ``python -m gleam_node.fast_start`` warms it too.
+_SUMS_SIG = nb.types.UniTuple(nb.int64, 4)(*_SIG.args[:19], nb.int64, nb.types.Array(nb.float64, 1, "C", readonly=True),
+                                           nb.float64[:, ::1], nb.float64[:, :, ::1], nb.boolean)
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy", boundscheck=False)
@@ -25,9 +30,10 @@ def _compact_row(state, geo, pad, img, sat_row, has_sat, x0, step, g0, g1, g2, b
     # Append the row's usable pixels (state 2, not saturated) to the sample buffer from sample n on,
     # as _sphere_dense_kernel stores them (float32): buf = directions (cap, 3), radiance (cap, 3),
     # solid angles (cap,); geo = the row's directions x, y, z and solid angles, pad apart. Returns
-    # (samples in the buffer, saturated pixels). Few arrays and unsigned indices (no negative-index
-    # wraparound), so its loop keeps everything in registers.
+    # (samples in the buffer, saturated pixels, grazing pixels). Few arrays and unsigned indices (no
+    # negative-index wraparound), so its loop keeps everything in registers.
     sat = 0
+    grazing = 0
     u3 = np.uint64(3)
     un = np.uint64(n)
     upad = np.uint64(pad)
@@ -39,6 +45,7 @@ def _compact_row(state, geo, pad, img, sat_row, has_sat, x0, step, g0, g1, g2, b
         ix = np.uint64(i)
         x = ux + ix * ustep
         good = state[ix] == 2
+        grazing += state[ix] == 1
         is_sat = sat_row[x] if has_sat else False
         sat += good & is_sat
         k = u3 * un
@@ -50,10 +57,10 @@ def _compact_row(state, geo, pad, img, sat_row, has_sat, x0, step, g0, g1, g2, b
         buf[rad0 + k + np.uint64(2)] = img[u3 * x + np.uint64(2)] * g2
         buf[sol0 + un] = geo[u3 * upad + ix]
         un += np.uint64(good & (not is_sat))
-    return np.int64(un), sat
+    return np.int64(un), sat, grazing
 
 
-@nb.njit(cache=True, nogil=True, error_model="numpy", boundscheck=False, fastmath={"nsz", "contract"})
+@nb.njit(_SUMS_SIG, cache=True, nogil=True, error_model="numpy", boundscheck=False, fastmath={"nsz", "contract"})
 def _sphere_texel_sums_kernel(image, saturated, u_tab, v_tab, du_tab, dv_tab, j_tab, pix_sr1, rot, centre, radius,
                               ray0_cross, x0, y0, nx, ny, step, cos_limit, inv_refl, face_size, texel_sr, wsum, acc,
                               centroids):
@@ -87,15 +94,14 @@ def _sphere_texel_sums_kernel(image, saturated, u_tab, v_tab, du_tab, dv_tab, j_
         lo, hi = _row_pass(u_tab, v_tab, du_tab, dv_tab, j_tab, iy, sep, ones, cx, cy, cz, cc, g, geo, pad, state)
         m = hi - lo
         st_span = state[:m]
-        for ix in range(m):
-            grazing += st_span[ix] == 1
         img = image[y].reshape(image.shape[1] * 3)
         xs = x0 + lo * step
         if has_sat:
-            n, s = _compact_row(st_span, geo, pad, img, saturated[y], True, xs, step, g0, g1, g2, buf, cap, n)
+            n, s, gr = _compact_row(st_span, geo, pad, img, saturated[y], True, xs, step, g0, g1, g2, buf, cap, n)
             sat += s
         else:
-            n, _ = _compact_row(st_span, geo, pad, img, no_sat, False, xs, step, g0, g1, g2, buf, cap, n)
+            n, _, gr = _compact_row(st_span, geo, pad, img, no_sat, False, xs, step, g0, g1, g2, buf, cap, n)
+        grazing += gr
         o = 0
         while n - o >= BIN_BLOCK:
             bad = bin_block(bd, br, bs, True, o, BIN_BLOCK, face_size, texel_sr, wf, af, scratch)

@@ -81,24 +81,36 @@ def footprint_grid(box: tuple[int, int, int, int], step: int) -> tuple[np.ndarra
     return xs.ravel(), ys.ravel()
 
 
+# Rim directions of a sphere's silhouette cone, 32 around it (sphere_bbox).
+_RIM_COS = np.cos(np.linspace(0, 2 * np.pi, 32, endpoint=False))
+_RIM_SIN = np.sin(np.linspace(0, 2 * np.pi, 32, endpoint=False))
+
+
 def sphere_bbox(centre_cam: np.ndarray, radius_m: float, intr: Intrinsics) -> tuple[int, int, int, int] | None:
     """Conservative pixel bbox (x0, y0, x1, y1), end-exclusive, of a camera-frame sphere; None if unseen."""
-    c = np.asarray(centre_cam, dtype=np.float64)
-    dist = float(np.linalg.norm(c))
-    if dist <= radius_m * 1.0001 or c[2] <= -radius_m:
+    cx, cy, cz = (float(a) for a in np.asarray(centre_cam, dtype=np.float64))
+    dist = math.sqrt(cx * cx + cy * cy + cz * cz)
+    if dist <= radius_m * 1.0001 or cz <= -radius_m:
         return None
     # Silhouette cone: half angle asin(r/|c|). Sample its rim in 3-D and project (handles distortion).
     half = math.asin(min(radius_m / dist, 1.0))
-    axis = c / dist
-    if half > math.radians(80) or math.acos(max(min(axis[2], 1.0), -1.0)) + half > math.radians(89):
+    ax, ay, az = cx / dist, cy / dist, cz / dist
+    if half > math.radians(80) or math.acos(max(min(az, 1.0), -1.0)) + half > math.radians(89):
         return (0, 0, intr.width, intr.height)  # fills the view or near its edge: take the whole frame
-    ref = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    u = np.cross(axis, ref)
-    u /= np.linalg.norm(u)
-    v = np.cross(axis, u)
-    ang = np.linspace(0, 2 * np.pi, 32, endpoint=False)
+    # u = axis x ref (ref the x or y axis, whichever is further from the axis), v = axis x u
+    if abs(ax) < 0.9:
+        ux, uy, uz = 0.0, az, -ay
+    else:
+        ux, uy, uz = -az, 0.0, ax
+    norm = math.sqrt(ux * ux + uy * uy + uz * uz)
+    ux, uy, uz = ux / norm, uy / norm, uz / norm
+    vx, vy, vz = ay * uz - az * uy, az * ux - ax * uz, ax * uy - ay * ux
     # Rim directions at the cone's half angle, pushed out by 3 % for the polygon's chords.
-    rim = (np.cos(half) * axis[None, :] + np.sin(half) * 1.03 * (np.cos(ang)[:, None] * u + np.sin(ang)[:, None] * v))
+    ch, sh = math.cos(half), math.sin(half) * 1.03
+    rim = np.empty((32, 3))
+    rim[:, 0] = ch * ax + sh * (_RIM_COS * ux + _RIM_SIN * vx)
+    rim[:, 1] = ch * ay + sh * (_RIM_COS * uy + _RIM_SIN * vy)
+    rim[:, 2] = ch * az + sh * (_RIM_COS * uz + _RIM_SIN * vz)
     if intr.has_distortion:
         pts, _ = cv2.projectPoints(rim.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), intr.camera_matrix, intr.dist_coeffs)
         pts = pts.reshape(-1, 2)
