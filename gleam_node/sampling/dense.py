@@ -73,7 +73,7 @@ def _ray_tables(intr: Intrinsics, box, step, centre_cam):
     (ny, 1)) without distortion or skew, else full (ny, nx); du, dv (the same shapes): their
     offsets from a reference ray p0 = (u0, v0, 1), the ray through the ball's centre when it is in
     front of the camera, taken in float64 before rounding, so that float32 geometry sees the ball's
-    own small angles exactly (``dense_kernels._row_geometry``)."""
+    own small angles exactly (``dense_kernels._pixel_geometry``)."""
     gx0, gy0, nx, ny = _grid_axes(box, step)
     k = intr.camera_matrix
     j_tab = None
@@ -97,9 +97,9 @@ def _ray_tables(intr: Intrinsics, box, step, centre_cam):
         else:
             u_tab, v_tab = u_ax.reshape(1, nx), v_ax.reshape(ny, 1)
     c = np.asarray(centre_cam, np.float64)
-    if c[2] > 0.0:
+    if c[2] > 0.2 * np.linalg.norm(c):
         u0, v0 = c[0] / c[2], c[1] / c[2]
-    else:  # beside or behind the camera (near the ball): the grid's middle
+    else:  # far off the axis, beside or behind the camera (a near ball): the grid's middle
         u0, v0 = 0.5 * (u_tab.min() + u_tab.max()), 0.5 * (v_tab.min() + v_tab.max())
     ray0_cross = np.cross(c, np.array([u0, v0, 1.0]))
     f32 = np.float32
@@ -208,7 +208,7 @@ def sphere_dense_reference(image, saturated, rot, centre_cam, radius, intr: Intr
 def _dense_block(u_g, v_g, du_g, dv_g, j_g, c, cc, radius, consts, nx):
     """(ix, iy, directions (n, 3) float32, solid angles (n,) float32, grazing count) of the usable
     pixels of one block of rows (u_g, v_g, du_g, dv_g: (rows | 1, nx | 1) float32 tables), with
-    ``dense_kernels._row_geometry``'s operations."""
+    ``dense_kernels._pixel_geometry``'s operations."""
     cx, cy, cz = (float(a) for a in c)
     u64 = u_g.astype(np.float64)
     v64 = v_g.astype(np.float64)

@@ -26,8 +26,9 @@ def _pixel_geometry(u, v, du, dv, w_pix, g):
     # r of the centre c: w = c x p / |p| (c x p = c x p0 + c x (du, dv, 0), p0 the tables' reference
     # ray, du, dv the offsets from it) has |w|^2 = |c|^2 - (ray.c)^2, so disc = r^2 - |w|^2, the hit
     # t = ray.c - sqrt(disc), hit - c = -(ray x w) - ray sqrt(disc) and cos(incidence) = sqrt(disc) / r.
-    # Offsets instead of rays keep float32 exact to ~1e-7 however far the ball (one 20000 radii away
-    # spans 1e-4 rad, near float32's resolution of a ray): no differences of large numbers.
+    # Offsets instead of rays keep float32 within ~2e-7 rad of float64 however far the ball (one
+    # 20000 radii away spans 1e-4 rad, near float32's resolution of a ray): no differences of large
+    # numbers (towards the rim ~7e-7 / cos(incidence): sqrt(disc) carries the rounding of disc).
     (k1, k2, k3, cx, cy, cz, r2, inv_r, cos_limit, pix_sr, r00, r01, r02, r10, r11, r12, r20, r21, r22) = g
     one = np.float32(1.0)
     zero = np.float32(0.0)
@@ -55,8 +56,9 @@ def _pixel_geometry(u, v, du, dv, w_pix, g):
             np.int8(hit) * (np.int8(1) + np.int8(good)))
 
 
-# The row loops, vectorised by LLVM (8 lanes of float32), write every pixel's values (used only
-# where the state is 2). No fastmath: dense.sphere_dense_reference's float32 numpy gives the same.
+# The row loops, vectorised by LLVM (16 lanes of float32 with AVX-512, 8 with AVX2), write every
+# pixel's values (used only where the state is 2). No fastmath (no fused multiply-adds, no
+# reordering): dense.sphere_dense_reference's float32 numpy computes the same values, bit for bit.
 @nb.njit(cache=True, nogil=True, error_model="numpy")
 def _row_geometry_separable(u_row, du_row, v, dv, g, dx, dy, dz, sa, state):
     prefer_wide_vectors()
@@ -102,7 +104,7 @@ def _row_span(u_row, v, cx, cy, cz, cc):
 def _kernel_setup(u_tab, j_tab, saturated, pix_sr1, rot, centre, radius, ray0_cross, step, cos_limit):
     # What the whole-frame sphere kernels derive from their arguments (see _sphere_dense_kernel):
     # separable tables?, the Jacobian's stand-in (ones), a saturation mask?, the centre and
-    # |c|^2 - r^2 (float64, for _row_span), and _row_geometry's float32 constants: c x p0, c, r^2,
+    # |c|^2 - r^2 (float64, for _row_span), and _pixel_geometry's float32 constants: c x p0, c, r^2,
     # 1 / r, the grazing limit, a grid pixel's solid angle on the axis and the rotation.
     cx, cy, cz = centre[0], centre[1], centre[2]
     f = np.float32
@@ -139,10 +141,10 @@ def _sphere_dense_kernel(image, saturated, u_tab, v_tab, du_tab, dv_tab, j_tab, 
     # distortion) or full (ny, nx); du_tab/dv_tab (the same shapes): their offsets from a reference
     # ray p0 = (u0, v0, 1), ray0_cross = c x p0 (sphere_kernel_inputs). A pixel's solid angle on the
     # axis: pix_sr1 = 1 / (fx fy), or with distortion pix_sr1 times j_tab (ny, nx), the
-    # undistortion's Jacobian (empty: none). Per row: the geometry (vectorised, _row_geometry), then
+    # undistortion's Jacobian (empty: none). Per row: the geometry (vectorised, _row_pass), then
     # compaction of the usable pixels.
     sep, ones, has_sat, cx, cy, cz, cc, g = _kernel_setup(u_tab, j_tab, saturated, pix_sr1, rot, centre, radius,
-                                                                 ray0_cross, step, cos_limit)
+                                                          ray0_cross, step, cos_limit)
     pad = nx + 24
     geo = np.empty(4 * pad, np.float32)
     state = np.empty(nx, np.int8)
