@@ -50,8 +50,11 @@ def prefer_wide_vectors(typingctx):
     effect on CPUs without AVX-512; the results are the same (no reassociation)."""
 
     def codegen(context, builder, sig, args):
-        # A string attribute: llvmlite's FunctionAttributes.add accepts only the names it knows.
-        set.add(builder.function.attributes, '"prefer-vector-width"="512"')
+        # A string attribute: llvmlite's FunctionAttributes.add accepts only the names it knows, so
+        # it goes into the underlying set; an llvmlite without that set just keeps LLVM's default.
+        attributes = builder.function.attributes
+        if isinstance(attributes, set):
+            set.add(attributes, '"prefer-vector-width"="512"')
         return context.get_dummy_value()
 
     return types.none(), codegen
