@@ -190,8 +190,8 @@ def _splat_footprint(wsum, acc, centroids, f, row, col, w, area_texels, face_siz
                 continue
             jj = min(max(j, 0), last)
             ww = w * (ox * oy * inv_area)
-            _add_to_texel(wsum, acc, (f * face_size + ii) * face_size + jj, centroids, ww, ww * r0, ww * r1, ww * r2,
-                     ww * row, ww * col)
+            _add_to_texel(wsum, acc, (f * face_size + ii) * face_size + jj, centroids, ww, ww * r0, ww * r1,
+                          ww * r2, ww * row, ww * col)
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
