@@ -10,9 +10,6 @@ size suits the ball (``ballpose.still_face_size``: its texels about the ball's p
 centre), composition uses a one-texel IDW radius, and ``write_previews`` adds two tone-mapped
 pictures beside the usual outputs: ``equirect.png`` (the unwrapped map) and ``preview.png`` (the
 photo's ball, the ball re-rendered from the map, and the unwrapped map).
-
-Also here: ``check_target_outline`` (a marker target whose projected sphere has no silhouette edge
-in the image is probably misplaced: warn once, with the measured score).
 """
 
 from __future__ import annotations
@@ -26,7 +23,7 @@ import time
 import numpy as np
 
 from gleam_node.pose import ballpose
-from gleam_node.pose.ballfinder import BallNotFound, BallTracker, cone_outline, outline_score, parse_ball_spec
+from gleam_node.pose.ballfinder import BallNotFound, BallTracker, parse_ball_spec
 from gleam_node.pose.target import SphereObject, Target
 from gleam_node.pose.tracking import Pose
 
@@ -35,7 +32,6 @@ log = logging.getLogger(__name__)
 STILL_RADIUS_TEXELS = 1
 STILL_MAX_STORE_SAMPLES = 2_000_000  # a 16-megapixel photo of a ball filling it has ~10 M; skip beyond
 GIVEN_MIN_SCORE = 0.3  # a given circle scoring less is warned about (but used)
-OUTLINE_MIN_SCORE = 0.3  # a target whose projected outline has less edge support is warned about
 PREVIEW_TILE_PX = 320
 
 
@@ -152,27 +148,3 @@ def still_policy(policy, radius_px: float):
     """The policy for a still photo of a ball of ``radius_px``: every pixel, a face size to match, radius 1."""
     return dataclasses.replace(policy, face_size=ballpose.still_face_size(radius_px), skip_pixels=0,
                                radius_texels=STILL_RADIUS_TEXELS)
-
-
-def check_target_outline(frame, pose, target, intr) -> float | None:
-    """Edge support (0-1) of a sphere target's projected outline in ``frame``, or None (not a sphere,
-    no pose, or the outline leaves the frame)."""
-    import cv2
-
-    obj = target.obj
-    if not pose.ok or not isinstance(obj, SphereObject):
-        return None
-    rot = cv2.Rodrigues(np.asarray(pose.rvec, dtype=np.float64))[0]
-    centre = rot @ obj.centre_m + np.asarray(pose.tvec, dtype=np.float64)
-    dist = float(np.linalg.norm(centre))
-    if dist <= obj.radius_m or centre[2] <= 0:
-        return None
-    pts = cone_outline(centre / dist, math.asin(obj.radius_m / dist), intr, n=90)
-    h, w = frame.image.shape[:2]
-    if pts[:, 0].min() < 0 or pts[:, 1].min() < 0 or pts[:, 0].max() > w - 1 or pts[:, 1].max() > h - 1:
-        return None
-    cx, cy = pts.mean(axis=0)
-    r = float(np.mean(np.hypot(pts[:, 0] - cx, pts[:, 1] - cy)))
-    if r < 6:
-        return None
-    return outline_score(frame.image, float(cx), float(cy), r)

@@ -630,7 +630,7 @@ class NodeRuntime:
         times["sampling"] = (time.perf_counter() - t1) * 1e3
         if not self._outline_checked:
             self._outline_checked = True
-            from gleam_node.ballmode import OUTLINE_MIN_SCORE, check_target_outline
+            from gleam_node.pose.ballfinder import OUTLINE_MIN_SCORE, check_target_outline
 
             score = check_target_outline(frame, pose, self.target, intr)
             if score is not None and score < OUTLINE_MIN_SCORE:

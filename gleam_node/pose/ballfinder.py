@@ -22,7 +22,8 @@ mirror ball looks like:
 
 ``find_ball`` returns the best ``BallCircle`` or raises ``BallNotFound`` naming the best candidate
 and its score. ``BallTracker`` refines the last circle first in live runs, and searches the whole
-frame only when the tracked circle stops looking like a ball.
+frame only when the tracked circle stops looking like a ball. ``check_target_outline`` scores the
+same silhouette edge where a marker target's sphere projects (a misplaced ``[object]`` has none).
 
 Coordinates: pixels, the centre of pixel (0, 0) at (0, 0), x right, y down.
 """
@@ -36,11 +37,14 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from gleam_node.pose.target import SphereObject
+
 log = logging.getLogger(__name__)
 
 SEARCH_MAX_PX = 800  # candidate search size (refinement always runs at full resolution)
 MIN_RADIUS_PX = 8.0
 MIN_SCORE = 0.4  # below: "no convincing ball"
+OUTLINE_MIN_SCORE = 0.3  # a marker target whose projected outline has less edge support is warned about
 TRACK_MIN_SCORE = 0.35  # a tracked circle is kept while it scores at least this
 MAX_CANDIDATES = 32
 MIN_INSIDE_FRACTION = 0.6  # of the rim inside the frame
@@ -641,3 +645,27 @@ class BallTracker:
         self.last = None
         self.last = find_ball(image, intrinsics=intrinsics, min_score=self.min_score)
         return self.last
+
+
+def check_target_outline(frame, pose, target, intr) -> float | None:
+    """Edge support (0-1) of a sphere target's projected outline in ``frame``, or None (not a sphere,
+    no pose, or the outline leaves the frame). A marker target whose sphere has no silhouette edge
+    where it projects is probably misplaced (the node warns once below OUTLINE_MIN_SCORE)."""
+    obj = target.obj
+    if not pose.ok or not isinstance(obj, SphereObject):
+        return None
+    rot = cv2.Rodrigues(np.asarray(pose.rvec, dtype=np.float64))[0]
+    centre = rot @ obj.centre_m + np.asarray(pose.tvec, dtype=np.float64)
+    dist = float(np.linalg.norm(centre))
+    if dist <= obj.radius_m or centre[2] <= 0:
+        return None
+    pts = cone_outline(centre / dist, math.asin(obj.radius_m / dist), intr, n=90)
+    h, w = frame.image.shape[:2]
+    if pts[:, 0].min() < 0 or pts[:, 1].min() < 0 or pts[:, 0].max() > w - 1 or pts[:, 1].max() > h - 1:
+        return None
+    cx, cy = pts.mean(axis=0)
+    r = float(np.mean(np.hypot(pts[:, 0] - cx, pts[:, 1] - cy)))
+    if r < 6:
+        return None
+    return outline_score(frame.image, float(cx), float(cy), r)
+

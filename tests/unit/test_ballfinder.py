@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from gleam_node import ballphoto
-from gleam_node.ballmode import BallMode, check_target_outline
+from gleam_node.ballmode import BallMode
 from gleam_node.capture.frame import Frame
 from gleam_node.capture.intrinsics import intrinsics_from_fov
 from gleam_node.mapping.compose import compose_cubemap
@@ -142,8 +142,8 @@ def test_target_outline_check_scores_placed_and_misplaced_spheres(environments):
                       np.ones(3, np.float32))
 
     pose = Pose(np.zeros(3), np.zeros(3), True)
-    assert check_target_outline(frame, pose, target(centre), intr) > 0.8
-    assert check_target_outline(frame, pose, target(centre + np.array([2.5, 0.0, 0.0])), intr) < 0.3
+    assert ballfinder.check_target_outline(frame, pose, target(centre), intr) > 0.8
+    assert ballfinder.check_target_outline(frame, pose, target(centre + np.array([2.5, 0.0, 0.0])), intr) < 0.3
 
 
 def test_no_samples_reasons_name_the_cause():
