@@ -21,7 +21,7 @@ from gleam_node.sampling.dense_kernels import _SIG, _kernel_setup, _row_pass
 
 # _sphere_dense_kernel's inputs, then _texel_mean_kernel's outputs: compiled (or loaded from the
 # cache) on import, so ``python -m gleam_node.fast_start`` warms it too.
-_SUMS_SIG = nb.types.UniTuple(nb.int64, 4)(*_SIG.args[:19], nb.int64, nb.types.Array(nb.float64, 1, "C", readonly=True),
+_SUMS_SIG = nb.types.UniTuple(nb.int64, 4)(*_SIG.args[:-4], nb.int64, nb.types.Array(nb.float64, 1, "C", readonly=True),
                                            nb.float64[:, ::1], nb.float64[:, :, ::1], nb.boolean)
 
 
@@ -61,17 +61,12 @@ def _compact_row(state, geo, pad, img, sat_row, has_sat, x0, step, g0, g1, g2, b
 
 
 @nb.njit(_SUMS_SIG, cache=True, nogil=True, error_model="numpy", boundscheck=False, fastmath={"nsz", "contract"})
-def _sphere_texel_sums_kernel(image, saturated, u_tab, v_tab, du_tab, dv_tab, j_tab, pix_sr1, rot, centre, radius,
-                              ray0_cross, x0, y0, nx, ny, step, cos_limit, inv_refl, face_size, texel_sr, wsum, acc,
-                              centroids):
+def _sphere_texel_sums_kernel(image, saturated, u_tab, v_tab, du_tab, dv_tab, j_tab, consts, centre, radius, x0, y0,
+                              nx, ny, step, inv_refl, face_size, texel_sr, wsum, acc, centroids):
     # The arguments of _sphere_dense_kernel up to inv_refl, then those of _texel_mean_kernel.
     # Returns (samples, grazing, saturated, index of the first non-finite sample or -1).
-    sep, ones, has_sat, cx, cy, cz, cc, g = _kernel_setup(u_tab, j_tab, saturated, pix_sr1, rot, centre, radius,
-                                                          ray0_cross, step, cos_limit)
-    # One row buffer, rows padded off multiples of 4 KiB (no false store/load address aliasing).
-    pad = nx + 24
-    geo = np.empty(4 * pad, np.float32)
-    state = np.empty(nx, np.int8)
+    rows, geo, pad, state, has_sat = _kernel_setup(u_tab, v_tab, du_tab, dv_tab, j_tab, saturated, consts, centre,
+                                                   radius)
     cap = BIN_BLOCK + nx
     # One flat sample buffer (see _compact_row), viewed as bin_block's (cap, 3), (cap, 3), (cap,).
     buf = np.empty(7 * cap, np.float32)
@@ -91,7 +86,7 @@ def _sphere_texel_sums_kernel(image, saturated, u_tab, v_tab, du_tab, dv_tab, j_
     sat = 0
     for iy in range(ny):
         y = y0 + iy * step
-        lo, hi = _row_pass(u_tab, v_tab, du_tab, dv_tab, j_tab, iy, sep, ones, cx, cy, cz, cc, g, geo, pad, state)
+        lo, hi = _row_pass(rows, iy)
         m = hi - lo
         st_span = state[:m]
         img = image[y].reshape(image.shape[1] * 3)

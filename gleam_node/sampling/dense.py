@@ -107,23 +107,32 @@ def _ray_tables(intr: Intrinsics, box, step, centre_cam):
             j_tab, float(pix_sr1), ray0_cross)
 
 
+def _geometry_constants(rot, centre_cam, radius, ray0_cross, cos_limit, pix_sr) -> np.ndarray:
+    """``dense_kernels._pixel_geometry``'s float32 constants, the kernels' and the numpy reference's:
+    c x p0 (3), the centre (3), r^2, 1 / r, the grazing limit cos, a grid pixel's solid angle on the
+    axis, then the rotation row by row (9)."""
+    c = np.asarray(centre_cam, np.float64)
+    return np.concatenate([np.asarray(ray0_cross, np.float64), c, [radius * radius, 1.0 / radius, cos_limit, pix_sr],
+                           np.asarray(rot, np.float64).ravel()]).astype(np.float32)
+
+
 def sphere_kernel_inputs(image, saturated, rot, centre_cam, radius, intr: Intrinsics, box, step, cos_limit,
                          reflectance) -> tuple:
     """The arguments of the whole-frame sphere kernels (``dense_kernels._sphere_dense_kernel`` up to
     its outputs; the fused photo -> map kernel takes the same): image, saturation mask, ray tables
-    (``_ray_tables``), pixel solid angle, pose, grid and 1 / reflectance, typed and contiguous as
-    the kernels want."""
+    (``_ray_tables``), the geometry's constants (``_geometry_constants``), the centre and radius in
+    float64, the grid and 1 / reflectance, typed and contiguous as the kernels want."""
     gx0, gy0, nx, ny, u_tab, v_tab, du_tab, dv_tab, j_tab, pix_sr1, ray0_cross = _ray_tables(intr, box, step,
                                                                                             centre_cam)
     if j_tab is None:
         j_tab = np.zeros((0, 0), np.float32)
+    consts = _geometry_constants(rot, centre_cam, radius, ray0_cross, cos_limit, pix_sr1 * step * step)
     sat_mask = saturated if saturated is not None else np.zeros((0, 0), bool)
     inv_refl = (1.0 / np.asarray(reflectance, dtype=np.float64)).astype(np.float32)
     img = image if image.dtype == np.float32 and image.flags.c_contiguous else np.ascontiguousarray(image, np.float32)
     c = np.ascontiguousarray
-    return (img, c(sat_mask), c(u_tab), c(v_tab), c(du_tab), c(dv_tab), c(j_tab), pix_sr1, c(rot, np.float64),
-            c(centre_cam, np.float64), float(radius), ray0_cross, int(gx0), int(gy0), int(nx), int(ny), int(step),
-            float(cos_limit), inv_refl)
+    return (img, c(sat_mask), c(u_tab), c(v_tab), c(du_tab), c(dv_tab), c(j_tab), consts, c(centre_cam, np.float64),
+            float(radius), int(gx0), int(gy0), int(nx), int(ny), int(step), inv_refl)
 
 
 def rejected_counts(grazing: int, saturated: int) -> dict:
@@ -143,7 +152,7 @@ def sphere_dense(image, saturated, rot, centre_cam, radius, intr: Intrinsics, bo
     Row-major pixel order; the grid is anchored at pixel (0, 0) as in ``footprint_grid``.
     """
     args = sphere_kernel_inputs(image, saturated, rot, centre_cam, radius, intr, box, step, cos_limit, reflectance)
-    m = args[14] * args[15]  # nx * ny
+    m = args[12] * args[13]  # nx * ny
     pixels = np.empty((m, 2), np.int32)
     directions = np.empty((m, 3), np.float32)
     radiance = np.empty((m, 3), np.float32)
@@ -170,10 +179,7 @@ def sphere_dense_reference(image, saturated, rot, centre_cam, radius, intr: Intr
     gx0, gy0, nx, ny, u_g, v_g, du_g, dv_g, j_g, pix_sr1, ray0_cross = _ray_tables(intr, box, step, centre_cam)
     img = np.asarray(image)
     c = np.asarray(centre_cam, np.float64)
-    f32 = np.float32
-    rot32 = np.asarray(rot, np.float64).astype(f32)
-    consts = (ray0_cross.astype(f32), c.astype(f32), f32(radius * radius), f32(1.0 / radius), f32(cos_limit),
-              f32(pix_sr1 * step * step), rot32)
+    consts = _geometry_constants(rot, c, radius, ray0_cross, cos_limit, pix_sr1 * step * step)
     cc = float(c @ c) - radius * radius
     inv_refl = (1.0 / np.asarray(reflectance, dtype=np.float64)).astype(np.float32)
     parts, grazing, sat = [], 0, 0
@@ -223,7 +229,8 @@ def _dense_block(u_g, v_g, du_g, dv_g, j_g, c, cc, radius, consts, nx):
         return t[iy if t.shape[0] > 1 else 0, ix if t.shape[1] > 1 else 0]
 
     u, v, du, dv = at(u_g), at(v_g), at(du_g), at(dv_g)
-    (k1, k2, k3), (fx, fy, fz), r2, inv_r, cos_limit, pix_sr, r = consts
+    k1, k2, k3, fx, fy, fz, r2, inv_r, cos_limit, pix_sr = consts[:10]
+    r = consts[10:].reshape(3, 3)
     one, zero, two = np.float32(1.0), np.float32(0.0), np.float32(2.0)
     inv = one / np.sqrt(u * u + v * v + one)
     rx, ry, rz = u * inv, v * inv, inv

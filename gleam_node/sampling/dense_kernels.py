@@ -13,9 +13,9 @@ from gleam_node.sampling.llvm_ops import prefer_wide_vectors
 
 _F32_2D = nb.float32[:, ::1]
 _SIG = nb.types.UniTuple(nb.int64, 3)(
-    nb.float32[:, :, ::1], nb.boolean[:, ::1], _F32_2D, _F32_2D, _F32_2D, _F32_2D, _F32_2D, nb.float64,
-    nb.float64[:, ::1], nb.float64[::1], nb.float64, nb.float64[::1], nb.int64, nb.int64, nb.int64, nb.int64,
-    nb.int64, nb.float64, nb.float32[::1], nb.int32[:, ::1], nb.float32[:, ::1], nb.float32[:, ::1], nb.float32[::1],
+    nb.float32[:, :, ::1], nb.boolean[:, ::1], _F32_2D, _F32_2D, _F32_2D, _F32_2D, _F32_2D, nb.float32[::1],
+    nb.float64[::1], nb.float64, nb.int64, nb.int64, nb.int64, nb.int64, nb.int64, nb.float32[::1],
+    nb.int32[:, ::1], nb.float32[:, ::1], nb.float32[:, ::1], nb.float32[::1],
 )
 
 
@@ -101,26 +101,31 @@ def _row_span(u_row, v, cx, cy, cz, cc):
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _kernel_setup(u_tab, j_tab, saturated, pix_sr1, rot, centre, radius, ray0_cross, step, cos_limit):
+def _kernel_setup(u_tab, v_tab, du_tab, dv_tab, j_tab, saturated, consts, centre, radius):
     # What the whole-frame sphere kernels derive from their arguments (see _sphere_dense_kernel):
-    # separable tables?, the Jacobian's stand-in (ones), a saturation mask?, the centre and
-    # |c|^2 - r^2 (float64, for _row_span), and _pixel_geometry's float32 constants: c x p0, c, r^2,
-    # 1 / r, the grazing limit, a grid pixel's solid angle on the axis and the rotation.
+    # rows = what _row_pass reads (the tables, whether they are separable, the Jacobian's stand-in
+    # (ones), the centre and |c|^2 - r^2 in float64 for _row_span, _pixel_geometry's constants as
+    # scalars, and the row buffer: geo (directions x, y, z and solid angles, pad apart; rows padded
+    # off multiples of 4 KiB, no false store/load address aliasing) and state), then geo, pad and
+    # state themselves, and whether there is a saturation mask.
+    nx = u_tab.shape[1]
     cx, cy, cz = centre[0], centre[1], centre[2]
-    f = np.float32
-    g = (f(ray0_cross[0]), f(ray0_cross[1]), f(ray0_cross[2]), f(cx), f(cy), f(cz), f(radius * radius),
-         f(1.0 / radius), f(cos_limit), f(pix_sr1 * step * step), f(rot[0, 0]), f(rot[0, 1]), f(rot[0, 2]),
-         f(rot[1, 0]), f(rot[1, 1]), f(rot[1, 2]), f(rot[2, 0]), f(rot[2, 1]), f(rot[2, 2]))
-    return (u_tab.shape[0] == 1, np.ones(u_tab.shape[1], np.float32), saturated.shape[0] > 0, cx, cy, cz,
-            cx * cx + cy * cy + cz * cz - radius * radius, g)
+    g = (consts[0], consts[1], consts[2], consts[3], consts[4], consts[5], consts[6], consts[7], consts[8], consts[9],
+         consts[10], consts[11], consts[12], consts[13], consts[14], consts[15], consts[16], consts[17], consts[18])
+    pad = nx + 24
+    geo = np.empty(4 * pad, np.float32)
+    state = np.empty(nx, np.int8)
+    rows = (u_tab, v_tab, du_tab, dv_tab, j_tab, u_tab.shape[0] == 1, np.ones(nx, np.float32), cx, cy, cz,
+            cx * cx + cy * cy + cz * cz - radius * radius, g, geo, pad, state)
+    return rows, geo, pad, state, saturated.shape[0] > 0
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _row_pass(u_tab, v_tab, du_tab, dv_tab, j_tab, iy, sep, ones, cx, cy, cz, cc, g, geo, pad, state):
+def _row_pass(rows, iy):
     # Row iy's geometry over the pixels that can see the ball (separable rays; else the whole row:
-    # the others are misses either way) into geo (directions x, y, z and solid angles, pad apart)
-    # and state. u and du are shared by all rows when separable; ones: the Jacobian's stand-in.
-    # Returns the pixels' range [lo, hi) in the row.
+    # the others are misses either way) into the row buffer (_kernel_setup). u and du are shared by
+    # all rows when separable. Returns the pixels' range [lo, hi) in the row.
+    u_tab, v_tab, du_tab, dv_tab, j_tab, sep, ones, cx, cy, cz, cc, g, geo, pad, state = rows
     if sep:
         lo, hi = _row_span(u_tab[0], v_tab[iy, 0], cx, cy, cz, cc)
         m = hi - lo
@@ -134,26 +139,22 @@ def _row_pass(u_tab, v_tab, du_tab, dv_tab, j_tab, iy, sep, ones, cx, cy, cz, cc
 
 
 @nb.njit(_SIG, cache=True, nogil=True)
-def _sphere_dense_kernel(image, saturated, u_tab, v_tab, du_tab, dv_tab, j_tab, pix_sr1, rot, centre, radius,
-                         ray0_cross, x0, y0, nx, ny, step, cos_limit, inv_refl, pixels, directions, radiance,
-                         solid_angle):
+def _sphere_dense_kernel(image, saturated, u_tab, v_tab, du_tab, dv_tab, j_tab, consts, centre, radius, x0, y0, nx,
+                         ny, step, inv_refl, pixels, directions, radiance, solid_angle):
     # u_tab/v_tab: normalised image coordinates, either separable ((1, nx) and (ny, 1), no
     # distortion) or full (ny, nx); du_tab/dv_tab (the same shapes): their offsets from a reference
-    # ray p0 = (u0, v0, 1), ray0_cross = c x p0 (sphere_kernel_inputs). A pixel's solid angle on the
-    # axis: pix_sr1 = 1 / (fx fy), or with distortion pix_sr1 times j_tab (ny, nx), the
+    # ray p0 = (u0, v0, 1); consts: dense._geometry_constants (c x p0 among them). A pixel's solid
+    # angle on the axis is in consts; with distortion each pixel's is that times j_tab (ny, nx), the
     # undistortion's Jacobian (empty: none). Per row: the geometry (vectorised, _row_pass), then
     # compaction of the usable pixels.
-    sep, ones, has_sat, cx, cy, cz, cc, g = _kernel_setup(u_tab, j_tab, saturated, pix_sr1, rot, centre, radius,
-                                                          ray0_cross, step, cos_limit)
-    pad = nx + 24
-    geo = np.empty(4 * pad, np.float32)
-    state = np.empty(nx, np.int8)
+    rows, geo, pad, state, has_sat = _kernel_setup(u_tab, v_tab, du_tab, dv_tab, j_tab, saturated, consts, centre,
+                                                   radius)
     n = 0
     grazing = 0
     sat = 0
     for iy in range(ny):
         y = y0 + iy * step
-        lo, hi = _row_pass(u_tab, v_tab, du_tab, dv_tab, j_tab, iy, sep, ones, cx, cy, cz, cc, g, geo, pad, state)
+        lo, hi = _row_pass(rows, iy)
         for ix in range(hi - lo):
             st = state[ix]
             if st == 0:
