@@ -1,7 +1,7 @@
 """Benchmark: what the maps keep of the light, the thesis's way against gleam's, in one run.
 
 Real HDR probes (St Peter's, Grace; ../shared/data) rendered as a mirror ball (radius 175 px) seen
-by a 1024x1024 pinhole camera on a static rig (``gleam_node.mirror_ball``), and a small
+by a 1024x1024 pinhole camera on a static rig (``gleam_node.photo.mirror_ball``), and a small
 sun (3° disk, 0.0086 sr) over a dim sky. Policy coverage-4 (800 samples per list, 32² faces, IDW
 radius 2) against ``coverage-4.thesis()`` (centre-out list with skip 2, own map from the list,
 IDW + nearest-neighbour fill). Four tables:
@@ -43,7 +43,7 @@ from gleam_node.mapping.store import SampleStore  # noqa: E402
 from gleam_node.outputs import metrics  # noqa: E402
 from gleam_node.policy import get_policy  # noqa: E402
 from gleam_node.sampling.frame import frame_seed, sample_frame, select_list  # noqa: E402
-from gleam_node.mirror_ball import log_luminance_correlation, render_mirror_ball  # noqa: E402
+from gleam_node.photo.mirror_ball import log_luminance_correlation, render_mirror_ball  # noqa: E402
 from protocol import decode_samples, encode_samples  # noqa: E402
 
 DATA = pathlib.Path(os.environ.get("GLEAM_SHARED_DATA") or ROOT.parent / "shared" / "data")

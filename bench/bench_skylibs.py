@@ -11,7 +11,7 @@ and 1024 px) go through
   - the whole ``gleam-node run --once`` CLI on the crop saved as float32 PFM (wall time of the
     process; it samples with the default 80° grazing limit).
 Each result is compared with the probe's own 64² cube map (texel means of its native 256² faces):
-log-luminance correlation (``gleam_node.mirror_ball.log_luminance_correlation``: solid-angle weighted),
+log-luminance correlation (``gleam_node.photo.mirror_ball.log_luminance_correlation``: solid-angle weighted),
 SH9 irradiance error (RMS over normals / RMS truth) and time (median of --repeats, single thread).
 
 skylibs' 'sphere' world has the ball's centre at -z, x right, y up; the probe frame here (gleam's
@@ -53,7 +53,7 @@ from gleam_node.outputs import metrics  # noqa: E402
 from gleam_node.pose.target import load_target  # noqa: E402
 from gleam_node.pose.tracking import Pose  # noqa: E402
 from gleam_node.sampling.frame import sample_frame  # noqa: E402
-from gleam_node.mirror_ball import log_luminance_correlation  # noqa: E402
+from gleam_node.photo.mirror_ball import log_luminance_correlation  # noqa: E402
 
 FACE_SIZE = 64
 PROBES = ("probes/grace_cross.hdr", "probes/stpeters_cross.hdr")

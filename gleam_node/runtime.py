@@ -296,7 +296,7 @@ class NodeRuntime:
         self.result: Any = None  # newest ComposeResult
         self._selection: Any = None
         self._tracker: Any = None
-        self._ball: Any = None  # gleam_node.ballmode.BallMode with --ball
+        self._ball: Any = None  # gleam_node.photo.ballmode.BallMode with --ball
         self._exif_photo: pathlib.Path | None = None  # intrinsics from this photo's EXIF
         self._no_samples_why = ""
         self._outline_checked = False
@@ -357,7 +357,7 @@ class NodeRuntime:
         self.scene = getattr(source, "scene", None)
         self._truth_gain = getattr(source, "colour_gain", None)  # synthetic: the scale of our own map
         if cfg.ball is not None:
-            from gleam_node.ballmode import STILL_MAX_STORE_SAMPLES, BallMode
+            from gleam_node.photo.ballmode import STILL_MAX_STORE_SAMPLES, BallMode
 
             # Still-photo mode: one image, or one bracket of photos merged into one frame (--bracket N).
             paths = getattr(source, "paths", None) or []
@@ -411,7 +411,7 @@ class NodeRuntime:
             self._exif_photo = None
         if self.intrinsics is None:
             if self.config.fov_deg is None:
-                return None  # --ball on a crop: gleam_node.ballmode decides
+                return None  # --ball on a crop: gleam_node.photo.ballmode decides
             self.intrinsics = intrinsics_from_fov(self.config.fov_deg, w, h)
         elif (self.intrinsics.width, self.intrinsics.height) != (w, h):
             self.intrinsics = self.intrinsics.for_size(w, h)

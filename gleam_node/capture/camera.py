@@ -56,7 +56,7 @@ RECONNECT_INTERVAL_S = 1.0
 
 # Sources named by a scheme ("synthetic:k=v,...") and the function that opens each, imported only
 # when used: a registry rather than an import of every special source into this general module.
-SOURCE_OPENERS = {"synthetic": "gleam_node.synthetic:open_synthetic"}
+SOURCE_OPENERS = {"synthetic": "gleam_node.synthetic.scene:open_synthetic"}
 
 
 def read_image(path: str | os.PathLike) -> np.ndarray:

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from gleam_node import ballphoto
+from gleam_node.photo import ballphoto
 from gleam_node.capture.exif import FULL_FRAME_DIAGONAL_MM, exif_bytes
 from gleam_node.capture.intrinsics import Intrinsics, intrinsics_from_fov
 from gleam_node.cli import main

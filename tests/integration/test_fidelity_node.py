@@ -20,7 +20,7 @@ from gleam_node.policy import get_policy
 from gleam_node.runtime import NodeRuntime, UpdateRecord
 from inproc_host import start_host  # tests/integration is on sys.path
 from gleam_node.outputs import metrics
-from gleam_node.mirror_ball import log_luminance_correlation, render_mirror_ball
+from gleam_node.photo.mirror_ball import log_luminance_correlation, render_mirror_ball
 
 
 def test_once_on_a_mirror_ball_photo_of_a_real_probe_gives_a_faithful_map(shared_data, tmp_path, capsys):

@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from gleam_node import ballphoto
-from gleam_node.ballmode import BallMode
+from gleam_node.photo import ballphoto
+from gleam_node.photo.ballmode import BallMode
 from gleam_node.capture.frame import Frame
 from gleam_node.capture.intrinsics import intrinsics_from_fov
 from gleam_node.mapping.compose import compose_cubemap

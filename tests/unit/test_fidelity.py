@@ -1,5 +1,5 @@
 """Light fidelity: dense sampling and its solid angles, coverage-first lists, energy-preserving
-composition, all checked against real probes rendered as a mirror ball (gleam_node.mirror_ball)."""
+composition, all checked against real probes rendered as a mirror ball (gleam_node.photo.mirror_ball)."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ from gleam_node.outputs import metrics
 from gleam_node.policy import get_policy
 from gleam_node.sampling import dense, order
 from gleam_node.sampling.frame import frame_seed, sample_frame, select_list
-from gleam_node.mirror_ball import log_luminance_correlation, render_mirror_ball
+from gleam_node.photo.mirror_ball import log_luminance_correlation, render_mirror_ball
 from gleam_node.sampling.samples import sphere_bbox
 from protocol import decode_samples, encode_samples
 

@@ -13,7 +13,7 @@ from gleam_node.capture.intrinsics import Intrinsics
 from gleam_node.mapping import compose
 from gleam_node.mapping.envmaps import load_environment
 from gleam_node.mapping.photo_map import sphere_frame_cubemap
-from gleam_node.mirror_ball import render_mirror_ball
+from gleam_node.photo.mirror_ball import render_mirror_ball
 from gleam_node.pose.tracking import Pose
 from gleam_node.sampling.frame import sample_frame
 

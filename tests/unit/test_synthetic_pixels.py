@@ -14,7 +14,7 @@ from gleam_node.pose.target import synthetic_target
 from gleam_node.pose.tracking import Pose
 from gleam_node.sampling.frame import sample_frame
 from gleam_node.synthetic import SyntheticCamera, SyntheticConfig
-from gleam_node.synthetic_pixels import area_sampled
+from gleam_node.synthetic.pixels import area_sampled
 
 
 def _sun_cone(cam):

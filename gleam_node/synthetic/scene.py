@@ -9,7 +9,7 @@ direction, four coloured walls, a warm lamp that can switch off at ``lamp_off_s`
 
 With a target file (``synthetic:target=FILE``, or ``gleam-node run --camera synthetic --target FILE``)
 the scene draws that target instead: its marker (dictionary, id, side) and its object, a sphere or a
-mesh (drawn by gleam_node.synthetic_mesh); the orbit then centres between the marker and the object.
+mesh (drawn by gleam_node.synthetic.mesh); the orbit then centres between the marker and the object.
 
 The ball's reflections look up the environment along the reflected direction and ignore the table,
 so ``ground_truth_radiance(d, t)`` is exactly what a perfect sampler sees along d (times the ball's
@@ -18,7 +18,7 @@ reflectance and the sensor's exposure, which the sampler divides out / the frame
 Rendering is vectorised: the paper and marker are drawn with one perspective warp supersampled 4x
 and box-filtered (so corners land with sub-pixel accuracy for ArUco), the ball analytically over its
 bounding box with pixels that average over their area where the light changes across them
-(gleam_node.synthetic_pixels; ``pixel_area=0`` for centre rays only), the rest is one colour (or the environment where rays point above the horizon).
+(gleam_node.synthetic.pixels; ``pixel_area=0`` for centre rays only), the rest is one colour (or the environment where rays point above the horizon).
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ from gleam_node.mapping import cubemap
 from gleam_node.capture.frame import CameraError, CameraSource, Frame, frame_from_rgb8
 from gleam_node.capture.colour import linear_to_srgb
 from gleam_node.capture.intrinsics import Intrinsics, intrinsics_from_fov
-from gleam_node.synthetic_pixels import area_sampled
+from gleam_node.synthetic.pixels import area_sampled
 from gleam_node.pose.target import (
     MeshObject,
     Target,
@@ -275,7 +275,7 @@ class SyntheticScene:
         self._draw_sky(image, rot, cam_pos, intrinsics, time_s)
         self._draw_paper(image, rot, tvec, kmat)
         if self.mesh_object is not None:
-            from gleam_node.synthetic_mesh import draw_mesh
+            from gleam_node.synthetic.mesh import draw_mesh
 
             draw_mesh(image, self.mesh_object, self.reflectance, self.environment, rot, tvec, intrinsics, time_s)
         else:
@@ -351,7 +351,7 @@ class SyntheticScene:
             rgb[valid] = self.environment.radiance(refl @ rot, time_s)  # R^T r for row vectors
             return rgb, valid
 
-        # Each pixel averages the light over its area, as a sensor's does (gleam_node.synthetic_pixels).
+        # Each pixel averages the light over its area, as a sensor's does (gleam_node.synthetic.pixels).
         values, drawn = area_sampled(shade, x0, y0, x1, y1, edge_ratio=None if self.pixel_area else np.inf)
         region = image[y0:y1, x0:x1]
         region[drawn] = values[drawn] * self.reflectance
