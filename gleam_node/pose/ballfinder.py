@@ -1,35 +1,31 @@
-"""Find a chrome ball's image circle in a photo: candidates, sub-pixel silhouette fit, mirror-ball score.
+"""Find a chrome ball's image circle in a photo: a pyramid search, physical evidence, a sub-pixel rim.
 
-Plain Hough circles pick TVs, plates and bricks, so every candidate is checked against what a
-mirror ball looks like:
+1. **Search** (``gleam_node.pose.ballsearch``) on one small level of the photo (at most 640 px on
+   its long side, so its cost does not grow with the photo): circle proposals by a radial-symmetry
+   vote of the edges, then every proposal is judged on a crop of the photo where its radius is
+   48 px, on what a mirror sphere looks like: a closed conic silhouette (the rim's steps continuous
+   all round), a disc that reflects a world (detail and range of log luminance), minified (more
+   detail than the photo around it), radially compressed towards the rim. A disc cut by the frame
+   counts only in a crop of a ball, and a circle inside a better one is one of its reflections.
+2. **Decision**: the best circle is taken only when the evidence is clear: its score at least
+   ``MIN_SCORE`` and the runner-up's below ``AMBIGUOUS_RATIO`` of it. Otherwise ``BallNotFound``
+   (or ``BallAmbiguous``) carries the best three circles (``choices``) for ``--ball X,Y,R``.
+3. **Refinement** at full resolution, near the rim only: along rays from the centre the radial
+   luminance profile is read (bilinear, quarter-pixel steps); the silhouette edge on each ray is the
+   outermost strong step of log luminance near the circle, placed to sub-pixel at the half level of
+   the *linear* profile; a robust (Tukey) circle fit, and with intrinsics the exact outline of a
+   sphere in perspective (a cone of rays: an ellipse off the optical axis), band by band.
 
-1. **Candidates** from ``cv2.HoughCircles`` (gradient and the stricter "ALT" variant) and from
-   circles fitted to Canny contours, on a display-referred grey image at most ``SEARCH_MAX_PX``
-   wide, plus one circle filling the frame (a crop of a ball).
-2. **Refinement**: along ``n`` rays from the candidate's centre the radial luminance profile is read
-   (bilinear, quarter-pixel steps); the silhouette edge on each ray is the steepest step of log
-   luminance near the circle, located to sub-pixel on the *linear* profile (the half-way point of a
-   blurred step is the edge; on sRGB or log values it would shift towards the dark side). A robust
-   (Tukey-weighted) geometric circle fit to those points follows, three times with a narrowing band.
-3. **Score** in [0, 1], the product of
-   - ``coverage``: the fraction of the rim (inside the frame) with a real edge on the fitted circle
-     (a strong *closed* edge; a textured patch or an arc of a larger shape has gaps);
-   - ``compression``: a mirror ball squeezes the world radially near its rim (a pixel at normalised
-     radius 0.85 spans about three times more angle radially than tangentially), so there the
-     radial gradients of log luminance dominate the tangential ones; a printed disc or a textured
-     plate shows no preference, a flat disc no gradients at all;
-   - ``texture``: the disc is not one flat colour (a reflected world has contrast).
-
-``find_ball`` returns the best ``BallCircle`` or raises ``BallNotFound`` naming the best candidate
-and its score. ``BallTracker`` refines the last circle first in live runs, and searches the whole
-frame only when the tracked circle stops looking like a ball. ``check_target_outline`` scores the
-same silhouette edge where a marker target's sphere projects (a misplaced ``[object]`` has none).
+``BallTracker`` refines the last circle first in live runs and searches again only when the tracked
+circle stops looking like a ball. ``check_target_outline`` scores the silhouette edge where a marker
+target's sphere projects (a misplaced ``[object]`` has none).
 
 Coordinates: pixels, the centre of pixel (0, 0) at (0, 0), x right, y down.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from dataclasses import dataclass, field
@@ -37,30 +33,37 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from gleam_node.pose import ballsearch
 from gleam_node.pose.target import SphereObject
 
 log = logging.getLogger(__name__)
 
-SEARCH_MAX_PX = 800  # candidate search size (refinement always runs at full resolution)
 MIN_RADIUS_PX = 8.0
-MIN_SCORE = 0.4  # below: "no convincing ball"
+MIN_SCORE = 0.05  # below: "no convincing ball" (the score multiplies closure twice, see ballsearch.judge)
+AMBIGUOUS_RATIO = 0.6  # a runner-up scoring this much of the best: not clearly one ball
+NEST_RATIO = 0.85  # a circle inside one scoring at least this much of it is taken as its reflection
+NEST_SLACK = 1.1  # ... when it lies within this many radii of its centre (a fit to a reflection can overhang)
+CROP_FILL_FRACTION = 0.6  # a circle this wide (of the short side) may be a crop of a ball, cut by the frame
 OUTLINE_MIN_SCORE = 0.3  # a marker target whose projected outline has less edge support is warned about
-TRACK_MIN_SCORE = 0.35  # a tracked circle is kept while it scores at least this
-MAX_CANDIDATES = 32
-MIN_INSIDE_FRACTION = 0.6  # of the rim inside the frame
-OUTERMOST_FRACTION = 0.15
-COARSE_OUTERMOST_FRACTION = 1.0
-PASSES_PER_BAND = 5
-POLISH_STEP = 0.02
-COARSE_BANDS = (0.2, 0.08)
-FULL_FITS = 10
-DETAIL_MEDIAN = 0.03  # median fine detail / mean (display values) of a disc that counts as fully detailed
-HALF_LEVEL_MIN_STEP = 0.08
-HALF_LEVEL_OUTSIDE_PX = (1.25, 2.75)  # the background reference, beyond the expected outline  # log luminance change that counts as leaving the background
+TRACK_MIN_SCORE = 0.25  # a tracked circle is kept while it scores at least this
+MAX_REFINE_RAYS = 360
+FULL_BANDS = (0.02, 0.012)  # the full-resolution polish's bands (fractions of r) after the search
+MAX_REFINE_SHIFT = 0.03  # of r: the search is good to ~1 %; a polish moving further locked onto another edge
+CHOICES = 3
+FULL_JUDGEMENTS = 6  # proposals judged in full after the quick look at all
 
 
 class BallNotFound(Exception):
-    """No circle in the image looks like a mirror ball (the message names the best candidate)."""
+    """No circle in the image is clearly a mirror ball. ``choices``: the best circles (BallCircle,
+    best first, at most CHOICES) for ``--ball X,Y,R``; the message lists them."""
+
+    def __init__(self, message: str, choices: list | None = None) -> None:
+        super().__init__(message)
+        self.choices = list(choices or [])
+
+
+class BallAmbiguous(BallNotFound):
+    """Two or more circles look alike as much as a mirror ball (the runner-up close to the best)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -86,6 +89,10 @@ class BallCircle:
     def describe(self) -> str:
         return f"({self.x:.1f}, {self.y:.1f}) r {self.r:.1f} px, score {self.score:.2f}"
 
+    def ball_flag(self) -> str:
+        """The circle as ``--ball X,Y,R`` (one decimal)."""
+        return f"--ball {self.x:.1f},{self.y:.1f},{self.r:.1f}"
+
 
 def parse_ball_spec(text: str) -> tuple[float, float, float] | None:
     """``"auto"`` -> None; ``"X,Y,R"`` (pixels) -> (x, y, r); ValueError naming --ball otherwise."""
@@ -102,84 +109,12 @@ def parse_ball_spec(text: str) -> tuple[float, float, float] | None:
     return x, y, r
 
 
-# --- images ---------------------------------------------------------------------------------------
-
-
 def luminance(image: np.ndarray) -> np.ndarray:
     """Linear luminance (H, W) float32 of a linear RGB (H, W, 3) or grey (H, W) image."""
     img = np.asarray(image, dtype=np.float32)
     if img.ndim == 2:
         return np.ascontiguousarray(img)
     return np.ascontiguousarray(img[..., 0] * 0.2126 + img[..., 1] * 0.7152 + img[..., 2] * 0.0722, dtype=np.float32)
-
-
-def _log_luminance(lum: np.ndarray) -> np.ndarray:
-    floor = max(float(np.percentile(lum[:: max(1, lum.shape[0] // 128), :: max(1, lum.shape[1] // 128)], 50)) * 1e-3, 1e-6)
-    return np.log(lum + floor).astype(np.float32)
-
-
-def _search_greys(lum: np.ndarray) -> tuple[list[np.ndarray], float]:
-    """Display-referred greys uint8 at most SEARCH_MAX_PX wide, and their scale: a photo-like one
-    (gamma 1/2.2 up to the 99.5th percentile) and a log one (1st-99th percentile) that still shows
-    edges in the shadows and highlights of HDR input."""
-    h, w = lum.shape
-    scale = min(1.0, SEARCH_MAX_PX / max(h, w))
-    small = cv2.resize(lum, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA) if scale < 1.0 else lum
-    top = max(float(np.percentile(small, 99.5)), 1e-9)
-    photo = (np.clip(small / top, 0.0, 1.0) ** (1 / 2.2) * 255.0).astype(np.uint8)
-    logl = _log_luminance(small)
-    lo, hi = np.percentile(logl, [1, 99])
-    logg = np.clip((logl - lo) * (255.0 / max(hi - lo, 1e-6)), 0, 255).astype(np.uint8)
-    return [photo, logg], scale
-
-
-# --- candidates -----------------------------------------------------------------------------------
-
-
-def _candidates(lum: np.ndarray, min_radius_px: float) -> list[tuple[float, float, float]]:
-    """Candidate circles (x, y, r) in full-resolution pixels, best guesses first, de-duplicated."""
-    greys, scale = _search_greys(lum)
-    h, w = greys[0].shape
-    blurs = [cv2.GaussianBlur(g, (5, 5), 1.2) for g in greys]
-    min_r = max(4, int(min_radius_px * scale))
-    max_r = int(0.55 * min(h, w))
-    found: list[tuple[float, float, float]] = []
-    for k, blur in enumerate(blurs):
-        for method, dp, p1, p2 in ((cv2.HOUGH_GRADIENT_ALT, 1.5, 150, 0.6), (cv2.HOUGH_GRADIENT, 1.2, 120, 22)):
-            if k > 0 and method == cv2.HOUGH_GRADIENT:
-                continue  # the slower detector only on the photo-like grey
-            circles = cv2.HoughCircles(blur, method, dp=dp, minDist=max(min_r, 6), param1=p1, param2=p2,
-                                       minRadius=min_r, maxRadius=max_r)
-            if circles is not None:
-                found.extend((float(c[0]), float(c[1]), float(c[2])) for c in circles.reshape(-1, 3)[:MAX_CANDIDATES // 3])
-    blur = blurs[0]
-    edges = cv2.Canny(blur, 40, 120)
-    contours, _ = cv2.findContours(edges, cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE)
-    fits = []
-    for c in contours:
-        if len(c) < 24:
-            continue
-        pts = c.reshape(-1, 2).astype(np.float64)
-        x, y, r = kasa_circle_fit(pts)
-        if not (min_r <= r <= max_r) or not math.isfinite(x):
-            continue
-        resid = np.abs(np.hypot(pts[:, 0] - x, pts[:, 1] - y) - r)
-        if np.median(resid) > max(1.0, 0.05 * r):
-            continue
-        ang = np.arctan2(pts[:, 1] - y, pts[:, 0] - x)
-        extent = np.count_nonzero(np.histogram(ang, bins=24, range=(-math.pi, math.pi))[0]) / 24.0
-        if extent >= 0.4:
-            fits.append((extent * r, (x, y, r)))
-    fits.sort(key=lambda t: -t[0])
-    found.extend(f[1] for f in fits[:MAX_CANDIDATES // 2])
-    full = [((w - 1) / 2.0, (h - 1) / 2.0, 0.48 * min(h, w))]  # a crop of a ball
-    out: list[tuple[float, float, float]] = []
-    for x, y, r in full + found:
-        x, y, r = (x + 0.5) / scale - 0.5, (y + 0.5) / scale - 0.5, r / scale
-        if any(math.hypot(x - a, y - b) < 0.2 * max(r, c) and abs(r - c) < 0.2 * max(r, c) for a, b, c in out):
-            continue
-        out.append((x, y, r))
-    return out[: MAX_CANDIDATES + 1]
 
 
 def kasa_circle_fit(pts: np.ndarray) -> tuple[float, float, float]:
@@ -196,159 +131,13 @@ def kasa_circle_fit(pts: np.ndarray) -> tuple[float, float, float]:
     return float(cx), float(cy), float(math.sqrt(r2)) if r2 > 0 else math.nan
 
 
-# --- refinement -----------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class _Shape:
-    """The silhouette: an ellipse (centre x, y; semi-axes a, b; angle phi of a, radians). A sphere
-    seen in perspective off the optical axis is an ellipse stretched towards the image edge."""
-
-    x: float
-    y: float
-    a: float
-    b: float
-    phi: float = 0.0
-
-    @property
-    def r(self) -> float:
-        return 0.5 * (self.a + self.b)
-
-    def radius_at(self, ang: np.ndarray) -> np.ndarray:
-        c, s = np.cos(ang - self.phi), np.sin(ang - self.phi)
-        return 1.0 / np.sqrt((c / self.a) ** 2 + (s / self.b) ** 2)
-
-    def residuals(self, pts: np.ndarray) -> np.ndarray:
-        """Approximate signed distances (N,) px of points (N, 2) from the ellipse (outside > 0)."""
-        dx, dy = pts[:, 0] - self.x, pts[:, 1] - self.y
-        return np.hypot(dx, dy) - self.radius_at(np.arctan2(dy, dx))
-
-
-@dataclass
-class _Edges:
-    points: np.ndarray  # (K, 2) edge point per ray (NaN where none)
-    steps: np.ndarray  # (K,) |log-luminance step| across the edge
-    inside: np.ndarray  # (K,) bool: the ray's search band lies in the image
-
-
-def _half_level_edges(lin: np.ndarray, lg: np.ndarray, off: np.ndarray, tt: np.ndarray, band_px: float,
-                      fallback: np.ndarray) -> np.ndarray:
-    """Edges (K,) as the outermost crossing, coming in from the background, of the linear level half-way
-    between the background (just outside the band) and the ball one pixel inside the first visible
-    change. Unlike the steepest step, this does not jump to a reflected edge a pixel inside the rim
-    when the rim itself is faint (a mirror's rim reflects what is right behind the ball)."""
-    step = off[1] - off[0]
-    n_rays, n_t = lin.shape
-    outside = (off > HALF_LEVEL_OUTSIDE_PX[0]) & (off <= HALF_LEVEL_OUTSIDE_PX[1])
-    l_out = np.median(lg[:, outside], axis=1)
-    b_out = np.median(lin[:, outside], axis=1)
-    seen = (np.abs(lg - l_out[:, None]) >= HALF_LEVEL_MIN_STEP) & ((off >= -band_px) & (off <= HALF_LEVEL_OUTSIDE_PX[0]))[None, :]
-    has = seen.any(axis=1)
-    i1 = n_t - 1 - np.argmax(seen[:, ::-1], axis=1)  # outermost visible change
-    rows = np.arange(n_rays)
-    i_in = np.clip(i1 - int(round(1.0 / step)), 0, n_t - 1)
-    level = 0.5 * (b_out + lin[rows, i_in])
-    sign = lin - level[:, None]
-    cross = (np.sign(sign[:, :-1]) != np.sign(sign[:, 1:]))
-    j = np.arange(n_t - 1)[None, :]
-    cross &= (j >= i_in[:, None]) & (j <= np.minimum(i1 + int(round(0.5 / step)), n_t - 2)[:, None])
-    has &= cross.any(axis=1)
-    k = n_t - 2 - np.argmax(cross[:, ::-1], axis=1)
-    s0, s1 = sign[rows, k], sign[rows, k + 1]
-    frac = np.clip(s0 / np.where(s0 - s1 != 0, s0 - s1, 1.0), 0.0, 1.0)
-    te = tt[rows, k] + frac * step
-    return np.where(has, te, fallback)
-
-
-def _ray_edges(lum: np.ndarray, logl: np.ndarray, shape: _Shape, band_px: float, n_rays: int, *,
-               half_level: bool = False) -> _Edges:
-    """The silhouette edge on each of ``n_rays`` rays within ``band_px`` of the expected outline.
-
-    On a mirror ball the world is squeezed just inside the rim, so the steepest step on a ray is
-    often a reflected edge a pixel or two inside; the silhouette is the *outermost* strong step.
-    """
-    h, w = lum.shape
-    ang = (np.arange(n_rays) + 0.5) * (2 * math.pi / n_rays)
-    expect = shape.radius_at(ang)
-    step = 0.25
-    off = np.arange(-band_px - 4.0, band_px + 4.0 + 1e-9, step, dtype=np.float64)
-    tt = np.maximum(expect[:, None] + off[None, :], 0.5)
-    cos, sin = np.cos(ang)[:, None], np.sin(ang)[:, None]
-    mx = (shape.x + tt * cos).astype(np.float32)
-    my = (shape.y + tt * sin).astype(np.float32)
-    inside_px = (mx >= 0) & (mx <= w - 1) & (my >= 0) & (my <= h - 1)
-    lin = cv2.remap(lum, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
-    lg = cv2.remap(logl, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
-    # Smooth a little (sigma 0.5 px) before differentiating: JPEG noise and aliasing.
-    k = np.exp(-0.5 * (np.arange(-4, 5) * step / 0.5) ** 2)
-    kern = (k / k.sum()).reshape(1, -1)
-    lg_s = cv2.filter2D(lg, cv2.CV_64F, kern, borderType=cv2.BORDER_REPLICATE)
-    lin_s = cv2.filter2D(lin, cv2.CV_64F, kern, borderType=cv2.BORDER_REPLICATE)
-    dlog = np.abs(np.gradient(lg_s, axis=1))
-    dlin = np.abs(np.gradient(lin_s, axis=1))
-    in_band = np.abs(off) <= band_px
-    dlog[:, ~in_band] = 0.0
-    n_t = len(off)
-    rows = np.arange(n_rays)
-    # Coarse passes: the steepest step of log luminance (smoothed over neighbouring rays). Fine
-    # passes: the outermost local maximum that reaches OUTERMOST_FRACTION of it, then the half level.
-    dlog = (dlog + np.roll(dlog, 1, axis=0) + np.roll(dlog, -1, axis=0)) / 3.0
-    local_max = np.zeros_like(dlog, dtype=bool)
-    local_max[:, 1:-1] = (dlog[:, 1:-1] >= dlog[:, :-2]) & (dlog[:, 1:-1] >= dlog[:, 2:])
-    fraction = OUTERMOST_FRACTION if half_level else COARSE_OUTERMOST_FRACTION
-    strong = local_max & (dlog >= fraction * dlog.max(axis=1, keepdims=True)) & (dlog > 0.02 * step)
-    peak = np.where(strong.any(axis=1), n_t - 1 - np.argmax(strong[:, ::-1], axis=1), np.argmax(dlog, axis=1))
-    # Sub-pixel: the steepest *linear* slope within 0.75 px of the log peak, then a parabola.
-    win = int(round(0.75 / step))
-    idx = np.clip(peak[:, None] + np.arange(-win, win + 1)[None, :], 1, n_t - 2)
-    best = idx[rows, np.argmax(dlin[rows[:, None], idx], axis=1)]
-    y0, y1, y2 = dlin[rows, best - 1], dlin[rows, best], dlin[rows, best + 1]
-    denom = y0 - 2 * y1 + y2
-    safe = np.where(np.abs(denom) > 1e-12, denom, 1.0)
-    frac = np.clip(np.where(np.abs(denom) > 1e-12, 0.5 * (y0 - y2) / safe, 0.0), -0.5, 0.5)
-    te = tt[rows, best] + frac * step
-    if half_level:
-        te = _half_level_edges(lin_s, lg_s, off, tt, band_px, te)
-    # Step height in log luminance: mean 1-3 px inside minus 1-3 px outside the edge.
-    inner = (tt >= te[:, None] - 3.0) & (tt <= te[:, None] - 1.0)
-    outer = (tt >= te[:, None] + 1.0) & (tt <= te[:, None] + 3.0)
-    mean_in = np.sum(lg * inner, axis=1) / np.maximum(inner.sum(axis=1), 1)
-    mean_out = np.sum(lg * outer, axis=1) / np.maximum(outer.sum(axis=1), 1)
-    steps = np.abs(mean_in - mean_out)
-    lo_i = int(np.searchsorted(off, -band_px))
-    hi_i = min(int(np.searchsorted(off, band_px)), n_t - 1)
-    band_inside = inside_px[:, lo_i] & inside_px[:, hi_i]
-    pts = np.stack([shape.x + te * cos[:, 0], shape.y + te * sin[:, 0]], axis=1)
-    pts[~band_inside] = np.nan
-    return _Edges(pts, np.where(band_inside, steps, 0.0), band_inside)
+# --- perspective outline ---------------------------------------------------------------------------
 
 
 def _tukey(res: np.ndarray, weights: np.ndarray) -> np.ndarray:
     scale = max(0.3, 1.4826 * float(np.median(np.abs(res))))
     u = res / (4.685 * scale)
     return weights * np.where(np.abs(u) < 1, (1 - u * u) ** 2, 0.0)
-
-
-def _robust_circle_fit(pts: np.ndarray, shape: _Shape, weights: np.ndarray) -> _Shape:
-    """Geometric circle fit (Gauss-Newton, Tukey weights) from a start."""
-    p = np.array([shape.x, shape.y, shape.r], dtype=np.float64)
-    for _ in range(8):
-        dx, dy = pts[:, 0] - p[0], pts[:, 1] - p[1]
-        dist = np.maximum(np.hypot(dx, dy), 1e-9)
-        res = dist - p[2]
-        wt = _tukey(res, weights)
-        if np.count_nonzero(wt) < 6:
-            break
-        jac = np.stack([-dx / dist, -dy / dist, -np.ones_like(dist)], axis=1)
-        jw = jac * wt[:, None]
-        try:
-            delta = np.linalg.solve(jw.T @ jac + 1e-9 * np.eye(3), -(jw.T @ res))
-        except np.linalg.LinAlgError:
-            break
-        p += delta
-        if np.max(np.abs(delta)) < 1e-4:
-            break
-    return _Shape(float(p[0]), float(p[1]), float(p[2]), float(p[2]))
 
 
 def _unit_rays(pts: np.ndarray, intr) -> np.ndarray:
@@ -399,218 +188,147 @@ def cone_outline(axis: np.ndarray, half_angle: float, intr, n: int = 180) -> np.
     return p[:, :2] / p[:, 2:]
 
 
-def _cone_shape(pts: np.ndarray, intr, shape: _Shape, weights: np.ndarray) -> _Shape:
-    """The outline of the best cone through the points, as the ellipse it projects to."""
-    cone = _robust_cone_fit(pts, intr, weights)
-    if cone is None:
-        return shape
-    outline = cone_outline(*cone, intr).astype(np.float32)
-    (cx, cy), (d1, d2), ang = cv2.fitEllipseDirect(outline)
-    if not (np.isfinite(d1) and np.isfinite(d2) and min(d1, d2) > 4.0):
-        return shape
-    return _Shape(float(cx), float(cy), d1 / 2.0, d2 / 2.0, math.radians(float(ang)))
+
+# --- search and decision --------------------------------------------------------------------------
 
 
-def _n_rays(r: float) -> int:
-    return int(np.clip(2 * math.pi * r / 1.5, 48, 720))
+class _Photo:
+    """A photo's luminance source, its search level and the level's log-luminance span."""
+
+    def __init__(self, image: np.ndarray | None, gray8: np.ndarray | None) -> None:
+        self.source = ballsearch.LuminanceSource(image, gray8=gray8)
+        self.level = ballsearch.level_of(self.source)
+        lo, hi = np.percentile(self.level.logl, [2, 98])
+        self.span = float(hi - lo)
+        self.width, self.height = self.source.width, self.source.height
+
+    def is_crop_of(self, r: float) -> bool:
+        return 2.0 * r >= CROP_FILL_FRACTION * min(self.width, self.height)
+
+    def judge(self, x: float, y: float, r: float, *, fixed: bool = False, quick: bool = False) -> ballsearch.Evidence:
+        """Evidence (in photo px) for the circle (x, y, r) photo px."""
+        crop = ballsearch.crop_around(self.source, x, y, r, radius_px=ballsearch.EVIDENCE_RADIUS_PX,
+                                      log_floor_from=self.level.lum)
+        cx, cy, cr = crop.from_photo(x, y, r)
+        ev = ballsearch.judge(crop, cx, cy, cr, photo_span=self.span, radius_photo_px=r,
+                              crop_photo=self.is_crop_of(r), fixed=fixed, quick=quick)
+        ev.x, ev.y, ev.r = crop.to_photo(ev.x, ev.y, ev.r)
+        return ev
 
 
-def _refine(lum: np.ndarray, logl: np.ndarray, shape: _Shape, bands: tuple[float, ...], intr=None) -> tuple[_Shape, _Edges, np.ndarray]:
-    """Fit the silhouette near ``shape``: each pass searches ``band * r`` (at least 2.5 px) around the
-    current outline, so clutter further away is ignored. A circle first; then, with intrinsics, the
-    exact outline of a sphere in perspective (a cone of rays, an ellipse off the optical axis);
-    without, a circle (the crop of a ball, seen near-orthographically)."""
-    start = shape
-    for k, band in enumerate(bands):
-        # Each band is repeated until the outline stops moving (an edge outside the band's reach
-        # is approached a band at a time).
-        for _ in range(PASSES_PER_BAND if band <= 0.05 else 1):
-            band_px = max(2.5, band * shape.r)
-            edges = _ray_edges(lum, logl, shape, band_px, _n_rays(shape.r), half_level=band <= 0.05)
-            ok = np.isfinite(edges.points[:, 0]) & (edges.steps > 0.02)
-            if np.count_nonzero(ok) < 12:
-                return shape, edges, shape.residuals(edges.points)
-            wts = np.minimum(edges.steps[ok], 1.0)
-            new = _robust_circle_fit(edges.points[ok], shape, wts)
-            if k > 0 and intr is not None:
-                new = _cone_shape(edges.points[ok], intr, new, wts)
-            if not (math.isfinite(new.x) and new.r > 2.0) or math.hypot(new.x - start.x, new.y - start.y) > 0.5 * start.r \
-                    or abs(new.r - start.r) > 0.5 * start.r:
-                return shape, edges, shape.residuals(edges.points)
-            moved = max(math.hypot(new.x - shape.x, new.y - shape.y), abs(new.a - shape.a), abs(new.b - shape.b))
-            shape = new
-            if moved < 0.05:
-                break
-    edges = _ray_edges(lum, logl, shape, max(2.5, bands[-1] * shape.r), _n_rays(shape.r), half_level=True)
-    return shape, edges, shape.residuals(edges.points)
-
-
-def refine_circle(lum: np.ndarray, x: float, y: float, r: float, *, logl: np.ndarray | None = None,
-                  bands: tuple[float, ...] = (0.2, 0.08, 0.04, 0.03), intrinsics=None):
-    """Fit the silhouette near circle (x, y, r) of linear luminance ``lum`` (H, W).
-
-    Returns (shape, the last rays' edges, residuals (K,) px).
-    """
-    if logl is None:
-        logl = _log_luminance(lum)
-    if intrinsics is not None:
-        intrinsics = intrinsics.for_size(lum.shape[1], lum.shape[0])
-    return _refine(lum, logl, _Shape(x, y, r, r), bands, intrinsics)
-
-
-# --- score ----------------------------------------------------------------------------------------
-
-
-def score_circle(lum: np.ndarray, shape: _Shape, edges: _Edges, residuals: np.ndarray, *,
-                 logl: np.ndarray | None = None) -> tuple[float, dict]:
-    """Mirror-ball score in [0, 1] of a fitted outline and its parts (module docstring)."""
-    if logl is None:
-        logl = _log_luminance(lum)
-    h, w = lum.shape
-    x, y, r = shape.x, shape.y, shape.r
-    n_inside = int(np.count_nonzero(edges.inside))
-    inside_fraction = n_inside / max(len(edges.inside), 1)
-    good = _on_outline(shape, edges, residuals)
-    coverage = float(np.count_nonzero(good)) / max(n_inside, 1)
-    if inside_fraction < MIN_INSIDE_FRACTION:
-        coverage *= inside_fraction / MIN_INSIDE_FRACTION
-    # Fine detail (log luminance minus a blur at r / 16) in the disc: a mirror reflects the world
-    # sharply, a matte or painted ball is smooth. Its gradients near the rim: radial vs tangential.
-    x0, x1 = max(int(x - r) - 2, 0), min(int(x + r) + 3, w)
-    y0, y1 = max(int(y - r) - 2, 0), min(int(y + r) + 3, h)
-    compression = texture = detail = 0.0
-    if x1 - x0 > 4 and y1 - y0 > 4:
-        patch = logl[y0:y1, x0:x1]
-        yy, xx = np.mgrid[y0:y1, x0:x1]
-        dx, dy = xx - x, yy - y
-        dist = np.maximum(np.hypot(dx, dy), 1e-9)
-        rho = dist / shape.radius_at(np.arctan2(dy, dx))
-        # Blur inside the disc only (normalised convolution), so the silhouette is no "detail".
-        sigma = max(1.0, r / 16.0)
-        inner = (rho < 0.92).astype(np.float32)
-        # Normalised convolution is biased within ~2.5 sigma of its mask's edge (by the local
-        # gradient: a shaded matte ball would look detailed there), so judge only further in.
-        judged = 0.92 - 2.5 * sigma / max(r, 1e-9)
-        norm = np.maximum(cv2.GaussianBlur(inner, (0, 0), sigma), 1e-6)
-        fine = patch - cv2.GaussianBlur(patch * inner, (0, 0), sigma) / norm
-        # Detail is judged on display-like values (a gamma of 1/2.2), where the dark side of a matte
-        # ball is as smooth as it looks; log values would turn its shadow into "detail".
-        gamma = np.power(np.maximum(lum[y0:y1, x0:x1], 0.0), 1 / 2.2)
-        gamma_fine = gamma - cv2.GaussianBlur(gamma * inner, (0, 0), sigma) / norm
-        gx = cv2.Sobel(fine, cv2.CV_32F, 1, 0, ksize=3)
-        gy = cv2.Sobel(fine, cv2.CV_32F, 0, 1, ksize=3)
-        # Away from the rim: a ring or a rim highlight is not the reflected world.
-        ring = (rho > 0.5) & (rho < judged)
-        disc = rho < judged
-        if np.count_nonzero(ring) > 20:
-            ux, uy = dx[ring] / dist[ring], dy[ring] / dist[ring]
-            grad_r = gx[ring] * ux + gy[ring] * uy
-            grad_t = -gx[ring] * uy + gy[ring] * ux
-            er, et = float(np.sum(grad_r * grad_r)), float(np.sum(grad_t * grad_t))
-            ratio = er / max(er + et, 1e-12)
-            # Isotropic texture gives 0.5; a mirror ball ~0.75-0.9 there.
-            compression = float(np.clip((ratio - 0.5) / 0.2, 0.0, 1.0))
-            texture = float(np.clip(float(np.std(patch[disc])) / 0.25, 0.0, 1.0))
-            # The median, not the spread: a matte ball's one sharp terminator is no reflected world.
-            detail = float(np.clip(float(np.median(np.abs(gamma_fine[disc]))) / max(float(np.mean(gamma[disc])), 1e-9)
-                                   / DETAIL_MEDIAN, 0.0, 1.0))
-    score = coverage * (0.3 + 0.7 * compression) * (0.2 + 0.8 * texture) * (0.25 + 0.75 * detail)
-    details = {"coverage": coverage, "compression": compression, "texture": texture, "detail": detail,
-               "rim_inside_frame": inside_fraction,
-               "edge_residual_px": float(np.sqrt(np.mean(residuals[good] ** 2))) if np.any(good) else None,
-               "ellipse_axes_px": [round(shape.a, 3), round(shape.b, 3)],
-               "ellipse_angle_deg": round(math.degrees(shape.phi), 2)}
-    return float(score), details
-
-
-def _on_outline(shape: _Shape, edges: _Edges, residuals: np.ndarray, tol_fraction: float = 0.015) -> np.ndarray:
-    """Rays (K,) bool whose edge is a real step on the outline."""
-    tol = max(0.8, tol_fraction * shape.r)
-    return edges.inside & (np.abs(np.nan_to_num(residuals, nan=1e9)) <= tol) & (edges.steps >= 0.05)
-
-
-def _circle(shape: _Shape, score: float, how: str, edges: _Edges | None, residuals, details: dict) -> BallCircle:
-    points = None if edges is None else edges.points[_on_outline(shape, edges, residuals)]
-    return BallCircle(shape.x, shape.y, shape.r, score, how, points, details)
-
-
-# --- public API -----------------------------------------------------------------------------------
-
-
-def find_ball(image: np.ndarray, *, intrinsics=None, min_radius_px: float = MIN_RADIUS_PX,
-              min_score: float = MIN_SCORE) -> BallCircle:
-    """The circle in linear RGB ``image`` (H, W, 3) (or luminance (H, W)) that looks most like a mirror ball.
-
-    With ``intrinsics`` the outline is fitted as a sphere's in perspective (the reported circle is
-    then the one best fitting that outline). Raises BallNotFound when the best candidate scores
-    below ``min_score``.
-    """
-    lum = luminance(image)
-    logl = _log_luminance(lum)
-    cands = _candidates(lum, min_radius_px)
-    best: BallCircle | None = None
-    intr = None if intrinsics is None else intrinsics.for_size(lum.shape[1], lum.shape[0])
-    best_shape = None
-    # A coarse fit and score of every candidate; the full fit for the most promising few.
-    coarse = []
-    for cx, cy, cr in cands:
-        shape, edges, res = _refine(lum, logl, _Shape(cx, cy, cr, cr), COARSE_BANDS, None)
-        if shape.r >= min_radius_px:
-            coarse.append((score_circle(lum, shape, edges, res, logl=logl)[0], (shape.x, shape.y, shape.r)))
-    coarse.sort(key=lambda t: -t[0])
-    for _, (cx, cy, cr) in coarse[:FULL_FITS]:
-        shape, edges, res = refine_circle(lum, cx, cy, cr, logl=logl, intrinsics=intr)
-        if shape.r < min_radius_px:
+def _ranked(photo: _Photo, min_radius_px: float) -> tuple[list[BallCircle], int]:
+    """(distinct judged circles, best first, reflections inside better ones left out; proposals)."""
+    lvl = photo.level
+    h, w = lvl.logl.shape
+    r_min = max(ballsearch.MIN_SEARCH_RADIUS_PX, min_radius_px * lvl.scale)
+    props = ballsearch.propose(lvl, r_min, 0.62 * min(h, w))
+    # A quick look at every proposal, then the full judgement of the most promising.
+    first = []
+    for px, py, pr, support in props:
+        x, y, r = lvl.to_photo(px, py, pr)
+        ev = photo.judge(x, y, r, quick=True)
+        if math.isfinite(ev.x) and ev.r >= min_radius_px:
+            first.append((ev.score, x, y, r, support))
+    first.sort(key=lambda t: -t[0])
+    judged: list[BallCircle] = []
+    for _, x, y, r, support in first[:FULL_JUDGEMENTS]:
+        ev = photo.judge(x, y, r)
+        if not (math.isfinite(ev.x) and ev.r >= min_radius_px):
             continue
-        score, details = score_circle(lum, shape, edges, res, logl=logl)
-        if best is None or score > best.score:
-            best, best_shape = _circle(shape, score, "auto", edges, res, details), shape
-    if best is not None and best.score >= 0.5 * min_score:
-        best = _polish(lum, logl, best, best_shape, intr)
-    if best is None or best.score < min_score:
-        what = "no circle" if best is None else f"the best candidate {best.describe()}"
-        raise BallNotFound(f"no convincing chrome ball in the image ({what}, {len(cands)} candidates; "
-                           f"need a score of {min_score:g}); give its circle with --ball X,Y,R")
-    best.details["candidates"] = len(cands)
-    log.debug("ball: %s from %d candidates (%s)", best.describe(), len(cands), best.details)
-    return best
+        judged.append(BallCircle(ev.x, ev.y, ev.r, ev.score, "auto", None, {**ev.parts, "support": support}))
+    judged.sort(key=lambda c: -c.score)
+    distinct: list[BallCircle] = []
+    for c in judged:  # the same circle reached from several proposals
+        if not any(math.hypot(c.x - d.x, c.y - d.y) < 0.1 * d.r and abs(c.r - d.r) < 0.1 * d.r for d in distinct):
+            distinct.append(c)
+    # A mirror ball shows the world inside its rim: a round thing seen in it is a reflection.
+    kept = [c for c in distinct if not any(
+        d.r > c.r and math.hypot(c.x - d.x, c.y - d.y) + c.r <= NEST_SLACK * d.r and d.score >= NEST_RATIO * c.score
+        for d in distinct if d is not c)]
+    return kept, len(props)
 
 
-def _polish(lum: np.ndarray, logl: np.ndarray, best: BallCircle, shape: _Shape, intr) -> BallCircle:
-    """The fine fit again from starts 2 % of r around the chosen outline; the one whose outline has
-    the most edge support wins. The fine passes only see a few pixels around the outline, so a coarse
-    start pulled by a bright reflection inside the rim can settle a pixel or two off."""
-    d = POLISH_STEP * shape.r
-    starts = [(0.0, 0.0, 0.0), (d, 0, 0), (-d, 0, 0), (0, d, 0), (0, -d, 0), (0, 0, d), (0, 0, -d)]
-    for dx, dy, dr in starts[1:]:
-        start = _Shape(shape.x + dx, shape.y + dy, shape.a + dr, shape.b + dr, shape.phi)
-        new, edges, res = _refine(lum, logl, start, (0.04, 0.03), intr)
-        score, details = score_circle(lum, new, edges, res, logl=logl)
-        if score > best.score + 1e-6:
-            best = _circle(new, score, best.how, edges, res, details)
-    return best
+def _choices_text(choices: list[BallCircle]) -> str:
+    return "; ".join(f"{c.ball_flag()} (score {c.score:.2f})" for c in choices)
 
 
-def _score_given(lum: np.ndarray, x: float, y: float, r: float) -> tuple[float, dict, float]:
-    logl = _log_luminance(lum)
-    shape = _Shape(float(x), float(y), float(r), float(r))
-    edges = _ray_edges(lum, logl, shape, max(2.5, 0.04 * r), _n_rays(r), half_level=True)
-    res = shape.residuals(edges.points)
-    score, details = score_circle(lum, shape, edges, res, logl=logl)
-    loose = _on_outline(shape, edges, res, tol_fraction=0.03)
-    outline = float(np.count_nonzero(loose)) / max(int(np.count_nonzero(edges.inside)), 1)
-    return score, details, outline
+def find_ball(image: np.ndarray | None = None, *, gray8: np.ndarray | None = None, intrinsics=None,
+              min_radius_px: float = MIN_RADIUS_PX, min_score: float = MIN_SCORE) -> BallCircle:
+    """The circle in a photo that is clearly a mirror ball, refined to sub-pixel at full resolution.
+
+    image: linear RGB (H, W, 3) or luminance (H, W); or ``gray8``: the display-referred 8-bit grey
+    of an sRGB photo (its luminance is looked up, cheaper). With ``intrinsics`` the outline is
+    fitted as a sphere's in perspective (the reported circle then best fits that outline). Raises
+    BallNotFound (best score below ``min_score``) or BallAmbiguous (a runner-up close), each with
+    the best circles as ``choices``.
+    """
+    photo = _Photo(image, gray8)
+    ranked, n_props = _ranked(photo, min_radius_px)
+    choices = ranked[:CHOICES]
+    if not ranked or ranked[0].score < min_score:
+        what = "no circle" if not ranked else f"the best, {ranked[0].describe()}, scores below {min_score:g}"
+        raise BallNotFound(f"no convincing chrome ball in the image ({what}); give its circle: "
+                           f"{_choices_text(choices) or '--ball X,Y,R'}", choices)
+    best = ranked[0]
+    if len(ranked) > 1 and ranked[1].score >= AMBIGUOUS_RATIO * best.score:
+        raise BallAmbiguous(f"no convincing chrome ball in the image (no single one: the best two circles score "
+                            f"{best.score:.2f} and {ranked[1].score:.2f}); choose one: {_choices_text(choices)}",
+                            choices)
+    circle = _refine_full(photo, best, intrinsics, "auto")
+    circle.details.update({"proposals": n_props, "runner_up_score": round(ranked[1].score, 4) if len(ranked) > 1 else None})
+    log.debug("ball: %s from %d proposals (%s)", circle.describe(), n_props, circle.details)
+    return circle
 
 
-def given_ball(image: np.ndarray, x: float, y: float, r: float) -> BallCircle:
+def _refine_full(photo: _Photo, circle: BallCircle, intrinsics, how: str) -> BallCircle:
+    """``circle`` polished at full resolution near its rim (module docstring, step 3): the search
+    judged it on a crop where its radius was EVIDENCE_RADIUS_PX, good to ~1 % of r."""
+    x, y, r = circle.x, circle.y, circle.r
+    pad = (1.0 + FULL_BANDS[0]) * r + 6.0
+    x0, y0 = max(0, int(math.floor(x - pad))), max(0, int(math.floor(y - pad)))
+    x1, y1 = min(photo.width, int(math.ceil(x + pad)) + 1), min(photo.height, int(math.ceil(y + pad)) + 1)
+    logl = ballsearch._log_with_floor(photo.source.box(x0, y0, x1, y1), photo.level.lum)
+    n_rays = int(np.clip(2 * math.pi * r / 2.0, 64, MAX_REFINE_RAYS))
+    fx, fy, fr, pts, steps, inside = ballsearch.refit(logl, x - x0, y - y0, r, bands=FULL_BANDS, n_angles=n_rays)
+    ok = inside & np.isfinite(pts[:, 0]) & (steps >= ballsearch.MIN_RIM_STEP)
+    near = ok & (np.abs(np.hypot(pts[:, 0] - fx, pts[:, 1] - fy) - fr) <= max(1.0, 0.02 * fr))
+    if np.count_nonzero(near) < 12 or math.hypot(fx + x0 - x, fy + y0 - y) > MAX_REFINE_SHIFT * r \
+            or abs(fr - r) > MAX_REFINE_SHIFT * r:
+        return dataclasses.replace(circle, how=how)  # the search's fit stands
+    edge_pts = pts[near] + np.array([x0, y0], np.float64)
+    cx, cy, a, b, phi = ballsearch.fit_conic(edge_pts, fx + x0, fy + y0, fr)
+    if intrinsics is not None:  # the exact outline of a sphere in perspective
+        cone = _robust_cone_fit(edge_pts, intrinsics.for_size(photo.width, photo.height), np.ones(len(edge_pts)))
+        if cone is not None:
+            outline = cone_outline(*cone, intrinsics.for_size(photo.width, photo.height)).astype(np.float32)
+            (ex, ey), (d1, d2), ang = cv2.fitEllipseDirect(outline)
+            if np.isfinite(d1) and np.isfinite(d2) and abs(0.25 * (d1 + d2) - fr) <= MAX_REFINE_SHIFT * r:
+                cx, cy, a, b, phi = float(ex), float(ey), 0.5 * d1, 0.5 * d2, math.radians(float(ang))
+    res = ballsearch.conic_residuals(edge_pts, (cx, cy, a, b, phi))
+    details = dict(circle.details)
+    details.update({"edge_residual_px": float(np.sqrt(np.mean(res ** 2))),
+                    "ellipse_axes_px": [round(a, 3), round(b, 3)], "ellipse_angle_deg": round(math.degrees(phi), 2)})
+    return BallCircle(cx, cy, 0.5 * (a + b), circle.score, how, edge_pts, details)
+
+
+# --- given circles, outlines, tracking -------------------------------------------------------------
+
+
+def given_ball(image: np.ndarray | None, x: float, y: float, r: float, *, gray8: np.ndarray | None = None) -> BallCircle:
     """A user-given circle as a BallCircle, scored (not moved) so a misplaced one can be warned about."""
-    score, details, _ = _score_given(luminance(image), x, y, r)
-    return BallCircle(float(x), float(y), float(r), score, "given", None, details)
+    ev = _Photo(image, gray8).judge(float(x), float(y), float(r), fixed=True)
+    return BallCircle(float(x), float(y), float(r), ev.score, "given", None, dict(ev.parts))
 
 
 def outline_score(image: np.ndarray, x: float, y: float, r: float) -> float:
     """Fraction (0-1) of the circle (x, y, r) with a silhouette edge on it (1 = a closed edge)."""
-    return _score_given(luminance(image), x, y, r)[2]
+    source = ballsearch.LuminanceSource(image)
+    crop = ballsearch.crop_around(source, x, y, r, radius_px=max(r, 1.0), margin=1.2)
+    cx, cy, cr = crop.from_photo(x, y, r)
+    pts, steps, inside = ballsearch.rim_edges(crop.logl, cx, cy, cr, 0.05, int(np.clip(2 * math.pi * cr / 1.5, 48, MAX_REFINE_RAYS)))
+    res = np.nan_to_num(np.hypot(pts[:, 0] - cx, pts[:, 1] - cy) - cr, nan=1e9)
+    on = inside & (np.abs(res) <= max(0.8, 0.03 * cr)) & (steps >= 0.05)
+    return float(np.count_nonzero(on)) / max(int(np.count_nonzero(inside)), 1)
 
 
 class BallTracker:
@@ -625,25 +343,23 @@ class BallTracker:
         self.last: BallCircle | None = None
         self.searches = 0
 
-    def locate(self, image: np.ndarray, intrinsics=None) -> BallCircle:
+    def locate(self, image: np.ndarray | None, intrinsics=None, *, gray8: np.ndarray | None = None) -> BallCircle:
         """The ball's circle in this frame (BallNotFound when none convincing); ``intrinsics`` as find_ball."""
         if self.given is not None:
             if self.last is None:
-                self.last = given_ball(image, *self.given)
+                self.last = given_ball(image, *self.given, gray8=gray8)
             return self.last
         if self.last is not None:
-            lum = luminance(image)
-            logl = _log_luminance(lum)
-            shape, edges, res = refine_circle(lum, self.last.x, self.last.y, self.last.r, logl=logl,
-                                              bands=(0.15, 0.06, 0.04, 0.03), intrinsics=intrinsics)
-            score, details = score_circle(lum, shape, edges, res, logl=logl)
-            if score >= TRACK_MIN_SCORE and shape.r >= MIN_RADIUS_PX:
-                self.last = _circle(shape, score, "tracked", edges, res, details)
+            photo = _Photo(image, gray8)
+            ev = photo.judge(self.last.x, self.last.y, self.last.r)
+            if ev.score >= TRACK_MIN_SCORE and ev.r >= MIN_RADIUS_PX:
+                tracked = BallCircle(ev.x, ev.y, ev.r, ev.score, "tracked", None, dict(ev.parts))
+                self.last = _refine_full(photo, tracked, intrinsics, "tracked")
                 return self.last
-            log.info("ball: lost the tracked circle (score %.2f); searching the frame", score)
+            log.info("ball: lost the tracked circle (score %.2f); searching the frame", ev.score)
         self.searches += 1
         self.last = None
-        self.last = find_ball(image, intrinsics=intrinsics, min_score=self.min_score)
+        self.last = find_ball(image, gray8=gray8, intrinsics=intrinsics, min_score=self.min_score)
         return self.last
 
 

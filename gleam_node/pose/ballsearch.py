@@ -1,0 +1,525 @@
+"""Where a chrome ball may be in a photo: a small pyramid level, circle proposals, and the evidence.
+
+The search runs on one small level of the photo (``search_level``: luminance at most
+``SEARCH_LONG_SIDE_PX`` on its long side, area-averaged), so its cost does not grow with the
+photo; ``gleam_node.pose.ballfinder`` refines the winners at full resolution near their rims only.
+
+**Proposals** (``propose``): a radial-symmetry vote (after Loy & Zelinsky, *Fast radial symmetry
+for detecting points of interest*, 2003). Every edge pixel (Canny on log luminance) votes for the
+points one radius away along its gradient, both ways (a mirror ball's rim is brighter inside on
+one side and darker on another). Votes of a radius are binned at a resolution proportional to it,
+blurred, and divided by the circumference, so a peak is the fraction of a circle's rim whose edges
+point at its centre, whatever its size or contrast.
+
+**Evidence** (``measure``): the photo around a proposal is unwrapped into polar coordinates
+(``n`` angles x normalised radii ``rho``) and the circle refitted to the outermost strong radial
+step near its rim, twice with a narrowing band. Then, as a mirror sphere looks:
+
+- ``closure``: the fraction of the rim (inside the frame) with a silhouette step on the fitted
+  circle; a closed outline has one all round, an arc of a larger shape or a texture has gaps;
+- ``richness``: the disc reflects a whole hemisphere and more, so it spans much of the photo's
+  range of log luminance (its lamps and its shadows); a lamp, a plate or a sticker is flat;
+- ``compression``: near its rim a mirror ball squeezes the world radially (a pixel at normalised
+  radius 0.85 spans three times more angle radially than tangentially), so there the radial
+  gradients dominate the tangential ones; a printed or textured disc shows no preference;
+- ``surround``: the ring just inside the rim reflects, at grazing incidence, what lies behind the
+  ball, i.e. the photo just outside it, at the same azimuth: the two rings' azimuthal profiles
+  agree. A TV, a plate or a clock shows something else inside its rim.
+
+All of this is physics of a mirror sphere, none of it tuned to a photo. Coordinates are pixels of
+the level, the centre of pixel (0, 0) at (0, 0), x right, y down.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+SEARCH_LONG_SIDE_PX = 640
+RADIUS_STEP = 1.12  # ratio between the proposal radii
+MIN_SEARCH_RADIUS_PX = 8.0  # smaller circles of the search level carry too little evidence
+MAX_EDGE_PIXELS = 40000
+CANNY_HIGH_PERCENTILE = 85.0
+VOTE_SPREAD = 0.1  # votes for a centre spread over this fraction of the radius
+MAX_PROPOSALS = 24
+MIN_SUPPORT = 0.12  # a peak whose rim support is below this is no proposal
+PEAKS_PER_RADIUS = 12
+
+
+@dataclass(frozen=True, eq=False)
+class SearchLevel:
+    """Linear luminance ``lum`` (h, w) float32 of a photo at ``scale`` (level px per photo px), its
+    natural log ``logl`` (floored), and the photo's size."""
+
+    lum: np.ndarray
+    logl: np.ndarray
+    scale: float
+    photo_size: tuple[int, int]  # (width, height)
+
+    def to_photo(self, x: float, y: float, r: float) -> tuple[float, float, float]:
+        s = self.scale
+        return (x + 0.5) / s - 0.5, (y + 0.5) / s - 0.5, r / s
+
+    def from_photo(self, x: float, y: float, r: float) -> tuple[float, float, float]:
+        s = self.scale
+        return (x + 0.5) * s - 0.5, (y + 0.5) * s - 0.5, r * s
+
+
+def log_luminance(lum: np.ndarray) -> np.ndarray:
+    """ln(lum + floor) (same shape, float32); the floor is 1e-3 of the median (noise in the dark
+    must not become steps of several units)."""
+    sub = lum[:: max(1, lum.shape[0] // 128), :: max(1, lum.shape[1] // 128)]
+    floor = max(float(np.median(sub)) * 1e-3, float(sub.max()) * 1e-6, 1e-9)
+    return np.log(lum + np.float32(floor)).astype(np.float32)
+
+
+# --- proposals ------------------------------------------------------------------------------------
+
+
+def _edge_pixels(logl: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(x, y, unit gradient x, unit gradient y) of the level's edge pixels (Canny on log luminance,
+    thresholds from the gradient distribution), at most MAX_EDGE_PIXELS (the strongest)."""
+    lo, hi = np.percentile(logl, [0.5, 99.5])
+    grey = np.clip((logl - lo) * (255.0 / max(float(hi - lo), 1e-6)), 0, 255).astype(np.uint8)
+    grey = cv2.GaussianBlur(grey, (0, 0), 1.0)
+    gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3)
+    mag = cv2.magnitude(gx, gy)
+    high = max(float(np.percentile(mag, CANNY_HIGH_PERCENTILE)), 8.0)
+    edges = cv2.Canny(grey, 0.4 * high, high, L2gradient=True)
+    ys, xs = np.nonzero(edges)
+    m = mag[ys, xs]
+    if m.size > MAX_EDGE_PIXELS:
+        keep = np.argpartition(-m, MAX_EDGE_PIXELS)[:MAX_EDGE_PIXELS]
+        ys, xs, m = ys[keep], xs[keep], m[keep]
+    m = np.maximum(m, 1e-6)
+    return xs.astype(np.float32), ys.astype(np.float32), gx[ys, xs] / m, gy[ys, xs] / m
+
+
+def proposal_radii(r_min: float, r_max: float) -> np.ndarray:
+    n = max(1, int(math.floor(math.log(max(r_max, r_min) / r_min) / math.log(RADIUS_STEP))) + 1)
+    return r_min * RADIUS_STEP ** np.arange(n)
+
+
+def propose(level: SearchLevel, r_min: float, r_max: float, max_proposals: int = MAX_PROPOSALS
+            ) -> list[tuple[float, float, float, float]]:
+    """Circles (x, y, r, support) on the level, best supported first: support is the fraction of
+    the circumference whose edge pixels point at the centre (module docstring)."""
+    h, w = level.logl.shape
+    xs, ys, ux, uy = _edge_pixels(level.logl)
+    cos2, sin2 = ux * ux - uy * uy, 2.0 * ux * uy
+    found: list[np.ndarray] = []
+    if xs.size == 0:
+        return []
+    for r in proposal_radii(max(r_min, 2.0), r_max):
+        sigma_px = VOTE_SPREAD * r + 0.5
+        b = max(1.0, 0.5 * sigma_px)
+        bw, bh = int(math.ceil(w / b)), int(math.ceil(h / b))
+        # Votes and their orientations (doubled angle): parallel lines vote along a ridge between them,
+        # all with one orientation; a rim's voters point every way. Support counts the isotropic part.
+        acc = np.zeros((3, bw * bh), np.float64)
+        for sign in (1.0, -1.0):
+            vx = (xs + sign * r * ux) / b
+            vy = (ys + sign * r * uy) / b
+            ok = (vx >= 0) & (vy >= 0) & (vx < bw) & (vy < bh)
+            idx = vy[ok].astype(np.int64) * bw + vx[ok].astype(np.int64)
+            acc[0] += np.bincount(idx, minlength=bw * bh)
+            acc[1] += np.bincount(idx, weights=cos2[ok], minlength=bw * bh)
+            acc[2] += np.bincount(idx, weights=sin2[ok], minlength=bw * bh)
+        # A rim at radius r' votes |r - r'| from the centre (the radii are RADIUS_STEP apart), and a
+        # gradient's direction is a few degrees off on a real rim: a blur of VOTE_SPREAD r gathers them.
+        sigma = sigma_px / b
+        count, c2, s2 = (cv2.GaussianBlur(a.reshape(bh, bw).astype(np.float32), (0, 0), sigma) for a in acc)
+        # A peak of the blur holds 1 / (2 pi sigma^2) of the votes near it; a full rim casts 2 pi r.
+        support = (count - cv2.magnitude(c2, s2)) * np.float32(sigma * sigma / r)
+        peaks = (support >= cv2.dilate(support, np.ones((3, 3), np.uint8))) & (support > MIN_SUPPORT)
+        py, px = np.nonzero(peaks)
+        if px.size > PEAKS_PER_RADIUS:
+            keep = np.argpartition(-support[py, px], PEAKS_PER_RADIUS)[:PEAKS_PER_RADIUS]
+            py, px = py[keep], px[keep]
+        found.append(np.stack([(px + 0.5) * b - 0.5, (py + 0.5) * b - 0.5, np.full(px.size, r),
+                               support[py, px].astype(np.float64)], axis=1))
+    cands = np.concatenate(found) if found else np.zeros((0, 4))
+    cands = cands[np.argsort(-cands[:, 3], kind="stable")]
+    # Non-maximum suppression over centre and radius (vectorised: a few hundred peaks).
+    n = cands.shape[0]
+    keep = np.ones(n, bool)
+    dist = np.hypot(cands[:, None, 0] - cands[None, :, 0], cands[:, None, 1] - cands[None, :, 1])
+    rmax = np.maximum(cands[:, None, 2], cands[None, :, 2])
+    near = (dist < 0.35 * rmax) & (np.abs(np.log(cands[:, None, 2] / cands[None, :, 2])) < math.log(1.35))
+    for i in range(n):
+        if keep[i]:
+            keep[i + 1:] &= ~near[i, i + 1:]
+    distinct = cands[keep]
+    # The best of every octave of radius first (a small ball's rim has fewer pixels than the texture
+    # of a large area: one ranking would drown it), then the rest by support.
+    octave = np.floor(np.log2(distinct[:, 2] / max(r_min, 2.0))).astype(int)
+    per_octave = max(2, max_proposals // (2 * (int(octave.max(initial=0)) + 1)))
+    rank_in_octave = np.array([np.count_nonzero(octave[:k + 1] == octave[k]) for k in range(len(octave))], int)
+    first = rank_in_octave <= per_octave
+    order = np.concatenate([np.flatnonzero(first), np.flatnonzero(~first)])[:max_proposals]
+    chosen = distinct[np.sort(order)]
+    return [(float(x), float(y), float(r), float(sup)) for x, y, r, sup in chosen]
+
+
+# --- evidence -------------------------------------------------------------------------------------
+
+
+@dataclass
+class Evidence:
+    """A circle on the level (refitted) and how much it looks like a mirror ball's outline."""
+
+    x: float
+    y: float
+    r: float
+    score: float
+    parts: dict = field(default_factory=dict)
+    edge_points: np.ndarray | None = None  # (K, 2) level px; NaN where no edge
+
+
+def _polar(img: np.ndarray, x: float, y: float, r: float, angles: np.ndarray, rho: np.ndarray) -> np.ndarray:
+    """(len(angles), len(rho)) bilinear samples of img on rays from (x, y) at radii rho * r."""
+    mx = (x + r * np.cos(angles)[:, None] * rho[None, :]).astype(np.float32)
+    my = (y + r * np.sin(angles)[:, None] * rho[None, :]).astype(np.float32)
+    return cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
+def _inside_frame(x: float, y: float, r: float, angles: np.ndarray, rho: float, w: int, h: int) -> np.ndarray:
+    px, py = x + rho * r * np.cos(angles), y + rho * r * np.sin(angles)
+    return (px >= 0) & (py >= 0) & (px <= w - 1) & (py <= h - 1)
+
+
+def _fit_circle(pts: np.ndarray, x: float, y: float, r: float, weights: np.ndarray) -> tuple[float, float, float]:
+    """Geometric circle fit (Gauss-Newton, Tukey weights) from (x, y, r)."""
+    p = np.array([x, y, r], np.float64)
+    px, py = pts[:, 0].astype(np.float64), pts[:, 1].astype(np.float64)
+    for _ in range(6):
+        dx, dy = px - p[0], py - p[1]
+        dist = np.maximum(np.hypot(dx, dy), 1e-9)
+        res = dist - p[2]
+        absres = np.abs(res)
+        scale = max(0.3, 1.4826 * float(np.partition(absres, absres.size // 2)[absres.size // 2]))
+        u = res / (4.685 * scale)
+        wt = weights * np.where(np.abs(u) < 1, (1 - u * u) ** 2, 0.0)
+        if np.count_nonzero(wt) < 6:
+            break
+        jx, jy = -dx / dist, -dy / dist
+        # Normal equations of the Jacobian (-dx/d, -dy/d, -1), written out (a 3x3 system per step).
+        sxy, sx, sy = np.sum(wt * jx * jy), np.sum(wt * jx), np.sum(wt * jy)
+        a = np.array([[np.sum(wt * jx * jx), sxy, -sx], [sxy, np.sum(wt * jy * jy), -sy], [-sx, -sy, np.sum(wt)]])
+        g = np.array([-np.sum(wt * jx * res), -np.sum(wt * jy * res), np.sum(wt * res)])
+        try:
+            delta = np.linalg.solve(a + 1e-9 * np.eye(3), g)
+        except np.linalg.LinAlgError:
+            break
+        p += delta
+        if np.max(np.abs(delta)) < 1e-3:
+            break
+    return float(p[0]), float(p[1]), float(p[2])
+
+
+def rim_edges(logl: np.ndarray, x: float, y: float, r: float, band: float, n_angles: int
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(edge points (K, 2) px, NaN where none; log-luminance steps (K,); rays inside the frame (K,))
+    of the outermost strong radial step within ``band`` (fraction of r) of the circle on each ray."""
+    h, w = logl.shape
+    angles = (np.arange(n_angles) + 0.5) * (2 * math.pi / n_angles)
+    step_px = 0.5
+    half = band * r + 3.0
+    off = np.arange(-half, half + 1e-9, step_px)
+    rho = 1.0 + off / r
+    raw = _polar(logl, x, y, r, angles, rho).astype(np.float64)
+    # The ray's pixel noise (robust: differences 1 px apart); a silhouette step stands above it.
+    diffs = np.abs(raw[:, 2:] - raw[:, :-2])
+    noise = 1.4826 * np.median(diffs, axis=1) / math.sqrt(2.0)
+    prof = cv2.GaussianBlur(raw, (0, 0), sigmaX=0.8 / step_px, sigmaY=0.6)  # along the ray, a little across
+    d = np.gradient(prof, axis=1)
+    in_band = np.abs(off) <= band * r
+    ad = np.where(in_band[None, :], np.abs(d), 0.0)
+    peak = ad.max(axis=1, keepdims=True)
+    # The outermost local maximum reaching half the ray's strongest: a mirror ball's reflected
+    # edges crowd just inside its rim, the silhouette is the last step before the background.
+    local = np.zeros_like(ad, bool)
+    local[:, 1:-1] = (ad[:, 1:-1] >= ad[:, :-2]) & (ad[:, 1:-1] >= ad[:, 2:])
+    strong = local & (ad >= OUTERMOST_FRACTION * peak) & (ad > 1e-4)
+    n = len(off)
+    idx = np.where(strong.any(axis=1), n - 1 - np.argmax(strong[:, ::-1], axis=1), np.argmax(ad, axis=1))
+    idx = np.clip(idx, 1, n - 2)
+    rows = np.arange(n_angles)
+    y0, y1, y2 = ad[rows, idx - 1], ad[rows, idx], ad[rows, idx + 1]
+    den = y0 - 2 * y1 + y2
+    frac = np.clip(np.where(np.abs(den) > 1e-12, 0.5 * (y0 - y2) / np.where(np.abs(den) > 1e-12, den, 1.0), 0.0),
+                   -0.5, 0.5)
+    t = r + off[idx] + frac * step_px
+    k = int(round(2.0 / step_px))
+    i_in = np.clip(idx - k, 0, n - 1)
+    i_out = np.clip(idx + k, 0, n - 1)
+    steps = np.abs(prof[rows, i_in] - prof[rows, i_out])
+    steps = np.where(steps >= NOISE_STEPS * noise, steps, 0.0)
+    inside = _inside_frame(x, y, r, angles, 1.0 + band, w, h) & _inside_frame(x, y, r, angles, max(0.0, 1.0 - band), w, h)
+    pts = np.stack([x + t * np.cos(angles), y + t * np.sin(angles)], axis=1)
+    pts[~inside] = np.nan
+    return pts, np.where(inside, steps, 0.0), inside
+
+
+MAX_AXIS_RATIO = 1.2
+BACKGROUND_RING = 1.12  # the specificity test's circles: r times and over this
+START_SPREAD = 1.07  # judge's extra refit starts: r times and over this (and its square)
+OUTERMOST_CLOSURE = 0.85  # fits this closed (of the most closed) compete on size
+OUTERMOST_FRACTION = 0.2  # of a ray's strongest step: weaker steps further out can be the silhouette
+MIN_RIM_STEP = 0.04  # ln units (4 %): a silhouette step; JPEG noise on a flat wall stays below
+NOISE_STEPS = 2.5  # ... and a step is this many times the ray's pixel noise
+
+
+def refit(logl: np.ndarray, x: float, y: float, r: float, bands=(0.15, 0.06), n_angles: int = 96
+          ) -> tuple[float, float, float, np.ndarray, np.ndarray, np.ndarray]:
+    """The circle refitted to its rim's edges, band by band: (x, y, r, points, steps, inside)."""
+    pts = steps = inside = None
+    for band in bands:
+        pts, steps, inside = rim_edges(logl, x, y, r, band, n_angles)
+        ok = inside & (steps >= MIN_RIM_STEP) & np.isfinite(pts[:, 0])
+        if np.count_nonzero(ok) < 8:
+            break
+        # Unweighted: a strong reflected edge inside the rim must not outvote a faint silhouette.
+        nx, ny, nr = _fit_circle(pts[ok], x, y, r, np.ones(int(np.count_nonzero(ok))))
+        if not (math.isfinite(nx) and nr > 1.0) or math.hypot(nx - x, ny - y) > 0.5 * r or abs(nr - r) > 0.4 * r:
+            break
+        x, y, r = nx, ny, nr
+    return x, y, r, pts, steps, inside
+
+
+def fit_conic(pts: np.ndarray, x: float, y: float, r: float) -> tuple[float, float, float, float, float]:
+    """(x, y, a, b, phi) of the ellipse best fitting the points near circle (x, y, r) (within 6 %), or
+    the circle itself: a sphere off the optical axis projects to an ellipse (long axis towards the
+    image centre, up to MAX_AXIS_RATIO for the lenses people use)."""
+    ok = np.isfinite(pts[:, 0])
+    near = ok & (np.abs(np.hypot(pts[:, 0] - x, pts[:, 1] - y) - r) <= 0.06 * r)
+    if np.count_nonzero(near) >= 12:
+        (cx, cy), (d1, d2), ang = cv2.fitEllipseDirect(pts[near].astype(np.float32))
+        a, b = 0.5 * max(d1, d2), 0.5 * min(d1, d2)
+        if np.isfinite(a) and b > 0 and a / b <= MAX_AXIS_RATIO and math.hypot(cx - x, cy - y) <= 0.05 * r \
+                and abs(0.5 * (a + b) - r) <= 0.05 * r:
+            phi = math.radians(ang) + (0.0 if d1 >= d2 else 0.5 * math.pi)
+            return float(cx), float(cy), float(a), float(b), phi
+    return x, y, r, r, 0.0
+
+
+def conic_residuals(pts: np.ndarray, conic: tuple[float, float, float, float, float]) -> np.ndarray:
+    """Approximate signed distances (N,) of points (N, 2) from the ellipse (outside > 0; NaN kept)."""
+    x, y, a, b, phi = conic
+    dx, dy = pts[:, 0] - x, pts[:, 1] - y
+    ang = np.arctan2(dy, dx) - phi
+    return np.hypot(dx, dy) - 1.0 / np.sqrt((np.cos(ang) / a) ** 2 + (np.sin(ang) / b) ** 2)
+
+
+def rim_closure(conic: tuple[float, float, float, float, float], pts: np.ndarray, steps: np.ndarray,
+                inside: np.ndarray, *, crop_photo: bool) -> tuple[float, float]:
+    """(closure, fraction of the rim inside the frame): the fraction of the rim's rays (inside the
+    frame) with a silhouette step on the outline that continues on a neighbouring ray."""
+    r = 0.5 * (conic[2] + conic[3])
+    n_in = int(np.count_nonzero(inside))
+    inside_fraction = n_in / max(len(inside), 1)
+    res = np.nan_to_num(conic_residuals(pts, conic), nan=1e9)
+    on = inside & (np.abs(res) <= max(0.6, 0.02 * r)) & (steps >= MIN_RIM_STEP)
+    # A silhouette is a continuous contour: neighbouring rays' edges agree to a fraction of a pixel;
+    # edges of a texture that happen to lie within the tolerance scatter.
+    smooth = np.zeros_like(on)
+    for k in (1, -1):
+        smooth |= on & np.roll(on, k) & (np.abs(res - np.roll(res, k)) <= CONTINUITY_PX)
+    closure = float(np.count_nonzero(smooth)) / max(n_in, 1)
+    # A disc cut by the frame is a ball only in a crop of one; elsewhere its unseen rim is no rim.
+    if inside_fraction < 0.97 and not crop_photo:
+        closure *= inside_fraction
+    if inside_fraction < 0.55:
+        closure *= inside_fraction / 0.55
+    return closure, inside_fraction
+
+
+# --- sources and normalised crops -----------------------------------------------------------------
+
+
+class LuminanceSource:
+    """Linear luminance of a photo, made on demand for pixel boxes and small levels.
+
+    From linear RGB (H, W, 3) float, a linear luminance (H, W) float, or display-referred 8-bit grey
+    (H, W) uint8 (an sRGB frame's ``gray``: its luminance is looked up, never made for the whole
+    photo at float precision)."""
+
+    def __init__(self, image: np.ndarray | None = None, *, gray8: np.ndarray | None = None) -> None:
+        if gray8 is not None:
+            self._gray8 = np.ascontiguousarray(gray8)
+            self._image = None
+            h, w = self._gray8.shape
+        else:
+            img = np.asarray(image)
+            self._gray8 = None
+            self._image = img
+            h, w = img.shape[:2]
+        self.width, self.height = int(w), int(h)
+
+    def box(self, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
+        """Luminance (y1 - y0, x1 - x0) float32 of a box (clipped to the photo by the caller)."""
+        if self._gray8 is not None:
+            return _SRGB8_LUM[self._gray8[y0:y1, x0:x1]]
+        img = self._image[y0:y1, x0:x1]
+        if img.ndim == 2:
+            return np.ascontiguousarray(img, dtype=np.float32)
+        img = img.astype(np.float32, copy=False)
+        return np.ascontiguousarray(img[..., 0] * np.float32(0.2126) + img[..., 1] * np.float32(0.7152)
+                                    + img[..., 2] * np.float32(0.0722))
+
+    def resized(self, x0: int, y0: int, x1: int, y1: int, scale: float) -> np.ndarray:
+        """The box area-averaged by ``scale`` (<= 1): for uint8 grey the averaging is of the display
+        values, then linearised (cheaper, and only the search sees it)."""
+        if scale >= 1.0:
+            return self.box(x0, y0, x1, y1)
+        size = (max(1, round((x1 - x0) * scale)), max(1, round((y1 - y0) * scale)))
+        if self._gray8 is not None:
+            small = cv2.resize(self._gray8[y0:y1, x0:x1], size, interpolation=cv2.INTER_AREA)
+            return _SRGB8_LUM[small]
+        img = self._image[y0:y1, x0:x1]
+        small = cv2.resize(np.ascontiguousarray(img, dtype=np.float32), size, interpolation=cv2.INTER_AREA)
+        if small.ndim == 2:
+            return small
+        return np.ascontiguousarray(small[..., 0] * np.float32(0.2126) + small[..., 1] * np.float32(0.7152)
+                                    + small[..., 2] * np.float32(0.0722))
+
+
+def _srgb8_luminance_lut() -> np.ndarray:
+    x = np.arange(256, dtype=np.float64) / 255.0
+    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4).astype(np.float32)
+
+
+_SRGB8_LUM = _srgb8_luminance_lut()
+
+
+def level_of(source: LuminanceSource, long_side_px: int = SEARCH_LONG_SIDE_PX) -> SearchLevel:
+    """The search level of a whole photo."""
+    w, h = source.width, source.height
+    scale = min(1.0, long_side_px / max(h, w))
+    lum = source.resized(0, 0, w, h, scale)
+    return SearchLevel(lum, log_luminance(lum), lum.shape[1] / w, (w, h))
+
+
+@dataclass(frozen=True, eq=False)
+class Crop:
+    """A box of the photo at its own scale: level px = (photo px - (x0, y0) + 0.5) * scale - 0.5."""
+
+    logl: np.ndarray
+    x0: int
+    y0: int
+    scale: float
+
+    def from_photo(self, x, y, r):
+        s = self.scale
+        return (x - self.x0 + 0.5) * s - 0.5, (y - self.y0 + 0.5) * s - 0.5, r * s
+
+    def to_photo(self, x, y, r):
+        s = self.scale
+        return (x + 0.5) / s - 0.5 + self.x0, (y + 0.5) / s - 0.5 + self.y0, r / s
+
+
+def crop_around(source: LuminanceSource, x: float, y: float, r: float, *, radius_px: float, margin: float = 1.6,
+                log_floor_from: np.ndarray | None = None) -> Crop:
+    """The photo around circle (x, y, r) (photo px), +- margin r, scaled so that r is ``radius_px``
+    (never enlarged), as log luminance."""
+    x0, y0 = max(0, int(math.floor(x - margin * r))), max(0, int(math.floor(y - margin * r)))
+    x1, y1 = min(source.width, int(math.ceil(x + margin * r)) + 1), min(source.height, int(math.ceil(y + margin * r)) + 1)
+    scale = min(1.0, radius_px / max(r, 1e-9))
+    lum = source.resized(x0, y0, x1, y1, scale)
+    sx = lum.shape[1] / max(x1 - x0, 1)
+    return Crop(_log_with_floor(lum, log_floor_from), x0, y0, sx)
+
+
+def _log_with_floor(lum: np.ndarray, reference: np.ndarray | None) -> np.ndarray:
+    if reference is None:
+        return log_luminance(lum)
+    sub = reference[:: max(1, reference.shape[0] // 128), :: max(1, reference.shape[1] // 128)]
+    floor = max(float(np.median(sub)) * 1e-3, float(sub.max()) * 1e-6, 1e-9)
+    return np.log(lum + np.float32(floor)).astype(np.float32)
+
+
+# --- evidence on normalised crops ----------------------------------------------------------------
+
+CONTINUITY_PX = 0.4  # crop px: two neighbouring rays' silhouette points differ by less
+EVIDENCE_RADIUS_PX = 48.0  # every candidate is judged on a crop where its radius is this (or less)
+RIM_LENGTH_PX = 25.0  # closure counts fully from rims of a few times this radius (more samples)
+DETAIL_PERCENTILE = 75.0  # of |grad ln L| in the disc: its reflected edges, not its smooth gradients
+DETAIL_FULL = 12.0  # that percentile x r, of a disc that reflects a world
+RICHNESS_FULL = 0.5  # the disc's 5-95 % log-luminance span / the photo's 2-98 % span
+MINIFY_FULL = 2.5  # disc detail / surroundings' detail of a ball in a full frame
+MINIFY_NEUTRAL = 0.6  # the same, unknown (a crop: no surroundings)
+
+
+def judge(crop: Crop, x: float, y: float, r: float, *, photo_span: float, radius_photo_px: float,
+          crop_photo: bool, fixed: bool = False, quick: bool = False) -> Evidence:
+    """Refit (x, y, r) (crop px) to its rim (``fixed``: as it is, a given circle) and weigh the evidence
+    that it is a mirror ball's outline (module docstring). ``quick``: one start, two bands (a first
+    look to choose whom to judge in full)."""
+    logl = crop.logl
+    n_ang = int(np.clip(2 * math.pi * r / 2.0, 64, 192))
+    # Proposal radii are RADIUS_STEP apart and a reflected edge inside the rim can hold a refit: start
+    # from the proposal and a little outside and inside it, keep the most closed outline.
+    fits = []
+    starts = (r,) if fixed or quick else (r / START_SPREAD, r, START_SPREAD * r, START_SPREAD ** 2 * r)
+    bands = (0.1, 0.04) if quick else (0.1, 0.05, 0.03, 0.03)
+    for start_r in starts:
+        if fixed:
+            fx, fy, fr = x, y, r
+            pts, steps, inside = rim_edges(logl, x, y, r, 0.03, n_ang)
+            conic = (x, y, r, r, 0.0)
+        else:
+            fx, fy, fr, pts, steps, inside = refit(logl, x, y, start_r, bands=bands, n_angles=n_ang)
+            conic = fit_conic(pts, fx, fy, fr)
+        closure, inside_fraction = rim_closure(conic, pts, steps, inside, crop_photo=crop_photo)
+        fits.append((closure, inside_fraction, conic, pts))
+    # The silhouette is the outermost contour (reflections lie inside it): of fits about as closed
+    # as the most closed one, the largest.
+    top = max(f[0] for f in fits)
+    closure, inside_fraction, conic, pts = max((f for f in fits if f[0] >= OUTERMOST_CLOSURE * top),
+                                              key=lambda f: f[2][2] + f[2][3])
+    # Specificity: the same test on circles a little outside and inside. A texture or clutter that
+    # happens to hold a circle holds its neighbours too; a silhouette is one contour.
+    cx0, cy0, cr0 = conic[0], conic[1], 0.5 * (conic[2] + conic[3])
+    background = 0.0
+    for k in (BACKGROUND_RING, 1.0 / BACKGROUND_RING):
+        bp, bs_, bi = rim_edges(logl, cx0, cy0, k * cr0, 0.03, n_ang)
+        background = max(background, rim_closure((cx0, cy0, k * cr0, k * cr0, 0.0), bp, bs_, bi,
+                                                 crop_photo=crop_photo)[0])
+    x, y, r = conic[0], conic[1], 0.5 * (conic[2] + conic[3])  # the outline's centre and mean radius
+    ang = np.arange(128) * (2 * math.pi / 128)
+    rho = np.linspace(0.05, 0.9, 18)
+    disc = _polar(logl, x, y, r, ang, rho)
+    dlo, dhi = np.percentile(disc, [5, 95])
+    richness = float(dhi - dlo) / max(photo_span, 1e-6)
+    gx = cv2.Sobel(logl, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(logl, cv2.CV_32F, 0, 1, ksize=3)
+    gmag = cv2.magnitude(gx, gy)
+    grad = _polar(gmag, x, y, r, ang, rho)
+    detail = float(np.percentile(grad, DETAIL_PERCENTILE)) / 8.0 * r
+    # Minification: the disc holds a hemisphere and more of the world the photo shows around it,
+    # shrunk, so it has more edges per pixel than its surroundings (unknown in a crop: neutral).
+    around = _polar(gmag, x, y, r, ang, np.linspace(1.15, 1.5, 8))
+    seen = np.broadcast_to(_inside_frame(x, y, r, ang, 1.5, logl.shape[1], logl.shape[0])[:, None], around.shape)
+    detail_out = float(np.percentile(around[seen], DETAIL_PERCENTILE)) / 8.0 * r if np.count_nonzero(seen) >= 64 else float("nan")
+    rho_c = np.linspace(0.75, 0.97, 12)
+    n_c = 256
+    ring = _polar(logl, x, y, r, np.arange(n_c) * (2 * math.pi / n_c), rho_c).astype(np.float64)
+    d_rad = np.diff(ring, axis=1) / ((rho_c[1] - rho_c[0]) * r)
+    d_tan = (np.roll(ring, -1, axis=0) - ring)[:, :-1] / ((2 * math.pi / n_c) * rho_c[None, :-1] * r)
+    er, et = float(np.sum(d_rad ** 2)), float(np.sum(d_tan ** 2))
+    compression = er / max(er + et, 1e-12)
+    length = 1.0 - math.exp(-radius_photo_px / RIM_LENGTH_PX)
+    world = math.sqrt(min(1.0, detail / DETAIL_FULL)) * min(1.0, richness / RICHNESS_FULL)
+    minify = MINIFY_NEUTRAL if not math.isfinite(detail_out) else \
+        float(np.clip(detail / max(detail_out, 1e-6) / MINIFY_FULL, 0.0, 1.0))
+    squeeze = float(np.clip((compression - 0.5) / 0.3, 0.0, 1.0))
+    specific = closure * (1.0 - background)
+    score = closure * specific * length * (0.4 + 0.6 * world) * (0.6 + 0.4 * squeeze) * (0.5 + 0.5 * minify)
+    parts = {"closure": closure, "rim_length": length, "detail": detail, "detail_out": detail_out, "minification": minify, "richness": richness,
+             "compression": compression, "rim_inside_frame": inside_fraction, "closure_around": background,
+             "axis_ratio": conic[2] / conic[3]}
+    return Evidence(x, y, r, float(score), parts, pts)
