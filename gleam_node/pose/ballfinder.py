@@ -39,9 +39,10 @@ from gleam_node.pose.target import SphereObject
 log = logging.getLogger(__name__)
 
 MIN_RADIUS_PX = 8.0
-MIN_SCORE = 0.05  # below: "no convincing ball" (the score multiplies closure twice, see ballsearch.judge)
+MIN_SCORE = 0.02  # below: "no convincing ball" (the score multiplies closure twice, see ballsearch.judge)
 AMBIGUOUS_RATIO = 0.6  # a runner-up scoring this much of the best: not clearly one ball
 NEST_RATIO = 0.85  # a circle inside one scoring at least this much of it is taken as its reflection
+NEST_MIN_CLOSURE = 0.6  # ... and whose own silhouette is clearly closed
 NEST_SLACK = 1.1  # ... when it lies within this many radii of its centre (a fit to a reflection can overhang)
 CROP_FILL_FRACTION = 0.6  # a circle this wide (of the short side) may be a crop of a ball, cut by the frame
 OUTLINE_MIN_SCORE = 0.3  # a marker target whose projected outline has less edge support is warned about
@@ -244,6 +245,7 @@ def _ranked(photo: _Photo, min_radius_px: float) -> tuple[list[BallCircle], int]
     # A mirror ball shows the world inside its rim: a round thing seen in it is a reflection.
     kept = [c for c in distinct if not any(
         d.r > c.r and math.hypot(c.x - d.x, c.y - d.y) + c.r <= NEST_SLACK * d.r and d.score >= NEST_RATIO * c.score
+        and d.details["closure"] >= NEST_MIN_CLOSURE
         for d in distinct if d is not c)]
     return kept, len(props)
 

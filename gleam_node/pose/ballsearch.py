@@ -221,10 +221,14 @@ def _fit_circle(pts: np.ndarray, x: float, y: float, r: float, weights: np.ndarr
     return float(p[0]), float(p[1]), float(p[2])
 
 
-def rim_edges(logl: np.ndarray, x: float, y: float, r: float, band: float, n_angles: int
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def rim_edges(logl: np.ndarray, x: float, y: float, r: float, band: float, n_angles: int, *,
+              steps_only: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(edge points (K, 2) px, NaN where none; log-luminance steps (K,); rays inside the frame (K,))
-    of the outermost strong radial step within ``band`` (fraction of r) of the circle on each ray."""
+    of the outermost strong radial step within ``band`` (fraction of r) of the circle on each ray.
+
+    A refit walks: where the steepest point is the band's end (the edge lies beyond), that end is
+    taken. ``steps_only``: a maximum on the band's end is a slope running on past it (a smooth
+    gradient), no step, and its ray has none (for measuring closure, not for walking)."""
     h, w = logl.shape
     angles = (np.arange(n_angles) + 0.5) * (2 * math.pi / n_angles)
     step_px = 0.5
@@ -244,9 +248,12 @@ def rim_edges(logl: np.ndarray, x: float, y: float, r: float, band: float, n_ang
     # edges crowd just inside its rim, the silhouette is the last step before the background.
     local = np.zeros_like(ad, bool)
     local[:, 1:-1] = (ad[:, 1:-1] >= ad[:, :-2]) & (ad[:, 1:-1] >= ad[:, 2:])
+    if steps_only:
+        local &= (np.abs(off) < band * r - 0.5 * step_px)[None, :]
     strong = local & (ad >= OUTERMOST_FRACTION * peak) & (ad > 1e-4)
     n = len(off)
-    idx = np.where(strong.any(axis=1), n - 1 - np.argmax(strong[:, ::-1], axis=1), np.argmax(ad, axis=1))
+    found = strong.any(axis=1)
+    idx = np.where(found, n - 1 - np.argmax(strong[:, ::-1], axis=1), np.argmax(ad, axis=1))
     idx = np.clip(idx, 1, n - 2)
     rows = np.arange(n_angles)
     y0, y1, y2 = ad[rows, idx - 1], ad[rows, idx], ad[rows, idx + 1]
@@ -258,7 +265,7 @@ def rim_edges(logl: np.ndarray, x: float, y: float, r: float, band: float, n_ang
     i_in = np.clip(idx - k, 0, n - 1)
     i_out = np.clip(idx + k, 0, n - 1)
     steps = np.abs(prof[rows, i_in] - prof[rows, i_out])
-    steps = np.where(steps >= NOISE_STEPS * noise, steps, 0.0)
+    steps = np.where((found | (not steps_only)) & (steps >= NOISE_STEPS * noise), steps, 0.0)
     inside = _inside_frame(x, y, r, angles, 1.0 + band, w, h) & _inside_frame(x, y, r, angles, max(0.0, 1.0 - band), w, h)
     pts = np.stack([x + t * np.cos(angles), y + t * np.sin(angles)], axis=1)
     pts[~inside] = np.nan
@@ -266,7 +273,7 @@ def rim_edges(logl: np.ndarray, x: float, y: float, r: float, band: float, n_ang
 
 
 MAX_AXIS_RATIO = 1.2
-BACKGROUND_RING = 1.12  # the specificity test's circles: r times and over this
+BACKGROUND_RINGS = (1.1, 1.2)  # the specificity test's circles (r times); a texture closes both
 START_SPREAD = 1.07  # judge's extra refit starts: r times and over this (and its square)
 OUTERMOST_CLOSURE = 0.85  # fits this closed (of the most closed) compete on size
 OUTERMOST_FRACTION = 0.2  # of a ray's strongest step: weaker steps further out can be the silhouette
@@ -465,14 +472,15 @@ def judge(crop: Crop, x: float, y: float, r: float, *, photo_span: float, radius
     # from the proposal and a little outside and inside it, keep the most closed outline.
     fits = []
     starts = (r,) if fixed or quick else (r / START_SPREAD, r, START_SPREAD * r, START_SPREAD ** 2 * r)
-    bands = (0.1, 0.04) if quick else (0.1, 0.05, 0.03, 0.03)
+    bands = (0.1, 0.04) if quick else (0.1, 0.05, 0.03, 0.02)
     for start_r in starts:
         if fixed:
             fx, fy, fr = x, y, r
-            pts, steps, inside = rim_edges(logl, x, y, r, 0.03, n_ang)
+            pts, steps, inside = rim_edges(logl, x, y, r, 0.03, n_ang, steps_only=True)
             conic = (x, y, r, r, 0.0)
         else:
             fx, fy, fr, pts, steps, inside = refit(logl, x, y, start_r, bands=bands, n_angles=n_ang)
+            pts, steps, inside = rim_edges(logl, fx, fy, fr, bands[-1], n_ang, steps_only=True)
             conic = fit_conic(pts, fx, fy, fr)
         closure, inside_fraction = rim_closure(conic, pts, steps, inside, crop_photo=crop_photo)
         fits.append((closure, inside_fraction, conic, pts))
@@ -481,13 +489,14 @@ def judge(crop: Crop, x: float, y: float, r: float, *, photo_span: float, radius
     top = max(f[0] for f in fits)
     closure, inside_fraction, conic, pts = max((f for f in fits if f[0] >= OUTERMOST_CLOSURE * top),
                                               key=lambda f: f[2][2] + f[2][3])
-    # Specificity: the same test on circles a little outside and inside. A texture or clutter that
-    # happens to hold a circle holds its neighbours too; a silhouette is one contour.
+    # Specificity: the same test on circles a little outside. A texture, clutter or a lamp's glow that
+    # happens to hold a circle holds its neighbours too (a chance edge closes one of them at most);
+    # a silhouette is one contour.
     cx0, cy0, cr0 = conic[0], conic[1], 0.5 * (conic[2] + conic[3])
-    background = 0.0
-    for k in (BACKGROUND_RING, 1.0 / BACKGROUND_RING):
-        bp, bs_, bi = rim_edges(logl, cx0, cy0, k * cr0, 0.03, n_ang)
-        background = max(background, rim_closure((cx0, cy0, k * cr0, k * cr0, 0.0), bp, bs_, bi,
+    background = 1.0
+    for k in BACKGROUND_RINGS:
+        bp, bs_, bi = rim_edges(logl, cx0, cy0, k * cr0, 0.03, n_ang, steps_only=True)
+        background = min(background, rim_closure((cx0, cy0, k * cr0, k * cr0, 0.0), bp, bs_, bi,
                                                  crop_photo=crop_photo)[0])
     x, y, r = conic[0], conic[1], 0.5 * (conic[2] + conic[3])  # the outline's centre and mean radius
     ang = np.arange(128) * (2 * math.pi / 128)
@@ -513,12 +522,11 @@ def judge(crop: Crop, x: float, y: float, r: float, *, photo_span: float, radius
     er, et = float(np.sum(d_rad ** 2)), float(np.sum(d_tan ** 2))
     compression = er / max(er + et, 1e-12)
     length = 1.0 - math.exp(-radius_photo_px / RIM_LENGTH_PX)
-    world = math.sqrt(min(1.0, detail / DETAIL_FULL)) * min(1.0, richness / RICHNESS_FULL)
+    world = min(1.0, detail / DETAIL_FULL) * min(1.0, richness / RICHNESS_FULL)
     minify = MINIFY_NEUTRAL if not math.isfinite(detail_out) else \
         float(np.clip(detail / max(detail_out, 1e-6) / MINIFY_FULL, 0.0, 1.0))
     squeeze = float(np.clip((compression - 0.5) / 0.3, 0.0, 1.0))
-    specific = closure * (1.0 - background)
-    score = closure * specific * length * (0.4 + 0.6 * world) * (0.6 + 0.4 * squeeze) * (0.5 + 0.5 * minify)
+    score = closure * closure * math.sqrt(1.0 - background) * length * (0.05 + 0.95 * world) * (0.6 + 0.4 * squeeze) * (0.5 + 0.5 * minify)
     parts = {"closure": closure, "rim_length": length, "detail": detail, "detail_out": detail_out, "minification": minify, "richness": richness,
              "compression": compression, "rim_inside_frame": inside_fraction, "closure_around": background,
              "axis_ratio": conic[2] / conic[3]}
