@@ -40,7 +40,7 @@ log = logging.getLogger(__name__)
 
 MIN_RADIUS_PX = 8.0
 MIN_SCORE = 0.02  # below: "no convincing ball" (the score multiplies closure twice, see ballsearch.judge)
-AMBIGUOUS_RATIO = 0.6  # a runner-up scoring this much of the best: not clearly one ball
+AMBIGUOUS_RATIO = 0.7  # a runner-up scoring this much of the best: not clearly one ball
 NEST_RATIO = 0.85  # a circle inside one scoring at least this much of it is taken as its reflection
 NEST_MIN_CLOSURE = 0.6  # ... and whose own silhouette is clearly closed
 NEST_SLACK = 1.1  # ... when it lies within this many radii of its centre (a fit to a reflection can overhang)
@@ -51,7 +51,7 @@ MAX_REFINE_RAYS = 360
 FULL_BANDS = (0.02, 0.012)  # the full-resolution polish's bands (fractions of r) after the search
 MAX_REFINE_SHIFT = 0.03  # of r: the search is good to ~1 %; a polish moving further locked onto another edge
 CHOICES = 3
-FULL_JUDGEMENTS = 6  # proposals judged in full after the quick look at all
+FULL_JUDGEMENTS = 5  # proposals judged in full after the quick look at all
 
 
 class BallNotFound(Exception):

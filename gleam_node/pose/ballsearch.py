@@ -237,8 +237,7 @@ def rim_edges(logl: np.ndarray, x: float, y: float, r: float, band: float, n_ang
     rho = 1.0 + off / r
     raw = _polar(logl, x, y, r, angles, rho).astype(np.float64)
     # The ray's pixel noise (robust: differences 1 px apart); a silhouette step stands above it.
-    diffs = np.abs(raw[:, 2:] - raw[:, :-2])
-    noise = 1.4826 * np.median(diffs, axis=1) / math.sqrt(2.0)
+    noise = 1.4826 * np.median(np.abs(raw[:, 2:] - raw[:, :-2]), axis=1) / math.sqrt(2.0)
     prof = cv2.GaussianBlur(raw, (0, 0), sigmaX=0.8 / step_px, sigmaY=0.6)  # along the ray, a little across
     d = np.gradient(prof, axis=1)
     in_band = np.abs(off) <= band * r
@@ -464,18 +463,40 @@ MINIFY_NEUTRAL = 0.6  # the same, unknown (a crop: no surroundings)
 def judge(crop: Crop, x: float, y: float, r: float, *, photo_span: float, radius_photo_px: float,
           crop_photo: bool, fixed: bool = False, quick: bool = False) -> Evidence:
     """Refit (x, y, r) (crop px) to its rim (``fixed``: as it is, a given circle) and weigh the evidence
-    that it is a mirror ball's outline (module docstring). ``quick``: one start, two bands (a first
-    look to choose whom to judge in full)."""
+    that it is a mirror ball's outline (module docstring). ``quick``: one start, two bands, closure
+    and the reflected world only (a first look that chooses whom to judge in full)."""
     logl = crop.logl
-    n_ang = int(np.clip(2 * math.pi * r / 2.0, 64, 192))
+    n_ang = int(np.clip(2 * math.pi * r / 2.0, 48 if quick else 64, 96 if quick else 192))
+    closure, inside_fraction, conic, pts = _outline(logl, x, y, r, n_ang, crop_photo=crop_photo, fixed=fixed,
+                                                    quick=quick)
+    x, y, r = conic[0], conic[1], 0.5 * (conic[2] + conic[3])  # the outline's centre and mean radius
+    detail, detail_out, richness = _reflected_world(logl, x, y, r, photo_span, around=not quick)
+    length = 1.0 - math.exp(-radius_photo_px / RIM_LENGTH_PX)
+    world = min(1.0, detail / DETAIL_FULL) * min(1.0, richness / RICHNESS_FULL)
+    score = closure * closure * length * (0.05 + 0.95 * world)
+    parts = {"closure": closure, "rim_length": length, "detail": detail, "richness": richness,
+             "rim_inside_frame": inside_fraction, "axis_ratio": conic[2] / conic[3]}
+    if not quick:
+        background = _closure_around(logl, x, y, r, n_ang, crop_photo=crop_photo)
+        compression = _compression(logl, x, y, r)
+        minify = MINIFY_NEUTRAL if not math.isfinite(detail_out) else \
+            float(np.clip(detail / max(detail_out, 1e-6) / MINIFY_FULL, 0.0, 1.0))
+        squeeze = float(np.clip((compression - 0.5) / 0.3, 0.0, 1.0))
+        score *= math.sqrt(1.0 - background) * (0.6 + 0.4 * squeeze) * (0.5 + 0.5 * minify)
+        parts.update({"closure_around": background, "detail_out": detail_out, "minification": minify,
+                      "compression": compression})
+    return Evidence(x, y, r, float(score), parts, pts)
+
+
+def _outline(logl, x, y, r, n_ang, *, crop_photo, fixed, quick):
+    """(closure, rim inside the frame, conic, edge points) of the outline fitted from (x, y, r)."""
     # Proposal radii are RADIUS_STEP apart and a reflected edge inside the rim can hold a refit: start
-    # from the proposal and a little outside and inside it, keep the most closed outline.
-    fits = []
+    # from the proposal and a little outside and inside it.
     starts = (r,) if fixed or quick else (r / START_SPREAD, r, START_SPREAD * r, START_SPREAD ** 2 * r)
     bands = (0.1, 0.04) if quick else (0.1, 0.05, 0.03, 0.02)
+    fits = []
     for start_r in starts:
         if fixed:
-            fx, fy, fr = x, y, r
             pts, steps, inside = rim_edges(logl, x, y, r, 0.03, n_ang, steps_only=True)
             conic = (x, y, r, r, 0.0)
         else:
@@ -487,47 +508,48 @@ def judge(crop: Crop, x: float, y: float, r: float, *, photo_span: float, radius
     # The silhouette is the outermost contour (reflections lie inside it): of fits about as closed
     # as the most closed one, the largest.
     top = max(f[0] for f in fits)
-    closure, inside_fraction, conic, pts = max((f for f in fits if f[0] >= OUTERMOST_CLOSURE * top),
-                                              key=lambda f: f[2][2] + f[2][3])
-    # Specificity: the same test on circles a little outside. A texture, clutter or a lamp's glow that
-    # happens to hold a circle holds its neighbours too (a chance edge closes one of them at most);
-    # a silhouette is one contour.
-    cx0, cy0, cr0 = conic[0], conic[1], 0.5 * (conic[2] + conic[3])
+    return max((f for f in fits if f[0] >= OUTERMOST_CLOSURE * top), key=lambda f: f[2][2] + f[2][3])
+
+
+def _closure_around(logl, x, y, r, n_ang, *, crop_photo) -> float:
+    """Specificity: the closure test on circles a little outside. A texture, clutter or a lamp's glow
+    that happens to hold a circle holds its neighbours too (a chance edge closes one of them at
+    most); a silhouette is one contour."""
     background = 1.0
     for k in BACKGROUND_RINGS:
-        bp, bs_, bi = rim_edges(logl, cx0, cy0, k * cr0, 0.03, n_ang, steps_only=True)
-        background = min(background, rim_closure((cx0, cy0, k * cr0, k * cr0, 0.0), bp, bs_, bi,
-                                                 crop_photo=crop_photo)[0])
-    x, y, r = conic[0], conic[1], 0.5 * (conic[2] + conic[3])  # the outline's centre and mean radius
+        pts, steps, inside = rim_edges(logl, x, y, k * r, 0.03, n_ang, steps_only=True)
+        background = min(background, rim_closure((x, y, k * r, k * r, 0.0), pts, steps, inside, crop_photo=crop_photo)[0])
+    return background
+
+
+def _reflected_world(logl, x, y, r, photo_span, *, around: bool) -> tuple[float, float, float]:
+    """(detail, detail around, richness) of the disc: DETAIL_PERCENTILE of |grad ln L| x r inside
+    (rho < 0.9) and, with ``around``, in 1.15 < rho < 1.5 (NaN where too little of it is in the
+    frame); the disc's 5-95 % span of ln L over the photo's."""
     ang = np.arange(128) * (2 * math.pi / 128)
     rho = np.linspace(0.05, 0.9, 18)
     disc = _polar(logl, x, y, r, ang, rho)
     dlo, dhi = np.percentile(disc, [5, 95])
     richness = float(dhi - dlo) / max(photo_span, 1e-6)
-    gx = cv2.Sobel(logl, cv2.CV_32F, 1, 0, ksize=3)
-    gy = cv2.Sobel(logl, cv2.CV_32F, 0, 1, ksize=3)
-    gmag = cv2.magnitude(gx, gy)
-    grad = _polar(gmag, x, y, r, ang, rho)
-    detail = float(np.percentile(grad, DETAIL_PERCENTILE)) / 8.0 * r
-    # Minification: the disc holds a hemisphere and more of the world the photo shows around it,
-    # shrunk, so it has more edges per pixel than its surroundings (unknown in a crop: neutral).
-    around = _polar(gmag, x, y, r, ang, np.linspace(1.15, 1.5, 8))
-    seen = np.broadcast_to(_inside_frame(x, y, r, ang, 1.5, logl.shape[1], logl.shape[0])[:, None], around.shape)
-    detail_out = float(np.percentile(around[seen], DETAIL_PERCENTILE)) / 8.0 * r if np.count_nonzero(seen) >= 64 else float("nan")
+    gmag = cv2.magnitude(cv2.Sobel(logl, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(logl, cv2.CV_32F, 0, 1, ksize=3))
+    detail = float(np.percentile(_polar(gmag, x, y, r, ang, rho), DETAIL_PERCENTILE)) / 8.0 * r
+    detail_out = float("nan")
+    if around:
+        # Minification: the disc holds a hemisphere and more of the world the photo shows around
+        # it, shrunk, so it has more edges per pixel than its surroundings (a crop has none).
+        ring = _polar(gmag, x, y, r, ang, np.linspace(1.15, 1.5, 8))
+        seen = np.broadcast_to(_inside_frame(x, y, r, ang, 1.5, logl.shape[1], logl.shape[0])[:, None], ring.shape)
+        if np.count_nonzero(seen) >= 64:
+            detail_out = float(np.percentile(ring[seen], DETAIL_PERCENTILE)) / 8.0 * r
+    return detail, detail_out, richness
+
+
+def _compression(logl, x, y, r) -> float:
+    """Share of the radial in the log-luminance gradient energy in 0.75 < rho < 0.97 (0.5: isotropic)."""
     rho_c = np.linspace(0.75, 0.97, 12)
     n_c = 256
     ring = _polar(logl, x, y, r, np.arange(n_c) * (2 * math.pi / n_c), rho_c).astype(np.float64)
     d_rad = np.diff(ring, axis=1) / ((rho_c[1] - rho_c[0]) * r)
     d_tan = (np.roll(ring, -1, axis=0) - ring)[:, :-1] / ((2 * math.pi / n_c) * rho_c[None, :-1] * r)
     er, et = float(np.sum(d_rad ** 2)), float(np.sum(d_tan ** 2))
-    compression = er / max(er + et, 1e-12)
-    length = 1.0 - math.exp(-radius_photo_px / RIM_LENGTH_PX)
-    world = min(1.0, detail / DETAIL_FULL) * min(1.0, richness / RICHNESS_FULL)
-    minify = MINIFY_NEUTRAL if not math.isfinite(detail_out) else \
-        float(np.clip(detail / max(detail_out, 1e-6) / MINIFY_FULL, 0.0, 1.0))
-    squeeze = float(np.clip((compression - 0.5) / 0.3, 0.0, 1.0))
-    score = closure * closure * math.sqrt(1.0 - background) * length * (0.05 + 0.95 * world) * (0.6 + 0.4 * squeeze) * (0.5 + 0.5 * minify)
-    parts = {"closure": closure, "rim_length": length, "detail": detail, "detail_out": detail_out, "minification": minify, "richness": richness,
-             "compression": compression, "rim_inside_frame": inside_fraction, "closure_around": background,
-             "axis_ratio": conic[2] / conic[3]}
-    return Evidence(x, y, r, float(score), parts, pts)
+    return er / max(er + et, 1e-12)
