@@ -48,8 +48,13 @@ CROP_FILL_FRACTION = 0.6  # a circle this wide (of the short side) may be a crop
 OUTLINE_MIN_SCORE = 0.3  # a marker target whose projected outline has less edge support is warned about
 TRACK_MIN_SCORE = 0.25  # a tracked circle is kept while it scores at least this
 MAX_REFINE_RAYS = 360
-FULL_BANDS = (0.02, 0.012)  # the full-resolution polish's bands (fractions of r) after the search
-MAX_REFINE_SHIFT = 0.03  # of r: the search is good to ~1 %; a polish moving further locked onto another edge
+FULL_BANDS = (0.04, 0.025)  # the full-resolution polish's bands (fractions of r) after the search
+MAX_REFINE_SHIFT = 0.05  # of r: the search is good to ~1 %; a polish moving further locked onto another edge
+PASSES_PER_BAND = 5
+HALF_LEVEL_MIN_STEP = 0.08  # log luminance change that counts as leaving the background
+HALF_LEVEL_OUTSIDE_PX = (1.25, 2.75)  # the background reference, beyond the expected outline
+OUTERMOST_FRACTION = 0.15  # of a ray's strongest step, in the polish's fine passes
+COARSE_OUTERMOST_FRACTION = 1.0
 CHOICES = 3
 FULL_JUDGEMENTS = 5  # proposals judged in full after the quick look at all
 
@@ -130,6 +135,201 @@ def kasa_circle_fit(pts: np.ndarray) -> tuple[float, float, float]:
     cx, cy = sol[0] / 2.0, sol[1] / 2.0
     r2 = sol[2] + cx * cx + cy * cy
     return float(cx), float(cy), float(math.sqrt(r2)) if r2 > 0 else math.nan
+
+
+# --- full-resolution rim (rays from the centre, sub-pixel at the half level) ----------------------
+
+
+@dataclass(frozen=True)
+class _Shape:
+    """The silhouette: an ellipse (centre x, y; semi-axes a, b; angle phi of a, radians). A sphere
+    seen in perspective off the optical axis is an ellipse stretched towards the image edge."""
+
+    x: float
+    y: float
+    a: float
+    b: float
+    phi: float = 0.0
+
+    @property
+    def r(self) -> float:
+        return 0.5 * (self.a + self.b)
+
+    def radius_at(self, ang: np.ndarray) -> np.ndarray:
+        c, s = np.cos(ang - self.phi), np.sin(ang - self.phi)
+        return 1.0 / np.sqrt((c / self.a) ** 2 + (s / self.b) ** 2)
+
+    def residuals(self, pts: np.ndarray) -> np.ndarray:
+        """Approximate signed distances (N,) px of points (N, 2) from the ellipse (outside > 0)."""
+        dx, dy = pts[:, 0] - self.x, pts[:, 1] - self.y
+        return np.hypot(dx, dy) - self.radius_at(np.arctan2(dy, dx))
+
+
+@dataclass
+class _Edges:
+    points: np.ndarray  # (K, 2) edge point per ray (NaN where none)
+    steps: np.ndarray  # (K,) |log-luminance step| across the edge
+    inside: np.ndarray  # (K,) bool: the ray's search band lies in the image
+
+
+def _half_level_edges(lin: np.ndarray, lg: np.ndarray, off: np.ndarray, tt: np.ndarray, band_px: float,
+                      fallback: np.ndarray) -> np.ndarray:
+    """Edges (K,) as the outermost crossing, coming in from the background, of the linear level half-way
+    between the background (just outside the band) and the ball one pixel inside the first visible
+    change. Unlike the steepest step, this does not jump to a reflected edge a pixel inside the rim
+    when the rim itself is faint (a mirror's rim reflects what is right behind the ball)."""
+    step = off[1] - off[0]
+    n_rays, n_t = lin.shape
+    outside = (off > HALF_LEVEL_OUTSIDE_PX[0]) & (off <= HALF_LEVEL_OUTSIDE_PX[1])
+    l_out = np.median(lg[:, outside], axis=1)
+    b_out = np.median(lin[:, outside], axis=1)
+    seen = (np.abs(lg - l_out[:, None]) >= HALF_LEVEL_MIN_STEP) & ((off >= -band_px) & (off <= HALF_LEVEL_OUTSIDE_PX[0]))[None, :]
+    has = seen.any(axis=1)
+    i1 = n_t - 1 - np.argmax(seen[:, ::-1], axis=1)  # outermost visible change
+    rows = np.arange(n_rays)
+    i_in = np.clip(i1 - int(round(1.0 / step)), 0, n_t - 1)
+    level = 0.5 * (b_out + lin[rows, i_in])
+    sign = lin - level[:, None]
+    cross = (np.sign(sign[:, :-1]) != np.sign(sign[:, 1:]))
+    j = np.arange(n_t - 1)[None, :]
+    cross &= (j >= i_in[:, None]) & (j <= np.minimum(i1 + int(round(0.5 / step)), n_t - 2)[:, None])
+    has &= cross.any(axis=1)
+    k = n_t - 2 - np.argmax(cross[:, ::-1], axis=1)
+    s0, s1 = sign[rows, k], sign[rows, k + 1]
+    frac = np.clip(s0 / np.where(s0 - s1 != 0, s0 - s1, 1.0), 0.0, 1.0)
+    te = tt[rows, k] + frac * step
+    return np.where(has, te, fallback)
+
+
+def _ray_edges(lum: np.ndarray, logl: np.ndarray, shape: _Shape, band_px: float, n_rays: int, *,
+               half_level: bool = False) -> _Edges:
+    """The silhouette edge on each of ``n_rays`` rays within ``band_px`` of the expected outline.
+
+    On a mirror ball the world is squeezed just inside the rim, so the steepest step on a ray is
+    often a reflected edge a pixel or two inside; the silhouette is the *outermost* strong step.
+    """
+    h, w = lum.shape
+    ang = (np.arange(n_rays) + 0.5) * (2 * math.pi / n_rays)
+    expect = shape.radius_at(ang)
+    step = 0.25
+    off = np.arange(-band_px - 4.0, band_px + 4.0 + 1e-9, step, dtype=np.float64)
+    tt = np.maximum(expect[:, None] + off[None, :], 0.5)
+    cos, sin = np.cos(ang)[:, None], np.sin(ang)[:, None]
+    mx = (shape.x + tt * cos).astype(np.float32)
+    my = (shape.y + tt * sin).astype(np.float32)
+    inside_px = (mx >= 0) & (mx <= w - 1) & (my >= 0) & (my <= h - 1)
+    lin = cv2.remap(lum, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
+    lg = cv2.remap(logl, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
+    # Smooth a little (sigma 0.5 px) before differentiating: JPEG noise and aliasing.
+    k = np.exp(-0.5 * (np.arange(-4, 5) * step / 0.5) ** 2)
+    kern = (k / k.sum()).reshape(1, -1)
+    lg_s = cv2.filter2D(lg, cv2.CV_64F, kern, borderType=cv2.BORDER_REPLICATE)
+    lin_s = cv2.filter2D(lin, cv2.CV_64F, kern, borderType=cv2.BORDER_REPLICATE)
+    dlog = np.abs(np.gradient(lg_s, axis=1))
+    dlin = np.abs(np.gradient(lin_s, axis=1))
+    in_band = np.abs(off) <= band_px
+    dlog[:, ~in_band] = 0.0
+    n_t = len(off)
+    rows = np.arange(n_rays)
+    # Coarse passes: the steepest step of log luminance (smoothed over neighbouring rays). Fine
+    # passes: the outermost local maximum that reaches OUTERMOST_FRACTION of it, then the half level.
+    dlog = (dlog + np.roll(dlog, 1, axis=0) + np.roll(dlog, -1, axis=0)) / 3.0
+    local_max = np.zeros_like(dlog, dtype=bool)
+    local_max[:, 1:-1] = (dlog[:, 1:-1] >= dlog[:, :-2]) & (dlog[:, 1:-1] >= dlog[:, 2:])
+    fraction = OUTERMOST_FRACTION if half_level else COARSE_OUTERMOST_FRACTION
+    strong = local_max & (dlog >= fraction * dlog.max(axis=1, keepdims=True)) & (dlog > 0.02 * step)
+    peak = np.where(strong.any(axis=1), n_t - 1 - np.argmax(strong[:, ::-1], axis=1), np.argmax(dlog, axis=1))
+    # Sub-pixel: the steepest *linear* slope within 0.75 px of the log peak, then a parabola.
+    win = int(round(0.75 / step))
+    idx = np.clip(peak[:, None] + np.arange(-win, win + 1)[None, :], 1, n_t - 2)
+    best = idx[rows, np.argmax(dlin[rows[:, None], idx], axis=1)]
+    y0, y1, y2 = dlin[rows, best - 1], dlin[rows, best], dlin[rows, best + 1]
+    denom = y0 - 2 * y1 + y2
+    safe = np.where(np.abs(denom) > 1e-12, denom, 1.0)
+    frac = np.clip(np.where(np.abs(denom) > 1e-12, 0.5 * (y0 - y2) / safe, 0.0), -0.5, 0.5)
+    te = tt[rows, best] + frac * step
+    if half_level:
+        te = _half_level_edges(lin_s, lg_s, off, tt, band_px, te)
+    # Step height in log luminance: mean 1-3 px inside minus 1-3 px outside the edge.
+    inner = (tt >= te[:, None] - 3.0) & (tt <= te[:, None] - 1.0)
+    outer = (tt >= te[:, None] + 1.0) & (tt <= te[:, None] + 3.0)
+    mean_in = np.sum(lg * inner, axis=1) / np.maximum(inner.sum(axis=1), 1)
+    mean_out = np.sum(lg * outer, axis=1) / np.maximum(outer.sum(axis=1), 1)
+    steps = np.abs(mean_in - mean_out)
+    lo_i = int(np.searchsorted(off, -band_px))
+    hi_i = min(int(np.searchsorted(off, band_px)), n_t - 1)
+    band_inside = inside_px[:, lo_i] & inside_px[:, hi_i]
+    pts = np.stack([shape.x + te * cos[:, 0], shape.y + te * sin[:, 0]], axis=1)
+    pts[~band_inside] = np.nan
+    return _Edges(pts, np.where(band_inside, steps, 0.0), band_inside)
+
+
+def _robust_circle_fit(pts: np.ndarray, shape: _Shape, weights: np.ndarray) -> _Shape:
+    """Geometric circle fit (Gauss-Newton, Tukey weights) from a start."""
+    p = np.array([shape.x, shape.y, shape.r], dtype=np.float64)
+    for _ in range(8):
+        dx, dy = pts[:, 0] - p[0], pts[:, 1] - p[1]
+        dist = np.maximum(np.hypot(dx, dy), 1e-9)
+        res = dist - p[2]
+        wt = _tukey(res, weights)
+        if np.count_nonzero(wt) < 6:
+            break
+        jac = np.stack([-dx / dist, -dy / dist, -np.ones_like(dist)], axis=1)
+        jw = jac * wt[:, None]
+        try:
+            delta = np.linalg.solve(jw.T @ jac + 1e-9 * np.eye(3), -(jw.T @ res))
+        except np.linalg.LinAlgError:
+            break
+        p += delta
+        if np.max(np.abs(delta)) < 1e-4:
+            break
+    return _Shape(float(p[0]), float(p[1]), float(p[2]), float(p[2]))
+
+
+def _cone_shape(pts: np.ndarray, intr, shape: _Shape, weights: np.ndarray) -> _Shape:
+    """The outline of the best cone through the points, as the ellipse it projects to."""
+    cone = _robust_cone_fit(pts, intr, weights)
+    if cone is None:
+        return shape
+    outline = cone_outline(*cone, intr).astype(np.float32)
+    (cx, cy), (d1, d2), ang = cv2.fitEllipseDirect(outline)
+    if not (np.isfinite(d1) and np.isfinite(d2) and min(d1, d2) > 4.0):
+        return shape
+    return _Shape(float(cx), float(cy), d1 / 2.0, d2 / 2.0, math.radians(float(ang)))
+
+
+def _n_rays(r: float) -> int:
+    return int(np.clip(2 * math.pi * r / 1.5, 48, MAX_REFINE_RAYS))
+
+
+def _refine(lum: np.ndarray, logl: np.ndarray, shape: _Shape, bands: tuple[float, ...], intr=None) -> tuple[_Shape, _Edges, np.ndarray]:
+    """Fit the silhouette near ``shape``: each pass searches ``band * r`` (at least 2.5 px) around the
+    current outline, so clutter further away is ignored. A circle first; then, with intrinsics, the
+    exact outline of a sphere in perspective (a cone of rays, an ellipse off the optical axis);
+    without, a circle (the crop of a ball, seen near-orthographically)."""
+    start = shape
+    for k, band in enumerate(bands):
+        # Each band is repeated until the outline stops moving (an edge outside the band's reach
+        # is approached a band at a time).
+        for _ in range(PASSES_PER_BAND if band <= 0.05 else 1):
+            band_px = max(2.5, band * shape.r)
+            edges = _ray_edges(lum, logl, shape, band_px, _n_rays(shape.r), half_level=band <= 0.05)
+            ok = np.isfinite(edges.points[:, 0]) & (edges.steps > 0.02)
+            if np.count_nonzero(ok) < 12:
+                return shape, edges, shape.residuals(edges.points)
+            wts = np.minimum(edges.steps[ok], 1.0)
+            new = _robust_circle_fit(edges.points[ok], shape, wts)
+            if k > 0 and intr is not None:
+                new = _cone_shape(edges.points[ok], intr, new, wts)
+            if not (math.isfinite(new.x) and new.r > 2.0) or math.hypot(new.x - start.x, new.y - start.y) > 0.5 * start.r \
+                    or abs(new.r - start.r) > 0.5 * start.r:
+                return shape, edges, shape.residuals(edges.points)
+            moved = max(math.hypot(new.x - shape.x, new.y - shape.y), abs(new.a - shape.a), abs(new.b - shape.b))
+            shape = new
+            if moved < 0.05:
+                break
+    edges = _ray_edges(lum, logl, shape, max(2.5, bands[-1] * shape.r), _n_rays(shape.r), half_level=True)
+    return shape, edges, shape.residuals(edges.points)
 
 
 # --- perspective outline ---------------------------------------------------------------------------
@@ -283,34 +483,39 @@ def find_ball(image: np.ndarray | None = None, *, gray8: np.ndarray | None = Non
 
 
 def _refine_full(photo: _Photo, circle: BallCircle, intrinsics, how: str) -> BallCircle:
-    """``circle`` polished at full resolution near its rim (module docstring, step 3): the search
-    judged it on a crop where its radius was EVIDENCE_RADIUS_PX, good to ~1 % of r."""
+    """``circle`` polished at full resolution near its rim (module docstring, step 3). The search
+    judged it on a crop where its radius was EVIDENCE_RADIUS_PX, good to ~1 % of r; a polish that
+    moves further has locked onto another edge, and the search's circle stands."""
     x, y, r = circle.x, circle.y, circle.r
-    pad = (1.0 + FULL_BANDS[0]) * r + 6.0
+    pad = (1.0 + FULL_BANDS[0]) * r + 8.0
     x0, y0 = max(0, int(math.floor(x - pad))), max(0, int(math.floor(y - pad)))
     x1, y1 = min(photo.width, int(math.ceil(x + pad)) + 1), min(photo.height, int(math.ceil(y + pad)) + 1)
-    logl = ballsearch._log_with_floor(photo.source.box(x0, y0, x1, y1), photo.level.lum)
-    n_rays = int(np.clip(2 * math.pi * r / 2.0, 64, MAX_REFINE_RAYS))
-    fx, fy, fr, pts, steps, inside = ballsearch.refit(logl, x - x0, y - y0, r, bands=FULL_BANDS, n_angles=n_rays)
-    ok = inside & np.isfinite(pts[:, 0]) & (steps >= ballsearch.MIN_RIM_STEP)
-    near = ok & (np.abs(np.hypot(pts[:, 0] - fx, pts[:, 1] - fy) - fr) <= max(1.0, 0.02 * fr))
-    if np.count_nonzero(near) < 12 or math.hypot(fx + x0 - x, fy + y0 - y) > MAX_REFINE_SHIFT * r \
-            or abs(fr - r) > MAX_REFINE_SHIFT * r:
-        return dataclasses.replace(circle, how=how)  # the search's fit stands
-    edge_pts = pts[near] + np.array([x0, y0], np.float64)
-    cx, cy, a, b, phi = ballsearch.fit_conic(edge_pts, fx + x0, fy + y0, fr)
-    if intrinsics is not None:  # the exact outline of a sphere in perspective
-        cone = _robust_cone_fit(edge_pts, intrinsics.for_size(photo.width, photo.height), np.ones(len(edge_pts)))
-        if cone is not None:
-            outline = cone_outline(*cone, intrinsics.for_size(photo.width, photo.height)).astype(np.float32)
-            (ex, ey), (d1, d2), ang = cv2.fitEllipseDirect(outline)
-            if np.isfinite(d1) and np.isfinite(d2) and abs(0.25 * (d1 + d2) - fr) <= MAX_REFINE_SHIFT * r:
-                cx, cy, a, b, phi = float(ex), float(ey), 0.5 * d1, 0.5 * d2, math.radians(float(ang))
-    res = ballsearch.conic_residuals(edge_pts, (cx, cy, a, b, phi))
+    lum = photo.source.box(x0, y0, x1, y1)
+    logl = ballsearch._log_with_floor(lum, photo.level.lum)
+    intr = None
+    if intrinsics is not None:
+        intr = _shifted(intrinsics.for_size(photo.width, photo.height), x0, y0, x1 - x0, y1 - y0)
+    shape, edges, res = _refine(lum, logl, _Shape(x - x0, y - y0, r, r), FULL_BANDS, intr)
+    if not (math.isfinite(shape.x) and math.hypot(shape.x + x0 - x, shape.y + y0 - y) <= MAX_REFINE_SHIFT * r
+            and abs(shape.r - r) <= MAX_REFINE_SHIFT * r):
+        return dataclasses.replace(circle, how=how)
+    good = edges.inside & (np.abs(np.nan_to_num(res, nan=1e9)) <= max(0.8, 0.015 * shape.r)) & (edges.steps >= 0.05)
     details = dict(circle.details)
-    details.update({"edge_residual_px": float(np.sqrt(np.mean(res ** 2))),
-                    "ellipse_axes_px": [round(a, 3), round(b, 3)], "ellipse_angle_deg": round(math.degrees(phi), 2)})
-    return BallCircle(cx, cy, 0.5 * (a + b), circle.score, how, edge_pts, details)
+    details.update({"edge_residual_px": float(np.sqrt(np.mean(res[good] ** 2))) if np.any(good) else None,
+                    "ellipse_axes_px": [round(shape.a, 3), round(shape.b, 3)],
+                    "ellipse_angle_deg": round(math.degrees(shape.phi), 2)})
+    pts = edges.points[good] + np.array([x0, y0], np.float64)
+    return BallCircle(shape.x + x0, shape.y + y0, shape.r, circle.score, how, pts, details)
+
+
+def _shifted(intr, x0: int, y0: int, width: int, height: int):
+    """The intrinsics of a crop at (x0, y0): the principal point moves, the lens model stays."""
+    from gleam_node.capture.intrinsics import Intrinsics
+
+    k = np.array(intr.camera_matrix, dtype=np.float64)
+    k[0, 2] -= x0
+    k[1, 2] -= y0
+    return Intrinsics(k, intr.dist_coeffs, width, height)
 
 
 # --- given circles, outlines, tracking -------------------------------------------------------------
@@ -325,12 +530,15 @@ def given_ball(image: np.ndarray | None, x: float, y: float, r: float, *, gray8:
 def outline_score(image: np.ndarray, x: float, y: float, r: float) -> float:
     """Fraction (0-1) of the circle (x, y, r) with a silhouette edge on it (1 = a closed edge)."""
     source = ballsearch.LuminanceSource(image)
-    crop = ballsearch.crop_around(source, x, y, r, radius_px=max(r, 1.0), margin=1.2)
-    cx, cy, cr = crop.from_photo(x, y, r)
-    pts, steps, inside = ballsearch.rim_edges(crop.logl, cx, cy, cr, 0.05, int(np.clip(2 * math.pi * cr / 1.5, 48, MAX_REFINE_RAYS)))
-    res = np.nan_to_num(np.hypot(pts[:, 0] - cx, pts[:, 1] - cy) - cr, nan=1e9)
-    on = inside & (np.abs(res) <= max(0.8, 0.03 * cr)) & (steps >= 0.05)
-    return float(np.count_nonzero(on)) / max(int(np.count_nonzero(inside)), 1)
+    pad = 1.1 * r + 8.0
+    x0, y0 = max(0, int(math.floor(x - pad))), max(0, int(math.floor(y - pad)))
+    x1, y1 = min(source.width, int(math.ceil(x + pad)) + 1), min(source.height, int(math.ceil(y + pad)) + 1)
+    lum = source.box(x0, y0, x1, y1)
+    shape = _Shape(x - x0, y - y0, r, r)
+    edges = _ray_edges(lum, ballsearch.log_luminance(lum), shape, max(2.5, 0.04 * r), _n_rays(r), half_level=True)
+    res = shape.residuals(edges.points)
+    on = edges.inside & (np.abs(np.nan_to_num(res, nan=1e9)) <= max(0.8, 0.03 * r)) & (edges.steps >= 0.05)
+    return float(np.count_nonzero(on)) / max(int(np.count_nonzero(edges.inside)), 1)
 
 
 class BallTracker:
