@@ -514,7 +514,14 @@ class NodeRuntime:
         while not self._stop.is_set():
             await self._update()
             if cfg.once:
-                if self._frames_sampled == 0:
+                if self._frames_sampled == 0 and self._ball is not None and self._ball.still and self._ball.choices:
+                    # The photo's ball is not clearly one circle: bad input, with the choices to give.
+                    self._exit_code, self._failure = 2, self._ball.failure
+                    if cfg.out_dir is not None:
+                        path = await asyncio.to_thread(self._ball.write_candidates, pathlib.Path(cfg.out_dir))
+                        if path is not None:
+                            self._failure += f"; see {path}"
+                elif self._frames_sampled == 0:
                     self._exit_code = 1
                     why = f": {self._no_samples_why}" if self._no_samples_why else ""
                     self._failure = self._failure or f"no samples from the frame{why}"

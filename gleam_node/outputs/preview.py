@@ -347,7 +347,12 @@ def ball_beside_photo(photo_linear: np.ndarray, circle_xyr: Sequence[float], fac
     pad, head = 8, 28
     width = 2 * tile_px + 2 * eq_h + 4 * pad
     canvas = np.full((head + max(tile_px, eq_h) + pad, width, 3), 32, dtype=np.uint8)
-    tiles = (tonemap_srgb8(crop, exposure), tonemap_srgb8(rendered, exposure), equirect)
+    photo_tile = tonemap_srgb8(crop, exposure)
+    # The circle the map was made from, on the photo (a wrong circle shows at a glance).
+    c = (tile_px - 1) / 2.0
+    cv2.circle(photo_tile, (int(round(c * 16)), int(round(c * 16))), int(round(tile_px * r / half / 2 * 16)),
+               _CIRCLE, 1, cv2.LINE_AA, shift=4)
+    tiles = (photo_tile, tonemap_srgb8(rendered, exposure), equirect)
     labels = ("photo", "re-rendered from the map", "unwrapped (camera up, centre = towards the camera)")
     xc = pad
     for tile, label in zip(tiles, labels):
@@ -355,3 +360,31 @@ def ball_beside_photo(photo_linear: np.ndarray, circle_xyr: Sequence[float], fac
         cv2.putText(canvas, label, (xc, head - 9), _FONT, 0.45, _DIM, 1, cv2.LINE_AA)
         xc += tile.shape[1] + pad
     return canvas
+
+
+_CIRCLE = (255, 64, 160)
+
+
+def candidates_sheet(photo_srgb8: np.ndarray, circles: Sequence[tuple[float, float, float, float]], *,
+                     max_width_px: int = 1280) -> np.ndarray:
+    """The photo (H, W, 3) uint8 sRGB RGB, at most ``max_width_px`` wide, with numbered circles
+    (x, y, r, score) in photo pixels and their scores: what ``--ball X,Y,R`` could choose from."""
+    img = np.asarray(photo_srgb8)
+    if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+        raise PreviewError(f"candidates: expected (H, W, 3) uint8, got {img.shape} {img.dtype}")
+    h, w = img.shape[:2]
+    s = min(1.0, max_width_px / w)
+    sheet = cv2.resize(img, (max(1, round(w * s)), max(1, round(h * s))), interpolation=cv2.INTER_AREA) if s < 1 \
+        else img.copy()
+    sheet = np.ascontiguousarray(sheet)
+    thick = max(1, round(sheet.shape[1] / 640))
+    for k, (x, y, r, score) in enumerate(circles, start=1):
+        cx, cy, cr = ((x + 0.5) * s - 0.5), ((y + 0.5) * s - 0.5), r * s
+        centre = (int(round(cx * 16)), int(round(cy * 16)))
+        cv2.circle(sheet, centre, int(round(cr * 16)), (0, 0, 0), thick + 2, cv2.LINE_AA, shift=4)
+        cv2.circle(sheet, centre, int(round(cr * 16)), _CIRCLE, thick, cv2.LINE_AA, shift=4)
+        label = f"{k}: {score:.2f}"
+        org = (int(cx - cr * 0.7), int(max(16, cy - cr - 6)))
+        for colour, t in (((0, 0, 0), thick + 2), ((255, 255, 255), thick)):
+            cv2.putText(sheet, label, org, _FONT, 0.5 * thick + 0.2, colour, t, cv2.LINE_AA)
+    return sheet
