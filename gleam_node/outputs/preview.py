@@ -303,25 +303,42 @@ def write_comparison_png(path: str | Path, rows: Sequence[PreviewRow], **sheet_o
 CAMERA_TO_VIEW = np.array([[0.0, 0.0, -1.0], [1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
 
-def camera_equirect_srgb8(faces_camera: np.ndarray, height: int, exposure: float | None = None) -> np.ndarray:
-    """Tone-mapped (Reinhard) equirect (height, 2 height, 3) uint8 of a camera-frame map, the camera's
-    up at the top and the direction towards the camera at the centre column (behind the ball at the
-    left and right edges). ``exposure`` defaults to :func:`auto_exposure` of the map."""
+def camera_equirect_linear(faces_camera: np.ndarray, height: int) -> np.ndarray:
+    """Linear equirect (height, 2 height, 3) float32 of a camera-frame map, the camera's up at the top
+    and the direction towards the camera at the centre column (behind the ball at the left and
+    right edges)."""
     faces = _check_faces(faces_camera, "camera equirect")
-    view = cubemap.rotate_cubemap(faces, CAMERA_TO_VIEW)
-    equirect = cubemap.cubemap_to_equirect(view, int(height), up="z")
-    return tonemap_srgb8(equirect, auto_exposure(faces) if exposure is None else exposure)
+    view_dirs = cubemap.equirect_directions(int(height), up="z").reshape(-1, 3).astype(np.float64)
+    # d_view = CAMERA_TO_VIEW d_camera: look the view directions up in the camera-frame faces.
+    out = cubemap.sample_cubemap(faces, view_dirs @ CAMERA_TO_VIEW)
+    return out.reshape(int(height), 2 * int(height), faces.shape[3]).astype(np.float32, copy=False)
+
+
+def camera_equirect_srgb8(faces_camera: np.ndarray, height: int, exposure: float | None = None, *,
+                          linear: np.ndarray | None = None) -> np.ndarray:
+    """Tone-mapped (Reinhard) :func:`camera_equirect_linear` (height, 2 height, 3) uint8. ``exposure``
+    defaults to :func:`auto_exposure` of the map; ``linear``: that equirect already made (at any
+    height: area-resized to ``height``)."""
+    faces = _check_faces(faces_camera, "camera equirect")
+    if linear is None:
+        linear = camera_equirect_linear(faces, height)
+    elif linear.shape[0] != int(height):
+        linear = cv2.resize(linear, (2 * int(height), int(height)),
+                            interpolation=cv2.INTER_AREA if linear.shape[0] > height else cv2.INTER_LINEAR)
+    return tonemap_srgb8(linear, auto_exposure(faces) if exposure is None else exposure)
 
 
 def ball_beside_photo(photo_linear: np.ndarray, circle_xyr: Sequence[float], faces_camera: np.ndarray, *,
-                      reflectance: float = 1.0, tile_px: int = 256, equirect_height_px: int | None = None) -> np.ndarray:
+                      reflectance: float = 1.0, tile_px: int = 256, equirect_height_px: int | None = None,
+                      equirect_linear: np.ndarray | None = None) -> np.ndarray:
     """Preview sheet (H, W, 3) uint8: the photo's ball, the ball re-rendered from the map, and the
     unwrapped map, all with one Reinhard exposure (set on the photo's ball, so equal brightness means
     the map reproduces the photo).
 
     photo_linear: (H, W, 3) linear RGB; circle_xyr: the ball's image circle (x, y, r) in pixels;
     faces_camera: the camera-frame map (6, R, R, 3). The re-rendered ball is an orthographic mirror
-    sphere seen from the camera (its centre reflects -z), times ``reflectance``.
+    sphere seen from the camera (its centre reflects -z), times ``reflectance``. ``equirect_linear``:
+    :func:`camera_equirect_linear` of the map if already made.
     """
     faces = _check_faces(faces_camera, "ball preview")
     x, y, r = (float(v) for v in circle_xyr)
@@ -343,7 +360,7 @@ def ball_beside_photo(photo_linear: np.ndarray, circle_xyr: Sequence[float], fac
     inside = np.hypot(xx - (tile_px - 1) / 2, yy - (tile_px - 1) / 2) < tile_px * r / half / 2
     exposure = auto_exposure(crop[inside]) if np.any(inside) else auto_exposure(crop)
     eq_h = int(equirect_height_px or tile_px)
-    equirect = camera_equirect_srgb8(faces, eq_h, exposure / max(reflectance, 1e-6))
+    equirect = camera_equirect_srgb8(faces, eq_h, exposure / max(reflectance, 1e-6), linear=equirect_linear)
     pad, head = 8, 28
     width = 2 * tile_px + 2 * eq_h + 4 * pad
     canvas = np.full((head + max(tile_px, eq_h) + pad, width, 3), 32, dtype=np.uint8)

@@ -173,11 +173,12 @@ class BallMode:
             return
         c = self.circle
         refl = float(np.mean(self.target.reflectance))
-        sheet = preview.ball_beside_photo(self._photo, (c.x, c.y, c.r), faces, reflectance=refl,
-                                          tile_px=PREVIEW_TILE_PX)
         height = max(256, 2 * faces.shape[1])
-        # The exposure the sheet uses for the photo's ball, so the two pictures match.
-        write_bytes_atomic(out_dir / "equirect.png", preview.encode_png(preview.camera_equirect_srgb8(faces, height)))
+        linear = preview.camera_equirect_linear(faces, height)  # once, for both pictures
+        sheet = preview.ball_beside_photo(self._photo, (c.x, c.y, c.r), faces, reflectance=refl,
+                                          tile_px=PREVIEW_TILE_PX, equirect_linear=linear)
+        write_bytes_atomic(out_dir / "equirect.png", preview.encode_png(preview.camera_equirect_srgb8(faces, height,
+                                                                                                      linear=linear)))
         write_bytes_atomic(out_dir / "preview.png", preview.encode_png(sheet))
 
 

@@ -458,6 +458,12 @@ DETAIL_FULL = 12.0  # that percentile x r, of a disc that reflects a world
 RICHNESS_FULL = 0.5  # the disc's 5-95 % log-luminance span / the photo's 2-98 % span
 MINIFY_FULL = 2.5  # disc detail / surroundings' detail of a ball in a full frame
 MINIFY_NEUTRAL = 0.6  # the same, unknown (a crop: no surroundings)
+# How the evidence combines (each factor in [0, 1]): closure to this power, and the floors below
+# which the world, compression and minification factors do not take the score.
+CLOSURE_POWER = 2.0
+WORLD_FLOOR = 0.05
+SQUEEZE_FLOOR = 0.1
+MINIFY_FLOOR = 0.5
 
 
 def judge(crop: Crop, x: float, y: float, r: float, *, photo_span: float, radius_photo_px: float,
@@ -473,7 +479,7 @@ def judge(crop: Crop, x: float, y: float, r: float, *, photo_span: float, radius
     detail, detail_out, richness = _reflected_world(logl, x, y, r, photo_span, around=not quick)
     length = 1.0 - math.exp(-radius_photo_px / RIM_LENGTH_PX)
     world = min(1.0, detail / DETAIL_FULL) * min(1.0, richness / RICHNESS_FULL)
-    score = closure * closure * length * (0.05 + 0.95 * world)
+    score = closure ** CLOSURE_POWER * length * (WORLD_FLOOR + (1.0 - WORLD_FLOOR) * world)
     parts = {"closure": closure, "rim_length": length, "detail": detail, "richness": richness,
              "rim_inside_frame": inside_fraction, "axis_ratio": conic[2] / conic[3]}
     if not quick:
@@ -482,7 +488,11 @@ def judge(crop: Crop, x: float, y: float, r: float, *, photo_span: float, radius
         minify = MINIFY_NEUTRAL if not math.isfinite(detail_out) else \
             float(np.clip(detail / max(detail_out, 1e-6) / MINIFY_FULL, 0.0, 1.0))
         squeeze = float(np.clip((compression - 0.5) / 0.3, 0.0, 1.0))
-        score *= math.sqrt(1.0 - background) * (0.6 + 0.4 * squeeze) * (0.5 + 0.5 * minify)
+        # Gradient directions say something only where the disc has gradients: a washed-out or
+        # flat disc is neither compressed nor not (the world factor judges its flatness).
+        informative = min(1.0, detail / DETAIL_FULL)
+        score *= math.sqrt(1.0 - background) * (1.0 - informative * (1.0 - SQUEEZE_FLOOR) * (1.0 - squeeze)) \
+            * (MINIFY_FLOOR + (1.0 - MINIFY_FLOOR) * minify)
         parts.update({"closure_around": background, "detail_out": detail_out, "minification": minify,
                       "compression": compression})
     return Evidence(x, y, r, float(score), parts, pts)
