@@ -380,6 +380,11 @@ class NodeRuntime:
             self.intrinsics = default() if callable(default) else None
             if self.intrinsics is None:
                 self._exif_photo = _exif_focal_photo(source)
+                if self._exif_photo is None and self._ball is not None and getattr(source, "paths", None):
+                    from gleam_node.capture.exif import ExifError, read_exif
+
+                    with contextlib.suppress(ExifError, OSError):
+                        self._ball.exif_missing = read_exif(source.paths[0]).focal_length_missing()
             if self.intrinsics is None and self._exif_photo is None and self._ball is None:
                 raise ValueError(f"camera {cfg.camera!r}: give --intrinsics FILE or --fov-deg F "
                                  "(no EXIF focal length in the photo either)")

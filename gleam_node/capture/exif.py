@@ -27,6 +27,18 @@ _PIXEL_X, _PIXEL_Y = 0xA002, 0xA003
 _MM_PER_UNIT = {2: 25.4, 3: 10.0, 4: 1.0, 5: 0.001}  # inch, cm, mm, um (1 = none: taken as inch)
 FULL_FRAME_DIAGONAL_MM = math.hypot(36.0, 24.0)
 
+# Sensor widths (mm) of cameras that write FocalLength without a 35 mm equivalent or a focal-plane
+# resolution, by (Make, Model) as their EXIF spells them, lower case. From openMVG's
+# CameraSensorSizeDatabase (sensor_database.csv, MIT licence), the phones it lists.
+SENSOR_WIDTHS_MM = {
+    ("apple", "iphone 4"): 4.54,
+    ("apple", "iphone 4s"): 4.54,
+    ("apple", "iphone 5"): 4.54,
+    ("apple", "iphone 5s"): 4.89,
+    ("apple", "iphone 6"): 4.89,
+    ("apple", "iphone 6 plus"): 4.89,
+}
+
 # The exposure scale every source shares (frames' ``exposure``): 1 is EV100 = REFERENCE_EV100, e.g.
 # 1/64 s at f/4 and ISO 100 (a bright room, an overcast shade), so typical shots land between
 # ~1/32 (sunlit, EV 15) and ~16 (dim room, EV 6) and a 1/4000 s f/16 bracket shot at ~1e-3: the
@@ -84,8 +96,14 @@ class ExifInfo:
         """
         diag_px = math.hypot(width, height)
         if self.focal_length_35mm_mm:
-            return self.focal_length_35mm_mm * diag_px / FULL_FRAME_DIAGONAL_MM, (
-                f"EXIF FocalLengthIn35mmFilm {self.focal_length_35mm_mm:g} mm")
+            how = f"EXIF FocalLengthIn35mmFilm {self.focal_length_35mm_mm:g} mm"
+            if self._cropped_from(width, height):
+                # A crop (its shape differs from the sensor's readout): the equivalent refers to the
+                # whole frame, and cropping keeps the pixel pitch.
+                ew, eh = self.exif_image_size
+                return self.focal_length_35mm_mm * math.hypot(ew, eh) / FULL_FRAME_DIAGONAL_MM, (
+                    f"{how} of the {ew}x{eh} frame this was cropped from")
+            return self.focal_length_35mm_mm * diag_px / FULL_FRAME_DIAGONAL_MM, how
         if self.focal_length_mm and self.focal_plane_px_per_mm:
             px_per_mm = self.focal_plane_px_per_mm[0]
             scale = 1.0
@@ -93,7 +111,41 @@ class ExifInfo:
                 scale = width / self.exif_image_size[0]  # the file may be a resized copy
             return self.focal_length_mm * px_per_mm * scale, (
                 f"EXIF FocalLength {self.focal_length_mm:g} mm at {px_per_mm:g} px/mm on the focal plane")
+        sensor_mm = self.sensor_width_mm
+        if self.focal_length_mm and sensor_mm:
+            # The table's width is the whole sensor; a crop keeps the pitch, a resize scales it.
+            full_w = self.exif_image_size[0] if self._cropped_from(width, height) else max(width, height)
+            return self.focal_length_mm * full_w / sensor_mm, (
+                f"EXIF FocalLength {self.focal_length_mm:g} mm on the {sensor_mm:g} mm wide sensor of a "
+                f"{self.make} {self.model}")
         return None
+
+    @property
+    def sensor_width_mm(self) -> float | None:
+        """The sensor's width from SENSOR_WIDTHS_MM (make and model), or None."""
+        if not (self.make and self.model):
+            return None
+        make, model = self.make.lower().strip(), self.model.lower().strip()
+        if model.startswith(make + " "):
+            model = model[len(make) + 1:]
+        return SENSOR_WIDTHS_MM.get((make, model))
+
+    def _cropped_from(self, width: int, height: int) -> bool:
+        """Whether a width x height image is a crop of the EXIF image size (another shape, smaller)."""
+        if not self.exif_image_size:
+            return False
+        ew, eh = self.exif_image_size
+        if ew < width or eh < height or (ew, eh) == (width, height):
+            return False
+        return abs(ew / eh - width / height) > 0.01 * (ew / eh)
+
+    def focal_length_missing(self) -> str:
+        """What the EXIF lacks for a focal length in pixels, in words (for an error message)."""
+        if self.focal_length_mm is None:
+            return "no EXIF focal length"
+        camera = " ".join(v for v in (self.make, self.model) if v) or "this camera"
+        return (f"EXIF FocalLength {self.focal_length_mm:g} mm but no FocalLengthIn35mmFilm, no focal-plane "
+                f"resolution, and the sensor width of {camera} is not in gleam's table")
 
 
 def _number(value) -> float | None:

@@ -58,6 +58,7 @@ class BallMode:
         self.frames_found = 0
         self.frames_lost = 0
         self.choices: list = []  # the finder's best circles when it refused (BallNotFound.choices)
+        self.exif_missing = "no EXIF focal length"  # what the photo lacks for intrinsics (the runtime says)
         self._photo: np.ndarray | None = None
         self._photo_frame = None  # the still photo (candidates.png draws on its 8-bit levels)
         self._logged_circle: tuple[float, float, float] | None = None
@@ -87,9 +88,10 @@ class BallMode:
         self.circle = circle
         if intr is None:
             if not ballpose.fills_frame(circle, w, h):
-                self.failure = (f"no intrinsics for the {w}x{h} frame (no --intrinsics, no --fov-deg, no EXIF focal "
-                                f"length) and the ball ({circle.describe()}) does not fill it; give one of them, or "
-                                "crop the photo to the ball")
+                self.failure = (f"no intrinsics for the {w}x{h} frame (no --intrinsics, no --fov-deg, "
+                                f"{self.exif_missing}) and the ball ({circle.describe()}) does not fill it; give "
+                                "--fov-deg F (the horizontal field of view) or --intrinsics FILE, or crop the photo "
+                                "to the ball")
                 times["pose"] = (time.perf_counter() - t0) * 1e3
                 return Pose.failed("no_intrinsics"), None, times
             if not self.orthographic:

@@ -238,7 +238,7 @@ def rim_edges(logl: np.ndarray, x: float, y: float, r: float, band: float, n_ang
     raw = _polar(logl, x, y, r, angles, rho).astype(np.float64)
     # The ray's pixel noise (robust: differences 1 px apart); a silhouette step stands above it.
     noise = 1.4826 * np.median(np.abs(raw[:, 2:] - raw[:, :-2]), axis=1) / math.sqrt(2.0)
-    prof = cv2.GaussianBlur(raw, (0, 0), sigmaX=0.8 / step_px, sigmaY=0.6)  # along the ray, a little across
+    prof = cv2.GaussianBlur(raw, (0, 0), sigmaX=PROFILE_SIGMA_PX / step_px, sigmaY=0.6)  # along the ray, a little across
     d = np.gradient(prof, axis=1)
     in_band = np.abs(off) <= band * r
     ad = np.where(in_band[None, :], np.abs(d), 0.0)
@@ -278,6 +278,7 @@ OUTERMOST_CLOSURE = 0.85  # fits this closed (of the most closed) compete on siz
 OUTERMOST_FRACTION = 0.2  # of a ray's strongest step: weaker steps further out can be the silhouette
 MIN_RIM_STEP = 0.04  # ln units (4 %): a silhouette step; JPEG noise on a flat wall stays below
 NOISE_STEPS = 2.5  # ... and a step is this many times the ray's pixel noise
+PROFILE_SIGMA_PX = 0.8  # the rim profiles' smoothing along the ray (JPEG noise, aliasing)
 
 
 def refit(logl: np.ndarray, x: float, y: float, r: float, bands=(0.15, 0.06), n_angles: int = 96
