@@ -401,7 +401,9 @@ def candidates_sheet(photo_srgb8: np.ndarray, circles: Sequence[tuple[float, flo
         cv2.circle(sheet, centre, int(round(cr * 16)), (0, 0, 0), thick + 2, cv2.LINE_AA, shift=4)
         cv2.circle(sheet, centre, int(round(cr * 16)), _CIRCLE, thick, cv2.LINE_AA, shift=4)
         label = f"{k}: {score:.2f}"
-        org = (int(cx - cr * 0.7), int(max(16, cy - cr - 6)))
+        font = 0.5 * thick + 0.2
+        (tw, th), _ = cv2.getTextSize(label, _FONT, font, thick + 2)
+        org = (int(np.clip(cx - 0.5 * tw, 2, sheet.shape[1] - tw - 2)), int(np.clip(cy - cr - 6, th + 2, sheet.shape[0] - 4)))
         for colour, t in (((0, 0, 0), thick + 2), ((255, 255, 255), thick)):
-            cv2.putText(sheet, label, org, _FONT, 0.5 * thick + 0.2, colour, t, cv2.LINE_AA)
+            cv2.putText(sheet, label, org, _FONT, font, colour, t, cv2.LINE_AA)
     return sheet

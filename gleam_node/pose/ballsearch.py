@@ -454,6 +454,7 @@ def _log_with_floor(lum: np.ndarray, reference: np.ndarray | None) -> np.ndarray
 CONTINUITY_PX = 0.4  # crop px: two neighbouring rays' silhouette points differ by less
 EVIDENCE_RADIUS_PX = 48.0  # every candidate is judged on a crop where its radius is this (or less)
 RIM_LENGTH_PX = 25.0  # closure counts fully from rims of a few times this radius (more samples)
+DETAIL_BLUR_FRACTION = 16.0  # fine detail is what a blur at r / this leaves out
 DETAIL_PERCENTILE = 75.0  # of |grad ln L| in the disc: its reflected edges, not its smooth gradients
 DETAIL_FULL = 12.0  # that percentile x r, of a disc that reflects a world
 RICHNESS_FULL = 0.5  # the disc's 5-95 % log-luminance span / the photo's 2-98 % span
@@ -542,7 +543,10 @@ def _reflected_world(logl, x, y, r, photo_span, *, around: bool) -> tuple[float,
     disc = _polar(logl, x, y, r, ang, rho)
     dlo, dhi = np.percentile(disc, [5, 95])
     richness = float(dhi - dlo) / max(photo_span, 1e-6)
-    gmag = cv2.magnitude(cv2.Sobel(logl, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(logl, cv2.CV_32F, 0, 1, ksize=3))
+    # Fine detail: the gradients of what a blur at r / 16 leaves out. The reflected world is sharp;
+    # a matte ball's shading, a lamp's falloff or a vignette is smooth.
+    fine = logl - cv2.GaussianBlur(logl, (0, 0), max(1.0, r / DETAIL_BLUR_FRACTION))
+    gmag = cv2.magnitude(cv2.Sobel(fine, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(fine, cv2.CV_32F, 0, 1, ksize=3))
     detail = float(np.percentile(_polar(gmag, x, y, r, ang, rho), DETAIL_PERCENTILE)) / 8.0 * r
     detail_out = float("nan")
     if around:
