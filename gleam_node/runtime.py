@@ -243,7 +243,8 @@ class FrameFeed:
                 "exposure": self.exposure.to_dict()}
 
 
-_STILL_SUFFIXES = (".png", ".jpg", ".jpeg", ".hdr", ".exr", ".tif", ".tiff", ".bmp", ".pfm")
+_STILL_SUFFIXES = (".png", ".jpg", ".jpeg", ".hdr", ".exr", ".tif", ".tiff", ".bmp", ".pfm", ".webp", ".dng", ".cr2",
+                   ".cr3", ".nef", ".arw", ".raf", ".orf", ".rw2", ".pef", ".srw", ".heic", ".heif", ".hif")
 
 
 def _is_still_image(spec: str) -> bool:
@@ -784,6 +785,8 @@ class NodeRuntime:
 
             self._no_samples_why = no_samples_reason(pose, samples, self.target,
                                                      self._ball.failure if self._ball is not None else "")
+            if frame is None and self.feed.last_error:  # why the camera gave none (a bracket without EXIF, ...)
+                self._no_samples_why = self.feed.last_error
         sampled = 0
         own_list = None  # store.add's arguments for this frame's list (stored by the compose worker)
         map_time_s = time.time()

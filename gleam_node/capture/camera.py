@@ -44,12 +44,15 @@ import cv2
 import numpy as np
 
 from gleam_node.capture.exr import ExrError, imread_unchanged
+from gleam_node.capture.photo_formats import (HEIF_SUFFIXES, JPEG_SUFFIXES, RAW_SUFFIXES, PhotoFormatError, imread_jpeg,
+                                              read_heif, read_raw)
 from gleam_node.capture.frame import (SATURATED_LEVEL_8BIT, CameraDisconnected, CameraError, CameraSource, Frame,
                                       frame_from_bgr8, frame_from_decoded, frame_from_rgb8, srgb8_to_linear)
 
 log = logging.getLogger(__name__)
 
-IMAGE_SUFFIXES = frozenset({".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".hdr", ".pic", ".exr", ".pfm", ".ppm", ".pgm"})
+IMAGE_SUFFIXES = frozenset({".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".hdr", ".pic", ".exr", ".pfm",
+                            ".ppm", ".pgm"}) | RAW_SUFFIXES | HEIF_SUFFIXES
 HDR_SUFFIXES = frozenset({".hdr", ".pic", ".exr", ".pfm"})
 LIVE_FRAME_TIMEOUT_S = 5.0
 RECONNECT_INTERVAL_S = 1.0
@@ -61,16 +64,33 @@ SOURCE_OPENERS = {"synthetic": "gleam_node.synthetic.scene:open_synthetic"}
 
 def read_image(path: str | os.PathLike) -> np.ndarray:
     """Decode an image file (BGR, any depth) or raise CameraError naming it."""
+    return decode_image(path)[0]
+
+
+def decode_image(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | None]:
+    """(image BGR of any depth, saturated mask (H, W) bool or None) of an image file, or CameraError
+    naming it. Camera RAW decodes linear (float32, 1 = the sensor's white level, with the pixels
+    clipped on the sensor), HEIC like a JPEG; a damaged JPEG is an error, not a grey picture
+    (gleam_node.capture.photo_formats)."""
     path = pathlib.Path(path)
     if not path.is_file():
         raise CameraError(f"{path}: no such file")
+    suffix = path.suffix.lower()
+    saturated = None
     try:
-        img = imread_unchanged(path)
-    except ExrError as exc:
+        if suffix in RAW_SUFFIXES:
+            img, saturated = read_raw(path)
+        elif suffix in HEIF_SUFFIXES:
+            img = read_heif(path)
+        elif suffix in JPEG_SUFFIXES:
+            img = imread_jpeg(path)
+        else:
+            img = imread_unchanged(path)
+    except (ExrError, PhotoFormatError) as exc:
         raise CameraError(str(exc)) from exc
     if img is None:
         raise CameraError(f"{path}: cannot decode image")
-    return img
+    return img, saturated
 
 
 def _quiet_ffmpeg() -> None:
@@ -118,7 +138,7 @@ class ImageFilesSource(CameraSource):
     """A list of image files, one frame each, then None."""
 
     def __init__(self, paths: list[pathlib.Path], name: str, size: tuple[int, int] | None = None,
-                 first_image: np.ndarray | None = None) -> None:
+                 first_image: tuple[np.ndarray, np.ndarray | None] | None = None) -> None:
         self.paths, self.name, self.size = paths, name, size
         self._next = 0
         self._first = first_image  # the first file, already decoded (open_camera checks it): not read twice
@@ -130,9 +150,11 @@ class ImageFilesSource(CameraSource):
         index = self._next
         self._next += 1
         decoded, self._first = self._first, None
-        img = _resize(decoded if decoded is not None and index == 0 else read_image(path), self.size)
-        return frame_from_decoded(img, capture_time_s=time.time(), index=index, name=str(path),
-                                  exposure=_exif_exposure(path))
+        img, saturated = decoded if decoded is not None and index == 0 else decode_image(path)
+        if self.size is not None and saturated is not None:
+            saturated = _resize(saturated.astype(np.uint8), self.size) > 0
+        return frame_from_decoded(_resize(img, self.size), capture_time_s=time.time(), index=index, name=str(path),
+                                  exposure=_exif_exposure(path), saturated=saturated)
 
 
 class VideoFileSource(CameraSource):
@@ -333,6 +355,6 @@ def open_camera(spec: str, *, size: tuple[int, int] | None = None, fps: float | 
     if not path.exists():
         raise CameraError(f"{path}: no such file, folder or camera")
     if path.suffix.lower() in IMAGE_SUFFIXES:
-        first = read_image(path)  # fail at open time, not at the first read
+        first = decode_image(path)  # fail at open time, not at the first read
         return ImageFilesSource([path], str(path), size, first_image=first)
     return VideoFileSource(str(path), size)

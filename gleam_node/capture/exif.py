@@ -149,6 +149,8 @@ class ExifInfo:
 
 
 def _number(value) -> float | None:
+    if isinstance(value, (tuple, list)) and len(value) == 1:  # a TIFF directory's one-value array
+        value = value[0]
     try:
         v = float(value)
     except (TypeError, ValueError, ZeroDivisionError):
@@ -225,6 +227,19 @@ def _read_exif(path: str | os.PathLike) -> ExifInfo:
 
     from PIL import Image, UnidentifiedImageError
 
+    suffix = path.suffix.lower()
+    if suffix in _RAW_SUFFIXES:
+        exif, sub = _raw_tags(path)
+        info = _info(exif, sub)
+        return _with_libraw_shot(path, info)
+    if suffix in _HEIF_SUFFIXES:
+        try:
+            import pillow_heif
+
+            pillow_heif.register_heif_opener()  # Pillow opens HEIC and reads its EXIF from then on
+        except ImportError:
+            log.debug("%s: pillow-heif not installed; no EXIF read", path)
+            return ExifInfo()
     try:
         with Image.open(path) as img:
             exif = img.getexif()
@@ -241,6 +256,67 @@ def _read_exif(path: str | os.PathLike) -> ExifInfo:
     except Exception as exc:  # noqa: BLE001 - Pillow raises many kinds on a corrupt sub-IFD
         log.debug("%s: unreadable Exif sub-IFD (%s)", path, exc)
         sub = {}
+    return _info(exif, sub)
+
+
+# Camera RAW files: most are TIFF inside (DNG, CR2, NEF, ARW, PEF, SRW, ORF; RW2 with its own magic),
+# so their IFDs are read as TIFF directories; CR3 and RAF are not, and LibRaw reads their shot.
+_RAW_SUFFIXES = frozenset({".dng", ".cr2", ".cr3", ".nef", ".arw", ".raf", ".orf", ".rw2", ".pef", ".srw"})
+_HEIF_SUFFIXES = frozenset({".heic", ".heif", ".hif"})
+
+
+def _raw_tags(path: pathlib.Path) -> tuple[dict, dict]:
+    """(IFD0 tags, Exif sub-IFD tags) of a TIFF-based RAW file; empty where it is not one."""
+    from PIL import TiffImagePlugin
+
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(8)
+            if head[:4] in (b"IIU\x00", b"IIRO"):  # Panasonic RW2, Olympus ORF: TIFF with another magic
+                head = b"II*\x00" + head[4:]
+            if head[:4] not in (b"II*\x00", b"MM\x00*"):
+                return {}, {}
+            ifd0 = TiffImagePlugin.ImageFileDirectory_v2(head)
+            fh.seek(ifd0.next)
+            ifd0.load(fh)
+            tags0 = dict(ifd0)
+            sub = {}
+            offset = tags0.get(_EXIF_IFD)
+            if isinstance(offset, int) and offset > 0:
+                sub_ifd = TiffImagePlugin.ImageFileDirectory_v2(head)
+                fh.seek(offset)
+                sub_ifd.load(fh)
+                sub = dict(sub_ifd)
+            return tags0, sub
+    except Exception as exc:  # noqa: BLE001 - a malformed directory: as if none
+        log.debug("%s: RAW TIFF directories unreadable (%s)", path, exc)
+        return {}, {}
+
+
+def _with_libraw_shot(path: pathlib.Path, info: ExifInfo) -> ExifInfo:
+    """``info`` with what LibRaw (rawpy) reads of the shot where the TIFF tags said nothing."""
+    if info.exposure_time_s is not None and info.focal_length_mm is not None:
+        return info
+    try:
+        import rawpy
+
+        with rawpy.imread(str(path)) as raw:
+            other = raw.other
+    except Exception as exc:  # noqa: BLE001 - no rawpy, or a file LibRaw cannot open: what the tags said
+        log.debug("%s: no LibRaw shot data (%s)", path, exc)
+        return info
+    import dataclasses
+
+    return dataclasses.replace(
+        info,
+        exposure_time_s=info.exposure_time_s or _number(other.shutter_speed),
+        f_number=info.f_number or _number(other.aperture),
+        iso=info.iso or _number(other.iso_speed),
+        focal_length_mm=info.focal_length_mm or _number(other.focal_length))
+
+
+def _info(exif, sub) -> ExifInfo:
+    """ExifInfo of IFD0 tags ``exif`` and Exif sub-IFD tags ``sub`` (mappings: tag number -> value)."""
 
     def tag(number):
         return sub.get(number, exif.get(number))

@@ -90,11 +90,11 @@ def frame_from_rgb8(rgb: np.ndarray, *, capture_time_s: float, index: int, truth
 
 
 def frame_from_decoded(img: np.ndarray, *, capture_time_s: float, index: int, name: str,
-                       exposure: float | None = None) -> Frame:
+                       exposure: float | None = None, saturated: np.ndarray | None = None) -> Frame:
     """A Frame from whatever cv2.imread(IMREAD_UNCHANGED) returned (BGR order, any depth).
 
     exposure: the frame's relative exposure if known; float (HDR) images without one are radiance
-    already (exposure 1).
+    already (exposure 1). saturated: for float images that clipped (camera RAW), the clipped pixels.
     """
     if img.ndim == 2:
         img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
@@ -116,7 +116,7 @@ def frame_from_decoded(img: np.ndarray, *, capture_time_s: float, index: int, na
         if not np.all(np.isfinite(rgb)):
             rgb = np.nan_to_num(rgb, nan=0.0, posinf=0.0, neginf=0.0)
         return Frame(image=np.maximum(rgb, 0.0), capture_time_s=capture_time_s, index=index, is_hdr=True,
-                     exposure=1.0 if exposure is None else exposure)
+                     exposure=1.0 if exposure is None else exposure, saturated=saturated)
     raise CameraError(f"{name}: unsupported pixel type {img.dtype}")
 
 
