@@ -39,14 +39,14 @@ from gleam_node.pose.target import SphereObject
 log = logging.getLogger(__name__)
 
 MIN_RADIUS_PX = 8.0
-MIN_SCORE = 0.02  # below: "no convincing ball" (the score multiplies closure twice, see ballsearch.judge)
+MIN_SCORE = 0.15  # below: "no convincing ball" (the score multiplies closure twice, see ballsearch.judge)
 AMBIGUOUS_RATIO = 0.7  # a runner-up scoring this much of the best: not clearly one ball
 NEST_RATIO = 0.85  # a circle inside one scoring at least this much of it is taken as its reflection
 NEST_MIN_CLOSURE = 0.6  # ... and whose own silhouette is clearly closed
 NEST_SLACK = 1.1  # ... when it lies within this many radii of its centre (a fit to a reflection can overhang)
 CROP_FILL_FRACTION = 0.6  # a circle this wide (of the short side) may be a crop of a ball, cut by the frame
 OUTLINE_MIN_SCORE = 0.3  # a marker target whose projected outline has less edge support is warned about
-TRACK_MIN_SCORE = 0.25  # a tracked circle is kept while it scores at least this
+TRACK_MIN_SCORE = 0.1  # a tracked circle is kept while it scores at least this (a little below MIN_SCORE)
 MAX_REFINE_RAYS = 360
 FULL_BANDS = (0.04, 0.025)  # the full-resolution polish's bands (fractions of r) after the search
 MAX_REFINE_SHIFT = 0.05  # of r: the search is good to ~1 %; a polish moving further locked onto another edge

@@ -264,6 +264,11 @@ def rim_edges(logl: np.ndarray, x: float, y: float, r: float, band: float, n_ang
     i_in = np.clip(idx - k, 0, n - 1)
     i_out = np.clip(idx + k, 0, n - 1)
     steps = np.abs(prof[rows, i_in] - prof[rows, i_out])
+    if steps_only:
+        # A step, not a slope: the derivative peaks at the edge well above its level along the ray
+        # (a smooth gradient, a blurred background, has no such peak, only noise on a plateau).
+        level = np.median(np.abs(d), axis=1)
+        found &= ad[rows, idx] >= EDGE_PEAK_RATIO * np.maximum(level, 1e-9)
     steps = np.where((found | (not steps_only)) & (steps >= NOISE_STEPS * noise), steps, 0.0)
     inside = _inside_frame(x, y, r, angles, 1.0 + band, w, h) & _inside_frame(x, y, r, angles, max(0.0, 1.0 - band), w, h)
     pts = np.stack([x + t * np.cos(angles), y + t * np.sin(angles)], axis=1)
@@ -278,6 +283,7 @@ OUTERMOST_CLOSURE = 0.85  # fits this closed (of the most closed) compete on siz
 OUTERMOST_FRACTION = 0.2  # of a ray's strongest step: weaker steps further out can be the silhouette
 MIN_RIM_STEP = 0.04  # ln units (4 %): a silhouette step; JPEG noise on a flat wall stays below
 NOISE_STEPS = 2.5  # ... and a step is this many times the ray's pixel noise
+EDGE_PEAK_RATIO = 1.3  # a rim's derivative peak over the ray's median derivative
 PROFILE_SIGMA_PX = 0.8  # the rim profiles' smoothing along the ray (JPEG noise, aliasing)
 
 

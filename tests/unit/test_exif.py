@@ -99,3 +99,27 @@ def test_an_unchanged_file_is_read_once_and_a_rewritten_one_again(tmp_path, monk
     image.save(path, exif=exif_bytes(exposure_time_s=1 / 1000, iso=100, f_number=2.0))
     assert read_exif(path).exposure_time_s == pytest.approx(1 / 1000)
     assert len(reads) == 2
+
+
+def test_a_crop_takes_its_35mm_equivalent_from_the_frame_it_was_cut_from():
+    # A 1200x1200 crop of a 6000x4000 frame (another shape): cropping keeps the pixel pitch.
+    crop = ExifInfo(focal_length_35mm_mm=60.0, exif_image_size=(6000, 4000))
+    f_px, how = crop.focal_length_px(1200, 1200)
+    assert f_px == pytest.approx(60.0 * math.hypot(6000, 4000) / FULL_FRAME_DIAGONAL_MM)
+    assert "cropped from" in how
+    # The same frame resized (same shape): the equivalent holds for the file's own diagonal.
+    resized = ExifInfo(focal_length_35mm_mm=60.0, exif_image_size=(6000, 4000))
+    assert resized.focal_length_px(1500, 1000)[0] == pytest.approx(60.0 * math.hypot(1500, 1000) / FULL_FRAME_DIAGONAL_MM)
+
+
+def test_a_phone_focal_length_uses_the_sensor_width_or_says_what_is_missing():
+    known = ExifInfo(focal_length_mm=4.15, make="Apple", model="iPhone 5s")
+    f_px, how = known.focal_length_px(3264, 2448)
+    assert f_px == pytest.approx(4.15 * 3264 / exif.SENSOR_WIDTHS_MM[("apple", "iphone 5s")])
+    assert "4.89 mm wide sensor" in how
+    moto = ExifInfo(focal_length_mm=3.59, make="motorola", model="Moto G (5S) Plus")
+    assert moto.focal_length_px(4160, 3120) is None
+    assert moto.focal_length_missing() == ("EXIF FocalLength 3.59 mm but no FocalLengthIn35mmFilm, no focal-plane "
+                                           "resolution, and the sensor width of motorola Moto G (5S) Plus is not in "
+                                           "gleam's table")
+    assert ExifInfo().focal_length_missing() == "no EXIF focal length"
