@@ -3,6 +3,7 @@ the map it gives against the environment that was rendered into the photo."""
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -165,3 +166,45 @@ def test_no_samples_reasons_name_the_cause():
     why = no_samples_reason(ok, empty_samples(0.0, np.zeros(3), np.zeros(3), {"saturated": 950, "grazing": 50}))
     assert "saturated" in why and "lower the exposure" in why and "1000" in why
     assert "no convincing" in no_samples_reason(Pose.failed("no_ball"), None, None, "no convincing chrome ball")
+
+
+BALL_PHOTOS = "ball_photos"
+# What the finder does on each real photo (README, Results): finds it right, or refuses with the
+# ball as its first choice (the over-exposed tripod frame's washed-out ball scores too weak).
+REFUSED_WITH_THE_BALL_FIRST = {"bgl_backyard_1-4s_full.jpg"}
+# The dark tripod frame: the top of the rim is as dark as the post behind it and the sky's reflection
+# just inside makes an edge; the circle comes out 5 % of r low (the hand measurement took the 1/4 s frame's).
+KNOWN_OFF = {"bgl_backyard_1-800s_full.jpg"}
+
+
+@pytest.mark.realdata
+@pytest.mark.parametrize("name", ["arh_library_1-30s_crop.jpg", "arh_library_1-8s_full.jpg", "bgl_backyard_1-4s_full.jpg",
+                                  "bgl_backyard_1-800s_full.jpg", "boey_lab_1-25s_crop.jpg", "boey_lab_1-800s_crop.jpg",
+                                  "isaac_patio_crop.jpg", "owl_livingroom_1-125s_crop.jpg",
+                                  "zhiyu_conference_room_full.png"])
+def test_the_real_ball_photos(shared_data, name):
+    """Centre and radius within 4 % of the hand-measured circle (circles.json), as the one-shot finds it."""
+    import cv2
+
+    from gleam_node.capture.intrinsics import intrinsics_from_exif
+
+    folder = shared_data / BALL_PHOTOS
+    if not (folder / "circles.json").is_file():
+        pytest.skip(f"no ball photos in {folder}")
+    truth = json.loads((folder / "circles.json").read_text())[name]
+    grey = cv2.cvtColor(cv2.imread(str(folder / name)), cv2.COLOR_BGR2GRAY)
+    got = intrinsics_from_exif(folder / name, grey.shape[1], grey.shape[0])
+
+    def right(c, tol=0.04):
+        return math.hypot(c.x - truth["cx"], c.y - truth["cy"]) <= tol * truth["r"] and abs(c.r / truth["r"] - 1) <= tol
+
+    if name in REFUSED_WITH_THE_BALL_FIRST:
+        with pytest.raises(ballfinder.BallNotFound) as info:
+            ballfinder.find_ball(gray8=grey, intrinsics=got[0] if got else None)
+        assert right(info.value.choices[0]), info.value.choices[0].describe()
+        return
+    found = ballfinder.find_ball(gray8=grey, intrinsics=got[0] if got else None)
+    if name in KNOWN_OFF:
+        assert right(found, 0.07) and not right(found), found.describe()  # a known limit, still near
+        return
+    assert right(found), (found.describe(), truth)

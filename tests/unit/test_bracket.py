@@ -222,3 +222,52 @@ def test_open_camera_refuses_an_exposure_over_a_synthetic_cycle():
 
     with pytest.raises(CameraError, match="exposures= cycle"):
         open_camera("synthetic:exposures=1,0.25,width=64,height=48", exposure=0.5)
+
+
+@pytest.mark.realdata
+@pytest.mark.parametrize("subsampling", [2, 0], ids=["4:2:0", "4:4:4"])
+def test_merge_is_no_worse_than_opencv_debevec_on_jpeg_brackets_of_a_sun(shared_data, subsampling):
+    """The same JPEG bracket (Royal Esplanade's sun on a mirror ball, 4 shots 4 stops apart, quality 92)
+    merged by gleam and by cv2.createMergeDebevec with the same (sRGB) response: gleam's map has no
+    larger SH9 irradiance error (bench/bench_photos.py prints the numbers)."""
+    import io
+
+    import cv2
+    from PIL import Image
+
+    from gleam_node.capture.colour import linear_to_srgb, srgb_to_linear
+    from gleam_node.capture.frame import Frame, frame_from_rgb8
+    from gleam_node.mapping.compose import compose_cubemap
+    from gleam_node.mapping.envmaps import load_environment
+    from gleam_node.outputs import metrics
+    from gleam_node.photo.mirror_ball import render_mirror_ball
+    from gleam_node.sampling.frame import sample_frame
+
+    shot = render_mirror_ball(load_environment(shared_data / "equirect" / "royal_esplanade_1k.hdr", 64), size_px=320,
+                              ball_radius_px=130.0, reflectance=0.9)
+    linear = shot.frame.image
+    base = 0.5 / float(np.median(linear[linear > 0]))
+    exposures = [base * 2.0 ** (-4 * k) for k in range(4)]
+    shots = []
+    for e in exposures:
+        buf = io.BytesIO()
+        Image.fromarray(np.round(linear_to_srgb(np.clip(linear * e, 0, 1)) * 255).astype(np.uint8)).save(
+            buf, format="JPEG", quality=92, subsampling=subsampling)
+        with Image.open(io.BytesIO(buf.getvalue())) as img:
+            shots.append(np.array(img.convert("RGB")))
+    ours = bracket.merge_bracket([frame_from_rgb8(s, capture_time_s=0.0, index=k, exposure=e)
+                                  for k, (s, e) in enumerate(zip(shots, exposures))]).image
+    response = srgb_to_linear(np.arange(256) / 255.0).astype(np.float32)
+    response[0] = response[1] / 2  # OpenCV takes its log
+    theirs = cv2.createMergeDebevec().process([cv2.cvtColor(s, cv2.COLOR_RGB2BGR) for s in shots],
+                                              np.asarray(exposures, np.float32), np.repeat(response[:, None, None], 3, 2))
+    truth = shot.truth_faces(32)
+
+    def sh9_error(rgb):
+        frame = Frame(np.ascontiguousarray(rgb, dtype=np.float32), 0.0, 0, True, exposure=1.0)
+        s = sample_frame(frame, shot.pose, shot.target, shot.intrinsics, backend="numpy")
+        res = compose_cubemap(s.directions, s.radiance, face_size=32, radius_texels=1, backend="numpy", mode="mean",
+                              solid_angle_sr=s.solid_angle_sr)
+        return metrics.sh9_irradiance_relative_error(res.faces, truth)
+
+    assert sh9_error(ours) <= sh9_error(cv2.cvtColor(theirs, cv2.COLOR_BGR2RGB))
