@@ -255,7 +255,9 @@ def test_merge_is_no_worse_than_opencv_debevec_on_jpeg_brackets_of_a_sun(shared_
             buf, format="JPEG", quality=92, subsampling=subsampling)
         with Image.open(io.BytesIO(buf.getvalue())) as img:
             shots.append(np.array(img.convert("RGB")))
-    ours = bracket.merge_bracket([frame_from_rgb8(s, capture_time_s=0.0, index=k, exposure=e)
+    from gleam_node.capture.bracket import merge_bracket
+
+    ours = merge_bracket([frame_from_rgb8(s, capture_time_s=0.0, index=k, exposure=e)
                                   for k, (s, e) in enumerate(zip(shots, exposures))]).image
     response = srgb_to_linear(np.arange(256) / 255.0).astype(np.float32)
     response[0] = response[1] / 2  # OpenCV takes its log
