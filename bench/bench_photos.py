@@ -10,7 +10,7 @@ Three tables, each measured in this one run:
    median blur 5, ``HOUGH_GRADIENT``, dp 1, minDist rows/8, param1 100, param2 30, radii rows/40 to
    rows/2, on the photo at most 1024 px wide so that it finishes): its first (strongest) circle.
 2. **One-shot** ``gleam-node run --camera PHOTO --ball auto --once --out DIR`` against
-   ``python -c "import numpy, cv2; cv2.imread(PHOTO)"`` on a 1 MP, a 1.5 MP and an 18 MP photo,
+   ``python -c "import numpy, cv2; cv2.imread(PHOTO)"`` on a 1 MP, a 1.5 MP and an 18 MP photo (the dark tripod frame: the bright one is refused),
    the two commands interleaved, medians of ``--repeats`` (warm: page cache and .pyc files made by a
    first run of each); the one-shot's stages from its stats.json and its peak memory (max RSS).
 3. **Bracket merge** against ``cv2.createMergeDebevec`` with the same response (sRGB): Royal
@@ -151,7 +151,7 @@ def _inputs(data: pathlib.Path, tmp: pathlib.Path) -> list[tuple[str, pathlib.Pa
     return [("1 MP: boey_lab_1-25s (resized to 1024x1024)", mp1, []),
             ("1.5 MP: zhiyu_conference_room_full.png (no EXIF: --fov-deg 60)", folder / "zhiyu_conference_room_full.png",
              ["--fov-deg", "60"]),
-            ("18 MP: bgl_backyard_1-4s_full.jpg", folder / "bgl_backyard_1-4s_full.jpg", [])]
+            ("18 MP: bgl_backyard_1-800s_full.jpg", folder / "bgl_backyard_1-800s_full.jpg", [])]
 
 
 def oneshot_table(data: pathlib.Path, repeats: int) -> str:

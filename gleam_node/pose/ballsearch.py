@@ -1,33 +1,43 @@
 """Where a chrome ball may be in a photo: a small pyramid level, circle proposals, and the evidence.
 
-The search runs on one small level of the photo (``search_level``: luminance at most
-``SEARCH_LONG_SIDE_PX`` on its long side, area-averaged), so its cost does not grow with the
-photo; ``gleam_node.pose.ballfinder`` refines the winners at full resolution near their rims only.
+The search runs on one small level of the photo (``level_of``: luminance at most
+``SEARCH_LONG_SIDE_PX`` on its long side, area-averaged), so its cost hardly grows with the photo;
+``gleam_node.pose.ballfinder`` decides and refines the winner at full resolution near its rim only.
 
 **Proposals** (``propose``): a radial-symmetry vote (after Loy & Zelinsky, *Fast radial symmetry
 for detecting points of interest*, 2003). Every edge pixel (Canny on log luminance) votes for the
 points one radius away along its gradient, both ways (a mirror ball's rim is brighter inside on
 one side and darker on another). Votes of a radius are binned at a resolution proportional to it,
 blurred, and divided by the circumference, so a peak is the fraction of a circle's rim whose edges
-point at its centre, whatever its size or contrast.
+point at its centre, whatever its size or contrast; votes cast by one orientation only (parallel
+lines) do not count. The best of every octave of radius are kept, then the rest by support.
 
-**Evidence** (``measure``): the photo around a proposal is unwrapped into polar coordinates
-(``n`` angles x normalised radii ``rho``) and the circle refitted to the outermost strong radial
-step near its rim, twice with a narrowing band. Then, as a mirror sphere looks:
+**Evidence** (``judge``), on a crop of the photo where the candidate's radius is
+``EVIDENCE_RADIUS_PX`` (``crop_around``), so that every size is judged alike. Along rays from the
+centre, the rim's edge is the outermost strong radial step of log luminance near the circle
+(``rim_edges``); the outline is refitted to those edges band by band from a few starting radii and
+fitted as a conic (``fit_conic``: a sphere off the optical axis is an ellipse). Then, as a mirror
+sphere looks:
 
-- ``closure``: the fraction of the rim (inside the frame) with a silhouette step on the fitted
-  circle; a closed outline has one all round, an arc of a larger shape or a texture has gaps;
-- ``richness``: the disc reflects a whole hemisphere and more, so it spans much of the photo's
-  range of log luminance (its lamps and its shadows); a lamp, a plate or a sticker is flat;
+- ``closure``: the fraction of the rim (inside the frame) whose ray has a silhouette step on the
+  outline - a derivative peak above the ray's pixel noise and its level along the ray, continued
+  on a neighbouring ray - so a closed outline has one all round, an arc, a texture or a slope has
+  gaps (``rim_closure``). A disc cut by the frame counts only in a crop of a ball;
+- specificity (``closure_around``): the same test on circles a little outside; texture, clutter or
+  a lamp's glow closes those too, a silhouette is one contour;
+- the reflected world: fine detail (gradients of what a blur at r / 16 leaves out) and the disc's
+  span of log luminance against the photo's: a mirror shows a sharp, full-range world, a lamp, a
+  plate or a matte ball is smooth or flat;
+- ``minification``: the disc holds a hemisphere and more of what the photo shows around it,
+  shrunk, so it has more edges per pixel than its surroundings;
 - ``compression``: near its rim a mirror ball squeezes the world radially (a pixel at normalised
   radius 0.85 spans three times more angle radially than tangentially), so there the radial
-  gradients dominate the tangential ones; a printed or textured disc shows no preference;
-- ``surround``: the ring just inside the rim reflects, at grazing incidence, what lies behind the
-  ball, i.e. the photo just outside it, at the same azimuth: the two rings' azimuthal profiles
-  agree. A TV, a plate or a clock shows something else inside its rim.
+  gradients dominate; a printed or textured disc shows no preference (weighed as far as the disc
+  has gradients at all).
 
-All of this is physics of a mirror sphere, none of it tuned to a photo. Coordinates are pixels of
-the level, the centre of pixel (0, 0) at (0, 0), x right, y down.
+The score multiplies them (closure squared; the others with floors, ``CLOSURE_POWER`` and the
+``*_FLOOR`` constants). All of it is physics of a mirror sphere, none of it tuned to one photo.
+Coordinates are pixels of the level or crop, the centre of pixel (0, 0) at (0, 0), x right, y down.
 """
 
 from __future__ import annotations
@@ -62,10 +72,6 @@ class SearchLevel:
     def to_photo(self, x: float, y: float, r: float) -> tuple[float, float, float]:
         s = self.scale
         return (x + 0.5) / s - 0.5, (y + 0.5) / s - 0.5, r / s
-
-    def from_photo(self, x: float, y: float, r: float) -> tuple[float, float, float]:
-        s = self.scale
-        return (x + 0.5) * s - 0.5, (y + 0.5) * s - 0.5, r * s
 
 
 def log_luminance(lum: np.ndarray) -> np.ndarray:
@@ -177,7 +183,7 @@ class Evidence:
     r: float
     score: float
     parts: dict = field(default_factory=dict)
-    edge_points: np.ndarray | None = None  # (K, 2) level px; NaN where no edge
+    edge_points: np.ndarray | None = None  # (K, 2) crop px; NaN where no edge
 
 
 def _polar(img: np.ndarray, x: float, y: float, r: float, angles: np.ndarray, rho: np.ndarray) -> np.ndarray:

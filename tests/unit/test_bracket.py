@@ -236,12 +236,11 @@ def test_merge_is_no_worse_than_opencv_debevec_on_jpeg_brackets_of_a_sun(shared_
     from PIL import Image
 
     from gleam_node.capture.colour import linear_to_srgb, srgb_to_linear
-    from gleam_node.capture.frame import Frame, frame_from_rgb8
+    from gleam_node.capture.frame import Frame
     from gleam_node.mapping.compose import compose_cubemap
     from gleam_node.mapping.envmaps import load_environment
     from gleam_node.outputs import metrics
     from gleam_node.photo.mirror_ball import render_mirror_ball
-    from gleam_node.sampling.frame import sample_frame
 
     shot = render_mirror_ball(load_environment(shared_data / "equirect" / "royal_esplanade_1k.hdr", 64), size_px=320,
                               ball_radius_px=130.0, reflectance=0.9)
@@ -255,8 +254,6 @@ def test_merge_is_no_worse_than_opencv_debevec_on_jpeg_brackets_of_a_sun(shared_
             buf, format="JPEG", quality=92, subsampling=subsampling)
         with Image.open(io.BytesIO(buf.getvalue())) as img:
             shots.append(np.array(img.convert("RGB")))
-    from gleam_node.capture.bracket import merge_bracket
-
     ours = merge_bracket([frame_from_rgb8(s, capture_time_s=0.0, index=k, exposure=e)
                                   for k, (s, e) in enumerate(zip(shots, exposures))]).image
     response = srgb_to_linear(np.arange(256) / 255.0).astype(np.float32)
