@@ -1,12 +1,14 @@
 """Find a chrome ball's image circle in a photo: a pyramid search, physical evidence, a sub-pixel rim.
 
 1. **Search** (``gleam_node.pose.ballsearch``) on one small level of the photo (at most 640 px on
-   its long side, so its cost does not grow with the photo): circle proposals by a radial-symmetry
-   vote of the edges, then every proposal is judged on a crop of the photo where its radius is
-   48 px, on what a mirror sphere looks like: a closed conic silhouette (the rim's steps continuous
-   all round), a disc that reflects a world (detail and range of log luminance), minified (more
-   detail than the photo around it), radially compressed towards the rim. A disc cut by the frame
-   counts only in a crop of a ball, and a circle inside a better one is one of its reflections.
+   its long side; circles below 8 px there, 1/80 of the long side, are not searched for): circle
+   proposals by a radial-symmetry vote of the edges, a quick look at each, then the most promising
+   (``FULL_JUDGEMENTS``) judged on a crop of the photo where its radius is 48 px, on what a mirror
+   sphere looks like: a closed conic silhouette (the rim's steps continuous all round, and not on
+   the circles just outside), a disc that reflects a world (fine detail and range of log
+   luminance), minified (more detail than the photo around it), radially compressed towards the
+   rim. A disc cut by the frame counts only in a crop of a ball, and a circle inside a clearly
+   closed one scoring about as well is one of its reflections.
 2. **Decision**: the best circle is taken only when the evidence is clear: its score at least
    ``MIN_SCORE`` and the runner-up's below ``AMBIGUOUS_RATIO`` of it. Otherwise ``BallNotFound``
    (or ``BallAmbiguous``) carries the best three circles (``choices``) for ``--ball X,Y,R``.
@@ -39,7 +41,7 @@ from gleam_node.pose.target import SphereObject
 log = logging.getLogger(__name__)
 
 MIN_RADIUS_PX = 8.0
-MIN_SCORE = 0.15  # below: "no convincing ball" (the score multiplies closure twice, see ballsearch.judge)
+MIN_SCORE = 0.15  # below: "no convincing ball" (the score multiplies closure twice: ballsearch.judge)
 AMBIGUOUS_RATIO = 0.7  # a runner-up scoring this much of the best: not clearly one ball
 NEST_RATIO = 0.85  # a circle inside one scoring at least this much of it is taken as its reflection
 NEST_MIN_CLOSURE = 0.6  # ... and whose own silhouette is clearly closed
