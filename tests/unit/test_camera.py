@@ -170,7 +170,7 @@ def test_corrupt_image_and_empty_folder(tmp_path):
     (tmp_path / "broken.jpg").write_bytes(b"\xff\xd8\xff\xe0 not really a jpeg")
     with pytest.raises(CameraError) as info:
         open_camera(str(tmp_path / "broken.jpg"))
-    _one_line(info.value, "broken.jpg", "decode")
+    _one_line(info.value, "broken.jpg", "damaged")
     # in a folder, the bad file fails at its own frame, naming it
     cv2.imwrite(str(tmp_path / "a.png"), np.zeros((4, 4, 3), np.uint8))
     src = open_camera(str(tmp_path))
