@@ -22,7 +22,7 @@ import zmq
 
 from protocol.bandwidth import format_rate, parse_rate
 
-from .keys import KeyFileError, generate_keypair
+from gleam_common.keys import KeyFileError, generate_keypair
 from .relay import RelayConfig
 from .server import HostConfig, check_bind_endpoint, serve
 
@@ -60,6 +60,13 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--serve", metavar="[HOST:]PORT", default=None,
                    help="serve the room's dashboard page and /api/state (loopback unless HOST is given)")
     p.add_argument("--stats-file", type=Path, help="write the final relay statistics here (JSON) at exit")
+    p.add_argument("--advertise", action=argparse.BooleanOptionalAction, default=None,
+                   help="announce the host over mDNS/DNS-SD (_gleam._tcp) for `gleam-node run --host auto` "
+                        "(default: on when --bind is a non-loopback tcp:// address)")
+    p.add_argument("--advertise-name", metavar="NAME", help="the advertised instance name (default: this machine's name)")
+    p.add_argument("--target", dest="targets", action="append", default=[], metavar="ID",
+                   help="a target id this host is for, advertised for --host auto (repeat for several; "
+                        "default: any target). The host relays any target either way")
     p.add_argument("--log-level", default="INFO", type=str.upper, choices=["DEBUG", "INFO", "WARNING", "ERROR"],
                    help="DEBUG, INFO, WARNING or ERROR, any case (default %(default)s)")
     return p
@@ -130,6 +137,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"gleam-host: --bind {exc}", file=sys.stderr)
         return 2
     try:
+        advertise = _check_advertise(args)
+    except ValueError as exc:
+        print(f"gleam-host: {exc}", file=sys.stderr)
+        return 2
+    try:
         relay_config = RelayConfig(
             heartbeat_timeout_ms=args.heartbeat_timeout_ms,
             downlink_bytes_per_s=args.downlink_bandwidth,
@@ -146,14 +158,17 @@ def main(argv: list[str] | None = None) -> int:
         stats_interval_s=args.stats_interval_s,
         curve_dir=args.curve_dir,
         curve_secret_key=args.curve_secret_key,
+        advertise=advertise,
+        advertise_name=args.advertise_name,
+        targets=tuple(args.targets),
     )
     log.info("downlink cap per node: %s, uplink budget per node: %s", format_rate(args.downlink_bandwidth),
              format_rate(args.node_bandwidth))
     try:
         dashboard_address = None
         if args.serve is not None:
-            # Imported only for --serve: it brings aiohttp and the viewer package.
-            from gleam_node.viewer.http import parse_serve_address
+            # Imported only for --serve: it brings aiohttp.
+            from gleam_common.http import parse_serve_address
 
             dashboard_address = parse_serve_address(args.serve)
         stats = asyncio.run(_serve_until_signal(config, dashboard_address))
@@ -170,6 +185,26 @@ def main(argv: list[str] | None = None) -> int:
             print(f"gleam-host: --stats-file {args.stats_file}: cannot write ({exc.strerror})", file=sys.stderr)
             return 1
     return 0
+
+
+def _check_advertise(args: argparse.Namespace) -> bool:
+    """Whether to advertise (the default follows --bind); ValueError naming the flag if it cannot be."""
+    from protocol import PROTOCOL_VERSION
+    from protocol.discovery import encode_txt
+
+    from .server import is_loopback_endpoint
+
+    try:
+        encode_txt(args.targets, PROTOCOL_VERSION)
+    except ValueError as exc:
+        raise ValueError(f"--target: {exc}") from None
+    reachable = args.bind.startswith("tcp://") and not is_loopback_endpoint(args.bind)
+    if args.advertise and not reachable:
+        raise ValueError(f"--advertise: --bind {args.bind} cannot be reached from other devices; bind an "
+                         "interface's address or tcp://0.0.0.0:PORT")
+    if args.advertise_name is not None and not 1 <= len(args.advertise_name.encode()) <= 63:
+        raise ValueError(f"--advertise-name {args.advertise_name!r}: use 1-63 bytes (a DNS label)")
+    return reachable if args.advertise is None else args.advertise
 
 
 def _write_json_atomic(path: Path, obj: dict) -> None:

@@ -1,5 +1,6 @@
 """``gleam-host --serve``: a dashboard of the room — nodes, targets, per-node rates in and out, drops
-and rejects by reason, link states — as a page (``GET /``) and JSON (``GET /api/state``).
+and rejects by reason, link states — as a page (``GET /``) and JSON (``GET /api/state``), and the
+same counters for Prometheus (``GET /metrics``, gleam_host.metrics).
 
 Runs in the host's event loop: once a second a task takes the relay's stats snapshot (the callable
 gleam_host.server.serve hands over) and turns counters into per-node rates; the page polls the JSON.
@@ -19,7 +20,7 @@ from typing import Any
 
 from aiohttp import web
 
-from gleam_node.viewer.http import start_app, url_of
+from gleam_common.http import start_app, url_of
 
 log = logging.getLogger(__name__)
 
@@ -69,6 +70,12 @@ class HostDashboard:
         app = web.Application()
         app.router.add_get("/", self._page)
         app.router.add_get("/api/state", self._api_state)
+        from gleam_common.metrics import metrics_handler, metrics_registry
+
+        from .metrics import HostCollector
+
+        self.registry = metrics_registry([HostCollector(lambda: None if self._source is None else self._source())])
+        app.router.add_get("/metrics", metrics_handler(self.registry))
         self._runner, self.port = await start_app(app, self.host, self.port, "host dashboard")
         self._sampler = asyncio.get_running_loop().create_task(self._sample_loop(), name="gleam-host-dashboard")
         log.info("host dashboard on %s", self.url)

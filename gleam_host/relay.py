@@ -727,6 +727,8 @@ class Relay:
                 "max": _round_ms(max(lat) if lat else math.nan),
             },
             "nodes": {node_id: s.as_dict() for node_id, s in self._node_stats.items()},
+            # Joined nodes' queues now: lists waiting for them, and control messages.
+            "queues": {n.node_id: {"lists": n.queued, "control": len(n.control)} for n in self._nodes.values()},
         }
 
 

@@ -25,7 +25,7 @@ from urllib.parse import urlsplit
 import zmq
 import zmq.asyncio
 
-from gleam_node.transport import pending_monitor_events
+from gleam_common.zmq_monitor import pending_monitor_events
 from protocol import MAX_MESSAGE_BYTES
 
 from .keys import key_ids
@@ -52,6 +52,8 @@ class HostConfig:
         relay's drop-oldest queues rather than by ZMQ.
     receive_hwm_messages: ZMQ receive pipe depth per connection; with the 1 MiB message cap it
         bounds what one flooding connection can make the host buffer (64 MiB).
+    advertise: announce the host over mDNS/DNS-SD (gleam_host.advertise) once it serves, as
+        advertise_name (default: the machine's name) for `targets` (empty: any target).
     """
 
     bind: str = "tcp://127.0.0.1:5555"
@@ -63,6 +65,9 @@ class HostConfig:
     send_hwm_messages: int = 64
     receive_hwm_messages: int = 64
     max_message_bytes: int = MAX_MESSAGE_BYTES
+    advertise: bool = False
+    advertise_name: str | None = None
+    targets: tuple[str, ...] = ()
 
 
 def is_loopback_endpoint(endpoint: str) -> bool:
@@ -363,6 +368,10 @@ async def serve(
             # The shell's stats: the relay's plus what only the shell sees (dropped connections,
             # refused CurveZMQ handshakes).
             on_stats_source(lambda: {**shell.stats(), "endpoint": endpoint})
+        advertising = None
+        if config.advertise:
+            advertising = asyncio.get_running_loop().create_task(_advertise(config, endpoint, sock),
+                                                                 name="gleam-host-advertise")
         if config.ready_file is not None:
             write_text_atomic(Path(config.ready_file), endpoint + "\n")
         next_stats_s = time.time() + config.stats_interval_s if config.stats_interval_s > 0 else float("inf")
@@ -387,6 +396,10 @@ async def serve(
         finally:
             readable.close()
             shell.watch.close()
+            if advertising is not None:
+                advertising.cancel()  # withdraws the advertisement (goodbye packets, bounded)
+                with contextlib.suppress(asyncio.CancelledError):
+                    await advertising
         stats["endpoint"] = endpoint
         return stats
     finally:
@@ -397,8 +410,31 @@ async def serve(
             ctx.term()
 
 
+async def _advertise(config: HostConfig, endpoint: str, sock: zmq.asyncio.Socket) -> None:
+    """Advertise the host until cancelled. A failure is logged, never fatal: the relay serves on,
+    and nodes can still be given --host tcp://ADDRESS:PORT."""
+    from protocol.discovery import public_key_fingerprint
+
+    from .advertise import HostAdvertiser
+
+    fingerprint = public_key_fingerprint(sock.curve_publickey) if config.curve_dir is not None else None
+    advertiser = HostAdvertiser(endpoint, name=config.advertise_name, targets=config.targets,
+                                key_fingerprint=fingerprint)
+    try:
+        await advertiser.start()
+        await asyncio.Event().wait()  # until cancelled at shutdown
+    except asyncio.CancelledError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - discovery is a convenience; the relay must go on
+        log.error("cannot advertise %s over mDNS (%s); nodes need --host %s", endpoint, exc, endpoint)
+    finally:
+        await advertiser.stop()
+
+
 async def _start_curve(ctx: zmq.asyncio.Context, sock: zmq.asyncio.Socket, config: HostConfig):
-    from .keys import load_secret_key, start_authenticator
+    from gleam_common.keys import load_secret_key
+
+    from .keys import start_authenticator
 
     if config.curve_secret_key is None:
         raise ValueError("--curve-dir needs --curve-secret-key (the host's *.key_secret file)")

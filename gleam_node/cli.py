@@ -1,19 +1,26 @@
 """``gleam-node``: run a node, print an ArUco marker, or calibrate a camera.
 
     gleam-node [run] --camera SOURCE [--target FILE.toml | --ball auto|X,Y,R] [--intrinsics FILE | --fov-deg F]
-        [--host tcp://127.0.0.1:PORT | --host-ready-file PATH] [--node-id ID]
+        [--host tcp://127.0.0.1:PORT | --host auto | --host-ready-file PATH] [--node-id ID]
         [--policy NAME | --policy-file FILE] [--bandwidth RATE] [--out DIR]
         [--seconds S | --frames N | --once] [--frame target|y-up]
         [--curve-secret-key FILE --curve-server-key FILE] [--serve [HOST:]PORT] [--log-level INFO]
     gleam-node marker --dictionary DICT_4X4_50 --id 0 --out marker.png [--size-px 800] [--side-m 0.10]
     gleam-node calibrate --camera SOURCE --out intrinsics.yaml [--squares-x 5 --squares-y 7 ...]
     gleam-node policies        # list the named policies
+    gleam-node hosts [--timeout-s 2] [--target-id ID] [--curve-server-key FILE] [--json]
     gleam-node response --camera "bracket/*.jpg" --out response.json [--method debevec|robertson]
 
 Exposure: ``--exposure E`` (webcams: manual exposure in the driver's units), ``--bracket N`` (merge
 every N frames into one HDR frame; photos take their exposures from EXIF), ``--bracket-stops S``
 (webcams and synthetic: cycle N exposures S stops apart), ``--response FILE`` (camera response
 instead of sRGB). stats.json ``camera_feed.exposure`` counts frames of unknown exposure.
+
+``--host auto`` listens for gleam-hosts on the local networks (mDNS/DNS-SD, ``_gleam._tcp``) for
+``--discovery-timeout-s`` (2 s, while the camera opens) and joins the one that serves the node's
+target, logging which; none or several is one line naming them, exit 2. With
+``--curve-server-key`` only a host advertising that key is taken. ``gleam-node hosts`` lists what
+it hears.
 
 Exit codes: 0 success (also after SIGINT/SIGTERM: final outputs and stats are written), 1 the run
 failed (e.g. ``--once`` on a frame where the target was not found), 2 bad flags or input files (one
@@ -50,7 +57,7 @@ import sys
 
 log = logging.getLogger(__name__)
 
-SUBCOMMANDS = ("run", "marker", "calibrate", "policies", "response")
+SUBCOMMANDS = ("run", "marker", "calibrate", "policies", "response", "hosts")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -89,8 +96,11 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--response", type=pathlib.Path, metavar="FILE",
                    help="camera response JSON from gleam-node response (default: sRGB)")
     h = p.add_mutually_exclusive_group()
-    h.add_argument("--host", help="gleam-host endpoint, e.g. tcp://127.0.0.1:5555 (omit: standalone)")
+    h.add_argument("--host", help="gleam-host endpoint, e.g. tcp://127.0.0.1:5555, or auto: find the host of "
+                                  "the target over mDNS/DNS-SD (omit: standalone)")
     h.add_argument("--host-ready-file", type=pathlib.Path, help="read the endpoint from gleam-host --ready-file")
+    p.add_argument("--discovery-timeout-s", type=float, default=2.0,
+                   help="--host auto: listen for hosts this long (default %(default)s)")
     p.add_argument("--node-id", default=None, help="1-64 chars of [A-Za-z0-9_.-] (default: hostname-pid)")
     pol = p.add_mutually_exclusive_group()
     pol.add_argument("--policy", default=None, help="a named policy (gleam-node policies)")
@@ -148,7 +158,9 @@ def build_config(args: argparse.Namespace):
     if not re.fullmatch(r"[A-Za-z0-9_.-]{1,64}", node_id):
         raise ValueError(f"--node-id {node_id!r}: use 1-64 characters of A-Z a-z 0-9 _ . -")
     # ZeroMQ would only refuse a malformed endpoint inside the running link.
-    if args.host is not None and not re.fullmatch(r"tcp://(\[[0-9A-Fa-f:.]+\]|[^:/\s]+):\d{1,5}|ipc://\S+", args.host):
+    if not args.discovery_timeout_s > 0:
+        raise ValueError(f"--discovery-timeout-s {args.discovery_timeout_s}: must be > 0")
+    if args.host is not None and args.host != "auto" and not re.fullmatch(r"tcp://(\[[0-9A-Fa-f:.]+\]|[^:/\s]+):\d{1,5}|ipc://\S+", args.host):
         raise ValueError(f"--host {args.host!r}: expected tcp://HOST:PORT (or ipc://PATH)")
     if args.host is not None and args.host.startswith("tcp://") and not 1 <= int(args.host.rsplit(":", 1)[1]) <= 65535:
         raise ValueError(f"--host {args.host!r}: port {args.host.rsplit(':', 1)[1]} is not 1-65535")
@@ -175,6 +187,7 @@ def build_config(args: argparse.Namespace):
         camera=args.camera, node_id=node_id, policy=policy, target_path=args.target, ball=args.ball,
         intrinsics_path=args.intrinsics, fov_deg=args.fov_deg, camera_size=_size(args.camera_size),
         camera_fps=args.camera_fps, host=args.host, host_ready_file=args.host_ready_file,
+        discovery_timeout_s=args.discovery_timeout_s,
         bandwidth_bytes_per_s=bandwidth, downlink_bytes_per_s=downlink, out_dir=args.out,
         seconds=args.seconds, frames=args.frames, once=args.once,
         output_frame="y_up" if args.frame == "y-up" else "target",
@@ -215,7 +228,7 @@ def _cmd_run(argv: list[str]) -> int:
 
     serve_address = None
     if args.serve is not None:  # the viewer's aiohttp takes ~0.15 s to import: only when serving
-        from gleam_node.viewer.http import parse_serve_address
+        from gleam_common.http import parse_serve_address
 
         serve_address = parse_serve_address(args.serve)
     with fast_start.gc_paused(config.once):  # a single shot ends before cyclic garbage matters
@@ -328,6 +341,49 @@ def _cmd_policies(argv: list[str]) -> int:
     return 0
 
 
+def _cmd_hosts(argv: list[str]) -> int:
+    p = _Parser(prog="gleam-node hosts", description="List the gleam-hosts that answer over mDNS/DNS-SD.")
+    p.add_argument("--timeout-s", type=float, default=2.0, help="listen this long (default %(default)s)")
+    p.add_argument("--target-id", help="also say which host `--host auto` would take for this target id")
+    p.add_argument("--curve-server-key", type=pathlib.Path, help="... given this --curve-server-key")
+    p.add_argument("--json", action="store_true", help="one JSON document instead of the table")
+    p.add_argument("--log-level", default="WARNING")
+    args = p.parse_args(argv)
+    _setup_logging(args.log_level)
+    if not args.timeout_s > 0:
+        raise ValueError(f"--timeout-s {args.timeout_s}: must be > 0")
+    if args.curve_server_key is not None and not args.curve_server_key.is_file():
+        raise ValueError(f"--curve-server-key {args.curve_server_key}: no such file")
+    import dataclasses
+    import json
+
+    from gleam_node.discovery import HostDiscoveryError, browse_hosts, find_host
+
+    browse = asyncio.run(browse_hosts(args.timeout_s))
+    verdict = None
+    if args.target_id is not None:
+        try:
+            verdict = find_host(browse, args.target_id, args.curve_server_key)[0]
+        except HostDiscoveryError as exc:
+            verdict = str(exc)
+    if args.json:
+        print(json.dumps({"hosts": [dataclasses.asdict(h) for h in browse.hosts], "rejected": browse.rejected,
+                          "timeout_s": args.timeout_s, "target_id": args.target_id, "choice": verdict}, indent=1))
+        return 0
+    if not browse.hosts:
+        print(f"no gleam-host answered within {args.timeout_s:g} s", file=sys.stderr)
+    else:
+        print(f"{'name':<24} {'endpoint':<24} {'proto':<5} {'curve key':<16}  targets")
+    for h in browse.hosts:
+        print(f"{h.name:<24} {h.endpoint():<24} v{h.protocol_version:<4} {(h.key_fingerprint or '-')[:16]:<16}  "
+              f"{','.join(h.targets)}" + (f"  (also {', '.join(h.addresses[1:])})" if len(h.addresses) > 1 else ""))
+    if browse.rejected:
+        print(f"unusable advertisements: {json.dumps(browse.rejected)}", file=sys.stderr)
+    if verdict is not None:
+        print(f"--host auto for {args.target_id!r}: {verdict}")
+    return 0
+
+
 def _setup_logging(level: str) -> None:
     lvl = logging.getLevelName(str(level).upper())
     if not isinstance(lvl, int):
@@ -341,7 +397,7 @@ def _input_errors() -> tuple[type[BaseException], ...]:
     for mod, name in (("gleam_node.pose.target", "TargetError"), ("gleam_node.capture.intrinsics", "IntrinsicsError"),
                       ("gleam_node.capture.camera", "CameraError"), ("gleam_node.mapping.envmaps", "EnvironmentFileError"),
                       ("gleam_node.pose.calibration", "CalibrationError"), ("gleam_node.pose.markers", "MarkerError"),
-                      ("gleam_node.transport", "CurveKeyError")):
+                      ("gleam_common.keys", "KeyFileError")):
         try:
             module = __import__(mod, fromlist=[name])
         except Exception:  # noqa: BLE001 - a module that is absent or broken adds no error type
@@ -370,7 +426,7 @@ def _main(argv: list[str] | None) -> int:
         print(__doc__.strip())
         return 0
     handler = {"run": _cmd_run, "marker": _cmd_marker, "calibrate": _cmd_calibrate,
-               "policies": _cmd_policies, "response": _cmd_response}[cmd]
+               "policies": _cmd_policies, "response": _cmd_response, "hosts": _cmd_hosts}[cmd]
     try:
         return handler(argv)
     except KeyboardInterrupt:

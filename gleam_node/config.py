@@ -17,7 +17,8 @@ OutputFrame = Literal["target", "y_up"]
 class NodeConfig:
     """Everything one ``gleam-node run`` needs; times carry their unit in the name.
 
-    ``host`` None runs standalone. Rates are bytes/s, 0 = uncapped; the downlink cap defaults to the
+    ``host`` None runs standalone; ``"auto"`` finds the host of the target over mDNS/DNS-SD
+    (gleam_node.discovery), listening for ``discovery_timeout_s``. Rates are bytes/s, 0 = uncapped; the downlink cap defaults to the
     uplink cap (the thesis's one "network bandwidth"). ``seconds``/``frames``/``once`` bound the run
     (none of them: run until a signal).
     """
@@ -34,6 +35,7 @@ class NodeConfig:
     host: str | None = None
     host_ready_file: pathlib.Path | None = None
     host_ready_timeout_s: float = 10.0
+    discovery_timeout_s: float = 2.0
     bandwidth_bytes_per_s: float = 0.0
     downlink_bytes_per_s: float | None = None
     out_dir: pathlib.Path | None = None
@@ -90,7 +92,7 @@ class NodeConfig:
         if (self.curve_secret_key is None) != (self.curve_server_key is None):
             raise ValueError("--curve-secret-key and --curve-server-key must be given together")
         for name in ("status_interval_s", "stats_interval_s", "camera_retry_s", "quality_interval_s",
-                     "no_samples_warn_s"):
+                     "no_samples_warn_s", "discovery_timeout_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"NodeConfig.{name} must be > 0")
         if self.ball is not None and self.target_path is not None:

@@ -417,9 +417,13 @@ class NodeRuntime:
             self.intrinsics = self.intrinsics.for_size(w, h)
         return self.intrinsics
 
-    async def _make_link(self) -> None:
+    async def _make_link(self, discovery: asyncio.Task | None = None) -> None:
         cfg = self.config
         endpoint = cfg.host
+        if discovery is not None:  # --host auto: the browse ran while the node set up
+            from gleam_node.discovery import find_host
+
+            endpoint, _ = find_host(await discovery, self.target.target_id, cfg.curve_server_key)
         if endpoint is None and cfg.host_ready_file is not None:
             endpoint = await _read_ready_file(cfg.host_ready_file, cfg.host_ready_timeout_s)
         if endpoint is None:
@@ -467,9 +471,19 @@ class NodeRuntime:
         if self._stop_reason:
             self._stop.set()
         cfg = self.config
+        discovery = None
+        if cfg.host == "auto":
+            from gleam_node.discovery import browse_hosts
+
+            # Listen for hosts while the camera opens and the kernels load; the target id that
+            # picks one is known after the set-up.
+            discovery = asyncio.create_task(browse_hosts(cfg.discovery_timeout_s), name="gleam-discovery")
         try:
             await asyncio.to_thread(self._setup_blocking)
         except BaseException:
+            if discovery is not None:
+                discovery.cancel()
+                await asyncio.gather(discovery, return_exceptions=True)
             if self.feed is not None:
                 await asyncio.to_thread(self.feed.close)
             raise
@@ -483,7 +497,7 @@ class NodeRuntime:
             max_samples=MAX_SAMPLES_PER_LIST)
         link_task: asyncio.Task | None = None
         try:
-            await self._make_link()
+            await self._make_link(discovery)
         except BaseException:
             await asyncio.to_thread(self.feed.close)
             raise

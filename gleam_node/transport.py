@@ -49,24 +49,14 @@ from protocol import (
     decode_message,
     encode_message,
 )
+from gleam_common.keys import KeyFileError as CurveKeyError
+from gleam_common.keys import load_public_key, load_secret_key
+from gleam_common.zmq_monitor import pending_monitor_events
 from protocol.bandwidth import TokenBucket
-from zmq.utils.monitor import parse_monitor_message
 
-__all__ = ["HostLink", "LinkStats", "CurveClientKeys", "CurveKeyError", "HostRefusedError",
-           "pending_monitor_events"]
+__all__ = ["HostLink", "LinkStats", "CurveClientKeys", "CurveKeyError", "HostRefusedError"]
 
 log = logging.getLogger(__name__)
-
-
-def pending_monitor_events(monitor: zmq.Socket):
-    """(event kind, value) of each event a ZMQ monitor socket holds now, oldest first; never blocks
-    (the node's link and the host's connection watch both drain theirs this way)."""
-    while True:
-        try:
-            event = parse_monitor_message(monitor.recv_multipart(zmq.NOBLOCK))
-        except zmq.Again:
-            return
-        yield event["event"], event["value"]
 
 # Uplink bucket size as seconds of its rate: short bursts on a slow link, yet room for a couple of
 # lists so that a late wake-up of the loop does not cost bandwidth (a full bucket stops filling).
@@ -97,16 +87,6 @@ class HostRefusedError(RuntimeError):
     """The host will not have us: the message is one line saying why and what to change."""
 
 
-def __getattr__(name: str):
-    # CurveKeyError is gleam_host.keys.KeyFileError (a ValueError), imported lazily so that
-    # importing the transport does not import the host package.
-    if name == "CurveKeyError":
-        from gleam_host.keys import KeyFileError
-
-        return KeyFileError
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
 @dataclass(frozen=True)
 class CurveClientKeys:
     """CurveZMQ keys of a node: its own pair (Z85 bytes) and the host's public key."""
@@ -118,8 +98,6 @@ class CurveClientKeys:
     @classmethod
     def from_files(cls, secret_key_file: str | Path, server_key_file: str | Path) -> CurveClientKeys:
         """Load ``NAME.key_secret`` (this node) and ``HOST.key`` (the host's public key)."""
-        from gleam_host.keys import load_public_key, load_secret_key
-
         public, secret = load_secret_key(Path(secret_key_file))
         return cls(public, secret, load_public_key(Path(server_key_file)))
 

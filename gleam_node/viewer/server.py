@@ -2,7 +2,8 @@
 
 Routes: ``GET /`` the viewer page (static/, three.js shipped in the package: no internet needed),
 ``GET /ws`` the map stream (gleam_node.viewer.stream: per map one JSON header then the float16
-faces), ``GET /api/state`` the latest map header and the node's stats.json document.
+faces), ``GET /api/state`` the latest map header and the node's stats.json document, ``GET /metrics``
+the node's metrics for Prometheus (gleam_node.viewer.metrics).
 
 Cost on the node's update loop: the runtime calls :meth:`ViewerServer.on_map` after every composed
 map; it only keeps a reference to the (immutable) map and some counters. While a client is
@@ -26,7 +27,8 @@ from typing import Any
 
 from aiohttp import WSMsgType, web
 
-from gleam_node.viewer.http import start_app, url_of
+from gleam_common.http import start_app, url_of
+from gleam_common.metrics import metrics_handler
 from gleam_node.viewer.stream import PROTOCOL_VERSION, MapFrame, map_frame
 
 log = logging.getLogger(__name__)
@@ -94,6 +96,7 @@ class ViewerServer:
         self.maps_encoded = 0
         self.encode_ms_total = 0.0
         self.loop_ms_total = 0.0  # time on the event loop: on_map and the clients' sends
+        self.metrics: Any = None  # gleam_node.viewer.metrics.NodeMetrics, made in start()
 
     @property
     def url(self) -> str:
@@ -104,20 +107,26 @@ class ViewerServer:
         app.router.add_get("/", self._index)
         app.router.add_get("/ws", self._ws)
         app.router.add_get("/api/state", self._state)
+        app.router.add_get("/metrics", metrics_handler(self.metrics.registry))
         app.router.add_static("/static/", STATIC_DIR, show_index=False)
         return app
 
     async def start(self) -> str:
         """Bind and serve; returns the page's URL (port 0 picks a free port). OSError if the address
         is in use."""
+        from gleam_node.viewer.metrics import NodeMetrics
+
+        self.metrics = NodeMetrics(self.runtime)
         self._runner, self.port = await start_app(self._app(), self.host, self.port, "viewer")
         self.runtime.map_listeners.append(self.on_map)
+        self.runtime.map_listeners.append(self.metrics.on_map)
         log.info("viewer on %s (map stream %sws)", self.url, self.url.replace("http", "ws", 1))
         return self.url
 
     async def stop(self) -> None:
-        with contextlib.suppress(ValueError):
-            self.runtime.map_listeners.remove(self.on_map)
+        for listener in (self.on_map, None if self.metrics is None else self.metrics.on_map):
+            with contextlib.suppress(ValueError):
+                self.runtime.map_listeners.remove(listener)
         if self._encoder is not None:
             self._encoder.cancel()
             with contextlib.suppress(asyncio.CancelledError, Exception):

@@ -62,6 +62,14 @@ def _floats(a: Any, digits: int = 6) -> list[float]:
     return out
 
 
+def measured_fraction(idw_mask: np.ndarray) -> float:
+    """Solid-angle weighted fraction in [0, 1] of the sphere that a sample's IDW neighbourhood
+    reached, from a (6, R, R) bool mask (the rest of the map is filled)."""
+    mask = np.asarray(idw_mask, dtype=bool)
+    w = cubemap.texel_geometry(int(mask.shape[1]))[1].reshape(mask.shape)  # cached
+    return float((w * mask).sum() / w.sum())
+
+
 def map_frame(faces: np.ndarray, idw_mask: np.ndarray, *, time_s: float, frame: str = "target",
               extra: dict[str, Any] | None = None) -> MapFrame:
     """Header and payload of one map (blocking: SH9, main light and exposure of the faces; run it off
@@ -78,7 +86,6 @@ def map_frame(faces: np.ndarray, idw_mask: np.ndarray, *, time_s: float, frame: 
     r = int(f.shape[1])
     sh = lighting.sh9_coefficients(f)
     light = lighting.dominant_light(f)
-    w = cubemap.texel_geometry(r)[1].reshape(mask.shape)  # cached
     header: dict[str, Any] = {
         "type": "map",
         "version": PROTOCOL_VERSION,
@@ -101,8 +108,7 @@ def map_frame(faces: np.ndarray, idw_mask: np.ndarray, *, time_s: float, frame: 
         },
         "exposure": round(auto_exposure(f), 6),
         "coverage": {
-            # Solid-angle weighted fraction of the sphere reached by a sample's IDW neighbourhood.
-            "measured_fraction": round(float((w * mask).sum() / w.sum()), 5),
+            "measured_fraction": round(measured_fraction(mask), 5),
             "mask": pack_mask(mask),
             "mask_encoding": "base64 of numpy.packbits((6, R, R) bool, C order); 1 = measured, 0 = filled",
         },

@@ -245,7 +245,7 @@ def test_once_on_an_hdr_image_with_a_static_pose_writes_all_outputs(tmp_path, ca
 def test_once_with_a_curve_host_composes_with_the_replayed_peer_list(tmp_path):
     """Over CurveZMQ, a --once node joins first and gets the host's replay of a live peer's newest
     list, so its single map has two viewpoints."""
-    from gleam_host.keys import generate_keypair
+    from gleam_common.keys import generate_keypair
 
     keys, authorised = tmp_path / "keys", tmp_path / "authorised"
     keys.mkdir()

@@ -2,16 +2,19 @@
 
 capture -> pose -> sampling -> mapping -> outputs; the node itself (runtime, cli, ...) and the
 synthetic scene may import any stage, no stage imports them. Lazy imports inside functions count.
+The host and the node share gleam_common and protocol, never each other's modules.
 """
 
 from __future__ import annotations
 
 import ast
 import pathlib
+import subprocess
+import sys
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 STAGES = ("capture", "pose", "sampling", "mapping", "outputs")
-PACKAGES = ("gleam_node", "gleam_host", "gleam_demo", "protocol")
+PACKAGES = ("gleam_node", "gleam_host", "gleam_common", "gleam_demo", "protocol")
 
 
 def _module_name(path: pathlib.Path) -> str:
@@ -95,3 +98,39 @@ def test_protocol_is_pure():
                 names = [node.module]
             found += [f"{path.name}: {n}" for n in names if n.split(".")[0] in impure]
     assert not found, found
+
+
+def _imports_of_package(package: str) -> list[str]:
+    """Every ``module -> dependency`` of `package` (lazy imports in functions included), walked
+    from the source, whatever the dependency (other packages of the repository or not)."""
+    found = []
+    for path in sorted((ROOT / package).rglob("*.py")):
+        name = _module_name(path)
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Import):
+                found += [f"{name} -> {a.name}" for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                found.append(f"{name} -> {node.module}")
+    return found
+
+
+def test_gleam_host_imports_nothing_from_gleam_node():
+    wrong = [e for e in _imports_of_package("gleam_host") if e.split(" -> ")[1].split(".")[0] == "gleam_node"]
+    assert not wrong, "gleam_host reaches into the node:\n" + "\n".join(wrong)
+    assert any(e.endswith("-> gleam_common.http") for e in _imports_of_package("gleam_host"))  # the walk sees
+
+
+def test_gleam_common_imports_neither_program():
+    wrong = [e for e in _imports_of_package("gleam_common")
+             if e.split(" -> ")[1].split(".")[0] in ("gleam_node", "gleam_host", "gleam_demo")]
+    assert not wrong, wrong
+
+
+def test_a_running_host_loads_no_gleam_node_module():
+    # The import walk above, checked at run time too: every gleam_host module, then sys.modules.
+    modules = sorted(_module_name(p) for p in (ROOT / "gleam_host").rglob("*.py") if p.name != "__main__.py")
+    code = (f"import importlib, sys\nfor m in {modules!r}: importlib.import_module(m)\n"
+            "print(sorted(m for m in sys.modules if m.split('.')[0] == 'gleam_node'))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]", out.stdout

@@ -396,7 +396,7 @@ def test_cli_warns_on_non_loopback_without_curve_and_reports_bind_failure(capsys
 
 
 def test_curve_without_secret_key_file_is_a_clear_error(tmp_path):
-    from gleam_host.keys import KeyFileError, load_secret_key
+    from gleam_common.keys import KeyFileError, load_secret_key
 
     with pytest.raises(KeyFileError, match="missing.key_secret"):
         load_secret_key(tmp_path / "missing.key_secret")

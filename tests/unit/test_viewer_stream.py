@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from gleam_host.dashboard import node_rows
 from gleam_node import cli
 from gleam_node.mapping import cubemap, lighting
-from gleam_node.viewer.http import is_loopback_host, parse_serve_address
+from gleam_common.http import is_loopback_host, parse_serve_address
 from gleam_node.viewer.stream import FLOAT16_MAX, faces_float16_bytes, faces_from_payload, map_frame, pack_mask, unpack_mask
 
 

@@ -70,3 +70,4 @@ async def start_app(app: web.Application, host: str, port: int, what: str) -> tu
         await runner.cleanup()
         raise
     return runner, bound
+

@@ -1,0 +1,72 @@
+"""Prometheus for the node and the host: a registry of their own, the ``GET /metrics`` aiohttp
+handler, and the metric families their collectors build from the counters they already keep.
+
+Imported only when serving (``--serve``): prometheus-client is not loaded otherwise.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Awaitable, Callable, Iterable, Mapping
+from typing import Any
+
+from aiohttp import web
+from prometheus_client import (
+    CONTENT_TYPE_LATEST,
+    CollectorRegistry,
+    GCCollector,
+    PlatformCollector,
+    ProcessCollector,
+    generate_latest,
+)
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
+
+__all__ = ["metrics_registry", "metrics_handler", "gauge", "counter", "counter_by_reason"]
+
+
+def metrics_registry(collectors: Iterable[Any] = ()) -> CollectorRegistry:
+    """A CollectorRegistry of its own (not prometheus_client's global one: tests run several servers
+    in one process) with the process metrics (CPU seconds, resident memory bytes, open file
+    descriptors, start time), Python's GC and platform info, plus `collectors`."""
+    registry = CollectorRegistry()
+    ProcessCollector(registry=registry)
+    PlatformCollector(registry=registry)
+    GCCollector(registry=registry)
+    for collector in collectors:
+        registry.register(collector)
+    return registry
+
+
+def metrics_handler(registry: CollectorRegistry) -> Callable[[web.Request], Awaitable[web.StreamResponse]]:
+    """An aiohttp handler for ``GET /metrics``: `registry` in the Prometheus text format.
+
+    Collecting runs on the event loop: the collectors read counters the program already keeps (no
+    I/O, no waiting).
+    """
+
+    async def handle(request: web.Request) -> web.StreamResponse:
+        return web.Response(body=generate_latest(registry),
+                            headers={"Content-Type": CONTENT_TYPE_LATEST, "Cache-Control": "no-cache"})
+
+    return handle
+
+
+def gauge(name: str, text: str, value: float) -> GaugeMetricFamily:
+    """A gauge family of one unlabelled value."""
+    family = GaugeMetricFamily(name, text)
+    family.add_metric([], value)
+    return family
+
+
+def counter(name: str, text: str, value: float) -> CounterMetricFamily:
+    """A counter family of one unlabelled value (`name` without ``_total``: the family adds it)."""
+    family = CounterMetricFamily(name, text)
+    family.add_metric([], value)
+    return family
+
+
+def counter_by_reason(name: str, text: str, counts: Mapping[str, float]) -> CounterMetricFamily:
+    """A counter family with one ``reason`` label per key of `counts`."""
+    family = CounterMetricFamily(name, text, labels=["reason"])
+    for reason, count in sorted(counts.items()):
+        family.add_metric([reason], count)
+    return family
