@@ -368,16 +368,16 @@ async def serve(
             # The shell's stats: the relay's plus what only the shell sees (dropped connections,
             # refused CurveZMQ handshakes).
             on_stats_source(lambda: {**shell.stats(), "endpoint": endpoint})
-        advertising = None
-        if config.advertise:
-            advertising = asyncio.get_running_loop().create_task(_advertise(config, endpoint, sock),
-                                                                 name="gleam-host-advertise")
         if config.ready_file is not None:
             write_text_atomic(Path(config.ready_file), endpoint + "\n")
         next_stats_s = time.time() + config.stats_interval_s if config.stats_interval_s > 0 else float("inf")
         readable = _Readable(asyncio.get_running_loop(), shell.raw)
         shell.watch = _ConnectionWatch(sock)
+        advertising = None
         try:
+            if config.advertise:
+                advertising = asyncio.get_running_loop().create_task(_advertise(config, endpoint),
+                                                                     name="gleam-host-advertise")
             busy = False
             while not stop.is_set():
                 now_s = time.time()
@@ -410,17 +410,18 @@ async def serve(
             ctx.term()
 
 
-async def _advertise(config: HostConfig, endpoint: str, sock: zmq.asyncio.Socket) -> None:
+async def _advertise(config: HostConfig, endpoint: str) -> None:
     """Advertise the host until cancelled. A failure is logged, never fatal: the relay serves on,
     and nodes can still be given --host tcp://ADDRESS:PORT."""
-    from protocol.discovery import public_key_fingerprint
+    from gleam_common.keys import key_fingerprint
 
     from .advertise import HostAdvertiser
 
-    fingerprint = public_key_fingerprint(sock.curve_publickey) if config.curve_dir is not None else None
-    advertiser = HostAdvertiser(endpoint, name=config.advertise_name, targets=config.targets,
-                                key_fingerprint=fingerprint)
+    advertiser = None
     try:
+        fingerprint = key_fingerprint(config.curve_secret_key) if config.curve_dir is not None else None
+        advertiser = HostAdvertiser(endpoint, name=config.advertise_name, targets=config.targets,
+                                    key_fingerprint=fingerprint)
         await advertiser.start()
         await asyncio.Event().wait()  # until cancelled at shutdown
     except asyncio.CancelledError:
@@ -428,7 +429,8 @@ async def _advertise(config: HostConfig, endpoint: str, sock: zmq.asyncio.Socket
     except Exception as exc:  # noqa: BLE001 - discovery is a convenience; the relay must go on
         log.error("cannot advertise %s over mDNS (%s); nodes need --host %s", endpoint, exc, endpoint)
     finally:
-        await advertiser.stop()
+        if advertiser is not None:
+            await advertiser.stop()
 
 
 async def _start_curve(ctx: zmq.asyncio.Context, sock: zmq.asyncio.Socket, config: HostConfig):
