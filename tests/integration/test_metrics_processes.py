@@ -3,12 +3,16 @@ own parser: the counters move while a node and a relay peer share lists through 
 
 from __future__ import annotations
 
+import json
+import re
 import socket
 import urllib.request
+from pathlib import Path
 
 from prometheus_client.parser import text_string_to_metric_families
 
 TARGET = "chrome-ball"
+DOCS = Path(__file__).resolve().parents[2] / "docs"
 
 
 def _free_port() -> int:
@@ -17,16 +21,23 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _scrape(url: str) -> dict[tuple[str, tuple], float] | None:
-    """{(sample name, sorted labels): value}, or None while nothing answers."""
+def _families(url: str) -> list | None:
+    """The parsed metric families at `url`, or None while nothing answers."""
     try:
         with urllib.request.urlopen(url, timeout=2) as resp:
             assert resp.headers["Content-Type"].startswith("text/plain"), resp.headers["Content-Type"]
             text = resp.read().decode()
     except OSError:
         return None
-    return {(s.name, tuple(sorted(s.labels.items()))): s.value
-            for family in text_string_to_metric_families(text) for s in family.samples}
+    return list(text_string_to_metric_families(text))
+
+
+def _scrape(url: str) -> dict[tuple[str, tuple], float] | None:
+    """{(sample name, sorted labels): value}, or None while nothing answers."""
+    families = _families(url)
+    if families is None:
+        return None
+    return {(s.name, tuple(sorted(s.labels.items()))): s.value for family in families for s in family.samples}
 
 
 def test_host_and_node_metrics_parse_and_move(procs, tmp_path):
@@ -86,6 +97,16 @@ def test_host_and_node_metrics_parse_and_move(procs, tmp_path):
     assert n2m[("gleam_node_received_bytes_total", ())] > 0
     assert n2m[("gleam_node_info", (("camera", "synthetic:width=320,height=240"), ("node", "n1"),
                                     ("policy", "coverage-4"), ("target", TARGET)))] == 1
+
+    # docs/metrics.md lists every gleam metric served, and the Grafana dashboard queries only those.
+    ours = {f.name for url in (host_url, node_url) for f in _families(url)
+            if f.name.startswith("gleam_") and not f.name.endswith("_created")}  # a histogram's creation time
+    page = (DOCS / "metrics.md").read_text(encoding="utf-8")
+    assert not [f for f in ours if f"`{f}" not in page], "metrics missing from docs/metrics.md"
+    dashboard = json.loads((DOCS / "grafana-dashboard.json").read_text(encoding="utf-8"))
+    queried = {re.sub(r"_(total|bucket|count|sum)$", "", m) for panel in dashboard["panels"]
+               for t in panel.get("targets", []) for m in re.findall(r"gleam_[a-z_]+", t["expr"])}
+    assert queried and queried <= ours, queried - ours
     peer.stop()
     node.stop(timeout_s=20)
     host.stop()
