@@ -1,13 +1,17 @@
 """Prometheus for the node and the host: a registry of their own, the ``GET /metrics`` aiohttp
 handler, and the metric families their collectors build from the counters they already keep.
 
-Imported only when serving (``--serve``): prometheus-client is not loaded otherwise.
+A scrape reads the program's state on the event loop (each `Snapshot` collector's ``snapshot()``:
+a stats dict, well under a millisecond) and formats the text in a worker thread (prometheus-client's
+formatting is ~20 µs a series: ~14 ms for a host with 128 nodes, which the loop must not wait for;
+bench/bench_metrics.py). Imported only when serving (``--serve``).
 """
 
 from __future__ import annotations
 
+import asyncio
 from collections.abc import Awaitable, Callable, Iterable, Mapping
-from typing import Any
+from typing import Any, Protocol
 
 from aiohttp import web
 from prometheus_client import (
@@ -20,7 +24,16 @@ from prometheus_client import (
 )
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
 
-__all__ = ["metrics_registry", "metrics_handler", "gauge", "counter", "counter_by_reason"]
+__all__ = ["Snapshot", "metrics_registry", "metrics_handler", "gauge", "counter", "counter_by_reason"]
+
+
+class Snapshot(Protocol):
+    """A collector that reads its program's state in ``snapshot()`` (on the event loop) and builds
+    its families from that copy in ``collect()`` (in a worker thread)."""
+
+    def snapshot(self) -> None: ...
+
+    def collect(self) -> Iterable[Any]: ...
 
 
 def metrics_registry(collectors: Iterable[Any] = ()) -> CollectorRegistry:
@@ -36,16 +49,20 @@ def metrics_registry(collectors: Iterable[Any] = ()) -> CollectorRegistry:
     return registry
 
 
-def metrics_handler(registry: CollectorRegistry) -> Callable[[web.Request], Awaitable[web.StreamResponse]]:
+def metrics_handler(registry: CollectorRegistry, snapshots: Iterable[Snapshot] = ()
+                    ) -> Callable[[web.Request], Awaitable[web.StreamResponse]]:
     """An aiohttp handler for ``GET /metrics``: `registry` in the Prometheus text format.
 
-    Collecting runs on the event loop: the collectors read counters the program already keeps (no
-    I/O, no waiting).
+    `snapshots` (collectors registered in `registry`) read the program's state on the loop first;
+    then the whole registry is collected and formatted in a worker thread.
     """
+    snapshots = tuple(snapshots)
 
     async def handle(request: web.Request) -> web.StreamResponse:
-        return web.Response(body=generate_latest(registry),
-                            headers={"Content-Type": CONTENT_TYPE_LATEST, "Cache-Control": "no-cache"})
+        for collector in snapshots:
+            collector.snapshot()
+        body = await asyncio.to_thread(generate_latest, registry)
+        return web.Response(body=body, headers={"Content-Type": CONTENT_TYPE_LATEST, "Cache-Control": "no-cache"})
 
     return handle
 

@@ -74,8 +74,9 @@ class HostDashboard:
 
         from .metrics import HostCollector
 
-        self.registry = metrics_registry([HostCollector(lambda: None if self._source is None else self._source())])
-        app.router.add_get("/metrics", metrics_handler(self.registry))
+        collector = HostCollector(lambda: None if self._source is None else self._source())
+        self.registry = metrics_registry([collector])
+        app.router.add_get("/metrics", metrics_handler(self.registry, [collector]))
         self._runner, self.port = await start_app(app, self.host, self.port, "host dashboard")
         self._sampler = asyncio.get_running_loop().create_task(self._sample_loop(), name="gleam-host-dashboard")
         log.info("host dashboard on %s", self.url)

@@ -1,8 +1,9 @@
 """``GET /metrics`` of ``gleam-host --serve``: the relay's counters in the Prometheus text format.
 
-A prometheus_client collector that reads the stats snapshot `gleam_host.server.serve` hands over
-(the same numbers as the log's stats lines and ``--stats-file``) at every scrape, so nothing is
-counted twice and the relay itself knows nothing of Prometheus. Names follow Prometheus
+A prometheus_client collector over the stats snapshot `gleam_host.server.serve` hands over (the
+same numbers as the log's stats lines and ``--stats-file``), taken on the event loop at every
+scrape (`snapshot`) and turned into metric families off it (`collect`, gleam_common.metrics), so
+nothing is counted twice and the relay itself knows nothing of Prometheus. Names follow Prometheus
 conventions: base units (bytes, seconds), ``_total`` for counters, and ``node``/``target``/``reason``
 labels; a node that left keeps its counters (they never go back), and its queue gauge disappears.
 docs/metrics.md lists every metric.
@@ -35,16 +36,24 @@ _FOR_NODE_DROPS = (("queue_full", "dropped_lists_for_node"), ("stale", "stale_li
 
 
 class HostCollector:
-    """Collector of the host's metrics; `source` returns the relay stats dict (None: not serving yet)."""
+    """Collector of the host's metrics; `source` returns the relay stats dict (None: not serving yet).
+
+    ``snapshot()`` calls `source` (on the event loop: it reads the relay and the shell's socket
+    monitor); ``collect()`` builds the families from the last snapshot (in any thread).
+    """
 
     def __init__(self, source: Callable[[], dict | None]) -> None:
         self._source = source
+        self._stats: dict | None = None
+
+    def snapshot(self) -> None:
+        self._stats = self._source()
 
     def describe(self) -> list[Metric]:
         return []  # the families depend on the snapshot; registering must not call source()
 
     def collect(self) -> Iterator[Metric]:
-        stats = self._source()
+        stats = self._stats
         if not stats:
             return
         info = InfoMetricFamily("gleam_host", "The host's run: its epoch and wire protocol version.")

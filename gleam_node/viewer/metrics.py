@@ -3,7 +3,8 @@
 Two sources. Times are histograms, observed from each update's `UpdateRecord` (a map listener on
 the event loop: a few dict look-ups per update): the per-stage times, the whole update's and the
 interval between updates' starts. Everything else is read from the runtime at each scrape — the
-same numbers stats.json holds — by a collector, so nothing is counted twice: the map (coverage,
+same numbers stats.json holds, taken on the event loop (``snapshot``) and turned into families in
+the scrape's worker thread (gleam_common.metrics) — so nothing is counted twice: the map (coverage,
 samples, lists, nodes, sample ages), the link (peers, bytes and lists up and down, drops), pose
 failures by reason and the rejected object pixels. Base units (seconds, bytes, ratios in [0, 1]),
 ``_total`` on counters; docs/metrics.md lists every metric.
@@ -39,7 +40,8 @@ class NodeMetrics:
 
     def __init__(self, runtime: Any) -> None:
         self.runtime = runtime
-        self.registry = metrics_registry([_NodeCollector(runtime)])
+        self.collector = _NodeCollector(runtime)
+        self.registry = metrics_registry([self.collector])
         self._stage = Histogram("gleam_node_stage_duration_seconds", "Time of one pipeline stage in an update "
                                 "(receive and composition also in recompositions for peers' lists).",
                                 ["stage"], buckets=_TIME_BUCKETS_S, registry=self.registry)
@@ -72,20 +74,28 @@ class _NodeCollector:
 
     def __init__(self, runtime: Any) -> None:
         self._runtime = runtime
+        self._taken: tuple[dict, Any, str] | None = None  # (stats, the map's result, target id)
+
+    def snapshot(self) -> None:
+        """On the event loop: the stats document and the current map (an immutable result)."""
+        rt = self._runtime
+        self._taken = (rt.stats(), rt.result, "" if rt.target is None else rt.target.target_id)
 
     def describe(self) -> list[Metric]:
         return []  # families depend on the run (link or not); registering must not collect
 
     def collect(self) -> Iterator[Metric]:
+        if self._taken is None:
+            return
+        stats, result, target_id = self._taken
         rt = self._runtime
         cfg = rt.config
         info = InfoMetricFamily("gleam_node", "The node: its id, target, policy and camera.")
-        info.add_metric([], {"node": cfg.node_id, "target": "" if rt.target is None else rt.target.target_id,
+        info.add_metric([], {"node": cfg.node_id, "target": target_id,
                              "policy": rt.policy.name, "camera": str(cfg.camera)})
         yield info
         yield _gauge("gleam_node_update_interval_target_seconds", "The update interval the policy asks for.",
                      rt.policy.update_interval_ms / 1e3)
-        stats = rt.stats()
         updates = CounterMetricFamily("gleam_node_updates", "Maps composed: own updates, and recompositions "
                                       "for peers' lists between them.", labels=["trigger"])
         updates.add_metric(["own"], stats["updates"])
@@ -106,7 +116,6 @@ class _NodeCollector:
         yield _gauge("gleam_node_map_samples", "Samples in the current map (own and peers').", cube["sample_count"])
         yield _gauge("gleam_node_map_lists", "Sample lists in the current map.", cube["list_count"])
         yield _gauge("gleam_node_map_nodes", "Nodes whose samples are in the current map.", len(cube["nodes"]))
-        result = rt.result
         if result is not None:
             from gleam_node.viewer.stream import measured_fraction
 

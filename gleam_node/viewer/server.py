@@ -107,7 +107,7 @@ class ViewerServer:
         app.router.add_get("/", self._index)
         app.router.add_get("/ws", self._ws)
         app.router.add_get("/api/state", self._state)
-        app.router.add_get("/metrics", metrics_handler(self.metrics.registry))
+        app.router.add_get("/metrics", metrics_handler(self.metrics.registry, [self.metrics.collector]))
         app.router.add_static("/static/", STATIC_DIR, show_index=False)
         return app
 

@@ -14,7 +14,8 @@ from gleam_host.relay import Relay, RelayConfig
 from test_relay import T0, TARGET, flush, hello, sample_list  # tests/unit is on sys.path
 
 
-def _samples(registry) -> dict[tuple[str, tuple], float]:
+def _samples(registry, collector) -> dict[tuple[str, tuple], float]:
+    collector.snapshot()  # as the /metrics handler does on the loop before collecting
     text = generate_latest(registry).decode()
     out = {}
     for family in text_string_to_metric_families(text):
@@ -25,11 +26,12 @@ def _samples(registry) -> dict[tuple[str, tuple], float]:
 
 def test_host_metrics_equal_the_relay_stats_and_move():
     relay = Relay(RelayConfig(queue_max_lists=4), host_epoch="e1", now_s=T0)
-    registry = metrics_registry([HostCollector(lambda: {**relay.stats(T0), "endpoint": "tcp://x:1"})])
+    collector = HostCollector(lambda: {**relay.stats(T0), "endpoint": "tcp://x:1"})
+    registry = metrics_registry([collector])
     for n in ("a", "b"):
         relay.receive(n.encode(), hello(n), T0)
     flush(relay, T0)
-    before = _samples(registry)
+    before = _samples(registry, collector)
     for seq in range(3):
         relay.receive(b"a", sample_list("a", seq, T0), T0)
     out = flush(relay, T0)
@@ -37,7 +39,7 @@ def test_host_metrics_equal_the_relay_stats_and_move():
     relay.receive(b"zz", sample_list("zz", 0, T0), T0)  # not joined: rejected
     for seq in range(3, 10):
         relay.receive(b"a", sample_list("a", seq, T0), T0)  # b's queue takes 4: the oldest go
-    after = _samples(registry)
+    after = _samples(registry, collector)
     stats = relay.stats(T0)
     a, b = (("node", "a"), ("target", TARGET)), (("node", "b"), ("target", TARGET))
     assert after[("gleam_host_received_lists_total", a)] == stats["nodes"]["a"]["lists_in"] == 10
@@ -56,7 +58,9 @@ def test_host_metrics_equal_the_relay_stats_and_move():
 def test_metric_names_follow_prometheus_conventions():
     relay = Relay(RelayConfig(), host_epoch="e1", now_s=T0)
     relay.receive(b"a", hello("a"), T0)
-    registry = metrics_registry([HostCollector(lambda: relay.stats(T0))])
+    collector = HostCollector(lambda: relay.stats(T0))
+    registry = metrics_registry([collector])
+    collector.snapshot()
     text = generate_latest(registry).decode()
     families = list(text_string_to_metric_families(text))
     ours = [f for f in families if f.name.startswith("gleam_host")]
@@ -70,6 +74,6 @@ def test_metric_names_follow_prometheus_conventions():
 
 
 def test_no_source_yet_exports_only_the_process():
-    registry = metrics_registry([HostCollector(lambda: None)])
-    names = {name for name, _ in _samples(registry)}
+    collector = HostCollector(lambda: None)
+    names = {name for name, _ in _samples(metrics_registry([collector]), collector)}
     assert not any(n.startswith("gleam_") for n in names) and "process_cpu_seconds_total" in names
