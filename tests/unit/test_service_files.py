@@ -4,6 +4,7 @@ missing)."""
 
 from __future__ import annotations
 
+import os
 import re
 import shlex
 import shutil
@@ -109,8 +110,12 @@ def _installed_copies(tmp_path: Path) -> list[Path]:
 
 def test_units_pass_systemd_analyze_verify(tmp_path):
     units = _installed_copies(tmp_path)
-    done = subprocess.run(["systemd-analyze", "verify", "--man=no", *map(str, units)], capture_output=True,
-                          text=True, timeout=60, cwd=tmp_path)
+    # With docs/deploy.md's drop-in for a CurveZMQ secret key (a credential) in place.
+    dropin = re.search(r"```ini\n(.*?)```", (ROOT / "docs" / "deploy.md").read_text(encoding="utf-8"), re.S).group(1)
+    (tmp_path / "gleam-node@cam0.service.d").mkdir()
+    (tmp_path / "gleam-node@cam0.service.d" / "keys.conf").write_text(dropin, encoding="utf-8")
+    done = subprocess.run(["systemd-analyze", "verify", "--man=no", *(u.name for u in units)], capture_output=True,
+                          text=True, timeout=60, cwd=tmp_path, env={**os.environ, "SYSTEMD_UNIT_PATH": f"{tmp_path}:"})
     # verify exits 0 on unknown keys too, and only says so: any output is a finding.
     assert done.returncode == 0 and not (done.stdout + done.stderr).strip(), done.stdout + done.stderr
 
