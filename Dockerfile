@@ -16,6 +16,7 @@ WORKDIR /src
 COPY pyproject.toml README.md ./
 COPY protocol ./protocol
 COPY gleam_host ./gleam_host
+COPY gleam_common ./gleam_common
 COPY gleam_node ./gleam_node
 COPY gleam_demo ./gleam_demo
 # Embree (mesh targets' fast ray casts) has wheels for x86-64 only; other architectures (arm64) use

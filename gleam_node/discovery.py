@@ -88,7 +88,10 @@ async def browse_hosts(timeout_s: float = DEFAULT_DISCOVERY_TIMEOUT_S) -> Browse
     found = Browse(timeout_s=timeout_s)
     resolving: dict[str, asyncio.Task] = {}
     gone: set[str] = set()
-    azc = AsyncZeroconf(ip_version=IPVersion.V4Only)
+    try:
+        azc = AsyncZeroconf(ip_version=IPVersion.V4Only)
+    except OSError as exc:  # no interface to listen on, or UDP 5353 cannot be bound
+        raise HostDiscoveryError(f"cannot listen for gleam-hosts over mDNS (UDP 5353): {exc}") from None
 
     async def resolve(name: str):
         info = AsyncServiceInfo(SERVICE_TYPE, name)
