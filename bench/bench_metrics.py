@@ -8,7 +8,8 @@ worker thread ("worker"). Host: a sans-IO Relay with 2, 16 and 128 joined nodes 
 lists (every per-node series filled); node: a standalone synthetic node after 30 updates in this
 process. Baselines in the same run: the whole scrape on the loop (as a plain handler would do it),
 and ``GET /api/state``'s JSON of the same stats (which runs on the loop). Median ms over
---repeats calls each; one markdown table.
+--repeats calls each; one markdown table. Then what the node's update loop pays per update for
+the histograms (NodeMetrics.on_map on one of the run's own UpdateRecords), in µs.
 """
 
 from __future__ import annotations
@@ -61,9 +62,11 @@ def _node_runtime():
     from gleam_node.config import NodeConfig
     from gleam_node.runtime import NodeRuntime
 
-    runtime = NodeRuntime(NodeConfig(camera="synthetic:azimuth=30,fps=0", node_id="bench", frames=30, quality=False))
+    records = []
+    runtime = NodeRuntime(NodeConfig(camera="synthetic:azimuth=30,fps=0", node_id="bench", frames=30, quality=False),
+                          on_update=records.append)
     asyncio.run(runtime.run())
-    return runtime
+    return runtime, records[-1]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -79,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
         cases.append((f"host, {n} nodes", metrics_registry([collector]), collector, stats))
     from gleam_node.viewer.metrics import NodeMetrics
 
-    runtime = _node_runtime()
+    runtime, record = _node_runtime()
     metrics = NodeMetrics(runtime)
     cases.append(("node, standalone, coverage-4", metrics.registry, metrics.collector,
                   runtime.stats))
@@ -94,6 +97,9 @@ def main(argv: list[str] | None = None) -> int:
         as_json = median_ms(lambda: json.dumps(stats(), default=str), args.repeats)
         print(f"| {name} | {loop:.3f} | {worker:.3f} | {whole:.3f} | {as_json:.3f} | "
               f"{len(generate_latest(registry))} |")
+    per_update_us = 1e3 * median_ms(lambda: metrics.on_map(record), args.repeats)
+    print(f"\nper update on the node's loop: {per_update_us:.1f} µs of histogram observations "
+          f"({len(record.times_ms)} stage times of one own update)")
     return 0
 
 

@@ -363,9 +363,9 @@ def _cmd_hosts(argv: list[str]) -> int:
     verdict = None
     if args.target_id is not None:
         try:
-            verdict = find_host(browse, args.target_id, args.curve_server_key)[0]
+            verdict = f"--host auto for {args.target_id!r}: {find_host(browse, args.target_id, args.curve_server_key)[0]}"
         except HostDiscoveryError as exc:
-            verdict = str(exc)
+            verdict = str(exc)  # "--host auto: ..." naming what was seen
     if args.json:
         print(json.dumps({"hosts": [dataclasses.asdict(h) for h in browse.hosts], "rejected": browse.rejected,
                           "timeout_s": args.timeout_s, "target_id": args.target_id, "choice": verdict}, indent=1))
@@ -380,7 +380,7 @@ def _cmd_hosts(argv: list[str]) -> int:
     if browse.rejected:
         print(f"unusable advertisements: {json.dumps(browse.rejected)}", file=sys.stderr)
     if verdict is not None:
-        print(f"--host auto for {args.target_id!r}: {verdict}")
+        print(verdict)
     return 0
 
 

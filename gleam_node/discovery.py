@@ -73,6 +73,8 @@ def _advert(name: str, info) -> HostAdvert:
     targets, proto, fingerprint = decode_txt(info.properties or {})
     local = _local_networks()
     addresses = [a for a in info.parsed_addresses() if ":" not in a]  # IPv4 (see gleam_host.advertise)
+    if not addresses or not info.port:
+        raise ProtocolError("missing_field", "the advertisement has no IPv4 address or no port")
     first = preferred_address(addresses, local)
     ordered = tuple([first] + [a for a in addresses if a != first]) if first else ()
     return HostAdvert(name=name.removesuffix(f".{SERVICE_TYPE}"), addresses=ordered, port=int(info.port or 0),
