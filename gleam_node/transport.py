@@ -35,6 +35,9 @@ from pathlib import Path
 import zmq
 import zmq.asyncio
 
+from gleam_common.keys import KeyFileError as CurveKeyError
+from gleam_common.keys import load_public_key, load_secret_key
+from gleam_common.zmq_monitor import pending_monitor_events
 from protocol import (
     MAX_MESSAGE_BYTES,
     Heartbeat,
@@ -49,9 +52,6 @@ from protocol import (
     decode_message,
     encode_message,
 )
-from gleam_common.keys import KeyFileError as CurveKeyError
-from gleam_common.keys import load_public_key, load_secret_key
-from gleam_common.zmq_monitor import pending_monitor_events
 from protocol.bandwidth import TokenBucket
 
 __all__ = ["HostLink", "LinkStats", "CurveClientKeys", "CurveKeyError", "HostRefusedError"]
