@@ -5,6 +5,14 @@ for other implementations is PROTOCOL.md next to this file.
 """
 
 from .errors import ProtocolError
+from .list_fields import (
+    MAX_SOLID_ANGLE_RUNS,
+    decode_gain_report,
+    decode_solid_angle_runs,
+    encode_gain_report,
+    encode_solid_angle_runs,
+    solid_angles_from_runs,
+)
 from .messages import (
     MAX_SAMPLES_PER_LIST,
     PROTOCOL_VERSION,
@@ -43,4 +51,10 @@ __all__ = [
     "MAX_SAMPLES_PER_LIST",
     "list_wire_bytes",
     "frames_wire_bytes",
+    "MAX_SOLID_ANGLE_RUNS",
+    "encode_solid_angle_runs",
+    "decode_solid_angle_runs",
+    "solid_angles_from_runs",
+    "encode_gain_report",
+    "decode_gain_report",
 ]

@@ -16,6 +16,7 @@ from typing import ClassVar
 import numpy as np
 
 from .errors import ProtocolError
+from .list_fields import decode_gain_report, decode_solid_angle_runs
 from .samples import BYTES_PER_SAMPLE, SAMPLE_ENCODING
 
 __all__ = [
@@ -219,6 +220,8 @@ class SampleList(Message):
 
     viewpoint: camera centre in the target frame (m); view_direction: unit optical axis in the
     target frame; block: ``count`` samples in ``encoding`` (see protocol.samples).
+    solid_angle_runs: the samples' solid angles as runs (protocol.list_fields; empty = unknown);
+    gain_peers, gain_report: the sender's gain estimate of each of these peers (list_fields).
     """
 
     node_id: str
@@ -231,12 +234,15 @@ class SampleList(Message):
     encoding: str = SAMPLE_ENCODING
     count: int
     block: bytes = field(repr=False)  # kept out of repr: log lines stay short
+    solid_angle_runs: bytes = field(default=b"", repr=False)
+    gain_peers: tuple[str, ...] = ()
+    gain_report: bytes = field(default=b"", repr=False)
 
     TYPE: ClassVar[str] = "sample_list"
     KINDS: ClassVar[dict[str, str]] = {
         "node_id": "id", "target_id": "id", "sequence": "uint", "capture_time_ms": "uint",
         "max_age_ms": "ms", "viewpoint": "position", "view_direction": "unit3", "encoding": "id",
-        "count": "count", "block": "bin",
+        "count": "count", "block": "bin", "solid_angle_runs": "bin", "gain_peers": "ids", "gain_report": "bin",
     }  # fmt: skip
 
     def _check_message(self) -> None:
@@ -248,6 +254,10 @@ class SampleList(Message):
                 "count_mismatch",
                 f"SampleList.block has {len(self.block)} bytes, count {self.count} needs {need}",
             )
+        decode_solid_angle_runs(self.solid_angle_runs, self.count, "SampleList.solid_angle_runs")
+        if len(set(self.gain_peers)) != len(self.gain_peers) or self.node_id in self.gain_peers:
+            raise ProtocolError("bad_field", "SampleList.gain_peers must be distinct peers, not the sender")
+        decode_gain_report(self.gain_report, len(self.gain_peers), "SampleList.gain_report")
 
 
 @dataclass(frozen=True, slots=True)

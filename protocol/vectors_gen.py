@@ -35,9 +35,13 @@ from . import (
     PeerLeft,
     SampleList,
     Welcome,
+    decode_gain_report,
     decode_samples,
+    encode_gain_report,
     encode_message,
     encode_samples,
+    encode_solid_angle_runs,
+    solid_angles_from_runs,
 )
 from .messages import MESSAGE_TYPES, Message
 
@@ -67,6 +71,14 @@ SAMPLE_RADIANCE = [
 ]
 
 
+# The 8 samples' solid angles and weights in three runs (exact in float32), and a gain report on
+# two peers.
+SOLID_ANGLE_RUNS = ([3, 4, 1], [2.0**-14, 1.5 * 2.0**-13, 2.0**-10], [1.0, 4.5, 1.0])
+GAIN_PEERS = ("node-b", "node_c.2")
+GAIN_LOG = [[0.5, -0.25, 0.125], [-1.0, 0.0, 0.75]]
+GAIN_SIGMA = [[0.0078125, 0.015625, 0.03125], [0.0625, 0.125, 0.25]]
+
+
 def _sample_list(**kw) -> SampleList:
     d = np.array(SAMPLE_DIRECTIONS)
     c = np.array(SAMPLE_RADIANCE)
@@ -80,6 +92,9 @@ def _sample_list(**kw) -> SampleList:
         view_direction=(-0.4242640687119285, 0.565685424949238, -0.7071067811865476),
         count=len(d),
         block=encode_samples(d, c),
+        solid_angle_runs=encode_solid_angle_runs(*SOLID_ANGLE_RUNS),
+        gain_peers=GAIN_PEERS,
+        gain_report=encode_gain_report(GAIN_LOG, GAIN_SIGMA),
     )
     base.update(kw)
     return SampleList(**base)
@@ -90,8 +105,8 @@ def message_to_json(msg: Message) -> dict:
     out = {"type": msg.TYPE}
     for f in fields(msg):
         v = getattr(msg, f.name)
-        if f.name == "block":
-            out["block_hex"] = v.hex()
+        if f.name in ("block", "solid_angle_runs", "gain_report"):
+            out[f"{f.name}_hex"] = v.hex()
         else:
             out[f.name] = list(v) if isinstance(v, tuple) else v
     return out
@@ -101,8 +116,9 @@ def message_from_json(obj: dict) -> Message:
     """Inverse of message_to_json."""
     obj = dict(obj)
     cls = MESSAGE_TYPES[obj.pop("type")]
-    if "block_hex" in obj:
-        obj["block"] = bytes.fromhex(obj.pop("block_hex"))
+    for name in ("block", "solid_angle_runs", "gain_report"):
+        if f"{name}_hex" in obj:
+            obj[name] = bytes.fromhex(obj.pop(f"{name}_hex"))
     return cls(**obj)
 
 
@@ -161,8 +177,10 @@ def build_vectors() -> list[dict]:
                 heartbeat_timeout_ms=3000,
             ),
         ),
-        ("sample_list", "SampleList of 8 samples covering the codec's corner cases", sl),
-        ("sample_list_empty", "SampleList with no samples", _sample_list(count=0, block=b"", sequence=0)),
+        ("sample_list", "SampleList of 8 samples covering the codec's corner cases, their solid angles in 3 "
+         "runs, and a gain report on 2 peers", sl),
+        ("sample_list_empty", "SampleList with no samples", _sample_list(count=0, block=b"", sequence=0,
+                                                                         solid_angle_runs=b"")),
         ("heartbeat", "Node heartbeat", Heartbeat(node_id="node-a", target_id="table.1", sent_time_ms=1765530001000)),
         (
             "host_heartbeat",
@@ -203,6 +221,18 @@ def build_vectors() -> list[dict]:
         "frames": _frames_from("table.1", _body(old_hb, dropped_lists_from_you=_DELETE)), "message": old_hb,
     })  # fmt: skip
 
+    # A sender from before the solid-angle runs and gain reports: the fields are absent (defaults).
+    old_sl = dataclasses.replace(sl, solid_angle_runs=b"", gain_peers=(), gain_report=b"")
+    vectors.append({
+        "name": "sample_list_without_list_fields",
+        "description": "SampleList of a sender that predates solid_angle_runs, gain_peers and gain_report "
+        "(absent: unknown solid angles, no report)",
+        "valid": True, "canonical": False,
+        "frames": _frames_from("table.1", _body(old_sl, solid_angle_runs=_DELETE, gain_peers=_DELETE,
+                                                gain_report=_DELETE)),
+        "message": old_sl,
+    })  # fmt: skip
+
     invalid = [
         ("bad_version", "v = 2", _frames_from("table.1", _body(hello, v=2)), "bad_version"),
         ("unknown_type", 'type = "gossip"', _frames_from("table.1", _body(hello, type="gossip")), "unknown_type"),
@@ -220,6 +250,17 @@ def build_vectors() -> list[dict]:
          _frames_from("table.1", _body(sl, count=65537)), "too_large"),
         ("unknown_encoding", 'encoding "png"',
          _frames_from("table.1", _body(sl, encoding="png")), "unknown_encoding"),
+        ("runs_count_mismatch", "solid-angle runs covering 7 of the 8 samples",
+         _frames_from("table.1", _body(sl, solid_angle_runs=encode_solid_angle_runs([3, 4], [1e-4, 2e-4]))),
+         "count_mismatch"),
+        ("runs_non_finite", "a solid-angle run of NaN sr",
+         _frames_from("table.1", _body(sl, solid_angle_runs=bytes.fromhex("08000000") + np.float32(np.nan).tobytes()
+                                       + np.float32(1.0).tobytes())), "non_finite"),
+        ("runs_zero_weight", "a solid-angle run of weight 0",
+         _frames_from("table.1", _body(sl, solid_angle_runs=bytes.fromhex("08000000") + np.float32(1e-4).tobytes()
+                                       + np.float32(0.0).tobytes())), "bad_field"),
+        ("gain_report_length", "a gain report of 2 peers' bytes for 1 peer",
+         _frames_from("table.1", _body(sl, gain_peers=["node-b"])), "bad_field"),
         ("topic_mismatch", "topic table.2, target_id table.1",
          [b"table.2", encode_message(hello)[1]], "topic_mismatch"),
         ("bad_msgpack", "body truncated by one byte", [b"table.1", encode_message(hello)[1][:-1]], "bad_msgpack"),
@@ -245,10 +286,16 @@ def vector_json(v: dict) -> dict:
     if isinstance(msg, SampleList):
         d, c = decode_samples(msg.block, msg.count)
         n = msg.count
+        runs = solid_angles_from_runs(msg.solid_angle_runs, n)
         out["samples"] = {
             "input": {"directions": SAMPLE_DIRECTIONS[:n], "radiance": SAMPLE_RADIANCE[:n]},
-            "decoded": {"directions": d.astype(float).tolist(), "radiance": c.astype(float).tolist()},
+            "decoded": {"directions": d.astype(float).tolist(), "radiance": c.astype(float).tolist(),
+                        "solid_angle_sr": None if runs is None else runs[0].astype(float).tolist(),
+                        "weight": None if runs is None else runs[1].astype(float).tolist()},
         }
+        lg, sg = decode_gain_report(msg.gain_report, len(msg.gain_peers))
+        out["gain_report"] = {"peers": list(msg.gain_peers), "log_gain": lg.astype(float).tolist(),
+                              "sigma_log": sg.astype(float).tolist()}
     return out
 
 

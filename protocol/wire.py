@@ -15,6 +15,7 @@ from dataclasses import MISSING, fields
 import msgpack
 
 from .errors import ProtocolError
+from .list_fields import GAIN_REPORT_BYTES, SOLID_ANGLE_RUN_BYTES
 from .messages import MESSAGE_TYPES, PACK_KIND, PROTOCOL_VERSION, Message, SampleList
 from .samples import BYTES_PER_SAMPLE, SAMPLE_ENCODING
 
@@ -206,20 +207,25 @@ def _str_bytes(s: str) -> int:
     return len(_str_header(n)) + n
 
 
-
-def list_wire_bytes(count: int, *, node_id: str, target_id: str) -> int:
-    """Exact ZMTP bytes of a SampleList of ``count`` oct16_rgb9e5 samples (see frames_wire_bytes).
+def list_wire_bytes(count: int, *, node_id: str, target_id: str, solid_angle_runs: int = 0,
+                    gain_peers: Sequence[str] = ()) -> int:
+    """Exact ZMTP bytes of a SampleList of ``count`` oct16_rgb9e5 samples (see frames_wire_bytes),
+    with ``solid_angle_runs`` runs and a gain report on ``gain_peers``.
 
     Exact because the encoder is canonical: ints are always 9 bytes and floats 9 bytes, so only
-    the id lengths and ``count`` matter.
+    the id lengths, ``count`` and the number of runs matter.
     """
     if isinstance(count, bool) or not isinstance(count, int) or count < 0:
         raise ValueError(f"list_wire_bytes: count must be an int >= 0, got {count!r}")
     block = count * BYTES_PER_SAMPLE
+    runs = solid_angle_runs * SOLID_ANGLE_RUN_BYTES
+    report = len(gain_peers) * GAIN_REPORT_BYTES
     body = len(_map_header(2 + len(fields(SampleList)))) + 2 + 9 + 5 + _str_bytes(SampleList.TYPE)
     values = {"node_id": _str_bytes(node_id), "target_id": _str_bytes(target_id),
               "encoding": _str_bytes(SAMPLE_ENCODING), "viewpoint": 28, "view_direction": 28,
-              "block": len(_bin_header(block)) + block}  # fmt: skip
+              "block": len(_bin_header(block)) + block, "solid_angle_runs": len(_bin_header(runs)) + runs,
+              "gain_peers": len(_array_header(len(gain_peers))) + sum(_str_bytes(p) for p in gain_peers),
+              "gain_report": len(_bin_header(report)) + report}  # fmt: skip
     for f in fields(SampleList):
         body += _str_bytes(f.name) + values.get(f.name, 9)  # 9 = uint64 fields
     topic = len(target_id.encode("utf-8"))

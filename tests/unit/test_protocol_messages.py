@@ -25,8 +25,10 @@ from protocol import (
     SampleList,
     Welcome,
     decode_message,
+    encode_gain_report,
     encode_message,
     encode_samples,
+    encode_solid_angle_runs,
     frames_wire_bytes,
     list_wire_bytes,
 )
@@ -87,7 +89,9 @@ def test_public_api_matches_contract():
     expected = {"PROTOCOL_VERSION", "ProtocolError", "Hello", "Welcome", "SampleList", "Heartbeat",
                 "HostHeartbeat", "Leave", "PeerJoined", "PeerLeft", "encode_message", "decode_message",
                 "encode_samples", "decode_samples", "SAMPLE_ENCODING", "BYTES_PER_SAMPLE",
-                "MAX_MESSAGE_BYTES", "MAX_SAMPLES_PER_LIST", "list_wire_bytes"}  # fmt: skip
+                "MAX_MESSAGE_BYTES", "MAX_SAMPLES_PER_LIST", "list_wire_bytes", "MAX_SOLID_ANGLE_RUNS",
+                "encode_solid_angle_runs", "decode_solid_angle_runs", "solid_angles_from_runs",
+                "encode_gain_report", "decode_gain_report"}  # fmt: skip
     assert expected <= set(protocol.__all__)
     assert all(hasattr(protocol, name) for name in protocol.__all__)
     assert SAMPLE_ENCODING == "oct16_rgb9e5" and protocol.BYTES_PER_SAMPLE == 8
@@ -211,6 +215,12 @@ def test_list_wire_bytes_is_exact(count, node_id, target_id):
     msg = make_list(count, node_id=node_id, target_id=target_id, sequence=2**40, capture_time_ms=0)
     frames = encode_message(msg)
     assert list_wire_bytes(count, node_id=node_id, target_id=target_id) == frames_wire_bytes(frames)
+    if count >= 3:  # with solid-angle runs and a gain report
+        peers = tuple(f"{node_id[:60]}-{k}" for k in range(3))
+        msg = dataclasses.replace(msg, solid_angle_runs=encode_solid_angle_runs([1, 1, count - 2], [1e-4, 2e-4, 3e-4]),
+                                  gain_peers=peers, gain_report=encode_gain_report(np.zeros((3, 3)), np.ones((3, 3))))
+        assert list_wire_bytes(count, node_id=node_id, target_id=target_id, solid_angle_runs=3,
+                               gain_peers=peers) == frames_wire_bytes(encode_message(msg))
 
 
 def test_wire_bytes_include_zmtp_headers():
@@ -218,6 +228,9 @@ def test_wire_bytes_include_zmtp_headers():
     assert frames_wire_bytes(frames) == 255 + 2 + 256 + 9
     per_sample = list_wire_bytes(4000, node_id="node-1", target_id="table") / 4000
     assert 8.0 < per_sample < 8.1  # GLEAM's Unity client: 16 bytes per sample
+    # Solid angles in 16 runs and a gain report on two peers: within 1 % of that.
+    full = list_wire_bytes(4000, node_id="node-1", target_id="table", solid_angle_runs=16, gain_peers=("node-2", "node-3"))
+    assert full / 4000 < 1.01 * per_sample
 
 
 @pytest.mark.parametrize("count", [-1, 1.5, True])
@@ -226,14 +239,19 @@ def test_list_wire_bytes_rejects_bad_count(count):
         list_wire_bytes(count, node_id="n", target_id="t")
 
 
-@pytest.mark.parametrize("count, node_id, target_id", [(0, "a", "b"), (4000, "node-1", "table"), (65536, "n" * 64, "t" * 40)])
-def test_protocol_md_size_formula(count, node_id, target_id):
+@pytest.mark.parametrize("count, node_id, target_id, runs, peers", [
+    (0, "a", "b", 0, ()), (4000, "node-1", "table", 0, ()), (4000, "node-1", "table", 16, ("node-2", "node-3")),
+    (65536, "n" * 64, "t" * 40, 40, tuple(f"p{k}" * 20 for k in range(17)))])
+def test_protocol_md_size_formula(count, node_id, target_id, runs, peers):
     n, t = len(node_id), len(target_id)
-    bin_header = 2 if 8 * count < 2**8 else 3 if 8 * count < 2**16 else 5
+    bin_header = lambda k: 2 if k < 2**8 else 3 if k < 2**16 else 5  # noqa: E731
     str_header = lambda k: 1 if k < 32 else 2  # noqa: E731
     zmtp = lambda k: 2 if k <= 255 else 9  # noqa: E731
-    body = 8 * count + bin_header + 234 + str_header(n) + n + str_header(t) + t
-    assert list_wire_bytes(count, node_id=node_id, target_id=target_id) == t + zmtp(t) + body + zmtp(body)
+    body = 8 * count + bin_header(8 * count) + 274 + str_header(n) + n + str_header(t) + t
+    body += 12 * runs + bin_header(12 * runs) + (1 if len(peers) < 16 else 3) + sum(str_header(len(p)) + len(p) for p in peers)
+    body += 24 * len(peers) + bin_header(24 * len(peers))
+    assert list_wire_bytes(count, node_id=node_id, target_id=target_id, solid_angle_runs=runs,
+                           gain_peers=peers) == t + zmtp(t) + body + zmtp(body)
 
 
 def test_protocol_package_is_pure():
