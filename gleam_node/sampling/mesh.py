@@ -41,6 +41,7 @@ class MeshCastResult:
     directions: np.ndarray  # (N, 3) float32 target frame
     rejected: dict
     off_screen: bool = False
+    solid_angle_sr: np.ndarray | None = None  # (N,) float32 solid angle each sample's pixel cell reflects
 
 
 class _Prepared:
@@ -207,14 +208,23 @@ def _project(v_cam: np.ndarray, intr: Intrinsics) -> np.ndarray:
 
 def cast_mesh(obj: MeshObject, rot: np.ndarray, tvec: np.ndarray, intr: Intrinsics, *, step: int, cos_limit: float,
               saturated: np.ndarray | None, to_camera: np.ndarray, max_samples: int | None,
-              backend: str = "raster", box: tuple[int, int, int, int] | None = None) -> MeshCastResult:
-    """Samples of a mesh seen at pose (rot, tvec): pixels, reflected target-frame directions, rejections.
+              backend: str = "raster", box: tuple[int, int, int, int] | None = None,
+              mixed_edges: bool = True) -> MeshCastResult:
+    """Samples of a mesh seen at pose (rot, tvec): pixels, reflected target-frame directions, solid
+    angles, rejections.
 
-    box: the pixel box to cast over (``mesh_pixel_box``); by default the bounding sphere's."""
+    box: the pixel box to cast over (``mesh_pixel_box``); by default the bounding sphere's.
+    mixed_edges: reject pixels next to one that sees the object itself (an occluder in front of it,
+    or a reflection that hits it again): a camera's pixel overlaps its neighbours (its area, the
+    lens's blur), so its value mixes theirs in. (The silhouette needs no such rule: a smooth
+    surface meets it at grazing incidence, which the grazing limit rejects.) Only neighbours whose
+    state is known count: with ``max_samples`` the reflections that hit the object again are traced
+    for the kept centre-out prefix only."""
     if backend not in BACKENDS:
         raise ValueError(f"mesh backend must be one of {BACKENDS}, not {backend!r}")
     prep = prepared(obj)
-    rejected = {"grazing": 0, "saturated": 0, "reflection_hits_object": 0, "camera_ray_blocked": 0}
+    rejected = {"grazing": 0, "saturated": 0, "reflection_hits_object": 0, "camera_ray_blocked": 0,
+                "mixed_edge": 0}
     empty = MeshCastResult(np.zeros(0, np.int32), np.zeros(0, np.int32), np.zeros((0, 3), np.float32), rejected)
     if box is None:
         box = mesh_bbox(obj, rot, tvec, intr)
@@ -227,36 +237,44 @@ def cast_mesh(obj: MeshObject, rot: np.ndarray, tvec: np.ndarray, intr: Intrinsi
         tri_px = px[prep.faces]
         tri_invz = (1.0 / v_cam[:, 2])[prep.faces]
         xs, ys, ids = raster_triangle_ids(tri_px, tri_invz, box, step)
-        keep = ids >= 0
-        xs, ys, ids = xs[keep], ys[keep], ids[keep]
-        rays = intr.pixel_rays(xs, ys, np.float64)
     else:
-
         xs, ys = footprint_grid(box, step)
-        rays = intr.pixel_rays(xs, ys, np.float64)
-        rays_t = rays @ rot  # target frame
-        ids = prep.rays.intersects_first(np.broadcast_to(viewpoint, rays_t.shape), rays_t)
-        keep = ids >= 0
-        xs, ys, ids, rays = xs[keep], ys[keep], ids[keep].astype(np.int32), rays[keep]
+        rays_t = intr.pixel_rays(xs, ys, np.float64) @ rot  # target frame
+        ids = np.asarray(prep.rays.intersects_first(np.broadcast_to(viewpoint, rays_t.shape), rays_t), np.int32)
+    # Both grids are the box's pixels of pitch step, row-major: a pixel's grid cell is its index.
+    grid = _Grid(box, step)
     blocked = ids >= prep.n_reflective
     rejected["camera_ray_blocked"] = int(np.count_nonzero(blocked))
-    if rejected["camera_ray_blocked"]:
-        keep = ~blocked
-        xs, ys, ids, rays = xs[keep], ys[keep], ids[keep], rays[keep]
+    itself = blocked.copy()  # cells that show the object itself (what mixed_edges reads)
+    cell = np.flatnonzero((ids >= 0) & ~blocked)
+    xs, ys, ids = xs[cell], ys[cell], ids[cell]
+    rays = intr.pixel_rays(xs, ys, np.float64)
     fn_cam = prep.face_normals @ rot.T
     vn_cam = prep.vertex_normals @ rot.T if prep.vertex_normals is not None else np.zeros((0, 3))
     refl, hit, good = shade_hits(rays, ids, v_cam, prep.faces, fn_cam, vn_cam, cos_limit)
     rejected["grazing"] = int(good.size - np.count_nonzero(good))
-    xs, ys, ids, refl, hit = xs[good], ys[good], ids[good], refl[good], hit[good]
-    directions = (refl @ rot).astype(np.float32)
+    keep = good
     if saturated is not None:
-        keep = ~saturated[ys, xs]
-        rejected["saturated"] = int(keep.size - np.count_nonzero(keep))
-        xs, ys, ids, directions, hit = xs[keep], ys[keep], ids[keep], directions[keep], hit[keep]
+        sat = good & saturated[ys, xs]
+        rejected["saturated"] = int(np.count_nonzero(sat))
+        keep = good & ~sat
+    cell, xs, ys, ids, refl, hit, rays = (a[keep] for a in (cell, xs, ys, ids, refl, hit, rays))
+    directions = (refl @ rot).astype(np.float32)
 
-    if prep.convex:
-        order = order_centre_outward(directions, to_camera, xs, ys, max_samples)
-        return MeshCastResult(xs[order], ys[order], directions[order], rejected)
+    def unmixed(sel: np.ndarray) -> np.ndarray:
+        if not mixed_edges:
+            return sel
+        edge = grid.next_to(itself, cell[sel])
+        rejected["mixed_edge"] += int(np.count_nonzero(edge))
+        return sel[~edge]
+
+    def result(sel: np.ndarray) -> MeshCastResult:
+        solid = reflected_solid_angles(rays[sel], ids[sel], v_cam, prep.faces, fn_cam, vn_cam,
+                                       pixel_cell_area(intr, xs[sel], ys[sel], step))
+        return MeshCastResult(xs[sel], ys[sel], directions[sel], rejected, solid_angle_sr=solid)
+
+    if prep.convex:  # nothing can reflect the object, and there is no occluder
+        return result(order_centre_outward(directions, to_camera, xs, ys, max_samples))
     order = order_centre_outward(directions, to_camera, xs, ys, None)
     # Secondary rays in centre-outward chunks until enough samples survive.
     scale = max(obj.bounding_radius_m, 1e-6)
@@ -270,15 +288,166 @@ def cast_mesh(obj: MeshObject, rot: np.ndarray, tvec: np.ndarray, intr: Intrinsi
         d = directions[idx].astype(np.float64)
         hit_t = (hit[idx] - tvec) @ rot  # R^T (x - t)
         origins = hit_t + 1e-5 * scale * (d + prep.face_normals[ids[idx]])
-        again = prep.rays.intersects_any(origins, d)
+        again = np.asarray(prep.rays.intersects_any(origins, d), dtype=bool)
         rejected["reflection_hits_object"] += int(np.count_nonzero(again))
-        good_idx = idx[~again]
+        itself[cell[idx[again]]] = True
+        good_idx = unmixed(idx[~again])
         if max_samples is not None:
             good_idx = good_idx[: max_samples - n_kept]
         kept.append(good_idx)
         n_kept += good_idx.size
-    sel = np.concatenate(kept) if kept else np.zeros(0, np.int64)
-    return MeshCastResult(xs[sel], ys[sel], directions[sel], rejected)
+    return result(np.concatenate(kept) if kept else np.zeros(0, np.int64))
+
+
+class _Grid:
+    """The pixel grid of pitch ``step`` over a box (anchored at pixel 0), row-major, as
+    raster_triangle_ids and footprint_grid lay it out."""
+
+    def __init__(self, box: tuple[int, int, int, int], step: int) -> None:
+        x0, y0, x1, y1 = box
+        gx0 = -(-x0 // step) * step
+        gy0 = -(-y0 // step) * step
+        self.width = max(0, (x1 - 1 - gx0) // step + 1)
+        self.height = max(0, (y1 - 1 - gy0) // step + 1)
+
+    def next_to(self, marked: np.ndarray, cells: np.ndarray) -> np.ndarray:
+        """(K,) bool: which of the grid cells ``cells`` have one of their 8 neighbours ``marked``
+        (flat (H W,) bool)."""
+        m = np.pad(marked.reshape(self.height, self.width), 1, constant_values=False)
+        r, c = np.divmod(cells, self.width)
+        out = np.zeros(cells.shape, bool)
+        for dr in (0, 1, 2):
+            for dc in (0, 1, 2):
+                if dr != 1 or dc != 1:
+                    out |= m[r + dr, c + dc]
+        return out
+
+
+def pixel_cell_area(intr: Intrinsics, xs: np.ndarray, ys: np.ndarray, step: int) -> np.ndarray:
+    """(N,) float64 area on the z = 1 plane of the grid cell (pitch ``step``) around each pixel: the
+    solid angle of its ray beam before the cos^3 of the ray's angle (as gleam_node.sampling.dense)."""
+    if intr.has_distortion:
+        from gleam_node.sampling.dense import undistortion_jacobian
+
+        return undistortion_jacobian(intr)[ys, xs].astype(np.float64) * float(step * step)
+    k = intr.camera_matrix
+    return np.full(len(xs), float(step * step) / (k[0, 0] * k[1, 1]))
+
+
+# Step on the z = 1 plane of the central differences in reflected_solid_angles: ~0.05 px of a
+# 60-degree VGA camera, small against any curvature a mesh's normals describe, large against rounding.
+_UV_STEP = 1e-4
+
+
+@numba.njit(cache=True, nogil=True)
+def _reflect_uv(u, v, f, v_cam, faces, fn_cam, vn_cam, smooth):  # pragma: no cover - compiled
+    """Unit reflection of the ray (u, v, 1) off triangle f's plane, over its normal there (smooth:
+    the vertex normals interpolated with barycentrics *unclamped*, so the field continues past the
+    triangle's edges); (x, y, z, ok)."""
+    inv = 1.0 / math.sqrt(u * u + v * v + 1.0)
+    dx, dy, dz = u * inv, v * inv, inv
+    nx, ny, nz = fn_cam[f, 0], fn_cam[f, 1], fn_cam[f, 2]
+    if smooth:
+        i0, i1, i2 = faces[f, 0], faces[f, 1], faces[f, 2]
+        denom = nx * dx + ny * dy + nz * dz
+        if denom == 0.0:
+            return 0.0, 0.0, 0.0, False
+        ax, ay, az = v_cam[i0, 0], v_cam[i0, 1], v_cam[i0, 2]
+        t = (nx * ax + ny * ay + nz * az) / denom
+        e0x, e0y, e0z = v_cam[i1, 0] - ax, v_cam[i1, 1] - ay, v_cam[i1, 2] - az
+        e1x, e1y, e1z = v_cam[i2, 0] - ax, v_cam[i2, 1] - ay, v_cam[i2, 2] - az
+        e2x, e2y, e2z = dx * t - ax, dy * t - ay, dz * t - az
+        d00 = e0x * e0x + e0y * e0y + e0z * e0z
+        d01 = e0x * e1x + e0y * e1y + e0z * e1z
+        d11 = e1x * e1x + e1y * e1y + e1z * e1z
+        d20 = e2x * e0x + e2y * e0y + e2z * e0z
+        d21 = e2x * e1x + e2y * e1y + e2z * e1z
+        den = d00 * d11 - d01 * d01
+        if den == 0.0:
+            return 0.0, 0.0, 0.0, False
+        wb = (d11 * d20 - d01 * d21) / den
+        wc = (d00 * d21 - d01 * d20) / den
+        wa = 1.0 - wb - wc
+        nx = wa * vn_cam[i0, 0] + wb * vn_cam[i1, 0] + wc * vn_cam[i2, 0]
+        ny = wa * vn_cam[i0, 1] + wb * vn_cam[i1, 1] + wc * vn_cam[i2, 1]
+        nz = wa * vn_cam[i0, 2] + wb * vn_cam[i1, 2] + wc * vn_cam[i2, 2]
+        norm = math.sqrt(nx * nx + ny * ny + nz * nz)
+        if norm == 0.0:
+            return 0.0, 0.0, 0.0, False
+        nx, ny, nz = nx / norm, ny / norm, nz / norm
+    c = 2.0 * (nx * dx + ny * dy + nz * dz)
+    return dx - c * nx, dy - c * ny, dz - c * nz, True
+
+
+@numba.njit(cache=True, nogil=True)
+def _solid_angle_kernel(rays, ids, v_cam, faces, fn_cam, vn_cam, smooth, cell_area, h, out):  # pragma: no cover
+    for k in range(rays.shape[0]):
+        f = ids[k]
+        u, v = rays[k, 0] / rays[k, 2], rays[k, 1] / rays[k, 2]
+        ax, ay, az, oka = _reflect_uv(u + h, v, f, v_cam, faces, fn_cam, vn_cam, smooth)
+        bx, by, bz, okb = _reflect_uv(u - h, v, f, v_cam, faces, fn_cam, vn_cam, smooth)
+        cx, cy, cz, okc = _reflect_uv(u, v + h, f, v_cam, faces, fn_cam, vn_cam, smooth)
+        ex, ey, ez, oke = _reflect_uv(u, v - h, f, v_cam, faces, fn_cam, vn_cam, smooth)
+        if not (oka and okb and okc and oke):
+            out[k] = np.nan
+            continue
+        ux, uy, uz = ax - bx, ay - by, az - bz
+        vx, vy, vz = cx - ex, cy - ey, cz - ez
+        wx, wy, wz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+        out[k] = math.sqrt(wx * wx + wy * wy + wz * wz) / (4.0 * h * h) * cell_area[k]
+
+
+def reflected_solid_angles(rays, ids, v_cam, faces, fn_cam, vn_cam, cell_area) -> np.ndarray:
+    """Solid angle (N,) float32 of each pixel cell's reflection: |dr/du x dr/dv| of the unit reflected
+    direction r over the ray's z = 1 plane coordinates (central differences on the hit triangle's
+    plane and normal field), times the cell's area there (``pixel_cell_area``). A flat facet keeps
+    the beam's own solid angle (a plane mirror); curvature spreads it. NaN where undefined.
+
+    rays (N, 3) camera frame (z > 0), ids (N,) triangle per ray; the rest as shade_hits."""
+    n = rays.shape[0]
+    out = np.empty(n, np.float64)
+    if n:
+        _solid_angle_kernel(np.ascontiguousarray(rays, dtype=np.float64), np.ascontiguousarray(ids, dtype=np.int64),
+                            np.ascontiguousarray(v_cam, dtype=np.float64), np.ascontiguousarray(prep_faces(faces)),
+                            np.ascontiguousarray(fn_cam, dtype=np.float64),
+                            np.ascontiguousarray(vn_cam, dtype=np.float64), vn_cam.shape[0] > 0,
+                            np.ascontiguousarray(cell_area, dtype=np.float64), _UV_STEP, out)
+    return out.astype(np.float32)
+
+
+def _reflect_uv_reference(u, v, ids, v_cam, faces, fn_cam, vn_cam):
+    d = np.stack([u, v, np.ones_like(u)], axis=1)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    fn = fn_cam[ids]
+    if vn_cam.shape[0]:
+        tri = np.asarray(faces)[ids]
+        a, b, c = v_cam[tri[:, 0]], v_cam[tri[:, 1]], v_cam[tri[:, 2]]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = np.einsum("ij,ij->i", fn, a) / np.einsum("ij,ij->i", fn, d)
+            e0, e1, e2 = b - a, c - a, d * t[:, None] - a
+            d00, d01, d11 = (np.einsum("ij,ij->i", x, y) for x, y in ((e0, e0), (e0, e1), (e1, e1)))
+            d20, d21 = np.einsum("ij,ij->i", e2, e0), np.einsum("ij,ij->i", e2, e1)
+            den = d00 * d11 - d01 * d01
+            wb = (d11 * d20 - d01 * d21) / den
+            wc = (d00 * d21 - d01 * d20) / den
+            wa = 1.0 - wb - wc
+            n = wa[:, None] * vn_cam[tri[:, 0]] + wb[:, None] * vn_cam[tri[:, 1]] + wc[:, None] * vn_cam[tri[:, 2]]
+            n /= np.linalg.norm(n, axis=1, keepdims=True)
+    else:
+        n = fn
+    return d - 2.0 * np.einsum("ij,ij->i", n, d)[:, None] * n
+
+
+def reflected_solid_angles_reference(rays, ids, v_cam, faces, fn_cam, vn_cam, cell_area) -> np.ndarray:
+    """Plain numpy version of reflected_solid_angles (tests check the kernel against it)."""
+    rays = np.asarray(rays, dtype=np.float64)
+    u, v, h = rays[:, 0] / rays[:, 2], rays[:, 1] / rays[:, 2], _UV_STEP
+    args = (ids, v_cam, faces, fn_cam, vn_cam)
+    ju = _reflect_uv_reference(u + h, v, *args) - _reflect_uv_reference(u - h, v, *args)
+    jv = _reflect_uv_reference(u, v + h, *args) - _reflect_uv_reference(u, v - h, *args)
+    with np.errstate(invalid="ignore"):
+        out = np.linalg.norm(np.cross(ju, jv), axis=1) / (4.0 * h * h) * np.asarray(cell_area, np.float64)
+    return out.astype(np.float32)
 
 
 @numba.njit(cache=True, nogil=True)

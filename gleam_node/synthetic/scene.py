@@ -79,6 +79,18 @@ def _positive(text: str, key: str) -> float:
     return value
 
 
+def _room_gains(text: str) -> tuple[tuple[str, tuple[float, float, float]], ...]:
+    """``id@r:g:b/id@g/...`` -> ((id, (r, g, b)), ...); ValueError on a bad entry."""
+    out = []
+    for entry in filter(None, text.split("/")):
+        node, _, gain = entry.partition("@")
+        values = tuple(_positive(v, "room_gains") for v in gain.split(":"))
+        if not node or len(values) not in (1, 3):
+            raise ValueError
+        out.append((node, values * 3 if len(values) == 1 else values))
+    return tuple(out)
+
+
 def _smoothstep(edge0: float, edge1: float, x: np.ndarray) -> np.ndarray:
     t = np.clip((x - edge0) / (edge1 - edge0), 0.0, 1.0)
     return t * t * (3.0 - 2.0 * t)
@@ -190,11 +202,12 @@ class SyntheticScene:
                  marker_side_m: float = SYNTHETIC_MARKER_SIDE_M,
                  sphere_centre_m=SYNTHETIC_SPHERE_CENTRE_M, sphere_radius_m: float = SYNTHETIC_SPHERE_RADIUS_M,
                  reflectance=SYNTHETIC_REFLECTANCE, dictionary: str = "DICT_4X4_50", marker_id: int = 0,
-                 target: Target | None = None, pixel_area: bool = True) -> None:
+                 target: Target | None = None, pixel_area: bool = True, marker: bool = True) -> None:
         self.environment = environment if environment is not None else ProceduralEnvironment()
+        self.marker = bool(marker)  # False: blank paper, so a camera finds no marker (its pose fails)
         self.mesh_object: MeshObject | None = None
         self.look_at_m = LOOK_AT_M
-        self.pixel_area = bool(pixel_area)  # False: one ray per ball pixel (exact values at pixel centres)
+        self.pixel_area = bool(pixel_area)  # False: one ray per object pixel (exact values at pixel centres)
         if target is not None:  # the target file's marker and object replace the built-in rig
             if target.marker is None:
                 raise ValueError(f"target {target.target_id!r}: the synthetic scene draws marker targets only "
@@ -255,7 +268,8 @@ class SyntheticScene:
         paper_px = marker_px + 2 * margin
         self.paper_side_m = self.marker_side_m * paper_px / marker_px
         ink = np.zeros((paper_px, paper_px), np.float32)
-        ink[margin : margin + marker_px, margin : margin + marker_px] = (marker < 128).astype(np.float32)
+        if self.marker:
+            ink[margin : margin + marker_px, margin : margin + marker_px] = (marker < 128).astype(np.float32)
         return (_PAPER_RGB + ink[..., None] * (_INK_RGB - _PAPER_RGB)).astype(np.float32)
 
     def render(self, camera_pose: tuple[np.ndarray, np.ndarray], intrinsics: Intrinsics, time_s: float = 0.0) -> np.ndarray:
@@ -277,7 +291,8 @@ class SyntheticScene:
         if self.mesh_object is not None:
             from gleam_node.synthetic.mesh import draw_mesh
 
-            draw_mesh(image, self.mesh_object, self.reflectance, self.environment, rot, tvec, intrinsics, time_s)
+            draw_mesh(image, self.mesh_object, self.reflectance, self.environment, rot, tvec, intrinsics, time_s,
+                      pixel_area=self.pixel_area)
         else:
             self._draw_sphere(image, rot, tvec, intrinsics, time_s)
         return image
@@ -437,7 +452,12 @@ class SyntheticConfig:
     gain: tuple[float, float, float] = (1.0, 1.0, 1.0)
     noise: float = 0.0  # standard deviation of additive sensor noise, linear units
     ldr: bool = False  # True: 8-bit sRGB output like a webcam (the sun clips); False: linear float HDR
-    pixel_area: bool = True  # ball pixels average over their area (as a sensor's); False: centre rays only
+    pixel_area: bool = True  # object pixels average over their area (as a sensor's); False: centre rays only
+    marker: bool = True  # False: the paper shows no marker (a camera that cannot see its target's marker)
+    # Scoring only: the true colour gains of the room's synthetic cameras by node id
+    # (``room_gains=node-0@1:1:1/node-1@0.6:0.8:1.3``), so a node whose map is on the room's
+    # reference (it samples nothing itself, gleam_node.mapping.gains) is scored on that reference.
+    room_gains: tuple[tuple[str, tuple[float, float, float]], ...] = ()
     env: str | None = None
     target: str | None = None  # a target TOML: draw its marker and object instead of the built-in rig
     lamp_off_s: float | None = None
@@ -473,7 +493,9 @@ class SyntheticConfig:
                     kwargs[key] = values
                 elif key in ("env", "target"):
                     kwargs[key] = value
-                elif key in ("ldr", "pixel_area"):
+                elif key == "room_gains":
+                    kwargs[key] = _room_gains(value)
+                elif key in ("ldr", "pixel_area", "marker"):
                     if value.lower() not in ("1", "0", "true", "false", "on", "off", "yes", "no"):
                         raise ValueError
                     kwargs[key] = value.lower() in ("1", "true", "on", "yes")
@@ -520,7 +542,7 @@ class SyntheticCamera(CameraSource):
         else:
             env = ProceduralEnvironment(lamp_off_s=config.lamp_off_s)
         self.target = load_target(config.target) if config.target else None  # None: the built-in rig
-        self.scene = SyntheticScene(env, target=self.target, pixel_area=config.pixel_area)
+        self.scene = SyntheticScene(env, target=self.target, pixel_area=config.pixel_area, marker=config.marker)
         self.intrinsics = intrinsics_from_fov(config.fov_deg, config.width, config.height)
         self.epoch_s = time.time() if config.epoch_s is None else float(config.epoch_s)
         self._index = 0
@@ -544,6 +566,16 @@ class SyntheticCamera(CameraSource):
     def colour_gain(self) -> np.ndarray:
         """The camera's per-channel gain (3,) that its node does not know: its maps are on truth x gain."""
         return np.asarray(self.config.gain, dtype=np.float32)
+
+    def room_reference_gain(self, nodes) -> np.ndarray | None:
+        """The room's colour reference (3,) in truth units for a map on the reference of ``nodes``'
+        cameras (their geometric mean, gleam_node.mapping.gains), from ``room_gains``; None unless
+        every one of them is listed there."""
+        known = dict(self.config.room_gains)
+        nodes = list(nodes)
+        if not nodes or any(n not in known for n in nodes):
+            return None
+        return np.exp(np.mean(np.log([known[n] for n in nodes]), axis=0)).astype(np.float32)
 
     def pose_at(self, time_s: float) -> tuple[np.ndarray, np.ndarray]:
         """Camera pose (rvec, tvec) at scene time: orbit plus smooth hand-held rotation jitter."""
