@@ -322,9 +322,18 @@ def _node_camera(index: int, config: DemoConfig):
                        vary_exposure=config.vary_exposure, vary_gain=config.vary_gain)
 
 
-def _camera_spec(azimuth_deg: float, config: DemoConfig, epoch_s: float, index: int = 0) -> str:
+def _room_gains_option(config: DemoConfig) -> str:
+    """The collaborating cameras' true colour gains (scoring only: a node whose map is on the room's
+    reference is scored on it, gleam_node.synthetic.SyntheticConfig.room_gains)."""
+    return "room_gains=" + "/".join(f"node-{k}@" + ":".join(f"{g:g}" for g in _node_camera(k, config).gain)
+                                    for k in range(config.nodes))
+
+
+def _camera_spec(azimuth_deg: float, config: DemoConfig, epoch_s: float, index: int = 0, room: bool = False) -> str:
     # One scene clock for every camera (epoch_s), so that a time-varying scene agrees between nodes.
     parts = [f"azimuth={azimuth_deg:g}", f"epoch_s={epoch_s:.3f}", *_node_camera(index, config).options]
+    if room:
+        parts.append(_room_gains_option(config))
     if config.camera_options:
         parts.append(config.camera_options)
     if config.environment is not None:
@@ -422,7 +431,8 @@ def run_demo(
         log.info("host is serving on %s", endpoint)
         for k, (node_id, azimuth) in enumerate(zip(node_ids, azimuths)):
             node_out = dirs["nodes"] / node_id
-            nodes.append(_Child(node_id, _node_argv(node_id, _camera_spec(azimuth, config, epoch_s, k), node_out, config,
+            nodes.append(_Child(node_id, _node_argv(node_id, _camera_spec(azimuth, config, epoch_s, k, room=True),
+                                                    node_out, config,
                                                     endpoint, k, serve_port=ports.get(node_id)),
                                 dirs["logs"] / f"{node_id}.log", node_out))
         if config.include_single:
@@ -522,9 +532,14 @@ def build_report(config: DemoConfig, policy, bandwidth_bytes_per_s: float, nodes
         entry["out_dir"] = str(node.out_dir)
         per_node[node.name] = entry
         faces = _load_faces(node.out_dir / "cubemap.npz")
-        # Each map is on its own camera's colour scale; the picture compares colours with the truth's.
+        # Each map is on its own camera's colour scale, or on the room's reference when the node
+        # samples nothing itself; the picture compares colours with the truth's.
         index = 0 if node.name == SINGLE_NODE_ID else int(node.name.rsplit("-", 1)[-1])
         gain = np.asarray(_node_camera(index, config).gain, dtype=np.float32)
+        if _get(stats, "room_gains", "reference") == "room":
+            cameras = [int(n.rsplit("-", 1)[-1]) for n in _get(stats, "room_gains", "log_gain", default={})]
+            if cameras:
+                gain = np.exp(np.mean(np.log([_node_camera(k, config).gain for k in cameras]), axis=0)).astype(np.float32)
         estimates[node.name] = None if faces is None else faces / gain
     scene_times = [_num(_get(v, "quality", "scene_time_s")) for v in per_node.values()]
     scene_time_s = max((t for t in scene_times if t is not None), default=0.0)

@@ -47,6 +47,7 @@ log = logging.getLogger(__name__)
 
 STATS_FILE = "stats.json"
 QUALITY_FACE_SIZE = 32
+SAME_VIEW_DEG = 1.0  # an older own list seen from within this of the newest frame's viewpoint is the same view
 
 
 class RunningStat:
@@ -479,7 +480,8 @@ class NodeRuntime:
             policy=self.policy,
             caps=LinkCaps(uplink_bytes_per_s=cfg.bandwidth_bytes_per_s,
                           downlink_bytes_per_s=cfg.effective_downlink_bytes_per_s),
-            list_bytes=wire_size_function(node_id=cfg.node_id, target_id=self.target.target_id),
+            list_bytes=wire_size_function(node_id=cfg.node_id, target_id=self.target.target_id,
+                                          peers=lambda: () if self.link is None else tuple(self.link.peers)),
             max_samples=MAX_SAMPLES_PER_LIST)
         link_task: asyncio.Task | None = None
         try:
@@ -662,19 +664,17 @@ class NodeRuntime:
             host_dropped_from_us=int(s.host_dropped_lists_from_us))
 
     def _publish(self, samples: Any, budget: int, sequence: int) -> int:
-        from protocol import SAMPLE_ENCODING, SampleList, encode_samples
+        from gleam_node.sample_lists import list_message
 
         n = int(samples.directions.shape[0])
         idx = self.policy.thin_indices(n, budget)
         if len(idx) == 0:
             return 0
-        block = encode_samples(samples.directions[idx], samples.radiance[idx])
-        msg = SampleList(
-            node_id=self.config.node_id, target_id=self.target.target_id, sequence=sequence,
-            capture_time_ms=int(round(samples.capture_time_s * 1000.0)), max_age_ms=self.policy.max_age_ms,
-            viewpoint=tuple(float(x) for x in samples.viewpoint),
-            view_direction=tuple(float(x) for x in samples.view_direction),
-            encoding=SAMPLE_ENCODING, count=len(idx), block=block)
+        pol = self.policy
+        msg = list_message(samples, idx, node_id=self.config.node_id, target_id=self.target.target_id,
+                           sequence=sequence, max_age_ms=pol.max_age_ms,
+                           report=None if self.gains is None else self.gains.report(),
+                           even=pol.list_order == "spread" or pol.priority == "coverage")  # (thin_indices)
         self.link.publish(msg)
         self._lists_published += 1
         self._samples_sent += len(idx)
@@ -691,19 +691,24 @@ class NodeRuntime:
     def _store_received(self, lists: list[Any]) -> float | None:
         """Decode and store peers' lists (in the compose worker: up to 16 MiB a drain must not stall
         the loop); the newest capture time stored, unix s."""
-        from protocol import ProtocolError, decode_samples
+        from gleam_node.sample_lists import read_list
+        from protocol import ProtocolError
 
         now_s = time.time()
         newest_s: float | None = None
         for sl in lists:
             try:
-                d, rad = decode_samples(sl.block, sl.count)
+                got = read_list(sl)
             except ProtocolError as exc:
                 self._bad_peer_lists = {**self._bad_peer_lists, exc.reason: self._bad_peer_lists.get(exc.reason, 0) + 1}
                 log.warning("dropping a list from %s: %s", sl.node_id, exc)
                 continue
             capture_s = min(sl.capture_time_ms / 1000.0, now_s)
-            self.store.add(sl.node_id, sl.sequence, capture_s, np.asarray(sl.viewpoint, dtype=np.float64), d, rad)
+            self.store.add(sl.node_id, sl.sequence, capture_s, np.asarray(sl.viewpoint, dtype=np.float64),
+                           got.directions, got.radiance, got.solid_angle_sr, got.weight)
+            if self.gains is not None:
+                self.gains.record_report(sl.node_id, sl.sequence, got.report_peers, got.report_log_gain,
+                                         got.report_sigma_log)
             self._samples_received += sl.count
             newest_s = capture_s if newest_s is None else max(newest_s, capture_s)
         self._lists_received += len(lists)
@@ -715,7 +720,7 @@ class NodeRuntime:
         map_time_s (None: the newest capture among the lists now stored and the last map's, never in
         the future). Runs in a worker thread; the store's only writer is this method, one call at a
         time (each is awaited before the next), so the loop never touches the store meanwhile."""
-        from gleam_node.mapping.compose import compose_cubemap
+        from gleam_node.mapping.compose import compose_cubemap, compose_views
         from gleam_node.mapping.store import with_own_frame
 
         if own is not None:
@@ -732,8 +737,13 @@ class NodeRuntime:
         own = self._own_frame
         age_s = None if own is None else map_time_s - own.capture_time_s
         if own is not None and own.count and age_s <= self.policy.max_age_s:
-            # The frame's own list is a subset of the frame: leave it out; older own lists stay (max age).
-            sel = self.store.select(map_time_s, budget, self.policy.max_age_ms, exclude_lists={self._own_frame_key})
+            # The frame's own list is a subset of the frame: leave it out, and older own lists seen from
+            # (nearly) the same viewpoint too: sparse copies of the same view would only add noise.
+            # Own lists from elsewhere (a moving camera) stay while they are fresh (max age).
+            same = self.store.lists_seen_from(self.config.node_id, own.viewpoint, self.target.obj.bounding_centre_m,
+                                              SAME_VIEW_DEG)
+            sel = self.store.select(map_time_s, budget, self.policy.max_age_ms,
+                                    exclude_lists={self._own_frame_key, *same})
             sel = with_own_frame(sel, self.config.node_id, own.directions, own.radiance, age_s, own.solid_angle_sr)
         else:
             sel = self.store.select(map_time_s, budget, self.policy.max_age_ms)
@@ -745,9 +755,16 @@ class NodeRuntime:
             for sl in self.store.lists():  # newest first
                 newest.setdefault(sl.node_id, (sl.sequence, sl.capture_time_s))
             radiance = self.gains.correct(sel, present=self._present_peers, versions=newest)
-        res = compose_cubemap(sel.directions, radiance, face_size=self.policy.face_size,
-                              radius_texels=self.policy.radius_texels, backend=self.kernels,
-                              mode=self.policy.composition, solid_angle_sr=sel.solid_angle_sr)
+        if self.policy.composition == "mean":  # each node's samples a view: mapping.compose.compose_views
+            nodes = sorted(sel.per_node_samples)
+            views = np.repeat(np.arange(len(nodes)), [sel.per_node_samples[k] for k in nodes])
+            own_view = nodes.index(self.config.node_id) if self.config.node_id in nodes else None
+            res = compose_views(sel.directions, radiance, views, face_size=self.policy.face_size,
+                                radius_texels=self.policy.radius_texels, backend=self.kernels,
+                                solid_angle_sr=sel.solid_angle_sr, weight=sel.weight, own_view=own_view)
+        else:
+            res = compose_cubemap(sel.directions, radiance, face_size=self.policy.face_size,
+                                  radius_texels=self.policy.radius_texels, backend=self.kernels, mode="thesis")
         return sel, res, map_time_s
 
     async def _update(self) -> None:
@@ -782,7 +799,8 @@ class NodeRuntime:
             self._frames_sampled += 1
             self._sequence += 1
             own_list = (self.config.node_id, self._sequence, map_time_s,
-                        np.asarray(samples.viewpoint, dtype=np.float64), samples.directions, samples.radiance)
+                        np.asarray(samples.viewpoint, dtype=np.float64), samples.directions, samples.radiance,
+                        samples.solid_angle_sr, samples.weight)
             self._own_frame_key = (self.config.node_id, self._sequence)
         elif frame is not None:
             map_time_s = float(frame.capture_time_s)
@@ -950,8 +968,14 @@ class NodeRuntime:
         # Compared at a fixed 32 texels a face: cheap at every preset, and comparable across them.
         size = min(QUALITY_FACE_SIZE, self.policy.face_size)
         truth = self.scene.ground_truth_cubemap(size, snap.scene_time_s)
-        if self._truth_gain is not None:
-            truth = truth * self._truth_gain
+        truth_gain, reference = self._truth_gain, "own camera"
+        if self.gains is not None and self.gains.reference == "room":
+            # Our map is on the room's reference (we sample nothing ourselves): scored on that.
+            room = self.gains.room_dict()["log_gain"]
+            scale = getattr(self.feed.source, "room_reference_gain", lambda nodes: None)(room)
+            truth_gain, reference = (scale, "room") if scale is not None else (truth_gain, "own camera (room unknown)")
+        if truth_gain is not None:
+            truth = truth * truth_gain
         q = metrics.compare(metrics.resample_faces(snap.result.faces, size), truth, sel.directions)
         out = {k: _jsonable(v) for k, v in dict(q).items()}
         # Coverage of this node's own samples in the same map: what it would cover alone.
@@ -963,6 +987,7 @@ class NodeRuntime:
                 out["coverage_own"] = _jsonable(metrics.coverage(own)) if n else 0.0
             start += n
         out.setdefault("coverage_own", 0.0)
+        out["colour_reference"] = reference
         out["scene_time_s"] = round(float(snap.scene_time_s), 4)
         return out
 
@@ -1039,6 +1064,7 @@ class NodeRuntime:
             "camera_feed": None if self.feed is None else self.feed.to_dict(),
             "quality": self._quality,
             "peer_gains": None if self.gains is None else self.gains.to_dict(),
+            "room_gains": None if self.gains is None else self.gains.room_dict(),
         }
         if self._ball is not None:
             doc["ball"] = _jsonable(self._ball.to_dict())

@@ -4,8 +4,9 @@ With a link cap ``B`` and update interval ``U`` a node may put at most ``B·U`` 
 per update: ``S_bytes / U ≤ B``. The host relays every list to the other ``N−1`` nodes of the
 target, so each node's downlink carries ``(N−1)·S_bytes / U`` when every node sends lists of the same
 size at the same cadence; that must fit the downlink cap too. ``S_bytes`` is the exact encoded size of
-a SampleList on the wire (``protocol.list_wire_bytes``: topic frame + msgpack body), so framing is
-paid for, not estimated.
+a SampleList on the wire (``protocol.list_wire_bytes``: topic frame + msgpack body, with the
+most solid-angle runs and a gain report on the current peers), so framing is paid for, not
+estimated.
 
 A fraction ``headroom`` of each cap is kept free (heartbeats, jitter of the update clock) so the
 uplink token bucket never has to hold a list back and lists are not dropped.
@@ -23,7 +24,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
 from gleam_node.policy import Policy
@@ -33,12 +34,15 @@ log = logging.getLogger(__name__)
 ListBytes = Callable[[int], int]
 
 
-def wire_size_function(*, node_id: str, target_id: str) -> ListBytes:
-    """``count -> bytes`` of a SampleList from this node on the wire (protocol.list_wire_bytes)."""
-    from protocol import list_wire_bytes
+def wire_size_function(*, node_id: str, target_id: str,
+                       peers: Callable[[], Iterable[str]] = tuple) -> ListBytes:
+    """``count -> bytes`` a SampleList of ``count`` samples from this node can take on the wire, its
+    solid-angle runs and a gain report on the current ``peers()`` included
+    (gleam_node.sample_lists.list_wire_bytes_bound: exact but for fewer runs than the most)."""
+    from gleam_node.sample_lists import list_wire_bytes_bound
 
     def list_bytes(count: int) -> int:
-        return list_wire_bytes(count, node_id=node_id, target_id=target_id)
+        return list_wire_bytes_bound(count, node_id=node_id, target_id=target_id, peers=peers())
 
     return list_bytes
 

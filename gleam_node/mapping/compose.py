@@ -38,6 +38,10 @@ Definitions (shared exactly by the numba kernels and the numpy reference):
   few samples fell (0.7–1.15x of the truth in one frame of the demo's ball); spread over what it
   covers, the sun keeps its energy (within a few %). Samples of unknown solid angle are points in
   their own texel, weighted by its solid angle.
+- **Weights**: a sample may count ``weight`` times its shares (a peer's list that took a fifth of
+  its view's pixels stands for the rest too: weight 5; the pixels it took for their brightness
+  stand for themselves: 1), so a texel's mean weighs views by the area they cover, however sparsely
+  they were sent; where a sample lands stays its own footprint's.
 """
 
 from __future__ import annotations
@@ -485,20 +489,94 @@ def _blend_sets(wsum, acc, texel_sr):
     return total, means
 
 
-def _compose_mean(d, rad, solid, r, radius, backend) -> ComposeResult:
-    n_texels = 6 * r * r
-    kernels = _kernels() if backend == "numba" else None
+def _texel_sums(d, rad, solid, r, radius, backend):
+    """"mean" mode's texel sums (wsum (2, n), acc (2, n, 5)) of the samples, by the backend."""
     if backend == "numba":
+        n_texels = 6 * r * r
         wsum = np.zeros((2, n_texels))
         acc = np.zeros((2, n_texels, 5))
         has = solid is not None
         sol = solid if has else np.zeros(0, np.float32)
-        bad = kernels._texel_mean_kernel(d, rad, sol, has, r, _texel_sr_flat(r), wsum, acc, radius > 0)
+        bad = _kernels()._texel_mean_kernel(d, rad, sol, has, r, _texel_sr_flat(r), wsum, acc, radius > 0)
         if bad >= 0:
             raise ComposeInputError(f"compose_cubemap: sample {bad} is not finite or its direction is the zero vector")
+        return wsum, acc
+    return _texel_means_numpy(d, rad, solid, r, centroids=radius > 0)
+
+
+def _compose_mean(d, rad, solid, weight, r, radius, backend) -> ComposeResult:
+    if weight is None:
+        wsum, acc = _texel_sums(d, rad, solid, r, radius, backend)
     else:
-        wsum, acc = _texel_means_numpy(d, rad, solid, r, centroids=radius > 0)
+        wsum, acc = _weighted_sums(d, rad, solid, weight, r, radius, backend)[:2]
     return finish_texel_sums(wsum, acc, r, radius, backend, int(d.shape[0]))
+
+
+def _weighted_sums(d, rad, solid, weight, r, radius, backend, evidence=None):
+    """Texel sums with every sample counting ``weight`` x its shares (the sums are linear in each
+    sample's weight: the samples of each weight, a few per list, are summed apart and added
+    scaled), and with ``evidence`` (N,) the weights of a second set of sums, over the same groups:
+    (wsum, acc, evidence wsum or None)."""
+    wsum = acc = ev = None
+    keys = weight if evidence is None else weight.astype(np.float64) * 1e6 + evidence  # (group on both)
+    for key in np.unique(keys):
+        pick = np.flatnonzero(keys == key)
+        ws, ac = _texel_sums(d[pick], rad[pick], None if solid is None else solid[pick], r, radius, backend)
+        value = float(weight[pick[0]])
+        if evidence is not None:
+            e = ws * float(evidence[pick[0]])
+            ev = e if ev is None else ev + e
+        if value != 1.0:
+            ws *= value
+            ac *= value
+        wsum, acc = (ws, ac) if wsum is None else (wsum + ws, acc + ac)
+    return wsum, acc, ev
+
+
+OWN_VIEW_EVIDENCE = 4.0
+
+
+def compose_views(directions: np.ndarray, radiance: np.ndarray, views: np.ndarray, *, face_size: int = 64,
+                  radius_texels: int = 0, backend: str = "numba", solid_angle_sr: np.ndarray | None = None,
+                  weight: np.ndarray | None = None, own_view: int | None = None) -> ComposeResult:
+    """"mean"-mode composition of samples from several views (``views`` (N,) int: a node's own frame,
+    each peer's lists): within a view, each texel's mean weighs a sample by ``weight`` (N,) times
+    its shares, as compose_cubemap does (what it stands for of its view: a list that took the bright
+    pixels and a fifth of the others weighs the others 5x, so the view's mean stays unbiased); the
+    views are then combined texel by texel in proportion to their evidence there, their samples'
+    shares alone (a view's sparse list counts for the pixels it sent, not for those it stands for,
+    beside a dense frame of the same texel). In both, every share is scaled by its sample's
+    sharpness (``resolution_weights``), so where a sharper view covers a texel it decides it.
+    One view without weights is compose_cubemap(..., weight=resolution_weights(...))."""
+    _check_params(face_size, radius_texels, backend, "mean")
+    r = int(face_size)
+    d = np.ascontiguousarray(np.asarray(directions, dtype=np.float64))
+    rad = np.ascontiguousarray(radiance, dtype=np.float32)
+    solid = None if solid_angle_sr is None else np.ascontiguousarray(np.asarray(solid_angle_sr, np.float32).reshape(-1))
+    _check_shapes(d, rad, solid)
+    views = np.asarray(views).reshape(-1)
+    n = d.shape[0]
+    if views.shape != (n,) or (weight is not None and np.shape(weight) != (n,)):
+        raise ComposeInputError(f"compose_views: views {views.shape} and weight {np.shape(weight)} must be ({n},)")
+    w = np.ones(n, np.float32) if weight is None else np.asarray(weight, np.float32)
+    if not np.all(np.isfinite(w) & (w > 0)):
+        raise ComposeInputError("compose_views: weights must be finite and > 0")
+    if n == 0:
+        return ComposeResult(np.zeros((6, r, r, 3), np.float32), np.zeros((6, r, r), bool), 0)
+    sharp = resolution_weights(d, solid, r)
+    sharp = np.ones(n, np.float32) if sharp is None else sharp
+    wsum = acc = None
+    for v in np.unique(views):
+        pick = np.flatnonzero(views == v)
+        ws, ac, ev = _weighted_sums(d[pick], rad[pick], None if solid is None else solid[pick], w[pick] * sharp[pick],
+                                    r, int(radius_texels), backend, evidence=sharp[pick])
+        # The view's mean (per set), times its evidence.
+        if v == own_view:
+            ev = ev * OWN_VIEW_EVIDENCE
+        scale = np.divide(ev, ws, out=np.zeros_like(ws), where=ws > 0)
+        ac = ac * scale[..., None]
+        wsum, acc = (ev, ac) if wsum is None else (wsum + ev, acc + ac)
+    return finish_texel_sums(wsum, acc, r, int(radius_texels), backend, n)
 
 
 def finish_texel_sums(wsum: np.ndarray, acc: np.ndarray, r: int, radius: int, backend: str,
@@ -559,6 +637,34 @@ def finish_texel_sums(wsum: np.ndarray, acc: np.ndarray, r: int, radius: int, ba
 # public API
 
 
+# How fast a sample's weight falls as its footprint outgrows its texel: blur is a bias, which
+# averaging with sharper samples does not remove, so the sharpest measurement of a texel should all
+# but decide it. Measured on the figurine (its pixels span 3-7 degrees, 1-2 texels at 32^2): a
+# power of 1 (a sample counts by the share of its value from the texel) left the lone node's sun
+# halo and let a blurrier peer widen it (PSNR (log) 32.4 alone, 31.8 with two peers); 3 kept the
+# sharpest view's (33.4 alone, 33.3-33.9 with peers); 6 began to cost the sun's energy (SH9 1.8 %).
+RESOLUTION_POWER = 3
+RESOLUTION_CAP = 1.0
+
+
+def resolution_weights(directions: np.ndarray, solid_angle_sr: np.ndarray | None, face_size: int,
+                       weight: np.ndarray | None = None) -> np.ndarray | None:
+    """``weight`` (N,) (default 1) times min(1, texel / footprint) ** RESOLUTION_POWER of every
+    sample (footprint: its solid angle; texel: its texel's at ``face_size``), in factors of 2: a
+    sample whose footprint is wider than its texel (a curved mirror's pixel seeing several degrees)
+    counts for less than a sharper one in the same texel, so where a sharper view covers a texel it
+    decides it. None when every result is 1 (no solid angles, or none wider than its texel)."""
+    if solid_angle_sr is None:
+        return weight
+    solid = np.asarray(solid_angle_sr, np.float64)
+    f, i, j = cubemap.directions_to_texels(np.asarray(directions, np.float64), face_size)
+    ratio = _texel_sr_flat(face_size)[(f * face_size + i) * face_size + j] / np.where(solid > 0, solid, np.inf)
+    ratio = np.clip(np.nan_to_num(ratio, nan=1.0), 2.0**-20, RESOLUTION_CAP)  # unknown: no change
+    factor = np.exp2(-np.round(-RESOLUTION_POWER * np.log2(ratio))).astype(np.float32)
+    out = factor if weight is None else (np.asarray(weight, np.float32) * factor)
+    return None if np.all(out == 1.0) else out
+
+
 def _check_params(face_size, radius_texels, backend, mode):
     if backend not in BACKENDS:
         raise ComposeInputError(f"compose_cubemap: backend must be one of {BACKENDS}, not {backend!r}")
@@ -606,21 +712,32 @@ def compose_cubemap(
     backend: str = "numba",
     mode: str = "mean",
     solid_angle_sr: np.ndarray | None = None,
+    weight: np.ndarray | None = None,
 ) -> ComposeResult:
     """Compose a cube map from samples (see the module docstring for the exact definitions).
 
     directions (N, 3) float, non-zero (need not be unit), target frame, pointing to the light;
     radiance (N, 3) float linear RGB. face_size 16..512; radius_texels 0..min(64, face_size).
     mode "mean" (default): each texel is the solid-angle weighted mean of its samples
-    (``solid_angle_sr`` (N,), a value <= 0 or NaN = unknown = the texel's solid angle), IDW within
-    the radius only into texels no sample reached, push-pull fill of the rest; "thesis": GLEAM's
-    IDW + nearest-neighbour fill (solid angles ignored).
+    (``solid_angle_sr`` (N,), a value <= 0 or NaN = unknown = the texel's solid angle; ``weight``
+    (N,) > 0, default 1: a sample counts weight x its share in the texels its footprint covers, as
+    a list's sample that stands for others of its sender's view does), IDW within the radius only
+    into texels no sample reached, push-pull fill of the rest; "thesis": GLEAM's IDW +
+    nearest-neighbour fill (solid angles and weights ignored).
     Returns ComposeResult(faces (6, R, R, 3) float32, idw_mask (6, R, R) bool, sample_count).
     """
     if mode == "thesis":
         return _compose_thesis(directions, radiance, face_size, radius_texels, backend)
     _check_params(face_size, radius_texels, backend, mode)
     solid = None if solid_angle_sr is None else np.asarray(solid_angle_sr, dtype=np.float32).reshape(-1)
+    if weight is not None:
+        weight = np.asarray(weight, dtype=np.float32).reshape(-1)
+        if weight.shape[0] != np.shape(directions)[0]:
+            raise ComposeInputError(f"compose_cubemap: weight must be ({np.shape(directions)[0]},), got {weight.shape}")
+        if not np.all(np.isfinite(weight) & (weight > 0)):
+            raise ComposeInputError("compose_cubemap: weights must be finite and > 0")
+        if np.all(weight == 1.0):
+            weight = None
     r = int(face_size)
     if backend == "numba":
         # No float64 copy and no separate finiteness scan: the kernel reads float32 or float64 and
@@ -637,7 +754,7 @@ def compose_cubemap(
         d, rad = _prepare(directions, radiance, face_size, radius_texels, backend, mode, solid)
     if d.shape[0] == 0:
         return ComposeResult(np.zeros((6, r, r, 3), np.float32), np.zeros((6, r, r), bool), 0)
-    return _compose_mean(d, rad, solid, r, int(radius_texels), backend)
+    return _compose_mean(d, rad, solid, weight, r, int(radius_texels), backend)
 
 
 def _compose_thesis(directions, radiance, face_size, radius_texels, backend) -> ComposeResult:
@@ -684,10 +801,11 @@ def compose_cubemap_reference(
     radius_texels: int = 0,
     mode: str = "mean",
     solid_angle_sr: np.ndarray | None = None,
+    weight: np.ndarray | None = None,
 ) -> ComposeResult:
     """The plain-numpy reference of compose_cubemap (same definitions, same result)."""
     return compose_cubemap(directions, radiance, face_size=face_size, radius_texels=radius_texels, backend="numpy",
-                           mode=mode, solid_angle_sr=solid_angle_sr)
+                           mode=mode, solid_angle_sr=solid_angle_sr, weight=weight)
 
 
 def warm_up() -> None:

@@ -1,4 +1,4 @@
-"""Devices that agree: each peer's per-channel gain relative to this node, from directions both see.
+"""Devices that agree: one colour reference for the room, from the directions the cameras share.
 
 Two cameras see the same light with different sensor gains and white balance (and, when one's
 exposure is unknown, a different exposure). Samples carry radiance divided by the exposure each node
@@ -15,14 +15,31 @@ values there:
    own post) do not pull it — and its uncertainty is the standard error of that median,
    1.2533 x 1.4826 x MAD / sqrt(n), in log units (``sigma_log``; 0.01 is 1 %).
 
-Peer samples are multiplied by their gain before composing, so a node whose gains are off leaves
-no seams in its peers' maps; each node's map stays on its own scale. With fewer than
-``MIN_TEXELS`` co-covered texels the last estimate is kept (1 until there is one), and the stats
-say "insufficient overlap". The estimates go into stats.json under ``peer_gains``.
+Each node publishes its newest estimates with its lists (``SampleList.gain_peers`` and
+``gain_report``), and every node solves the same small problem over every live node's report, its
+own included (``solve_room_gains``, after Brown & Lowe's gain compensation for panoramas): per
+channel, the log gains ``x`` of all cameras minimising ``sum (x_r - x_p - ln f_rp)^2 / sigma^2``
+over the reported pairs (``sigma`` floored at ``SIGMA_FLOOR``), with the mean of ``x`` over each
+connected group of cameras pinned to 0 — the room's reference is the cameras' geometric mean, so no
+camera is privileged and none needs to overlap every other. Peers' samples are then scaled before
+composing:
+
+- a node that has estimated a peer (it has, or had, samples of its own) keeps its map on its own
+  camera's scale: a peer's samples times ``exp(x_self - x_peer)`` — consistent over the whole
+  room, also for a peer it shares no directions with, through the others;
+- a node that has no samples of its own (its camera sees no marker) cannot estimate anyone, so it
+  adopts the room's solution: a peer's samples times ``exp(-x_peer)``, the room's reference, rather
+  than every peer's raw colour mixed in one map (``reference`` in the stats is "room").
+
+A peer the solution does not reach (no overlap with anyone yet) is used as it comes (gain 1), and
+the stats say "insufficient overlap". Estimates are smoothed over composes (``SMOOTHING``); with
+fewer than ``MIN_TEXELS`` co-covered texels the last estimate is kept. The figures go into
+stats.json under ``peer_gains``.
 
 Cost: our texel means are computed once per composition for all peers, and a peer is estimated
-again only when its newest stored list changed (else its gain is applied as it is); peers that
-left are forgotten, so one that restarts does not inherit its old gain.
+again only when its newest stored list changed (else its gain is applied as it is); the room's
+solve is a few small linear systems; peers that left are forgotten (their reports too), so one that
+restarts does not inherit its old gain.
 """
 
 from __future__ import annotations
@@ -44,6 +61,9 @@ MIN_SAMPLES_PER_TEXEL = 1
 DARK_FLOOR_OF_MEDIAN = 0.02
 # Smooths estimates over composes: a new estimate moves the gain this fraction of the way (in log).
 SMOOTHING = 0.3
+# No pair is trusted beyond 0.5 %: the median's standard error ignores what views share (their
+# bias: a texel's edge, a reflection of the post), and a few hundred texels give ~0.15 %.
+SIGMA_FLOOR = 0.005
 _MEDIAN_SE = 1.2533 * 1.4826  # standard error of a median from the MAD, Gaussian residuals
 
 
@@ -103,50 +123,203 @@ def estimate_gain(own_directions: np.ndarray, own_radiance: np.ndarray, peer_dir
     return GainEstimate(gains, sigmas, min(used))
 
 
+@dataclass(frozen=True)
+class GainReport:
+    """One node's estimates of its peers: ln f (K, 3) (the factor it multiplies a peer's radiance by
+    to bring it to its own scale) and standard errors sigma_log (K, 3), for ``peers`` (K,)."""
+
+    peers: tuple[str, ...]
+    log_gain: np.ndarray
+    sigma_log: np.ndarray
+
+
+@dataclass(frozen=True)
+class RoomGains:
+    """The room's solution: each camera's ln gain (3,) relative to the geometric mean of its group
+    (``log_gain``) and the group it is in (cameras linked by reports, ``group``)."""
+
+    log_gain: dict[str, np.ndarray]
+    group: dict[str, int]
+
+    def factor(self, node: str, to: str | None = None) -> np.ndarray | None:
+        """(3,) factor that brings ``node``'s radiance to ``to``'s camera scale (None: the room's
+        reference), or None when the solution does not relate them."""
+        if node not in self.log_gain:
+            return None
+        if to is None:
+            return np.exp(-self.log_gain[node])
+        if self.group.get(to) != self.group[node]:
+            return None
+        return np.exp(self.log_gain[to] - self.log_gain[node])
+
+
+def solve_room_gains(reports: dict[str, GainReport], nodes=None, cameras=()) -> RoomGains:
+    """Least-squares camera log gains over all reported pairs (module docstring), the mean pinned to
+    0 in each connected group. ``nodes``: only pairs with both ends among them count (the live
+    nodes; None: all); ``cameras``: nodes known to have samples, each its own group (log gain 0)
+    when no pair links it. Deterministic in the reports' content (nodes are ordered by id), so
+    every node that holds the same reports gets the same solution."""
+    edges: list[tuple[str, str, np.ndarray, np.ndarray]] = []
+    for reporter in sorted(reports):
+        rep = reports[reporter]
+        for k, peer in enumerate(rep.peers):
+            if peer == reporter or (nodes is not None and (peer not in nodes or reporter not in nodes)):
+                continue
+            edges.append((reporter, peer, np.asarray(rep.log_gain[k], np.float64),
+                          np.asarray(rep.sigma_log[k], np.float64)))
+    names = sorted({n for e in edges for n in e[:2]} | set(cameras))
+    parent = {n: n for n in names}
+
+    def root(n: str) -> str:
+        while parent[n] != n:
+            parent[n] = parent[parent[n]]
+            n = parent[n]
+        return n
+
+    for r, p, _, _ in edges:
+        a, b = root(r), root(p)
+        if a != b:
+            parent[max(a, b)] = min(a, b)
+    groups: dict[str, list[str]] = {}
+    for n in names:
+        groups.setdefault(root(n), []).append(n)
+    log_gain: dict[str, np.ndarray] = {}
+    group_of: dict[str, int] = {}
+    for g, members in enumerate(groups[k] for k in sorted(groups)):
+        index = {n: i for i, n in enumerate(members)}
+        m = len(members)
+        if m == 1:  # a camera no pair links: it is its own reference
+            log_gain[members[0]], group_of[members[0]] = np.zeros(3), g
+            continue
+        a = np.zeros((3, m, m))
+        b = np.zeros((3, m))
+        for r, p, y, sigma in edges:
+            if r not in index:
+                continue
+            i, j = index[r], index[p]
+            w = 1.0 / np.maximum(sigma, SIGMA_FLOOR) ** 2
+            a[:, i, i] += w
+            a[:, j, j] += w
+            a[:, i, j] -= w
+            a[:, j, i] -= w
+            b[:, i] += w * y
+            b[:, j] -= w * y
+        # The graph Laplacian is singular along (1, ..., 1); adding that direction pins the mean:
+        # b sums to 0, so the solution of the completed system has mean 0.
+        pin = np.trace(a, axis1=1, axis2=2)[:, None, None] / (m * m)
+        x = np.linalg.solve(a + pin * np.ones((m, m)), b[..., None])[..., 0]  # (3, m)
+        x -= x.mean(axis=1, keepdims=True)  # exact, whatever the rounding
+        for n, i in index.items():
+            log_gain[n] = x[:, i].copy()
+            group_of[n] = g
+    return RoomGains(log_gain, group_of)
+
+
 class PeerGains:
-    """Per-peer gain estimates of one node, updated on every composition (see module docstring)."""
+    """One node's view of the room's gains, updated on every composition (see module docstring)."""
 
     def __init__(self, node_id: str, *, face_size: int = GAIN_FACE_SIZE, smoothing: float = SMOOTHING) -> None:
         self.node_id = node_id
         self.face_size = face_size
         self.smoothing = smoothing
-        self._estimates: dict[str, GainEstimate] = {}
+        self._estimates: dict[str, GainEstimate] = {}  # our own estimates of peers
         self._state: dict[str, str] = {}
         self._versions: dict[str, Any] = {}  # each peer's newest list when it was last estimated
+        self._reports: dict[str, tuple[int, GainReport]] = {}  # peers' newest reports, with their list's sequence
+        self._applied: dict[str, np.ndarray] = {}  # the factor each peer's samples got last
+        self._room: RoomGains | None = None
         self._logged: set[str] = set()
         self.estimates_made = 0  # peer estimates computed (the rest of the composes reused one)
 
     def prune(self, present: Any) -> None:
         """Forget peers not in ``present`` (ids): one that comes back (a restart) starts from 1."""
-        for table in (self._estimates, self._state, self._versions):
+        for table in (self._estimates, self._state, self._versions, self._reports, self._applied):
             for peer in [p for p in table if p not in present and p != self.node_id]:
                 table.pop(peer, None)
         self._logged &= set(present)
 
+    def record_report(self, node: str, sequence: int, peers, log_gain, sigma_log) -> None:
+        """A peer's gain report (from its list ``sequence``): the newest list's report is kept."""
+        if node == self.node_id:
+            return
+        old = self._reports.get(node)
+        if old is not None and old[0] > sequence:
+            return
+        self._reports[node] = (int(sequence), GainReport(tuple(peers), np.asarray(log_gain, np.float64).reshape(-1, 3),
+                                                         np.asarray(sigma_log, np.float64).reshape(-1, 3)))
+
+    def report(self) -> GainReport:
+        """Our own estimates, to publish with our next list (peers in id order; safe to call from
+        another thread than the composing one)."""
+        estimates = dict(self._estimates)
+        peers = tuple(sorted(estimates))
+        return GainReport(peers, np.array([np.log(estimates[p].gain) for p in peers]).reshape(-1, 3),
+                          np.array([np.maximum(estimates[p].sigma_log, 1e-6) for p in peers]).reshape(-1, 3))
+
+    def room(self, present: Any = None, cameras=()) -> RoomGains:
+        """The room's solution over our report and the peers' (only live nodes' pairs with
+        ``present``); ``cameras``: the nodes whose samples we compose (in it even without a pair)."""
+        reports = {node: rep for node, (_, rep) in self._reports.items()}
+        reports[self.node_id] = self.report()
+        nodes = None if present is None else set(present) | {self.node_id}
+        self._room = solve_room_gains(reports, nodes, cameras)
+        return self._room
+
+    @property
+    def reference(self) -> str:
+        """The scale our map is on: "own camera" (we relate to the room through our estimates, or
+        there is nothing to relate) or "room" (no samples of our own: the room's reference)."""
+        room = self._room
+        if room is None or self.node_id in room.log_gain or not room.log_gain:
+            return "own camera"
+        return "room"
+
     def gain_of(self, peer: str) -> np.ndarray:
-        e = self._estimates.get(peer)
-        return np.ones(3) if e is None else e.gain
+        """The factor a peer's samples were last scaled by (1 before any)."""
+        return self._applied.get(peer, np.ones(3))
 
     def correct(self, selection: Any, *, present: Any = None, versions: dict[str, Any] | None = None) -> np.ndarray:
-        """The selection's radiance with every peer's samples scaled to our own (new array; the
+        """The selection's radiance with every peer's samples scaled to our map's scale (new array; the
         selection's own is returned unchanged when there is nothing to scale).
 
         ``selection``: a mapping.store.Selection (nodes concatenated in sorted order). ``present``:
         the peers still connected (others are forgotten, ``prune``); ``versions``: node -> a key of
         its newest stored list — a peer whose key is unchanged since its last estimate keeps its
-        gain without a new estimate (None: estimate every peer)."""
+        estimate without a new one (None: estimate every peer)."""
         if present is not None:
             self.prune(present)
         counts = selection.per_node_samples
-        if len(counts) < 2 or self.node_id not in counts:
-            for peer in counts:
-                if peer != self.node_id:
-                    self._state[peer] = "no own samples"
-            return selection.radiance if not self._estimates else self._scale_known(selection)
         slices, start = {}, 0
         for node in sorted(counts):
             slices[node] = slice(start, start + counts[node])
             start += counts[node]
+        if self.node_id in counts:
+            self._estimate(selection, slices, versions)
+        else:
+            for peer in counts:
+                self._state[peer] = "no own samples"
+        room = self.room(present, cameras=counts)
+        out = None
+        for peer, sl in slices.items():
+            if peer == self.node_id:
+                continue
+            f = room.factor(peer, self.node_id) if self.node_id in room.log_gain else room.factor(peer)
+            if f is None:
+                self._state.setdefault(peer, "insufficient overlap")
+                self._applied.pop(peer, None)
+                continue
+            if peer not in self._estimates:
+                self._state[peer] = "room"
+            self._applied[peer] = f
+            if np.all(f == 1.0):
+                continue
+            if out is None:
+                out = selection.radiance.copy()
+            out[sl] *= f.astype(np.float32)
+        return selection.radiance if out is None else out
+
+    def _estimate(self, selection: Any, slices: dict[str, slice], versions: dict[str, Any] | None) -> None:
+        """Our estimates of the peers whose newest list changed since their last estimate."""
         d, rad = selection.directions, selection.radiance
         own = slices[self.node_id]
         own_means = None  # computed once, for the first peer that needs an estimate
@@ -162,7 +335,8 @@ class PeerGains:
             self.estimates_made += 1
             est = estimate_gain(d[own], rad[own], d[sl], rad[sl], face_size=self.face_size, own_means=own_means)
             if est is None:
-                self._state[peer] = "insufficient overlap"
+                if peer not in self._estimates:
+                    self._state[peer] = "insufficient overlap"
                 continue
             old = self._estimates.get(peer)
             if old is not None:
@@ -175,25 +349,24 @@ class PeerGains:
                 self._logged.add(peer)
                 log.info("peer %s: gain %s relative to %s (from %d shared directions)", peer,
                          " ".join(f"{g:.3f}" for g in est.gain), self.node_id, est.texels)
-        return self._scale_known(selection, slices)
-
-    def _scale_known(self, selection: Any, slices: dict[str, slice] | None = None) -> np.ndarray:
-        if slices is None:
-            slices, start = {}, 0
-            for node in sorted(selection.per_node_samples):
-                n = selection.per_node_samples[node]
-                slices[node] = slice(start, start + n)
-                start += n
-        out = selection.radiance.copy()
-        for peer, sl in slices.items():
-            e = self._estimates.get(peer)
-            if peer != self.node_id and e is not None:
-                out[sl] *= e.gain.astype(np.float32)
-        return out
 
     def to_dict(self) -> dict[str, Any]:
-        estimates, state = dict(self._estimates), dict(self._state)  # copies: composes run in a thread
-        peers = sorted(set(estimates) | set(state))
-        return {p: {**(estimates[p].to_dict() if p in estimates else
-                       {"gain": [1.0, 1.0, 1.0], "sigma_log": None, "texels": 0}),
-                    "state": state.get(p, "estimated")} for p in peers}
+        """Per peer: the ``gain`` its samples get, our own estimate's ``sigma_log`` and ``texels``
+        (None / 0 without one), and ``state``."""
+        estimates, state, applied = dict(self._estimates), dict(self._state), dict(self._applied)  # composes run in a thread
+        out: dict[str, Any] = {}
+        for p in sorted((set(estimates) | set(state)) - {self.node_id}):
+            e = estimates.get(p)
+            gain = applied.get(p, e.gain if e is not None else np.ones(3))
+            out[p] = {"gain": [round(float(v), 5) for v in gain],
+                      "sigma_log": None if e is None else [round(float(v), 5) for v in e.sigma_log],
+                      "texels": 0 if e is None else int(e.texels), "state": state.get(p, "estimated")}
+        return out
+
+    def room_dict(self) -> dict[str, Any]:
+        """Our map's ``reference`` ("own camera" or "room") and every camera's ``log_gain`` (3,)
+        relative to the room's reference, as of the last composition."""
+        room = self._room
+        return {"reference": self.reference,
+                "log_gain": {} if room is None else
+                {n: [round(float(v), 5) for v in x] for n, x in sorted(room.log_gain.items())}}

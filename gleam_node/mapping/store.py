@@ -3,7 +3,9 @@
 Pure and deterministic: no clocks, ``now_s`` is passed in. Lists are keyed by (node_id, sequence);
 each has a capture time (s, on one clock the caller chose), a viewpoint (camera centre in the
 target frame, m) and its samples, ordered most reliable first (the sampler orders them
-centre-outward), so a list cut short keeps its best samples.
+centre-outward), so a list cut short keeps its best samples, with the solid angle each stands
+for where the sender knows it (lists on the wire come grouped by solid angle, see
+gleam_node.sample_lists).
 
 Selection policy (``select``): only lists no older than ``max_age_ms``; the sample budget is shared
 fairly between nodes (viewpoints) by water-filling: every node gets an equal share, and shares a
@@ -34,6 +36,8 @@ class StoredList:
     viewpoint: np.ndarray  # (3,) float64, m, target frame
     directions: np.ndarray  # (N, 3) float32
     radiance: np.ndarray  # (N, 3) float32
+    solid_angle_sr: np.ndarray | None = None  # (N,) float32 each sample's solid angle; None: unknown
+    weight: np.ndarray | None = None  # (N,) float32 times its solid angle each counts in a texel mean; None: 1
 
     @property
     def count(self) -> int:
@@ -57,6 +61,7 @@ class Selection:
     list_count: int
     per_node_samples: dict[str, int]
     solid_angle_sr: np.ndarray | None = None  # (N,) float32, NaN where unknown; None: all unknown
+    weight: np.ndarray | None = None  # (N,) float32, what each sample stands for (StoredList.weight); None: all 1
 
     @property
     def sample_count(self) -> int:
@@ -114,11 +119,13 @@ class SampleStore:
         viewpoint,
         directions: np.ndarray,
         radiance: np.ndarray,
+        solid_angle_sr: np.ndarray | None = None,
+        weight: np.ndarray | None = None,
     ) -> None:
         """Store a list (replacing one with the same key), then evict oldest lists over the bound.
 
-        directions (N, 3), radiance (N, 3); a list longer than max_total_samples keeps its first
-        max_total_samples samples.
+        directions (N, 3), radiance (N, 3), solid_angle_sr (N,) or None (unknown), weight (N,) or
+        None (1); a list longer than max_total_samples keeps its first max_total_samples samples.
         """
         d = np.asarray(directions, dtype=np.float32)
         rad = np.asarray(radiance, dtype=np.float32)
@@ -131,13 +138,23 @@ class SampleStore:
             raise SampleStoreError(f"SampleStore.add({node_id!r}, {sequence}): viewpoint must have 3 values")
         if not np.isfinite(capture_time_s):
             raise SampleStoreError(f"SampleStore.add({node_id!r}, {sequence}): capture_time_s must be finite")
+        per_sample = []
+        for name, a in (("solid_angle_sr", solid_angle_sr), ("weight", weight)):
+            a = None if a is None else np.asarray(a, dtype=np.float32).reshape(-1)
+            if a is not None and a.shape != (d.shape[0],):
+                raise SampleStoreError(f"SampleStore.add({node_id!r}, {sequence}): {name} {a.shape} must be "
+                                       f"({d.shape[0]},)")
+            per_sample.append(a)
+        solid, weight = per_sample
         if d.shape[0] > self.max_total_samples:
-            d, rad = d[: self.max_total_samples], rad[: self.max_total_samples]
+            keep = slice(0, self.max_total_samples)
+            d, rad = d[keep], rad[keep]
+            solid, weight = (None if a is None else a[keep] for a in (solid, weight))
         key = (str(node_id), int(sequence))
         old = self._lists.pop(key, None)
         if old is not None:
             self._total -= old.count
-        entry = StoredList(key[0], key[1], float(capture_time_s), vp, d, rad)
+        entry = StoredList(key[0], key[1], float(capture_time_s), vp, d, rad, solid, weight)
         self._lists[key] = entry
         self._total += entry.count
         self._evict()
@@ -158,6 +175,21 @@ class SampleStore:
         for k in keys:
             self._total -= self._lists.pop(k).count
         return len(keys)
+
+    def lists_seen_from(self, node_id: str, viewpoint, centre_m, within_deg: float) -> set[tuple[str, int]]:
+        """Keys of ``node_id``'s lists whose viewpoint, seen from ``centre_m`` (the object), is within
+        ``within_deg`` of ``viewpoint``'s direction (a mirror's reflections depend on that alone)."""
+        centre = np.asarray(centre_m, np.float64).reshape(3)
+        ref = np.asarray(viewpoint, np.float64).reshape(3) - centre
+        ref /= max(float(np.linalg.norm(ref)), 1e-12)
+        cos_limit = np.cos(np.radians(within_deg))
+        out = set()
+        for key, entry in self._lists.items():
+            if key[0] == node_id:
+                v = entry.viewpoint - centre
+                if float(v @ ref) >= cos_limit * float(np.linalg.norm(v)):
+                    out.add(key)
+        return out
 
     def purge(self, now_s: float, max_age_ms: float) -> int:
         """Drop lists older than max_age_ms at now_s; returns how many were dropped."""
@@ -180,7 +212,7 @@ class SampleStore:
                 by_node.setdefault(entry.node_id, []).append(entry)
         available = {node: sum(e.count for e in entries) for node, entries in by_node.items()}
         shares = _fair_shares(available, int(max_samples))
-        dirs, rads, ages = [], [], []
+        dirs, rads, solids, weights, ages = [], [], [], [], []
         per_node: dict[str, int] = {}
         for node in sorted(by_node):
             left = shares[node]
@@ -190,12 +222,16 @@ class SampleStore:
                 take = min(left, entry.count)
                 dirs.append(entry.directions[:take])
                 rads.append(entry.radiance[:take])
+                solids.append(None if entry.solid_angle_sr is None else entry.solid_angle_sr[:take])
+                weights.append(None if entry.weight is None else entry.weight[:take])
                 ages.append(max(now_s - entry.capture_time_s, 0.0))
                 per_node[node] = per_node.get(node, 0) + take
                 left -= take
         if not dirs:
             empty = np.zeros((0, 3), np.float32)
             return Selection(empty, empty.copy(), (), None, None, 0, {})
+        solid = _join(dirs, solids, np.nan)  # None: all unknown; else NaN where unknown (compose_cubemap's)
+        weight = _join(dirs, weights, 1.0)
         return Selection(
             np.concatenate(dirs),
             np.concatenate(rads),
@@ -204,7 +240,17 @@ class SampleStore:
             float(min(ages)),
             len(ages),
             per_node,
+            solid,
+            weight,
         )
+
+
+def _join(dirs: list[np.ndarray], parts: list[np.ndarray | None], fill: float) -> np.ndarray | None:
+    """The per-sample arrays ``parts`` of the lists ``dirs`` concatenated, ``fill`` for a list
+    without one; None when no list has one."""
+    if all(x is None for x in parts):
+        return None
+    return np.concatenate([np.full(len(d), fill, np.float32) if x is None else x for d, x in zip(dirs, parts)])
 
 
 def with_own_frame(selection: Selection, node_id: str, directions: np.ndarray, radiance: np.ndarray,
@@ -221,6 +267,8 @@ def with_own_frame(selection: Selection, node_id: str, directions: np.ndarray, r
     solid_own = np.full(n, np.nan, np.float32) if solid_angle_sr is None else np.asarray(solid_angle_sr, np.float32)
     solid_sel = (np.full(selection.sample_count, np.nan, np.float32) if selection.solid_angle_sr is None
                  else selection.solid_angle_sr)
+    weight = None if selection.weight is None else np.concatenate(
+        [selection.weight[:before], np.ones(n, np.float32), selection.weight[before:]])
     per_node = dict(selection.per_node_samples)
     per_node[node_id] = per_node.get(node_id, 0) + n
     ages = [a for a in (selection.oldest_age_s, selection.newest_age_s) if a is not None] + [max(float(age_s), 0.0)]
@@ -233,4 +281,5 @@ def with_own_frame(selection: Selection, node_id: str, directions: np.ndarray, r
         selection.list_count + 1,
         {k: per_node[k] for k in sorted(per_node)},
         np.concatenate([solid_sel[:before], solid_own, solid_sel[before:]]),
+        weight,
     )

@@ -13,6 +13,9 @@ Rejected, and counted in ``Samples.rejected`` by reason:
   "saturated"               8-bit pixel at the top of the range (the radiance is only a lower bound)
   "reflection_hits_object"  the reflected ray hits the object again (concavities, thesis 3.1)
   "camera_ray_blocked"      the camera ray hits an occluder (non-reflective geometry) first
+  "mixed_edge"              (meshes) a neighbouring pixel sees something other than the mirrored
+                            room -- the background, an occluder, the object itself -- so this
+                            pixel's value mixes it in (a pixel's area and the lens's blur)
   "no_pose"                 the frame had no confident pose (the whole frame)
   "object_off_screen"       the object's image misses the frame (or it is behind the camera)
 
@@ -20,8 +23,9 @@ Orders (``order=``): "centre" (thesis 4.2.2) sorts by the angle between the samp
 the direction from the object to the camera, so a prefix of the list is the centre of the
 reflection and, for a fixed ``max_samples``, a larger skip widens coverage; "spread" takes a
 coverage-first subset (``gleam_node.sampling.order``): any prefix covers the directions the object
-shows evenly; "image" keeps row-major pixel order (the whole object, no sort). Sphere samples carry
-the solid angle each pixel's reflection covers (``gleam_node.sampling.dense``).
+shows evenly; "image" keeps row-major pixel order (the whole object, no sort). Samples carry the
+solid angle each pixel's reflection covers (spheres: ``gleam_node.sampling.dense``; meshes:
+``gleam_node.sampling.mesh.reflected_solid_angles``).
 """
 
 from __future__ import annotations
@@ -164,7 +168,7 @@ def sample_frame(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsic
         for key, value in result.rejected.items():
             if value:
                 rejected[key] = value
-        xs, ys, directions = result.xs, result.ys, result.directions
+        xs, ys, directions, solid = result.xs, result.ys, result.directions, result.solid_angle_sr
         radiance = frame.image[ys, xs]
         radiance = (radiance * (1.0 / scale).astype(np.float32)).astype(np.float32, copy=False)
         # Renormalise in float32 so decoders and composition can rely on unit length.
@@ -221,32 +225,115 @@ def _dense_step(box: tuple[int, int, int, int], step: int, max_dense: int | None
     return new
 
 
+# A list spends up to this share of its samples on the frame's brightest directions (by energy:
+# luminance x solid angle), among samples at least BRIGHT_OF_MEDIAN x the frame's median luminance.
+# On a mesh the sun is a few of thousands of pixels: an 800-sample spread list mostly missed it.
+BRIGHT_SHARE = 0.25
+BRIGHT_OF_MEDIAN = 4.0
+_LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)
+
+
 def select_list(dense: Samples, *, max_samples: int, order: str, skip_pixels: int, object_centre_m=(0.0, 0.0, 0.0),
-                seed: int = 0) -> Samples:
+                seed: int = 0, bright_share: float = BRIGHT_SHARE) -> Samples:
     """The list to send, chosen from a frame's dense samples: the thesis's grid of pitch
-    ``skip_pixels + 1`` in centre-out order, or the coverage-first spread over all of them.
+    ``skip_pixels + 1`` in centre-out order, or the coverage-first spread over all of them — but
+    for up to ``bright_share`` of ``max_samples`` (``brightest``), marked in ``Samples.bright``.
+
+    Each sample gets the weight of what it stands for (``Samples.weight``, where the frame knows its
+    solid angles): a bright one 1, itself; a spread one its pixel's share of the rest of the frame
+    (one factor for all, so that the spread samples' solid angles times their weight add up to
+    the solid angle of all the frame's samples but the bright ones, ``spread_weights``); a
+    centre-order one its grid cell (pitch^2 pixels). So a receiver's texel means stay unbiased
+    although the list took every bright pixel and only some of the others.
 
     When the dense samples were thinned to a pitch that does not divide the list's, their grid holds
     only every lcm-th pixel of the list's, so the list comes from sampling the frame again on its own
-    grid (``Samples.resample``)."""
+    grid (``Samples.resample``; no bright share then)."""
+    if order not in ("spread", "centre"):
+        raise ValueError(f"select_list: order must be 'centre' or 'spread', not {order!r}")
+    bright = brightest(dense, math.ceil(bright_share * max_samples)) if bright_share > 0 else np.zeros(0, np.intp)
+    solid = dense.solid_angle_sr
     if order == "spread":
         from gleam_node.sampling.order import spread_order
 
-        return dense.subset(spread_order(dense.directions, max_samples, seed))
-    if order != "centre":
-        raise ValueError(f"select_list: order must be 'centre' or 'spread', not {order!r}")
+        idx = interleave(spread_order(dense.directions, max_samples, seed), bright, max_samples)
+        is_bright = np.isin(idx, bright)
+        if solid is None:
+            return dense.subset(idx, bright=is_bright)
+        pool = float(np.nansum(solid)) - float(np.nansum(solid[bright]))
+        return dense.subset(idx, spread_weights(solid[idx], is_bright, pool), is_bright)
     step = int(skip_pixels) + 1
     if step % dense.pitch:
         if dense.resample is not None:
             return dense.resample(int(skip_pixels), max_samples)
         # No frame to go back to: the nearest grid of the dense one that is not sparser than asked.
         step = dense.pitch * -(-step // dense.pitch)
-    sub = dense  # every pixel of the dense grid: no copy
+    sub = np.arange(dense.count)  # every pixel of the dense grid
     if step > 1:
         px = dense.pixels
-        sub = dense.subset(np.flatnonzero((px[:, 0] % step == 0) & (px[:, 1] % step == 0)))
+        sub = np.flatnonzero((px[:, 0] % step == 0) & (px[:, 1] % step == 0))
     to_camera = dense.viewpoint - np.asarray(object_centre_m, np.float64)
     to_camera = to_camera / max(float(np.linalg.norm(to_camera)), 1e-12)
-    keep = order_centre_outward(sub.directions, np.asarray(to_camera, np.float64), sub.pixels[:, 0],
-                                sub.pixels[:, 1], max_samples)
-    return sub.subset(keep)
+    keep = order_centre_outward(dense.directions[sub], np.asarray(to_camera, np.float64), dense.pixels[sub, 0],
+                                dense.pixels[sub, 1], max_samples)
+    idx = interleave(sub[keep], bright, max_samples)
+    is_bright = np.isin(idx, bright)
+    if solid is None:
+        return dense.subset(idx, bright=is_bright)
+    return dense.subset(idx, np.where(is_bright, 1.0, (step // dense.pitch) ** 2).astype(np.float32), is_bright)
+
+
+def spread_weights(solid_angle_sr: np.ndarray, bright: np.ndarray, pool_sr: float) -> np.ndarray:
+    """(N,) float32 weights: 1 for the bright samples, one factor for the others, so that their solid
+    angles times it add up to ``pool_sr`` (the solid angle they were chosen from)."""
+    rest = float(np.nansum(np.asarray(solid_angle_sr, np.float64)[~bright]))
+    scale = pool_sr / rest if rest > 0 and pool_sr > 0 else 1.0
+    return np.where(bright, 1.0, max(scale, 1.0)).astype(np.float32)
+
+
+def brightest(dense: Samples, count: int) -> np.ndarray:
+    """Indices (K,), K <= count, of the lights a frame's samples show, brightest first: samples at
+    least BRIGHT_OF_MEDIAN x the median luminance, ranked by energy (luminance x solid angle, or
+    luminance where unknown), each with the samples around it in the image (its 8 neighbours on the
+    pixel grid, ranked with it). The ring matters as much as the light: where a light covers part
+    of a texel, a receiver needs what the rest of the texel shows, and a sparse list rarely has a
+    sample just there, so the light's value would stand for the whole texel."""
+    if count <= 0 or dense.count == 0:
+        return np.zeros(0, np.intp)
+    lum = dense.radiance @ _LUMA
+    cand = np.flatnonzero(lum > BRIGHT_OF_MEDIAN * np.median(lum))
+    if cand.size == 0:
+        return cand
+    energy = lum[cand] if dense.solid_angle_sr is None else lum[cand] * np.nan_to_num(dense.solid_angle_sr[cand])
+    key = energy.astype(np.float32)
+    if dense.pixels is not None:
+        # Every sample gets the energy of the brightest light within one grid step of it.
+        cell = dense.pixels // dense.pitch
+        lo = cell.min(axis=0)
+        h, w = (cell.max(axis=0) - lo + 1)[::-1]
+        grid = np.zeros((h + 2, w + 2), np.float32)
+        grid[cell[cand, 1] - lo[1] + 1, cell[cand, 0] - lo[0] + 1] = key
+        near = cv2.dilate(grid, np.ones((3, 3), np.uint8))[cell[:, 1] - lo[1] + 1, cell[:, 0] - lo[0] + 1]
+        cand = np.flatnonzero(near > 0)
+        key = near[cand]
+    if cand.size > count:
+        part = np.argpartition(-key, count - 1)[:count]
+        cand, key = cand[part], key[part]
+    return cand[np.argsort(-key, kind="stable")]
+
+
+def interleave(base: np.ndarray, bright: np.ndarray, max_samples: int) -> np.ndarray:
+    """``base`` (indices in the list's order) with ``bright`` (indices) taking evenly spaced slots,
+    so that any prefix of the list (the scheduler's cut) keeps their share; duplicates of ``bright``
+    leave ``base``, and the list keeps ``max_samples`` entries at most."""
+    if bright.size == 0:
+        return base[:max_samples]
+    bright = bright[:max_samples]
+    rest = base[~np.isin(base, bright)][: max(0, max_samples - bright.size)]
+    n = rest.size + bright.size
+    slots = np.zeros(n, bool)
+    slots[(np.arange(bright.size) * n) // bright.size] = True
+    out = np.empty(n, np.intp)
+    out[slots] = bright
+    out[~slots] = rest
+    return out

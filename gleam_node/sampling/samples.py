@@ -15,7 +15,8 @@ import numpy as np
 
 from gleam_node.capture.intrinsics import Intrinsics
 
-REJECT_REASONS = ("grazing", "saturated", "reflection_hits_object", "camera_ray_blocked", "no_pose", "object_off_screen")
+REJECT_REASONS = ("grazing", "saturated", "reflection_hits_object", "camera_ray_blocked", "mixed_edge", "no_pose",
+                  "object_off_screen")
 
 
 @dataclass(frozen=True, eq=False)
@@ -27,6 +28,9 @@ class Samples:
     viewpoint: (3,) float64 camera centre in the target frame (m); view_direction: (3,) unit optical axis.
     solid_angle_sr: (N,) float32 solid angle each sample's pixel covers on the direction sphere, or
     None where the sampler does not know it (composition then weighs samples in a texel equally).
+    In a list chosen from a frame (``select_list``): weight (N,) float32, how many times its solid
+    angle each sample counts in a texel's mean (the share of the frame's view it stands for: 1 for
+    itself), and bright (N,) bool, the samples taken for their energy (each stands for itself).
     rejected: object pixels rejected, by reason (``REJECT_REASONS``).
     pitch: the pixel grid's pitch (every pitch-th pixel in x and y, anchored at pixel 0), after any
     thinning. resample: for a frame sampled at pitch > 1, ``resample(skip_pixels, max_samples)``
@@ -44,12 +48,17 @@ class Samples:
     solid_angle_sr: np.ndarray | None = None
     pitch: int = 1
     resample: Callable[[int, int | None], "Samples"] | None = field(default=None, repr=False)
+    weight: np.ndarray | None = None
+    bright: np.ndarray | None = None
 
-    def subset(self, idx: np.ndarray) -> "Samples":
-        """These samples at indices ``idx`` (in that order); the rejection counts stay the frame's."""
+    def subset(self, idx: np.ndarray, weight: np.ndarray | None = None, bright: np.ndarray | None = None) -> "Samples":
+        """These samples at indices ``idx`` (in that order); the rejection counts stay the frame's.
+        ``weight`` / ``bright`` (len(idx),): the subset's own, instead of the picked ones."""
         pick = (lambda a: None if a is None else a[idx])
         return Samples(self.directions[idx], self.radiance[idx], self.capture_time_s, self.viewpoint,
-                       self.view_direction, self.rejected, pick(self.pixels), pick(self.solid_angle_sr), self.pitch)
+                       self.view_direction, self.rejected, pick(self.pixels), pick(self.solid_angle_sr), self.pitch,
+                       weight=pick(self.weight) if weight is None else weight,
+                       bright=pick(self.bright) if bright is None else bright)
 
     @property
     def count(self) -> int:

@@ -46,7 +46,7 @@ def test_centre_list_from_a_thinned_frame_is_the_thesis_grid(shot, pitch, skip_p
     assert dense.pitch == pitch
     assert np.all(dense.pixels % pitch == 0)
     lst = select_list(dense, max_samples=400, order="centre", skip_pixels=skip_pixels,
-                      object_centre_m=target.obj.bounding_centre_m)
+                      object_centre_m=target.obj.bounding_centre_m, bright_share=0.0)
     thesis = sample_frame(frame, pose, target, cam.intrinsics, skip_pixels=skip_pixels, max_samples=400,
                           order="centre")
     assert lst.count == thesis.count == 400

@@ -46,7 +46,7 @@ def test_bound_holds_for_every_preset_and_1_to_16_nodes(name, nodes, uplink, dow
     if s == 0:
         assert LIST_BYTES(1) > b.budget_bytes  # nothing fits, so nothing is sent
         return
-    wire = list_wire_bytes(s, node_id=NODE, target_id=TARGET)
+    wire = list_wire_bytes(s, node_id=NODE, target_id=TARGET, solid_angle_runs=min(s, 16))
     assert b.list_bytes == wire
     usable = scale * (1.0 - headroom)
     assert wire / u_s <= uplink * usable * (1 + 1e-12)
@@ -54,7 +54,7 @@ def test_bound_holds_for_every_preset_and_1_to_16_nodes(name, nodes, uplink, dow
         assert (nodes - 1) * wire / u_s <= downlink * usable * (1 + 1e-12)
     # Maximal: one more sample would break a cap (or exceed the policy's own list).
     if s < policy.samples_per_list:
-        more = list_wire_bytes(s + 1, node_id=NODE, target_id=TARGET)
+        more = list_wire_bytes(s + 1, node_id=NODE, target_id=TARGET, solid_angle_runs=min(s + 1, 16))
         assert more > b.budget_bytes
 
 

@@ -1,0 +1,294 @@
+"""Benchmark: collaboration only helps. Per node SH9 irradiance error, PSNR (log) and dominant-light
+error, alone against collaborating, for the chrome ball and the figurine, 1-4 nodes, with and
+without a node that cannot see its marker, equal and unequal camera gains, in one run.
+
+Each scenario runs the nodes' own update (``gleam_node.runtime.NodeRuntime._update``: capture with
+the bracket, pose, sampling, the list and its scheduler budget, the gain graph, composition) for
+every node in one process, on a fixed scene clock — ``--updates`` updates 200 ms of scene time
+apart — with the demo's cameras and flags (``gleam_demo``: 8-bit, a 3-frame bracket 4 stops apart,
+each node its own exposure and colour gain; ``--bracket 1`` is not used), at the demo's azimuths
+(360 k / N degrees). Lists travel through the real wire codec (``encode_message`` /
+``decode_message``) to every other node at once: an ideal host and link, no losses, no timing, so
+the figures do not depend on the machine's load. "alone" is node 0's camera without peers (the
+demo's lone node). A blind node's camera shows no marker (synthetic ``marker=0``; the figurine
+hides its marker from node 1 at 3 nodes by itself). The truth of a map on the room's reference (a
+node that samples nothing) is the geometric mean of the cameras' true gains (``room_gains``).
+
+Also (``--section mesh``): the mesh path's error by cause — one HDR frame of the figurine at the true
+pose from six azimuths, its own map, with each fix of issue 21 added in turn.
+
+    python3 bench/bench_collab.py [--quick] [--updates 10] [--section collab,mesh] [--targets ball,figurine]
+
+Prints markdown tables. ``--quick``: 3 nodes only, 6 updates.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import dataclasses
+import logging
+import math
+import os
+import pathlib
+import sys
+import tempfile
+import time
+from collections import deque
+from types import SimpleNamespace
+
+for _name in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+    os.environ.setdefault(_name, "1")
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+
+from gleam_demo import demo  # noqa: E402
+from gleam_node.cli import _run_parser, build_config  # noqa: E402
+from gleam_node.runtime import NodeRuntime, _Snapshot  # noqa: E402
+from gleam_node.synthetic import SyntheticCamera, SyntheticConfig  # noqa: E402
+from protocol import decode_message, encode_message  # noqa: E402
+
+TARGETS = {"ball": ROOT / "gleam_node" / "examples" / "target-chrome-ball.toml",
+           "figurine": ROOT / "gleam_node" / "examples" / "target-figurine.toml"}
+SCENE_STEP_S = 0.2  # the default policy's update interval (coverage-4)
+SCENE_START_S = 0.4
+# Done-when of issue 21, per collaborating node against the lone node.
+SH9_SLACK, SH9_MAX, PSNR_SLACK_DB = 0.02, 0.10, 0.5
+
+
+class _Room:
+    """An ideal host: every list published goes through the wire codec to every other node."""
+
+    def __init__(self) -> None:
+        self.inbox: dict[str, list] = {}
+
+    def join(self, node_id: str) -> "_Link":
+        self.inbox[node_id] = []
+        return _Link(node_id, self)
+
+    def deliver(self, sender: str, msg) -> None:
+        frames = encode_message(msg)
+        for node, box in self.inbox.items():
+            if node != sender:
+                box.append(decode_message(frames))
+
+
+class _Link:
+    """What NodeRuntime reads of its HostLink, for one node in a _Room."""
+
+    def __init__(self, node_id: str, room: _Room) -> None:
+        self.node_id, self.room = node_id, room
+        self.joined = True
+        self.endpoint = "in-process"
+        self.send_queue_length = 0
+        self.stats = SimpleNamespace(send_latency_s=deque(), dropped_for_bandwidth=0, host_dropped_lists_for_us=0,
+                                     host_dropped_lists_from_us=0, bytes_sent=0)
+
+    @property
+    def peers(self) -> frozenset[str]:
+        return frozenset(self.room.inbox)
+
+    def publish(self, msg) -> None:
+        self.room.deliver(self.node_id, msg)
+
+    def drain_received(self) -> list:
+        out, self.room.inbox[self.node_id] = self.room.inbox[self.node_id], []
+        return out
+
+
+class _Clock:
+    """The scene clock every camera reads its frames at."""
+
+    def __init__(self) -> None:
+        self.t_s = SCENE_START_S
+        self.epoch_s = time.time() - 3600.0  # capture times an hour ago: never clamped to "now"
+
+
+def _camera(spec: str, clock: _Clock) -> SyntheticCamera:
+    cam = SyntheticCamera(SyntheticConfig.from_options(spec.split(":", 1)[1]))
+    count = iter(range(10**9))
+
+    def read():  # the frame at the scene clock, at the exposure the bracket set
+        return cam.frame_at(clock.t_s, index=next(count), capture_time_s=clock.epoch_s + clock.t_s)
+
+    cam.read = read
+    return cam
+
+
+def _runtime(node_id: str, index: int, azimuth: float, cfg: demo.DemoConfig, clock: _Clock, room: _Room | None,
+             out: pathlib.Path, extra: str = "") -> NodeRuntime:
+    spec = demo._camera_spec(azimuth, cfg, clock.epoch_s, index, room=room is not None) + extra
+    argv = demo._node_argv(node_id, spec, out / node_id, cfg, None, index)
+    config = build_config(_run_parser().parse_args(argv[argv.index("run") + 1:]))
+    config = dataclasses.replace(config, out_dir=None, host=None, kernels="numba")
+    cam = _camera(spec, clock)
+    rt = NodeRuntime(config, camera_opener=lambda: cam)
+    rt._setup_blocking()
+    from gleam_node.scheduler import LinkCaps, Scheduler, wire_size_function
+    from protocol import MAX_SAMPLES_PER_LIST
+
+    rt.scheduler = Scheduler(
+        policy=rt.policy, caps=LinkCaps(uplink_bytes_per_s=config.bandwidth_bytes_per_s,
+                                        downlink_bytes_per_s=config.effective_downlink_bytes_per_s),
+        list_bytes=wire_size_function(node_id=node_id, target_id=rt.target.target_id,
+                                      peers=lambda: () if rt.link is None else tuple(rt.link.peers)),
+        max_samples=MAX_SAMPLES_PER_LIST)
+    rt._stop = asyncio.Event()
+    if room is not None:
+        rt.link = room.join(node_id)
+    return rt
+
+
+def _quality(rt: NodeRuntime) -> dict:
+    if rt.result is None:
+        return {}
+    q = rt._compute_quality(_Snapshot(rt.result, rt._selection, rt._map_time_s, rt._scene_time_s)) or {}
+    return {**q, "sampled": rt._frames_sampled}
+
+
+async def _run(runtimes: list[NodeRuntime], clock: _Clock, updates: int) -> None:
+    for _ in range(updates):
+        for rt in runtimes:
+            await rt._update()
+        clock.t_s += SCENE_STEP_S
+
+
+def scenario(target: str, nodes: int, *, blind: int | None, gains: bool, updates: int,
+             lone: bool = False) -> dict[str, dict]:
+    """Quality per node of one scenario (``lone``: node 0's camera alone, no room)."""
+    cfg = demo.DemoConfig(nodes=nodes, camera_options=f"target={TARGETS[target]}", vary_gain=gains,
+                          include_single=False, serve=False)
+    clock = _Clock()
+    room = None if lone else _Room()
+    with tempfile.TemporaryDirectory() as tmp:
+        azimuths = [360.0 * k / nodes for k in range(nodes)]
+        runtimes = [_runtime("single" if lone else f"node-{k}", k, az, cfg, clock, room, pathlib.Path(tmp),
+                             ",marker=0" if k == blind else "")
+                    for k, az in enumerate(azimuths[:1] if lone else azimuths)]
+        asyncio.run(_run(runtimes, clock, updates))
+        return {rt.config.node_id: _quality(rt) for rt in runtimes}
+
+
+def _pct(x) -> str:
+    return "-" if x is None else f"{100 * x:.1f} %"
+
+
+def _num(x, fmt: str) -> str:
+    return "-" if x is None else format(x, fmt)
+
+
+def collab_table(targets: list[str], node_counts: list[int], updates: int) -> bool:
+    """Print the alone vs collaborating table; True when every row meets issue 21's done-when."""
+    print(f"\n### Collaboration, alone vs collaborating ({updates} updates, scene step {SCENE_STEP_S * 1e3:.0f} ms)\n")
+    print("| target | nodes | blind node | gains | node | samples itself | SH9 error | PSNR (log) dB | light error ° "
+          "| vs alone: SH9, PSNR | meets |")
+    print("|---|---:|---|---|---|---|---:|---:|---:|---|---|")
+    ok_all = True
+    for target in targets:
+        for gains in (False, True):
+            lone = scenario(target, 1, blind=None, gains=gains, updates=updates, lone=True)["single"]
+            g = "unequal" if gains else "equal"
+            print(f"| {target} | 1 | - | {g} | alone | yes | {_pct(lone.get('sh9_irradiance_relative_error'))} "
+                  f"| {_num(lone.get('psnr_log_db'), '.1f')} | {_num(lone.get('dominant_light_error_deg'), '.1f')} "
+                  f"| | |")
+            for n in node_counts:
+                if n < 2:
+                    continue
+                for blind in (None, n - 1):
+                    per = scenario(target, n, blind=blind, gains=gains, updates=updates)
+                    for node, q in sorted(per.items()):
+                        sh9, psnr = q.get("sh9_irradiance_relative_error"), q.get("psnr_log_db")
+                        ok = (sh9 is not None and psnr is not None
+                              and sh9 <= min(lone["sh9_irradiance_relative_error"] + SH9_SLACK, SH9_MAX)
+                              and psnr >= lone["psnr_log_db"] - PSNR_SLACK_DB)
+                        ok_all &= ok
+                        d_sh9 = None if sh9 is None else 100 * (sh9 - lone["sh9_irradiance_relative_error"])
+                        d_psnr = None if psnr is None else psnr - lone["psnr_log_db"]
+                        print(f"| {target} | {n} | {'-' if blind is None else f'node-{blind}'} | {g} | {node} "
+                              f"| {'yes' if q.get('sampled') else 'no'} | {_pct(sh9)} | {_num(psnr, '.1f')} "
+                              f"| {_num(q.get('dominant_light_error_deg'), '.1f')} "
+                              f"| {_num(d_sh9, '+.1f')} pt, {_num(d_psnr, '+.1f')} dB | {'yes' if ok else 'NO'} |")
+                    sys.stdout.flush()
+    return ok_all
+
+
+def mesh_causes_table() -> None:
+    """The figurine's own map from one HDR frame at the true pose, with each fix added in turn."""
+    from gleam_node.capture.camera import open_camera
+    from gleam_node.mapping.compose import compose_cubemap
+    from gleam_node.outputs import metrics
+    from gleam_node.pose.tracking import Pose, estimate_pose
+    from gleam_node.sampling import mesh as meshcast
+    from gleam_node.sampling.frame import sample_frame
+
+    azimuths = (0, 60, 120, 180, 240, 300)
+    steps = [
+        ("before: centre-ray camera, samples as points", dict(pixel_area=0, solid=False, mixed=False, pose="true")),
+        ("+ the camera's pixels average over their area", dict(pixel_area=1, solid=False, mixed=False, pose="true")),
+        ("+ each mesh sample's solid angle", dict(pixel_area=1, solid=True, mixed=False, pose="true")),
+        ("+ pixels beside the object's own reflection rejected", dict(pixel_area=1, solid=True, mixed=True,
+                                                                      pose="true")),
+        ("same, the marker's estimated pose", dict(pixel_area=1, solid=True, mixed=True, pose="estimated")),
+        ("same, a camera that sees facets (flat normals), smooth in the target", dict(
+            pixel_area=1, solid=True, mixed=True, pose="true", flat_camera=True)),
+    ]
+    print("\n### The figurine's own map from one HDR frame, by cause (SH9 irradiance error per azimuth)\n")
+    print("| step | " + " | ".join(f"{a}°" for a in azimuths) + " | mean |")
+    print("|---|" + "---:|" * (len(azimuths) + 1))
+    for name, o in steps:
+        errors = []
+        for az in azimuths:
+            spec = f"synthetic:azimuth={az},fps=0,pixel_area={o['pixel_area']}"
+            cam = open_camera(spec, target_path=TARGETS["figurine"])
+            if o.get("flat_camera"):  # the scene draws a faceted figurine; the target file still says smooth
+                cam.scene.mesh_object = dataclasses.replace(cam.target.obj, smooth_normals=False, _cache={})
+            frame = cam.frame_at(SCENE_START_S)
+            pose = Pose(frame.truth["rvec"], frame.truth["tvec"], True)
+            if o["pose"] == "estimated":
+                pose = estimate_pose(frame, cam.target, cam.intrinsics)
+                if not pose.ok:
+                    errors.append(None)
+                    continue
+            orig = meshcast.cast_mesh
+            meshcast.cast_mesh = lambda *a, **k: orig(*a, **{**k, "mixed_edges": o["mixed"]})
+            try:
+                s = sample_frame(frame, pose, cam.target, cam.intrinsics, order="image")
+            finally:
+                meshcast.cast_mesh = orig
+            res = compose_cubemap(s.directions, s.radiance, face_size=32, radius_texels=2,
+                                  solid_angle_sr=s.solid_angle_sr if o["solid"] else None)
+            errors.append(metrics.sh9_irradiance_relative_error(res.faces, cam.scene.ground_truth_cubemap(32, SCENE_START_S)))
+        known = [e for e in errors if e is not None]
+        print(f"| {name} | " + " | ".join("no pose" if e is None else f"{100 * e:.1f} %" for e in errors)
+              + f" | {100 * float(np.mean(known)):.1f} % |")
+        sys.stdout.flush()
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="3 nodes only, 6 updates")
+    p.add_argument("--updates", type=int, default=None, help="updates per node (default 10; --quick 6)")
+    p.add_argument("--section", default="collab,mesh", help="collab, mesh or both (comma-separated)")
+    p.add_argument("--targets", default="ball,figurine")
+    p.add_argument("--nodes", default=None, help="node counts, e.g. 2,3 (default 2,3,4; --quick 3)")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+    updates = args.updates or (6 if args.quick else 10)
+    counts = [int(x) for x in (args.nodes or ("3" if args.quick else "2,3,4")).split(",")]
+    sections = set(args.section.split(","))
+    t0 = time.perf_counter()
+    ok = True
+    if "collab" in sections:
+        ok = collab_table([t for t in args.targets.split(",") if t], counts, updates)
+    if "mesh" in sections:
+        mesh_causes_table()
+    print(f"\n({time.perf_counter() - t0:.0f} s; every collaborating node within issue 21's bounds: "
+          f"{'yes' if ok else 'no'})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
