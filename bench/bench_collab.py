@@ -25,17 +25,12 @@ Prints markdown tables. ``--quick``: 3 nodes only, 6 updates.
 from __future__ import annotations
 
 import argparse
-import asyncio
 import dataclasses
 import logging
-import math
 import os
 import pathlib
 import sys
-import tempfile
 import time
-from collections import deque
-from types import SimpleNamespace
 
 for _name in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
     os.environ.setdefault(_name, "1")
@@ -46,114 +41,12 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 
 from gleam_demo import demo  # noqa: E402
-from gleam_node.cli import _run_parser, build_config  # noqa: E402
-from gleam_node.runtime import NodeRuntime, _Snapshot  # noqa: E402
-from gleam_node.synthetic import SyntheticCamera, SyntheticConfig  # noqa: E402
-from protocol import decode_message, encode_message  # noqa: E402
+from gleam_demo.inprocess import SCENE_START_S, InProcessRoom  # noqa: E402
 
 TARGETS = {"ball": ROOT / "gleam_node" / "examples" / "target-chrome-ball.toml",
            "figurine": ROOT / "gleam_node" / "examples" / "target-figurine.toml"}
-SCENE_STEP_S = 0.2  # the default policy's update interval (coverage-4)
-SCENE_START_S = 0.4
 # Done-when of issue 21, per collaborating node against the lone node.
 SH9_SLACK, SH9_MAX, PSNR_SLACK_DB = 0.02, 0.10, 0.5
-
-
-class _Room:
-    """An ideal host: every list published goes through the wire codec to every other node."""
-
-    def __init__(self) -> None:
-        self.inbox: dict[str, list] = {}
-
-    def join(self, node_id: str) -> "_Link":
-        self.inbox[node_id] = []
-        return _Link(node_id, self)
-
-    def deliver(self, sender: str, msg) -> None:
-        frames = encode_message(msg)
-        for node, box in self.inbox.items():
-            if node != sender:
-                box.append(decode_message(frames))
-
-
-class _Link:
-    """What NodeRuntime reads of its HostLink, for one node in a _Room."""
-
-    def __init__(self, node_id: str, room: _Room) -> None:
-        self.node_id, self.room = node_id, room
-        self.joined = True
-        self.endpoint = "in-process"
-        self.send_queue_length = 0
-        self.stats = SimpleNamespace(send_latency_s=deque(), dropped_for_bandwidth=0, host_dropped_lists_for_us=0,
-                                     host_dropped_lists_from_us=0, bytes_sent=0)
-
-    @property
-    def peers(self) -> frozenset[str]:
-        return frozenset(self.room.inbox)
-
-    def publish(self, msg) -> None:
-        self.room.deliver(self.node_id, msg)
-
-    def drain_received(self) -> list:
-        out, self.room.inbox[self.node_id] = self.room.inbox[self.node_id], []
-        return out
-
-
-class _Clock:
-    """The scene clock every camera reads its frames at."""
-
-    def __init__(self) -> None:
-        self.t_s = SCENE_START_S
-        self.epoch_s = time.time() - 3600.0  # capture times an hour ago: never clamped to "now"
-
-
-def _camera(spec: str, clock: _Clock) -> SyntheticCamera:
-    cam = SyntheticCamera(SyntheticConfig.from_options(spec.split(":", 1)[1]))
-    count = iter(range(10**9))
-
-    def read():  # the frame at the scene clock, at the exposure the bracket set
-        return cam.frame_at(clock.t_s, index=next(count), capture_time_s=clock.epoch_s + clock.t_s)
-
-    cam.read = read
-    return cam
-
-
-def _runtime(node_id: str, index: int, azimuth: float, cfg: demo.DemoConfig, clock: _Clock, room: _Room | None,
-             out: pathlib.Path, extra: str = "") -> NodeRuntime:
-    spec = demo._camera_spec(azimuth, cfg, clock.epoch_s, index, room=room is not None) + extra
-    argv = demo._node_argv(node_id, spec, out / node_id, cfg, None, index)
-    config = build_config(_run_parser().parse_args(argv[argv.index("run") + 1:]))
-    config = dataclasses.replace(config, out_dir=None, host=None, kernels="numba")
-    cam = _camera(spec, clock)
-    rt = NodeRuntime(config, camera_opener=lambda: cam)
-    rt._setup_blocking()
-    from gleam_node.scheduler import LinkCaps, Scheduler, wire_size_function
-    from protocol import MAX_SAMPLES_PER_LIST
-
-    rt.scheduler = Scheduler(
-        policy=rt.policy, caps=LinkCaps(uplink_bytes_per_s=config.bandwidth_bytes_per_s,
-                                        downlink_bytes_per_s=config.effective_downlink_bytes_per_s),
-        list_bytes=wire_size_function(node_id=node_id, target_id=rt.target.target_id,
-                                      peers=lambda: () if rt.link is None else tuple(rt.link.peers)),
-        max_samples=MAX_SAMPLES_PER_LIST)
-    rt._stop = asyncio.Event()
-    if room is not None:
-        rt.link = room.join(node_id)
-    return rt
-
-
-def _quality(rt: NodeRuntime) -> dict:
-    if rt.result is None:
-        return {}
-    q = rt._compute_quality(_Snapshot(rt.result, rt._selection, rt._map_time_s, rt._scene_time_s)) or {}
-    return {**q, "sampled": rt._frames_sampled}
-
-
-async def _run(runtimes: list[NodeRuntime], clock: _Clock, updates: int) -> None:
-    for _ in range(updates):
-        for rt in runtimes:
-            await rt._update()
-        clock.t_s += SCENE_STEP_S
 
 
 def scenario(target: str, nodes: int, *, blind: int | None, gains: bool, updates: int,
@@ -161,15 +54,12 @@ def scenario(target: str, nodes: int, *, blind: int | None, gains: bool, updates
     """Quality per node of one scenario (``lone``: node 0's camera alone, no room)."""
     cfg = demo.DemoConfig(nodes=nodes, camera_options=f"target={TARGETS[target]}", vary_gain=gains,
                           include_single=False, serve=False)
-    clock = _Clock()
-    room = None if lone else _Room()
-    with tempfile.TemporaryDirectory() as tmp:
-        azimuths = [360.0 * k / nodes for k in range(nodes)]
-        runtimes = [_runtime("single" if lone else f"node-{k}", k, az, cfg, clock, room, pathlib.Path(tmp),
-                             ",marker=0" if k == blind else "")
-                    for k, az in enumerate(azimuths[:1] if lone else azimuths)]
-        asyncio.run(_run(runtimes, clock, updates))
-        return {rt.config.node_id: _quality(rt) for rt in runtimes}
+    room = InProcessRoom(cfg, blind=() if blind is None else (blind,), lone=lone)
+    try:
+        room.run(updates)
+        return {node: room.quality(node) for node in room.nodes}
+    finally:
+        room.close()
 
 
 def _pct(x) -> str:
@@ -182,7 +72,7 @@ def _num(x, fmt: str) -> str:
 
 def collab_table(targets: list[str], node_counts: list[int], updates: int) -> bool:
     """Print the alone vs collaborating table; True when every row meets issue 21's done-when."""
-    print(f"\n### Collaboration, alone vs collaborating ({updates} updates, scene step {SCENE_STEP_S * 1e3:.0f} ms)\n")
+    print(f"\n### Collaboration, alone vs collaborating ({updates} updates of every node, coverage-4, 64 kB/s)\n")
     print("| target | nodes | blind node | gains | node | samples itself | SH9 error | PSNR (log) dB | light error ° "
           "| vs alone: SH9, PSNR | meets |")
     print("|---|---:|---|---|---|---|---:|---:|---:|---|---|")

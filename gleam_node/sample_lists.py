@@ -88,9 +88,9 @@ def list_message(samples, idx: np.ndarray, *, node_id: str, target_id: str, sequ
         bright = np.zeros(samples.count, bool) if samples.bright is None else samples.bright
         weight = weight[idx]
         if even and len(idx) < samples.count:  # the kept ones take over the area of the ones cut
-            rest_area = float(np.nansum(solid[~bright] * samples.weight[~bright])) if samples.weight is not None \
-                else float(np.nansum(solid[~bright]))
-            weight = spread_weights(solid[idx], bright[idx], rest_area)
+            area = solid * (1.0 if samples.weight is None else samples.weight)
+            weight = spread_weights(solid[idx], bright[idx], float(np.nansum(area[~bright])),
+                                    float(np.nansum(area[bright])))
         order, counts, values, weights = group_by_solid_angle(solid[idx], weight)
         if np.all(np.isfinite(values)):
             idx = idx[order]

@@ -283,12 +283,19 @@ def select_list(dense: Samples, *, max_samples: int, order: str, skip_pixels: in
     return dense.subset(idx, np.where(is_bright, 1.0, (step // dense.pitch) ** 2).astype(np.float32), is_bright)
 
 
-def spread_weights(solid_angle_sr: np.ndarray, bright: np.ndarray, pool_sr: float) -> np.ndarray:
-    """(N,) float32 weights: 1 for the bright samples, one factor for the others, so that their solid
-    angles times it add up to ``pool_sr`` (the solid angle they were chosen from)."""
-    rest = float(np.nansum(np.asarray(solid_angle_sr, np.float64)[~bright]))
-    scale = pool_sr / rest if rest > 0 and pool_sr > 0 else 1.0
-    return np.where(bright, 1.0, max(scale, 1.0)).astype(np.float32)
+def spread_weights(solid_angle_sr: np.ndarray, bright: np.ndarray, pool_sr: float,
+                   bright_pool_sr: float | None = None) -> np.ndarray:
+    """(N,) float32 weights: one factor for the samples that are not ``bright``, so that their solid
+    angles times it add up to ``pool_sr`` (the solid angle they were chosen from), and one for the
+    bright ones likewise to ``bright_pool_sr`` (None: 1, each stands for itself). Never below 1."""
+    solid = np.asarray(solid_angle_sr, np.float64)
+
+    def factor(mask, pool):
+        have = float(np.nansum(solid[mask]))
+        return max(pool / have, 1.0) if have > 0 and pool > 0 else 1.0
+
+    bright_factor = 1.0 if bright_pool_sr is None else factor(bright, bright_pool_sr)
+    return np.where(bright, bright_factor, factor(~bright, pool_sr)).astype(np.float32)
 
 
 def brightest(dense: Samples, count: int) -> np.ndarray:

@@ -63,14 +63,21 @@ def area_sampled(shade: Shade, x0: int, y0: int, x1: int, y1: int, edge_ratio: f
         wide = drawn & (footprint_deg > WIDE_FOOTPRINT_DEG)
         n_wide = np.clip(np.ceil(footprint_deg / SUB_RAY_DEG), fine, MAX_FINE)
         rays = np.where(wide, np.maximum(rays, n_wide), rays).astype(np.int64)
-    for n in np.unique(rays[rays > 0]):
+    groups, pxs, pys = [], [], []
+    for n in np.unique(rays[rays > 0]):  # all the refined pixels' rays in one shade() call
         ey, ex = np.nonzero(rays == n)
         o = (np.arange(n) + 0.5) / n - 0.5
         ox, oy = (g.ravel() for g in np.meshgrid(o, o))
-        px = ((ex + x0)[:, None] + ox[None, :]).ravel().astype(np.float64)
-        py = ((ey + y0)[:, None] + oy[None, :]).ravel().astype(np.float64)
-        frgb, fhit = shade(px, py)
-        wts = fhit.reshape(-1, n * n, 1).astype(np.float32)
-        mean = (frgb.reshape(-1, n * n, 3) * wts).sum(axis=1) / np.maximum(wts.sum(axis=1), 1.0)
-        values[ey, ex] = mean
+        pxs.append(((ex + x0)[:, None] + ox[None, :]).ravel().astype(np.float64))
+        pys.append(((ey + y0)[:, None] + oy[None, :]).ravel().astype(np.float64))
+        groups.append((ey, ex, int(n)))
+    if groups:
+        frgb, fhit = shade(np.concatenate(pxs), np.concatenate(pys))
+        start = 0
+        for ey, ex, n in groups:
+            end = start + ey.size * n * n
+            wts = fhit[start:end].reshape(-1, n * n, 1).astype(np.float32)
+            mean = (frgb[start:end].reshape(-1, n * n, 3) * wts).sum(axis=1) / np.maximum(wts.sum(axis=1), 1.0)
+            values[ey, ex] = mean
+            start = end
     return values, drawn

@@ -262,3 +262,19 @@ def test_protocol_package_is_pure():
     code = "import sys, protocol; print(sorted(m for m in ('zmq', 'asyncio', 'cv2', 'protocol.bandwidth') if m in sys.modules))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_list_fields_are_checked():
+    runs = encode_solid_angle_runs([2, 1], [1e-4, 2e-4], [1.0, 3.0])
+    report = encode_gain_report(np.zeros((1, 3)), np.full((1, 3), 0.01))
+    ok = make_list(3, solid_angle_runs=runs, gain_peers=("n2",), gain_report=report)
+    assert decode_message(encode_message(ok)) == ok
+    for kw, reason in ((dict(solid_angle_runs=runs[:-1]), "bad_field"),
+                       (dict(solid_angle_runs=encode_solid_angle_runs([2], [1e-4])), "count_mismatch"),
+                       (dict(gain_peers=("n1",), gain_report=report), "bad_field"),  # the sender itself
+                       (dict(gain_peers=("n2", "n2"), gain_report=report + report), "bad_field"),
+                       (dict(gain_peers=("n2",), gain_report=report[:-4]), "bad_field"),
+                       (dict(gain_peers=("n2",), gain_report=np.full(6, np.nan, "<f4").tobytes()), "non_finite")):
+        with pytest.raises(ProtocolError) as info:
+            make_list(3, **kw)
+        assert info.value.reason == reason, kw

@@ -100,6 +100,43 @@ def test_mesh_path_agrees_with_sphere_within_0_1_deg(scene_frame):
             assert ang.max() < max_deg, (sub, backend)
 
 
+def test_mesh_solid_angles_agree_with_the_spheres(scene_frame):
+    """Each mesh sample's solid angle (the reflected direction's Jacobian over its pixel) against the
+    analytic sphere's (Coddington): an icosphere of the ball gives them per pixel within a few %,
+    in sum within 0.1 %."""
+    cam, frame, pose = scene_frame
+    target = synthetic_target()
+    ref = sample_frame(frame, pose, target, cam.intrinsics)
+    mesh = trimesh.creation.icosphere(subdivisions=5, radius=target.obj.radius_m)
+    mesh.apply_translation(target.obj.centre_m)
+    got = sample_frame(frame, pose, replace(target, obj=MeshObject(mesh)), cam.intrinsics)
+    ia, ib = _match_by_pixel(ref, got)
+    ratio = got.solid_angle_sr[ib] / ref.solid_angle_sr[ia]
+    assert abs(np.median(ratio) - 1) < 0.002 and np.percentile(np.abs(ratio - 1), 98) < 0.06
+    assert abs(got.solid_angle_sr[ib].sum() / ref.solid_angle_sr[ia].sum() - 1) < 0.001
+    # Faceted (flat normals): a plane mirror keeps the beam's solid angle, ~100x smaller here.
+    flat = sample_frame(frame, pose, replace(target, obj=MeshObject(mesh, smooth_normals=False)), cam.intrinsics)
+    k = cam.intrinsics.camera_matrix
+    rays = cam.intrinsics.pixel_rays(flat.pixels[:, 0], flat.pixels[:, 1], np.float64)
+    np.testing.assert_allclose(flat.solid_angle_sr, rays[:, 2] ** 3 / (k[0, 0] * k[1, 1]), rtol=1e-4)
+
+
+def test_solid_angle_kernel_matches_numpy_reference():
+    mesh = trimesh.creation.icosphere(subdivisions=3, radius=1.0)
+    mesh.apply_translation([0.1, -0.2, 5.0])
+    v = np.asarray(mesh.vertices)
+    ids = np.arange(len(mesh.faces))
+    rays = v[mesh.faces].mean(axis=1) + 0.01
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    area = np.full(len(ids), 1e-6)
+    for vn in (np.asarray(mesh.vertex_normals), np.zeros((0, 3))):
+        a = meshcast.reflected_solid_angles(rays, ids, v, mesh.faces, np.asarray(mesh.face_normals), vn, area)
+        b = meshcast.reflected_solid_angles_reference(rays, ids, v, mesh.faces, np.asarray(mesh.face_normals), vn, area)
+        front = np.einsum("ij,ij->i", np.asarray(mesh.face_normals), rays) < 0
+        np.testing.assert_allclose(a[front], b[front], rtol=1e-6)
+        assert np.all(a[front] > 0)
+
+
 def test_raster_kernel_matches_numpy_reference():
     rng = np.random.default_rng(1)
     tri_px = rng.uniform(0, 40, size=(60, 3, 2))
@@ -220,6 +257,17 @@ def test_mesh_rejects_self_reflections_and_blocked_rays(occluder, rays, monkeypa
     assert s.rejected.get("reflection_hits_object", 0) > 20
     if occluder:
         assert s.rejected.get("camera_ray_blocked", 0) > 100
+    # The pixels next to those (their value mixes the object's own image in) are rejected too:
+    # without that rule the same cast keeps exactly those more.
+    assert s.rejected.get("mixed_edge", 0) > 10
+    rot = cv2.Rodrigues(pose.rvec)[0]
+    args = dict(step=1, cos_limit=math.cos(math.radians(80)), saturated=None, to_camera=np.array([0.0, 0.0, 1.0]),
+                max_samples=None)
+    strict = meshcast.cast_mesh(target.obj, rot, pose.tvec, cam.intrinsics, **args)
+    loose = meshcast.cast_mesh(target.obj, rot, pose.tvec, cam.intrinsics, mixed_edges=False, **args)
+    kept = set(zip(strict.xs.tolist(), strict.ys.tolist()))
+    assert kept < set(zip(loose.xs.tolist(), loose.ys.tolist()))
+    assert len(loose.xs) - len(strict.xs) == strict.rejected["mixed_edge"] > 10
     # No kept sample looks into the other ball: its reflected ray from the hit point misses it
     # (checked by brute force, every ray against every triangle, on a random 300 of them).
     pick = np.random.default_rng(0).choice(s.count, size=min(300, s.count), replace=False)

@@ -144,3 +144,25 @@ def test_own_frame_joins_the_selection_in_sorted_node_layout_and_replaces_its_ow
     assert np.isnan(merged.solid_angle_sr[:5]).all() and np.all(merged.solid_angle_sr[5:12] == np.float32(0.01))
     assert np.isnan(merged.solid_angle_sr[12:]).all()
     assert merged.list_count == 4 and merged.newest_age_s == pytest.approx(0.05)
+
+
+def test_solid_angles_and_weights_travel_with_their_lists_and_views_are_found_by_viewpoint():
+    from gleam_node.mapping.store import with_own_frame
+
+    st = SampleStore()
+    d = np.tile([[0.0, 0.0, 1.0]], (4, 1)).astype(np.float32)
+    st.add("a", 1, 10.0, [0, 0, 1], d, np.ones((4, 3)), np.full(4, 1e-4), np.array([1, 5, 5, 5]))
+    st.add("b", 1, 10.0, [1, 0, 0], d[:2], np.ones((2, 3)))  # an older node: no solid angles
+    st.add("a", 2, 10.0, [0, 0.001, 1], d[:1], np.ones((1, 3)), np.full(1, 2e-4), np.ones(1))
+    sel = st.select(10.0, 100, 500)
+    assert sel.per_node_samples == {"a": 5, "b": 2}
+    np.testing.assert_allclose(sel.solid_angle_sr[:5], [2e-4, 1e-4, 1e-4, 1e-4, 1e-4])
+    assert np.isnan(sel.solid_angle_sr[5:]).all()
+    np.testing.assert_array_equal(sel.weight, [1, 1, 5, 5, 5, 1, 1])
+    merged = with_own_frame(sel, "a", d[:3], np.ones((3, 3)), 0.0, np.full(3, 3e-4, np.float32))
+    np.testing.assert_array_equal(merged.weight, [1, 1, 1, 1, 1, 5, 5, 5, 1, 1])  # the frame stands for itself
+    # Lists seen from (nearly) the same place, as the object sees it: a's two, not b's.
+    assert st.lists_seen_from("a", [0, 0, 2], [0, 0, 0], 1.0) == {("a", 1), ("a", 2)}
+    assert st.lists_seen_from("a", [1, 0, 1], [0, 0, 0], 1.0) == set()
+    with pytest.raises(SampleStoreError):
+        st.add("c", 1, 10.0, [0, 0, 1], d, np.ones((4, 3)), weight=np.ones(3))

@@ -47,6 +47,21 @@ def test_lamp_switches_off():
     assert np.abs(cam.frame_at(4.9).image - cam.frame_at(5.1).image).max() > 0.5
 
 
+def test_a_camera_without_its_marker_and_the_rooms_true_gains():
+    """``marker=0``: blank paper, so the pose fails (a node that samples nothing); ``room_gains``:
+    the true gains a map on the room's reference is scored against (their geometric mean)."""
+    cam = SyntheticCamera(SyntheticConfig.from_options(
+        "ldr=0,marker=0,room_gains=node-0@1:1:1/node-1@0.5:2:1/node-2@2"))
+    assert not estimate_pose(cam.frame_at(0.0), synthetic_target(), cam.intrinsics).ok
+    seen = SyntheticCamera(SyntheticConfig(ldr=False))
+    assert estimate_pose(seen.frame_at(0.0), synthetic_target(), seen.intrinsics).ok
+    np.testing.assert_allclose(cam.room_reference_gain(["node-0", "node-1"]), [0.5**0.5, 2**0.5, 1.0], rtol=1e-6)
+    np.testing.assert_allclose(cam.room_reference_gain(["node-2"]), [2.0, 2.0, 2.0])
+    assert cam.room_reference_gain(["node-0", "node-9"]) is None
+    with pytest.raises(ValueError, match="room_gains"):
+        SyntheticConfig.from_options("room_gains=node-0@1:2")
+
+
 def test_exposure_and_noise():
     target = synthetic_target()
     base = SyntheticCamera(SyntheticConfig(ldr=False))

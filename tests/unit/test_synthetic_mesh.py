@@ -46,3 +46,31 @@ def test_target_option_and_errors(tmp_path):
         open_camera("synthetic", target_path=static)
     with pytest.raises(CameraError, match="nope.toml"):
         open_camera("synthetic:target=nope.toml")
+
+
+def _sun_energy_ratio(pixel_area: bool, azimuth: int, solid: bool) -> float:
+    """The sun's energy (within 12 degrees) in the own map of one HDR figurine frame, over the truth's."""
+    from gleam_node.mapping import cubemap
+    from gleam_node.mapping.compose import compose_cubemap
+
+    cam = open_camera(f"synthetic:azimuth={azimuth},fps=0,pixel_area={int(pixel_area)}", target_path=FIGURINE)
+    frame = cam.frame_at(0.4)
+    s = sample_frame(frame, Pose(frame.truth["rvec"], frame.truth["tvec"], True), cam.target, cam.intrinsics)
+    faces = compose_cubemap(s.directions, s.radiance, face_size=32, radius_texels=2,
+                            solid_angle_sr=s.solid_angle_sr if solid else None).faces
+    dirs = cubemap.face_texel_directions(32).reshape(-1, 3)
+    near = dirs @ cam.scene.environment.sun_direction > np.cos(np.radians(12.0))
+    weights = cubemap.texel_solid_angles(32).reshape(-1)[near]
+    luma = np.array([0.2126, 0.7152, 0.0722])
+    truth = cam.scene.ground_truth_cubemap(32, 0.4).reshape(-1, 3)[near] @ luma
+    return float((faces.reshape(-1, 3)[near] @ luma) @ weights / (truth @ weights))
+
+
+def test_mesh_pixels_average_over_their_area_and_samples_keep_the_suns_energy():
+    """The figurine's pixels each reflect 3-7 degrees, about the sun's size: a camera's pixels
+    average the light over that (the synthetic camera now does), and samples that know their solid
+    angle put the sun's energy back where it was. Centre-ray frames sampled as points gave
+    0.58-1.35x of it; these within 10 % at 0 and 60 degrees."""
+    for azimuth in (0, 60):
+        assert abs(_sun_energy_ratio(True, azimuth, True) - 1.0) < 0.10, azimuth
+    assert max(abs(_sun_energy_ratio(False, a, False) - 1.0) for a in (0, 60)) > 0.25
