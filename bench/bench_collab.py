@@ -15,9 +15,10 @@ hides its marker from node 1 at 3 nodes by itself). The truth of a map on the ro
 node that samples nothing) is the geometric mean of the cameras' true gains (``room_gains``).
 
 Also (``--section mesh``): the mesh path's error by cause — one HDR frame of the figurine at the true
-pose from six azimuths, its own map, with each fix of issue 21 added in turn.
+pose from six azimuths, its own map, with each fix of issue 21 added in turn; and (``cost``) what
+composition by views and the synthetic camera's area-averaged mesh pixels cost, A/B in one process.
 
-    python3 bench/bench_collab.py [--quick] [--updates 10] [--section collab,mesh] [--targets ball,figurine]
+    python3 bench/bench_collab.py [--quick] [--updates 10] [--section collab,mesh,cost] [--targets ball,figurine]
 
 Prints markdown tables. ``--quick``: 3 nodes only, 6 updates.
 """
@@ -125,11 +126,12 @@ def mesh_causes_table() -> None:
         ("same, a camera that sees facets (flat normals), smooth in the target", dict(
             pixel_area=1, solid=True, mixed=True, pose="true", flat_camera=True)),
     ]
-    print("\n### The figurine's own map from one HDR frame, by cause (SH9 irradiance error per azimuth)\n")
-    print("| step | " + " | ".join(f"{a}°" for a in azimuths) + " | mean |")
-    print("|---|" + "---:|" * (len(azimuths) + 1))
+    print("\n### The figurine's own map from one HDR frame, by cause (SH9 irradiance error per azimuth; texel "
+          "means, compose_cubemap)\n")
+    print("| step | " + " | ".join(f"{a}°" for a in azimuths) + " | mean | mean PSNR (log) dB |")
+    print("|---|" + "---:|" * (len(azimuths) + 2))
     for name, o in steps:
-        errors = []
+        errors, psnrs = [], []
         for az in azimuths:
             spec = f"synthetic:azimuth={az},fps=0,pixel_area={o['pixel_area']}"
             cam = open_camera(spec, target_path=TARGETS["figurine"])
@@ -150,18 +152,69 @@ def mesh_causes_table() -> None:
                 meshcast.cast_mesh = orig
             res = compose_cubemap(s.directions, s.radiance, face_size=32, radius_texels=2,
                                   solid_angle_sr=s.solid_angle_sr if o["solid"] else None)
-            errors.append(metrics.sh9_irradiance_relative_error(res.faces, cam.scene.ground_truth_cubemap(32, SCENE_START_S)))
+            truth = cam.scene.ground_truth_cubemap(32, SCENE_START_S)
+            errors.append(metrics.sh9_irradiance_relative_error(res.faces, truth))
+            psnrs.append(metrics.psnr(res.faces, truth, log=True))
         known = [e for e in errors if e is not None]
         print(f"| {name} | " + " | ".join("no pose" if e is None else f"{100 * e:.1f} %" for e in errors)
-              + f" | {100 * float(np.mean(known)):.1f} % |")
+              + f" | {100 * float(np.mean(known)):.1f} % | {float(np.mean(psnrs)):.1f} |")
         sys.stdout.flush()
+
+
+def cost_table(repeats: int = 15) -> None:
+    """What the changes cost per update, interleaved A/B in this process (medians, ms)."""
+    import statistics
+
+    from gleam_node.capture.camera import open_camera
+    from gleam_node.mapping.compose import compose_cubemap, compose_views
+
+    print("\n### Cost per update (medians of interleaved runs, ms)\n")
+    print("| what | before | now |")
+    print("|---|---:|---:|")
+    for target in ("ball", "figurine"):
+        room = InProcessRoom(demo.DemoConfig(nodes=3, camera_options=f"target={TARGETS[target]}",
+                                             include_single=False, serve=False))
+        try:
+            room.run(4)
+            sel = room.nodes["node-0"]._selection
+        finally:
+            room.close()
+        nodes = sorted(sel.per_node_samples)
+        old = lambda: compose_cubemap(sel.directions, sel.radiance, face_size=32, radius_texels=2,  # noqa: E731
+                                      solid_angle_sr=sel.solid_angle_sr)
+        new = lambda: compose_views(sel.directions, sel.radiance, [sel.per_node_samples[k] for k in nodes],  # noqa: E731
+                                    face_size=32, radius_texels=2, solid_angle_sr=sel.solid_angle_sr,
+                                    weight=sel.weight, own_view=0)
+        print(f"| composition, {target}, node-0 of 3 ({sel.sample_count} samples): compose_cubemap -> compose_views "
+              f"| {_ab(old, new, repeats)} |")
+    cams = [open_camera(f"synthetic:azimuth=0,fps=0,ldr=1,pixel_area={p}", target_path=TARGETS["figurine"])
+            for p in (0, 1)]
+    print(f"| synthetic figurine frame (640x480): centre rays -> pixels averaged over their area "
+          f"| {_ab(cams[0].read, cams[1].read, repeats)} |")
+    for cam in cams:
+        cam.close()
+
+
+def _ab(a, b, repeats: int) -> str:
+    import statistics
+
+    a(), b()
+    ta, tb = [], []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        a()
+        ta.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        b()
+        tb.append(time.perf_counter() - t)
+    return f"{1e3 * statistics.median(ta):.1f} | {1e3 * statistics.median(tb):.1f}"
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="3 nodes only, 6 updates")
     p.add_argument("--updates", type=int, default=None, help="updates per node (default 10; --quick 6)")
-    p.add_argument("--section", default="collab,mesh", help="collab, mesh or both (comma-separated)")
+    p.add_argument("--section", default="collab,mesh,cost", help="collab, mesh, cost (comma-separated)")
     p.add_argument("--targets", default="ball,figurine")
     p.add_argument("--nodes", default=None, help="node counts, e.g. 2,3 (default 2,3,4; --quick 3)")
     args = p.parse_args(argv)
@@ -175,6 +228,8 @@ def main(argv: list[str] | None = None) -> int:
         ok = collab_table([t for t in args.targets.split(",") if t], counts, updates)
     if "mesh" in sections:
         mesh_causes_table()
+    if "cost" in sections:
+        cost_table()
     print(f"\n({time.perf_counter() - t0:.0f} s; every collaborating node within issue 21's bounds: "
           f"{'yes' if ok else 'no'})")
     return 0

@@ -756,10 +756,10 @@ class NodeRuntime:
                 newest.setdefault(sl.node_id, (sl.sequence, sl.capture_time_s))
             radiance = self.gains.correct(sel, present=self._present_peers, versions=newest)
         if self.policy.composition == "mean":  # each node's samples a view: mapping.compose.compose_views
-            nodes = sorted(sel.per_node_samples)
-            views = np.repeat(np.arange(len(nodes)), [sel.per_node_samples[k] for k in nodes])
+            nodes = sorted(sel.per_node_samples)  # the selection's blocks, in this order
             own_view = nodes.index(self.config.node_id) if self.config.node_id in nodes else None
-            res = compose_views(sel.directions, radiance, views, face_size=self.policy.face_size,
+            res = compose_views(sel.directions, radiance, [sel.per_node_samples[k] for k in nodes],
+                                face_size=self.policy.face_size,
                                 radius_texels=self.policy.radius_texels, backend=self.kernels,
                                 solid_angle_sr=sel.solid_angle_sr, weight=sel.weight, own_view=own_view)
         else:

@@ -389,23 +389,24 @@ def _wide_footprints(row, col, sp, w, face, face_size):
 _BLOCK_SAMPLES = 65536
 
 
-def _texel_means_numpy(d, rad, solid, face_size, centroids=True):
+def _texel_means_numpy(d, rad, solid, face_size, centroids=True, weight=None):
     """The texel sums of _texel_mean_kernel (wsum (2, n), acc (2, n, 5)), grouped as its branches:
     every sample adds to its own texel (a point, a footprint inside its texel, or the own share of
     one at most a texel wide), then the shares of those in the neighbour column, row and diagonal
     texel, then footprints wider than a texel; each sum is one bincount per group, per block of
-    samples. Without ``centroids`` the weighted row and column sums (read only by the IDW) stay 0."""
+    samples. Without ``centroids`` the weighted row and column sums (read only by the IDW) stay 0.
+    ``weight`` (N,): each sample's shares times it."""
     n = 6 * face_size * face_size
     wsum = np.zeros(2 * n)
     acc = np.zeros((2 * n, 5))
     for p0 in range(0, d.shape[0], _BLOCK_SAMPLES):
         block = slice(p0, p0 + _BLOCK_SAMPLES)
         _add_texel_sums(d[block], rad[block], None if solid is None else solid[block], face_size,
-                        5 if centroids else 3, wsum, acc)
+                        5 if centroids else 3, wsum, acc, None if weight is None else weight[block])
     return wsum.reshape(2, n), acc.reshape(2, n, 5)
 
 
-def _add_texel_sums(d, rad, solid, face_size, n_sums, wsum, acc):
+def _add_texel_sums(d, rad, solid, face_size, n_sums, wsum, acc, weight=None):
     """Add one block's sums (the first n_sums of acc's columns) to wsum (2 n,) and acc (2 n, 5)."""
     face, s, t, _ = _face_st_reciprocal(d)
     half = 0.5 * face_size
@@ -460,6 +461,10 @@ def _add_texel_sums(d, rad, solid, face_size, n_sums, wsum, acc):
             for i_t, j_t, a, b in ((sri, j_n, ox_n, oy), (i_n, sci, ox, oy_n), (i_n, j_n, ox_n, oy_n)):
                 groups.append(((base + i_t) * face_size + j_t, scale * (a * b), g))
         w = own_w
+    if weight is not None:
+        m = weight.astype(np.float64)
+        w = w * m
+        groups = [(tx, ww * (m[smp] if isinstance(smp, np.ndarray) else m), smp) for tx, ww, smp in groups]
     cols = (rad[:, 0], rad[:, 1], rad[:, 2], row, col)[:n_sums]
     wsum += np.bincount(key, w, 2 * n)
     for q, c in enumerate(cols):
@@ -489,58 +494,40 @@ def _blend_sets(wsum, acc, texel_sr):
     return total, means
 
 
-def _texel_sums(d, rad, solid, r, radius, backend):
-    """"mean" mode's texel sums (wsum (2, n), acc (2, n, 5)) of the samples, by the backend."""
+def _texel_sums(d, rad, solid, r, radius, backend, weight=None):
+    """"mean" mode's texel sums (wsum (2, n), acc (2, n, 5)) of the samples, by the backend; with
+    ``weight`` (N,) float32, each sample's shares times it."""
     if backend == "numba":
         n_texels = 6 * r * r
         wsum = np.zeros((2, n_texels))
         acc = np.zeros((2, n_texels, 5))
         has = solid is not None
         sol = solid if has else np.zeros(0, np.float32)
-        bad = _kernels()._texel_mean_kernel(d, rad, sol, has, r, _texel_sr_flat(r), wsum, acc, radius > 0)
+        wt = np.zeros(0, np.float32) if weight is None else np.ascontiguousarray(weight, dtype=np.float32)
+        bad = _kernels()._texel_mean_kernel(d, rad, sol, has, r, _texel_sr_flat(r), wsum, acc, radius > 0, wt,
+                                            weight is not None)
         if bad >= 0:
             raise ComposeInputError(f"compose_cubemap: sample {bad} is not finite or its direction is the zero vector")
         return wsum, acc
-    return _texel_means_numpy(d, rad, solid, r, centroids=radius > 0)
+    return _texel_means_numpy(d, rad, solid, r, centroids=radius > 0, weight=weight)
 
 
 def _compose_mean(d, rad, solid, weight, r, radius, backend) -> ComposeResult:
-    if weight is None:
-        wsum, acc = _texel_sums(d, rad, solid, r, radius, backend)
-    else:
-        wsum, acc = _weighted_sums(d, rad, solid, weight, r, radius, backend)[:2]
+    wsum, acc = _texel_sums(d, rad, solid, r, radius, backend, weight)
     return finish_texel_sums(wsum, acc, r, radius, backend, int(d.shape[0]))
-
-
-def _weighted_sums(d, rad, solid, weight, r, radius, backend, evidence=None):
-    """Texel sums with every sample counting ``weight`` x its shares (the sums are linear in each
-    sample's weight: the samples of each weight, a few per list, are summed apart and added
-    scaled), and with ``evidence`` (N,) the weights of a second set of sums, over the same groups:
-    (wsum, acc, evidence wsum or None)."""
-    wsum = acc = ev = None
-    keys = weight if evidence is None else weight.astype(np.float64) * 1e6 + evidence  # (group on both)
-    for key in np.unique(keys):
-        pick = np.flatnonzero(keys == key)
-        ws, ac = _texel_sums(d[pick], rad[pick], None if solid is None else solid[pick], r, radius, backend)
-        value = float(weight[pick[0]])
-        if evidence is not None:
-            e = ws * float(evidence[pick[0]])
-            ev = e if ev is None else ev + e
-        if value != 1.0:
-            ws *= value
-            ac *= value
-        wsum, acc = (ws, ac) if wsum is None else (wsum + ws, acc + ac)
-    return wsum, acc, ev
 
 
 OWN_VIEW_EVIDENCE = 4.0
 
 
-def compose_views(directions: np.ndarray, radiance: np.ndarray, views: np.ndarray, *, face_size: int = 64,
+def compose_views(directions: np.ndarray, radiance: np.ndarray, view_sizes, *, face_size: int = 64,
                   radius_texels: int = 0, backend: str = "numba", solid_angle_sr: np.ndarray | None = None,
                   weight: np.ndarray | None = None, own_view: int | None = None) -> ComposeResult:
-    """"mean"-mode composition of samples from several views (``views`` (N,) int: a node's own frame,
-    each peer's lists): within a view, each texel's mean weighs a sample by ``weight`` (N,) times
+    """"mean"-mode composition of samples from several views, one block of samples each
+    (``view_sizes``: the blocks' sizes in order; a node's own frame, each peer's lists; ``own_view``:
+    the index of the node's own, whose evidence counts OWN_VIEW_EVIDENCE times, since a peer's
+    sample also carries its gain's and its pose's error relative to ours and is older): within a
+    view, each texel's mean weighs a sample by ``weight`` (N,) times
     its shares, as compose_cubemap does (what it stands for of its view: a list that took the bright
     pixels and a fifth of the others weighs the others 5x, so the view's mean stays unbiased); the
     views are then combined texel by texel in proportion to their evidence there, their samples'
@@ -550,33 +537,44 @@ def compose_views(directions: np.ndarray, radiance: np.ndarray, views: np.ndarra
     One view without weights is compose_cubemap(..., weight=resolution_weights(...))."""
     _check_params(face_size, radius_texels, backend, "mean")
     r = int(face_size)
-    d = np.ascontiguousarray(np.asarray(directions, dtype=np.float64))
+    d = np.asarray(directions)
+    d = np.ascontiguousarray(d if d.dtype in (np.float32, np.float64) else d.astype(np.float64))
     rad = np.ascontiguousarray(radiance, dtype=np.float32)
     solid = None if solid_angle_sr is None else np.ascontiguousarray(np.asarray(solid_angle_sr, np.float32).reshape(-1))
     _check_shapes(d, rad, solid)
-    views = np.asarray(views).reshape(-1)
+    sizes = [int(k) for k in view_sizes]
     n = d.shape[0]
-    if views.shape != (n,) or (weight is not None and np.shape(weight) != (n,)):
-        raise ComposeInputError(f"compose_views: views {views.shape} and weight {np.shape(weight)} must be ({n},)")
+    if sum(sizes) != n or min(sizes, default=0) < 0 or (weight is not None and np.shape(weight) != (n,)):
+        raise ComposeInputError(f"compose_views: view sizes adding up to {sum(sizes)} and weight {np.shape(weight)} "
+                                f"must cover the {n} samples")
     w = np.ones(n, np.float32) if weight is None else np.asarray(weight, np.float32)
     if not np.all(np.isfinite(w) & (w > 0)):
         raise ComposeInputError("compose_views: weights must be finite and > 0")
     if n == 0:
         return ComposeResult(np.zeros((6, r, r, 3), np.float32), np.zeros((6, r, r), bool), 0)
+    if backend == "numpy":  # the numpy reference checks what the kernel checks as it goes
+        d, rad = _prepare(d, rad, r, radius_texels, backend, "mean", solid)
     sharp = resolution_weights(d, solid, r)
     sharp = np.ones(n, np.float32) if sharp is None else sharp
     wsum = acc = None
-    for v in np.unique(views):
-        pick = np.flatnonzero(views == v)
-        ws, ac, ev = _weighted_sums(d[pick], rad[pick], None if solid is None else solid[pick], w[pick] * sharp[pick],
-                                    r, int(radius_texels), backend, evidence=sharp[pick])
+    radius = int(radius_texels)
+    starts = np.r_[0, np.cumsum(sizes)]
+    for v, size in enumerate(sizes):
+        if size == 0:
+            continue
+        pick = slice(starts[v], starts[v + 1])
+        sub = (d[pick], rad[pick], None if solid is None else solid[pick])
+        wv, sv = w[pick], sharp[pick]
+        ws, ac = _texel_sums(*sub, r, radius, backend, None if np.all(sv == 1.0) and np.all(wv == 1.0) else wv * sv)
+        # Its evidence: the same shares without the weights (the same sums when it has none).
+        ev = ws.copy() if np.all(wv == 1.0) else _texel_sums(*sub, r, 0, backend, sv)[0]
         # The view's mean (per set), times its evidence.
         if v == own_view:
-            ev = ev * OWN_VIEW_EVIDENCE
+            ev *= OWN_VIEW_EVIDENCE
         scale = np.divide(ev, ws, out=np.zeros_like(ws), where=ws > 0)
-        ac = ac * scale[..., None]
+        ac *= scale[..., None]
         wsum, acc = (ev, ac) if wsum is None else (wsum + ev, acc + ac)
-    return finish_texel_sums(wsum, acc, r, int(radius_texels), backend, n)
+    return finish_texel_sums(wsum, acc, r, radius, backend, n)
 
 
 def finish_texel_sums(wsum: np.ndarray, acc: np.ndarray, r: int, radius: int, backend: str,
@@ -644,7 +642,6 @@ def finish_texel_sums(wsum: np.ndarray, acc: np.ndarray, r: int, radius: int, ba
 # halo and let a blurrier peer widen it (PSNR (log) 32.4 alone, 31.8 with two peers); 3 kept the
 # sharpest view's (33.4 alone, 33.3-33.9 with peers); 6 began to cost the sun's energy (SH9 1.8 %).
 RESOLUTION_POWER = 3
-RESOLUTION_CAP = 1.0
 
 
 def resolution_weights(directions: np.ndarray, solid_angle_sr: np.ndarray | None, face_size: int,
@@ -656,11 +653,15 @@ def resolution_weights(directions: np.ndarray, solid_angle_sr: np.ndarray | None
     decides it. None when every result is 1 (no solid angles, or none wider than its texel)."""
     if solid_angle_sr is None:
         return weight
-    solid = np.asarray(solid_angle_sr, np.float64)
-    f, i, j = cubemap.directions_to_texels(np.asarray(directions, np.float64), face_size)
-    ratio = _texel_sr_flat(face_size)[(f * face_size + i) * face_size + j] / np.where(solid > 0, solid, np.inf)
-    ratio = np.clip(np.nan_to_num(ratio, nan=1.0), 2.0**-20, RESOLUTION_CAP)  # unknown: no change
-    factor = np.exp2(-np.round(-RESOLUTION_POWER * np.log2(ratio))).astype(np.float32)
+    solid = np.asarray(solid_angle_sr, np.float32)
+    texel_sr = _texel_sr_flat(face_size)
+    factor = np.ones(solid.shape, np.float32)
+    # Only a footprint over 2^(1/6) of its texel changes (factors of 2); NaN (unknown) never does.
+    wide = np.flatnonzero(solid > 2.0 ** (1.0 / (2 * RESOLUTION_POWER)) * texel_sr.min())
+    if wide.size:
+        f, i, j = cubemap.directions_to_texels(np.asarray(directions, np.float64)[wide], face_size)
+        ratio = np.minimum(texel_sr[(f * face_size + i) * face_size + j] / solid[wide], 1.0)
+        factor[wide] = np.exp2(-np.round(-RESOLUTION_POWER * np.log2(ratio)))
     out = factor if weight is None else (np.asarray(weight, np.float32) * factor)
     return None if np.all(out == 1.0) else out
 

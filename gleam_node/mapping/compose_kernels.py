@@ -220,8 +220,8 @@ def _split_1d(centre, half, i, last):
 BIN_BLOCK = 256
 # Row stride: not a multiple of 4 KiB, so the rows do not all fall into the same L1 cache sets.
 _S_STRIDE = BIN_BLOCK + 8
-_S_KEY, _S_ROW, _S_COL, _S_TSR, _S_OWN, _S_W1, _S_W2, _S_W3, _S_DJ, _S_DI, _S_WIDE, _S_CROSS = range(12)
-_S_ROWS = 12
+_S_KEY, _S_ROW, _S_COL, _S_TSR, _S_OWN, _S_W1, _S_W2, _S_W3, _S_DJ, _S_DI, _S_WIDE, _S_CROSS, _S_MUL = range(13)
+_S_ROWS = 13
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
@@ -364,9 +364,23 @@ def _texel_weights(sc, sf, has_solid, count, face_size, texel_sr, inv_sr):
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _scatter_shares(sc, rf, count, n_sp, sp_q, n_wide, face_size, wsum, acc, centroids):
+def _weigh_shares(sc, wf, count):
+    # Every share of each sample times its weight wf (count,): the own and neighbour shares here,
+    # the wide footprints' splat through the MUL row.
+    B = _S_STRIDE
+    for q in range(count):
+        m = np.float64(wf[q])
+        sc[_S_OWN * B + q] *= m
+        sc[_S_W1 * B + q] *= m
+        sc[_S_W2 * B + q] *= m
+        sc[_S_W3 * B + q] *= m
+        sc[_S_MUL * B + q] = m
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _scatter_shares(sc, rf, count, n_sp, sp_q, n_wide, face_size, wsum, acc, centroids, has_weight):
     """Add the block's neighbour shares (listed by _own_pass) and its footprints wider than a texel
-    to the sums."""
+    to the sums (with has_weight, each wide one times its MUL row)."""
     B = _S_STRIDE
     u3 = np.uint64(3)
     # Neighbour shares: the column's and the row's always (a 0 where there is none changes no sum,
@@ -389,16 +403,19 @@ def _scatter_shares(sc, rf, count, n_sp, sp_q, n_wide, face_size, wsum, acc, cen
         sp = sc[_S_WIDE * B + q]
         if sp > 0.0:
             key = int(sc[_S_KEY * B + q])
+            w = sp * sc[_S_MUL * B + q] if has_weight else sp
             _splat_footprint(wsum, acc, centroids, key // (face_size * face_size), sc[_S_ROW * B + q],
-                             sc[_S_COL * B + q], sp, sp / sc[_S_TSR * B + q], face_size, rf[3 * q], rf[3 * q + 1],
+                             sc[_S_COL * B + q], w, sp / sc[_S_TSR * B + q], face_size, rf[3 * q], rf[3 * q + 1],
                              rf[3 * q + 2])
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def bin_block(d, radiance, solid, has_solid, start, count, face_size, texel_sr, wsum, acc, scratch):
+def bin_block(d, radiance, solid, has_solid, start, count, face_size, texel_sr, wsum, acc, scratch, weight,
+              has_weight):
     """Add samples start .. start + count (<= BIN_BLOCK) of (d, radiance, solid) to the texel sums,
-    wsum (2 n,) and acc (2 n 5,) flat (_texel_mean_kernel says what they hold). Returns the index
-    of the first non-finite or zero sample (then the sums are partial), or -1."""
+    wsum (2 n,) and acc (2 n 5,) flat (_texel_mean_kernel says what they hold), with has_weight each
+    sample's shares times weight[sample]. Returns the index of the first non-finite or zero sample
+    (then the sums are partial), or -1."""
     sc, sp_q, inv_sr, centroids = scratch
     # Flat views from the block's start: constant strides and offsets >= 0 let LLVM vectorise the loads.
     df = d.reshape(d.size)[3 * start:3 * (start + count)]
@@ -410,12 +427,14 @@ def bin_block(d, radiance, solid, has_solid, start, count, face_size, texel_sr, 
         if bad >= 0:
             return bad
     n_wide = _texel_weights(sc, sf, has_solid, count, face_size, texel_sr, inv_sr)
+    if has_weight:
+        _weigh_shares(sc, weight[start:start + count], count)
     n_sp, bad_r = _own_pass(sc, rf, count, sp_q, wsum, acc, centroids)
     if bad_r != 0.0:
         bad = _first_bad(d, radiance, start, count)
         if bad >= 0:
             return bad
-    _scatter_shares(sc, rf, count, n_sp, sp_q, n_wide, face_size, wsum, acc, centroids)
+    _scatter_shares(sc, rf, count, n_sp, sp_q, n_wide, face_size, wsum, acc, centroids, has_weight)
     return -1
 
 
@@ -423,26 +442,27 @@ def bin_block(d, radiance, solid, has_solid, start, count, face_size, texel_sr, 
 _MEAN_SIG = [
     nb.int64(nb.types.Array(dt, 2, "C", readonly=True), nb.types.Array(nb.float32, 2, "C", readonly=True),
              nb.types.Array(nb.float32, 1, "C", readonly=True), nb.boolean, nb.int64,
-             nb.types.Array(nb.float64, 1, "C", readonly=True), nb.float64[:, ::1], nb.float64[:, :, ::1], nb.boolean)
+             nb.types.Array(nb.float64, 1, "C", readonly=True), nb.float64[:, ::1], nb.float64[:, :, ::1], nb.boolean,
+             nb.types.Array(nb.float32, 1, "C", readonly=True), nb.boolean)
     for dt in (nb.float32, nb.float64)
 ]
 
 
 @nb.njit(_MEAN_SIG, cache=True, nogil=True, error_model="numpy", boundscheck=False, fastmath={"nsz", "contract"})
-def _texel_mean_kernel(d, radiance, solid, has_solid, face_size, texel_sr, wsum, acc, centroids):
+def _texel_mean_kernel(d, radiance, solid, has_solid, face_size, texel_sr, wsum, acc, centroids, weight, has_weight):
     # Face coordinates (the operations of _face_coords_kernel), then add each sample's weight w to
     # set k: k = 0 with w its solid angle, spread over its footprint's texels (_splat_footprint),
     # k = 1 (solid angle unknown: a point sample) with w its texel's solid angle, to its own texel:
     # wsum[k] += w, acc[k, :, 0:3] += w L, and with centroids acc[k, :, 3] += w row, acc[k, :, 4]
-    # += w col (else those stay as they are). Returns the index of the first non-finite or zero
-    # sample, or -1.
+    # += w col (else those stay as they are); with has_weight, w times weight[sample]. Returns the
+    # index of the first non-finite or zero sample, or -1.
     wf = wsum.reshape(wsum.size)
     af = acc.reshape(acc.size)
     scratch = bin_scratch(texel_sr, centroids)
     n = d.shape[0]
     for start in range(0, n, BIN_BLOCK):
         bad = bin_block(d, radiance, solid, has_solid, start, min(BIN_BLOCK, n - start), face_size, texel_sr, wf,
-                        af, scratch)
+                        af, scratch, weight, has_weight)
         if bad >= 0:
             return bad
     return -1

@@ -80,6 +80,7 @@ def _sphere_texel_sums_kernel(image, saturated, u_tab, v_tab, du_tab, dv_tab, j_
     scratch = bin_scratch(texel_sr, centroids)
     g0, g1, g2 = inv_refl[0], inv_refl[1], inv_refl[2]
     no_sat = np.zeros(1, np.bool_)
+    no_weight = np.zeros(1, np.float32)
     n = 0  # samples in the buffer
     base = 0  # index of the buffer's first sample
     grazing = 0
@@ -99,7 +100,7 @@ def _sphere_texel_sums_kernel(image, saturated, u_tab, v_tab, du_tab, dv_tab, j_
         grazing += gr
         o = 0
         while n - o >= BIN_BLOCK:
-            bad = bin_block(bd, br, bs, True, o, BIN_BLOCK, face_size, texel_sr, wf, af, scratch)
+            bad = bin_block(bd, br, bs, True, o, BIN_BLOCK, face_size, texel_sr, wf, af, scratch, no_weight, False)
             if bad >= 0:
                 return base + bad, grazing, sat, base + bad
             o += BIN_BLOCK
@@ -112,7 +113,7 @@ def _sphere_texel_sums_kernel(image, saturated, u_tab, v_tab, du_tab, dv_tab, j_
             n -= o
             base += o
     if n:
-        bad = bin_block(bd, br, bs, True, 0, n, face_size, texel_sr, wf, af, scratch)
+        bad = bin_block(bd, br, bs, True, 0, n, face_size, texel_sr, wf, af, scratch, no_weight, False)
         if bad >= 0:
             return base + bad, grazing, sat, base + bad
     return base + n, grazing, sat, -1

@@ -323,10 +323,21 @@ def test_numpy_texel_sums_equal_the_kernels_in_blocks(monkeypatch, side_texels):
     wsum = np.zeros((2, 6 * face_size * face_size))
     acc = np.zeros((2, 6 * face_size * face_size, 5))
     kernel = compose._kernels()._texel_mean_kernel
-    assert kernel(dirs, rad, solid, True, face_size, compose._texel_sr_flat(face_size), wsum, acc, True) == -1
+    none = np.zeros(0, np.float32)
+    assert kernel(dirs, rad, solid, True, face_size, compose._texel_sr_flat(face_size), wsum, acc, True, none,
+                  False) == -1
     w2 = np.zeros_like(wsum)
     acc2 = np.zeros_like(acc)
-    assert kernel(dirs, rad, solid, True, face_size, compose._texel_sr_flat(face_size), w2, acc2, False) == -1
+    assert kernel(dirs, rad, solid, True, face_size, compose._texel_sr_flat(face_size), w2, acc2, False, none,
+                  False) == -1
+    # Per-sample weights (compose_views): every share times its sample's, in both.
+    weight = rng.choice(np.float32([0.125, 1.0, 6.5]), n)
+    w4, acc4 = np.zeros_like(wsum), np.zeros_like(acc)
+    assert kernel(dirs, rad, solid, True, face_size, compose._texel_sr_flat(face_size), w4, acc4, True, weight,
+                  True) == -1
+    w4_np, acc4_np = compose._texel_means_numpy(dirs, rad, solid, face_size, weight=weight)
+    np.testing.assert_allclose(w4_np, w4, rtol=1e-12, atol=1e-18)
+    np.testing.assert_allclose(acc4_np, acc4, rtol=1e-12, atol=1e-15)
     monkeypatch.setattr(compose, "_BLOCK_SAMPLES", 700)
     w_np, acc_np = compose._texel_means_numpy(dirs, rad, solid, face_size)
     np.testing.assert_allclose(w_np, wsum, rtol=1e-12, atol=1e-18)

@@ -123,7 +123,7 @@ def test_a_peer_map_from_lists_keeps_the_suns_energy():
     rad = np.concatenate([x.radiance for x in lists])
     solid = np.concatenate([x.solid_angle_sr for x in lists])
     weight = np.concatenate([x.weight for x in lists])
-    weighted = compose_views(d, rad, np.zeros(len(d)), face_size=32, radius_texels=2, solid_angle_sr=solid,
+    weighted = compose_views(d, rad, [len(d)], face_size=32, radius_texels=2, solid_angle_sr=solid,
                              weight=weight)
     assert abs(_energy(weighted.faces, _sun(cam)) / _energy(full.faces, _sun(cam)) - 1) < 0.05
 
@@ -134,9 +134,9 @@ def test_compose_views_of_one_view_is_compose_cubemap_sharpest_first():
     assert sharp is not None and sharp.min() < 0.5 and np.median(sharp) == 1.0  # only the rim's wide pixels
     a = compose_cubemap(dense.directions, dense.radiance, face_size=32, radius_texels=2,
                         solid_angle_sr=dense.solid_angle_sr, weight=sharp)
-    b = compose_views(dense.directions, dense.radiance, np.zeros(dense.count), face_size=32, radius_texels=2,
+    b = compose_views(dense.directions, dense.radiance, [dense.count], face_size=32, radius_texels=2,
                       solid_angle_sr=dense.solid_angle_sr, backend="numba")
-    c = compose_views(dense.directions, dense.radiance, np.zeros(dense.count), face_size=32, radius_texels=2,
+    c = compose_views(dense.directions, dense.radiance, [dense.count], face_size=32, radius_texels=2,
                       solid_angle_sr=dense.solid_angle_sr, backend="numpy")
     np.testing.assert_allclose(b.faces, a.faces, rtol=1e-5, atol=1e-7)
     np.testing.assert_allclose(c.faces, b.faces, rtol=2e-4, atol=1e-6)
@@ -151,14 +151,14 @@ def test_a_weight_is_that_many_copies_and_views_combine_by_evidence():
     solid = np.full(400, 1e-4, np.float32)
     w = np.where(np.arange(400) % 2 == 0, 2.0, 1.0).astype(np.float32)
     twice = np.concatenate([np.arange(400), np.flatnonzero(w == 2.0)])
-    a = compose_views(d, rad, np.zeros(400), face_size=16, solid_angle_sr=solid, weight=w)
-    b = compose_views(d[twice], rad[twice], np.zeros(len(twice)), face_size=16, solid_angle_sr=solid[twice])
+    a = compose_views(d, rad, [400], face_size=16, solid_angle_sr=solid, weight=w)
+    b = compose_views(d[twice], rad[twice], [len(twice)], face_size=16, solid_angle_sr=solid[twice])
     np.testing.assert_allclose(a.faces, b.faces, rtol=1e-5)
     # Two views of one direction: a dense one (10 pixels) and a list's sample standing for 10: the
     # texel takes them by their evidence, 10 : 1, not by what the sample stands for.
     dd = np.tile([[0.0, 0.0, 1.0]], (11, 1))
     rr = np.array([[1.0, 1.0, 1.0]] * 10 + [[12.0, 12.0, 12.0]], np.float32)
-    views = np.array([0] * 10 + [1])
+    views = [10, 1]
     out = compose_views(dd, rr, views, face_size=16, solid_angle_sr=np.full(11, 1e-4, np.float32),
                         weight=np.array([1.0] * 10 + [10.0], np.float32))
     centre = out.faces[4, 7:9, 7:9].max()
