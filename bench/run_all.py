@@ -14,6 +14,8 @@ Sections (NAME for --only in brackets):
 - [relay]    relay throughput and latency against a bare ZeroMQ proxy (bench_relay.py)
 - [nodes]    coverage and error against the number of nodes (1-6) under the 64 kB/s cap, each a
              real gleam-demo run (host + N node processes on loopback) of --nodes-seconds
+- [collab]   alone vs collaborating for the ball and the figurine, 1-4 nodes, with a blind node,
+             equal and unequal gains; the mesh path's error by cause (bench_collab.py)
 - [sampling] the sampling module's benchmark (bench_sampling.py)
 - [compose]  the composition module's benchmark (bench_compose.py)
 
@@ -43,7 +45,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 BENCH = ROOT / "bench"
-SECTIONS = ("presets", "figure41", "bytes", "relay", "nodes", "sampling", "compose", "startup", "skylibs")
+SECTIONS = ("presets", "figure41", "bytes", "relay", "nodes", "collab", "sampling", "compose", "startup", "skylibs")
 GLEAM_BYTES_PER_SAMPLE = 16  # Unity CubemapFace (4) + two float32 face coordinates (8) + Color32 (4)
 THESIS_BANDWIDTH_BYTES_PER_S = 64_000.0
 SCRIPT_TIMEOUT_S = 900.0
@@ -154,8 +156,9 @@ def bytes_per_sample() -> str:
         f"Sample block: {BYTES_PER_SAMPLE} B/sample (oct16 direction + RGB9E5). Wire = topic and body "
         "frames plus ZMTP frame headers, node id `node-0`, target `synthetic-ball`.",
         "",
-        "| samples per list | encoded frames B | wire B (exact) | B/sample | GLEAM B/sample | saving |",
-        "|---:|---:|---:|---:|---:|---:|",
+        "| samples per list | encoded frames B | wire B (exact) | B/sample | with solid-angle runs and a 2-peer "
+        "gain report, B/sample | GLEAM B/sample | saving |",
+        "|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for n in (100, 400, 800, 2000, 4000):
         d = rng.normal(size=(n, 3))
@@ -166,8 +169,10 @@ def bytes_per_sample() -> str:
                          block=block)
         frames = sum(len(f) for f in encode_message(msg))
         wire = list_wire_bytes(n, node_id="node-0", target_id="synthetic-ball")
-        lines.append(f"| {n} | {frames} | {wire} | {wire / n:.2f} | {GLEAM_BYTES_PER_SAMPLE} | "
-                     f"{GLEAM_BYTES_PER_SAMPLE / (wire / n):.2f}× |")
+        full = list_wire_bytes(n, node_id="node-0", target_id="synthetic-ball", solid_angle_runs=16,
+                               gain_peers=("node-1", "node-2"))  # what a node sends (gleam_node.sample_lists)
+        lines.append(f"| {n} | {frames} | {wire} | {wire / n:.2f} | {full / n:.2f} | {GLEAM_BYTES_PER_SAMPLE} | "
+                     f"{GLEAM_BYTES_PER_SAMPLE / (full / n):.2f}× |")
     return "\n".join(lines) + "\n"
 
 
@@ -234,6 +239,7 @@ def main(argv=None) -> int:
         "bench_compose.py": ["--quick"],
         "bench_startup.py": ["--repeats", "2"],
         "bench_skylibs.py": ["--sizes", "256", "--repeats", "3", "--cli-repeats", "1"],
+        "bench_collab.py": ["--quick"],
     }
 
     def script(name: str):
@@ -261,6 +267,7 @@ def main(argv=None) -> int:
         "bytes": "Bytes per sample on the wire",
         "relay": "Relay throughput: gleam-host vs a bare ZeroMQ proxy",
         "nodes": "Coverage and error against the number of nodes (64 kB/s cap)",
+        "collab": "Collaboration only helps: alone vs collaborating, ball and figurine",
         "sampling": "Sampling module (marker detection + sampling per frame)",
         "compose": "Composition module",
         "startup": "Start-up: cold and warm",
@@ -272,6 +279,7 @@ def main(argv=None) -> int:
         "bytes": lambda: (True, bytes_per_sample()),
         "relay": script("bench_relay.py"),
         "nodes": lambda: (True, nodes_sweep(args.nodes_seconds, args.max_nodes, args.policy)),
+        "collab": script("bench_collab.py"),
         "sampling": script("bench_sampling.py"),
         "compose": script("bench_compose.py"),
         "startup": script("bench_startup.py"),

@@ -21,6 +21,7 @@ numpy), so tests that sample these frames compare two implementations.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from gleam_node.capture.intrinsics import Intrinsics
@@ -56,19 +57,21 @@ def draw_mesh(image: np.ndarray, obj: MeshObject, reflectance: np.ndarray, envir
     scale = max(obj.bounding_radius_m, 1e-6)
     refl_rgb = np.asarray(reflectance, np.float32)
 
-    def trace(px: np.ndarray, py: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(rgb (M, 3), hit (M,), reflected direction (M, 3), NaN off the reflective mesh) of the rays
-        through continuous pixel positions."""
+    def trace(px: np.ndarray, py: np.ndarray, may_see_itself: np.ndarray | None = None):
+        """(rgb (M, 3), hit (M,), reflected direction (M, 3), NaN off the reflective mesh, again (M,):
+        the reflection hits the object) of the rays through continuous pixel positions; only the rays
+        ``may_see_itself`` (M,) (default all) are traced again after the reflection."""
         rays = np.stack([px, py, np.ones_like(px)], axis=-1) @ kinv.T
         rays = (rays / np.linalg.norm(rays, axis=1, keepdims=True)) @ rot  # target frame, unit
         ids = np.asarray(prep.rays.intersects_first(np.broadcast_to(eye, rays.shape), rays), dtype=np.int64)
         rgb = np.zeros((px.size, 3), np.float32)
         out_dir = np.full((px.size, 3), np.nan)
         hit = ids >= 0
+        seen_again = np.zeros(px.size, bool)
         rgb[hit & (ids >= prep.n_reflective)] = OCCLUDER_RGB
         mirror = np.flatnonzero(hit & (ids < prep.n_reflective))
         if mirror.size == 0:
-            return rgb, hit, out_dir
+            return rgb, hit, out_dir, seen_again
         ids_m, d = ids[mirror], rays[mirror]
         tri = prep.faces[ids_m]
         a, b, c = (prep.vertices[tri[:, k]] for k in range(3))
@@ -89,24 +92,38 @@ def draw_mesh(image: np.ndarray, obj: MeshObject, reflectance: np.ndarray, envir
             normal = fn
         refl = d - 2.0 * np.einsum("ij,ij->i", d, normal)[:, None] * normal
         refl /= np.linalg.norm(refl, axis=1, keepdims=True)
-        again = np.asarray(prep.rays.intersects_any(p + 1e-5 * scale * (refl + fn), refl), dtype=bool)
+        again = np.zeros(mirror.size, bool)
+        test = np.arange(mirror.size) if may_see_itself is None else np.flatnonzero(may_see_itself[mirror])
+        if test.size:
+            origins = p[test] + 1e-5 * scale * (refl[test] + fn[test])
+            again[test] = np.asarray(prep.rays.intersects_any(origins, refl[test]), dtype=bool)
         colour = environment.radiance(refl, time_s) * refl_rgb
         colour[again] = SELF_REFLECTION_RGB
         rgb[mirror] = colour
         out_dir[mirror] = refl
-        return rgb, hit, out_dir
+        seen_again[mirror] = again
+        return rgb, hit, out_dir, seen_again
 
+    h, w = y1 - y0, x1 - x0
     ys, xs = np.mgrid[y0:y1, x0:x1].astype(np.float64)
-    rgb, hit, refl = trace(xs.ravel(), ys.ravel())
+    rgb, hit, refl, again = trace(xs.ravel(), ys.ravel())
     if not np.any(hit):
         return
     footprint = None
     if pixel_area:
-        footprint = _footprint_deg(refl.reshape(y1 - y0, x1 - x0, 3))
+        footprint = _footprint_deg(refl.reshape(h, w, 3))
         footprint *= _light_in_reach(environment, time_s, refl, rgb, footprint.ravel(), refl_rgb).reshape(footprint.shape)
-    values, drawn = area_sampled(lambda px, py: trace(px, py)[:2], x0, y0, x1, y1,
-                                 edge_ratio=MESH_EDGE_RATIO if pixel_area else np.inf, centre=(rgb, hit),
-                                 footprint_deg=footprint, fine=MESH_FINE)
+    # A pixel's sub-rays are traced past the mirror only where the pixel or a neighbour sees the
+    # object itself (self-reflected patches are wider than a pixel): that halves the rays.
+    near_again = cv2.dilate(again.reshape(h, w).astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+
+    def shade(px: np.ndarray, py: np.ndarray):
+        ix = np.clip(np.floor(px + 0.5).astype(np.int64) - x0, 0, w - 1)
+        iy = np.clip(np.floor(py + 0.5).astype(np.int64) - y0, 0, h - 1)
+        return trace(px, py, near_again[iy, ix])[:2]
+
+    values, drawn = area_sampled(shade, x0, y0, x1, y1, edge_ratio=MESH_EDGE_RATIO if pixel_area else np.inf,
+                                 centre=(rgb, hit), footprint_deg=footprint, fine=MESH_FINE)
     region = image[y0:y1, x0:x1]
     region[drawn] = values[drawn]
 
@@ -122,17 +139,34 @@ def _light_in_reach(environment, time_s: float, refl: np.ndarray, rgb: np.ndarra
     out = np.zeros(refl.shape[0], bool)
     if wide.size == 0:
         return out
-    dirs = cubemap.face_texel_directions(_LIGHT_FACE).reshape(-1, 3)
-    lum = environment.radiance(dirs, time_s) @ _LUMA
-    bright = lum > _LIGHT_OF_MEDIAN * np.median(lum)
-    if not np.any(bright):
+    dirs, lum = _lights(environment, time_s)
+    if not lum.size:
         return out
     reach = np.radians(footprint_deg[wide] * (0.5 * np.sqrt(2.0)) + 90.0 / _LIGHT_FACE)
-    cos = refl[wide] @ dirs[bright].T  # (wide, lights)
-    light = np.where(cos >= np.cos(reach)[:, None], lum[bright][None, :], 0.0).max(axis=1)
+    cos = refl[wide] @ dirs.T  # (wide, lights)
+    light = np.where(cos >= np.cos(reach)[:, None], lum[None, :], 0.0).max(axis=1)
     own = (rgb[wide] @ _LUMA) / max(float(reflectance @ _LUMA), 1e-6)  # the environment's scale
     out[wide] = light > EDGE_RATIO * np.maximum(own, 1e-6)
     return out
+
+
+_LIGHTS_CACHE: dict = {}
+
+
+def _lights(environment, time_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """The environment's light texels (directions (K, 3), luminance (K,)) at time_s, found again once
+    per scene second (a lamp that switches off is still searched for up to a second later: a few
+    more pixels averaged, no other difference)."""
+    key = (id(environment), int(np.floor(time_s)))
+    found = _LIGHTS_CACHE.get(key)
+    if found is None or found[0] is not environment:
+        dirs = cubemap.face_texel_directions(_LIGHT_FACE).reshape(-1, 3)
+        lum = environment.radiance(dirs, time_s) @ _LUMA
+        bright = lum > _LIGHT_OF_MEDIAN * np.median(lum)
+        found = (environment, dirs[bright], lum[bright])
+        _LIGHTS_CACHE.clear()  # one entry: the scene's current second
+        _LIGHTS_CACHE[key] = found
+    return found[1], found[2]
 
 
 def _footprint_deg(refl: np.ndarray) -> np.ndarray:
