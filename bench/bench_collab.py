@@ -51,10 +51,10 @@ SH9_SLACK, SH9_MAX, PSNR_SLACK_DB = 0.02, 0.10, 0.5
 
 
 def scenario(target: str, nodes: int, *, blind: int | None, gains: bool, updates: int,
-             lone: bool = False) -> dict[str, dict]:
+             lone: bool = False, environment: pathlib.Path | None = None) -> dict[str, dict]:
     """Quality per node of one scenario (``lone``: node 0's camera alone, no room)."""
     cfg = demo.DemoConfig(nodes=nodes, camera_options=f"target={TARGETS[target]}", vary_gain=gains,
-                          include_single=False, serve=False)
+                          include_single=False, serve=False, environment=environment)
     room = InProcessRoom(cfg, blind=() if blind is None else (blind,), lone=lone)
     try:
         room.run(updates)
@@ -71,16 +71,19 @@ def _num(x, fmt: str) -> str:
     return "-" if x is None else format(x, fmt)
 
 
-def collab_table(targets: list[str], node_counts: list[int], updates: int) -> bool:
+def collab_table(targets: list[str], node_counts: list[int], updates: int,
+                 environment: pathlib.Path | None = None, gain_cases=(False, True)) -> bool:
     """Print the alone vs collaborating table; True when every row meets issue 21's done-when."""
-    print(f"\n### Collaboration, alone vs collaborating ({updates} updates of every node, coverage-4, 64 kB/s)\n")
+    scene = f", environment {environment.name}" if environment else ""
+    print(f"\n### Collaboration, alone vs collaborating ({updates} updates of every node, coverage-4, 64 kB/s{scene})\n")
     print("| target | nodes | blind node | gains | node | samples itself | SH9 error | PSNR (log) dB | light error ° "
           "| vs alone: SH9, PSNR | meets |")
     print("|---|---:|---|---|---|---|---:|---:|---:|---|---|")
     ok_all = True
     for target in targets:
-        for gains in (False, True):
-            lone = scenario(target, 1, blind=None, gains=gains, updates=updates, lone=True)["single"]
+        for gains in gain_cases:
+            lone = scenario(target, 1, blind=None, gains=gains, updates=updates, lone=True,
+                            environment=environment)["single"]
             g = "unequal" if gains else "equal"
             print(f"| {target} | 1 | - | {g} | alone | yes | {_pct(lone.get('sh9_irradiance_relative_error'))} "
                   f"| {_num(lone.get('psnr_log_db'), '.1f')} | {_num(lone.get('dominant_light_error_deg'), '.1f')} "
@@ -89,7 +92,7 @@ def collab_table(targets: list[str], node_counts: list[int], updates: int) -> bo
                 if n < 2:
                     continue
                 for blind in (None, n - 1):
-                    per = scenario(target, n, blind=blind, gains=gains, updates=updates)
+                    per = scenario(target, n, blind=blind, gains=gains, updates=updates, environment=environment)
                     for node, q in sorted(per.items()):
                         sh9, psnr = q.get("sh9_irradiance_relative_error"), q.get("psnr_log_db")
                         ok = (sh9 is not None and psnr is not None
@@ -217,6 +220,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--section", default="collab,mesh,cost", help="collab, mesh, cost (comma-separated)")
     p.add_argument("--targets", default="ball,figurine")
     p.add_argument("--nodes", default=None, help="node counts, e.g. 2,3 (default 2,3,4; --quick 3)")
+    p.add_argument("--environment", type=pathlib.Path, default=None,
+                   help="an HDRI lights the scene (as gleam-demo --environment) instead of the procedural room")
+    p.add_argument("--gains", default="equal,unequal", help="equal, unequal or both")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     updates = args.updates or (6 if args.quick else 10)
@@ -225,7 +231,8 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     ok = True
     if "collab" in sections:
-        ok = collab_table([t for t in args.targets.split(",") if t], counts, updates)
+        ok = collab_table([t for t in args.targets.split(",") if t], counts, updates, args.environment,
+                          [g == "unequal" for g in args.gains.split(",")])
     if "mesh" in sections:
         mesh_causes_table()
     if "cost" in sections:
