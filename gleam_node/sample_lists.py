@@ -70,13 +70,14 @@ def group_by_solid_angle(solid_angle_sr: np.ndarray, weight: np.ndarray | None =
 
 
 def list_message(samples, idx: np.ndarray, *, node_id: str, target_id: str, sequence: int, max_age_ms: int,
-                 report=None, even: bool = True):
+                 report=None, even: bool = True, keep_last: int = 0):
     """The SampleList of ``samples`` (a list from sampling.frame.select_list) at indices ``idx``
     (the scheduler's cut, in the order chosen), grouped by solid angle when the samples know
     theirs, with ``report`` (mapping.gains.GainReport) when given. ``even``: the cut thins the list
     evenly (a spread list's prefix, a stride), so the samples it keeps but for the bright ones stand
     for the ones it drops too (their weights grow: ``sampling.frame.spread_weights``); else (the
-    head of a centre-out list) each still stands for its own cell."""
+    head of a centre-out list) each still stands for its own cell. ``keep_last``: the list's last
+    samples stay last (grouped among themselves: a tail the receiver reads as such)."""
     from gleam_node.sampling.frame import spread_weights
     from protocol import SAMPLE_ENCODING, SampleList, encode_gain_report, encode_samples, encode_solid_angle_runs
 
@@ -91,7 +92,7 @@ def list_message(samples, idx: np.ndarray, *, node_id: str, target_id: str, sequ
             area = solid * (1.0 if samples.weight is None else samples.weight)
             weight = spread_weights(solid[idx], bright[idx], float(np.nansum(area[~bright])),
                                     float(np.nansum(area[bright])))
-        order, counts, values, weights = group_by_solid_angle(solid[idx], weight)
+        order, counts, values, weights = group_by_solid_angle(solid[idx], weight, keep_last=min(keep_last, len(idx) - 1))
         if np.all(np.isfinite(values)):
             idx = idx[order]
             runs = encode_solid_angle_runs(counts, values, weights)

@@ -517,6 +517,10 @@ def _compose_mean(d, rad, solid, weight, r, radius, backend) -> ComposeResult:
     return finish_texel_sums(wsum, acc, r, radius, backend, int(d.shape[0]))
 
 
+# The node's own view counts this many times its evidence beside its peers' (compose_views).
+# Measured (bench_collab.py, 3 nodes, PSNR (log) against node 0 alone): 1 let a blurrier peer's sun
+# into the ball maps of the sharper nodes (-0.8 dB); 16 kept a node with the blurrier view to its own
+# (-1.1 dB); 4 kept both within 0.4 dB, the figurine's within 0.25 dB.
 OWN_VIEW_EVIDENCE = 4.0
 
 
@@ -527,9 +531,9 @@ def compose_views(directions: np.ndarray, radiance: np.ndarray, view_sizes, *, f
     (``view_sizes``: the blocks' sizes in order; a node's own frame, each peer's lists; ``own_view``:
     the index of the node's own, whose evidence counts OWN_VIEW_EVIDENCE times, since a peer's
     sample also carries its gain's and its pose's error relative to ours and is older): within a
-    view, each texel's mean weighs a sample by ``weight`` (N,) times
-    its shares, as compose_cubemap does (what it stands for of its view: a list that took the bright
-    pixels and a fifth of the others weighs the others 5x, so the view's mean stays unbiased); the
+    view, each texel's mean weighs a sample by ``weight`` (N,) times its shares, as compose_cubemap
+    does (what it stands for of its view: a list that took the bright pixels and a fifth of the
+    others weighs the others 5x, so the view's mean stays unbiased); the
     views are then combined texel by texel in proportion to their evidence there, their samples'
     shares alone (a view's sparse list counts for the pixels it sent, not for those it stands for,
     beside a dense frame of the same texel). In both, every share is scaled by its sample's
