@@ -38,6 +38,10 @@ Definitions (shared exactly by the numba kernels and the numpy reference):
   few samples fell (0.7–1.15x of the truth in one frame of the demo's ball); spread over what it
   covers, the sun keeps its energy (within a few %). Samples of unknown solid angle are points in
   their own texel, weighted by its solid angle.
+- **Weights**: a sample may count ``weight`` times its shares (a peer's list that took a fifth of
+  its view's pixels stands for the rest too: weight 5; the pixels it took for their brightness
+  stand for themselves: 1), so a texel's mean weighs views by the area they cover, however sparsely
+  they were sent; where a sample lands stays its own footprint's.
 """
 
 from __future__ import annotations
@@ -385,23 +389,24 @@ def _wide_footprints(row, col, sp, w, face, face_size):
 _BLOCK_SAMPLES = 65536
 
 
-def _texel_means_numpy(d, rad, solid, face_size, centroids=True):
+def _texel_means_numpy(d, rad, solid, face_size, centroids=True, weight=None):
     """The texel sums of _texel_mean_kernel (wsum (2, n), acc (2, n, 5)), grouped as its branches:
     every sample adds to its own texel (a point, a footprint inside its texel, or the own share of
     one at most a texel wide), then the shares of those in the neighbour column, row and diagonal
     texel, then footprints wider than a texel; each sum is one bincount per group, per block of
-    samples. Without ``centroids`` the weighted row and column sums (read only by the IDW) stay 0."""
+    samples. Without ``centroids`` the weighted row and column sums (read only by the IDW) stay 0.
+    ``weight`` (N,): each sample's shares times it."""
     n = 6 * face_size * face_size
     wsum = np.zeros(2 * n)
     acc = np.zeros((2 * n, 5))
     for p0 in range(0, d.shape[0], _BLOCK_SAMPLES):
         block = slice(p0, p0 + _BLOCK_SAMPLES)
         _add_texel_sums(d[block], rad[block], None if solid is None else solid[block], face_size,
-                        5 if centroids else 3, wsum, acc)
+                        5 if centroids else 3, wsum, acc, None if weight is None else weight[block])
     return wsum.reshape(2, n), acc.reshape(2, n, 5)
 
 
-def _add_texel_sums(d, rad, solid, face_size, n_sums, wsum, acc):
+def _add_texel_sums(d, rad, solid, face_size, n_sums, wsum, acc, weight=None):
     """Add one block's sums (the first n_sums of acc's columns) to wsum (2 n,) and acc (2 n, 5)."""
     face, s, t, _ = _face_st_reciprocal(d)
     half = 0.5 * face_size
@@ -456,6 +461,10 @@ def _add_texel_sums(d, rad, solid, face_size, n_sums, wsum, acc):
             for i_t, j_t, a, b in ((sri, j_n, ox_n, oy), (i_n, sci, ox, oy_n), (i_n, j_n, ox_n, oy_n)):
                 groups.append(((base + i_t) * face_size + j_t, scale * (a * b), g))
         w = own_w
+    if weight is not None:
+        m = weight.astype(np.float64)
+        w = w * m
+        groups = [(tx, ww * (m[smp] if isinstance(smp, np.ndarray) else m), smp) for tx, ww, smp in groups]
     cols = (rad[:, 0], rad[:, 1], rad[:, 2], row, col)[:n_sums]
     wsum += np.bincount(key, w, 2 * n)
     for q, c in enumerate(cols):
@@ -485,20 +494,91 @@ def _blend_sets(wsum, acc, texel_sr):
     return total, means
 
 
-def _compose_mean(d, rad, solid, r, radius, backend) -> ComposeResult:
-    n_texels = 6 * r * r
-    kernels = _kernels() if backend == "numba" else None
+def _texel_sums(d, rad, solid, r, radius, backend, weight=None):
+    """"mean" mode's texel sums (wsum (2, n), acc (2, n, 5)) of the samples, by the backend; with
+    ``weight`` (N,) float32, each sample's shares times it."""
     if backend == "numba":
+        n_texels = 6 * r * r
         wsum = np.zeros((2, n_texels))
         acc = np.zeros((2, n_texels, 5))
         has = solid is not None
         sol = solid if has else np.zeros(0, np.float32)
-        bad = kernels._texel_mean_kernel(d, rad, sol, has, r, _texel_sr_flat(r), wsum, acc, radius > 0)
+        wt = np.zeros(0, np.float32) if weight is None else np.ascontiguousarray(weight, dtype=np.float32)
+        bad = _kernels()._texel_mean_kernel(d, rad, sol, has, r, _texel_sr_flat(r), wsum, acc, radius > 0, wt,
+                                            weight is not None)
         if bad >= 0:
             raise ComposeInputError(f"compose_cubemap: sample {bad} is not finite or its direction is the zero vector")
-    else:
-        wsum, acc = _texel_means_numpy(d, rad, solid, r, centroids=radius > 0)
+        return wsum, acc
+    return _texel_means_numpy(d, rad, solid, r, centroids=radius > 0, weight=weight)
+
+
+def _compose_mean(d, rad, solid, weight, r, radius, backend) -> ComposeResult:
+    wsum, acc = _texel_sums(d, rad, solid, r, radius, backend, weight)
     return finish_texel_sums(wsum, acc, r, radius, backend, int(d.shape[0]))
+
+
+# The node's own view counts this many times its evidence beside its peers' (compose_views).
+# Measured (bench_collab.py, 3 nodes, PSNR (log) against node 0 alone): 1 let a blurrier peer's sun
+# into the ball maps of the sharper nodes (-0.8 dB); 16 kept a node with the blurrier view to its own
+# (-1.1 dB); 4 kept both within 0.4 dB, the figurine's within 0.25 dB.
+OWN_VIEW_EVIDENCE = 4.0
+
+
+def compose_views(directions: np.ndarray, radiance: np.ndarray, view_sizes, *, face_size: int = 64,
+                  radius_texels: int = 0, backend: str = "numba", solid_angle_sr: np.ndarray | None = None,
+                  weight: np.ndarray | None = None, own_view: int | None = None) -> ComposeResult:
+    """"mean"-mode composition of samples from several views, one block of samples each
+    (``view_sizes``: the blocks' sizes in order; a node's own frame, each peer's lists; ``own_view``:
+    the index of the node's own, whose evidence counts OWN_VIEW_EVIDENCE times, since a peer's
+    sample also carries its gain's and its pose's error relative to ours and is older): within a
+    view, each texel's mean weighs a sample by ``weight`` (N,) times its shares, as compose_cubemap
+    does (what it stands for of its view: a list that took the bright pixels and a fifth of the
+    others weighs the others 5x, so the view's mean stays unbiased); the
+    views are then combined texel by texel in proportion to their evidence there, their samples'
+    shares alone (a view's sparse list counts for the pixels it sent, not for those it stands for,
+    beside a dense frame of the same texel). In both, every share is scaled by its sample's
+    sharpness (``resolution_weights``), so where a sharper view covers a texel it decides it.
+    One view without weights is compose_cubemap(..., weight=resolution_weights(...))."""
+    _check_params(face_size, radius_texels, backend, "mean")
+    r = int(face_size)
+    d = np.asarray(directions)
+    d = np.ascontiguousarray(d if d.dtype in (np.float32, np.float64) else d.astype(np.float64))
+    rad = np.ascontiguousarray(radiance, dtype=np.float32)
+    solid = None if solid_angle_sr is None else np.ascontiguousarray(np.asarray(solid_angle_sr, np.float32).reshape(-1))
+    _check_shapes(d, rad, solid)
+    sizes = [int(k) for k in view_sizes]
+    n = d.shape[0]
+    if sum(sizes) != n or min(sizes, default=0) < 0 or (weight is not None and np.shape(weight) != (n,)):
+        raise ComposeInputError(f"compose_views: view sizes adding up to {sum(sizes)} and weight {np.shape(weight)} "
+                                f"must cover the {n} samples")
+    w = np.ones(n, np.float32) if weight is None else np.asarray(weight, np.float32)
+    if not np.all(np.isfinite(w) & (w > 0)):
+        raise ComposeInputError("compose_views: weights must be finite and > 0")
+    if n == 0:
+        return ComposeResult(np.zeros((6, r, r, 3), np.float32), np.zeros((6, r, r), bool), 0)
+    if backend == "numpy":  # the numpy reference checks what the kernel checks as it goes
+        d, rad = _prepare(d, rad, r, radius_texels, backend, "mean", solid)
+    sharp = resolution_weights(d, solid, r)
+    sharp = np.ones(n, np.float32) if sharp is None else sharp
+    wsum = acc = None
+    radius = int(radius_texels)
+    starts = np.r_[0, np.cumsum(sizes)]
+    for v, size in enumerate(sizes):
+        if size == 0:
+            continue
+        pick = slice(starts[v], starts[v + 1])
+        sub = (d[pick], rad[pick], None if solid is None else solid[pick])
+        wv, sv = w[pick], sharp[pick]
+        ws, ac = _texel_sums(*sub, r, radius, backend, None if np.all(sv == 1.0) and np.all(wv == 1.0) else wv * sv)
+        # Its evidence: the same shares without the weights (the same sums when it has none).
+        ev = ws.copy() if np.all(wv == 1.0) else _texel_sums(*sub, r, 0, backend, sv)[0]
+        # The view's mean (per set), times its evidence.
+        if v == own_view:
+            ev *= OWN_VIEW_EVIDENCE
+        scale = np.divide(ev, ws, out=np.zeros_like(ws), where=ws > 0)
+        ac *= scale[..., None]
+        wsum, acc = (ev, ac) if wsum is None else (wsum + ev, acc + ac)
+    return finish_texel_sums(wsum, acc, r, radius, backend, n)
 
 
 def finish_texel_sums(wsum: np.ndarray, acc: np.ndarray, r: int, radius: int, backend: str,
@@ -559,6 +639,37 @@ def finish_texel_sums(wsum: np.ndarray, acc: np.ndarray, r: int, radius: int, ba
 # public API
 
 
+# How fast a sample's weight falls as its footprint outgrows its texel: blur is a bias, which
+# averaging with sharper samples does not remove, so the sharpest measurement of a texel should all
+# but decide it. Measured on the figurine (its pixels span 3-7 degrees, 1-2 texels at 32^2): a
+# power of 1 (a sample counts by the share of its value from the texel) left the lone node's sun
+# halo and let a blurrier peer widen it (PSNR (log) 32.4 alone, 31.8 with two peers); 3 kept the
+# sharpest view's (33.4 alone, 33.3-33.9 with peers); 6 began to cost the sun's energy (SH9 1.8 %).
+RESOLUTION_POWER = 3
+
+
+def resolution_weights(directions: np.ndarray, solid_angle_sr: np.ndarray | None, face_size: int,
+                       weight: np.ndarray | None = None) -> np.ndarray | None:
+    """``weight`` (N,) (default 1) times min(1, texel / footprint) ** RESOLUTION_POWER of every
+    sample (footprint: its solid angle; texel: its texel's at ``face_size``), in factors of 2: a
+    sample whose footprint is wider than its texel (a curved mirror's pixel seeing several degrees)
+    counts for less than a sharper one in the same texel, so where a sharper view covers a texel it
+    decides it. None when every result is 1 (no solid angles, or none wider than its texel)."""
+    if solid_angle_sr is None:
+        return weight
+    solid = np.asarray(solid_angle_sr, np.float32)
+    texel_sr = _texel_sr_flat(face_size)
+    factor = np.ones(solid.shape, np.float32)
+    # Only a footprint over 2^(1/6) of its texel changes (factors of 2); NaN (unknown) never does.
+    wide = np.flatnonzero(solid > 2.0 ** (1.0 / (2 * RESOLUTION_POWER)) * texel_sr.min())
+    if wide.size:
+        f, i, j = cubemap.directions_to_texels(np.asarray(directions, np.float64)[wide], face_size)
+        ratio = np.minimum(texel_sr[(f * face_size + i) * face_size + j] / solid[wide], 1.0)
+        factor[wide] = np.exp2(-np.round(-RESOLUTION_POWER * np.log2(ratio)))
+    out = factor if weight is None else (np.asarray(weight, np.float32) * factor)
+    return None if np.all(out == 1.0) else out
+
+
 def _check_params(face_size, radius_texels, backend, mode):
     if backend not in BACKENDS:
         raise ComposeInputError(f"compose_cubemap: backend must be one of {BACKENDS}, not {backend!r}")
@@ -606,21 +717,32 @@ def compose_cubemap(
     backend: str = "numba",
     mode: str = "mean",
     solid_angle_sr: np.ndarray | None = None,
+    weight: np.ndarray | None = None,
 ) -> ComposeResult:
     """Compose a cube map from samples (see the module docstring for the exact definitions).
 
     directions (N, 3) float, non-zero (need not be unit), target frame, pointing to the light;
     radiance (N, 3) float linear RGB. face_size 16..512; radius_texels 0..min(64, face_size).
     mode "mean" (default): each texel is the solid-angle weighted mean of its samples
-    (``solid_angle_sr`` (N,), a value <= 0 or NaN = unknown = the texel's solid angle), IDW within
-    the radius only into texels no sample reached, push-pull fill of the rest; "thesis": GLEAM's
-    IDW + nearest-neighbour fill (solid angles ignored).
+    (``solid_angle_sr`` (N,), a value <= 0 or NaN = unknown = the texel's solid angle; ``weight``
+    (N,) > 0, default 1: a sample counts weight x its share in the texels its footprint covers, as
+    a list's sample that stands for others of its sender's view does), IDW within the radius only
+    into texels no sample reached, push-pull fill of the rest; "thesis": GLEAM's IDW +
+    nearest-neighbour fill (solid angles and weights ignored).
     Returns ComposeResult(faces (6, R, R, 3) float32, idw_mask (6, R, R) bool, sample_count).
     """
     if mode == "thesis":
         return _compose_thesis(directions, radiance, face_size, radius_texels, backend)
     _check_params(face_size, radius_texels, backend, mode)
     solid = None if solid_angle_sr is None else np.asarray(solid_angle_sr, dtype=np.float32).reshape(-1)
+    if weight is not None:
+        weight = np.asarray(weight, dtype=np.float32).reshape(-1)
+        if weight.shape[0] != np.shape(directions)[0]:
+            raise ComposeInputError(f"compose_cubemap: weight must be ({np.shape(directions)[0]},), got {weight.shape}")
+        if not np.all(np.isfinite(weight) & (weight > 0)):
+            raise ComposeInputError("compose_cubemap: weights must be finite and > 0")
+        if np.all(weight == 1.0):
+            weight = None
     r = int(face_size)
     if backend == "numba":
         # No float64 copy and no separate finiteness scan: the kernel reads float32 or float64 and
@@ -637,7 +759,7 @@ def compose_cubemap(
         d, rad = _prepare(directions, radiance, face_size, radius_texels, backend, mode, solid)
     if d.shape[0] == 0:
         return ComposeResult(np.zeros((6, r, r, 3), np.float32), np.zeros((6, r, r), bool), 0)
-    return _compose_mean(d, rad, solid, r, int(radius_texels), backend)
+    return _compose_mean(d, rad, solid, weight, r, int(radius_texels), backend)
 
 
 def _compose_thesis(directions, radiance, face_size, radius_texels, backend) -> ComposeResult:
@@ -684,10 +806,11 @@ def compose_cubemap_reference(
     radius_texels: int = 0,
     mode: str = "mean",
     solid_angle_sr: np.ndarray | None = None,
+    weight: np.ndarray | None = None,
 ) -> ComposeResult:
     """The plain-numpy reference of compose_cubemap (same definitions, same result)."""
     return compose_cubemap(directions, radiance, face_size=face_size, radius_texels=radius_texels, backend="numpy",
-                           mode=mode, solid_angle_sr=solid_angle_sr)
+                           mode=mode, solid_angle_sr=solid_angle_sr, weight=weight)
 
 
 def warm_up() -> None:
