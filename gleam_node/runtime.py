@@ -244,7 +244,8 @@ class FrameFeed:
                 "exposure": self.exposure.to_dict()}
 
 
-_STILL_SUFFIXES = (".png", ".jpg", ".jpeg", ".hdr", ".exr", ".tif", ".tiff", ".bmp", ".pfm")
+_STILL_SUFFIXES = (".png", ".jpg", ".jpeg", ".hdr", ".exr", ".tif", ".tiff", ".bmp", ".pfm", ".webp", ".dng", ".cr2",
+                   ".cr3", ".nef", ".arw", ".raf", ".orf", ".rw2", ".pef", ".srw", ".heic", ".heif", ".hif")
 
 
 def _is_still_image(spec: str) -> bool:
@@ -381,6 +382,11 @@ class NodeRuntime:
             self.intrinsics = default() if callable(default) else None
             if self.intrinsics is None:
                 self._exif_photo = _exif_focal_photo(source)
+                if self._exif_photo is None and self._ball is not None and getattr(source, "paths", None):
+                    from gleam_node.capture.exif import ExifError, read_exif
+
+                    with contextlib.suppress(ExifError, OSError):
+                        self._ball.exif_missing = read_exif(source.paths[0]).focal_length_missing()
             if self.intrinsics is None and self._exif_photo is None and self._ball is None:
                 raise ValueError(f"camera {cfg.camera!r}: give --intrinsics FILE or --fov-deg F "
                                  "(no EXIF focal length in the photo either)")
@@ -530,7 +536,14 @@ class NodeRuntime:
         while not self._stop.is_set():
             await self._update()
             if cfg.once:
-                if self._frames_sampled == 0:
+                if self._frames_sampled == 0 and self._ball is not None and self._ball.still and self._ball.choices:
+                    # The photo's ball is not clearly one circle: bad input, with the choices to give.
+                    self._exit_code, self._failure = 2, self._ball.failure
+                    if cfg.out_dir is not None:
+                        path = await asyncio.to_thread(self._ball.write_candidates, pathlib.Path(cfg.out_dir))
+                        if path is not None:
+                            self._failure += f"; see {path}"
+                elif self._frames_sampled == 0:
                     self._exit_code = 1
                     why = f": {self._no_samples_why}" if self._no_samples_why else ""
                     self._failure = self._failure or f"no samples from the frame{why}"
@@ -803,6 +816,8 @@ class NodeRuntime:
 
             self._no_samples_why = no_samples_reason(pose, samples, self.target,
                                                      self._ball.failure if self._ball is not None else "")
+            if frame is None and self.feed.last_error:  # why the camera gave none (a bracket without EXIF, ...)
+                self._no_samples_why = self.feed.last_error
         sampled = 0
         own_list = None  # store.add's arguments for this frame's list (stored by the compose worker)
         map_time_s = time.time()

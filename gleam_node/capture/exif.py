@@ -27,6 +27,18 @@ _PIXEL_X, _PIXEL_Y = 0xA002, 0xA003
 _MM_PER_UNIT = {2: 25.4, 3: 10.0, 4: 1.0, 5: 0.001}  # inch, cm, mm, um (1 = none: taken as inch)
 FULL_FRAME_DIAGONAL_MM = math.hypot(36.0, 24.0)
 
+# Sensor widths (mm) of cameras that write FocalLength without a 35 mm equivalent or a focal-plane
+# resolution, by (Make, Model) as their EXIF spells them, lower case. From openMVG's
+# CameraSensorSizeDatabase (sensor_database.csv, MIT licence), the phones it lists.
+SENSOR_WIDTHS_MM = {
+    ("apple", "iphone 4"): 4.54,
+    ("apple", "iphone 4s"): 4.54,
+    ("apple", "iphone 5"): 4.54,
+    ("apple", "iphone 5s"): 4.89,
+    ("apple", "iphone 6"): 4.89,
+    ("apple", "iphone 6 plus"): 4.89,
+}
+
 # The exposure scale every source shares (frames' ``exposure``): 1 is EV100 = REFERENCE_EV100, e.g.
 # 1/64 s at f/4 and ISO 100 (a bright room, an overcast shade), so typical shots land between
 # ~1/32 (sunlit, EV 15) and ~16 (dim room, EV 6) and a 1/4000 s f/16 bracket shot at ~1e-3: the
@@ -84,8 +96,14 @@ class ExifInfo:
         """
         diag_px = math.hypot(width, height)
         if self.focal_length_35mm_mm:
-            return self.focal_length_35mm_mm * diag_px / FULL_FRAME_DIAGONAL_MM, (
-                f"EXIF FocalLengthIn35mmFilm {self.focal_length_35mm_mm:g} mm")
+            how = f"EXIF FocalLengthIn35mmFilm {self.focal_length_35mm_mm:g} mm"
+            if self._cropped_from(width, height):
+                # A crop (its shape differs from the sensor's readout): the equivalent refers to the
+                # whole frame, and cropping keeps the pixel pitch.
+                ew, eh = self.exif_image_size
+                return self.focal_length_35mm_mm * math.hypot(ew, eh) / FULL_FRAME_DIAGONAL_MM, (
+                    f"{how} of the {ew}x{eh} frame this was cropped from")
+            return self.focal_length_35mm_mm * diag_px / FULL_FRAME_DIAGONAL_MM, how
         if self.focal_length_mm and self.focal_plane_px_per_mm:
             px_per_mm = self.focal_plane_px_per_mm[0]
             scale = 1.0
@@ -93,10 +111,46 @@ class ExifInfo:
                 scale = width / self.exif_image_size[0]  # the file may be a resized copy
             return self.focal_length_mm * px_per_mm * scale, (
                 f"EXIF FocalLength {self.focal_length_mm:g} mm at {px_per_mm:g} px/mm on the focal plane")
+        sensor_mm = self.sensor_width_mm
+        if self.focal_length_mm and sensor_mm:
+            # The table's width is the whole sensor; a crop keeps the pitch, a resize scales it.
+            full_w = self.exif_image_size[0] if self._cropped_from(width, height) else max(width, height)
+            return self.focal_length_mm * full_w / sensor_mm, (
+                f"EXIF FocalLength {self.focal_length_mm:g} mm on the {sensor_mm:g} mm wide sensor of a "
+                f"{self.make} {self.model}")
         return None
+
+    @property
+    def sensor_width_mm(self) -> float | None:
+        """The sensor's width from SENSOR_WIDTHS_MM (make and model), or None."""
+        if not (self.make and self.model):
+            return None
+        make, model = self.make.lower().strip(), self.model.lower().strip()
+        if model.startswith(make + " "):
+            model = model[len(make) + 1:]
+        return SENSOR_WIDTHS_MM.get((make, model))
+
+    def _cropped_from(self, width: int, height: int) -> bool:
+        """Whether a width x height image is a crop of the EXIF image size (another shape, smaller)."""
+        if not self.exif_image_size:
+            return False
+        ew, eh = self.exif_image_size
+        if ew < width or eh < height or (ew, eh) == (width, height):
+            return False
+        return abs(ew / eh - width / height) > 0.01 * (ew / eh)
+
+    def focal_length_missing(self) -> str:
+        """What the EXIF lacks for a focal length in pixels, in words (for an error message)."""
+        if self.focal_length_mm is None:
+            return "no EXIF focal length"
+        camera = " ".join(v for v in (self.make, self.model) if v) or "this camera"
+        return (f"EXIF FocalLength {self.focal_length_mm:g} mm but no FocalLengthIn35mmFilm, no focal-plane "
+                f"resolution, and the sensor width of {camera} is not in gleam's table")
 
 
 def _number(value) -> float | None:
+    if isinstance(value, (tuple, list)) and len(value) == 1:  # a TIFF directory's one-value array
+        value = value[0]
     try:
         v = float(value)
     except (TypeError, ValueError, ZeroDivisionError):
@@ -173,6 +227,19 @@ def _read_exif(path: str | os.PathLike) -> ExifInfo:
 
     from PIL import Image, UnidentifiedImageError
 
+    suffix = path.suffix.lower()
+    if suffix in _RAW_SUFFIXES:
+        exif, sub = _raw_tags(path)
+        info = _info(exif, sub)
+        return _with_libraw_shot(path, info)
+    if suffix in _HEIF_SUFFIXES:
+        try:
+            import pillow_heif
+
+            pillow_heif.register_heif_opener()  # Pillow opens HEIC and reads its EXIF from then on
+        except ImportError:
+            log.debug("%s: pillow-heif not installed; no EXIF read", path)
+            return ExifInfo()
     try:
         with Image.open(path) as img:
             exif = img.getexif()
@@ -189,6 +256,67 @@ def _read_exif(path: str | os.PathLike) -> ExifInfo:
     except Exception as exc:  # noqa: BLE001 - Pillow raises many kinds on a corrupt sub-IFD
         log.debug("%s: unreadable Exif sub-IFD (%s)", path, exc)
         sub = {}
+    return _info(exif, sub)
+
+
+# Camera RAW files: most are TIFF inside (DNG, CR2, NEF, ARW, PEF, SRW, ORF; RW2 with its own magic),
+# so their IFDs are read as TIFF directories; CR3 and RAF are not, and LibRaw reads their shot.
+_RAW_SUFFIXES = frozenset({".dng", ".cr2", ".cr3", ".nef", ".arw", ".raf", ".orf", ".rw2", ".pef", ".srw"})
+_HEIF_SUFFIXES = frozenset({".heic", ".heif", ".hif"})
+
+
+def _raw_tags(path: pathlib.Path) -> tuple[dict, dict]:
+    """(IFD0 tags, Exif sub-IFD tags) of a TIFF-based RAW file; empty where it is not one."""
+    from PIL import TiffImagePlugin
+
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(8)
+            if head[:4] in (b"IIU\x00", b"IIRO"):  # Panasonic RW2, Olympus ORF: TIFF with another magic
+                head = b"II*\x00" + head[4:]
+            if head[:4] not in (b"II*\x00", b"MM\x00*"):
+                return {}, {}
+            ifd0 = TiffImagePlugin.ImageFileDirectory_v2(head)
+            fh.seek(ifd0.next)
+            ifd0.load(fh)
+            tags0 = dict(ifd0)
+            sub = {}
+            offset = tags0.get(_EXIF_IFD)
+            if isinstance(offset, int) and offset > 0:
+                sub_ifd = TiffImagePlugin.ImageFileDirectory_v2(head)
+                fh.seek(offset)
+                sub_ifd.load(fh)
+                sub = dict(sub_ifd)
+            return tags0, sub
+    except Exception as exc:  # noqa: BLE001 - a malformed directory: as if none
+        log.debug("%s: RAW TIFF directories unreadable (%s)", path, exc)
+        return {}, {}
+
+
+def _with_libraw_shot(path: pathlib.Path, info: ExifInfo) -> ExifInfo:
+    """``info`` with what LibRaw (rawpy) reads of the shot where the TIFF tags said nothing."""
+    if info.exposure_time_s is not None and info.focal_length_mm is not None:
+        return info
+    try:
+        import rawpy
+
+        with rawpy.imread(str(path)) as raw:
+            other = raw.other
+    except Exception as exc:  # noqa: BLE001 - no rawpy, or a file LibRaw cannot open: what the tags said
+        log.debug("%s: no LibRaw shot data (%s)", path, exc)
+        return info
+    import dataclasses
+
+    return dataclasses.replace(
+        info,
+        exposure_time_s=info.exposure_time_s or _number(other.shutter_speed),
+        f_number=info.f_number or _number(other.aperture),
+        iso=info.iso or _number(other.iso_speed),
+        focal_length_mm=info.focal_length_mm or _number(other.focal_length))
+
+
+def _info(exif, sub) -> ExifInfo:
+    """ExifInfo of IFD0 tags ``exif`` and Exif sub-IFD tags ``sub`` (mappings: tag number -> value)."""
 
     def tag(number):
         return sub.get(number, exif.get(number))

@@ -1,35 +1,33 @@
-"""Find a chrome ball's image circle in a photo: candidates, sub-pixel silhouette fit, mirror-ball score.
+"""Find a chrome ball's image circle in a photo: a pyramid search, physical evidence, a sub-pixel rim.
 
-Plain Hough circles pick TVs, plates and bricks, so every candidate is checked against what a
-mirror ball looks like:
+1. **Search** (``gleam_node.pose.ballsearch``) on one small level of the photo (at most 640 px on
+   its long side; circles below 8 px there, 1/80 of the long side, are not searched for): circle
+   proposals by a radial-symmetry vote of the edges, a quick look at each, then the most promising
+   (``FULL_JUDGEMENTS``) judged on a crop of the photo where its radius is 48 px, on what a mirror
+   sphere looks like: a closed conic silhouette (the rim's steps continuous all round, and not on
+   the circles just outside), a disc that reflects a world (fine detail and range of log
+   luminance), minified (more detail than the photo around it), radially compressed towards the
+   rim. A disc cut by the frame counts only in a crop of a ball, and a circle inside a clearly
+   closed one scoring about as well is one of its reflections.
+2. **Decision**: the best circle is taken only when the evidence is clear: its score at least
+   ``MIN_SCORE`` and the runner-up's below ``AMBIGUOUS_RATIO`` of it. Otherwise ``BallNotFound``
+   (or ``BallAmbiguous``) carries the best three circles (``choices``) for ``--ball X,Y,R``.
+3. **Refinement** at full resolution, near the rim only: along rays from the centre the radial
+   luminance profile is read (bilinear, quarter-pixel steps); the silhouette edge on each ray is the
+   outermost strong step of log luminance near the circle, placed to sub-pixel at the half level of
+   the *linear* profile; a robust (Tukey) circle fit, and with intrinsics the exact outline of a
+   sphere in perspective (a cone of rays: an ellipse off the optical axis), band by band.
 
-1. **Candidates** from ``cv2.HoughCircles`` (gradient and the stricter "ALT" variant) and from
-   circles fitted to Canny contours, on a display-referred grey image at most ``SEARCH_MAX_PX``
-   wide, plus one circle filling the frame (a crop of a ball).
-2. **Refinement**: along ``n`` rays from the candidate's centre the radial luminance profile is read
-   (bilinear, quarter-pixel steps); the silhouette edge on each ray is the steepest step of log
-   luminance near the circle, located to sub-pixel on the *linear* profile (the half-way point of a
-   blurred step is the edge; on sRGB or log values it would shift towards the dark side). A robust
-   (Tukey-weighted) geometric circle fit to those points follows, three times with a narrowing band.
-3. **Score** in [0, 1], the product of
-   - ``coverage``: the fraction of the rim (inside the frame) with a real edge on the fitted circle
-     (a strong *closed* edge; a textured patch or an arc of a larger shape has gaps);
-   - ``compression``: a mirror ball squeezes the world radially near its rim (a pixel at normalised
-     radius 0.85 spans about three times more angle radially than tangentially), so there the
-     radial gradients of log luminance dominate the tangential ones; a printed disc or a textured
-     plate shows no preference, a flat disc no gradients at all;
-   - ``texture``: the disc is not one flat colour (a reflected world has contrast).
-
-``find_ball`` returns the best ``BallCircle`` or raises ``BallNotFound`` naming the best candidate
-and its score. ``BallTracker`` refines the last circle first in live runs, and searches the whole
-frame only when the tracked circle stops looking like a ball. ``check_target_outline`` scores the
-same silhouette edge where a marker target's sphere projects (a misplaced ``[object]`` has none).
+``BallTracker`` refines the last circle first in live runs and searches again only when the tracked
+circle stops looking like a ball. ``check_target_outline`` scores the silhouette edge where a marker
+target's sphere projects (a misplaced ``[object]`` has none).
 
 Coordinates: pixels, the centre of pixel (0, 0) at (0, 0), x right, y down.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from dataclasses import dataclass, field
@@ -37,30 +35,43 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from gleam_node.pose import ballsearch
 from gleam_node.pose.target import SphereObject
 
 log = logging.getLogger(__name__)
 
-SEARCH_MAX_PX = 800  # candidate search size (refinement always runs at full resolution)
 MIN_RADIUS_PX = 8.0
-MIN_SCORE = 0.4  # below: "no convincing ball"
+MIN_SCORE = 0.15  # below: "no convincing ball" (the score multiplies closure twice: ballsearch.judge)
+AMBIGUOUS_RATIO = 0.7  # a runner-up scoring this much of the best: not clearly one ball
+NEST_RATIO = 0.85  # a circle inside one scoring at least this much of it is taken as its reflection
+NEST_MIN_CLOSURE = 0.6  # ... and whose own silhouette is clearly closed
+NEST_SLACK = 1.1  # ... when it lies within this many radii of its centre (a fit to a reflection can overhang)
+CROP_FILL_FRACTION = 0.6  # a circle this wide (of the short side) may be a crop of a ball, cut by the frame
 OUTLINE_MIN_SCORE = 0.3  # a marker target whose projected outline has less edge support is warned about
-TRACK_MIN_SCORE = 0.35  # a tracked circle is kept while it scores at least this
-MAX_CANDIDATES = 32
-MIN_INSIDE_FRACTION = 0.6  # of the rim inside the frame
-OUTERMOST_FRACTION = 0.15
-COARSE_OUTERMOST_FRACTION = 1.0
+TRACK_MIN_SCORE = 0.1  # a tracked circle is kept while it scores at least this (a little below MIN_SCORE)
+MAX_REFINE_RAYS = 360
+FULL_BANDS = (0.04, 0.025)  # the full-resolution polish's bands (fractions of r) after the search
+MAX_REFINE_SHIFT = 0.05  # of r: the search is good to ~1 %; a polish moving further locked onto another edge
 PASSES_PER_BAND = 5
-POLISH_STEP = 0.02
-COARSE_BANDS = (0.2, 0.08)
-FULL_FITS = 10
-DETAIL_MEDIAN = 0.03  # median fine detail / mean (display values) of a disc that counts as fully detailed
-HALF_LEVEL_MIN_STEP = 0.08
-HALF_LEVEL_OUTSIDE_PX = (1.25, 2.75)  # the background reference, beyond the expected outline  # log luminance change that counts as leaving the background
+HALF_LEVEL_MIN_STEP = 0.08  # log luminance change that counts as leaving the background
+HALF_LEVEL_OUTSIDE_PX = (1.25, 2.75)  # the background reference, beyond the expected outline
+OUTERMOST_FRACTION = 0.15  # of a ray's strongest step, in the polish's fine passes
+COARSE_OUTERMOST_FRACTION = 1.0
+CHOICES = 3
+FULL_JUDGEMENTS = 5  # proposals judged in full after the quick look at all
 
 
 class BallNotFound(Exception):
-    """No circle in the image looks like a mirror ball (the message names the best candidate)."""
+    """No circle in the image is clearly a mirror ball. ``choices``: the best circles (BallCircle,
+    best first, at most CHOICES) for ``--ball X,Y,R``; the message lists them."""
+
+    def __init__(self, message: str, choices: list | None = None) -> None:
+        super().__init__(message)
+        self.choices = list(choices or [])
+
+
+class BallAmbiguous(BallNotFound):
+    """Two or more circles look alike as much as a mirror ball (the runner-up close to the best)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -86,6 +97,10 @@ class BallCircle:
     def describe(self) -> str:
         return f"({self.x:.1f}, {self.y:.1f}) r {self.r:.1f} px, score {self.score:.2f}"
 
+    def ball_flag(self) -> str:
+        """The circle as ``--ball X,Y,R`` (one decimal)."""
+        return f"--ball {self.x:.1f},{self.y:.1f},{self.r:.1f}"
+
 
 def parse_ball_spec(text: str) -> tuple[float, float, float] | None:
     """``"auto"`` -> None; ``"X,Y,R"`` (pixels) -> (x, y, r); ValueError naming --ball otherwise."""
@@ -102,84 +117,12 @@ def parse_ball_spec(text: str) -> tuple[float, float, float] | None:
     return x, y, r
 
 
-# --- images ---------------------------------------------------------------------------------------
-
-
 def luminance(image: np.ndarray) -> np.ndarray:
     """Linear luminance (H, W) float32 of a linear RGB (H, W, 3) or grey (H, W) image."""
     img = np.asarray(image, dtype=np.float32)
     if img.ndim == 2:
         return np.ascontiguousarray(img)
     return np.ascontiguousarray(img[..., 0] * 0.2126 + img[..., 1] * 0.7152 + img[..., 2] * 0.0722, dtype=np.float32)
-
-
-def _log_luminance(lum: np.ndarray) -> np.ndarray:
-    floor = max(float(np.percentile(lum[:: max(1, lum.shape[0] // 128), :: max(1, lum.shape[1] // 128)], 50)) * 1e-3, 1e-6)
-    return np.log(lum + floor).astype(np.float32)
-
-
-def _search_greys(lum: np.ndarray) -> tuple[list[np.ndarray], float]:
-    """Display-referred greys uint8 at most SEARCH_MAX_PX wide, and their scale: a photo-like one
-    (gamma 1/2.2 up to the 99.5th percentile) and a log one (1st-99th percentile) that still shows
-    edges in the shadows and highlights of HDR input."""
-    h, w = lum.shape
-    scale = min(1.0, SEARCH_MAX_PX / max(h, w))
-    small = cv2.resize(lum, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA) if scale < 1.0 else lum
-    top = max(float(np.percentile(small, 99.5)), 1e-9)
-    photo = (np.clip(small / top, 0.0, 1.0) ** (1 / 2.2) * 255.0).astype(np.uint8)
-    logl = _log_luminance(small)
-    lo, hi = np.percentile(logl, [1, 99])
-    logg = np.clip((logl - lo) * (255.0 / max(hi - lo, 1e-6)), 0, 255).astype(np.uint8)
-    return [photo, logg], scale
-
-
-# --- candidates -----------------------------------------------------------------------------------
-
-
-def _candidates(lum: np.ndarray, min_radius_px: float) -> list[tuple[float, float, float]]:
-    """Candidate circles (x, y, r) in full-resolution pixels, best guesses first, de-duplicated."""
-    greys, scale = _search_greys(lum)
-    h, w = greys[0].shape
-    blurs = [cv2.GaussianBlur(g, (5, 5), 1.2) for g in greys]
-    min_r = max(4, int(min_radius_px * scale))
-    max_r = int(0.55 * min(h, w))
-    found: list[tuple[float, float, float]] = []
-    for k, blur in enumerate(blurs):
-        for method, dp, p1, p2 in ((cv2.HOUGH_GRADIENT_ALT, 1.5, 150, 0.6), (cv2.HOUGH_GRADIENT, 1.2, 120, 22)):
-            if k > 0 and method == cv2.HOUGH_GRADIENT:
-                continue  # the slower detector only on the photo-like grey
-            circles = cv2.HoughCircles(blur, method, dp=dp, minDist=max(min_r, 6), param1=p1, param2=p2,
-                                       minRadius=min_r, maxRadius=max_r)
-            if circles is not None:
-                found.extend((float(c[0]), float(c[1]), float(c[2])) for c in circles.reshape(-1, 3)[:MAX_CANDIDATES // 3])
-    blur = blurs[0]
-    edges = cv2.Canny(blur, 40, 120)
-    contours, _ = cv2.findContours(edges, cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE)
-    fits = []
-    for c in contours:
-        if len(c) < 24:
-            continue
-        pts = c.reshape(-1, 2).astype(np.float64)
-        x, y, r = kasa_circle_fit(pts)
-        if not (min_r <= r <= max_r) or not math.isfinite(x):
-            continue
-        resid = np.abs(np.hypot(pts[:, 0] - x, pts[:, 1] - y) - r)
-        if np.median(resid) > max(1.0, 0.05 * r):
-            continue
-        ang = np.arctan2(pts[:, 1] - y, pts[:, 0] - x)
-        extent = np.count_nonzero(np.histogram(ang, bins=24, range=(-math.pi, math.pi))[0]) / 24.0
-        if extent >= 0.4:
-            fits.append((extent * r, (x, y, r)))
-    fits.sort(key=lambda t: -t[0])
-    found.extend(f[1] for f in fits[:MAX_CANDIDATES // 2])
-    full = [((w - 1) / 2.0, (h - 1) / 2.0, 0.48 * min(h, w))]  # a crop of a ball
-    out: list[tuple[float, float, float]] = []
-    for x, y, r in full + found:
-        x, y, r = (x + 0.5) / scale - 0.5, (y + 0.5) / scale - 0.5, r / scale
-        if any(math.hypot(x - a, y - b) < 0.2 * max(r, c) and abs(r - c) < 0.2 * max(r, c) for a, b, c in out):
-            continue
-        out.append((x, y, r))
-    return out[: MAX_CANDIDATES + 1]
 
 
 def kasa_circle_fit(pts: np.ndarray) -> tuple[float, float, float]:
@@ -196,7 +139,7 @@ def kasa_circle_fit(pts: np.ndarray) -> tuple[float, float, float]:
     return float(cx), float(cy), float(math.sqrt(r2)) if r2 > 0 else math.nan
 
 
-# --- refinement -----------------------------------------------------------------------------------
+# --- full-resolution rim (rays from the centre, sub-pixel at the half level) ----------------------
 
 
 @dataclass(frozen=True)
@@ -323,12 +266,6 @@ def _ray_edges(lum: np.ndarray, logl: np.ndarray, shape: _Shape, band_px: float,
     return _Edges(pts, np.where(band_inside, steps, 0.0), band_inside)
 
 
-def _tukey(res: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    scale = max(0.3, 1.4826 * float(np.median(np.abs(res))))
-    u = res / (4.685 * scale)
-    return weights * np.where(np.abs(u) < 1, (1 - u * u) ** 2, 0.0)
-
-
 def _robust_circle_fit(pts: np.ndarray, shape: _Shape, weights: np.ndarray) -> _Shape:
     """Geometric circle fit (Gauss-Newton, Tukey weights) from a start."""
     p = np.array([shape.x, shape.y, shape.r], dtype=np.float64)
@@ -349,6 +286,61 @@ def _robust_circle_fit(pts: np.ndarray, shape: _Shape, weights: np.ndarray) -> _
         if np.max(np.abs(delta)) < 1e-4:
             break
     return _Shape(float(p[0]), float(p[1]), float(p[2]), float(p[2]))
+
+
+def _cone_shape(pts: np.ndarray, intr, shape: _Shape, weights: np.ndarray) -> _Shape:
+    """The outline of the best cone through the points, as the ellipse it projects to."""
+    cone = _robust_cone_fit(pts, intr, weights)
+    if cone is None:
+        return shape
+    outline = cone_outline(*cone, intr).astype(np.float32)
+    (cx, cy), (d1, d2), ang = cv2.fitEllipseDirect(outline)
+    if not (np.isfinite(d1) and np.isfinite(d2) and min(d1, d2) > 4.0):
+        return shape
+    return _Shape(float(cx), float(cy), d1 / 2.0, d2 / 2.0, math.radians(float(ang)))
+
+
+def _n_rays(r: float) -> int:
+    return int(np.clip(2 * math.pi * r / 1.5, 48, MAX_REFINE_RAYS))
+
+
+def _refine(lum: np.ndarray, logl: np.ndarray, shape: _Shape, bands: tuple[float, ...], intr=None) -> tuple[_Shape, _Edges, np.ndarray]:
+    """Fit the silhouette near ``shape``: each pass searches ``band * r`` (at least 2.5 px) around the
+    current outline, so clutter further away is ignored. A circle first; then, with intrinsics, the
+    exact outline of a sphere in perspective (a cone of rays, an ellipse off the optical axis);
+    without, a circle (the crop of a ball, seen near-orthographically)."""
+    start = shape
+    for k, band in enumerate(bands):
+        # Each band is repeated until the outline stops moving (an edge outside the band's reach
+        # is approached a band at a time).
+        for _ in range(PASSES_PER_BAND if band <= 0.05 else 1):
+            band_px = max(2.5, band * shape.r)
+            edges = _ray_edges(lum, logl, shape, band_px, _n_rays(shape.r), half_level=band <= 0.05)
+            ok = np.isfinite(edges.points[:, 0]) & (edges.steps > 0.02)
+            if np.count_nonzero(ok) < 12:
+                return shape, edges, shape.residuals(edges.points)
+            wts = np.minimum(edges.steps[ok], 1.0)
+            new = _robust_circle_fit(edges.points[ok], shape, wts)
+            if k > 0 and intr is not None:
+                new = _cone_shape(edges.points[ok], intr, new, wts)
+            if not (math.isfinite(new.x) and new.r > 2.0) or math.hypot(new.x - start.x, new.y - start.y) > 0.5 * start.r \
+                    or abs(new.r - start.r) > 0.5 * start.r:
+                return shape, edges, shape.residuals(edges.points)
+            moved = max(math.hypot(new.x - shape.x, new.y - shape.y), abs(new.a - shape.a), abs(new.b - shape.b))
+            shape = new
+            if moved < 0.05:
+                break
+    edges = _ray_edges(lum, logl, shape, max(2.5, bands[-1] * shape.r), _n_rays(shape.r), half_level=True)
+    return shape, edges, shape.residuals(edges.points)
+
+
+# --- perspective outline ---------------------------------------------------------------------------
+
+
+def _tukey(res: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    scale = max(0.3, 1.4826 * float(np.median(np.abs(res))))
+    u = res / (4.685 * scale)
+    return weights * np.where(np.abs(u) < 1, (1 - u * u) ** 2, 0.0)
 
 
 def _unit_rays(pts: np.ndarray, intr) -> np.ndarray:
@@ -399,218 +391,156 @@ def cone_outline(axis: np.ndarray, half_angle: float, intr, n: int = 180) -> np.
     return p[:, :2] / p[:, 2:]
 
 
-def _cone_shape(pts: np.ndarray, intr, shape: _Shape, weights: np.ndarray) -> _Shape:
-    """The outline of the best cone through the points, as the ellipse it projects to."""
-    cone = _robust_cone_fit(pts, intr, weights)
-    if cone is None:
-        return shape
-    outline = cone_outline(*cone, intr).astype(np.float32)
-    (cx, cy), (d1, d2), ang = cv2.fitEllipseDirect(outline)
-    if not (np.isfinite(d1) and np.isfinite(d2) and min(d1, d2) > 4.0):
-        return shape
-    return _Shape(float(cx), float(cy), d1 / 2.0, d2 / 2.0, math.radians(float(ang)))
+
+# --- search and decision --------------------------------------------------------------------------
 
 
-def _n_rays(r: float) -> int:
-    return int(np.clip(2 * math.pi * r / 1.5, 48, 720))
+class _Photo:
+    """A photo's luminance source, its search level and the level's log-luminance span."""
+
+    def __init__(self, image: np.ndarray | None, gray8: np.ndarray | None) -> None:
+        self.source = ballsearch.LuminanceSource(image, gray8=gray8)
+        self.level = ballsearch.level_of(self.source)
+        lo, hi = np.percentile(self.level.logl, [2, 98])
+        self.span = float(hi - lo)
+        self.width, self.height = self.source.width, self.source.height
+
+    def is_crop_of(self, r: float) -> bool:
+        return 2.0 * r >= CROP_FILL_FRACTION * min(self.width, self.height)
+
+    def judge(self, x: float, y: float, r: float, *, fixed: bool = False, quick: bool = False) -> ballsearch.Evidence:
+        """Evidence (in photo px) for the circle (x, y, r) photo px."""
+        crop = ballsearch.crop_around(self.source, x, y, r, radius_px=ballsearch.EVIDENCE_RADIUS_PX,
+                                      log_floor_from=self.level.lum)
+        cx, cy, cr = crop.from_photo(x, y, r)
+        ev = ballsearch.judge(crop, cx, cy, cr, photo_span=self.span, radius_photo_px=r,
+                              crop_photo=self.is_crop_of(r), fixed=fixed, quick=quick)
+        ev.x, ev.y, ev.r = crop.to_photo(ev.x, ev.y, ev.r)
+        return ev
 
 
-def _refine(lum: np.ndarray, logl: np.ndarray, shape: _Shape, bands: tuple[float, ...], intr=None) -> tuple[_Shape, _Edges, np.ndarray]:
-    """Fit the silhouette near ``shape``: each pass searches ``band * r`` (at least 2.5 px) around the
-    current outline, so clutter further away is ignored. A circle first; then, with intrinsics, the
-    exact outline of a sphere in perspective (a cone of rays, an ellipse off the optical axis);
-    without, a circle (the crop of a ball, seen near-orthographically)."""
-    start = shape
-    for k, band in enumerate(bands):
-        # Each band is repeated until the outline stops moving (an edge outside the band's reach
-        # is approached a band at a time).
-        for _ in range(PASSES_PER_BAND if band <= 0.05 else 1):
-            band_px = max(2.5, band * shape.r)
-            edges = _ray_edges(lum, logl, shape, band_px, _n_rays(shape.r), half_level=band <= 0.05)
-            ok = np.isfinite(edges.points[:, 0]) & (edges.steps > 0.02)
-            if np.count_nonzero(ok) < 12:
-                return shape, edges, shape.residuals(edges.points)
-            wts = np.minimum(edges.steps[ok], 1.0)
-            new = _robust_circle_fit(edges.points[ok], shape, wts)
-            if k > 0 and intr is not None:
-                new = _cone_shape(edges.points[ok], intr, new, wts)
-            if not (math.isfinite(new.x) and new.r > 2.0) or math.hypot(new.x - start.x, new.y - start.y) > 0.5 * start.r \
-                    or abs(new.r - start.r) > 0.5 * start.r:
-                return shape, edges, shape.residuals(edges.points)
-            moved = max(math.hypot(new.x - shape.x, new.y - shape.y), abs(new.a - shape.a), abs(new.b - shape.b))
-            shape = new
-            if moved < 0.05:
-                break
-    edges = _ray_edges(lum, logl, shape, max(2.5, bands[-1] * shape.r), _n_rays(shape.r), half_level=True)
-    return shape, edges, shape.residuals(edges.points)
-
-
-def refine_circle(lum: np.ndarray, x: float, y: float, r: float, *, logl: np.ndarray | None = None,
-                  bands: tuple[float, ...] = (0.2, 0.08, 0.04, 0.03), intrinsics=None):
-    """Fit the silhouette near circle (x, y, r) of linear luminance ``lum`` (H, W).
-
-    Returns (shape, the last rays' edges, residuals (K,) px).
-    """
-    if logl is None:
-        logl = _log_luminance(lum)
-    if intrinsics is not None:
-        intrinsics = intrinsics.for_size(lum.shape[1], lum.shape[0])
-    return _refine(lum, logl, _Shape(x, y, r, r), bands, intrinsics)
-
-
-# --- score ----------------------------------------------------------------------------------------
-
-
-def score_circle(lum: np.ndarray, shape: _Shape, edges: _Edges, residuals: np.ndarray, *,
-                 logl: np.ndarray | None = None) -> tuple[float, dict]:
-    """Mirror-ball score in [0, 1] of a fitted outline and its parts (module docstring)."""
-    if logl is None:
-        logl = _log_luminance(lum)
-    h, w = lum.shape
-    x, y, r = shape.x, shape.y, shape.r
-    n_inside = int(np.count_nonzero(edges.inside))
-    inside_fraction = n_inside / max(len(edges.inside), 1)
-    good = _on_outline(shape, edges, residuals)
-    coverage = float(np.count_nonzero(good)) / max(n_inside, 1)
-    if inside_fraction < MIN_INSIDE_FRACTION:
-        coverage *= inside_fraction / MIN_INSIDE_FRACTION
-    # Fine detail (log luminance minus a blur at r / 16) in the disc: a mirror reflects the world
-    # sharply, a matte or painted ball is smooth. Its gradients near the rim: radial vs tangential.
-    x0, x1 = max(int(x - r) - 2, 0), min(int(x + r) + 3, w)
-    y0, y1 = max(int(y - r) - 2, 0), min(int(y + r) + 3, h)
-    compression = texture = detail = 0.0
-    if x1 - x0 > 4 and y1 - y0 > 4:
-        patch = logl[y0:y1, x0:x1]
-        yy, xx = np.mgrid[y0:y1, x0:x1]
-        dx, dy = xx - x, yy - y
-        dist = np.maximum(np.hypot(dx, dy), 1e-9)
-        rho = dist / shape.radius_at(np.arctan2(dy, dx))
-        # Blur inside the disc only (normalised convolution), so the silhouette is no "detail".
-        sigma = max(1.0, r / 16.0)
-        inner = (rho < 0.92).astype(np.float32)
-        # Normalised convolution is biased within ~2.5 sigma of its mask's edge (by the local
-        # gradient: a shaded matte ball would look detailed there), so judge only further in.
-        judged = 0.92 - 2.5 * sigma / max(r, 1e-9)
-        norm = np.maximum(cv2.GaussianBlur(inner, (0, 0), sigma), 1e-6)
-        fine = patch - cv2.GaussianBlur(patch * inner, (0, 0), sigma) / norm
-        # Detail is judged on display-like values (a gamma of 1/2.2), where the dark side of a matte
-        # ball is as smooth as it looks; log values would turn its shadow into "detail".
-        gamma = np.power(np.maximum(lum[y0:y1, x0:x1], 0.0), 1 / 2.2)
-        gamma_fine = gamma - cv2.GaussianBlur(gamma * inner, (0, 0), sigma) / norm
-        gx = cv2.Sobel(fine, cv2.CV_32F, 1, 0, ksize=3)
-        gy = cv2.Sobel(fine, cv2.CV_32F, 0, 1, ksize=3)
-        # Away from the rim: a ring or a rim highlight is not the reflected world.
-        ring = (rho > 0.5) & (rho < judged)
-        disc = rho < judged
-        if np.count_nonzero(ring) > 20:
-            ux, uy = dx[ring] / dist[ring], dy[ring] / dist[ring]
-            grad_r = gx[ring] * ux + gy[ring] * uy
-            grad_t = -gx[ring] * uy + gy[ring] * ux
-            er, et = float(np.sum(grad_r * grad_r)), float(np.sum(grad_t * grad_t))
-            ratio = er / max(er + et, 1e-12)
-            # Isotropic texture gives 0.5; a mirror ball ~0.75-0.9 there.
-            compression = float(np.clip((ratio - 0.5) / 0.2, 0.0, 1.0))
-            texture = float(np.clip(float(np.std(patch[disc])) / 0.25, 0.0, 1.0))
-            # The median, not the spread: a matte ball's one sharp terminator is no reflected world.
-            detail = float(np.clip(float(np.median(np.abs(gamma_fine[disc]))) / max(float(np.mean(gamma[disc])), 1e-9)
-                                   / DETAIL_MEDIAN, 0.0, 1.0))
-    score = coverage * (0.3 + 0.7 * compression) * (0.2 + 0.8 * texture) * (0.25 + 0.75 * detail)
-    details = {"coverage": coverage, "compression": compression, "texture": texture, "detail": detail,
-               "rim_inside_frame": inside_fraction,
-               "edge_residual_px": float(np.sqrt(np.mean(residuals[good] ** 2))) if np.any(good) else None,
-               "ellipse_axes_px": [round(shape.a, 3), round(shape.b, 3)],
-               "ellipse_angle_deg": round(math.degrees(shape.phi), 2)}
-    return float(score), details
-
-
-def _on_outline(shape: _Shape, edges: _Edges, residuals: np.ndarray, tol_fraction: float = 0.015) -> np.ndarray:
-    """Rays (K,) bool whose edge is a real step on the outline."""
-    tol = max(0.8, tol_fraction * shape.r)
-    return edges.inside & (np.abs(np.nan_to_num(residuals, nan=1e9)) <= tol) & (edges.steps >= 0.05)
-
-
-def _circle(shape: _Shape, score: float, how: str, edges: _Edges | None, residuals, details: dict) -> BallCircle:
-    points = None if edges is None else edges.points[_on_outline(shape, edges, residuals)]
-    return BallCircle(shape.x, shape.y, shape.r, score, how, points, details)
-
-
-# --- public API -----------------------------------------------------------------------------------
-
-
-def find_ball(image: np.ndarray, *, intrinsics=None, min_radius_px: float = MIN_RADIUS_PX,
-              min_score: float = MIN_SCORE) -> BallCircle:
-    """The circle in linear RGB ``image`` (H, W, 3) (or luminance (H, W)) that looks most like a mirror ball.
-
-    With ``intrinsics`` the outline is fitted as a sphere's in perspective (the reported circle is
-    then the one best fitting that outline). Raises BallNotFound when the best candidate scores
-    below ``min_score``.
-    """
-    lum = luminance(image)
-    logl = _log_luminance(lum)
-    cands = _candidates(lum, min_radius_px)
-    best: BallCircle | None = None
-    intr = None if intrinsics is None else intrinsics.for_size(lum.shape[1], lum.shape[0])
-    best_shape = None
-    # A coarse fit and score of every candidate; the full fit for the most promising few.
-    coarse = []
-    for cx, cy, cr in cands:
-        shape, edges, res = _refine(lum, logl, _Shape(cx, cy, cr, cr), COARSE_BANDS, None)
-        if shape.r >= min_radius_px:
-            coarse.append((score_circle(lum, shape, edges, res, logl=logl)[0], (shape.x, shape.y, shape.r)))
-    coarse.sort(key=lambda t: -t[0])
-    for _, (cx, cy, cr) in coarse[:FULL_FITS]:
-        shape, edges, res = refine_circle(lum, cx, cy, cr, logl=logl, intrinsics=intr)
-        if shape.r < min_radius_px:
+def _ranked(photo: _Photo, min_radius_px: float) -> tuple[list[BallCircle], int]:
+    """(distinct judged circles, best first, reflections inside better ones left out; proposals)."""
+    lvl = photo.level
+    h, w = lvl.logl.shape
+    r_min = max(ballsearch.MIN_SEARCH_RADIUS_PX, min_radius_px * lvl.scale)
+    props = ballsearch.propose(lvl, r_min, 0.62 * min(h, w))
+    # A quick look at every proposal, then the full judgement of the most promising.
+    first = []
+    for px, py, pr, support in props:
+        x, y, r = lvl.to_photo(px, py, pr)
+        ev = photo.judge(x, y, r, quick=True)
+        if math.isfinite(ev.x) and ev.r >= min_radius_px:
+            first.append((ev.score, x, y, r, support))
+    first.sort(key=lambda t: -t[0])
+    judged: list[BallCircle] = []
+    for _, x, y, r, support in first[:FULL_JUDGEMENTS]:
+        ev = photo.judge(x, y, r)
+        if not (math.isfinite(ev.x) and ev.r >= min_radius_px):
             continue
-        score, details = score_circle(lum, shape, edges, res, logl=logl)
-        if best is None or score > best.score:
-            best, best_shape = _circle(shape, score, "auto", edges, res, details), shape
-    if best is not None and best.score >= 0.5 * min_score:
-        best = _polish(lum, logl, best, best_shape, intr)
-    if best is None or best.score < min_score:
-        what = "no circle" if best is None else f"the best candidate {best.describe()}"
-        raise BallNotFound(f"no convincing chrome ball in the image ({what}, {len(cands)} candidates; "
-                           f"need a score of {min_score:g}); give its circle with --ball X,Y,R")
-    best.details["candidates"] = len(cands)
-    log.debug("ball: %s from %d candidates (%s)", best.describe(), len(cands), best.details)
-    return best
+        judged.append(BallCircle(ev.x, ev.y, ev.r, ev.score, "auto", None, {**ev.parts, "support": support}))
+    judged.sort(key=lambda c: -c.score)
+    distinct: list[BallCircle] = []
+    for c in judged:  # the same circle reached from several proposals
+        if not any(math.hypot(c.x - d.x, c.y - d.y) < 0.1 * d.r and abs(c.r - d.r) < 0.1 * d.r for d in distinct):
+            distinct.append(c)
+    # A mirror ball shows the world inside its rim: a round thing seen in it is a reflection.
+    kept = [c for c in distinct if not any(
+        d.r > c.r and math.hypot(c.x - d.x, c.y - d.y) + c.r <= NEST_SLACK * d.r and d.score >= NEST_RATIO * c.score
+        and d.details["closure"] >= NEST_MIN_CLOSURE
+        for d in distinct if d is not c)]
+    return kept, len(props)
 
 
-def _polish(lum: np.ndarray, logl: np.ndarray, best: BallCircle, shape: _Shape, intr) -> BallCircle:
-    """The fine fit again from starts 2 % of r around the chosen outline; the one whose outline has
-    the most edge support wins. The fine passes only see a few pixels around the outline, so a coarse
-    start pulled by a bright reflection inside the rim can settle a pixel or two off."""
-    d = POLISH_STEP * shape.r
-    starts = [(0.0, 0.0, 0.0), (d, 0, 0), (-d, 0, 0), (0, d, 0), (0, -d, 0), (0, 0, d), (0, 0, -d)]
-    for dx, dy, dr in starts[1:]:
-        start = _Shape(shape.x + dx, shape.y + dy, shape.a + dr, shape.b + dr, shape.phi)
-        new, edges, res = _refine(lum, logl, start, (0.04, 0.03), intr)
-        score, details = score_circle(lum, new, edges, res, logl=logl)
-        if score > best.score + 1e-6:
-            best = _circle(new, score, best.how, edges, res, details)
-    return best
+def _choices_text(choices: list[BallCircle]) -> str:
+    return "; ".join(f"{c.ball_flag()} (score {c.score:.2f})" for c in choices)
 
 
-def _score_given(lum: np.ndarray, x: float, y: float, r: float) -> tuple[float, dict, float]:
-    logl = _log_luminance(lum)
-    shape = _Shape(float(x), float(y), float(r), float(r))
-    edges = _ray_edges(lum, logl, shape, max(2.5, 0.04 * r), _n_rays(r), half_level=True)
-    res = shape.residuals(edges.points)
-    score, details = score_circle(lum, shape, edges, res, logl=logl)
-    loose = _on_outline(shape, edges, res, tol_fraction=0.03)
-    outline = float(np.count_nonzero(loose)) / max(int(np.count_nonzero(edges.inside)), 1)
-    return score, details, outline
+def find_ball(image: np.ndarray | None = None, *, gray8: np.ndarray | None = None, intrinsics=None,
+              min_radius_px: float = MIN_RADIUS_PX, min_score: float = MIN_SCORE) -> BallCircle:
+    """The circle in a photo that is clearly a mirror ball, refined to sub-pixel at full resolution.
+
+    image: linear RGB (H, W, 3) or luminance (H, W); or ``gray8``: the display-referred 8-bit grey
+    of an sRGB photo (its luminance is looked up, cheaper). With ``intrinsics`` the outline is
+    fitted as a sphere's in perspective (the reported circle then best fits that outline). Raises
+    BallNotFound (best score below ``min_score``) or BallAmbiguous (a runner-up close), each with
+    the best circles as ``choices``.
+    """
+    photo = _Photo(image, gray8)
+    ranked, n_props = _ranked(photo, min_radius_px)
+    choices = ranked[:CHOICES]
+    if not ranked or ranked[0].score < min_score:
+        what = "no circle" if not ranked else f"the best, {ranked[0].describe()}, scores below {min_score:g}"
+        raise BallNotFound(f"no convincing chrome ball in the image ({what}); give its circle: "
+                           f"{_choices_text(choices) or '--ball X,Y,R'}", choices)
+    best = ranked[0]
+    if len(ranked) > 1 and ranked[1].score >= AMBIGUOUS_RATIO * best.score:
+        raise BallAmbiguous(f"no convincing chrome ball in the image (no single one: the best two circles score "
+                            f"{best.score:.2f} and {ranked[1].score:.2f}); choose one: {_choices_text(choices)}",
+                            choices)
+    circle = _refine_full(photo, best, intrinsics, "auto")
+    circle.details.update({"proposals": n_props, "runner_up_score": round(ranked[1].score, 4) if len(ranked) > 1 else None})
+    log.debug("ball: %s from %d proposals (%s)", circle.describe(), n_props, circle.details)
+    return circle
 
 
-def given_ball(image: np.ndarray, x: float, y: float, r: float) -> BallCircle:
+def _refine_full(photo: _Photo, circle: BallCircle, intrinsics, how: str) -> BallCircle:
+    """``circle`` polished at full resolution near its rim (module docstring, step 3). The search
+    judged it on a crop where its radius was EVIDENCE_RADIUS_PX, good to ~1 % of r; a polish that
+    moves further has locked onto another edge, and the search's circle stands."""
+    x, y, r = circle.x, circle.y, circle.r
+    pad = (1.0 + FULL_BANDS[0]) * r + 8.0
+    x0, y0 = max(0, int(math.floor(x - pad))), max(0, int(math.floor(y - pad)))
+    x1, y1 = min(photo.width, int(math.ceil(x + pad)) + 1), min(photo.height, int(math.ceil(y + pad)) + 1)
+    lum = photo.source.box(x0, y0, x1, y1)
+    logl = ballsearch._log_with_floor(lum, photo.level.lum)
+    intr = None
+    if intrinsics is not None:
+        intr = _shifted(intrinsics.for_size(photo.width, photo.height), x0, y0, x1 - x0, y1 - y0)
+    shape, edges, res = _refine(lum, logl, _Shape(x - x0, y - y0, r, r), FULL_BANDS, intr)
+    if not (math.isfinite(shape.x) and math.hypot(shape.x + x0 - x, shape.y + y0 - y) <= MAX_REFINE_SHIFT * r
+            and abs(shape.r - r) <= MAX_REFINE_SHIFT * r):
+        return dataclasses.replace(circle, how=how)
+    good = edges.inside & (np.abs(np.nan_to_num(res, nan=1e9)) <= max(0.8, 0.015 * shape.r)) & (edges.steps >= 0.05)
+    details = dict(circle.details)
+    details.update({"edge_residual_px": float(np.sqrt(np.mean(res[good] ** 2))) if np.any(good) else None,
+                    "ellipse_axes_px": [round(shape.a, 3), round(shape.b, 3)],
+                    "ellipse_angle_deg": round(math.degrees(shape.phi), 2)})
+    pts = edges.points[good] + np.array([x0, y0], np.float64)
+    return BallCircle(shape.x + x0, shape.y + y0, shape.r, circle.score, how, pts, details)
+
+
+def _shifted(intr, x0: int, y0: int, width: int, height: int):
+    """The intrinsics of a crop at (x0, y0): the principal point moves, the lens model stays."""
+    from gleam_node.capture.intrinsics import Intrinsics
+
+    k = np.array(intr.camera_matrix, dtype=np.float64)
+    k[0, 2] -= x0
+    k[1, 2] -= y0
+    return Intrinsics(k, intr.dist_coeffs, width, height)
+
+
+# --- given circles, outlines, tracking -------------------------------------------------------------
+
+
+def given_ball(image: np.ndarray | None, x: float, y: float, r: float, *, gray8: np.ndarray | None = None) -> BallCircle:
     """A user-given circle as a BallCircle, scored (not moved) so a misplaced one can be warned about."""
-    score, details, _ = _score_given(luminance(image), x, y, r)
-    return BallCircle(float(x), float(y), float(r), score, "given", None, details)
+    ev = _Photo(image, gray8).judge(float(x), float(y), float(r), fixed=True)
+    return BallCircle(float(x), float(y), float(r), ev.score, "given", None, dict(ev.parts))
 
 
 def outline_score(image: np.ndarray, x: float, y: float, r: float) -> float:
     """Fraction (0-1) of the circle (x, y, r) with a silhouette edge on it (1 = a closed edge)."""
-    return _score_given(luminance(image), x, y, r)[2]
+    source = ballsearch.LuminanceSource(image)
+    pad = 1.1 * r + 8.0
+    x0, y0 = max(0, int(math.floor(x - pad))), max(0, int(math.floor(y - pad)))
+    x1, y1 = min(source.width, int(math.ceil(x + pad)) + 1), min(source.height, int(math.ceil(y + pad)) + 1)
+    lum = source.box(x0, y0, x1, y1)
+    shape = _Shape(x - x0, y - y0, r, r)
+    edges = _ray_edges(lum, ballsearch.log_luminance(lum), shape, max(2.5, 0.04 * r), _n_rays(r), half_level=True)
+    res = shape.residuals(edges.points)
+    on = edges.inside & (np.abs(np.nan_to_num(res, nan=1e9)) <= max(0.8, 0.03 * r)) & (edges.steps >= 0.05)
+    return float(np.count_nonzero(on)) / max(int(np.count_nonzero(edges.inside)), 1)
 
 
 class BallTracker:
@@ -625,25 +555,23 @@ class BallTracker:
         self.last: BallCircle | None = None
         self.searches = 0
 
-    def locate(self, image: np.ndarray, intrinsics=None) -> BallCircle:
+    def locate(self, image: np.ndarray | None, intrinsics=None, *, gray8: np.ndarray | None = None) -> BallCircle:
         """The ball's circle in this frame (BallNotFound when none convincing); ``intrinsics`` as find_ball."""
         if self.given is not None:
             if self.last is None:
-                self.last = given_ball(image, *self.given)
+                self.last = given_ball(image, *self.given, gray8=gray8)
             return self.last
         if self.last is not None:
-            lum = luminance(image)
-            logl = _log_luminance(lum)
-            shape, edges, res = refine_circle(lum, self.last.x, self.last.y, self.last.r, logl=logl,
-                                              bands=(0.15, 0.06, 0.04, 0.03), intrinsics=intrinsics)
-            score, details = score_circle(lum, shape, edges, res, logl=logl)
-            if score >= TRACK_MIN_SCORE and shape.r >= MIN_RADIUS_PX:
-                self.last = _circle(shape, score, "tracked", edges, res, details)
+            photo = _Photo(image, gray8)
+            ev = photo.judge(self.last.x, self.last.y, self.last.r)
+            if ev.score >= TRACK_MIN_SCORE and ev.r >= MIN_RADIUS_PX:
+                tracked = BallCircle(ev.x, ev.y, ev.r, ev.score, "tracked", None, dict(ev.parts))
+                self.last = _refine_full(photo, tracked, intrinsics, "tracked")
                 return self.last
-            log.info("ball: lost the tracked circle (score %.2f); searching the frame", score)
+            log.info("ball: lost the tracked circle (score %.2f); searching the frame", ev.score)
         self.searches += 1
         self.last = None
-        self.last = find_ball(image, intrinsics=intrinsics, min_score=self.min_score)
+        self.last = find_ball(image, gray8=gray8, intrinsics=intrinsics, min_score=self.min_score)
         return self.last
 
 

@@ -1,0 +1,582 @@
+"""Where a chrome ball may be in a photo: a small pyramid level, circle proposals, and the evidence.
+
+The search runs on one small level of the photo (``level_of``: luminance at most
+``SEARCH_LONG_SIDE_PX`` on its long side, area-averaged), so its cost hardly grows with the photo;
+``gleam_node.pose.ballfinder`` decides and refines the winner at full resolution near its rim only.
+
+**Proposals** (``propose``): a radial-symmetry vote (after Loy & Zelinsky, *Fast radial symmetry
+for detecting points of interest*, 2003). Every edge pixel (Canny on log luminance) votes for the
+points one radius away along its gradient, both ways (a mirror ball's rim is brighter inside on
+one side and darker on another). Votes of a radius are binned at a resolution proportional to it,
+blurred, and divided by the circumference, so a peak is the fraction of a circle's rim whose edges
+point at its centre, whatever its size or contrast; votes cast by one orientation only (parallel
+lines) do not count. The best of every octave of radius are kept, then the rest by support.
+
+**Evidence** (``judge``), on a crop of the photo where the candidate's radius is
+``EVIDENCE_RADIUS_PX`` (``crop_around``), so that every size is judged alike. Along rays from the
+centre, the rim's edge is the outermost strong radial step of log luminance near the circle
+(``rim_edges``); the outline is refitted to those edges band by band from a few starting radii and
+fitted as a conic (``fit_conic``: a sphere off the optical axis is an ellipse). Then, as a mirror
+sphere looks:
+
+- ``closure``: the fraction of the rim (inside the frame) whose ray has a silhouette step on the
+  outline - a derivative peak above the ray's pixel noise and its level along the ray, continued
+  on a neighbouring ray - so a closed outline has one all round, an arc, a texture or a slope has
+  gaps (``rim_closure``). A disc cut by the frame counts only in a crop of a ball;
+- specificity (``closure_around``): the same test on circles a little outside; texture, clutter or
+  a lamp's glow closes those too, a silhouette is one contour;
+- the reflected world: fine detail (gradients of what a blur at r / 16 leaves out) and the disc's
+  span of log luminance against the photo's: a mirror shows a sharp, full-range world, a lamp, a
+  plate or a matte ball is smooth or flat;
+- ``minification``: the disc holds a hemisphere and more of what the photo shows around it,
+  shrunk, so it has more edges per pixel than its surroundings;
+- ``compression``: near its rim a mirror ball squeezes the world radially (a pixel at normalised
+  radius 0.85 spans three times more angle radially than tangentially), so there the radial
+  gradients dominate; a printed or textured disc shows no preference (weighed as far as the disc
+  has gradients at all).
+
+The score multiplies them (closure squared; the others with floors, ``CLOSURE_POWER`` and the
+``*_FLOOR`` constants). All of it is physics of a mirror sphere, none of it tuned to one photo.
+Coordinates are pixels of the level or crop, the centre of pixel (0, 0) at (0, 0), x right, y down.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+SEARCH_LONG_SIDE_PX = 640
+RADIUS_STEP = 1.12  # ratio between the proposal radii
+MIN_SEARCH_RADIUS_PX = 8.0  # smaller circles of the search level carry too little evidence
+MAX_EDGE_PIXELS = 40000
+CANNY_HIGH_PERCENTILE = 85.0
+VOTE_SPREAD = 0.1  # votes for a centre spread over this fraction of the radius
+MAX_PROPOSALS = 24
+MIN_SUPPORT = 0.12  # a peak whose rim support is below this is no proposal
+PEAKS_PER_RADIUS = 12
+
+
+@dataclass(frozen=True, eq=False)
+class SearchLevel:
+    """Linear luminance ``lum`` (h, w) float32 of a photo at ``scale`` (level px per photo px), its
+    natural log ``logl`` (floored), and the photo's size."""
+
+    lum: np.ndarray
+    logl: np.ndarray
+    scale: float
+    photo_size: tuple[int, int]  # (width, height)
+
+    def to_photo(self, x: float, y: float, r: float) -> tuple[float, float, float]:
+        s = self.scale
+        return (x + 0.5) / s - 0.5, (y + 0.5) / s - 0.5, r / s
+
+
+def log_luminance(lum: np.ndarray) -> np.ndarray:
+    """ln(lum + floor) (same shape, float32); the floor is 1e-3 of the median (noise in the dark
+    must not become steps of several units)."""
+    sub = lum[:: max(1, lum.shape[0] // 128), :: max(1, lum.shape[1] // 128)]
+    floor = max(float(np.median(sub)) * 1e-3, float(sub.max()) * 1e-6, 1e-9)
+    return np.log(lum + np.float32(floor)).astype(np.float32)
+
+
+# --- proposals ------------------------------------------------------------------------------------
+
+
+def _edge_pixels(logl: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(x, y, unit gradient x, unit gradient y) of the level's edge pixels (Canny on log luminance,
+    thresholds from the gradient distribution), at most MAX_EDGE_PIXELS (the strongest)."""
+    lo, hi = np.percentile(logl, [0.5, 99.5])
+    grey = np.clip((logl - lo) * (255.0 / max(float(hi - lo), 1e-6)), 0, 255).astype(np.uint8)
+    grey = cv2.GaussianBlur(grey, (0, 0), 1.0)
+    gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3)
+    mag = cv2.magnitude(gx, gy)
+    high = max(float(np.percentile(mag, CANNY_HIGH_PERCENTILE)), 8.0)
+    edges = cv2.Canny(grey, 0.4 * high, high, L2gradient=True)
+    ys, xs = np.nonzero(edges)
+    m = mag[ys, xs]
+    if m.size > MAX_EDGE_PIXELS:
+        keep = np.argpartition(-m, MAX_EDGE_PIXELS)[:MAX_EDGE_PIXELS]
+        ys, xs, m = ys[keep], xs[keep], m[keep]
+    m = np.maximum(m, 1e-6)
+    return xs.astype(np.float32), ys.astype(np.float32), gx[ys, xs] / m, gy[ys, xs] / m
+
+
+def proposal_radii(r_min: float, r_max: float) -> np.ndarray:
+    n = max(1, int(math.floor(math.log(max(r_max, r_min) / r_min) / math.log(RADIUS_STEP))) + 1)
+    return r_min * RADIUS_STEP ** np.arange(n)
+
+
+def propose(level: SearchLevel, r_min: float, r_max: float, max_proposals: int = MAX_PROPOSALS
+            ) -> list[tuple[float, float, float, float]]:
+    """Circles (x, y, r, support) on the level, best supported first: support is the fraction of
+    the circumference whose edge pixels point at the centre (module docstring)."""
+    h, w = level.logl.shape
+    xs, ys, ux, uy = _edge_pixels(level.logl)
+    cos2, sin2 = ux * ux - uy * uy, 2.0 * ux * uy
+    found: list[np.ndarray] = []
+    if xs.size == 0:
+        return []
+    for r in proposal_radii(max(r_min, 2.0), r_max):
+        sigma_px = VOTE_SPREAD * r + 0.5
+        b = max(1.0, 0.5 * sigma_px)
+        bw, bh = int(math.ceil(w / b)), int(math.ceil(h / b))
+        # Votes and their orientations (doubled angle): parallel lines vote along a ridge between them,
+        # all with one orientation; a rim's voters point every way. Support counts the isotropic part.
+        acc = np.zeros((3, bw * bh), np.float64)
+        for sign in (1.0, -1.0):
+            vx = (xs + sign * r * ux) / b
+            vy = (ys + sign * r * uy) / b
+            ok = (vx >= 0) & (vy >= 0) & (vx < bw) & (vy < bh)
+            idx = vy[ok].astype(np.int64) * bw + vx[ok].astype(np.int64)
+            acc[0] += np.bincount(idx, minlength=bw * bh)
+            acc[1] += np.bincount(idx, weights=cos2[ok], minlength=bw * bh)
+            acc[2] += np.bincount(idx, weights=sin2[ok], minlength=bw * bh)
+        # A rim at radius r' votes |r - r'| from the centre (the radii are RADIUS_STEP apart), and a
+        # gradient's direction is a few degrees off on a real rim: a blur of VOTE_SPREAD r gathers them.
+        sigma = sigma_px / b
+        count, c2, s2 = (cv2.GaussianBlur(a.reshape(bh, bw).astype(np.float32), (0, 0), sigma) for a in acc)
+        # A peak of the blur holds 1 / (2 pi sigma^2) of the votes near it; a full rim casts 2 pi r.
+        support = (count - cv2.magnitude(c2, s2)) * np.float32(sigma * sigma / r)
+        peaks = (support >= cv2.dilate(support, np.ones((3, 3), np.uint8))) & (support > MIN_SUPPORT)
+        py, px = np.nonzero(peaks)
+        if px.size > PEAKS_PER_RADIUS:
+            keep = np.argpartition(-support[py, px], PEAKS_PER_RADIUS)[:PEAKS_PER_RADIUS]
+            py, px = py[keep], px[keep]
+        found.append(np.stack([(px + 0.5) * b - 0.5, (py + 0.5) * b - 0.5, np.full(px.size, r),
+                               support[py, px].astype(np.float64)], axis=1))
+    cands = np.concatenate(found) if found else np.zeros((0, 4))
+    cands = cands[np.argsort(-cands[:, 3], kind="stable")]
+    # Non-maximum suppression over centre and radius (vectorised: a few hundred peaks).
+    n = cands.shape[0]
+    keep = np.ones(n, bool)
+    dist = np.hypot(cands[:, None, 0] - cands[None, :, 0], cands[:, None, 1] - cands[None, :, 1])
+    rmax = np.maximum(cands[:, None, 2], cands[None, :, 2])
+    near = (dist < 0.35 * rmax) & (np.abs(np.log(cands[:, None, 2] / cands[None, :, 2])) < math.log(1.35))
+    for i in range(n):
+        if keep[i]:
+            keep[i + 1:] &= ~near[i, i + 1:]
+    distinct = cands[keep]
+    # The best of every octave of radius first (a small ball's rim has fewer pixels than the texture
+    # of a large area: one ranking would drown it), then the rest by support.
+    octave = np.floor(np.log2(distinct[:, 2] / max(r_min, 2.0))).astype(int)
+    per_octave = max(2, max_proposals // (2 * (int(octave.max(initial=0)) + 1)))
+    rank_in_octave = np.array([np.count_nonzero(octave[:k + 1] == octave[k]) for k in range(len(octave))], int)
+    first = rank_in_octave <= per_octave
+    order = np.concatenate([np.flatnonzero(first), np.flatnonzero(~first)])[:max_proposals]
+    chosen = distinct[np.sort(order)]
+    return [(float(x), float(y), float(r), float(sup)) for x, y, r, sup in chosen]
+
+
+# --- evidence -------------------------------------------------------------------------------------
+
+
+@dataclass
+class Evidence:
+    """A circle on the level (refitted) and how much it looks like a mirror ball's outline."""
+
+    x: float
+    y: float
+    r: float
+    score: float
+    parts: dict = field(default_factory=dict)
+    edge_points: np.ndarray | None = None  # (K, 2) crop px; NaN where no edge
+
+
+def _polar(img: np.ndarray, x: float, y: float, r: float, angles: np.ndarray, rho: np.ndarray) -> np.ndarray:
+    """(len(angles), len(rho)) bilinear samples of img on rays from (x, y) at radii rho * r."""
+    mx = (x + r * np.cos(angles)[:, None] * rho[None, :]).astype(np.float32)
+    my = (y + r * np.sin(angles)[:, None] * rho[None, :]).astype(np.float32)
+    return cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
+def _inside_frame(x: float, y: float, r: float, angles: np.ndarray, rho: float, w: int, h: int) -> np.ndarray:
+    px, py = x + rho * r * np.cos(angles), y + rho * r * np.sin(angles)
+    return (px >= 0) & (py >= 0) & (px <= w - 1) & (py <= h - 1)
+
+
+def _fit_circle(pts: np.ndarray, x: float, y: float, r: float, weights: np.ndarray) -> tuple[float, float, float]:
+    """Geometric circle fit (Gauss-Newton, Tukey weights) from (x, y, r)."""
+    p = np.array([x, y, r], np.float64)
+    px, py = pts[:, 0].astype(np.float64), pts[:, 1].astype(np.float64)
+    for _ in range(6):
+        dx, dy = px - p[0], py - p[1]
+        dist = np.maximum(np.hypot(dx, dy), 1e-9)
+        res = dist - p[2]
+        absres = np.abs(res)
+        scale = max(0.3, 1.4826 * float(np.partition(absres, absres.size // 2)[absres.size // 2]))
+        u = res / (4.685 * scale)
+        wt = weights * np.where(np.abs(u) < 1, (1 - u * u) ** 2, 0.0)
+        if np.count_nonzero(wt) < 6:
+            break
+        jx, jy = -dx / dist, -dy / dist
+        # Normal equations of the Jacobian (-dx/d, -dy/d, -1), written out (a 3x3 system per step).
+        sxy, sx, sy = np.sum(wt * jx * jy), np.sum(wt * jx), np.sum(wt * jy)
+        a = np.array([[np.sum(wt * jx * jx), sxy, -sx], [sxy, np.sum(wt * jy * jy), -sy], [-sx, -sy, np.sum(wt)]])
+        g = np.array([-np.sum(wt * jx * res), -np.sum(wt * jy * res), np.sum(wt * res)])
+        try:
+            delta = np.linalg.solve(a + 1e-9 * np.eye(3), g)
+        except np.linalg.LinAlgError:
+            break
+        p += delta
+        if np.max(np.abs(delta)) < 1e-3:
+            break
+    return float(p[0]), float(p[1]), float(p[2])
+
+
+def rim_edges(logl: np.ndarray, x: float, y: float, r: float, band: float, n_angles: int, *,
+              steps_only: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(edge points (K, 2) px, NaN where none; log-luminance steps (K,); rays inside the frame (K,))
+    of the outermost strong radial step within ``band`` (fraction of r) of the circle on each ray.
+
+    A refit walks: where the steepest point is the band's end (the edge lies beyond), that end is
+    taken. ``steps_only``: a maximum on the band's end is a slope running on past it (a smooth
+    gradient), no step, and its ray has none (for measuring closure, not for walking)."""
+    h, w = logl.shape
+    angles = (np.arange(n_angles) + 0.5) * (2 * math.pi / n_angles)
+    step_px = 0.5
+    half = band * r + 3.0
+    off = np.arange(-half, half + 1e-9, step_px)
+    rho = 1.0 + off / r
+    raw = _polar(logl, x, y, r, angles, rho).astype(np.float64)
+    # The ray's pixel noise (robust: differences 1 px apart); a silhouette step stands above it.
+    noise = 1.4826 * np.median(np.abs(raw[:, 2:] - raw[:, :-2]), axis=1) / math.sqrt(2.0)
+    prof = cv2.GaussianBlur(raw, (0, 0), sigmaX=PROFILE_SIGMA_PX / step_px, sigmaY=0.6)  # along the ray, a little across
+    d = np.gradient(prof, axis=1)
+    in_band = np.abs(off) <= band * r
+    ad = np.where(in_band[None, :], np.abs(d), 0.0)
+    peak = ad.max(axis=1, keepdims=True)
+    # The outermost local maximum reaching half the ray's strongest: a mirror ball's reflected
+    # edges crowd just inside its rim, the silhouette is the last step before the background.
+    local = np.zeros_like(ad, bool)
+    local[:, 1:-1] = (ad[:, 1:-1] >= ad[:, :-2]) & (ad[:, 1:-1] >= ad[:, 2:])
+    if steps_only:
+        local &= (np.abs(off) < band * r - 0.5 * step_px)[None, :]
+    strong = local & (ad >= OUTERMOST_FRACTION * peak) & (ad > 1e-4)
+    n = len(off)
+    found = strong.any(axis=1)
+    idx = np.where(found, n - 1 - np.argmax(strong[:, ::-1], axis=1), np.argmax(ad, axis=1))
+    idx = np.clip(idx, 1, n - 2)
+    rows = np.arange(n_angles)
+    y0, y1, y2 = ad[rows, idx - 1], ad[rows, idx], ad[rows, idx + 1]
+    den = y0 - 2 * y1 + y2
+    frac = np.clip(np.where(np.abs(den) > 1e-12, 0.5 * (y0 - y2) / np.where(np.abs(den) > 1e-12, den, 1.0), 0.0),
+                   -0.5, 0.5)
+    t = r + off[idx] + frac * step_px
+    k = int(round(2.0 / step_px))
+    i_in = np.clip(idx - k, 0, n - 1)
+    i_out = np.clip(idx + k, 0, n - 1)
+    steps = np.abs(prof[rows, i_in] - prof[rows, i_out])
+    if steps_only:
+        # A step, not a slope: the derivative peaks at the edge well above its level along the ray
+        # (a smooth gradient, a blurred background, has no such peak, only noise on a plateau).
+        level = np.median(np.abs(d), axis=1)
+        found &= ad[rows, idx] >= EDGE_PEAK_RATIO * np.maximum(level, 1e-9)
+    steps = np.where((found | (not steps_only)) & (steps >= NOISE_STEPS * noise), steps, 0.0)
+    inside = _inside_frame(x, y, r, angles, 1.0 + band, w, h) & _inside_frame(x, y, r, angles, max(0.0, 1.0 - band), w, h)
+    pts = np.stack([x + t * np.cos(angles), y + t * np.sin(angles)], axis=1)
+    pts[~inside] = np.nan
+    return pts, np.where(inside, steps, 0.0), inside
+
+
+MAX_AXIS_RATIO = 1.2
+BACKGROUND_RINGS = (1.1, 1.2)  # the specificity test's circles (r times); a texture closes both
+START_SPREAD = 1.07  # judge's extra refit starts: r times and over this (and its square)
+OUTERMOST_CLOSURE = 0.85  # fits this closed (of the most closed) compete on size
+OUTERMOST_FRACTION = 0.2  # of a ray's strongest step: weaker steps further out can be the silhouette
+MIN_RIM_STEP = 0.04  # ln units (4 %): a silhouette step; JPEG noise on a flat wall stays below
+NOISE_STEPS = 2.5  # ... and a step is this many times the ray's pixel noise
+EDGE_PEAK_RATIO = 1.3  # a rim's derivative peak over the ray's median derivative
+PROFILE_SIGMA_PX = 0.8  # the rim profiles' smoothing along the ray (JPEG noise, aliasing)
+
+
+def refit(logl: np.ndarray, x: float, y: float, r: float, bands=(0.15, 0.06), n_angles: int = 96
+          ) -> tuple[float, float, float, np.ndarray, np.ndarray, np.ndarray]:
+    """The circle refitted to its rim's edges, band by band: (x, y, r, points, steps, inside)."""
+    pts = steps = inside = None
+    for band in bands:
+        pts, steps, inside = rim_edges(logl, x, y, r, band, n_angles)
+        ok = inside & (steps >= MIN_RIM_STEP) & np.isfinite(pts[:, 0])
+        if np.count_nonzero(ok) < 8:
+            break
+        # Unweighted: a strong reflected edge inside the rim must not outvote a faint silhouette.
+        nx, ny, nr = _fit_circle(pts[ok], x, y, r, np.ones(int(np.count_nonzero(ok))))
+        if not (math.isfinite(nx) and nr > 1.0) or math.hypot(nx - x, ny - y) > 0.5 * r or abs(nr - r) > 0.4 * r:
+            break
+        x, y, r = nx, ny, nr
+    return x, y, r, pts, steps, inside
+
+
+def fit_conic(pts: np.ndarray, x: float, y: float, r: float) -> tuple[float, float, float, float, float]:
+    """(x, y, a, b, phi) of the ellipse best fitting the points near circle (x, y, r) (within 6 %), or
+    the circle itself: a sphere off the optical axis projects to an ellipse (long axis towards the
+    image centre, up to MAX_AXIS_RATIO for the lenses people use)."""
+    ok = np.isfinite(pts[:, 0])
+    near = ok & (np.abs(np.hypot(pts[:, 0] - x, pts[:, 1] - y) - r) <= 0.06 * r)
+    if np.count_nonzero(near) >= 12:
+        (cx, cy), (d1, d2), ang = cv2.fitEllipseDirect(pts[near].astype(np.float32))
+        a, b = 0.5 * max(d1, d2), 0.5 * min(d1, d2)
+        if np.isfinite(a) and b > 0 and a / b <= MAX_AXIS_RATIO and math.hypot(cx - x, cy - y) <= 0.05 * r \
+                and abs(0.5 * (a + b) - r) <= 0.05 * r:
+            phi = math.radians(ang) + (0.0 if d1 >= d2 else 0.5 * math.pi)
+            return float(cx), float(cy), float(a), float(b), phi
+    return x, y, r, r, 0.0
+
+
+def conic_residuals(pts: np.ndarray, conic: tuple[float, float, float, float, float]) -> np.ndarray:
+    """Approximate signed distances (N,) of points (N, 2) from the ellipse (outside > 0; NaN kept)."""
+    x, y, a, b, phi = conic
+    dx, dy = pts[:, 0] - x, pts[:, 1] - y
+    ang = np.arctan2(dy, dx) - phi
+    return np.hypot(dx, dy) - 1.0 / np.sqrt((np.cos(ang) / a) ** 2 + (np.sin(ang) / b) ** 2)
+
+
+def rim_closure(conic: tuple[float, float, float, float, float], pts: np.ndarray, steps: np.ndarray,
+                inside: np.ndarray, *, crop_photo: bool) -> tuple[float, float]:
+    """(closure, fraction of the rim inside the frame): the fraction of the rim's rays (inside the
+    frame) with a silhouette step on the outline that continues on a neighbouring ray."""
+    r = 0.5 * (conic[2] + conic[3])
+    n_in = int(np.count_nonzero(inside))
+    inside_fraction = n_in / max(len(inside), 1)
+    res = np.nan_to_num(conic_residuals(pts, conic), nan=1e9)
+    on = inside & (np.abs(res) <= max(0.6, 0.02 * r)) & (steps >= MIN_RIM_STEP)
+    # A silhouette is a continuous contour: neighbouring rays' edges agree to a fraction of a pixel;
+    # edges of a texture that happen to lie within the tolerance scatter.
+    smooth = np.zeros_like(on)
+    for k in (1, -1):
+        smooth |= on & np.roll(on, k) & (np.abs(res - np.roll(res, k)) <= CONTINUITY_PX)
+    closure = float(np.count_nonzero(smooth)) / max(n_in, 1)
+    # A disc cut by the frame is a ball only in a crop of one; elsewhere its unseen rim is no rim.
+    if inside_fraction < 0.97 and not crop_photo:
+        closure *= inside_fraction
+    if inside_fraction < 0.55:
+        closure *= inside_fraction / 0.55
+    return closure, inside_fraction
+
+
+# --- sources and normalised crops -----------------------------------------------------------------
+
+
+class LuminanceSource:
+    """Linear luminance of a photo, made on demand for pixel boxes and small levels.
+
+    From linear RGB (H, W, 3) float, a linear luminance (H, W) float, or display-referred 8-bit grey
+    (H, W) uint8 (an sRGB frame's ``gray``: its luminance is looked up, never made for the whole
+    photo at float precision)."""
+
+    def __init__(self, image: np.ndarray | None = None, *, gray8: np.ndarray | None = None) -> None:
+        if gray8 is not None:
+            self._gray8 = np.ascontiguousarray(gray8)
+            self._image = None
+            h, w = self._gray8.shape
+        else:
+            img = np.asarray(image)
+            self._gray8 = None
+            self._image = img
+            h, w = img.shape[:2]
+        self.width, self.height = int(w), int(h)
+
+    def box(self, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
+        """Luminance (y1 - y0, x1 - x0) float32 of a box (clipped to the photo by the caller)."""
+        if self._gray8 is not None:
+            return _SRGB8_LUM[self._gray8[y0:y1, x0:x1]]
+        img = self._image[y0:y1, x0:x1]
+        if img.ndim == 2:
+            return np.ascontiguousarray(img, dtype=np.float32)
+        img = img.astype(np.float32, copy=False)
+        return np.ascontiguousarray(img[..., 0] * np.float32(0.2126) + img[..., 1] * np.float32(0.7152)
+                                    + img[..., 2] * np.float32(0.0722))
+
+    def resized(self, x0: int, y0: int, x1: int, y1: int, scale: float) -> np.ndarray:
+        """The box area-averaged by ``scale`` (<= 1): for uint8 grey the averaging is of the display
+        values, then linearised (cheaper, and only the search sees it)."""
+        if scale >= 1.0:
+            return self.box(x0, y0, x1, y1)
+        size = (max(1, round((x1 - x0) * scale)), max(1, round((y1 - y0) * scale)))
+        if self._gray8 is not None:
+            small = cv2.resize(self._gray8[y0:y1, x0:x1], size, interpolation=cv2.INTER_AREA)
+            return _SRGB8_LUM[small]
+        img = self._image[y0:y1, x0:x1]
+        small = cv2.resize(np.ascontiguousarray(img, dtype=np.float32), size, interpolation=cv2.INTER_AREA)
+        if small.ndim == 2:
+            return small
+        return np.ascontiguousarray(small[..., 0] * np.float32(0.2126) + small[..., 1] * np.float32(0.7152)
+                                    + small[..., 2] * np.float32(0.0722))
+
+
+def _srgb8_luminance_lut() -> np.ndarray:
+    x = np.arange(256, dtype=np.float64) / 255.0
+    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4).astype(np.float32)
+
+
+_SRGB8_LUM = _srgb8_luminance_lut()
+
+
+def level_of(source: LuminanceSource, long_side_px: int = SEARCH_LONG_SIDE_PX) -> SearchLevel:
+    """The search level of a whole photo."""
+    w, h = source.width, source.height
+    scale = min(1.0, long_side_px / max(h, w))
+    lum = source.resized(0, 0, w, h, scale)
+    return SearchLevel(lum, log_luminance(lum), lum.shape[1] / w, (w, h))
+
+
+@dataclass(frozen=True, eq=False)
+class Crop:
+    """A box of the photo at its own scale: level px = (photo px - (x0, y0) + 0.5) * scale - 0.5."""
+
+    logl: np.ndarray
+    x0: int
+    y0: int
+    scale: float
+
+    def from_photo(self, x, y, r):
+        s = self.scale
+        return (x - self.x0 + 0.5) * s - 0.5, (y - self.y0 + 0.5) * s - 0.5, r * s
+
+    def to_photo(self, x, y, r):
+        s = self.scale
+        return (x + 0.5) / s - 0.5 + self.x0, (y + 0.5) / s - 0.5 + self.y0, r / s
+
+
+def crop_around(source: LuminanceSource, x: float, y: float, r: float, *, radius_px: float, margin: float = 1.6,
+                log_floor_from: np.ndarray | None = None) -> Crop:
+    """The photo around circle (x, y, r) (photo px), +- margin r, scaled so that r is ``radius_px``
+    (never enlarged), as log luminance."""
+    x0, y0 = max(0, int(math.floor(x - margin * r))), max(0, int(math.floor(y - margin * r)))
+    x1, y1 = min(source.width, int(math.ceil(x + margin * r)) + 1), min(source.height, int(math.ceil(y + margin * r)) + 1)
+    scale = min(1.0, radius_px / max(r, 1e-9))
+    lum = source.resized(x0, y0, x1, y1, scale)
+    sx = lum.shape[1] / max(x1 - x0, 1)
+    return Crop(_log_with_floor(lum, log_floor_from), x0, y0, sx)
+
+
+def _log_with_floor(lum: np.ndarray, reference: np.ndarray | None) -> np.ndarray:
+    if reference is None:
+        return log_luminance(lum)
+    sub = reference[:: max(1, reference.shape[0] // 128), :: max(1, reference.shape[1] // 128)]
+    floor = max(float(np.median(sub)) * 1e-3, float(sub.max()) * 1e-6, 1e-9)
+    return np.log(lum + np.float32(floor)).astype(np.float32)
+
+
+# --- evidence on normalised crops ----------------------------------------------------------------
+
+CONTINUITY_PX = 0.4  # crop px: two neighbouring rays' silhouette points differ by less
+EVIDENCE_RADIUS_PX = 48.0  # every candidate is judged on a crop where its radius is this (or less)
+RIM_LENGTH_PX = 25.0  # closure counts fully from rims of a few times this radius (more samples)
+DETAIL_BLUR_FRACTION = 16.0  # fine detail is what a blur at r / this leaves out
+DETAIL_PERCENTILE = 75.0  # of |grad ln L| in the disc: its reflected edges, not its smooth gradients
+DETAIL_FULL = 12.0  # that percentile x r, of a disc that reflects a world
+RICHNESS_FULL = 0.5  # the disc's 5-95 % log-luminance span / the photo's 2-98 % span
+MINIFY_FULL = 2.5  # disc detail / surroundings' detail of a ball in a full frame
+MINIFY_NEUTRAL = 0.6  # the same, unknown (a crop: no surroundings)
+# How the evidence combines (each factor in [0, 1]): closure to this power, and the floors below
+# which the world, compression and minification factors do not take the score.
+CLOSURE_POWER = 2.0
+WORLD_FLOOR = 0.05
+SQUEEZE_FLOOR = 0.1
+MINIFY_FLOOR = 0.5
+
+
+def judge(crop: Crop, x: float, y: float, r: float, *, photo_span: float, radius_photo_px: float,
+          crop_photo: bool, fixed: bool = False, quick: bool = False) -> Evidence:
+    """Refit (x, y, r) (crop px) to its rim (``fixed``: as it is, a given circle) and weigh the evidence
+    that it is a mirror ball's outline (module docstring). ``quick``: one start, two bands, closure
+    and the reflected world only (a first look that chooses whom to judge in full)."""
+    logl = crop.logl
+    n_ang = int(np.clip(2 * math.pi * r / 2.0, 48 if quick else 64, 96 if quick else 192))
+    closure, inside_fraction, conic, pts = _outline(logl, x, y, r, n_ang, crop_photo=crop_photo, fixed=fixed,
+                                                    quick=quick)
+    x, y, r = conic[0], conic[1], 0.5 * (conic[2] + conic[3])  # the outline's centre and mean radius
+    detail, detail_out, richness = _reflected_world(logl, x, y, r, photo_span, around=not quick)
+    length = 1.0 - math.exp(-radius_photo_px / RIM_LENGTH_PX)
+    world = min(1.0, detail / DETAIL_FULL) * min(1.0, richness / RICHNESS_FULL)
+    score = closure ** CLOSURE_POWER * length * (WORLD_FLOOR + (1.0 - WORLD_FLOOR) * world)
+    parts = {"closure": closure, "rim_length": length, "detail": detail, "richness": richness,
+             "rim_inside_frame": inside_fraction, "axis_ratio": conic[2] / conic[3]}
+    if not quick:
+        background = _closure_around(logl, x, y, r, n_ang, crop_photo=crop_photo)
+        compression = _compression(logl, x, y, r)
+        minify = MINIFY_NEUTRAL if not math.isfinite(detail_out) else \
+            float(np.clip(detail / max(detail_out, 1e-6) / MINIFY_FULL, 0.0, 1.0))
+        squeeze = float(np.clip((compression - 0.5) / 0.3, 0.0, 1.0))
+        # Gradient directions say something only where the disc has gradients: a washed-out or
+        # flat disc is neither compressed nor not (the world factor judges its flatness).
+        informative = min(1.0, detail / DETAIL_FULL)
+        score *= math.sqrt(1.0 - background) * (1.0 - informative * (1.0 - SQUEEZE_FLOOR) * (1.0 - squeeze)) \
+            * (MINIFY_FLOOR + (1.0 - MINIFY_FLOOR) * minify)
+        parts.update({"closure_around": background, "detail_out": detail_out, "minification": minify,
+                      "compression": compression})
+    return Evidence(x, y, r, float(score), parts, pts)
+
+
+def _outline(logl, x, y, r, n_ang, *, crop_photo, fixed, quick):
+    """(closure, rim inside the frame, conic, edge points) of the outline fitted from (x, y, r)."""
+    # Proposal radii are RADIUS_STEP apart and a reflected edge inside the rim can hold a refit: start
+    # from the proposal and a little outside and inside it.
+    starts = (r,) if fixed or quick else (r / START_SPREAD, r, START_SPREAD * r, START_SPREAD ** 2 * r)
+    bands = (0.1, 0.04) if quick else (0.1, 0.05, 0.03, 0.02)
+    fits = []
+    for start_r in starts:
+        if fixed:
+            pts, steps, inside = rim_edges(logl, x, y, r, 0.03, n_ang, steps_only=True)
+            conic = (x, y, r, r, 0.0)
+        else:
+            fx, fy, fr, pts, steps, inside = refit(logl, x, y, start_r, bands=bands, n_angles=n_ang)
+            pts, steps, inside = rim_edges(logl, fx, fy, fr, bands[-1], n_ang, steps_only=True)
+            conic = fit_conic(pts, fx, fy, fr)
+        closure, inside_fraction = rim_closure(conic, pts, steps, inside, crop_photo=crop_photo)
+        fits.append((closure, inside_fraction, conic, pts))
+    # The silhouette is the outermost contour (reflections lie inside it): of fits about as closed
+    # as the most closed one, the largest.
+    top = max(f[0] for f in fits)
+    return max((f for f in fits if f[0] >= OUTERMOST_CLOSURE * top), key=lambda f: f[2][2] + f[2][3])
+
+
+def _closure_around(logl, x, y, r, n_ang, *, crop_photo) -> float:
+    """Specificity: the closure test on circles a little outside. A texture, clutter or a lamp's glow
+    that happens to hold a circle holds its neighbours too (a chance edge closes one of them at
+    most); a silhouette is one contour."""
+    background = 1.0
+    for k in BACKGROUND_RINGS:
+        pts, steps, inside = rim_edges(logl, x, y, k * r, 0.03, n_ang, steps_only=True)
+        background = min(background, rim_closure((x, y, k * r, k * r, 0.0), pts, steps, inside, crop_photo=crop_photo)[0])
+    return background
+
+
+def _reflected_world(logl, x, y, r, photo_span, *, around: bool) -> tuple[float, float, float]:
+    """(detail, detail around, richness) of the disc: DETAIL_PERCENTILE of |grad ln L| x r inside
+    (rho < 0.9) and, with ``around``, in 1.15 < rho < 1.5 (NaN where too little of it is in the
+    frame); the disc's 5-95 % span of ln L over the photo's."""
+    ang = np.arange(128) * (2 * math.pi / 128)
+    rho = np.linspace(0.05, 0.9, 18)
+    disc = _polar(logl, x, y, r, ang, rho)
+    dlo, dhi = np.percentile(disc, [5, 95])
+    richness = float(dhi - dlo) / max(photo_span, 1e-6)
+    # Fine detail: the gradients of what a blur at r / 16 leaves out. The reflected world is sharp;
+    # a matte ball's shading, a lamp's falloff or a vignette is smooth.
+    fine = logl - cv2.GaussianBlur(logl, (0, 0), max(1.0, r / DETAIL_BLUR_FRACTION))
+    gmag = cv2.magnitude(cv2.Sobel(fine, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(fine, cv2.CV_32F, 0, 1, ksize=3))
+    detail = float(np.percentile(_polar(gmag, x, y, r, ang, rho), DETAIL_PERCENTILE)) / 8.0 * r
+    detail_out = float("nan")
+    if around:
+        # Minification: the disc holds a hemisphere and more of the world the photo shows around
+        # it, shrunk, so it has more edges per pixel than its surroundings (a crop has none).
+        ring = _polar(gmag, x, y, r, ang, np.linspace(1.15, 1.5, 8))
+        seen = np.broadcast_to(_inside_frame(x, y, r, ang, 1.5, logl.shape[1], logl.shape[0])[:, None], ring.shape)
+        if np.count_nonzero(seen) >= 64:
+            detail_out = float(np.percentile(ring[seen], DETAIL_PERCENTILE)) / 8.0 * r
+    return detail, detail_out, richness
+
+
+def _compression(logl, x, y, r) -> float:
+    """Share of the radial in the log-luminance gradient energy in 0.75 < rho < 0.97 (0.5: isotropic)."""
+    rho_c = np.linspace(0.75, 0.97, 12)
+    n_c = 256
+    ring = _polar(logl, x, y, r, np.arange(n_c) * (2 * math.pi / n_c), rho_c).astype(np.float64)
+    d_rad = np.diff(ring, axis=1) / ((rho_c[1] - rho_c[0]) * r)
+    d_tan = (np.roll(ring, -1, axis=0) - ring)[:, :-1] / ((2 * math.pi / n_c) * rho_c[None, :-1] * r)
+    er, et = float(np.sum(d_rad ** 2)), float(np.sum(d_tan ** 2))
+    return er / max(er + et, 1e-12)
