@@ -345,6 +345,16 @@ def _node_argv(node_id: str, camera: str, out_dir: Path, config: DemoConfig, hos
     return argv
 
 
+def _node_budget(bandwidth_bytes_per_s: float) -> str:
+    """The host's --node-bandwidth for nodes capped at ``bandwidth_bytes_per_s``: room above it, within
+    the wire's range (uncapped nodes: no budget)."""
+    from protocol.bandwidth import MAX_RATE_BYTES_PER_S
+
+    if bandwidth_bytes_per_s <= 0:
+        return "0"
+    return f"{min(max(128_000, 2 * bandwidth_bytes_per_s), MAX_RATE_BYTES_PER_S):.0f}B/s"
+
+
 def _free_ports(n: int) -> list[int]:
     """n distinct free loopback TCP ports (held open together while picking, so they differ)."""
     import socket
@@ -406,7 +416,7 @@ def run_demo(
         "--bind", "tcp://127.0.0.1:*", "--ready-file", str(ready_file), "--log-level", config.log_level,
         "--stats-file", str(dirs["logs"] / "host-stats.json"),
         # Each node's budget at the host: room above its own cap (uncapped nodes: no budget).
-        "--node-bandwidth", "0" if bandwidth_bytes_per_s <= 0 else f"{max(128_000, 2 * bandwidth_bytes_per_s):.0f}"]
+        "--node-bandwidth", _node_budget(bandwidth_bytes_per_s)]
         + (["--serve", f"127.0.0.1:{ports['host']}"] if config.serve else []),
         dirs["logs"] / "host.log", None)
     azimuths = [360.0 * k / config.nodes for k in range(config.nodes)]
@@ -670,8 +680,13 @@ def format_final_table(report: dict) -> str:
 # ----------------------------------------------------------------------------- CLI
 
 
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, exit 2 (argparse's default prints the usage first)
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="gleam-demo",
         description="Run a gleam host, N collaborating nodes and one lone node on this machine with synthetic "
                     "cameras, then write report.json and comparison.png.",
@@ -692,7 +707,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--bracket-stops", type=float, default=4.0, metavar="S", help="stops between them (default 4)")
     parser.add_argument("--same-exposure", action="store_true", help="every node at the same exposure")
     parser.add_argument("--same-gain", action="store_true", help="every node's camera with the same colour gain")
-    parser.add_argument("--log-level", default="WARNING", help="log level of the demo and its children (default WARNING)")
+    parser.add_argument("--log-level", default="WARNING",
+                        help="the demo's own console log level (default WARNING); every process's log in logs/ "
+                             "is at INFO (DEBUG with --log-level DEBUG)")
     parser.add_argument("--quiet", action="store_true", help="no live status table")
     parser.add_argument("--serve", action=argparse.BooleanOptionalAction, default=True,
                         help="serve every node's viewer page and the host's dashboard on loopback and print "
@@ -701,7 +718,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    from gleam_node.cli import join_flag_values
+
+    args = build_parser().parse_args(join_flag_values(list(sys.argv[1:] if argv is None else argv), ("--bandwidth",)))
     level = getattr(logging, str(args.log_level).upper(), None)
     if not isinstance(level, int):
         print(f"gleam-demo: --log-level {args.log_level!r} is not a log level", file=sys.stderr)
@@ -711,7 +730,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         config = DemoConfig(out_dir=args.out, nodes=args.nodes, policy=args.policy, bandwidth=args.bandwidth,
                             environment=args.environment, run_time_s=args.seconds,
                             camera_options=args.camera_options,
-                            log_level=logging.getLevelName(level), bracket=args.bracket,
+                            # The children's logs go to files: INFO there, whatever the console shows.
+                            log_level="DEBUG" if level <= logging.DEBUG else "INFO", bracket=args.bracket,
                             bracket_stops=args.bracket_stops, vary_exposure=not args.same_exposure,
                             vary_gain=not args.same_gain, serve=args.serve)
     except DemoError as exc:

@@ -1,7 +1,8 @@
 """`gleam-host`: run the relay, or `gleam-host keygen DIR --name NAME` for CurveZMQ keys.
 
-Exit codes: 0 clean shutdown (SIGINT/SIGTERM), 2 bad usage or configuration (one line on stderr),
-1 the host failed while running (e.g. the endpoint is in use).
+Exit codes: 0 clean shutdown (SIGINT/SIGTERM), 2 bad usage or configuration, including a ``--bind``
+endpoint that cannot be bound (in use, not this machine's address; one line on stderr), 1 the host
+failed while running.
 
 ``--stats-file PATH`` writes the relay's final statistics there (JSON, atomically) at a clean exit:
 ``nodes`` (per node: target, lists and bytes in/out, lists dropped for it, ...), ``rejects`` (remote
@@ -12,8 +13,10 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import errno
 import json
 import logging
+import re
 import signal
 import sys
 from pathlib import Path
@@ -38,8 +41,13 @@ def _rate(text: str) -> float:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, exit 2 (argparse's default prints the usage first)
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
 def _run_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="gleam-host",
         description="Relay GLEAM sample lists between the nodes of each target (ZeroMQ ROUTER). "
         "Subcommand: 'gleam-host keygen DIR --name NAME' writes a CurveZMQ key pair.",
@@ -66,7 +74,7 @@ def _run_parser() -> argparse.ArgumentParser:
 
 
 def _keygen_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="gleam-host keygen", description="Write DIR/NAME.key and DIR/NAME.key_secret (CurveZMQ).")
+    p = _Parser(prog="gleam-host keygen", description="Write DIR/NAME.key and DIR/NAME.key_secret (CurveZMQ).")
     p.add_argument("dir", type=Path)
     p.add_argument("--name", required=True, help="e.g. host, or a node id")
     return p
@@ -111,7 +119,9 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] == "keygen":
         return _keygen(argv[1:])
-    args = _run_parser().parse_args(argv)
+    from gleam_node.cli import join_flag_values
+
+    args = _run_parser().parse_args(join_flag_values(argv, ("--downlink-bandwidth", "--node-bandwidth")))
     logging.basicConfig(
         level=getattr(logging, args.log_level),
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
@@ -160,9 +170,11 @@ def main(argv: list[str] | None = None) -> int:
     except (KeyFileError, ValueError) as exc:
         print(f"gleam-host: {exc}", file=sys.stderr)
         return 2
-    except zmq.ZMQError as exc:
-        print(f"gleam-host: cannot serve on {args.bind}: {exc}", file=sys.stderr)
-        return 1
+    except zmq.ZMQError as exc:  # serve() raises it only for an endpoint it cannot bind: our input
+        reason = re.sub(r"\s*\(addr=.*\)$", "", exc.strerror or str(exc))  # the endpoint is named already
+        hint = " (another gleam-host? give another port, or * for any free one)" if exc.errno == errno.EADDRINUSE else ""
+        print(f"gleam-host: --bind {args.bind}: cannot bind: {reason}{hint}", file=sys.stderr)
+        return 2
     if args.stats_file is not None:
         try:
             _write_json_atomic(args.stats_file, stats)

@@ -62,6 +62,26 @@ class _UsageError(Exception):
     pass
 
 
+# Flags whose value may start with "-" (a mistyped negative rate): argparse takes "-5kB/s" for an
+# unknown option and says only "expected one argument".
+RATE_FLAGS = ("--bandwidth", "--downlink-bandwidth")
+
+
+def join_flag_values(argv: list[str], flags: tuple[str, ...]) -> list[str]:
+    """``argv`` with ``FLAG -VALUE`` written ``FLAG=-VALUE`` for ``flags`` when VALUE starts with a
+    digit after the dash (never an option), so the flag's own check says what is wrong with it."""
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        if argv[i] in flags and i + 1 < len(argv) and re.match(r"-\.?\d", argv[i + 1]):
+            out.append(f"{argv[i]}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(argv[i])
+        i += 1
+    return out
+
+
 def _default_node_id() -> str:
     host = re.sub(r"[^A-Za-z0-9_.-]", "-", socket.gethostname())[:40] or "node"
     return f"{host}-{os.getpid()}"
@@ -137,9 +157,12 @@ def build_config(args: argparse.Namespace):
     policy = load_policy_file(args.policy_file) if args.policy_file else get_policy(args.policy or DEFAULT_POLICY)
     try:
         bandwidth = parse_rate(args.bandwidth)
-        downlink = None if args.downlink_bandwidth is None else parse_rate(args.downlink_bandwidth)
     except ValueError as exc:
         raise ValueError(f"--bandwidth: {exc}") from None
+    try:
+        downlink = None if args.downlink_bandwidth is None else parse_rate(args.downlink_bandwidth)
+    except ValueError as exc:
+        raise ValueError(f"--downlink-bandwidth: {exc}") from None
     if args.ball is not None:
         from gleam_node.pose.ballfinder import parse_ball_spec
 
@@ -208,7 +231,7 @@ async def _serve(runtime, serve_address: tuple[str, int] | None = None) -> int:
 
 
 def _cmd_run(argv: list[str]) -> int:
-    args = _run_parser().parse_args(argv)
+    args = _run_parser().parse_args(join_flag_values(argv, RATE_FLAGS))
     _setup_logging(args.log_level)
     config = build_config(args)
     from gleam_node import fast_start
@@ -356,8 +379,14 @@ def main(argv: list[str] | None = None) -> int:
     code = _main(argv)
     if argv is None:  # the program itself (not a caller in-process): exit without the final GC walk
         from gleam_node.fast_start import freeze_for_exit
+        from gleam_node.worker import work_running
 
         freeze_for_exit()
+        if work_running():  # a stop left a long stage call running (gleam_node.worker): do not wait for it
+            logging.shutdown()
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(code)
     return code
 
 

@@ -31,6 +31,7 @@ import dataclasses
 import logging
 import math
 import pathlib
+import threading
 import time
 from collections import deque
 from collections.abc import Callable
@@ -42,6 +43,7 @@ import numpy as np
 from gleam_node.config import NodeConfig
 from gleam_node.policy import Policy
 from gleam_node.scheduler import Decision, LinkCaps, LinkObservation, Scheduler, wire_size_function
+from gleam_node.worker import StageWorker, Stopped
 
 log = logging.getLogger(__name__)
 
@@ -110,6 +112,17 @@ class UpdateRecord:
     trigger: str = "own"  # "own": a capture slot; "peer": recomposed because peers' lists arrived
 
 
+class SourceEnded(Exception):
+    """A finite camera source can give no more frames; the run ends with this one-line message.
+
+    ``exit_code``: 2 when the input can never work (bad input), 1 when it stopped working.
+    """
+
+    def __init__(self, message: str, *, exit_code: int) -> None:
+        super().__init__(message)
+        self.exit_code = exit_code
+
+
 class FrameFeed:
     """Newest-frame access to a CameraSource, with retry on failure (one read per update).
 
@@ -117,9 +130,13 @@ class FrameFeed:
     newest frame, so reading one frame per update never queues old frames. A camera error (a frame
     that cannot be decoded, a live camera reconnecting) is reported and the next update reads again.
     At the end of a finite source (a video, a glob of photos) the feed reopens it at once and reads
-    its first frame in the same call: wrapping is normal, counted in ``wraps``, not a fault; only a
-    source that ends again right after reopening is retried after ``retry_s``. A single still image is a camera that never moves: its frame is sampled every update.
-    The node keeps composing (peers, ageing samples) meanwhile.
+    its first frame in the same call: wrapping is normal, counted in ``wraps``, not a fault. A finite
+    source that can never feed the pipeline ends the run instead of being reopened for ever
+    (``SourceEnded``): a whole pass that gave no frame (every frame undecodable, or fewer frames
+    than ``--bracket N`` merges), one that ends right after reopening, or one that cannot be
+    reopened (its files are gone). A single still image is a camera that never moves: its frame is
+    sampled every update. The node keeps composing (peers, ageing samples) meanwhile.
+    ``request_stop()`` (any thread) makes a read in progress return None at its next frame.
     """
 
     def __init__(self, opener: Callable[[], Any], *, retry_s: float, still_image: bool,
@@ -140,6 +157,12 @@ class FrameFeed:
         self.wraps = 0
         self.state = "closed"
         self.last_error = ""
+        self._delivered = 0  # frames handed to the pipeline (merged brackets count once)
+        self._delivered_at_pass_start = 0
+        self._stop = threading.Event()
+
+    def request_stop(self) -> None:
+        self._stop.set()
 
     @property
     def source(self) -> Any:
@@ -176,14 +199,19 @@ class FrameFeed:
         from gleam_node.capture.camera import CameraError
 
         try:
-            return self.exposure.next_frame(self._read_one, lambda: self._source)
+            frame = self.exposure.next_frame(self._read_one, lambda: self._source)
         except CameraError as exc:  # a bracket that cannot be merged
             self._fail(str(exc), reopen=False)
             return None
+        if frame is not None:
+            self._delivered += 1
+        return frame
 
     def _read_one(self) -> Any:
         from gleam_node.capture.camera import CameraError
 
+        if self._stop.is_set():
+            return None
         if self._still_frame is not None:
             self.frames_read += 1
             return dataclasses.replace(self._still_frame, capture_time_s=time.time(),
@@ -217,21 +245,30 @@ class FrameFeed:
         return frame
 
     def _wrap(self) -> Any:
-        """Start a finite source again from its first frame (None, and a retry later, if it cannot)."""
+        """Start a finite source again from its first frame; SourceEnded if it can never feed us."""
+        name = self._source_name()
+        if self._delivered == self._delivered_at_pass_start:
+            why = f": {self.last_error}" if self.last_error else ""
+            bracket = self.exposure.bracket
+            if not why and bracket is not None:
+                why = f" (it has fewer frames than --bracket {bracket.n} merges)"
+            raise SourceEnded(f"camera {name}: a whole pass through it gave no frame{why}", exit_code=2)
+        self._delivered_at_pass_start = self._delivered
         self._close_source()
         try:
             self.open()
             frame = self._source.read()
         except Exception as exc:  # noqa: BLE001 - e.g. a file removed meanwhile
-            self._fail(f"reopening at the end of the camera source failed: {exc}", reopen=True)
-            return None
+            raise SourceEnded(f"camera {name}: cannot start it again at its end: {exc}", exit_code=1) from None
         if frame is None:
-            self._fail("the camera source ended right after reopening", reopen=True)
-            return None
+            raise SourceEnded(f"camera {name}: it ended right after starting again", exit_code=1)
         self.wraps += 1
         self.exposure.source_restarted()  # a bracket never spans the end and the start of a source
         log.debug("camera: end of the source, starting again from its first frame (wrap %d)", self.wraps)
         return frame
+
+    def _source_name(self) -> str:
+        return str(getattr(self._source, "name", "") or "source")
 
     def close(self) -> None:
         self._close_source()
@@ -283,6 +320,7 @@ class NodeRuntime:
             config.camera, size=config.camera_size, fps=config.camera_fps, target_path=config.target_path,
             exposure=config.exposure))
         self._stop: asyncio.Event | None = None  # created in run(), on the running loop
+        self._worker = StageWorker(f"gleam-stage-{config.node_id}")  # set-up, capture, pose, sampling, composition
         self._stop_reason = ""
         self.target: Any = None
         self.intrinsics: Any = None
@@ -354,6 +392,15 @@ class NodeRuntime:
         self.feed = FrameFeed(self._opener, retry_s=cfg.camera_retry_s, still_image=_is_still_image(cfg.camera),
                               exposure=exposure_stage(cfg.bracket, cfg.bracket_stops, cfg.exposure, cfg.response_path))
         source = self.feed.open()
+        paths = getattr(source, "paths", None)
+        if cfg.bracket > 1 and paths is not None and len(paths) < cfg.bracket:
+            from gleam_node.capture.camera import CameraError
+
+            raise CameraError(f"--bracket {cfg.bracket}: camera {cfg.camera} has {len(paths)} image"
+                              f"{'s' if len(paths) != 1 else ''}; each bracket merges {cfg.bracket}")
+        bracket = self.feed.exposure.bracket
+        if bracket is not None and bracket.stops is not None and cfg.exposure is None and hasattr(source, "exposure_for"):
+            bracket.base_setting = source.exposure_for(0)  # synthetic: around its own exposure=, not 1
         self.scene = getattr(source, "scene", None)
         self._truth_gain = getattr(source, "colour_gain", None)  # synthetic: the scale of our own map
         if cfg.ball is not None:
@@ -395,6 +442,7 @@ class NodeRuntime:
         self._sample_watch = SampleWatch(self.target, warn_after_s=cfg.no_samples_warn_s, now_s=time.monotonic())
         self.kernels = cfg.kernel_backend
         if self.kernels == "numba":
+            log.debug("loading the numba kernels (the first run after an install compiles them)")
             compose.warm_up()
 
     def _intrinsics_for(self, frame: Any) -> Any:
@@ -414,14 +462,21 @@ class NodeRuntime:
                 return None  # --ball on a crop: gleam_node.photo.ballmode decides
             self.intrinsics = intrinsics_from_fov(self.config.fov_deg, w, h)
         elif (self.intrinsics.width, self.intrinsics.height) != (w, h):
-            self.intrinsics = self.intrinsics.for_size(w, h)
+            from gleam_node.capture.intrinsics import IntrinsicsError
+
+            try:
+                self.intrinsics = self.intrinsics.for_size(w, h)
+            except IntrinsicsError as exc:
+                if self.config.intrinsics_path is None:
+                    raise
+                raise IntrinsicsError(f"--intrinsics {self.config.intrinsics_path}: {exc}") from None
         return self.intrinsics
 
     async def _make_link(self) -> None:
         cfg = self.config
         endpoint = cfg.host
         if endpoint is None and cfg.host_ready_file is not None:
-            endpoint = await _read_ready_file(cfg.host_ready_file, cfg.host_ready_timeout_s)
+            endpoint = await _read_ready_file(cfg.host_ready_file, cfg.host_ready_timeout_s, self._stop)
         if endpoint is None:
             return
         from gleam_node.transport import HostLink  # (zmq: not imported by a standalone node)
@@ -468,10 +523,18 @@ class NodeRuntime:
             self._stop.set()
         cfg = self.config
         try:
-            await asyncio.to_thread(self._setup_blocking)
+            await self._worker.run(self._stop, self._setup_blocking)
+            await self._make_link()
+        except Stopped:  # a signal during set-up (a first numba compile, a camera slow to open)
+            self._stopped_before_map()
+            await self._close_feed()
+            if cfg.out_dir is not None:  # the run's record (stop reason, failure); there is no map
+                from gleam_node.outputs.files import write_json_atomic
+
+                await asyncio.to_thread(write_json_atomic, pathlib.Path(cfg.out_dir) / STATS_FILE, self.stats())
+            return self._exit_code
         except BaseException:
-            if self.feed is not None:
-                await asyncio.to_thread(self.feed.close)
+            await self._close_feed()
             raise
         from protocol import MAX_SAMPLES_PER_LIST
 
@@ -482,26 +545,48 @@ class NodeRuntime:
             list_bytes=wire_size_function(node_id=cfg.node_id, target_id=self.target.target_id),
             max_samples=MAX_SAMPLES_PER_LIST)
         link_task: asyncio.Task | None = None
-        try:
-            await self._make_link()
-        except BaseException:
-            await asyncio.to_thread(self.feed.close)
-            raise
         if self.link is not None:
             link_task = asyncio.create_task(self.link.run(), name="gleam-hostlink")
             link_task.add_done_callback(self._on_link_done)
         self._started_unix_s = time.time()
         self._started_mono_s = time.monotonic()
-        log.info("node %s: policy %s (S=%d, skip %d, age %d ms, every %d ms, R=%d, radius %d), %s, camera %s",
-                 cfg.node_id, self.policy.name, self.policy.samples_per_list, self.policy.skip_pixels,
-                 self.policy.max_age_ms, self.policy.update_interval_ms, self.policy.face_size,
-                 self.policy.radius_texels, f"host {self.link.endpoint}" if self.link else "standalone",
-                 cfg.camera)
+        where = f"host {self.link.endpoint}" if self.link else "standalone"
+        if cfg.once:  # no update interval, ages or list sizes: one frame, one map
+            log.info("node %s: one shot of camera %s, policy %s, %s", cfg.node_id, cfg.camera, self.policy.name, where)
+        else:
+            log.info("node %s: policy %s (S=%d, skip %d, age %d ms, every %d ms, R=%d, radius %d), %s, camera %s",
+                     cfg.node_id, self.policy.name, self.policy.samples_per_list, self.policy.skip_pixels,
+                     self.policy.max_age_ms, self.policy.update_interval_ms, self.policy.face_size,
+                     self.policy.radius_texels, where, cfg.camera)
         try:
             await self._loop()
+        except Stopped:
+            self._stopped_before_map()
+        except SourceEnded as exc:
+            self._exit_code, self._failure = exc.exit_code, str(exc)
+            self.request_stop("the camera source ended")
         finally:
             await self._shutdown(link_task)
         return self._exit_code
+
+    def _stopped_before_map(self) -> None:
+        """A stop while a stage call ran: a one-shot that made no map did not do its job."""
+        if self.config.once and self._frames_sampled == 0:
+            self._exit_code = 1
+            self._failure = f"stopped ({self._stop_reason}) before the one shot's map was made; nothing written"
+
+    async def _close_feed(self) -> None:
+        if self.feed is not None:
+            self.feed.request_stop()
+        if self._worker.busy:  # a call a stop left running may be reading the camera: close after it
+            self._worker.post(self._close_feed_blocking)
+        else:
+            await asyncio.to_thread(self._close_feed_blocking)
+        self._worker.close()
+
+    def _close_feed_blocking(self) -> None:
+        if self.feed is not None:
+            self.feed.close()
 
     async def _loop(self) -> None:
         cfg = self.config
@@ -756,12 +841,12 @@ class NodeRuntime:
             self._times["update_interval"].add((t_start - self._last_update_start) * 1e3)
         self._last_update_start = t_start
         times: dict[str, float] = {}
-        frame = await asyncio.to_thread(self.feed.next_frame)
+        frame = await self._worker.run(self._stop, self.feed.next_frame)
         times["capture"] = (time.perf_counter() - t_start) * 1e3
         pose_ok, samples = False, None
         pose = None
         if frame is not None:
-            pose, samples, t = await asyncio.to_thread(self._capture_pose_sample, frame)
+            pose, samples, t = await self._worker.run(self._stop, self._capture_pose_sample, frame)
             times.update(t)
             pose_ok = bool(pose.ok)
             if not pose.ok:
@@ -772,6 +857,8 @@ class NodeRuntime:
 
             self._no_samples_why = no_samples_reason(pose, samples, self.target,
                                                      self._ball.failure if self._ball is not None else "")
+            if frame is None and self.feed.last_error:
+                self._no_samples_why += f" ({self.feed.last_error})"
         sampled = 0
         own_list = None  # store.add's arguments for this frame's list (stored by the compose worker)
         map_time_s = time.time()
@@ -786,7 +873,8 @@ class NodeRuntime:
             self._own_frame_key = (self.config.node_id, self._sequence)
         elif frame is not None:
             map_time_s = float(frame.capture_time_s)
-        self._sample_watch.observe(time.monotonic(), sampled > 0, self._pose_failures)
+        if not self.config.once:  # a one-shot's single frame may take long (a ball search); it fails by itself
+            self._sample_watch.observe(time.monotonic(), sampled > 0, self._pose_failures)
         if frame is not None and getattr(frame, "truth", None):
             scene_time_s = frame.truth.get("time_s")
         decision = None
@@ -838,7 +926,7 @@ class NodeRuntime:
         self._last_compose_loop_s = asyncio.get_running_loop().time()
         if self.link is not None:
             self._present_peers = frozenset(self.link.peers)  # read on the loop, used by the worker
-        sel, res, map_time_s = await asyncio.to_thread(self._compose, map_time_s, lists, own, times)
+        sel, res, map_time_s = await self._worker.run(self._stop, self._compose, map_time_s, lists, own, times)
         if res is not None:
             times["composition"] = (time.perf_counter() - t0) * 1e3
             self.result = res
@@ -908,7 +996,10 @@ class NodeRuntime:
                 await job
             else:
                 self._io_task = asyncio.create_task(job, name="gleam-node-io")
-        if final or now - self._last_status_mono_s >= cfg.status_interval_s:
+        if cfg.once:  # one frame: no rates or intervals to report, only what it made
+            if final and self.result is not None:
+                log.info("%s", self._one_shot_line())
+        elif final or now - self._last_status_mono_s >= cfg.status_interval_s:
             self._last_status_mono_s = now
             log.info("%s", self.status_line())
 
@@ -1074,6 +1165,13 @@ class NodeRuntime:
             parts.append(f"psnr(log) {self._quality['psnr_log_db']:.1f} dB")
         return ", ".join(parts)
 
+    def _one_shot_line(self) -> str:
+        sel = self._selection
+        n = 0 if sel is None else int(sel.directions.shape[0])
+        where = f", written to {self.config.out_dir}" if self._outputs_written else ""
+        return (f"node {self.config.node_id}: one shot: {n} samples in a map of {self.result.faces.shape[1]}² texels "
+                f"a face{where} ({time.monotonic() - self._started_mono_s:.1f} s)")
+
     async def _shutdown(self, link_task: asyncio.Task | None) -> None:
         try:
             if self.result is not None or self.config.out_dir is not None:
@@ -1082,7 +1180,7 @@ class NodeRuntime:
             log.exception("writing the final outputs failed")
             self._exit_code = self._exit_code or 1
         if self.link is not None:
-            if self.config.once:
+            if self.config.once and self._stop_reason == "--once done":
                 await self._drain_uplink(1.0)
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(self.link.close(), timeout=2.0)
@@ -1091,12 +1189,13 @@ class NodeRuntime:
                 link_task.cancel()
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await asyncio.wait_for(link_task, timeout=2.0)
-        if self.feed is not None:
-            await asyncio.to_thread(self.feed.close)
-        if self._sample_watch is not None and not self.config.once:  # --once fails loudly by itself
+        await self._close_feed()
+        # --once fails loudly by itself; so does a run that failed for another reason (its last line says why).
+        if self._sample_watch is not None and not self.config.once and not self._failure:
             self._sample_watch.at_exit(self._frames_sampled, self._pose_failures)
-        log.info("node %s stopped (%s): %d updates, %d frames sampled", self.config.node_id,
-                 self._stop_reason or "done", self._updates, self._frames_sampled)
+        if not self.config.once:
+            log.info("node %s stopped (%s): %d updates, %d frames sampled", self.config.node_id,
+                     self._stop_reason or "done", self._updates, self._frames_sampled)
 
 
 def _jsonable(v: Any) -> Any:
@@ -1118,8 +1217,8 @@ def _jsonable(v: Any) -> Any:
     return v
 
 
-async def _read_ready_file(path: pathlib.Path, timeout_s: float) -> str:
-    """The endpoint gleam-host --ready-file wrote (waits for the file to appear)."""
+async def _read_ready_file(path: pathlib.Path, timeout_s: float, stop: asyncio.Event | None = None) -> str:
+    """The endpoint gleam-host --ready-file wrote (waits for the file to appear; Stopped if ``stop``)."""
     deadline = time.monotonic() + timeout_s
     while True:
         try:
@@ -1130,4 +1229,10 @@ async def _read_ready_file(path: pathlib.Path, timeout_s: float) -> str:
             pass
         if time.monotonic() >= deadline:
             raise ValueError(f"--host-ready-file {path}: no endpoint written within {timeout_s:.0f} s")
-        await asyncio.sleep(0.05)
+        if stop is None:
+            await asyncio.sleep(0.05)
+            continue
+        with contextlib.suppress(asyncio.TimeoutError):
+            await asyncio.wait_for(stop.wait(), 0.05)
+        if stop.is_set():
+            raise Stopped("waiting for --host-ready-file")

@@ -9,8 +9,11 @@ keeps accepting lists (the bounded send queue drops the oldest) so the node work
 Identity: the node id is claimed in the Hello; the host binds it to this connection (the ROUTER
 picks the routing id; we set none, so a new socket is a new connection). If the host refuses the
 id (another live node holds it, our CurveZMQ key is authorised for another id), or the CurveZMQ
-handshake is refused, `run()` raises `HostRefusedError` with a one-line reason (a held id is
-retried for a heartbeat timeout and two intervals first: a previous run of ours may still hold it).
+handshake is refused, `run()` raises `HostRefusedError` with a one-line reason. A held id is
+refused by the host only after it found the holder live (recent messages, and its connection
+still there), so on our first connection, never joined, that is another node and we give up at
+once; after a re-join on a fresh socket the holder may be our own stale connection, so the id is
+retried for a heartbeat timeout and two intervals first.
 A full host is retried for as long as it takes (a place frees when a node leaves), with the
 periodic warning below.
 While no Welcome comes, a WARNING every `_NO_WELCOME_WARN_S` says what the socket saw (no
@@ -270,6 +273,7 @@ class HostLink:
         self._next_heartbeat_s = now_s
         self._retry_send_s = 0.0
         self._ever_joined = False
+        self._sockets_opened = 0  # one until a re-join starts over on a fresh socket
         self._host_from_us = 0  # the host's last dropped_lists_from_you
 
     # --- public API ---------------------------------------------------------------------------
@@ -424,6 +428,7 @@ class HostLink:
         )
         self._monitor = zmq.Socket.shadow(self._monitor_sock.underlying)
         sock.connect(self.endpoint)
+        self._sockets_opened += 1
         self._sock = sock
         self._raw = raw
         self._last_host_s = time.time()
@@ -544,8 +549,10 @@ class HostLink:
         self._not_joined_since_s = self._last_no_welcome_warn_s = time.time()
 
     def _fail(self, text: str) -> None:
-        log.error("%s: %s", self.node_id, text)
-        self._failure = HostRefusedError(text)
+        # Not logged above DEBUG: run() raises it, and the node prints it once as its last line.
+        log.debug("%s: %s", self.node_id, text)
+        if self._failure is None:
+            self._failure = HostRefusedError(text)
 
     def _on_socket_events(self, now_s: float) -> None:
         if self._monitor is None:
@@ -640,6 +647,9 @@ class HostLink:
             # heartbeat timeout and two intervals) unless a Welcome comes first. Hellos go on.
             if self.joined:
                 self._lost_host()
+            if msg.reason == "id_in_use" and not self._ever_joined and self._sockets_opened == 1:
+                self._fail(_REFUSALS["id_in_use"].format(node=self.node_id, endpoint=self.endpoint))
+                return
             if self._refused is None:
                 log.warning("%s: host %s refused our hello (%s)", self.node_id, self.endpoint, msg.reason)
                 self._refused = (msg.reason, now_s)

@@ -15,7 +15,11 @@ from __future__ import annotations
 import math
 import re
 
-__all__ = ["parse_rate", "format_rate", "TokenBucket"]
+__all__ = ["parse_rate", "format_rate", "TokenBucket", "MAX_RATE_BYTES_PER_S", "RATE_UNITS"]
+
+# The largest rate the wire carries (PROTOCOL.md, type "rate": 0 <= x <= 2^63 - 1 bytes per second).
+MAX_RATE_BYTES_PER_S = 2**63 - 1
+RATE_UNITS = "B/s, kB/s, MB/s, GB/s, KiB/s, MiB/s, GiB/s or bit/s with the same prefixes (512kbit/s); 0 = uncapped"
 
 _RATE_RE = re.compile(
     r"^\s*(?P<num>[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE](?P<exp>[+-]?[0-9]+))?\s*"
@@ -29,22 +33,26 @@ def parse_rate(text: str) -> float:
     """Parse a rate into bytes per second; ``0`` and ``unlimited`` mean uncapped and give 0.0.
 
     Units: ``B``/``byte`` (bytes) or ``bit``/``b`` (bits), optional ``/s``; prefixes k, M, G, T are
-    powers of 1000 and Ki, Mi, Gi, Ti powers of 1024. A bare number is bytes per second.
+    powers of 1000 and Ki, Mi, Gi, Ti powers of 1024. A number needs its unit ("64" could be bytes
+    or kilobytes: refused, not guessed); only 0 stands alone. At most ``MAX_RATE_BYTES_PER_S``, the
+    wire's range, so a rate accepted here is never refused by the host.
     Examples: "64kB/s" → 64000.0, "512kbit/s" → 64000.0, "64KiB/s" → 65536.0, "8Mbit/s" → 1e6.
 
     Raises:
-        ValueError: the text is not a rate; the message quotes it.
+        ValueError: the text is not a rate; the message quotes it and says what units exist.
     """
     if not isinstance(text, str):
         raise ValueError(f"bandwidth rate must be a string like '64kB/s', got {text!r}")
     stripped = text.strip()
     if stripped.lower() in ("0", "unlimited", "none", "inf", "uncapped"):
         return 0.0
+    if stripped.startswith("-"):
+        raise ValueError(f"bandwidth rate {text!r} is negative; a rate is >= 0 (0 = uncapped)")
     match = _RATE_RE.match(stripped)
     if match is None:
-        raise ValueError(
-            f"cannot parse bandwidth rate {text!r} (expected e.g. '64kB/s', '512kbit/s', '64KiB/s', '0')"
-        )
+        raise ValueError(f"cannot parse bandwidth rate {text!r} (units: {RATE_UNITS})")
+    if match["unit"] is None and float(match["num"]) != 0.0:
+        raise ValueError(f"bandwidth rate {text!r} has no unit (units: {RATE_UNITS})")
     try:
         value = float(match["num"]) * (10.0 ** int(match["exp"]) if match["exp"] else 1.0)
     except OverflowError:
@@ -56,6 +64,9 @@ def parse_rate(text: str) -> float:
     bytes_per_s = value * scale / (8.0 if bits else 1.0)
     if not math.isfinite(bytes_per_s) or bytes_per_s < 0.0:
         raise ValueError(f"bandwidth rate {text!r} is not a finite non-negative rate")
+    if bytes_per_s > MAX_RATE_BYTES_PER_S:
+        raise ValueError(f"bandwidth rate {text!r} is above the protocol's largest rate, 2^63-1 B/s "
+                         "(use 0 for uncapped)")
     return bytes_per_s
 
 

@@ -175,6 +175,18 @@ def _cv_reason(exc: BaseException) -> str:
     return f"OpenCV: {m.group(1)}: {m.group(2)}" if m else text[:160]
 
 
+def _cv_parse_reason(text: str) -> str:
+    """The user's part of a FileStorage parse error: "line 2: Missing , between the elements" from
+    OpenCV's "... persistence_yml.cpp:684: error: (-212:Parsing error) parseValue in function
+    'cam.yaml(2): Missing , between the elements'" (its source file and function are not the user's)."""
+    text = " ".join(text.split())
+    m = re.search(r"\((\d+)\): (.+?)'?$", text)
+    if m:
+        return f"line {m.group(1)}: {m.group(2).strip()}"
+    m = re.search(r"error: \(-?\d+:([^)]*)\)", text)
+    return m.group(1).strip().lower() if m else "parse error"
+
+
 def load_intrinsics(path: str | os.PathLike) -> Intrinsics:
     """Intrinsics from an OpenCV FileStorage file (.yaml/.yml/.json/.xml).
 
@@ -187,8 +199,7 @@ def load_intrinsics(path: str | os.PathLike) -> Intrinsics:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
     except (cv2.error, SystemError) as exc:  # the binding raises SystemError for some parse errors
         text = str(getattr(exc, "__cause__", None) or exc).strip()
-        first = text.splitlines()[-1].strip() if text else "parse error"
-        raise IntrinsicsError(f"{path}: not an OpenCV FileStorage file ({first})") from None
+        raise IntrinsicsError(f"{path}: not an OpenCV FileStorage file ({_cv_parse_reason(text)})") from None
     if not fs.isOpened():
         raise IntrinsicsError(f"{path}: not an OpenCV FileStorage file")
     try:

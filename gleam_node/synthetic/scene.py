@@ -627,9 +627,11 @@ def open_synthetic(spec: str, *, size=None, fps=None, target_path=None) -> Camer
         raise CameraError(f"--camera {spec}: {exc}") from None
     if cfg.target is None and target_path is not None:
         cfg = replace(cfg, target=str(target_path))
+    from gleam_node.pose.target import TargetError
+
     try:
         return SyntheticCamera(cfg, size=size, fps=fps)
     except Exception as exc:  # an env= file that the loader rejects
-        if isinstance(exc, CameraError):
-            raise
+        if isinstance(exc, (CameraError, TargetError)):
+            raise  # a target file's error names the file, which may be --target's: no --camera prefix
         raise CameraError(f"--camera {spec}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None

@@ -10,6 +10,7 @@ throughout; nothing relayed carries an id its sender does not own.
 from __future__ import annotations
 
 import signal
+import datetime
 import time
 
 import zmq
@@ -92,9 +93,15 @@ def test_a_second_honest_node_with_the_same_id_exits_2_and_the_first_keeps_it(pr
                                       "--node-id", "dup", "--host", endpoint, "--seconds", "60", "--no-quality",
                                       "--out", str(tmp_path / "out")])
     procs.wait_for(lambda: not second.alive(), 30.0, "the second dup to give up")
+    exited_unix_s = time.time()
     assert second.popen.returncode == 2
     last = second.stderr_tail().strip().splitlines()[-1]
     assert last.startswith("gleam-node: node id dup is in use on tcp://127.0.0.1:"), last
+    # Issue 26: said once (it was a warning, an error and the last line), and at once (it was ~5 s later).
+    assert second.stderr_tail(200_000).count("is in use on") == 1, second.stderr_tail()
+    refused = next(ln for ln in host.stderr_tail(200_000).splitlines() if "refused a hello as 'dup'" in ln)
+    refused_unix_s = datetime.datetime.strptime(refused[:23], "%Y-%m-%d %H:%M:%S,%f").timestamp()
+    assert exited_unix_s - refused_unix_s < 2.0, (refused, exited_unix_s)
     rec = procs.read_json(first_out)
     assert rec["joined"] and rec["link"]["joins"] == 1 and rec["link"]["rejoins"] == 0
     first.stop()

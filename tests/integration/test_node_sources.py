@@ -80,3 +80,57 @@ def test_a_run_that_samples_nothing_warns(tmp_path, caplog):
     assert len(dry) == 1, texts  # once per dry spell, not every update
     assert "no_marker" in dry[0] and "DICT_4X4_50 id 1" in dry[0] and "'figurine'" in dry[0]
     assert any(t.startswith("this run sampled no frames") for t in texts)
+
+
+# Issue 26: every way a finite source can end or fail ends the run (one line, an exit code), and a
+# one-shot does not log like a live node.
+
+
+def _photos(folder: pathlib.Path, n: int, *, corrupt: bool = False) -> str:
+    cam = SyntheticCamera(SyntheticConfig(ldr=True, fps=0, width=160, height=120))
+    for k in range(n):
+        path = folder / f"shot-{k}.png"
+        if corrupt:
+            path.write_bytes(b"\x89PNG\r\n\x1a\n" + b"\0" * 64)  # a PNG signature, then nothing decodable
+        else:
+            rgb = (cam.frame_at(0.1 * k).image ** (1 / 2.2) * 255).clip(0, 255).astype("uint8")
+            cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))  # no EXIF: exposure unknown
+    return str(folder / "shot-*.png")
+
+
+@pytest.mark.parametrize("case", ["undecodable", "bracket_without_exposures"])
+def test_a_finite_source_that_can_never_give_a_frame_ends_the_run(tmp_path, case):
+    """Before: the feed reopened the source for ever (SIGKILL only); now a whole pass without a frame
+    ends the run with exit 2 and a line naming the camera and the last error."""
+    camera = _photos(tmp_path, 3, corrupt=case == "undecodable")
+    cfg = NodeConfig(camera=camera, node_id="ends", policy=POLICY, seconds=60.0, quality=False, fov_deg=60.0,
+                     target_path=EXAMPLES / "target-chrome-ball.toml", out_dir=tmp_path / "out",
+                     bracket=3 if case == "bracket_without_exposures" else 1)
+    code, records, runtime = _run(cfg, timeout_s=20.0)
+    failure = runtime.stats()["failure"]
+    assert code == 2 and not any(r.sampled for r in records)
+    assert failure.startswith(f"camera {camera}: a whole pass through it gave no frame: "), failure
+    assert ("cannot decode" in failure) if case == "undecodable" else ("exposure" in failure), failure
+    assert json.loads((tmp_path / "out" / "stats.json").read_text())["failure"] == failure
+
+
+def test_a_source_whose_files_vanish_ends_the_run_instead_of_retrying(tmp_path):
+    camera = _photos(tmp_path, 2)
+    cfg = NodeConfig(camera=camera, node_id="vanish", policy=POLICY, seconds=60.0, quality=False, fov_deg=60.0,
+                     target_path=EXAMPLES / "target-chrome-ball.toml")
+    runtime = NodeRuntime(cfg, on_update=lambda r: r.index == 1 and [p.unlink() for p in tmp_path.glob("shot-*")])
+    code = asyncio.run(asyncio.wait_for(runtime.run(), 20.0))
+    assert code == 1 and "cannot start it again at its end" in runtime.stats()["failure"]
+
+
+def test_a_one_shot_logs_what_it_made_not_rates_or_dry_spells(tmp_path, caplog):
+    """A --once run logged "0.0 upd/s" and, when its one frame took longer than the dry-spell
+    warning, "no samples for 42 s ... in the camera's view?"."""
+    cfg = NodeConfig(camera="synthetic:fps=0,width=320,height=240", node_id="shot", policy=POLICY, once=True,
+                     out_dir=tmp_path, no_samples_warn_s=1e-3, quality=False)
+    with caplog.at_level(logging.INFO):
+        code, records, runtime = _run(cfg)
+    texts = [r.getMessage() for r in caplog.records if r.name == "gleam_node.runtime" or r.levelno >= logging.WARNING]
+    assert code == 0 and records[0].sampled > 0
+    assert not [t for t in texts if "upd/s" in t or "no samples for" in t or "every 100 ms" in t], texts
+    assert [t for t in texts if t.startswith("node shot: one shot: ") and f"written to {tmp_path}" in t], texts

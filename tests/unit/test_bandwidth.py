@@ -22,7 +22,8 @@ from protocol.bandwidth import TokenBucket, format_rate, parse_rate
         ("2MiB/s", 2 * 1024.0**2),
         ("0", 0.0),
         ("unlimited", 0.0),
-        ("1500", 1500.0),
+        ("1500B/s", 1500.0),
+        ("0kB/s", 0.0),
         ("1.5kB/s", 1500.0),
         (" 64 kB/s ", 64_000.0),
         ("100kbps", 12_500.0),
@@ -37,6 +38,28 @@ def test_parse_rate_rejects_with_the_text(text):
     with pytest.raises(ValueError) as info:
         parse_rate(text)
     assert repr(text) in str(info.value)
+
+
+@pytest.mark.parametrize("text", ["64", "1500", "64/s", "2.5e3"])
+def test_a_number_without_a_unit_is_refused_and_the_units_are_listed(text):
+    """Issue 26: "--bandwidth 64" meant 64 B/s and the node sent nothing; bytes or kilobytes is not
+    a guess to make."""
+    with pytest.raises(ValueError) as info:
+        parse_rate(text)
+    assert "has no unit" in str(info.value) and "kB/s" in str(info.value) and "kbit/s" in str(info.value)
+
+
+def test_a_rate_beyond_the_wire_range_is_refused_here_not_by_the_host():
+    """Issue 26: 1e30kB/s passed the node's flags and then failed the host's hello (bad_field)."""
+    from protocol import Hello, decode_message, encode_message
+
+    for text in ("1e30kB/s", "1e19B/s", "9.3e15kB/s"):
+        with pytest.raises(ValueError, match="largest rate"):
+            parse_rate(text)
+    hello = Hello(node_id="n", target_id="t", downlink_bytes_per_s=parse_rate("9e15kB/s"))  # as the node sends it
+    assert decode_message(encode_message(hello)).downlink_bytes_per_s == 9 * 10**18
+    with pytest.raises(ValueError, match="negative"):
+        parse_rate("-5kB/s")
 
 
 def test_format_rate_round_trips_roughly():

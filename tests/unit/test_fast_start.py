@@ -65,3 +65,22 @@ def test_ahead_of_time_warm_step_fills_an_empty_numba_cache(tmp_path):
     assert proc.returncode == 0, proc.stderr
     cached = {p.name.split("-")[0] for p in tmp_path.rglob("*.nbi")}
     assert {"compose_kernels._idw_kernel", "compose_kernels._fill_kernel"} <= cached, cached
+
+
+def test_numba_caches_kernels_per_user_not_beside_the_installed_modules(tmp_path):
+    """Issue 26: numba's default cache (the __pycache__ beside a module) filled site-packages after
+    `pip install .`, and that leftover folder later shadowed an editable install. Importing gleam
+    sends every cache=True kernel to $XDG_CACHE_HOME/gleam-light/numba; NUMBA_CACHE_DIR still wins."""
+    package = tmp_path / "site" / "mykernels.py"  # stands in for an installed module in a writable folder
+    package.parent.mkdir()
+    package.write_text("import numba\n\n@numba.njit(cache=True)\ndef twice(x):\n    return 2 * x\n")
+    code = "import gleam_node, mykernels; assert mykernels.twice(21) == 42"
+    env = {k: v for k, v in os.environ.items() if k not in ("NUMBA_CACHE_DIR", "XDG_CACHE_HOME")}
+    env.update(PYTHONPATH=os.pathsep.join([str(ROOT), str(package.parent)]), XDG_CACHE_HOME=str(tmp_path / "xdg"))
+    for extra in ({}, {"NUMBA_CACHE_DIR": str(tmp_path / "own")}):
+        proc = subprocess.run([sys.executable, "-c", code], env={**env, **extra}, cwd=tmp_path, capture_output=True,
+                              text=True, timeout=60)
+        assert proc.returncode == 0, proc.stderr
+    assert not list(package.parent.rglob("*.nb[ic]")), "numba wrote its cache beside the module"
+    assert [p.name.split("-")[0] for p in (tmp_path / "xdg" / "gleam-light" / "numba").rglob("*.nbi")] == ["mykernels.twice"]
+    assert [p.name.split("-")[0] for p in (tmp_path / "own").rglob("*.nbi")] == ["mykernels.twice"]
