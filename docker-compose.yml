@@ -1,5 +1,7 @@
 # gleam on one machine with Docker: a host and three nodes whose synthetic cameras orbit the chrome
 # sphere 120 degrees apart. Results (each node's cubemap, stats.json, ...) land in ./gleam-results/compose.
+# The cameras are gleam-demo's (gleam_demo/cameras.py): 8-bit, each with its own exposure and colour
+# gain, bracketed 3 frames 4 stops apart (tests/unit/test_compose_file.py keeps the two the same).
 #
 #   docker compose up --build          # Ctrl-C stops everything
 #   GLEAM_POLICY=freshness-6 GLEAM_BANDWIDTH=128kB/s docker compose up
@@ -54,7 +56,7 @@ services:
       - gleam-node
       - run
       - --camera
-      - synthetic:azimuth=0
+      - synthetic:azimuth=0,ldr=1
       - --host
       - tcp://host:5555
       - --node-id
@@ -67,6 +69,12 @@ services:
       - /results/node-0
       - --log-level
       - "${GLEAM_LOG_LEVEL:-INFO}"
+      - --bracket
+      - "3"
+      - --bracket-stops
+      - "4"
+      - --exposure
+      - "0.03125"
 
   node-1:
     <<: *node
@@ -74,7 +82,7 @@ services:
       - gleam-node
       - run
       - --camera
-      - synthetic:azimuth=120
+      - synthetic:azimuth=120,ldr=1,gain=0.6:0.8:1.3
       - --host
       - tcp://host:5555
       - --node-id
@@ -87,6 +95,12 @@ services:
       - /results/node-1
       - --log-level
       - "${GLEAM_LOG_LEVEL:-INFO}"
+      - --bracket
+      - "3"
+      - --bracket-stops
+      - "4"
+      - --exposure
+      - "0.0441942"
 
   node-2:
     <<: *node
@@ -94,7 +108,7 @@ services:
       - gleam-node
       - run
       - --camera
-      - synthetic:azimuth=240
+      - synthetic:azimuth=240,ldr=1,gain=1.5:1.1:0.75
       - --host
       - tcp://host:5555
       - --node-id
@@ -107,3 +121,9 @@ services:
       - /results/node-2
       - --log-level
       - "${GLEAM_LOG_LEVEL:-INFO}"
+      - --bracket
+      - "3"
+      - --bracket-stops
+      - "4"
+      - --exposure
+      - "0.015625"

@@ -84,6 +84,10 @@ class DemoConfig:
     bracket_stops: float = 4.0
     vary_exposure: bool = True
     vary_gain: bool = True
+    # Compile (or load) the numba kernels once before the nodes start: after an install, N+1 nodes
+    # compiling the same kernels at once on 2 cores took longer than the start-up timeout.
+    warm_kernels: bool = True
+    warm_timeout_s: float = 600.0
 
     def __post_init__(self) -> None:
         if not 1 <= self.nodes <= MAX_NODES:
@@ -390,11 +394,13 @@ def run_demo(
     stop_event: threading.Event | None = None,
     on_status: Callable[[str], None] | None = None,
     on_urls: Callable[[dict[str, str]], None] | None = None,
+    on_note: Callable[[str], None] | None = None,
 ) -> dict:
     """Run the demo and write its results; returns the report (also in ``out_dir/report.json``).
 
     ``stop_event`` ends the run early (Ctrl-C); ``on_status`` receives the status table text every
-    ``status_interval_s``; ``on_urls`` gets {name: page URL} once everyone is up (``config.serve``).
+    ``status_interval_s``; ``on_urls`` gets {name: page URL} once everyone is up (``config.serve``);
+    ``on_note`` gets a line for the user when start-up takes long (the first compile of the kernels).
     Raises DemoError if a participant fails to start or dies.
     """
     from gleam_node import policy as policy_mod
@@ -425,6 +431,8 @@ def run_demo(
     epoch_s = time.time()
     try:
         host.start(stdout_path=dirs["logs"] / "host.stdout")
+        if config.warm_kernels:
+            _warm_kernels(dirs["logs"], config, stop_event, host, on_note)
         if not _wait_for(ready_file.exists, timeout_s=config.startup_timeout_s, stop_event=stop_event,
                          children=[host], what="the host's ready file"):
             raise _Interrupted
@@ -509,6 +517,33 @@ def run_demo(
 
 class _Interrupted(Exception):
     pass
+
+
+def _warm_kernels(logs: Path, config: DemoConfig, stop_event: threading.Event, host: _Child,
+                  on_note: Callable[[str], None] | None, note_after_s: float = 3.0) -> None:
+    """``python -m gleam_node.fast_start`` once, while the host starts (about 1 s when the kernels are
+    cached; the first run after an install compiles them)."""
+    warm = _Child("kernels", [sys.executable, "-m", "gleam_node.fast_start"], logs / "kernels.log", None)
+    warm.start()
+    started = time.monotonic()
+    noted = False
+    try:
+        while warm.poll() is None:
+            if host.poll() is not None:
+                raise DemoError(f"host exited with code {host.poll()} during start-up; see {host.log_path}: "
+                                f"{host.log_tail()}")
+            waited = time.monotonic() - started
+            if not noted and waited > note_after_s and on_note is not None:
+                noted = True
+                on_note("compiling the numba kernels once (the first run after an install; about a minute)")
+            if waited > config.warm_timeout_s:
+                raise DemoError(f"compiling the kernels took more than {config.warm_timeout_s:.0f} s; see {warm.log_path}")
+            if stop_event.wait(0.05):
+                raise _Interrupted
+    finally:
+        _stop_all([warm], config.stop_timeout_s)
+    if warm.exit_code != 0:
+        raise DemoError(f"compiling the kernels failed (code {warm.exit_code}); see {warm.log_path}: {warm.log_tail()}")
 
 
 # ----------------------------------------------------------------------------- report and picture
@@ -761,7 +796,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         shown_lines = 0  # the status table starts below
 
     try:
-        report = run_demo(config, stop_event=stop_event, on_status=None if args.quiet else show, on_urls=print_urls)
+        report = run_demo(config, stop_event=stop_event, on_status=None if args.quiet else show, on_urls=print_urls,
+                          on_note=lambda text: print(f"gleam-demo: {text}", flush=True))
     except DemoError as exc:
         print(f"gleam-demo: {exc}", file=sys.stderr)
         return 1

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from gleam_node.fast_start import use_user_numba_cache as _use_user_numba_cache
+from gleam_node.kernel_cache import use_user_numba_cache as _use_user_numba_cache
 
 # Before anything imports numba: its kernel cache goes to the user's cache folder, not into the
-# installed package (see gleam_node.fast_start).
+# installed package (see gleam_node.kernel_cache).
 _use_user_numba_cache()
 
 __all__ = ["compose_cubemap", "ComposeResult"]

@@ -1,9 +1,10 @@
 """The node's asyncio runtime: capture → pose → sample → publish → receive → compose → outputs.
 
 One update per policy interval, on a deadline schedule. The event loop only schedules; capture,
-pose, sampling and composition run in worker threads (numba kernels release the GIL) and outputs,
-quality and stats.json are written by a background task, so the HostLink's heartbeats and socket
-I/O never stall behind them. Each update reads one frame, and gleam_node.capture.camera's live sources keep
+pose, sampling and composition run on one worker thread (numba kernels release the GIL) and outputs,
+quality and stats.json are written by a background task on another (gleam_node.worker: one thread
+each keeps one malloc arena each; a stop does not wait for a long stage call), so the HostLink's
+heartbeats and socket I/O never stall behind them. Each update reads one frame, and gleam_node.capture.camera's live sources keep
 only the newest one, so frames that arrive while the node is busy are dropped, never queued; an
 update that overruns its slot makes the loop skip the missed slots (counted) instead of catching up
 with a burst. Between slots the map is also recomposed when peers' lists arrive (at most once per
@@ -321,6 +322,8 @@ class NodeRuntime:
             exposure=config.exposure))
         self._stop: asyncio.Event | None = None  # created in run(), on the running loop
         self._worker = StageWorker(f"gleam-stage-{config.node_id}")  # set-up, capture, pose, sampling, composition
+        # Outputs, quality and stats.json: a thread of their own (one malloc arena, as for the stages).
+        self._io_worker = StageWorker(f"gleam-io-{config.node_id}")
         self._stop_reason = ""
         self.target: Any = None
         self.intrinsics: Any = None
@@ -1008,12 +1011,12 @@ class NodeRuntime:
 
         if write:
             t0 = time.perf_counter()
-            await asyncio.to_thread(self._write_outputs, snap)
+            await self._io_worker.submit(self._write_outputs, snap)
             self._times["outputs"].add((time.perf_counter() - t0) * 1e3)
         if quality:
-            self._quality = await asyncio.to_thread(self._compute_quality, snap)
+            self._quality = await self._io_worker.submit(self._compute_quality, snap)
         if stats:
-            await asyncio.to_thread(write_json_atomic, pathlib.Path(self.config.out_dir) / STATS_FILE, self.stats())
+            await self._io_worker.submit(write_json_atomic, pathlib.Path(self.config.out_dir) / STATS_FILE, self.stats())
 
     def _write_outputs(self, snap: _Snapshot) -> None:
         from gleam_node.outputs.files import write_outputs
@@ -1190,6 +1193,7 @@ class NodeRuntime:
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await asyncio.wait_for(link_task, timeout=2.0)
         await self._close_feed()
+        self._io_worker.close()
         # --once fails loudly by itself; so does a run that failed for another reason (its last line says why).
         if self._sample_watch is not None and not self.config.once and not self._failure:
             self._sample_watch.at_exit(self._frames_sampled, self._pose_failures)

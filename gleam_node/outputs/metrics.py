@@ -25,6 +25,7 @@ whatever the face resolution) and taken over the three channels.
 
 from __future__ import annotations
 
+import functools
 import logging
 
 import cv2
@@ -38,7 +39,9 @@ LOG_EPS_OF_MEAN = 1e-3
 PSNR_PEAK_PERCENTILE = 99.0
 COVERAGE_FACE_SIZE = 32
 DEFAULT_WITHIN_DEG = 5.0
-_CHUNK = 2048
+_FINE = 4  # samples are snapped to a grid this many times finer than the coverage texels
+_NEAR_MAX_DEG = 10.0  # beyond: near blocks are most blocks; the chunked brute force is quicker
+_CHUNK = 64
 
 
 class MetricsInputError(ValueError):
@@ -113,25 +116,92 @@ def coverage_mask(sample_directions: np.ndarray, within_deg: float = DEFAULT_WIT
     if not within_deg >= 0:
         raise MetricsInputError(f"coverage: within_deg must be >= 0, got {within_deg}")
     d = np.asarray(sample_directions, dtype=np.float64).reshape(-1, 3)
-    grid = cubemap.texel_geometry(face_size)[0].astype(np.float32)
-    covered = np.zeros(grid.shape[0], dtype=bool)
     d = d[np.linalg.norm(d, axis=1) > 0]
+    covered = np.zeros(6 * face_size * face_size, dtype=bool)
     if d.shape[0] == 0:
         return covered.reshape(6, face_size, face_size)
-    # Snap samples to a 4x finer texel grid and keep one per fine texel.
-    fine = 4 * face_size
+    # Samples snapped to a 4x finer texel grid: one per fine texel.
+    fine = _FINE * face_size
     f, i, j = cubemap.directions_to_texels(d, fine)
-    uniq = np.unique((f * fine + i) * fine + j)
-    fine_dirs = cubemap.face_texel_directions(fine).reshape(-1, 3)[uniq].astype(np.float32)
-    fine_dirs /= np.linalg.norm(fine_dirs, axis=1, keepdims=True)
-    cos_limit = np.float32(np.cos(np.radians(min(within_deg, 180.0))))
+    occupied = np.unique((f * fine + i) * fine + j)
+    within_deg = float(min(within_deg, 180.0))
+    grid = _unit_texel_directions(face_size)
+    fine_dirs = _unit_texel_directions(fine)
+    cos_limit = np.cos(np.radians(within_deg))
+    if within_deg <= _NEAR_MAX_DEG and face_size % 2 == 0:
+        # The fine texels in reach of each texel, from a table made once per size and angle (a brute
+        # force against every occupied fine texel cost ~1 s and ~55 MB of scratch at 32 texels a face).
+        indptr, indices = _coverage_neighbours(face_size, within_deg)
+        has_sample = np.zeros(fine_dirs.shape[0], dtype=bool)
+        has_sample[occupied] = True
+        rows = np.flatnonzero(np.diff(indptr))  # texels with a fine texel in reach
+        if rows.size:
+            covered[rows] = np.logical_or.reduceat(has_sample[indices], indptr[rows])
+        return covered.reshape(6, face_size, face_size)
+    # Wide angles: most texels are covered by the first samples, so test the rest against them in chunks.
+    fine_dirs = fine_dirs[occupied]
     for start in range(0, fine_dirs.shape[0], _CHUNK):
-        chunk = fine_dirs[start : start + _CHUNK]
         todo = ~covered
         if not todo.any():
             break
-        covered[todo] = (grid[todo] @ chunk.T).max(axis=1) >= cos_limit
+        covered[todo] = (_dot3(grid[todo][:, None, :], fine_dirs[None, start : start + _CHUNK, :]) >= cos_limit).any(axis=1)
     return covered.reshape(6, face_size, face_size)
+
+
+@functools.lru_cache(maxsize=4)
+def _coverage_neighbours(face_size: int, within_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """CSR rows (indptr (T+1,) int64, indices int32) of the fine texels (a 4x finer grid) whose centres
+    are within within_deg of each texel's centre (``_dot3 >= cos(within_deg)``, float64): ~1.3 M
+    entries (5 MB) at 32 texels a face and 5°.
+
+    Per block of 2 x 2 texels the candidates are the fine texels of the blocks near it: from a block's
+    centre to its texel, to a fine texel in reach, to that one's texel and to its block, each step is
+    at most the angle added to ``reach``, so the blocks left out hold nothing in reach."""
+    fine = _FINE * face_size
+    texels, fines = _unit_texel_directions(face_size), _unit_texel_directions(fine)
+    blocks = _unit_texel_directions(face_size // 2)
+    block_texels, texel_spread = _children(face_size // 2, blocks, texels, 2)
+    texel_fines, fine_spread = _children(face_size, texels, fines, _FINE)
+    block_fines = texel_fines[block_texels].reshape(blocks.shape[0], -1).astype(np.int32)  # (blocks, 64)
+    cos_reach = np.cos(min(np.pi, np.radians(within_deg) + 2.0 * texel_spread + fine_spread + 1e-9))
+    cos_limit = np.cos(np.radians(within_deg))
+    rows: list[np.ndarray] = [np.empty(0, np.int32)] * texels.shape[0]
+    for b in range(blocks.shape[0]):
+        g = block_texels[b]
+        candidates = block_fines[_dot3(blocks, blocks[b]) >= cos_reach].reshape(-1)
+        k, c = np.nonzero(_dot3(texels[g][:, None, :], fines[candidates][None, :, :]) >= cos_limit)
+        for texel, part in zip(g, np.split(candidates[c], np.cumsum(np.bincount(k, minlength=g.size))[:-1])):
+            rows[texel] = part  # np.nonzero lists k in order: a texel's fine texels are one slice
+    indptr = np.concatenate([[0], np.cumsum([r.size for r in rows])]).astype(np.int64)
+    indices = np.concatenate(rows)
+    indptr.setflags(write=False)
+    indices.setflags(write=False)
+    return indptr, indices
+
+
+def _dot3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Dot products over the last axis (3) of broadcast arrays, always summed in the same order."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+
+
+@functools.lru_cache(maxsize=8)
+def _unit_texel_directions(face_size: int) -> np.ndarray:
+    """Read-only unit texel-centre directions (6 R R, 3) float64 (cached: every coverage uses them)."""
+    d = cubemap.face_texel_directions(face_size).reshape(-1, 3).astype(np.float64)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    d.setflags(write=False)
+    return d
+
+
+def _children(face_size: int, parent_dirs: np.ndarray, child_dirs: np.ndarray, factor: int) -> tuple[np.ndarray, float]:
+    """((parents, factor²) texels of a grid ``factor`` times finer inside each texel of ``face_size``,
+    the largest angle between a texel's centre and one of its children's)."""
+    n = factor * face_size
+    f, i, j = np.unravel_index(np.arange(6 * n * n), (6, n, n))
+    parent = (f * face_size + i // factor) * face_size + j // factor
+    children = np.argsort(parent, kind="stable").reshape(-1, factor * factor)
+    spread = float(np.arccos(np.clip(_dot3(parent_dirs[parent], child_dirs), -1.0, 1.0)).max())
+    return children, spread
 
 
 def coverage(sample_directions: np.ndarray, within_deg: float = DEFAULT_WITHIN_DEG, *, face_size: int = COVERAGE_FACE_SIZE) -> float:

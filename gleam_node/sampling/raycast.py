@@ -28,6 +28,9 @@ _STACK_DEPTH = 64
 _reported = False
 
 
+# The distribution is gleam-light (PyPI's "gleam" is another project); it is installed from a clone.
+EMBREE_HINT = 'python3 -m pip install ".[embree]" in the gleam clone (the distribution gleam-light)'
+
 def embree_available() -> bool:
     try:
         import embreex  # noqa: F401
@@ -50,11 +53,11 @@ def ray_caster(mesh, backend: str | None = None):
 
         return RayMeshIntersector(mesh)
     if backend == "embree":
-        raise RuntimeError(f"{ENV_VAR}=embree but embreex is not installed (pip install 'gleam[embree]')")
+        raise RuntimeError(f"{ENV_VAR}=embree but embreex is not installed ({EMBREE_HINT})")
     if not _reported:
         _reported = True
         log.info("embreex is not installed: mesh reflections are ray-cast with gleam's numba BVH "
-                 "(slower; on x86-64 and macOS, pip install 'gleam[embree]')")
+                 "(slower; on x86-64 and macOS: %s)", EMBREE_HINT)
     return BvhRayCaster(mesh.vertices, mesh.faces)
 
 

@@ -51,6 +51,9 @@ from gleam_node.pose.target import (
 
 log = logging.getLogger(__name__)
 
+_SKY_BAND_ROWS = 64
+_SHADE_CHUNK_RAYS = 16384
+
 _PAPER_SCALE = 1.6  # white paper side / marker side: ArUco needs a quiet zone around the border
 _TEXTURE_CELL_PX = 32  # texels per marker bit
 _SUPERSAMPLE = 4  # at most, per axis, for the paper/marker warp
@@ -291,14 +294,19 @@ class SyntheticScene:
         corners = np.array([[0, 0, 1], [w - 1, 0, 1], [0, h - 1, 1], [w - 1, h - 1, 1]], np.float64) @ a
         if np.all(corners < 0):
             return
-        ys, xs = np.mgrid[0:h, 0:w]
-        up = a[0] * xs + a[1] * ys + a[2] >= 0
-        if not np.any(up):
-            return
-        yy, xx = np.nonzero(up)
-        rays = np.stack([xx, yy, np.ones_like(xx)], axis=-1).astype(np.float64) @ (rot.T @ kinv).T
-        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
-        image[yy, xx] = self.environment.radiance(rays, time_s)
+        to_target = (rot.T @ kinv).T
+        xs = np.arange(w)
+        # In bands of rows: the rays of a whole 1080p sky were ~50 MB of float64 scratch at once.
+        for y0 in range(0, h, _SKY_BAND_ROWS):
+            ys = np.arange(y0, min(h, y0 + _SKY_BAND_ROWS))[:, None]
+            up = a[0] * xs + a[1] * ys + a[2] >= 0
+            if not np.any(up):
+                continue
+            yy, xx = np.nonzero(up)
+            yy += y0
+            rays = np.stack([xx, yy, np.ones_like(xx)], axis=-1).astype(np.float64) @ to_target
+            rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+            image[yy, xx] = self.environment.radiance(rays, time_s)
 
     def _draw_paper(self, image, rot, tvec, kmat) -> None:
         h, w = image.shape[:2]
@@ -342,6 +350,10 @@ class SyntheticScene:
         kinv = np.linalg.inv(intrinsics.camera_matrix)
 
         def shade(px: np.ndarray, py: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            if px.size > _SHADE_CHUNK_RAYS:  # in chunks: a 1080p ball's rays took ~26 MB of scratch at once
+                parts = [shade(px[i:i + _SHADE_CHUNK_RAYS], py[i:i + _SHADE_CHUNK_RAYS])
+                         for i in range(0, px.size, _SHADE_CHUNK_RAYS)]
+                return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
             rays = np.stack([px, py, np.ones_like(px)], axis=-1) @ kinv.T
             rays /= np.linalg.norm(rays, axis=1, keepdims=True)
             _, normal, valid = ray_sphere(rays, centre_cam, self.sphere_radius_m)
@@ -396,6 +408,7 @@ def ray_sphere(rays: np.ndarray, centre: np.ndarray, radius: float):
 # --- sensor and the camera source -----------------------------------------------------------------
 
 _SRGB_LEVELS = 4096
+_SRGB_CHUNK = 1 << 18
 
 
 def _linear_to_srgb8_lut() -> np.ndarray:
@@ -408,12 +421,17 @@ _TO_SRGB8 = _linear_to_srgb8_lut()
 
 def linear_to_srgb8(image: np.ndarray) -> np.ndarray:
     """8-bit sRGB (same shape) uint8 of linear values; clips to [0, 1] (12-bit quantisation first)."""
-    # In place in float32 and np.take: the same values at a seventh of the cost (8-bit cameras are
-    # the demo's default, and a bracketing node encodes a frame per update).
-    idx = np.multiply(image, np.float32(_SRGB_LEVELS - 1), dtype=np.float32)
-    idx += np.float32(0.5)
-    np.clip(idx, 0, _SRGB_LEVELS - 1, out=idx)
-    return np.take(_TO_SRGB8, idx.astype(np.uint16))
+    # In float32 and np.take: the same values at a seventh of the cost (8-bit cameras are the demo's
+    # default, and a bracketing node encodes a frame per update); in chunks, as np.take turns its
+    # indices into int64 (a whole 1080p frame's were 50 MB).
+    flat = np.ascontiguousarray(image).reshape(-1)
+    out = np.empty(flat.shape, np.uint8)
+    for start in range(0, flat.size, _SRGB_CHUNK):
+        idx = np.multiply(flat[start : start + _SRGB_CHUNK], np.float32(_SRGB_LEVELS - 1), dtype=np.float32)
+        idx += np.float32(0.5)
+        np.clip(idx, 0, _SRGB_LEVELS - 1, out=idx)
+        out[start : start + _SRGB_CHUNK] = np.take(_TO_SRGB8, idx.astype(np.uint16))
+    return out.reshape(np.shape(image))
 
 
 @dataclass(frozen=True)
@@ -570,18 +588,22 @@ class SyntheticCamera(CameraSource):
         radiance = self.scene.render((rvec, tvec), self.intrinsics, time_s)
         exposure = self.exposure_for(index)
         scale = np.asarray(cfg.gain, dtype=np.float32) * np.float32(exposure)
-        image = radiance * scale if np.any(scale != 1.0) else radiance
+        image = radiance  # this frame's own array (render made it): scaled in place, not copied
+        if np.any(scale != 1.0):
+            image *= scale
         if self._noise_bank is not None:
             n = image.size
             start = int(self._noise_rng.integers(0, self._noise_bank.size - n))
-            image = image + self._noise_bank[start : start + n].reshape(image.shape)
+            image += self._noise_bank[start : start + n].reshape(image.shape)
         truth = {"rvec": rvec, "tvec": tvec, "time_s": float(time_s), "exposure": float(exposure),
                  "camera_position_m": -cv2.Rodrigues(rvec)[0].T @ tvec}
         capture = self.epoch_s + time_s if capture_time_s is None else capture_time_s
         if cfg.ldr:
-            return frame_from_rgb8(linear_to_srgb8(image), capture_time_s=capture, index=index, truth=truth,
-                                   exposure=exposure)
-        return Frame(image=np.maximum(image, 0.0).astype(np.float32, copy=False), capture_time_s=capture, index=index,
+            rgb8 = linear_to_srgb8(image)
+            del image, radiance  # before the linear frame is made from the 8-bit one (25 MB at 1080p)
+            return frame_from_rgb8(rgb8, capture_time_s=capture, index=index, truth=truth, exposure=exposure)
+        image = image.astype(np.float32, copy=False)
+        return Frame(image=np.maximum(image, 0.0, out=image), capture_time_s=capture, index=index,
                      is_hdr=True, saturated=None, truth=truth, exposure=exposure)
 
     def exposure_for(self, index: int) -> float:

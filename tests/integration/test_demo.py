@@ -99,6 +99,11 @@ def test_demo_runs_three_nodes_and_shows_collaboration_beats_a_lone_node(tmp_pat
     # Five rows (truth, single, three nodes) of at least 100 px each.
     assert image.shape[0] > 5 * 100 and image.shape[1] > 800
     assert "coverage" in log  # the final summary line (and the status table) went to stdout
+    # Issue 26: the logs were empty (the console's WARNING went to the children): INFO in the files.
+    for name in ("host", "node-0", "single"):
+        text = (out / "logs" / f"{name}.log").read_text()
+        assert " INFO gleam_" in text, (name, text[-2000:])
+    assert " INFO " not in log  # the console stays quiet
 
 
 @pytest.mark.timeout(240)
@@ -130,6 +135,9 @@ def test_ctrl_c_mid_run_stops_every_child_and_still_reports(tmp_path):
         (("--nodes", "0"), "--nodes"),
         (("--policy", "fastest"), "unknown policy"),
         (("--bandwidth", "lots"), "--bandwidth"),
+        (("--bandwidth", "64"), "has no unit"),  # issue 26: it meant 64 B/s
+        (("--bandwidth", "-5kB/s"), "is negative"),  # was argparse's "expected one argument"
+        (("--bandwidth", "1e30kB/s"), "largest rate"),  # was refused by the host after every process started
         (("--environment", "no/such/file.hdr"), "no such file"),
         (("--seconds", "-1"), "--seconds"),
     ],

@@ -134,3 +134,14 @@ def test_a_one_shot_logs_what_it_made_not_rates_or_dry_spells(tmp_path, caplog):
     assert code == 0 and records[0].sampled > 0
     assert not [t for t in texts if "upd/s" in t or "no samples for" in t or "every 100 ms" in t], texts
     assert [t for t in texts if t.startswith("node shot: one shot: ") and f"written to {tmp_path}" in t], texts
+
+
+def test_a_synthetic_bracket_is_around_the_cameras_own_exposure(tmp_path):
+    """Issue 26: by hand, `--camera synthetic:ldr=1,exposure=E --bracket 3 --bracket-stops 4`
+    bracketed around exposure 1, not E (the sun clipped in every shot: 42 % SH9 error)."""
+    cfg = NodeConfig(camera="synthetic:fps=0,ldr=1,exposure=0.03125,width=320,height=240", node_id="b", policy=POLICY,
+                     frames=2, bracket=3, bracket_stops=4.0, quality=False, out_dir=tmp_path)
+    code, records, runtime = _run(cfg)
+    exposure = json.loads((tmp_path / "stats.json").read_text())["camera_feed"]["exposure"]
+    assert code == 0 and exposure["brackets_merged"] >= 2
+    assert exposure["min"] == pytest.approx(0.03125 / 16) and exposure["max"] == pytest.approx(0.03125 * 16)

@@ -134,6 +134,25 @@ def test_nodes_reach_the_host_and_differ_in_azimuth_and_id():
     assert len(azimuths) == len(ids) == len(outs) == count
 
 
+def test_nodes_have_the_demos_cameras():
+    """Issue 26: the compose nodes ran HDR synthetic cameras while gleam-demo's are 8-bit, bracketed,
+    each at its own exposure and gain (gleam_demo.cameras): node k here is the demo's node k."""
+    from gleam_demo.cameras import node_camera
+
+    services = load_compose()["services"]
+    nodes = sorted((n for n, s in services.items() if s["command"][0] == "gleam-node"),
+                   key=lambda n: SyntheticConfig.from_options(parse_command(n, services[n]["command"])[1].camera
+                                                              .split(":", 1)[1]).azimuth_deg)
+    for k, name in enumerate(nodes):
+        command = [str(a) for a in services[name]["command"]]
+        _, args = parse_command(name, command)
+        demo = node_camera(k, "")
+        options = [o for o in args.camera.split(":", 1)[1].split(",") if not o.startswith("azimuth=")]
+        assert options == list(demo.options), (name, options, demo.options)
+        flags = command[command.index(demo.argv[0]):]
+        assert flags[:len(demo.argv)] == list(demo.argv), (name, flags, demo.argv)
+
+
 def test_depends_on_names_existing_services_without_cycles():
     services = load_compose()["services"]
     graph = {}

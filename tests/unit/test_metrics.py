@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from gleam_node.mapping import cubemap
 from gleam_node.outputs import metrics
@@ -51,6 +53,32 @@ def test_errors_are_solid_angle_weighted():
 def test_truth_of_another_size_is_resampled():
     truth = _env(64)
     assert metrics.rmse(metrics.resample_faces(truth, 32), truth) == pytest.approx(0.0, abs=1e-6)
+
+
+def _coverage_reference(directions, within_deg, face_size):
+    """The definition, by brute force: texel centres within within_deg of a sample snapped to the 4x
+    finer grid (every texel against every occupied fine texel)."""
+    d = np.asarray(directions, dtype=np.float64)
+    d = d[np.linalg.norm(d, axis=1) > 0]
+    fine = 4 * face_size
+    f, i, j = cubemap.directions_to_texels(d, fine)
+    occupied = metrics._unit_texel_directions(fine)[np.unique((f * fine + i) * fine + j)]
+    grid = metrics._unit_texel_directions(face_size)
+    dots = metrics._dot3(grid[:, None, :], occupied[None, :, :])
+    return (dots >= np.cos(np.radians(within_deg))).any(axis=1).reshape(6, face_size, face_size)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(1, 400), st.sampled_from([0.0, 1.0, 2.5, 5.0, 9.5, 25.0]), st.sampled_from([4, 6, 8, 32]),
+       st.integers(0, 2**32 - 1))
+def test_coverage_mask_is_the_brute_force_definition(n, within_deg, face_size, seed):
+    """The neighbour table (made once; the brute force cost ~1 s and ~55 MB a call at 32 texels) and
+    the chunked path beyond 10 degrees give exactly the definition's texels."""
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=(n, 3))
+    d[: n // 3, 2] = np.abs(d[: n // 3, 2]) + 2.0  # a cluster, as one view's samples are
+    np.testing.assert_array_equal(metrics.coverage_mask(d, within_deg, face_size=face_size),
+                                  _coverage_reference(d, within_deg, face_size))
 
 
 def test_coverage():

@@ -80,9 +80,13 @@ def test_auto_falls_back_without_embreex_and_says_so_once(monkeypatch, caplog):
     with caplog.at_level(logging.INFO, logger=raycast.__name__):
         assert isinstance(raycast.ray_caster(mesh), raycast.BvhRayCaster)
         assert isinstance(raycast.ray_caster(mesh), raycast.BvhRayCaster)
-    assert sum("embreex is not installed" in r.getMessage() for r in caplog.records) == 1
-    with pytest.raises(RuntimeError, match="embreex is not installed"):
+    said = [r.getMessage() for r in caplog.records if "embreex is not installed" in r.getMessage()]
+    assert len(said) == 1
+    # Issue 26: the hint named 'gleam[embree]', an unrelated PyPI project; gleam installs from a clone.
+    assert '".[embree]"' in said[0] and "gleam[embree]" not in said[0], said
+    with pytest.raises(RuntimeError, match="embreex is not installed") as refused:
         raycast.ray_caster(mesh, "embree")
+    assert '".[embree]"' in str(refused.value)
     monkeypatch.setenv(raycast.ENV_VAR, "fast")
     with pytest.raises(ValueError, match="GLEAM_MESH_RAYS"):
         raycast.ray_caster(mesh)
