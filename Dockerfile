@@ -18,11 +18,13 @@ COPY protocol ./protocol
 COPY gleam_host ./gleam_host
 COPY gleam_node ./gleam_node
 COPY gleam_demo ./gleam_demo
-# Embree (mesh targets' fast ray casts) has wheels for x86-64 only; other architectures (arm64) use
-# gleam's numba BVH instead.
+# The distribution gleam-light (PyPI's "gleam" is another project), installed from this source tree
+# with the embree extra (".[embree]") where it exists: Embree (mesh targets' fast ray casts) has wheels
+# for x86-64 only; other architectures (arm64) use gleam's numba BVH instead.
 RUN case "$(uname -m)" in x86_64) extra="[embree]" ;; *) extra="" ;; esac \
     && python -m pip install --no-cache-dir ".$extra" && rm -rf /src
-# Compile the numba kernels into NUMBA_CACHE_DIR now, so no container pays for it at start.
+# Compile the numba kernels into NUMBA_CACHE_DIR (set above; gleam honours it, and never writes its
+# cache into site-packages) now, so no container pays for it at start.
 RUN python -m gleam_node.fast_start
 
 COPY docker/shaped-link.sh /usr/local/bin/gleam-shaped-link

@@ -2,8 +2,10 @@
 
     python3 bench/run_all.py [--quick] [--out FILE] [--nodes-seconds 6] [--only NAME,...]
 
-``--quick`` is a smoke run of about a minute (fewer repeats, two presets, a 1-2 node sweep of 3 s)
-and writes bench/out/RESULTS-quick.md, never the committed bench/RESULTS.md unless ``--out`` says so.
+``--quick`` is a smoke run (fewer repeats, two presets, a 1-2 node sweep of 3 s, no 18 MP photo;
+about 5 minutes on the 2-core build machine) and writes bench/out/RESULTS-quick.md, never the
+committed bench/RESULTS.md unless ``--out`` says so. A section whose optional part is missing
+(skylibs without the ``bench`` extra, the shared data) is skipped with a line, not failed.
 
 Sections (NAME for --only in brackets):
 
@@ -16,6 +18,9 @@ Sections (NAME for --only in brackets):
              real gleam-demo run (host + N node processes on loopback) of --nodes-seconds
 - [sampling] the sampling module's benchmark (bench_sampling.py)
 - [compose]  the composition module's benchmark (bench_compose.py)
+- [startup]  cold and warm start-up of the programs (bench_startup.py)
+- [skylibs]  one mirror-ball photo to cube faces, gleam vs skylibs (bench_skylibs.py; the bench extra)
+- [memory]   peak RSS of a node, a node with peers, the host with 32 nodes, one-shots (bench_memory.py)
 
 The module benchmarks run as separate processes (their own tables are copied in verbatim); a
 benchmark that is missing or fails is reported in its section and makes the exit code 1.
@@ -43,7 +48,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 BENCH = ROOT / "bench"
-SECTIONS = ("presets", "figure41", "bytes", "relay", "nodes", "sampling", "compose", "startup", "skylibs")
+SECTIONS = ("presets", "figure41", "bytes", "relay", "nodes", "sampling", "compose", "startup", "skylibs", "memory")
+QUICK_MINUTES = "about 5 minutes"  # measured: `time python3 bench/run_all.py --quick` (314 s)
 GLEAM_BYTES_PER_SAMPLE = 16  # Unity CubemapFace (4) + two float32 face coordinates (8) + Color32 (4)
 THESIS_BANDWIDTH_BYTES_PER_S = 64_000.0
 SCRIPT_TIMEOUT_S = 900.0
@@ -60,6 +66,21 @@ def resolve_defaults(args: argparse.Namespace) -> argparse.Namespace:
     if args.max_nodes is None:
         args.max_nodes = 2 if args.quick else 6
     return args
+
+
+def skip_reason(section: str) -> str | None:
+    """Why an optional section cannot run here (None: it can)."""
+    import importlib.util
+
+    if section == "skylibs":
+        if importlib.util.find_spec("envmap") is None:
+            return 'skylibs is not installed (`python3 -m pip install -e ".[bench]"`)'
+        sys.path.insert(0, str(BENCH))
+        import mirror_ball_crops
+
+        if mirror_ball_crops.find_shared_data() is None:
+            return "no shared data folder (../shared/data) with the light probes"
+    return None
 
 
 def run_script(name: str, args: list[str]) -> tuple[bool, str]:
@@ -214,7 +235,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=None,
                         help=f"report file (default {FULL_OUT.relative_to(ROOT)}; with --quick {QUICK_OUT.relative_to(ROOT)})")
-    parser.add_argument("--quick", action="store_true", help="a smoke run of about a minute (fewer repeats and cases)")
+    parser.add_argument("--quick", action="store_true", help=f"a smoke run of {QUICK_MINUTES} on 2 cores (fewer repeats and cases)")
     parser.add_argument("--nodes-seconds", type=float, default=None, help="run time per node count (default 6; quick 3)")
     parser.add_argument("--max-nodes", type=int, default=None, help="largest node count of the sweep (default 6; quick 2)")
     parser.add_argument("--policy", default="coverage-4", help="policy of the node-count sweep")
@@ -234,10 +255,13 @@ def main(argv=None) -> int:
         "bench_compose.py": ["--quick"],
         "bench_startup.py": ["--repeats", "2"],
         "bench_skylibs.py": ["--sizes", "256", "--repeats", "3", "--cli-repeats", "1"],
+        "bench_memory.py": ["--quick"],
     }
 
+    full_args = {"bench_memory.py": ["--no-search"]}  # the 18 MP photo's ball search alone takes minutes
+
     def script(name: str):
-        return lambda: run_script(name, quick_args[name] if args.quick else [])
+        return lambda: run_script(name, quick_args[name] if args.quick else full_args.get(name, []))
 
     import numba
     import numpy
@@ -265,6 +289,7 @@ def main(argv=None) -> int:
         "compose": "Composition module",
         "startup": "Start-up: cold and warm",
         "skylibs": "One mirror-ball photo to 64² cube faces: gleam vs skylibs",
+        "memory": "Memory: peak RSS against the imports alone",
     }
     runners = {
         "presets": script("bench_presets.py"),
@@ -276,11 +301,17 @@ def main(argv=None) -> int:
         "compose": script("bench_compose.py"),
         "startup": script("bench_startup.py"),
         "skylibs": script("bench_skylibs.py"),
+        "memory": script("bench_memory.py"),
     }
     body: list[str] = []
     failures = []
     for name in SECTIONS:
         if name not in wanted:
+            continue
+        skipped = skip_reason(name)
+        if skipped is not None:
+            print(f"run_all: {name} skipped: {skipped}", file=sys.stderr, flush=True)
+            body += [f"## {titles[name]}", "", f"_Skipped: {skipped}._", ""]
             continue
         print(f"run_all: {name} ...", file=sys.stderr, flush=True)
         t0 = time.perf_counter()

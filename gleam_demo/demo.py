@@ -4,7 +4,9 @@ Every participant is a separate process running the real CLIs (``gleam-host``, `
 on real sockets; the nodes' cameras are synthetic (``synthetic:azimuth=...``) so that the result can
 be scored against the synthetic scene's ground truth. The demo
 
-1. starts ``gleam-host --bind tcp://127.0.0.1:* --ready-file F`` and waits for F (the bound endpoint),
+1. starts ``gleam-host --bind tcp://127.0.0.1:* --ready-file F`` and, meanwhile, compiles (or loads) the
+   numba kernels once (``python -m gleam_node.fast_start``: after an install, N+1 nodes compiling them
+   at once on 2 cores took longer than the start-up timeout), then waits for F (the bound endpoint),
 2. starts N nodes 360/N degrees apart around the chrome sphere, joined to the host, and one
    standalone node (no host) at node 0's azimuth,
 3. waits until every node has written its first ``stats.json``, then runs for ``--seconds`` (or until
@@ -21,7 +23,9 @@ Results folder layout (``--out``, default ``./gleam-results``)::
     ground_truth.npz     the synthetic scene's cubemap (faces (6, R, R, 3) float32, target frame)
     nodes/node-K/        each collaborating node's outputs (cubemap.npz, PNG faces, stats.json, ...)
     single/              the standalone node's outputs
-    logs/                every process's stderr, and the host's final stats (host-stats.json)
+    logs/                every process's stderr at INFO (DEBUG with --log-level DEBUG; the console
+                         shows the demo's own --log-level, WARNING by default), the kernel warm-up's
+                         (kernels.log), and the host's final stats (host-stats.json)
 
 ``run_demo(DemoConfig(...))`` is the same machinery as a function (``bench/run_all.py`` uses it).
 """

@@ -15,9 +15,11 @@ every N frames into one HDR frame; photos take their exposures from EXIF), ``--b
 (webcams and synthetic: cycle N exposures S stops apart), ``--response FILE`` (camera response
 instead of sRGB). stats.json ``camera_feed.exposure`` counts frames of unknown exposure.
 
-Exit codes: 0 success (also after SIGINT/SIGTERM: final outputs and stats are written), 1 the run
-failed (e.g. ``--once`` on a frame where the target was not found), 2 bad flags or input files (one
-line on stderr naming what and where).
+Exit codes: 0 success (also after SIGINT/SIGTERM, within 2 s even during a long computation: the
+final outputs and stats are written, each file whole), 1 the run failed (e.g. ``--once`` on a frame
+where the target was not found, or stopped before its map; a camera source that stopped working),
+2 bad flags or input files, including a finite source that never gives a frame (one line on stderr
+naming what and where).
 
 stats.json (in --out, rewritten atomically about once a second): ``times_ms`` per module (capture,
 pose, sampling, network, receive, composition, outputs, update_total, update_interval: n, mean, sd,

@@ -2,8 +2,8 @@
 
 One update per policy interval, on a deadline schedule. The event loop only schedules; capture,
 pose, sampling and composition run on one worker thread (numba kernels release the GIL) and outputs,
-quality and stats.json are written by a background task on another (gleam_node.worker: one thread
-each keeps one malloc arena each; a stop does not wait for a long stage call), so the HostLink's
+quality and stats.json are written by a background task on another (gleam_node.worker: a thread
+each, so a malloc arena each; a stop does not wait for a long stage call), so the HostLink's
 heartbeats and socket I/O never stall behind them. Each update reads one frame, and gleam_node.capture.camera's live sources keep
 only the newest one, so frames that arrive while the node is busy are dropped, never queued; an
 update that overruns its slot makes the loop skip the missed slots (counted) instead of catching up
@@ -574,7 +574,7 @@ class NodeRuntime:
 
     def _stopped_before_map(self) -> None:
         """A stop while a stage call ran: a one-shot that made no map did not do its job."""
-        if self.config.once and self._frames_sampled == 0:
+        if self.config.once and self.result is None:
             self._exit_code = 1
             self._failure = f"stopped ({self._stop_reason}) before the one shot's map was made; nothing written"
 

@@ -1,18 +1,19 @@
-"""The node's one thread for blocking stage work, and awaiting it without being held by it.
+"""The node's threads for blocking work, and awaiting them without being held by them.
 
 A node's update runs its blocking stages one after another — set-up (target, camera, kernels),
-capture, pose and sampling, composition — so they share one ``StageWorker`` thread:
+capture, pose and sampling, composition — so they share one ``StageWorker`` thread; the outputs,
+quality and stats.json that a background task writes meanwhile share another.
 
-- One thread, not the event loop's default pool: glibc gives every thread that allocates its own
-  malloc arena, and a pool's threads take turns, so each arena came to hold a whole update's
+- One thread each, not the event loop's default pool: glibc gives every thread that allocates its
+  own malloc arena, and a pool's threads take turns, so each arena came to hold a whole update's
   frame-sized temporaries (a 1080p synthetic node: 490 MB RSS with the pool, 320 MB with one thread).
 - ``await worker.run(stop, fn, *args)`` returns fn's result, or raises ``Stopped`` as soon as the
   ``stop`` event is set, while fn still runs: a CPU-bound call (a ``--ball auto`` search of a large
   photo, a first numba compile, a camera that takes long to open) cannot hold a SIGINT or SIGTERM.
   Python cannot interrupt a thread, so the call is left to finish by itself on its daemon thread;
   ``work_running()`` tells the program's ``main`` that one is still running, and it then exits
-  without waiting for it (gleam_node.cli). Such a call only computes: output files are written by
-  the loop's own I/O task (atomically), never here, so stopping early leaves them complete or absent.
+  without waiting for it (gleam_node.cli). Such calls only compute. Files are written through
+  ``submit`` and awaited to the end (each atomically), so a stop leaves them complete or absent.
 """
 
 from __future__ import annotations

@@ -283,7 +283,9 @@ class LiveSource(CameraSource):
         self._stop.set()
         with self._cond:
             self._cond.notify_all()
-        self._thread.join(timeout=5.0)
+        # Bounded: a driver's read can block for long (a stream gone silent); the grabber is a daemon
+        # thread that releases its capture when that read returns, and a stopping node must not wait.
+        self._thread.join(timeout=1.0)
 
 
 def _image_paths(folder: pathlib.Path) -> list[pathlib.Path]:

@@ -48,3 +48,23 @@ def test_a_quick_section_runs_and_writes_the_given_file(tmp_path):
                           env=dict(os.environ, PYTHONPATH=str(ROOT)))
     assert done.returncode == 0, done.stderr
     assert "Bytes per sample on the wire" in out.read_text()
+
+
+def test_an_optional_section_without_its_extra_is_skipped_with_a_line(tmp_path, monkeypatch):
+    """Issue 26: `run_all.py --quick` without the bench extra failed (exit 1) instead of skipping skylibs."""
+    import importlib.util
+
+    run_all = _load_run_all()
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "envmap" else real(name, *a))
+    assert "skylibs is not installed" in run_all.skip_reason("skylibs")
+    assert run_all.skip_reason("bytes") is None
+    if real("envmap") is not None:
+        return  # the bench extra is installed: the section would run for real
+    out = tmp_path / "quick.md"
+    done = subprocess.run([sys.executable, str(ROOT / "bench" / "run_all.py"), "--quick", "--only", "skylibs,bytes",
+                           "--out", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=60,
+                          env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    assert done.returncode == 0, done.stderr
+    assert "run_all: skylibs skipped: skylibs is not installed" in done.stderr
+    assert "_Skipped: skylibs is not installed" in out.read_text()
