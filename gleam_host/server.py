@@ -348,13 +348,13 @@ async def serve(
         sock.setsockopt(zmq.RCVHWM, config.receive_hwm_messages)
         if config.curve_dir is not None:
             authenticator = await _start_curve(ctx, sock, config)
-        sock.bind(config.bind)
-        if config.curve_dir is None and not is_loopback_endpoint(config.bind):
+        elif not is_loopback_endpoint(config.bind):
             log.warning(
-                "bound %s, which is not loopback, without CurveZMQ: anyone who can reach it can join; "
+                "binding %s, which is not loopback, without CurveZMQ: anyone who can reach it can join; "
                 "use --curve-dir and --curve-secret-key",
                 config.bind,
             )
+        sock.bind(config.bind)
         endpoint = sock.getsockopt_string(zmq.LAST_ENDPOINT)
         relay = Relay(config.relay, host_epoch=secrets.token_hex(8), now_s=time.time())
         shell = _Shell(config, sock, relay, authenticator)

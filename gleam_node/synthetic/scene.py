@@ -647,13 +647,14 @@ def open_synthetic(spec: str, *, size=None, fps=None, target_path=None) -> Camer
         cfg = SyntheticConfig.from_options(options)
     except ValueError as exc:
         raise CameraError(f"--camera {spec}: {exc}") from None
-    if cfg.target is None and target_path is not None:
+    from_target_flag = cfg.target is None and target_path is not None
+    if from_target_flag:
         cfg = replace(cfg, target=str(target_path))
     from gleam_node.pose.target import TargetError
 
     try:
         return SyntheticCamera(cfg, size=size, fps=fps)
-    except Exception as exc:  # an env= file that the loader rejects
-        if isinstance(exc, (CameraError, TargetError)):
-            raise  # a target file's error names the file, which may be --target's: no --camera prefix
+    except Exception as exc:  # an env= or target= file that its loader rejects
+        if isinstance(exc, CameraError) or (from_target_flag and isinstance(exc, TargetError)):
+            raise  # --target's file: its error names the file, and --camera is not to blame
         raise CameraError(f"--camera {spec}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None

@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import pathlib
+
 import numpy as np
 import pytest
 from PIL import Image
@@ -32,15 +34,16 @@ def grace_bracket(shared_data, tmp_path_factory):
         'target_id = "grace"\nreflectance = [0.85, 0.85, 0.85]\n'
         f"[static_pose]\nrvec = {[float(v) for v in rvec]}\ntvec = {[float(v) for v in tvec]}\n"
         '[object]\ntype = "sphere"\nradius_m = 0.04\ncentre_m = [0.0, 0.0, 0.16]\n', encoding="utf-8")
-    # A still photo: take every pixel of the ball (not a live node's 800-sample list).
-    (out / "still.toml").write_text('[policy]\nbase = "resolution-1"\nname = "still"\nsamples_per_list = 100000\n'
-                                    'face_size = 64\n', encoding="utf-8")
     return out, cam.scene.ground_truth_cubemap(64)
+
+
+# A still photo: take every pixel of the ball (not a live node's 800-sample list): the README's example file.
+STILL_POLICY = pathlib.Path(__file__).resolve().parents[2] / "gleam_node" / "examples" / "policy-still.toml"
 
 
 def _run(out, camera: str, name: str, *extra: str) -> np.ndarray:
     code = cli.main(["run", "--camera", camera, "--target", str(out / "target.toml"), "--fov-deg", "60",
-                     "--policy-file", str(out / "still.toml"), "--out", str(out / name), "--once",
+                     "--policy-file", str(STILL_POLICY), "--out", str(out / name), "--once",
                      "--log-level", "WARNING", *extra])
     assert code == 0
     return np.load(out / name / "cubemap.npz")["faces"]

@@ -389,10 +389,12 @@ def test_cli_keygen_writes_a_pair_and_refuses_to_overwrite(capsys, tmp_path):
 def test_cli_warns_on_non_loopback_without_curve_and_reports_bind_failure(capsys, caplog):
     from gleam_host.cli import main
 
-    # 192.0.2.1 (TEST-NET-1) is not an address of this machine, so the bind fails after the check.
-    assert main(["--bind", "tcp://192.0.2.1:5555", "--stats-interval-s", "0"]) == 1
+    # 192.0.2.1 (TEST-NET-1) is not an address of this machine, so the bind fails after the check:
+    # bad input (issue 26: it was exit 1), one line naming --bind.
+    assert main(["--bind", "tcp://192.0.2.1:5555", "--stats-interval-s", "0"]) == 2
     assert "not loopback" in caplog.text
-    assert "cannot serve on tcp://192.0.2.1:5555" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert err.startswith("gleam-host: --bind tcp://192.0.2.1:5555: cannot bind: ") and len(err.splitlines()) == 1, err
 
 
 def test_curve_without_secret_key_file_is_a_clear_error(tmp_path):
