@@ -524,7 +524,7 @@ class _Interrupted(Exception):
 
 
 def _warm_kernels(logs: Path, config: DemoConfig, stop_event: threading.Event, host: _Child,
-                  on_note: Callable[[str], None] | None, note_after_s: float = 3.0) -> None:
+                  on_note: Callable[[str], None] | None, note_after_s: float = 8.0) -> None:
     """``python -m gleam_node.fast_start`` once, while the host starts (about 1 s when the kernels are
     cached; the first run after an install compiles them)."""
     warm = _Child("kernels", [sys.executable, "-m", "gleam_node.fast_start"], logs / "kernels.log", None)
@@ -539,7 +539,7 @@ def _warm_kernels(logs: Path, config: DemoConfig, stop_event: threading.Event, h
             waited = time.monotonic() - started
             if not noted and waited > note_after_s and on_note is not None:
                 noted = True
-                on_note("compiling the numba kernels once (the first run after an install; about a minute)")
+                on_note("loading the numba kernels (the first run after an install compiles them: about a minute)")
             if waited > config.warm_timeout_s:
                 raise DemoError(f"compiling the kernels took more than {config.warm_timeout_s:.0f} s; see {warm.log_path}")
             if stop_event.wait(0.05):
