@@ -4,7 +4,9 @@ Every participant is a separate process running the real CLIs (``gleam-host``, `
 on real sockets; the nodes' cameras are synthetic (``synthetic:azimuth=...``) so that the result can
 be scored against the synthetic scene's ground truth. The demo
 
-1. starts ``gleam-host --bind tcp://127.0.0.1:* --ready-file F`` and waits for F (the bound endpoint),
+1. starts ``gleam-host --bind tcp://127.0.0.1:* --ready-file F`` and, meanwhile, compiles (or loads) the
+   numba kernels once (``python -m gleam_node.fast_start``: after an install, N+1 nodes compiling them
+   at once on 2 cores took longer than the start-up timeout), then waits for F (the bound endpoint),
 2. starts N nodes 360/N degrees apart around the chrome sphere, joined to the host, and one
    standalone node (no host) at node 0's azimuth,
 3. waits until every node has written its first ``stats.json``, then runs for ``--seconds`` (or until
@@ -21,7 +23,9 @@ Results folder layout (``--out``, default ``./gleam-results``)::
     ground_truth.npz     the synthetic scene's cubemap (faces (6, R, R, 3) float32, target frame)
     nodes/node-K/        each collaborating node's outputs (cubemap.npz, PNG faces, stats.json, ...)
     single/              the standalone node's outputs
-    logs/                every process's stderr, and the host's final stats (host-stats.json)
+    logs/                every process's stderr at INFO (DEBUG with --log-level DEBUG; the console
+                         shows the demo's own --log-level, WARNING by default), the kernel warm-up's
+                         (kernels.log), and the host's final stats (host-stats.json)
 
 ``run_demo(DemoConfig(...))`` is the same machinery as a function (``bench/run_all.py`` uses it).
 """
@@ -84,6 +88,10 @@ class DemoConfig:
     bracket_stops: float = 4.0
     vary_exposure: bool = True
     vary_gain: bool = True
+    # Compile (or load) the numba kernels once before the nodes start: after an install, N+1 nodes
+    # compiling the same kernels at once on 2 cores took longer than the start-up timeout.
+    warm_kernels: bool = True
+    warm_timeout_s: float = 600.0
 
     def __post_init__(self) -> None:
         if not 1 <= self.nodes <= MAX_NODES:
@@ -354,6 +362,16 @@ def _node_argv(node_id: str, camera: str, out_dir: Path, config: DemoConfig, hos
     return argv
 
 
+def _node_budget(bandwidth_bytes_per_s: float) -> str:
+    """The host's --node-bandwidth for nodes capped at ``bandwidth_bytes_per_s``: room above it, within
+    the wire's range (uncapped nodes: no budget)."""
+    from protocol.bandwidth import MAX_RATE_BYTES_PER_S
+
+    if bandwidth_bytes_per_s <= 0:
+        return "0"
+    return f"{min(max(128_000, 2 * bandwidth_bytes_per_s), MAX_RATE_BYTES_PER_S):.0f}B/s"
+
+
 def _free_ports(n: int) -> list[int]:
     """n distinct free loopback TCP ports (held open together while picking, so they differ)."""
     import socket
@@ -389,11 +407,13 @@ def run_demo(
     stop_event: threading.Event | None = None,
     on_status: Callable[[str], None] | None = None,
     on_urls: Callable[[dict[str, str]], None] | None = None,
+    on_note: Callable[[str], None] | None = None,
 ) -> dict:
     """Run the demo and write its results; returns the report (also in ``out_dir/report.json``).
 
     ``stop_event`` ends the run early (Ctrl-C); ``on_status`` receives the status table text every
-    ``status_interval_s``; ``on_urls`` gets {name: page URL} once everyone is up (``config.serve``).
+    ``status_interval_s``; ``on_urls`` gets {name: page URL} once everyone is up (``config.serve``);
+    ``on_note`` gets a line for the user when start-up takes long (the first compile of the kernels).
     Raises DemoError if a participant fails to start or dies.
     """
     from gleam_node import policy as policy_mod
@@ -415,7 +435,7 @@ def run_demo(
         "--bind", "tcp://127.0.0.1:*", "--ready-file", str(ready_file), "--log-level", config.log_level,
         "--stats-file", str(dirs["logs"] / "host-stats.json"),
         # Each node's budget at the host: room above its own cap (uncapped nodes: no budget).
-        "--node-bandwidth", "0" if bandwidth_bytes_per_s <= 0 else f"{max(128_000, 2 * bandwidth_bytes_per_s):.0f}"]
+        "--node-bandwidth", _node_budget(bandwidth_bytes_per_s)]
         + (["--serve", f"127.0.0.1:{ports['host']}"] if config.serve else []),
         dirs["logs"] / "host.log", None)
     azimuths = [360.0 * k / config.nodes for k in range(config.nodes)]
@@ -424,6 +444,8 @@ def run_demo(
     epoch_s = time.time()
     try:
         host.start(stdout_path=dirs["logs"] / "host.stdout")
+        if config.warm_kernels:
+            _warm_kernels(dirs["logs"], config, stop_event, host, on_note)
         if not _wait_for(ready_file.exists, timeout_s=config.startup_timeout_s, stop_event=stop_event,
                          children=[host], what="the host's ready file"):
             raise _Interrupted
@@ -509,6 +531,33 @@ def run_demo(
 
 class _Interrupted(Exception):
     pass
+
+
+def _warm_kernels(logs: Path, config: DemoConfig, stop_event: threading.Event, host: _Child,
+                  on_note: Callable[[str], None] | None, note_after_s: float = 8.0) -> None:
+    """``python -m gleam_node.fast_start`` once, while the host starts (about 1 s when the kernels are
+    cached; the first run after an install compiles them)."""
+    warm = _Child("kernels", [sys.executable, "-m", "gleam_node.fast_start"], logs / "kernels.log", None)
+    warm.start()
+    started = time.monotonic()
+    noted = False
+    try:
+        while warm.poll() is None:
+            if host.poll() is not None:
+                raise DemoError(f"host exited with code {host.poll()} during start-up; see {host.log_path}: "
+                                f"{host.log_tail()}")
+            waited = time.monotonic() - started
+            if not noted and waited > note_after_s and on_note is not None:
+                noted = True
+                on_note("loading the numba kernels (the first run after an install compiles them: about a minute)")
+            if waited > config.warm_timeout_s:
+                raise DemoError(f"compiling the kernels took more than {config.warm_timeout_s:.0f} s; see {warm.log_path}")
+            if stop_event.wait(0.05):
+                raise _Interrupted
+    finally:
+        _stop_all([warm], config.stop_timeout_s)
+    if warm.exit_code != 0:
+        raise DemoError(f"compiling the kernels failed (code {warm.exit_code}); see {warm.log_path}: {warm.log_tail()}")
 
 
 # ----------------------------------------------------------------------------- report and picture
@@ -685,8 +734,13 @@ def format_final_table(report: dict) -> str:
 # ----------------------------------------------------------------------------- CLI
 
 
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, exit 2 (argparse's default prints the usage first)
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="gleam-demo",
         description="Run a gleam host, N collaborating nodes and one lone node on this machine with synthetic "
                     "cameras, then write report.json and comparison.png.",
@@ -707,7 +761,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--bracket-stops", type=float, default=4.0, metavar="S", help="stops between them (default 4)")
     parser.add_argument("--same-exposure", action="store_true", help="every node at the same exposure")
     parser.add_argument("--same-gain", action="store_true", help="every node's camera with the same colour gain")
-    parser.add_argument("--log-level", default="WARNING", help="log level of the demo and its children (default WARNING)")
+    parser.add_argument("--log-level", default="WARNING",
+                        help="the demo's own console log level (default WARNING); every process's log in logs/ "
+                             "is at INFO (DEBUG with --log-level DEBUG)")
     parser.add_argument("--quiet", action="store_true", help="no live status table")
     parser.add_argument("--serve", action=argparse.BooleanOptionalAction, default=True,
                         help="serve every node's viewer page and the host's dashboard on loopback and print "
@@ -716,7 +772,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    from gleam_common.cli_args import join_flag_values
+
+    args = build_parser().parse_args(join_flag_values(list(sys.argv[1:] if argv is None else argv), ("--bandwidth",)))
     level = getattr(logging, str(args.log_level).upper(), None)
     if not isinstance(level, int):
         print(f"gleam-demo: --log-level {args.log_level!r} is not a log level", file=sys.stderr)
@@ -726,7 +784,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         config = DemoConfig(out_dir=args.out, nodes=args.nodes, policy=args.policy, bandwidth=args.bandwidth,
                             environment=args.environment, run_time_s=args.seconds,
                             camera_options=args.camera_options,
-                            log_level=logging.getLevelName(level), bracket=args.bracket,
+                            # The children's logs go to files: INFO there, whatever the console shows.
+                            log_level="DEBUG" if level <= logging.DEBUG else "INFO", bracket=args.bracket,
                             bracket_stops=args.bracket_stops, vary_exposure=not args.same_exposure,
                             vary_gain=not args.same_gain, serve=args.serve)
     except DemoError as exc:
@@ -756,7 +815,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         shown_lines = 0  # the status table starts below
 
     try:
-        report = run_demo(config, stop_event=stop_event, on_status=None if args.quiet else show, on_urls=print_urls)
+        report = run_demo(config, stop_event=stop_event, on_status=None if args.quiet else show, on_urls=print_urls,
+                          on_note=lambda text: print(f"gleam-demo: {text}", flush=True))
     except DemoError as exc:
         print(f"gleam-demo: {exc}", file=sys.stderr)
         return 1

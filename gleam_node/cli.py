@@ -22,9 +22,11 @@ target, logging which; none or several is one line naming them, exit 2. With
 ``--curve-server-key`` only a host advertising that key is taken. ``gleam-node hosts`` lists what
 it hears.
 
-Exit codes: 0 success (also after SIGINT/SIGTERM: final outputs and stats are written), 1 the run
-failed (e.g. ``--once`` on a frame where the target was not found), 2 bad flags or input files (one
-line on stderr naming what and where).
+Exit codes: 0 success (also after SIGINT/SIGTERM, within 2 s even during a long computation: the
+final outputs and stats are written, each file whole), 1 the run failed (e.g. ``--once`` on a frame
+where the target was not found, or stopped before its map; a camera source that stopped working),
+2 bad flags or input files, including a finite source that never gives a frame (one line on stderr
+naming what and where).
 
 stats.json (in --out, rewritten atomically about once a second): ``times_ms`` per module (capture,
 pose, sampling, network, receive, composition, outputs, update_total, update_interval: n, mean, sd,
@@ -55,6 +57,8 @@ import signal
 import socket
 import sys
 
+from gleam_common.cli_args import join_flag_values
+
 log = logging.getLogger(__name__)
 
 SUBCOMMANDS = ("run", "marker", "calibrate", "policies", "response", "hosts")
@@ -67,6 +71,11 @@ class _Parser(argparse.ArgumentParser):
 
 class _UsageError(Exception):
     pass
+
+
+# Flags whose value may start with "-" (a mistyped negative rate): argparse takes "-5kB/s" for an
+# unknown option and says only "expected one argument".
+RATE_FLAGS = ("--bandwidth", "--downlink-bandwidth")
 
 
 def _default_node_id() -> str:
@@ -147,9 +156,12 @@ def build_config(args: argparse.Namespace):
     policy = load_policy_file(args.policy_file) if args.policy_file else get_policy(args.policy or DEFAULT_POLICY)
     try:
         bandwidth = parse_rate(args.bandwidth)
-        downlink = None if args.downlink_bandwidth is None else parse_rate(args.downlink_bandwidth)
     except ValueError as exc:
         raise ValueError(f"--bandwidth: {exc}") from None
+    try:
+        downlink = None if args.downlink_bandwidth is None else parse_rate(args.downlink_bandwidth)
+    except ValueError as exc:
+        raise ValueError(f"--downlink-bandwidth: {exc}") from None
     if args.ball is not None:
         from gleam_node.pose.ballfinder import parse_ball_spec
 
@@ -221,7 +233,7 @@ async def _serve(runtime, serve_address: tuple[str, int] | None = None) -> int:
 
 
 def _cmd_run(argv: list[str]) -> int:
-    args = _run_parser().parse_args(argv)
+    args = _run_parser().parse_args(join_flag_values(argv, RATE_FLAGS))
     _setup_logging(args.log_level)
     config = build_config(args)
     from gleam_node import fast_start
@@ -412,8 +424,14 @@ def main(argv: list[str] | None = None) -> int:
     code = _main(argv)
     if argv is None:  # the program itself (not a caller in-process): exit without the final GC walk
         from gleam_node.fast_start import freeze_for_exit
+        from gleam_node.worker import work_running
 
         freeze_for_exit()
+        if work_running():  # a stop left a long stage call running (gleam_node.worker): do not wait for it
+            logging.shutdown()
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(code)
     return code
 
 
