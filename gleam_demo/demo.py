@@ -576,6 +576,13 @@ def node_report(stats: dict) -> dict:
         "psnr_log_db": _num(quality.get("psnr_log_db")),
         "dominant_light_error_deg": _num(quality.get("dominant_light_error_deg")),
         "sh9_error": _num(quality.get("sh9_irradiance_relative_error")),
+        # Against the environment at full resolution: SH9 band powers (largest |error| of P1/P0,
+        # P2/P0 over the channels) and the energy share of the brightest 2 % (estimate / truth).
+        "sh9_band_power_max_error": _num(quality.get("sh9_band_power_max_error")),
+        "bright_share_ratio": _num(quality.get("bright_energy_share_ratio")),
+        "clipped_texels": _get(stats, "cubemap", "clipped_texels"),
+        "bracket_range_stops": _get(stats, "camera_feed", "exposure", "bracket_range_stops"),
+        "bracket_frames": _get(stats, "camera_feed", "exposure", "bracket"),
         "quality": quality,
         # Mean and sd per module, the thesis's Table 6.2 columns among them.
         "module_times_ms": {k: {"mean": v.get("mean"), "sd": v.get("sd"), "n": v.get("n")}
@@ -636,6 +643,10 @@ def _comparison_rows(truth: np.ndarray, per_node: dict[str, dict], estimates: di
             parts.append(f"light err {entry['dominant_light_error_deg']:.1f} deg")
         if entry.get("sh9_error") is not None:
             parts.append(f"SH9 err {100 * entry['sh9_error']:.0f}%")
+        if entry.get("sh9_band_power_max_error") is not None:
+            parts.append(f"bands {100 * entry['sh9_band_power_max_error']:.0f}%")
+        if entry.get("bright_share_ratio") is not None:
+            parts.append(f"bright2% x{entry['bright_share_ratio']:.2f}")
         return ", ".join(parts)
 
     rows = [PreviewRow(("ground truth", "synthetic scene"), truth)]
@@ -658,12 +669,16 @@ def format_final_table(report: dict) -> str:
         width = int(fmt.split(".")[0])
         return "-".rjust(width + len(suffix)) if value is None else format(value * scale, fmt) + suffix
 
-    lines = [f"{'node':<10} {'coverage':>9} {'PSNR(log)':>12} {'light err':>10} {'SH9 err':>8} {'map samples':>11}"]
+    lines = [f"{'node':<10} {'coverage':>9} {'PSNR(log)':>12} {'light err':>10} {'SH9 err':>8} {'SH9 bands':>9} "
+             f"{'bright 2%':>9} {'bracket':>9} {'map samples':>11}"]
     entries = ([(SINGLE_NODE_ID, report["single"])] if report.get("single") else []) + sorted(report["nodes"].items())
     for name, e in entries:
+        frames, stops = e.get("bracket_frames"), _num(e.get("bracket_range_stops"))
+        bracket = "-" if not frames else f"{frames}" + (f"/{stops:.0f}st" if stops is not None and frames > 1 else "")
         lines.append(f"{name:<10} {f(e.get('coverage'), '8.1f', 100.0, '%')} {f(e.get('psnr_log_db'), '9.1f', 1.0, ' dB')} "
                      f"{f(e.get('dominant_light_error_deg'), '9.1f', 1.0, '°')} {f(e.get('sh9_error'), '7.0f', 100.0, '%')} "
-                     f"{f(e.get('map_samples'), '11.0f')}")
+                     f"{f(e.get('sh9_band_power_max_error'), '8.0f', 100.0, '%')} "
+                     f"{f(e.get('bright_share_ratio'), '8.2f', 1.0, 'x')} {bracket:>9} {f(e.get('map_samples'), '11.0f')}")
     return "\n".join(lines)
 
 

@@ -293,6 +293,7 @@ class NodeRuntime:
         self.feed: FrameFeed | None = None
         self.gains: Any = None  # mapping.gains.PeerGains: peers' relative gains, set up with the store
         self._truth_gain: Any = None
+        self._truth_reference: Any = None  # (full-resolution faces, metrics.TruthReference of them)
         self.result: Any = None  # newest ComposeResult
         self._selection: Any = None
         self._tracker: Any = None
@@ -952,7 +953,13 @@ class NodeRuntime:
         truth = self.scene.ground_truth_cubemap(size, snap.scene_time_s)
         if self._truth_gain is not None:
             truth = truth * self._truth_gain
-        q = metrics.compare(metrics.resample_faces(snap.result.faces, size), truth, sel.directions)
+        # SH9, light and bright share of the truth from the environment at full resolution (once per
+        # environment state: the procedural room's lamp may switch off).
+        full = self.scene.environment_faces(snap.scene_time_s)
+        if self._truth_reference is None or self._truth_reference[0] is not full:
+            self._truth_reference = (full, metrics.truth_reference(full, self._truth_gain))
+        q = metrics.compare(metrics.resample_faces(snap.result.faces, size), truth, sel.directions,
+                            reference=self._truth_reference[1])
         out = {k: _jsonable(v) for k, v in dict(q).items()}
         # Coverage of this node's own samples in the same map: what it would cover alone.
         start = 0

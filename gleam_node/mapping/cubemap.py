@@ -252,6 +252,93 @@ def equirect_to_cubemap(image: np.ndarray, face_size: int, *, up: str = "z") -> 
     return sample_equirect(image, face_texel_directions(face_size), up=up)
 
 
+def equirect_pixel_solid_angles(height: int) -> np.ndarray:
+    """Exact solid angle (H,) float64 of one pixel in each row of an equirect image (H, 2H)."""
+    edges = np.cos(np.pi * np.arange(height + 1) / height)
+    return (edges[:-1] - edges[1:]) * (np.pi / height)  # (2 pi / W) per column, W = 2H
+
+
+def downsample_faces(faces: np.ndarray, face_size: int) -> np.ndarray:
+    """Faces (6, face_size, face_size, C) float32 whose texels are the solid-angle weighted means of
+    the finer ``faces`` (6, R, R, C) they cover (R >= face_size): each coarse texel keeps the
+    integral of radiance x solid angle of the fine texels in it, so a small bright source keeps its
+    energy. Block means when R is a multiple of face_size, else area (overlap) weights."""
+    f = np.asarray(faces, dtype=np.float64)
+    r = f.shape[1]
+    if face_size > r:
+        raise ValueError(f"downsample_faces: {face_size} is larger than the faces' {r}")
+    if face_size == r:
+        return f.astype(np.float32)
+    w = texel_solid_angles(r)[..., None]
+    if r % face_size == 0:
+        k = r // face_size
+        num = (f * w).reshape(6, face_size, k, face_size, k, -1).sum(axis=(2, 4))
+        den = w.reshape(6, face_size, k, face_size, k, 1).sum(axis=(2, 4))
+        return (num / den).astype(np.float32)
+    import cv2  # (only for sizes that are not a divisor: INTER_AREA weighs by overlap)
+
+    def area(a: np.ndarray) -> np.ndarray:
+        out = [cv2.resize(np.ascontiguousarray(x, dtype=np.float64), (face_size, face_size),
+                          interpolation=cv2.INTER_AREA) for x in a]
+        return np.stack(out).reshape(6, face_size, face_size, -1)
+
+    return (area(f * w) / area(np.broadcast_to(w, f.shape[:3] + (1,)))).astype(np.float32)
+
+
+# Equirect pixels whose brightest channel exceeds this solid-angle quantile of the image are a
+# compact light (a sun, a bulb); equirect_to_cubemap_exact moves their excess energy exactly.
+BRIGHT_QUANTILE = 0.999
+_BRIGHT_SUBDIVISIONS = 4
+
+
+def equirect_to_cubemap_exact(image: np.ndarray, face_size: int, *, up: str = "z") -> np.ndarray:
+    """Faces (6, R, R, C) float32 of an equirect image (H, 2H, C) that keep its light.
+
+    Point samples at texel centres miss a sun a few pixels wide, or hit it, depending on where it
+    falls (near the poles an equirect has many pixels per texel): a 1k HDRI's cube map kept 0.85x
+    of its energy that way. Here the image is split at the ``BRIGHT_QUANTILE`` of its brightest
+    channel: the part below (every pixel scaled to at most that level, colour kept) is sampled
+    bilinearly at the texel centres; the excess of the bright pixels (a few
+    hundred) is integrated exactly: each pixel split into 4 x 4 cells of their exact solid angle,
+    each cell's radiance x solid angle added to the texel holding its centre. The faces' integral
+    of radiance x solid angle equals the image's up to the smooth part's sampling (< 0.1 %).
+    """
+    img = np.asarray(image, dtype=np.float32)
+    height, width = img.shape[:2]
+    row_sr = equirect_pixel_solid_angles(height)
+    peak = img.max(axis=2)
+    order = np.argsort(peak, axis=None)
+    cum = np.cumsum(np.broadcast_to(row_sr[:, None], peak.shape).ravel()[order])
+    level = float(peak.ravel()[order[min(int(np.searchsorted(cum, BRIGHT_QUANTILE * cum[-1])), order.size - 1)]])
+    scale = np.ones_like(peak)
+    bright = peak > level
+    scale[bright] = level / peak[bright]
+    base = img * scale[..., None]
+    faces = sample_equirect(base, face_texel_directions(face_size), up=up).astype(np.float64)
+    rows, cols = np.nonzero(bright)
+    if rows.size:
+        excess = (img - base)[rows, cols].astype(np.float64)  # (M, C)
+        k = _BRIGHT_SUBDIVISIONS
+        sub = (np.arange(k) + 0.5) / k
+        th_edges = np.pi * (rows[:, None] + np.arange(k + 1)[None, :] / k) / height  # (M, k + 1)
+        cell_sr = (np.cos(th_edges[:, :-1]) - np.cos(th_edges[:, 1:])) * (2.0 * np.pi / width / k)  # (M, k)
+        th = np.pi * (rows[:, None] + sub[None, :]) / height  # (M, k) cell centres
+        u = (cols[:, None] + sub[None, :]) / width  # (M, k)
+        ph = np.pi - 2.0 * np.pi * u if up == "z" else 2.0 * np.pi * u - np.pi
+        st, ct = np.sin(th)[:, :, None], np.cos(th)[:, :, None]  # (M, k_th, 1)
+        a, b = st * np.cos(ph)[:, None, :], st * np.sin(ph)[:, None, :]  # (M, k_th, k_ph)
+        c = np.broadcast_to(ct, a.shape)
+        d = np.stack([a, b, c] if up == "z" else [a, c, b], axis=-1).reshape(-1, 3)
+        f, i, j = directions_to_texels(d, face_size)
+        texel = ((f * face_size + i) * face_size + j)
+        energy = np.broadcast_to(excess[:, None, None, :] * cell_sr[:, :, None, None], a.shape + excess.shape[1:])
+        energy = energy.reshape(-1, excess.shape[1])
+        n = 6 * face_size * face_size
+        sums = np.stack([np.bincount(texel, energy[:, ch], n) for ch in range(energy.shape[1])], axis=1)
+        faces += (sums / texel_solid_angles(face_size).reshape(-1, 1)).reshape(faces.shape)
+    return faces.astype(np.float32)
+
+
 def rotate_cubemap(faces: np.ndarray, rotation: np.ndarray) -> np.ndarray:
     """Faces (6, R, R, C) of the same environment seen in a frame where ``d_new = rotation @ d_old``.
 

@@ -19,8 +19,10 @@ loaded that way is in the frame Ramamoorthi & Hanrahan 2001 used). Accepted inpu
   says so).
 
 Where the output face size differs from the source's natural one, each face is resampled with
-area averaging (down) or bilinear interpolation (up); texel edges coincide with face edges, so
-this never mixes faces. 8-bit images are sRGB and get linearised to [0, 1]; HDR stays as stored.
+solid-angle weighted area averaging (down: every texel keeps the integral of radiance x solid
+angle of what it covers) or bilinear interpolation (up); texel edges coincide with face edges, so
+this never mixes faces. Equirects are converted so that their integral is kept too (a sun a few
+pixels wide included; ``cubemap.equirect_to_cubemap_exact``). 8-bit images are sRGB and get linearised to [0, 1]; HDR stays as stored.
 """
 
 from __future__ import annotations
@@ -82,9 +84,11 @@ def read_image_rgb(path: str | os.PathLike) -> np.ndarray:
 def _resize_faces(faces: np.ndarray, face_size: int) -> np.ndarray:
     if faces.shape[1] == face_size:
         return np.ascontiguousarray(faces, dtype=np.float32)
-    interp = cv2.INTER_AREA if face_size < faces.shape[1] else cv2.INTER_LINEAR
+    if face_size < faces.shape[1]:  # texel means by solid angle: the light's integral is kept
+        return cubemap.downsample_faces(faces, face_size)
     return np.stack(
-        [cv2.resize(np.ascontiguousarray(f, dtype=np.float32), (face_size, face_size), interpolation=interp) for f in faces]
+        [cv2.resize(np.ascontiguousarray(f, dtype=np.float32), (face_size, face_size), interpolation=cv2.INTER_LINEAR)
+         for f in faces]
     ).astype(np.float32)
 
 
@@ -190,12 +194,16 @@ def angular_map_to_cubemap(image: np.ndarray, face_size: int | None = None) -> n
 
 
 def equirect_y_up_to_cubemap(image: np.ndarray, face_size: int | None = None) -> np.ndarray:
-    """Faces (6, R, R, 3) float32, target frame, of a y-up (three.js equirectUv) image (H, 2H, 3)."""
-    native = _sampling_size(_native_size(image.shape[1] // 4), face_size)
-    d_target = cubemap.face_texel_directions(native).astype(np.float64)
-    d_y_up = d_target @ cubemap.TARGET_TO_Y_UP.T
-    faces = cubemap.sample_equirect(image, d_y_up, up="y")
-    return _resize_faces(faces, face_size or native)
+    """Faces (6, R, R, 3) float32, target frame, of a y-up (three.js equirectUv) image (H, 2H, 3).
+
+    Made at the native size (a texel about a pixel wide) by ``cubemap.equirect_to_cubemap_exact``,
+    which keeps the image's integral of radiance x solid angle (a sun a few pixels wide included),
+    then solid-angle averaged down (or bilinear up) to ``face_size``.
+    """
+    native = _native_size(image.shape[1] // 4)
+    faces_y_up = cubemap.equirect_to_cubemap_exact(image, native, up="y")
+    # The y-up cube's faces are the target cube's, permuted and turned (exact texel moves).
+    return _resize_faces(y_up_faces_to_target(faces_y_up), face_size or native)
 
 
 def y_up_faces_to_target(faces_y_up: np.ndarray) -> np.ndarray:

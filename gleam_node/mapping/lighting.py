@@ -34,9 +34,11 @@ SH9_ORDER = ("L00", "L1-1", "L10", "L11", "L2-2", "L2-1", "L20", "L21", "L22")
 C1, C2, C3, C4, C5 = 0.429043, 0.511664, 0.743125, 0.886227, 0.247708
 LUMINANCE_RGB = np.array([0.2126, 0.7152, 0.0722])
 
-# dominant_light parameters: the coarse face size used to find the peak (a small blur), the cone
-# around it searched for the light, and the fraction of the peak that still counts as the light.
+# dominant_light parameters: the coarse face size used to find the peak (a small blur), the face
+# size the light is chosen at, the cone around the peak searched for the light, and the fraction of
+# the peak that still counts as the light.
 PEAK_FACE_SIZE = 16
+LIGHT_FACE_SIZE = 32
 LIGHT_SEARCH_HALF_ANGLE_DEG = 25.0
 LIGHT_THRESHOLD_OF_PEAK = 0.5
 
@@ -154,11 +156,19 @@ def luminance(rgb: np.ndarray) -> np.ndarray:
 def dominant_light(faces: np.ndarray) -> DominantLight:
     """Find the dominant light of faces (6, R, R, 3).
 
+    The light is chosen on the faces' solid-angle means at ``LIGHT_FACE_SIZE`` (texels of about
+    2.8 degrees; maps that are coarser stay as they are), so a map and a finer one of the same
+    light choose the same light: at full resolution a sun's brightest texels alone pass half its
+    peak and a second light 20 degrees away drops out, at 32² both are in.
+
     1. Blur a little: area-average the faces down to 16² and take the brightest texel's direction.
-    2. Within a 25° cone around it, the light is every texel at least half as bright as the
-       brightest full-resolution texel in that cone.
-    3. Direction = luminance- and solid-angle-weighted mean direction of the light; colour and
-       intensity from its integrated radiance; ambient = mean radiance of all other texels.
+    2. Within a 25° cone around it, the light is every analysis texel at least half as bright as
+       the brightest analysis texel in that cone, and every texel of the faces at least half as
+       bright as the faces' brightest there.
+    3. Direction = luminance- and solid-angle-weighted mean direction of the faces' own texels in
+       the light (full resolution: a small sun's centre, not its coarse texel's); colour and
+       intensity from their integrated radiance; the angular size from the light's texels that
+       are at least half as bright as its brightest; ambient = mean radiance of all other texels.
     An environment with no light at all returns +z, zero intensity and zero ambient.
     """
     f = _check_faces(faces, "dominant_light").astype(np.float32)
@@ -173,11 +183,23 @@ def dominant_light(faces: np.ndarray) -> DominantLight:
         return DominantLight(np.array([0.0, 0.0, 1.0]), np.ones(3), 0.0, 0.0, np.zeros(3), 0.0, np.zeros(3))
     coarse_dirs, _ = cubemap.texel_geometry(coarse_size)
     peak_dir = coarse_dirs[int(np.argmax(coarse_lum))]
-    window = d @ peak_dir >= np.cos(np.radians(LIGHT_SEARCH_HALF_ANGLE_DEG))
-    peak = lum[window].max() if np.any(window) else 0.0
-    region = window & (lum >= LIGHT_THRESHOLD_OF_PEAK * peak) & (lum > 0)
-    if not np.any(region):
-        region = window
+    a = min(LIGHT_FACE_SIZE, r)
+    if a == r:
+        a_lum, a_dirs, in_a = lum, d, np.arange(d.shape[0])
+    else:
+        a_lum = np.maximum(luminance(cubemap.downsample_faces(f, a).reshape(-1, 3)), 0.0)
+        a_dirs = cubemap.texel_geometry(a)[0]
+        fa, ia, ja = cubemap.directions_to_texels(d, a)  # the analysis texel holding each texel
+        in_a = (fa * a + ia) * a + ja
+    window = a_dirs @ peak_dir >= np.cos(np.radians(LIGHT_SEARCH_HALF_ANGLE_DEG))
+    peak = a_lum[window].max() if np.any(window) else 0.0
+    chosen = window & (a_lum >= LIGHT_THRESHOLD_OF_PEAK * peak) & (a_lum > 0)
+    if not np.any(chosen):
+        chosen = window
+    region = chosen[in_a]
+    if a != r:  # and the faces' own texels at least half as bright as their peak (a disc's rim)
+        near = d @ peak_dir >= np.cos(np.radians(LIGHT_SEARCH_HALF_ANGLE_DEG))
+        region |= near & (lum >= LIGHT_THRESHOLD_OF_PEAK * lum[near].max()) & (lum > 0)
     weights = (lum * w)[region]
     mean_dir = (d[region] * weights[:, None]).sum(axis=0)
     norm = np.linalg.norm(mean_dir)
@@ -185,7 +207,8 @@ def dominant_light(faces: np.ndarray) -> DominantLight:
     integrated = (rad[region] * w[region, None]).sum(axis=0)
     top = integrated.max()
     colour = integrated / top if top > 0 else np.ones(3)
-    omega = float(w[region].sum())
+    core = region & (lum >= LIGHT_THRESHOLD_OF_PEAK * lum[region].max()) if a != r else region
+    omega = float(w[core].sum())
     # Cone of solid angle omega: omega = 2 pi (1 - cos(half_angle)).
     half_angle = np.arccos(np.clip(1.0 - omega / (2.0 * np.pi), -1.0, 1.0))
     rest = ~region

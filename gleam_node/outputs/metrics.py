@@ -21,11 +21,16 @@ whatever the face resolution) and taken over the three channels.
 - ``bright_energy_share(faces, 0.02)``: the share of a map's energy (luminance x solid angle) in its
   brightest 2 % of solid angle — how much of the light a map puts into its sources (a clipped sun
   spreads into the sky and this falls).
+- ``sh9_band_powers``: ``P_l = sum_m L_lm^2`` per band and channel; ``band_power_ratio_errors``
+  compares P1/P0 and P2/P0 (how directional the light is; independent of a camera's gain).
+- ``truth_reference(full_faces)``: SH9, dominant light and bright share of the truth from the
+  environment at full resolution; ``compare(..., reference=)`` scores against it.
 """
 
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -50,12 +55,14 @@ def _faces(x: np.ndarray, where: str) -> np.ndarray:
 
 
 def resample_faces(faces: np.ndarray, face_size: int) -> np.ndarray:
-    """Faces (6, face_size, face_size, C) float32, area-averaged down or bilinear up, per face."""
+    """Faces (6, face_size, face_size, C) float32: solid-angle weighted texel means down (each
+    texel keeps the light it covers, ``cubemap.downsample_faces``), bilinear up, per face."""
     f = np.asarray(faces, dtype=np.float32)
     if f.shape[1] == face_size:
         return f
-    interp = cv2.INTER_AREA if face_size < f.shape[1] else cv2.INTER_LINEAR
-    out = np.stack([cv2.resize(face, (face_size, face_size), interpolation=interp) for face in f])
+    if face_size < f.shape[1]:
+        return cubemap.downsample_faces(f, face_size)
+    out = np.stack([cv2.resize(face, (face_size, face_size), interpolation=cv2.INTER_LINEAR) for face in f])
     return out.reshape(6, face_size, face_size, -1)
 
 
@@ -161,6 +168,10 @@ def sh9_irradiance_relative_error(estimate: np.ndarray, truth: np.ndarray, *, fa
     """RMS SH9-irradiance error over all normals / RMS truth irradiance (0 = identical)."""
     e = lighting.sh9_coefficients(_faces(estimate, "sh9_irradiance_relative_error"))
     t = lighting.sh9_coefficients(_faces(truth, "sh9_irradiance_relative_error"))
+    return _sh9_irradiance_error(e, t, face_size)
+
+
+def _sh9_irradiance_error(e: np.ndarray, t: np.ndarray, face_size: int = 16) -> float:
     normals, w = cubemap.texel_geometry(face_size)
     normals = normals.astype(np.float64)
     ee = lighting.sh9_irradiance(e, normals)
@@ -185,22 +196,80 @@ def bright_energy_share(faces: np.ndarray, solid_angle_fraction: float = 0.02) -
     return float((lum[order[:n]] * w[order[:n]]).sum() / total) if total > 0 else 0.0
 
 
-def compare(estimate_faces: np.ndarray, truth_faces: np.ndarray, sample_directions: np.ndarray | None = None, *, within_deg: float = DEFAULT_WITHIN_DEG) -> dict:
+def sh9_band_powers(coeffs: np.ndarray) -> np.ndarray:
+    """Power per SH band and channel (3, C) float64 of SH9 coefficients (9, C): ``P_l = sum_m L_lm^2``
+    for l = 0, 1, 2. P1/P0 and P2/P0 say how directional the light is, whatever its scale or gain."""
+    c = np.asarray(coeffs, dtype=np.float64)
+    if c.ndim != 2 or c.shape[0] != 9:
+        raise MetricsInputError(f"sh9_band_powers: coefficients must be (9, C), got {c.shape}")
+    return np.stack([(c[0:1] ** 2).sum(axis=0), (c[1:4] ** 2).sum(axis=0), (c[4:9] ** 2).sum(axis=0)])
+
+
+def band_power_ratio_errors(estimate_coeffs: np.ndarray, truth_coeffs: np.ndarray) -> np.ndarray:
+    """Relative errors (2, C) of P1/P0 and P2/P0 per channel: ``(P_l/P_0)_est / (P_l/P_0)_truth - 1``."""
+    pe, pt = sh9_band_powers(estimate_coeffs), sh9_band_powers(truth_coeffs)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = (pe[1:] / pe[:1]) / (pt[1:] / pt[:1])
+    return ratio - 1.0
+
+
+@dataclass(frozen=True)
+class TruthReference:
+    """What the scores compare against, taken once from an environment at full resolution (not from
+    a coarse map, where a sun's few texels move its direction and its share): SH9 (9, 3), the
+    dominant light's direction (3,), and the energy share of the brightest 2 % of solid angle."""
+
+    sh9: np.ndarray
+    light_direction: np.ndarray
+    bright_share: float
+
+
+def truth_reference(faces: np.ndarray, gain: np.ndarray | None = None) -> TruthReference:
+    """The TruthReference of full-resolution faces (6, N, N, 3) (times a per-channel ``gain``)."""
+    f = _faces(faces, "truth_reference")
+    if gain is not None:
+        f = f * np.asarray(gain, dtype=np.float64).reshape(1, 1, 1, 3)
+    return TruthReference(lighting.sh9_coefficients(f), lighting.dominant_light(f).direction,
+                          bright_energy_share(f, BRIGHT_SHARE_FRACTION))
+
+
+BRIGHT_SHARE_FRACTION = 0.02
+
+
+def compare(estimate_faces: np.ndarray, truth_faces: np.ndarray, sample_directions: np.ndarray | None = None, *,
+            within_deg: float = DEFAULT_WITHIN_DEG, reference: TruthReference | None = None) -> dict:
     """All metrics in one dict; coverage only when sample directions are given.
 
+    ``reference`` (``truth_reference`` of the environment at full resolution): the SH9, dominant
+    light and bright share of the truth come from it instead of from ``truth_faces``.
+    Besides the errors above: ``sh9_band_power_errors`` ({"P1/P0": [r, g, b], "P2/P0": [r, g, b]},
+    relative), their largest magnitude ``sh9_band_power_max_error``, and ``bright_energy_share`` of
+    the estimate against ``bright_energy_share_truth`` (``bright_energy_share_ratio`` = their ratio).
     JSON-ready: a non-finite value (PSNR of a perfect estimate) is reported as None. Of the two
     PSNRs read ``psnr_log_db``: ``psnr_linear_db`` of an HDR map is ruled by its few sun texels and is
     often negative for a good map.
     """
+    est = _faces(estimate_faces, "compare")
+    ref = reference if reference is not None else truth_reference(truth_faces)
+    est_sh9 = lighting.sh9_coefficients(est)
+    bands = band_power_ratio_errors(est_sh9, ref.sh9)
+    share = bright_energy_share(est, BRIGHT_SHARE_FRACTION)
     out = {
         "rmse": rmse(estimate_faces, truth_faces),
         "rmse_log": rmse(estimate_faces, truth_faces, log=True),
         "psnr_linear_db": psnr(estimate_faces, truth_faces),
         "psnr_log_db": psnr(estimate_faces, truth_faces, log=True),
-        "dominant_light_error_deg": dominant_light_error_deg(estimate_faces, truth_faces),
-        "sh9_irradiance_relative_error": sh9_irradiance_relative_error(estimate_faces, truth_faces),
+        "dominant_light_error_deg": angle_between_deg(lighting.dominant_light(est).direction, ref.light_direction),
+        "sh9_irradiance_relative_error": _sh9_irradiance_error(est_sh9, ref.sh9),
+        "sh9_band_power_max_error": float(np.max(np.abs(bands))) if np.all(np.isfinite(bands)) else float("inf"),
+        "bright_energy_share": share,
+        "bright_energy_share_truth": ref.bright_share,
+        "bright_energy_share_ratio": share / ref.bright_share if ref.bright_share > 0 else float("nan"),
     }
     if sample_directions is not None:
         out["coverage"] = coverage(sample_directions, within_deg)
         out["coverage_within_deg"] = float(within_deg)
-    return {k: (v if np.isfinite(v) else None) for k, v in out.items()}
+    out = {k: (v if np.isfinite(v) else None) for k, v in out.items()}
+    out["sh9_band_power_errors"] = {name: [float(x) if np.isfinite(x) else None for x in row]
+                                    for name, row in zip(("P1/P0", "P2/P0"), bands)}
+    return out

@@ -58,6 +58,7 @@ _TABLE_RGB = np.array([0.32, 0.20, 0.11], dtype=np.float32)  # wood, linear
 _PAPER_RGB = np.array([0.80, 0.80, 0.78], dtype=np.float32)
 _INK_RGB = np.array([0.025, 0.025, 0.025], dtype=np.float32)
 LOOK_AT_M = np.array([0.0, 0.0, 0.08])  # orbit centre: between the marker and the ball
+FULL_FACE_SIZE = 256  # the procedural room's full-resolution faces (texels of ~0.35 degrees)
 
 
 def _is_number(text: str) -> bool:
@@ -212,6 +213,8 @@ class SyntheticScene:
         self.reflectance = np.asarray(reflectance, dtype=np.float32)
         self.paper_side_m = self.marker_side_m * _PAPER_SCALE
         self._texture = self._paper_texture(dictionary, marker_id)
+        self._full_cache: dict[tuple[int, bool], np.ndarray] = {}
+        self._full_lock = threading.Lock()  # the node scores its map in a worker thread
 
     # --- ground truth ---------------------------------------------------------------------------
     def ground_truth_radiance(self, directions: np.ndarray, time_s: float = 0.0) -> np.ndarray:
@@ -239,12 +242,44 @@ class SyntheticScene:
                 lo, hi = np.minimum(lo, val), np.maximum(hi, val)
         return lo, hi
 
-    def ground_truth_cubemap(self, face_size: int, time_s: float = 0.0, *, supersample: int = 2) -> np.ndarray:
-        """Faces (6, R, R, 3) float32 of the environment, each texel the mean over ss x ss points."""
-        n = face_size * supersample
-        dirs = cubemap.face_texel_directions(n).reshape(-1, 3)
-        values = self.ground_truth_radiance(dirs, time_s).reshape(6, face_size, supersample, face_size, supersample, 3)
-        return values.mean(axis=(2, 4)).astype(np.float32)
+    def environment_faces(self, time_s: float = 0.0) -> np.ndarray:
+        """The environment at full resolution: faces (6, N, N, 3) float32, read-only, target frame.
+
+        A cube-map environment's own faces (an HDRI at its native size, converted so that it keeps
+        its light: gleam_node.mapping.envmaps); the procedural room at ``FULL_FACE_SIZE`` (texels of
+        0.35 degrees, point-sampled: its lights have 0.5-degree soft edges, so that is their mean
+        within 0.1 %). The scene's SH9, dominant light and energy shares come from these, not from
+        a coarse map.
+        """
+        env = self.environment
+        if isinstance(env, CubemapEnvironment):
+            return env.faces
+        key = (FULL_FACE_SIZE, env.lamp_on(time_s))  # the procedural room changes only with its lamp
+        with self._full_lock:
+            faces = self._full_cache.get(key)
+            if faces is None:
+                dirs = cubemap.face_texel_directions(FULL_FACE_SIZE).reshape(-1, 3)
+                faces = self.ground_truth_radiance(dirs, time_s).reshape(6, FULL_FACE_SIZE, FULL_FACE_SIZE, 3)
+                faces.setflags(write=False)
+                self._full_cache[key] = faces
+        return faces
+
+    def ground_truth_cubemap(self, face_size: int, time_s: float = 0.0, *, supersample: int | None = None) -> np.ndarray:
+        """Faces (6, R, R, 3) float32 of the environment: each texel the solid-angle average of the
+        full-resolution environment over it (``environment_faces``; every texel keeps the integral
+        of radiance x solid angle it covers, a small sun included). ``supersample=k``: instead the
+        plain mean of the environment at k x k points per texel (k = 1: its texel centres)."""
+        if supersample is not None:
+            n = face_size * supersample
+            dirs = cubemap.face_texel_directions(n).reshape(-1, 3)
+            values = self.ground_truth_radiance(dirs, time_s).reshape(6, face_size, supersample, face_size,
+                                                                       supersample, 3)
+            return values.mean(axis=(2, 4)).astype(np.float32)
+        full = self.environment_faces(time_s)
+        if face_size <= full.shape[1]:
+            return cubemap.downsample_faces(full, face_size)
+        dirs = cubemap.face_texel_directions(face_size).reshape(-1, 3)  # finer than the source: bilinear
+        return self.ground_truth_radiance(dirs, time_s).reshape(6, face_size, face_size, 3)
 
     # --- rendering ------------------------------------------------------------------------------
     def _paper_texture(self, dictionary: str, marker_id: int) -> np.ndarray:

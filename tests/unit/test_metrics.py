@@ -81,9 +81,48 @@ def test_compare_reports_everything_with_samples():
     q = metrics.compare(truth * 1.05, truth, np.array([[0.0, 0.0, 1.0]]))
     assert set(q) == {
         "rmse", "rmse_log", "psnr_linear_db", "psnr_log_db", "dominant_light_error_deg",
-        "sh9_irradiance_relative_error", "coverage", "coverage_within_deg",
+        "sh9_irradiance_relative_error", "coverage", "coverage_within_deg", "sh9_band_power_errors",
+        "sh9_band_power_max_error", "bright_energy_share", "bright_energy_share_truth", "bright_energy_share_ratio",
     }
     assert 0 < q["coverage"] < 0.01 and q["psnr_linear_db"] > 0
+    # A gain changes no band-power ratio and no energy share.
+    assert q["sh9_band_power_max_error"] == pytest.approx(0.0, abs=1e-6)
+    assert q["bright_energy_share_ratio"] == pytest.approx(1.0)
+
+
+def test_band_powers_and_bright_share_see_a_clipped_sun():
+    truth = _env()
+    # The light clipped at 4x the sky, as an 8-bit frame leaves it: the map is less directional
+    # (band powers above 0 fall) and its brightest 2 % hold less of the energy.
+    q = metrics.compare(np.minimum(truth, 4.0), truth)
+    p1, p2 = q["sh9_band_power_errors"]["P1/P0"], q["sh9_band_power_errors"]["P2/P0"]
+    assert max(p1) < 0 and max(p2) < 0 and q["sh9_band_power_max_error"] == pytest.approx(-min(p1 + p2))
+    assert q["bright_energy_share_ratio"] < 0.9
+    np.testing.assert_allclose(metrics.sh9_band_powers(np.eye(9)[:, :3]), [[1, 0, 0], [0, 1, 1], [0, 0, 0]])
+
+
+def test_the_reference_replaces_the_coarse_truth_for_light_and_sh9():
+    truth = _env()
+    ref = metrics.truth_reference(truth)
+    assert metrics.compare(truth, truth, reference=ref)["dominant_light_error_deg"] == pytest.approx(0.0, abs=1e-6)
+    turned = metrics.TruthReference(ref.sh9 * 1.1, -ref.light_direction, ref.bright_share / 2)
+    q = metrics.compare(truth, truth, reference=turned)
+    assert q["dominant_light_error_deg"] == pytest.approx(180.0, abs=1e-3)
+    assert q["sh9_irradiance_relative_error"] == pytest.approx(0.1 / 1.1, rel=1e-6)
+    assert q["bright_energy_share_ratio"] == pytest.approx(2.0)
+
+
+def test_downsampling_keeps_a_small_suns_energy():
+    sun = np.array([0.3, -0.2, 0.93])
+    sun /= np.linalg.norm(sun)
+    d, w = cubemap.texel_geometry(256)
+    faces = (1.0 + 5e4 * (d @ sun > np.cos(np.radians(0.25))))[:, None] * np.ones(3)
+    faces = faces.reshape(6, 256, 256, 3).astype(np.float32)
+    full = float((faces[..., 0].reshape(-1) * w).sum())
+    for size in (32, 48, 64):
+        small = metrics.resample_faces(faces, size)
+        kept = float((small[..., 0] * cubemap.texel_solid_angles(size)).sum())
+        assert kept == pytest.approx(full, rel=2e-3 if size == 48 else 1e-6), size
 
 
 def test_bad_shapes_raise():

@@ -158,3 +158,38 @@ def test_ldr_angular_probe_as_a_mirror_ball_photo(shared_data):
     xf = flipped.reshape(-1, 3)[: px.size] / 255.0
     flip_lin = np.where(xf <= 0.04045, xf / 12.92, ((xf + 0.055) / 1.055) ** 2.4)
     assert np.mean(np.abs(s.radiance - flip_lin).max(1) < 0.03) < 0.7
+
+
+@pytest.mark.realdata
+def test_the_truth_keeps_a_half_degree_sun(shared_data, tmp_path):
+    """A real HDRI with a physically sized sun (0.5 degrees, half of the energy) as a demo scene: the
+    ground-truth map keeps its integral within 1 % at every face size the demo scores, and the
+    reference light is the sun's direction (the centre-sampled truth that came before lost most of it)."""
+    from gleam_node.mapping.envmaps import read_image_rgb
+    from gleam_node.mapping import lighting
+    from gleam_node.outputs import metrics
+    from gleam_node.synthetic.sun import add_sun
+
+    sky = read_image_rgb(shared_data / "equirect" / "venice_sunset_1k.hdr")
+    el, az = math.radians(40.0), math.radians(30.0)
+    sun_y_up = np.array([math.cos(el) * math.cos(az), math.sin(el), math.cos(el) * math.sin(az)])
+    image, _ = add_sun(sky, sun_y_up, diameter_deg=0.5, energy_share=0.5)
+    path = tmp_path / "venice_with_sun.hdr"
+    assert cv2.imwrite(str(path), image[:, :, ::-1])
+    image = read_image_rgb(path)  # as stored (RGBE rounding)
+    row_sr = cubemap.equirect_pixel_solid_angles(image.shape[0])
+    integral = (image * row_sr[:, None, None]).sum(axis=(0, 1))
+    scene = SyntheticCamera(SyntheticConfig(env=str(path))).scene
+    for size in (16, 32, 64):
+        truth = scene.ground_truth_cubemap(size)
+        kept = (truth * cubemap.texel_solid_angles(size)[..., None]).sum(axis=(0, 1, 2))
+        np.testing.assert_allclose(kept, integral, rtol=0.01, err_msg=f"face size {size}")
+    old = scene.ground_truth_cubemap(32, supersample=2)  # the mean of texel-centre points
+    old_kept = (old * cubemap.texel_solid_angles(32)[..., None]).sum(axis=(0, 1, 2))
+    assert abs(old_kept[0] / integral[0] - 1) > 0.05
+    sun_target = cubemap.TARGET_TO_Y_UP.T @ sun_y_up
+    ref = metrics.truth_reference(scene.environment_faces())
+    assert metrics.angle_between_deg(ref.light_direction, sun_target) < 0.5
+    assert ref.bright_share > 0.5
+    np.testing.assert_allclose(ref.sh9, lighting.sh9_coefficients(scene.ground_truth_cubemap(32)), rtol=0.02,
+                               atol=0.01 * abs(ref.sh9[0]).max())
