@@ -4,9 +4,11 @@ Real webcams are 8-bit sRGB, each device exposes differently, and each has its o
 white balance. By default every demo node gets an 8-bit synthetic camera (``ldr=1``), its own
 exposure (``EXPOSURE_OFFSETS_STOPS`` around ``BASE_EXPOSURE``; the node knows it, as a webcam under
 manual exposure does) and its own colour gain (``COLOUR_GAINS``; the node does not know it — its
-peers estimate it, gleam_node.mapping.gains), and brackets: ``--bracket 3 --bracket-stops 4``
-around its exposure (rolling: each new frame completes a cycle with the previous two), so the sun
-(about 8 stops above white) is measured rather than clipped.
+peers estimate it, gleam_node.mapping.gains), and brackets: ``--bracket auto`` from its exposure
+(gleam_node.capture.auto_bracket: as many exposures, at most 4 stops apart, as the target's
+brightest and darkest pixels need, rolling: each new frame completes a cycle with the previous
+ones), so a sun 8 or 16 stops above white is measured rather than clipped. ``bracket=N`` gives the
+fixed bracket of before (N frames ``bracket_stops`` apart around the exposure).
 
 Node k's settings are the k-th entry of each table (cycled); the lone node has node 0's. A user's
 ``exposure=`` option becomes every node's bracket middle; ``exposures=`` (a cycle of its own) is
@@ -24,7 +26,7 @@ from dataclasses import dataclass
 BASE_EXPOSURE = 1.0 / 32.0
 EXPOSURE_OFFSETS_STOPS = (0.0, 0.5, -1.0)
 COLOUR_GAINS = ((1.0, 1.0, 1.0), (0.6, 0.8, 1.3), (1.5, 1.1, 0.75))
-DEFAULT_BRACKET = 3
+DEFAULT_BRACKET: int | str = "auto"
 DEFAULT_BRACKET_STOPS = 4.0
 
 
@@ -49,14 +51,18 @@ def _is_hdr(camera_options: str) -> bool:
     return False
 
 
-def check_camera_options(camera_options: str, bracket: int) -> None:
+def _brackets(bracket: int | str) -> bool:
+    return bracket == "auto" or (isinstance(bracket, int) and bracket > 1)
+
+
+def check_camera_options(camera_options: str, bracket: int | str) -> None:
     """ValueError (one line) for --camera-options that the demo's own exposure flags would undo."""
-    if bracket > 1 and not _is_hdr(camera_options) and "exposures" in _user_keys(camera_options):
+    if _brackets(bracket) and not _is_hdr(camera_options) and "exposures" in _user_keys(camera_options):
         raise ValueError(f"exposures= (an exposure cycle) and the demo's --bracket {bracket} would both set each "
                          "frame's exposure; give --bracket 1 to use your cycle")
 
 
-def node_camera(index: int, camera_options: str, *, bracket: int = DEFAULT_BRACKET,
+def node_camera(index: int, camera_options: str, *, bracket: int | str = DEFAULT_BRACKET,
                 bracket_stops: float = DEFAULT_BRACKET_STOPS, vary_exposure: bool = True,
                 vary_gain: bool = True) -> NodeCamera:
     """Node ``index``'s camera realism (module docstring); ValueError as check_camera_options."""
@@ -72,7 +78,7 @@ def node_camera(index: int, camera_options: str, *, bracket: int = DEFAULT_BRACK
         options.append("gain=" + ":".join(f"{g:g}" for g in gain))
     offset = EXPOSURE_OFFSETS_STOPS[index % len(EXPOSURE_OFFSETS_STOPS)] if vary_exposure else 0.0
     argv: list[str] = []
-    if bracket > 1 and not _is_hdr(camera_options):
+    if _brackets(bracket) and not _is_hdr(camera_options):
         exposure = BASE_EXPOSURE * 2.0 ** offset
         if "exposure" in user:
             # The user's exposure= is the bracket's middle (every node's), still bracketed.

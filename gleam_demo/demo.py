@@ -80,7 +80,7 @@ class DemoConfig:
     comparison_tile_px: int = 160
     serve: bool = True  # every node's viewer page and the host's dashboard on loopback ports
     # Cameras as people have them (gleam_demo.cameras): 8-bit, bracketed, own exposure and gain.
-    bracket: int = 3
+    bracket: int | str = "auto"  # or N frames bracket_stops apart (1: one 8-bit frame per update)
     bracket_stops: float = 4.0
     vary_exposure: bool = True
     vary_gain: bool = True
@@ -88,9 +88,13 @@ class DemoConfig:
     def __post_init__(self) -> None:
         if not 1 <= self.nodes <= MAX_NODES:
             raise DemoError(f"--nodes must be between 1 and {MAX_NODES}, got {self.nodes}")
-        if not 1 <= self.bracket <= 16 or not (math.isfinite(self.bracket_stops) and 0 < self.bracket_stops <= 8):
-            raise DemoError(f"--bracket must be 1..16 and --bracket-stops in (0, 8], got {self.bracket}, "
-                            f"{self.bracket_stops}")
+        auto = self.bracket == "auto"
+        frames_ok = auto or (isinstance(self.bracket, int) and 1 <= self.bracket <= 16)
+        stops = self.bracket_stops
+        stops_ok = math.isfinite(stops) and (1 <= stops if auto else 0 < stops) and stops <= 8  # auto: the spacing
+        if not (frames_ok and stops_ok):
+            raise DemoError(f"--bracket must be auto or 1..16 and --bracket-stops in (0, 8] (auto: [1, 8]), got "
+                            f"{self.bracket}, {self.bracket_stops}")
         if not (math.isfinite(self.run_time_s) and self.run_time_s > 0):
             raise DemoError(f"--seconds must be a positive number, got {self.run_time_s}")
         if self.environment is not None:
@@ -702,9 +706,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--camera-options", default="", metavar="K=V,...",
                         help='extra synthetic camera options for every node, e.g. "ldr=0" (HDR cameras), '
                              '"jitter=1,noise=0.01", "orbit=10" (degrees per second)')
-    parser.add_argument("--bracket", type=int, default=3, metavar="N",
-                        help="frames per exposure bracket of the 8-bit cameras (default 3; 1 = no bracketing)")
-    parser.add_argument("--bracket-stops", type=float, default=4.0, metavar="S", help="stops between them (default 4)")
+    parser.add_argument("--bracket", type=_bracket_arg, default="auto", metavar="N|auto",
+                        help="exposure bracket of the 8-bit cameras: auto (default: as many exposures as the target "
+                             "needs), N frames --bracket-stops apart, 1 = no bracketing")
+    parser.add_argument("--bracket-stops", type=float, default=4.0, metavar="S",
+                        help="stops between them (default 4; with auto: the most between two frames)")
     parser.add_argument("--same-exposure", action="store_true", help="every node at the same exposure")
     parser.add_argument("--same-gain", action="store_true", help="every node's camera with the same colour gain")
     parser.add_argument("--log-level", default="WARNING", help="log level of the demo and its children (default WARNING)")
@@ -713,6 +719,15 @@ def build_parser() -> argparse.ArgumentParser:
                         help="serve every node's viewer page and the host's dashboard on loopback and print "
                              "their URLs (default on; --no-serve: none)")
     return parser
+
+
+def _bracket_arg(text: str) -> int | str:
+    if text.strip().lower() == "auto":
+        return "auto"
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is neither a number of frames nor auto") from None
 
 
 def main(argv: Sequence[str] | None = None) -> int:

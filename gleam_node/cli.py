@@ -12,8 +12,10 @@
 
 Exposure: ``--exposure E`` (webcams: manual exposure in the driver's units), ``--bracket N`` (merge
 every N frames into one HDR frame; photos take their exposures from EXIF), ``--bracket-stops S``
-(webcams and synthetic: cycle N exposures S stops apart), ``--response FILE`` (camera response
-instead of sRGB). stats.json ``camera_feed.exposure`` counts frames of unknown exposure.
+(webcams and synthetic: cycle N exposures S stops apart), ``--bracket auto`` (live sources: the
+exposures the target needs, gleam_node.capture.auto_bracket), ``--response FILE`` (camera response
+instead of sRGB). stats.json ``camera_feed.exposure`` counts frames of unknown exposure and gives
+the bracket (``bracket``, ``bracket_range_stops``, ``target_clipped_pixels``, ...).
 
 Exit codes: 0 success (also after SIGINT/SIGTERM: final outputs and stats are written), 1 the run
 failed (e.g. ``--once`` on a frame where the target was not found), 2 bad flags or input files (one
@@ -81,9 +83,12 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera-fps", type=float)
     p.add_argument("--exposure", type=float, help="manual exposure in the camera driver's units (auto-exposure off); "
                    "photos take theirs from EXIF")
-    p.add_argument("--bracket", type=int, default=1, metavar="N", help="merge every N frames into one HDR frame")
+    p.add_argument("--bracket", type=_bracket_arg, default=1, metavar="N|auto",
+                   help="merge every N frames into one HDR frame; auto (webcams, streams, synthetic): as many "
+                        "exposures as the target needs, from --exposure, whole stops within the camera's range")
     p.add_argument("--bracket-stops", type=float, metavar="S",
-                   help="webcams/synthetic: cycle the exposure over N settings S stops apart around --exposure")
+                   help="webcams/synthetic: cycle the exposure over N settings S stops apart around --exposure "
+                        "(with --bracket auto: the most stops between two frames, default 4)")
     p.add_argument("--no-peer-gains", action="store_true",
                    help="compose peers' samples as they come (no relative gain estimate per peer)")
     p.add_argument("--response", type=pathlib.Path, metavar="FILE",
@@ -152,11 +157,14 @@ def build_config(args: argparse.Namespace):
         raise ValueError(f"--host {args.host!r}: expected tcp://HOST:PORT (or ipc://PATH)")
     if args.host is not None and args.host.startswith("tcp://") and not 1 <= int(args.host.rsplit(":", 1)[1]) <= 65535:
         raise ValueError(f"--host {args.host!r}: port {args.host.rsplit(':', 1)[1]} is not 1-65535")
-    if not 1 <= args.bracket <= 16:
-        raise ValueError(f"--bracket {args.bracket}: use 1..16 frames")
-    if args.bracket_stops is not None and not 0 < args.bracket_stops <= 8:
-        raise ValueError(f"--bracket-stops {args.bracket_stops}: use a number of stops in (0, 8]")
-    if args.bracket_stops is not None and args.bracket < 2:
+    auto = args.bracket == "auto"
+    bracket = 3 if auto else args.bracket  # auto starts as 3 frames --bracket-stops apart
+    if not 1 <= bracket <= 16:
+        raise ValueError(f"--bracket {args.bracket}: use 1..16 frames or auto")
+    if args.bracket_stops is not None and not (1 if auto else 0) < args.bracket_stops <= 8:
+        raise ValueError(f"--bracket-stops {args.bracket_stops}: use a number of stops in "
+                         f"{'[1, 8] with --bracket auto' if auto else '(0, 8]'}")
+    if args.bracket_stops is not None and bracket < 2:
         raise ValueError("--bracket-stops needs --bracket N (N >= 2)")
     if args.exposure is not None and not (args.exposure == args.exposure and abs(args.exposure) < 1e9):
         raise ValueError(f"--exposure {args.exposure}: not a number")
@@ -181,8 +189,17 @@ def build_config(args: argparse.Namespace):
         curve_secret_key=args.curve_secret_key, curve_server_key=args.curve_server_key,
         status_interval_s=args.status_interval_s, stats_interval_s=args.stats_interval_s,
         write_interval_s=args.write_interval_s, quality=not args.no_quality, kernels=args.kernels,
-        quality_interval_s=args.quality_interval_s, exposure=args.exposure, bracket=args.bracket,
+        quality_interval_s=args.quality_interval_s, exposure=args.exposure, bracket=bracket, bracket_auto=auto,
         bracket_stops=args.bracket_stops, response_path=args.response, peer_gains=not args.no_peer_gains)
+
+
+def _bracket_arg(text: str) -> int | str:
+    if text.strip().lower() == "auto":
+        return "auto"
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is neither a number of frames nor auto") from None
 
 
 async def _serve(runtime, serve_address: tuple[str, int] | None = None) -> int:

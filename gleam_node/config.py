@@ -58,6 +58,7 @@ class NodeConfig:
     exposure: float | None = None  # manual camera exposure (driver units); None: auto / the file's EXIF
     bracket: int = 1  # frames merged into one HDR frame per update (gleam_node.capture.bracket)
     bracket_stops: float | None = None  # drive the camera's exposure over the bracket, stops apart
+    bracket_auto: bool = False  # --bracket auto: the exposures the target needs (capture.auto_bracket)
     response_path: pathlib.Path | None = None  # camera response JSON (default: sRGB)
     peer_gains: bool = True  # scale peers' samples by their estimated relative gain (mapping.gains)
     no_samples_warn_s: float = 5.0  # warn (once per dry spell) after this long without a sampled frame
@@ -76,7 +77,7 @@ class NodeConfig:
         return self.downlink_bytes_per_s
 
     def __post_init__(self) -> None:
-        _check_exposure_flags(str(self.camera), self.exposure, self.bracket, self.bracket_stops)
+        _check_exposure_flags(str(self.camera), self.exposure, self.bracket, self.bracket_stops, self.bracket_auto)
         if self.kernels not in KERNEL_BACKENDS:
             raise ValueError(f"--kernels must be one of {', '.join(KERNEL_BACKENDS)}, got {self.kernels!r}")
         if self.seconds is not None and not self.seconds > 0:
@@ -101,16 +102,25 @@ class NodeConfig:
             raise ValueError("NodeConfig.write_interval_s must be >= 0")
 
 
-def _check_exposure_flags(camera: str, exposure: float | None, bracket: int, bracket_stops: float | None) -> None:
+def _check_exposure_flags(camera: str, exposure: float | None, bracket: int, bracket_stops: float | None,
+                          auto: bool = False) -> None:
     """ValueError (one line) for exposure flags that would silently undo each other at run time."""
     scheme, _, options = camera.partition(":")
+    live = camera.isdigit() or "://" in camera
     if scheme == "synthetic":
         keys = {part.split("=", 1)[0].strip() for part in options.split(",") if "=" in part}
-        if "exposures" in keys and (exposure is not None or bracket_stops is not None):
-            flag = "--exposure" if exposure is not None else "--bracket-stops"
+        if "exposures" in keys and (exposure is not None or bracket_stops is not None or auto):
+            flag = "--exposure" if exposure is not None else "--bracket auto" if auto else "--bracket-stops"
             raise ValueError(f"{flag} would override the synthetic camera's exposures= cycle on every frame; "
                              "give one or the other")
-    live = camera.isdigit() or "://" in camera
+    elif auto and not live:
+        raise ValueError(f"--bracket auto drives the camera's exposure: it needs a webcam, a stream or the synthetic "
+                         f"camera, not {camera!r} (photos are merged N by N: --bracket N)")
+    elif auto and exposure is None:
+        raise ValueError("--bracket auto on a webcam or stream needs --exposure E (where to start, in the driver's "
+                         "units)")
+    if auto:
+        return
     if live and bracket > 1 and bracket_stops is None:
         raise ValueError(f"--bracket {bracket} on a webcam or stream needs --bracket-stops S (and --exposure E): "
                          "without them every frame has the camera's own exposure and no bracket can be merged")

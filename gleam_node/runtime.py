@@ -353,7 +353,8 @@ class NodeRuntime:
         from gleam_node.capture.exposure import exposure_stage
 
         self.feed = FrameFeed(self._opener, retry_s=cfg.camera_retry_s, still_image=_is_still_image(cfg.camera),
-                              exposure=exposure_stage(cfg.bracket, cfg.bracket_stops, cfg.exposure, cfg.response_path))
+                              exposure=exposure_stage(cfg.bracket, cfg.bracket_stops, cfg.exposure, cfg.response_path,
+                                                      auto=cfg.bracket_auto))
         source = self.feed.open()
         self.scene = getattr(source, "scene", None)
         self._truth_gain = getattr(source, "colour_gain", None)  # synthetic: the scale of our own map
@@ -621,14 +622,21 @@ class NodeRuntime:
         if pol.own_map == "frame":
             # The own map gets every usable pixel; the list (what travels) is chosen from them.
             self._own_frame = sample_frame(frame, pose, self.target, intr, order="image",
-                                           max_dense_samples=pol.max_own_frame_samples, backend=self.kernels)
+                                           max_dense_samples=pol.max_own_frame_samples, backend=self.kernels,
+                                           keep_clipped=True)
             samples = select_list(self._own_frame, max_samples=pol.samples_per_list, order=pol.list_order,
                                   skip_pixels=pol.skip_pixels, object_centre_m=self.target.obj.bounding_centre_m,
                                   seed=frame_seed(frame))
         else:
             samples = sample_frame(frame, pose, self.target, intr, skip_pixels=pol.skip_pixels,
-                                   max_samples=pol.samples_per_list, order=pol.list_order, backend=self.kernels)
+                                   max_samples=pol.samples_per_list, order=pol.list_order, backend=self.kernels,
+                                   keep_clipped=True)
+        samples = samples.clipped_first()  # the layout a list travels in (SampleList.clipped_count)
         times["sampling"] = (time.perf_counter() - t1) * 1e3
+        # The object's pixels (clipped ones too) tell the exposure stage what the bracket must span.
+        seen = self._own_frame if pol.own_map == "frame" else samples
+        if seen is not None and seen.pixels is not None and seen.count:
+            self.feed.exposure.observe_target(frame, seen.pixels[:, 0], seen.pixels[:, 1])
         if not self._outline_checked:
             self._outline_checked = True
             from gleam_node.pose.ballfinder import OUTLINE_MIN_SCORE, check_target_outline
@@ -670,12 +678,14 @@ class NodeRuntime:
         if len(idx) == 0:
             return 0
         block = encode_samples(samples.directions[idx], samples.radiance[idx])
+        # samples come clipped-first (clipped_first), and idx is increasing: a prefix stays clipped.
+        clipped = 0 if samples.clipped is None else int(np.count_nonzero(samples.clipped[idx]))
         msg = SampleList(
             node_id=self.config.node_id, target_id=self.target.target_id, sequence=sequence,
             capture_time_ms=int(round(samples.capture_time_s * 1000.0)), max_age_ms=self.policy.max_age_ms,
             viewpoint=tuple(float(x) for x in samples.viewpoint),
             view_direction=tuple(float(x) for x in samples.view_direction),
-            encoding=SAMPLE_ENCODING, count=len(idx), block=block)
+            encoding=SAMPLE_ENCODING, count=len(idx), block=block, clipped_count=clipped)
         self.link.publish(msg)
         self._lists_published += 1
         self._samples_sent += len(idx)
@@ -704,7 +714,8 @@ class NodeRuntime:
                 log.warning("dropping a list from %s: %s", sl.node_id, exc)
                 continue
             capture_s = min(sl.capture_time_ms / 1000.0, now_s)
-            self.store.add(sl.node_id, sl.sequence, capture_s, np.asarray(sl.viewpoint, dtype=np.float64), d, rad)
+            self.store.add(sl.node_id, sl.sequence, capture_s, np.asarray(sl.viewpoint, dtype=np.float64), d, rad,
+                           sl.clipped_count)
             self._samples_received += sl.count
             newest_s = capture_s if newest_s is None else max(newest_s, capture_s)
         self._lists_received += len(lists)
@@ -735,7 +746,8 @@ class NodeRuntime:
         if own is not None and own.count and age_s <= self.policy.max_age_s:
             # The frame's own list is a subset of the frame: leave it out; older own lists stay (max age).
             sel = self.store.select(map_time_s, budget, self.policy.max_age_ms, exclude_lists={self._own_frame_key})
-            sel = with_own_frame(sel, self.config.node_id, own.directions, own.radiance, age_s, own.solid_angle_sr)
+            sel = with_own_frame(sel, self.config.node_id, own.directions, own.radiance, age_s, own.solid_angle_sr,
+                                 own.clipped)
         else:
             sel = self.store.select(map_time_s, budget, self.policy.max_age_ms)
         if sel.directions.shape[0] == 0:
@@ -748,7 +760,8 @@ class NodeRuntime:
             radiance = self.gains.correct(sel, present=self._present_peers, versions=newest)
         res = compose_cubemap(sel.directions, radiance, face_size=self.policy.face_size,
                               radius_texels=self.policy.radius_texels, backend=self.kernels,
-                              mode=self.policy.composition, solid_angle_sr=sel.solid_angle_sr)
+                              mode=self.policy.composition, solid_angle_sr=sel.solid_angle_sr, clipped=sel.clipped,
+                              keep_bright_energy=True)
         return sel, res, map_time_s
 
     async def _update(self) -> None:
@@ -783,7 +796,8 @@ class NodeRuntime:
             self._frames_sampled += 1
             self._sequence += 1
             own_list = (self.config.node_id, self._sequence, map_time_s,
-                        np.asarray(samples.viewpoint, dtype=np.float64), samples.directions, samples.radiance)
+                        np.asarray(samples.viewpoint, dtype=np.float64), samples.directions, samples.radiance,
+                        samples.clipped_count)
             self._own_frame_key = (self.config.node_id, self._sequence)
         elif frame is not None:
             map_time_s = float(frame.capture_time_s)
@@ -1034,6 +1048,10 @@ class NodeRuntime:
                 else round(float(sel.oldest_age_s) * 1e3, 1),
                 "map_time_unix_s": self._map_time_s,
                 "outputs_written": self._outputs_written,
+                "clipped_samples": 0 if sel is None or sel.clipped is None else int(np.count_nonzero(sel.clipped)),
+                # Texels only clipped samples reached (lower bounds): count, share of the sphere and of
+                # the map's energy (gleam_node.outputs.files.clipped_summary).
+                **self._clipped_summary(),
             },
             "scheduler": None if d is None else {
                 "samples_per_list": d.samples_per_list, "list_bytes": d.budget.list_bytes,
@@ -1052,6 +1070,14 @@ class NodeRuntime:
         if self._failure:
             doc["failure"] = self._failure
         return doc
+
+    def _clipped_summary(self) -> dict[str, Any]:
+        from gleam_node.outputs.files import clipped_summary
+
+        res = self.result
+        if res is None:
+            return {"clipped_texels": 0, "clipped_solid_angle_fraction": 0.0, "clipped_energy_fraction": 0.0}
+        return _jsonable(clipped_summary(res.faces, res.clipped_mask))
 
     def status_line(self) -> str:
         now = time.monotonic()

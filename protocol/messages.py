@@ -218,7 +218,8 @@ class SampleList(Message):
     """Node -> host -> other nodes: one list of radiance samples.
 
     viewpoint: camera centre in the target frame (m); view_direction: unit optical axis in the
-    target frame; block: ``count`` samples in ``encoding`` (see protocol.samples).
+    target frame; block: ``count`` samples in ``encoding`` (see protocol.samples); the first
+    ``clipped_count`` samples are clipped (saturated pixels: their radiance is a lower bound).
     """
 
     node_id: str
@@ -231,17 +232,21 @@ class SampleList(Message):
     encoding: str = SAMPLE_ENCODING
     count: int
     block: bytes = field(repr=False)  # kept out of repr: log lines stay short
+    clipped_count: int = 0  # first so many samples are lower bounds; absent (older senders): 0
 
     TYPE: ClassVar[str] = "sample_list"
     KINDS: ClassVar[dict[str, str]] = {
         "node_id": "id", "target_id": "id", "sequence": "uint", "capture_time_ms": "uint",
         "max_age_ms": "ms", "viewpoint": "position", "view_direction": "unit3", "encoding": "id",
-        "count": "count", "block": "bin",
+        "count": "count", "block": "bin", "clipped_count": "count",
     }  # fmt: skip
 
     def _check_message(self) -> None:
         if self.encoding not in KNOWN_ENCODINGS:
             raise ProtocolError("unknown_encoding", f"SampleList.encoding {self.encoding!r} is not known")
+        if self.clipped_count > self.count:
+            raise ProtocolError("bad_field", f"SampleList.clipped_count {self.clipped_count} is more than count "
+                                             f"{self.count}")
         need = self.count * BYTES_PER_SAMPLE
         if len(self.block) != need:
             raise ProtocolError(

@@ -163,6 +163,8 @@ def build_vectors() -> list[dict]:
         ),
         ("sample_list", "SampleList of 8 samples covering the codec's corner cases", sl),
         ("sample_list_empty", "SampleList with no samples", _sample_list(count=0, block=b"", sequence=0)),
+        ("sample_list_clipped", "SampleList whose first 3 samples are clipped (lower bounds)",
+         _sample_list(clipped_count=3)),
         ("heartbeat", "Node heartbeat", Heartbeat(node_id="node-a", target_id="table.1", sent_time_ms=1765530001000)),
         (
             "host_heartbeat",
@@ -203,6 +205,14 @@ def build_vectors() -> list[dict]:
         "frames": _frames_from("table.1", _body(old_hb, dropped_lists_from_you=_DELETE)), "message": old_hb,
     })  # fmt: skip
 
+    # A sender from before clipped_count: the field is absent and defaults to 0.
+    vectors.append({
+        "name": "sample_list_without_clipped_count",
+        "description": "SampleList of a sender that predates clipped_count (absent: defaults to 0)",
+        "valid": True, "canonical": False,
+        "frames": _frames_from("table.1", _body(sl, clipped_count=_DELETE)), "message": sl,
+    })  # fmt: skip
+
     invalid = [
         ("bad_version", "v = 2", _frames_from("table.1", _body(hello, v=2)), "bad_version"),
         ("unknown_type", 'type = "gossip"', _frames_from("table.1", _body(hello, type="gossip")), "unknown_type"),
@@ -218,6 +228,8 @@ def build_vectors() -> list[dict]:
          _frames_from("table.1", _body(sl, count=9)), "count_mismatch"),
         ("too_many_samples", "count 65537 (over MAX_SAMPLES_PER_LIST)",
          _frames_from("table.1", _body(sl, count=65537)), "too_large"),
+        ("clipped_over_count", "clipped_count 9 with count 8",
+         _frames_from("table.1", _body(sl, clipped_count=9)), "bad_field"),
         ("unknown_encoding", 'encoding "png"',
          _frames_from("table.1", _body(sl, encoding="png")), "unknown_encoding"),
         ("topic_mismatch", "topic table.2, target_id table.1",

@@ -16,6 +16,8 @@ import math
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
+
 from gleam_node.capture.frame import Frame
 from gleam_node.capture.response import Response
 
@@ -32,7 +34,13 @@ class ExposureStage:
     """See the module docstring. ``bracket``: None = one frame per update."""
 
     def __init__(self, bracket: Bracketer | None = None, response: Response | None = None) -> None:
-        self.bracket = bracket if bracket is not None and bracket.n > 1 else None
+        # An auto bracket (gleam_node.capture.auto_bracket) stays even while it needs one frame.
+        self.auto = bool(getattr(bracket, "auto", False))
+        self.bracket = bracket if bracket is not None and (bracket.n > 1 or self.auto) else None
+        self._range_known = False
+        self._warned_clipped = False
+        self.target_pixels = 0  # of the last frame observe_target saw, and how many clipped in every frame
+        self.target_clipped_pixels = 0
         self.response = response
         self.known_frames = 0
         self.unknown_frames = 0
@@ -71,8 +79,13 @@ class ExposureStage:
         while True:
             setting = b.setting_for(b.step)
             src = source()
-            if src is not None and not b.merged and not b.pending:
+            if src is not None and not b.merged and not b.pending and not self.auto:
                 b.rolling = bool(getattr(src, "is_live", False))  # see gleam_node.capture.bracket
+            if self.auto and not self._range_known and src is not None:
+                self._range_known = True
+                known = getattr(src, "exposure_range", None)  # else learned when the driver clamps
+                if known is not None:
+                    b.exposure_range = tuple(known)
             expected = None
             if setting is not None and src is not None and hasattr(src, "set_exposure"):
                 expected = src.set_exposure(setting)
@@ -90,6 +103,26 @@ class ExposureStage:
             if merged is not None:
                 return merged
 
+    def observe_target(self, frame: Frame, xs, ys) -> None:
+        """The target's pixels (xs, ys) in ``frame`` (the one next_frame returned): an auto bracket
+        adapts to them; any bracket whose shortest frame still clips some of them says so once."""
+        if self.bracket is None or len(xs) == 0:
+            return
+        if self.auto:
+            self.bracket.observe(frame, xs, ys)
+            return
+        if frame.saturated is None:
+            self.target_clipped_pixels, self.target_pixels = 0, int(len(xs))
+            return
+        clipped = int(np.count_nonzero(frame.saturated[np.asarray(ys, np.intp), np.asarray(xs, np.intp)]))
+        self.target_clipped_pixels, self.target_pixels = clipped, int(len(xs))
+        if clipped and not self._warned_clipped:
+            self._warned_clipped = True
+            log.warning("camera: the shortest frame of the bracket still clips %d of the target's %d pixels "
+                        "(%.1f %%): the brightest light is clipped in every frame, its energy is a lower bound "
+                        "(marked clipped in the map; stats.json cubemap.clipped_*)", clipped, len(xs),
+                        100.0 * clipped / len(xs))
+
     def source_restarted(self) -> None:
         """A finite source starts again from its first frame: drop a partial bracket."""
         b = self.bracket
@@ -102,17 +135,25 @@ class ExposureStage:
             b.reset()
 
     def to_dict(self) -> dict[str, Any]:
-        return {
+        b = self.bracket
+        out = {
             "known_frames": self.known_frames, "unknown_frames": self.unknown_frames,
             "unknown": bool(self.unknown_frames),
             "min": self.min_exposure, "max": self.max_exposure, "last": self.last_exposure,
-            "bracket": 1 if self.bracket is None else self.bracket.n,
-            "bracket_stops": None if self.bracket is None else self.bracket.stops,
-            "bracket_rolling": None if self.bracket is None else self.bracket.rolling,
-            "brackets_merged": 0 if self.bracket is None else self.bracket.merged,
+            "bracket": 1 if b is None else b.n,
+            "bracket_stops": None if b is None else b.stops,
+            # The exposure range the bracket spans (a fixed one: (N - 1) x its stops; photos: None).
+            "bracket_range_stops": 0 if b is None else None if b.stops is None else (b.n - 1) * b.stops,
+            "bracket_rolling": None if b is None else b.rolling,
+            "brackets_merged": 0 if b is None else b.merged,
+            "bracket_auto": self.auto,
             "dropped_partial_brackets": self.dropped_partial_brackets,
             "response": "srgb" if self.response is None else self.response.method,
+            "target_pixels": self.target_pixels, "target_clipped_pixels": self.target_clipped_pixels,
         }
+        if self.auto:
+            out.update(b.to_dict())
+        return out
 
 
 def _close(exposure: float | None, expected: float) -> bool:
@@ -120,12 +161,20 @@ def _close(exposure: float | None, expected: float) -> bool:
 
 
 def exposure_stage(bracket: int = 1, bracket_stops: float | None = None, exposure: float | None = None,
-                   response_path=None) -> ExposureStage:
-    """The stage for a node's flags (--bracket, --bracket-stops, --exposure, --response)."""
+                   response_path=None, *, auto: bool = False) -> ExposureStage:
+    """The stage for a node's flags (--bracket N|auto, --bracket-stops, --exposure, --response);
+    ``auto``: ``bracket`` frames ``bracket_stops`` apart (default 4) to start from."""
     from gleam_node.capture.response import load_response
 
     bracketer = None
-    if bracket > 1 or bracket_stops is not None:
+    if auto:
+        from gleam_node.capture.auto_bracket import AutoBracket
+        from gleam_node.capture.bracket import warm_up
+
+        bracketer = AutoBracket(max(int(bracket), 1), None, 1.0 if exposure is None else float(exposure),
+                                max_spacing_stops=4.0 if bracket_stops is None else float(bracket_stops))
+        warm_up()
+    elif bracket > 1 or bracket_stops is not None:
         from gleam_node.capture.bracket import Bracketer, warm_up
 
         bracketer = Bracketer(bracket, bracket_stops, 1.0 if exposure is None else float(exposure))

@@ -56,6 +56,7 @@ log = logging.getLogger(__name__)
 MIN_FACE_SIZE = cubemap.MIN_FACE_SIZE
 MAX_FACE_SIZE = cubemap.MAX_FACE_SIZE
 MAX_RADIUS_TEXELS = 64
+_LUMINANCE = np.array([0.2126, 0.7152, 0.0722])  # Rec. 709: which of two texel values is brighter
 BACKENDS = ("numba", "numpy")
 MODES = ("mean", "thesis")
 
@@ -66,11 +67,18 @@ class ComposeInputError(ValueError):
 
 @dataclass(frozen=True)
 class ComposeResult:
-    """faces (6, R, R, 3) float32 linear RGB (target frame, OpenGL order); idw_mask (6, R, R) bool."""
+    """faces (6, R, R, 3) float32 linear RGB (target frame, OpenGL order); idw_mask (6, R, R) bool;
+    clipped_mask (6, R, R) bool: texels whose samples were all clipped (their value is a lower
+    bound), None when no sample was clipped."""
 
     faces: np.ndarray
     idw_mask: np.ndarray
     sample_count: int
+    clipped_mask: np.ndarray | None = None
+
+    @property
+    def clipped_texels(self) -> int:
+        return 0 if self.clipped_mask is None else int(np.count_nonzero(self.clipped_mask))
 
     @property
     def face_size(self) -> int:
@@ -485,26 +493,87 @@ def _blend_sets(wsum, acc, texel_sr):
     return total, means
 
 
-def _compose_mean(d, rad, solid, r, radius, backend) -> ComposeResult:
+def _texel_sums(d, rad, solid, r, radius, backend):
+    """The texel sums (wsum (2, n), acc (2, n, 5)) of "mean" mode of samples, by either backend."""
+    if backend == "numpy":
+        return _texel_means_numpy(d, rad, solid, r, centroids=radius > 0)
     n_texels = 6 * r * r
-    kernels = _kernels() if backend == "numba" else None
-    if backend == "numba":
-        wsum = np.zeros((2, n_texels))
-        acc = np.zeros((2, n_texels, 5))
-        has = solid is not None
-        sol = solid if has else np.zeros(0, np.float32)
-        bad = kernels._texel_mean_kernel(d, rad, sol, has, r, _texel_sr_flat(r), wsum, acc, radius > 0)
-        if bad >= 0:
-            raise ComposeInputError(f"compose_cubemap: sample {bad} is not finite or its direction is the zero vector")
+    wsum = np.zeros((2, n_texels))
+    acc = np.zeros((2, n_texels, 5))
+    has = solid is not None
+    sol = solid if has else np.zeros(0, np.float32)
+    bad = _kernels()._texel_mean_kernel(d, rad, sol, has, r, _texel_sr_flat(r), wsum, acc, radius > 0)
+    if bad >= 0:
+        raise ComposeInputError(f"compose_cubemap: sample {bad} is not finite or its direction is the zero vector")
+    return wsum, acc
+
+
+# keep_bright_energy: samples brighter than this quantile (of the samples) are a compact light.
+BRIGHT_SAMPLE_QUANTILE = 0.999
+
+
+def split_bright(rad: np.ndarray, solid: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
+    """(base radiance (N, 3) float32, indices of the bright samples or None): samples of known solid
+    angle whose brightest channel exceeds the ``BRIGHT_SAMPLE_QUANTILE`` of all samples' are scaled
+    down to that level (colour kept) in the base; their excess is ``rad - base`` at the indices."""
+    if solid is None or rad.shape[0] < 2:
+        return rad, None
+    peak = rad.max(axis=1)
+    k = min(int(BRIGHT_SAMPLE_QUANTILE * rad.shape[0]), rad.shape[0] - 1)
+    level = float(np.partition(peak, k)[k])
+    bright = np.flatnonzero((peak > level) & (solid > 0) & np.isfinite(solid))
+    if not bright.size or level <= 0:
+        return rad, None
+    base = rad.copy()
+    base[bright] *= (level / peak[bright])[:, None].astype(np.float32)
+    return base, bright
+
+
+def _compose_mean(d, rad, solid, r, radius, backend, clipped=None, keep_bright_energy=False) -> ComposeResult:
+    """Texel sums of the samples, then finish_texel_sums. ``clipped`` (N,) bool marks lower bounds:
+    their sums are kept apart too, so a texel they light is at least their mean and a texel only
+    they reached is marked. ``keep_bright_energy``: a compact light's excess over the bright level
+    (split_bright) goes to the texels its footprints cover as energy (radiance x solid angle /
+    texel solid angle) instead of into their means, where its share of the weight, not of the
+    texel, would decide: a sun in one or two pixels (a physically sized sun on a webcam's ball)
+    then keeps its energy however its footprint and its neighbours' tile the texel."""
+    bright = None
+    if keep_bright_energy:
+        rad_base, bright = split_bright(rad, solid)
     else:
-        wsum, acc = _texel_means_numpy(d, rad, solid, r, centroids=radius > 0)
-    return finish_texel_sums(wsum, acc, r, radius, backend, int(d.shape[0]))
+        rad_base = rad
+    excess = None
+    if bright is not None:
+        rb = np.ascontiguousarray(rad[bright] - rad_base[bright])
+        _, acc_e = _texel_sums(np.ascontiguousarray(d[bright]), rb, np.ascontiguousarray(solid[bright]), r, 0, backend)
+        excess = acc_e[0, :, :3] + acc_e[1, :, :3]  # radiance x solid angle per texel
+    clipped_sums = None
+    if clipped is not None and clipped.any():
+        c, u = np.flatnonzero(clipped), np.flatnonzero(~clipped)
+        pick = (lambda a, i: None if a is None else np.ascontiguousarray(a[i]))  # noqa: E731
+        wsum, acc = _texel_sums(pick(d, u), pick(rad_base, u), pick(solid, u), r, radius, backend)
+        has_unclipped = (wsum[0] > 0) | (wsum[1] > 0)
+        wsum_c, acc_c = _texel_sums(pick(d, c), pick(rad_base, c), pick(solid, c), r, radius, backend)
+        clipped_sums = (wsum_c.copy(), acc_c.copy(), has_unclipped)
+        wsum += wsum_c
+        acc += acc_c
+    else:
+        wsum, acc = _texel_sums(d, rad_base, solid, r, radius, backend)
+    return finish_texel_sums(wsum, acc, r, radius, backend, int(d.shape[0]), clipped_sums=clipped_sums,
+                             excess_energy=excess)
 
 
 def finish_texel_sums(wsum: np.ndarray, acc: np.ndarray, r: int, radius: int, backend: str,
-                      sample_count: int) -> ComposeResult:
+                      sample_count: int, *, clipped_sums=None, excess_energy: np.ndarray | None = None
+                      ) -> ComposeResult:
     """The map from the texel sums of "mean" mode (wsum (2, n), acc (2, n, 5), as the texel-mean
-    kernel leaves them; consumed): blend the two sample sets, IDW into empty texels, push-pull."""
+    kernel leaves them; consumed): blend the two sample sets, IDW into empty texels, push-pull.
+
+    ``clipped_sums`` (wsum_c, acc_c, has_unclipped (n,) bool): the clipped samples' share of the
+    sums; a texel they reached takes their blended mean where it is brighter (luminance) than the
+    texel's (an unclipped darker sample never pulls a lower bound down), and one no unclipped sample
+    reached is marked in ``clipped_mask``. ``excess_energy`` (n, 3): radiance x solid angle added to
+    each texel on top of its mean (``_compose_mean``'s bright split)."""
     n_texels = 6 * r * r
     kernels = _kernels() if backend == "numba" else None
     # From here on acc holds per-texel means (values, centroid row, col) and wsum marks reached.
@@ -520,6 +589,20 @@ def finish_texel_sums(wsum: np.ndarray, acc: np.ndarray, r: int, radius: int, ba
         values = np.zeros((n_texels, 3))
         values[reached] = acc[reached, :3]
         mask = reached.copy()
+    clipped_mask = None
+    if clipped_sums is not None:
+        wsum_c, acc_c, has_unclipped = clipped_sums
+        w_c, mean_c = _blend_sets(wsum_c, acc_c, _texel_sr_flat(r))
+        lit = w_c > 0
+        brighter = lit & (mean_c[:, :3] @ _LUMINANCE > values @ _LUMINANCE)
+        values[brighter] = mean_c[brighter, :3]
+        clipped_mask = (lit & ~has_unclipped).reshape(6, r, r)
+    if excess_energy is not None:
+        got = np.flatnonzero(np.any(excess_energy > 0, axis=1))
+        values[got] += excess_energy[got] / _texel_sr_flat(r)[got, None]
+        reached = reached.copy()
+        reached[got] = True
+        mask[got] = True
     src = np.flatnonzero(reached) if radius > 0 else np.zeros(0, np.intp)
     if radius > 0 and src.size:
         # IDW from each reached texel's weighted sample centroid, only into texels no sample reached.
@@ -552,7 +635,7 @@ def finish_texel_sums(wsum: np.ndarray, acc: np.ndarray, r: int, radius: int, ba
         faces = out.reshape(6, r, r, 3)
     else:
         faces = _push_pull(values, mask, r).astype(np.float32).reshape(6, r, r, 3)
-    return ComposeResult(faces, mask.reshape(6, r, r), int(sample_count))
+    return ComposeResult(faces, mask.reshape(6, r, r), int(sample_count), clipped_mask)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -606,6 +689,8 @@ def compose_cubemap(
     backend: str = "numba",
     mode: str = "mean",
     solid_angle_sr: np.ndarray | None = None,
+    clipped: np.ndarray | None = None,
+    keep_bright_energy: bool = False,
 ) -> ComposeResult:
     """Compose a cube map from samples (see the module docstring for the exact definitions).
 
@@ -615,10 +700,21 @@ def compose_cubemap(
     (``solid_angle_sr`` (N,), a value <= 0 or NaN = unknown = the texel's solid angle), IDW within
     the radius only into texels no sample reached, push-pull fill of the rest; "thesis": GLEAM's
     IDW + nearest-neighbour fill (solid angles ignored).
-    Returns ComposeResult(faces (6, R, R, 3) float32, idw_mask (6, R, R) bool, sample_count).
+    ``clipped`` (N,) bool: samples whose radiance is a lower bound (saturated pixels); no texel
+    they light is darker than their mean, and texels only they reached are marked in
+    ``ComposeResult.clipped_mask``. ``keep_bright_energy`` (mode "mean"): the brightest samples'
+    energy is kept exactly (``_compose_mean``), not only their share of a texel's mean.
+    Returns ComposeResult(faces (6, R, R, 3) float32, idw_mask (6, R, R) bool, sample_count,
+    clipped_mask).
     """
+    clip = None if clipped is None else np.asarray(clipped, dtype=bool).reshape(-1)
+    if clip is not None and clip.shape[0] != np.shape(directions)[0]:
+        raise ComposeInputError(f"compose_cubemap: clipped must be ({np.shape(directions)[0]},), got {clip.shape}")
+    if clip is not None and not clip.any():
+        clip = None
     if mode == "thesis":
-        return _compose_thesis(directions, radiance, face_size, radius_texels, backend)
+        res = _compose_thesis(directions, radiance, face_size, radius_texels, backend)
+        return res if clip is None else _with_own_texel_clipped_mask(res, directions, clip)
     _check_params(face_size, radius_texels, backend, mode)
     solid = None if solid_angle_sr is None else np.asarray(solid_angle_sr, dtype=np.float32).reshape(-1)
     r = int(face_size)
@@ -637,7 +733,17 @@ def compose_cubemap(
         d, rad = _prepare(directions, radiance, face_size, radius_texels, backend, mode, solid)
     if d.shape[0] == 0:
         return ComposeResult(np.zeros((6, r, r, 3), np.float32), np.zeros((6, r, r), bool), 0)
-    return _compose_mean(d, rad, solid, r, int(radius_texels), backend)
+    return _compose_mean(d, rad, solid, r, int(radius_texels), backend, clip, keep_bright_energy)
+
+
+def _with_own_texel_clipped_mask(res: ComposeResult, directions, clipped: np.ndarray) -> ComposeResult:
+    """The thesis mode's result with the texels holding only clipped samples marked (own texels)."""
+    r = res.face_size
+    f, i, j = cubemap.directions_to_texels(np.asarray(directions, dtype=np.float64), r)
+    texel = (f * r + i) * r + j
+    n = 6 * r * r
+    only = (np.bincount(texel[clipped], minlength=n) > 0) & (np.bincount(texel[~clipped], minlength=n) == 0)
+    return ComposeResult(res.faces, res.idw_mask, res.sample_count, only.reshape(6, r, r))
 
 
 def _compose_thesis(directions, radiance, face_size, radius_texels, backend) -> ComposeResult:
@@ -684,10 +790,13 @@ def compose_cubemap_reference(
     radius_texels: int = 0,
     mode: str = "mean",
     solid_angle_sr: np.ndarray | None = None,
+    clipped: np.ndarray | None = None,
+    keep_bright_energy: bool = False,
 ) -> ComposeResult:
     """The plain-numpy reference of compose_cubemap (same definitions, same result)."""
     return compose_cubemap(directions, radiance, face_size=face_size, radius_texels=radius_texels, backend="numpy",
-                           mode=mode, solid_angle_sr=solid_angle_sr)
+                           mode=mode, solid_angle_sr=solid_angle_sr, clipped=clipped,
+                           keep_bright_energy=keep_bright_energy)
 
 
 def warm_up() -> None:

@@ -146,6 +146,7 @@ class DominantLight:
     ambient: np.ndarray
     solid_angle_sr: float
     integrated_rgb: np.ndarray
+    lower_bound: bool = False  # the light's region holds clipped texels: its intensity is a lower bound
 
 
 def luminance(rgb: np.ndarray) -> np.ndarray:
@@ -153,8 +154,9 @@ def luminance(rgb: np.ndarray) -> np.ndarray:
     return np.asarray(rgb, dtype=np.float64) @ LUMINANCE_RGB
 
 
-def dominant_light(faces: np.ndarray) -> DominantLight:
-    """Find the dominant light of faces (6, R, R, 3).
+def dominant_light(faces: np.ndarray, clipped_mask: np.ndarray | None = None) -> DominantLight:
+    """Find the dominant light of faces (6, R, R, 3); ``clipped_mask`` (6, R, R) bool marks texels
+    whose value is a lower bound (``lower_bound`` is set when the light holds any).
 
     The light is chosen on the faces' solid-angle means at ``LIGHT_FACE_SIZE`` (texels of about
     2.8 degrees; maps that are coarser stay as they are), so a map and a finer one of the same
@@ -222,4 +224,5 @@ def dominant_light(faces: np.ndarray) -> DominantLight:
         ambient=ambient,
         solid_angle_sr=omega,
         integrated_rgb=integrated,
+        lower_bound=clipped_mask is not None and bool(np.asarray(clipped_mask, bool).reshape(-1)[region].any()),
     )

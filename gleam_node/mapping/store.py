@@ -34,6 +34,7 @@ class StoredList:
     viewpoint: np.ndarray  # (3,) float64, m, target frame
     directions: np.ndarray  # (N, 3) float32
     radiance: np.ndarray  # (N, 3) float32
+    clipped_count: int = 0  # the first clipped_count samples are clipped (lower bounds)
 
     @property
     def count(self) -> int:
@@ -45,6 +46,7 @@ class Selection:
     """Samples chosen for one composition.
 
     directions (N, 3) float32, radiance (N, 3) float32; node_ids: contributing nodes (sorted);
+    clipped (N,) bool or None: samples that are lower bounds (a list's first ``clipped_count``);
     oldest_age_s / newest_age_s: ages of the oldest and newest contributing list (None if empty);
     list_count: lists contributing at least one sample; per_node_samples: node -> samples taken.
     """
@@ -57,6 +59,7 @@ class Selection:
     list_count: int
     per_node_samples: dict[str, int]
     solid_angle_sr: np.ndarray | None = None  # (N,) float32, NaN where unknown; None: all unknown
+    clipped: np.ndarray | None = None  # (N,) bool: lower bounds (saturated pixels); None: none clipped
 
     @property
     def sample_count(self) -> int:
@@ -114,11 +117,12 @@ class SampleStore:
         viewpoint,
         directions: np.ndarray,
         radiance: np.ndarray,
+        clipped_count: int = 0,
     ) -> None:
         """Store a list (replacing one with the same key), then evict oldest lists over the bound.
 
-        directions (N, 3), radiance (N, 3); a list longer than max_total_samples keeps its first
-        max_total_samples samples.
+        directions (N, 3), radiance (N, 3), the first ``clipped_count`` of them clipped (lower
+        bounds); a list longer than max_total_samples keeps its first max_total_samples samples.
         """
         d = np.asarray(directions, dtype=np.float32)
         rad = np.asarray(radiance, dtype=np.float32)
@@ -137,7 +141,7 @@ class SampleStore:
         old = self._lists.pop(key, None)
         if old is not None:
             self._total -= old.count
-        entry = StoredList(key[0], key[1], float(capture_time_s), vp, d, rad)
+        entry = StoredList(key[0], key[1], float(capture_time_s), vp, d, rad, min(max(int(clipped_count), 0), d.shape[0]))
         self._lists[key] = entry
         self._total += entry.count
         self._evict()
@@ -180,7 +184,7 @@ class SampleStore:
                 by_node.setdefault(entry.node_id, []).append(entry)
         available = {node: sum(e.count for e in entries) for node, entries in by_node.items()}
         shares = _fair_shares(available, int(max_samples))
-        dirs, rads, ages = [], [], []
+        dirs, rads, ages, clipped = [], [], [], []
         per_node: dict[str, int] = {}
         for node in sorted(by_node):
             left = shares[node]
@@ -190,12 +194,16 @@ class SampleStore:
                 take = min(left, entry.count)
                 dirs.append(entry.directions[:take])
                 rads.append(entry.radiance[:take])
+                clipped.append((take, min(entry.clipped_count, take)))
                 ages.append(max(now_s - entry.capture_time_s, 0.0))
                 per_node[node] = per_node.get(node, 0) + take
                 left -= take
         if not dirs:
             empty = np.zeros((0, 3), np.float32)
             return Selection(empty, empty.copy(), (), None, None, 0, {})
+        mask = None
+        if any(k for _, k in clipped):
+            mask = np.concatenate([np.arange(n) < k for n, k in clipped])
         return Selection(
             np.concatenate(dirs),
             np.concatenate(rads),
@@ -204,11 +212,13 @@ class SampleStore:
             float(min(ages)),
             len(ages),
             per_node,
+            clipped=mask,
         )
 
 
 def with_own_frame(selection: Selection, node_id: str, directions: np.ndarray, radiance: np.ndarray,
-                   age_s: float, solid_angle_sr: np.ndarray | None = None) -> Selection:
+                   age_s: float, solid_angle_sr: np.ndarray | None = None,
+                   clipped: np.ndarray | None = None) -> Selection:
     """``selection`` plus one node's whole-frame samples, kept in the sorted-node layout of select()
     (each node's samples one contiguous block, nodes in sorted order; the frame goes first in its
     node's block, before that node's older lists)."""
@@ -224,6 +234,11 @@ def with_own_frame(selection: Selection, node_id: str, directions: np.ndarray, r
     per_node = dict(selection.per_node_samples)
     per_node[node_id] = per_node.get(node_id, 0) + n
     ages = [a for a in (selection.oldest_age_s, selection.newest_age_s) if a is not None] + [max(float(age_s), 0.0)]
+    mask = None
+    if clipped is not None or selection.clipped is not None:
+        own = np.zeros(n, bool) if clipped is None else np.asarray(clipped, bool).reshape(n)
+        sel = np.zeros(selection.sample_count, bool) if selection.clipped is None else selection.clipped
+        mask = np.concatenate([sel[:before], own, sel[before:]])
     return Selection(
         np.concatenate([selection.directions[:before], d, selection.directions[before:]]),
         np.concatenate([selection.radiance[:before], rad, selection.radiance[before:]]),
@@ -233,4 +248,5 @@ def with_own_frame(selection: Selection, node_id: str, directions: np.ndarray, r
         selection.list_count + 1,
         {k: per_node[k] for k in sorted(per_node)},
         np.concatenate([solid_sel[:before], solid_own, solid_sel[before:]]),
+        mask,
     )

@@ -3,8 +3,10 @@
 ``write_outputs(out_dir, result, ...)`` writes into out_dir (all in one frame, see below):
 
 - ``cubemap.npz``: ``faces`` (6, R, R, 3) float32 linear RGB, ``idw_mask`` (6, R, R) bool (texels
-  IDW reached; the rest were hole-filled), ``metadata`` a 0-d unicode array holding a JSON object
-  (face order, frame, time_s, sample_count, nodes, face_size, ...). Load with
+  IDW reached; the rest were hole-filled), ``clipped_mask`` (6, R, R) bool (texels only clipped
+  samples reached: their values are lower bounds), ``metadata`` a 0-d unicode array holding a JSON
+  object (face order, frame, time_s, sample_count, nodes, face_size, clipped_texels,
+  clipped_solid_angle_fraction, clipped_energy_fraction, ...). Load with
   ``np.load(path)`` (no pickle needed) and ``json.loads(str(data["metadata"]))``.
 - ``px.png nx.png py.png ny.png pz.png nz.png``: 8-bit sRGB faces in the OpenGL table's
   orientation (rows down, columns right), exposure-scaled.
@@ -14,7 +16,8 @@
   (``up="z"`` in the target frame, ``up="y"`` -- three.js equirectUv -- in the y-up frame).
 - ``sh9.json``: SH9 radiance coefficients (Ramamoorthi & Hanrahan 2001 order and normalisation).
 - ``light.json``: ARCore-Environmental-HDR-like summary: main light direction (pointing to the
-  light), colour, intensity, angular size, ambient colour and the ambient SH9.
+  light), colour, intensity, angular size, ``lower_bound`` (the light was clipped in every
+  exposure), ambient colour and the ambient SH9.
 
 Frames: ``frame="target"`` (default) keeps gleam's target frame (marker: x right, y up the marker,
 z out of it). ``frame="y_up"`` (or ``"y-up"``) rotates everything -- faces, mask, SH, light
@@ -166,10 +169,24 @@ def _hdr_bytes(rgb: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
-def _npz_bytes(faces: np.ndarray, mask: np.ndarray, metadata: dict) -> bytes:
+def _npz_bytes(faces: np.ndarray, mask: np.ndarray, metadata: dict, clipped: np.ndarray) -> bytes:
     buf = io.BytesIO()
-    np.savez(buf, faces=faces.astype(np.float32), idw_mask=mask.astype(bool), metadata=np.array(json.dumps(metadata)))
+    np.savez(buf, faces=faces.astype(np.float32), idw_mask=mask.astype(bool), clipped_mask=clipped.astype(bool),
+             metadata=np.array(json.dumps(metadata)))
     return buf.getvalue()
+
+
+def clipped_summary(faces: np.ndarray, clipped: np.ndarray | None) -> dict:
+    """How much of a map is clipped (texels only clipped samples reached: lower bounds): texels, their
+    share of the sphere's solid angle and of the map's energy (luminance x solid angle)."""
+    r = faces.shape[1]
+    w = cubemap.texel_solid_angles(r)
+    c = np.zeros(faces.shape[:3], bool) if clipped is None else np.asarray(clipped, bool)
+    energy = lighting.luminance(np.maximum(faces, 0)) * w
+    total = float(energy.sum())
+    return {"clipped_texels": int(np.count_nonzero(c)),
+            "clipped_solid_angle_fraction": float(w[c].sum() / (4.0 * np.pi)),
+            "clipped_energy_fraction": float(energy[c].sum() / total) if total > 0 else 0.0}
 
 
 def _floats(a) -> list:
@@ -195,9 +212,11 @@ def write_outputs(
         raise OutputError(f"write_outputs: idw_mask {mask.shape} does not match faces {faces.shape}")
     if exposure is not None and not (np.isfinite(exposure) and exposure > 0):
         raise OutputError(f"write_outputs: exposure must be a positive number, got {exposure!r}")
+    clipped = np.zeros(mask.shape, bool) if result.clipped_mask is None else np.asarray(result.clipped_mask, bool)
     if frame == "y_up":
         faces = cubemap.rotate_cubemap(faces, cubemap.TARGET_TO_Y_UP)
         mask = cubemap.rotate_cubemap(mask[..., None].astype(np.float32), cubemap.TARGET_TO_Y_UP)[..., 0] > 0.5
+        clipped = cubemap.rotate_cubemap(clipped[..., None].astype(np.float32), cubemap.TARGET_TO_Y_UP)[..., 0] > 0.5
     r = faces.shape[1]
     used_exposure = float(exposure) if exposure is not None else auto_exposure(faces)
     common = {
@@ -215,6 +234,7 @@ def write_outputs(
         "face_size": r,
         "units": "linear RGB radiance",
         "png_exposure": used_exposure,
+        **clipped_summary(faces, clipped),
         **(extra_metadata or {}),
     }
     out_dir = pathlib.Path(out_dir)
@@ -224,7 +244,7 @@ def write_outputs(
     def put(name: str, data: bytes) -> None:
         written[name] = write_bytes_atomic(out_dir / name, data)
 
-    put("cubemap.npz", _npz_bytes(faces, mask, metadata))
+    put("cubemap.npz", _npz_bytes(faces, mask, metadata, clipped))
     faces8 = to_srgb8(faces, used_exposure)
     for face, name in enumerate(cubemap.FACE_FILE_NAMES):
         put(f"{name}.png", _png_bytes(faces8[face], f"{name}.png"))
@@ -239,7 +259,7 @@ def write_outputs(
         "coefficients": [_floats(c) for c in sh],
     }
     written["sh9.json"] = write_json_atomic(out_dir / "sh9.json", sh_json)
-    light = lighting.dominant_light(faces)
+    light = lighting.dominant_light(faces, clipped)
     light_json = {
         **common,
         "main_light": {
@@ -255,6 +275,9 @@ def write_outputs(
                                       "intensity is this one's luminance)",
             "angular_size_deg": float(light.angular_size_deg),
             "solid_angle_sr": float(light.solid_angle_sr),
+            "lower_bound": bool(light.lower_bound),
+            "lower_bound_meaning": "true: the light was clipped in every exposure (texels in cubemap.npz clipped_mask); "
+                                   "its intensity and integrated_rgb are lower bounds",
         },
         "ambient": {
             "colour": _floats(light.ambient),

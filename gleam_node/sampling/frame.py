@@ -10,7 +10,8 @@ by the object's specular reflectance, so frames taken at different exposures agr
 Rejected, and counted in ``Samples.rejected`` by reason:
   "grazing"                 incidence angle above ``grazing_limit_deg`` (near the silhouette the
                             normal, and so the direction, is least certain) or a back-facing normal
-  "saturated"               8-bit pixel at the top of the range (the radiance is only a lower bound)
+  "saturated"               8-bit pixel at the top of the range (the radiance is only a lower bound;
+                            ``keep_clipped=True`` returns them too, marked in ``Samples.clipped``)
   "reflection_hits_object"  the reflected ray hits the object again (concavities, thesis 3.1)
   "camera_ray_blocked"      the camera ray hits an occluder (non-reflective geometry) first
   "no_pose"                 the frame had no confident pose (the whole frame)
@@ -26,6 +27,7 @@ the solid angle each pixel's reflection covers (``gleam_node.sampling.dense``).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import logging
 import math
@@ -98,7 +100,8 @@ def sphere_view(view: FrameView, obj: SphereObject):
 
 def sample_frame(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsics, *, skip_pixels: int = 0,
                  max_samples: int | None = None, grazing_limit_deg: float = 80.0, order: str = "auto",
-                 seed: int | None = None, max_dense_samples: int | None = None, backend: str = "numba") -> Samples:
+                 seed: int | None = None, max_dense_samples: int | None = None, backend: str = "numba",
+                 keep_clipped: bool = False) -> Samples:
     """Radiance samples of ``frame`` given the target's ``pose``.
 
     skip_pixels: k >= 0 uses every (k+1)-th pixel in x and y. max_samples: keep the first N in
@@ -109,6 +112,9 @@ def sample_frame(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsic
     meshes); when the object's image holds more, the pixel grid is thinned evenly (a larger skip;
     ``Samples.pitch`` says which, the log says so once per change), never cut to the centre.
     backend: "numba" (the kernels) or "numpy" (their references: no numba import, for single shots).
+    keep_clipped: saturated pixels (still counted in ``rejected["saturated"]``) are also returned, as
+    samples marked in ``Samples.clipped`` whose radiance is a lower bound, in the same order as the
+    rest (they compete for ``max_samples`` like any other): a clipped sun is then marked, not lost.
     """
     check_pitch_and_grazing(skip_pixels, grazing_limit_deg)
     if max_samples is not None and max_samples < 0:
@@ -148,6 +154,15 @@ def sample_frame(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsic
             result = sphere_samples(frame, rot, centre_cam, obj.radius_m, intr, box, step, cos_limit, to_camera,
                                     max_samples, scale, "centre" if order == "centre" else "image", backend)
         xs, ys, directions, rejected, _, radiance, solid = result
+        clipped = None
+        if keep_clipped and rejected.get("saturated") and frame.saturated is not None:
+            # The same pass with the mask inverted gives exactly the saturated pixels (as samples).
+            inverted = dataclasses.replace(frame, saturated=~frame.saturated)
+            c = sphere_samples(inverted, rot, centre_cam, obj.radius_m, intr, box, step, cos_limit, to_camera, None,
+                               scale, "image", backend)
+            xs, ys, directions, radiance, solid, clipped = _with_clipped(
+                (xs, ys, directions, radiance, solid), (c[0], c[1], c[2], c[5], c[6]), to_camera,
+                max_samples, order)
     elif isinstance(obj, MeshObject):
         from gleam_node.sampling import mesh as meshcast  # numba and trimesh: only for mesh targets
 
@@ -156,8 +171,10 @@ def sample_frame(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsic
             return empty_samples(capture, viewpoint, view_direction, {"object_off_screen": 1})
         # A mesh may fill its box (a plate seen face-on): count all of it, so the cost stays bounded.
         step = _dense_step(box, step, max_dense_samples, 1.0)
+        # keep_clipped: one cast over every pixel (ray casts are what costs), split by the mask after.
+        split = keep_clipped and frame.saturated is not None
         result = meshcast.cast_mesh(obj, rot, tvec, intr, step=step, cos_limit=cos_limit,
-                                    saturated=frame.saturated, to_camera=to_camera,
+                                    saturated=None if split else frame.saturated, to_camera=to_camera,
                                     max_samples=max_samples if order == "centre" else None, box=box)
         if result.off_screen:
             return empty_samples(capture, viewpoint, view_direction, {"object_off_screen": 1})
@@ -165,6 +182,11 @@ def sample_frame(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsic
             if value:
                 rejected[key] = value
         xs, ys, directions = result.xs, result.ys, result.directions
+        clipped = frame.saturated[ys, xs] if split else None
+        if split and clipped.any():
+            rejected["saturated"] = int(np.count_nonzero(clipped))
+        elif split:
+            clipped = None
         radiance = frame.image[ys, xs]
         radiance = (radiance * (1.0 / scale).astype(np.float32)).astype(np.float32, copy=False)
         # Renormalise in float32 so decoders and composition can rely on unit length.
@@ -177,9 +199,10 @@ def sample_frame(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsic
     if step > 1:
         # Spheres search the centre first, so a list off the full grid stays cheap; meshes keep the cap.
         resample = functools.partial(_resample, frame, pose, target, intrinsics, grazing_limit_deg,
-                                     None if isinstance(obj, SphereObject) else max_dense_samples, backend)
+                                     None if isinstance(obj, SphereObject) else max_dense_samples, backend,
+                                     keep_clipped)
     out = Samples(directions.astype(np.float32, copy=False), radiance, capture, viewpoint, view_direction, rejected,
-                  pixels, solid, step, resample)
+                  pixels, solid, step, resample, clipped)
     if order == "spread":
         from gleam_node.sampling.order import spread_order  # numba: only where lists are chosen
 
@@ -189,11 +212,28 @@ def sample_frame(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsic
     return out
 
 
-def _resample(frame, pose, target, intrinsics, grazing_limit_deg, max_dense_samples, backend, skip_pixels,
-              max_samples):
+def _with_clipped(kept, clipped, to_camera, max_samples, order):
+    """(xs, ys, directions, radiance, solid, clipped mask) of the unclipped samples ``kept`` and the
+    clipped ones (tuples of the same five arrays, radiance and solid possibly None) in one order:
+    centre-out (cut to max_samples) for "centre", else the clipped ones after the rest."""
+    if not len(clipped[0]):
+        return (*kept, None)
+    parts = [None if a is None or b is None else np.concatenate([a, b]) for a, b in zip(kept, clipped)]
+    mask = np.concatenate([np.zeros(len(kept[0]), bool), np.ones(len(clipped[0]), bool)])
+    if order == "centre":
+        idx = order_centre_outward(parts[2], to_camera, parts[0], parts[1], max_samples)
+    elif order == "image" and max_samples is not None:
+        idx = np.arange(min(max_samples, mask.size))
+    else:
+        return (*parts, mask)
+    return (*(None if a is None else a[idx] for a in parts), mask[idx])
+
+
+def _resample(frame, pose, target, intrinsics, grazing_limit_deg, max_dense_samples, backend, keep_clipped,
+              skip_pixels, max_samples):
     return sample_frame(frame, pose, target, intrinsics, skip_pixels=skip_pixels, max_samples=max_samples,
                         order="centre", grazing_limit_deg=grazing_limit_deg, max_dense_samples=max_dense_samples,
-                        backend=backend)
+                        backend=backend, keep_clipped=keep_clipped)
 
 
 # Requested pitch -> the pitch last logged for it, so thinning is logged once per change, not per frame.

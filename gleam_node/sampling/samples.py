@@ -32,6 +32,8 @@ class Samples:
     thinning. resample: for a frame sampled at pitch > 1, ``resample(skip_pixels, max_samples)``
     samples the same frame again on another grid in centre order (``select_list`` uses it when its
     grid is not a subset of this one); None otherwise and in subsets.
+    clipped: (N,) bool, True for samples of saturated pixels (``sample_frame(keep_clipped=True)``):
+    their radiance is only a lower bound (the shortest exposure's value); None = none clipped.
     """
 
     directions: np.ndarray
@@ -44,12 +46,25 @@ class Samples:
     solid_angle_sr: np.ndarray | None = None
     pitch: int = 1
     resample: Callable[[int, int | None], "Samples"] | None = field(default=None, repr=False)
+    clipped: np.ndarray | None = None
 
     def subset(self, idx: np.ndarray) -> "Samples":
         """These samples at indices ``idx`` (in that order); the rejection counts stay the frame's."""
         pick = (lambda a: None if a is None else a[idx])
         return Samples(self.directions[idx], self.radiance[idx], self.capture_time_s, self.viewpoint,
-                       self.view_direction, self.rejected, pick(self.pixels), pick(self.solid_angle_sr), self.pitch)
+                       self.view_direction, self.rejected, pick(self.pixels), pick(self.solid_angle_sr), self.pitch,
+                       clipped=pick(self.clipped))
+
+    @property
+    def clipped_count(self) -> int:
+        return 0 if self.clipped is None else int(np.count_nonzero(self.clipped))
+
+    def clipped_first(self) -> "Samples":
+        """These samples with the clipped ones first (each part in its order): the layout of a sent
+        list (``SampleList.clipped_count``), which keeps them when a list is cut short."""
+        if not self.clipped_count:
+            return self
+        return self.subset(np.concatenate([np.flatnonzero(self.clipped), np.flatnonzero(~self.clipped)]))
 
     @property
     def count(self) -> int:

@@ -23,6 +23,7 @@ bounding box with pixels that average over their area where the light changes ac
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import pathlib
@@ -59,6 +60,7 @@ _PAPER_RGB = np.array([0.80, 0.80, 0.78], dtype=np.float32)
 _INK_RGB = np.array([0.025, 0.025, 0.025], dtype=np.float32)
 LOOK_AT_M = np.array([0.0, 0.0, 0.08])  # orbit centre: between the marker and the ball
 FULL_FACE_SIZE = 256  # the procedural room's full-resolution faces (texels of ~0.35 degrees)
+_MIN_MIP_SIZE = 4  # a cube-map environment's coarsest mip level
 
 
 def _is_number(text: str) -> bool:
@@ -149,13 +151,44 @@ class ProceduralEnvironment:
 
 @dataclass(frozen=True, eq=False)
 class CubemapEnvironment:
-    """An environment given as cubemap faces (6, R, R, 3) float32 in the target frame."""
+    """An environment given as cubemap faces (6, R, R, 3) float32 in the target frame.
+
+    ``radiance(d, t, footprint_sr)``: bilinear at the faces' resolution, or, given each ray's
+    footprint (the solid angle a pixel's ray stands for), its average over about that much: the
+    faces' solid-angle means at half, a quarter, ... the size (mip levels, made once), trilinear
+    between the two levels around the footprint. So a pixel that reflects a light smaller than
+    itself holds its share of it, as a sensor's pixel would.
+    """
 
     faces: np.ndarray
     source: str = ""
 
-    def radiance(self, directions: np.ndarray, time_s: float = 0.0) -> np.ndarray:
-        return cubemap.sample_cubemap(self.faces, np.asarray(directions).reshape(-1, 3))
+    @functools.cached_property
+    def _levels(self) -> list[np.ndarray]:
+        levels = [np.ascontiguousarray(self.faces, dtype=np.float32)]
+        while levels[-1].shape[1] >= 2 * _MIN_MIP_SIZE:
+            levels.append(cubemap.downsample_faces(levels[-1], levels[-1].shape[1] // 2))
+        return levels
+
+    def radiance(self, directions: np.ndarray, time_s: float = 0.0, footprint_sr=None) -> np.ndarray:
+        d = np.asarray(directions).reshape(-1, 3)
+        if footprint_sr is None:
+            return cubemap.sample_cubemap(self.faces, d)
+        levels = self._levels
+        size = self.faces.shape[1]
+        mean_texel_sr = 4.0 * np.pi / (6.0 * size * size)
+        fp = np.broadcast_to(np.asarray(footprint_sr, dtype=np.float64).reshape(-1), (d.shape[0],))
+        level = np.clip(0.5 * np.log2(np.maximum(fp, 1e-30) / mean_texel_sr), 0.0, len(levels) - 1.0)
+        lo = np.minimum(np.floor(level).astype(np.intp), len(levels) - 1)
+        frac = (level - lo).astype(np.float32)[:, None]
+        out = np.empty((d.shape[0], self.faces.shape[3]), np.float32)
+        for k in np.unique(lo):
+            sel = lo == k
+            a = cubemap.sample_cubemap(levels[k], d[sel])
+            if k + 1 < len(levels):
+                a += frac[sel] * (cubemap.sample_cubemap(levels[k + 1], d[sel]) - a)
+            out[sel] = a
+        return out
 
 
 def load_environment_file(path: str | pathlib.Path) -> CubemapEnvironment:
@@ -376,14 +409,26 @@ class SyntheticScene:
         centre_cam = rot @ self.sphere_centre_m + tvec
         kinv = np.linalg.inv(intrinsics.camera_matrix)
 
-        def shade(px: np.ndarray, py: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        footprints = isinstance(self.environment, CubemapEnvironment) and self.pixel_area
+        pixel_sr = 1.0 / (float(intrinsics.camera_matrix[0, 0]) * float(intrinsics.camera_matrix[1, 1]))
+        r2 = self.sphere_radius_m ** 2
+
+        def shade(px: np.ndarray, py: np.ndarray, area: float) -> tuple[np.ndarray, np.ndarray]:
             rays = np.stack([px, py, np.ones_like(px)], axis=-1) @ kinv.T
             rays /= np.linalg.norm(rays, axis=1, keepdims=True)
-            _, normal, valid = ray_sphere(rays, centre_cam, self.sphere_radius_m)
+            hit, normal, valid = ray_sphere(rays, centre_cam, self.sphere_radius_m)
             rgb = np.zeros((px.size, 3), np.float32)
             d, n = rays[valid], normal[valid]
             refl = d - 2.0 * np.sum(d * n, axis=1, keepdims=True) * n
-            rgb[valid] = self.environment.radiance(refl @ rot, time_s)  # R^T r for row vectors
+            if footprints:
+                # A mirror sphere maps image area to reflected solid angle at 4 t^2 / r^2 per unit of
+                # the camera's solid angle (t: distance to the hit; cos^3 of the off-axis angle: a
+                # pixel's solid angle), whatever the incidence.
+                t2 = np.sum(hit[valid] ** 2, axis=1)
+                fp = 4.0 * area * pixel_sr * d[:, 2] ** 3 * t2 / r2
+                rgb[valid] = self.environment.radiance(refl @ rot, time_s, fp)
+            else:
+                rgb[valid] = self.environment.radiance(refl @ rot, time_s)  # R^T r for row vectors
             return rgb, valid
 
         # Each pixel averages the light over its area, as a sensor's does (gleam_node.synthetic.pixels).
@@ -471,6 +516,10 @@ class SyntheticConfig:
     # number): devices that disagree, as real ones do.
     gain: tuple[float, float, float] = (1.0, 1.0, 1.0)
     noise: float = 0.0  # standard deviation of additive sensor noise, linear units
+    # The exposures set_exposure can reach (a camera's shortest and longest, on the exposure scale;
+    # a webcam at f/2, 100 us .. 200 ms, is about 0.026 .. 51): asked for more, it clamps.
+    min_exposure: float = 2.0 ** -20
+    max_exposure: float = 2.0 ** 6
     ldr: bool = False  # True: 8-bit sRGB output like a webcam (the sun clips); False: linear float HDR
     pixel_area: bool = True  # ball pixels average over their area (as a sensor's); False: centre rays only
     env: str | None = None
@@ -533,6 +582,9 @@ class SyntheticConfig:
             log.warning("synthetic elevation %.0f deg: above ~55 deg the ball hides the marker", cfg.elevation_deg)
         if cfg.fps < 0 or cfg.exposure <= 0 or cfg.noise < 0 or cfg.jitter_deg < 0:
             raise ValueError("synthetic fps, noise, jitter_deg must be >= 0 and exposure > 0")
+        if not 0 < cfg.min_exposure <= cfg.max_exposure:
+            raise ValueError(f"synthetic min_exposure={cfg.min_exposure:g} and max_exposure={cfg.max_exposure:g}: "
+                             "need 0 < min_exposure <= max_exposure")
         return cfg
 
 
@@ -626,11 +678,18 @@ class SyntheticCamera(CameraSource):
         cycle = self.config.exposures
         return float(cycle[index % len(cycle)]) if cycle else float(self.config.exposure)
 
+    @property
+    def exposure_range(self) -> tuple[float, float]:
+        """(shortest, longest) exposure ``set_exposure`` reaches, on the frames' exposure scale."""
+        return float(self.config.min_exposure), float(self.config.max_exposure)
+
     def set_exposure(self, exposure: float) -> float:
-        """Manual exposure for the next frames (as a webcam's driver setting); returns what was set."""
+        """Manual exposure for the next frames (as a webcam's driver setting), clamped to
+        ``exposure_range`` as a driver clamps it; returns what was set."""
         if not (math.isfinite(exposure) and exposure > 0):
             raise CameraError(f"synthetic camera: exposure {exposure!r} must be a number > 0")
-        self._manual_exposure = float(exposure)
+        lo, hi = self.exposure_range
+        self._manual_exposure = min(max(float(exposure), lo), hi)
         return self._manual_exposure
 
     def read(self) -> Frame:

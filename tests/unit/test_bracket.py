@@ -106,7 +106,10 @@ def test_demo_cameras_are_8bit_bracketed_with_their_own_exposure_and_gain():
     assert len({c.gain for c in cams}) == 3 and len({c.argv for c in cams}) == 3
     for c in cams:  # every node's flags are valid gleam-node run flags
         cfg = build_config(_run_parser().parse_args(["--camera", "synthetic:" + ",".join(c.options), *c.argv]))
-        assert cfg.bracket == 3 and cfg.bracket_stops == 4.0 and cfg.exposure > 0
+        assert cfg.bracket_auto and cfg.bracket_stops == 4.0 and cfg.exposure > 0
+    fixed = node_camera(0, "", bracket=3)  # the fixed bracket of before
+    cfg = build_config(_run_parser().parse_args(["--camera", "synthetic:" + ",".join(fixed.options), *fixed.argv]))
+    assert cfg.bracket == 3 and not cfg.bracket_auto and cfg.bracket_stops == 4.0
     hdr = node_camera(1, "ldr=0")
     assert "--bracket" not in hdr.argv  # HDR cameras need no bracket
     same = node_camera(2, "", vary_exposure=False, vary_gain=False)
@@ -213,7 +216,7 @@ def test_demo_refuses_an_exposure_cycle_it_would_override(tmp_path, capsys):
     assert "--bracket" not in node_camera(0, "exposures=1,0.25", bracket=1).argv  # the user's cycle, unbracketed
     # A user's exposure= keeps the demo's bracket, around that exposure.
     argv = node_camera(1, "exposure=0.125").argv
-    assert argv[argv.index("--bracket") + 1] == "3" and argv[argv.index("--exposure") + 1] == "0.125"
+    assert argv[argv.index("--bracket") + 1] == "auto" and argv[argv.index("--exposure") + 1] == "0.125"
 
 
 def test_open_camera_refuses_an_exposure_over_a_synthetic_cycle():

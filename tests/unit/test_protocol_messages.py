@@ -232,7 +232,7 @@ def test_protocol_md_size_formula(count, node_id, target_id):
     bin_header = 2 if 8 * count < 2**8 else 3 if 8 * count < 2**16 else 5
     str_header = lambda k: 1 if k < 32 else 2  # noqa: E731
     zmtp = lambda k: 2 if k <= 255 else 9  # noqa: E731
-    body = 8 * count + bin_header + 234 + str_header(n) + n + str_header(t) + t
+    body = 8 * count + bin_header + 257 + str_header(n) + n + str_header(t) + t
     assert list_wire_bytes(count, node_id=node_id, target_id=target_id) == t + zmtp(t) + body + zmtp(body)
 
 

@@ -172,6 +172,41 @@ def test_grazing_limit_and_saturation_are_counted(scene_frame):
     assert not np.any(masked.pixels[:, 1] % 2 == 0)
 
 
+@pytest.mark.parametrize("order", ["image", "centre", "spread"])
+def test_clipped_pixels_can_be_kept_as_marked_lower_bounds(scene_frame, order):
+    cam, frame, pose = scene_frame
+    target = synthetic_target()
+    sat = np.zeros(frame.image.shape[:2], bool)
+    sat[::2] = True
+    sat_frame = replace(frame, saturated=sat)
+    cap = None if order == "image" else 900
+    every = sample_frame(frame, pose, target, cam.intrinsics, grazing_limit_deg=89.0, order=order, max_samples=cap,
+                         seed=3)
+    kept = sample_frame(sat_frame, pose, target, cam.intrinsics, grazing_limit_deg=89.0, order=order,
+                        max_samples=cap, seed=3, keep_clipped=True)
+    assert kept.rejected["saturated"] > 0 and kept.clipped is not None and kept.clipped.any()
+    # The same samples as with no mask at all (the same pixels, values, order for centre), the
+    # saturated ones marked: exactly the even rows.
+    np.testing.assert_array_equal(kept.clipped, kept.pixels[:, 1] % 2 == 0)
+    if order == "centre":
+        np.testing.assert_array_equal(kept.pixels, every.pixels)
+    elif order == "image":  # the clipped ones after the rest: the same pixels in another order
+        def by_pixel(p):
+            return p[np.lexsort((p[:, 0], p[:, 1]))]
+
+        np.testing.assert_array_equal(by_pixel(kept.pixels), by_pixel(every.pixels))
+    assert kept.count == every.count
+    first = kept.clipped_first()
+    n = kept.clipped_count
+    assert first.clipped[:n].all() and not first.clipped[n:].any()
+    # A mesh keeps them too (one cast, split by the mask).
+    mesh = trimesh.creation.icosphere(subdivisions=4, radius=target.obj.radius_m)
+    mesh.apply_translation(target.obj.centre_m)
+    mt = replace(target, obj=MeshObject(mesh))
+    m = sample_frame(sat_frame, pose, mt, cam.intrinsics, grazing_limit_deg=89.0, keep_clipped=True)
+    np.testing.assert_array_equal(m.clipped, m.pixels[:, 1] % 2 == 0)
+
+
 def test_no_pose_gives_no_samples(scene_frame):
     cam, frame, _ = scene_frame
     s = sample_frame(frame, Pose.failed("no_marker"), synthetic_target(), cam.intrinsics)

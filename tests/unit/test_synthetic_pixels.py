@@ -31,7 +31,7 @@ def _frame_samples(azimuth, pixel_area):
 
 def test_area_sampled_pixel_is_the_mean_over_its_area():
     # A half-plane edge at x = 10.3 through pixel 10: the pixel's value is the covered fraction.
-    def shade(px, py):
+    def shade(px, py, area):
         return np.repeat((px >= 10.3).astype(np.float32)[:, None], 3, axis=1), np.ones(px.size, bool)
 
     values, drawn = area_sampled(shade, 8, 0, 13, 3)
