@@ -647,10 +647,16 @@ def _comparison_rows(truth: np.ndarray, per_node: dict[str, dict], estimates: di
             parts.append(f"light err {entry['dominant_light_error_deg']:.1f} deg")
         if entry.get("sh9_error") is not None:
             parts.append(f"SH9 err {100 * entry['sh9_error']:.0f}%")
+        return ", ".join(parts)
+
+    def energy_line(entry: dict) -> str:
+        parts = []
         if entry.get("sh9_band_power_max_error") is not None:
-            parts.append(f"bands {100 * entry['sh9_band_power_max_error']:.0f}%")
+            parts.append(f"SH9 bands {100 * entry['sh9_band_power_max_error']:.0f}%")
         if entry.get("bright_share_ratio") is not None:
-            parts.append(f"bright2% x{entry['bright_share_ratio']:.2f}")
+            parts.append(f"bright 2% x{entry['bright_share_ratio']:.2f}")
+        if entry.get("clipped_texels"):
+            parts.append(f"{entry['clipped_texels']} clipped")
         return ", ".join(parts)
 
     rows = [PreviewRow(("ground truth", "synthetic scene"), truth)]
@@ -662,7 +668,8 @@ def _comparison_rows(truth: np.ndarray, per_node: dict[str, dict], estimates: di
         heading = "single node (alone)" if name == SINGLE_NODE_ID else f"{name} (collaborating)"
         sources = entry.get("map_nodes") or []
         provenance = f"{entry.get('map_samples') or 0} samples from {len(sources)} node(s)"
-        rows.append(PreviewRow((heading, metrics_line(entry), light_line(entry), provenance), estimates.get(name)))
+        rows.append(PreviewRow((heading, metrics_line(entry), light_line(entry), energy_line(entry), provenance),
+                               estimates.get(name)))
     return rows
 
 

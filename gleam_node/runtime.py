@@ -338,6 +338,8 @@ class NodeRuntime:
         self._status_prev: tuple[float, int, int] = (time.monotonic(), 0, 0)
         self._outputs_written = 0
         self._written_result: Any = None  # the ComposeResult last written to --out
+        self._warned_clipped_map = False
+        self._clipped_writes = 0
         self._exit_code = 0
         self._failure = ""
 
@@ -617,6 +619,7 @@ class NodeRuntime:
         t1 = time.perf_counter()
         times["pose"] = (t1 - t0) * 1e3
         if not pose.ok:
+            self.feed.exposure.target_missing()
             return pose, None, times
         pol = self.policy
         if pol.own_map == "frame":
@@ -636,7 +639,7 @@ class NodeRuntime:
         # The object's pixels (clipped ones too) tell the exposure stage what the bracket must span.
         seen = self._own_frame if pol.own_map == "frame" else samples
         if seen is not None and seen.pixels is not None and seen.count:
-            self.feed.exposure.observe_target(frame, seen.pixels[:, 0], seen.pixels[:, 1])
+            self.feed.exposure.observe_target(frame, seen.pixels[:, 0], seen.pixels[:, 1], pose.corners_px)
         if not self._outline_checked:
             self._outline_checked = True
             from gleam_node.pose.ballfinder import OUTLINE_MIN_SCORE, check_target_outline
@@ -846,6 +849,11 @@ class NodeRuntime:
     def map_time_s(self) -> float | None:
         return self._map_time_s
 
+    @property
+    def quality(self) -> dict[str, Any] | None:
+        """The latest score of the map against the scene's truth (synthetic cameras), else None."""
+        return self._quality
+
     async def _compose_map(self, map_time_s: float | None, times: dict[str, float], lists: list[Any] = (),
                            own: tuple | None = None):
         """Store and compose (``_compose``) off the loop; the new map becomes current."""
@@ -955,6 +963,15 @@ class NodeRuntime:
             ball.write_previews(pathlib.Path(self.config.out_dir), snap.result.faces)
         self._outputs_written += 1
         self._written_result = snap.result
+        # Said once clipping persists (three writes, a second apart: an auto bracket reaches a sun
+        # within about a second), or at once for a single shot.
+        self._clipped_writes = self._clipped_writes + 1 if snap.result.clipped_texels else 0
+        if self._clipped_writes >= (1 if self.config.once else 3) and not self._warned_clipped_map:
+            self._warned_clipped_map = True
+            c = self._clipped_summary()
+            log.warning("map: %d texels (%.2f %% of the sphere, %.1f %% of the map's energy) were clipped in every "
+                        "exposure: their light is a lower bound (cubemap.npz clipped_mask, light.json lower_bound)",
+                        c["clipped_texels"], 100 * c["clipped_solid_angle_fraction"], 100 * c["clipped_energy_fraction"])
 
     def _compute_quality(self, snap: _Snapshot) -> dict[str, Any] | None:
         from gleam_node.outputs import metrics

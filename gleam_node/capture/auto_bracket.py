@@ -13,6 +13,9 @@ merged frame (``observe``; the runtime passes the object's pixels, clipped ones 
 - **dark end**: the ``DARK_PERCENTILE`` of the target's pixel values (but no darker than
   ``DARK_DEPTH_STOPS`` below their median) must reach ``DARK_LEVEL`` (8-bit code 16, twice the
   bracket merge's near-black cut-off) in the longest frame;
+- **the marker**: the longest frame also keeps the paper around the marker at ``MARKER_LEVEL``
+  (the pose comes from the merged frame's best-exposed shot); with no pose for two cycles the
+  bracket goes back to where it started;
 - the frames in between are spaced at most ``max_spacing_stops`` apart (the merge needs each
   pixel well exposed in at least one frame; 8-bit frames are usable over ~7.5 stops), all whole
   stops from the base setting, within the camera's exposure range (the source's
@@ -30,6 +33,7 @@ import logging
 import math
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 from gleam_node.capture.bracket import MAX_BRACKET, Bracketer, bracket_setting, merge_bracket
@@ -42,6 +46,7 @@ WHITE_LEVEL = 0.8  # linear, of white: the brightest target pixel's place in the
 DARK_LEVEL = float(srgb_to_linear(np.array(16.0 / 255.0)))  # linear value of 8-bit code 16
 DARK_PERCENTILE = 2.0  # the darkest pixels that matter: all but the darkest 2 % of the target's
 DARK_DEPTH_STOPS = 10  # ... and none more than this below the target's median pixel
+MARKER_LEVEL = 0.1  # linear: the marker's paper in the longest frame (8-bit code ~89), so it is found
 SHORTEN_STOPS = 4  # a clipped shortest frame goes this much shorter per cycle
 LENGTHEN_MARGIN_STOPS = 2  # the shortest frame is lengthened only when it gains this much
 _CLAMP_TOLERANCE = 0.05  # a frame exposure this far from the asked-for one: the driver clamped it
@@ -65,6 +70,8 @@ class AutoBracket(Bracketer):
     target_clipped_pixels: int = 0
     _taken: list[tuple[int, float]] = field(default_factory=list)  # (offset, exposure) of the window
     _since_change: int = 0
+    _missing: int = 0
+    _start: list[int] = field(default_factory=list)
     _warned_limit: bool = False
 
     def __post_init__(self) -> None:
@@ -77,6 +84,7 @@ class AutoBracket(Bracketer):
             half = (self.n - 1) / 2.0
             self.offsets = [int(round(self.max_spacing_stops * (half - k))) for k in range(self.n)]
         self.n = len(self.offsets)
+        self._start = list(self.offsets)
         self.stops = self.max_spacing_stops
 
     def setting_for(self, step: int) -> float | None:
@@ -104,8 +112,13 @@ class AutoBracket(Bracketer):
 
     @property
     def base_exposure(self) -> float | None:
-        """The exposure of ``base_setting`` on the frames' scale (the median over the window)."""
-        values = [e / 2.0 ** o for o, e in self._taken[-self.n:]]
+        """The exposure of ``base_setting`` on the frames' scale (the median over the recent frames
+        that the camera did not clamp to an end of its range)."""
+        lo, hi = self.exposure_range
+        at_end = (lambda e: any(x is not None and abs(math.log2(e / x)) <= _CLAMP_TOLERANCE  # noqa: E731
+                                for x in (lo, hi)))
+        pairs = self._taken[-MAX_BRACKET:]
+        values = [e / 2.0 ** o for o, e in pairs if not at_end(e)] or [e / 2.0 ** o for o, e in pairs]
         return float(np.median(values)) if values else None
 
     @property
@@ -137,9 +150,42 @@ class AutoBracket(Bracketer):
         o_max = 64 if hi is None else math.floor(math.log2(hi / base) + 1e-9)
         return o_min, max(o_min, o_max)
 
-    def observe(self, merged: Frame, xs: np.ndarray, ys: np.ndarray) -> bool:
-        """Look at the target's pixels (xs, ys) (N,) of a merged frame; adjust the bracket once a full
-        cycle at the current settings is in. Returns True when the bracket changed."""
+    def target_missing(self) -> bool:
+        """No pose in a merged frame: after two cycles without one, go back to the starting bracket
+        (a shortened longest frame may have left the marker too dark to find). True when it did."""
+        self._missing += 1
+        if self._missing < 2 * self.n or self.offsets == self._start:
+            return False
+        self.offsets, self.n = list(self._start), len(self._start)
+        self.changes += 1
+        self._since_change = self._missing = self._count = 0
+        log.info("auto bracket: no target seen for %d frames: back to the starting bracket (%d frames)",
+                 2 * self.n, self.n)
+        return True
+
+    def _marker_white(self, merged: Frame, corners_px: np.ndarray) -> float | None:
+        """The white of the paper around the marker (90th percentile of the brightest channel within
+        the marker's quad grown 1.5x about its centre) in the merged frame, or None."""
+        c = np.asarray(corners_px, dtype=np.float64).reshape(-1, 2)
+        if c.shape[0] < 3:
+            return None
+        centre = c.mean(axis=0)
+        quad = (centre + 1.5 * (c - centre)).astype(np.int32)
+        h, w = merged.image.shape[:2]
+        x0, y0 = np.clip(quad.min(axis=0), 0, [w - 1, h - 1])
+        x1, y1 = np.clip(quad.max(axis=0) + 1, 1, [w, h])
+        if x1 <= x0 or y1 <= y0:
+            return None
+        mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        cv2.fillConvexPoly(mask, cv2.convexHull(quad - [x0, y0]), 1)
+        values = merged.image[y0:y1, x0:x1].max(axis=2)[mask > 0]
+        return float(np.percentile(values, 90.0)) if values.size else None
+
+    def observe(self, merged: Frame, xs: np.ndarray, ys: np.ndarray, marker_corners_px=None) -> bool:
+        """Look at the target's pixels (xs, ys) (N,) of a merged frame (and the marker's corners, so
+        the longest frame keeps the marker findable: its paper at least ``MARKER_LEVEL``); adjust
+        the bracket once a full cycle at the current settings is in. True when it changed."""
+        self._missing = 0
         base = self.base_exposure
         if base is None or len(xs) == 0 or self._since_change < self.n:
             return False
@@ -158,9 +204,11 @@ class AutoBracket(Bracketer):
         else:
             brightest = float(values.max())
             fit = math.floor(math.log2(WHITE_LEVEL / (brightest * base))) if brightest > 0 else long_
-            new_short = fit if fit >= short + LENGTHEN_MARGIN_STOPS else short
-            if new_short != short:
+            new_short = fit if fit >= short + LENGTHEN_MARGIN_STOPS or fit < short else short
+            if new_short > short:
                 why.append("the shortest frame had headroom")
+            elif new_short < short:
+                why.append("the brightest target pixels were close to white in the shortest frame")
         lit = values[~clipped]
         if lit.size:
             # Darkness that matters: no deeper than DARK_DEPTH_STOPS below the median (a black
@@ -169,8 +217,11 @@ class AutoBracket(Bracketer):
             new_long = math.ceil(math.log2(DARK_LEVEL / (dark * base))) if dark > 0 else long_
         else:  # every target pixel clipped: the dark end is not known yet
             new_long = long_
+        white = None if marker_corners_px is None else self._marker_white(merged, marker_corners_px)
+        if white is not None and white > 0:
+            new_long = max(new_long, math.ceil(math.log2(MARKER_LEVEL / (white * base))))
         if new_long > long_:
-            why.append("the darkest target pixels were below the noise floor in the longest frame")
+            why.append("the darkest target pixels (or the marker) were too dark in the longest frame")
         elif new_long < long_ - 1:
             why.append("the longest frame was longer than the darkest pixels need")
         else:

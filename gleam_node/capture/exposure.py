@@ -103,13 +103,14 @@ class ExposureStage:
             if merged is not None:
                 return merged
 
-    def observe_target(self, frame: Frame, xs, ys) -> None:
-        """The target's pixels (xs, ys) in ``frame`` (the one next_frame returned): an auto bracket
-        adapts to them; any bracket whose shortest frame still clips some of them says so once."""
+    def observe_target(self, frame: Frame, xs, ys, marker_corners_px=None) -> None:
+        """The target's pixels (xs, ys) in ``frame`` (the one next_frame returned) and its marker's
+        image corners: an auto bracket adapts to them; any bracket whose shortest frame still clips
+        some of them says so once."""
         if self.bracket is None or len(xs) == 0:
             return
         if self.auto:
-            self.bracket.observe(frame, xs, ys)
+            self.bracket.observe(frame, xs, ys, marker_corners_px)
             return
         if frame.saturated is None:
             self.target_clipped_pixels, self.target_pixels = 0, int(len(xs))
@@ -122,6 +123,11 @@ class ExposureStage:
                         "(%.1f %%): the brightest light is clipped in every frame, its energy is a lower bound "
                         "(marked clipped in the map; stats.json cubemap.clipped_*)", clipped, len(xs),
                         100.0 * clipped / len(xs))
+
+    def target_missing(self) -> None:
+        """The frame next_frame returned gave no pose (an auto bracket may go back to its start)."""
+        if self.auto:
+            self.bracket.target_missing()
 
     def source_restarted(self) -> None:
         """A finite source starts again from its first frame: drop a partial bracket."""

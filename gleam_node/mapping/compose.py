@@ -714,7 +714,7 @@ def compose_cubemap(
         clip = None
     if mode == "thesis":
         res = _compose_thesis(directions, radiance, face_size, radius_texels, backend)
-        return res if clip is None else _with_own_texel_clipped_mask(res, directions, clip)
+        return res if clip is None else _with_own_texel_clipped_mask(res, directions, radiance, clip)
     _check_params(face_size, radius_texels, backend, mode)
     solid = None if solid_angle_sr is None else np.asarray(solid_angle_sr, dtype=np.float32).reshape(-1)
     r = int(face_size)
@@ -736,14 +736,22 @@ def compose_cubemap(
     return _compose_mean(d, rad, solid, r, int(radius_texels), backend, clip, keep_bright_energy)
 
 
-def _with_own_texel_clipped_mask(res: ComposeResult, directions, clipped: np.ndarray) -> ComposeResult:
-    """The thesis mode's result with the texels holding only clipped samples marked (own texels)."""
+def _with_own_texel_clipped_mask(res: ComposeResult, directions, radiance, clipped: np.ndarray) -> ComposeResult:
+    """The thesis mode's result with its own texels of clipped samples at least their mean (by
+    luminance; the fill copied the values before) and those holding only clipped samples marked."""
     r = res.face_size
     f, i, j = cubemap.directions_to_texels(np.asarray(directions, dtype=np.float64), r)
     texel = (f * r + i) * r + j
     n = 6 * r * r
-    only = (np.bincount(texel[clipped], minlength=n) > 0) & (np.bincount(texel[~clipped], minlength=n) == 0)
-    return ComposeResult(res.faces, res.idw_mask, res.sample_count, only.reshape(6, r, r))
+    count_c = np.bincount(texel[clipped], minlength=n)
+    only = (count_c > 0) & (np.bincount(texel[~clipped], minlength=n) == 0)
+    rad = np.asarray(radiance, dtype=np.float64)[clipped]
+    lit = np.flatnonzero(count_c)
+    mean_c = np.stack([np.bincount(texel[clipped], rad[:, ch], n) for ch in range(3)], 1)[lit] / count_c[lit, None]
+    faces = res.faces.reshape(-1, 3).copy()
+    brighter = mean_c @ _LUMINANCE > faces[lit] @ _LUMINANCE
+    faces[lit[brighter]] = mean_c[brighter]
+    return ComposeResult(faces.reshape(res.faces.shape), res.idw_mask, res.sample_count, only.reshape(6, r, r))
 
 
 def _compose_thesis(directions, radiance, face_size, radius_texels, backend) -> ComposeResult:

@@ -154,6 +154,36 @@ def luminance(rgb: np.ndarray) -> np.ndarray:
     return np.asarray(rgb, dtype=np.float64) @ LUMINANCE_RGB
 
 
+def _brightest_source(chosen: np.ndarray, dirs: np.ndarray, energy: np.ndarray, size: int
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """(the connected part of ``chosen`` (texels of a size² cube) whose texels and the ring around
+    them hold the most energy, that part grown by the ring): two lights 20 degrees apart are two
+    sources, and the main light is one of them, not the midpoint between them where there is none."""
+    idx = np.flatnonzero(chosen)
+    near_cos = np.cos(np.radians(1.5 * 90.0 / size))  # 8-neighbours are within 1.42 texel pitches
+    adjacent = dirs[idx] @ dirs[idx].T >= near_cos
+    label = np.full(idx.size, -1)
+    for start in range(idx.size):
+        if label[start] >= 0:
+            continue
+        label[start] = start
+        todo = [start]
+        while todo:
+            k = todo.pop()
+            for m in np.flatnonzero(adjacent[k] & (label < 0)):
+                label[m] = start
+                todo.append(m)
+    def with_ring(lab: int) -> np.ndarray:  # a group and the texels next to it: all of a source
+        return (dirs @ dirs[idx[label == lab]].T >= near_cos).any(axis=1)
+
+    # A source's energy counted with its ring: a sun split over four texels, a quarter of it
+    # each, must not lose to a dimmer one that happens to fill a texel.
+    best = max(set(label.tolist()), key=lambda lab: float(energy[with_ring(lab)].sum()))
+    part = np.zeros_like(chosen)
+    part[idx[label == best]] = True
+    return part, with_ring(best)
+
+
 def dominant_light(faces: np.ndarray, clipped_mask: np.ndarray | None = None) -> DominantLight:
     """Find the dominant light of faces (6, R, R, 3); ``clipped_mask`` (6, R, R) bool marks texels
     whose value is a lower bound (``lower_bound`` is set when the light holds any).
@@ -161,14 +191,16 @@ def dominant_light(faces: np.ndarray, clipped_mask: np.ndarray | None = None) ->
     The light is chosen on the faces' solid-angle means at ``LIGHT_FACE_SIZE`` (texels of about
     2.8 degrees; maps that are coarser stay as they are), so a map and a finer one of the same
     light choose the same light: at full resolution a sun's brightest texels alone pass half its
-    peak and a second light 20 degrees away drops out, at 32² both are in.
+    peak and its glow drops out, at 32² the glow is in.
 
     1. Blur a little: area-average the faces down to 16² and take the brightest texel's direction.
-    2. Within a 25° cone around it, the light is every analysis texel at least half as bright as
-       the brightest analysis texel in that cone, and every texel of the faces at least half as
-       bright as the faces' brightest there.
-    3. Direction = luminance- and solid-angle-weighted mean direction of the faces' own texels in
-       the light (full resolution: a small sun's centre, not its coarse texel's); colour and
+    2. Within a 25° cone around it, the analysis texels at least half as bright as the brightest
+       analysis texel in that cone; of these, the connected group that holds the most energy is
+       the light (two lights make two groups), with every texel of the faces next to it at least
+       half as bright as the faces' brightest there.
+    3. Direction = mean direction of the faces' own texels in the light and the ring around it,
+       weighted by their luminance above the ring's median times their solid angle (at full
+       resolution: a small sun's centre; at 32²: between the texels it lights); colour and
        intensity from their integrated radiance; the angular size from the light's texels that
        are at least half as bright as its brightest; ambient = mean radiance of all other texels.
     An environment with no light at all returns +z, zero intensity and zero ambient.
@@ -198,12 +230,20 @@ def dominant_light(faces: np.ndarray, clipped_mask: np.ndarray | None = None) ->
     chosen = window & (a_lum >= LIGHT_THRESHOLD_OF_PEAK * peak) & (a_lum > 0)
     if not np.any(chosen):
         chosen = window
+    a_w = cubemap.texel_geometry(a)[1]
+    chosen, grown = _brightest_source(chosen, a_dirs, a_lum * a_w, a)
     region = chosen[in_a]
-    if a != r:  # and the faces' own texels at least half as bright as their peak (a disc's rim)
-        near = d @ peak_dir >= np.cos(np.radians(LIGHT_SEARCH_HALF_ANGLE_DEG))
+    near = grown[in_a]
+    if a != r:  # and the faces' own texels there at least half as bright as their peak (a disc's rim)
         region |= near & (lum >= LIGHT_THRESHOLD_OF_PEAK * lum[near].max()) & (lum > 0)
-    weights = (lum * w)[region]
-    mean_dir = (d[region] * weights[:, None]).sum(axis=0)
+    # Direction: the centroid of the light's excess over its surroundings (the ring's median) in the
+    # light and its ring, so a sun between texels is placed between them, not at the brighter's centre.
+    ring = near & ~region
+    floor = float(np.median(lum[ring])) if np.any(ring) else 0.0
+    weights = (np.maximum(lum - floor, 0.0) * w)[near]
+    if not weights.sum() > 0:
+        weights = (lum * w)[near]
+    mean_dir = (d[near] * weights[:, None]).sum(axis=0)
     norm = np.linalg.norm(mean_dir)
     direction = mean_dir / norm if norm > 0 else peak_dir.copy()
     integrated = (rad[region] * w[region, None]).sum(axis=0)

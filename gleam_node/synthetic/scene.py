@@ -61,6 +61,7 @@ _INK_RGB = np.array([0.025, 0.025, 0.025], dtype=np.float32)
 LOOK_AT_M = np.array([0.0, 0.0, 0.08])  # orbit centre: between the marker and the ball
 FULL_FACE_SIZE = 256  # the procedural room's full-resolution faces (texels of ~0.35 degrees)
 _MIN_MIP_SIZE = 4  # a cube-map environment's coarsest mip level
+FOOTPRINT_EDGE_RATIO = 4.0  # pixels.area_sampled's refinement threshold where lookups average footprints
 
 
 def _is_number(text: str) -> bool:
@@ -432,7 +433,10 @@ class SyntheticScene:
             return rgb, valid
 
         # Each pixel averages the light over its area, as a sensor's does (gleam_node.synthetic.pixels).
-        values, drawn = area_sampled(shade, x0, y0, x1, y1, edge_ratio=None if self.pixel_area else np.inf)
+        # A footprint lookup is already the pixel's mean up to the mip's blur: refine only where the
+        # light jumps (a sun, a lamp), not at every texture edge of an HDRI.
+        ratio = (FOOTPRINT_EDGE_RATIO if footprints else None) if self.pixel_area else np.inf
+        values, drawn = area_sampled(shade, x0, y0, x1, y1, edge_ratio=ratio)
         region = image[y0:y1, x0:x1]
         region[drawn] = values[drawn] * self.reflectance
 

@@ -168,11 +168,15 @@ class ViewerServer:
             bytes_sent = int(link.stats.bytes_sent + link.stats.control_bytes_sent)
             bytes_received = int(link.stats.bytes_received)
         has = sel is not None and sel.directions.shape[0] > 0
+        q = rt.quality or {}
         return {
             "node_id": cfg.node_id,
             "policy": rt.policy.name,
             "scene_time_s": record.scene_time_s,
             "trigger": record.trigger,
+            # Synthetic cameras: the latest score against the truth (the page's error line), else None.
+            "quality": {k: q.get(k) for k in ("psnr_log_db", "dominant_light_error_deg", "sh9_irradiance_relative_error",
+                                              "sh9_band_power_max_error", "bright_energy_share_ratio")} if q else None,
             "stats": {
                 "update": record.index,
                 "wall_time_s": round(time.time(), 3),
@@ -212,7 +216,8 @@ class ViewerServer:
     def _encode(self, p: _Pending, frame_name: str) -> tuple[MapFrame, str]:
         self._sequence += 1
         frame = map_frame(p.result.faces, p.result.idw_mask, time_s=p.map_time_s, frame=frame_name,
-                          extra={"sequence": self._sequence, "sample_count": int(p.result.sample_count), **p.extra})
+                          extra={"sequence": self._sequence, "sample_count": int(p.result.sample_count), **p.extra},
+                          clipped_mask=getattr(p.result, "clipped_mask", None))
         return frame, json.dumps(frame.header, allow_nan=False, separators=(",", ":"))
 
     # ------------------------------------------------------------------------------- handlers

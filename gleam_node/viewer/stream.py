@@ -63,21 +63,24 @@ def _floats(a: Any, digits: int = 6) -> list[float]:
 
 
 def map_frame(faces: np.ndarray, idw_mask: np.ndarray, *, time_s: float, frame: str = "target",
-              extra: dict[str, Any] | None = None) -> MapFrame:
+              extra: dict[str, Any] | None = None, clipped_mask: np.ndarray | None = None) -> MapFrame:
     """Header and payload of one map (blocking: SH9, main light and exposure of the faces; run it off
-    the event loop). ``frame`` "target" or "y_up": faces are rotated like the node's output files."""
+    the event loop). ``frame`` "target" or "y_up": faces are rotated like the node's output files.
+    ``clipped_mask`` (6, R, R) bool: texels only clipped samples reached (lower bounds)."""
     from gleam_node.outputs.files import auto_exposure
 
     f = cubemap.check_faces(faces, "map_frame", ValueError, np.float32)
     mask = np.asarray(idw_mask, dtype=bool)
+    clipped = np.zeros(mask.shape, bool) if clipped_mask is None else np.asarray(clipped_mask, dtype=bool)
     if frame == "y_up":
         f = cubemap.rotate_cubemap(f, cubemap.TARGET_TO_Y_UP)
         mask = cubemap.rotate_cubemap(mask[..., None].astype(np.float32), cubemap.TARGET_TO_Y_UP)[..., 0] > 0.5
+        clipped = cubemap.rotate_cubemap(clipped[..., None].astype(np.float32), cubemap.TARGET_TO_Y_UP)[..., 0] > 0.5
     elif frame != "target":
         raise ValueError(f"map_frame: frame must be 'target' or 'y_up', not {frame!r}")
     r = int(f.shape[1])
     sh = lighting.sh9_coefficients(f)
-    light = lighting.dominant_light(f)
+    light = lighting.dominant_light(f, clipped)
     w = cubemap.texel_geometry(r)[1].reshape(mask.shape)  # cached
     header: dict[str, Any] = {
         "type": "map",
@@ -98,6 +101,7 @@ def map_frame(faces: np.ndarray, idw_mask: np.ndarray, *, time_s: float, frame: 
             "intensity": round(float(light.intensity), 6),
             "angular_size_deg": round(float(light.angular_size_deg), 3),
             "ambient": _floats(light.ambient),
+            "lower_bound": bool(light.lower_bound),
         },
         "exposure": round(auto_exposure(f), 6),
         "coverage": {
@@ -105,6 +109,12 @@ def map_frame(faces: np.ndarray, idw_mask: np.ndarray, *, time_s: float, frame: 
             "measured_fraction": round(float((w * mask).sum() / w.sum()), 5),
             "mask": pack_mask(mask),
             "mask_encoding": "base64 of numpy.packbits((6, R, R) bool, C order); 1 = measured, 0 = filled",
+        },
+        "clipped": {
+            # Texels only clipped samples reached: their radiance is a lower bound.
+            "texels": int(np.count_nonzero(clipped)),
+            "mask": pack_mask(clipped),
+            "mask_encoding": "base64 of numpy.packbits((6, R, R) bool, C order); 1 = clipped",
         },
     }
     if extra:

@@ -89,6 +89,11 @@ def test_demo_runs_three_nodes_and_shows_collaboration_beats_a_lone_node(tmp_pat
         assert name in entry["map_nodes"], (name, entry)
         assert entry["samples"]["received"] > 0, name
     assert single["coverage"] is not None and single["peers"] is None
+    for name, entry in [*report["nodes"].items(), ("single", single)]:
+        # The default 8-bit cameras bracket automatically; the scores are the issue-22 ones.
+        assert entry["bracket_frames"] >= 1 and entry["bracket_range_stops"] is not None, name
+        assert entry["quality"]["sh9_band_power_errors"]["P1/P0"] and entry["bright_share_ratio"] > 0, name
+        assert entry["clipped_texels"] is not None, name
     # The point of gleam: peers' samples cover what one viewpoint cannot see.
     summary = report["summary"]
     assert summary["mean_coverage_collaborating"] > single["coverage"] + 0.02, summary
@@ -141,3 +146,33 @@ def test_bad_options_fail_fast_with_one_line(tmp_path, args, message):
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and message in lines[0], done.stderr
     assert not (tmp_path / "r").exists()  # nothing started, nothing written
+
+
+@pytest.mark.realdata
+@pytest.mark.timeout(240)
+def test_default_cameras_keep_a_physically_sized_sun(shared_data, tmp_path):
+    """Issue 22's bar, as a user runs it: ``gleam-demo --environment HDRI`` with a sun of 0.5 degrees
+    holding half the energy (max ~1e5) and the default 8-bit cameras: every node and the lone one
+    within 15 % in SH9 band powers, 25 % in the bright-2 % share and 2 degrees in the main light
+    (the fixed bracket of before: 96 % off in band powers, 0.24x the bright share)."""
+    import math
+
+    from gleam_node.mapping.envmaps import read_image_rgb
+    from gleam_node.synthetic.sun import add_sun
+
+    sky = read_image_rgb(shared_data / "equirect" / "venice_sunset_1k.hdr")
+    el, az = math.radians(40.0), math.radians(30.0)
+    image, _ = add_sun(sky, np.array([math.cos(el) * math.cos(az), math.sin(el), math.cos(el) * math.sin(az)]))
+    hdri = tmp_path / "sun.hdr"
+    assert cv2.imwrite(str(hdri), image[:, :, ::-1])
+    out = tmp_path / "results"
+    proc = start_demo(tmp_path, "--nodes", "2", "--seconds", "8", "--no-serve", "--environment", str(hdri),
+                      "--out", str(out))
+    code, log = finish(proc, tmp_path, timeout_s=220)
+    assert code == 0, log
+    report = json.loads((out / "report.json").read_text())
+    for name, e in [*report["nodes"].items(), ("single", report["single"])]:
+        assert e["sh9_band_power_max_error"] <= 0.15, (name, e["quality"])
+        assert abs(e["bright_share_ratio"] - 1.0) <= 0.25, (name, e["quality"])
+        assert e["dominant_light_error_deg"] <= 2.0, (name, e["quality"])
+        assert e["bracket_frames"] >= 3 and e["bracket_range_stops"] >= 10, (name, e["bracket_range_stops"])

@@ -338,3 +338,51 @@ def test_peer_lists_are_decoded_and_stored_off_the_event_loop(tmp_path):
     peer_adds = [on_loop for node, on_loop in adds if node == "b"]
     assert len(peer_adds) >= 3 and not any(peer_adds)
     assert not any(on_loop for node, on_loop in adds if node == "a")  # one writer: own lists too
+
+
+def test_clipped_samples_travel_marked_and_stay_marked(tmp_path):
+    """An 8-bit camera at exposure 1 clips the sun: its lists say so (SampleList.clipped_count) and
+    its peer keeps the mark through the store into its map's stats."""
+    policy = Policy("clip-test", "coverage", 800, 1, 2000, 100, 16, 1)
+    got: list[int] = []  # clipped_count of b's lists as a stored them
+
+    async def scenario():
+        host, stop_host, endpoint = await start_host(tmp_path)
+        done = asyncio.Event()
+        a: NodeRuntime | None = None
+
+        def on_a_update(rec: UpdateRecord) -> None:
+            store = a.store
+            if not getattr(store, "_spied", False):
+                real_add = store.add
+
+                def add(node_id, *args):
+                    if node_id == "b":
+                        got.append(int(args[5]) if len(args) > 5 else 0)
+                    return real_add(node_id, *args)
+
+                store.add, store._spied = add, True
+            if len(got) >= 3 and a.selection is not None and a.selection.clipped is not None:
+                done.set()
+
+        def camera(**kw):
+            return lambda: SyntheticCamera(SyntheticConfig(fps=20, width=320, height=240, **kw))
+
+        a = NodeRuntime(NodeConfig(camera="synthetic", node_id="a", policy=policy, host=endpoint, seconds=20.0,
+                                   quality=False), on_update=on_a_update, camera_opener=camera(azimuth_deg=0))
+        b = NodeRuntime(NodeConfig(camera="synthetic:ldr=1", node_id="b", policy=policy, host=endpoint, seconds=20.0,
+                                   quality=False, exposure=1.0),
+                        camera_opener=camera(azimuth_deg=120, ldr=True, exposure=1.0))
+        tasks = [asyncio.create_task(n.run()) for n in (a, b)]
+        await asyncio.wait_for(done.wait(), 15)
+        stats = a.stats()
+        for n in (a, b):
+            n.request_stop("test done")
+        await asyncio.wait_for(asyncio.gather(*tasks), 10)
+        stop_host.set()
+        await asyncio.wait_for(host, 5)
+        return stats
+
+    stats = asyncio.run(scenario())
+    assert len(got) >= 3 and max(got) > 0  # the sun's pixels, first in b's lists
+    assert stats["cubemap"]["clipped_samples"] > 0

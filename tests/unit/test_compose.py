@@ -357,3 +357,54 @@ def test_push_pull_keeps_known_texels_so_a_full_map_skips_it():
     out_full = np.empty_like(out)
     compose._kernels()._push_pull_kernel(values, full, *compose._pyramid_flat(r), compose._adjacency(1), out_full)
     np.testing.assert_array_equal(out_full, values.astype(np.float32))
+
+
+def _fibonacci(n: int) -> np.ndarray:
+    k = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * k / n
+    phi = np.pi * (1.0 + 5.0 ** 0.5) * k
+    r = np.sqrt(1.0 - z * z)
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+
+
+@pytest.mark.parametrize("mode", compose.MODES)
+def test_clipped_samples_are_a_floor_and_are_marked(mode):
+    """A lower bound is never pulled down by a darker unclipped sample, and a texel only clipped
+    samples reached is marked (both backends alike)."""
+    r = 16
+    centre = cubemap.face_texel_directions(r)
+    a, b, c = centre[4, 8, 8], centre[4, 8, 2], centre[0, 3, 3]  # three texels, apart
+    d = np.array([a, a * 1.0001 + 1e-4, b, c], np.float64)
+    rad = np.array([[1.0] * 3, [50.0] * 3, [60.0] * 3, [2.0] * 3], np.float32)
+    clipped = np.array([False, True, True, False])
+    kw = dict(face_size=r, radius_texels=0, mode=mode, clipped=clipped)
+    for res in (compose_cubemap(d, rad, **kw), compose_cubemap_reference(d, rad, **kw)):
+        assert res.faces[4, 8, 8, 0] >= 50.0  # a's clipped 50 is not averaged down with its 1
+        assert res.clipped_mask[4, 8, 2] and not res.clipped_mask[4, 8, 8] and not res.clipped_mask[0, 3, 3]
+        assert res.clipped_texels == 1
+    plain = compose_cubemap(d, rad, face_size=r, radius_texels=0, mode=mode)
+    assert plain.clipped_mask is None and plain.faces[4, 8, 8, 0] < 50.0
+
+
+@pytest.mark.parametrize("radius", [0, 2])
+def test_keep_bright_energy_keeps_a_sun_in_one_sample(radius):
+    """A sun in one pixel's sample keeps its energy exactly whatever its share of a texel's weight
+    (a plain texel mean keeps its share of the weight instead), and both backends agree."""
+    n, r = 6000, 32
+    d = _fibonacci(n)
+    solid = np.full(n, 4.0 * np.pi / n, np.float32)  # each sample a bit under half a texel
+    rad = np.ones((n, 3), np.float32)
+    sun = 1234
+    rad[sun] = 1e5
+    energy = float((rad[:, 0] * solid).sum())
+    w = cubemap.texel_solid_angles(r)[..., None]
+    kw = dict(face_size=r, radius_texels=radius, solid_angle_sr=solid, keep_bright_energy=True)
+    kept = compose_cubemap(d, rad, **kw)
+    ref = compose_cubemap_reference(d, rad, **kw)
+    np.testing.assert_allclose(kept.faces, ref.faces, rtol=1e-5)
+    assert float((kept.faces[..., :1] * w).sum()) == pytest.approx(energy, rel=2e-3)
+    mean = compose_cubemap(d, rad, face_size=r, radius_texels=radius, solid_angle_sr=solid)
+    assert abs(float((mean.faces[..., :1] * w).sum()) / energy - 1.0) > 0.02
+    # Smooth light is the same either way.
+    flat = compose_cubemap(d, np.ones((n, 3), np.float32), **kw)
+    np.testing.assert_allclose(flat.faces, 1.0, rtol=1e-5)

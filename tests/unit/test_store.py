@@ -144,3 +144,20 @@ def test_own_frame_joins_the_selection_in_sorted_node_layout_and_replaces_its_ow
     assert np.isnan(merged.solid_angle_sr[:5]).all() and np.all(merged.solid_angle_sr[5:12] == np.float32(0.01))
     assert np.isnan(merged.solid_angle_sr[12:]).all()
     assert merged.list_count == 4 and merged.newest_age_s == pytest.approx(0.05)
+
+
+def test_clipped_samples_stay_marked_through_select_and_the_own_frame():
+    from gleam_node.mapping.store import with_own_frame
+
+    st_ = SampleStore()
+    d = np.tile(np.array([[0.0, 0.0, 1.0]], np.float32), (10, 1))
+    st_.add("b", 1, 0.0, np.zeros(3), d, np.ones((10, 3), np.float32), clipped_count=3)  # its first 3
+    st_.add("a", 1, 0.0, np.zeros(3), d[:4], np.ones((4, 3), np.float32))
+    sel = st_.select(0.0, 100, 1000)
+    assert sel.per_node_samples == {"a": 4, "b": 10}
+    np.testing.assert_array_equal(sel.clipped, [False] * 4 + [True] * 3 + [False] * 7)
+    cut = st_.select(0.0, 6, 1000)  # b's list cut to 3: its clipped head is kept
+    np.testing.assert_array_equal(cut.clipped, [False] * 3 + [True] * 3)
+    assert SampleStore().select(0.0, 5, 1000).clipped is None and st_.select(0.0, 4, 1000).clipped is not None
+    own = with_own_frame(sel, "a", d[:2], np.ones((2, 3), np.float32), 0.0, clipped=np.array([True, False]))
+    np.testing.assert_array_equal(own.clipped, [True, False] + [False] * 4 + [True] * 3 + [False] * 7)

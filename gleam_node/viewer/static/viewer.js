@@ -167,7 +167,7 @@ function srgb8(v) {
   v = Math.min(1, Math.max(0, v));
   return Math.round(255 * (v <= 0.0031308 ? 12.92 * v : 1.055 * v ** (1 / 2.4) - 0.055));
 }
-function drawPanorama(header, halves, mask, exposure) {
+function drawPanorama(header, halves, mask, exposure, clipped) {
   const r = header.face_size, idx = panoLookup(r, header.frame), px = panoImage.data, W = pano.width;
   const showFilled = document.getElementById("showcov").checked;
   for (let p = 0; p < idx.length; p++) {
@@ -177,6 +177,10 @@ function drawPanorama(header, halves, mask, exposure) {
     if (showFilled && !mask[k]) {
       const i = Math.floor(p / W), j = p % W;
       if ((i + j) % 6 < 2) { cr = cg = cb = 70; } else { cr *= 0.35; cg *= 0.35; cb *= 0.35; }
+    }
+    if (clipped && clipped[k]) {  // clipped in every exposure: a lower bound, striped the other way
+      const i = Math.floor(p / W), j = p % W;
+      if ((i - j + 600) % 4 < 2) { cr = 255; cg = 110; cb = 0; }
     }
     px[4 * p] = cr; px[4 * p + 1] = cg; px[4 * p + 2] = cb; px[4 * p + 3] = 255;
   }
@@ -279,10 +283,12 @@ function screenCircle(mesh) {
   return { x, y, r };
 }
 const evInput = document.getElementById("ev");
-let lastPayload = null, lastMask = null;
+let lastPayload = null, lastMask = null, lastClipped = null;
+const num = (v, d) => (v === null || v === undefined ? "–" : v.toFixed(d));
+const pct = (v) => (v === null || v === undefined ? "–" : `${(100 * v).toFixed(0)}%`);
 evInput.addEventListener("input", () => {
   document.getElementById("evtext").textContent = `${evInput.value} EV`;
-  if (state.header) { applyExposure(state.header); render(); drawPanorama(state.header, lastPayload, lastMask, common.exposure.value); }
+  if (state.header) { applyExposure(state.header); render(); drawPanorama(state.header, lastPayload, lastMask, common.exposure.value, lastClipped); }
 });
 function applyExposure(h) { common.exposure.value = (h.exposure || 1) * 2 ** Number(evInput.value); }
 
@@ -307,8 +313,15 @@ function applyMap(h, buffer) {
   sky.visible = mirror.visible = diffuse.visible = arrow.visible = true;
   render();
   lastPayload = halves; lastMask = unpackMask(h.coverage.mask, n);
-  drawPanorama(h, halves, lastMask, common.exposure.value);
-  document.getElementById("covtext").textContent = `measured ${(100 * h.coverage.measured_fraction).toFixed(1)}% of the sphere`;
+  lastClipped = h.clipped && h.clipped.texels ? unpackMask(h.clipped.mask, n) : null;
+  drawPanorama(h, halves, lastMask, common.exposure.value, lastClipped);
+  document.getElementById("covtext").textContent = `measured ${(100 * h.coverage.measured_fraction).toFixed(1)}% of the sphere` +
+    (h.clipped && h.clipped.texels ? ` · ${h.clipped.texels} texels clipped` +
+      (h.light.lower_bound ? " (the main light is a lower bound)" : "") : "");
+  const q = h.quality;  // synthetic cameras: how far the map is from the scene's truth
+  document.getElementById("errtext").textContent = q ? `vs truth: light ${num(q.dominant_light_error_deg, 1)}° · ` +
+    `SH9 ${pct(q.sh9_irradiance_relative_error)} · bands ${pct(q.sh9_band_power_max_error)} · ` +
+    `bright 2% ×${num(q.bright_energy_share_ratio, 2)} · PSNR(log) ${num(q.psnr_log_db, 1)} dB` : "";
   document.getElementById("mapinfo").textContent =
     `map #${h.sequence} · ${new Date(h.time_s * 1000).toISOString().slice(11, 23)} · R=${r} · ${h.sample_count} samples · ` +
     `nodes ${(h.stats.nodes_in_map || []).join(", ") || "–"} · ${h.trigger}`;
