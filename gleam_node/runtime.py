@@ -1066,7 +1066,7 @@ class NodeRuntime:
                 "map_time_unix_s": self._map_time_s,
                 "outputs_written": self._outputs_written,
                 "clipped_samples": 0 if sel is None or sel.clipped is None else int(np.count_nonzero(sel.clipped)),
-                # Texels only clipped samples reached (lower bounds): count, share of the sphere and of
+                # Texels whose value is a lower bound (clipped samples): count, share of the sphere and of
                 # the map's energy (gleam_node.outputs.files.clipped_summary).
                 **self._clipped_summary(),
             },

@@ -68,8 +68,8 @@ class ComposeInputError(ValueError):
 @dataclass(frozen=True)
 class ComposeResult:
     """faces (6, R, R, 3) float32 linear RGB (target frame, OpenGL order); idw_mask (6, R, R) bool;
-    clipped_mask (6, R, R) bool: texels whose samples were all clipped (their value is a lower
-    bound), None when no sample was clipped."""
+    clipped_mask (6, R, R) bool: texels whose value is a lower bound (only clipped samples reached
+    them, or their clipped samples outshine the rest), None when no sample was clipped."""
 
     faces: np.ndarray
     idw_mask: np.ndarray
@@ -518,7 +518,7 @@ def split_bright(rad: np.ndarray, solid: np.ndarray | None) -> tuple[np.ndarray,
     down to that level (colour kept) in the base; their excess is ``rad - base`` at the indices."""
     if solid is None or rad.shape[0] < 2:
         return rad, None
-    peak = rad.max(axis=1)
+    peak = np.maximum(np.maximum(rad[:, 0], rad[:, 1]), rad[:, 2])  # (a reduction along 3 is slow)
     k = min(int(BRIGHT_SAMPLE_QUANTILE * rad.shape[0]), rad.shape[0] - 1)
     level = float(np.partition(peak, k)[k])
     bright = np.flatnonzero((peak > level) & (solid > 0) & np.isfinite(solid))
@@ -547,18 +547,16 @@ def _compose_mean(d, rad, solid, r, radius, backend, clipped=None, keep_bright_e
         rb = np.ascontiguousarray(rad[bright] - rad_base[bright])
         _, acc_e = _texel_sums(np.ascontiguousarray(d[bright]), rb, np.ascontiguousarray(solid[bright]), r, 0, backend)
         excess = acc_e[0, :, :3] + acc_e[1, :, :3]  # radiance x solid angle per texel
+    wsum, acc = _texel_sums(d, rad_base, solid, r, radius, backend)
     clipped_sums = None
     if clipped is not None and clipped.any():
-        c, u = np.flatnonzero(clipped), np.flatnonzero(~clipped)
-        pick = (lambda a, i: None if a is None else np.ascontiguousarray(a[i]))  # noqa: E731
-        wsum, acc = _texel_sums(pick(d, u), pick(rad_base, u), pick(solid, u), r, radius, backend)
-        has_unclipped = (wsum[0] > 0) | (wsum[1] > 0)
-        wsum_c, acc_c = _texel_sums(pick(d, c), pick(rad_base, c), pick(solid, c), r, radius, backend)
-        clipped_sums = (wsum_c.copy(), acc_c.copy(), has_unclipped)
-        wsum += wsum_c
-        acc += acc_c
-    else:
-        wsum, acc = _texel_sums(d, rad_base, solid, r, radius, backend)
+        # The clipped samples' own sums (usually few); the sums are additive, so what the others
+        # added is the difference (relative: the two sums add in another order).
+        c = np.flatnonzero(clipped)
+        pick = (lambda a: None if a is None else np.ascontiguousarray(a[c]))  # noqa: E731
+        wsum_c, acc_c = _texel_sums(pick(d), pick(rad_base), pick(solid), r, radius, backend)
+        total, total_c = wsum[0] + wsum[1], wsum_c[0] + wsum_c[1]
+        clipped_sums = (wsum_c, acc_c, total - total_c > 1e-6 * total)
     return finish_texel_sums(wsum, acc, r, radius, backend, int(d.shape[0]), clipped_sums=clipped_sums,
                              excess_energy=excess)
 
@@ -571,8 +569,8 @@ def finish_texel_sums(wsum: np.ndarray, acc: np.ndarray, r: int, radius: int, ba
 
     ``clipped_sums`` (wsum_c, acc_c, has_unclipped (n,) bool): the clipped samples' share of the
     sums; a texel they reached takes their blended mean where it is brighter (luminance) than the
-    texel's (an unclipped darker sample never pulls a lower bound down), and one no unclipped sample
-    reached is marked in ``clipped_mask``. ``excess_energy`` (n, 3): radiance x solid angle added to
+    texel's (an unclipped darker sample never pulls a lower bound down); those texels, and those no
+    unclipped sample reached, are marked in ``clipped_mask``. ``excess_energy`` (n, 3): radiance x solid angle added to
     each texel on top of its mean (``_compose_mean``'s bright split)."""
     n_texels = 6 * r * r
     kernels = _kernels() if backend == "numba" else None
@@ -596,7 +594,9 @@ def finish_texel_sums(wsum: np.ndarray, acc: np.ndarray, r: int, radius: int, ba
         lit = w_c > 0
         brighter = lit & (mean_c[:, :3] @ _LUMINANCE > values @ _LUMINANCE)
         values[brighter] = mean_c[brighter, :3]
-        clipped_mask = (lit & ~has_unclipped).reshape(6, r, r)
+        # Marked: the texels whose value is the clipped samples' (a lower bound): those only they
+        # reached, and those where they outshine the rest (a sun in one clipped pixel of a texel).
+        clipped_mask = (lit & (brighter | ~has_unclipped)).reshape(6, r, r)
     if excess_energy is not None:
         got = np.flatnonzero(np.any(excess_energy > 0, axis=1))
         values[got] += excess_energy[got] / _texel_sr_flat(r)[got, None]
@@ -701,7 +701,7 @@ def compose_cubemap(
     the radius only into texels no sample reached, push-pull fill of the rest; "thesis": GLEAM's
     IDW + nearest-neighbour fill (solid angles ignored).
     ``clipped`` (N,) bool: samples whose radiance is a lower bound (saturated pixels); no texel
-    they light is darker than their mean, and texels only they reached are marked in
+    they light is darker than their mean, and texels whose value is theirs are marked in
     ``ComposeResult.clipped_mask``. ``keep_bright_energy`` (mode "mean"): the brightest samples'
     energy is kept exactly (``_compose_mean``), not only their share of a texel's mean.
     Returns ComposeResult(faces (6, R, R, 3) float32, idw_mask (6, R, R) bool, sample_count,
@@ -738,20 +738,22 @@ def compose_cubemap(
 
 def _with_own_texel_clipped_mask(res: ComposeResult, directions, radiance, clipped: np.ndarray) -> ComposeResult:
     """The thesis mode's result with its own texels of clipped samples at least their mean (by
-    luminance; the fill copied the values before) and those holding only clipped samples marked."""
+    luminance; the fill copied the values before), marked where that is their value or only clipped
+    samples are in them."""
     r = res.face_size
     f, i, j = cubemap.directions_to_texels(np.asarray(directions, dtype=np.float64), r)
     texel = (f * r + i) * r + j
     n = 6 * r * r
     count_c = np.bincount(texel[clipped], minlength=n)
-    only = (count_c > 0) & (np.bincount(texel[~clipped], minlength=n) == 0)
+    marked = (count_c > 0) & (np.bincount(texel[~clipped], minlength=n) == 0)
     rad = np.asarray(radiance, dtype=np.float64)[clipped]
     lit = np.flatnonzero(count_c)
     mean_c = np.stack([np.bincount(texel[clipped], rad[:, ch], n) for ch in range(3)], 1)[lit] / count_c[lit, None]
     faces = res.faces.reshape(-1, 3).copy()
     brighter = mean_c @ _LUMINANCE > faces[lit] @ _LUMINANCE
     faces[lit[brighter]] = mean_c[brighter]
-    return ComposeResult(faces.reshape(res.faces.shape), res.idw_mask, res.sample_count, only.reshape(6, r, r))
+    marked[lit[brighter]] = True
+    return ComposeResult(faces.reshape(res.faces.shape), res.idw_mask, res.sample_count, marked.reshape(6, r, r))
 
 
 def _compose_thesis(directions, radiance, face_size, radius_texels, backend) -> ComposeResult:

@@ -3,8 +3,8 @@
 ``write_outputs(out_dir, result, ...)`` writes into out_dir (all in one frame, see below):
 
 - ``cubemap.npz``: ``faces`` (6, R, R, 3) float32 linear RGB, ``idw_mask`` (6, R, R) bool (texels
-  IDW reached; the rest were hole-filled), ``clipped_mask`` (6, R, R) bool (texels only clipped
-  samples reached: their values are lower bounds), ``metadata`` a 0-d unicode array holding a JSON
+  IDW reached; the rest were hole-filled), ``clipped_mask`` (6, R, R) bool (texels whose value
+  is clipped samples': a lower bound), ``metadata`` a 0-d unicode array holding a JSON
   object (face order, frame, time_s, sample_count, nodes, face_size, clipped_texels,
   clipped_solid_angle_fraction, clipped_energy_fraction, ...). Load with
   ``np.load(path)`` (no pickle needed) and ``json.loads(str(data["metadata"]))``.
@@ -177,7 +177,7 @@ def _npz_bytes(faces: np.ndarray, mask: np.ndarray, metadata: dict, clipped: np.
 
 
 def clipped_summary(faces: np.ndarray, clipped: np.ndarray | None) -> dict:
-    """How much of a map is clipped (texels only clipped samples reached: lower bounds): texels, their
+    """How much of a map is clipped (texels whose value is a lower bound): texels, their
     share of the sphere's solid angle and of the map's energy (luminance x solid angle)."""
     r = faces.shape[1]
     w = cubemap.texel_solid_angles(r)

@@ -66,7 +66,7 @@ def map_frame(faces: np.ndarray, idw_mask: np.ndarray, *, time_s: float, frame: 
               extra: dict[str, Any] | None = None, clipped_mask: np.ndarray | None = None) -> MapFrame:
     """Header and payload of one map (blocking: SH9, main light and exposure of the faces; run it off
     the event loop). ``frame`` "target" or "y_up": faces are rotated like the node's output files.
-    ``clipped_mask`` (6, R, R) bool: texels only clipped samples reached (lower bounds)."""
+    ``clipped_mask`` (6, R, R) bool: texels whose value is a lower bound (clipped samples)."""
     from gleam_node.outputs.files import auto_exposure
 
     f = cubemap.check_faces(faces, "map_frame", ValueError, np.float32)
@@ -111,7 +111,7 @@ def map_frame(faces: np.ndarray, idw_mask: np.ndarray, *, time_s: float, frame: 
             "mask_encoding": "base64 of numpy.packbits((6, R, R) bool, C order); 1 = measured, 0 = filled",
         },
         "clipped": {
-            # Texels only clipped samples reached: their radiance is a lower bound.
+            # Texels whose value is clipped samples': their radiance is a lower bound.
             "texels": int(np.count_nonzero(clipped)),
             "mask": pack_mask(clipped),
             "mask_encoding": "base64 of numpy.packbits((6, R, R) bool, C order); 1 = clipped",

@@ -369,8 +369,8 @@ def _fibonacci(n: int) -> np.ndarray:
 
 @pytest.mark.parametrize("mode", compose.MODES)
 def test_clipped_samples_are_a_floor_and_are_marked(mode):
-    """A lower bound is never pulled down by a darker unclipped sample, and a texel only clipped
-    samples reached is marked (both backends alike)."""
+    """A lower bound is never pulled down by a darker unclipped sample, and texels whose value is a
+    lower bound are marked (both backends alike)."""
     r = 16
     centre = cubemap.face_texel_directions(r)
     a, b, c = centre[4, 8, 8], centre[4, 8, 2], centre[0, 3, 3]  # three texels, apart
@@ -380,8 +380,9 @@ def test_clipped_samples_are_a_floor_and_are_marked(mode):
     kw = dict(face_size=r, radius_texels=0, mode=mode, clipped=clipped)
     for res in (compose_cubemap(d, rad, **kw), compose_cubemap_reference(d, rad, **kw)):
         assert res.faces[4, 8, 8, 0] >= 50.0  # a's clipped 50 is not averaged down with its 1
-        assert res.clipped_mask[4, 8, 2] and not res.clipped_mask[4, 8, 8] and not res.clipped_mask[0, 3, 3]
-        assert res.clipped_texels == 1
+        # Marked: b (only clipped) and a (its value is the clipped one's); not c (unclipped only).
+        assert res.clipped_mask[4, 8, 2] and res.clipped_mask[4, 8, 8] and not res.clipped_mask[0, 3, 3]
+        assert res.clipped_texels == 2
     plain = compose_cubemap(d, rad, face_size=r, radius_texels=0, mode=mode)
     assert plain.clipped_mask is None and plain.faces[4, 8, 8, 0] < 50.0
 
