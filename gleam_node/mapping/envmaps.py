@@ -19,10 +19,10 @@ loaded that way is in the frame Ramamoorthi & Hanrahan 2001 used). Accepted inpu
   says so).
 
 Where the output face size differs from the source's natural one, each face is resampled with
-solid-angle weighted area averaging (down: every texel keeps the integral of radiance x solid
-angle of what it covers) or bilinear interpolation (up); texel edges coincide with face edges, so
-this never mixes faces. Equirects are converted so that their integral is kept too (a sun a few
-pixels wide included; ``cubemap.equirect_to_cubemap_exact``). 8-bit images are sRGB and get linearised to [0, 1]; HDR stays as stored.
+area averaging (down) or bilinear interpolation (up); texel edges coincide with face edges, so
+this never mixes faces (``cubemap.downsample_faces`` is the solid-angle weighted mean, for where an
+integral must hold exactly). Equirects are converted at their natural size so that their integral
+is kept (a sun a few pixels wide included; ``cubemap.equirect_to_cubemap_exact``). 8-bit images are sRGB and get linearised to [0, 1]; HDR stays as stored.
 """
 
 from __future__ import annotations
@@ -82,13 +82,13 @@ def read_image_rgb(path: str | os.PathLike) -> np.ndarray:
 
 
 def _resize_faces(faces: np.ndarray, face_size: int) -> np.ndarray:
+    # (Plain area means, as before: within a 2 x 2 .. 8 x 8 block texel solid angles differ by a few
+    # per cent at most; cubemap.downsample_faces weighs them exactly where an integral must hold.)
     if faces.shape[1] == face_size:
         return np.ascontiguousarray(faces, dtype=np.float32)
-    if face_size < faces.shape[1]:  # texel means by solid angle: the light's integral is kept
-        return cubemap.downsample_faces(faces, face_size)
+    interp = cv2.INTER_AREA if face_size < faces.shape[1] else cv2.INTER_LINEAR
     return np.stack(
-        [cv2.resize(np.ascontiguousarray(f, dtype=np.float32), (face_size, face_size), interpolation=cv2.INTER_LINEAR)
-         for f in faces]
+        [cv2.resize(np.ascontiguousarray(f, dtype=np.float32), (face_size, face_size), interpolation=interp) for f in faces]
     ).astype(np.float32)
 
 

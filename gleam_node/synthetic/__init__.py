@@ -3,7 +3,8 @@
 It models the whole world (room, target, camera), so it sits above the pipeline stages and is opened
 through ``capture.camera``'s registry of source schemes (``synthetic:k=v,...``). Modules:
 ``scene`` (the scene, its camera source and ground truth), ``mesh`` (mesh objects drawn by ray
-casting) and ``pixels`` (pixels that integrate light over their area, as a sensor's do).
+casting), ``pixels`` (pixels that integrate light over their area, as a sensor's do) and ``sun``
+(a physically sized sun added to an HDRI: the hard outdoor case for tests and benchmarks).
 """
 
 from gleam_node.synthetic.scene import (

@@ -93,8 +93,7 @@ def test_angular_map_agrees_with_the_cross_of_the_same_probe(shared_data):
 def test_y_up_sources_are_rotated_into_the_z_up_target_frame(shared_data):
     pisa = load_environment(shared_data / "cubes" / "pisaHDR", face_size=32)
     original_py = cv2.imread(str(shared_data / "cubes" / "pisaHDR" / "py.hdr"), cv2.IMREAD_UNCHANGED)[:, :, ::-1]
-    # Faces are downsized by solid-angle weighted means (the texel weights are the same on every face).
-    original_py = cubemap.downsample_faces(np.broadcast_to(original_py, (6, *original_py.shape)), 32)[0]
+    original_py = cv2.resize(original_py, (32, 32), interpolation=cv2.INTER_AREA)
     # The renderer's +Y (the sky) is the target frame's +Z (out of the marker, up in the room).
     assert lighting.luminance(pisa[4]).mean() > lighting.luminance(pisa[5]).mean()
     y_up_again = cubemap.rotate_cubemap(pisa, cubemap.TARGET_TO_Y_UP)
