@@ -20,7 +20,9 @@ Per mode: the worst node (of the N collaborating ones and the lone one) for the 
 angle (estimate / truth), the dominant light's direction; the frames a merged frame is made of
 (the update rate stays the policy's: brackets roll, one new frame per update), the exposure range
 they span, the update interval achieved and the map's clipped texels. Issue 22's bar: bands within
-15 %, bright share within 25 %, light within 2 degrees.
+15 %, bright share within 25 %, light within 2 degrees. The last column scores every node's final
+``cubemap.npz`` again here (divided by its camera's gain, against the same truth), so the nodes'
+own reports (their last quality reading, up to 2 s before the end) can be checked against it.
 """
 
 from __future__ import annotations
@@ -72,9 +74,11 @@ def run_mode(environment: Path, mode: dict, seconds: float, nodes: int, out: Pat
     config = DemoConfig(out_dir=out, nodes=nodes, environment=environment, run_time_s=seconds, serve=False,
                         log_level="WARNING", **mode)
     report = run_demo(config)
+    truth, reference = _truth(config)
     rows = []
     for name, entry in [(SINGLE_NODE_ID, report["single"]), *sorted(report["nodes"].items())]:
         light = json.loads((Path(entry["out_dir"]) / "light.json").read_text())["main_light"]
+        again = _rescore(config, name, Path(entry["out_dir"]), truth, reference)
         rows.append({
             "node": name,
             "bands": entry.get("sh9_band_power_max_error"),
@@ -85,8 +89,39 @@ def run_mode(environment: Path, mode: dict, seconds: float, nodes: int, out: Pat
             "interval_ms": (entry.get("update_interval_ms") or {}).get("mean"),
             "clipped": entry.get("clipped_texels") or 0,
             "lower_bound": bool(light.get("lower_bound")),
+            # The final cubemap.npz scored here, independently of the node's own report.
+            "rescored_bands": again["sh9_band_power_max_error"],
+            "rescored_bright": again["bright_energy_share_ratio"],
+            "rescored_light_deg": again["dominant_light_error_deg"],
         })
     return rows
+
+
+def _truth(config):
+    """The truth map at 32² and the full-resolution reference of the demo's environment."""
+    from gleam_demo.demo import ground_truth_faces
+    from gleam_node import synthetic
+    from gleam_node.outputs import metrics
+
+    camera = synthetic.SyntheticCamera(synthetic.SyntheticConfig(env=str(config.environment)))
+    try:
+        return ground_truth_faces(config, 32), metrics.truth_reference(camera.scene.environment_faces())
+    finally:
+        camera.close()
+
+
+def _rescore(config, name: str, out_dir: Path, truth, reference) -> dict:
+    """A node's final map (on the truth's colour scale: divided by its camera's gain) scored again."""
+    import numpy as np
+
+    from gleam_demo.demo import SINGLE_NODE_ID, _node_camera
+    from gleam_node.outputs import metrics
+
+    with np.load(out_dir / "cubemap.npz") as data:
+        faces = np.asarray(data["faces"], np.float32)
+    index = 0 if name == SINGLE_NODE_ID else int(name.rsplit("-", 1)[-1])
+    gain = np.asarray(_node_camera(index, config).gain, np.float32)
+    return metrics.compare(metrics.resample_faces(faces / gain, 32), truth, reference=reference)
 
 
 def _fmt(x, spec: str) -> str:
@@ -101,8 +136,9 @@ def _passes(r: dict) -> bool:
 
 def table(results: list[tuple[str, str, list[dict]]]) -> str:
     lines = ["| environment | cameras | frames per merged frame | range (stops) | update ms | SH9 bands, worst | "
-             "bright 2 % (est / truth), range | light err °, worst | clipped texels | every node within the bar |",
-             "|---|---|---:|---:|---:|---:|---:|---:|---:|---|"]
+             "bright 2 % (est / truth), range | light err °, worst | clipped texels | every node within the bar | "
+             "final maps rescored: bands, light ° (worst) |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---|---:|"]
     for env, mode, rows in results:
         frames = sorted({r["frames"] for r in rows if r["frames"]})
         stops = sorted({r["range_stops"] for r in rows if r["range_stops"] is not None})
@@ -117,7 +153,9 @@ def table(results: list[tuple[str, str, list[dict]]]) -> str:
             f"{_fmt(max(interval) if interval else None, '.0f')} | {_fmt(max(bands) if bands else None, '.1%')} | "
             f"{_fmt(min(bright) if bright else None, '.2f')}–{_fmt(max(bright) if bright else None, '.2f')} | "
             f"{_fmt(max(light) if light else None, '.1f')} | {max(clipped) if clipped else 0}"
-            f"{f' ({lower} lower bound)' if lower else ''} | {'yes' if all(map(_passes, rows)) else 'no'} |")
+            f"{f' ({lower} lower bound)' if lower else ''} | {'yes' if all(map(_passes, rows)) else 'no'} | "
+            f"{_fmt(max(r['rescored_bands'] for r in rows), '.1%')}, "
+            f"{_fmt(max(r['rescored_light_deg'] for r in rows), '.1f')} |")
     return "\n".join(lines)
 
 
