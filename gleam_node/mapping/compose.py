@@ -512,21 +512,25 @@ def _texel_sums(d, rad, solid, r, radius, backend):
 BRIGHT_SAMPLE_QUANTILE = 0.999
 
 
-def split_bright(rad: np.ndarray, solid: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
-    """(base radiance (N, 3) float32, indices of the bright samples or None): samples of known solid
-    angle whose brightest channel exceeds the ``BRIGHT_SAMPLE_QUANTILE`` of all samples' are scaled
-    down to that level (colour kept) in the base; their excess is ``rad - base`` at the indices."""
+def split_bright(rad: np.ndarray, solid: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """(base radiance (N, 3) float32, indices of the bright samples of known solid angle, indices of
+    the bright point samples; None where there are none): samples whose brightest channel exceeds
+    the ``BRIGHT_SAMPLE_QUANTILE`` of all samples' are scaled down to that level (colour kept) in the
+    base; their excess is ``rad - base`` at the indices. Without solid angles nothing is split."""
     if solid is None or rad.shape[0] < 2:
-        return rad, None
+        return rad, None, None
     peak = np.maximum(np.maximum(rad[:, 0], rad[:, 1]), rad[:, 2])  # (a reduction along 3 is slow)
     k = min(int(BRIGHT_SAMPLE_QUANTILE * rad.shape[0]), rad.shape[0] - 1)
     level = float(np.partition(peak, k)[k])
-    bright = np.flatnonzero((peak > level) & (solid > 0) & np.isfinite(solid))
-    if not bright.size or level <= 0:
-        return rad, None
+    over = peak > level
+    if level <= 0 or not over.any():
+        return rad, None, None
+    known = (solid > 0) & np.isfinite(solid)
     base = rad.copy()
-    base[bright] *= (level / peak[bright])[:, None].astype(np.float32)
-    return base, bright
+    idx = np.flatnonzero(over)
+    base[idx] *= (level / peak[idx])[:, None].astype(np.float32)
+    bright, points = np.flatnonzero(over & known), np.flatnonzero(over & ~known)
+    return base, bright if bright.size else None, points if points.size else None
 
 
 def _compose_mean(d, rad, solid, r, radius, backend, clipped=None, keep_bright_energy=False) -> ComposeResult:
@@ -536,18 +540,30 @@ def _compose_mean(d, rad, solid, r, radius, backend, clipped=None, keep_bright_e
     (split_bright) goes to the texels its footprints cover as energy (radiance x solid angle /
     texel solid angle) instead of into their means, where its share of the weight, not of the
     texel, would decide: a sun in one or two pixels (a physically sized sun on a webcam's ball)
-    then keeps its energy however its footprint and its neighbours' tile the texel."""
-    bright = None
+    then keeps its energy however its footprint and its neighbours' tile the texel. Bright point
+    samples (peers': no solid angle, so no energy to keep) add their excess as before, except in
+    the texels where samples of known solid angle measured such a light: one pixel's sun from a
+    peer, standing for the whole rest of a texel, would add many times its energy there."""
+    bright = points = None
+    rad_base = rad
     if keep_bright_energy:
-        rad_base, bright = split_bright(rad, solid)
-    else:
-        rad_base = rad
+        rad_base, bright, points = split_bright(rad, solid)
     excess = None
     if bright is not None:
         rb = np.ascontiguousarray(rad[bright] - rad_base[bright])
         _, acc_e = _texel_sums(np.ascontiguousarray(d[bright]), rb, np.ascontiguousarray(solid[bright]), r, 0, backend)
         excess = acc_e[0, :, :3] + acc_e[1, :, :3]  # radiance x solid angle per texel
     wsum, acc = _texel_sums(d, rad_base, solid, r, radius, backend)
+    point_excess = None
+    if points is not None:
+        # What the points' excess adds to a texel's blended mean: the point set's share (1 - c) of
+        # the texel times the excess's part of the points' mean (compose's blend, made linear).
+        pe = np.ascontiguousarray(rad[points] - rad_base[points])
+        _, acc_p = _texel_sums(np.ascontiguousarray(d[points]), pe, np.ascontiguousarray(solid[points]), r, 0, backend)
+        has_k, has_p = wsum[0] > 0, wsum[1] > 0
+        c = np.where(has_k, np.where(has_p, np.minimum(wsum[0] / _texel_sr_flat(r), 1.0), 1.0), 0.0)
+        share = np.divide(1.0 - c, wsum[1], out=np.zeros_like(c), where=has_p)
+        point_excess = acc_p[1, :, :3] * share[:, None]
     clipped_sums = None
     if clipped is not None and clipped.any():
         # The clipped samples' own sums (usually few); the sums are additive, so what the others
@@ -558,20 +574,21 @@ def _compose_mean(d, rad, solid, r, radius, backend, clipped=None, keep_bright_e
         total, total_c = wsum[0] + wsum[1], wsum_c[0] + wsum_c[1]
         clipped_sums = (wsum_c, acc_c, total - total_c > 1e-6 * total)
     return finish_texel_sums(wsum, acc, r, radius, backend, int(d.shape[0]), clipped_sums=clipped_sums,
-                             excess_energy=excess)
+                             excess_energy=excess, point_excess=point_excess)
 
 
 def finish_texel_sums(wsum: np.ndarray, acc: np.ndarray, r: int, radius: int, backend: str,
-                      sample_count: int, *, clipped_sums=None, excess_energy: np.ndarray | None = None
-                      ) -> ComposeResult:
+                      sample_count: int, *, clipped_sums=None, excess_energy: np.ndarray | None = None,
+                      point_excess: np.ndarray | None = None) -> ComposeResult:
     """The map from the texel sums of "mean" mode (wsum (2, n), acc (2, n, 5), as the texel-mean
     kernel leaves them; consumed): blend the two sample sets, IDW into empty texels, push-pull.
 
     ``clipped_sums`` (wsum_c, acc_c, has_unclipped (n,) bool): the clipped samples' share of the
     sums; a texel they reached takes their blended mean where it is brighter (luminance) than the
     texel's (an unclipped darker sample never pulls a lower bound down); those texels, and those no
-    unclipped sample reached, are marked in ``clipped_mask``. ``excess_energy`` (n, 3): radiance x solid angle added to
-    each texel on top of its mean (``_compose_mean``'s bright split)."""
+    unclipped sample reached, are marked in ``clipped_mask``. ``excess_energy`` (n, 3): radiance x
+    solid angle added to each texel on top of its mean (``_compose_mean``'s bright split);
+    ``point_excess`` (n, 3): radiance added to the texels that got no excess energy."""
     n_texels = 6 * r * r
     kernels = _kernels() if backend == "numba" else None
     # From here on acc holds per-texel means (values, centroid row, col) and wsum marks reached.
@@ -597,12 +614,17 @@ def finish_texel_sums(wsum: np.ndarray, acc: np.ndarray, r: int, radius: int, ba
         # Marked: the texels whose value is the clipped samples' (a lower bound): those only they
         # reached, and those where they outshine the rest (a sun in one clipped pixel of a texel).
         clipped_mask = (lit & (brighter | ~has_unclipped)).reshape(6, r, r)
+    measured = np.zeros(n_texels, bool)
     if excess_energy is not None:
-        got = np.flatnonzero(np.any(excess_energy > 0, axis=1))
+        measured = np.any(excess_energy > 0, axis=1)
+        got = np.flatnonzero(measured)
         values[got] += excess_energy[got] / _texel_sr_flat(r)[got, None]
         reached = reached.copy()
         reached[got] = True
         mask[got] = True
+    if point_excess is not None:
+        add = np.flatnonzero(~measured & np.any(point_excess > 0, axis=1))
+        values[add] += point_excess[add]
     src = np.flatnonzero(reached) if radius > 0 else np.zeros(0, np.intp)
     if radius > 0 and src.size:
         # IDW from each reached texel's weighted sample centroid, only into texels no sample reached.

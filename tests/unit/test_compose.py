@@ -409,3 +409,33 @@ def test_keep_bright_energy_keeps_a_sun_in_one_sample(radius):
     # Smooth light is the same either way.
     flat = compose_cubemap(d, np.ones((n, 3), np.float32), **kw)
     np.testing.assert_allclose(flat.faces, 1.0, rtol=1e-5)
+
+
+def test_a_peers_bright_point_does_not_add_to_a_sun_the_node_measured():
+    """Points (no solid angle) keep the plain blend, except where samples of known solid angle
+    measured the bright light: there a peer's one-pixel sun would stand for the rest of a texel."""
+    n, r = 6000, 32
+    d = _fibonacci(n)
+    solid = np.full(n, 4.0 * np.pi / n, np.float32)
+    rad = np.ones((n, 3), np.float32)
+    sun = 1234
+    rad[sun] = 1e5
+    peers = _fibonacci(700)  # a peer's list: points, its own sun sample beside ours
+    peer_rad = np.ones((700, 3), np.float32)
+    near = int(np.argmax(peers @ d[sun]))
+    peers[near] = d[sun] * 0.999 + 0.001 * peers[near]
+    peer_rad[near] = 1e5
+    dd = np.concatenate([d, peers])
+    rr = np.concatenate([rad, peer_rad])
+    ss = np.concatenate([solid, np.full(700, np.nan, np.float32)])
+    w = cubemap.texel_solid_angles(r)[..., None]
+    kept = compose_cubemap(dd, rr, face_size=r, radius_texels=2, solid_angle_sr=ss, keep_bright_energy=True)
+    np.testing.assert_allclose(kept.faces, compose_cubemap_reference(dd, rr, face_size=r, radius_texels=2,
+                                                                     solid_angle_sr=ss, keep_bright_energy=True).faces,
+                               rtol=1e-5)
+    energy = float((rad[:, 0] * solid).sum())
+    assert float((kept.faces[..., :1] * w).sum()) == pytest.approx(energy, rel=0.01)
+    # Only points: keep_bright_energy changes nothing (the blend is linear in the radiance).
+    only = dict(face_size=r, radius_texels=2, solid_angle_sr=np.full(700, np.nan, np.float32))
+    np.testing.assert_allclose(compose_cubemap(peers, peer_rad, keep_bright_energy=True, **only).faces,
+                               compose_cubemap(peers, peer_rad, **only).faces, rtol=1e-5)
