@@ -964,14 +964,17 @@ class NodeRuntime:
         self._outputs_written += 1
         self._written_result = snap.result
         # Said once clipping persists (three writes, a second apart: an auto bracket reaches a sun
-        # within about a second), or at once for a single shot.
+        # within about a second), or at once for a single shot; a warning when a bracket was meant
+        # to reach it, else information (one 8-bit frame per update clips a sun by design).
         self._clipped_writes = self._clipped_writes + 1 if snap.result.clipped_texels else 0
         if self._clipped_writes >= (1 if self.config.once else 3) and not self._warned_clipped_map:
             self._warned_clipped_map = True
             c = self._clipped_summary()
-            log.warning("map: %d texels (%.2f %% of the sphere, %.1f %% of the map's energy) were clipped in every "
-                        "exposure: their light is a lower bound (cubemap.npz clipped_mask, light.json lower_bound)",
-                        c["clipped_texels"], 100 * c["clipped_solid_angle_fraction"], 100 * c["clipped_energy_fraction"])
+            bracketed = self.feed is not None and self.feed.exposure.bracket is not None
+            log.log(logging.WARNING if bracketed else logging.INFO,
+                    "map: %d texels (%.2f %% of the sphere, %.1f %% of the map's energy) were clipped in every "
+                    "exposure: their light is a lower bound (cubemap.npz clipped_mask, light.json lower_bound)",
+                    c["clipped_texels"], 100 * c["clipped_solid_angle_fraction"], 100 * c["clipped_energy_fraction"])
 
     def _compute_quality(self, snap: _Snapshot) -> dict[str, Any] | None:
         from gleam_node.outputs import metrics
