@@ -245,7 +245,7 @@ def test_once_on_an_hdr_image_with_a_static_pose_writes_all_outputs(tmp_path, ca
 def test_once_with_a_curve_host_composes_with_the_replayed_peer_list(tmp_path):
     """Over CurveZMQ, a --once node joins first and gets the host's replay of a live peer's newest
     list, so its single map has two viewpoints."""
-    from gleam_host.keys import generate_keypair
+    from gleam_common.keys import generate_keypair
 
     keys, authorised = tmp_path / "keys", tmp_path / "authorised"
     keys.mkdir()
@@ -356,9 +356,9 @@ def test_clipped_samples_travel_marked_and_stay_marked(tmp_path):
             if not getattr(store, "_spied", False):
                 real_add = store.add
 
-                def add(node_id, *args):
+                def add(node_id, *args):  # (sequence, time, viewpoint, d, rad, solid, weight, clipped_count)
                     if node_id == "b":
-                        got.append(int(args[5]) if len(args) > 5 else 0)
+                        got.append(int(args[7]) if len(args) > 7 else 0)
                     return real_add(node_id, *args)
 
                 store.add, store._spied = add, True
@@ -384,5 +384,5 @@ def test_clipped_samples_travel_marked_and_stay_marked(tmp_path):
         return stats
 
     stats = asyncio.run(scenario())
-    assert len(got) >= 3 and max(got) > 0  # the sun's pixels, first in b's lists
+    assert len(got) >= 3 and max(got) > 0  # the sun's pixels, the tail of b's lists
     assert stats["cubemap"]["clipped_samples"] > 0
