@@ -524,16 +524,23 @@ def _texel_sums(d, rad, solid, r, radius, backend, weight=None):
 BRIGHT_SAMPLE_QUANTILE = 0.999
 
 
-def split_bright(rad: np.ndarray, solid: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
-    """(base radiance (N, 3) float32, indices of the bright samples of known solid angle, indices of
-    the bright point samples; None where there are none): samples whose brightest channel exceeds
-    the ``BRIGHT_SAMPLE_QUANTILE`` of all samples' are scaled down to that level (colour kept) in the
-    base; their excess is ``rad - base`` at the indices. Without solid angles nothing is split."""
-    if solid is None or rad.shape[0] < 2:
-        return rad, None, None
+def bright_level(rad: np.ndarray) -> float:
+    """The ``BRIGHT_SAMPLE_QUANTILE`` of samples' brightest channel (N, 3): above it, a compact light."""
     peak = np.maximum(np.maximum(rad[:, 0], rad[:, 1]), rad[:, 2])  # (a reduction along 3 is slow)
     k = min(int(BRIGHT_SAMPLE_QUANTILE * rad.shape[0]), rad.shape[0] - 1)
-    level = float(np.partition(peak, k)[k])
+    return float(np.partition(peak, k)[k])
+
+
+def split_bright(rad: np.ndarray, solid: np.ndarray | None, level: float | None = None
+                 ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """(base radiance (N, 3) float32, indices of the bright samples of known solid angle, indices of
+    the bright point samples; None where there are none): samples whose brightest channel exceeds
+    ``level`` (default: ``bright_level`` of these) are scaled down to it (colour kept) in the base;
+    their excess is ``rad - base`` at the indices. Without solid angles nothing is split."""
+    if solid is None or rad.shape[0] < 2:
+        return rad, None, None
+    peak = np.maximum(np.maximum(rad[:, 0], rad[:, 1]), rad[:, 2])
+    level = bright_level(rad) if level is None else float(level)
     over = peak > level
     if level <= 0 or not over.any():
         return rad, None, None
@@ -562,18 +569,33 @@ def _compose_blocks(d, rad, solid, r, radius, backend, blocks, *, clipped=None,
     footprint and its neighbours' tile the texel. Bright point samples (no solid angle, so no
     energy to keep) add their excess as the plain blend would, except in the texels where samples
     of known solid angle measured such a light: one pixel's sun from a peer, standing for the whole
-    rest of a texel, would add many times its energy there."""
-    rad_base, bright, points = split_bright(rad, solid) if keep_bright_energy else (rad, None, None)
-    excess = None
-    if bright is not None:
-        rb = np.ascontiguousarray(rad[bright] - rad_base[bright])
-        _, acc_e = _texel_sums(np.ascontiguousarray(d[bright]), rb, np.ascontiguousarray(solid[bright]), r, 0, backend)
-        excess = acc_e[0, :, :3] + acc_e[1, :, :3]  # radiance x solid angle per texel
+    rest of a texel, would add many times its energy there. Each block's level is its own
+    (``bright_level``); views that measured the same light are averaged by their evidence."""
+    rad_base, bright, points = rad, None, None
+    if keep_bright_energy and d.shape[0] > 1:
+        # Each view's bright light by its own level (a view is one measurement of the sky; one
+        # level for all, the dense view's, left peers' suns over-weighted: measured worse).
+        found_b, found_p = [], []
+        for lo, hi, *_ in blocks:
+            part = rad[lo:hi]
+            if hi - lo < 2:
+                continue
+            base, bb, pp = split_bright(part, None if solid is None else solid[lo:hi])
+            if base is not part:
+                rad_base = rad.copy() if rad_base is rad else rad_base
+                rad_base[lo:hi] = base
+            found_b += [] if bb is None else [bb + lo]
+            found_p += [] if pp is None else [pp + lo]
+        bright = np.concatenate(found_b) if found_b else None
+        points = np.concatenate(found_p) if found_p else None
     is_point = np.zeros(d.shape[0], bool)
     if points is not None:
         is_point[points] = True
+    is_bright = np.zeros(d.shape[0], bool)
+    if bright is not None:
+        is_bright[bright] = True
     clip = clipped if clipped is not None and clipped.any() else None
-    wsum = acc = wsum_c = acc_c = acc_p = None
+    wsum = acc = wsum_c = acc_c = acc_p = energy = evidence = None
 
     def add(total, part):
         return part if total is None else total + part
@@ -593,6 +615,14 @@ def _compose_blocks(d, rad, solid, r, radius, backend, blocks, *, clipped=None,
         scale = np.divide(ev, ws, out=np.zeros_like(ws), where=ws > 0)
         ac *= scale[..., None]
         wsum, acc = add(wsum, ev), add(acc, ac)
+        if is_bright[pick].any():  # the block's bright light as energy (radiance x solid angle) per texel
+            i = start + np.flatnonzero(is_bright[pick])
+            _, acc_e = _texel_sums(sub(d, i), np.ascontiguousarray(rad[i] - rad_base[i]), sub(solid, i), r, 0, backend)
+            ev_total = ev[0] + ev[1]
+            # Views that saw the same light are averaged by their evidence, as their means are (a
+            # sum would count a sun once per view that measured it).
+            energy = add(energy, (acc_e[0, :, :3] + acc_e[1, :, :3]) * ev_total[:, None])
+        evidence = add(evidence, ev[0] + ev[1])
         if clip is not None and clip[pick].any():  # the block's clipped samples, weighed alike
             i = start + np.flatnonzero(clip[pick])
             ws_c, ac_c = _texel_sums(sub(d, i), sub(rad_base, i), sub(solid, i), r, radius, backend,
@@ -603,6 +633,10 @@ def _compose_blocks(d, rad, solid, r, radius, backend, blocks, *, clipped=None,
             _, ac_p = _texel_sums(sub(d, i), np.ascontiguousarray(rad[i] - rad_base[i]), sub(solid, i), r, 0,
                                   backend, None if w is None else sub(w, i - start))
             acc_p = add(acc_p, ac_p * scale[..., None])
+    excess = None
+    if energy is not None:
+        # (A bright sample's footprint is in its view's evidence too: its base shares are there.)
+        excess = np.divide(energy, evidence[:, None], out=np.zeros_like(energy), where=evidence[:, None] > 0)
     clipped_sums = None
     if wsum_c is not None:
         total, total_c = wsum[0] + wsum[1], wsum_c[0] + wsum_c[1]
@@ -644,7 +678,8 @@ def compose_views(directions: np.ndarray, radiance: np.ndarray, view_sizes, *, f
     beside a dense frame of the same texel). In both, every share is scaled by its sample's
     sharpness (``resolution_weights``), so where a sharper view covers a texel it decides it.
     One view without weights is compose_cubemap(..., weight=resolution_weights(...)).
-    ``clipped``, ``keep_bright_energy``: as compose_cubemap's (``_compose_blocks``)."""
+    ``clipped``, ``keep_bright_energy``: as compose_cubemap's, each view's bright light above its
+    own level, views that saw the same light averaged by their evidence (``_compose_blocks``)."""
     _check_params(face_size, radius_texels, backend, "mean")
     r = int(face_size)
     d = np.asarray(directions)
