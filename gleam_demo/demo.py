@@ -84,7 +84,7 @@ class DemoConfig:
     comparison_tile_px: int = 160
     serve: bool = True  # every node's viewer page and the host's dashboard on loopback ports
     # Cameras as people have them (gleam_demo.cameras): 8-bit, bracketed, own exposure and gain.
-    bracket: int = 3
+    bracket: int | str = "auto"  # or N frames bracket_stops apart (1: one 8-bit frame per update)
     bracket_stops: float = 4.0
     vary_exposure: bool = True
     vary_gain: bool = True
@@ -96,9 +96,13 @@ class DemoConfig:
     def __post_init__(self) -> None:
         if not 1 <= self.nodes <= MAX_NODES:
             raise DemoError(f"--nodes must be between 1 and {MAX_NODES}, got {self.nodes}")
-        if not 1 <= self.bracket <= 16 or not (math.isfinite(self.bracket_stops) and 0 < self.bracket_stops <= 8):
-            raise DemoError(f"--bracket must be 1..16 and --bracket-stops in (0, 8], got {self.bracket}, "
-                            f"{self.bracket_stops}")
+        auto = self.bracket == "auto"
+        frames_ok = auto or (isinstance(self.bracket, int) and 1 <= self.bracket <= 16)
+        stops = self.bracket_stops
+        stops_ok = math.isfinite(stops) and (1 <= stops if auto else 0 < stops) and stops <= 8  # auto: the spacing
+        if not (frames_ok and stops_ok):
+            raise DemoError(f"--bracket must be auto or 1..16 and --bracket-stops in (0, 8] (auto: [1, 8]), got "
+                            f"{self.bracket}, {self.bracket_stops}")
         if not (math.isfinite(self.run_time_s) and self.run_time_s > 0):
             raise DemoError(f"--seconds must be a positive number, got {self.run_time_s}")
         if self.environment is not None:
@@ -640,6 +644,13 @@ def node_report(stats: dict) -> dict:
         "psnr_log_db": _num(quality.get("psnr_log_db")),
         "dominant_light_error_deg": _num(quality.get("dominant_light_error_deg")),
         "sh9_error": _num(quality.get("sh9_irradiance_relative_error")),
+        # Against the environment at full resolution: SH9 band powers (largest |error| of P1/P0,
+        # P2/P0 over the channels) and the energy share of the brightest 2 % (estimate / truth).
+        "sh9_band_power_max_error": _num(quality.get("sh9_band_power_max_error")),
+        "bright_share_ratio": _num(quality.get("bright_energy_share_ratio")),
+        "clipped_texels": _get(stats, "cubemap", "clipped_texels"),
+        "bracket_range_stops": _get(stats, "camera_feed", "exposure", "bracket_range_stops"),
+        "bracket_frames": _get(stats, "camera_feed", "exposure", "bracket"),
         "quality": quality,
         # Mean and sd per module, the thesis's Table 6.2 columns among them.
         "module_times_ms": {k: {"mean": v.get("mean"), "sd": v.get("sd"), "n": v.get("n")}
@@ -702,6 +713,16 @@ def _comparison_rows(truth: np.ndarray, per_node: dict[str, dict], estimates: di
             parts.append(f"SH9 err {100 * entry['sh9_error']:.0f}%")
         return ", ".join(parts)
 
+    def energy_line(entry: dict) -> str:
+        parts = []
+        if entry.get("sh9_band_power_max_error") is not None:
+            parts.append(f"SH9 bands {100 * entry['sh9_band_power_max_error']:.0f}%")
+        if entry.get("bright_share_ratio") is not None:
+            parts.append(f"bright 2% x{entry['bright_share_ratio']:.2f}")
+        if entry.get("clipped_texels"):
+            parts.append(f"{entry['clipped_texels']} clipped")
+        return ", ".join(parts)
+
     rows = [PreviewRow(("ground truth", "synthetic scene"), truth)]
     order = [SINGLE_NODE_ID] + sorted(k for k in per_node if k != SINGLE_NODE_ID)
     for name in order:
@@ -711,7 +732,8 @@ def _comparison_rows(truth: np.ndarray, per_node: dict[str, dict], estimates: di
         heading = "single node (alone)" if name == SINGLE_NODE_ID else f"{name} (collaborating)"
         sources = entry.get("map_nodes") or []
         provenance = f"{entry.get('map_samples') or 0} samples from {len(sources)} node(s)"
-        rows.append(PreviewRow((heading, metrics_line(entry), light_line(entry), provenance), estimates.get(name)))
+        rows.append(PreviewRow((heading, metrics_line(entry), light_line(entry), energy_line(entry), provenance),
+                               estimates.get(name)))
     return rows
 
 
@@ -722,12 +744,16 @@ def format_final_table(report: dict) -> str:
         width = int(fmt.split(".")[0])
         return "-".rjust(width + len(suffix)) if value is None else format(value * scale, fmt) + suffix
 
-    lines = [f"{'node':<10} {'coverage':>9} {'PSNR(log)':>12} {'light err':>10} {'SH9 err':>8} {'map samples':>11}"]
+    lines = [f"{'node':<10} {'coverage':>9} {'PSNR(log)':>12} {'light err':>10} {'SH9 err':>8} {'SH9 bands':>9} "
+             f"{'bright 2%':>9} {'bracket':>9} {'map samples':>11}"]
     entries = ([(SINGLE_NODE_ID, report["single"])] if report.get("single") else []) + sorted(report["nodes"].items())
     for name, e in entries:
+        frames, stops = e.get("bracket_frames"), _num(e.get("bracket_range_stops"))
+        bracket = "-" if not frames else f"{frames}" + (f"/{stops:.0f}st" if stops is not None and frames > 1 else "")
         lines.append(f"{name:<10} {f(e.get('coverage'), '8.1f', 100.0, '%')} {f(e.get('psnr_log_db'), '9.1f', 1.0, ' dB')} "
                      f"{f(e.get('dominant_light_error_deg'), '9.1f', 1.0, '°')} {f(e.get('sh9_error'), '7.0f', 100.0, '%')} "
-                     f"{f(e.get('map_samples'), '11.0f')}")
+                     f"{f(e.get('sh9_band_power_max_error'), '8.0f', 100.0, '%')} "
+                     f"{f(e.get('bright_share_ratio'), '8.2f', 1.0, 'x')} {bracket:>9} {f(e.get('map_samples'), '11.0f')}")
     return "\n".join(lines)
 
 
@@ -756,9 +782,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--camera-options", default="", metavar="K=V,...",
                         help='extra synthetic camera options for every node, e.g. "ldr=0" (HDR cameras), '
                              '"jitter=1,noise=0.01", "orbit=10" (degrees per second)')
-    parser.add_argument("--bracket", type=int, default=3, metavar="N",
-                        help="frames per exposure bracket of the 8-bit cameras (default 3; 1 = no bracketing)")
-    parser.add_argument("--bracket-stops", type=float, default=4.0, metavar="S", help="stops between them (default 4)")
+    parser.add_argument("--bracket", type=_bracket_arg, default="auto", metavar="N|auto",
+                        help="exposure bracket of the 8-bit cameras: auto (default: as many exposures as the target "
+                             "needs), N frames --bracket-stops apart, 1 = no bracketing")
+    parser.add_argument("--bracket-stops", type=float, default=4.0, metavar="S",
+                        help="stops between them (default 4; with auto: the most between two frames)")
     parser.add_argument("--same-exposure", action="store_true", help="every node at the same exposure")
     parser.add_argument("--same-gain", action="store_true", help="every node's camera with the same colour gain")
     parser.add_argument("--log-level", default="WARNING",
@@ -769,6 +797,15 @@ def build_parser() -> argparse.ArgumentParser:
                         help="serve every node's viewer page and the host's dashboard on loopback and print "
                              "their URLs (default on; --no-serve: none)")
     return parser
+
+
+def _bracket_arg(text: str) -> int | str:
+    if text.strip().lower() == "auto":
+        return "auto"
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is neither a number of frames nor auto") from None
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -336,6 +336,7 @@ class NodeRuntime:
         self.feed: FrameFeed | None = None
         self.gains: Any = None  # mapping.gains.PeerGains: peers' relative gains, set up with the store
         self._truth_gain: Any = None
+        self._truth_reference: Any = None  # (full-resolution faces, metrics.TruthReference of them)
         self.result: Any = None  # newest ComposeResult
         self._selection: Any = None
         self._tracker: Any = None
@@ -380,6 +381,8 @@ class NodeRuntime:
         self._status_prev: tuple[float, int, int] = (time.monotonic(), 0, 0)
         self._outputs_written = 0
         self._written_result: Any = None  # the ComposeResult last written to --out
+        self._warned_clipped_map = False
+        self._clipped_writes = 0
         self._exit_code = 0
         self._failure = ""
 
@@ -395,7 +398,8 @@ class NodeRuntime:
         from gleam_node.capture.exposure import exposure_stage
 
         self.feed = FrameFeed(self._opener, retry_s=cfg.camera_retry_s, still_image=_is_still_image(cfg.camera),
-                              exposure=exposure_stage(cfg.bracket, cfg.bracket_stops, cfg.exposure, cfg.response_path))
+                              exposure=exposure_stage(cfg.bracket, cfg.bracket_stops, cfg.exposure, cfg.response_path,
+                                                      auto=cfg.bracket_auto))
         source = self.feed.open()
         paths = getattr(source, "paths", None)
         if cfg.bracket > 1 and paths is not None and len(paths) < cfg.bracket:
@@ -731,19 +735,27 @@ class NodeRuntime:
         t1 = time.perf_counter()
         times["pose"] = (t1 - t0) * 1e3
         if not pose.ok:
+            self.feed.exposure.target_missing()
             return pose, None, times
         pol = self.policy
         if pol.own_map == "frame":
             # The own map gets every usable pixel; the list (what travels) is chosen from them.
             self._own_frame = sample_frame(frame, pose, self.target, intr, order="image",
-                                           max_dense_samples=pol.max_own_frame_samples, backend=self.kernels)
+                                           max_dense_samples=pol.max_own_frame_samples, backend=self.kernels,
+                                           keep_clipped=True)
             samples = select_list(self._own_frame, max_samples=pol.samples_per_list, order=pol.list_order,
                                   skip_pixels=pol.skip_pixels, object_centre_m=self.target.obj.bounding_centre_m,
                                   seed=frame_seed(frame))
         else:
             samples = sample_frame(frame, pose, self.target, intr, skip_pixels=pol.skip_pixels,
-                                   max_samples=pol.samples_per_list, order=pol.list_order, backend=self.kernels)
+                                   max_samples=pol.samples_per_list, order=pol.list_order, backend=self.kernels,
+                                   keep_clipped=True)
+        samples = samples.clipped_last()  # the layout a list travels in (SampleList.clipped_count)
         times["sampling"] = (time.perf_counter() - t1) * 1e3
+        # The object's pixels (clipped ones too) tell the exposure stage what the bracket must span.
+        seen = self._own_frame if pol.own_map == "frame" else samples
+        if seen is not None and seen.pixels is not None and seen.count:
+            self.feed.exposure.observe_target(frame, seen.pixels[:, 0], seen.pixels[:, 1], pose.corners_px)
         if not self._outline_checked:
             self._outline_checked = True
             from gleam_node.pose.ballfinder import OUTLINE_MIN_SCORE, check_target_outline
@@ -785,10 +797,20 @@ class NodeRuntime:
         if len(idx) == 0:
             return 0
         pol = self.policy
+        # The clipped samples travel as the list's tail (SampleList.clipped_count: its last ones),
+        # kept whatever the cut (up to a quarter of it): they are the light an 8-bit frame lost.
+        k = samples.clipped_count  # (samples come clipped-last: Samples.clipped_last)
+        tail = min(k, max(len(idx) // 4, 1)) if len(idx) else 0
+        if tail:
+            head = self.policy.thin_indices(n - k, max(len(idx) - tail, 0))
+            idx = np.concatenate([head, np.arange(n - tail, n)])
         msg = list_message(samples, idx, node_id=self.config.node_id, target_id=self.target.target_id,
                            sequence=sequence, max_age_ms=pol.max_age_ms,
                            report=None if self.gains is None else self.gains.report(),
-                           even=pol.list_order == "spread" or pol.priority == "coverage")  # (thin_indices)
+                           even=pol.list_order == "spread" or pol.priority == "coverage",  # (thin_indices)
+                           keep_last=tail)
+        if tail:
+            msg = dataclasses.replace(msg, clipped_count=tail)
         self.link.publish(msg)
         self._lists_published += 1
         self._samples_sent += len(idx)
@@ -819,7 +841,7 @@ class NodeRuntime:
                 continue
             capture_s = min(sl.capture_time_ms / 1000.0, now_s)
             self.store.add(sl.node_id, sl.sequence, capture_s, np.asarray(sl.viewpoint, dtype=np.float64),
-                           got.directions, got.radiance, got.solid_angle_sr, got.weight)
+                           got.directions, got.radiance, got.solid_angle_sr, got.weight, sl.clipped_count)
             if self.gains is not None:
                 self.gains.record_report(sl.node_id, sl.sequence, got.report_peers, got.report_log_gain,
                                          got.report_sigma_log)
@@ -858,7 +880,8 @@ class NodeRuntime:
                                               SAME_VIEW_DEG)
             sel = self.store.select(map_time_s, budget, self.policy.max_age_ms,
                                     exclude_lists={self._own_frame_key, *same})
-            sel = with_own_frame(sel, self.config.node_id, own.directions, own.radiance, age_s, own.solid_angle_sr)
+            sel = with_own_frame(sel, self.config.node_id, own.directions, own.radiance, age_s, own.solid_angle_sr,
+                                 clipped=own.clipped)
         else:
             sel = self.store.select(map_time_s, budget, self.policy.max_age_ms)
         if sel.directions.shape[0] == 0:
@@ -875,10 +898,12 @@ class NodeRuntime:
             res = compose_views(sel.directions, radiance, [sel.per_node_samples[k] for k in nodes],
                                 face_size=self.policy.face_size,
                                 radius_texels=self.policy.radius_texels, backend=self.kernels,
-                                solid_angle_sr=sel.solid_angle_sr, weight=sel.weight, own_view=own_view)
+                                solid_angle_sr=sel.solid_angle_sr, weight=sel.weight, own_view=own_view,
+                                clipped=sel.clipped, keep_bright_energy=True)
         else:
             res = compose_cubemap(sel.directions, radiance, face_size=self.policy.face_size,
-                                  radius_texels=self.policy.radius_texels, backend=self.kernels, mode="thesis")
+                                  radius_texels=self.policy.radius_texels, backend=self.kernels, mode="thesis",
+                                  clipped=sel.clipped)
         return sel, res, map_time_s
 
     async def _update(self) -> None:
@@ -916,7 +941,7 @@ class NodeRuntime:
             self._sequence += 1
             own_list = (self.config.node_id, self._sequence, map_time_s,
                         np.asarray(samples.viewpoint, dtype=np.float64), samples.directions, samples.radiance,
-                        samples.solid_angle_sr, samples.weight)
+                        samples.solid_angle_sr, samples.weight, samples.clipped_count)
             self._own_frame_key = (self.config.node_id, self._sequence)
         elif frame is not None:
             map_time_s = float(frame.capture_time_s)
@@ -965,6 +990,11 @@ class NodeRuntime:
     @property
     def map_time_s(self) -> float | None:
         return self._map_time_s
+
+    @property
+    def quality(self) -> dict[str, Any] | None:
+        """The latest score of the map against the scene's truth (synthetic cameras), else None."""
+        return self._quality
 
     async def _compose_map(self, map_time_s: float | None, times: dict[str, float], lists: list[Any] = (),
                            own: tuple | None = None):
@@ -1078,6 +1108,18 @@ class NodeRuntime:
             ball.write_previews(pathlib.Path(self.config.out_dir), snap.result.faces)
         self._outputs_written += 1
         self._written_result = snap.result
+        # Said once clipping persists (three writes, a second apart: an auto bracket reaches a sun
+        # within about a second), or at once for a single shot; a warning when a bracket was meant
+        # to reach it, else information (one 8-bit frame per update clips a sun by design).
+        self._clipped_writes = self._clipped_writes + 1 if snap.result.clipped_texels else 0
+        if self._clipped_writes >= (1 if self.config.once else 3) and not self._warned_clipped_map:
+            self._warned_clipped_map = True
+            c = self._clipped_summary()
+            bracketed = self.feed is not None and self.feed.exposure.bracket is not None
+            log.log(logging.WARNING if bracketed else logging.INFO,
+                    "map: %d texels (%.2f %% of the sphere, %.1f %% of the map's energy) were clipped in every "
+                    "exposure: their light is a lower bound (cubemap.npz clipped_mask, light.json lower_bound)",
+                    c["clipped_texels"], 100 * c["clipped_solid_angle_fraction"], 100 * c["clipped_energy_fraction"])
 
     def _compute_quality(self, snap: _Snapshot) -> dict[str, Any] | None:
         from gleam_node.outputs import metrics
@@ -1096,7 +1138,14 @@ class NodeRuntime:
             truth_gain, reference = (scale, "room") if scale is not None else (truth_gain, "own camera (room unknown)")
         if truth_gain is not None:
             truth = truth * truth_gain
-        q = metrics.compare(metrics.resample_faces(snap.result.faces, size), truth, sel.directions)
+        # SH9, light and bright share of the truth from the environment at full resolution (once per
+        # environment state and scale: the procedural room's lamp may switch off).
+        full = self.scene.environment_faces(snap.scene_time_s)
+        key = (id(full), None if truth_gain is None else tuple(np.round(np.asarray(truth_gain, float), 6)))
+        if self._truth_reference is None or self._truth_reference[0] != key:
+            self._truth_reference = (key, metrics.truth_reference(full, truth_gain))
+        q = metrics.compare(metrics.resample_faces(snap.result.faces, size), truth, sel.directions,
+                            reference=self._truth_reference[1])
         out = {k: _jsonable(v) for k, v in dict(q).items()}
         # Coverage of this node's own samples in the same map: what it would cover alone.
         start = 0
@@ -1172,6 +1221,10 @@ class NodeRuntime:
                 else round(float(sel.oldest_age_s) * 1e3, 1),
                 "map_time_unix_s": self._map_time_s,
                 "outputs_written": self._outputs_written,
+                "clipped_samples": 0 if sel is None or sel.clipped is None else int(np.count_nonzero(sel.clipped)),
+                # Texels whose value is a lower bound (clipped samples): count, share of the sphere and of
+                # the map's energy (gleam_node.outputs.files.clipped_summary).
+                **self._clipped_summary(),
             },
             "scheduler": None if d is None else {
                 "samples_per_list": d.samples_per_list, "list_bytes": d.budget.list_bytes,
@@ -1191,6 +1244,14 @@ class NodeRuntime:
         if self._failure:
             doc["failure"] = self._failure
         return doc
+
+    def _clipped_summary(self) -> dict[str, Any]:
+        from gleam_node.outputs.files import clipped_summary
+
+        res = self.result
+        if res is None:
+            return {"clipped_texels": 0, "clipped_solid_angle_fraction": 0.0, "clipped_energy_fraction": 0.0}
+        return _jsonable(clipped_summary(res.faces, res.clipped_mask))
 
     def status_line(self) -> str:
         now = time.monotonic()

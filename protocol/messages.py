@@ -221,7 +221,8 @@ class SampleList(Message):
     viewpoint: camera centre in the target frame (m); view_direction: unit optical axis in the
     target frame; block: ``count`` samples in ``encoding`` (see protocol.samples).
     solid_angle_runs: the samples' solid angles as runs (protocol.list_fields; empty = unknown);
-    gain_peers, gain_report: the sender's gain estimate of each of these peers (list_fields).
+    gain_peers, gain_report: the sender's gain estimate of each of these peers (list_fields);
+    clipped_count: the last so many samples are clipped (saturated pixels: lower bounds).
     """
 
     node_id: str
@@ -237,17 +238,22 @@ class SampleList(Message):
     solid_angle_runs: bytes = field(default=b"", repr=False)
     gain_peers: tuple[str, ...] = ()
     gain_report: bytes = field(default=b"", repr=False)
+    clipped_count: int = 0  # the last so many samples are lower bounds; absent (older senders): 0
 
     TYPE: ClassVar[str] = "sample_list"
     KINDS: ClassVar[dict[str, str]] = {
         "node_id": "id", "target_id": "id", "sequence": "uint", "capture_time_ms": "uint",
         "max_age_ms": "ms", "viewpoint": "position", "view_direction": "unit3", "encoding": "id",
         "count": "count", "block": "bin", "solid_angle_runs": "bin", "gain_peers": "ids", "gain_report": "bin",
+        "clipped_count": "count",
     }  # fmt: skip
 
     def _check_message(self) -> None:
         if self.encoding not in KNOWN_ENCODINGS:
             raise ProtocolError("unknown_encoding", f"SampleList.encoding {self.encoding!r} is not known")
+        if self.clipped_count > self.count:
+            raise ProtocolError("bad_field", f"SampleList.clipped_count {self.clipped_count} is more than count "
+                                             f"{self.count}")
         need = self.count * BYTES_PER_SAMPLE
         if len(self.block) != need:
             raise ProtocolError(

@@ -181,6 +181,8 @@ def build_vectors() -> list[dict]:
          "runs, and a gain report on 2 peers", sl),
         ("sample_list_empty", "SampleList with no samples", _sample_list(count=0, block=b"", sequence=0,
                                                                          solid_angle_runs=b"")),
+        ("sample_list_clipped", "SampleList whose last 3 samples are clipped (lower bounds)",
+         _sample_list(clipped_count=3)),
         ("heartbeat", "Node heartbeat", Heartbeat(node_id="node-a", target_id="table.1", sent_time_ms=1765530001000)),
         (
             "host_heartbeat",
@@ -221,16 +223,24 @@ def build_vectors() -> list[dict]:
         "frames": _frames_from("table.1", _body(old_hb, dropped_lists_from_you=_DELETE)), "message": old_hb,
     })  # fmt: skip
 
-    # A sender from before the solid-angle runs and gain reports: the fields are absent (defaults).
+    # A sender from before the solid-angle runs and gain reports (and clipped_count): the fields are
+    # absent (defaults).
     old_sl = dataclasses.replace(sl, solid_angle_runs=b"", gain_peers=(), gain_report=b"")
     vectors.append({
         "name": "sample_list_without_list_fields",
-        "description": "SampleList of a sender that predates solid_angle_runs, gain_peers and gain_report "
-        "(absent: unknown solid angles, no report)",
+        "description": "SampleList of a sender that predates solid_angle_runs, gain_peers, gain_report and "
+        "clipped_count (absent: unknown solid angles, no report, none clipped)",
         "valid": True, "canonical": False,
         "frames": _frames_from("table.1", _body(old_sl, solid_angle_runs=_DELETE, gain_peers=_DELETE,
-                                                gain_report=_DELETE)),
+                                                gain_report=_DELETE, clipped_count=_DELETE)),
         "message": old_sl,
+    })  # fmt: skip
+    # A sender from before clipped_count only: the field is absent and defaults to 0.
+    vectors.append({
+        "name": "sample_list_without_clipped_count",
+        "description": "SampleList of a sender that predates clipped_count (absent: defaults to 0)",
+        "valid": True, "canonical": False,
+        "frames": _frames_from("table.1", _body(sl, clipped_count=_DELETE)), "message": sl,
     })  # fmt: skip
 
     invalid = [
@@ -248,6 +258,8 @@ def build_vectors() -> list[dict]:
          _frames_from("table.1", _body(sl, count=9)), "count_mismatch"),
         ("too_many_samples", "count 65537 (over MAX_SAMPLES_PER_LIST)",
          _frames_from("table.1", _body(sl, count=65537)), "too_large"),
+        ("clipped_over_count", "clipped_count 9 with count 8",
+         _frames_from("table.1", _body(sl, clipped_count=9)), "bad_field"),
         ("unknown_encoding", 'encoding "png"',
          _frames_from("table.1", _body(sl, encoding="png")), "unknown_encoding"),
         ("runs_count_mismatch", "solid-angle runs covering 7 of the 8 samples",

@@ -117,7 +117,7 @@ def draw_mesh(image: np.ndarray, obj: MeshObject, reflectance: np.ndarray, envir
     # object itself (self-reflected patches are wider than a pixel): that halves the rays.
     near_again = cv2.dilate(again.reshape(h, w).astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
 
-    def shade(px: np.ndarray, py: np.ndarray):
+    def shade(px: np.ndarray, py: np.ndarray, area=None):  # (the environment is point-sampled here)
         ix = np.clip(np.floor(px + 0.5).astype(np.int64) - x0, 0, w - 1)
         iy = np.clip(np.floor(py + 0.5).astype(np.int64) - y0, 0, h - 1)
         return trace(px, py, near_again[iy, ix])[:2]

@@ -15,6 +15,12 @@ A curved mesh reflects far more of the sphere into one pixel than the ball does 
 pixels span 3-7 degrees, about the sun's size), so a light can fall between the centre rays and no
 edge shows. Where the caller gives each pixel's footprint (``footprint_deg``), a pixel wider than
 ``WIDE_FOOTPRINT_DEG`` is averaged too, over enough rays to space them ``SUB_RAY_DEG`` apart.
+
+Each ray is told the share of a pixel it stands for (1 for a centre ray, 1 / n^2 for the n x n
+others), so an environment that can average itself over a ray's footprint (a cube map's mip levels,
+``scene.CubemapEnvironment``) returns that average: a sun smaller than a pixel's reflection (a
+physically sized 0.5-degree sun is a tenth of one on the demo's ball) is then in the pixel, as on a
+sensor, instead of in no pixel at all when no centre ray happens to hit it.
 """
 
 from __future__ import annotations
@@ -30,7 +36,7 @@ WIDE_FOOTPRINT_DEG = 3.0  # a pixel whose reflection spans more is averaged even
 SUB_RAY_DEG = 1.0  # ray spacing aimed at within such a pixel ...
 MAX_FINE = 10  # ... with at most this many rays per axis
 
-Shade = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+Shade = Callable[[np.ndarray, np.ndarray, float], tuple[np.ndarray, np.ndarray]]
 
 
 def area_sampled(shade: Shade, x0: int, y0: int, x1: int, y1: int, edge_ratio: float | None = None, *,
@@ -38,8 +44,9 @@ def area_sampled(shade: Shade, x0: int, y0: int, x1: int, y1: int, edge_ratio: f
                  fine: int = FINE) -> tuple[np.ndarray, np.ndarray]:
     """(values (H, W, 3) float32, drawn (H, W) bool) over the pixel box [x0, x1) x [y0, y1).
 
-    ``shade(px, py)`` gives (linear RGB (M, 3), hit (M,) bool) along the rays through continuous pixel
-    positions (pixel (0, 0)'s centre at (0, 0)). A pixel is drawn when its centre ray hits; a refined
+    ``shade(px, py, area)`` gives (linear RGB (M, 3), hit (M,) bool) along the rays through continuous
+    pixel positions (pixel (0, 0)'s centre at (0, 0)), each standing for ``area`` (a number or (M,))
+    of a pixel (the footprint it may average over). A pixel is drawn when its centre ray hits; a refined
     pixel's value is the mean over its sub-rays that hit. ``edge_ratio`` overrides EDGE_RATIO
     (``inf``: centre rays only, point samples). ``centre``: the centre rays' (rgb (M, 3), hit (M,))
     when the caller has cast them already; ``footprint_deg`` (H, W): the angle each pixel's light
@@ -49,7 +56,7 @@ def area_sampled(shade: Shade, x0: int, y0: int, x1: int, y1: int, edge_ratio: f
     h, w = y1 - y0, x1 - x0
     if centre is None:
         ys, xs = np.mgrid[y0:y1, x0:x1].astype(np.float64)
-        centre = shade(xs.ravel(), ys.ravel())
+        centre = shade(xs.ravel(), ys.ravel(), 1.0)
     rgb, hit = centre
     values = rgb.reshape(h, w, 3).astype(np.float32, copy=True)
     drawn = hit.reshape(h, w)
@@ -72,7 +79,8 @@ def area_sampled(shade: Shade, x0: int, y0: int, x1: int, y1: int, edge_ratio: f
         pys.append(((ey + y0)[:, None] + oy[None, :]).ravel().astype(np.float64))
         groups.append((ey, ex, int(n)))
     if groups:
-        frgb, fhit = shade(np.concatenate(pxs), np.concatenate(pys))
+        areas = np.concatenate([np.full(ey.size * n * n, 1.0 / (n * n)) for ey, _, n in groups])
+        frgb, fhit = shade(np.concatenate(pxs), np.concatenate(pys), areas)
         start = 0
         for ey, ex, n in groups:
             end = start + ey.size * n * n
