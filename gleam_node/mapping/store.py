@@ -38,6 +38,7 @@ class StoredList:
     radiance: np.ndarray  # (N, 3) float32
     solid_angle_sr: np.ndarray | None = None  # (N,) float32 each sample's solid angle; None: unknown
     weight: np.ndarray | None = None  # (N,) float32 times its solid angle each counts in a texel mean; None: 1
+    clipped_count: int = 0  # the last clipped_count samples are clipped (lower bounds)
 
     @property
     def count(self) -> int:
@@ -49,6 +50,7 @@ class Selection:
     """Samples chosen for one composition.
 
     directions (N, 3) float32, radiance (N, 3) float32; node_ids: contributing nodes (sorted);
+    clipped (N,) bool or None: samples that are lower bounds (a list's last ``clipped_count``);
     oldest_age_s / newest_age_s: ages of the oldest and newest contributing list (None if empty);
     list_count: lists contributing at least one sample; per_node_samples: node -> samples taken.
     """
@@ -62,6 +64,7 @@ class Selection:
     per_node_samples: dict[str, int]
     solid_angle_sr: np.ndarray | None = None  # (N,) float32, NaN where unknown; None: all unknown
     weight: np.ndarray | None = None  # (N,) float32, what each sample stands for (StoredList.weight); None: all 1
+    clipped: np.ndarray | None = None  # (N,) bool: lower bounds (saturated pixels); None: none clipped
 
     @property
     def sample_count(self) -> int:
@@ -121,11 +124,13 @@ class SampleStore:
         radiance: np.ndarray,
         solid_angle_sr: np.ndarray | None = None,
         weight: np.ndarray | None = None,
+        clipped_count: int = 0,
     ) -> None:
         """Store a list (replacing one with the same key), then evict oldest lists over the bound.
 
         directions (N, 3), radiance (N, 3), solid_angle_sr (N,) or None (unknown), weight (N,) or
-        None (1); a list longer than max_total_samples keeps its first max_total_samples samples.
+        None (1), the last ``clipped_count`` of them clipped (lower bounds); a list longer than
+        max_total_samples keeps its first max_total_samples samples.
         """
         d = np.asarray(directions, dtype=np.float32)
         rad = np.asarray(radiance, dtype=np.float32)
@@ -154,7 +159,8 @@ class SampleStore:
         old = self._lists.pop(key, None)
         if old is not None:
             self._total -= old.count
-        entry = StoredList(key[0], key[1], float(capture_time_s), vp, d, rad, solid, weight)
+        entry = StoredList(key[0], key[1], float(capture_time_s), vp, d, rad, solid, weight,
+                           min(max(int(clipped_count), 0), d.shape[0]))
         self._lists[key] = entry
         self._total += entry.count
         self._evict()
@@ -212,7 +218,7 @@ class SampleStore:
                 by_node.setdefault(entry.node_id, []).append(entry)
         available = {node: sum(e.count for e in entries) for node, entries in by_node.items()}
         shares = _fair_shares(available, int(max_samples))
-        dirs, rads, solids, weights, ages = [], [], [], [], []
+        dirs, rads, solids, weights, ages, clipped = [], [], [], [], [], []
         per_node: dict[str, int] = {}
         for node in sorted(by_node):
             left = shares[node]
@@ -224,6 +230,7 @@ class SampleStore:
                 rads.append(entry.radiance[:take])
                 solids.append(None if entry.solid_angle_sr is None else entry.solid_angle_sr[:take])
                 weights.append(None if entry.weight is None else entry.weight[:take])
+                clipped.append((take, entry.count - entry.clipped_count))  # clipped from here on
                 ages.append(max(now_s - entry.capture_time_s, 0.0))
                 per_node[node] = per_node.get(node, 0) + take
                 left -= take
@@ -232,6 +239,9 @@ class SampleStore:
             return Selection(empty, empty.copy(), (), None, None, 0, {})
         solid = _join(dirs, solids, np.nan)  # None: all unknown; else NaN where unknown (compose_cubemap's)
         weight = _join(dirs, weights, 1.0)
+        mask = None
+        if any(first < take for take, first in clipped):
+            mask = np.concatenate([np.arange(take) >= first for take, first in clipped])
         return Selection(
             np.concatenate(dirs),
             np.concatenate(rads),
@@ -242,6 +252,7 @@ class SampleStore:
             per_node,
             solid,
             weight,
+            mask,
         )
 
 
@@ -254,7 +265,8 @@ def _join(dirs: list[np.ndarray], parts: list[np.ndarray | None], fill: float) -
 
 
 def with_own_frame(selection: Selection, node_id: str, directions: np.ndarray, radiance: np.ndarray,
-                   age_s: float, solid_angle_sr: np.ndarray | None = None) -> Selection:
+                   age_s: float, solid_angle_sr: np.ndarray | None = None,
+                   clipped: np.ndarray | None = None) -> Selection:
     """``selection`` plus one node's whole-frame samples, kept in the sorted-node layout of select()
     (each node's samples one contiguous block, nodes in sorted order; the frame goes first in its
     node's block, before that node's older lists)."""
@@ -272,6 +284,11 @@ def with_own_frame(selection: Selection, node_id: str, directions: np.ndarray, r
     per_node = dict(selection.per_node_samples)
     per_node[node_id] = per_node.get(node_id, 0) + n
     ages = [a for a in (selection.oldest_age_s, selection.newest_age_s) if a is not None] + [max(float(age_s), 0.0)]
+    mask = None
+    if clipped is not None or selection.clipped is not None:
+        own = np.zeros(n, bool) if clipped is None else np.asarray(clipped, bool).reshape(n)
+        sel = np.zeros(selection.sample_count, bool) if selection.clipped is None else selection.clipped
+        mask = np.concatenate([sel[:before], own, sel[before:]])
     return Selection(
         np.concatenate([selection.directions[:before], d, selection.directions[before:]]),
         np.concatenate([selection.radiance[:before], rad, selection.radiance[before:]]),
@@ -282,4 +299,5 @@ def with_own_frame(selection: Selection, node_id: str, directions: np.ndarray, r
         {k: per_node[k] for k in sorted(per_node)},
         np.concatenate([solid_sel[:before], solid_own, solid_sel[before:]]),
         weight,
+        mask,
     )

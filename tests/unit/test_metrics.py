@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from gleam_node.mapping import cubemap
 from gleam_node.outputs import metrics
@@ -53,6 +55,32 @@ def test_truth_of_another_size_is_resampled():
     assert metrics.rmse(metrics.resample_faces(truth, 32), truth) == pytest.approx(0.0, abs=1e-6)
 
 
+def _coverage_reference(directions, within_deg, face_size):
+    """The definition, by brute force: texel centres within within_deg of a sample snapped to the 4x
+    finer grid (every texel against every occupied fine texel)."""
+    d = np.asarray(directions, dtype=np.float64)
+    d = d[np.linalg.norm(d, axis=1) > 0]
+    fine = 4 * face_size
+    f, i, j = cubemap.directions_to_texels(d, fine)
+    occupied = metrics._unit_texel_directions(fine)[np.unique((f * fine + i) * fine + j)]
+    grid = metrics._unit_texel_directions(face_size)
+    dots = metrics._dot3(grid[:, None, :], occupied[None, :, :])
+    return (dots >= np.cos(np.radians(within_deg))).any(axis=1).reshape(6, face_size, face_size)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(1, 400), st.sampled_from([0.0, 1.0, 2.5, 5.0, 9.5, 25.0]), st.sampled_from([4, 6, 8, 32]),
+       st.integers(0, 2**32 - 1))
+def test_coverage_mask_is_the_brute_force_definition(n, within_deg, face_size, seed):
+    """The neighbour table (made once; the brute force cost ~1 s and ~55 MB a call at 32 texels) and
+    the chunked path beyond 10 degrees give exactly the definition's texels."""
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=(n, 3))
+    d[: n // 3, 2] = np.abs(d[: n // 3, 2]) + 2.0  # a cluster, as one view's samples are
+    np.testing.assert_array_equal(metrics.coverage_mask(d, within_deg, face_size=face_size),
+                                  _coverage_reference(d, within_deg, face_size))
+
+
 def test_coverage():
     assert metrics.coverage(np.zeros((0, 3))) == 0.0
     cap = metrics.coverage(np.array([[0.0, 0.0, 1.0]]), within_deg=20.0)
@@ -81,9 +109,48 @@ def test_compare_reports_everything_with_samples():
     q = metrics.compare(truth * 1.05, truth, np.array([[0.0, 0.0, 1.0]]))
     assert set(q) == {
         "rmse", "rmse_log", "psnr_linear_db", "psnr_log_db", "dominant_light_error_deg",
-        "sh9_irradiance_relative_error", "coverage", "coverage_within_deg",
+        "sh9_irradiance_relative_error", "coverage", "coverage_within_deg", "sh9_band_power_errors",
+        "sh9_band_power_max_error", "bright_energy_share", "bright_energy_share_truth", "bright_energy_share_ratio",
     }
     assert 0 < q["coverage"] < 0.01 and q["psnr_linear_db"] > 0
+    # A gain changes no band-power ratio and no energy share.
+    assert q["sh9_band_power_max_error"] == pytest.approx(0.0, abs=1e-6)
+    assert q["bright_energy_share_ratio"] == pytest.approx(1.0)
+
+
+def test_band_powers_and_bright_share_see_a_clipped_sun():
+    truth = _env()
+    # The light clipped at 4x the sky, as an 8-bit frame leaves it: the map is less directional
+    # (band powers above 0 fall) and its brightest 2 % hold less of the energy.
+    q = metrics.compare(np.minimum(truth, 4.0), truth)
+    p1, p2 = q["sh9_band_power_errors"]["P1/P0"], q["sh9_band_power_errors"]["P2/P0"]
+    assert max(p1) < 0 and max(p2) < 0 and q["sh9_band_power_max_error"] == pytest.approx(-min(p1 + p2))
+    assert q["bright_energy_share_ratio"] < 0.9
+    np.testing.assert_allclose(metrics.sh9_band_powers(np.eye(9)[:, :3]), [[1, 0, 0], [0, 1, 1], [0, 0, 0]])
+
+
+def test_the_reference_replaces_the_coarse_truth_for_light_and_sh9():
+    truth = _env()
+    ref = metrics.truth_reference(truth)
+    assert metrics.compare(truth, truth, reference=ref)["dominant_light_error_deg"] == pytest.approx(0.0, abs=1e-6)
+    turned = metrics.TruthReference(ref.sh9 * 1.1, -ref.light_direction, ref.bright_share / 2)
+    q = metrics.compare(truth, truth, reference=turned)
+    assert q["dominant_light_error_deg"] == pytest.approx(180.0, abs=1e-3)
+    assert q["sh9_irradiance_relative_error"] == pytest.approx(0.1 / 1.1, rel=1e-6)
+    assert q["bright_energy_share_ratio"] == pytest.approx(2.0)
+
+
+def test_downsampling_keeps_a_small_suns_energy():
+    sun = np.array([0.3, -0.2, 0.93])
+    sun /= np.linalg.norm(sun)
+    d, w = cubemap.texel_geometry(256)
+    faces = (1.0 + 5e4 * (d @ sun > np.cos(np.radians(0.25))))[:, None] * np.ones(3)
+    faces = faces.reshape(6, 256, 256, 3).astype(np.float32)
+    full = float((faces[..., 0].reshape(-1) * w).sum())
+    for size in (32, 48, 64):
+        small = metrics.resample_faces(faces, size)
+        kept = float((small[..., 0] * cubemap.texel_solid_angles(size)).sum())
+        assert kept == pytest.approx(full, rel=2e-3 if size == 48 else 1e-6), size
 
 
 def test_bad_shapes_raise():
