@@ -398,8 +398,9 @@ def cone_outline(axis: np.ndarray, half_angle: float, intr, n: int = 180) -> np.
 class _Photo:
     """A photo's luminance source, its search level and the level's log-luminance span."""
 
-    def __init__(self, image: np.ndarray | None, gray8: np.ndarray | None) -> None:
+    def __init__(self, image: np.ndarray | None, gray8: np.ndarray | None, intrinsics=None) -> None:
         self.source = ballsearch.LuminanceSource(image, gray8=gray8)
+        self.intrinsics = None if intrinsics is None else intrinsics.for_size(self.source.width, self.source.height)
         self.level = ballsearch.level_of(self.source)
         lo, hi = np.percentile(self.level.logl, [2, 98])
         self.span = float(hi - lo)
@@ -414,9 +415,23 @@ class _Photo:
                                       log_floor_from=self.level.lum)
         cx, cy, cr = crop.from_photo(x, y, r)
         ev = ballsearch.judge(crop, cx, cy, cr, photo_span=self.span, radius_photo_px=r,
-                              crop_photo=self.is_crop_of(r), fixed=fixed, quick=quick)
+                              crop_photo=self.is_crop_of(r), fixed=fixed, quick=quick, lens=self._lens(crop))
         ev.x, ev.y, ev.r = crop.to_photo(ev.x, ev.y, ev.r)
         return ev
+
+
+    def _lens(self, crop: ballsearch.Crop) -> ballsearch.Lens | None:
+        """The camera rays of the crop's pixels (None without intrinsics: the outline is a circle)."""
+        intr = self.intrinsics
+        if intr is None:
+            return None
+
+        def rays(pts: np.ndarray) -> np.ndarray:
+            s = crop.scale
+            photo_px = np.stack([(pts[:, 0] + 0.5) / s - 0.5 + crop.x0, (pts[:, 1] + 0.5) / s - 0.5 + crop.y0], axis=1)
+            return _unit_rays(photo_px, intr)
+
+        return ballsearch.Lens(rays, float(intr.camera_matrix[0, 0]) * crop.scale)
 
 
 def _ranked(photo: _Photo, min_radius_px: float) -> tuple[list[BallCircle], int]:
@@ -466,7 +481,7 @@ def find_ball(image: np.ndarray | None = None, *, gray8: np.ndarray | None = Non
     BallNotFound (best score below ``min_score``) or BallAmbiguous (a runner-up close), each with
     the best circles as ``choices``.
     """
-    photo = _Photo(image, gray8)
+    photo = _Photo(image, gray8, intrinsics)
     ranked, n_props = _ranked(photo, min_radius_px)
     choices = ranked[:CHOICES]
     if not ranked or ranked[0].score < min_score:

@@ -227,6 +227,93 @@ def _fit_circle(pts: np.ndarray, x: float, y: float, r: float, weights: np.ndarr
     return float(p[0]), float(p[1]), float(p[2])
 
 
+CONSENSUS_TOLERANCE = 0.012  # of r: an edge point within this of a circle agrees with it
+CIRCLE_CONSENSUS_TOLERANCE = 0.02  # ... of a circle, when the lens is unknown (inliers within 2x: an ellipse of axis ratio 1.06 is within 3 %)
+CONSENSUS_TRIPLES = 96
+import os
+USE_CONSENSUS = os.environ.get("NOCONS") is None
+OUTERMOST_VOTES = 0.9  # of the most agreed outline's votes: a larger outline with this many is the silhouette
+
+
+@dataclass(frozen=True, eq=False)
+class Lens:
+    """Camera rays of a crop's pixels: ``rays(points (N, 2) crop px) -> unit vectors (N, 3)`` and the
+    focal length in crop px. A sphere's outline is the cone of rays tangent to it (a circle on the
+    sphere of directions; in the image an ellipse off the optical axis), three parameters like a
+    circle's."""
+
+    rays: object
+    focal_px: float
+
+
+def _consensus(pts: np.ndarray, x: float, y: float, r: float, lens: Lens | None = None) -> np.ndarray:
+    """Inlier mask (N,) of the outline through three of the points (N, 2) that most points agree
+    with, within CONSENSUS_TOLERANCE r (the larger of two about as agreed: the silhouette is the
+    outermost contour). The outline is a circle, or with ``lens`` a sphere's cone of rays (the
+    ellipse perspective gives, exact to the tolerance where a circle is not). Triples a third of
+    the rim apart, so every outline is well conditioned."""
+    n = pts.shape[0]
+    # Without a lens a sphere off the optical axis is an ellipse a circle misses by up to ~3 % of r.
+    tol = max(0.6, (CONSENSUS_TOLERANCE if lens is not None else CIRCLE_CONSENSUS_TOLERANCE) * r)
+    if n < 12:
+        return np.ones(n, bool)
+    ang = np.arctan2(pts[:, 1] - y, pts[:, 0] - x)
+    order = np.argsort(ang)
+    k = np.arange(CONSENSUS_TRIPLES)
+    # Deterministic spread-out triples: the first by a golden-ratio walk, the others a third around.
+    i0 = (np.floor(k * 0.6180339887 * n) % n).astype(int)
+    jit = ((k * 7) % 5 - 2)
+    tri = order[np.stack([i0, (i0 + n // 3 + jit) % n, (i0 + 2 * n // 3 - jit) % n], axis=1)]
+    if lens is not None:
+        return _cone_consensus(pts, tri, x, y, r, tol, lens)
+    a, b, c = pts[tri[:, 0]], pts[tri[:, 1]], pts[tri[:, 2]]
+    d = 2.0 * (a[:, 0] * (b[:, 1] - c[:, 1]) + b[:, 0] * (c[:, 1] - a[:, 1]) + c[:, 0] * (a[:, 1] - b[:, 1]))
+    ok = np.abs(d) > 1e-9
+    d = np.where(ok, d, 1.0)
+    sa, sb, sc = (a * a).sum(1), (b * b).sum(1), (c * c).sum(1)
+    ux = (sa * (b[:, 1] - c[:, 1]) + sb * (c[:, 1] - a[:, 1]) + sc * (a[:, 1] - b[:, 1])) / d
+    uy = (sa * (c[:, 0] - b[:, 0]) + sb * (a[:, 0] - c[:, 0]) + sc * (b[:, 0] - a[:, 0])) / d
+    ur = np.hypot(a[:, 0] - ux, a[:, 1] - uy)
+    ok &= (np.hypot(ux - x, uy - y) <= 0.3 * r) & (np.abs(ur - r) <= 0.3 * r)
+    if not ok.any():
+        return np.ones(n, bool)
+    ux, uy, ur = ux[ok], uy[ok], ur[ok]
+    dist = np.abs(np.hypot(pts[None, :, 0] - ux[:, None], pts[None, :, 1] - uy[:, None]) - ur[:, None])
+    votes = (dist <= tol).sum(axis=1)
+    near_best = votes >= OUTERMOST_VOTES * votes.max()
+    best = int(np.argmax(np.where(near_best, ur, -np.inf)))
+    return dist[best] <= 2.0 * tol
+
+
+def _cone_consensus(pts: np.ndarray, tri: np.ndarray, x: float, y: float, r: float, tol: float, lens: Lens
+                    ) -> np.ndarray:
+    """``_consensus`` for cones: a cone's axis a / cos(half angle) solves v_i . x = 1 for its three rays."""
+    v = np.asarray(lens.rays(pts), np.float64)
+    mats = v[tri]  # (K, 3, 3)
+    ok = np.abs(np.linalg.det(mats)) > 1e-12
+    if not ok.any():
+        return np.ones(pts.shape[0], bool)
+    sol = np.linalg.solve(mats[ok], np.ones((int(ok.sum()), 3, 1)))[..., 0]
+    norm = np.linalg.norm(sol, axis=1)
+    good = (norm > 1.0) & (sol[:, 2] > 0)
+    if not good.any():
+        return np.ones(pts.shape[0], bool)
+    axis = sol[good] / norm[good, None]
+    half = np.arccos(1.0 / norm[good])
+    # Angle off each cone in image px; the half angle as a radius in px (for "the larger").
+    dist = np.abs(np.arccos(np.clip(axis @ v.T, -1.0, 1.0)) - half[:, None]) * lens.focal_px
+    size = np.tan(half) * lens.focal_px
+    centre = np.asarray(lens.rays(np.array([[x, y]], np.float64)), np.float64)[0]
+    off_px = np.arccos(np.clip(axis @ centre, -1.0, 1.0)) * lens.focal_px
+    ok_size = (np.abs(size - r) <= 0.3 * r) & (off_px <= 0.3 * r)
+    if not ok_size.any():
+        return np.ones(pts.shape[0], bool)
+    votes = np.where(ok_size, (dist <= tol).sum(axis=1), -1)
+    near_best = votes >= OUTERMOST_VOTES * votes.max()
+    best = int(np.argmax(np.where(near_best, size, -np.inf)))
+    return dist[best] <= 2.0 * tol
+
+
 def rim_edges(logl: np.ndarray, x: float, y: float, r: float, band: float, n_angles: int, *,
               steps_only: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(edge points (K, 2) px, NaN where none; log-luminance steps (K,); rays inside the frame (K,))
@@ -293,17 +380,28 @@ EDGE_PEAK_RATIO = 1.3  # a rim's derivative peak over the ray's median derivativ
 PROFILE_SIGMA_PX = 0.8  # the rim profiles' smoothing along the ray (JPEG noise, aliasing)
 
 
-def refit(logl: np.ndarray, x: float, y: float, r: float, bands=(0.15, 0.06), n_angles: int = 96
-          ) -> tuple[float, float, float, np.ndarray, np.ndarray, np.ndarray]:
+def refit(logl: np.ndarray, x: float, y: float, r: float, bands=(0.15, 0.06), n_angles: int = 96,
+          lens: Lens | None = None) -> tuple[float, float, float, np.ndarray, np.ndarray, np.ndarray]:
     """The circle refitted to its rim's edges, band by band: (x, y, r, points, steps, inside)."""
     pts = steps = inside = None
+    trusted = np.ones(n_angles, bool)
     for band in bands:
         pts, steps, inside = rim_edges(logl, x, y, r, band, n_angles)
         ok = inside & (steps >= MIN_RIM_STEP) & np.isfinite(pts[:, 0])
+        if np.count_nonzero(ok & trusted) >= 12:
+            ok &= trusted
         if np.count_nonzero(ok) < 8:
             break
-        # Unweighted: a strong reflected edge inside the rim must not outvote a faint silhouette.
-        nx, ny, nr = _fit_circle(pts[ok], x, y, r, np.ones(int(np.count_nonzero(ok))))
+        # Unweighted: a strong reflected edge inside the rim must not outvote a faint silhouette; and
+        # from the circle most rays agree on (a consensus), so that a reflected arc where the rim has
+        # no step (dark on dark) cannot pull the fit inwards. Rays that disagreed in the widest band
+        # stay out of the narrower ones (where that arc would be all they could see).
+        rays = np.flatnonzero(ok)
+        inliers = _consensus(pts[rays], x, y, r, lens) if USE_CONSENSUS else np.ones(rays.size, bool)
+        if band == bands[0]:
+            trusted = np.zeros(n_angles, bool)
+            trusted[rays[inliers]] = True
+        nx, ny, nr = _fit_circle(pts[rays[inliers]], x, y, r, np.ones(int(np.count_nonzero(inliers))))
         if not (math.isfinite(nx) and nr > 1.0) or math.hypot(nx - x, ny - y) > 0.5 * r or abs(nr - r) > 0.4 * r:
             break
         x, y, r = nx, ny, nr
@@ -335,12 +433,17 @@ def conic_residuals(pts: np.ndarray, conic: tuple[float, float, float, float, fl
 
 
 def rim_closure(conic: tuple[float, float, float, float, float], pts: np.ndarray, steps: np.ndarray,
-                inside: np.ndarray, *, crop_photo: bool) -> tuple[float, float]:
+                inside: np.ndarray, *, crop_photo: bool, blind: np.ndarray | None = None) -> tuple[float, float]:
     """(closure, fraction of the rim inside the frame): the fraction of the rim's rays (inside the
-    frame) with a silhouette step on the outline that continues on a neighbouring ray."""
+    frame, and not ``blind``: clipped on both sides, where no step can show) with a silhouette step on
+    the outline that continues on a neighbouring ray."""
     r = 0.5 * (conic[2] + conic[3])
     n_in = int(np.count_nonzero(inside))
     inside_fraction = n_in / max(len(inside), 1)
+    if blind is not None and blind.any():
+        seen = inside & ~blind
+        # At most half the rim may be unseen: less than that is no outline (a glare, a window).
+        n_in = max(int(np.count_nonzero(seen)), n_in // 2)
     res = np.nan_to_num(conic_residuals(pts, conic), nan=1e9)
     on = inside & (np.abs(res) <= max(0.6, 0.02 * r)) & (steps >= MIN_RIM_STEP)
     # A silhouette is a continuous contour: neighbouring rays' edges agree to a fraction of a pixel;
@@ -358,6 +461,9 @@ def rim_closure(conic: tuple[float, float, float, float, float], pts: np.ndarray
 
 
 # --- sources and normalised crops -----------------------------------------------------------------
+
+
+CLIPPED_CODE = 250  # an 8-bit code at or above this is taken as clipped
 
 
 class LuminanceSource:
@@ -389,6 +495,17 @@ class LuminanceSource:
         img = img.astype(np.float32, copy=False)
         return np.ascontiguousarray(img[..., 0] * np.float32(0.2126) + img[..., 1] * np.float32(0.7152)
                                     + img[..., 2] * np.float32(0.0722))
+
+    def clipped(self, x0: int, y0: int, x1: int, y1: int, size: tuple[int, int]) -> np.ndarray | None:
+        """Fraction (size[1], size[0]) float32 of each output pixel's photo pixels that are clipped
+        (8-bit code >= CLIPPED_CODE: no information; JPEG ringing keeps a clipped area a few codes
+        below 255), or None for linear images (no clip level known)."""
+        if self._gray8 is None:
+            return None
+        hit = (self._gray8[y0:y1, x0:x1] >= CLIPPED_CODE).astype(np.float32)
+        if hit.shape[1] == size[0] and hit.shape[0] == size[1]:
+            return hit
+        return cv2.resize(hit, size, interpolation=cv2.INTER_AREA)
 
     def resized(self, x0: int, y0: int, x1: int, y1: int, scale: float) -> np.ndarray:
         """The box area-averaged by ``scale`` (<= 1): for uint8 grey the averaging is of the display
@@ -431,6 +548,7 @@ class Crop:
     x0: int
     y0: int
     scale: float
+    clipped: np.ndarray | None = None  # fraction of each pixel clipped in the photo (None: unknown)
 
     def from_photo(self, x, y, r):
         s = self.scale
@@ -450,7 +568,10 @@ def crop_around(source: LuminanceSource, x: float, y: float, r: float, *, radius
     scale = min(1.0, radius_px / max(r, 1e-9))
     lum = source.resized(x0, y0, x1, y1, scale)
     sx = lum.shape[1] / max(x1 - x0, 1)
-    return Crop(_log_with_floor(lum, log_floor_from), x0, y0, sx)
+    clipped = source.clipped(x0, y0, x1, y1, (lum.shape[1], lum.shape[0]))
+    if clipped is not None and not clipped.any():
+        clipped = None
+    return Crop(_log_with_floor(lum, log_floor_from), x0, y0, sx, clipped)
 
 
 def _log_with_floor(lum: np.ndarray, reference: np.ndarray | None) -> np.ndarray:
@@ -468,8 +589,10 @@ EVIDENCE_RADIUS_PX = 48.0  # every candidate is judged on a crop where its radiu
 RIM_LENGTH_PX = 25.0  # closure counts fully from rims of a few times this radius (more samples)
 DETAIL_BLUR_FRACTION = 16.0  # fine detail is what a blur at r / this leaves out
 DETAIL_PERCENTILE = 75.0  # of |grad ln L| in the disc: its reflected edges, not its smooth gradients
-DETAIL_FULL = 12.0  # that percentile x r, of a disc that reflects a world
-RICHNESS_FULL = 0.5  # the disc's 5-95 % log-luminance span / the photo's 2-98 % span
+DETAIL_FULL = 12.0  # that percentile x r, of a disc that reflects a world, in a photo of ...
+DETAIL_SPAN_REFERENCE = 3.0  # ... this 2-98 % span of log luminance or more (a photo of normal contrast)
+RICHNESS_FULL = 0.7  # the disc's 5-95 % log-luminance span / the photo's 2-98 % span
+DETAIL_POWER = 2.0  # a disc with half a world's detail is a quarter as much a mirror (printed, textured discs)
 MINIFY_FULL = 2.5  # disc detail / surroundings' detail of a ball in a full frame
 MINIFY_NEUTRAL = 0.6  # the same, unknown (a crop: no surroundings)
 # How the evidence combines (each factor in [0, 1]): closure to this power, and the floors below
@@ -478,21 +601,26 @@ CLOSURE_POWER = 2.0
 WORLD_FLOOR = 0.05
 SQUEEZE_FLOOR = 0.1
 MINIFY_FLOOR = 0.5
+BLIND_OFFSET = 0.04  # a rim ray is blind when clipped at this fraction of r inside and outside
+MIN_UNCLIPPED = 0.25  # of a disc's samples, to measure its detail on the unclipped ones only
 
 
 def judge(crop: Crop, x: float, y: float, r: float, *, photo_span: float, radius_photo_px: float,
-          crop_photo: bool, fixed: bool = False, quick: bool = False) -> Evidence:
+          crop_photo: bool, fixed: bool = False, quick: bool = False, lens: Lens | None = None) -> Evidence:
     """Refit (x, y, r) (crop px) to its rim (``fixed``: as it is, a given circle) and weigh the evidence
     that it is a mirror ball's outline (module docstring). ``quick``: one start, two bands, closure
     and the reflected world only (a first look that chooses whom to judge in full)."""
     logl = crop.logl
     n_ang = int(np.clip(2 * math.pi * r / 2.0, 48 if quick else 64, 96 if quick else 192))
     closure, inside_fraction, conic, pts = _outline(logl, x, y, r, n_ang, crop_photo=crop_photo, fixed=fixed,
-                                                    quick=quick)
+                                                    quick=quick, clipped=crop.clipped, lens=lens)
     x, y, r = conic[0], conic[1], 0.5 * (conic[2] + conic[3])  # the outline's centre and mean radius
-    detail, detail_out, richness = _reflected_world(logl, x, y, r, photo_span, around=not quick)
+    detail, detail_out, richness = _reflected_world(logl, x, y, r, photo_span, around=not quick, clipped=crop.clipped)
     length = 1.0 - math.exp(-radius_photo_px / RIM_LENGTH_PX)
-    world = min(1.0, detail / DETAIL_FULL) * min(1.0, richness / RICHNESS_FULL)
+    # The ball reflects the photo's own world: in a photo of low contrast (over-exposed: its log range
+    # a fifth of a normal one's) its detail is low as well, and is weighed against that contrast.
+    contrast = max(1.0, DETAIL_SPAN_REFERENCE / max(photo_span, 1e-6))
+    world = min(1.0, detail * contrast / DETAIL_FULL) ** DETAIL_POWER * min(1.0, richness / RICHNESS_FULL)
     score = closure ** CLOSURE_POWER * length * (WORLD_FLOOR + (1.0 - WORLD_FLOOR) * world)
     parts = {"closure": closure, "rim_length": length, "detail": detail, "richness": richness,
              "rim_inside_frame": inside_fraction, "axis_ratio": conic[2] / conic[3]}
@@ -504,6 +632,7 @@ def judge(crop: Crop, x: float, y: float, r: float, *, photo_span: float, radius
         squeeze = float(np.clip((compression - 0.5) / 0.3, 0.0, 1.0))
         # Gradient directions say something only where the disc has gradients: a washed-out or
         # flat disc is neither compressed nor not (the world factor judges its flatness).
+        # (in log units as measured: directions stand out of the pixel noise, whatever the contrast).
         informative = min(1.0, detail / DETAIL_FULL)
         score *= math.sqrt(1.0 - background) * (1.0 - informative * (1.0 - SQUEEZE_FLOOR) * (1.0 - squeeze)) \
             * (MINIFY_FLOOR + (1.0 - MINIFY_FLOOR) * minify)
@@ -512,7 +641,18 @@ def judge(crop: Crop, x: float, y: float, r: float, *, photo_span: float, radius
     return Evidence(x, y, r, float(score), parts, pts)
 
 
-def _outline(logl, x, y, r, n_ang, *, crop_photo, fixed, quick):
+def _blind_rays(clipped: np.ndarray | None, conic, n_ang: int) -> np.ndarray | None:
+    """Rays (n_ang,) of the rim clipped just inside and just outside it (None: nothing clipped)."""
+    if clipped is None:
+        return None
+    x, y, a, b, _ = conic
+    r = 0.5 * (a + b)
+    angles = (np.arange(n_ang) + 0.5) * (2 * math.pi / n_ang)
+    both = _polar(clipped, x, y, r, angles, np.array([1.0 - BLIND_OFFSET, 1.0 + BLIND_OFFSET], np.float64))
+    return (both >= 0.5).all(axis=1)
+
+
+def _outline(logl, x, y, r, n_ang, *, crop_photo, fixed, quick, clipped=None, lens=None):
     """(closure, rim inside the frame, conic, edge points) of the outline fitted from (x, y, r)."""
     # Proposal radii are RADIUS_STEP apart and a reflected edge inside the rim can hold a refit: start
     # from the proposal and a little outside and inside it.
@@ -524,10 +664,11 @@ def _outline(logl, x, y, r, n_ang, *, crop_photo, fixed, quick):
             pts, steps, inside = rim_edges(logl, x, y, r, 0.03, n_ang, steps_only=True)
             conic = (x, y, r, r, 0.0)
         else:
-            fx, fy, fr, pts, steps, inside = refit(logl, x, y, start_r, bands=bands, n_angles=n_ang)
+            fx, fy, fr, pts, steps, inside = refit(logl, x, y, start_r, bands=bands, n_angles=n_ang, lens=lens)
             pts, steps, inside = rim_edges(logl, fx, fy, fr, bands[-1], n_ang, steps_only=True)
             conic = fit_conic(pts, fx, fy, fr)
-        closure, inside_fraction = rim_closure(conic, pts, steps, inside, crop_photo=crop_photo)
+        blind = _blind_rays(clipped, conic, n_ang)
+        closure, inside_fraction = rim_closure(conic, pts, steps, inside, crop_photo=crop_photo, blind=blind)
         fits.append((closure, inside_fraction, conic, pts))
     # The silhouette is the outermost contour (reflections lie inside it): of fits about as closed
     # as the most closed one, the largest.
@@ -546,7 +687,7 @@ def _closure_around(logl, x, y, r, n_ang, *, crop_photo) -> float:
     return background
 
 
-def _reflected_world(logl, x, y, r, photo_span, *, around: bool) -> tuple[float, float, float]:
+def _reflected_world(logl, x, y, r, photo_span, *, around: bool, clipped=None) -> tuple[float, float, float]:
     """(detail, detail around, richness) of the disc: DETAIL_PERCENTILE of |grad ln L| x r inside
     (rho < 0.9) and, with ``around``, in 1.15 < rho < 1.5 (NaN where too little of it is in the
     frame); the disc's 5-95 % span of ln L over the photo's."""
@@ -559,16 +700,30 @@ def _reflected_world(logl, x, y, r, photo_span, *, around: bool) -> tuple[float,
     # a matte ball's shading, a lamp's falloff or a vignette is smooth.
     fine = logl - cv2.GaussianBlur(logl, (0, 0), max(1.0, r / DETAIL_BLUR_FRACTION))
     gmag = cv2.magnitude(cv2.Sobel(fine, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(fine, cv2.CV_32F, 0, 1, ksize=3))
-    detail = float(np.percentile(_polar(gmag, x, y, r, ang, rho), DETAIL_PERCENTILE)) / 8.0 * r
+    # Clipped pixels carry no detail, seen or not: detail is measured where the photo has some.
+    disc_g = _polar(gmag, x, y, r, ang, rho)
+    if clipped is not None:
+        disc_g = _unclipped(disc_g, _polar(clipped, x, y, r, ang, rho))
+    detail = float(np.percentile(disc_g, DETAIL_PERCENTILE)) / 8.0 * r
     detail_out = float("nan")
     if around:
         # Minification: the disc holds a hemisphere and more of the world the photo shows around
         # it, shrunk, so it has more edges per pixel than its surroundings (a crop has none).
-        ring = _polar(gmag, x, y, r, ang, np.linspace(1.15, 1.5, 8))
+        rho_out = np.linspace(1.15, 1.5, 8)
+        ring = _polar(gmag, x, y, r, ang, rho_out)
         seen = np.broadcast_to(_inside_frame(x, y, r, ang, 1.5, logl.shape[1], logl.shape[0])[:, None], ring.shape)
+        if clipped is not None and np.count_nonzero(seen & (_polar(clipped, x, y, r, ang, rho_out) < 0.5)) >= 64:
+            seen = seen & (_polar(clipped, x, y, r, ang, rho_out) < 0.5)
         if np.count_nonzero(seen) >= 64:
             detail_out = float(np.percentile(ring[seen], DETAIL_PERCENTILE)) / 8.0 * r
     return detail, detail_out, richness
+
+
+def _unclipped(values: np.ndarray, clipped: np.ndarray) -> np.ndarray:
+    """The values whose pixels are mostly unclipped, when at least MIN_UNCLIPPED of them are (a
+    fully clipped disc, a lamp, has no detail to measure: all its values stand)."""
+    keep = clipped < 0.5
+    return values[keep] if np.count_nonzero(keep) >= MIN_UNCLIPPED * keep.size else values.ravel()
 
 
 def _compression(logl, x, y, r) -> float:
