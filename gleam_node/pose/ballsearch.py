@@ -117,6 +117,7 @@ def propose(level: SearchLevel, r_min: float, r_max: float, max_proposals: int =
     h, w = level.logl.shape
     xs, ys, ux, uy = _edge_pixels(level.logl)
     cos2, sin2 = ux * ux - uy * uy, 2.0 * ux * uy
+    cos2_2, sin2_2 = np.concatenate([cos2, cos2]), np.concatenate([sin2, sin2])
     found: list[np.ndarray] = []
     if xs.size == 0:
         return []
@@ -126,15 +127,14 @@ def propose(level: SearchLevel, r_min: float, r_max: float, max_proposals: int =
         bw, bh = int(math.ceil(w / b)), int(math.ceil(h / b))
         # Votes and their orientations (doubled angle): parallel lines vote along a ridge between them,
         # all with one orientation; a rim's voters point every way. Support counts the isotropic part.
-        acc = np.zeros((3, bw * bh), np.float64)
-        for sign in (1.0, -1.0):
-            vx = (xs + sign * r * ux) / b
-            vy = (ys + sign * r * uy) / b
-            ok = (vx >= 0) & (vy >= 0) & (vx < bw) & (vy < bh)
-            idx = vy[ok].astype(np.int64) * bw + vx[ok].astype(np.int64)
-            acc[0] += np.bincount(idx, minlength=bw * bh)
-            acc[1] += np.bincount(idx, weights=cos2[ok], minlength=bw * bh)
-            acc[2] += np.bincount(idx, weights=sin2[ok], minlength=bw * bh)
+        # Both ways along the gradient at once (a mirror ball's rim is brighter inside on one side
+        # and darker on another): one vote array, three weighted counts.
+        vx = np.concatenate([xs + r * ux, xs - r * ux]) * np.float32(1.0 / b)
+        vy = np.concatenate([ys + r * uy, ys - r * uy]) * np.float32(1.0 / b)
+        ok = (vx >= 0) & (vy >= 0) & (vx < bw) & (vy < bh)
+        idx = vy[ok].astype(np.int32) * bw + vx[ok].astype(np.int32)
+        acc = (np.bincount(idx, minlength=bw * bh), np.bincount(idx, weights=cos2_2[ok], minlength=bw * bh),
+               np.bincount(idx, weights=sin2_2[ok], minlength=bw * bh))
         # A rim at radius r' votes |r - r'| from the centre (the radii are RADIUS_STEP apart), and a
         # gradient's direction is a few degrees off on a real rim: a blur of VOTE_SPREAD r gathers them.
         sigma = sigma_px / b
@@ -202,23 +202,27 @@ def _fit_circle(pts: np.ndarray, x: float, y: float, r: float, weights: np.ndarr
     """Geometric circle fit (Gauss-Newton, Tukey weights) from (x, y, r)."""
     p = np.array([x, y, r], np.float64)
     px, py = pts[:, 0].astype(np.float64), pts[:, 1].astype(np.float64)
+    n = px.size
+    jac = np.empty((3, n), np.float64)
+    jac[2] = -1.0
     for _ in range(6):
         dx, dy = px - p[0], py - p[1]
         dist = np.maximum(np.hypot(dx, dy), 1e-9)
         res = dist - p[2]
         absres = np.abs(res)
-        scale = max(0.3, 1.4826 * float(np.partition(absres, absres.size // 2)[absres.size // 2]))
+        scale = max(0.3, 1.4826 * float(np.partition(absres, n // 2)[n // 2]))
         u = res / (4.685 * scale)
-        wt = weights * np.where(np.abs(u) < 1, (1 - u * u) ** 2, 0.0)
+        wt = weights * np.maximum(1.0 - u * u, 0.0) ** 2
         if np.count_nonzero(wt) < 6:
             break
-        jx, jy = -dx / dist, -dy / dist
-        # Normal equations of the Jacobian (-dx/d, -dy/d, -1), written out (a 3x3 system per step).
-        sxy, sx, sy = np.sum(wt * jx * jy), np.sum(wt * jx), np.sum(wt * jy)
-        a = np.array([[np.sum(wt * jx * jx), sxy, -sx], [sxy, np.sum(wt * jy * jy), -sy], [-sx, -sy, np.sum(wt)]])
-        g = np.array([-np.sum(wt * jx * res), -np.sum(wt * jy * res), np.sum(wt * res)])
+        # Normal equations of the Jacobian (-dx/d, -dy/d, -1): one 3 x n product a step.
+        np.divide(-dx, dist, out=jac[0])
+        np.divide(-dy, dist, out=jac[1])
+        jw = jac * wt
+        a = jw @ jac.T
+        a.flat[::4] += 1e-9
         try:
-            delta = np.linalg.solve(a + 1e-9 * np.eye(3), g)
+            delta = np.linalg.solve(a, -(jw @ res))
         except np.linalg.LinAlgError:
             break
         p += delta
@@ -230,8 +234,6 @@ def _fit_circle(pts: np.ndarray, x: float, y: float, r: float, weights: np.ndarr
 CONSENSUS_TOLERANCE = 0.012  # of r: an edge point within this of a circle agrees with it
 CIRCLE_CONSENSUS_TOLERANCE = 0.02  # ... of a circle, when the lens is unknown (inliers within 2x: an ellipse of axis ratio 1.06 is within 3 %)
 CONSENSUS_TRIPLES = 96
-import os
-USE_CONSENSUS = os.environ.get("NOCONS") is None
 OUTERMOST_VOTES = 0.9  # of the most agreed outline's votes: a larger outline with this many is the silhouette
 
 
@@ -332,7 +334,9 @@ def rim_edges(logl: np.ndarray, x: float, y: float, r: float, band: float, n_ang
     # The ray's pixel noise (robust: differences 1 px apart); a silhouette step stands above it.
     noise = 1.4826 * np.median(np.abs(raw[:, 2:] - raw[:, :-2]), axis=1) / math.sqrt(2.0)
     prof = cv2.GaussianBlur(raw, (0, 0), sigmaX=PROFILE_SIGMA_PX / step_px, sigmaY=0.6)  # along the ray, a little across
-    d = np.gradient(prof, axis=1)
+    d = np.empty_like(prof)  # np.gradient along the ray, written out (cheaper)
+    d[:, 1:-1] = 0.5 * (prof[:, 2:] - prof[:, :-2])
+    d[:, 0], d[:, -1] = prof[:, 1] - prof[:, 0], prof[:, -1] - prof[:, -2]
     in_band = np.abs(off) <= band * r
     ad = np.where(in_band[None, :], np.abs(d), 0.0)
     peak = ad.max(axis=1, keepdims=True)
@@ -397,7 +401,7 @@ def refit(logl: np.ndarray, x: float, y: float, r: float, bands=(0.15, 0.06), n_
         # no step (dark on dark) cannot pull the fit inwards. Rays that disagreed in the widest band
         # stay out of the narrower ones (where that arc would be all they could see).
         rays = np.flatnonzero(ok)
-        inliers = _consensus(pts[rays], x, y, r, lens) if USE_CONSENSUS else np.ones(rays.size, bool)
+        inliers = _consensus(pts[rays], x, y, r, lens)
         if band == bands[0]:
             trusted = np.zeros(n_angles, bool)
             trusted[rays[inliers]] = True
@@ -474,6 +478,7 @@ class LuminanceSource:
     photo at float precision)."""
 
     def __init__(self, image: np.ndarray | None = None, *, gray8: np.ndarray | None = None) -> None:
+        self._octaves: dict = {}
         if gray8 is not None:
             self._gray8 = np.ascontiguousarray(gray8)
             self._image = None
@@ -484,6 +489,10 @@ class LuminanceSource:
             self._image = img
             h, w = img.shape[:2]
         self.width, self.height = int(w), int(h)
+
+    @property
+    def is_gray8(self) -> bool:
+        return self._gray8 is not None
 
     def box(self, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
         """Luminance (y1 - y0, x1 - x0) float32 of a box (clipped to the photo by the caller)."""
@@ -496,16 +505,42 @@ class LuminanceSource:
         return np.ascontiguousarray(img[..., 0] * np.float32(0.2126) + img[..., 1] * np.float32(0.7152)
                                     + img[..., 2] * np.float32(0.0722))
 
+    def _octave(self, k: int, clipped: bool = False) -> np.ndarray:
+        """The 8-bit grey (or its clipped mask, 0 / 255) area-averaged by k (a power of 2), made once:
+        a large box is then cut from a small level instead of averaged from the photo (OpenCV's area
+        resize by a fractional factor is its slow path; by 2 it is fast)."""
+        key = (k, clipped)
+        if key not in self._octaves:
+            if k == 1:
+                img = self._gray8
+                if clipped:
+                    img = cv2.threshold(img, CLIPPED_CODE - 1, 255, cv2.THRESH_BINARY)[1]
+            else:
+                prev = self._octave(k // 2, clipped)
+                img = cv2.resize(prev, ((prev.shape[1] + 1) // 2, (prev.shape[0] + 1) // 2), interpolation=cv2.INTER_AREA)
+            self._octaves[key] = img
+        return self._octaves[key]
+
+    def _octave_box(self, x0: int, y0: int, x1: int, y1: int, scale: float) -> tuple[int, int, int, int, int]:
+        """(k, box in octave k's px) for a box of the photo wanted at ``scale``: the coarsest octave
+        at least twice as fine as the wanted scale (its own averaging then still area-averages)."""
+        k = 1
+        while k * 4 * scale <= 1.0 and k < 64:
+            k *= 2
+        return k, x0 // k, y0 // k, -(-x1 // k), -(-y1 // k)
+
     def clipped(self, x0: int, y0: int, x1: int, y1: int, size: tuple[int, int]) -> np.ndarray | None:
         """Fraction (size[1], size[0]) float32 of each output pixel's photo pixels that are clipped
         (8-bit code >= CLIPPED_CODE: no information; JPEG ringing keeps a clipped area a few codes
         below 255), or None for linear images (no clip level known)."""
         if self._gray8 is None:
             return None
-        hit = (self._gray8[y0:y1, x0:x1] >= CLIPPED_CODE).astype(np.float32)
-        if hit.shape[1] == size[0] and hit.shape[0] == size[1]:
-            return hit
-        return cv2.resize(hit, size, interpolation=cv2.INTER_AREA)
+        # 0 / 255 in uint8 and area-averaged as such (a float mask of a large box costs more than its crop).
+        k, bx0, by0, bx1, by1 = self._octave_box(x0, y0, x1, y1, size[0] / max(x1 - x0, 1))
+        hit = self._octave(k, clipped=True)[by0:by1, bx0:bx1]
+        if hit.shape[1] != size[0] or hit.shape[0] != size[1]:
+            hit = cv2.resize(hit, size, interpolation=cv2.INTER_AREA)
+        return hit.astype(np.float32) * np.float32(1.0 / 255.0)
 
     def resized(self, x0: int, y0: int, x1: int, y1: int, scale: float) -> np.ndarray:
         """The box area-averaged by ``scale`` (<= 1): for uint8 grey the averaging is of the display
@@ -514,7 +549,8 @@ class LuminanceSource:
             return self.box(x0, y0, x1, y1)
         size = (max(1, round((x1 - x0) * scale)), max(1, round((y1 - y0) * scale)))
         if self._gray8 is not None:
-            small = cv2.resize(self._gray8[y0:y1, x0:x1], size, interpolation=cv2.INTER_AREA)
+            k, bx0, by0, bx1, by1 = self._octave_box(x0, y0, x1, y1, scale)
+            small = cv2.resize(self._octave(k)[by0:by1, bx0:bx1], size, interpolation=cv2.INTER_AREA)
             return _SRGB8_LUM[small]
         img = self._image[y0:y1, x0:x1]
         small = cv2.resize(np.ascontiguousarray(img, dtype=np.float32), size, interpolation=cv2.INTER_AREA)
@@ -566,6 +602,11 @@ def crop_around(source: LuminanceSource, x: float, y: float, r: float, *, radius
     x0, y0 = max(0, int(math.floor(x - margin * r))), max(0, int(math.floor(y - margin * r)))
     x1, y1 = min(source.width, int(math.ceil(x + margin * r)) + 1), min(source.height, int(math.ceil(y + margin * r)) + 1)
     scale = min(1.0, radius_px / max(r, 1e-9))
+    if source.is_gray8 and scale < 1.0:
+        # Whole pixels of the octave the box is cut from (crop px stay exactly photo px x scale).
+        k = source._octave_box(x0, y0, x1, y1, scale)[0]
+        x0, y0 = x0 // k * k, y0 // k * k
+        x1, y1 = min(source.width, -(-x1 // k) * k), min(source.height, -(-y1 // k) * k)
     lum = source.resized(x0, y0, x1, y1, scale)
     sx = lum.shape[1] / max(x1 - x0, 1)
     clipped = source.clipped(x0, y0, x1, y1, (lum.shape[1], lum.shape[0]))

@@ -7,6 +7,7 @@ import json
 import math
 import os
 import pathlib
+import re
 import subprocess
 import sys
 
@@ -38,9 +39,9 @@ def _scene(env_path, w, h, f35, circle, seed):
 def photo(shared_data, tmp_path_factory):
     """A 1200x800 JPEG (28 mm equivalent in its EXIF) of a chrome ball in a cluttered St. Peter's."""
     f35 = 28.0
-    # (With clutter seed 7 the finder takes a ring drawn over the bricks for the ball: see README, Known limits.)
+    # Clutter seed 7 draws a ring over the bricks that the first pass took for the ball, confidently.
     faces, image, centre, truth = _scene(shared_data / "probes" / "stpeters_cross.hdr", 1200, 800, f35,
-                                         (840.0, 300.0, 62.0), seed=9)
+                                         (840.0, 300.0, 62.0), seed=7)
     exposure = 0.18 / float(np.median(image))
     path = tmp_path_factory.mktemp("photo") / "photo.jpg"
     Image.fromarray(ballphoto.to_srgb8(image, exposure)).save(
@@ -52,16 +53,29 @@ def photo(shared_data, tmp_path_factory):
 def test_a_jpeg_with_exif_and_no_other_file(photo, tmp_path):
     out = tmp_path / "out"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.run([sys.executable, "-m", "gleam_node.cli", "run", "--camera", str(photo["path"]), "--ball", "auto",
-                           "--once", "--out", str(out)], capture_output=True, text=True, timeout=120, env=env, cwd=tmp_path)
-    assert proc.returncode == 0, proc.stderr
+    x, y, r = photo["truth"]
+
+    def one_shot(ball):
+        return subprocess.run([sys.executable, "-m", "gleam_node.cli", "run", "--camera", str(photo["path"]), "--ball",
+                               ball, "--once", "--out", str(out)], capture_output=True, text=True, timeout=120, env=env,
+                              cwd=tmp_path)
+
+    proc = one_shot("auto")
     assert "intrinsics from photo.jpg: EXIF FocalLengthIn35mmFilm 28 mm" in proc.stderr
+    if proc.returncode == 2:
+        # The finder holds or refuses: a refusal offers the ball first (the user takes that choice).
+        first = re.search(r"--ball (-?[\d.]+),(-?[\d.]+),([\d.]+)", proc.stderr)
+        assert first and (out / "candidates.png").is_file(), proc.stderr
+        fx, fy, fr = (float(v) for v in first.groups())
+        assert math.hypot(fx - x, fy - y) <= 1.0 and abs(fr - r) <= 0.01 * r, (proc.stderr, photo["truth"])
+        proc = one_shot(f"{fx},{fy},{fr}")
+    assert proc.returncode == 0, proc.stderr
     stats = json.loads((out / "stats.json").read_text())
     circle = stats["ball"]["circle"]
-    x, y, r = photo["truth"]
     assert math.hypot(circle["x"] - x, circle["y"] - y) <= 1.0 and abs(circle["r"] - r) <= 0.01 * r, (circle, photo["truth"])
-    # A confident pick: a score above the floor and no runner-up close to it.
-    assert circle["score"] >= MIN_SCORE and (circle["runner_up_score"] or 0.0) < AMBIGUOUS_RATIO * circle["score"]
+    if circle["how"] == "auto":
+        # A confident pick: a score above the floor and no runner-up close to it.
+        assert circle["score"] >= MIN_SCORE and (circle["runner_up_score"] or 0.0) < AMBIGUOUS_RATIO * circle["score"]
     assert stats["ball"]["frame"] == "camera"
     data = np.load(out / "cubemap.npz")
     meta = json.loads(str(data["metadata"]))

@@ -40,24 +40,17 @@ def _circle_errors(found, truth):
     return math.hypot(found.x - truth[0], found.y - truth[1]), abs(found.r - truth[2]) / truth[2]
 
 
-@pytest.mark.parametrize("probe, circle, seed, clear", [
-    # Grace's dark nave leaves the ball's rim faint against it, and a blocky random-texture disc nearby
-    # looks as much like a reflected world: the finder refuses, with the ball as its first choice.
-    ("grace", (260, 190, 40), 1, False),
-    ("stpeters", (560, 310, 64), 2, True),
-    ("pisa", (400, 250, 105), 3, True),
-    ("esplanade", (140, 380, 58), 5, True),
+@pytest.mark.parametrize("probe, circle, seed", [
+    # Grace's dark nave leaves the ball's rim faint against it, a blocky random-texture disc nearby.
+    ("grace", (260, 190, 40), 1),
+    ("stpeters", (560, 310, 64), 2),
+    ("pisa", (400, 250, 105), 3),
+    ("esplanade", (140, 380, 58), 5),
 ])
-def test_auto_finds_the_ball_among_distractors_and_the_map_matches(environments, probe, circle, seed, clear):
+def test_auto_finds_the_ball_among_distractors_and_the_map_matches(environments, probe, circle, seed):
     faces = environments[probe]
     intr = intrinsics_from_fov(60.0, W, H)
     image, centre, truth = ballphoto.ball_photo(faces, intr, circle, clutter_seed=seed)
-    if not clear:
-        with pytest.raises(ballfinder.BallNotFound) as info:
-            ballfinder.find_ball(image, intrinsics=intr)
-        first = info.value.choices[0]
-        assert math.hypot(first.x - truth[0], first.y - truth[1]) <= 0.04 * truth[2], first.describe()
-        return
     found = ballfinder.find_ball(image, intrinsics=intr)
     centre_err, radius_err = _circle_errors(found, truth)
     assert centre_err <= 1.0 and radius_err <= 0.01, (found.describe(), truth)
@@ -73,9 +66,13 @@ def test_auto_finds_the_ball_among_distractors_and_the_map_matches(environments,
     assert corr >= 0.95 and n > 500, corr
 
 
-def test_cluttered_scene_without_a_ball_is_a_clear_error(environments):
+# Cluttered rooms without a ball (textured and flat discs, rings, matte balls, bricks): the first
+# pass picked a textured disc or a ring confidently in stpeters 3 and 4 and esplanade 2 and 4.
+@pytest.mark.parametrize("probe, seed", [("grace", 4), ("stpeters", 3), ("stpeters", 4), ("esplanade", 2),
+                                         ("esplanade", 4), ("pisa", 5)])
+def test_cluttered_scene_without_a_ball_is_a_clear_error(environments, probe, seed):
     intr = intrinsics_from_fov(60.0, W, H)
-    image = ballphoto.add_clutter(ballphoto.background(environments["grace"], intr), (400, 250, 45), seed=4)
+    image = ballphoto.add_clutter(ballphoto.background(environments[probe], intr), (400, 250, 45), seed=seed)
     with pytest.raises(ballfinder.BallNotFound, match=r"^no convincing chrome ball in the image .*--ball \d") as info:
         ballfinder.find_ball(image, intrinsics=intr)
     assert 1 <= len(info.value.choices) <= ballfinder.CHOICES
@@ -169,11 +166,9 @@ def test_no_samples_reasons_name_the_cause():
 
 
 BALL_PHOTOS = "ball_photos"
-# What the finder does on each real photo (README, Results): finds it right, or refuses with the
-# ball as its first choice (the over-exposed tripod frame's washed-out ball scores too weak).
-REFUSED_WITH_THE_BALL_FIRST = {"bgl_backyard_1-4s_full.jpg"}
 # The dark tripod frame: the top of the rim is as dark as the post behind it and the sky's reflection
-# just inside makes an edge; the circle comes out 5 % of r low (the hand measurement took the 1/4 s frame's).
+# just inside makes an edge; the circle comes out ~5 % of r off (its centre low), found or refused
+# with it first (README, Known limits; the hand measurement took the 1/4 s frame's).
 KNOWN_OFF = {"bgl_backyard_1-800s_full.jpg"}
 
 
@@ -198,13 +193,11 @@ def test_the_real_ball_photos(shared_data, name):
     def right(c, tol=0.04):
         return math.hypot(c.x - truth["cx"], c.y - truth["cy"]) <= tol * truth["r"] and abs(c.r / truth["r"] - 1) <= tol
 
-    if name in REFUSED_WITH_THE_BALL_FIRST:
-        with pytest.raises(ballfinder.BallNotFound) as info:
-            ballfinder.find_ball(gray8=grey, intrinsics=got[0] if got else None)
-        assert right(info.value.choices[0]), info.value.choices[0].describe()
-        return
-    found = ballfinder.find_ball(gray8=grey, intrinsics=got[0] if got else None)
-    if name in KNOWN_OFF:
-        assert right(found, 0.07) and not right(found), found.describe()  # a known limit, still near
-        return
-    assert right(found), (found.describe(), truth)
+    try:
+        found = ballfinder.find_ball(gray8=grey, intrinsics=got[0] if got else None)
+    except ballfinder.BallNotFound as refused:
+        # Never silently wrong: a refusal must offer the ball first (none of these photos is refused today
+        # but the dark tripod frame's, whose scores sit at the decision's floor).
+        assert name in KNOWN_OFF, refused
+        found = refused.choices[0]
+    assert right(found, 0.07 if name in KNOWN_OFF else 0.04), (found.describe(), truth)
