@@ -153,8 +153,10 @@ class ImageFilesSource(CameraSource):
         img, saturated = decoded if decoded is not None and index == 0 else decode_image(path)
         if self.size is not None and saturated is not None:
             saturated = _resize(saturated.astype(np.uint8), self.size) > 0
-        return frame_from_decoded(_resize(img, self.size), capture_time_s=time.time(), index=index, name=str(path),
-                                  exposure=_exif_exposure(path), saturated=saturated)
+        img = _resize(img, self.size)
+        del decoded  # the file's decode is the frame's from here on (converted in place)
+        return frame_from_decoded(img, capture_time_s=time.time(), index=index, name=str(path),
+                                  exposure=_exif_exposure(path), saturated=saturated, owned=True)
 
 
 class VideoFileSource(CameraSource):

@@ -90,11 +90,14 @@ def frame_from_rgb8(rgb: np.ndarray, *, capture_time_s: float, index: int, truth
 
 
 def frame_from_decoded(img: np.ndarray, *, capture_time_s: float, index: int, name: str,
-                       exposure: float | None = None, saturated: np.ndarray | None = None) -> Frame:
+                       exposure: float | None = None, saturated: np.ndarray | None = None,
+                       owned: bool = False) -> Frame:
     """A Frame from whatever cv2.imread(IMREAD_UNCHANGED) returned (BGR order, any depth).
 
     exposure: the frame's relative exposure if known; float (HDR) images without one are radiance
     already (exposure 1). saturated: for float images that clipped (camera RAW), the clipped pixels.
+    owned: ``img`` is the caller's to give away: 8-bit BGR becomes the frame's RGB levels in place
+    (a photo file's decode: no second copy of it at the memory peak).
     """
     if img.ndim == 2:
         img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
@@ -104,6 +107,9 @@ def frame_from_decoded(img: np.ndarray, *, capture_time_s: float, index: int, na
         raise CameraError(f"{name}: unsupported channel count {img.shape[2]}")
     img = np.ascontiguousarray(img)
     if img.dtype == np.uint8:
+        if owned and img.flags.writeable:
+            return frame_from_rgb8(cv2.cvtColor(img, cv2.COLOR_BGR2RGB, dst=img), capture_time_s=capture_time_s,
+                                   index=index, exposure=exposure)
         return frame_from_bgr8(img, capture_time_s=capture_time_s, index=index, exposure=exposure)
     if img.dtype == np.uint16:
         lut = _srgb16_lut()

@@ -510,15 +510,14 @@ class LuminanceSource:
         a large box is then cut from a small level instead of averaged from the photo (OpenCV's area
         resize by a fractional factor is its slow path; by 2 it is fast)."""
         key = (k, clipped)
+        if k == 1:
+            # (Not kept: a box of the photo's own mask is thresholded where it is needed.)
+            return cv2.threshold(self._gray8, CLIPPED_CODE - 1, 255, cv2.THRESH_BINARY)[1] if clipped else self._gray8
         if key not in self._octaves:
-            if k == 1:
-                img = self._gray8
-                if clipped:
-                    img = cv2.threshold(img, CLIPPED_CODE - 1, 255, cv2.THRESH_BINARY)[1]
-            else:
-                prev = self._octave(k // 2, clipped)
-                img = cv2.resize(prev, ((prev.shape[1] + 1) // 2, (prev.shape[0] + 1) // 2), interpolation=cv2.INTER_AREA)
-            self._octaves[key] = img
+            prev = self._octave(k // 2, clipped)
+            h2, w2 = max(1, prev.shape[0] // 2), max(1, prev.shape[1] // 2)
+            # Exactly 2:1 (an odd last row or column is left out): pixel i of octave k is photo pixels k i to k i + k - 1.
+            self._octaves[key] = cv2.resize(prev[:2 * h2, :2 * w2], (w2, h2), interpolation=cv2.INTER_AREA)
         return self._octaves[key]
 
     def _octave_box(self, x0: int, y0: int, x1: int, y1: int, scale: float) -> tuple[int, int, int, int, int]:
@@ -537,7 +536,10 @@ class LuminanceSource:
             return None
         # 0 / 255 in uint8 and area-averaged as such (a float mask of a large box costs more than its crop).
         k, bx0, by0, bx1, by1 = self._octave_box(x0, y0, x1, y1, size[0] / max(x1 - x0, 1))
-        hit = self._octave(k, clipped=True)[by0:by1, bx0:bx1]
+        if k == 1:
+            hit = cv2.threshold(self._gray8[y0:y1, x0:x1], CLIPPED_CODE - 1, 255, cv2.THRESH_BINARY)[1]
+        else:
+            hit = self._octave(k, clipped=True)[by0:by1, bx0:bx1]
         if hit.shape[1] != size[0] or hit.shape[0] != size[1]:
             hit = cv2.resize(hit, size, interpolation=cv2.INTER_AREA)
         return hit.astype(np.float32) * np.float32(1.0 / 255.0)
