@@ -51,7 +51,7 @@ sys.path.insert(0, str(ROOT))
 
 BENCH = ROOT / "bench"
 SECTIONS = ("presets", "figure41", "bytes", "relay", "nodes", "collab", "sampling", "compose", "startup", "skylibs",
-            "memory")
+            "memory", "photos")
 QUICK_MINUTES = "about 5 minutes"  # measured: `time python3 bench/run_all.py --quick` (314 s)
 GLEAM_BYTES_PER_SAMPLE = 16  # Unity CubemapFace (4) + two float32 face coordinates (8) + Color32 (4)
 THESIS_BANDWIDTH_BYTES_PER_S = 64_000.0
@@ -83,6 +83,13 @@ def skip_reason(section: str) -> str | None:
 
         if mirror_ball_crops.find_shared_data() is None:
             return "no shared data folder (../shared/data) with the light probes"
+    if section == "photos":
+        sys.path.insert(0, str(BENCH))
+        import mirror_ball_crops
+
+        data = mirror_ball_crops.find_shared_data()
+        if data is None or not (data / "ball_photos" / "circles.json").is_file():
+            return "no shared data folder (../shared/data) with ball_photos/"
     return None
 
 
@@ -263,6 +270,7 @@ def main(argv=None) -> int:
         "bench_skylibs.py": ["--sizes", "256", "--repeats", "3", "--cli-repeats", "1"],
         "bench_collab.py": ["--quick"],
         "bench_memory.py": ["--quick"],
+        "bench_photos.py": ["--repeats", "1", "--only", "finder,merge"],
     }
 
     full_args = {"bench_memory.py": ["--no-search"]}  # the 18 MP photo's ball search alone takes minutes
@@ -298,6 +306,7 @@ def main(argv=None) -> int:
         "startup": "Start-up: cold and warm",
         "skylibs": "One mirror-ball photo to 64² cube faces: gleam vs skylibs",
         "memory": "Memory: peak RSS against the imports alone",
+        "photos": "Real chrome-ball photos: the finder, the one-shot, the bracket merge",
     }
     runners = {
         "presets": script("bench_presets.py"),
@@ -311,6 +320,7 @@ def main(argv=None) -> int:
         "startup": script("bench_startup.py"),
         "skylibs": script("bench_skylibs.py"),
         "memory": script("bench_memory.py"),
+        "photos": script("bench_photos.py"),
     }
     body: list[str] = []
     failures = []

@@ -637,7 +637,7 @@ DETAIL_SPAN_REFERENCE = 3.0  # ... this 2-98 % span of log luminance or more (a 
 RICHNESS_FULL = 0.7  # the disc's 5-95 % log-luminance span / the photo's 2-98 % span
 DETAIL_POWER = 2.0  # a disc with half a world's detail is a quarter as much a mirror (printed, textured discs)
 MINIFY_FULL = 2.5  # disc detail / surroundings' detail of a ball in a full frame
-MINIFY_NEUTRAL = 0.6  # the same, unknown (a crop: no surroundings)
+MINIFY_NEUTRAL = 1.0  # the same, unknown (a crop: no surroundings): no evidence against
 # How the evidence combines (each factor in [0, 1]): closure to this power, and the floors below
 # which the world, compression and minification factors do not take the score.
 CLOSURE_POWER = 2.0
