@@ -54,7 +54,7 @@ MIN_SEARCH_RADIUS_PX = 8.0  # smaller circles of the search level carry too litt
 MAX_EDGE_PIXELS = 40000
 CANNY_HIGH_PERCENTILE = 85.0
 VOTE_SPREAD = 0.1  # votes for a centre spread over this fraction of the radius
-MAX_PROPOSALS = 24
+MAX_PROPOSALS = 16
 MIN_SUPPORT = 0.12  # a peak whose rim support is below this is no proposal
 PEAKS_PER_RADIUS = 12
 
