@@ -7,8 +7,9 @@
    sphere looks like: a closed conic silhouette (the rim's steps continuous all round, and not on
    the circles just outside), a disc that reflects a world (fine detail and range of log
    luminance), minified (more detail than the photo around it), radially compressed towards the
-   rim. A disc cut by the frame counts only in a crop of a ball, and a circle inside a clearly
-   closed one scoring about as well is one of its reflections.
+   rim. A disc cut by the frame counts only in a crop of a ball, and a circle inside one closed
+   over half its rim or more, scoring about as well, is one of its reflections. With intrinsics the
+   rim's consensus is the sphere's cone of rays (``ballsearch.Lens``).
 2. **Decision**: the best circle is taken only when the evidence is clear: its score at least
    ``MIN_SCORE`` and the runner-up's below ``AMBIGUOUS_RATIO`` of it. Otherwise ``BallNotFound``
    (or ``BallAmbiguous``) carries the best three circles (``choices``) for ``--ball X,Y,R``.

@@ -13,11 +13,16 @@ point at its centre, whatever its size or contrast; votes cast by one orientatio
 lines) do not count. The best of every octave of radius are kept, then the rest by support.
 
 **Evidence** (``judge``), on a crop of the photo where the candidate's radius is
-``EVIDENCE_RADIUS_PX`` (``crop_around``), so that every size is judged alike. Along rays from the
-centre, the rim's edge is the outermost strong radial step of log luminance near the circle
-(``rim_edges``); the outline is refitted to those edges band by band from a few starting radii and
-fitted as a conic (``fit_conic``: a sphere off the optical axis is an ellipse). Then, as a mirror
-sphere looks:
+``EVIDENCE_RADIUS_PX`` (``crop_around``; an 8-bit photo's large boxes are cut from octaves of its
+grey, ``LuminanceSource``), so that every size is judged alike. Along rays from the centre, the
+rim's edge is the outermost strong radial step of log luminance near the circle (``rim_edges``);
+the outline is refitted to those edges band by band from a few starting radii, each time from the
+outline most rays agree on (``_consensus``: three rays a third of the rim apart make a circle, or
+with the camera's lens the sphere's cone of rays; a reflected arc inside a rim that shows no step
+there, dark on dark, cannot pull the fit), and fitted as a conic (``fit_conic``: a sphere off the
+optical axis is an ellipse). Clipped pixels (8-bit code >= ``CLIPPED_CODE``) carry no evidence: a
+rim ray clipped on both sides is blind (left out of the closure), and detail is measured where the
+photo is not clipped. Then, as a mirror sphere looks:
 
 - ``closure``: the fraction of the rim (inside the frame) whose ray has a silhouette step on the
   outline - a derivative peak above the ray's pixel noise and its level along the ray, continued
@@ -25,11 +30,13 @@ sphere looks:
   gaps (``rim_closure``). A disc cut by the frame counts only in a crop of a ball;
 - specificity (``closure_around``): the same test on circles a little outside; texture, clutter or
   a lamp's glow closes those too, a silhouette is one contour;
-- the reflected world: fine detail (gradients of what a blur at r / 16 leaves out) and the disc's
-  span of log luminance against the photo's: a mirror shows a sharp, full-range world, a lamp, a
-  plate or a matte ball is smooth or flat;
+- the reflected world: fine detail (gradients of what a blur at r / 16 leaves out; in a photo of
+  low contrast, an over-exposed one, against that contrast) and the disc's span of log luminance
+  against the photo's: a mirror shows a sharp, full-range world, a lamp, a plate or a matte ball is
+  smooth or flat, a printed or textured disc has a fraction of the detail (weighed squared);
 - ``minification``: the disc holds a hemisphere and more of what the photo shows around it,
-  shrunk, so it has more edges per pixel than its surroundings;
+  shrunk, so it has more edges per pixel than its surroundings (unseen surroundings, a crop: no
+  evidence either way);
 - ``compression``: near its rim a mirror ball squeezes the world radially (a pixel at normalised
   radius 0.85 spans three times more angle radially than tangentially), so there the radial
   gradients dominate; a printed or textured disc shows no preference (weighed as far as the disc
