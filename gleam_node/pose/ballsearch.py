@@ -676,18 +676,19 @@ def judge(crop: Crop, x: float, y: float, r: float, *, photo_span: float, radius
              "rim_inside_frame": inside_fraction, "axis_ratio": conic[2] / conic[3]}
     if not quick:
         background = _closure_around(logl, x, y, r, n_ang, crop_photo=crop_photo)
-        compression = _compression(logl, x, y, r)
+        compression, ring_detail = _compression(logl, x, y, r)
         minify = MINIFY_NEUTRAL if not math.isfinite(detail_out) else \
             float(np.clip(detail / max(detail_out, 1e-6) / MINIFY_FULL, 0.0, 1.0))
         squeeze = float(np.clip((compression - 0.5) / 0.3, 0.0, 1.0))
-        # Gradient directions say something only where the disc has gradients: a washed-out or
-        # flat disc is neither compressed nor not (the world factor judges its flatness).
-        # (in log units as measured: directions stand out of the pixel noise, whatever the contrast).
-        informative = min(1.0, detail / DETAIL_FULL)
+        # Gradient directions say something only where the ring they are measured in has gradients
+        # (in log units as measured: directions stand out of the pixel noise, whatever the contrast):
+        # a textured disc's blocks are strong there and unsqueezed; a washed-out or smooth
+        # reflection's rim ring is neither compressed nor not (the world factor judges its flatness).
+        informative = min(1.0, ring_detail / DETAIL_FULL)
         score *= math.sqrt(1.0 - background) * (1.0 - informative * (1.0 - SQUEEZE_FLOOR) * (1.0 - squeeze)) \
             * (MINIFY_FLOOR + (1.0 - MINIFY_FLOOR) * minify)
         parts.update({"closure_around": background, "detail_out": detail_out, "minification": minify,
-                      "compression": compression})
+                      "compression": compression, "ring_detail": ring_detail})
     return Evidence(x, y, r, float(score), parts, pts)
 
 
@@ -776,12 +777,14 @@ def _unclipped(values: np.ndarray, clipped: np.ndarray) -> np.ndarray:
     return values[keep] if np.count_nonzero(keep) >= MIN_UNCLIPPED * keep.size else values.ravel()
 
 
-def _compression(logl, x, y, r) -> float:
-    """Share of the radial in the log-luminance gradient energy in 0.75 < rho < 0.97 (0.5: isotropic)."""
+def _compression(logl, x, y, r) -> tuple[float, float]:
+    """(share of the radial in the log-luminance gradient energy in 0.75 < rho < 0.97 (0.5:
+    isotropic), the ring's detail: the 75th percentile of its gradient magnitude x r, as ``detail``)."""
     rho_c = np.linspace(0.75, 0.97, 12)
     n_c = 256
     ring = _polar(logl, x, y, r, np.arange(n_c) * (2 * math.pi / n_c), rho_c).astype(np.float64)
     d_rad = np.diff(ring, axis=1) / ((rho_c[1] - rho_c[0]) * r)
     d_tan = (np.roll(ring, -1, axis=0) - ring)[:, :-1] / ((2 * math.pi / n_c) * rho_c[None, :-1] * r)
     er, et = float(np.sum(d_rad ** 2)), float(np.sum(d_tan ** 2))
-    return er / max(er + et, 1e-12)
+    ring_detail = float(np.percentile(np.hypot(d_rad, d_tan[:, :d_rad.shape[1]]), DETAIL_PERCENTILE)) * r
+    return er / max(er + et, 1e-12), ring_detail

@@ -201,3 +201,25 @@ def test_the_real_ball_photos(shared_data, name):
         # refusal offers the ball first.
         found = refused.choices[0]
     assert right(found, 0.07 if name in KNOWN_OFF else 0.04), (found.describe(), truth)
+
+
+def test_the_procedural_room_is_never_a_confident_wrong_pick():
+    # The synthetic scene's own room (no shared data) reflected in a ball among clutter: its smooth sky
+    # leaves the ball little fine detail, and the first pass picked a textured disc for it, confidently.
+    from gleam_node.capture.exif import FULL_FRAME_DIAGONAL_MM
+    from gleam_node.capture.intrinsics import Intrinsics
+    from gleam_node.synthetic import SyntheticCamera, SyntheticConfig
+
+    w, h = 1224, 816  # bench/bench_memory.py's 1 MP photo: a 28 mm equivalent lens
+    f = 28.0 * math.hypot(w, h) / FULL_FRAME_DIAGONAL_MM
+    intr = Intrinsics(np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]]), np.zeros(5), w, h)
+    env = SyntheticCamera(SyntheticConfig(fps=0)).scene.ground_truth_cubemap(128)
+    s = w / 1200.0
+    image, _, truth = ballphoto.ball_photo(ballphoto.camera_faces(env), intr, (840.0 * s, 300.0 * s, 62.0 * s),
+                                           reflectance=0.8, clutter_seed=7)
+    try:
+        found = ballfinder.find_ball(image, intrinsics=intr)
+    except ballfinder.BallNotFound:
+        return
+    centre_err, radius_err = _circle_errors(found, truth)
+    assert centre_err <= 0.04 * truth[2] and radius_err <= 0.04, (found.describe(), truth)
