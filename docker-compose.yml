@@ -1,7 +1,8 @@
 # gleam on one machine with Docker: a host and three nodes whose synthetic cameras orbit the chrome
 # sphere 120 degrees apart. Results (each node's cubemap, stats.json, ...) land in ./gleam-results/compose.
 # The cameras are gleam-demo's (gleam_demo/cameras.py): 8-bit, each with its own exposure and colour
-# gain, bracketed 3 frames 4 stops apart (tests/unit/test_compose_file.py keeps the two the same).
+# gain, bracketed as the scene needs (--bracket auto, at most 4 stops between frames;
+# tests/unit/test_compose_file.py keeps the two the same).
 #
 #   docker compose up --build          # Ctrl-C stops everything
 #   GLEAM_POLICY=freshness-6 GLEAM_BANDWIDTH=128kB/s docker compose up
@@ -70,7 +71,7 @@ services:
       - --log-level
       - "${GLEAM_LOG_LEVEL:-INFO}"
       - --bracket
-      - "3"
+      - auto
       - --bracket-stops
       - "4"
       - --exposure
@@ -96,7 +97,7 @@ services:
       - --log-level
       - "${GLEAM_LOG_LEVEL:-INFO}"
       - --bracket
-      - "3"
+      - auto
       - --bracket-stops
       - "4"
       - --exposure
@@ -122,7 +123,7 @@ services:
       - --log-level
       - "${GLEAM_LOG_LEVEL:-INFO}"
       - --bracket
-      - "3"
+      - auto
       - --bracket-stops
       - "4"
       - --exposure

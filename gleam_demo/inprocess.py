@@ -126,6 +126,8 @@ class InProcessRoom:
 
     def run(self, updates: int) -> None:
         async def go():
+            for rt in self.nodes.values():  # an asyncio.Event binds to the first loop that waits on it
+                rt._stop = asyncio.Event()
             for _ in range(updates):
                 await self.step()
 
