@@ -90,7 +90,7 @@ def test_host_and_three_nodes_share_within_the_cap(tmp_path, procs):
     procs.append(alone)
 
     # Wait (polling the stats files with a deadline) until every sharing node has composed a map from
-    # all three viewpoints, has been sending for 3 s, and has a quality reading of such a map.
+    # all three viewpoints, has been sending for 3 s, and its peers have closed its map's coverage.
     deadline = time.monotonic() + 60
     snapshot: dict[str, dict] = {}
     while True:
@@ -102,7 +102,10 @@ def test_host_and_three_nodes_share_within_the_cap(tmp_path, procs):
                 if s["frames_sampled"] >= 10:
                     snapshot[name] = s
             elif (len(s["cubemap"]["nodes"]) == 3 and (s["link"].get("sending_s") or 0) >= 3.0
-                  and s["quality"]["coverage"] > s["quality"]["coverage_own"]):
+                  and s["quality"]["coverage"] >= min(s["quality"]["coverage_own"] + COVERAGE_MARGIN,
+                                                      COVERAGE_SHARED)):
+                # (the first such map may still be filling in: wait for the coverage sharing
+                # promises, with the deadline as the failure)
                 snapshot[name] = s
         if len(snapshot) == 4:
             break
