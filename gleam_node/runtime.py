@@ -1007,8 +1007,10 @@ class NodeRuntime:
         if res is not None:
             times["composition"] = (time.perf_counter() - t0) * 1e3
             self.result = res
-        self._selection = sel
-        self._map_time_s = map_time_s
+            # The selection and time of the map that is current: with no fresh sample the last map
+            # stays (a renderer keeps its light), and stats.json says what made it and how old it is.
+            self._selection = sel
+            self._map_time_s = map_time_s
         return sel, res
 
     async def _peer_update(self) -> None:

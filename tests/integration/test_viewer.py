@@ -31,7 +31,7 @@ import pytest
 aiohttp = pytest.importorskip("aiohttp")
 
 ROOT = Path(__file__).resolve().parents[2]
-LAMP_OFF_S = 14.0  # scene seconds after the node's camera opens
+LAMP_OFF_S = 20.0  # scene seconds after the node's camera opens (a loaded machine's start-up: ~10 s)
 # The camera sits at the lamp's azimuth (215°, 12° up) so the lamp is in the measured part of the map.
 CAMERA = f"synthetic:azimuth=215,elevation=20,lamp_off_s={LAMP_OFF_S:g},fps=10"
 CHROMIUM_NAMES = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
@@ -259,6 +259,8 @@ async def _browser_session(exe: str, node: dict) -> None:
         n = await b.evaluate("gleamViewer.updates")
         await b.wait_js(f"gleamViewer.updates >= {n + 2}", 10, "2 more maps")
         shot_on2 = await b.screenshot()
+        # (a loaded machine's slow maps could put the steady reference after the lamp went off)
+        assert await _scene_time(b) < LAMP_OFF_S, "the node was too slow: the lamp was off before the steady look"
         # Off, and the last lamp samples aged out (coverage-4 keeps 500 ms), plus two more maps.
         await b.wait_js(f"gleamViewer.header.scene_time_s > {LAMP_OFF_S + 1.0}", 30, "the lamp to go off")
         n = await b.evaluate("gleamViewer.updates")
