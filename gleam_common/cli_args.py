@@ -1,6 +1,7 @@
 """Command-line helpers shared by gleam-node, gleam-host and gleam-demo."""
 from __future__ import annotations
 
+import argparse
 import re
 
 
@@ -18,3 +19,13 @@ def join_flag_values(argv: list[str], flags: tuple[str, ...]) -> list[str]:
         out.append(argv[i])
         i += 1
     return out
+
+
+def bracket_arg(text: str) -> int | str:
+    """``--bracket``'s value: ``auto`` or a number of frames."""
+    if text.strip().lower() == "auto":
+        return "auto"
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is neither a number of frames nor auto") from None

@@ -50,6 +50,8 @@ from typing import Any
 
 import numpy as np
 
+from gleam_common.cli_args import bracket_arg, join_flag_values
+
 log = logging.getLogger(__name__)
 
 DEFAULT_NODES = 3
@@ -782,7 +784,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--camera-options", default="", metavar="K=V,...",
                         help='extra synthetic camera options for every node, e.g. "ldr=0" (HDR cameras), '
                              '"jitter=1,noise=0.01", "orbit=10" (degrees per second)')
-    parser.add_argument("--bracket", type=_bracket_arg, default="auto", metavar="N|auto",
+    parser.add_argument("--bracket", type=bracket_arg, default="auto", metavar="N|auto",
                         help="exposure bracket of the 8-bit cameras: auto (default: as many exposures as the target "
                              "needs), N frames --bracket-stops apart, 1 = no bracketing")
     parser.add_argument("--bracket-stops", type=float, default=4.0, metavar="S",
@@ -799,17 +801,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _bracket_arg(text: str) -> int | str:
-    if text.strip().lower() == "auto":
-        return "auto"
-    try:
-        return int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is neither a number of frames nor auto") from None
-
-
 def main(argv: Sequence[str] | None = None) -> int:
-    from gleam_common.cli_args import join_flag_values
 
     args = build_parser().parse_args(join_flag_values(list(sys.argv[1:] if argv is None else argv), ("--bandwidth",)))
     level = getattr(logging, str(args.log_level).upper(), None)

@@ -59,7 +59,7 @@ import signal
 import socket
 import sys
 
-from gleam_common.cli_args import join_flag_values
+from gleam_common.cli_args import bracket_arg, join_flag_values
 
 log = logging.getLogger(__name__)
 
@@ -99,7 +99,7 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera-fps", type=float)
     p.add_argument("--exposure", type=float, help="manual exposure in the camera driver's units (auto-exposure off); "
                    "photos take theirs from EXIF")
-    p.add_argument("--bracket", type=_bracket_arg, default=1, metavar="N|auto",
+    p.add_argument("--bracket", type=bracket_arg, default=1, metavar="N|auto",
                    help="merge every N frames into one HDR frame; auto (webcams, streams, synthetic): as many "
                         "exposures as the target needs, from --exposure, whole stops within the camera's range")
     p.add_argument("--bracket-stops", type=float, metavar="S",
@@ -216,15 +216,6 @@ def build_config(args: argparse.Namespace):
         write_interval_s=args.write_interval_s, quality=not args.no_quality, kernels=args.kernels,
         quality_interval_s=args.quality_interval_s, exposure=args.exposure, bracket=bracket, bracket_auto=auto,
         bracket_stops=args.bracket_stops, response_path=args.response, peer_gains=not args.no_peer_gains)
-
-
-def _bracket_arg(text: str) -> int | str:
-    if text.strip().lower() == "auto":
-        return "auto"
-    try:
-        return int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is neither a number of frames nor auto") from None
 
 
 async def _serve(runtime, serve_address: tuple[str, int] | None = None) -> int:
