@@ -868,22 +868,24 @@ class NodeRuntime:
         if map_time_s is None:
             map_time_s = min(time.time(), max(self._map_time_s or -math.inf,
                                               newest_s if newest_s is not None else -math.inf))
-        self.store.purge(map_time_s, self.policy.max_age_ms)
+        grace = self.policy.composition == "mean"  # the thesis's tables keep its plain max age
+        self.store.purge(map_time_s, self.policy.max_age_ms, newest_grace=grace)
         budget = self.policy.max_compose_samples or self.store.max_total_samples
         own = self._own_frame
         age_s = None if own is None else map_time_s - own.capture_time_s
-        if own is not None and own.count and age_s <= self.policy.max_age_s:
+        if own is not None and own.count and age_s <= self.store.fresh_limit_s(
+                self.config.node_id, own.capture_time_s, self.policy.max_age_ms, grace):
             # The frame's own list is a subset of the frame: leave it out, and older own lists seen from
             # (nearly) the same viewpoint too: sparse copies of the same view would only add noise.
             # Own lists from elsewhere (a moving camera) stay while they are fresh (max age).
             same = self.store.lists_seen_from(self.config.node_id, own.viewpoint, self.target.obj.bounding_centre_m,
                                               SAME_VIEW_DEG)
             sel = self.store.select(map_time_s, budget, self.policy.max_age_ms,
-                                    exclude_lists={self._own_frame_key, *same})
+                                    exclude_lists={self._own_frame_key, *same}, newest_grace=grace)
             sel = with_own_frame(sel, self.config.node_id, own.directions, own.radiance, age_s, own.solid_angle_sr,
                                  clipped=own.clipped)
         else:
-            sel = self.store.select(map_time_s, budget, self.policy.max_age_ms)
+            sel = self.store.select(map_time_s, budget, self.policy.max_age_ms, newest_grace=grace)
         if sel.directions.shape[0] == 0:
             return sel, None, map_time_s
         radiance = sel.radiance

@@ -12,16 +12,25 @@ fairly between nodes (viewpoints) by water-filling: every node gets an equal sha
 node cannot use (it has fewer fresh samples) go to the others. Within a node, lists are taken
 newest first; the last one taken may be cut short. ``exclude_lists`` leaves lists out (the node's
 newest own list when its own map uses that whole frame instead, ``with_own_frame``).
+
+``newest_grace`` (gleam's composition; the thesis's tables leave it off): a node's newest list stays
+fresh for one more of that node's list intervals (its last gap between captures, at most
+``GRACE_MAX_AGES`` max ages). A peer whose updates come slower than the max age (a loaded device:
+0.5-1.5 s against coverage-4's 500 ms) would otherwise be in a receiver's map only now and then,
+and a node that cannot see its marker would flicker between its peers' light and none.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 log = logging.getLogger(__name__)
+
+GRACE_MAX_AGES = 4.0  # a newest list's grace is at most this many max ages
 
 
 class SampleStoreError(ValueError):
@@ -99,6 +108,8 @@ class SampleStore:
         self._lists: dict[tuple[str, int], StoredList] = {}
         self._total = 0
         self.evicted_lists = 0
+        self._newest_capture_s: dict[str, float] = {}  # per node: its newest list's capture time
+        self._interval_s: dict[str, float] = {}  # per node: the last gap between its newest captures
 
     def __len__(self) -> int:
         return len(self._lists)
@@ -163,7 +174,20 @@ class SampleStore:
                            min(max(int(clipped_count), 0), d.shape[0]))
         self._lists[key] = entry
         self._total += entry.count
+        newest = self._newest_capture_s.get(key[0])
+        if newest is None or entry.capture_time_s > newest:
+            if newest is not None:
+                self._interval_s[key[0]] = entry.capture_time_s - newest
+            self._newest_capture_s[key[0]] = entry.capture_time_s
         self._evict()
+
+    def fresh_limit_s(self, node_id: str, capture_time_s: float, max_age_ms: float, newest_grace: bool) -> float:
+        """The age up to which ``node_id``'s list captured at ``capture_time_s`` is fresh (module
+        docstring: ``newest_grace``)."""
+        limit_s = max_age_ms / 1000.0
+        if newest_grace and capture_time_s >= self._newest_capture_s.get(node_id, math.inf):
+            limit_s += min(self._interval_s.get(node_id, 0.0), GRACE_MAX_AGES * limit_s)
+        return limit_s
 
     def _evict(self) -> None:
         if self._total <= self.max_total_samples:
@@ -180,6 +204,8 @@ class SampleStore:
         keys = [k for k in self._lists if k[0] == node_id]
         for k in keys:
             self._total -= self._lists.pop(k).count
+        self._newest_capture_s.pop(node_id, None)
+        self._interval_s.pop(node_id, None)
         return len(keys)
 
     def lists_seen_from(self, node_id: str, viewpoint, centre_m, within_deg: float) -> set[tuple[str, int]]:
@@ -197,22 +223,23 @@ class SampleStore:
                     out.add(key)
         return out
 
-    def purge(self, now_s: float, max_age_ms: float) -> int:
-        """Drop lists older than max_age_ms at now_s; returns how many were dropped."""
-        limit_s = max_age_ms / 1000.0
-        keys = [k for k, s in self._lists.items() if now_s - s.capture_time_s > limit_s]
+    def purge(self, now_s: float, max_age_ms: float, newest_grace: bool = False) -> int:
+        """Drop lists older than max_age_ms at now_s (see ``newest_grace``); returns how many were dropped."""
+        keys = [k for k, s in self._lists.items()
+                if now_s - s.capture_time_s > self.fresh_limit_s(s.node_id, s.capture_time_s, max_age_ms, newest_grace)]
         for k in keys:
             self._total -= self._lists.pop(k).count
         return len(keys)
 
     def select(self, now_s: float, max_samples: int, max_age_ms: float,
-               exclude_lists: frozenset[tuple[str, int]] | set[tuple[str, int]] = frozenset()) -> Selection:
+               exclude_lists: frozenset[tuple[str, int]] | set[tuple[str, int]] = frozenset(),
+               newest_grace: bool = False) -> Selection:
         """Samples for the next composition: fresh lists only, newest first, fair between nodes."""
         if max_samples < 0:
             raise SampleStoreError(f"SampleStore.select: max_samples must be >= 0, got {max_samples}")
-        limit_s = max_age_ms / 1000.0
         by_node: dict[str, list[StoredList]] = {}
         for entry in self.lists():  # newest first
+            limit_s = self.fresh_limit_s(entry.node_id, entry.capture_time_s, max_age_ms, newest_grace)
             if now_s - entry.capture_time_s <= limit_s and entry.count > 0 \
                     and (entry.node_id, entry.sequence) not in exclude_lists:
                 by_node.setdefault(entry.node_id, []).append(entry)

@@ -45,7 +45,7 @@ def test_the_blind_node_adopts_the_rooms_colours_and_maps_as_well_as_the_others(
 
 def test_when_a_peer_leaves_the_blind_node_goes_on_with_the_other(room):
     room.remove("node-2")
-    room.run(3)  # node-2's lists age out (500 ms) and its reports go with it
+    room.run(4)  # node-2's lists age out (500 ms + one 200 ms interval) and its reports go with it
     blind = room.nodes["node-1"]
     assert blind._selection.node_ids == ("node-0",)
     assert blind.gains.room_dict()["log_gain"] == {"node-0": [0.0, 0.0, 0.0]}  # node-0's camera is the room now

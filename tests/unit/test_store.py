@@ -183,3 +183,21 @@ def test_clipped_samples_stay_marked_through_select_and_the_own_frame():
     assert SampleStore().select(0.0, 5, 1000).clipped is None and st_.select(0.0, 4, 1000).clipped is None
     own = with_own_frame(sel, "a", d[:2], np.ones((2, 3), np.float32), 0.0, clipped=np.array([True, False]))
     np.testing.assert_array_equal(own.clipped, [True, False] + [False] * 4 + [False] * 7 + [True] * 3)
+
+
+def test_a_slow_peers_newest_list_stays_fresh_for_one_more_of_its_intervals():
+    s = SampleStore()
+    _add(s, "slow", 1, 10.0, 10, value=1.0)
+    _add(s, "slow", 2, 11.2, 10, value=2.0)  # a loaded device: 1.2 s between lists, max age 0.5 s
+    _add(s, "fast", 1, 12.0, 10, value=3.0)
+    # The thesis's max age alone: at 12.3 neither of slow's lists counts any more.
+    assert s.select(now_s=12.3, max_samples=100, max_age_ms=500).node_ids == ("fast",)
+    # With the grace its newest (0.5 + 1.2 s) does, its older list does not.
+    sel = s.select(now_s=12.3, max_samples=100, max_age_ms=500, newest_grace=True)
+    assert sel.per_node_samples == {"fast": 10, "slow": 10} and set(sel.radiance[:, 0]) == {2.0, 3.0}
+    assert s.select(now_s=12.95, max_samples=100, max_age_ms=500, newest_grace=True).node_ids == ()
+    # A gap longer than GRACE_MAX_AGES max ages gives no more than that.
+    _add(s, "slow", 3, 30.0, 10, value=4.0)
+    assert s.fresh_limit_s("slow", 30.0, 500, True) == pytest.approx(0.5 + 4 * 0.5)
+    assert s.purge(now_s=32.4, max_age_ms=500, newest_grace=True) == 3  # all but slow's newest
+    assert s.purge(now_s=32.6, max_age_ms=500, newest_grace=True) == 1
