@@ -576,6 +576,9 @@ class NodeRuntime:
         if self.link is not None:
             link_task = asyncio.create_task(self.link.run(), name="gleam-hostlink")
             link_task.add_done_callback(self._on_link_done)
+        if cfg.quality and self.scene is not None and cfg.out_dir is not None and not cfg.once:
+            warm = self._io_worker.submit(self._warm_quality)
+            warm.add_done_callback(lambda f: f.cancelled() or f.exception())  # a failure shows in the first score
         self._started_unix_s = time.time()
         self._started_mono_s = time.monotonic()
         where = f"host {self.link.endpoint}" if self.link else "standalone"
@@ -1125,6 +1128,26 @@ class NodeRuntime:
                     "exposure: their light is a lower bound (cubemap.npz clipped_mask, light.json lower_bound)",
                     c["clipped_texels"], 100 * c["clipped_solid_angle_fraction"], 100 * c["clipped_energy_fraction"])
 
+    def _reference_of_truth(self, scene_time_s: float, truth_gain) -> Any:
+        """SH9, light and bright share of the truth from the environment at full resolution (once per
+        environment state and scale: the procedural room's lamp may switch off)."""
+        from gleam_node.outputs import metrics
+
+        full = self.scene.environment_faces(scene_time_s)
+        key = (id(full), None if truth_gain is None else tuple(np.round(np.asarray(truth_gain, float), 6)))
+        if self._truth_reference is None or self._truth_reference[0] != key:
+            self._truth_reference = (key, metrics.truth_reference(full, truth_gain))
+        return self._truth_reference[1]
+
+    def _warm_quality(self) -> None:
+        """The first score's one-time work (the environment at full resolution, its reference, the
+        coverage metric's neighbour table: ~1 s), done on the outputs thread before any write, so
+        no write and no stop waits behind it."""
+        from gleam_node.outputs import metrics
+
+        self._reference_of_truth(0.0, self._truth_gain)
+        metrics.coverage(np.array([[0.0, 0.0, 1.0]], np.float32))
+
     def _compute_quality(self, snap: _Snapshot) -> dict[str, Any] | None:
         from gleam_node.outputs import metrics
 
@@ -1142,14 +1165,8 @@ class NodeRuntime:
             truth_gain, reference = (scale, "room") if scale is not None else (truth_gain, "own camera (room unknown)")
         if truth_gain is not None:
             truth = truth * truth_gain
-        # SH9, light and bright share of the truth from the environment at full resolution (once per
-        # environment state and scale: the procedural room's lamp may switch off).
-        full = self.scene.environment_faces(snap.scene_time_s)
-        key = (id(full), None if truth_gain is None else tuple(np.round(np.asarray(truth_gain, float), 6)))
-        if self._truth_reference is None or self._truth_reference[0] != key:
-            self._truth_reference = (key, metrics.truth_reference(full, truth_gain))
         q = metrics.compare(metrics.resample_faces(snap.result.faces, size), truth, sel.directions,
-                            reference=self._truth_reference[1])
+                            reference=self._reference_of_truth(snap.scene_time_s, truth_gain))
         out = {k: _jsonable(v) for k, v in dict(q).items()}
         # Coverage of this node's own samples in the same map: what it would cover alone.
         start = 0
