@@ -166,7 +166,6 @@ def mesh_causes_table() -> None:
 
 def cost_table(repeats: int = 15) -> None:
     """What the changes cost per update, interleaved A/B in this process (medians, ms)."""
-    import statistics
 
     from gleam_node.capture.camera import open_camera
     from gleam_node.mapping.compose import compose_cubemap, compose_views

@@ -73,7 +73,6 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--repeats", type=int, default=200)
     args = p.parse_args(argv)
-    rows = []
     cases = []
     for n in (2, 16, 128):
         relay = _relay(n)

@@ -279,7 +279,7 @@ def main(argv=None) -> int:
         "# gleam benchmark results",
         "",
         f"Written by `python3 bench/run_all.py{' --quick' if args.quick else ''}` on "
-        f"{datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC: {platform.machine()}, "
+        f"{datetime.datetime.now(datetime.UTC):%Y-%m-%d %H:%M} UTC: {platform.machine()}, "
         f"{os.cpu_count()} cores, Python {platform.python_version()}, numpy {numpy.__version__}, "
         f"numba {numba.__version__}, libzmq {zmq.zmq_version()}. The thesis's figures are from an Nvidia "
         f"Shield K1 tablet (Unity, C#); ours are from this machine, so compare shapes and ratios, not "

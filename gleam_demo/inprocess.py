@@ -31,7 +31,7 @@ class Room:
     def __init__(self) -> None:
         self.inbox: dict[str, list] = {}
 
-    def join(self, node_id: str) -> "Link":
+    def join(self, node_id: str) -> Link:
         self.inbox[node_id] = []
         return Link(node_id, self)
 

@@ -354,7 +354,7 @@ class Relay:
             stats = self._node_stats[node_id] = NodeStats()
             # Bounded memory: forget the oldest departed nodes first.
             while len(self._node_stats) > 2 * self.config.max_nodes:
-                for key, old in self._node_stats.items():
+                for key in self._node_stats:
                     if key not in self._by_id:
                         del self._node_stats[key]
                         break

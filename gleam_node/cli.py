@@ -43,7 +43,7 @@ cameras, ``quality`` against the scene's ground truth (``psnr_log_db`` is the PS
 ``psnr_linear_db`` is ruled by the sun's few texels); with ``--ball``, ``ball`` (the circle x, y, r
 in pixels, its mirror-ball score and the score's parts, how it was found, orthographic or not).
 
-``--camera synthetic[:k=v,...]`` renders gleam_node.synthetic's scene (options in the README and in
+``--camera synthetic[:k=v,...]`` renders gleam_node.synthetic's scene (options in docs/demo.md and in
 gleam_node.capture.camera); with ``--target FILE`` it draws that target's marker and object.
 """
 

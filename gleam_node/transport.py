@@ -314,7 +314,7 @@ class HostLink:
         self._received_event.clear()
         try:
             await asyncio.wait_for(self._received_event.wait(), timeout_s)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             return bool(self._received)
         return True
 
@@ -371,7 +371,7 @@ class HostLink:
         if self._running:
             try:
                 await asyncio.wait_for(self._done.wait(), 2.0)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 log.warning("%s: run() did not stop within 2 s of close()", self.node_id)
         else:
             self._close_socket()

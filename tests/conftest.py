@@ -19,6 +19,10 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.unit)
         elif "integration" in parts:
             item.add_marker(pytest.mark.integration)
+        # Every test that reads the real data is marked, so `-m realdata` / `-m "not realdata"` select
+        # exactly those (docs/development.md lists them).
+        if "shared_data" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.realdata)
 
 
 @pytest.fixture(scope="session")

@@ -38,7 +38,6 @@ import os
 import pathlib
 import threading
 import time
-from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -46,8 +45,7 @@ import numpy as np
 from gleam_node.capture.exr import ExrError, imread_unchanged
 from gleam_node.capture.photo_formats import (HEIF_SUFFIXES, JPEG_SUFFIXES, RAW_SUFFIXES, PhotoFormatError, imread_jpeg,
                                               read_heif, read_raw)
-from gleam_node.capture.frame import (SATURATED_LEVEL_8BIT, CameraDisconnected, CameraError, CameraSource, Frame,
-                                      frame_from_bgr8, frame_from_decoded, frame_from_rgb8, srgb8_to_linear)
+from gleam_node.capture.frame import CameraDisconnected, CameraError, CameraSource, Frame, frame_from_decoded
 
 log = logging.getLogger(__name__)
 

@@ -706,7 +706,7 @@ def compose_views(directions: np.ndarray, radiance: np.ndarray, view_sizes, *, f
         raise ComposeInputError(f"compose_views: clipped must be ({n},), got {clip.shape}")
     blocks = []
     starts = np.r_[0, np.cumsum(sizes)]
-    for v, size in enumerate(sizes):
+    for v in range(len(sizes)):
         pick = slice(starts[v], starts[v + 1])
         wv, sv = w[pick], sharp[pick]
         # The view's mean (per set), times its evidence: the same shares without the weights (the

@@ -39,7 +39,7 @@ import logging
 import os
 import pathlib
 import tempfile
-from typing import Callable
+from collections.abc import Callable
 
 import cv2
 import numpy as np

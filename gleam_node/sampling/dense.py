@@ -38,7 +38,7 @@ import numpy as np
 
 from gleam_node.capture.intrinsics import Intrinsics
 
-_JACOBIANS: "weakref.WeakKeyDictionary[Intrinsics, np.ndarray]" = weakref.WeakKeyDictionary()
+_JACOBIANS: weakref.WeakKeyDictionary[Intrinsics, np.ndarray] = weakref.WeakKeyDictionary()
 _JACOBIANS_LOCK = threading.Lock()
 
 
@@ -188,7 +188,7 @@ def sphere_dense_reference(image, saturated, rot, centre_cam, radius, intr: Intr
         r1 = min(r0 + block_rows, ny)
 
         def rows_of(a):
-            return a if a is None or a.shape[0] == 1 else a[r0:r1]
+            return a if a is None or a.shape[0] == 1 else a[r0:r1]  # noqa: B023 - called in this iteration only
 
         out = _dense_block(rows_of(u_g), rows_of(v_g), rows_of(du_g), rows_of(dv_g), rows_of(j_g), c, cc,
                            radius, consts, nx)

@@ -49,15 +49,17 @@ class Samples:
     pixels: np.ndarray | None = None
     solid_angle_sr: np.ndarray | None = None
     pitch: int = 1
-    resample: Callable[[int, int | None], "Samples"] | None = field(default=None, repr=False)
+    resample: Callable[[int, int | None], Samples] | None = field(default=None, repr=False)
     weight: np.ndarray | None = None
     bright: np.ndarray | None = None
     clipped: np.ndarray | None = None
 
-    def subset(self, idx: np.ndarray, weight: np.ndarray | None = None, bright: np.ndarray | None = None) -> "Samples":
+    def subset(self, idx: np.ndarray, weight: np.ndarray | None = None, bright: np.ndarray | None = None) -> Samples:
         """These samples at indices ``idx`` (in that order); the rejection counts stay the frame's.
         ``weight`` / ``bright`` (len(idx),): the subset's own, instead of the picked ones."""
-        pick = (lambda a: None if a is None else a[idx])
+        def pick(a):
+            return None if a is None else a[idx]
+
         return Samples(self.directions[idx], self.radiance[idx], self.capture_time_s, self.viewpoint,
                        self.view_direction, self.rejected, pick(self.pixels), pick(self.solid_angle_sr), self.pitch,
                        weight=pick(self.weight) if weight is None else weight,
@@ -67,7 +69,7 @@ class Samples:
     def clipped_count(self) -> int:
         return 0 if self.clipped is None else int(np.count_nonzero(self.clipped))
 
-    def clipped_last(self) -> "Samples":
+    def clipped_last(self) -> Samples:
         """These samples with the clipped ones last (each part in its order): the layout of a sent
         list (``SampleList.clipped_count``: its last samples; ``sample_lists.list_message`` keeps a
         tail last through its runs)."""

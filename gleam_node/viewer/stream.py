@@ -3,7 +3,7 @@
 A client of ``GET /ws`` receives, for every composed map, a text message (:func:`map_header`,
 ``"type": "map"``) followed by a binary message: the faces as little-endian IEEE float16, C order,
 shape (6, R, R, 3), faces +X −X +Y −Y +Z −Z, rows down and columns right (the OpenGL cube-map
-table, README "Frames and the cube-map convention"), linear RGB radiance in the header's ``frame``.
+table, docs/outputs.md "Frames and the cube-map convention"), linear RGB radiance in the header's ``frame``.
 Values above float16's largest finite value (65504) are clipped to it. On connecting a client first
 gets a ``"type": "hello"`` text message; clients should ignore types they do not know.
 """

@@ -75,7 +75,7 @@ class Proc:
         except subprocess.TimeoutExpired:
             self.popen.kill()
             self.popen.wait(timeout=10)
-            raise AssertionError(f"{self.name} did not exit within {timeout_s} s of signal {sig}\n{self.stderr_tail()}")
+            raise AssertionError(f"{self.name} did not exit within {timeout_s} s of signal {sig}\n{self.stderr_tail()}") from None
         assert rc == expect_rc, f"{self.name} exited {rc}, expected {expect_rc}\n{self.stderr_tail()}"
         return rc
 

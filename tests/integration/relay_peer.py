@@ -136,7 +136,7 @@ async def _publish(args, link: HostLink, rec: Recorder, stop: asyncio.Event) -> 
             next_s = time.monotonic()
         try:
             await asyncio.wait_for(stop.wait(), max(0.0, delay_s))
-        except asyncio.TimeoutError:
+        except TimeoutError:
             pass
 
 
@@ -156,7 +156,7 @@ async def _write(args, rec: Recorder, stop: asyncio.Event) -> None:
         _write_json_atomic(out, rec.snapshot())
         try:
             await asyncio.wait_for(stop.wait(), args.write_interval_s)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             pass
 
 

@@ -38,7 +38,7 @@ def _scene(env_path, w, h, f35, circle, seed):
 def photo(shared_data, tmp_path_factory):
     """A 1200x800 JPEG (28 mm equivalent in its EXIF) of a chrome ball in a cluttered St. Peter's."""
     f35 = 28.0
-    # (With clutter seed 7 the finder takes a ring drawn over the bricks for the ball: see README, Known limits.)
+    # (With clutter seed 7 the finder takes a ring drawn over the bricks for the ball: see docs/limits.md.)
     faces, image, centre, truth = _scene(shared_data / "probes" / "stpeters_cross.hdr", 1200, 800, f35,
                                          (840.0, 300.0, 62.0), seed=9)
     exposure = 0.18 / float(np.median(image))

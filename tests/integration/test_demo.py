@@ -45,7 +45,7 @@ def finish(proc: subprocess.Popen, tmp_path: Path, timeout_s: float) -> tuple[in
     except subprocess.TimeoutExpired:
         proc.kill()
         proc.wait(timeout=10)
-        raise AssertionError(f"gleam-demo did not finish within {timeout_s} s:\n" + (tmp_path / "demo.log").read_text())
+        raise AssertionError(f"gleam-demo did not finish within {timeout_s} s:\n" + (tmp_path / "demo.log").read_text()) from None
     return code, (tmp_path / "demo.log").read_text(errors="replace")
 
 

@@ -61,7 +61,7 @@ def test_a_flood_of_maximal_lists_leaves_honest_nodes_their_rate_and_their_memor
               "host_rss_mb(before, after)": (round(host_rss_before, 1), round(host_rss_after, 1))}
     print(json.dumps(report), file=sys.stderr)
     assert flood_report["bytes_sent"] > 20e6, report  # it really was a flood (> 5 MB/s)
-    for sender, (normal, during) in rates.items():
+    for normal, during in rates.values():
         assert normal > 1.0 and during >= 0.6 * normal, report
     for k in honest:
         assert rss_after[k] <= 1.2 * rss_before[k], report

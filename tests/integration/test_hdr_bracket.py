@@ -37,7 +37,7 @@ def grace_bracket(shared_data, tmp_path_factory):
     return out, cam.scene.ground_truth_cubemap(64)
 
 
-# A still photo: take every pixel of the ball (not a live node's 800-sample list): the README's example file.
+# A still photo: take every pixel of the ball (not a live node's 800-sample list): docs/hdr.md's example file.
 STILL_POLICY = pathlib.Path(__file__).resolve().parents[2] / "gleam_node" / "examples" / "policy-still.toml"
 
 

@@ -21,8 +21,8 @@ HEAVY = ("numba", "llvmlite", "zmq", "PIL", "scipy", "trimesh")
 # were ever imported (sys.modules keeps every module imported).
 _PROBE = ("import atexit, json, runpy, sys\n"
           "out, sys.argv = sys.argv[1], ['gleam-node'] + sys.argv[2:]\n"
-          "atexit.register(lambda: open(out, 'w').write(json.dumps([m for m in {heavy!r} if m in sys.modules])))\n"
-          "runpy.run_module('gleam_node.cli', run_name='__main__')\n").format(heavy=HEAVY)
+          f"atexit.register(lambda: open(out, 'w').write(json.dumps([m for m in {HEAVY!r} if m in sys.modules])))\n"
+          "runpy.run_module('gleam_node.cli', run_name='__main__')\n")
 
 
 @pytest.fixture(scope="module")

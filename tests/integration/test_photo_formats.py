@@ -146,7 +146,7 @@ def test_a_photo_without_a_clear_ball_lists_three_choices_and_draws_them(shared_
     intr = intrinsics_from_fov(60.0, W, H)
     faces = ballphoto.camera_faces(load_environment(shared_data / "probes" / "grace_cross.hdr", 128))
     # No ball, only clutter. (With clutter seeds 4 and 5 the finder takes a matte ball or a disc for a
-    # chrome ball with a confident score: see README, Known limits.)
+    # chrome ball with a confident score: see docs/limits.md.)
     image = ballphoto.add_clutter(ballphoto.background(faces, intr), (400, 250, 45), seed=6)
     path = tmp_path / "room.jpg"
     Image.fromarray(ballphoto.to_srgb8(image, 0.18 / float(np.median(image)))).save(

@@ -279,16 +279,16 @@ def test_garbage_of_every_kind_is_counted_and_relaying_stays_correct(procs):
             send(mallory, _valid_list("a", 10_000 + i), "spoofed_id")
         for i in range(50):
             send(mallory, _valid_list("mallory", i, target="other-rig"), "wrong_target")
-        for i in range(50):
+        for _ in range(50):
             send(mallory, encode_message(Hello(node_id="b", target_id=TARGET)), "spoofed_hello")
         # Senders that never joined.
         ghost = dealer(b"ghost")
         for i in range(100):
             send(ghost, _valid_list("ghost", i), "not_joined")
-        for i in range(50):
+        for _ in range(50):
             send(ghost, encode_message(Heartbeat(node_id="ghost", target_id=TARGET, sent_time_ms=1)), "not_joined")
         # Host-only messages from a node, and a wrong topic frame.
-        for i in range(50):
+        for _ in range(50):
             fake = PeerLeft(target_id=TARGET, node_id="a", host_epoch="forged", reason="timeout")
             send(mallory, encode_message(fake), "host_only_type")
         for i in range(25):
@@ -324,7 +324,7 @@ def test_garbage_of_every_kind_is_counted_and_relaying_stays_correct(procs):
     assert rejects.get("not_joined", 0) == sent["not_joined"]
     assert rejects.get("topic_mismatch", 0) >= sent["topic_mismatch"]
     assert rejects.get("bad_msgpack", 0) >= sent["bad_msgpack"]
-    for out, me, other in ((a_out, "a", "b"), (b_out, "b", "a")):
+    for out, _me, other in ((a_out, "a", "b"), (b_out, "b", "a")):
         rec = procs_json(out)
         # Only the real peer's lists ever arrived, intact; nothing from mallory, ghost or "a" spoofed.
         assert set(rec["received"]) == {other}, rec["received"].keys()

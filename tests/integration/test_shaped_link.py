@@ -60,7 +60,7 @@ def test_hostlink_uplink_cap_holds_64kBps_within_5_percent_over_10_s(procs):
                 seq += 1
                 try:
                     await asyncio.wait_for(stop.wait(), 1.0 / 16.0)
-                except asyncio.TimeoutError:
+                except TimeoutError:
                     pass
 
         pub_task = asyncio.create_task(publish())

@@ -343,7 +343,7 @@ def _maps_until_file_matches(node, timeout_s: float = 30.0):
     raise AssertionError(f"no /ws map had the time of cubemap.npz within {timeout_s} s\n{node['proc'].tail()}")
 
 
-# ------------------------------------------------------------------ the README's three.js example
+# ------------------------------------------------------------------ the docs' three.js example
 
 PROBE_PAGE = """<!doctype html><html><body><canvas id="c" width="64" height="64"></canvas>
 <script type="module">
@@ -369,7 +369,7 @@ window.result = out;
 
 @pytest.mark.timeout(60)
 def test_readme_threejs_example_puts_every_direction_where_it_belongs():
-    """The README's toCubeTexture, run in Chromium on a map whose colour is its direction
+    """docs/outputs.md's toCubeTexture, run in Chromium on a map whose colour is its direction
     (r, g, b) = max(d, 0) in the y-up frame: three.js's background, looked at along d, shows it."""
     exe = _chromium()
     if exe is None:
@@ -380,9 +380,9 @@ def test_readme_threejs_example_puts_every_direction_where_it_belongs():
     from gleam_node.viewer.server import STATIC_DIR
     from gleam_node.viewer.stream import faces_float16_bytes
 
-    readme = (ROOT / "README.md").read_text(encoding="utf-8")
-    m = re.search(r"^function toCubeTexture\(.*?^}\n", readme, re.S | re.M)
-    assert m, "README.md has no toCubeTexture example"
+    page_text = (ROOT / "docs" / "outputs.md").read_text(encoding="utf-8")
+    m = re.search(r"^function toCubeTexture\(.*?^}\n", page_text, re.S | re.M)
+    assert m, "docs/outputs.md has no toCubeTexture example"
     r = 16
     d = cubemap.face_texel_directions(r)
     faces = np.maximum(d / np.linalg.norm(d, axis=-1, keepdims=True), 0.0).astype(np.float32)

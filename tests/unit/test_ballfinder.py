@@ -169,7 +169,7 @@ def test_no_samples_reasons_name_the_cause():
 
 
 BALL_PHOTOS = "ball_photos"
-# What the finder does on each real photo (README, Results): finds it right, or refuses with the
+# What the finder does on each real photo (docs/results.md): finds it right, or refuses with the
 # ball as its first choice (the over-exposed tripod frame's washed-out ball scores too weak).
 REFUSED_WITH_THE_BALL_FIRST = {"bgl_backyard_1-4s_full.jpg"}
 # The dark tripod frame: the top of the rim is as dark as the post behind it and the sky's reflection

@@ -9,7 +9,6 @@ import signal
 import threading
 
 import cv2
-import numpy as np
 import pytest
 from PIL import Image
 

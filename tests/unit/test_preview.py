@@ -123,7 +123,8 @@ def test_comparison_sheet_has_one_band_per_row_and_survives_png():
     header_h, pad = 56, 8
     assert sheet.shape[0] == header_h + 3 * (tile + pad) + pad
     x0 = 200 + pad
-    band = lambda k: sheet[header_h + k * (tile + pad) : header_h + k * (tile + pad) + tile, x0 : x0 + 2 * tile]
+    def band(k):
+        return sheet[header_h + k * (tile + pad) : header_h + k * (tile + pad) + tile, x0 : x0 + 2 * tile]
     # Same exposure for every row: the 10x darker estimate is visibly darker than the truth.
     assert band(0).mean() > band(1).mean() + 30
     # The equirect's centre column is +x (red) in the truth row.
@@ -133,7 +134,8 @@ def test_comparison_sheet_has_one_band_per_row_and_survives_png():
     assert band(2).mean() < 60
     # Error column: empty for the reference, bright for the 10x darker estimate (|ln 0.1| = 2.3).
     xe = x0 + 4 * tile + 3 * pad
-    error = lambda k: sheet[header_h + k * (tile + pad) : header_h + k * (tile + pad) + tile, xe : xe + 2 * tile]
+    def error(k):
+        return sheet[header_h + k * (tile + pad) : header_h + k * (tile + pad) + tile, xe : xe + 2 * tile]
     assert np.all(error(0) == 32)
     assert error(1).mean() > 150
     decoded = cv2.cvtColor(cv2.imdecode(np.frombuffer(preview.encode_png(sheet), np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)

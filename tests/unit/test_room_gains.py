@@ -119,7 +119,7 @@ def test_three_nodes_converge_on_one_solution_and_a_node_without_a_view_adopts_i
     for seq in range(1, 6):
         rounds = _exchange(gains, views, present, seq)
     solutions = {n: pg.room(present, cameras=cams) for n, pg in gains.items()}
-    for n, sol in solutions.items():  # every node, the blind one too, holds the same solution
+    for _n, sol in solutions.items():  # every node, the blind one too, holds the same solution
         for cam in cams:
             np.testing.assert_allclose(sol.log_gain[cam], solutions["n0"].log_gain[cam], atol=2e-3)
     geomean = np.exp(np.mean(np.log(list(cams.values())), axis=0))

@@ -119,7 +119,7 @@ def test_selection_invariants(lists, budget, now, max_age_ms):
     assert sum(sel.per_node_samples.values()) == sel.sample_count
     # Fairness: a node gets less than another only if it has nothing more to give.
     for a, na in sel.per_node_samples.items():
-        for b, nb in sel.per_node_samples.items():
+        for _b, nb in sel.per_node_samples.items():
             if na < nb - 1:
                 assert na == fresh[a]
 

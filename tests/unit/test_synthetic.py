@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from gleam_node.mapping import cubemap
-from gleam_node.capture.camera import frame_from_rgb8
+from gleam_node.capture.frame import frame_from_rgb8
 from gleam_node.mapping.envmaps import load_environment
 from gleam_node.capture.intrinsics import Intrinsics
 from gleam_node.sampling.frame import sample_frame

@@ -139,7 +139,7 @@ const pano = document.getElementById("pano");
 const pctx = pano.getContext("2d");
 const panoImage = pctx.createImageData(pano.width, pano.height);
 let panoIndex = null, panoKey = "";
-// Texel index (face * R * R + row * R + col) of every panorama pixel: README's equirect layout in
+// Texel index (face * R * R + row * R + col) of every panorama pixel: docs/outputs.md's equirect layout in
 // the target frame (row 0 up = +z, +x at the centre column), looked up by the OpenGL table.
 function panoLookup(r, frame) {
   const key = `${r}/${frame}`;
