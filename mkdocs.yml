@@ -11,6 +11,8 @@ theme:
   name: readthedocs
   highlightjs: false
   navigation_depth: 3
+extra_css:
+  - css/extra.css
 markdown_extensions:
   - toc:
       permalink: true

@@ -30,6 +30,34 @@ def included_page_text(repository_root: Path, source_path: str) -> str:
     return title + note + body
 
 
+_LIST_ITEM = re.compile(r"(?:[-*+]|\d+\.) ")
+
+
+def separate_lists(markdown: str) -> str:
+    """A blank line before every list that follows a paragraph line directly.
+
+    GitHub starts a list there; Python-Markdown (MkDocs) reads the items as more of the paragraph.
+    The pages are written for both, so the site gets the blank line GitHub does without. Code
+    fences are left alone, and so are lines that continue a list item.
+    """
+    out: list[str] = []
+    in_fence = in_list = False
+    previous_blank = True
+    for line in markdown.splitlines(keepends=True):
+        if line.lstrip().startswith(("```", "~~~")):
+            in_fence = not in_fence
+        elif not in_fence:
+            if _LIST_ITEM.match(line):
+                if not previous_blank and not in_list:
+                    out.append("\n")
+                in_list = True
+            elif line.strip() and previous_blank and len(line) - len(line.lstrip()) < 4:
+                in_list = False  # after a blank line Python-Markdown continues an item only at 4 spaces
+        previous_blank = not line.strip()
+        out.append(line)
+    return "".join(out)
+
+
 def remote_assets(html: str) -> list[str]:
     """Scripts, stylesheets and images that a page would load from another host."""
     return _REMOTE_ASSET.findall(html)
@@ -42,6 +70,10 @@ def on_files(files, config):
     for page, source_path in INCLUDED_PAGES.items():
         files.append(File.generated(config, page, content=included_page_text(repository_root, source_path)))
     return files
+
+
+def on_page_markdown(markdown, page, config, files):
+    return separate_lists(markdown)
 
 
 def on_post_page(output, page, config):

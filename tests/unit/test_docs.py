@@ -54,3 +54,13 @@ def test_remote_scripts_stylesheets_and_images_are_found_and_local_ones_and_link
     assert len(hooks.remote_assets(html + '<img alt="x" src="https://example.org/x.png">')) == 1
     assert len(hooks.remote_assets(html + '<script src="https://cdnjs.cloudflare.com/hl.js"></script>')) == 1
     assert len(hooks.remote_assets(html + "<LINK REL=stylesheet HREF='//fonts.example.com/a.css'>")) == 1
+
+
+def test_a_list_right_after_a_paragraph_gets_the_blank_line_python_markdown_needs():
+    hooks = _hooks()
+    text = "Relay.\n- one\n- two\n  more of two\n\n```\ntext\n- not an item\n```\n"
+    assert hooks.separate_lists(text) == "Relay.\n\n- one\n- two\n  more of two\n\n```\ntext\n- not an item\n```\n"
+    # An item after a paragraph that a blank line and less than 4 spaces took out of the list.
+    assert hooks.separate_lists("- a\n\n  para\n- b\n") == "- a\n\n  para\n\n- b\n"
+    already = "Para.\n\n- a\n- b\n"
+    assert hooks.separate_lists(already) == already
