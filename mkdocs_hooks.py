@@ -19,7 +19,9 @@ INCLUDED_PAGES = {
     "bench-results.md": "bench/RESULTS.md",
 }
 
-_REMOTE_ASSET = re.compile(r"<(?:script|link|img|iframe|source)\b[^>]*\b(?:src|href)=[\"'](?:https?:)?//[^\"']*", re.IGNORECASE)
+_REMOTE_ASSET = re.compile(
+    r"<(?:script|link|img|iframe|source)\b[^>]*\b(?:src|href)=[\"'](?:https?:)?//[^\"']*", re.IGNORECASE
+)
 
 
 def included_page_text(repository_root: Path, source_path: str) -> str:

@@ -81,15 +81,23 @@ def main(argv=None) -> int:
         ref = _median_ms(lambda: compose.compose_cubemap_reference(d, rad, **kw), max(3, args.repeats // 5))
         ratios.append(ref / fast)
         thesis = THESIS_MS[n] if (face_size, radius, mode) == (64, 2, "thesis") else ""
-        print(f"| {mode} | {n} | {face_size}² | {radius} | {fast:.2f} | {ref:.1f} | {ref / fast:.0f}× | "
-              f"{1e3 * fast / n:.3f} | {thesis} |")
-    print(f"\nnumba speed-up over the numpy reference: median {statistics.median(ratios):.1f}×, "
-          f"smallest {min(ratios):.1f}× (single runs on a shared machine swing by 2×)")
+        print(
+            f"| {mode} | {n} | {face_size}² | {radius} | {fast:.2f} | {ref:.1f} | {ref / fast:.0f}× | "
+            f"{1e3 * fast / n:.3f} | {thesis} |"
+        )
+    print(
+        f"\nnumba speed-up over the numpy reference: median {statistics.median(ratios):.1f}×, "
+        f"smallest {min(ratios):.1f}× (single runs on a shared machine swing by 2×)"
+    )
     # The fixed part: hole filling of (nearly) the whole cube, what one sample costs.
     for mode in compose.MODES:
         for face_size in (64, 128):
-            one = _median_ms(lambda: compose.compose_cubemap(np.array([[0.0, 0.0, 1.0]]), np.ones((1, 3), np.float32),
-                                                             face_size=face_size, mode=mode), args.repeats)
+            one = _median_ms(
+                lambda: compose.compose_cubemap(
+                    np.array([[0.0, 0.0, 1.0]]), np.ones((1, 3), np.float32), face_size=face_size, mode=mode
+                ),
+                args.repeats,
+            )
             print(f"Fixed cost, {mode} (1 sample, fill of all 6×{face_size}² texels): {one:.2f} ms")
     return 0
 

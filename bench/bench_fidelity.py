@@ -64,28 +64,51 @@ def _ms(fn, repeats=5):
 def own_map(shot, pol):
     """The node's own map from one frame under ``pol``: (ComposeResult, samples used)."""
     if pol.own_map == "frame":
-        s = sample_frame(shot.frame, shot.pose, shot.target, shot.intrinsics, order="image",
-                         max_dense_samples=pol.max_own_frame_samples)
+        s = sample_frame(
+            shot.frame,
+            shot.pose,
+            shot.target,
+            shot.intrinsics,
+            order="image",
+            max_dense_samples=pol.max_own_frame_samples,
+        )
     else:
-        s = sample_frame(shot.frame, shot.pose, shot.target, shot.intrinsics, skip_pixels=pol.skip_pixels,
-                         max_samples=pol.samples_per_list, order=pol.list_order)
-    res = compose.compose_cubemap(s.directions, s.radiance, face_size=pol.face_size, radius_texels=pol.radius_texels,
-                                  mode=pol.composition, solid_angle_sr=s.solid_angle_sr)
+        s = sample_frame(
+            shot.frame,
+            shot.pose,
+            shot.target,
+            shot.intrinsics,
+            skip_pixels=pol.skip_pixels,
+            max_samples=pol.samples_per_list,
+            order=pol.list_order,
+        )
+    res = compose.compose_cubemap(
+        s.directions,
+        s.radiance,
+        face_size=pol.face_size,
+        radius_texels=pol.radius_texels,
+        mode=pol.composition,
+        solid_angle_sr=s.solid_angle_sr,
+    )
     return res, s
 
 
 def one_frame_table(shots) -> list[str]:
-    lines = ["| probe | way | samples | coverage | log-lum corr | SH9 irradiance err | light err ° | ms |",
-             "|---|---|---:|---:|---:|---:|---:|---:|"]
+    lines = [
+        "| probe | way | samples | coverage | log-lum corr | SH9 irradiance err | light err ° | ms |",
+        "|---|---|---:|---:|---:|---:|---:|---:|",
+    ]
     new = get_policy("coverage-4")
     for name, shot in shots:
         truth = shot.truth_faces(new.face_size)
         for label, pol in (("thesis (list, IDW+NN)", new.thesis()), ("gleam (whole frame, mean)", new)):
             ms, (res, s) = _ms(lambda: own_map(shot, pol))
-            lines.append(f"| {name} | {label} | {s.count} | {res.idw_mask.mean():.3f} | "
-                         f"{log_luminance_correlation(res.faces, truth):.3f} | "
-                         f"{metrics.sh9_irradiance_relative_error(res.faces, truth):.3f} | "
-                         f"{metrics.dominant_light_error_deg(res.faces, truth):.2f} | {ms:.1f} |")
+            lines.append(
+                f"| {name} | {label} | {s.count} | {res.idw_mask.mean():.3f} | "
+                f"{log_luminance_correlation(res.faces, truth):.3f} | "
+                f"{metrics.sh9_irradiance_relative_error(res.faces, truth):.3f} | "
+                f"{metrics.dominant_light_error_deg(res.faces, truth):.2f} | {ms:.1f} |"
+            )
     return lines
 
 
@@ -105,16 +128,23 @@ def _lists(shot, n, order, skip, count):
 
 def coverage_table(shot) -> list[str]:
     pol = get_policy("coverage-4")
-    lines = ["| samples per list | list coverage, thesis (centre, skip 2) | list coverage, spread | "
-             "peer map / ball shows, thesis, 1 list | spread, 1 list | thesis, 3 lists | spread, 3 lists |",
-             "|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = [
+        "| samples per list | list coverage, thesis (centre, skip 2) | list coverage, spread | "
+        "peer map / ball shows, thesis, 1 list | spread, 1 list | thesis, 3 lists | spread, 3 lists |",
+        "|---:|---:|---:|---:|---:|---:|---:|",
+    ]
     for n in LIST_SIZES:
         row = [str(n)]
         peer = []
         for order in ("centre", "spread"):
             lists, dense = _lists(shot, n, order, 2, 3)
-            shown = compose.compose_cubemap(dense.directions, dense.radiance, face_size=pol.face_size,
-                                            radius_texels=pol.radius_texels, solid_angle_sr=dense.solid_angle_sr).idw_mask
+            shown = compose.compose_cubemap(
+                dense.directions,
+                dense.radiance,
+                face_size=pol.face_size,
+                radius_texels=pol.radius_texels,
+                solid_angle_sr=dense.solid_angle_sr,
+            ).idw_mask
             row.append(f"{metrics.coverage(lists[0][0]):.3f}")
             mode = "thesis" if order == "centre" else "mean"
             for used in (1, 3):
@@ -122,11 +152,17 @@ def coverage_table(shot) -> list[str]:
                 for k, (d, rad) in enumerate(lists[:used]):
                     store.add("a", k, 0.2 * k, dense.viewpoint, d, rad)
                 sel = store.select(0.2 * (used - 1), store.max_total_samples, pol.max_age_ms)
-                m = compose.compose_cubemap(sel.directions, sel.radiance, face_size=pol.face_size,
-                                            radius_texels=pol.radius_texels, mode=mode).idw_mask
+                m = compose.compose_cubemap(
+                    sel.directions, sel.radiance, face_size=pol.face_size, radius_texels=pol.radius_texels, mode=mode
+                ).idw_mask
                 peer.append(((order, used), (m & shown).sum() / shown.sum()))
         p = dict(peer)
-        row += [f"{p[('centre', 1)]:.3f}", f"{p[('spread', 1)]:.3f}", f"{p[('centre', 3)]:.3f}", f"{p[('spread', 3)]:.3f}"]
+        row += [
+            f"{p[('centre', 1)]:.3f}",
+            f"{p[('spread', 1)]:.3f}",
+            f"{p[('centre', 3)]:.3f}",
+            f"{p[('spread', 3)]:.3f}",
+        ]
         lines.append("| " + " | ".join(row) + " |")
     return lines
 
@@ -146,11 +182,18 @@ def sun_table() -> list[str]:
     shot = render_mirror_ball(env, view_direction=view)
     dirs, w = cubemap.texel_geometry(32)
     near = dirs @ sun_dir >= math.cos(math.radians(12))
-    lines = [f"Sun: {2 * radius_deg:.0f}° disk, {omega:.4f} sr, radiance {sun:g} over a sky of {sky:g}; 32² faces.", "",
-             "| way | sun integral / truth | apparent solid angle / truth | light err ° |", "|---|---:|---:|---:|"]
+    lines = [
+        f"Sun: {2 * radius_deg:.0f}° disk, {omega:.4f} sr, radiance {sun:g} over a sky of {sky:g}; 32² faces.",
+        "",
+        "| way | sun integral / truth | apparent solid angle / truth | light err ° |",
+        "|---|---:|---:|---:|",
+    ]
     new = get_policy("coverage-4")
-    cases = (("thesis (list, IDW+NN)", new.thesis()), ("thesis composition of the whole frame", None),
-             ("gleam (whole frame, mean)", new))
+    cases = (
+        ("thesis (list, IDW+NN)", new.thesis()),
+        ("thesis composition of the whole frame", None),
+        ("gleam (whole frame, mean)", new),
+    )
     for label, pol in cases:
         if pol is None:
             s = sample_frame(shot.frame, shot.pose, shot.target, shot.intrinsics)
@@ -166,8 +209,10 @@ def sun_table() -> list[str]:
 
 
 def dense_speed_table(shots) -> list[str]:
-    lines = ["| probe | ball px | samples | sample_frame ms | compose numba ms | compose numpy ms | speed-up |",
-             "|---|---:|---:|---:|---:|---:|---:|"]
+    lines = [
+        "| probe | ball px | samples | sample_frame ms | compose numba ms | compose numpy ms | speed-up |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
     env = shots[0][2]
     for radius_px in (128, 256, 512):
         shot = render_mirror_ball(env, size_px=2 * radius_px + 16, ball_radius_px=radius_px)
@@ -175,7 +220,9 @@ def dense_speed_table(shots) -> list[str]:
         kw = dict(face_size=64, radius_texels=0, solid_angle_sr=s.solid_angle_sr)
         t_c, _ = _ms(lambda: compose.compose_cubemap(s.directions, s.radiance, **kw), 7)
         t_r, _ = _ms(lambda: compose.compose_cubemap_reference(s.directions, s.radiance, **kw), 2)
-        lines.append(f"| {shots[0][0]} | {radius_px} | {s.count} | {t_s:.1f} | {t_c:.1f} | {t_r:.1f} | {t_r / t_c:.0f}× |")
+        lines.append(
+            f"| {shots[0][0]} | {radius_px} | {s.count} | {t_s:.1f} | {t_c:.1f} | {t_r:.1f} | {t_r / t_c:.0f}× |"
+        )
     return lines
 
 

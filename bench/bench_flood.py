@@ -60,48 +60,124 @@ def main(argv=None) -> int:
     root = args.root.resolve()
     env = dict(os.environ, PYTHONPATH=str(root))
     # The synthetic camera's built-in target (which the peers must share) as that checkout names it.
-    target = subprocess.run([sys.executable, "-c", "from gleam_node.pose.target import SYNTHETIC_TARGET_ID as t; print(t)"],
-                            env=env, cwd=root, capture_output=True, text=True, check=True).stdout.strip()
+    target = subprocess.run(
+        [sys.executable, "-c", "from gleam_node.pose.target import SYNTHETIC_TARGET_ID as t; print(t)"],
+        env=env,
+        cwd=root,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.strip()
     procs: list[subprocess.Popen] = []
     with tempfile.TemporaryDirectory(prefix="gleam-bench-flood-") as tmp:
         tmp = Path(tmp)
 
         def spawn(name, argv, cwd=root, extra_env=None):
             with open(tmp / f"{name}.err", "wb") as err:
-                proc = subprocess.Popen([sys.executable, *argv], cwd=cwd, env=extra_env or env,
-                                        stdout=subprocess.PIPE, stderr=err, text=True)
+                proc = subprocess.Popen(
+                    [sys.executable, *argv],
+                    cwd=cwd,
+                    env=extra_env or env,
+                    stdout=subprocess.PIPE,
+                    stderr=err,
+                    text=True,
+                )
             procs.append(proc)
             return proc
 
         try:
             ready = tmp / "host.ready"
-            host = spawn("host", ["-m", "gleam_host", "--bind", "tcp://127.0.0.1:*", "--ready-file", str(ready),
-                                  "--stats-interval-s", "0", "--log-level", "WARNING"])
+            host = spawn(
+                "host",
+                [
+                    "-m",
+                    "gleam_host",
+                    "--bind",
+                    "tcp://127.0.0.1:*",
+                    "--ready-file",
+                    str(ready),
+                    "--stats-interval-s",
+                    "0",
+                    "--log-level",
+                    "WARNING",
+                ],
+            )
             endpoint = _wait(lambda: ready.exists() and ready.read_text().strip(), 20, "the host")
             peer_script = root / "tests" / "integration" / "relay_peer.py"
             outs = {}
             for name in ("a", "b"):
                 outs[name] = tmp / f"{name}.json"
-                spawn(name, [str(peer_script), "--endpoint", endpoint, "--node-id", name, "--out", str(outs[name]),
-                             "--target", target, "--rate-lists-per-s", "5", "--samples", "800", "--max-age-ms", "2000"])
-            node = spawn("n1", ["-m", "gleam_node.cli", "run", "--camera", "synthetic:width=320,height=240",
-                                "--node-id", "n1", "--host", endpoint, "--no-quality", "--log-level", "WARNING",
-                                "--out", str(tmp / "n1")])
+                spawn(
+                    name,
+                    [
+                        str(peer_script),
+                        "--endpoint",
+                        endpoint,
+                        "--node-id",
+                        name,
+                        "--out",
+                        str(outs[name]),
+                        "--target",
+                        target,
+                        "--rate-lists-per-s",
+                        "5",
+                        "--samples",
+                        "800",
+                        "--max-age-ms",
+                        "2000",
+                    ],
+                )
+            node = spawn(
+                "n1",
+                [
+                    "-m",
+                    "gleam_node.cli",
+                    "run",
+                    "--camera",
+                    "synthetic:width=320,height=240",
+                    "--node-id",
+                    "n1",
+                    "--host",
+                    endpoint,
+                    "--no-quality",
+                    "--log-level",
+                    "WARNING",
+                    "--out",
+                    str(tmp / "n1"),
+                ],
+            )
             pids = {"a": procs[1].pid, "b": procs[2].pid, "n1": node.pid, "host": host.pid}
 
             def count(rec, sender, t0, t1):
                 return sum(1 for e in rec["receive_log"] if e[1] == sender and t0 < e[0] <= t1)
 
-            _wait(lambda: all((r := _read(outs[k])) and all(r["received"].get(s, {}).get("count", 0) >= 5
-                                                             for s in ("a", "b", "n1") if s != k) for k in outs),
-                  60, "every honest node to hear the others")
+            _wait(
+                lambda: all(
+                    (r := _read(outs[k]))
+                    and all(r["received"].get(s, {}).get("count", 0) >= 5 for s in ("a", "b", "n1") if s != k)
+                    for k in outs
+                ),
+                60,
+                "every honest node to hear the others",
+            )
             t0 = time.time()
             time.sleep(args.baseline_s)
             rss = {"before": {k: rss_mb(v) for k, v in pids.items()}}
             t1 = time.time()
-            flood = spawn("flood", [str(HERE / "tests" / "integration" / "flooder.py"), "--endpoint", endpoint,
-                                    "--target", target, "--duration-s", str(args.flood_s)], cwd=HERE,
-                          extra_env=dict(os.environ, PYTHONPATH=str(HERE)))
+            flood = spawn(
+                "flood",
+                [
+                    str(HERE / "tests" / "integration" / "flooder.py"),
+                    "--endpoint",
+                    endpoint,
+                    "--target",
+                    target,
+                    "--duration-s",
+                    str(args.flood_s),
+                ],
+                cwd=HERE,
+                extra_env=dict(os.environ, PYTHONPATH=str(HERE)),
+            )
             peak = {k: 0.0 for k in pids}
             while flood.poll() is None:
                 peak = {k: max(peak[k], rss_mb(v)) for k, v in pids.items()}
@@ -126,8 +202,10 @@ def main(argv=None) -> int:
                     proc.wait(timeout=10)
                 except subprocess.TimeoutExpired:
                     proc.kill()
-    print(f"# bench_flood: root {root}; flood {report.get('lists_sent', 0)} lists of 65,536 samples, "
-          f"{report.get('bytes_sent', 0) / 1e6 / args.flood_s:.0f} MB/s for {args.flood_s:g} s\n")
+    print(
+        f"# bench_flood: root {root}; flood {report.get('lists_sent', 0)} lists of 65,536 samples, "
+        f"{report.get('bytes_sent', 0) / 1e6 / args.flood_s:.0f} MB/s for {args.flood_s:g} s\n"
+    )
     print("| honest sender → receiver | lists/s before (baseline) | during flood | after | during / before |")
     print("|---|---:|---:|---:|---:|")
     # The first 0.5 s of the flood is the flooder's start-up (imports, encoding), not flood.
@@ -140,8 +218,10 @@ def main(argv=None) -> int:
     print("\n| process | RSS before MB | flood peak MB | after MB | after / before |")
     print("|---|---:|---:|---:|---:|")
     for k in pids:
-        print(f"| {k} | {rss['before'][k]:.0f} | {rss['flood peak'][k]:.0f} | {rss['after'][k]:.0f} | "
-              f"{rss['after'][k] / rss['before'][k]:.0%} |")
+        print(
+            f"| {k} | {rss['before'][k]:.0f} | {rss['flood peak'][k]:.0f} | {rss['after'][k]:.0f} | "
+            f"{rss['after'][k] / rss['before'][k]:.0%} |"
+        )
     return 0
 
 

@@ -43,7 +43,9 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=15)
     args = p.parse_args(argv)
     rng = np.random.default_rng(1)
-    print("| peers | old: every peer, own means per peer (ms) | every peer new, own means once (ms) | no peer changed (ms) |")
+    print(
+        "| peers | old: every peer, own means per peer (ms) | every peer new, own means once (ms) | no peer changed (ms) |"
+    )
     print("|---:|---:|---:|---:|")
     for n_peers in PEERS:
         store = SampleStore(max_total_samples=1_000_000)
@@ -76,8 +78,10 @@ def main(argv=None) -> int:
         def unchanged():
             pg.correct(sel, present=present, versions=same)
 
-        print(f"| {n_peers} | {median_ms(old, args.repeats):.1f} | {median_ms(all_new, args.repeats):.1f} "
-              f"| {median_ms(unchanged, args.repeats):.1f} |")
+        print(
+            f"| {n_peers} | {median_ms(old, args.repeats):.1f} | {median_ms(all_new, args.repeats):.1f} "
+            f"| {median_ms(unchanged, args.repeats):.1f} |"
+        )
     return 0
 
 

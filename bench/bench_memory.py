@@ -45,11 +45,13 @@ NODE_LIMIT_MB = 100.0
 # Runs argv and prints its ru_maxrss (KiB) and exit code. Linux counts in a child's ru_maxrss the
 # RSS of the process it was spawned from (the vfork'd parent's memory until exec), so the measured
 # programs are spawned from this small launcher, never from the benchmark (hundreds of MB by then).
-_LAUNCHER = ("import os, sys\n"
-             "pid = os.posix_spawn(sys.argv[1], sys.argv[1:], os.environ,\n"
-             "                     file_actions=[(os.POSIX_SPAWN_OPEN, 1, os.devnull, os.O_WRONLY, 0)])\n"
-             "_, status, usage = os.wait4(pid, 0)\n"
-             "print(usage.ru_maxrss, os.waitstatus_to_exitcode(status), flush=True)\n")
+_LAUNCHER = (
+    "import os, sys\n"
+    "pid = os.posix_spawn(sys.argv[1], sys.argv[1:], os.environ,\n"
+    "                     file_actions=[(os.POSIX_SPAWN_OPEN, 1, os.devnull, os.O_WRONLY, 0)])\n"
+    "_, status, usage = os.wait4(pid, 0)\n"
+    "print(usage.ru_maxrss, os.waitstatus_to_exitcode(status), flush=True)\n"
+)
 
 
 def _peak_of_wait(proc: subprocess.Popen) -> float:
@@ -89,8 +91,14 @@ class Runner:
         self._n += 1
         launcher = [sys.executable, "-c", _LAUNCHER] if measured else []
         with open(self.tmp / f"{self._n:02d}-{name}.err", "wb") as err:
-            return subprocess.Popen([*launcher, sys.executable, *argv], cwd=self.root, env=self.env,
-                                    stdout=subprocess.PIPE if measured else subprocess.DEVNULL, stderr=err, text=True)
+            return subprocess.Popen(
+                [*launcher, sys.executable, *argv],
+                cwd=self.root,
+                env=self.env,
+                stdout=subprocess.PIPE if measured else subprocess.DEVNULL,
+                stderr=err,
+                text=True,
+            )
 
     def peak(self, argv: list[str], name: str, *, may_fail: bool = False) -> float | tuple[float, int]:
         """Peak RSS (MB) of ``python ARGV``; with ``may_fail``, (peak, exit code) whatever the code."""
@@ -157,12 +165,17 @@ def _photo(path: Path, width: int, height: int, probe: Path | None) -> None:
 
         env = SyntheticCamera(SyntheticConfig(fps=0)).scene.ground_truth_cubemap(128)
     f = 28.0 * math.hypot(width, height) / FULL_FRAME_DIAGONAL_MM
-    intr = Intrinsics(np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]]), np.zeros(5), width, height)
+    intr = Intrinsics(
+        np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]]), np.zeros(5), width, height
+    )
     scale = width / 1200.0  # the test's 1200x800 photo's ball (r 62 px at (840, 300)), scaled
-    image, _, _ = ballphoto.ball_photo(ballphoto.camera_faces(env), intr, (840.0 * scale, 300.0 * scale, 62.0 * scale),
-                                       reflectance=0.8, clutter_seed=7)
+    image, _, _ = ballphoto.ball_photo(
+        ballphoto.camera_faces(env), intr, (840.0 * scale, 300.0 * scale, 62.0 * scale), reflectance=0.8, clutter_seed=7
+    )
     exposure = 0.18 / float(np.median(image))
-    Image.fromarray(ballphoto.to_srgb8(image, exposure)).save(path, quality=92, exif=exif_bytes(focal_length_35mm_mm=28.0))
+    Image.fromarray(ballphoto.to_srgb8(image, exposure)).save(
+        path, quality=92, exif=exif_bytes(focal_length_35mm_mm=28.0)
+    )
 
 
 def _shared_data() -> Path | None:
@@ -188,29 +201,86 @@ def measure(args) -> list[dict]:
         node_imports = run.imports_of([*node_1080, "--seconds", "4"], "node")
         row("a node's imports and kernels alone", node_imports, kind="baseline")
         out = tmp / "standalone"
-        standalone = run.peak(["-m", "gleam_node.cli", *node_1080, "--seconds", seconds, "--out", str(out)], "standalone")
+        standalone = run.peak(
+            ["-m", "gleam_node.cli", *node_1080, "--seconds", seconds, "--out", str(out)], "standalone"
+        )
         updates = json.loads((out / "stats.json").read_text())["updates"]
-        row(f"standalone node, 1080p synthetic, {seconds} s ({updates} updates)", standalone,
-            over=standalone - node_imports, base=node_imports, limit=NODE_LIMIT_MB)
+        row(
+            f"standalone node, 1080p synthetic, {seconds} s ({updates} updates)",
+            standalone,
+            over=standalone - node_imports,
+            base=node_imports,
+            limit=NODE_LIMIT_MB,
+        )
 
         # The node with three peers: a host, three small peers, then the 1080p node.
         ready = tmp / "host.ready"
-        host = run.spawn(["-m", "gleam_host", "--bind", "tcp://127.0.0.1:*", "--ready-file", str(ready),
-                          "--stats-interval-s", "0", "--log-level", "WARNING"], "host", measured=False)
+        host = run.spawn(
+            [
+                "-m",
+                "gleam_host",
+                "--bind",
+                "tcp://127.0.0.1:*",
+                "--ready-file",
+                str(ready),
+                "--stats-interval-s",
+                "0",
+                "--log-level",
+                "WARNING",
+            ],
+            "host",
+            measured=False,
+        )
         procs = [host]
         try:
             _wait_file(ready, procs, 30, "the host")
             endpoint = ready.read_text().strip()
             for az in (90, 180, 270):
-                procs.append(run.spawn(["-m", "gleam_node.cli", "run", "--camera", f"synthetic:azimuth={az},width=320,height=240",
-                                        "--host", endpoint, "--node-id", f"peer-{az}", "--bandwidth", "64kB/s",
-                                        "--no-quality", "--log-level", "WARNING", "--out", str(tmp / f"peer-{az}")],
-                                       f"peer-{az}", measured=False))
+                procs.append(
+                    run.spawn(
+                        [
+                            "-m",
+                            "gleam_node.cli",
+                            "run",
+                            "--camera",
+                            f"synthetic:azimuth={az},width=320,height=240",
+                            "--host",
+                            endpoint,
+                            "--node-id",
+                            f"peer-{az}",
+                            "--bandwidth",
+                            "64kB/s",
+                            "--no-quality",
+                            "--log-level",
+                            "WARNING",
+                            "--out",
+                            str(tmp / f"peer-{az}"),
+                        ],
+                        f"peer-{az}",
+                        measured=False,
+                    )
+                )
             for az in (90, 180, 270):  # the peers are up (and sending) before the node starts
                 _wait_file(tmp / f"peer-{az}" / "stats.json", procs, 120, f"peer {az}")
             out = tmp / "shared"
-            node = run.spawn(["-m", "gleam_node.cli", *node_1080, "--seconds", seconds, "--host", endpoint,
-                              "--node-id", "measured", "--bandwidth", "64kB/s", "--out", str(out)], "shared")
+            node = run.spawn(
+                [
+                    "-m",
+                    "gleam_node.cli",
+                    *node_1080,
+                    "--seconds",
+                    seconds,
+                    "--host",
+                    endpoint,
+                    "--node-id",
+                    "measured",
+                    "--bandwidth",
+                    "64kB/s",
+                    "--out",
+                    str(out),
+                ],
+                "shared",
+            )
             shared = _peak_of_wait(node)
             stats = json.loads((out / "stats.json").read_text())
         finally:
@@ -222,8 +292,13 @@ def measure(args) -> list[dict]:
                     p.wait(timeout=20)
                 except subprocess.TimeoutExpired:
                     p.kill()
-        row(f"node with three peers, 1080p ({stats['link']['lists_received']} peer lists received)", shared,
-            over=shared - node_imports, base=node_imports, limit=NODE_LIMIT_MB)
+        row(
+            f"node with three peers, 1080p ({stats['link']['lists_received']} peer lists received)",
+            shared,
+            over=shared - node_imports,
+            base=node_imports,
+            limit=NODE_LIMIT_MB,
+        )
 
         sys.path.insert(0, str(args.root / "bench"))
         import bench_relay
@@ -269,20 +344,42 @@ def measure(args) -> list[dict]:
                 w, h = Image.open(photo).size
                 c = json.loads((photo.parent / "circles.json").read_text())[photo.name]
                 mp = f"real {w * h / 1e6:.0f} MP photo ({w}x{h})"
-                balls = [(f"{c['cx']},{c['cy']},{c['r']}", "the measured circle")] + ([] if args.no_search else [("auto", "auto")])
+                balls = [(f"{c['cx']},{c['cy']},{c['r']}", "the measured circle")] + (
+                    [] if args.no_search else [("auto", "auto")]
+                )
                 for ball, what in balls:
-                    mb, code = run.peak(["-m", "gleam_node.cli", "run", "--camera", str(photo), "--ball", ball, "--once",
-                                         "--log-level", "WARNING", "--out", str(tmp / "once-18")], "once-18", may_fail=True)
+                    mb, code = run.peak(
+                        [
+                            "-m",
+                            "gleam_node.cli",
+                            "run",
+                            "--camera",
+                            str(photo),
+                            "--ball",
+                            ball,
+                            "--once",
+                            "--log-level",
+                            "WARNING",
+                            "--out",
+                            str(tmp / "once-18"),
+                        ],
+                        "once-18",
+                        may_fail=True,
+                    )
                     note = "" if code == 0 else f"; exit {code}, no ball found"
                     row(f"one-shot --ball {what}, {mp}{note}", mb, base=first, decoded=w * h * 12 / 2**20)
     return rows
 
 
 def table(rows: list[dict], root: Path) -> str:
-    lines = [f"Peak RSS of each process (MB; root {root}). \"Over imports\" = peak minus the matching imports-alone "
-             f"row; limits: a node ≤ its imports + {NODE_LIMIT_MB:.0f} MB, a one-shot < 2 × decoded photo "
-             "(float32 linear RGB, 12 B/pixel) + its imports.", "",
-             "| process | peak RSS MB | over imports MB | limit | within |", "|---|---:|---:|---|---|"]
+    lines = [
+        f'Peak RSS of each process (MB; root {root}). "Over imports" = peak minus the matching imports-alone '
+        f"row; limits: a node ≤ its imports + {NODE_LIMIT_MB:.0f} MB, a one-shot < 2 × decoded photo "
+        "(float32 linear RGB, 12 B/pixel) + its imports.",
+        "",
+        "| process | peak RSS MB | over imports MB | limit | within |",
+        "|---|---:|---:|---|---|",
+    ]
     for r in rows:
         over, limit, within = "", "", ""
         if "limit" in r:
@@ -308,8 +405,11 @@ def main(argv=None) -> int:
     p.add_argument("--quick", action="store_true", help="shorter runs, no 18 MP photo")
     p.add_argument("--seconds", type=float, default=None, help="node run time (default 12; quick 6)")
     p.add_argument("--host-seconds", type=float, default=None, help="the 32-node relay run (default 6; quick 3)")
-    p.add_argument("--no-search", action="store_true",
-                   help="the 18 MP photo with its measured circle only (its --ball auto search takes minutes)")
+    p.add_argument(
+        "--no-search",
+        action="store_true",
+        help="the 18 MP photo with its measured circle only (its --ball auto search takes minutes)",
+    )
     p.add_argument("--root", type=Path, default=HERE, help="checkout whose programs run")
     args = p.parse_args(argv)
     args.root = args.root.resolve()

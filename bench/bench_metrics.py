@@ -50,9 +50,23 @@ def _relay(n_nodes: int) -> Relay:
     for i in range(n_nodes):
         node, target = f"node-{i:03d}", f"target-{i % 4}"
         relay.receive(node.encode(), encode_message(Hello(node_id=node, target_id=target, max_age_ms=1000)), T0)
-        relay.receive(node.encode(), encode_message(SampleList(
-            node_id=node, target_id=target, sequence=1, capture_time_ms=int(T0 * 1000), max_age_ms=1000,
-            viewpoint=(0.0, 0.0, 1.0), view_direction=(0.0, 0.0, -1.0), count=64, block=block)), T0)
+        relay.receive(
+            node.encode(),
+            encode_message(
+                SampleList(
+                    node_id=node,
+                    target_id=target,
+                    sequence=1,
+                    capture_time_ms=int(T0 * 1000),
+                    max_age_ms=1000,
+                    viewpoint=(0.0, 0.0, 1.0),
+                    view_direction=(0.0, 0.0, -1.0),
+                    count=64,
+                    block=block,
+                )
+            ),
+            T0,
+        )
     for item in relay.pop_outgoing(T0):
         relay.sent(item, T0)
     return relay
@@ -63,8 +77,10 @@ def _node_runtime():
     from gleam_node.runtime import NodeRuntime
 
     records = []
-    runtime = NodeRuntime(NodeConfig(camera="synthetic:azimuth=30,fps=0", node_id="bench", frames=30, quality=False),
-                          on_update=records.append)
+    runtime = NodeRuntime(
+        NodeConfig(camera="synthetic:azimuth=30,fps=0", node_id="bench", frames=30, quality=False),
+        on_update=records.append,
+    )
     asyncio.run(runtime.run())
     return runtime, records[-1]
 
@@ -83,10 +99,11 @@ def main(argv: list[str] | None = None) -> int:
 
     runtime, record = _node_runtime()
     metrics = NodeMetrics(runtime)
-    cases.append(("node, standalone, coverage-4", metrics.registry, metrics.collector,
-                  runtime.stats))
-    print("| program | on the loop ms | worker ms | whole scrape on the loop ms (baseline) | "
-          "/api/state JSON ms (baseline) | /metrics bytes |")
+    cases.append(("node, standalone, coverage-4", metrics.registry, metrics.collector, runtime.stats))
+    print(
+        "| program | on the loop ms | worker ms | whole scrape on the loop ms (baseline) | "
+        "/api/state JSON ms (baseline) | /metrics bytes |"
+    )
     print("|---|---:|---:|---:|---:|---:|")
     for name, registry, collector, stats in cases:
         collector.snapshot()
@@ -94,11 +111,14 @@ def main(argv: list[str] | None = None) -> int:
         worker = median_ms(lambda: generate_latest(registry), args.repeats)
         whole = median_ms(lambda: (collector.snapshot(), generate_latest(registry)), args.repeats)
         as_json = median_ms(lambda: json.dumps(stats(), default=str), args.repeats)
-        print(f"| {name} | {loop:.3f} | {worker:.3f} | {whole:.3f} | {as_json:.3f} | "
-              f"{len(generate_latest(registry))} |")
+        print(
+            f"| {name} | {loop:.3f} | {worker:.3f} | {whole:.3f} | {as_json:.3f} | {len(generate_latest(registry))} |"
+        )
     per_update_us = 1e3 * median_ms(lambda: metrics.on_map(record), args.repeats)
-    print(f"\nper update on the node's loop: {per_update_us:.1f} µs of histogram observations "
-          f"({len(record.times_ms)} stage times of one own update)")
+    print(
+        f"\nper update on the node's loop: {per_update_us:.1f} µs of histogram observations "
+        f"({len(record.times_ms)} stage times of one own update)"
+    )
     return 0
 
 

@@ -63,8 +63,16 @@ def _hough(grey: np.ndarray) -> tuple[tuple[float, float, float] | None, float]:
     t0 = time.perf_counter()
     small = cv2.resize(grey, None, fx=s, fy=s, interpolation=cv2.INTER_AREA) if s < 1 else grey
     rows = small.shape[0]
-    circles = cv2.HoughCircles(cv2.medianBlur(small, 5), cv2.HOUGH_GRADIENT, 1, rows / 8, param1=100, param2=30,
-                               minRadius=max(1, rows // 40), maxRadius=rows // 2)
+    circles = cv2.HoughCircles(
+        cv2.medianBlur(small, 5),
+        cv2.HOUGH_GRADIENT,
+        1,
+        rows / 8,
+        param1=100,
+        param2=30,
+        minRadius=max(1, rows // 40),
+        maxRadius=rows // 2,
+    )
     dt = time.perf_counter() - t0
     if circles is None:
         return None, dt
@@ -78,9 +86,11 @@ def finder_table(data: pathlib.Path, repeats: int) -> str:
 
     folder = data / "ball_photos"
     truth = json.loads((folder / "circles.json").read_text())
-    lines = ["| photo | size | gleam: centre err | radius err | decision | score (runner-up) | CPU ms | wall ms "
-             "| HoughCircles: centre err | radius err | ms |",
-             "|---|---|---:|---:|---|---|---:|---:|---:|---:|---:|"]
+    lines = [
+        "| photo | size | gleam: centre err | radius err | decision | score (runner-up) | CPU ms | wall ms "
+        "| HoughCircles: centre err | radius err | ms |",
+        "|---|---|---:|---:|---|---|---:|---:|---:|---:|---:|",
+    ]
     right = 0
     for name in sorted(truth):
         bgr = cv2.imread(str(folder / name))
@@ -101,8 +111,11 @@ def finder_table(data: pathlib.Path, repeats: int) -> str:
         if isinstance(result, ballfinder.BallNotFound):
             first = result.choices[0] if result.choices else None
             kind = "ambiguous" if isinstance(result, ballfinder.BallAmbiguous) else "weak"
-            decision = f"refused ({kind}); first choice " + ("right" if first is not None and max(
-                abs(v) for v in _errors(first.x, first.y, first.r, t)) <= RIGHT_FRACTION else "wrong")
+            decision = f"refused ({kind}); first choice " + (
+                "right"
+                if first is not None and max(abs(v) for v in _errors(first.x, first.y, first.r, t)) <= RIGHT_FRACTION
+                else "wrong"
+            )
             ce = re = None
             score = f"{first.score:.2f}" if first is not None else "-"
             if len(result.choices) > 1:
@@ -120,9 +133,11 @@ def finder_table(data: pathlib.Path, repeats: int) -> str:
         def pct(v):
             return "-" if v is None else f"{100 * v:.1f} %"
 
-        lines.append(f"| {name} | {w}x{h} | {pct(ce)} | {pct(re)} | {decision} | {score} | "
-                     f"{1e3 * statistics.median(cpu):.0f} | {1e3 * statistics.median(wall):.0f} | "
-                     f"{pct(hce)} | {pct(hre)} | {1e3 * hough_s:.0f} |")
+        lines.append(
+            f"| {name} | {w}x{h} | {pct(ce)} | {pct(re)} | {decision} | {score} | "
+            f"{1e3 * statistics.median(cpu):.0f} | {1e3 * statistics.median(wall):.0f} | "
+            f"{pct(hce)} | {pct(hre)} | {1e3 * hough_s:.0f} |"
+        )
     lines += ["", f"Right (centre and radius within {100 * RIGHT_FRACTION:.0f} % of r): {right} of {len(truth)}."]
     return "\n".join(lines)
 
@@ -130,8 +145,14 @@ def finder_table(data: pathlib.Path, repeats: int) -> str:
 def _rss_run(cmd: list[str], cwd: pathlib.Path) -> tuple[float, int, str]:
     """(wall s, peak RSS kB, stderr) of a command run under /usr/bin/time -f %M."""
     t0 = time.perf_counter()
-    proc = subprocess.run(["/usr/bin/time", "-f", "%M", *cmd], capture_output=True, text=True, cwd=cwd,
-                          timeout=600, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    proc = subprocess.run(
+        ["/usr/bin/time", "-f", "%M", *cmd],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        timeout=600,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+    )
     wall = time.perf_counter() - t0
     lines = proc.stderr.strip().splitlines()
     rss = int(lines[-1]) if lines and lines[-1].isdigit() else -1
@@ -148,23 +169,44 @@ def _inputs(data: pathlib.Path, tmp: pathlib.Path) -> list[tuple[str, pathlib.Pa
     mp1 = tmp / "boey_lab_1-25s_1024.jpg"
     with Image.open(folder / "boey_lab_1-25s_crop.jpg") as img:  # a 1024² crop-like photo, its EXIF kept
         img.resize((1024, 1024), Image.Resampling.BOX).save(mp1, quality=92, exif=img.getexif().tobytes())
-    return [("1 MP: boey_lab_1-25s (resized to 1024x1024)", mp1, []),
-            ("1.5 MP: zhiyu_conference_room_full.png (no EXIF: --fov-deg 60)", folder / "zhiyu_conference_room_full.png",
-             ["--fov-deg", "60"]),
-            ("18 MP: bgl_backyard_1-800s_full.jpg", folder / "bgl_backyard_1-800s_full.jpg", [])]
+    return [
+        ("1 MP: boey_lab_1-25s (resized to 1024x1024)", mp1, []),
+        (
+            "1.5 MP: zhiyu_conference_room_full.png (no EXIF: --fov-deg 60)",
+            folder / "zhiyu_conference_room_full.png",
+            ["--fov-deg", "60"],
+        ),
+        ("18 MP: bgl_backyard_1-800s_full.jpg", folder / "bgl_backyard_1-800s_full.jpg", []),
+    ]
 
 
 def oneshot_table(data: pathlib.Path, repeats: int) -> str:
-    lines = ["| photo | `imread` s | one-shot s | one-shot - imread s | stages ms (capture / pose / sampling / "
-             "composition / outputs) | peak RSS MB (imread / one-shot) | circle |",
-             "|---|---:|---:|---:|---|---:|---|"]
+    lines = [
+        "| photo | `imread` s | one-shot s | one-shot - imread s | stages ms (capture / pose / sampling / "
+        "composition / outputs) | peak RSS MB (imread / one-shot) | circle |",
+        "|---|---:|---:|---:|---|---:|---|",
+    ]
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = pathlib.Path(tmp_name)
         for label, photo, extra in _inputs(data, tmp):
             base = [sys.executable, "-c", f"import numpy, cv2; cv2.imread({str(photo)!r})"]
             out = tmp / "out"
-            shot = [sys.executable, "-m", "gleam_node.cli", "run", "--camera", str(photo), "--ball", "auto", "--once",
-                    "--out", str(out), "--log-level", "WARNING", *extra]
+            shot = [
+                sys.executable,
+                "-m",
+                "gleam_node.cli",
+                "run",
+                "--camera",
+                str(photo),
+                "--ball",
+                "auto",
+                "--once",
+                "--out",
+                str(out),
+                "--log-level",
+                "WARNING",
+                *extra,
+            ]
             _rss_run(base, tmp)
             _rss_run(shot, tmp)  # warm: page cache, .pyc files
             b_runs, s_runs = [], []
@@ -172,15 +214,19 @@ def oneshot_table(data: pathlib.Path, repeats: int) -> str:
                 b_runs.append(_rss_run(base, tmp))
                 s_runs.append(_rss_run(shot, tmp))
             stats = json.loads((out / "stats.json").read_text())
-            stages = " / ".join(f"{stats['times_ms'][k]['mean']:.0f}" if stats["times_ms"][k]["n"] else "-"
-                                for k in ("capture", "pose", "sampling", "composition", "outputs"))
+            stages = " / ".join(
+                f"{stats['times_ms'][k]['mean']:.0f}" if stats["times_ms"][k]["n"] else "-"
+                for k in ("capture", "pose", "sampling", "composition", "outputs")
+            )
             b = statistics.median(r[0] for r in b_runs)
             s = statistics.median(r[0] for r in s_runs)
             c = stats["ball"]["circle"]
-            lines.append(f"| {label} | {b:.2f} | {s:.2f} | {s - b:.2f} | {stages} | "
-                         f"{statistics.median(r[1] for r in b_runs) / 1024:.0f} / "
-                         f"{statistics.median(r[1] for r in s_runs) / 1024:.0f} | "
-                         f"({c['x']:.1f}, {c['y']:.1f}) r {c['r']:.1f}, score {c['score']:.2f} |")
+            lines.append(
+                f"| {label} | {b:.2f} | {s:.2f} | {s - b:.2f} | {stages} | "
+                f"{statistics.median(r[1] for r in b_runs) / 1024:.0f} / "
+                f"{statistics.median(r[1] for r in s_runs) / 1024:.0f} | "
+                f"({c['x']:.1f}, {c['y']:.1f}) r {c['r']:.1f}, score {c['score']:.2f} |"
+            )
     return "\n".join(lines)
 
 
@@ -196,8 +242,12 @@ def merge_table(data: pathlib.Path) -> str:
     from gleam_node.photo.mirror_ball import render_mirror_ball
     from gleam_node.sampling.frame import sample_frame
 
-    shot = render_mirror_ball(load_environment(data / "equirect" / "royal_esplanade_1k.hdr", 128), size_px=512,
-                              ball_radius_px=200.0, reflectance=0.9)
+    shot = render_mirror_ball(
+        load_environment(data / "equirect" / "royal_esplanade_1k.hdr", 128),
+        size_px=512,
+        ball_radius_px=200.0,
+        reflectance=0.9,
+    )
     truth = shot.truth_faces(32)
     linear = shot.frame.image
     base = 0.5 / float(np.median(linear[linear > 0]))  # the longest shot: the ball's median at half of white
@@ -214,22 +264,41 @@ def merge_table(data: pathlib.Path) -> str:
     def scores(hdr_rgb: np.ndarray) -> tuple[float, float]:
         frame = Frame(np.ascontiguousarray(hdr_rgb, dtype=np.float32), 0.0, 0, True, exposure=1.0)
         s = sample_frame(frame, shot.pose, shot.target, shot.intrinsics, backend="numpy")
-        res = compose_cubemap(s.directions, s.radiance, face_size=32, radius_texels=1, backend="numpy", mode="mean",
-                              solid_angle_sr=s.solid_angle_sr)
-        return (metrics.sh9_irradiance_relative_error(res.faces, truth),
-                metrics.bright_energy_share(res.faces) / metrics.bright_energy_share(truth))
+        res = compose_cubemap(
+            s.directions,
+            s.radiance,
+            face_size=32,
+            radius_texels=1,
+            backend="numpy",
+            mode="mean",
+            solid_angle_sr=s.solid_angle_sr,
+        )
+        return (
+            metrics.sh9_irradiance_relative_error(res.faces, truth),
+            metrics.bright_energy_share(res.faces) / metrics.bright_energy_share(truth),
+        )
 
-    lines = ["| shots (4 stops apart) | chroma | SH9 error: gleam | OpenCV MergeDebevec | bright-2 % energy / truth: "
-             "gleam | OpenCV |", "|---:|---|---:|---:|---:|---:|"]
+    lines = [
+        "| shots (4 stops apart) | chroma | SH9 error: gleam | OpenCV MergeDebevec | bright-2 % energy / truth: "
+        "gleam | OpenCV |",
+        "|---:|---|---:|---:|---:|---:|",
+    ]
     for n in (4, 6):
         exposures = [base * 2.0 ** (-4 * k) for k in range(n)]
         for subsampling, chroma in ((2, "4:2:0"), (0, "4:4:4")):
-            shots = [jpeg(np.round(linear_to_srgb(np.clip(linear * e, 0, 1)) * 255).astype(np.uint8), subsampling)
-                     for e in exposures]
-            ours = merge_bracket([frame_from_rgb8(s, capture_time_s=0.0, index=k, exposure=e)
-                                  for k, (s, e) in enumerate(zip(shots, exposures))]).image
-            theirs = cv2.createMergeDebevec().process([cv2.cvtColor(s, cv2.COLOR_RGB2BGR) for s in shots],
-                                                      np.asarray(exposures, np.float32), cv_response)
+            shots = [
+                jpeg(np.round(linear_to_srgb(np.clip(linear * e, 0, 1)) * 255).astype(np.uint8), subsampling)
+                for e in exposures
+            ]
+            ours = merge_bracket(
+                [
+                    frame_from_rgb8(s, capture_time_s=0.0, index=k, exposure=e)
+                    for k, (s, e) in enumerate(zip(shots, exposures))
+                ]
+            ).image
+            theirs = cv2.createMergeDebevec().process(
+                [cv2.cvtColor(s, cv2.COLOR_RGB2BGR) for s in shots], np.asarray(exposures, np.float32), cv_response
+            )
             g, o = scores(ours), scores(cv2.cvtColor(theirs, cv2.COLOR_BGR2RGB))
             lines.append(f"| {n} | {chroma} | {g[0]:.3f} | {o[0]:.3f} | {g[1]:.2f} | {o[1]:.2f} |")
     return "\n".join(lines)
@@ -248,11 +317,17 @@ def main(argv=None) -> int:
     if "finder" in wanted:
         print("### Finder on the real photos\n\n" + finder_table(args.data, args.repeats) + "\n", flush=True)
     if "oneshot" in wanted:
-        print("### One-shot `gleam-node run --ball auto --once` against `cv2.imread`\n\n"
-              + oneshot_table(args.data, args.repeats) + "\n", flush=True)
+        print(
+            "### One-shot `gleam-node run --ball auto --once` against `cv2.imread`\n\n"
+            + oneshot_table(args.data, args.repeats)
+            + "\n",
+            flush=True,
+        )
     if "merge" in wanted:
-        print("### Bracket merge against OpenCV (same JPEGs, same response)\n\n" + merge_table(args.data) + "\n",
-              flush=True)
+        print(
+            "### Bracket merge against OpenCV (same JPEGs, same response)\n\n" + merge_table(args.data) + "\n",
+            flush=True,
+        )
     return 0
 
 

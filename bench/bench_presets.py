@@ -94,15 +94,42 @@ def _ms(values: list[float]) -> str:
     return f"{statistics.fmean(values):.2f} ± {sd:.2f}"
 
 
-def measure(preset: str, *, endpoint: str, bandwidth_bytes_per_s: float, bandwidth_text: str, updates: int,
-            workdir: pathlib.Path, thesis: bool = False) -> dict:
+def measure(
+    preset: str,
+    *,
+    endpoint: str,
+    bandwidth_bytes_per_s: float,
+    bandwidth_text: str,
+    updates: int,
+    workdir: pathlib.Path,
+    thesis: bool = False,
+) -> dict:
     policy = get_policy(preset).thesis() if thesis else get_policy(preset)
     peer_log = (workdir / f"peer-{preset}.err").open("w")
     peer = subprocess.Popen(
-        [sys.executable, "-m", "gleam_node.cli", "--camera", CAMERA.format(az=180), "--node-id", f"peer-{policy.name}",
-         "--host", endpoint, "--policy", preset, "--bandwidth", bandwidth_text, "--seconds", "900",
-         "--no-quality", "--log-level", "WARNING"],
-        stderr=peer_log, cwd=ROOT)
+        [
+            sys.executable,
+            "-m",
+            "gleam_node.cli",
+            "--camera",
+            CAMERA.format(az=180),
+            "--node-id",
+            f"peer-{policy.name}",
+            "--host",
+            endpoint,
+            "--policy",
+            preset,
+            "--bandwidth",
+            bandwidth_text,
+            "--seconds",
+            "900",
+            "--no-quality",
+            "--log-level",
+            "WARNING",
+        ],
+        stderr=peer_log,
+        cwd=ROOT,
+    )
     peer_log.close()
     records: list[UpdateRecord] = []
     skipped: list[int] = []  # skipped update slots before the timed updates, then at the end
@@ -112,8 +139,12 @@ def measure(preset: str, *, endpoint: str, bandwidth_bytes_per_s: float, bandwid
         if rec.trigger != "own":
             return  # recomposed on a peer's list between slots: not an update of the table
         link = runtime.link
-        if not records and (rec.index <= WARMUP_UPDATES or not link.joined or not link.peers
-                            or runtime.stats()["samples"]["lists_received"] == 0):
+        if not records and (
+            rec.index <= WARMUP_UPDATES
+            or not link.joined
+            or not link.peers
+            or runtime.stats()["samples"]["lists_received"] == 0
+        ):
             return  # warm-up: until joined, a peer known and one of its lists received
         if not records:
             skipped.append(runtime.stats()["skipped_update_slots"])
@@ -121,10 +152,17 @@ def measure(preset: str, *, endpoint: str, bandwidth_bytes_per_s: float, bandwid
         if len(records) > updates:  # one extra: N intervals need N + 1 starts
             runtime.request_stop("bench done")
 
-    config = NodeConfig(camera=CAMERA.format(az=0), node_id=f"bench-{policy.name}", policy=policy, host=endpoint,
-                        bandwidth_bytes_per_s=bandwidth_bytes_per_s, out_dir=workdir / preset,
-                        seconds=updates * policy.update_interval_s + 60.0, quality=False,
-                        status_interval_s=3600.0)
+    config = NodeConfig(
+        camera=CAMERA.format(az=0),
+        node_id=f"bench-{policy.name}",
+        policy=policy,
+        host=endpoint,
+        bandwidth_bytes_per_s=bandwidth_bytes_per_s,
+        out_dir=workdir / preset,
+        seconds=updates * policy.update_interval_s + 60.0,
+        quality=False,
+        status_interval_s=3600.0,
+    )
     runtime = NodeRuntime(config, on_update=on_update)
     lag_ms: list[float] = []
 
@@ -183,8 +221,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="20 updates per preset (a smoke run)")
     ap.add_argument("--presets", default=",".join(PRESETS), help="comma-separated preset names")
     ap.add_argument("--bandwidth", default="64kB/s", help="link cap of every node and of the host's downlinks")
-    ap.add_argument("--mode", choices=("both", "thesis", "gleam"), default="both",
-                    help="the thesis's pipeline, gleam's default one, or a row of each (default)")
+    ap.add_argument(
+        "--mode",
+        choices=("both", "thesis", "gleam"),
+        default="both",
+        help="the thesis's pipeline, gleam's default one, or a row of each (default)",
+    )
     args = ap.parse_args(argv)
     modes = {"both": (True, False), "thesis": (True,), "gleam": (False,)}[args.mode]
     updates = 20 if args.quick else args.updates
@@ -199,19 +241,47 @@ def main(argv: list[str] | None = None) -> int:
         ready = workdir / "host.ready"
         host_log = (workdir / "host.err").open("w")
         host = subprocess.Popen(
-            [sys.executable, "-m", "gleam_host", "--bind", "tcp://127.0.0.1:*", "--ready-file", str(ready),
-             "--downlink-bandwidth", args.bandwidth, "--stats-interval-s", "0", "--log-level", "WARNING",
-             "--stats-file", str(workdir / "host-stats.json")],
-            stdout=subprocess.DEVNULL, stderr=host_log, cwd=ROOT, text=True)
+            [
+                sys.executable,
+                "-m",
+                "gleam_host",
+                "--bind",
+                "tcp://127.0.0.1:*",
+                "--ready-file",
+                str(ready),
+                "--downlink-bandwidth",
+                args.bandwidth,
+                "--stats-interval-s",
+                "0",
+                "--log-level",
+                "WARNING",
+                "--stats-file",
+                str(workdir / "host-stats.json"),
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=host_log,
+            cwd=ROOT,
+            text=True,
+        )
         host_log.close()
         try:
             endpoint = _wait_file(ready, 20, host)
             for p in presets:
                 for thesis in modes:
-                    print(f"bench_presets: {p}{' (thesis pipeline)' if thesis else ''} ({updates} updates)...",
-                          file=sys.stderr, flush=True)
-                    result = measure(p, endpoint=endpoint, bandwidth_bytes_per_s=cap, bandwidth_text=args.bandwidth,
-                                     updates=updates, workdir=workdir, thesis=thesis)
+                    print(
+                        f"bench_presets: {p}{' (thesis pipeline)' if thesis else ''} ({updates} updates)...",
+                        file=sys.stderr,
+                        flush=True,
+                    )
+                    result = measure(
+                        p,
+                        endpoint=endpoint,
+                        bandwidth_bytes_per_s=cap,
+                        bandwidth_text=args.bandwidth,
+                        updates=updates,
+                        workdir=workdir,
+                        thesis=thesis,
+                    )
                     result["thesis"] = thesis
                     results.append(result)
         finally:
@@ -226,11 +296,15 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, IndexError):
         host_drops = None
 
-    print(f"Table 6.2 per preset, {updates} updates each, one peer, {args.bandwidth} on loopback "
-          f"(mean ± sd, ms; thesis = Nvidia Shield K1). Sampling at 960x540 (synthetic), one core per process.\n")
-    print("| policy | samples sent / list | radiance sampling | thesis | network transfer | thesis "
-          "| on the wire | cubemap composition (samples) | thesis | pose | whole update | update interval (target) | max | late / skipped "
-          "| loop lag max |")
+    print(
+        f"Table 6.2 per preset, {updates} updates each, one peer, {args.bandwidth} on loopback "
+        f"(mean ± sd, ms; thesis = Nvidia Shield K1). Sampling at 960x540 (synthetic), one core per process.\n"
+    )
+    print(
+        "| policy | samples sent / list | radiance sampling | thesis | network transfer | thesis "
+        "| on the wire | cubemap composition (samples) | thesis | pose | whole update | update interval (target) | max | late / skipped "
+        "| loop lag max |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     all_met = True
     for r in results:
@@ -242,23 +316,27 @@ def main(argv: list[str] | None = None) -> int:
         met = mean_iv <= 1.02 * pol.update_interval_ms and r["skipped"] <= 0.01 * len(r["intervals"])
         all_met &= met
         label = f"{r['preset']} (thesis pipeline)" if r.get("thesis") else r["preset"]
-        print(f"| {label} | {r['sent_per_list']:.0f} / {pol.samples_per_list} | {_ms(r['sampling'])} "
-              f"| {th[0][0]} ± {th[0][1]} | {_ms(r['network'])} | {th[1][0]} ± {th[1][1]} | {r['wire_ms']:.0f} "
-              f"| {_ms(r['composition'])} ({statistics.fmean(r['composed']):.0f}) | {th[2][0]} ± {th[2][1]} "
-              f"| {_ms(r['pose'])} | {_ms(r['update_total'])} "
-              f"| {_ms(r['intervals'])} ({pol.update_interval_ms}) {'✓' if met else '✗'} "
-              f"| {max(r['intervals']):.0f} | {r['late']} / {r['skipped']} "
-              f"| {r['lag_ms'][-1] if r['lag_ms'] else float('nan'):.0f} |")
+        print(
+            f"| {label} | {r['sent_per_list']:.0f} / {pol.samples_per_list} | {_ms(r['sampling'])} "
+            f"| {th[0][0]} ± {th[0][1]} | {_ms(r['network'])} | {th[1][0]} ± {th[1][1]} | {r['wire_ms']:.0f} "
+            f"| {_ms(r['composition'])} ({statistics.fmean(r['composed']):.0f}) | {th[2][0]} ± {th[2][1]} "
+            f"| {_ms(r['pose'])} | {_ms(r['update_total'])} "
+            f"| {_ms(r['intervals'])} ({pol.update_interval_ms}) {'✓' if met else '✗'} "
+            f"| {max(r['intervals']):.0f} | {r['late']} / {r['skipped']} "
+            f"| {r['lag_ms'][-1] if r['lag_ms'] else float('nan'):.0f} |"
+        )
     print()
-    print(f"Uplink per node (bytes/s, cap {cap:.0f}): "
-          + ", ".join(f"{r['preset']} {r['uplink_bytes_per_s']:.0f}" for r in results)
-          + f". Lists dropped for bandwidth: {sum(r['dropped'] for r in results)} at the nodes, "
-          f"{host_drops if host_drops is not None else '?'} at the host. "
-          f"'late' = intervals more than {LATE_FRACTION:.0%} over target (the next update catches up); "
-          f"'skipped' = update slots missed; 'loop lag max' = the latest a 5 ms timer fired on the node's "
-          f"event loop during the run (scheduling noise of this machine, which late starts follow); "
-          f"'whole update' = capture + pose + sampling + network + composition. "
-          f"Every preset meets its update interval: {'yes' if all_met else 'NO'}.")
+    print(
+        f"Uplink per node (bytes/s, cap {cap:.0f}): "
+        + ", ".join(f"{r['preset']} {r['uplink_bytes_per_s']:.0f}" for r in results)
+        + f". Lists dropped for bandwidth: {sum(r['dropped'] for r in results)} at the nodes, "
+        f"{host_drops if host_drops is not None else '?'} at the host. "
+        f"'late' = intervals more than {LATE_FRACTION:.0%} over target (the next update catches up); "
+        f"'skipped' = update slots missed; 'loop lag max' = the latest a 5 ms timer fired on the node's "
+        f"event loop during the run (scheduling noise of this machine, which late starts follow); "
+        f"'whole update' = capture + pose + sampling + network + composition. "
+        f"Every preset meets its update interval: {'yes' if all_met else 'NO'}."
+    )
     return 0
 
 

@@ -67,7 +67,9 @@ def main(argv=None) -> int:
             first_ms = (time.perf_counter() - t0) * 1e3
             ms = _median_ms(lambda c=caster: c.intersects_any(o, d), args.repeats)
             print(f"| {b} | {n} | {first_ms:.1f} | {ms:.2f} | {ms / n * 1e6:.0f} |")
-    print("\n| caster | sample_frame ms (4000 samples, skip 0) | sample_frame ms (all samples) | reflection_hits_object |")
+    print(
+        "\n| caster | sample_frame ms (4000 samples, skip 0) | sample_frame ms (all samples) | reflection_hits_object |"
+    )
     print("|---|---:|---:|---:|")
     cam = SyntheticCamera(SyntheticConfig(width=1280, height=720, azimuth_deg=30, fps=0, target=str(FIGURINE)))
     frame = cam.frame_at(0.0)

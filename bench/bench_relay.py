@@ -246,7 +246,9 @@ class Nodes:
             return
         self._next_heartbeat_s = now_s + 0.5
         for node, s in zip(self.ids, self.socks_out):
-            s.send_multipart(encode_message(Heartbeat(node_id=node, target_id=TARGET, sent_time_ms=int(time.time() * 1000))))
+            s.send_multipart(
+                encode_message(Heartbeat(node_id=node, target_id=TARGET, sent_time_ms=int(time.time() * 1000)))
+            )
 
     def send(self, i: int, seq: int) -> None:
         frames, offset = self.templates[i]
@@ -377,7 +379,9 @@ def _with_relay(kind: str, n: int, args, tmp: Path, ctx: zmq.Context, measure) -
 
 def run_case(kind: str, n: int, args, tmp: Path, ctx: zmq.Context) -> dict:
     # A fresh relay per measurement, so the host's own latency stats cover the fixed-rate run only.
-    tput, _, wire = _with_relay(kind, n, args, tmp, ctx, lambda nodes: measure_throughput(nodes, args.duration_s, args.window))
+    tput, _, wire = _with_relay(
+        kind, n, args, tmp, ctx, lambda nodes: measure_throughput(nodes, args.duration_s, args.window)
+    )
     lat, stats, _ = _with_relay(
         kind, n, args, tmp, ctx, lambda nodes: measure_latency(nodes, args.latency_duration_s, args.rate_lists_per_s)
     )
@@ -394,7 +398,9 @@ def main(argv=None) -> int:
     p.add_argument("--nodes", type=int, nargs="+", default=[2, 8, 32])
     p.add_argument("--samples", type=int, default=4000, help="samples per list (default %(default)s)")
     p.add_argument("--duration-s", type=float, default=3.0, help="throughput run per case (default %(default)s)")
-    p.add_argument("--latency-duration-s", type=float, default=5.0, help="fixed-rate run per case (default %(default)s)")
+    p.add_argument(
+        "--latency-duration-s", type=float, default=5.0, help="fixed-rate run per case (default %(default)s)"
+    )
     p.add_argument("--rate-lists-per-s", type=float, default=10.0, help="per node, latency run (default %(default)s)")
     p.add_argument("--window", type=int, default=16, help="lists in flight per node, throughput run")
     p.add_argument("--json", type=Path, help="also write the raw results here")
@@ -411,7 +417,10 @@ def main(argv=None) -> int:
             for kind in ("proxy", "gleam"):
                 res = run_case(kind, n, args, Path(tmp), ctx)
                 results.append(res)
-                print(f"# {kind:5s} {n:2d} nodes: {res['lists_per_s']:.0f} lists/s, p99 {res['p99_ms']:.2f} ms", file=sys.stderr)
+                print(
+                    f"# {kind:5s} {n:2d} nodes: {res['lists_per_s']:.0f} lists/s, p99 {res['p99_ms']:.2f} ms",
+                    file=sys.stderr,
+                )
     ctx.term()
     load_after = os.getloadavg()[0]
 
@@ -421,7 +430,9 @@ def main(argv=None) -> int:
           f"Latency: every node at {args.rate_lists_per_s:g} lists/s for {args.latency_duration_s:g} s, send → receive. "
           f"Machine: {os.cpu_count()} CPUs, 1-min load average {load_before:.2f} before / {load_after:.2f} after "
           "(tail latencies on a shared machine mostly measure the other load).\n")  # fmt: skip
-    print("| nodes | relay | lists/s in | deliveries/s | lists/s vs proxy | latency p50 ms | latency p99 ms | Δ p50 vs proxy ms | Δ p99 vs proxy ms | host-internal p50/p99 ms | delivered |")
+    print(
+        "| nodes | relay | lists/s in | deliveries/s | lists/s vs proxy | latency p50 ms | latency p99 ms | Δ p50 vs proxy ms | Δ p99 vs proxy ms | host-internal p50/p99 ms | delivered |"
+    )
     print("|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for n in args.nodes:
         base = by[("proxy", n)]

@@ -69,7 +69,7 @@ def snowman_target():
 
 
 def _stats(values_s):
-    """"median / p90" in ms: other processes on a shared machine add rare spikes a mean would carry."""
+    """ "median / p90" in ms: other processes on a shared machine add rare spikes a mean would carry."""
     ms = sorted(v * 1e3 for v in values_s)
     p90 = ms[min(len(ms) - 1, int(round(0.9 * (len(ms) - 1))))]
     return f"{statistics.median(ms):.2f} / {p90:.2f}"
@@ -128,10 +128,12 @@ def run(frames_per_case: int) -> list[str]:
             for pname, (max_samples, skip, thesis) in POLICIES.items():
                 tracker = PoseTracker(ball, intr)
                 # warm-up: builds the mesh's arrays, convexity and Embree scene once (cached per target)
-                sampling.sample_frame(frames[0], tracker.estimate(frames[0]), target, intr, skip_pixels=skip,
-                                      max_samples=max_samples)
-                det_t, samp_t, counts, total = _time_frames(frames, frames_per_case, tracker, target, intr,
-                                                            skip_pixels=skip, max_samples=max_samples)
+                sampling.sample_frame(
+                    frames[0], tracker.estimate(frames[0]), target, intr, skip_pixels=skip, max_samples=max_samples
+                )
+                det_t, samp_t, counts, total = _time_frames(
+                    frames, frames_per_case, tracker, target, intr, skip_pixels=skip, max_samples=max_samples
+                )
                 base = "—"
                 if obj_name == "sphere":
                     # no shortcuts: full-resolution detection, whole footprint computed and sorted
@@ -140,8 +142,9 @@ def run(frames_per_case: int) -> list[str]:
                         frame = frames[i % len(frames)]
                         t0 = time.perf_counter()
                         p = PoseTracker(ball, intr, detect_max_width_px=100000).estimate(frame)
-                        s = sampling.sample_frame(frame, p, target, intr, skip_pixels=skip, max_samples=None,
-                                                  order="centre")
+                        s = sampling.sample_frame(
+                            frame, p, target, intr, skip_pixels=skip, max_samples=None, order="centre"
+                        )
                         _ = s.directions[:max_samples]
                         bt.append(time.perf_counter() - t0)
                     base = f"{_stats(bt)} (numpy, no shortcuts)"
@@ -159,23 +162,31 @@ def run(frames_per_case: int) -> list[str]:
                     finally:
                         meshcast.cast_mesh = orig
                     base = f"{_stats(bt)} (embree primary rays)"
-                rows.append(f"| {width}x{height} | {obj_name} | {pname} ({max_samples}, skip {skip}) | {_stats(det_t)} | "
-                            f"{_stats(samp_t)} | **{_stats(total)}** | {int(statistics.mean(counts))} | {base} | {thesis} |")
+                rows.append(
+                    f"| {width}x{height} | {obj_name} | {pname} ({max_samples}, skip {skip}) | {_stats(det_t)} | "
+                    f"{_stats(samp_t)} | **{_stats(total)}** | {int(statistics.mean(counts))} | {base} | {thesis} |"
+                )
         # gleam's own-map path: every ball pixel in one numba pass, then the 800-sample spread list
         tracker = PoseTracker(ball, intr)
-        for label, kw in (("whole object, image order (own map)", dict(order="image")),
-                          ("800 spread (coverage-4's list)", dict(order="spread", max_samples=800))):
+        for label, kw in (
+            ("whole object, image order (own map)", dict(order="image")),
+            ("800 spread (coverage-4's list)", dict(order="spread", max_samples=800)),
+        ):
             det_t, samp_t, counts, total = _time_frames(frames, frames_per_case, tracker, ball, intr, **kw)
-            rows.append(f"| {width}x{height} | sphere | {label} | {_stats(det_t)} | {_stats(samp_t)} | "
-                        f"**{_stats(total)}** | {int(statistics.mean(counts))} | — | — |")
+            rows.append(
+                f"| {width}x{height} | sphere | {label} | {_stats(det_t)} | {_stats(samp_t)} | "
+                f"**{_stats(total)}** | {int(statistics.mean(counts))} | — | — |"
+            )
         # the naive per-pixel loop, once per resolution (policy 1: every footprint pixel)
         frame = frames[0]
         pose = PoseTracker(ball, intr).estimate(frame)
         full = sampling.sample_frame(frame, pose, ball, intr)
         n_pix = full.count + sum(full.rejected.values())
         ms = _per_pixel_python_ms(frame, pose, ball, intr, n_pix)
-        rows.append(f"| {width}x{height} | sphere | per-pixel python loop, all {n_pix} footprint pixels | — | "
-                    f"{ms:.0f} (extrapolated from 2,000 px) | — | {full.count} | — | — |")
+        rows.append(
+            f"| {width}x{height} | sphere | per-pixel python loop, all {n_pix} footprint pixels | — | "
+            f"{ms:.0f} (extrapolated from 2,000 px) | — | {full.count} | — | — |"
+        )
     return rows
 
 
@@ -185,19 +196,30 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     # compile numba kernels (cached on disk after the first run) outside the timings
     meshcast.raster_triangle_ids(np.zeros((1, 3, 2)), np.ones((1, 3)), (0, 0, 2, 2), 1)
-    meshcast.shade_hits(np.array([[0, 0, 1.0]]), np.array([0]), np.array([[0, 0, 1.0], [1, 0, 1], [0, 1, 1]]),
-                        np.array([[0, 1, 2]]), np.array([[0, 0, -1.0]]), np.zeros((0, 3)), 0.1)
+    meshcast.shade_hits(
+        np.array([[0, 0, 1.0]]),
+        np.array([0]),
+        np.array([[0, 0, 1.0], [1, 0, 1], [0, 1, 1]]),
+        np.array([[0, 1, 2]]),
+        np.array([[0, 0, -1.0]]),
+        np.zeros((0, 3)),
+        0.1,
+    )
     t0 = time.perf_counter()
     rows = run(args.frames)
     print("## Radiance sampling per frame (ms, median / p90; marker detection + sampling; one core)")
     print()
-    print("| frame | object | policy (samples, skip) | detect | sample | total | samples | baseline total | thesis Table 6.2 (Shield K1, mean ± sd) |")
+    print(
+        "| frame | object | policy (samples, skip) | detect | sample | total | samples | baseline total | thesis Table 6.2 (Shield K1, mean ± sd) |"
+    )
     print("|---|---|---|---|---|---|---|---|---|")
     for row in rows:
         print(row)
     print()
-    print(f"Detection: ArUco on a <= 960 px wide copy, corners refined at full resolution, ROI around the last "
-          f"marker. Bench ran {time.perf_counter() - t0:.0f} s.")
+    print(
+        f"Detection: ArUco on a <= 960 px wide copy, corners refined at full resolution, ROI around the last "
+        f"marker. Bench ran {time.perf_counter() - t0:.0f} s."
+    )
     return 0
 
 

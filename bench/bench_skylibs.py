@@ -113,7 +113,12 @@ def _load_case(image: np.ndarray, paths: dict):
     target = load_target(paths["target"])
     rvec, tvec = target.static_pose
     pose = Pose(np.asarray(rvec, np.float64), np.asarray(tvec, np.float64), True, "static", 0.0)
-    return target, load_intrinsics(paths["intrinsics"]), pose, Frame(image=image, capture_time_s=0.0, index=0, is_hdr=True)
+    return (
+        target,
+        load_intrinsics(paths["intrinsics"]),
+        pose,
+        Frame(image=image, capture_time_s=0.0, index=0, is_hdr=True),
+    )
 
 
 def gleam_converter(image: np.ndarray, paths: dict, face_size: int, grazing_limit_deg: float, stages: dict):
@@ -124,8 +129,9 @@ def gleam_converter(image: np.ndarray, paths: dict, face_size: int, grazing_limi
         t0 = time.perf_counter()
         samples = sample_frame(frame, pose, target, intr, skip_pixels=0, grazing_limit_deg=grazing_limit_deg)
         t1 = time.perf_counter()
-        res = compose.compose_cubemap(samples.directions, samples.radiance, face_size=face_size, radius_texels=0,
-                                      **_solid_angles(samples))
+        res = compose.compose_cubemap(
+            samples.directions, samples.radiance, face_size=face_size, radius_texels=0, **_solid_angles(samples)
+        )
         stages.setdefault("sampling", []).append(1e3 * (t1 - t0))
         stages.setdefault("composition", []).append(1e3 * (time.perf_counter() - t1))
         stages["samples"] = int(samples.directions.shape[0])
@@ -139,8 +145,9 @@ def fused_converter(image: np.ndarray, paths: dict, face_size: int, grazing_limi
     target, intr, pose, frame = _load_case(image, paths)
 
     def convert():
-        res, _ = sphere_frame_cubemap(frame, pose, target, intr, face_size=face_size, radius_texels=0,
-                                      grazing_limit_deg=grazing_limit_deg)
+        res, _ = sphere_frame_cubemap(
+            frame, pose, target, intr, face_size=face_size, radius_texels=0, grazing_limit_deg=grazing_limit_deg
+        )
         stages["samples"] = res.sample_count
         return res.faces
 
@@ -174,8 +181,12 @@ def main(argv=None) -> int:
     parser.add_argument("--sizes", default="256,512,1024")
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--cli-repeats", type=int, default=3)
-    parser.add_argument("--probe", type=pathlib.Path, action="append",
-                        help=f"an HDR probe (repeatable; default: shared data {', '.join(PROBES)})")
+    parser.add_argument(
+        "--probe",
+        type=pathlib.Path,
+        action="append",
+        help=f"an HDR probe (repeatable; default: shared data {', '.join(PROBES)})",
+    )
     parser.add_argument("--no-cli", action="store_true", help="skip the gleam-node --once runs")
     args = parser.parse_args(argv)
     sizes = [int(s) for s in args.sizes.split(",")]
@@ -193,16 +204,20 @@ def main(argv=None) -> int:
         return 2
     compose.warm_up()
     _warm_fused()
-    print(f"Orthographic mirror-ball crops rendered with {crops.SUPERSAMPLE}x{crops.SUPERSAMPLE} supersampling; "
-          "truth = the probe's 64² texel means; one thread; library times are medians of "
-          f"{args.repeats} interleaved rounds, CLI times of {args.cli_repeats} warm process runs. "
-          "Grazing limit 90° = every pixel on the ball, as skylibs reads them; 80° is gleam's default, "
-          "which leaves the 20° cone straight behind the ball to the hole filling.\n")
+    print(
+        f"Orthographic mirror-ball crops rendered with {crops.SUPERSAMPLE}x{crops.SUPERSAMPLE} supersampling; "
+        "truth = the probe's 64² texel means; one thread; library times are medians of "
+        f"{args.repeats} interleaved rounds, CLI times of {args.cli_repeats} warm process runs. "
+        "Grazing limit 90° = every pixel on the ball, as skylibs reads them; 80° is gleam's default, "
+        "which leaves the 20° cone straight behind the ball to the hole filling.\n"
+    )
     verdicts = []
     for probe in probes:
         verdicts.append(_bench_probe(probe, sizes, args))
-    print(f"gleam's library path (fused, every pixel) at least as fast as skylibs with correlation >= skylibs' at every size: "
-          f"{'yes' if all(verdicts) else 'no'}")
+    print(
+        f"gleam's library path (fused, every pixel) at least as fast as skylibs with correlation >= skylibs' at every size: "
+        f"{'yes' if all(verdicts) else 'no'}"
+    )
     return 0
 
 
@@ -228,24 +243,33 @@ def _bench_probe(probe: pathlib.Path, sizes: list[int], args) -> bool:
             paths = crops.write_case(pathlib.Path(tmp) / str(n), image, face_size=FACE_SIZE)
             stages: dict = {}
             fused_stages: dict = {}
-            results = race({"skylibs": skylibs_converter(image, FACE_SIZE),
-                            every: gleam_converter(image, paths, FACE_SIZE, 90.0, stages),
-                            default: gleam_converter(image, paths, FACE_SIZE, 80.0, {}),
-                            fused: fused_converter(image, paths, FACE_SIZE, 90.0, fused_stages)}, args.repeats)
+            results = race(
+                {
+                    "skylibs": skylibs_converter(image, FACE_SIZE),
+                    every: gleam_converter(image, paths, FACE_SIZE, 90.0, stages),
+                    default: gleam_converter(image, paths, FACE_SIZE, 80.0, {}),
+                    fused: fused_converter(image, paths, FACE_SIZE, 90.0, fused_stages),
+                },
+                args.repeats,
+            )
             same = np.array_equal(results[every][0], results[fused][0])
             for name, (out, ms) in results.items():
                 faces = skylibs_to_faces(out, FACE_SIZE) if name == "skylibs" else out
                 rows[name][n] = (*scores(faces, truth), ms)
-            notes.append(f"{n} px, every pixel: {stages['samples']} samples, sampling "
-                         f"{statistics.median(stages['sampling']):.1f} ms + composition "
-                         f"{statistics.median(stages['composition']):.1f} ms; fused: {fused_stages['samples']} samples "
-                         f"in one pass, {results[fused][1]:.1f} ms, map {'bit-identical to' if same else 'DIFFERENT from'} "
-                         "the two steps'")
+            notes.append(
+                f"{n} px, every pixel: {stages['samples']} samples, sampling "
+                f"{statistics.median(stages['sampling']):.1f} ms + composition "
+                f"{statistics.median(stages['composition']):.1f} ms; fused: {fused_stages['samples']} samples "
+                f"in one pass, {results[fused][1]:.1f} ms, map {'bit-identical to' if same else 'DIFFERENT from'} "
+                "the two steps'"
+            )
             if not args.no_cli:
                 faces, ms, stats = run_gleam_cli(paths, args.cli_repeats)
                 rows["gleam-node --once (80°)"][n] = (*scores(faces, truth), ms)
-                notes.append(f"{n} px: gleam-node --once {ms:.0f} ms wall, {crops.work_ms(stats):.0f} ms of it capture+"
-                             f"pose+sampling+composition+outputs, {stats.get('cubemap', {}).get('sample_count')} samples composed")
+                notes.append(
+                    f"{n} px: gleam-node --once {ms:.0f} ms wall, {crops.work_ms(stats):.0f} ms of it capture+"
+                    f"pose+sampling+composition+outputs, {stats.get('cubemap', {}).get('sample_count')} samples composed"
+                )
     sz = " / ".join(str(n) for n in sizes)
     print(f"Probe `{probe.name}`:\n")
     print(f"| method, 64² faces | log-lum. corr ({sz}) | SH9 irradiance err ({sz}) | time ms ({sz}) |")

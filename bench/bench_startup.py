@@ -36,8 +36,7 @@ CROP_PX = (256, 1024)
 KERNELS = (("default kernels (auto = numpy)", []), ("`--kernels numba`", ["--kernels", "numba"]))
 OVERHEAD_LIMIT_MS = 300.0
 
-_PROBE_MODULES = ("import sys; import {mod}; "
-                  "print(','.join(m for m in {heavy!r} if m in sys.modules))")
+_PROBE_MODULES = "import sys; import {mod}; print(','.join(m for m in {heavy!r} if m in sys.modules))"
 
 
 def _env(extra: dict | None = None, root: pathlib.Path = ROOT) -> dict:
@@ -75,8 +74,9 @@ def _work_ms(out: pathlib.Path) -> float:
     return crops.work_ms(json.loads((out / "stats.json").read_text()))
 
 
-def _once_rows(label: str, cmd: list[str], out: pathlib.Path, root: pathlib.Path, cache: pathlib.Path,
-               repeats: int) -> tuple[list[tuple[str, float, float, str]], float]:
+def _once_rows(
+    label: str, cmd: list[str], out: pathlib.Path, root: pathlib.Path, cache: pathlib.Path, repeats: int
+) -> tuple[list[tuple[str, float, float, str]], float]:
     """Rows for a cold run (empty numba cache) and warm runs of `cmd` with code from `root`."""
     cache.mkdir()
     run_env = _env({"NUMBA_CACHE_DIR": str(cache)}, root)
@@ -88,29 +88,52 @@ def _once_rows(label: str, cmd: list[str], out: pathlib.Path, root: pathlib.Path
         wall, cpu, _ = _run(cmd, run_env)
         runs.append((wall, cpu, _work_ms(out)))
     overhead = statistics.median(w - k for w, _, k in runs)
-    rows.append((f"{label}, warm", statistics.median(r[0] for r in runs), statistics.median(r[1] for r in runs),
-                 f"work {statistics.median(r[2] for r in runs):.0f} ms, overhead {overhead:.0f} ms"))
+    rows.append(
+        (
+            f"{label}, warm",
+            statistics.median(r[0] for r in runs),
+            statistics.median(r[1] for r in runs),
+            f"work {statistics.median(r[2] for r in runs):.0f} ms, overhead {overhead:.0f} ms",
+        )
+    )
     return rows, overhead
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--baseline-code", type=pathlib.Path, default=None,
-                        help="another checkout (e.g. `git archive main`) timed the same way, as a before/after")
+    parser.add_argument(
+        "--baseline-code",
+        type=pathlib.Path,
+        default=None,
+        help="another checkout (e.g. `git archive main`) timed the same way, as a before/after",
+    )
     args = parser.parse_args(argv)
     py = sys.executable
     rows: list[tuple[str, float, float, str]] = []
     env = _env()
-    for label, code in (("`python -c pass`", "pass"), ("`import cv2, numpy`", "import cv2, numpy"),
-                        ("`import numpy, numba`", "import numpy, numba")):
+    for label, code in (
+        ("`python -c pass`", "pass"),
+        ("`import cv2, numpy`", "import cv2, numpy"),
+        ("`import numpy, numba`", "import numpy, numba"),
+    ):
         rows.append((label + " (baseline)", *_median([py, "-c", code], env, args.repeats)[:2], ""))
-    kernels = ("from gleam_node import fast_start; fast_start.skip_numba_blas_probe(); "
-               "from gleam_node.mapping import compose; compose.warm_up(); fast_start.freeze_for_exit()")
-    rows.append(("numba + gleam's cached compose kernels", *_median([py, "-c", kernels], env, args.repeats)[:2],
-                 "the JIT's floor: what any process that runs a kernel pays"))
-    for label, mod in (("import gleam_host (cli + server)", "gleam_host.cli, gleam_host.server"),
-                       ("import gleam_demo", "gleam_demo.demo"), ("import gleam_node.cli", "gleam_node.cli")):
+    kernels = (
+        "from gleam_node import fast_start; fast_start.skip_numba_blas_probe(); "
+        "from gleam_node.mapping import compose; compose.warm_up(); fast_start.freeze_for_exit()"
+    )
+    rows.append(
+        (
+            "numba + gleam's cached compose kernels",
+            *_median([py, "-c", kernels], env, args.repeats)[:2],
+            "the JIT's floor: what any process that runs a kernel pays",
+        )
+    )
+    for label, mod in (
+        ("import gleam_host (cli + server)", "gleam_host.cli, gleam_host.server"),
+        ("import gleam_demo", "gleam_demo.demo"),
+        ("import gleam_node.cli", "gleam_node.cli"),
+    ):
         wall, cpu, loaded = _median([py, "-c", _PROBE_MODULES.format(mod=mod, heavy=HEAVY)], env, args.repeats)
         rows.append((label, wall, cpu, f"loads {loaded or 'none'} of {', '.join(HEAVY)}"))
 
@@ -131,25 +154,35 @@ def main(argv=None) -> int:
                 label = f"`gleam-node run --once`, {px} px crop, {kernels}"
                 cmd = base + flags
                 if args.baseline_code is not None and k == 0:
-                    before, _ = _once_rows(f"{label} ({args.baseline_code.name}, before)", cmd, out,
-                                           args.baseline_code.resolve(),
-                                           pathlib.Path(tmp) / f"numba-cache-before-{px}", args.repeats)
+                    before, _ = _once_rows(
+                        f"{label} ({args.baseline_code.name}, before)",
+                        cmd,
+                        out,
+                        args.baseline_code.resolve(),
+                        pathlib.Path(tmp) / f"numba-cache-before-{px}",
+                        args.repeats,
+                    )
                     rows += before
-                now, overhead = _once_rows(label, cmd, out, ROOT, pathlib.Path(tmp) / f"numba-cache-{px}-{k}",
-                                           args.repeats)
+                now, overhead = _once_rows(
+                    label, cmd, out, ROOT, pathlib.Path(tmp) / f"numba-cache-{px}-{k}", args.repeats
+                )
                 rows += now
                 if k == 0:
                     verdicts.append((px, overhead))
-    print(f"New process per row, wall and CPU (user + sys) time, medians of {args.repeats}; "
-          "overhead = wall − the work in stats.json (capture, pose, sampling, composition, outputs).\n")
+    print(
+        f"New process per row, wall and CPU (user + sys) time, medians of {args.repeats}; "
+        "overhead = wall − the work in stats.json (capture, pose, sampling, composition, outputs).\n"
+    )
     print("| process | wall ms | CPU ms | notes |")
     print("|---|---:|---:|---|")
     for label, wall, cpu, note in rows:
         print(f"| {label} | {wall:.0f} | {cpu:.0f} | {note} |")
     print()
     for px, overhead in verdicts:
-        print(f"Warm one-shot overhead ≤ {OVERHEAD_LIMIT_MS:.0f} ms ({px} px crop, default kernels): "
-              f"{'yes' if overhead <= OVERHEAD_LIMIT_MS else 'no'} ({overhead:.0f} ms)")
+        print(
+            f"Warm one-shot overhead ≤ {OVERHEAD_LIMIT_MS:.0f} ms ({px} px crop, default kernels): "
+            f"{'yes' if overhead <= OVERHEAD_LIMIT_MS else 'no'} ({overhead:.0f} ms)"
+        )
     return 0
 
 

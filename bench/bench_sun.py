@@ -71,29 +71,32 @@ def run_mode(environment: Path, mode: dict, seconds: float, nodes: int, out: Pat
     """One gleam-demo run; per node (the lone one first) its figures."""
     from gleam_demo.demo import DemoConfig, SINGLE_NODE_ID, run_demo
 
-    config = DemoConfig(out_dir=out, nodes=nodes, environment=environment, run_time_s=seconds, serve=False,
-                        log_level="WARNING", **mode)
+    config = DemoConfig(
+        out_dir=out, nodes=nodes, environment=environment, run_time_s=seconds, serve=False, log_level="WARNING", **mode
+    )
     report = run_demo(config)
     truth, reference = _truth(config)
     rows = []
     for name, entry in [(SINGLE_NODE_ID, report["single"]), *sorted(report["nodes"].items())]:
         light = json.loads((Path(entry["out_dir"]) / "light.json").read_text())["main_light"]
         again = _rescore(config, name, Path(entry["out_dir"]), truth, reference)
-        rows.append({
-            "node": name,
-            "bands": entry.get("sh9_band_power_max_error"),
-            "bright": entry.get("bright_share_ratio"),
-            "light_deg": entry.get("dominant_light_error_deg"),
-            "frames": entry.get("bracket_frames"),
-            "range_stops": entry.get("bracket_range_stops"),
-            "interval_ms": (entry.get("update_interval_ms") or {}).get("mean"),
-            "clipped": entry.get("clipped_texels") or 0,
-            "lower_bound": bool(light.get("lower_bound")),
-            # The final cubemap.npz scored here, independently of the node's own report.
-            "rescored_bands": again["sh9_band_power_max_error"],
-            "rescored_bright": again["bright_energy_share_ratio"],
-            "rescored_light_deg": again["dominant_light_error_deg"],
-        })
+        rows.append(
+            {
+                "node": name,
+                "bands": entry.get("sh9_band_power_max_error"),
+                "bright": entry.get("bright_share_ratio"),
+                "light_deg": entry.get("dominant_light_error_deg"),
+                "frames": entry.get("bracket_frames"),
+                "range_stops": entry.get("bracket_range_stops"),
+                "interval_ms": (entry.get("update_interval_ms") or {}).get("mean"),
+                "clipped": entry.get("clipped_texels") or 0,
+                "lower_bound": bool(light.get("lower_bound")),
+                # The final cubemap.npz scored here, independently of the node's own report.
+                "rescored_bands": again["sh9_band_power_max_error"],
+                "rescored_bright": again["bright_energy_share_ratio"],
+                "rescored_light_deg": again["dominant_light_error_deg"],
+            }
+        )
     return rows
 
 
@@ -129,16 +132,23 @@ def _fmt(x, spec: str) -> str:
 
 
 def _passes(r: dict) -> bool:
-    return (r["bands"] is not None and r["bands"] <= BAR["bands"] and r["bright"] is not None
-            and abs(r["bright"] - 1.0) <= BAR["bright"] and r["light_deg"] is not None
-            and r["light_deg"] <= BAR["light_deg"])
+    return (
+        r["bands"] is not None
+        and r["bands"] <= BAR["bands"]
+        and r["bright"] is not None
+        and abs(r["bright"] - 1.0) <= BAR["bright"]
+        and r["light_deg"] is not None
+        and r["light_deg"] <= BAR["light_deg"]
+    )
 
 
 def table(results: list[tuple[str, str, list[dict]]]) -> str:
-    lines = ["| environment | cameras | frames per merged frame | range (stops) | update ms | SH9 bands, worst | "
-             "bright 2 % (est / truth), range | light err °, worst | clipped texels | every node within the bar | "
-             "final maps rescored: bands, light ° (worst) |",
-             "|---|---|---:|---:|---:|---:|---:|---:|---:|---|---:|"]
+    lines = [
+        "| environment | cameras | frames per merged frame | range (stops) | update ms | SH9 bands, worst | "
+        "bright 2 % (est / truth), range | light err °, worst | clipped texels | every node within the bar | "
+        "final maps rescored: bands, light ° (worst) |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---|---:|",
+    ]
     for env, mode, rows in results:
         frames = sorted({r["frames"] for r in rows if r["frames"]})
         stops = sorted({r["range_stops"] for r in rows if r["range_stops"] is not None})
@@ -155,7 +165,8 @@ def table(results: list[tuple[str, str, list[dict]]]) -> str:
             f"{_fmt(max(light) if light else None, '.1f')} | {max(clipped) if clipped else 0}"
             f"{f' ({lower} lower bound)' if lower else ''} | {'yes' if all(map(_passes, rows)) else 'no'} | "
             f"{_fmt(max(r['rescored_bands'] for r in rows), '.1%')}, "
-            f"{_fmt(max(r['rescored_light_deg'] for r in rows), '.1f')} |")
+            f"{_fmt(max(r['rescored_light_deg'] for r in rows), '.1f')} |"
+        )
     return "\n".join(lines)
 
 
@@ -184,8 +195,10 @@ def main(argv=None) -> int:
                 results.append((env_name, mode_name, rows))
                 for r in rows:
                     print(f"  {r}", file=sys.stderr, flush=True)
-    print(f"{args.nodes} nodes and the lone one, coverage-4, 64 kB/s, {seconds:g} s runs; the bar: SH9 bands "
-          f"within {BAR['bands']:.0%}, bright 2 % within {BAR['bright']:.0%}, light within {BAR['light_deg']:g}°\n")
+    print(
+        f"{args.nodes} nodes and the lone one, coverage-4, 64 kB/s, {seconds:g} s runs; the bar: SH9 bands "
+        f"within {BAR['bands']:.0%}, bright 2 % within {BAR['bright']:.0%}, light within {BAR['light_deg']:g}°\n"
+    )
     print(table(results))
     return 0
 

@@ -88,17 +88,28 @@ MODES = ("baseline (no server)", "server, no client", "server + 1 client")
 async def _run(preset: str, updates: int, mode: int, out_dir: pathlib.Path) -> dict:
     policy = get_policy(preset)
     records = []  # (trigger, started_s, update_total ms): the records themselves hold the faces
-    config = NodeConfig(camera=CAMERA, node_id="bench", policy=policy, out_dir=out_dir,
-                        frames=updates + WARMUP_UPDATES, quality=False, status_interval_s=3600)
-    runtime = NodeRuntime(config, on_update=lambda r: records.append(
-        (r.trigger, r.started_s, r.times_ms.get("update_total"))))
+    config = NodeConfig(
+        camera=CAMERA,
+        node_id="bench",
+        policy=policy,
+        out_dir=out_dir,
+        frames=updates + WARMUP_UPDATES,
+        quality=False,
+        status_interval_s=3600,
+    )
+    runtime = NodeRuntime(
+        config, on_update=lambda r: records.append((r.trigger, r.started_s, r.times_ms.get("update_total")))
+    )
     server = client = None
     if mode >= 1:
         server = ViewerServer(runtime, "127.0.0.1", 0)
         await server.start()
     if mode == 2:
-        client = subprocess.Popen([sys.executable, "-c", CLIENT, server.url.replace("http", "ws", 1) + "ws"],
-                                  stdout=subprocess.PIPE, text=True)
+        client = subprocess.Popen(
+            [sys.executable, "-c", CLIENT, server.url.replace("http", "ws", 1) + "ws"],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
         line = await asyncio.to_thread(client.stdout.readline)
         assert line.strip() == "connected", line
     lags: list[float] = []
@@ -133,14 +144,22 @@ async def _run(preset: str, updates: int, mode: int, out_dir: pathlib.Path) -> d
     target = policy.update_interval_ms
     return {
         "mode": mode,
-        "update_ms": statistics.fmean(totals), "update_sd": statistics.stdev(totals),
+        "update_ms": statistics.fmean(totals),
+        "update_sd": statistics.stdev(totals),
         "update_median_ms": statistics.median(totals),
-        "interval_ms": statistics.fmean(intervals), "interval_sd": statistics.stdev(intervals),
+        "interval_ms": statistics.fmean(intervals),
+        "interval_sd": statistics.stdev(intervals),
         "late": sum(1 for i in intervals if i > target * (1 + LATE_FRACTION)),
-        "lag_p99_ms": _p(lags, 99), "cpu_ms_per_update": (cpu1 - cpu0) * 1e3 / max(1, len(measured)),
-        "maps": maps, "updates": len(measured), "encode_ms": None if server is None or not server.maps_encoded
+        "lag_p99_ms": _p(lags, 99),
+        "cpu_ms_per_update": (cpu1 - cpu0) * 1e3 / max(1, len(measured)),
+        "maps": maps,
+        "updates": len(measured),
+        "encode_ms": None
+        if server is None or not server.maps_encoded
         else server.encode_ms_total / server.maps_encoded,
-        "loop_us_per_map": None if server is None or not server.maps_seen else 1e3 * server.loop_ms_total / server.maps_seen,
+        "loop_us_per_map": None
+        if server is None or not server.maps_seen
+        else 1e3 * server.loop_ms_total / server.maps_seen,
     }
 
 
@@ -164,38 +183,61 @@ def main(argv: list[str] | None = None) -> int:
             for k in range(len(MODES)):
                 mode = (k + trial) % len(MODES)
                 out = subprocess.run(
-                    [sys.executable, __file__, "--one", str(mode), "--updates", str(args.updates), "--preset",
-                     args.preset, "--out", str(pathlib.Path(tmp) / f"{trial}-{mode}")],
-                    check=True, capture_output=True, text=True).stdout
+                    [
+                        sys.executable,
+                        __file__,
+                        "--one",
+                        str(mode),
+                        "--updates",
+                        str(args.updates),
+                        "--preset",
+                        args.preset,
+                        "--out",
+                        str(pathlib.Path(tmp) / f"{trial}-{mode}"),
+                    ],
+                    check=True,
+                    capture_output=True,
+                    text=True,
+                ).stdout
                 r = json.loads(out.strip().splitlines()[-1])
                 r["trial"] = trial + 1
                 runs.append(r)
-                print(f"# trial {trial + 1} {MODES[mode]}: update {r['update_ms']:.2f} ms, "
-                      f"cpu {r['cpu_ms_per_update']:.2f} ms/update", file=sys.stderr, flush=True)
+                print(
+                    f"# trial {trial + 1} {MODES[mode]}: update {r['update_ms']:.2f} ms, "
+                    f"cpu {r['cpu_ms_per_update']:.2f} ms/update",
+                    file=sys.stderr,
+                    flush=True,
+                )
 
     def agg(mode: int, key: str) -> float:
         return statistics.median(r[key] for r in runs if r["mode"] == mode)
 
     print(f"\n{args.preset}, {args.updates} updates x {args.trials} trials each, standalone node, synthetic 640x480\n")
-    print("| run | update ms (mean ± sd) | update ms median | interval ms (target "
-          f"{get_policy(args.preset).update_interval_ms}) | late | loop lag p99 ms | CPU ms / update | maps streamed | encode ms / map | on the loop µs / map |")
+    print(
+        "| run | update ms (mean ± sd) | update ms median | interval ms (target "
+        f"{get_policy(args.preset).update_interval_ms}) | late | loop lag p99 ms | CPU ms / update | maps streamed | encode ms / map | on the loop µs / map |"
+    )
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in sorted(runs, key=lambda r: (r["mode"], r["trial"])):
         enc = "-" if r["encode_ms"] is None else f"{r['encode_ms']:.2f}"
         on_loop = "-" if r.get("loop_us_per_map") is None else f"{r['loop_us_per_map']:.0f}"
         name = f"{MODES[r['mode']]} #{r['trial']}"
-        print(f"| {name} | {r['update_ms']:.2f} ± {r['update_sd']:.2f} | {r['update_median_ms']:.2f} "
-              f"| {r['interval_ms']:.1f} ± {r['interval_sd']:.1f} "
-              f"| {r['late']} | {r['lag_p99_ms']:.2f} | {r['cpu_ms_per_update']:.2f} | "
-              f"{'-' if r['maps'] is None else r['maps']} | {enc} | {on_loop} |")
+        print(
+            f"| {name} | {r['update_ms']:.2f} ± {r['update_sd']:.2f} | {r['update_median_ms']:.2f} "
+            f"| {r['interval_ms']:.1f} ± {r['interval_sd']:.1f} "
+            f"| {r['late']} | {r['lag_p99_ms']:.2f} | {r['cpu_ms_per_update']:.2f} | "
+            f"{'-' if r['maps'] is None else r['maps']} | {enc} | {on_loop} |"
+        )
     base, cpu_base = agg(0, "update_median_ms"), agg(0, "cpu_ms_per_update")
     print("\ncost against the baseline (medians over trials):")
     for mode in (1, 2):
         upd, cpu = agg(mode, "update_median_ms"), agg(mode, "cpu_ms_per_update")
-        print(f"- {MODES[mode]}: update time {100 * (upd - base) / base:+.1f} % ({base:.2f} -> {upd:.2f} ms), "
-              f"CPU per update {100 * (cpu - cpu_base) / cpu_base:+.1f} % ({cpu_base:.2f} -> {cpu:.2f} ms), "
-              f"interval {agg(0, 'interval_ms'):.1f} -> {agg(mode, 'interval_ms'):.1f} ms, "
-              f"loop lag p99 {agg(0, 'lag_p99_ms'):.2f} -> {agg(mode, 'lag_p99_ms'):.2f} ms")
+        print(
+            f"- {MODES[mode]}: update time {100 * (upd - base) / base:+.1f} % ({base:.2f} -> {upd:.2f} ms), "
+            f"CPU per update {100 * (cpu - cpu_base) / cpu_base:+.1f} % ({cpu_base:.2f} -> {cpu:.2f} ms), "
+            f"interval {agg(0, 'interval_ms'):.1f} -> {agg(mode, 'interval_ms'):.1f} ms, "
+            f"loop lag p99 {agg(0, 'lag_p99_ms'):.2f} -> {agg(mode, 'lag_p99_ms'):.2f} ms"
+        )
     return 0
 
 

@@ -34,7 +34,11 @@ DEFAULT_PROBE = "probes/grace_cross.hdr"
 def find_shared_data() -> pathlib.Path | None:
     """/work/shared/data (or ../shared/data beside the project), None if absent."""
     here = pathlib.Path(__file__).resolve().parent.parent
-    for cand in (here.parent / "shared" / "data", here.parent.parent / "shared" / "data", pathlib.Path("/work/shared/data")):
+    for cand in (
+        here.parent / "shared" / "data",
+        here.parent.parent / "shared" / "data",
+        pathlib.Path("/work/shared/data"),
+    ):
         if (cand / "README.md").is_file():
             return cand
     return None
@@ -74,30 +78,41 @@ def focal_px(n: int) -> float:
     return (n / 2.0) * math.sqrt(DISTANCE_M**2 - RADIUS_M**2) / RADIUS_M
 
 
-def write_case(folder: pathlib.Path, image: np.ndarray, *, face_size: int = 64,
-               samples_per_list: int = 200_000) -> dict[str, pathlib.Path]:
+def write_case(
+    folder: pathlib.Path, image: np.ndarray, *, face_size: int = 64, samples_per_list: int = 200_000
+) -> dict[str, pathlib.Path]:
     """Write crop.pfm, target.toml, intrinsics.yaml, policy.toml for gleam-node; returns the paths."""
     folder.mkdir(parents=True, exist_ok=True)
     n = image.shape[0]
-    paths = {k: folder / name for k, name in (("image", "crop.pfm"), ("target", "target.toml"),
-                                               ("intrinsics", "intrinsics.yaml"), ("policy", "policy.toml"))}
+    paths = {
+        k: folder / name
+        for k, name in (
+            ("image", "crop.pfm"),
+            ("target", "target.toml"),
+            ("intrinsics", "intrinsics.yaml"),
+            ("policy", "policy.toml"),
+        )
+    }
     cv2.imwrite(str(paths["image"]), np.ascontiguousarray(image[..., ::-1], dtype=np.float32))
     # rvec (pi, 0, 0): camera x = target x, camera y (down) = -target y, camera z = -target z.
     paths["target"].write_text(
         'target_id = "mirror-ball-bench"\nreflectance = [1.0, 1.0, 1.0]\n\n[static_pose]\n'
         f"rvec = [{math.pi!r}, 0.0, 0.0]\ntvec = [0.0, 0.0, {DISTANCE_M!r}]\n\n"
-        f'[object]\ntype = "sphere"\nradius_m = {RADIUS_M!r}\ncentre_m = [0.0, 0.0, 0.0]\n')
+        f'[object]\ntype = "sphere"\nradius_m = {RADIUS_M!r}\ncentre_m = [0.0, 0.0, 0.0]\n'
+    )
     f = focal_px(n)
     c = (n - 1) / 2.0  # OpenCV pixel centres are integers: the crop's centre is at (n - 1) / 2
     paths["intrinsics"].write_text(
         f"%YAML:1.0\n---\nimage_width: {n}\nimage_height: {n}\ncamera_matrix: !!opencv-matrix\n"
         f"   rows: 3\n   cols: 3\n   dt: d\n   data: [ {f!r}, 0., {c!r}, 0., {f!r}, {c!r}, 0., 0., 1. ]\n"
         "distortion_coefficients: !!opencv-matrix\n   rows: 5\n   cols: 1\n   dt: d\n"
-        "   data: [ 0., 0., 0., 0., 0. ]\n")
+        "   data: [ 0., 0., 0., 0., 0. ]\n"
+    )
     paths["policy"].write_text(
         '[policy]\nbase = "resolution-1"\nname = "every-pixel"\n'
         f"samples_per_list = {samples_per_list}\nskip_pixels = 0\nface_size = {face_size}\nradius_texels = 0\n"
-        "max_age_ms = 3600000\n")
+        "max_age_ms = 3600000\n"
+    )
     return paths
 
 
@@ -106,9 +121,26 @@ WORK_KEYS = ("capture", "pose", "sampling", "composition", "outputs")
 
 def once_command(python: str, paths: dict[str, pathlib.Path], out: pathlib.Path) -> list[str]:
     """`gleam-node run --once` on a written case (standalone, quiet, no ground-truth comparison)."""
-    return [python, "-m", "gleam_node.cli", "run", "--camera", str(paths["image"]), "--target", str(paths["target"]),
-            "--intrinsics", str(paths["intrinsics"]), "--policy-file", str(paths["policy"]), "--once",
-            "--out", str(out), "--log-level", "WARNING", "--no-quality"]
+    return [
+        python,
+        "-m",
+        "gleam_node.cli",
+        "run",
+        "--camera",
+        str(paths["image"]),
+        "--target",
+        str(paths["target"]),
+        "--intrinsics",
+        str(paths["intrinsics"]),
+        "--policy-file",
+        str(paths["policy"]),
+        "--once",
+        "--out",
+        str(out),
+        "--log-level",
+        "WARNING",
+        "--no-quality",
+    ]
 
 
 def work_ms(stats: dict) -> float:

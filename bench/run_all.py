@@ -50,8 +50,19 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 BENCH = ROOT / "bench"
-SECTIONS = ("presets", "figure41", "bytes", "relay", "nodes", "collab", "sampling", "compose", "startup", "skylibs",
-            "memory")
+SECTIONS = (
+    "presets",
+    "figure41",
+    "bytes",
+    "relay",
+    "nodes",
+    "collab",
+    "sampling",
+    "compose",
+    "startup",
+    "skylibs",
+    "memory",
+)
 QUICK_MINUTES = "about 5 minutes"  # measured: `time python3 bench/run_all.py --quick` (314 s)
 GLEAM_BYTES_PER_SAMPLE = 16  # Unity CubemapFace (4) + two float32 face coordinates (8) + Color32 (4)
 THESIS_BANDWIDTH_BYTES_PER_S = 64_000.0
@@ -93,8 +104,9 @@ def run_script(name: str, args: list[str]) -> tuple[bool, str]:
         return False, f"_{name} is not in bench/ (not run)._\n"
     t0 = time.perf_counter()
     try:
-        done = subprocess.run([sys.executable, str(path), *args], cwd=ROOT, capture_output=True, text=True,
-                              timeout=SCRIPT_TIMEOUT_S)
+        done = subprocess.run(
+            [sys.executable, str(path), *args], cwd=ROOT, capture_output=True, text=True, timeout=SCRIPT_TIMEOUT_S
+        )
     except subprocess.TimeoutExpired:
         return False, f"_{name} did not finish within {SCRIPT_TIMEOUT_S:.0f} s._\n"
     took = time.perf_counter() - t0
@@ -155,14 +167,17 @@ def figure_4_1(quick: bool) -> str:
         directions = np.ascontiguousarray(full.directions[:n])
         radiance = np.ascontiguousarray(full.radiance[:n])
         compose_ms, _ = _median_ms(
-            lambda: compose.compose_cubemap(directions, radiance, face_size=64, radius_texels=2, mode="thesis"), repeats)
+            lambda: compose.compose_cubemap(directions, radiance, face_size=64, radius_texels=2, mode="thesis"), repeats
+        )
         # Coverage (sphere within 5° of a sample) of one list in either order (coverage-4's skip 2).
         centre = sample_frame(frame, pose, target, intrinsics, skip_pixels=2, max_samples=n, order="centre")
         spread = sample_frame(frame, pose, target, intrinsics, max_samples=n, order="spread", seed=1)
-        lines.append(f"| {n} | {wire / THESIS_BANDWIDTH_BYTES_PER_S * 1e3:.1f} | "
-                     f"{n * GLEAM_BYTES_PER_SAMPLE / THESIS_BANDWIDTH_BYTES_PER_S * 1e3:.1f} | "
-                     f"{sampling_ms:.2f} | {compose_ms:.2f} | {metrics.coverage(centre.directions):.3f} | "
-                     f"{metrics.coverage(spread.directions):.3f} |")
+        lines.append(
+            f"| {n} | {wire / THESIS_BANDWIDTH_BYTES_PER_S * 1e3:.1f} | "
+            f"{n * GLEAM_BYTES_PER_SAMPLE / THESIS_BANDWIDTH_BYTES_PER_S * 1e3:.1f} | "
+            f"{sampling_ms:.2f} | {compose_ms:.2f} | {metrics.coverage(centre.directions):.3f} | "
+            f"{metrics.coverage(spread.directions):.3f} |"
+        )
     camera.close()
     return "\n".join(lines) + "\n"
 
@@ -186,15 +201,26 @@ def bytes_per_sample() -> str:
         d = rng.normal(size=(n, 3))
         d /= np.linalg.norm(d, axis=1, keepdims=True)
         block = encode_samples(d.astype(np.float32), rng.uniform(0, 4, size=(n, 3)).astype(np.float32))
-        msg = SampleList(node_id="node-0", target_id="synthetic-ball", sequence=1, capture_time_ms=1_700_000_000_000,
-                         max_age_ms=500, viewpoint=(0.1, 0.2, 0.3), view_direction=(0.0, 0.0, 1.0), count=n,
-                         block=block)
+        msg = SampleList(
+            node_id="node-0",
+            target_id="synthetic-ball",
+            sequence=1,
+            capture_time_ms=1_700_000_000_000,
+            max_age_ms=500,
+            viewpoint=(0.1, 0.2, 0.3),
+            view_direction=(0.0, 0.0, 1.0),
+            count=n,
+            block=block,
+        )
         frames = sum(len(f) for f in encode_message(msg))
         wire = list_wire_bytes(n, node_id="node-0", target_id="synthetic-ball")
-        full = list_wire_bytes(n, node_id="node-0", target_id="synthetic-ball", solid_angle_runs=16,
-                               gain_peers=("node-1", "node-2"))  # what a node sends (gleam_node.sample_lists)
-        lines.append(f"| {n} | {frames} | {wire} | {wire / n:.2f} | {full / n:.2f} | {GLEAM_BYTES_PER_SAMPLE} | "
-                     f"{GLEAM_BYTES_PER_SAMPLE / (full / n):.2f}× |")
+        full = list_wire_bytes(
+            n, node_id="node-0", target_id="synthetic-ball", solid_angle_runs=16, gain_peers=("node-1", "node-2")
+        )  # what a node sends (gleam_node.sample_lists)
+        lines.append(
+            f"| {n} | {frames} | {wire} | {wire / n:.2f} | {full / n:.2f} | {GLEAM_BYTES_PER_SAMPLE} | "
+            f"{GLEAM_BYTES_PER_SAMPLE / (full / n):.2f}× |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -213,8 +239,15 @@ def nodes_sweep(seconds: float, max_nodes: int, policy: str) -> str:
     ]
     with tempfile.TemporaryDirectory(prefix="gleam-bench-nodes-") as tmp:
         for n in range(1, max_nodes + 1):
-            config = DemoConfig(out_dir=Path(tmp) / f"n{n}", nodes=n, policy=policy, bandwidth="64kB/s",
-                                run_time_s=seconds, include_single=False, log_level="WARNING")
+            config = DemoConfig(
+                out_dir=Path(tmp) / f"n{n}",
+                nodes=n,
+                policy=policy,
+                bandwidth="64kB/s",
+                run_time_s=seconds,
+                include_single=False,
+                log_level="WARNING",
+            )
             try:
                 report = run_demo(config)
             except DemoError as exc:
@@ -226,24 +259,38 @@ def nodes_sweep(seconds: float, max_nodes: int, policy: str) -> str:
                 values = [e[key] for e in entries if e.get(key) is not None]
                 return statistics.fmean(values) if values else float("nan")
 
-            intervals = [e["update_interval_ms"]["mean"] for e in entries
-                         if isinstance(e.get("update_interval_ms"), dict) and e["update_interval_ms"].get("mean")]
+            intervals = [
+                e["update_interval_ms"]["mean"]
+                for e in entries
+                if isinstance(e.get("update_interval_ms"), dict) and e["update_interval_ms"].get("mean")
+            ]
             coverages = [e["coverage"] for e in entries if e.get("coverage") is not None]
             lines.append(
                 f"| {n} | {100 * mean('coverage'):.1f}% ({100 * min(coverages, default=float('nan')):.1f}%) | "
                 f"{mean('psnr_log_db'):.1f} | {mean('dominant_light_error_deg'):.1f} | {100 * mean('sh9_error'):.0f}% | "
                 f"{mean('map_samples'):.0f} | {statistics.fmean(intervals) if intervals else float('nan'):.0f} | "
-                f"{mean('uplink_bytes_per_s'):.0f} |")
+                f"{mean('uplink_bytes_per_s'):.0f} |"
+            )
     return "\n".join(lines) + "\n"
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=None,
-                        help=f"report file (default {FULL_OUT.relative_to(ROOT)}; with --quick {QUICK_OUT.relative_to(ROOT)})")
-    parser.add_argument("--quick", action="store_true", help=f"a smoke run of {QUICK_MINUTES} on 2 cores (fewer repeats and cases)")
-    parser.add_argument("--nodes-seconds", type=float, default=None, help="run time per node count (default 6; quick 3)")
-    parser.add_argument("--max-nodes", type=int, default=None, help="largest node count of the sweep (default 6; quick 2)")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help=f"report file (default {FULL_OUT.relative_to(ROOT)}; with --quick {QUICK_OUT.relative_to(ROOT)})",
+    )
+    parser.add_argument(
+        "--quick", action="store_true", help=f"a smoke run of {QUICK_MINUTES} on 2 cores (fewer repeats and cases)"
+    )
+    parser.add_argument(
+        "--nodes-seconds", type=float, default=None, help="run time per node count (default 6; quick 3)"
+    )
+    parser.add_argument(
+        "--max-nodes", type=int, default=None, help="largest node count of the sweep (default 6; quick 2)"
+    )
     parser.add_argument("--policy", default="coverage-4", help="policy of the node-count sweep")
     parser.add_argument("--only", default=",".join(SECTIONS), help=f"comma-separated subset of {','.join(SECTIONS)}")
     args = parser.parse_args(argv)
@@ -328,8 +375,11 @@ def main(argv=None) -> int:
             ok, text = runners[name]()
         except Exception as exc:  # noqa: BLE001 - one broken section must not lose the others
             ok, text = False, f"_failed: {type(exc).__name__}: {exc}_\n"
-        print(f"run_all: {name} {'done' if ok else 'FAILED'} in {time.perf_counter() - t0:.0f} s",
-              file=sys.stderr, flush=True)
+        print(
+            f"run_all: {name} {'done' if ok else 'FAILED'} in {time.perf_counter() - t0:.0f} s",
+            file=sys.stderr,
+            flush=True,
+        )
         if not ok:
             failures.append(name)
         body += [f"## {titles[name]}", "", text.rstrip(), ""]

@@ -1,4 +1,5 @@
 """Command-line helpers shared by gleam-node, gleam-host and gleam-demo."""
+
 from __future__ import annotations
 
 import argparse

@@ -57,8 +57,11 @@ async def start_app(app: web.Application, host: str, port: int, what: str) -> tu
     """Serve app on (host, port) in the running loop; returns (runner, bound port). Warns when the
     address is not loopback (there is no authentication). OSError if the address is in use."""
     if not is_loopback_host(host):
-        log.warning("%s on %s, which is not loopback: anyone who can reach it can read it (there is no "
-                    "authentication)", what, host)
+        log.warning(
+            "%s on %s, which is not loopback: anyone who can reach it can read it (there is no authentication)",
+            what,
+            host,
+        )
     sock = bind_socket(host, port)
     bound = int(sock.getsockname()[1])
     runner = web.AppRunner(app, access_log=None, handle_signals=False)
@@ -70,4 +73,3 @@ async def start_app(app: web.Application, host: str, port: int, what: str) -> tu
         await runner.cleanup()
         raise
     return runner, bound
-

@@ -49,8 +49,9 @@ def metrics_registry(collectors: Iterable[Any] = ()) -> CollectorRegistry:
     return registry
 
 
-def metrics_handler(registry: CollectorRegistry, snapshots: Iterable[Snapshot] = ()
-                    ) -> Callable[[web.Request], Awaitable[web.StreamResponse]]:
+def metrics_handler(
+    registry: CollectorRegistry, snapshots: Iterable[Snapshot] = ()
+) -> Callable[[web.Request], Awaitable[web.StreamResponse]]:
     """An aiohttp handler for ``GET /metrics``: `registry` in the Prometheus text format.
 
     `snapshots` (collectors registered in `registry`) read the program's state on the loop first;

@@ -58,13 +58,21 @@ def _brackets(bracket: int | str) -> bool:
 def check_camera_options(camera_options: str, bracket: int | str) -> None:
     """ValueError (one line) for --camera-options that the demo's own exposure flags would undo."""
     if _brackets(bracket) and not _is_hdr(camera_options) and "exposures" in _user_keys(camera_options):
-        raise ValueError(f"exposures= (an exposure cycle) and the demo's --bracket {bracket} would both set each "
-                         "frame's exposure; give --bracket 1 to use your cycle")
+        raise ValueError(
+            f"exposures= (an exposure cycle) and the demo's --bracket {bracket} would both set each "
+            "frame's exposure; give --bracket 1 to use your cycle"
+        )
 
 
-def node_camera(index: int, camera_options: str, *, bracket: int | str = DEFAULT_BRACKET,
-                bracket_stops: float = DEFAULT_BRACKET_STOPS, vary_exposure: bool = True,
-                vary_gain: bool = True) -> NodeCamera:
+def node_camera(
+    index: int,
+    camera_options: str,
+    *,
+    bracket: int | str = DEFAULT_BRACKET,
+    bracket_stops: float = DEFAULT_BRACKET_STOPS,
+    vary_exposure: bool = True,
+    vary_gain: bool = True,
+) -> NodeCamera:
     """Node ``index``'s camera realism (module docstring); ValueError as check_camera_options."""
     check_camera_options(camera_options, bracket)
     user = _user_keys(camera_options)
@@ -79,7 +87,7 @@ def node_camera(index: int, camera_options: str, *, bracket: int | str = DEFAULT
     offset = EXPOSURE_OFFSETS_STOPS[index % len(EXPOSURE_OFFSETS_STOPS)] if vary_exposure else 0.0
     argv: list[str] = []
     if _brackets(bracket) and not _is_hdr(camera_options):
-        exposure = BASE_EXPOSURE * 2.0 ** offset
+        exposure = BASE_EXPOSURE * 2.0**offset
         if "exposure" in user:
             # The user's exposure= is the bracket's middle (every node's), still bracketed.
             from gleam_node.synthetic import SyntheticConfig
@@ -88,5 +96,5 @@ def node_camera(index: int, camera_options: str, *, bracket: int | str = DEFAULT
         argv += ["--bracket", str(bracket), "--bracket-stops", f"{bracket_stops:g}", "--exposure", f"{exposure:.6g}"]
     elif not ({"exposure", "exposures"} & user):
         # One exposure per frame: 1, the sky and walls well exposed (the sun clips).
-        argv += ["--exposure", f"{2.0 ** offset:.6g}"]
+        argv += ["--exposure", f"{2.0**offset:.6g}"]
     return NodeCamera(tuple(options), tuple(argv), gain)

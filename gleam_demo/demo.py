@@ -103,8 +103,10 @@ class DemoConfig:
         stops = self.bracket_stops
         stops_ok = math.isfinite(stops) and (1 <= stops if auto else 0 < stops) and stops <= 8  # auto: the spacing
         if not (frames_ok and stops_ok):
-            raise DemoError(f"--bracket must be auto or 1..16 and --bracket-stops in (0, 8] (auto: [1, 8]), got "
-                            f"{self.bracket}, {self.bracket_stops}")
+            raise DemoError(
+                f"--bracket must be auto or 1..16 and --bracket-stops in (0, 8] (auto: [1, 8]), got "
+                f"{self.bracket}, {self.bracket_stops}"
+            )
         if not (math.isfinite(self.run_time_s) and self.run_time_s > 0):
             raise DemoError(f"--seconds must be a positive number, got {self.run_time_s}")
         if self.environment is not None:
@@ -214,16 +216,25 @@ def _stop_all(children: Sequence[_Child], timeout_s: float) -> None:
             child.wait(deadline - time.monotonic())
 
 
-def _wait_for(predicate: Callable[[], bool], *, timeout_s: float, stop_event: threading.Event,
-              children: Sequence[_Child], what: str, poll_s: float = 0.05) -> bool:
+def _wait_for(
+    predicate: Callable[[], bool],
+    *,
+    timeout_s: float,
+    stop_event: threading.Event,
+    children: Sequence[_Child],
+    what: str,
+    poll_s: float = 0.05,
+) -> bool:
     """Poll ``predicate`` until true; False if stopped by the user; DemoError on timeout or a dead child."""
     deadline = time.monotonic() + timeout_s
     while not predicate():
         for child in children:
             code = child.poll()
             if code is not None:
-                raise DemoError(f"{child.name} exited with code {code} while waiting for {what}; "
-                                f"see {child.log_path}: {child.log_tail()}")
+                raise DemoError(
+                    f"{child.name} exited with code {code} while waiting for {what}; "
+                    f"see {child.log_path}: {child.log_tail()}"
+                )
         if time.monotonic() > deadline:
             raise DemoError(f"timed out after {timeout_s:.0f} s waiting for {what}")
         if stop_event.wait(poll_s):
@@ -332,15 +343,22 @@ def format_status_table(rows: Sequence[NodeStatus], elapsed_s: float, total_s: f
 def _node_camera(index: int, config: DemoConfig):
     from gleam_demo.cameras import node_camera
 
-    return node_camera(index, config.camera_options, bracket=config.bracket, bracket_stops=config.bracket_stops,
-                       vary_exposure=config.vary_exposure, vary_gain=config.vary_gain)
+    return node_camera(
+        index,
+        config.camera_options,
+        bracket=config.bracket,
+        bracket_stops=config.bracket_stops,
+        vary_exposure=config.vary_exposure,
+        vary_gain=config.vary_gain,
+    )
 
 
 def _room_gains_option(config: DemoConfig) -> str:
     """The collaborating cameras' true colour gains (scoring only: a node whose map is on the room's
     reference is scored on it, gleam_node.synthetic.SyntheticConfig.room_gains)."""
-    return "room_gains=" + "/".join(f"node-{k}@" + ":".join(f"{g:g}" for g in _node_camera(k, config).gain)
-                                    for k in range(config.nodes))
+    return "room_gains=" + "/".join(
+        f"node-{k}@" + ":".join(f"{g:g}" for g in _node_camera(k, config).gain) for k in range(config.nodes)
+    )
 
 
 def _camera_spec(azimuth_deg: float, config: DemoConfig, epoch_s: float, index: int = 0, room: bool = False) -> str:
@@ -355,12 +373,31 @@ def _camera_spec(azimuth_deg: float, config: DemoConfig, epoch_s: float, index: 
     return "synthetic:" + ",".join(parts)
 
 
-def _node_argv(node_id: str, camera: str, out_dir: Path, config: DemoConfig, host: str | None,
-               index: int = 0, serve_port: int | None = None) -> list[str]:
-    argv = _entry_command("gleam_node.cli") + ["run", "--camera", camera, "--node-id", node_id,
-                                               "--policy", config.policy, "--bandwidth", config.bandwidth,
-                                               "--out", str(out_dir), "--log-level", config.log_level,
-                                               *_node_camera(index, config).argv]
+def _node_argv(
+    node_id: str,
+    camera: str,
+    out_dir: Path,
+    config: DemoConfig,
+    host: str | None,
+    index: int = 0,
+    serve_port: int | None = None,
+) -> list[str]:
+    argv = _entry_command("gleam_node.cli") + [
+        "run",
+        "--camera",
+        camera,
+        "--node-id",
+        node_id,
+        "--policy",
+        config.policy,
+        "--bandwidth",
+        config.bandwidth,
+        "--out",
+        str(out_dir),
+        "--log-level",
+        config.log_level,
+        *_node_camera(index, config).argv,
+    ]
     if host is not None:
         argv += ["--host", host]
     if serve_port is not None:
@@ -437,13 +474,26 @@ def run_demo(
     urls = {name: f"http://127.0.0.1:{port}/" for name, port in ports.items()}
     if not config.include_single:
         urls.pop(SINGLE_NODE_ID, None)
-    host = _Child("host", _entry_command("gleam_host.cli") + [
-        "--bind", "tcp://127.0.0.1:*", "--ready-file", str(ready_file), "--log-level", config.log_level,
-        "--stats-file", str(dirs["logs"] / "host-stats.json"),
-        # Each node's budget at the host: room above its own cap (uncapped nodes: no budget).
-        "--node-bandwidth", _node_budget(bandwidth_bytes_per_s)]
+    host = _Child(
+        "host",
+        _entry_command("gleam_host.cli")
+        + [
+            "--bind",
+            "tcp://127.0.0.1:*",
+            "--ready-file",
+            str(ready_file),
+            "--log-level",
+            config.log_level,
+            "--stats-file",
+            str(dirs["logs"] / "host-stats.json"),
+            # Each node's budget at the host: room above its own cap (uncapped nodes: no budget).
+            "--node-bandwidth",
+            _node_budget(bandwidth_bytes_per_s),
+        ]
         + (["--serve", f"127.0.0.1:{ports['host']}"] if config.serve else []),
-        dirs["logs"] / "host.log", None)
+        dirs["logs"] / "host.log",
+        None,
+    )
     azimuths = [360.0 * k / config.nodes for k in range(config.nodes)]
     nodes: list[_Child] = []
     started_at = time.monotonic()
@@ -452,34 +502,73 @@ def run_demo(
         host.start(stdout_path=dirs["logs"] / "host.stdout")
         if config.warm_kernels:
             _warm_kernels(dirs["logs"], config, stop_event, host, on_note)
-        if not _wait_for(ready_file.exists, timeout_s=config.startup_timeout_s, stop_event=stop_event,
-                         children=[host], what="the host's ready file"):
+        if not _wait_for(
+            ready_file.exists,
+            timeout_s=config.startup_timeout_s,
+            stop_event=stop_event,
+            children=[host],
+            what="the host's ready file",
+        ):
             raise _Interrupted
         endpoint = ready_file.read_text(encoding="utf-8").strip()
         log.info("host is serving on %s", endpoint)
         for k, (node_id, azimuth) in enumerate(zip(node_ids, azimuths)):
             node_out = dirs["nodes"] / node_id
-            nodes.append(_Child(node_id, _node_argv(node_id, _camera_spec(azimuth, config, epoch_s, k, room=True),
-                                                    node_out, config,
-                                                    endpoint, k, serve_port=ports.get(node_id)),
-                                dirs["logs"] / f"{node_id}.log", node_out))
+            nodes.append(
+                _Child(
+                    node_id,
+                    _node_argv(
+                        node_id,
+                        _camera_spec(azimuth, config, epoch_s, k, room=True),
+                        node_out,
+                        config,
+                        endpoint,
+                        k,
+                        serve_port=ports.get(node_id),
+                    ),
+                    dirs["logs"] / f"{node_id}.log",
+                    node_out,
+                )
+            )
         if config.include_single:
-            nodes.append(_Child(SINGLE_NODE_ID, _node_argv(SINGLE_NODE_ID, _camera_spec(azimuths[0], config, epoch_s),
-                                                           dirs["single"], config, None, serve_port=ports.get(SINGLE_NODE_ID)),
-                                dirs["logs"] / f"{SINGLE_NODE_ID}.log", dirs["single"]))
+            nodes.append(
+                _Child(
+                    SINGLE_NODE_ID,
+                    _node_argv(
+                        SINGLE_NODE_ID,
+                        _camera_spec(azimuths[0], config, epoch_s),
+                        dirs["single"],
+                        config,
+                        None,
+                        serve_port=ports.get(SINGLE_NODE_ID),
+                    ),
+                    dirs["logs"] / f"{SINGLE_NODE_ID}.log",
+                    dirs["single"],
+                )
+            )
         for node in nodes:
             node.start(stdout_path=dirs["logs"] / f"{node.name}.stdout")
+
         def all_up() -> bool:
             return all((n.out_dir / "stats.json").exists() for n in nodes)
 
-        if not _wait_for(all_up, timeout_s=config.startup_timeout_s, stop_event=stop_event,
-                         children=[host, *nodes], what="every node's first stats.json"):
+        if not _wait_for(
+            all_up,
+            timeout_s=config.startup_timeout_s,
+            stop_event=stop_event,
+            children=[host, *nodes],
+            what="every node's first stats.json",
+        ):
             raise _Interrupted
         run_started = time.monotonic()
         if urls and on_urls is not None:
             on_urls(urls)
-        log.info("all %d nodes are up after %.1f s; running for %.0f s", len(nodes), run_started - started_at,
-                 config.run_time_s)
+        log.info(
+            "all %d nodes are up after %.1f s; running for %.0f s",
+            len(nodes),
+            run_started - started_at,
+            config.run_time_s,
+        )
         previous: dict[str, tuple[float, dict | None]] = {}
         while True:
             elapsed = time.monotonic() - run_started
@@ -504,8 +593,9 @@ def run_demo(
             for child in (host, *nodes):
                 code = child.poll()
                 if code is not None:
-                    raise DemoError(f"{child.name} exited with code {code} during the run; "
-                                    f"see {child.log_path}: {child.log_tail()}")
+                    raise DemoError(
+                        f"{child.name} exited with code {code} during the run; see {child.log_path}: {child.log_tail()}"
+                    )
             remaining = config.run_time_s - elapsed
             if remaining <= 0:
                 break
@@ -530,8 +620,10 @@ def run_demo(
 
     write_json_atomic(out / "report.json", report)
     if failed:
-        raise DemoError("participants did not exit cleanly: "
-                        + ", ".join(f"{n} (code {c}, log {out / 'logs' / (n + '.log')})" for n, c in failed.items()))
+        raise DemoError(
+            "participants did not exit cleanly: "
+            + ", ".join(f"{n} (code {c}, log {out / 'logs' / (n + '.log')})" for n, c in failed.items())
+        )
     return report
 
 
@@ -539,8 +631,14 @@ class _Interrupted(Exception):
     pass
 
 
-def _warm_kernels(logs: Path, config: DemoConfig, stop_event: threading.Event, host: _Child,
-                  on_note: Callable[[str], None] | None, note_after_s: float = 8.0) -> None:
+def _warm_kernels(
+    logs: Path,
+    config: DemoConfig,
+    stop_event: threading.Event,
+    host: _Child,
+    on_note: Callable[[str], None] | None,
+    note_after_s: float = 8.0,
+) -> None:
     """``python -m gleam_node.fast_start`` once, while the host starts (about 1 s when the kernels are
     cached; the first run after an install compiles them)."""
     warm = _Child("kernels", [sys.executable, "-m", "gleam_node.fast_start"], logs / "kernels.log", None)
@@ -550,14 +648,17 @@ def _warm_kernels(logs: Path, config: DemoConfig, stop_event: threading.Event, h
     try:
         while warm.poll() is None:
             if host.poll() is not None:
-                raise DemoError(f"host exited with code {host.poll()} during start-up; see {host.log_path}: "
-                                f"{host.log_tail()}")
+                raise DemoError(
+                    f"host exited with code {host.poll()} during start-up; see {host.log_path}: {host.log_tail()}"
+                )
             waited = time.monotonic() - started
             if not noted and waited > note_after_s and on_note is not None:
                 noted = True
                 on_note("loading the numba kernels (the first run after an install compiles them: about a minute)")
             if waited > config.warm_timeout_s:
-                raise DemoError(f"compiling the kernels took more than {config.warm_timeout_s:.0f} s; see {warm.log_path}")
+                raise DemoError(
+                    f"compiling the kernels took more than {config.warm_timeout_s:.0f} s; see {warm.log_path}"
+                )
             if stop_event.wait(0.05):
                 raise _Interrupted
     finally:
@@ -569,8 +670,15 @@ def _warm_kernels(logs: Path, config: DemoConfig, stop_event: threading.Event, h
 # ----------------------------------------------------------------------------- report and picture
 
 
-def build_report(config: DemoConfig, policy, bandwidth_bytes_per_s: float, nodes: Sequence[_Child],
-                 host: _Child, run_time_s: float, dirs: dict[str, Path]) -> dict:
+def build_report(
+    config: DemoConfig,
+    policy,
+    bandwidth_bytes_per_s: float,
+    nodes: Sequence[_Child],
+    host: _Child,
+    run_time_s: float,
+    dirs: dict[str, Path],
+) -> dict:
     """report.json's content; also writes ground_truth.npz and comparison.png."""
     out = Path(config.out_dir)
     per_node: dict[str, dict] = {}
@@ -594,7 +702,9 @@ def build_report(config: DemoConfig, policy, bandwidth_bytes_per_s: float, nodes
         if _get(stats, "room_gains", "reference") == "room":
             cameras = [int(n.rsplit("-", 1)[-1]) for n in _get(stats, "room_gains", "log_gain", default={})]
             if cameras:
-                gain = np.exp(np.mean(np.log([_node_camera(k, config).gain for k in cameras]), axis=0)).astype(np.float32)
+                gain = np.exp(np.mean(np.log([_node_camera(k, config).gain for k in cameras]), axis=0)).astype(
+                    np.float32
+                )
         estimates[node.name] = None if faces is None else faces / gain
     scene_times = [_num(_get(v, "quality", "scene_time_s")) for v in per_node.values()]
     scene_time_s = max((t for t in scene_times if t is not None), default=0.0)
@@ -623,14 +733,19 @@ def build_report(config: DemoConfig, policy, bandwidth_bytes_per_s: float, nodes
         "summary": summary,
         "nodes": collaborating,
         "single": single,
-        "host": {"exit_code": host.exit_code, "killed": host.killed,
-                 "pid": None if host.process is None else host.process.pid, "stats": host_stats},
+        "host": {
+            "exit_code": host.exit_code,
+            "killed": host.killed,
+            "pid": None if host.process is None else host.process.pid,
+            "stats": host_stats,
+        },
     }
     rows = _comparison_rows(truth, per_node, estimates)
     from gleam_node.outputs.preview import write_comparison_png
 
-    title = (f"gleam-demo: {config.nodes} nodes, {policy.name}, {config.bandwidth} per node, "
-             f"{run_time_s:.0f} s" + (f", {Path(config.environment).name}" if config.environment else ""))
+    title = f"gleam-demo: {config.nodes} nodes, {policy.name}, {config.bandwidth} per node, {run_time_s:.0f} s" + (
+        f", {Path(config.environment).name}" if config.environment else ""
+    )
     write_comparison_png(out / "comparison.png", rows, tile_px=config.comparison_tile_px, title=title)
     return report
 
@@ -655,8 +770,11 @@ def node_report(stats: dict) -> dict:
         "bracket_frames": _get(stats, "camera_feed", "exposure", "bracket"),
         "quality": quality,
         # Mean and sd per module, the thesis's Table 6.2 columns among them.
-        "module_times_ms": {k: {"mean": v.get("mean"), "sd": v.get("sd"), "n": v.get("n")}
-                            for k, v in times.items() if isinstance(v, dict)},
+        "module_times_ms": {
+            k: {"mean": v.get("mean"), "sd": v.get("sd"), "n": v.get("n")}
+            for k, v in times.items()
+            if isinstance(v, dict)
+        },
         "update_interval_ms": _get(stats, "update_interval_ms"),
         "updates": _get(stats, "updates"),
         "samples": _get(stats, "samples"),
@@ -734,8 +852,11 @@ def _comparison_rows(truth: np.ndarray, per_node: dict[str, dict], estimates: di
         heading = "single node (alone)" if name == SINGLE_NODE_ID else f"{name} (collaborating)"
         sources = entry.get("map_nodes") or []
         provenance = f"{entry.get('map_samples') or 0} samples from {len(sources)} node(s)"
-        rows.append(PreviewRow((heading, metrics_line(entry), light_line(entry), energy_line(entry), provenance),
-                               estimates.get(name)))
+        rows.append(
+            PreviewRow(
+                (heading, metrics_line(entry), light_line(entry), energy_line(entry), provenance), estimates.get(name)
+            )
+        )
     return rows
 
 
@@ -746,16 +867,20 @@ def format_final_table(report: dict) -> str:
         width = int(fmt.split(".")[0])
         return "-".rjust(width + len(suffix)) if value is None else format(value * scale, fmt) + suffix
 
-    lines = [f"{'node':<10} {'coverage':>9} {'PSNR(log)':>12} {'light err':>10} {'SH9 err':>8} {'SH9 bands':>9} "
-             f"{'bright 2%':>9} {'bracket':>9} {'map samples':>11}"]
+    lines = [
+        f"{'node':<10} {'coverage':>9} {'PSNR(log)':>12} {'light err':>10} {'SH9 err':>8} {'SH9 bands':>9} "
+        f"{'bright 2%':>9} {'bracket':>9} {'map samples':>11}"
+    ]
     entries = ([(SINGLE_NODE_ID, report["single"])] if report.get("single") else []) + sorted(report["nodes"].items())
     for name, e in entries:
         frames, stops = e.get("bracket_frames"), _num(e.get("bracket_range_stops"))
         bracket = "-" if not frames else f"{frames}" + (f"/{stops:.0f}st" if stops is not None and frames > 1 else "")
-        lines.append(f"{name:<10} {f(e.get('coverage'), '8.1f', 100.0, '%')} {f(e.get('psnr_log_db'), '9.1f', 1.0, ' dB')} "
-                     f"{f(e.get('dominant_light_error_deg'), '9.1f', 1.0, '°')} {f(e.get('sh9_error'), '7.0f', 100.0, '%')} "
-                     f"{f(e.get('sh9_band_power_max_error'), '8.0f', 100.0, '%')} "
-                     f"{f(e.get('bright_share_ratio'), '8.2f', 1.0, 'x')} {bracket:>9} {f(e.get('map_samples'), '11.0f')}")
+        lines.append(
+            f"{name:<10} {f(e.get('coverage'), '8.1f', 100.0, '%')} {f(e.get('psnr_log_db'), '9.1f', 1.0, ' dB')} "
+            f"{f(e.get('dominant_light_error_deg'), '9.1f', 1.0, '°')} {f(e.get('sh9_error'), '7.0f', 100.0, '%')} "
+            f"{f(e.get('sh9_band_power_max_error'), '8.0f', 100.0, '%')} "
+            f"{f(e.get('bright_share_ratio'), '8.2f', 1.0, 'x')} {bracket:>9} {f(e.get('map_samples'), '11.0f')}"
+        )
     return "\n".join(lines)
 
 
@@ -771,33 +896,63 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="gleam-demo",
         description="Run a gleam host, N collaborating nodes and one lone node on this machine with synthetic "
-                    "cameras, then write report.json and comparison.png.",
+        "cameras, then write report.json and comparison.png.",
     )
     parser.add_argument("--nodes", type=int, default=DEFAULT_NODES, help="collaborating nodes (default 3)")
     parser.add_argument("--policy", default=DEFAULT_POLICY, help="policy preset for every node (default coverage-4)")
     parser.add_argument("--bandwidth", default=DEFAULT_BANDWIDTH, help="each node's uplink cap (default 64kB/s)")
-    parser.add_argument("--environment", type=Path, default=None, metavar="FILE",
-                        help="HDR environment for the synthetic scene (cross, angular map, equirect, face folder)")
+    parser.add_argument(
+        "--environment",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="HDR environment for the synthetic scene (cross, angular map, equirect, face folder)",
+    )
     parser.add_argument("--out", type=Path, default=Path(DEFAULT_OUT), help="results folder (default ./gleam-results)")
-    parser.add_argument("--seconds", type=float, default=DEFAULT_RUN_TIME_S,
-                        help="run time once every node is up (default 20); Ctrl-C stops earlier")
-    parser.add_argument("--camera-options", default="", metavar="K=V,...",
-                        help='extra synthetic camera options for every node, e.g. "ldr=0" (HDR cameras), '
-                             '"jitter=1,noise=0.01", "orbit=10" (degrees per second)')
-    parser.add_argument("--bracket", type=bracket_arg, default="auto", metavar="N|auto",
-                        help="exposure bracket of the 8-bit cameras: auto (default: as many exposures as the target "
-                             "needs), N frames --bracket-stops apart, 1 = no bracketing")
-    parser.add_argument("--bracket-stops", type=float, default=4.0, metavar="S",
-                        help="stops between them (default 4; with auto: the most between two frames)")
+    parser.add_argument(
+        "--seconds",
+        type=float,
+        default=DEFAULT_RUN_TIME_S,
+        help="run time once every node is up (default 20); Ctrl-C stops earlier",
+    )
+    parser.add_argument(
+        "--camera-options",
+        default="",
+        metavar="K=V,...",
+        help='extra synthetic camera options for every node, e.g. "ldr=0" (HDR cameras), '
+        '"jitter=1,noise=0.01", "orbit=10" (degrees per second)',
+    )
+    parser.add_argument(
+        "--bracket",
+        type=bracket_arg,
+        default="auto",
+        metavar="N|auto",
+        help="exposure bracket of the 8-bit cameras: auto (default: as many exposures as the target "
+        "needs), N frames --bracket-stops apart, 1 = no bracketing",
+    )
+    parser.add_argument(
+        "--bracket-stops",
+        type=float,
+        default=4.0,
+        metavar="S",
+        help="stops between them (default 4; with auto: the most between two frames)",
+    )
     parser.add_argument("--same-exposure", action="store_true", help="every node at the same exposure")
     parser.add_argument("--same-gain", action="store_true", help="every node's camera with the same colour gain")
-    parser.add_argument("--log-level", default="WARNING",
-                        help="the demo's own console log level (default WARNING); every process's log in logs/ "
-                             "is at INFO (DEBUG with --log-level DEBUG)")
+    parser.add_argument(
+        "--log-level",
+        default="WARNING",
+        help="the demo's own console log level (default WARNING); every process's log in logs/ "
+        "is at INFO (DEBUG with --log-level DEBUG)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no live status table")
-    parser.add_argument("--serve", action=argparse.BooleanOptionalAction, default=True,
-                        help="serve every node's viewer page and the host's dashboard on loopback and print "
-                             "their URLs (default on; --no-serve: none)")
+    parser.add_argument(
+        "--serve",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="serve every node's viewer page and the host's dashboard on loopback and print "
+        "their URLs (default on; --no-serve: none)",
+    )
     return parser
 
 
@@ -810,13 +965,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
-        config = DemoConfig(out_dir=args.out, nodes=args.nodes, policy=args.policy, bandwidth=args.bandwidth,
-                            environment=args.environment, run_time_s=args.seconds,
-                            camera_options=args.camera_options,
-                            # The children's logs go to files: INFO there, whatever the console shows.
-                            log_level="DEBUG" if level <= logging.DEBUG else "INFO", bracket=args.bracket,
-                            bracket_stops=args.bracket_stops, vary_exposure=not args.same_exposure,
-                            vary_gain=not args.same_gain, serve=args.serve)
+        config = DemoConfig(
+            out_dir=args.out,
+            nodes=args.nodes,
+            policy=args.policy,
+            bandwidth=args.bandwidth,
+            environment=args.environment,
+            run_time_s=args.seconds,
+            camera_options=args.camera_options,
+            # The children's logs go to files: INFO there, whatever the console shows.
+            log_level="DEBUG" if level <= logging.DEBUG else "INFO",
+            bracket=args.bracket,
+            bracket_stops=args.bracket_stops,
+            vary_exposure=not args.same_exposure,
+            vary_gain=not args.same_gain,
+            serve=args.serve,
+        )
     except DemoError as exc:
         print(f"gleam-demo: {exc}", file=sys.stderr)
         return 2
@@ -840,12 +1004,19 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     def print_urls(urls: dict[str, str]) -> None:
         nonlocal shown_lines
-        print("live pages (while the demo runs): " + "  ".join(f"{name} {url}" for name, url in urls.items()), flush=True)
+        print(
+            "live pages (while the demo runs): " + "  ".join(f"{name} {url}" for name, url in urls.items()), flush=True
+        )
         shown_lines = 0  # the status table starts below
 
     try:
-        report = run_demo(config, stop_event=stop_event, on_status=None if args.quiet else show, on_urls=print_urls,
-                          on_note=lambda text: print(f"gleam-demo: {text}", flush=True))
+        report = run_demo(
+            config,
+            stop_event=stop_event,
+            on_status=None if args.quiet else show,
+            on_urls=print_urls,
+            on_note=lambda text: print(f"gleam-demo: {text}", flush=True),
+        )
     except DemoError as exc:
         print(f"gleam-demo: {exc}", file=sys.stderr)
         return 1
@@ -857,8 +1028,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(format_final_table(report))
     print(f"results in {out}/: report.json, comparison.png (the picture), nodes/, single/, logs/")
     if summary.get("mean_coverage_collaborating") is not None and summary.get("coverage_single") is not None:
-        print(f"coverage: {100 * summary['mean_coverage_collaborating']:.1f}% per collaborating node "
-              f"(mean of {config.nodes}) vs {100 * summary['coverage_single']:.1f}% alone")
+        print(
+            f"coverage: {100 * summary['mean_coverage_collaborating']:.1f}% per collaborating node "
+            f"(mean of {config.nodes}) vs {100 * summary['coverage_single']:.1f}% alone"
+        )
     return 0
 
 

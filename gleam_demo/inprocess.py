@@ -55,8 +55,13 @@ class Link:
         self.joined = True
         self.endpoint = "in-process"
         self.send_queue_length = 0
-        self.stats = SimpleNamespace(send_latency_s=deque(), dropped_for_bandwidth=0, host_dropped_lists_for_us=0,
-                                     host_dropped_lists_from_us=0, bytes_sent=0)
+        self.stats = SimpleNamespace(
+            send_latency_s=deque(),
+            dropped_for_bandwidth=0,
+            host_dropped_lists_for_us=0,
+            host_dropped_lists_from_us=0,
+            bytes_sent=0,
+        )
 
     @property
     def peers(self) -> frozenset[str]:
@@ -92,18 +97,29 @@ class InProcessRoom:
             if k in blind:
                 spec += ",marker=0"
             argv = demo._node_argv(node_id, spec, pathlib.Path(self._tmp.name) / node_id, config, None, k)
-            cfg = dataclasses.replace(build_config(_run_parser().parse_args(argv[argv.index("run") + 1:])),
-                                      out_dir=None, host=None, kernels="numba")
+            cfg = dataclasses.replace(
+                build_config(_run_parser().parse_args(argv[argv.index("run") + 1 :])),
+                out_dir=None,
+                host=None,
+                kernels="numba",
+            )
             cam = SyntheticCamera(SyntheticConfig.from_options(spec.split(":", 1)[1]))
             cam.read = self._reader(cam)
             rt = NodeRuntime(cfg, camera_opener=lambda cam=cam: cam)
             rt._setup_blocking()
             rt.scheduler = Scheduler(
-                policy=rt.policy, caps=LinkCaps(uplink_bytes_per_s=cfg.bandwidth_bytes_per_s,
-                                                downlink_bytes_per_s=cfg.effective_downlink_bytes_per_s),
-                list_bytes=wire_size_function(node_id=node_id, target_id=rt.target.target_id,
-                                              peers=lambda rt=rt: () if rt.link is None else tuple(rt.link.peers)),
-                max_samples=MAX_SAMPLES_PER_LIST)
+                policy=rt.policy,
+                caps=LinkCaps(
+                    uplink_bytes_per_s=cfg.bandwidth_bytes_per_s,
+                    downlink_bytes_per_s=cfg.effective_downlink_bytes_per_s,
+                ),
+                list_bytes=wire_size_function(
+                    node_id=node_id,
+                    target_id=rt.target.target_id,
+                    peers=lambda rt=rt: () if rt.link is None else tuple(rt.link.peers),
+                ),
+                max_samples=MAX_SAMPLES_PER_LIST,
+            )
             rt._stop = asyncio.Event()
             if self.room is not None:
                 rt.link = self.room.join(node_id)

@@ -52,12 +52,15 @@ def advertised_addresses(bound_endpoint: str, interface_addresses: Iterable[str]
     if address.version != 4:
         raise ValueError(f"cannot advertise {bound_endpoint}: discovery is IPv4 only; bind an IPv4 address")
     if address.is_loopback:
-        raise ValueError(f"cannot advertise {bound_endpoint}: a loopback address is not reachable from other "
-                         "devices; bind an interface's address or 0.0.0.0")
+        raise ValueError(
+            f"cannot advertise {bound_endpoint}: a loopback address is not reachable from other "
+            "devices; bind an interface's address or 0.0.0.0"
+        )
     if not address.is_unspecified:
         return [str(address)]
-    found = sorted({a for a in interface_addresses if not ipaddress.ip_address(a).is_loopback},
-                   key=ipaddress.ip_address)
+    found = sorted(
+        {a for a in interface_addresses if not ipaddress.ip_address(a).is_loopback}, key=ipaddress.ip_address
+    )
     if not found:
         raise ValueError(f"cannot advertise {bound_endpoint}: this machine has no non-loopback IPv4 address")
     return found
@@ -79,8 +82,14 @@ class HostAdvertiser:
         key_fingerprint: `protocol.discovery.public_key_fingerprint` of the host's key, with CurveZMQ.
     """
 
-    def __init__(self, bound_endpoint: str, *, name: str | None = None, targets: Iterable[str] = (),
-                 key_fingerprint: str | None = None) -> None:
+    def __init__(
+        self,
+        bound_endpoint: str,
+        *,
+        name: str | None = None,
+        targets: Iterable[str] = (),
+        key_fingerprint: str | None = None,
+    ) -> None:
         self.port = int(urlsplit(bound_endpoint).port or 0)
         self.addresses = advertised_addresses(bound_endpoint, _interface_addresses())
         self._wildcard = ipaddress.ip_address(urlsplit(bound_endpoint).hostname).is_unspecified
@@ -97,17 +106,30 @@ class HostAdvertiser:
 
         # A specific bound address: answer on that interface only (it is the only one nodes can use).
         interfaces = None if self._wildcard else list(self.addresses)
-        self._zc = AsyncZeroconf(ip_version=IPVersion.V4Only,
-                                 **({} if interfaces is None else {"interfaces": interfaces}))
+        self._zc = AsyncZeroconf(
+            ip_version=IPVersion.V4Only, **({} if interfaces is None else {"interfaces": interfaces})
+        )
         label = _dns_label(self.requested_name)
         self._info = AsyncServiceInfo(
-            SERVICE_TYPE, f"{self.requested_name}.{SERVICE_TYPE}", port=self.port, properties=self.txt,
-            parsed_addresses=self.addresses, server=f"{label}-gleam.local.")
+            SERVICE_TYPE,
+            f"{self.requested_name}.{SERVICE_TYPE}",
+            port=self.port,
+            properties=self.txt,
+            parsed_addresses=self.addresses,
+            server=f"{label}-gleam.local.",
+        )
         await (await self._zc.async_register_service(self._info, allow_name_change=True))
         self.name = self._info.name.removesuffix(f".{SERVICE_TYPE}")
-        log.info("advertising %r over mDNS (%s) at %s port %d: targets %s, protocol v%s%s", self.name,
-                 SERVICE_TYPE, ", ".join(self.addresses), self.port, self.txt["targets"], self.txt["proto"],
-                 f", CurveZMQ key {self.txt['curve'][:16]}" if "curve" in self.txt else "")
+        log.info(
+            "advertising %r over mDNS (%s) at %s port %d: targets %s, protocol v%s%s",
+            self.name,
+            SERVICE_TYPE,
+            ", ".join(self.addresses),
+            self.port,
+            self.txt["targets"],
+            self.txt["proto"],
+            f", CurveZMQ key {self.txt['curve'][:16]}" if "curve" in self.txt else "",
+        )
         return self.name
 
     async def stop(self) -> None:
@@ -117,6 +139,7 @@ class HostAdvertiser:
         zc, self._zc = self._zc, None
         try:
             if self.name is not None:
+
                 async def goodbye() -> None:
                     await (await zc.async_unregister_service(self._info))
 

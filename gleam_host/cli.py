@@ -52,31 +52,73 @@ def _run_parser() -> argparse.ArgumentParser:
         description="Relay GLEAM sample lists between the nodes of each target (ZeroMQ ROUTER). "
         "Subcommand: 'gleam-host keygen DIR --name NAME' writes a CurveZMQ key pair.",
     )
-    p.add_argument("--bind", default="tcp://127.0.0.1:5555", help="ZMQ endpoint (default %(default)s; port * = any free port)")
+    p.add_argument(
+        "--bind", default="tcp://127.0.0.1:5555", help="ZMQ endpoint (default %(default)s; port * = any free port)"
+    )
     p.add_argument("--ready-file", type=Path, help="write the bound endpoint here (atomically) once serving")
-    p.add_argument("--heartbeat-timeout-ms", type=int, default=3000, help="drop a node silent this long (default %(default)s)")
-    p.add_argument("--downlink-bandwidth", type=_rate, default=0.0, metavar="RATE",
-                   help="cap on what the host sends each node, e.g. 64kB/s, 512kbit/s (default unlimited)")
-    p.add_argument("--node-bandwidth", type=_rate, default=DEFAULT_NODE_BANDWIDTH, metavar="RATE",
-                   help="what each node may send the host; lists beyond it are dropped, so one node cannot "
-                        "crowd out the others (default %(default)s: twice the 64 kB/s device budget the "
-                        "policies are made for; 0 = unlimited)")
-    p.add_argument("--queue-max-lists", type=int, default=16, help="per-node queue of lists; oldest dropped when full (default %(default)s)")
-    p.add_argument("--stats-interval-s", type=float, default=5.0, help="log stats this often, 0 = never (default %(default)s)")
+    p.add_argument(
+        "--heartbeat-timeout-ms", type=int, default=3000, help="drop a node silent this long (default %(default)s)"
+    )
+    p.add_argument(
+        "--downlink-bandwidth",
+        type=_rate,
+        default=0.0,
+        metavar="RATE",
+        help="cap on what the host sends each node, e.g. 64kB/s, 512kbit/s (default unlimited)",
+    )
+    p.add_argument(
+        "--node-bandwidth",
+        type=_rate,
+        default=DEFAULT_NODE_BANDWIDTH,
+        metavar="RATE",
+        help="what each node may send the host; lists beyond it are dropped, so one node cannot "
+        "crowd out the others (default %(default)s: twice the 64 kB/s device budget the "
+        "policies are made for; 0 = unlimited)",
+    )
+    p.add_argument(
+        "--queue-max-lists",
+        type=int,
+        default=16,
+        help="per-node queue of lists; oldest dropped when full (default %(default)s)",
+    )
+    p.add_argument(
+        "--stats-interval-s", type=float, default=5.0, help="log stats this often, 0 = never (default %(default)s)"
+    )
     p.add_argument("--curve-dir", type=Path, help="turn on CurveZMQ: directory of authorised node public keys (*.key)")
     p.add_argument("--curve-secret-key", type=Path, help="the host's own secret key file (*.key_secret)")
-    p.add_argument("--serve", metavar="[HOST:]PORT", default=None,
-                   help="serve the room's dashboard page and /api/state (loopback unless HOST is given)")
+    p.add_argument(
+        "--serve",
+        metavar="[HOST:]PORT",
+        default=None,
+        help="serve the room's dashboard page and /api/state (loopback unless HOST is given)",
+    )
     p.add_argument("--stats-file", type=Path, help="write the final relay statistics here (JSON) at exit")
-    p.add_argument("--advertise", action=argparse.BooleanOptionalAction, default=None,
-                   help="announce the host over mDNS/DNS-SD (_gleam._tcp) for `gleam-node run --host auto` "
-                        "(default: on when --bind is a non-loopback tcp:// address)")
-    p.add_argument("--advertise-name", metavar="NAME", help="the advertised instance name (default: this machine's name)")
-    p.add_argument("--target", dest="targets", action="append", default=[], metavar="ID",
-                   help="a target id this host is for, advertised for --host auto (repeat for several; "
-                        "default: any target). The host relays any target either way")
-    p.add_argument("--log-level", default="INFO", type=str.upper, choices=["DEBUG", "INFO", "WARNING", "ERROR"],
-                   help="DEBUG, INFO, WARNING or ERROR, any case (default %(default)s)")
+    p.add_argument(
+        "--advertise",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="announce the host over mDNS/DNS-SD (_gleam._tcp) for `gleam-node run --host auto` "
+        "(default: on when --bind is a non-loopback tcp:// address)",
+    )
+    p.add_argument(
+        "--advertise-name", metavar="NAME", help="the advertised instance name (default: this machine's name)"
+    )
+    p.add_argument(
+        "--target",
+        dest="targets",
+        action="append",
+        default=[],
+        metavar="ID",
+        help="a target id this host is for, advertised for --host auto (repeat for several; "
+        "default: any target). The host relays any target either way",
+    )
+    p.add_argument(
+        "--log-level",
+        default="INFO",
+        type=str.upper,
+        choices=["DEBUG", "INFO", "WARNING", "ERROR"],
+        help="DEBUG, INFO, WARNING or ERROR, any case (default %(default)s)",
+    )
     return p
 
 
@@ -112,9 +154,12 @@ async def _serve_until_signal(config: HostConfig, dashboard_address: tuple[str, 
             try:
                 await dashboard.start()
             except OSError as exc:
-                raise ValueError(f"--serve {dashboard_address[0]}:{dashboard_address[1]}: {exc.strerror or exc}") from None
-        return await serve(config, shutdown_trigger=stop,
-                           on_stats_source=None if dashboard is None else dashboard.set_source)
+                raise ValueError(
+                    f"--serve {dashboard_address[0]}:{dashboard_address[1]}: {exc.strerror or exc}"
+                ) from None
+        return await serve(
+            config, shutdown_trigger=stop, on_stats_source=None if dashboard is None else dashboard.set_source
+        )
     finally:
         if dashboard is not None:
             await dashboard.stop()
@@ -138,8 +183,11 @@ def main(argv: list[str] | None = None) -> int:
         print("gleam-host: --curve-dir needs --curve-secret-key (the host's *.key_secret file)", file=sys.stderr)
         return 2
     if args.curve_secret_key is not None and args.curve_dir is None:
-        print("gleam-host: --curve-secret-key needs --curve-dir (the authorised nodes' *.key files); "
-              "without it the host would run unencrypted", file=sys.stderr)
+        print(
+            "gleam-host: --curve-secret-key needs --curve-dir (the authorised nodes' *.key files); "
+            "without it the host would run unencrypted",
+            file=sys.stderr,
+        )
         return 2
     try:
         check_bind_endpoint(args.bind)
@@ -172,8 +220,11 @@ def main(argv: list[str] | None = None) -> int:
         advertise_name=args.advertise_name,
         targets=tuple(args.targets),
     )
-    log.info("downlink cap per node: %s, uplink budget per node: %s", format_rate(args.downlink_bandwidth),
-             format_rate(args.node_bandwidth))
+    log.info(
+        "downlink cap per node: %s, uplink budget per node: %s",
+        format_rate(args.downlink_bandwidth),
+        format_rate(args.node_bandwidth),
+    )
     try:
         dashboard_address = None
         if args.serve is not None:
@@ -187,7 +238,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except zmq.ZMQError as exc:  # serve() raises it only for an endpoint it cannot bind: our input
         reason = re.sub(r"\s*\(addr=.*\)$", "", exc.strerror or str(exc))  # the endpoint is named already
-        hint = " (another gleam-host? give another port, or * for any free one)" if exc.errno == errno.EADDRINUSE else ""
+        hint = (
+            " (another gleam-host? give another port, or * for any free one)" if exc.errno == errno.EADDRINUSE else ""
+        )
         print(f"gleam-host: --bind {args.bind}: cannot bind: {reason}{hint}", file=sys.stderr)
         return 2
     if args.stats_file is not None:
@@ -212,8 +265,10 @@ def _check_advertise(args: argparse.Namespace) -> bool:
         raise ValueError(f"--target: {exc}") from None
     reachable = args.bind.startswith("tcp://") and not is_loopback_endpoint(args.bind)
     if args.advertise and not reachable:
-        raise ValueError(f"--advertise: --bind {args.bind} cannot be reached from other devices; bind an "
-                         "interface's address or tcp://0.0.0.0:PORT")
+        raise ValueError(
+            f"--advertise: --bind {args.bind} cannot be reached from other devices; bind an "
+            "interface's address or tcp://0.0.0.0:PORT"
+        )
     if args.advertise_name is not None and not 1 <= len(args.advertise_name.encode()) <= 63:
         raise ValueError(f"--advertise-name {args.advertise_name!r}: use 1-63 bytes (a DNS label)")
     return reachable if args.advertise is None else args.advertise

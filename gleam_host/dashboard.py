@@ -36,8 +36,11 @@ def node_rows(prev: dict | None, cur: dict, dt_s: float) -> list[dict[str, Any]]
     rows = []
     for node_id, s in sorted(cur.get("nodes", {}).items()):
         p = (prev or {}).get("nodes", {}).get(node_id, {})
-        row = {"node_id": node_id, **s,
-               "state": "joined" if node_id in joined else f"left ({s.get('left_reason') or 'unknown'})"}
+        row = {
+            "node_id": node_id,
+            **s,
+            "state": "joined" if node_id in joined else f"left ({s.get('left_reason') or 'unknown'})",
+        }
         for f in _RATE_FIELDS:
             delta = s.get(f, 0) - p.get(f, 0)
             row[f"{f}_per_s"] = round(delta / dt_s, 2) if prev is not None and dt_s > 0 and delta >= 0 else None
@@ -104,11 +107,19 @@ class HostDashboard:
         prev_t, prev = self._prev if self._prev is not None else (now, None)
         dt_s = now - prev_t
         totals = {f: cur.get(f, 0) for f in ("bytes_in", "bytes_out", "lists_in", "lists_out")}
-        rates = {f"{f}_per_s": (round((v - prev.get(f, 0)) / dt_s, 2) if prev is not None and dt_s > 0 else None)
-                 for f, v in totals.items()}
+        rates = {
+            f"{f}_per_s": (round((v - prev.get(f, 0)) / dt_s, 2) if prev is not None and dt_s > 0 else None)
+            for f, v in totals.items()
+        }
         self._history.append({"t": round(now, 3), **rates, "nodes": cur.get("nodes_joined", 0)})
-        self._state = {"serving": True, "time_s": round(now, 3), "stats": cur, "rates": rates,
-                       "nodes": node_rows(prev, cur, dt_s), "history": list(self._history)}
+        self._state = {
+            "serving": True,
+            "time_s": round(now, 3),
+            "stats": cur,
+            "rates": rates,
+            "nodes": node_rows(prev, cur, dt_s),
+            "history": list(self._history),
+        }
         self._prev = (now, cur)
 
     async def _page(self, request: web.Request) -> web.StreamResponse:

@@ -73,8 +73,13 @@ class GleamAuthenticator(AsyncioAuthenticator):
                 if len(self._warned_s) > 1024:
                     self._warned_s.clear()
                 self._warned_s[z85_key] = [now_s, 0]
-                log.warning("CurveZMQ refused a node from %s: its public key %s is not in %s%s",
-                            self._address, z85_key.decode(), self.curve_dir, more)
+                log.warning(
+                    "CurveZMQ refused a node from %s: its public key %s is not in %s%s",
+                    self._address,
+                    z85_key.decode(),
+                    self.curve_dir,
+                    more,
+                )
         return allowed, reason
 
     def curve_user_id(self, client_public_key: bytes) -> str:

@@ -31,8 +31,11 @@ _PER_NODE_COUNTERS = (
 )
 # Lists meant for a node that it never got, by reason (its queue was full, they were too old, or
 # its connection was gone).
-_FOR_NODE_DROPS = (("queue_full", "dropped_lists_for_node"), ("stale", "stale_lists_for_node"),
-                   ("unsendable", "unsendable_lists_for_node"))
+_FOR_NODE_DROPS = (
+    ("queue_full", "dropped_lists_for_node"),
+    ("stale", "stale_lists_for_node"),
+    ("unsendable", "unsendable_lists_for_node"),
+)
 
 
 class HostCollector:
@@ -57,8 +60,14 @@ class HostCollector:
         if not stats:
             return
         info = InfoMetricFamily("gleam_host", "The host's run: its epoch and wire protocol version.")
-        info.add_metric([], {"epoch": str(stats.get("host_epoch", "")), "protocol": str(PROTOCOL_VERSION),
-                             "endpoint": str(stats.get("endpoint", ""))})
+        info.add_metric(
+            [],
+            {
+                "epoch": str(stats.get("host_epoch", "")),
+                "protocol": str(PROTOCOL_VERSION),
+                "endpoint": str(stats.get("endpoint", "")),
+            },
+        )
         yield info
         yield gauge("gleam_host_uptime_seconds", "Seconds since the relay started.", float(stats.get("uptime_s", 0.0)))
 
@@ -73,10 +82,16 @@ class HostCollector:
             for node_id, n in sorted(nodes.items()):
                 family.add_metric([node_id, n.get("target_id", "")], n.get(field, 0))
             yield family
-        for_node = CounterMetricFamily("gleam_host_dropped_lists_for_node", "Lists meant for the node that it "
-                                       "never got, by reason.", labels=["node", "target", "reason"])
-        from_node = CounterMetricFamily("gleam_host_dropped_lists_from_node", "The node's own lists the host "
-                                        "dropped, by reason.", labels=["node", "target", "reason"])
+        for_node = CounterMetricFamily(
+            "gleam_host_dropped_lists_for_node",
+            "Lists meant for the node that it never got, by reason.",
+            labels=["node", "target", "reason"],
+        )
+        from_node = CounterMetricFamily(
+            "gleam_host_dropped_lists_from_node",
+            "The node's own lists the host dropped, by reason.",
+            labels=["node", "target", "reason"],
+        )
         for node_id, n in sorted(nodes.items()):
             target = n.get("target_id", "")
             for reason, field in _FOR_NODE_DROPS:
@@ -86,10 +101,14 @@ class HostCollector:
         yield for_node
         yield from_node
 
-        queued = GaugeMetricFamily("gleam_host_queued_lists", "Lists queued for a joined node now.",
-                                   labels=["node", "target"])
-        control = GaugeMetricFamily("gleam_host_queued_control_messages", "Control messages queued for a "
-                                    "joined node now.", labels=["node", "target"])
+        queued = GaugeMetricFamily(
+            "gleam_host_queued_lists", "Lists queued for a joined node now.", labels=["node", "target"]
+        )
+        control = GaugeMetricFamily(
+            "gleam_host_queued_control_messages",
+            "Control messages queued for a joined node now.",
+            labels=["node", "target"],
+        )
         for node_id, q in sorted(stats.get("queues", {}).items()):
             target = nodes.get(node_id, {}).get("target_id", "")
             queued.add_metric([node_id, target], q.get("lists", 0))
@@ -97,12 +116,19 @@ class HostCollector:
         yield queued
         yield control
 
-        yield _by_reason("gleam_host_dropped_lists", "Sample lists dropped, by reason (all nodes).",
-                         stats.get("drops", {}))
-        yield _by_reason("gleam_host_rejected_messages", "Remote messages rejected as garbage or refused, "
-                         "by reason.", stats.get("rejects", {}))
-        yield _by_reason("gleam_host_dropped_connections", "Connections the host's socket dropped for "
-                         "breaking the protocol, by reason.", stats.get("connections_dropped", {}))
+        yield _by_reason(
+            "gleam_host_dropped_lists", "Sample lists dropped, by reason (all nodes).", stats.get("drops", {})
+        )
+        yield _by_reason(
+            "gleam_host_rejected_messages",
+            "Remote messages rejected as garbage or refused, by reason.",
+            stats.get("rejects", {}),
+        )
+        yield _by_reason(
+            "gleam_host_dropped_connections",
+            "Connections the host's socket dropped for breaking the protocol, by reason.",
+            stats.get("connections_dropped", {}),
+        )
         yield _by_reason("gleam_host_peers_left", "Nodes that left, by reason.", stats.get("peers_left", {}))
         for name, field, text in (
             ("gleam_host_received_messages", "messages_in", "Messages received (every type)."),
@@ -111,6 +137,8 @@ class HostCollector:
         ):
             yield counter(name, text, stats.get(field, 0))
         if "curve_refused" in stats:
-            yield counter("gleam_host_curve_refused_handshakes", "CurveZMQ handshakes refused (a key not in "
-                          "--curve-dir).", stats["curve_refused"])
-
+            yield counter(
+                "gleam_host_curve_refused_handshakes",
+                "CurveZMQ handshakes refused (a key not in --curve-dir).",
+                stats["curve_refused"],
+            )

@@ -102,7 +102,9 @@ class RelayConfig:
 
     def __post_init__(self) -> None:
         if self.heartbeat_timeout_ms < 2 * _MIN_HEARTBEAT_INTERVAL_MS:
-            raise ValueError(f"heartbeat_timeout_ms must be >= {2 * _MIN_HEARTBEAT_INTERVAL_MS}, got {self.heartbeat_timeout_ms}")
+            raise ValueError(
+                f"heartbeat_timeout_ms must be >= {2 * _MIN_HEARTBEAT_INTERVAL_MS}, got {self.heartbeat_timeout_ms}"
+            )
         if not (math.isfinite(self.downlink_bytes_per_s) and self.downlink_bytes_per_s >= 0):
             raise ValueError(f"downlink_bytes_per_s must be finite and >= 0, got {self.downlink_bytes_per_s}")
         if not (math.isfinite(self.node_bytes_per_s) and self.node_bytes_per_s >= 0):
@@ -377,7 +379,9 @@ class Relay:
         self._hinted_s.move_to_end(routing_id)
         while len(self._hinted_s) > _MAX_HINTED_IDS:
             self._hinted_s.popitem(last=False)
-        frames = encode_message(PeerLeft(target_id=target_id, node_id=node_id, host_epoch=self.host_epoch, reason=reason))
+        frames = encode_message(
+            PeerLeft(target_id=target_id, node_id=node_id, host_epoch=self.host_epoch, reason=reason)
+        )
         self._hints.append(Outgoing(routing_id, frames, _size(frames), False))
         return True
 
@@ -417,9 +421,13 @@ class Relay:
             self._remove(node, "moved", now_s)
             node = None
         if node is None and len(self._nodes) >= self.config.max_nodes:
-            self._refuse(routing_id, msg, "host_full", f"{len(self._nodes)} nodes joined, the most this host takes", now_s)
+            self._refuse(
+                routing_id, msg, "host_full", f"{len(self._nodes)} nodes joined, the most this host takes", now_s
+            )
             return
-        interval_ms = max(_MIN_HEARTBEAT_INTERVAL_MS, min(msg.heartbeat_interval_ms, self.config.heartbeat_timeout_ms // 2))
+        interval_ms = max(
+            _MIN_HEARTBEAT_INTERVAL_MS, min(msg.heartbeat_interval_ms, self.config.heartbeat_timeout_ms // 2)
+        )
         rate = _min_cap(self.config.downlink_bytes_per_s, float(msg.downlink_bytes_per_s))
         burst = max(1500.0, rate * self.config.downlink_burst_s)
         stats = self._stats_for(msg.node_id)
@@ -472,14 +480,18 @@ class Relay:
             now_s,
         )
         if is_new:
-            announce = encode_message(PeerJoined(target_id=msg.target_id, node_id=msg.node_id, host_epoch=self.host_epoch))
+            announce = encode_message(
+                PeerJoined(target_id=msg.target_id, node_id=msg.node_id, host_epoch=self.host_epoch)
+            )
             for other in others:
                 self._control_frames(other, announce)
         # Late-joiner replay: the newest list of each live peer that is still fresh.
         for other in others:
             latest = other.latest
             if latest is not None and latest.expires_s > now_s:
-                self._enqueue(node, _Queued(latest.frames, latest.nbytes, latest.arrived_s, latest.expires_s, other.node_id))
+                self._enqueue(
+                    node, _Queued(latest.frames, latest.nbytes, latest.arrived_s, latest.expires_s, other.node_id)
+                )
         self._next_timer_s = min(self._next_timer_s, node.next_heartbeat_s)
 
     def _on_sample_list(self, node: _Node, msg: SampleList, frames: Sequence, nbytes: int, now_s: float) -> None:
@@ -571,8 +583,7 @@ class Relay:
             return
         holder = self._nodes.get(holder_rid)
         if holder_alive and holder is not None:
-            self._refuse(claim.routing_id, claim.hello, "id_in_use",
-                         "a live connection has joined with that id", now_s)
+            self._refuse(claim.routing_id, claim.hello, "id_in_use", "a live connection has joined with that id", now_s)
             return
         if holder is not None:
             self._remove(holder, "disconnected", now_s)
@@ -682,7 +693,9 @@ class Relay:
             if item.charged:
                 node.bucket.force(-item.nbytes, now_s)
             if item.is_list:
-                self._enqueue(node, _Queued(item.frames, item.nbytes, item.arrived_s, item.expires_s, item.sender), front=True)
+                self._enqueue(
+                    node, _Queued(item.frames, item.nbytes, item.arrived_s, item.expires_s, item.sender), front=True
+                )
             else:
                 node.control.appendleft(item.frames)
             node.blocked_until_s = now_s + retry_after_s

@@ -165,8 +165,12 @@ class _ConnectionWatch:
     i.e. the frame was oversized or the framing broken. Then our duplicate is closed too.
     """
 
-    _EVENTS = (zmq.EVENT_ACCEPTED | zmq.EVENT_DISCONNECTED | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
-               | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL)
+    _EVENTS = (
+        zmq.EVENT_ACCEPTED
+        | zmq.EVENT_DISCONNECTED
+        | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
+        | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL
+    )
 
     def __init__(self, sock: zmq.asyncio.Socket) -> None:
         self._async = sock.get_monitor_socket(self._EVENTS)
@@ -187,8 +191,11 @@ class _ConnectionWatch:
             elif kind == zmq.EVENT_DISCONNECTED:
                 self._disconnected(value)
             else:
-                self._count("handshake_failed", "a connection failed the ZMTP/CurveZMQ handshake (a node "
-                            "without keys on a CurveZMQ host, or the reverse, or not a gleam node)")
+                self._count(
+                    "handshake_failed",
+                    "a connection failed the ZMTP/CurveZMQ handshake (a node "
+                    "without keys on a CurveZMQ host, or the reverse, or not a gleam node)",
+                )
 
     def _accepted(self, fd: int) -> None:
         old = self._open.pop(fd, None)
@@ -220,8 +227,11 @@ class _ConnectionWatch:
         finally:
             dup.close()
         if broken:
-            self._count("oversize_frame", f"dropped the connection from {peer}: it sent a frame over the "
-                        f"{MAX_MESSAGE_BYTES // 1024} KiB limit (or broke the ZMTP framing)")
+            self._count(
+                "oversize_frame",
+                f"dropped the connection from {peer}: it sent a frame over the "
+                f"{MAX_MESSAGE_BYTES // 1024} KiB limit (or broke the ZMTP framing)",
+            )
 
     def _count(self, reason: str, text: str) -> None:
         self.counts[reason] = self.counts.get(reason, 0) + 1
@@ -376,8 +386,9 @@ async def serve(
         advertising = None
         try:
             if config.advertise:
-                advertising = asyncio.get_running_loop().create_task(_advertise(config, endpoint),
-                                                                     name="gleam-host-advertise")
+                advertising = asyncio.get_running_loop().create_task(
+                    _advertise(config, endpoint), name="gleam-host-advertise"
+                )
             busy = False
             while not stop.is_set():
                 now_s = time.time()
@@ -420,8 +431,9 @@ async def _advertise(config: HostConfig, endpoint: str) -> None:
     advertiser = None
     try:
         fingerprint = key_fingerprint(config.curve_secret_key) if config.curve_dir is not None else None
-        advertiser = HostAdvertiser(endpoint, name=config.advertise_name, targets=config.targets,
-                                    key_fingerprint=fingerprint)
+        advertiser = HostAdvertiser(
+            endpoint, name=config.advertise_name, targets=config.targets, key_fingerprint=fingerprint
+        )
         await advertiser.start()
         await asyncio.Event().wait()  # until cancelled at shutdown
     except asyncio.CancelledError:

@@ -90,31 +90,59 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera", required=True, help='"0", a video/image/folder/glob, a URL, or "synthetic[:k=v,...]"')
     t = p.add_mutually_exclusive_group()
     t.add_argument("--target", type=pathlib.Path, help="target TOML (marker/board/static pose + object)")
-    t.add_argument("--ball", help='a chrome ball without a marker: "auto" (find it) or X,Y,R in pixels; '
-                                  "the map is in the camera frame")
+    t.add_argument(
+        "--ball",
+        help='a chrome ball without a marker: "auto" (find it) or X,Y,R in pixels; the map is in the camera frame',
+    )
     g = p.add_mutually_exclusive_group()
     g.add_argument("--intrinsics", type=pathlib.Path, help="OpenCV YAML/JSON camera intrinsics")
     g.add_argument("--fov-deg", type=float, help="horizontal field of view if no intrinsics file")
     p.add_argument("--camera-size", help="WxH to request from / resize the camera to")
     p.add_argument("--camera-fps", type=float)
-    p.add_argument("--exposure", type=float, help="manual exposure in the camera driver's units (auto-exposure off); "
-                   "photos take theirs from EXIF")
-    p.add_argument("--bracket", type=bracket_arg, default=1, metavar="N|auto",
-                   help="merge every N frames into one HDR frame; auto (webcams, streams, synthetic): as many "
-                        "exposures as the target needs, from --exposure, whole stops within the camera's range")
-    p.add_argument("--bracket-stops", type=float, metavar="S",
-                   help="webcams/synthetic: cycle the exposure over N settings S stops apart around --exposure "
-                        "(with --bracket auto: the most stops between two frames, default 4)")
-    p.add_argument("--no-peer-gains", action="store_true",
-                   help="compose peers' samples as they come (no relative gain estimate per peer)")
-    p.add_argument("--response", type=pathlib.Path, metavar="FILE",
-                   help="camera response JSON from gleam-node response (default: sRGB)")
+    p.add_argument(
+        "--exposure",
+        type=float,
+        help="manual exposure in the camera driver's units (auto-exposure off); photos take theirs from EXIF",
+    )
+    p.add_argument(
+        "--bracket",
+        type=bracket_arg,
+        default=1,
+        metavar="N|auto",
+        help="merge every N frames into one HDR frame; auto (webcams, streams, synthetic): as many "
+        "exposures as the target needs, from --exposure, whole stops within the camera's range",
+    )
+    p.add_argument(
+        "--bracket-stops",
+        type=float,
+        metavar="S",
+        help="webcams/synthetic: cycle the exposure over N settings S stops apart around --exposure "
+        "(with --bracket auto: the most stops between two frames, default 4)",
+    )
+    p.add_argument(
+        "--no-peer-gains",
+        action="store_true",
+        help="compose peers' samples as they come (no relative gain estimate per peer)",
+    )
+    p.add_argument(
+        "--response",
+        type=pathlib.Path,
+        metavar="FILE",
+        help="camera response JSON from gleam-node response (default: sRGB)",
+    )
     h = p.add_mutually_exclusive_group()
-    h.add_argument("--host", help="gleam-host endpoint, e.g. tcp://127.0.0.1:5555, or auto: find the host of "
-                                  "the target over mDNS/DNS-SD (omit: standalone)")
+    h.add_argument(
+        "--host",
+        help="gleam-host endpoint, e.g. tcp://127.0.0.1:5555, or auto: find the host of "
+        "the target over mDNS/DNS-SD (omit: standalone)",
+    )
     h.add_argument("--host-ready-file", type=pathlib.Path, help="read the endpoint from gleam-host --ready-file")
-    p.add_argument("--discovery-timeout-s", type=float, default=2.0,
-                   help="--host auto: listen for hosts this long (default %(default)s)")
+    p.add_argument(
+        "--discovery-timeout-s",
+        type=float,
+        default=2.0,
+        help="--host auto: listen for hosts this long (default %(default)s)",
+    )
     p.add_argument("--node-id", default=None, help="1-64 chars of [A-Za-z0-9_.-] (default: hostname-pid)")
     pol = p.add_mutually_exclusive_group()
     pol.add_argument("--policy", default=None, help="a named policy (gleam-node policies)")
@@ -133,12 +161,20 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--stats-interval-s", type=float, default=1.0)
     p.add_argument("--write-interval-s", type=float, default=1.0, help="how often outputs are rewritten")
     p.add_argument("--no-quality", action="store_true", help="skip the ground-truth comparison (synthetic)")
-    p.add_argument("--kernels", choices=("auto", "numba", "numpy"), default="auto",
-                   help="sampling and composition kernels: numba, numpy, or auto (default: numpy for --once, "
-                        "which then never imports numba; numba otherwise)")
+    p.add_argument(
+        "--kernels",
+        choices=("auto", "numba", "numpy"),
+        default="auto",
+        help="sampling and composition kernels: numba, numpy, or auto (default: numpy for --once, "
+        "which then never imports numba; numba otherwise)",
+    )
     p.add_argument("--quality-interval-s", type=float, default=2.0, help="ground-truth comparison period")
-    p.add_argument("--serve", metavar="[HOST:]PORT", default=None,
-                   help="serve the viewer page, /ws map stream and /api/state (loopback unless HOST is given)")
+    p.add_argument(
+        "--serve",
+        metavar="[HOST:]PORT",
+        default=None,
+        help="serve the viewer page, /ws map stream and /api/state (loopback unless HOST is given)",
+    )
     p.add_argument("--log-level", default="INFO")
     return p
 
@@ -177,7 +213,11 @@ def build_config(args: argparse.Namespace):
     # ZeroMQ would only refuse a malformed endpoint inside the running link.
     if not args.discovery_timeout_s > 0:
         raise ValueError(f"--discovery-timeout-s {args.discovery_timeout_s}: must be > 0")
-    if args.host is not None and args.host != "auto" and not re.fullmatch(r"tcp://(\[[0-9A-Fa-f:.]+\]|[^:/\s]+):\d{1,5}|ipc://\S+", args.host):
+    if (
+        args.host is not None
+        and args.host != "auto"
+        and not re.fullmatch(r"tcp://(\[[0-9A-Fa-f:.]+\]|[^:/\s]+):\d{1,5}|ipc://\S+", args.host)
+    ):
         raise ValueError(f"--host {args.host!r}: expected tcp://HOST:PORT (or ipc://PATH)")
     if args.host is not None and args.host.startswith("tcp://") and not 1 <= int(args.host.rsplit(":", 1)[1]) <= 65535:
         raise ValueError(f"--host {args.host!r}: port {args.host.rsplit(':', 1)[1]} is not 1-65535")
@@ -186,14 +226,15 @@ def build_config(args: argparse.Namespace):
     if not 1 <= bracket <= 16:
         raise ValueError(f"--bracket {args.bracket}: use 1..16 frames or auto")
     if args.bracket_stops is not None and not (1 if auto else 0) < args.bracket_stops <= 8:
-        raise ValueError(f"--bracket-stops {args.bracket_stops}: use a number of stops in "
-                         f"{'[1, 8] with --bracket auto' if auto else '(0, 8]'}")
+        raise ValueError(
+            f"--bracket-stops {args.bracket_stops}: use a number of stops in "
+            f"{'[1, 8] with --bracket auto' if auto else '(0, 8]'}"
+        )
     if args.bracket_stops is not None and bracket < 2:
         raise ValueError("--bracket-stops needs --bracket N (N >= 2)")
     if args.exposure is not None and not (args.exposure == args.exposure and abs(args.exposure) < 1e9):
         raise ValueError(f"--exposure {args.exposure}: not a number")
-    if (args.bracket_stops is not None and args.exposure is None
-            and not str(args.camera).startswith("synthetic")):
+    if args.bracket_stops is not None and args.exposure is None and not str(args.camera).startswith("synthetic"):
         raise ValueError("--bracket-stops needs --exposure (the middle exposure, in the camera driver's units)")
     for flag in ("intrinsics", "target", "policy_file", "curve_secret_key", "curve_server_key", "response"):
         path = getattr(args, flag)
@@ -204,18 +245,40 @@ def build_config(args: argparse.Namespace):
 
         check_output_dir(args.out)  # now, not after the camera is up and the first map is composed
     return NodeConfig(
-        camera=args.camera, node_id=node_id, policy=policy, target_path=args.target, ball=args.ball,
-        intrinsics_path=args.intrinsics, fov_deg=args.fov_deg, camera_size=_size(args.camera_size),
-        camera_fps=args.camera_fps, host=args.host, host_ready_file=args.host_ready_file,
+        camera=args.camera,
+        node_id=node_id,
+        policy=policy,
+        target_path=args.target,
+        ball=args.ball,
+        intrinsics_path=args.intrinsics,
+        fov_deg=args.fov_deg,
+        camera_size=_size(args.camera_size),
+        camera_fps=args.camera_fps,
+        host=args.host,
+        host_ready_file=args.host_ready_file,
         discovery_timeout_s=args.discovery_timeout_s,
-        bandwidth_bytes_per_s=bandwidth, downlink_bytes_per_s=downlink, out_dir=args.out,
-        seconds=args.seconds, frames=args.frames, once=args.once,
+        bandwidth_bytes_per_s=bandwidth,
+        downlink_bytes_per_s=downlink,
+        out_dir=args.out,
+        seconds=args.seconds,
+        frames=args.frames,
+        once=args.once,
         output_frame="y_up" if args.frame == "y-up" else "target",
-        curve_secret_key=args.curve_secret_key, curve_server_key=args.curve_server_key,
-        status_interval_s=args.status_interval_s, stats_interval_s=args.stats_interval_s,
-        write_interval_s=args.write_interval_s, quality=not args.no_quality, kernels=args.kernels,
-        quality_interval_s=args.quality_interval_s, exposure=args.exposure, bracket=bracket, bracket_auto=auto,
-        bracket_stops=args.bracket_stops, response_path=args.response, peer_gains=not args.no_peer_gains)
+        curve_secret_key=args.curve_secret_key,
+        curve_server_key=args.curve_server_key,
+        status_interval_s=args.status_interval_s,
+        stats_interval_s=args.stats_interval_s,
+        write_interval_s=args.write_interval_s,
+        quality=not args.no_quality,
+        kernels=args.kernels,
+        quality_interval_s=args.quality_interval_s,
+        exposure=args.exposure,
+        bracket=bracket,
+        bracket_auto=auto,
+        bracket_stops=args.bracket_stops,
+        response_path=args.response,
+        peer_gains=not args.no_peer_gains,
+    )
 
 
 async def _serve(runtime, serve_address: tuple[str, int] | None = None) -> int:
@@ -270,15 +333,23 @@ def _cmd_marker(argv: list[str]) -> int:
     p.add_argument("--id", type=int, default=0, dest="marker_id")
     p.add_argument("--out", type=pathlib.Path, required=True)
     p.add_argument("--size-px", type=int, default=800, help="the black square's width in pixels (plus a white margin)")
-    p.add_argument("--side-m", type=float, help="the target's side_m: write the DPI that prints the black square so wide")
+    p.add_argument(
+        "--side-m", type=float, help="the target's side_m: write the DPI that prints the black square so wide"
+    )
     p.add_argument("--border-bits", type=int, default=1)
     p.add_argument("--log-level", default="INFO")
     args = p.parse_args(argv)
     _setup_logging(args.log_level)
     from gleam_node.pose import markers
 
-    written = markers.write_marker_png(args.out, args.dictionary, args.marker_id, size_px=args.size_px,
-                                       border_bits=args.border_bits, side_m=args.side_m)
+    written = markers.write_marker_png(
+        args.out,
+        args.dictionary,
+        args.marker_id,
+        size_px=args.size_px,
+        border_bits=args.border_bits,
+        side_m=args.side_m,
+    )
     print(written.instructions(args.side_m))
     return 0
 
@@ -304,24 +375,36 @@ def _cmd_calibrate(argv: list[str]) -> int:
     args.dictionary = args.dictionary or BOARD_DICTIONARY
     aruco_dictionary(args.dictionary)  # TargetError naming the dictionary if unknown
     if args.dictionary.upper().removeprefix("DICT_") == MARKER_DICTIONARY.removeprefix("DICT_"):
-        log.warning("the board's markers (%s ids 0-%d) are also target markers (the examples use %s ids 0 and 1): "
-                    "keep the board out of running nodes' view, or use the default %s", args.dictionary,
-                    (args.squares_x * args.squares_y) // 2 - 1, MARKER_DICTIONARY, BOARD_DICTIONARY)
+        log.warning(
+            "the board's markers (%s ids 0-%d) are also target markers (the examples use %s ids 0 and 1): "
+            "keep the board out of running nodes' view, or use the default %s",
+            args.dictionary,
+            (args.squares_x * args.squares_y) // 2 - 1,
+            MARKER_DICTIONARY,
+            BOARD_DICTIONARY,
+        )
     if args.marker_m >= args.square_m:
         raise ValueError(f"--marker-m {args.marker_m} must be smaller than --square-m {args.square_m}")
-    board = BoardSpec(dictionary=args.dictionary, squares_x=args.squares_x, squares_y=args.squares_y,
-                      square_m=args.square_m, marker_m=args.marker_m)
-    intr, rms_px = calibration.calibrate_from_source(args.camera, board, max_views=args.max_views,
-                                                     timeout_s=args.timeout_s)
+    board = BoardSpec(
+        dictionary=args.dictionary,
+        squares_x=args.squares_x,
+        squares_y=args.squares_y,
+        square_m=args.square_m,
+        marker_m=args.marker_m,
+    )
+    intr, rms_px = calibration.calibrate_from_source(
+        args.camera, board, max_views=args.max_views, timeout_s=args.timeout_s
+    )
     save_intrinsics(args.out, intr, rms_px=rms_px)
     print(f"{args.out}: {intr.width}x{intr.height}, fx {intr.camera_matrix[0, 0]:.1f} px, rms {rms_px:.3f} px")
     return 0
 
 
 def _cmd_response(argv: list[str]) -> int:
-    p = _Parser(prog="gleam-node response",
-                description="Recover a camera's response curve from a bracket of one static view.")
-    p.add_argument("--camera", required=True, help='the bracket: a glob or folder of photos with EXIF exposure')
+    p = _Parser(
+        prog="gleam-node response", description="Recover a camera's response curve from a bracket of one static view."
+    )
+    p.add_argument("--camera", required=True, help="the bracket: a glob or folder of photos with EXIF exposure")
     p.add_argument("--out", type=pathlib.Path, required=True, help="response JSON to write")
     p.add_argument("--method", choices=("debevec", "robertson"), default="debevec")
     p.add_argument("--max-frames", type=int, default=16)
@@ -342,9 +425,12 @@ def _cmd_response(argv: list[str]) -> int:
     save_response(args.out, response)
     srgb = srgb_response().linear
     mid = response.linear[128] / srgb[128]
-    print(f"{args.out}: {args.method} response from {len(frames)} frames; linear value of level 64 / 128 / 192 "
-          f"vs sRGB: " + " / ".join(f"{float((response.linear[i] / srgb[i]).mean()):.3f}" for i in (64, 128, 192))
-          + f" (per channel at 128: {', '.join(f'{v:.3f}' for v in mid)})")
+    print(
+        f"{args.out}: {args.method} response from {len(frames)} frames; linear value of level 64 / 128 / 192 "
+        f"vs sRGB: "
+        + " / ".join(f"{float((response.linear[i] / srgb[i]).mean()):.3f}" for i in (64, 128, 192))
+        + f" (per channel at 128: {', '.join(f'{v:.3f}' for v in mid)})"
+    )
     return 0
 
 
@@ -356,8 +442,10 @@ def _cmd_policies(argv: list[str]) -> int:
     for name in policy_names():
         p = get_policy(name)
         mark = " (default)" if name == DEFAULT_POLICY else ""
-        print(f"{p.name:<13} {p.priority:<11} {p.samples_per_list:>7} {p.skip_pixels:>5} {p.max_age_ms:>7} "
-              f"{p.update_interval_ms:>12} {p.face_size:>5} {p.radius_texels:>7}{mark}")
+        print(
+            f"{p.name:<13} {p.priority:<11} {p.samples_per_list:>7} {p.skip_pixels:>5} {p.max_age_ms:>7} "
+            f"{p.update_interval_ms:>12} {p.face_size:>5} {p.radius_texels:>7}{mark}"
+        )
     return 0
 
 
@@ -383,20 +471,34 @@ def _cmd_hosts(argv: list[str]) -> int:
     verdict = None
     if args.target_id is not None:
         try:
-            verdict = f"--host auto for {args.target_id!r}: {find_host(browse, args.target_id, args.curve_server_key)[0]}"
+            verdict = (
+                f"--host auto for {args.target_id!r}: {find_host(browse, args.target_id, args.curve_server_key)[0]}"
+            )
         except HostDiscoveryError as exc:
             verdict = str(exc)  # "--host auto: ..." naming what was seen
     if args.json:
-        print(json.dumps({"hosts": [dataclasses.asdict(h) for h in browse.hosts], "rejected": browse.rejected,
-                          "timeout_s": args.timeout_s, "target_id": args.target_id, "choice": verdict}, indent=1))
+        print(
+            json.dumps(
+                {
+                    "hosts": [dataclasses.asdict(h) for h in browse.hosts],
+                    "rejected": browse.rejected,
+                    "timeout_s": args.timeout_s,
+                    "target_id": args.target_id,
+                    "choice": verdict,
+                },
+                indent=1,
+            )
+        )
         return 0
     if not browse.hosts:
         print(f"no gleam-host answered within {args.timeout_s:g} s", file=sys.stderr)
     else:
         print(f"{'name':<24} {'endpoint':<24} {'proto':<5} {'curve key':<16}  targets")
     for h in browse.hosts:
-        print(f"{h.name:<24} {h.endpoint():<24} v{h.protocol_version:<4} {(h.key_fingerprint or '-')[:16]:<16}  "
-              f"{','.join(h.targets)}" + (f"  (also {', '.join(h.addresses[1:])})" if len(h.addresses) > 1 else ""))
+        print(
+            f"{h.name:<24} {h.endpoint():<24} v{h.protocol_version:<4} {(h.key_fingerprint or '-')[:16]:<16}  "
+            f"{','.join(h.targets)}" + (f"  (also {', '.join(h.addresses[1:])})" if len(h.addresses) > 1 else "")
+        )
     if browse.rejected:
         print(f"unusable advertisements: {json.dumps(browse.rejected)}", file=sys.stderr)
     if verdict is not None:
@@ -414,10 +516,15 @@ def _setup_logging(level: str) -> None:
 def _input_errors() -> tuple[type[BaseException], ...]:
     """Exception types that mean bad user input (turned into one line and exit 2)."""
     kinds: list[type[BaseException]] = [ValueError, FileNotFoundError, IsADirectoryError, _UsageError]
-    for mod, name in (("gleam_node.pose.target", "TargetError"), ("gleam_node.capture.intrinsics", "IntrinsicsError"),
-                      ("gleam_node.capture.camera", "CameraError"), ("gleam_node.mapping.envmaps", "EnvironmentFileError"),
-                      ("gleam_node.pose.calibration", "CalibrationError"), ("gleam_node.pose.markers", "MarkerError"),
-                      ("gleam_common.keys", "KeyFileError")):
+    for mod, name in (
+        ("gleam_node.pose.target", "TargetError"),
+        ("gleam_node.capture.intrinsics", "IntrinsicsError"),
+        ("gleam_node.capture.camera", "CameraError"),
+        ("gleam_node.mapping.envmaps", "EnvironmentFileError"),
+        ("gleam_node.pose.calibration", "CalibrationError"),
+        ("gleam_node.pose.markers", "MarkerError"),
+        ("gleam_common.keys", "KeyFileError"),
+    ):
         try:
             module = __import__(mod, fromlist=[name])
         except Exception:  # noqa: BLE001 - a module that is absent or broken adds no error type
@@ -451,8 +558,14 @@ def _main(argv: list[str] | None) -> int:
     elif argv and argv[0] in ("-h", "--help"):
         print(__doc__.strip())
         return 0
-    handler = {"run": _cmd_run, "marker": _cmd_marker, "calibrate": _cmd_calibrate,
-               "policies": _cmd_policies, "response": _cmd_response, "hosts": _cmd_hosts}[cmd]
+    handler = {
+        "run": _cmd_run,
+        "marker": _cmd_marker,
+        "calibrate": _cmd_calibrate,
+        "policies": _cmd_policies,
+        "response": _cmd_response,
+        "hosts": _cmd_hosts,
+    }[cmd]
     try:
         return handler(argv)
     except KeyboardInterrupt:

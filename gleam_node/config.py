@@ -92,8 +92,14 @@ class NodeConfig:
             raise ValueError(f"--fov-deg must be in [1, 179], got {self.fov_deg}")
         if (self.curve_secret_key is None) != (self.curve_server_key is None):
             raise ValueError("--curve-secret-key and --curve-server-key must be given together")
-        for name in ("status_interval_s", "stats_interval_s", "camera_retry_s", "quality_interval_s",
-                     "no_samples_warn_s", "discovery_timeout_s"):
+        for name in (
+            "status_interval_s",
+            "stats_interval_s",
+            "camera_retry_s",
+            "quality_interval_s",
+            "no_samples_warn_s",
+            "discovery_timeout_s",
+        ):
             if not getattr(self, name) > 0:
                 raise ValueError(f"NodeConfig.{name} must be > 0")
         if self.ball is not None and self.target_path is not None:
@@ -104,8 +110,9 @@ class NodeConfig:
             raise ValueError("NodeConfig.write_interval_s must be >= 0")
 
 
-def _check_exposure_flags(camera: str, exposure: float | None, bracket: int, bracket_stops: float | None,
-                          auto: bool = False) -> None:
+def _check_exposure_flags(
+    camera: str, exposure: float | None, bracket: int, bracket_stops: float | None, auto: bool = False
+) -> None:
     """ValueError (one line) for exposure flags that would silently undo each other at run time."""
     scheme, _, options = camera.partition(":")
     live = camera.isdigit() or "://" in camera
@@ -113,16 +120,22 @@ def _check_exposure_flags(camera: str, exposure: float | None, bracket: int, bra
         keys = {part.split("=", 1)[0].strip() for part in options.split(",") if "=" in part}
         if "exposures" in keys and (exposure is not None or bracket_stops is not None or auto):
             flag = "--exposure" if exposure is not None else "--bracket auto" if auto else "--bracket-stops"
-            raise ValueError(f"{flag} would override the synthetic camera's exposures= cycle on every frame; "
-                             "give one or the other")
+            raise ValueError(
+                f"{flag} would override the synthetic camera's exposures= cycle on every frame; give one or the other"
+            )
     elif auto and not live:
-        raise ValueError(f"--bracket auto drives the camera's exposure: it needs a webcam, a stream or the synthetic "
-                         f"camera, not {camera!r} (photos are merged N by N: --bracket N)")
+        raise ValueError(
+            f"--bracket auto drives the camera's exposure: it needs a webcam, a stream or the synthetic "
+            f"camera, not {camera!r} (photos are merged N by N: --bracket N)"
+        )
     elif auto and exposure is None:
-        raise ValueError("--bracket auto on a webcam or stream needs --exposure E (where to start, in the driver's "
-                         "units)")
+        raise ValueError(
+            "--bracket auto on a webcam or stream needs --exposure E (where to start, in the driver's units)"
+        )
     if auto:
         return
     if live and bracket > 1 and bracket_stops is None:
-        raise ValueError(f"--bracket {bracket} on a webcam or stream needs --bracket-stops S (and --exposure E): "
-                         "without them every frame has the camera's own exposure and no bracket can be merged")
+        raise ValueError(
+            f"--bracket {bracket} on a webcam or stream needs --bracket-stops S (and --exposure E): "
+            "without them every frame has the camera's own exposure and no bracket can be merged"
+        )

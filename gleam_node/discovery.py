@@ -77,8 +77,14 @@ def _advert(name: str, info) -> HostAdvert:
         raise ProtocolError("missing_field", "the advertisement has no IPv4 address or no port")
     first = preferred_address(addresses, local)
     ordered = tuple([first] + [a for a in addresses if a != first]) if first else ()
-    return HostAdvert(name=name.removesuffix(f".{SERVICE_TYPE}"), addresses=ordered, port=int(info.port or 0),
-                      targets=targets, protocol_version=proto, key_fingerprint=fingerprint)
+    return HostAdvert(
+        name=name.removesuffix(f".{SERVICE_TYPE}"),
+        addresses=ordered,
+        port=int(info.port or 0),
+        targets=targets,
+        protocol_version=proto,
+        key_fingerprint=fingerprint,
+    )
 
 
 async def browse_hosts(timeout_s: float = DEFAULT_DISCOVERY_TIMEOUT_S) -> Browse:
@@ -146,14 +152,18 @@ def find_host(browse: Browse, target_id: str, server_key_file: Path | None = Non
         from gleam_common.keys import key_fingerprint
 
         fingerprint = key_fingerprint(server_key_file)
-    choice = choose_host(browse.hosts, target_id, protocol_version=PROTOCOL_VERSION,
-                         server_key_fingerprint=fingerprint)
+    choice = choose_host(browse.hosts, target_id, protocol_version=PROTOCOL_VERSION, server_key_fingerprint=fingerprint)
     for advert, why in choice.refused:
         log.warning("--host auto: not %s: %s", advert.describe(), why)
     problem = choice.problem(browse.timeout_s)
     if problem is not None:
         raise HostDiscoveryError(problem)
     chosen = choice.chosen
-    log.info("--host auto: target %r is served by %s (%d gleam-host(s) seen in %g s)", target_id,
-             chosen.describe(), len(browse.hosts), browse.timeout_s)
+    log.info(
+        "--host auto: target %r is served by %s (%d gleam-host(s) seen in %g s)",
+        target_id,
+        chosen.describe(),
+        len(browse.hosts),
+        browse.timeout_s,
+    )
     return chosen.endpoint(), choice

@@ -39,7 +39,10 @@ def use_user_numba_cache() -> str | None:
     set; the folder in use, or None if none could be made (numba then picks its own)."""
     if os.environ.get("NUMBA_CACHE_DIR"):
         return os.environ["NUMBA_CACHE_DIR"]
-    for folder in (user_cache_dir() / "numba", pathlib.Path(tempfile.gettempdir()) / f"{CACHE_NAME}-numba-{_user_tag()}"):
+    for folder in (
+        user_cache_dir() / "numba",
+        pathlib.Path(tempfile.gettempdir()) / f"{CACHE_NAME}-numba-{_user_tag()}",
+    ):
         try:
             folder.mkdir(parents=True, exist_ok=True)
         except OSError:

@@ -116,9 +116,11 @@ class Policy:
         _check_int(where, "update_interval_ms", self.update_interval_ms, 10, 600_000)
         _check_int(where, "face_size", self.face_size, cubemap.MIN_FACE_SIZE, cubemap.MAX_FACE_SIZE)
         _check_int(where, "radius_texels", self.radius_texels, 0, min(MAX_RADIUS_TEXELS, self.face_size))
-        for field, value, allowed in (("sample_order", self.sample_order, SAMPLE_ORDERS),
-                                      ("own_map", self.own_map, OWN_MAPS),
-                                      ("composition", self.composition, COMPOSITIONS)):
+        for field, value, allowed in (
+            ("sample_order", self.sample_order, SAMPLE_ORDERS),
+            ("own_map", self.own_map, OWN_MAPS),
+            ("composition", self.composition, COMPOSITIONS),
+        ):
             if value not in allowed:
                 raise PolicyError(f"{where}: {field} {value!r} is not one of {', '.join(allowed)}")
 
@@ -137,8 +139,9 @@ class Policy:
     def thesis(self) -> Policy:
         """This policy with the thesis's sampling and composition (centre order, own map from the
         sent lists, IDW + nearest-neighbour fill): what Table 6.2 and Figure 4.1 measured."""
-        return dataclasses.replace(self, name=f"{self.name}-thesis", sample_order="centre", own_map="list",
-                                   composition="thesis")
+        return dataclasses.replace(
+            self, name=f"{self.name}-thesis", sample_order="centre", own_map="list", composition="thesis"
+        )
 
     @property
     def update_interval_s(self) -> float:
@@ -213,18 +216,56 @@ def get_policy(name: str) -> Policy:
 PRESETS: dict[str, Policy] = {
     p.name: register_policy(p)
     for p in (
-        Policy("resolution-1", "resolution", 4000, 0, 1000, 1000, 128, 3,
-               "Table 6.1 policy 1: all samples, 1 s age, 1 s updates"),
-        Policy("resolution-2", "resolution", 2000, 0, 1000, 500, 64, 2,
-               "Table 6.1 policy 2: all samples, 1 s age, 0.5 s updates"),
-        Policy("coverage-3", "coverage", 4000, 1, 500, 1000, 64, 2,
-               "Table 6.1 policy 3: skip 1 pixel to widen 4000 samples, 1 s updates"),
-        Policy("coverage-4", "coverage", 800, 2, 500, 200, 32, 2,
-               "Table 6.1 policy 4: skip 2 pixels to widen 800 samples, 0.2 s updates"),
-        Policy("freshness-5", "freshness", 800, 0, 25, 200, 32, 1,
-               "Table 6.1 policy 5: purge after 25 ms, 0.2 s updates"),
-        Policy("freshness-6", "freshness", 400, 1, 25, 100, 16, 1,
-               "Table 6.1 policy 6: purge after 25 ms, 0.1 s updates"),
+        Policy(
+            "resolution-1",
+            "resolution",
+            4000,
+            0,
+            1000,
+            1000,
+            128,
+            3,
+            "Table 6.1 policy 1: all samples, 1 s age, 1 s updates",
+        ),
+        Policy(
+            "resolution-2",
+            "resolution",
+            2000,
+            0,
+            1000,
+            500,
+            64,
+            2,
+            "Table 6.1 policy 2: all samples, 1 s age, 0.5 s updates",
+        ),
+        Policy(
+            "coverage-3",
+            "coverage",
+            4000,
+            1,
+            500,
+            1000,
+            64,
+            2,
+            "Table 6.1 policy 3: skip 1 pixel to widen 4000 samples, 1 s updates",
+        ),
+        Policy(
+            "coverage-4",
+            "coverage",
+            800,
+            2,
+            500,
+            200,
+            32,
+            2,
+            "Table 6.1 policy 4: skip 2 pixels to widen 800 samples, 0.2 s updates",
+        ),
+        Policy(
+            "freshness-5", "freshness", 800, 0, 25, 200, 32, 1, "Table 6.1 policy 5: purge after 25 ms, 0.2 s updates"
+        ),
+        Policy(
+            "freshness-6", "freshness", 400, 1, 25, 100, 16, 1, "Table 6.1 policy 6: purge after 25 ms, 0.1 s updates"
+        ),
     )
 }
 
@@ -242,8 +283,9 @@ def policy_from_mapping(data: dict[str, Any], *, where: str) -> Policy:
     base_name = data.pop("base", None)
     unknown = sorted(set(data) - _FIELDS)
     if unknown:
-        raise PolicyError(f"{where}: unknown policy key(s) {', '.join(unknown)}; "
-                          f"allowed: base, {', '.join(sorted(_FIELDS))}")
+        raise PolicyError(
+            f"{where}: unknown policy key(s) {', '.join(unknown)}; allowed: base, {', '.join(sorted(_FIELDS))}"
+        )
     if base_name is not None:
         if not isinstance(base_name, str):
             raise PolicyError(f"{where}: base must be a preset name string")
@@ -316,4 +358,3 @@ __all__ = [
     "register_policy",
     "retention_window_s",
 ]
-

@@ -141,8 +141,7 @@ class FrameFeed:
     ``request_stop()`` (any thread) makes a read in progress return None at its next frame.
     """
 
-    def __init__(self, opener: Callable[[], Any], *, retry_s: float, still_image: bool,
-                 exposure: Any = None) -> None:
+    def __init__(self, opener: Callable[[], Any], *, retry_s: float, still_image: bool, exposure: Any = None) -> None:
         from gleam_node.capture.exposure import ExposureStage
 
         self._opener = opener
@@ -179,8 +178,9 @@ class FrameFeed:
     def _fail(self, why: str, *, reopen: bool) -> None:
         self.errors += 1
         if why != self.last_error or self.state == "open":
-            log.warning("camera: %s; keeping the last cubemap%s", why,
-                        f", reopening in {self._retry_s:.1f} s" if reopen else "")
+            log.warning(
+                "camera: %s; keeping the last cubemap%s", why, f", reopening in {self._retry_s:.1f} s" if reopen else ""
+            )
         self.last_error = why
         if reopen:
             self.state = "reopening"
@@ -216,8 +216,9 @@ class FrameFeed:
             return None
         if self._still_frame is not None:
             self.frames_read += 1
-            return dataclasses.replace(self._still_frame, capture_time_s=time.time(),
-                                       index=self._still_frame.index + self.frames_read - 1)
+            return dataclasses.replace(
+                self._still_frame, capture_time_s=time.time(), index=self._still_frame.index + self.frames_read - 1
+            )
         if self._source is None:
             if self.state != "reopening" or time.monotonic() < self._retry_at_s:
                 return None
@@ -277,13 +278,42 @@ class FrameFeed:
         self.state = "closed"
 
     def to_dict(self) -> dict[str, Any]:
-        return {"state": self.state, "frames_read": self.frames_read, "errors": self.errors,
-                "reopens": self.reopens, "wraps": self.wraps, "last_error": self.last_error,
-                "exposure": self.exposure.to_dict()}
+        return {
+            "state": self.state,
+            "frames_read": self.frames_read,
+            "errors": self.errors,
+            "reopens": self.reopens,
+            "wraps": self.wraps,
+            "last_error": self.last_error,
+            "exposure": self.exposure.to_dict(),
+        }
 
 
-_STILL_SUFFIXES = (".png", ".jpg", ".jpeg", ".hdr", ".exr", ".tif", ".tiff", ".bmp", ".pfm", ".webp", ".dng", ".cr2",
-                   ".cr3", ".nef", ".arw", ".raf", ".orf", ".rw2", ".pef", ".srw", ".heic", ".heif", ".hif")
+_STILL_SUFFIXES = (
+    ".png",
+    ".jpg",
+    ".jpeg",
+    ".hdr",
+    ".exr",
+    ".tif",
+    ".tiff",
+    ".bmp",
+    ".pfm",
+    ".webp",
+    ".dng",
+    ".cr2",
+    ".cr3",
+    ".nef",
+    ".arw",
+    ".raf",
+    ".orf",
+    ".rw2",
+    ".pef",
+    ".srw",
+    ".heic",
+    ".heif",
+    ".hif",
+)
 
 
 def _is_still_image(spec: str) -> bool:
@@ -309,8 +339,13 @@ def _exif_focal_photo(source: Any) -> pathlib.Path | None:
 class NodeRuntime:
     """One gleam node. ``await run()`` until a bound is reached or :meth:`request_stop`."""
 
-    def __init__(self, config: NodeConfig, *, on_update: Callable[[UpdateRecord], None] | None = None,
-                 camera_opener: Callable[[], Any] | None = None) -> None:
+    def __init__(
+        self,
+        config: NodeConfig,
+        *,
+        on_update: Callable[[UpdateRecord], None] | None = None,
+        camera_opener: Callable[[], Any] | None = None,
+    ) -> None:
         from gleam_node.capture import camera as camera_mod
 
         self.config = config
@@ -319,9 +354,15 @@ class NodeRuntime:
         # More observers of every composed map (the viewer's stream); each is called on the event
         # loop right after on_update and must not block (the viewer only stores a reference).
         self.map_listeners: list[Callable[[UpdateRecord], None]] = []
-        self._opener = camera_opener or (lambda: camera_mod.open_camera(
-            config.camera, size=config.camera_size, fps=config.camera_fps, target_path=config.target_path,
-            exposure=config.exposure))
+        self._opener = camera_opener or (
+            lambda: camera_mod.open_camera(
+                config.camera,
+                size=config.camera_size,
+                fps=config.camera_fps,
+                target_path=config.target_path,
+                exposure=config.exposure,
+            )
+        )
         self._stop: asyncio.Event | None = None  # created in run(), on the running loop
         self._worker = StageWorker(f"gleam-stage-{config.node_id}")  # set-up, capture, pose, sampling, composition
         # Outputs, quality and stats.json: a thread of their own (one malloc arena, as for the stages).
@@ -363,9 +404,20 @@ class NodeRuntime:
         self._samples_received = 0
         self._lists_received = 0
         self._lists_published = 0
-        self._times = {k: RunningStat() for k in
-                       ("capture", "pose", "sampling", "network", "receive", "composition", "outputs",
-                        "update_total", "update_interval")}
+        self._times = {
+            k: RunningStat()
+            for k in (
+                "capture",
+                "pose",
+                "sampling",
+                "network",
+                "receive",
+                "composition",
+                "outputs",
+                "update_total",
+                "update_interval",
+            )
+        }
         self._last_update_start: float | None = None
         self._started_unix_s = time.time()
         self._started_mono_s = time.monotonic()
@@ -397,18 +449,30 @@ class NodeRuntime:
         cfg = self.config
         from gleam_node.capture.exposure import exposure_stage
 
-        self.feed = FrameFeed(self._opener, retry_s=cfg.camera_retry_s, still_image=_is_still_image(cfg.camera),
-                              exposure=exposure_stage(cfg.bracket, cfg.bracket_stops, cfg.exposure, cfg.response_path,
-                                                      auto=cfg.bracket_auto))
+        self.feed = FrameFeed(
+            self._opener,
+            retry_s=cfg.camera_retry_s,
+            still_image=_is_still_image(cfg.camera),
+            exposure=exposure_stage(
+                cfg.bracket, cfg.bracket_stops, cfg.exposure, cfg.response_path, auto=cfg.bracket_auto
+            ),
+        )
         source = self.feed.open()
         paths = getattr(source, "paths", None)
         if cfg.bracket > 1 and paths is not None and len(paths) < cfg.bracket:
             from gleam_node.capture.camera import CameraError
 
-            raise CameraError(f"--bracket {cfg.bracket}: camera {cfg.camera} has {len(paths)} image"
-                              f"{'s' if len(paths) != 1 else ''}; each bracket merges {cfg.bracket}")
+            raise CameraError(
+                f"--bracket {cfg.bracket}: camera {cfg.camera} has {len(paths)} image"
+                f"{'s' if len(paths) != 1 else ''}; each bracket merges {cfg.bracket}"
+            )
         bracket = self.feed.exposure.bracket
-        if bracket is not None and bracket.stops is not None and cfg.exposure is None and hasattr(source, "exposure_for"):
+        if (
+            bracket is not None
+            and bracket.stops is not None
+            and cfg.exposure is None
+            and hasattr(source, "exposure_for")
+        ):
             bracket.base_setting = source.exposure_for(0)  # synthetic: around its own exposure=, not 1
         self.scene = getattr(source, "scene", None)
         self._truth_gain = getattr(source, "colour_gain", None)  # synthetic: the scale of our own map
@@ -425,8 +489,9 @@ class NodeRuntime:
         elif self.scene is not None or cfg.camera.startswith("synthetic"):
             self.target = getattr(source, "target", None) or synthetic_target()  # synthetic:target=FILE
         else:
-            raise ValueError(f"--target is required for camera {cfg.camera!r} (only synthetic cameras "
-                             "have a built-in target)")
+            raise ValueError(
+                f"--target is required for camera {cfg.camera!r} (only synthetic cameras have a built-in target)"
+            )
         if cfg.intrinsics_path is not None:
             self.intrinsics = load_intrinsics(cfg.intrinsics_path)
         elif cfg.fov_deg is not None:
@@ -442,11 +507,16 @@ class NodeRuntime:
                     with contextlib.suppress(ExifError, OSError):
                         self._ball.exif_missing = read_exif(source.paths[0]).focal_length_missing()
             if self.intrinsics is None and self._exif_photo is None and self._ball is None:
-                raise ValueError(f"camera {cfg.camera!r}: give --intrinsics FILE or --fov-deg F "
-                                 "(no EXIF focal length in the photo either)")
+                raise ValueError(
+                    f"camera {cfg.camera!r}: give --intrinsics FILE or --fov-deg F "
+                    "(no EXIF focal length in the photo either)"
+                )
         still_ball = self._ball is not None and self._ball.still
-        self.store = store.SampleStore(max_total_samples=max(cfg.max_store_samples, STILL_MAX_STORE_SAMPLES)
-                                       if still_ball else cfg.max_store_samples)
+        self.store = store.SampleStore(
+            max_total_samples=max(cfg.max_store_samples, STILL_MAX_STORE_SAMPLES)
+            if still_ball
+            else cfg.max_store_samples
+        )
         if cfg.peer_gains:
             from gleam_node.mapping.gains import PeerGains
 
@@ -505,10 +575,15 @@ class NodeRuntime:
 
             curve = CurveClientKeys.from_files(cfg.curve_secret_key, cfg.curve_server_key)
         kwargs: dict[str, Any] = dict(
-            endpoint=endpoint, node_id=cfg.node_id, target_id=self.target.target_id,
-            max_age_ms=self.policy.max_age_ms, uplink_bytes_per_s=cfg.bandwidth_bytes_per_s,
-            heartbeat_interval_ms=cfg.heartbeat_interval_ms, heartbeat_timeout_ms=cfg.heartbeat_timeout_ms,
-            curve=curve)
+            endpoint=endpoint,
+            node_id=cfg.node_id,
+            target_id=self.target.target_id,
+            max_age_ms=self.policy.max_age_ms,
+            uplink_bytes_per_s=cfg.bandwidth_bytes_per_s,
+            heartbeat_interval_ms=cfg.heartbeat_interval_ms,
+            heartbeat_timeout_ms=cfg.heartbeat_timeout_ms,
+            curve=curve,
+        )
         kwargs["downlink_bytes_per_s"] = cfg.effective_downlink_bytes_per_s
         self.link = HostLink(**kwargs)
 
@@ -567,11 +642,16 @@ class NodeRuntime:
 
         self.scheduler = Scheduler(
             policy=self.policy,
-            caps=LinkCaps(uplink_bytes_per_s=cfg.bandwidth_bytes_per_s,
-                          downlink_bytes_per_s=cfg.effective_downlink_bytes_per_s),
-            list_bytes=wire_size_function(node_id=cfg.node_id, target_id=self.target.target_id,
-                                          peers=lambda: () if self.link is None else tuple(self.link.peers)),
-            max_samples=MAX_SAMPLES_PER_LIST)
+            caps=LinkCaps(
+                uplink_bytes_per_s=cfg.bandwidth_bytes_per_s, downlink_bytes_per_s=cfg.effective_downlink_bytes_per_s
+            ),
+            list_bytes=wire_size_function(
+                node_id=cfg.node_id,
+                target_id=self.target.target_id,
+                peers=lambda: () if self.link is None else tuple(self.link.peers),
+            ),
+            max_samples=MAX_SAMPLES_PER_LIST,
+        )
         link_task: asyncio.Task | None = None
         if self.link is not None:
             link_task = asyncio.create_task(self.link.run(), name="gleam-hostlink")
@@ -585,10 +665,19 @@ class NodeRuntime:
         if cfg.once:  # no update interval, ages or list sizes: one frame, one map
             log.info("node %s: one shot of camera %s, policy %s, %s", cfg.node_id, cfg.camera, self.policy.name, where)
         else:
-            log.info("node %s: policy %s (S=%d, skip %d, age %d ms, every %d ms, R=%d, radius %d), %s, camera %s",
-                     cfg.node_id, self.policy.name, self.policy.samples_per_list, self.policy.skip_pixels,
-                     self.policy.max_age_ms, self.policy.update_interval_ms, self.policy.face_size,
-                     self.policy.radius_texels, where, cfg.camera)
+            log.info(
+                "node %s: policy %s (S=%d, skip %d, age %d ms, every %d ms, R=%d, radius %d), %s, camera %s",
+                cfg.node_id,
+                self.policy.name,
+                self.policy.samples_per_list,
+                self.policy.skip_pixels,
+                self.policy.max_age_ms,
+                self.policy.update_interval_ms,
+                self.policy.face_size,
+                self.policy.radius_texels,
+                where,
+                cfg.camera,
+            )
         try:
             await self._loop()
         except Stopped:
@@ -705,8 +794,9 @@ class NodeRuntime:
         while not self.link.joined and time.monotonic() < deadline and not self._stop.is_set():
             await asyncio.sleep(0.01)
         if not self.link.joined:
-            log.warning("--once: host %s did not welcome us within %.0f s; composing alone",
-                        self.link.endpoint, timeout_s)
+            log.warning(
+                "--once: host %s did not welcome us within %.0f s; composing alone", self.link.endpoint, timeout_s
+            )
             return
         if self.link.peers - {self.config.node_id}:
             await self.link.wait_received(0.5)
@@ -743,16 +833,36 @@ class NodeRuntime:
         pol = self.policy
         if pol.own_map == "frame":
             # The own map gets every usable pixel; the list (what travels) is chosen from them.
-            self._own_frame = sample_frame(frame, pose, self.target, intr, order="image",
-                                           max_dense_samples=pol.max_own_frame_samples, backend=self.kernels,
-                                           keep_clipped=True)
-            samples = select_list(self._own_frame, max_samples=pol.samples_per_list, order=pol.list_order,
-                                  skip_pixels=pol.skip_pixels, object_centre_m=self.target.obj.bounding_centre_m,
-                                  seed=frame_seed(frame))
+            self._own_frame = sample_frame(
+                frame,
+                pose,
+                self.target,
+                intr,
+                order="image",
+                max_dense_samples=pol.max_own_frame_samples,
+                backend=self.kernels,
+                keep_clipped=True,
+            )
+            samples = select_list(
+                self._own_frame,
+                max_samples=pol.samples_per_list,
+                order=pol.list_order,
+                skip_pixels=pol.skip_pixels,
+                object_centre_m=self.target.obj.bounding_centre_m,
+                seed=frame_seed(frame),
+            )
         else:
-            samples = sample_frame(frame, pose, self.target, intr, skip_pixels=pol.skip_pixels,
-                                   max_samples=pol.samples_per_list, order=pol.list_order, backend=self.kernels,
-                                   keep_clipped=True)
+            samples = sample_frame(
+                frame,
+                pose,
+                self.target,
+                intr,
+                skip_pixels=pol.skip_pixels,
+                max_samples=pol.samples_per_list,
+                order=pol.list_order,
+                backend=self.kernels,
+                keep_clipped=True,
+            )
         samples = samples.clipped_last()  # the layout a list travels in (SampleList.clipped_count)
         times["sampling"] = (time.perf_counter() - t1) * 1e3
         # The object's pixels (clipped ones too) tell the exposure stage what the bracket must span.
@@ -765,9 +875,12 @@ class NodeRuntime:
 
             score = check_target_outline(frame, pose, self.target, intr)
             if score is not None and score < OUTLINE_MIN_SCORE:
-                log.warning("target %s: the object's projected outline has a silhouette edge on only %.0f %% of it "
-                            "in the image; the [object] placement (or the intrinsics) may be wrong",
-                            self.target.target_id, 100 * score)
+                log.warning(
+                    "target %s: the object's projected outline has a silhouette edge on only %.0f %% of it "
+                    "in the image; the [object] placement (or the intrinsics) may be wrong",
+                    self.target.target_id,
+                    100 * score,
+                )
         return pose, samples, times
 
     def _count_rejected(self, samples: Any) -> None:
@@ -790,7 +903,8 @@ class NodeRuntime:
             host_dropped_for_us=int(s.host_dropped_lists_for_us),
             send_queue_lists=int(self.link.send_queue_length),
             send_latency_s=float(np.mean(recent)) if recent else None,
-            host_dropped_from_us=int(s.host_dropped_lists_from_us))
+            host_dropped_from_us=int(s.host_dropped_lists_from_us),
+        )
 
     def _publish(self, samples: Any, budget: int, sequence: int) -> int:
         from gleam_node.sample_lists import list_message
@@ -807,11 +921,17 @@ class NodeRuntime:
         if tail:
             head = self.policy.thin_indices(n - k, max(len(idx) - tail, 0))
             idx = np.concatenate([head, np.arange(n - tail, n)])
-        msg = list_message(samples, idx, node_id=self.config.node_id, target_id=self.target.target_id,
-                           sequence=sequence, max_age_ms=pol.max_age_ms,
-                           report=None if self.gains is None else self.gains.report(),
-                           even=pol.list_order == "spread" or pol.priority == "coverage",  # (thin_indices)
-                           keep_last=tail)
+        msg = list_message(
+            samples,
+            idx,
+            node_id=self.config.node_id,
+            target_id=self.target.target_id,
+            sequence=sequence,
+            max_age_ms=pol.max_age_ms,
+            report=None if self.gains is None else self.gains.report(),
+            even=pol.list_order == "spread" or pol.priority == "coverage",  # (thin_indices)
+            keep_last=tail,
+        )
         if tail:
             msg = dataclasses.replace(msg, clipped_count=tail)
         self.link.publish(msg)
@@ -843,18 +963,33 @@ class NodeRuntime:
                 log.warning("dropping a list from %s: %s", sl.node_id, exc)
                 continue
             capture_s = min(sl.capture_time_ms / 1000.0, now_s)
-            self.store.add(sl.node_id, sl.sequence, capture_s, np.asarray(sl.viewpoint, dtype=np.float64),
-                           got.directions, got.radiance, got.solid_angle_sr, got.weight, sl.clipped_count)
+            self.store.add(
+                sl.node_id,
+                sl.sequence,
+                capture_s,
+                np.asarray(sl.viewpoint, dtype=np.float64),
+                got.directions,
+                got.radiance,
+                got.solid_angle_sr,
+                got.weight,
+                sl.clipped_count,
+            )
             if self.gains is not None:
-                self.gains.record_report(sl.node_id, sl.sequence, got.report_peers, got.report_log_gain,
-                                         got.report_sigma_log)
+                self.gains.record_report(
+                    sl.node_id, sl.sequence, got.report_peers, got.report_log_gain, got.report_sigma_log
+                )
             self._samples_received += sl.count
             newest_s = capture_s if newest_s is None else max(newest_s, capture_s)
         self._lists_received += len(lists)
         return newest_s
 
-    def _compose(self, map_time_s: float | None, lists: list[Any] = (), own: tuple | None = None,
-                 times: dict[str, float] | None = None) -> tuple[Any, Any, float]:
+    def _compose(
+        self,
+        map_time_s: float | None,
+        lists: list[Any] = (),
+        own: tuple | None = None,
+        times: dict[str, float] | None = None,
+    ) -> tuple[Any, Any, float]:
         """Store ``own`` (store.add's arguments) and the peers' ``lists``, then compose the map as of
         map_time_s (None: the newest capture among the lists now stored and the last map's, never in
         the future). Runs in a worker thread; the store's only writer is this method, one call at a
@@ -869,24 +1004,36 @@ class NodeRuntime:
         if times is not None and lists:
             times["receive"] = (time.perf_counter() - t0) * 1e3
         if map_time_s is None:
-            map_time_s = min(time.time(), max(self._map_time_s or -math.inf,
-                                              newest_s if newest_s is not None else -math.inf))
+            map_time_s = min(
+                time.time(), max(self._map_time_s or -math.inf, newest_s if newest_s is not None else -math.inf)
+            )
         grace = self.policy.composition == "mean"  # the thesis's tables keep its plain max age
         self.store.purge(map_time_s, self.policy.max_age_ms, newest_grace=grace)
         budget = self.policy.max_compose_samples or self.store.max_total_samples
         own = self._own_frame
         age_s = None if own is None else map_time_s - own.capture_time_s
-        if own is not None and own.count and age_s <= self.store.fresh_limit_s(
-                self.config.node_id, own.capture_time_s, self.policy.max_age_ms, grace):
+        if (
+            own is not None
+            and own.count
+            and age_s
+            <= self.store.fresh_limit_s(self.config.node_id, own.capture_time_s, self.policy.max_age_ms, grace)
+        ):
             # The frame's own list is a subset of the frame: leave it out, and older own lists seen from
             # (nearly) the same viewpoint too: sparse copies of the same view would only add noise.
             # Own lists from elsewhere (a moving camera) stay while they are fresh (max age).
-            same = self.store.lists_seen_from(self.config.node_id, own.viewpoint, self.target.obj.bounding_centre_m,
-                                              SAME_VIEW_DEG)
-            sel = self.store.select(map_time_s, budget, self.policy.max_age_ms,
-                                    exclude_lists={self._own_frame_key, *same}, newest_grace=grace)
-            sel = with_own_frame(sel, self.config.node_id, own.directions, own.radiance, age_s, own.solid_angle_sr,
-                                 clipped=own.clipped)
+            same = self.store.lists_seen_from(
+                self.config.node_id, own.viewpoint, self.target.obj.bounding_centre_m, SAME_VIEW_DEG
+            )
+            sel = self.store.select(
+                map_time_s,
+                budget,
+                self.policy.max_age_ms,
+                exclude_lists={self._own_frame_key, *same},
+                newest_grace=grace,
+            )
+            sel = with_own_frame(
+                sel, self.config.node_id, own.directions, own.radiance, age_s, own.solid_angle_sr, clipped=own.clipped
+            )
         else:
             sel = self.store.select(map_time_s, budget, self.policy.max_age_ms, newest_grace=grace)
         if sel.directions.shape[0] == 0:
@@ -900,15 +1047,29 @@ class NodeRuntime:
         if self.policy.composition == "mean":  # each node's samples a view: mapping.compose.compose_views
             nodes = sorted(sel.per_node_samples)  # the selection's blocks, in this order
             own_view = nodes.index(self.config.node_id) if self.config.node_id in nodes else None
-            res = compose_views(sel.directions, radiance, [sel.per_node_samples[k] for k in nodes],
-                                face_size=self.policy.face_size,
-                                radius_texels=self.policy.radius_texels, backend=self.kernels,
-                                solid_angle_sr=sel.solid_angle_sr, weight=sel.weight, own_view=own_view,
-                                clipped=sel.clipped, keep_bright_energy=True)
+            res = compose_views(
+                sel.directions,
+                radiance,
+                [sel.per_node_samples[k] for k in nodes],
+                face_size=self.policy.face_size,
+                radius_texels=self.policy.radius_texels,
+                backend=self.kernels,
+                solid_angle_sr=sel.solid_angle_sr,
+                weight=sel.weight,
+                own_view=own_view,
+                clipped=sel.clipped,
+                keep_bright_energy=True,
+            )
         else:
-            res = compose_cubemap(sel.directions, radiance, face_size=self.policy.face_size,
-                                  radius_texels=self.policy.radius_texels, backend=self.kernels, mode="thesis",
-                                  clipped=sel.clipped)
+            res = compose_cubemap(
+                sel.directions,
+                radiance,
+                face_size=self.policy.face_size,
+                radius_texels=self.policy.radius_texels,
+                backend=self.kernels,
+                mode="thesis",
+                clipped=sel.clipped,
+            )
         return sel, res, map_time_s
 
     async def _update(self) -> None:
@@ -931,8 +1092,9 @@ class NodeRuntime:
         if samples is None or samples.directions.shape[0] == 0:
             from gleam_node.sampling.explain import no_samples_reason
 
-            self._no_samples_why = no_samples_reason(pose, samples, self.target,
-                                                     self._ball.failure if self._ball is not None else "")
+            self._no_samples_why = no_samples_reason(
+                pose, samples, self.target, self._ball.failure if self._ball is not None else ""
+            )
             if frame is None and self.feed.last_error:  # why the camera gave none (a bracket without EXIF, ...)
                 self._no_samples_why = self.feed.last_error
         sampled = 0
@@ -944,9 +1106,17 @@ class NodeRuntime:
             map_time_s = float(samples.capture_time_s)
             self._frames_sampled += 1
             self._sequence += 1
-            own_list = (self.config.node_id, self._sequence, map_time_s,
-                        np.asarray(samples.viewpoint, dtype=np.float64), samples.directions, samples.radiance,
-                        samples.solid_angle_sr, samples.weight, samples.clipped_count)
+            own_list = (
+                self.config.node_id,
+                self._sequence,
+                map_time_s,
+                np.asarray(samples.viewpoint, dtype=np.float64),
+                samples.directions,
+                samples.radiance,
+                samples.solid_angle_sr,
+                samples.weight,
+                samples.clipped_count,
+            )
             self._own_frame_key = (self.config.node_id, self._sequence)
         elif frame is not None:
             map_time_s = float(frame.capture_time_s)
@@ -972,10 +1142,22 @@ class NodeRuntime:
         for k, v in times.items():
             self._times[k].add(v)
         if self._on_update is not None or self.map_listeners:
-            self._notify(UpdateRecord(
-                index=self._updates, started_s=t_start, map_time_s=map_time_s, scene_time_s=scene_time_s, sampled=sampled,
-                sent=sent, received_lists=received, composed_samples=int(sel.directions.shape[0]),
-                faces=None if res is None else res.faces, times_ms=times, pose_ok=pose_ok, decision=decision))
+            self._notify(
+                UpdateRecord(
+                    index=self._updates,
+                    started_s=t_start,
+                    map_time_s=map_time_s,
+                    scene_time_s=scene_time_s,
+                    sampled=sampled,
+                    sent=sent,
+                    received_lists=received,
+                    composed_samples=int(sel.directions.shape[0]),
+                    faces=None if res is None else res.faces,
+                    times_ms=times,
+                    pose_ok=pose_ok,
+                    decision=decision,
+                )
+            )
         await self._periodic_io()
 
     def _notify(self, record: UpdateRecord) -> None:
@@ -1001,8 +1183,9 @@ class NodeRuntime:
         """The latest score of the map against the scene's truth (synthetic cameras), else None."""
         return self._quality
 
-    async def _compose_map(self, map_time_s: float | None, times: dict[str, float], lists: list[Any] = (),
-                           own: tuple | None = None):
+    async def _compose_map(
+        self, map_time_s: float | None, times: dict[str, float], lists: list[Any] = (), own: tuple | None = None
+    ):
         """Store and compose (``_compose``) off the loop; the new map becomes current."""
         t0 = time.perf_counter()
         self._last_compose_loop_s = asyncio.get_running_loop().time()
@@ -1033,11 +1216,23 @@ class NodeRuntime:
         for k, v in times.items():
             self._times[k].add(v)
         if self._on_update is not None or self.map_listeners:
-            self._notify(UpdateRecord(
-                index=self._updates, started_s=t_start, map_time_s=map_time_s, scene_time_s=None, sampled=0,
-                sent=0, received_lists=received, composed_samples=int(sel.directions.shape[0]),
-                faces=None if res is None else res.faces, times_ms=times, pose_ok=False, decision=None,
-                trigger="peer"))
+            self._notify(
+                UpdateRecord(
+                    index=self._updates,
+                    started_s=t_start,
+                    map_time_s=map_time_s,
+                    scene_time_s=None,
+                    sampled=0,
+                    sent=0,
+                    received_lists=received,
+                    composed_samples=int(sel.directions.shape[0]),
+                    faces=None if res is None else res.faces,
+                    times_ms=times,
+                    pose_ok=False,
+                    decision=None,
+                    trigger="peer",
+                )
+            )
         await self._periodic_io()
 
     # ------------------------------------------------------------------------------ outputs/stats
@@ -1060,13 +1255,21 @@ class NodeRuntime:
             if exc is not None:
                 log.error("writing outputs failed: %s", exc)
         force = final or cfg.once
-        write = cfg.out_dir is not None and self.result is not None and (
-            force or now - self._last_write_mono_s >= cfg.write_interval_s)
+        write = (
+            cfg.out_dir is not None
+            and self.result is not None
+            and (force or now - self._last_write_mono_s >= cfg.write_interval_s)
+        )
         if final and cfg.once and self.result is self._written_result:
             write = False  # --once wrote this very map already; writing it again doubles the run's I/O
         stats_due = force or now - self._last_stats_mono_s >= cfg.stats_interval_s
-        quality = stats_due and cfg.quality and self.scene is not None and self.result is not None and (
-            force or now - self._last_quality_mono_s >= cfg.quality_interval_s)
+        quality = (
+            stats_due
+            and cfg.quality
+            and self.scene is not None
+            and self.result is not None
+            and (force or now - self._last_quality_mono_s >= cfg.quality_interval_s)
+        )
         if write:
             self._last_write_mono_s = now
         if stats_due:
@@ -1097,7 +1300,9 @@ class NodeRuntime:
         if quality:
             self._quality = await self._io_worker.submit(self._compute_quality, snap)
         if stats:
-            await self._io_worker.submit(write_json_atomic, pathlib.Path(self.config.out_dir) / STATS_FILE, self.stats())
+            await self._io_worker.submit(
+                write_json_atomic, pathlib.Path(self.config.out_dir) / STATS_FILE, self.stats()
+            )
 
     def _write_outputs(self, snap: _Snapshot) -> None:
         from gleam_node.outputs.files import write_outputs
@@ -1108,9 +1313,15 @@ class NodeRuntime:
         extra = {"node_id": self.config.node_id, "policy": self.policy.name, "target_id": self.target.target_id}
         if ball is not None:
             extra["ball"] = ball.to_dict()
-        write_outputs(pathlib.Path(self.config.out_dir), snap.result, time_s=snap.map_time_s,
-                      sample_count=int(snap.result.sample_count), nodes=nodes,
-                      frame="camera" if ball is not None else self.config.output_frame, extra_metadata=extra)
+        write_outputs(
+            pathlib.Path(self.config.out_dir),
+            snap.result,
+            time_s=snap.map_time_s,
+            sample_count=int(snap.result.sample_count),
+            nodes=nodes,
+            frame="camera" if ball is not None else self.config.output_frame,
+            extra_metadata=extra,
+        )
         if ball is not None:
             ball.write_previews(pathlib.Path(self.config.out_dir), snap.result.faces)
         self._outputs_written += 1
@@ -1123,10 +1334,14 @@ class NodeRuntime:
             self._warned_clipped_map = True
             c = self._clipped_summary()
             bracketed = self.feed is not None and self.feed.exposure.bracket is not None
-            log.log(logging.WARNING if bracketed else logging.INFO,
-                    "map: %d texels (%.2f %% of the sphere, %.1f %% of the map's energy) were clipped in every "
-                    "exposure: their light is a lower bound (cubemap.npz clipped_mask, light.json lower_bound)",
-                    c["clipped_texels"], 100 * c["clipped_solid_angle_fraction"], 100 * c["clipped_energy_fraction"])
+            log.log(
+                logging.WARNING if bracketed else logging.INFO,
+                "map: %d texels (%.2f %% of the sphere, %.1f %% of the map's energy) were clipped in every "
+                "exposure: their light is a lower bound (cubemap.npz clipped_mask, light.json lower_bound)",
+                c["clipped_texels"],
+                100 * c["clipped_solid_angle_fraction"],
+                100 * c["clipped_energy_fraction"],
+            )
 
     def _reference_of_truth(self, scene_time_s: float, truth_gain) -> Any:
         """SH9, light and bright share of the truth from the environment at full resolution (once per
@@ -1165,15 +1380,19 @@ class NodeRuntime:
             truth_gain, reference = (scale, "room") if scale is not None else (truth_gain, "own camera (room unknown)")
         if truth_gain is not None:
             truth = truth * truth_gain
-        q = metrics.compare(metrics.resample_faces(snap.result.faces, size), truth, sel.directions,
-                            reference=self._reference_of_truth(snap.scene_time_s, truth_gain))
+        q = metrics.compare(
+            metrics.resample_faces(snap.result.faces, size),
+            truth,
+            sel.directions,
+            reference=self._reference_of_truth(snap.scene_time_s, truth_gain),
+        )
         out = {k: _jsonable(v) for k, v in dict(q).items()}
         # Coverage of this node's own samples in the same map: what it would cover alone.
         start = 0
         for node in sorted(sel.per_node_samples):  # Selection concatenates nodes in sorted order
             n = sel.per_node_samples[node]
             if node == self.config.node_id:
-                own = sel.directions[start:start + n]
+                own = sel.directions[start : start + n]
                 out["coverage_own"] = _jsonable(metrics.coverage(own)) if n else 0.0
             start += n
         out.setdefault("coverage_own", 0.0)
@@ -1194,11 +1413,14 @@ class NodeRuntime:
             link = {
                 "connected": True,
                 "endpoint": self.link.endpoint,
-                "joined": bool(self.link.joined), "host_epoch": self.link.host_epoch,
+                "joined": bool(self.link.joined),
+                "host_epoch": self.link.host_epoch,
                 "peers": sorted(self.link.peers - {self.config.node_id}),
-                "lists_sent": s.lists_sent, "bytes_sent": s.bytes_sent,
+                "lists_sent": s.lists_sent,
+                "bytes_sent": s.bytes_sent,
                 "control_bytes_sent": s.control_bytes_sent,
-                "lists_received": s.lists_received, "bytes_received": s.bytes_received,
+                "lists_received": s.lists_received,
+                "bytes_received": s.bytes_received,
                 "uplink_bytes_per_s": None if since_s is None else round(total_up / since_s, 1),
                 "uplink_cap_bytes_per_s": self.config.bandwidth_bytes_per_s,
                 "sending_s": None if since_s is None else round(since_s, 3),
@@ -1225,8 +1447,10 @@ class NodeRuntime:
             "times_ms": {k: v.to_dict() for k, v in self._times.items()},
             "update_interval_ms": {"target": self.policy.update_interval_ms, **interval.to_dict()},
             "samples": {
-                "sent": self._samples_sent, "received": self._samples_received,
-                "lists_published": self._lists_published, "lists_received": self._lists_received,
+                "sent": self._samples_sent,
+                "received": self._samples_received,
+                "lists_published": self._lists_published,
+                "lists_received": self._lists_received,
                 "bad_peer_lists": dict(self._bad_peer_lists),
                 "own_frame_samples": 0 if self._own_frame is None else int(self._own_frame.count),
                 "rejected_pixels": {"last_update": dict(self._rejected_last), "total": dict(self._rejected_total)},
@@ -1236,9 +1460,11 @@ class NodeRuntime:
                 "sample_count": 0 if sel is None else int(sel.directions.shape[0]),
                 "list_count": 0 if sel is None else int(sel.list_count),
                 "nodes": [] if sel is None else sorted(set(sel.node_ids)),
-                "newest_sample_age_ms": None if sel is None or not sel.directions.shape[0]
+                "newest_sample_age_ms": None
+                if sel is None or not sel.directions.shape[0]
                 else round(float(sel.newest_age_s) * 1e3, 1),
-                "oldest_sample_age_ms": None if sel is None or not sel.directions.shape[0]
+                "oldest_sample_age_ms": None
+                if sel is None or not sel.directions.shape[0]
                 else round(float(sel.oldest_age_s) * 1e3, 1),
                 "map_time_unix_s": self._map_time_s,
                 "outputs_written": self._outputs_written,
@@ -1247,9 +1473,13 @@ class NodeRuntime:
                 # the map's energy (gleam_node.outputs.files.clipped_summary).
                 **self._clipped_summary(),
             },
-            "scheduler": None if d is None else {
-                "samples_per_list": d.samples_per_list, "list_bytes": d.budget.list_bytes,
-                "limited_by": d.budget.limited_by, "scale": round(d.scale, 3),
+            "scheduler": None
+            if d is None
+            else {
+                "samples_per_list": d.samples_per_list,
+                "list_bytes": d.budget.list_bytes,
+                "limited_by": d.budget.limited_by,
+                "scale": round(d.scale, 3),
                 "backoffs": self.scheduler.decreases,
                 "uplink_cap_bytes_per_s": self.config.bandwidth_bytes_per_s,
                 "downlink_cap_bytes_per_s": self.config.effective_downlink_bytes_per_s,
@@ -1282,12 +1512,15 @@ class NodeRuntime:
         self._status_prev = (now, self._updates, sent_bytes)
         sel = self._selection
         n = 0 if sel is None else int(sel.directions.shape[0])
-        age = ("-" if not n else f"{sel.newest_age_s * 1e3:.0f}-{sel.oldest_age_s * 1e3:.0f} ms")
+        age = "-" if not n else f"{sel.newest_age_s * 1e3:.0f}-{sel.oldest_age_s * 1e3:.0f} ms"
         iv = self._times["update_interval"]
         interval = f"{iv.mean:.0f}±{iv.sd:.0f}" if iv.n else "-"
-        parts = [f"node {self.config.node_id}: {(self._updates - upd_prev) / dt:.1f} upd/s "
-                 f"(interval {interval} ms of {self.policy.update_interval_ms})",
-                 f"map {n} samples age {age}", f"sampled {self._frames_sampled} frames"]
+        parts = [
+            f"node {self.config.node_id}: {(self._updates - upd_prev) / dt:.1f} upd/s "
+            f"(interval {interval} ms of {self.policy.update_interval_ms})",
+            f"map {n} samples age {age}",
+            f"sampled {self._frames_sampled} frames",
+        ]
         if self.link is not None:
             d = self._last_decision
             peers = len(self.link.peers - {self.config.node_id})
@@ -1306,8 +1539,10 @@ class NodeRuntime:
         sel = self._selection
         n = 0 if sel is None else int(sel.directions.shape[0])
         where = f", written to {self.config.out_dir}" if self._outputs_written else ""
-        return (f"node {self.config.node_id}: one shot: {n} samples in a map of {self.result.faces.shape[1]}² texels "
-                f"a face{where} ({time.monotonic() - self._started_mono_s:.1f} s)")
+        return (
+            f"node {self.config.node_id}: one shot: {n} samples in a map of {self.result.faces.shape[1]}² texels "
+            f"a face{where} ({time.monotonic() - self._started_mono_s:.1f} s)"
+        )
 
     async def _shutdown(self, link_task: asyncio.Task | None) -> None:
         try:
@@ -1332,8 +1567,13 @@ class NodeRuntime:
         if self._sample_watch is not None and not self.config.once and not self._failure:
             self._sample_watch.at_exit(self._frames_sampled, self._pose_failures)
         if not self.config.once:
-            log.info("node %s stopped (%s): %d updates, %d frames sampled", self.config.node_id,
-                     self._stop_reason or "done", self._updates, self._frames_sampled)
+            log.info(
+                "node %s stopped (%s): %d updates, %d frames sampled",
+                self.config.node_id,
+                self._stop_reason or "done",
+                self._updates,
+                self._frames_sampled,
+            )
 
 
 def _jsonable(v: Any) -> Any:

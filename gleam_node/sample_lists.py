@@ -27,9 +27,14 @@ MAX_RUNS = 16
 RUN_RATIO = 2.0**0.25  # the widest solid-angle ratio within one run, where MAX_RUNS allow
 
 
-def group_by_solid_angle(solid_angle_sr: np.ndarray, weight: np.ndarray | None = None, *,
-                         max_runs: int = MAX_RUNS, ratio: float = RUN_RATIO,
-                         keep_last: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def group_by_solid_angle(
+    solid_angle_sr: np.ndarray,
+    weight: np.ndarray | None = None,
+    *,
+    max_runs: int = MAX_RUNS,
+    ratio: float = RUN_RATIO,
+    keep_last: int = 0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(order (N,) intp, counts (K,) int64, solid angles (K,) float64, weights (K,) float64): the
     samples reordered (stable) into runs of equal weight (default 1) and similar solid angle, and
     each run's mean solid angle. Solid angles that are not finite and > 0 take the median of the
@@ -40,10 +45,13 @@ def group_by_solid_angle(solid_angle_sr: np.ndarray, weight: np.ndarray | None =
     w = np.ones(n) if weight is None else np.asarray(weight, dtype=np.float64).reshape(-1)
     if keep_last:
         head = group_by_solid_angle(s[: n - keep_last], w[: n - keep_last], max_runs=max(1, max_runs // 2), ratio=ratio)
-        tail = group_by_solid_angle(s[n - keep_last:], w[n - keep_last:], max_runs=max(1, max_runs - max_runs // 2),
-                                    ratio=ratio)
-        return (np.concatenate([head[0], tail[0] + (n - keep_last)]),
-                *(np.concatenate([a, b]) for a, b in zip(head[1:], tail[1:])))
+        tail = group_by_solid_angle(
+            s[n - keep_last :], w[n - keep_last :], max_runs=max(1, max_runs - max_runs // 2), ratio=ratio
+        )
+        return (
+            np.concatenate([head[0], tail[0] + (n - keep_last)]),
+            *(np.concatenate([a, b]) for a, b in zip(head[1:], tail[1:])),
+        )
     if n == 0:
         return np.zeros(0, np.intp), np.zeros(0, np.int64), np.zeros(0), np.zeros(0)
     ok = np.isfinite(s) & (s > 0)
@@ -65,12 +73,21 @@ def group_by_solid_angle(solid_angle_sr: np.ndarray, weight: np.ndarray | None =
     counts = np.bincount(run, minlength=total)
     sums = np.bincount(run, weights=s, minlength=total)
     used = counts > 0
-    return (order, counts[used].astype(np.int64), sums[used] / counts[used],
-            np.repeat(classes, per_class)[used])
+    return (order, counts[used].astype(np.int64), sums[used] / counts[used], np.repeat(classes, per_class)[used])
 
 
-def list_message(samples, idx: np.ndarray, *, node_id: str, target_id: str, sequence: int, max_age_ms: int,
-                 report=None, even: bool = True, keep_last: int = 0):
+def list_message(
+    samples,
+    idx: np.ndarray,
+    *,
+    node_id: str,
+    target_id: str,
+    sequence: int,
+    max_age_ms: int,
+    report=None,
+    even: bool = True,
+    keep_last: int = 0,
+):
     """The SampleList of ``samples`` (a list from sampling.frame.select_list) at indices ``idx``
     (the scheduler's cut, in the order chosen), grouped by solid angle when the samples know
     theirs, with ``report`` (mapping.gains.GainReport) when given. ``even``: the cut thins the list
@@ -90,9 +107,12 @@ def list_message(samples, idx: np.ndarray, *, node_id: str, target_id: str, sequ
         weight = weight[idx]
         if even and len(idx) < samples.count:  # the kept ones take over the area of the ones cut
             area = solid * (1.0 if samples.weight is None else samples.weight)
-            weight = spread_weights(solid[idx], bright[idx], float(np.nansum(area[~bright])),
-                                    float(np.nansum(area[bright])))
-        order, counts, values, weights = group_by_solid_angle(solid[idx], weight, keep_last=min(keep_last, len(idx) - 1))
+            weight = spread_weights(
+                solid[idx], bright[idx], float(np.nansum(area[~bright])), float(np.nansum(area[bright]))
+            )
+        order, counts, values, weights = group_by_solid_angle(
+            solid[idx], weight, keep_last=min(keep_last, len(idx) - 1)
+        )
         if np.all(np.isfinite(values)):
             idx = idx[order]
             runs = encode_solid_angle_runs(counts, values, weights)
@@ -100,12 +120,20 @@ def list_message(samples, idx: np.ndarray, *, node_id: str, target_id: str, sequ
     if report is not None and report.peers:
         peers, gains = report.peers, encode_gain_report(report.log_gain, report.sigma_log)
     return SampleList(
-        node_id=node_id, target_id=target_id, sequence=sequence,
-        capture_time_ms=int(round(samples.capture_time_s * 1000.0)), max_age_ms=max_age_ms,
+        node_id=node_id,
+        target_id=target_id,
+        sequence=sequence,
+        capture_time_ms=int(round(samples.capture_time_s * 1000.0)),
+        max_age_ms=max_age_ms,
         viewpoint=tuple(float(x) for x in samples.viewpoint),
         view_direction=tuple(float(x) for x in samples.view_direction),
-        encoding=SAMPLE_ENCODING, count=len(idx), block=encode_samples(samples.directions[idx], samples.radiance[idx]),
-        solid_angle_runs=runs, gain_peers=peers, gain_report=gains)
+        encoding=SAMPLE_ENCODING,
+        count=len(idx),
+        block=encode_samples(samples.directions[idx], samples.radiance[idx]),
+        solid_angle_runs=runs,
+        gain_peers=peers,
+        gain_report=gains,
+    )
 
 
 @dataclass(frozen=True)
@@ -138,5 +166,10 @@ def list_wire_bytes_bound(count: int, *, node_id: str, target_id: str, peers=())
     sample, if fewer) and a gain report on every peer in ``peers``."""
     from protocol import list_wire_bytes
 
-    return list_wire_bytes(count, node_id=node_id, target_id=target_id, solid_angle_runs=min(count, MAX_RUNS),
-                           gain_peers=tuple(p for p in peers if p != node_id))
+    return list_wire_bytes(
+        count,
+        node_id=node_id,
+        target_id=target_id,
+        solid_angle_runs=min(count, MAX_RUNS),
+        gain_peers=tuple(p for p in peers if p != node_id),
+    )

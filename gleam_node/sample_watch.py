@@ -48,15 +48,19 @@ class SampleWatch:
             return None
         self._warned = True
         self.warnings += 1
-        text = (f"no samples for {dry_s:.0f} s ({_failures(pose_failures)}): is target "
-                f"{self.target.target_id!r} with {describe_target(self.target)} in the camera's view?")
+        text = (
+            f"no samples for {dry_s:.0f} s ({_failures(pose_failures)}): is target "
+            f"{self.target.target_id!r} with {describe_target(self.target)} in the camera's view?"
+        )
         log.warning("%s", text)
         return text
 
     def at_exit(self, frames_sampled: int, pose_failures: dict[str, int]) -> str | None:
         if frames_sampled:
             return None
-        text = (f"this run sampled no frames ({_failures(pose_failures)}); target {self.target.target_id!r} "
-                f"needs {describe_target(self.target)} in view")
+        text = (
+            f"this run sampled no frames ({_failures(pose_failures)}); target {self.target.target_id!r} "
+            f"needs {describe_target(self.target)} in view"
+        )
         log.warning("%s", text)
         return text

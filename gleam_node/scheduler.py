@@ -34,8 +34,7 @@ log = logging.getLogger(__name__)
 ListBytes = Callable[[int], int]
 
 
-def wire_size_function(*, node_id: str, target_id: str,
-                       peers: Callable[[], Iterable[str]] = tuple) -> ListBytes:
+def wire_size_function(*, node_id: str, target_id: str, peers: Callable[[], Iterable[str]] = tuple) -> ListBytes:
     """``count -> bytes`` a SampleList of ``count`` samples from this node can take on the wire, its
     solid-angle runs and a gain report on the current ``peers()`` included
     (gleam_node.sample_lists.list_wire_bytes_bound: exact but for fewer runs than the most)."""
@@ -137,8 +136,9 @@ def budget_for(
         s = max(1, int(scale * upper)) if upper > 0 else 0
         if s < upper:
             limited_by = "backoff"
-    return Budget(samples_per_list=s, list_bytes=list_bytes(s) if s > 0 else 0,
-                  budget_bytes=budget, limited_by=limited_by)
+    return Budget(
+        samples_per_list=s, list_bytes=list_bytes(s) if s > 0 else 0, budget_bytes=budget, limited_by=limited_by
+    )
 
 
 @dataclass(frozen=True, slots=True)
@@ -232,8 +232,14 @@ class Scheduler:
                 changed = "probed back to the full budget"
         self._last = obs
         self._last_now_s = now_s
-        budget = budget_for(self.policy, self.caps, nodes=max(1, obs.nodes), list_bytes=self.list_bytes,
-                            scale=self.scale, max_samples=self.max_samples)
+        budget = budget_for(
+            self.policy,
+            self.caps,
+            nodes=max(1, obs.nodes),
+            list_bytes=self.list_bytes,
+            scale=self.scale,
+            max_samples=self.max_samples,
+        )
         return Decision(budget=budget, scale=self.scale, congested=bool(reason), reason=changed)
 
 

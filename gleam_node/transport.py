@@ -76,9 +76,9 @@ _RECV_BATCH = 256
 _NO_WELCOME_WARN_S = 5.0  # first "no welcome" warning after this, then as often
 _REFUSALS = {  # peer_left reasons by which the host refuses our hello (gleam_host.relay.REFUSAL_REASONS)
     "id_in_use": "node id {node} is in use on {endpoint}: another live node joined with it; give this one "
-                 "another --node-id",
+    "another --node-id",
     "wrong_key": "the host at {endpoint} refused node id {node}: our CurveZMQ key is authorised for another "
-                 "id (the host names keys by node id: its --curve-dir must hold {node}.key with our public key)",
+    "id (the host names keys by node id: its --curve-dir must hold {node}.key with our public key)",
     "host_full": "the host at {endpoint} is full (it takes no more nodes)",
 }
 # Refusals that pass (a node leaves, our previous run's connection is freed): hellos go on, with a
@@ -400,9 +400,13 @@ class HostLink:
         # The socket's own events tell why no Welcome comes (no TCP connection, a refused or
         # failing handshake); read without blocking on every wake-up.
         self._monitor_sock = sock.get_monitor_socket(
-            zmq.EVENT_CONNECTED | zmq.EVENT_CONNECT_RETRIED | zmq.EVENT_DISCONNECTED
-            | zmq.EVENT_HANDSHAKE_SUCCEEDED | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL
-            | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL | zmq.EVENT_HANDSHAKE_FAILED_AUTH
+            zmq.EVENT_CONNECTED
+            | zmq.EVENT_CONNECT_RETRIED
+            | zmq.EVENT_DISCONNECTED
+            | zmq.EVENT_HANDSHAKE_SUCCEEDED
+            | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL
+            | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
+            | zmq.EVENT_HANDSHAKE_FAILED_AUTH
         )
         self._monitor = zmq.Socket.shadow(self._monitor_sock.underlying)
         sock.connect(self.endpoint)
@@ -508,17 +512,27 @@ class HostLink:
                 # heartbeats; retry that long, and more, before giving up.
                 patience_s = self._heartbeat_timeout_s + 2.0 * self._heartbeat_interval_s
                 if reason not in _TRANSIENT_REFUSALS or (reason == "id_in_use" and now_s - since_s > patience_s):
-                    self._fail(_REFUSALS.get(reason, "the host at {endpoint} refused us ({reason})").format(
-                        node=self.node_id, endpoint=self.endpoint, reason=reason))
+                    self._fail(
+                        _REFUSALS.get(reason, "the host at {endpoint} refused us ({reason})").format(
+                            node=self.node_id, endpoint=self.endpoint, reason=reason
+                        )
+                    )
                     return
             if now_s - self._last_no_welcome_warn_s >= _NO_WELCOME_WARN_S:
                 self._last_no_welcome_warn_s = now_s
-                log.warning("%s: no welcome from %s for %.0f s: %s", self.node_id, self.endpoint,
-                            now_s - self._not_joined_since_s, self._why_no_welcome(now_s))
+                log.warning(
+                    "%s: no welcome from %s for %.0f s: %s",
+                    self.node_id,
+                    self.endpoint,
+                    now_s - self._not_joined_since_s,
+                    self._why_no_welcome(now_s),
+                )
             if now_s - self._last_host_s > self._heartbeat_timeout_s:
                 # Still no Welcome: start over on a fresh socket (cheap; drops ZMQ's stale state).
                 self._reconnect(now_s)
-            elif now_s - self._last_hello_s >= self._heartbeat_interval_s or self._last_hello_try_s > self._last_hello_s:
+            elif (
+                now_s - self._last_hello_s >= self._heartbeat_interval_s or self._last_hello_try_s > self._last_hello_s
+            ):
                 self._send_hello(now_s)
 
     def _lost_host(self) -> None:
@@ -538,12 +552,16 @@ class HostLink:
         for kind, value in pending_monitor_events(self._monitor):
             self._seen[zmq.Event(kind).name] = now_s
             if kind == zmq.EVENT_HANDSHAKE_FAILED_AUTH:
-                self._fail(f"the host at {self.endpoint} refused our CurveZMQ key (--curve-secret-key): its "
-                           f"public key is not in the host's --curve-dir")
+                self._fail(
+                    f"the host at {self.endpoint} refused our CurveZMQ key (--curve-secret-key): its "
+                    f"public key is not in the host's --curve-dir"
+                )
             elif kind == zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL and value == zmq.PROTOCOL_ERROR_ZMTP_MECHANISM_MISMATCH:
                 mine = "uses CurveZMQ" if self.curve is not None else "does not use CurveZMQ"
-                self._fail(f"the host at {self.endpoint} and this node disagree on CurveZMQ (this node {mine}): "
-                           f"give both keys (--curve-secret-key, --curve-server-key) or neither, as the host does")
+                self._fail(
+                    f"the host at {self.endpoint} and this node disagree on CurveZMQ (this node {mine}): "
+                    f"give both keys (--curve-secret-key, --curve-server-key) or neither, as the host does"
+                )
 
     def _why_no_welcome(self, now_s: float) -> str:
         """A guess from the socket's recent events (last heartbeat timeout) at why we are not joined."""
@@ -551,11 +569,15 @@ class HostLink:
             return _REFUSALS[self._refused[0]].format(node=self.node_id, endpoint=self.endpoint) + "; retrying"
         recent = {k for k, t in self._seen.items() if now_s - t <= max(self._heartbeat_timeout_s, 2.0)}
         if "HANDSHAKE_FAILED_NO_DETAIL" in recent or "HANDSHAKE_FAILED_PROTOCOL" in recent:
-            return ("the connection is up but the CurveZMQ handshake fails: is --curve-server-key the host's "
-                    "public key (and is it a gleam-host)?")
+            return (
+                "the connection is up but the CurveZMQ handshake fails: is --curve-server-key the host's "
+                "public key (and is it a gleam-host)?"
+            )
         if "HANDSHAKE_SUCCEEDED" in recent or "CONNECTED" in recent:
-            return ("connected, but the host does not answer our hello: is it a gleam-host of protocol v1? "
-                    "(its log says why it drops our messages)")
+            return (
+                "connected, but the host does not answer our hello: is it a gleam-host of protocol v1? "
+                "(its log says why it drops our messages)"
+            )
         return "cannot connect: is gleam-host running there, and are the address and port right (firewall)?"
 
     def _reject(self, reason: str) -> None:
@@ -586,16 +608,23 @@ class HostLink:
                 self.stats.rejoins += 1
             if not self.joined:
                 self.stats.joins += 1
-                log.info("%s joined %s (epoch %s, peers %s)", self.node_id, self.target_id, msg.host_epoch, list(msg.peers))
+                log.info(
+                    "%s joined %s (epoch %s, peers %s)", self.node_id, self.target_id, msg.host_epoch, list(msg.peers)
+                )
             self._ever_joined = True
             self.joined = True
             self._host_from_us = 0  # the host counts dropped_lists_from_you from this join
             self._refused = None
             # Beat at least as often as the host asks, and three times per its timeout, so a host
             # configured with a short timeout never drops a node that only heartbeats.
-            self._heartbeat_interval_s = max(_MIN_HEARTBEAT_INTERVAL_S, min(
-                self._own_heartbeat_interval_s, msg.heartbeat_interval_ms / 1000.0, msg.heartbeat_timeout_ms / 3000.0
-            ))
+            self._heartbeat_interval_s = max(
+                _MIN_HEARTBEAT_INTERVAL_S,
+                min(
+                    self._own_heartbeat_interval_s,
+                    msg.heartbeat_interval_ms / 1000.0,
+                    msg.heartbeat_timeout_ms / 3000.0,
+                ),
+            )
             self.host_epoch = msg.host_epoch
             self.peers = frozenset(msg.peers)
             self._last_host_s = now_s
@@ -606,7 +635,9 @@ class HostLink:
             if msg.host_epoch != self.host_epoch or not self.joined:
                 # A host we have not joined (restarted, or it forgot us): join it now.
                 if self.joined:
-                    log.info("%s: host epoch changed %s -> %s; re-joining", self.node_id, self.host_epoch, msg.host_epoch)
+                    log.info(
+                        "%s: host epoch changed %s -> %s; re-joining", self.node_id, self.host_epoch, msg.host_epoch
+                    )
                     self._lost_host()
                 self._last_host_s = now_s
                 self._send_hello(now_s)
@@ -635,7 +666,9 @@ class HostLink:
         elif isinstance(msg, PeerLeft) and msg.node_id == self.node_id:
             # The host does not have us joined (it restarted, or timed us out): join it now.
             if self.joined:
-                log.info("%s: host %s says we are not joined (%s); re-joining", self.node_id, msg.host_epoch, msg.reason)
+                log.info(
+                    "%s: host %s says we are not joined (%s); re-joining", self.node_id, msg.host_epoch, msg.reason
+                )
                 self._lost_host()
             self._last_host_s = now_s
             self._send_hello(now_s)

@@ -65,8 +65,9 @@ def parse_rate(text: str) -> float:
     if not math.isfinite(bytes_per_s) or bytes_per_s < 0.0:
         raise ValueError(f"bandwidth rate {text!r} is not a finite non-negative rate")
     if bytes_per_s > MAX_RATE_BYTES_PER_S:
-        raise ValueError(f"bandwidth rate {text!r} is above the protocol's largest rate, 2^63-1 B/s "
-                         "(use 0 for uncapped)")
+        raise ValueError(
+            f"bandwidth rate {text!r} is above the protocol's largest rate, 2^63-1 B/s (use 0 for uncapped)"
+        )
     return bytes_per_s
 
 

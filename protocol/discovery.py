@@ -27,8 +27,15 @@ from dataclasses import dataclass, field
 from .errors import ProtocolError
 
 __all__ = [
-    "SERVICE_TYPE", "ANY_TARGET", "TXT_VERSION", "HostAdvert", "HostChoice", "public_key_fingerprint",
-    "encode_txt", "decode_txt", "choose_host",
+    "SERVICE_TYPE",
+    "ANY_TARGET",
+    "TXT_VERSION",
+    "HostAdvert",
+    "HostChoice",
+    "public_key_fingerprint",
+    "encode_txt",
+    "decode_txt",
+    "choose_host",
 ]
 
 SERVICE_TYPE = "_gleam._tcp.local."
@@ -96,8 +103,10 @@ def encode_txt(targets: Iterable[str], protocol_version: int, key_fingerprint: s
             raise ValueError(f"target id {target_id!r}: use 1-64 characters of A-Z a-z 0-9 _ . -")
     value = ",".join(ids) if ids else ANY_TARGET
     if len(f"targets={value}".encode()) > _MAX_TXT_ITEM_BYTES:
-        raise ValueError(f"targets {value[:60]}...: {len(value)} characters do not fit one DNS-SD TXT string "
-                         f"({_MAX_TXT_ITEM_BYTES - len('targets=')} at most); run one host per few targets")
+        raise ValueError(
+            f"targets {value[:60]}...: {len(value)} characters do not fit one DNS-SD TXT string "
+            f"({_MAX_TXT_ITEM_BYTES - len('targets=')} at most); run one host per few targets"
+        )
     txt = {"txtvers": str(TXT_VERSION), "proto": str(int(protocol_version)), "targets": value}
     if key_fingerprint is not None:
         if not _FINGERPRINT_RE.fullmatch(key_fingerprint):
@@ -150,12 +159,18 @@ class HostChoice:
             return None
         if self.candidates:
             names = ", ".join(a.describe() for a in self.candidates)
-            return (f"--host auto: {len(self.candidates)} gleam-hosts serve target {self.target_id!r}: {names}; "
-                    f"give one with --host tcp://ADDRESS:PORT (or give each host its own --target)")
+            return (
+                f"--host auto: {len(self.candidates)} gleam-hosts serve target {self.target_id!r}: {names}; "
+                f"give one with --host tcp://ADDRESS:PORT (or give each host its own --target)"
+            )
         seen = [f"{a.describe()} refused: {why}" for a, why in self.refused]
         seen += [f"{a.describe()} (targets {','.join(a.targets)})" for a in self.others]
-        tail = f"; seen: {'; '.join(seen)}" if seen else "; none answered (is gleam-host running on this network, " \
+        tail = (
+            f"; seen: {'; '.join(seen)}"
+            if seen
+            else "; none answered (is gleam-host running on this network, "
             "with a non-loopback --bind, and does the network pass multicast DNS, UDP 5353?)"
+        )
         return f"--host auto: no gleam-host for target {self.target_id!r} found in {seen_s:g} s{tail}"
 
 
@@ -169,13 +184,16 @@ def _refusal(advert: HostAdvert, protocol_version: int, server_key_fingerprint: 
     if advert.key_fingerprint is None:
         return "it advertises no CurveZMQ key, and this node has --curve-server-key"
     if advert.key_fingerprint != server_key_fingerprint:
-        return (f"it advertises CurveZMQ key {advert.key_fingerprint[:16]}, not the --curve-server-key's "
-                f"{server_key_fingerprint[:16]} (an impostor, or the wrong key file)")
+        return (
+            f"it advertises CurveZMQ key {advert.key_fingerprint[:16]}, not the --curve-server-key's "
+            f"{server_key_fingerprint[:16]} (an impostor, or the wrong key file)"
+        )
     return None
 
 
-def choose_host(adverts: Iterable[HostAdvert], target_id: str, *, protocol_version: int,
-                server_key_fingerprint: str | None = None) -> HostChoice:
+def choose_host(
+    adverts: Iterable[HostAdvert], target_id: str, *, protocol_version: int, server_key_fingerprint: str | None = None
+) -> HostChoice:
     """Pick the one host for `target_id` among `adverts` (see the module docstring).
 
     Hosts that name the target win over hosts for any target (``*``). A host for the target that
@@ -199,5 +217,10 @@ def choose_host(adverts: Iterable[HostAdvert], target_id: str, *, protocol_versi
         else:
             wildcard.append(advert)
     candidates = tuple(named or wildcard)
-    return HostChoice(target_id=target_id, chosen=candidates[0] if len(candidates) == 1 else None,
-                      candidates=candidates, refused=tuple(refused), others=tuple(others))
+    return HostChoice(
+        target_id=target_id,
+        chosen=candidates[0] if len(candidates) == 1 else None,
+        candidates=candidates,
+        refused=tuple(refused),
+        others=tuple(others),
+    )

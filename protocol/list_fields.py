@@ -51,8 +51,10 @@ def encode_solid_angle_runs(counts, solid_angles_sr, weights=None) -> bytes:
     s = np.asarray(solid_angles_sr, dtype=np.float64)
     w = np.ones(s.shape) if weights is None else np.asarray(weights, dtype=np.float64)
     if c.ndim != 1 or s.shape != c.shape or w.shape != c.shape:
-        raise ProtocolError("bad_field", f"encode_solid_angle_runs: counts {c.shape}, solid angles {s.shape} and "
-                            f"weights {w.shape} must be (K,)")
+        raise ProtocolError(
+            "bad_field",
+            f"encode_solid_angle_runs: counts {c.shape}, solid angles {s.shape} and weights {w.shape} must be (K,)",
+        )
     if len(c) > MAX_SOLID_ANGLE_RUNS:
         raise ProtocolError("too_large", f"encode_solid_angle_runs: {len(c)} runs, max {MAX_SOLID_ANGLE_RUNS}")
     if len(c) and (not np.issubdtype(c.dtype, np.integer) or c.min() < 1 or c.max() > 2**32 - 1):
@@ -66,7 +68,9 @@ def encode_solid_angle_runs(counts, solid_angles_sr, weights=None) -> bytes:
     return out.tobytes()
 
 
-def decode_solid_angle_runs(buf, count: int, where: str = "solid_angle_runs") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def decode_solid_angle_runs(
+    buf, count: int, where: str = "solid_angle_runs"
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The runs (counts (K,) int64, solid angles (K,) float32, weights (K,) float32) of a list of
     ``count`` samples. Raises ProtocolError: bad_field (length, a zero count, solid angle or
     weight), non_finite, too_large, count_mismatch (counts not adding up to ``count``). Empty
@@ -115,7 +119,9 @@ def decode_gain_report(buf, peers: int, where: str = "gain_report") -> tuple[np.
     """(ln factors (K, 3) float32, sigmas (K, 3) float32) of a report on ``peers`` peers. Raises
     ProtocolError: bad_field (length, |ln f| > MAX_LOG_GAIN, sigma <= 0), non_finite."""
     if len(buf) != GAIN_REPORT_BYTES * peers:
-        raise ProtocolError("bad_field", f"{where} has {len(buf)} bytes, {peers} peers need {GAIN_REPORT_BYTES * peers}")
+        raise ProtocolError(
+            "bad_field", f"{where} has {len(buf)} bytes, {peers} peers need {GAIN_REPORT_BYTES * peers}"
+        )
     rec = np.frombuffer(buf, dtype=_GAIN_DTYPE)
     lg, sg = rec["log"].astype(np.float32), rec["sigma"].astype(np.float32)
     if not (np.all(np.isfinite(lg)) and np.all(np.isfinite(sg))):

@@ -252,8 +252,9 @@ class SampleList(Message):
         if self.encoding not in KNOWN_ENCODINGS:
             raise ProtocolError("unknown_encoding", f"SampleList.encoding {self.encoding!r} is not known")
         if self.clipped_count > self.count:
-            raise ProtocolError("bad_field", f"SampleList.clipped_count {self.clipped_count} is more than count "
-                                             f"{self.count}")
+            raise ProtocolError(
+                "bad_field", f"SampleList.clipped_count {self.clipped_count} is more than count {self.count}"
+            )
         need = self.count * BYTES_PER_SAMPLE
         if len(self.block) != need:
             raise ProtocolError(
@@ -338,8 +339,7 @@ class PeerLeft(Message):
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
-    cls.TYPE: cls
-    for cls in (Hello, Welcome, SampleList, Heartbeat, HostHeartbeat, Leave, PeerJoined, PeerLeft)
+    cls.TYPE: cls for cls in (Hello, Welcome, SampleList, Heartbeat, HostHeartbeat, Leave, PeerJoined, PeerLeft)
 }
 for _cls in MESSAGE_TYPES.values():  # the schema must describe exactly the dataclass fields
     assert list(_cls.KINDS) == [f.name for f in fields(_cls)], _cls

@@ -111,12 +111,7 @@ def _rgb9e5_encode(rgb: np.ndarray) -> np.ndarray:
     exp_shared = exp_shared + bump
     scale = np.where(bump, scale * 2.0, scale)
     mant = np.minimum(np.floor(rgb / scale[:, None] + 0.5), 511).astype(np.uint32)
-    return (
-        mant[:, 0]
-        | (mant[:, 1] << 9)
-        | (mant[:, 2] << 18)
-        | (exp_shared.astype(np.uint32) << 27)
-    )
+    return mant[:, 0] | (mant[:, 1] << 9) | (mant[:, 2] << 18) | (exp_shared.astype(np.uint32) << 27)
 
 
 def _rgb9e5_decode(packed: np.ndarray) -> np.ndarray:
@@ -149,9 +144,7 @@ def encode_samples(directions: np.ndarray, radiance: np.ndarray) -> bytes:
         raise ProtocolError("non_finite", "encode_samples: directions and radiance must be finite")
     norm = np.linalg.norm(d, axis=1)
     if len(d) and not (norm > 0).all():
-        raise ProtocolError(
-            "bad_field", f"encode_samples: zero-length direction at index {int(np.argmin(norm))}"
-        )
+        raise ProtocolError("bad_field", f"encode_samples: zero-length direction at index {int(np.argmin(norm))}")
     block = np.empty(len(d), _BLOCK_DTYPE)
     if len(d):
         block["u"], block["v"] = _oct_encode(d / norm[:, None])

@@ -177,12 +177,22 @@ def build_vectors() -> list[dict]:
                 heartbeat_timeout_ms=3000,
             ),
         ),
-        ("sample_list", "SampleList of 8 samples covering the codec's corner cases, their solid angles in 3 "
-         "runs, and a gain report on 2 peers", sl),
-        ("sample_list_empty", "SampleList with no samples", _sample_list(count=0, block=b"", sequence=0,
-                                                                         solid_angle_runs=b"")),
-        ("sample_list_clipped", "SampleList whose last 3 samples are clipped (lower bounds)",
-         _sample_list(clipped_count=3)),
+        (
+            "sample_list",
+            "SampleList of 8 samples covering the codec's corner cases, their solid angles in 3 "
+            "runs, and a gain report on 2 peers",
+            sl,
+        ),
+        (
+            "sample_list_empty",
+            "SampleList with no samples",
+            _sample_list(count=0, block=b"", sequence=0, solid_angle_runs=b""),
+        ),
+        (
+            "sample_list_clipped",
+            "SampleList whose last 3 samples are clipped (lower bounds)",
+            _sample_list(clipped_count=3),
+        ),
         ("heartbeat", "Node heartbeat", Heartbeat(node_id="node-a", target_id="table.1", sent_time_ms=1765530001000)),
         (
             "host_heartbeat",
@@ -191,7 +201,11 @@ def build_vectors() -> list[dict]:
             host_hb,
         ),
         ("leave", "Node leaving", Leave(node_id="node-a", target_id="table.1")),
-        ("peer_joined", "node-b joined", PeerJoined(target_id="table.1", node_id="node-b", host_epoch="3f9a2c1e7b5d4a60")),
+        (
+            "peer_joined",
+            "node-b joined",
+            PeerJoined(target_id="table.1", node_id="node-b", host_epoch="3f9a2c1e7b5d4a60"),
+        ),
         (
             "peer_left",
             "node-b timed out",
@@ -301,13 +315,19 @@ def vector_json(v: dict) -> dict:
         runs = solid_angles_from_runs(msg.solid_angle_runs, n)
         out["samples"] = {
             "input": {"directions": SAMPLE_DIRECTIONS[:n], "radiance": SAMPLE_RADIANCE[:n]},
-            "decoded": {"directions": d.astype(float).tolist(), "radiance": c.astype(float).tolist(),
-                        "solid_angle_sr": None if runs is None else runs[0].astype(float).tolist(),
-                        "weight": None if runs is None else runs[1].astype(float).tolist()},
+            "decoded": {
+                "directions": d.astype(float).tolist(),
+                "radiance": c.astype(float).tolist(),
+                "solid_angle_sr": None if runs is None else runs[0].astype(float).tolist(),
+                "weight": None if runs is None else runs[1].astype(float).tolist(),
+            },
         }
         lg, sg = decode_gain_report(msg.gain_report, len(msg.gain_peers))
-        out["gain_report"] = {"peers": list(msg.gain_peers), "log_gain": lg.astype(float).tolist(),
-                              "sigma_log": sg.astype(float).tolist()}
+        out["gain_report"] = {
+            "peers": list(msg.gain_peers),
+            "log_gain": lg.astype(float).tolist(),
+            "sigma_log": sg.astype(float).tolist(),
+        }
     return out
 
 

@@ -123,9 +123,7 @@ def _as_buffer(frame, index: int):
     try:
         return memoryview(frame)  # bytearray, memoryview, zmq.Frame: zero-copy
     except TypeError:
-        raise ProtocolError(
-            "bad_framing", f"frame {index} is {type(frame).__name__}, not bytes-like"
-        ) from None
+        raise ProtocolError("bad_framing", f"frame {index} is {type(frame).__name__}, not bytes-like") from None
 
 
 def _nbytes(buf) -> int:
@@ -207,8 +205,9 @@ def _str_bytes(s: str) -> int:
     return len(_str_header(n)) + n
 
 
-def list_wire_bytes(count: int, *, node_id: str, target_id: str, solid_angle_runs: int = 0,
-                    gain_peers: Sequence[str] = ()) -> int:
+def list_wire_bytes(
+    count: int, *, node_id: str, target_id: str, solid_angle_runs: int = 0, gain_peers: Sequence[str] = ()
+) -> int:
     """Exact ZMTP bytes of a SampleList of ``count`` oct16_rgb9e5 samples (see frames_wire_bytes),
     with ``solid_angle_runs`` runs and a gain report on ``gain_peers``.
 

@@ -77,8 +77,9 @@ class AutoBracket(Bracketer):
     def __post_init__(self) -> None:
         super().__post_init__()
         if not 1.0 <= self.max_spacing_stops <= 8.0:
-            raise ValueError(f"--bracket-stops with --bracket auto is the largest spacing, 1..8 stops; "
-                             f"got {self.max_spacing_stops}")
+            raise ValueError(
+                f"--bracket-stops with --bracket auto is the largest spacing, 1..8 stops; got {self.max_spacing_stops}"
+            )
         self.rolling = True
         if not self.offsets:  # start as the fixed bracket would: n frames max_spacing apart
             half = (self.n - 1) / 2.0
@@ -103,7 +104,7 @@ class AutoBracket(Bracketer):
         self._frames.append(frame)
         self._count += 1
         # Merge whatever the window holds (frames of earlier settings too: each knows its exposure).
-        self._frames = self._frames[-self.n:]
+        self._frames = self._frames[-self.n :]
         merged = merge_bracket(list(self._frames))
         self.merged += 1
         return merged
@@ -115,16 +116,18 @@ class AutoBracket(Bracketer):
         """The exposure of ``base_setting`` on the frames' scale (the median over the recent frames
         that the camera did not clamp to an end of its range)."""
         lo, hi = self.exposure_range
-        at_end = (lambda e: any(x is not None and abs(math.log2(e / x)) <= _CLAMP_TOLERANCE  # noqa: E731
-                                for x in (lo, hi)))
+
+        def at_end(e: float) -> bool:
+            return any(x is not None and abs(math.log2(e / x)) <= _CLAMP_TOLERANCE for x in (lo, hi))
+
         pairs = self._taken[-MAX_BRACKET:]
-        values = [e / 2.0 ** o for o, e in pairs if not at_end(e)] or [e / 2.0 ** o for o, e in pairs]
+        values = [e / 2.0**o for o, e in pairs if not at_end(e)] or [e / 2.0**o for o, e in pairs]
         return float(np.median(values)) if values else None
 
     @property
     def exposures(self) -> list[float] | None:
         base = self.base_exposure
-        return None if base is None else [base * 2.0 ** o for o in self.offsets]
+        return None if base is None else [base * 2.0**o for o in self.offsets]
 
     @property
     def range_stops(self) -> int:
@@ -136,7 +139,7 @@ class AutoBracket(Bracketer):
         base = self.base_exposure
         if base is None or len(self._taken) < 2:
             return
-        asked = base * 2.0 ** offset
+        asked = base * 2.0**offset
         if abs(math.log2(exposure / asked)) <= _CLAMP_TOLERANCE:
             return
         if exposure > asked and (lo is None or exposure > lo):
@@ -159,8 +162,9 @@ class AutoBracket(Bracketer):
         self.offsets, self.n = list(self._start), len(self._start)
         self.changes += 1
         self._since_change = self._missing = self._count = 0
-        log.info("auto bracket: no target seen for %d frames: back to the starting bracket (%d frames)",
-                 2 * self.n, self.n)
+        log.info(
+            "auto bracket: no target seen for %d frames: back to the starting bracket (%d frames)", 2 * self.n, self.n
+        )
         return True
 
     def _marker_white(self, merged: Frame, corners_px: np.ndarray) -> float | None:
@@ -213,7 +217,7 @@ class AutoBracket(Bracketer):
         if lit.size:
             # Darkness that matters: no deeper than DARK_DEPTH_STOPS below the median (a black
             # patch of an HDRI is not worth a longer bracket).
-            dark = max(float(np.percentile(lit, DARK_PERCENTILE)), float(np.median(lit)) * 2.0 ** -DARK_DEPTH_STOPS)
+            dark = max(float(np.percentile(lit, DARK_PERCENTILE)), float(np.median(lit)) * 2.0**-DARK_DEPTH_STOPS)
             new_long = math.ceil(math.log2(DARK_LEVEL / (dark * base))) if dark > 0 else long_
         else:  # every target pixel clipped: the dark end is not known yet
             new_long = long_
@@ -234,9 +238,13 @@ class AutoBracket(Bracketer):
         self.limited_by = limited if self.target_clipped_pixels else None
         if self.limited_by and self.target_clipped_pixels and not self._warned_limit:
             self._warned_limit = True
-            log.warning("auto bracket: the camera's shortest exposure (%.3g) still clips %d of the target's %d "
-                        "pixels: their light is a lower bound (marked clipped in the map)",
-                        base * 2.0 ** o_min, self.target_clipped_pixels, self.target_pixels)
+            log.warning(
+                "auto bracket: the camera's shortest exposure (%.3g) still clips %d of the target's %d "
+                "pixels: their light is a lower bound (marked clipped in the map)",
+                base * 2.0**o_min,
+                self.target_clipped_pixels,
+                self.target_pixels,
+            )
         span = new_long - new_short
         frames = min(MAX_BRACKET, 1 + math.ceil(span / self.max_spacing_stops)) if span > 0 else 1
         offsets = [new_long - int(round(k * span / (frames - 1))) for k in range(frames)] if frames > 1 else [new_long]
@@ -247,8 +255,14 @@ class AutoBracket(Bracketer):
         self._since_change = 0
         self._count = 0  # the new cycle starts with its brightest frame
         exposures = self.exposures or []
-        log.info("auto bracket: %d frame%s, exposures %s (%d stops) because %s", self.n, "s" if self.n > 1 else "",
-                 " / ".join(f"{e:.3g}" for e in exposures), self.range_stops, "; ".join(why) or "the range changed")
+        log.info(
+            "auto bracket: %d frame%s, exposures %s (%d stops) because %s",
+            self.n,
+            "s" if self.n > 1 else "",
+            " / ".join(f"{e:.3g}" for e in exposures),
+            self.range_stops,
+            "; ".join(why) or "the range changed",
+        )
         return True
 
     def to_dict(self) -> dict:

@@ -86,12 +86,15 @@ def merge_bracket(frames: Sequence[Frame]) -> Frame:
     shape = frames[0].image.shape
     for k, f in enumerate(frames):
         if f.exposure is None or not f.exposure > 0:
-            raise BracketError(f"bracket of {len(frames)} frames: frame {k + 1} (index {f.index}) has no known "
-                               "exposure (photos: EXIF ExposureTime; webcams: --exposure); not merging "
-                               "unnormalised exposures")
+            raise BracketError(
+                f"bracket of {len(frames)} frames: frame {k + 1} (index {f.index}) has no known "
+                "exposure (photos: EXIF ExposureTime; webcams: --exposure); not merging "
+                "unnormalised exposures"
+            )
         if f.image.shape != shape:
-            raise BracketError(f"bracket: frame {k + 1} is {f.image.shape[1]}x{f.image.shape[0]}, the first "
-                               f"{shape[1]}x{shape[0]}")
+            raise BracketError(
+                f"bracket: frame {k + 1} is {f.image.shape[1]}x{f.image.shape[0]}, the first {shape[1]}x{shape[0]}"
+            )
     order = sorted(range(len(frames)), key=lambda k: frames[k].exposure)
     num = np.zeros(shape, np.float32)
     den = np.zeros(shape, np.float32)
@@ -101,25 +104,48 @@ def merge_bracket(frames: Sequence[Frame]) -> Frame:
     for k in order:
         f = frames[k]
         levels = _levels(f)
-        _accumulate(num, den, clipped_everywhere, np.ascontiguousarray(f.image, dtype=np.float32),
-                    no_levels if levels is None else np.ascontiguousarray(levels), levels is not None,
-                    no_mask if f.saturated is None else np.ascontiguousarray(f.saturated), f.saturated is not None,
-                    np.float32(f.exposure), HAT_WEIGHTS)
+        _accumulate(
+            num,
+            den,
+            clipped_everywhere,
+            np.ascontiguousarray(f.image, dtype=np.float32),
+            no_levels if levels is None else np.ascontiguousarray(levels),
+            levels is not None,
+            no_mask if f.saturated is None else np.ascontiguousarray(f.saturated),
+            f.saturated is not None,
+            np.float32(f.exposure),
+            HAT_WEIGHTS,
+        )
     # No frame exposed some pixels well: where every frame clipped, the shortest exposure is the best
     # lower bound; otherwise (near black everywhere) the longest exposure.
     shortest, longest = frames[order[0]], frames[order[-1]]
     merged = np.empty(shape, np.float32)
-    _finish(num, den, clipped_everywhere, np.ascontiguousarray(shortest.image, dtype=np.float32),
-            np.float32(shortest.exposure), np.ascontiguousarray(longest.image, dtype=np.float32),
-            np.float32(longest.exposure), merged)
+    _finish(
+        num,
+        den,
+        clipped_everywhere,
+        np.ascontiguousarray(shortest.image, dtype=np.float32),
+        np.float32(shortest.exposure),
+        np.ascontiguousarray(longest.image, dtype=np.float32),
+        np.float32(longest.exposure),
+        merged,
+    )
     best = max(frames, key=_well_exposed_count)
     newest = max(frames, key=lambda f: f.capture_time_s)
     truth = dict(best.truth) if best.truth else None
     if truth is not None:
         truth["exposure"] = 1.0
-    return Frame(image=merged, capture_time_s=newest.capture_time_s, index=frames[-1].index, is_hdr=True,
-                 saturated=clipped_everywhere if clipped_everywhere.any() else None, truth=truth,
-                 gray=best.gray, exposure=1.0, levels=None)
+    return Frame(
+        image=merged,
+        capture_time_s=newest.capture_time_s,
+        index=frames[-1].index,
+        is_hdr=True,
+        saturated=clipped_everywhere if clipped_everywhere.any() else None,
+        truth=truth,
+        gray=best.gray,
+        exposure=1.0,
+        levels=None,
+    )
 
 
 # One pass per frame over its pixels (numpy would need ~10 full-image temporaries per frame, which
@@ -128,8 +154,11 @@ _F3 = nb.float32[:, :, ::1]
 _B2 = nb.boolean[:, ::1]
 
 
-@nb.njit(nb.void(_F3, _F3, _B2, _F3, nb.uint8[:, :, ::1], nb.boolean, _B2, nb.boolean, nb.float32, nb.float32[::1]),
-         cache=True, nogil=True)
+@nb.njit(
+    nb.void(_F3, _F3, _B2, _F3, nb.uint8[:, :, ::1], nb.boolean, _B2, nb.boolean, nb.float32, nb.float32[::1]),
+    cache=True,
+    nogil=True,
+)
 def _accumulate(num, den, clipped, image, levels, use_levels, saturated, use_saturated, t, hat):  # pragma: no cover
     h, w = image.shape[0], image.shape[1]
     for y in range(h):
@@ -185,15 +214,22 @@ def _merge_numpy(frames: Sequence[Frame]) -> tuple[np.ndarray, np.ndarray]:
 def warm_up() -> None:
     """Compile the merge kernels now (a node calls this at start, not in its first update)."""
     img = np.zeros((2, 2, 3), np.float32)
-    f = Frame(image=img, capture_time_s=0.0, index=0, is_hdr=False, saturated=np.zeros((2, 2), bool),
-              exposure=1.0, levels=np.zeros((2, 2, 3), np.uint8))
+    f = Frame(
+        image=img,
+        capture_time_s=0.0,
+        index=0,
+        is_hdr=False,
+        saturated=np.zeros((2, 2), bool),
+        exposure=1.0,
+        levels=np.zeros((2, 2, 3), np.uint8),
+    )
     merge_bracket([f, f])
 
 
 def bracket_setting(base: float, offset_stops: float) -> float:
     """A driver exposure setting ``offset_stops`` from ``base``: multiplied for linear settings
     (V4L2 100 us units, synthetic), added for log2-seconds settings (DirectShow/MSMF, <= 0)."""
-    return base + offset_stops if base <= 0 else base * 2.0 ** offset_stops
+    return base + offset_stops if base <= 0 else base * 2.0**offset_stops
 
 
 @dataclass
@@ -246,7 +282,7 @@ class Bracketer:
         if len(self._frames) < self.n:
             return None
         if self.rolling:
-            self._frames = self._frames[-self.n:]
+            self._frames = self._frames[-self.n :]
             frames = list(self._frames)
         else:
             frames, self._frames = self._frames, []

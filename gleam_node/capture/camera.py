@@ -43,14 +43,26 @@ import cv2
 import numpy as np
 
 from gleam_node.capture.exr import ExrError, imread_unchanged
-from gleam_node.capture.photo_formats import (HEIF_SUFFIXES, JPEG_SUFFIXES, RAW_SUFFIXES, PhotoFormatError, imread_jpeg,
-                                              read_heif, read_raw)
+from gleam_node.capture.photo_formats import (
+    HEIF_SUFFIXES,
+    JPEG_SUFFIXES,
+    RAW_SUFFIXES,
+    PhotoFormatError,
+    imread_jpeg,
+    read_heif,
+    read_raw,
+)
 from gleam_node.capture.frame import CameraDisconnected, CameraError, CameraSource, Frame, frame_from_decoded
 
 log = logging.getLogger(__name__)
 
-IMAGE_SUFFIXES = frozenset({".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".hdr", ".pic", ".exr", ".pfm",
-                            ".ppm", ".pgm"}) | RAW_SUFFIXES | HEIF_SUFFIXES
+IMAGE_SUFFIXES = (
+    frozenset(
+        {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".hdr", ".pic", ".exr", ".pfm", ".ppm", ".pgm"}
+    )
+    | RAW_SUFFIXES
+    | HEIF_SUFFIXES
+)
 HDR_SUFFIXES = frozenset({".hdr", ".pic", ".exr", ".pfm"})
 LIVE_FRAME_TIMEOUT_S = 5.0
 RECONNECT_INTERVAL_S = 1.0
@@ -128,15 +140,20 @@ def driver_exposure_to_relative(value: float) -> float:
     from gleam_node.capture.exif import relative_exposure
 
     value = float(value)
-    seconds = 2.0 ** value if value <= 0 else value * 1e-4
+    seconds = 2.0**value if value <= 0 else value * 1e-4
     return relative_exposure(seconds, None, WEBCAM_F_NUMBER)
 
 
 class ImageFilesSource(CameraSource):
     """A list of image files, one frame each, then None."""
 
-    def __init__(self, paths: list[pathlib.Path], name: str, size: tuple[int, int] | None = None,
-                 first_image: tuple[np.ndarray, np.ndarray | None] | None = None) -> None:
+    def __init__(
+        self,
+        paths: list[pathlib.Path],
+        name: str,
+        size: tuple[int, int] | None = None,
+        first_image: tuple[np.ndarray, np.ndarray | None] | None = None,
+    ) -> None:
         self.paths, self.name, self.size = paths, name, size
         self._next = 0
         self._first = first_image  # the first file, already decoded (open_camera checks it): not read twice
@@ -151,8 +168,14 @@ class ImageFilesSource(CameraSource):
         img, saturated = decoded if decoded is not None and index == 0 else decode_image(path)
         if self.size is not None and saturated is not None:
             saturated = _resize(saturated.astype(np.uint8), self.size) > 0
-        return frame_from_decoded(_resize(img, self.size), capture_time_s=time.time(), index=index, name=str(path),
-                                  exposure=_exif_exposure(path), saturated=saturated)
+        return frame_from_decoded(
+            _resize(img, self.size),
+            capture_time_s=time.time(),
+            index=index,
+            name=str(path),
+            exposure=_exif_exposure(path),
+            saturated=saturated,
+        )
 
 
 class VideoFileSource(CameraSource):
@@ -178,7 +201,9 @@ class VideoFileSource(CameraSource):
             ok, img = self._cap.read()
         if not ok:
             return None
-        frame = frame_from_decoded(_resize(img, self.size), capture_time_s=time.time(), index=self._index, name=self.name)
+        frame = frame_from_decoded(
+            _resize(img, self.size), capture_time_s=time.time(), index=self._index, name=self.name
+        )
         self._index += 1
         return frame
 
@@ -191,8 +216,15 @@ class LiveSource(CameraSource):
 
     is_live = True
 
-    def __init__(self, target: int | str, size: tuple[int, int] | None = None, fps: float | None = None,
-                 *, frame_timeout_s: float = LIVE_FRAME_TIMEOUT_S, exposure: float | None = None) -> None:
+    def __init__(
+        self,
+        target: int | str,
+        size: tuple[int, int] | None = None,
+        fps: float | None = None,
+        *,
+        frame_timeout_s: float = LIVE_FRAME_TIMEOUT_S,
+        exposure: float | None = None,
+    ) -> None:
         self.target, self.size, self.fps = target, size, fps
         self._exposure_setting = exposure  # driver units; None = auto-exposure (unknown)
         self._pending_exposure: float | None = None
@@ -296,8 +328,9 @@ class LiveSource(CameraSource):
                 raise CameraError(f"{self.name}: closed")
             img, stamp, seq, exposure = self._latest
             self._returned = seq
-        return frame_from_decoded(_resize(img, self.size), capture_time_s=stamp, index=seq - 1, name=self.name,
-                                  exposure=exposure)
+        return frame_from_decoded(
+            _resize(img, self.size), capture_time_s=stamp, index=seq - 1, name=self.name, exposure=exposure
+        )
 
     def close(self) -> None:
         self._stop.set()
@@ -312,8 +345,14 @@ def _image_paths(folder: pathlib.Path) -> list[pathlib.Path]:
     return sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
 
 
-def open_camera(spec: str, *, size: tuple[int, int] | None = None, fps: float | None = None,
-                target_path: str | os.PathLike | None = None, exposure: float | None = None) -> CameraSource:
+def open_camera(
+    spec: str,
+    *,
+    size: tuple[int, int] | None = None,
+    fps: float | None = None,
+    target_path: str | os.PathLike | None = None,
+    exposure: float | None = None,
+) -> CameraSource:
     """Open a camera source from its spec (see module docstring); CameraError if it cannot be opened.
 
     spec: "0" (webcam index), "rtsp://..."/"http://..." (stream), a video file, an image file
@@ -333,7 +372,9 @@ def open_camera(spec: str, *, size: tuple[int, int] | None = None, fps: float | 
         source = opener(spec, size=size, fps=fps, target_path=target_path)
         if exposure is not None and getattr(getattr(source, "config", None), "exposures", None):
             source.close()
-            raise CameraError(f"{spec}: exposure {exposure:g} would override its exposures= cycle; give one or the other")
+            raise CameraError(
+                f"{spec}: exposure {exposure:g} would override its exposures= cycle; give one or the other"
+            )
         if exposure is not None and hasattr(source, "set_exposure"):
             source.set_exposure(exposure)
         return source

@@ -102,7 +102,8 @@ class ExifInfo:
                 # whole frame, and cropping keeps the pixel pitch.
                 ew, eh = self.exif_image_size
                 return self.focal_length_35mm_mm * math.hypot(ew, eh) / FULL_FRAME_DIAGONAL_MM, (
-                    f"{how} of the {ew}x{eh} frame this was cropped from")
+                    f"{how} of the {ew}x{eh} frame this was cropped from"
+                )
             return self.focal_length_35mm_mm * diag_px / FULL_FRAME_DIAGONAL_MM, how
         if self.focal_length_mm and self.focal_plane_px_per_mm:
             px_per_mm = self.focal_plane_px_per_mm[0]
@@ -110,14 +111,16 @@ class ExifInfo:
             if self.exif_image_size and self.exif_image_size[0] > 0:
                 scale = width / self.exif_image_size[0]  # the file may be a resized copy
             return self.focal_length_mm * px_per_mm * scale, (
-                f"EXIF FocalLength {self.focal_length_mm:g} mm at {px_per_mm:g} px/mm on the focal plane")
+                f"EXIF FocalLength {self.focal_length_mm:g} mm at {px_per_mm:g} px/mm on the focal plane"
+            )
         sensor_mm = self.sensor_width_mm
         if self.focal_length_mm and sensor_mm:
             # The table's width is the whole sensor; a crop keeps the pitch, a resize scales it.
             full_w = self.exif_image_size[0] if self._cropped_from(width, height) else max(width, height)
             return self.focal_length_mm * full_w / sensor_mm, (
                 f"EXIF FocalLength {self.focal_length_mm:g} mm on the {sensor_mm:g} mm wide sensor of a "
-                f"{self.make} {self.model}")
+                f"{self.make} {self.model}"
+            )
         return None
 
     @property
@@ -127,7 +130,7 @@ class ExifInfo:
             return None
         make, model = self.make.lower().strip(), self.model.lower().strip()
         if model.startswith(make + " "):
-            model = model[len(make) + 1:]
+            model = model[len(make) + 1 :]
         return SENSOR_WIDTHS_MM.get((make, model))
 
     def _cropped_from(self, width: int, height: int) -> bool:
@@ -144,8 +147,10 @@ class ExifInfo:
         if self.focal_length_mm is None:
             return "no EXIF focal length"
         camera = " ".join(v for v in (self.make, self.model) if v) or "this camera"
-        return (f"EXIF FocalLength {self.focal_length_mm:g} mm but no FocalLengthIn35mmFilm, no focal-plane "
-                f"resolution, and the sensor width of {camera} is not in gleam's table")
+        return (
+            f"EXIF FocalLength {self.focal_length_mm:g} mm but no FocalLengthIn35mmFilm, no focal-plane "
+            f"resolution, and the sensor width of {camera} is not in gleam's table"
+        )
 
 
 def _number(value) -> float | None:
@@ -312,7 +317,8 @@ def _with_libraw_shot(path: pathlib.Path, info: ExifInfo) -> ExifInfo:
         exposure_time_s=info.exposure_time_s or _number(other.shutter_speed),
         f_number=info.f_number or _number(other.aperture),
         iso=info.iso or _number(other.iso_speed),
-        focal_length_mm=info.focal_length_mm or _number(other.focal_length))
+        focal_length_mm=info.focal_length_mm or _number(other.focal_length),
+    )
 
 
 def _info(exif, sub) -> ExifInfo:
@@ -348,9 +354,16 @@ def _info(exif, sub) -> ExifInfo:
     )
 
 
-def exif_bytes(*, exposure_time_s: float | None = None, iso: float | None = None, f_number: float | None = None,
-               focal_length_mm: float | None = None, focal_length_35mm_mm: float | None = None,
-               make: str | None = None, model: str | None = None) -> bytes:
+def exif_bytes(
+    *,
+    exposure_time_s: float | None = None,
+    iso: float | None = None,
+    f_number: float | None = None,
+    focal_length_mm: float | None = None,
+    focal_length_35mm_mm: float | None = None,
+    make: str | None = None,
+    model: str | None = None,
+) -> bytes:
     """An EXIF block with the given tags, for writing test photos (``PIL.Image.save(..., exif=...)``)."""
     from fractions import Fraction
 

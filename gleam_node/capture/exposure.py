@@ -60,9 +60,12 @@ class ExposureStage:
                 self._warned_unknown = True
                 # INFO, not a warning: one stream at one unknown exposure is consistent, peers' gains
                 # absorb a different one; only a bracket of such frames is wrong (and refused).
-                log.info("camera: frame %d has no known exposure (photos: EXIF ExposureTime; webcams: "
-                            "--exposure for manual exposure); taking exposure 1, so frames at other exposures "
-                            "will not agree with it (counted in stats.json camera_feed.exposure)", frame.index)
+                log.info(
+                    "camera: frame %d has no known exposure (photos: EXIF ExposureTime; webcams: "
+                    "--exposure for manual exposure); taking exposure 1, so frames at other exposures "
+                    "will not agree with it (counted in stats.json camera_feed.exposure)",
+                    frame.index,
+                )
         else:
             self.known_frames += 1
             self.last_exposure = float(e)
@@ -119,10 +122,14 @@ class ExposureStage:
         self.target_clipped_pixels, self.target_pixels = clipped, int(len(xs))
         if clipped and not self._warned_clipped:
             self._warned_clipped = True
-            log.warning("camera: the shortest frame of the bracket still clips %d of the target's %d pixels "
-                        "(%.1f %%): the brightest light is clipped in every frame, its energy is a lower bound "
-                        "(marked clipped in the map; stats.json cubemap.clipped_*)", clipped, len(xs),
-                        100.0 * clipped / len(xs))
+            log.warning(
+                "camera: the shortest frame of the bracket still clips %d of the target's %d pixels "
+                "(%.1f %%): the brightest light is clipped in every frame, its energy is a lower bound "
+                "(marked clipped in the map; stats.json cubemap.clipped_*)",
+                clipped,
+                len(xs),
+                100.0 * clipped / len(xs),
+            )
 
     def target_missing(self) -> None:
         """The frame next_frame returned gave no pose (an auto bracket may go back to its start)."""
@@ -135,17 +142,23 @@ class ExposureStage:
         if b is not None and b.pending:
             self.dropped_partial_brackets += 1
             if self.dropped_partial_brackets == 1:
-                log.warning("camera: the source ended inside a bracket of %d frames (is its frame count a "
-                            "multiple of --bracket?); dropping the partial bracket", b.n)
+                log.warning(
+                    "camera: the source ended inside a bracket of %d frames (is its frame count a "
+                    "multiple of --bracket?); dropping the partial bracket",
+                    b.n,
+                )
         if b is not None:
             b.reset()
 
     def to_dict(self) -> dict[str, Any]:
         b = self.bracket
         out = {
-            "known_frames": self.known_frames, "unknown_frames": self.unknown_frames,
+            "known_frames": self.known_frames,
+            "unknown_frames": self.unknown_frames,
             "unknown": bool(self.unknown_frames),
-            "min": self.min_exposure, "max": self.max_exposure, "last": self.last_exposure,
+            "min": self.min_exposure,
+            "max": self.max_exposure,
+            "last": self.last_exposure,
             "bracket": 1 if b is None else b.n,
             "bracket_stops": None if b is None else b.stops,
             # The exposure range the bracket spans (a fixed one: (N - 1) x its stops; photos: None).
@@ -155,7 +168,8 @@ class ExposureStage:
             "bracket_auto": self.auto,
             "dropped_partial_brackets": self.dropped_partial_brackets,
             "response": "srgb" if self.response is None else self.response.method,
-            "target_pixels": self.target_pixels, "target_clipped_pixels": self.target_clipped_pixels,
+            "target_pixels": self.target_pixels,
+            "target_clipped_pixels": self.target_clipped_pixels,
         }
         if self.auto:
             out.update(b.to_dict())
@@ -166,8 +180,14 @@ def _close(exposure: float | None, expected: float) -> bool:
     return exposure is not None and math.isclose(exposure, expected, rel_tol=0.05)
 
 
-def exposure_stage(bracket: int = 1, bracket_stops: float | None = None, exposure: float | None = None,
-                   response_path=None, *, auto: bool = False) -> ExposureStage:
+def exposure_stage(
+    bracket: int = 1,
+    bracket_stops: float | None = None,
+    exposure: float | None = None,
+    response_path=None,
+    *,
+    auto: bool = False,
+) -> ExposureStage:
     """The stage for a node's flags (--bracket N|auto, --bracket-stops, --exposure, --response);
     ``auto``: ``bracket`` frames ``bracket_stops`` apart (default 4) to start from."""
     from gleam_node.capture.response import load_response
@@ -177,8 +197,12 @@ def exposure_stage(bracket: int = 1, bracket_stops: float | None = None, exposur
         from gleam_node.capture.auto_bracket import AutoBracket
         from gleam_node.capture.bracket import warm_up
 
-        bracketer = AutoBracket(max(int(bracket), 1), None, 1.0 if exposure is None else float(exposure),
-                                max_spacing_stops=4.0 if bracket_stops is None else float(bracket_stops))
+        bracketer = AutoBracket(
+            max(int(bracket), 1),
+            None,
+            1.0 if exposure is None else float(exposure),
+            max_spacing_stops=4.0 if bracket_stops is None else float(bracket_stops),
+        )
         warm_up()
     elif bracket > 1 or bracket_stops is not None:
         from gleam_node.capture.bracket import Bracketer, warm_up

@@ -49,7 +49,9 @@ def read_exr(path: str | os.PathLike) -> np.ndarray:
     except ExrError:
         raise
     except Exception as exc:  # the bindings raise plain RuntimeError/ValueError with a C++ message
-        raise ExrError(f"{p}: cannot decode OpenEXR ({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})") from exc
+        raise ExrError(
+            f"{p}: cannot decode OpenEXR ({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})"
+        ) from exc
     if rgb.ndim != 3 or rgb.shape[2] != 3:
         raise ExrError(f"{p}: unexpected pixel layout {rgb.shape}")
     return rgb

@@ -73,24 +73,42 @@ def _saturation_mask(image_u8: np.ndarray) -> np.ndarray:
     return chan_max >= SATURATED_LEVEL_8BIT
 
 
-def frame_from_bgr8(bgr: np.ndarray, *, capture_time_s: float, index: int, truth: dict | None = None,
-                    exposure: float | None = None) -> Frame:
+def frame_from_bgr8(
+    bgr: np.ndarray, *, capture_time_s: float, index: int, truth: dict | None = None, exposure: float | None = None
+) -> Frame:
     """A Frame from an 8-bit BGR image (as OpenCV decodes it)."""
-    return frame_from_rgb8(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), capture_time_s=capture_time_s, index=index,
-                           truth=truth, exposure=exposure)
+    return frame_from_rgb8(
+        cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), capture_time_s=capture_time_s, index=index, truth=truth, exposure=exposure
+    )
 
 
-def frame_from_rgb8(rgb: np.ndarray, *, capture_time_s: float, index: int, truth: dict | None = None,
-                    exposure: float | None = None) -> Frame:
+def frame_from_rgb8(
+    rgb: np.ndarray, *, capture_time_s: float, index: int, truth: dict | None = None, exposure: float | None = None
+) -> Frame:
     """A Frame from an 8-bit RGB image."""
     rgb = np.ascontiguousarray(rgb)
-    return Frame(image=srgb8_to_linear(rgb), capture_time_s=capture_time_s, index=index, is_hdr=False,
-                 saturated=_saturation_mask(rgb), truth=truth, gray=cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY),
-                 exposure=exposure, levels=rgb)
+    return Frame(
+        image=srgb8_to_linear(rgb),
+        capture_time_s=capture_time_s,
+        index=index,
+        is_hdr=False,
+        saturated=_saturation_mask(rgb),
+        truth=truth,
+        gray=cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY),
+        exposure=exposure,
+        levels=rgb,
+    )
 
 
-def frame_from_decoded(img: np.ndarray, *, capture_time_s: float, index: int, name: str,
-                       exposure: float | None = None, saturated: np.ndarray | None = None) -> Frame:
+def frame_from_decoded(
+    img: np.ndarray,
+    *,
+    capture_time_s: float,
+    index: int,
+    name: str,
+    exposure: float | None = None,
+    saturated: np.ndarray | None = None,
+) -> Frame:
     """A Frame from whatever cv2.imread(IMREAD_UNCHANGED) returned (BGR order, any depth).
 
     exposure: the frame's relative exposure if known; float (HDR) images without one are radiance
@@ -109,14 +127,21 @@ def frame_from_decoded(img: np.ndarray, *, capture_time_s: float, index: int, na
         lut = _srgb16_lut()
         rgb = lut[img[..., ::-1]]
         sat = img.max(axis=2) >= int(65535 * SATURATED_LEVEL_8BIT / 255)
-        return Frame(image=rgb, capture_time_s=capture_time_s, index=index, is_hdr=False, saturated=sat,
-                     exposure=exposure)
+        return Frame(
+            image=rgb, capture_time_s=capture_time_s, index=index, is_hdr=False, saturated=sat, exposure=exposure
+        )
     if img.dtype in (np.float32, np.float64, np.float16):
         rgb = cv2.cvtColor(img.astype(np.float32), cv2.COLOR_BGR2RGB)
         if not np.all(np.isfinite(rgb)):
             rgb = np.nan_to_num(rgb, nan=0.0, posinf=0.0, neginf=0.0)
-        return Frame(image=np.maximum(rgb, 0.0), capture_time_s=capture_time_s, index=index, is_hdr=True,
-                     exposure=1.0 if exposure is None else exposure, saturated=saturated)
+        return Frame(
+            image=np.maximum(rgb, 0.0),
+            capture_time_s=capture_time_s,
+            index=index,
+            is_hdr=True,
+            exposure=1.0 if exposure is None else exposure,
+            saturated=saturated,
+        )
     raise CameraError(f"{name}: unsupported pixel type {img.dtype}")
 
 

@@ -126,8 +126,9 @@ class Intrinsics:
             return cv2.undistortPoints(pts, self.camera_matrix, self.dist_coeffs).reshape(-1, 2)
         # OpenCV's default stops after 5 iterations, which leaves wide, strongly distorted lenses
         # hundreds of pixels off in the corners; iterate until the reprojection converges.
-        return cv2.undistortPoints(pts, self.camera_matrix, self.dist_coeffs, None, None, None,
-                                   _UNDISTORT_CRITERIA).reshape(-1, 2)
+        return cv2.undistortPoints(
+            pts, self.camera_matrix, self.dist_coeffs, None, None, None, _UNDISTORT_CRITERIA
+        ).reshape(-1, 2)
 
     def _undistortion_table(self) -> tuple[np.ndarray, np.ndarray]:
         with _CACHE_LOCK:

@@ -32,8 +32,15 @@ HEIF_SUFFIXES = frozenset({".heic", ".heif", ".hif"})
 JPEG_SUFFIXES = frozenset({".jpg", ".jpeg", ".jpe"})
 RAW_SATURATED_FRACTION = 0.999  # of the white level: a RAW pixel this bright was clipped on the sensor
 # What libjpeg says (on stderr) about data it could not decode (jerror.h's warning texts).
-_JPEG_DAMAGE = ("Corrupt JPEG data", "Premature end of JPEG file", "Invalid JPEG file", "Bogus ",
-                "Unsupported marker", "Huffman table", "JPEG datastream contains no image")
+_JPEG_DAMAGE = (
+    "Corrupt JPEG data",
+    "Premature end of JPEG file",
+    "Invalid JPEG file",
+    "Bogus ",
+    "Unsupported marker",
+    "Huffman table",
+    "JPEG datastream contains no image",
+)
 
 
 class PhotoFormatError(ValueError):
@@ -44,8 +51,10 @@ def _need(module: str, extra: str, path: pathlib.Path):
     try:
         return __import__(module)
     except ImportError:
-        raise PhotoFormatError(f"{path}: reading {path.suffix} files needs the '{module}' package "
-                               f"(python3 -m pip install 'gleam[{extra}]')") from None
+        raise PhotoFormatError(
+            f"{path}: reading {path.suffix} files needs the '{module}' package "
+            f"(python3 -m pip install 'gleam[{extra}]')"
+        ) from None
 
 
 def read_raw(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
@@ -54,8 +63,7 @@ def read_raw(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     rawpy = _need("rawpy", "raw", path)
     try:
         with rawpy.imread(str(path)) as raw:
-            rgb = raw.postprocess(gamma=(1, 1), no_auto_bright=True, output_bps=16, use_camera_wb=True,
-                                  user_flip=None)
+            rgb = raw.postprocess(gamma=(1, 1), no_auto_bright=True, output_bps=16, use_camera_wb=True, user_flip=None)
     except (rawpy.LibRawError, OSError, ValueError) as exc:
         raise PhotoFormatError(f"{path}: cannot decode the RAW file ({type(exc).__name__}: {exc})") from None
     saturated = rgb.max(axis=2) >= int(RAW_SATURATED_FRACTION * 65535)

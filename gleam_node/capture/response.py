@@ -87,21 +87,31 @@ def _normalise(curve: np.ndarray) -> np.ndarray:
     return curve * scale[None, :]
 
 
-def recover_response(images_rgb8: Sequence[np.ndarray], exposures: Sequence[float], *, method: str = "debevec",
-                     samples: int = 200, smoothness: float = 10.0) -> Response:
+def recover_response(
+    images_rgb8: Sequence[np.ndarray],
+    exposures: Sequence[float],
+    *,
+    method: str = "debevec",
+    samples: int = 200,
+    smoothness: float = 10.0,
+) -> Response:
     """The camera response from 8-bit RGB images (H, W, 3) of one static view at known exposures."""
     if method not in METHODS:
         raise ResponseError(f"response method {method!r}: use one of {', '.join(METHODS)}")
     if len(images_rgb8) < 2 or len(images_rgb8) != len(exposures):
-        raise ResponseError(f"response: need >= 2 images with one exposure each, got {len(images_rgb8)} images "
-                            f"and {len(exposures)} exposures")
+        raise ResponseError(
+            f"response: need >= 2 images with one exposure each, got {len(images_rgb8)} images "
+            f"and {len(exposures)} exposures"
+        )
     shape = images_rgb8[0].shape
     for k, img in enumerate(images_rgb8):
         if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
             raise ResponseError(f"response: image {k + 1} is not 8-bit RGB")
         if img.shape != shape:
-            raise ResponseError(f"response: image {k + 1} is {img.shape[1]}x{img.shape[0]}, the first "
-                                f"{shape[1]}x{shape[0]} (a bracket is one view)")
+            raise ResponseError(
+                f"response: image {k + 1} is {img.shape[1]}x{img.shape[0]}, the first "
+                f"{shape[1]}x{shape[0]} (a bracket is one view)"
+            )
     times = np.asarray(exposures, dtype=np.float32)
     if not np.all(np.isfinite(times)) or np.any(times <= 0):
         raise ResponseError("response: every exposure must be a number > 0")
@@ -125,8 +135,9 @@ def _fill_unseen(curve: np.ndarray) -> np.ndarray:
     for c in range(3):
         seen = np.isfinite(curve[:, c]) & (curve[:, c] > 0)
         if np.count_nonzero(seen[lo:hi]) < (hi - lo) // 2:
-            raise ResponseError("response: the bracket leaves most mid-tone levels unseen (use more varied "
-                                "scenes or more exposures)")
+            raise ResponseError(
+                "response: the bracket leaves most mid-tone levels unseen (use more varied scenes or more exposures)"
+            )
         out[:, c] = np.exp(np.interp(levels, levels[seen], np.log(curve[seen, c])))
     return out
 
@@ -143,9 +154,14 @@ def recover_from_frames(frames: Sequence[Frame], **kwargs) -> Response:
 
 def save_response(path: str | os.PathLike, response: Response) -> pathlib.Path:
     path = pathlib.Path(path)
-    doc = {"format": FORMAT, "version": VERSION, "channels": "RGB", "method": response.method,
-           "normalised": f"per channel to sRGB over code values {MID_LEVELS[0]}..{MID_LEVELS[1] - 1}",
-           "linear": [[round(float(v), 8) for v in row] for row in response.linear]}
+    doc = {
+        "format": FORMAT,
+        "version": VERSION,
+        "channels": "RGB",
+        "method": response.method,
+        "normalised": f"per channel to sRGB over code values {MID_LEVELS[0]}..{MID_LEVELS[1] - 1}",
+        "linear": [[round(float(v), 8) for v in row] for row in response.linear],
+    }
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
     os.replace(tmp, path)

@@ -243,7 +243,9 @@ def _pyramid(face_size: int) -> tuple[tuple[int, np.ndarray, np.ndarray, np.ndar
         rc = (rf + 1) // 2
         f, i, j = (a.ravel() for a in np.meshgrid(np.arange(6), np.arange(rf), np.arange(rf), indexing="ij"))
         scale = rc / rf
-        down = (f * rc + np.floor((i + 0.5) * scale).astype(np.int64)) * rc + np.floor((j + 0.5) * scale).astype(np.int64)
+        down = (f * rc + np.floor((i + 0.5) * scale).astype(np.int64)) * rc + np.floor((j + 0.5) * scale).astype(
+            np.int64
+        )
         u = (i + 0.5) * scale - 0.5
         v = (j + 0.5) * scale - 0.5
         i0, j0 = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
@@ -409,8 +411,16 @@ def _texel_means_numpy(d, rad, solid, face_size, centroids=True, weight=None):
     acc = np.zeros((2 * n, 5))
     for p0 in range(0, d.shape[0], _BLOCK_SAMPLES):
         block = slice(p0, p0 + _BLOCK_SAMPLES)
-        _add_texel_sums(d[block], rad[block], None if solid is None else solid[block], face_size,
-                        5 if centroids else 3, wsum, acc, None if weight is None else weight[block])
+        _add_texel_sums(
+            d[block],
+            rad[block],
+            None if solid is None else solid[block],
+            face_size,
+            5 if centroids else 3,
+            wsum,
+            acc,
+            None if weight is None else weight[block],
+        )
     return wsum.reshape(2, n), acc.reshape(2, n, 5)
 
 
@@ -503,7 +513,7 @@ def _blend_sets(wsum, acc, texel_sr):
 
 
 def _texel_sums(d, rad, solid, r, radius, backend, weight=None):
-    """"mean" mode's texel sums (wsum (2, n), acc (2, n, 5)) of the samples, by the backend; with
+    """ "mean" mode's texel sums (wsum (2, n), acc (2, n, 5)) of the samples, by the backend; with
     ``weight`` (N,) float32, each sample's shares times it."""
     if backend == "numba":
         n_texels = 6 * r * r
@@ -512,8 +522,9 @@ def _texel_sums(d, rad, solid, r, radius, backend, weight=None):
         has = solid is not None
         sol = solid if has else np.zeros(0, np.float32)
         wt = np.zeros(0, np.float32) if weight is None else np.ascontiguousarray(weight, dtype=np.float32)
-        bad = _kernels()._texel_mean_kernel(d, rad, sol, has, r, _texel_sr_flat(r), wsum, acc, radius > 0, wt,
-                                            weight is not None)
+        bad = _kernels()._texel_mean_kernel(
+            d, rad, sol, has, r, _texel_sr_flat(r), wsum, acc, radius > 0, wt, weight is not None
+        )
         if bad >= 0:
             raise ComposeInputError(f"compose_cubemap: sample {bad} is not finite or its direction is the zero vector")
         return wsum, acc
@@ -531,8 +542,9 @@ def bright_level(rad: np.ndarray) -> float:
     return float(np.partition(peak, k)[k])
 
 
-def split_bright(rad: np.ndarray, solid: np.ndarray | None, level: float | None = None
-                 ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+def split_bright(
+    rad: np.ndarray, solid: np.ndarray | None, level: float | None = None
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
     """(base radiance (N, 3) float32, indices of the bright samples of known solid angle, indices of
     the bright point samples; None where there are none): samples whose brightest channel exceeds
     ``level`` (default: ``bright_level`` of these) are scaled down to it (colour kept) in the base;
@@ -552,9 +564,10 @@ def split_bright(rad: np.ndarray, solid: np.ndarray | None, level: float | None 
     return base, bright if bright.size else None, points if points.size else None
 
 
-def _compose_blocks(d, rad, solid, r, radius, backend, blocks, *, clipped=None,
-                    keep_bright_energy=False) -> ComposeResult:
-    """"mean" mode over blocks of samples (a view each): ``blocks`` is a list of (start, stop,
+def _compose_blocks(
+    d, rad, solid, r, radius, backend, blocks, *, clipped=None, keep_bright_energy=False
+) -> ComposeResult:
+    """ "mean" mode over blocks of samples (a view each): ``blocks`` is a list of (start, stop,
     weight (m,) or None, evidence weight (m,) or None, boost); each block's texel sums weigh its
     samples by ``weight``, and count in the map by its evidence (the same shares by the evidence
     weight; None: the sums' own weights) times ``boost`` (compose_views). One block (0, N, weight,
@@ -625,13 +638,21 @@ def _compose_blocks(d, rad, solid, r, radius, backend, blocks, *, clipped=None,
         evidence = add(evidence, ev[0] + ev[1])
         if clip is not None and clip[pick].any():  # the block's clipped samples, weighed alike
             i = start + np.flatnonzero(clip[pick])
-            ws_c, ac_c = _texel_sums(sub(d, i), sub(rad_base, i), sub(solid, i), r, radius, backend,
-                                     None if w is None else sub(w, i - start))
+            ws_c, ac_c = _texel_sums(
+                sub(d, i), sub(rad_base, i), sub(solid, i), r, radius, backend, None if w is None else sub(w, i - start)
+            )
             wsum_c, acc_c = add(wsum_c, ws_c * scale), add(acc_c, ac_c * scale[..., None])
         if points is not None and is_point[pick].any():  # the block's bright points' excess, weighed alike
             i = start + np.flatnonzero(is_point[pick])
-            _, ac_p = _texel_sums(sub(d, i), np.ascontiguousarray(rad[i] - rad_base[i]), sub(solid, i), r, 0,
-                                  backend, None if w is None else sub(w, i - start))
+            _, ac_p = _texel_sums(
+                sub(d, i),
+                np.ascontiguousarray(rad[i] - rad_base[i]),
+                sub(solid, i),
+                r,
+                0,
+                backend,
+                None if w is None else sub(w, i - start),
+            )
             acc_p = add(acc_p, ac_p * scale[..., None])
     excess = None
     if energy is not None:
@@ -643,16 +664,34 @@ def _compose_blocks(d, rad, solid, r, radius, backend, blocks, *, clipped=None,
         clipped_sums = (wsum_c, acc_c, total - total_c > 1e-6 * total)
     # The points' excess in the blend: the blend is linear in the radiance for given weights.
     point_excess = None if acc_p is None else _blend_sets(wsum.copy(), acc_p, _texel_sr_flat(r))[1][:, :3]
-    return finish_texel_sums(wsum, acc, r, radius, backend, int(d.shape[0]), clipped_sums=clipped_sums,
-                             excess_energy=excess, point_excess=point_excess)
+    return finish_texel_sums(
+        wsum,
+        acc,
+        r,
+        radius,
+        backend,
+        int(d.shape[0]),
+        clipped_sums=clipped_sums,
+        excess_energy=excess,
+        point_excess=point_excess,
+    )
 
 
 def _compose_mean(d, rad, solid, weight, r, radius, backend, clipped=None, keep_bright_energy=False) -> ComposeResult:
     if clipped is None and not keep_bright_energy:  # (the one block of _compose_blocks, without its loop)
         wsum, acc = _texel_sums(d, rad, solid, r, radius, backend, weight)
         return finish_texel_sums(wsum, acc, r, radius, backend, int(d.shape[0]))
-    return _compose_blocks(d, rad, solid, r, radius, backend, [(0, d.shape[0], weight, None, 1.0)], clipped=clipped,
-                           keep_bright_energy=keep_bright_energy)
+    return _compose_blocks(
+        d,
+        rad,
+        solid,
+        r,
+        radius,
+        backend,
+        [(0, d.shape[0], weight, None, 1.0)],
+        clipped=clipped,
+        keep_bright_energy=keep_bright_energy,
+    )
 
 
 # The node's own view counts this many times its evidence beside its peers' (compose_views).
@@ -662,11 +701,21 @@ def _compose_mean(d, rad, solid, weight, r, radius, backend, clipped=None, keep_
 OWN_VIEW_EVIDENCE = 4.0
 
 
-def compose_views(directions: np.ndarray, radiance: np.ndarray, view_sizes, *, face_size: int = 64,
-                  radius_texels: int = 0, backend: str = "numba", solid_angle_sr: np.ndarray | None = None,
-                  weight: np.ndarray | None = None, own_view: int | None = None, clipped: np.ndarray | None = None,
-                  keep_bright_energy: bool = False) -> ComposeResult:
-    """"mean"-mode composition of samples from several views, one block of samples each
+def compose_views(
+    directions: np.ndarray,
+    radiance: np.ndarray,
+    view_sizes,
+    *,
+    face_size: int = 64,
+    radius_texels: int = 0,
+    backend: str = "numba",
+    solid_angle_sr: np.ndarray | None = None,
+    weight: np.ndarray | None = None,
+    own_view: int | None = None,
+    clipped: np.ndarray | None = None,
+    keep_bright_energy: bool = False,
+) -> ComposeResult:
+    """ "mean"-mode composition of samples from several views, one block of samples each
     (``view_sizes``: the blocks' sizes in order; a node's own frame, each peer's lists; ``own_view``:
     the index of the node's own, whose evidence counts OWN_VIEW_EVIDENCE times, since a peer's
     sample also carries its gain's and its pose's error relative to ours and is older): within a
@@ -690,8 +739,10 @@ def compose_views(directions: np.ndarray, radiance: np.ndarray, view_sizes, *, f
     sizes = [int(k) for k in view_sizes]
     n = d.shape[0]
     if sum(sizes) != n or min(sizes, default=0) < 0 or (weight is not None and np.shape(weight) != (n,)):
-        raise ComposeInputError(f"compose_views: view sizes adding up to {sum(sizes)} and weight {np.shape(weight)} "
-                                f"must cover the {n} samples")
+        raise ComposeInputError(
+            f"compose_views: view sizes adding up to {sum(sizes)} and weight {np.shape(weight)} "
+            f"must cover the {n} samples"
+        )
     w = np.ones(n, np.float32) if weight is None else np.asarray(weight, np.float32)
     if not np.all(np.isfinite(w) & (w > 0)):
         raise ComposeInputError("compose_views: weights must be finite and > 0")
@@ -711,16 +762,32 @@ def compose_views(directions: np.ndarray, radiance: np.ndarray, view_sizes, *, f
         wv, sv = w[pick], sharp[pick]
         # The view's mean (per set), times its evidence: the same shares without the weights (the
         # same sums when it has none).
-        blocks.append((int(starts[v]), int(starts[v + 1]),
-                       None if np.all(sv == 1.0) and np.all(wv == 1.0) else wv * sv,
-                       None if np.all(wv == 1.0) else sv, OWN_VIEW_EVIDENCE if v == own_view else 1.0))
-    return _compose_blocks(d, rad, solid, r, int(radius_texels), backend, blocks, clipped=clip,
-                           keep_bright_energy=keep_bright_energy)
+        blocks.append(
+            (
+                int(starts[v]),
+                int(starts[v + 1]),
+                None if np.all(sv == 1.0) and np.all(wv == 1.0) else wv * sv,
+                None if np.all(wv == 1.0) else sv,
+                OWN_VIEW_EVIDENCE if v == own_view else 1.0,
+            )
+        )
+    return _compose_blocks(
+        d, rad, solid, r, int(radius_texels), backend, blocks, clipped=clip, keep_bright_energy=keep_bright_energy
+    )
 
 
-def finish_texel_sums(wsum: np.ndarray, acc: np.ndarray, r: int, radius: int, backend: str,
-                      sample_count: int, *, clipped_sums=None, excess_energy: np.ndarray | None = None,
-                      point_excess: np.ndarray | None = None) -> ComposeResult:
+def finish_texel_sums(
+    wsum: np.ndarray,
+    acc: np.ndarray,
+    r: int,
+    radius: int,
+    backend: str,
+    sample_count: int,
+    *,
+    clipped_sums=None,
+    excess_energy: np.ndarray | None = None,
+    point_excess: np.ndarray | None = None,
+) -> ComposeResult:
     """The map from the texel sums of "mean" mode (wsum (2, n), acc (2, n, 5), as the texel-mean
     kernel leaves them; consumed): blend the two sample sets, IDW into empty texels, push-pull.
 
@@ -783,8 +850,9 @@ def finish_texel_sums(wsum: np.ndarray, acc: np.ndarray, r: int, radius: int, ba
             kernels._idw_kernel(face_t, row_c, col_c, val, offsets, ext, r, margin, w2, v2, stamp)
             kernels._spread_into_empty_kernel(w2, v2, values, mask)
         else:
-            spread_val, got = _idw_values_numpy(*_idw_numpy(face_t, row_c, col_c, val, offsets, ext, r, margin,
-                                                            n_texels))
+            spread_val, got = _idw_values_numpy(
+                *_idw_numpy(face_t, row_c, col_c, val, offsets, ext, r, margin, n_texels)
+            )
             spread = got & ~reached
             values[spread] = spread_val[spread]
             mask |= spread
@@ -814,8 +882,9 @@ def finish_texel_sums(wsum: np.ndarray, acc: np.ndarray, r: int, radius: int, ba
 RESOLUTION_POWER = 3
 
 
-def resolution_weights(directions: np.ndarray, solid_angle_sr: np.ndarray | None, face_size: int,
-                       weight: np.ndarray | None = None) -> np.ndarray | None:
+def resolution_weights(
+    directions: np.ndarray, solid_angle_sr: np.ndarray | None, face_size: int, weight: np.ndarray | None = None
+) -> np.ndarray | None:
     """``weight`` (N,) (default 1) times min(1, texel / footprint) ** RESOLUTION_POWER of every
     sample (footprint: its solid angle; texel: its texel's at ``face_size``), in factors of 2: a
     sample whose footprint is wider than its texel (a curved mirror's pixel seeing several degrees)
@@ -990,8 +1059,9 @@ def _compose_thesis(directions, radiance, face_size, radius_texels, backend) -> 
         return ComposeResult(out.reshape(6, r, r, 3), reached.reshape(6, r, r), int(n))
     face, s, t = cubemap.directions_to_face_st(d)
     row, col = cubemap.st_to_texel_coords(s, t, r)
-    values, reached = _idw_values_numpy(*_idw_numpy(face.astype(np.int64), row, col, rad, offsets, ext, r, margin,
-                                                    n_texels))
+    values, reached = _idw_values_numpy(
+        *_idw_numpy(face.astype(np.int64), row, col, rad, offsets, ext, r, margin, n_texels)
+    )
     source = _nn_fill_numpy(reached, adjacency)
     faces = values[source].astype(np.float32).reshape(6, r, r, 3)
     return ComposeResult(faces, reached.reshape(6, r, r), int(n))
@@ -1010,9 +1080,18 @@ def compose_cubemap_reference(
     keep_bright_energy: bool = False,
 ) -> ComposeResult:
     """The plain-numpy reference of compose_cubemap (same definitions, same result)."""
-    return compose_cubemap(directions, radiance, face_size=face_size, radius_texels=radius_texels, backend="numpy",
-                           mode=mode, solid_angle_sr=solid_angle_sr, weight=weight, clipped=clipped,
-                           keep_bright_energy=keep_bright_energy)
+    return compose_cubemap(
+        directions,
+        radiance,
+        face_size=face_size,
+        radius_texels=radius_texels,
+        backend="numpy",
+        mode=mode,
+        solid_angle_sr=solid_angle_sr,
+        weight=weight,
+        clipped=clipped,
+        keep_bright_energy=keep_bright_energy,
+    )
 
 
 def warm_up() -> None:

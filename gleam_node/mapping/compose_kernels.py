@@ -61,8 +61,17 @@ def _face_coords_kernel(d, face_size, face, row, col):
 
 @nb.njit(
     nb.types.void(
-        nb.int64[::1], nb.float64[::1], nb.float64[::1], nb.float32[:, ::1], _RO_I64_2D,
-        _RO_I32_3D, nb.int64, nb.int64, nb.float64[::1], nb.float64[:, ::1], nb.int32[::1],
+        nb.int64[::1],
+        nb.float64[::1],
+        nb.float64[::1],
+        nb.float32[:, ::1],
+        _RO_I64_2D,
+        _RO_I32_3D,
+        nb.int64,
+        nb.int64,
+        nb.float64[::1],
+        nb.float64[:, ::1],
+        nb.int32[::1],
     ),
     cache=True,
     nogil=True,
@@ -190,8 +199,18 @@ def _splat_footprint(wsum, acc, centroids, f, row, col, w, area_texels, face_siz
                 continue
             jj = min(max(j, 0), last)
             ww = w * (ox * oy * inv_area)
-            _add_to_texel(wsum, acc, (f * face_size + ii) * face_size + jj, centroids, ww, ww * r0, ww * r1,
-                          ww * r2, ww * row, ww * col)
+            _add_to_texel(
+                wsum,
+                acc,
+                (f * face_size + ii) * face_size + jj,
+                centroids,
+                ww,
+                ww * r0,
+                ww * r1,
+                ww * r2,
+                ww * row,
+                ww * col,
+            )
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
@@ -234,8 +253,14 @@ def bin_scratch(texel_sr, centroids):
 @nb.njit(cache=True, nogil=True, inline="always")
 def _first_bad(d, radiance, start, count):
     for p in range(start, start + count):
-        if not (np.isfinite(d[p, 0]) and np.isfinite(d[p, 1]) and np.isfinite(d[p, 2])
-                and np.isfinite(radiance[p, 0]) and np.isfinite(radiance[p, 1]) and np.isfinite(radiance[p, 2])):
+        if not (
+            np.isfinite(d[p, 0])
+            and np.isfinite(d[p, 1])
+            and np.isfinite(d[p, 2])
+            and np.isfinite(radiance[p, 0])
+            and np.isfinite(radiance[p, 1])
+            and np.isfinite(radiance[p, 2])
+        ):
             return p
         if max(max(abs(d[p, 0]), abs(d[p, 1])), abs(d[p, 2])) == 0.0:
             return p
@@ -256,8 +281,18 @@ def _own_pass(sc, rf, count, sp_q, wsum, acc, centroids):
         w = sc[_S_OWN * B + q]
         r0, r1, r2 = rf[3 * q], rf[3 * q + 1], rf[3 * q + 2]
         bad_r += (r0 + r1 + r2) * 0.0  # NaN from a NaN or inf (finite float32 sums cannot overflow)
-        _add_to_texel(wsum, acc, sc[_S_KEY * B + q], centroids, w, w * r0, w * r1, w * r2,
-                      w * sc[_S_ROW * B + q], w * sc[_S_COL * B + q])
+        _add_to_texel(
+            wsum,
+            acc,
+            sc[_S_KEY * B + q],
+            centroids,
+            w,
+            w * r0,
+            w * r1,
+            w * r2,
+            w * sc[_S_ROW * B + q],
+            w * sc[_S_COL * B + q],
+        )
         sp_q[n_sp] = q
         n_sp += np.uint64(sc[_S_CROSS * B + q] != 0.0)
     return np.int64(n_sp), bad_r
@@ -302,8 +337,9 @@ def _face_pass(df, count, face_size, sc):
     B = _S_STRIDE
     flagged = 0
     for q in range(count):
-        key, row, col, bad = _face_texel(np.float64(df[3 * q]), np.float64(df[3 * q + 1]),
-                                         np.float64(df[3 * q + 2]), size, half, last)
+        key, row, col, bad = _face_texel(
+            np.float64(df[3 * q]), np.float64(df[3 * q + 1]), np.float64(df[3 * q + 2]), size, half, last
+        )
         flagged += bad
         sc[_S_KEY * B + q] = key
         sc[_S_ROW * B + q] = row
@@ -344,7 +380,7 @@ def _texel_weights(sc, sf, has_solid, count, face_size, texel_sr, inv_sr):
         area = sp * sc[_S_WIDE * B + q]
         side = max(sqrt(area), MIN_FOOTPRINT_TEXELS)
         # sp / side^2 = w unless the side is clamped
-        scale = select(area >= MIN_FOOTPRINT_TEXELS * MIN_FOOTPRINT_TEXELS, w, sp * (1.0 / MIN_FOOTPRINT_TEXELS ** 2))
+        scale = select(area >= MIN_FOOTPRINT_TEXELS * MIN_FOOTPRINT_TEXELS, w, sp * (1.0 / MIN_FOOTPRINT_TEXELS**2))
         oy, oy_n, i_n = _split_1d(row, 0.5 * side, ri, last)
         ox, ox_n, j_n = _split_1d(col, 0.5 * side, ci, last)
         inside = (ox_n == 0.0) & (oy_n == 0.0)
@@ -404,23 +440,33 @@ def _scatter_shares(sc, rf, count, n_sp, sp_q, n_wide, face_size, wsum, acc, cen
         if sp > 0.0:
             key = int(sc[_S_KEY * B + q])
             w = sp * sc[_S_MUL * B + q] if has_weight else sp
-            _splat_footprint(wsum, acc, centroids, key // (face_size * face_size), sc[_S_ROW * B + q],
-                             sc[_S_COL * B + q], w, sp / sc[_S_TSR * B + q], face_size, rf[3 * q], rf[3 * q + 1],
-                             rf[3 * q + 2])
+            _splat_footprint(
+                wsum,
+                acc,
+                centroids,
+                key // (face_size * face_size),
+                sc[_S_ROW * B + q],
+                sc[_S_COL * B + q],
+                w,
+                sp / sc[_S_TSR * B + q],
+                face_size,
+                rf[3 * q],
+                rf[3 * q + 1],
+                rf[3 * q + 2],
+            )
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def bin_block(d, radiance, solid, has_solid, start, count, face_size, texel_sr, wsum, acc, scratch, weight,
-              has_weight):
+def bin_block(d, radiance, solid, has_solid, start, count, face_size, texel_sr, wsum, acc, scratch, weight, has_weight):
     """Add samples start .. start + count (<= BIN_BLOCK) of (d, radiance, solid) to the texel sums,
     wsum (2 n,) and acc (2 n 5,) flat (_texel_mean_kernel says what they hold), with has_weight each
     sample's shares times weight[sample]. Returns the index of the first non-finite or zero sample
     (then the sums are partial), or -1."""
     sc, sp_q, inv_sr, centroids = scratch
     # Flat views from the block's start: constant strides and offsets >= 0 let LLVM vectorise the loads.
-    df = d.reshape(d.size)[3 * start:3 * (start + count)]
-    rf = radiance.reshape(radiance.size)[3 * start:3 * (start + count)]
-    sf = solid[start:start + count]
+    df = d.reshape(d.size)[3 * start : 3 * (start + count)]
+    rf = radiance.reshape(radiance.size)[3 * start : 3 * (start + count)]
+    sf = solid[start : start + count]
     flagged = _face_pass(df, count, face_size, sc)
     if flagged:
         bad = _first_bad(d, radiance, start, count)
@@ -428,7 +474,7 @@ def bin_block(d, radiance, solid, has_solid, start, count, face_size, texel_sr, 
             return bad
     n_wide = _texel_weights(sc, sf, has_solid, count, face_size, texel_sr, inv_sr)
     if has_weight:
-        _weigh_shares(sc, weight[start:start + count], count)
+        _weigh_shares(sc, weight[start : start + count], count)
     n_sp, bad_r = _own_pass(sc, rf, count, sp_q, wsum, acc, centroids)
     if bad_r != 0.0:
         bad = _first_bad(d, radiance, start, count)
@@ -440,10 +486,19 @@ def bin_block(d, radiance, solid, has_solid, start, count, face_size, texel_sr, 
 
 # Inputs typed read-only (writable arrays convert), float32 or float64 directions.
 _MEAN_SIG = [
-    nb.int64(nb.types.Array(dt, 2, "C", readonly=True), nb.types.Array(nb.float32, 2, "C", readonly=True),
-             nb.types.Array(nb.float32, 1, "C", readonly=True), nb.boolean, nb.int64,
-             nb.types.Array(nb.float64, 1, "C", readonly=True), nb.float64[:, ::1], nb.float64[:, :, ::1], nb.boolean,
-             nb.types.Array(nb.float32, 1, "C", readonly=True), nb.boolean)
+    nb.int64(
+        nb.types.Array(dt, 2, "C", readonly=True),
+        nb.types.Array(nb.float32, 2, "C", readonly=True),
+        nb.types.Array(nb.float32, 1, "C", readonly=True),
+        nb.boolean,
+        nb.int64,
+        nb.types.Array(nb.float64, 1, "C", readonly=True),
+        nb.float64[:, ::1],
+        nb.float64[:, :, ::1],
+        nb.boolean,
+        nb.types.Array(nb.float32, 1, "C", readonly=True),
+        nb.boolean,
+    )
     for dt in (nb.float32, nb.float64)
 ]
 
@@ -461,16 +516,34 @@ def _texel_mean_kernel(d, radiance, solid, has_solid, face_size, texel_sr, wsum,
     scratch = bin_scratch(texel_sr, centroids)
     n = d.shape[0]
     for start in range(0, n, BIN_BLOCK):
-        bad = bin_block(d, radiance, solid, has_solid, start, min(BIN_BLOCK, n - start), face_size, texel_sr, wf,
-                        af, scratch, weight, has_weight)
+        bad = bin_block(
+            d,
+            radiance,
+            solid,
+            has_solid,
+            start,
+            min(BIN_BLOCK, n - start),
+            face_size,
+            texel_sr,
+            wf,
+            af,
+            scratch,
+            weight,
+            has_weight,
+        )
         if bad >= 0:
             return bad
     return -1
 
 
 @nb.njit(
-    nb.types.void(nb.float64[:, ::1], nb.float64[:, :, ::1], nb.types.Array(nb.float64, 1, "C", readonly=True),
-                  nb.float64[:, ::1], nb.boolean[::1]),
+    nb.types.void(
+        nb.float64[:, ::1],
+        nb.float64[:, :, ::1],
+        nb.types.Array(nb.float64, 1, "C", readonly=True),
+        nb.float64[:, ::1],
+        nb.boolean[::1],
+    ),
     cache=True,
     nogil=True,
 )
@@ -509,8 +582,9 @@ def _blend_kernel(wsum2, acc2, texel_sr, values, reached):
             values[t, j] = m[j]
 
 
-@nb.njit(nb.types.void(nb.float64[::1], nb.float64[:, ::1], nb.float64[:, ::1], nb.boolean[::1]),
-         cache=True, nogil=True)
+@nb.njit(
+    nb.types.void(nb.float64[::1], nb.float64[:, ::1], nb.float64[:, ::1], nb.boolean[::1]), cache=True, nogil=True
+)
 def _spread_into_empty_kernel(wsum, vsum, values, mask):
     # IDW results (the _idw_kernel convention: wsum < 0 counts exact hits) only where no sample was.
     for t in range(wsum.shape[0]):
@@ -526,8 +600,16 @@ _RO_F64_2D = nb.types.Array(nb.float64, 2, "C", readonly=True)
 
 
 @nb.njit(
-    nb.types.void(nb.float64[:, ::1], nb.boolean[::1], _RO_I64_1D, _RO_I64_1D, _RO_I64_2D, _RO_F64_2D, _RO_I32_2D,
-                  nb.float32[:, ::1]),
+    nb.types.void(
+        nb.float64[:, ::1],
+        nb.boolean[::1],
+        _RO_I64_1D,
+        _RO_I64_1D,
+        _RO_I64_2D,
+        _RO_F64_2D,
+        _RO_I32_2D,
+        nb.float32[:, ::1],
+    ),
     cache=True,
     nogil=True,
 )
@@ -560,7 +642,7 @@ def _push_pull_kernel(values, known, off, down, up_idx, up_w, adj1, out):
     done = False
     while not done:  # 1 texel a face: empty faces take the mean of their known neighbours
         done = True
-        new = ok[t0:t0 + 6].copy()
+        new = ok[t0 : t0 + 6].copy()
         for f in range(6):
             if not ok[t0 + f]:
                 done = False
@@ -576,7 +658,7 @@ def _push_pull_kernel(values, known, off, down, up_idx, up_w, adj1, out):
                     for c in range(3):
                         vals[t0 + f, c] = acc[c] / n_ok
                     new[f] = True
-        ok[t0:t0 + 6] = new
+        ok[t0 : t0 + 6] = new
     for lev in range(levels - 1, -1, -1):
         c0 = off[lev + 1]
         for i in range(off[lev], off[lev + 1]):

@@ -51,8 +51,9 @@ _FACE_SIGNS = np.array([[1, -1, -1], [-1, -1, 1], [1, 1, 1], [1, -1, -1], [1, -1
 
 def face_st_to_directions(face: np.ndarray, s: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Unit directions (N, 3) float64 of face ids (N,) and face coordinates s, t (N,) in [-1, 1]."""
-    face, s, t = np.broadcast_arrays(np.asarray(face).astype(np.intp), np.asarray(s, dtype=np.float64),
-                                     np.asarray(t, dtype=np.float64))
+    face, s, t = np.broadcast_arrays(
+        np.asarray(face).astype(np.intp), np.asarray(s, dtype=np.float64), np.asarray(t, dtype=np.float64)
+    )
     d = np.empty(face.shape + (3,))
     for k in range(3):
         axis = _FACE_AXES[face, k]
@@ -278,8 +279,10 @@ def downsample_faces(faces: np.ndarray, face_size: int) -> np.ndarray:
     import cv2  # (only for sizes that are not a divisor: INTER_AREA weighs by overlap)
 
     def area(a: np.ndarray) -> np.ndarray:
-        out = [cv2.resize(np.ascontiguousarray(x, dtype=np.float64), (face_size, face_size),
-                          interpolation=cv2.INTER_AREA) for x in a]
+        out = [
+            cv2.resize(np.ascontiguousarray(x, dtype=np.float64), (face_size, face_size), interpolation=cv2.INTER_AREA)
+            for x in a
+        ]
         return np.stack(out).reshape(6, face_size, face_size, -1)
 
     return (area(f * w) / area(np.broadcast_to(w, f.shape[:3] + (1,)))).astype(np.float32)
@@ -330,7 +333,7 @@ def equirect_to_cubemap_exact(image: np.ndarray, face_size: int, *, up: str = "z
         c = np.broadcast_to(ct, a.shape)
         d = np.stack([a, b, c] if up == "z" else [a, c, b], axis=-1).reshape(-1, 3)
         f, i, j = directions_to_texels(d, face_size)
-        texel = ((f * face_size + i) * face_size + j)
+        texel = (f * face_size + i) * face_size + j
         energy = np.broadcast_to(excess[:, None, None, :] * cell_sr[:, :, None, None], a.shape + excess.shape[1:])
         energy = energy.reshape(-1, excess.shape[1])
         n = 6 * face_size * face_size

@@ -88,7 +88,10 @@ def _resize_faces(faces: np.ndarray, face_size: int) -> np.ndarray:
         return np.ascontiguousarray(faces, dtype=np.float32)
     interp = cv2.INTER_AREA if face_size < faces.shape[1] else cv2.INTER_LINEAR
     return np.stack(
-        [cv2.resize(np.ascontiguousarray(f, dtype=np.float32), (face_size, face_size), interpolation=interp) for f in faces]
+        [
+            cv2.resize(np.ascontiguousarray(f, dtype=np.float32), (face_size, face_size), interpolation=interp)
+            for f in faces
+        ]
     ).astype(np.float32)
 
 
@@ -126,9 +129,7 @@ def _cross_cell_st(d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     major_x = (ax >= ay) & (ax >= az)
     major_y = ~major_x & (ay >= az)
     # 0 up, 1 left, 2 front, 3 right, 4 down, 5 back
-    cell = np.where(
-        major_x, np.where(x >= 0, 3, 1), np.where(major_y, np.where(y >= 0, 0, 4), np.where(z >= 0, 2, 5))
-    )
+    cell = np.where(major_x, np.where(x >= 0, 3, 1), np.where(major_y, np.where(y >= 0, 0, 4), np.where(z >= 0, 2, 5)))
     m = np.maximum(np.maximum(ax, ay), az)
     x, y, z = x / m, y / m, z / m
     s = np.select([cell == 0, cell == 1, cell == 2, cell == 3, cell == 4], [x, z, x, -z, x], default=x)
@@ -139,7 +140,9 @@ def _cross_cell_st(d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 _CROSS_ORDER = ("up", "left", "front", "right", "down", "back")
 
 
-def _bilinear_in_cell(image: np.ndarray, row: np.ndarray, col: np.ndarray, r0: np.ndarray, c0: np.ndarray, size: int) -> np.ndarray:
+def _bilinear_in_cell(
+    image: np.ndarray, row: np.ndarray, col: np.ndarray, r0: np.ndarray, c0: np.ndarray, size: int
+) -> np.ndarray:
     """Bilinear samples of image at (row, col) local to cells whose top-left pixel is (r0, c0).
 
     Clamped inside the cell so that neighbouring (or black, unused) cells never bleed in.

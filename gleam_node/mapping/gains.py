@@ -76,8 +76,11 @@ class GainEstimate:
     texels: int
 
     def to_dict(self) -> dict[str, Any]:
-        return {"gain": [round(float(v), 5) for v in self.gain],
-                "sigma_log": [round(float(v), 5) for v in self.sigma_log], "texels": int(self.texels)}
+        return {
+            "gain": [round(float(v), 5) for v in self.gain],
+            "sigma_log": [round(float(v), 5) for v in self.sigma_log],
+            "texels": int(self.texels),
+        }
 
 
 def texel_means(directions: np.ndarray, radiance: np.ndarray, face_size: int) -> tuple[np.ndarray, np.ndarray]:
@@ -90,10 +93,16 @@ def texel_means(directions: np.ndarray, radiance: np.ndarray, face_size: int) ->
     return means, counts
 
 
-def estimate_gain(own_directions: np.ndarray, own_radiance: np.ndarray, peer_directions: np.ndarray,
-                  peer_radiance: np.ndarray, *, face_size: int = GAIN_FACE_SIZE,
-                  min_texels: int = MIN_TEXELS,
-                  own_means: tuple[np.ndarray, np.ndarray] | None = None) -> GainEstimate | None:
+def estimate_gain(
+    own_directions: np.ndarray,
+    own_radiance: np.ndarray,
+    peer_directions: np.ndarray,
+    peer_radiance: np.ndarray,
+    *,
+    face_size: int = GAIN_FACE_SIZE,
+    min_texels: int = MIN_TEXELS,
+    own_means: tuple[np.ndarray, np.ndarray] | None = None,
+) -> GainEstimate | None:
     """The peer's gain relative to ours (module docstring), or None with too little overlap.
 
     own_means: our samples' texel means and counts (``texel_means``), when already computed: they
@@ -165,8 +174,9 @@ def solve_room_gains(reports: dict[str, GainReport], nodes=None, cameras=()) -> 
         for k, peer in enumerate(rep.peers):
             if peer == reporter or (nodes is not None and (peer not in nodes or reporter not in nodes)):
                 continue
-            edges.append((reporter, peer, np.asarray(rep.log_gain[k], np.float64),
-                          np.asarray(rep.sigma_log[k], np.float64)))
+            edges.append(
+                (reporter, peer, np.asarray(rep.log_gain[k], np.float64), np.asarray(rep.sigma_log[k], np.float64))
+            )
     names = sorted({n for e in edges for n in e[:2]} | set(cameras))
     parent = {n: n for n in names}
 
@@ -245,16 +255,25 @@ class PeerGains:
         old = self._reports.get(node)
         if old is not None and old[0] > sequence:
             return
-        self._reports[node] = (int(sequence), GainReport(tuple(peers), np.asarray(log_gain, np.float64).reshape(-1, 3),
-                                                         np.asarray(sigma_log, np.float64).reshape(-1, 3)))
+        self._reports[node] = (
+            int(sequence),
+            GainReport(
+                tuple(peers),
+                np.asarray(log_gain, np.float64).reshape(-1, 3),
+                np.asarray(sigma_log, np.float64).reshape(-1, 3),
+            ),
+        )
 
     def report(self) -> GainReport:
         """Our own estimates, to publish with our next list (peers in id order; safe to call from
         another thread than the composing one)."""
         estimates = dict(self._estimates)
         peers = tuple(sorted(estimates))
-        return GainReport(peers, np.array([np.log(estimates[p].gain) for p in peers]).reshape(-1, 3),
-                          np.array([np.maximum(estimates[p].sigma_log, 1e-6) for p in peers]).reshape(-1, 3))
+        return GainReport(
+            peers,
+            np.array([np.log(estimates[p].gain) for p in peers]).reshape(-1, 3),
+            np.array([np.maximum(estimates[p].sigma_log, 1e-6) for p in peers]).reshape(-1, 3),
+        )
 
     def room(self, present: Any = None, cameras=()) -> RoomGains:
         """The room's solution over our report and the peers' (only live nodes' pairs with
@@ -347,26 +366,41 @@ class PeerGains:
             self._state[peer] = "estimated"
             if peer not in self._logged:
                 self._logged.add(peer)
-                log.info("peer %s: gain %s relative to %s (from %d shared directions)", peer,
-                         " ".join(f"{g:.3f}" for g in est.gain), self.node_id, est.texels)
+                log.info(
+                    "peer %s: gain %s relative to %s (from %d shared directions)",
+                    peer,
+                    " ".join(f"{g:.3f}" for g in est.gain),
+                    self.node_id,
+                    est.texels,
+                )
 
     def to_dict(self) -> dict[str, Any]:
         """Per peer: the ``gain`` its samples get, our own estimate's ``sigma_log`` and ``texels``
         (None / 0 without one), and ``state``."""
-        estimates, state, applied = dict(self._estimates), dict(self._state), dict(self._applied)  # composes run in a thread
+        estimates, state, applied = (
+            dict(self._estimates),
+            dict(self._state),
+            dict(self._applied),
+        )  # composes run in a thread
         out: dict[str, Any] = {}
         for p in sorted((set(estimates) | set(state)) - {self.node_id}):
             e = estimates.get(p)
             gain = applied.get(p, e.gain if e is not None else np.ones(3))
-            out[p] = {"gain": [round(float(v), 5) for v in gain],
-                      "sigma_log": None if e is None else [round(float(v), 5) for v in e.sigma_log],
-                      "texels": 0 if e is None else int(e.texels), "state": state.get(p, "estimated")}
+            out[p] = {
+                "gain": [round(float(v), 5) for v in gain],
+                "sigma_log": None if e is None else [round(float(v), 5) for v in e.sigma_log],
+                "texels": 0 if e is None else int(e.texels),
+                "state": state.get(p, "estimated"),
+            }
         return out
 
     def room_dict(self) -> dict[str, Any]:
         """Our map's ``reference`` ("own camera" or "room") and every camera's ``log_gain`` (3,)
         relative to the room's reference, as of the last composition."""
         room = self._room
-        return {"reference": self.reference,
-                "log_gain": {} if room is None else
-                {n: [round(float(v), 5) for v in x] for n, x in sorted(room.log_gain.items())}}
+        return {
+            "reference": self.reference,
+            "log_gain": {}
+            if room is None
+            else {n: [round(float(v), 5) for v in x] for n, x in sorted(room.log_gain.items())},
+        }

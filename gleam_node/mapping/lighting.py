@@ -97,8 +97,10 @@ def sh9_from_samples(directions: np.ndarray, radiance: np.ndarray, solid_angle_s
     rad = np.asarray(radiance, dtype=np.float64)
     w = np.asarray(solid_angle_sr, dtype=np.float64).reshape(-1)
     if d.ndim != 2 or d.shape[1] != 3 or rad.shape != d.shape or w.shape != (d.shape[0],):
-        raise LightingInputError(f"sh9_from_samples: directions {d.shape}, radiance {rad.shape} and "
-                                 f"solid angles {w.shape} must be (N, 3), (N, 3), (N,)")
+        raise LightingInputError(
+            f"sh9_from_samples: directions {d.shape}, radiance {rad.shape} and "
+            f"solid angles {w.shape} must be (N, 3), (N, 3), (N,)"
+        )
     d = d / np.linalg.norm(d, axis=1, keepdims=True)
     return (sh9_basis(d) * w[:, None]).T @ rad
 
@@ -154,8 +156,9 @@ def luminance(rgb: np.ndarray) -> np.ndarray:
     return np.asarray(rgb, dtype=np.float64) @ LUMINANCE_RGB
 
 
-def _brightest_source(chosen: np.ndarray, dirs: np.ndarray, energy: np.ndarray, size: int
-                      ) -> tuple[np.ndarray, np.ndarray]:
+def _brightest_source(
+    chosen: np.ndarray, dirs: np.ndarray, energy: np.ndarray, size: int
+) -> tuple[np.ndarray, np.ndarray]:
     """(the connected part of ``chosen`` (texels of a size² cube) whose texels and the ring around
     them hold the most energy, that part grown by the ring): two lights 20 degrees apart are two
     sources, and the main light is one of them, not the midpoint between them where there is none."""
@@ -173,6 +176,7 @@ def _brightest_source(chosen: np.ndarray, dirs: np.ndarray, energy: np.ndarray, 
             for m in np.flatnonzero(adjacent[k] & (label < 0)):
                 label[m] = start
                 todo.append(m)
+
     def with_ring(lab: int) -> np.ndarray:  # a group and the texels next to it: all of a source
         return (dirs @ dirs[idx[label == lab]].T >= near_cos).any(axis=1)
 

@@ -33,9 +33,18 @@ def _empty(face_size: int) -> compose.ComposeResult:
     return compose.ComposeResult(np.zeros((6, r, r, 3), np.float32), np.zeros((6, r, r), bool), 0)
 
 
-def sphere_frame_cubemap(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsics, *, face_size: int = 64,
-                         radius_texels: int = 0, grazing_limit_deg: float = 80.0, skip_pixels: int = 0,
-                         backend: str = "numba") -> tuple[compose.ComposeResult, dict[str, int]]:
+def sphere_frame_cubemap(
+    frame: Frame,
+    pose: Pose,
+    target: Target,
+    intrinsics: Intrinsics,
+    *,
+    face_size: int = 64,
+    radius_texels: int = 0,
+    grazing_limit_deg: float = 80.0,
+    skip_pixels: int = 0,
+    backend: str = "numba",
+) -> tuple[compose.ComposeResult, dict[str, int]]:
     """(cube map, rejection counts) of one frame: ``compose_cubemap`` ("mean" mode, ``face_size``,
     ``radius_texels``) of ``sample_frame(frame, pose, target, intrinsics, skip_pixels=...,
     grazing_limit_deg=...)``'s samples with their solid angles, and that call's ``Samples.rejected``.
@@ -48,11 +57,23 @@ def sphere_frame_cubemap(frame: Frame, pose: Pose, target: Target, intrinsics: I
     compose._check_params(face_size, radius_texels, backend, "mean")
     obj = target.obj
     if not isinstance(obj, SphereObject) or backend != "numba":
-        samples = sample_frame(frame, pose, target, intrinsics, skip_pixels=skip_pixels,
-                               grazing_limit_deg=grazing_limit_deg, backend=backend)
-        res = compose.compose_cubemap(samples.directions, samples.radiance, face_size=face_size,
-                                      radius_texels=radius_texels, backend=backend,
-                                      solid_angle_sr=samples.solid_angle_sr)
+        samples = sample_frame(
+            frame,
+            pose,
+            target,
+            intrinsics,
+            skip_pixels=skip_pixels,
+            grazing_limit_deg=grazing_limit_deg,
+            backend=backend,
+        )
+        res = compose.compose_cubemap(
+            samples.directions,
+            samples.radiance,
+            face_size=face_size,
+            radius_texels=radius_texels,
+            backend=backend,
+            solid_angle_sr=samples.solid_angle_sr,
+        )
         return res, dict(samples.rejected)
     if not pose.ok:
         return _empty(face_size), {"no_pose": 1}
@@ -60,15 +81,26 @@ def sphere_frame_cubemap(frame: Frame, pose: Pose, target: Target, intrinsics: I
     centre_cam, box = sphere_view(view, obj)
     if box is None:
         return _empty(face_size), {"object_off_screen": 1}
-    args = sphere_kernel_inputs(frame.image, frame.saturated, view.rot, centre_cam, obj.radius_m, view.intr, box,
-                                int(skip_pixels) + 1, math.cos(math.radians(grazing_limit_deg)), view.scale)
+    args = sphere_kernel_inputs(
+        frame.image,
+        frame.saturated,
+        view.rot,
+        centre_cam,
+        obj.radius_m,
+        view.intr,
+        box,
+        int(skip_pixels) + 1,
+        math.cos(math.radians(grazing_limit_deg)),
+        view.scale,
+    )
     from gleam_node.mapping.photo_map_kernels import _sphere_texel_sums_kernel
 
     r = int(face_size)
     wsum = np.zeros((2, 6 * r * r))
     acc = np.zeros((2, 6 * r * r, 5))
-    n, grazing, sat, bad = _sphere_texel_sums_kernel(*args, r, compose._texel_sr_flat(r), wsum, acc,
-                                                     int(radius_texels) > 0)
+    n, grazing, sat, bad = _sphere_texel_sums_kernel(
+        *args, r, compose._texel_sr_flat(r), wsum, acc, int(radius_texels) > 0
+    )
     if bad >= 0:
         raise compose.ComposeInputError(f"sphere_frame_cubemap: sample {bad} (in image order) is not finite")
     rejected = rejected_counts(grazing, sat)

@@ -21,8 +21,14 @@ from gleam_node.sampling.dense_kernels import _SIG, _kernel_setup, _row_pass
 
 # _sphere_dense_kernel's inputs, then _texel_mean_kernel's outputs: compiled (or loaded from the
 # cache) on import, so ``python -m gleam_node.fast_start`` warms it too.
-_SUMS_SIG = nb.types.UniTuple(nb.int64, 4)(*_SIG.args[:-4], nb.int64, nb.types.Array(nb.float64, 1, "C", readonly=True),
-                                           nb.float64[:, ::1], nb.float64[:, :, ::1], nb.boolean)
+_SUMS_SIG = nb.types.UniTuple(nb.int64, 4)(
+    *_SIG.args[:-4],
+    nb.int64,
+    nb.types.Array(nb.float64, 1, "C", readonly=True),
+    nb.float64[:, ::1],
+    nb.float64[:, :, ::1],
+    nb.boolean,
+)
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy", boundscheck=False)
@@ -61,20 +67,42 @@ def _compact_row(state, geo, pad, img, sat_row, has_sat, x0, step, g0, g1, g2, b
 
 
 @nb.njit(_SUMS_SIG, cache=True, nogil=True, error_model="numpy", boundscheck=False, fastmath={"nsz", "contract"})
-def _sphere_texel_sums_kernel(image, saturated, u_tab, v_tab, du_tab, dv_tab, j_tab, consts, centre, radius, x0, y0,
-                              nx, ny, step, inv_refl, face_size, texel_sr, wsum, acc, centroids):
+def _sphere_texel_sums_kernel(
+    image,
+    saturated,
+    u_tab,
+    v_tab,
+    du_tab,
+    dv_tab,
+    j_tab,
+    consts,
+    centre,
+    radius,
+    x0,
+    y0,
+    nx,
+    ny,
+    step,
+    inv_refl,
+    face_size,
+    texel_sr,
+    wsum,
+    acc,
+    centroids,
+):
     # The arguments of _sphere_dense_kernel up to inv_refl, then those of _texel_mean_kernel.
     # Returns (samples, grazing, saturated, index of the first non-finite sample or -1).
-    rows, geo, pad, state, has_sat = _kernel_setup(u_tab, v_tab, du_tab, dv_tab, j_tab, saturated, consts, centre,
-                                                   radius)
+    rows, geo, pad, state, has_sat = _kernel_setup(
+        u_tab, v_tab, du_tab, dv_tab, j_tab, saturated, consts, centre, radius
+    )
     cap = BIN_BLOCK + nx
     # One flat sample buffer (see _compact_row), viewed as bin_block's (cap, 3), (cap, 3), (cap,).
     buf = np.empty(7 * cap, np.float32)
-    bdf = buf[:3 * cap]
-    brf = buf[3 * cap:6 * cap]
+    bdf = buf[: 3 * cap]
+    brf = buf[3 * cap : 6 * cap]
     bd = bdf.reshape((cap, 3))
     br = brf.reshape((cap, 3))
-    bs = buf[6 * cap:]
+    bs = buf[6 * cap :]
     wf = wsum.reshape(wsum.size)
     af = acc.reshape(acc.size)
     scratch = bin_scratch(texel_sr, centroids)

@@ -158,8 +158,9 @@ class SampleStore:
         for name, a in (("solid_angle_sr", solid_angle_sr), ("weight", weight)):
             a = None if a is None else np.asarray(a, dtype=np.float32).reshape(-1)
             if a is not None and a.shape != (d.shape[0],):
-                raise SampleStoreError(f"SampleStore.add({node_id!r}, {sequence}): {name} {a.shape} must be "
-                                       f"({d.shape[0]},)")
+                raise SampleStoreError(
+                    f"SampleStore.add({node_id!r}, {sequence}): {name} {a.shape} must be ({d.shape[0]},)"
+                )
             per_sample.append(a)
         solid, weight = per_sample
         if d.shape[0] > self.max_total_samples:
@@ -170,8 +171,17 @@ class SampleStore:
         old = self._lists.pop(key, None)
         if old is not None:
             self._total -= old.count
-        entry = StoredList(key[0], key[1], float(capture_time_s), vp, d, rad, solid, weight,
-                           min(max(int(clipped_count), 0), d.shape[0]))
+        entry = StoredList(
+            key[0],
+            key[1],
+            float(capture_time_s),
+            vp,
+            d,
+            rad,
+            solid,
+            weight,
+            min(max(int(clipped_count), 0), d.shape[0]),
+        )
         self._lists[key] = entry
         self._total += entry.count
         newest = self._newest_capture_s.get(key[0])
@@ -225,23 +235,34 @@ class SampleStore:
 
     def purge(self, now_s: float, max_age_ms: float, newest_grace: bool = False) -> int:
         """Drop lists older than max_age_ms at now_s (see ``newest_grace``); returns how many were dropped."""
-        keys = [k for k, s in self._lists.items()
-                if now_s - s.capture_time_s > self.fresh_limit_s(s.node_id, s.capture_time_s, max_age_ms, newest_grace)]
+        keys = [
+            k
+            for k, s in self._lists.items()
+            if now_s - s.capture_time_s > self.fresh_limit_s(s.node_id, s.capture_time_s, max_age_ms, newest_grace)
+        ]
         for k in keys:
             self._total -= self._lists.pop(k).count
         return len(keys)
 
-    def select(self, now_s: float, max_samples: int, max_age_ms: float,
-               exclude_lists: frozenset[tuple[str, int]] | set[tuple[str, int]] = frozenset(),
-               newest_grace: bool = False) -> Selection:
+    def select(
+        self,
+        now_s: float,
+        max_samples: int,
+        max_age_ms: float,
+        exclude_lists: frozenset[tuple[str, int]] | set[tuple[str, int]] = frozenset(),
+        newest_grace: bool = False,
+    ) -> Selection:
         """Samples for the next composition: fresh lists only, newest first, fair between nodes."""
         if max_samples < 0:
             raise SampleStoreError(f"SampleStore.select: max_samples must be >= 0, got {max_samples}")
         by_node: dict[str, list[StoredList]] = {}
         for entry in self.lists():  # newest first
             limit_s = self.fresh_limit_s(entry.node_id, entry.capture_time_s, max_age_ms, newest_grace)
-            if now_s - entry.capture_time_s <= limit_s and entry.count > 0 \
-                    and (entry.node_id, entry.sequence) not in exclude_lists:
+            if (
+                now_s - entry.capture_time_s <= limit_s
+                and entry.count > 0
+                and (entry.node_id, entry.sequence) not in exclude_lists
+            ):
                 by_node.setdefault(entry.node_id, []).append(entry)
         available = {node: sum(e.count for e in entries) for node, entries in by_node.items()}
         shares = _fair_shares(available, int(max_samples))
@@ -291,23 +312,37 @@ def _join(dirs: list[np.ndarray], parts: list[np.ndarray | None], fill: float) -
     return np.concatenate([np.full(len(d), fill, np.float32) if x is None else x for d, x in zip(dirs, parts)])
 
 
-def with_own_frame(selection: Selection, node_id: str, directions: np.ndarray, radiance: np.ndarray,
-                   age_s: float, solid_angle_sr: np.ndarray | None = None,
-                   clipped: np.ndarray | None = None) -> Selection:
+def with_own_frame(
+    selection: Selection,
+    node_id: str,
+    directions: np.ndarray,
+    radiance: np.ndarray,
+    age_s: float,
+    solid_angle_sr: np.ndarray | None = None,
+    clipped: np.ndarray | None = None,
+) -> Selection:
     """``selection`` plus one node's whole-frame samples, kept in the sorted-node layout of select()
     (each node's samples one contiguous block, nodes in sorted order; the frame goes first in its
     node's block, before that node's older lists)."""
     d = np.asarray(directions, dtype=np.float32)
     rad = np.asarray(radiance, dtype=np.float32)
     if d.ndim != 2 or d.shape[1] != 3 or rad.shape != d.shape:
-        raise SampleStoreError(f"with_own_frame({node_id!r}): directions {d.shape} and radiance {rad.shape} must be (N, 3)")
+        raise SampleStoreError(
+            f"with_own_frame({node_id!r}): directions {d.shape} and radiance {rad.shape} must be (N, 3)"
+        )
     n = d.shape[0]
     before = sum(c for node, c in selection.per_node_samples.items() if node < node_id)
     solid_own = np.full(n, np.nan, np.float32) if solid_angle_sr is None else np.asarray(solid_angle_sr, np.float32)
-    solid_sel = (np.full(selection.sample_count, np.nan, np.float32) if selection.solid_angle_sr is None
-                 else selection.solid_angle_sr)
-    weight = None if selection.weight is None else np.concatenate(
-        [selection.weight[:before], np.ones(n, np.float32), selection.weight[before:]])
+    solid_sel = (
+        np.full(selection.sample_count, np.nan, np.float32)
+        if selection.solid_angle_sr is None
+        else selection.solid_angle_sr
+    )
+    weight = (
+        None
+        if selection.weight is None
+        else np.concatenate([selection.weight[:before], np.ones(n, np.float32), selection.weight[before:]])
+    )
     per_node = dict(selection.per_node_samples)
     per_node[node_id] = per_node.get(node_id, 0) + n
     ages = [a for a in (selection.oldest_age_s, selection.newest_age_s) if a is not None] + [max(float(age_s), 0.0)]

@@ -171,8 +171,13 @@ def _hdr_bytes(rgb: np.ndarray) -> bytes:
 
 def _npz_bytes(faces: np.ndarray, mask: np.ndarray, metadata: dict, clipped: np.ndarray) -> bytes:
     buf = io.BytesIO()
-    np.savez(buf, faces=faces.astype(np.float32), idw_mask=mask.astype(bool), clipped_mask=clipped.astype(bool),
-             metadata=np.array(json.dumps(metadata)))
+    np.savez(
+        buf,
+        faces=faces.astype(np.float32),
+        idw_mask=mask.astype(bool),
+        clipped_mask=clipped.astype(bool),
+        metadata=np.array(json.dumps(metadata)),
+    )
     return buf.getvalue()
 
 
@@ -184,9 +189,11 @@ def clipped_summary(faces: np.ndarray, clipped: np.ndarray | None) -> dict:
     c = np.zeros(faces.shape[:3], bool) if clipped is None else np.asarray(clipped, bool)
     energy = lighting.luminance(np.maximum(faces, 0)) * w
     total = float(energy.sum())
-    return {"clipped_texels": int(np.count_nonzero(c)),
-            "clipped_solid_angle_fraction": float(w[c].sum() / (4.0 * np.pi)),
-            "clipped_energy_fraction": float(energy[c].sum() / total) if total > 0 else 0.0}
+    return {
+        "clipped_texels": int(np.count_nonzero(c)),
+        "clipped_solid_angle_fraction": float(w[c].sum() / (4.0 * np.pi)),
+        "clipped_energy_fraction": float(energy[c].sum() / total) if total > 0 else 0.0,
+    }
 
 
 def _floats(a) -> list:
@@ -270,14 +277,14 @@ def write_outputs(
             "intensity_meaning": "integrated luminance of the light region (illuminance it gives a surface facing it)",
             "integrated_rgb": _floats(light.integrated_rgb),
             "integrated_rgb_meaning": "the light's radiance integrated over its solid angle, per channel "
-                                      "(sum of radiance x solid angle; W/m^2-like): the irradiance it gives a "
-                                      "surface facing it; not colour x intensity (colour is max-normalised, "
-                                      "intensity is this one's luminance)",
+            "(sum of radiance x solid angle; W/m^2-like): the irradiance it gives a "
+            "surface facing it; not colour x intensity (colour is max-normalised, "
+            "intensity is this one's luminance)",
             "angular_size_deg": float(light.angular_size_deg),
             "solid_angle_sr": float(light.solid_angle_sr),
             "lower_bound": bool(light.lower_bound),
             "lower_bound_meaning": "true: the light was clipped in every exposure (texels in cubemap.npz clipped_mask); "
-                                   "its intensity and integrated_rgb are lower bounds",
+            "its intensity and integrated_rgb are lower bounds",
         },
         "ambient": {
             "colour": _floats(light.ambient),

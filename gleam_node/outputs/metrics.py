@@ -118,7 +118,9 @@ def psnr(estimate: np.ndarray, truth: np.ndarray, *, log: bool = False) -> float
     return float(10.0 * np.log10(peak * peak / mse))
 
 
-def coverage_mask(sample_directions: np.ndarray, within_deg: float = DEFAULT_WITHIN_DEG, *, face_size: int = COVERAGE_FACE_SIZE) -> np.ndarray:
+def coverage_mask(
+    sample_directions: np.ndarray, within_deg: float = DEFAULT_WITHIN_DEG, *, face_size: int = COVERAGE_FACE_SIZE
+) -> np.ndarray:
     """Texels (6, R, R) bool whose centre is within within_deg of any sample direction (N, 3)."""
     if not within_deg >= 0:
         raise MetricsInputError(f"coverage: within_deg must be >= 0, got {within_deg}")
@@ -151,7 +153,9 @@ def coverage_mask(sample_directions: np.ndarray, within_deg: float = DEFAULT_WIT
         todo = ~covered
         if not todo.any():
             break
-        covered[todo] = (_dot3(grid[todo][:, None, :], fine_dirs[None, start : start + _CHUNK, :]) >= cos_limit).any(axis=1)
+        covered[todo] = (_dot3(grid[todo][:, None, :], fine_dirs[None, start : start + _CHUNK, :]) >= cos_limit).any(
+            axis=1
+        )
     return covered.reshape(6, face_size, face_size)
 
 
@@ -211,7 +215,9 @@ def _children(face_size: int, parent_dirs: np.ndarray, child_dirs: np.ndarray, f
     return children, spread
 
 
-def coverage(sample_directions: np.ndarray, within_deg: float = DEFAULT_WITHIN_DEG, *, face_size: int = COVERAGE_FACE_SIZE) -> float:
+def coverage(
+    sample_directions: np.ndarray, within_deg: float = DEFAULT_WITHIN_DEG, *, face_size: int = COVERAGE_FACE_SIZE
+) -> float:
     """Fraction in [0, 1] of the sphere's solid angle within within_deg of a sample (N, 3)."""
     mask = coverage_mask(sample_directions, within_deg, face_size=face_size).reshape(-1)
     _, w = cubemap.texel_geometry(face_size)
@@ -299,15 +305,24 @@ def truth_reference(faces: np.ndarray, gain: np.ndarray | None = None) -> TruthR
     f = _faces(faces, "truth_reference")
     if gain is not None:
         f = f * np.asarray(gain, dtype=np.float64).reshape(1, 1, 1, 3)
-    return TruthReference(lighting.sh9_coefficients(f), lighting.dominant_light(f).direction,
-                          bright_energy_share(f, BRIGHT_SHARE_FRACTION))
+    return TruthReference(
+        lighting.sh9_coefficients(f),
+        lighting.dominant_light(f).direction,
+        bright_energy_share(f, BRIGHT_SHARE_FRACTION),
+    )
 
 
 BRIGHT_SHARE_FRACTION = 0.02
 
 
-def compare(estimate_faces: np.ndarray, truth_faces: np.ndarray, sample_directions: np.ndarray | None = None, *,
-            within_deg: float = DEFAULT_WITHIN_DEG, reference: TruthReference | None = None) -> dict:
+def compare(
+    estimate_faces: np.ndarray,
+    truth_faces: np.ndarray,
+    sample_directions: np.ndarray | None = None,
+    *,
+    within_deg: float = DEFAULT_WITHIN_DEG,
+    reference: TruthReference | None = None,
+) -> dict:
     """All metrics in one dict; coverage only when sample directions are given.
 
     ``reference`` (``truth_reference`` of the environment at full resolution): the SH9, dominant
@@ -340,6 +355,7 @@ def compare(estimate_faces: np.ndarray, truth_faces: np.ndarray, sample_directio
         out["coverage"] = coverage(sample_directions, within_deg)
         out["coverage_within_deg"] = float(within_deg)
     out = {k: (v if np.isfinite(v) else None) for k, v in out.items()}
-    out["sh9_band_power_errors"] = {name: [float(x) if np.isfinite(x) else None for x in row]
-                                    for name, row in zip(("P1/P0", "P2/P0"), bands)}
+    out["sh9_band_power_errors"] = {
+        name: [float(x) if np.isfinite(x) else None for x in row] for name, row in zip(("P1/P0", "P2/P0"), bands)
+    }
     return out

@@ -251,8 +251,12 @@ def comparison_sheet(
         x += w + pad
     if title:
         _put_lines(canvas, [title], pad, 22, 0.55)
-    headers = ("environment (equirect, z up)", "mirror sphere", "diffuse sphere",
-               f"error |ln(L/L_truth)|, bright = {ERROR_SCALE_MAX_LN:g}+")
+    headers = (
+        "environment (equirect, z up)",
+        "mirror sphere",
+        "diffuse sphere",
+        f"error |ln(L/L_truth)|, bright = {ERROR_SCALE_MAX_LN:g}+",
+    )
     for xc, text in zip(x_cols, headers):
         cv2.putText(canvas, text, (xc, header_h - 10), _FONT, 0.42, _DIM, 1, cv2.LINE_AA)
     for k, row in enumerate(rows):
@@ -314,8 +318,9 @@ def camera_equirect_linear(faces_camera: np.ndarray, height: int) -> np.ndarray:
     return out.reshape(int(height), 2 * int(height), faces.shape[3]).astype(np.float32, copy=False)
 
 
-def camera_equirect_srgb8(faces_camera: np.ndarray, height: int, exposure: float | None = None, *,
-                          linear: np.ndarray | None = None) -> np.ndarray:
+def camera_equirect_srgb8(
+    faces_camera: np.ndarray, height: int, exposure: float | None = None, *, linear: np.ndarray | None = None
+) -> np.ndarray:
     """Tone-mapped (Reinhard) :func:`camera_equirect_linear` (height, 2 height, 3) uint8. ``exposure``
     defaults to :func:`auto_exposure` of the map; ``linear``: that equirect already made (at any
     height: area-resized to ``height``)."""
@@ -323,14 +328,24 @@ def camera_equirect_srgb8(faces_camera: np.ndarray, height: int, exposure: float
     if linear is None:
         linear = camera_equirect_linear(faces, height)
     elif linear.shape[0] != int(height):
-        linear = cv2.resize(linear, (2 * int(height), int(height)),
-                            interpolation=cv2.INTER_AREA if linear.shape[0] > height else cv2.INTER_LINEAR)
+        linear = cv2.resize(
+            linear,
+            (2 * int(height), int(height)),
+            interpolation=cv2.INTER_AREA if linear.shape[0] > height else cv2.INTER_LINEAR,
+        )
     return tonemap_srgb8(linear, auto_exposure(faces) if exposure is None else exposure)
 
 
-def ball_beside_photo(photo_linear: np.ndarray, circle_xyr: Sequence[float], faces_camera: np.ndarray, *,
-                      reflectance: float = 1.0, tile_px: int = 256, equirect_height_px: int | None = None,
-                      equirect_linear: np.ndarray | None = None) -> np.ndarray:
+def ball_beside_photo(
+    photo_linear: np.ndarray,
+    circle_xyr: Sequence[float],
+    faces_camera: np.ndarray,
+    *,
+    reflectance: float = 1.0,
+    tile_px: int = 256,
+    equirect_height_px: int | None = None,
+    equirect_linear: np.ndarray | None = None,
+) -> np.ndarray:
     """Preview sheet (H, W, 3) uint8: the photo's ball, the ball re-rendered from the map, and the
     unwrapped map, all with one Reinhard exposure (set on the photo's ball, so equal brightness means
     the map reproduces the photo).
@@ -347,11 +362,18 @@ def ball_beside_photo(photo_linear: np.ndarray, circle_xyr: Sequence[float], fac
     half = 1.2 * r  # the crop shows a margin of 20 % of r around the ball
     src = np.float32([[x - half, y - half], [x + half, y - half], [x - half, y + half]])
     dst = np.float32([[-0.5, -0.5], [tile_px - 0.5, -0.5], [-0.5, tile_px - 0.5]])
-    crop = cv2.warpAffine(np.asarray(photo_linear, dtype=np.float32), cv2.getAffineTransform(src, dst),
-                          (tile_px, tile_px), flags=cv2.INTER_AREA if 2 * half > tile_px else cv2.INTER_LINEAR,
-                          borderMode=cv2.BORDER_CONSTANT, borderValue=tuple(float(v) for v in BACKGROUND_LINEAR))
+    crop = cv2.warpAffine(
+        np.asarray(photo_linear, dtype=np.float32),
+        cv2.getAffineTransform(src, dst),
+        (tile_px, tile_px),
+        flags=cv2.INTER_AREA if 2 * half > tile_px else cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=tuple(float(v) for v in BACKGROUND_LINEAR),
+    )
     ball_px = max(2, int(round(tile_px * r / half)))
-    ball = render_mirror_sphere(faces, ball_px, view_from=(0.0, 0.0, -1.0), up=(0.0, -1.0, 0.0)) * np.float32(reflectance)
+    ball = render_mirror_sphere(faces, ball_px, view_from=(0.0, 0.0, -1.0), up=(0.0, -1.0, 0.0)) * np.float32(
+        reflectance
+    )
     rendered = np.empty_like(crop)
     rendered[:] = BACKGROUND_LINEAR
     o = (tile_px - ball_px) // 2
@@ -367,8 +389,15 @@ def ball_beside_photo(photo_linear: np.ndarray, circle_xyr: Sequence[float], fac
     photo_tile = tonemap_srgb8(crop, exposure)
     # The circle the map was made from, on the photo (a wrong circle shows at a glance).
     c = (tile_px - 1) / 2.0
-    cv2.circle(photo_tile, (int(round(c * 16)), int(round(c * 16))), int(round(tile_px * r / half / 2 * 16)),
-               _CIRCLE, 1, cv2.LINE_AA, shift=4)
+    cv2.circle(
+        photo_tile,
+        (int(round(c * 16)), int(round(c * 16))),
+        int(round(tile_px * r / half / 2 * 16)),
+        _CIRCLE,
+        1,
+        cv2.LINE_AA,
+        shift=4,
+    )
     tiles = (photo_tile, tonemap_srgb8(rendered, exposure), equirect)
     labels = ("photo", "re-rendered from the map", "unwrapped (camera up, centre = towards the camera)")
     xc = pad
@@ -382,8 +411,9 @@ def ball_beside_photo(photo_linear: np.ndarray, circle_xyr: Sequence[float], fac
 _CIRCLE = (255, 64, 160)
 
 
-def candidates_sheet(photo_srgb8: np.ndarray, circles: Sequence[tuple[float, float, float, float]], *,
-                     max_width_px: int = 1280) -> np.ndarray:
+def candidates_sheet(
+    photo_srgb8: np.ndarray, circles: Sequence[tuple[float, float, float, float]], *, max_width_px: int = 1280
+) -> np.ndarray:
     """The photo (H, W, 3) uint8 sRGB RGB, at most ``max_width_px`` wide, with numbered circles
     (x, y, r, score) in photo pixels and their scores: what ``--ball X,Y,R`` could choose from."""
     img = np.asarray(photo_srgb8)
@@ -391,8 +421,11 @@ def candidates_sheet(photo_srgb8: np.ndarray, circles: Sequence[tuple[float, flo
         raise PreviewError(f"candidates: expected (H, W, 3) uint8, got {img.shape} {img.dtype}")
     h, w = img.shape[:2]
     s = min(1.0, max_width_px / w)
-    sheet = cv2.resize(img, (max(1, round(w * s)), max(1, round(h * s))), interpolation=cv2.INTER_AREA) if s < 1 \
+    sheet = (
+        cv2.resize(img, (max(1, round(w * s)), max(1, round(h * s))), interpolation=cv2.INTER_AREA)
+        if s < 1
         else img.copy()
+    )
     sheet = np.ascontiguousarray(sheet)
     thick = max(1, round(sheet.shape[1] / 640))
     for k, (x, y, r, score) in enumerate(circles, start=1):
@@ -403,7 +436,10 @@ def candidates_sheet(photo_srgb8: np.ndarray, circles: Sequence[tuple[float, flo
         label = f"{k}: {score:.2f}"
         font = 0.5 * thick + 0.2
         (tw, th), _ = cv2.getTextSize(label, _FONT, font, thick + 2)
-        org = (int(np.clip(cx - 0.5 * tw, 2, sheet.shape[1] - tw - 2)), int(np.clip(cy - cr - 6, th + 2, sheet.shape[0] - 4)))
+        org = (
+            int(np.clip(cx - 0.5 * tw, 2, sheet.shape[1] - tw - 2)),
+            int(np.clip(cy - cr - 6, th + 2, sheet.shape[0] - 4)),
+        )
         for colour, t in (((0, 0, 0), thick + 2), ((255, 255, 255), thick)):
             cv2.putText(sheet, label, org, _FONT, font, colour, t, cv2.LINE_AA)
     return sheet

@@ -48,9 +48,15 @@ class BallMode:
         self.given = parse_ball_spec(spec)
         self.tracker = BallTracker(self.given)
         self.still = bool(still)
-        self.target = Target(target_id=ballpose.ball_target_id(node_id), marker=None, board=None,
-                             static_pose=(np.zeros(3), np.zeros(3)), obj=SphereObject(1.0, np.array([0.0, 0.0, 10.0])),
-                             reflectance=np.asarray(ballpose.BALL_REFLECTANCE, dtype=np.float32), source="ball")
+        self.target = Target(
+            target_id=ballpose.ball_target_id(node_id),
+            marker=None,
+            board=None,
+            static_pose=(np.zeros(3), np.zeros(3)),
+            obj=SphereObject(1.0, np.array([0.0, 0.0, 10.0])),
+            reflectance=np.asarray(ballpose.BALL_REFLECTANCE, dtype=np.float32),
+            source="ball",
+        )
         self.circle = None
         self.failure = ""
         self.orthographic = False
@@ -88,10 +94,12 @@ class BallMode:
         self.circle = circle
         if intr is None:
             if not ballpose.fills_frame(circle, w, h):
-                self.failure = (f"no intrinsics for the {w}x{h} frame (no --intrinsics, no --fov-deg, "
-                                f"{self.exif_missing}) and the ball ({circle.describe()}) does not fill it; give "
-                                "--fov-deg F (the horizontal field of view) or --intrinsics FILE, or crop the photo "
-                                "to the ball")
+                self.failure = (
+                    f"no intrinsics for the {w}x{h} frame (no --intrinsics, no --fov-deg, "
+                    f"{self.exif_missing}) and the ball ({circle.describe()}) does not fill it; give "
+                    "--fov-deg F (the horizontal field of view) or --intrinsics FILE, or crop the photo "
+                    "to the ball"
+                )
                 times["pose"] = (time.perf_counter() - t0) * 1e3
                 return Pose.failed("no_intrinsics"), None, times
             if not self.orthographic:
@@ -99,24 +107,36 @@ class BallMode:
             self.orthographic = True
             intr = ballpose.orthographic_intrinsics(circle, w, h)
         self._log_circle(circle)
-        target, pose = ballpose.camera_target(circle, intr, target_id=self.target.target_id,
-                                              reflectance=self.target.reflectance)
+        target, pose = ballpose.camera_target(
+            circle, intr, target_id=self.target.target_id, reflectance=self.target.reflectance
+        )
         t1 = time.perf_counter()
         times["pose"] = (t1 - t0) * 1e3
         if self.still:
             if self.still_policy is None or self.still_policy.face_size != still_face_size(circle.r):
                 self.still_policy = still_policy(policy, circle.r)
-                log.info("still photo: %d texels a face, IDW radius %d", self.still_policy.face_size,
-                         self.still_policy.radius_texels)
+                log.info(
+                    "still photo: %d texels a face, IDW radius %d",
+                    self.still_policy.face_size,
+                    self.still_policy.radius_texels,
+                )
             ball_frame, ball_intr, ball_r = area_averaged(frame, intr, circle, self.still_policy.face_size)
-            skip = max(0, math.ceil(math.sqrt(math.pi * ball_r ** 2 / STILL_MAX_STORE_SAMPLES)) - 1)
-            samples = sample_frame(ball_frame, pose, target, ball_intr, skip_pixels=skip, max_samples=None,
-                                   backend=backend)
+            skip = max(0, math.ceil(math.sqrt(math.pi * ball_r**2 / STILL_MAX_STORE_SAMPLES)) - 1)
+            samples = sample_frame(
+                ball_frame, pose, target, ball_intr, skip_pixels=skip, max_samples=None, backend=backend
+            )
             self._photo = frame.image
             self._photo_frame = frame
         else:
-            samples = sample_frame(frame, pose, target, intr, skip_pixels=policy.skip_pixels,
-                                   max_samples=policy.samples_per_list, backend=backend)
+            samples = sample_frame(
+                frame,
+                pose,
+                target,
+                intr,
+                skip_pixels=policy.skip_pixels,
+                max_samples=policy.samples_per_list,
+                backend=backend,
+            )
         times["sampling"] = (time.perf_counter() - t1) * 1e3
         self.failure = ""
         self.frames_found += 1
@@ -125,22 +145,40 @@ class BallMode:
     def _log_circle(self, circle) -> None:
         key = (circle.x, circle.y, circle.r)
         last = self._logged_circle
-        if last is None or math.hypot(key[0] - last[0], key[1] - last[1]) > 0.1 * key[2] or abs(key[2] - last[2]) > 0.1 * key[2]:
-            log.info("ball: %s %s (%s)", circle.how, circle.describe(),
-                     ", ".join(f"{k} {v:.2f}" for k, v in circle.details.items() if isinstance(v, float)))
+        if (
+            last is None
+            or math.hypot(key[0] - last[0], key[1] - last[1]) > 0.1 * key[2]
+            or abs(key[2] - last[2]) > 0.1 * key[2]
+        ):
+            log.info(
+                "ball: %s %s (%s)",
+                circle.how,
+                circle.describe(),
+                ", ".join(f"{k} {v:.2f}" for k, v in circle.details.items() if isinstance(v, float)),
+            )
             self._logged_circle = key
         if circle.how == "given" and circle.score < GIVEN_MIN_SCORE and not self._warned_given:
-            log.warning("ball: the given circle %s does not look like a mirror ball's outline (score %.2f); "
-                        "check --ball X,Y,R", circle.describe(), circle.score)
+            log.warning(
+                "ball: the given circle %s does not look like a mirror ball's outline (score %.2f); check --ball X,Y,R",
+                circle.describe(),
+                circle.score,
+            )
             self._warned_given = True
 
     # ---------------------------------------------------------------------------------- outputs
 
     def to_dict(self) -> dict:
-        return {"spec": self.spec, "frame": ballpose.CAMERA_FRAME, "still_photo": self.still,
-                "circle": None if self.circle is None else self.circle.to_dict(),
-                "orthographic": self.orthographic, "frames_found": self.frames_found,
-                "frames_lost": self.frames_lost, "searches": self.tracker.searches, "failure": self.failure}
+        return {
+            "spec": self.spec,
+            "frame": ballpose.CAMERA_FRAME,
+            "still_photo": self.still,
+            "circle": None if self.circle is None else self.circle.to_dict(),
+            "orthographic": self.orthographic,
+            "frames_found": self.frames_found,
+            "frames_lost": self.frames_lost,
+            "searches": self.tracker.searches,
+            "failure": self.failure,
+        }
 
     def write_candidates(self, out_dir: pathlib.Path) -> pathlib.Path | None:
         """Still mode, ball not clearly found: ``candidates.png`` (the photo with the finder's best
@@ -157,7 +195,9 @@ class BallMode:
             img = frame.image
             step = max(1, max(img.shape[:2]) // 1280)
             small = img[::step, ::step]
-            levels = np.round(linear_to_srgb(np.clip(small * preview.auto_exposure(small), 0, 1)) * 255).astype(np.uint8)
+            levels = np.round(linear_to_srgb(np.clip(small * preview.auto_exposure(small), 0, 1)) * 255).astype(
+                np.uint8
+            )
             scale = small.shape[1] / img.shape[1]
         else:
             scale = 1.0
@@ -177,10 +217,12 @@ class BallMode:
         refl = float(np.mean(self.target.reflectance))
         height = max(256, 2 * faces.shape[1])
         linear = preview.camera_equirect_linear(faces, height)  # once, for both pictures
-        sheet = preview.ball_beside_photo(self._photo, (c.x, c.y, c.r), faces, reflectance=refl,
-                                          tile_px=PREVIEW_TILE_PX, equirect_linear=linear)
-        write_bytes_atomic(out_dir / "equirect.png", preview.encode_png(preview.camera_equirect_srgb8(faces, height,
-                                                                                                      linear=linear)))
+        sheet = preview.ball_beside_photo(
+            self._photo, (c.x, c.y, c.r), faces, reflectance=refl, tile_px=PREVIEW_TILE_PX, equirect_linear=linear
+        )
+        write_bytes_atomic(
+            out_dir / "equirect.png", preview.encode_png(preview.camera_equirect_srgb8(faces, height, linear=linear))
+        )
         write_bytes_atomic(out_dir / "preview.png", preview.encode_png(sheet))
 
 
@@ -191,8 +233,9 @@ def still_face_size(radius_px: float) -> int:
 
 def still_policy(policy, radius_px: float):
     """The policy for a still photo of a ball of ``radius_px``: every pixel, a face size to match, radius 1."""
-    return dataclasses.replace(policy, face_size=still_face_size(radius_px), skip_pixels=0,
-                               radius_texels=STILL_RADIUS_TEXELS)
+    return dataclasses.replace(
+        policy, face_size=still_face_size(radius_px), skip_pixels=0, radius_texels=STILL_RADIUS_TEXELS
+    )
 
 
 def area_averaged(frame, intr, circle, face_size: int):
@@ -226,6 +269,12 @@ def area_averaged(frame, intr, circle, face_size: int):
     k[0, 1] *= sx
     k[0, 2] = (k[0, 2] - x0 + 0.5) * sx - 0.5
     k[1, 2] = (k[1, 2] - y0 + 0.5) * sy - 0.5
-    small = Frame(image=np.ascontiguousarray(image), capture_time_s=frame.capture_time_s, index=frame.index,
-                  is_hdr=frame.is_hdr, saturated=saturated, exposure=frame.exposure)
+    small = Frame(
+        image=np.ascontiguousarray(image),
+        capture_time_s=frame.capture_time_s,
+        index=frame.index,
+        is_hdr=frame.is_hdr,
+        saturated=saturated,
+        exposure=frame.exposure,
+    )
     return small, Intrinsics(k, intr.dist_coeffs, size[0], size[1]), circle.r * 0.5 * (sx + sy)

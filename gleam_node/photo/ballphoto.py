@@ -28,7 +28,9 @@ def camera_faces(faces_target: np.ndarray, camera_to_target: np.ndarray = LEVEL_
     """The environment ``faces_target`` (6, R, R, 3) re-expressed as a camera-frame cube map (6, R, R, 3)."""
     r = faces_target.shape[1]
     d = cubemap.face_texel_directions(r).reshape(-1, 3)
-    return cubemap.sample_cubemap(faces_target, d @ np.asarray(camera_to_target).T).reshape(6, r, r, 3).astype(np.float32)
+    return (
+        cubemap.sample_cubemap(faces_target, d @ np.asarray(camera_to_target).T).reshape(6, r, r, 3).astype(np.float32)
+    )
 
 
 def sphere_circle(centre_cam: np.ndarray, radius: float, intr: Intrinsics, n: int = 360) -> tuple[float, float, float]:
@@ -54,8 +56,16 @@ def background(faces_cam: np.ndarray, intr: Intrinsics) -> np.ndarray:
     return cubemap.sample_cubemap(faces_cam, d).reshape(intr.height, intr.width, 3).astype(np.float32)
 
 
-def draw_ball(image: np.ndarray, faces_cam: np.ndarray, intr: Intrinsics, centre_cam, radius: float, *,
-              reflectance: float = 1.0, supersample: int = 4) -> np.ndarray:
+def draw_ball(
+    image: np.ndarray,
+    faces_cam: np.ndarray,
+    intr: Intrinsics,
+    centre_cam,
+    radius: float,
+    *,
+    reflectance: float = 1.0,
+    supersample: int = 4,
+) -> np.ndarray:
     """``image`` (H, W, 3) linear with a mirror sphere drawn in (anti-aliased); returns a new array."""
     out = np.array(image, dtype=np.float32, copy=True)
     c = np.asarray(centre_cam, dtype=np.float64)
@@ -163,8 +173,14 @@ def add_clutter(image: np.ndarray, avoid: tuple[float, float, float], *, seed: i
     return out.astype(np.float32)
 
 
-def ball_photo(faces_cam: np.ndarray, intr: Intrinsics, circle_xy_r: tuple[float, float, float], *,
-               reflectance: float = 0.8, clutter_seed: int | None = 0) -> tuple[np.ndarray, np.ndarray, tuple[float, float, float]]:
+def ball_photo(
+    faces_cam: np.ndarray,
+    intr: Intrinsics,
+    circle_xy_r: tuple[float, float, float],
+    *,
+    reflectance: float = 0.8,
+    clutter_seed: int | None = 0,
+) -> tuple[np.ndarray, np.ndarray, tuple[float, float, float]]:
     """(linear image (H, W, 3), the unit sphere's camera-frame centre (3,), its true image circle) of a
     mirror ball whose circle is about ``circle_xy_r`` = (x, y, r) pixels, in front of the environment,
     with clutter around it unless ``clutter_seed`` is None."""
@@ -196,8 +212,16 @@ def _log_luminance_pearson(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.corrcoef(la, lb)[0, 1])
 
 
-def map_agreement(faces: np.ndarray, idw_mask: np.ndarray, faces_truth: np.ndarray, towards_camera: np.ndarray, *,
-                  face_size: int = 16, within_deg: float = 120.0, white: float | None = None) -> tuple[float, int]:
+def map_agreement(
+    faces: np.ndarray,
+    idw_mask: np.ndarray,
+    faces_truth: np.ndarray,
+    towards_camera: np.ndarray,
+    *,
+    face_size: int = 16,
+    within_deg: float = 120.0,
+    white: float | None = None,
+) -> tuple[float, int]:
     """(log-luminance correlation, texels compared) of a composed camera-frame map and the true one.
 
     Both are area-averaged to ``face_size`` (a ball a few dozen pixels wide resolves a few degrees,

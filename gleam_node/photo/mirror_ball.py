@@ -60,10 +60,20 @@ def _look_at(camera_position: np.ndarray) -> np.ndarray:
     return np.stack([right, down, forward])
 
 
-def render_mirror_ball(environment: np.ndarray | Callable[[np.ndarray], np.ndarray], *, size_px: int = 1024,
-                       ball_radius_px: float = 175.0, radius_m: float = 0.05, distance_m: float = 0.5,
-                       view_direction=(1.0, 0.3, 0.4), reflectance: float = 0.9, exposure: float = 1.0,
-                       ldr: bool = False, capture_time_s: float = 0.0, index: int = 0) -> MirrorBallShot:
+def render_mirror_ball(
+    environment: np.ndarray | Callable[[np.ndarray], np.ndarray],
+    *,
+    size_px: int = 1024,
+    ball_radius_px: float = 175.0,
+    radius_m: float = 0.05,
+    distance_m: float = 0.5,
+    view_direction=(1.0, 0.3, 0.4),
+    reflectance: float = 0.9,
+    exposure: float = 1.0,
+    ldr: bool = False,
+    capture_time_s: float = 0.0,
+    index: int = 0,
+) -> MirrorBallShot:
     """Render the ball (see the module docstring). environment: faces (6, R, R, 3) or a function."""
     radiance = environment if callable(environment) else faces_radiance(environment)
     v = np.asarray(view_direction, dtype=np.float64)
@@ -98,8 +108,15 @@ def render_mirror_ball(environment: np.ndarray | Callable[[np.ndarray], np.ndarr
     else:
         frame = Frame(image, capture_time_s, index, True)
     rvec = cv2.Rodrigues(rot)[0].reshape(3)
-    target = Target("mirror-ball", None, None, (rvec, tvec), SphereObject(radius_m, np.zeros(3)),
-                    np.full(3, reflectance, np.float32), "render_mirror_ball")
+    target = Target(
+        "mirror-ball",
+        None,
+        None,
+        (rvec, tvec),
+        SphereObject(radius_m, np.zeros(3)),
+        np.full(3, reflectance, np.float32),
+        "render_mirror_ball",
+    )
     pose = Pose(rvec, tvec, True, "static", 0.0)
     scaled = radiance if exposure == 1.0 else (lambda dd: radiance(dd) * exposure)
     return MirrorBallShot(frame, pose, target, intr, scaled)

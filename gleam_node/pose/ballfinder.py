@@ -91,8 +91,14 @@ class BallCircle:
     details: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
-        return {"x": round(self.x, 3), "y": round(self.y, 3), "r": round(self.r, 3), "score": round(self.score, 4),
-                "how": self.how, **{k: (round(v, 4) if isinstance(v, float) else v) for k, v in self.details.items()}}
+        return {
+            "x": round(self.x, 3),
+            "y": round(self.y, 3),
+            "r": round(self.r, 3),
+            "score": round(self.score, 4),
+            "how": self.how,
+            **{k: (round(v, 4) if isinstance(v, float) else v) for k, v in self.details.items()},
+        }
 
     def describe(self) -> str:
         return f"({self.x:.1f}, {self.y:.1f}) r {self.r:.1f} px, score {self.score:.2f}"
@@ -174,8 +180,9 @@ class _Edges:
     inside: np.ndarray  # (K,) bool: the ray's search band lies in the image
 
 
-def _half_level_edges(lin: np.ndarray, lg: np.ndarray, off: np.ndarray, tt: np.ndarray, band_px: float,
-                      fallback: np.ndarray) -> np.ndarray:
+def _half_level_edges(
+    lin: np.ndarray, lg: np.ndarray, off: np.ndarray, tt: np.ndarray, band_px: float, fallback: np.ndarray
+) -> np.ndarray:
     """Edges (K,) as the outermost crossing, coming in from the background, of the linear level half-way
     between the background (just outside the band) and the ball one pixel inside the first visible
     change. Unlike the steepest step, this does not jump to a reflected edge a pixel inside the rim
@@ -185,14 +192,16 @@ def _half_level_edges(lin: np.ndarray, lg: np.ndarray, off: np.ndarray, tt: np.n
     outside = (off > HALF_LEVEL_OUTSIDE_PX[0]) & (off <= HALF_LEVEL_OUTSIDE_PX[1])
     l_out = np.median(lg[:, outside], axis=1)
     b_out = np.median(lin[:, outside], axis=1)
-    seen = (np.abs(lg - l_out[:, None]) >= HALF_LEVEL_MIN_STEP) & ((off >= -band_px) & (off <= HALF_LEVEL_OUTSIDE_PX[0]))[None, :]
+    seen = (np.abs(lg - l_out[:, None]) >= HALF_LEVEL_MIN_STEP) & (
+        (off >= -band_px) & (off <= HALF_LEVEL_OUTSIDE_PX[0])
+    )[None, :]
     has = seen.any(axis=1)
     i1 = n_t - 1 - np.argmax(seen[:, ::-1], axis=1)  # outermost visible change
     rows = np.arange(n_rays)
     i_in = np.clip(i1 - int(round(1.0 / step)), 0, n_t - 1)
     level = 0.5 * (b_out + lin[rows, i_in])
     sign = lin - level[:, None]
-    cross = (np.sign(sign[:, :-1]) != np.sign(sign[:, 1:]))
+    cross = np.sign(sign[:, :-1]) != np.sign(sign[:, 1:])
     j = np.arange(n_t - 1)[None, :]
     cross &= (j >= i_in[:, None]) & (j <= np.minimum(i1 + int(round(0.5 / step)), n_t - 2)[:, None])
     has &= cross.any(axis=1)
@@ -203,8 +212,9 @@ def _half_level_edges(lin: np.ndarray, lg: np.ndarray, off: np.ndarray, tt: np.n
     return np.where(has, te, fallback)
 
 
-def _ray_edges(lum: np.ndarray, logl: np.ndarray, shape: _Shape, band_px: float, n_rays: int, *,
-               half_level: bool = False) -> _Edges:
+def _ray_edges(
+    lum: np.ndarray, logl: np.ndarray, shape: _Shape, band_px: float, n_rays: int, *, half_level: bool = False
+) -> _Edges:
     """The silhouette edge on each of ``n_rays`` rays within ``band_px`` of the expected outline.
 
     On a mirror ball the world is squeezed just inside the rim, so the steepest step on a ray is
@@ -304,7 +314,9 @@ def _n_rays(r: float) -> int:
     return int(np.clip(2 * math.pi * r / 1.5, 48, MAX_REFINE_RAYS))
 
 
-def _refine(lum: np.ndarray, logl: np.ndarray, shape: _Shape, bands: tuple[float, ...], intr=None) -> tuple[_Shape, _Edges, np.ndarray]:
+def _refine(
+    lum: np.ndarray, logl: np.ndarray, shape: _Shape, bands: tuple[float, ...], intr=None
+) -> tuple[_Shape, _Edges, np.ndarray]:
     """Fit the silhouette near ``shape``: each pass searches ``band * r`` (at least 2.5 px) around the
     current outline, so clutter further away is ignored. A circle first; then, with intrinsics, the
     exact outline of a sphere in perspective (a cone of rays, an ellipse off the optical axis);
@@ -323,8 +335,11 @@ def _refine(lum: np.ndarray, logl: np.ndarray, shape: _Shape, bands: tuple[float
             new = _robust_circle_fit(edges.points[ok], shape, wts)
             if k > 0 and intr is not None:
                 new = _cone_shape(edges.points[ok], intr, new, wts)
-            if not (math.isfinite(new.x) and new.r > 2.0) or math.hypot(new.x - start.x, new.y - start.y) > 0.5 * start.r \
-                    or abs(new.r - start.r) > 0.5 * start.r:
+            if (
+                not (math.isfinite(new.x) and new.r > 2.0)
+                or math.hypot(new.x - start.x, new.y - start.y) > 0.5 * start.r
+                or abs(new.r - start.r) > 0.5 * start.r
+            ):
                 return shape, edges, shape.residuals(edges.points)
             moved = max(math.hypot(new.x - shape.x, new.y - shape.y), abs(new.a - shape.a), abs(new.b - shape.b))
             shape = new
@@ -385,11 +400,12 @@ def cone_outline(axis: np.ndarray, half_angle: float, intr, n: int = 180) -> np.
     ang = np.arange(n) * (2 * math.pi / n)
     rim = math.cos(half_angle) * axis + math.sin(half_angle) * (np.cos(ang)[:, None] * u + np.sin(ang)[:, None] * v)
     if intr.has_distortion:
-        pts, _ = cv2.projectPoints(rim.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), intr.camera_matrix, intr.dist_coeffs)
+        pts, _ = cv2.projectPoints(
+            rim.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), intr.camera_matrix, intr.dist_coeffs
+        )
         return pts.reshape(-1, 2)
     p = rim @ intr.camera_matrix.T
     return p[:, :2] / p[:, 2:]
-
 
 
 # --- search and decision --------------------------------------------------------------------------
@@ -410,11 +426,21 @@ class _Photo:
 
     def judge(self, x: float, y: float, r: float, *, fixed: bool = False, quick: bool = False) -> ballsearch.Evidence:
         """Evidence (in photo px) for the circle (x, y, r) photo px."""
-        crop = ballsearch.crop_around(self.source, x, y, r, radius_px=ballsearch.EVIDENCE_RADIUS_PX,
-                                      log_floor_from=self.level.lum)
+        crop = ballsearch.crop_around(
+            self.source, x, y, r, radius_px=ballsearch.EVIDENCE_RADIUS_PX, log_floor_from=self.level.lum
+        )
         cx, cy, cr = crop.from_photo(x, y, r)
-        ev = ballsearch.judge(crop, cx, cy, cr, photo_span=self.span, radius_photo_px=r,
-                              crop_photo=self.is_crop_of(r), fixed=fixed, quick=quick)
+        ev = ballsearch.judge(
+            crop,
+            cx,
+            cy,
+            cr,
+            photo_span=self.span,
+            radius_photo_px=r,
+            crop_photo=self.is_crop_of(r),
+            fixed=fixed,
+            quick=quick,
+        )
         ev.x, ev.y, ev.r = crop.to_photo(ev.x, ev.y, ev.r)
         return ev
 
@@ -445,10 +471,18 @@ def _ranked(photo: _Photo, min_radius_px: float) -> tuple[list[BallCircle], int]
         if not any(math.hypot(c.x - d.x, c.y - d.y) < 0.1 * d.r and abs(c.r - d.r) < 0.1 * d.r for d in distinct):
             distinct.append(c)
     # A mirror ball shows the world inside its rim: a round thing seen in it is a reflection.
-    kept = [c for c in distinct if not any(
-        d.r > c.r and math.hypot(c.x - d.x, c.y - d.y) + c.r <= NEST_SLACK * d.r and d.score >= NEST_RATIO * c.score
-        and d.details["closure"] >= NEST_MIN_CLOSURE
-        for d in distinct if d is not c)]
+    kept = [
+        c
+        for c in distinct
+        if not any(
+            d.r > c.r
+            and math.hypot(c.x - d.x, c.y - d.y) + c.r <= NEST_SLACK * d.r
+            and d.score >= NEST_RATIO * c.score
+            and d.details["closure"] >= NEST_MIN_CLOSURE
+            for d in distinct
+            if d is not c
+        )
+    ]
     return kept, len(props)
 
 
@@ -456,8 +490,14 @@ def _choices_text(choices: list[BallCircle]) -> str:
     return "; ".join(f"{c.ball_flag()} (score {c.score:.2f})" for c in choices)
 
 
-def find_ball(image: np.ndarray | None = None, *, gray8: np.ndarray | None = None, intrinsics=None,
-              min_radius_px: float = MIN_RADIUS_PX, min_score: float = MIN_SCORE) -> BallCircle:
+def find_ball(
+    image: np.ndarray | None = None,
+    *,
+    gray8: np.ndarray | None = None,
+    intrinsics=None,
+    min_radius_px: float = MIN_RADIUS_PX,
+    min_score: float = MIN_SCORE,
+) -> BallCircle:
     """The circle in a photo that is clearly a mirror ball, refined to sub-pixel at full resolution.
 
     image: linear RGB (H, W, 3) or luminance (H, W); or ``gray8``: the display-referred 8-bit grey
@@ -471,15 +511,22 @@ def find_ball(image: np.ndarray | None = None, *, gray8: np.ndarray | None = Non
     choices = ranked[:CHOICES]
     if not ranked or ranked[0].score < min_score:
         what = "no circle" if not ranked else f"the best, {ranked[0].describe()}, scores below {min_score:g}"
-        raise BallNotFound(f"no convincing chrome ball in the image ({what}); give its circle: "
-                           f"{_choices_text(choices) or '--ball X,Y,R'}", choices)
+        raise BallNotFound(
+            f"no convincing chrome ball in the image ({what}); give its circle: "
+            f"{_choices_text(choices) or '--ball X,Y,R'}",
+            choices,
+        )
     best = ranked[0]
     if len(ranked) > 1 and ranked[1].score >= AMBIGUOUS_RATIO * best.score:
-        raise BallAmbiguous(f"no convincing chrome ball in the image (no single one: the best two circles score "
-                            f"{best.score:.2f} and {ranked[1].score:.2f}); choose one: {_choices_text(choices)}",
-                            choices)
+        raise BallAmbiguous(
+            f"no convincing chrome ball in the image (no single one: the best two circles score "
+            f"{best.score:.2f} and {ranked[1].score:.2f}); choose one: {_choices_text(choices)}",
+            choices,
+        )
     circle = _refine_full(photo, best, intrinsics, "auto")
-    circle.details.update({"proposals": n_props, "runner_up_score": round(ranked[1].score, 4) if len(ranked) > 1 else None})
+    circle.details.update(
+        {"proposals": n_props, "runner_up_score": round(ranked[1].score, 4) if len(ranked) > 1 else None}
+    )
     log.debug("ball: %s from %d proposals (%s)", circle.describe(), n_props, circle.details)
     return circle
 
@@ -498,14 +545,21 @@ def _refine_full(photo: _Photo, circle: BallCircle, intrinsics, how: str) -> Bal
     if intrinsics is not None:
         intr = _shifted(intrinsics.for_size(photo.width, photo.height), x0, y0, x1 - x0, y1 - y0)
     shape, edges, res = _refine(lum, logl, _Shape(x - x0, y - y0, r, r), FULL_BANDS, intr)
-    if not (math.isfinite(shape.x) and math.hypot(shape.x + x0 - x, shape.y + y0 - y) <= MAX_REFINE_SHIFT * r
-            and abs(shape.r - r) <= MAX_REFINE_SHIFT * r):
+    if not (
+        math.isfinite(shape.x)
+        and math.hypot(shape.x + x0 - x, shape.y + y0 - y) <= MAX_REFINE_SHIFT * r
+        and abs(shape.r - r) <= MAX_REFINE_SHIFT * r
+    ):
         return dataclasses.replace(circle, how=how)
     good = edges.inside & (np.abs(np.nan_to_num(res, nan=1e9)) <= max(0.8, 0.015 * shape.r)) & (edges.steps >= 0.05)
     details = dict(circle.details)
-    details.update({"edge_residual_px": float(np.sqrt(np.mean(res[good] ** 2))) if np.any(good) else None,
-                    "ellipse_axes_px": [round(shape.a, 3), round(shape.b, 3)],
-                    "ellipse_angle_deg": round(math.degrees(shape.phi), 2)})
+    details.update(
+        {
+            "edge_residual_px": float(np.sqrt(np.mean(res[good] ** 2))) if np.any(good) else None,
+            "ellipse_axes_px": [round(shape.a, 3), round(shape.b, 3)],
+            "ellipse_angle_deg": round(math.degrees(shape.phi), 2),
+        }
+    )
     pts = edges.points[good] + np.array([x0, y0], np.float64)
     return BallCircle(shape.x + x0, shape.y + y0, shape.r, circle.score, how, pts, details)
 
@@ -523,7 +577,9 @@ def _shifted(intr, x0: int, y0: int, width: int, height: int):
 # --- given circles, outlines, tracking -------------------------------------------------------------
 
 
-def given_ball(image: np.ndarray | None, x: float, y: float, r: float, *, gray8: np.ndarray | None = None) -> BallCircle:
+def given_ball(
+    image: np.ndarray | None, x: float, y: float, r: float, *, gray8: np.ndarray | None = None
+) -> BallCircle:
     """A user-given circle as a BallCircle, scored (not moved) so a misplaced one can be warned about."""
     ev = _Photo(image, gray8).judge(float(x), float(y), float(r), fixed=True)
     return BallCircle(float(x), float(y), float(r), ev.score, "given", None, dict(ev.parts))
@@ -596,4 +652,3 @@ def check_target_outline(frame, pose, target, intr) -> float | None:
     if r < 6:
         return None
     return outline_score(frame.image, float(cx), float(cy), r)
-

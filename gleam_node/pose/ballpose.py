@@ -62,19 +62,29 @@ def fit_cone(points_px: np.ndarray, intr: Intrinsics) -> tuple[np.ndarray, float
 
 def ball_centre_camera(circle: BallCircle, intr: Intrinsics) -> np.ndarray:
     """Camera-frame centre (3,) of a unit sphere whose silhouette is the ball's (edge points or circle)."""
-    pts = circle.edge_points if circle.edge_points is not None and len(circle.edge_points) >= 24 else \
-        rim_points(circle.x, circle.y, circle.r)
+    pts = (
+        circle.edge_points
+        if circle.edge_points is not None and len(circle.edge_points) >= 24
+        else rim_points(circle.x, circle.y, circle.r)
+    )
     axis, half = fit_cone(pts, intr)
     return axis / math.sin(max(half, 1e-9))
 
 
-def camera_target(circle: BallCircle, intr: Intrinsics, *, target_id: str,
-                  reflectance=BALL_REFLECTANCE) -> tuple[Target, Pose]:
+def camera_target(
+    circle: BallCircle, intr: Intrinsics, *, target_id: str, reflectance=BALL_REFLECTANCE
+) -> tuple[Target, Pose]:
     """(Target with a unit SphereObject in the camera frame, identity Pose) for ``sample_frame``."""
     centre = ball_centre_camera(circle, intr)
-    target = Target(target_id=target_id, marker=None, board=None, static_pose=(np.zeros(3), np.zeros(3)),
-                    obj=SphereObject(1.0, centre), reflectance=np.asarray(reflectance, dtype=np.float32),
-                    source="ball")
+    target = Target(
+        target_id=target_id,
+        marker=None,
+        board=None,
+        static_pose=(np.zeros(3), np.zeros(3)),
+        obj=SphereObject(1.0, centre),
+        reflectance=np.asarray(reflectance, dtype=np.float32),
+        source="ball",
+    )
     return target, Pose(np.zeros(3), np.zeros(3), True, "ball", 0.0)
 
 
@@ -83,8 +93,9 @@ def fills_frame(circle: BallCircle, width: int, height: int) -> bool:
     return 2.0 * circle.r >= FILLS_FRAME_FRACTION * min(width, height)
 
 
-def orthographic_intrinsics(circle: BallCircle, width: int, height: int,
-                            half_angle_deg: float = ORTHO_HALF_ANGLE_DEG) -> Intrinsics:
+def orthographic_intrinsics(
+    circle: BallCircle, width: int, height: int, half_angle_deg: float = ORTHO_HALF_ANGLE_DEG
+) -> Intrinsics:
     """A long-focus pinhole centred on the ball so that it subtends ``half_angle_deg`` (near-orthographic)."""
     f = circle.r / math.tan(math.radians(half_angle_deg))
     k = np.array([[f, 0.0, circle.x], [0.0, f, circle.y], [0.0, 0.0, 1.0]])

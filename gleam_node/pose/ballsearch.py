@@ -110,8 +110,9 @@ def proposal_radii(r_min: float, r_max: float) -> np.ndarray:
     return r_min * RADIUS_STEP ** np.arange(n)
 
 
-def propose(level: SearchLevel, r_min: float, r_max: float, max_proposals: int = MAX_PROPOSALS
-            ) -> list[tuple[float, float, float, float]]:
+def propose(
+    level: SearchLevel, r_min: float, r_max: float, max_proposals: int = MAX_PROPOSALS
+) -> list[tuple[float, float, float, float]]:
     """Circles (x, y, r, support) on the level, best supported first: support is the fraction of
     the circumference whose edge pixels point at the centre (module docstring)."""
     h, w = level.logl.shape
@@ -146,8 +147,12 @@ def propose(level: SearchLevel, r_min: float, r_max: float, max_proposals: int =
         if px.size > PEAKS_PER_RADIUS:
             keep = np.argpartition(-support[py, px], PEAKS_PER_RADIUS)[:PEAKS_PER_RADIUS]
             py, px = py[keep], px[keep]
-        found.append(np.stack([(px + 0.5) * b - 0.5, (py + 0.5) * b - 0.5, np.full(px.size, r),
-                               support[py, px].astype(np.float64)], axis=1))
+        found.append(
+            np.stack(
+                [(px + 0.5) * b - 0.5, (py + 0.5) * b - 0.5, np.full(px.size, r), support[py, px].astype(np.float64)],
+                axis=1,
+            )
+        )
     cands = np.concatenate(found) if found else np.zeros((0, 4))
     cands = cands[np.argsort(-cands[:, 3], kind="stable")]
     # Non-maximum suppression over centre and radius (vectorised: a few hundred peaks).
@@ -158,13 +163,13 @@ def propose(level: SearchLevel, r_min: float, r_max: float, max_proposals: int =
     near = (dist < 0.35 * rmax) & (np.abs(np.log(cands[:, None, 2] / cands[None, :, 2])) < math.log(1.35))
     for i in range(n):
         if keep[i]:
-            keep[i + 1:] &= ~near[i, i + 1:]
+            keep[i + 1 :] &= ~near[i, i + 1 :]
     distinct = cands[keep]
     # The best of every octave of radius first (a small ball's rim has fewer pixels than the texture
     # of a large area: one ranking would drown it), then the rest by support.
     octave = np.floor(np.log2(distinct[:, 2] / max(r_min, 2.0))).astype(int)
     per_octave = max(2, max_proposals // (2 * (int(octave.max(initial=0)) + 1)))
-    rank_in_octave = np.array([np.count_nonzero(octave[:k + 1] == octave[k]) for k in range(len(octave))], int)
+    rank_in_octave = np.array([np.count_nonzero(octave[: k + 1] == octave[k]) for k in range(len(octave))], int)
     first = rank_in_octave <= per_octave
     order = np.concatenate([np.flatnonzero(first), np.flatnonzero(~first)])[:max_proposals]
     chosen = distinct[np.sort(order)]
@@ -227,8 +232,9 @@ def _fit_circle(pts: np.ndarray, x: float, y: float, r: float, weights: np.ndarr
     return float(p[0]), float(p[1]), float(p[2])
 
 
-def rim_edges(logl: np.ndarray, x: float, y: float, r: float, band: float, n_angles: int, *,
-              steps_only: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def rim_edges(
+    logl: np.ndarray, x: float, y: float, r: float, band: float, n_angles: int, *, steps_only: bool = False
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(edge points (K, 2) px, NaN where none; log-luminance steps (K,); rays inside the frame (K,))
     of the outermost strong radial step within ``band`` (fraction of r) of the circle on each ray.
 
@@ -244,7 +250,9 @@ def rim_edges(logl: np.ndarray, x: float, y: float, r: float, band: float, n_ang
     raw = _polar(logl, x, y, r, angles, rho).astype(np.float64)
     # The ray's pixel noise (robust: differences 1 px apart); a silhouette step stands above it.
     noise = 1.4826 * np.median(np.abs(raw[:, 2:] - raw[:, :-2]), axis=1) / math.sqrt(2.0)
-    prof = cv2.GaussianBlur(raw, (0, 0), sigmaX=PROFILE_SIGMA_PX / step_px, sigmaY=0.6)  # along the ray, a little across
+    prof = cv2.GaussianBlur(
+        raw, (0, 0), sigmaX=PROFILE_SIGMA_PX / step_px, sigmaY=0.6
+    )  # along the ray, a little across
     d = np.gradient(prof, axis=1)
     in_band = np.abs(off) <= band * r
     ad = np.where(in_band[None, :], np.abs(d), 0.0)
@@ -263,8 +271,9 @@ def rim_edges(logl: np.ndarray, x: float, y: float, r: float, band: float, n_ang
     rows = np.arange(n_angles)
     y0, y1, y2 = ad[rows, idx - 1], ad[rows, idx], ad[rows, idx + 1]
     den = y0 - 2 * y1 + y2
-    frac = np.clip(np.where(np.abs(den) > 1e-12, 0.5 * (y0 - y2) / np.where(np.abs(den) > 1e-12, den, 1.0), 0.0),
-                   -0.5, 0.5)
+    frac = np.clip(
+        np.where(np.abs(den) > 1e-12, 0.5 * (y0 - y2) / np.where(np.abs(den) > 1e-12, den, 1.0), 0.0), -0.5, 0.5
+    )
     t = r + off[idx] + frac * step_px
     k = int(round(2.0 / step_px))
     i_in = np.clip(idx - k, 0, n - 1)
@@ -276,7 +285,9 @@ def rim_edges(logl: np.ndarray, x: float, y: float, r: float, band: float, n_ang
         level = np.median(np.abs(d), axis=1)
         found &= ad[rows, idx] >= EDGE_PEAK_RATIO * np.maximum(level, 1e-9)
     steps = np.where((found | (not steps_only)) & (steps >= NOISE_STEPS * noise), steps, 0.0)
-    inside = _inside_frame(x, y, r, angles, 1.0 + band, w, h) & _inside_frame(x, y, r, angles, max(0.0, 1.0 - band), w, h)
+    inside = _inside_frame(x, y, r, angles, 1.0 + band, w, h) & _inside_frame(
+        x, y, r, angles, max(0.0, 1.0 - band), w, h
+    )
     pts = np.stack([x + t * np.cos(angles), y + t * np.sin(angles)], axis=1)
     pts[~inside] = np.nan
     return pts, np.where(inside, steps, 0.0), inside
@@ -293,8 +304,9 @@ EDGE_PEAK_RATIO = 1.3  # a rim's derivative peak over the ray's median derivativ
 PROFILE_SIGMA_PX = 0.8  # the rim profiles' smoothing along the ray (JPEG noise, aliasing)
 
 
-def refit(logl: np.ndarray, x: float, y: float, r: float, bands=(0.15, 0.06), n_angles: int = 96
-          ) -> tuple[float, float, float, np.ndarray, np.ndarray, np.ndarray]:
+def refit(
+    logl: np.ndarray, x: float, y: float, r: float, bands=(0.15, 0.06), n_angles: int = 96
+) -> tuple[float, float, float, np.ndarray, np.ndarray, np.ndarray]:
     """The circle refitted to its rim's edges, band by band: (x, y, r, points, steps, inside)."""
     pts = steps = inside = None
     for band in bands:
@@ -319,8 +331,13 @@ def fit_conic(pts: np.ndarray, x: float, y: float, r: float) -> tuple[float, flo
     if np.count_nonzero(near) >= 12:
         (cx, cy), (d1, d2), ang = cv2.fitEllipseDirect(pts[near].astype(np.float32))
         a, b = 0.5 * max(d1, d2), 0.5 * min(d1, d2)
-        if np.isfinite(a) and b > 0 and a / b <= MAX_AXIS_RATIO and math.hypot(cx - x, cy - y) <= 0.05 * r \
-                and abs(0.5 * (a + b) - r) <= 0.05 * r:
+        if (
+            np.isfinite(a)
+            and b > 0
+            and a / b <= MAX_AXIS_RATIO
+            and math.hypot(cx - x, cy - y) <= 0.05 * r
+            and abs(0.5 * (a + b) - r) <= 0.05 * r
+        ):
             phi = math.radians(ang) + (0.0 if d1 >= d2 else 0.5 * math.pi)
             return float(cx), float(cy), float(a), float(b), phi
     return x, y, r, r, 0.0
@@ -334,8 +351,14 @@ def conic_residuals(pts: np.ndarray, conic: tuple[float, float, float, float, fl
     return np.hypot(dx, dy) - 1.0 / np.sqrt((np.cos(ang) / a) ** 2 + (np.sin(ang) / b) ** 2)
 
 
-def rim_closure(conic: tuple[float, float, float, float, float], pts: np.ndarray, steps: np.ndarray,
-                inside: np.ndarray, *, crop_photo: bool) -> tuple[float, float]:
+def rim_closure(
+    conic: tuple[float, float, float, float, float],
+    pts: np.ndarray,
+    steps: np.ndarray,
+    inside: np.ndarray,
+    *,
+    crop_photo: bool,
+) -> tuple[float, float]:
     """(closure, fraction of the rim inside the frame): the fraction of the rim's rays (inside the
     frame) with a silhouette step on the outline that continues on a neighbouring ray."""
     r = 0.5 * (conic[2] + conic[3])
@@ -387,8 +410,9 @@ class LuminanceSource:
         if img.ndim == 2:
             return np.ascontiguousarray(img, dtype=np.float32)
         img = img.astype(np.float32, copy=False)
-        return np.ascontiguousarray(img[..., 0] * np.float32(0.2126) + img[..., 1] * np.float32(0.7152)
-                                    + img[..., 2] * np.float32(0.0722))
+        return np.ascontiguousarray(
+            img[..., 0] * np.float32(0.2126) + img[..., 1] * np.float32(0.7152) + img[..., 2] * np.float32(0.0722)
+        )
 
     def resized(self, x0: int, y0: int, x1: int, y1: int, scale: float) -> np.ndarray:
         """The box area-averaged by ``scale`` (<= 1): for uint8 grey the averaging is of the display
@@ -403,8 +427,9 @@ class LuminanceSource:
         small = cv2.resize(np.ascontiguousarray(img, dtype=np.float32), size, interpolation=cv2.INTER_AREA)
         if small.ndim == 2:
             return small
-        return np.ascontiguousarray(small[..., 0] * np.float32(0.2126) + small[..., 1] * np.float32(0.7152)
-                                    + small[..., 2] * np.float32(0.0722))
+        return np.ascontiguousarray(
+            small[..., 0] * np.float32(0.2126) + small[..., 1] * np.float32(0.7152) + small[..., 2] * np.float32(0.0722)
+        )
 
 
 def _srgb8_luminance_lut() -> np.ndarray:
@@ -441,12 +466,23 @@ class Crop:
         return (x + 0.5) / s - 0.5 + self.x0, (y + 0.5) / s - 0.5 + self.y0, r / s
 
 
-def crop_around(source: LuminanceSource, x: float, y: float, r: float, *, radius_px: float, margin: float = 1.6,
-                log_floor_from: np.ndarray | None = None) -> Crop:
+def crop_around(
+    source: LuminanceSource,
+    x: float,
+    y: float,
+    r: float,
+    *,
+    radius_px: float,
+    margin: float = 1.6,
+    log_floor_from: np.ndarray | None = None,
+) -> Crop:
     """The photo around circle (x, y, r) (photo px), +- margin r, scaled so that r is ``radius_px``
     (never enlarged), as log luminance."""
     x0, y0 = max(0, int(math.floor(x - margin * r))), max(0, int(math.floor(y - margin * r)))
-    x1, y1 = min(source.width, int(math.ceil(x + margin * r)) + 1), min(source.height, int(math.ceil(y + margin * r)) + 1)
+    x1, y1 = (
+        min(source.width, int(math.ceil(x + margin * r)) + 1),
+        min(source.height, int(math.ceil(y + margin * r)) + 1),
+    )
     scale = min(1.0, radius_px / max(r, 1e-9))
     lum = source.resized(x0, y0, x1, y1, scale)
     sx = lum.shape[1] / max(x1 - x0, 1)
@@ -480,35 +516,59 @@ SQUEEZE_FLOOR = 0.1
 MINIFY_FLOOR = 0.5
 
 
-def judge(crop: Crop, x: float, y: float, r: float, *, photo_span: float, radius_photo_px: float,
-          crop_photo: bool, fixed: bool = False, quick: bool = False) -> Evidence:
+def judge(
+    crop: Crop,
+    x: float,
+    y: float,
+    r: float,
+    *,
+    photo_span: float,
+    radius_photo_px: float,
+    crop_photo: bool,
+    fixed: bool = False,
+    quick: bool = False,
+) -> Evidence:
     """Refit (x, y, r) (crop px) to its rim (``fixed``: as it is, a given circle) and weigh the evidence
     that it is a mirror ball's outline (module docstring). ``quick``: one start, two bands, closure
     and the reflected world only (a first look that chooses whom to judge in full)."""
     logl = crop.logl
     n_ang = int(np.clip(2 * math.pi * r / 2.0, 48 if quick else 64, 96 if quick else 192))
-    closure, inside_fraction, conic, pts = _outline(logl, x, y, r, n_ang, crop_photo=crop_photo, fixed=fixed,
-                                                    quick=quick)
+    closure, inside_fraction, conic, pts = _outline(
+        logl, x, y, r, n_ang, crop_photo=crop_photo, fixed=fixed, quick=quick
+    )
     x, y, r = conic[0], conic[1], 0.5 * (conic[2] + conic[3])  # the outline's centre and mean radius
     detail, detail_out, richness = _reflected_world(logl, x, y, r, photo_span, around=not quick)
     length = 1.0 - math.exp(-radius_photo_px / RIM_LENGTH_PX)
     world = min(1.0, detail / DETAIL_FULL) * min(1.0, richness / RICHNESS_FULL)
-    score = closure ** CLOSURE_POWER * length * (WORLD_FLOOR + (1.0 - WORLD_FLOOR) * world)
-    parts = {"closure": closure, "rim_length": length, "detail": detail, "richness": richness,
-             "rim_inside_frame": inside_fraction, "axis_ratio": conic[2] / conic[3]}
+    score = closure**CLOSURE_POWER * length * (WORLD_FLOOR + (1.0 - WORLD_FLOOR) * world)
+    parts = {
+        "closure": closure,
+        "rim_length": length,
+        "detail": detail,
+        "richness": richness,
+        "rim_inside_frame": inside_fraction,
+        "axis_ratio": conic[2] / conic[3],
+    }
     if not quick:
         background = _closure_around(logl, x, y, r, n_ang, crop_photo=crop_photo)
         compression = _compression(logl, x, y, r)
-        minify = MINIFY_NEUTRAL if not math.isfinite(detail_out) else \
-            float(np.clip(detail / max(detail_out, 1e-6) / MINIFY_FULL, 0.0, 1.0))
+        minify = (
+            MINIFY_NEUTRAL
+            if not math.isfinite(detail_out)
+            else float(np.clip(detail / max(detail_out, 1e-6) / MINIFY_FULL, 0.0, 1.0))
+        )
         squeeze = float(np.clip((compression - 0.5) / 0.3, 0.0, 1.0))
         # Gradient directions say something only where the disc has gradients: a washed-out or
         # flat disc is neither compressed nor not (the world factor judges its flatness).
         informative = min(1.0, detail / DETAIL_FULL)
-        score *= math.sqrt(1.0 - background) * (1.0 - informative * (1.0 - SQUEEZE_FLOOR) * (1.0 - squeeze)) \
+        score *= (
+            math.sqrt(1.0 - background)
+            * (1.0 - informative * (1.0 - SQUEEZE_FLOOR) * (1.0 - squeeze))
             * (MINIFY_FLOOR + (1.0 - MINIFY_FLOOR) * minify)
-        parts.update({"closure_around": background, "detail_out": detail_out, "minification": minify,
-                      "compression": compression})
+        )
+        parts.update(
+            {"closure_around": background, "detail_out": detail_out, "minification": minify, "compression": compression}
+        )
     return Evidence(x, y, r, float(score), parts, pts)
 
 
@@ -516,7 +576,7 @@ def _outline(logl, x, y, r, n_ang, *, crop_photo, fixed, quick):
     """(closure, rim inside the frame, conic, edge points) of the outline fitted from (x, y, r)."""
     # Proposal radii are RADIUS_STEP apart and a reflected edge inside the rim can hold a refit: start
     # from the proposal and a little outside and inside it.
-    starts = (r,) if fixed or quick else (r / START_SPREAD, r, START_SPREAD * r, START_SPREAD ** 2 * r)
+    starts = (r,) if fixed or quick else (r / START_SPREAD, r, START_SPREAD * r, START_SPREAD**2 * r)
     bands = (0.1, 0.04) if quick else (0.1, 0.05, 0.03, 0.02)
     fits = []
     for start_r in starts:
@@ -542,7 +602,9 @@ def _closure_around(logl, x, y, r, n_ang, *, crop_photo) -> float:
     background = 1.0
     for k in BACKGROUND_RINGS:
         pts, steps, inside = rim_edges(logl, x, y, k * r, 0.03, n_ang, steps_only=True)
-        background = min(background, rim_closure((x, y, k * r, k * r, 0.0), pts, steps, inside, crop_photo=crop_photo)[0])
+        background = min(
+            background, rim_closure((x, y, k * r, k * r, 0.0), pts, steps, inside, crop_photo=crop_photo)[0]
+        )
     return background
 
 
@@ -578,5 +640,5 @@ def _compression(logl, x, y, r) -> float:
     ring = _polar(logl, x, y, r, np.arange(n_c) * (2 * math.pi / n_c), rho_c).astype(np.float64)
     d_rad = np.diff(ring, axis=1) / ((rho_c[1] - rho_c[0]) * r)
     d_tan = (np.roll(ring, -1, axis=0) - ring)[:, :-1] / ((2 * math.pi / n_c) * rho_c[None, :-1] * r)
-    er, et = float(np.sum(d_rad ** 2)), float(np.sum(d_tan ** 2))
+    er, et = float(np.sum(d_rad**2)), float(np.sum(d_tan**2))
     return er / max(er + et, 1e-12)

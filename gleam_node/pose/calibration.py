@@ -43,8 +43,9 @@ def detect_board_points(gray: np.ndarray, board: BoardSpec, detector=None, *, mi
     return obj.reshape(-1, 3), corners.reshape(-1, 2).astype(np.float32)
 
 
-def calibrate_views(object_points: list[np.ndarray], image_points: list[np.ndarray], size: tuple[int, int], *,
-                    fix_k3: bool = True) -> tuple[Intrinsics, float]:
+def calibrate_views(
+    object_points: list[np.ndarray], image_points: list[np.ndarray], size: tuple[int, int], *, fix_k3: bool = True
+) -> tuple[Intrinsics, float]:
     """cv2.calibrateCamera over views; returns (Intrinsics, rms reprojection error in px)."""
     if len(object_points) < MIN_VIEWS:
         raise CalibrationError(f"only {len(object_points)} usable board views; need at least {MIN_VIEWS}")
@@ -58,9 +59,17 @@ def calibrate_views(object_points: list[np.ndarray], image_points: list[np.ndarr
     return Intrinsics(k, d.reshape(-1), size[0], size[1]), float(rms)
 
 
-def calibrate_from_source(source_spec: str, board: BoardSpec, *, max_views: int = 40, min_corners: int = 8,
-                          min_interval_s: float = 0.5, timeout_s: float = 120.0, max_frames: int = 5000,
-                          fix_k3: bool = True) -> tuple[Intrinsics, float]:
+def calibrate_from_source(
+    source_spec: str,
+    board: BoardSpec,
+    *,
+    max_views: int = 40,
+    min_corners: int = 8,
+    min_interval_s: float = 0.5,
+    timeout_s: float = 120.0,
+    max_frames: int = 5000,
+    fix_k3: bool = True,
+) -> tuple[Intrinsics, float]:
     """Calibrate from a camera source spec (webcam, video, images, folder, glob).
 
     Finite sources are read to the end and max_views views spread evenly over them are used; live
@@ -88,8 +97,10 @@ def calibrate_from_source(source_spec: str, board: BoardSpec, *, max_views: int 
             if size is None:
                 size = (gray.shape[1], gray.shape[0])
             elif (gray.shape[1], gray.shape[0]) != size:
-                raise CalibrationError(f"{source_spec}: frame {frame.index} is {gray.shape[1]}x{gray.shape[0]}, "
-                                       f"earlier frames {size[0]}x{size[1]}")
+                raise CalibrationError(
+                    f"{source_spec}: frame {frame.index} is {gray.shape[1]}x{gray.shape[0]}, "
+                    f"earlier frames {size[0]}x{size[1]}"
+                )
             if source.is_live and frame.capture_time_s - last_view_s < min_interval_s:
                 continue
             pts = detect_board_points(gray, board, detector, min_corners=min_corners)

@@ -41,8 +41,9 @@ class _Lens:
         return img.reshape(2) - self.offset
 
 
-def _edge_line(img: np.ndarray, a: np.ndarray, b: np.ndarray, outward: np.ndarray, half_px: float,
-               lens: _Lens | None = None):
+def _edge_line(
+    img: np.ndarray, a: np.ndarray, b: np.ndarray, outward: np.ndarray, half_px: float, lens: _Lens | None = None
+):
     """(point, unit direction) of the line fitted to edge a→b, or None when too few points agree."""
     length = float(np.linalg.norm(b - a))
     u = (b - a) / length
@@ -54,8 +55,13 @@ def _edge_line(img: np.ndarray, a: np.ndarray, b: np.ndarray, outward: np.ndarra
     t = np.linspace(margin, length - margin, n_pts)
     s = np.arange(-half_px, half_px + 1e-9, _STEP_PX)
     pts = a[None, None, :] + t[:, None, None] * u + s[None, :, None] * outward  # (T, S, 2)
-    prof = cv2.remap(img, pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32), cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_REPLICATE)  # (T, S)
+    prof = cv2.remap(
+        img,
+        pts[..., 0].astype(np.float32),
+        pts[..., 1].astype(np.float32),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REPLICATE,
+    )  # (T, S)
     ends = max(2, int(round(0.75 / _STEP_PX)))
     dark_each, light_each = prof[:, :ends].mean(axis=1), prof[:, -ends:].mean(axis=1)
     dark, light = float(np.median(dark_each)), float(np.median(light_each))
@@ -95,9 +101,15 @@ def _intersect(l1, l2) -> np.ndarray | None:
     return p1 + ts[0] * d1
 
 
-def refine_corners_by_edges(image: np.ndarray, corners: np.ndarray, cells: int, *,
-                            camera_matrix: np.ndarray | None = None, dist_coeffs: np.ndarray | None = None,
-                            offset_px=(0.0, 0.0)) -> np.ndarray:
+def refine_corners_by_edges(
+    image: np.ndarray,
+    corners: np.ndarray,
+    cells: int,
+    *,
+    camera_matrix: np.ndarray | None = None,
+    dist_coeffs: np.ndarray | None = None,
+    offset_px=(0.0, 0.0),
+) -> np.ndarray:
     """Corners (4, 2) float32 refined on a linear grey image (float or uint8).
 
     ``corners`` are the marker's outer corners in order around the square (ArUco's TL, TR, BR, BL);
@@ -115,8 +127,11 @@ def refine_corners_by_edges(image: np.ndarray, corners: np.ndarray, cells: int, 
     img = np.asarray(image, dtype=np.float32)
     lens = None
     if dist_coeffs is not None and np.size(dist_coeffs) and np.any(np.asarray(dist_coeffs) != 0):
-        lens = _Lens(np.asarray(camera_matrix, np.float64), np.asarray(dist_coeffs, np.float64),
-                     np.asarray(offset_px, np.float64))
+        lens = _Lens(
+            np.asarray(camera_matrix, np.float64),
+            np.asarray(dist_coeffs, np.float64),
+            np.asarray(offset_px, np.float64),
+        )
     centre = c.mean(axis=0)
     lines = []
     for k in range(4):

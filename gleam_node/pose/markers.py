@@ -19,8 +19,9 @@ class MarkerError(ValueError):
     """Bad marker parameters (one-line message)."""
 
 
-def marker_image(dictionary_name: str, marker_id: int, size_px: int, border_bits: int = 1,
-                 quiet_zone_px: int | None = None) -> np.ndarray:
+def marker_image(
+    dictionary_name: str, marker_id: int, size_px: int, border_bits: int = 1, quiet_zone_px: int | None = None
+) -> np.ndarray:
     """Grey uint8 (S, S) image: the marker (size_px wide, black border included) in a white margin.
 
     quiet_zone_px defaults to one bit cell; ArUco needs some white around the black border.
@@ -81,15 +82,25 @@ class MarkerPrint:
     def instructions(self, side_m: float | None = None) -> str:
         ratio = self.width_px / self.side_px
         if side_m is None:
-            return (f"{self.path}: the black square is {self.side_px} of {self.width_px} px; print it so the "
-                    f"square is your target's side_m, i.e. the whole image {ratio:.3f} x side_m wide")
-        return (f"{self.path}: {self.dpi:.1f} dpi; print at 100 % (no fit to page): the black square is "
-                f"{side_m * 100:g} cm, the whole image {side_m * ratio * 100:.2f} cm wide")
+            return (
+                f"{self.path}: the black square is {self.side_px} of {self.width_px} px; print it so the "
+                f"square is your target's side_m, i.e. the whole image {ratio:.3f} x side_m wide"
+            )
+        return (
+            f"{self.path}: {self.dpi:.1f} dpi; print at 100 % (no fit to page): the black square is "
+            f"{side_m * 100:g} cm, the whole image {side_m * ratio * 100:.2f} cm wide"
+        )
 
 
-def write_marker_png(path: str | os.PathLike, dictionary_name: str, marker_id: int, size_px: int = 800,
-                     border_bits: int = 1, quiet_zone_px: int | None = None,
-                     side_m: float | None = None) -> MarkerPrint:
+def write_marker_png(
+    path: str | os.PathLike,
+    dictionary_name: str,
+    marker_id: int,
+    size_px: int = 800,
+    border_bits: int = 1,
+    quiet_zone_px: int | None = None,
+    side_m: float | None = None,
+) -> MarkerPrint:
     """Write a printable marker PNG. With side_m (the target's black-square edge, metres) the PNG
     carries the DPI at which the black square prints exactly that wide; the white margin is not part
     of side_m either way."""

@@ -240,7 +240,9 @@ class _Fields:
         unknown = sorted(set(self.table) - self.used)
         if unknown:
             close = difflib.get_close_matches(unknown[0], sorted(self.used), n=1, cutoff=0.6)
-            raise self.fail(unknown[0], f"unknown field (did you mean {self.prefix}{close[0]}?)" if close else "unknown field")
+            raise self.fail(
+                unknown[0], f"unknown field (did you mean {self.prefix}{close[0]}?)" if close else "unknown field"
+            )
 
 
 def _table(f: _Fields, name: str) -> dict | None:
@@ -277,7 +279,10 @@ def _load_mesh(path: pathlib.Path, f: _Fields, field_name: str):
     try:
         loaded = trimesh.load(str(mesh_path), force="mesh", process=True)
     except Exception as exc:  # trimesh raises many types for bad files
-        raise f.fail(field_name, f"cannot load mesh {mesh_path.name}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
+        raise f.fail(
+            field_name,
+            f"cannot load mesh {mesh_path.name}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}",
+        ) from None
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
         raise f.fail(field_name, f"{mesh_path.name} contains no triangles")
     return loaded
@@ -330,7 +335,7 @@ def _parse_object(path: pathlib.Path, table: dict) -> SphereObject | MeshObject:
             raise f.fail("smooth_normals", f"expected true or false, got {smooth!r}")
         f.check_unknown()
         return MeshObject(mesh=mesh, occluder=occluder, smooth_normals=smooth, source=str(path))
-    raise f.fail("type", f"expected \"sphere\" or \"mesh\", got {kind!r}")
+    raise f.fail("type", f'expected "sphere" or "mesh", got {kind!r}')
 
 
 def load_target(path: str | os.PathLike) -> Target:
@@ -386,7 +391,7 @@ def load_target(path: str | os.PathLike) -> Target:
         static_pose = (rvec, tvec)
     obj_table = _table(top, "object")
     if obj_table is None:
-        raise top.fail("object", "missing ([object] with type = \"sphere\" or \"mesh\")")
+        raise top.fail("object", 'missing ([object] with type = "sphere" or "mesh")')
     obj = _parse_object(path, obj_table)
     top.check_unknown()
     if static_pose is not None:

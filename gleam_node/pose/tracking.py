@@ -121,18 +121,35 @@ def _linear_gray_crop(image, gray: np.ndarray, srgb: bool, roi: tuple[int, int, 
     return _SRGB8_TO_LINEAR_F[crop] if srgb else crop.astype(np.float32)
 
 
-def _refine_on_edges(image, gray: np.ndarray, srgb: bool, corners: np.ndarray, spec: MarkerSpec,
-                     intr: Intrinsics) -> np.ndarray:
+def _refine_on_edges(
+    image, gray: np.ndarray, srgb: bool, corners: np.ndarray, spec: MarkerSpec, intr: Intrinsics
+) -> np.ndarray:
     """Corners moved to the intersections of the marker's fitted outer edges (module docstring)."""
     lo, hi = corners.min(axis=0), corners.max(axis=0)
     pad = 0.2 * float((hi - lo).max()) + 12  # the edge profiles reach a cell beyond the square
     h, w = gray.shape[:2]
-    roi = (int(max(lo[0] - pad, 0)), int(max(lo[1] - pad, 0)), int(min(hi[0] + pad + 1, w)), int(min(hi[1] + pad + 1, h)))
+    roi = (
+        int(max(lo[0] - pad, 0)),
+        int(max(lo[1] - pad, 0)),
+        int(min(hi[0] + pad + 1, w)),
+        int(min(hi[1] + pad + 1, h)),
+    )
     crop = _linear_gray_crop(image, gray, srgb, roi)
     offset = np.array(roi[:2], np.float32)
     cells = int(aruco_dictionary(spec.dictionary).markerSize) + 2  # bits plus the 1-bit black border
-    return refine_corners_by_edges(crop, corners - offset, cells, camera_matrix=intr.camera_matrix,
-                                   dist_coeffs=intr.dist_coeffs, offset_px=offset) + offset
+    return (
+        refine_corners_by_edges(
+            crop,
+            corners - offset,
+            cells,
+            camera_matrix=intr.camera_matrix,
+            dist_coeffs=intr.dist_coeffs,
+            offset_px=offset,
+        )
+        + offset
+    )
+
+
 _DETECTORS: dict = {}
 _DETECTORS_LOCK = threading.Lock()
 
@@ -146,8 +163,14 @@ def _aruco_detector(dictionary: str) -> cv2.aruco.ArucoDetector:
         return det
 
 
-def _detect_marker(gray: np.ndarray, spec: MarkerSpec, roi: tuple[int, int, int, int] | None,
-                   detect_max_width_px: int, scale: float = 1.0, srgb: bool = False) -> np.ndarray | None:
+def _detect_marker(
+    gray: np.ndarray,
+    spec: MarkerSpec,
+    roi: tuple[int, int, int, int] | None,
+    detect_max_width_px: int,
+    scale: float = 1.0,
+    srgb: bool = False,
+) -> np.ndarray | None:
     """Corners (4, 2) float32 of marker spec.marker_id in full-frame pixels, or None.
 
     The region is searched at ``scale`` (or smaller, to fit detect_max_width_px); corners found at
@@ -199,21 +222,29 @@ def _solve_marker(corners: np.ndarray, spec: MarkerSpec, intr: Intrinsics, max_r
         return Pose.failed("too_small")
     obj = spec.object_points()
     try:
-        n, rvecs, tvecs, errs = cv2.solvePnPGeneric(obj, corners.reshape(-1, 1, 2), intr.camera_matrix, intr.dist_coeffs,
-                                                    flags=cv2.SOLVEPNP_IPPE_SQUARE)
+        n, rvecs, tvecs, errs = cv2.solvePnPGeneric(
+            obj, corners.reshape(-1, 1, 2), intr.camera_matrix, intr.dist_coeffs, flags=cv2.SOLVEPNP_IPPE_SQUARE
+        )
     except cv2.error:
         return Pose.failed("pnp_failed")
-    candidates = [(float(e), r.reshape(3), t.reshape(3)) for e, r, t in zip(np.asarray(errs).ravel(), rvecs[:n], tvecs[:n])
-                  if np.isfinite(e) and np.all(np.isfinite(r)) and np.all(np.isfinite(t))]
+    candidates = [
+        (float(e), r.reshape(3), t.reshape(3))
+        for e, r, t in zip(np.asarray(errs).ravel(), rvecs[:n], tvecs[:n])
+        if np.isfinite(e) and np.all(np.isfinite(r)) and np.all(np.isfinite(t))
+    ]
     if not candidates:
         # IPPE_SQUARE returns NaN for some exactly symmetric views; the general IPPE solver does not.
         try:
-            n, rvecs, tvecs, errs = cv2.solvePnPGeneric(obj, corners.reshape(-1, 1, 2), intr.camera_matrix,
-                                                        intr.dist_coeffs, flags=cv2.SOLVEPNP_IPPE)
+            n, rvecs, tvecs, errs = cv2.solvePnPGeneric(
+                obj, corners.reshape(-1, 1, 2), intr.camera_matrix, intr.dist_coeffs, flags=cv2.SOLVEPNP_IPPE
+            )
         except cv2.error:
             return Pose.failed("pnp_failed")
-        candidates = [(float(e), r.reshape(3), t.reshape(3)) for e, r, t in zip(np.asarray(errs).ravel(), rvecs[:n], tvecs[:n])
-                      if np.isfinite(e) and np.all(np.isfinite(r)) and np.all(np.isfinite(t))]
+        candidates = [
+            (float(e), r.reshape(3), t.reshape(3))
+            for e, r, t in zip(np.asarray(errs).ravel(), rvecs[:n], tvecs[:n])
+            if np.isfinite(e) and np.all(np.isfinite(r)) and np.all(np.isfinite(t))
+        ]
     if not candidates:
         return Pose.failed("pnp_failed")
     err, rvec, tvec = min(candidates, key=lambda c: c[0])
@@ -259,8 +290,14 @@ def _charuco_detector(board: BoardSpec) -> cv2.aruco.CharucoDetector:
 class PoseTracker:
     """Pose per frame for one target, searching near the last detection first (cheaper at 1080p)."""
 
-    def __init__(self, target: Target, intrinsics: Intrinsics, *, detect_max_width_px: int = DETECT_MAX_WIDTH_PX,
-                 max_reprojection_px: float = MAX_REPROJECTION_ERROR_PX) -> None:
+    def __init__(
+        self,
+        target: Target,
+        intrinsics: Intrinsics,
+        *,
+        detect_max_width_px: int = DETECT_MAX_WIDTH_PX,
+        max_reprojection_px: float = MAX_REPROJECTION_ERROR_PX,
+    ) -> None:
         self.target = target
         self.intrinsics = intrinsics
         self.detect_max_width_px = int(detect_max_width_px)
@@ -270,20 +307,33 @@ class PoseTracker:
     def estimate(self, image) -> Pose:
         t = self.target
         if t.static_pose is not None:
-            return Pose(np.asarray(t.static_pose[0], dtype=np.float64), np.asarray(t.static_pose[1], dtype=np.float64),
-                        True, "static", 0.0)
+            return Pose(
+                np.asarray(t.static_pose[0], dtype=np.float64),
+                np.asarray(t.static_pose[1], dtype=np.float64),
+                True,
+                "static",
+                0.0,
+            )
         gray, srgb = _gray_for_detection(image)
         intr = self.intrinsics.for_size(gray.shape[1], gray.shape[0])
         if t.board is not None:
-            return _solve_board(cv2.LUT(gray, _SRGB8_TO_LINEAR8) if srgb else gray, t.board, intr, self.max_reprojection_px)
+            return _solve_board(
+                cv2.LUT(gray, _SRGB8_TO_LINEAR8) if srgb else gray, t.board, intr, self.max_reprojection_px
+            )
         assert t.marker is not None
         corners = None
         if self._last_corners is not None:
             # Near the last marker, search at a size where it is ~TRACK_MARKER_SIDE_PX wide: enough
             # for the bits, and the full-resolution corner refinement keeps the accuracy.
             side = float(np.max(np.linalg.norm(self._last_corners - np.roll(self._last_corners, 1, axis=0), axis=1)))
-            corners = _detect_marker(gray, t.marker, self._roi(gray.shape), self.detect_max_width_px,
-                                     scale=TRACK_MARKER_SIDE_PX / max(side, 1.0), srgb=srgb)
+            corners = _detect_marker(
+                gray,
+                t.marker,
+                self._roi(gray.shape),
+                self.detect_max_width_px,
+                scale=TRACK_MARKER_SIDE_PX / max(side, 1.0),
+                srgb=srgb,
+            )
         if corners is None:
             corners = _detect_marker(gray, t.marker, None, self.detect_max_width_px, srgb=srgb)
         if corners is None:
@@ -304,8 +354,15 @@ class PoseTracker:
         return x0, y0, x1, y1
 
 
-def estimate_pose(image, target: Target, intrinsics: Intrinsics, *, detect_max_width_px: int = DETECT_MAX_WIDTH_PX,
-                  max_reprojection_px: float = MAX_REPROJECTION_ERROR_PX) -> Pose:
+def estimate_pose(
+    image,
+    target: Target,
+    intrinsics: Intrinsics,
+    *,
+    detect_max_width_px: int = DETECT_MAX_WIDTH_PX,
+    max_reprojection_px: float = MAX_REPROJECTION_ERROR_PX,
+) -> Pose:
     """Pose of ``target`` in one frame (a Frame, grey/RGB uint8, or linear float RGB image), no memory."""
-    return PoseTracker(target, intrinsics, detect_max_width_px=detect_max_width_px,
-                       max_reprojection_px=max_reprojection_px).estimate(image)
+    return PoseTracker(
+        target, intrinsics, detect_max_width_px=detect_max_width_px, max_reprojection_px=max_reprojection_px
+    ).estimate(image)

@@ -103,8 +103,19 @@ def _ray_tables(intr: Intrinsics, box, step, centre_cam):
         u0, v0 = 0.5 * (u_tab.min() + u_tab.max()), 0.5 * (v_tab.min() + v_tab.max())
     ray0_cross = np.cross(c, np.array([u0, v0, 1.0]))
     f32 = np.float32
-    return (gx0, gy0, nx, ny, u_tab.astype(f32), v_tab.astype(f32), (u_tab - u0).astype(f32), (v_tab - v0).astype(f32),
-            j_tab, float(pix_sr1), ray0_cross)
+    return (
+        gx0,
+        gy0,
+        nx,
+        ny,
+        u_tab.astype(f32),
+        v_tab.astype(f32),
+        (u_tab - u0).astype(f32),
+        (v_tab - v0).astype(f32),
+        j_tab,
+        float(pix_sr1),
+        ray0_cross,
+    )
 
 
 def _geometry_constants(rot, centre_cam, radius, ray0_cross, cos_limit, pix_sr) -> np.ndarray:
@@ -112,18 +123,26 @@ def _geometry_constants(rot, centre_cam, radius, ray0_cross, cos_limit, pix_sr) 
     c x p0 (3), the centre (3), r^2, 1 / r, the grazing limit cos, a grid pixel's solid angle on the
     axis, then the rotation row by row (9)."""
     c = np.asarray(centre_cam, np.float64)
-    return np.concatenate([np.asarray(ray0_cross, np.float64), c, [radius * radius, 1.0 / radius, cos_limit, pix_sr],
-                           np.asarray(rot, np.float64).ravel()]).astype(np.float32)
+    return np.concatenate(
+        [
+            np.asarray(ray0_cross, np.float64),
+            c,
+            [radius * radius, 1.0 / radius, cos_limit, pix_sr],
+            np.asarray(rot, np.float64).ravel(),
+        ]
+    ).astype(np.float32)
 
 
-def sphere_kernel_inputs(image, saturated, rot, centre_cam, radius, intr: Intrinsics, box, step, cos_limit,
-                         reflectance) -> tuple:
+def sphere_kernel_inputs(
+    image, saturated, rot, centre_cam, radius, intr: Intrinsics, box, step, cos_limit, reflectance
+) -> tuple:
     """The arguments of the whole-frame sphere kernels (``dense_kernels._sphere_dense_kernel`` up to
     its outputs; the fused photo -> map kernel takes the same): image, saturation mask, ray tables
     (``_ray_tables``), the geometry's constants (``_geometry_constants``), the centre and radius in
     float64, the grid and 1 / reflectance, typed and contiguous as the kernels want."""
-    gx0, gy0, nx, ny, u_tab, v_tab, du_tab, dv_tab, j_tab, pix_sr1, ray0_cross = _ray_tables(intr, box, step,
-                                                                                            centre_cam)
+    gx0, gy0, nx, ny, u_tab, v_tab, du_tab, dv_tab, j_tab, pix_sr1, ray0_cross = _ray_tables(
+        intr, box, step, centre_cam
+    )
     if j_tab is None:
         j_tab = np.zeros((0, 0), np.float32)
     consts = _geometry_constants(rot, centre_cam, radius, ray0_cross, cos_limit, pix_sr1 * step * step)
@@ -131,8 +150,24 @@ def sphere_kernel_inputs(image, saturated, rot, centre_cam, radius, intr: Intrin
     inv_refl = (1.0 / np.asarray(reflectance, dtype=np.float64)).astype(np.float32)
     img = image if image.dtype == np.float32 and image.flags.c_contiguous else np.ascontiguousarray(image, np.float32)
     c = np.ascontiguousarray
-    return (img, c(sat_mask), c(u_tab), c(v_tab), c(du_tab), c(dv_tab), c(j_tab), consts, c(centre_cam, np.float64),
-            float(radius), int(gx0), int(gy0), int(nx), int(ny), int(step), inv_refl)
+    return (
+        img,
+        c(sat_mask),
+        c(u_tab),
+        c(v_tab),
+        c(du_tab),
+        c(dv_tab),
+        c(j_tab),
+        consts,
+        c(centre_cam, np.float64),
+        float(radius),
+        int(gx0),
+        int(gy0),
+        int(nx),
+        int(ny),
+        int(step),
+        inv_refl,
+    )
 
 
 def rejected_counts(grazing: int, saturated: int) -> dict:
@@ -172,8 +207,9 @@ _HIT_PREFILTER_MARGIN = 1e-4
 _BLOCK_PIXELS = 32768
 
 
-def sphere_dense_reference(image, saturated, rot, centre_cam, radius, intr: Intrinsics, box, step, cos_limit,
-                           reflectance):
+def sphere_dense_reference(
+    image, saturated, rot, centre_cam, radius, intr: Intrinsics, box, step, cos_limit, reflectance
+):
     """The numpy version of ``sphere_dense``: the same float32 operations in the same order, so the
     same values (the kernel runs without fastmath)."""
     gx0, gy0, nx, ny, u_g, v_g, du_g, dv_g, j_g, pix_sr1, ray0_cross = _ray_tables(intr, box, step, centre_cam)
@@ -190,8 +226,9 @@ def sphere_dense_reference(image, saturated, rot, centre_cam, radius, intr: Intr
         def rows_of(a):
             return a if a is None or a.shape[0] == 1 else a[r0:r1]  # noqa: B023 - called in this iteration only
 
-        out = _dense_block(rows_of(u_g), rows_of(v_g), rows_of(du_g), rows_of(dv_g), rows_of(j_g), c, cc,
-                           radius, consts, nx)
+        out = _dense_block(
+            rows_of(u_g), rows_of(v_g), rows_of(du_g), rows_of(dv_g), rows_of(j_g), c, cc, radius, consts, nx
+        )
         if out is None:
             continue
         ix, iy, d, solid, n_grazing = out
@@ -205,8 +242,13 @@ def sphere_dense_reference(image, saturated, rot, centre_cam, radius, intr: Intr
         parts.append((np.stack([xs, ys], axis=1).astype(np.int32), d, rad.astype(np.float32), solid))
     rejected = rejected_counts(grazing, sat)
     if not parts:
-        return (np.zeros((0, 2), np.int32), np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32),
-                np.zeros(0, np.float32), rejected)
+        return (
+            np.zeros((0, 2), np.int32),
+            np.zeros((0, 3), np.float32),
+            np.zeros((0, 3), np.float32),
+            np.zeros(0, np.float32),
+            rejected,
+        )
     pixels, d, rad, solid = (np.concatenate(p) for p in zip(*parts))
     return pixels, d, rad, solid, rejected
 

@@ -13,9 +13,26 @@ from gleam_node.sampling.llvm_ops import prefer_wide_vectors
 
 _F32_2D = nb.float32[:, ::1]
 _SIG = nb.types.UniTuple(nb.int64, 3)(
-    nb.float32[:, :, ::1], nb.boolean[:, ::1], _F32_2D, _F32_2D, _F32_2D, _F32_2D, _F32_2D, nb.float32[::1],
-    nb.float64[::1], nb.float64, nb.int64, nb.int64, nb.int64, nb.int64, nb.int64, nb.float32[::1],
-    nb.int32[:, ::1], nb.float32[:, ::1], nb.float32[:, ::1], nb.float32[::1],
+    nb.float32[:, :, ::1],
+    nb.boolean[:, ::1],
+    _F32_2D,
+    _F32_2D,
+    _F32_2D,
+    _F32_2D,
+    _F32_2D,
+    nb.float32[::1],
+    nb.float64[::1],
+    nb.float64,
+    nb.int64,
+    nb.int64,
+    nb.int64,
+    nb.int64,
+    nb.int64,
+    nb.float32[::1],
+    nb.int32[:, ::1],
+    nb.float32[:, ::1],
+    nb.float32[:, ::1],
+    nb.float32[::1],
 )
 
 
@@ -51,9 +68,13 @@ def _pixel_geometry(u, v, du, dv, w_pix, g):
     ez = rz - c2 * ((rx * wy - ry * wx) + rz * root)
     q = two * t * inv_r
     ci = max(cos_inc, np.float32(1e-12))
-    return (r00 * ex + r10 * ey + r20 * ez, r01 * ex + r11 * ey + r21 * ez, r02 * ex + r12 * ey + r22 * ez,  # R^T e
-            (pix_sr * w_pix) * inv * inv * inv * (one + q / ci) * (one + q * ci),
-            np.int8(hit) * (np.int8(1) + np.int8(good)))
+    return (
+        r00 * ex + r10 * ey + r20 * ez,
+        r01 * ex + r11 * ey + r21 * ez,
+        r02 * ex + r12 * ey + r22 * ez,  # R^T e
+        (pix_sr * w_pix) * inv * inv * inv * (one + q / ci) * (one + q * ci),
+        np.int8(hit) * (np.int8(1) + np.int8(good)),
+    )
 
 
 # The row loops, vectorised by LLVM (16 lanes of float32 with AVX-512, 8 with AVX2), write every
@@ -71,8 +92,9 @@ def _row_geometry_separable(u_row, du_row, v, dv, g, dx, dy, dz, sa, state):
 def _row_geometry_full(u_row, v_row, du_row, dv_row, j_row, g, dx, dy, dz, sa, state):
     prefer_wide_vectors()
     for ix in range(dx.shape[0]):
-        dx[ix], dy[ix], dz[ix], sa[ix], state[ix] = _pixel_geometry(u_row[ix], v_row[ix], du_row[ix], dv_row[ix],
-                                                                    j_row[ix], g)
+        dx[ix], dy[ix], dz[ix], sa[ix], state[ix] = _pixel_geometry(
+            u_row[ix], v_row[ix], du_row[ix], dv_row[ix], j_row[ix], g
+        )
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy")
@@ -110,13 +132,47 @@ def _kernel_setup(u_tab, v_tab, du_tab, dv_tab, j_tab, saturated, consts, centre
     # state themselves, and whether there is a saturation mask.
     nx = u_tab.shape[1]
     cx, cy, cz = centre[0], centre[1], centre[2]
-    g = (consts[0], consts[1], consts[2], consts[3], consts[4], consts[5], consts[6], consts[7], consts[8], consts[9],
-         consts[10], consts[11], consts[12], consts[13], consts[14], consts[15], consts[16], consts[17], consts[18])
+    g = (
+        consts[0],
+        consts[1],
+        consts[2],
+        consts[3],
+        consts[4],
+        consts[5],
+        consts[6],
+        consts[7],
+        consts[8],
+        consts[9],
+        consts[10],
+        consts[11],
+        consts[12],
+        consts[13],
+        consts[14],
+        consts[15],
+        consts[16],
+        consts[17],
+        consts[18],
+    )
     pad = nx + 24
     geo = np.empty(4 * pad, np.float32)
     state = np.empty(nx, np.int8)
-    rows = (u_tab, v_tab, du_tab, dv_tab, j_tab, u_tab.shape[0] == 1, np.ones(nx, np.float32), cx, cy, cz,
-            cx * cx + cy * cy + cz * cz - radius * radius, g, geo, pad, state)
+    rows = (
+        u_tab,
+        v_tab,
+        du_tab,
+        dv_tab,
+        j_tab,
+        u_tab.shape[0] == 1,
+        np.ones(nx, np.float32),
+        cx,
+        cy,
+        cz,
+        cx * cx + cy * cy + cz * cz - radius * radius,
+        g,
+        geo,
+        pad,
+        state,
+    )
     return rows, geo, pad, state, saturated.shape[0] > 0
 
 
@@ -129,26 +185,68 @@ def _row_pass(rows, iy):
     if sep:
         lo, hi = _row_span(u_tab[0], v_tab[iy, 0], cx, cy, cz, cc)
         m = hi - lo
-        _row_geometry_separable(u_tab[0, lo:hi], du_tab[0, lo:hi], v_tab[iy, 0], dv_tab[iy, 0], g, geo[:m],
-                                geo[pad:pad + m], geo[2 * pad:2 * pad + m], geo[3 * pad:3 * pad + m], state[:m])
+        _row_geometry_separable(
+            u_tab[0, lo:hi],
+            du_tab[0, lo:hi],
+            v_tab[iy, 0],
+            dv_tab[iy, 0],
+            g,
+            geo[:m],
+            geo[pad : pad + m],
+            geo[2 * pad : 2 * pad + m],
+            geo[3 * pad : 3 * pad + m],
+            state[:m],
+        )
         return lo, hi
     m = u_tab.shape[1]
-    _row_geometry_full(u_tab[iy], v_tab[iy], du_tab[iy], dv_tab[iy], j_tab[iy] if j_tab.shape[0] else ones, g,
-                       geo[:m], geo[pad:pad + m], geo[2 * pad:2 * pad + m], geo[3 * pad:3 * pad + m], state[:m])
+    _row_geometry_full(
+        u_tab[iy],
+        v_tab[iy],
+        du_tab[iy],
+        dv_tab[iy],
+        j_tab[iy] if j_tab.shape[0] else ones,
+        g,
+        geo[:m],
+        geo[pad : pad + m],
+        geo[2 * pad : 2 * pad + m],
+        geo[3 * pad : 3 * pad + m],
+        state[:m],
+    )
     return 0, m
 
 
 @nb.njit(_SIG, cache=True, nogil=True)
-def _sphere_dense_kernel(image, saturated, u_tab, v_tab, du_tab, dv_tab, j_tab, consts, centre, radius, x0, y0, nx,
-                         ny, step, inv_refl, pixels, directions, radiance, solid_angle):
+def _sphere_dense_kernel(
+    image,
+    saturated,
+    u_tab,
+    v_tab,
+    du_tab,
+    dv_tab,
+    j_tab,
+    consts,
+    centre,
+    radius,
+    x0,
+    y0,
+    nx,
+    ny,
+    step,
+    inv_refl,
+    pixels,
+    directions,
+    radiance,
+    solid_angle,
+):
     # u_tab/v_tab: normalised image coordinates, either separable ((1, nx) and (ny, 1), no
     # distortion) or full (ny, nx); du_tab/dv_tab (the same shapes): their offsets from a reference
     # ray p0 = (u0, v0, 1); consts: dense._geometry_constants (c x p0 among them). A pixel's solid
     # angle on the axis is in consts; with distortion each pixel's is that times j_tab (ny, nx), the
     # undistortion's Jacobian (empty: none). Per row: the geometry (vectorised, _row_pass), then
     # compaction of the usable pixels.
-    rows, geo, pad, state, has_sat = _kernel_setup(u_tab, v_tab, du_tab, dv_tab, j_tab, saturated, consts, centre,
-                                                   radius)
+    rows, geo, pad, state, has_sat = _kernel_setup(
+        u_tab, v_tab, du_tab, dv_tab, j_tab, saturated, consts, centre, radius
+    )
     n = 0
     grazing = 0
     sat = 0

@@ -45,12 +45,29 @@ from gleam_node.capture.camera import Frame
 from gleam_node.capture.intrinsics import Intrinsics
 from gleam_node.pose.target import MeshObject, SphereObject, Target
 from gleam_node.pose.tracking import Pose
-from gleam_node.sampling.samples import (REJECT_REASONS, Samples, empty_samples, order_centre_outward, reflect,
-                                       sphere_bbox)
+from gleam_node.sampling.samples import (
+    REJECT_REASONS,
+    Samples,
+    empty_samples,
+    order_centre_outward,
+    reflect,
+    sphere_bbox,
+)
 from gleam_node.sampling.sphere import sphere_centre_first, sphere_samples
 
-__all__ = ["ORDERS", "REJECT_REASONS", "FrameView", "Samples", "check_pitch_and_grazing", "frame_seed", "frame_view",
-           "reflect", "sample_frame", "select_list", "sphere_view"]
+__all__ = [
+    "ORDERS",
+    "REJECT_REASONS",
+    "FrameView",
+    "Samples",
+    "check_pitch_and_grazing",
+    "frame_seed",
+    "frame_view",
+    "reflect",
+    "sample_frame",
+    "select_list",
+    "sphere_view",
+]
 
 log = logging.getLogger(__name__)
 
@@ -92,8 +109,14 @@ def frame_view(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsics)
     rot = cv2.Rodrigues(np.asarray(pose.rvec, dtype=np.float64))[0]
     tvec = np.asarray(pose.tvec, dtype=np.float64).reshape(3)
     exposure = float(frame.exposure) if frame.exposure else 1.0
-    return FrameView(intrinsics.for_size(w, h), rot, tvec, -rot.T @ tvec, rot[2].copy(),  # R^T (0, 0, 1)
-                     np.asarray(target.reflectance, dtype=np.float64) * exposure)
+    return FrameView(
+        intrinsics.for_size(w, h),
+        rot,
+        tvec,
+        -rot.T @ tvec,
+        rot[2].copy(),  # R^T (0, 0, 1)
+        np.asarray(target.reflectance, dtype=np.float64) * exposure,
+    )
 
 
 def sphere_view(view: FrameView, obj: SphereObject):
@@ -102,10 +125,21 @@ def sphere_view(view: FrameView, obj: SphereObject):
     return centre_cam, sphere_bbox(centre_cam, obj.radius_m, view.intr)
 
 
-def sample_frame(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsics, *, skip_pixels: int = 0,
-                 max_samples: int | None = None, grazing_limit_deg: float = 80.0, order: str = "auto",
-                 seed: int | None = None, max_dense_samples: int | None = None, backend: str = "numba",
-                 keep_clipped: bool = False) -> Samples:
+def sample_frame(
+    frame: Frame,
+    pose: Pose,
+    target: Target,
+    intrinsics: Intrinsics,
+    *,
+    skip_pixels: int = 0,
+    max_samples: int | None = None,
+    grazing_limit_deg: float = 80.0,
+    order: str = "auto",
+    seed: int | None = None,
+    max_dense_samples: int | None = None,
+    backend: str = "numba",
+    keep_clipped: bool = False,
+) -> Samples:
     """Radiance samples of ``frame`` given the target's ``pose``.
 
     skip_pixels: k >= 0 uses every (k+1)-th pixel in x and y. max_samples: keep the first N in
@@ -135,8 +169,14 @@ def sample_frame(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsic
     if not pose.ok:
         return empty_samples(capture, np.zeros(3), np.array([0.0, 0.0, 1.0]), {"no_pose": 1})
     view = frame_view(frame, pose, target, intrinsics)
-    intr, rot, tvec, viewpoint, view_direction, scale = (view.intr, view.rot, view.tvec, view.viewpoint,
-                                                          view.view_direction, view.scale)
+    intr, rot, tvec, viewpoint, view_direction, scale = (
+        view.intr,
+        view.rot,
+        view.tvec,
+        view.viewpoint,
+        view.view_direction,
+        view.scale,
+    )
     obj = target.obj
     to_camera = viewpoint - np.asarray(obj.bounding_centre_m, dtype=np.float64)
     to_camera /= max(np.linalg.norm(to_camera), 1e-12)
@@ -152,21 +192,48 @@ def sample_frame(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsic
         step = _dense_step(box, step, max_dense_samples, math.pi / 4.0)
         result = None
         if max_samples is not None and order == "centre":
-            result = sphere_centre_first(frame, rot, centre_cam, obj.radius_m, intr, box, step, cos_limit,
-                                          to_camera, max_samples, scale, backend)
+            result = sphere_centre_first(
+                frame, rot, centre_cam, obj.radius_m, intr, box, step, cos_limit, to_camera, max_samples, scale, backend
+            )
         if result is None:
-            result = sphere_samples(frame, rot, centre_cam, obj.radius_m, intr, box, step, cos_limit, to_camera,
-                                    max_samples, scale, "centre" if order == "centre" else "image", backend)
+            result = sphere_samples(
+                frame,
+                rot,
+                centre_cam,
+                obj.radius_m,
+                intr,
+                box,
+                step,
+                cos_limit,
+                to_camera,
+                max_samples,
+                scale,
+                "centre" if order == "centre" else "image",
+                backend,
+            )
         xs, ys, directions, rejected, _, radiance, solid = result
         clipped = None
         if keep_clipped and rejected.get("saturated") and frame.saturated is not None:
             # The same pass with the mask inverted gives exactly the saturated pixels (as samples).
             inverted = dataclasses.replace(frame, saturated=~frame.saturated)
-            c = sphere_samples(inverted, rot, centre_cam, obj.radius_m, intr, box, step, cos_limit, to_camera, None,
-                               scale, "image", backend)
+            c = sphere_samples(
+                inverted,
+                rot,
+                centre_cam,
+                obj.radius_m,
+                intr,
+                box,
+                step,
+                cos_limit,
+                to_camera,
+                None,
+                scale,
+                "image",
+                backend,
+            )
             xs, ys, directions, radiance, solid, clipped = _with_clipped(
-                (xs, ys, directions, radiance, solid), (c[0], c[1], c[2], c[5], c[6]), to_camera,
-                max_samples, order)
+                (xs, ys, directions, radiance, solid), (c[0], c[1], c[2], c[5], c[6]), to_camera, max_samples, order
+            )
     elif isinstance(obj, MeshObject):
         from gleam_node.sampling import mesh as meshcast  # numba and trimesh: only for mesh targets
 
@@ -177,9 +244,18 @@ def sample_frame(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsic
         step = _dense_step(box, step, max_dense_samples, 1.0)
         # keep_clipped: one cast over every pixel (ray casts are what costs), split by the mask after.
         split = keep_clipped and frame.saturated is not None
-        result = meshcast.cast_mesh(obj, rot, tvec, intr, step=step, cos_limit=cos_limit,
-                                    saturated=None if split else frame.saturated, to_camera=to_camera,
-                                    max_samples=max_samples if order == "centre" else None, box=box)
+        result = meshcast.cast_mesh(
+            obj,
+            rot,
+            tvec,
+            intr,
+            step=step,
+            cos_limit=cos_limit,
+            saturated=None if split else frame.saturated,
+            to_camera=to_camera,
+            max_samples=max_samples if order == "centre" else None,
+            box=box,
+        )
         if result.off_screen:
             return empty_samples(capture, viewpoint, view_direction, {"object_off_screen": 1})
         for key, value in result.rejected.items():
@@ -202,11 +278,30 @@ def sample_frame(frame: Frame, pose: Pose, target: Target, intrinsics: Intrinsic
     resample = None
     if step > 1:
         # Spheres search the centre first, so a list off the full grid stays cheap; meshes keep the cap.
-        resample = functools.partial(_resample, frame, pose, target, intrinsics, grazing_limit_deg,
-                                     None if isinstance(obj, SphereObject) else max_dense_samples, backend,
-                                     keep_clipped)
-    out = Samples(directions.astype(np.float32, copy=False), radiance, capture, viewpoint, view_direction, rejected,
-                  pixels, solid, step, resample, clipped=clipped)
+        resample = functools.partial(
+            _resample,
+            frame,
+            pose,
+            target,
+            intrinsics,
+            grazing_limit_deg,
+            None if isinstance(obj, SphereObject) else max_dense_samples,
+            backend,
+            keep_clipped,
+        )
+    out = Samples(
+        directions.astype(np.float32, copy=False),
+        radiance,
+        capture,
+        viewpoint,
+        view_direction,
+        rejected,
+        pixels,
+        solid,
+        step,
+        resample,
+        clipped=clipped,
+    )
     if order == "spread":
         from gleam_node.sampling.order import spread_order  # numba: only where lists are chosen
 
@@ -233,11 +328,31 @@ def _with_clipped(kept, clipped, to_camera, max_samples, order):
     return (*(None if a is None else a[idx] for a in parts), mask[idx])
 
 
-def _resample(frame, pose, target, intrinsics, grazing_limit_deg, max_dense_samples, backend, keep_clipped,
-              skip_pixels, max_samples):
-    return sample_frame(frame, pose, target, intrinsics, skip_pixels=skip_pixels, max_samples=max_samples,
-                        order="centre", grazing_limit_deg=grazing_limit_deg, max_dense_samples=max_dense_samples,
-                        backend=backend, keep_clipped=keep_clipped)
+def _resample(
+    frame,
+    pose,
+    target,
+    intrinsics,
+    grazing_limit_deg,
+    max_dense_samples,
+    backend,
+    keep_clipped,
+    skip_pixels,
+    max_samples,
+):
+    return sample_frame(
+        frame,
+        pose,
+        target,
+        intrinsics,
+        skip_pixels=skip_pixels,
+        max_samples=max_samples,
+        order="centre",
+        grazing_limit_deg=grazing_limit_deg,
+        max_dense_samples=max_dense_samples,
+        backend=backend,
+        keep_clipped=keep_clipped,
+    )
 
 
 # Requested pitch -> the pitch last logged for it, so thinning is logged once per change, not per frame.
@@ -257,11 +372,21 @@ def _dense_step(box: tuple[int, int, int, int], step: int, max_dense: int | None
         changed = _thinning_logged.get(step, step) != new
         _thinning_logged[step] = new
     if changed and new != step:
-        log.info("object shows ~%d pixels, more than max_dense_samples=%d: sampling every %d-th pixel "
-                 "(evenly) instead of every %d-th", int(area / (step * step)), max_dense, new, step)
+        log.info(
+            "object shows ~%d pixels, more than max_dense_samples=%d: sampling every %d-th pixel "
+            "(evenly) instead of every %d-th",
+            int(area / (step * step)),
+            max_dense,
+            new,
+            step,
+        )
     elif changed:
-        log.info("object shows ~%d pixels, within max_dense_samples=%d: sampling every %d-th pixel again",
-                 int(area / (step * step)), max_dense, step)
+        log.info(
+            "object shows ~%d pixels, within max_dense_samples=%d: sampling every %d-th pixel again",
+            int(area / (step * step)),
+            max_dense,
+            step,
+        )
     return new
 
 
@@ -273,8 +398,16 @@ BRIGHT_OF_MEDIAN = 4.0
 _LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)
 
 
-def select_list(dense: Samples, *, max_samples: int, order: str, skip_pixels: int, object_centre_m=(0.0, 0.0, 0.0),
-                seed: int = 0, bright_share: float = BRIGHT_SHARE) -> Samples:
+def select_list(
+    dense: Samples,
+    *,
+    max_samples: int,
+    order: str,
+    skip_pixels: int,
+    object_centre_m=(0.0, 0.0, 0.0),
+    seed: int = 0,
+    bright_share: float = BRIGHT_SHARE,
+) -> Samples:
     """The list to send, chosen from a frame's dense samples: the thesis's grid of pitch
     ``skip_pixels + 1`` in centre-out order, or the coverage-first spread over all of them — but
     for up to ``bright_share`` of ``max_samples`` (``brightest``), marked in ``Samples.bright``.
@@ -314,8 +447,13 @@ def select_list(dense: Samples, *, max_samples: int, order: str, skip_pixels: in
         sub = np.flatnonzero((px[:, 0] % step == 0) & (px[:, 1] % step == 0))
     to_camera = dense.viewpoint - np.asarray(object_centre_m, np.float64)
     to_camera = to_camera / max(float(np.linalg.norm(to_camera)), 1e-12)
-    keep = order_centre_outward(dense.directions[sub], np.asarray(to_camera, np.float64), dense.pixels[sub, 0],
-                                dense.pixels[sub, 1], max_samples)
+    keep = order_centre_outward(
+        dense.directions[sub],
+        np.asarray(to_camera, np.float64),
+        dense.pixels[sub, 0],
+        dense.pixels[sub, 1],
+        max_samples,
+    )
     idx = interleave(sub[keep], bright, max_samples)
     is_bright = np.isin(idx, bright)
     if solid is None:
@@ -323,8 +461,9 @@ def select_list(dense: Samples, *, max_samples: int, order: str, skip_pixels: in
     return dense.subset(idx, np.where(is_bright, 1.0, (step // dense.pitch) ** 2).astype(np.float32), is_bright)
 
 
-def spread_weights(solid_angle_sr: np.ndarray, bright: np.ndarray, pool_sr: float,
-                   bright_pool_sr: float | None = None) -> np.ndarray:
+def spread_weights(
+    solid_angle_sr: np.ndarray, bright: np.ndarray, pool_sr: float, bright_pool_sr: float | None = None
+) -> np.ndarray:
     """(N,) float32 weights: one factor for the samples that are not ``bright``, so that their solid
     angles times it add up to ``pool_sr`` (the solid angle they were chosen from), and one for the
     bright ones likewise to ``bright_pool_sr`` (None: 1, each stands for itself). Never below 1."""

@@ -81,8 +81,17 @@ def prepared(obj: MeshObject) -> _Prepared:
 
 
 @numba.njit(cache=True, nogil=True)
-def _raster_kernel(tri_px: np.ndarray, tri_invz: np.ndarray, x0: int, y0: int, gw: int, gh: int, step: int,
-                   ids: np.ndarray, zbuf: np.ndarray) -> None:  # pragma: no cover - compiled
+def _raster_kernel(
+    tri_px: np.ndarray,
+    tri_invz: np.ndarray,
+    x0: int,
+    y0: int,
+    gw: int,
+    gh: int,
+    step: int,
+    ids: np.ndarray,
+    zbuf: np.ndarray,
+) -> None:  # pragma: no cover - compiled
     """Z-buffer the projected triangles (F, 3, 2) onto the grid x = x0 + step*j, y = y0 + step*i.
 
     ids (gh, gw) int32 gets the nearest triangle (largest interpolated 1/z), zbuf (gh, gw) float64.
@@ -124,7 +133,9 @@ def _raster_kernel(tri_px: np.ndarray, tri_invz: np.ndarray, x0: int, y0: int, g
                     ids[i, j] = f
 
 
-def raster_triangle_ids(tri_px: np.ndarray, tri_invz: np.ndarray, box: tuple[int, int, int, int], step: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def raster_triangle_ids(
+    tri_px: np.ndarray, tri_invz: np.ndarray, box: tuple[int, int, int, int], step: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Nearest triangle id per grid pixel of a box: (xs (N,), ys (N,), ids (N,) int32, -1 = none).
 
     tri_px: (F, 3, 2) float64 projected vertices (pixels); tri_invz: (F, 3) float64 1/depth.
@@ -137,8 +148,17 @@ def raster_triangle_ids(tri_px: np.ndarray, tri_invz: np.ndarray, box: tuple[int
     ids = np.full((gh, gw), -1, np.int32)
     zbuf = np.zeros((gh, gw), np.float64)
     if gw and gh:
-        _raster_kernel(np.ascontiguousarray(tri_px, dtype=np.float64), np.ascontiguousarray(tri_invz, dtype=np.float64),
-                       gx0, gy0, gw, gh, step, ids, zbuf)
+        _raster_kernel(
+            np.ascontiguousarray(tri_px, dtype=np.float64),
+            np.ascontiguousarray(tri_invz, dtype=np.float64),
+            gx0,
+            gy0,
+            gw,
+            gh,
+            step,
+            ids,
+            zbuf,
+        )
     ys, xs = np.mgrid[0:gh, 0:gw]
     return (gx0 + step * xs).ravel().astype(np.int32), (gy0 + step * ys).ravel().astype(np.int32), ids.ravel()
 
@@ -200,16 +220,29 @@ def mesh_pixel_box(obj: MeshObject, rot: np.ndarray, tvec: np.ndarray, intr: Int
 
 def _project(v_cam: np.ndarray, intr: Intrinsics) -> np.ndarray:
     if intr.has_distortion:
-        pts, _ = cv2.projectPoints(v_cam.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), intr.camera_matrix, intr.dist_coeffs)
+        pts, _ = cv2.projectPoints(
+            v_cam.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), intr.camera_matrix, intr.dist_coeffs
+        )
         return pts.reshape(-1, 2)
     p = v_cam @ intr.camera_matrix.T
     return p[:, :2] / p[:, 2:]
 
 
-def cast_mesh(obj: MeshObject, rot: np.ndarray, tvec: np.ndarray, intr: Intrinsics, *, step: int, cos_limit: float,
-              saturated: np.ndarray | None, to_camera: np.ndarray, max_samples: int | None,
-              backend: str = "raster", box: tuple[int, int, int, int] | None = None,
-              mixed_edges: bool = True) -> MeshCastResult:
+def cast_mesh(
+    obj: MeshObject,
+    rot: np.ndarray,
+    tvec: np.ndarray,
+    intr: Intrinsics,
+    *,
+    step: int,
+    cos_limit: float,
+    saturated: np.ndarray | None,
+    to_camera: np.ndarray,
+    max_samples: int | None,
+    backend: str = "raster",
+    box: tuple[int, int, int, int] | None = None,
+    mixed_edges: bool = True,
+) -> MeshCastResult:
     """Samples of a mesh seen at pose (rot, tvec): pixels, reflected target-frame directions, solid
     angles, rejections.
 
@@ -223,8 +256,7 @@ def cast_mesh(obj: MeshObject, rot: np.ndarray, tvec: np.ndarray, intr: Intrinsi
     if backend not in BACKENDS:
         raise ValueError(f"mesh backend must be one of {BACKENDS}, not {backend!r}")
     prep = prepared(obj)
-    rejected = {"grazing": 0, "saturated": 0, "reflection_hits_object": 0, "camera_ray_blocked": 0,
-                "mixed_edge": 0}
+    rejected = {"grazing": 0, "saturated": 0, "reflection_hits_object": 0, "camera_ray_blocked": 0, "mixed_edge": 0}
     empty = MeshCastResult(np.zeros(0, np.int32), np.zeros(0, np.int32), np.zeros((0, 3), np.float32), rejected)
     if box is None:
         box = mesh_bbox(obj, rot, tvec, intr)
@@ -269,8 +301,9 @@ def cast_mesh(obj: MeshObject, rot: np.ndarray, tvec: np.ndarray, intr: Intrinsi
         return sel[~edge]
 
     def result(sel: np.ndarray) -> MeshCastResult:
-        solid = reflected_solid_angles(rays[sel], ids[sel], v_cam, prep.faces, fn_cam, vn_cam,
-                                       pixel_cell_area(intr, xs[sel], ys[sel], step))
+        solid = reflected_solid_angles(
+            rays[sel], ids[sel], v_cam, prep.faces, fn_cam, vn_cam, pixel_cell_area(intr, xs[sel], ys[sel], step)
+        )
         return MeshCastResult(xs[sel], ys[sel], directions[sel], rejected, solid_angle_sr=solid)
 
     if prep.convex:  # nothing can reflect the object, and there is no occluder
@@ -407,11 +440,18 @@ def reflected_solid_angles(rays, ids, v_cam, faces, fn_cam, vn_cam, cell_area) -
     n = rays.shape[0]
     out = np.empty(n, np.float64)
     if n:
-        _solid_angle_kernel(np.ascontiguousarray(rays, dtype=np.float64), np.ascontiguousarray(ids, dtype=np.int64),
-                            np.ascontiguousarray(v_cam, dtype=np.float64), np.ascontiguousarray(prep_faces(faces)),
-                            np.ascontiguousarray(fn_cam, dtype=np.float64),
-                            np.ascontiguousarray(vn_cam, dtype=np.float64), vn_cam.shape[0] > 0,
-                            np.ascontiguousarray(cell_area, dtype=np.float64), _UV_STEP, out)
+        _solid_angle_kernel(
+            np.ascontiguousarray(rays, dtype=np.float64),
+            np.ascontiguousarray(ids, dtype=np.int64),
+            np.ascontiguousarray(v_cam, dtype=np.float64),
+            np.ascontiguousarray(prep_faces(faces)),
+            np.ascontiguousarray(fn_cam, dtype=np.float64),
+            np.ascontiguousarray(vn_cam, dtype=np.float64),
+            vn_cam.shape[0] > 0,
+            np.ascontiguousarray(cell_area, dtype=np.float64),
+            _UV_STEP,
+            out,
+        )
     return out.astype(np.float32)
 
 
@@ -512,10 +552,19 @@ def shade_hits(rays, ids, v_cam, faces, fn_cam, vn_cam, cos_limit):
     hit = np.zeros((n, 3))
     good = np.zeros(n, np.bool_)
     if n:
-        _shade_kernel(np.ascontiguousarray(rays, dtype=np.float64), np.ascontiguousarray(ids, dtype=np.int64),
-                      np.ascontiguousarray(v_cam, dtype=np.float64), np.ascontiguousarray(prep_faces(faces)),
-                      np.ascontiguousarray(fn_cam, dtype=np.float64), np.ascontiguousarray(vn_cam, dtype=np.float64),
-                      vn_cam.shape[0] > 0, float(cos_limit), refl, hit, good)
+        _shade_kernel(
+            np.ascontiguousarray(rays, dtype=np.float64),
+            np.ascontiguousarray(ids, dtype=np.int64),
+            np.ascontiguousarray(v_cam, dtype=np.float64),
+            np.ascontiguousarray(prep_faces(faces)),
+            np.ascontiguousarray(fn_cam, dtype=np.float64),
+            np.ascontiguousarray(vn_cam, dtype=np.float64),
+            vn_cam.shape[0] > 0,
+            float(cos_limit),
+            refl,
+            hit,
+            good,
+        )
     return refl, hit, good
 
 

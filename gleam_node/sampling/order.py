@@ -25,8 +25,9 @@ MAX_LEVEL = 9  # 6 * 4^9 = 1.6 M cells of ~0.16 deg: finer than any cube map gle
 _WARP = 4.0 / math.pi
 
 
-@nb.njit(nb.types.void(nb.float32[:, ::1], nb.int64, nb.int64[::1], nb.int64[::1], nb.int64[::1]),
-         cache=True, nogil=True)
+@nb.njit(
+    nb.types.void(nb.float32[:, ::1], nb.int64, nb.int64[::1], nb.int64[::1], nb.int64[::1]), cache=True, nogil=True
+)
 def _finest_cells(d, levels, face, ci, cj):
     g = 1 << levels
     for p in range(d.shape[0]):
@@ -51,8 +52,11 @@ def _finest_cells(d, levels, face, ci, cj):
         ci[p] = min(max(int((t + 1.0) * 0.5 * g), 0), g - 1)
 
 
-@nb.njit(nb.types.void(nb.int64[::1], nb.int64[::1], nb.int64[::1], nb.float64[::1], nb.int64, nb.int64[::1]),
-         cache=True, nogil=True)
+@nb.njit(
+    nb.types.void(nb.int64[::1], nb.int64[::1], nb.int64[::1], nb.float64[::1], nb.int64, nb.int64[::1]),
+    cache=True,
+    nogil=True,
+)
 def _rank_kernel(face, ci, cj, key, levels, rank):
     n = face.shape[0]
     for p in range(n):
@@ -130,8 +134,9 @@ def spread_order_reference(directions: np.ndarray, max_samples: int | None, seed
     x, y, z = d[:, 0], d[:, 1], d[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         face = np.where(xm, np.where(x >= 0, 0, 1), np.where(ym, np.where(y >= 0, 2, 3), np.where(z >= 0, 4, 5)))
-        s = np.where(xm, np.where(face == 0, -z, z) / a[:, 0],
-                     np.where(ym, x / a[:, 1], np.where(face == 4, x, -x) / a[:, 2]))
+        s = np.where(
+            xm, np.where(face == 0, -z, z) / a[:, 0], np.where(ym, x / a[:, 1], np.where(face == 4, x, -x) / a[:, 2])
+        )
         t = np.where(xm, -y / a[:, 0], np.where(ym, np.where(face == 2, z, -z) / a[:, 1], -y / a[:, 2]))
     g = 1 << levels
     s = _WARP * np.arctan(np.clip(s, -1, 1))

@@ -31,6 +31,7 @@ _reported = False
 # The distribution is gleam-light (PyPI's "gleam" is another project); it is installed from a clone.
 EMBREE_HINT = 'python3 -m pip install ".[embree]" in the gleam clone (the distribution gleam-light)'
 
+
 def embree_available() -> bool:
     try:
         import embreex  # noqa: F401
@@ -56,8 +57,11 @@ def ray_caster(mesh, backend: str | None = None):
         raise RuntimeError(f"{ENV_VAR}=embree but embreex is not installed ({EMBREE_HINT})")
     if not _reported:
         _reported = True
-        log.info("embreex is not installed: mesh reflections are ray-cast with gleam's numba BVH "
-                 "(slower; on x86-64 and macOS: %s)", EMBREE_HINT)
+        log.info(
+            "embreex is not installed: mesh reflections are ray-cast with gleam's numba BVH "
+            "(slower; on x86-64 and macOS: %s)",
+            EMBREE_HINT,
+        )
     return BvhRayCaster(mesh.vertices, mesh.faces)
 
 
@@ -117,9 +121,22 @@ class BvhRayCaster:
         o = np.broadcast_to(np.asarray(origins, dtype=np.float64), d.shape)
         out = np.full(d.shape[0], -1, np.int64)
         if d.shape[0] and self.n_triangles:
-            _trace_kernel(np.ascontiguousarray(o), np.ascontiguousarray(d), self._v0, self._e1, self._e2,
-                          self._bmin, self._bmax, self._left, self._right, self._start, self._count,
-                          self._order, any_hit, out)
+            _trace_kernel(
+                np.ascontiguousarray(o),
+                np.ascontiguousarray(d),
+                self._v0,
+                self._e1,
+                self._e2,
+                self._bmin,
+                self._bmax,
+                self._left,
+                self._right,
+                self._start,
+                self._count,
+                self._order,
+                any_hit,
+                out,
+            )
         return out
 
     def intersects_first(self, ray_origins, ray_directions) -> np.ndarray:
@@ -132,8 +149,9 @@ class BvhRayCaster:
 
 
 @numba.njit(cache=True, nogil=True)
-def _trace_kernel(orig, dirs, v0, e1, e2, bmin, bmax, left, right, start, count, order, any_hit,
-                  out):  # pragma: no cover - compiled
+def _trace_kernel(
+    orig, dirs, v0, e1, e2, bmin, bmax, left, right, start, count, order, any_hit, out
+):  # pragma: no cover - compiled
     stack = np.empty(_STACK_DEPTH, np.int64)
     for r in range(orig.shape[0]):
         ox, oy, oz = orig[r, 0], orig[r, 1], orig[r, 2]

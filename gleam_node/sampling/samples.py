@@ -15,8 +15,15 @@ import numpy as np
 
 from gleam_node.capture.intrinsics import Intrinsics
 
-REJECT_REASONS = ("grazing", "saturated", "reflection_hits_object", "camera_ray_blocked", "mixed_edge", "no_pose",
-                  "object_off_screen")
+REJECT_REASONS = (
+    "grazing",
+    "saturated",
+    "reflection_hits_object",
+    "camera_ray_blocked",
+    "mixed_edge",
+    "no_pose",
+    "object_off_screen",
+)
 
 
 @dataclass(frozen=True, eq=False)
@@ -57,13 +64,24 @@ class Samples:
     def subset(self, idx: np.ndarray, weight: np.ndarray | None = None, bright: np.ndarray | None = None) -> Samples:
         """These samples at indices ``idx`` (in that order); the rejection counts stay the frame's.
         ``weight`` / ``bright`` (len(idx),): the subset's own, instead of the picked ones."""
+
         def pick(a):
             return None if a is None else a[idx]
 
-        return Samples(self.directions[idx], self.radiance[idx], self.capture_time_s, self.viewpoint,
-                       self.view_direction, self.rejected, pick(self.pixels), pick(self.solid_angle_sr), self.pitch,
-                       weight=pick(self.weight) if weight is None else weight,
-                       bright=pick(self.bright) if bright is None else bright, clipped=pick(self.clipped))
+        return Samples(
+            self.directions[idx],
+            self.radiance[idx],
+            self.capture_time_s,
+            self.viewpoint,
+            self.view_direction,
+            self.rejected,
+            pick(self.pixels),
+            pick(self.solid_angle_sr),
+            self.pitch,
+            weight=pick(self.weight) if weight is None else weight,
+            bright=pick(self.bright) if bright is None else bright,
+            clipped=pick(self.clipped),
+        )
 
     @property
     def clipped_count(self) -> int:
@@ -93,9 +111,15 @@ def reflect(directions: np.ndarray, normals: np.ndarray) -> np.ndarray:
 
 
 def empty_samples(capture_time_s: float, viewpoint, view_direction, rejected: dict) -> Samples:
-    return Samples(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32), capture_time_s,
-                   np.asarray(viewpoint, dtype=np.float64), np.asarray(view_direction, dtype=np.float64), rejected,
-                   np.zeros((0, 2), np.int32))
+    return Samples(
+        np.zeros((0, 3), np.float32),
+        np.zeros((0, 3), np.float32),
+        capture_time_s,
+        np.asarray(viewpoint, dtype=np.float64),
+        np.asarray(view_direction, dtype=np.float64),
+        rejected,
+        np.zeros((0, 2), np.int32),
+    )
 
 
 def footprint_grid(box: tuple[int, int, int, int], step: int) -> tuple[np.ndarray, np.ndarray]:
@@ -138,7 +162,9 @@ def sphere_bbox(centre_cam: np.ndarray, radius_m: float, intr: Intrinsics) -> tu
     rim[:, 1] = ch * ay + sh * (_RIM_COS * uy + _RIM_SIN * vy)
     rim[:, 2] = ch * az + sh * (_RIM_COS * uz + _RIM_SIN * vz)
     if intr.has_distortion:
-        pts, _ = cv2.projectPoints(rim.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), intr.camera_matrix, intr.dist_coeffs)
+        pts, _ = cv2.projectPoints(
+            rim.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), intr.camera_matrix, intr.dist_coeffs
+        )
         pts = pts.reshape(-1, 2)
     else:
         p = rim @ intr.camera_matrix.T
@@ -152,8 +178,9 @@ def sphere_bbox(centre_cam: np.ndarray, radius_m: float, intr: Intrinsics) -> tu
     return x0, y0, x1, y1
 
 
-def order_centre_outward(directions: np.ndarray, to_camera: np.ndarray, xs: np.ndarray, ys: np.ndarray,
-                         max_samples: int | None) -> np.ndarray:
+def order_centre_outward(
+    directions: np.ndarray, to_camera: np.ndarray, xs: np.ndarray, ys: np.ndarray, max_samples: int | None
+) -> np.ndarray:
     """Indices sorting samples by angle between direction and ``to_camera``, truncated to max_samples.
 
     Ties (mirror-symmetric pixels have bit-identical keys) break by pixel row, then column, so the
@@ -175,8 +202,13 @@ def _sort_key_row_col(key: np.ndarray, ys: np.ndarray, xs: np.ndarray) -> np.nda
     """np.lexsort((xs, ys, key)) of distinct pixels; a float32 key and pixels below 2^16 are sorted
     as one uint64 (the key's bits made monotonic, then row, then column): ~10x faster."""
     ys, xs = np.asarray(ys), np.asarray(xs)
-    if (key.dtype != np.float32 or not key.size or min(ys.min(), xs.min()) < 0
-            or max(ys.max(), xs.max()) >= 1 << 16 or not np.isfinite(key).all()):
+    if (
+        key.dtype != np.float32
+        or not key.size
+        or min(ys.min(), xs.min()) < 0
+        or max(ys.max(), xs.max()) >= 1 << 16
+        or not np.isfinite(key).all()
+    ):
         return np.lexsort((xs, ys, key))
     bits = (key + np.float32(0.0)).view(np.int32)  # + 0.0: -0.0 ties with 0.0, as in lexsort
     bits = bits ^ ((bits >> 31) & 0x7FFFFFFF)  # float order = signed integer order

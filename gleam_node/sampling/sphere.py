@@ -10,13 +10,28 @@ import numpy as np
 from gleam_node.sampling.dense import sphere_dense, sphere_dense_reference
 from gleam_node.sampling.samples import order_centre_outward, sphere_bbox
 
-def sphere_samples(frame, rot, centre_cam, radius, intr, box, step, cos_limit, to_camera, max_samples,
-                   reflectance=(1.0, 1.0, 1.0), order="centre", backend="numba"):
+
+def sphere_samples(
+    frame,
+    rot,
+    centre_cam,
+    radius,
+    intr,
+    box,
+    step,
+    cos_limit,
+    to_camera,
+    max_samples,
+    reflectance=(1.0, 1.0, 1.0),
+    order="centre",
+    backend="numba",
+):
     """(xs, ys, directions, rejected, deviation of the last kept sample in radians, radiance,
     solid angles) over a box, in ``order`` "centre" (thesis 4.2.2, cut to max_samples) or "image"."""
     dense = sphere_dense if backend == "numba" else sphere_dense_reference
     pixels, directions, radiance, solid, rejected = dense(
-        frame.image, frame.saturated, rot, centre_cam, radius, intr, box, step, cos_limit, reflectance)
+        frame.image, frame.saturated, rot, centre_cam, radius, intr, box, step, cos_limit, reflectance
+    )
     xs, ys = pixels[:, 0], pixels[:, 1]
     if order == "centre":
         idx = order_centre_outward(directions, to_camera, xs, ys, max_samples)
@@ -25,8 +40,20 @@ def sphere_samples(frame, rot, centre_cam, radius, intr, box, step, cos_limit, t
     return xs, ys, directions, rejected, last, radiance, solid
 
 
-def sphere_centre_first(frame, rot, centre_cam, radius, intr, box, step, cos_limit, to_camera, max_samples,
-                        reflectance=(1.0, 1.0, 1.0), backend="numba"):
+def sphere_centre_first(
+    frame,
+    rot,
+    centre_cam,
+    radius,
+    intr,
+    box,
+    step,
+    cos_limit,
+    to_camera,
+    max_samples,
+    reflectance=(1.0, 1.0, 1.0),
+    backend="numba",
+):
     """The same result as sphere_samples for a max_samples prefix, computed over a smaller box.
 
     With gamma the angle between a camera ray and the ray to the ball's centre, the incidence angle
@@ -49,8 +76,21 @@ def sphere_centre_first(frame, rot, centre_cam, radius, intr, box, step, cos_lim
     if small is None:
         return None
     small = (max(small[0], x0), max(small[1], y0), min(small[2], x1), min(small[3], y1))
-    result = sphere_samples(frame, rot, centre_cam, radius, intr, small, step, cos_limit, to_camera, max_samples,
-                            reflectance, "centre", backend)
+    result = sphere_samples(
+        frame,
+        rot,
+        centre_cam,
+        radius,
+        intr,
+        small,
+        step,
+        cos_limit,
+        to_camera,
+        max_samples,
+        reflectance,
+        "centre",
+        backend,
+    )
     xs, last = result[0], result[4]
     bound = 2.0 * math.asin(min(q, 1.0)) - gamma_r
     if len(xs) < max_samples or last > bound:

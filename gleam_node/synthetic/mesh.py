@@ -42,8 +42,18 @@ SELF_REFLECTION_RGB = np.array([0.03, 0.03, 0.03], np.float32)
 OCCLUDER_RGB = np.array([0.18, 0.18, 0.18], np.float32)
 
 
-def draw_mesh(image: np.ndarray, obj: MeshObject, reflectance: np.ndarray, environment, rot: np.ndarray,
-              tvec: np.ndarray, intrinsics: Intrinsics, time_s: float, *, pixel_area: bool = True) -> None:
+def draw_mesh(
+    image: np.ndarray,
+    obj: MeshObject,
+    reflectance: np.ndarray,
+    environment,
+    rot: np.ndarray,
+    tvec: np.ndarray,
+    intrinsics: Intrinsics,
+    time_s: float,
+    *,
+    pixel_area: bool = True,
+) -> None:
     """Draw the mesh into the linear image (H, W, 3) float32 seen from pose (rot, tvec), in place.
 
     Intrinsics without distortion (the synthetic camera is an ideal pinhole)."""
@@ -112,7 +122,9 @@ def draw_mesh(image: np.ndarray, obj: MeshObject, reflectance: np.ndarray, envir
     footprint = None
     if pixel_area:
         footprint = _footprint_deg(refl.reshape(h, w, 3))
-        footprint *= _light_in_reach(environment, time_s, refl, rgb, footprint.ravel(), refl_rgb).reshape(footprint.shape)
+        footprint *= _light_in_reach(environment, time_s, refl, rgb, footprint.ravel(), refl_rgb).reshape(
+            footprint.shape
+        )
     # A pixel's sub-rays are traced past the mirror only where the pixel or a neighbour sees the
     # object itself (self-reflected patches are wider than a pixel): that halves the rays.
     near_again = cv2.dilate(again.reshape(h, w).astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
@@ -122,14 +134,24 @@ def draw_mesh(image: np.ndarray, obj: MeshObject, reflectance: np.ndarray, envir
         iy = np.clip(np.floor(py + 0.5).astype(np.int64) - y0, 0, h - 1)
         return trace(px, py, near_again[iy, ix])[:2]
 
-    values, drawn = area_sampled(shade, x0, y0, x1, y1, edge_ratio=MESH_EDGE_RATIO if pixel_area else np.inf,
-                                 centre=(rgb, hit), footprint_deg=footprint, fine=MESH_FINE)
+    values, drawn = area_sampled(
+        shade,
+        x0,
+        y0,
+        x1,
+        y1,
+        edge_ratio=MESH_EDGE_RATIO if pixel_area else np.inf,
+        centre=(rgb, hit),
+        footprint_deg=footprint,
+        fine=MESH_FINE,
+    )
     region = image[y0:y1, x0:x1]
     region[drawn] = values[drawn]
 
 
-def _light_in_reach(environment, time_s: float, refl: np.ndarray, rgb: np.ndarray, footprint_deg: np.ndarray,
-                    reflectance: np.ndarray) -> np.ndarray:
+def _light_in_reach(
+    environment, time_s: float, refl: np.ndarray, rgb: np.ndarray, footprint_deg: np.ndarray, reflectance: np.ndarray
+) -> np.ndarray:
     """(M,) bool: pixels wider than WIDE_FOOTPRINT_DEG whose footprint may hold a light brighter than
     EDGE_RATIO x what their centre ray sees. Lights are the environment's texels (``_LIGHT_FACE``
     a face) above ``_LIGHT_OF_MEDIAN`` x its median luminance; a pixel reaches the texels within

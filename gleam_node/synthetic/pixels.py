@@ -39,9 +39,18 @@ MAX_FINE = 10  # ... with at most this many rays per axis
 Shade = Callable[[np.ndarray, np.ndarray, float], tuple[np.ndarray, np.ndarray]]
 
 
-def area_sampled(shade: Shade, x0: int, y0: int, x1: int, y1: int, edge_ratio: float | None = None, *,
-                 centre: tuple[np.ndarray, np.ndarray] | None = None, footprint_deg: np.ndarray | None = None,
-                 fine: int = FINE) -> tuple[np.ndarray, np.ndarray]:
+def area_sampled(
+    shade: Shade,
+    x0: int,
+    y0: int,
+    x1: int,
+    y1: int,
+    edge_ratio: float | None = None,
+    *,
+    centre: tuple[np.ndarray, np.ndarray] | None = None,
+    footprint_deg: np.ndarray | None = None,
+    fine: int = FINE,
+) -> tuple[np.ndarray, np.ndarray]:
     """(values (H, W, 3) float32, drawn (H, W) bool) over the pixel box [x0, x1) x [y0, y1).
 
     ``shade(px, py, area)`` gives (linear RGB (M, 3), hit (M,) bool) along the rays through continuous

@@ -142,20 +142,28 @@ class ProceduralEnvironment:
         d = np.asarray(directions, dtype=np.float32).reshape(-1, 3)
         x, y, z = d[:, 0], d[:, 1], d[:, 2]
         up = np.clip(z, 0.0, 1.0)[:, None]
-        sky = np.array([0.55, 0.62, 0.75], np.float32) + (np.array([0.10, 0.22, 0.60], np.float32) - np.array([0.55, 0.62, 0.75], np.float32)) * np.sqrt(up)
+        sky = np.array([0.55, 0.62, 0.75], np.float32) + (
+            np.array([0.10, 0.22, 0.60], np.float32) - np.array([0.55, 0.62, 0.75], np.float32)
+        ) * np.sqrt(up)
         floor = np.array([0.16, 0.15, 0.13], np.float32) * (0.7 + 0.3 * np.clip(-z, 0.0, 1.0))[:, None]
         col = np.where((z >= 0)[:, None], sky, floor)
         # Four walls around the horizon, colours blended smoothly by azimuth (cos^4 lobes).
-        wall_cols = np.array([[0.55, 0.12, 0.08], [0.10, 0.42, 0.12], [0.10, 0.16, 0.55], [0.55, 0.48, 0.10]], np.float32)
+        wall_cols = np.array(
+            [[0.55, 0.12, 0.08], [0.10, 0.42, 0.12], [0.10, 0.16, 0.55], [0.55, 0.48, 0.10]], np.float32
+        )
         c, s = np.array([1, 0, -1, 0], np.float32), np.array([0, 1, 0, -1], np.float32)
         hx = x[:, None] * c + y[:, None] * s  # cos of azimuth difference times horizontal length
         lobes = np.maximum(hx, 0.0) ** 4 + 1e-6
         wall = (lobes @ wall_cols) / lobes.sum(axis=1, keepdims=True)
         band = _smoothstep(0.40, 0.25, np.abs(z))[:, None]
         col = col + (wall - col) * band
-        col = col + self._disk(d, self.sun_direction, self.sun_radius_deg, 0.5) * (self.sun_radiance * np.array([1.0, 0.95, 0.85], np.float32))
+        col = col + self._disk(d, self.sun_direction, self.sun_radius_deg, 0.5) * (
+            self.sun_radiance * np.array([1.0, 0.95, 0.85], np.float32)
+        )
         if self.lamp_on(time_s):
-            col = col + self._disk(d, self.lamp_direction, self.lamp_radius_deg, 1.0) * (self.lamp_radiance * np.array([1.0, 0.7, 0.4], np.float32))
+            col = col + self._disk(d, self.lamp_direction, self.lamp_radius_deg, 1.0) * (
+                self.lamp_radiance * np.array([1.0, 0.7, 0.4], np.float32)
+            )
         return col.astype(np.float32, copy=False)
 
     @staticmethod
@@ -229,18 +237,29 @@ def look_at_pose(camera_position_m: np.ndarray, look_at_m: np.ndarray = LOOK_AT_
     return rvec.reshape(3), -rot @ pos
 
 
-def orbit_position(azimuth_deg: float, elevation_deg: float, distance_m: float, look_at_m: np.ndarray = LOOK_AT_M) -> np.ndarray:
+def orbit_position(
+    azimuth_deg: float, elevation_deg: float, distance_m: float, look_at_m: np.ndarray = LOOK_AT_M
+) -> np.ndarray:
     return np.asarray(look_at_m, dtype=np.float64) + distance_m * _unit_from_az_el(azimuth_deg, elevation_deg)
 
 
 class SyntheticScene:
     """The chrome-ball rig in an environment; renders linear radiance images and gives ground truth."""
 
-    def __init__(self, environment: ProceduralEnvironment | CubemapEnvironment | None = None, *,
-                 marker_side_m: float = SYNTHETIC_MARKER_SIDE_M,
-                 sphere_centre_m=SYNTHETIC_SPHERE_CENTRE_M, sphere_radius_m: float = SYNTHETIC_SPHERE_RADIUS_M,
-                 reflectance=SYNTHETIC_REFLECTANCE, dictionary: str = "DICT_4X4_50", marker_id: int = 0,
-                 target: Target | None = None, pixel_area: bool = True, marker: bool = True) -> None:
+    def __init__(
+        self,
+        environment: ProceduralEnvironment | CubemapEnvironment | None = None,
+        *,
+        marker_side_m: float = SYNTHETIC_MARKER_SIDE_M,
+        sphere_centre_m=SYNTHETIC_SPHERE_CENTRE_M,
+        sphere_radius_m: float = SYNTHETIC_SPHERE_RADIUS_M,
+        reflectance=SYNTHETIC_REFLECTANCE,
+        dictionary: str = "DICT_4X4_50",
+        marker_id: int = 0,
+        target: Target | None = None,
+        pixel_area: bool = True,
+        marker: bool = True,
+    ) -> None:
         self.environment = environment if environment is not None else ProceduralEnvironment()
         self.marker = bool(marker)  # False: blank paper, so a camera finds no marker (its pose fails)
         self.mesh_object: MeshObject | None = None
@@ -248,9 +267,15 @@ class SyntheticScene:
         self.pixel_area = bool(pixel_area)  # False: one ray per object pixel (exact values at pixel centres)
         if target is not None:  # the target file's marker and object replace the built-in rig
             if target.marker is None:
-                raise ValueError(f"target {target.target_id!r}: the synthetic scene draws marker targets only "
-                                 "(not [board] or [static_pose])")
-            dictionary, marker_id, marker_side_m = target.marker.dictionary, target.marker.marker_id, target.marker.side_m
+                raise ValueError(
+                    f"target {target.target_id!r}: the synthetic scene draws marker targets only "
+                    "(not [board] or [static_pose])"
+                )
+            dictionary, marker_id, marker_side_m = (
+                target.marker.dictionary,
+                target.marker.marker_id,
+                target.marker.side_m,
+            )
             reflectance = target.reflectance
             if isinstance(target.obj, MeshObject):
                 self.mesh_object = target.obj
@@ -271,8 +296,9 @@ class SyntheticScene:
         """Environment radiance (N, 3) float32 along unit target-frame directions (N, 3)."""
         return self.environment.radiance(np.asarray(directions, dtype=np.float32).reshape(-1, 3), time_s)
 
-    def ground_truth_range(self, directions: np.ndarray, half_angle_deg: float, time_s: float = 0.0,
-                           ring_points: int = 12) -> tuple[np.ndarray, np.ndarray]:
+    def ground_truth_range(
+        self, directions: np.ndarray, half_angle_deg: float, time_s: float = 0.0, ring_points: int = 12
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Per-direction (min, max) (N, 3) float32 of the environment over a cone around each direction.
 
         Scores samples whose directions carry a known angular uncertainty (pose error): the centre plus
@@ -314,7 +340,9 @@ class SyntheticScene:
                 self._full_cache[key] = faces
         return faces
 
-    def ground_truth_cubemap(self, face_size: int, time_s: float = 0.0, *, supersample: int | None = None) -> np.ndarray:
+    def ground_truth_cubemap(
+        self, face_size: int, time_s: float = 0.0, *, supersample: int | None = None
+    ) -> np.ndarray:
         """Faces (6, R, R, 3) float32 of the environment: each texel the solid-angle average of the
         full-resolution environment over it (``environment_faces``; every texel keeps the integral
         of radiance x solid angle it covers, a small sun included). ``supersample=k``: instead the
@@ -322,8 +350,9 @@ class SyntheticScene:
         if supersample is not None:
             n = face_size * supersample
             dirs = cubemap.face_texel_directions(n).reshape(-1, 3)
-            values = self.ground_truth_radiance(dirs, time_s).reshape(6, face_size, supersample, face_size,
-                                                                       supersample, 3)
+            values = self.ground_truth_radiance(dirs, time_s).reshape(
+                6, face_size, supersample, face_size, supersample, 3
+            )
             return values.mean(axis=(2, 4)).astype(np.float32)
         full = self.environment_faces(time_s)
         if face_size <= full.shape[1]:
@@ -344,7 +373,9 @@ class SyntheticScene:
             ink[margin : margin + marker_px, margin : margin + marker_px] = (marker < 128).astype(np.float32)
         return (_PAPER_RGB + ink[..., None] * (_INK_RGB - _PAPER_RGB)).astype(np.float32)
 
-    def render(self, camera_pose: tuple[np.ndarray, np.ndarray], intrinsics: Intrinsics, time_s: float = 0.0) -> np.ndarray:
+    def render(
+        self, camera_pose: tuple[np.ndarray, np.ndarray], intrinsics: Intrinsics, time_s: float = 0.0
+    ) -> np.ndarray:
         """Linear radiance image (H, W, 3) float32 seen by a camera at pose (rvec, tvec).
 
         Intrinsics must have no distortion (the synthetic camera is an ideal pinhole).
@@ -363,8 +394,17 @@ class SyntheticScene:
         if self.mesh_object is not None:
             from gleam_node.synthetic.mesh import draw_mesh
 
-            draw_mesh(image, self.mesh_object, self.reflectance, self.environment, rot, tvec, intrinsics, time_s,
-                      pixel_area=self.pixel_area)
+            draw_mesh(
+                image,
+                self.mesh_object,
+                self.reflectance,
+                self.environment,
+                rot,
+                tvec,
+                intrinsics,
+                time_s,
+                pixel_area=self.pixel_area,
+            )
         else:
             self._draw_sphere(image, rot, tvec, intrinsics, time_s)
         return image
@@ -417,8 +457,14 @@ class SyntheticScene:
         # image pixel -> supersampled pixel of the bbox: X' = S (x - x0 + 0.5) - 0.5
         b = np.array([[ss, 0, ss * (0.5 - x0) - 0.5], [0, ss, ss * (0.5 - y0) - 0.5], [0, 0, 1]])
         m = b @ hom
-        big = cv2.warpPerspective(self._texture, m, (ss * (x1 - x0), ss * (y1 - y0)), flags=cv2.INTER_LINEAR,
-                                  borderMode=cv2.BORDER_CONSTANT, borderValue=tuple(float(c) for c in _TABLE_RGB))
+        big = cv2.warpPerspective(
+            self._texture,
+            m,
+            (ss * (x1 - x0), ss * (y1 - y0)),
+            flags=cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=tuple(float(c) for c in _TABLE_RGB),
+        )
         image[y0:y1, x0:x1] = big if ss == 1 else cv2.resize(big, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
 
     def sphere_footprint(self, rot, tvec, intrinsics: Intrinsics) -> tuple[int, int, int, int] | None:
@@ -435,13 +481,15 @@ class SyntheticScene:
 
         footprints = isinstance(self.environment, CubemapEnvironment) and self.pixel_area
         pixel_sr = 1.0 / (float(intrinsics.camera_matrix[0, 0]) * float(intrinsics.camera_matrix[1, 1]))
-        r2 = self.sphere_radius_m ** 2
+        r2 = self.sphere_radius_m**2
 
         def shade(px: np.ndarray, py: np.ndarray, area) -> tuple[np.ndarray, np.ndarray]:
             if px.size > _SHADE_CHUNK_RAYS:  # in chunks: a 1080p ball's rays took ~26 MB of scratch at once
                 area = np.broadcast_to(area, px.shape)
-                parts = [shade(px[i:i + _SHADE_CHUNK_RAYS], py[i:i + _SHADE_CHUNK_RAYS], area[i:i + _SHADE_CHUNK_RAYS])
-                         for i in range(0, px.size, _SHADE_CHUNK_RAYS)]
+                parts = [
+                    shade(px[i : i + _SHADE_CHUNK_RAYS], py[i : i + _SHADE_CHUNK_RAYS], area[i : i + _SHADE_CHUNK_RAYS])
+                    for i in range(0, px.size, _SHADE_CHUNK_RAYS)
+                ]
                 return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
             rays = np.stack([px, py, np.ones_like(px)], axis=-1) @ kinv.T
             rays /= np.linalg.norm(rays, axis=1, keepdims=True)
@@ -479,7 +527,9 @@ def sphere_bbox(centre_m, radius_m, rot, tvec, intrinsics: Intrinsics):
     if np.any(pts[:, 2] <= 1e-6):
         return None
     if intrinsics.has_distortion:
-        img, _ = cv2.projectPoints(pts.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), intrinsics.camera_matrix, intrinsics.dist_coeffs)
+        img, _ = cv2.projectPoints(
+            pts.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), intrinsics.camera_matrix, intrinsics.dist_coeffs
+        )
         img = img.reshape(-1, 2)
     else:
         p = pts @ intrinsics.camera_matrix.T
@@ -556,8 +606,8 @@ class SyntheticConfig:
     noise: float = 0.0  # standard deviation of additive sensor noise, linear units
     # The exposures set_exposure can reach (a camera's shortest and longest, on the exposure scale;
     # a webcam at f/2, 100 us .. 200 ms, is about 0.026 .. 51): asked for more, it clamps.
-    min_exposure: float = 2.0 ** -20
-    max_exposure: float = 2.0 ** 6
+    min_exposure: float = 2.0**-20
+    max_exposure: float = 2.0**6
     ldr: bool = False  # True: 8-bit sRGB output like a webcam (the sun clips); False: linear float HDR
     pixel_area: bool = True  # object pixels average over their area (as a sensor's); False: centre rays only
     marker: bool = True  # False: the paper shows no marker (a camera that cannot see its target's marker)
@@ -577,8 +627,14 @@ class SyntheticConfig:
         """Parse "k=v,k=v" (after "synthetic:"); ValueError naming the bad option."""
         kwargs: dict = {}
         types = {f.name: f.type for f in fields(cls)}
-        aliases = {"azimuth": "azimuth_deg", "elevation": "elevation_deg", "distance": "distance_m",
-                   "fov": "fov_deg", "jitter": "jitter_deg", "orbit": "orbit_deg_per_s"}
+        aliases = {
+            "azimuth": "azimuth_deg",
+            "elevation": "elevation_deg",
+            "distance": "distance_m",
+            "fov": "fov_deg",
+            "jitter": "jitter_deg",
+            "orbit": "orbit_deg_per_s",
+        }
         for part in filter(None, (p.strip() for p in text.split(","))):
             if "=" not in part and "exposures" in kwargs and _is_number(part):
                 kwargs["exposures"] += (_positive(part, "exposures"),)  # "exposures=a,b,c" continues
@@ -620,7 +676,9 @@ class SyntheticConfig:
         if not 1.0 <= cfg.fov_deg <= 150.0:
             raise ValueError(f"synthetic fov_deg={cfg.fov_deg} out of range (1..150)")
         if cfg.distance_m <= 0.2:
-            raise ValueError(f"synthetic distance_m={cfg.distance_m} too close (the ball is 0.2 m away from the orbit centre)")
+            raise ValueError(
+                f"synthetic distance_m={cfg.distance_m} too close (the ball is 0.2 m away from the orbit centre)"
+            )
         if not -10.0 <= cfg.elevation_deg <= 89.0:
             raise ValueError(f"synthetic elevation_deg={cfg.elevation_deg} out of range (-10..89)")
         if cfg.elevation_deg > 55.0:
@@ -628,8 +686,10 @@ class SyntheticConfig:
         if cfg.fps < 0 or cfg.exposure <= 0 or cfg.noise < 0 or cfg.jitter_deg < 0:
             raise ValueError("synthetic fps, noise, jitter_deg must be >= 0 and exposure > 0")
         if not 0 < cfg.min_exposure <= cfg.max_exposure:
-            raise ValueError(f"synthetic min_exposure={cfg.min_exposure:g} and max_exposure={cfg.max_exposure:g}: "
-                             "need 0 < min_exposure <= max_exposure")
+            raise ValueError(
+                f"synthetic min_exposure={cfg.min_exposure:g} and max_exposure={cfg.max_exposure:g}: "
+                "need 0 < min_exposure <= max_exposure"
+            )
         return cfg
 
 
@@ -641,7 +701,9 @@ class SyntheticCamera(CameraSource):
 
     is_live = True
 
-    def __init__(self, config: SyntheticConfig, *, size: tuple[int, int] | None = None, fps: float | None = None) -> None:
+    def __init__(
+        self, config: SyntheticConfig, *, size: tuple[int, int] | None = None, fps: float | None = None
+    ) -> None:
         if size is not None:
             config = replace(config, width=int(size[0]), height=int(size[1]))
         if fps is not None:
@@ -719,16 +781,28 @@ class SyntheticCamera(CameraSource):
             n = image.size
             start = int(self._noise_rng.integers(0, self._noise_bank.size - n))
             image += self._noise_bank[start : start + n].reshape(image.shape)
-        truth = {"rvec": rvec, "tvec": tvec, "time_s": float(time_s), "exposure": float(exposure),
-                 "camera_position_m": -cv2.Rodrigues(rvec)[0].T @ tvec}
+        truth = {
+            "rvec": rvec,
+            "tvec": tvec,
+            "time_s": float(time_s),
+            "exposure": float(exposure),
+            "camera_position_m": -cv2.Rodrigues(rvec)[0].T @ tvec,
+        }
         capture = self.epoch_s + time_s if capture_time_s is None else capture_time_s
         if cfg.ldr:
             rgb8 = linear_to_srgb8(image)
             del image, radiance  # before the linear frame is made from the 8-bit one (25 MB at 1080p)
             return frame_from_rgb8(rgb8, capture_time_s=capture, index=index, truth=truth, exposure=exposure)
         image = image.astype(np.float32, copy=False)
-        return Frame(image=np.maximum(image, 0.0, out=image), capture_time_s=capture, index=index,
-                     is_hdr=True, saturated=None, truth=truth, exposure=exposure)
+        return Frame(
+            image=np.maximum(image, 0.0, out=image),
+            capture_time_s=capture,
+            index=index,
+            is_hdr=True,
+            saturated=None,
+            truth=truth,
+            exposure=exposure,
+        )
 
     def exposure_for(self, index: int) -> float:
         """The exposure of frame ``index``: set_exposure's value, else the exposures cycle, else exposure."""

@@ -18,8 +18,9 @@ from gleam_node.mapping import cubemap, lighting
 _POINTS_PER_PIXEL_AXIS = 8
 
 
-def add_sun(image: np.ndarray, direction_y_up, *, diameter_deg: float = 0.5, energy_share: float = 0.5,
-            colour=(1.0, 0.95, 0.85)) -> tuple[np.ndarray, float]:
+def add_sun(
+    image: np.ndarray, direction_y_up, *, diameter_deg: float = 0.5, energy_share: float = 0.5, colour=(1.0, 0.95, 0.85)
+) -> tuple[np.ndarray, float]:
     """(image with the sun, the sun's radiance): ``image`` (H, 2H, 3) float32 y-up equirect; the disc
     centred on ``direction_y_up`` (3,), holding ``energy_share`` in (0, 1) of the luminance integral."""
     img = np.array(image, dtype=np.float64)

@@ -31,8 +31,12 @@ STAGES = ("capture", "pose", "sampling", "network", "receive", "composition")
 _TIME_BUCKETS_S = (0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 10.0)
 _INTERVAL_BUCKETS_S = (0.01, 0.025, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5, 0.75, 1.0, 2.0, 5.0)
 # LinkStats drop counters by the reason label they get.
-_LINK_DROPS = (("bandwidth", "dropped_for_bandwidth"), ("away", "dropped_while_away"), ("stale", "dropped_stale"),
-               ("receive_overflow", "dropped_received_overflow"))
+_LINK_DROPS = (
+    ("bandwidth", "dropped_for_bandwidth"),
+    ("away", "dropped_while_away"),
+    ("stale", "dropped_stale"),
+    ("receive_overflow", "dropped_received_overflow"),
+)
 
 
 class NodeMetrics:
@@ -42,16 +46,29 @@ class NodeMetrics:
         self.runtime = runtime
         self.collector = _NodeCollector(runtime)
         self.registry = metrics_registry([self.collector])
-        self._stage = Histogram("gleam_node_stage_duration_seconds", "Time of one pipeline stage in an update "
-                                "(receive and composition also in recompositions for peers' lists).",
-                                ["stage"], buckets=_TIME_BUCKETS_S, registry=self.registry)
+        self._stage = Histogram(
+            "gleam_node_stage_duration_seconds",
+            "Time of one pipeline stage in an update "
+            "(receive and composition also in recompositions for peers' lists).",
+            ["stage"],
+            buckets=_TIME_BUCKETS_S,
+            registry=self.registry,
+        )
         for stage in STAGES:
             self._stage.labels(stage)  # every series from the start, so rate() sees the first one
-        self._update = Histogram("gleam_node_update_duration_seconds", "Time of one whole own update "
-                                 "(capture to composed map).", buckets=_TIME_BUCKETS_S, registry=self.registry)
-        self._interval = Histogram("gleam_node_update_interval_seconds", "Time between the starts of two own "
-                                   "updates (the policy asks for gleam_node_update_interval_target_seconds).",
-                                   buckets=_INTERVAL_BUCKETS_S, registry=self.registry)
+        self._update = Histogram(
+            "gleam_node_update_duration_seconds",
+            "Time of one whole own update (capture to composed map).",
+            buckets=_TIME_BUCKETS_S,
+            registry=self.registry,
+        )
+        self._interval = Histogram(
+            "gleam_node_update_interval_seconds",
+            "Time between the starts of two own "
+            "updates (the policy asks for gleam_node_update_interval_target_seconds).",
+            buckets=_INTERVAL_BUCKETS_S,
+            registry=self.registry,
+        )
         self._last_own_start_s: float | None = None
 
     def on_map(self, record: Any) -> None:
@@ -91,23 +108,37 @@ class _NodeCollector:
         rt = self._runtime
         cfg = rt.config
         info = InfoMetricFamily("gleam_node", "The node: its id, target, policy and camera.")
-        info.add_metric([], {"node": cfg.node_id, "target": target_id,
-                             "policy": rt.policy.name, "camera": str(cfg.camera)})
+        info.add_metric(
+            [], {"node": cfg.node_id, "target": target_id, "policy": rt.policy.name, "camera": str(cfg.camera)}
+        )
         yield info
-        yield _gauge("gleam_node_update_interval_target_seconds", "The update interval the policy asks for.",
-                     rt.policy.update_interval_ms / 1e3)
-        updates = CounterMetricFamily("gleam_node_updates", "Maps composed: own updates, and recompositions "
-                                      "for peers' lists between them.", labels=["trigger"])
+        yield _gauge(
+            "gleam_node_update_interval_target_seconds",
+            "The update interval the policy asks for.",
+            rt.policy.update_interval_ms / 1e3,
+        )
+        updates = CounterMetricFamily(
+            "gleam_node_updates",
+            "Maps composed: own updates, and recompositions for peers' lists between them.",
+            labels=["trigger"],
+        )
         updates.add_metric(["own"], stats["updates"])
         updates.add_metric(["peer"], stats["peer_composes"])
         yield updates
         yield _counter("gleam_node_sampled_frames", "Frames that gave samples.", stats["frames_sampled"])
-        yield _counter("gleam_node_skipped_update_slots", "Update slots skipped because an update overran.",
-                       stats["skipped_update_slots"])
-        yield _by_reason("gleam_node_pose_failures", "Frames whose target pose failed, by reason.",
-                         stats["pose_failures"])
-        yield _by_reason("gleam_node_rejected_pixels", "Object pixels rejected as samples, by reason.",
-                         stats["samples"]["rejected_pixels"]["total"])
+        yield _counter(
+            "gleam_node_skipped_update_slots",
+            "Update slots skipped because an update overran.",
+            stats["skipped_update_slots"],
+        )
+        yield _by_reason(
+            "gleam_node_pose_failures", "Frames whose target pose failed, by reason.", stats["pose_failures"]
+        )
+        yield _by_reason(
+            "gleam_node_rejected_pixels",
+            "Object pixels rejected as samples, by reason.",
+            stats["samples"]["rejected_pixels"]["total"],
+        )
         samples = stats["samples"]
         yield _counter("gleam_node_sent_samples", "Samples sent in own lists.", samples["sent"])
         yield _counter("gleam_node_received_samples", "Samples received in peers' lists.", samples["received"])
@@ -119,13 +150,19 @@ class _NodeCollector:
         if result is not None:
             from gleam_node.viewer.stream import measured_fraction
 
-            yield _gauge("gleam_node_map_coverage_ratio", "Solid-angle fraction of the sphere that samples "
-                         "reached in the current map (the rest is filled).", measured_fraction(result.idw_mask))
+            yield _gauge(
+                "gleam_node_map_coverage_ratio",
+                "Solid-angle fraction of the sphere that samples reached in the current map (the rest is filled).",
+                measured_fraction(result.idw_mask),
+            )
         for end in ("newest", "oldest"):
             age_ms = cube[f"{end}_sample_age_ms"]
             if age_ms is not None:
-                yield _gauge(f"gleam_node_map_{end}_sample_age_seconds", f"Age of the map's {end} sample at "
-                             "the map's time.", age_ms / 1e3)
+                yield _gauge(
+                    f"gleam_node_map_{end}_sample_age_seconds",
+                    f"Age of the map's {end} sample at the map's time.",
+                    age_ms / 1e3,
+                )
 
         link = stats["link"]
         if not link.get("connected"):
@@ -133,23 +170,33 @@ class _NodeCollector:
         t = link["transport"]
         yield _gauge("gleam_node_host_joined", "1 while joined to the host, else 0.", 1 if link["joined"] else 0)
         yield _gauge("gleam_node_peers", "Other nodes joined on the target.", len(link["peers"]))
-        yield _counter("gleam_node_sent_bytes", "Bytes sent to the host (lists and control messages).",
-                       t["bytes_sent"] + t["control_bytes_sent"])
-        yield _counter("gleam_node_received_bytes", "Bytes of peers' lists received from the host.",
-                       t["bytes_received"])
+        yield _counter(
+            "gleam_node_sent_bytes",
+            "Bytes sent to the host (lists and control messages).",
+            t["bytes_sent"] + t["control_bytes_sent"],
+        )
+        yield _counter(
+            "gleam_node_received_bytes", "Bytes of peers' lists received from the host.", t["bytes_received"]
+        )
         yield _counter("gleam_node_sent_lists", "Own lists sent to the host.", t["lists_sent"])
         yield _counter("gleam_node_received_lists", "Peers' lists received.", t["lists_received"])
         yield _gauge("gleam_node_send_queue_lists", "Own lists waiting for the uplink.", link["send_queue_lists"])
-        drops = CounterMetricFamily("gleam_node_dropped_lists", "Own lists not sent (bandwidth: the uplink could "
-                                    "not keep up; away: no host; stale: older than their max age) and peers' "
-                                    "lists dropped from a full receive queue (receive_overflow), by reason.",
-                                    labels=["reason"])
+        drops = CounterMetricFamily(
+            "gleam_node_dropped_lists",
+            "Own lists not sent (bandwidth: the uplink could "
+            "not keep up; away: no host; stale: older than their max age) and peers' "
+            "lists dropped from a full receive queue (receive_overflow), by reason.",
+            labels=["reason"],
+        )
         for reason, field in _LINK_DROPS:
             drops.add_metric([reason], t[field])
         yield drops
-        yield _counter("gleam_node_host_dropped_lists", "Own lists the host dropped over this node's budget "
-                       "(from its heartbeats).", t["host_dropped_lists_from_us"])
+        yield _counter(
+            "gleam_node_host_dropped_lists",
+            "Own lists the host dropped over this node's budget (from its heartbeats).",
+            t["host_dropped_lists_from_us"],
+        )
         yield _counter("gleam_node_host_joins", "Joins to a host (the first and every re-join).", t["joins"])
-        yield _by_reason("gleam_node_rejected_messages", "Messages from the host dropped as garbage, by reason.",
-                         t["rejected"])
-
+        yield _by_reason(
+            "gleam_node_rejected_messages", "Messages from the host dropped as garbage, by reason.", t["rejected"]
+        )

@@ -184,8 +184,18 @@ class ViewerServer:
             "scene_time_s": record.scene_time_s,
             "trigger": record.trigger,
             # Synthetic cameras: the latest score against the truth (the page's error line), else None.
-            "quality": {k: q.get(k) for k in ("psnr_log_db", "dominant_light_error_deg", "sh9_irradiance_relative_error",
-                                              "sh9_band_power_max_error", "bright_energy_share_ratio")} if q else None,
+            "quality": {
+                k: q.get(k)
+                for k in (
+                    "psnr_log_db",
+                    "dominant_light_error_deg",
+                    "sh9_irradiance_relative_error",
+                    "sh9_band_power_max_error",
+                    "bright_energy_share_ratio",
+                )
+            }
+            if q
+            else None,
             "stats": {
                 "update": record.index,
                 "wall_time_s": round(time.time(), 3),
@@ -224,9 +234,14 @@ class ViewerServer:
 
     def _encode(self, p: _Pending, frame_name: str) -> tuple[MapFrame, str]:
         self._sequence += 1
-        frame = map_frame(p.result.faces, p.result.idw_mask, time_s=p.map_time_s, frame=frame_name,
-                          extra={"sequence": self._sequence, "sample_count": int(p.result.sample_count), **p.extra},
-                          clipped_mask=getattr(p.result, "clipped_mask", None))
+        frame = map_frame(
+            p.result.faces,
+            p.result.idw_mask,
+            time_s=p.map_time_s,
+            frame=frame_name,
+            extra={"sequence": self._sequence, "sample_count": int(p.result.sample_count), **p.extra},
+            clipped_mask=getattr(p.result, "clipped_mask", None),
+        )
         return frame, json.dumps(frame.header, allow_nan=False, separators=(",", ":"))
 
     # ------------------------------------------------------------------------------- handlers
@@ -236,10 +251,16 @@ class ViewerServer:
 
     def _hello(self) -> dict[str, Any]:
         rt = self.runtime
-        return {"type": "hello", "version": PROTOCOL_VERSION, "node_id": rt.config.node_id,
-                "policy": rt.policy.name, "update_interval_ms": rt.policy.update_interval_ms,
-                "face_size": rt.policy.face_size, "frame": rt.config.output_frame,
-                "started_unix_s": rt.stats()["started_unix_s"]}
+        return {
+            "type": "hello",
+            "version": PROTOCOL_VERSION,
+            "node_id": rt.config.node_id,
+            "policy": rt.policy.name,
+            "update_interval_ms": rt.policy.update_interval_ms,
+            "face_size": rt.policy.face_size,
+            "frame": rt.config.output_frame,
+            "started_unix_s": rt.stats()["started_unix_s"],
+        }
 
     async def _ws(self, request: web.Request) -> web.StreamResponse:
         ws = web.WebSocketResponse(heartbeat=WS_HEARTBEAT_S, max_msg_size=64 * 1024)
@@ -266,8 +287,13 @@ class ViewerServer:
         self._start_encoder()
         if self._encoder is not None and not self._encoder.done():
             await asyncio.shield(self._encoder)
-        doc = {"node_id": self.runtime.config.node_id, "map": None if self._latest is None else self._latest.header,
-               "clients": len(self._clients), "maps_encoded": self.maps_encoded, "stats": self.runtime.stats()}
+        doc = {
+            "node_id": self.runtime.config.node_id,
+            "map": None if self._latest is None else self._latest.header,
+            "clients": len(self._clients),
+            "maps_encoded": self.maps_encoded,
+            "stats": self.runtime.stats(),
+        }
         return web.json_response(doc, dumps=lambda o: json.dumps(o, default=str))
 
 

@@ -70,8 +70,15 @@ def measured_fraction(idw_mask: np.ndarray) -> float:
     return float((w * mask).sum() / w.sum())
 
 
-def map_frame(faces: np.ndarray, idw_mask: np.ndarray, *, time_s: float, frame: str = "target",
-              extra: dict[str, Any] | None = None, clipped_mask: np.ndarray | None = None) -> MapFrame:
+def map_frame(
+    faces: np.ndarray,
+    idw_mask: np.ndarray,
+    *,
+    time_s: float,
+    frame: str = "target",
+    extra: dict[str, Any] | None = None,
+    clipped_mask: np.ndarray | None = None,
+) -> MapFrame:
     """Header and payload of one map (blocking: SH9, main light and exposure of the faces; run it off
     the event loop). ``frame`` "target" or "y_up": faces are rotated like the node's output files.
     ``clipped_mask`` (6, R, R) bool: texels whose value is a lower bound (clipped samples)."""

@@ -75,7 +75,9 @@ class Proc:
         except subprocess.TimeoutExpired:
             self.popen.kill()
             self.popen.wait(timeout=10)
-            raise AssertionError(f"{self.name} did not exit within {timeout_s} s of signal {sig}\n{self.stderr_tail()}") from None
+            raise AssertionError(
+                f"{self.name} did not exit within {timeout_s} s of signal {sig}\n{self.stderr_tail()}"
+            ) from None
         assert rc == expect_rc, f"{self.name} exited {rc}, expected {expect_rc}\n{self.stderr_tail()}"
         return rc
 
@@ -133,8 +135,19 @@ class Procs:
         stats_path = self.dir / f"host-{self._n + 1}.stats.json"
         proc = self.spawn(
             "host",
-            ["-m", "gleam_host", "--bind", bind, "--ready-file", str(ready), "--stats-interval-s", "1",
-             "--stats-file", str(stats_path), *extra],
+            [
+                "-m",
+                "gleam_host",
+                "--bind",
+                bind,
+                "--ready-file",
+                str(ready),
+                "--stats-interval-s",
+                "1",
+                "--stats-file",
+                str(stats_path),
+                *extra,
+            ],
             prefix,
         )
         proc.stats_path = stats_path
@@ -170,4 +183,3 @@ def procs(tmp_path):
         yield p
     finally:
         p.cleanup()
-

@@ -52,14 +52,27 @@ def main(argv=None) -> int:
     deadline = time.monotonic() + args.duration_s
     while (now := time.monotonic()) < deadline:
         if now >= next_beat:
-            s.send_multipart(encode_message(Heartbeat(node_id=args.node_id, target_id=args.target, sent_time_ms=int(time.time() * 1000))))
+            s.send_multipart(
+                encode_message(
+                    Heartbeat(node_id=args.node_id, target_id=args.target, sent_time_ms=int(time.time() * 1000))
+                )
+            )
             next_beat = now + 0.5
         while s.poll(0):
             s.recv_multipart()  # what the host relays to us: read and forget
-        frames = encode_message(SampleList(
-            node_id=args.node_id, target_id=args.target, sequence=seq, capture_time_ms=int(time.time() * 1000),
-            max_age_ms=2000, viewpoint=(0.0, 0.0, 1.0), view_direction=(0.0, 0.0, -1.0),
-            count=MAX_SAMPLES_PER_LIST, block=block))
+        frames = encode_message(
+            SampleList(
+                node_id=args.node_id,
+                target_id=args.target,
+                sequence=seq,
+                capture_time_ms=int(time.time() * 1000),
+                max_age_ms=2000,
+                viewpoint=(0.0, 0.0, 1.0),
+                view_direction=(0.0, 0.0, -1.0),
+                count=MAX_SAMPLES_PER_LIST,
+                block=block,
+            )
+        )
         try:
             s.send_multipart(frames, zmq.NOBLOCK, copy=False)
         except zmq.Again:

@@ -68,7 +68,9 @@ class Recorder:
     def on_list(self, msg: SampleList, now_s: float) -> None:
         if msg.node_id == self.args.node_id:
             self.own_lists += 1
-        rec = self.received.setdefault(msg.node_id, {"count": 0, "first_seq": msg.sequence, "last_seq": msg.sequence, "bytes": 0})
+        rec = self.received.setdefault(
+            msg.node_id, {"count": 0, "first_seq": msg.sequence, "last_seq": msg.sequence, "bytes": 0}
+        )
         rec["count"] += 1
         rec["last_seq"] = msg.sequence
         rec["bytes"] += len(msg.block)
@@ -83,7 +85,9 @@ class Recorder:
         elif isinstance(msg, PeerJoined):
             self.events.append({"t": now_s, "type": "peer_joined", "node": msg.node_id, "epoch": msg.host_epoch})
         elif isinstance(msg, PeerLeft):
-            self.events.append({"t": now_s, "type": "peer_left", "node": msg.node_id, "reason": msg.reason, "epoch": msg.host_epoch})
+            self.events.append(
+                {"t": now_s, "type": "peer_left", "node": msg.node_id, "reason": msg.reason, "epoch": msg.host_epoch}
+            )
 
     def snapshot(self, final: bool = False) -> dict:
         link = self.link
@@ -176,7 +180,9 @@ async def amain(args) -> int:
         heartbeat_timeout_ms=args.heartbeat_timeout_ms,
         send_queue_max_lists=args.send_queue_max_lists,
         receive_queue_max_lists=1000,
-        curve=CurveClientKeys.from_files(args.curve_secret_key, args.curve_server_key) if args.curve_secret_key else None,
+        curve=CurveClientKeys.from_files(args.curve_secret_key, args.curve_server_key)
+        if args.curve_secret_key
+        else None,
     )
     rec = Recorder(args, link)
     run_task = asyncio.create_task(link.run())

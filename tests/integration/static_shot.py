@@ -9,7 +9,9 @@ import cv2
 import numpy as np
 
 
-def write_static_shot(folder: pathlib.Path, cam, target_id: str = "bench-ball") -> tuple[pathlib.Path, pathlib.Path, object]:
+def write_static_shot(
+    folder: pathlib.Path, cam, target_id: str = "bench-ball"
+) -> tuple[pathlib.Path, pathlib.Path, object]:
     """(shot.hdr, static.toml, the frame) of ``cam``'s (a SyntheticCamera, HDR) frame at t = 0."""
     frame = cam.frame_at(0.0)
     image = folder / "shot.hdr"
@@ -19,5 +21,6 @@ def write_static_shot(folder: pathlib.Path, cam, target_id: str = "bench-ball") 
     target.write_text(
         f'target_id = "{target_id}"\nreflectance = [0.85, 0.85, 0.85]\n'
         f"[static_pose]\nrvec = {list(map(float, rvec))}\ntvec = {list(map(float, tvec))}\n"
-        '[object]\ntype = "sphere"\nradius_m = 0.04\ncentre_m = [0.0, 0.0, 0.16]\n')
+        '[object]\ntype = "sphere"\nradius_m = 0.04\ncentre_m = [0.0, 0.0, 0.16]\n'
+    )
     return image, target, frame

@@ -39,35 +39,65 @@ def photo(shared_data, tmp_path_factory):
     """A 1200x800 JPEG (28 mm equivalent in its EXIF) of a chrome ball in a cluttered St. Peter's."""
     f35 = 28.0
     # (With clutter seed 7 the finder takes a ring drawn over the bricks for the ball: see docs/limits.md.)
-    faces, image, centre, truth = _scene(shared_data / "probes" / "stpeters_cross.hdr", 1200, 800, f35,
-                                         (840.0, 300.0, 62.0), seed=9)
+    faces, image, centre, truth = _scene(
+        shared_data / "probes" / "stpeters_cross.hdr", 1200, 800, f35, (840.0, 300.0, 62.0), seed=9
+    )
     exposure = 0.18 / float(np.median(image))
     path = tmp_path_factory.mktemp("photo") / "photo.jpg"
     Image.fromarray(ballphoto.to_srgb8(image, exposure)).save(
-        path, quality=92, exif=exif_bytes(focal_length_35mm_mm=f35, make="gleam", model="ballphoto"))
-    return {"path": path, "faces": faces, "centre": centre, "truth": truth, "white": 1.0 / (exposure * REFLECTANCE),
-            "image": image}
+        path, quality=92, exif=exif_bytes(focal_length_35mm_mm=f35, make="gleam", model="ballphoto")
+    )
+    return {
+        "path": path,
+        "faces": faces,
+        "centre": centre,
+        "truth": truth,
+        "white": 1.0 / (exposure * REFLECTANCE),
+        "image": image,
+    }
 
 
 def test_a_jpeg_with_exif_and_no_other_file(photo, tmp_path):
     out = tmp_path / "out"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.run([sys.executable, "-m", "gleam_node.cli", "run", "--camera", str(photo["path"]), "--ball", "auto",
-                           "--once", "--out", str(out)], capture_output=True, text=True, timeout=120, env=env, cwd=tmp_path)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "gleam_node.cli",
+            "run",
+            "--camera",
+            str(photo["path"]),
+            "--ball",
+            "auto",
+            "--once",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=env,
+        cwd=tmp_path,
+    )
     assert proc.returncode == 0, proc.stderr
     assert "intrinsics from photo.jpg: EXIF FocalLengthIn35mmFilm 28 mm" in proc.stderr
     stats = json.loads((out / "stats.json").read_text())
     circle = stats["ball"]["circle"]
     x, y, r = photo["truth"]
-    assert math.hypot(circle["x"] - x, circle["y"] - y) <= 1.0 and abs(circle["r"] - r) <= 0.01 * r, (circle, photo["truth"])
+    assert math.hypot(circle["x"] - x, circle["y"] - y) <= 1.0 and abs(circle["r"] - r) <= 0.01 * r, (
+        circle,
+        photo["truth"],
+    )
     # A confident pick: a score above the floor and no runner-up close to it.
     assert circle["score"] >= MIN_SCORE and (circle["runner_up_score"] or 0.0) < AMBIGUOUS_RATIO * circle["score"]
     assert stats["ball"]["frame"] == "camera"
     data = np.load(out / "cubemap.npz")
     meta = json.loads(str(data["metadata"]))
     assert meta["frame"] == "camera" and meta["face_size"] == 48 and meta["ball"]["still_photo"]
-    corr, n = ballphoto.map_agreement(data["faces"], data["idw_mask"], photo["faces"], -photo["centre"],
-                                      white=photo["white"])
+    corr, n = ballphoto.map_agreement(
+        data["faces"], data["idw_mask"], photo["faces"], -photo["centre"], white=photo["white"]
+    )
     assert corr >= 0.95 and n > 500, corr
     for name in ("preview.png", "equirect.png", "equirect.hdr", "light.json"):
         assert (out / name).stat().st_size > 1000
@@ -78,8 +108,23 @@ def test_a_jpeg_with_exif_and_no_other_file(photo, tmp_path):
 def test_given_circle_and_the_errors_that_say_why(photo, tmp_path, capsys, shared_data):
     x, y, r = photo["truth"]
     out = tmp_path / "given"
-    assert main(["run", "--camera", str(photo["path"]), "--ball", f"{x:.1f},{y:.1f},{r:.1f}", "--once",
-                 "--out", str(out), "--log-level", "WARNING"]) == 0
+    assert (
+        main(
+            [
+                "run",
+                "--camera",
+                str(photo["path"]),
+                "--ball",
+                f"{x:.1f},{y:.1f},{r:.1f}",
+                "--once",
+                "--out",
+                str(out),
+                "--log-level",
+                "WARNING",
+            ]
+        )
+        == 0
+    )
     assert json.loads((out / "stats.json").read_text())["ball"]["circle"]["how"] == "given"
     # A marker target on a photo without a marker: exit 1 naming the marker.
     target = ROOT / "gleam_node" / "examples" / "target-chrome-ball.toml"
@@ -92,7 +137,9 @@ def test_given_circle_and_the_errors_that_say_why(photo, tmp_path, capsys, share
     png = tmp_path / "plain.png"
     with Image.open(photo["path"]) as img:
         img.save(png)
-    assert main(["run", "--camera", str(png), "--ball", f"{x:.1f},{y:.1f},{r:.1f}", "--once", "--log-level", "ERROR"]) == 1
+    assert (
+        main(["run", "--camera", str(png), "--ball", f"{x:.1f},{y:.1f},{r:.1f}", "--once", "--log-level", "ERROR"]) == 1
+    )
     assert "--fov-deg" in capsys.readouterr().err
 
 
@@ -103,7 +150,10 @@ def test_a_crop_of_a_ball_without_exif_is_taken_as_orthographic(shared_data, tmp
     png = tmp_path / "crop.png"
     Image.fromarray(ballphoto.to_srgb8(image, 0.18 / float(np.median(image)))).save(png)
     out = tmp_path / "out"
-    assert main(["run", "--camera", str(png), "--ball", "auto", "--once", "--out", str(out), "--log-level", "WARNING"]) == 0
+    assert (
+        main(["run", "--camera", str(png), "--ball", "auto", "--once", "--out", str(out), "--log-level", "WARNING"])
+        == 0
+    )
     stats = json.loads((out / "stats.json").read_text())
     assert stats["ball"]["orthographic"] is True
     data = np.load(out / "cubemap.npz")
@@ -113,17 +163,37 @@ def test_a_crop_of_a_ball_without_exif_is_taken_as_orthographic(shared_data, tmp
 def test_a_bracket_of_photos_is_one_still_photo(shared_data, tmp_path):
     """--bracket 3 on three JPEGs (-2, 0, +2 stops in their EXIF) merges them into one HDR photo."""
     f35 = 28.0
-    faces, image, centre, truth = _scene(shared_data / "probes" / "grace_cross.hdr", 960, 640, f35,
-                                         (600.0, 280.0, 70.0), seed=11)
+    faces, image, centre, truth = _scene(
+        shared_data / "probes" / "grace_cross.hdr", 960, 640, f35, (600.0, 280.0, 70.0), seed=11
+    )
     base = 0.18 / float(np.median(image))
     for k, stops in enumerate((-2, 0, 2)):
-        e = base * 2.0 ** stops
+        e = base * 2.0**stops
         Image.fromarray(ballphoto.to_srgb8(image, e)).save(
-            tmp_path / f"b{k}.jpg", quality=92,
-            exif=exif_bytes(focal_length_35mm_mm=f35, exposure_time_s=float(e / 100), iso=100, f_number=4.0))
+            tmp_path / f"b{k}.jpg",
+            quality=92,
+            exif=exif_bytes(focal_length_35mm_mm=f35, exposure_time_s=float(e / 100), iso=100, f_number=4.0),
+        )
     out = tmp_path / "out"
-    assert main(["run", "--camera", str(tmp_path / "b*.jpg"), "--bracket", "3", "--ball", "auto", "--once",
-                 "--out", str(out), "--log-level", "WARNING"]) == 0
+    assert (
+        main(
+            [
+                "run",
+                "--camera",
+                str(tmp_path / "b*.jpg"),
+                "--bracket",
+                "3",
+                "--ball",
+                "auto",
+                "--once",
+                "--out",
+                str(out),
+                "--log-level",
+                "WARNING",
+            ]
+        )
+        == 0
+    )
     stats = json.loads((out / "stats.json").read_text())
     circle = stats["ball"]["circle"]
     assert stats["ball"]["still_photo"] and math.hypot(circle["x"] - truth[0], circle["y"] - truth[1]) <= 1.0

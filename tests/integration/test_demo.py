@@ -17,8 +17,15 @@ import pytest
 from gleam_node.mapping.cubemap import FACE_FILE_NAMES
 
 ROOT = Path(__file__).resolve().parents[2]
-NODE_FILES = ("cubemap.npz", "stats.json", "cross.png", "equirect.hdr", "sh9.json", "light.json",
-              *(f"{name}.png" for name in FACE_FILE_NAMES))
+NODE_FILES = (
+    "cubemap.npz",
+    "stats.json",
+    "cross.png",
+    "equirect.hdr",
+    "sh9.json",
+    "light.json",
+    *(f"{name}.png" for name in FACE_FILE_NAMES),
+)
 
 
 def demo_argv(*args: str) -> list[str]:
@@ -45,7 +52,9 @@ def finish(proc: subprocess.Popen, tmp_path: Path, timeout_s: float) -> tuple[in
     except subprocess.TimeoutExpired:
         proc.kill()
         proc.wait(timeout=10)
-        raise AssertionError(f"gleam-demo did not finish within {timeout_s} s:\n" + (tmp_path / "demo.log").read_text()) from None
+        raise AssertionError(
+            f"gleam-demo did not finish within {timeout_s} s:\n" + (tmp_path / "demo.log").read_text()
+        ) from None
     return code, (tmp_path / "demo.log").read_text(errors="replace")
 
 
@@ -116,8 +125,11 @@ def test_ctrl_c_mid_run_stops_every_child_and_still_reports(tmp_path):
     out = tmp_path / "results"
     proc = start_demo(tmp_path, "--nodes", "2", "--seconds", "120", "--out", str(out), "--quiet")
     deadline = time.monotonic() + 120
-    stats = [out / "nodes" / "node-0" / "stats.json", out / "nodes" / "node-1" / "stats.json",
-             out / "single" / "stats.json"]
+    stats = [
+        out / "nodes" / "node-0" / "stats.json",
+        out / "nodes" / "node-1" / "stats.json",
+        out / "single" / "stats.json",
+    ]
     while not all(p.is_file() for p in stats):
         assert proc.poll() is None, (tmp_path / "demo.log").read_text()
         assert time.monotonic() < deadline, "nodes never came up"
@@ -148,8 +160,9 @@ def test_ctrl_c_mid_run_stops_every_child_and_still_reports(tmp_path):
     ],
 )
 def test_bad_options_fail_fast_with_one_line(tmp_path, args, message):
-    done = subprocess.run(demo_argv(*args, "--out", str(tmp_path / "r")), capture_output=True, text=True,
-                          timeout=60, cwd=tmp_path)
+    done = subprocess.run(
+        demo_argv(*args, "--out", str(tmp_path / "r")), capture_output=True, text=True, timeout=60, cwd=tmp_path
+    )
     assert done.returncode == 2, done
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and message in lines[0], done.stderr
@@ -170,8 +183,18 @@ def test_default_cameras_keep_the_sun(shared_data, tmp_path):
     from gleam_node.synthetic.sun import add_sun
 
     out = tmp_path / "results"
-    proc = start_demo(tmp_path, "--nodes", "2", "--seconds", "8", "--no-serve", "--environment",
-                      str(shared_data / "equirect" / "royal_esplanade_1k.hdr"), "--out", str(out))
+    proc = start_demo(
+        tmp_path,
+        "--nodes",
+        "2",
+        "--seconds",
+        "8",
+        "--no-serve",
+        "--environment",
+        str(shared_data / "equirect" / "royal_esplanade_1k.hdr"),
+        "--out",
+        str(out),
+    )
     code, log = finish(proc, tmp_path, timeout_s=220)
     assert code == 0, log
     report = json.loads((out / "report.json").read_text())
@@ -181,19 +204,46 @@ def test_default_cameras_keep_the_sun(shared_data, tmp_path):
     image, _ = add_sun(sky, np.array([math.cos(el) * math.cos(az), math.sin(el), math.cos(el) * math.sin(az)]))
     hdri = tmp_path / "sun.hdr"
     assert cv2.imwrite(str(hdri), image[:, :, ::-1])
-    node = subprocess.run([sys.executable, "-m", "gleam_node.cli", "run", "--camera", f"synthetic:ldr=1,env={hdri}",
-                           "--bracket", "auto", "--exposure", "0.03125", "--seconds", "6", "--out",
-                           str(tmp_path / "sun"), "--log-level", "WARNING"], cwd=ROOT, timeout=120,
-                          capture_output=True, text=True)
+    node = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "gleam_node.cli",
+            "run",
+            "--camera",
+            f"synthetic:ldr=1,env={hdri}",
+            "--bracket",
+            "auto",
+            "--exposure",
+            "0.03125",
+            "--seconds",
+            "6",
+            "--out",
+            str(tmp_path / "sun"),
+            "--log-level",
+            "WARNING",
+        ],
+        cwd=ROOT,
+        timeout=120,
+        capture_output=True,
+        text=True,
+    )
     assert node.returncode == 0, node.stderr
     stats = json.loads((tmp_path / "sun" / "stats.json").read_text())
     q = stats["quality"]
-    entries.append(("0.5-degree sun, alone", {"sh9_band_power_max_error": q["sh9_band_power_max_error"],
-                                              "bright_share_ratio": q["bright_energy_share_ratio"],
-                                              "dominant_light_error_deg": q["dominant_light_error_deg"],
-                                              "bracket_frames": stats["camera_feed"]["exposure"]["bracket"],
-                                              "bracket_range_stops": stats["camera_feed"]["exposure"]["bracket_range_stops"],
-                                              "quality": q}))
+    entries.append(
+        (
+            "0.5-degree sun, alone",
+            {
+                "sh9_band_power_max_error": q["sh9_band_power_max_error"],
+                "bright_share_ratio": q["bright_energy_share_ratio"],
+                "dominant_light_error_deg": q["dominant_light_error_deg"],
+                "bracket_frames": stats["camera_feed"]["exposure"]["bracket"],
+                "bracket_range_stops": stats["camera_feed"]["exposure"]["bracket_range_stops"],
+                "quality": q,
+            },
+        )
+    )
     for name, e in entries:
         assert e["sh9_band_power_max_error"] <= 0.15, (name, e["quality"])
         assert abs(e["bright_share_ratio"] - 1.0) <= 0.25, (name, e["quality"])

@@ -81,9 +81,25 @@ def _advertised_host(procs, ns, name, *extra, bind=f"tcp://{HOST_ADDRESS}:*"):
 
 
 def _node(procs, ns, name, out, *extra):
-    return procs.spawn(name, ["-m", "gleam_node.cli", "run", "--host", "auto", "--node-id", name,
-                              "--out", str(out), "--no-quality", "--status-interval-s", "1", *extra],
-                       prefix=_inside(ns))
+    return procs.spawn(
+        name,
+        [
+            "-m",
+            "gleam_node.cli",
+            "run",
+            "--host",
+            "auto",
+            "--node-id",
+            name,
+            "--out",
+            str(out),
+            "--no-quality",
+            "--status-interval-s",
+            "1",
+            *extra,
+        ],
+        prefix=_inside(ns),
+    )
 
 
 def test_three_nodes_find_their_host_and_relay_and_a_second_host_makes_auto_exit_2(lan, procs, tmp_path):
@@ -92,8 +108,10 @@ def test_three_nodes_find_their_host_and_relay_and_a_second_host_makes_auto_exit
     port = endpoint.rsplit(":", 1)[1]
     # A host for another target is seen and left alone.
     _advertised_host(procs, host_ns, "lab", "--target", "figurine")
-    nodes = {name: _node(procs, node_ns, name, tmp_path / name, "--camera", CAMERA.format(az=az), "--seconds", "60")
-             for name, az in (("n1", 0), ("n2", 120), ("n3", 240))}
+    nodes = {
+        name: _node(procs, node_ns, name, tmp_path / name, "--camera", CAMERA.format(az=az), "--seconds", "60")
+        for name, az in (("n1", 0), ("n2", 120), ("n3", 240))
+    }
 
     def relayed():
         for name, proc in nodes.items():
@@ -106,13 +124,19 @@ def test_three_nodes_find_their_host_and_relay_and_a_second_host_makes_auto_exit
     docs = procs.wait_for(relayed, 90.0, "three --host auto nodes joined to one host, each receiving its peers' lists")
     for name, doc in docs.items():
         assert doc["link"]["endpoint"] == f"tcp://{HOST_ADDRESS}:{port}"  # 0.0.0.0 advertised as the veth address
-        assert f"--host auto: target '{TARGET}' is served by 'room' at tcp://{HOST_ADDRESS}:{port}" in \
-            nodes[name].stderr_tail(20000)
+        assert f"--host auto: target '{TARGET}' is served by 'room' at tcp://{HOST_ADDRESS}:{port}" in nodes[
+            name
+        ].stderr_tail(20000)
 
     # A second host for the same target: a node can no longer tell which, and says so.
     _advertised_host(procs, host_ns, "room-2", "--target", TARGET)
-    listing = subprocess.run([*_inside(node_ns), sys.executable, "-m", "gleam_node.cli", "hosts", "--json",
-                              "--target-id", TARGET], capture_output=True, text=True, timeout=30, cwd=ROOT)
+    listing = subprocess.run(
+        [*_inside(node_ns), sys.executable, "-m", "gleam_node.cli", "hosts", "--json", "--target-id", TARGET],
+        capture_output=True,
+        text=True,
+        timeout=30,
+        cwd=ROOT,
+    )
     assert listing.returncode == 0, listing.stderr
     seen = json.loads(listing.stdout)
     by_name = {h["name"]: h for h in seen["hosts"]}
@@ -141,12 +165,25 @@ def test_a_node_with_the_host_key_refuses_an_impostor_for_the_same_target(lan, p
         generate_keypair(keys, name)
     shutil.copy(keys / "n1.key", authorised / "n1.key")
     curve = ("--curve-dir", str(authorised))
-    host, endpoint = _advertised_host(procs, host_ns, "room", "--target", TARGET, *curve, "--curve-secret-key",
-                                      str(keys / "host.key_secret"))
-    _advertised_host(procs, host_ns, "impostor", "--target", TARGET, *curve, "--curve-secret-key",
-                     str(keys / "impostor.key_secret"))
-    node = _node(procs, node_ns, "n1", tmp_path / "n1", "--camera", CAMERA.format(az=0), "--once",
-                 "--curve-secret-key", str(keys / "n1.key_secret"), "--curve-server-key", str(keys / "host.key"))
+    host, endpoint = _advertised_host(
+        procs, host_ns, "room", "--target", TARGET, *curve, "--curve-secret-key", str(keys / "host.key_secret")
+    )
+    _advertised_host(
+        procs, host_ns, "impostor", "--target", TARGET, *curve, "--curve-secret-key", str(keys / "impostor.key_secret")
+    )
+    node = _node(
+        procs,
+        node_ns,
+        "n1",
+        tmp_path / "n1",
+        "--camera",
+        CAMERA.format(az=0),
+        "--once",
+        "--curve-secret-key",
+        str(keys / "n1.key_secret"),
+        "--curve-server-key",
+        str(keys / "host.key"),
+    )
     rc = node.popen.wait(timeout=90)
     err = node.stderr_tail(20000)
     assert rc == 0, err

@@ -55,8 +55,11 @@ def netns_with_veth():
     if made.returncode != 0:
         pytest.skip(f"cannot create a network namespace: {made.stderr.strip()}")
     try:
-        veth = subprocess.run(["ip", "netns", "exec", name, "ip", "link", "add", "d0", "type", "veth", "peer", "name", "d1"],
-                              capture_output=True, text=True)
+        veth = subprocess.run(
+            ["ip", "netns", "exec", name, "ip", "link", "add", "d0", "type", "veth", "peer", "name", "d1"],
+            capture_output=True,
+            text=True,
+        )
         if veth.returncode != 0:
             pytest.skip(f"no veth interfaces here: {veth.stderr.strip()}")
         subprocess.run(["ip", "netns", "exec", name, "ip", "link", "set", "d0", "up"], check=True)
@@ -68,14 +71,23 @@ def netns_with_veth():
 def _entry(netns: str, command: list[str], **link_env: str) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if not k.startswith("GLEAM_LINK")}
     env.update({"GLEAM_LINK_DEV": "d0", **link_env})
-    return subprocess.run(["ip", "netns", "exec", netns, "sh", str(SHAPED_LINK), *command],
-                          env=env, capture_output=True, text=True, timeout=20)
+    return subprocess.run(
+        ["ip", "netns", "exec", netns, "sh", str(SHAPED_LINK), *command],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=20,
+    )
 
 
 @pytest.mark.parametrize("delay", ["", "20ms"])
 def test_shapes_both_directions_of_the_link(netns_with_veth, delay):
-    done = _entry(netns_with_veth, ["sh", "-c", "tc qdisc show; tc filter show dev d0 parent ffff:"],
-                  GLEAM_LINK_RATE="512kbit", GLEAM_LINK_DELAY=delay)
+    done = _entry(
+        netns_with_veth,
+        ["sh", "-c", "tc qdisc show; tc filter show dev d0 parent ffff:"],
+        GLEAM_LINK_RATE="512kbit",
+        GLEAM_LINK_DELAY=delay,
+    )
     if done.returncode == 2 and ("ifb" in done.stderr or "qdisc kind is unknown" in done.stderr):
         pytest.skip(f"this kernel lacks a module: {done.stderr.strip()}")
     assert done.returncode == 0, done.stderr
@@ -85,8 +97,10 @@ def test_shapes_both_directions_of_the_link(netns_with_veth, delay):
             assert f"qdisc netem 1: dev {dev} root" in qdiscs and "delay 20ms" in qdiscs, qdiscs
             assert f"qdisc tbf 10: dev {dev} parent 1:1 rate 512Kbit" in qdiscs, qdiscs
         else:
-            assert any(line.startswith("qdisc tbf") and f"dev {dev} root" in line and "rate 512Kbit" in line
-                       for line in qdiscs.splitlines()), qdiscs
+            assert any(
+                line.startswith("qdisc tbf") and f"dev {dev} root" in line and "rate 512Kbit" in line
+                for line in qdiscs.splitlines()
+            ), qdiscs
     assert "qdisc ingress ffff: dev d0" in qdiscs and "mirred" in qdiscs and "gleamifb0" in qdiscs, qdiscs
     assert "both directions" in done.stderr
 
@@ -94,8 +108,9 @@ def test_shapes_both_directions_of_the_link(netns_with_veth, delay):
 def test_a_failing_tc_step_is_named(netns_with_veth):
     done = _entry(netns_with_veth, ["echo", "ran"], GLEAM_LINK_RATE="fast")
     assert done.returncode == 2 and done.stdout == ""
-    assert done.stderr.startswith("gleam-shaped-link: cannot limit the rate on d0 (tc qdisc replace dev d0 root tbf "
-                                  "rate fast"), done.stderr
+    assert done.stderr.startswith(
+        "gleam-shaped-link: cannot limit the rate on d0 (tc qdisc replace dev d0 root tbf rate fast"
+    ), done.stderr
     assert len(done.stderr.strip().splitlines()) == 1
     done = _entry(netns_with_veth, ["echo", "ran"], GLEAM_LINK_RATE="512kbit", GLEAM_LINK_DEV="eth9")
     assert done.returncode == 2 and "no interface eth9" in done.stderr

@@ -33,12 +33,26 @@ def test_once_on_a_mirror_ball_photo_of_a_real_probe_gives_a_faithful_map(shared
     target.write_text(
         'target_id = "probe-rig"\nreflectance = [0.9, 0.9, 0.9]\n'
         f"[static_pose]\nrvec = {list(map(float, rvec))}\ntvec = {list(map(float, tvec))}\n"
-        '[object]\ntype = "sphere"\nradius_m = 0.05\ncentre_m = [0.0, 0.0, 0.0]\n')
+        '[object]\ntype = "sphere"\nradius_m = 0.05\ncentre_m = [0.0, 0.0, 0.0]\n'
+    )
     fx = float(shot.intrinsics.camera_matrix[0, 0])
     fov = math.degrees(2 * math.atan(shot.intrinsics.width / (2 * fx)))
     out = tmp_path / "out"
-    code = cli.main(["--camera", str(image), "--target", str(target), "--fov-deg", repr(fov), "--once",
-                     "--out", str(out), "--log-level", "WARNING"])
+    code = cli.main(
+        [
+            "--camera",
+            str(image),
+            "--target",
+            str(target),
+            "--fov-deg",
+            repr(fov),
+            "--once",
+            "--out",
+            str(out),
+            "--log-level",
+            "WARNING",
+        ]
+    )
     assert code == 0, capsys.readouterr().err
     with np.load(out / "cubemap.npz") as npz:
         faces, mask = npz["faces"], npz["idw_mask"]
@@ -70,9 +84,11 @@ class _RigCamera(CameraSource):
 
 
 def _rig_toml(path, rvec, tvec) -> pathlib.Path:
-    path.write_text('target_id = "probe-rig"\nreflectance = [0.9, 0.9, 0.9]\n'
-                    f"[static_pose]\nrvec = {list(map(float, rvec))}\ntvec = {list(map(float, tvec))}\n"
-                    '[object]\ntype = "sphere"\nradius_m = 0.05\ncentre_m = [0.0, 0.0, 0.0]\n')
+    path.write_text(
+        'target_id = "probe-rig"\nreflectance = [0.9, 0.9, 0.9]\n'
+        f"[static_pose]\nrvec = {list(map(float, rvec))}\ntvec = {list(map(float, tvec))}\n"
+        '[object]\ntype = "sphere"\nradius_m = 0.05\ncentre_m = [0.0, 0.0, 0.0]\n'
+    )
     return path
 
 
@@ -98,9 +114,18 @@ def test_a_node_that_sees_no_object_gets_most_of_its_peers_view(shared_data, tmp
                 done.set()
 
         for name, target, cb in (("sees", sees_target, None), ("blind", blind_target, on_blind)):
-            cfg = NodeConfig(camera=f"rig:{name}", node_id=name, policy=policy, host=endpoint, seconds=30.0,
-                             quality=False, target_path=target)
-            nodes[name] = NodeRuntime(cfg, on_update=cb, camera_opener=lambda: _RigCamera(shot.frame.image, shot.intrinsics))
+            cfg = NodeConfig(
+                camera=f"rig:{name}",
+                node_id=name,
+                policy=policy,
+                host=endpoint,
+                seconds=30.0,
+                quality=False,
+                target_path=target,
+            )
+            nodes[name] = NodeRuntime(
+                cfg, on_update=cb, camera_opener=lambda: _RigCamera(shot.frame.image, shot.intrinsics)
+            )
         tasks = [asyncio.create_task(n.run()) for n in nodes.values()]
         await asyncio.wait_for(done.wait(), 25)
         for n in nodes.values():

@@ -29,12 +29,29 @@ def test_a_flood_of_maximal_lists_leaves_honest_nodes_their_rate_and_their_memor
 
     host, endpoint = procs.host()
     from gleam_node.pose.target import SYNTHETIC_TARGET_ID as target  # the synthetic camera's: all share lists
+
     peer_args = ("--rate-lists-per-s", "5", "--samples", "800", "--max-age-ms", "2000", "--target", target)
     a, a_out = procs.peer("a", endpoint, *peer_args)
     b, b_out = procs.peer("b", endpoint, *peer_args)
-    node = procs.spawn("node-n1", ["-m", "gleam_node.cli", "run", "--camera", "synthetic:width=320,height=240",
-                                   "--node-id", "n1", "--host", endpoint, "--seconds", "60", "--no-quality",
-                                   "--out", str(tmp_path / "n1")])
+    node = procs.spawn(
+        "node-n1",
+        [
+            "-m",
+            "gleam_node.cli",
+            "run",
+            "--camera",
+            "synthetic:width=320,height=240",
+            "--node-id",
+            "n1",
+            "--host",
+            endpoint,
+            "--seconds",
+            "60",
+            "--no-quality",
+            "--out",
+            str(tmp_path / "n1"),
+        ],
+    )
     for out, proc in ((a_out, a), (b_out, b)):
         procs.wait_peer(out, lambda r: _received_from_all(r, ("a", "b", "n1"), 5), 30.0, f"{proc.name} warm", proc)
     honest = {"a": a.pid, "b": b.pid, "n1": node.pid}
@@ -54,11 +71,16 @@ def test_a_flood_of_maximal_lists_leaves_honest_nodes_their_rate_and_their_memor
     rates = {}
     for rec, sender in ((rec_b, "a"), (rec_a, "b"), (rec_b, "n1")):
         normal = _count_from(rec, sender, t_before, t_flood) / (t_flood - t_before)
-        during = _count_from(rec, sender, t_flood + 0.5, t_end) / (t_end - t_flood - 0.5)  # after the flooder's start-up
+        during = _count_from(rec, sender, t_flood + 0.5, t_end) / (
+            t_end - t_flood - 0.5
+        )  # after the flooder's start-up
         rates[sender] = (round(normal, 2), round(during, 2))
-    report = {"flood": flood_report, "rates_lists_per_s(normal, during)": rates,
-              "rss_mb(before, after)": {k: (round(rss_before[k], 1), round(rss_after[k], 1)) for k in honest},
-              "host_rss_mb(before, after)": (round(host_rss_before, 1), round(host_rss_after, 1))}
+    report = {
+        "flood": flood_report,
+        "rates_lists_per_s(normal, during)": rates,
+        "rss_mb(before, after)": {k: (round(rss_before[k], 1), round(rss_after[k], 1)) for k in honest},
+        "host_rss_mb(before, after)": (round(host_rss_before, 1), round(host_rss_after, 1)),
+    }
     print(json.dumps(report), file=sys.stderr)
     assert flood_report["bytes_sent"] > 20e6, report  # it really was a flood (> 5 MB/s)
     for normal, during in rates.values():
@@ -71,7 +93,9 @@ def test_a_flood_of_maximal_lists_leaves_honest_nodes_their_rate_and_their_memor
     node.stop()
     host.stop()
     stats = host.last_json_line()
-    assert stats["nodes"]["flood"]["lists_dropped"]["over_budget"] > 0.9 * flood_report["lists_sent"], stats["nodes"]["flood"]
+    assert stats["nodes"]["flood"]["lists_dropped"]["over_budget"] > 0.9 * flood_report["lists_sent"], stats["nodes"][
+        "flood"
+    ]
     assert stats["nodes"]["a"]["lists_dropped"].get("queue_full", 0) == 0
 
 

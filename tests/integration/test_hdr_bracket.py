@@ -23,17 +23,28 @@ F_NUMBER = 32.0
 def grace_bracket(shared_data, tmp_path_factory):
     """Grace Cathedral (bright windows, max ~2400) on a chrome ball, as sRGB JPEGs with EXIF."""
     out = tmp_path_factory.mktemp("grace")
-    cam = SyntheticCamera(SyntheticConfig(env=str(shared_data / "probes" / "grace_cross.hdr"), width=960, height=720,
-                                          distance_m=0.35, elevation_deg=20, fps=0))
+    cam = SyntheticCamera(
+        SyntheticConfig(
+            env=str(shared_data / "probes" / "grace_cross.hdr"),
+            width=960,
+            height=720,
+            distance_m=0.35,
+            elevation_deg=20,
+            fps=0,
+        )
+    )
     linear = cam.frame_at(0.0).image
     for k, e in enumerate(EXPOSURES):
         Image.fromarray(linear_to_srgb8(linear * e)).save(
-            out / f"shot{k}.jpg", quality=95, exif=exif_bytes(exposure_time_s=e, iso=100, f_number=F_NUMBER))
+            out / f"shot{k}.jpg", quality=95, exif=exif_bytes(exposure_time_s=e, iso=100, f_number=F_NUMBER)
+        )
     rvec, tvec = cam.pose_at(0.0)
     (out / "target.toml").write_text(
         'target_id = "grace"\nreflectance = [0.85, 0.85, 0.85]\n'
         f"[static_pose]\nrvec = {[float(v) for v in rvec]}\ntvec = {[float(v) for v in tvec]}\n"
-        '[object]\ntype = "sphere"\nradius_m = 0.04\ncentre_m = [0.0, 0.0, 0.16]\n', encoding="utf-8")
+        '[object]\ntype = "sphere"\nradius_m = 0.04\ncentre_m = [0.0, 0.0, 0.16]\n',
+        encoding="utf-8",
+    )
     return out, cam.scene.ground_truth_cubemap(64)
 
 
@@ -42,9 +53,25 @@ STILL_POLICY = pathlib.Path(__file__).resolve().parents[2] / "gleam_node" / "exa
 
 
 def _run(out, camera: str, name: str, *extra: str) -> np.ndarray:
-    code = cli.main(["run", "--camera", camera, "--target", str(out / "target.toml"), "--fov-deg", "60",
-                     "--policy-file", str(STILL_POLICY), "--out", str(out / name), "--once",
-                     "--log-level", "WARNING", *extra])
+    code = cli.main(
+        [
+            "run",
+            "--camera",
+            camera,
+            "--target",
+            str(out / "target.toml"),
+            "--fov-deg",
+            "60",
+            "--policy-file",
+            str(STILL_POLICY),
+            "--out",
+            str(out / name),
+            "--once",
+            "--log-level",
+            "WARNING",
+            *extra,
+        ]
+    )
     assert code == 0
     return np.load(out / name / "cubemap.npz")["faces"]
 
@@ -63,9 +90,24 @@ def test_bracket_recovers_irradiance_and_the_bright_sources(grace_bracket):
     # Frames of a bracket without EXIF exposure are refused, not averaged.
     for k in range(2):
         Image.open(out / f"shot{k}.jpg").save(out / f"noexif{k}.jpg", quality=95)
-    code = cli.main(["run", "--camera", str(out / "noexif*.jpg"), "--target", str(out / "target.toml"),
-                     "--fov-deg", "60", "--out", str(out / "noexif"), "--once", "--bracket", "2",
-                     "--log-level", "WARNING"])
+    code = cli.main(
+        [
+            "run",
+            "--camera",
+            str(out / "noexif*.jpg"),
+            "--target",
+            str(out / "target.toml"),
+            "--fov-deg",
+            "60",
+            "--out",
+            str(out / "noexif"),
+            "--once",
+            "--bracket",
+            "2",
+            "--log-level",
+            "WARNING",
+        ]
+    )
     assert code == 1
     stats = __import__("json").loads((out / "noexif" / "stats.json").read_text())
     assert stats["camera_feed"]["exposure"]["unknown_frames"] >= 1

@@ -45,8 +45,11 @@ def test_dashboard_shows_nodes_rates_and_link_states(procs):
     page = _get(base).decode()
     assert "gleam host" in page and "/api/state" in page
     b.stop()
-    doc = procs.wait_for(lambda: state_with(lambda d: any(r["node_id"] == "b" and r["state"].startswith("left")
-                                                        for r in d["nodes"])), 10.0, "b shown as left")
+    doc = procs.wait_for(
+        lambda: state_with(lambda d: any(r["node_id"] == "b" and r["state"].startswith("left") for r in d["nodes"])),
+        10.0,
+        "b shown as left",
+    )
     assert {r["node_id"]: r["state"] for r in doc["nodes"]}["b"] == "left (leave)"
     a.stop()
     host.stop()

@@ -28,17 +28,23 @@ def test_a_node_refused_by_a_full_host_retries_and_joins_when_a_place_frees(tmp_
 
     async def main():
         task, stop, endpoint = await start_host(tmp_path, relay=RelayConfig(max_nodes=1))
-        kw = dict(endpoint=endpoint, target_id=TARGET, max_age_ms=1000, heartbeat_interval_ms=100,
-                  heartbeat_timeout_ms=400)
+        kw = dict(
+            endpoint=endpoint, target_id=TARGET, max_age_ms=1000, heartbeat_interval_ms=100, heartbeat_timeout_ms=400
+        )
         a, b = HostLink(node_id="a", **kw), HostLink(node_id="b", **kw)
         run_a = asyncio.create_task(a.run())
         await _until(lambda: a.joined, 10.0, "a to join")
         run_b = asyncio.create_task(b.run())
         # Warned every 0.3 s: the third warning is past the patience an id in use gets (timeout +
         # 2 intervals = 0.6 s), and b is still trying.
-        await _until(lambda: sum("no welcome" in r.getMessage() and "is full" in r.getMessage()
-                                 for r in caplog.records) >= 3 or run_b.done(), 10.0,
-                     "b's periodic 'host is full' warnings")
+        await _until(
+            lambda: (
+                sum("no welcome" in r.getMessage() and "is full" in r.getMessage() for r in caplog.records) >= 3
+                or run_b.done()
+            ),
+            10.0,
+            "b's periodic 'host is full' warnings",
+        )
         assert not run_b.done() and not b.joined
         await a.close()
         await run_a

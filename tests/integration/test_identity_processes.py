@@ -29,11 +29,22 @@ def _impostor_messages(node_id: str, seq: int) -> list[list[bytes]]:
     import numpy as np
 
     d = np.tile([[0.0, 0.0, 1.0]], (16, 1))
-    sl = SampleList(node_id=node_id, target_id=TARGET, sequence=IMPOSTOR_SEQ + seq, capture_time_ms=int(time.time() * 1000),
-                    max_age_ms=5000, viewpoint=(0.0, 0.0, 1.0), view_direction=(0.0, 0.0, -1.0), count=16,
-                    block=encode_samples(d, np.ones((16, 3))))
-    return [encode_message(Hello(node_id=node_id, target_id=TARGET, heartbeat_interval_ms=100)),
-            encode_message(sl), encode_message(Heartbeat(node_id=node_id, target_id=TARGET, sent_time_ms=1))]
+    sl = SampleList(
+        node_id=node_id,
+        target_id=TARGET,
+        sequence=IMPOSTOR_SEQ + seq,
+        capture_time_ms=int(time.time() * 1000),
+        max_age_ms=5000,
+        viewpoint=(0.0, 0.0, 1.0),
+        view_direction=(0.0, 0.0, -1.0),
+        count=16,
+        block=encode_samples(d, np.ones((16, 3))),
+    )
+    return [
+        encode_message(Hello(node_id=node_id, target_id=TARGET, heartbeat_interval_ms=100)),
+        encode_message(sl),
+        encode_message(Heartbeat(node_id=node_id, target_id=TARGET, sent_time_ms=1)),
+    ]
 
 
 def _storm(endpoint: str, victim: str, seconds: float, period_s: float = 0.1) -> list:
@@ -89,9 +100,25 @@ def test_a_second_honest_node_with_the_same_id_exits_2_and_the_first_keeps_it(pr
     host, endpoint = procs.host()
     first, first_out = procs.peer("dup", endpoint)
     procs.wait_peer(first_out, lambda r: r["joined"], 15.0, "the first dup to join", first)
-    second = procs.spawn("node-dup", ["-m", "gleam_node.cli", "run", "--camera", "synthetic:width=160,height=120",
-                                      "--node-id", "dup", "--host", endpoint, "--seconds", "60", "--no-quality",
-                                      "--out", str(tmp_path / "out")])
+    second = procs.spawn(
+        "node-dup",
+        [
+            "-m",
+            "gleam_node.cli",
+            "run",
+            "--camera",
+            "synthetic:width=160,height=120",
+            "--node-id",
+            "dup",
+            "--host",
+            endpoint,
+            "--seconds",
+            "60",
+            "--no-quality",
+            "--out",
+            str(tmp_path / "out"),
+        ],
+    )
     procs.wait_for(lambda: not second.alive(), 30.0, "the second dup to give up")
     exited_unix_s = time.time()
     assert second.popen.returncode == 2
@@ -172,8 +199,11 @@ def test_oversize_frames_are_counted_and_logged_and_goodbyes_are_not(procs):
         big = ctx.socket(zmq.DEALER)
         big.connect(endpoint)
         big.send_multipart([TARGET.encode(), b"\0" * (100 * 1024 * 1024)])  # 100 MB, 100x the cap
-        procs.wait_for(lambda: "sent a frame over the 1024 KiB limit" in host.stderr_tail(100_000), 15.0,
-                       "the host's warning about the oversize frame")
+        procs.wait_for(
+            lambda: "sent a frame over the 1024 KiB limit" in host.stderr_tail(100_000),
+            15.0,
+            "the host's warning about the oversize frame",
+        )
         big.close(linger=0)
     finally:
         ctx.term()

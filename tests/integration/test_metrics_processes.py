@@ -44,19 +44,42 @@ def test_host_and_node_metrics_parse_and_move(procs, tmp_path):
     host_port, node_port = _free_port(), _free_port()
     host, endpoint = procs.host("--serve", f"127.0.0.1:{host_port}")
     host_url, node_url = f"http://127.0.0.1:{host_port}/metrics", f"http://127.0.0.1:{node_port}/metrics"
-    node = procs.spawn("node", ["-m", "gleam_node.cli", "run", "--camera", "synthetic:width=320,height=240",
-                                "--host", endpoint, "--node-id", "n1", "--serve", f"127.0.0.1:{node_port}",
-                                "--no-quality", "--seconds", "90"])
+    node = procs.spawn(
+        "node",
+        [
+            "-m",
+            "gleam_node.cli",
+            "run",
+            "--camera",
+            "synthetic:width=320,height=240",
+            "--host",
+            endpoint,
+            "--node-id",
+            "n1",
+            "--serve",
+            f"127.0.0.1:{node_port}",
+            "--no-quality",
+            "--seconds",
+            "90",
+        ],
+    )
     peer, _ = procs.peer("p", endpoint, "--target", TARGET, "--rate-lists-per-s", "10", "--no-verify")
     n1, p = (("node", "n1"), ("target", TARGET)), (("node", "p"), ("target", TARGET))
 
     def host_ready(m):
-        return m and m.get(("gleam_host_joined_nodes", (("target", TARGET),))) == 2 and \
-            m.get(("gleam_host_sent_lists_total", n1), 0) > 0 and m.get(("gleam_host_sent_lists_total", p), 0) > 0
+        return (
+            m
+            and m.get(("gleam_host_joined_nodes", (("target", TARGET),))) == 2
+            and m.get(("gleam_host_sent_lists_total", n1), 0) > 0
+            and m.get(("gleam_host_sent_lists_total", p), 0) > 0
+        )
 
     def node_ready(m):
-        return m and m.get(("gleam_node_updates_total", (("trigger", "own"),)), 0) > 2 and \
-            m.get(("gleam_node_received_lists_total", ()), 0) > 0
+        return (
+            m
+            and m.get(("gleam_node_updates_total", (("trigger", "own"),)), 0) > 2
+            and m.get(("gleam_node_received_lists_total", ()), 0) > 0
+        )
 
     def alive():
         for proc in (host, node, peer):
@@ -68,12 +91,23 @@ def test_host_and_node_metrics_parse_and_move(procs, tmp_path):
         return (h, n) if host_pred(h) and node_pred(n) else None
 
     h1, n1m = procs.wait_for(lambda: both(host_ready, node_ready), 90.0, "both /metrics to show relayed lists")
-    h2, n2m = procs.wait_for(lambda: both(
-        lambda h: host_ready(h) and h[("gleam_host_received_lists_total", p)] > h1[("gleam_host_received_lists_total", p)]
-        and h[("gleam_host_sent_lists_total", n1)] > h1[("gleam_host_sent_lists_total", n1)],
-        lambda n: node_ready(n) and n[("gleam_node_received_lists_total", ())] > n1m[("gleam_node_received_lists_total", ())]
-        and n[("gleam_node_updates_total", (("trigger", "own"),))] > n1m[("gleam_node_updates_total", (("trigger", "own"),))]),
-        30.0, "the counters to move")
+    h2, n2m = procs.wait_for(
+        lambda: both(
+            lambda h: (
+                host_ready(h)
+                and h[("gleam_host_received_lists_total", p)] > h1[("gleam_host_received_lists_total", p)]
+                and h[("gleam_host_sent_lists_total", n1)] > h1[("gleam_host_sent_lists_total", n1)]
+            ),
+            lambda n: (
+                node_ready(n)
+                and n[("gleam_node_received_lists_total", ())] > n1m[("gleam_node_received_lists_total", ())]
+                and n[("gleam_node_updates_total", (("trigger", "own"),))]
+                > n1m[("gleam_node_updates_total", (("trigger", "own"),))]
+            ),
+        ),
+        30.0,
+        "the counters to move",
+    )
 
     # The host: per node and target, and the same numbers as its JSON stats.
     assert h2[("gleam_host_received_bytes_total", p)] > h1[("gleam_host_received_bytes_total", p)] > 0
@@ -87,7 +121,9 @@ def test_host_and_node_metrics_parse_and_move(procs, tmp_path):
     assert n2m[stage] > n1m[stage] > 0
     assert n2m[("gleam_node_stage_duration_seconds_bucket", (("le", "+Inf"), ("stage", "sampling")))] == n2m[stage]
     assert n2m[("gleam_node_update_interval_seconds_count", ())] > 0
-    interval = n2m[("gleam_node_update_interval_seconds_sum", ())] / n2m[("gleam_node_update_interval_seconds_count", ())]
+    interval = (
+        n2m[("gleam_node_update_interval_seconds_sum", ())] / n2m[("gleam_node_update_interval_seconds_count", ())]
+    )
     assert 0.1 < interval < 2.0, interval  # coverage-4 asks for 0.2 s; a loaded machine is slower
     assert n2m[("gleam_node_update_interval_target_seconds", ())] == 0.2
     assert 0.0 < n2m[("gleam_node_map_coverage_ratio", ())] <= 1.0
@@ -95,17 +131,37 @@ def test_host_and_node_metrics_parse_and_move(procs, tmp_path):
     assert n2m[("gleam_node_peers", ())] == 1 and n2m[("gleam_node_host_joined", ())] == 1
     assert n2m[("gleam_node_sent_bytes_total", ())] > n1m[("gleam_node_sent_bytes_total", ())] > 0
     assert n2m[("gleam_node_received_bytes_total", ())] > 0
-    assert n2m[("gleam_node_info", (("camera", "synthetic:width=320,height=240"), ("node", "n1"),
-                                    ("policy", "coverage-4"), ("target", TARGET)))] == 1
+    assert (
+        n2m[
+            (
+                "gleam_node_info",
+                (
+                    ("camera", "synthetic:width=320,height=240"),
+                    ("node", "n1"),
+                    ("policy", "coverage-4"),
+                    ("target", TARGET),
+                ),
+            )
+        ]
+        == 1
+    )
 
     # docs/metrics.md lists every gleam metric served, and the Grafana dashboard queries only those.
-    ours = {f.name for url in (host_url, node_url) for f in _families(url)
-            if f.name.startswith("gleam_") and not f.name.endswith("_created")}  # a histogram's creation time
+    ours = {
+        f.name
+        for url in (host_url, node_url)
+        for f in _families(url)
+        if f.name.startswith("gleam_") and not f.name.endswith("_created")
+    }  # a histogram's creation time
     page = (DOCS / "metrics.md").read_text(encoding="utf-8")
     assert not [f for f in ours if f"`{f}" not in page], "metrics missing from docs/metrics.md"
     dashboard = json.loads((DOCS / "grafana-dashboard.json").read_text(encoding="utf-8"))
-    queried = {re.sub(r"_(total|bucket|count|sum)$", "", m) for panel in dashboard["panels"]
-               for t in panel.get("targets", []) for m in re.findall(r"gleam_[a-z_]+", t["expr"])}
+    queried = {
+        re.sub(r"_(total|bucket|count|sum)$", "", m)
+        for panel in dashboard["panels"]
+        for t in panel.get("targets", [])
+        for m in re.findall(r"gleam_[a-z_]+", t["expr"])
+    }
     assert queried and queried <= ours, queried - ours
     peer.stop()
     node.stop(timeout_s=20)

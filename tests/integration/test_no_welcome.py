@@ -27,8 +27,10 @@ async def _first_warning_of(link: HostLink, caplog, timeout_s: float = 10.0) -> 
     task = asyncio.create_task(link.run())
 
     def first():
-        return next((r.getMessage() for r in caplog.records
-                     if r.levelno == logging.WARNING and "no welcome" in r.getMessage()), None)
+        return next(
+            (r.getMessage() for r in caplog.records if r.levelno == logging.WARNING and "no welcome" in r.getMessage()),
+            None,
+        )
 
     deadline = time.monotonic() + timeout_s
     try:
@@ -60,12 +62,23 @@ def test_no_welcome_warnings_say_why(case, caplog, tmp_path, monkeypatch):
             other_public, _ = zmq.curve_keypair()
             curve = CurveClientKeys(mine_public, mine_secret, other_public)  # not the host's key
         router.bind(endpoint)
-    expected = {"no_host": "cannot connect", "wrong_host_key": "CurveZMQ handshake fails",
-                "silent_router": "does not answer our hello"}[case]
+    expected = {
+        "no_host": "cannot connect",
+        "wrong_host_key": "CurveZMQ handshake fails",
+        "silent_router": "does not answer our hello",
+    }[case]
 
     async def scenario():
-        link = HostLink(endpoint=endpoint, node_id="lonely", target_id="t", max_age_ms=1000, curve=curve,
-                        heartbeat_interval_ms=200, heartbeat_timeout_ms=600, context=zmq.asyncio.Context.instance())
+        link = HostLink(
+            endpoint=endpoint,
+            node_id="lonely",
+            target_id="t",
+            max_age_ms=1000,
+            curve=curve,
+            heartbeat_interval_ms=200,
+            heartbeat_timeout_ms=600,
+            context=zmq.asyncio.Context.instance(),
+        )
         return await _first_warning_of(link, caplog)
 
     try:

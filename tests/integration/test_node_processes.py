@@ -71,22 +71,81 @@ def _spawn(argv: list[str], tmp_path: pathlib.Path, name: str, **kwargs) -> subp
 
 def test_host_and_three_nodes_share_within_the_cap(tmp_path, procs):
     ready = tmp_path / "host.ready"
-    host = _spawn(["-m", "gleam_host", "--bind", "tcp://127.0.0.1:*", "--ready-file", str(ready),
-                   "--downlink-bandwidth", "64kB/s", "--stats-interval-s", "0", "--log-level", "WARNING",
-                   "--stats-file", str(tmp_path / "host-stats.json")],
-                  tmp_path, "host", stdout=subprocess.DEVNULL)
+    host = _spawn(
+        [
+            "-m",
+            "gleam_host",
+            "--bind",
+            "tcp://127.0.0.1:*",
+            "--ready-file",
+            str(ready),
+            "--downlink-bandwidth",
+            "64kB/s",
+            "--stats-interval-s",
+            "0",
+            "--log-level",
+            "WARNING",
+            "--stats-file",
+            str(tmp_path / "host-stats.json"),
+        ],
+        tmp_path,
+        "host",
+        stdout=subprocess.DEVNULL,
+    )
     procs.append(host)
-    common = ["--bandwidth", "64kB/s", "--policy", "coverage-4", "--seconds", "40", "--stats-interval-s", "0.5",
-              "--quality-interval-s", "1", "--write-interval-s", "10", "--log-level", "WARNING"]
+    common = [
+        "--bandwidth",
+        "64kB/s",
+        "--policy",
+        "coverage-4",
+        "--seconds",
+        "40",
+        "--stats-interval-s",
+        "0.5",
+        "--quality-interval-s",
+        "1",
+        "--write-interval-s",
+        "10",
+        "--log-level",
+        "WARNING",
+    ]
     nodes: dict[str, subprocess.Popen] = {}
     for az in AZIMUTHS_DEG:
         name = f"n{az}"
-        nodes[name] = _spawn(["-m", "gleam_node.cli", "run", "--camera", _camera(az), "--node-id", name,
-                              "--host-ready-file", str(ready), "--out", str(tmp_path / name), *common],
-                             tmp_path, name)
+        nodes[name] = _spawn(
+            [
+                "-m",
+                "gleam_node.cli",
+                "run",
+                "--camera",
+                _camera(az),
+                "--node-id",
+                name,
+                "--host-ready-file",
+                str(ready),
+                "--out",
+                str(tmp_path / name),
+                *common,
+            ],
+            tmp_path,
+            name,
+        )
         procs.append(nodes[name])
-    alone = _spawn(["-m", "gleam_node.cli", "--camera", _camera(0), "--node-id", "alone",
-                    "--out", str(tmp_path / "alone"), *common], tmp_path, "alone")
+    alone = _spawn(
+        [
+            "-m",
+            "gleam_node.cli",
+            "--camera",
+            _camera(0),
+            "--node-id",
+            "alone",
+            "--out",
+            str(tmp_path / "alone"),
+            *common,
+        ],
+        tmp_path,
+        "alone",
+    )
     procs.append(alone)
 
     # Wait (polling the stats files with a deadline) until every sharing node has composed a map from
@@ -101,17 +160,20 @@ def test_host_and_three_nodes_share_within_the_cap(tmp_path, procs):
             if name == "alone":
                 if s["frames_sampled"] >= 10:
                     snapshot[name] = s
-            elif (len(s["cubemap"]["nodes"]) == 3 and (s["link"].get("sending_s") or 0) >= 3.0
-                  and s["quality"]["coverage"] >= min(s["quality"]["coverage_own"] + COVERAGE_MARGIN,
-                                                      COVERAGE_SHARED)):
+            elif (
+                len(s["cubemap"]["nodes"]) == 3
+                and (s["link"].get("sending_s") or 0) >= 3.0
+                and s["quality"]["coverage"] >= min(s["quality"]["coverage_own"] + COVERAGE_MARGIN, COVERAGE_SHARED)
+            ):
                 # (the first such map may still be filling in: wait for the coverage sharing
                 # promises, with the deadline as the failure)
                 snapshot[name] = s
         if len(snapshot) == 4:
             break
         for name, p in [*nodes.items(), ("alone", alone), ("host", host)]:
-            assert p.poll() is None, f"{name} exited early ({p.returncode}): " + (
-                (tmp_path / f"{name}.err").read_text()[-2000:])
+            assert p.poll() is None, (
+                f"{name} exited early ({p.returncode}): " + ((tmp_path / f"{name}.err").read_text()[-2000:])
+            )
         assert time.monotonic() < deadline, f"nodes never shared three viewpoints: {sorted(snapshot)}"
         time.sleep(0.2)
 

@@ -65,15 +65,17 @@ def test_lamp_off_leaves_fresh_maps_and_lingers_in_resolution_maps(policy_name, 
     cams: list[SyntheticCamera] = []
 
     def opener():
-        cam = SyntheticCamera(SyntheticConfig(azimuth_deg=215, elevation_deg=20, ldr=False, fps=0,
-                                              lamp_off_s=LAMP_OFF_S))
+        cam = SyntheticCamera(
+            SyntheticConfig(azimuth_deg=215, elevation_deg=20, ldr=False, fps=0, lamp_off_s=LAMP_OFF_S)
+        )
         cams.append(cam)
         return cam
 
     stop_after_s = LAMP_OFF_S + policy.max_age_s + 2 * policy.update_interval_s + 0.1
     cfg = NodeConfig(camera="synthetic", node_id="lamp-watch", policy=policy, seconds=15.0, quality=False)
-    code, records, _ = _run(cfg, opener=opener,
-                            until=lambda rs: rs[-1].scene_time_s is not None and rs[-1].scene_time_s > stop_after_s)
+    code, records, _ = _run(
+        cfg, opener=opener, until=lambda rs: rs[-1].scene_time_s is not None and rs[-1].scene_time_s > stop_after_s
+    )
     assert code == 0
     scene = cams[0].scene
     lamp = scene.environment.lamp_direction
@@ -119,9 +121,15 @@ class _ScriptedCamera:
         frame = self._cam.read()
         t = frame.truth["time_s"]
         if self._hide[0] <= t < self._hide[1]:  # something covers the marker and the ball
-            frame = type(frame)(image=np.zeros_like(frame.image), capture_time_s=frame.capture_time_s,
-                                index=frame.index, is_hdr=frame.is_hdr, saturated=None, truth=frame.truth,
-                                gray=np.zeros_like(frame.gray) if frame.gray is not None else None)
+            frame = type(frame)(
+                image=np.zeros_like(frame.image),
+                capture_time_s=frame.capture_time_s,
+                index=frame.index,
+                is_hdr=frame.is_hdr,
+                saturated=None,
+                truth=frame.truth,
+                gray=np.zeros_like(frame.gray) if frame.gray is not None else None,
+            )
         return frame
 
     def close(self):
@@ -137,8 +145,16 @@ def test_marker_loss_ages_samples_out_and_camera_end_wraps(tmp_path):
         opened.append(cam)
         return cam
 
-    cfg = NodeConfig(camera="synthetic", node_id="faulty", policy=policy, seconds=15.0, out_dir=tmp_path,
-                     camera_retry_s=0.3, quality=False, write_interval_s=0.0)
+    cfg = NodeConfig(
+        camera="synthetic",
+        node_id="faulty",
+        policy=policy,
+        seconds=15.0,
+        out_dir=tmp_path,
+        camera_retry_s=0.3,
+        quality=False,
+        write_interval_s=0.0,
+    )
     code, records, runtime = _run(cfg, opener=opener, until=lambda rs: len(opened) >= 2 and rs[-1].sampled > 0)
     assert code == 0
     hidden = [r for r in records if r.scene_time_s is not None and 0.5 <= r.scene_time_s < 1.3]
@@ -167,8 +183,12 @@ def test_host_gone_keeps_composing_and_rejoins(tmp_path):
         first_stop = asyncio.Event()
         ready = tmp_path / "ready"
         relay = RelayConfig(heartbeat_timeout_ms=1000)
-        host1 = asyncio.create_task(serve(HostConfig(bind="tcp://127.0.0.1:*", ready_file=ready, relay=relay,
-                                                     stats_interval_s=0), shutdown_trigger=first_stop))
+        host1 = asyncio.create_task(
+            serve(
+                HostConfig(bind="tcp://127.0.0.1:*", ready_file=ready, relay=relay, stats_interval_s=0),
+                shutdown_trigger=first_stop,
+            )
+        )
         deadline = time.monotonic() + 10
         while not ready.exists():
             assert time.monotonic() < deadline, "host never became ready"
@@ -186,8 +206,11 @@ def test_host_gone_keeps_composing_and_rejoins(tmp_path):
                 first_stop.set()  # the host goes away
             elif "joined" in phases and "alone" not in phases and not link.joined:
                 phases["alone"] = rec.index
-                host2.append(asyncio.get_running_loop().create_task(serve(
-                    HostConfig(bind=endpoint, relay=relay, stats_interval_s=0), shutdown_trigger=second_stop)))
+                host2.append(
+                    asyncio.get_running_loop().create_task(
+                        serve(HostConfig(bind=endpoint, relay=relay, stats_interval_s=0), shutdown_trigger=second_stop)
+                    )
+                )
             elif "alone" in phases and link.joined and link.stats.rejoins >= 1:
                 phases["rejoined"] = rec.index
                 runtime.request_stop("rejoined")
@@ -195,8 +218,16 @@ def test_host_gone_keeps_composing_and_rejoins(tmp_path):
                 # Alone: still sampling and composing its own samples.
                 assert rec.sampled > 0 and rec.composed_samples > 0
 
-        cfg = NodeConfig(camera="synthetic", node_id="lonely", policy=policy, host=endpoint, seconds=20.0,
-                         quality=False, heartbeat_interval_ms=200, heartbeat_timeout_ms=800)
+        cfg = NodeConfig(
+            camera="synthetic",
+            node_id="lonely",
+            policy=policy,
+            host=endpoint,
+            seconds=20.0,
+            quality=False,
+            heartbeat_interval_ms=200,
+            heartbeat_timeout_ms=800,
+        )
         opener = lambda: SyntheticCamera(SyntheticConfig(fps=0, width=320, height=240))  # noqa: E731
         runtime = NodeRuntime(cfg, on_update=on_update, camera_opener=opener)
         code = await asyncio.wait_for(runtime.run(), 25)
@@ -216,15 +247,45 @@ def test_once_on_an_hdr_image_with_a_static_pose_writes_all_outputs(tmp_path, ca
     cam = SyntheticCamera(SyntheticConfig(azimuth_deg=30, elevation_deg=35, ldr=False, fps=0))
     image, target, frame = write_static_shot(tmp_path, cam)
     out = tmp_path / "out"
-    code = cli.main(["--camera", str(image), "--target", str(target), "--fov-deg", str(cam.config.fov_deg),
-                     "--policy", "resolution-2", "--once", "--out", str(out), "--log-level", "WARNING"])
+    code = cli.main(
+        [
+            "--camera",
+            str(image),
+            "--target",
+            str(target),
+            "--fov-deg",
+            str(cam.config.fov_deg),
+            "--policy",
+            "resolution-2",
+            "--once",
+            "--out",
+            str(out),
+            "--log-level",
+            "WARNING",
+        ]
+    )
     assert code == 0, capsys.readouterr().err
-    for name in ("cubemap.npz", "px.png", "nx.png", "py.png", "ny.png", "pz.png", "nz.png", "cross.png",
-                 "equirect.hdr", "sh9.json", "light.json", "stats.json"):
+    for name in (
+        "cubemap.npz",
+        "px.png",
+        "nx.png",
+        "py.png",
+        "ny.png",
+        "pz.png",
+        "nz.png",
+        "cross.png",
+        "equirect.hdr",
+        "sh9.json",
+        "light.json",
+        "stats.json",
+    ):
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
     stats = json.loads((out / "stats.json").read_text())
     # The own map uses the whole frame (every usable ball pixel), more than the 2000-sample list.
-    assert stats["frames_sampled"] == 1 and stats["cubemap"]["sample_count"] == stats["samples"]["own_frame_samples"] > 2000
+    assert (
+        stats["frames_sampled"] == 1
+        and stats["cubemap"]["sample_count"] == stats["samples"]["own_frame_samples"] > 2000
+    )
     rejected = stats["samples"]["rejected_pixels"]
     assert rejected["total"] == rejected["last_update"] and rejected["total"].get("grazing", 0) > 0
     assert stats["running"] is False and stats["stop_reason"] == "--once done"
@@ -269,16 +330,33 @@ def test_once_with_a_curve_host_composes_with_the_replayed_peer_list(tmp_path):
                 peer_sent.set()
 
         peer = NodeRuntime(
-            NodeConfig(camera="synthetic", node_id="peer", policy=policy, host=endpoint, seconds=20.0, quality=False,
-                       **node_keys["peer"]),
+            NodeConfig(
+                camera="synthetic",
+                node_id="peer",
+                policy=policy,
+                host=endpoint,
+                seconds=20.0,
+                quality=False,
+                **node_keys["peer"],
+            ),
             on_update=on_peer_update,
-            camera_opener=lambda: SyntheticCamera(SyntheticConfig(azimuth_deg=180, fps=0, width=320, height=240)))
+            camera_opener=lambda: SyntheticCamera(SyntheticConfig(azimuth_deg=180, fps=0, width=320, height=240)),
+        )
         peer_task = asyncio.create_task(peer.run())
         await asyncio.wait_for(peer_sent.wait(), 10)
         once = NodeRuntime(
-            NodeConfig(camera="synthetic", node_id="once", policy=policy, host=endpoint, once=True,
-                       out_dir=tmp_path / "out", quality=False, **node_keys["once"]),
-            camera_opener=lambda: SyntheticCamera(SyntheticConfig(azimuth_deg=0, fps=0, width=320, height=240)))
+            NodeConfig(
+                camera="synthetic",
+                node_id="once",
+                policy=policy,
+                host=endpoint,
+                once=True,
+                out_dir=tmp_path / "out",
+                quality=False,
+                **node_keys["once"],
+            ),
+            camera_opener=lambda: SyntheticCamera(SyntheticConfig(azimuth_deg=0, fps=0, width=320, height=240)),
+        )
         code = await asyncio.wait_for(once.run(), 15)
         peer.request_stop("test done")
         await asyncio.wait_for(peer_task, 10)
@@ -322,10 +400,15 @@ def test_peer_lists_are_decoded_and_stored_off_the_event_loop(tmp_path):
         def camera(azimuth):
             return lambda: SyntheticCamera(SyntheticConfig(azimuth_deg=azimuth, fps=20, width=320, height=240))
 
-        a = NodeRuntime(NodeConfig(camera="synthetic", node_id="a", policy=policy, host=endpoint, seconds=20.0,
-                                   quality=False), on_update=on_a_update, camera_opener=camera(0))
-        b = NodeRuntime(NodeConfig(camera="synthetic", node_id="b", policy=policy, host=endpoint, seconds=20.0,
-                                   quality=False), camera_opener=camera(180))
+        a = NodeRuntime(
+            NodeConfig(camera="synthetic", node_id="a", policy=policy, host=endpoint, seconds=20.0, quality=False),
+            on_update=on_a_update,
+            camera_opener=camera(0),
+        )
+        b = NodeRuntime(
+            NodeConfig(camera="synthetic", node_id="b", policy=policy, host=endpoint, seconds=20.0, quality=False),
+            camera_opener=camera(180),
+        )
         tasks = [asyncio.create_task(n.run()) for n in (a, b)]
         await asyncio.wait_for(done.wait(), 15)
         for n in (a, b):
@@ -368,11 +451,23 @@ def test_clipped_samples_travel_marked_and_stay_marked(tmp_path):
         def camera(**kw):
             return lambda: SyntheticCamera(SyntheticConfig(fps=20, width=320, height=240, **kw))
 
-        a = NodeRuntime(NodeConfig(camera="synthetic", node_id="a", policy=policy, host=endpoint, seconds=20.0,
-                                   quality=False), on_update=on_a_update, camera_opener=camera(azimuth_deg=0))
-        b = NodeRuntime(NodeConfig(camera="synthetic:ldr=1", node_id="b", policy=policy, host=endpoint, seconds=20.0,
-                                   quality=False, exposure=1.0),
-                        camera_opener=camera(azimuth_deg=120, ldr=True, exposure=1.0))
+        a = NodeRuntime(
+            NodeConfig(camera="synthetic", node_id="a", policy=policy, host=endpoint, seconds=20.0, quality=False),
+            on_update=on_a_update,
+            camera_opener=camera(azimuth_deg=0),
+        )
+        b = NodeRuntime(
+            NodeConfig(
+                camera="synthetic:ldr=1",
+                node_id="b",
+                policy=policy,
+                host=endpoint,
+                seconds=20.0,
+                quality=False,
+                exposure=1.0,
+            ),
+            camera_opener=camera(azimuth_deg=120, ldr=True, exposure=1.0),
+        )
         tasks = [asyncio.create_task(n.run()) for n in (a, b)]
         await asyncio.wait_for(done.wait(), 15)
         stats = a.stats()

@@ -41,9 +41,16 @@ def test_a_glob_of_photos_wraps_without_pausing_or_warning(tmp_path, caplog):
     for k in range(4):
         rgb = (cam.frame_at(0.1 * k).image ** (1 / 2.2) * 255).clip(0, 255).astype("uint8")  # an 8-bit photo
         cv2.imwrite(str(tmp_path / f"shot-{k}.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-    cfg = NodeConfig(camera=str(tmp_path / "shot-*.png"), node_id="photos", policy=POLICY, frames=11,
-                     target_path=EXAMPLES / "target-chrome-ball.toml", fov_deg=60.0, quality=False,
-                     out_dir=tmp_path / "out")
+    cfg = NodeConfig(
+        camera=str(tmp_path / "shot-*.png"),
+        node_id="photos",
+        policy=POLICY,
+        frames=11,
+        target_path=EXAMPLES / "target-chrome-ball.toml",
+        fov_deg=60.0,
+        quality=False,
+        out_dir=tmp_path / "out",
+    )
     with caplog.at_level(logging.INFO):
         code, records, runtime = _run(cfg)
     assert code == 0
@@ -57,8 +64,15 @@ def test_a_glob_of_photos_wraps_without_pausing_or_warning(tmp_path, caplog):
 def test_synthetic_camera_renders_a_mesh_target_it_is_given(tmp_path):
     """`--camera synthetic --target target-figurine.toml`: the scene draws the figurine and its marker
     (DICT_4X4_50 id 1, not the built-in ball's id 0), so the node samples it."""
-    cfg = NodeConfig(camera="synthetic:fps=0,width=640,height=480", node_id="figurine", policy=POLICY, frames=3,
-                     target_path=EXAMPLES / "target-figurine.toml", out_dir=tmp_path, quality=True)
+    cfg = NodeConfig(
+        camera="synthetic:fps=0,width=640,height=480",
+        node_id="figurine",
+        policy=POLICY,
+        frames=3,
+        target_path=EXAMPLES / "target-figurine.toml",
+        out_dir=tmp_path,
+        quality=True,
+    )
     code, records, runtime = _run(cfg)
     assert code == 0
     assert runtime.target.target_id == "figurine" and runtime.scene.mesh_object is not None
@@ -69,8 +83,15 @@ def test_synthetic_camera_renders_a_mesh_target_it_is_given(tmp_path):
 
 def test_a_run_that_samples_nothing_warns(tmp_path, caplog):
     """The built-in ball scene (marker id 0) with the figurine's target (marker id 1): no pose ever."""
-    cfg = NodeConfig(camera="synthetic:fps=0", node_id="blind", policy=POLICY, seconds=1.0, quality=False,
-                     target_path=EXAMPLES / "target-figurine.toml", no_samples_warn_s=0.3)
+    cfg = NodeConfig(
+        camera="synthetic:fps=0",
+        node_id="blind",
+        policy=POLICY,
+        seconds=1.0,
+        quality=False,
+        target_path=EXAMPLES / "target-figurine.toml",
+        no_samples_warn_s=0.3,
+    )
     opener_cfg = SyntheticConfig(fps=0)
     runtime = NodeRuntime(cfg, camera_opener=lambda: SyntheticCamera(opener_cfg))
     with caplog.at_level(logging.WARNING):
@@ -103,9 +124,17 @@ def test_a_finite_source_that_can_never_give_a_frame_ends_the_run(tmp_path, case
     """Before: the feed reopened the source for ever (SIGKILL only); now a whole pass without a frame
     ends the run with exit 2 and a line naming the camera and the last error."""
     camera = _photos(tmp_path, 3, corrupt=case == "undecodable")
-    cfg = NodeConfig(camera=camera, node_id="ends", policy=POLICY, seconds=60.0, quality=False, fov_deg=60.0,
-                     target_path=EXAMPLES / "target-chrome-ball.toml", out_dir=tmp_path / "out",
-                     bracket=3 if case == "bracket_without_exposures" else 1)
+    cfg = NodeConfig(
+        camera=camera,
+        node_id="ends",
+        policy=POLICY,
+        seconds=60.0,
+        quality=False,
+        fov_deg=60.0,
+        target_path=EXAMPLES / "target-chrome-ball.toml",
+        out_dir=tmp_path / "out",
+        bracket=3 if case == "bracket_without_exposures" else 1,
+    )
     code, records, runtime = _run(cfg, timeout_s=20.0)
     failure = runtime.stats()["failure"]
     assert code == 2 and not any(r.sampled for r in records)
@@ -116,8 +145,15 @@ def test_a_finite_source_that_can_never_give_a_frame_ends_the_run(tmp_path, case
 
 def test_a_source_whose_files_vanish_ends_the_run_instead_of_retrying(tmp_path):
     camera = _photos(tmp_path, 2)
-    cfg = NodeConfig(camera=camera, node_id="vanish", policy=POLICY, seconds=60.0, quality=False, fov_deg=60.0,
-                     target_path=EXAMPLES / "target-chrome-ball.toml")
+    cfg = NodeConfig(
+        camera=camera,
+        node_id="vanish",
+        policy=POLICY,
+        seconds=60.0,
+        quality=False,
+        fov_deg=60.0,
+        target_path=EXAMPLES / "target-chrome-ball.toml",
+    )
     runtime = NodeRuntime(cfg, on_update=lambda r: r.index == 1 and [p.unlink() for p in tmp_path.glob("shot-*")])
     code = asyncio.run(asyncio.wait_for(runtime.run(), 20.0))
     assert code == 1 and "cannot start it again at its end" in runtime.stats()["failure"]
@@ -126,8 +162,15 @@ def test_a_source_whose_files_vanish_ends_the_run_instead_of_retrying(tmp_path):
 def test_a_one_shot_logs_what_it_made_not_rates_or_dry_spells(tmp_path, caplog):
     """A --once run logged "0.0 upd/s" and, when its one frame took longer than the dry-spell
     warning, "no samples for 42 s ... in the camera's view?"."""
-    cfg = NodeConfig(camera="synthetic:fps=0,width=320,height=240", node_id="shot", policy=POLICY, once=True,
-                     out_dir=tmp_path, no_samples_warn_s=1e-3, quality=False)
+    cfg = NodeConfig(
+        camera="synthetic:fps=0,width=320,height=240",
+        node_id="shot",
+        policy=POLICY,
+        once=True,
+        out_dir=tmp_path,
+        no_samples_warn_s=1e-3,
+        quality=False,
+    )
     with caplog.at_level(logging.INFO):
         code, records, runtime = _run(cfg)
     texts = [r.getMessage() for r in caplog.records if r.name == "gleam_node.runtime" or r.levelno >= logging.WARNING]
@@ -139,8 +182,16 @@ def test_a_one_shot_logs_what_it_made_not_rates_or_dry_spells(tmp_path, caplog):
 def test_a_synthetic_bracket_is_around_the_cameras_own_exposure(tmp_path):
     """Issue 26: by hand, `--camera synthetic:ldr=1,exposure=E --bracket 3 --bracket-stops 4`
     bracketed around exposure 1, not E (the sun clipped in every shot: 42 % SH9 error)."""
-    cfg = NodeConfig(camera="synthetic:fps=0,ldr=1,exposure=0.03125,width=320,height=240", node_id="b", policy=POLICY,
-                     frames=2, bracket=3, bracket_stops=4.0, quality=False, out_dir=tmp_path)
+    cfg = NodeConfig(
+        camera="synthetic:fps=0,ldr=1,exposure=0.03125,width=320,height=240",
+        node_id="b",
+        policy=POLICY,
+        frames=2,
+        bracket=3,
+        bracket_stops=4.0,
+        quality=False,
+        out_dir=tmp_path,
+    )
     code, records, runtime = _run(cfg)
     exposure = json.loads((tmp_path / "stats.json").read_text())["camera_feed"]["exposure"]
     assert code == 0 and exposure["brackets_merged"] >= 2

@@ -19,10 +19,12 @@ ROOT = pathlib.Path(__file__).resolve().parents[2]
 HEAVY = ("numba", "llvmlite", "zmq", "PIL", "scipy", "trimesh")
 # Runs the CLI as `python -m gleam_node.cli` does and writes, at interpreter exit, which of HEAVY
 # were ever imported (sys.modules keeps every module imported).
-_PROBE = ("import atexit, json, runpy, sys\n"
-          "out, sys.argv = sys.argv[1], ['gleam-node'] + sys.argv[2:]\n"
-          f"atexit.register(lambda: open(out, 'w').write(json.dumps([m for m in {HEAVY!r} if m in sys.modules])))\n"
-          "runpy.run_module('gleam_node.cli', run_name='__main__')\n")
+_PROBE = (
+    "import atexit, json, runpy, sys\n"
+    "out, sys.argv = sys.argv[1], ['gleam-node'] + sys.argv[2:]\n"
+    f"atexit.register(lambda: open(out, 'w').write(json.dumps([m for m in {HEAVY!r} if m in sys.modules])))\n"
+    "runpy.run_module('gleam_node.cli', run_name='__main__')\n"
+)
 
 
 @pytest.fixture(scope="module")
@@ -37,9 +39,28 @@ def shot(tmp_path_factory):
 def _once(shot, out: pathlib.Path, *flags: str) -> list[str]:
     """Run the one-shot; returns the HEAVY modules the process imported."""
     loaded = out.parent / f"{out.name}-modules.json"
-    cmd = [sys.executable, "-c", _PROBE, str(loaded), "run", "--camera", str(shot["image"]),
-           "--target", str(shot["target"]), "--fov-deg", str(shot["fov_deg"]), "--policy", "resolution-2",
-           "--once", "--out", str(out), "--log-level", "WARNING", "--no-quality", *flags]
+    cmd = [
+        sys.executable,
+        "-c",
+        _PROBE,
+        str(loaded),
+        "run",
+        "--camera",
+        str(shot["image"]),
+        "--target",
+        str(shot["target"]),
+        "--fov-deg",
+        str(shot["fov_deg"]),
+        "--policy",
+        "resolution-2",
+        "--once",
+        "--out",
+        str(out),
+        "--log-level",
+        "WARNING",
+        "--no-quality",
+        *flags,
+    ]
     env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=env, cwd=out.parent)
     assert proc.returncode == 0, proc.stderr

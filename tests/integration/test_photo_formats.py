@@ -49,18 +49,33 @@ def _write_dng(path, linear: np.ndarray, *, exposure_time_s: float, f_number: fl
     raw = np.clip(np.round(bayer * WHITE_14BIT), 0, WHITE_14BIT).astype(np.uint16)
     tags = pidng_core.DNGTags()
     t = pidng_core.Tag
-    for tag, value in ((t.ImageWidth, w), (t.ImageLength, h), (t.TileWidth, w), (t.TileLength, h),
-                       (t.Orientation, Orientation.Horizontal),
-                       (t.PhotometricInterpretation, PhotometricInterpretation.Color_Filter_Array),
-                       (t.SamplesPerPixel, 1), (t.BitsPerSample, 16), (t.CFARepeatPatternDim, [2, 2]),
-                       (t.CFAPattern, CFAPattern.RGGB), (t.BlackLevel, 0), (t.WhiteLevel, WHITE_14BIT),
-                       (t.CalibrationIlluminant1, CalibrationIlluminant.D65), (t.AsShotNeutral, [[1, 1]] * 3),
-                       (t.BaselineExposure, [[0, 100]]), (t.Make, "gleam"), (t.Model, "test raw"),
-                       (t.UniqueCameraModel, "gleam test raw"), (t.DNGVersion, DNGVersion.V1_4),
-                       (t.DNGBackwardVersion, DNGVersion.V1_2),
-                       (t.ExposureTime, [[1, round(1 / exposure_time_s)]]), (t.FNumber, [[round(f_number * 10), 10]]),
-                       (t.PhotographicSensitivity, [iso]), (t.FocalLength, [[50, 1]]),
-                       (t.FocalLengthIn35mmFilm, [round(F35)])):
+    for tag, value in (
+        (t.ImageWidth, w),
+        (t.ImageLength, h),
+        (t.TileWidth, w),
+        (t.TileLength, h),
+        (t.Orientation, Orientation.Horizontal),
+        (t.PhotometricInterpretation, PhotometricInterpretation.Color_Filter_Array),
+        (t.SamplesPerPixel, 1),
+        (t.BitsPerSample, 16),
+        (t.CFARepeatPatternDim, [2, 2]),
+        (t.CFAPattern, CFAPattern.RGGB),
+        (t.BlackLevel, 0),
+        (t.WhiteLevel, WHITE_14BIT),
+        (t.CalibrationIlluminant1, CalibrationIlluminant.D65),
+        (t.AsShotNeutral, [[1, 1]] * 3),
+        (t.BaselineExposure, [[0, 100]]),
+        (t.Make, "gleam"),
+        (t.Model, "test raw"),
+        (t.UniqueCameraModel, "gleam test raw"),
+        (t.DNGVersion, DNGVersion.V1_4),
+        (t.DNGBackwardVersion, DNGVersion.V1_2),
+        (t.ExposureTime, [[1, round(1 / exposure_time_s)]]),
+        (t.FNumber, [[round(f_number * 10), 10]]),
+        (t.PhotographicSensitivity, [iso]),
+        (t.FocalLength, [[50, 1]]),
+        (t.FocalLengthIn35mmFilm, [round(F35)]),
+    ):
         tags.set(tag, value)
     # XYZ -> linear sRGB (IEC 61966-2-1): the camera's colour is then linear sRGB.
     xyz_to_srgb = np.array([[3.2406, -1.5372, -0.4986], [-0.9689, 1.8758, 0.0415], [0.0557, -0.2040, 1.0570]])
@@ -71,8 +86,9 @@ def _write_dng(path, linear: np.ndarray, *, exposure_time_s: float, f_number: fl
 
 
 def _run(camera: str, out, *extra: str) -> tuple[int, dict | None]:
-    code = main(["run", "--camera", camera, "--ball", "auto", "--once", "--out", str(out), "--log-level", "WARNING",
-                 *extra])
+    code = main(
+        ["run", "--camera", camera, "--ball", "auto", "--once", "--out", str(out), "--log-level", "WARNING", *extra]
+    )
     stats = out / "stats.json"
     return code, json.loads(stats.read_text()) if stats.is_file() else None
 
@@ -106,7 +122,7 @@ def test_a_raw_bracket_merges_with_the_exposures_of_its_exif(scene, tmp_path):
     _, image, _, _ = scene
     exposure = 0.18 / float(np.median(image))
     for k, stops in enumerate((0, -3)):
-        _write_dng(tmp_path / f"b{k}.dng", image * exposure * 2.0 ** stops, exposure_time_s=2.0 ** stops / 60)
+        _write_dng(tmp_path / f"b{k}.dng", image * exposure * 2.0**stops, exposure_time_s=2.0**stops / 60)
     code, stats = _run(str(tmp_path / "b*.dng"), tmp_path / "out", "--bracket", "2")
     assert code == 0 and stats["ball"]["still_photo"]
     _check_map(tmp_path / "out", scene, white=8.0 / (exposure * REFLECTANCE))
@@ -118,9 +134,13 @@ def test_a_heic_photo_with_its_exif(scene, tmp_path, caplog):
     _, image, _, _ = scene
     exposure = 0.18 / float(np.median(image))
     Image.fromarray(ballphoto.to_srgb8(image, exposure)).save(
-        tmp_path / "shot.heic", format="HEIF", quality=95,
-        exif=exif_bytes(exposure_time_s=1 / 60, iso=100, f_number=4.0, focal_length_35mm_mm=F35, make="Apple",
-                        model="iPhone 12"))
+        tmp_path / "shot.heic",
+        format="HEIF",
+        quality=95,
+        exif=exif_bytes(
+            exposure_time_s=1 / 60, iso=100, f_number=4.0, focal_length_35mm_mm=F35, make="Apple", model="iPhone 12"
+        ),
+    )
     caplog.set_level("INFO")
     code, _ = _run(str(tmp_path / "shot.heic"), tmp_path / "out")
     assert code == 0
@@ -150,10 +170,12 @@ def test_a_photo_without_a_clear_ball_lists_three_choices_and_draws_them(shared_
     image = ballphoto.add_clutter(ballphoto.background(faces, intr), (400, 250, 45), seed=6)
     path = tmp_path / "room.jpg"
     Image.fromarray(ballphoto.to_srgb8(image, 0.18 / float(np.median(image)))).save(
-        path, quality=92, exif=exif_bytes(focal_length_35mm_mm=30.0))
+        path, quality=92, exif=exif_bytes(focal_length_35mm_mm=30.0)
+    )
     out = tmp_path / "out"
-    assert main(["run", "--camera", str(path), "--ball", "auto", "--once", "--out", str(out),
-                 "--log-level", "ERROR"]) == 2
+    assert (
+        main(["run", "--camera", str(path), "--ball", "auto", "--once", "--out", str(out), "--log-level", "ERROR"]) == 2
+    )
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("gleam-node: no convincing chrome ball in the image"), err
     assert len(re.findall(r"--ball \d+\.\d,\d+\.\d,\d+\.\d \(score", err[0])) == 3
@@ -166,7 +188,22 @@ def test_a_photo_bracket_without_exif_says_so(scene, tmp_path, capsys):
     _, image, _, _ = scene
     for k, e in enumerate((1.0, 0.25)):
         Image.fromarray(ballphoto.to_srgb8(image, e * 0.18 / float(np.median(image)))).save(tmp_path / f"b{k}.png")
-    assert main(["run", "--camera", str(tmp_path / "b*.png"), "--bracket", "2", "--ball", "auto", "--once",
-                 "--log-level", "ERROR"]) == 1
+    assert (
+        main(
+            [
+                "run",
+                "--camera",
+                str(tmp_path / "b*.png"),
+                "--bracket",
+                "2",
+                "--ball",
+                "auto",
+                "--once",
+                "--log-level",
+                "ERROR",
+            ]
+        )
+        == 1
+    )
     err = capsys.readouterr().err
     assert "has no known exposure (photos: EXIF ExposureTime" in err and "no frame from the camera" not in err

@@ -38,7 +38,14 @@ def test_three_nodes_relay_everything_and_a_killed_node_is_announced(procs):
     nodes = ("a", "b", "c")
     peers = {
         n: procs.peer(
-            n, endpoint, "--rate-lists-per-s", "20", "--heartbeat-interval-ms", "200", "--heartbeat-timeout-ms", str(timeout_ms)
+            n,
+            endpoint,
+            "--rate-lists-per-s",
+            "20",
+            "--heartbeat-interval-ms",
+            "200",
+            "--heartbeat-timeout-ms",
+            str(timeout_ms),
         )
         for n in nodes
     }
@@ -75,7 +82,9 @@ def test_three_nodes_relay_everything_and_a_killed_node_is_announced(procs):
     # a and b keep relaying to each other after c is gone.
     after_s = time.time()
     for n, other in (("a", "b"), ("b", "a")):
-        procs.wait_peer(peers[n][1], lambda r, o=other: len(_lists_after(r, after_s, o)) >= 5, 10.0, f"{n} still receiving")
+        procs.wait_peer(
+            peers[n][1], lambda r, o=other: len(_lists_after(r, after_s, o)) >= 5, 10.0, f"{n} still receiving"
+        )
 
     for n in ("a", "b"):
         peers[n][0].stop()
@@ -108,7 +117,9 @@ def test_a_stalled_node_that_the_host_timed_out_rejoins_on_its_own(procs):
     try:
         procs.wait_peer(
             a_out,
-            lambda r: any(e["type"] == "peer_left" and e["node"] == "b" and e["reason"] == "timeout" for e in r["events"]),
+            lambda r: any(
+                e["type"] == "peer_left" and e["node"] == "b" and e["reason"] == "timeout" for e in r["events"]
+            ),
             10.0,
             "a to be told that the stalled b timed out",
             a,
@@ -305,7 +316,9 @@ def test_garbage_of_every_kind_is_counted_and_relaying_stays_correct(procs):
     # Relaying must still be correct afterwards; exact counts come from the shutdown JSON.
     after_s = time.time()
     for out, other in ((a_out, "b"), (b_out, "a")):
-        rec = procs.wait_peer(out, lambda r, o=other: len(_lists_after(r, after_s, o)) >= 10, 10.0, "relaying after the garbage")
+        rec = procs.wait_peer(
+            out, lambda r, o=other: len(_lists_after(r, after_s, o)) >= 10, 10.0, "relaying after the garbage"
+        )
         # The forged Hello/PeerLeft claiming to be a or b displaced nobody.
         assert other in rec["peers"] and rec["joined"]
     assert host.alive()
@@ -345,7 +358,12 @@ def test_curve_admits_only_nodes_whose_public_keys_are_in_the_curve_dir(procs, t
     for name in ("a", "b"):
         (authorised / f"{name}.key").write_bytes((keys / f"{name}.key").read_bytes())
     host, endpoint = procs.host(
-        "--curve-dir", str(authorised), "--curve-secret-key", str(keys / "host.key_secret"), "--heartbeat-timeout-ms", "1000"
+        "--curve-dir",
+        str(authorised),
+        "--curve-secret-key",
+        str(keys / "host.key_secret"),
+        "--heartbeat-timeout-ms",
+        "1000",
     )
 
     def curve_args(name):

@@ -179,7 +179,10 @@ def test_relay_delivers_within_a_tbf_shaped_link_in_a_network_namespace(shaped_n
     assert shaped_bytes >= t["link"]["bytes_sent"] + r["link"]["bytes_received"]
     assert r["corrupt"] == 0 and set(r["received"]) == {"tx"}
     tl = t["link"]
-    assert t["published"] == tl["lists_sent"] + tl["dropped_for_bandwidth"] + tl["dropped_stale"] + tl["dropped_while_away"]
+    assert (
+        t["published"]
+        == tl["lists_sent"] + tl["dropped_for_bandwidth"] + tl["dropped_stale"] + tl["dropped_while_away"]
+    )
     assert tl["dropped_for_bandwidth"] > 0  # 12 lists/s offered, ~3/s fit
     # Nobody timed out on the congested link: no re-joins, no PeerLeft.
     assert tl["rejoins"] == 0 and r["link"]["rejoins"] == 0
@@ -190,4 +193,6 @@ def test_relay_delivers_within_a_tbf_shaped_link_in_a_network_namespace(shaped_n
     stats = host.last_json_line()
     assert stats["nodes"]["tx"]["lists_in"] == tl["lists_sent"]
     node_rx = stats["nodes"]["rx"]
-    assert node_rx["lists_out"] + node_rx["dropped_lists_for_node"] + node_rx["stale_lists_for_node"] == tl["lists_sent"]
+    assert (
+        node_rx["lists_out"] + node_rx["dropped_lists_for_node"] + node_rx["stale_lists_for_node"] == tl["lists_sent"]
+    )

@@ -34,8 +34,21 @@ def _lines(stream, out: queue.Queue) -> None:
 def test_a_signal_stops_the_node_within_2_s_while_a_kernel_compiles(tmp_path, sig, once, expect_rc):
     out = tmp_path / "out"
     env = dict(os.environ, PYTHONPATH=str(ROOT), NUMBA_CACHE_DIR=str(tmp_path / "cold-cache"), PYTHONUNBUFFERED="1")
-    argv = [sys.executable, "-m", "gleam_node.cli", "run", "--camera", "synthetic:fps=0", "--kernels", "numba",
-            "--out", str(out), "--log-level", "DEBUG", *(["--once"] if once else ["--seconds", "120"])]
+    argv = [
+        sys.executable,
+        "-m",
+        "gleam_node.cli",
+        "run",
+        "--camera",
+        "synthetic:fps=0",
+        "--kernels",
+        "numba",
+        "--out",
+        str(out),
+        "--log-level",
+        "DEBUG",
+        *(["--once"] if once else ["--seconds", "120"]),
+    ]
     proc = subprocess.Popen(argv, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=env, cwd=tmp_path)
     lines: queue.Queue = queue.Queue()
     threading.Thread(target=_lines, args=(proc.stderr, lines), daemon=True).start()
@@ -65,8 +78,9 @@ def test_a_signal_stops_the_node_within_2_s_while_a_kernel_compiles(tmp_path, si
     assert not (out / "cubemap.npz").exists()  # no map was made: absent, not half-written
     assert not [p.name for p in out.iterdir() if p.name != "stats.json"], list(out.iterdir())
     if once:
-        assert log.strip().splitlines()[-1] == (f"gleam-node: stopped ({signal.Signals(sig).name}) before the one "
-                                                "shot's map was made; nothing written"), log
+        assert log.strip().splitlines()[-1] == (
+            f"gleam-node: stopped ({signal.Signals(sig).name}) before the one shot's map was made; nothing written"
+        ), log
 
 
 def test_a_signal_after_maps_were_written_leaves_every_output_whole(tmp_path):
@@ -74,9 +88,27 @@ def test_a_signal_after_maps_were_written_leaves_every_output_whole(tmp_path):
     file of an atomic write is left behind."""
     out = tmp_path / "out"
     env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen([sys.executable, "-m", "gleam_node.cli", "run", "--camera", "synthetic:fps=0",
-                             "--seconds", "120", "--out", str(out), "--log-level", "WARNING"],
-                            stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=env, cwd=tmp_path)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "gleam_node.cli",
+            "run",
+            "--camera",
+            "synthetic:fps=0",
+            "--seconds",
+            "120",
+            "--out",
+            str(out),
+            "--log-level",
+            "WARNING",
+        ],
+        stderr=subprocess.PIPE,
+        stdout=subprocess.DEVNULL,
+        text=True,
+        env=env,
+        cwd=tmp_path,
+    )
     try:
         deadline = time.monotonic() + 60
         while not (out / "cubemap.npz").exists():

@@ -51,10 +51,30 @@ class Node:
         self.log = log
         with open(log, "ab") as err:
             self.popen = subprocess.Popen(
-                [sys.executable, "-m", "gleam_node.cli", "run", "--camera", CAMERA, "--node-id", "viewer-test",
-                 "--out", str(out), "--write-interval-s", "0", "--serve", f"127.0.0.1:{port}", "--no-quality",
-                 "--seconds", "120"],
-                stdout=subprocess.DEVNULL, stderr=err, cwd=ROOT, env=env)
+                [
+                    sys.executable,
+                    "-m",
+                    "gleam_node.cli",
+                    "run",
+                    "--camera",
+                    CAMERA,
+                    "--node-id",
+                    "viewer-test",
+                    "--out",
+                    str(out),
+                    "--write-interval-s",
+                    "0",
+                    "--serve",
+                    f"127.0.0.1:{port}",
+                    "--no-quality",
+                    "--seconds",
+                    "120",
+                ],
+                stdout=subprocess.DEVNULL,
+                stderr=err,
+                cwd=ROOT,
+                env=env,
+            )
 
     def stop(self) -> int:
         if self.popen.poll() is None:
@@ -73,8 +93,13 @@ class Node:
 def node(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("viewer")
     port = _free_port()
-    state = {"proc": Node(tmp / "out", port, tmp / "node.log"), "port": port, "url": f"http://127.0.0.1:{port}/",
-             "out": tmp / "out", "tmp": tmp}
+    state = {
+        "proc": Node(tmp / "out", port, tmp / "node.log"),
+        "port": port,
+        "url": f"http://127.0.0.1:{port}/",
+        "out": tmp / "out",
+        "tmp": tmp,
+    }
     try:
         yield state
     finally:
@@ -114,6 +139,7 @@ async def _maps(url: str, count: int, timeout_s: float) -> list[tuple[dict, byte
 
 # --------------------------------------------------------------------------------- the browser
 
+
 def _chromium() -> str | None:
     for name in CHROMIUM_NAMES:
         path = shutil.which(name)
@@ -129,11 +155,27 @@ class Browser:
         self.profile = tempfile.mkdtemp(prefix="gleam-chromium-")
         self.stderr = open(Path(self.profile) / "stderr.log", "wb+")
         self.proc = subprocess.Popen(
-            [executable, "--headless=new", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-             "--disable-component-update", "--disable-sync", "--no-first-run", "--no-default-browser-check",
-             "--use-angle=swiftshader", "--enable-unsafe-swiftshader", f"--user-data-dir={self.profile}",
-             f"--window-size={width},{height}", "--hide-scrollbars", "--remote-debugging-port=0", "about:blank"],
-            stdout=subprocess.DEVNULL, stderr=self.stderr)
+            [
+                executable,
+                "--headless=new",
+                "--no-sandbox",
+                "--disable-gpu",
+                "--disable-background-networking",
+                "--disable-component-update",
+                "--disable-sync",
+                "--no-first-run",
+                "--no-default-browser-check",
+                "--use-angle=swiftshader",
+                "--enable-unsafe-swiftshader",
+                f"--user-data-dir={self.profile}",
+                f"--window-size={width},{height}",
+                "--hide-scrollbars",
+                "--remote-debugging-port=0",
+                "about:blank",
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=self.stderr,
+        )
         self._id = 0
         self.width, self.height = width, height
         self.http = self.ws = None
@@ -157,8 +199,13 @@ class Browser:
             pages = [t for t in await resp.json() if t["type"] == "page"]
         self.ws = await self.http.ws_connect(pages[0]["webSocketDebuggerUrl"], max_msg_size=0)
         # The viewport exactly (--window-size counts the window's frame too), one device pixel per CSS px.
-        await self.send("Emulation.setDeviceMetricsOverride", width=self.width, height=self.height,
-                        deviceScaleFactor=1, mobile=False)
+        await self.send(
+            "Emulation.setDeviceMetricsOverride",
+            width=self.width,
+            height=self.height,
+            deviceScaleFactor=1,
+            mobile=False,
+        )
 
     async def send(self, method: str, **params):
         self._id += 1
@@ -287,7 +334,8 @@ async def _browser_session(exe: str, node: dict) -> None:
         # its reflection is a few hundred pixels of the disc: judge the pixels that change a lot.
         assert change > 3 * steady + 0.1, f"mirror ball: change at lamp-off {change:.2f} vs steady {steady:.2f}"
         assert hot > 20 and hot > 5 * steady_hot, (
-            f"{hot} mirror-ball pixels changed by > 60 levels when the lamp went off, {steady_hot} when steady")
+            f"{hot} mirror-ball pixels changed by > 60 levels when the lamp went off, {steady_hot} when steady"
+        )
 
         # The node restarts on the same port: the page reconnects and keeps updating.
         connects = await b.evaluate("gleamViewer.connects")
@@ -309,7 +357,7 @@ def test_ws_faces_equal_the_cubemap_file_at_the_same_map_time(node):
     r = header["face_size"]
     assert header["shape"] == [6, r, r, 3] and header["dtype"] == "float16" and len(payload) == header["byte_length"]
     faces = faces_from_payload(payload, r)
-    np.testing.assert_allclose(faces, npz["faces"], rtol=2 ** -10, atol=1e-6)  # float16: 11 significant bits
+    np.testing.assert_allclose(faces, npz["faces"], rtol=2**-10, atol=1e-6)  # float16: 11 significant bits
     assert payload == faces_float16_bytes(npz["faces"])  # and bit-exact as the documented conversion
     assert np.array_equal(unpack_mask(header["coverage"]["mask"], r), npz["idw_mask"])
     meta = json.loads(str(npz["metadata"]))

@@ -13,8 +13,9 @@ from gleam_node.capture.frame import Frame
 
 
 def _frame(exposure: float, index: int = 0) -> Frame:
-    return Frame(image=np.zeros((4, 4, 3), np.float32), capture_time_s=float(index), index=index, is_hdr=True,
-                 exposure=exposure)
+    return Frame(
+        image=np.zeros((4, 4, 3), np.float32), capture_time_s=float(index), index=index, is_hdr=True, exposure=exposure
+    )
 
 
 def _merged(values: np.ndarray, clipped: np.ndarray | None = None) -> Frame:
@@ -38,7 +39,7 @@ def test_the_bracket_spans_the_targets_pixels_in_whole_stops():
     _cycle(b)
     assert b.observe(_merged(values), np.arange(values.size), np.zeros(values.size, int))
     short = math.floor(math.log2(WHITE_LEVEL / 100.0))  # the brightest pixel at 0.8 of white
-    dark = max(np.percentile(values, 2.0), np.median(values) * 2.0 ** -10)
+    dark = max(np.percentile(values, 2.0), np.median(values) * 2.0**-10)
     long_ = math.ceil(math.log2(DARK_LEVEL / dark))
     assert min(b.offsets) == short and max(b.offsets) == long_
     assert all(0 < a - c <= 4 for a, c in zip(b.offsets, b.offsets[1:]))  # brightest first, <= 4 stops apart
@@ -56,7 +57,7 @@ def test_the_bracket_spans_the_targets_pixels_in_whole_stops():
 
 
 def test_clipped_target_pixels_shorten_it_until_the_camera_cannot():
-    b = AutoBracket(3, None, 1.0, exposure_range=(2.0 ** -9, 2.0 ** 6))
+    b = AutoBracket(3, None, 1.0, exposure_range=(2.0**-9, 2.0**6))
     values = np.array([2.0] * 10 + [0.1] * 90)
     clipped = np.arange(100) < 3
     _cycle(b)
@@ -70,7 +71,7 @@ def test_clipped_target_pixels_shorten_it_until_the_camera_cannot():
 
 def test_a_driver_that_clamps_teaches_it_the_range():
     b = AutoBracket(3, None, 1.0)
-    _cycle(b, clamp=(2.0 ** -2, 64.0))  # the -4 stop frame comes back at 2^-2
+    _cycle(b, clamp=(2.0**-2, 64.0))  # the -4 stop frame comes back at 2^-2
     assert b.exposure_range[0] == pytest.approx(0.25) and b.base_exposure == pytest.approx(1.0)
 
 

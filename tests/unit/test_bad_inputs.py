@@ -38,7 +38,11 @@ def test_a_typo_in_a_required_target_key_names_the_typo(tmp_path, capsys):
 
 def test_an_unknown_optional_target_key_suggests_the_closest_valid_one(tmp_path, capsys):
     bad = tmp_path / "target.toml"
-    bad.write_text((EXAMPLES / "target-chrome-ball.toml").read_text().replace('type = "sphere"', 'type = "sphere"\ncentre_mm = [0, 0, 0]'))
+    bad.write_text(
+        (EXAMPLES / "target-chrome-ball.toml")
+        .read_text()
+        .replace('type = "sphere"', 'type = "sphere"\ncentre_mm = [0, 0, 0]')
+    )
     assert node_main(["run", "--camera", "synthetic", "--target", str(bad), "--once"]) == 2
     assert "object.centre_mm: unknown field (did you mean object.centre_m?)" in _one_line(capsys)
 
@@ -87,14 +91,20 @@ def test_a_target_typo_is_not_blamed_on_the_synthetic_camera(tmp_path, capsys):
     bad = tmp_path / "target.toml"
     bad.write_text((EXAMPLES / "target-chrome-ball.toml").read_text().replace("radius_m", "radius_mm"))
     assert node_main(["run", "--camera", "synthetic", "--target", str(bad), "--once"]) == 2
-    assert _one_line(capsys) == f"gleam-node run: error: {bad}: object.radius_m: missing (is object.radius_mm a typo of it?)"
+    assert (
+        _one_line(capsys)
+        == f"gleam-node run: error: {bad}: object.radius_m: missing (is object.radius_mm a typo of it?)"
+    )
 
 
-@pytest.mark.parametrize(("suffix", "text"), [
-    (".yaml", "%YAML:1.0\ncamera_matrix: [1, 2\n"),
-    (".json", '{"camera_matrix": [1, 2,\n'),
-    (".xml", '<?xml version="1.0"?>\n<opencv_storage><camera_matrix>1 2'),
-])
+@pytest.mark.parametrize(
+    ("suffix", "text"),
+    [
+        (".yaml", "%YAML:1.0\ncamera_matrix: [1, 2\n"),
+        (".json", '{"camera_matrix": [1, 2,\n'),
+        (".xml", '<?xml version="1.0"?>\n<opencv_storage><camera_matrix>1 2'),
+    ],
+)
 def test_an_intrinsics_parse_error_says_the_line_not_opencvs_source_file(tmp_path, capsys, suffix, text):
     bad = tmp_path / f"cam{suffix}"
     bad.write_text(text)
@@ -110,8 +120,14 @@ def test_intrinsics_of_another_aspect_ratio_name_the_file(capsys):
     assert f"--intrinsics {intr}: intrinsics are for 640x480 but frames are 400x400" in _one_line(capsys)
 
 
-@pytest.mark.parametrize(("value", "fragment"), [
-    ("64", "has no unit (units: B/s, kB/s"), ("-5kB/s", "is negative"), ("1e30kB/s", "above the protocol's largest rate")])
+@pytest.mark.parametrize(
+    ("value", "fragment"),
+    [
+        ("64", "has no unit (units: B/s, kB/s"),
+        ("-5kB/s", "is negative"),
+        ("1e30kB/s", "above the protocol's largest rate"),
+    ],
+)
 def test_a_bandwidth_the_run_cannot_use_is_refused_with_what_to_write(capsys, value, fragment):
     assert node_main(["run", "--camera", "synthetic", "--bandwidth", value, "--once"]) == 2
     err = _one_line(capsys)
@@ -131,8 +147,10 @@ def test_a_bind_endpoint_in_use_is_exit_2_with_one_line(capsys):
         held.listen()
         endpoint = f"tcp://127.0.0.1:{held.getsockname()[1]}"
         assert host_main(["--bind", endpoint, "--log-level", "WARNING"]) == 2
-    assert _one_line(capsys) == (f"gleam-host: --bind {endpoint}: cannot bind: Address already in use "
-                                 "(another gleam-host? give another port, or * for any free one)")
+    assert _one_line(capsys) == (
+        f"gleam-host: --bind {endpoint}: cannot bind: Address already in use "
+        "(another gleam-host? give another port, or * for any free one)"
+    )
 
 
 def test_a_bracket_longer_than_the_photos_is_refused_at_start_up(tmp_path, capsys):
@@ -143,5 +161,9 @@ def test_a_bracket_longer_than_the_photos_is_refused_at_start_up(tmp_path, capsy
     for k in range(4):
         cv2.imwrite(str(tmp_path / f"shot-{k}.jpg"), np.full((48, 64, 3), 40 * k, np.uint8))
     shots = str(tmp_path / "shot-*.jpg")
-    assert node_main(["run", "--camera", shots, "--bracket", "5", "--ball", "auto", "--once", "--log-level", "ERROR"]) == 2
-    assert _one_line(capsys) == f"gleam-node run: error: --bracket 5: camera {shots} has 4 images; each bracket merges 5"
+    assert (
+        node_main(["run", "--camera", shots, "--bracket", "5", "--ball", "auto", "--once", "--log-level", "ERROR"]) == 2
+    )
+    assert (
+        _one_line(capsys) == f"gleam-node run: error: --bracket 5: camera {shots} has 4 images; each bracket merges 5"
+    )

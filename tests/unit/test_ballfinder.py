@@ -40,14 +40,17 @@ def _circle_errors(found, truth):
     return math.hypot(found.x - truth[0], found.y - truth[1]), abs(found.r - truth[2]) / truth[2]
 
 
-@pytest.mark.parametrize("probe, circle, seed, clear", [
-    # Grace's dark nave leaves the ball's rim faint against it, and a blocky random-texture disc nearby
-    # looks as much like a reflected world: the finder refuses, with the ball as its first choice.
-    ("grace", (260, 190, 40), 1, False),
-    ("stpeters", (560, 310, 64), 2, True),
-    ("pisa", (400, 250, 105), 3, True),
-    ("esplanade", (140, 380, 58), 5, True),
-])
+@pytest.mark.parametrize(
+    "probe, circle, seed, clear",
+    [
+        # Grace's dark nave leaves the ball's rim faint against it, and a blocky random-texture disc nearby
+        # looks as much like a reflected world: the finder refuses, with the ball as its first choice.
+        ("grace", (260, 190, 40), 1, False),
+        ("stpeters", (560, 310, 64), 2, True),
+        ("pisa", (400, 250, 105), 3, True),
+        ("esplanade", (140, 380, 58), 5, True),
+    ],
+)
 def test_auto_finds_the_ball_among_distractors_and_the_map_matches(environments, probe, circle, seed, clear):
     faces = environments[probe]
     intr = intrinsics_from_fov(60.0, W, H)
@@ -67,8 +70,9 @@ def test_auto_finds_the_ball_among_distractors_and_the_map_matches(environments,
     # Every ball pixel inside the grazing limit is a sample.
     assert samples.count > 0.9 * math.pi * truth[2] ** 2 * math.sin(math.radians(80)) ** 2
     policy = mode.still_policy
-    res = compose_cubemap(samples.directions, samples.radiance, face_size=policy.face_size,
-                          radius_texels=policy.radius_texels)
+    res = compose_cubemap(
+        samples.directions, samples.radiance, face_size=policy.face_size, radius_texels=policy.radius_texels
+    )
     corr, n = ballphoto.map_agreement(res.faces, res.idw_mask, faces, -centre)
     assert corr >= 0.95 and n > 500, corr
 
@@ -148,8 +152,9 @@ def test_target_outline_check_scores_placed_and_misplaced_spheres(environments):
     frame = Frame(image, 0.0, 0, True)
 
     def target(c):
-        return Target("t", None, None, (np.zeros(3), np.zeros(3)), SphereObject(1.0, np.asarray(c)),
-                      np.ones(3, np.float32))
+        return Target(
+            "t", None, None, (np.zeros(3), np.zeros(3)), SphereObject(1.0, np.asarray(c)), np.ones(3, np.float32)
+        )
 
     pose = Pose(np.zeros(3), np.zeros(3), True)
     assert ballfinder.check_target_outline(frame, pose, target(centre), intr) > 0.8
@@ -157,12 +162,17 @@ def test_target_outline_check_scores_placed_and_misplaced_spheres(environments):
 
 
 def test_no_samples_reasons_name_the_cause():
-    marker_target = Target("t", MarkerSpec("DICT_4X4_50", 3, 0.1), None, None, SphereObject(0.04, np.zeros(3)),
-                           np.ones(3, np.float32))
-    assert no_samples_reason(Pose.failed("no_marker"), None, marker_target) == \
-        "no marker DICT_4X4_50 id 3 found in the frame"
+    marker_target = Target(
+        "t", MarkerSpec("DICT_4X4_50", 3, 0.1), None, None, SphereObject(0.04, np.zeros(3)), np.ones(3, np.float32)
+    )
+    assert (
+        no_samples_reason(Pose.failed("no_marker"), None, marker_target)
+        == "no marker DICT_4X4_50 id 3 found in the frame"
+    )
     ok = Pose(np.zeros(3), np.zeros(3), True)
-    assert "off the frame" in no_samples_reason(ok, empty_samples(0.0, np.zeros(3), np.zeros(3), {"object_off_screen": 1}))
+    assert "off the frame" in no_samples_reason(
+        ok, empty_samples(0.0, np.zeros(3), np.zeros(3), {"object_off_screen": 1})
+    )
     why = no_samples_reason(ok, empty_samples(0.0, np.zeros(3), np.zeros(3), {"saturated": 950, "grazing": 50}))
     assert "saturated" in why and "lower the exposure" in why and "1000" in why
     assert "no convincing" in no_samples_reason(Pose.failed("no_ball"), None, None, "no convincing chrome ball")
@@ -178,10 +188,20 @@ KNOWN_OFF = {"bgl_backyard_1-800s_full.jpg"}
 
 
 @pytest.mark.realdata
-@pytest.mark.parametrize("name", ["arh_library_1-30s_crop.jpg", "arh_library_1-8s_full.jpg", "bgl_backyard_1-4s_full.jpg",
-                                  "bgl_backyard_1-800s_full.jpg", "boey_lab_1-25s_crop.jpg", "boey_lab_1-800s_crop.jpg",
-                                  "isaac_patio_crop.jpg", "owl_livingroom_1-125s_crop.jpg",
-                                  "zhiyu_conference_room_full.png"])
+@pytest.mark.parametrize(
+    "name",
+    [
+        "arh_library_1-30s_crop.jpg",
+        "arh_library_1-8s_full.jpg",
+        "bgl_backyard_1-4s_full.jpg",
+        "bgl_backyard_1-800s_full.jpg",
+        "boey_lab_1-25s_crop.jpg",
+        "boey_lab_1-800s_crop.jpg",
+        "isaac_patio_crop.jpg",
+        "owl_livingroom_1-125s_crop.jpg",
+        "zhiyu_conference_room_full.png",
+    ],
+)
 def test_the_real_ball_photos(shared_data, name):
     """Centre and radius within 4 % of the hand-measured circle (circles.json), as the one-shot finds it."""
     import cv2

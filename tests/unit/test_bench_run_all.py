@@ -43,9 +43,14 @@ def _ns(quick, out, max_nodes, nodes_seconds):
 
 def test_a_quick_section_runs_and_writes_the_given_file(tmp_path):
     out = tmp_path / "sub" / "quick.md"
-    done = subprocess.run([sys.executable, str(ROOT / "bench" / "run_all.py"), "--quick", "--only", "bytes",
-                           "--out", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=60,
-                          env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    done = subprocess.run(
+        [sys.executable, str(ROOT / "bench" / "run_all.py"), "--quick", "--only", "bytes", "--out", str(out)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=dict(os.environ, PYTHONPATH=str(ROOT)),
+    )
     assert done.returncode == 0, done.stderr
     assert "Bytes per sample on the wire" in out.read_text()
 
@@ -62,9 +67,14 @@ def test_an_optional_section_without_its_extra_is_skipped_with_a_line(tmp_path, 
     if real("envmap") is not None:
         return  # the bench extra is installed: the section would run for real
     out = tmp_path / "quick.md"
-    done = subprocess.run([sys.executable, str(ROOT / "bench" / "run_all.py"), "--quick", "--only", "skylibs,bytes",
-                           "--out", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=60,
-                          env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    done = subprocess.run(
+        [sys.executable, str(ROOT / "bench" / "run_all.py"), "--quick", "--only", "skylibs,bytes", "--out", str(out)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=dict(os.environ, PYTHONPATH=str(ROOT)),
+    )
     assert done.returncode == 0, done.stderr
     assert "run_all: skylibs skipped: skylibs is not installed" in done.stderr
     assert "_Skipped: skylibs is not installed" in out.read_text()

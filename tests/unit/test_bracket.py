@@ -42,7 +42,7 @@ def test_merged_ldr_bracket_matches_the_hdr_frame_sun_included():
     bright = truth.max(axis=2) > 20.0  # the sun disk, 8 stops above white
     assert bright.any() and (merged.saturated is None or not merged.saturated[bright].any())
     rel = np.abs(merged.image / np.maximum(truth, 1e-3) - 1.0)
-    mid = (truth.min(axis=2) > 0.02)
+    mid = truth.min(axis=2) > 0.02
     assert np.median(rel[mid]) < 0.02 and np.median(rel[bright]) < 0.05
     # One shot alone: the sun is clipped (rejected as samples) and reads 100x too dark.
     assert np.median(frames[0].image[bright]) < 0.02 * np.median(truth[bright])
@@ -128,8 +128,12 @@ def test_photo_brackets_restart_with_the_source(tmp_path):
     linear = SyntheticCamera(SyntheticConfig(fps=0, width=64, height=48)).frame_at(0.0).image
     for k, t in enumerate((1.0, 0.25, 0.0625, 1.0)):  # 4 photos, brackets of 3: the 4th is left over
         Image.fromarray(linear_to_srgb8(linear * t)).save(tmp_path / f"s{k}.png", exif=exif_bytes(exposure_time_s=t))
-    feed = FrameFeed(lambda: open_camera(str(tmp_path / "s*.png")), retry_s=0.1, still_image=False,
-                     exposure=ExposureStage(Bracketer(3)))
+    feed = FrameFeed(
+        lambda: open_camera(str(tmp_path / "s*.png")),
+        retry_s=0.1,
+        still_image=False,
+        exposure=ExposureStage(Bracketer(3)),
+    )
     feed.open()
     first, second = feed.next_frame(), feed.next_frame()
     d = feed.to_dict()
@@ -148,8 +152,9 @@ def test_sources_fill_the_exposure(tmp_path, caplog):
     from gleam_node.capture.camera import LiveSource, driver_exposure_to_relative, open_camera
     from gleam_node.capture.exif import exif_bytes
 
-    Image.fromarray(np.full((8, 8, 3), 100, np.uint8)).save(tmp_path / "p.jpg",
-                                                            exif=exif_bytes(exposure_time_s=1 / 40, iso=200))
+    Image.fromarray(np.full((8, 8, 3), 100, np.uint8)).save(
+        tmp_path / "p.jpg", exif=exif_bytes(exposure_time_s=1 / 40, iso=200)
+    )
     Image.fromarray(np.full((8, 8, 3), 100, np.uint8)).save(tmp_path / "q.png")
     assert open_camera(str(tmp_path / "p.jpg")).read().exposure == pytest.approx(2 / 40 * 1024)
     assert open_camera(str(tmp_path / "q.png")).read().exposure is None  # no EXIF: unknown
@@ -181,8 +186,10 @@ def test_merge_kernels_equal_the_numpy_reference():
     scene[0], scene[1] = 1e-4, 500.0  # a row black in every shot, a row clipped in every shot
     from gleam_node.synthetic import linear_to_srgb8
 
-    frames = [frame_from_rgb8(linear_to_srgb8(scene * t), capture_time_s=float(k), index=k, exposure=t)
-              for k, t in enumerate((1.0, 1 / 8, 1 / 64))]
+    frames = [
+        frame_from_rgb8(linear_to_srgb8(scene * t), capture_time_s=float(k), index=k, exposure=t)
+        for k, t in enumerate((1.0, 1 / 8, 1 / 64))
+    ]
     merged = merge_bracket(frames)
     reference, clipped = _merge_numpy(frames)
     assert clipped.any() and (np.asarray([f.levels for f in frames]).max(axis=(0, 3)) < 8).any()  # both fallbacks
@@ -191,13 +198,18 @@ def test_merge_kernels_equal_the_numpy_reference():
     assert merged.capture_time_s == 2.0  # the newest frame's time
 
 
-@pytest.mark.parametrize("argv, says", [
-    (["--camera", "synthetic:exposures=1,0.25,0.0625", "--exposure", "0.5"], "--exposure would override"),
-    (["--camera", "synthetic:exposures=1:0.25:0.0625", "--bracket", "3", "--bracket-stops", "2"],
-     "--bracket-stops would override"),
-    (["--camera", "0", "--bracket", "3"], "--bracket 3 on a webcam or stream needs --bracket-stops"),
-    (["--camera", "rtsp://cam.local/live", "--bracket", "2", "--exposure", "100"], "needs --bracket-stops"),
-])
+@pytest.mark.parametrize(
+    "argv, says",
+    [
+        (["--camera", "synthetic:exposures=1,0.25,0.0625", "--exposure", "0.5"], "--exposure would override"),
+        (
+            ["--camera", "synthetic:exposures=1:0.25:0.0625", "--bracket", "3", "--bracket-stops", "2"],
+            "--bracket-stops would override",
+        ),
+        (["--camera", "0", "--bracket", "3"], "--bracket 3 on a webcam or stream needs --bracket-stops"),
+        (["--camera", "rtsp://cam.local/live", "--bracket", "2", "--exposure", "100"], "needs --bracket-stops"),
+    ],
+)
 def test_exposure_flags_that_undo_each_other_are_refused_up_front(tmp_path, capsys, argv, says):
     from gleam_node import cli
 
@@ -245,8 +257,12 @@ def test_merge_is_no_worse_than_opencv_debevec_on_jpeg_brackets_of_a_sun(shared_
     from gleam_node.outputs import metrics
     from gleam_node.photo.mirror_ball import render_mirror_ball
 
-    shot = render_mirror_ball(load_environment(shared_data / "equirect" / "royal_esplanade_1k.hdr", 64), size_px=320,
-                              ball_radius_px=130.0, reflectance=0.9)
+    shot = render_mirror_ball(
+        load_environment(shared_data / "equirect" / "royal_esplanade_1k.hdr", 64),
+        size_px=320,
+        ball_radius_px=130.0,
+        reflectance=0.9,
+    )
     linear = shot.frame.image
     base = 0.5 / float(np.median(linear[linear > 0]))
     exposures = [base * 2.0 ** (-4 * k) for k in range(4)]
@@ -254,22 +270,34 @@ def test_merge_is_no_worse_than_opencv_debevec_on_jpeg_brackets_of_a_sun(shared_
     for e in exposures:
         buf = io.BytesIO()
         Image.fromarray(np.round(linear_to_srgb(np.clip(linear * e, 0, 1)) * 255).astype(np.uint8)).save(
-            buf, format="JPEG", quality=92, subsampling=subsampling)
+            buf, format="JPEG", quality=92, subsampling=subsampling
+        )
         with Image.open(io.BytesIO(buf.getvalue())) as img:
             shots.append(np.array(img.convert("RGB")))
-    ours = merge_bracket([frame_from_rgb8(s, capture_time_s=0.0, index=k, exposure=e)
-                                  for k, (s, e) in enumerate(zip(shots, exposures))]).image
+    ours = merge_bracket(
+        [frame_from_rgb8(s, capture_time_s=0.0, index=k, exposure=e) for k, (s, e) in enumerate(zip(shots, exposures))]
+    ).image
     response = srgb_to_linear(np.arange(256) / 255.0).astype(np.float32)
     response[0] = response[1] / 2  # OpenCV takes its log
-    theirs = cv2.createMergeDebevec().process([cv2.cvtColor(s, cv2.COLOR_RGB2BGR) for s in shots],
-                                              np.asarray(exposures, np.float32), np.repeat(response[:, None, None], 3, 2))
+    theirs = cv2.createMergeDebevec().process(
+        [cv2.cvtColor(s, cv2.COLOR_RGB2BGR) for s in shots],
+        np.asarray(exposures, np.float32),
+        np.repeat(response[:, None, None], 3, 2),
+    )
     truth = shot.truth_faces(32)
 
     def sh9_error(rgb):
         frame = Frame(np.ascontiguousarray(rgb, dtype=np.float32), 0.0, 0, True, exposure=1.0)
         s = sample_frame(frame, shot.pose, shot.target, shot.intrinsics, backend="numpy")
-        res = compose_cubemap(s.directions, s.radiance, face_size=32, radius_texels=1, backend="numpy", mode="mean",
-                              solid_angle_sr=s.solid_angle_sr)
+        res = compose_cubemap(
+            s.directions,
+            s.radiance,
+            face_size=32,
+            radius_texels=1,
+            backend="numpy",
+            mode="mean",
+            solid_angle_sr=s.solid_angle_sr,
+        )
         return metrics.sh9_irradiance_relative_error(res.faces, truth)
 
     assert sh9_error(ours) <= sh9_error(cv2.cvtColor(theirs, cv2.COLOR_BGR2RGB))

@@ -13,7 +13,9 @@ from gleam_node.pose.markers import MarkerError, board_image, marker_image, writ
 from gleam_node.pose.target import BoardSpec, aruco_dictionary
 
 BOARD = BoardSpec("DICT_4X4_50", 5, 7, 0.04, 0.02)
-TRUE = Intrinsics(np.array([[700.0, 0, 483.0], [0, 702.0, 355.0], [0, 0, 1]]), np.array([-0.18, 0.05, 0.0, 0.0, 0.0]), 960, 720)
+TRUE = Intrinsics(
+    np.array([[700.0, 0, 483.0], [0, 702.0, 355.0], [0, 0, 1]]), np.array([-0.18, 0.05, 0.0, 0.0, 0.0]), 960, 720
+)
 
 
 def _render_view(rvec, tvec) -> np.ndarray:
@@ -22,8 +24,13 @@ def _render_view(rvec, tvec) -> np.ndarray:
     rot = cv2.Rodrigues(rvec)[0]
     s = 0.2 / 1000
     a = np.array([[s, 0, 0.5 * s], [0, s, 0.5 * s], [0, 0, 1]])  # texel -> board point (OpenCV board frame)
-    pin = cv2.warpPerspective(img, TRUE.camera_matrix @ np.column_stack([rot[:, 0], rot[:, 1], tvec]) @ a,
-                              (TRUE.width, TRUE.height), flags=cv2.INTER_AREA, borderValue=200)
+    pin = cv2.warpPerspective(
+        img,
+        TRUE.camera_matrix @ np.column_stack([rot[:, 0], rot[:, 1], tvec]) @ a,
+        (TRUE.width, TRUE.height),
+        flags=cv2.INTER_AREA,
+        borderValue=200,
+    )
     # distort: each output pixel reads the pinhole image where its undistorted ray lands
     u, v = TRUE._undistortion_table()
     k = TRUE.camera_matrix

@@ -17,9 +17,26 @@ def _config(*argv):
 def test_flags_build_the_config(tmp_path):
     policy_file = tmp_path / "p.toml"
     policy_file.write_text('base = "freshness-6"\nname = "quick"\n')
-    cfg = _config("--camera", "synthetic:azimuth=120", "--host", "tcp://127.0.0.1:5999", "--node-id", "n-1",
-                  "--policy-file", str(policy_file), "--bandwidth", "64kB/s", "--out", str(tmp_path),
-                  "--seconds", "2.5", "--frame", "y-up", "--camera-size", "320x240")
+    cfg = _config(
+        "--camera",
+        "synthetic:azimuth=120",
+        "--host",
+        "tcp://127.0.0.1:5999",
+        "--node-id",
+        "n-1",
+        "--policy-file",
+        str(policy_file),
+        "--bandwidth",
+        "64kB/s",
+        "--out",
+        str(tmp_path),
+        "--seconds",
+        "2.5",
+        "--frame",
+        "y-up",
+        "--camera-size",
+        "320x240",
+    )
     assert cfg.node_id == "n-1" and cfg.host == "tcp://127.0.0.1:5999"
     assert cfg.policy.name == "quick" and cfg.policy.update_interval_ms == 100
     assert cfg.bandwidth_bytes_per_s == 64_000 and cfg.effective_downlink_bytes_per_s == 64_000
@@ -114,11 +131,23 @@ def _board_views(folder: pathlib.Path, n: int = 8) -> None:
         cx, cy, s = 320 + rng.uniform(-40, 40), 240 + rng.uniform(-30, 30), rng.uniform(0.5, 0.65)
         tilt = rng.uniform(0.08, 0.2) * (1 if i % 2 else -1)
         half_w, half_h = s * w / 2, s * h / 2
-        dst = np.float32([[cx - half_w * (1 - tilt), cy - half_h], [cx + half_w * (1 - tilt), cy - half_h],
-                          [cx + half_w * (1 + tilt), cy + half_h], [cx - half_w * (1 + tilt), cy + half_h]])
+        dst = np.float32(
+            [
+                [cx - half_w * (1 - tilt), cy - half_h],
+                [cx + half_w * (1 - tilt), cy - half_h],
+                [cx + half_w * (1 + tilt), cy + half_h],
+                [cx - half_w * (1 + tilt), cy + half_h],
+            ]
+        )
         if i % 4 >= 2:  # tilt about the other axis
-            dst = np.float32([[cx - half_w, cy - half_h * (1 - tilt)], [cx + half_w, cy - half_h * (1 + tilt)],
-                              [cx + half_w, cy + half_h * (1 + tilt)], [cx - half_w, cy + half_h * (1 - tilt)]])
+            dst = np.float32(
+                [
+                    [cx - half_w, cy - half_h * (1 - tilt)],
+                    [cx + half_w, cy - half_h * (1 + tilt)],
+                    [cx + half_w, cy + half_h * (1 + tilt)],
+                    [cx - half_w, cy + half_h * (1 - tilt)],
+                ]
+            )
         view = cv2.warpPerspective(board, cv2.getPerspectiveTransform(src, dst), (640, 480), borderValue=255)
         cv2.imwrite(str(folder / f"view{i:02d}.png"), view)
 

@@ -45,7 +45,9 @@ def test_calibration_board_markers_are_not_target_markers(caplog):
     assert ids is not None and len(ids) == 17
     # Asking for the targets' dictionary works, with a warning.
     with caplog.at_level(logging.WARNING):
-        code = cli.main(["calibrate", "--camera", "no-such-dir/*.png", "--out", "x.yaml", "--dictionary", "DICT_4X4_50"])
+        code = cli.main(
+            ["calibrate", "--camera", "no-such-dir/*.png", "--out", "x.yaml", "--dictionary", "DICT_4X4_50"]
+        )
     assert code == 2 and "also target markers" in caplog.text
 
 
@@ -73,8 +75,18 @@ def test_host_writes_its_final_stats_to_the_stats_file(tmp_path, capsys):
 
     t = threading.Thread(target=stop_when_ready)
     t.start()
-    code = main(["--bind", "tcp://127.0.0.1:*", "--ready-file", str(ready), "--stats-interval-s", "0",
-                 "--stats-file", str(stats)])
+    code = main(
+        [
+            "--bind",
+            "tcp://127.0.0.1:*",
+            "--ready-file",
+            str(ready),
+            "--stats-interval-s",
+            "0",
+            "--stats-file",
+            str(stats),
+        ]
+    )
     t.join()
     assert code == 0
     assert capsys.readouterr().out == ""  # nothing undocumented on stdout

@@ -121,8 +121,9 @@ def test_radius_zero_weights_by_inverse_manhattan_distance():
 def test_exact_hit_takes_the_sample_value():
     r = 16
     centre = cubemap.face_texel_directions(r)[2, 3, 4]  # +Y face texel centre
-    near = cubemap.face_st_to_directions(np.array([2]), np.array([cubemap.texel_centres_st(r)[4] + 0.02]),
-                                         np.array([cubemap.texel_centres_st(r)[3]]))[0]
+    near = cubemap.face_st_to_directions(
+        np.array([2]), np.array([cubemap.texel_centres_st(r)[4] + 0.02]), np.array([cubemap.texel_centres_st(r)[3]])
+    )[0]
     dirs = np.stack([near, centre])
     rad = np.array([[5.0, 5.0, 5.0], [1.0, 2.0, 3.0]], np.float32)
     for backend in compose.BACKENDS:
@@ -274,8 +275,12 @@ def test_numba_matches_numpy_for_footprints_of_every_width(face_size):
     # angle, in dense runs (samples in image order share texels) and scattered.
     rng = np.random.default_rng(face_size)
     n = 3000
-    dirs = np.concatenate([_corner_heavy_dirs(rng, n // 2), np.cumsum(rng.normal(scale=0.01, size=(n // 2, 3)), 0)
-                           + np.array([0.3, 0.2, 1.0])])
+    dirs = np.concatenate(
+        [
+            _corner_heavy_dirs(rng, n // 2),
+            np.cumsum(rng.normal(scale=0.01, size=(n // 2, 3)), 0) + np.array([0.3, 0.2, 1.0]),
+        ]
+    )
     texel_sr = (2.0 / face_size) ** 2
     side = np.exp(rng.uniform(np.log(1e-3), np.log(6.0), n))
     solid = (side * side * texel_sr).astype(np.float32)
@@ -324,17 +329,20 @@ def test_numpy_texel_sums_equal_the_kernels_in_blocks(monkeypatch, side_texels):
     acc = np.zeros((2, 6 * face_size * face_size, 5))
     kernel = compose._kernels()._texel_mean_kernel
     none = np.zeros(0, np.float32)
-    assert kernel(dirs, rad, solid, True, face_size, compose._texel_sr_flat(face_size), wsum, acc, True, none,
-                  False) == -1
+    assert (
+        kernel(dirs, rad, solid, True, face_size, compose._texel_sr_flat(face_size), wsum, acc, True, none, False) == -1
+    )
     w2 = np.zeros_like(wsum)
     acc2 = np.zeros_like(acc)
-    assert kernel(dirs, rad, solid, True, face_size, compose._texel_sr_flat(face_size), w2, acc2, False, none,
-                  False) == -1
+    assert (
+        kernel(dirs, rad, solid, True, face_size, compose._texel_sr_flat(face_size), w2, acc2, False, none, False) == -1
+    )
     # Per-sample weights (compose_views): every share times its sample's, in both.
     weight = rng.choice(np.float32([0.125, 1.0, 6.5]), n)
     w4, acc4 = np.zeros_like(wsum), np.zeros_like(acc)
-    assert kernel(dirs, rad, solid, True, face_size, compose._texel_sr_flat(face_size), w4, acc4, True, weight,
-                  True) == -1
+    assert (
+        kernel(dirs, rad, solid, True, face_size, compose._texel_sr_flat(face_size), w4, acc4, True, weight, True) == -1
+    )
     w4_np, acc4_np = compose._texel_means_numpy(dirs, rad, solid, face_size, weight=weight)
     np.testing.assert_allclose(w4_np, w4, rtol=1e-12, atol=1e-18)
     np.testing.assert_allclose(acc4_np, acc4, rtol=1e-12, atol=1e-15)
@@ -373,7 +381,7 @@ def test_push_pull_keeps_known_texels_so_a_full_map_skips_it():
 def _fibonacci(n: int) -> np.ndarray:
     k = np.arange(n) + 0.5
     z = 1.0 - 2.0 * k / n
-    phi = np.pi * (1.0 + 5.0 ** 0.5) * k
+    phi = np.pi * (1.0 + 5.0**0.5) * k
     r = np.sqrt(1.0 - z * z)
     return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
 
@@ -441,12 +449,19 @@ def test_a_peers_bright_point_does_not_add_to_a_sun_the_node_measured():
     ss = np.concatenate([solid, np.full(700, np.nan, np.float32)])
     w = cubemap.texel_solid_angles(r)[..., None]
     kept = compose_cubemap(dd, rr, face_size=r, radius_texels=2, solid_angle_sr=ss, keep_bright_energy=True)
-    np.testing.assert_allclose(kept.faces, compose_cubemap_reference(dd, rr, face_size=r, radius_texels=2,
-                                                                     solid_angle_sr=ss, keep_bright_energy=True).faces,
-                               rtol=1e-5)
+    np.testing.assert_allclose(
+        kept.faces,
+        compose_cubemap_reference(
+            dd, rr, face_size=r, radius_texels=2, solid_angle_sr=ss, keep_bright_energy=True
+        ).faces,
+        rtol=1e-5,
+    )
     energy = float((rad[:, 0] * solid).sum())
     assert float((kept.faces[..., :1] * w).sum()) == pytest.approx(energy, rel=0.01)
     # Only points: keep_bright_energy changes nothing (the blend is linear in the radiance).
     only = dict(face_size=r, radius_texels=2, solid_angle_sr=np.full(700, np.nan, np.float32))
-    np.testing.assert_allclose(compose_cubemap(peers, peer_rad, keep_bright_energy=True, **only).faces,
-                               compose_cubemap(peers, peer_rad, **only).faces, rtol=1e-5)
+    np.testing.assert_allclose(
+        compose_cubemap(peers, peer_rad, keep_bright_energy=True, **only).faces,
+        compose_cubemap(peers, peer_rad, **only).faces,
+        rtol=1e-5,
+    )

@@ -24,7 +24,9 @@ COMPOSE = ROOT / "docker-compose.yml"
 DOCKERFILE = ROOT / "Dockerfile"
 
 # ${NAME}, ${NAME:-default}, ${NAME-default}, ${NAME:?err}, $NAME (compose's interpolation syntax).
-_VAR = re.compile(r"\$\{(?P<name>[A-Za-z_][A-Za-z0-9_]*)(?P<op>:?[-?])?(?P<arg>[^}]*)\}|\$(?P<bare>[A-Za-z_][A-Za-z0-9_]*)")
+_VAR = re.compile(
+    r"\$\{(?P<name>[A-Za-z_][A-Za-z0-9_]*)(?P<op>:?[-?])?(?P<arg>[^}]*)\}|\$(?P<bare>[A-Za-z_][A-Za-z0-9_]*)"
+)
 
 
 def interpolate(value, env: dict[str, str]):
@@ -140,17 +142,22 @@ def test_nodes_have_the_demos_cameras():
     from gleam_demo.cameras import node_camera
 
     services = load_compose()["services"]
-    nodes = sorted((n for n, s in services.items() if s["command"][0] == "gleam-node"),
-                   key=lambda n: SyntheticConfig.from_options(parse_command(n, services[n]["command"])[1].camera
-                                                              .split(":", 1)[1]).azimuth_deg)
+    nodes = sorted(
+        (n for n, s in services.items() if s["command"][0] == "gleam-node"),
+        key=lambda n: (
+            SyntheticConfig.from_options(
+                parse_command(n, services[n]["command"])[1].camera.split(":", 1)[1]
+            ).azimuth_deg
+        ),
+    )
     for k, name in enumerate(nodes):
         command = [str(a) for a in services[name]["command"]]
         _, args = parse_command(name, command)
         demo = node_camera(k, "")
         options = [o for o in args.camera.split(":", 1)[1].split(",") if not o.startswith("azimuth=")]
         assert options == list(demo.options), (name, options, demo.options)
-        flags = command[command.index(demo.argv[0]):]
-        assert flags[:len(demo.argv)] == list(demo.argv), (name, flags, demo.argv)
+        flags = command[command.index(demo.argv[0]) :]
+        assert flags[: len(demo.argv)] == list(demo.argv), (name, flags, demo.argv)
 
 
 def test_depends_on_names_existing_services_without_cycles():
@@ -203,7 +210,9 @@ def test_dockerfile_builds_from_python_slim_and_copies_only_what_exists():
             assert (ROOT / context / "Dockerfile").is_file(), f"{name}: no Dockerfile in {context}"
         entry = service.get("entrypoint")
         if entry:
-            assert f"/usr/local/bin/{entry[0]}" in text, f"{name}: entrypoint {entry[0]} is not installed by the Dockerfile"
+            assert f"/usr/local/bin/{entry[0]}" in text, (
+                f"{name}: entrypoint {entry[0]} is not installed by the Dockerfile"
+            )
     # Every top-level package pyproject lists (the wheel fails without it) is copied in.
     import tomllib
 

@@ -93,7 +93,10 @@ def test_pisa_faces_follow_the_documented_convention(shared_data):
 
     names = cubemap.FACE_FILE_NAMES
     faces = np.stack(
-        [cv2.imread(str(shared_data / "cubes" / "pisaHDR" / f"{n}.hdr"), cv2.IMREAD_UNCHANGED)[..., ::-1] for n in names]
+        [
+            cv2.imread(str(shared_data / "cubes" / "pisaHDR" / f"{n}.hdr"), cv2.IMREAD_UNCHANGED)[..., ::-1]
+            for n in names
+        ]
     )
     r = faces.shape[1]
     # Adjacent faces agree across their shared edge: +X's right column meets -Z's left column.

@@ -46,15 +46,18 @@ def test_encode_refuses_what_a_txt_string_cannot_hold_or_a_bad_id():
         encode_txt([], 1, "not-hex")
 
 
-@pytest.mark.parametrize("txt, reason", [
-    ({b"targets": b"a"}, "missing_field"),
-    ({b"proto": b"1"}, "missing_field"),
-    ({b"proto": b"one", b"targets": b"a"}, "bad_field"),
-    ({b"proto": b"1", b"targets": b"a b"}, "bad_field"),
-    ({b"proto": b"1", b"targets": b""}, "bad_field"),
-    ({b"proto": b"1", b"targets": b"a", b"curve": b"abc"}, "bad_field"),
-    ({b"proto": None, b"targets": b"a"}, "missing_field"),  # a key without '=' (RFC 6763 6.4)
-])
+@pytest.mark.parametrize(
+    "txt, reason",
+    [
+        ({b"targets": b"a"}, "missing_field"),
+        ({b"proto": b"1"}, "missing_field"),
+        ({b"proto": b"one", b"targets": b"a"}, "bad_field"),
+        ({b"proto": b"1", b"targets": b"a b"}, "bad_field"),
+        ({b"proto": b"1", b"targets": b""}, "bad_field"),
+        ({b"proto": b"1", b"targets": b"a", b"curve": b"abc"}, "bad_field"),
+        ({b"proto": None, b"targets": b"a"}, "missing_field"),  # a key without '=' (RFC 6763 6.4)
+    ],
+)
 def test_garbage_txt_is_a_protocol_error_with_a_reason(txt, reason):
     with pytest.raises(ProtocolError) as err:
         decode_txt(txt)
@@ -72,8 +75,9 @@ def test_fingerprint_names_the_key():
 
 
 def _host(name, targets=("rig",), fp=None, proto=PROTOCOL_VERSION, address="10.0.0.1", port=5555):
-    return HostAdvert(name=name, addresses=(address,), port=port, targets=tuple(targets), protocol_version=proto,
-                      key_fingerprint=fp)
+    return HostAdvert(
+        name=name, addresses=(address,), port=port, targets=tuple(targets), protocol_version=proto, key_fingerprint=fp
+    )
 
 
 def test_one_host_for_the_target_is_chosen_and_others_are_set_aside():
@@ -124,8 +128,11 @@ def test_advertised_addresses_follow_the_bound_endpoint():
     interfaces = ["127.0.0.1", "192.168.1.20", "10.0.0.5"]
     assert advertised_addresses("tcp://0.0.0.0:5555", interfaces) == ["10.0.0.5", "192.168.1.20"]
     assert advertised_addresses("tcp://192.168.1.20:5555", interfaces) == ["192.168.1.20"]
-    for endpoint, why in (("tcp://127.0.0.1:5555", "loopback"), ("tcp://[::1]:5555", "IPv4 only"),
-                          ("tcp://0.0.0.0:5555", "no non-loopback")):
+    for endpoint, why in (
+        ("tcp://127.0.0.1:5555", "loopback"),
+        ("tcp://[::1]:5555", "IPv4 only"),
+        ("tcp://0.0.0.0:5555", "no non-loopback"),
+    ):
         with pytest.raises(ValueError, match=why):
             advertised_addresses(endpoint, ["127.0.0.1"])
 

@@ -29,8 +29,11 @@ def test_readme_is_short_and_its_links_reach_files():
 
 def test_the_real_data_page_names_every_test_file_that_reads_the_data():
     page = (ROOT / "docs" / "development.md").read_text(encoding="utf-8")
-    readers = sorted(str(p.relative_to(ROOT)) for p in (ROOT / "tests").rglob("test_*.py")
-                     if re.search(r"\bshared_data\b", p.read_text(encoding="utf-8")))
+    readers = sorted(
+        str(p.relative_to(ROOT))
+        for p in (ROOT / "tests").rglob("test_*.py")
+        if re.search(r"\bshared_data\b", p.read_text(encoding="utf-8"))
+    )
     assert len(readers) >= 10  # the scan itself works: the envmap, ball-finder, demo ... tests read it
     unnamed = [r for r in readers if f"`{r}`" not in page]
     assert not unnamed, f"docs/development.md's real-data table does not name {unnamed}"
@@ -48,8 +51,10 @@ def test_included_pages_keep_their_title_first_and_say_where_they_come_from():
 
 def test_remote_scripts_stylesheets_and_images_are_found_and_local_ones_and_links_are_not():
     hooks = _hooks()
-    html = ('<link rel="stylesheet" href="css/theme.css"><script src="js/theme.js"></script>'
-            '<a href="https://www.mkdocs.org/">MkDocs</a><img src="comparison.png">')
+    html = (
+        '<link rel="stylesheet" href="css/theme.css"><script src="js/theme.js"></script>'
+        '<a href="https://www.mkdocs.org/">MkDocs</a><img src="comparison.png">'
+    )
     assert hooks.remote_assets(html) == []
     assert len(hooks.remote_assets(html + '<img alt="x" src="https://example.org/x.png">')) == 1
     assert len(hooks.remote_assets(html + '<script src="https://cdnjs.cloudflare.com/hl.js"></script>')) == 1

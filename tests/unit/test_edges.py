@@ -76,8 +76,9 @@ def test_tracker_puts_the_synthetic_ball_where_it_is(options):
         rvec, tvec = frame.truth["rvec"], frame.truth["tvec"]
         pose = PoseTracker(target, cam.intrinsics).estimate(frame)
         assert pose.ok
-        true_px = cv2.projectPoints(target.marker.object_points().astype(np.float64), rvec, tvec,
-                                    cam.intrinsics.camera_matrix, None)[0].reshape(4, 2)
+        true_px = cv2.projectPoints(
+            target.marker.object_points().astype(np.float64), rvec, tvec, cam.intrinsics.camera_matrix, None
+        )[0].reshape(4, 2)
         assert np.abs(pose.corners_px - true_px).max() < 0.05
         ball_true = cv2.Rodrigues(rvec)[0] @ target.obj.centre_m + tvec
         ball_est = pose.rotation @ target.obj.centre_m + pose.tvec
@@ -100,8 +101,9 @@ def test_distorted_lens_edges_are_fitted_undistorted():
     grey = cv2.cvtColor(frame.image, cv2.COLOR_RGB2GRAY)
     img = cv2.remap(grey, und[..., 0].astype(np.float32), und[..., 1].astype(np.float32), cv2.INTER_LINEAR)
     target = synthetic_target()
-    truth = cv2.projectPoints(target.marker.object_points().astype(np.float64), frame.truth["rvec"],
-                              frame.truth["tvec"], k, dist)[0].reshape(4, 2)
+    truth = cv2.projectPoints(
+        target.marker.object_points().astype(np.float64), frame.truth["rvec"], frame.truth["tvec"], k, dist
+    )[0].reshape(4, 2)
     start = truth + 0.3
     with_lens = refine(img, start, 6, camera_matrix=k, dist_coeffs=dist)
     straight = refine(img, start, 6)

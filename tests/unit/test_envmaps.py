@@ -9,6 +9,7 @@ import pytest
 from gleam_node.mapping import cubemap, envmaps, lighting
 from gleam_node.mapping.envmaps import EnvironmentFileError, load_environment
 
+
 def _seam_steps(faces):
     """Per face side (24): mean |log1p| step across the seam, and the larger of the steps to the
     next texel inward on either side of it (real probes have rough regions, e.g. the rim of the

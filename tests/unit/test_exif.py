@@ -17,7 +17,8 @@ from gleam_node.capture.exif import FULL_FRAME_DIAGONAL_MM, ExifError, ExifInfo,
 def test_round_trip_of_exposure_and_focal_tags(tmp_path):
     path = tmp_path / "shot.jpg"
     Image.fromarray(np.zeros((100, 150, 3), np.uint8)).save(
-        path, exif=exif_bytes(exposure_time_s=1 / 40, iso=200, f_number=2.8, focal_length_35mm_mm=26, make="Acme"))
+        path, exif=exif_bytes(exposure_time_s=1 / 40, iso=200, f_number=2.8, focal_length_35mm_mm=26, make="Acme")
+    )
     info = read_exif(path)
     assert info.exposure_time_s == pytest.approx(1 / 40)
     assert info.iso == 200 and info.f_number == pytest.approx(2.8) and info.make == "Acme"
@@ -49,8 +50,9 @@ def test_short_bracket_shot_of_a_sun_survives_the_wire_format(tmp_path):
 
     img = np.full((32, 32, 3), 40, np.uint8)
     img[12:20, 12:20] = 255
-    Image.fromarray(img).save(tmp_path / "short.jpg", quality=95,
-                              exif=exif_bytes(exposure_time_s=1 / 4000, f_number=16, iso=100))
+    Image.fromarray(img).save(
+        tmp_path / "short.jpg", quality=95, exif=exif_bytes(exposure_time_s=1 / 4000, f_number=16, iso=100)
+    )
     frame = open_camera(str(tmp_path / "short.jpg")).read()
     assert frame.exposure == pytest.approx(1024 / 4000 / 256)
     radiance = (frame.image.reshape(-1, 3) / (frame.exposure * 0.5)).astype(np.float32)  # a 50 % mirror
@@ -109,7 +111,9 @@ def test_a_crop_takes_its_35mm_equivalent_from_the_frame_it_was_cut_from():
     assert "cropped from" in how
     # The same frame resized (same shape): the equivalent holds for the file's own diagonal.
     resized = ExifInfo(focal_length_35mm_mm=60.0, exif_image_size=(6000, 4000))
-    assert resized.focal_length_px(1500, 1000)[0] == pytest.approx(60.0 * math.hypot(1500, 1000) / FULL_FRAME_DIAGONAL_MM)
+    assert resized.focal_length_px(1500, 1000)[0] == pytest.approx(
+        60.0 * math.hypot(1500, 1000) / FULL_FRAME_DIAGONAL_MM
+    )
 
 
 def test_a_phone_focal_length_uses_the_sensor_width_or_says_what_is_missing():
@@ -119,7 +123,9 @@ def test_a_phone_focal_length_uses_the_sensor_width_or_says_what_is_missing():
     assert "4.89 mm wide sensor" in how
     moto = ExifInfo(focal_length_mm=3.59, make="motorola", model="Moto G (5S) Plus")
     assert moto.focal_length_px(4160, 3120) is None
-    assert moto.focal_length_missing() == ("EXIF FocalLength 3.59 mm but no FocalLengthIn35mmFilm, no focal-plane "
-                                           "resolution, and the sensor width of motorola Moto G (5S) Plus is not in "
-                                           "gleam's table")
+    assert moto.focal_length_missing() == (
+        "EXIF FocalLength 3.59 mm but no FocalLengthIn35mmFilm, no focal-plane "
+        "resolution, and the sensor width of motorola Moto G (5S) Plus is not in "
+        "gleam's table"
+    )
     assert ExifInfo().focal_length_missing() == "no EXIF focal length"

@@ -37,7 +37,8 @@ def test_blas_probe_skipped_then_scipy_and_kernels_still_work():
         "from gleam_node.mapping import compose\n"
         "compose.warm_up()\n"
         "import scipy.linalg.cython_blas\n"  # the shortcut must not leave SciPy unimportable
-        "print(skipped, probed, fast_start.skip_numba_blas_probe())\n")
+        "print(skipped, probed, fast_start.skip_numba_blas_probe())\n"
+    )
     assert out == "True False False"
 
 
@@ -58,10 +59,12 @@ def test_gc_paused_switches_the_collector_off_only_inside_and_only_when_asked():
 
 
 def test_ahead_of_time_warm_step_fills_an_empty_numba_cache(tmp_path):
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""),
-               NUMBA_CACHE_DIR=str(tmp_path))
-    proc = subprocess.run([sys.executable, "-m", "gleam_node.fast_start"], env=env, cwd=ROOT, capture_output=True,
-                          text=True, timeout=120)
+    env = dict(
+        os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""), NUMBA_CACHE_DIR=str(tmp_path)
+    )
+    proc = subprocess.run(
+        [sys.executable, "-m", "gleam_node.fast_start"], env=env, cwd=ROOT, capture_output=True, text=True, timeout=120
+    )
     assert proc.returncode == 0, proc.stderr
     cached = {p.name.split("-")[0] for p in tmp_path.rglob("*.nbi")}
     assert {"compose_kernels._idw_kernel", "compose_kernels._fill_kernel"} <= cached, cached
@@ -78,9 +81,12 @@ def test_numba_caches_kernels_per_user_not_beside_the_installed_modules(tmp_path
     env = {k: v for k, v in os.environ.items() if k not in ("NUMBA_CACHE_DIR", "XDG_CACHE_HOME")}
     env.update(PYTHONPATH=os.pathsep.join([str(ROOT), str(package.parent)]), XDG_CACHE_HOME=str(tmp_path / "xdg"))
     for extra in ({}, {"NUMBA_CACHE_DIR": str(tmp_path / "own")}):
-        proc = subprocess.run([sys.executable, "-c", code], env={**env, **extra}, cwd=tmp_path, capture_output=True,
-                              text=True, timeout=60)
+        proc = subprocess.run(
+            [sys.executable, "-c", code], env={**env, **extra}, cwd=tmp_path, capture_output=True, text=True, timeout=60
+        )
         assert proc.returncode == 0, proc.stderr
     assert not list(package.parent.rglob("*.nb[ic]")), "numba wrote its cache beside the module"
-    assert [p.name.split("-")[0] for p in (tmp_path / "xdg" / "gleam-light" / "numba").rglob("*.nbi")] == ["mykernels.twice"]
+    assert [p.name.split("-")[0] for p in (tmp_path / "xdg" / "gleam-light" / "numba").rglob("*.nbi")] == [
+        "mykernels.twice"
+    ]
     assert [p.name.split("-")[0] for p in (tmp_path / "own").rglob("*.nbi")] == ["mykernels.twice"]

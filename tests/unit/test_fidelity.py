@@ -36,8 +36,18 @@ def _dense_args(shot, step=1, sat=None):
     rot = cv2.Rodrigues(shot.pose.rvec)[0]
     centre = rot @ shot.target.obj.centre_m + shot.pose.tvec
     box = sphere_bbox(centre, shot.target.obj.radius_m, shot.intrinsics)
-    return (shot.frame.image, sat, rot, centre, shot.target.obj.radius_m, shot.intrinsics, box, step,
-            math.cos(math.radians(80)), shot.target.reflectance)
+    return (
+        shot.frame.image,
+        sat,
+        rot,
+        centre,
+        shot.target.obj.radius_m,
+        shot.intrinsics,
+        box,
+        step,
+        math.cos(math.radians(80)),
+        shot.target.reflectance,
+    )
 
 
 def _sun_env(sun_dir, radius_deg, sun=2000.0, sky=0.2):
@@ -116,7 +126,9 @@ def test_float32_geometry_keeps_float64_accuracy_near_and_far(distance_radii):
     np.testing.assert_allclose(solid[inner], ref_solid[inner], rtol=2e-4)
 
 
-@pytest.mark.parametrize("coeffs", [(-0.3, 0.08, 0.0, 0.0, 0.0), (0.2, 0.0, 0.0, 0.0, 0.0)], ids=["barrel", "pincushion"])
+@pytest.mark.parametrize(
+    "coeffs", [(-0.3, 0.08, 0.0, 0.0, 0.0), (0.2, 0.0, 0.0, 0.0, 0.0)], ids=["barrel", "pincushion"]
+)
 def test_solid_angles_under_lens_distortion_sum_to_what_the_ball_shows(coeffs):
     """A strongly distorted wide lens squeezes (or stretches) the ball's image off-axis; the pixels'
     solid angles (through the undistortion's Jacobian) still sum to what a pinhole sees of the same
@@ -132,8 +144,9 @@ def test_solid_angles_under_lens_distortion_sum_to_what_the_ball_shows(coeffs):
         counts, sums = {}, {}
         for name, intr in (("pinhole", pin), ("lens", lens)):
             box = sphere_bbox(centre, radius, intr)
-            px, _, _, solid, _ = dense.sphere_dense(image, None, np.eye(3), centre, radius, intr, box, 1, cos_limit,
-                                                    (1.0, 1.0, 1.0))
+            px, _, _, solid, _ = dense.sphere_dense(
+                image, None, np.eye(3), centre, radius, intr, box, 1, cos_limit, (1.0, 1.0, 1.0)
+            )
             counts[name], sums[name] = len(px), solid.astype(np.float64).sum()
         assert sums["lens"] == pytest.approx(sums["pinhole"], rel=0.02), (off_axis_deg, counts, sums)
     # Off-axis the lens changes the ball's pixel count a lot, so the plain 1 / (fx fy) would be far off.
@@ -165,8 +178,9 @@ def test_spread_order_matches_reference_and_prefixes_cover_evenly(stpeters_shot)
     s = stpeters_shot
     full = sample_frame(s.frame, s.pose, s.target, s.intrinsics)
     for m in (1, 50, 800):
-        np.testing.assert_array_equal(order.spread_order(full.directions, m, 7),
-                                      order.spread_order_reference(full.directions, m, 7))
+        np.testing.assert_array_equal(
+            order.spread_order(full.directions, m, 7), order.spread_order_reference(full.directions, m, 7)
+        )
     spread = sample_frame(s.frame, s.pose, s.target, s.intrinsics, max_samples=800, order="spread", seed=1)
     centre = sample_frame(s.frame, s.pose, s.target, s.intrinsics, max_samples=800, skip_pixels=2)
     cov_spread, cov_centre = metrics.coverage(spread.directions), metrics.coverage(centre.directions)
@@ -182,11 +196,17 @@ def test_one_frame_default_policy_own_map_is_faithful(stpeters_shot):
     """Issue 9: coverage >= 0.85, log-lum correlation >= 0.97, SH9 irradiance error <= 5 %."""
     s = stpeters_shot
     pol = get_policy("coverage-4")
-    own = sample_frame(s.frame, s.pose, s.target, s.intrinsics, order="image",
-                       max_dense_samples=pol.max_own_frame_samples)
-    res = compose.compose_cubemap(own.directions, own.radiance, face_size=pol.face_size,
-                                  radius_texels=pol.radius_texels, mode=pol.composition,
-                                  solid_angle_sr=own.solid_angle_sr)
+    own = sample_frame(
+        s.frame, s.pose, s.target, s.intrinsics, order="image", max_dense_samples=pol.max_own_frame_samples
+    )
+    res = compose.compose_cubemap(
+        own.directions,
+        own.radiance,
+        face_size=pol.face_size,
+        radius_texels=pol.radius_texels,
+        mode=pol.composition,
+        solid_angle_sr=own.solid_angle_sr,
+    )
     truth = s.truth_faces(pol.face_size)
     assert res.idw_mask.mean() >= 0.85
     assert log_luminance_correlation(res.faces, truth) >= 0.97
@@ -197,10 +217,18 @@ def test_one_frame_default_policy_own_map_is_faithful(stpeters_shot):
     assert sh_samples[0] == pytest.approx(sh_truth[0], rel=0.05)
     # The thesis's way (its 800-sample centre-out list, IDW + NN fill) covers a tenth of that.
     t = pol.thesis()
-    lst = sample_frame(s.frame, s.pose, s.target, s.intrinsics, skip_pixels=t.skip_pixels,
-                       max_samples=t.samples_per_list, order=t.list_order)
-    old = compose.compose_cubemap(lst.directions, lst.radiance, face_size=t.face_size,
-                                  radius_texels=t.radius_texels, mode=t.composition)
+    lst = sample_frame(
+        s.frame,
+        s.pose,
+        s.target,
+        s.intrinsics,
+        skip_pixels=t.skip_pixels,
+        max_samples=t.samples_per_list,
+        order=t.list_order,
+    )
+    old = compose.compose_cubemap(
+        lst.directions, lst.radiance, face_size=t.face_size, radius_texels=t.radius_texels, mode=t.composition
+    )
     assert old.idw_mask.mean() < 0.2
 
 
@@ -215,25 +243,38 @@ def test_peer_map_from_one_nodes_lists_covers_what_its_ball_shows(stpeters_shot)
         t = 0.2 * k
         frame = Frame(s.frame.image, t, k, True)
         own = sample_frame(frame, s.pose, s.target, s.intrinsics, order="image")
-        lst = select_list(own, max_samples=pol.samples_per_list, order=pol.list_order, skip_pixels=pol.skip_pixels,
-                          seed=frame_seed(frame))
+        lst = select_list(
+            own,
+            max_samples=pol.samples_per_list,
+            order=pol.list_order,
+            skip_pixels=pol.skip_pixels,
+            seed=frame_seed(frame),
+        )
         idx = pol.thin_indices(lst.count, pol.samples_per_list)
         d, rad = decode_samples(encode_samples(lst.directions[idx], lst.radiance[idx]), len(idx))
         store_b.add("node-a", k + 1, t, own.viewpoint, d, rad)
-        a_map = compose.compose_cubemap(own.directions, own.radiance, face_size=pol.face_size,
-                                        radius_texels=pol.radius_texels, solid_angle_sr=own.solid_angle_sr)
+        a_map = compose.compose_cubemap(
+            own.directions,
+            own.radiance,
+            face_size=pol.face_size,
+            radius_texels=pol.radius_texels,
+            solid_angle_sr=own.solid_angle_sr,
+        )
         sel = store_b.select(t, store_b.max_total_samples, pol.max_age_ms)
-        b_map = compose.compose_cubemap(sel.directions, sel.radiance, face_size=pol.face_size,
-                                        radius_texels=pol.radius_texels)
+        b_map = compose.compose_cubemap(
+            sel.directions, sel.radiance, face_size=pol.face_size, radius_texels=pol.radius_texels
+        )
         shown = a_map.idw_mask
         share = (b_map.idw_mask & shown).sum() / shown.sum()
         assert share >= 0.70, (k, share)
     # With the thesis's centre-out lists the peer gets a sliver.
     t = pol.thesis()
-    lst = sample_frame(s.frame, s.pose, s.target, s.intrinsics, skip_pixels=t.skip_pixels,
-                       max_samples=t.samples_per_list)
-    thesis_map = compose.compose_cubemap(lst.directions, lst.radiance, face_size=t.face_size,
-                                         radius_texels=t.radius_texels, mode="thesis")
+    lst = sample_frame(
+        s.frame, s.pose, s.target, s.intrinsics, skip_pixels=t.skip_pixels, max_samples=t.samples_per_list
+    )
+    thesis_map = compose.compose_cubemap(
+        lst.directions, lst.radiance, face_size=t.face_size, radius_texels=t.radius_texels, mode="thesis"
+    )
     assert (thesis_map.idw_mask & a_map.idw_mask).sum() / a_map.idw_mask.sum() < 0.2
 
 
@@ -247,8 +288,9 @@ def test_small_sun_keeps_its_energy_and_size_at_32_texels():
     env, omega = _sun_env(sun_dir, 3.0, sun, sky)
     shot = render_mirror_ball(env)
     own = sample_frame(shot.frame, shot.pose, shot.target, shot.intrinsics)
-    res = compose.compose_cubemap(own.directions, own.radiance, face_size=32, radius_texels=2,
-                                  solid_angle_sr=own.solid_angle_sr)
+    res = compose.compose_cubemap(
+        own.directions, own.radiance, face_size=32, radius_texels=2, solid_angle_sr=own.solid_angle_sr
+    )
     dirs, w = cubemap.texel_geometry(32)
     near = dirs @ sun_dir >= math.cos(math.radians(12))
     lum = lighting.luminance(res.faces.reshape(-1, 3))

@@ -29,8 +29,7 @@ def _node_samples(gains: tuple):
         cam = SyntheticCamera(SyntheticConfig(fps=0, azimuth_deg=120.0 * k, gain=g, ldr=True, exposures=BRACKET))
         frame = merge_bracket([cam.frame_at(0.0, index=i) for i in range(len(BRACKET))])
         rvec, tvec = cam.pose_at(0.0)
-        out.append(sample_frame(frame, Pose(rvec, tvec, True), target, cam.intrinsics, skip_pixels=2,
-                                max_samples=800))
+        out.append(sample_frame(frame, Pose(rvec, tvec, True), target, cam.intrinsics, skip_pixels=2, max_samples=800))
     return out, cam.scene.ground_truth_cubemap(32)
 
 

@@ -8,7 +8,13 @@ import cv2
 import numpy as np
 import pytest
 
-from gleam_node.capture.intrinsics import Intrinsics, IntrinsicsError, intrinsics_from_fov, load_intrinsics, save_intrinsics
+from gleam_node.capture.intrinsics import (
+    Intrinsics,
+    IntrinsicsError,
+    intrinsics_from_fov,
+    load_intrinsics,
+    save_intrinsics,
+)
 
 EXAMPLE = pathlib.Path(__file__).resolve().parents[2] / "gleam_node" / "examples" / "intrinsics-webcam-640x480.yaml"
 
@@ -48,14 +54,25 @@ def _one_line(exc: BaseException, *needles: str) -> None:
     "body, field",
     [
         ("%YAML:1.0\n---\nimage_width: 640\nimage_height: 480\n", "camera_matrix"),
-        ("%YAML:1.0\n---\ncamera_matrix: !!opencv-matrix\n   rows: 3\n   cols: 3\n   dt: d\n   data: [1,0,0,0,1,0,0,0,1]\n",
-         "distortion_coefficients"),
-        ("%YAML:1.0\n---\ncamera_matrix: !!opencv-matrix\n   rows: 2\n   cols: 2\n   dt: d\n   data: [1,0,0,1]\n"
-         "distortion_coefficients: [0,0,0,0]\n", "camera_matrix"),
-        ("%YAML:1.0\n---\ncamera_matrix: [500,0,320,0,500,240,0,0,1]\ndistortion_coefficients: [0.1,0.2,0.3]\n"
-         "image_width: 640\nimage_height: 480\n", "distortion_coefficients"),
-        ("%YAML:1.0\n---\ncamera_matrix: [-5,0,320,0,500,240,0,0,1]\ndistortion_coefficients: [0,0,0,0,0]\n"
-         "image_width: 640\nimage_height: 480\n", "camera_matrix"),
+        (
+            "%YAML:1.0\n---\ncamera_matrix: !!opencv-matrix\n   rows: 3\n   cols: 3\n   dt: d\n   data: [1,0,0,0,1,0,0,0,1]\n",
+            "distortion_coefficients",
+        ),
+        (
+            "%YAML:1.0\n---\ncamera_matrix: !!opencv-matrix\n   rows: 2\n   cols: 2\n   dt: d\n   data: [1,0,0,1]\n"
+            "distortion_coefficients: [0,0,0,0]\n",
+            "camera_matrix",
+        ),
+        (
+            "%YAML:1.0\n---\ncamera_matrix: [500,0,320,0,500,240,0,0,1]\ndistortion_coefficients: [0.1,0.2,0.3]\n"
+            "image_width: 640\nimage_height: 480\n",
+            "distortion_coefficients",
+        ),
+        (
+            "%YAML:1.0\n---\ncamera_matrix: [-5,0,320,0,500,240,0,0,1]\ndistortion_coefficients: [0,0,0,0,0]\n"
+            "image_width: 640\nimage_height: 480\n",
+            "camera_matrix",
+        ),
         ("%YAML:1.0\n---\ncamera_matrix: [1, 2\n", "FileStorage"),
     ],
 )

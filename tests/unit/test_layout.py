@@ -55,7 +55,7 @@ def test_no_import_circles():
         stack.append(module)
         for dep in sorted(graph[module]):
             if state.get(dep) == 1:
-                cycles.append(" -> ".join(stack[stack.index(dep):] + [dep]))
+                cycles.append(" -> ".join(stack[stack.index(dep) :] + [dep]))
             elif dep not in state:
                 visit(dep)
         stack.pop()
@@ -121,16 +121,21 @@ def test_gleam_host_imports_nothing_from_gleam_node():
 
 
 def test_gleam_common_imports_neither_program():
-    wrong = [e for e in _imports_of_package("gleam_common")
-             if e.split(" -> ")[1].split(".")[0] in ("gleam_node", "gleam_host", "gleam_demo")]
+    wrong = [
+        e
+        for e in _imports_of_package("gleam_common")
+        if e.split(" -> ")[1].split(".")[0] in ("gleam_node", "gleam_host", "gleam_demo")
+    ]
     assert not wrong, wrong
 
 
 def test_a_running_host_loads_no_gleam_node_module():
     # The import walk above, checked at run time too: every gleam_host module, then sys.modules.
     modules = sorted(_module_name(p) for p in (ROOT / "gleam_host").rglob("*.py") if p.name != "__main__.py")
-    code = (f"import importlib, sys\nfor m in {modules!r}: importlib.import_module(m)\n"
-            "print(sorted(m for m in sys.modules if m.split('.')[0] == 'gleam_node'))")
+    code = (
+        f"import importlib, sys\nfor m in {modules!r}: importlib.import_module(m)\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] == 'gleam_node'))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]", out.stdout

@@ -52,7 +52,9 @@ def _fit(coeffs, published):
     "name, published, expected_scale, max_residual",
     [("grace_cross.hdr", GRACE_CATHEDRAL, 0.078, 0.0045), ("stpeters_cross.hdr", ST_PETERS, 0.100, 0.0007)],
 )
-def test_sh9_of_real_probes_matches_the_published_coefficients(shared_data, name, published, expected_scale, max_residual):
+def test_sh9_of_real_probes_matches_the_published_coefficients(
+    shared_data, name, published, expected_scale, max_residual
+):
     coeffs = sh9_coefficients(envmaps.load_environment(shared_data / "probes" / name, frame="file"))
     scale, residual = _fit(coeffs, published)
     assert scale == pytest.approx(expected_scale, rel=0.02)

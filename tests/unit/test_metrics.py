@@ -69,16 +69,21 @@ def _coverage_reference(directions, within_deg, face_size):
 
 
 @settings(max_examples=25, deadline=None)
-@given(st.integers(1, 400), st.sampled_from([0.0, 1.0, 2.5, 5.0, 9.5, 25.0]), st.sampled_from([4, 6, 8, 32]),
-       st.integers(0, 2**32 - 1))
+@given(
+    st.integers(1, 400),
+    st.sampled_from([0.0, 1.0, 2.5, 5.0, 9.5, 25.0]),
+    st.sampled_from([4, 6, 8, 32]),
+    st.integers(0, 2**32 - 1),
+)
 def test_coverage_mask_is_the_brute_force_definition(n, within_deg, face_size, seed):
     """The neighbour table (made once; the brute force cost ~1 s and ~55 MB a call at 32 texels) and
     the chunked path beyond 10 degrees give exactly the definition's texels."""
     rng = np.random.default_rng(seed)
     d = rng.normal(size=(n, 3))
     d[: n // 3, 2] = np.abs(d[: n // 3, 2]) + 2.0  # a cluster, as one view's samples are
-    np.testing.assert_array_equal(metrics.coverage_mask(d, within_deg, face_size=face_size),
-                                  _coverage_reference(d, within_deg, face_size))
+    np.testing.assert_array_equal(
+        metrics.coverage_mask(d, within_deg, face_size=face_size), _coverage_reference(d, within_deg, face_size)
+    )
 
 
 def test_coverage():
@@ -108,9 +113,19 @@ def test_compare_reports_everything_with_samples():
     truth = _env()
     q = metrics.compare(truth * 1.05, truth, np.array([[0.0, 0.0, 1.0]]))
     assert set(q) == {
-        "rmse", "rmse_log", "psnr_linear_db", "psnr_log_db", "dominant_light_error_deg",
-        "sh9_irradiance_relative_error", "coverage", "coverage_within_deg", "sh9_band_power_errors",
-        "sh9_band_power_max_error", "bright_energy_share", "bright_energy_share_truth", "bright_energy_share_ratio",
+        "rmse",
+        "rmse_log",
+        "psnr_linear_db",
+        "psnr_log_db",
+        "dominant_light_error_deg",
+        "sh9_irradiance_relative_error",
+        "coverage",
+        "coverage_within_deg",
+        "sh9_band_power_errors",
+        "sh9_band_power_max_error",
+        "bright_energy_share",
+        "bright_energy_share_truth",
+        "bright_energy_share_ratio",
     }
     assert 0 < q["coverage"] < 0.01 and q["psnr_linear_db"] > 0
     # A gain changes no band-power ratio and no energy share.

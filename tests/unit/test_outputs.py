@@ -33,10 +33,28 @@ def _no_temp_files(folder):
 
 def test_target_frame_outputs_load_back(tmp_path):
     res = _result()
-    paths = write_outputs(tmp_path, res, time_s=12.5, sample_count=123, nodes=["b", "a"], exposure=0.5,
-                          extra_metadata={"policy": "coverage-4"})
-    names = {"cubemap.npz", "px.png", "nx.png", "py.png", "ny.png", "pz.png", "nz.png", "cross.png",
-             "equirect.hdr", "sh9.json", "light.json"}
+    paths = write_outputs(
+        tmp_path,
+        res,
+        time_s=12.5,
+        sample_count=123,
+        nodes=["b", "a"],
+        exposure=0.5,
+        extra_metadata={"policy": "coverage-4"},
+    )
+    names = {
+        "cubemap.npz",
+        "px.png",
+        "nx.png",
+        "py.png",
+        "ny.png",
+        "pz.png",
+        "nz.png",
+        "cross.png",
+        "equirect.hdr",
+        "sh9.json",
+        "light.json",
+    }
     assert set(paths) == names and all(paths[n].is_file() for n in names) and _no_temp_files(tmp_path)
 
     with np.load(paths["cubemap.npz"], allow_pickle=False) as data:
@@ -88,8 +106,9 @@ def test_light_json_integrated_rgb_is_the_per_channel_integral(tmp_path, radianc
     inside = d @ np.array([0.0, 0.6, 0.8]) >= np.cos(np.radians(6))
     faces = np.where(inside[:, None], np.asarray(radiance, np.float32), 0.0).reshape(6, R, R, 3).astype(np.float32)
     expected = np.asarray(radiance) * w[inside].sum()
-    paths = write_outputs(tmp_path, ComposeResult(faces, np.ones((6, R, R), bool), 1), time_s=0.0,
-                          sample_count=1, nodes=["a"])
+    paths = write_outputs(
+        tmp_path, ComposeResult(faces, np.ones((6, R, R), bool), 1), time_s=0.0, sample_count=1, nodes=["a"]
+    )
     main = json.loads(paths["light.json"].read_text())["main_light"]
     np.testing.assert_allclose(main["integrated_rgb"], expected, rtol=1e-4, atol=1e-9)
     assert main["solid_angle_sr"] == pytest.approx(w[inside].sum(), rel=1e-5)
@@ -117,7 +136,9 @@ def test_auto_exposure_maps_the_99th_percentile_to_white(tmp_path):
     res = _result()
     exposure = outputs.auto_exposure(res.faces)
     assert 1.0 < exposure < 10.0  # set by the 0.1..0.3 background, not by the 30x light
-    meta = json.loads(str(np.load(write_outputs(tmp_path, res, time_s=0, sample_count=0, nodes=[])["cubemap.npz"])["metadata"]))
+    meta = json.loads(
+        str(np.load(write_outputs(tmp_path, res, time_s=0, sample_count=0, nodes=[])["cubemap.npz"])["metadata"])
+    )
     assert meta["png_exposure"] == pytest.approx(exposure)
 
 

@@ -31,8 +31,13 @@ def test_ci_checks_that_it_runs_the_readmes_two_quick_start_commands():
     readme = (ROOT / "README.md").read_text(encoding="utf-8")
     quick = readme.split("## Quick start", 1)[1]
     blocks = re.findall(r"```bash\n(.*?)\n", quick)[:2]
-    assert blocks == ["python3 -m pip install . && gleam-demo", 'python3 -m pip install -e ".[test]" && python3 -m pytest']
+    assert blocks == [
+        "python3 -m pip install . && gleam-demo",
+        'python3 -m pip install -e ".[test]" && python3 -m pytest',
+    ]
     assert f"demo_command='{blocks[0]}'" in script and f"test_command='{blocks[1]}'" in script
     # The demo's command runs before the test command, in the same venv.
-    assert script.index("python3 -m pip install . && gleam-demo)") < script.index('python3 -m pip install -e ".[test]" && python3 -m pytest\n')
+    assert script.index("python3 -m pip install . && gleam-demo)") < script.index(
+        'python3 -m pip install -e ".[test]" && python3 -m pytest\n'
+    )
     assert subprocess.run(["bash", "-n", str(ROOT / ".ci" / "run")], capture_output=True).returncode == 0

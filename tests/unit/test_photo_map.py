@@ -18,18 +18,27 @@ from gleam_node.pose.tracking import Pose
 from gleam_node.sampling.frame import sample_frame
 
 
-def _two_step(shot, frame=None, intrinsics=None, *, face_size=64, radius_texels=0, grazing_limit_deg=80.0,
-              skip_pixels=0):
-    s = sample_frame(frame or shot.frame, shot.pose, shot.target, intrinsics or shot.intrinsics,
-                     skip_pixels=skip_pixels, grazing_limit_deg=grazing_limit_deg)
-    res = compose.compose_cubemap(s.directions, s.radiance, face_size=face_size, radius_texels=radius_texels,
-                                  solid_angle_sr=s.solid_angle_sr)
+def _two_step(
+    shot, frame=None, intrinsics=None, *, face_size=64, radius_texels=0, grazing_limit_deg=80.0, skip_pixels=0
+):
+    s = sample_frame(
+        frame or shot.frame,
+        shot.pose,
+        shot.target,
+        intrinsics or shot.intrinsics,
+        skip_pixels=skip_pixels,
+        grazing_limit_deg=grazing_limit_deg,
+    )
+    res = compose.compose_cubemap(
+        s.directions, s.radiance, face_size=face_size, radius_texels=radius_texels, solid_angle_sr=s.solid_angle_sr
+    )
     return res, s.rejected
 
 
 def _assert_fused_equals_two_step(shot, frame=None, intrinsics=None, **kw):
-    res, rejected = sphere_frame_cubemap(frame or shot.frame, shot.pose, shot.target, intrinsics or shot.intrinsics,
-                                         **kw)
+    res, rejected = sphere_frame_cubemap(
+        frame or shot.frame, shot.pose, shot.target, intrinsics or shot.intrinsics, **kw
+    )
     ref, ref_rejected = _two_step(shot, frame, intrinsics, **kw)
     assert res.sample_count == ref.sample_count > 0
     assert rejected == ref_rejected
@@ -47,8 +56,11 @@ def _sky(d):
 def test_fused_equals_two_step_on_a_real_probe(shared_data):
     env = load_environment(shared_data / "probes" / "stpeters_cross.hdr", 64)
     shot = render_mirror_ball(env, size_px=360, ball_radius_px=150.0)
-    for kw in (dict(grazing_limit_deg=90.0), dict(grazing_limit_deg=80.0, radius_texels=2, face_size=64),
-               dict(skip_pixels=1, face_size=16)):
+    for kw in (
+        dict(grazing_limit_deg=90.0),
+        dict(grazing_limit_deg=80.0, radius_texels=2, face_size=64),
+        dict(skip_pixels=1, face_size=16),
+    ):
         _assert_fused_equals_two_step(shot, **kw)
 
 
@@ -65,9 +77,13 @@ def test_fused_equals_two_step_with_lens_distortion_saturation_and_exposure():
 
 
 @settings(max_examples=12, deadline=None)
-@given(view=st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(0.2, 1)),
-       radius_px=st.floats(8.0, 60.0), skip=st.integers(0, 2), grazing=st.floats(30.0, 90.0),
-       face_size=st.sampled_from([16, 32]))
+@given(
+    view=st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(0.2, 1)),
+    radius_px=st.floats(8.0, 60.0),
+    skip=st.integers(0, 2),
+    grazing=st.floats(30.0, 90.0),
+    face_size=st.sampled_from([16, 32]),
+)
 def test_fused_equals_two_step_property(view, radius_px, skip, grazing, face_size):
     shot = render_mirror_ball(_sky, size_px=128, ball_radius_px=radius_px, view_direction=view)
     _assert_fused_equals_two_step(shot, skip_pixels=skip, grazing_limit_deg=grazing, face_size=face_size)
@@ -95,8 +111,9 @@ def test_no_pose_off_screen_and_bad_input():
 
 def test_numpy_backend_takes_the_two_steps():
     shot = render_mirror_ball(_sky, size_px=96, ball_radius_px=30.0)
-    res, rejected = sphere_frame_cubemap(shot.frame, shot.pose, shot.target, shot.intrinsics, face_size=16,
-                                         backend="numpy")
+    res, rejected = sphere_frame_cubemap(
+        shot.frame, shot.pose, shot.target, shot.intrinsics, face_size=16, backend="numpy"
+    )
     ref, ref_rejected = _two_step(shot, face_size=16)
     assert rejected == ref_rejected
     np.testing.assert_allclose(res.faces, ref.faces, rtol=1e-6)

@@ -37,8 +37,7 @@ def test_presets_match_table_6_1():
     assert set(PRESETS) == set(TABLE_6_1)
     for name, (samples, skip, age, interval) in TABLE_6_1.items():
         p = get_policy(name)
-        assert (p.samples_per_list, p.skip_pixels, p.max_age_ms, p.update_interval_ms) == (
-            samples, skip, age, interval)
+        assert (p.samples_per_list, p.skip_pixels, p.max_age_ms, p.update_interval_ms) == (samples, skip, age, interval)
         assert p.priority == name.split("-")[0]
     assert DEFAULT_POLICY in policy_names()
 
@@ -89,9 +88,11 @@ def test_policy_validation_names_the_field():
 
 def test_policy_file_full_and_based_on_a_preset(tmp_path):
     full = tmp_path / "full.toml"
-    full.write_text('[policy]\nname = "mine"\npriority = "freshness"\nsamples_per_list = 300\n'
-                    'skip_pixels = 1\nmax_age_ms = 50\nupdate_interval_ms = 100\nface_size = 16\n'
-                    'radius_texels = 1\n')
+    full.write_text(
+        '[policy]\nname = "mine"\npriority = "freshness"\nsamples_per_list = 300\n'
+        "skip_pixels = 1\nmax_age_ms = 50\nupdate_interval_ms = 100\nface_size = 16\n"
+        "radius_texels = 1\n"
+    )
     p = load_policy_file(full)
     assert (p.name, p.samples_per_list, p.max_age_ms) == ("mine", 300, 50)
     based = tmp_path / "based.toml"

@@ -14,9 +14,7 @@ from gleam_node.mapping import cubemap
 from gleam_node.outputs import preview
 
 # A distinct colour per face: +X red, -X cyan, +Y green, -Y magenta, +Z blue, -Z yellow.
-FACE_COLOURS = np.array(
-    [[1, 0, 0], [0, 1, 1], [0, 1, 0], [1, 0, 1], [0, 0, 1], [1, 1, 0]], dtype=np.float32
-)
+FACE_COLOURS = np.array([[1, 0, 0], [0, 1, 1], [0, 1, 0], [1, 0, 1], [0, 0, 1], [1, 1, 0]], dtype=np.float32)
 
 
 def coloured_faces(face_size: int = 16) -> np.ndarray:
@@ -44,9 +42,7 @@ def test_mirror_sphere_reflects_the_viewer_at_the_centre_and_up_at_45_degrees():
 
 
 @settings(max_examples=25, deadline=None)
-@given(
-    st.floats(-1.0, 1.0), st.floats(-1.0, 1.0), st.floats(-1.0, 1.0), st.integers(8, 40)
-)
+@given(st.floats(-1.0, 1.0), st.floats(-1.0, 1.0), st.floats(-1.0, 1.0), st.integers(8, 40))
 def test_sphere_normals_are_unit_inside_and_face_the_viewer(x, y, z, size):
     view = np.array([x, y, z])
     if np.linalg.norm(view) < 0.1 or np.linalg.norm(np.cross(view, [0, 0, 1])) < 0.1:
@@ -123,8 +119,10 @@ def test_comparison_sheet_has_one_band_per_row_and_survives_png():
     header_h, pad = 56, 8
     assert sheet.shape[0] == header_h + 3 * (tile + pad) + pad
     x0 = 200 + pad
+
     def band(k):
         return sheet[header_h + k * (tile + pad) : header_h + k * (tile + pad) + tile, x0 : x0 + 2 * tile]
+
     # Same exposure for every row: the 10x darker estimate is visibly darker than the truth.
     assert band(0).mean() > band(1).mean() + 30
     # The equirect's centre column is +x (red) in the truth row.
@@ -134,11 +132,15 @@ def test_comparison_sheet_has_one_band_per_row_and_survives_png():
     assert band(2).mean() < 60
     # Error column: empty for the reference, bright for the 10x darker estimate (|ln 0.1| = 2.3).
     xe = x0 + 4 * tile + 3 * pad
+
     def error(k):
         return sheet[header_h + k * (tile + pad) : header_h + k * (tile + pad) + tile, xe : xe + 2 * tile]
+
     assert np.all(error(0) == 32)
     assert error(1).mean() > 150
-    decoded = cv2.cvtColor(cv2.imdecode(np.frombuffer(preview.encode_png(sheet), np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    decoded = cv2.cvtColor(
+        cv2.imdecode(np.frombuffer(preview.encode_png(sheet), np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB
+    )
     np.testing.assert_array_equal(decoded, sheet)
 
 

@@ -171,7 +171,7 @@ def test_decode_bad_count(count):
 def test_every_bit_pattern_decodes_to_finite_unit_and_non_negative():
     rng = np.random.default_rng(7)
     raw = rng.integers(0, 256, size=8 * 50_000, dtype=np.uint8).tobytes()
-    extremes = bytes.fromhex("ffffffffffffffff" "0000000000000000" "ffff0000ffffff07" "0000ffff00000000")
+    extremes = bytes.fromhex("ffffffffffffffff0000000000000000ffff0000ffffff070000ffff00000000")
     for block in (raw, extremes, bytearray(extremes), memoryview(extremes)):
         n = len(block) // 8
         d, c = decode_samples(block, n)

@@ -217,10 +217,15 @@ def test_list_wire_bytes_is_exact(count, node_id, target_id):
     assert list_wire_bytes(count, node_id=node_id, target_id=target_id) == frames_wire_bytes(frames)
     if count >= 3:  # with solid-angle runs and a gain report
         peers = tuple(f"{node_id[:60]}-{k}" for k in range(3))
-        msg = dataclasses.replace(msg, solid_angle_runs=encode_solid_angle_runs([1, 1, count - 2], [1e-4, 2e-4, 3e-4]),
-                                  gain_peers=peers, gain_report=encode_gain_report(np.zeros((3, 3)), np.ones((3, 3))))
-        assert list_wire_bytes(count, node_id=node_id, target_id=target_id, solid_angle_runs=3,
-                               gain_peers=peers) == frames_wire_bytes(encode_message(msg))
+        msg = dataclasses.replace(
+            msg,
+            solid_angle_runs=encode_solid_angle_runs([1, 1, count - 2], [1e-4, 2e-4, 3e-4]),
+            gain_peers=peers,
+            gain_report=encode_gain_report(np.zeros((3, 3)), np.ones((3, 3))),
+        )
+        assert list_wire_bytes(
+            count, node_id=node_id, target_id=target_id, solid_angle_runs=3, gain_peers=peers
+        ) == frames_wire_bytes(encode_message(msg))
 
 
 def test_wire_bytes_include_zmtp_headers():
@@ -229,7 +234,9 @@ def test_wire_bytes_include_zmtp_headers():
     per_sample = list_wire_bytes(4000, node_id="node-1", target_id="table") / 4000
     assert 8.0 < per_sample < 8.1  # GLEAM's Unity client: 16 bytes per sample
     # Solid angles in 16 runs and a gain report on two peers: within 1 % of that.
-    full = list_wire_bytes(4000, node_id="node-1", target_id="table", solid_angle_runs=16, gain_peers=("node-2", "node-3"))
+    full = list_wire_bytes(
+        4000, node_id="node-1", target_id="table", solid_angle_runs=16, gain_peers=("node-2", "node-3")
+    )
     assert full / 4000 < 1.01 * per_sample
 
 
@@ -239,19 +246,31 @@ def test_list_wire_bytes_rejects_bad_count(count):
         list_wire_bytes(count, node_id="n", target_id="t")
 
 
-@pytest.mark.parametrize("count, node_id, target_id, runs, peers", [
-    (0, "a", "b", 0, ()), (4000, "node-1", "table", 0, ()), (4000, "node-1", "table", 16, ("node-2", "node-3")),
-    (65536, "n" * 64, "t" * 40, 40, tuple(f"p{k}" * 20 for k in range(17)))])
+@pytest.mark.parametrize(
+    "count, node_id, target_id, runs, peers",
+    [
+        (0, "a", "b", 0, ()),
+        (4000, "node-1", "table", 0, ()),
+        (4000, "node-1", "table", 16, ("node-2", "node-3")),
+        (65536, "n" * 64, "t" * 40, 40, tuple(f"p{k}" * 20 for k in range(17))),
+    ],
+)
 def test_protocol_md_size_formula(count, node_id, target_id, runs, peers):
     n, t = len(node_id), len(target_id)
     bin_header = lambda k: 2 if k < 2**8 else 3 if k < 2**16 else 5  # noqa: E731
     str_header = lambda k: 1 if k < 32 else 2  # noqa: E731
     zmtp = lambda k: 2 if k <= 255 else 9  # noqa: E731
     body = 8 * count + bin_header(8 * count) + 299 + str_header(n) + n + str_header(t) + t
-    body += 12 * runs + bin_header(12 * runs) + (1 if len(peers) < 16 else 3) + sum(str_header(len(p)) + len(p) for p in peers)
+    body += (
+        12 * runs
+        + bin_header(12 * runs)
+        + (1 if len(peers) < 16 else 3)
+        + sum(str_header(len(p)) + len(p) for p in peers)
+    )
     body += 24 * len(peers) + bin_header(24 * len(peers))
-    assert list_wire_bytes(count, node_id=node_id, target_id=target_id, solid_angle_runs=runs,
-                           gain_peers=peers) == t + zmtp(t) + body + zmtp(body)
+    assert list_wire_bytes(
+        count, node_id=node_id, target_id=target_id, solid_angle_runs=runs, gain_peers=peers
+    ) == t + zmtp(t) + body + zmtp(body)
 
 
 def test_protocol_package_is_pure():
@@ -269,12 +288,14 @@ def test_list_fields_are_checked():
     report = encode_gain_report(np.zeros((1, 3)), np.full((1, 3), 0.01))
     ok = make_list(3, solid_angle_runs=runs, gain_peers=("n2",), gain_report=report)
     assert decode_message(encode_message(ok)) == ok
-    for kw, reason in ((dict(solid_angle_runs=runs[:-1]), "bad_field"),
-                       (dict(solid_angle_runs=encode_solid_angle_runs([2], [1e-4])), "count_mismatch"),
-                       (dict(gain_peers=("n1",), gain_report=report), "bad_field"),  # the sender itself
-                       (dict(gain_peers=("n2", "n2"), gain_report=report + report), "bad_field"),
-                       (dict(gain_peers=("n2",), gain_report=report[:-4]), "bad_field"),
-                       (dict(gain_peers=("n2",), gain_report=np.full(6, np.nan, "<f4").tobytes()), "non_finite")):
+    for kw, reason in (
+        (dict(solid_angle_runs=runs[:-1]), "bad_field"),
+        (dict(solid_angle_runs=encode_solid_angle_runs([2], [1e-4])), "count_mismatch"),
+        (dict(gain_peers=("n1",), gain_report=report), "bad_field"),  # the sender itself
+        (dict(gain_peers=("n2", "n2"), gain_report=report + report), "bad_field"),
+        (dict(gain_peers=("n2",), gain_report=report[:-4]), "bad_field"),
+        (dict(gain_peers=("n2",), gain_report=np.full(6, np.nan, "<f4").tobytes()), "non_finite"),
+    ):
         with pytest.raises(ProtocolError) as info:
             make_list(3, **kw)
         assert info.value.reason == reason, kw

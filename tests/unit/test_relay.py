@@ -126,7 +126,11 @@ def test_targets_are_isolated():
         (b"z", sample_list("z", 1, T0), "not_joined"),
         (b"a", sample_list("b", 1, T0), "spoofed_id"),  # a joined, sends as b
         (b"a", sample_list("a", 1, T0, target="elsewhere"), "wrong_target"),
-        (b"a", encode_message(PeerLeft(target_id=TARGET, node_id="b", host_epoch="e", reason="leave")), "host_only_type"),
+        (
+            b"a",
+            encode_message(PeerLeft(target_id=TARGET, node_id="b", host_epoch="e", reason="leave")),
+            "host_only_type",
+        ),
         (b"a", [b"rig-1", b"\xc1"], "bad_msgpack"),
         (b"a", [b"only-one-frame"], "bad_framing"),
         (b"a", [b"other-topic", sample_list("a", 1, T0)[1]], "topic_mismatch"),
@@ -451,13 +455,31 @@ def test_hostlink_publish_without_host_keeps_a_bounded_queue_of_the_newest():
 
 def test_hostlink_sums_the_hosts_over_budget_reports_across_rejoins():
     link = _link()
-    welcome = Welcome(target_id=TARGET, node_id="n1", host_epoch="e1", protocol_version=1, peers=(),
-                      heartbeat_interval_ms=1000, heartbeat_timeout_ms=3000)
+    welcome = Welcome(
+        target_id=TARGET,
+        node_id="n1",
+        host_epoch="e1",
+        protocol_version=1,
+        peers=(),
+        heartbeat_interval_ms=1000,
+        heartbeat_timeout_ms=3000,
+    )
 
     def beat(from_you):
-        link._on_message(HostHeartbeat(target_id=TARGET, node_id="n1", host_epoch="e1", sent_time_ms=1,
-                                       peers=(), dropped_lists_for_you=0, queued_lists_for_you=0,
-                                       dropped_lists_from_you=from_you), None, T0)
+        link._on_message(
+            HostHeartbeat(
+                target_id=TARGET,
+                node_id="n1",
+                host_epoch="e1",
+                sent_time_ms=1,
+                peers=(),
+                dropped_lists_for_you=0,
+                queued_lists_for_you=0,
+                dropped_lists_from_you=from_you,
+            ),
+            None,
+            T0,
+        )
 
     link._on_message(welcome, None, T0)
     beat(3)
@@ -472,7 +494,9 @@ def test_gleam_host_imports_neither_aiohttp_nor_the_viewer_without_serve():
     import subprocess
     import sys
 
-    code = ("import sys, gleam_host.cli; "
-            "print(sorted(m for m in sys.modules if m.split('.')[0] == 'aiohttp' or m.startswith('gleam_node.viewer')))")
+    code = (
+        "import sys, gleam_host.cli; "
+        "print(sorted(m for m in sys.modules if m.split('.')[0] == 'aiohttp' or m.startswith('gleam_node.viewer')))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60)
     assert out.stdout.strip() == "[]"

@@ -147,6 +147,12 @@ def test_the_largest_possible_hello_is_a_control_message():
     from protocol import Hello, encode_message
     from protocol.messages import MAX_DECODES
 
-    big = Hello(node_id="n" * 64, target_id="t" * 64, decodes=tuple(f"{i:02d}" + "e" * 62 for i in range(MAX_DECODES)),
-                max_age_ms=2**31 - 1, heartbeat_interval_ms=2**31 - 1, downlink_bytes_per_s=2**63 - 1)
+    big = Hello(
+        node_id="n" * 64,
+        target_id="t" * 64,
+        decodes=tuple(f"{i:02d}" + "e" * 62 for i in range(MAX_DECODES)),
+        max_age_ms=2**31 - 1,
+        heartbeat_interval_ms=2**31 - 1,
+        downlink_bytes_per_s=2**63 - 1,
+    )
     assert sum(len(f) for f in encode_message(big)) <= relay_module._CONTROL_BYTES

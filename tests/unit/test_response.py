@@ -11,8 +11,15 @@ from PIL import Image
 from gleam_node import cli
 from gleam_node.capture.camera import open_camera
 from gleam_node.capture.exif import exif_bytes
-from gleam_node.capture.response import (Response, ResponseError, load_response, recover_response,
-                                         relative_error_over, save_response, srgb_response)
+from gleam_node.capture.response import (
+    Response,
+    ResponseError,
+    load_response,
+    recover_response,
+    relative_error_over,
+    save_response,
+    srgb_response,
+)
 
 EXPOSURES = (1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125)
 WELL_EXPOSED = (32, 224)
@@ -60,8 +67,9 @@ def test_save_load_round_trip_and_bad_files(tmp_path):
     path = save_response(tmp_path / "r.json", response)
     again = load_response(path)
     assert np.allclose(again.linear, response.linear, rtol=1e-6) and again.method == "debevec"
-    (tmp_path / "bad.json").write_text(json.dumps({"format": "gleam-camera-response", "version": 1,
-                                                   "linear": [[0, 0, 0]] * 10}))
+    (tmp_path / "bad.json").write_text(
+        json.dumps({"format": "gleam-camera-response", "version": 1, "linear": [[0, 0, 0]] * 10})
+    )
     with pytest.raises(ResponseError, match="bad.json.*256 rows"):
         load_response(tmp_path / "bad.json")
     (tmp_path / "other.json").write_text("{}")
@@ -74,8 +82,20 @@ def test_save_load_round_trip_and_bad_files(tmp_path):
 def test_response_command_and_run_flag_linearise_photos(tmp_path, capsys):
     for k, (img, t) in enumerate(zip(bracket_images(), EXPOSURES)):
         Image.fromarray(img).save(tmp_path / f"b{k}.png", exif=exif_bytes(exposure_time_s=t))
-    assert cli.main(["response", "--camera", str(tmp_path / "b*.png"), "--out", str(tmp_path / "resp.json"),
-                     "--log-level", "WARNING"]) == 0
+    assert (
+        cli.main(
+            [
+                "response",
+                "--camera",
+                str(tmp_path / "b*.png"),
+                "--out",
+                str(tmp_path / "resp.json"),
+                "--log-level",
+                "WARNING",
+            ]
+        )
+        == 0
+    )
     assert "resp.json" in capsys.readouterr().out
     response = load_response(tmp_path / "resp.json")
     assert relative_error_over(response, inverse_curve()[:, None], WELL_EXPOSED) <= 0.05

@@ -49,8 +49,11 @@ def test_the_solution_is_the_same_whatever_order_the_reports_came_in_and_a_chain
     """Every node solves the same problem: a chain a-b, b-c, c-d relates a and d, which share no
     directions, and the answer does not depend on who holds which report first."""
     rng = np.random.default_rng(0)
-    reports = {"a": _report("a", ["b"], noise=0.005, rng=rng), "b": _report("b", ["c"], noise=0.005, rng=rng),
-               "c": _report("c", ["d", "b"], noise=0.005, rng=rng)}
+    reports = {
+        "a": _report("a", ["b"], noise=0.005, rng=rng),
+        "b": _report("b", ["c"], noise=0.005, rng=rng),
+        "c": _report("c", ["d", "b"], noise=0.005, rng=rng),
+    }
     solutions = [solve_room_gains(dict(order)) for order in itertools.permutations(reports.items())]
     for s in solutions[1:]:
         for n in "abcd":
@@ -59,8 +62,9 @@ def test_the_solution_is_the_same_whatever_order_the_reports_came_in_and_a_chain
     for n in "abcd":
         np.testing.assert_allclose(solutions[0].log_gain[n], want[n], atol=0.02)
     # a's factor for d's samples is g_a / g_d, through b and c.
-    np.testing.assert_allclose(np.log(solutions[0].factor("d", "a")), np.subtract(TRUE_LOG["a"], TRUE_LOG["d"]),
-                               atol=0.03)
+    np.testing.assert_allclose(
+        np.log(solutions[0].factor("d", "a")), np.subtract(TRUE_LOG["a"], TRUE_LOG["d"]), atol=0.03
+    )
 
 
 def test_reports_weigh_by_their_uncertainty_and_dead_nodes_drop_out():
@@ -105,7 +109,7 @@ def _per_node(selection, radiance):
     out, start = {}, 0
     for node in sorted(selection.per_node_samples):
         k = selection.per_node_samples[node]
-        out[node] = radiance[start:start + k]
+        out[node] = radiance[start : start + k]
         start += k
     return out
 
@@ -135,8 +139,9 @@ def test_three_nodes_converge_on_one_solution_and_a_node_without_a_view_adopts_i
     assert {v["state"] for v in gains["blind"].to_dict().values()} == {"room"}
     # A node with a view keeps its own camera's scale: n1's samples at n0's gain.
     sel, rad = rounds["n0"]
-    np.testing.assert_allclose(_per_node(sel, rad)["n1"], _per_node(sel, sel.radiance)["n1"] / np.float32(cams["n1"]),
-                               rtol=0.02)
+    np.testing.assert_allclose(
+        _per_node(sel, rad)["n1"], _per_node(sel, sel.radiance)["n1"] / np.float32(cams["n1"]), rtol=0.02
+    )
 
 
 def test_a_node_leaving_moves_the_reference_to_the_others_and_one_that_returns_is_estimated_afresh():

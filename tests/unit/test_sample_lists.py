@@ -40,7 +40,7 @@ def test_runs_are_a_stable_regrouping_that_keeps_the_total_and_the_tail(solid, n
     bound = max(RUN_RATIO, (s.max() / s.min()) ** (1 / max(runs, 1))) * (1 + 1e-9)
     assert np.all((ratio <= bound) & (ratio >= 1 / bound))
     for k in range(len(counts)):  # within a run the samples keep their order
-        run = order[counts[:k].sum():counts[:k + 1].sum()]
+        run = order[counts[:k].sum() : counts[: k + 1].sum()]
         if not keep_last:
             assert np.all(np.diff(run) > 0)
 
@@ -116,15 +116,15 @@ def test_a_peer_map_from_lists_keeps_the_suns_energy():
     """A node that only has a peer's lists: the sun's energy in its map is the dense frame's within
     a few %."""
     cam, dense = _frame()
-    full = compose_cubemap(dense.directions, dense.radiance, face_size=32, radius_texels=2,
-                           solid_angle_sr=dense.solid_angle_sr)
+    full = compose_cubemap(
+        dense.directions, dense.radiance, face_size=32, radius_texels=2, solid_angle_sr=dense.solid_angle_sr
+    )
     lists = [select_list(dense, max_samples=800, order="spread", skip_pixels=2, seed=s) for s in (1, 2, 3)]
     d = np.concatenate([x.directions for x in lists])
     rad = np.concatenate([x.radiance for x in lists])
     solid = np.concatenate([x.solid_angle_sr for x in lists])
     weight = np.concatenate([x.weight for x in lists])
-    weighted = compose_views(d, rad, [len(d)], face_size=32, radius_texels=2, solid_angle_sr=solid,
-                             weight=weight)
+    weighted = compose_views(d, rad, [len(d)], face_size=32, radius_texels=2, solid_angle_sr=solid, weight=weight)
     assert abs(_energy(weighted.faces, _sun(cam)) / _energy(full.faces, _sun(cam)) - 1) < 0.05
 
 
@@ -132,12 +132,32 @@ def test_compose_views_of_one_view_is_compose_cubemap_sharpest_first():
     cam, dense = _frame()
     sharp = resolution_weights(dense.directions, dense.solid_angle_sr, 32)
     assert sharp is not None and sharp.min() < 0.5 and np.median(sharp) == 1.0  # only the rim's wide pixels
-    a = compose_cubemap(dense.directions, dense.radiance, face_size=32, radius_texels=2,
-                        solid_angle_sr=dense.solid_angle_sr, weight=sharp)
-    b = compose_views(dense.directions, dense.radiance, [dense.count], face_size=32, radius_texels=2,
-                      solid_angle_sr=dense.solid_angle_sr, backend="numba")
-    c = compose_views(dense.directions, dense.radiance, [dense.count], face_size=32, radius_texels=2,
-                      solid_angle_sr=dense.solid_angle_sr, backend="numpy")
+    a = compose_cubemap(
+        dense.directions,
+        dense.radiance,
+        face_size=32,
+        radius_texels=2,
+        solid_angle_sr=dense.solid_angle_sr,
+        weight=sharp,
+    )
+    b = compose_views(
+        dense.directions,
+        dense.radiance,
+        [dense.count],
+        face_size=32,
+        radius_texels=2,
+        solid_angle_sr=dense.solid_angle_sr,
+        backend="numba",
+    )
+    c = compose_views(
+        dense.directions,
+        dense.radiance,
+        [dense.count],
+        face_size=32,
+        radius_texels=2,
+        solid_angle_sr=dense.solid_angle_sr,
+        backend="numpy",
+    )
     np.testing.assert_allclose(b.faces, a.faces, rtol=1e-5, atol=1e-7)
     np.testing.assert_allclose(c.faces, b.faces, rtol=2e-4, atol=1e-6)
     np.testing.assert_array_equal(a.idw_mask, b.idw_mask)
@@ -159,8 +179,14 @@ def test_a_weight_is_that_many_copies_and_views_combine_by_evidence():
     dd = np.tile([[0.0, 0.0, 1.0]], (11, 1))
     rr = np.array([[1.0, 1.0, 1.0]] * 10 + [[12.0, 12.0, 12.0]], np.float32)
     views = [10, 1]
-    out = compose_views(dd, rr, views, face_size=16, solid_angle_sr=np.full(11, 1e-4, np.float32),
-                        weight=np.array([1.0] * 10 + [10.0], np.float32))
+    out = compose_views(
+        dd,
+        rr,
+        views,
+        face_size=16,
+        solid_angle_sr=np.full(11, 1e-4, np.float32),
+        weight=np.array([1.0] * 10 + [10.0], np.float32),
+    )
     centre = out.faces[4, 7:9, 7:9].max()
     np.testing.assert_allclose(centre, (10 * 1.0 + 12.0) / 11, rtol=1e-4)
     # The own view counts 4x (a peer's sample also carries its gain's and pose's errors, and is older).

@@ -88,9 +88,18 @@ def test_mesh_path_agrees_with_sphere_within_0_1_deg(scene_frame):
         for backend in meshcast.BACKENDS:
             rot = cv2.Rodrigues(pose.rvec)[0]
             to_cam = -rot.T @ pose.tvec - target.obj.centre_m
-            res = meshcast.cast_mesh(mt.obj, rot, pose.tvec, cam.intrinsics, step=1, cos_limit=math.cos(math.radians(80)),
-                                     saturated=None, to_camera=to_cam / np.linalg.norm(to_cam), max_samples=None,
-                                     backend=backend)
+            res = meshcast.cast_mesh(
+                mt.obj,
+                rot,
+                pose.tvec,
+                cam.intrinsics,
+                step=1,
+                cos_limit=math.cos(math.radians(80)),
+                saturated=None,
+                to_camera=to_cam / np.linalg.norm(to_cam),
+                max_samples=None,
+                backend=backend,
+            )
             pixels = np.stack([res.xs, res.ys], 1)
             got = Samples(res.directions, np.zeros_like(res.directions), 0.0, np.zeros(3), np.zeros(3), {}, pixels)
             ia, ib = _match_by_pixel(ref, got)
@@ -217,10 +226,20 @@ def test_clipped_pixels_can_be_kept_as_marked_lower_bounds(scene_frame, order):
     sat[::2] = True
     sat_frame = replace(frame, saturated=sat)
     cap = None if order == "image" else 900
-    every = sample_frame(frame, pose, target, cam.intrinsics, grazing_limit_deg=89.0, order=order, max_samples=cap,
-                         seed=3)
-    kept = sample_frame(sat_frame, pose, target, cam.intrinsics, grazing_limit_deg=89.0, order=order,
-                        max_samples=cap, seed=3, keep_clipped=True)
+    every = sample_frame(
+        frame, pose, target, cam.intrinsics, grazing_limit_deg=89.0, order=order, max_samples=cap, seed=3
+    )
+    kept = sample_frame(
+        sat_frame,
+        pose,
+        target,
+        cam.intrinsics,
+        grazing_limit_deg=89.0,
+        order=order,
+        max_samples=cap,
+        seed=3,
+        keep_clipped=True,
+    )
     assert kept.rejected["saturated"] > 0 and kept.clipped is not None and kept.clipped.any()
     # The same samples as with no mask at all (the same pixels, values, order for centre), the
     # saturated ones marked: exactly the even rows.
@@ -228,6 +247,7 @@ def test_clipped_pixels_can_be_kept_as_marked_lower_bounds(scene_frame, order):
     if order == "centre":
         np.testing.assert_array_equal(kept.pixels, every.pixels)
     elif order == "image":  # the clipped ones after the rest: the same pixels in another order
+
         def by_pixel(p):
             return p[np.lexsort((p[:, 0], p[:, 1]))]
 
@@ -235,7 +255,7 @@ def test_clipped_pixels_can_be_kept_as_marked_lower_bounds(scene_frame, order):
     assert kept.count == every.count
     last = kept.clipped_last()
     n = kept.clipped_count
-    assert last.clipped[last.count - n:].all() and not last.clipped[:last.count - n].any()
+    assert last.clipped[last.count - n :].all() and not last.clipped[: last.count - n].any()
     # A mesh keeps them too (one cast, split by the mask).
     mesh = trimesh.creation.icosphere(subdivisions=4, radius=target.obj.radius_m)
     mesh.apply_translation(target.obj.centre_m)
@@ -253,7 +273,10 @@ def test_no_pose_gives_no_samples(scene_frame):
 def test_object_off_screen_is_reported(scene_frame):
     cam, frame, pose = scene_frame
     away = Pose(pose.rvec, pose.tvec + np.array([5.0, 0.0, 0.0]), True)
-    for target in (synthetic_target(), replace(synthetic_target(), obj=MeshObject(trimesh.creation.icosphere(2, 0.04)))):
+    for target in (
+        synthetic_target(),
+        replace(synthetic_target(), obj=MeshObject(trimesh.creation.icosphere(2, 0.04))),
+    ):
         s = sample_frame(frame, away, target, cam.intrinsics)
         assert s.count == 0 and s.rejected == {"object_off_screen": 1}
 
@@ -262,8 +285,13 @@ def test_reflectance_is_divided_out(scene_frame):
     cam, frame, pose = scene_frame
     target = synthetic_target()
     a = sample_frame(frame, pose, target, cam.intrinsics, max_samples=500)
-    b = sample_frame(frame, pose, replace(target, reflectance=np.array([0.5, 0.25, 1.0], np.float32)), cam.intrinsics,
-                     max_samples=500)
+    b = sample_frame(
+        frame,
+        pose,
+        replace(target, reflectance=np.array([0.5, 0.25, 1.0], np.float32)),
+        cam.intrinsics,
+        max_samples=500,
+    )
     np.testing.assert_allclose(b.radiance, a.radiance * target.reflectance / np.array([0.5, 0.25, 1.0]), rtol=1e-5)
 
 
@@ -296,8 +324,13 @@ def test_mesh_rejects_self_reflections_and_blocked_rays(occluder, rays, monkeypa
     # without that rule the same cast keeps exactly those more.
     assert s.rejected.get("mixed_edge", 0) > 10
     rot = cv2.Rodrigues(pose.rvec)[0]
-    args = dict(step=1, cos_limit=math.cos(math.radians(80)), saturated=None, to_camera=np.array([0.0, 0.0, 1.0]),
-                max_samples=None)
+    args = dict(
+        step=1,
+        cos_limit=math.cos(math.radians(80)),
+        saturated=None,
+        to_camera=np.array([0.0, 0.0, 1.0]),
+        max_samples=None,
+    )
     strict = meshcast.cast_mesh(target.obj, rot, pose.tvec, cam.intrinsics, **args)
     loose = meshcast.cast_mesh(target.obj, rot, pose.tvec, cam.intrinsics, mixed_edges=False, **args)
     kept = set(zip(strict.xs.tolist(), strict.ys.tolist()))
@@ -329,8 +362,9 @@ def test_end_to_end_estimated_pose_8bit_matches_ground_truth():
     target = synthetic_target()
     fractions = []
     for az, el in ((30, 35), (130, 25), (250, 45)):
-        cam = SyntheticCamera(SyntheticConfig(width=1280, height=720, azimuth_deg=az, elevation_deg=el, jitter_deg=1.0, seed=az,
-                                              ldr=True))
+        cam = SyntheticCamera(
+            SyntheticConfig(width=1280, height=720, azimuth_deg=az, elevation_deg=el, jitter_deg=1.0, seed=az, ldr=True)
+        )
         frame = cam.frame_at(0.7)
         pose = estimate_pose(frame, target, cam.intrinsics)
         assert pose.ok, pose.reason
@@ -353,8 +387,12 @@ def test_sample_frame_rejects_bad_arguments(scene_frame):
 
 def test_frame_of_other_size_uses_scaled_intrinsics(scene_frame):
     cam, frame, pose = scene_frame
-    half = Frame(image=cv2.resize(frame.image, (320, 240), interpolation=cv2.INTER_AREA), capture_time_s=0.0, index=0,
-                 is_hdr=True)
+    half = Frame(
+        image=cv2.resize(frame.image, (320, 240), interpolation=cv2.INTER_AREA),
+        capture_time_s=0.0,
+        index=0,
+        is_hdr=True,
+    )
     s = sample_frame(half, pose, synthetic_target(), cam.intrinsics)
     assert 0.2 * 7000 < s.count < 0.3 * 7500
 
@@ -373,8 +411,9 @@ def test_lens_distortion_is_honoured():
     image = scene.render((rvec, tvec), pin, 0.0)
     u, v = lens._undistortion_table()
     k = pin.camera_matrix
-    distorted = cv2.remap(image, (u * k[0, 0] + k[0, 2]).astype(np.float32), (v * k[1, 1] + k[1, 2]).astype(np.float32),
-                          cv2.INTER_LINEAR)
+    distorted = cv2.remap(
+        image, (u * k[0, 0] + k[0, 2]).astype(np.float32), (v * k[1, 1] + k[1, 2]).astype(np.float32), cv2.INTER_LINEAR
+    )
     frame = Frame(image=distorted, capture_time_s=0.0, index=0, is_hdr=True)
     pose = Pose(rvec, tvec, True)
     fractions = {}

@@ -29,8 +29,11 @@ def shot():
 def _max_dense_for_pitch(cam, frame, pose, target, pitch):
     """A max_dense_samples that makes the sphere path thin to exactly ``pitch``."""
     rot = cv2.Rodrigues(np.asarray(pose.rvec, np.float64))[0]
-    box = sphere_bbox(rot @ target.obj.centre_m + np.asarray(pose.tvec).reshape(3), target.obj.radius_m,
-                      cam.intrinsics.for_size(frame.image.shape[1], frame.image.shape[0]))
+    box = sphere_bbox(
+        rot @ target.obj.centre_m + np.asarray(pose.tvec).reshape(3),
+        target.obj.radius_m,
+        cam.intrinsics.for_size(frame.image.shape[1], frame.image.shape[0]),
+    )
     area = (box[2] - box[0]) * (box[3] - box[1]) * math.pi / 4.0
     return int(area / (pitch - 0.5) ** 2)
 
@@ -41,14 +44,25 @@ def test_centre_list_from_a_thinned_frame_is_the_thesis_grid(shot, pitch, skip_p
     (every (skip+1)-th pixel, centre-out, max_samples) gives, whether or not d divides the pitch."""
     cam, frame, pose = shot
     target = synthetic_target()
-    dense = sample_frame(frame, pose, target, cam.intrinsics, order="image",
-                         max_dense_samples=_max_dense_for_pitch(cam, frame, pose, target, pitch))
+    dense = sample_frame(
+        frame,
+        pose,
+        target,
+        cam.intrinsics,
+        order="image",
+        max_dense_samples=_max_dense_for_pitch(cam, frame, pose, target, pitch),
+    )
     assert dense.pitch == pitch
     assert np.all(dense.pixels % pitch == 0)
-    lst = select_list(dense, max_samples=400, order="centre", skip_pixels=skip_pixels,
-                      object_centre_m=target.obj.bounding_centre_m, bright_share=0.0)
-    thesis = sample_frame(frame, pose, target, cam.intrinsics, skip_pixels=skip_pixels, max_samples=400,
-                          order="centre")
+    lst = select_list(
+        dense,
+        max_samples=400,
+        order="centre",
+        skip_pixels=skip_pixels,
+        object_centre_m=target.obj.bounding_centre_m,
+        bright_share=0.0,
+    )
+    thesis = sample_frame(frame, pose, target, cam.intrinsics, skip_pixels=skip_pixels, max_samples=400, order="centre")
     assert lst.count == thesis.count == 400
     np.testing.assert_array_equal(lst.pixels, thesis.pixels)
     np.testing.assert_array_equal(lst.directions, thesis.directions)
@@ -57,8 +71,14 @@ def test_centre_list_from_a_thinned_frame_is_the_thesis_grid(shot, pitch, skip_p
 def test_thinned_frame_without_its_frame_falls_back_to_the_nearest_grid(shot):
     cam, frame, pose = shot
     target = synthetic_target()
-    dense = sample_frame(frame, pose, target, cam.intrinsics, order="image",
-                         max_dense_samples=_max_dense_for_pitch(cam, frame, pose, target, 3))
+    dense = sample_frame(
+        frame,
+        pose,
+        target,
+        cam.intrinsics,
+        order="image",
+        max_dense_samples=_max_dense_for_pitch(cam, frame, pose, target, 3),
+    )
     detached = dense.subset(np.arange(dense.count))  # subsets drop the way back to the frame
     assert detached.resample is None and detached.pitch == 3
     lst = select_list(detached, max_samples=400, order="centre", skip_pixels=1)
@@ -74,8 +94,10 @@ def test_thinning_is_logged_once_per_change_of_pitch(shot, caplog):
     sample_frame(frame, pose, target, cam.intrinsics, order="image", max_dense_samples=three)
     caplog.clear()
     with caplog.at_level(logging.INFO, logger="gleam_node.sampling.frame"):
-        pitches = [sample_frame(frame, pose, target, cam.intrinsics, order="image", max_dense_samples=m).pitch
-                   for m in (three, three, three, four, four, three, None, 10**9, 10**9)]
+        pitches = [
+            sample_frame(frame, pose, target, cam.intrinsics, order="image", max_dense_samples=m).pitch
+            for m in (three, three, three, four, four, three, None, 10**9, 10**9)
+        ]
     assert pitches == [3, 3, 3, 4, 4, 3, 1, 1, 1]
     messages = [r.getMessage() for r in caplog.records]
     assert len(messages) == 3, messages  # 3 -> 4, 4 -> 3, 3 -> 1 (None does not thin and says nothing)
@@ -99,13 +121,15 @@ def test_mesh_targets_are_thinned_to_max_dense_samples(shot):
     rot = cv2.Rodrigues(np.asarray(pose.rvec, np.float64))[0]
     to_camera = -rot.T @ np.asarray(pose.tvec).reshape(3) - target.obj.bounding_centre_m
     to_camera /= np.linalg.norm(to_camera)
-    reach = {name: np.degrees(np.arccos(np.clip(s.directions @ to_camera, -1, 1))).max()
-             for name, s in (("full", full), ("thin", thin))}
+    reach = {
+        name: np.degrees(np.arccos(np.clip(s.directions @ to_camera, -1, 1))).max()
+        for name, s in (("full", full), ("thin", thin))
+    }
     assert reach["thin"] > reach["full"] - 5.0, reach
     # The centre-order list from the thinned mesh frame is the thesis's own pass, within the cap.
-    lst = select_list(thin, max_samples=200, order="centre", skip_pixels=thin.pitch,
-                      object_centre_m=target.obj.bounding_centre_m)
-    thesis = sample_frame(frame, pose, target, cam.intrinsics, skip_pixels=thin.pitch, max_samples=200,
-                          order="centre")
+    lst = select_list(
+        thin, max_samples=200, order="centre", skip_pixels=thin.pitch, object_centre_m=target.obj.bounding_centre_m
+    )
+    thesis = sample_frame(frame, pose, target, cam.intrinsics, skip_pixels=thin.pitch, max_samples=200, order="centre")
     assert lst.count == 200 and np.all(lst.pixels % (thin.pitch + 1) == 0)
     np.testing.assert_array_equal(lst.pixels, thesis.pixels)

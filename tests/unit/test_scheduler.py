@@ -38,8 +38,7 @@ rates = st.floats(min_value=2_000.0, max_value=20_000_000.0, allow_nan=False)
 def test_bound_holds_for_every_preset_and_1_to_16_nodes(name, nodes, uplink, downlink, headroom, scale):
     policy = get_policy(name)
     caps = LinkCaps(uplink_bytes_per_s=uplink, downlink_bytes_per_s=downlink, headroom=headroom)
-    b = budget_for(policy, caps, nodes=nodes, list_bytes=LIST_BYTES, scale=scale,
-                   max_samples=MAX_SAMPLES_PER_LIST)
+    b = budget_for(policy, caps, nodes=nodes, list_bytes=LIST_BYTES, scale=scale, max_samples=MAX_SAMPLES_PER_LIST)
     u_s = policy.update_interval_s
     s = b.samples_per_list
     assert 0 <= s <= policy.samples_per_list
@@ -63,8 +62,7 @@ def test_table_6_1_at_64_kB_per_s():
     downlink halve it, and 16 nodes cut it further (more peers, fewer samples each)."""
     caps = LinkCaps(uplink_bytes_per_s=64_000, downlink_bytes_per_s=64_000, headroom=0.1)
     for name, policy in PRESETS.items():
-        per_n = [budget_for(policy, caps, nodes=n, list_bytes=LIST_BYTES).samples_per_list
-                 for n in range(1, 17)]
+        per_n = [budget_for(policy, caps, nodes=n, list_bytes=LIST_BYTES).samples_per_list for n in range(1, 17)]
         assert per_n[0] == min(policy.samples_per_list, per_n[0])
         assert all(a >= b for a, b in zip(per_n, per_n[1:])), (name, per_n)  # non-increasing
         assert per_n[-1] < per_n[0], name
@@ -80,8 +78,7 @@ def test_uncapped_sends_the_policy_list():
     assert b.samples_per_list == 4000 and b.limited_by == "policy" and math.isinf(b.budget_bytes)
 
 
-@given(budget=st.floats(0, 1e6), step=st.integers(1, 20), overhead=st.integers(0, 500),
-       upper=st.integers(0, 50_000))
+@given(budget=st.floats(0, 1e6), step=st.integers(1, 20), overhead=st.integers(0, 500), upper=st.integers(0, 50_000))
 def test_max_count_within_is_exact_for_step_functions(budget, step, overhead, upper):
     # msgpack-like size: a length prefix that grows at 256 and 65536 bytes.
     def size(n):
@@ -97,8 +94,11 @@ def test_max_count_within_is_exact_for_step_functions(budget, step, overhead, up
 
 
 def _scheduler(policy="coverage-4"):
-    return Scheduler(policy=get_policy(policy), list_bytes=LIST_BYTES,
-                     caps=LinkCaps(uplink_bytes_per_s=64_000, downlink_bytes_per_s=64_000))
+    return Scheduler(
+        policy=get_policy(policy),
+        list_bytes=LIST_BYTES,
+        caps=LinkCaps(uplink_bytes_per_s=64_000, downlink_bytes_per_s=64_000),
+    )
 
 
 def test_aimd_backs_off_on_drops_then_probes_back():
@@ -114,12 +114,13 @@ def test_aimd_backs_off_on_drops_then_probes_back():
     t, scales = 1.3, []
     while t < 8.0:
         t += 0.2
-        scales.append(sch.update(t, LinkObservation(nodes=3, dropped_for_bandwidth=2,
-                                                    host_dropped_for_us=3)).scale)
+        scales.append(sch.update(t, LinkObservation(nodes=3, dropped_for_bandwidth=2, host_dropped_for_us=3)).scale)
     assert all(a <= b for a, b in zip(scales, scales[1:]))  # additive increase, monotone
     assert scales[-1] == 1.0
-    assert sch.update(t + 0.2, LinkObservation(nodes=3, dropped_for_bandwidth=2,
-                                               host_dropped_for_us=3)).samples_per_list == full
+    assert (
+        sch.update(t + 0.2, LinkObservation(nodes=3, dropped_for_bandwidth=2, host_dropped_for_us=3)).samples_per_list
+        == full
+    )
 
 
 @pytest.mark.parametrize(

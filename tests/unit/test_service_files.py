@@ -101,7 +101,10 @@ def _installed_copies(tmp_path: Path) -> list[Path]:
     if not (BIN / "gleam-node").exists():
         pytest.skip(f"gleam-node is not installed in {BIN} (pip install -e .)")
     out = []
-    for name, instance in (("gleam-host.service", "gleam-host.service"), ("gleam-node@.service", "gleam-node@cam0.service")):
+    for name, instance in (
+        ("gleam-host.service", "gleam-host.service"),
+        ("gleam-node@.service", "gleam-node@cam0.service"),
+    ):
         text = (UNITS / name).read_text(encoding="utf-8").replace("/opt/gleam/bin/", f"{BIN}/")
         (tmp_path / instance).write_text(text, encoding="utf-8")
         out.append(tmp_path / instance)
@@ -114,8 +117,14 @@ def test_units_pass_systemd_analyze_verify(tmp_path):
     dropin = re.search(r"```ini\n(.*?)```", (ROOT / "docs" / "deploy.md").read_text(encoding="utf-8"), re.S).group(1)
     (tmp_path / "gleam-node@cam0.service.d").mkdir()
     (tmp_path / "gleam-node@cam0.service.d" / "keys.conf").write_text(dropin, encoding="utf-8")
-    done = subprocess.run(["systemd-analyze", "verify", "--man=no", *(u.name for u in units)], capture_output=True,
-                          text=True, timeout=60, cwd=tmp_path, env={**os.environ, "SYSTEMD_UNIT_PATH": f"{tmp_path}:"})
+    done = subprocess.run(
+        ["systemd-analyze", "verify", "--man=no", *(u.name for u in units)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=tmp_path,
+        env={**os.environ, "SYSTEMD_UNIT_PATH": f"{tmp_path}:"},
+    )
     # verify exits 0 on unknown keys too, and only says so: any output is a finding.
     assert done.returncode == 0 and not (done.stdout + done.stderr).strip(), done.stdout + done.stderr
 
@@ -123,8 +132,13 @@ def test_units_pass_systemd_analyze_verify(tmp_path):
 def test_units_are_well_sandboxed_by_systemd_analyze_security(tmp_path):
     units = _installed_copies(tmp_path)
     for unit in units:
-        done = subprocess.run(["systemd-analyze", "security", "--offline=yes", str(unit)], capture_output=True,
-                              text=True, timeout=60, cwd=tmp_path)
+        done = subprocess.run(
+            ["systemd-analyze", "security", "--offline=yes", str(unit)],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            cwd=tmp_path,
+        )
         if done.returncode != 0 and "offline" in done.stderr:
             pytest.skip(f"systemd-analyze security has no --offline here: {done.stderr.strip()[:120]}")
         level = re.search(r"Overall exposure level for \S+: ([0-9.]+)", done.stdout)

@@ -136,8 +136,7 @@ def test_own_frame_joins_the_selection_in_sorted_node_layout_and_replaces_its_ow
     sel = st.select(10.1, 1000, 500, exclude_lists={("b", 2)})
     assert sel.node_ids == ("a", "b", "c") and sel.sample_count == 15
     own = rng.normal(size=(7, 3)).astype(np.float32)
-    merged = with_own_frame(sel, "b", own, np.full((7, 3), ord("b"), np.float32), 0.05,
-                            np.full(7, 0.01, np.float32))
+    merged = with_own_frame(sel, "b", own, np.full((7, 3), ord("b"), np.float32), 0.05, np.full(7, 0.01, np.float32))
     assert merged.node_ids == ("a", "b", "c") and merged.per_node_samples == {"a": 5, "b": 12, "c": 5}
     np.testing.assert_array_equal(merged.radiance[:, 0], [ord("a")] * 5 + [ord("b")] * 12 + [ord("c")] * 5)
     np.testing.assert_array_equal(merged.directions[5:12], own)

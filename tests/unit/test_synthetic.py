@@ -31,8 +31,11 @@ def test_ground_truth_cubemap_and_dominant_sun():
     near_sun = np.degrees(np.arccos(np.clip(dirs @ sun, -1, 1))) < 6.0
     assert lum[near_sun].sum() > 0.25 * lum.sum()
     # without supersampling the cubemap is exactly the function at texel centres
-    np.testing.assert_allclose(scene.ground_truth_cubemap(8, supersample=1).reshape(-1, 3),
-                               scene.ground_truth_radiance(cubemap.face_texel_directions(8).reshape(-1, 3)), rtol=1e-6)
+    np.testing.assert_allclose(
+        scene.ground_truth_cubemap(8, supersample=1).reshape(-1, 3),
+        scene.ground_truth_radiance(cubemap.face_texel_directions(8).reshape(-1, 3)),
+        rtol=1e-6,
+    )
 
 
 def test_lamp_switches_off():
@@ -50,8 +53,9 @@ def test_lamp_switches_off():
 def test_a_camera_without_its_marker_and_the_rooms_true_gains():
     """``marker=0``: blank paper, so the pose fails (a node that samples nothing); ``room_gains``:
     the true gains a map on the room's reference is scored against (their geometric mean)."""
-    cam = SyntheticCamera(SyntheticConfig.from_options(
-        "ldr=0,marker=0,room_gains=node-0@1:1:1/node-1@0.5:2:1/node-2@2"))
+    cam = SyntheticCamera(
+        SyntheticConfig.from_options("ldr=0,marker=0,room_gains=node-0@1:1:1/node-1@0.5:2:1/node-2@2")
+    )
     assert not estimate_pose(cam.frame_at(0.0), synthetic_target(), cam.intrinsics).ok
     seen = SyntheticCamera(SyntheticConfig(ldr=False))
     assert estimate_pose(seen.frame_at(0.0), synthetic_target(), seen.intrinsics).ok
@@ -87,8 +91,9 @@ def test_render_is_deterministic_and_ldr_quantised():
 
 
 def _probe_target(radius_m):
-    return Target("probe", None, None, (np.zeros(3), np.zeros(3)), SphereObject(radius_m, np.zeros(3)),
-                  np.ones(3, np.float32))
+    return Target(
+        "probe", None, None, (np.zeros(3), np.zeros(3)), SphereObject(radius_m, np.zeros(3)), np.ones(3, np.float32)
+    )
 
 
 @pytest.mark.realdata
@@ -98,8 +103,9 @@ def test_render_stpeters_cross_and_sample_it_back(shared_data):
     path = shared_data / "probes" / "stpeters_cross.hdr"
     target = synthetic_target()
     # Centre rays only (pixel_area=False): each pixel is then exactly the probe along its direction.
-    cam = SyntheticCamera(SyntheticConfig(env=str(path), ldr=False, width=1280, height=720, azimuth_deg=60,
-                                          pixel_area=False))
+    cam = SyntheticCamera(
+        SyntheticConfig(env=str(path), ldr=False, width=1280, height=720, azimuth_deg=60, pixel_area=False)
+    )
     frame = cam.frame_at(0.0)
     truth = Pose(frame.truth["rvec"], frame.truth["tvec"], True)
     s = sample_frame(frame, truth, target, cam.intrinsics)
@@ -110,8 +116,11 @@ def test_render_stpeters_cross_and_sample_it_back(shared_data):
     assert s.radiance.max() > 100.0  # the windows keep their HDR values end to end
     # the probe's +y (up in Debevec's frame) is the scene's up (+z)
     probe_frame = load_environment(path, face_size=64, frame="file")
-    np.testing.assert_allclose(cubemap.sample_cubemap(probe_frame, np.array([[0.0, 1.0, 0.0]])),
-                               cam.scene.ground_truth_radiance(np.array([[0.0, 0.0, 1.0]])), rtol=0.05)
+    np.testing.assert_allclose(
+        cubemap.sample_cubemap(probe_frame, np.array([[0.0, 1.0, 0.0]])),
+        cam.scene.ground_truth_radiance(np.array([[0.0, 0.0, 1.0]])),
+        rtol=0.05,
+    )
     # with the pose estimated from the marker, compare in log space within a 3-degree cone
     est = estimate_pose(frame, target, cam.intrinsics)
     assert est.ok
@@ -206,5 +215,6 @@ def test_the_truth_keeps_a_half_degree_sun(shared_data, tmp_path):
     ref = metrics.truth_reference(scene.environment_faces())
     assert metrics.angle_between_deg(ref.light_direction, sun_target) < 0.5
     assert ref.bright_share > 0.5
-    np.testing.assert_allclose(ref.sh9, lighting.sh9_coefficients(scene.ground_truth_cubemap(32)), rtol=0.02,
-                               atol=0.01 * abs(ref.sh9[0]).max())
+    np.testing.assert_allclose(
+        ref.sh9, lighting.sh9_coefficients(scene.ground_truth_cubemap(32)), rtol=0.02, atol=0.01 * abs(ref.sh9[0]).max()
+    )

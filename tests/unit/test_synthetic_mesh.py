@@ -40,8 +40,10 @@ def test_target_option_and_errors(tmp_path):
     assert cam.target.target_id == "figurine"
     assert open_camera("synthetic").target is None  # the built-in rig
     static = tmp_path / "static.toml"
-    static.write_text('target_id = "rig"\nreflectance = [0.8, 0.8, 0.8]\n[static_pose]\nrvec = [0, 0, 0]\n'
-                      'tvec = [0, 0, 0.5]\n[object]\ntype = "sphere"\nradius_m = 0.04\ncentre_m = [0, 0, 0]\n')
+    static.write_text(
+        'target_id = "rig"\nreflectance = [0.8, 0.8, 0.8]\n[static_pose]\nrvec = [0, 0, 0]\n'
+        'tvec = [0, 0, 0.5]\n[object]\ntype = "sphere"\nradius_m = 0.04\ncentre_m = [0, 0, 0]\n'
+    )
     with pytest.raises(CameraError, match="marker targets only"):
         open_camera("synthetic", target_path=static)
     with pytest.raises(CameraError, match="nope.toml"):
@@ -56,8 +58,9 @@ def _sun_energy_ratio(pixel_area: bool, azimuth: int, solid: bool) -> float:
     cam = open_camera(f"synthetic:azimuth={azimuth},fps=0,pixel_area={int(pixel_area)}", target_path=FIGURINE)
     frame = cam.frame_at(0.4)
     s = sample_frame(frame, Pose(frame.truth["rvec"], frame.truth["tvec"], True), cam.target, cam.intrinsics)
-    faces = compose_cubemap(s.directions, s.radiance, face_size=32, radius_texels=2,
-                            solid_angle_sr=s.solid_angle_sr if solid else None).faces
+    faces = compose_cubemap(
+        s.directions, s.radiance, face_size=32, radius_texels=2, solid_angle_sr=s.solid_angle_sr if solid else None
+    ).faces
     dirs = cubemap.face_texel_directions(32).reshape(-1, 3)
     near = dirs @ cam.scene.environment.sun_direction > np.cos(np.radians(12.0))
     weights = cubemap.texel_solid_angles(32).reshape(-1)[near]

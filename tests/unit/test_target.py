@@ -78,8 +78,10 @@ def test_bad_targets_name_file_and_field(tmp_path, edit, needle):
 
 def test_static_pose_behind_camera(tmp_path):
     path = tmp_path / "rig.toml"
-    path.write_text('target_id = "rig"\n[static_pose]\nrvec = [0, 0, 0]\ntvec = [0, 0, -1]\n'
-                    '[object]\ntype = "sphere"\nradius_m = 0.05\ncentre_m = [0, 0, 0]\n')
+    path.write_text(
+        'target_id = "rig"\n[static_pose]\nrvec = [0, 0, 0]\ntvec = [0, 0, -1]\n'
+        '[object]\ntype = "sphere"\nradius_m = 0.05\ncentre_m = [0, 0, 0]\n'
+    )
     with pytest.raises(TargetError, match="static_pose.*behind"):
         load_target(path)
 
@@ -87,8 +89,10 @@ def test_static_pose_behind_camera(tmp_path):
 def test_mesh_target_files(tmp_path):
     mesh = trimesh.creation.icosphere(subdivisions=2, radius=40.0)  # millimetres
     mesh.export(tmp_path / "ball.ply")
-    body = ('target_id = "m"\n[marker]\nid = 0\nside_m = 0.1\n[object]\ntype = "mesh"\nfile = "ball.ply"\n'
-            "scale = 0.001\nrotation_deg = [90, 0, 0]\ntranslation_m = [0, 0, 0.1]\n")
+    body = (
+        'target_id = "m"\n[marker]\nid = 0\nside_m = 0.1\n[object]\ntype = "mesh"\nfile = "ball.ply"\n'
+        "scale = 0.001\nrotation_deg = [90, 0, 0]\ntranslation_m = [0, 0, 0.1]\n"
+    )
     (tmp_path / "m.toml").write_text(body)
     t = load_target(tmp_path / "m.toml")
     assert t.obj.bounding_radius_m == pytest.approx(0.04, rel=1e-3)
@@ -101,15 +105,19 @@ def test_mesh_target_files(tmp_path):
     with pytest.raises(TargetError) as info:
         load_target(tmp_path / "m.toml")
     assert "object.file" in str(info.value) and "\n" not in str(info.value)
-    (tmp_path / "m.toml").write_text(body.replace("scale = 0.001\n", "scale = 0.001\nmatrix = [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]\n"))
+    (tmp_path / "m.toml").write_text(
+        body.replace("scale = 0.001\n", "scale = 0.001\nmatrix = [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]\n")
+    )
     with pytest.raises(TargetError, match="either matrix"):
         load_target(tmp_path / "m.toml")
 
 
 def test_board_target(tmp_path):
     path = tmp_path / "board.toml"
-    path.write_text('target_id = "b"\n[board]\nsquares_x = 5\nsquares_y = 7\nsquare_m = 0.04\nmarker_m = 0.02\n'
-                    '[object]\ntype = "sphere"\nradius_m = 0.04\ncentre_m = [0, 0, 0.1]\n')
+    path.write_text(
+        'target_id = "b"\n[board]\nsquares_x = 5\nsquares_y = 7\nsquare_m = 0.04\nmarker_m = 0.02\n'
+        '[object]\ntype = "sphere"\nradius_m = 0.04\ncentre_m = [0, 0, 0.1]\n'
+    )
     t = load_target(path)
     assert t.board.squares_x == 5
     # board frame -> target frame: the board's centre is the origin, z out of the board

@@ -20,8 +20,18 @@ def test_marker_pose_error_below_one_degree(width, height):
     worst_deg, worst_mm = 0.0, 0.0
     views = [(az, el) for az in (0, 45, 100, 170, 230, 300) for el in (20, 35, 50)]
     for az, el in views if width < 1000 else views[::3]:
-        cam = SyntheticCamera(SyntheticConfig(width=width, height=height, azimuth_deg=az, elevation_deg=el,
-                                              jitter_deg=2.0, noise=0.004, seed=az + el, ldr=True))
+        cam = SyntheticCamera(
+            SyntheticConfig(
+                width=width,
+                height=height,
+                azimuth_deg=az,
+                elevation_deg=el,
+                jitter_deg=2.0,
+                noise=0.004,
+                seed=az + el,
+                ldr=True,
+            )
+        )
         frame = cam.frame_at(0.37)
         pose = estimate_pose(frame, target, cam.intrinsics)
         assert pose.ok, (az, el, pose.reason)
@@ -76,8 +86,13 @@ def test_charuco_board_pose():
     w, h = 0.2, 0.28
     a = np.array([[s, 0, -w / 2 + 0.5 * s], [0, -s, h / 2 - 0.5 * s], [0, 0, 1]])
     hom = intr.camera_matrix @ np.column_stack([rot[:, 0], rot[:, 1], tvec]) @ a
-    big = cv2.warpPerspective(img, np.diag([4.0, 4.0, 1.0]) @ np.array([[1, 0, 0.375], [0, 1, 0.375], [0, 0, 1]]) @ hom,
-                              (4 * 1280, 4 * 960), flags=cv2.INTER_LINEAR, borderValue=128)
+    big = cv2.warpPerspective(
+        img,
+        np.diag([4.0, 4.0, 1.0]) @ np.array([[1, 0, 0.375], [0, 1, 0.375], [0, 0, 1]]) @ hom,
+        (4 * 1280, 4 * 960),
+        flags=cv2.INTER_LINEAR,
+        borderValue=128,
+    )
     frame_img = cv2.resize(big, (1280, 960), interpolation=cv2.INTER_AREA)
     pose = estimate_pose(frame_img, target, intr)
     assert pose.ok, pose.reason

@@ -14,7 +14,14 @@ from gleam_host.dashboard import node_rows
 from gleam_node import cli
 from gleam_node.mapping import cubemap, lighting
 from gleam_common.http import is_loopback_host, parse_serve_address
-from gleam_node.viewer.stream import FLOAT16_MAX, faces_float16_bytes, faces_from_payload, map_frame, pack_mask, unpack_mask
+from gleam_node.viewer.stream import (
+    FLOAT16_MAX,
+    faces_float16_bytes,
+    faces_from_payload,
+    map_frame,
+    pack_mask,
+    unpack_mask,
+)
 
 
 def _faces(r: int = 8, seed: int = 0) -> np.ndarray:
@@ -29,7 +36,7 @@ def test_payload_is_little_endian_float16_in_face_row_col_channel_order():
     raw = np.frombuffer(payload, dtype="<f2")
     # Element (face 2, row 3, col 5, channel 1) sits at its C-order offset.
     assert raw[((2 * 8 + 3) * 8 + 5) * 3 + 1] == np.float16(faces[2, 3, 5, 1])
-    np.testing.assert_allclose(faces_from_payload(payload, 8), faces, rtol=2 ** -10)
+    np.testing.assert_allclose(faces_from_payload(payload, 8), faces, rtol=2**-10)
 
 
 def test_values_beyond_float16_are_clipped_not_inf():
@@ -45,7 +52,7 @@ def test_payload_of_the_wrong_size_is_refused():
 
 
 @settings(max_examples=30, deadline=None)
-@given(st.integers(1, 12), st.integers(0, 2 ** 32 - 1))
+@given(st.integers(1, 12), st.integers(0, 2**32 - 1))
 def test_mask_round_trips(r, seed):
     mask = np.random.default_rng(seed).random((6, r, r)) < 0.4
     assert np.array_equal(unpack_mask(pack_mask(mask), r), mask)
@@ -68,19 +75,22 @@ def test_y_up_frame_rotates_faces_like_the_output_files():
     faces = _faces(8)
     frame = map_frame(faces, np.ones((6, 8, 8), bool), time_s=0.0, frame="y_up")
     expected = cubemap.rotate_cubemap(faces, cubemap.TARGET_TO_Y_UP)
-    np.testing.assert_allclose(faces_from_payload(frame.payload, 8), expected, rtol=2 ** -10)
+    np.testing.assert_allclose(faces_from_payload(frame.payload, 8), expected, rtol=2**-10)
     assert frame.header["frame"] == "y_up"
     with pytest.raises(ValueError, match="frame"):
         map_frame(faces, np.ones((6, 8, 8), bool), time_s=0.0, frame="z-down")
 
 
-@pytest.mark.parametrize("text, expected", [
-    ("8080", ("127.0.0.1", 8080)),
-    ("0", ("127.0.0.1", 0)),
-    ("0.0.0.0:80", ("0.0.0.0", 80)),
-    ("localhost:9000", ("localhost", 9000)),
-    ("[::1]:8080", ("::1", 8080)),
-])
+@pytest.mark.parametrize(
+    "text, expected",
+    [
+        ("8080", ("127.0.0.1", 8080)),
+        ("0", ("127.0.0.1", 0)),
+        ("0.0.0.0:80", ("0.0.0.0", 80)),
+        ("localhost:9000", ("localhost", 9000)),
+        ("[::1]:8080", ("::1", 8080)),
+    ],
+)
 def test_serve_addresses(text, expected):
     assert parse_serve_address(text) == expected
 
@@ -93,7 +103,9 @@ def test_bad_serve_addresses_name_the_flag(text):
 
 def test_loopback_hosts():
     assert is_loopback_host("127.0.0.1") and is_loopback_host("::1") and is_loopback_host("localhost")
-    assert not is_loopback_host("0.0.0.0") and not is_loopback_host("192.168.1.2") and not is_loopback_host("example.org")
+    assert (
+        not is_loopback_host("0.0.0.0") and not is_loopback_host("192.168.1.2") and not is_loopback_host("example.org")
+    )
 
 
 def test_node_cli_bad_serve_flag_is_exit_2(capsys):
@@ -113,12 +125,41 @@ def test_node_cli_serve_port_in_use_is_exit_2(capsys):
 
 
 def test_dashboard_rows_give_rates_and_link_states():
-    prev = {"targets": {"t": ["a", "b"]}, "nodes": {
-        "a": {"target_id": "t", "lists_in": 10, "bytes_in": 1000, "lists_out": 5, "bytes_out": 500, "left_reason": None},
-        "b": {"target_id": "t", "lists_in": 0, "bytes_in": 0, "lists_out": 0, "bytes_out": 0, "left_reason": None}}}
-    cur = {"targets": {"t": ["a"]}, "nodes": {
-        "a": {"target_id": "t", "lists_in": 15, "bytes_in": 3000, "lists_out": 9, "bytes_out": 900, "left_reason": None},
-        "b": {"target_id": "t", "lists_in": 0, "bytes_in": 0, "lists_out": 0, "bytes_out": 0, "left_reason": "timeout"}}}
+    prev = {
+        "targets": {"t": ["a", "b"]},
+        "nodes": {
+            "a": {
+                "target_id": "t",
+                "lists_in": 10,
+                "bytes_in": 1000,
+                "lists_out": 5,
+                "bytes_out": 500,
+                "left_reason": None,
+            },
+            "b": {"target_id": "t", "lists_in": 0, "bytes_in": 0, "lists_out": 0, "bytes_out": 0, "left_reason": None},
+        },
+    }
+    cur = {
+        "targets": {"t": ["a"]},
+        "nodes": {
+            "a": {
+                "target_id": "t",
+                "lists_in": 15,
+                "bytes_in": 3000,
+                "lists_out": 9,
+                "bytes_out": 900,
+                "left_reason": None,
+            },
+            "b": {
+                "target_id": "t",
+                "lists_in": 0,
+                "bytes_in": 0,
+                "lists_out": 0,
+                "bytes_out": 0,
+                "left_reason": "timeout",
+            },
+        },
+    }
     rows = {r["node_id"]: r for r in node_rows(prev, cur, 2.0)}
     assert rows["a"]["state"] == "joined" and rows["b"]["state"] == "left (timeout)"
     assert rows["a"]["bytes_in_per_s"] == 1000.0 and rows["a"]["lists_out_per_s"] == 2.0
