@@ -3,7 +3,7 @@
 A client of ``GET /ws`` receives, for every composed map, a text message (:func:`map_header`,
 ``"type": "map"``) followed by a binary message: the faces as little-endian IEEE float16, C order,
 shape (6, R, R, 3), faces +X −X +Y −Y +Z −Z, rows down and columns right (the OpenGL cube-map
-table, README "Frames and the cube-map convention"), linear RGB radiance in the header's ``frame``.
+table, docs/outputs.md "Frames and the cube-map convention"), linear RGB radiance in the header's ``frame``.
 Values above float16's largest finite value (65504) are clipped to it. On connecting a client first
 gets a ``"type": "hello"`` text message; clients should ignore types they do not know.
 """
@@ -70,8 +70,15 @@ def measured_fraction(idw_mask: np.ndarray) -> float:
     return float((w * mask).sum() / w.sum())
 
 
-def map_frame(faces: np.ndarray, idw_mask: np.ndarray, *, time_s: float, frame: str = "target",
-              extra: dict[str, Any] | None = None, clipped_mask: np.ndarray | None = None) -> MapFrame:
+def map_frame(
+    faces: np.ndarray,
+    idw_mask: np.ndarray,
+    *,
+    time_s: float,
+    frame: str = "target",
+    extra: dict[str, Any] | None = None,
+    clipped_mask: np.ndarray | None = None,
+) -> MapFrame:
     """Header and payload of one map (blocking: SH9, main light and exposure of the faces; run it off
     the event loop). ``frame`` "target" or "y_up": faces are rotated like the node's output files.
     ``clipped_mask`` (6, R, R) bool: texels whose value is a lower bound (clipped samples)."""

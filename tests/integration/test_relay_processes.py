@@ -38,7 +38,14 @@ def test_three_nodes_relay_everything_and_a_killed_node_is_announced(procs):
     nodes = ("a", "b", "c")
     peers = {
         n: procs.peer(
-            n, endpoint, "--rate-lists-per-s", "20", "--heartbeat-interval-ms", "200", "--heartbeat-timeout-ms", str(timeout_ms)
+            n,
+            endpoint,
+            "--rate-lists-per-s",
+            "20",
+            "--heartbeat-interval-ms",
+            "200",
+            "--heartbeat-timeout-ms",
+            str(timeout_ms),
         )
         for n in nodes
     }
@@ -75,7 +82,9 @@ def test_three_nodes_relay_everything_and_a_killed_node_is_announced(procs):
     # a and b keep relaying to each other after c is gone.
     after_s = time.time()
     for n, other in (("a", "b"), ("b", "a")):
-        procs.wait_peer(peers[n][1], lambda r, o=other: len(_lists_after(r, after_s, o)) >= 5, 10.0, f"{n} still receiving")
+        procs.wait_peer(
+            peers[n][1], lambda r, o=other: len(_lists_after(r, after_s, o)) >= 5, 10.0, f"{n} still receiving"
+        )
 
     for n in ("a", "b"):
         peers[n][0].stop()
@@ -108,7 +117,9 @@ def test_a_stalled_node_that_the_host_timed_out_rejoins_on_its_own(procs):
     try:
         procs.wait_peer(
             a_out,
-            lambda r: any(e["type"] == "peer_left" and e["node"] == "b" and e["reason"] == "timeout" for e in r["events"]),
+            lambda r: any(
+                e["type"] == "peer_left" and e["node"] == "b" and e["reason"] == "timeout" for e in r["events"]
+            ),
             10.0,
             "a to be told that the stalled b timed out",
             a,
@@ -279,16 +290,16 @@ def test_garbage_of_every_kind_is_counted_and_relaying_stays_correct(procs):
             send(mallory, _valid_list("a", 10_000 + i), "spoofed_id")
         for i in range(50):
             send(mallory, _valid_list("mallory", i, target="other-rig"), "wrong_target")
-        for i in range(50):
+        for _ in range(50):
             send(mallory, encode_message(Hello(node_id="b", target_id=TARGET)), "spoofed_hello")
         # Senders that never joined.
         ghost = dealer(b"ghost")
         for i in range(100):
             send(ghost, _valid_list("ghost", i), "not_joined")
-        for i in range(50):
+        for _ in range(50):
             send(ghost, encode_message(Heartbeat(node_id="ghost", target_id=TARGET, sent_time_ms=1)), "not_joined")
         # Host-only messages from a node, and a wrong topic frame.
-        for i in range(50):
+        for _ in range(50):
             fake = PeerLeft(target_id=TARGET, node_id="a", host_epoch="forged", reason="timeout")
             send(mallory, encode_message(fake), "host_only_type")
         for i in range(25):
@@ -305,7 +316,9 @@ def test_garbage_of_every_kind_is_counted_and_relaying_stays_correct(procs):
     # Relaying must still be correct afterwards; exact counts come from the shutdown JSON.
     after_s = time.time()
     for out, other in ((a_out, "b"), (b_out, "a")):
-        rec = procs.wait_peer(out, lambda r, o=other: len(_lists_after(r, after_s, o)) >= 10, 10.0, "relaying after the garbage")
+        rec = procs.wait_peer(
+            out, lambda r, o=other: len(_lists_after(r, after_s, o)) >= 10, 10.0, "relaying after the garbage"
+        )
         # The forged Hello/PeerLeft claiming to be a or b displaced nobody.
         assert other in rec["peers"] and rec["joined"]
     assert host.alive()
@@ -324,7 +337,7 @@ def test_garbage_of_every_kind_is_counted_and_relaying_stays_correct(procs):
     assert rejects.get("not_joined", 0) == sent["not_joined"]
     assert rejects.get("topic_mismatch", 0) >= sent["topic_mismatch"]
     assert rejects.get("bad_msgpack", 0) >= sent["bad_msgpack"]
-    for out, me, other in ((a_out, "a", "b"), (b_out, "b", "a")):
+    for out, _me, other in ((a_out, "a", "b"), (b_out, "b", "a")):
         rec = procs_json(out)
         # Only the real peer's lists ever arrived, intact; nothing from mallory, ghost or "a" spoofed.
         assert set(rec["received"]) == {other}, rec["received"].keys()
@@ -345,7 +358,12 @@ def test_curve_admits_only_nodes_whose_public_keys_are_in_the_curve_dir(procs, t
     for name in ("a", "b"):
         (authorised / f"{name}.key").write_bytes((keys / f"{name}.key").read_bytes())
     host, endpoint = procs.host(
-        "--curve-dir", str(authorised), "--curve-secret-key", str(keys / "host.key_secret"), "--heartbeat-timeout-ms", "1000"
+        "--curve-dir",
+        str(authorised),
+        "--curve-secret-key",
+        str(keys / "host.key_secret"),
+        "--heartbeat-timeout-ms",
+        "1000",
     )
 
     def curve_args(name):

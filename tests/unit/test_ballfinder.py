@@ -40,13 +40,16 @@ def _circle_errors(found, truth):
     return math.hypot(found.x - truth[0], found.y - truth[1]), abs(found.r - truth[2]) / truth[2]
 
 
-@pytest.mark.parametrize("probe, circle, seed", [
-    # Grace's dark nave leaves the ball's rim faint against it, a blocky random-texture disc nearby.
-    ("grace", (260, 190, 40), 1),
-    ("stpeters", (560, 310, 64), 2),
-    ("pisa", (400, 250, 105), 3),
-    ("esplanade", (140, 380, 58), 5),
-])
+@pytest.mark.parametrize(
+    "probe, circle, seed",
+    [
+        # Grace's dark nave leaves the ball's rim faint against it, a blocky random-texture disc nearby.
+        ("grace", (260, 190, 40), 1),
+        ("stpeters", (560, 310, 64), 2),
+        ("pisa", (400, 250, 105), 3),
+        ("esplanade", (140, 380, 58), 5),
+    ],
+)
 def test_auto_finds_the_ball_among_distractors_and_the_map_matches(environments, probe, circle, seed):
     faces = environments[probe]
     intr = intrinsics_from_fov(60.0, W, H)
@@ -60,16 +63,18 @@ def test_auto_finds_the_ball_among_distractors_and_the_map_matches(environments,
     # Every ball pixel inside the grazing limit is a sample.
     assert samples.count > 0.9 * math.pi * truth[2] ** 2 * math.sin(math.radians(80)) ** 2
     policy = mode.still_policy
-    res = compose_cubemap(samples.directions, samples.radiance, face_size=policy.face_size,
-                          radius_texels=policy.radius_texels)
+    res = compose_cubemap(
+        samples.directions, samples.radiance, face_size=policy.face_size, radius_texels=policy.radius_texels
+    )
     corr, n = ballphoto.map_agreement(res.faces, res.idw_mask, faces, -centre)
     assert corr >= 0.95 and n > 500, corr
 
 
 # Cluttered rooms without a ball (textured and flat discs, rings, matte balls, bricks): the first
 # pass picked a textured disc or a ring confidently in stpeters 3 and 4 and esplanade 2 and 4.
-@pytest.mark.parametrize("probe, seed", [("grace", 4), ("stpeters", 3), ("stpeters", 4), ("esplanade", 2),
-                                         ("esplanade", 4), ("pisa", 5)])
+@pytest.mark.parametrize(
+    "probe, seed", [("grace", 4), ("stpeters", 3), ("stpeters", 4), ("esplanade", 2), ("esplanade", 4), ("pisa", 5)]
+)
 def test_cluttered_scene_without_a_ball_is_a_clear_error(environments, probe, seed):
     intr = intrinsics_from_fov(60.0, W, H)
     image = ballphoto.add_clutter(ballphoto.background(environments[probe], intr), (400, 250, 45), seed=seed)
@@ -145,8 +150,9 @@ def test_target_outline_check_scores_placed_and_misplaced_spheres(environments):
     frame = Frame(image, 0.0, 0, True)
 
     def target(c):
-        return Target("t", None, None, (np.zeros(3), np.zeros(3)), SphereObject(1.0, np.asarray(c)),
-                      np.ones(3, np.float32))
+        return Target(
+            "t", None, None, (np.zeros(3), np.zeros(3)), SphereObject(1.0, np.asarray(c)), np.ones(3, np.float32)
+        )
 
     pose = Pose(np.zeros(3), np.zeros(3), True)
     assert ballfinder.check_target_outline(frame, pose, target(centre), intr) > 0.8
@@ -154,12 +160,17 @@ def test_target_outline_check_scores_placed_and_misplaced_spheres(environments):
 
 
 def test_no_samples_reasons_name_the_cause():
-    marker_target = Target("t", MarkerSpec("DICT_4X4_50", 3, 0.1), None, None, SphereObject(0.04, np.zeros(3)),
-                           np.ones(3, np.float32))
-    assert no_samples_reason(Pose.failed("no_marker"), None, marker_target) == \
-        "no marker DICT_4X4_50 id 3 found in the frame"
+    marker_target = Target(
+        "t", MarkerSpec("DICT_4X4_50", 3, 0.1), None, None, SphereObject(0.04, np.zeros(3)), np.ones(3, np.float32)
+    )
+    assert (
+        no_samples_reason(Pose.failed("no_marker"), None, marker_target)
+        == "no marker DICT_4X4_50 id 3 found in the frame"
+    )
     ok = Pose(np.zeros(3), np.zeros(3), True)
-    assert "off the frame" in no_samples_reason(ok, empty_samples(0.0, np.zeros(3), np.zeros(3), {"object_off_screen": 1}))
+    assert "off the frame" in no_samples_reason(
+        ok, empty_samples(0.0, np.zeros(3), np.zeros(3), {"object_off_screen": 1})
+    )
     why = no_samples_reason(ok, empty_samples(0.0, np.zeros(3), np.zeros(3), {"saturated": 950, "grazing": 50}))
     assert "saturated" in why and "lower the exposure" in why and "1000" in why
     assert "no convincing" in no_samples_reason(Pose.failed("no_ball"), None, None, "no convincing chrome ball")
@@ -168,16 +179,26 @@ def test_no_samples_reasons_name_the_cause():
 BALL_PHOTOS = "ball_photos"
 # The dark tripod frame: the top of the rim is as dark as the post behind it and the sky's reflection
 # just inside makes an edge; the circle comes out ~5 % of r off (its centre low), found or refused
-# with it first (README, Known limits; the hand measurement took the 1/4 s frame's). Every photo is
+# with it first (docs/limits.md; the hand measurement took the 1/4 s frame's). Every photo is
 # found right or refused with the ball first (within 4 %).
 KNOWN_OFF = {"bgl_backyard_1-800s_full.jpg"}
 
 
 @pytest.mark.realdata
-@pytest.mark.parametrize("name", ["arh_library_1-30s_crop.jpg", "arh_library_1-8s_full.jpg", "bgl_backyard_1-4s_full.jpg",
-                                  "bgl_backyard_1-800s_full.jpg", "boey_lab_1-25s_crop.jpg", "boey_lab_1-800s_crop.jpg",
-                                  "isaac_patio_crop.jpg", "owl_livingroom_1-125s_crop.jpg",
-                                  "zhiyu_conference_room_full.png"])
+@pytest.mark.parametrize(
+    "name",
+    [
+        "arh_library_1-30s_crop.jpg",
+        "arh_library_1-8s_full.jpg",
+        "bgl_backyard_1-4s_full.jpg",
+        "bgl_backyard_1-800s_full.jpg",
+        "boey_lab_1-25s_crop.jpg",
+        "boey_lab_1-800s_crop.jpg",
+        "isaac_patio_crop.jpg",
+        "owl_livingroom_1-125s_crop.jpg",
+        "zhiyu_conference_room_full.png",
+    ],
+)
 def test_the_real_ball_photos(shared_data, name):
     """Centre and radius within 4 % of the hand-measured circle (circles.json), as the one-shot finds it."""
     import cv2
@@ -197,7 +218,7 @@ def test_the_real_ball_photos(shared_data, name):
     try:
         found = ballfinder.find_ball(gray8=grey, intrinsics=got[0] if got else None)
     except ballfinder.BallNotFound as refused:
-        # Never silently wrong: where the evidence sits at the decision's margin (README, Results), a
+        # Never silently wrong: where the evidence sits at the decision's margin (docs/results.md), a
         # refusal offers the ball first.
         found = refused.choices[0]
     assert right(found, 0.07 if name in KNOWN_OFF else 0.04), (found.describe(), truth)
@@ -215,8 +236,9 @@ def test_the_procedural_room_is_never_a_confident_wrong_pick():
     intr = Intrinsics(np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]]), np.zeros(5), w, h)
     env = SyntheticCamera(SyntheticConfig(fps=0)).scene.ground_truth_cubemap(128)
     s = w / 1200.0
-    image, _, truth = ballphoto.ball_photo(ballphoto.camera_faces(env), intr, (840.0 * s, 300.0 * s, 62.0 * s),
-                                           reflectance=0.8, clutter_seed=7)
+    image, _, truth = ballphoto.ball_photo(
+        ballphoto.camera_faces(env), intr, (840.0 * s, 300.0 * s, 62.0 * s), reflectance=0.8, clutter_seed=7
+    )
     try:
         found = ballfinder.find_ball(image, intrinsics=intr)
     except ballfinder.BallNotFound:
