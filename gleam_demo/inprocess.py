@@ -51,8 +51,11 @@ class Link:
     """What NodeRuntime reads of its HostLink (transport.HostLink), for one node in a Room."""
 
     def __init__(self, node_id: str, room: Room) -> None:
+        from protocol import SAMPLE_ENCODINGS
+
         self.node_id, self.room = node_id, room
         self.joined = True
+        self.host_decodes, self.host_forward = SAMPLE_ENCODINGS, "all"  # an ideal host takes every encoding
         self.endpoint = "in-process"
         self.send_queue_length = 0
         self.stats = SimpleNamespace(send_latency_s=deque(), dropped_for_bandwidth=0, host_dropped_lists_for_us=0,
@@ -102,7 +105,8 @@ class InProcessRoom:
                 policy=rt.policy, caps=LinkCaps(uplink_bytes_per_s=cfg.bandwidth_bytes_per_s,
                                                 downlink_bytes_per_s=cfg.effective_downlink_bytes_per_s),
                 list_bytes=wire_size_function(node_id=node_id, target_id=rt.target.target_id,
-                                              peers=lambda rt=rt: () if rt.link is None else tuple(rt.link.peers)),
+                                              peers=lambda rt=rt: () if rt.link is None else tuple(rt.link.peers),
+                                              encoding=rt.list_encoding, estimate=rt.block_size),
                 max_samples=MAX_SAMPLES_PER_LIST)
             rt._stop = asyncio.Event()
             if self.room is not None:

@@ -54,6 +54,10 @@ def _run_parser() -> argparse.ArgumentParser:
                         "crowd out the others (default %(default)s: twice the 64 kB/s device budget the "
                         "policies are made for; 0 = unlimited)")
     p.add_argument("--queue-max-lists", type=int, default=16, help="per-node queue of lists; oldest dropped when full (default %(default)s)")
+    p.add_argument("--forward", choices=("select", "all"), default="select",
+                   help="select (default): fill each node's downlink with what its map lacks of every peer's newest "
+                        "list (directions it has no recent sample of, then changes, then the rest); all: relay "
+                        "every list to every other node, as the thesis's host did")
     p.add_argument("--stats-interval-s", type=float, default=5.0, help="log stats this often, 0 = never (default %(default)s)")
     p.add_argument("--curve-dir", type=Path, help="turn on CurveZMQ: directory of authorised node public keys (*.key)")
     p.add_argument("--curve-secret-key", type=Path, help="the host's own secret key file (*.key_secret)")
@@ -147,6 +151,7 @@ def main(argv: list[str] | None = None) -> int:
             downlink_bytes_per_s=args.downlink_bandwidth,
             queue_max_lists=args.queue_max_lists,
             node_bytes_per_s=args.node_bandwidth,
+            forward=args.forward,
         )
     except ValueError as exc:
         print(f"gleam-host: {exc}", file=sys.stderr)

@@ -1,10 +1,22 @@
 """The host's relay logic, sans-IO: frames and `now` in, frames to send out.
 
 `Relay` owns membership (join by Hello, liveness by any valid message, leave by Leave or heartbeat
-timeout), routing (a SampleList goes to every other joined node on the same target, never back to
-its sender), late-joiner replay (the newest list of each live peer younger than its max age),
-per-recipient bounded queues (a slow receiver loses its *oldest* lists), a per-downlink token
-bucket, and the counters behind the host's stats. It never touches a socket or a clock: the asyncio
+timeout), routing, a per-downlink token bucket, and the counters behind the host's stats. Routing
+is one of two modes (``RelayConfig.forward``, ``gleam-host --forward``):
+
+- ``select`` (the default): the target's window holds every sender's newest list, and each
+  receiver's downlink is filled, at most every ``select_interval_s``, with what its bucket holds
+  of the samples that add most to its map: directions it has no recent sample of (its own lists
+  say what it sees), then the changes, then the rest (gleam_host.forward). Forwarded lists stay
+  one sender's each (its id, sequence and header, the runs recounted), never back to the sender;
+  a late joiner is offered the whole window at its first turn.
+- ``all`` (the thesis's host): a SampleList goes to every other joined node on the same target,
+  never back to its sender, through per-recipient bounded queues (a slow receiver loses its
+  *oldest* lists), with late-joiner replay (the newest list of each live peer younger than its
+  max age).
+
+Either way a receiver gets lists in an encoding its Hello ``decodes`` (a node of an older version
+gets oct16_rgb9e5, re-encoded once per list). It never touches a socket or a clock: the asyncio
 shell in `gleam_host.server` feeds it what the ROUTER socket received and sends what it hands back.
 
 **Identity.** A node id belongs to the connection (ZMQ routing id) that joined with it, and, with
@@ -42,7 +54,11 @@ from collections import OrderedDict, deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from protocol import (
+    SAMPLE_ENCODING,
+    SAMPLE_ENCODINGS,
     Heartbeat,
     Hello,
     HostHeartbeat,
@@ -56,6 +72,9 @@ from protocol import (
     encode_message,
 )
 from protocol.bandwidth import TokenBucket
+from protocol.messages import FORWARD_MODES
+
+from . import forward as fwd
 
 __all__ = ["RelayConfig", "Relay", "Outgoing", "NodeStats", "percentile", "REFUSAL_REASONS"]
 
@@ -88,6 +107,11 @@ class RelayConfig:
     latency_window: how many recent relay latencies the percentiles are computed over.
     node_bytes_per_s: ingress budget of each sender (0 = unlimited); lists beyond it are dropped.
     node_burst_s: bucket size of that budget, as seconds of its rate.
+    forward: "select" (fill each downlink with what its node lacks, gleam_host.forward) or "all"
+        (relay every list to every other node of the target, as the thesis's host did).
+    select_interval_s: with "select", a node's downlink is filled at most this often.
+    select_burst_s: with "select", the downlink bucket holds this many seconds of its rate (what
+        one turn may send).
     """
 
     heartbeat_timeout_ms: int = 3000
@@ -99,8 +123,17 @@ class RelayConfig:
     latency_window: int = 4096
     node_bytes_per_s: float = 0.0
     node_burst_s: float = 1.0
+    forward: str = "select"
+    select_interval_s: float = fwd.SELECT_INTERVAL_S
+    select_burst_s: float = 0.3
 
     def __post_init__(self) -> None:
+        if self.forward not in FORWARD_MODES:
+            raise ValueError(f"forward must be one of {', '.join(FORWARD_MODES)}, got {self.forward!r}")
+        if not (math.isfinite(self.select_interval_s) and self.select_interval_s > 0):
+            raise ValueError(f"select_interval_s must be finite and > 0, got {self.select_interval_s}")
+        if not (math.isfinite(self.select_burst_s) and self.select_burst_s > 0):
+            raise ValueError(f"select_burst_s must be finite and > 0, got {self.select_burst_s}")
         if self.heartbeat_timeout_ms < 2 * _MIN_HEARTBEAT_INTERVAL_MS:
             raise ValueError(f"heartbeat_timeout_ms must be >= {2 * _MIN_HEARTBEAT_INTERVAL_MS}, got {self.heartbeat_timeout_ms}")
         if not (math.isfinite(self.downlink_bytes_per_s) and self.downlink_bytes_per_s >= 0):
@@ -128,10 +161,16 @@ class NodeStats:
     joins: int = 0
     left_reason: str | None = None
     lists_dropped: dict = field(default_factory=dict)  # this node's own lists dropped, by reason
+    # --forward select: samples sent to this node by class (gleam_host.forward.CLASSES), and lists
+    # of its peers it never got any of (a newer list of the same peer came first)
+    samples_out: dict = field(default_factory=dict)
+    lists_superseded_for_node: int = 0
+    lists_transcoded_for_node: int = 0  # lists re-encoded for it (it does not decode their encoding)
 
     def as_dict(self) -> dict:
         out = dict(self.__dict__)
         out["lists_dropped"] = dict(sorted(self.lists_dropped.items()))
+        out["samples_out"] = dict(self.samples_out)
         return out
 
 
@@ -159,12 +198,31 @@ class Outgoing:
     probe: bool = False  # sent only to learn whether the recipient's connection is still there
 
 
+class _Transcoded:
+    """A list in the encodings it was asked for, each made once (for nodes that do not decode its own)."""
+
+    __slots__ = ("msg", "_frames")
+
+    def __init__(self, msg: SampleList) -> None:
+        self.msg = msg
+        self._frames: dict[str, tuple] = {}
+
+    def frames(self, encoding: str) -> tuple:
+        got = self._frames.get(encoding)
+        if got is None:
+            wl = fwd.window_list(self.msg, (), 0, 0.0)
+            got = self._frames[encoding] = fwd.forwarded_frames(wl, np.arange(wl.count), encoding)
+        return got
+
+
 @dataclass(slots=True)
 class _Latest:
     frames: Sequence
     nbytes: int
     arrived_s: float
     expires_s: float
+    encoding: str = SAMPLE_ENCODING
+    transcoded: _Transcoded | None = None
 
 
 @dataclass(slots=True)
@@ -187,6 +245,14 @@ class _Node:
     blocked_until_s: float = 0.0
     dropped_since_join: int = 0
     over_budget_since_join: int = 0  # this node's own lists dropped over its ingress budget
+    decodes: tuple = (SAMPLE_ENCODING,)  # the sample encodings it takes (its Hello)
+    cells: fwd.ReceiverCells | None = None  # --forward select: what it holds, per cell
+    last_select_s: float = -math.inf  # its last turn that sent something
+    select_wait_s: float = -math.inf  # no turn before this (its bucket is filling)
+    select_pending: bool = False  # the window may hold lists it has not had
+
+    def next_select_s(self, interval_s: float) -> float:
+        return max(self.last_select_s + interval_s, self.select_wait_s)
 
 
 @dataclass(slots=True)
@@ -215,10 +281,16 @@ class Relay:
         config: tunables.
         host_epoch: identifies this run of the host (nodes rejoin when it changes).
         now_s: creation time, unix epoch seconds.
+        seed: of the random part of ``--forward select``'s choices (the same inputs, the same choices).
     """
 
-    def __init__(self, config: RelayConfig, *, host_epoch: str, now_s: float) -> None:
+    def __init__(self, config: RelayConfig, *, host_epoch: str, now_s: float, seed: int = 0) -> None:
         self.config = config
+        self._select = config.forward == "select"
+        self._window: dict[str, dict[str, deque]] = {}  # target -> sender -> its newest WindowLists
+        self._sender_cells: dict[str, dict[str, fwd.SenderCells]] = {}  # target -> sender -> levels
+        self._rng = np.random.default_rng(seed)  # the random part of a selection (reproducible)
+        self.select_turns = 0
         self.host_epoch = host_epoch
         self.started_s = now_s
         self._nodes: dict[bytes, _Node] = {}
@@ -421,7 +493,8 @@ class Relay:
             return
         interval_ms = max(_MIN_HEARTBEAT_INTERVAL_MS, min(msg.heartbeat_interval_ms, self.config.heartbeat_timeout_ms // 2))
         rate = _min_cap(self.config.downlink_bytes_per_s, float(msg.downlink_bytes_per_s))
-        burst = max(1500.0, rate * self.config.downlink_burst_s)
+        burst_s = max(self.config.downlink_burst_s, self.config.select_burst_s if self._select else 0.0)
+        burst = max(1500.0, rate * burst_s)
         stats = self._stats_for(msg.node_id)
         stats.target_id = msg.target_id
         stats.joins += 1
@@ -456,6 +529,16 @@ class Relay:
             node.control.clear()
         node.dropped_since_join = 0
         node.over_budget_since_join = 0
+        node.decodes = tuple(msg.decodes)
+        if self._select:
+            # A (re)join starts from nothing held: every fresh list of the window is on offer again.
+            node.cells = fwd.ReceiverCells()
+            node.select_pending = True
+            node.last_select_s = node.select_wait_s = -math.inf
+            for lists in self._window.get(msg.target_id, {}).values():
+                for wl in lists:
+                    wl.sent_to.discard(msg.node_id)
+            self._pending.add(routing_id)
         others = self._others(node)
         peers = tuple(n.node_id for n in others)
         self._control(
@@ -468,6 +551,8 @@ class Relay:
                 peers=peers,
                 heartbeat_interval_ms=interval_ms,
                 heartbeat_timeout_ms=self.config.heartbeat_timeout_ms,
+                decodes=SAMPLE_ENCODINGS,
+                forward=self.config.forward,
             ),
             now_s,
         )
@@ -475,11 +560,13 @@ class Relay:
             announce = encode_message(PeerJoined(target_id=msg.target_id, node_id=msg.node_id, host_epoch=self.host_epoch))
             for other in others:
                 self._control_frames(other, announce)
-        # Late-joiner replay: the newest list of each live peer that is still fresh.
-        for other in others:
+        # Late-joiner replay: the newest list of each live peer that is still fresh (with "select"
+        # the window offers those at the node's first turn).
+        for other in others if not self._select else ():
             latest = other.latest
             if latest is not None and latest.expires_s > now_s:
-                self._enqueue(node, _Queued(latest.frames, latest.nbytes, latest.arrived_s, latest.expires_s, other.node_id))
+                self._enqueue(node, self._queued_for(node, latest.frames, latest.nbytes, latest.arrived_s,
+                                                     latest.expires_s, other.node_id, latest.encoding))
         self._next_timer_s = min(self._next_timer_s, node.next_heartbeat_s)
 
     def _on_sample_list(self, node: _Node, msg: SampleList, frames: Sequence, nbytes: int, now_s: float) -> None:
@@ -490,9 +577,93 @@ class Relay:
         # may be skewed or stepped, so capture_time_ms is passed on but never trusted here.
         expires_s = now_s + msg.max_age_ms / 1000.0
         frames = tuple(frames)
-        node.latest = _Latest(frames, nbytes, now_s, expires_s)
+        if self._select:
+            self._into_window(node, msg, frames, nbytes, now_s)
+            return
+        node.latest = _Latest(frames, nbytes, now_s, expires_s, msg.encoding, _Transcoded(msg))
         for other in self._others(node):
-            self._enqueue(other, _Queued(frames, nbytes, now_s, expires_s, node.node_id))
+            self._enqueue(other, self._queued_for(other, frames, nbytes, now_s, expires_s, node.node_id, msg.encoding,
+                                                  node.latest.transcoded))
+
+    def _queued_for(self, node: _Node, frames, nbytes: int, arrived_s: float, expires_s: float, sender: str,
+                    encoding: str, transcoded: _Transcoded | None = None) -> _Queued:
+        """A list for ``node`` as it takes it: as received, or re-encoded once (cached) when it does
+        not decode the list's encoding (a node of an older version)."""
+        if encoding not in node.decodes and transcoded is not None:
+            frames = transcoded.frames(fwd.best_encoding(node.decodes))
+            nbytes = _size(frames)
+            node.stats.lists_transcoded_for_node += 1
+        return _Queued(frames, nbytes, arrived_s, expires_s, sender)
+
+    # --- --forward select ---------------------------------------------------------------------
+
+    def _into_window(self, node: _Node, msg: SampleList, frames: tuple, nbytes: int, now_s: float) -> None:
+        """A sender's list replaces its previous one in the target's window; what it says the
+        sender's camera sees and where its light changed is noted; its peers get a turn."""
+        try:
+            wl = fwd.window_list(msg, frames, nbytes, now_s)
+        except ProtocolError as exc:  # pragma: no cover - decode_message checked the block already
+            self._reject(exc.reason)
+            return
+        lists = self._window.setdefault(node.target_id, {}).setdefault(node.node_id, deque())
+        others = self._others(node)
+        lists.append(wl)
+        while lists and (len(lists) > fwd.WINDOW_LISTS or lists[0].expires_s <= now_s):
+            old = lists.popleft()
+            for other in others:
+                if other.node_id not in old.sent_to and old.expires_s > now_s:
+                    other.stats.lists_superseded_for_node += 1
+        self._sender_cells.setdefault(node.target_id, {}).setdefault(node.node_id, fwd.SenderCells()).update(wl, now_s)
+        if node.cells is not None:
+            node.cells.saw_own(wl, now_s)
+        for other in others:
+            other.select_pending = True
+            self._pending.add(other.routing_id)
+
+    def _select_turn(self, node: _Node, now_s: float, out: list) -> None:
+        """Fill ``node``'s downlink with what it lacks of the window (gleam_host.forward), and note
+        when its next turn may come (``select_pending`` False: nothing is left to offer)."""
+        window = self._window.get(node.target_id, {})
+        senders = self._sender_cells.get(node.target_id, {})
+        cands = [wl for sender, lists in window.items() if sender != node.node_id
+                 for wl in lists if node.node_id not in wl.sent_to and wl.expires_s > now_s]
+        if not cands:
+            node.select_pending = False
+            return
+        bucket = node.bucket
+        budget = bucket.available(now_s)
+        encoding = fwd.best_encoding(node.decodes)
+        cost = [(wl.dense_bytes_per_sample() if encoding != SAMPLE_ENCODING else 8.0) for wl in cands]
+        overhead = [float(fwd.list_overhead_bytes(wl)) for wl in cands]
+        smallest = min(o + c * min(fwd.MIN_SAMPLES_PER_LIST, wl.count) for o, c, wl in zip(overhead, cost, cands))
+        if budget < smallest:
+            node.select_wait_s = now_s + bucket.wait_time_s(smallest, now_s)
+            return
+        self.select_turns += 1
+        classes = [fwd.classify(wl, senders.get(wl.msg.node_id) or fwd.SenderCells(), node.cells, now_s)
+                   for wl in cands]
+        # A part of a list costs more per sample than the whole (its directions lie further apart).
+        picks = fwd.choose(classes, [wl.first for wl in cands], [c * 1.15 for c in cost], overhead, budget, self._rng)
+        sent_any = False
+        for wl, cl, idx in zip(cands, classes, picks):
+            if not idx.size:
+                continue
+            frames = fwd.forwarded_frames(wl, idx, encoding)
+            nbytes = _size(frames)
+            bucket.force(nbytes, now_s)
+            out.append(Outgoing(node.routing_id, frames, nbytes, True, wl.arrived_s, True, wl.expires_s, wl.msg.node_id))
+            wl.sent_to.add(node.node_id)
+            node.cells.got(wl.cells[idx], now_s, wl.expires_s)
+            by_class = np.bincount(cl[idx], minlength=len(fwd.CLASSES))
+            samples_out = node.stats.samples_out
+            for name, n in zip(fwd.CLASSES, by_class.tolist()):
+                samples_out[name] = samples_out.get(name, 0) + n
+            sent_any = True
+        node.select_pending = any(node.node_id not in wl.sent_to for wl in cands)
+        if sent_any:
+            node.last_select_s = now_s
+        else:  # the budget did not reach any list's share: wait for more of it
+            node.select_wait_s = now_s + bucket.wait_time_s(2 * smallest, now_s)
 
     def _others(self, node: _Node) -> list[_Node]:
         """The other joined nodes of ``node``'s target (everyone it relays to and hears from)."""
@@ -542,6 +713,13 @@ class Relay:
         members.pop(node.routing_id, None)
         if not members:
             self._targets.pop(node.target_id, None)
+        # Its lists leave the window with it (a peer that left is no longer relayed).
+        for table in (self._window, self._sender_cells):
+            entries = table.get(node.target_id)
+            if entries is not None:
+                entries.pop(node.node_id, None)
+                if not entries:
+                    del table[node.target_id]
         if node.queued:
             self._drop(f"recipient_{reason}", node.queued)
         node.stats.left_reason = reason
@@ -627,6 +805,11 @@ class Relay:
                 nbytes = _size(frames)
                 node.bucket.force(nbytes, now_s)
                 out.append(Outgoing(rid, frames, nbytes, False, now_s, True))
+            if node.select_pending and not node.data:
+                if now_s >= node.next_select_s(self.config.select_interval_s):
+                    self._select_turn(node, now_s, out)
+                if node.select_pending:
+                    next_send_s = min(next_send_s, node.next_select_s(self.config.select_interval_s))
             data = node.data
             while data:
                 sender = next(iter(data))
@@ -651,7 +834,7 @@ class Relay:
                 else:
                     del data[sender]
                 out.append(Outgoing(rid, item.frames, item.nbytes, True, item.arrived_s, True, item.expires_s, sender))
-            if not data and not node.control:
+            if not data and not node.control and not node.select_pending:
                 self._pending.discard(rid)
         self._next_send_s = next_send_s
         return out
@@ -720,6 +903,8 @@ class Relay:
             "drops": dict(sorted(self.drops.items())),
             "peers_left": dict(sorted(self.peers_left.items())),
             "send_blocked": self.send_blocked,
+            "forward": self.config.forward,
+            "select_turns": self.select_turns,
             "relay_latency_ms": {
                 "count": len(lat),
                 "p50": _round_ms(percentile(lat, 50)),

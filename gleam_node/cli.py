@@ -122,6 +122,9 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--kernels", choices=("auto", "numba", "numpy"), default="auto",
                    help="sampling and composition kernels: numba, numpy, or auto (default: numpy for --once, "
                         "which then never imports numba; numba otherwise)")
+    p.add_argument("--list-encoding", choices=("auto", "hpx_lc_rice", "oct16_rgb9e5"), default="auto",
+                   help="block encoding of our sample lists: auto (default: the densest the host takes), "
+                        "hpx_lc_rice (3-4.5 bytes a sample) or oct16_rgb9e5 (8 bytes, every host takes it)")
     p.add_argument("--quality-interval-s", type=float, default=2.0, help="ground-truth comparison period")
     p.add_argument("--serve", metavar="[HOST:]PORT", default=None,
                    help="serve the viewer page, /ws map stream and /api/state (loopback unless HOST is given)")
@@ -195,7 +198,8 @@ def build_config(args: argparse.Namespace):
         status_interval_s=args.status_interval_s, stats_interval_s=args.stats_interval_s,
         write_interval_s=args.write_interval_s, quality=not args.no_quality, kernels=args.kernels,
         quality_interval_s=args.quality_interval_s, exposure=args.exposure, bracket=args.bracket,
-        bracket_stops=args.bracket_stops, response_path=args.response, peer_gains=not args.no_peer_gains)
+        bracket_stops=args.bracket_stops, response_path=args.response, peer_gains=not args.no_peer_gains,
+        list_encoding=args.list_encoding)
 
 
 async def _serve(runtime, serve_address: tuple[str, int] | None = None) -> int:

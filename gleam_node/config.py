@@ -9,6 +9,7 @@ from typing import Literal
 from gleam_node.policy import DEFAULT_POLICY, Policy, get_policy
 
 KERNEL_BACKENDS = ("auto", "numba", "numpy")
+LIST_ENCODINGS = ("auto", "hpx_lc_rice", "oct16_rgb9e5")
 
 OutputFrame = Literal["target", "y_up"]
 
@@ -63,6 +64,9 @@ class NodeConfig:
     response_path: pathlib.Path | None = None  # camera response JSON (default: sRGB)
     peer_gains: bool = True  # scale peers' samples by their estimated relative gain (mapping.gains)
     no_samples_warn_s: float = 5.0  # warn (once per dry spell) after this long without a sampled frame
+    # The block encoding of our lists: "auto" = the densest the host takes (its Welcome says which);
+    # "oct16_rgb9e5" (8 bytes a sample) or "hpx_lc_rice" (3-4.5 bytes) when the host takes it.
+    list_encoding: str = "auto"
 
     @property
     def kernel_backend(self) -> str:
@@ -79,6 +83,8 @@ class NodeConfig:
 
     def __post_init__(self) -> None:
         _check_exposure_flags(str(self.camera), self.exposure, self.bracket, self.bracket_stops)
+        if self.list_encoding not in LIST_ENCODINGS:
+            raise ValueError(f"--list-encoding must be one of {', '.join(LIST_ENCODINGS)}, got {self.list_encoding!r}")
         if self.kernels not in KERNEL_BACKENDS:
             raise ValueError(f"--kernels must be one of {', '.join(KERNEL_BACKENDS)}, got {self.kernels!r}")
         if self.seconds is not None and not self.seconds > 0:

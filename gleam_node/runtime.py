@@ -291,6 +291,9 @@ class NodeRuntime:
         self.link: Any = None
         self.store: Any = None
         self.scheduler: Scheduler | None = None
+        from gleam_node.sample_lists import BlockSizeEstimate
+
+        self.block_size = BlockSizeEstimate()  # what our dense lists take per sample (the scheduler's sizes)
         self.feed: FrameFeed | None = None
         self.gains: Any = None  # mapping.gains.PeerGains: peers' relative gains, set up with the store
         self._truth_gain: Any = None
@@ -495,7 +498,8 @@ class NodeRuntime:
             caps=LinkCaps(uplink_bytes_per_s=cfg.bandwidth_bytes_per_s,
                           downlink_bytes_per_s=cfg.effective_downlink_bytes_per_s),
             list_bytes=wire_size_function(node_id=cfg.node_id, target_id=self.target.target_id,
-                                          peers=lambda: () if self.link is None else tuple(self.link.peers)),
+                                          peers=lambda: () if self.link is None else tuple(self.link.peers),
+                                          encoding=self.list_encoding, estimate=self.block_size),
             max_samples=MAX_SAMPLES_PER_LIST)
         link_task: asyncio.Task | None = None
         try:
@@ -675,24 +679,37 @@ class NodeRuntime:
             host_dropped_for_us=int(s.host_dropped_lists_for_us),
             send_queue_lists=int(self.link.send_queue_length),
             send_latency_s=float(np.mean(recent)) if recent else None,
-            host_dropped_from_us=int(s.host_dropped_lists_from_us))
+            host_dropped_from_us=int(s.host_dropped_lists_from_us),
+            relay_selects=getattr(self.link, "host_forward", "all") == "select")
 
-    def _publish(self, samples: Any, budget: int, sequence: int) -> int:
-        from gleam_node.sample_lists import list_message
+    def list_encoding(self) -> str:
+        """The block encoding of our next list (config.list_encoding; "auto": the densest the host takes)."""
+        from gleam_node.sample_lists import choose_encoding
+
+        return choose_encoding(getattr(self.link, "host_decodes", ()), self.config.list_encoding)
+
+    def _publish(self, samples: Any, budget: int, sequence: int, budget_bytes: float = math.inf) -> int:
+        from gleam_node.sample_lists import fit_list, healpix_order_for, list_message
 
         n = int(samples.directions.shape[0])
         idx = self.policy.thin_indices(n, budget)
         if len(idx) == 0:
             return 0
         pol = self.policy
-        msg = list_message(samples, idx, node_id=self.config.node_id, target_id=self.target.target_id,
-                           sequence=sequence, max_age_ms=pol.max_age_ms,
-                           report=None if self.gains is None else self.gains.report(),
-                           even=pol.list_order == "spread" or pol.priority == "coverage")  # (thin_indices)
+        report = None if self.gains is None else self.gains.report()
+        encoding = self.list_encoding()
+
+        def build(keep):
+            return list_message(samples, keep, node_id=self.config.node_id, target_id=self.target.target_id,
+                                sequence=sequence, max_age_ms=pol.max_age_ms, report=report,
+                                even=pol.list_order == "spread" or pol.priority == "coverage",  # (thin_indices)
+                                encoding=encoding, healpix_order=healpix_order_for(pol.face_size))
+
+        msg = fit_list(build, idx, budget_bytes, self.block_size)
         self.link.publish(msg)
         self._lists_published += 1
-        self._samples_sent += len(idx)
-        return len(idx)
+        self._samples_sent += msg.count
+        return msg.count
 
     def _take_received(self) -> list[Any]:
         """The peers' lists received so far, undecoded (on the loop: only swaps the lists out)."""
@@ -828,7 +845,7 @@ class NodeRuntime:
             self._last_decision = decision
             if sampled and self.link.joined:
                 t0 = time.perf_counter()
-                sent = self._publish(samples, decision.samples_per_list, self._sequence)
+                sent = self._publish(samples, decision.samples_per_list, self._sequence, decision.budget.budget_bytes)
                 times["network"] = (time.perf_counter() - t0) * 1e3
         lists = self._take_received()
         received = len(lists)

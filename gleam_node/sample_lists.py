@@ -12,8 +12,16 @@ per weight; a figurine's span ~50x).
 Receiving (``read_list``): the block's directions and radiance, every sample's solid angle and
 weight from the runs (None when the sender sent none: an older node) and the gain report.
 
+Encodings (protocol.samples): ``oct16_rgb9e5`` (8 bytes a sample, every host and node takes it)
+or ``hpx_lc_rice`` (3-4.5 bytes: HEALPix directions at ``healpix_order_for`` the sender's face size,
+log intensity and chromaticity, Rice-coded; its samples travel sorted by direction within each run,
+so the runs and a kept tail still name the same samples). A node sends the densest encoding its
+host takes (``choose_encoding``: the host's Welcome lists them).
+
 ``list_wire_bytes_bound``: the most bytes a list of N samples from this node can take (16 runs
-and a report on every peer), for the bandwidth scheduler.
+and a report on every peer), for the bandwidth scheduler; the dense block's size is estimated
+from the node's recent lists (``BlockSizeEstimate``; a list that comes out over its budget is cut
+and encoded again, ``fit_list``).
 """
 
 from __future__ import annotations
@@ -69,21 +77,52 @@ def group_by_solid_angle(solid_angle_sr: np.ndarray, weight: np.ndarray | None =
             np.repeat(classes, per_class)[used])
 
 
+def healpix_order_for(face_size: int) -> int:
+    """The HEALPix order a dense list is sent at: pixels at least 8x finer (in side) than the texels
+    of a ``face_size`` map, and never coarser than order 9 (0.11 deg; a peer may map finer)."""
+    return int(min(max(9, math.ceil(math.log2(max(1, face_size))) + 3), 13))
+
+
+def choose_encoding(host_decodes, wanted: str = "auto") -> str:
+    """The encoding of our lists: ``wanted`` if the host takes it, else (and for "auto") the densest
+    the host takes (its Welcome's ``decodes``); oct16_rgb9e5, which every host takes, otherwise."""
+    from protocol import SAMPLE_ENCODING, SAMPLE_ENCODINGS
+
+    takes = set(host_decodes or ())
+    if wanted != "auto":
+        return wanted if wanted in takes else SAMPLE_ENCODING
+    return next((e for e in SAMPLE_ENCODINGS if e in takes), SAMPLE_ENCODING)
+
+
+def _segments(counts: np.ndarray | None, n: int, keep_last: int):
+    """The spans a dense block keeps together (sorted within each): the runs, else the tail."""
+    if counts is not None:
+        return counts
+    if 0 < keep_last < n:
+        return [n - keep_last, keep_last]
+    return None
+
+
 def list_message(samples, idx: np.ndarray, *, node_id: str, target_id: str, sequence: int, max_age_ms: int,
-                 report=None, even: bool = True, keep_last: int = 0):
+                 report=None, even: bool = True, keep_last: int = 0, encoding: str | None = None,
+                 healpix_order: int = 10):
     """The SampleList of ``samples`` (a list from sampling.frame.select_list) at indices ``idx``
     (the scheduler's cut, in the order chosen), grouped by solid angle when the samples know
     theirs, with ``report`` (mapping.gains.GainReport) when given. ``even``: the cut thins the list
     evenly (a spread list's prefix, a stride), so the samples it keeps but for the bright ones stand
     for the ones it drops too (their weights grow: ``sampling.frame.spread_weights``); else (the
     head of a centre-out list) each still stands for its own cell. ``keep_last``: the list's last
-    samples stay last (grouped among themselves: a tail the receiver reads as such)."""
+    samples stay last (grouped among themselves: a tail the receiver reads as such). ``encoding``:
+    the block's (default oct16_rgb9e5); a dense block at ``healpix_order``."""
     from gleam_node.sampling.frame import spread_weights
-    from protocol import SAMPLE_ENCODING, SampleList, encode_gain_report, encode_samples, encode_solid_angle_runs
+    from protocol import SAMPLE_ENCODING, SampleList, encode_block, encode_gain_report, encode_solid_angle_runs
 
+    encoding = encoding or SAMPLE_ENCODING
     idx = np.asarray(idx)
     runs = b""
+    counts = None
     solid = samples.solid_angle_sr
+    keep_last = min(keep_last, max(len(idx) - 1, 0))
     if solid is not None and len(idx):
         weight = np.ones(samples.count, np.float32) if samples.weight is None else samples.weight
         bright = np.zeros(samples.count, bool) if samples.bright is None else samples.bright
@@ -92,19 +131,22 @@ def list_message(samples, idx: np.ndarray, *, node_id: str, target_id: str, sequ
             area = solid * (1.0 if samples.weight is None else samples.weight)
             weight = spread_weights(solid[idx], bright[idx], float(np.nansum(area[~bright])),
                                     float(np.nansum(area[bright])))
-        order, counts, values, weights = group_by_solid_angle(solid[idx], weight, keep_last=min(keep_last, len(idx) - 1))
+        order, run_counts, values, weights = group_by_solid_angle(solid[idx], weight, keep_last=keep_last)
         if np.all(np.isfinite(values)):
             idx = idx[order]
-            runs = encode_solid_angle_runs(counts, values, weights)
+            runs = encode_solid_angle_runs(run_counts, values, weights)
+            counts = run_counts
     peers, gains = (), b""
     if report is not None and report.peers:
         peers, gains = report.peers, encode_gain_report(report.log_gain, report.sigma_log)
+    block, _ = encode_block(samples.directions[idx], samples.radiance[idx], encoding=encoding,
+                            segments=_segments(counts, len(idx), keep_last), order=healpix_order)
     return SampleList(
         node_id=node_id, target_id=target_id, sequence=sequence,
         capture_time_ms=int(round(samples.capture_time_s * 1000.0)), max_age_ms=max_age_ms,
         viewpoint=tuple(float(x) for x in samples.viewpoint),
         view_direction=tuple(float(x) for x in samples.view_direction),
-        encoding=SAMPLE_ENCODING, count=len(idx), block=encode_samples(samples.directions[idx], samples.radiance[idx]),
+        encoding=encoding, count=len(idx), block=block,
         solid_angle_runs=runs, gain_peers=peers, gain_report=gains)
 
 
@@ -124,19 +166,75 @@ class ReceivedList:
 
 def read_list(sl) -> ReceivedList:
     """Decode a received SampleList (raises protocol.ProtocolError on a bad block)."""
-    from protocol import decode_gain_report, decode_samples, solid_angles_from_runs
+    from protocol import decode_block, decode_gain_report, solid_angles_from_runs
 
-    d, rad = decode_samples(sl.block, sl.count)
+    d, rad = decode_block(sl.block, sl.count, sl.encoding)
     log_gain, sigma = decode_gain_report(sl.gain_report, len(sl.gain_peers))
     runs = solid_angles_from_runs(sl.solid_angle_runs, sl.count)
     solid, weight = (None, None) if runs is None else runs
     return ReceivedList(d, rad, solid, weight, tuple(sl.gain_peers), log_gain, sigma)
 
 
-def list_wire_bytes_bound(count: int, *, node_id: str, target_id: str, peers=()) -> int:
-    """Most wire bytes of a list of ``count`` samples from ``node_id``: MAX_RUNS runs (or one per
-    sample, if fewer) and a gain report on every peer in ``peers``."""
-    from protocol import list_wire_bytes
+class BlockSizeEstimate:
+    """What a dense block of N samples will take, from the node's recent lists: each list's bytes
+    per sample (``observe``), smoothed; a list of fewer samples costs more per sample (its
+    directions are further apart: about log2 of the ratio more bits each), which the estimate adds.
+    Before the first list: ``INITIAL_BYTES_PER_SAMPLE``."""
 
+    INITIAL_BYTES_PER_SAMPLE = 5.0
+    SMOOTHING = 0.3  # weight of the newest list
+    MARGIN = 1.03
+
+    def __init__(self) -> None:
+        self.bytes_per_sample = self.INITIAL_BYTES_PER_SAMPLE
+        self.at_count = 0
+
+    def observe(self, count: int, block_bytes: int) -> None:
+        if count <= 0:
+            return
+        bps = block_bytes / count
+        if self.at_count:
+            # Bring the old estimate to this count before blending.
+            old = self.bytes_per_sample + math.log2(self.at_count / count) / 8.0
+            bps = (1.0 - self.SMOOTHING) * old + self.SMOOTHING * bps
+        self.bytes_per_sample, self.at_count = bps, count
+
+    def block_bytes(self, count: int) -> int:
+        if count <= 0:
+            return 0
+        bps = self.bytes_per_sample
+        if self.at_count:
+            bps += max(0.0, math.log2(self.at_count / count)) / 8.0
+        return int(math.ceil(count * bps * self.MARGIN))
+
+
+def list_wire_bytes_bound(count: int, *, node_id: str, target_id: str, peers=(), encoding: str | None = None,
+                          estimate: BlockSizeEstimate | None = None) -> int:
+    """Most wire bytes of a list of ``count`` samples from ``node_id``: MAX_RUNS runs (or one per
+    sample, if fewer) and a gain report on every peer in ``peers``; a dense block as ``estimate``
+    (a BlockSizeEstimate) expects."""
+    from protocol import SAMPLE_ENCODING, list_wire_bytes
+
+    encoding = encoding or SAMPLE_ENCODING
+    block = None
+    if encoding != SAMPLE_ENCODING:
+        block = (estimate or BlockSizeEstimate()).block_bytes(count)
     return list_wire_bytes(count, node_id=node_id, target_id=target_id, solid_angle_runs=min(count, MAX_RUNS),
-                           gain_peers=tuple(p for p in peers if p != node_id))
+                           gain_peers=tuple(p for p in peers if p != node_id), encoding=encoding, block_bytes=block)
+
+
+def fit_list(build, idx: np.ndarray, budget_bytes: float, estimate: BlockSizeEstimate | None = None):
+    """``build(idx)`` -> SampleList, cut (its tail of ``idx`` dropped, once) when its wire size is over
+    ``budget_bytes``: a dense block's size is known only once encoded. Feeds ``estimate``."""
+    from protocol import SAMPLE_ENCODING, encode_message, frames_wire_bytes
+
+    msg = build(idx)
+    if msg.encoding != SAMPLE_ENCODING and math.isfinite(budget_bytes) and len(idx) > 1:
+        size = frames_wire_bytes(encode_message(msg))
+        if size > budget_bytes:
+            over = size - budget_bytes
+            keep = max(1, len(idx) - math.ceil(over / max(len(msg.block) / len(idx), 1e-9) * 1.02))
+            msg = build(idx[:keep])
+    if estimate is not None and msg.encoding != SAMPLE_ENCODING:
+        estimate.observe(msg.count, len(msg.block))
+    return msg

@@ -1,12 +1,14 @@
 """Bandwidth-capped choice of samples per list, with AIMD adaptation (thesis §4.1.1). Sans-IO.
 
 With a link cap ``B`` and update interval ``U`` a node may put at most ``B·U`` bytes on its uplink
-per update: ``S_bytes / U ≤ B``. The host relays every list to the other ``N−1`` nodes of the
-target, so each node's downlink carries ``(N−1)·S_bytes / U`` when every node sends lists of the same
-size at the same cadence; that must fit the downlink cap too. ``S_bytes`` is the exact encoded size of
-a SampleList on the wire (``protocol.list_wire_bytes``: topic frame + msgpack body, with the
-most solid-angle runs and a gain report on the current peers), so framing is paid for, not
-estimated.
+per update: ``S_bytes / U ≤ B``. A host that relays every list to the other ``N−1`` nodes of the
+target (``gleam-host --forward all``) makes each node's downlink carry ``(N−1)·S_bytes / U`` when
+every node sends lists of the same size at the same cadence; that must fit the downlink cap too.
+A host that selects (``--forward select``, its Welcome says so) fills each downlink itself with what
+that node lacks, so then only the uplink bounds our lists. ``S_bytes`` is the encoded size of a
+SampleList on the wire (``protocol.list_wire_bytes``: topic frame + msgpack body, with the most
+solid-angle runs and a gain report on the current peers): exact for oct16_rgb9e5 blocks, so
+framing is paid for, not estimated; a dense block's size is estimated from our recent lists.
 
 A fraction ``headroom`` of each cap is kept free (heartbeats, jitter of the update clock) so the
 uplink token bucket never has to hold a list back and lists are not dropped.
@@ -35,14 +37,18 @@ ListBytes = Callable[[int], int]
 
 
 def wire_size_function(*, node_id: str, target_id: str,
-                       peers: Callable[[], Iterable[str]] = tuple) -> ListBytes:
+                       peers: Callable[[], Iterable[str]] = tuple,
+                       encoding: Callable[[], str] | None = None, estimate=None) -> ListBytes:
     """``count -> bytes`` a SampleList of ``count`` samples from this node can take on the wire, its
     solid-angle runs and a gain report on the current ``peers()`` included
-    (gleam_node.sample_lists.list_wire_bytes_bound: exact but for fewer runs than the most)."""
+    (gleam_node.sample_lists.list_wire_bytes_bound: exact for oct16_rgb9e5 but for fewer runs than
+    the most; for the ``encoding()`` in use, a dense block as the BlockSizeEstimate ``estimate``
+    expects it)."""
     from gleam_node.sample_lists import list_wire_bytes_bound
 
     def list_bytes(count: int) -> int:
-        return list_wire_bytes_bound(count, node_id=node_id, target_id=target_id, peers=peers())
+        return list_wire_bytes_bound(count, node_id=node_id, target_id=target_id, peers=peers(),
+                                     encoding=None if encoding is None else encoding(), estimate=estimate)
 
     return list_bytes
 
@@ -100,12 +106,15 @@ def budget_for(
     list_bytes: ListBytes,
     scale: float = 1.0,
     max_samples: int | None = None,
+    relay_selects: bool = False,
 ) -> Budget:
     """Samples per list S for ``nodes`` live nodes on the target (this one included).
 
     Guarantees, for the returned S > 0:
     ``list_bytes(S) / U <= scale·(1−headroom)·B_up`` and
-    ``(nodes−1)·list_bytes(S) / U <= scale·(1−headroom)·B_down`` (caps of 0 are not constraints),
+    ``(nodes−1)·list_bytes(S) / U <= scale·(1−headroom)·B_down`` (caps of 0 are not constraints;
+    the downlink is none either when the host selects what each downlink carries,
+    ``relay_selects``: it fills ours with what we lack of everyone's full lists),
     ``S <= policy.samples_per_list`` and ``S <= max_samples``; S is the largest such count.
     With no cap at all, S is ``scale`` of that upper bound (at least 1).
     """
@@ -123,7 +132,7 @@ def budget_for(
     if caps.uplink_bytes_per_s > 0:
         budget = caps.uplink_bytes_per_s * usable * u_s
         bound = "uplink"
-    if caps.downlink_bytes_per_s > 0 and nodes >= 2:
+    if caps.downlink_bytes_per_s > 0 and nodes >= 2 and not relay_selects:
         down = caps.downlink_bytes_per_s * usable * u_s / (nodes - 1)
         if down < budget:
             budget, bound = down, "downlink"
@@ -151,6 +160,8 @@ class LinkObservation:
     ``host_dropped_from_us``: our own lists the host dropped over our ingress budget (HostHeartbeat).
     ``send_queue_lists``: lists waiting to be sent right now.
     ``send_latency_s``: recent publish → socket latency (None when nothing was sent yet).
+    ``relay_selects``: the host chooses what each downlink carries (Welcome.forward "select"), so
+    the downlink does not limit our lists.
     """
 
     nodes: int = 1
@@ -159,6 +170,7 @@ class LinkObservation:
     send_queue_lists: int = 0
     send_latency_s: float | None = None
     host_dropped_from_us: int = 0
+    relay_selects: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -233,7 +245,7 @@ class Scheduler:
         self._last = obs
         self._last_now_s = now_s
         budget = budget_for(self.policy, self.caps, nodes=max(1, obs.nodes), list_bytes=self.list_bytes,
-                            scale=self.scale, max_samples=self.max_samples)
+                            scale=self.scale, max_samples=self.max_samples, relay_selects=obs.relay_selects)
         return Decision(budget=budget, scale=self.scale, congested=bool(reason), reason=changed)
 
 

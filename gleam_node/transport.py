@@ -40,6 +40,8 @@ from gleam_common.keys import load_public_key, load_secret_key
 from gleam_common.zmq_monitor import pending_monitor_events
 from protocol import (
     MAX_MESSAGE_BYTES,
+    SAMPLE_ENCODING,
+    SAMPLE_ENCODINGS,
     Heartbeat,
     Hello,
     HostHeartbeat,
@@ -195,6 +197,7 @@ class HostLink:
         self._hello = Hello(
             node_id=node_id,
             target_id=target_id,
+            decodes=SAMPLE_ENCODINGS,
             max_age_ms=max_age_ms,
             heartbeat_interval_ms=heartbeat_interval_ms,
             downlink_bytes_per_s=downlink_bytes_per_s,
@@ -235,6 +238,10 @@ class HostLink:
         self.peers: frozenset[str] = frozenset()
         self.joined = False
         self.host_epoch: str | None = None
+        # What the host we joined relays (its Welcome): the list encodings it takes, and whether
+        # it selects what our downlink carries ("select") or relays every list ("all").
+        self.host_decodes: tuple[str, ...] = (SAMPLE_ENCODING,)
+        self.host_forward = "all"
         self._sock: zmq.asyncio.Socket | None = None
         self._raw: zmq.Socket | None = None
         self._closing = False
@@ -590,6 +597,8 @@ class HostLink:
                 self._own_heartbeat_interval_s, msg.heartbeat_interval_ms / 1000.0, msg.heartbeat_timeout_ms / 3000.0
             ))
             self.host_epoch = msg.host_epoch
+            self.host_decodes = tuple(msg.decodes)
+            self.host_forward = msg.forward
             self.peers = frozenset(msg.peers)
             self._last_host_s = now_s
             self._next_heartbeat_s = now_s + self._heartbeat_interval_s

@@ -1,4 +1,4 @@
-"""gleam wire protocol: message types, [topic, msgpack] framing, and the sample block codec.
+"""gleam wire protocol: message types, [topic, msgpack] framing, and the sample block codecs.
 
 Pure: no sockets, event loops or clocks (times are passed in by the caller). The specification
 for other implementations is PROTOCOL.md next to this file.
@@ -26,7 +26,17 @@ from .messages import (
     SampleList,
     Welcome,
 )
-from .samples import BYTES_PER_SAMPLE, SAMPLE_ENCODING, decode_samples, encode_samples
+from .dense import DENSE_ENCODING
+from .samples import (
+    BYTES_PER_SAMPLE,
+    SAMPLE_ENCODING,
+    SAMPLE_ENCODINGS,
+    check_block,
+    decode_block,
+    decode_samples,
+    encode_block,
+    encode_samples,
+)
 from .wire import MAX_MESSAGE_BYTES, decode_message, encode_message, frames_wire_bytes, list_wire_bytes
 
 __all__ = [
@@ -46,6 +56,11 @@ __all__ = [
     "encode_samples",
     "decode_samples",
     "SAMPLE_ENCODING",
+    "DENSE_ENCODING",
+    "SAMPLE_ENCODINGS",
+    "encode_block",
+    "decode_block",
+    "check_block",
     "BYTES_PER_SAMPLE",
     "MAX_MESSAGE_BYTES",
     "MAX_SAMPLES_PER_LIST",

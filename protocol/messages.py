@@ -17,7 +17,7 @@ import numpy as np
 
 from .errors import ProtocolError
 from .list_fields import decode_gain_report, decode_solid_angle_runs
-from .samples import BYTES_PER_SAMPLE, SAMPLE_ENCODING
+from .samples import SAMPLE_ENCODING, SAMPLE_ENCODINGS, check_block
 
 __all__ = [
     "PROTOCOL_VERSION",
@@ -25,6 +25,7 @@ __all__ = [
     "MAX_PEERS",
     "MAX_DECODES",
     "KNOWN_ENCODINGS",
+    "FORWARD_MODES",
     "Message",
     "Hello",
     "Welcome",
@@ -41,7 +42,8 @@ PROTOCOL_VERSION = 1  # major version, sent as "v" in every body
 MAX_SAMPLES_PER_LIST = 65536  # 512 KiB of oct16_rgb9e5 block
 MAX_PEERS = 1024  # length cap of peer lists in Welcome/HostHeartbeat
 MAX_DECODES = 16  # length cap of Hello.decodes
-KNOWN_ENCODINGS = frozenset({SAMPLE_ENCODING})
+KNOWN_ENCODINGS = frozenset(SAMPLE_ENCODINGS)
+FORWARD_MODES = ("select", "all")  # how a host relays lists (Welcome.forward)
 
 _UINT63_MAX = 2**63 - 1  # ints fit a signed 64-bit integer in every language
 _UINT31_MAX = 2**31 - 1
@@ -197,7 +199,9 @@ class Hello(Message):
 
 @dataclass(frozen=True, slots=True)
 class Welcome(Message):
-    """Host -> node: joined; ``peers`` are the other live nodes on the target."""
+    """Host -> node: joined; ``peers`` are the other live nodes on the target; ``decodes``: the sample
+    encodings the host takes in lists (a node sends one of them); ``forward``: "select" when the host
+    chooses what each downlink carries (a node then sends at its full uplink), else "all"."""
 
     target_id: str
     node_id: str
@@ -206,11 +210,14 @@ class Welcome(Message):
     peers: tuple[str, ...]
     heartbeat_interval_ms: int
     heartbeat_timeout_ms: int
+    decodes: tuple[str, ...] = (SAMPLE_ENCODING,)  # the list encodings the host relays (older hosts: oct16 only)
+    forward: str = "all"  # how the host relays lists: "all", or "select" (it fills each downlink itself)
 
     TYPE: ClassVar[str] = "welcome"
     KINDS: ClassVar[dict[str, str]] = {
         "target_id": "id", "node_id": "id", "host_epoch": "id", "protocol_version": "version",
-        "peers": "ids", "heartbeat_interval_ms": "ms", "heartbeat_timeout_ms": "ms",
+        "peers": "ids", "heartbeat_interval_ms": "ms", "heartbeat_timeout_ms": "ms", "decodes": "decodes",
+        "forward": "id",
     }  # fmt: skip
 
 
@@ -248,12 +255,10 @@ class SampleList(Message):
     def _check_message(self) -> None:
         if self.encoding not in KNOWN_ENCODINGS:
             raise ProtocolError("unknown_encoding", f"SampleList.encoding {self.encoding!r} is not known")
-        need = self.count * BYTES_PER_SAMPLE
-        if len(self.block) != need:
-            raise ProtocolError(
-                "count_mismatch",
-                f"SampleList.block has {len(self.block)} bytes, count {self.count} needs {need}",
-            )
+        try:
+            check_block(self.block, self.count, self.encoding)
+        except ProtocolError as exc:
+            raise ProtocolError(exc.reason, f"SampleList.block: {exc.detail}") from None
         decode_solid_angle_runs(self.solid_angle_runs, self.count, "SampleList.solid_angle_runs")
         if len(set(self.gain_peers)) != len(self.gain_peers) or self.node_id in self.gain_peers:
             raise ProtocolError("bad_field", "SampleList.gain_peers must be distinct peers, not the sender")

@@ -1,4 +1,7 @@
-"""Sample block codec ``oct16_rgb9e5``: 8 bytes per (direction, linear RGB radiance) sample.
+"""Sample block codecs: ``oct16_rgb9e5`` (8 bytes per sample, here) and ``hpx_lc_rice`` (protocol.dense),
+behind one interface (``encode_block`` / ``decode_block`` / ``check_block`` by encoding name).
+
+``oct16_rgb9e5``: 8 bytes per (direction, linear RGB radiance) sample.
 
 Per sample, little endian:
 
@@ -17,17 +20,24 @@ from __future__ import annotations
 
 import numpy as np
 
+from .dense import DEFAULT_ORDER, DENSE_ENCODING, decode_dense, encode_dense, parse_dense
 from .errors import ProtocolError
 
 __all__ = [
     "SAMPLE_ENCODING",
+    "DENSE_ENCODING",
+    "SAMPLE_ENCODINGS",
     "BYTES_PER_SAMPLE",
     "RGB9E5_MAX",
     "encode_samples",
     "decode_samples",
+    "encode_block",
+    "decode_block",
+    "check_block",
 ]
 
-SAMPLE_ENCODING = "oct16_rgb9e5"
+SAMPLE_ENCODING = "oct16_rgb9e5"  # the encoding every node decodes (the protocol's first)
+SAMPLE_ENCODINGS = (DENSE_ENCODING, SAMPLE_ENCODING)  # what this implementation encodes and decodes, best first
 BYTES_PER_SAMPLE = 8
 
 _OCT_OFFSET = 32767
@@ -181,3 +191,40 @@ def decode_samples(block, count: int) -> tuple[np.ndarray, np.ndarray]:
         )
     rec = np.frombuffer(view.cast("B") if view.ndim != 1 or view.itemsize != 1 else view, dtype=_BLOCK_DTYPE)
     return _oct_decode(rec["u"], rec["v"], np.float32), _rgb9e5_decode(rec["rgb"])
+
+
+def encode_block(directions: np.ndarray, radiance: np.ndarray, *, encoding: str = SAMPLE_ENCODING, segments=None,
+                 order: int = DEFAULT_ORDER) -> tuple[bytes, np.ndarray]:
+    """(block, order (N,) intp) of the samples in ``encoding``: ``block`` sample i is input sample
+    ``order[i]``. ``oct16_rgb9e5`` keeps the input order; ``hpx_lc_rice`` sorts by direction within
+    each of ``segments`` (counts adding up to N; None = one) at HEALPix ``order``. Raises
+    ProtocolError on local misuse (shapes, non-finite values, an unknown encoding)."""
+    if encoding == DENSE_ENCODING:
+        return encode_dense(directions, radiance, order=order, segments=segments)
+    if encoding == SAMPLE_ENCODING:
+        block = encode_samples(directions, radiance)
+        return block, np.arange(len(block) // BYTES_PER_SAMPLE)
+    raise ProtocolError("unknown_encoding", f"encode_block: encoding {encoding!r} is not known")
+
+
+def decode_block(block, count: int, encoding: str = SAMPLE_ENCODING) -> tuple[np.ndarray, np.ndarray]:
+    """(directions (N, 3), radiance (N, 3)) float32 of a block in ``encoding``, in block order.
+    Raises ProtocolError (count_mismatch, bad_field, unknown_encoding)."""
+    if encoding == DENSE_ENCODING:
+        return decode_dense(block, count)
+    if encoding == SAMPLE_ENCODING:
+        return decode_samples(block, count)
+    raise ProtocolError("unknown_encoding", f"decode_block: encoding {encoding!r} is not known")
+
+
+def check_block(block, count: int, encoding: str) -> None:
+    """Raise ProtocolError unless ``block`` holds exactly ``count`` samples in ``encoding`` (what a
+    receiver checks before it accepts a list: the length, or the dense block's streams)."""
+    if encoding == SAMPLE_ENCODING:
+        if len(block) != count * BYTES_PER_SAMPLE:
+            raise ProtocolError("count_mismatch", f"sample block has {len(block)} bytes, count {count} needs "
+                                                  f"{count * BYTES_PER_SAMPLE}")
+    elif encoding == DENSE_ENCODING:
+        parse_dense(block, count)
+    else:
+        raise ProtocolError("unknown_encoding", f"encoding {encoding!r} is not known")

@@ -6,7 +6,9 @@ Each vector is two files:
 - ``<name>.json``: ``{"name", "description", "valid", "canonical", "frames_hex",
   "message" | "reason", "samples"?}`` -- the decoded content (``message`` holds "type" and every
   field; ``block`` as hex), or for an invalid vector the expected ``ProtocolError.reason``.
-  SampleList vectors add ``samples``: the encoder ``input`` and the ``decoded`` float32 values.
+  SampleList vectors add ``samples``: the encoder ``input``, ``block_order`` (the block's sample i
+  is input sample ``block_order[i]``: hpx_lc_rice sorts within runs) and the ``decoded`` float32
+  values in block order.
 
 A ``canonical`` vector is byte-exactly what encode_message writes; a non-canonical valid vector
 (msgpack from another encoder, minimal ints) must decode but is not what we would write.
@@ -26,7 +28,10 @@ import msgpack
 import numpy as np
 
 from . import (
+    DENSE_ENCODING,
     PROTOCOL_VERSION,
+    SAMPLE_ENCODING,
+    SAMPLE_ENCODINGS,
     Hello,
     HostHeartbeat,
     Heartbeat,
@@ -35,14 +40,16 @@ from . import (
     PeerLeft,
     SampleList,
     Welcome,
+    decode_block,
     decode_gain_report,
-    decode_samples,
+    encode_block,
     encode_gain_report,
     encode_message,
     encode_samples,
     encode_solid_angle_runs,
     solid_angles_from_runs,
 )
+from .list_fields import decode_solid_angle_runs
 from .messages import MESSAGE_TYPES, Message
 
 VECTORS_DIR = pathlib.Path(__file__).resolve().parent / "vectors"
@@ -100,6 +107,16 @@ def _sample_list(**kw) -> SampleList:
     return SampleList(**base)
 
 
+def _dense_sample_list(**kw) -> SampleList:
+    """The same 8 samples in ``hpx_lc_rice`` at HEALPix order 9, sorted within the same 3 runs."""
+    block, _ = encode_block(np.array(SAMPLE_DIRECTIONS), np.array(SAMPLE_RADIANCE), encoding=DENSE_ENCODING,
+                            segments=SOLID_ANGLE_RUNS[0], order=DENSE_VECTOR_ORDER)
+    return _sample_list(encoding=DENSE_ENCODING, block=block, **kw)
+
+
+DENSE_VECTOR_ORDER = 9
+
+
 def message_to_json(msg: Message) -> dict:
     """Message -> JSON-able dict: {"type", field: value}; tuples -> lists, block -> hex."""
     out = {"type": msg.TYPE}
@@ -146,12 +163,24 @@ def build_vectors() -> list[dict]:
         node_id="node-a",
         target_id="table.1",
         protocol_version=PROTOCOL_VERSION,
-        decodes=("oct16_rgb9e5",),
+        decodes=SAMPLE_ENCODINGS,
         max_age_ms=1500,
         heartbeat_interval_ms=1000,
         downlink_bytes_per_s=64000,
     )
     sl = _sample_list()
+    dense = _dense_sample_list()
+    welcome = Welcome(
+        target_id="table.1",
+        node_id="node-a",
+        host_epoch="3f9a2c1e7b5d4a60",
+        protocol_version=PROTOCOL_VERSION,
+        peers=("node-b", "node_c.2"),
+        heartbeat_interval_ms=1000,
+        heartbeat_timeout_ms=3000,
+        decodes=SAMPLE_ENCODINGS,
+        forward="select",
+    )
     host_hb = HostHeartbeat(
         target_id="table.1",
         node_id="node-a",
@@ -164,21 +193,12 @@ def build_vectors() -> list[dict]:
     )
     valid = [
         ("hello", "Hello with a 64 kB/s downlink cap", hello),
-        (
-            "welcome",
-            "Welcome listing two peers",
-            Welcome(
-                target_id="table.1",
-                node_id="node-a",
-                host_epoch="3f9a2c1e7b5d4a60",
-                protocol_version=PROTOCOL_VERSION,
-                peers=("node-b", "node_c.2"),
-                heartbeat_interval_ms=1000,
-                heartbeat_timeout_ms=3000,
-            ),
-        ),
+        ("welcome", "Welcome listing two peers, from a host that takes both encodings and selects what each "
+         "downlink carries", welcome),
         ("sample_list", "SampleList of 8 samples covering the codec's corner cases, their solid angles in 3 "
          "runs, and a gain report on 2 peers", sl),
+        ("sample_list_dense", "The same SampleList in hpx_lc_rice (HEALPix order 9): the samples sorted by "
+         "direction within each of the 3 runs", dense),
         ("sample_list_empty", "SampleList with no samples", _sample_list(count=0, block=b"", sequence=0,
                                                                          solid_angle_runs=b"")),
         ("heartbeat", "Node heartbeat", Heartbeat(node_id="node-a", target_id="table.1", sent_time_ms=1765530001000)),
@@ -210,7 +230,17 @@ def build_vectors() -> list[dict]:
         "description": "Hello packed by a generic msgpack encoder: minimal ints, reordered keys, "
         "an unknown extra key (ignored), decodes omitted (defaults to [\"oct16_rgb9e5\"])",
         "valid": True, "canonical": False,
-        "frames": _frames_from("table.1", body), "message": hello,
+        "frames": _frames_from("table.1", body), "message": dataclasses.replace(hello, decodes=(SAMPLE_ENCODING,)),
+    })  # fmt: skip
+    # A host from before the dense encoding and --forward: decodes and forward absent (defaults).
+    old_welcome = dataclasses.replace(welcome, decodes=(SAMPLE_ENCODING,), forward="all")
+    vectors.append({
+        "name": "welcome_without_relay_fields",
+        "description": "Welcome of a host that predates decodes and forward (absent: it takes oct16_rgb9e5 "
+        "only and relays every list)",
+        "valid": True, "canonical": False,
+        "frames": _frames_from("table.1", _body(old_welcome, decodes=_DELETE, forward=_DELETE)),
+        "message": old_welcome,
     })  # fmt: skip
     # A host from before dropped_lists_from_you: the field is absent and defaults to 0.
     old_hb = dataclasses.replace(host_hb, dropped_lists_from_you=0)
@@ -259,6 +289,13 @@ def build_vectors() -> list[dict]:
         ("runs_zero_weight", "a solid-angle run of weight 0",
          _frames_from("table.1", _body(sl, solid_angle_runs=bytes.fromhex("08000000") + np.float32(1e-4).tobytes()
                                        + np.float32(0.0).tobytes())), "bad_field"),
+        ("dense_truncated", "an hpx_lc_rice block one byte short",
+         _frames_from("table.1", _body(dense, block=dense.block[:-1])), "count_mismatch"),
+        ("dense_order", "an hpx_lc_rice block at HEALPix order 14 (at most 13)",
+         _frames_from("table.1", _body(dense, block=bytes([14]) + dense.block[1:])), "bad_field"),
+        ("dense_long_code", "an hpx_lc_rice block of one sample whose first code is 32 ones (at most 31)",
+         _frames_from("table.1", _body(dense, count=1, solid_angle_runs=b"", block=bytes(5) + (5).to_bytes(4, "little")
+                                       + b"\xff\xff\xff\xff\x00")), "bad_field"),
         ("gain_report_length", "a gain report of 2 peers' bytes for 1 peer",
          _frames_from("table.1", _body(sl, gain_peers=["node-b"])), "bad_field"),
         ("topic_mismatch", "topic table.2, target_id table.1",
@@ -284,11 +321,16 @@ def vector_json(v: dict) -> dict:
     msg = v["message"]
     out["message"] = message_to_json(msg)
     if isinstance(msg, SampleList):
-        d, c = decode_samples(msg.block, msg.count)
+        d, c = decode_block(msg.block, msg.count, msg.encoding)
         n = msg.count
         runs = solid_angles_from_runs(msg.solid_angle_runs, n)
+        # The block's sample i is input sample block_order[i] (hpx_lc_rice sorts within the runs).
+        _, order = encode_block(np.array(SAMPLE_DIRECTIONS[:n]).reshape(-1, 3), np.array(SAMPLE_RADIANCE[:n]).reshape(-1, 3),
+                                encoding=msg.encoding, order=DENSE_VECTOR_ORDER,
+                                segments=None if runs is None else decode_solid_angle_runs(msg.solid_angle_runs, n)[0])
         out["samples"] = {
             "input": {"directions": SAMPLE_DIRECTIONS[:n], "radiance": SAMPLE_RADIANCE[:n]},
+            "block_order": [int(i) for i in order],
             "decoded": {"directions": d.astype(float).tolist(), "radiance": c.astype(float).tolist(),
                         "solid_angle_sr": None if runs is None else runs[0].astype(float).tolist(),
                         "weight": None if runs is None else runs[1].astype(float).tolist()},

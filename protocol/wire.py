@@ -208,21 +208,28 @@ def _str_bytes(s: str) -> int:
 
 
 def list_wire_bytes(count: int, *, node_id: str, target_id: str, solid_angle_runs: int = 0,
-                    gain_peers: Sequence[str] = ()) -> int:
-    """Exact ZMTP bytes of a SampleList of ``count`` oct16_rgb9e5 samples (see frames_wire_bytes),
-    with ``solid_angle_runs`` runs and a gain report on ``gain_peers``.
+                    gain_peers: Sequence[str] = (), encoding: str = SAMPLE_ENCODING,
+                    block_bytes: int | None = None) -> int:
+    """Exact ZMTP bytes of a SampleList of ``count`` samples (see frames_wire_bytes), with
+    ``solid_angle_runs`` runs and a gain report on ``gain_peers``: in ``oct16_rgb9e5`` (8 bytes a
+    sample), or in ``encoding`` with a block of ``block_bytes`` (the dense encoding's size depends on
+    the samples: the caller encodes, or estimates).
 
     Exact because the encoder is canonical: ints are always 9 bytes and floats 9 bytes, so only
-    the id lengths, ``count`` and the number of runs matter.
+    the id lengths, the block's size and the number of runs matter.
     """
     if isinstance(count, bool) or not isinstance(count, int) or count < 0:
         raise ValueError(f"list_wire_bytes: count must be an int >= 0, got {count!r}")
-    block = count * BYTES_PER_SAMPLE
+    if block_bytes is None:
+        if encoding != SAMPLE_ENCODING:
+            raise ValueError(f"list_wire_bytes: a {encoding} block's size depends on its samples: give block_bytes")
+        block_bytes = count * BYTES_PER_SAMPLE
+    block = int(block_bytes)
     runs = solid_angle_runs * SOLID_ANGLE_RUN_BYTES
     report = len(gain_peers) * GAIN_REPORT_BYTES
     body = len(_map_header(2 + len(fields(SampleList)))) + 2 + 9 + 5 + _str_bytes(SampleList.TYPE)
     values = {"node_id": _str_bytes(node_id), "target_id": _str_bytes(target_id),
-              "encoding": _str_bytes(SAMPLE_ENCODING), "viewpoint": 28, "view_direction": 28,
+              "encoding": _str_bytes(encoding), "viewpoint": 28, "view_direction": 28,
               "block": len(_bin_header(block)) + block, "solid_angle_runs": len(_bin_header(runs)) + runs,
               "gain_peers": len(_array_header(len(gain_peers))) + sum(_str_bytes(p) for p in gain_peers),
               "gain_report": len(_bin_header(report)) + report}  # fmt: skip

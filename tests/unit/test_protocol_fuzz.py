@@ -10,6 +10,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from protocol import (
+    DENSE_ENCODING,
+    SAMPLE_ENCODINGS,
     Hello,
     HostHeartbeat,
     Heartbeat,
@@ -19,10 +21,13 @@ from protocol import (
     ProtocolError,
     SampleList,
     Welcome,
+    decode_block,
     decode_message,
     decode_samples,
+    encode_block,
     encode_message,
     encode_samples,
+    encode_solid_angle_runs,
 )
 from protocol.messages import Message, MESSAGE_TYPES
 
@@ -36,6 +41,11 @@ SEEDS = [
     SampleList(node_id="node-a", target_id="t1", sequence=9, capture_time_ms=1765530000000, max_age_ms=500,
                viewpoint=(0.1, 0.2, 0.3), view_direction=(0.0, 0.6, 0.8), count=5,
                block=encode_samples(_rng.normal(size=(5, 3)), _rng.random((5, 3)))),
+    SampleList(node_id="node-a", target_id="t1", sequence=10, capture_time_ms=1765530000000, max_age_ms=500,
+               viewpoint=(0.1, 0.2, 0.3), view_direction=(0.0, 0.6, 0.8), encoding=DENSE_ENCODING, count=40,
+               block=encode_block(_rng.normal(size=(40, 3)), _rng.random((40, 3)), encoding=DENSE_ENCODING)[0],
+               solid_angle_runs=encode_solid_angle_runs([30, 10], [1e-4, 2e-4], [1.0, 3.0])),
+    Welcome("t1", "node-a", "ep", 1, ("b", "c"), 1000, 3000, SAMPLE_ENCODINGS, "select"),
     Heartbeat("node-a", "t1", 123),
     HostHeartbeat("t1", "node-a", "ep", 5, ("b",), 1, 2),
     Leave("node-a", "t1"),
@@ -57,7 +67,7 @@ def decode_or_reason(frames):
         return exc.reason
     assert isinstance(msg, Message)
     if isinstance(msg, SampleList):  # a message that decodes is fully usable
-        d, c = decode_samples(msg.block, msg.count)
+        d, c = decode_block(msg.block, msg.count, msg.encoding)
         assert np.isfinite(d).all() and np.isfinite(c).all()
     return msg
 
@@ -192,3 +202,15 @@ def test_decode_samples_random(block, count):
         return
     assert d.shape == c.shape == (count, 3)
     assert np.isfinite(d).all() and np.isfinite(c).all() and (c >= 0).all()
+
+
+@pytest.mark.parametrize("count", [0, 39, 41, 65536, 65537])
+def test_dense_lists_with_wrong_counts_and_truncated_blocks(count):
+    body = msgpack.unpackb(SEED_FRAMES[3][1], raw=False)
+    body["count"], body["solid_angle_runs"] = count, b""
+    reason = decode_or_reason([b"t1", msgpack.packb(body, use_bin_type=True)])
+    assert reason == ("count_mismatch" if count <= 65536 else "too_large")
+    body["count"] = 40
+    for cut in (1, 9, len(body["block"]) - 1):
+        short = dict(body, block=body["block"][:-cut])
+        assert decode_or_reason([b"t1", msgpack.packb(short, use_bin_type=True)]) == "count_mismatch"

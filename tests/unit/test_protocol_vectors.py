@@ -7,7 +7,17 @@ import msgpack
 import numpy as np
 import pytest
 
-from protocol import ProtocolError, SampleList, decode_message, decode_samples, encode_message, encode_samples
+from protocol import (
+    DENSE_ENCODING,
+    ProtocolError,
+    SampleList,
+    decode_block,
+    decode_message,
+    encode_block,
+    encode_message,
+    solid_angles_from_runs,
+)
+from protocol.list_fields import decode_solid_angle_runs
 from protocol.messages import MESSAGE_TYPES
 from protocol.vectors_gen import VECTORS_DIR, build_vectors, message_from_json, vector_json
 
@@ -47,13 +57,17 @@ def test_valid_vector(name):
     if meta["canonical"]:
         assert encode_message(expected) == frames
     if isinstance(expected, SampleList):
-        d, c = decode_samples(expected.block, expected.count)
+        d, c = decode_block(expected.block, expected.count, expected.encoding)
         decoded = meta["samples"]["decoded"]
         np.testing.assert_array_equal(d, np.array(decoded["directions"], np.float32).reshape(-1, 3))
         np.testing.assert_array_equal(c, np.array(decoded["radiance"], np.float32).reshape(-1, 3))
         inp = meta["samples"]["input"]
-        block = encode_samples(np.array(inp["directions"]).reshape(-1, 3), np.array(inp["radiance"]).reshape(-1, 3))
-        assert block == expected.block
+        runs = solid_angles_from_runs(expected.solid_angle_runs, expected.count)
+        segments = None if runs is None else decode_solid_angle_runs(expected.solid_angle_runs, expected.count)[0]
+        block, order = encode_block(np.array(inp["directions"]).reshape(-1, 3), np.array(inp["radiance"]).reshape(-1, 3),
+                                    encoding=expected.encoding, segments=segments,
+                                    order=expected.block[0] if expected.encoding == DENSE_ENCODING and expected.count else 10)
+        assert block == expected.block and order.tolist() == meta["samples"]["block_order"]
 
 
 @pytest.mark.parametrize("name", INVALID)

@@ -185,8 +185,9 @@ def test_leave_announces_and_host_heartbeats_carry_peers():
     assert relay.members(TARGET) == ("a",)
 
 
-def test_late_joiner_gets_newest_fresh_list_of_each_peer():
-    relay = joined_relay("a", "b")
+@pytest.mark.parametrize("forward", ["all", "select"])
+def test_late_joiner_gets_newest_fresh_list_of_each_peer(forward):
+    relay = joined_relay("a", "b", config=RelayConfig(forward=forward))
     relay.receive(b"a", sample_list("a", 1, T0, max_age_ms=1000), T0)
     relay.receive(b"a", sample_list("a", 2, T0 + 0.1, max_age_ms=1000), T0 + 0.1)
     relay.receive(b"b", sample_list("b", 9, T0, max_age_ms=200), T0)
@@ -194,7 +195,9 @@ def test_late_joiner_gets_newest_fresh_list_of_each_peer():
     relay.receive(b"c", hello("c"), T0 + 0.5)
     out = flush(relay, T0 + 0.5)
     replayed = of_type(out["c"], SampleList)
-    assert [(m.node_id, m.sequence) for m in replayed] == [("a", 2)]  # b's list is older than 200 ms
+    # b's list is older than 200 ms; "all" replays each peer's newest, "select" offers its window
+    expected = [("a", 2)] if forward == "all" else [("a", 1), ("a", 2)]
+    assert sorted((m.node_id, m.sequence) for m in replayed) == expected
     relay.receive(b"d", hello("d"), T0 + 1.2)
     assert of_type(flush(relay, T0 + 1.2).get("d", []), SampleList) == []
 
@@ -212,7 +215,7 @@ def test_ages_are_measured_from_receipt_so_sender_clock_skew_does_not_matter():
 
 
 def test_slow_receiver_loses_oldest_lists_and_is_told():
-    config = RelayConfig(queue_max_lists=4, downlink_bytes_per_s=1000.0)
+    config = RelayConfig(queue_max_lists=4, downlink_bytes_per_s=1000.0, forward="all")
     relay = joined_relay("a", "b", config=config)
     for seq in range(10):
         relay.receive(b"a", sample_list("a", seq, T0, count=100), T0)
@@ -228,9 +231,10 @@ def test_slow_receiver_loses_oldest_lists_and_is_told():
     assert hb.dropped_lists_for_you == 6 and hb.queued_lists_for_you >= 1
 
 
-def test_downlink_cap_holds_within_5_percent_on_a_simulated_clock():
+@pytest.mark.parametrize("forward", ["all", "select"])
+def test_downlink_cap_holds_within_5_percent_on_a_simulated_clock(forward):
     rate = 64_000.0
-    relay = joined_relay("a", "b", config=RelayConfig(downlink_bytes_per_s=rate, queue_max_lists=8))
+    relay = joined_relay("a", "b", config=RelayConfig(downlink_bytes_per_s=rate, queue_max_lists=8, forward=forward))
     step_s = 0.005
     sent_bytes = 0
     seq = 0
@@ -251,7 +255,7 @@ def test_downlink_cap_holds_within_5_percent_on_a_simulated_clock():
 
 
 def test_blocked_sends_are_requeued_in_order_and_unreachable_counted():
-    relay = joined_relay("a", "b")
+    relay = joined_relay("a", "b", config=RelayConfig(forward="all"))
     for seq in range(3):
         relay.receive(b"a", sample_list("a", seq, T0), T0)
     items = relay.pop_outgoing(T0)
@@ -266,7 +270,7 @@ def test_blocked_sends_are_requeued_in_order_and_unreachable_counted():
 
 
 def test_stale_queued_lists_are_not_sent():
-    relay = joined_relay("a", "b", config=RelayConfig(downlink_bytes_per_s=1000.0))
+    relay = joined_relay("a", "b", config=RelayConfig(downlink_bytes_per_s=1000.0, forward="all"))
     relay.receive(b"a", sample_list("a", 0, T0, count=100, max_age_ms=500), T0)
     relay.receive(b"a", sample_list("a", 1, T0, count=100, max_age_ms=500), T0)
     flush(relay, T0)

@@ -68,7 +68,7 @@ def test_curve_keys_bind_ids_a_key_for_b_cannot_join_as_a():
 
 
 def test_a_flood_from_one_sender_cannot_push_out_an_honest_senders_lists():
-    config = RelayConfig(queue_max_lists=8, downlink_bytes_per_s=20_000.0)
+    config = RelayConfig(queue_max_lists=8, downlink_bytes_per_s=20_000.0, forward="all")
     relay = joined_relay("a", "flood", "r", config=config)
     sent = []
     for step in range(100):  # 2 s: the flood offers 10 lists per 20 ms, a one per 200 ms
@@ -88,7 +88,7 @@ def test_a_flood_from_one_sender_cannot_push_out_an_honest_senders_lists():
 
 
 def test_lists_beyond_a_senders_budget_are_dropped_on_arrival_and_counted_for_it():
-    relay = joined_relay("a", "b", config=RelayConfig(node_bytes_per_s=10_000.0, node_burst_s=1.0))
+    relay = joined_relay("a", "b", config=RelayConfig(node_bytes_per_s=10_000.0, node_burst_s=1.0, forward="all"))
     n_sent = 0
     size = sum(len(f) for f in sample_list("a", 0, T0, count=400))  # ~3.5 kB, beyond control size
     for i in range(100):  # 100 lists in 1 s = ~350 kB/s offered, 10 kB/s allowed
