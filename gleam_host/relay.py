@@ -632,8 +632,11 @@ class Relay:
             return
         bucket = node.bucket
         budget = bucket.available(now_s)
-        encoding = fwd.best_encoding(node.decodes)
-        cost = [(wl.dense_bytes_per_sample() if encoding != SAMPLE_ENCODING else 8.0) for wl in cands]
+        best = fwd.best_encoding(node.decodes)
+        # A list goes whole in its own encoding where the node takes it (as received, no copy); a
+        # part of one in the densest the node takes.
+        cost = [len(wl.msg.block) / max(wl.count, 1) if wl.msg.encoding in node.decodes
+                else (wl.dense_bytes_per_sample() if best != SAMPLE_ENCODING else 8.0) for wl in cands]
         overhead = [float(fwd.list_overhead_bytes(wl)) for wl in cands]
         smallest = min(o + c * min(fwd.MIN_SAMPLES_PER_LIST, wl.count) for o, c, wl in zip(overhead, cost, cands))
         if budget < smallest:
@@ -648,7 +651,8 @@ class Relay:
         for wl, cl, idx in zip(cands, classes, picks):
             if not idx.size:
                 continue
-            frames = fwd.forwarded_frames(wl, idx, encoding)
+            whole = idx.size == wl.count and wl.msg.encoding in node.decodes
+            frames = fwd.forwarded_frames(wl, idx, wl.msg.encoding if whole else best)
             nbytes = _size(frames)
             bucket.force(nbytes, now_s)
             out.append(Outgoing(node.routing_id, frames, nbytes, True, wl.arrived_s, True, wl.expires_s, wl.msg.node_id))
