@@ -4,7 +4,9 @@ Every participant is a separate process running the real CLIs (``gleam-host``, `
 on real sockets; the nodes' cameras are synthetic (``synthetic:azimuth=...``) so that the result can
 be scored against the synthetic scene's ground truth. The demo
 
-1. starts ``gleam-host --bind tcp://127.0.0.1:* --ready-file F`` and waits for F (the bound endpoint),
+1. starts ``gleam-host --bind tcp://127.0.0.1:* --ready-file F`` and, meanwhile, compiles (or loads) the
+   numba kernels once (``python -m gleam_node.fast_start``: after an install, N+1 nodes compiling them
+   at once on 2 cores took longer than the start-up timeout), then waits for F (the bound endpoint),
 2. starts N nodes 360/N degrees apart around the chrome sphere, joined to the host, and one
    standalone node (no host) at node 0's azimuth,
 3. waits until every node has written its first ``stats.json``, then runs for ``--seconds`` (or until
@@ -21,7 +23,9 @@ Results folder layout (``--out``, default ``./gleam-results``)::
     ground_truth.npz     the synthetic scene's cubemap (faces (6, R, R, 3) float32, target frame)
     nodes/node-K/        each collaborating node's outputs (cubemap.npz, PNG faces, stats.json, ...)
     single/              the standalone node's outputs
-    logs/                every process's stderr, and the host's final stats (host-stats.json)
+    logs/                every process's stderr at INFO (DEBUG with --log-level DEBUG; the console
+                         shows the demo's own --log-level, WARNING by default), the kernel warm-up's
+                         (kernels.log), and the host's final stats (host-stats.json)
 
 ``run_demo(DemoConfig(...))`` is the same machinery as a function (``bench/run_all.py`` uses it).
 """
@@ -80,17 +84,25 @@ class DemoConfig:
     comparison_tile_px: int = 160
     serve: bool = True  # every node's viewer page and the host's dashboard on loopback ports
     # Cameras as people have them (gleam_demo.cameras): 8-bit, bracketed, own exposure and gain.
-    bracket: int = 3
+    bracket: int | str = "auto"  # or N frames bracket_stops apart (1: one 8-bit frame per update)
     bracket_stops: float = 4.0
     vary_exposure: bool = True
     vary_gain: bool = True
+    # Compile (or load) the numba kernels once before the nodes start: after an install, N+1 nodes
+    # compiling the same kernels at once on 2 cores took longer than the start-up timeout.
+    warm_kernels: bool = True
+    warm_timeout_s: float = 600.0
 
     def __post_init__(self) -> None:
         if not 1 <= self.nodes <= MAX_NODES:
             raise DemoError(f"--nodes must be between 1 and {MAX_NODES}, got {self.nodes}")
-        if not 1 <= self.bracket <= 16 or not (math.isfinite(self.bracket_stops) and 0 < self.bracket_stops <= 8):
-            raise DemoError(f"--bracket must be 1..16 and --bracket-stops in (0, 8], got {self.bracket}, "
-                            f"{self.bracket_stops}")
+        auto = self.bracket == "auto"
+        frames_ok = auto or (isinstance(self.bracket, int) and 1 <= self.bracket <= 16)
+        stops = self.bracket_stops
+        stops_ok = math.isfinite(stops) and (1 <= stops if auto else 0 < stops) and stops <= 8  # auto: the spacing
+        if not (frames_ok and stops_ok):
+            raise DemoError(f"--bracket must be auto or 1..16 and --bracket-stops in (0, 8] (auto: [1, 8]), got "
+                            f"{self.bracket}, {self.bracket_stops}")
         if not (math.isfinite(self.run_time_s) and self.run_time_s > 0):
             raise DemoError(f"--seconds must be a positive number, got {self.run_time_s}")
         if self.environment is not None:
@@ -354,6 +366,16 @@ def _node_argv(node_id: str, camera: str, out_dir: Path, config: DemoConfig, hos
     return argv
 
 
+def _node_budget(bandwidth_bytes_per_s: float) -> str:
+    """The host's --node-bandwidth for nodes capped at ``bandwidth_bytes_per_s``: room above it, within
+    the wire's range (uncapped nodes: no budget)."""
+    from protocol.bandwidth import MAX_RATE_BYTES_PER_S
+
+    if bandwidth_bytes_per_s <= 0:
+        return "0"
+    return f"{min(max(128_000, 2 * bandwidth_bytes_per_s), MAX_RATE_BYTES_PER_S):.0f}B/s"
+
+
 def _free_ports(n: int) -> list[int]:
     """n distinct free loopback TCP ports (held open together while picking, so they differ)."""
     import socket
@@ -389,11 +411,13 @@ def run_demo(
     stop_event: threading.Event | None = None,
     on_status: Callable[[str], None] | None = None,
     on_urls: Callable[[dict[str, str]], None] | None = None,
+    on_note: Callable[[str], None] | None = None,
 ) -> dict:
     """Run the demo and write its results; returns the report (also in ``out_dir/report.json``).
 
     ``stop_event`` ends the run early (Ctrl-C); ``on_status`` receives the status table text every
-    ``status_interval_s``; ``on_urls`` gets {name: page URL} once everyone is up (``config.serve``).
+    ``status_interval_s``; ``on_urls`` gets {name: page URL} once everyone is up (``config.serve``);
+    ``on_note`` gets a line for the user when start-up takes long (the first compile of the kernels).
     Raises DemoError if a participant fails to start or dies.
     """
     from gleam_node import policy as policy_mod
@@ -415,7 +439,7 @@ def run_demo(
         "--bind", "tcp://127.0.0.1:*", "--ready-file", str(ready_file), "--log-level", config.log_level,
         "--stats-file", str(dirs["logs"] / "host-stats.json"),
         # Each node's budget at the host: room above its own cap (uncapped nodes: no budget).
-        "--node-bandwidth", "0" if bandwidth_bytes_per_s <= 0 else f"{max(128_000, 2 * bandwidth_bytes_per_s):.0f}"]
+        "--node-bandwidth", _node_budget(bandwidth_bytes_per_s)]
         + (["--serve", f"127.0.0.1:{ports['host']}"] if config.serve else []),
         dirs["logs"] / "host.log", None)
     azimuths = [360.0 * k / config.nodes for k in range(config.nodes)]
@@ -424,6 +448,8 @@ def run_demo(
     epoch_s = time.time()
     try:
         host.start(stdout_path=dirs["logs"] / "host.stdout")
+        if config.warm_kernels:
+            _warm_kernels(dirs["logs"], config, stop_event, host, on_note)
         if not _wait_for(ready_file.exists, timeout_s=config.startup_timeout_s, stop_event=stop_event,
                          children=[host], what="the host's ready file"):
             raise _Interrupted
@@ -511,6 +537,33 @@ class _Interrupted(Exception):
     pass
 
 
+def _warm_kernels(logs: Path, config: DemoConfig, stop_event: threading.Event, host: _Child,
+                  on_note: Callable[[str], None] | None, note_after_s: float = 8.0) -> None:
+    """``python -m gleam_node.fast_start`` once, while the host starts (about 1 s when the kernels are
+    cached; the first run after an install compiles them)."""
+    warm = _Child("kernels", [sys.executable, "-m", "gleam_node.fast_start"], logs / "kernels.log", None)
+    warm.start()
+    started = time.monotonic()
+    noted = False
+    try:
+        while warm.poll() is None:
+            if host.poll() is not None:
+                raise DemoError(f"host exited with code {host.poll()} during start-up; see {host.log_path}: "
+                                f"{host.log_tail()}")
+            waited = time.monotonic() - started
+            if not noted and waited > note_after_s and on_note is not None:
+                noted = True
+                on_note("loading the numba kernels (the first run after an install compiles them: about a minute)")
+            if waited > config.warm_timeout_s:
+                raise DemoError(f"compiling the kernels took more than {config.warm_timeout_s:.0f} s; see {warm.log_path}")
+            if stop_event.wait(0.05):
+                raise _Interrupted
+    finally:
+        _stop_all([warm], config.stop_timeout_s)
+    if warm.exit_code != 0:
+        raise DemoError(f"compiling the kernels failed (code {warm.exit_code}); see {warm.log_path}: {warm.log_tail()}")
+
+
 # ----------------------------------------------------------------------------- report and picture
 
 
@@ -591,6 +644,13 @@ def node_report(stats: dict) -> dict:
         "psnr_log_db": _num(quality.get("psnr_log_db")),
         "dominant_light_error_deg": _num(quality.get("dominant_light_error_deg")),
         "sh9_error": _num(quality.get("sh9_irradiance_relative_error")),
+        # Against the environment at full resolution: SH9 band powers (largest |error| of P1/P0,
+        # P2/P0 over the channels) and the energy share of the brightest 2 % (estimate / truth).
+        "sh9_band_power_max_error": _num(quality.get("sh9_band_power_max_error")),
+        "bright_share_ratio": _num(quality.get("bright_energy_share_ratio")),
+        "clipped_texels": _get(stats, "cubemap", "clipped_texels"),
+        "bracket_range_stops": _get(stats, "camera_feed", "exposure", "bracket_range_stops"),
+        "bracket_frames": _get(stats, "camera_feed", "exposure", "bracket"),
         "quality": quality,
         # Mean and sd per module, the thesis's Table 6.2 columns among them.
         "module_times_ms": {k: {"mean": v.get("mean"), "sd": v.get("sd"), "n": v.get("n")}
@@ -653,6 +713,16 @@ def _comparison_rows(truth: np.ndarray, per_node: dict[str, dict], estimates: di
             parts.append(f"SH9 err {100 * entry['sh9_error']:.0f}%")
         return ", ".join(parts)
 
+    def energy_line(entry: dict) -> str:
+        parts = []
+        if entry.get("sh9_band_power_max_error") is not None:
+            parts.append(f"SH9 bands {100 * entry['sh9_band_power_max_error']:.0f}%")
+        if entry.get("bright_share_ratio") is not None:
+            parts.append(f"bright 2% x{entry['bright_share_ratio']:.2f}")
+        if entry.get("clipped_texels"):
+            parts.append(f"{entry['clipped_texels']} clipped")
+        return ", ".join(parts)
+
     rows = [PreviewRow(("ground truth", "synthetic scene"), truth)]
     order = [SINGLE_NODE_ID] + sorted(k for k in per_node if k != SINGLE_NODE_ID)
     for name in order:
@@ -662,7 +732,8 @@ def _comparison_rows(truth: np.ndarray, per_node: dict[str, dict], estimates: di
         heading = "single node (alone)" if name == SINGLE_NODE_ID else f"{name} (collaborating)"
         sources = entry.get("map_nodes") or []
         provenance = f"{entry.get('map_samples') or 0} samples from {len(sources)} node(s)"
-        rows.append(PreviewRow((heading, metrics_line(entry), light_line(entry), provenance), estimates.get(name)))
+        rows.append(PreviewRow((heading, metrics_line(entry), light_line(entry), energy_line(entry), provenance),
+                               estimates.get(name)))
     return rows
 
 
@@ -673,20 +744,29 @@ def format_final_table(report: dict) -> str:
         width = int(fmt.split(".")[0])
         return "-".rjust(width + len(suffix)) if value is None else format(value * scale, fmt) + suffix
 
-    lines = [f"{'node':<10} {'coverage':>9} {'PSNR(log)':>12} {'light err':>10} {'SH9 err':>8} {'map samples':>11}"]
+    lines = [f"{'node':<10} {'coverage':>9} {'PSNR(log)':>12} {'light err':>10} {'SH9 err':>8} {'SH9 bands':>9} "
+             f"{'bright 2%':>9} {'bracket':>9} {'map samples':>11}"]
     entries = ([(SINGLE_NODE_ID, report["single"])] if report.get("single") else []) + sorted(report["nodes"].items())
     for name, e in entries:
+        frames, stops = e.get("bracket_frames"), _num(e.get("bracket_range_stops"))
+        bracket = "-" if not frames else f"{frames}" + (f"/{stops:.0f}st" if stops is not None and frames > 1 else "")
         lines.append(f"{name:<10} {f(e.get('coverage'), '8.1f', 100.0, '%')} {f(e.get('psnr_log_db'), '9.1f', 1.0, ' dB')} "
                      f"{f(e.get('dominant_light_error_deg'), '9.1f', 1.0, '°')} {f(e.get('sh9_error'), '7.0f', 100.0, '%')} "
-                     f"{f(e.get('map_samples'), '11.0f')}")
+                     f"{f(e.get('sh9_band_power_max_error'), '8.0f', 100.0, '%')} "
+                     f"{f(e.get('bright_share_ratio'), '8.2f', 1.0, 'x')} {bracket:>9} {f(e.get('map_samples'), '11.0f')}")
     return "\n".join(lines)
 
 
 # ----------------------------------------------------------------------------- CLI
 
 
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, exit 2 (argparse's default prints the usage first)
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="gleam-demo",
         description="Run a gleam host, N collaborating nodes and one lone node on this machine with synthetic "
                     "cameras, then write report.json and comparison.png.",
@@ -702,12 +782,16 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--camera-options", default="", metavar="K=V,...",
                         help='extra synthetic camera options for every node, e.g. "ldr=0" (HDR cameras), '
                              '"jitter=1,noise=0.01", "orbit=10" (degrees per second)')
-    parser.add_argument("--bracket", type=int, default=3, metavar="N",
-                        help="frames per exposure bracket of the 8-bit cameras (default 3; 1 = no bracketing)")
-    parser.add_argument("--bracket-stops", type=float, default=4.0, metavar="S", help="stops between them (default 4)")
+    parser.add_argument("--bracket", type=_bracket_arg, default="auto", metavar="N|auto",
+                        help="exposure bracket of the 8-bit cameras: auto (default: as many exposures as the target "
+                             "needs), N frames --bracket-stops apart, 1 = no bracketing")
+    parser.add_argument("--bracket-stops", type=float, default=4.0, metavar="S",
+                        help="stops between them (default 4; with auto: the most between two frames)")
     parser.add_argument("--same-exposure", action="store_true", help="every node at the same exposure")
     parser.add_argument("--same-gain", action="store_true", help="every node's camera with the same colour gain")
-    parser.add_argument("--log-level", default="WARNING", help="log level of the demo and its children (default WARNING)")
+    parser.add_argument("--log-level", default="WARNING",
+                        help="the demo's own console log level (default WARNING); every process's log in logs/ "
+                             "is at INFO (DEBUG with --log-level DEBUG)")
     parser.add_argument("--quiet", action="store_true", help="no live status table")
     parser.add_argument("--serve", action=argparse.BooleanOptionalAction, default=True,
                         help="serve every node's viewer page and the host's dashboard on loopback and print "
@@ -715,8 +799,19 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _bracket_arg(text: str) -> int | str:
+    if text.strip().lower() == "auto":
+        return "auto"
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is neither a number of frames nor auto") from None
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    from gleam_common.cli_args import join_flag_values
+
+    args = build_parser().parse_args(join_flag_values(list(sys.argv[1:] if argv is None else argv), ("--bandwidth",)))
     level = getattr(logging, str(args.log_level).upper(), None)
     if not isinstance(level, int):
         print(f"gleam-demo: --log-level {args.log_level!r} is not a log level", file=sys.stderr)
@@ -726,7 +821,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         config = DemoConfig(out_dir=args.out, nodes=args.nodes, policy=args.policy, bandwidth=args.bandwidth,
                             environment=args.environment, run_time_s=args.seconds,
                             camera_options=args.camera_options,
-                            log_level=logging.getLevelName(level), bracket=args.bracket,
+                            # The children's logs go to files: INFO there, whatever the console shows.
+                            log_level="DEBUG" if level <= logging.DEBUG else "INFO", bracket=args.bracket,
                             bracket_stops=args.bracket_stops, vary_exposure=not args.same_exposure,
                             vary_gain=not args.same_gain, serve=args.serve)
     except DemoError as exc:
@@ -756,7 +852,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         shown_lines = 0  # the status table starts below
 
     try:
-        report = run_demo(config, stop_event=stop_event, on_status=None if args.quiet else show, on_urls=print_urls)
+        report = run_demo(config, stop_event=stop_event, on_status=None if args.quiet else show, on_urls=print_urls,
+                          on_note=lambda text: print(f"gleam-demo: {text}", flush=True))
     except DemoError as exc:
         print(f"gleam-demo: {exc}", file=sys.stderr)
         return 1

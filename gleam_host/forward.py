@@ -19,7 +19,7 @@ the budget from the window's lists it has not had, sample by sample in this orde
 Within a class, samples that stand for themselves (the runs' weight 1: a list's lights and their
 rings) go first, the others in random order (a random subset of a spread list is a thinner spread
 list). Each list that contributes becomes one forwarded list: the same sender, sequence, capture
-time, viewpoint, runs (recounted for the samples it keeps) and gain report, so a list still names
+time, viewpoint, runs and clipped tail (recounted for the samples it keeps) and gain report, so a list still names
 the camera that took its samples (README "Reliability") and a receiver's per-peer colour gains
 keep working; a list a receiver has had is not offered to it again. A list worth too few samples
 for its framing waits for the receiver's next turn (``MIN_SAMPLES_PER_LIST``). With no downlink cap
@@ -276,7 +276,8 @@ def list_overhead_bytes(wl: WindowList) -> int:
 def forwarded_frames(wl: WindowList, idx: np.ndarray, encoding: str):
     """The frames of ``wl`` with only the samples ``idx`` (sorted), in ``encoding``: the list as
     received when that is all of it in its own encoding, else a new SampleList with the same
-    header, the runs recounted and the gain report as they were."""
+    header, the runs and the clipped tail recounted (``idx`` sorted keeps that tail last) and the
+    gain report as it was."""
     m = wl.msg
     if idx.size == wl.count and encoding == m.encoding:
         return wl.frames
@@ -295,5 +296,6 @@ def forwarded_frames(wl: WindowList, idx: np.ndarray, encoding: str):
     sub = SampleList(node_id=m.node_id, target_id=m.target_id, sequence=m.sequence,
                      capture_time_ms=m.capture_time_ms, max_age_ms=m.max_age_ms, viewpoint=m.viewpoint,
                      view_direction=m.view_direction, encoding=encoding, count=int(idx.size), block=block,
-                     solid_angle_runs=runs, gain_peers=m.gain_peers, gain_report=m.gain_report)
+                     solid_angle_runs=runs, gain_peers=m.gain_peers, gain_report=m.gain_report,
+                     clipped_count=int(np.count_nonzero(idx >= m.count - m.clipped_count)) if m.clipped_count else 0)
     return tuple(encode_message(sub))

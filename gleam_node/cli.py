@@ -13,8 +13,10 @@
 
 Exposure: ``--exposure E`` (webcams: manual exposure in the driver's units), ``--bracket N`` (merge
 every N frames into one HDR frame; photos take their exposures from EXIF), ``--bracket-stops S``
-(webcams and synthetic: cycle N exposures S stops apart), ``--response FILE`` (camera response
-instead of sRGB). stats.json ``camera_feed.exposure`` counts frames of unknown exposure.
+(webcams and synthetic: cycle N exposures S stops apart), ``--bracket auto`` (live sources: the
+exposures the target needs, gleam_node.capture.auto_bracket), ``--response FILE`` (camera response
+instead of sRGB). stats.json ``camera_feed.exposure`` counts frames of unknown exposure and gives
+the bracket (``bracket``, ``bracket_range_stops``, ``target_clipped_pixels``, ...).
 
 ``--host auto`` listens for gleam-hosts on the local networks (mDNS/DNS-SD, ``_gleam._tcp``) for
 ``--discovery-timeout-s`` (2 s, while the camera opens) and joins the one that serves the node's
@@ -22,9 +24,11 @@ target, logging which; none or several is one line naming them, exit 2. With
 ``--curve-server-key`` only a host advertising that key is taken. ``gleam-node hosts`` lists what
 it hears.
 
-Exit codes: 0 success (also after SIGINT/SIGTERM: final outputs and stats are written), 1 the run
-failed (e.g. ``--once`` on a frame where the target was not found), 2 bad flags or input files (one
-line on stderr naming what and where).
+Exit codes: 0 success (also after SIGINT/SIGTERM, within 2 s even during a long computation: the
+final outputs and stats are written, each file whole), 1 the run failed (e.g. ``--once`` on a frame
+where the target was not found, or stopped before its map; a camera source that stopped working),
+2 bad flags or input files, including a finite source that never gives a frame (one line on stderr
+naming what and where).
 
 stats.json (in --out, rewritten atomically about once a second): ``times_ms`` per module (capture,
 pose, sampling, network, receive, composition, outputs, update_total, update_interval: n, mean, sd,
@@ -55,6 +59,8 @@ import signal
 import socket
 import sys
 
+from gleam_common.cli_args import join_flag_values
+
 log = logging.getLogger(__name__)
 
 SUBCOMMANDS = ("run", "marker", "calibrate", "policies", "response", "hosts")
@@ -67,6 +73,11 @@ class _Parser(argparse.ArgumentParser):
 
 class _UsageError(Exception):
     pass
+
+
+# Flags whose value may start with "-" (a mistyped negative rate): argparse takes "-5kB/s" for an
+# unknown option and says only "expected one argument".
+RATE_FLAGS = ("--bandwidth", "--downlink-bandwidth")
 
 
 def _default_node_id() -> str:
@@ -88,9 +99,12 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera-fps", type=float)
     p.add_argument("--exposure", type=float, help="manual exposure in the camera driver's units (auto-exposure off); "
                    "photos take theirs from EXIF")
-    p.add_argument("--bracket", type=int, default=1, metavar="N", help="merge every N frames into one HDR frame")
+    p.add_argument("--bracket", type=_bracket_arg, default=1, metavar="N|auto",
+                   help="merge every N frames into one HDR frame; auto (webcams, streams, synthetic): as many "
+                        "exposures as the target needs, from --exposure, whole stops within the camera's range")
     p.add_argument("--bracket-stops", type=float, metavar="S",
-                   help="webcams/synthetic: cycle the exposure over N settings S stops apart around --exposure")
+                   help="webcams/synthetic: cycle the exposure over N settings S stops apart around --exposure "
+                        "(with --bracket auto: the most stops between two frames, default 4)")
     p.add_argument("--no-peer-gains", action="store_true",
                    help="compose peers' samples as they come (no relative gain estimate per peer)")
     p.add_argument("--response", type=pathlib.Path, metavar="FILE",
@@ -150,9 +164,12 @@ def build_config(args: argparse.Namespace):
     policy = load_policy_file(args.policy_file) if args.policy_file else get_policy(args.policy or DEFAULT_POLICY)
     try:
         bandwidth = parse_rate(args.bandwidth)
-        downlink = None if args.downlink_bandwidth is None else parse_rate(args.downlink_bandwidth)
     except ValueError as exc:
         raise ValueError(f"--bandwidth: {exc}") from None
+    try:
+        downlink = None if args.downlink_bandwidth is None else parse_rate(args.downlink_bandwidth)
+    except ValueError as exc:
+        raise ValueError(f"--downlink-bandwidth: {exc}") from None
     if args.ball is not None:
         from gleam_node.pose.ballfinder import parse_ball_spec
 
@@ -167,11 +184,14 @@ def build_config(args: argparse.Namespace):
         raise ValueError(f"--host {args.host!r}: expected tcp://HOST:PORT (or ipc://PATH)")
     if args.host is not None and args.host.startswith("tcp://") and not 1 <= int(args.host.rsplit(":", 1)[1]) <= 65535:
         raise ValueError(f"--host {args.host!r}: port {args.host.rsplit(':', 1)[1]} is not 1-65535")
-    if not 1 <= args.bracket <= 16:
-        raise ValueError(f"--bracket {args.bracket}: use 1..16 frames")
-    if args.bracket_stops is not None and not 0 < args.bracket_stops <= 8:
-        raise ValueError(f"--bracket-stops {args.bracket_stops}: use a number of stops in (0, 8]")
-    if args.bracket_stops is not None and args.bracket < 2:
+    auto = args.bracket == "auto"
+    bracket = 3 if auto else args.bracket  # auto starts as 3 frames --bracket-stops apart
+    if not 1 <= bracket <= 16:
+        raise ValueError(f"--bracket {args.bracket}: use 1..16 frames or auto")
+    if args.bracket_stops is not None and not (1 if auto else 0) < args.bracket_stops <= 8:
+        raise ValueError(f"--bracket-stops {args.bracket_stops}: use a number of stops in "
+                         f"{'[1, 8] with --bracket auto' if auto else '(0, 8]'}")
+    if args.bracket_stops is not None and bracket < 2:
         raise ValueError("--bracket-stops needs --bracket N (N >= 2)")
     if args.exposure is not None and not (args.exposure == args.exposure and abs(args.exposure) < 1e9):
         raise ValueError(f"--exposure {args.exposure}: not a number")
@@ -197,9 +217,18 @@ def build_config(args: argparse.Namespace):
         curve_secret_key=args.curve_secret_key, curve_server_key=args.curve_server_key,
         status_interval_s=args.status_interval_s, stats_interval_s=args.stats_interval_s,
         write_interval_s=args.write_interval_s, quality=not args.no_quality, kernels=args.kernels,
-        quality_interval_s=args.quality_interval_s, exposure=args.exposure, bracket=args.bracket,
+        quality_interval_s=args.quality_interval_s, exposure=args.exposure, bracket=bracket, bracket_auto=auto,
         bracket_stops=args.bracket_stops, response_path=args.response, peer_gains=not args.no_peer_gains,
         list_encoding=args.list_encoding)
+
+
+def _bracket_arg(text: str) -> int | str:
+    if text.strip().lower() == "auto":
+        return "auto"
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is neither a number of frames nor auto") from None
 
 
 async def _serve(runtime, serve_address: tuple[str, int] | None = None) -> int:
@@ -225,7 +254,7 @@ async def _serve(runtime, serve_address: tuple[str, int] | None = None) -> int:
 
 
 def _cmd_run(argv: list[str]) -> int:
-    args = _run_parser().parse_args(argv)
+    args = _run_parser().parse_args(join_flag_values(argv, RATE_FLAGS))
     _setup_logging(args.log_level)
     config = build_config(args)
     from gleam_node import fast_start
@@ -416,8 +445,14 @@ def main(argv: list[str] | None = None) -> int:
     code = _main(argv)
     if argv is None:  # the program itself (not a caller in-process): exit without the final GC walk
         from gleam_node.fast_start import freeze_for_exit
+        from gleam_node.worker import work_running
 
         freeze_for_exit()
+        if work_running():  # a stop left a long stage call running (gleam_node.worker): do not wait for it
+            logging.shutdown()
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(code)
     return code
 
 

@@ -19,12 +19,12 @@ Fixed costs of a short ``gleam-node`` run that are not gleam's work:
   numpy created (~0.15 s). ``freeze_for_exit`` moves them to the permanent generation just before
   the program returns, so exit does not walk them; files and sockets are closed by then.
 
-numba's kernel cache (``cache=True``) lives in ``__pycache__`` beside each module; where that folder
-is not writable (a system-wide install), numba falls back to the per-user cache folder by itself,
-and ``NUMBA_CACHE_DIR`` overrides both. Either way only the first run after an install compiles;
-``python -m gleam_node.fast_start`` compiles the kernels of the sphere path (and of the library's
-photo -> map pass, ``mapping.photo_map``) ahead of time (the Dockerfile runs it, so containers
-start warm).
+numba's kernel cache (``cache=True``) lives in a per-user cache folder, never in the installed
+package (gleam_node.kernel_cache, set up by ``import gleam_node``). Only the first run after an
+install compiles; ``python -m gleam_node.fast_start`` compiles the kernels of the sphere path (and
+of the library's photo -> map pass, ``mapping.photo_map``) ahead of time: the Dockerfile runs it,
+so containers start warm, and gleam-demo runs it once before it starts its nodes, so they do not
+all compile the same kernels at once.
 """
 
 from __future__ import annotations

@@ -223,9 +223,11 @@ def list_wire_bytes_bound(count: int, *, node_id: str, target_id: str, peers=(),
                            gain_peers=tuple(p for p in peers if p != node_id), encoding=encoding, block_bytes=block)
 
 
-def fit_list(build, idx: np.ndarray, budget_bytes: float, estimate: BlockSizeEstimate | None = None):
-    """``build(idx)`` -> SampleList, cut (its tail of ``idx`` dropped, once) when its wire size is over
-    ``budget_bytes``: a dense block's size is known only once encoded. Feeds ``estimate``."""
+def fit_list(build, idx: np.ndarray, budget_bytes: float, estimate: BlockSizeEstimate | None = None, *,
+             keep_last: int = 0):
+    """``build(idx)`` -> SampleList, cut (the end of ``idx`` before its last ``keep_last``, which
+    stay: a clipped tail, dropped once) when its wire size is over ``budget_bytes``: a dense block's
+    size is known only once encoded. Feeds ``estimate``."""
     from protocol import SAMPLE_ENCODING, encode_message, frames_wire_bytes
 
     msg = build(idx)
@@ -234,7 +236,8 @@ def fit_list(build, idx: np.ndarray, budget_bytes: float, estimate: BlockSizeEst
         if size > budget_bytes:
             over = size - budget_bytes
             keep = max(1, len(idx) - math.ceil(over / max(len(msg.block) / len(idx), 1e-9) * 1.02))
-            msg = build(idx[:keep])
+            head = max(keep - keep_last, 1 if keep_last < len(idx) else 0)
+            msg = build(np.concatenate([idx[:head], idx[len(idx) - keep_last:]]) if keep_last else idx[:keep])
     if estimate is not None and msg.encoding != SAMPLE_ENCODING:
         estimate.observe(msg.count, len(msg.block))
     return msg

@@ -60,6 +60,7 @@ log = logging.getLogger(__name__)
 MIN_FACE_SIZE = cubemap.MIN_FACE_SIZE
 MAX_FACE_SIZE = cubemap.MAX_FACE_SIZE
 MAX_RADIUS_TEXELS = 64
+_LUMINANCE = np.array([0.2126, 0.7152, 0.0722])  # Rec. 709: which of two texel values is brighter
 BACKENDS = ("numba", "numpy")
 MODES = ("mean", "thesis")
 
@@ -70,11 +71,18 @@ class ComposeInputError(ValueError):
 
 @dataclass(frozen=True)
 class ComposeResult:
-    """faces (6, R, R, 3) float32 linear RGB (target frame, OpenGL order); idw_mask (6, R, R) bool."""
+    """faces (6, R, R, 3) float32 linear RGB (target frame, OpenGL order); idw_mask (6, R, R) bool;
+    clipped_mask (6, R, R) bool: texels whose value is a lower bound (only clipped samples reached
+    them, or their clipped samples outshine the rest), None when no sample was clipped."""
 
     faces: np.ndarray
     idw_mask: np.ndarray
     sample_count: int
+    clipped_mask: np.ndarray | None = None
+
+    @property
+    def clipped_texels(self) -> int:
+        return 0 if self.clipped_mask is None else int(np.count_nonzero(self.clipped_mask))
 
     @property
     def face_size(self) -> int:
@@ -512,9 +520,139 @@ def _texel_sums(d, rad, solid, r, radius, backend, weight=None):
     return _texel_means_numpy(d, rad, solid, r, centroids=radius > 0, weight=weight)
 
 
-def _compose_mean(d, rad, solid, weight, r, radius, backend) -> ComposeResult:
-    wsum, acc = _texel_sums(d, rad, solid, r, radius, backend, weight)
-    return finish_texel_sums(wsum, acc, r, radius, backend, int(d.shape[0]))
+# keep_bright_energy: samples brighter than this quantile (of the samples) are a compact light.
+BRIGHT_SAMPLE_QUANTILE = 0.999
+
+
+def bright_level(rad: np.ndarray) -> float:
+    """The ``BRIGHT_SAMPLE_QUANTILE`` of samples' brightest channel (N, 3): above it, a compact light."""
+    peak = np.maximum(np.maximum(rad[:, 0], rad[:, 1]), rad[:, 2])  # (a reduction along 3 is slow)
+    k = min(int(BRIGHT_SAMPLE_QUANTILE * rad.shape[0]), rad.shape[0] - 1)
+    return float(np.partition(peak, k)[k])
+
+
+def split_bright(rad: np.ndarray, solid: np.ndarray | None, level: float | None = None
+                 ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """(base radiance (N, 3) float32, indices of the bright samples of known solid angle, indices of
+    the bright point samples; None where there are none): samples whose brightest channel exceeds
+    ``level`` (default: ``bright_level`` of these) are scaled down to it (colour kept) in the base;
+    their excess is ``rad - base`` at the indices. Without solid angles nothing is split."""
+    if solid is None or rad.shape[0] < 2:
+        return rad, None, None
+    peak = np.maximum(np.maximum(rad[:, 0], rad[:, 1]), rad[:, 2])
+    level = bright_level(rad) if level is None else float(level)
+    over = peak > level
+    if level <= 0 or not over.any():
+        return rad, None, None
+    known = (solid > 0) & np.isfinite(solid)
+    base = rad.copy()
+    idx = np.flatnonzero(over)
+    base[idx] *= (level / peak[idx])[:, None].astype(np.float32)
+    bright, points = np.flatnonzero(over & known), np.flatnonzero(over & ~known)
+    return base, bright if bright.size else None, points if points.size else None
+
+
+def _compose_blocks(d, rad, solid, r, radius, backend, blocks, *, clipped=None,
+                    keep_bright_energy=False) -> ComposeResult:
+    """"mean" mode over blocks of samples (a view each): ``blocks`` is a list of (start, stop,
+    weight (m,) or None, evidence weight (m,) or None, boost); each block's texel sums weigh its
+    samples by ``weight``, and count in the map by its evidence (the same shares by the evidence
+    weight; None: the sums' own weights) times ``boost`` (compose_views). One block (0, N, weight,
+    None, 1) is compose_cubemap's.
+
+    ``clipped`` (N,) bool marks lower bounds: their share of the sums is kept apart too, so a
+    texel they light is at least their mean and the texels that take their value are marked.
+    ``keep_bright_energy``: a compact light's excess over the bright level (split_bright) goes to
+    the texels its footprints cover as energy (radiance x solid angle / texel solid angle) instead
+    of into their means, where its share of the weight, not of the texel, would decide: a sun in
+    one or two pixels (a physically sized sun on a webcam's ball) then keeps its energy however its
+    footprint and its neighbours' tile the texel. Bright point samples (no solid angle, so no
+    energy to keep) add their excess as the plain blend would, except in the texels where samples
+    of known solid angle measured such a light: one pixel's sun from a peer, standing for the whole
+    rest of a texel, would add many times its energy there. Each block's level is its own
+    (``bright_level``); views that measured the same light are averaged by their evidence."""
+    rad_base, bright, points = rad, None, None
+    if keep_bright_energy and d.shape[0] > 1:
+        # Each view's bright light by its own level (a view is one measurement of the sky; one
+        # level for all, the dense view's, left peers' suns over-weighted: measured worse).
+        found_b, found_p = [], []
+        for lo, hi, *_ in blocks:
+            part = rad[lo:hi]
+            if hi - lo < 2:
+                continue
+            base, bb, pp = split_bright(part, None if solid is None else solid[lo:hi])
+            if base is not part:
+                rad_base = rad.copy() if rad_base is rad else rad_base
+                rad_base[lo:hi] = base
+            found_b += [] if bb is None else [bb + lo]
+            found_p += [] if pp is None else [pp + lo]
+        bright = np.concatenate(found_b) if found_b else None
+        points = np.concatenate(found_p) if found_p else None
+    is_point = np.zeros(d.shape[0], bool)
+    if points is not None:
+        is_point[points] = True
+    is_bright = np.zeros(d.shape[0], bool)
+    if bright is not None:
+        is_bright[bright] = True
+    clip = clipped if clipped is not None and clipped.any() else None
+    wsum = acc = wsum_c = acc_c = acc_p = energy = evidence = None
+
+    def add(total, part):
+        return part if total is None else total + part
+
+    def sub(a, i):  # (a block's subset as the kernels take it)
+        return None if a is None else np.ascontiguousarray(a[i])
+
+    for start, stop, w, ev_w, boost in blocks:
+        if stop <= start:
+            continue
+        pick = slice(start, stop)
+        part = (d[pick], rad_base[pick], None if solid is None else solid[pick])
+        ws, ac = _texel_sums(*part, r, radius, backend, w)
+        ev = ws.copy() if ev_w is None else _texel_sums(*part, r, 0, backend, ev_w)[0]
+        if boost != 1.0:
+            ev *= boost
+        scale = np.divide(ev, ws, out=np.zeros_like(ws), where=ws > 0)
+        ac *= scale[..., None]
+        wsum, acc = add(wsum, ev), add(acc, ac)
+        if is_bright[pick].any():  # the block's bright light as energy (radiance x solid angle) per texel
+            i = start + np.flatnonzero(is_bright[pick])
+            _, acc_e = _texel_sums(sub(d, i), np.ascontiguousarray(rad[i] - rad_base[i]), sub(solid, i), r, 0, backend)
+            ev_total = ev[0] + ev[1]
+            # Views that saw the same light are averaged by their evidence, as their means are (a
+            # sum would count a sun once per view that measured it).
+            energy = add(energy, (acc_e[0, :, :3] + acc_e[1, :, :3]) * ev_total[:, None])
+        evidence = add(evidence, ev[0] + ev[1])
+        if clip is not None and clip[pick].any():  # the block's clipped samples, weighed alike
+            i = start + np.flatnonzero(clip[pick])
+            ws_c, ac_c = _texel_sums(sub(d, i), sub(rad_base, i), sub(solid, i), r, radius, backend,
+                                     None if w is None else sub(w, i - start))
+            wsum_c, acc_c = add(wsum_c, ws_c * scale), add(acc_c, ac_c * scale[..., None])
+        if points is not None and is_point[pick].any():  # the block's bright points' excess, weighed alike
+            i = start + np.flatnonzero(is_point[pick])
+            _, ac_p = _texel_sums(sub(d, i), np.ascontiguousarray(rad[i] - rad_base[i]), sub(solid, i), r, 0,
+                                  backend, None if w is None else sub(w, i - start))
+            acc_p = add(acc_p, ac_p * scale[..., None])
+    excess = None
+    if energy is not None:
+        # (A bright sample's footprint is in its view's evidence too: its base shares are there.)
+        excess = np.divide(energy, evidence[:, None], out=np.zeros_like(energy), where=evidence[:, None] > 0)
+    clipped_sums = None
+    if wsum_c is not None:
+        total, total_c = wsum[0] + wsum[1], wsum_c[0] + wsum_c[1]
+        clipped_sums = (wsum_c, acc_c, total - total_c > 1e-6 * total)
+    # The points' excess in the blend: the blend is linear in the radiance for given weights.
+    point_excess = None if acc_p is None else _blend_sets(wsum.copy(), acc_p, _texel_sr_flat(r))[1][:, :3]
+    return finish_texel_sums(wsum, acc, r, radius, backend, int(d.shape[0]), clipped_sums=clipped_sums,
+                             excess_energy=excess, point_excess=point_excess)
+
+
+def _compose_mean(d, rad, solid, weight, r, radius, backend, clipped=None, keep_bright_energy=False) -> ComposeResult:
+    if clipped is None and not keep_bright_energy:  # (the one block of _compose_blocks, without its loop)
+        wsum, acc = _texel_sums(d, rad, solid, r, radius, backend, weight)
+        return finish_texel_sums(wsum, acc, r, radius, backend, int(d.shape[0]))
+    return _compose_blocks(d, rad, solid, r, radius, backend, [(0, d.shape[0], weight, None, 1.0)], clipped=clipped,
+                           keep_bright_energy=keep_bright_energy)
 
 
 # The node's own view counts this many times its evidence beside its peers' (compose_views).
@@ -526,7 +664,8 @@ OWN_VIEW_EVIDENCE = 4.0
 
 def compose_views(directions: np.ndarray, radiance: np.ndarray, view_sizes, *, face_size: int = 64,
                   radius_texels: int = 0, backend: str = "numba", solid_angle_sr: np.ndarray | None = None,
-                  weight: np.ndarray | None = None, own_view: int | None = None) -> ComposeResult:
+                  weight: np.ndarray | None = None, own_view: int | None = None, clipped: np.ndarray | None = None,
+                  keep_bright_energy: bool = False) -> ComposeResult:
     """"mean"-mode composition of samples from several views, one block of samples each
     (``view_sizes``: the blocks' sizes in order; a node's own frame, each peer's lists; ``own_view``:
     the index of the node's own, whose evidence counts OWN_VIEW_EVIDENCE times, since a peer's
@@ -538,7 +677,9 @@ def compose_views(directions: np.ndarray, radiance: np.ndarray, view_sizes, *, f
     shares alone (a view's sparse list counts for the pixels it sent, not for those it stands for,
     beside a dense frame of the same texel). In both, every share is scaled by its sample's
     sharpness (``resolution_weights``), so where a sharper view covers a texel it decides it.
-    One view without weights is compose_cubemap(..., weight=resolution_weights(...))."""
+    One view without weights is compose_cubemap(..., weight=resolution_weights(...)).
+    ``clipped``, ``keep_bright_energy``: as compose_cubemap's, each view's bright light above its
+    own level, views that saw the same light averaged by their evidence (``_compose_blocks``)."""
     _check_params(face_size, radius_texels, backend, "mean")
     r = int(face_size)
     d = np.asarray(directions)
@@ -560,31 +701,35 @@ def compose_views(directions: np.ndarray, radiance: np.ndarray, view_sizes, *, f
         d, rad = _prepare(d, rad, r, radius_texels, backend, "mean", solid)
     sharp = resolution_weights(d, solid, r)
     sharp = np.ones(n, np.float32) if sharp is None else sharp
-    wsum = acc = None
-    radius = int(radius_texels)
+    clip = None if clipped is None else np.asarray(clipped, dtype=bool).reshape(-1)
+    if clip is not None and clip.shape[0] != n:
+        raise ComposeInputError(f"compose_views: clipped must be ({n},), got {clip.shape}")
+    blocks = []
     starts = np.r_[0, np.cumsum(sizes)]
     for v, size in enumerate(sizes):
-        if size == 0:
-            continue
         pick = slice(starts[v], starts[v + 1])
-        sub = (d[pick], rad[pick], None if solid is None else solid[pick])
         wv, sv = w[pick], sharp[pick]
-        ws, ac = _texel_sums(*sub, r, radius, backend, None if np.all(sv == 1.0) and np.all(wv == 1.0) else wv * sv)
-        # Its evidence: the same shares without the weights (the same sums when it has none).
-        ev = ws.copy() if np.all(wv == 1.0) else _texel_sums(*sub, r, 0, backend, sv)[0]
-        # The view's mean (per set), times its evidence.
-        if v == own_view:
-            ev *= OWN_VIEW_EVIDENCE
-        scale = np.divide(ev, ws, out=np.zeros_like(ws), where=ws > 0)
-        ac *= scale[..., None]
-        wsum, acc = (ev, ac) if wsum is None else (wsum + ev, acc + ac)
-    return finish_texel_sums(wsum, acc, r, radius, backend, n)
+        # The view's mean (per set), times its evidence: the same shares without the weights (the
+        # same sums when it has none).
+        blocks.append((int(starts[v]), int(starts[v + 1]),
+                       None if np.all(sv == 1.0) and np.all(wv == 1.0) else wv * sv,
+                       None if np.all(wv == 1.0) else sv, OWN_VIEW_EVIDENCE if v == own_view else 1.0))
+    return _compose_blocks(d, rad, solid, r, int(radius_texels), backend, blocks, clipped=clip,
+                           keep_bright_energy=keep_bright_energy)
 
 
 def finish_texel_sums(wsum: np.ndarray, acc: np.ndarray, r: int, radius: int, backend: str,
-                      sample_count: int) -> ComposeResult:
+                      sample_count: int, *, clipped_sums=None, excess_energy: np.ndarray | None = None,
+                      point_excess: np.ndarray | None = None) -> ComposeResult:
     """The map from the texel sums of "mean" mode (wsum (2, n), acc (2, n, 5), as the texel-mean
-    kernel leaves them; consumed): blend the two sample sets, IDW into empty texels, push-pull."""
+    kernel leaves them; consumed): blend the two sample sets, IDW into empty texels, push-pull.
+
+    ``clipped_sums`` (wsum_c, acc_c, has_unclipped (n,) bool): the clipped samples' share of the
+    sums; a texel they reached takes their blended mean where it is brighter (luminance) than the
+    texel's (an unclipped darker sample never pulls a lower bound down); those texels, and those no
+    unclipped sample reached, are marked in ``clipped_mask``. ``excess_energy`` (n, 3): radiance x
+    solid angle added to each texel on top of its mean (``_compose_blocks``' bright split);
+    ``point_excess`` (n, 3): radiance added to the texels that got no excess energy."""
     n_texels = 6 * r * r
     kernels = _kernels() if backend == "numba" else None
     # From here on acc holds per-texel means (values, centroid row, col) and wsum marks reached.
@@ -600,6 +745,27 @@ def finish_texel_sums(wsum: np.ndarray, acc: np.ndarray, r: int, radius: int, ba
         values = np.zeros((n_texels, 3))
         values[reached] = acc[reached, :3]
         mask = reached.copy()
+    clipped_mask = None
+    if clipped_sums is not None:
+        wsum_c, acc_c, has_unclipped = clipped_sums
+        w_c, mean_c = _blend_sets(wsum_c, acc_c, _texel_sr_flat(r))
+        lit = w_c > 0
+        brighter = lit & (mean_c[:, :3] @ _LUMINANCE > values @ _LUMINANCE)
+        values[brighter] = mean_c[brighter, :3]
+        # Marked: the texels whose value is the clipped samples' (a lower bound): those only they
+        # reached, and those where they outshine the rest (a sun in one clipped pixel of a texel).
+        clipped_mask = (lit & (brighter | ~has_unclipped)).reshape(6, r, r)
+    measured = np.zeros(n_texels, bool)
+    if excess_energy is not None:
+        measured = np.any(excess_energy > 0, axis=1)
+        got = np.flatnonzero(measured)
+        values[got] += excess_energy[got] / _texel_sr_flat(r)[got, None]
+        reached = reached.copy()
+        reached[got] = True
+        mask[got] = True
+    if point_excess is not None:
+        add = np.flatnonzero(~measured & np.any(point_excess > 0, axis=1))
+        values[add] += point_excess[add]
     src = np.flatnonzero(reached) if radius > 0 else np.zeros(0, np.intp)
     if radius > 0 and src.size:
         # IDW from each reached texel's weighted sample centroid, only into texels no sample reached.
@@ -632,7 +798,7 @@ def finish_texel_sums(wsum: np.ndarray, acc: np.ndarray, r: int, radius: int, ba
         faces = out.reshape(6, r, r, 3)
     else:
         faces = _push_pull(values, mask, r).astype(np.float32).reshape(6, r, r, 3)
-    return ComposeResult(faces, mask.reshape(6, r, r), int(sample_count))
+    return ComposeResult(faces, mask.reshape(6, r, r), int(sample_count), clipped_mask)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -718,6 +884,8 @@ def compose_cubemap(
     mode: str = "mean",
     solid_angle_sr: np.ndarray | None = None,
     weight: np.ndarray | None = None,
+    clipped: np.ndarray | None = None,
+    keep_bright_energy: bool = False,
 ) -> ComposeResult:
     """Compose a cube map from samples (see the module docstring for the exact definitions).
 
@@ -729,10 +897,21 @@ def compose_cubemap(
     a list's sample that stands for others of its sender's view does), IDW within the radius only
     into texels no sample reached, push-pull fill of the rest; "thesis": GLEAM's IDW +
     nearest-neighbour fill (solid angles and weights ignored).
-    Returns ComposeResult(faces (6, R, R, 3) float32, idw_mask (6, R, R) bool, sample_count).
+    ``clipped`` (N,) bool: samples whose radiance is a lower bound (saturated pixels); no texel
+    they light is darker than their mean, and texels whose value is theirs are marked in
+    ``ComposeResult.clipped_mask``. ``keep_bright_energy`` (mode "mean"): the brightest samples'
+    energy is kept exactly (``_compose_blocks``), not only their share of a texel's mean.
+    Returns ComposeResult(faces (6, R, R, 3) float32, idw_mask (6, R, R) bool, sample_count,
+    clipped_mask).
     """
+    clip = None if clipped is None else np.asarray(clipped, dtype=bool).reshape(-1)
+    if clip is not None and clip.shape[0] != np.shape(directions)[0]:
+        raise ComposeInputError(f"compose_cubemap: clipped must be ({np.shape(directions)[0]},), got {clip.shape}")
+    if clip is not None and not clip.any():
+        clip = None
     if mode == "thesis":
-        return _compose_thesis(directions, radiance, face_size, radius_texels, backend)
+        res = _compose_thesis(directions, radiance, face_size, radius_texels, backend)
+        return res if clip is None else _with_own_texel_clipped_mask(res, directions, radiance, clip)
     _check_params(face_size, radius_texels, backend, mode)
     solid = None if solid_angle_sr is None else np.asarray(solid_angle_sr, dtype=np.float32).reshape(-1)
     if weight is not None:
@@ -759,7 +938,27 @@ def compose_cubemap(
         d, rad = _prepare(directions, radiance, face_size, radius_texels, backend, mode, solid)
     if d.shape[0] == 0:
         return ComposeResult(np.zeros((6, r, r, 3), np.float32), np.zeros((6, r, r), bool), 0)
-    return _compose_mean(d, rad, solid, weight, r, int(radius_texels), backend)
+    return _compose_mean(d, rad, solid, weight, r, int(radius_texels), backend, clip, keep_bright_energy)
+
+
+def _with_own_texel_clipped_mask(res: ComposeResult, directions, radiance, clipped: np.ndarray) -> ComposeResult:
+    """The thesis mode's result with its own texels of clipped samples at least their mean (by
+    luminance; the fill copied the values before), marked where that is their value or only clipped
+    samples are in them."""
+    r = res.face_size
+    f, i, j = cubemap.directions_to_texels(np.asarray(directions, dtype=np.float64), r)
+    texel = (f * r + i) * r + j
+    n = 6 * r * r
+    count_c = np.bincount(texel[clipped], minlength=n)
+    marked = (count_c > 0) & (np.bincount(texel[~clipped], minlength=n) == 0)
+    rad = np.asarray(radiance, dtype=np.float64)[clipped]
+    lit = np.flatnonzero(count_c)
+    mean_c = np.stack([np.bincount(texel[clipped], rad[:, ch], n) for ch in range(3)], 1)[lit] / count_c[lit, None]
+    faces = res.faces.reshape(-1, 3).copy()
+    brighter = mean_c @ _LUMINANCE > faces[lit] @ _LUMINANCE
+    faces[lit[brighter]] = mean_c[brighter]
+    marked[lit[brighter]] = True
+    return ComposeResult(faces.reshape(res.faces.shape), res.idw_mask, res.sample_count, marked.reshape(6, r, r))
 
 
 def _compose_thesis(directions, radiance, face_size, radius_texels, backend) -> ComposeResult:
@@ -807,10 +1006,13 @@ def compose_cubemap_reference(
     mode: str = "mean",
     solid_angle_sr: np.ndarray | None = None,
     weight: np.ndarray | None = None,
+    clipped: np.ndarray | None = None,
+    keep_bright_energy: bool = False,
 ) -> ComposeResult:
     """The plain-numpy reference of compose_cubemap (same definitions, same result)."""
     return compose_cubemap(directions, radiance, face_size=face_size, radius_texels=radius_texels, backend="numpy",
-                           mode=mode, solid_angle_sr=solid_angle_sr, weight=weight)
+                           mode=mode, solid_angle_sr=solid_angle_sr, weight=weight, clipped=clipped,
+                           keep_bright_energy=keep_bright_energy)
 
 
 def warm_up() -> None:

@@ -23,6 +23,7 @@ bounding box with pixels that average over their area where the light changes ac
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import pathlib
@@ -51,6 +52,9 @@ from gleam_node.pose.target import (
 
 log = logging.getLogger(__name__)
 
+_SKY_BAND_ROWS = 64
+_SHADE_CHUNK_RAYS = 16384
+
 _PAPER_SCALE = 1.6  # white paper side / marker side: ArUco needs a quiet zone around the border
 _TEXTURE_CELL_PX = 32  # texels per marker bit
 _SUPERSAMPLE = 4  # at most, per axis, for the paper/marker warp
@@ -58,6 +62,9 @@ _TABLE_RGB = np.array([0.32, 0.20, 0.11], dtype=np.float32)  # wood, linear
 _PAPER_RGB = np.array([0.80, 0.80, 0.78], dtype=np.float32)
 _INK_RGB = np.array([0.025, 0.025, 0.025], dtype=np.float32)
 LOOK_AT_M = np.array([0.0, 0.0, 0.08])  # orbit centre: between the marker and the ball
+FULL_FACE_SIZE = 256  # the procedural room's full-resolution faces (texels of ~0.35 degrees)
+_MIN_MIP_SIZE = 4  # a cube-map environment's coarsest mip level
+FOOTPRINT_EDGE_RATIO = 4.0  # pixels.area_sampled's refinement threshold where lookups average footprints
 
 
 def _is_number(text: str) -> bool:
@@ -160,13 +167,44 @@ class ProceduralEnvironment:
 
 @dataclass(frozen=True, eq=False)
 class CubemapEnvironment:
-    """An environment given as cubemap faces (6, R, R, 3) float32 in the target frame."""
+    """An environment given as cubemap faces (6, R, R, 3) float32 in the target frame.
+
+    ``radiance(d, t, footprint_sr)``: bilinear at the faces' resolution, or, given each ray's
+    footprint (the solid angle a pixel's ray stands for), its average over about that much: the
+    faces' solid-angle means at half, a quarter, ... the size (mip levels, made once), trilinear
+    between the two levels around the footprint. So a pixel that reflects a light smaller than
+    itself holds its share of it, as a sensor's pixel would.
+    """
 
     faces: np.ndarray
     source: str = ""
 
-    def radiance(self, directions: np.ndarray, time_s: float = 0.0) -> np.ndarray:
-        return cubemap.sample_cubemap(self.faces, np.asarray(directions).reshape(-1, 3))
+    @functools.cached_property
+    def _levels(self) -> list[np.ndarray]:
+        levels = [np.ascontiguousarray(self.faces, dtype=np.float32)]
+        while levels[-1].shape[1] >= 2 * _MIN_MIP_SIZE:
+            levels.append(cubemap.downsample_faces(levels[-1], levels[-1].shape[1] // 2))
+        return levels
+
+    def radiance(self, directions: np.ndarray, time_s: float = 0.0, footprint_sr=None) -> np.ndarray:
+        d = np.asarray(directions).reshape(-1, 3)
+        if footprint_sr is None:
+            return cubemap.sample_cubemap(self.faces, d)
+        levels = self._levels
+        size = self.faces.shape[1]
+        mean_texel_sr = 4.0 * np.pi / (6.0 * size * size)
+        fp = np.broadcast_to(np.asarray(footprint_sr, dtype=np.float64).reshape(-1), (d.shape[0],))
+        level = np.clip(0.5 * np.log2(np.maximum(fp, 1e-30) / mean_texel_sr), 0.0, len(levels) - 1.0)
+        lo = np.minimum(np.floor(level).astype(np.intp), len(levels) - 1)
+        frac = (level - lo).astype(np.float32)[:, None]
+        out = np.empty((d.shape[0], self.faces.shape[3]), np.float32)
+        for k in np.unique(lo):
+            sel = lo == k
+            a = cubemap.sample_cubemap(levels[k], d[sel])
+            if k + 1 < len(levels):
+                a += frac[sel] * (cubemap.sample_cubemap(levels[k + 1], d[sel]) - a)
+            out[sel] = a
+        return out
 
 
 def load_environment_file(path: str | pathlib.Path) -> CubemapEnvironment:
@@ -225,6 +263,8 @@ class SyntheticScene:
         self.reflectance = np.asarray(reflectance, dtype=np.float32)
         self.paper_side_m = self.marker_side_m * _PAPER_SCALE
         self._texture = self._paper_texture(dictionary, marker_id)
+        self._full_cache: dict[tuple[int, bool], np.ndarray] = {}
+        self._full_lock = threading.Lock()  # the node scores its map in a worker thread
 
     # --- ground truth ---------------------------------------------------------------------------
     def ground_truth_radiance(self, directions: np.ndarray, time_s: float = 0.0) -> np.ndarray:
@@ -252,12 +292,44 @@ class SyntheticScene:
                 lo, hi = np.minimum(lo, val), np.maximum(hi, val)
         return lo, hi
 
-    def ground_truth_cubemap(self, face_size: int, time_s: float = 0.0, *, supersample: int = 2) -> np.ndarray:
-        """Faces (6, R, R, 3) float32 of the environment, each texel the mean over ss x ss points."""
-        n = face_size * supersample
-        dirs = cubemap.face_texel_directions(n).reshape(-1, 3)
-        values = self.ground_truth_radiance(dirs, time_s).reshape(6, face_size, supersample, face_size, supersample, 3)
-        return values.mean(axis=(2, 4)).astype(np.float32)
+    def environment_faces(self, time_s: float = 0.0) -> np.ndarray:
+        """The environment at full resolution: faces (6, N, N, 3) float32, read-only, target frame.
+
+        A cube-map environment's own faces (an HDRI at its native size, converted so that it keeps
+        its light: gleam_node.mapping.envmaps); the procedural room at ``FULL_FACE_SIZE`` (texels of
+        0.35 degrees, point-sampled: its lights have 0.5-degree soft edges, so that is their mean
+        within 0.1 %). The scene's SH9, dominant light and energy shares come from these, not from
+        a coarse map.
+        """
+        env = self.environment
+        if isinstance(env, CubemapEnvironment):
+            return env.faces
+        key = (FULL_FACE_SIZE, env.lamp_on(time_s))  # the procedural room changes only with its lamp
+        with self._full_lock:
+            faces = self._full_cache.get(key)
+            if faces is None:
+                dirs = cubemap.face_texel_directions(FULL_FACE_SIZE).reshape(-1, 3)
+                faces = self.ground_truth_radiance(dirs, time_s).reshape(6, FULL_FACE_SIZE, FULL_FACE_SIZE, 3)
+                faces.setflags(write=False)
+                self._full_cache[key] = faces
+        return faces
+
+    def ground_truth_cubemap(self, face_size: int, time_s: float = 0.0, *, supersample: int | None = None) -> np.ndarray:
+        """Faces (6, R, R, 3) float32 of the environment: each texel the solid-angle average of the
+        full-resolution environment over it (``environment_faces``; every texel keeps the integral
+        of radiance x solid angle it covers, a small sun included). ``supersample=k``: instead the
+        plain mean of the environment at k x k points per texel (k = 1: its texel centres)."""
+        if supersample is not None:
+            n = face_size * supersample
+            dirs = cubemap.face_texel_directions(n).reshape(-1, 3)
+            values = self.ground_truth_radiance(dirs, time_s).reshape(6, face_size, supersample, face_size,
+                                                                       supersample, 3)
+            return values.mean(axis=(2, 4)).astype(np.float32)
+        full = self.environment_faces(time_s)
+        if face_size <= full.shape[1]:
+            return cubemap.downsample_faces(full, face_size)
+        dirs = cubemap.face_texel_directions(face_size).reshape(-1, 3)  # finer than the source: bilinear
+        return self.ground_truth_radiance(dirs, time_s).reshape(6, face_size, face_size, 3)
 
     # --- rendering ------------------------------------------------------------------------------
     def _paper_texture(self, dictionary: str, marker_id: int) -> np.ndarray:
@@ -306,14 +378,19 @@ class SyntheticScene:
         corners = np.array([[0, 0, 1], [w - 1, 0, 1], [0, h - 1, 1], [w - 1, h - 1, 1]], np.float64) @ a
         if np.all(corners < 0):
             return
-        ys, xs = np.mgrid[0:h, 0:w]
-        up = a[0] * xs + a[1] * ys + a[2] >= 0
-        if not np.any(up):
-            return
-        yy, xx = np.nonzero(up)
-        rays = np.stack([xx, yy, np.ones_like(xx)], axis=-1).astype(np.float64) @ (rot.T @ kinv).T
-        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
-        image[yy, xx] = self.environment.radiance(rays, time_s)
+        to_target = (rot.T @ kinv).T
+        xs = np.arange(w)
+        # In bands of rows: the rays of a whole 1080p sky were ~50 MB of float64 scratch at once.
+        for y0 in range(0, h, _SKY_BAND_ROWS):
+            ys = np.arange(y0, min(h, y0 + _SKY_BAND_ROWS))[:, None]
+            up = a[0] * xs + a[1] * ys + a[2] >= 0
+            if not np.any(up):
+                continue
+            yy, xx = np.nonzero(up)
+            yy += y0
+            rays = np.stack([xx, yy, np.ones_like(xx)], axis=-1).astype(np.float64) @ to_target
+            rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+            image[yy, xx] = self.environment.radiance(rays, time_s)
 
     def _draw_paper(self, image, rot, tvec, kmat) -> None:
         h, w = image.shape[:2]
@@ -356,18 +433,38 @@ class SyntheticScene:
         centre_cam = rot @ self.sphere_centre_m + tvec
         kinv = np.linalg.inv(intrinsics.camera_matrix)
 
-        def shade(px: np.ndarray, py: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        footprints = isinstance(self.environment, CubemapEnvironment) and self.pixel_area
+        pixel_sr = 1.0 / (float(intrinsics.camera_matrix[0, 0]) * float(intrinsics.camera_matrix[1, 1]))
+        r2 = self.sphere_radius_m ** 2
+
+        def shade(px: np.ndarray, py: np.ndarray, area) -> tuple[np.ndarray, np.ndarray]:
+            if px.size > _SHADE_CHUNK_RAYS:  # in chunks: a 1080p ball's rays took ~26 MB of scratch at once
+                area = np.broadcast_to(area, px.shape)
+                parts = [shade(px[i:i + _SHADE_CHUNK_RAYS], py[i:i + _SHADE_CHUNK_RAYS], area[i:i + _SHADE_CHUNK_RAYS])
+                         for i in range(0, px.size, _SHADE_CHUNK_RAYS)]
+                return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
             rays = np.stack([px, py, np.ones_like(px)], axis=-1) @ kinv.T
             rays /= np.linalg.norm(rays, axis=1, keepdims=True)
-            _, normal, valid = ray_sphere(rays, centre_cam, self.sphere_radius_m)
+            hit, normal, valid = ray_sphere(rays, centre_cam, self.sphere_radius_m)
             rgb = np.zeros((px.size, 3), np.float32)
             d, n = rays[valid], normal[valid]
             refl = d - 2.0 * np.sum(d * n, axis=1, keepdims=True) * n
-            rgb[valid] = self.environment.radiance(refl @ rot, time_s)  # R^T r for row vectors
+            if footprints:
+                # A mirror sphere maps image area to reflected solid angle at 4 t^2 / r^2 per unit of
+                # the camera's solid angle (t: distance to the hit; cos^3 of the off-axis angle: a
+                # pixel's solid angle), whatever the incidence.
+                t2 = np.sum(hit[valid] ** 2, axis=1)
+                fp = 4.0 * np.broadcast_to(area, px.shape)[valid] * pixel_sr * d[:, 2] ** 3 * t2 / r2
+                rgb[valid] = self.environment.radiance(refl @ rot, time_s, fp)
+            else:
+                rgb[valid] = self.environment.radiance(refl @ rot, time_s)  # R^T r for row vectors
             return rgb, valid
 
         # Each pixel averages the light over its area, as a sensor's does (gleam_node.synthetic.pixels).
-        values, drawn = area_sampled(shade, x0, y0, x1, y1, edge_ratio=None if self.pixel_area else np.inf)
+        # A footprint lookup is already the pixel's mean up to the mip's blur: refine only where the
+        # light jumps (a sun, a lamp), not at every texture edge of an HDRI.
+        ratio = (FOOTPRINT_EDGE_RATIO if footprints else None) if self.pixel_area else np.inf
+        values, drawn = area_sampled(shade, x0, y0, x1, y1, edge_ratio=ratio)
         region = image[y0:y1, x0:x1]
         region[drawn] = values[drawn] * self.reflectance
 
@@ -411,6 +508,7 @@ def ray_sphere(rays: np.ndarray, centre: np.ndarray, radius: float):
 # --- sensor and the camera source -----------------------------------------------------------------
 
 _SRGB_LEVELS = 4096
+_SRGB_CHUNK = 1 << 18
 
 
 def _linear_to_srgb8_lut() -> np.ndarray:
@@ -423,12 +521,17 @@ _TO_SRGB8 = _linear_to_srgb8_lut()
 
 def linear_to_srgb8(image: np.ndarray) -> np.ndarray:
     """8-bit sRGB (same shape) uint8 of linear values; clips to [0, 1] (12-bit quantisation first)."""
-    # In place in float32 and np.take: the same values at a seventh of the cost (8-bit cameras are
-    # the demo's default, and a bracketing node encodes a frame per update).
-    idx = np.multiply(image, np.float32(_SRGB_LEVELS - 1), dtype=np.float32)
-    idx += np.float32(0.5)
-    np.clip(idx, 0, _SRGB_LEVELS - 1, out=idx)
-    return np.take(_TO_SRGB8, idx.astype(np.uint16))
+    # In float32 and np.take: the same values at a seventh of the cost (8-bit cameras are the demo's
+    # default, and a bracketing node encodes a frame per update); in chunks, as np.take turns its
+    # indices into int64 (a whole 1080p frame's were 50 MB).
+    flat = np.ascontiguousarray(image).reshape(-1)
+    out = np.empty(flat.shape, np.uint8)
+    for start in range(0, flat.size, _SRGB_CHUNK):
+        idx = np.multiply(flat[start : start + _SRGB_CHUNK], np.float32(_SRGB_LEVELS - 1), dtype=np.float32)
+        idx += np.float32(0.5)
+        np.clip(idx, 0, _SRGB_LEVELS - 1, out=idx)
+        out[start : start + _SRGB_CHUNK] = np.take(_TO_SRGB8, idx.astype(np.uint16))
+    return out.reshape(np.shape(image))
 
 
 @dataclass(frozen=True)
@@ -451,6 +554,10 @@ class SyntheticConfig:
     # number): devices that disagree, as real ones do.
     gain: tuple[float, float, float] = (1.0, 1.0, 1.0)
     noise: float = 0.0  # standard deviation of additive sensor noise, linear units
+    # The exposures set_exposure can reach (a camera's shortest and longest, on the exposure scale;
+    # a webcam at f/2, 100 us .. 200 ms, is about 0.026 .. 51): asked for more, it clamps.
+    min_exposure: float = 2.0 ** -20
+    max_exposure: float = 2.0 ** 6
     ldr: bool = False  # True: 8-bit sRGB output like a webcam (the sun clips); False: linear float HDR
     pixel_area: bool = True  # object pixels average over their area (as a sensor's); False: centre rays only
     marker: bool = True  # False: the paper shows no marker (a camera that cannot see its target's marker)
@@ -520,6 +627,9 @@ class SyntheticConfig:
             log.warning("synthetic elevation %.0f deg: above ~55 deg the ball hides the marker", cfg.elevation_deg)
         if cfg.fps < 0 or cfg.exposure <= 0 or cfg.noise < 0 or cfg.jitter_deg < 0:
             raise ValueError("synthetic fps, noise, jitter_deg must be >= 0 and exposure > 0")
+        if not 0 < cfg.min_exposure <= cfg.max_exposure:
+            raise ValueError(f"synthetic min_exposure={cfg.min_exposure:g} and max_exposure={cfg.max_exposure:g}: "
+                             "need 0 < min_exposure <= max_exposure")
         return cfg
 
 
@@ -602,18 +712,22 @@ class SyntheticCamera(CameraSource):
         radiance = self.scene.render((rvec, tvec), self.intrinsics, time_s)
         exposure = self.exposure_for(index)
         scale = np.asarray(cfg.gain, dtype=np.float32) * np.float32(exposure)
-        image = radiance * scale if np.any(scale != 1.0) else radiance
+        image = radiance  # this frame's own array (render made it): scaled in place, not copied
+        if np.any(scale != 1.0):
+            image *= scale
         if self._noise_bank is not None:
             n = image.size
             start = int(self._noise_rng.integers(0, self._noise_bank.size - n))
-            image = image + self._noise_bank[start : start + n].reshape(image.shape)
+            image += self._noise_bank[start : start + n].reshape(image.shape)
         truth = {"rvec": rvec, "tvec": tvec, "time_s": float(time_s), "exposure": float(exposure),
                  "camera_position_m": -cv2.Rodrigues(rvec)[0].T @ tvec}
         capture = self.epoch_s + time_s if capture_time_s is None else capture_time_s
         if cfg.ldr:
-            return frame_from_rgb8(linear_to_srgb8(image), capture_time_s=capture, index=index, truth=truth,
-                                   exposure=exposure)
-        return Frame(image=np.maximum(image, 0.0).astype(np.float32, copy=False), capture_time_s=capture, index=index,
+            rgb8 = linear_to_srgb8(image)
+            del image, radiance  # before the linear frame is made from the 8-bit one (25 MB at 1080p)
+            return frame_from_rgb8(rgb8, capture_time_s=capture, index=index, truth=truth, exposure=exposure)
+        image = image.astype(np.float32, copy=False)
+        return Frame(image=np.maximum(image, 0.0, out=image), capture_time_s=capture, index=index,
                      is_hdr=True, saturated=None, truth=truth, exposure=exposure)
 
     def exposure_for(self, index: int) -> float:
@@ -623,11 +737,18 @@ class SyntheticCamera(CameraSource):
         cycle = self.config.exposures
         return float(cycle[index % len(cycle)]) if cycle else float(self.config.exposure)
 
+    @property
+    def exposure_range(self) -> tuple[float, float]:
+        """(shortest, longest) exposure ``set_exposure`` reaches, on the frames' exposure scale."""
+        return float(self.config.min_exposure), float(self.config.max_exposure)
+
     def set_exposure(self, exposure: float) -> float:
-        """Manual exposure for the next frames (as a webcam's driver setting); returns what was set."""
+        """Manual exposure for the next frames (as a webcam's driver setting), clamped to
+        ``exposure_range`` as a driver clamps it; returns what was set."""
         if not (math.isfinite(exposure) and exposure > 0):
             raise CameraError(f"synthetic camera: exposure {exposure!r} must be a number > 0")
-        self._manual_exposure = float(exposure)
+        lo, hi = self.exposure_range
+        self._manual_exposure = min(max(float(exposure), lo), hi)
         return self._manual_exposure
 
     def read(self) -> Frame:
@@ -657,11 +778,14 @@ def open_synthetic(spec: str, *, size=None, fps=None, target_path=None) -> Camer
         cfg = SyntheticConfig.from_options(options)
     except ValueError as exc:
         raise CameraError(f"--camera {spec}: {exc}") from None
-    if cfg.target is None and target_path is not None:
+    from_target_flag = cfg.target is None and target_path is not None
+    if from_target_flag:
         cfg = replace(cfg, target=str(target_path))
+    from gleam_node.pose.target import TargetError
+
     try:
         return SyntheticCamera(cfg, size=size, fps=fps)
-    except Exception as exc:  # an env= file that the loader rejects
-        if isinstance(exc, CameraError):
-            raise
+    except Exception as exc:  # an env= or target= file that its loader rejects
+        if isinstance(exc, CameraError) or (from_target_flag and isinstance(exc, TargetError)):
+            raise  # --target's file: its error names the file, and --camera is not to blame
         raise CameraError(f"--camera {spec}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None

@@ -106,7 +106,10 @@ def test_demo_cameras_are_8bit_bracketed_with_their_own_exposure_and_gain():
     assert len({c.gain for c in cams}) == 3 and len({c.argv for c in cams}) == 3
     for c in cams:  # every node's flags are valid gleam-node run flags
         cfg = build_config(_run_parser().parse_args(["--camera", "synthetic:" + ",".join(c.options), *c.argv]))
-        assert cfg.bracket == 3 and cfg.bracket_stops == 4.0 and cfg.exposure > 0
+        assert cfg.bracket_auto and cfg.bracket_stops == 4.0 and cfg.exposure > 0
+    fixed = node_camera(0, "", bracket=3)  # the fixed bracket of before
+    cfg = build_config(_run_parser().parse_args(["--camera", "synthetic:" + ",".join(fixed.options), *fixed.argv]))
+    assert cfg.bracket == 3 and not cfg.bracket_auto and cfg.bracket_stops == 4.0
     hdr = node_camera(1, "ldr=0")
     assert "--bracket" not in hdr.argv  # HDR cameras need no bracket
     same = node_camera(2, "", vary_exposure=False, vary_gain=False)
@@ -213,7 +216,7 @@ def test_demo_refuses_an_exposure_cycle_it_would_override(tmp_path, capsys):
     assert "--bracket" not in node_camera(0, "exposures=1,0.25", bracket=1).argv  # the user's cycle, unbracketed
     # A user's exposure= keeps the demo's bracket, around that exposure.
     argv = node_camera(1, "exposure=0.125").argv
-    assert argv[argv.index("--bracket") + 1] == "3" and argv[argv.index("--exposure") + 1] == "0.125"
+    assert argv[argv.index("--bracket") + 1] == "auto" and argv[argv.index("--exposure") + 1] == "0.125"
 
 
 def test_open_camera_refuses_an_exposure_over_a_synthetic_cycle():
@@ -222,3 +225,51 @@ def test_open_camera_refuses_an_exposure_over_a_synthetic_cycle():
 
     with pytest.raises(CameraError, match="exposures= cycle"):
         open_camera("synthetic:exposures=1,0.25,width=64,height=48", exposure=0.5)
+
+
+@pytest.mark.realdata
+@pytest.mark.parametrize("subsampling", [2, 0], ids=["4:2:0", "4:4:4"])
+def test_merge_is_no_worse_than_opencv_debevec_on_jpeg_brackets_of_a_sun(shared_data, subsampling):
+    """The same JPEG bracket (Royal Esplanade's sun on a mirror ball, 4 shots 4 stops apart, quality 92)
+    merged by gleam and by cv2.createMergeDebevec with the same (sRGB) response: gleam's map has no
+    larger SH9 irradiance error (bench/bench_photos.py prints the numbers)."""
+    import io
+
+    import cv2
+    from PIL import Image
+
+    from gleam_node.capture.colour import linear_to_srgb, srgb_to_linear
+    from gleam_node.capture.frame import Frame
+    from gleam_node.mapping.compose import compose_cubemap
+    from gleam_node.mapping.envmaps import load_environment
+    from gleam_node.outputs import metrics
+    from gleam_node.photo.mirror_ball import render_mirror_ball
+
+    shot = render_mirror_ball(load_environment(shared_data / "equirect" / "royal_esplanade_1k.hdr", 64), size_px=320,
+                              ball_radius_px=130.0, reflectance=0.9)
+    linear = shot.frame.image
+    base = 0.5 / float(np.median(linear[linear > 0]))
+    exposures = [base * 2.0 ** (-4 * k) for k in range(4)]
+    shots = []
+    for e in exposures:
+        buf = io.BytesIO()
+        Image.fromarray(np.round(linear_to_srgb(np.clip(linear * e, 0, 1)) * 255).astype(np.uint8)).save(
+            buf, format="JPEG", quality=92, subsampling=subsampling)
+        with Image.open(io.BytesIO(buf.getvalue())) as img:
+            shots.append(np.array(img.convert("RGB")))
+    ours = merge_bracket([frame_from_rgb8(s, capture_time_s=0.0, index=k, exposure=e)
+                                  for k, (s, e) in enumerate(zip(shots, exposures))]).image
+    response = srgb_to_linear(np.arange(256) / 255.0).astype(np.float32)
+    response[0] = response[1] / 2  # OpenCV takes its log
+    theirs = cv2.createMergeDebevec().process([cv2.cvtColor(s, cv2.COLOR_RGB2BGR) for s in shots],
+                                              np.asarray(exposures, np.float32), np.repeat(response[:, None, None], 3, 2))
+    truth = shot.truth_faces(32)
+
+    def sh9_error(rgb):
+        frame = Frame(np.ascontiguousarray(rgb, dtype=np.float32), 0.0, 0, True, exposure=1.0)
+        s = sample_frame(frame, shot.pose, shot.target, shot.intrinsics, backend="numpy")
+        res = compose_cubemap(s.directions, s.radiance, face_size=32, radius_texels=1, backend="numpy", mode="mean",
+                              solid_angle_sr=s.solid_angle_sr)
+        return metrics.sh9_irradiance_relative_error(res.faces, truth)
+
+    assert sh9_error(ours) <= sh9_error(cv2.cvtColor(theirs, cv2.COLOR_BGR2RGB))

@@ -247,7 +247,7 @@ def test_protocol_md_size_formula(count, node_id, target_id, runs, peers):
     bin_header = lambda k: 2 if k < 2**8 else 3 if k < 2**16 else 5  # noqa: E731
     str_header = lambda k: 1 if k < 32 else 2  # noqa: E731
     zmtp = lambda k: 2 if k <= 255 else 9  # noqa: E731
-    body = 8 * count + bin_header(8 * count) + 274 + str_header(n) + n + str_header(t) + t
+    body = 8 * count + bin_header(8 * count) + 299 + str_header(n) + n + str_header(t) + t
     body += 12 * runs + bin_header(12 * runs) + (1 if len(peers) < 16 else 3) + sum(str_header(len(p)) + len(p) for p in peers)
     body += 24 * len(peers) + bin_header(24 * len(peers))
     assert list_wire_bytes(count, node_id=node_id, target_id=target_id, solid_angle_runs=runs,

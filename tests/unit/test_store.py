@@ -166,3 +166,20 @@ def test_solid_angles_and_weights_travel_with_their_lists_and_views_are_found_by
     assert st.lists_seen_from("a", [1, 0, 1], [0, 0, 0], 1.0) == set()
     with pytest.raises(SampleStoreError):
         st.add("c", 1, 10.0, [0, 0, 1], d, np.ones((4, 3)), weight=np.ones(3))
+
+
+def test_clipped_samples_stay_marked_through_select_and_the_own_frame():
+    from gleam_node.mapping.store import with_own_frame
+
+    st_ = SampleStore()
+    d = np.tile(np.array([[0.0, 0.0, 1.0]], np.float32), (10, 1))
+    st_.add("b", 1, 0.0, np.zeros(3), d, np.ones((10, 3), np.float32), clipped_count=3)  # its last 3
+    st_.add("a", 1, 0.0, np.zeros(3), d[:4], np.ones((4, 3), np.float32))
+    sel = st_.select(0.0, 100, 1000)
+    assert sel.per_node_samples == {"a": 4, "b": 10}
+    np.testing.assert_array_equal(sel.clipped, [False] * 4 + [False] * 7 + [True] * 3)
+    cut = st_.select(0.0, 12, 1000)  # b's list cut to 8 (a prefix): one of its clipped tail is in
+    np.testing.assert_array_equal(cut.clipped, [False] * 4 + [False] * 7 + [True])
+    assert SampleStore().select(0.0, 5, 1000).clipped is None and st_.select(0.0, 4, 1000).clipped is None
+    own = with_own_frame(sel, "a", d[:2], np.ones((2, 3), np.float32), 0.0, clipped=np.array([True, False]))
+    np.testing.assert_array_equal(own.clipped, [True, False] + [False] * 4 + [False] * 7 + [True] * 3)
