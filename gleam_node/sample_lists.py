@@ -223,21 +223,28 @@ def list_wire_bytes_bound(count: int, *, node_id: str, target_id: str, peers=(),
                            gain_peers=tuple(p for p in peers if p != node_id), encoding=encoding, block_bytes=block)
 
 
+_FIT_PASSES = 3
+
+
 def fit_list(build, idx: np.ndarray, budget_bytes: float, estimate: BlockSizeEstimate | None = None, *,
              keep_last: int = 0):
-    """``build(idx)`` -> SampleList, cut (the end of ``idx`` before its last ``keep_last``, which
-    stay: a clipped tail, dropped once) when its wire size is over ``budget_bytes``: a dense block's
-    size is known only once encoded. Feeds ``estimate``."""
+    """``build(idx)`` -> SampleList, cut while its wire size is over ``budget_bytes`` (at most 3
+    times: a dense block's size is known only once encoded): the end of ``idx`` before its last
+    ``keep_last`` is dropped, those stay (a clipped tail). Feeds ``estimate``."""
     from protocol import SAMPLE_ENCODING, encode_message, frames_wire_bytes
 
     msg = build(idx)
-    if msg.encoding != SAMPLE_ENCODING and math.isfinite(budget_bytes) and len(idx) > 1:
+    for _ in range(_FIT_PASSES):  # fewer samples cost a little more each: a second cut is rare
+        if msg.encoding == SAMPLE_ENCODING or not math.isfinite(budget_bytes) or len(idx) <= 1:
+            break
         size = frames_wire_bytes(encode_message(msg))
-        if size > budget_bytes:
-            over = size - budget_bytes
-            keep = max(1, len(idx) - math.ceil(over / max(len(msg.block) / len(idx), 1e-9) * 1.02))
-            head = max(keep - keep_last, 1 if keep_last < len(idx) else 0)
-            msg = build(np.concatenate([idx[:head], idx[len(idx) - keep_last:]]) if keep_last else idx[:keep])
+        if size <= budget_bytes:
+            break
+        over = size - budget_bytes
+        keep = max(1, len(idx) - math.ceil(over / max(len(msg.block) / len(idx), 1e-9) * 1.02))
+        head = max(keep - keep_last, 1 if keep_last < len(idx) else 0)
+        idx = np.concatenate([idx[:head], idx[len(idx) - keep_last:]]) if keep_last else idx[:keep]
+        msg = build(idx)
     if estimate is not None and msg.encoding != SAMPLE_ENCODING:
         estimate.observe(msg.count, len(msg.block))
     return msg

@@ -245,3 +245,26 @@ def test_cells_match_the_healpix_pixels_of_the_samples():
     wl = fwd.window_list(_list("a", 1, d, encoding=SAMPLE_ENCODING), (), 0, T0)
     dec = decode_block(_list("a", 1, d, encoding=SAMPLE_ENCODING).block, 500, SAMPLE_ENCODING)[0]
     np.testing.assert_array_equal(wl.cells, directions_to_pixels(dec, fwd.CELL_ORDER))
+
+
+def test_a_forwarded_part_recounts_the_clipped_tail():
+    # The last 50 samples (the second run) are clipped: a part keeps as clipped exactly those it carries.
+    d = _hemisphere(200, (0, 1, 0), 4)
+    rad = np.exp(np.random.default_rng(4).normal(size=(200, 3)))
+    block, _ = encode_block(d, rad, encoding=DENSE_ENCODING, segments=[150, 50])
+    msg = SampleList(node_id="a", target_id=TARGET, sequence=3, capture_time_ms=int(T0 * 1000), max_age_ms=1000,
+                     viewpoint=(0.3, 0.0, 0.2), view_direction=(-1.0, 0.0, 0.0), encoding=DENSE_ENCODING,
+                     count=200, block=block, solid_angle_runs=encode_solid_angle_runs([150, 50], [1e-4, 2e-4],
+                                                                                     [1.0, 1.0]),
+                     clipped_count=50)
+    frames = encode_message(msg)
+    wl = fwd.window_list(decode_message(frames), frames, 0, T0)
+    _, all_rad = decode_block(msg.block, msg.count, msg.encoding)
+    for idx, clipped in ((np.array([0, 5, 149, 150, 160, 199]), 3), (np.arange(0, 150, 2), 0)):
+        for out_encoding in (DENSE_ENCODING, SAMPLE_ENCODING):
+            sub = decode_message(fwd.forwarded_frames(wl, idx, out_encoding))
+            assert sub.clipped_count == clipped
+            got_d, got_rad = decode_block(sub.block, sub.count, sub.encoding)
+            # the clipped ones are still the list's last: the brightest stays the tail's brightest
+            if clipped:
+                np.testing.assert_allclose(got_rad[-clipped:], all_rad[idx[-clipped:]], rtol=0.02)

@@ -166,3 +166,26 @@ def test_a_weight_is_that_many_copies_and_views_combine_by_evidence():
     # The own view counts 4x (a peer's sample also carries its gain's and pose's errors, and is older).
     own = compose_views(dd, rr, views, face_size=16, solid_angle_sr=np.full(11, 1e-4, np.float32), own_view=0)
     np.testing.assert_allclose(own.faces[4, 7:9, 7:9].max(), (40 * 1.0 + 12.0) / 41, rtol=1e-4)
+
+
+def test_a_list_cut_to_its_budget_keeps_its_clipped_tail():
+    from gleam_node.sample_lists import BlockSizeEstimate, fit_list
+    from protocol import DENSE_ENCODING, encode_message, frames_wire_bytes
+
+    cam, dense = _frame()
+    lst = select_list(dense, max_samples=800, order="spread", skip_pixels=2, seed=3)
+    tail = 40
+    seen = []
+
+    def build(keep):
+        seen.append(keep)
+        msg = list_message(lst, keep, node_id="n", target_id="t", sequence=1, max_age_ms=500, keep_last=tail,
+                           encoding=DENSE_ENCODING)
+        return msg
+
+    idx = np.arange(lst.count)
+    whole = frames_wire_bytes(encode_message(build(idx)))
+    seen.clear()
+    msg = fit_list(build, idx, whole * 0.6, BlockSizeEstimate(), keep_last=tail)
+    assert frames_wire_bytes(encode_message(msg)) <= whole * 0.6 and msg.count < lst.count
+    assert set(seen[-1][-tail:]) == set(idx[-tail:])  # the cut came out of the head
