@@ -588,3 +588,272 @@ def _push_pull_kernel(values, known, off, down, up_idx, up_w, adj1, out):
     for i in range(off[1]):
         for c in range(3):
             out[i, c] = vals[i, c]
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _idw_add(texel, d, v0, v1, v2, w2, vals, ok, spread, n_spread):
+    # One source's share in an empty texel (the rule of _idw_kernel: 1/d, or an exact hit's plain
+    # value, which discards the weighted sums); the texel's sums start at 0 on its first share and
+    # it is listed in ``spread``. Returns the length of that list.
+    if ok[texel]:
+        return n_spread
+    if w2[texel] == 0.0:
+        vals[texel, 0] = vals[texel, 1] = vals[texel, 2] = 0.0
+        spread[n_spread] = texel
+        n_spread += 1
+    if d < EXACT_HIT_TEXELS:
+        if w2[texel] >= 0.0:
+            w2[texel] = 0.0
+            vals[texel, 0] = 0.0
+            vals[texel, 1] = 0.0
+            vals[texel, 2] = 0.0
+        w2[texel] -= 1.0
+        vals[texel, 0] += v0
+        vals[texel, 1] += v1
+        vals[texel, 2] += v2
+    elif w2[texel] >= 0.0:
+        w = 1.0 / d
+        w2[texel] += w
+        vals[texel, 0] += w * v0
+        vals[texel, 1] += w * v1
+        vals[texel, 2] += w * v2
+    return n_spread
+
+
+@nb.njit(
+    nb.boolean(
+        nb.float64[:, ::1], nb.float64[:, :, ::1], nb.types.Array(nb.float64, 1, "C", readonly=True), nb.int64,
+        nb.int64, _RO_I64_2D, _RO_I32_3D, nb.int64, _RO_I64_1D, _RO_I64_1D, _RO_I64_2D, _RO_F64_2D, _RO_I32_2D,
+        nb.float32[:, ::1], nb.boolean[::1],
+    ),
+    cache=True,
+    nogil=True,
+)
+def _finish_mean_kernel(wsum2, acc2, texel_sr, face_size, radius, offsets, ext, margin, off, down, up_idx, up_w,
+                        adj1, out, mask):
+    # compose.finish_texel_sums in one pass over the texels, the operations of _blend_kernel, of
+    # _idw_kernel from the reached texels' centroids (float32 values) with _spread_into_empty_kernel,
+    # and of _push_pull_kernel, in their order, so the map is theirs bit for bit; but the sums are
+    # read only where they hold something and zeroed as they are read (the caller may keep them as
+    # a zeroed workspace), the IDW adds only into texels no sample reached (the only ones it
+    # fills), deduplicating a source's projected texels in a short list instead of a stamp per
+    # texel, and its sums go straight into the pyramid's first level. out (n, 3) float32 and mask
+    # (n,) are written for every texel. Returns False when no texel has a value (out is zero). A
+    # texel of the first level that neither a sample nor the IDW reached is not read before the
+    # pull writes it, so it is not cleared first.
+    n = wsum2.shape[1]
+    levels = off.shape[0] - 2
+    total = off[levels + 1]
+    vals = np.empty((total, 3))
+    ok = np.zeros(total, dtype=np.bool_)
+    m = np.empty(5)
+    n_src = 0
+    src = np.empty(n, np.int64)
+    for t in range(n):  # blend (_blend_kernel), zeroing what it read
+        has_k = wsum2[0, t] > 0
+        has_p = wsum2[1, t] > 0
+        if not (has_k or has_p):
+            continue
+        c = min(wsum2[0, t] / texel_sr[t], 1.0) if has_p else 1.0
+        if not has_k:
+            c = 0.0
+        tot = 0.0
+        for j in range(5):
+            m[j] = 0.0
+        if has_k:
+            for j in range(5):
+                m[j] += c * acc2[0, t, j] / wsum2[0, t]
+            tot += c
+        if has_p:
+            for j in range(5):
+                m[j] += (1.0 - c) * acc2[1, t, j] / wsum2[1, t]
+            tot += 1.0 - c
+        for k in range(2):
+            wsum2[k, t] = 0.0
+            for j in range(5):
+                acc2[k, t, j] = 0.0
+        for j in range(3):
+            vals[t, j] = m[j]
+        if tot > 0:
+            ok[t] = True
+            # the centroid and float32 value of a source of the IDW, kept in the rows just read
+            acc2[0, t, 0] = m[3]
+            acc2[0, t, 1] = m[4]
+            src[n_src] = t
+            n_src += 1
+    n_spread = 0
+    if radius > 0 and n_src:
+        w2 = np.zeros(n)
+        spread = np.empty(n, np.int64)  # the texels the IDW adds to, in the order it first does
+        k_off = offsets.shape[0]
+        last = face_size - 1
+        seen = np.empty(k_off, np.int64)
+        r2 = face_size * face_size
+        for e in range(n_src):  # _idw_kernel, sources in texel order, into empty texels only
+            t = src[e]
+            f = t // r2
+            r = acc2[0, t, 0]
+            cc = acc2[0, t, 1]
+            v0 = np.float32(vals[t, 0])
+            v1 = np.float32(vals[t, 1])
+            v2 = np.float32(vals[t, 2])
+            acc2[0, t, 0] = 0.0
+            acc2[0, t, 1] = 0.0
+            ri = min(max(int(np.floor(r + 0.5)), 0), last)
+            ci = min(max(int(np.floor(cc + 0.5)), 0), last)
+            if ri >= radius and ri + radius <= last and ci >= radius and ci + radius <= last:
+                # Inside its face: the diamond row by row. A texel gets one share of a source, so
+                # only the order of the sources matters to its sums, not the order within one.
+                for di in range(-radius, radius + 1):
+                    vr = ri + di
+                    span = radius - abs(di)
+                    base = (f * face_size + vr) * face_size
+                    dr = abs(r - vr)
+                    for vc in range(ci - span, ci + span + 1):
+                        n_spread = _idw_add(base + vc, dr + abs(cc - vc), v0, v1, v2, w2, vals, ok, spread,
+                                            n_spread)
+                continue
+            n_seen = 0
+            for q in range(k_off):
+                vr = ri + offsets[q, 0]
+                vc = ci + offsets[q, 1]
+                if 0 <= vr <= last and 0 <= vc <= last:
+                    texel = (f * face_size + vr) * face_size + vc
+                else:
+                    # Only projected texels can coincide; the nearer (earlier in ring order) counts.
+                    texel = ext[f, vr + margin, vc + margin]
+                    dup = False
+                    for s in range(n_seen):
+                        if seen[s] == texel:
+                            dup = True
+                            break
+                    if dup:
+                        continue
+                    seen[n_seen] = texel
+                    n_seen += 1
+                n_spread = _idw_add(texel, abs(r - vr) + abs(cc - vc), v0, v1, v2, w2, vals, ok, spread, n_spread)
+        for e in range(n_spread):  # _spread_into_empty_kernel
+            t = spread[e]
+            inv = 1.0 / abs(w2[t])
+            for c in range(3):
+                vals[t, c] = vals[t, c] * inv
+            ok[t] = True
+    else:
+        for e in range(n_src):
+            t = src[e]
+            acc2[0, t, 0] = 0.0
+            acc2[0, t, 1] = 0.0
+    n_ok = n_src + n_spread
+    if n_ok == 0 or n_ok == n:  # nothing to fill from, or nothing to fill
+        for t in range(n):
+            mask[t] = ok[t]
+            for c in range(3):
+                out[t, c] = vals[t, c] if n_ok else 0.0
+        return n_ok > 0
+    # _push_pull_kernel on the first level as it is
+    for lev in range(levels):
+        c0 = off[lev + 1]
+        c1 = off[lev + 2]
+        for j in range(c0, c1):
+            vals[j, 0] = vals[j, 1] = vals[j, 2] = 0.0
+        cnt = np.zeros(c1 - c0)
+        for i in range(off[lev], off[lev + 1]):
+            if ok[i]:
+                j = c0 + down[i]
+                cnt[j - c0] += 1.0
+                for c in range(3):
+                    vals[j, c] += vals[i, c]
+        for j in range(cnt.shape[0]):
+            if cnt[j] > 0:
+                for c in range(3):
+                    vals[c0 + j, c] = vals[c0 + j, c] / cnt[j]
+                ok[c0 + j] = True
+    t0 = off[levels]
+    done = False
+    while not done:  # 1 texel a face: empty faces take the mean of their known neighbours
+        done = True
+        new = ok[t0:t0 + 6].copy()
+        for f in range(6):
+            if not ok[t0 + f]:
+                done = False
+                n_nb = 0
+                s3 = np.zeros(3)
+                for b in range(4):
+                    nbr = adj1[f, b]
+                    if ok[t0 + nbr]:
+                        n_nb += 1
+                        for c in range(3):
+                            s3[c] += vals[t0 + nbr, c]
+                if n_nb:
+                    for c in range(3):
+                        vals[t0 + f, c] = s3[c] / n_nb
+                    new[f] = True
+        ok[t0:t0 + 6] = new
+    for lev in range(levels - 1, 0, -1):
+        c0 = off[lev + 1]
+        for i in range(off[lev], off[lev + 1]):
+            if not ok[i]:
+                j0, j1, j2, j3 = c0 + up_idx[i, 0], c0 + up_idx[i, 1], c0 + up_idx[i, 2], c0 + up_idx[i, 3]
+                w0, w1, w2_, w3 = up_w[i, 0], up_w[i, 1], up_w[i, 2], up_w[i, 3]
+                for c in range(3):
+                    vals[i, c] = (((0.0 + w0 * vals[j0, c]) + w1 * vals[j1, c]) + w2_ * vals[j2, c]) + w3 * vals[j3, c]
+    # The first level's pull straight into the output, with the mask. Inside a face the four coarse
+    # texels and weights of a texel are those compose._pyramid tabulates, computed here with the
+    # same operations (the tables are read only at the faces' borders).
+    c0 = off[1]
+    rc = (face_size + 1) // 2
+    scale = rc / face_size
+    for i in range(n):
+        mask[i] = ok[i]
+        if ok[i]:
+            for c in range(3):
+                out[i, c] = vals[i, c]
+            continue
+        f = i // (face_size * face_size)
+        row = (i // face_size) % face_size
+        col = i % face_size
+        u = (row + 0.5) * scale - 0.5
+        v = (col + 0.5) * scale - 0.5
+        i0 = np.floor(u)
+        j0 = np.floor(v)
+        if 0.0 <= i0 <= rc - 2 and 0.0 <= j0 <= rc - 2:
+            fu = u - i0
+            fv = v - j0
+            k00 = c0 + (f * rc + int(i0)) * rc + int(j0)
+            ja, jb, jc, jd = k00, k00 + 1, k00 + rc, k00 + rc + 1
+            w0, w1, w2_, w3 = (1 - fu) * (1 - fv), (1 - fu) * fv, fu * (1 - fv), fu * fv
+        else:
+            ja, jb, jc, jd = c0 + up_idx[i, 0], c0 + up_idx[i, 1], c0 + up_idx[i, 2], c0 + up_idx[i, 3]
+            w0, w1, w2_, w3 = up_w[i, 0], up_w[i, 1], up_w[i, 2], up_w[i, 3]
+        for c in range(3):
+            out[i, c] = (((0.0 + w0 * vals[ja, c]) + w1 * vals[jb, c]) + w2_ * vals[jc, c]) + w3 * vals[jd, c]
+    return True
+
+
+@nb.njit(
+    nb.types.void(nb.float64[:, ::1], nb.float64[:, :, ::1], nb.float64[:, ::1], nb.float64[:, :, ::1], nb.float64,
+                  nb.float64[:, ::1], nb.float64[:, :, ::1]),
+    cache=True,
+    nogil=True,
+)
+def _add_view_kernel(ws, ac, ev, ev_acc, own_factor, wsum, acc):
+    # compose.compose_views's combination of one view, texel by texel, in its operations' order:
+    # its evidence ev (times own_factor, for the node's own view), its sums ac scaled to that
+    # evidence (ac * (ev / ws) where ws > 0, else 0), added to (wsum, acc). ws, ac, ev and ev's
+    # own acc (which may be ws and ac themselves) are zeroed where they hold something.
+    for k in range(2):
+        for t in range(ws.shape[1]):
+            w = ws[k, t]
+            e = ev[k, t]
+            if w == 0.0 and e == 0.0:
+                continue
+            if own_factor != 1.0:
+                e = e * own_factor
+            scale = e / w if w > 0 else 0.0
+            for j in range(5):
+                acc[k, t, j] = acc[k, t, j] + ac[k, t, j] * scale
+                ac[k, t, j] = 0.0
+                ev_acc[k, t, j] = 0.0
+            wsum[k, t] = wsum[k, t] + e
+            ws[k, t] = 0.0
+            ev[k, t] = 0.0
