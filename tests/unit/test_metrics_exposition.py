@@ -25,7 +25,8 @@ def _samples(registry, collector) -> dict[tuple[str, tuple], float]:
 
 
 def test_host_metrics_equal_the_relay_stats_and_move():
-    relay = Relay(RelayConfig(queue_max_lists=4), host_epoch="e1", now_s=T0)
+    # forward="all": the per-receiver queue (select mode keeps a window instead, and queues nothing)
+    relay = Relay(RelayConfig(queue_max_lists=4, forward="all"), host_epoch="e1", now_s=T0)
     collector = HostCollector(lambda: {**relay.stats(T0), "endpoint": "tcp://x:1"})
     registry = metrics_registry([collector])
     for n in ("a", "b"):
