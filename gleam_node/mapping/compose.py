@@ -48,7 +48,6 @@ from __future__ import annotations
 
 import functools
 import logging
-import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -503,40 +502,13 @@ def _blend_sets(wsum, acc, texel_sr):
     return total, means
 
 
-# Texel sums at up to these face sizes come from a per-thread pool of zeroed arrays (the fused
-# finishing kernel leaves the sums it consumes zero): allocating and zeroing 9.4 MB of them for
-# every composition at 128^2 cost more than binning 4,000 samples into them.
-_POOLED_FACE_SIZE = 128
-_POOL_PER_THREAD = 4
-_pool = threading.local()
-
-
-def _take_sums(r: int) -> tuple[np.ndarray, np.ndarray]:
-    """Zeroed (wsum (2, n), acc (2, n, 5)) for face size r: from this thread's pool, or new."""
-    free = getattr(_pool, "free", None)
-    if free and free[-1][0].shape[1] == 6 * r * r:
-        return free.pop()
-    n_texels = 6 * r * r
-    return np.zeros((2, n_texels)), np.zeros((2, n_texels, 5))
-
-
-def _give_sums(wsum: np.ndarray, acc: np.ndarray) -> None:
-    """Return sums that are zero again (the fused kernel consumed them) to this thread's pool."""
-    if wsum.shape[1] > 6 * _POOLED_FACE_SIZE ** 2:
-        return
-    free = getattr(_pool, "free", None)
-    if free is None or (free and free[-1][0].shape != wsum.shape):
-        free = _pool.free = []  # one face size at a time: a node composes at one
-    if len(free) < _POOL_PER_THREAD:
-        free.append((wsum, acc))
-
-
 def _texel_sums(d, rad, solid, r, radius, backend, weight=None):
     """"mean" mode's texel sums (wsum (2, n), acc (2, n, 5)) of the samples, by the backend; with
-    ``weight`` (N,) float32, each sample's shares times it. The numba backend's come from the
-    thread's pool (``_give_sums`` gives them back once the fused kernel has zeroed them)."""
+    ``weight`` (N,) float32, each sample's shares times it."""
     if backend == "numba":
-        wsum, acc = _take_sums(r)
+        n_texels = 6 * r * r
+        wsum = np.zeros((2, n_texels))
+        acc = np.zeros((2, n_texels, 5))
         has = solid is not None
         sol = solid if has else np.zeros(0, np.float32)
         wt = np.zeros(0, np.float32) if weight is None else np.ascontiguousarray(weight, dtype=np.float32)
@@ -678,10 +650,7 @@ def _compose_blocks(d, rad, solid, r, radius, backend, blocks, *, clipped=None,
 def _compose_mean(d, rad, solid, weight, r, radius, backend, clipped=None, keep_bright_energy=False) -> ComposeResult:
     if clipped is None and not keep_bright_energy:  # (the one block of _compose_blocks, without its loop)
         wsum, acc = _texel_sums(d, rad, solid, r, radius, backend, weight)
-        res = finish_texel_sums(wsum, acc, r, radius, backend, int(d.shape[0]))
-        if backend == "numba":  # (the fused kernel left them zero)
-            _give_sums(wsum, acc)
-        return res
+        return finish_texel_sums(wsum, acc, r, radius, backend, int(d.shape[0]))
     return _compose_blocks(d, rad, solid, r, radius, backend, [(0, d.shape[0], weight, None, 1.0)], clipped=clipped,
                            keep_bright_energy=keep_bright_energy)
 
@@ -753,8 +722,7 @@ def finish_texel_sums(wsum: np.ndarray, acc: np.ndarray, r: int, radius: int, ba
                       sample_count: int, *, clipped_sums=None, excess_energy: np.ndarray | None = None,
                       point_excess: np.ndarray | None = None) -> ComposeResult:
     """The map from the texel sums of "mean" mode (wsum (2, n), acc (2, n, 5), as the texel-mean
-    kernel leaves them; consumed: the numba backend without clipped or bright sums leaves them
-    zero): blend the two sample sets, IDW into empty texels, push-pull.
+    kernel leaves them; consumed): blend the two sample sets, IDW into empty texels, push-pull.
 
     ``clipped_sums`` (wsum_c, acc_c, has_unclipped (n,) bool): the clipped samples' share of the
     sums; a texel they reached takes their blended mean where it is brighter (luminance) than the
@@ -764,15 +732,6 @@ def finish_texel_sums(wsum: np.ndarray, acc: np.ndarray, r: int, radius: int, ba
     ``point_excess`` (n, 3): radiance added to the texels that got no excess energy."""
     n_texels = 6 * r * r
     kernels = _kernels() if backend == "numba" else None
-    if kernels is not None and clipped_sums is None and excess_energy is None and point_excess is None:
-        # All of it in one pass (compose_kernels._finish_mean_kernel: the same map bit for bit, the
-        # sums zeroed as they are read).
-        out = np.empty((n_texels, 3), np.float32)
-        mask = np.empty(n_texels, bool)
-        margin = max(radius, 1)
-        kernels._finish_mean_kernel(wsum, acc, _texel_sr_flat(r), r, radius, _diamond_offsets(radius),
-                                    _extended_grid(r, margin), margin, *_pyramid_flat(r), _adjacency(1), out, mask)
-        return ComposeResult(out.reshape(6, r, r, 3), mask.reshape(6, r, r), int(sample_count))
     # From here on acc holds per-texel means (values, centroid row, col) and wsum marks reached.
     if backend == "numba":
         values = np.empty((n_texels, 3))

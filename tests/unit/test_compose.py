@@ -451,19 +451,3 @@ def test_a_peers_bright_point_does_not_add_to_a_sun_the_node_measured():
     np.testing.assert_allclose(compose_cubemap(peers, peer_rad, keep_bright_energy=True, **only).faces,
                                compose_cubemap(peers, peer_rad, **only).faces, rtol=1e-5)
 
-
-@settings(max_examples=25, deadline=None)
-@given(st.integers(0, 3000), st.sampled_from([8, 16, 33, 64]), st.integers(0, 4), st.booleans(), st.integers(0, 2**31))
-def test_the_fused_finish_is_the_kernels_in_turn_bit_for_bit(n, r, radius, known_solid, seed):
-    # finish_texel_sums' one-pass kernel (no clipped or bright sums) against its stage kernels (the
-    # path the extra sums take; zero excess energy changes nothing in it), and its sums come back zero.
-    rng = np.random.default_rng(seed)
-    d = (_corner_heavy_dirs(rng, n) if seed % 2 else _random_dirs(rng, n)).astype(np.float32)
-    rad = rng.exponential(1.0, (n, 3)).astype(np.float32)
-    solid = rng.uniform(1e-5, 1e-3, n).astype(np.float32) if known_solid else None
-    sums = [compose._texel_sums(d, rad, solid, r, radius, "numba") for _ in range(2)]
-    fused = compose.finish_texel_sums(*sums[0], r, radius, "numba", n)
-    staged = compose.finish_texel_sums(*sums[1], r, radius, "numba", n, excess_energy=np.zeros((6 * r * r, 3)))
-    np.testing.assert_array_equal(fused.faces, staged.faces)
-    np.testing.assert_array_equal(fused.idw_mask, staged.idw_mask)
-    assert not sums[0][0].any() and not sums[0][1].any()
