@@ -450,4 +450,3 @@ def test_a_peers_bright_point_does_not_add_to_a_sun_the_node_measured():
     only = dict(face_size=r, radius_texels=2, solid_angle_sr=np.full(700, np.nan, np.float32))
     np.testing.assert_allclose(compose_cubemap(peers, peer_rad, keep_bright_energy=True, **only).faces,
                                compose_cubemap(peers, peer_rad, **only).faces, rtol=1e-5)
-
