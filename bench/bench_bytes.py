@@ -19,10 +19,10 @@ new to the receiver (a ~3.7 degree cell it had no sample of, own or received, wi
 coverage, PSNR (log), SH9 error at the end, and how long the lamp switching off (``lamp_off_s``, at
 azimuth 215 deg: behind the ball for a camera near 35 deg) takes to show in each node's map (the
 lamp's disk against its surroundings down half way from before; the step is the policy's 200 ms
-update). The scene clock makes the figures independent of this machine's load; the cost of the
+update; and the share of that contrast still in the worst map 1, 2 and 5 updates after). The scene clock makes the figures independent of this machine's load; the cost of the
 relay's decisions is in ``cost`` (host CPU per list at 8 and 32 senders, select against all).
 
-    python3 bench/bench_bytes.py [--section codec,relay,cost] [--nodes 1,2,4,6,8] [--quick]
+    python3 bench/bench_bytes.py [--section codec,relay,cost] [--nodes 1,2,4,6,8] [--targets ball,figurine] [--quick]
 
 Prints markdown tables.
 """
@@ -68,7 +68,7 @@ def _environments() -> list[tuple[str, str | None]]:
 AZIMUTHS = (0.0, 90.0, 180.0, 270.0)
 
 
-def codec_table(counts=(800, 4000), face_size: int = 32) -> bool:
+def codec_table(counts=(800, 4000), face_size: int = 32, environments=()) -> bool:
     from gleam_node.mapping.compose import compose_cubemap
     from gleam_node.outputs import metrics
     from gleam_node.pose.target import synthetic_target
@@ -86,7 +86,7 @@ def codec_table(counts=(800, 4000), face_size: int = 32) -> bool:
     print("|---|---:|---|---:|---:|---:|---:|---|")
     report = GainReport(peers=("node-1", "node-2"), log_gain=np.zeros((2, 3)), sigma_log=np.full((2, 3), 0.01))
     ok = True
-    for name, env in _environments():
+    for name, env in environments:
         views = []
         for az in AZIMUTHS:
             cfg = SyntheticConfig(fps=0, azimuth_deg=az, **({} if env is None else {"env": env}))
@@ -161,13 +161,17 @@ def _lamp_contrast(faces: np.ndarray, lamp: np.ndarray) -> float:
     return float(lum[disk].mean() / max(lum[ring].mean(), 1e-9)) if disk.any() and ring.any() else float("nan")
 
 
-async def _run_relay(nodes: int, forward: str) -> dict:
+TARGETS = {"ball": ROOT / "gleam_node" / "examples" / "target-chrome-ball.toml",
+           "figurine": ROOT / "gleam_node" / "examples" / "target-figurine.toml"}
+
+
+async def _run_relay(nodes: int, forward: str, target: str = "ball") -> dict:
     from gleam_demo import demo
     from gleam_demo.inprocess import InProcessRoom
     from gleam_node.synthetic.scene import ProceduralEnvironment
 
     cfg = demo.DemoConfig(nodes=nodes, include_single=False, serve=False,
-                          camera_options=f"lamp_off_s={LAMP_OFF_S + 0.4:g}")  # (scene time; the room starts at 0.4)
+                          camera_options=f"target={TARGETS[target]},lamp_off_s={LAMP_OFF_S + 0.4:g}")  # (scene time; the room starts at 0.4)
     room = InProcessRoom(cfg, forward=forward)
     lamp = ProceduralEnvironment().lamp_direction
     try:
@@ -181,10 +185,12 @@ async def _run_relay(nodes: int, forward: str) -> dict:
         down0 = dict(room.room.down_bytes)
         rec0, new0 = dict(room.room.received), dict(room.room.new)
         seen = {node: None for node in room.nodes}
+        left = {node: [] for node in room.nodes}  # the lamp's contrast still in the map, per update after
         for k in range(steps_after):
             await room.step()
             for node, rt in room.nodes.items():
                 c = _lamp_contrast(rt.result.faces, lamp)
+                left[node].append((c - 1.0) / (before[node] - 1.0))
                 if seen[node] is None and c < 1.0 + 0.5 * (before[node] - 1.0):
                     seen[node] = (k + 1) * room.step_s
         secs = steps_after * room.step_s
@@ -192,28 +198,34 @@ async def _run_relay(nodes: int, forward: str) -> dict:
         per = {}
         for node, rt in room.nodes.items():
             received = r.received[node] - rec0[node]
-            per[node] = dict(up=(r.up_bytes[node] - up0[node]) / secs, down=(r.down_bytes[node] - down0[node]) / secs,
+            per[node] = dict(new_per_s=(r.new[node] - new0[node]) / secs, up=(r.up_bytes[node] - up0[node]) / secs, down=(r.down_bytes[node] - down0[node]) / secs,
                              up_samples=rt._samples_sent, new=(r.new[node] - new0[node]) / received if received else None,
-                             lamp_s=seen[node], lamp_before=before[node], **{k: quality[node].get(k) for k in (
+                             lamp_s=seen[node], lamp_before=before[node], lamp_left=left[node], **{k: quality[node].get(k) for k in (
                                  "coverage", "psnr_log_db", "sh9_irradiance_relative_error")})
         return per
     finally:
         room.close()
 
 
-def relay_table(node_counts) -> bool:
-    print("\n### Relay modes: the demo's nodes through the host's relay, `all` against `select` (64 kB/s links, "
-          f"scene clock; traffic over the {AFTER_S:g} s after the lamp switched off, quality just before)\n")
+def _left(per: dict, k: int) -> str:
+    """The largest share of the lamp's contrast still in a map ``k + 1`` updates after it went off."""
+    return f"{100 * max(p['lamp_left'][k] for p in per.values()):.0f} %"
+
+
+def relay_table(node_counts, target: str = "ball", modes=("all", "select")) -> bool:
+    print(f"\n### Relay modes: the demo's nodes ({target}) through the host's relay, `all` against `select` (64 kB/s "
+          f"links, scene clock; traffic over the {AFTER_S:g} s after the lamp switched off, quality just before)\n")
     print("| nodes | forward | uplink B/s (mean) | uplink vs 1 node | downlink B/s (max) | new share of received "
-          "| coverage | PSNR (log) dB | SH9 error | lamp off in every map (s) | nodes that see the lamp |")
-    print("|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---|")
+          "(new samples/s) | coverage | PSNR (log) dB | SH9 error | lamp off in every map (s) | lamp left after 0.2 / 0.4 / "
+          "1 s (worst map) | nodes that see the lamp |")
+    print("|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---|")
     single_up = None
     ok = True
     results = {}
     for n in node_counts:
-        for forward in (("select",) if n == 1 else ("all", "select")):
+        for forward in (("select",) if n == 1 else modes):
             t0 = time.perf_counter()
-            per = asyncio.run(_run_relay(n, forward))
+            per = asyncio.run(_run_relay(n, forward, target))
             results[(n, forward)] = per
             up = statistics.mean(p["up"] for p in per.values())
             if n == 1:
@@ -225,11 +237,12 @@ def relay_table(node_counts) -> bool:
             own = sum(1 for p in per.values() if p["lamp_before"] > 1.5)
             share = up / single_up if single_up else float("nan")
             print(f"| {n} | {forward} | {up:.0f} | {100 * share:.0f} % | {down:.0f} | "
-                  f"{'-' if not new else f'{100 * statistics.mean(new):.0f} %'} | "
+                  f"{'-' if not new else f'{100 * statistics.mean(new):.0f} %'} "
+                  f"({statistics.mean(p['new_per_s'] for p in per.values()):.0f}) | "
                   f"{100 * statistics.mean(p['coverage'] or 0 for p in per.values()):.1f} % | "
                   f"{statistics.mean(p['psnr_log_db'] for p in per.values()):.2f} | "
                   f"{100 * statistics.mean(p['sh9_irradiance_relative_error'] for p in per.values()):.2f} % | "
-                  f"{reach} | {own} of {n} (lamp/ring {min(p['lamp_before'] for p in per.values()):.1f}-"
+                  f"{reach} | {_left(per, 0)} / {_left(per, 1)} / {_left(per, 4)} | {own} of {n} (lamp/ring {min(p['lamp_before'] for p in per.values()):.1f}-"
                   f"{max(p['lamp_before'] for p in per.values()):.1f}) |")
             print(f"<!-- {n} {forward}: {time.perf_counter() - t0:.0f} s; per node lamp s "
                   f"{[p['lamp_s'] for p in per.values()]} -->", file=sys.stderr)
@@ -301,17 +314,21 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--section", default="codec,relay,cost")
     parser.add_argument("--nodes", default="1,2,4,6,8")
-    parser.add_argument("--quick", action="store_true", help="nodes 1,3,6 and the synthetic room only")
+    parser.add_argument("--targets", default="ball,figurine", help="the relay section's targets")
+    parser.add_argument("--forward", default="all,select", help="the relay section's modes")
+    parser.add_argument("--quick", action="store_true", help="the synthetic room, nodes 1 and 3 (ball), 8 senders")
     args = parser.parse_args(argv)
     sections = set(args.section.split(","))
-    nodes = [1, 3, 6] if args.quick else [int(x) for x in args.nodes.split(",")]
+    nodes = [1, 3] if args.quick else [int(x) for x in args.nodes.split(",")]
+    targets = ["ball"] if args.quick else args.targets.split(",")
     ok = True
     if "codec" in sections:
-        ok &= codec_table()
+        ok &= codec_table(environments=_environments()[:1] if args.quick else _environments())
     if "relay" in sections:
-        ok &= relay_table(nodes)
+        for target in targets:
+            ok &= relay_table(nodes, target, tuple(args.forward.split(",")))
     if "cost" in sections:
-        cost_table()
+        cost_table((8,) if args.quick else (8, 32))
     print(f"\nDone-when (codec ≤ {MAX_BYTES_PER_SAMPLE:g} B/sample within {PSNR_SLACK_DB} dB / {100 * SH9_SLACK:.1f} pt; "
           f"select's uplink at 6 nodes ≥ {100 * UPLINK_SHARE_AT_6:.0f} % of one node's, downlinks within the cap): "
           f"{'met' if ok else 'NOT met'}")

@@ -23,6 +23,8 @@ Sections (NAME for --only in brackets):
 - [startup]  cold and warm start-up of the programs (bench_startup.py)
 - [skylibs]  one mirror-ball photo to cube faces, gleam vs skylibs (bench_skylibs.py; the bench extra)
 - [memory]   peak RSS of a node, a node with peers, the host with 32 nodes, one-shots (bench_memory.py)
+- [forward]  the two list encodings' bytes per sample and map quality, the host's --forward all
+             against select for 1-8 nodes, host CPU per list (bench_bytes.py)
 
 The module benchmarks run as separate processes (their own tables are copied in verbatim); a
 benchmark that is missing or fails is reported in its section and makes the exit code 1.
@@ -51,7 +53,7 @@ sys.path.insert(0, str(ROOT))
 
 BENCH = ROOT / "bench"
 SECTIONS = ("presets", "figure41", "bytes", "relay", "nodes", "collab", "sampling", "compose", "startup", "skylibs",
-            "memory")
+            "memory", "forward")
 QUICK_MINUTES = "about 5 minutes"  # measured: `time python3 bench/run_all.py --quick` (314 s)
 GLEAM_BYTES_PER_SAMPLE = 16  # Unity CubemapFace (4) + two float32 face coordinates (8) + Color32 (4)
 THESIS_BANDWIDTH_BYTES_PER_S = 64_000.0
@@ -263,6 +265,7 @@ def main(argv=None) -> int:
         "bench_skylibs.py": ["--sizes", "256", "--repeats", "3", "--cli-repeats", "1"],
         "bench_collab.py": ["--quick"],
         "bench_memory.py": ["--quick"],
+        "bench_bytes.py": ["--quick"],
     }
 
     full_args = {"bench_memory.py": ["--no-search"]}  # the 18 MP photo's ball search alone takes minutes
@@ -298,6 +301,7 @@ def main(argv=None) -> int:
         "startup": "Start-up: cold and warm",
         "skylibs": "One mirror-ball photo to 64² cube faces: gleam vs skylibs",
         "memory": "Memory: peak RSS against the imports alone",
+        "forward": "More light per byte: list encodings and relay modes",
     }
     runners = {
         "presets": script("bench_presets.py"),
@@ -311,6 +315,7 @@ def main(argv=None) -> int:
         "startup": script("bench_startup.py"),
         "skylibs": script("bench_skylibs.py"),
         "memory": script("bench_memory.py"),
+        "forward": script("bench_bytes.py"),
     }
     body: list[str] = []
     failures = []

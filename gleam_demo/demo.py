@@ -4,13 +4,19 @@ Every participant is a separate process running the real CLIs (``gleam-host``, `
 on real sockets; the nodes' cameras are synthetic (``synthetic:azimuth=...``) so that the result can
 be scored against the synthetic scene's ground truth. The demo
 
-1. starts ``gleam-host --bind tcp://127.0.0.1:* --ready-file F`` and, meanwhile, compiles (or loads) the
-   numba kernels once (``python -m gleam_node.fast_start``: after an install, N+1 nodes compiling them
-   at once on 2 cores took longer than the start-up timeout), then waits for F (the bound endpoint),
+1. starts ``gleam-host --bind tcp://127.0.0.1:* --ready-file F`` and, beside it, compiles (or loads)
+   the numba kernels once into the shared cache (``python -m gleam_node.fast_start``: after an
+   install, N+1 nodes compiling them at once on 2 cores took minutes), then waits for F (the bound
+   endpoint),
 2. starts N nodes 360/N degrees apart around the chrome sphere, joined to the host, and one
-   standalone node (no host) at node 0's azimuth,
-3. waits until every node has written its first ``stats.json``, then runs for ``--seconds`` (or until
-   Ctrl-C / SIGTERM), printing a status table every second,
+   standalone node (no host) at node 0's azimuth, all at once on the numpy kernels
+   (``--kernels numpy-first``): when the compile is done the demo writes ``logs/kernels.ready``
+   and each node loads the compiled kernels in the background and switches to them between two
+   updates (the console says so when the compile takes long),
+3. waits until every node has written its first ``stats.json`` (as long as the nodes make
+   progress: the wait ends with an error only after ``startup_timeout_s`` without any node's log or
+   output growing), then runs for ``--seconds`` (or until Ctrl-C / SIGTERM), printing a status
+   table every second,
 4. stops the nodes, then the host (SIGTERM, bounded wait, then SIGKILL; exit codes checked),
 5. writes ``report.json`` and ``comparison.png`` into the results folder.
 
@@ -90,8 +96,7 @@ class DemoConfig:
     vary_gain: bool = True
     # Compile (or load) the numba kernels once before the nodes start: after an install, N+1 nodes
     # compiling the same kernels at once on 2 cores took longer than the start-up timeout.
-    warm_kernels: bool = True
-    warm_timeout_s: float = 600.0
+    warm_kernels: bool = True  # compile the kernels beside the nodes, which start on numpy (module docstring)
 
     def __post_init__(self) -> None:
         if not 1 <= self.nodes <= MAX_NODES:
@@ -213,17 +218,26 @@ def _stop_all(children: Sequence[_Child], timeout_s: float) -> None:
 
 
 def _wait_for(predicate: Callable[[], bool], *, timeout_s: float, stop_event: threading.Event,
-              children: Sequence[_Child], what: str, poll_s: float = 0.05) -> bool:
-    """Poll ``predicate`` until true; False if stopped by the user; DemoError on timeout or a dead child."""
+              children: Sequence[_Child], what: str, poll_s: float = 0.05,
+              progress: Callable[[], object] | None = None) -> bool:
+    """Poll ``predicate`` until true; False if stopped by the user; DemoError on a dead child or
+    after ``timeout_s`` without progress (``progress()``'s value changing restarts the clock; None:
+    ``timeout_s`` from the start)."""
     deadline = time.monotonic() + timeout_s
+    seen = None if progress is None else progress()
     while not predicate():
         for child in children:
             code = child.poll()
             if code is not None:
                 raise DemoError(f"{child.name} exited with code {code} while waiting for {what}; "
                                 f"see {child.log_path}: {child.log_tail()}")
+        if progress is not None:
+            now_seen = progress()
+            if now_seen != seen:
+                seen, deadline = now_seen, time.monotonic() + timeout_s
         if time.monotonic() > deadline:
-            raise DemoError(f"timed out after {timeout_s:.0f} s waiting for {what}")
+            raise DemoError(f"timed out after {timeout_s:.0f} s waiting for {what}"
+                            + (" (no progress in that time)" if progress is not None else ""))
         if stop_event.wait(poll_s):
             return False
     return True
@@ -359,6 +373,8 @@ def _node_argv(node_id: str, camera: str, out_dir: Path, config: DemoConfig, hos
                                                "--policy", config.policy, "--bandwidth", config.bandwidth,
                                                "--out", str(out_dir), "--log-level", config.log_level,
                                                *_node_camera(index, config).argv]
+    if config.warm_kernels:  # numpy until the demo's one compile is done (_KernelWarmer)
+        argv += ["--kernels", "numpy-first", "--kernels-ready-file", str(kernels_ready_file(Path(config.out_dir) / "logs"))]
     if host is not None:
         argv += ["--host", host]
     if serve_port is not None:
@@ -444,12 +460,14 @@ def run_demo(
         dirs["logs"] / "host.log", None)
     azimuths = [360.0 * k / config.nodes for k in range(config.nodes)]
     nodes: list[_Child] = []
+    warmer = None
     started_at = time.monotonic()
     epoch_s = time.time()
     try:
         host.start(stdout_path=dirs["logs"] / "host.stdout")
         if config.warm_kernels:
-            _warm_kernels(dirs["logs"], config, stop_event, host, on_note)
+            warmer = _KernelWarmer(dirs["logs"], on_note)
+            warmer.start()
         if not _wait_for(ready_file.exists, timeout_s=config.startup_timeout_s, stop_event=stop_event,
                          children=[host], what="the host's ready file"):
             raise _Interrupted
@@ -470,8 +488,11 @@ def run_demo(
         def all_up() -> bool:
             return all((n.out_dir / "stats.json").exists() for n in nodes)
 
+        def progress() -> tuple:  # what the nodes have written so far (logs, outputs)
+            return tuple(_size_or_0(n.log_path) + _size_or_0(n.out_dir / "stats.json") for n in nodes)
+
         if not _wait_for(all_up, timeout_s=config.startup_timeout_s, stop_event=stop_event,
-                         children=[host, *nodes], what="every node's first stats.json"):
+                         children=[host, *nodes], what="every node's first stats.json", progress=progress):
             raise _Interrupted
         run_started = time.monotonic()
         if urls and on_urls is not None:
@@ -518,6 +539,8 @@ def run_demo(
         # Nodes first, so they leave the host cleanly; then the host.
         _stop_all(nodes, config.stop_timeout_s)
         _stop_all([host], config.stop_timeout_s)
+        if warmer is not None:
+            warmer.stop(config.stop_timeout_s)
 
     exit_codes = {c.name: c.exit_code for c in (host, *nodes)}
     failed = {name: code for name, code in exit_codes.items() if code != 0}
@@ -537,31 +560,62 @@ class _Interrupted(Exception):
     pass
 
 
-def _warm_kernels(logs: Path, config: DemoConfig, stop_event: threading.Event, host: _Child,
-                  on_note: Callable[[str], None] | None, note_after_s: float = 8.0) -> None:
-    """``python -m gleam_node.fast_start`` once, while the host starts (about 1 s when the kernels are
-    cached; the first run after an install compiles them)."""
-    warm = _Child("kernels", [sys.executable, "-m", "gleam_node.fast_start"], logs / "kernels.log", None)
-    warm.start()
-    started = time.monotonic()
-    noted = False
+class _KernelWarmer:
+    """``python -m gleam_node.fast_start`` beside the nodes, which start on the numpy kernels
+    (``--kernels numpy-first --kernels-ready-file``); once it has compiled (or loaded) the numba
+    kernels into the shared cache, ``kernels.ready`` tells the nodes to load and switch to them. A
+    thread waits for it and tells the user when it takes long; if it fails, the nodes stay on
+    numpy (slower updates, the same maps)."""
+
+    def __init__(self, logs: Path, on_note: Callable[[str], None] | None, note_after_s: float = 8.0) -> None:
+        self.child = _Child("kernels", [sys.executable, "-m", "gleam_node.fast_start"], logs / "kernels.log", None)
+        self.ready_file = kernels_ready_file(logs)
+        self._on_note = on_note or (lambda text: None)
+        self._note_after_s = note_after_s
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> None:
+        self.ready_file.unlink(missing_ok=True)
+        self.child.start()
+        self._thread = threading.Thread(target=self._watch, name="gleam-demo-kernels", daemon=True)
+        self._thread.start()
+
+    def _watch(self) -> None:
+        process = self.child.process
+        started = time.monotonic()
+        try:
+            code = process.wait(timeout=self._note_after_s)
+            noted = False
+        except subprocess.TimeoutExpired:
+            self._on_note("the nodes run on the numpy kernels while the numba kernels compile (the first run "
+                          "after an install: about a minute on 2 cores); they switch once it is done")
+            noted = True
+            code = process.wait()
+        if code == 0:
+            self.ready_file.write_text("compiled\n", encoding="utf-8")
+            log.info("numba kernels ready after %.1f s", time.monotonic() - started)
+            if noted:
+                self._on_note(f"numba kernels compiled in {time.monotonic() - started:.0f} s: the nodes switch to them")
+        elif code > 0:  # (negative: stopped by us at the end)
+            self._on_note(f"compiling the numba kernels failed (code {code}; see {self.child.log_path}): the nodes "
+                          "stay on the numpy kernels")
+
+    def stop(self, timeout_s: float) -> None:
+        _stop_all([self.child], timeout_s)
+        if self._thread is not None:
+            self._thread.join(timeout=1.0)
+
+
+def kernels_ready_file(logs: Path) -> Path:
+    """The file the demo writes once the numba kernels are compiled (the nodes' --kernels-ready-file)."""
+    return logs / "kernels.ready"
+
+
+def _size_or_0(path: Path) -> int:
     try:
-        while warm.poll() is None:
-            if host.poll() is not None:
-                raise DemoError(f"host exited with code {host.poll()} during start-up; see {host.log_path}: "
-                                f"{host.log_tail()}")
-            waited = time.monotonic() - started
-            if not noted and waited > note_after_s and on_note is not None:
-                noted = True
-                on_note("loading the numba kernels (the first run after an install compiles them: about a minute)")
-            if waited > config.warm_timeout_s:
-                raise DemoError(f"compiling the kernels took more than {config.warm_timeout_s:.0f} s; see {warm.log_path}")
-            if stop_event.wait(0.05):
-                raise _Interrupted
-    finally:
-        _stop_all([warm], config.stop_timeout_s)
-    if warm.exit_code != 0:
-        raise DemoError(f"compiling the kernels failed (code {warm.exit_code}); see {warm.log_path}: {warm.log_tail()}")
+        return path.stat().st_size
+    except OSError:
+        return 0
 
 
 # ----------------------------------------------------------------------------- report and picture

@@ -12,7 +12,8 @@ A receiver's turn (at most every ``SELECT_INTERVAL_S``, with what its downlink b
 the budget from the window's lists it has not had, sample by sample in this order of classes:
 
 0. *lacking*: cells it has no recent sample of, neither its own nor ours;
-1. *changed*: cells whose light changed at the sender since the receiver last got a sample there;
+1. *changed*: cells whose light changed at the sender since the receiver last got a sample there
+   (in its own view too: what it holds of ours there is from before the change);
 2. *rest*: other cells it does not see itself;
 3. *own*: cells its own camera sees.
 
@@ -195,10 +196,12 @@ def classify(wl: WindowList, sender: SenderCells, receiver: ReceiverCells, now_s
     own = receiver.own_until[cells] > now_s
     lacking = ~own & (receiver.got_until[cells] <= now_s)
     changed_at = sender.changed_at[cells]
-    changed = ~own & ~lacking & (changed_at > receiver.got_at[cells]) & (changed_at <= wl.arrived_s)
+    # A change goes before the rest in the receiver's own view too: its own samples there are as new
+    # as its camera's last frame, its store still holds what we sent before the change.
+    changed = ~lacking & (changed_at > receiver.got_at[cells]) & (changed_at <= wl.arrived_s)
     out = np.full(cells.shape, REST, np.int8)
     out[own] = OWN
-    out[changed] = CHANGED
+    out[changed] = CHANGED  # (in its own view as well)
     out[lacking] = LACKING
     return out
 

@@ -133,9 +133,13 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--stats-interval-s", type=float, default=1.0)
     p.add_argument("--write-interval-s", type=float, default=1.0, help="how often outputs are rewritten")
     p.add_argument("--no-quality", action="store_true", help="skip the ground-truth comparison (synthetic)")
-    p.add_argument("--kernels", choices=("auto", "numba", "numpy"), default="auto",
+    p.add_argument("--kernels", choices=("auto", "numba", "numpy", "numpy-first"), default="auto",
                    help="sampling and composition kernels: numba, numpy, or auto (default: numpy for --once, "
-                        "which then never imports numba; numba otherwise)")
+                        "which then never imports numba; numba otherwise); numpy-first: start on numpy and "
+                        "switch to numba once its kernels are loaded (in the background)")
+    p.add_argument("--kernels-ready-file", type=pathlib.Path, default=None, metavar="FILE",
+                   help="with --kernels numpy-first: load the numba kernels only once FILE exists (another "
+                        "process compiles them into the shared cache meanwhile)")
     p.add_argument("--list-encoding", choices=("auto", "hpx_lc_rice", "oct16_rgb9e5"), default="auto",
                    help="block encoding of our sample lists: auto (default: the densest the host takes), "
                         "hpx_lc_rice (3-4.5 bytes a sample) or oct16_rgb9e5 (8 bytes, every host takes it)")
@@ -217,6 +221,7 @@ def build_config(args: argparse.Namespace):
         curve_secret_key=args.curve_secret_key, curve_server_key=args.curve_server_key,
         status_interval_s=args.status_interval_s, stats_interval_s=args.stats_interval_s,
         write_interval_s=args.write_interval_s, quality=not args.no_quality, kernels=args.kernels,
+        kernels_ready_file=args.kernels_ready_file,
         quality_interval_s=args.quality_interval_s, exposure=args.exposure, bracket=bracket, bracket_auto=auto,
         bracket_stops=args.bracket_stops, response_path=args.response, peer_gains=not args.no_peer_gains,
         list_encoding=args.list_encoding)

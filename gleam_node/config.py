@@ -8,7 +8,7 @@ from typing import Literal
 
 from gleam_node.policy import DEFAULT_POLICY, Policy, get_policy
 
-KERNEL_BACKENDS = ("auto", "numba", "numpy")
+KERNEL_BACKENDS = ("auto", "numba", "numpy", "numpy-first")
 LIST_ENCODINGS = ("auto", "hpx_lc_rice", "oct16_rgb9e5")
 
 OutputFrame = Literal["target", "y_up"]
@@ -56,6 +56,8 @@ class NodeConfig:
     # numba | numpy | auto: numpy for --once (a single shot would spend ~0.3 s importing numba and
     # loading its kernels, more than the numpy kernels take on a photo), numba otherwise
     kernels: str = "auto"
+    # "numpy-first": numba once this file exists (another process compiled the kernels; None: at once)
+    kernels_ready_file: pathlib.Path | None = None
     quality: bool = True  # synthetic cameras: compare with ground truth in stats.json
     quality_interval_s: float = 2.0
     exposure: float | None = None  # manual camera exposure (driver units); None: auto / the file's EXIF
@@ -71,7 +73,10 @@ class NodeConfig:
 
     @property
     def kernel_backend(self) -> str:
-        """The kernels this run uses: "numba" or "numpy" (``kernels`` with "auto" resolved)."""
+        """The kernels this run starts on: "numba" or "numpy" (``kernels`` with "auto" resolved;
+        "numpy-first" starts on numpy and switches to numba once they are loaded, NodeRuntime)."""
+        if self.kernels == "numpy-first":
+            return "numpy"
         if self.kernels == "auto":
             return "numpy" if self.once else "numba"
         return self.kernels

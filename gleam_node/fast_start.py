@@ -23,8 +23,9 @@ numba's kernel cache (``cache=True``) lives in a per-user cache folder, never in
 package (gleam_node.kernel_cache, set up by ``import gleam_node``). Only the first run after an
 install compiles; ``python -m gleam_node.fast_start`` compiles the kernels of the sphere path (and
 of the library's photo -> map pass, ``mapping.photo_map``) ahead of time: the Dockerfile runs it,
-so containers start warm, and gleam-demo runs it once before it starts its nodes, so they do not
-all compile the same kernels at once.
+so containers start warm, and gleam-demo runs it once beside its nodes, which start on the numpy
+kernels (``--kernels numpy-first``) and switch once it is done, so they do not all compile the same
+kernels at once.
 """
 
 from __future__ import annotations

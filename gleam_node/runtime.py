@@ -316,6 +316,8 @@ class NodeRuntime:
         self.config = config
         self.policy: Policy = config.policy
         self._on_update = on_update
+        self._numba_loaded = threading.Event()  # --kernels numpy-first: the numba kernels are ready
+        self._numba_stop = threading.Event()  # (ends their loader's wait for the ready file)
         # More observers of every composed map (the viewer's stream); each is called on the event
         # loop right after on_update and must not block (the viewer only stores a reference).
         self.map_listeners: list[Callable[[UpdateRecord], None]] = []
@@ -461,6 +463,26 @@ class NodeRuntime:
         if self.kernels == "numba":
             log.debug("loading the numba kernels (the first run after an install compiles them)")
             compose.warm_up()
+        elif cfg.kernels == "numpy-first":
+            threading.Thread(target=self._load_numba_later, name="gleam-kernels", daemon=True).start()
+
+    def _load_numba_later(self) -> None:
+        """--kernels numpy-first: wait for the ready file (while another process compiles them), load
+        the numba kernels here, then let the next update switch to them (``_numba_loaded``)."""
+        ready = self.config.kernels_ready_file
+        while ready is not None and not ready.exists():
+            if self._numba_stop.wait(0.1):
+                return
+        from gleam_node import fast_start
+
+        t0 = time.perf_counter()
+        try:
+            fast_start.warm_kernels()
+        except Exception as exc:  # a compiler failure: numpy stays (slower, same maps)
+            log.warning("loading the numba kernels failed (%s); staying on the numpy kernels", exc)
+            return
+        log.info("numba kernels loaded in %.1f s: switching from the numpy kernels", time.perf_counter() - t0)
+        self._numba_loaded.set()
 
     def _intrinsics_for(self, frame: Any) -> Any:
         from gleam_node.capture.intrinsics import intrinsics_from_fov
@@ -534,6 +556,7 @@ class NodeRuntime:
 
     def request_stop(self, reason: str = "stop requested") -> None:
         self._stop_reason = self._stop_reason or reason
+        self._numba_stop.set()
         if self._stop is not None:
             self._stop.set()
 
@@ -922,6 +945,8 @@ class NodeRuntime:
         return sel, res, map_time_s
 
     async def _update(self) -> None:
+        if self.kernels != "numba" and self._numba_loaded.is_set():
+            self.kernels = "numba"  # (--kernels numpy-first: between updates, so one map is one backend's)
         t_start = time.perf_counter()
         if self._last_update_start is not None:
             self._times["update_interval"].add((t_start - self._last_update_start) * 1e3)
@@ -1206,6 +1231,7 @@ class NodeRuntime:
             "node_id": self.config.node_id,
             "target_id": self.target.target_id if self.target is not None else None,
             "policy": self.policy.to_dict(),
+            "kernels": self.kernels,  # the backend of the latest update (numpy-first: numpy until loaded)
             "camera": self.config.camera,
             "running": not (self._stop is not None and self._stop.is_set()),
             "stop_reason": self._stop_reason,

@@ -131,6 +131,12 @@ def test_classes_own_view_lacking_changed_and_rest():
     assert np.all(cl2[np.isin(wl2.cells, pure)] == fwd.CHANGED)
     assert not np.any(cl2[~np.isin(wl2.cells, wl2.cells[patch])] == fwd.CHANGED)
     assert not np.any(fwd.classify(wl, sender, receiver, T0 + 0.35) == fwd.CHANGED)
+    # A change in the receiver's own view is a change too (before the rest; unchanged own cells stay last).
+    north_patch = wl2.block.samples()[0] @ np.array([0, 0, 1.0]) > 0.9
+    sender.changed_at[np.unique(wl2.cells[north_patch])] = T0 + 0.3
+    cl3 = fwd.classify(wl2, sender, receiver, T0 + 0.35)
+    assert np.all(cl3[north_patch] == fwd.CHANGED)
+    assert np.all(cl3[own_cells & ~np.isin(wl2.cells, wl2.cells[north_patch])] == fwd.OWN)
 
 
 @pytest.mark.parametrize("encoding", [DENSE_ENCODING, SAMPLE_ENCODING])
