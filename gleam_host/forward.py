@@ -296,9 +296,11 @@ def forwarded_frames(wl: WindowList, idx: np.ndarray, encoding: str):
         counts = np.bincount(wl.run_of[idx], minlength=len(wl.runs[0]))
         keep = counts > 0
         runs = encode_solid_angle_runs(counts[keep], wl.runs[1][keep], wl.runs[2][keep])
-    sub = SampleList(node_id=m.node_id, target_id=m.target_id, sequence=m.sequence,
-                     capture_time_ms=m.capture_time_ms, max_age_ms=m.max_age_ms, viewpoint=m.viewpoint,
-                     view_direction=m.view_direction, encoding=encoding, count=int(idx.size), block=block,
-                     solid_angle_runs=runs, gain_peers=m.gain_peers, gain_report=m.gain_report,
-                     clipped_count=int(np.count_nonzero(idx >= m.count - m.clipped_count)) if m.clipped_count else 0)
+    # (unchecked: the received list was checked, and checking the part would parse its block again)
+    sub = SampleList.unchecked(node_id=m.node_id, target_id=m.target_id, sequence=m.sequence,
+                               capture_time_ms=m.capture_time_ms, max_age_ms=m.max_age_ms, viewpoint=m.viewpoint,
+                               view_direction=m.view_direction, encoding=encoding, count=int(idx.size), block=block,
+                               solid_angle_runs=runs, gain_peers=m.gain_peers, gain_report=m.gain_report,
+                               clipped_count=int(np.count_nonzero(idx >= m.count - m.clipped_count))
+                               if m.clipped_count else 0)
     return tuple(encode_message(sub))

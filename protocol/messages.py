@@ -255,6 +255,17 @@ class SampleList(Message):
         "clipped_count": "count",
     }  # fmt: skip
 
+    @classmethod
+    def unchecked(cls, **values) -> "SampleList":
+        """A SampleList built without its checks, for a part of a list that was checked when it
+        arrived (the host's forwarded parts: the same header, a block just packed from its samples,
+        runs recounted): checking would parse the block again, most of the host's CPU per part.
+        Every field must be given."""
+        msg = object.__new__(cls)
+        for f in fields(cls):
+            object.__setattr__(msg, f.name, values[f.name])
+        return msg
+
     def _check_message(self) -> None:
         if self.encoding not in KNOWN_ENCODINGS:
             raise ProtocolError("unknown_encoding", f"SampleList.encoding {self.encoding!r} is not known")

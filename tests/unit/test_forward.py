@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -274,3 +275,9 @@ def test_a_forwarded_part_recounts_the_clipped_tail():
             # the clipped ones are still the list's last: the brightest stays the tail's brightest
             if clipped:
                 np.testing.assert_allclose(got_rad[-clipped:], all_rad[idx[-clipped:]], rtol=0.02)
+
+
+def test_an_unchecked_part_is_the_list_the_checks_would_build():
+    msg = _list("a", 9, _hemisphere(300, (0, 0, 1), 5), report=True)
+    values = {f.name: getattr(msg, f.name) for f in dataclasses.fields(SampleList)}
+    assert SampleList.unchecked(**values) == msg == SampleList(**values)
