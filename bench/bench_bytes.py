@@ -329,7 +329,7 @@ def main(argv=None) -> int:
             ok &= relay_table(nodes, target, tuple(args.forward.split(",")))
     if "cost" in sections:
         cost_table((8,) if args.quick else (8, 32))
-    print(f"\nDone-when (codec ≤ {MAX_BYTES_PER_SAMPLE:g} B/sample within {PSNR_SLACK_DB} dB / {100 * SH9_SLACK:.1f} pt; "
+    print(f"\nDone-when, of the sections run (codec ≤ {MAX_BYTES_PER_SAMPLE:g} B/sample within {PSNR_SLACK_DB} dB / {100 * SH9_SLACK:.1f} pt; "
           f"select's uplink at 6 nodes ≥ {100 * UPLINK_SHARE_AT_6:.0f} % of one node's, downlinks within the cap): "
           f"{'met' if ok else 'NOT met'}")
     return 0
