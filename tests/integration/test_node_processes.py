@@ -134,10 +134,12 @@ def test_host_and_three_nodes_share_within_the_cap(tmp_path, procs):
         assert 0 < link["uplink_bytes_per_s"] <= 1.05 * CAP_BYTES_PER_S, link
         assert link["bytes_received"] / final["elapsed_s"] <= 1.05 * CAP_BYTES_PER_S, link
         assert link["transport"]["dropped_for_bandwidth"] == 0, link
-        # With three nodes the scheduler sized lists for the host's fan-out: (3-1)·S/U ≤ 0.9·cap.
+        # The host selects (--forward select, its default): the node sends the policy's whole lists
+        # at its own uplink (no room kept for the fan-out) and the host fills each downlink within
+        # the cap (asserted above) with what that node lacks.
         sched = snap["scheduler"]
-        assert sched["limited_by"] == "downlink" and sched["samples_per_list"] < 800
-        assert 2 * sched["list_bytes"] / 0.2 <= 0.9 * CAP_BYTES_PER_S
+        assert sched["limited_by"] == "policy" and sched["samples_per_list"] == 800, sched
+        assert sched["list_bytes"] / 0.2 <= 0.9 * CAP_BYTES_PER_S
         q = snap["quality"]
         # A node's own map uses its whole frame (~96 % of the sphere); peers close the cone behind
         # its ball, so the shared map gains up to the margin and nearly covers the sphere.

@@ -145,7 +145,9 @@ def test_relay_delivers_within_a_tbf_shaped_link_in_a_network_namespace(shaped_n
     inside = ("ip", "netns", "exec", ns)
     # Every relayed byte crosses the shaped lo twice (tx → host → rx), so the nodes' uplink and the
     # host's downlink are capped at 24 kB/s each, under half the link, as a deployment would.
-    host, endpoint = procs.host("--downlink-bandwidth", "24kB/s", prefix=inside)
+    # --forward all: whole lists, so rx can check every block byte for byte (select would send the
+    # parts of them that fit the 24 kB/s downlink)
+    host, endpoint = procs.host("--downlink-bandwidth", "24kB/s", "--forward", "all", prefix=inside)
     assert endpoint.startswith("tcp://127.0.0.1:")
     rx, rx_out = procs.peer("rx", endpoint, "--rate-lists-per-s", "0", prefix=inside)
     procs.wait_peer(rx_out, lambda r: r["joined"], 15.0, "rx to join inside the namespace", rx)
