@@ -603,6 +603,9 @@ class NodeRuntime:
         if self.link is not None:
             link_task = asyncio.create_task(self.link.run(), name="gleam-hostlink")
             link_task.add_done_callback(self._on_link_done)
+        if cfg.quality and self.scene is not None and cfg.out_dir is not None and not cfg.once:
+            warm = self._io_worker.submit(self._warm_quality)
+            warm.add_done_callback(lambda f: f.cancelled() or f.exception())  # a failure shows in the first score
         self._started_unix_s = time.time()
         self._started_mono_s = time.monotonic()
         where = f"host {self.link.endpoint}" if self.link else "standalone"
@@ -906,22 +909,24 @@ class NodeRuntime:
         if map_time_s is None:
             map_time_s = min(time.time(), max(self._map_time_s or -math.inf,
                                               newest_s if newest_s is not None else -math.inf))
-        self.store.purge(map_time_s, self.policy.max_age_ms)
+        grace = self.policy.composition == "mean"  # the thesis's tables keep its plain max age
+        self.store.purge(map_time_s, self.policy.max_age_ms, newest_grace=grace)
         budget = self.policy.max_compose_samples or self.store.max_total_samples
         own = self._own_frame
         age_s = None if own is None else map_time_s - own.capture_time_s
-        if own is not None and own.count and age_s <= self.policy.max_age_s:
+        if own is not None and own.count and age_s <= self.store.fresh_limit_s(
+                self.config.node_id, own.capture_time_s, self.policy.max_age_ms, grace):
             # The frame's own list is a subset of the frame: leave it out, and older own lists seen from
             # (nearly) the same viewpoint too: sparse copies of the same view would only add noise.
             # Own lists from elsewhere (a moving camera) stay while they are fresh (max age).
             same = self.store.lists_seen_from(self.config.node_id, own.viewpoint, self.target.obj.bounding_centre_m,
                                               SAME_VIEW_DEG)
             sel = self.store.select(map_time_s, budget, self.policy.max_age_ms,
-                                    exclude_lists={self._own_frame_key, *same})
+                                    exclude_lists={self._own_frame_key, *same}, newest_grace=grace)
             sel = with_own_frame(sel, self.config.node_id, own.directions, own.radiance, age_s, own.solid_angle_sr,
                                  clipped=own.clipped)
         else:
-            sel = self.store.select(map_time_s, budget, self.policy.max_age_ms)
+            sel = self.store.select(map_time_s, budget, self.policy.max_age_ms, newest_grace=grace)
         if sel.directions.shape[0] == 0:
             return sel, None, map_time_s
         radiance = sel.radiance
@@ -1163,6 +1168,26 @@ class NodeRuntime:
                     "exposure: their light is a lower bound (cubemap.npz clipped_mask, light.json lower_bound)",
                     c["clipped_texels"], 100 * c["clipped_solid_angle_fraction"], 100 * c["clipped_energy_fraction"])
 
+    def _reference_of_truth(self, scene_time_s: float, truth_gain) -> Any:
+        """SH9, light and bright share of the truth from the environment at full resolution (once per
+        environment state and scale: the procedural room's lamp may switch off)."""
+        from gleam_node.outputs import metrics
+
+        full = self.scene.environment_faces(scene_time_s)
+        key = (id(full), None if truth_gain is None else tuple(np.round(np.asarray(truth_gain, float), 6)))
+        if self._truth_reference is None or self._truth_reference[0] != key:
+            self._truth_reference = (key, metrics.truth_reference(full, truth_gain))
+        return self._truth_reference[1]
+
+    def _warm_quality(self) -> None:
+        """The first score's one-time work (the environment at full resolution, its reference, the
+        coverage metric's neighbour table: ~1 s), done on the outputs thread before any write, so
+        no write and no stop waits behind it."""
+        from gleam_node.outputs import metrics
+
+        self._reference_of_truth(0.0, self._truth_gain)
+        metrics.coverage(np.array([[0.0, 0.0, 1.0]], np.float32))
+
     def _compute_quality(self, snap: _Snapshot) -> dict[str, Any] | None:
         from gleam_node.outputs import metrics
 
@@ -1180,14 +1205,8 @@ class NodeRuntime:
             truth_gain, reference = (scale, "room") if scale is not None else (truth_gain, "own camera (room unknown)")
         if truth_gain is not None:
             truth = truth * truth_gain
-        # SH9, light and bright share of the truth from the environment at full resolution (once per
-        # environment state and scale: the procedural room's lamp may switch off).
-        full = self.scene.environment_faces(snap.scene_time_s)
-        key = (id(full), None if truth_gain is None else tuple(np.round(np.asarray(truth_gain, float), 6)))
-        if self._truth_reference is None or self._truth_reference[0] != key:
-            self._truth_reference = (key, metrics.truth_reference(full, truth_gain))
         q = metrics.compare(metrics.resample_faces(snap.result.faces, size), truth, sel.directions,
-                            reference=self._truth_reference[1])
+                            reference=self._reference_of_truth(snap.scene_time_s, truth_gain))
         out = {k: _jsonable(v) for k, v in dict(q).items()}
         # Coverage of this node's own samples in the same map: what it would cover alone.
         start = 0
