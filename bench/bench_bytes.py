@@ -58,8 +58,12 @@ UPLINK_SHARE_AT_6 = 0.8
 
 def _environments() -> list[tuple[str, str | None]]:
     envs = [("synthetic room", None)]
-    for rel in ("equirect/royal_esplanade_1k.hdr", "equirect/venice_sunset_1k.hdr", "probes/grace_cross.hdr",
-                "probes/stpeters_cross.hdr"):
+    for rel in (
+        "equirect/royal_esplanade_1k.hdr",
+        "equirect/venice_sunset_1k.hdr",
+        "probes/grace_cross.hdr",
+        "probes/stpeters_cross.hdr",
+    ):
         if (DATA / rel).is_file():
             envs.append((Path(rel).stem, str(DATA / rel)))
     return envs
@@ -79,10 +83,14 @@ def codec_table(counts=(800, 4000), face_size: int = 32, environments=()) -> boo
     from protocol import DENSE_ENCODING, SAMPLE_ENCODING, encode_message, frames_wire_bytes
     from gleam_node.mapping.gains import GainReport
 
-    print(f"\n### Codecs: bytes per sample and a peer's map from one list ({face_size}², radius 2; means over "
-          f"the ball seen from {len(AZIMUTHS)} azimuths)\n")
-    print("| environment | samples | encoding | bytes/sample (wire) | block bytes/sample | PSNR (log) dB | SH9 error "
-          "| vs oct16: PSNR, SH9 |")
+    print(
+        f"\n### Codecs: bytes per sample and a peer's map from one list ({face_size}², radius 2; means over "
+        f"the ball seen from {len(AZIMUTHS)} azimuths)\n"
+    )
+    print(
+        "| environment | samples | encoding | bytes/sample (wire) | block bytes/sample | PSNR (log) dB | SH9 error "
+        "| vs oct16: PSNR, SH9 |"
+    )
     print("|---|---:|---|---:|---:|---:|---:|---|")
     report = GainReport(peers=("node-1", "node-2"), log_gain=np.zeros((2, 3)), sigma_log=np.full((2, 3), 0.01))
     ok = True
@@ -102,29 +110,56 @@ def codec_table(counts=(800, 4000), face_size: int = 32, environments=()) -> boo
             for dense in views:
                 lst = select_list(dense, max_samples=n, order="spread", skip_pixels=0, seed=1)
                 for enc in rows:
-                    msg = list_message(lst, np.arange(lst.count), node_id="node-0", target_id="table", sequence=1,
-                                       max_age_ms=1000, report=report, encoding=enc or SAMPLE_ENCODING,
-                                       healpix_order=healpix_order_for(64))
+                    msg = list_message(
+                        lst,
+                        np.arange(lst.count),
+                        node_id="node-0",
+                        target_id="table",
+                        sequence=1,
+                        max_age_ms=1000,
+                        report=report,
+                        encoding=enc or SAMPLE_ENCODING,
+                        healpix_order=healpix_order_for(64),
+                    )
                     got = read_list(msg)
                     d, rad = _list_floats(lst, msg) if enc is None else (got.directions, got.radiance)
-                    res = compose_cubemap(d, rad, face_size=face_size, radius_texels=2,
-                                          solid_angle_sr=got.solid_angle_sr, weight=got.weight)
+                    res = compose_cubemap(
+                        d,
+                        rad,
+                        face_size=face_size,
+                        radius_texels=2,
+                        solid_angle_sr=got.solid_angle_sr,
+                        weight=got.weight,
+                    )
                     q = metrics.compare(res.faces, truth, reference=reference)
-                    rows[enc].append((frames_wire_bytes(encode_message(msg)) / msg.count, len(msg.block) / msg.count,
-                                      q["psnr_log_db"], q["sh9_irradiance_relative_error"]))
+                    rows[enc].append(
+                        (
+                            frames_wire_bytes(encode_message(msg)) / msg.count,
+                            len(msg.block) / msg.count,
+                            q["psnr_log_db"],
+                            q["sh9_irradiance_relative_error"],
+                        )
+                    )
             mean = {enc: np.mean(np.array(v), axis=0) for enc, v in rows.items()}
             base = mean[SAMPLE_ENCODING]
-            for enc, label in ((None, "float32 (not encoded)"), (SAMPLE_ENCODING, SAMPLE_ENCODING),
-                               (DENSE_ENCODING, DENSE_ENCODING)):
+            for enc, label in (
+                (None, "float32 (not encoded)"),
+                (SAMPLE_ENCODING, SAMPLE_ENCODING),
+                (DENSE_ENCODING, DENSE_ENCODING),
+            ):
                 wire, block, psnr, sh9 = mean[enc]
                 vs = ""
                 if enc == DENSE_ENCODING:
                     worst = max(v[0] for v in rows[enc])
-                    meets = worst <= MAX_BYTES_PER_SAMPLE and psnr >= base[2] - PSNR_SLACK_DB and sh9 <= base[3] + SH9_SLACK
+                    meets = (
+                        worst <= MAX_BYTES_PER_SAMPLE and psnr >= base[2] - PSNR_SLACK_DB and sh9 <= base[3] + SH9_SLACK
+                    )
                     ok &= meets
                     spread = [100 * (a[3] - b[3]) for a, b in zip(rows[enc], rows[SAMPLE_ENCODING])]
-                    vs = (f"{psnr - base[2]:+.2f} dB, {100 * (sh9 - base[3]):+.2f} pt (views {min(spread):+.2f} to "
-                          f"{max(spread):+.2f}) {'meets' if meets else 'NO'}")
+                    vs = (
+                        f"{psnr - base[2]:+.2f} dB, {100 * (sh9 - base[3]):+.2f} pt (views {min(spread):+.2f} to "
+                        f"{max(spread):+.2f}) {'meets' if meets else 'NO'}"
+                    )
                 wire_s = "-" if enc is None else f"{wire:.2f}"
                 block_s = "12" if enc is None else f"{block:.2f}"
                 print(f"| {name} | {n} | {label} | {wire_s} | {block_s} | {psnr:.2f} | {100 * sh9:.2f} % | {vs} |")
@@ -161,8 +196,10 @@ def _lamp_contrast(faces: np.ndarray, lamp: np.ndarray) -> float:
     return float(lum[disk].mean() / max(lum[ring].mean(), 1e-9)) if disk.any() and ring.any() else float("nan")
 
 
-TARGETS = {"ball": ROOT / "gleam_node" / "examples" / "target-chrome-ball.toml",
-           "figurine": ROOT / "gleam_node" / "examples" / "target-figurine.toml"}
+TARGETS = {
+    "ball": ROOT / "gleam_node" / "examples" / "target-chrome-ball.toml",
+    "figurine": ROOT / "gleam_node" / "examples" / "target-figurine.toml",
+}
 
 
 async def _run_relay(nodes: int, forward: str, target: str = "ball") -> dict:
@@ -170,8 +207,12 @@ async def _run_relay(nodes: int, forward: str, target: str = "ball") -> dict:
     from gleam_demo.inprocess import InProcessRoom
     from gleam_node.synthetic.scene import ProceduralEnvironment
 
-    cfg = demo.DemoConfig(nodes=nodes, include_single=False, serve=False,
-                          camera_options=f"target={TARGETS[target]},lamp_off_s={LAMP_OFF_S + 0.4:g}")  # (scene time; the room starts at 0.4)
+    cfg = demo.DemoConfig(
+        nodes=nodes,
+        include_single=False,
+        serve=False,
+        camera_options=f"target={TARGETS[target]},lamp_off_s={LAMP_OFF_S + 0.4:g}",
+    )  # (scene time; the room starts at 0.4)
     room = InProcessRoom(cfg, forward=forward)
     lamp = ProceduralEnvironment().lamp_direction
     try:
@@ -198,10 +239,17 @@ async def _run_relay(nodes: int, forward: str, target: str = "ball") -> dict:
         per = {}
         for node, rt in room.nodes.items():
             received = r.received[node] - rec0[node]
-            per[node] = dict(new_per_s=(r.new[node] - new0[node]) / secs, up=(r.up_bytes[node] - up0[node]) / secs, down=(r.down_bytes[node] - down0[node]) / secs,
-                             up_samples=rt._samples_sent, new=(r.new[node] - new0[node]) / received if received else None,
-                             lamp_s=seen[node], lamp_before=before[node], lamp_left=left[node], **{k: quality[node].get(k) for k in (
-                                 "coverage", "psnr_log_db", "sh9_irradiance_relative_error")})
+            per[node] = dict(
+                new_per_s=(r.new[node] - new0[node]) / secs,
+                up=(r.up_bytes[node] - up0[node]) / secs,
+                down=(r.down_bytes[node] - down0[node]) / secs,
+                up_samples=rt._samples_sent,
+                new=(r.new[node] - new0[node]) / received if received else None,
+                lamp_s=seen[node],
+                lamp_before=before[node],
+                lamp_left=left[node],
+                **{k: quality[node].get(k) for k in ("coverage", "psnr_log_db", "sh9_irradiance_relative_error")},
+            )
         return per
     finally:
         room.close()
@@ -213,17 +261,21 @@ def _left(per: dict, k: int) -> str:
 
 
 def relay_table(node_counts, target: str = "ball", modes=("all", "select")) -> bool:
-    print(f"\n### Relay modes: the demo's nodes ({target}) through the host's relay, `all` against `select` (64 kB/s "
-          f"links, scene clock; traffic over the {AFTER_S:g} s after the lamp switched off, quality just before)\n")
-    print("| nodes | forward | uplink B/s (mean) | uplink vs 1 node | downlink B/s (max) | new share of received "
-          "(new samples/s) | coverage | PSNR (log) dB | SH9 error | lamp off in every map (s) | lamp left after 0.2 / 0.4 / "
-          "1 s (worst map) | nodes that see the lamp |")
+    print(
+        f"\n### Relay modes: the demo's nodes ({target}) through the host's relay, `all` against `select` (64 kB/s "
+        f"links, scene clock; traffic over the {AFTER_S:g} s after the lamp switched off, quality just before)\n"
+    )
+    print(
+        "| nodes | forward | uplink B/s (mean) | uplink vs 1 node | downlink B/s (max) | new share of received "
+        "(new samples/s) | coverage | PSNR (log) dB | SH9 error | lamp off in every map (s) | lamp left after 0.2 / 0.4 / "
+        "1 s (worst map) | nodes that see the lamp |"
+    )
     print("|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---|")
     single_up = None
     ok = True
     results = {}
     for n in node_counts:
-        for forward in (("select",) if n == 1 else modes):
+        for forward in ("select",) if n == 1 else modes:
             t0 = time.perf_counter()
             per = asyncio.run(_run_relay(n, forward, target))
             results[(n, forward)] = per
@@ -236,16 +288,21 @@ def relay_table(node_counts, target: str = "ball", modes=("all", "select")) -> b
             reach = "never" if any(x is None for x in lamp) else f"{max(lamp):.1f}"
             own = sum(1 for p in per.values() if p["lamp_before"] > 1.5)
             share = up / single_up if single_up else float("nan")
-            print(f"| {n} | {forward} | {up:.0f} | {100 * share:.0f} % | {down:.0f} | "
-                  f"{'-' if not new else f'{100 * statistics.mean(new):.0f} %'} "
-                  f"({statistics.mean(p['new_per_s'] for p in per.values()):.0f}) | "
-                  f"{100 * statistics.mean(p['coverage'] or 0 for p in per.values()):.1f} % | "
-                  f"{statistics.mean(p['psnr_log_db'] for p in per.values()):.2f} | "
-                  f"{100 * statistics.mean(p['sh9_irradiance_relative_error'] for p in per.values()):.2f} % | "
-                  f"{reach} | {_left(per, 0)} / {_left(per, 1)} / {_left(per, 4)} | {own} of {n} (lamp/ring {min(p['lamp_before'] for p in per.values()):.1f}-"
-                  f"{max(p['lamp_before'] for p in per.values()):.1f}) |")
-            print(f"<!-- {n} {forward}: {time.perf_counter() - t0:.0f} s; per node lamp s "
-                  f"{[p['lamp_s'] for p in per.values()]} -->", file=sys.stderr)
+            print(
+                f"| {n} | {forward} | {up:.0f} | {100 * share:.0f} % | {down:.0f} | "
+                f"{'-' if not new else f'{100 * statistics.mean(new):.0f} %'} "
+                f"({statistics.mean(p['new_per_s'] for p in per.values()):.0f}) | "
+                f"{100 * statistics.mean(p['coverage'] or 0 for p in per.values()):.1f} % | "
+                f"{statistics.mean(p['psnr_log_db'] for p in per.values()):.2f} | "
+                f"{100 * statistics.mean(p['sh9_irradiance_relative_error'] for p in per.values()):.2f} % | "
+                f"{reach} | {_left(per, 0)} / {_left(per, 1)} / {_left(per, 4)} | {own} of {n} (lamp/ring {min(p['lamp_before'] for p in per.values()):.1f}-"
+                f"{max(p['lamp_before'] for p in per.values()):.1f}) |"
+            )
+            print(
+                f"<!-- {n} {forward}: {time.perf_counter() - t0:.0f} s; per node lamp s "
+                f"{[p['lamp_s'] for p in per.values()]} -->",
+                file=sys.stderr,
+            )
             sys.stdout.flush()
             if n == 6 and forward == "select" and single_up:
                 ok &= share >= UPLINK_SHARE_AT_6 and down <= 64000 * 1.02
@@ -258,8 +315,15 @@ def relay_table(node_counts, target: str = "ball", modes=("all", "select")) -> b
 def cost_table(sender_counts=(8, 32), lists_per_sender: int = 20) -> None:
     """Host CPU per received list, select against all, A/B interleaved in this process (medians)."""
     from gleam_host.relay import Relay, RelayConfig
-    from protocol import DENSE_ENCODING, SAMPLE_ENCODINGS, Hello, SampleList, encode_block, encode_message, \
-        encode_solid_angle_runs
+    from protocol import (
+        DENSE_ENCODING,
+        SAMPLE_ENCODINGS,
+        Hello,
+        SampleList,
+        encode_block,
+        encode_message,
+        encode_solid_angle_runs,
+    )
 
     rng = np.random.default_rng(0)
 
@@ -270,10 +334,23 @@ def cost_table(sender_counts=(8, 32), lists_per_sender: int = 20) -> None:
             d /= np.linalg.norm(d, axis=1, keepdims=True)
             rad = np.exp(rng.normal(size=(800, 3)))
             block, _ = encode_block(d, rad, encoding=DENSE_ENCODING, segments=[200, 600])
-            out.append(encode_message(SampleList(
-                node_id=node, target_id="t", sequence=s, capture_time_ms=s, max_age_ms=1000, viewpoint=(0, 0, 0.3),
-                view_direction=(0, 0, -1.0), encoding=DENSE_ENCODING, count=800, block=block,
-                solid_angle_runs=encode_solid_angle_runs([200, 600], [1e-4, 2e-4], [1.0, 5.0]))))
+            out.append(
+                encode_message(
+                    SampleList(
+                        node_id=node,
+                        target_id="t",
+                        sequence=s,
+                        capture_time_ms=s,
+                        max_age_ms=1000,
+                        viewpoint=(0, 0, 0.3),
+                        view_direction=(0, 0, -1.0),
+                        encoding=DENSE_ENCODING,
+                        count=800,
+                        block=block,
+                        solid_angle_runs=encode_solid_angle_runs([200, 600], [1e-4, 2e-4], [1.0, 5.0]),
+                    )
+                )
+            )
         return out
 
     print("\n### Host CPU per list (800-sample dense lists, every sender one list each 200 ms, 64 kB/s downlinks)\n")
@@ -287,8 +364,13 @@ def cost_table(sender_counts=(8, 32), lists_per_sender: int = 20) -> None:
             for forward in ("all", "select"):
                 relay = Relay(RelayConfig(forward=forward), host_epoch="e", now_s=0.0)
                 for s in senders:
-                    relay.receive(s.encode(), encode_message(Hello(node_id=s, target_id="t", decodes=SAMPLE_ENCODINGS,
-                                                                   downlink_bytes_per_s=64000)), 0.0)
+                    relay.receive(
+                        s.encode(),
+                        encode_message(
+                            Hello(node_id=s, target_id="t", decodes=SAMPLE_ENCODINGS, downlink_bytes_per_s=64000)
+                        ),
+                        0.0,
+                    )
                 relay.pop_outgoing(0.0)
                 t = 0.0
                 t0 = time.process_time()
@@ -329,9 +411,11 @@ def main(argv=None) -> int:
             ok &= relay_table(nodes, target, tuple(args.forward.split(",")))
     if "cost" in sections:
         cost_table((8,) if args.quick else (8, 32))
-    print(f"\nDone-when, of the sections run (codec ≤ {MAX_BYTES_PER_SAMPLE:g} B/sample within {PSNR_SLACK_DB} dB / {100 * SH9_SLACK:.1f} pt; "
-          f"select's uplink at 6 nodes ≥ {100 * UPLINK_SHARE_AT_6:.0f} % of one node's, downlinks within the cap): "
-          f"{'met' if ok else 'NOT met'}")
+    print(
+        f"\nDone-when, of the sections run (codec ≤ {MAX_BYTES_PER_SAMPLE:g} B/sample within {PSNR_SLACK_DB} dB / {100 * SH9_SLACK:.1f} pt; "
+        f"select's uplink at 6 nodes ≥ {100 * UPLINK_SHARE_AT_6:.0f} % of one node's, downlinks within the cap): "
+        f"{'met' if ok else 'NOT met'}"
+    )
     return 0
 
 

@@ -79,7 +79,7 @@ class RelayRoom:
         self._own_until: dict = {}
         self._got_until: dict = {}
 
-    def join(self, node_id: str, *, target_id: str, downlink_bytes_per_s: float, max_age_ms: int) -> "Link":
+    def join(self, node_id: str, *, target_id: str, downlink_bytes_per_s: float, max_age_ms: int) -> Link:
         import numpy as np
 
         from protocol import Hello, encode_message

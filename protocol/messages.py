@@ -256,7 +256,7 @@ class SampleList(Message):
     }  # fmt: skip
 
     @classmethod
-    def unchecked(cls, **values) -> "SampleList":
+    def unchecked(cls, **values) -> SampleList:
         """A SampleList built without its checks, for a part of a list that was checked when it
         arrived (the host's forwarded parts: the same header, a block just packed from its samples,
         runs recounted): checking would parse the block again, most of the host's CPU per part.

@@ -15,25 +15,41 @@ from gleam_node.cli import _run_parser, build_config
 def test_the_demos_nodes_start_on_numpy_and_wait_for_the_ready_file(tmp_path):
     config = demo.DemoConfig(out_dir=tmp_path, serve=False)
     argv = demo._node_argv("node-0", "synthetic:azimuth=0", tmp_path / "nodes" / "node-0", config, None)
-    cfg = build_config(_run_parser().parse_args(argv[argv.index("run") + 1:]))
+    cfg = build_config(_run_parser().parse_args(argv[argv.index("run") + 1 :]))
     assert cfg.kernels == "numpy-first" and cfg.kernel_backend == "numpy"
     assert cfg.kernels_ready_file == demo.kernels_ready_file(tmp_path / "logs")
     cold = demo.DemoConfig(out_dir=tmp_path, serve=False, warm_kernels=False)
     argv = demo._node_argv("node-0", "synthetic:azimuth=0", tmp_path, cold, None)
-    assert "numpy-first" not in argv and build_config(_run_parser().parse_args(argv[argv.index("run") + 1:])
-                                                      ).kernel_backend == "numba"
+    assert (
+        "numpy-first" not in argv
+        and build_config(_run_parser().parse_args(argv[argv.index("run") + 1 :])).kernel_backend == "numba"
+    )
 
 
 def test_the_start_up_wait_restarts_its_clock_on_progress():
     done_at = time.monotonic() + 0.6
     ticks = iter(range(10**6))
     # Progress every poll: a 0.2 s timeout does not end a 0.6 s wait.
-    assert demo._wait_for(lambda: time.monotonic() > done_at, timeout_s=0.2, stop_event=threading.Event(),
-                          children=[], what="x", poll_s=0.01, progress=lambda: next(ticks))
+    assert demo._wait_for(
+        lambda: time.monotonic() > done_at,
+        timeout_s=0.2,
+        stop_event=threading.Event(),
+        children=[],
+        what="x",
+        poll_s=0.01,
+        progress=lambda: next(ticks),
+    )
     # No progress: the same wait ends after its timeout, and says why.
     with pytest.raises(demo.DemoError, match="no progress"):
-        demo._wait_for(lambda: False, timeout_s=0.2, stop_event=threading.Event(), children=[], what="x",
-                       poll_s=0.01, progress=lambda: 0)
+        demo._wait_for(
+            lambda: False,
+            timeout_s=0.2,
+            stop_event=threading.Event(),
+            children=[],
+            what="x",
+            poll_s=0.01,
+            progress=lambda: 0,
+        )
 
 
 def test_a_numpy_first_node_switches_to_numba_once_the_ready_file_exists(tmp_path):
