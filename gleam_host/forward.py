@@ -132,8 +132,9 @@ def window_list(msg: SampleList, frames, nbytes: int, now_s: float) -> WindowLis
         run_of = np.repeat(np.arange(len(counts), dtype=np.int32), counts)
         if w.size and w.max() > w.min():
             first = np.repeat(w <= w.min(), counts)
-    return WindowList(msg, tuple(frames), nbytes, now_s, now_s + msg.max_age_ms / 1000.0, block, cells, run_of,
-                      runs, first, raw8)
+    return WindowList(
+        msg, tuple(frames), nbytes, now_s, now_s + msg.max_age_ms / 1000.0, block, cells, run_of, runs, first, raw8
+    )
 
 
 def _cell_levels(wl: WindowList) -> tuple[np.ndarray, np.ndarray]:
@@ -213,9 +214,15 @@ def _ordered(pool: np.ndarray, first: np.ndarray, rng: np.random.Generator) -> n
     return np.concatenate([rng.permutation(head), rng.permutation(tail)])
 
 
-def choose(classes: list[np.ndarray], firsts: list[np.ndarray], bytes_per_sample: list[float],
-           overhead_bytes: list[float], budget_bytes: float, rng: np.random.Generator,
-           min_samples: int = MIN_SAMPLES_PER_LIST) -> list[np.ndarray]:
+def choose(
+    classes: list[np.ndarray],
+    firsts: list[np.ndarray],
+    bytes_per_sample: list[float],
+    overhead_bytes: list[float],
+    budget_bytes: float,
+    rng: np.random.Generator,
+    min_samples: int = MIN_SAMPLES_PER_LIST,
+) -> list[np.ndarray]:
     """Which samples of each candidate list to send (sorted indices; empty: not this turn).
 
     classes[j] (N_j,): each sample's class for the receiver; firsts[j] (N_j,) bool: samples that go
@@ -271,9 +278,15 @@ def best_encoding(decodes) -> str:
 def list_overhead_bytes(wl: WindowList) -> int:
     """Framing bytes of a forwarded part of ``wl`` (its ids, runs and gain report; no samples)."""
     m = wl.msg
-    return list_wire_bytes(0, node_id=m.node_id, target_id=m.target_id,
-                           solid_angle_runs=0 if wl.runs is None else len(wl.runs[0]), gain_peers=m.gain_peers,
-                           encoding=DENSE_ENCODING, block_bytes=16)
+    return list_wire_bytes(
+        0,
+        node_id=m.node_id,
+        target_id=m.target_id,
+        solid_angle_runs=0 if wl.runs is None else len(wl.runs[0]),
+        gain_peers=m.gain_peers,
+        encoding=DENSE_ENCODING,
+        block_bytes=16,
+    )
 
 
 def forwarded_frames(wl: WindowList, idx: np.ndarray, encoding: str):
@@ -297,10 +310,20 @@ def forwarded_frames(wl: WindowList, idx: np.ndarray, encoding: str):
         keep = counts > 0
         runs = encode_solid_angle_runs(counts[keep], wl.runs[1][keep], wl.runs[2][keep])
     # (unchecked: the received list was checked, and checking the part would parse its block again)
-    sub = SampleList.unchecked(node_id=m.node_id, target_id=m.target_id, sequence=m.sequence,
-                               capture_time_ms=m.capture_time_ms, max_age_ms=m.max_age_ms, viewpoint=m.viewpoint,
-                               view_direction=m.view_direction, encoding=encoding, count=int(idx.size), block=block,
-                               solid_angle_runs=runs, gain_peers=m.gain_peers, gain_report=m.gain_report,
-                               clipped_count=int(np.count_nonzero(idx >= m.count - m.clipped_count))
-                               if m.clipped_count else 0)
+    sub = SampleList.unchecked(
+        node_id=m.node_id,
+        target_id=m.target_id,
+        sequence=m.sequence,
+        capture_time_ms=m.capture_time_ms,
+        max_age_ms=m.max_age_ms,
+        viewpoint=m.viewpoint,
+        view_direction=m.view_direction,
+        encoding=encoding,
+        count=int(idx.size),
+        block=block,
+        solid_angle_runs=runs,
+        gain_peers=m.gain_peers,
+        gain_report=m.gain_report,
+        clipped_count=int(np.count_nonzero(idx >= m.count - m.clipped_count)) if m.clipped_count else 0,
+    )
     return tuple(encode_message(sub))

@@ -135,7 +135,9 @@ class RelayConfig:
         if not (math.isfinite(self.select_burst_s) and self.select_burst_s > 0):
             raise ValueError(f"select_burst_s must be finite and > 0, got {self.select_burst_s}")
         if self.heartbeat_timeout_ms < 2 * _MIN_HEARTBEAT_INTERVAL_MS:
-            raise ValueError(f"heartbeat_timeout_ms must be >= {2 * _MIN_HEARTBEAT_INTERVAL_MS}, got {self.heartbeat_timeout_ms}")
+            raise ValueError(
+                f"heartbeat_timeout_ms must be >= {2 * _MIN_HEARTBEAT_INTERVAL_MS}, got {self.heartbeat_timeout_ms}"
+            )
         if not (math.isfinite(self.downlink_bytes_per_s) and self.downlink_bytes_per_s >= 0):
             raise ValueError(f"downlink_bytes_per_s must be finite and >= 0, got {self.downlink_bytes_per_s}")
         if not (math.isfinite(self.node_bytes_per_s) and self.node_bytes_per_s >= 0):
@@ -449,7 +451,9 @@ class Relay:
         self._hinted_s.move_to_end(routing_id)
         while len(self._hinted_s) > _MAX_HINTED_IDS:
             self._hinted_s.popitem(last=False)
-        frames = encode_message(PeerLeft(target_id=target_id, node_id=node_id, host_epoch=self.host_epoch, reason=reason))
+        frames = encode_message(
+            PeerLeft(target_id=target_id, node_id=node_id, host_epoch=self.host_epoch, reason=reason)
+        )
         self._hints.append(Outgoing(routing_id, frames, _size(frames), False))
         return True
 
@@ -489,9 +493,13 @@ class Relay:
             self._remove(node, "moved", now_s)
             node = None
         if node is None and len(self._nodes) >= self.config.max_nodes:
-            self._refuse(routing_id, msg, "host_full", f"{len(self._nodes)} nodes joined, the most this host takes", now_s)
+            self._refuse(
+                routing_id, msg, "host_full", f"{len(self._nodes)} nodes joined, the most this host takes", now_s
+            )
             return
-        interval_ms = max(_MIN_HEARTBEAT_INTERVAL_MS, min(msg.heartbeat_interval_ms, self.config.heartbeat_timeout_ms // 2))
+        interval_ms = max(
+            _MIN_HEARTBEAT_INTERVAL_MS, min(msg.heartbeat_interval_ms, self.config.heartbeat_timeout_ms // 2)
+        )
         rate = _min_cap(self.config.downlink_bytes_per_s, float(msg.downlink_bytes_per_s))
         burst_s = max(self.config.downlink_burst_s, self.config.select_burst_s if self._select else 0.0)
         burst = max(1500.0, rate * burst_s)
@@ -557,7 +565,9 @@ class Relay:
             now_s,
         )
         if is_new:
-            announce = encode_message(PeerJoined(target_id=msg.target_id, node_id=msg.node_id, host_epoch=self.host_epoch))
+            announce = encode_message(
+                PeerJoined(target_id=msg.target_id, node_id=msg.node_id, host_epoch=self.host_epoch)
+            )
             for other in others:
                 self._control_frames(other, announce)
         # Late-joiner replay: the newest list of each live peer that is still fresh (with "select"
@@ -565,8 +575,18 @@ class Relay:
         for other in others if not self._select else ():
             latest = other.latest
             if latest is not None and latest.expires_s > now_s:
-                self._enqueue(node, self._queued_for(node, latest.frames, latest.nbytes, latest.arrived_s,
-                                                     latest.expires_s, other.node_id, latest.encoding))
+                self._enqueue(
+                    node,
+                    self._queued_for(
+                        node,
+                        latest.frames,
+                        latest.nbytes,
+                        latest.arrived_s,
+                        latest.expires_s,
+                        other.node_id,
+                        latest.encoding,
+                    ),
+                )
         self._next_timer_s = min(self._next_timer_s, node.next_heartbeat_s)
 
     def _on_sample_list(self, node: _Node, msg: SampleList, frames: Sequence, nbytes: int, now_s: float) -> None:
@@ -582,11 +602,24 @@ class Relay:
             return
         node.latest = _Latest(frames, nbytes, now_s, expires_s, msg.encoding, _Transcoded(msg))
         for other in self._others(node):
-            self._enqueue(other, self._queued_for(other, frames, nbytes, now_s, expires_s, node.node_id, msg.encoding,
-                                                  node.latest.transcoded))
+            self._enqueue(
+                other,
+                self._queued_for(
+                    other, frames, nbytes, now_s, expires_s, node.node_id, msg.encoding, node.latest.transcoded
+                ),
+            )
 
-    def _queued_for(self, node: _Node, frames, nbytes: int, arrived_s: float, expires_s: float, sender: str,
-                    encoding: str, transcoded: _Transcoded | None = None) -> _Queued:
+    def _queued_for(
+        self,
+        node: _Node,
+        frames,
+        nbytes: int,
+        arrived_s: float,
+        expires_s: float,
+        sender: str,
+        encoding: str,
+        transcoded: _Transcoded | None = None,
+    ) -> _Queued:
         """A list for ``node`` as it takes it: as received, or re-encoded once (cached) when it does
         not decode the list's encoding (a node of an older version)."""
         if encoding not in node.decodes and transcoded is not None:
@@ -625,8 +658,13 @@ class Relay:
         when its next turn may come (``select_pending`` False: nothing is left to offer)."""
         window = self._window.get(node.target_id, {})
         senders = self._sender_cells.get(node.target_id, {})
-        cands = [wl for sender, lists in window.items() if sender != node.node_id
-                 for wl in lists if node.node_id not in wl.sent_to and wl.expires_s > now_s]
+        cands = [
+            wl
+            for sender, lists in window.items()
+            if sender != node.node_id
+            for wl in lists
+            if node.node_id not in wl.sent_to and wl.expires_s > now_s
+        ]
         if not cands:
             node.select_pending = False
             return
@@ -635,16 +673,21 @@ class Relay:
         best = fwd.best_encoding(node.decodes)
         # A list goes whole in its own encoding where the node takes it (as received, no copy); a
         # part of one in the densest the node takes.
-        cost = [len(wl.msg.block) / max(wl.count, 1) if wl.msg.encoding in node.decodes
-                else (wl.dense_bytes_per_sample() if best != SAMPLE_ENCODING else 8.0) for wl in cands]
+        cost = [
+            len(wl.msg.block) / max(wl.count, 1)
+            if wl.msg.encoding in node.decodes
+            else (wl.dense_bytes_per_sample() if best != SAMPLE_ENCODING else 8.0)
+            for wl in cands
+        ]
         overhead = [float(fwd.list_overhead_bytes(wl)) for wl in cands]
         smallest = min(o + c * min(fwd.MIN_SAMPLES_PER_LIST, wl.count) for o, c, wl in zip(overhead, cost, cands))
         if budget < smallest:
             node.select_wait_s = now_s + bucket.wait_time_s(smallest, now_s)
             return
         self.select_turns += 1
-        classes = [fwd.classify(wl, senders.get(wl.msg.node_id) or fwd.SenderCells(), node.cells, now_s)
-                   for wl in cands]
+        classes = [
+            fwd.classify(wl, senders.get(wl.msg.node_id) or fwd.SenderCells(), node.cells, now_s) for wl in cands
+        ]
         # A part of a list costs more per sample than the whole (its directions lie further apart).
         picks = fwd.choose(classes, [wl.first for wl in cands], [c * 1.15 for c in cost], overhead, budget, self._rng)
         sent_any = False
@@ -655,7 +698,9 @@ class Relay:
             frames = fwd.forwarded_frames(wl, idx, wl.msg.encoding if whole else best)
             nbytes = _size(frames)
             bucket.force(nbytes, now_s)
-            out.append(Outgoing(node.routing_id, frames, nbytes, True, wl.arrived_s, True, wl.expires_s, wl.msg.node_id))
+            out.append(
+                Outgoing(node.routing_id, frames, nbytes, True, wl.arrived_s, True, wl.expires_s, wl.msg.node_id)
+            )
             wl.sent_to.add(node.node_id)
             node.cells.got(wl.cells[idx], now_s, wl.expires_s)
             by_class = np.bincount(cl[idx], minlength=len(fwd.CLASSES))
@@ -753,8 +798,7 @@ class Relay:
             return
         holder = self._nodes.get(holder_rid)
         if holder_alive and holder is not None:
-            self._refuse(claim.routing_id, claim.hello, "id_in_use",
-                         "a live connection has joined with that id", now_s)
+            self._refuse(claim.routing_id, claim.hello, "id_in_use", "a live connection has joined with that id", now_s)
             return
         if holder is not None:
             self._remove(holder, "disconnected", now_s)
@@ -869,7 +913,9 @@ class Relay:
             if item.charged:
                 node.bucket.force(-item.nbytes, now_s)
             if item.is_list:
-                self._enqueue(node, _Queued(item.frames, item.nbytes, item.arrived_s, item.expires_s, item.sender), front=True)
+                self._enqueue(
+                    node, _Queued(item.frames, item.nbytes, item.arrived_s, item.expires_s, item.sender), front=True
+                )
             else:
                 node.control.appendleft(item.frames)
             node.blocked_until_s = now_s + retry_after_s

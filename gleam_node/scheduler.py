@@ -36,9 +36,14 @@ log = logging.getLogger(__name__)
 ListBytes = Callable[[int], int]
 
 
-def wire_size_function(*, node_id: str, target_id: str,
-                       peers: Callable[[], Iterable[str]] = tuple,
-                       encoding: Callable[[], str] | None = None, estimate=None) -> ListBytes:
+def wire_size_function(
+    *,
+    node_id: str,
+    target_id: str,
+    peers: Callable[[], Iterable[str]] = tuple,
+    encoding: Callable[[], str] | None = None,
+    estimate=None,
+) -> ListBytes:
     """``count -> bytes`` a SampleList of ``count`` samples from this node can take on the wire, its
     solid-angle runs and a gain report on the current ``peers()`` included
     (gleam_node.sample_lists.list_wire_bytes_bound: exact for oct16_rgb9e5 but for fewer runs than
@@ -47,8 +52,14 @@ def wire_size_function(*, node_id: str, target_id: str,
     from gleam_node.sample_lists import list_wire_bytes_bound
 
     def list_bytes(count: int) -> int:
-        return list_wire_bytes_bound(count, node_id=node_id, target_id=target_id, peers=peers(),
-                                     encoding=None if encoding is None else encoding(), estimate=estimate)
+        return list_wire_bytes_bound(
+            count,
+            node_id=node_id,
+            target_id=target_id,
+            peers=peers(),
+            encoding=None if encoding is None else encoding(),
+            estimate=estimate,
+        )
 
     return list_bytes
 
@@ -146,8 +157,9 @@ def budget_for(
         s = max(1, int(scale * upper)) if upper > 0 else 0
         if s < upper:
             limited_by = "backoff"
-    return Budget(samples_per_list=s, list_bytes=list_bytes(s) if s > 0 else 0,
-                  budget_bytes=budget, limited_by=limited_by)
+    return Budget(
+        samples_per_list=s, list_bytes=list_bytes(s) if s > 0 else 0, budget_bytes=budget, limited_by=limited_by
+    )
 
 
 @dataclass(frozen=True, slots=True)
@@ -244,8 +256,15 @@ class Scheduler:
                 changed = "probed back to the full budget"
         self._last = obs
         self._last_now_s = now_s
-        budget = budget_for(self.policy, self.caps, nodes=max(1, obs.nodes), list_bytes=self.list_bytes,
-                            scale=self.scale, max_samples=self.max_samples, relay_selects=obs.relay_selects)
+        budget = budget_for(
+            self.policy,
+            self.caps,
+            nodes=max(1, obs.nodes),
+            list_bytes=self.list_bytes,
+            scale=self.scale,
+            max_samples=self.max_samples,
+            relay_selects=obs.relay_selects,
+        )
         return Decision(budget=budget, scale=self.scale, congested=bool(reason), reason=changed)
 
 

@@ -250,13 +250,18 @@ def parse_dense(block, count: int) -> DenseBlock:
     codes = 4 * count
     # The shortest stream of `codes` codes is `codes` zeros; the longest, every code an escape.
     if not -(-codes // 8) <= n_unary <= min(buf.size - HEADER_BYTES, -(-codes * (ESCAPE_Q + 1) // 8)):
-        raise ProtocolError("count_mismatch", f"{DENSE_ENCODING} block: a unary stream of {n_unary} bytes cannot "
-                                              f"hold {codes} codes in a block of {buf.size} bytes")
-    unary = np.unpackbits(buf[HEADER_BYTES:HEADER_BYTES + n_unary], bitorder="little")
+        raise ProtocolError(
+            "count_mismatch",
+            f"{DENSE_ENCODING} block: a unary stream of {n_unary} bytes cannot "
+            f"hold {codes} codes in a block of {buf.size} bytes",
+        )
+    unary = np.unpackbits(buf[HEADER_BYTES : HEADER_BYTES + n_unary], bitorder="little")
     zeros = np.flatnonzero(unary == 0)
     if zeros.size < codes or int(zeros[codes - 1]) < 8 * (n_unary - 1):
-        raise ProtocolError("count_mismatch", f"{DENSE_ENCODING} block: the unary stream does not hold exactly "
-                                              f"{codes} codes in {n_unary} bytes")
+        raise ProtocolError(
+            "count_mismatch",
+            f"{DENSE_ENCODING} block: the unary stream does not hold exactly {codes} codes in {n_unary} bytes",
+        )
     q = np.diff(zeros[:codes], prepend=-1) - 1
     if int(q.max()) > ESCAPE_Q:
         raise ProtocolError("bad_field", f"{DENSE_ENCODING} block: a unary code longer than {ESCAPE_Q}")
@@ -284,8 +289,9 @@ def parse_dense(block, count: int) -> DenseBlock:
     return _undo_values(values, order)
 
 
-def quantise_dense(directions: np.ndarray, radiance: np.ndarray, *, order: int = DEFAULT_ORDER,
-                   segments=None, sort: bool = True) -> tuple[DenseBlock, np.ndarray]:
+def quantise_dense(
+    directions: np.ndarray, radiance: np.ndarray, *, order: int = DEFAULT_ORDER, segments=None, sort: bool = True
+) -> tuple[DenseBlock, np.ndarray]:
     """Samples -> (DenseBlock, order (N,) intp): the samples as integers, sorted by pixel within
     each segment (``segments``: counts adding up to N; None = one; ``sort=False``: as given), and
     where each came from (``block`` sample i is input sample ``order[i]``). Raises ProtocolError
@@ -293,7 +299,9 @@ def quantise_dense(directions: np.ndarray, radiance: np.ndarray, *, order: int =
     d = np.asarray(directions, dtype=np.float64)
     c = np.asarray(radiance, dtype=np.float64)
     if d.ndim != 2 or d.shape[1] != 3 or c.shape != d.shape:
-        raise ProtocolError("bad_field", f"encode_dense: directions {d.shape} and radiance {c.shape} must both be (N, 3)")
+        raise ProtocolError(
+            "bad_field", f"encode_dense: directions {d.shape} and radiance {c.shape} must both be (N, 3)"
+        )
     if not (np.isfinite(d).all() and np.isfinite(c).all()):
         raise ProtocolError("non_finite", "encode_dense: directions and radiance must be finite")
     n = d.shape[0]
@@ -310,8 +318,9 @@ def quantise_dense(directions: np.ndarray, radiance: np.ndarray, *, order: int =
     return DenseBlock(order, pixel[perm], lum, red, green), perm
 
 
-def encode_dense(directions: np.ndarray, radiance: np.ndarray, *, order: int = DEFAULT_ORDER,
-                 segments=None) -> tuple[bytes, np.ndarray]:
+def encode_dense(
+    directions: np.ndarray, radiance: np.ndarray, *, order: int = DEFAULT_ORDER, segments=None
+) -> tuple[bytes, np.ndarray]:
     """Pack samples into an ``hpx_lc_rice`` block: (bytes, order (N,) intp) -- the block holds the
     samples sorted by pixel within each segment, ``order[i]`` the input index of its sample i."""
     block, perm = quantise_dense(directions, radiance, order=order, segments=segments)

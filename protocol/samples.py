@@ -121,12 +121,7 @@ def _rgb9e5_encode(rgb: np.ndarray) -> np.ndarray:
     exp_shared = exp_shared + bump
     scale = np.where(bump, scale * 2.0, scale)
     mant = np.minimum(np.floor(rgb / scale[:, None] + 0.5), 511).astype(np.uint32)
-    return (
-        mant[:, 0]
-        | (mant[:, 1] << 9)
-        | (mant[:, 2] << 18)
-        | (exp_shared.astype(np.uint32) << 27)
-    )
+    return mant[:, 0] | (mant[:, 1] << 9) | (mant[:, 2] << 18) | (exp_shared.astype(np.uint32) << 27)
 
 
 def _rgb9e5_decode(packed: np.ndarray) -> np.ndarray:
@@ -159,9 +154,7 @@ def encode_samples(directions: np.ndarray, radiance: np.ndarray) -> bytes:
         raise ProtocolError("non_finite", "encode_samples: directions and radiance must be finite")
     norm = np.linalg.norm(d, axis=1)
     if len(d) and not (norm > 0).all():
-        raise ProtocolError(
-            "bad_field", f"encode_samples: zero-length direction at index {int(np.argmin(norm))}"
-        )
+        raise ProtocolError("bad_field", f"encode_samples: zero-length direction at index {int(np.argmin(norm))}")
     block = np.empty(len(d), _BLOCK_DTYPE)
     if len(d):
         block["u"], block["v"] = _oct_encode(d / norm[:, None])
@@ -193,8 +186,14 @@ def decode_samples(block, count: int) -> tuple[np.ndarray, np.ndarray]:
     return _oct_decode(rec["u"], rec["v"], np.float32), _rgb9e5_decode(rec["rgb"])
 
 
-def encode_block(directions: np.ndarray, radiance: np.ndarray, *, encoding: str = SAMPLE_ENCODING, segments=None,
-                 order: int = DEFAULT_ORDER) -> tuple[bytes, np.ndarray]:
+def encode_block(
+    directions: np.ndarray,
+    radiance: np.ndarray,
+    *,
+    encoding: str = SAMPLE_ENCODING,
+    segments=None,
+    order: int = DEFAULT_ORDER,
+) -> tuple[bytes, np.ndarray]:
     """(block, order (N,) intp) of the samples in ``encoding``: ``block`` sample i is input sample
     ``order[i]``. ``oct16_rgb9e5`` keeps the input order; ``hpx_lc_rice`` sorts by direction within
     each of ``segments`` (counts adding up to N; None = one) at HEALPix ``order``. Raises
@@ -222,8 +221,9 @@ def check_block(block, count: int, encoding: str) -> None:
     receiver checks before it accepts a list: the length, or the dense block's streams)."""
     if encoding == SAMPLE_ENCODING:
         if len(block) != count * BYTES_PER_SAMPLE:
-            raise ProtocolError("count_mismatch", f"sample block has {len(block)} bytes, count {count} needs "
-                                                  f"{count * BYTES_PER_SAMPLE}")
+            raise ProtocolError(
+                "count_mismatch", f"sample block has {len(block)} bytes, count {count} needs {count * BYTES_PER_SAMPLE}"
+            )
     elif encoding == DENSE_ENCODING:
         parse_dense(block, count)
     else:

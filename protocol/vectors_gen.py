@@ -109,8 +109,13 @@ def _sample_list(**kw) -> SampleList:
 
 def _dense_sample_list(**kw) -> SampleList:
     """The same 8 samples in ``hpx_lc_rice`` at HEALPix order 9, sorted within the same 3 runs."""
-    block, _ = encode_block(np.array(SAMPLE_DIRECTIONS), np.array(SAMPLE_RADIANCE), encoding=DENSE_ENCODING,
-                            segments=SOLID_ANGLE_RUNS[0], order=DENSE_VECTOR_ORDER)
+    block, _ = encode_block(
+        np.array(SAMPLE_DIRECTIONS),
+        np.array(SAMPLE_RADIANCE),
+        encoding=DENSE_ENCODING,
+        segments=SOLID_ANGLE_RUNS[0],
+        order=DENSE_VECTOR_ORDER,
+    )
     return _sample_list(encoding=DENSE_ENCODING, block=block, **kw)
 
 
@@ -193,18 +198,39 @@ def build_vectors() -> list[dict]:
     )
     valid = [
         ("hello", "Hello with a 64 kB/s downlink cap", hello),
-        ("welcome", "Welcome listing two peers, from a host that takes both encodings and selects what each "
-         "downlink carries", welcome),
-        ("sample_list", "SampleList of 8 samples covering the codec's corner cases, their solid angles in 3 "
-         "runs, and a gain report on 2 peers", sl),
-        ("sample_list_dense", "The same SampleList in hpx_lc_rice (HEALPix order 9): the samples sorted by "
-         "direction within each of the 3 runs", dense),
-        ("sample_list_empty", "SampleList with no samples", _sample_list(count=0, block=b"", sequence=0,
-                                                                         solid_angle_runs=b"")),
-        ("sample_list_clipped", "SampleList whose last 3 samples are clipped (lower bounds)",
-         _sample_list(clipped_count=3)),
-        ("sample_list_dense_clipped", "The dense SampleList whose last sample (its own run, so it stays last "
-         "when the runs are sorted by direction) is clipped", _dense_sample_list(clipped_count=1)),
+        (
+            "welcome",
+            "Welcome listing two peers, from a host that takes both encodings and selects what each downlink carries",
+            welcome,
+        ),
+        (
+            "sample_list",
+            "SampleList of 8 samples covering the codec's corner cases, their solid angles in 3 "
+            "runs, and a gain report on 2 peers",
+            sl,
+        ),
+        (
+            "sample_list_dense",
+            "The same SampleList in hpx_lc_rice (HEALPix order 9): the samples sorted by "
+            "direction within each of the 3 runs",
+            dense,
+        ),
+        (
+            "sample_list_empty",
+            "SampleList with no samples",
+            _sample_list(count=0, block=b"", sequence=0, solid_angle_runs=b""),
+        ),
+        (
+            "sample_list_clipped",
+            "SampleList whose last 3 samples are clipped (lower bounds)",
+            _sample_list(clipped_count=3),
+        ),
+        (
+            "sample_list_dense_clipped",
+            "The dense SampleList whose last sample (its own run, so it stays last "
+            "when the runs are sorted by direction) is clipped",
+            _dense_sample_list(clipped_count=1),
+        ),
         ("heartbeat", "Node heartbeat", Heartbeat(node_id="node-a", target_id="table.1", sent_time_ms=1765530001000)),
         (
             "host_heartbeat",
@@ -213,7 +239,11 @@ def build_vectors() -> list[dict]:
             host_hb,
         ),
         ("leave", "Node leaving", Leave(node_id="node-a", target_id="table.1")),
-        ("peer_joined", "node-b joined", PeerJoined(target_id="table.1", node_id="node-b", host_epoch="3f9a2c1e7b5d4a60")),
+        (
+            "peer_joined",
+            "node-b joined",
+            PeerJoined(target_id="table.1", node_id="node-b", host_epoch="3f9a2c1e7b5d4a60"),
+        ),
         (
             "peer_left",
             "node-b timed out",
@@ -339,19 +369,29 @@ def vector_json(v: dict) -> dict:
         n = msg.count
         runs = solid_angles_from_runs(msg.solid_angle_runs, n)
         # The block's sample i is input sample block_order[i] (hpx_lc_rice sorts within the runs).
-        _, order = encode_block(np.array(SAMPLE_DIRECTIONS[:n]).reshape(-1, 3), np.array(SAMPLE_RADIANCE[:n]).reshape(-1, 3),
-                                encoding=msg.encoding, order=DENSE_VECTOR_ORDER,
-                                segments=None if runs is None else decode_solid_angle_runs(msg.solid_angle_runs, n)[0])
+        _, order = encode_block(
+            np.array(SAMPLE_DIRECTIONS[:n]).reshape(-1, 3),
+            np.array(SAMPLE_RADIANCE[:n]).reshape(-1, 3),
+            encoding=msg.encoding,
+            order=DENSE_VECTOR_ORDER,
+            segments=None if runs is None else decode_solid_angle_runs(msg.solid_angle_runs, n)[0],
+        )
         out["samples"] = {
             "input": {"directions": SAMPLE_DIRECTIONS[:n], "radiance": SAMPLE_RADIANCE[:n]},
             "block_order": [int(i) for i in order],
-            "decoded": {"directions": d.astype(float).tolist(), "radiance": c.astype(float).tolist(),
-                        "solid_angle_sr": None if runs is None else runs[0].astype(float).tolist(),
-                        "weight": None if runs is None else runs[1].astype(float).tolist()},
+            "decoded": {
+                "directions": d.astype(float).tolist(),
+                "radiance": c.astype(float).tolist(),
+                "solid_angle_sr": None if runs is None else runs[0].astype(float).tolist(),
+                "weight": None if runs is None else runs[1].astype(float).tolist(),
+            },
         }
         lg, sg = decode_gain_report(msg.gain_report, len(msg.gain_peers))
-        out["gain_report"] = {"peers": list(msg.gain_peers), "log_gain": lg.astype(float).tolist(),
-                              "sigma_log": sg.astype(float).tolist()}
+        out["gain_report"] = {
+            "peers": list(msg.gain_peers),
+            "log_gain": lg.astype(float).tolist(),
+            "sigma_log": sg.astype(float).tolist(),
+        }
     return out
 
 

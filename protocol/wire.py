@@ -123,9 +123,7 @@ def _as_buffer(frame, index: int):
     try:
         return memoryview(frame)  # bytearray, memoryview, zmq.Frame: zero-copy
     except TypeError:
-        raise ProtocolError(
-            "bad_framing", f"frame {index} is {type(frame).__name__}, not bytes-like"
-        ) from None
+        raise ProtocolError("bad_framing", f"frame {index} is {type(frame).__name__}, not bytes-like") from None
 
 
 def _nbytes(buf) -> int:
@@ -207,9 +205,16 @@ def _str_bytes(s: str) -> int:
     return len(_str_header(n)) + n
 
 
-def list_wire_bytes(count: int, *, node_id: str, target_id: str, solid_angle_runs: int = 0,
-                    gain_peers: Sequence[str] = (), encoding: str = SAMPLE_ENCODING,
-                    block_bytes: int | None = None) -> int:
+def list_wire_bytes(
+    count: int,
+    *,
+    node_id: str,
+    target_id: str,
+    solid_angle_runs: int = 0,
+    gain_peers: Sequence[str] = (),
+    encoding: str = SAMPLE_ENCODING,
+    block_bytes: int | None = None,
+) -> int:
     """Exact ZMTP bytes of a SampleList of ``count`` samples (see frames_wire_bytes), with
     ``solid_angle_runs`` runs and a gain report on ``gain_peers``: in ``oct16_rgb9e5`` (8 bytes a
     sample), or in ``encoding`` with a block of ``block_bytes`` (the dense encoding's size depends on

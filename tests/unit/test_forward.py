@@ -40,8 +40,9 @@ def _hemisphere(n: int, axis, seed: int) -> np.ndarray:
     return np.where((d @ a)[:, None] < 0, -d, d)
 
 
-def _list(node, seq, directions, radiance=None, *, encoding=DENSE_ENCODING, max_age_ms=1000, runs=True,
-          report=False) -> SampleList:
+def _list(
+    node, seq, directions, radiance=None, *, encoding=DENSE_ENCODING, max_age_ms=1000, runs=True, report=False
+) -> SampleList:
     n = len(directions)
     rad = np.full((n, 3), 0.5) if radiance is None else radiance
     counts = [n // 4, n - n // 4]  # a bright run of weight 1 and a spread one of weight 5
@@ -51,9 +52,19 @@ def _list(node, seq, directions, radiance=None, *, encoding=DENSE_ENCODING, max_
         kw["solid_angle_runs"] = encode_solid_angle_runs(counts, [1e-4, 2e-4], [1.0, 5.0])
     if report:
         kw.update(gain_peers=("zz",), gain_report=encode_gain_report([[0.1, 0.0, -0.1]], [[0.01, 0.01, 0.01]]))
-    return SampleList(node_id=node, target_id=TARGET, sequence=seq, capture_time_ms=int(T0 * 1000) + seq,
-                      max_age_ms=max_age_ms, viewpoint=(0.3, 0.0, 0.2), view_direction=(-1.0, 0.0, 0.0),
-                      encoding=encoding, count=n, block=block, **kw)
+    return SampleList(
+        node_id=node,
+        target_id=TARGET,
+        sequence=seq,
+        capture_time_ms=int(T0 * 1000) + seq,
+        max_age_ms=max_age_ms,
+        viewpoint=(0.3, 0.0, 0.2),
+        view_direction=(-1.0, 0.0, 0.0),
+        encoding=encoding,
+        count=n,
+        block=block,
+        **kw,
+    )
 
 
 def _relay(*nodes, downlink=0.0, decodes=None, forward="select"):
@@ -81,8 +92,11 @@ def _lists(items):
 
 
 @settings(max_examples=60, deadline=None)
-@given(st.lists(st.tuples(st.integers(0, 300), st.integers(0, 3)), min_size=1, max_size=5),
-       st.floats(0, 20_000), st.integers(0, 2**32 - 1))
+@given(
+    st.lists(st.tuples(st.integers(0, 300), st.integers(0, 3)), min_size=1, max_size=5),
+    st.floats(0, 20_000),
+    st.integers(0, 2**32 - 1),
+)
 def test_choose_keeps_the_budget_and_takes_the_classes_in_order(shape, budget, seed):
     rng = np.random.default_rng(seed)
     classes = [rng.integers(0, 4, n).astype(np.int8) for n, _ in shape]
@@ -151,8 +165,12 @@ def test_a_forwarded_part_keeps_the_header_runs_and_report(encoding):
     idx = np.array([3, 10, 49, 50, 51, 120, 199])  # across both runs
     for out_encoding in (DENSE_ENCODING, SAMPLE_ENCODING):
         sub = decode_message(fwd.forwarded_frames(wl, idx, out_encoding))
-        assert (sub.node_id, sub.sequence, sub.capture_time_ms, sub.viewpoint) == ("a", 7, msg.capture_time_ms,
-                                                                                   msg.viewpoint)
+        assert (sub.node_id, sub.sequence, sub.capture_time_ms, sub.viewpoint) == (
+            "a",
+            7,
+            msg.capture_time_ms,
+            msg.viewpoint,
+        )
         assert sub.gain_peers == msg.gain_peers and sub.gain_report == msg.gain_report
         assert sub.count == len(idx) and sub.encoding == out_encoding
         sr, w = solid_angles_from_runs(sub.solid_angle_runs, sub.count)
@@ -216,8 +234,7 @@ def test_a_change_at_the_sender_goes_before_the_rest():
     rad = rad.copy()
     rad[lamp] = 0.02  # the lamp goes out: 4.6 stops
     relay.receive(b"a", encode_message(_list("a", 99, d, rad, max_age_ms=1000)), t)
-    got = [m for m in _lists(_flush(relay, t).get("b", []) + _flush(relay, t + 0.2).get("b", []))
-           if m.sequence == 99]
+    got = [m for m in _lists(_flush(relay, t).get("b", []) + _flush(relay, t + 0.2).get("b", [])) if m.sequence == 99]
     assert got, "the list with the change was not forwarded"
     dd, rr = decode_block(got[0].block, got[0].count, got[0].encoding)
     out = np.flatnonzero(dd @ np.array([1.0, 0.0, 0.0]) > 0.975)
@@ -232,8 +249,9 @@ def test_a_node_of_an_older_version_gets_lists_it_decodes():
         relay.receive(b"a", encode_message(msg), T0)
         (sub,) = _lists(_flush(relay, T0)["old"])
         assert sub.encoding == SAMPLE_ENCODING and sub.count == 100 and sub.solid_angle_runs == msg.solid_angle_runs
-        np.testing.assert_allclose(decode_block(sub.block, 100, SAMPLE_ENCODING)[0],
-                                   decode_block(msg.block, 100, DENSE_ENCODING)[0], atol=1e-4)
+        np.testing.assert_allclose(
+            decode_block(sub.block, 100, SAMPLE_ENCODING)[0], decode_block(msg.block, 100, DENSE_ENCODING)[0], atol=1e-4
+        )
         assert relay.stats(T0)["nodes"]["old"]["lists_transcoded_for_node"] == (1 if forward == "all" else 0)
 
 
@@ -259,11 +277,20 @@ def test_a_forwarded_part_recounts_the_clipped_tail():
     d = _hemisphere(200, (0, 1, 0), 4)
     rad = np.exp(np.random.default_rng(4).normal(size=(200, 3)))
     block, _ = encode_block(d, rad, encoding=DENSE_ENCODING, segments=[150, 50])
-    msg = SampleList(node_id="a", target_id=TARGET, sequence=3, capture_time_ms=int(T0 * 1000), max_age_ms=1000,
-                     viewpoint=(0.3, 0.0, 0.2), view_direction=(-1.0, 0.0, 0.0), encoding=DENSE_ENCODING,
-                     count=200, block=block, solid_angle_runs=encode_solid_angle_runs([150, 50], [1e-4, 2e-4],
-                                                                                     [1.0, 1.0]),
-                     clipped_count=50)
+    msg = SampleList(
+        node_id="a",
+        target_id=TARGET,
+        sequence=3,
+        capture_time_ms=int(T0 * 1000),
+        max_age_ms=1000,
+        viewpoint=(0.3, 0.0, 0.2),
+        view_direction=(-1.0, 0.0, 0.0),
+        encoding=DENSE_ENCODING,
+        count=200,
+        block=block,
+        solid_angle_runs=encode_solid_angle_runs([150, 50], [1e-4, 2e-4], [1.0, 1.0]),
+        clipped_count=50,
+    )
     frames = encode_message(msg)
     wl = fwd.window_list(decode_message(frames), frames, 0, T0)
     _, all_rad = decode_block(msg.block, msg.count, msg.encoding)

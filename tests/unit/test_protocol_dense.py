@@ -24,14 +24,30 @@ from protocol.dense import (
 )
 from protocol.healpix import MAX_ORDER, directions_to_pixels, pixel_count, pixels_to_directions
 
-VECTORS = np.array([(0, 0, 1), (0, 0, -1), (1, 0, 0), (0, 1, 0), (-1, -1, 0.2), (0.3, -0.2, 0.93), (0.5, 0.5, -0.7),
-                    (-0.9, 0.1, -0.43)], float)
+VECTORS = np.array(
+    [
+        (0, 0, 1),
+        (0, 0, -1),
+        (1, 0, 0),
+        (0, 1, 0),
+        (-1, -1, 0.2),
+        (0.3, -0.2, 0.93),
+        (0.5, 0.5, -0.7),
+        (-0.9, 0.1, -0.43),
+    ],
+    float,
+)
 # healpy 1.20.1: healpy.vec2pix(2**order, x, y, z, nest=True) of VECTORS, and pix2vec of three pixels
-HEALPY_PIXELS = {0: [0, 8, 4, 5, 2, 3, 8, 6], 4: [255, 2048, 1130, 1386, 515, 987, 2111, 1547],
-                 10: [1048575, 8388608, 4631210, 5679786, 2112719, 4043695, 8649740, 6340348]}
-HEALPY_CENTRES = [(4, 1234, (0.957766037388293, 0.1420711709866822, 0.25)),
-                  (10, 5_000_000, (0.9882485817995932, 0.078997243912063, 0.130859375)),
-                  (13, 700_000_123, (-0.46568933597322276, -0.6577392174551685, -0.592041015625))]
+HEALPY_PIXELS = {
+    0: [0, 8, 4, 5, 2, 3, 8, 6],
+    4: [255, 2048, 1130, 1386, 515, 987, 2111, 1547],
+    10: [1048575, 8388608, 4631210, 5679786, 2112719, 4043695, 8649740, 6340348],
+}
+HEALPY_CENTRES = [
+    (4, 1234, (0.957766037388293, 0.1420711709866822, 0.25)),
+    (10, 5_000_000, (0.9882485817995932, 0.078997243912063, 0.130859375)),
+    (13, 700_000_123, (-0.46568933597322276, -0.6577392174551685, -0.592041015625)),
+]
 
 
 def _unit(rng, n):
@@ -60,8 +76,7 @@ def test_healpix_centres_are_the_reference_librarys():
 def test_every_pixel_centre_lies_in_its_pixel_and_pixels_have_equal_area(order):
     p = np.arange(pixel_count(order))
     assert np.array_equal(directions_to_pixels(pixels_to_directions(p, order), order), p)
-    counts = np.bincount(directions_to_pixels(_unit(np.random.default_rng(order), 400_000), order),
-                         minlength=p.size)
+    counts = np.bincount(directions_to_pixels(_unit(np.random.default_rng(order), 400_000), order), minlength=p.size)
     expected = 400_000 / p.size
     assert abs(counts.mean() - expected) < 1e-9 and counts.std() < 4 * math.sqrt(expected)
 
@@ -112,11 +127,13 @@ def test_black_huge_tiny_and_negative_radiance_decode_finite():
 def test_integers_survive_packing_exactly_in_any_order(n, order, seed, segments):
     rng = np.random.default_rng(seed)
     npix = pixel_count(order)
-    block = DenseBlock(order, rng.integers(0, npix, n), rng.integers(0, 4096, n), rng.integers(0, 256, n),
-                       rng.integers(0, 256, n))
+    block = DenseBlock(
+        order, rng.integers(0, npix, n), rng.integers(0, 4096, n), rng.integers(0, 256, n), rng.integers(0, 256, n)
+    )
     if seed % 3 == 0:  # smooth values: small deltas, the common case
-        block = DenseBlock(order, np.sort(block.pixel), np.cumsum(rng.integers(-3, 4, n)) % 4096,
-                           np.full(n, 85), np.full(n, 85))
+        block = DenseBlock(
+            order, np.sort(block.pixel), np.cumsum(rng.integers(-3, 4, n)) % 4096, np.full(n, 85), np.full(n, 85)
+        )
     got = parse_dense(pack_dense(block), n)
     for name in ("pixel", "lum", "red", "green"):
         np.testing.assert_array_equal(getattr(got, name), getattr(block, name))
@@ -161,7 +178,7 @@ def _valid_block(n=64, seed=4):
 def test_structural_errors_have_their_reasons():
     block = bytearray(_valid_block())
     cases = {
-        "count_mismatch": [bytes(block[:-1]), bytes(block) + b"\x00", bytes(block[:HEADER_BYTES - 1])],
+        "count_mismatch": [bytes(block[:-1]), bytes(block) + b"\x00", bytes(block[: HEADER_BYTES - 1])],
         "bad_field": [bytes([14]) + bytes(block[1:]), bytes(block[:1]) + bytes([30]) + bytes(block[2:])],
     }
     for reason, blocks in cases.items():
@@ -174,7 +191,7 @@ def test_structural_errors_have_their_reasons():
     assert err.value.reason == "count_mismatch"
     # a unary code longer than the escape: 32 ones at the stream's start
     u = int.from_bytes(block[5:9], "little")
-    bad = bytes(block[:HEADER_BYTES]) + b"\xff" * 4 + bytes(block[HEADER_BYTES + 4:])
+    bad = bytes(block[:HEADER_BYTES]) + b"\xff" * 4 + bytes(block[HEADER_BYTES + 4 :])
     with pytest.raises(ProtocolError) as err:
         parse_dense(bad, 64)
     assert err.value.reason in ("bad_field", "count_mismatch") and u >= 4

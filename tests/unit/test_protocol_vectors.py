@@ -64,9 +64,13 @@ def test_valid_vector(name):
         inp = meta["samples"]["input"]
         runs = solid_angles_from_runs(expected.solid_angle_runs, expected.count)
         segments = None if runs is None else decode_solid_angle_runs(expected.solid_angle_runs, expected.count)[0]
-        block, order = encode_block(np.array(inp["directions"]).reshape(-1, 3), np.array(inp["radiance"]).reshape(-1, 3),
-                                    encoding=expected.encoding, segments=segments,
-                                    order=expected.block[0] if expected.encoding == DENSE_ENCODING and expected.count else 10)
+        block, order = encode_block(
+            np.array(inp["directions"]).reshape(-1, 3),
+            np.array(inp["radiance"]).reshape(-1, 3),
+            encoding=expected.encoding,
+            segments=segments,
+            order=expected.block[0] if expected.encoding == DENSE_ENCODING and expected.count else 10,
+        )
         assert block == expected.block and order.tolist() == meta["samples"]["block_order"]
 
 
