@@ -82,6 +82,14 @@ def _run_parser() -> argparse.ArgumentParser:
         help="per-node queue of lists; oldest dropped when full (default %(default)s)",
     )
     p.add_argument(
+        "--forward",
+        choices=("select", "all"),
+        default="select",
+        help="select (default): fill each node's downlink with what its map lacks of every peer's newest "
+        "list (directions it has no recent sample of, then changes, then the rest); all: relay "
+        "every list to every other node, as the thesis's host did",
+    )
+    p.add_argument(
         "--stats-interval-s", type=float, default=5.0, help="log stats this often, 0 = never (default %(default)s)"
     )
     p.add_argument("--curve-dir", type=Path, help="turn on CurveZMQ: directory of authorised node public keys (*.key)")
@@ -205,6 +213,7 @@ def main(argv: list[str] | None = None) -> int:
             downlink_bytes_per_s=args.downlink_bandwidth,
             queue_max_lists=args.queue_max_lists,
             node_bytes_per_s=args.node_bandwidth,
+            forward=args.forward,
         )
     except ValueError as exc:
         print(f"gleam-host: {exc}", file=sys.stderr)

@@ -163,10 +163,26 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-quality", action="store_true", help="skip the ground-truth comparison (synthetic)")
     p.add_argument(
         "--kernels",
-        choices=("auto", "numba", "numpy"),
+        choices=("auto", "numba", "numpy", "numpy-first"),
         default="auto",
         help="sampling and composition kernels: numba, numpy, or auto (default: numpy for --once, "
-        "which then never imports numba; numba otherwise)",
+        "which then never imports numba; numba otherwise); numpy-first: start on numpy and "
+        "switch to numba once its kernels are loaded (in the background)",
+    )
+    p.add_argument(
+        "--kernels-ready-file",
+        type=pathlib.Path,
+        default=None,
+        metavar="FILE",
+        help="with --kernels numpy-first: load the numba kernels only once FILE exists (another "
+        "process compiles them into the shared cache meanwhile)",
+    )
+    p.add_argument(
+        "--list-encoding",
+        choices=("auto", "hpx_lc_rice", "oct16_rgb9e5"),
+        default="auto",
+        help="block encoding of our sample lists: auto (default: the densest the host takes), "
+        "hpx_lc_rice (3-4.5 bytes a sample) or oct16_rgb9e5 (8 bytes, every host takes it)",
     )
     p.add_argument("--quality-interval-s", type=float, default=2.0, help="ground-truth comparison period")
     p.add_argument(
@@ -271,6 +287,7 @@ def build_config(args: argparse.Namespace):
         write_interval_s=args.write_interval_s,
         quality=not args.no_quality,
         kernels=args.kernels,
+        kernels_ready_file=args.kernels_ready_file,
         quality_interval_s=args.quality_interval_s,
         exposure=args.exposure,
         bracket=bracket,
@@ -278,6 +295,7 @@ def build_config(args: argparse.Namespace):
         bracket_stops=args.bracket_stops,
         response_path=args.response,
         peer_gains=not args.no_peer_gains,
+        list_encoding=args.list_encoding,
     )
 
 

@@ -8,7 +8,8 @@ from typing import Literal
 
 from gleam_node.policy import DEFAULT_POLICY, Policy, get_policy
 
-KERNEL_BACKENDS = ("auto", "numba", "numpy")
+KERNEL_BACKENDS = ("auto", "numba", "numpy", "numpy-first")
+LIST_ENCODINGS = ("auto", "hpx_lc_rice", "oct16_rgb9e5")
 
 OutputFrame = Literal["target", "y_up"]
 
@@ -55,6 +56,8 @@ class NodeConfig:
     # numba | numpy | auto: numpy for --once (a single shot would spend ~0.3 s importing numba and
     # loading its kernels, more than the numpy kernels take on a photo), numba otherwise
     kernels: str = "auto"
+    # "numpy-first": numba once this file exists (another process compiled the kernels; None: at once)
+    kernels_ready_file: pathlib.Path | None = None
     quality: bool = True  # synthetic cameras: compare with ground truth in stats.json
     quality_interval_s: float = 2.0
     exposure: float | None = None  # manual camera exposure (driver units); None: auto / the file's EXIF
@@ -64,10 +67,16 @@ class NodeConfig:
     response_path: pathlib.Path | None = None  # camera response JSON (default: sRGB)
     peer_gains: bool = True  # scale peers' samples by their estimated relative gain (mapping.gains)
     no_samples_warn_s: float = 5.0  # warn (once per dry spell) after this long without a sampled frame
+    # The block encoding of our lists: "auto" = the densest the host takes (its Welcome says which);
+    # "oct16_rgb9e5" (8 bytes a sample) or "hpx_lc_rice" (3-4.5 bytes) when the host takes it.
+    list_encoding: str = "auto"
 
     @property
     def kernel_backend(self) -> str:
-        """The kernels this run uses: "numba" or "numpy" (``kernels`` with "auto" resolved)."""
+        """The kernels this run starts on: "numba" or "numpy" (``kernels`` with "auto" resolved;
+        "numpy-first" starts on numpy and switches to numba once they are loaded, NodeRuntime)."""
+        if self.kernels == "numpy-first":
+            return "numpy"
         if self.kernels == "auto":
             return "numpy" if self.once else "numba"
         return self.kernels
@@ -80,6 +89,8 @@ class NodeConfig:
 
     def __post_init__(self) -> None:
         _check_exposure_flags(str(self.camera), self.exposure, self.bracket, self.bracket_stops, self.bracket_auto)
+        if self.list_encoding not in LIST_ENCODINGS:
+            raise ValueError(f"--list-encoding must be one of {', '.join(LIST_ENCODINGS)}, got {self.list_encoding!r}")
         if self.kernels not in KERNEL_BACKENDS:
             raise ValueError(f"--kernels must be one of {', '.join(KERNEL_BACKENDS)}, got {self.kernels!r}")
         if self.seconds is not None and not self.seconds > 0:

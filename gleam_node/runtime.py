@@ -351,6 +351,8 @@ class NodeRuntime:
         self.config = config
         self.policy: Policy = config.policy
         self._on_update = on_update
+        self._numba_loaded = threading.Event()  # --kernels numpy-first: the numba kernels are ready
+        self._numba_stop = threading.Event()  # (ends their loader's wait for the ready file)
         # More observers of every composed map (the viewer's stream); each is called on the event
         # loop right after on_update and must not block (the viewer only stores a reference).
         self.map_listeners: list[Callable[[UpdateRecord], None]] = []
@@ -374,6 +376,9 @@ class NodeRuntime:
         self.link: Any = None
         self.store: Any = None
         self.scheduler: Scheduler | None = None
+        from gleam_node.sample_lists import BlockSizeEstimate
+
+        self.block_size = BlockSizeEstimate()  # what our dense lists take per sample (the scheduler's sizes)
         self.feed: FrameFeed | None = None
         self.gains: Any = None  # mapping.gains.PeerGains: peers' relative gains, set up with the store
         self._truth_gain: Any = None
@@ -528,6 +533,26 @@ class NodeRuntime:
         if self.kernels == "numba":
             log.debug("loading the numba kernels (the first run after an install compiles them)")
             compose.warm_up()
+        elif cfg.kernels == "numpy-first":
+            threading.Thread(target=self._load_numba_later, name="gleam-kernels", daemon=True).start()
+
+    def _load_numba_later(self) -> None:
+        """--kernels numpy-first: wait for the ready file (while another process compiles them), load
+        the numba kernels here, then let the next update switch to them (``_numba_loaded``)."""
+        ready = self.config.kernels_ready_file
+        while ready is not None and not ready.exists():
+            if self._numba_stop.wait(0.1):
+                return
+        from gleam_node import fast_start
+
+        t0 = time.perf_counter()
+        try:
+            fast_start.warm_kernels()
+        except Exception as exc:  # a compiler failure: numpy stays (slower, same maps)
+            log.warning("loading the numba kernels failed (%s); staying on the numpy kernels", exc)
+            return
+        log.info("numba kernels loaded in %.1f s: switching from the numpy kernels", time.perf_counter() - t0)
+        self._numba_loaded.set()
 
     def _intrinsics_for(self, frame: Any) -> Any:
         from gleam_node.capture.intrinsics import intrinsics_from_fov
@@ -606,6 +631,7 @@ class NodeRuntime:
 
     def request_stop(self, reason: str = "stop requested") -> None:
         self._stop_reason = self._stop_reason or reason
+        self._numba_stop.set()
         if self._stop is not None:
             self._stop.set()
 
@@ -649,6 +675,8 @@ class NodeRuntime:
                 node_id=cfg.node_id,
                 target_id=self.target.target_id,
                 peers=lambda: () if self.link is None else tuple(self.link.peers),
+                encoding=self.list_encoding,
+                estimate=self.block_size,
             ),
             max_samples=MAX_SAMPLES_PER_LIST,
         )
@@ -904,10 +932,17 @@ class NodeRuntime:
             send_queue_lists=int(self.link.send_queue_length),
             send_latency_s=float(np.mean(recent)) if recent else None,
             host_dropped_from_us=int(s.host_dropped_lists_from_us),
+            relay_selects=getattr(self.link, "host_forward", "all") == "select",
         )
 
-    def _publish(self, samples: Any, budget: int, sequence: int) -> int:
-        from gleam_node.sample_lists import list_message
+    def list_encoding(self) -> str:
+        """The block encoding of our next list (config.list_encoding; "auto": the densest the host takes)."""
+        from gleam_node.sample_lists import choose_encoding
+
+        return choose_encoding(getattr(self.link, "host_decodes", ()), self.config.list_encoding)
+
+    def _publish(self, samples: Any, budget: int, sequence: int, budget_bytes: float = math.inf) -> int:
+        from gleam_node.sample_lists import fit_list, healpix_order_for, list_message
 
         n = int(samples.directions.shape[0])
         idx = self.policy.thin_indices(n, budget)
@@ -921,23 +956,30 @@ class NodeRuntime:
         if tail:
             head = self.policy.thin_indices(n - k, max(len(idx) - tail, 0))
             idx = np.concatenate([head, np.arange(n - tail, n)])
-        msg = list_message(
-            samples,
-            idx,
-            node_id=self.config.node_id,
-            target_id=self.target.target_id,
-            sequence=sequence,
-            max_age_ms=pol.max_age_ms,
-            report=None if self.gains is None else self.gains.report(),
-            even=pol.list_order == "spread" or pol.priority == "coverage",  # (thin_indices)
-            keep_last=tail,
-        )
-        if tail:
-            msg = dataclasses.replace(msg, clipped_count=tail)
+        report = None if self.gains is None else self.gains.report()
+        encoding = self.list_encoding()
+
+        def build(keep):
+            msg = list_message(
+                samples,
+                keep,
+                node_id=self.config.node_id,
+                target_id=self.target.target_id,
+                sequence=sequence,
+                max_age_ms=pol.max_age_ms,
+                report=report,
+                even=pol.list_order == "spread" or pol.priority == "coverage",  # (thin_indices)
+                keep_last=tail,
+                encoding=encoding,
+                healpix_order=healpix_order_for(pol.face_size),
+            )
+            return dataclasses.replace(msg, clipped_count=tail) if tail else msg
+
+        msg = fit_list(build, idx, budget_bytes, self.block_size, keep_last=tail)
         self.link.publish(msg)
         self._lists_published += 1
-        self._samples_sent += len(idx)
-        return len(idx)
+        self._samples_sent += msg.count
+        return msg.count
 
     def _take_received(self) -> list[Any]:
         """The peers' lists received so far, undecoded (on the loop: only swaps the lists out)."""
@@ -1073,6 +1115,8 @@ class NodeRuntime:
         return sel, res, map_time_s
 
     async def _update(self) -> None:
+        if self.kernels != "numba" and self._numba_loaded.is_set():
+            self.kernels = "numba"  # (--kernels numpy-first: between updates, so one map is one backend's)
         t_start = time.perf_counter()
         if self._last_update_start is not None:
             self._times["update_interval"].add((t_start - self._last_update_start) * 1e3)
@@ -1131,7 +1175,7 @@ class NodeRuntime:
             self._last_decision = decision
             if sampled and self.link.joined:
                 t0 = time.perf_counter()
-                sent = self._publish(samples, decision.samples_per_list, self._sequence)
+                sent = self._publish(samples, decision.samples_per_list, self._sequence, decision.budget.budget_bytes)
                 times["network"] = (time.perf_counter() - t0) * 1e3
         lists = self._take_received()
         received = len(lists)
@@ -1434,6 +1478,7 @@ class NodeRuntime:
             "node_id": self.config.node_id,
             "target_id": self.target.target_id if self.target is not None else None,
             "policy": self.policy.to_dict(),
+            "kernels": self.kernels,  # the backend of the latest update (numpy-first: numpy until loaded)
             "camera": self.config.camera,
             "running": not (self._stop is not None and self._stop.is_set()),
             "stop_reason": self._stop_reason,
