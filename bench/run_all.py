@@ -65,6 +65,7 @@ SECTIONS = (
     "skylibs",
     "memory",
     "forward",
+    "photos",
 )
 QUICK_MINUTES = "about 5 minutes"  # measured: `time python3 bench/run_all.py --quick` (314 s)
 GLEAM_BYTES_PER_SAMPLE = 16  # Unity CubemapFace (4) + two float32 face coordinates (8) + Color32 (4)
@@ -97,6 +98,13 @@ def skip_reason(section: str) -> str | None:
 
         if mirror_ball_crops.find_shared_data() is None:
             return "no shared data folder (../shared/data) with the light probes"
+    if section == "photos":
+        sys.path.insert(0, str(BENCH))
+        import mirror_ball_crops
+
+        data = mirror_ball_crops.find_shared_data()
+        if data is None or not (data / "ball_photos" / "circles.json").is_file():
+            return "no shared data folder (../shared/data) with ball_photos/"
     return None
 
 
@@ -314,6 +322,7 @@ def main(argv=None) -> int:
         "bench_collab.py": ["--quick"],
         "bench_memory.py": ["--quick"],
         "bench_bytes.py": ["--quick"],
+        "bench_photos.py": ["--repeats", "1", "--only", "finder,merge"],
     }
 
     full_args = {"bench_memory.py": ["--no-search"]}  # the 18 MP photo's ball search alone takes minutes
@@ -350,6 +359,7 @@ def main(argv=None) -> int:
         "skylibs": "One mirror-ball photo to 64² cube faces: gleam vs skylibs",
         "memory": "Memory: peak RSS against the imports alone",
         "forward": "More light per byte: list encodings and relay modes",
+        "photos": "Real chrome-ball photos: the finder, the one-shot, the bracket merge",
     }
     runners = {
         "presets": script("bench_presets.py"),
@@ -364,6 +374,7 @@ def main(argv=None) -> int:
         "skylibs": script("bench_skylibs.py"),
         "memory": script("bench_memory.py"),
         "forward": script("bench_bytes.py"),
+        "photos": script("bench_photos.py"),
     }
     body: list[str] = []
     failures = []

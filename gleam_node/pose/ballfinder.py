@@ -7,8 +7,9 @@
    sphere looks like: a closed conic silhouette (the rim's steps continuous all round, and not on
    the circles just outside), a disc that reflects a world (fine detail and range of log
    luminance), minified (more detail than the photo around it), radially compressed towards the
-   rim. A disc cut by the frame counts only in a crop of a ball, and a circle inside a clearly
-   closed one scoring about as well is one of its reflections.
+   rim. A disc cut by the frame counts only in a crop of a ball, and a circle inside one closed
+   over half its rim or more, scoring about as well, is one of its reflections. With intrinsics the
+   rim's consensus is the sphere's cone of rays (``ballsearch.Lens``).
 2. **Decision**: the best circle is taken only when the evidence is clear: its score at least
    ``MIN_SCORE`` and the runner-up's below ``AMBIGUOUS_RATIO`` of it. Otherwise ``BallNotFound``
    (or ``BallAmbiguous``) carries the best three circles (``choices``) for ``--ball X,Y,R``.
@@ -44,7 +45,7 @@ MIN_RADIUS_PX = 8.0
 MIN_SCORE = 0.15  # below: "no convincing ball" (the score multiplies closure twice: ballsearch.judge)
 AMBIGUOUS_RATIO = 0.7  # a runner-up scoring this much of the best: not clearly one ball
 NEST_RATIO = 0.85  # a circle inside one scoring at least this much of it is taken as its reflection
-NEST_MIN_CLOSURE = 0.6  # ... and whose own silhouette is clearly closed
+NEST_MIN_CLOSURE = 0.5  # ... and whose own silhouette is closed over half its rim or more
 NEST_SLACK = 1.1  # ... when it lies within this many radii of its centre (a fit to a reflection can overhang)
 CROP_FILL_FRACTION = 0.6  # a circle this wide (of the short side) may be a crop of a ball, cut by the frame
 OUTLINE_MIN_SCORE = 0.3  # a marker target whose projected outline has less edge support is warned about
@@ -414,8 +415,9 @@ def cone_outline(axis: np.ndarray, half_angle: float, intr, n: int = 180) -> np.
 class _Photo:
     """A photo's luminance source, its search level and the level's log-luminance span."""
 
-    def __init__(self, image: np.ndarray | None, gray8: np.ndarray | None) -> None:
+    def __init__(self, image: np.ndarray | None, gray8: np.ndarray | None, intrinsics=None) -> None:
         self.source = ballsearch.LuminanceSource(image, gray8=gray8)
+        self.intrinsics = None if intrinsics is None else intrinsics.for_size(self.source.width, self.source.height)
         self.level = ballsearch.level_of(self.source)
         lo, hi = np.percentile(self.level.logl, [2, 98])
         self.span = float(hi - lo)
@@ -440,9 +442,23 @@ class _Photo:
             crop_photo=self.is_crop_of(r),
             fixed=fixed,
             quick=quick,
+            lens=self._lens(crop),
         )
         ev.x, ev.y, ev.r = crop.to_photo(ev.x, ev.y, ev.r)
         return ev
+
+    def _lens(self, crop: ballsearch.Crop) -> ballsearch.Lens | None:
+        """The camera rays of the crop's pixels (None without intrinsics: the outline is a circle)."""
+        intr = self.intrinsics
+        if intr is None:
+            return None
+
+        def rays(pts: np.ndarray) -> np.ndarray:
+            s = crop.scale
+            photo_px = np.stack([(pts[:, 0] + 0.5) / s - 0.5 + crop.x0, (pts[:, 1] + 0.5) / s - 0.5 + crop.y0], axis=1)
+            return _unit_rays(photo_px, intr)
+
+        return ballsearch.Lens(rays, float(intr.camera_matrix[0, 0]) * crop.scale)
 
 
 def _ranked(photo: _Photo, min_radius_px: float) -> tuple[list[BallCircle], int]:
@@ -506,7 +522,7 @@ def find_ball(
     BallNotFound (best score below ``min_score``) or BallAmbiguous (a runner-up close), each with
     the best circles as ``choices``.
     """
-    photo = _Photo(image, gray8)
+    photo = _Photo(image, gray8, intrinsics)
     ranked, n_props = _ranked(photo, min_radius_px)
     choices = ranked[:CHOICES]
     if not ranked or ranked[0].score < min_score:
