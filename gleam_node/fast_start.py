@@ -81,9 +81,9 @@ def freeze_for_exit() -> None:
 
 def warm_kernels() -> None:
     """Compile (or load from the cache) the numba kernels a sphere target's update runs."""
-    from gleam_node.capture import bracket  # noqa: F401 - HDR brackets' kernels compile when imported
+    from gleam_node.capture import bracket_kernels  # noqa: F401 - HDR brackets' kernels compile when imported
     from gleam_node.mapping import compose, photo_map_kernels  # noqa: F401 - the photo -> map kernel too
-    from gleam_node.sampling import dense_kernels, order  # noqa: F401 - their kernels compile when imported
+    from gleam_node.sampling import dense_kernels, order_kernels  # noqa: F401 - their kernels compile when imported
 
     compose.warm_up()
 

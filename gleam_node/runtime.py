@@ -459,7 +459,12 @@ class NodeRuntime:
             retry_s=cfg.camera_retry_s,
             still_image=_is_still_image(cfg.camera),
             exposure=exposure_stage(
-                cfg.bracket, cfg.bracket_stops, cfg.exposure, cfg.response_path, auto=cfg.bracket_auto
+                cfg.bracket,
+                cfg.bracket_stops,
+                cfg.exposure,
+                cfg.response_path,
+                auto=cfg.bracket_auto,
+                backend=cfg.kernel_backend,
             ),
         )
         source = self.feed.open()
@@ -878,6 +883,7 @@ class NodeRuntime:
                 skip_pixels=pol.skip_pixels,
                 object_centre_m=self.target.obj.bounding_centre_m,
                 seed=frame_seed(frame),
+                backend=self.kernels,
             )
         else:
             samples = sample_frame(
@@ -1117,6 +1123,8 @@ class NodeRuntime:
     async def _update(self) -> None:
         if self.kernels != "numba" and self._numba_loaded.is_set():
             self.kernels = "numba"  # (--kernels numpy-first: between updates, so one map is one backend's)
+            if self.feed is not None:
+                self.feed.exposure.use_backend("numba")  # (the capture stage's next bracket)
         t_start = time.perf_counter()
         if self._last_update_start is not None:
             self._times["update_interval"].add((t_start - self._last_update_start) * 1e3)

@@ -105,7 +105,7 @@ class AutoBracket(Bracketer):
         self._count += 1
         # Merge whatever the window holds (frames of earlier settings too: each knows its exposure).
         self._frames = self._frames[-self.n :]
-        merged = merge_bracket(list(self._frames))
+        merged = merge_bracket(list(self._frames), self.backend)
         self.merged += 1
         return merged
 

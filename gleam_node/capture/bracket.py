@@ -35,7 +35,6 @@ import logging
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
-import numba as nb
 import numpy as np
 
 from gleam_node.capture.colour import linear_to_srgb
@@ -79,8 +78,9 @@ def _well_exposed_count(frame: Frame) -> int:
     return int(np.count_nonzero((gray >= 32) & (gray <= 224)))
 
 
-def merge_bracket(frames: Sequence[Frame]) -> Frame:
-    """One HDR frame (exposure 1) from frames of one view at different known exposures."""
+def merge_bracket(frames: Sequence[Frame], backend: str = "numba") -> Frame:
+    """One HDR frame (exposure 1) from frames of one view at different known exposures; ``backend``
+    "numba" (the kernels, ``bracket_kernels``) or "numpy" (the same image, no numba)."""
     if not frames:
         raise BracketError("bracket: no frames")
     shape = frames[0].image.shape
@@ -95,41 +95,12 @@ def merge_bracket(frames: Sequence[Frame]) -> Frame:
             raise BracketError(
                 f"bracket: frame {k + 1} is {f.image.shape[1]}x{f.image.shape[0]}, the first {shape[1]}x{shape[0]}"
             )
-    order = sorted(range(len(frames)), key=lambda k: frames[k].exposure)
-    num = np.zeros(shape, np.float32)
-    den = np.zeros(shape, np.float32)
-    clipped_everywhere = np.ones(shape[:2], np.bool_)
-    no_levels = np.zeros((1, 1, 3), np.uint8)
-    no_mask = np.zeros((1, 1), np.bool_)
-    for k in order:
-        f = frames[k]
-        levels = _levels(f)
-        _accumulate(
-            num,
-            den,
-            clipped_everywhere,
-            np.ascontiguousarray(f.image, dtype=np.float32),
-            no_levels if levels is None else np.ascontiguousarray(levels),
-            levels is not None,
-            no_mask if f.saturated is None else np.ascontiguousarray(f.saturated),
-            f.saturated is not None,
-            np.float32(f.exposure),
-            HAT_WEIGHTS,
-        )
-    # No frame exposed some pixels well: where every frame clipped, the shortest exposure is the best
-    # lower bound; otherwise (near black everywhere) the longest exposure.
-    shortest, longest = frames[order[0]], frames[order[-1]]
-    merged = np.empty(shape, np.float32)
-    _finish(
-        num,
-        den,
-        clipped_everywhere,
-        np.ascontiguousarray(shortest.image, dtype=np.float32),
-        np.float32(shortest.exposure),
-        np.ascontiguousarray(longest.image, dtype=np.float32),
-        np.float32(longest.exposure),
-        merged,
-    )
+    if backend == "numpy":
+        merged, clipped_everywhere = _merge_float32(frames)
+    elif backend == "numba":
+        merged, clipped_everywhere = _merge_kernels(frames)
+    else:
+        raise ValueError(f"merge_bracket: backend must be numba or numpy, not {backend!r}")
     best = max(frames, key=_well_exposed_count)
     newest = max(frames, key=lambda f: f.capture_time_s)
     truth = dict(best.truth) if best.truth else None
@@ -148,44 +119,77 @@ def merge_bracket(frames: Sequence[Frame]) -> Frame:
     )
 
 
-# One pass per frame over its pixels (numpy would need ~10 full-image temporaries per frame, which
-# cost more than rendering the frame); numba releases the GIL.
-_F3 = nb.float32[:, :, ::1]
-_B2 = nb.boolean[:, ::1]
+def _merge_kernels(frames: Sequence[Frame]) -> tuple[np.ndarray, np.ndarray]:
+    """merge_bracket's image and clipped-everywhere mask on the numba kernels (bracket_kernels)."""
+    from gleam_node.capture import bracket_kernels
+
+    shape = frames[0].image.shape
+    order = sorted(range(len(frames)), key=lambda k: frames[k].exposure)
+    num = np.zeros(shape, np.float32)
+    den = np.zeros(shape, np.float32)
+    clipped_everywhere = np.ones(shape[:2], np.bool_)
+    no_levels = np.zeros((1, 1, 3), np.uint8)
+    no_mask = np.zeros((1, 1), np.bool_)
+    for k in order:
+        f = frames[k]
+        levels = _levels(f)
+        bracket_kernels.accumulate(
+            num,
+            den,
+            clipped_everywhere,
+            np.ascontiguousarray(f.image, dtype=np.float32),
+            no_levels if levels is None else np.ascontiguousarray(levels),
+            levels is not None,
+            no_mask if f.saturated is None else np.ascontiguousarray(f.saturated),
+            f.saturated is not None,
+            np.float32(f.exposure),
+            HAT_WEIGHTS,
+        )
+    # No frame exposed some pixels well: where every frame clipped, the shortest exposure is the best
+    # lower bound; otherwise (near black everywhere) the longest exposure.
+    shortest, longest = frames[order[0]], frames[order[-1]]
+    merged = np.empty(shape, np.float32)
+    bracket_kernels.finish(
+        num,
+        den,
+        clipped_everywhere,
+        np.ascontiguousarray(shortest.image, dtype=np.float32),
+        np.float32(shortest.exposure),
+        np.ascontiguousarray(longest.image, dtype=np.float32),
+        np.float32(longest.exposure),
+        merged,
+    )
+    return merged, clipped_everywhere
 
 
-@nb.njit(
-    nb.void(_F3, _F3, _B2, _F3, nb.uint8[:, :, ::1], nb.boolean, _B2, nb.boolean, nb.float32, nb.float32[::1]),
-    cache=True,
-    nogil=True,
-)
-def _accumulate(num, den, clipped, image, levels, use_levels, saturated, use_saturated, t, hat):  # pragma: no cover
-    h, w = image.shape[0], image.shape[1]
-    for y in range(h):
-        for x in range(w):
-            if use_saturated and saturated[y, x]:
-                continue
-            clipped[y, x] = False
-            for c in range(3):
-                weight = hat[levels[y, x, c]] if use_levels else np.float32(1.0)
-                if weight > 0:
-                    # w = hat * t and the value is image / t: w * value = hat * image.
-                    num[y, x, c] += weight * image[y, x, c]
-                    den[y, x, c] += weight * t
-
-
-@nb.njit(nb.void(_F3, _F3, _B2, _F3, nb.float32, _F3, nb.float32, _F3), cache=True, nogil=True)
-def _finish(num, den, clipped, short_image, short_t, long_image, long_t, out):  # pragma: no cover
-    h, w = out.shape[0], out.shape[1]
-    for y in range(h):
-        for x in range(w):
-            for c in range(3):
-                if den[y, x, c] > 0:
-                    out[y, x, c] = num[y, x, c] / den[y, x, c]
-                elif clipped[y, x]:
-                    out[y, x, c] = short_image[y, x, c] / short_t
-                else:
-                    out[y, x, c] = long_image[y, x, c] / long_t
+def _merge_float32(frames: Sequence[Frame]) -> tuple[np.ndarray, np.ndarray]:
+    """merge_bracket on numpy (``backend="numpy"``): the kernels' float32 operations in their order,
+    one frame at a time, so both backends give the same image; no numba import."""
+    order = sorted(range(len(frames)), key=lambda k: frames[k].exposure)
+    shape = frames[0].image.shape
+    num = np.zeros(shape, np.float32)
+    den = np.zeros(shape, np.float32)
+    clipped = np.ones(shape[:2], np.bool_)
+    for k in order:
+        f = frames[k]
+        levels = _levels(f)
+        image = np.asarray(f.image, dtype=np.float32)
+        weight = np.ones(shape, np.float32) if levels is None else HAT_WEIGHTS[levels]
+        if f.saturated is not None:
+            weight[f.saturated] = 0.0  # (the kernel skips these pixels)
+            clipped &= f.saturated
+        else:
+            clipped[:] = False
+        use = weight > 0
+        t = np.float32(f.exposure)
+        num[use] += weight[use] * image[use]
+        den[use] += weight[use] * t
+    shortest, longest = frames[order[0]], frames[order[-1]]
+    short = np.asarray(shortest.image, dtype=np.float32) / np.float32(shortest.exposure)
+    long_ = np.asarray(longest.image, dtype=np.float32) / np.float32(longest.exposure)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        merged = np.where(den > 0, num / den, np.where(clipped[..., None], short, long_))
+    return merged.astype(np.float32, copy=False), clipped
 
 
 def _merge_numpy(frames: Sequence[Frame]) -> tuple[np.ndarray, np.ndarray]:
@@ -212,7 +216,7 @@ def _merge_numpy(frames: Sequence[Frame]) -> tuple[np.ndarray, np.ndarray]:
 
 
 def warm_up() -> None:
-    """Compile the merge kernels now (a node calls this at start, not in its first update)."""
+    """Compile (or load) the merge kernels now (a numba node calls this at start, not in its first update)."""
     img = np.zeros((2, 2, 3), np.float32)
     f = Frame(
         image=img,
@@ -245,6 +249,7 @@ class Bracketer:
     base_setting: float = 1.0
     rolling: bool = False
     merged: int = 0
+    backend: str = "numba"  # merge_bracket's kernels ("numpy" until a numpy-first node switches)
     _frames: list[Frame] = field(default_factory=list)
     _count: int = 0
 
@@ -286,6 +291,6 @@ class Bracketer:
             frames = list(self._frames)
         else:
             frames, self._frames = self._frames, []
-        merged = merge_bracket(frames)
+        merged = merge_bracket(frames, self.backend)
         self.merged += 1
         return merged

@@ -50,6 +50,11 @@ class ExposureStage:
         self.dropped_partial_brackets = 0
         self._warned_unknown = False
 
+    def use_backend(self, backend: str) -> None:
+        """Merge brackets on ``backend``'s kernels from the next bracket on (--kernels numpy-first)."""
+        if self.bracket is not None:
+            self.bracket.backend = backend
+
     def _prepare(self, frame: Frame) -> Frame:
         if self.response is not None:
             frame = self.response.apply(frame)
@@ -187,9 +192,11 @@ def exposure_stage(
     response_path=None,
     *,
     auto: bool = False,
+    backend: str = "numba",
 ) -> ExposureStage:
     """The stage for a node's flags (--bracket N|auto, --bracket-stops, --exposure, --response);
-    ``auto``: ``bracket`` frames ``bracket_stops`` apart (default 4) to start from."""
+    ``auto``: ``bracket`` frames ``bracket_stops`` apart (default 4) to start from. ``backend``: the
+    merge's kernels ("numba": compiled or loaded here; "numpy": no numba; ``use_backend`` switches)."""
     from gleam_node.capture.response import load_response
 
     bracketer = None
@@ -203,11 +210,13 @@ def exposure_stage(
             1.0 if exposure is None else float(exposure),
             max_spacing_stops=4.0 if bracket_stops is None else float(bracket_stops),
         )
-        warm_up()
     elif bracket > 1 or bracket_stops is not None:
         from gleam_node.capture.bracket import Bracketer, warm_up
 
         bracketer = Bracketer(bracket, bracket_stops, 1.0 if exposure is None else float(exposure))
-        warm_up()
+    if bracketer is not None:
+        bracketer.backend = backend
+        if backend == "numba":
+            warm_up()
     response = None if response_path is None else load_response(response_path)
     return ExposureStage(bracketer, response)

@@ -303,9 +303,10 @@ def sample_frame(
         clipped=clipped,
     )
     if order == "spread":
-        from gleam_node.sampling.order import spread_order  # numba: only where lists are chosen
+        from gleam_node.sampling.order import spread_order
 
-        out = out.subset(spread_order(out.directions, max_samples, frame_seed(frame) if seed is None else int(seed)))
+        seed = frame_seed(frame) if seed is None else int(seed)
+        out = out.subset(spread_order(out.directions, max_samples, seed, backend=backend))
     elif order == "image" and max_samples is not None and max_samples < out.count:
         out = out.subset(np.arange(max_samples))
     return out
@@ -407,6 +408,7 @@ def select_list(
     object_centre_m=(0.0, 0.0, 0.0),
     seed: int = 0,
     bright_share: float = BRIGHT_SHARE,
+    backend: str = "numba",
 ) -> Samples:
     """The list to send, chosen from a frame's dense samples: the thesis's grid of pitch
     ``skip_pixels + 1`` in centre-out order, or the coverage-first spread over all of them — but
@@ -421,7 +423,8 @@ def select_list(
 
     When the dense samples were thinned to a pitch that does not divide the list's, their grid holds
     only every lcm-th pixel of the list's, so the list comes from sampling the frame again on its own
-    grid (``Samples.resample``; no bright share then)."""
+    grid (``Samples.resample``; no bright share then). ``backend``: the spread order's kernels
+    ("numba", or "numpy": the same order without numba)."""
     if order not in ("spread", "centre"):
         raise ValueError(f"select_list: order must be 'centre' or 'spread', not {order!r}")
     bright = brightest(dense, math.ceil(bright_share * max_samples)) if bright_share > 0 else np.zeros(0, np.intp)
@@ -429,7 +432,7 @@ def select_list(
     if order == "spread":
         from gleam_node.sampling.order import spread_order
 
-        idx = interleave(spread_order(dense.directions, max_samples, seed), bright, max_samples)
+        idx = interleave(spread_order(dense.directions, max_samples, seed, backend=backend), bright, max_samples)
         is_bright = np.isin(idx, bright)
         if solid is None:
             return dense.subset(idx, bright=is_bright)

@@ -11,69 +11,20 @@ the object shows as evenly as that many samples can, and a list cut short (by th
 scheduler) stays spread. Different seeds choose different representatives and a different subset
 of the finest level used, so successive lists fill different directions.
 
-``spread_order_reference`` is the plain-numpy version the tests compare the kernel with.
+``spread_order_reference`` is the plain-numpy version the tests compare the kernels with; it is
+also the ``backend="numpy"`` path. The numba kernels live in ``order_kernels`` and are imported
+only by ``backend="numba"``: their explicit signatures compile (or load from the cache) on import,
+which a node on the numpy kernels (``--kernels numpy|numpy-first``) must not wait for.
 """
 
 from __future__ import annotations
 
 import math
 
-import numba as nb
 import numpy as np
 
 MAX_LEVEL = 9  # 6 * 4^9 = 1.6 M cells of ~0.16 deg: finer than any cube map gleam composes
 _WARP = 4.0 / math.pi
-
-
-@nb.njit(
-    nb.types.void(nb.float32[:, ::1], nb.int64, nb.int64[::1], nb.int64[::1], nb.int64[::1]), cache=True, nogil=True
-)
-def _finest_cells(d, levels, face, ci, cj):
-    g = 1 << levels
-    for p in range(d.shape[0]):
-        x, y, z = np.float64(d[p, 0]), np.float64(d[p, 1]), np.float64(d[p, 2])
-        ax, ay, az = abs(x), abs(y), abs(z)
-        if ax >= ay and ax >= az:
-            f = 0 if x >= 0 else 1
-            s = (-z if f == 0 else z) / ax
-            t = -y / ax
-        elif ay >= az:
-            f = 2 if y >= 0 else 3
-            s = x / ay
-            t = (z if f == 2 else -z) / ay
-        else:
-            f = 4 if z >= 0 else 5
-            s = (x if f == 4 else -x) / az
-            t = -y / az
-        s = _WARP * math.atan(min(max(s, -1.0), 1.0))
-        t = _WARP * math.atan(min(max(t, -1.0), 1.0))
-        face[p] = f
-        cj[p] = min(max(int((s + 1.0) * 0.5 * g), 0), g - 1)
-        ci[p] = min(max(int((t + 1.0) * 0.5 * g), 0), g - 1)
-
-
-@nb.njit(
-    nb.types.void(nb.int64[::1], nb.int64[::1], nb.int64[::1], nb.float64[::1], nb.int64, nb.int64[::1]),
-    cache=True,
-    nogil=True,
-)
-def _rank_kernel(face, ci, cj, key, levels, rank):
-    n = face.shape[0]
-    for p in range(n):
-        rank[p] = levels + 1
-    for k in range(levels + 1):
-        g = 1 << k
-        shift = levels - k
-        best = np.full(6 * g * g, -1, dtype=np.int64)
-        for p in range(n):
-            c = (face[p] * g + (ci[p] >> shift)) * g + (cj[p] >> shift)
-            b = best[c]
-            if b < 0 or key[p] < key[b]:
-                best[c] = p
-        for c in range(best.shape[0]):
-            b = best[c]
-            if b >= 0 and rank[b] > k:
-                rank[b] = k
 
 
 def _levels(n: int, max_samples: int) -> int:
@@ -102,8 +53,15 @@ def _take(rank: np.ndarray, key: np.ndarray, max_samples: int) -> np.ndarray:
     return np.argsort(combined, kind="stable")
 
 
-def spread_order(directions: np.ndarray, max_samples: int | None, seed: int) -> np.ndarray:
-    """Indices (K,) of the first ``max_samples`` (all if None) samples in coverage-first order."""
+def spread_order(directions: np.ndarray, max_samples: int | None, seed: int, backend: str = "numba") -> np.ndarray:
+    """Indices (K,) of the first ``max_samples`` (all if None) samples in coverage-first order;
+    ``backend`` "numba" (the kernels) or "numpy" (the reference: the same indices, no numba)."""
+    if backend == "numpy":
+        return spread_order_reference(directions, max_samples, seed)
+    if backend != "numba":
+        raise ValueError(f"spread_order: backend must be numba or numpy, not {backend!r}")
+    from gleam_node.sampling.order_kernels import finest_cells, rank_kernel
+
     d = np.ascontiguousarray(directions, dtype=np.float32)
     n = d.shape[0]
     limit = n if max_samples is None else int(max_samples)
@@ -113,10 +71,10 @@ def spread_order(directions: np.ndarray, max_samples: int | None, seed: int) -> 
     face = np.empty(n, np.int64)
     ci = np.empty(n, np.int64)
     cj = np.empty(n, np.int64)
-    _finest_cells(d, levels, face, ci, cj)
+    finest_cells(d, levels, face, ci, cj)
     key = _keys(n, seed)
     rank = np.empty(n, np.int64)
-    _rank_kernel(face, ci, cj, key, levels, rank)
+    rank_kernel(face, ci, cj, key, levels, rank)
     return _take(rank, key, limit)
 
 
