@@ -4,19 +4,20 @@ Every participant is a separate process running the real CLIs (``gleam-host``, `
 on real sockets; the nodes' cameras are synthetic (``synthetic:azimuth=...``) so that the result can
 be scored against the synthetic scene's ground truth. The demo
 
-1. starts ``gleam-host --bind tcp://127.0.0.1:* --ready-file F`` and, beside it, compiles (or loads)
-   the numba kernels once into the shared cache (``python -m gleam_node.fast_start``: after an
-   install, N+1 nodes compiling them at once on 2 cores took minutes), then waits for F (the bound
+1. starts ``gleam-host --bind tcp://127.0.0.1:* --ready-file F`` and waits for F (the bound
    endpoint),
 2. starts N nodes 360/N degrees apart around the chrome sphere, joined to the host, and one
    standalone node (no host) at node 0's azimuth, all at once on the numpy kernels
-   (``--kernels numpy-first``): when the compile is done the demo writes ``logs/kernels.ready``
-   and each node loads the compiled kernels in the background and switches to them between two
-   updates (the console says so when the compile takes long),
+   (``--kernels numpy-first``: they import no numba until they switch),
 3. waits until every node has written its first ``stats.json`` (as long as the nodes make
    progress: the wait ends with an error only after ``startup_timeout_s`` without any node's log or
-   output growing), then runs for ``--seconds`` (or until Ctrl-C / SIGTERM), printing a status
-   table every second,
+   output growing), then compiles (or loads) the numba kernels once into the shared cache
+   (``python -m gleam_node.fast_start``: after an install, N+1 nodes compiling them at once on 2
+   cores took minutes; started only now so that it does not slow the nodes' start) while it runs
+   for ``--seconds`` (or until Ctrl-C / SIGTERM), printing a status table every second; when the
+   compile is done the demo writes ``logs/kernels.ready`` and each node loads the compiled kernels
+   in the background and switches to them between two updates (the console says so when the
+   compile takes long),
 4. stops the nodes, then the host (SIGTERM, bounded wait, then SIGKILL; exit codes checked),
 5. writes ``report.json`` and ``comparison.png`` into the results folder.
 
@@ -98,7 +99,7 @@ class DemoConfig:
     vary_gain: bool = True
     # Compile (or load) the numba kernels once before the nodes start: after an install, N+1 nodes
     # compiling the same kernels at once on 2 cores took longer than the start-up timeout.
-    warm_kernels: bool = True  # compile the kernels beside the nodes, which start on numpy (module docstring)
+    warm_kernels: bool = True  # compile the kernels once the nodes are up on numpy (module docstring)
 
     def __post_init__(self) -> None:
         if not 1 <= self.nodes <= MAX_NODES:
@@ -524,9 +525,6 @@ def run_demo(
     epoch_s = time.time()
     try:
         host.start(stdout_path=dirs["logs"] / "host.stdout")
-        if config.warm_kernels:
-            warmer = _KernelWarmer(dirs["logs"], on_note)
-            warmer.start()
         if not _wait_for(
             ready_file.exists,
             timeout_s=config.startup_timeout_s,
@@ -590,6 +588,11 @@ def run_demo(
         ):
             raise _Interrupted
         run_started = time.monotonic()
+        if config.warm_kernels:
+            # Only now: the nodes start on numpy without numba, and a compile beside them would take
+            # a core of two from their start (the first table came 5-8 s later with it running).
+            warmer = _KernelWarmer(dirs["logs"], on_note)
+            warmer.start()
         if urls and on_urls is not None:
             on_urls(urls)
         log.info(
