@@ -169,6 +169,7 @@ def _merge_float32(frames: Sequence[Frame]) -> tuple[np.ndarray, np.ndarray]:
     shape = frames[0].image.shape
     num = np.zeros(shape, np.float32)
     den = np.zeros(shape, np.float32)
+    product = np.empty(shape, np.float32)
     clipped = np.ones(shape[:2], np.bool_)
     for k in order:
         f = frames[k]
@@ -181,9 +182,11 @@ def _merge_float32(frames: Sequence[Frame]) -> tuple[np.ndarray, np.ndarray]:
         else:
             clipped[:] = False
         use = weight > 0
-        t = np.float32(f.exposure)
-        num[use] += weight[use] * image[use]
-        den[use] += weight[use] * t
+        # In place, where the weight is positive (the kernel's test): no boolean-indexed copies.
+        np.multiply(weight, image, out=product, where=use)
+        np.add(num, product, out=num, where=use)
+        np.multiply(weight, np.float32(f.exposure), out=product, where=use)
+        np.add(den, product, out=den, where=use)
     shortest, longest = frames[order[0]], frames[order[-1]]
     short = np.asarray(shortest.image, dtype=np.float32) / np.float32(shortest.exposure)
     long_ = np.asarray(longest.image, dtype=np.float32) / np.float32(longest.exposure)

@@ -30,6 +30,24 @@ def test_synthetic_exposure_options_parse_both_ways():
         SyntheticConfig.from_options("exposures=1:-2")
 
 
+def test_numpy_merge_equals_the_kernels_bit_for_bit():
+    """A numpy-first node merges on numpy until it switches: the same image and mask as the kernels,
+    with clipped frames (the sun), 8-bit levels, and float frames without levels or masks."""
+    cam = SyntheticCamera(SyntheticConfig(fps=0, ldr=True, exposures=STOPS4))
+    ldr = [cam.frame_at(0.0, index=k) for k in range(3)]
+    assert ldr[0].saturated.any()
+    hdr_cam = SyntheticCamera(SyntheticConfig(fps=0, exposures=STOPS4))
+    floats = [hdr_cam.frame_at(0.0, index=k) for k in range(3)]
+    for frames in (ldr, floats, ldr[:1], ldr[::-1]):
+        fast, plain = merge_bracket(frames), merge_bracket(frames, backend="numpy")
+        np.testing.assert_array_equal(plain.image, fast.image)
+        assert (plain.saturated is None) == (fast.saturated is None)
+        if fast.saturated is not None:
+            np.testing.assert_array_equal(plain.saturated, fast.saturated)
+    with pytest.raises(ValueError, match="backend"):
+        merge_bracket(ldr, backend="cuda")
+
+
 def test_merged_ldr_bracket_matches_the_hdr_frame_sun_included():
     hdr = SyntheticCamera(SyntheticConfig(fps=0)).frame_at(0.0)
     cam = SyntheticCamera(SyntheticConfig(fps=0, ldr=True, exposures=STOPS4))

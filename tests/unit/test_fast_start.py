@@ -28,6 +28,21 @@ def test_program_imports_load_no_heavy_module(module):
     assert loaded == "", f"importing {module} loads {loaded}"
 
 
+def test_a_numpy_node_with_an_auto_bracket_updates_without_importing_numba(tmp_path):
+    """Issue 25 item 4: the demo's nodes start on numpy (--kernels numpy-first); numba's kernels with
+    explicit signatures compile when their module is imported (seconds with an empty cache), so
+    nothing on a numpy node's path (bracket merge, spread order, composition) may import numba."""
+    out = _python(
+        "import sys\n"
+        "from gleam_node.cli import main\n"
+        f"code = main(['run', '--camera', 'synthetic:ldr=1', '--bracket', 'auto', '--kernels', 'numpy', "
+        f"'--frames', '2', '--out', {str(tmp_path)!r}, '--log-level', 'WARNING'])\n"
+        "print(code, 'numba' in sys.modules)\n"
+    )
+    assert out.splitlines()[-1] == "0 False"
+    assert (tmp_path / "stats.json").exists()
+
+
 def test_blas_probe_skipped_then_scipy_and_kernels_still_work():
     out = _python(
         "import sys\n"

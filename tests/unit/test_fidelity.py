@@ -181,6 +181,9 @@ def test_spread_order_matches_reference_and_prefixes_cover_evenly(stpeters_shot)
         np.testing.assert_array_equal(
             order.spread_order(full.directions, m, 7), order.spread_order_reference(full.directions, m, 7)
         )
+        np.testing.assert_array_equal(  # the numpy backend (a numpy-first node) orders the same
+            order.spread_order(full.directions, m, 7, backend="numpy"), order.spread_order(full.directions, m, 7)
+        )
     spread = sample_frame(s.frame, s.pose, s.target, s.intrinsics, max_samples=800, order="spread", seed=1)
     centre = sample_frame(s.frame, s.pose, s.target, s.intrinsics, max_samples=800, skip_pixels=2)
     cov_spread, cov_centre = metrics.coverage(spread.directions), metrics.coverage(centre.directions)
