@@ -1412,7 +1412,8 @@ class NodeRuntime:
         no write and no stop waits behind it."""
         from gleam_node.outputs import metrics
 
-        self._reference_of_truth(0.0, self._truth_gain)
+        epoch_s = getattr(self.feed.source, "epoch_s", None)  # the synthetic scene's clock
+        self._reference_of_truth(0.0 if epoch_s is None else time.time() - epoch_s, self._truth_gain)
         metrics.coverage(np.array([[0.0, 0.0, 1.0]], np.float32))
 
     def _compute_quality(self, snap: _Snapshot) -> dict[str, Any] | None:
