@@ -61,6 +61,7 @@ class RelayRoom:
 
     PUMP_STEP_S = 0.01  # the relay is asked for what it may send this often (its shell's timer)
     NEW_CELL_ORDER = 4
+    HEARTBEAT_INTERVAL_S = 1.0  # every node's Heartbeat, as its transport sends it (Hello's default)
 
     def __init__(self, forward: str, t0_s: float) -> None:
         from gleam_host.relay import Relay, RelayConfig
@@ -78,6 +79,7 @@ class RelayRoom:
         self.new: dict[str, int] = {}
         self._own_until: dict = {}
         self._got_until: dict = {}
+        self._next_heartbeat_s: dict[str, float] = {}
 
     def join(self, node_id: str, *, target_id: str, downlink_bytes_per_s: float, max_age_ms: int) -> Link:
         import numpy as np
@@ -107,6 +109,7 @@ class RelayRoom:
             ),
             self.now_s,
         )
+        self._next_heartbeat_s[node_id] = self.now_s + self.HEARTBEAT_INTERVAL_S
         self.pump(self.now_s)
         link = Link(node_id, self)
         link.host_forward = self.forward
@@ -116,6 +119,7 @@ class RelayRoom:
         from protocol import Leave, encode_message
 
         rid = self._rid.pop(node_id, None)
+        self._next_heartbeat_s.pop(node_id, None)
         if rid is not None:
             self.relay.receive(rid, encode_message(Leave(node_id=node_id, target_id=self._target)), self.now_s)
         self.inbox.pop(node_id, None)
@@ -139,10 +143,17 @@ class RelayRoom:
 
     def pump(self, until_s: float) -> None:
         """Run the relay's timer and sends from its clock to ``until_s`` (scene seconds)."""
-        from protocol import decode_message, frames_wire_bytes
+        from protocol import Heartbeat, decode_message, encode_message, frames_wire_bytes
 
         t = self.now_s
         while True:
+            # A node that sends no lists (its camera blind) still heartbeats, or the host drops it
+            # after heartbeat_timeout_ms (as a real node's transport does, whatever it publishes).
+            for node, due_s in self._next_heartbeat_s.items():
+                if t >= due_s:
+                    beat = Heartbeat(node_id=node, target_id=self._target, sent_time_ms=int(t * 1000))
+                    self.relay.receive(self._rid[node], encode_message(beat), t)
+                    self._next_heartbeat_s[node] = t + self.HEARTBEAT_INTERVAL_S
             self.relay.handle_timer(t)
             for item in self.relay.pop_outgoing(t):
                 self.relay.sent(item, t)
