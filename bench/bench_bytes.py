@@ -200,27 +200,46 @@ TARGETS = {
     "ball": ROOT / "gleam_node" / "examples" / "target-chrome-ball.toml",
     "figurine": ROOT / "gleam_node" / "examples" / "target-figurine.toml",
 }
+# The relay section's scenes: (target, where the lamp hangs: azimuth, elevation deg). "figurine-hidden"
+# puts the lamp low behind the figurine for node-0 (its view of the figurine reaches no direction
+# within 9 deg of it) and the figurine hides its marker from node-1 (and node-2 at 6 nodes): at 3
+# nodes only node-2 sees the lamp (the "a direction only that node sees"), at 4-6 nodes
+# 2-3 nodes do (the fewest any direction gets with cameras 360/N degrees apart).
+SCENES = {
+    "ball": ("ball", (215.0, 12.0)),
+    "figurine": ("figurine", (215.0, 12.0)),
+    "figurine-hidden": ("figurine", (186.0, -42.0)),
+}
+OWN_LAMP_DEG = 9.0  # a node sees the lamp itself: at least OWN_LAMP_SAMPLES of its own samples this near
+OWN_LAMP_SAMPLES = 3
 
 
-async def _run_relay(nodes: int, forward: str, target: str = "ball") -> dict:
+async def _run_relay(nodes: int, forward: str, scene: str = "ball") -> dict:
     from gleam_demo import demo
     from gleam_demo.inprocess import InProcessRoom
     from gleam_node.synthetic.scene import ProceduralEnvironment
 
+    target, (lamp_az, lamp_el) = SCENES[scene]
     cfg = demo.DemoConfig(
         nodes=nodes,
         include_single=False,
         serve=False,
-        camera_options=f"target={TARGETS[target]},lamp_off_s={LAMP_OFF_S + 0.4:g}",
+        camera_options=f"target={TARGETS[target]},lamp_off_s={LAMP_OFF_S + 0.4:g},"
+        f"lamp_azimuth_deg={lamp_az:g},lamp_elevation_deg={lamp_el:g}",
     )  # (scene time; the room starts at 0.4)
     room = InProcessRoom(cfg, forward=forward)
-    lamp = ProceduralEnvironment().lamp_direction
+    lamp = ProceduralEnvironment(lamp_azimuth_deg=lamp_az, lamp_elevation_deg=lamp_el).lamp_direction
     try:
         steps_before = int(round(LAMP_OFF_S / room.step_s))
         steps_after = int(round(AFTER_S / room.step_s))
         for _ in range(steps_before):
             await room.step()
         quality = {node: room.quality(node) for node in room.nodes}
+        sees = {
+            node: rt._own_frame is not None
+            and int((rt._own_frame.directions @ lamp > np.cos(np.radians(OWN_LAMP_DEG))).sum()) >= OWN_LAMP_SAMPLES
+            for node, rt in room.nodes.items()
+        }
         before = {node: _lamp_contrast(rt.result.faces, lamp) for node, rt in room.nodes.items()}
         up0 = dict(room.room.up_bytes)
         down0 = dict(room.room.down_bytes)
@@ -247,12 +266,18 @@ async def _run_relay(nodes: int, forward: str, target: str = "ball") -> dict:
                 new=(r.new[node] - new0[node]) / received if received else None,
                 lamp_s=seen[node],
                 lamp_before=before[node],
+                sees_lamp=sees[node],
                 lamp_left=left[node],
                 **{k: quality[node].get(k) for k in ("coverage", "psnr_log_db", "sh9_irradiance_relative_error")},
             )
         return per
     finally:
         room.close()
+
+
+def _scene_note(scene: str) -> str:
+    target, (az, el) = SCENES[scene]
+    return "" if scene == target else f", the lamp at azimuth {az:g}, elevation {el:g} deg"
 
 
 def _left(per: dict, k: int) -> str:
@@ -262,13 +287,13 @@ def _left(per: dict, k: int) -> str:
 
 def relay_table(node_counts, target: str = "ball", modes=("all", "select")) -> bool:
     print(
-        f"\n### Relay modes: the demo's nodes ({target}) through the host's relay, `all` against `select` (64 kB/s "
+        f"\n### Relay modes: the demo's nodes ({target}{_scene_note(target)}) through the host's relay, `all` against `select` (64 kB/s "
         f"links, scene clock; traffic over the {AFTER_S:g} s after the lamp switched off, quality just before)\n"
     )
     print(
         "| nodes | forward | uplink B/s (mean) | uplink vs 1 node | downlink B/s (max) | new share of received "
         "(new samples/s) | coverage | PSNR (log) dB | SH9 error | lamp off in every map (s) | lamp left after 0.2 / 0.4 / "
-        "1 s (worst map) | nodes that see the lamp |"
+        "1 s (worst map) | nodes that see the lamp (in their map; themselves) |"
     )
     print("|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---|")
     single_up = None
@@ -296,7 +321,7 @@ def relay_table(node_counts, target: str = "ball", modes=("all", "select")) -> b
                 f"{statistics.mean(p['psnr_log_db'] for p in per.values()):.2f} | "
                 f"{100 * statistics.mean(p['sh9_irradiance_relative_error'] for p in per.values()):.2f} % | "
                 f"{reach} | {_left(per, 0)} / {_left(per, 1)} / {_left(per, 4)} | {own} of {n} (lamp/ring {min(p['lamp_before'] for p in per.values()):.1f}-"
-                f"{max(p['lamp_before'] for p in per.values()):.1f}) |"
+                f"{max(p['lamp_before'] for p in per.values()):.1f}); {sum(p['sees_lamp'] for p in per.values())} of {n} |"
             )
             print(
                 f"<!-- {n} {forward}: {time.perf_counter() - t0:.0f} s; per node lamp s "
@@ -396,7 +421,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--section", default="codec,relay,cost")
     parser.add_argument("--nodes", default="1,2,4,6,8")
-    parser.add_argument("--targets", default="ball,figurine", help="the relay section's targets")
+    parser.add_argument("--targets", default="ball,figurine,figurine-hidden", help=f"the relay section's scenes ({', '.join(SCENES)})")
     parser.add_argument("--forward", default="all,select", help="the relay section's modes")
     parser.add_argument("--quick", action="store_true", help="the synthetic room, nodes 1 and 3 (ball), 8 senders")
     args = parser.parse_args(argv)

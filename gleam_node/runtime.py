@@ -1055,7 +1055,8 @@ class NodeRuntime:
             map_time_s = min(
                 time.time(), max(self._map_time_s or -math.inf, newest_s if newest_s is not None else -math.inf)
             )
-        grace = self.policy.composition == "mean"  # the thesis's tables keep its plain max age
+        # The thesis's tables keep its plain max age, and older lists' samples where the light changed.
+        grace = self.policy.composition == "mean"
         self.store.purge(map_time_s, self.policy.max_age_ms, newest_grace=grace)
         budget = self.policy.max_compose_samples or self.store.max_total_samples
         own = self._own_frame
@@ -1078,12 +1079,15 @@ class NodeRuntime:
                 self.policy.max_age_ms,
                 exclude_lists={self._own_frame_key, *same},
                 newest_grace=grace,
+                supersede_changes=grace,
             )
             sel = with_own_frame(
                 sel, self.config.node_id, own.directions, own.radiance, age_s, own.solid_angle_sr, clipped=own.clipped
             )
         else:
-            sel = self.store.select(map_time_s, budget, self.policy.max_age_ms, newest_grace=grace)
+            sel = self.store.select(
+                map_time_s, budget, self.policy.max_age_ms, newest_grace=grace, supersede_changes=grace
+            )
         if sel.directions.shape[0] == 0:
             return sel, None, map_time_s
         radiance = sel.radiance

@@ -18,6 +18,14 @@ fresh for one more of that node's list intervals (its last gap between captures,
 ``GRACE_MAX_AGES`` max ages). A peer whose updates come slower than the max age (a loaded device:
 0.5-1.5 s against coverage-4's 500 ms) would otherwise be in a receiver's map only now and then,
 and a node that cannot see its marker would flicker between its peers' light and none.
+
+``supersede_changes`` (gleam's composition too): where a node's newer list shows that the light
+changed (a cell of the sphere, HEALPix order ``CHANGE_CELL_ORDER``, ~7.3 deg: a list of 800
+samples has about one in each, whose mean level moved by more than ``CHANGE_STOPS`` against an
+older list of the same node), the older lists' samples in that cell are left out: a lamp switching off vanishes from every map with the first
+list that shows it off, not one max age (and grace) later, while unchanged light keeps averaging
+over the lists. Only the same node's lists are compared (their gains and exposure agree); clipped
+samples (lower bounds) and black ones say nothing of a level.
 """
 
 from __future__ import annotations
@@ -31,10 +39,33 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 GRACE_MAX_AGES = 4.0  # a newest list's grace is at most this many max ages
+CHANGE_CELL_ORDER = 3  # HEALPix order of the cells a change is detected in (768 cells, ~7.3 deg)
+CHANGE_STOPS = 1.0  # a cell's mean level moved by more than this (log2 luminance): the light changed
+_LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)
 
 
 class SampleStoreError(ValueError):
     """Bad arguments to the sample store (the message says which and why)."""
+
+
+_CHANGE_CELLS = 12 * 4**CHANGE_CELL_ORDER
+
+
+def _superseded(entries: list[StoredList]) -> list[np.ndarray | None]:
+    """For one node's lists, newest first: per list, which samples stay (bool (N,), None: all) when
+    the older lists' samples in the cells where a newer list's level differs by more than
+    ``CHANGE_STOPS`` are left out (module docstring: ``supersede_changes``). A cell's level is the
+    newest list's that has one there."""
+    level = np.full(_CHANGE_CELLS, np.nan)
+    keep: list[np.ndarray | None] = []
+    for entry in entries:
+        cells, have, mean = entry.cell_levels()
+        newer = level[have]
+        changed = np.abs(mean - newer) > CHANGE_STOPS  # NaN (no newer level there): not a change
+        keep.append(None if not changed.any() else ~np.isin(cells, have[changed]))
+        fresh = np.isnan(newer)
+        level[have[fresh]] = mean[fresh]
+    return keep
 
 
 @dataclass(frozen=True)
@@ -52,6 +83,24 @@ class StoredList:
     @property
     def count(self) -> int:
         return int(self.directions.shape[0])
+
+    def cell_levels(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(cell of each sample (N,) int64, cells with a level (K,) int64, their mean log2
+        luminance (K,) float64): the list's light per cell (``supersede_changes``), made once."""
+        got = self.__dict__.get("_cell_levels")
+        if got is None:
+            from protocol.healpix import directions_to_pixels
+
+            cells = directions_to_pixels(self.directions.astype(np.float64), CHANGE_CELL_ORDER).astype(np.int64)
+            lum = self.radiance @ _LUMA
+            level_ok = lum > 0
+            level_ok[self.count - self.clipped_count :] = False
+            n = np.bincount(cells[level_ok], minlength=_CHANGE_CELLS)
+            total = np.bincount(cells[level_ok], weights=np.log2(lum[level_ok]), minlength=_CHANGE_CELLS)
+            have = np.flatnonzero(n)
+            got = (cells, have, total[have] / n[have])
+            object.__setattr__(self, "_cell_levels", got)  # (a cache: the list itself never changes)
+        return got
 
 
 @dataclass(frozen=True)
@@ -251,8 +300,10 @@ class SampleStore:
         max_age_ms: float,
         exclude_lists: frozenset[tuple[str, int]] | set[tuple[str, int]] = frozenset(),
         newest_grace: bool = False,
+        supersede_changes: bool = False,
     ) -> Selection:
-        """Samples for the next composition: fresh lists only, newest first, fair between nodes."""
+        """Samples for the next composition: fresh lists only, newest first, fair between nodes
+        (module docstring: ``newest_grace``, ``supersede_changes``)."""
         if max_samples < 0:
             raise SampleStoreError(f"SampleStore.select: max_samples must be >= 0, got {max_samples}")
         by_node: dict[str, list[StoredList]] = {}
@@ -264,21 +315,38 @@ class SampleStore:
                 and (entry.node_id, entry.sequence) not in exclude_lists
             ):
                 by_node.setdefault(entry.node_id, []).append(entry)
-        available = {node: sum(e.count for e in entries) for node, entries in by_node.items()}
+        # Per list, the indices of its samples that may be taken (None: all, in order).
+        kept: dict[str, list[np.ndarray | None]] = {}
+        for node, entries in by_node.items():
+            masks = _superseded(entries) if supersede_changes and len(entries) > 1 else [None] * len(entries)
+            kept[node] = [None if m is None else np.flatnonzero(m) for m in masks]
+        available = {
+            node: sum(e.count if k is None else k.size for e, k in zip(entries, kept[node]))
+            for node, entries in by_node.items()
+        }
         shares = _fair_shares(available, int(max_samples))
         dirs, rads, solids, weights, ages, clipped = [], [], [], [], [], []
         per_node: dict[str, int] = {}
         for node in sorted(by_node):
             left = shares[node]
-            for entry in by_node[node]:
+            for entry, idx in zip(by_node[node], kept[node]):
                 if left <= 0:
                     break
-                take = min(left, entry.count)
-                dirs.append(entry.directions[:take])
-                rads.append(entry.radiance[:take])
-                solids.append(None if entry.solid_angle_sr is None else entry.solid_angle_sr[:take])
-                weights.append(None if entry.weight is None else entry.weight[:take])
-                clipped.append((take, entry.count - entry.clipped_count))  # clipped from here on
+                n = entry.count if idx is None else idx.size
+                take = min(left, n)
+                if take == 0:
+                    continue
+                part = slice(0, take) if idx is None else idx[:take]
+                dirs.append(entry.directions[part])
+                rads.append(entry.radiance[part])
+                solids.append(None if entry.solid_angle_sr is None else entry.solid_angle_sr[part])
+                weights.append(None if entry.weight is None else entry.weight[part])
+                first_clipped = entry.count - entry.clipped_count
+                clipped.append(
+                    (take, first_clipped)
+                    if idx is None
+                    else (take, take - int(np.count_nonzero(idx[:take] >= first_clipped)))
+                )  # (the kept indices are sorted: the clipped tail stays last)
                 ages.append(max(now_s - entry.capture_time_s, 0.0))
                 per_node[node] = per_node.get(node, 0) + take
                 left -= take

@@ -618,6 +618,10 @@ class SyntheticConfig:
     env: str | None = None
     target: str | None = None  # a target TOML: draw its marker and object instead of the built-in rig
     lamp_off_s: float | None = None
+    # Where the procedural room's lamp hangs (ProceduralEnvironment's defaults): a bench can put it
+    # where only some cameras' views of the target reach.
+    lamp_azimuth_deg: float = 215.0
+    lamp_elevation_deg: float = 12.0
     seed: int = 0
     orbit_deg_per_s: float = 0.0
     epoch_s: float | None = None  # unix time of scene time 0 (shared by nodes of one demo)
@@ -712,7 +716,11 @@ class SyntheticCamera(CameraSource):
         if config.env:
             env = load_environment_file(config.env)
         else:
-            env = ProceduralEnvironment(lamp_off_s=config.lamp_off_s)
+            env = ProceduralEnvironment(
+                lamp_off_s=config.lamp_off_s,
+                lamp_azimuth_deg=config.lamp_azimuth_deg,
+                lamp_elevation_deg=config.lamp_elevation_deg,
+            )
         self.target = load_target(config.target) if config.target else None  # None: the built-in rig
         self.scene = SyntheticScene(env, target=self.target, pixel_area=config.pixel_area, marker=config.marker)
         self.intrinsics = intrinsics_from_fov(config.fov_deg, config.width, config.height)

@@ -200,3 +200,67 @@ def test_a_slow_peers_newest_list_stays_fresh_for_one_more_of_its_intervals():
     assert s.fresh_limit_s("slow", 30.0, 500, True) == pytest.approx(0.5 + 4 * 0.5)
     assert s.purge(now_s=32.4, max_age_ms=500, newest_grace=True) == 3  # all but slow's newest
     assert s.purge(now_s=32.6, max_age_ms=500, newest_grace=True) == 1
+
+
+def _sky(n, rng, level, lamp=None, lamp_level=None):
+    """n directions over the sphere at radiance ``level``, those within 10 deg of ``lamp`` at ``lamp_level``."""
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    rad = np.full((n, 3), level, np.float32) * rng.uniform(0.9, 1.1, size=(n, 1)).astype(np.float32)
+    if lamp is not None:
+        rad[d @ lamp > np.cos(np.radians(10.0))] = lamp_level
+    return d.astype(np.float32), rad
+
+
+def test_a_newer_list_showing_a_change_supersedes_older_samples_there():
+    rng = np.random.default_rng(3)
+    lamp = np.array([1.0, 0.0, 0.0])
+    s = SampleStore()
+    for seq in (1, 2):  # the lamp on (16x its surroundings) ...
+        s.add("a", seq, 0.1 * seq, (0, 0, 0.5), *_sky(4000, rng, 1.0, lamp, 16.0))
+    s.add("a", 3, 0.3, (0, 0, 0.5), *_sky(4000, rng, 1.0))  # ... then off
+    s.add("b", 1, 0.1, (0, 0.5, 0), *_sky(4000, rng, 1.0, lamp, 16.0))  # another node's older list
+    near = lambda sel: sel.directions @ lamp > np.cos(np.radians(6.0))  # noqa: E731
+    plain = s.select(0.3, 10**6, 1000)
+    sel = s.select(0.3, 10**6, 1000, supersede_changes=True)
+    a_plain = slice(0, plain.per_node_samples["a"])
+    a_sel = slice(0, sel.per_node_samples["a"])
+    old_lamp = (plain.radiance[a_plain][near(plain)[a_plain], 0] > 8).sum()
+    assert old_lamp >= 15  # the old light is still there
+    # Node a's old lamp is gone but where the newer list has no sample near (7 deg cells)
+    assert (sel.radiance[a_sel][near(sel)[a_sel], 0] > 8).sum() <= 0.25 * old_lamp
+    assert (sel.radiance[a_sel][near(sel)[a_sel], 0] < 2).sum() > 10  # its new samples there stay
+    # Away from the change every list still counts, and another node's lists are its own business.
+    assert sel.per_node_samples["a"] > 0.95 * plain.per_node_samples["a"]
+    assert sel.per_node_samples["b"] == plain.per_node_samples["b"] == 4000
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(1, 4), st.integers(0, 40))
+def test_supersede_without_a_change_keeps_everything_and_the_clipped_tail_last(seed, lists, clipped):
+    rng = np.random.default_rng(seed)
+    s = SampleStore()
+    for seq in range(lists):
+        d, rad = _sky(300, rng, 1.0)
+        s.add("a", seq, 0.1 * seq, (0, 0, 0.5), d, rad, clipped_count=clipped)
+    plain = s.select(1.0, 10**6, 2000)
+    sel = s.select(1.0, 10**6, 2000, supersede_changes=True)
+    np.testing.assert_array_equal(sel.directions, plain.directions)
+    np.testing.assert_array_equal(sel.clipped, plain.clipped)
+
+
+def test_superseded_samples_keep_each_lists_clipped_tail_marked():
+    rng = np.random.default_rng(5)
+    lamp = np.array([0.0, 0.0, 1.0])
+    s = SampleStore()
+    d, rad = _sky(2000, rng, 1.0, lamp, 16.0)
+    d[-50:] = lamp + rng.normal(scale=0.03, size=(50, 3))  # half the clipped tail in the lamp
+    d[-50:] /= np.linalg.norm(d[-50:], axis=1, keepdims=True)
+    rad[-50:] = 16.0
+    s.add("a", 1, 0.0, (0, 0, 0.5), d, rad, clipped_count=100)
+    s.add("a", 2, 0.1, (0, 0, 0.5), *_sky(2000, rng, 1.0))
+    sel = s.select(0.1, 10**6, 1000, supersede_changes=True)
+    old = slice(2000, sel.per_node_samples["a"])  # the older list's kept samples (after the newer list)
+    kept_tail = sum(bool((sel.directions[old] == x).all(1).any()) for x in d[-100:])
+    assert sel.per_node_samples["a"] < 4000 and 0 < kept_tail < 100  # some lamp samples went, tail ones too
+    assert int(sel.clipped.sum()) == kept_tail and sel.clipped[old][-kept_tail:].all()
