@@ -19,7 +19,7 @@ the budget from the window's lists it has not had, sample by sample in this orde
 
 Within a class, samples that stand for themselves (the runs' weight 1: a list's lights and their
 rings) go first, the others in random order (a random subset of a spread list is a thinner spread
-list). Each list that contributes becomes one forwarded list: the same sender, sequence, capture
+list): one order per list, drawn when it enters the window (``WindowList.rank``). Each list that contributes becomes one forwarded list: the same sender, sequence, capture
 time, viewpoint, runs and clipped tail (recounted for the samples it keeps) and gain report, so a list still names
 the camera that took its samples (README "Reliability") and a receiver's per-peer colour gains
 keep working; a list a receiver has had is not offered to it again. A list worth too few samples
@@ -92,6 +92,7 @@ class WindowList:
     runs: tuple[np.ndarray, np.ndarray, np.ndarray] | None  # (counts, sr, weight) of the runs
     first: np.ndarray  # (N,) bool: samples that stand for themselves (weight 1 beside heavier ones)
     raw8: np.ndarray | None  # (N, 8) uint8 oct16_rgb9e5 samples in block order (an oct16 list), else None
+    rank: np.ndarray | None = None  # (N,) the samples' random order within their class (None: drawn per turn)
     sent_to: set = field(default_factory=set)
     _dense_bps: float | None = None
 
@@ -107,10 +108,12 @@ class WindowList:
         return self._dense_bps
 
 
-def window_list(msg: SampleList, frames, nbytes: int, now_s: float) -> WindowList:
+def window_list(
+    msg: SampleList, frames, nbytes: int, now_s: float, rng: np.random.Generator | None = None
+) -> WindowList:
     """A received list (already validated) as a WindowList: parsed into integers (an oct16 list is
     quantised as the dense encoding would, its own 8-byte samples kept for receivers that only take
-    those), cells and runs per sample."""
+    those), cells and runs per sample, and (``rng`` given) the samples' random order."""
     n = msg.count
     raw8 = None
     if msg.encoding == DENSE_ENCODING:
@@ -132,8 +135,9 @@ def window_list(msg: SampleList, frames, nbytes: int, now_s: float) -> WindowLis
         run_of = np.repeat(np.arange(len(counts), dtype=np.int32), counts)
         if w.size and w.max() > w.min():
             first = np.repeat(w <= w.min(), counts)
+    rank = None if rng is None else rng.permutation(n).astype(np.int32)
     return WindowList(
-        msg, tuple(frames), nbytes, now_s, now_s + msg.max_age_ms / 1000.0, block, cells, run_of, runs, first, raw8
+        msg, tuple(frames), nbytes, now_s, now_s + msg.max_age_ms / 1000.0, block, cells, run_of, runs, first, raw8, rank
     )
 
 
@@ -207,8 +211,13 @@ def classify(wl: WindowList, sender: SenderCells, receiver: ReceiverCells, now_s
     return out
 
 
-def _ordered(pool: np.ndarray, first: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """The indices ``pool`` with those marked ``first`` first, each part in random order."""
+def _ordered(
+    pool: np.ndarray, first: np.ndarray, rng: np.random.Generator, rank: np.ndarray | None = None
+) -> np.ndarray:
+    """The indices ``pool`` with those marked ``first`` first, each part in random order: by
+    ``rank`` (N,) where given, else drawn from ``rng``."""
+    if rank is not None:
+        return pool[np.lexsort((rank[pool], ~first[pool]))]
     head = pool[first[pool]]
     tail = pool[~first[pool]]
     return np.concatenate([rng.permutation(head), rng.permutation(tail)])
@@ -222,6 +231,7 @@ def choose(
     budget_bytes: float,
     rng: np.random.Generator,
     min_samples: int = MIN_SAMPLES_PER_LIST,
+    ranks: list[np.ndarray | None] | None = None,
 ) -> list[np.ndarray]:
     """Which samples of each candidate list to send (sorted indices; empty: not this turn).
 
@@ -229,7 +239,8 @@ def choose(
     first within their class; bytes_per_sample[j] and overhead_bytes[j] (the framing of list j):
     its cost. The classes are taken in order; a class that does not fit whole is shared between
     the lists in proportion to what they hold of it, largest first, as long as each share is worth
-    ``min_samples`` (a list that opens pays its framing). Budget ``inf``: everything."""
+    ``min_samples`` (a list that opens pays its framing), each list's share in its order (``ranks[j]``
+    (N_j,) where given, else random from ``rng``). Budget ``inf``: everything."""
     k = len(classes)
     picked: list[list[np.ndarray]] = [[] for _ in range(k)]
     taken = np.zeros(k, np.int64)
@@ -260,7 +271,7 @@ def choose(
         for j in share_set:
             n = int(math.floor(fraction * sizes[j]))
             if n:
-                picked[j].append(_ordered(pools[j], firsts[j], rng)[:n])
+                picked[j].append(_ordered(pools[j], firsts[j], rng, None if ranks is None else ranks[j])[:n])
                 taken[j] += n
         break
     out = []

@@ -634,7 +634,7 @@ class Relay:
         """A sender's list replaces its previous one in the target's window; what it says the
         sender's camera sees and where its light changed is noted; its peers get a turn."""
         try:
-            wl = fwd.window_list(msg, frames, nbytes, now_s)
+            wl = fwd.window_list(msg, frames, nbytes, now_s, self._rng)
         except ProtocolError as exc:  # pragma: no cover - decode_message checked the block already
             self._reject(exc.reason)
             return
@@ -689,7 +689,15 @@ class Relay:
             fwd.classify(wl, senders.get(wl.msg.node_id) or fwd.SenderCells(), node.cells, now_s) for wl in cands
         ]
         # A part of a list costs more per sample than the whole (its directions lie further apart).
-        picks = fwd.choose(classes, [wl.first for wl in cands], [c * 1.15 for c in cost], overhead, budget, self._rng)
+        picks = fwd.choose(
+            classes,
+            [wl.first for wl in cands],
+            [c * 1.15 for c in cost],
+            overhead,
+            budget,
+            self._rng,
+            ranks=[wl.rank for wl in cands],
+        )
         sent_any = False
         for wl, cl, idx in zip(cands, classes, picks):
             if not idx.size:

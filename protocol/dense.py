@@ -164,17 +164,21 @@ def _undo_values(values: np.ndarray, order: int) -> DenseBlock:
 def _rice_bits(values: np.ndarray, width: int) -> tuple[int, int]:
     """(k, bits): the Rice parameter in 0..width that codes ``values`` in the fewest bits, and the
     bits. The cost is unimodal in k; only the k around the optima for the values' mean and median
-    are tried (a geometric distribution's best k is about log2 of its mean)."""
+    are tried (a geometric distribution's best k is about log2 of its mean), all at once."""
     n = values.size
-    centres = (float(values.mean()), float(np.median(values))) if n else (0.0, 0.0)
+    if n:
+        half = n // 2
+        middle = np.partition(values, [half - 1, half] if n % 2 == 0 else [half])  # (np.median's values)
+        median = float(middle[half]) if n % 2 else 0.5 * (float(middle[half - 1]) + float(middle[half]))
+        centres = (float(values.mean()), median)
+    else:
+        centres = (0.0, 0.0)
     guesses = [int(np.log2(c * 0.69 + 1.0)) for c in centres]
-    best = None
-    for k in range(max(0, min(guesses) - 2), min(width, max(guesses) + 2) + 1):
-        q = values >> k
-        bits = int(np.minimum(q, ESCAPE_Q).sum()) + n * (k + 1) + int(np.count_nonzero(q >= ESCAPE_Q)) * width
-        if best is None or bits < best[1]:
-            best = (k, bits)
-    return best
+    ks = np.arange(max(0, min(guesses) - 2), min(width, max(guesses) + 2) + 1)
+    q = values[None, :] >> ks[:, None]
+    bits = np.minimum(q, ESCAPE_Q).sum(axis=1) + n * (ks + 1) + np.count_nonzero(q >= ESCAPE_Q, axis=1) * width
+    best = int(np.argmin(bits))  # (the first of equals: the smallest k, as a loop from below keeps)
+    return int(ks[best]), int(bits[best])
 
 
 def _field_bit_array(values: np.ndarray, width: int) -> np.ndarray:
