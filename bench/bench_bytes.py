@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import math
 import os
 import statistics
 import sys
@@ -51,6 +52,7 @@ LUMA = np.array([0.2126, 0.7152, 0.0722])
 MAX_BYTES_PER_SAMPLE = 5.0
 PSNR_SLACK_DB, SH9_SLACK = 0.1, 0.002
 UPLINK_SHARE_AT_6 = 0.8
+DOWNLINK_CAP_BYTES_PER_S = 64000  # the demo's links (and so every downlink's cap in the relay runs)
 
 
 # --- codec ----------------------------------------------------------------------------------------
@@ -280,15 +282,25 @@ def _scene_note(scene: str) -> str:
     return "" if scene == target else f", the lamp at azimuth {az:g}, elevation {el:g} deg"
 
 
-def _left(per: dict, k: int) -> str:
-    """The largest share of the lamp's contrast still in a map ``k + 1`` updates after it went off."""
-    return f"{100 * max(p['lamp_left'][k] for p in per.values()):.0f} %"
+def _left(pers: list[dict], k: int) -> str:
+    """The largest share of the lamp's contrast still in a map ``k + 1`` updates after it went off
+    (the median over the runs ``pers``)."""
+    return f"{100 * statistics.median(max(p['lamp_left'][k] for p in per.values()) for per in pers):.0f} %"
 
 
-def relay_table(node_counts, target: str = "ball", modes=("all", "select")) -> bool:
+def _median_s(values: list[float | None]) -> str:
+    """The median of the runs' "every map lost it" seconds (None: a map never did)."""
+    known = sorted(v for v in values if v is not None)
+    if len(known) * 2 <= len(values):
+        return "never"
+    return f"{statistics.median(known + [math.inf] * (len(values) - len(known))):.1f}"
+
+
+def relay_table(node_counts, target: str = "ball", modes=("all", "select"), repeats: int = 1) -> bool:
     print(
         f"\n### Relay modes: the demo's nodes ({target}{_scene_note(target)}) through the host's relay, `all` against `select` (64 kB/s "
-        f"links, scene clock; traffic over the {AFTER_S:g} s after the lamp switched off, quality just before)\n"
+        f"links, scene clock; traffic over the {AFTER_S:g} s after the lamp switched off, quality just before; "
+        f"{repeats} run{'s' if repeats > 1 else ''} of each, the modes interleaved: means, lamp figures the median run)\n"
     )
     print(
         "| nodes | forward | uplink B/s (mean) | uplink vs 1 node | downlink B/s (max) | new share of received "
@@ -298,39 +310,46 @@ def relay_table(node_counts, target: str = "ball", modes=("all", "select")) -> b
     print("|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---|")
     single_up = None
     ok = True
-    results = {}
     for n in node_counts:
-        for forward in ("select",) if n == 1 else modes:
-            t0 = time.perf_counter()
-            per = asyncio.run(_run_relay(n, forward, target))
-            results[(n, forward)] = per
-            up = statistics.mean(p["up"] for p in per.values())
+        forwards = ("select",) if n == 1 else modes
+        runs: dict[str, list[dict]] = {f: [] for f in forwards}
+        for _ in range(repeats):  # the modes interleaved
+            for forward in forwards:
+                t0 = time.perf_counter()
+                per = asyncio.run(_run_relay(n, forward, target))
+                runs[forward].append(per)
+                print(
+                    f"<!-- {n} {forward}: {time.perf_counter() - t0:.0f} s; per node lamp s "
+                    f"{[p['lamp_s'] for p in per.values()]} -->",
+                    file=sys.stderr,
+                )
+        for forward in forwards:
+            pers = runs[forward]
+            every = [p for per in pers for p in per.values()]
+            up = statistics.mean(p["up"] for p in every)
             if n == 1:
                 single_up = up
-            down = max(p["down"] for p in per.values())
-            new = [p["new"] for p in per.values() if p["new"] is not None]
-            lamp = [p["lamp_s"] for p in per.values()]
-            reach = "never" if any(x is None for x in lamp) else f"{max(lamp):.1f}"
-            own = sum(1 for p in per.values() if p["lamp_before"] > 1.5)
+            down = max(p["down"] for p in every)
+            new = [p["new"] for p in every if p["new"] is not None]
+            lamp = [[p["lamp_s"] for p in per.values()] for per in pers]
+            reach = _median_s([None if None in x else max(x) for x in lamp])
+            own = statistics.median(sum(1 for p in per.values() if p["lamp_before"] > 1.5) for per in pers)
+            sees = statistics.median(sum(p["sees_lamp"] for p in per.values()) for per in pers)
             share = up / single_up if single_up else float("nan")
             print(
                 f"| {n} | {forward} | {up:.0f} | {100 * share:.0f} % | {down:.0f} | "
                 f"{'-' if not new else f'{100 * statistics.mean(new):.0f} %'} "
-                f"({statistics.mean(p['new_per_s'] for p in per.values()):.0f}) | "
-                f"{100 * statistics.mean(p['coverage'] or 0 for p in per.values()):.1f} % | "
-                f"{statistics.mean(p['psnr_log_db'] for p in per.values()):.2f} | "
-                f"{100 * statistics.mean(p['sh9_irradiance_relative_error'] for p in per.values()):.2f} % | "
-                f"{reach} | {_left(per, 0)} / {_left(per, 1)} / {_left(per, 4)} | {own} of {n} (lamp/ring {min(p['lamp_before'] for p in per.values()):.1f}-"
-                f"{max(p['lamp_before'] for p in per.values()):.1f}); {sum(p['sees_lamp'] for p in per.values())} of {n} |"
-            )
-            print(
-                f"<!-- {n} {forward}: {time.perf_counter() - t0:.0f} s; per node lamp s "
-                f"{[p['lamp_s'] for p in per.values()]} -->",
-                file=sys.stderr,
+                f"({statistics.mean(p['new_per_s'] for p in every):.0f}) | "
+                f"{100 * statistics.mean(p['coverage'] or 0 for p in every):.1f} % | "
+                f"{statistics.mean(p['psnr_log_db'] for p in every):.2f} | "
+                f"{100 * statistics.mean(p['sh9_irradiance_relative_error'] for p in every):.2f} % | "
+                f"{reach} | {_left(pers, 0)} / {_left(pers, 1)} / {_left(pers, 4)} | {own:g} of {n} (lamp/ring "
+                f"{min(p['lamp_before'] for p in every):.1f}-{max(p['lamp_before'] for p in every):.1f}); "
+                f"{sees:g} of {n} |"
             )
             sys.stdout.flush()
             if n == 6 and forward == "select" and single_up:
-                ok &= share >= UPLINK_SHARE_AT_6 and down <= 64000 * 1.02
+                ok &= share >= UPLINK_SHARE_AT_6 and down <= DOWNLINK_CAP_BYTES_PER_S
     return ok
 
 
@@ -423,6 +442,7 @@ def main(argv=None) -> int:
     parser.add_argument("--nodes", default="1,2,4,6,8")
     parser.add_argument("--targets", default="ball,figurine,figurine-hidden", help=f"the relay section's scenes ({', '.join(SCENES)})")
     parser.add_argument("--forward", default="all,select", help="the relay section's modes")
+    parser.add_argument("--repeats", type=int, default=3, help="runs of each relay row (the modes interleaved)")
     parser.add_argument("--quick", action="store_true", help="the synthetic room, nodes 1 and 3 (ball), 8 senders")
     args = parser.parse_args(argv)
     sections = set(args.section.split(","))
@@ -433,7 +453,7 @@ def main(argv=None) -> int:
         ok &= codec_table(environments=_environments()[:1] if args.quick else _environments())
     if "relay" in sections:
         for target in targets:
-            ok &= relay_table(nodes, target, tuple(args.forward.split(",")))
+            ok &= relay_table(nodes, target, tuple(args.forward.split(",")), 1 if args.quick else args.repeats)
     if "cost" in sections:
         cost_table((8,) if args.quick else (8, 32))
     print(

@@ -63,12 +63,15 @@ __all__ = [
     "choose",
     "forwarded_frames",
     "best_encoding",
+    "window_room_bytes",
+    "window_wait_s",
 ]
 
 CELL_ORDER = 4
 CELLS = pixel_count(CELL_ORDER)
 SELECT_INTERVAL_S = 0.2  # a receiver's turns are at least this far apart (the policies' update interval)
 WINDOW_LISTS = 4  # a sender's newest lists kept (those within their max age)
+CAP_WINDOW_S = 1.0  # a downlink carries at most its cap times this in any window this long
 MIN_SAMPLES_PER_LIST = 64  # a forwarded list carries at least this many (its framing is ~300-600 bytes)
 CHANGE_STOPS = 1.0  # a cell's level at a sender moved by more than this: a change
 _CHANGE_SMOOTHING = 0.3  # weight of a list's cell level in the sender's running level
@@ -279,6 +282,33 @@ def choose(
         idx = np.sort(np.concatenate(picked[j])) if picked[j] else np.zeros(0, np.int64)
         out.append(idx if idx.size >= min(min_samples, classes[j].size) else np.zeros(0, np.int64))
     return out
+
+
+def _drop_old(sends, now_s: float, window_s: float) -> None:
+    while sends and sends[0][0] <= now_s - window_s:
+        sends.popleft()
+
+
+def window_room_bytes(sends, now_s: float, rate_bytes_per_s: float, window_s: float = CAP_WINDOW_S) -> float:
+    """Bytes a downlink may still send at ``now_s`` so that no window of ``window_s`` holds more than
+    ``rate_bytes_per_s * window_s``: ``sends`` (a deque of (time s, bytes), oldest first, the
+    downlink's sends; those out of the window are dropped from it). Any longer window is a run of
+    such windows, so a mean over k windows stays within the rate too; the token bucket alone lets
+    its burst through on top."""
+    _drop_old(sends, now_s, window_s)
+    return rate_bytes_per_s * window_s - sum(n for _, n in sends)
+
+
+def window_wait_s(sends, nbytes: float, now_s: float, rate_bytes_per_s: float, window_s: float = CAP_WINDOW_S) -> float:
+    """Seconds from ``now_s`` until ``window_room_bytes`` reaches ``nbytes`` (0: now)."""
+    missing = nbytes - window_room_bytes(sends, now_s, rate_bytes_per_s, window_s)
+    if missing <= 0:
+        return 0.0
+    for t, n in sends:  # oldest first: each leaves the window at t + window_s
+        missing -= n
+        if missing <= 0:
+            return t + window_s - now_s + 1e-9  # (just past: a clock at exactly t + window_s may round short)
+    return window_s  # more than a window holds: once every send has left it
 
 
 def best_encoding(decodes) -> str:

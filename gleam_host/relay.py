@@ -252,6 +252,7 @@ class _Node:
     last_select_s: float = -math.inf  # its last turn that sent something
     select_wait_s: float = -math.inf  # no turn before this (its bucket is filling)
     select_pending: bool = False  # the window may hold lists it has not had
+    select_sends: deque = field(default_factory=deque)  # (time s, bytes) of its turns' lists (forward.CAP_WINDOW_S)
 
     def next_select_s(self, interval_s: float) -> float:
         return max(self.last_select_s + interval_s, self.select_wait_s)
@@ -669,7 +670,10 @@ class Relay:
             node.select_pending = False
             return
         bucket = node.bucket
-        budget = bucket.available(now_s)
+        rate = bucket.rate_bytes_per_s
+        # Within the cap over any window of CAP_WINDOW_S, not only on average: the bucket's burst
+        # would put a few seconds' mean over it.
+        budget = min(bucket.available(now_s), fwd.window_room_bytes(node.select_sends, now_s, rate) if rate else math.inf)
         best = fwd.best_encoding(node.decodes)
         # A list goes whole in its own encoding where the node takes it (as received, no copy); a
         # part of one in the densest the node takes.
@@ -682,7 +686,7 @@ class Relay:
         overhead = [float(fwd.list_overhead_bytes(wl)) for wl in cands]
         smallest = min(o + c * min(fwd.MIN_SAMPLES_PER_LIST, wl.count) for o, c, wl in zip(overhead, cost, cands))
         if budget < smallest:
-            node.select_wait_s = now_s + bucket.wait_time_s(smallest, now_s)
+            node.select_wait_s = now_s + self._select_wait_s(node, smallest, now_s)
             return
         self.select_turns += 1
         classes = [
@@ -699,13 +703,19 @@ class Relay:
             ranks=[wl.rank for wl in cands],
         )
         sent_any = False
+        room = budget
         for wl, cl, idx in zip(cands, classes, picks):
             if not idx.size:
                 continue
             whole = idx.size == wl.count and wl.msg.encoding in node.decodes
             frames = fwd.forwarded_frames(wl, idx, wl.msg.encoding if whole else best)
             nbytes = _size(frames)
+            if nbytes > room:  # (the choice's estimate fell short: the part waits for a later turn)
+                continue
+            room -= nbytes
             bucket.force(nbytes, now_s)
+            if rate:
+                node.select_sends.append((now_s, nbytes))
             out.append(
                 Outgoing(node.routing_id, frames, nbytes, True, wl.arrived_s, True, wl.expires_s, wl.msg.node_id)
             )
@@ -720,7 +730,13 @@ class Relay:
         if sent_any:
             node.last_select_s = now_s
         else:  # the budget did not reach any list's share: wait for more of it
-            node.select_wait_s = now_s + bucket.wait_time_s(2 * smallest, now_s)
+            node.select_wait_s = now_s + self._select_wait_s(node, 2 * smallest, now_s)
+
+    def _select_wait_s(self, node: _Node, nbytes: float, now_s: float) -> float:
+        """Seconds until ``node``'s downlink may take ``nbytes`` (its bucket and its cap's window)."""
+        rate = node.bucket.rate_bytes_per_s
+        window = fwd.window_wait_s(node.select_sends, nbytes, now_s, rate) if rate else 0.0
+        return max(node.bucket.wait_time_s(nbytes, now_s), window)
 
     def _others(self, node: _Node) -> list[_Node]:
         """The other joined nodes of ``node``'s target (everyone it relays to and hears from)."""

@@ -22,7 +22,10 @@ and a node that cannot see its marker would flicker between its peers' light and
 ``supersede_changes`` (gleam's composition too): where a node's newer list shows that the light
 changed (a cell of the sphere, HEALPix order ``CHANGE_CELL_ORDER``, ~7.3 deg: a list of 800
 samples has about one in each, whose mean level moved by more than ``CHANGE_STOPS`` against an
-older list of the same node), the older lists' samples in that cell are left out: a lamp switching off vanishes from every map with the first
+older list of the same node), the older lists' samples within ``CHANGE_REACH_DEG`` of that cell's
+centre are left out (the cell and a ring of its neighbours: a list has a sample in only some of the
+cells a change covers, and one stale sample left in a light's area is what the composition
+spreads over it): a lamp switching off vanishes from every map with the first
 list that shows it off, not one max age (and grace) later, while unchanged light keeps averaging
 over the lists. Only the same node's lists are compared (their gains and exposure agree); clipped
 samples (lower bounds) and black ones say nothing of a level.
@@ -41,6 +44,7 @@ log = logging.getLogger(__name__)
 GRACE_MAX_AGES = 4.0  # a newest list's grace is at most this many max ages
 CHANGE_CELL_ORDER = 3  # HEALPix order of the cells a change is detected in (768 cells, ~7.3 deg)
 CHANGE_STOPS = 1.0  # a cell's mean level moved by more than this (log2 luminance): the light changed
+CHANGE_REACH_DEG = 10.0  # older samples this near a changed cell's centre are left out
 _LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)
 
 
@@ -56,13 +60,20 @@ def _superseded(entries: list[StoredList]) -> list[np.ndarray | None]:
     the older lists' samples in the cells where a newer list's level differs by more than
     ``CHANGE_STOPS`` are left out (module docstring: ``supersede_changes``). A cell's level is the
     newest list's that has one there."""
+    from protocol.healpix import pixels_to_directions
+
     level = np.full(_CHANGE_CELLS, np.nan)
     keep: list[np.ndarray | None] = []
+    reach = np.cos(np.radians(CHANGE_REACH_DEG))
     for entry in entries:
         cells, have, mean = entry.cell_levels()
         newer = level[have]
         changed = np.abs(mean - newer) > CHANGE_STOPS  # NaN (no newer level there): not a change
-        keep.append(None if not changed.any() else ~np.isin(cells, have[changed]))
+        if changed.any():
+            centres = pixels_to_directions(have[changed], CHANGE_CELL_ORDER).astype(np.float32)
+            keep.append((entry.directions @ centres.T).max(axis=1) < reach)
+        else:
+            keep.append(None)
         fresh = np.isnan(newer)
         level[have[fresh]] = mean[fresh]
     return keep

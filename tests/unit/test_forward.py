@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from collections import deque
 import math
 
 import numpy as np
@@ -308,3 +309,25 @@ def test_an_unchecked_part_is_the_list_the_checks_would_build():
     msg = _list("a", 9, _hemisphere(300, (0, 0, 1), 5), report=True)
     values = {f.name: getattr(msg, f.name) for f in dataclasses.fields(SampleList)}
     assert SampleList.unchecked(**values) == msg == SampleList(**values)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.lists(st.tuples(st.floats(0.0, 0.3), st.integers(1, 30000)), min_size=1, max_size=60),
+    st.floats(1000.0, 100000.0),
+)
+def test_the_cap_window_holds_no_window_over_the_rate_and_its_wait_is_exact(steps, rate):
+    sends: deque = deque()
+    log, t = [], 0.0
+    for gap, nbytes in steps:
+        t += gap
+        wait = fwd.window_wait_s(sends, nbytes, t, rate)
+        if nbytes <= rate * fwd.CAP_WINDOW_S:
+            assert fwd.window_room_bytes(deque(sends), t + wait, rate) >= nbytes - 1e-6
+            if wait > 1e-9:
+                assert fwd.window_room_bytes(deque(sends), t + 0.999 * wait, rate) < nbytes
+        if nbytes <= fwd.window_room_bytes(sends, t, rate):
+            sends.append((t, nbytes))
+            log.append((t, nbytes))
+    for end, _ in log:  # every window (end - W, end] of the sends
+        assert sum(n for s, n in log if end - fwd.CAP_WINDOW_S < s <= end) <= rate * fwd.CAP_WINDOW_S + 1e-6
