@@ -8,7 +8,9 @@ say what its camera sees) and until when it holds a sample we sent it (``got_unt
 samples count until its max age), and when it last got one (``got_at``). For every sender, per
 cell, the level of its samples and when that level last changed by more than ``CHANGE_STOPS``.
 
-A receiver's turn (at most every ``SELECT_INTERVAL_S``, with what its downlink bucket holds) fills
+A receiver's turn (at most every ``SELECT_INTERVAL_S``, or at once when a list arrives whose light
+changed in ``CHANGE_TURN_CELLS`` cells or more: a change does not wait out the interval, as it
+would not with ``--forward all``; with what its downlink bucket holds) fills
 the budget from the window's lists it has not had, sample by sample in this order of classes:
 
 0. *lacking*: cells it has no recent sample of, neither its own nor ours;
@@ -74,6 +76,7 @@ WINDOW_LISTS = 4  # a sender's newest lists kept (those within their max age)
 CAP_WINDOW_S = 1.0  # a downlink carries at most its cap times this in any window this long
 MIN_SAMPLES_PER_LIST = 64  # a forwarded list carries at least this many (its framing is ~300-600 bytes)
 CHANGE_STOPS = 1.0  # a cell's level at a sender moved by more than this: a change
+CHANGE_TURN_CELLS = 2  # a list that changed this many cells gives every receiver a turn at once
 _CHANGE_SMOOTHING = 0.3  # weight of a list's cell level in the sender's running level
 LACKING, CHANGED, REST, OWN = 0, 1, 2, 3
 CLASSES = ("lacking", "changed", "rest", "own")

@@ -647,11 +647,14 @@ class Relay:
             for other in others:
                 if other.node_id not in old.sent_to and old.expires_s > now_s:
                     other.stats.lists_superseded_for_node += 1
-        self._sender_cells.setdefault(node.target_id, {}).setdefault(node.node_id, fwd.SenderCells()).update(wl, now_s)
+        sender = self._sender_cells.setdefault(node.target_id, {}).setdefault(node.node_id, fwd.SenderCells())
+        changed_cells = sender.update(wl, now_s)
         if node.cells is not None:
             node.cells.saw_own(wl, now_s)
         for other in others:
             other.select_pending = True
+            if changed_cells >= fwd.CHANGE_TURN_CELLS:
+                other.last_select_s = -math.inf  # a turn now (its bucket and cap window permitting)
             self._pending.add(other.routing_id)
 
     def _select_turn(self, node: _Node, now_s: float, out: list) -> None:

@@ -331,3 +331,22 @@ def test_the_cap_window_holds_no_window_over_the_rate_and_its_wait_is_exact(step
             log.append((t, nbytes))
     for end, _ in log:  # every window (end - W, end] of the sends
         assert sum(n for s, n in log if end - fwd.CAP_WINDOW_S < s <= end) <= rate * fwd.CAP_WINDOW_S + 1e-6
+
+
+def test_a_change_does_not_wait_out_the_receivers_turn_interval():
+    relay = _relay("a", "b", downlink=64_000.0)
+    d = _hemisphere(800, (1, 0, 0), 5)
+    rad = np.full((len(d), 3), 0.5)
+    t = T0
+    for seq in range(1, 6):
+        relay.receive(b"a", encode_message(_list("a", seq, d, rad)), t)
+        _flush(relay, t)  # b's turn
+        t += 0.2
+    t -= 0.2 - 0.05  # 50 ms after b's last turn, within its interval
+    relay.receive(b"a", encode_message(_list("a", 6, d, rad)), t)
+    assert not _lists(_flush(relay, t).get("b", []))  # no change: it waits for b's next turn
+    rad = rad.copy()
+    rad[d @ np.array([1.0, 0.0, 0.0]) > 0.9] = 8.0  # a lamp comes on: 4 stops in a few cells
+    relay.receive(b"a", encode_message(_list("a", 7, d, rad)), t + 0.01)
+    got = _lists(_flush(relay, t + 0.01).get("b", []))
+    assert [m.sequence for m in got if m.sequence == 7] == [7]
