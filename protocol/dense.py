@@ -161,24 +161,26 @@ def _undo_values(values: np.ndarray, order: int) -> DenseBlock:
 # --- Rice streams --------------------------------------------------------------------------------
 
 
-def _rice_bits(values: np.ndarray, width: int) -> tuple[int, int]:
-    """(k, bits): the Rice parameter in 0..width that codes ``values`` in the fewest bits, and the
-    bits. The cost is unimodal in k; only the k around the optima for the values' mean and median
-    are tried (a geometric distribution's best k is about log2 of its mean), all at once."""
-    n = values.size
-    if n:
-        half = n // 2
-        middle = np.partition(values, [half - 1, half] if n % 2 == 0 else [half])  # (np.median's values)
-        median = float(middle[half]) if n % 2 else 0.5 * (float(middle[half - 1]) + float(middle[half]))
-        centres = (float(values.mean()), median)
-    else:
-        centres = (0.0, 0.0)
-    guesses = [int(np.log2(c * 0.69 + 1.0)) for c in centres]
-    ks = np.arange(max(0, min(guesses) - 2), min(width, max(guesses) + 2) + 1)
-    q = values[None, :] >> ks[:, None]
-    bits = np.minimum(q, ESCAPE_Q).sum(axis=1) + n * (ks + 1) + np.count_nonzero(q >= ESCAPE_Q, axis=1) * width
-    best = int(np.argmin(bits))  # (the first of equals: the smallest k, as a loop from below keeps)
-    return int(ks[best]), int(bits[best])
+def _rice_params(values: np.ndarray, widths) -> list[int]:
+    """The Rice parameter of each field (row of ``values`` (F, N) int64, ``widths`` (F,)): the k in
+    0..width that codes the row in the fewest bits (the smallest of equals). The cost is unimodal in
+    k; only the k around the optima for the row's mean and median are tried (a geometric
+    distribution's best k is about log2 of its mean), every row and k at once."""
+    n = values.shape[1]
+    width = np.asarray(widths, np.int64)
+    half = n // 2
+    middle = np.partition(values, [half - 1, half] if n % 2 == 0 else [half], axis=1)
+    median = middle[:, half] if n % 2 else 0.5 * (middle[:, half - 1] + middle[:, half])  # (np.median's)
+    guesses = np.stack([values.mean(axis=1), median]) * 0.69 + 1.0
+    guesses = np.log2(guesses).astype(np.int64)  # (int() of the log: both are >= 0)
+    lo = np.maximum(0, guesses.min(axis=0) - 2)
+    hi = np.minimum(width, guesses.max(axis=0) + 2)
+    ks = np.minimum(lo[:, None] + np.arange(int((hi - lo).max()) + 1), hi[:, None])  # (F, K), repeats at hi
+    q = values[:, None, :] >> ks[:, :, None]
+    bits = (
+        np.minimum(q, ESCAPE_Q).sum(axis=2) + n * (ks + 1) + np.count_nonzero(q >= ESCAPE_Q, axis=2) * width[:, None]
+    )
+    return ks[np.arange(len(ks)), np.argmin(bits, axis=1)].tolist()
 
 
 def _field_bit_array(values: np.ndarray, width: int) -> np.ndarray:
@@ -208,7 +210,7 @@ def pack_dense(block: DenseBlock) -> bytes:
         return b""
     widths = _field_bits(block.order)
     values = dense_values(block)
-    ks = [_rice_bits(values[f], widths[f])[0] for f in range(4)]
+    ks = _rice_params(values, widths)
     quotients, low, esc = [], [], []
     for f in range(4):
         q = values[f] >> ks[f]

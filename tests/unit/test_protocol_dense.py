@@ -10,6 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from protocol import ProtocolError, decode_block, encode_block
+from protocol import dense
 from protocol.dense import (
     CHROMA_STEPS,
     DENSE_ENCODING,
@@ -231,3 +232,24 @@ def test_quantise_without_sorting_keeps_the_input_order():
     block, order = quantise_dense(d, rad, sort=False)
     np.testing.assert_array_equal(order, np.arange(50))
     np.testing.assert_array_equal(block.pixel, directions_to_pixels(d, 10))
+
+
+def _rice_k_reference(values: np.ndarray, width: int) -> int:
+    """The Rice parameter by a plain loop over every k in 0..width (the fewest bits, smallest k of equals)."""
+    best = None
+    for k in range(width + 1):
+        q = values >> k
+        bits = int(np.minimum(q, dense.ESCAPE_Q).sum()) + values.size * (k + 1)
+        bits += int(np.count_nonzero(q >= dense.ESCAPE_Q)) * width
+        if best is None or bits < best[1]:
+            best = (k, bits)
+    return best[0]
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.integers(1, 400), st.integers(0, 2**31 - 1), st.sampled_from([0.0, 1.0, 30.0, 3000.0, 1e6]))
+def test_rice_parameters_are_the_best_of_every_k(n, seed, scale):
+    rng = np.random.default_rng(seed)
+    widths = (20, 12, 8, 8)
+    values = np.stack([np.minimum(rng.geometric(1.0 / (1.0 + scale), n) - 1, 2**w - 1) for w in widths]).astype(np.int64)
+    assert dense._rice_params(values, widths) == [_rice_k_reference(v, w) for v, w in zip(values, widths)]
