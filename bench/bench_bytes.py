@@ -440,7 +440,9 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--section", default="codec,relay,cost")
     parser.add_argument("--nodes", default="1,2,4,6,8")
-    parser.add_argument("--targets", default="ball,figurine,figurine-hidden", help=f"the relay section's scenes ({', '.join(SCENES)})")
+    parser.add_argument(
+        "--targets", default="ball,figurine,figurine-hidden", help=f"the relay section's scenes ({', '.join(SCENES)})"
+    )
     parser.add_argument("--forward", default="all,select", help="the relay section's modes")
     parser.add_argument("--repeats", type=int, default=3, help="runs of each relay row (the modes interleaved)")
     parser.add_argument("--quick", action="store_true", help="the synthetic room, nodes 1 and 3 (ball), 8 senders")

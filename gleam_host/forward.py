@@ -143,7 +143,18 @@ def window_list(
             first = np.repeat(w <= w.min(), counts)
     rank = None if rng is None else rng.permutation(n).astype(np.int32)
     return WindowList(
-        msg, tuple(frames), nbytes, now_s, now_s + msg.max_age_ms / 1000.0, block, cells, run_of, runs, first, raw8, rank
+        msg,
+        tuple(frames),
+        nbytes,
+        now_s,
+        now_s + msg.max_age_ms / 1000.0,
+        block,
+        cells,
+        run_of,
+        runs,
+        first,
+        raw8,
+        rank,
     )
 
 

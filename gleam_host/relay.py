@@ -676,7 +676,9 @@ class Relay:
         rate = bucket.rate_bytes_per_s
         # Within the cap over any window of CAP_WINDOW_S, not only on average: the bucket's burst
         # would put a few seconds' mean over it.
-        budget = min(bucket.available(now_s), fwd.window_room_bytes(node.select_sends, now_s, rate) if rate else math.inf)
+        budget = min(
+            bucket.available(now_s), fwd.window_room_bytes(node.select_sends, now_s, rate) if rate else math.inf
+        )
         best = fwd.best_encoding(node.decodes)
         # A list goes whole in its own encoding where the node takes it (as received, no copy); a
         # part of one in the densest the node takes.

@@ -177,9 +177,7 @@ def _rice_params(values: np.ndarray, widths) -> list[int]:
     hi = np.minimum(width, guesses.max(axis=0) + 2)
     ks = np.minimum(lo[:, None] + np.arange(int((hi - lo).max()) + 1), hi[:, None])  # (F, K), repeats at hi
     q = values[:, None, :] >> ks[:, :, None]
-    bits = (
-        np.minimum(q, ESCAPE_Q).sum(axis=2) + n * (ks + 1) + np.count_nonzero(q >= ESCAPE_Q, axis=2) * width[:, None]
-    )
+    bits = np.minimum(q, ESCAPE_Q).sum(axis=2) + n * (ks + 1) + np.count_nonzero(q >= ESCAPE_Q, axis=2) * width[:, None]
     return ks[np.arange(len(ks)), np.argmin(bits, axis=1)].tolist()
 
 

@@ -251,5 +251,7 @@ def _rice_k_reference(values: np.ndarray, width: int) -> int:
 def test_rice_parameters_are_the_best_of_every_k(n, seed, scale):
     rng = np.random.default_rng(seed)
     widths = (20, 12, 8, 8)
-    values = np.stack([np.minimum(rng.geometric(1.0 / (1.0 + scale), n) - 1, 2**w - 1) for w in widths]).astype(np.int64)
+    values = np.stack([np.minimum(rng.geometric(1.0 / (1.0 + scale), n) - 1, 2**w - 1) for w in widths]).astype(
+        np.int64
+    )
     assert dense._rice_params(values, widths) == [_rice_k_reference(v, w) for v, w in zip(values, widths)]
