@@ -16,13 +16,22 @@ process) whose lists go through the host's real relay (``gleam_host.relay.Relay`
 downlink buckets on the scene clock: a link without latency or loss) in each mode. Per run, per
 node: uplink and downlink bytes/s (downlink cap 64 kB/s), the share of received samples that were
 new to the receiver (a ~3.7 degree cell it had no sample of, own or received, within the max age),
-coverage, PSNR (log), SH9 error at the end, and how long the lamp switching off (``lamp_off_s``, at
-azimuth 215 deg: behind the ball for a camera near 35 deg) takes to show in each node's map (the
-lamp's disk against its surroundings down half way from before; the step is the policy's 200 ms
-update; and the share of that contrast still in the worst map 1, 2 and 5 updates after). The scene clock makes the figures independent of this machine's load; the cost of the
-relay's decisions is in ``cost`` (host CPU per list at 8 and 32 senders, select against all).
+coverage, PSNR (log), SH9 error at the end, and how long the lamp switching off (``lamp_off_s``)
+takes to show in each node's map (the lamp's disk against its surroundings down half way from
+before; the step is the policy's 200 ms update; and the share of that contrast still in the worst
+map 1, 2 and 5 updates after), and how many nodes see the lamp in their map before and with their
+own camera. The scenes (``SCENES``): ``ball`` and ``figurine`` with the room's lamp at azimuth
+215, elevation 12 deg (every ball, and every figurine view, shows it), and ``figurine-hidden``,
+the lamp low behind the figurine for node-0, a direction only node-2 sees at 3 nodes (the
+figurine hides its marker from node-1). Each row is ``--repeats`` runs (the modes interleaved;
+runs of the same code differ, by up to tens of points in the lamp figures): traffic and quality their means, the lamp
+figures the median run's. The scene clock makes the figures independent of this machine's load;
+in it a list published in one update reaches its receivers' next (the relay runs between
+updates), in both modes. The cost of the relay's decisions is in ``cost`` (host CPU per list at
+8 and 32 senders, select against all).
 
-    python3 bench/bench_bytes.py [--section codec,relay,cost] [--nodes 1,2,4,6,8] [--targets ball,figurine] [--quick]
+    python3 bench/bench_bytes.py [--section codec,relay,cost] [--nodes 1,2,4,6,8]
+        [--targets ball,figurine,figurine-hidden] [--repeats 3] [--quick]
 
 Prints markdown tables.
 """

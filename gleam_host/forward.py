@@ -101,6 +101,7 @@ class WindowList:
     rank: np.ndarray | None = None  # (N,) the samples' random order within their class (None: drawn per turn)
     sent_to: set = field(default_factory=set)
     _dense_bps: float | None = None
+    _overhead_bytes: int | None = None
 
     @property
     def count(self) -> int:
@@ -202,13 +203,13 @@ class ReceiverCells:
 
     def saw_own(self, wl: WindowList, now_s: float) -> None:
         """Its own list arrived: the cells it covers are in its view until the list's max age."""
-        np.maximum.at(self.own_until, np.unique(wl.cells), wl.expires_s)
+        cells = wl.cells  # (repeats are fine: every one gets the same value)
+        self.own_until[cells] = np.maximum(self.own_until[cells], wl.expires_s)
 
     def got(self, cells: np.ndarray, now_s: float, until_s: float) -> None:
         """We sent it samples in ``cells`` (they count until ``until_s``)."""
-        u = np.unique(cells)
-        np.maximum.at(self.got_until, u, until_s)
-        self.got_at[u] = now_s
+        self.got_until[cells] = np.maximum(self.got_until[cells], until_s)  # (repeats get the same value)
+        self.got_at[cells] = now_s
 
 
 def classify(wl: WindowList, sender: SenderCells, receiver: ReceiverCells, now_s: float) -> np.ndarray:
@@ -331,17 +332,20 @@ def best_encoding(decodes) -> str:
 
 
 def list_overhead_bytes(wl: WindowList) -> int:
-    """Framing bytes of a forwarded part of ``wl`` (its ids, runs and gain report; no samples)."""
-    m = wl.msg
-    return list_wire_bytes(
-        0,
-        node_id=m.node_id,
-        target_id=m.target_id,
-        solid_angle_runs=0 if wl.runs is None else len(wl.runs[0]),
-        gain_peers=m.gain_peers,
-        encoding=DENSE_ENCODING,
-        block_bytes=16,
-    )
+    """Framing bytes of a forwarded part of ``wl`` (its ids, runs and gain report; no samples),
+    worked out once per list."""
+    if wl._overhead_bytes is None:
+        m = wl.msg
+        wl._overhead_bytes = list_wire_bytes(
+            0,
+            node_id=m.node_id,
+            target_id=m.target_id,
+            solid_angle_runs=0 if wl.runs is None else len(wl.runs[0]),
+            gain_peers=m.gain_peers,
+            encoding=DENSE_ENCODING,
+            block_bytes=16,
+        )
+    return wl._overhead_bytes
 
 
 def forwarded_frames(wl: WindowList, idx: np.ndarray, encoding: str):
