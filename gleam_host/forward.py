@@ -300,13 +300,13 @@ def choose(
 
 
 def _drop_old(sends, now_s: float, window_s: float) -> None:
-    while sends and sends[0][0] <= now_s - window_s:
+    while sends and sends[0][0] < now_s - window_s:  # (closed windows: a send at now - window still counts)
         sends.popleft()
 
 
 def window_room_bytes(sends, now_s: float, rate_bytes_per_s: float, window_s: float = CAP_WINDOW_S) -> float:
-    """Bytes a downlink may still send at ``now_s`` so that no window of ``window_s`` holds more than
-    ``rate_bytes_per_s * window_s``: ``sends`` (a deque of (time s, bytes), oldest first, the
+    """Bytes a downlink may still send at ``now_s`` so that no window of ``window_s`` (closed at both
+    ends) holds more than ``rate_bytes_per_s * window_s``: ``sends`` (a deque of (time s, bytes), oldest first, the
     downlink's sends; those out of the window are dropped from it). Any longer window is a run of
     such windows, so a mean over k windows stays within the rate too; the token bucket alone lets
     its burst through on top."""
@@ -319,7 +319,7 @@ def window_wait_s(sends, nbytes: float, now_s: float, rate_bytes_per_s: float, w
     missing = nbytes - window_room_bytes(sends, now_s, rate_bytes_per_s, window_s)
     if missing <= 0:
         return 0.0
-    for t, n in sends:  # oldest first: each leaves the window at t + window_s
+    for t, n in sends:  # oldest first: each leaves the window just after t + window_s
         missing -= n
         if missing <= 0:
             return t + window_s - now_s + 1e-9  # (just past: a clock at exactly t + window_s may round short)

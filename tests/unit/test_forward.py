@@ -329,8 +329,8 @@ def test_the_cap_window_holds_no_window_over_the_rate_and_its_wait_is_exact(step
         if nbytes <= fwd.window_room_bytes(sends, t, rate):
             sends.append((t, nbytes))
             log.append((t, nbytes))
-    for end, _ in log:  # every window (end - W, end] of the sends
-        assert sum(n for s, n in log if end - fwd.CAP_WINDOW_S < s <= end) <= rate * fwd.CAP_WINDOW_S + 1e-6
+    for end, _ in log:  # every window [end - W, end] of the sends, closed at both ends
+        assert sum(n for s, n in log if end - fwd.CAP_WINDOW_S <= s <= end) <= rate * fwd.CAP_WINDOW_S + 1e-6
 
 
 def test_a_change_does_not_wait_out_the_receivers_turn_interval():
