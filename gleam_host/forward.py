@@ -74,6 +74,7 @@ CELLS = pixel_count(CELL_ORDER)
 SELECT_INTERVAL_S = 0.2  # a receiver's turns are at least this far apart (the policies' update interval)
 WINDOW_LISTS = 4  # a sender's newest lists kept (those within their max age)
 CAP_WINDOW_S = 1.0  # a downlink carries at most its cap times this in any window this long
+_WINDOW_SLACK_S = 1e-6
 MIN_SAMPLES_PER_LIST = 64  # a forwarded list carries at least this many (its framing is ~300-600 bytes)
 CHANGE_STOPS = 1.0  # a cell's level at a sender moved by more than this: a change
 CHANGE_TURN_CELLS = 2  # a list that changed this many cells gives every receiver a turn at once
@@ -300,7 +301,9 @@ def choose(
 
 
 def _drop_old(sends, now_s: float, window_s: float) -> None:
-    while sends and sends[0][0] < now_s - window_s:  # (closed windows: a send at now - window still counts)
+    # Closed windows: a send at now - window still counts (and a clock summed in steps may land
+    # a hair past it).
+    while sends and sends[0][0] < now_s - window_s - _WINDOW_SLACK_S:
         sends.popleft()
 
 
@@ -322,7 +325,7 @@ def window_wait_s(sends, nbytes: float, now_s: float, rate_bytes_per_s: float, w
     for t, n in sends:  # oldest first: each leaves the window just after t + window_s
         missing -= n
         if missing <= 0:
-            return t + window_s - now_s + 1e-9  # (just past: a clock at exactly t + window_s may round short)
+            return t + window_s - now_s + 2 * _WINDOW_SLACK_S  # (just past the slack)
     return window_s  # more than a window holds: once every send has left it
 
 
