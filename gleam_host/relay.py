@@ -70,6 +70,7 @@ from protocol import (
     Welcome,
     decode_message,
     encode_message,
+    frames_wire_bytes,
 )
 from protocol.bandwidth import TokenBucket
 from protocol.messages import FORWARD_MODES
@@ -714,7 +715,7 @@ class Relay:
                 continue
             whole = idx.size == wl.count and wl.msg.encoding in node.decodes
             frames = fwd.forwarded_frames(wl, idx, wl.msg.encoding if whole else best)
-            nbytes = _size(frames)
+            nbytes = frames_wire_bytes(frames)  # (what the link carries: the cap counts ZMTP framing too)
             if nbytes > room:  # (the choice's estimate fell short: the part waits for a later turn)
                 continue
             room -= nbytes
