@@ -1055,8 +1055,10 @@ class NodeRuntime:
             map_time_s = min(
                 time.time(), max(self._map_time_s or -math.inf, newest_s if newest_s is not None else -math.inf)
             )
-        # The thesis's tables keep its plain max age, and older lists' samples where the light changed.
+        # The thesis's tables keep its plain max age, and older lists' samples where the light changed;
+        # so does resolution priority, which keeps every sample younger than its max age (§4.2).
         grace = self.policy.composition == "mean"
+        supersede = grace and self.policy.priority != "resolution"
         self.store.purge(map_time_s, self.policy.max_age_ms, newest_grace=grace)
         budget = self.policy.max_compose_samples or self.store.max_total_samples
         own = self._own_frame
@@ -1079,14 +1081,14 @@ class NodeRuntime:
                 self.policy.max_age_ms,
                 exclude_lists={self._own_frame_key, *same},
                 newest_grace=grace,
-                supersede_changes=grace,
+                supersede_changes=supersede,
             )
             sel = with_own_frame(
                 sel, self.config.node_id, own.directions, own.radiance, age_s, own.solid_angle_sr, clipped=own.clipped
             )
         else:
             sel = self.store.select(
-                map_time_s, budget, self.policy.max_age_ms, newest_grace=grace, supersede_changes=grace
+                map_time_s, budget, self.policy.max_age_ms, newest_grace=grace, supersede_changes=supersede
             )
         if sel.directions.shape[0] == 0:
             return sel, None, map_time_s

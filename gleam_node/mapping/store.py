@@ -19,7 +19,8 @@ fresh for one more of that node's list intervals (its last gap between captures,
 0.5-1.5 s against coverage-4's 500 ms) would otherwise be in a receiver's map only now and then,
 and a node that cannot see its marker would flicker between its peers' light and none.
 
-``supersede_changes`` (gleam's composition too): where a node's newer list shows that the light
+``supersede_changes`` (gleam's composition, but for resolution priority, which keeps every sample
+younger than its max age): where a node's newer list shows that the light
 changed (a cell of the sphere, HEALPix order ``CHANGE_CELL_ORDER``, ~7.3 deg: a list of 800
 samples has about one in each, whose mean level moved by more than ``CHANGE_STOPS`` against an
 older list of the same node), the older lists' samples within ``CHANGE_REACH_DEG`` of that cell's
