@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from gleam_node.pose import ballsearch
+from gleam_node.pose import ballrim, ballsearch
 from gleam_node.pose.target import SphereObject
 
 log = logging.getLogger(__name__)
@@ -51,9 +51,15 @@ CROP_FILL_FRACTION = 0.6  # a circle this wide (of the short side) may be a crop
 OUTLINE_MIN_SCORE = 0.3  # a marker target whose projected outline has less edge support is warned about
 TRACK_MIN_SCORE = 0.1  # a tracked circle is kept while it scores at least this (a little below MIN_SCORE)
 MAX_REFINE_RAYS = 360
-FULL_BANDS = (0.04, 0.025)  # the full-resolution polish's bands (fractions of r) after the search
-MAX_REFINE_SHIFT = 0.05  # of r: the search is good to ~1 %; a polish moving further locked onto another edge
-PASSES_PER_BAND = 5
+MAX_REFINE_SHIFT = 0.09  # of r: the search is good to ~1-5 %; a polish moving further locked onto another edge
+CONSENSUS_RADIUS_PX = (
+    160.0  # the rim consensus runs on a crop where r is this (or less): sub-pixel there is ~0.2 % of r
+)
+CONSENSUS_BAND = 0.09  # of r: the band around the search's outline where the consensus looks for the rim
+CONSENSUS_RAYS = 180
+FINAL_BAND = 0.025  # of r: the full-resolution polish's band around the agreed outline ...
+POLISH_MIN_BAND_PX = 2.5  # ... at least this (photo px)
+POLISH_PASSES = 1  # one re-centred pass: walking on, a soft or glaring rim draws the outline outwards
 HALF_LEVEL_MIN_STEP = 0.08  # log luminance change that counts as leaving the background
 HALF_LEVEL_OUTSIDE_PX = (1.25, 2.75)  # the background reference, beyond the expected outline
 OUTERMOST_FRACTION = 0.15  # of a ray's strongest step, in the polish's fine passes
@@ -315,41 +321,6 @@ def _n_rays(r: float) -> int:
     return int(np.clip(2 * math.pi * r / 1.5, 48, MAX_REFINE_RAYS))
 
 
-def _refine(
-    lum: np.ndarray, logl: np.ndarray, shape: _Shape, bands: tuple[float, ...], intr=None
-) -> tuple[_Shape, _Edges, np.ndarray]:
-    """Fit the silhouette near ``shape``: each pass searches ``band * r`` (at least 2.5 px) around the
-    current outline, so clutter further away is ignored. A circle first; then, with intrinsics, the
-    exact outline of a sphere in perspective (a cone of rays, an ellipse off the optical axis);
-    without, a circle (the crop of a ball, seen near-orthographically)."""
-    start = shape
-    for k, band in enumerate(bands):
-        # Each band is repeated until the outline stops moving (an edge outside the band's reach
-        # is approached a band at a time).
-        for _ in range(PASSES_PER_BAND if band <= 0.05 else 1):
-            band_px = max(2.5, band * shape.r)
-            edges = _ray_edges(lum, logl, shape, band_px, _n_rays(shape.r), half_level=band <= 0.05)
-            ok = np.isfinite(edges.points[:, 0]) & (edges.steps > 0.02)
-            if np.count_nonzero(ok) < 12:
-                return shape, edges, shape.residuals(edges.points)
-            wts = np.minimum(edges.steps[ok], 1.0)
-            new = _robust_circle_fit(edges.points[ok], shape, wts)
-            if k > 0 and intr is not None:
-                new = _cone_shape(edges.points[ok], intr, new, wts)
-            if (
-                not (math.isfinite(new.x) and new.r > 2.0)
-                or math.hypot(new.x - start.x, new.y - start.y) > 0.5 * start.r
-                or abs(new.r - start.r) > 0.5 * start.r
-            ):
-                return shape, edges, shape.residuals(edges.points)
-            moved = max(math.hypot(new.x - shape.x, new.y - shape.y), abs(new.a - shape.a), abs(new.b - shape.b))
-            shape = new
-            if moved < 0.05:
-                break
-    edges = _ray_edges(lum, logl, shape, max(2.5, bands[-1] * shape.r), _n_rays(shape.r), half_level=True)
-    return shape, edges, shape.residuals(edges.points)
-
-
 # --- perspective outline ---------------------------------------------------------------------------
 
 
@@ -548,46 +519,124 @@ def find_ball(
 
 
 def _refine_full(photo: _Photo, circle: BallCircle, intrinsics, how: str) -> BallCircle:
-    """``circle`` polished at full resolution near its rim (module docstring, step 3). The search
-    judged it on a crop where its radius was EVIDENCE_RADIUS_PX, good to ~1 % of r; a polish that
-    moves further has locked onto another edge, and the search's circle stands."""
-    x, y, r = circle.x, circle.y, circle.r
-    pad = (1.0 + FULL_BANDS[0]) * r + 8.0
-    x0, y0 = max(0, int(math.floor(x - pad))), max(0, int(math.floor(y - pad)))
-    x1, y1 = min(photo.width, int(math.ceil(x + pad)) + 1), min(photo.height, int(math.ceil(y + pad)) + 1)
-    lum = photo.source.box(x0, y0, x1, y1)
-    logl = ballsearch._log_with_floor(lum, photo.level.lum)
-    intr = None
-    if intrinsics is not None:
-        intr = _shifted(intrinsics.for_size(photo.width, photo.height), x0, y0, x1 - x0, y1 - y0)
-    shape, edges, res = _refine(lum, logl, _Shape(x - x0, y - y0, r, r), FULL_BANDS, intr)
+    """``circle`` polished near its rim (module docstring, step 3; ``ballrim``): the outline most rim
+    rays agree with, within CONSENSUS_BAND of the search's, then once more within FINAL_BAND of that
+    outline (a circle, or with intrinsics the sphere's cone of rays). When no outline is agreed, or it
+    moved further than MAX_REFINE_SHIFT (it locked onto another edge), the search's circle stands."""
+    crop = ballsearch.crop_around(
+        photo.source,
+        circle.x,
+        circle.y,
+        circle.r,
+        radius_px=CONSENSUS_RADIUS_PX,
+        margin=1.0 + CONSENSUS_BAND + 0.06,
+        log_floor_from=photo.level.lum,
+    )
+    intr = None if intrinsics is None else intrinsics.for_size(photo.width, photo.height)
+    lens_rays, focal_px = None, 0.0
+    if intr is not None:
+        focal_px = float(intr.camera_matrix[0, 0]) * crop.scale
+
+        def lens_rays(pts: np.ndarray) -> np.ndarray:
+            return _unit_rays(_crop_to_photo(crop, pts), intr)
+
+    cx, cy, cr = crop.from_photo(circle.x, circle.y, circle.r)
+    shape = _Shape(cx, cy, cr, cr)
+    lum = np.exp(crop.logl)  # (the floor added to it is ~1e-3 of the median: no matter at a rim)
+    cands = ballrim.rim_candidates(lum, crop.logl, cx, cy, shape.radius_at, CONSENSUS_BAND * cr, CONSENSUS_RAYS)
+    out = ballrim.rim_consensus(cands, cx, cy, cr, max_shift=CONSENSUS_BAND, rays=lens_rays, focal_px=focal_px)
+    agreed = None if out is None else _fit_outline(crop, out.inliers, shape, intr)
+    if agreed is None:
+        return dataclasses.replace(circle, how=how)
+    ax, ay, _ = crop.to_photo(agreed.x, agreed.y, 0.0)
+    agreed_photo = _Shape(ax, ay, agreed.a / crop.scale, agreed.b / crop.scale, agreed.phi)
+    shape, pts = _polish(photo, agreed_photo, intr)
     if not (
-        math.isfinite(shape.x)
-        and math.hypot(shape.x + x0 - x, shape.y + y0 - y) <= MAX_REFINE_SHIFT * r
-        and abs(shape.r - r) <= MAX_REFINE_SHIFT * r
+        math.hypot(shape.x - circle.x, shape.y - circle.y) <= MAX_REFINE_SHIFT * circle.r
+        and abs(shape.r - circle.r) <= MAX_REFINE_SHIFT * circle.r
     ):
         return dataclasses.replace(circle, how=how)
-    good = edges.inside & (np.abs(np.nan_to_num(res, nan=1e9)) <= max(0.8, 0.015 * shape.r)) & (edges.steps >= 0.05)
+    res = shape.residuals(pts)
     details = dict(circle.details)
     details.update(
         {
-            "edge_residual_px": float(np.sqrt(np.mean(res[good] ** 2))) if np.any(good) else None,
+            "edge_residual_px": float(np.sqrt(np.mean(res**2))) if res.size else None,
+            "rim_rays_agreeing": round(out.rays_agreeing, 4),
             "ellipse_axes_px": [round(shape.a, 3), round(shape.b, 3)],
             "ellipse_angle_deg": round(math.degrees(shape.phi), 2),
         }
     )
-    pts = edges.points[good] + np.array([x0, y0], np.float64)
-    return BallCircle(shape.x + x0, shape.y + y0, shape.r, circle.score, how, pts, details)
+    return BallCircle(shape.x, shape.y, shape.r, circle.score, how, pts, details)
 
 
-def _shifted(intr, x0: int, y0: int, width: int, height: int):
-    """The intrinsics of a crop at (x0, y0): the principal point moves, the lens model stays."""
-    from gleam_node.capture.intrinsics import Intrinsics
+def _polish(photo: _Photo, shape: _Shape, intr) -> tuple[_Shape, np.ndarray]:
+    """The outline near ``shape`` (photo px) at full resolution, and the rim points (M, 2) photo px
+    on it: on each ray the outermost change from the background, at the half level of the linear
+    profile (``_ray_edges``; a mirror's rim reflects what is right behind it, so coming in from the
+    background the first change is the silhouette, and a reflected edge just inside is not), within
+    FINAL_BAND of the agreed outline; a robust fit. ``shape`` itself when the fit strays further."""
+    r = shape.r
+    band_px = max(POLISH_MIN_BAND_PX, FINAL_BAND * r)
+    pad = r + band_px + 8.0
+    x0, y0 = max(0, int(math.floor(shape.x - pad))), max(0, int(math.floor(shape.y - pad)))
+    x1, y1 = min(photo.width, int(math.ceil(shape.x + pad)) + 1), min(photo.height, int(math.ceil(shape.y + pad)) + 1)
+    lum = photo.source.box(x0, y0, x1, y1)
+    logl = ballsearch._log_with_floor(lum, photo.level.lum)
+    start = dataclasses.replace(shape, x=shape.x - x0, y=shape.y - y0)
+    current = start
+    edges = None
+    for _ in range(POLISH_PASSES):
+        edges = _ray_edges(lum, logl, current, band_px, _n_rays(r), half_level=True)
+        ok = np.isfinite(edges.points[:, 0]) & (edges.steps > 0.02)
+        if np.count_nonzero(ok) < 12:
+            break
+        wts = np.minimum(edges.steps[ok], 1.0)
+        new = _robust_circle_fit(edges.points[ok], current, wts)
+        if intr is not None:
+            cone = _cone_shape(
+                edges.points[ok] + (x0, y0), intr, dataclasses.replace(new, x=new.x + x0, y=new.y + y0), wts
+            )
+            new = dataclasses.replace(cone, x=cone.x - x0, y=cone.y - y0)
+        if not (
+            math.isfinite(new.x)
+            and math.hypot(new.x - start.x, new.y - start.y) <= band_px
+            and abs(new.r - start.r) <= band_px
+        ):
+            break
+        moved = max(math.hypot(new.x - current.x, new.y - current.y), abs(new.a - current.a), abs(new.b - current.b))
+        current = new
+        if moved < 0.05:
+            break
+    if edges is None:
+        return shape, np.zeros((0, 2))
+    edges = _ray_edges(lum, logl, current, band_px, _n_rays(r), half_level=True)
+    res = current.residuals(edges.points)
+    good = edges.inside & (np.abs(np.nan_to_num(res, nan=1e9)) <= max(0.8, 0.015 * r)) & (edges.steps >= 0.05)
+    return dataclasses.replace(current, x=current.x + x0, y=current.y + y0), edges.points[good] + (x0, y0)
 
-    k = np.array(intr.camera_matrix, dtype=np.float64)
-    k[0, 2] -= x0
-    k[1, 2] -= y0
-    return Intrinsics(k, intr.dist_coeffs, width, height)
+
+def _crop_to_photo(crop: ballsearch.Crop, pts: np.ndarray) -> np.ndarray:
+    """Points (N, 2) of a crop in photo px."""
+    x, y, _ = crop.to_photo(pts[:, 0], pts[:, 1], 0.0)
+    return np.stack([x, y], axis=1)
+
+
+def _fit_outline(crop: ballsearch.Crop, pts: np.ndarray, shape: _Shape, intr) -> _Shape | None:
+    """The outline (crop px) fitted to agreeing rim points (M, 2) crop px: a circle (Tukey), and
+    with intrinsics the sphere's cone of rays as the ellipse it projects to."""
+    if pts.shape[0] < 12:
+        return None
+    fitted = _robust_circle_fit(pts, shape, np.ones(pts.shape[0]))
+    if not (math.isfinite(fitted.x) and fitted.r > 2.0):
+        return None
+    if intr is None:
+        # A sphere off the optical axis of an unknown lens: the ellipse through the points, when
+        # it is one a lens makes (``ballsearch.fit_conic``), else the circle.
+        return _Shape(*ballsearch.fit_conic(pts, fitted.x, fitted.y, fitted.r))
+    px, py, pr = crop.to_photo(fitted.x, fitted.y, fitted.r)
+    cone = _cone_shape(_crop_to_photo(crop, pts), intr, _Shape(px, py, pr, pr), np.ones(pts.shape[0]))
+    x, y, _ = crop.from_photo(cone.x, cone.y, 0.0)
+    return _Shape(x, y, cone.a * crop.scale, cone.b * crop.scale, cone.phi)
 
 
 # --- given circles, outlines, tracking -------------------------------------------------------------
