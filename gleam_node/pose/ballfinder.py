@@ -58,8 +58,9 @@ CONSENSUS_RADIUS_PX = (
 CONSENSUS_BAND = 0.09  # of r: the band around the search's outline where the consensus looks for the rim
 CONSENSUS_RAYS = 180
 FINAL_BAND = 0.025  # of r: the full-resolution polish's band around the agreed outline ...
-POLISH_MIN_BAND_PX = 2.5  # ... at least this (photo px)
-POLISH_PASSES = 1  # one re-centred pass: walking on, a soft or glaring rim draws the outline outwards
+POLISH_MIN_BAND_PX = 2.5  # ... at least this (px of the polish's crop)
+POLISH_RADIUS_PX = 240.0  # the polish runs on a crop where r is this (or less)
+POLISH_PASSES = 2  # walking on, a soft or glaring rim draws the outline outwards
 HALF_LEVEL_MIN_STEP = 0.08  # log luminance change that counts as leaving the background
 HALF_LEVEL_OUTSIDE_PX = (1.25, 2.75)  # the background reference, beyond the expected outline
 OUTERMOST_FRACTION = 0.15  # of a ray's strongest step, in the polish's fine passes
@@ -197,8 +198,8 @@ def _half_level_edges(
     step = off[1] - off[0]
     n_rays, n_t = lin.shape
     outside = (off > HALF_LEVEL_OUTSIDE_PX[0]) & (off <= HALF_LEVEL_OUTSIDE_PX[1])
-    l_out = np.median(lg[:, outside], axis=1)
-    b_out = np.median(lin[:, outside], axis=1)
+    l_out = ballsearch.row_median(lg[:, outside])
+    b_out = ballsearch.row_median(lin[:, outside])
     seen = (np.abs(lg - l_out[:, None]) >= HALF_LEVEL_MIN_STEP) & (
         (off >= -band_px) & (off <= HALF_LEVEL_OUTSIDE_PX[0])
     )[None, :]
@@ -331,7 +332,13 @@ def _tukey(res: np.ndarray, weights: np.ndarray) -> np.ndarray:
 
 
 def _unit_rays(pts: np.ndarray, intr) -> np.ndarray:
-    uv = intr.undistort_points(pts)
+    if intr.has_distortion:
+        uv = intr.undistort_points(pts)
+    else:  # a pinhole: K^-1 (cv2.undistortPoints' own arithmetic, without its call's cost)
+        k = intr.camera_matrix
+        uv = np.empty((pts.shape[0], 2))
+        uv[:, 1] = (pts[:, 1] - k[1, 2]) / k[1, 1]
+        uv[:, 0] = (pts[:, 0] - k[0, 2] - k[0, 1] * uv[:, 1]) / k[0, 0]
     rays = np.concatenate([uv, np.ones((uv.shape[0], 1))], axis=1)
     return rays / np.linalg.norm(rays, axis=1, keepdims=True)
 
@@ -393,15 +400,20 @@ class _Photo:
         lo, hi = np.percentile(self.level.logl, [2, 98])
         self.span = float(hi - lo)
         self.width, self.height = self.source.width, self.source.height
+        self._crops: dict = {}
 
     def is_crop_of(self, r: float) -> bool:
         return 2.0 * r >= CROP_FILL_FRACTION * min(self.width, self.height)
 
     def judge(self, x: float, y: float, r: float, *, fixed: bool = False, quick: bool = False) -> ballsearch.Evidence:
         """Evidence (in photo px) for the circle (x, y, r) photo px."""
-        crop = ballsearch.crop_around(
-            self.source, x, y, r, radius_px=ballsearch.EVIDENCE_RADIUS_PX, log_floor_from=self.level.lum
-        )
+        key = (x, y, r)
+        crop = self._crops.get(key)
+        if crop is None:  # (a quick look and the full judgement of a proposal share its crop)
+            crop = ballsearch.crop_around(
+                self.source, x, y, r, radius_px=ballsearch.EVIDENCE_RADIUS_PX, log_floor_from=self.level.lum
+            )
+            self._crops[key] = crop
         cx, cy, cr = crop.from_photo(x, y, r)
         ev = ballsearch.judge(
             crop,
@@ -570,21 +582,30 @@ def _refine_full(photo: _Photo, circle: BallCircle, intrinsics, how: str) -> Bal
 
 
 def _polish(photo: _Photo, shape: _Shape, intr) -> tuple[_Shape, np.ndarray]:
-    """The outline near ``shape`` (photo px) at full resolution, and the rim points (M, 2) photo px
-    on it: on each ray the outermost change from the background, at the half level of the linear
-    profile (``_ray_edges``; a mirror's rim reflects what is right behind it, so coming in from the
-    background the first change is the silhouette, and a reflected edge just inside is not), within
-    FINAL_BAND of the agreed outline; a robust fit. ``shape`` itself when the fit strays further."""
-    r = shape.r
+    """The outline near ``shape`` (photo px) and the rim points (M, 2) photo px on it: on each ray the
+    outermost change from the background, at the half level of the linear profile (``_ray_edges``; a
+    mirror's rim reflects what is right behind it, so coming in from the background the first change
+    is the silhouette, and a reflected edge just inside is not), within FINAL_BAND of the agreed
+    outline; a robust fit. On a crop where r is at most POLISH_RADIUS_PX (sub-pixel there is a
+    fraction of a per cent of r; a larger ball's full-resolution box costs more than the rest of the
+    finder). ``shape`` itself when the fit strays further than the band."""
+    crop = ballsearch.crop_around(
+        photo.source,
+        shape.x,
+        shape.y,
+        max(shape.a, shape.b),
+        radius_px=POLISH_RADIUS_PX,
+        margin=1.0 + FINAL_BAND + 0.04,
+        log_floor_from=photo.level.lum,
+    )
+    logl = crop.logl
+    lum = np.exp(logl)  # (plus the log's floor: a constant, no matter to a half level)
+    sc = crop.scale
+    cx, cy, _ = crop.from_photo(shape.x, shape.y, 0.0)
+    start = _Shape(cx, cy, shape.a * sc, shape.b * sc, shape.phi)
+    r = start.r
     band_px = max(POLISH_MIN_BAND_PX, FINAL_BAND * r)
-    pad = r + band_px + 8.0
-    x0, y0 = max(0, int(math.floor(shape.x - pad))), max(0, int(math.floor(shape.y - pad)))
-    x1, y1 = min(photo.width, int(math.ceil(shape.x + pad)) + 1), min(photo.height, int(math.ceil(shape.y + pad)) + 1)
-    lum = photo.source.box(x0, y0, x1, y1)
-    logl = ballsearch._log_with_floor(lum, photo.level.lum)
-    start = dataclasses.replace(shape, x=shape.x - x0, y=shape.y - y0)
     current = start
-    edges = None
     for _ in range(POLISH_PASSES):
         edges = _ray_edges(lum, logl, current, band_px, _n_rays(r), half_level=True)
         ok = np.isfinite(edges.points[:, 0]) & (edges.steps > 0.02)
@@ -593,10 +614,12 @@ def _polish(photo: _Photo, shape: _Shape, intr) -> tuple[_Shape, np.ndarray]:
         wts = np.minimum(edges.steps[ok], 1.0)
         new = _robust_circle_fit(edges.points[ok], current, wts)
         if intr is not None:
-            cone = _cone_shape(
-                edges.points[ok] + (x0, y0), intr, dataclasses.replace(new, x=new.x + x0, y=new.y + y0), wts
-            )
-            new = dataclasses.replace(cone, x=cone.x - x0, y=cone.y - y0)
+            px, py, pr = crop.to_photo(new.x, new.y, new.r)
+            cone = _cone_shape(_crop_to_photo(crop, edges.points[ok]), intr, _Shape(px, py, pr, pr), wts)
+            x, y, _ = crop.from_photo(cone.x, cone.y, 0.0)
+            new = _Shape(x, y, cone.a * sc, cone.b * sc, cone.phi)
+        else:  # an unknown lens: the ellipse through the points when it is one a lens makes
+            new = _Shape(*ballsearch.fit_conic(edges.points[ok], new.x, new.y, new.r))
         if not (
             math.isfinite(new.x)
             and math.hypot(new.x - start.x, new.y - start.y) <= band_px
@@ -607,12 +630,11 @@ def _polish(photo: _Photo, shape: _Shape, intr) -> tuple[_Shape, np.ndarray]:
         current = new
         if moved < 0.05:
             break
-    if edges is None:
-        return shape, np.zeros((0, 2))
     edges = _ray_edges(lum, logl, current, band_px, _n_rays(r), half_level=True)
     res = current.residuals(edges.points)
     good = edges.inside & (np.abs(np.nan_to_num(res, nan=1e9)) <= max(0.8, 0.015 * r)) & (edges.steps >= 0.05)
-    return dataclasses.replace(current, x=current.x + x0, y=current.y + y0), edges.points[good] + (x0, y0)
+    x, y, _ = crop.to_photo(current.x, current.y, 0.0)
+    return _Shape(x, y, current.a / sc, current.b / sc, current.phi), _crop_to_photo(crop, edges.points[good])
 
 
 def _crop_to_photo(crop: ballsearch.Crop, pts: np.ndarray) -> np.ndarray:

@@ -37,8 +37,9 @@ MAX_PER_RAY = 6  # candidates kept per ray (the strongest steps)
 HYPOTHESES = 384
 TOLERANCE_PX = 1.25  # a candidate within this of an outline (at least; or TOLERANCE_FRACTION of r) agrees
 TOLERANCE_FRACTION = 0.004
-NEAR_BEST_VOTES = 0.9  # outlines with this share of the best's rays compete on size
+NEAR_BEST_VOTES = 1.0  # outlines with this share of the best's rays compete on size
 MIN_AGREEING_RAYS = 0.3  # of the rays in the frame: fewer is no consensus
+CONE_SLACK = 2.0
 
 
 @dataclass(frozen=True)
@@ -202,7 +203,9 @@ def rim_consensus(
         size = np.tan(half) * focal_px
         centre = rays(np.array([[x, y]], np.float64))[0]
         off_px = np.arccos(np.clip(axis @ centre, -1.0, 1.0)) * focal_px
-        good &= (np.abs(size - r) <= max_shift * r) & (off_px <= max_shift * r)
+        # (A sphere off the optical axis projects to an ellipse larger than its cone's tan(half) f and
+        # centred away from its axis' image, by a few per cent at the lenses people use: twice the slack.)
+        good &= (np.abs(size - r) <= CONE_SLACK * max_shift * r) & (off_px <= CONE_SLACK * max_shift * r)
         if not good.any():
             return None
         axis, half, size = axis[good], half[good], size[good]

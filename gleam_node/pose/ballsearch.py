@@ -64,6 +64,7 @@ VOTE_SPREAD = 0.1  # votes for a centre spread over this fraction of the radius
 MAX_PROPOSALS = 16
 MIN_SUPPORT = 0.12  # a peak whose rim support is below this is no proposal
 PEAKS_PER_RADIUS = 12
+VOTE_STRIDE_BINS = 1.0  # edge pixels are subsampled by the vote bin's width over this (px)
 
 
 @dataclass(frozen=True, eq=False)
@@ -124,34 +125,43 @@ def propose(
     the circumference whose edge pixels point at the centre (module docstring)."""
     h, w = level.logl.shape
     xs, ys, ux, uy = _edge_pixels(level.logl)
-    cos2, sin2 = ux * ux - uy * uy, 2.0 * ux * uy
-    cos2_2, sin2_2 = np.concatenate([cos2, cos2]), np.concatenate([sin2, sin2])
-    found: list[np.ndarray] = []
     if xs.size == 0:
         return []
+    # Both ways along the gradient at once (a mirror ball's rim is brighter inside on one side and
+    # darker on another): every edge pixel twice, once with its gradient reversed.
+    xs2, ys2 = np.concatenate([xs, xs]), np.concatenate([ys, ys])
+    ux2, uy2 = np.concatenate([ux, -ux]), np.concatenate([uy, -uy])
+    cos2 = ux2 * ux2 - uy2 * uy2
+    sin2 = 2.0 * ux2 * uy2
+    found: list[np.ndarray] = []
     for r in proposal_radii(max(r_min, 2.0), r_max):
         sigma_px = VOTE_SPREAD * r + 0.5
         b = max(1.0, 0.5 * sigma_px)
         bw, bh = int(math.ceil(w / b)), int(math.ceil(h / b))
+        # A large circle's votes land in bins b px wide, a blob of them per rim: every ``stride``-th
+        # edge pixel, each counted ``stride`` times, fills the same bins (its support is the same
+        # fraction of the rim) at a fraction of the cost.
+        stride = max(1, int(b / VOTE_STRIDE_BINS))
+        sel = slice(None, None, stride)
         # Votes and their orientations (doubled angle): parallel lines vote along a ridge between them,
         # all with one orientation; a rim's voters point every way. Support counts the isotropic part.
-        # Both ways along the gradient at once (a mirror ball's rim is brighter inside on one side
-        # and darker on another): one vote array, three weighted counts.
-        vx = np.concatenate([xs + r * ux, xs - r * ux]) * np.float32(1.0 / b)
-        vy = np.concatenate([ys + r * uy, ys - r * uy]) * np.float32(1.0 / b)
+        inv_b = np.float32(1.0 / b)
+        vx = (xs2[sel] + np.float32(r) * ux2[sel]) * inv_b
+        vy = (ys2[sel] + np.float32(r) * uy2[sel]) * inv_b
         ok = (vx >= 0) & (vy >= 0) & (vx < bw) & (vy < bh)
         idx = vy[ok].astype(np.int32) * bw + vx[ok].astype(np.int32)
+        n_bins = bw * bh
         acc = (
-            np.bincount(idx, minlength=bw * bh),
-            np.bincount(idx, weights=cos2_2[ok], minlength=bw * bh),
-            np.bincount(idx, weights=sin2_2[ok], minlength=bw * bh),
+            np.bincount(idx, minlength=n_bins),
+            np.bincount(idx, weights=cos2[sel][ok], minlength=n_bins),
+            np.bincount(idx, weights=sin2[sel][ok], minlength=n_bins),
         )
         # A rim at radius r' votes |r - r'| from the centre (the radii are RADIUS_STEP apart), and a
         # gradient's direction is a few degrees off on a real rim: a blur of VOTE_SPREAD r gathers them.
         sigma = sigma_px / b
         count, c2, s2 = (cv2.GaussianBlur(a.reshape(bh, bw).astype(np.float32), (0, 0), sigma) for a in acc)
         # A peak of the blur holds 1 / (2 pi sigma^2) of the votes near it; a full rim casts 2 pi r.
-        support = (count - cv2.magnitude(c2, s2)) * np.float32(sigma * sigma / r)
+        support = (count - cv2.magnitude(c2, s2)) * np.float32(stride * sigma * sigma / r)
         peaks = (support >= cv2.dilate(support, np.ones((3, 3), np.uint8))) & (support > MIN_SUPPORT)
         py, px = np.nonzero(peaks)
         if px.size > PEAKS_PER_RADIUS:
@@ -201,6 +211,16 @@ class Evidence:
     edge_points: np.ndarray | None = None  # (K, 2) crop px; NaN where no edge
 
 
+def row_median(a: np.ndarray) -> np.ndarray:
+    """np.median(a, axis=1) of a 2-D array, without its overhead (a partition of each row)."""
+    n = a.shape[1]
+    k = n // 2
+    if n % 2:
+        return np.partition(a, k, axis=1)[:, k]
+    part = np.partition(a, (k - 1, k), axis=1)
+    return 0.5 * (part[:, k - 1] + part[:, k])
+
+
 def _polar(img: np.ndarray, x: float, y: float, r: float, angles: np.ndarray, rho: np.ndarray) -> np.ndarray:
     """(len(angles), len(rho)) bilinear samples of img on rays from (x, y) at radii rho * r."""
     mx = (x + r * np.cos(angles)[:, None] * rho[None, :]).astype(np.float32)
@@ -215,35 +235,57 @@ def _inside_frame(x: float, y: float, r: float, angles: np.ndarray, rho: float, 
 
 def _fit_circle(pts: np.ndarray, x: float, y: float, r: float, weights: np.ndarray) -> tuple[float, float, float]:
     """Geometric circle fit (Gauss-Newton, Tukey weights) from (x, y, r)."""
-    p = np.array([x, y, r], np.float64)
     px, py = pts[:, 0].astype(np.float64), pts[:, 1].astype(np.float64)
     n = px.size
+    if n < 6:
+        return float(x), float(y), float(r)
     jac = np.empty((3, n), np.float64)
-    jac[2] = -1.0
+    jac[2] = 1.0
+    half = n // 2
     for _ in range(6):
-        dx, dy = px - p[0], py - p[1]
-        dist = np.maximum(np.hypot(dx, dy), 1e-9)
-        res = dist - p[2]
-        absres = np.abs(res)
-        scale = max(0.3, 1.4826 * float(np.partition(absres, n // 2)[n // 2]))
-        u = res / (4.685 * scale)
-        wt = weights * np.maximum(1.0 - u * u, 0.0) ** 2
+        # Unit vectors from the centre (the Jacobian of the distance is minus these): rows 0, 1 of jac.
+        np.subtract(px, x, out=jac[0])
+        np.subtract(py, y, out=jac[1])
+        dist = np.maximum(np.hypot(jac[0], jac[1]), 1e-9)
+        jac[:2] /= dist
+        res = dist - r
+        scale = max(0.3, 1.4826 * float(np.partition(np.abs(res), half)[half]))
+        u = res * (1.0 / (4.685 * scale))
+        wt = weights * np.square(np.maximum(1.0 - u * u, 0.0))
         if np.count_nonzero(wt) < 6:
             break
-        # Normal equations of the Jacobian (-dx/d, -dy/d, -1): one 3 x n product a step.
-        np.divide(-dx, dist, out=jac[0])
-        np.divide(-dy, dist, out=jac[1])
+        # Normal equations (one 3 x n product), solved in closed form (a 3 x 3 system).
         jw = jac * wt
-        a = jw @ jac.T
-        a.flat[::4] += 1e-9
-        try:
-            delta = np.linalg.solve(a, -(jw @ res))
-        except np.linalg.LinAlgError:
+        a = (jw @ jac.T).tolist()
+        rhs = (jw @ res).tolist()
+        delta = _solve3(a, rhs)
+        if delta is None:
             break
-        p += delta
-        if np.max(np.abs(delta)) < 1e-3:
+        x, y, r = x + delta[0], y + delta[1], r + delta[2]
+        if max(abs(delta[0]), abs(delta[1]), abs(delta[2])) < 1e-3:
             break
-    return float(p[0]), float(p[1]), float(p[2])
+    return float(x), float(y), float(r)
+
+
+def _solve3(a: list, b: list) -> tuple[float, float, float] | None:
+    """x with a x = b for a symmetric 3 x 3 ``a`` (nested lists; a tiny ridge added), by Cramer's rule."""
+    (a00, a01, a02), (_, a11, a12), (_, _, a22) = a
+    a00, a11, a22 = a00 + 1e-9, a11 + 1e-9, a22 + 1e-9
+    c00 = a11 * a22 - a12 * a12
+    c01 = a02 * a12 - a01 * a22
+    c02 = a01 * a12 - a02 * a11
+    det = a00 * c00 + a01 * c01 + a02 * c02
+    if not math.isfinite(det) or abs(det) < 1e-300:
+        return None
+    c11 = a00 * a22 - a02 * a02
+    c12 = a01 * a02 - a00 * a12
+    c22 = a00 * a11 - a01 * a01
+    b0, b1, b2 = b
+    return (
+        (c00 * b0 + c01 * b1 + c02 * b2) / det,
+        (c01 * b0 + c11 * b1 + c12 * b2) / det,
+        (c02 * b0 + c12 * b1 + c22 * b2) / det,
+    )
 
 
 CONSENSUS_TOLERANCE = 0.012  # of r: an edge point within this of a circle agrees with it
@@ -297,11 +339,16 @@ def _consensus(pts: np.ndarray, x: float, y: float, r: float, lens: Lens | None 
     if not ok.any():
         return np.ones(n, bool)
     ux, uy, ur = ux[ok], uy[ok], ur[ok]
-    dist = np.abs(np.hypot(pts[None, :, 0] - ux[:, None], pts[None, :, 1] - uy[:, None]) - ur[:, None])
-    votes = (dist <= tol).sum(axis=1)
+    # |distance - r| <= tol as squared distances within [(r - tol)^2, (r + tol)^2], the squared
+    # distances of every point to every centre as one product: |p|^2 - 2 p.u + |u|^2.
+    p = np.asarray(pts, np.float64)
+    d2 = np.stack([ux, uy, ux * ux + uy * uy], axis=1) @ np.stack([-2.0 * p[:, 0], -2.0 * p[:, 1], np.ones(n)])
+    d2 += (p * p).sum(axis=1)[None, :]
+    lo, hi = np.maximum(ur - tol, 0.0), ur + tol
+    votes = ((d2 >= (lo * lo)[:, None]) & (d2 <= (hi * hi)[:, None])).sum(axis=1)
     near_best = votes >= OUTERMOST_VOTES * votes.max()
     best = int(np.argmax(np.where(near_best, ur, -np.inf)))
-    return dist[best] <= 2.0 * tol
+    return np.abs(np.hypot(p[:, 0] - ux[best], p[:, 1] - uy[best]) - ur[best]) <= 2.0 * tol
 
 
 def _cone_consensus(
@@ -351,7 +398,7 @@ def rim_edges(
     rho = 1.0 + off / r
     raw = _polar(logl, x, y, r, angles, rho).astype(np.float64)
     # The ray's pixel noise (robust: differences 1 px apart); a silhouette step stands above it.
-    noise = 1.4826 * np.median(np.abs(raw[:, 2:] - raw[:, :-2]), axis=1) / math.sqrt(2.0)
+    noise = 1.4826 * row_median(np.abs(raw[:, 2:] - raw[:, :-2])) / math.sqrt(2.0)
     prof = cv2.GaussianBlur(
         raw, (0, 0), sigmaX=PROFILE_SIGMA_PX / step_px, sigmaY=0.6
     )  # along the ray, a little across
@@ -386,7 +433,7 @@ def rim_edges(
     if steps_only:
         # A step, not a slope: the derivative peaks at the edge well above its level along the ray
         # (a smooth gradient, a blurred background, has no such peak, only noise on a plateau).
-        level = np.median(np.abs(d), axis=1)
+        level = row_median(np.abs(d))
         found &= ad[rows, idx] >= EDGE_PEAK_RATIO * np.maximum(level, 1e-9)
     steps = np.where((found | (not steps_only)) & (steps >= NOISE_STEPS * noise), steps, 0.0)
     inside = _inside_frame(x, y, r, angles, 1.0 + band, w, h) & _inside_frame(
