@@ -52,14 +52,11 @@ OUTLINE_MIN_SCORE = 0.3  # a marker target whose projected outline has less edge
 TRACK_MIN_SCORE = 0.1  # a tracked circle is kept while it scores at least this (a little below MIN_SCORE)
 MAX_REFINE_RAYS = 360
 MAX_REFINE_SHIFT = 0.09  # of r: the search is good to ~1-5 %; a polish moving further locked onto another edge
-CONSENSUS_RADIUS_PX = (
-    160.0  # the rim consensus runs on a crop where r is this (or less): sub-pixel there is ~0.2 % of r
-)
+RIM_RADIUS_PX = 160.0  # the rim's consensus and polish run where r is this to twice this, or at full resolution
 CONSENSUS_BAND = 0.09  # of r: the band around the search's outline where the consensus looks for the rim
 CONSENSUS_RAYS = 180
-FINAL_BAND = 0.025  # of r: the full-resolution polish's band around the agreed outline ...
+FINAL_BAND = 0.025  # of r: the polish's band around the agreed outline ...
 POLISH_MIN_BAND_PX = 2.5  # ... at least this (px of the polish's crop)
-POLISH_RADIUS_PX = 240.0  # the polish runs on a crop where r is this (or less)
 POLISH_PASSES = 2  # walking on, a soft or glaring rim draws the outline outwards
 HALF_LEVEL_MIN_STEP = 0.08  # log luminance change that counts as leaving the background
 HALF_LEVEL_OUTSIDE_PX = (1.25, 2.75)  # the background reference, beyond the expected outline
@@ -535,12 +532,15 @@ def _refine_full(photo: _Photo, circle: BallCircle, intrinsics, how: str) -> Bal
     rays agree with, within CONSENSUS_BAND of the search's, then once more within FINAL_BAND of that
     outline (a circle, or with intrinsics the sphere's cone of rays). When no outline is agreed, or it
     moved further than MAX_REFINE_SHIFT (it locked onto another edge), the search's circle stands."""
+    # Full resolution, or an octave of it (a cut of the photo's 2:1 pyramid, cheap) where r is
+    # RIM_RADIUS_PX to twice that: sub-pixel there is a fraction of a per cent of r.
+    octave = 2 ** max(0, math.floor(math.log2(max(circle.r, 1.0) / RIM_RADIUS_PX)))
     crop = ballsearch.crop_around(
         photo.source,
         circle.x,
         circle.y,
         circle.r,
-        radius_px=CONSENSUS_RADIUS_PX,
+        radius_px=circle.r / octave,
         margin=1.0 + CONSENSUS_BAND + 0.06,
         log_floor_from=photo.level.lum,
     )
@@ -554,7 +554,7 @@ def _refine_full(photo: _Photo, circle: BallCircle, intrinsics, how: str) -> Bal
 
     cx, cy, cr = crop.from_photo(circle.x, circle.y, circle.r)
     shape = _Shape(cx, cy, cr, cr)
-    lum = np.exp(crop.logl)  # (the floor added to it is ~1e-3 of the median: no matter at a rim)
+    lum = np.exp(crop.logl)  # (plus the log's floor, ~1e-3 of the median: a constant, no matter to a half level)
     cands = ballrim.rim_candidates(lum, crop.logl, cx, cy, shape.radius_at, CONSENSUS_BAND * cr, CONSENSUS_RAYS)
     out = ballrim.rim_consensus(cands, cx, cy, cr, max_shift=CONSENSUS_BAND, rays=lens_rays, focal_px=focal_px)
     agreed = None if out is None else _fit_outline(crop, out.inliers, shape, intr)
@@ -562,7 +562,7 @@ def _refine_full(photo: _Photo, circle: BallCircle, intrinsics, how: str) -> Bal
         return dataclasses.replace(circle, how=how)
     ax, ay, _ = crop.to_photo(agreed.x, agreed.y, 0.0)
     agreed_photo = _Shape(ax, ay, agreed.a / crop.scale, agreed.b / crop.scale, agreed.phi)
-    shape, pts = _polish(photo, agreed_photo, intr)
+    shape, pts = _polish(crop, lum, agreed_photo, intr)
     if not (
         math.hypot(shape.x - circle.x, shape.y - circle.y) <= MAX_REFINE_SHIFT * circle.r
         and abs(shape.r - circle.r) <= MAX_REFINE_SHIFT * circle.r
@@ -581,25 +581,14 @@ def _refine_full(photo: _Photo, circle: BallCircle, intrinsics, how: str) -> Bal
     return BallCircle(shape.x, shape.y, shape.r, circle.score, how, pts, details)
 
 
-def _polish(photo: _Photo, shape: _Shape, intr) -> tuple[_Shape, np.ndarray]:
-    """The outline near ``shape`` (photo px) and the rim points (M, 2) photo px on it: on each ray the
-    outermost change from the background, at the half level of the linear profile (``_ray_edges``; a
-    mirror's rim reflects what is right behind it, so coming in from the background the first change
-    is the silhouette, and a reflected edge just inside is not), within FINAL_BAND of the agreed
-    outline; a robust fit. On a crop where r is at most POLISH_RADIUS_PX (sub-pixel there is a
-    fraction of a per cent of r; a larger ball's full-resolution box costs more than the rest of the
-    finder). ``shape`` itself when the fit strays further than the band."""
-    crop = ballsearch.crop_around(
-        photo.source,
-        shape.x,
-        shape.y,
-        max(shape.a, shape.b),
-        radius_px=POLISH_RADIUS_PX,
-        margin=1.0 + FINAL_BAND + 0.04,
-        log_floor_from=photo.level.lum,
-    )
+def _polish(crop: ballsearch.Crop, lum: np.ndarray, shape: _Shape, intr) -> tuple[_Shape, np.ndarray]:
+    """The outline near ``shape`` (photo px) and the rim points (M, 2) photo px on it, on ``crop``
+    (its linear luminance ``lum``): on each ray the outermost change from the background, at the
+    half level of the linear profile (``_ray_edges``; a mirror's rim reflects what is right behind
+    it, so coming in from the background the first change is the silhouette, and a reflected edge
+    just inside is not), within FINAL_BAND of the agreed outline; a robust fit. ``shape`` itself
+    when the fit strays further than the band."""
     logl = crop.logl
-    lum = np.exp(logl)  # (plus the log's floor: a constant, no matter to a half level)
     sc = crop.scale
     cx, cy, _ = crop.from_photo(shape.x, shape.y, 0.0)
     start = _Shape(cx, cy, shape.a * sc, shape.b * sc, shape.phi)
