@@ -13,11 +13,15 @@
 2. **Decision**: the best circle is taken only when the evidence is clear: its score at least
    ``MIN_SCORE`` and the runner-up's below ``AMBIGUOUS_RATIO`` of it. Otherwise ``BallNotFound``
    (or ``BallAmbiguous``) carries the best three circles (``choices``) for ``--ball X,Y,R``.
-3. **Refinement** at full resolution, near the rim only: along rays from the centre the radial
-   luminance profile is read (bilinear, quarter-pixel steps); the silhouette edge on each ray is the
-   outermost strong step of log luminance near the circle, placed to sub-pixel at the half level of
-   the *linear* profile; a robust (Tukey) circle fit, and with intrinsics the exact outline of a
-   sphere in perspective (a cone of rays: an ellipse off the optical axis), band by band.
+3. **Refinement** near the rim, at full resolution or an exact octave of it where r is 160-320 px
+   (``gleam_node.pose.ballrim``): every ray from the centre keeps its candidate steps within 9 % of
+   r of the search's outline, and the outline most rays lie on is taken (a circle, with intrinsics
+   the sphere's cone of rays, an ellipse off the optical axis; without, an ellipse when the points
+   make one a lens could): a faint rim, dark on dark, with a strong reflected edge just inside it
+   (the sky in the top of a dark ball) no longer bends the outline, since the rays where the rim
+   shows fix it. Then a polish within 2.5 % of r of it: on each ray the outermost change coming in
+   from the background, placed at the half level of the *linear* profile (a mirror's rim reflects
+   what is right behind it), and a robust (Tukey) fit.
 
 ``BallTracker`` refines the last circle first in live runs and searches again only when the tracked
 circle stops looking like a ball. ``check_target_outline`` scores the silhouette edge where a marker

@@ -1,4 +1,4 @@
-"""The silhouette of a found ball at full resolution: every step near the rim, and the outline most rays agree on.
+"""The silhouette of a found ball near full resolution: every step near the rim, and the outline most rays lie on.
 
 The search judges a ball on a crop where its radius is 48 px, good to about 1 % of r, but a ball
 whose rim is faint on one side can come out of it several per cent off: on a dark frame the top of
@@ -9,13 +9,14 @@ the outline onto that reflection, and a least-squares fit follows it.
 
 Here every ray keeps several candidate steps (``rim_candidates``: the local maxima of the radial
 log-luminance derivative within a band of the search's outline, above the ray's noise), and the
-outline is the one that the most *rays* agree with within a pixel or so (``rim_consensus``:
-outlines through three rays a third of the rim apart, each ray with any of its candidates; a
-circle, or with the lens the sphere's cone of rays, an ellipse off the optical axis). A real
-silhouette is one sharp contour all round, so at full resolution the rays where it shows (the sides,
-where the ball stands against the background) fix it to a pixel; a reflected arc inside the rim,
-a stand or a shadow below it agree with an outline only over their own sector. Of outlines about as
-agreed, the largest: the silhouette is the outermost contour (reflections lie inside it).
+outline is the one the most *rays* lie on (``rim_consensus``: outlines through three rays a third
+of the rim apart, each ray with any of its candidates; a circle, or with the lens the sphere's cone
+of rays, an ellipse off the optical axis; a ray's vote is its nearest candidate's biweight, 1 on
+the outline and 0 a tolerance of ~1 px away). A real silhouette is one sharp contour all round,
+so the rays where it shows (where the ball stands against the background) fix it to a pixel; a
+reflected arc inside the rim, a stand or a shadow below it, or texture outside agree with an
+outline only over their own sector, and an outline through them passes near the true rim's rays
+without lying on them.
 
 Pure numpy and OpenCV on arrays; pixels, the centre of pixel (0, 0) at (0, 0).
 """
@@ -37,7 +38,7 @@ MAX_PER_RAY = 6  # candidates kept per ray (the strongest steps)
 HYPOTHESES = 384
 TOLERANCE_PX = 1.25  # a candidate within this of an outline (at least; or TOLERANCE_FRACTION of r) agrees
 TOLERANCE_FRACTION = 0.004
-NEAR_BEST_VOTES = 1.0  # outlines with this share of the best's rays compete on size
+NEAR_BEST_VOTES = 1.0  # outlines with this share of the best's votes compete on size (1: only a tie)
 MIN_AGREEING_RAYS = 0.3  # of the rays in the frame: fewer is no consensus
 CONE_SLACK = 2.0
 
@@ -58,8 +59,10 @@ def rim_candidates(
     """Candidate silhouette steps on ``n_rays`` rays from (x, y), within ``band_px`` of the outline
     whose radius along angle a is ``radius_at(a)`` (angles (n_rays,) radians -> px). Steps are found
     in log luminance (a faint rim against a dark background counts as much as a bright one) and
-    placed at the half level of the *linear* profile across them (blur is linear: for any symmetric
-    blur of a step that is the edge; a log-derivative peak leans to the dark side)."""
+    placed at the half level of the *linear* profile STEP_SPAN_PX either side of them (blur is
+    linear: for a symmetric blur of a step that is the edge; a log-derivative peak leans to the
+    dark side, and a window about it keeps some of that lean when the blur is wide, ~0.4 px at a
+    blur of 0.8 px: the consensus needs the outline to a pixel, the polish places it)."""
     h, w = logl.shape
     ang = (np.arange(n_rays) + 0.5) * (2 * math.pi / n_rays)
     expect = np.asarray(radius_at(ang), dtype=np.float64)
@@ -122,7 +125,8 @@ def rim_candidates(
 @dataclass(frozen=True)
 class Outline:
     """The agreed outline: a circle (x, y, r) px, or with the lens also its cone (unit axis, half
-    angle); ``rays_agreeing``: the share of the rays in the frame with a candidate on it;
+    angle); ``rays_agreeing``: its votes over the rays in the frame (1: a candidate exactly on it on
+    every ray);
     ``inliers``: (M, 2) those candidates (the nearest on each agreeing ray)."""
 
     x: float
@@ -211,8 +215,10 @@ def rim_consensus(
         axis, half, size = axis[good], half[good], size[good]
         dist = np.abs(np.arccos(np.clip(axis @ v.T, -1.0, 1.0)) - half[:, None]) * focal_px
     dist[:, ~ok_pt] = np.inf
-    on = (dist <= tol).reshape(dist.shape[0], n_rays, per).any(axis=2)
-    votes = on.sum(axis=1)
+    # A ray's vote: its nearest candidate's biweight (1 on the outline, 0 from ``tol`` away), so that
+    # of two outlines within the tolerance of as many rays, the one the rays lie on wins.
+    u = np.minimum(dist * (1.0 / tol), 1.0)
+    votes = np.square(1.0 - u * u).reshape(dist.shape[0], n_rays, per).max(axis=2).sum(axis=1)
     near_best = votes >= NEAR_BEST_VOTES * votes.max()
     best = int(np.argmax(np.where(near_best, size, -np.inf)))
     if votes[best] < MIN_AGREEING_RAYS * n_in:

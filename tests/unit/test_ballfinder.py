@@ -177,11 +177,6 @@ def test_no_samples_reasons_name_the_cause():
 
 
 BALL_PHOTOS = "ball_photos"
-# The dark tripod frame: the top of the rim is as dark as the post behind it and the sky's reflection
-# just inside makes an edge; the circle comes out ~5 % of r off (its centre low), found or refused
-# with it first (docs/limits.md; the hand measurement took the 1/4 s frame's). Every photo is
-# found right or refused with the ball first (within 4 %).
-KNOWN_OFF = {"bgl_backyard_1-800s_full.jpg"}
 
 
 @pytest.mark.realdata
@@ -200,7 +195,11 @@ KNOWN_OFF = {"bgl_backyard_1-800s_full.jpg"}
     ],
 )
 def test_the_real_ball_photos(shared_data, name):
-    """Centre and radius within 4 % of the hand-measured circle (circles.json), as the one-shot finds it."""
+    """Centre and radius within 4 % of the hand-measured circle (circles.json), as the one-shot finds it.
+
+    Among them the dark tripod frame: the top of the rim is as dark as the post behind it and the
+    sky's reflection just inside makes the strongest edge there (the hand measurement took the
+    1/4 s frame's circle); the rim consensus (ballrim) takes the outline the other rays lie on."""
     import cv2
 
     from gleam_node.capture.intrinsics import intrinsics_from_exif
@@ -221,7 +220,7 @@ def test_the_real_ball_photos(shared_data, name):
         # Never silently wrong: where the evidence sits at the decision's margin (docs/results.md), a
         # refusal offers the ball first.
         found = refused.choices[0]
-    assert right(found, 0.07 if name in KNOWN_OFF else 0.04), (found.describe(), truth)
+    assert right(found), (found.describe(), truth)
 
 
 def test_the_procedural_room_is_never_a_confident_wrong_pick():
