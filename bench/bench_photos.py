@@ -22,7 +22,10 @@ Three tables, each measured in this one run:
 The machine is shared: times are medians of interleaved runs; CPU times are less disturbed by other
 load than wall times.
 
-    python3 bench/bench_photos.py [--repeats 3] [--only finder,oneshot,merge] [--data DIR]
+    python3 bench/bench_photos.py [--repeats 3] [--only finder,oneshot,merge] [--data DIR] [--finder-baseline REV]
+
+``--finder-baseline REV`` adds a table of the finder of git revision REV (its ``pose/ballfinder.py`` and
+``ballsearch.py``, imported from a temporary package) against this tree's, run for run interleaved.
 """
 
 from __future__ import annotations
@@ -80,8 +83,26 @@ def _hough(grey: np.ndarray) -> tuple[tuple[float, float, float] | None, float]:
     return ((x + 0.5) / s - 0.5, (y + 0.5) / s - 0.5, r / s), dt
 
 
-def finder_table(data: pathlib.Path, repeats: int) -> str:
+def _photo_input(path: pathlib.Path):
+    """(8-bit grey, EXIF intrinsics or None) of a photo, as the one-shot gives them to the finder."""
     from gleam_node.capture.intrinsics import intrinsics_from_exif
+
+    grey = cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2GRAY)
+    got = intrinsics_from_exif(path, grey.shape[1], grey.shape[0])
+    return grey, (got[0] if got else None)
+
+
+def _timed_find(finder, grey: np.ndarray, intr):
+    """(CPU s, wall s, BallCircle or the BallNotFound raised) of one ``finder.find_ball``."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    try:
+        result = finder.find_ball(gray8=grey, intrinsics=intr)
+    except finder.BallNotFound as exc:
+        result = exc
+    return time.process_time() - c0, time.perf_counter() - t0, result
+
+
+def finder_table(data: pathlib.Path, repeats: int) -> str:
     from gleam_node.pose import ballfinder
 
     folder = data / "ball_photos"
@@ -93,20 +114,13 @@ def finder_table(data: pathlib.Path, repeats: int) -> str:
     ]
     right = 0
     for name in sorted(truth):
-        bgr = cv2.imread(str(folder / name))
-        h, w = bgr.shape[:2]
-        grey = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
-        got = intrinsics_from_exif(folder / name, w, h)
-        intr = got[0] if got else None
+        grey, intr = _photo_input(folder / name)
+        h, w = grey.shape
         cpu, wall, result = [], [], None
         for _ in range(repeats):
-            t0, c0 = time.perf_counter(), time.process_time()
-            try:
-                result = ballfinder.find_ball(gray8=grey, intrinsics=intr)
-            except ballfinder.BallNotFound as exc:
-                result = exc
-            wall.append(time.perf_counter() - t0)
-            cpu.append(time.process_time() - c0)
+            c, t, result = _timed_find(ballfinder, grey, intr)
+            wall.append(t)
+            cpu.append(c)
         t = truth[name]
         if isinstance(result, ballfinder.BallNotFound):
             first = result.choices[0] if result.choices else None
@@ -139,6 +153,59 @@ def finder_table(data: pathlib.Path, repeats: int) -> str:
             f"{pct(hce)} | {pct(hre)} | {1e3 * hough_s:.0f} |"
         )
     lines += ["", f"Right (centre and radius within {100 * RIGHT_FRACTION:.0f} % of r): {right} of {len(truth)}."]
+    return "\n".join(lines)
+
+
+def _baseline_finder(rev: str, into: pathlib.Path):
+    """The ball finder (``pose/ballfinder.py``, ``ballsearch.py``) of git revision ``rev`` as a
+    package of its own under ``into``, imported beside this tree's."""
+    import importlib
+
+    pkg = into / "baseline_pose"
+    pkg.mkdir(parents=True, exist_ok=True)
+    (pkg / "__init__.py").write_text("")
+    for name in ("ballfinder", "ballsearch"):
+        text = subprocess.run(
+            ["git", "show", f"{rev}:gleam_node/pose/{name}.py"], capture_output=True, text=True, cwd=ROOT, check=True
+        ).stdout
+        (pkg / f"{name}.py").write_text(
+            text.replace("from gleam_node.pose import ballsearch", "from baseline_pose import ballsearch")
+        )
+    sys.path.insert(0, str(into))
+    return importlib.import_module("baseline_pose.ballfinder")
+
+
+def finder_ab_table(data: pathlib.Path, repeats: int, rev: str) -> str:
+    """The finder of ``rev`` against this tree's on the same photos, interleaved run by run in this
+    process (CPU and wall medians of ``repeats``), and what each decided."""
+    from gleam_node.pose import ballfinder
+
+    folder = data / "ball_photos"
+    truth = json.loads((folder / "circles.json").read_text())
+    with tempfile.TemporaryDirectory() as tmp:
+        base = _baseline_finder(rev, pathlib.Path(tmp))
+        lines = [
+            f"| photo | {rev}: CPU ms | wall ms | decision | this tree: CPU ms | wall ms | decision |",
+            "|---|---:|---:|---|---:|---:|---|",
+        ]
+        for name in sorted(truth):
+            grey, intr = _photo_input(folder / name)
+            runs = {"base": [], "this": []}
+            for _ in range(repeats):
+                for key, mod in (("base", base), ("this", ballfinder)):
+                    runs[key].append((*_timed_find(mod, grey, intr), mod))
+            row = [name]
+            for key in ("base", "this"):
+                cpu = statistics.median(r[0] for r in runs[key])
+                wall = statistics.median(r[1] for r in runs[key])
+                _, _, res, mod = runs[key][-1]
+                if isinstance(res, mod.BallNotFound):
+                    decision = "refused"
+                else:
+                    err = max(abs(v) for v in _errors(res.x, res.y, res.r, truth[name]))
+                    decision = f"found, {'right' if err <= RIGHT_FRACTION else 'off'} ({100 * err:.1f} %)"
+                row += [f"{1e3 * cpu:.0f}", f"{1e3 * wall:.0f}", decision]
+            lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines)
 
 
@@ -309,6 +376,11 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--only", default=",".join(SECTIONS))
     p.add_argument("--data", type=pathlib.Path, default=DEFAULT_DATA, help="the shared data folder")
+    p.add_argument(
+        "--finder-baseline",
+        metavar="REV",
+        help="also time the finder of this git revision against this tree's, interleaved (e.g. main)",
+    )
     args = p.parse_args(argv)
     wanted = [s.strip() for s in args.only.split(",") if s.strip()]
     if not (args.data / "ball_photos" / "circles.json").is_file():
@@ -316,6 +388,13 @@ def main(argv=None) -> int:
         return 2
     if "finder" in wanted:
         print("### Finder on the real photos\n\n" + finder_table(args.data, args.repeats) + "\n", flush=True)
+        if args.finder_baseline:
+            print(
+                f"### Finder: {args.finder_baseline} against this tree, interleaved\n\n"
+                + finder_ab_table(args.data, args.repeats, args.finder_baseline)
+                + "\n",
+                flush=True,
+            )
     if "oneshot" in wanted:
         print(
             "### One-shot `gleam-node run --ball auto --once` against `cv2.imread`\n\n"
