@@ -64,7 +64,6 @@ VOTE_SPREAD = 0.1  # votes for a centre spread over this fraction of the radius
 MAX_PROPOSALS = 16
 MIN_SUPPORT = 0.12  # a peak whose rim support is below this is no proposal
 PEAKS_PER_RADIUS = 12
-VOTE_STRIDE_BINS = 1.0  # edge pixels are subsampled by the vote bin's width over this (px)
 
 
 @dataclass(frozen=True, eq=False)
@@ -138,30 +137,25 @@ def propose(
         sigma_px = VOTE_SPREAD * r + 0.5
         b = max(1.0, 0.5 * sigma_px)
         bw, bh = int(math.ceil(w / b)), int(math.ceil(h / b))
-        # A large circle's votes land in bins b px wide, a blob of them per rim: every ``stride``-th
-        # edge pixel, each counted ``stride`` times, fills the same bins (its support is the same
-        # fraction of the rim) at a fraction of the cost.
-        stride = max(1, int(b / VOTE_STRIDE_BINS))
-        sel = slice(None, None, stride)
         # Votes and their orientations (doubled angle): parallel lines vote along a ridge between them,
         # all with one orientation; a rim's voters point every way. Support counts the isotropic part.
         inv_b = np.float32(1.0 / b)
-        vx = (xs2[sel] + np.float32(r) * ux2[sel]) * inv_b
-        vy = (ys2[sel] + np.float32(r) * uy2[sel]) * inv_b
+        vx = (xs2 + np.float32(r) * ux2) * inv_b
+        vy = (ys2 + np.float32(r) * uy2) * inv_b
         ok = (vx >= 0) & (vy >= 0) & (vx < bw) & (vy < bh)
         idx = vy[ok].astype(np.int32) * bw + vx[ok].astype(np.int32)
         n_bins = bw * bh
         acc = (
             np.bincount(idx, minlength=n_bins),
-            np.bincount(idx, weights=cos2[sel][ok], minlength=n_bins),
-            np.bincount(idx, weights=sin2[sel][ok], minlength=n_bins),
+            np.bincount(idx, weights=cos2[ok], minlength=n_bins),
+            np.bincount(idx, weights=sin2[ok], minlength=n_bins),
         )
         # A rim at radius r' votes |r - r'| from the centre (the radii are RADIUS_STEP apart), and a
         # gradient's direction is a few degrees off on a real rim: a blur of VOTE_SPREAD r gathers them.
         sigma = sigma_px / b
         count, c2, s2 = (cv2.GaussianBlur(a.reshape(bh, bw).astype(np.float32), (0, 0), sigma) for a in acc)
         # A peak of the blur holds 1 / (2 pi sigma^2) of the votes near it; a full rim casts 2 pi r.
-        support = (count - cv2.magnitude(c2, s2)) * np.float32(stride * sigma * sigma / r)
+        support = (count - cv2.magnitude(c2, s2)) * np.float32(sigma * sigma / r)
         peaks = (support >= cv2.dilate(support, np.ones((3, 3), np.uint8))) & (support > MIN_SUPPORT)
         py, px = np.nonzero(peaks)
         if px.size > PEAKS_PER_RADIUS:
@@ -235,57 +229,35 @@ def _inside_frame(x: float, y: float, r: float, angles: np.ndarray, rho: float, 
 
 def _fit_circle(pts: np.ndarray, x: float, y: float, r: float, weights: np.ndarray) -> tuple[float, float, float]:
     """Geometric circle fit (Gauss-Newton, Tukey weights) from (x, y, r)."""
+    p = np.array([x, y, r], np.float64)
     px, py = pts[:, 0].astype(np.float64), pts[:, 1].astype(np.float64)
     n = px.size
-    if n < 6:
-        return float(x), float(y), float(r)
     jac = np.empty((3, n), np.float64)
-    jac[2] = 1.0
-    half = n // 2
+    jac[2] = -1.0
     for _ in range(6):
-        # Unit vectors from the centre (the Jacobian of the distance is minus these): rows 0, 1 of jac.
-        np.subtract(px, x, out=jac[0])
-        np.subtract(py, y, out=jac[1])
-        dist = np.maximum(np.hypot(jac[0], jac[1]), 1e-9)
-        jac[:2] /= dist
-        res = dist - r
-        scale = max(0.3, 1.4826 * float(np.partition(np.abs(res), half)[half]))
-        u = res * (1.0 / (4.685 * scale))
-        wt = weights * np.square(np.maximum(1.0 - u * u, 0.0))
+        dx, dy = px - p[0], py - p[1]
+        dist = np.maximum(np.hypot(dx, dy), 1e-9)
+        res = dist - p[2]
+        absres = np.abs(res)
+        scale = max(0.3, 1.4826 * float(np.partition(absres, n // 2)[n // 2]))
+        u = res / (4.685 * scale)
+        wt = weights * np.maximum(1.0 - u * u, 0.0) ** 2
         if np.count_nonzero(wt) < 6:
             break
-        # Normal equations (one 3 x n product), solved in closed form (a 3 x 3 system).
+        # Normal equations of the Jacobian (-dx/d, -dy/d, -1): one 3 x n product a step.
+        np.divide(-dx, dist, out=jac[0])
+        np.divide(-dy, dist, out=jac[1])
         jw = jac * wt
-        a = (jw @ jac.T).tolist()
-        rhs = (jw @ res).tolist()
-        delta = _solve3(a, rhs)
-        if delta is None:
+        a = jw @ jac.T
+        a.flat[::4] += 1e-9
+        try:
+            delta = np.linalg.solve(a, -(jw @ res))
+        except np.linalg.LinAlgError:
             break
-        x, y, r = x + delta[0], y + delta[1], r + delta[2]
-        if max(abs(delta[0]), abs(delta[1]), abs(delta[2])) < 1e-3:
+        p += delta
+        if np.max(np.abs(delta)) < 1e-3:
             break
-    return float(x), float(y), float(r)
-
-
-def _solve3(a: list, b: list) -> tuple[float, float, float] | None:
-    """x with a x = b for a symmetric 3 x 3 ``a`` (nested lists; a tiny ridge added), by Cramer's rule."""
-    (a00, a01, a02), (_, a11, a12), (_, _, a22) = a
-    a00, a11, a22 = a00 + 1e-9, a11 + 1e-9, a22 + 1e-9
-    c00 = a11 * a22 - a12 * a12
-    c01 = a02 * a12 - a01 * a22
-    c02 = a01 * a12 - a02 * a11
-    det = a00 * c00 + a01 * c01 + a02 * c02
-    if not math.isfinite(det) or abs(det) < 1e-300:
-        return None
-    c11 = a00 * a22 - a02 * a02
-    c12 = a01 * a02 - a00 * a12
-    c22 = a00 * a11 - a01 * a01
-    b0, b1, b2 = b
-    return (
-        (c00 * b0 + c01 * b1 + c02 * b2) / det,
-        (c01 * b0 + c11 * b1 + c12 * b2) / det,
-        (c02 * b0 + c12 * b1 + c22 * b2) / det,
-    )
+    return float(p[0]), float(p[1]), float(p[2])
 
 
 CONSENSUS_TOLERANCE = 0.012  # of r: an edge point within this of a circle agrees with it
