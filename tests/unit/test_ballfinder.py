@@ -244,3 +244,24 @@ def test_the_procedural_room_is_never_a_confident_wrong_pick():
         return
     centre_err, radius_err = _circle_errors(found, truth)
     assert centre_err <= 0.04 * truth[2] and radius_err <= 0.04, (found.describe(), truth)
+
+
+@pytest.mark.realdata
+def test_two_balls_in_one_photo_are_ambiguous(shared_data):
+    """The conference room with its ball copied beside it: two balls that score alike, so no single
+    one is clearly the ball (BallAmbiguous, both among the choices; an earlier pass's noisier votes
+    left one out of the proposals and picked the other confidently)."""
+    import cv2
+
+    path = shared_data / BALL_PHOTOS / "zhiyu_conference_room_full.png"
+    if not path.is_file():
+        pytest.skip(f"no {path}")
+    bgr = cv2.imread(str(path))
+    bgr[600:900, 200:500] = bgr[600:900, 580:880].copy()  # the ball at (727.5, 747.5) again at x - 380
+    grey = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
+    intr = intrinsics_from_fov(60.0, grey.shape[1], grey.shape[0])
+    with pytest.raises(ballfinder.BallAmbiguous) as info:
+        ballfinder.find_ball(gray8=grey, intrinsics=intr)
+    centres = [(c.x, c.y) for c in info.value.choices[:2]]
+    for x in (727.5, 347.5):
+        assert any(math.hypot(cx - x, cy - 747.5) < 5.0 for cx, cy in centres), centres
