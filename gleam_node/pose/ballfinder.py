@@ -333,13 +333,7 @@ def _tukey(res: np.ndarray, weights: np.ndarray) -> np.ndarray:
 
 
 def _unit_rays(pts: np.ndarray, intr) -> np.ndarray:
-    if intr.has_distortion:
-        uv = intr.undistort_points(pts)
-    else:  # a pinhole: K^-1 (cv2.undistortPoints' own arithmetic, without its call's cost)
-        k = intr.camera_matrix
-        uv = np.empty((pts.shape[0], 2))
-        uv[:, 1] = (pts[:, 1] - k[1, 2]) / k[1, 1]
-        uv[:, 0] = (pts[:, 0] - k[0, 2] - k[0, 1] * uv[:, 1]) / k[0, 0]
+    uv = intr.undistort_points(pts)
     rays = np.concatenate([uv, np.ones((uv.shape[0], 1))], axis=1)
     return rays / np.linalg.norm(rays, axis=1, keepdims=True)
 

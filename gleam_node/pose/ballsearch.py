@@ -124,31 +124,27 @@ def propose(
     the circumference whose edge pixels point at the centre (module docstring)."""
     h, w = level.logl.shape
     xs, ys, ux, uy = _edge_pixels(level.logl)
+    cos2, sin2 = ux * ux - uy * uy, 2.0 * ux * uy
+    cos2_2, sin2_2 = np.concatenate([cos2, cos2]), np.concatenate([sin2, sin2])
+    found: list[np.ndarray] = []
     if xs.size == 0:
         return []
-    # Both ways along the gradient at once (a mirror ball's rim is brighter inside on one side and
-    # darker on another): every edge pixel twice, once with its gradient reversed.
-    xs2, ys2 = np.concatenate([xs, xs]), np.concatenate([ys, ys])
-    ux2, uy2 = np.concatenate([ux, -ux]), np.concatenate([uy, -uy])
-    cos2 = ux2 * ux2 - uy2 * uy2
-    sin2 = 2.0 * ux2 * uy2
-    found: list[np.ndarray] = []
     for r in proposal_radii(max(r_min, 2.0), r_max):
         sigma_px = VOTE_SPREAD * r + 0.5
         b = max(1.0, 0.5 * sigma_px)
         bw, bh = int(math.ceil(w / b)), int(math.ceil(h / b))
         # Votes and their orientations (doubled angle): parallel lines vote along a ridge between them,
         # all with one orientation; a rim's voters point every way. Support counts the isotropic part.
-        inv_b = np.float32(1.0 / b)
-        vx = (xs2 + np.float32(r) * ux2) * inv_b
-        vy = (ys2 + np.float32(r) * uy2) * inv_b
+        # Both ways along the gradient at once (a mirror ball's rim is brighter inside on one side
+        # and darker on another): one vote array, three weighted counts.
+        vx = np.concatenate([xs + r * ux, xs - r * ux]) * np.float32(1.0 / b)
+        vy = np.concatenate([ys + r * uy, ys - r * uy]) * np.float32(1.0 / b)
         ok = (vx >= 0) & (vy >= 0) & (vx < bw) & (vy < bh)
         idx = vy[ok].astype(np.int32) * bw + vx[ok].astype(np.int32)
-        n_bins = bw * bh
         acc = (
-            np.bincount(idx, minlength=n_bins),
-            np.bincount(idx, weights=cos2[ok], minlength=n_bins),
-            np.bincount(idx, weights=sin2[ok], minlength=n_bins),
+            np.bincount(idx, minlength=bw * bh),
+            np.bincount(idx, weights=cos2_2[ok], minlength=bw * bh),
+            np.bincount(idx, weights=sin2_2[ok], minlength=bw * bh),
         )
         # A rim at radius r' votes |r - r'| from the centre (the radii are RADIUS_STEP apart), and a
         # gradient's direction is a few degrees off on a real rim: a blur of VOTE_SPREAD r gathers them.
@@ -311,16 +307,11 @@ def _consensus(pts: np.ndarray, x: float, y: float, r: float, lens: Lens | None 
     if not ok.any():
         return np.ones(n, bool)
     ux, uy, ur = ux[ok], uy[ok], ur[ok]
-    # |distance - r| <= tol as squared distances within [(r - tol)^2, (r + tol)^2], the squared
-    # distances of every point to every centre as one product: |p|^2 - 2 p.u + |u|^2.
-    p = np.asarray(pts, np.float64)
-    d2 = np.stack([ux, uy, ux * ux + uy * uy], axis=1) @ np.stack([-2.0 * p[:, 0], -2.0 * p[:, 1], np.ones(n)])
-    d2 += (p * p).sum(axis=1)[None, :]
-    lo, hi = np.maximum(ur - tol, 0.0), ur + tol
-    votes = ((d2 >= (lo * lo)[:, None]) & (d2 <= (hi * hi)[:, None])).sum(axis=1)
+    dist = np.abs(np.hypot(pts[None, :, 0] - ux[:, None], pts[None, :, 1] - uy[:, None]) - ur[:, None])
+    votes = (dist <= tol).sum(axis=1)
     near_best = votes >= OUTERMOST_VOTES * votes.max()
     best = int(np.argmax(np.where(near_best, ur, -np.inf)))
-    return np.abs(np.hypot(p[:, 0] - ux[best], p[:, 1] - uy[best]) - ur[best]) <= 2.0 * tol
+    return dist[best] <= 2.0 * tol
 
 
 def _cone_consensus(
