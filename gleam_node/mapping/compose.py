@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -262,16 +263,38 @@ def _pyramid(face_size: int) -> tuple[tuple[int, np.ndarray, np.ndarray, np.ndar
 
 @functools.lru_cache(maxsize=8)
 def _pyramid_flat(face_size: int):
-    """_pyramid as flat read-only arrays for _push_pull_kernel: (off, down, up_idx, up_w)."""
+    """_pyramid's coarser levels as flat read-only arrays for _push_pull_sparse_kernel: (off, down,
+    up_idx, up_w), level l's texels at [off[l], off[l + 1]) of the whole pyramid (level 0 the map),
+    the tables' rows those of fine levels 1.. from off[1] on (level 0's come from _fine_level_1d)."""
     levels = _pyramid(face_size)
     sizes = [6 * face_size * face_size] + [6 * rc * rc for rc, *_ in levels]
     off = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
-    down = np.concatenate([lv[1] for lv in levels]).astype(np.int64)
-    up_idx = np.ascontiguousarray(np.concatenate([lv[2] for lv in levels]), dtype=np.int64)
-    up_w = np.ascontiguousarray(np.concatenate([lv[3] for lv in levels]), dtype=np.float64)
+    coarse = levels[1:]
+    down = np.concatenate([lv[1] for lv in coarse] + [np.zeros(0)]).astype(np.int64)
+    up_idx = np.ascontiguousarray(np.concatenate([lv[2] for lv in coarse] + [np.zeros((0, 4))]), dtype=np.int64)
+    up_w = np.ascontiguousarray(np.concatenate([lv[3] for lv in coarse] + [np.zeros((0, 4))]), dtype=np.float64)
     for a in (off, down, up_idx, up_w):
         a.setflags(write=False)
     return off, down, up_idx, up_w
+
+
+@functools.lru_cache(maxsize=8)
+def _fine_level_1d(face_size: int):
+    """_pyramid's finest level by row and column (its tables are separable), computed as _pyramid
+    computes them: (down (R,) int64: the coarse row of each row, i0 (R,) int64 and fu (R,) float64:
+    the bilinear pull's first coarse row and fraction, up_ext: the coarse level's extended grid)."""
+    rf = face_size
+    rc = (rf + 1) // 2
+    i = np.arange(rf)
+    scale = rc / rf
+    down = np.floor((i + 0.5) * scale).astype(np.int64)
+    u = (i + 0.5) * scale - 0.5
+    i0 = np.floor(u).astype(np.int64)
+    fu = u - i0
+    out = (down, i0, fu, _extended_grid(rc, 1))
+    for a in out[:3]:
+        a.setflags(write=False)
+    return out
 
 
 @functools.lru_cache(maxsize=8)
@@ -512,13 +535,13 @@ def _blend_sets(wsum, acc, texel_sr):
     return total, means
 
 
-def _texel_sums(d, rad, solid, r, radius, backend, weight=None):
+def _texel_sums(d, rad, solid, r, radius, backend, weight=None, out=None):
     """ "mean" mode's texel sums (wsum (2, n), acc (2, n, 5)) of the samples, by the backend; with
-    ``weight`` (N,) float32, each sample's shares times it."""
+    ``weight`` (N,) float32, each sample's shares times it. ``out`` (numba): (wsum, acc) to add to
+    (zero) instead of new arrays."""
     if backend == "numba":
         n_texels = 6 * r * r
-        wsum = np.zeros((2, n_texels))
-        acc = np.zeros((2, n_texels, 5))
+        wsum, acc = (np.zeros((2, n_texels)), np.zeros((2, n_texels, 5))) if out is None else out
         has = solid is not None
         sol = solid if has else np.zeros(0, np.float32)
         wt = np.zeros(0, np.float32) if weight is None else np.ascontiguousarray(weight, dtype=np.float32)
@@ -679,8 +702,16 @@ def _compose_blocks(
 
 def _compose_mean(d, rad, solid, weight, r, radius, backend, clipped=None, keep_bright_energy=False) -> ComposeResult:
     if clipped is None and not keep_bright_energy:  # (the one block of _compose_blocks, without its loop)
-        wsum, acc = _texel_sums(d, rad, solid, r, radius, backend, weight)
-        return finish_texel_sums(wsum, acc, r, radius, backend, int(d.shape[0]))
+        ws = _workspace(r) if backend == "numba" else None
+        if ws is None:
+            wsum, acc = _texel_sums(d, rad, solid, r, radius, backend, weight)
+            return finish_texel_sums(wsum, acc, r, radius, backend, int(d.shape[0]))
+        try:  # the sums in the workspace (zero), left zero again by the blend
+            _texel_sums(d, rad, solid, r, radius, backend, weight, out=(ws.wsum2, ws.acc2))
+            return _finish(ws.wsum2, ws.acc2, r, radius, backend, int(d.shape[0]), ws, True)
+        except BaseException:  # (a bad sample left partial sums)
+            _drop_workspace(r)
+            raise
     return _compose_blocks(
         d,
         rad,
@@ -797,21 +828,115 @@ def finish_texel_sums(
     unclipped sample reached, are marked in ``clipped_mask``. ``excess_energy`` (n, 3): radiance x
     solid angle added to each texel on top of its mean (``_compose_blocks``' bright split);
     ``point_excess`` (n, 3): radiance added to the texels that got no excess energy."""
+    return _finish(
+        wsum,
+        acc,
+        r,
+        radius,
+        backend,
+        sample_count,
+        _workspace(r) if backend == "numba" else None,
+        False,
+        clipped_sums,
+        excess_energy,
+        point_excess,
+    )
+
+
+class _Workspace:
+    """Per thread and face size, the map-sized scratch of "mean" mode's numba path, reused so that
+    no call zeroes (or faults in) a map's worth of fresh float64 pages. Between calls wsum2, acc2
+    and idw_sums are zero (each kernel resets what it wrote) and stamp below stamp_base; values,
+    src and src_rc hold anything. Never returned to a caller."""
+
+    def __init__(self, face_size: int):
+        n = 6 * face_size * face_size
+        self.wsum2 = np.zeros((2, n))
+        self.acc2 = np.zeros((2, n, 5))
+        self.values = np.empty((n, 3))
+        self.idw_sums = np.zeros((4, n))
+        self.stamp = np.full(n, -1, np.int64)
+        self.stamp_base = 0  # the IDW stamps stamp_base + source index: older stamps are below
+        self.src = np.empty(n, np.int64)
+        self.src_rc = np.empty((n, 2))
+
+
+# Above this face size a workspace (about 150 bytes a texel: 15 MB at 128^2) is not kept.
+WORKSPACE_MAX_FACE_SIZE = 128
+_workspaces = threading.local()
+
+
+def _workspace(face_size: int) -> _Workspace | None:
+    """This thread's workspace for face_size (the last two sizes kept), None above the limit."""
+    if face_size > WORKSPACE_MAX_FACE_SIZE:
+        return None
+    kept = getattr(_workspaces, "by_size", None)
+    if kept is None:
+        kept = _workspaces.by_size = {}
+    ws = kept.pop(face_size, None)
+    if ws is None:
+        ws = _Workspace(face_size)
+        while len(kept) >= 2:
+            kept.pop(next(iter(kept)))
+    kept[face_size] = ws  # most recent last
+    return ws
+
+
+def _drop_workspace(face_size: int) -> None:
+    """Forget this thread's workspace for face_size (after an error left it in any state)."""
+    getattr(_workspaces, "by_size", {}).pop(face_size, None)
+
+
+def _finish(
+    wsum, acc, r, radius, backend, sample_count, ws, reset, clipped_sums=None, excess_energy=None, point_excess=None
+) -> ComposeResult:
+    """finish_texel_sums; with the numba backend, ``ws`` the workspace (or None: fresh scratch) and
+    ``reset``: wsum, acc are the workspace's, to be left zero (else the caller's, consumed)."""
     n_texels = 6 * r * r
-    kernels = _kernels() if backend == "numba" else None
-    # From here on acc holds per-texel means (values, centroid row, col) and wsum marks reached.
-    if backend == "numba":
-        values = np.empty((n_texels, 3))
-        mask = np.empty(n_texels, bool)
-        kernels._blend_kernel(wsum, acc, _texel_sr_flat(r), values, mask)
-        acc = acc[0]
-        reached = mask  # src below is taken before the spread marks more texels
+    if backend != "numba":
+        return _finish_numpy(wsum, acc, r, radius, sample_count, clipped_sums, excess_energy, point_excess)
+    kernels = _kernels()
+    extras = clipped_sums is not None or excess_energy is not None or point_excess is not None
+    own = ws if ws is not None else _Workspace(r)  # (fresh: the same kernels, zero scratch)
+    # The workspace's values are stale where not reached: fine unless the extras below read them.
+    values = np.zeros((n_texels, 3)) if extras or ws is None else own.values
+    mask = np.empty(n_texels, bool)
+    n_src = kernels._blend_sparse_kernel(wsum, acc, _texel_sr_flat(r), values, mask, own.src, own.src_rc, reset)
+    src, src_rc = own.src[:n_src], own.src_rc[:n_src]
+    clipped_mask = None
+    if extras:  # (acc[0] holds the blended means: values, centroid row, col)
+        values, mask, clipped_mask = _apply_extras(values, mask, r, clipped_sums, excess_energy, point_excess)
+        src = np.flatnonzero(mask)
+        src_rc = np.ascontiguousarray(acc[0][src, 3:5])
+    if radius > 0 and src.size:
+        # IDW from each reached texel's weighted sample centroid, only into texels no sample reached.
+        margin = max(radius, 1)
+        kernels._idw_into_empty_kernel(
+            src,
+            src_rc,
+            values,
+            mask,
+            _diamond_offsets(radius),
+            _extended_grid(r, margin),
+            r,
+            margin,
+            own.idw_sums,
+            own.stamp,
+            own.stamp_base,
+        )
+        own.stamp_base += src.size
+    if not src.size:  # nothing to fill from (every weight was zero): the push-pull would never end
+        faces = np.zeros((6, r, r, 3), np.float32)
     else:
-        wsum, acc = _blend_sets(wsum, acc, _texel_sr_flat(r))
-        reached = wsum > 0
-        values = np.zeros((n_texels, 3))
-        values[reached] = acc[reached, :3]
-        mask = reached.copy()
+        out = np.empty((n_texels, 3), np.float32)
+        kernels._push_pull_sparse_kernel(values, mask, r, *_fine_level_1d(r), *_pyramid_flat(r), _adjacency(1), out)
+        faces = out.reshape(6, r, r, 3)
+    return ComposeResult(faces, mask.reshape(6, r, r), int(sample_count), clipped_mask)
+
+
+def _apply_extras(values, mask, r, clipped_sums, excess_energy, point_excess):
+    """(values, mask, clipped_mask) after finish_texel_sums' clipped floor, excess energy and point
+    excess (values (n, 3) zero where not reached, mask the reached texels; both updated in place)."""
     clipped_mask = None
     if clipped_sums is not None:
         wsum_c, acc_c, has_unclipped = clipped_sums
@@ -822,48 +947,46 @@ def finish_texel_sums(
         # Marked: the texels whose value is the clipped samples' (a lower bound): those only they
         # reached, and those where they outshine the rest (a sun in one clipped pixel of a texel).
         clipped_mask = (lit & (brighter | ~has_unclipped)).reshape(6, r, r)
-    measured = np.zeros(n_texels, bool)
+    measured = np.zeros(values.shape[0], bool)
     if excess_energy is not None:
         measured = np.any(excess_energy > 0, axis=1)
         got = np.flatnonzero(measured)
         values[got] += excess_energy[got] / _texel_sr_flat(r)[got, None]
-        reached = reached.copy()
-        reached[got] = True
         mask[got] = True
     if point_excess is not None:
         add = np.flatnonzero(~measured & np.any(point_excess > 0, axis=1))
         values[add] += point_excess[add]
+    return values, mask, clipped_mask
+
+
+def _finish_numpy(wsum, acc, r, radius, sample_count, clipped_sums, excess_energy, point_excess) -> ComposeResult:
+    """finish_texel_sums with the numpy reference."""
+    n_texels = 6 * r * r
+    wsum, acc = _blend_sets(wsum, acc, _texel_sr_flat(r))
+    reached = wsum > 0
+    values = np.zeros((n_texels, 3))
+    values[reached] = acc[reached, :3]
+    mask = reached.copy()
+    values, mask, clipped_mask = _apply_extras(values, mask, r, clipped_sums, excess_energy, point_excess)
+    reached = mask.copy()
     src = np.flatnonzero(reached) if radius > 0 else np.zeros(0, np.intp)
     if radius > 0 and src.size:
         # IDW from each reached texel's weighted sample centroid, only into texels no sample reached.
         face_t = (src // (r * r)).astype(np.int64)
-        row_c = acc[src, 3]
-        col_c = acc[src, 4]
         val = np.ascontiguousarray(values[src], dtype=np.float32)
-        offsets = _diamond_offsets(radius)
         margin = max(radius, 1)
-        ext = _extended_grid(r, margin)
-        if backend == "numba":
-            w2 = np.zeros(n_texels)
-            v2 = np.zeros((n_texels, 3))
-            stamp = np.full(n_texels, -1, dtype=np.int32)
-            kernels._idw_kernel(face_t, row_c, col_c, val, offsets, ext, r, margin, w2, v2, stamp)
-            kernels._spread_into_empty_kernel(w2, v2, values, mask)
-        else:
-            spread_val, got = _idw_values_numpy(
-                *_idw_numpy(face_t, row_c, col_c, val, offsets, ext, r, margin, n_texels)
+        spread_val, got = _idw_values_numpy(
+            *_idw_numpy(
+                face_t, acc[src, 3], acc[src, 4], val, _diamond_offsets(radius), _extended_grid(r, margin), r, margin, n_texels
             )
-            spread = got & ~reached
-            values[spread] = spread_val[spread]
-            mask |= spread
+        )
+        spread = got & ~reached
+        values[spread] = spread_val[spread]
+        mask |= spread
     if not mask.any():  # nothing to fill from (every weight was zero): the push-pull would never end
         faces = np.zeros((6, r, r, 3), np.float32)
     elif mask.all():  # nothing to fill (the push-pull keeps known texels as they are)
         faces = values.astype(np.float32).reshape(6, r, r, 3)
-    elif backend == "numba":
-        out = np.empty((n_texels, 3), np.float32)
-        kernels._push_pull_kernel(values, mask, *_pyramid_flat(r), _adjacency(1), out)
-        faces = out.reshape(6, r, r, 3)
     else:
         faces = _push_pull(values, mask, r).astype(np.float32).reshape(6, r, r, 3)
     return ComposeResult(faces, mask.reshape(6, r, r), int(sample_count), clipped_mask)

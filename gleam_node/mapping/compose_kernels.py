@@ -536,29 +536,43 @@ def _texel_mean_kernel(d, radiance, solid, has_solid, face_size, texel_sr, wsum,
     return -1
 
 
+# The finishing kernels of "mean" mode (compose.finish_texel_sums): the blend, the IDW into empty
+# texels and the push-pull touch whole-map float64 arrays only where the map has something (the
+# reached texels, the texels the IDW reaches, the empty ones the pull fills); a map's worth of
+# float64 passes and fresh pages cost more than the arithmetic (issue 25 item 3).
+
+_RO_I64_1D = nb.types.Array(nb.int64, 1, "C", readonly=True)
+_RO_F64_1D = nb.types.Array(nb.float64, 1, "C", readonly=True)
+_RO_F64_2D = nb.types.Array(nb.float64, 2, "C", readonly=True)
+
+
 @nb.njit(
-    nb.types.void(
+    nb.int64(
         nb.float64[:, ::1],
         nb.float64[:, :, ::1],
-        nb.types.Array(nb.float64, 1, "C", readonly=True),
+        _RO_F64_1D,
         nb.float64[:, ::1],
         nb.boolean[::1],
+        nb.int64[::1],
+        nb.float64[:, ::1],
+        nb.boolean,
     ),
     cache=True,
     nogil=True,
 )
-def _blend_kernel(wsum2, acc2, texel_sr, values, reached):
-    # The operations of _blend_sets, texel by texel (same order, same result), in place: the
-    # blended means (values, centroid row, col) go to acc2[0], their weight to wsum2[0]; values
-    # (n, 3) and reached (n,) are written for every texel.
+def _blend_sparse_kernel(wsum2, acc2, texel_sr, values, mask, src, src_rc, reset):
+    # The operations of compose._blend_sets, texel by texel (same order, same result). Writes mask
+    # (n,) for every texel, values (n, 3) only where reached (the caller's values hold zeros or
+    # nothing elsewhere), and lists the reached texels in src (ascending) with their blended
+    # centroid (row, col) in src_rc; returns how many. reset: the sums go back to zero as they
+    # are read (a reused workspace); else the blended means (values, row, col) go to acc2[0].
     m = np.empty(5)
+    n_src = 0
     for t in range(wsum2.shape[1]):
         has_k = wsum2[0, t] > 0
         has_p = wsum2[1, t] > 0
         if not (has_k or has_p):
-            wsum2[0, t] = 0.0
-            reached[t] = False
-            values[t, 0] = values[t, 1] = values[t, 2] = 0.0
+            mask[t] = False
             continue
         c = min(wsum2[0, t] / texel_sr[t], 1.0) if has_p else 1.0
         if not has_k:
@@ -574,35 +588,147 @@ def _blend_kernel(wsum2, acc2, texel_sr, values, reached):
             for j in range(5):
                 m[j] += (1.0 - c) * acc2[1, t, j] / wsum2[1, t]
             tot += 1.0 - c
-        for j in range(5):
-            acc2[0, t, j] = m[j]
-        wsum2[0, t] = tot
-        reached[t] = tot > 0
         for j in range(3):
             values[t, j] = m[j]
+        mask[t] = tot > 0
+        if tot > 0:
+            src[n_src] = t
+            src_rc[n_src, 0] = m[3]
+            src_rc[n_src, 1] = m[4]
+            n_src += 1
+        if reset:
+            wsum2[0, t] = wsum2[1, t] = 0.0
+            for j in range(5):
+                acc2[0, t, j] = acc2[1, t, j] = 0.0
+        else:
+            for j in range(5):
+                acc2[0, t, j] = m[j]
+    return n_src
+
+
+@nb.njit(cache=True, nogil=True, inline="always", error_model="numpy", boundscheck=False)
+def _idw_add(sums, texel, d, v0, v1, v2):
+    # _idw_kernel's update of one texel at distance d; sums (4, n): weight, the 3 weighted sums.
+    w_old = sums[0, texel]
+    if d < EXACT_HIT_TEXELS:
+        if w_old >= 0.0:
+            sums[0, texel] = 0.0
+            sums[1, texel] = 0.0
+            sums[2, texel] = 0.0
+            sums[3, texel] = 0.0
+        sums[0, texel] -= 1.0
+        sums[1, texel] += v0
+        sums[2, texel] += v1
+        sums[3, texel] += v2
+    elif w_old >= 0.0:
+        w = 1.0 / d
+        sums[0, texel] = w_old + w
+        sums[1, texel] += w * v0
+        sums[2, texel] += w * v1
+        sums[3, texel] += w * v2
 
 
 @nb.njit(
-    nb.types.void(nb.float64[::1], nb.float64[:, ::1], nb.float64[:, ::1], nb.boolean[::1]), cache=True, nogil=True
+    nb.int64(
+        _RO_I64_1D,
+        _RO_F64_2D,
+        nb.float64[:, ::1],
+        nb.boolean[::1],
+        _RO_I64_2D,
+        _RO_I32_3D,
+        nb.int64,
+        nb.int64,
+        nb.float64[:, ::1],
+        nb.int64[::1],
+        nb.int64,
+    ),
+    cache=True,
+    nogil=True,
+    boundscheck=False,
+    error_model="numpy",
 )
-def _spread_into_empty_kernel(wsum, vsum, values, mask):
-    # IDW results (the _idw_kernel convention: wsum < 0 counts exact hits) only where no sample was.
-    for t in range(wsum.shape[0]):
-        if wsum[t] != 0.0 and not mask[t]:
-            inv = 1.0 / abs(wsum[t])
-            for c in range(3):
-                values[t, c] = vsum[t, c] * inv
-            mask[t] = True
+def _idw_into_empty_kernel(src, src_rc, values, mask, offsets, ext, face_size, margin, sums, stamp, stamp_base):
+    # _idw_kernel from the reached texels src (ascending; centroids src_rc (row, col), values
+    # float32 of values[src]), then _spread_into_empty: each texel not in mask that it reached
+    # takes its IDW value (the d = 0 rule) and joins mask. sums (4, n) must be zero and is left
+    # so: only the faces it touched are read and zeroed. stamp (n,) holds values below
+    # stamp_base (this call stamps stamp_base + source index). Returns how many texels it filled.
+    k = offsets.shape[0]
+    last = face_size - 1
+    rr = face_size * face_size
+    radius = abs(offsets[k - 1, 0]) + abs(offsets[k - 1, 1])  # ring order: the last is the farthest
+    dist_col = np.empty(2 * radius + 1)
+    touched = np.zeros(6, np.bool_)
+    for p in range(src.shape[0]):
+        t = src[p]
+        f = t // rr
+        r = src_rc[p, 0]
+        c = src_rc[p, 1]
+        # The value as float32 (as the sources' values always were), held exactly as a float64.
+        v0 = np.float64(np.float32(values[t, 0]))
+        v1 = np.float64(np.float32(values[t, 1]))
+        v2 = np.float64(np.float32(values[t, 2]))
+        ri = min(max(int(np.floor(r + 0.5)), 0), last)
+        ci = min(max(int(np.floor(c + 0.5)), 0), last)
+        base = (f * face_size + ri) * face_size + ci
+        touched[f] = True
+        if ri >= radius and ri + radius <= last and ci >= radius and ci + radius <= last:
+            # A diamond inside the face: distinct texels, so the order within it changes no sum;
+            # row by row, d = |row - vr| + |col - vc| from per-row and per-column terms.
+            for e in range(2 * radius + 1):
+                dist_col[e] = abs(c - (ci + e - radius))
+            for di in range(-radius, radius + 1):
+                dist_row = abs(r - (ri + di))
+                span = radius - abs(di)
+                row_base = base + di * face_size - span
+                for e in range(2 * span + 1):
+                    _idw_add(sums, row_base + e, dist_row + dist_col[radius - span + e], v0, v1, v2)
+            continue
+        for q in range(k):
+            di = offsets[q, 0]
+            dj = offsets[q, 1]
+            vr = ri + di
+            vc = ci + dj
+            if 0 <= vr <= last and 0 <= vc <= last:
+                texel = base + di * face_size + dj
+            else:
+                # Only projected texels can coincide; the nearer (earlier in ring order) counts.
+                texel = ext[f, vr + margin, vc + margin]
+                if stamp[texel] == stamp_base + p:
+                    continue
+                stamp[texel] = stamp_base + p
+                touched[texel // rr] = True
+            _idw_add(sums, texel, abs(r - vr) + abs(c - vc), v0, v1, v2)
+    filled = 0
+    for f in range(6):
+        if not touched[f]:
+            continue
+        for t in range(f * rr, (f + 1) * rr):
+            if sums[0, t] != 0.0 and not mask[t]:
+                inv = 1.0 / abs(sums[0, t])
+                for ch in range(3):
+                    values[t, ch] = sums[1 + ch, t] * inv
+                mask[t] = True
+                filled += 1
+        for j in range(4):
+            sums[j, f * rr : (f + 1) * rr] = 0.0
+    return filled
 
 
-_RO_I64_1D = nb.types.Array(nb.int64, 1, "C", readonly=True)
-_RO_F64_2D = nb.types.Array(nb.float64, 2, "C", readonly=True)
+@nb.njit(cache=True, nogil=True, inline="always")
+def _pull_texel(vals, j0, j1, j2, j3, w0, w1, w2, w3, c):
+    return (((0.0 + w0 * vals[j0, c]) + w1 * vals[j1, c]) + w2 * vals[j2, c]) + w3 * vals[j3, c]
 
 
 @nb.njit(
     nb.types.void(
         nb.float64[:, ::1],
         nb.boolean[::1],
+        nb.int64,
+        _RO_I64_1D,
+        _RO_I64_1D,
+        _RO_F64_1D,
+        _RO_I32_3D,
         _RO_I64_1D,
         _RO_I64_1D,
         _RO_I64_2D,
@@ -612,61 +738,111 @@ _RO_F64_2D = nb.types.Array(nb.float64, 2, "C", readonly=True)
     ),
     cache=True,
     nogil=True,
+    boundscheck=False,
+    error_model="numpy",
 )
-def _push_pull_kernel(values, known, off, down, up_idx, up_w, adj1, out):
-    # The operations of _push_pull over the flattened pyramid (_pyramid_flat): level l occupies
-    # [off[l], off[l + 1]) of one buffer; down/up_idx/up_w rows use the fine level's offsets.
+def _push_pull_sparse_kernel(values, known, face_size, down_1d, up_i0, up_fu, up_ext, off, down, up_idx, up_w, adj1, out):
+    # The operations of compose._push_pull (as the flat-pyramid kernel did them): push the known
+    # means down the pyramid, pull back up bilinearly, known texels kept; out (n, 3) float32.
+    # The finest level is read in place (values at known texels only) and its tables come per
+    # row and column (down_1d, up_i0, up_fu: compose._fine_level_1d; up_ext: the first coarse
+    # level's extended grid), computed as compose._pyramid computes them; the coarser levels use
+    # compose._pyramid_flat (level l >= 1 at [off[l], off[l + 1]) - off[1] of vals and of the
+    # tables' rows, which are the fine level's). The push stops at the first
+    # level without an empty texel: the pull never reads below it.
     levels = off.shape[0] - 2
-    total = off[levels + 1]
-    vals = np.zeros((total, 3))
-    ok = np.zeros(total, dtype=np.bool_)
-    for i in range(off[1]):
-        for c in range(3):
-            vals[i, c] = values[i, c]
-        ok[i] = known[i]
-    for lev in range(levels):
-        c0 = off[lev + 1]
-        cnt = np.zeros(off[lev + 2] - c0)
-        for i in range(off[lev], off[lev + 1]):
+    c1 = off[1]
+    vals = np.zeros((off[levels + 1] - c1, 3))  # levels 1.. at their offsets minus c1
+    ok = np.zeros(off[levels + 1] - c1, dtype=np.bool_)
+    rf = face_size
+    rc = (rf + 1) // 2
+    cnt = np.zeros(off[2] - c1)
+    for f in range(6):
+        for i in range(rf):
+            row_c = (f * rc + down_1d[i]) * rc
+            t0 = (f * rf + i) * rf
+            for j in range(rf):
+                if known[t0 + j]:
+                    jc = row_c + down_1d[j]
+                    cnt[jc] += 1.0
+                    for ch in range(3):
+                        vals[jc, ch] += values[t0 + j, ch]
+    top = 1  # the coarsest level pushed
+    all_ok = True
+    for jc in range(cnt.shape[0]):
+        if cnt[jc] > 0:
+            for ch in range(3):
+                vals[jc, ch] = vals[jc, ch] / cnt[jc]
+            ok[jc] = True
+        else:
+            all_ok = False
+    while not all_ok and top < levels:
+        lo, hi = off[top] - c1, off[top + 1] - c1
+        c0 = hi
+        cnt = np.zeros(off[top + 2] - off[top + 1])
+        for i in range(lo, hi):
             if ok[i]:
-                j = c0 + down[i]
-                cnt[j - c0] += 1.0
-                for c in range(3):
-                    vals[j, c] += vals[i, c]
+                jc = c0 + down[i]
+                cnt[jc - c0] += 1.0
+                for ch in range(3):
+                    vals[jc, ch] += vals[i, ch]
+        all_ok = True
         for j in range(cnt.shape[0]):
             if cnt[j] > 0:
-                for c in range(3):
-                    vals[c0 + j, c] = vals[c0 + j, c] / cnt[j]
+                for ch in range(3):
+                    vals[c0 + j, ch] = vals[c0 + j, ch] / cnt[j]
                 ok[c0 + j] = True
-    t0 = off[levels]
-    done = False
-    while not done:  # 1 texel a face: empty faces take the mean of their known neighbours
-        done = True
-        new = ok[t0 : t0 + 6].copy()
-        for f in range(6):
-            if not ok[t0 + f]:
-                done = False
-                n_ok = 0
-                acc = np.zeros(3)
-                for b in range(4):
-                    nbr = adj1[f, b]
-                    if ok[t0 + nbr]:
-                        n_ok += 1
-                        for c in range(3):
-                            acc[c] += vals[t0 + nbr, c]
-                if n_ok:
-                    for c in range(3):
-                        vals[t0 + f, c] = acc[c] / n_ok
-                    new[f] = True
-        ok[t0 : t0 + 6] = new
-    for lev in range(levels - 1, -1, -1):
-        c0 = off[lev + 1]
-        for i in range(off[lev], off[lev + 1]):
+            else:
+                all_ok = False
+        top += 1
+    if not all_ok:  # 1 texel a face: empty faces take the mean of their known neighbours
+        t0 = off[levels] - c1
+        done = False
+        while not done:
+            done = True
+            new = ok[t0 : t0 + 6].copy()
+            for f in range(6):
+                if not ok[t0 + f]:
+                    done = False
+                    n_ok = 0
+                    acc = np.zeros(3)
+                    for b in range(4):
+                        nbr = adj1[f, b]
+                        if ok[t0 + nbr]:
+                            n_ok += 1
+                            for ch in range(3):
+                                acc[ch] += vals[t0 + nbr, ch]
+                    if n_ok:
+                        for ch in range(3):
+                            vals[t0 + f, ch] = acc[ch] / n_ok
+                        new[f] = True
+            ok[t0 : t0 + 6] = new
+    for lev in range(top - 1, 0, -1):
+        c0 = off[lev + 1] - c1
+        for i in range(off[lev] - c1, off[lev + 1] - c1):
             if not ok[i]:
                 j0, j1, j2, j3 = c0 + up_idx[i, 0], c0 + up_idx[i, 1], c0 + up_idx[i, 2], c0 + up_idx[i, 3]
                 w0, w1, w2, w3 = up_w[i, 0], up_w[i, 1], up_w[i, 2], up_w[i, 3]
-                for c in range(3):
-                    vals[i, c] = (((0.0 + w0 * vals[j0, c]) + w1 * vals[j1, c]) + w2 * vals[j2, c]) + w3 * vals[j3, c]
-    for i in range(off[1]):
-        for c in range(3):
-            out[i, c] = vals[i, c]
+                for ch in range(3):
+                    vals[i, ch] = _pull_texel(vals, j0, j1, j2, j3, w0, w1, w2, w3, ch)
+    # The finest level straight into out: a known texel as it is, an empty one pulled from level 1
+    # (weights (1 - fu)(1 - fv), (1 - fu) fv, fu (1 - fv), fu fv of corners (0,0), (0,1), (1,0), (1,1)).
+    for f in range(6):
+        for i in range(rf):
+            i0 = up_i0[i] + 1
+            fu = up_fu[i]
+            t0 = (f * rf + i) * rf
+            for j in range(rf):
+                t = t0 + j
+                if known[t]:
+                    for ch in range(3):
+                        out[t, ch] = values[t, ch]
+                    continue
+                j0 = up_i0[j] + 1
+                fv = up_fu[j]
+                a0, a1 = up_ext[f, i0, j0], up_ext[f, i0, j0 + 1]
+                a2, a3 = up_ext[f, i0 + 1, j0], up_ext[f, i0 + 1, j0 + 1]
+                w0, w1 = (1 - fu) * (1 - fv), (1 - fu) * fv
+                w2, w3 = fu * (1 - fv), fu * fv
+                for ch in range(3):
+                    out[t, ch] = _pull_texel(vals, a0, a1, a2, a3, w0, w1, w2, w3, ch)
