@@ -609,6 +609,7 @@ def _blend_sparse_kernel(wsum2, acc2, texel_sr, values, mask, src, src_rc, reset
 @nb.njit(cache=True, nogil=True, inline="always", error_model="numpy", boundscheck=False)
 def _idw_add(sums, texel, d, v0, v1, v2):
     # _idw_kernel's update of one texel at distance d; sums (4, n): weight, the 3 weighted sums.
+    # Returns whether it was an exact hit.
     w_old = sums[0, texel]
     if d < EXACT_HIT_TEXELS:
         if w_old >= 0.0:
@@ -620,12 +621,14 @@ def _idw_add(sums, texel, d, v0, v1, v2):
         sums[1, texel] += v0
         sums[2, texel] += v1
         sums[3, texel] += v2
-    elif w_old >= 0.0:
+        return True
+    if w_old >= 0.0:
         w = 1.0 / d
         sums[0, texel] = w_old + w
         sums[1, texel] += w * v0
         sums[2, texel] += w * v1
         sums[3, texel] += w * v2
+    return False
 
 
 @nb.njit(
@@ -649,16 +652,19 @@ def _idw_add(sums, texel, d, v0, v1, v2):
 )
 def _idw_into_empty_kernel(src, src_rc, values, mask, offsets, ext, face_size, margin, sums, stamp, stamp_base):
     # _idw_kernel from the reached texels src (ascending; centroids src_rc (row, col), values
-    # float32 of values[src]), then _spread_into_empty: each texel not in mask that it reached
-    # takes its IDW value (the d = 0 rule) and joins mask. sums (4, n) must be zero and is left
-    # so: only the faces it touched are read and zeroed. stamp (n,) holds values below
-    # stamp_base (this call stamps stamp_base + source index). Returns how many texels it filled.
+    # float32 of values[src]), then _spread_into_empty_kernel: each texel not in mask that it
+    # reached takes its IDW value (the d = 0 rule) and joins mask. sums (4, n) (weight, the 3
+    # weighted sums) must be zero and is left so: only the faces it touched are read and zeroed.
+    # stamp (n,) holds values below stamp_base (this call stamps stamp_base + source index).
+    # Returns how many texels it filled.
     k = offsets.shape[0]
     last = face_size - 1
     rr = face_size * face_size
     radius = abs(offsets[k - 1, 0]) + abs(offsets[k - 1, 1])  # ring order: the last is the farthest
     dist_col = np.empty(2 * radius + 1)
     touched = np.zeros(6, np.bool_)
+    w_sum, s0_sum, s1_sum, s2_sum = sums[0], sums[1], sums[2], sums[3]
+    any_exact = False  # no texel holds exact hits (w < 0) yet: the rows below need no check
     for p in range(src.shape[0]):
         t = src[p]
         f = t // rr
@@ -674,15 +680,28 @@ def _idw_into_empty_kernel(src, src_rc, values, mask, offsets, ext, face_size, m
         touched[f] = True
         if ri >= radius and ri + radius <= last and ci >= radius and ci + radius <= last:
             # A diamond inside the face: distinct texels, so the order within it changes no sum;
-            # row by row, d = |row - vr| + |col - vc| from per-row and per-column terms.
+            # row by row (contiguous texels), d = |row - vr| + |col - vc| from per-row and
+            # per-column terms.
             for e in range(2 * radius + 1):
                 dist_col[e] = abs(c - (ci + e - radius))
             for di in range(-radius, radius + 1):
                 dist_row = abs(r - (ri + di))
                 span = radius - abs(di)
-                row_base = base + di * face_size - span
-                for e in range(2 * span + 1):
-                    _idw_add(sums, row_base + e, dist_row + dist_col[radius - span + e], v0, v1, v2)
+                row0 = base + di * face_size - span
+                col0 = radius - span
+                near = dist_row + dist_col[col0]
+                for e in range(1, 2 * span + 1):
+                    near = min(near, dist_row + dist_col[col0 + e])
+                if any_exact or near < EXACT_HIT_TEXELS:
+                    for e in range(2 * span + 1):
+                        any_exact |= _idw_add(sums, row0 + e, dist_row + dist_col[col0 + e], v0, v1, v2)
+                    continue
+                for e in range(2 * span + 1):  # no exact hit in or at these texels: vectorised
+                    w = 1.0 / (dist_row + dist_col[col0 + e])
+                    w_sum[row0 + e] += w
+                    s0_sum[row0 + e] += w * v0
+                    s1_sum[row0 + e] += w * v1
+                    s2_sum[row0 + e] += w * v2
             continue
         for q in range(k):
             di = offsets[q, 0]
@@ -698,7 +717,7 @@ def _idw_into_empty_kernel(src, src_rc, values, mask, offsets, ext, face_size, m
                     continue
                 stamp[texel] = stamp_base + p
                 touched[texel // rr] = True
-            _idw_add(sums, texel, abs(r - vr) + abs(c - vc), v0, v1, v2)
+            any_exact |= _idw_add(sums, texel, abs(r - vr) + abs(c - vc), v0, v1, v2)
     filled = 0
     for f in range(6):
         if not touched[f]:
