@@ -776,16 +776,36 @@ def _push_pull_sparse_kernel(values, known, face_size, down_1d, up_i0, up_fu, up
     rf = face_size
     rc = (rf + 1) // 2
     cnt = np.zeros(off[2] - c1)
-    for f in range(6):
-        for i in range(rf):
-            row_c = (f * rc + down_1d[i]) * rc
-            t0 = (f * rf + i) * rf
-            for j in range(rf):
-                if known[t0 + j]:
-                    jc = row_c + down_1d[j]
-                    cnt[jc] += 1.0
-                    for ch in range(3):
-                        vals[jc, ch] += values[t0 + j, ch]
+    if rf == 2 * rc:  # each coarse texel the mean of its 2 x 2 fine ones: summed in registers
+        for f in range(6):
+            for ic in range(rc):
+                t_up = (f * rf + 2 * ic) * rf
+                t_down = t_up + rf
+                for jc in range(rc):
+                    s0 = s1 = s2 = 0.0
+                    n_known = 0
+                    for t in (t_up + 2 * jc, t_up + 2 * jc + 1, t_down + 2 * jc, t_down + 2 * jc + 1):
+                        if known[t]:  # (the fine texels in ascending order, as the scatter adds them)
+                            s0 += values[t, 0]
+                            s1 += values[t, 1]
+                            s2 += values[t, 2]
+                            n_known += 1
+                    j = (f * rc + ic) * rc + jc
+                    vals[j, 0] = s0
+                    vals[j, 1] = s1
+                    vals[j, 2] = s2
+                    cnt[j] = n_known
+    else:
+        for f in range(6):
+            for i in range(rf):
+                row_c = (f * rc + down_1d[i]) * rc
+                t0 = (f * rf + i) * rf
+                for j in range(rf):
+                    if known[t0 + j]:
+                        jc = row_c + down_1d[j]
+                        cnt[jc] += 1.0
+                        for ch in range(3):
+                            vals[jc, ch] += values[t0 + j, ch]
     top = 1  # the coarsest level pushed
     all_ok = True
     for jc in range(cnt.shape[0]):
@@ -846,21 +866,27 @@ def _push_pull_sparse_kernel(values, known, face_size, down_1d, up_i0, up_fu, up
                     vals[i, ch] = _pull_texel(vals, j0, j1, j2, j3, w0, w1, w2, w3, ch)
     # The finest level straight into out: a known texel as it is, an empty one pulled from level 1
     # (weights (1 - fu)(1 - fv), (1 - fu) fv, fu (1 - fv), fu fv of corners (0,0), (0,1), (1,0), (1,1)).
+    last_c = rc - 1
     for f in range(6):
         for i in range(rf):
-            i0 = up_i0[i] + 1
+            i0 = up_i0[i]
             fu = up_fu[i]
             t0 = (f * rf + i) * rf
+            row_inside = 0 <= i0 and i0 < last_c
             for j in range(rf):
                 t = t0 + j
                 if known[t]:
                     for ch in range(3):
                         out[t, ch] = values[t, ch]
                     continue
-                j0 = up_i0[j] + 1
+                j0 = up_i0[j]
                 fv = up_fu[j]
-                a0, a1 = up_ext[f, i0, j0], up_ext[f, i0, j0 + 1]
-                a2, a3 = up_ext[f, i0 + 1, j0], up_ext[f, i0 + 1, j0 + 1]
+                if row_inside and 0 <= j0 and j0 < last_c:  # the four coarse texels on this face
+                    a0 = (f * rc + i0) * rc + j0
+                    a1, a2, a3 = a0 + 1, a0 + rc, a0 + rc + 1
+                else:
+                    a0, a1 = up_ext[f, i0 + 1, j0 + 1], up_ext[f, i0 + 1, j0 + 2]
+                    a2, a3 = up_ext[f, i0 + 2, j0 + 1], up_ext[f, i0 + 2, j0 + 2]
                 w0, w1 = (1 - fu) * (1 - fv), (1 - fu) * fv
                 w2, w3 = fu * (1 - fv), fu * fv
                 for ch in range(3):
