@@ -723,14 +723,17 @@ def _idw_into_empty_kernel(src, src_rc, values, mask, offsets, ext, face_size, m
         if not touched[f]:
             continue
         for t in range(f * rr, (f + 1) * rr):
-            if sums[0, t] != 0.0 and not mask[t]:
-                inv = 1.0 / abs(sums[0, t])
-                for ch in range(3):
-                    values[t, ch] = sums[1 + ch, t] * inv
+            w = w_sum[t]
+            if w == 0.0:  # (untouched: its sums are zero)
+                continue
+            if not mask[t]:
+                inv = 1.0 / abs(w)
+                values[t, 0] = s0_sum[t] * inv
+                values[t, 1] = s1_sum[t] * inv
+                values[t, 2] = s2_sum[t] * inv
                 mask[t] = True
                 filled += 1
-        for j in range(4):
-            sums[j, f * rr : (f + 1) * rr] = 0.0
+            w_sum[t] = s0_sum[t] = s1_sum[t] = s2_sum[t] = 0.0
     return filled
 
 
