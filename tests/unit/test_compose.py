@@ -360,6 +360,14 @@ def test_numpy_texel_sums_equal_the_kernels_in_blocks(monkeypatch, side_texels):
     assert not acc2[..., 3:].any()
 
 
+def _push_pull_kernel(values, known, r):
+    out = np.empty((6 * r * r, 3), np.float32)
+    compose._kernels()._push_pull_sparse_kernel(
+        values, known, r, *compose._fine_level_1d(r), *compose._pyramid_flat(r), compose._adjacency(1), out
+    )
+    return out
+
+
 def test_push_pull_keeps_known_texels_so_a_full_map_skips_it():
     # finish_texel_sums returns a map every texel of which was reached as it is, without the
     # push-pull: both push-pulls keep known texels, bit for bit.
@@ -367,15 +375,64 @@ def test_push_pull_keeps_known_texels_so_a_full_map_skips_it():
     rng = np.random.default_rng(3)
     values = rng.random((6 * r * r, 3)) * 100.0
     known = rng.random(6 * r * r) < 0.7
-    out = np.empty((6 * r * r, 3), np.float32)
-    compose._kernels()._push_pull_kernel(values, known, *compose._pyramid_flat(r), compose._adjacency(1), out)
+    out = _push_pull_kernel(values, known, r)
     np.testing.assert_array_equal(out[known], values[known].astype(np.float32))
     filled = compose._push_pull(values, known, r)
     np.testing.assert_array_equal(filled[known], values[known])
     full = np.ones(6 * r * r, bool)
-    out_full = np.empty_like(out)
-    compose._kernels()._push_pull_kernel(values, full, *compose._pyramid_flat(r), compose._adjacency(1), out_full)
-    np.testing.assert_array_equal(out_full, values.astype(np.float32))
+    np.testing.assert_array_equal(_push_pull_kernel(values, full, r), values.astype(np.float32))
+
+
+@pytest.mark.parametrize("r", [16, 17, 31])
+@pytest.mark.parametrize("share", [0.002, 0.3, 0.97])
+def test_push_pull_kernel_equals_the_numpy_push_pull(r, share):
+    # Even and odd face sizes (the finest level's 2 x 2 sums and its general scatter), a few known
+    # texels (every level pulled) and nearly all (the push stops at the first full level); the
+    # kernel reads the values of known texels only.
+    rng = np.random.default_rng(int(share * 1000) + r)
+    values = rng.random((6 * r * r, 3)) * 100.0
+    known = rng.random(6 * r * r) < share
+    known[0] = True
+    stale = values.copy()
+    stale[~known] = np.nan
+    np.testing.assert_allclose(
+        _push_pull_kernel(stale, known, r), compose._push_pull(values, known, r).astype(np.float32), rtol=1e-6, atol=0
+    )
+
+
+def test_the_reused_workspace_leaves_no_trace_between_maps():
+    # The per-thread workspace is zero between calls (each kernel resets what it wrote): a map is
+    # the same before and after other maps (other radii, sizes, an error mid-way), bit for bit,
+    # and as a fresh process would compose it (the numpy reference, within its tolerance).
+    rng = np.random.default_rng(8)
+    dirs, rad = _random_dirs(rng, 3000), (rng.random((3000, 3)) * 5).astype(np.float32)
+    kw = dict(face_size=32, radius_texels=3)
+    first = compose_cubemap(dirs, rad, **kw)
+    compose_cubemap(_corner_heavy_dirs(rng, 500), rad[:500], face_size=32, radius_texels=1)
+    compose_cubemap(dirs[:100], rad[:100], face_size=16, radius_texels=5)
+    bad = rad.copy()
+    bad[2000] = np.nan
+    with pytest.raises(ComposeInputError, match="sample 2000 "):
+        compose_cubemap(dirs, bad, **kw)
+    again = compose_cubemap(dirs, rad, **kw)
+    np.testing.assert_array_equal(again.faces, first.faces)
+    np.testing.assert_array_equal(again.idw_mask, first.idw_mask)
+    _assert_same(again, compose_cubemap_reference(dirs, rad, **kw))
+    ws = compose._workspace(32)
+    assert not ws.wsum2.any() and not ws.acc2.any() and not ws.idw_sums.any()
+
+
+def test_threads_compose_with_their_own_workspaces():
+    import concurrent.futures
+
+    rng = np.random.default_rng(9)
+    jobs = [(_random_dirs(rng, 2000), (rng.random((2000, 3)) * 5).astype(np.float32)) for _ in range(4)]
+    serial = [compose_cubemap(d, v, face_size=32, radius_texels=2).faces for d, v in jobs]
+    with concurrent.futures.ThreadPoolExecutor(max_workers=4) as pool:
+        for _ in range(3):
+            threaded = list(pool.map(lambda job: compose_cubemap(*job, face_size=32, radius_texels=2).faces, jobs))
+            for a, b in zip(serial, threaded):
+                np.testing.assert_array_equal(a, b)
 
 
 def _fibonacci(n: int) -> np.ndarray:
