@@ -9,7 +9,10 @@ own-map path) carry solid angles. Single thread.
 
     python3 bench/bench_compose.py [--repeats 15] [--quick]
 
-Prints a markdown table. Times are medians; the numpy reference is timed with fewer repeats.
+Prints a markdown table. Times are medians; the numpy reference is timed with fewer repeats. Then
+the target of issue 25 item 3 (4,000 samples, 128², radius 4, "mean" mode: <= 2 ms, >= 5x numpy):
+numba and numpy interleaved in one loop (medians of wall and CPU time, a shared machine's load
+moves both alike), and the numba time by stage.
 """
 
 from __future__ import annotations
@@ -43,7 +46,8 @@ THESIS_MS = {
 }
 SAMPLES = (400, 800, 2000, 4000, 20000)
 DENSE = (100_000, 800_000)
-CASES = ((64, 0), (64, 2), (128, 0), (128, 2), (128, 3))  # (face size, radius): policy radii 0..3
+CASES = ((64, 0), (64, 2), (128, 0), (128, 2), (128, 3), (128, 4))  # (face size, radius): policy radii 0..4
+TARGET = (4000, 128, 4)  # issue 25 item 3: samples, face size, radius
 
 
 def _median_ms(fn, repeats: int) -> float:
@@ -89,6 +93,7 @@ def main(argv=None) -> int:
         f"\nnumba speed-up over the numpy reference: median {statistics.median(ratios):.1f}×, "
         f"smallest {min(ratios):.1f}× (single runs on a shared machine swing by 2×)"
     )
+    _target(rng, max(25, args.repeats))
     # The fixed part: hole filling of (nearly) the whole cube, what one sample costs.
     for mode in compose.MODES:
         for face_size in (64, 128):
@@ -100,6 +105,98 @@ def main(argv=None) -> int:
             )
             print(f"Fixed cost, {mode} (1 sample, fill of all 6×{face_size}² texels): {one:.2f} ms")
     return 0
+
+
+def _hemisphere(rng, n):
+    d = rng.normal(size=(n, 3))
+    d[:, 2] = np.abs(d[:, 2])
+    return d.astype(np.float32), rng.random((n, 3)).astype(np.float32)
+
+
+def _target(rng, repeats: int) -> None:
+    """The 4,000 / 128² / radius 4 row, numba and numpy interleaved, and numba's time by stage."""
+    n, face_size, radius = TARGET
+    d, rad = _hemisphere(rng, n)
+    kw = dict(face_size=face_size, radius_texels=radius)
+    runs = {
+        "numba": lambda: compose.compose_cubemap(d, rad, **kw),
+        "numpy": lambda: compose.compose_cubemap_reference(d, rad, **kw),
+    }
+    wall = {k: [] for k in runs}
+    cpu = {k: [] for k in runs}
+    for fn in runs.values():  # warm
+        fn()
+    for i in range(repeats):
+        for k, fn in runs.items():
+            if k == "numpy" and i % 5:  # (the reference: every fifth round)
+                continue
+            t0, c0 = time.perf_counter(), time.process_time()
+            fn()
+            wall[k].append(time.perf_counter() - t0)
+            cpu[k].append(time.process_time() - c0)
+    med = {k: 1e3 * statistics.median(v) for k, v in wall.items()}
+    med_cpu = {k: 1e3 * statistics.median(v) for k, v in cpu.items()}
+    print(
+        f"\nTarget (issue 25 item 3), mean mode, {n} samples, {face_size}², radius {radius}, interleaved "
+        f"({len(wall['numba'])} numba / {len(wall['numpy'])} numpy runs, load {os.getloadavg()[0]:.1f}):"
+    )
+    print("| backend | wall ms | CPU ms |\n|---|---:|---:|")
+    for k in runs:
+        print(f"| {k} | {med[k]:.2f} | {med_cpu[k]:.2f} |")
+    print(f"speed-up {med['numpy'] / med['numba']:.1f}× (wall), {med_cpu['numpy'] / med_cpu['numba']:.1f}× (CPU)")
+    print(
+        "numba by stage (ms, medians): "
+        + ", ".join(f"{k} {v:.2f}" for k, v in _stages(d, rad, face_size, radius, repeats).items())
+    )
+
+
+def _stages(d, rad, r, radius, repeats):
+    """compose_cubemap's numba path stage by stage, as _compose_mean and compose._finish run it."""
+    kernels = compose._kernels()
+    ws = compose._workspace(r)
+    n = 6 * r * r
+    mask = np.empty(n, bool)
+    state = {}
+
+    def sums():
+        compose._texel_sums(d, rad, None, r, radius, "numba", None, out=(ws.wsum2, ws.acc2))
+
+    def blend():
+        state["n_src"] = kernels._blend_sparse_kernel(
+            ws.wsum2, ws.acc2, compose._texel_sr_flat(r), ws.values, mask, ws.src, ws.src_rc, True
+        )
+
+    def idw():
+        m = state["n_src"]
+        kernels._idw_into_empty_kernel(
+            ws.src[:m],
+            ws.src_rc[:m],
+            ws.values,
+            mask,
+            compose._diamond_offsets(radius),
+            compose._extended_grid(r, max(radius, 1)),
+            r,
+            max(radius, 1),
+            ws.idw_sums,
+            ws.stamp,
+            ws.stamp_base,
+        )
+        ws.stamp_base += m
+
+    def push_pull():
+        out = np.empty((n, 3), np.float32)
+        kernels._push_pull_sparse_kernel(
+            ws.values, mask, r, *compose._fine_level_1d(r), *compose._pyramid_flat(r), compose._adjacency(1), out
+        )
+
+    stages = {"texel sums": sums, "blend": blend, "IDW into empty texels": idw, "push-pull": push_pull}
+    times = {k: [] for k in stages}
+    for _ in range(repeats):
+        for k, fn in stages.items():  # in order: each stage reads what the one before left
+            t0 = time.perf_counter()
+            fn()
+            times[k].append(time.perf_counter() - t0)
+    return {k: 1e3 * statistics.median(v) for k, v in times.items()}
 
 
 if __name__ == "__main__":

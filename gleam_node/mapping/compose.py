@@ -849,11 +849,12 @@ class _Workspace:
     and idw_sums are zero (each kernel resets what it wrote) and stamp below stamp_base; values,
     src and src_rc hold anything. Never returned to a caller."""
 
-    def __init__(self, face_size: int):
+    def __init__(self, face_size: int, texel_sums: bool = True):
         n = 6 * face_size * face_size
-        self.wsum2 = np.zeros((2, n))
-        self.acc2 = np.zeros((2, n, 5))
-        self.values = np.empty((n, 3))
+        # (texel_sums False: the finishing scratch only, for sums and values the caller brings)
+        self.wsum2 = np.zeros((2, n)) if texel_sums else None
+        self.acc2 = np.zeros((2, n, 5)) if texel_sums else None
+        self.values = np.empty((n, 3)) if texel_sums else None
         self.idw_sums = np.zeros((4, n))
         self.stamp = np.full(n, -1, np.int64)
         self.stamp_base = 0  # the IDW stamps stamp_base + source index: older stamps are below
@@ -897,7 +898,7 @@ def _finish(
         return _finish_numpy(wsum, acc, r, radius, sample_count, clipped_sums, excess_energy, point_excess)
     kernels = _kernels()
     extras = clipped_sums is not None or excess_energy is not None or point_excess is not None
-    own = ws if ws is not None else _Workspace(r)  # (fresh: the same kernels, zero scratch)
+    own = ws if ws is not None else _Workspace(r, texel_sums=False)  # (fresh: the same kernels)
     # The workspace's values are stale where not reached: fine unless the extras below read them.
     values = np.zeros((n_texels, 3)) if extras or ws is None else own.values
     mask = np.empty(n_texels, bool)
@@ -911,6 +912,8 @@ def _finish(
     if radius > 0 and src.size:
         # IDW from each reached texel's weighted sample centroid, only into texels no sample reached.
         margin = max(radius, 1)
+        stamp_base = own.stamp_base
+        own.stamp_base += src.size  # (first: an interrupted call's stamps stay below the next base)
         kernels._idw_into_empty_kernel(
             src,
             src_rc,
@@ -922,9 +925,8 @@ def _finish(
             margin,
             own.idw_sums,
             own.stamp,
-            own.stamp_base,
+            stamp_base,
         )
-        own.stamp_base += src.size
     if not src.size:  # nothing to fill from (every weight was zero): the push-pull would never end
         faces = np.zeros((6, r, r, 3), np.float32)
     else:
@@ -977,7 +979,15 @@ def _finish_numpy(wsum, acc, r, radius, sample_count, clipped_sums, excess_energ
         margin = max(radius, 1)
         spread_val, got = _idw_values_numpy(
             *_idw_numpy(
-                face_t, acc[src, 3], acc[src, 4], val, _diamond_offsets(radius), _extended_grid(r, margin), r, margin, n_texels
+                face_t,
+                acc[src, 3],
+                acc[src, 4],
+                val,
+                _diamond_offsets(radius),
+                _extended_grid(r, margin),
+                r,
+                margin,
+                n_texels,
             )
         )
         spread = got & ~reached

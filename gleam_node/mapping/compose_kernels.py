@@ -763,7 +763,9 @@ def _pull_texel(vals, j0, j1, j2, j3, w0, w1, w2, w3, c):
     boundscheck=False,
     error_model="numpy",
 )
-def _push_pull_sparse_kernel(values, known, face_size, down_1d, up_i0, up_fu, up_ext, off, down, up_idx, up_w, adj1, out):
+def _push_pull_sparse_kernel(
+    values, known, face_size, down_1d, up_i0, up_fu, up_ext, off, down, up_idx, up_w, adj1, out
+):
     # The operations of compose._push_pull (as the flat-pyramid kernel did them): push the known
     # means down the pyramid, pull back up bilinearly, known texels kept; out (n, 3) float32.
     # The finest level is read in place (values at known texels only) and its tables come per
