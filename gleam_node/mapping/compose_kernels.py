@@ -678,45 +678,44 @@ def _idw_into_empty_kernel(src, src_rc, values, mask, offsets, ext, face_size, m
         ci = min(max(int(np.floor(c + 0.5)), 0), last)
         base = (f * face_size + ri) * face_size + ci
         touched[f] = True
+        # The diamond's texels on the face, row by row (contiguous texels; one contribution each,
+        # so their order changes no sum), d = |row - vr| + |col - vc| from per-row and per-column
+        # terms. An exact hit (d < EXACT_HIT_TEXELS) on the face can only be at (ri, ci), the one
+        # texel centre within half a texel; where none can be and no texel holds exact hits yet,
+        # the rows take no per-texel checks.
+        for e in range(2 * radius + 1):
+            dist_col[e] = abs(c - (ci + e - radius))
+        checked = any_exact or abs(r - ri) + dist_col[radius] < EXACT_HIT_TEXELS
+        for di in range(max(-radius, -ri), min(radius, last - ri) + 1):
+            dist_row = abs(r - (ri + di))
+            span = radius - abs(di)
+            lo = max(-span, -ci)
+            row0 = base + di * face_size
+            n_row = min(span, last - ci) - lo + 1
+            if checked:
+                for e in range(n_row):
+                    hit = _idw_add(sums, row0 + lo + e, dist_row + dist_col[radius + lo + e], v0, v1, v2)
+                    any_exact |= hit
+                continue
+            for e in range(n_row):
+                w = 1.0 / (dist_row + dist_col[radius + lo + e])
+                w_sum[row0 + lo + e] += w
+                s0_sum[row0 + lo + e] += w * v0
+                s1_sum[row0 + lo + e] += w * v1
+                s2_sum[row0 + lo + e] += w * v2
         if ri >= radius and ri + radius <= last and ci >= radius and ci + radius <= last:
-            # A diamond inside the face: distinct texels, so the order within it changes no sum;
-            # row by row (contiguous texels), d = |row - vr| + |col - vc| from per-row and
-            # per-column terms.
-            for e in range(2 * radius + 1):
-                dist_col[e] = abs(c - (ci + e - radius))
-            for di in range(-radius, radius + 1):
-                dist_row = abs(r - (ri + di))
-                span = radius - abs(di)
-                row0 = base + di * face_size - span
-                col0 = radius - span
-                near = dist_row + dist_col[col0]
-                for e in range(1, 2 * span + 1):
-                    near = min(near, dist_row + dist_col[col0 + e])
-                if any_exact or near < EXACT_HIT_TEXELS:
-                    for e in range(2 * span + 1):
-                        any_exact |= _idw_add(sums, row0 + e, dist_row + dist_col[col0 + e], v0, v1, v2)
-                    continue
-                for e in range(2 * span + 1):  # no exact hit in or at these texels: vectorised
-                    w = 1.0 / (dist_row + dist_col[col0 + e])
-                    w_sum[row0 + e] += w
-                    s0_sum[row0 + e] += w * v0
-                    s1_sum[row0 + e] += w * v1
-                    s2_sum[row0 + e] += w * v2
             continue
-        for q in range(k):
-            di = offsets[q, 0]
-            dj = offsets[q, 1]
-            vr = ri + di
-            vc = ci + dj
+        for q in range(k):  # the texels off the face: projected onto its neighbours, in ring order
+            vr = ri + offsets[q, 0]
+            vc = ci + offsets[q, 1]
             if 0 <= vr <= last and 0 <= vc <= last:
-                texel = base + di * face_size + dj
-            else:
-                # Only projected texels can coincide; the nearer (earlier in ring order) counts.
-                texel = ext[f, vr + margin, vc + margin]
-                if stamp[texel] == stamp_base + p:
-                    continue
-                stamp[texel] = stamp_base + p
-                touched[texel // rr] = True
+                continue
+            # Only projected texels can coincide; the nearer (earlier in ring order) counts.
+            texel = ext[f, vr + margin, vc + margin]
+            if stamp[texel] == stamp_base + p:
+                continue
+            stamp[texel] = stamp_base + p
+            touched[texel // rr] = True
             any_exact |= _idw_add(sums, texel, abs(r - vr) + abs(c - vc), v0, v1, v2)
     filled = 0
     for f in range(6):
