@@ -249,7 +249,7 @@ def test_the_procedural_room_is_never_a_confident_wrong_pick():
 @pytest.mark.realdata
 def test_two_balls_in_one_photo_are_ambiguous(shared_data):
     """The conference room with its ball copied beside it: two balls that score alike, so no single
-    one is clearly the ball (BallAmbiguous, both among the choices; an earlier pass's noisier votes
+    one is clearly the ball (BallAmbiguous, both among the choices; subsampled votes, tried for speed,
     left one out of the proposals and picked the other confidently)."""
     import cv2
 
