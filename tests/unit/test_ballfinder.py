@@ -177,11 +177,6 @@ def test_no_samples_reasons_name_the_cause():
 
 
 BALL_PHOTOS = "ball_photos"
-# The dark tripod frame: the top of the rim is as dark as the post behind it and the sky's reflection
-# just inside makes an edge; the circle comes out ~5 % of r off (its centre low), found or refused
-# with it first (docs/limits.md; the hand measurement took the 1/4 s frame's). Every photo is
-# found right or refused with the ball first (within 4 %).
-KNOWN_OFF = {"bgl_backyard_1-800s_full.jpg"}
 
 
 @pytest.mark.realdata
@@ -200,7 +195,11 @@ KNOWN_OFF = {"bgl_backyard_1-800s_full.jpg"}
     ],
 )
 def test_the_real_ball_photos(shared_data, name):
-    """Centre and radius within 4 % of the hand-measured circle (circles.json), as the one-shot finds it."""
+    """Centre and radius within 4 % of the hand-measured circle (circles.json), as the one-shot finds it.
+
+    Among them the dark tripod frame: the top of the rim is as dark as the post behind it and the
+    sky's reflection just inside makes the strongest edge there (the hand measurement took the
+    1/4 s frame's circle); the rim consensus (ballrim) takes the outline the other rays lie on."""
     import cv2
 
     from gleam_node.capture.intrinsics import intrinsics_from_exif
@@ -221,7 +220,7 @@ def test_the_real_ball_photos(shared_data, name):
         # Never silently wrong: where the evidence sits at the decision's margin (docs/results.md), a
         # refusal offers the ball first.
         found = refused.choices[0]
-    assert right(found, 0.07 if name in KNOWN_OFF else 0.04), (found.describe(), truth)
+    assert right(found), (found.describe(), truth)
 
 
 def test_the_procedural_room_is_never_a_confident_wrong_pick():
@@ -245,3 +244,24 @@ def test_the_procedural_room_is_never_a_confident_wrong_pick():
         return
     centre_err, radius_err = _circle_errors(found, truth)
     assert centre_err <= 0.04 * truth[2] and radius_err <= 0.04, (found.describe(), truth)
+
+
+@pytest.mark.realdata
+def test_two_balls_in_one_photo_are_ambiguous(shared_data):
+    """The conference room with its ball copied beside it: two balls that score alike, so no single
+    one is clearly the ball (BallAmbiguous, both among the choices; subsampled votes, tried for speed,
+    left one out of the proposals and picked the other confidently)."""
+    import cv2
+
+    path = shared_data / BALL_PHOTOS / "zhiyu_conference_room_full.png"
+    if not path.is_file():
+        pytest.skip(f"no {path}")
+    bgr = cv2.imread(str(path))
+    bgr[600:900, 200:500] = bgr[600:900, 580:880].copy()  # the ball at (727.5, 747.5) again at x - 380
+    grey = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
+    intr = intrinsics_from_fov(60.0, grey.shape[1], grey.shape[0])
+    with pytest.raises(ballfinder.BallAmbiguous) as info:
+        ballfinder.find_ball(gray8=grey, intrinsics=intr)
+    centres = [(c.x, c.y) for c in info.value.choices[:2]]
+    for x in (727.5, 347.5):
+        assert any(math.hypot(cx - x, cy - 747.5) < 5.0 for cx, cy in centres), centres
