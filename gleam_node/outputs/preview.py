@@ -25,7 +25,8 @@ import cv2
 import numpy as np
 
 from gleam_node.mapping import cubemap, lighting
-from gleam_node.capture.colour import linear_to_srgb
+from gleam_node.capture.colour import linear_to_srgb8
+from gleam_node.outputs.files import remap_cubemap
 
 log = logging.getLogger(__name__)
 
@@ -89,17 +90,16 @@ def render_mirror_sphere(
     """Linear image (S, S, 3) float32 of a perfect mirror sphere lit by ``faces`` (6, R, R, 3).
 
     The centre pixel reflects ``view_from`` (the environment behind the viewer); the rim reflects
-    ``-view_from``. Outside the sphere: ``BACKGROUND_LINEAR``.
+    ``-view_from``. Outside the sphere: ``BACKGROUND_LINEAR``. Looked up with ``files.remap_cubemap``.
     """
     faces = _check_faces(faces, "mirror sphere")
     normals, mask = sphere_normals(size_px, view_from=view_from, up=up)
     v, _, _ = _view_basis(view_from, up)
-    n = normals[mask]
     d = -v  # the view ray travels from the viewer towards the sphere
-    reflected = d - 2.0 * (n @ d)[:, None] * n
-    image = np.empty((size_px, size_px, 3), dtype=np.float32)
-    image[:] = BACKGROUND_LINEAR
-    image[mask] = cubemap.sample_cubemap(faces, reflected)
+    reflected = d - 2.0 * (normals @ d)[..., None] * normals
+    reflected[~mask] = d  # (outside the sphere: any direction, overwritten below)
+    image = remap_cubemap(faces, reflected)
+    image[~mask] = BACKGROUND_LINEAR
     return image
 
 
@@ -156,7 +156,7 @@ def tonemap_srgb8(linear: np.ndarray, exposure: float = 1.0) -> np.ndarray:
     lum = lighting.luminance(x)
     scale = np.where(lum > 0.0, 1.0 / (1.0 + lum), 1.0)
     mapped = np.clip(x * scale[..., None], 0.0, 1.0)
-    return np.round(linear_to_srgb(mapped) * 255.0).astype(np.uint8)
+    return linear_to_srgb8(mapped)
 
 
 # |ln(estimate / truth)| of luminance that maps to the top of the colour scale (a factor e ~ 2.7).
@@ -312,10 +312,9 @@ def camera_equirect_linear(faces_camera: np.ndarray, height: int) -> np.ndarray:
     and the direction towards the camera at the centre column (behind the ball at the left and
     right edges)."""
     faces = _check_faces(faces_camera, "camera equirect")
-    view_dirs = cubemap.equirect_directions(int(height), up="z").reshape(-1, 3).astype(np.float64)
+    view_dirs = cubemap.equirect_directions(int(height), up="z")
     # d_view = CAMERA_TO_VIEW d_camera: look the view directions up in the camera-frame faces.
-    out = cubemap.sample_cubemap(faces, view_dirs @ CAMERA_TO_VIEW)
-    return out.reshape(int(height), 2 * int(height), faces.shape[3]).astype(np.float32, copy=False)
+    return remap_cubemap(faces, view_dirs @ CAMERA_TO_VIEW)
 
 
 def camera_equirect_srgb8(
