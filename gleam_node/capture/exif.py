@@ -247,7 +247,10 @@ def _read_exif(path: str | os.PathLike) -> ExifInfo:
             return ExifInfo()
     try:
         with Image.open(path) as img:
-            exif = img.getexif()
+            if img.format == "PNG":
+                exif = _png_exif(img, path)
+            else:
+                exif = img.getexif()
     except FileNotFoundError:
         raise ExifError(f"{path}: no such file") from None
     except (UnidentifiedImageError, OSError) as exc:
@@ -262,6 +265,38 @@ def _read_exif(path: str | os.PathLike) -> ExifInfo:
         log.debug("%s: unreadable Exif sub-IFD (%s)", path, exc)
         sub = {}
     return _info(exif, sub)
+
+
+def _png_exif(img, path: pathlib.Path):
+    """A PNG's EXIF without decoding its pixels: Pillow's ``getexif`` decodes the whole image when
+    the eXIf chunk is not before the image data (70 ms at 1.5 MP, more than the photo's own decode);
+    the chunks after the image data are walked here by their lengths instead."""
+    from PIL import Image
+
+    if "exif" not in img.info:
+        data = _png_chunk_after_idat(path, b"eXIf")
+        if data is not None:
+            img.info["exif"] = b"Exif\x00\x00" + data
+    return Image.Image.getexif(img)  # the base method: reads img.info, never decodes
+
+
+def _png_chunk_after_idat(path: pathlib.Path, kind: bytes) -> bytes | None:
+    """The first chunk of type ``kind`` in a PNG file after its image data, or None."""
+    with open(path, "rb") as fh:
+        fh.seek(8)  # the signature
+        seen_idat = False
+        while True:
+            head = fh.read(8)
+            if len(head) < 8:
+                return None
+            length, chunk = int.from_bytes(head[:4], "big"), head[4:]
+            if chunk == b"IDAT":
+                seen_idat = True
+            elif seen_idat and chunk == kind:
+                return fh.read(length)
+            elif chunk == b"IEND":
+                return None
+            fh.seek(length + 4, os.SEEK_CUR)  # the data and its CRC
 
 
 # Camera RAW files: most are TIFF inside (DNG, CR2, NEF, ARW, PEF, SRW, ORF; RW2 with its own magic),

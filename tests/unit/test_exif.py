@@ -129,3 +129,28 @@ def test_a_phone_focal_length_uses_the_sensor_width_or_says_what_is_missing():
         "gleam's table"
     )
     assert ExifInfo().focal_length_missing() == "no EXIF focal length"
+
+
+def test_a_png_whose_exif_follows_its_image_data_is_read_without_decoding_it(tmp_path, monkeypatch):
+    from PIL import PngImagePlugin
+
+    src = tmp_path / "src.png"
+    Image.fromarray(np.zeros((48, 64, 3), np.uint8)).save(src, exif=exif_bytes(focal_length_mm=4.15, make="Apple"))
+    data = src.read_bytes()
+    chunks, pos = [], 8
+    while pos < len(data):  # (length, type, data, CRC) each
+        end = pos + 12 + int.from_bytes(data[pos : pos + 4], "big")
+        chunks.append(data[pos:end])
+        pos = end
+    kinds = [c[4:8] for c in chunks]
+    assert kinds.index(b"eXIf") < kinds.index(b"IDAT")  # Pillow writes it first: move it behind
+    exif_chunk = chunks.pop(kinds.index(b"eXIf"))
+    chunks.insert(len(chunks) - 1, exif_chunk)
+    moved = tmp_path / "after.png"
+    moved.write_bytes(data[:8] + b"".join(chunks))
+    monkeypatch.setattr(
+        PngImagePlugin.PngImageFile, "load", lambda self: pytest.fail("the PNG's pixels were decoded for its EXIF")
+    )
+    for path in (src, moved):
+        info = read_exif(path)
+        assert info.focal_length_mm == pytest.approx(4.15) and info.make == "Apple"
