@@ -759,6 +759,9 @@ class NodeRuntime:
                         path = await asyncio.to_thread(self._ball.write_candidates, pathlib.Path(cfg.out_dir))
                         if path is not None:
                             self._failure += f"; see {path}"
+                elif self._frames_sampled == 0 and self._ball is not None and self._ball.missing_intrinsics:
+                    # No focal length for a ball that does not fill the photo: missing input.
+                    self._exit_code, self._failure = 2, f"{cfg.camera}: {self._ball.failure}"
                 elif self._frames_sampled == 0:
                     self._exit_code = 1
                     why = f": {self._no_samples_why}" if self._no_samples_why else ""

@@ -65,6 +65,7 @@ class BallMode:
         self.frames_lost = 0
         self.choices: list = []  # the finder's best circles when it refused (BallNotFound.choices)
         self.exif_missing = "no EXIF focal length"  # what the photo lacks for intrinsics (the runtime says)
+        self.missing_intrinsics = False  # the last frame failed for want of a focal length (bad input)
         self._photo: np.ndarray | None = None
         self._photo_frame = None  # the still photo (candidates.png draws on its 8-bit levels)
         self._logged_circle: tuple[float, float, float] | None = None
@@ -100,12 +101,14 @@ class BallMode:
                     "--fov-deg F (the horizontal field of view) or --intrinsics FILE, or crop the photo "
                     "to the ball"
                 )
+                self.missing_intrinsics = True
                 times["pose"] = (time.perf_counter() - t0) * 1e3
                 return Pose.failed("no_intrinsics"), None, times
             if not self.orthographic:
                 log.info("ball: no intrinsics; the ball fills the frame, taken as seen near-orthographically")
             self.orthographic = True
             intr = ballpose.orthographic_intrinsics(circle, w, h)
+        self.missing_intrinsics = False
         self._log_circle(circle)
         target, pose = ballpose.camera_target(
             circle, intr, target_id=self.target.target_id, reflectance=self.target.reflectance

@@ -146,14 +146,28 @@ def test_given_circle_and_the_errors_that_say_why(photo, tmp_path, capsys, share
     # Both ways of knowing the object: a usage error.
     assert main(["run", "--camera", str(photo["path"]), "--target", str(target), "--ball", "auto"]) == 2
     assert "not allowed with argument" in capsys.readouterr().err
-    # No EXIF, no intrinsics, a ball that does not fill the frame: exit 1 saying what to give.
+    # No EXIF, no intrinsics, a ball that does not fill the frame: missing input (exit 2), one line
+    # naming the photo, what it lacks and what to give.
     png = tmp_path / "plain.png"
+    phone = tmp_path / "phone.jpg"
     with Image.open(photo["path"]) as img:
         img.save(png)
-    assert (
-        main(["run", "--camera", str(png), "--ball", f"{x:.1f},{y:.1f},{r:.1f}", "--once", "--log-level", "ERROR"]) == 1
+        img.convert("RGB").save(
+            phone, quality=90, exif=exif_bytes(focal_length_mm=3.59, make="motorola", model="Moto G (5S) Plus")
+        )
+    ball = ["--ball", f"{x:.1f},{y:.1f},{r:.1f}", "--once", "--log-level", "ERROR"]
+    assert main(["run", "--camera", str(png), *ball]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"gleam-node: {png}: no intrinsics for the ") and "--fov-deg" in err[0]
+    assert "no EXIF focal length" in err[0]
+    # A phone's EXIF with a focal length but no 35 mm equivalent, of a camera whose sensor gleam does
+    # not know: the line says exactly that.
+    assert main(["run", "--camera", str(phone), *ball]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and (
+        "EXIF FocalLength 3.59 mm but no FocalLengthIn35mmFilm, no focal-plane resolution, and the "
+        "sensor width of motorola Moto G (5S) Plus is not in gleam's table" in err[0]
     )
-    assert "--fov-deg" in capsys.readouterr().err
 
 
 def test_a_crop_of_a_ball_without_exif_is_taken_as_orthographic(shared_data, tmp_path):
