@@ -327,6 +327,11 @@ def _cmd_run(argv: list[str]) -> int:
     config = build_config(args)
     from gleam_node import fast_start
 
+    if config.once:  # one photo's frame-sized arrays, freed stage by stage: one heap holds them all
+        from gleam_node.heap import one_arena
+
+        one_arena()
+
     serve_address = None
     if args.serve is not None:  # the viewer's aiohttp takes ~0.15 s to import: only when serving
         from gleam_common.http import parse_serve_address

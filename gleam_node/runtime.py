@@ -42,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from gleam_node.config import NodeConfig
+from gleam_node.heap import release_freed_heap
 from gleam_node.policy import Policy
 from gleam_node.scheduler import Decision, LinkCaps, LinkObservation, Scheduler, wire_size_function
 from gleam_node.worker import StageWorker, Stopped
@@ -316,6 +317,14 @@ _STILL_SUFFIXES = (
 )
 
 
+@dataclasses.dataclass(frozen=True)
+class _FrameTimes:
+    """What an update reads of its frame after sampling (a one-shot frees the frame itself)."""
+
+    capture_time_s: float
+    truth: dict | None
+
+
 def _is_still_image(spec: str) -> bool:
     p = pathlib.Path(spec)
     return p.suffix.lower() in _STILL_SUFFIXES and p.is_file()
@@ -457,7 +466,7 @@ class NodeRuntime:
         self.feed = FrameFeed(
             self._opener,
             retry_s=cfg.camera_retry_s,
-            still_image=_is_still_image(cfg.camera),
+            still_image=_is_still_image(cfg.camera) and not cfg.once,  # (a one-shot reads its photo once)
             exposure=exposure_stage(
                 cfg.bracket,
                 cfg.bracket_stops,
@@ -1144,6 +1153,11 @@ class NodeRuntime:
             if not pose.ok:
                 self._pose_failures[pose.reason] = self._pose_failures.get(pose.reason, 0) + 1
             self._count_rejected(samples)
+        if frame is not None and self.config.once:
+            # A one-shot's photo is sampled: free it (hundreds of MB at 18 MP) before composition and
+            # the outputs, keeping what this update still reads of it.
+            frame = _FrameTimes(float(frame.capture_time_s), getattr(frame, "truth", None))
+            release_freed_heap()
         if samples is None or samples.directions.shape[0] == 0:
             from gleam_node.sampling.explain import no_samples_reason
 

@@ -70,7 +70,15 @@ def linear_to_srgb8(linear: np.ndarray) -> np.ndarray:
     if v.dtype not in (np.float32, np.float64):
         v = v.astype(np.float64)
     codes, thresholds = _srgb8_tables(v.dtype.str)
-    cell = np.minimum((v * _LUT_CELLS).astype(np.intp), _LUT_CELLS - 1)
-    code = codes[cell]
-    code += v >= thresholds[code]
-    return code
+    flat = v.reshape(-1)
+    out = np.empty(flat.shape, np.uint8)
+    for b0 in range(0, flat.size, _BLOCK):  # blocks: a few hundred kB of temporaries, not 3 x 8 B/value
+        block = flat[b0 : b0 + _BLOCK]
+        cell = np.minimum((block * _LUT_CELLS).astype(np.intp), _LUT_CELLS - 1)
+        code = codes[cell]
+        code += block >= thresholds[code]
+        out[b0 : b0 + _BLOCK] = code
+    return out.reshape(v.shape)
+
+
+_BLOCK = 1 << 15

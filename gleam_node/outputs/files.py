@@ -174,12 +174,19 @@ def remap_cubemap(faces: np.ndarray, directions: np.ndarray) -> np.ndarray:
             r + 2, r + 2, c
         )
     shape = directions.shape[:2]
-    face, s, t = cubemap.directions_to_face_st(directions.reshape(-1, 3))
-    row, col = cubemap.st_to_texel_coords(s, t, r)  # in [-0.5, R - 0.5]: the border gives the clamp
-    map_x = (col + 1.0).astype(np.float32).reshape(shape)
-    map_y = (row + 1.0 + face * (r + 2.0)).astype(np.float32).reshape(shape)
-    out = cv2.remap(atlas.reshape(6 * (r + 2), r + 2, c), map_x, map_y, cv2.INTER_LINEAR)
+    flat = directions.reshape(-1, 3)
+    map_x = np.empty(flat.shape[0], np.float32)
+    map_y = np.empty(flat.shape[0], np.float32)
+    for p0 in range(0, flat.shape[0], _REMAP_BLOCK):  # blocks: ~1 MB of float64 temporaries
+        face, s, t = cubemap.directions_to_face_st(flat[p0 : p0 + _REMAP_BLOCK])
+        row, col = cubemap.st_to_texel_coords(s, t, r)  # in [-0.5, R - 0.5]: the border gives the clamp
+        map_x[p0 : p0 + _REMAP_BLOCK] = col + 1.0
+        map_y[p0 : p0 + _REMAP_BLOCK] = row + 1.0 + face * (r + 2.0)
+    out = cv2.remap(atlas.reshape(6 * (r + 2), r + 2, c), map_x.reshape(shape), map_y.reshape(shape), cv2.INTER_LINEAR)
     return out.reshape(*shape, c)
+
+
+_REMAP_BLOCK = 1 << 14
 
 
 def _hdr_bytes(rgb: np.ndarray) -> bytes:

@@ -38,6 +38,7 @@ STILL_MAX_STORE_SAMPLES = 2_000_000  # a 16-megapixel photo of a ball filling it
 STILL_MAX_FACE_SIZE = 128  # texels a face of a still photo's map at most (equirect 512 x 256)
 GIVEN_MIN_SCORE = 0.3  # a given circle scoring less is warned about (but used)
 PREVIEW_TILE_PX = 320
+PREVIEW_MARGIN = 1.2  # preview.ball_beside_photo's crop: half its side in radii
 
 
 class BallMode:
@@ -66,8 +67,9 @@ class BallMode:
         self.choices: list = []  # the finder's best circles when it refused (BallNotFound.choices)
         self.exif_missing = "no EXIF focal length"  # what the photo lacks for intrinsics (the runtime says)
         self.missing_intrinsics = False  # the last frame failed for want of a focal length (bad input)
-        self._photo: np.ndarray | None = None
-        self._photo_frame = None  # the still photo (candidates.png draws on its 8-bit levels)
+        # The still photo around the ball (preview.png's crop), a copy: (pixels, x0, y0) of its corner.
+        self._photo: tuple[np.ndarray, int, int] | None = None
+        self._photo_frame = None  # the still photo without a ball (candidates.png draws on its 8-bit levels)
         self._logged_circle: tuple[float, float, float] | None = None
         self._warned_given = False
 
@@ -128,8 +130,10 @@ class BallMode:
             samples = sample_frame(
                 ball_frame, pose, target, ball_intr, skip_pixels=skip, max_samples=None, backend=backend
             )
-            self._photo = frame.image
-            self._photo_frame = frame
+            # Only the preview's crop outlives this call: the frame (26 bytes a pixel of an 8-bit
+            # photo) is freed once sampled, before composition and the outputs.
+            self._photo = _preview_crop(frame.image, circle)
+            self._photo_frame = None
         else:
             samples = sample_frame(
                 frame,
@@ -217,16 +221,29 @@ class BallMode:
         if not self.still or self._photo is None or self.circle is None:
             return
         c = self.circle
+        photo, x0, y0 = self._photo
         refl = float(np.mean(self.target.reflectance))
         height = max(256, 2 * faces.shape[1])
         linear = preview.camera_equirect_linear(faces, height)  # once, for both pictures
         sheet = preview.ball_beside_photo(
-            self._photo, (c.x, c.y, c.r), faces, reflectance=refl, tile_px=PREVIEW_TILE_PX, equirect_linear=linear
+            photo, (c.x - x0, c.y - y0, c.r), faces, reflectance=refl, tile_px=PREVIEW_TILE_PX, equirect_linear=linear
         )
         write_bytes_atomic(
             out_dir / "equirect.png", preview.encode_png(preview.camera_equirect_srgb8(faces, height, linear=linear))
         )
         write_bytes_atomic(out_dir / "preview.png", preview.encode_png(sheet))
+
+
+def _preview_crop(image: np.ndarray, circle) -> tuple[np.ndarray, int, int]:
+    """(copy of the photo around the ball, x0, y0): the pixels ``preview.ball_beside_photo`` reads
+    (its margin of 20 % of r, and two more for the interpolation), clipped to the photo."""
+    h, w = image.shape[:2]
+    half = PREVIEW_MARGIN * circle.r + 2.0
+    x0 = min(max(0, int(math.floor(circle.x - half))), w - 1)
+    y0 = min(max(0, int(math.floor(circle.y - half))), h - 1)
+    x1 = max(min(w, int(math.ceil(circle.x + half)) + 1), x0 + 1)
+    y1 = max(min(h, int(math.ceil(circle.y + half)) + 1), y0 + 1)
+    return np.array(image[y0:y1, x0:x1]), x0, y0
 
 
 def still_face_size(radius_px: float) -> int:
