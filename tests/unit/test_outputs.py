@@ -215,3 +215,33 @@ def test_outputs_are_readable_by_other_users_as_umask_allows(tmp_path):
     umask = os.umask(0)
     os.umask(umask)
     assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~umask
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_the_srgb8_table_equals_the_curve_value_for_value(dtype):
+    from gleam_node.capture.colour import _srgb8_tables, linear_to_srgb, linear_to_srgb8
+
+    thresholds = _srgb8_tables(np.dtype(dtype).str)[1][:-1]
+    rng = np.random.default_rng(3)
+    v = np.concatenate(
+        [
+            rng.random(200_000),
+            rng.random(50_000) ** 6,  # near black, where the curve is steepest
+            thresholds,
+            np.nextafter(thresholds, np.array(0, dtype)),  # each side of every code's edge
+            [0.0, 1.0],
+        ]
+    ).astype(dtype)
+    expected = np.round(linear_to_srgb(v) * 255.0).astype(np.uint8)
+    np.testing.assert_array_equal(linear_to_srgb8(v), expected)
+    np.testing.assert_array_equal(linear_to_srgb8(v.reshape(-1, 2)), expected.reshape(-1, 2))
+
+
+def test_remap_lookup_matches_sample_cubemap_at_face_edges_and_seams():
+    rng = np.random.default_rng(4)
+    faces = rng.random((6, 9, 9, 3)).astype(np.float32) * np.float32(50.0)
+    d = rng.normal(size=(40, 70, 3))
+    d[0, :6] = [[1, 1, 1], [1, -1, 0], [0, 1, -1], [-1, 0, 0], [0, 0, 1], [1, 1e-9, -1]]  # corners, seams, centres
+    got = outputs.remap_cubemap(faces, d)
+    want = cubemap.sample_cubemap(faces, d.reshape(-1, 3)).reshape(got.shape)
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)  # (float32 texel coordinates)

@@ -160,3 +160,18 @@ def test_write_comparison_png_writes_the_file(tmp_path):
     )
     image = cv2.imread(str(path))
     assert image is not None and image.shape[0] > 32
+
+
+def test_the_ball_preview_from_the_crop_the_ball_mode_keeps_equals_the_whole_photos():
+    from gleam_node.photo.ballmode import _preview_crop
+
+    rng = np.random.default_rng(5)
+    photo = rng.random((300, 400, 3)).astype(np.float32)
+    faces = coloured_faces(16)
+    for x, y, r in ((200.3, 140.7, 60.2), (30.5, 280.2, 45.0)):  # inside, and cut by the frame's corner
+        circle = type("Circle", (), {"x": x, "y": y, "r": r})()
+        crop, x0, y0 = _preview_crop(photo, circle)
+        assert crop.size < photo.size
+        whole = preview.ball_beside_photo(photo, (x, y, r), faces, tile_px=96)
+        cut = preview.ball_beside_photo(crop, (x - x0, y - y0, r), faces, tile_px=96)
+        assert np.abs(whole.astype(int) - cut.astype(int)).max() <= 1
