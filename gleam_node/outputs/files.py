@@ -33,6 +33,7 @@ target with ``os.replace``, so readers see the old file or the new one, never pa
 
 from __future__ import annotations
 
+import functools
 import io
 import json
 import logging
@@ -162,6 +163,15 @@ def _png_bytes(rgb8: np.ndarray, name: str) -> bytes:
     return buf.tobytes()
 
 
+@functools.lru_cache(maxsize=2)
+def equirect_directions(height: int, up: str = "z") -> np.ndarray:
+    """Read-only ``cubemap.equirect_directions(height, up=up)``, made once: a one-shot's equirect.hdr
+    and its preview's unwrapped map look up the same directions (~10 ms each time)."""
+    directions = cubemap.equirect_directions(int(height), up=up)
+    directions.setflags(write=False)
+    return directions
+
+
 def remap_cubemap(faces: np.ndarray, directions: np.ndarray) -> np.ndarray:
     """Bilinear values (H, W, C) float32 of faces (6, R, R, C) along directions (H, W, 3), H and W
     below 32767: ``cubemap.sample_cubemap``'s values (its clamp at face edges: each face gets a
@@ -283,7 +293,7 @@ def write_outputs(
     for face, name in enumerate(cubemap.FACE_FILE_NAMES):
         put(f"{name}.png", _png_bytes(faces8[face], f"{name}.png"))
     put("cross.png", _png_bytes(horizontal_cross(faces8), "cross.png"))
-    equirect = remap_cubemap(faces, cubemap.equirect_directions(2 * r, up="y" if frame == "y_up" else "z"))
+    equirect = remap_cubemap(faces, equirect_directions(2 * r, "y" if frame == "y_up" else "z"))
     put("equirect.hdr", _hdr_bytes(equirect))
     sh = lighting.sh9_coefficients(faces)
     sh_json = {
