@@ -12,7 +12,8 @@ Three tables, each measured in this one run:
 2. **One-shot** ``gleam-node run --camera PHOTO --ball auto --once --out DIR`` against
    ``python -c "import numpy, cv2; cv2.imread(PHOTO)"`` on a 1 MP, a 1.5 MP and an 18 MP photo (the dark tripod frame: the bright one is refused),
    the two commands interleaved, medians of ``--repeats`` (warm: page cache and .pyc files made by a
-   first run of each); the one-shot's stages from its stats.json and its peak memory (max RSS).
+   first run of each, even under PYTHONDONTWRITEBYTECODE, as an installed copy has them); their CPU
+   time (user + system), the one-shot's stages from its stats.json and its peak memory (max RSS).
 3. **Bracket merge** against ``cv2.createMergeDebevec`` with the same response (sRGB): Royal
    Esplanade (a sun, max ~4000 x the median) rendered as a mirror ball, 4 and 6 shots 4 stops
    apart saved as quality-92 JPEGs with 4:2:0 and with 4:4:4 chroma, both merges sampled and
@@ -142,23 +143,24 @@ def finder_table(data: pathlib.Path, repeats: int) -> str:
     return "\n".join(lines)
 
 
-def _rss_run(cmd: list[str], cwd: pathlib.Path) -> tuple[float, int, str]:
-    """(wall s, peak RSS kB, stderr) of a command run under /usr/bin/time -f %M."""
+def _rss_run(cmd: list[str], cwd: pathlib.Path) -> tuple[float, int, float]:
+    """(wall s, peak RSS kB, CPU s: user + system) of a command run under /usr/bin/time.
+
+    Python writes its bytecode caches as a user's does (into ``cwd``'s ``pycache``, never into the
+    checkout), even where PYTHONDONTWRITEBYTECODE is set: without them every run compiles gleam's
+    modules again (~0.25 s), which no installed copy does."""
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+    env.update(PYTHONPATH=str(ROOT), PYTHONPYCACHEPREFIX=str(cwd / "pycache"))
     t0 = time.perf_counter()
     proc = subprocess.run(
-        ["/usr/bin/time", "-f", "%M", *cmd],
-        capture_output=True,
-        text=True,
-        cwd=cwd,
-        timeout=600,
-        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        ["/usr/bin/time", "-f", "%M %U %S", *cmd], capture_output=True, text=True, cwd=cwd, timeout=600, env=env
     )
     wall = time.perf_counter() - t0
     lines = proc.stderr.strip().splitlines()
-    rss = int(lines[-1]) if lines and lines[-1].isdigit() else -1
-    if proc.returncode not in (0,):
+    fields = lines[-1].split() if lines else []
+    if proc.returncode not in (0,) or len(fields) != 3:
         raise RuntimeError(f"{' '.join(cmd[:6])}...: exit {proc.returncode}: {proc.stderr.strip()[-300:]}")
-    return wall, rss, proc.stderr
+    return wall, int(fields[0]), float(fields[1]) + float(fields[2])
 
 
 def _inputs(data: pathlib.Path, tmp: pathlib.Path) -> list[tuple[str, pathlib.Path, list[str]]]:
@@ -182,9 +184,9 @@ def _inputs(data: pathlib.Path, tmp: pathlib.Path) -> list[tuple[str, pathlib.Pa
 
 def oneshot_table(data: pathlib.Path, repeats: int) -> str:
     lines = [
-        "| photo | `imread` s | one-shot s | one-shot - imread s | stages ms (capture / pose / sampling / "
-        "composition / outputs) | peak RSS MB (imread / one-shot) | circle |",
-        "|---|---:|---:|---:|---|---:|---|",
+        "| photo | `imread` s | one-shot s | one-shot - imread s | CPU s (imread / one-shot) | stages ms (capture "
+        "/ pose / sampling / composition / outputs) | peak RSS MB (imread / one-shot) | circle |",
+        "|---|---:|---:|---:|---:|---|---:|---|",
     ]
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = pathlib.Path(tmp_name)
@@ -221,8 +223,9 @@ def oneshot_table(data: pathlib.Path, repeats: int) -> str:
             b = statistics.median(r[0] for r in b_runs)
             s = statistics.median(r[0] for r in s_runs)
             c = stats["ball"]["circle"]
+            cpu = " / ".join(f"{statistics.median(r[2] for r in runs):.2f}" for runs in (b_runs, s_runs))
             lines.append(
-                f"| {label} | {b:.2f} | {s:.2f} | {s - b:.2f} | {stages} | "
+                f"| {label} | {b:.2f} | {s:.2f} | {s - b:.2f} | {cpu} | {stages} | "
                 f"{statistics.median(r[1] for r in b_runs) / 1024:.0f} / "
                 f"{statistics.median(r[1] for r in s_runs) / 1024:.0f} | "
                 f"({c['x']:.1f}, {c['y']:.1f}) r {c['r']:.1f}, score {c['score']:.2f} |"
