@@ -118,6 +118,33 @@ def test_a_jpeg_with_exif_and_no_other_file(photo, tmp_path):
         assert img.size == (512, 256)
 
 
+def test_a_one_shot_frees_its_photo_before_the_outputs(photo, tmp_path, monkeypatch):
+    """The photo's frame (26 bytes a pixel of an 8-bit photo) is not alive while the outputs are
+    written: only preview.png's crop of it is, and one malloc arena serves every thread."""
+    import gc
+
+    from gleam_node import heap
+    from gleam_node.capture.frame import Frame
+    from gleam_node.outputs import files
+
+    h, w = photo["image"].shape[:2]
+    alive: list[int] = []
+    write = files.write_outputs
+
+    def counting_write(*args, **kwargs):
+        alive.append(sum(1 for o in gc.get_objects() if isinstance(o, Frame) and o.image.shape[:2] == (h, w)))
+        return write(*args, **kwargs)
+
+    monkeypatch.setattr(files, "write_outputs", counting_write)
+    x, y, r = photo["truth"]
+    out = tmp_path / "out"
+    args = ["run", "--camera", str(photo["path"]), "--ball", f"{x:.1f},{y:.1f},{r:.1f}", "--once", "--out", str(out)]
+    assert main([*args, "--log-level", "WARNING"]) == 0
+    assert alive == [0] and (out / "preview.png").stat().st_size > 1000
+    assert heap.one_arena() in (True, False)  # glibc or not: never an error
+    heap.release_freed_heap()
+
+
 def test_given_circle_and_the_errors_that_say_why(photo, tmp_path, capsys, shared_data):
     x, y, r = photo["truth"]
     out = tmp_path / "given"
