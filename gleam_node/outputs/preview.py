@@ -155,7 +155,9 @@ def tonemap_srgb8(linear: np.ndarray, exposure: float = 1.0) -> np.ndarray:
     pixels = linear.reshape(-1, linear.shape[-1])
     out = np.empty(pixels.shape, np.uint8)
     for p0 in range(0, pixels.shape[0], _TONEMAP_BLOCK):  # blocks: float64 temporaries of ~1 MB, not 30
-        x = np.nan_to_num(np.asarray(pixels[p0 : p0 + _TONEMAP_BLOCK], dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+        x = np.nan_to_num(
+            np.asarray(pixels[p0 : p0 + _TONEMAP_BLOCK], dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0
+        )
         x = np.clip(x, 0.0, None) * exposure
         lum = lighting.luminance(x)
         scale = np.where(lum > 0.0, 1.0 / (1.0 + lum), 1.0)
