@@ -130,7 +130,7 @@ class BallMode:
             samples = sample_frame(
                 ball_frame, pose, target, ball_intr, skip_pixels=skip, max_samples=None, backend=backend
             )
-            # Only the preview's crop outlives this call: the frame (26 bytes a pixel of an 8-bit
+            # Only the preview's crop outlives this call: the frame (17 bytes a pixel of an 8-bit
             # photo) is freed once sampled, before composition and the outputs.
             self._photo = _preview_crop(frame.image, circle)
             self._photo_frame = None

@@ -119,7 +119,7 @@ def test_a_jpeg_with_exif_and_no_other_file(photo, tmp_path):
 
 
 def test_a_one_shot_frees_its_photo_before_the_outputs(photo, tmp_path, monkeypatch):
-    """The photo's frame (26 bytes a pixel of an 8-bit photo) is not alive while the outputs are
+    """The photo's frame (17 bytes a pixel of an 8-bit photo) is not alive while the outputs are
     written: only preview.png's crop of it is, and one malloc arena serves every thread."""
     import gc
 
