@@ -372,6 +372,8 @@ class NodeRuntime:
                 fps=config.camera_fps,
                 target_path=config.target_path,
                 exposure=config.exposure,
+                # A still photo's ball one-shot reads the ball's region only: linearised on demand.
+                linear_frames=not (config.once and config.ball is not None and config.response_path is None),
             )
         )
         self._stop: asyncio.Event | None = None  # created in run(), on the running loop

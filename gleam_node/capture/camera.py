@@ -153,8 +153,10 @@ class ImageFilesSource(CameraSource):
         name: str,
         size: tuple[int, int] | None = None,
         first_image: tuple[np.ndarray, np.ndarray | None] | None = None,
+        linear: bool = True,
     ) -> None:
         self.paths, self.name, self.size = paths, name, size
+        self.linear = linear  # False: 8-bit frames linearised on demand (frame.linear_region)
         self._next = 0
         self._first = first_image  # the first file, already decoded (open_camera checks it): not read twice
 
@@ -178,6 +180,7 @@ class ImageFilesSource(CameraSource):
             exposure=_exif_exposure(path),
             saturated=saturated,
             owned=True,
+            linear=self.linear,
         )
 
 
@@ -355,6 +358,7 @@ def open_camera(
     fps: float | None = None,
     target_path: str | os.PathLike | None = None,
     exposure: float | None = None,
+    linear_frames: bool = True,
 ) -> CameraSource:
     """Open a camera source from its spec (see module docstring); CameraError if it cannot be opened.
 
@@ -363,7 +367,8 @@ def open_camera(
     size: (width, height) to request (webcams) or resize to (files). fps: request (webcams/synthetic).
     target_path: the node's target file, for sources that draw their target (synthetic); others ignore it.
     exposure: webcams: manual exposure in the driver's units (auto-exposure off); synthetic: its
-    exposure; ignored for files (their EXIF says).
+    exposure; ignored for files (their EXIF says). linear_frames: False gives a single image file's
+    8-bit frame an image linearised on demand (``frame.linear_region``; a still photo's one-shot).
     """
     spec = str(spec).strip()
     if not spec:
@@ -400,5 +405,5 @@ def open_camera(
         raise CameraError(f"{path}: no such file, folder or camera")
     if path.suffix.lower() in IMAGE_SUFFIXES:
         first = decode_image(path)  # fail at open time, not at the first read
-        return ImageFilesSource([path], str(path), size, first_image=first)
+        return ImageFilesSource([path], str(path), size, first_image=first, linear=linear_frames)
     return VideoFileSource(str(path), size)

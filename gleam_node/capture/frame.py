@@ -84,13 +84,45 @@ def frame_from_bgr8(
     )
 
 
+def deferred_image(shape: tuple[int, ...]) -> np.ndarray:
+    """The ``image`` of a frame linearised on demand (``frame_from_rgb8(linear=False)``): a read-only
+    NaN of the frame's shape that takes no memory, so that any reader that should have called
+    ``linear_region`` gets NaN (and composition refuses it) rather than a plausible picture."""
+    return np.broadcast_to(_NAN32, tuple(shape))
+
+
+_NAN32 = np.full((1, 1, 1), np.nan, np.float32)
+_NAN32.setflags(write=False)
+
+
+def is_deferred(frame: Frame) -> bool:
+    """Whether ``frame.image`` is ``deferred_image``'s placeholder (read regions by ``linear_region``)."""
+    return frame.levels is not None and frame.image.strides == (0, 0, 0) and frame.image.size > 1
+
+
+def linear_region(frame: Frame, y0: int, y1: int, x0: int, x1: int) -> np.ndarray:
+    """Linear float32 RGB of ``frame``'s rows y0:y1, columns x0:x1 (a new array): from its image,
+    or for a frame linearised on demand from its 8-bit levels (the same values: one table)."""
+    if is_deferred(frame):
+        return srgb8_to_linear(frame.levels[y0:y1, x0:x1])
+    return np.array(frame.image[y0:y1, x0:x1])
+
+
 def frame_from_rgb8(
-    rgb: np.ndarray, *, capture_time_s: float, index: int, truth: dict | None = None, exposure: float | None = None
+    rgb: np.ndarray,
+    *,
+    capture_time_s: float,
+    index: int,
+    truth: dict | None = None,
+    exposure: float | None = None,
+    linear: bool = True,
 ) -> Frame:
-    """A Frame from an 8-bit RGB image."""
+    """A Frame from an 8-bit RGB image. ``linear=False``: its image is linearised on demand
+    (``linear_region``), not here: a still photo's one-shot reads only the ball's region of it, and
+    the whole photo's float32 RGB is 12 bytes a pixel (216 MB and 0.1-0.5 s at 18 MP)."""
     rgb = np.ascontiguousarray(rgb)
     return Frame(
-        image=srgb8_to_linear(rgb),
+        image=srgb8_to_linear(rgb) if linear else deferred_image(rgb.shape),
         capture_time_s=capture_time_s,
         index=index,
         is_hdr=False,
@@ -111,13 +143,15 @@ def frame_from_decoded(
     exposure: float | None = None,
     saturated: np.ndarray | None = None,
     owned: bool = False,
+    linear: bool = True,
 ) -> Frame:
     """A Frame from whatever cv2.imread(IMREAD_UNCHANGED) returned (BGR order, any depth).
 
     exposure: the frame's relative exposure if known; float (HDR) images without one are radiance
     already (exposure 1). saturated: for float images that clipped (camera RAW), the clipped pixels.
     owned: ``img`` is the caller's to give away: 8-bit BGR becomes the frame's RGB levels in place
-    (a photo file's decode: no second copy of it at the memory peak).
+    (a photo file's decode: no second copy of it at the memory peak). linear: False linearises an
+    8-bit image on demand (``frame_from_rgb8``); other depths are linear at once.
     """
     if img.ndim == 2:
         img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
@@ -133,8 +167,15 @@ def frame_from_decoded(
                 capture_time_s=capture_time_s,
                 index=index,
                 exposure=exposure,
+                linear=linear,
             )
-        return frame_from_bgr8(img, capture_time_s=capture_time_s, index=index, exposure=exposure)
+        return frame_from_rgb8(
+            cv2.cvtColor(img, cv2.COLOR_BGR2RGB),
+            capture_time_s=capture_time_s,
+            index=index,
+            exposure=exposure,
+            linear=linear,
+        )
     if img.dtype == np.uint16:
         lut = _srgb16_lut()
         rgb = lut[img[..., ::-1]]

@@ -132,7 +132,7 @@ class BallMode:
             )
             # Only the preview's crop outlives this call: the frame (17 bytes a pixel of an 8-bit
             # photo) is freed once sampled, before composition and the outputs.
-            self._photo = _preview_crop(frame.image, circle)
+            self._photo = _preview_crop(frame, circle)
             self._photo_frame = None
         else:
             samples = sample_frame(
@@ -234,16 +234,18 @@ class BallMode:
         write_bytes_atomic(out_dir / "preview.png", preview.encode_png(sheet))
 
 
-def _preview_crop(image: np.ndarray, circle) -> tuple[np.ndarray, int, int]:
+def _preview_crop(frame, circle) -> tuple[np.ndarray, int, int]:
     """(copy of the photo around the ball, x0, y0): the pixels ``preview.ball_beside_photo`` reads
     (its margin of 20 % of r, and two more for the interpolation), clipped to the photo."""
-    h, w = image.shape[:2]
+    from gleam_node.capture.frame import linear_region
+
+    h, w = frame.image.shape[:2]
     half = PREVIEW_MARGIN * circle.r + 2.0
     x0 = min(max(0, int(math.floor(circle.x - half))), w - 1)
     y0 = min(max(0, int(math.floor(circle.y - half))), h - 1)
     x1 = max(min(w, int(math.ceil(circle.x + half)) + 1), x0 + 1)
     y1 = max(min(h, int(math.ceil(circle.y + half)) + 1), y0 + 1)
-    return np.array(image[y0:y1, x0:x1]), x0, y0
+    return linear_region(frame, y0, y1, x0, x1), x0, y0
 
 
 def still_face_size(radius_px: float) -> int:
@@ -261,25 +263,29 @@ def still_policy(policy, radius_px: float):
 def area_averaged(frame, intr, circle, face_size: int):
     """(frame, intrinsics, ball radius px) of the photo around the ball, area-averaged so that its
     pixels at the ball's centre are about the map's texels (``ballpose.still_face_size`` inverted),
-    or the frame itself when the ball is no larger than that. A pixel of the result is the mean of
+    or the frame itself when the ball is no larger than that (of a frame linearised on demand, its
+    region around the ball at its own pixels). A pixel of the result is the mean of
     the pixels it covers (the mean radiance of its footprint); one with any saturated pixel under it
     is saturated. The intrinsics follow the crop (principal point) and the scale (focal length)."""
     import cv2
 
-    from gleam_node.capture.frame import Frame
+    from gleam_node.capture.frame import Frame, is_deferred, linear_region
     from gleam_node.capture.intrinsics import Intrinsics
 
     r_map = 4.0 * face_size / math.pi
-    if circle.r <= 1.25 * r_map:
+    no_smaller = circle.r <= 1.25 * r_map
+    if no_smaller and not is_deferred(frame):
         return frame, intr, circle.r
     h, w = frame.image.shape[:2]
     pad = 1.05 * circle.r + 4.0
     x0, y0 = max(0, int(math.floor(circle.x - pad))), max(0, int(math.floor(circle.y - pad)))
     x1, y1 = min(w, int(math.ceil(circle.x + pad)) + 1), min(h, int(math.ceil(circle.y + pad)) + 1)
-    s = r_map / circle.r
+    s = 1.0 if no_smaller else r_map / circle.r
     size = (max(1, round((x1 - x0) * s)), max(1, round((y1 - y0) * s)))
     sx, sy = size[0] / (x1 - x0), size[1] / (y1 - y0)
-    image = cv2.resize(frame.image[y0:y1, x0:x1], size, interpolation=cv2.INTER_AREA)
+    image = linear_region(frame, y0, y1, x0, x1)
+    if not no_smaller:
+        image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
     saturated = None
     if frame.saturated is not None:
         saturated = cv2.resize(frame.saturated[y0:y1, x0:x1].astype(np.uint8), size, interpolation=cv2.INTER_AREA) > 0

@@ -119,8 +119,9 @@ def test_a_jpeg_with_exif_and_no_other_file(photo, tmp_path):
 
 
 def test_a_one_shot_frees_its_photo_before_the_outputs(photo, tmp_path, monkeypatch):
-    """The photo's frame (17 bytes a pixel of an 8-bit photo) is not alive while the outputs are
-    written: only preview.png's crop of it is, and one malloc arena serves every thread."""
+    """The photo's frame is linearised around the ball only (its float32 RGB is 12 of the 17 bytes a
+    pixel of an 8-bit frame) and is not alive while the outputs are written: only preview.png's crop
+    of it is, and one malloc arena serves every thread."""
     import gc
 
     from gleam_node import heap
@@ -136,11 +137,22 @@ def test_a_one_shot_frees_its_photo_before_the_outputs(photo, tmp_path, monkeypa
         return write(*args, **kwargs)
 
     monkeypatch.setattr(files, "write_outputs", counting_write)
+    from gleam_node.capture.frame import is_deferred
+    from gleam_node.photo.ballmode import BallMode
+
+    deferred: list[bool] = []
+    sample = BallMode.sample
+
+    def recording_sample(self, frame, *args, **kwargs):
+        deferred.append(is_deferred(frame))  # the photo's float32 RGB is made around the ball only
+        return sample(self, frame, *args, **kwargs)
+
+    monkeypatch.setattr(BallMode, "sample", recording_sample)
     x, y, r = photo["truth"]
     out = tmp_path / "out"
     args = ["run", "--camera", str(photo["path"]), "--ball", f"{x:.1f},{y:.1f},{r:.1f}", "--once", "--out", str(out)]
     assert main([*args, "--log-level", "WARNING"]) == 0
-    assert alive == [0] and (out / "preview.png").stat().st_size > 1000
+    assert alive == [0] and deferred == [True] and (out / "preview.png").stat().st_size > 1000
     assert heap.one_arena() in (True, False)  # glibc or not: never an error
     heap.release_freed_heap()
 

@@ -217,3 +217,19 @@ def test_synthetic_fps_paces_reads():
         src.read()
     assert time.monotonic() - unpaced_s < 7 / 40  # fps=0: as fast as it renders (~1 ms a frame)
     src.close()
+
+
+def test_an_8bit_frame_linearised_on_demand_reads_the_same_values_and_holds_none():
+    from gleam_node.capture.frame import frame_from_rgb8, is_deferred, linear_region
+
+    rng = np.random.default_rng(6)
+    levels = rng.integers(0, 256, (60, 80, 3), dtype=np.uint8)
+    now = frame_from_rgb8(levels, capture_time_s=1.0, index=0)
+    later = frame_from_rgb8(levels, capture_time_s=1.0, index=0, linear=False)
+    assert not is_deferred(now) and is_deferred(later)
+    assert later.image.shape == now.image.shape and later.image.strides == (0, 0, 0)  # no memory
+    assert np.isnan(later.image).all() and not later.image.flags.writeable  # a reader that should not: NaN
+    np.testing.assert_array_equal(linear_region(later, 5, 40, 10, 70), now.image[5:40, 10:70])
+    np.testing.assert_array_equal(linear_region(now, 5, 40, 10, 70), now.image[5:40, 10:70])
+    np.testing.assert_array_equal(later.saturated, now.saturated)
+    np.testing.assert_array_equal(later.gray, now.gray)

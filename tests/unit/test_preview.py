@@ -163,15 +163,20 @@ def test_write_comparison_png_writes_the_file(tmp_path):
 
 
 def test_the_ball_preview_from_the_crop_the_ball_mode_keeps_equals_the_whole_photos():
+    from gleam_node.capture.frame import frame_from_rgb8
     from gleam_node.photo.ballmode import _preview_crop
 
     rng = np.random.default_rng(5)
-    photo = rng.random((300, 400, 3)).astype(np.float32)
+    levels = rng.integers(0, 256, (300, 400, 3), dtype=np.uint8)
+    linear = frame_from_rgb8(levels, capture_time_s=0.0, index=0)
+    deferred = frame_from_rgb8(levels, capture_time_s=0.0, index=0, linear=False)  # a one-shot's photo
+    photo = linear.image
     faces = coloured_faces(16)
     for x, y, r in ((200.3, 140.7, 60.2), (30.5, 280.2, 45.0)):  # inside, and cut by the frame's corner
         circle = type("Circle", (), {"x": x, "y": y, "r": r})()
-        crop, x0, y0 = _preview_crop(photo, circle)
-        assert crop.size < photo.size
         whole = preview.ball_beside_photo(photo, (x, y, r), faces, tile_px=96)
-        cut = preview.ball_beside_photo(crop, (x - x0, y - y0, r), faces, tile_px=96)
-        assert np.abs(whole.astype(int) - cut.astype(int)).max() <= 1
+        for frame in (linear, deferred):
+            crop, x0, y0 = _preview_crop(frame, circle)
+            assert crop.size < photo.size
+            cut = preview.ball_beside_photo(crop, (x - x0, y - y0, r), faces, tile_px=96)
+            assert np.abs(whole.astype(int) - cut.astype(int)).max() <= 1
