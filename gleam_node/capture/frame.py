@@ -161,7 +161,9 @@ def frame_from_decoded(
         raise CameraError(f"{name}: unsupported channel count {img.shape[2]}")
     img = np.ascontiguousarray(img)
     if img.dtype == np.uint8:
-        if owned and img.flags.writeable:
+        # In place, no second copy at the peak, where the float32 RGB is made now; a frame linearised on
+        # demand peaks later and lower, and cv2 converts to a new array ~4x faster (75 ms at 18 MP).
+        if owned and img.flags.writeable and linear:
             return frame_from_rgb8(
                 cv2.cvtColor(img, cv2.COLOR_BGR2RGB, dst=img),
                 capture_time_s=capture_time_s,
