@@ -42,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from gleam_node.config import NodeConfig
+from gleam_node.heap import release_freed_heap
 from gleam_node.policy import Policy
 from gleam_node.scheduler import Decision, LinkCaps, LinkObservation, Scheduler, wire_size_function
 from gleam_node.worker import StageWorker, Stopped
@@ -316,6 +317,14 @@ _STILL_SUFFIXES = (
 )
 
 
+@dataclasses.dataclass(frozen=True)
+class _FrameTimes:
+    """What an update reads of its frame after sampling (a one-shot frees the frame itself)."""
+
+    capture_time_s: float
+    truth: dict | None
+
+
 def _is_still_image(spec: str) -> bool:
     p = pathlib.Path(spec)
     return p.suffix.lower() in _STILL_SUFFIXES and p.is_file()
@@ -363,6 +372,8 @@ class NodeRuntime:
                 fps=config.camera_fps,
                 target_path=config.target_path,
                 exposure=config.exposure,
+                # A still photo's ball one-shot reads the ball's region only: linearised on demand.
+                linear_frames=not (config.once and config.ball is not None and config.response_path is None),
             )
         )
         self._stop: asyncio.Event | None = None  # created in run(), on the running loop
@@ -457,7 +468,7 @@ class NodeRuntime:
         self.feed = FrameFeed(
             self._opener,
             retry_s=cfg.camera_retry_s,
-            still_image=_is_still_image(cfg.camera),
+            still_image=_is_still_image(cfg.camera) and not cfg.once,  # (a one-shot reads its photo once)
             exposure=exposure_stage(
                 cfg.bracket,
                 cfg.bracket_stops,
@@ -759,6 +770,9 @@ class NodeRuntime:
                         path = await asyncio.to_thread(self._ball.write_candidates, pathlib.Path(cfg.out_dir))
                         if path is not None:
                             self._failure += f"; see {path}"
+                elif self._frames_sampled == 0 and self._ball is not None and self._ball.missing_intrinsics:
+                    # No focal length for a ball that does not fill the photo: missing input.
+                    self._exit_code, self._failure = 2, f"{cfg.camera}: {self._ball.failure}"
                 elif self._frames_sampled == 0:
                     self._exit_code = 1
                     why = f": {self._no_samples_why}" if self._no_samples_why else ""
@@ -1141,6 +1155,11 @@ class NodeRuntime:
             if not pose.ok:
                 self._pose_failures[pose.reason] = self._pose_failures.get(pose.reason, 0) + 1
             self._count_rejected(samples)
+        if frame is not None and self.config.once:
+            # A one-shot's photo is sampled: free it (hundreds of MB at 18 MP) before composition and
+            # the outputs, keeping what this update still reads of it.
+            frame = _FrameTimes(float(frame.capture_time_s), getattr(frame, "truth", None))
+            release_freed_heap()
         if samples is None or samples.directions.shape[0] == 0:
             from gleam_node.sampling.explain import no_samples_reason
 

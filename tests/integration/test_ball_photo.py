@@ -118,6 +118,45 @@ def test_a_jpeg_with_exif_and_no_other_file(photo, tmp_path):
         assert img.size == (512, 256)
 
 
+def test_a_one_shot_frees_its_photo_before_the_outputs(photo, tmp_path, monkeypatch):
+    """The photo's frame is linearised around the ball only (its float32 RGB is 12 of the 17 bytes a
+    pixel of an 8-bit frame) and is not alive while the outputs are written: only preview.png's crop
+    of it is, and one malloc arena serves every thread."""
+    import gc
+
+    from gleam_node import heap
+    from gleam_node.capture.frame import Frame
+    from gleam_node.outputs import files
+
+    h, w = photo["image"].shape[:2]
+    alive: list[int] = []
+    write = files.write_outputs
+
+    def counting_write(*args, **kwargs):
+        alive.append(sum(1 for o in gc.get_objects() if isinstance(o, Frame) and o.image.shape[:2] == (h, w)))
+        return write(*args, **kwargs)
+
+    monkeypatch.setattr(files, "write_outputs", counting_write)
+    from gleam_node.capture.frame import is_deferred
+    from gleam_node.photo.ballmode import BallMode
+
+    deferred: list[bool] = []
+    sample = BallMode.sample
+
+    def recording_sample(self, frame, *args, **kwargs):
+        deferred.append(is_deferred(frame))  # the photo's float32 RGB is made around the ball only
+        return sample(self, frame, *args, **kwargs)
+
+    monkeypatch.setattr(BallMode, "sample", recording_sample)
+    x, y, r = photo["truth"]
+    out = tmp_path / "out"
+    args = ["run", "--camera", str(photo["path"]), "--ball", f"{x:.1f},{y:.1f},{r:.1f}", "--once", "--out", str(out)]
+    assert main([*args, "--log-level", "WARNING"]) == 0
+    assert alive == [0] and deferred == [True] and (out / "preview.png").stat().st_size > 1000
+    assert heap.one_arena() in (True, False)  # glibc or not: never an error
+    heap.release_freed_heap()
+
+
 def test_given_circle_and_the_errors_that_say_why(photo, tmp_path, capsys, shared_data):
     x, y, r = photo["truth"]
     out = tmp_path / "given"
@@ -146,14 +185,28 @@ def test_given_circle_and_the_errors_that_say_why(photo, tmp_path, capsys, share
     # Both ways of knowing the object: a usage error.
     assert main(["run", "--camera", str(photo["path"]), "--target", str(target), "--ball", "auto"]) == 2
     assert "not allowed with argument" in capsys.readouterr().err
-    # No EXIF, no intrinsics, a ball that does not fill the frame: exit 1 saying what to give.
+    # No EXIF, no intrinsics, a ball that does not fill the frame: missing input (exit 2), one line
+    # naming the photo, what it lacks and what to give.
     png = tmp_path / "plain.png"
+    phone = tmp_path / "phone.jpg"
     with Image.open(photo["path"]) as img:
         img.save(png)
-    assert (
-        main(["run", "--camera", str(png), "--ball", f"{x:.1f},{y:.1f},{r:.1f}", "--once", "--log-level", "ERROR"]) == 1
+        img.convert("RGB").save(
+            phone, quality=90, exif=exif_bytes(focal_length_mm=3.59, make="motorola", model="Moto G (5S) Plus")
+        )
+    ball = ["--ball", f"{x:.1f},{y:.1f},{r:.1f}", "--once", "--log-level", "ERROR"]
+    assert main(["run", "--camera", str(png), *ball]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"gleam-node: {png}: no intrinsics for the ") and "--fov-deg" in err[0]
+    assert "no EXIF focal length" in err[0]
+    # A phone's EXIF with a focal length but no 35 mm equivalent, of a camera whose sensor gleam does
+    # not know: the line says exactly that.
+    assert main(["run", "--camera", str(phone), *ball]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and (
+        "EXIF FocalLength 3.59 mm but no FocalLengthIn35mmFilm, no focal-plane resolution, and the "
+        "sensor width of motorola Moto G (5S) Plus is not in gleam's table" in err[0]
     )
-    assert "--fov-deg" in capsys.readouterr().err
 
 
 def test_a_crop_of_a_ball_without_exif_is_taken_as_orthographic(shared_data, tmp_path):
