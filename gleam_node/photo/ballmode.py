@@ -38,6 +38,7 @@ STILL_MAX_STORE_SAMPLES = 2_000_000  # a 16-megapixel photo of a ball filling it
 STILL_MAX_FACE_SIZE = 128  # texels a face of a still photo's map at most (equirect 512 x 256)
 GIVEN_MIN_SCORE = 0.3  # a given circle scoring less is warned about (but used)
 PREVIEW_TILE_PX = 320
+PREVIEW_MARGIN = 1.2  # preview.ball_beside_photo's crop: half its side in radii
 
 
 class BallMode:
@@ -65,8 +66,10 @@ class BallMode:
         self.frames_lost = 0
         self.choices: list = []  # the finder's best circles when it refused (BallNotFound.choices)
         self.exif_missing = "no EXIF focal length"  # what the photo lacks for intrinsics (the runtime says)
-        self._photo: np.ndarray | None = None
-        self._photo_frame = None  # the still photo (candidates.png draws on its 8-bit levels)
+        self.missing_intrinsics = False  # the last frame failed for want of a focal length (bad input)
+        # The still photo around the ball (preview.png's crop), a copy: (pixels, x0, y0) of its corner.
+        self._photo: tuple[np.ndarray, int, int] | None = None
+        self._photo_frame = None  # the still photo without a ball (candidates.png draws on its 8-bit levels)
         self._logged_circle: tuple[float, float, float] | None = None
         self._warned_given = False
 
@@ -100,12 +103,14 @@ class BallMode:
                     "--fov-deg F (the horizontal field of view) or --intrinsics FILE, or crop the photo "
                     "to the ball"
                 )
+                self.missing_intrinsics = True
                 times["pose"] = (time.perf_counter() - t0) * 1e3
                 return Pose.failed("no_intrinsics"), None, times
             if not self.orthographic:
                 log.info("ball: no intrinsics; the ball fills the frame, taken as seen near-orthographically")
             self.orthographic = True
             intr = ballpose.orthographic_intrinsics(circle, w, h)
+        self.missing_intrinsics = False
         self._log_circle(circle)
         target, pose = ballpose.camera_target(
             circle, intr, target_id=self.target.target_id, reflectance=self.target.reflectance
@@ -125,8 +130,10 @@ class BallMode:
             samples = sample_frame(
                 ball_frame, pose, target, ball_intr, skip_pixels=skip, max_samples=None, backend=backend
             )
-            self._photo = frame.image
-            self._photo_frame = frame
+            # Only the preview's crop outlives this call: the frame (17 bytes a pixel of an 8-bit
+            # photo) is freed once sampled, before composition and the outputs.
+            self._photo = _preview_crop(frame, circle)
+            self._photo_frame = None
         else:
             samples = sample_frame(
                 frame,
@@ -214,16 +221,31 @@ class BallMode:
         if not self.still or self._photo is None or self.circle is None:
             return
         c = self.circle
+        photo, x0, y0 = self._photo
         refl = float(np.mean(self.target.reflectance))
         height = max(256, 2 * faces.shape[1])
         linear = preview.camera_equirect_linear(faces, height)  # once, for both pictures
         sheet = preview.ball_beside_photo(
-            self._photo, (c.x, c.y, c.r), faces, reflectance=refl, tile_px=PREVIEW_TILE_PX, equirect_linear=linear
+            photo, (c.x - x0, c.y - y0, c.r), faces, reflectance=refl, tile_px=PREVIEW_TILE_PX, equirect_linear=linear
         )
         write_bytes_atomic(
             out_dir / "equirect.png", preview.encode_png(preview.camera_equirect_srgb8(faces, height, linear=linear))
         )
         write_bytes_atomic(out_dir / "preview.png", preview.encode_png(sheet))
+
+
+def _preview_crop(frame, circle) -> tuple[np.ndarray, int, int]:
+    """(copy of the photo around the ball, x0, y0): the pixels ``preview.ball_beside_photo`` reads
+    (its margin of 20 % of r, and two more for the interpolation), clipped to the photo."""
+    from gleam_node.capture.frame import linear_region
+
+    h, w = frame.image.shape[:2]
+    half = PREVIEW_MARGIN * circle.r + 2.0
+    x0 = min(max(0, int(math.floor(circle.x - half))), w - 1)
+    y0 = min(max(0, int(math.floor(circle.y - half))), h - 1)
+    x1 = max(min(w, int(math.ceil(circle.x + half)) + 1), x0 + 1)
+    y1 = max(min(h, int(math.ceil(circle.y + half)) + 1), y0 + 1)
+    return linear_region(frame, y0, y1, x0, x1), x0, y0
 
 
 def still_face_size(radius_px: float) -> int:
@@ -241,25 +263,29 @@ def still_policy(policy, radius_px: float):
 def area_averaged(frame, intr, circle, face_size: int):
     """(frame, intrinsics, ball radius px) of the photo around the ball, area-averaged so that its
     pixels at the ball's centre are about the map's texels (``ballpose.still_face_size`` inverted),
-    or the frame itself when the ball is no larger than that. A pixel of the result is the mean of
+    or the frame itself when the ball is no larger than that (of a frame linearised on demand, its
+    region around the ball at its own pixels). A pixel of the result is the mean of
     the pixels it covers (the mean radiance of its footprint); one with any saturated pixel under it
     is saturated. The intrinsics follow the crop (principal point) and the scale (focal length)."""
     import cv2
 
-    from gleam_node.capture.frame import Frame
+    from gleam_node.capture.frame import Frame, is_deferred, linear_region
     from gleam_node.capture.intrinsics import Intrinsics
 
     r_map = 4.0 * face_size / math.pi
-    if circle.r <= 1.25 * r_map:
+    no_smaller = circle.r <= 1.25 * r_map
+    if no_smaller and not is_deferred(frame):
         return frame, intr, circle.r
     h, w = frame.image.shape[:2]
     pad = 1.05 * circle.r + 4.0
     x0, y0 = max(0, int(math.floor(circle.x - pad))), max(0, int(math.floor(circle.y - pad)))
     x1, y1 = min(w, int(math.ceil(circle.x + pad)) + 1), min(h, int(math.ceil(circle.y + pad)) + 1)
-    s = r_map / circle.r
+    s = 1.0 if no_smaller else r_map / circle.r
     size = (max(1, round((x1 - x0) * s)), max(1, round((y1 - y0) * s)))
     sx, sy = size[0] / (x1 - x0), size[1] / (y1 - y0)
-    image = cv2.resize(frame.image[y0:y1, x0:x1], size, interpolation=cv2.INTER_AREA)
+    image = linear_region(frame, y0, y1, x0, x1)
+    if not no_smaller:
+        image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
     saturated = None
     if frame.saturated is not None:
         saturated = cv2.resize(frame.saturated[y0:y1, x0:x1].astype(np.uint8), size, interpolation=cv2.INTER_AREA) > 0

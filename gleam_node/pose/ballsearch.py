@@ -201,6 +201,16 @@ class Evidence:
     edge_points: np.ndarray | None = None  # (K, 2) crop px; NaN where no edge
 
 
+def row_median(a: np.ndarray) -> np.ndarray:
+    """np.median(a, axis=1) of a 2-D array, without its overhead (a partition of each row)."""
+    n = a.shape[1]
+    k = n // 2
+    if n % 2:
+        return np.partition(a, k, axis=1)[:, k]
+    part = np.partition(a, (k - 1, k), axis=1)
+    return 0.5 * (part[:, k - 1] + part[:, k])
+
+
 def _polar(img: np.ndarray, x: float, y: float, r: float, angles: np.ndarray, rho: np.ndarray) -> np.ndarray:
     """(len(angles), len(rho)) bilinear samples of img on rays from (x, y) at radii rho * r."""
     mx = (x + r * np.cos(angles)[:, None] * rho[None, :]).astype(np.float32)
@@ -351,7 +361,7 @@ def rim_edges(
     rho = 1.0 + off / r
     raw = _polar(logl, x, y, r, angles, rho).astype(np.float64)
     # The ray's pixel noise (robust: differences 1 px apart); a silhouette step stands above it.
-    noise = 1.4826 * np.median(np.abs(raw[:, 2:] - raw[:, :-2]), axis=1) / math.sqrt(2.0)
+    noise = 1.4826 * row_median(np.abs(raw[:, 2:] - raw[:, :-2])) / math.sqrt(2.0)
     prof = cv2.GaussianBlur(
         raw, (0, 0), sigmaX=PROFILE_SIGMA_PX / step_px, sigmaY=0.6
     )  # along the ray, a little across
@@ -386,7 +396,7 @@ def rim_edges(
     if steps_only:
         # A step, not a slope: the derivative peaks at the edge well above its level along the ray
         # (a smooth gradient, a blurred background, has no such peak, only noise on a plateau).
-        level = np.median(np.abs(d), axis=1)
+        level = row_median(np.abs(d))
         found &= ad[rows, idx] >= EDGE_PEAK_RATIO * np.maximum(level, 1e-9)
     steps = np.where((found | (not steps_only)) & (steps >= NOISE_STEPS * noise), steps, 0.0)
     inside = _inside_frame(x, y, r, angles, 1.0 + band, w, h) & _inside_frame(
