@@ -16,13 +16,22 @@ process) whose lists go through the host's real relay (``gleam_host.relay.Relay`
 downlink buckets on the scene clock: a link without latency or loss) in each mode. Per run, per
 node: uplink and downlink bytes/s (downlink cap 64 kB/s), the share of received samples that were
 new to the receiver (a ~3.7 degree cell it had no sample of, own or received, within the max age),
-coverage, PSNR (log), SH9 error at the end, and how long the lamp switching off (``lamp_off_s``, at
-azimuth 215 deg: behind the ball for a camera near 35 deg) takes to show in each node's map (the
-lamp's disk against its surroundings down half way from before; the step is the policy's 200 ms
-update; and the share of that contrast still in the worst map 1, 2 and 5 updates after). The scene clock makes the figures independent of this machine's load; the cost of the
-relay's decisions is in ``cost`` (host CPU per list at 8 and 32 senders, select against all).
+coverage, PSNR (log), SH9 error at the end, and how long the lamp switching off (``lamp_off_s``)
+takes to show in each node's map (the lamp's disk against its surroundings down half way from
+before; the step is the policy's 200 ms update; and the share of that contrast still in the worst
+map 1, 2 and 5 updates after), and how many nodes see the lamp in their map before and with their
+own camera. The scenes (``SCENES``): ``ball`` and ``figurine`` with the room's lamp at azimuth
+215, elevation 12 deg (every ball, and every figurine view, shows it), and ``figurine-hidden``,
+the lamp low behind the figurine for node-0, a direction only node-2 sees at 3 nodes (the
+figurine hides its marker from node-1). Each row is ``--repeats`` runs (the modes interleaved;
+runs of the same code differ, by up to tens of points in the lamp figures): traffic and quality their means, the lamp
+figures the median run's. The scene clock makes the figures independent of this machine's load;
+in it a list published in one update reaches its receivers' next (the relay runs between
+updates), in both modes. The cost of the relay's decisions is in ``cost`` (host CPU per list at
+8 and 32 senders, select against all).
 
-    python3 bench/bench_bytes.py [--section codec,relay,cost] [--nodes 1,2,4,6,8] [--targets ball,figurine] [--quick]
+    python3 bench/bench_bytes.py [--section codec,relay,cost] [--nodes 1,2,4,6,8]
+        [--targets ball,figurine,figurine-hidden] [--repeats 3] [--quick]
 
 Prints markdown tables.
 """
@@ -31,6 +40,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import math
 import os
 import statistics
 import sys
@@ -51,6 +61,7 @@ LUMA = np.array([0.2126, 0.7152, 0.0722])
 MAX_BYTES_PER_SAMPLE = 5.0
 PSNR_SLACK_DB, SH9_SLACK = 0.1, 0.002
 UPLINK_SHARE_AT_6 = 0.8
+DOWNLINK_CAP_BYTES_PER_S = 64000  # the demo's links (and so every downlink's cap in the relay runs)
 
 
 # --- codec ----------------------------------------------------------------------------------------
@@ -200,27 +211,46 @@ TARGETS = {
     "ball": ROOT / "gleam_node" / "examples" / "target-chrome-ball.toml",
     "figurine": ROOT / "gleam_node" / "examples" / "target-figurine.toml",
 }
+# The relay section's scenes: (target, where the lamp hangs: azimuth, elevation deg). "figurine-hidden"
+# puts the lamp low behind the figurine for node-0 (its view of the figurine reaches no direction
+# within 9 deg of it) and the figurine hides its marker from node-1 (and node-2 at 6 nodes): at 3
+# nodes only node-2 sees the lamp (the issue's "a direction only that node sees"), at 4-6 nodes
+# 2-3 nodes do (the fewest any direction gets with cameras 360/N degrees apart).
+SCENES = {
+    "ball": ("ball", (215.0, 12.0)),
+    "figurine": ("figurine", (215.0, 12.0)),
+    "figurine-hidden": ("figurine", (186.0, -42.0)),
+}
+OWN_LAMP_DEG = 9.0  # a node sees the lamp itself: at least OWN_LAMP_SAMPLES of its own samples this near
+OWN_LAMP_SAMPLES = 3
 
 
-async def _run_relay(nodes: int, forward: str, target: str = "ball") -> dict:
+async def _run_relay(nodes: int, forward: str, scene: str = "ball") -> dict:
     from gleam_demo import demo
     from gleam_demo.inprocess import InProcessRoom
     from gleam_node.synthetic.scene import ProceduralEnvironment
 
+    target, (lamp_az, lamp_el) = SCENES[scene]
     cfg = demo.DemoConfig(
         nodes=nodes,
         include_single=False,
         serve=False,
-        camera_options=f"target={TARGETS[target]},lamp_off_s={LAMP_OFF_S + 0.4:g}",
+        camera_options=f"target={TARGETS[target]},lamp_off_s={LAMP_OFF_S + 0.4:g},"
+        f"lamp_azimuth_deg={lamp_az:g},lamp_elevation_deg={lamp_el:g}",
     )  # (scene time; the room starts at 0.4)
     room = InProcessRoom(cfg, forward=forward)
-    lamp = ProceduralEnvironment().lamp_direction
+    lamp = ProceduralEnvironment(lamp_azimuth_deg=lamp_az, lamp_elevation_deg=lamp_el).lamp_direction
     try:
         steps_before = int(round(LAMP_OFF_S / room.step_s))
         steps_after = int(round(AFTER_S / room.step_s))
         for _ in range(steps_before):
             await room.step()
         quality = {node: room.quality(node) for node in room.nodes}
+        sees = {
+            node: rt._own_frame is not None
+            and int((rt._own_frame.directions @ lamp > np.cos(np.radians(OWN_LAMP_DEG))).sum()) >= OWN_LAMP_SAMPLES
+            for node, rt in room.nodes.items()
+        }
         before = {node: _lamp_contrast(rt.result.faces, lamp) for node, rt in room.nodes.items()}
         up0 = dict(room.room.up_bytes)
         down0 = dict(room.room.down_bytes)
@@ -247,6 +277,7 @@ async def _run_relay(nodes: int, forward: str, target: str = "ball") -> dict:
                 new=(r.new[node] - new0[node]) / received if received else None,
                 lamp_s=seen[node],
                 lamp_before=before[node],
+                sees_lamp=sees[node],
                 lamp_left=left[node],
                 **{k: quality[node].get(k) for k in ("coverage", "psnr_log_db", "sh9_irradiance_relative_error")},
             )
@@ -255,57 +286,79 @@ async def _run_relay(nodes: int, forward: str, target: str = "ball") -> dict:
         room.close()
 
 
-def _left(per: dict, k: int) -> str:
-    """The largest share of the lamp's contrast still in a map ``k + 1`` updates after it went off."""
-    return f"{100 * max(p['lamp_left'][k] for p in per.values()):.0f} %"
+def _scene_note(scene: str) -> str:
+    target, (az, el) = SCENES[scene]
+    return "" if scene == target else f", the lamp at azimuth {az:g}, elevation {el:g} deg"
 
 
-def relay_table(node_counts, target: str = "ball", modes=("all", "select")) -> bool:
+def _left(pers: list[dict], k: int) -> str:
+    """The largest share of the lamp's contrast still in a map ``k + 1`` updates after it went off
+    (the median over the runs ``pers``)."""
+    return f"{100 * statistics.median(max(p['lamp_left'][k] for p in per.values()) for per in pers):.0f} %"
+
+
+def _median_s(values: list[float | None]) -> str:
+    """The median of the runs' "every map lost it" seconds (None: a map never did)."""
+    known = sorted(v for v in values if v is not None)
+    if len(known) * 2 <= len(values):
+        return "never"
+    return f"{statistics.median(known + [math.inf] * (len(values) - len(known))):.1f}"
+
+
+def relay_table(node_counts, target: str = "ball", modes=("all", "select"), repeats: int = 1) -> bool:
     print(
-        f"\n### Relay modes: the demo's nodes ({target}) through the host's relay, `all` against `select` (64 kB/s "
-        f"links, scene clock; traffic over the {AFTER_S:g} s after the lamp switched off, quality just before)\n"
+        f"\n### Relay modes: the demo's nodes ({target}{_scene_note(target)}) through the host's relay, `all` against `select` (64 kB/s "
+        f"links, scene clock; traffic over the {AFTER_S:g} s after the lamp switched off, quality just before; "
+        f"{repeats} run{'s' if repeats > 1 else ''} of each, the modes interleaved: means, lamp figures the median run)\n"
     )
     print(
         "| nodes | forward | uplink B/s (mean) | uplink vs 1 node | downlink B/s (max) | new share of received "
         "(new samples/s) | coverage | PSNR (log) dB | SH9 error | lamp off in every map (s) | lamp left after 0.2 / 0.4 / "
-        "1 s (worst map) | nodes that see the lamp |"
+        "1 s (worst map) | nodes that see the lamp (in their map; themselves) |"
     )
     print("|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---|")
     single_up = None
     ok = True
-    results = {}
     for n in node_counts:
-        for forward in ("select",) if n == 1 else modes:
-            t0 = time.perf_counter()
-            per = asyncio.run(_run_relay(n, forward, target))
-            results[(n, forward)] = per
-            up = statistics.mean(p["up"] for p in per.values())
+        forwards = ("select",) if n == 1 else modes
+        runs: dict[str, list[dict]] = {f: [] for f in forwards}
+        for _ in range(repeats):  # the modes interleaved
+            for forward in forwards:
+                t0 = time.perf_counter()
+                per = asyncio.run(_run_relay(n, forward, target))
+                runs[forward].append(per)
+                print(
+                    f"<!-- {n} {forward}: {time.perf_counter() - t0:.0f} s; per node lamp s "
+                    f"{[p['lamp_s'] for p in per.values()]} -->",
+                    file=sys.stderr,
+                )
+        for forward in forwards:
+            pers = runs[forward]
+            every = [p for per in pers for p in per.values()]
+            up = statistics.mean(p["up"] for p in every)
             if n == 1:
                 single_up = up
-            down = max(p["down"] for p in per.values())
-            new = [p["new"] for p in per.values() if p["new"] is not None]
-            lamp = [p["lamp_s"] for p in per.values()]
-            reach = "never" if any(x is None for x in lamp) else f"{max(lamp):.1f}"
-            own = sum(1 for p in per.values() if p["lamp_before"] > 1.5)
+            down = max(p["down"] for p in every)
+            new = [p["new"] for p in every if p["new"] is not None]
+            lamp = [[p["lamp_s"] for p in per.values()] for per in pers]
+            reach = _median_s([None if None in x else max(x) for x in lamp])
+            own = statistics.median(sum(1 for p in per.values() if p["lamp_before"] > 1.5) for per in pers)
+            sees = statistics.median(sum(p["sees_lamp"] for p in per.values()) for per in pers)
             share = up / single_up if single_up else float("nan")
             print(
                 f"| {n} | {forward} | {up:.0f} | {100 * share:.0f} % | {down:.0f} | "
                 f"{'-' if not new else f'{100 * statistics.mean(new):.0f} %'} "
-                f"({statistics.mean(p['new_per_s'] for p in per.values()):.0f}) | "
-                f"{100 * statistics.mean(p['coverage'] or 0 for p in per.values()):.1f} % | "
-                f"{statistics.mean(p['psnr_log_db'] for p in per.values()):.2f} | "
-                f"{100 * statistics.mean(p['sh9_irradiance_relative_error'] for p in per.values()):.2f} % | "
-                f"{reach} | {_left(per, 0)} / {_left(per, 1)} / {_left(per, 4)} | {own} of {n} (lamp/ring {min(p['lamp_before'] for p in per.values()):.1f}-"
-                f"{max(p['lamp_before'] for p in per.values()):.1f}) |"
-            )
-            print(
-                f"<!-- {n} {forward}: {time.perf_counter() - t0:.0f} s; per node lamp s "
-                f"{[p['lamp_s'] for p in per.values()]} -->",
-                file=sys.stderr,
+                f"({statistics.mean(p['new_per_s'] for p in every):.0f}) | "
+                f"{100 * statistics.mean(p['coverage'] or 0 for p in every):.1f} % | "
+                f"{statistics.mean(p['psnr_log_db'] for p in every):.2f} | "
+                f"{100 * statistics.mean(p['sh9_irradiance_relative_error'] for p in every):.2f} % | "
+                f"{reach} | {_left(pers, 0)} / {_left(pers, 1)} / {_left(pers, 4)} | {own:g} of {n} (lamp/ring "
+                f"{min(p['lamp_before'] for p in every):.1f}-{max(p['lamp_before'] for p in every):.1f}); "
+                f"{sees:g} of {n} |"
             )
             sys.stdout.flush()
             if n == 6 and forward == "select" and single_up:
-                ok &= share >= UPLINK_SHARE_AT_6 and down <= 64000 * 1.02
+                ok &= share >= UPLINK_SHARE_AT_6 and down <= DOWNLINK_CAP_BYTES_PER_S
     return ok
 
 
@@ -396,8 +449,11 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--section", default="codec,relay,cost")
     parser.add_argument("--nodes", default="1,2,4,6,8")
-    parser.add_argument("--targets", default="ball,figurine", help="the relay section's targets")
+    parser.add_argument(
+        "--targets", default="ball,figurine,figurine-hidden", help=f"the relay section's scenes ({', '.join(SCENES)})"
+    )
     parser.add_argument("--forward", default="all,select", help="the relay section's modes")
+    parser.add_argument("--repeats", type=int, default=3, help="runs of each relay row (the modes interleaved)")
     parser.add_argument("--quick", action="store_true", help="the synthetic room, nodes 1 and 3 (ball), 8 senders")
     args = parser.parse_args(argv)
     sections = set(args.section.split(","))
@@ -408,7 +464,7 @@ def main(argv=None) -> int:
         ok &= codec_table(environments=_environments()[:1] if args.quick else _environments())
     if "relay" in sections:
         for target in targets:
-            ok &= relay_table(nodes, target, tuple(args.forward.split(",")))
+            ok &= relay_table(nodes, target, tuple(args.forward.split(",")), 1 if args.quick else args.repeats)
     if "cost" in sections:
         cost_table((8,) if args.quick else (8, 32))
     print(

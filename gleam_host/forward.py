@@ -8,7 +8,9 @@ say what its camera sees) and until when it holds a sample we sent it (``got_unt
 samples count until its max age), and when it last got one (``got_at``). For every sender, per
 cell, the level of its samples and when that level last changed by more than ``CHANGE_STOPS``.
 
-A receiver's turn (at most every ``SELECT_INTERVAL_S``, with what its downlink bucket holds) fills
+A receiver's turn (at most every ``SELECT_INTERVAL_S``, or at once when a list arrives whose light
+changed in ``CHANGE_TURN_CELLS`` cells or more: a change does not wait out the interval, as it
+would not with ``--forward all``; with what its downlink bucket holds) fills
 the budget from the window's lists it has not had, sample by sample in this order of classes:
 
 0. *lacking*: cells it has no recent sample of, neither its own nor ours;
@@ -19,7 +21,7 @@ the budget from the window's lists it has not had, sample by sample in this orde
 
 Within a class, samples that stand for themselves (the runs' weight 1: a list's lights and their
 rings) go first, the others in random order (a random subset of a spread list is a thinner spread
-list). Each list that contributes becomes one forwarded list: the same sender, sequence, capture
+list): one order per list, drawn when it enters the window (``WindowList.rank``). Each list that contributes becomes one forwarded list: the same sender, sequence, capture
 time, viewpoint, runs and clipped tail (recounted for the samples it keeps) and gain report, so a list still names
 the camera that took its samples (README "Reliability") and a receiver's per-peer colour gains
 keep working; a list a receiver has had is not offered to it again. A list worth too few samples
@@ -63,14 +65,19 @@ __all__ = [
     "choose",
     "forwarded_frames",
     "best_encoding",
+    "window_room_bytes",
+    "window_wait_s",
 ]
 
 CELL_ORDER = 4
 CELLS = pixel_count(CELL_ORDER)
 SELECT_INTERVAL_S = 0.2  # a receiver's turns are at least this far apart (the policies' update interval)
 WINDOW_LISTS = 4  # a sender's newest lists kept (those within their max age)
+CAP_WINDOW_S = 1.0  # a downlink carries at most its cap times this in any window this long
+_WINDOW_SLACK_S = 1e-6
 MIN_SAMPLES_PER_LIST = 64  # a forwarded list carries at least this many (its framing is ~300-600 bytes)
 CHANGE_STOPS = 1.0  # a cell's level at a sender moved by more than this: a change
+CHANGE_TURN_CELLS = 2  # a list that changed this many cells gives every receiver a turn at once
 _CHANGE_SMOOTHING = 0.3  # weight of a list's cell level in the sender's running level
 LACKING, CHANGED, REST, OWN = 0, 1, 2, 3
 CLASSES = ("lacking", "changed", "rest", "own")
@@ -92,8 +99,10 @@ class WindowList:
     runs: tuple[np.ndarray, np.ndarray, np.ndarray] | None  # (counts, sr, weight) of the runs
     first: np.ndarray  # (N,) bool: samples that stand for themselves (weight 1 beside heavier ones)
     raw8: np.ndarray | None  # (N, 8) uint8 oct16_rgb9e5 samples in block order (an oct16 list), else None
+    rank: np.ndarray | None = None  # (N,) the samples' random order within their class (None: drawn per turn)
     sent_to: set = field(default_factory=set)
     _dense_bps: float | None = None
+    _overhead_bytes: int | None = None
 
     @property
     def count(self) -> int:
@@ -107,10 +116,12 @@ class WindowList:
         return self._dense_bps
 
 
-def window_list(msg: SampleList, frames, nbytes: int, now_s: float) -> WindowList:
+def window_list(
+    msg: SampleList, frames, nbytes: int, now_s: float, rng: np.random.Generator | None = None
+) -> WindowList:
     """A received list (already validated) as a WindowList: parsed into integers (an oct16 list is
     quantised as the dense encoding would, its own 8-byte samples kept for receivers that only take
-    those), cells and runs per sample."""
+    those), cells and runs per sample, and (``rng`` given) the samples' random order."""
     n = msg.count
     raw8 = None
     if msg.encoding == DENSE_ENCODING:
@@ -132,8 +143,20 @@ def window_list(msg: SampleList, frames, nbytes: int, now_s: float) -> WindowLis
         run_of = np.repeat(np.arange(len(counts), dtype=np.int32), counts)
         if w.size and w.max() > w.min():
             first = np.repeat(w <= w.min(), counts)
+    rank = None if rng is None else rng.permutation(n).astype(np.int32)
     return WindowList(
-        msg, tuple(frames), nbytes, now_s, now_s + msg.max_age_ms / 1000.0, block, cells, run_of, runs, first, raw8
+        msg,
+        tuple(frames),
+        nbytes,
+        now_s,
+        now_s + msg.max_age_ms / 1000.0,
+        block,
+        cells,
+        run_of,
+        runs,
+        first,
+        raw8,
+        rank,
     )
 
 
@@ -181,13 +204,13 @@ class ReceiverCells:
 
     def saw_own(self, wl: WindowList, now_s: float) -> None:
         """Its own list arrived: the cells it covers are in its view until the list's max age."""
-        np.maximum.at(self.own_until, np.unique(wl.cells), wl.expires_s)
+        cells = wl.cells  # (repeats are fine: every one gets the same value)
+        self.own_until[cells] = np.maximum(self.own_until[cells], wl.expires_s)
 
     def got(self, cells: np.ndarray, now_s: float, until_s: float) -> None:
         """We sent it samples in ``cells`` (they count until ``until_s``)."""
-        u = np.unique(cells)
-        np.maximum.at(self.got_until, u, until_s)
-        self.got_at[u] = now_s
+        self.got_until[cells] = np.maximum(self.got_until[cells], until_s)  # (repeats get the same value)
+        self.got_at[cells] = now_s
 
 
 def classify(wl: WindowList, sender: SenderCells, receiver: ReceiverCells, now_s: float) -> np.ndarray:
@@ -207,8 +230,13 @@ def classify(wl: WindowList, sender: SenderCells, receiver: ReceiverCells, now_s
     return out
 
 
-def _ordered(pool: np.ndarray, first: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """The indices ``pool`` with those marked ``first`` first, each part in random order."""
+def _ordered(
+    pool: np.ndarray, first: np.ndarray, rng: np.random.Generator, rank: np.ndarray | None = None
+) -> np.ndarray:
+    """The indices ``pool`` with those marked ``first`` first, each part in random order: by
+    ``rank`` (N,) where given, else drawn from ``rng``."""
+    if rank is not None:
+        return pool[np.lexsort((rank[pool], ~first[pool]))]
     head = pool[first[pool]]
     tail = pool[~first[pool]]
     return np.concatenate([rng.permutation(head), rng.permutation(tail)])
@@ -222,6 +250,7 @@ def choose(
     budget_bytes: float,
     rng: np.random.Generator,
     min_samples: int = MIN_SAMPLES_PER_LIST,
+    ranks: list[np.ndarray | None] | None = None,
 ) -> list[np.ndarray]:
     """Which samples of each candidate list to send (sorted indices; empty: not this turn).
 
@@ -229,7 +258,8 @@ def choose(
     first within their class; bytes_per_sample[j] and overhead_bytes[j] (the framing of list j):
     its cost. The classes are taken in order; a class that does not fit whole is shared between
     the lists in proportion to what they hold of it, largest first, as long as each share is worth
-    ``min_samples`` (a list that opens pays its framing). Budget ``inf``: everything."""
+    ``min_samples`` (a list that opens pays its framing), each list's share in its order (``ranks[j]``
+    (N_j,) where given, else random from ``rng``). Budget ``inf``: everything."""
     k = len(classes)
     picked: list[list[np.ndarray]] = [[] for _ in range(k)]
     taken = np.zeros(k, np.int64)
@@ -260,7 +290,7 @@ def choose(
         for j in share_set:
             n = int(math.floor(fraction * sizes[j]))
             if n:
-                picked[j].append(_ordered(pools[j], firsts[j], rng)[:n])
+                picked[j].append(_ordered(pools[j], firsts[j], rng, None if ranks is None else ranks[j])[:n])
                 taken[j] += n
         break
     out = []
@@ -270,23 +300,55 @@ def choose(
     return out
 
 
+def _drop_old(sends, now_s: float, window_s: float) -> None:
+    # Closed windows: a send at now - window still counts (and a clock summed in steps may land
+    # a hair past it).
+    while sends and sends[0][0] < now_s - window_s - _WINDOW_SLACK_S:
+        sends.popleft()
+
+
+def window_room_bytes(sends, now_s: float, rate_bytes_per_s: float, window_s: float = CAP_WINDOW_S) -> float:
+    """Bytes a downlink may still send at ``now_s`` so that no window of ``window_s`` (closed at both
+    ends) holds more than ``rate_bytes_per_s * window_s``: ``sends`` (a deque of (time s, bytes), oldest first, the
+    downlink's sends; those out of the window are dropped from it). Any longer window is a run of
+    such windows, so a mean over k windows stays within the rate too; the token bucket alone lets
+    its burst through on top."""
+    _drop_old(sends, now_s, window_s)
+    return rate_bytes_per_s * window_s - sum(n for _, n in sends)
+
+
+def window_wait_s(sends, nbytes: float, now_s: float, rate_bytes_per_s: float, window_s: float = CAP_WINDOW_S) -> float:
+    """Seconds from ``now_s`` until ``window_room_bytes`` reaches ``nbytes`` (0: now)."""
+    missing = nbytes - window_room_bytes(sends, now_s, rate_bytes_per_s, window_s)
+    if missing <= 0:
+        return 0.0
+    for t, n in sends:  # oldest first: each leaves the window just after t + window_s
+        missing -= n
+        if missing <= 0:
+            return t + window_s - now_s + 2 * _WINDOW_SLACK_S  # (just past the slack)
+    return window_s  # more than a window holds: once every send has left it
+
+
 def best_encoding(decodes) -> str:
     """The densest block encoding a receiver takes (its Hello's ``decodes``)."""
     return DENSE_ENCODING if DENSE_ENCODING in decodes else SAMPLE_ENCODING
 
 
 def list_overhead_bytes(wl: WindowList) -> int:
-    """Framing bytes of a forwarded part of ``wl`` (its ids, runs and gain report; no samples)."""
-    m = wl.msg
-    return list_wire_bytes(
-        0,
-        node_id=m.node_id,
-        target_id=m.target_id,
-        solid_angle_runs=0 if wl.runs is None else len(wl.runs[0]),
-        gain_peers=m.gain_peers,
-        encoding=DENSE_ENCODING,
-        block_bytes=16,
-    )
+    """Framing bytes of a forwarded part of ``wl`` (its ids, runs and gain report; no samples),
+    worked out once per list."""
+    if wl._overhead_bytes is None:
+        m = wl.msg
+        wl._overhead_bytes = list_wire_bytes(
+            0,
+            node_id=m.node_id,
+            target_id=m.target_id,
+            solid_angle_runs=0 if wl.runs is None else len(wl.runs[0]),
+            gain_peers=m.gain_peers,
+            encoding=DENSE_ENCODING,
+            block_bytes=16,
+        )
+    return wl._overhead_bytes
 
 
 def forwarded_frames(wl: WindowList, idx: np.ndarray, encoding: str):

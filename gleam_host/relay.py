@@ -70,6 +70,7 @@ from protocol import (
     Welcome,
     decode_message,
     encode_message,
+    frames_wire_bytes,
 )
 from protocol.bandwidth import TokenBucket
 from protocol.messages import FORWARD_MODES
@@ -252,6 +253,7 @@ class _Node:
     last_select_s: float = -math.inf  # its last turn that sent something
     select_wait_s: float = -math.inf  # no turn before this (its bucket is filling)
     select_pending: bool = False  # the window may hold lists it has not had
+    select_sends: deque = field(default_factory=deque)  # (time s, bytes) of its turns' lists (forward.CAP_WINDOW_S)
 
     def next_select_s(self, interval_s: float) -> float:
         return max(self.last_select_s + interval_s, self.select_wait_s)
@@ -634,7 +636,7 @@ class Relay:
         """A sender's list replaces its previous one in the target's window; what it says the
         sender's camera sees and where its light changed is noted; its peers get a turn."""
         try:
-            wl = fwd.window_list(msg, frames, nbytes, now_s)
+            wl = fwd.window_list(msg, frames, nbytes, now_s, self._rng)
         except ProtocolError as exc:  # pragma: no cover - decode_message checked the block already
             self._reject(exc.reason)
             return
@@ -646,11 +648,14 @@ class Relay:
             for other in others:
                 if other.node_id not in old.sent_to and old.expires_s > now_s:
                     other.stats.lists_superseded_for_node += 1
-        self._sender_cells.setdefault(node.target_id, {}).setdefault(node.node_id, fwd.SenderCells()).update(wl, now_s)
+        sender = self._sender_cells.setdefault(node.target_id, {}).setdefault(node.node_id, fwd.SenderCells())
+        changed_cells = sender.update(wl, now_s)
         if node.cells is not None:
             node.cells.saw_own(wl, now_s)
         for other in others:
             other.select_pending = True
+            if changed_cells >= fwd.CHANGE_TURN_CELLS:
+                other.last_select_s = -math.inf  # a turn now (its bucket and cap window permitting)
             self._pending.add(other.routing_id)
 
     def _select_turn(self, node: _Node, now_s: float, out: list) -> None:
@@ -669,7 +674,12 @@ class Relay:
             node.select_pending = False
             return
         bucket = node.bucket
-        budget = bucket.available(now_s)
+        rate = bucket.rate_bytes_per_s
+        # Within the cap over any window of CAP_WINDOW_S, not only on average: the bucket's burst
+        # would put a few seconds' mean over it.
+        budget = min(
+            bucket.available(now_s), fwd.window_room_bytes(node.select_sends, now_s, rate) if rate else math.inf
+        )
         best = fwd.best_encoding(node.decodes)
         # A list goes whole in its own encoding where the node takes it (as received, no copy); a
         # part of one in the densest the node takes.
@@ -682,22 +692,36 @@ class Relay:
         overhead = [float(fwd.list_overhead_bytes(wl)) for wl in cands]
         smallest = min(o + c * min(fwd.MIN_SAMPLES_PER_LIST, wl.count) for o, c, wl in zip(overhead, cost, cands))
         if budget < smallest:
-            node.select_wait_s = now_s + bucket.wait_time_s(smallest, now_s)
+            node.select_wait_s = now_s + self._select_wait_s(node, smallest, now_s)
             return
         self.select_turns += 1
         classes = [
             fwd.classify(wl, senders.get(wl.msg.node_id) or fwd.SenderCells(), node.cells, now_s) for wl in cands
         ]
         # A part of a list costs more per sample than the whole (its directions lie further apart).
-        picks = fwd.choose(classes, [wl.first for wl in cands], [c * 1.15 for c in cost], overhead, budget, self._rng)
+        picks = fwd.choose(
+            classes,
+            [wl.first for wl in cands],
+            [c * 1.15 for c in cost],
+            overhead,
+            budget,
+            self._rng,
+            ranks=[wl.rank for wl in cands],
+        )
         sent_any = False
+        room = budget
         for wl, cl, idx in zip(cands, classes, picks):
             if not idx.size:
                 continue
             whole = idx.size == wl.count and wl.msg.encoding in node.decodes
             frames = fwd.forwarded_frames(wl, idx, wl.msg.encoding if whole else best)
-            nbytes = _size(frames)
+            nbytes = frames_wire_bytes(frames)  # (what the link carries: the cap counts ZMTP framing too)
+            if nbytes > room:  # (the choice's estimate fell short: the part waits for a later turn)
+                continue
+            room -= nbytes
             bucket.force(nbytes, now_s)
+            if rate:
+                node.select_sends.append((now_s, nbytes))
             out.append(
                 Outgoing(node.routing_id, frames, nbytes, True, wl.arrived_s, True, wl.expires_s, wl.msg.node_id)
             )
@@ -712,7 +736,13 @@ class Relay:
         if sent_any:
             node.last_select_s = now_s
         else:  # the budget did not reach any list's share: wait for more of it
-            node.select_wait_s = now_s + bucket.wait_time_s(2 * smallest, now_s)
+            node.select_wait_s = now_s + self._select_wait_s(node, 2 * smallest, now_s)
+
+    def _select_wait_s(self, node: _Node, nbytes: float, now_s: float) -> float:
+        """Seconds until ``node``'s downlink may take ``nbytes`` (its bucket and its cap's window)."""
+        rate = node.bucket.rate_bytes_per_s
+        window = fwd.window_wait_s(node.select_sends, nbytes, now_s, rate) if rate else 0.0
+        return max(node.bucket.wait_time_s(nbytes, now_s), window)
 
     def _others(self, node: _Node) -> list[_Node]:
         """The other joined nodes of ``node``'s target (everyone it relays to and hears from)."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from collections import deque
 import math
 
 import numpy as np
@@ -308,3 +309,44 @@ def test_an_unchecked_part_is_the_list_the_checks_would_build():
     msg = _list("a", 9, _hemisphere(300, (0, 0, 1), 5), report=True)
     values = {f.name: getattr(msg, f.name) for f in dataclasses.fields(SampleList)}
     assert SampleList.unchecked(**values) == msg == SampleList(**values)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.lists(st.tuples(st.floats(0.0, 0.3), st.integers(1, 30000)), min_size=1, max_size=60),
+    st.floats(1000.0, 100000.0),
+)
+def test_the_cap_window_holds_no_window_over_the_rate_and_its_wait_is_exact(steps, rate):
+    sends: deque = deque()
+    log, t = [], 0.0
+    for gap, nbytes in steps:
+        t += gap
+        wait = fwd.window_wait_s(sends, nbytes, t, rate)
+        if nbytes <= rate * fwd.CAP_WINDOW_S:
+            assert fwd.window_room_bytes(deque(sends), t + wait, rate) >= nbytes - 1e-6
+            if wait > 1e-9:
+                assert fwd.window_room_bytes(deque(sends), t + 0.999 * wait, rate) < nbytes
+        if nbytes <= fwd.window_room_bytes(sends, t, rate):
+            sends.append((t, nbytes))
+            log.append((t, nbytes))
+    for end, _ in log:  # every window [end - W, end] of the sends, closed at both ends
+        assert sum(n for s, n in log if end - fwd.CAP_WINDOW_S <= s <= end) <= rate * fwd.CAP_WINDOW_S + 1e-6
+
+
+def test_a_change_does_not_wait_out_the_receivers_turn_interval():
+    relay = _relay("a", "b", downlink=64_000.0)
+    d = _hemisphere(800, (1, 0, 0), 5)
+    rad = np.full((len(d), 3), 0.5)
+    t = T0
+    for seq in range(1, 6):
+        relay.receive(b"a", encode_message(_list("a", seq, d, rad)), t)
+        _flush(relay, t)  # b's turn
+        t += 0.2
+    t -= 0.2 - 0.05  # 50 ms after b's last turn, within its interval
+    relay.receive(b"a", encode_message(_list("a", 6, d, rad)), t)
+    assert not _lists(_flush(relay, t).get("b", []))  # no change: it waits for b's next turn
+    rad = rad.copy()
+    rad[d @ np.array([1.0, 0.0, 0.0]) > 0.9] = 8.0  # a lamp comes on: 4 stops in a few cells
+    relay.receive(b"a", encode_message(_list("a", 7, d, rad)), t + 0.01)
+    got = _lists(_flush(relay, t + 0.01).get("b", []))
+    assert [m.sequence for m in got if m.sequence == 7] == [7]
