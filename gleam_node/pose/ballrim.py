@@ -41,6 +41,7 @@ TOLERANCE_FRACTION = 0.004
 NEAR_BEST_VOTES = 1.0  # outlines with this share of the best's votes compete on size (1: only a tie)
 MIN_AGREEING_RAYS = 0.3  # of the rays in the frame: fewer is no consensus
 CONE_SLACK = 2.0
+VOTE_BLOCK_OUTLINES = 64
 
 
 @dataclass(frozen=True)
@@ -191,7 +192,9 @@ def rim_consensus(
         if not good.any():
             return None
         hx, hy, hr = hx[good], hy[good], hr[good]
-        dist = np.abs(np.hypot(flat[None, :, 0] - hx[:, None], flat[None, :, 1] - hy[:, None]) - hr[:, None])
+        dist = np.hypot(flat[None, :, 0] - hx[:, None], flat[None, :, 1] - hy[:, None])
+        dist -= hr[:, None]  # in place: |hypot - hr|, the same values without its (K, N) copies
+        np.abs(dist, out=dist)
         size = hr
     else:
         v = np.zeros((flat.shape[0], 3))
@@ -213,12 +216,23 @@ def rim_consensus(
         if not good.any():
             return None
         axis, half, size = axis[good], half[good], size[good]
-        dist = np.abs(np.arccos(np.clip(axis @ v.T, -1.0, 1.0)) - half[:, None]) * focal_px
+        dist = axis @ v.T  # in place from here: |arccos(clip) - half| * focal_px without (K, N) copies
+        np.clip(dist, -1.0, 1.0, out=dist)
+        np.arccos(dist, out=dist)
+        dist -= half[:, None]
+        np.abs(dist, out=dist)
+        dist *= focal_px
     dist[:, ~ok_pt] = np.inf
     # A ray's vote: its nearest candidate's biweight (1 on the outline, 0 from ``tol`` away), so that
     # of two outlines within the tolerance of as many rays, the one the rays lie on wins.
-    u = np.minimum(dist * (1.0 / tol), 1.0)
-    votes = np.square(1.0 - u * u).reshape(dist.shape[0], n_rays, per).max(axis=2).sum(axis=1)
+    # (Blocks of outlines: each outline's votes are its own row's, the temporaries a block's.)
+    votes = np.empty(dist.shape[0])
+    for h0 in range(0, dist.shape[0], VOTE_BLOCK_OUTLINES):
+        u = np.minimum(dist[h0 : h0 + VOTE_BLOCK_OUTLINES] * (1.0 / tol), 1.0)
+        votes[h0 : h0 + VOTE_BLOCK_OUTLINES] = (
+            np.square(1.0 - u * u).reshape(u.shape[0], n_rays, per).max(axis=2).sum(axis=1)
+        )
+    del u
     near_best = votes >= NEAR_BEST_VOTES * votes.max()
     best = int(np.argmax(np.where(near_best, size, -np.inf)))
     if votes[best] < MIN_AGREEING_RAYS * n_in:

@@ -64,6 +64,7 @@ VOTE_SPREAD = 0.1  # votes for a centre spread over this fraction of the radius
 MAX_PROPOSALS = 16
 MIN_SUPPORT = 0.12  # a peak whose rim support is below this is no proposal
 PEAKS_PER_RADIUS = 12
+NMS_BLOCK_ROWS = 64
 
 
 @dataclass(frozen=True, eq=False)
@@ -96,7 +97,10 @@ def _edge_pixels(logl: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, 
     """(x, y, unit gradient x, unit gradient y) of the level's edge pixels (Canny on log luminance,
     thresholds from the gradient distribution), at most MAX_EDGE_PIXELS (the strongest)."""
     lo, hi = np.percentile(logl, [0.5, 99.5])
-    grey = np.clip((logl - lo) * (255.0 / max(float(hi - lo), 1e-6)), 0, 255).astype(np.uint8)
+    scaled = logl - lo  # in place from here: the same values as clip((logl - lo) * k, 0, 255)
+    scaled *= 255.0 / max(float(hi - lo), 1e-6)
+    grey = np.clip(scaled, 0, 255, out=scaled).astype(np.uint8)
+    del scaled
     grey = cv2.GaussianBlur(grey, (0, 0), 1.0)
     gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3)
@@ -141,17 +145,23 @@ def propose(
         vy = np.concatenate([ys + r * uy, ys - r * uy]) * np.float32(1.0 / b)
         ok = (vx >= 0) & (vy >= 0) & (vx < bw) & (vy < bh)
         idx = vy[ok].astype(np.int32) * bw + vx[ok].astype(np.int32)
-        acc = (
-            np.bincount(idx, minlength=bw * bh),
-            np.bincount(idx, weights=cos2_2[ok], minlength=bw * bh),
-            np.bincount(idx, weights=sin2_2[ok], minlength=bw * bh),
-        )
         # A rim at radius r' votes |r - r'| from the centre (the radii are RADIUS_STEP apart), and a
         # gradient's direction is a few degrees off on a real rim: a blur of VOTE_SPREAD r gathers them.
         sigma = sigma_px / b
-        count, c2, s2 = (cv2.GaussianBlur(a.reshape(bh, bw).astype(np.float32), (0, 0), sigma) for a in acc)
+        # One count at a time (a float64 bin array each, level-sized at the small radii).
+        count, c2, s2 = (
+            cv2.GaussianBlur(
+                np.bincount(idx, weights=weights, minlength=bw * bh).reshape(bh, bw).astype(np.float32), (0, 0), sigma
+            )
+            for weights in (None, cos2_2[ok], sin2_2[ok])
+        )
         # A peak of the blur holds 1 / (2 pi sigma^2) of the votes near it; a full rim casts 2 pi r.
-        support = (count - cv2.magnitude(c2, s2)) * np.float32(sigma * sigma / r)
+        # (In place: the same float32 operations as count - magnitude, times the factor.)
+        support = cv2.magnitude(c2, s2)
+        del c2, s2
+        np.subtract(count, support, out=support)
+        del count
+        support *= np.float32(sigma * sigma / r)
         peaks = (support >= cv2.dilate(support, np.ones((3, 3), np.uint8))) & (support > MIN_SUPPORT)
         py, px = np.nonzero(peaks)
         if px.size > PEAKS_PER_RADIUS:
@@ -163,14 +173,20 @@ def propose(
                 axis=1,
             )
         )
+        del support, peaks  # not alongside the next radius' counts
     cands = np.concatenate(found) if found else np.zeros((0, 4))
     cands = cands[np.argsort(-cands[:, 3], kind="stable")]
     # Non-maximum suppression over centre and radius (vectorised: a few hundred peaks).
     n = cands.shape[0]
     keep = np.ones(n, bool)
-    dist = np.hypot(cands[:, None, 0] - cands[None, :, 0], cands[:, None, 1] - cands[None, :, 1])
-    rmax = np.maximum(cands[:, None, 2], cands[None, :, 2])
-    near = (dist < 0.35 * rmax) & (np.abs(np.log(cands[:, None, 2] / cands[None, :, 2])) < math.log(1.35))
+    near = np.empty((n, n), bool)
+    for i0 in range(0, n, NMS_BLOCK_ROWS):  # blocks of rows: the (n, n) float64 temporaries a block at a time
+        a = cands[i0 : i0 + NMS_BLOCK_ROWS]
+        dist = np.hypot(a[:, None, 0] - cands[None, :, 0], a[:, None, 1] - cands[None, :, 1])
+        rmax = np.maximum(a[:, None, 2], cands[None, :, 2])
+        near[i0 : i0 + NMS_BLOCK_ROWS] = (dist < 0.35 * rmax) & (
+            np.abs(np.log(a[:, None, 2] / cands[None, :, 2])) < math.log(1.35)
+        )
     for i in range(n):
         if keep[i]:
             keep[i + 1 :] &= ~near[i, i + 1 :]
