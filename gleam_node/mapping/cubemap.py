@@ -189,11 +189,14 @@ def _check_up(up: str) -> None:
         raise ValueError(f"up must be 'z' or 'y', not {up!r}")
 
 
-def equirect_directions(height: int, *, up: str = "z") -> np.ndarray:
-    """Unit direction (H, 2H, 3) float64 of every pixel centre of an equirect image."""
+def equirect_directions(height: int, *, up: str = "z", rows: slice | None = None) -> np.ndarray:
+    """Unit direction (H, 2H, 3) float64 of every pixel centre of an equirect image; ``rows``: only
+    those rows (the same values as the whole image's: a look-up in blocks of rows)."""
     _check_up(up)
     width = 2 * height
     theta = np.pi * (np.arange(height) + 0.5) / height
+    if rows is not None:
+        theta = theta[rows]
     if up == "z":
         phi = np.pi - 2.0 * np.pi * (np.arange(width) + 0.5) / width
     else:

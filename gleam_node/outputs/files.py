@@ -33,7 +33,6 @@ target with ``os.replace``, so readers see the old file or the new one, never pa
 
 from __future__ import annotations
 
-import functools
 import io
 import json
 import logging
@@ -163,35 +162,48 @@ def _png_bytes(rgb8: np.ndarray, name: str) -> bytes:
     return buf.tobytes()
 
 
-@functools.lru_cache(maxsize=2)
-def equirect_directions(height: int, up: str = "z") -> np.ndarray:
-    """Read-only ``cubemap.equirect_directions(height, up=up)``, made once: a one-shot's equirect.hdr
-    and its preview's unwrapped map look up the same directions (~10 ms each time)."""
-    directions = cubemap.equirect_directions(int(height), up=up)
-    directions.setflags(write=False)
-    return directions
-
-
 def remap_cubemap(faces: np.ndarray, directions: np.ndarray) -> np.ndarray:
     """Bilinear values (H, W, C) float32 of faces (6, R, R, C) along directions (H, W, 3), H and W
     below 32767: ``cubemap.sample_cubemap``'s values (its clamp at face edges: each face gets a
     border of its edge texels) within float32 rounding, through ``cv2.remap`` on the six faces
     stacked, ~7x faster than its four gathers in float64 (the equirects and preview spheres)."""
+    flat = directions.reshape(-1, 3)
+    return _remap_blocks(faces, directions.shape[:2], _REMAP_BLOCK, lambda p0, p1: flat[p0:p1])
+
+
+def remap_equirect(faces: np.ndarray, height: int, up: str = "z", rotation: np.ndarray | None = None) -> np.ndarray:
+    """``remap_cubemap(faces, cubemap.equirect_directions(height, up=up) @ rotation)`` (rotation
+    None: the directions as they are), the directions made a block of rows at a time (the same
+    values, without the image's (H, 2H, 3) float64 directions and their rotated copy)."""
+    height = int(height)
+    rows_per_block = max(1, _REMAP_BLOCK // (2 * height))
+
+    def directions_of(p0: int, p1: int) -> np.ndarray:
+        r0 = p0 // (2 * height)
+        d = cubemap.equirect_directions(height, up=up, rows=slice(r0, r0 + rows_per_block)).reshape(-1, 3)
+        return d if rotation is None else d @ rotation
+
+    return _remap_blocks(faces, (height, 2 * height), rows_per_block * 2 * height, directions_of)
+
+
+def _remap_blocks(faces: np.ndarray, shape: tuple[int, int], block: int, directions_of) -> np.ndarray:
+    """``remap_cubemap`` of the directions ``directions_of(p0, p1)`` gives for the pixels p0:p1 (in
+    row-major order, blocks of ``block`` pixels): ~1 MB of float64 temporaries a block."""
     r, c = faces.shape[1], faces.shape[3]
     atlas = np.empty((6, r + 2, r + 2, c), np.float32)
     for f in range(6):
         atlas[f] = cv2.copyMakeBorder(np.asarray(faces[f], np.float32), 1, 1, 1, 1, cv2.BORDER_REPLICATE).reshape(
             r + 2, r + 2, c
         )
-    shape = directions.shape[:2]
-    flat = directions.reshape(-1, 3)
-    map_x = np.empty(flat.shape[0], np.float32)
-    map_y = np.empty(flat.shape[0], np.float32)
-    for p0 in range(0, flat.shape[0], _REMAP_BLOCK):  # blocks: ~1 MB of float64 temporaries
-        face, s, t = cubemap.directions_to_face_st(flat[p0 : p0 + _REMAP_BLOCK])
+    n = shape[0] * shape[1]
+    map_x = np.empty(n, np.float32)
+    map_y = np.empty(n, np.float32)
+    for p0 in range(0, n, block):
+        p1 = min(p0 + block, n)
+        face, s, t = cubemap.directions_to_face_st(directions_of(p0, p1))
         row, col = cubemap.st_to_texel_coords(s, t, r)  # in [-0.5, R - 0.5]: the border gives the clamp
-        map_x[p0 : p0 + _REMAP_BLOCK] = col + 1.0
-        map_y[p0 : p0 + _REMAP_BLOCK] = row + 1.0 + face * (r + 2.0)
+        map_x[p0:p1] = col + 1.0
+        map_y[p0:p1] = row + 1.0 + face * (r + 2.0)
     out = cv2.remap(atlas.reshape(6 * (r + 2), r + 2, c), map_x.reshape(shape), map_y.reshape(shape), cv2.INTER_LINEAR)
     return out.reshape(*shape, c)
 
@@ -293,7 +305,7 @@ def write_outputs(
     for face, name in enumerate(cubemap.FACE_FILE_NAMES):
         put(f"{name}.png", _png_bytes(faces8[face], f"{name}.png"))
     put("cross.png", _png_bytes(horizontal_cross(faces8), "cross.png"))
-    equirect = remap_cubemap(faces, equirect_directions(2 * r, "y" if frame == "y_up" else "z"))
+    equirect = remap_equirect(faces, 2 * r, "y" if frame == "y_up" else "z")
     put("equirect.hdr", _hdr_bytes(equirect))
     sh = lighting.sh9_coefficients(faces)
     sh_json = {

@@ -26,7 +26,7 @@ import numpy as np
 
 from gleam_node.mapping import cubemap, lighting
 from gleam_node.capture.colour import linear_to_srgb8
-from gleam_node.outputs.files import equirect_directions, remap_cubemap
+from gleam_node.outputs.files import remap_cubemap, remap_equirect
 
 log = logging.getLogger(__name__)
 
@@ -321,9 +321,8 @@ def camera_equirect_linear(faces_camera: np.ndarray, height: int) -> np.ndarray:
     and the direction towards the camera at the centre column (behind the ball at the left and
     right edges)."""
     faces = _check_faces(faces_camera, "camera equirect")
-    view_dirs = equirect_directions(int(height), "z")
     # d_view = CAMERA_TO_VIEW d_camera: look the view directions up in the camera-frame faces.
-    return remap_cubemap(faces, view_dirs @ CAMERA_TO_VIEW)
+    return remap_equirect(faces, int(height), "z", CAMERA_TO_VIEW)
 
 
 def camera_equirect_srgb8(

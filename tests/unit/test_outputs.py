@@ -245,3 +245,18 @@ def test_remap_lookup_matches_sample_cubemap_at_face_edges_and_seams():
     got = outputs.remap_cubemap(faces, d)
     want = cubemap.sample_cubemap(faces, d.reshape(-1, 3)).reshape(got.shape)
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)  # (float32 texel coordinates)
+
+
+@pytest.mark.parametrize("height, up", [(37, "z"), (37, "y"), (200, "z")])
+def test_remap_equirect_in_row_blocks_is_the_whole_images_lookup_bit_for_bit(height, up):
+    # 200: blocks of 40 rows; 37: rows that do not divide the block, the last block short.
+    rng = np.random.default_rng(5)
+    faces = rng.random((6, 11, 11, 3)).astype(np.float32) * np.float32(20.0)
+    rotation = np.array([[0.0, 0.0, -1.0], [1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    whole = cubemap.equirect_directions(height, up=up)
+    np.testing.assert_array_equal(outputs.remap_equirect(faces, height, up), outputs.remap_cubemap(faces, whole))
+    np.testing.assert_array_equal(
+        outputs.remap_equirect(faces, height, up, rotation), outputs.remap_cubemap(faces, whole @ rotation)
+    )
+    rows = cubemap.equirect_directions(height, up=up, rows=slice(3, 9))
+    np.testing.assert_array_equal(rows, whole[3:9])
