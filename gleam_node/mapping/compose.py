@@ -158,7 +158,13 @@ def _kernels():
 # numpy reference (same definitions, vectorised)
 
 
-def _idw_numpy(face, row, col, radiance, offsets, ext, face_size, margin, n_texels):
+# Samples per block in _idw_numpy's (sample, offset) pairs: their (N, K) temporaries a block's.
+_IDW_BLOCK_SAMPLES = 4096
+
+
+def _idw_pairs_numpy(face, row, col, offsets, ext, face_size, margin, n_texels, s0):
+    """(texel, distance, sample) of the samples' (sample s0 onwards) diamond neighbours, sample-major
+    then ring order, each (sample, texel) pair once (its nearest ring)."""
     last = face_size - 1
     ri = np.clip(np.floor(row + 0.5), 0, last).astype(np.int64)
     ci = np.clip(np.floor(col + 0.5), 0, last).astype(np.int64)
@@ -170,11 +176,26 @@ def _idw_numpy(face, row, col, radiance, offsets, ext, face_size, margin, n_texe
     texel = np.where(inside, (fb * face_size + vr) * face_size + vc, texel)
     d = np.abs(row[:, None] - vr) + np.abs(col[:, None] - vc)
     texel, d = texel.ravel(), d.ravel()
-    sample = np.repeat(np.arange(len(face)), offsets.shape[0])
+    sample = np.repeat(np.arange(s0, s0 + len(face)), offsets.shape[0])
     # Keep the first (nearest-ring) occurrence of each (sample, texel) pair, in original order.
     _, first = np.unique(sample * n_texels + texel, return_index=True)
     first.sort()
-    texel, d, sample = texel[first], d[first], sample[first]
+    return texel[first], d[first], sample[first]
+
+
+def _idw_numpy(face, row, col, radiance, offsets, ext, face_size, margin, n_texels):
+    # The pairs a block of samples at a time: a pair's key holds its sample, so each block's unique
+    # pairs, in order, are the whole array's (the sums below then run over the same arrays).
+    blocks = [
+        _idw_pairs_numpy(face[b], row[b], col[b], offsets, ext, face_size, margin, n_texels, b.start)
+        for b in (slice(p0, p0 + _IDW_BLOCK_SAMPLES) for p0 in range(0, len(face), _IDW_BLOCK_SAMPLES))
+    ]
+    texel, d, sample = (
+        (np.concatenate([blk[k] for blk in blocks]) for k in range(3))
+        if blocks
+        else (np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64))
+    )
+    del blocks
     exact = d < EXACT_HIT_TEXELS
     rad = radiance.astype(np.float64)
     ecount = np.bincount(texel[exact], minlength=n_texels).astype(np.float64)

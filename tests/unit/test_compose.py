@@ -522,3 +522,19 @@ def test_a_peers_bright_point_does_not_add_to_a_sun_the_node_measured():
         compose_cubemap(peers, peer_rad, **only).faces,
         rtol=1e-5,
     )
+
+
+def test_idw_numpy_in_blocks_of_samples_gives_the_same_sums_bit_for_bit(monkeypatch):
+    rng = np.random.default_rng(11)
+    r, radius, n = 12, 3, 700
+    face = rng.integers(0, 6, n).astype(np.int64)
+    row, col = rng.uniform(-0.5, r - 0.5, n), rng.uniform(-0.5, r - 0.5, n)
+    col[:50] = np.round(col[:50])  # exact hits (d below EXACT_HIT_TEXELS) among them
+    row[:50] = np.round(row[:50])
+    rad = rng.random((n, 3)).astype(np.float32)
+    args = (face, row, col, rad, compose._diamond_offsets(radius), compose._extended_grid(r, radius))
+    whole = compose._idw_numpy(*args, r, radius, 6 * r * r)
+    monkeypatch.setattr(compose, "_IDW_BLOCK_SAMPLES", 64)  # 11 blocks, the last short
+    blocked = compose._idw_numpy(*args, r, radius, 6 * r * r)
+    for a, b in zip(whole, blocked, strict=True):
+        np.testing.assert_array_equal(a, b)
