@@ -75,7 +75,9 @@ def sphere_normals(
     r2 = u * u + w * w
     mask = r2 < 1.0
     z = np.sqrt(np.clip(1.0 - r2, 0.0, 1.0))
-    normals = u[..., None] * right + w[..., None] * up_v + z[..., None] * v
+    normals = u[..., None] * right  # in place from here: (u right + w up) + z v, one (S, S, 3) array
+    normals += w[..., None] * up_v
+    normals += z[..., None] * v
     normals[~mask] = 0.0
     return normals, mask
 
@@ -96,7 +98,11 @@ def render_mirror_sphere(
     normals, mask = sphere_normals(size_px, view_from=view_from, up=up)
     v, _, _ = _view_basis(view_from, up)
     d = -v  # the view ray travels from the viewer towards the sphere
-    reflected = d - 2.0 * (normals @ d)[..., None] * normals
+    along = normals @ d
+    along *= 2.0
+    reflected = along[..., None] * normals  # in place from here: d - 2 (n . d) n
+    del normals, along
+    np.subtract(d, reflected, out=reflected)
     reflected[~mask] = d  # (outside the sphere: any direction, overwritten below)
     image = remap_cubemap(faces, reflected)
     image[~mask] = BACKGROUND_LINEAR
@@ -378,14 +384,14 @@ def ball_beside_photo(
         borderValue=tuple(float(v) for v in BACKGROUND_LINEAR),
     )
     ball_px = max(2, int(round(tile_px * r / half)))
-    ball = render_mirror_sphere(faces, ball_px, view_from=(0.0, 0.0, -1.0), up=(0.0, -1.0, 0.0)) * np.float32(
-        reflectance
-    )
+    ball = render_mirror_sphere(faces, ball_px, view_from=(0.0, 0.0, -1.0), up=(0.0, -1.0, 0.0))
+    ball *= np.float32(reflectance)  # (in place: the same float32 products)
     rendered = np.empty_like(crop)
     rendered[:] = BACKGROUND_LINEAR
     o = (tile_px - ball_px) // 2
     rendered[o : o + ball_px, o : o + ball_px] = ball
-    yy, xx = np.mgrid[0:tile_px, 0:tile_px]
+    del ball
+    yy, xx = np.ogrid[0:tile_px, 0:tile_px]  # (broadcast: the same distances without two int64 grids)
     inside = np.hypot(xx - (tile_px - 1) / 2, yy - (tile_px - 1) / 2) < tile_px * r / half / 2
     exposure = auto_exposure(crop[inside]) if np.any(inside) else auto_exposure(crop)
     eq_h = int(equirect_height_px or tile_px)
