@@ -413,9 +413,25 @@ def _split_1d(centre, half, i, last):
     return own, nbr_w, nbr
 
 
+# Footprints per block in _wide_footprints: its (M, 5, 5) float64 and int64 temporaries a block's.
+_FOOTPRINT_BLOCK = 2048
+
+
 def _wide_footprints(row, col, sp, w, face, face_size):
-    """(texel, weight) pairs of footprints wider than a texel (compose_kernels._splat_footprint),
-    over the at most 5 x 5 texels a footprint of side <= MAX_FOOTPRINT_TEXELS can reach."""
+    """(texel, weight, sample) of footprints wider than a texel (compose_kernels._splat_footprint),
+    over the at most 5 x 5 texels a footprint of side <= MAX_FOOTPRINT_TEXELS can reach; a block of
+    footprints at a time (each pair's arithmetic its own, the pairs in the same order)."""
+    if len(row) <= _FOOTPRINT_BLOCK:
+        return _wide_footprints_block(row, col, sp, w, face, face_size)
+    blocks = []
+    for p0 in range(0, len(row), _FOOTPRINT_BLOCK):
+        b = slice(p0, p0 + _FOOTPRINT_BLOCK)
+        tx, ww, smp = _wide_footprints_block(row[b], col[b], sp[b], w[b], face[b], face_size)
+        blocks.append((tx, ww, smp + p0))
+    return tuple(np.concatenate([blk[k] for blk in blocks]) for k in range(3))
+
+
+def _wide_footprints_block(row, col, sp, w, face, face_size):
     last = face_size - 1
     side = np.clip(np.sqrt(sp / w), MIN_FOOTPRINT_TEXELS, MAX_FOOTPRINT_TEXELS)
     half = 0.5 * side

@@ -538,3 +538,18 @@ def test_idw_numpy_in_blocks_of_samples_gives_the_same_sums_bit_for_bit(monkeypa
     blocked = compose._idw_numpy(*args, r, radius, 6 * r * r)
     for a, b in zip(whole, blocked, strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def test_wide_footprints_in_blocks_are_the_whole_arrays_pairs_bit_for_bit(monkeypatch):
+    rng = np.random.default_rng(12)
+    r, n = 16, 900
+    w = np.full(n, 4 * np.pi / (6 * r * r))
+    sp = w * rng.uniform(1.5, 9.0, n)  # footprints 1.2-3 texels wide
+    row, col = rng.uniform(-0.5, r - 0.5, n), rng.uniform(-0.5, r - 0.5, n)
+    face = rng.integers(0, 6, n).astype(np.int64)
+    whole = compose._wide_footprints(row, col, sp, w, face, r)
+    assert whole[0].size > 4 * n  # several texels a footprint
+    monkeypatch.setattr(compose, "_FOOTPRINT_BLOCK", 128)  # 8 blocks, the last short
+    blocked = compose._wide_footprints(row, col, sp, w, face, r)
+    for a, b in zip(whole, blocked, strict=True):
+        np.testing.assert_array_equal(a, b)
