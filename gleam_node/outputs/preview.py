@@ -394,12 +394,15 @@ def ball_beside_photo(
     yy, xx = np.ogrid[0:tile_px, 0:tile_px]  # (broadcast: the same distances without two int64 grids)
     inside = np.hypot(xx - (tile_px - 1) / 2, yy - (tile_px - 1) / 2) < tile_px * r / half / 2
     exposure = auto_exposure(crop[inside]) if np.any(inside) else auto_exposure(crop)
+    del inside
+    photo_tile = tonemap_srgb8(crop, exposure)
+    rendered_tile = tonemap_srgb8(rendered, exposure)
+    del crop, rendered  # (before the unwrapped map's resize and tone map)
     eq_h = int(equirect_height_px or tile_px)
     equirect = camera_equirect_srgb8(faces, eq_h, exposure / max(reflectance, 1e-6), linear=equirect_linear)
     pad, head = 8, 28
     width = 2 * tile_px + 2 * eq_h + 4 * pad
     canvas = np.full((head + max(tile_px, eq_h) + pad, width, 3), 32, dtype=np.uint8)
-    photo_tile = tonemap_srgb8(crop, exposure)
     # The circle the map was made from, on the photo (a wrong circle shows at a glance).
     c = (tile_px - 1) / 2.0
     cv2.circle(
@@ -411,7 +414,7 @@ def ball_beside_photo(
         cv2.LINE_AA,
         shift=4,
     )
-    tiles = (photo_tile, tonemap_srgb8(rendered, exposure), equirect)
+    tiles = (photo_tile, rendered_tile, equirect)
     labels = ("photo", "re-rendered from the map", "unwrapped (camera up, centre = towards the camera)")
     xc = pad
     for tile, label in zip(tiles, labels):
