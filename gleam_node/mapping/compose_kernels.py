@@ -662,7 +662,12 @@ def _idw_into_empty_kernel(src, src_rc, values, mask, offsets, ext, face_size, m
     rr = face_size * face_size
     radius = abs(offsets[k - 1, 0]) + abs(offsets[k - 1, 1])  # ring order: the last is the farthest
     dist_col = np.empty(2 * radius + 1)
-    touched = np.zeros(6, np.bool_)
+    # Per face, the bounding box of the texels the diamonds touched (rows, columns): the final pass
+    # walks only those (the rest of a face holds zero sums). Empty faces: lo > hi.
+    row_lo = np.full(6, face_size, np.int64)
+    row_hi = np.full(6, -1, np.int64)
+    col_lo = np.full(6, face_size, np.int64)
+    col_hi = np.full(6, -1, np.int64)
     w_sum, s0_sum, s1_sum, s2_sum = sums[0], sums[1], sums[2], sums[3]
     any_exact = False  # no texel holds exact hits (w < 0) yet: the rows below need no check
     for p in range(src.shape[0]):
@@ -677,7 +682,10 @@ def _idw_into_empty_kernel(src, src_rc, values, mask, offsets, ext, face_size, m
         ri = min(max(int(np.floor(r + 0.5)), 0), last)
         ci = min(max(int(np.floor(c + 0.5)), 0), last)
         base = (f * face_size + ri) * face_size + ci
-        touched[f] = True
+        row_lo[f] = min(row_lo[f], max(ri - radius, 0))
+        row_hi[f] = max(row_hi[f], min(ri + radius, last))
+        col_lo[f] = min(col_lo[f], max(ci - radius, 0))
+        col_hi[f] = max(col_hi[f], min(ci + radius, last))
         # The diamond's texels on the face, row by row (contiguous texels; one contribution each,
         # so their order changes no sum), d = |row - vr| + |col - vc| from per-row and per-column
         # terms. An exact hit (d < EXACT_HIT_TEXELS) on the face can only be at (ri, ci), the one
@@ -715,24 +723,30 @@ def _idw_into_empty_kernel(src, src_rc, values, mask, offsets, ext, face_size, m
             if stamp[texel] == stamp_base + p:
                 continue
             stamp[texel] = stamp_base + p
-            touched[texel // rr] = True
+            g = texel // rr
+            gr = (texel - g * rr) // face_size
+            gc = texel - g * rr - gr * face_size
+            row_lo[g] = min(row_lo[g], gr)
+            row_hi[g] = max(row_hi[g], gr)
+            col_lo[g] = min(col_lo[g], gc)
+            col_hi[g] = max(col_hi[g], gc)
             any_exact |= _idw_add(sums, texel, abs(r - vr) + abs(c - vc), v0, v1, v2)
     filled = 0
     for f in range(6):
-        if not touched[f]:
-            continue
-        for t in range(f * rr, (f + 1) * rr):
-            w = w_sum[t]
-            if w == 0.0:  # (untouched: its sums are zero)
-                continue
-            if not mask[t]:
-                inv = 1.0 / abs(w)
-                values[t, 0] = s0_sum[t] * inv
-                values[t, 1] = s1_sum[t] * inv
-                values[t, 2] = s2_sum[t] * inv
-                mask[t] = True
-                filled += 1
-            w_sum[t] = s0_sum[t] = s1_sum[t] = s2_sum[t] = 0.0
+        for i in range(row_lo[f], row_hi[f] + 1):
+            t0 = (f * face_size + i) * face_size
+            for t in range(t0 + col_lo[f], t0 + col_hi[f] + 1):
+                w = w_sum[t]
+                if w == 0.0:  # (untouched: its sums are zero)
+                    continue
+                if not mask[t]:
+                    inv = 1.0 / abs(w)
+                    values[t, 0] = s0_sum[t] * inv
+                    values[t, 1] = s1_sum[t] * inv
+                    values[t, 2] = s2_sum[t] * inv
+                    mask[t] = True
+                    filled += 1
+                w_sum[t] = s0_sum[t] = s1_sum[t] = s2_sum[t] = 0.0
     return filled
 
 
@@ -790,10 +804,14 @@ def _push_pull_sparse_kernel(
                     n_known = 0
                     for t in (t_up + 2 * jc, t_up + 2 * jc + 1, t_down + 2 * jc, t_down + 2 * jc + 1):
                         if known[t]:  # (the fine texels in ascending order, as the scatter adds them)
-                            s0 += values[t, 0]
-                            s1 += values[t, 1]
-                            s2 += values[t, 2]
+                            v0, v1, v2 = values[t, 0], values[t, 1], values[t, 2]
+                            s0 += v0
+                            s1 += v1
+                            s2 += v2
                             n_known += 1
+                            out[t, 0] = v0  # (a known texel's output is its value: written while read)
+                            out[t, 1] = v1
+                            out[t, 2] = v2
                     j = (f * rc + ic) * rc + jc
                     vals[j, 0] = s0
                     vals[j, 1] = s1
@@ -810,6 +828,7 @@ def _push_pull_sparse_kernel(
                         cnt[jc] += 1.0
                         for ch in range(3):
                             vals[jc, ch] += values[t0 + j, ch]
+                            out[t0 + j, ch] = values[t0 + j, ch]
     top = 1  # the coarsest level pushed
     all_ok = True
     for jc in range(cnt.shape[0]):
@@ -868,7 +887,8 @@ def _push_pull_sparse_kernel(
                 w0, w1, w2, w3 = up_w[i, 0], up_w[i, 1], up_w[i, 2], up_w[i, 3]
                 for ch in range(3):
                     vals[i, ch] = _pull_texel(vals, j0, j1, j2, j3, w0, w1, w2, w3, ch)
-    # The finest level straight into out: a known texel as it is, an empty one pulled from level 1
+    # The finest level straight into out: a known texel as it is (written by the push), an empty
+    # one pulled from level 1
     # (weights (1 - fu)(1 - fv), (1 - fu) fv, fu (1 - fv), fu fv of corners (0,0), (0,1), (1,0), (1,1)).
     last_c = rc - 1
     for f in range(6):
@@ -880,8 +900,6 @@ def _push_pull_sparse_kernel(
             for j in range(rf):
                 t = t0 + j
                 if known[t]:
-                    for ch in range(3):
-                        out[t, ch] = values[t, ch]
                     continue
                 j0 = up_i0[j]
                 fv = up_fu[j]
