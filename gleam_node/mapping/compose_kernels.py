@@ -670,6 +670,17 @@ def _idw_into_empty_kernel(src, src_rc, values, mask, offsets, ext, face_size, m
     col_hi = np.full(6, -1, np.int64)
     w_sum, s0_sum, s1_sum, s2_sum = sums[0], sums[1], sums[2], sums[3]
     any_exact = False  # no texel holds exact hits (w < 0) yet: the rows below need no check
+    # A diamond wholly on its face (most of them) in one loop over its K texels, not 2 radius + 1
+    # short row loops: flat texel offsets, and the offsets as floats, so that its K weights take
+    # one vectorised pass (ri + di as a float is exact, so d is bit for bit the rows' d).
+    flat = np.empty(k, np.int64)
+    di_f = np.empty(k)
+    dj_f = np.empty(k)
+    for q in range(k):
+        flat[q] = offsets[q, 0] * face_size + offsets[q, 1]
+        di_f[q] = offsets[q, 0]
+        dj_f[q] = offsets[q, 1]
+    w_q = np.empty(k)
     for p in range(src.shape[0]):
         t = src[p]
         f = t // rr
@@ -691,6 +702,19 @@ def _idw_into_empty_kernel(src, src_rc, values, mask, offsets, ext, face_size, m
         # terms. An exact hit (d < EXACT_HIT_TEXELS) on the face can only be at (ri, ci), the one
         # texel centre within half a texel; where none can be and no texel holds exact hits yet,
         # the rows take no per-texel checks.
+        on_face = ri >= radius and ri + radius <= last and ci >= radius and ci + radius <= last
+        if on_face and not any_exact and abs(r - ri) + abs(c - ci) >= EXACT_HIT_TEXELS:
+            rf, cf = np.float64(ri), np.float64(ci)
+            for q in range(k):
+                w_q[q] = 1.0 / (abs(r - (rf + di_f[q])) + abs(c - (cf + dj_f[q])))
+            for q in range(k):
+                at = np.uint64(base + flat[q])
+                w = w_q[q]
+                w_sum[at] += w
+                s0_sum[at] += w * v0
+                s1_sum[at] += w * v1
+                s2_sum[at] += w * v2
+            continue
         for e in range(2 * radius + 1):
             dist_col[e] = abs(c - (ci + e - radius))
         checked = any_exact or abs(r - ri) + dist_col[radius] < EXACT_HIT_TEXELS
@@ -711,7 +735,7 @@ def _idw_into_empty_kernel(src, src_rc, values, mask, offsets, ext, face_size, m
                 s0_sum[row0 + lo + e] += w * v0
                 s1_sum[row0 + lo + e] += w * v1
                 s2_sum[row0 + lo + e] += w * v2
-        if ri >= radius and ri + radius <= last and ci >= radius and ci + radius <= last:
+        if on_face:
             continue
         for q in range(k):  # the texels off the face: projected onto its neighbours, in ring order
             vr = ri + offsets[q, 0]
