@@ -708,7 +708,8 @@ def _compose_mean(d, rad, solid, weight, r, radius, backend, clipped=None, keep_
             return finish_texel_sums(wsum, acc, r, radius, backend, int(d.shape[0]))
         try:  # the sums in the workspace (zero), left zero again by the blend
             _texel_sums(d, rad, solid, r, radius, backend, weight, out=(ws.wsum2, ws.acc2))
-            return _finish(ws.wsum2, ws.acc2, r, radius, backend, int(d.shape[0]), ws, True)
+            # (without solid angles every sample is a point sample: set 0 stays empty)
+            return _finish(ws.wsum2, ws.acc2, r, radius, backend, int(d.shape[0]), ws, True, first_set=solid is not None)
         except BaseException:  # (a bad sample left partial sums)
             _drop_workspace(r)
             raise
@@ -889,10 +890,22 @@ def _drop_workspace(face_size: int) -> None:
 
 
 def _finish(
-    wsum, acc, r, radius, backend, sample_count, ws, reset, clipped_sums=None, excess_energy=None, point_excess=None
+    wsum,
+    acc,
+    r,
+    radius,
+    backend,
+    sample_count,
+    ws,
+    reset,
+    clipped_sums=None,
+    excess_energy=None,
+    point_excess=None,
+    first_set=True,
 ) -> ComposeResult:
     """finish_texel_sums; with the numba backend, ``ws`` the workspace (or None: fresh scratch) and
-    ``reset``: wsum, acc are the workspace's, to be left zero (else the caller's, consumed)."""
+    ``reset``: wsum, acc are the workspace's, to be left zero (else the caller's, consumed);
+    ``first_set`` False: set 0 (samples of known solid angle) is known to be empty."""
     n_texels = 6 * r * r
     if backend != "numba":
         return _finish_numpy(wsum, acc, r, radius, sample_count, clipped_sums, excess_energy, point_excess)
@@ -902,7 +915,9 @@ def _finish(
     # The workspace's values are stale where not reached: fine unless the extras below read them.
     values = np.zeros((n_texels, 3)) if extras or ws is None else own.values
     mask = np.empty(n_texels, bool)
-    n_src = kernels._blend_sparse_kernel(wsum, acc, _texel_sr_flat(r), values, mask, own.src, own.src_rc, reset)
+    n_src = kernels._blend_sparse_kernel(
+        wsum, acc, _texel_sr_flat(r), values, mask, own.src, own.src_rc, reset, first_set
+    )
     src, src_rc = own.src[:n_src], own.src_rc[:n_src]
     clipped_mask = None
     if extras:  # (acc[0] holds the blended means: values, centroid row, col)

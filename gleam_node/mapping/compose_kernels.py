@@ -556,20 +556,23 @@ _RO_F64_2D = nb.types.Array(nb.float64, 2, "C", readonly=True)
         nb.int64[::1],
         nb.float64[:, ::1],
         nb.boolean,
+        nb.boolean,
     ),
     cache=True,
     nogil=True,
 )
-def _blend_sparse_kernel(wsum2, acc2, texel_sr, values, mask, src, src_rc, reset):
+def _blend_sparse_kernel(wsum2, acc2, texel_sr, values, mask, src, src_rc, reset, first_set):
     # The operations of compose._blend_sets, texel by texel (same order, same result). Writes mask
     # (n,) for every texel, values (n, 3) only where reached (the caller's values hold zeros or
     # nothing elsewhere), and lists the reached texels in src (ascending) with their blended
     # centroid (row, col) in src_rc; returns how many. reset: the sums go back to zero as they
     # are read (a reused workspace); else the blended means (values, row, col) go to acc2[0].
+    # first_set False: the caller knows set 0 holds nothing (no sample of known solid angle), so
+    # its sums are neither read nor reset (half the map-sized reads, no scattered writes to it).
     m = np.empty(5)
     n_src = 0
     for t in range(wsum2.shape[1]):
-        has_k = wsum2[0, t] > 0
+        has_k = first_set and wsum2[0, t] > 0
         has_p = wsum2[1, t] > 0
         if not (has_k or has_p):
             mask[t] = False
@@ -597,9 +600,13 @@ def _blend_sparse_kernel(wsum2, acc2, texel_sr, values, mask, src, src_rc, reset
             src_rc[n_src, 1] = m[4]
             n_src += 1
         if reset:
-            wsum2[0, t] = wsum2[1, t] = 0.0
+            wsum2[1, t] = 0.0
             for j in range(5):
-                acc2[0, t, j] = acc2[1, t, j] = 0.0
+                acc2[1, t, j] = 0.0
+            if first_set:
+                wsum2[0, t] = 0.0
+                for j in range(5):
+                    acc2[0, t, j] = 0.0
         else:
             for j in range(5):
                 acc2[0, t, j] = m[j]
