@@ -820,12 +820,13 @@ def _push_pull_sparse_kernel(
     # level without an empty texel: the pull never reads below it.
     levels = off.shape[0] - 2
     c1 = off[1]
-    vals = np.zeros((off[levels + 1] - c1, 3))  # levels 1.. at their offsets minus c1
+    vals = np.empty((off[levels + 1] - c1, 3))  # levels 1.. at their offsets minus c1
+    vals[off[2] - c1 :] = 0.0  # (levels 2.. are sums; level 1 below is set or zeroed)
     ok = np.zeros(off[levels + 1] - c1, dtype=np.bool_)
     rf = face_size
     rc = (rf + 1) // 2
-    cnt = np.zeros(off[2] - c1)
     if rf == 2 * rc:  # each coarse texel the mean of its 2 x 2 fine ones: summed in registers
+        cnt = np.empty(off[2] - c1)  # (every coarse texel set below)
         for f in range(6):
             for ic in range(rc):
                 t_up = (f * rf + 2 * ic) * rf
@@ -849,6 +850,8 @@ def _push_pull_sparse_kernel(
                     vals[j, 2] = s2
                     cnt[j] = n_known
     else:
+        cnt = np.zeros(off[2] - c1)
+        vals[: off[2] - c1] = 0.0
         for f in range(6):
             for i in range(rf):
                 row_c = (f * rc + down_1d[i]) * rc
