@@ -422,6 +422,27 @@ def test_the_reused_workspace_leaves_no_trace_between_maps():
     assert not ws.wsum2.any() and not ws.acc2.any() and not ws.idw_sums.any()
 
 
+@pytest.mark.parametrize("face_size", [31, 64])
+def test_point_samples_after_footprints_leave_the_workspace_zero(face_size):
+    # Without solid angles the blend skips set 0 (it holds nothing); a map of footprints before
+    # must have left it zero. A hemisphere (one ball's view) at radius 4: most diamonds lie wholly
+    # on their face (the one-loop path), the far hemisphere comes from the push-pull; an odd face
+    # size takes the push's general path.
+    rng = np.random.default_rng(face_size)
+    dirs = _random_dirs(rng, 4000)
+    dirs[:, 2] = np.abs(dirs[:, 2])
+    rad = (rng.random((4000, 3)) * 5).astype(np.float32)
+    solid = np.full(4000, 2 * np.pi / 4000, np.float32)
+    kw = dict(face_size=face_size, radius_texels=4)
+    with_solid = compose_cubemap(dirs, rad, solid_angle_sr=solid, **kw)
+    points = compose_cubemap(dirs, rad, **kw)
+    ws = compose._workspace(face_size)
+    assert not ws.wsum2.any() and not ws.acc2.any() and not ws.idw_sums.any()
+    _assert_same(points, compose_cubemap_reference(dirs, rad, **kw))
+    _assert_same(with_solid, compose_cubemap_reference(dirs, rad, solid_angle_sr=solid, **kw))
+    assert not points.idw_mask[5].all()  # (the push-pull filled texels the IDW did not reach)
+
+
 def test_threads_compose_with_their_own_workspaces():
     import concurrent.futures
 
