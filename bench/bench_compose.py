@@ -163,7 +163,15 @@ def _stages(d, rad, r, radius, repeats):
 
     def blend():
         state["n_src"] = kernels._blend_sparse_kernel(
-            ws.wsum2, ws.acc2, compose._texel_sr_flat(r), ws.values, mask, ws.src, ws.src_rc, True, False  # (no solid angles: set 0 empty)
+            ws.wsum2,
+            ws.acc2,
+            compose._texel_sr_flat(r),
+            ws.values,
+            mask,
+            ws.src,
+            ws.src_rc,
+            True,
+            False,  # (no solid angles: set 0 empty)
         )
 
     def idw():

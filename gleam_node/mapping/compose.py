@@ -709,7 +709,9 @@ def _compose_mean(d, rad, solid, weight, r, radius, backend, clipped=None, keep_
         try:  # the sums in the workspace (zero), left zero again by the blend
             _texel_sums(d, rad, solid, r, radius, backend, weight, out=(ws.wsum2, ws.acc2))
             # (without solid angles every sample is a point sample: set 0 stays empty)
-            return _finish(ws.wsum2, ws.acc2, r, radius, backend, int(d.shape[0]), ws, True, first_set=solid is not None)
+            return _finish(
+                ws.wsum2, ws.acc2, r, radius, backend, int(d.shape[0]), ws, True, first_set=solid is not None
+            )
         except BaseException:  # (a bad sample left partial sums)
             _drop_workspace(r)
             raise
