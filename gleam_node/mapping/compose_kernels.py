@@ -661,7 +661,7 @@ def _idw_into_empty_kernel(src, src_rc, values, mask, offsets, ext, face_size, m
     # _idw_kernel from the reached texels src (ascending; centroids src_rc (row, col), values
     # float32 of values[src]), then _spread_into_empty_kernel: each texel not in mask that it
     # reached takes its IDW value (the d = 0 rule) and joins mask. sums (4, n) (weight, the 3
-    # weighted sums) must be zero and is left so: only the faces it touched are read and zeroed.
+    # weighted sums) must be zero and is left so: only the touched texels' bounding box per face is read and zeroed.
     # stamp (n,) holds values below stamp_base (this call stamps stamp_base + source index).
     # Returns how many texels it filled.
     k = offsets.shape[0]
