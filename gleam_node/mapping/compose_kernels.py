@@ -556,20 +556,23 @@ _RO_F64_2D = nb.types.Array(nb.float64, 2, "C", readonly=True)
         nb.int64[::1],
         nb.float64[:, ::1],
         nb.boolean,
+        nb.boolean,
     ),
     cache=True,
     nogil=True,
 )
-def _blend_sparse_kernel(wsum2, acc2, texel_sr, values, mask, src, src_rc, reset):
+def _blend_sparse_kernel(wsum2, acc2, texel_sr, values, mask, src, src_rc, reset, first_set):
     # The operations of compose._blend_sets, texel by texel (same order, same result). Writes mask
     # (n,) for every texel, values (n, 3) only where reached (the caller's values hold zeros or
     # nothing elsewhere), and lists the reached texels in src (ascending) with their blended
     # centroid (row, col) in src_rc; returns how many. reset: the sums go back to zero as they
     # are read (a reused workspace); else the blended means (values, row, col) go to acc2[0].
+    # first_set False: the caller knows set 0 holds nothing (no sample of known solid angle), so
+    # its sums are neither read nor reset (half the map-sized reads, no scattered writes to it).
     m = np.empty(5)
     n_src = 0
     for t in range(wsum2.shape[1]):
-        has_k = wsum2[0, t] > 0
+        has_k = first_set and wsum2[0, t] > 0
         has_p = wsum2[1, t] > 0
         if not (has_k or has_p):
             mask[t] = False
@@ -597,9 +600,13 @@ def _blend_sparse_kernel(wsum2, acc2, texel_sr, values, mask, src, src_rc, reset
             src_rc[n_src, 1] = m[4]
             n_src += 1
         if reset:
-            wsum2[0, t] = wsum2[1, t] = 0.0
+            wsum2[1, t] = 0.0
             for j in range(5):
-                acc2[0, t, j] = acc2[1, t, j] = 0.0
+                acc2[1, t, j] = 0.0
+            if first_set:
+                wsum2[0, t] = 0.0
+                for j in range(5):
+                    acc2[0, t, j] = 0.0
         else:
             for j in range(5):
                 acc2[0, t, j] = m[j]
@@ -654,7 +661,7 @@ def _idw_into_empty_kernel(src, src_rc, values, mask, offsets, ext, face_size, m
     # _idw_kernel from the reached texels src (ascending; centroids src_rc (row, col), values
     # float32 of values[src]), then _spread_into_empty_kernel: each texel not in mask that it
     # reached takes its IDW value (the d = 0 rule) and joins mask. sums (4, n) (weight, the 3
-    # weighted sums) must be zero and is left so: only the faces it touched are read and zeroed.
+    # weighted sums) must be zero and is left so: only the touched texels' bounding box per face is read and zeroed.
     # stamp (n,) holds values below stamp_base (this call stamps stamp_base + source index).
     # Returns how many texels it filled.
     k = offsets.shape[0]
@@ -662,9 +669,25 @@ def _idw_into_empty_kernel(src, src_rc, values, mask, offsets, ext, face_size, m
     rr = face_size * face_size
     radius = abs(offsets[k - 1, 0]) + abs(offsets[k - 1, 1])  # ring order: the last is the farthest
     dist_col = np.empty(2 * radius + 1)
-    touched = np.zeros(6, np.bool_)
+    # Per face, the bounding box of the texels the diamonds touched (rows, columns): the final pass
+    # walks only those (the rest of a face holds zero sums). Empty faces: lo > hi.
+    row_lo = np.full(6, face_size, np.int64)
+    row_hi = np.full(6, -1, np.int64)
+    col_lo = np.full(6, face_size, np.int64)
+    col_hi = np.full(6, -1, np.int64)
     w_sum, s0_sum, s1_sum, s2_sum = sums[0], sums[1], sums[2], sums[3]
     any_exact = False  # no texel holds exact hits (w < 0) yet: the rows below need no check
+    # A diamond wholly on its face (most of them) in one loop over its K texels, not 2 radius + 1
+    # short row loops: flat texel offsets, and the offsets as floats, so that its K weights take
+    # one vectorised pass (ri + di as a float is exact, so d is bit for bit the rows' d).
+    flat = np.empty(k, np.int64)
+    di_f = np.empty(k)
+    dj_f = np.empty(k)
+    for q in range(k):
+        flat[q] = offsets[q, 0] * face_size + offsets[q, 1]
+        di_f[q] = offsets[q, 0]
+        dj_f[q] = offsets[q, 1]
+    w_q = np.empty(k)
     for p in range(src.shape[0]):
         t = src[p]
         f = t // rr
@@ -677,12 +700,28 @@ def _idw_into_empty_kernel(src, src_rc, values, mask, offsets, ext, face_size, m
         ri = min(max(int(np.floor(r + 0.5)), 0), last)
         ci = min(max(int(np.floor(c + 0.5)), 0), last)
         base = (f * face_size + ri) * face_size + ci
-        touched[f] = True
+        row_lo[f] = min(row_lo[f], max(ri - radius, 0))
+        row_hi[f] = max(row_hi[f], min(ri + radius, last))
+        col_lo[f] = min(col_lo[f], max(ci - radius, 0))
+        col_hi[f] = max(col_hi[f], min(ci + radius, last))
         # The diamond's texels on the face, row by row (contiguous texels; one contribution each,
         # so their order changes no sum), d = |row - vr| + |col - vc| from per-row and per-column
         # terms. An exact hit (d < EXACT_HIT_TEXELS) on the face can only be at (ri, ci), the one
         # texel centre within half a texel; where none can be and no texel holds exact hits yet,
         # the rows take no per-texel checks.
+        on_face = ri >= radius and ri + radius <= last and ci >= radius and ci + radius <= last
+        if on_face and not any_exact and abs(r - ri) + abs(c - ci) >= EXACT_HIT_TEXELS:
+            rf, cf = np.float64(ri), np.float64(ci)
+            for q in range(k):
+                w_q[q] = 1.0 / (abs(r - (rf + di_f[q])) + abs(c - (cf + dj_f[q])))
+            for q in range(k):
+                at = np.uint64(base + flat[q])
+                w = w_q[q]
+                w_sum[at] += w
+                s0_sum[at] += w * v0
+                s1_sum[at] += w * v1
+                s2_sum[at] += w * v2
+            continue
         for e in range(2 * radius + 1):
             dist_col[e] = abs(c - (ci + e - radius))
         checked = any_exact or abs(r - ri) + dist_col[radius] < EXACT_HIT_TEXELS
@@ -703,7 +742,7 @@ def _idw_into_empty_kernel(src, src_rc, values, mask, offsets, ext, face_size, m
                 s0_sum[row0 + lo + e] += w * v0
                 s1_sum[row0 + lo + e] += w * v1
                 s2_sum[row0 + lo + e] += w * v2
-        if ri >= radius and ri + radius <= last and ci >= radius and ci + radius <= last:
+        if on_face:
             continue
         for q in range(k):  # the texels off the face: projected onto its neighbours, in ring order
             vr = ri + offsets[q, 0]
@@ -715,24 +754,30 @@ def _idw_into_empty_kernel(src, src_rc, values, mask, offsets, ext, face_size, m
             if stamp[texel] == stamp_base + p:
                 continue
             stamp[texel] = stamp_base + p
-            touched[texel // rr] = True
+            g = texel // rr
+            gr = (texel - g * rr) // face_size
+            gc = texel - g * rr - gr * face_size
+            row_lo[g] = min(row_lo[g], gr)
+            row_hi[g] = max(row_hi[g], gr)
+            col_lo[g] = min(col_lo[g], gc)
+            col_hi[g] = max(col_hi[g], gc)
             any_exact |= _idw_add(sums, texel, abs(r - vr) + abs(c - vc), v0, v1, v2)
     filled = 0
     for f in range(6):
-        if not touched[f]:
-            continue
-        for t in range(f * rr, (f + 1) * rr):
-            w = w_sum[t]
-            if w == 0.0:  # (untouched: its sums are zero)
-                continue
-            if not mask[t]:
-                inv = 1.0 / abs(w)
-                values[t, 0] = s0_sum[t] * inv
-                values[t, 1] = s1_sum[t] * inv
-                values[t, 2] = s2_sum[t] * inv
-                mask[t] = True
-                filled += 1
-            w_sum[t] = s0_sum[t] = s1_sum[t] = s2_sum[t] = 0.0
+        for i in range(row_lo[f], row_hi[f] + 1):
+            t0 = (f * face_size + i) * face_size
+            for t in range(t0 + col_lo[f], t0 + col_hi[f] + 1):
+                w = w_sum[t]
+                if w == 0.0:  # (untouched: its sums are zero)
+                    continue
+                if not mask[t]:
+                    inv = 1.0 / abs(w)
+                    values[t, 0] = s0_sum[t] * inv
+                    values[t, 1] = s1_sum[t] * inv
+                    values[t, 2] = s2_sum[t] * inv
+                    mask[t] = True
+                    filled += 1
+                w_sum[t] = s0_sum[t] = s1_sum[t] = s2_sum[t] = 0.0
     return filled
 
 
@@ -775,12 +820,13 @@ def _push_pull_sparse_kernel(
     # level without an empty texel: the pull never reads below it.
     levels = off.shape[0] - 2
     c1 = off[1]
-    vals = np.zeros((off[levels + 1] - c1, 3))  # levels 1.. at their offsets minus c1
+    vals = np.empty((off[levels + 1] - c1, 3))  # levels 1.. at their offsets minus c1
+    vals[off[2] - c1 :] = 0.0  # (levels 2.. are sums; level 1 below is set or zeroed)
     ok = np.zeros(off[levels + 1] - c1, dtype=np.bool_)
     rf = face_size
     rc = (rf + 1) // 2
-    cnt = np.zeros(off[2] - c1)
     if rf == 2 * rc:  # each coarse texel the mean of its 2 x 2 fine ones: summed in registers
+        cnt = np.empty(off[2] - c1)  # (every coarse texel set below)
         for f in range(6):
             for ic in range(rc):
                 t_up = (f * rf + 2 * ic) * rf
@@ -790,16 +836,22 @@ def _push_pull_sparse_kernel(
                     n_known = 0
                     for t in (t_up + 2 * jc, t_up + 2 * jc + 1, t_down + 2 * jc, t_down + 2 * jc + 1):
                         if known[t]:  # (the fine texels in ascending order, as the scatter adds them)
-                            s0 += values[t, 0]
-                            s1 += values[t, 1]
-                            s2 += values[t, 2]
+                            v0, v1, v2 = values[t, 0], values[t, 1], values[t, 2]
+                            s0 += v0
+                            s1 += v1
+                            s2 += v2
                             n_known += 1
+                            out[t, 0] = v0  # (a known texel's output is its value: written while read)
+                            out[t, 1] = v1
+                            out[t, 2] = v2
                     j = (f * rc + ic) * rc + jc
                     vals[j, 0] = s0
                     vals[j, 1] = s1
                     vals[j, 2] = s2
                     cnt[j] = n_known
     else:
+        cnt = np.zeros(off[2] - c1)
+        vals[: off[2] - c1] = 0.0
         for f in range(6):
             for i in range(rf):
                 row_c = (f * rc + down_1d[i]) * rc
@@ -810,6 +862,7 @@ def _push_pull_sparse_kernel(
                         cnt[jc] += 1.0
                         for ch in range(3):
                             vals[jc, ch] += values[t0 + j, ch]
+                            out[t0 + j, ch] = values[t0 + j, ch]
     top = 1  # the coarsest level pushed
     all_ok = True
     for jc in range(cnt.shape[0]):
@@ -868,7 +921,8 @@ def _push_pull_sparse_kernel(
                 w0, w1, w2, w3 = up_w[i, 0], up_w[i, 1], up_w[i, 2], up_w[i, 3]
                 for ch in range(3):
                     vals[i, ch] = _pull_texel(vals, j0, j1, j2, j3, w0, w1, w2, w3, ch)
-    # The finest level straight into out: a known texel as it is, an empty one pulled from level 1
+    # The finest level straight into out: a known texel as it is (written by the push), an empty
+    # one pulled from level 1
     # (weights (1 - fu)(1 - fv), (1 - fu) fv, fu (1 - fv), fu fv of corners (0,0), (0,1), (1,0), (1,1)).
     last_c = rc - 1
     for f in range(6):
@@ -880,8 +934,6 @@ def _push_pull_sparse_kernel(
             for j in range(rf):
                 t = t0 + j
                 if known[t]:
-                    for ch in range(3):
-                        out[t, ch] = values[t, ch]
                     continue
                 j0 = up_i0[j]
                 fv = up_fu[j]
