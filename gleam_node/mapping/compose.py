@@ -158,7 +158,13 @@ def _kernels():
 # numpy reference (same definitions, vectorised)
 
 
-def _idw_numpy(face, row, col, radiance, offsets, ext, face_size, margin, n_texels):
+# Samples per block in _idw_numpy's (sample, offset) pairs: their (N, K) temporaries a block's.
+_IDW_BLOCK_SAMPLES = 4096
+
+
+def _idw_pairs_numpy(face, row, col, offsets, ext, face_size, margin, n_texels, s0):
+    """(texel, distance, sample) of the samples' (sample s0 onwards) diamond neighbours, sample-major
+    then ring order, each (sample, texel) pair once (its nearest ring)."""
     last = face_size - 1
     ri = np.clip(np.floor(row + 0.5), 0, last).astype(np.int64)
     ci = np.clip(np.floor(col + 0.5), 0, last).astype(np.int64)
@@ -170,11 +176,26 @@ def _idw_numpy(face, row, col, radiance, offsets, ext, face_size, margin, n_texe
     texel = np.where(inside, (fb * face_size + vr) * face_size + vc, texel)
     d = np.abs(row[:, None] - vr) + np.abs(col[:, None] - vc)
     texel, d = texel.ravel(), d.ravel()
-    sample = np.repeat(np.arange(len(face)), offsets.shape[0])
+    sample = np.repeat(np.arange(s0, s0 + len(face)), offsets.shape[0])
     # Keep the first (nearest-ring) occurrence of each (sample, texel) pair, in original order.
     _, first = np.unique(sample * n_texels + texel, return_index=True)
     first.sort()
-    texel, d, sample = texel[first], d[first], sample[first]
+    return texel[first], d[first], sample[first]
+
+
+def _idw_numpy(face, row, col, radiance, offsets, ext, face_size, margin, n_texels):
+    # The pairs a block of samples at a time: a pair's key holds its sample, so each block's unique
+    # pairs, in order, are the whole array's (the sums below then run over the same arrays).
+    blocks = [
+        _idw_pairs_numpy(face[b], row[b], col[b], offsets, ext, face_size, margin, n_texels, b.start)
+        for b in (slice(p0, p0 + _IDW_BLOCK_SAMPLES) for p0 in range(0, len(face), _IDW_BLOCK_SAMPLES))
+    ]
+    texel, d, sample = (
+        (np.concatenate([blk[k] for blk in blocks]) for k in range(3))
+        if blocks
+        else (np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64))
+    )
+    del blocks
     exact = d < EXACT_HIT_TEXELS
     rad = radiance.astype(np.float64)
     ecount = np.bincount(texel[exact], minlength=n_texels).astype(np.float64)
@@ -392,9 +413,25 @@ def _split_1d(centre, half, i, last):
     return own, nbr_w, nbr
 
 
+# Footprints per block in _wide_footprints: its (M, 5, 5) float64 and int64 temporaries a block's.
+_FOOTPRINT_BLOCK = 2048
+
+
 def _wide_footprints(row, col, sp, w, face, face_size):
-    """(texel, weight) pairs of footprints wider than a texel (compose_kernels._splat_footprint),
-    over the at most 5 x 5 texels a footprint of side <= MAX_FOOTPRINT_TEXELS can reach."""
+    """(texel, weight, sample) of footprints wider than a texel (compose_kernels._splat_footprint),
+    over the at most 5 x 5 texels a footprint of side <= MAX_FOOTPRINT_TEXELS can reach; a block of
+    footprints at a time (each pair's arithmetic its own, the pairs in the same order)."""
+    if len(row) <= _FOOTPRINT_BLOCK:
+        return _wide_footprints_block(row, col, sp, w, face, face_size)
+    blocks = []
+    for p0 in range(0, len(row), _FOOTPRINT_BLOCK):
+        b = slice(p0, p0 + _FOOTPRINT_BLOCK)
+        tx, ww, smp = _wide_footprints_block(row[b], col[b], sp[b], w[b], face[b], face_size)
+        blocks.append((tx, ww, smp + p0))
+    return tuple(np.concatenate([blk[k] for blk in blocks]) for k in range(3))
+
+
+def _wide_footprints_block(row, col, sp, w, face, face_size):
     last = face_size - 1
     side = np.clip(np.sqrt(sp / w), MIN_FOOTPRINT_TEXELS, MAX_FOOTPRINT_TEXELS)
     half = 0.5 * side

@@ -26,7 +26,7 @@ import numpy as np
 
 from gleam_node.mapping import cubemap, lighting
 from gleam_node.capture.colour import linear_to_srgb8
-from gleam_node.outputs.files import equirect_directions, remap_cubemap
+from gleam_node.outputs.files import remap_cubemap, remap_equirect
 
 log = logging.getLogger(__name__)
 
@@ -75,7 +75,9 @@ def sphere_normals(
     r2 = u * u + w * w
     mask = r2 < 1.0
     z = np.sqrt(np.clip(1.0 - r2, 0.0, 1.0))
-    normals = u[..., None] * right + w[..., None] * up_v + z[..., None] * v
+    normals = u[..., None] * right  # in place from here: (u right + w up) + z v, one (S, S, 3) array
+    normals += w[..., None] * up_v
+    normals += z[..., None] * v
     normals[~mask] = 0.0
     return normals, mask
 
@@ -96,7 +98,11 @@ def render_mirror_sphere(
     normals, mask = sphere_normals(size_px, view_from=view_from, up=up)
     v, _, _ = _view_basis(view_from, up)
     d = -v  # the view ray travels from the viewer towards the sphere
-    reflected = d - 2.0 * (normals @ d)[..., None] * normals
+    along = normals @ d
+    along *= 2.0
+    reflected = along[..., None] * normals  # in place from here: d - 2 (n . d) n
+    del normals, along
+    np.subtract(d, reflected, out=reflected)
     reflected[~mask] = d  # (outside the sphere: any direction, overwritten below)
     image = remap_cubemap(faces, reflected)
     image[~mask] = BACKGROUND_LINEAR
@@ -321,9 +327,8 @@ def camera_equirect_linear(faces_camera: np.ndarray, height: int) -> np.ndarray:
     and the direction towards the camera at the centre column (behind the ball at the left and
     right edges)."""
     faces = _check_faces(faces_camera, "camera equirect")
-    view_dirs = equirect_directions(int(height), "z")
     # d_view = CAMERA_TO_VIEW d_camera: look the view directions up in the camera-frame faces.
-    return remap_cubemap(faces, view_dirs @ CAMERA_TO_VIEW)
+    return remap_equirect(faces, int(height), "z", CAMERA_TO_VIEW)
 
 
 def camera_equirect_srgb8(
@@ -379,22 +384,25 @@ def ball_beside_photo(
         borderValue=tuple(float(v) for v in BACKGROUND_LINEAR),
     )
     ball_px = max(2, int(round(tile_px * r / half)))
-    ball = render_mirror_sphere(faces, ball_px, view_from=(0.0, 0.0, -1.0), up=(0.0, -1.0, 0.0)) * np.float32(
-        reflectance
-    )
+    ball = render_mirror_sphere(faces, ball_px, view_from=(0.0, 0.0, -1.0), up=(0.0, -1.0, 0.0))
+    ball *= np.float32(reflectance)  # (in place: the same float32 products)
     rendered = np.empty_like(crop)
     rendered[:] = BACKGROUND_LINEAR
     o = (tile_px - ball_px) // 2
     rendered[o : o + ball_px, o : o + ball_px] = ball
-    yy, xx = np.mgrid[0:tile_px, 0:tile_px]
+    del ball
+    yy, xx = np.ogrid[0:tile_px, 0:tile_px]  # (broadcast: the same distances without two int64 grids)
     inside = np.hypot(xx - (tile_px - 1) / 2, yy - (tile_px - 1) / 2) < tile_px * r / half / 2
     exposure = auto_exposure(crop[inside]) if np.any(inside) else auto_exposure(crop)
+    del inside
+    photo_tile = tonemap_srgb8(crop, exposure)
+    rendered_tile = tonemap_srgb8(rendered, exposure)
+    del crop, rendered  # (before the unwrapped map's resize and tone map)
     eq_h = int(equirect_height_px or tile_px)
     equirect = camera_equirect_srgb8(faces, eq_h, exposure / max(reflectance, 1e-6), linear=equirect_linear)
     pad, head = 8, 28
     width = 2 * tile_px + 2 * eq_h + 4 * pad
     canvas = np.full((head + max(tile_px, eq_h) + pad, width, 3), 32, dtype=np.uint8)
-    photo_tile = tonemap_srgb8(crop, exposure)
     # The circle the map was made from, on the photo (a wrong circle shows at a glance).
     c = (tile_px - 1) / 2.0
     cv2.circle(
@@ -406,7 +414,7 @@ def ball_beside_photo(
         cv2.LINE_AA,
         shift=4,
     )
-    tiles = (photo_tile, tonemap_srgb8(rendered, exposure), equirect)
+    tiles = (photo_tile, rendered_tile, equirect)
     labels = ("photo", "re-rendered from the map", "unwrapped (camera up, centre = towards the camera)")
     xc = pad
     for tile, label in zip(tiles, labels):
