@@ -430,6 +430,20 @@ def _solid_angle_kernel(rays, ids, v_cam, faces, fn_cam, vn_cam, smooth, cell_ar
         out[k] = math.sqrt(wx * wx + wy * wy + wz * wz) / (4.0 * h * h) * cell_area[k]
 
 
+def _kernel_mesh(rays, ids, v_cam, faces, fn_cam, vn_cam) -> tuple:
+    """The shading kernels' leading arguments: rays, triangle ids and the camera-frame mesh as the
+    kernels' contiguous dtypes, then whether the normals are smooth (vertex normals given)."""
+    return (
+        np.ascontiguousarray(rays, dtype=np.float64),
+        np.ascontiguousarray(ids, dtype=np.int64),
+        np.ascontiguousarray(v_cam, dtype=np.float64),
+        np.ascontiguousarray(prep_faces(faces)),
+        np.ascontiguousarray(fn_cam, dtype=np.float64),
+        np.ascontiguousarray(vn_cam, dtype=np.float64),
+        vn_cam.shape[0] > 0,
+    )
+
+
 def reflected_solid_angles(rays, ids, v_cam, faces, fn_cam, vn_cam, cell_area) -> np.ndarray:
     """Solid angle (N,) float32 of each pixel cell's reflection: |dr/du x dr/dv| of the unit reflected
     direction r over the ray's z = 1 plane coordinates (central differences on the hit triangle's
@@ -441,13 +455,7 @@ def reflected_solid_angles(rays, ids, v_cam, faces, fn_cam, vn_cam, cell_area) -
     out = np.empty(n, np.float64)
     if n:
         _solid_angle_kernel(
-            np.ascontiguousarray(rays, dtype=np.float64),
-            np.ascontiguousarray(ids, dtype=np.int64),
-            np.ascontiguousarray(v_cam, dtype=np.float64),
-            np.ascontiguousarray(prep_faces(faces)),
-            np.ascontiguousarray(fn_cam, dtype=np.float64),
-            np.ascontiguousarray(vn_cam, dtype=np.float64),
-            vn_cam.shape[0] > 0,
+            *_kernel_mesh(rays, ids, v_cam, faces, fn_cam, vn_cam),
             np.ascontiguousarray(cell_area, dtype=np.float64),
             _UV_STEP,
             out,
@@ -553,13 +561,7 @@ def shade_hits(rays, ids, v_cam, faces, fn_cam, vn_cam, cos_limit):
     good = np.zeros(n, np.bool_)
     if n:
         _shade_kernel(
-            np.ascontiguousarray(rays, dtype=np.float64),
-            np.ascontiguousarray(ids, dtype=np.int64),
-            np.ascontiguousarray(v_cam, dtype=np.float64),
-            np.ascontiguousarray(prep_faces(faces)),
-            np.ascontiguousarray(fn_cam, dtype=np.float64),
-            np.ascontiguousarray(vn_cam, dtype=np.float64),
-            vn_cam.shape[0] > 0,
+            *_kernel_mesh(rays, ids, v_cam, faces, fn_cam, vn_cam),
             float(cos_limit),
             refl,
             hit,
