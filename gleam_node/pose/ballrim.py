@@ -29,6 +29,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from gleam_node.pose.ballsearch import row_median
+
 STEP_PX = 0.5  # sampling step along a ray
 PROFILE_SIGMA_PX = 1.0  # smoothing along the ray before the derivative (JPEG noise, demosaicing)
 STEP_SPAN_PX = 2.0  # a candidate's step: the smoothed profile this far inside minus outside
@@ -77,7 +79,7 @@ def rim_candidates(
     lin = cv2.remap(lum, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     # The ray's pixel noise (robust: differences a pixel apart); a silhouette step stands above it.
     lag = int(round(1.0 / STEP_PX))
-    noise = 1.4826 * np.median(np.abs(raw[:, lag:] - raw[:, :-lag]), axis=1) / math.sqrt(2.0)
+    noise = 1.4826 * row_median(np.abs(raw[:, lag:] - raw[:, :-lag])) / math.sqrt(2.0)
     ksize = 2 * int(math.ceil(3.0 * PROFILE_SIGMA_PX / STEP_PX)) + 1
     kern = cv2.getGaussianKernel(ksize, PROFILE_SIGMA_PX / STEP_PX, cv2.CV_32F)
     one = np.ones((1, 1), np.float32)
