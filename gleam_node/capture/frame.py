@@ -76,11 +76,22 @@ def _saturation_mask(image_u8: np.ndarray) -> np.ndarray:
 
 
 def frame_from_bgr8(
-    bgr: np.ndarray, *, capture_time_s: float, index: int, truth: dict | None = None, exposure: float | None = None
+    bgr: np.ndarray,
+    *,
+    capture_time_s: float,
+    index: int,
+    truth: dict | None = None,
+    exposure: float | None = None,
+    linear: bool = True,
 ) -> Frame:
-    """A Frame from an 8-bit BGR image (as OpenCV decodes it)."""
+    """A Frame from an 8-bit BGR image (as OpenCV decodes it); ``linear`` as in frame_from_rgb8."""
     return frame_from_rgb8(
-        cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), capture_time_s=capture_time_s, index=index, truth=truth, exposure=exposure
+        cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB),
+        capture_time_s=capture_time_s,
+        index=index,
+        truth=truth,
+        exposure=exposure,
+        linear=linear,
     )
 
 
@@ -171,13 +182,7 @@ def frame_from_decoded(
                 exposure=exposure,
                 linear=linear,
             )
-        return frame_from_rgb8(
-            cv2.cvtColor(img, cv2.COLOR_BGR2RGB),
-            capture_time_s=capture_time_s,
-            index=index,
-            exposure=exposure,
-            linear=linear,
-        )
+        return frame_from_bgr8(img, capture_time_s=capture_time_s, index=index, exposure=exposure, linear=linear)
     if img.dtype == np.uint16:
         lut = _srgb16_lut()
         rgb = lut[img[..., ::-1]]
